@@ -1,0 +1,71 @@
+"""Per-trial metrics from the true simulated signals (never the noisy measurements).
+
+* ``rms_error``, ``max_error``: RMS and peak of ``e = q_d - q`` per joint over all N+1
+  samples (rad).
+* ``rms_velocity_error``: RMS of ``e' = q_d' - q'`` per joint (rad/s).
+* ``energy``: the composite energy of eq. 6-7 at the end of the trial,
+  ``W_k = V_k(T) + 1/2 int_0^T theta~_k^T Gamma^{-1} theta~_k dt`` with
+  ``V_k = 1/2 e'^T M(q) e' + 1/2 e^T K_P e``. Eq. 7 writes ``M_d``; for motion control the
+  inertia that the proof of Tayebi (2004) uses is the arm's ``M(q)``, taken here. The true
+  parameter ``theta(t)`` is not unique for a regressor with more columns than joints; we take
+  the one the learning law converges to: the minimum ``Gamma^{-1}``-norm solution of
+  ``phi_d theta = tau*`` along the desired motion, ``theta_ref = Gamma phi_d^T (phi_d Gamma phi_d^T)^+ tau*``,
+  with ``tau* = M(q_d) q_d'' + C(q_d, q_d') q_d' + G(q_d) + tau_d,rep`` the torque that realises
+  the desired motion and ``phi_d = [psi(q_d, q_d'), 0]`` (``sgn(0) = 0``). For controllers that
+  learn no theta the integral term is zero and ``W_k = V_k(T)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def reference_torque(arm, trajectory, tau_repeating=None) -> np.ndarray:
+    """tau*(t_i) (N+1, 2): the torque that produces the desired motion exactly (N m)."""
+    tau = np.array([arm.inverse_dynamics(q, qd, qdd) for q, qd, qdd in zip(trajectory.q, trajectory.qd, trajectory.qdd)])
+    if tau_repeating is not None:
+        tau = tau + tau_repeating
+    return tau
+
+
+def reference_theta(arm, trajectory, regressor: str, gamma: np.ndarray, tau_repeating=None) -> np.ndarray:
+    """theta_ref(t_i) (N+1, m), see the module docstring."""
+    from ..control.laws import REGRESSORS, regressor_series
+
+    code, ncols = REGRESSORS[regressor]
+    n = trajectory.n_samples
+    psi = np.zeros((n, 2, ncols))
+    regressor_series(code, trajectory.q, trajectory.qd, psi)
+    phi = np.concatenate([psi, np.zeros((n, 2, 1))], axis=2)
+    tau_star = reference_torque(arm, trajectory, tau_repeating)
+    a = np.einsum("tia,ab,tjb->tij", phi, gamma, phi)
+    lam = np.einsum("tij,tj->ti", np.linalg.pinv(a), tau_star)
+    return np.einsum("ab,tjb,tj->ta", gamma, phi, lam)
+
+
+def composite_energy(arm, kp, q_end, e_end, ed_end, theta=None, theta_ref=None, gamma=None, dt=None) -> float:
+    """W_k of eq. 6-7 at t = T (J-like units: N m rad)."""
+    M = arm.mass_matrix(q_end)
+    w = 0.5 * ed_end @ M @ ed_end + 0.5 * e_end @ (np.asarray(kp) * e_end)
+    if theta is not None:
+        err = theta_ref - theta
+        quad = np.einsum("ta,ab,tb->t", err, np.linalg.inv(gamma), err)
+        w += 0.5 * float(np.trapezoid(quad, dx=dt))
+    return float(w)
+
+
+def trial_metrics(e: np.ndarray, ed: np.ndarray) -> dict:
+    """RMS and peak errors per joint from the true errors (N+1, 2)."""
+    return {
+        "rms_error": np.sqrt(np.mean(e**2, axis=0)).tolist(),
+        "max_error": np.max(np.abs(e), axis=0).tolist(),
+        "rms_velocity_error": np.sqrt(np.mean(ed**2, axis=0)).tolist(),
+    }
+
+
+def non_increasing(values, rtol: float = 1e-9) -> bool:
+    """True when every value is <= the one before (up to a relative tolerance)."""
+    v = np.asarray(values, float)
+    if v.size < 2:
+        return True
+    return bool(np.all(v[1:] <= v[:-1] * (1 + rtol) + 1e-300))

@@ -1,0 +1,174 @@
+"""The control laws, one compiled implementation each.
+
+Every law is evaluated once per control period by :func:`control_step`, which the
+simulation kernel, batches and the real-time loop all call. A law sees only measurements
+(``q_m``, ``q_m'``) and the desired trajectory, never the plant's true state.
+
+Laws (``kind``):
+
+* ``PD``:      ``tau = K_P e + K_D e'``
+* ``PID``:     ``tau = K_P e + K_I int_0^t e + K_D e'``
+* ``PID_ILC``: ``tau = K_P e + K_D e' + u_k(t)``, the feedforward ``u_k`` learned between trials
+  (:mod:`rehab_ilc.control.learning`).
+* ``AILC``:    eq. 5 of the paper after Tayebi (2004), READING.md decision 4::
+
+      tau_k(t)   = K_P e_k(t) + K_D e_k'(t) + phi(q_k, q_k', e_k') theta_k(t)
+      theta_k(t) = theta_{k-1}(t) + Gamma phi^T e_k'(t),     theta_{-1} = 0
+      phi        = [psi(q, q'), s(e')]                      (2 x m)
+
+  with ``s = sgn`` (faithful, ``switching = "sign"``, ``sgn(0) = 0``) or the boundary layer
+  ``s = sat(e'/eps)``; robust variants: forgetting ``theta_k = (1 - lambda) theta_{k-1} + ...``
+  and projection of ``theta_k`` onto the box ``[theta_min, theta_max]``.
+
+Errors are ``e = q_d - q_m`` (rad) and ``e' = q_d' - q_m'`` (rad/s); torques in N m.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import namedtuple
+
+import numpy as np
+from numba import njit
+
+# Controller kinds.
+PD, PID, PID_ILC, AILC = 0, 1, 2, 3
+KIND_CODES = {"pd": PD, "pid": PID, "pid_ilc": PID_ILC, "ailc": AILC}
+
+# Switching function of the last column of phi.
+SWITCH_SIGN, SWITCH_SAT = 0, 1
+SWITCH_CODES = {"sign": SWITCH_SIGN, "sat": SWITCH_SAT}
+
+# Regressors psi(q, q') (2 x (m-1)). Adding one: give it a code and a column count here and
+# a branch in ``psi_into``; the rest of the package picks it up by name.
+REG_PAPER, REG_GRAVITY, REG_NONE = 0, 1, 2
+REGRESSORS = {
+    # READING.md decision 4: [[cos q1, cos(q1+q2), q1', 0], [0, cos(q1+q2), 0, q2']]
+    "paper": (REG_PAPER, 4),
+    # gravity only: [[cos q1, cos(q1+q2)], [0, cos(q1+q2)]]
+    "gravity": (REG_GRAVITY, 2),
+    # no model at all: phi = s(e'), theta is the scalar bound beta
+    "none": (REG_NONE, 0),
+}
+
+ControllerParams = namedtuple(
+    "ControllerParams",
+    [
+        "kind",        # int, one of PD, PID, PID_ILC, AILC
+        "kp",          # (2,) N m/rad, diagonal of K_P
+        "ki",          # (2,) N m/(rad s), diagonal of K_I (PID only)
+        "kd",          # (2,) N m s/rad, diagonal of K_D
+        "gamma",       # (m, m) Gamma of eq. 5, symmetric positive definite
+        "switching",   # int, SWITCH_SIGN or SWITCH_SAT
+        "eps",         # float, boundary-layer width in rad/s (SWITCH_SAT)
+        "forgetting",  # float in [0, 1), lambda
+        "project",     # bool, project theta onto [theta_min, theta_max]
+        "theta_min",   # (m,)
+        "theta_max",   # (m,)
+        "regressor",   # int, a code of REGRESSORS
+    ],
+)
+
+
+@njit(cache=True)
+def psi_into(regressor, q, qd, out):
+    """Write psi(q, q') into the first columns of ``out`` (2 x m); returns its column count."""
+    if regressor == REG_PAPER:
+        c12 = math.cos(q[0] + q[1])
+        out[0, 0] = math.cos(q[0])
+        out[0, 1] = c12
+        out[0, 2] = qd[0]
+        out[0, 3] = 0.0
+        out[1, 0] = 0.0
+        out[1, 1] = c12
+        out[1, 2] = 0.0
+        out[1, 3] = qd[1]
+        return 4
+    if regressor == REG_GRAVITY:
+        c12 = math.cos(q[0] + q[1])
+        out[0, 0] = math.cos(q[0])
+        out[0, 1] = c12
+        out[1, 0] = 0.0
+        out[1, 1] = c12
+        return 2
+    return 0
+
+
+@njit(cache=True)
+def switching_value(switching, ed, eps):
+    """sgn(e') with sgn(0) = 0, or the boundary layer sat(e'/eps)."""
+    if switching == SWITCH_SAT:
+        s = ed / eps
+        if s > 1.0:
+            return 1.0
+        if s < -1.0:
+            return -1.0
+        return s
+    if ed > 0.0:
+        return 1.0
+    if ed < 0.0:
+        return -1.0
+    return 0.0
+
+
+@njit(cache=True)
+def phi_into(regressor, switching, eps, q, qd, ed, out):
+    """phi(q, q', e') = [psi(q, q'), s(e')] of eq. 5, written into ``out`` (2 x m)."""
+    c = psi_into(regressor, q, qd, out)
+    out[0, c] = switching_value(switching, ed[0], eps)
+    out[1, c] = switching_value(switching, ed[1], eps)
+
+
+@njit(cache=True)
+def control_step(ctrl, e, ed, q_m, qd_m, integral_e, u_ff_i, theta_prev_i, theta_i, phi, tau):
+    """One control period of the law ``ctrl.kind``; writes the torque into ``tau`` (2,).
+
+    ``integral_e`` (2,) is the PID integrator state, already updated with this sample.
+    ``u_ff_i`` (2,) is the learned feedforward of PID-ILC at this sample. For AILC,
+    ``theta_prev_i`` (m,) is theta_{k-1}(t_i) and ``theta_i`` (m,) receives theta_k(t_i);
+    ``phi`` (2 x m) is scratch space.
+    """
+    for j in range(2):
+        tau[j] = ctrl.kp[j] * e[j] + ctrl.kd[j] * ed[j]
+    if ctrl.kind == PID:
+        for j in range(2):
+            tau[j] += ctrl.ki[j] * integral_e[j]
+    elif ctrl.kind == PID_ILC:
+        for j in range(2):
+            tau[j] += u_ff_i[j]
+    elif ctrl.kind == AILC:
+        m = theta_i.shape[0]
+        phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m, qd_m, ed, phi)
+        keep = 1.0 - ctrl.forgetting
+        for a in range(m):
+            # theta_k = (1 - lambda) theta_{k-1} + Gamma phi^T e'
+            acc = keep * theta_prev_i[a]
+            for b in range(m):
+                acc += ctrl.gamma[a, b] * (phi[0, b] * ed[0] + phi[1, b] * ed[1])
+            if ctrl.project:
+                if acc > ctrl.theta_max[a]:
+                    acc = ctrl.theta_max[a]
+                elif acc < ctrl.theta_min[a]:
+                    acc = ctrl.theta_min[a]
+            theta_i[a] = acc
+        for j in range(2):
+            s = 0.0
+            for a in range(m):
+                s += phi[j, a] * theta_i[a]
+            tau[j] += s
+
+
+@njit(cache=True)
+def regressor_series(regressor, q, qd, out):
+    """psi(q(t_i), q'(t_i)) for every sample: ``out`` is (N+1, 2, m-1)."""
+    scratch = np.zeros((2, out.shape[2] + 1))
+    for i in range(q.shape[0]):
+        psi_into(regressor, q[i], qd[i], scratch)
+        for r in range(2):
+            for c in range(out.shape[2]):
+                out[i, r, c] = scratch[r, c]
+
+
+def n_theta(regressor_name: str) -> int:
+    """m, the length of theta: the regressor's columns plus the switching column."""
+    return REGRESSORS[regressor_name][1] + 1

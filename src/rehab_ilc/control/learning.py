@@ -1,0 +1,64 @@
+"""What the controllers learn between trials (off the real-time path).
+
+* PID-type ILC: ``u_{k+1}(t) = Q[u_k(t) + L_P e_k(t+d) + L_I int_0^{t+d} e_k + L_D e_k'(t+d)]``
+  with ``d = dt`` when the one-sample look-ahead is on (the torque held over
+  ``[t_i, t_{i+1})`` first shows in the state at ``t_{i+1}``) and ``d = 0`` otherwise.
+* Adaptive ILC: theta_k is produced inside the trial by eq. 5; between trials it can be
+  passed through the same zero-phase Q-filter before it becomes theta_{k-1} of the next trial.
+
+``Q`` is a zero-phase Butterworth low-pass (forward-backward, :func:`scipy.signal.filtfilt`):
+it removes the high-frequency content that ILC would otherwise learn from noise and
+non-repeating disturbances, without the phase lag that a causal filter would add.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ZeroPhaseLowPass:
+    """Zero-phase Butterworth low-pass ``Q`` over the trial's time axis.
+
+    cutoff_hz: -3 dB frequency of the one-way filter (Hz); None = identity.
+    order: Butterworth order of the one-way filter (the zero-phase result has twice it).
+    dt: sample period (s).
+    """
+
+    cutoff_hz: float | None
+    order: int
+    dt: float
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        if self.cutoff_hz is None:
+            return x
+        from scipy.signal import butter, filtfilt
+
+        nyquist = 0.5 / self.dt
+        if not 0 < self.cutoff_hz < nyquist:
+            raise ValueError(
+                f"controller.q_filter_cutoff: must be in (0, {nyquist:g}) Hz (below Nyquist at dt={self.dt}), "
+                f"got {self.cutoff_hz}"
+            )
+        b, a = butter(self.order, self.cutoff_hz / nyquist)
+        return filtfilt(b, a, x, axis=0)
+
+
+def cumulative_integral(e: np.ndarray, dt: float) -> np.ndarray:
+    """Running integral of e over the trial, rectangle rule as in the controller's integrator."""
+    return np.cumsum(e, axis=0) * dt
+
+
+def pid_ilc_update(u, e, ed, dt, l_p, l_i, l_d, lookahead: bool, q_filter: ZeroPhaseLowPass):
+    """PID-type ILC update: the feedforward ``u_{k+1}`` (N+1, 2) from trial k's measured errors."""
+    de = np.asarray(l_p) * e + np.asarray(l_i) * cumulative_integral(e, dt) + np.asarray(l_d) * ed
+    if lookahead:
+        de = np.concatenate([de[1:], de[-1:]], axis=0)
+    return q_filter(u + de)
+
+
+def theta_update(theta, q_filter: ZeroPhaseLowPass):
+    """Between-trial step of adaptive ILC: theta_k through the Q-filter (identity when off)."""
+    return q_filter(theta)

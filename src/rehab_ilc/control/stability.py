@@ -1,0 +1,121 @@
+"""Can a loop sampled at ``dt`` carry these gains? Checked before a session starts.
+
+The within-trial part of eq. 5 is a hidden derivative gain: ``phi theta_k`` contains
+``phi Gamma phi^T e'``, so the loop feels ``K_D + phi Gamma phi^T`` (READING.md, "what we
+found"). The check takes the worst case along the desired trajectory,
+``k_d,eff = lambda_max(K_D + max_t phi Gamma phi^T)`` with the switching column at magnitude 1,
+puts it with ``K_P`` (and ``K_I``) around the arm's smallest inertia ``lambda_min(M)`` — the
+most sensitive axis — and computes the spectral radius of the exactly discretised
+zero-order-hold loop on that double integrator (RK4 integrates a double integrator exactly).
+A radius >= 1 means the sampled loop diverges on that axis: the session is refused.
+
+For PID-type ILC with look-ahead it also checks the learning condition of the lifted
+system: every diagonal entry of ``I - L G``, ``1 - (L_P dt^2/2 + L_D dt) / m``, must lie in
+(-1, 1) for every inertia ``m`` the arm can present (Bristow, Tharayil & Alleyne 2006).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class StabilityError(ValueError):
+    """The gains cannot be carried by a loop sampled at this control period."""
+
+
+@dataclass(frozen=True)
+class StabilityReport:
+    spectral_radius: float
+    kp_eff: float
+    kd_eff: float
+    ki_eff: float
+    inertia_min: float
+    inertia_max: float
+    ilc_radius: float | None
+    dt: float
+
+    @property
+    def stable(self) -> bool:
+        return self.spectral_radius < 1.0 and (self.ilc_radius is None or self.ilc_radius < 1.0)
+
+
+def sampled_pid_radius(kp: float, kd: float, ki: float, inertia: float, dt: float) -> float:
+    """Spectral radius of a ZOH PID loop around ``inertia * x'' = u`` sampled at ``dt``.
+
+    State ``(x, v, z)`` with ``z`` the integrator before the sample; at each sample
+    ``z+ = z + dt x``, ``u = -kp x - kd v - ki z+``, then exact ZOH propagation.
+    """
+    a, b = dt * dt / (2 * inertia), dt / inertia
+    # u = -(kp + ki dt) x - kd v - ki z
+    kx, kv, kz = kp + ki * dt, kd, ki
+    A = np.array([
+        [1 - a * kx, dt - a * kv, -a * kz],
+        [-b * kx, 1 - b * kv, -b * kz],
+        [dt, 0.0, 1.0],
+    ])
+    if ki == 0:
+        A = A[:2, :2]
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+def max_regressor_gain(ctrl_cfg, trajectory) -> float:
+    """max over the trajectory of lambda_max(phi Gamma phi^T), switching column at 1 (N m s/rad)."""
+    from .laws import REGRESSORS, n_theta, regressor_series
+
+    m = n_theta(ctrl_cfg.regressor)
+    gamma = ctrl_cfg.gamma_matrix(m)
+    psi = np.zeros((trajectory.n_samples, 2, m - 1))
+    regressor_series(REGRESSORS[ctrl_cfg.regressor][0], trajectory.q, trajectory.qd, psi)
+    worst = 0.0
+    for signs in ((1.0, 1.0), (1.0, -1.0)):
+        phi = np.concatenate([psi, np.broadcast_to(np.array(signs)[None, :, None], (psi.shape[0], 2, 1))], axis=2)
+        gain = np.einsum("tia,ab,tjb->tij", phi, gamma, phi)
+        worst = max(worst, float(np.max(np.linalg.eigvalsh(gain)[:, -1])))
+    return worst
+
+
+def check_stability(cfg, trajectory, arm, mode: str | None = None) -> StabilityReport:
+    """Check ``cfg`` (a :class:`rehab_ilc.io.config.Config`); raise, warn or pass per ``mode``.
+
+    ``mode`` defaults to ``cfg.simulation.stability_check`` ("error", "warn" or "off").
+    """
+    mode = mode or cfg.simulation.stability_check
+    c = cfg.controller
+    dt = cfg.simulation.dt
+    kp = float(max(c.kp))
+    kd = float(max(c.kd))
+    ki = float(max(c.ki)) if c.kind == "pid" else 0.0
+    if c.kind == "ailc":
+        kd += max_regressor_gain(c, trajectory)
+    m_lo = arm.min_inertia_eigenvalue()
+    m_hi = float(max(np.linalg.eigvalsh(arm.mass_matrix((0.0, q2)))[-1] for q2 in np.linspace(-np.pi, np.pi, 361)))
+    radius = sampled_pid_radius(kp, kd, ki, m_lo, dt)
+    ilc_radius = None
+    if c.kind == "pid_ilc" and c.lookahead:
+        g = (max(c.l_p) * dt * dt / 2 + max(c.l_d) * dt)
+        ilc_radius = max(abs(1 - g / m) for m in (m_lo, m_hi))
+    report = StabilityReport(radius, kp, kd, ki, m_lo, m_hi, ilc_radius, dt)
+    if mode == "off" or report.stable:
+        return report
+    if radius >= 1.0:
+        # largest derivative gain this dt carries on the smallest inertia, for the message
+        msg = (
+            f"controller gains: a loop sampled at simulation.dt = {dt:g} s cannot carry them: effective "
+            f"derivative gain K_D + phi Gamma phi^T = {kd:.4g} N m s/rad (K_P = {kp:.4g}) on the arm's smallest "
+            f"inertia {m_lo:.4g} kg m^2 gives a sampled-loop spectral radius {radius:.4f} >= 1. "
+            f"Reduce controller.kd / controller.gamma (the derivative gain must stay below about "
+            f"{2 * m_lo / dt:.4g} N m s/rad at this dt) or reduce simulation.dt."
+        )
+    else:
+        msg = (
+            f"controller.l_p / controller.l_d: the PID-ILC learning gain is too large for dt = {dt:g} s: "
+            f"the lifted learning matrix has |1 - (L_P dt^2/2 + L_D dt)/m| = {ilc_radius:.4f} >= 1 "
+            f"for inertias in [{m_lo:.4g}, {m_hi:.4g}] kg m^2; keep L_D below about {2 * m_lo / dt:.4g}."
+        )
+    if mode == "warn":
+        warnings.warn(msg, RuntimeWarning, stacklevel=2)
+        return report
+    raise StabilityError(msg + " (set simulation.stability_check = \"warn\" to run anyway)")

@@ -1,0 +1,304 @@
+"""Validated configuration: TOML in, frozen pydantic models out.
+
+Precedence (lowest first): field defaults (the paper's values) < preset < config file <
+``--set dotted.key=value`` overrides. Unknown keys are refused. Every error names the field
+(``controller.kp.0``) and the allowed range.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import sys
+from pathlib import Path
+from typing import Annotated, Literal, Optional, Union
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
+
+Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+PosPair = Annotated[list[Pos], Field(min_length=2, max_length=2)]
+NonNegPair = Annotated[list[NonNeg], Field(min_length=2, max_length=2)]
+Pair = Annotated[list[Finite], Field(min_length=2, max_length=2)]
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message names the field."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ArmConfig(_Section):
+    """``[arm]``: the 2-link arm (READING.md decision 1). SI units."""
+
+    masses: PosPair = [1.0, 1.0]
+    lengths: PosPair = [0.5, 0.5]
+    com: NonNegPair = [0.25, 0.25]
+    inertias: NonNegPair = [0.1, 0.1]
+    gravity: NonNeg = 9.8
+
+
+class TrajectoryConfig(_Section):
+    """``[trajectory]``: the exercise. Angles in rad, times in s."""
+
+    kind: Literal["paper_sinusoid", "minimum_jerk", "periodic_spline"] = "paper_sinusoid"
+    duration: Pos = 1.0
+    # paper_sinusoid: q_j = offset_j + amplitude_j sin(2 pi frequency t + phase_j)
+    amplitude: Pair = [1.0, 1.0]
+    frequency: Pos = 1.0
+    phase: Pair = [0.0, math.pi / 2]
+    offset: Pair = [0.0, 0.0]
+    # minimum_jerk
+    start: Pair = [0.0, 0.5]
+    goal: Pair = [0.8, 1.2]
+    # periodic_spline
+    via_points: Optional[list[Pair]] = None
+
+    @model_validator(mode="after")
+    def _check_kind(self):
+        if self.kind == "periodic_spline" and (self.via_points is None or len(self.via_points) < 2):
+            raise ValueError("trajectory.via_points: periodic_spline needs at least 2 via points [[q1, q2], ...]")
+        return self
+
+
+class ControllerConfig(_Section):
+    """``[controller]``: the law and its gains (per-joint diagonals, SI units)."""
+
+    kind: Literal["pd", "pid", "pid_ilc", "ailc"] = "ailc"
+    kp: PosPair = [8.0, 8.0]
+    kd: PosPair = [8.0, 8.0]
+    ki: NonNegPair = [0.0, 0.0]
+    # adaptive ILC (eq. 5)
+    gamma: Union[Pos, list[Pos], list[list[Finite]]] = 15.0
+    switching: Literal["sign", "sat"] = "sign"
+    eps: Pos = 0.05
+    regressor: Literal["paper", "gravity", "none"] = "paper"
+    forgetting: Annotated[float, Field(ge=0, lt=1)] = 0.0
+    projection: bool = False
+    theta_bound: Union[Pos, list[Pos]] = 10.0
+    # PID-type ILC
+    l_p: NonNegPair = [0.0, 0.0]
+    l_i: NonNegPair = [0.0, 0.0]
+    l_d: NonNegPair = [0.0, 0.0]
+    lookahead: bool = True
+    # zero-phase Q-filter between trials (PID-ILC feedforward and AILC theta); None = off
+    q_filter_cutoff: Optional[Pos] = None
+    q_filter_order: Annotated[int, Field(ge=1, le=8)] = 2
+
+    @field_validator("gamma")
+    @classmethod
+    def _gamma_spd(cls, v):
+        import numpy as np
+
+        if isinstance(v, list) and v and isinstance(v[0], list):
+            g = np.asarray(v, float)
+            if g.ndim != 2 or g.shape[0] != g.shape[1]:
+                raise ValueError(f"must be a square matrix, got shape {g.shape}")
+            if not np.allclose(g, g.T):
+                raise ValueError("must be symmetric")
+            if np.linalg.eigvalsh(g)[0] <= 0:
+                raise ValueError("must be positive definite (all eigenvalues > 0)")
+        return v
+
+    def gamma_matrix(self, m: int):
+        """Gamma as an (m, m) matrix from a scalar, a diagonal list or a full matrix."""
+        import numpy as np
+
+        g = self.gamma
+        if isinstance(g, (int, float)):
+            return float(g) * np.eye(m)
+        if g and isinstance(g[0], list):
+            mat = np.asarray(g, float)
+        else:
+            if len(g) != m:
+                raise ConfigError(f"controller.gamma: diagonal needs {m} entries for regressor {self.regressor!r}, got {len(g)}")
+            mat = np.diag(np.asarray(g, float))
+        if mat.shape != (m, m):
+            raise ConfigError(f"controller.gamma: needs shape ({m}, {m}) for regressor {self.regressor!r}, got {mat.shape}")
+        return mat
+
+    def theta_bound_vector(self, m: int):
+        import numpy as np
+
+        b = self.theta_bound
+        if isinstance(b, (int, float)):
+            return float(b) * np.ones(m)
+        if len(b) != m:
+            raise ConfigError(f"controller.theta_bound: needs 1 or {m} entries for regressor {self.regressor!r}, got {len(b)}")
+        return np.asarray(b, float)
+
+
+class SimulationConfig(_Section):
+    """``[simulation]``: the session. Times in s, angles in rad."""
+
+    dt: Pos = 1e-4
+    substeps: Annotated[int, Field(ge=1, le=1000)] = 1
+    iterations: Annotated[int, Field(ge=1, le=100000)] = 5
+    initial_error: Pair = [0.0, 0.0]
+    initial_velocity_error: Pair = [0.0, 0.0]
+    max_error: Pos = 1.0
+    stability_check: Literal["error", "warn", "off"] = "error"
+
+
+class NoiseConfig(_Section):
+    """``[noise]``: sensor noise on the measured angles (rad) and velocities (rad/s), seeded."""
+
+    position_std: NonNeg = 0.0
+    position_quantum: NonNeg = 0.0
+    velocity_std: NonNeg = 0.0
+    velocity_quantum: NonNeg = 0.0
+    seed: Annotated[int, Field(ge=0)] = 0
+
+
+class DisturbanceConfig(_Section):
+    """``[disturbance]``: tau_d of eq. 1 (N m), held per control period.
+
+    Repeating: ``offset + amplitude sin(2 pi frequency t + phase)``, the same every trial.
+    Non-repeating: Gaussian, new every trial (seeded by ``noise.seed``), optionally
+    low-passed by a first-order filter of ``nonrepeating_cutoff`` Hz.
+    """
+
+    repeating_amplitude: Pair = [0.0, 0.0]
+    repeating_frequency: NonNeg = 1.0
+    repeating_phase: Pair = [0.0, 0.0]
+    repeating_offset: Pair = [0.0, 0.0]
+    nonrepeating_std: NonNegPair = [0.0, 0.0]
+    nonrepeating_cutoff: Optional[Pos] = None
+
+
+class Config(_Section):
+    """A whole scenario."""
+
+    preset: Optional[str] = None
+    arm: ArmConfig = ArmConfig()
+    trajectory: TrajectoryConfig = TrajectoryConfig()
+    controller: ControllerConfig = ControllerConfig()
+    simulation: SimulationConfig = SimulationConfig()
+    noise: NoiseConfig = NoiseConfig()
+    disturbance: DisturbanceConfig = DisturbanceConfig()
+
+    @model_validator(mode="after")
+    def _cross_checks(self):
+        from ..models.arm import TwoLinkArm
+        from ..control.laws import n_theta
+
+        TwoLinkArm(masses=self.arm.masses, lengths=self.arm.lengths, com=self.arm.com,
+                   inertias=self.arm.inertias, gravity=self.arm.gravity)
+        m = n_theta(self.controller.regressor)
+        self.controller.gamma_matrix(m)
+        self.controller.theta_bound_vector(m)
+        if self.controller.q_filter_cutoff is not None and self.controller.q_filter_cutoff >= 0.5 / self.simulation.dt:
+            raise ValueError(
+                f"controller.q_filter_cutoff: must be below the Nyquist frequency {0.5 / self.simulation.dt:g} Hz, "
+                f"got {self.controller.q_filter_cutoff}"
+            )
+        if round(self.trajectory.duration / self.simulation.dt) < 2:
+            raise ValueError("trajectory.duration: must span at least 2 control periods of simulation.dt")
+        return self
+
+    def arm_model(self):
+        from ..models.arm import TwoLinkArm
+
+        a = self.arm
+        return TwoLinkArm(masses=a.masses, lengths=a.lengths, com=a.com, inertias=a.inertias, gravity=a.gravity)
+
+    def to_dict(self) -> dict:
+        return self.model_dump(mode="json")
+
+
+def available_presets() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+
+
+def preset_dict(name: str) -> dict:
+    path = PRESET_DIR / f"{name}.toml"
+    if not path.is_file():
+        raise ConfigError(f"--preset: unknown preset {name!r}; available: {', '.join(available_presets())}")
+    with path.open("rb") as f:
+        data = tomllib.load(f)
+    data["preset"] = name
+    return data
+
+
+def deep_merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def parse_set(item: str) -> dict:
+    """``"arm.masses=[1.6,1.2]"`` -> ``{"arm": {"masses": [1.6, 1.2]}}``; the value is TOML."""
+    if "=" not in item:
+        raise ConfigError(f"--set: expected dotted.key=value, got {item!r}")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set: bad key in {item!r}")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        # a bare word is taken as a string: --set controller.kind=pd
+        value = raw.strip()
+    out: dict = {}
+    node = out
+    parts = key.split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+    node[parts[-1]] = value
+    return out
+
+
+def _format_validation_error(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"])
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key"
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        lines.append(f"{loc}: {msg}" if loc and not msg.startswith(loc) else msg)
+    return "invalid configuration:\n  " + "\n  ".join(lines)
+
+
+def validate(data: dict) -> Config:
+    """Config from a plain dict, raising :class:`ConfigError` naming every bad field."""
+    try:
+        return Config.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_validation_error(err)) from None
+    except ValueError as err:  # raised by model constructors inside validators
+        raise ConfigError(f"invalid configuration:\n  {err}") from None
+
+
+def load_config(path: str | Path | None = None, preset: str | None = None, overrides: list[str] | None = None) -> Config:
+    """Resolve defaults < preset < file < overrides into a validated :class:`Config`."""
+    data: dict = {}
+    if preset:
+        data = preset_dict(preset)
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"CONFIG: no such file {str(path)!r}")
+        try:
+            with path.open("rb") as f:
+                data = deep_merge(data, tomllib.load(f))
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"CONFIG: {path} is not valid TOML: {err}") from None
+    for item in overrides or []:
+        data = deep_merge(data, parse_set(item))
+    return validate(data)

@@ -1,0 +1,217 @@
+"""The 2-DOF planar arm of the paper (eq. 1-2).
+
+    M(q) q'' + C(q, q') q' + G(q) = tau - tau_d
+
+Conventions (READING.md, decision 1): angles from the +x axis, q2 relative to link 1,
+gravity along -y; link lengths ``l1, l2``; centre-of-mass distances ``lc1, lc2`` from each
+link's proximal joint; ``I_i`` the inertia about the centre of mass, so ``J_i = m_i lc_i^2 + I_i``.
+``C`` is the standard Christoffel form (the paper's printed ``C11`` is a typo), which makes
+``M' - 2C`` skew-symmetric.
+
+The numerical kernels are module-level ``numba`` functions over a flat parameter vector
+``p = [m1, m2, l1, l2, lc1, lc2, I1, I2, g]`` so that the simulation, batches and the
+real-time loop share one implementation; :class:`TwoLinkArm` is the validated, frozen
+parameter object and its methods are thin wrappers for use from Python.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+# Indices into the flat parameter vector.
+M1, M2, L1, L2, LC1, LC2, I1, I2, G = range(9)
+N_ARM_PARAMS = 9
+
+
+@njit(cache=True)
+def mass_matrix_into(p, q, out):
+    """Inertia matrix M(q) (kg m^2) written into ``out`` (2x2)."""
+    J2 = p[M2] * p[LC2] ** 2 + p[I2]
+    J1 = p[M1] * p[LC1] ** 2 + p[I1]
+    a = p[M2] * p[L1] * p[LC2] * math.cos(q[1])
+    out[0, 0] = J1 + J2 + p[M2] * p[L1] ** 2 + 2.0 * a
+    out[0, 1] = J2 + a
+    out[1, 0] = J2 + a
+    out[1, 1] = J2
+
+
+@njit(cache=True)
+def coriolis_matrix_into(p, q, qd, out):
+    """Christoffel Coriolis/centrifugal matrix C(q, q') (kg m^2/s) written into ``out``."""
+    h = p[M2] * p[L1] * p[LC2] * math.sin(q[1])
+    out[0, 0] = -h * qd[1]
+    out[0, 1] = -h * (qd[0] + qd[1])
+    out[1, 0] = h * qd[0]
+    out[1, 1] = 0.0
+
+
+@njit(cache=True)
+def gravity_torque_into(p, q, out):
+    """Gravity torque G(q) (N m) written into ``out`` (2,)."""
+    c12 = math.cos(q[0] + q[1])
+    out[0] = p[G] * (p[M1] * p[LC1] + p[M2] * p[L1]) * math.cos(q[0]) + p[G] * p[M2] * p[LC2] * c12
+    out[1] = p[G] * p[M2] * p[LC2] * c12
+
+
+@njit(cache=True)
+def forward_dynamics_into(p, q, qd, tau, out):
+    """Joint accelerations q'' (rad/s^2) for the net joint torque ``tau`` (N m), into ``out``.
+
+    Solves M q'' = tau - C q' - G with the closed-form 2x2 inverse (M is SPD, never inverted
+    numerically elsewhere).
+    """
+    m2l1lc2 = p[M2] * p[L1] * p[LC2]
+    c2 = math.cos(q[1])
+    s2 = math.sin(q[1])
+    J1 = p[M1] * p[LC1] ** 2 + p[I1]
+    J2 = p[M2] * p[LC2] ** 2 + p[I2]
+    m11 = J1 + J2 + p[M2] * p[L1] ** 2 + 2.0 * m2l1lc2 * c2
+    m12 = J2 + m2l1lc2 * c2
+    m22 = J2
+    h = m2l1lc2 * s2
+    # C q'
+    cq0 = -h * qd[1] * qd[0] - h * (qd[0] + qd[1]) * qd[1]
+    cq1 = h * qd[0] * qd[0]
+    c12 = math.cos(q[0] + q[1])
+    g0 = p[G] * (p[M1] * p[LC1] + p[M2] * p[L1]) * math.cos(q[0]) + p[G] * p[M2] * p[LC2] * c12
+    g1 = p[G] * p[M2] * p[LC2] * c12
+    r0 = tau[0] - cq0 - g0
+    r1 = tau[1] - cq1 - g1
+    det = m11 * m22 - m12 * m12
+    out[0] = (m22 * r0 - m12 * r1) / det
+    out[1] = (m11 * r1 - m12 * r0) / det
+
+
+@njit(cache=True)
+def forward_kinematics_into(p, q, out):
+    """End-effector position (x, y) in metres, into ``out``."""
+    q12 = q[0] + q[1]
+    out[0] = p[L1] * math.cos(q[0]) + p[L2] * math.cos(q12)
+    out[1] = p[L1] * math.sin(q[0]) + p[L2] * math.sin(q12)
+
+
+@njit(cache=True)
+def jacobian_into(p, q, out):
+    """End-effector Jacobian d(x, y)/dq (m/rad), into ``out`` (2x2)."""
+    q12 = q[0] + q[1]
+    s1 = math.sin(q[0])
+    c1 = math.cos(q[0])
+    s12 = math.sin(q12)
+    c12 = math.cos(q12)
+    out[0, 0] = -p[L1] * s1 - p[L2] * s12
+    out[0, 1] = -p[L2] * s12
+    out[1, 0] = p[L1] * c1 + p[L2] * c12
+    out[1, 1] = p[L2] * c12
+
+
+def _pair(name: str, value, *, positive: bool = True, allow_zero: bool = False) -> tuple[float, float]:
+    try:
+        a, b = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"arm.{name}: expected two numbers [joint1, joint2], got {value!r}") from None
+    for v in (a, b):
+        if not math.isfinite(v):
+            raise ValueError(f"arm.{name}: must be finite, got {value!r}")
+        if positive and (v < 0 or (v == 0 and not allow_zero)):
+            rng = ">= 0" if allow_zero else "> 0"
+            raise ValueError(f"arm.{name}: each value must be {rng}, got {value!r}")
+    return (a, b)
+
+
+@dataclass(frozen=True)
+class TwoLinkArm:
+    """Frozen, validated parameters of the 2-DOF arm.
+
+    Parameters
+    ----------
+    masses : (m1, m2) in kg, > 0
+    lengths : (l1, l2) link lengths in m, > 0
+    com : (lc1, lc2) centre-of-mass distance from the proximal joint in m, >= 0
+    inertias : (I1, I2) inertia about the centre of mass in kg m^2, >= 0
+    gravity : g in m/s^2 (acts along -y), >= 0
+
+    Defaults are the paper's section 4 values (READING.md decision 1).
+    """
+
+    masses: tuple[float, float] = (1.0, 1.0)
+    lengths: tuple[float, float] = (0.5, 0.5)
+    com: tuple[float, float] = (0.25, 0.25)
+    inertias: tuple[float, float] = (0.1, 0.1)
+    gravity: float = 9.8
+
+    def __post_init__(self):
+        object.__setattr__(self, "masses", _pair("masses", self.masses))
+        object.__setattr__(self, "lengths", _pair("lengths", self.lengths))
+        object.__setattr__(self, "com", _pair("com", self.com, allow_zero=True))
+        object.__setattr__(self, "inertias", _pair("inertias", self.inertias, allow_zero=True))
+        g = float(self.gravity)
+        if not math.isfinite(g) or g < 0:
+            raise ValueError(f"arm.gravity: must be a finite number >= 0 (m/s^2), got {self.gravity!r}")
+        object.__setattr__(self, "gravity", g)
+        # M must be positive definite for every q: J2 > 0 and J1 > 0 suffice for a 2-link arm
+        # (det M = J1 J2 + m2 l1^2 J2 - (m2 l1 lc2 c2)^2 >= J1 J2 + m2 l1^2 I2 > 0).
+        if self.masses[1] * self.com[1] ** 2 + self.inertias[1] <= 0:
+            raise ValueError("arm.inertias: link 2 has zero inertia about joint 2 (set inertias[1] > 0 or com[1] > 0)")
+        if self.masses[0] * self.com[0] ** 2 + self.inertias[0] <= 0:
+            raise ValueError("arm.inertias: link 1 has zero inertia about joint 1 (set inertias[0] > 0 or com[0] > 0)")
+
+    @property
+    def params(self) -> np.ndarray:
+        """Flat parameter vector ``[m1, m2, l1, l2, lc1, lc2, I1, I2, g]`` used by the kernels."""
+        return np.array([*self.masses, *self.lengths, *self.com, *self.inertias, self.gravity], dtype=np.float64)
+
+    def mass_matrix(self, q) -> np.ndarray:
+        """M(q), kg m^2."""
+        out = np.empty((2, 2))
+        mass_matrix_into(self.params, np.asarray(q, dtype=np.float64), out)
+        return out
+
+    def coriolis_matrix(self, q, qd) -> np.ndarray:
+        """C(q, q') in the Christoffel form, kg m^2/s."""
+        out = np.empty((2, 2))
+        coriolis_matrix_into(self.params, np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64), out)
+        return out
+
+    def gravity_torque(self, q) -> np.ndarray:
+        """G(q), N m."""
+        out = np.empty(2)
+        gravity_torque_into(self.params, np.asarray(q, dtype=np.float64), out)
+        return out
+
+    def forward_dynamics(self, q, qd, tau) -> np.ndarray:
+        """q'' (rad/s^2) for net joint torque ``tau`` (N m), i.e. tau - tau_d of eq. 1."""
+        out = np.empty(2)
+        forward_dynamics_into(
+            self.params, np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64),
+            np.asarray(tau, dtype=np.float64), out,
+        )
+        return out
+
+    def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
+        """tau = M q'' + C q' + G (N m)."""
+        q = np.asarray(q, dtype=np.float64)
+        qd = np.asarray(qd, dtype=np.float64)
+        return self.mass_matrix(q) @ np.asarray(qdd, dtype=np.float64) + self.coriolis_matrix(q, qd) @ qd + self.gravity_torque(q)
+
+    def forward_kinematics(self, q) -> np.ndarray:
+        """End-effector (x, y), m."""
+        out = np.empty(2)
+        forward_kinematics_into(self.params, np.asarray(q, dtype=np.float64), out)
+        return out
+
+    def jacobian(self, q) -> np.ndarray:
+        """End-effector Jacobian d(x, y)/dq, m/rad."""
+        out = np.empty((2, 2))
+        jacobian_into(self.params, np.asarray(q, dtype=np.float64), out)
+        return out
+
+    def min_inertia_eigenvalue(self) -> float:
+        """Smallest eigenvalue of M(q) over all q (kg m^2); M depends on q2 only, via cos q2."""
+        lo = np.inf
+        for q2 in np.linspace(-np.pi, np.pi, 721):
+            lo = min(lo, float(np.linalg.eigvalsh(self.mass_matrix((0.0, q2)))[0]))
+        return lo

@@ -1,0 +1,96 @@
+"""Desired joint trajectories on the control grid: q_d, q_d', q_d''.
+
+The grid is ``t_i = i dt, i = 0..N, N = round(duration / dt)`` (READING.md, discrete-time
+conventions). Every builder returns a :class:`Trajectory` with analytic derivatives (no
+numerical differentiation), in radians, rad/s and rad/s^2.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Sampled desired motion. Arrays are (N+1, 2); ``t`` is (N+1,) in seconds."""
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+
+    @property
+    def n_samples(self) -> int:
+        return self.t.shape[0]
+
+
+def time_grid(duration: float, dt: float) -> np.ndarray:
+    """``t_i = i dt`` for ``i = 0..round(duration/dt)``."""
+    if not (dt > 0 and math.isfinite(dt)):
+        raise ValueError(f"simulation.dt: must be > 0 (s), got {dt!r}")
+    if not (duration > 0 and math.isfinite(duration)):
+        raise ValueError(f"trajectory.duration: must be > 0 (s), got {duration!r}")
+    n = int(round(duration / dt))
+    if n < 2:
+        raise ValueError(f"trajectory.duration: must span at least 2 control periods, got {duration} s at dt={dt} s")
+    return np.arange(n + 1) * dt
+
+
+def paper_sinusoid(t, amplitude=(1.0, 1.0), frequency=1.0, phase=(0.0, math.pi / 2), offset=(0.0, 0.0)) -> Trajectory:
+    """``q_j = offset_j + amplitude_j sin(2 pi f t + phase_j)``.
+
+    The defaults are the paper's section 4: ``q1 = sin(2 pi t)``, ``q2 = cos(2 pi t)``.
+    """
+    a = np.asarray(amplitude, float)[None, :]
+    ph = np.asarray(phase, float)[None, :]
+    off = np.asarray(offset, float)[None, :]
+    w = 2.0 * math.pi * float(frequency)
+    arg = w * t[:, None] + ph
+    return Trajectory(t=t, q=off + a * np.sin(arg), qd=a * w * np.cos(arg), qdd=-a * w * w * np.sin(arg))
+
+
+def minimum_jerk(t, start, goal, duration) -> Trajectory:
+    """Point-to-point reach from ``start`` to ``goal`` (rad) in ``duration`` s (Flash & Hogan 1985).
+
+    ``q = start + (goal - start)(10 s^3 - 15 s^4 + 6 s^5)``, ``s = t/duration`` clipped to [0, 1];
+    rest at both ends, the shape of a healthy human reach.
+    """
+    q0 = np.asarray(start, float)[None, :]
+    d = np.asarray(goal, float)[None, :] - q0
+    s = np.clip(t / float(duration), 0.0, 1.0)[:, None]
+    inside = ((t >= 0) & (t <= duration))[:, None]
+    pos = 10 * s**3 - 15 * s**4 + 6 * s**5
+    vel = (30 * s**2 - 60 * s**3 + 30 * s**4) / duration * inside
+    acc = (60 * s - 180 * s**2 + 120 * s**3) / duration**2 * inside
+    return Trajectory(t=t, q=q0 + d * pos, qd=d * vel, qdd=d * acc)
+
+
+def periodic_spline(t, via_points, duration) -> Trajectory:
+    """Periodic cubic spline through ``via_points`` (K x 2, rad), equally spaced over ``duration``.
+
+    The path closes on itself (the first point is reached again at ``t = duration``) with
+    continuous velocity and acceleration, so repeated trials join smoothly.
+    """
+    from scipy.interpolate import CubicSpline
+
+    pts = np.asarray(via_points, float)
+    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 2:
+        raise ValueError(f"trajectory.via_points: expected at least 2 points [[q1, q2], ...], got shape {pts.shape}")
+    knots = np.linspace(0.0, duration, pts.shape[0] + 1)
+    spline = CubicSpline(knots, np.vstack([pts, pts[:1]]), bc_type="periodic")
+    return Trajectory(t=t, q=spline(t), qd=spline(t, 1), qdd=spline(t, 2))
+
+
+def build_trajectory(cfg, dt: float) -> Trajectory:
+    """Trajectory from a validated ``TrajectoryConfig`` on the grid of control period ``dt``."""
+    t = time_grid(cfg.duration, dt)
+    if cfg.kind == "paper_sinusoid":
+        return paper_sinusoid(t, cfg.amplitude, cfg.frequency, cfg.phase, cfg.offset)
+    if cfg.kind == "minimum_jerk":
+        return minimum_jerk(t, cfg.start, cfg.goal, cfg.duration)
+    if cfg.kind == "periodic_spline":
+        return periodic_spline(t, cfg.via_points, cfg.duration)
+    raise ValueError(f"trajectory.kind: unknown {cfg.kind!r}")
