@@ -3,7 +3,9 @@
 The within-trial part of eq. 5 is a hidden derivative gain: ``phi theta_k`` contains
 ``phi Gamma phi^T e'``, so the loop feels ``K_D + phi Gamma phi^T`` (READING.md, "what we
 found"). The check takes the worst case along the desired trajectory,
-``k_d,eff = lambda_max(K_D + max_t phi Gamma phi^T)`` with the switching column at magnitude 1,
+``k_d,eff = lambda_max(K_D + max_t phi Gamma phi^T)`` with the switching column at magnitude 1
+(plus ``beta_max / eps`` for the boundary layer with projection: inside the layer
+``beta sat(e'/eps)`` is a derivative gain ``beta/eps``),
 puts it with ``K_P`` (and ``K_I``) around the arm's smallest inertia ``lambda_min(M)`` — the
 most sensitive axis — and computes the spectral radius of the exactly discretised
 zero-order-hold loop on that double integrator (RK4 integrates a double integrator exactly).
@@ -20,6 +22,8 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+
+from .laws import n_theta
 
 
 class StabilityError(ValueError):
@@ -63,7 +67,7 @@ def sampled_pid_radius(kp: float, kd: float, ki: float, inertia: float, dt: floa
 
 def max_regressor_gain(ctrl_cfg, trajectory) -> float:
     """max over the trajectory of lambda_max(phi Gamma phi^T), switching column at 1 (N m s/rad)."""
-    from .laws import REGRESSORS, n_theta, regressor_series
+    from .laws import REGRESSORS, regressor_series
 
     m = n_theta(ctrl_cfg.regressor)
     gamma = ctrl_cfg.gamma_matrix(m)
@@ -90,6 +94,9 @@ def check_stability(cfg, trajectory, arm, mode: str | None = None) -> StabilityR
     ki = float(max(c.ki)) if c.kind == "pid" else 0.0
     if c.kind == "ailc":
         kd += max_regressor_gain(c, trajectory)
+        if c.switching == "sat" and c.projection:
+            # beta sat(e'/eps) is a derivative gain beta/eps inside the boundary layer
+            kd += float(c.theta_bound_vector(n_theta(c.regressor))[-1]) / c.eps
     m_lo = arm.min_inertia_eigenvalue()
     m_hi = float(max(np.linalg.eigvalsh(arm.mass_matrix((0.0, q2)))[-1] for q2 in np.linspace(-np.pi, np.pi, 361)))
     radius = sampled_pid_radius(kp, kd, ki, m_lo, dt)

@@ -1,0 +1,101 @@
+"""Command line: ``rehab-ilc simulate [CONFIG.toml] [--preset NAME] [--set key=value ...] --out DIR``."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Iterative learning and adaptive iterative-learning control of a 2-DOF rehabilitation arm.")
+
+
+def _fail(msg: str, code: int = 2):
+    typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code)
+
+
+def _table(iterations, console):
+    from rich.table import Table
+
+    table = Table(title="per-trial errors (true, deg)")
+    for col in ("k", "RMS e1", "RMS e2", "max e1", "max e2", "RMS e1'", "RMS e2'", "W_k"):
+        table.add_column(col, justify="right")
+    for it in iterations:
+        d = [math.degrees(v) for v in (*it["rms_error"], *it["max_error"], *it["rms_velocity_error"])]
+        table.add_row(str(it["k"]), *(f"{v:.4f}" for v in d), f"{it['energy']:.4g}")
+    console.print(table)
+
+
+@app.command()
+def simulate(
+    config: Optional[Path] = typer.Argument(None, help="TOML config; sections arm, trajectory, controller, simulation, noise, disturbance."),
+    preset: Optional[str] = typer.Option(None, "--preset", "-p", help="Start from a preset: paper, robust."),
+    set_: List[str] = typer.Option([], "--set", "-s", help="Override one key, value in TOML: --set arm.masses=[1.6,1.2]"),
+    out: Path = typer.Option(..., "--out", "-o", help="Output directory."),
+    figures: bool = typer.Option(True, "--figures/--no-figures", help="Write PNG figures."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No table, no progress."),
+):
+    """Run a session of trials and write config.toml, results.nc, summary.json and figures to OUT."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .control.stability import StabilityError
+    from .io.config import ConfigError, load_config
+    from .io.results import write_outputs
+    from .simulation.session import simulate as run_session
+
+    console = Console(stderr=False)
+    try:
+        cfg = load_config(config, preset, set_)
+    except ConfigError as err:
+        _fail(str(err))
+    try:
+        if quiet:
+            result = run_session(cfg)
+        else:
+            with Progress(TextColumn("[bold]trials"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                          TextColumn("{task.fields[status]}"), console=console, transient=True) as prog:
+                task = prog.add_task("trials", total=cfg.simulation.iterations, status="")
+
+                def progress(k, metrics):
+                    status = "diverged" if metrics is None else f"RMS e1 {math.degrees(metrics['rms_error'][0]):.4f} deg"
+                    prog.update(task, completed=k, status=status)
+
+                result = run_session(cfg, progress)
+    except StabilityError as err:
+        _fail(str(err))
+    write_outputs(result, out, figures=figures)
+    if not quiet:
+        _table(result.iterations, console)
+    if result.diverged:
+        d = result.diverged_at
+        typer.secho(
+            f"diverged in trial {d['trial']} at t = {d['time']:.4f} s, joint {d['joint']}: {d['reason']}; "
+            f"{len(result.iterations)} completed trial(s) saved in {out}",
+            fg=typer.colors.YELLOW, err=True,
+        )
+        raise typer.Exit(3)
+    if not quiet:
+        console.print(f"wrote {out}/config.toml, results.nc, summary.json" + (" and figures" if figures else ""))
+
+
+@app.command("presets")
+def list_presets():
+    """List the built-in presets."""
+    from .io.config import available_presets
+
+    for name in available_presets():
+        typer.echo(name)
+
+
+def main():  # entry point
+    app()
+
+
+if __name__ == "__main__":
+    main()
