@@ -25,11 +25,19 @@ class ZeroPhaseLowPass:
     cutoff_hz: -3 dB frequency of the one-way filter (Hz); None = identity.
     order: Butterworth order of the one-way filter (the zero-phase result has twice it).
     dt: sample period (s).
+    edges: how the trial's ends are treated. ``"gust"`` (Gustafsson's initial conditions,
+        the default: no reflection artefacts at either end), ``"odd"`` (odd reflection,
+        scipy's default), or ``"periodic"`` (the trial is one period of a periodic motion:
+        filter three copies end to end and keep the middle one; the ends then see the
+        neighbouring period instead of an artificial edge, which matters when a filter with
+        a long impulse response runs over hundreds of trials).
     """
 
     cutoff_hz: float | None
     order: int
     dt: float
+    edges: str = "gust"
+
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if self.cutoff_hz is None:
@@ -43,6 +51,13 @@ class ZeroPhaseLowPass:
                 f"got {self.cutoff_hz}"
             )
         b, a = butter(self.order, self.cutoff_hz / nyquist)
+        if self.edges == "periodic":
+            # samples 0..N cover one period: x[N] repeats x[0]
+            n = x.shape[0] - 1
+            y = filtfilt(b, a, np.concatenate([x[:n], x[:n], x[:n]], axis=0), axis=0, padtype=None)
+            return y[n:2 * n + 1]
+        if self.edges == "gust":
+            return filtfilt(b, a, x, axis=0, method="gust")
         return filtfilt(b, a, x, axis=0)
 
 

@@ -94,6 +94,7 @@ class ControllerConfig(_Section):
     # zero-phase Q-filter between trials (PID-ILC feedforward and AILC theta); None = off
     q_filter_cutoff: Optional[Pos] = None
     q_filter_order: Annotated[int, Field(ge=1, le=8)] = 2
+    q_filter_edges: Literal["gust", "odd", "periodic"] = "gust"
 
     @field_validator("gamma")
     @classmethod

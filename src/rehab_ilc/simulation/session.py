@@ -127,7 +127,7 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
     c = cfg.controller
     n = traj.n_samples
     m = n_theta(c.regressor)
-    q_filter = ZeroPhaseLowPass(c.q_filter_cutoff, c.q_filter_order, dt)
+    q_filter = ZeroPhaseLowPass(c.q_filter_cutoff, c.q_filter_order, dt, c.q_filter_edges)
     rng = np.random.default_rng(cfg.noise.seed)
     tau_rep = repeating_disturbance(cfg, traj.t)
     is_ailc = c.kind == "ailc"

@@ -1,0 +1,74 @@
+"""Structural properties the convergence proof relies on."""
+
+import numpy as np
+import pytest
+
+from rehab_ilc.models.arm import TwoLinkArm
+
+
+def test_mass_matrix_symmetric_positive_definite(arm, rng):
+    for q in rng.uniform(-np.pi, np.pi, (300, 2)):
+        M = arm.mass_matrix(q)
+        assert np.array_equal(M, M.T)
+        assert np.linalg.eigvalsh(M)[0] > 0
+
+
+def test_mdot_minus_2c_is_skew_symmetric(arm, rng):
+    h = 1e-6
+    for q, qd in zip(rng.uniform(-np.pi, np.pi, (200, 2)), rng.uniform(-6, 6, (200, 2))):
+        Mdot = (arm.mass_matrix(q + h * qd) - arm.mass_matrix(q - h * qd)) / (2 * h)
+        S = Mdot - 2 * arm.coriolis_matrix(q, qd)
+        np.testing.assert_allclose(S, -S.T, atol=1e-7)
+        # and for a skew matrix x^T S x = 0 for every x
+        x = np.array([0.3, -1.7])
+        assert abs(x @ S @ x) < 1e-7
+
+
+def test_paper_printed_c11_would_break_skew_symmetry():
+    """READING.md decision 1: the printed C11 = -2 m2 d1 c2 q2' sin q2 is a typo."""
+    arm = TwoLinkArm()
+    q, qd = np.array([0.3, 0.9]), np.array([1.1, -2.0])
+    C = arm.coriolis_matrix(q, qd)
+    C_typo = C.copy()
+    C_typo[0, 0] = -2 * arm.masses[1] * arm.lengths[0] * arm.com[1] * qd[1] * np.sin(q[1])
+    h = 1e-6
+    Mdot = (arm.mass_matrix(q + h * qd) - arm.mass_matrix(q - h * qd)) / (2 * h)
+    S = Mdot - 2 * C_typo
+    assert np.abs(S + S.T).max() > 1e-2
+
+
+def test_energy_conserved_without_torque_or_gravity():
+    """RK4 of the free arm conserves kinetic energy: a check of M, C and the integrator together."""
+    from rehab_ilc.simulation.kernel import _rk4_step
+
+    arm = TwoLinkArm(gravity=0.0)
+    p = arm.params
+    q, qd = np.array([0.2, 1.0]), np.array([3.0, -2.0])
+    ke0 = 0.5 * qd @ arm.mass_matrix(q) @ qd
+    scratch = (np.empty(2), np.empty((4, 2)), np.empty((4, 2)), np.empty(2), np.empty(2))
+    for _ in range(10000):
+        _rk4_step(p, q, qd, np.zeros(2), 1e-4, *scratch)
+    ke1 = 0.5 * qd @ arm.mass_matrix(q) @ qd
+    assert abs(ke1 - ke0) / ke0 < 1e-9
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"masses": (-1.0, 1.0)}, "arm.masses"),
+        ({"lengths": (0.5, 0.0)}, "arm.lengths"),
+        ({"inertias": (0.1, float("nan"))}, "arm.inertias"),
+        ({"gravity": -9.8}, "arm.gravity"),
+        ({"com": (0.1,)}, "arm.com"),
+        ({"com": (0.2, 0.0), "inertias": (0.1, 0.0)}, "arm.inertias"),
+    ],
+)
+def test_bad_parameters_name_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        TwoLinkArm(**kwargs)
+
+
+def test_frozen():
+    arm = TwoLinkArm()
+    with pytest.raises(Exception):
+        arm.masses = (2.0, 2.0)
