@@ -87,9 +87,9 @@ class ControllerConfig(_Section):
     projection: bool = False
     theta_bound: Union[Pos, list[Pos]] = 10.0
     # PID-type ILC
-    l_p: NonNegPair = [0.0, 0.0]
+    l_p: NonNegPair = [20.0, 20.0]
     l_i: NonNegPair = [0.0, 0.0]
-    l_d: NonNegPair = [0.0, 0.0]
+    l_d: NonNegPair = [5.0, 5.0]
     lookahead: bool = True
     # zero-phase Q-filter between trials (PID-ILC feedforward and AILC theta); None = off
     q_filter_cutoff: Optional[Pos] = None

@@ -22,6 +22,11 @@ from ..trajectories import build_trajectory
 from .kernel import OK, STATUS_TEXT, run_trial
 
 
+def _uses_periodic_q_filter(cfg) -> bool:
+    c = cfg.controller
+    return c.q_filter_cutoff is not None and c.q_filter_edges == "periodic"
+
+
 def controller_params(cfg) -> ControllerParams:
     """The compiled law's parameters from a validated config."""
     c = cfg.controller
@@ -122,6 +127,13 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
     sim = cfg.simulation
     dt = sim.dt
     traj = build_trajectory(cfg.trajectory, dt)
+    if _uses_periodic_q_filter(cfg) and not np.allclose(traj.q[0], traj.q[-1], atol=1e-9):
+        from ..io.config import ConfigError
+
+        raise ConfigError(
+            "controller.q_filter_edges: \"periodic\" needs a trajectory that ends where it starts "
+            f"(q_d(0) = {traj.q[0].tolist()}, q_d(T) = {traj.q[-1].tolist()}); use \"gust\""
+        )
     report = check_stability(cfg, traj, arm)
     ctrl = controller_params(cfg)
     c = cfg.controller

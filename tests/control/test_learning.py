@@ -1,0 +1,47 @@
+"""Between-trial learning: the Q-filter is zero-phase, unit gain at DC, and kills high frequencies."""
+
+import numpy as np
+import pytest
+
+from rehab_ilc.control.learning import ZeroPhaseLowPass, pid_ilc_update
+
+
+@pytest.mark.parametrize("edges", ["gust", "odd", "periodic"])
+def test_q_filter_zero_phase_and_attenuation(edges):
+    dt = 1e-3
+    t = np.arange(1001) * dt
+    slow = np.sin(2 * np.pi * 2 * t)
+    fast = 0.5 * np.sin(2 * np.pi * 200 * t)
+    q = ZeroPhaseLowPass(20.0, 2, dt, edges)
+    y = q(np.stack([slow + fast, slow], axis=1))
+    inner = slice(100, 900)
+    # the slow component passes without delay (zero phase) and the fast one is removed
+    np.testing.assert_allclose(y[inner, 1], slow[inner], atol=2e-3)
+    assert np.abs(y[inner, 0] - slow[inner]).max() < 5e-3
+
+
+def test_periodic_edges_keep_a_periodic_signal_periodic():
+    dt = 1e-3
+    t = np.arange(1001) * dt
+    x = np.cos(2 * np.pi * t)[:, None]
+    y = ZeroPhaseLowPass(5.0, 2, dt, "periodic")(x)
+    np.testing.assert_allclose(y, x, atol=2e-3)
+    assert abs(y[0, 0] - y[-1, 0]) < 1e-9
+
+
+def test_q_filter_identity_when_off():
+    x = np.random.default_rng(0).standard_normal((50, 2))
+    assert ZeroPhaseLowPass(None, 2, 1e-3)(x) is x
+
+
+def test_q_filter_refuses_cutoff_above_nyquist():
+    with pytest.raises(ValueError, match="q_filter_cutoff"):
+        ZeroPhaseLowPass(600.0, 2, 1e-3)(np.zeros((10, 2)))
+
+
+def test_lookahead_shifts_by_one_sample():
+    e = np.arange(10.0)[:, None] * np.ones((1, 2))
+    u = pid_ilc_update(np.zeros((10, 2)), e, 0 * e, 1.0, [1, 1], [0, 0], [0, 0], True, ZeroPhaseLowPass(None, 2, 1.0))
+    np.testing.assert_array_equal(u[:-1, 0], e[1:, 0])
+    u0 = pid_ilc_update(np.zeros((10, 2)), e, 0 * e, 1.0, [1, 1], [0, 0], [0, 0], False, ZeroPhaseLowPass(None, 2, 1.0))
+    np.testing.assert_array_equal(u0, e)
