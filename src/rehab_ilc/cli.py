@@ -84,6 +84,29 @@ def simulate(
         console.print(f"wrote {out}/config.toml, results.nc, summary.json" + (" and figures" if figures else ""))
 
 
+@app.command()
+def ablation(
+    out: Path = typer.Option(..., "--out", "-o", help="Output directory."),
+    iterations: int = typer.Option(200, "--iterations", "-n", min=1, help="Trials per variant."),
+):
+    """Faithful eq. 5 vs each robust variant switched off in turn: ablation.json, .md and .png in OUT."""
+    from rich.console import Console
+
+    from .studies import ABLATION_VARIANTS, ablation as run_ablation, write_ablation
+
+    console = Console()
+    with console.status("running variants") as status:
+        done = []
+
+        def progress(label):
+            done.append(label)
+            status.update(f"{len(done)}/{len(ABLATION_VARIANTS)} variants done ({label})")
+
+        rows = run_ablation(iterations, progress)
+    write_ablation(rows, out)
+    typer.echo((out / "ablation.md").read_text())
+
+
 @app.command("presets")
 def list_presets():
     """List the built-in presets."""

@@ -1,0 +1,97 @@
+"""Studies: several sessions of the same task, compared.
+
+:func:`ablation` answers "what does each robust variant of eq. 5 buy?": it runs the
+``robust`` preset with every variant on, then with each one switched off in turn, and the
+faithful law both at the paper's 0.1 ms and at 1 ms, all for the same number of trials.
+``rehab-ilc ablation --out DIR`` writes ``ablation.json``, ``ablation.md`` and ``ablation.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+NO_Q_FILTER = "controller.q_filter_cutoff"  # a key to remove: TOML has no null
+
+# label -> (preset, --set overrides, keys removed from the preset, what it shows)
+ABLATION_VARIANTS = {
+    "robust (all variants)": ("robust", [], [], "sat + projection + forgetting + Q-filter"),
+    "robust, sgn instead of sat": ("robust", ["controller.switching='sign'"], [], "faithful switching"),
+    "robust, no projection": ("robust", ["controller.projection=false"], [], "theta unbounded"),
+    "robust, no forgetting": ("robust", ["controller.forgetting=0.0"], [], "lambda = 0"),
+    "robust, no Q-filter": ("robust", [], [NO_Q_FILTER], "theta learned at every frequency"),
+    "faithful, 0.1 ms, no noise": ("paper", [], [], "the paper's setting, run past 5 trials"),
+    "faithful, 1 ms, noise": ("robust", [
+        "controller.switching='sign'", "controller.projection=false", "controller.forgetting=0.0",
+        "controller.gamma=15.0", "simulation.stability_check='warn'"], [NO_Q_FILTER],
+        "eq. 5 as printed, on a real valve loop"),
+}
+
+
+def _row(label, what, result) -> dict:
+    rms = np.degrees(np.array([it["rms_error"] for it in result.iterations])) if result.iterations else np.zeros((0, 2))
+    row = {"variant": label, "what": what, "trials_completed": len(result.iterations),
+           "diverged_at": result.diverged_at}
+
+    def at(k):
+        return rms[k - 1].round(4).tolist() if len(rms) >= k else None
+
+    row["rms_deg_trial_5"] = at(5)
+    row["rms_deg_trial_50"] = at(50)
+    row["rms_deg_last"] = rms[-1].round(4).tolist() if len(rms) else None
+    row["best_rms_deg"] = rms.min(axis=0).round(4).tolist() if len(rms) else None
+    row["max_rms_deg_from_50"] = rms[49:].max(axis=0).round(4).tolist() if len(rms) >= 50 else None
+    if len(rms):
+        row["worst_ratio_to_best_so_far"] = float((rms / np.minimum.accumulate(rms, axis=0)).max().round(3))
+    else:
+        row["worst_ratio_to_best_so_far"] = None
+    row["iterations"] = result.iterations
+    return row
+
+
+def ablation(iterations: int = 200, progress=None) -> list[dict]:
+    """Run every variant of :data:`ABLATION_VARIANTS` for ``iterations`` trials."""
+    from .io.config import deep_merge, parse_set, preset_dict, validate
+    from .simulation.session import simulate
+
+    rows = []
+    for label, (preset, overrides, removed, what) in ABLATION_VARIANTS.items():
+        data = preset_dict(preset)
+        for key in removed:
+            section, name = key.split(".")
+            data.get(section, {}).pop(name, None)
+        for item in [*overrides, f"simulation.iterations={iterations}"]:
+            data = deep_merge(data, parse_set(item))
+        cfg = validate(data)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            result = simulate(cfg)
+        rows.append(_row(label, what, result))
+        if progress:
+            progress(label)
+    return rows
+
+
+def write_ablation(rows: list[dict], out_dir) -> Path:
+    from .analysis.figures import comparison_figure
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "ablation.json").write_text(json.dumps(rows, indent=2))
+    lines = ["| variant | RMS e (deg) trial 5 | trial 50 | last | worst from 50 | worst / best-so-far | stopped |",
+             "|---|---|---|---|---|---|---|"]
+    fmt = lambda v: "-" if v is None else " / ".join(f"{x:.3f}" for x in v)
+    for r in rows:
+        d = r["diverged_at"]
+        stop = "-" if d is None else f"trial {d['trial']}, t = {d['time']:.3f} s, joint {d['joint']}"
+        ratio = "-" if r["worst_ratio_to_best_so_far"] is None else f"{r['worst_ratio_to_best_so_far']:.2f}"
+        lines.append(f"| {r['variant']} | {fmt(r['rms_deg_trial_5'])} | {fmt(r['rms_deg_trial_50'])} | "
+                     f"{fmt(r['rms_deg_last'])} | {fmt(r['max_rms_deg_from_50'])} | {ratio} | {stop} |")
+    (out / "ablation.md").write_text("\n".join(lines) + "\n")
+    comparison_figure({r["variant"]: r["iterations"] for r in rows}, out / "ablation.png",
+                      "Adaptive ILC over many trials: faithful eq. 5 vs its robust variants")
+    return out
