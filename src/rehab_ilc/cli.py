@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import json
 import math
-import sys
+import warnings
 from pathlib import Path
 from typing import List, Optional
 
@@ -42,33 +41,20 @@ def simulate(
 ):
     """Run a session of trials and write config.toml, results.nc, summary.json and figures to OUT."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from .control.stability import StabilityError
     from .io.config import ConfigError, load_config
     from .io.results import write_outputs
-    from .simulation.session import simulate as run_session
 
     console = Console(stderr=False)
     try:
         cfg = load_config(config, preset, set_)
     except ConfigError as err:
         _fail(str(err))
-    try:
-        if quiet:
-            result = run_session(cfg)
-        else:
-            with Progress(TextColumn("[bold]trials"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                          TextColumn("{task.fields[status]}"), console=console, transient=True) as prog:
-                task = prog.add_task("trials", total=cfg.simulation.iterations, status="")
-
-                def progress(k, metrics):
-                    status = "diverged" if metrics is None else f"RMS e1 {math.degrees(metrics['rms_error'][0]):.4f} deg"
-                    prog.update(task, completed=k, status=status)
-
-                result = run_session(cfg, progress)
-    except StabilityError as err:
-        _fail(str(err))
+    with warnings.catch_warnings(record=True) as warned:
+        warnings.simplefilter("always", RuntimeWarning)
+        result = _run_session(cfg, quiet, console)
+    for w in warned:
+        typer.secho(f"warning: {w.message}", fg=typer.colors.YELLOW, err=True)
     write_outputs(result, out, figures=figures)
     if not quiet:
         _table(result.iterations, console)
@@ -82,6 +68,32 @@ def simulate(
         raise typer.Exit(3)
     if not quiet:
         console.print(f"wrote {out}/config.toml, results.nc, summary.json" + (" and figures" if figures else ""))
+
+
+def _run_session(cfg, quiet, console):
+    """The session, with a progress bar unless quiet; refusals become a clean exit 2."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .control.stability import StabilityError
+    from .io.config import ConfigError
+    from .simulation.session import simulate as run_session
+
+    try:
+        if quiet:
+            result = run_session(cfg)
+        else:
+            with Progress(TextColumn("[bold]trials"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                          TextColumn("{task.fields[status]}"), console=console, transient=True) as prog:
+                task = prog.add_task("trials", total=cfg.simulation.iterations, status="")
+
+                def progress(k, metrics):
+                    status = "diverged" if metrics is None else f"RMS e1 {math.degrees(metrics['rms_error'][0]):.4f} deg"
+                    prog.update(task, completed=k, status=status)
+
+                result = run_session(cfg, progress)
+    except (StabilityError, ConfigError) as err:
+        _fail(str(err))
+    return result
 
 
 @app.command()

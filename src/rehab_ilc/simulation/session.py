@@ -182,6 +182,9 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
             arm, c.kp, log.q[-1], e[-1], ed[-1],
             theta=log.theta if is_ailc else None, theta_ref=theta_ref, gamma=ctrl.gamma, dt=dt,
         )
+        # W_k <= W_{k-1}: the property the convergence proof (eq. 13) asserts
+        metrics["energy_non_increasing"] = bool(
+            not result.iterations or non_increasing([result.iterations[-1]["energy"], metrics["energy"]]))
         result.iterations.append(metrics)
         if progress:
             progress(k, metrics)
