@@ -10,7 +10,7 @@ BASE = ["simulation.iterations=2", "simulation.dt=1e-3"]
 CASES = [
     ("robust", "arm.masses=[1.2,1.0]"), ("robust", "arm.lengths=[0.55,0.5]"), ("robust", "arm.com=[0.2,0.25]"),
     ("robust", "arm.inertias=[0.12,0.1]"), ("robust", "arm.gravity=9.81"),
-    ("robust", "trajectory.amplitude=[0.9,1.0]"), ("robust", "trajectory.frequency=2.0", "controller.gamma=[10,10,0.1,0.1,1]"),
+    ("robust", "trajectory.amplitude=[0.9,1.0]"), ("robust", "trajectory.frequency=0.5", "trajectory.duration=2.0"),
     ("robust", "trajectory.offset=[0.1,0.0]"), ("robust", "trajectory.phase=[0.1,1.5707963267948966]"),
     ("robust", "trajectory.duration=2.0"),
     ("robust", "controller.kp=[9,8]"), ("robust", "controller.kd=[8,9]"), ("robust", "controller.gamma=[9,10,0.5,0.5,1]"),
