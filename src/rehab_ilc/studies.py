@@ -15,19 +15,17 @@ from pathlib import Path
 
 import numpy as np
 
-NO_Q_FILTER = "controller.q_filter_cutoff"  # a key to remove: TOML has no null
-
-# label -> (preset, --set overrides, keys removed from the preset, what it shows)
+# label -> (preset, --set overrides, what it shows)
 ABLATION_VARIANTS = {
-    "robust (all variants)": ("robust", [], [], "sat + projection + forgetting + Q-filter"),
-    "robust, sgn instead of sat": ("robust", ["controller.switching='sign'"], [], "faithful switching"),
-    "robust, no projection": ("robust", ["controller.projection=false"], [], "theta unbounded"),
-    "robust, no forgetting": ("robust", ["controller.forgetting=0.0"], [], "lambda = 0"),
-    "robust, no Q-filter": ("robust", [], [NO_Q_FILTER], "theta learned at every frequency"),
-    "faithful, 0.1 ms, no noise": ("paper", [], [], "the paper's setting, run past 5 trials"),
+    "robust (all variants)": ("robust", [], "sat + projection + forgetting + Q-filter"),
+    "robust, sgn instead of sat": ("robust", ["controller.switching=sign"], "faithful switching"),
+    "robust, no projection": ("robust", ["controller.projection=false"], "theta unbounded"),
+    "robust, no forgetting": ("robust", ["controller.forgetting=0.0"], "lambda = 0"),
+    "robust, no Q-filter": ("robust", ["controller.q_filter_cutoff=none"], "theta learned at every frequency"),
+    "faithful, 0.1 ms, no noise": ("paper", [], "the paper's setting, run past 5 trials"),
     "faithful, 1 ms, noise": ("robust", [
-        "controller.switching='sign'", "controller.projection=false", "controller.forgetting=0.0",
-        "controller.gamma=15.0", "simulation.stability_check='warn'"], [NO_Q_FILTER],
+        "controller.switching=sign", "controller.projection=false", "controller.forgetting=0.0",
+        "controller.q_filter_cutoff=none", "controller.gamma=15.0", "simulation.stability_check=warn"],
         "eq. 5 as printed, on a real valve loop"),
 }
 
@@ -55,18 +53,12 @@ def _row(label, what, result) -> dict:
 
 def ablation(iterations: int = 200, progress=None) -> list[dict]:
     """Run every variant of :data:`ABLATION_VARIANTS` for ``iterations`` trials."""
-    from .io.config import deep_merge, parse_set, preset_dict, validate
+    from .io.config import load_config
     from .simulation.session import simulate
 
     rows = []
-    for label, (preset, overrides, removed, what) in ABLATION_VARIANTS.items():
-        data = preset_dict(preset)
-        for key in removed:
-            section, name = key.split(".")
-            data.get(section, {}).pop(name, None)
-        for item in [*overrides, f"simulation.iterations={iterations}"]:
-            data = deep_merge(data, parse_set(item))
-        cfg = validate(data)
+    for label, (preset, overrides, what) in ABLATION_VARIANTS.items():
+        cfg = load_config(preset=preset, overrides=[*overrides, f"simulation.iterations={iterations}"])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             result = simulate(cfg)

@@ -25,8 +25,15 @@ def test_parse_set_takes_toml_values():
     assert parse_set("arm.masses=[1.6,1.2]") == {"arm": {"masses": [1.6, 1.2]}}
     assert parse_set("controller.kind=pd") == {"controller": {"kind": "pd"}}
     assert parse_set("controller.projection=true") == {"controller": {"projection": True}}
+    assert parse_set("controller.q_filter_cutoff=none") == {"controller": {"q_filter_cutoff": None}}
     with pytest.raises(ConfigError, match="--set"):
         parse_set("arm.masses")
+
+
+def test_set_none_turns_an_optional_feature_off_and_resets_others():
+    assert load_config(preset="robust").controller.q_filter_cutoff == 15.0
+    assert load_config(preset="robust", overrides=["controller.q_filter_cutoff=none"]).controller.q_filter_cutoff is None
+    assert load_config(preset="robust", overrides=["simulation.dt=none"]).simulation.dt == 1e-4
 
 
 @pytest.mark.parametrize(

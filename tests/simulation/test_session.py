@@ -178,3 +178,24 @@ def test_substeps_converge_to_the_same_trajectory():
     r8 = simulate(load_config(preset="paper", overrides=base + ["simulation.substeps=8"]))
     assert not r1.diverged and not r8.diverged
     assert np.abs(r1.trials[0].q - r8.trials[0].q).max() < 1e-8
+
+
+def test_robust_energy_decreases_while_learning(robust):
+    """Eq. 13: W_k <= W_{k-1}. With projection and forgetting the proof no longer applies exactly,
+    but while the error is far above the noise floor the energy must still fall every trial."""
+    w = [it["energy"] for it in robust.iterations[:15]]
+    assert all(b < a for a, b in zip(w, w[1:])), w
+    assert all(it["energy_non_increasing"] for it in robust.iterations[1:15])
+
+
+def test_paper_energy_parts(paper):
+    """Faithful law: the xi part of theta~ (the first three regressor columns) shrinks every trial,
+    while the beta part grows (its estimate only grows): why W_k is not monotone in the paper."""
+    from rehab_ilc.analysis.metrics import reference_theta
+
+    theta_ref = reference_theta(paper.config.arm_model(), paper.trajectory, "paper", 15.0 * np.eye(5))
+    parts = np.array([[np.trapezoid((theta_ref[:, a] - tr.theta[:, a]) ** 2, dx=1e-4) / 30 for a in range(5)]
+                      for tr in paper.trials])
+    assert np.all(np.diff(parts[:, :3], axis=0) < 0)
+    assert np.all(np.diff(parts[:, 4]) > 0)
+    assert paper.iterations[1]["energy"] < paper.iterations[0]["energy"]

@@ -66,14 +66,15 @@ def session_figures(result, out_dir) -> list[Path]:
     ):
         fig, ax = plt.subplots(1, 2, figsize=(10, 4))
         k, rms = _per_trial(result.iterations, key_rms)
+        mk = ("o-", "s--") if len(k) <= 30 else ("-", "--")
         for j in range(2):
             if key_max:
                 _, mx = _per_trial(result.iterations, key_max)
-                ax[j].semilogy(k, np.degrees(mx[:, j]), "o-", label="max |e|")
+                ax[j].semilogy(k, np.degrees(mx[:, j]), mk[0], label="max |e|")
             else:
                 mx_v = [np.max(np.abs(traj.qd[:, j] - tr.qd[:, j])) for tr in done]
-                ax[j].semilogy(k, np.degrees(mx_v), "o-", label="max |e'|")
-            ax[j].semilogy(k, np.degrees(rms[:, j]), "s--", label="RMS")
+                ax[j].semilogy(k, np.degrees(mx_v), mk[0], label="max |e'|")
+            ax[j].semilogy(k, np.degrees(rms[:, j]), mk[1], label="RMS")
             ax[j].set_title(JOINT_NAMES[j])
             ax[j].set_xlabel("trial k")
             ax[j].set_ylabel(unit_label)
@@ -95,7 +96,7 @@ def session_figures(result, out_dir) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(6, 4))
     k, w = _per_trial(result.iterations, "energy")
-    ax.semilogy(k, w, "o-")
+    ax.semilogy(k, w, "o-" if len(k) <= 30 else "-")
     ax.set_xlabel("trial k")
     ax.set_ylabel("W_k (eq. 6-7)")
     ax.set_title("Composite energy per trial")

@@ -232,9 +232,12 @@ def preset_dict(name: str) -> dict:
 
 
 def deep_merge(base: dict, over: dict) -> dict:
+    """``over`` on top of ``base``; a value of None removes the key (back to its default)."""
     out = copy.deepcopy(base)
     for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
+        if v is None:
+            out.pop(k, None)
+        elif isinstance(v, dict) and isinstance(out.get(k), dict):
             out[k] = deep_merge(out[k], v)
         else:
             out[k] = copy.deepcopy(v)
@@ -242,18 +245,22 @@ def deep_merge(base: dict, over: dict) -> dict:
 
 
 def parse_set(item: str) -> dict:
-    """``"arm.masses=[1.6,1.2]"`` -> ``{"arm": {"masses": [1.6, 1.2]}}``; the value is TOML."""
+    """``"arm.masses=[1.6,1.2]"`` -> ``{"arm": {"masses": [1.6, 1.2]}}``; the value is TOML.
+
+    A bare word is a string (``controller.kind=pd``); ``none`` stands for "no value" (TOML has
+    no null): the key goes back to its default, which for optional features such as
+    ``controller.q_filter_cutoff`` means off.
+    """
     if "=" not in item:
         raise ConfigError(f"--set: expected dotted.key=value, got {item!r}")
     key, raw = item.split("=", 1)
     key = key.strip()
     if not key or any(not part for part in key.split(".")):
         raise ConfigError(f"--set: bad key in {item!r}")
-    try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        # a bare word is taken as a string: --set controller.kind=pd
-        value = raw.strip()
+    if raw.strip().lower() == "none":
+        value = None
+    else:
+        value = _toml_value(raw)
     out: dict = {}
     node = out
     parts = key.split(".")
@@ -261,6 +268,14 @@ def parse_set(item: str) -> dict:
         node = node.setdefault(part, {})
     node[parts[-1]] = value
     return out
+
+
+def _toml_value(raw: str):
+    try:
+        return tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        # a bare word is taken as a string: --set controller.kind=pd
+        return raw.strip()
 
 
 def _format_validation_error(err: ValidationError) -> str:
