@@ -4,21 +4,34 @@ import numpy as np
 import pytest
 
 from rehab_ilc.control.laws import (
-    AILC, PD, PID, PID_ILC, REG_PAPER, SWITCH_SAT, SWITCH_SIGN, ControllerParams, control_step, phi_into, switching_value,
+    AILC, COMBINED, N_CONTROLLER_STATE, PD, PID, PID_ILC, REG_PAPER, S_EC, S_EDC, S_INTEG, S_YIELD, SWITCH_SAT,
+    SWITCH_SIGN, ControllerParams, control_step, phi_into, switching_value,
 )
 
+LENGTHS = np.array([0.5, 0.4])
 
-def params(kind, switching=SWITCH_SIGN, forgetting=0.0, project=False, bound=100.0, gamma=15.0):
+
+def params(kind, switching=SWITCH_SIGN, forgetting=0.0, project=False, bound=100.0, gamma=15.0, f_yield=np.inf,
+           force_feedforward=True):
     m = 5
     return ControllerParams(kind, np.array([8.0, 9.0]), np.array([2.0, 3.0]), np.array([4.0, 5.0]), gamma * np.eye(m),
-                            switching, 0.1, forgetting, project, -bound * np.ones(m), bound * np.ones(m), REG_PAPER)
+                            switching, 0.1, forgetting, project, -bound * np.ones(m), bound * np.ones(m), REG_PAPER,
+                            np.array([0.5, 0.4]), np.array([20.0, 10.0]), np.array([100.0, 50.0]), LENGTHS,
+                            force_feedforward, f_yield, 0.1)
 
 
-def step(ctrl, e, ed, q, qd, integ=np.zeros(2), u=np.zeros(2), theta_prev=np.zeros(5)):
+def step(ctrl, e, ed, q, qd, integ=np.zeros(2), u=np.zeros(2), theta_prev=np.zeros(5), f_m=np.zeros(2),
+         f_d=np.zeros(2), state=None, dt=1.0):
+    """One control_step with measurements q, qd and a desired state q + e, qd + ed."""
+    q, qd, e, ed = (np.asarray(v, float) for v in (q, qd, e, ed))
+    if state is None:
+        state = np.zeros(N_CONTROLLER_STATE)
+        state[S_INTEG:S_INTEG + 2] = np.asarray(integ, float) - e * dt  # the step adds e dt
     theta = np.zeros(5)
     tau = np.zeros(2)
-    control_step(ctrl, np.asarray(e, float), np.asarray(ed, float), np.asarray(q, float), np.asarray(qd, float),
-                 np.asarray(integ, float), np.asarray(u, float), np.asarray(theta_prev, float), theta, np.zeros((2, 5)), tau)
+    e_used, ed_used = np.zeros(2), np.zeros(2)
+    control_step(ctrl, dt, q + e, qd + ed, q, qd, np.asarray(f_m, float), np.asarray(f_d, float), state,
+                 np.asarray(u, float), np.asarray(theta_prev, float), theta, np.zeros((2, 5)), e_used, ed_used, tau)
     return tau, theta
 
 
@@ -62,3 +75,57 @@ def test_phi_shape_and_regressor():
     out = np.zeros((2, 5))
     phi_into(REG_PAPER, SWITCH_SAT, 0.1, np.array([0.0, 0.0]), np.array([2.0, 3.0]), np.array([0.05, -1.0]), out)
     np.testing.assert_allclose(out, [[1, 1, 2, 0, 0.5], [0, 1, 0, 3, -1]])
+
+
+def jacobian(q):
+    l1, l2 = LENGTHS
+    s1, c1, s12, c12 = np.sin(q[0]), np.cos(q[0]), np.sin(q.sum()), np.cos(q.sum())
+    return np.array([[-l1 * s1 - l2 * s12, -l2 * s12], [l1 * c1 + l2 * c12, l2 * c12]])
+
+
+def test_combined_outer_loop_is_eq4_and_cancels_the_measured_force():
+    """One period: e_c'' = M_d^-1 (J^T (F_d - F_m) - C_d e_c' - S_d e_c); the inner law tracks q_d - e_c."""
+    q, qd = np.array([0.3, 0.7]), np.array([0.5, -0.2])
+    f_m, f_d = np.array([3.0, -2.0]), np.array([1.0, 0.5])
+    state = np.zeros(N_CONTROLLER_STATE)
+    state[S_EC:S_EC + 2] = [0.01, -0.02]
+    state[S_EDC:S_EDC + 2] = [0.1, 0.05]
+    ec0, edc0 = state[S_EC:S_EC + 2].copy(), state[S_EDC:S_EDC + 2].copy()
+    dt = 1e-3
+    ctrl = params(COMBINED, gamma=1e-300)
+    tau, _ = step(ctrl, [0, 0], [0, 0], q, qd, f_m=f_m, f_d=f_d, state=state, dt=dt)
+    J = jacobian(q)
+    edd = (J.T @ (f_d - f_m) - np.array([20.0, 10.0]) * edc0 - np.array([100.0, 50.0]) * ec0) / np.array([0.5, 0.4])
+    np.testing.assert_allclose(state[S_EDC:S_EDC + 2], edc0 + dt * edd, rtol=1e-12)
+    np.testing.assert_allclose(state[S_EC:S_EC + 2], ec0 + dt * state[S_EDC:S_EDC + 2], rtol=1e-12)
+    # desired = measured here, so the inner errors are -e_c and -e_c'
+    e_in, ed_in = -state[S_EC:S_EC + 2], -state[S_EDC:S_EDC + 2]
+    phi = np.array([[np.cos(q[0]), np.cos(q.sum()), qd[0], 0, np.sign(ed_in[0])],
+                    [0, np.cos(q.sum()), 0, qd[1], np.sign(ed_in[1])]])
+    expected = np.diag([8, 9]) @ e_in + np.diag([4, 5]) @ ed_in - J.T @ f_m + phi @ np.zeros(5)
+    np.testing.assert_allclose(tau, expected, rtol=1e-9, atol=1e-12)
+
+
+def test_admittance_yields_in_the_direction_of_the_force():
+    """Steady state of eq. 4 with F_d = 0: S_d e = -J^T F, so q = q_d + S_d^-1 J^T F moves with the push."""
+    q = np.array([0.2, 0.9])
+    ctrl = params(COMBINED, gamma=1e-300)
+    state = np.zeros(N_CONTROLLER_STATE)
+    f = np.array([5.0, 0.0])
+    for _ in range(20000):
+        step(ctrl, [0, 0], [0, 0], q, np.zeros(2), f_m=f, state=state, dt=1e-3)
+    ec = state[S_EC:S_EC + 2]
+    np.testing.assert_allclose(ec, -(jacobian(q).T @ f) / np.array([100.0, 50.0]), rtol=1e-6)
+
+
+def test_yield_scales_the_push_and_has_hysteresis():
+    ctrl = params(PD, f_yield=10.0)
+    state = np.zeros(N_CONTROLLER_STATE)
+    tau_free, _ = step(params(PD), [0.1, 0.1], [0, 0], [0, 0], [0, 0])
+    tau_yield, _ = step(ctrl, [0.1, 0.1], [0, 0], [0, 0], [0, 0], f_m=[11.0, 0.0], state=state)
+    assert state[S_YIELD] == 1.0
+    np.testing.assert_allclose(tau_yield, 0.1 * tau_free)
+    step(ctrl, [0.1, 0.1], [0, 0], [0, 0], [0, 0], f_m=[9.5, 0.0], state=state)
+    assert state[S_YIELD] == 1.0  # still above 0.9 f_yield
+    step(ctrl, [0.1, 0.1], [0, 0], [0, 0], [0, 0], f_m=[8.0, 0.0], state=state)
+    assert state[S_YIELD] == 0.0

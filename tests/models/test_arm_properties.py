@@ -39,17 +39,20 @@ def test_paper_printed_c11_would_break_skew_symmetry():
 
 def test_energy_conserved_without_torque_or_gravity():
     """RK4 of the free arm conserves kinetic energy: a check of M, C and the integrator together."""
-    from rehab_ilc.simulation.kernel import _rk4_step
+    from rehab_ilc.io.config import validate
+    from rehab_ilc.simulation.kernel import N_STATE, _rk4_step
+    from rehab_ilc.simulation.session import plant_params
 
     arm = TwoLinkArm(gravity=0.0)
-    p = arm.params
-    q, qd = np.array([0.2, 1.0]), np.array([3.0, -2.0])
-    ke0 = 0.5 * qd @ arm.mass_matrix(q) @ qd
-    scratch = (np.empty(2), np.empty((4, 2)), np.empty((4, 2)), np.empty(2), np.empty(2))
+    plant = plant_params(validate({"arm": {"gravity": 0.0}}))
+    x = np.zeros(N_STATE)
+    x[0:4] = [0.2, 1.0, 3.0, -2.0]
+    ke = lambda x: 0.5 * x[2:4] @ arm.mass_matrix(x[0:2]) @ x[2:4]
+    ke0 = ke(x)
+    scratch = (np.empty((4, N_STATE)), np.empty(N_STATE), np.empty(2), np.empty((8, 2)))
     for _ in range(10000):
-        _rk4_step(p, q, qd, np.zeros(2), 1e-4, *scratch)
-    ke1 = 0.5 * qd @ arm.mass_matrix(q) @ qd
-    assert abs(ke1 - ke0) / ke0 < 1e-9
+        _rk4_step(plant, x, np.zeros(4), np.zeros(2), np.zeros(2), 1e-4, *scratch)
+    assert abs(ke(x) - ke0) / ke0 < 1e-9
 
 
 @pytest.mark.parametrize(

@@ -69,3 +69,28 @@ def non_increasing(values, rtol: float = 1e-9) -> bool:
     if v.size < 2:
         return True
     return bool(np.all(v[1:] <= v[:-1] * (1 + rtol) + 1e-300))
+
+
+def interaction_metrics(trajectory, log, f_des, lengths, impedance_gains) -> dict:
+    """Contact-force and target-impedance metrics of one trial, from the true signals.
+
+    ``rms_contact_force``, ``max_contact_force``: per axis x, y (N), of the true cuff force.
+    ``rms_impedance_residual``: per joint (N m), RMS over the trial of
+    ``M_d e'' + C_d e' + S_d e - J(q)^T (F_d - F)`` with ``e = q_d - q`` (eq. 4 in joint space).
+    """
+    from ..models.arm import TwoLinkArm
+
+    m_d, c_d, s_d = impedance_gains
+    kin = TwoLinkArm(lengths=tuple(lengths))
+    e = trajectory.q - log.q
+    ed = trajectory.qd - log.qd
+    edd = trajectory.qdd - log.qdd
+    df = f_des - log.force
+    jtf = np.array([kin.jacobian(q).T @ f for q, f in zip(log.q, df)])
+    residual = m_d * edd + c_d * ed + s_d * e - jtf
+    return {
+        "rms_contact_force": np.sqrt(np.mean(log.force**2, axis=0)).tolist(),
+        "max_contact_force": np.max(np.abs(log.force), axis=0).tolist(),
+        "max_contact_force_norm": float(np.max(np.hypot(log.force[:, 0], log.force[:, 1]))),
+        "rms_impedance_residual": np.sqrt(np.mean(residual**2, axis=0)).tolist(),
+    }

@@ -20,7 +20,22 @@ Laws (``kind``):
   ``s = sat(e'/eps)``; robust variants: forgetting ``theta_k = (1 - lambda) theta_{k-1} + ...``
   and projection of ``theta_k`` onto the box ``[theta_min, theta_max]``.
 
+* ``COMBINED``: Figure 4, an impedance (force) loop around the position-learning loop.
+  The outer loop turns the measured contact force into a compliant reference by the target
+  impedance of eq. 4 in joint space,
+  ``M_d e_c'' + C_d e_c' + S_d e_c = J(q_m)^T (F_d - F_m)``, ``q_c = q_d - e_c``,
+  integrated once per period (semi-implicit Euler); the inner loop is eq. 5 tracking
+  ``q_c`` (its errors ``q_c - q_m``), plus ``-J^T F_m`` to cancel the measured interaction
+  so that the learned theta only has to carry what repeats (the arm's own dynamics), while
+  the patient's trial-to-trial change is answered at once through the measurement. See
+  README "The combined controller" for the reasoning.
+
 Errors are ``e = q_d - q_m`` (rad) and ``e' = q_d' - q_m'`` (rad/s); torques in N m.
+
+Force limit (every kind): when ``|F_m|`` exceeds ``f_yield`` the controller yields until the
+force falls below 0.9 ``f_yield``: its feedback and adaptation act on errors scaled by
+``yield_scale``, and the combined law's target stiffness and damping are scaled by it too,
+so the arm gives way to the patient instead of pushing.
 """
 
 from __future__ import annotations
@@ -32,8 +47,12 @@ import numpy as np
 from numba import njit
 
 # Controller kinds.
-PD, PID, PID_ILC, AILC = 0, 1, 2, 3
-KIND_CODES = {"pd": PD, "pid": PID, "pid_ilc": PID_ILC, "ailc": AILC}
+PD, PID, PID_ILC, AILC, COMBINED = 0, 1, 2, 3, 4
+KIND_CODES = {"pd": PD, "pid": PID, "pid_ilc": PID_ILC, "ailc": AILC, "combined": COMBINED}
+
+# Layout of the controller's own state (explicit, passed in and out every period).
+S_INTEG, S_EC, S_EDC, S_YIELD = 0, 2, 4, 6
+N_CONTROLLER_STATE = 7
 
 # Switching function of the last column of phi.
 SWITCH_SIGN, SWITCH_SAT = 0, 1
@@ -66,6 +85,13 @@ ControllerParams = namedtuple(
         "theta_min",   # (m,)
         "theta_max",   # (m,)
         "regressor",   # int, a code of REGRESSORS
+        "m_d",         # (2,) target inertia of eq. 4 (kg m^2), COMBINED
+        "c_d",         # (2,) target damping (N m s/rad)
+        "s_d",         # (2,) target stiffness (N m/rad)
+        "lengths",     # (2,) link lengths for J(q_m) (m): kinematics are known, dynamics are not
+        "force_feedforward",  # bool, add -J^T F_m (COMBINED)
+        "f_yield",     # float, contact force magnitude (N) above which the controller yields
+        "yield_scale", # float in (0, 1]
     ],
 )
 
@@ -120,31 +146,72 @@ def phi_into(regressor, switching, eps, q, qd, ed, out):
 
 
 @njit(cache=True)
-def control_step(ctrl, e, ed, q_m, qd_m, integral_e, u_ff_i, theta_prev_i, theta_i, phi, tau):
+def _jacobian_t_times(lengths, q, f, out):
+    """J(q)^T f for the planar 2-link chain (N m from N)."""
+    s1 = math.sin(q[0])
+    c1 = math.cos(q[0])
+    s12 = math.sin(q[0] + q[1])
+    c12 = math.cos(q[0] + q[1])
+    j00 = -lengths[0] * s1 - lengths[1] * s12
+    j01 = -lengths[1] * s12
+    j10 = lengths[0] * c1 + lengths[1] * c12
+    j11 = lengths[1] * c12
+    out[0] = j00 * f[0] + j10 * f[1]
+    out[1] = j01 * f[0] + j11 * f[1]
+
+
+@njit(cache=True)
+def control_step(ctrl, dt, q_d, qd_d, q_m, qd_m, f_m, f_d, state, u_ff_i, theta_prev_i, theta_i, phi, e, ed, tau):
     """One control period of the law ``ctrl.kind``; writes the torque into ``tau`` (2,).
 
-    ``integral_e`` (2,) is the PID integrator state, already updated with this sample.
-    ``u_ff_i`` (2,) is the learned feedforward of PID-ILC at this sample. For AILC,
-    ``theta_prev_i`` (m,) is theta_{k-1}(t_i) and ``theta_i`` (m,) receives theta_k(t_i);
-    ``phi`` (2 x m) is scratch space.
+    Inputs at this sample: desired ``q_d``, ``qd_d`` (2,), measured ``q_m``, ``qd_m`` (2,) and
+    contact force ``f_m`` (2,, N, zeros without a patient), the desired contact force ``f_d``.
+    ``state`` (N_CONTROLLER_STATE,) is the controller's own state, updated in place: PID
+    integrator, the impedance filter's ``e_c, e_c'``, the yield flag. ``u_ff_i`` (2,) is the
+    PID-ILC feedforward at this sample; for AILC/COMBINED ``theta_prev_i`` (m,) is
+    theta_{k-1}(t_i) and ``theta_i`` (m,) receives theta_k(t_i); ``phi`` (2 x m) is scratch.
+    ``e``, ``ed`` receive the tracking errors the law used (what the learning sees).
     """
+    fmag = math.sqrt(f_m[0] * f_m[0] + f_m[1] * f_m[1])
+    if fmag > ctrl.f_yield:
+        state[S_YIELD] = 1.0
+    elif fmag < 0.9 * ctrl.f_yield:
+        state[S_YIELD] = 0.0
+    scale = ctrl.yield_scale if state[S_YIELD] > 0.0 else 1.0
+    jtf = np.empty(2)
+    if ctrl.kind == COMBINED:
+        # outer loop: eq. 4 as an admittance, e_c'' = M_d^-1 (J^T (F_d - F_m) - C_d e_c' - S_d e_c)
+        df = np.empty(2)
+        df[0] = f_d[0] - f_m[0]
+        df[1] = f_d[1] - f_m[1]
+        _jacobian_t_times(ctrl.lengths, q_m, df, jtf)
+        for j in range(2):
+            edd_c = (jtf[j] - scale * ctrl.c_d[j] * state[S_EDC + j] - scale * ctrl.s_d[j] * state[S_EC + j]) / ctrl.m_d[j]
+            state[S_EDC + j] += dt * edd_c
+            state[S_EC + j] += dt * state[S_EDC + j]
     for j in range(2):
-        tau[j] = ctrl.kp[j] * e[j] + ctrl.kd[j] * ed[j]
+        e[j] = q_d[j] - state[S_EC + j] - q_m[j]
+        ed[j] = qd_d[j] - state[S_EDC + j] - qd_m[j]
+        state[S_INTEG + j] += e[j] * dt
+    for j in range(2):
+        tau[j] = scale * (ctrl.kp[j] * e[j] + ctrl.kd[j] * ed[j])
     if ctrl.kind == PID:
         for j in range(2):
-            tau[j] += ctrl.ki[j] * integral_e[j]
+            tau[j] += scale * ctrl.ki[j] * state[S_INTEG + j]
     elif ctrl.kind == PID_ILC:
         for j in range(2):
             tau[j] += u_ff_i[j]
-    elif ctrl.kind == AILC:
+    elif ctrl.kind == AILC or ctrl.kind == COMBINED:
         m = theta_i.shape[0]
+        ea0 = scale * ed[0]
+        ea1 = scale * ed[1]
         phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m, qd_m, ed, phi)
         keep = 1.0 - ctrl.forgetting
         for a in range(m):
             # theta_k = (1 - lambda) theta_{k-1} + Gamma phi^T e'
             acc = keep * theta_prev_i[a]
             for b in range(m):
-                acc += ctrl.gamma[a, b] * (phi[0, b] * ed[0] + phi[1, b] * ed[1])
+                acc += ctrl.gamma[a, b] * (phi[0, b] * ea0 + phi[1, b] * ea1)
             if ctrl.project:
                 if acc > ctrl.theta_max[a]:
                     acc = ctrl.theta_max[a]
@@ -156,6 +223,10 @@ def control_step(ctrl, e, ed, q_m, qd_m, integral_e, u_ff_i, theta_prev_i, theta
             for a in range(m):
                 s += phi[j, a] * theta_i[a]
             tau[j] += s
+        if ctrl.kind == COMBINED and ctrl.force_feedforward:
+            _jacobian_t_times(ctrl.lengths, q_m, f_m, jtf)
+            tau[0] -= jtf[0]
+            tau[1] -= jtf[1]
 
 
 @njit(cache=True)

@@ -74,7 +74,7 @@ class TrajectoryConfig(_Section):
 class ControllerConfig(_Section):
     """``[controller]``: the law and its gains (per-joint diagonals, SI units)."""
 
-    kind: Literal["pd", "pid", "pid_ilc", "ailc"] = "ailc"
+    kind: Literal["pd", "pid", "pid_ilc", "ailc", "combined"] = "ailc"
     kp: PosPair = [8.0, 8.0]
     kd: PosPair = [8.0, 8.0]
     ki: NonNegPair = [0.0, 0.0]
@@ -177,6 +177,81 @@ class DisturbanceConfig(_Section):
     nonrepeating_cutoff: Optional[Pos] = None
 
 
+class PatientConfig(_Section):
+    """``[patient]``: the impaired limb held through the cuff (models/patient.py). Off by default.
+
+    The limb shares the robot's link lengths (it lies along the robot); its segment inertia
+    is its own. ``gravity = 0`` means the limb's weight is carried by a sling, as in most
+    upper-limb devices.
+    """
+
+    enabled: bool = False
+    masses: PosPair = [1.8, 1.2]
+    com: NonNegPair = [0.22, 0.22]
+    inertias: NonNegPair = [0.02, 0.015]
+    gravity: NonNeg = 0.0
+    stiffness: NonNegPair = [6.0, 6.0]
+    damping: Optional[NonNegPair] = None  # default 0.05 x stiffness
+    rest_posture: Pair = [0.0, 0.5]
+    spasticity_gain: NonNeg = 0.0
+    spasticity_threshold: NonNeg = 3.0
+    voluntary_amplitude: Pair = [0.0, 0.0]
+    voluntary_frequency: NonNeg = 1.0
+    voluntary_phase: Pair = [0.0, 0.0]
+    pulse_start: NonNeg = 0.0
+    pulse_duration: NonNeg = 0.0
+    pulse_torque: Pair = [0.0, 0.0]
+    variation: Literal["none", "drift", "jump"] = "none"
+    variation_fraction: Annotated[float, Field(ge=0, lt=1)] = 0.0
+
+
+class ContactConfig(_Section):
+    """``[contact]``: the cuff (spring-damper) and the force sensor."""
+
+    stiffness: Pos = 2000.0            # N/m
+    damping: NonNeg = 20.0             # N s/m
+    sensor_std: NonNeg = 0.0           # N, per axis
+    sensor_offset: Pair = [0.0, 0.0]   # N
+    sensor_cutoff: Optional[Pos] = 100.0  # Hz, first-order low-pass; none = raw
+
+
+class ActuatorConfig(_Section):
+    """``[actuator]``: ``ideal`` torque, or pneumatic muscles (eq. 3) through valves."""
+
+    kind: Literal["ideal", "pam"] = "ideal"
+    muscle: Literal["linear", "tondu_lopez"] = "linear"
+    moment_arm: PosPair = [0.58, 0.58]         # m
+    muscles_per_side: Annotated[list[Annotated[int, Field(ge=1, le=8)]], Field(min_length=2, max_length=2)] = [2, 1]
+    contraction: Annotated[float, Field(gt=0, lt=1)] = 0.08      # zeta at the fit point of eq. 3
+    contraction_per_rad: NonNeg = 0.1          # Tondu-Lopez: d(eps)/dq
+    mid_posture: Pair = [0.0, 0.0]             # rad, where both muscles of a joint have zeta0
+    max_contraction: Annotated[float, Field(gt=0, lt=1)] = 0.25
+    max_pressure: Pos = 6.0                    # bar
+    lag: Pos = 0.09                            # s, first-order pressure lag
+    dead_time: NonNeg = 0.03                   # s
+
+
+class ImpedanceConfig(_Section):
+    """``[impedance]``: the target impedance of eq. 4 (joint space) and F_d(t) (task space, N)."""
+
+    m_d: PosPair = [0.5, 0.5]      # kg m^2
+    c_d: NonNegPair = [20.0, 20.0]  # N m s/rad
+    s_d: NonNegPair = [100.0, 100.0]  # N m/rad
+    f_d_offset: Pair = [0.0, 0.0]
+    f_d_amplitude: Pair = [0.0, 0.0]
+    f_d_frequency: NonNeg = 1.0
+    f_d_phase: Pair = [0.0, 0.0]
+    force_feedforward: bool = True
+
+
+class SafetyConfig(_Section):
+    """``[safety]``: the contact-force limit (N) and how the controller yields before it."""
+
+    max_contact_force: Pos = 40.0
+    yield_fraction: Annotated[float, Field(gt=0, le=1)] = 0.75
+    yield_scale: Annotated[float, Field(gt=0, le=1)] = 0.1
+
+
 class Config(_Section):
     """A whole scenario."""
 
@@ -187,6 +262,11 @@ class Config(_Section):
     simulation: SimulationConfig = SimulationConfig()
     noise: NoiseConfig = NoiseConfig()
     disturbance: DisturbanceConfig = DisturbanceConfig()
+    patient: PatientConfig = PatientConfig()
+    contact: ContactConfig = ContactConfig()
+    actuator: ActuatorConfig = ActuatorConfig()
+    impedance: ImpedanceConfig = ImpedanceConfig()
+    safety: SafetyConfig = SafetyConfig()
 
     @model_validator(mode="after")
     def _cross_checks(self):
@@ -203,6 +283,8 @@ class Config(_Section):
                 f"controller.q_filter_cutoff: must be below the Nyquist frequency {0.5 / self.simulation.dt:g} Hz, "
                 f"got {self.controller.q_filter_cutoff}"
             )
+        if self.controller.kind == "combined" and not self.patient.enabled:
+            raise ValueError("controller.kind: \"combined\" acts on the contact force and needs patient.enabled = true")
         if round(self.trajectory.duration / self.simulation.dt) < 2:
             raise ValueError("trajectory.duration: must span at least 2 control periods of simulation.dt")
         return self

@@ -3,11 +3,16 @@
 ``results.nc`` has dimensions ``trial``, ``time``, ``joint`` (and ``param`` for theta):
 
 * per sample: ``q_des``, ``qd_des`` (rad, rad/s);
-* per trial and sample: ``q``, ``qd`` (true state), ``e``, ``ed`` (true errors
-  ``q_d - q``), ``e_meas``, ``ed_meas`` (what the controller saw), ``tau`` (N m),
-  ``u_ff`` (PID-ILC feedforward used in the trial, N m), ``theta`` (AILC estimate);
-* per trial: ``rms_error``, ``max_error``, ``rms_velocity_error``, ``energy``,
-  ``completed`` (False for a trial cut by divergence, whose rows after the stop are NaN).
+* per trial and sample: ``q``, ``qd``, ``qdd`` (true state), ``e``, ``ed`` (true errors
+  ``q_d - q``), ``e_meas``, ``ed_meas`` (the tracking errors the law used), ``tau_cmd`` (the
+  law's torque) and ``tau`` (what the actuator delivered, N m), ``u_ff`` (PID-ILC
+  feedforward), ``theta`` (AILC estimate); with a patient ``q_h`` (the limb), ``force``,
+  ``force_meas`` (true and measured contact force, dimension ``axis`` x, y, N),
+  ``yielded``; with muscles ``pressure``, ``pressure_cmd`` (bar, dimension ``muscle``);
+* per trial: ``rms_error``, ``max_error``, ``rms_velocity_error``, ``energy``, with a patient
+  ``rms_contact_force``, ``max_contact_force``, ``rms_impedance_residual``,
+  ``patient_stiffness_factor``, with muscles ``max_pressure``, and ``completed`` (False for a
+  trial cut by divergence, whose rows after the stop are NaN).
 
 Attributes carry the resolved configuration (JSON) and the divergence record.
 """
@@ -40,43 +45,71 @@ def session_dataset(result):
     import xarray as xr
 
     traj = result.trajectory
+    cfg = result.config
     trials = result.trials
     k = np.arange(1, len(trials) + 1)
-    stack = lambda name: np.stack([getattr(t, name) for t in trials]) if trials else np.zeros((0, traj.n_samples, 2))
-    q, qd = stack("q"), stack("qd")
+
+    def stack(name):
+        return np.stack([getattr(t, name) for t in trials])
+
+    tj = ("trial", "time", "joint")
     data = {
         "q_des": (("time", "joint"), traj.q),
         "qd_des": (("time", "joint"), traj.qd),
-        "q": (("trial", "time", "joint"), q),
-        "qd": (("trial", "time", "joint"), qd),
-        "e": (("trial", "time", "joint"), traj.q[None] - q),
-        "ed": (("trial", "time", "joint"), traj.qd[None] - qd),
-        "e_meas": (("trial", "time", "joint"), stack("e_meas")),
-        "ed_meas": (("trial", "time", "joint"), stack("ed_meas")),
-        "tau": (("trial", "time", "joint"), stack("tau")),
-        "u_ff": (("trial", "time", "joint"), stack("u_ff")),
         "completed": (("trial",), np.array([t.completed for t in trials], dtype=np.int8)),
     }
-    if trials and trials[0].theta.shape[1] > 0:
-        data["theta"] = (("trial", "time", "param"), stack("theta"))
-    nan2 = np.full((len(trials), 2), np.nan)
-    nan1 = np.full(len(trials), np.nan)
-    metric_arrays = {"rms_error": nan2.copy(), "max_error": nan2.copy(), "rms_velocity_error": nan2.copy(), "energy": nan1.copy()}
-    for it in result.iterations:
-        for name, arr in metric_arrays.items():
-            arr[it["k"] - 1] = it[name]
-    for name, arr in metric_arrays.items():
-        data[name] = (("trial", "joint") if arr.ndim == 2 else ("trial",), arr)
-    ds = xr.Dataset(data, coords={"trial": k, "time": traj.t, "joint": [1, 2]})
-    units = {"q": "rad", "qd": "rad/s", "q_des": "rad", "qd_des": "rad/s", "e": "rad", "ed": "rad/s",
-             "e_meas": "rad", "ed_meas": "rad/s", "tau": "N m", "u_ff": "N m", "time": "s",
-             "rms_error": "rad", "max_error": "rad", "rms_velocity_error": "rad/s"}
+    if trials:
+        q, qd = stack("q"), stack("qd")
+        data.update({
+            "q": (tj, q), "qd": (tj, qd), "qdd": (tj, stack("qdd")),
+            "e": (tj, traj.q[None] - q), "ed": (tj, traj.qd[None] - qd),
+            "e_meas": (tj, stack("e_meas")), "ed_meas": (tj, stack("ed_meas")),
+            "tau_cmd": (tj, stack("tau_cmd")), "tau": (tj, stack("tau")), "u_ff": (tj, stack("u_ff")),
+        })
+        if trials[0].theta.shape[1] > 0:
+            data["theta"] = (("trial", "time", "param"), stack("theta"))
+        if cfg.patient.enabled:
+            data.update({
+                "q_h": (tj, stack("q_h")),
+                "force": (("trial", "time", "axis"), stack("force")),
+                "force_meas": (("trial", "time", "axis"), stack("force_meas")),
+                "force_des": (("time", "axis"), result.desired_force),
+                "yielded": (("trial", "time"), stack("yielded").astype(np.int8)),
+                "patient_stiffness_factor": (("trial",), np.array([t.stiffness_factor for t in trials])),
+            })
+        if cfg.actuator.kind == "pam":
+            data["pressure"] = (("trial", "time", "muscle"), stack("pressure"))
+            data["pressure_cmd"] = (("trial", "time", "muscle"), stack("pressure_cmd"))
+    per_trial = {"rms_error": 2, "max_error": 2, "rms_velocity_error": 2, "energy": 0,
+                 "rms_contact_force": 2, "max_contact_force": 2, "rms_impedance_residual": 2, "max_pressure": 0}
+    dims = {"rms_contact_force": "axis", "max_contact_force": "axis"}
+    for name, width in per_trial.items():
+        if not any(name in it for it in result.iterations) and name not in ("rms_error", "max_error", "rms_velocity_error", "energy"):
+            continue
+        arr = np.full((len(trials), width) if width else len(trials), np.nan)
+        for it in result.iterations:
+            if name in it:
+                arr[it["k"] - 1] = it[name]
+        data[name] = (("trial", dims.get(name, "joint")) if width else ("trial",), arr)
+    coords = {"trial": k, "time": traj.t, "joint": [1, 2]}
+    if cfg.patient.enabled:
+        coords["axis"] = ["x", "y"]
+    if cfg.actuator.kind == "pam":
+        coords["muscle"] = ["j1_flexor", "j1_extensor", "j2_flexor", "j2_extensor"]
+    ds = xr.Dataset(data, coords=coords)
+    units = {"q": "rad", "qd": "rad/s", "qdd": "rad/s^2", "q_des": "rad", "qd_des": "rad/s", "e": "rad",
+             "ed": "rad/s", "e_meas": "rad", "ed_meas": "rad/s", "tau": "N m", "tau_cmd": "N m", "u_ff": "N m",
+             "time": "s", "rms_error": "rad", "max_error": "rad", "rms_velocity_error": "rad/s", "q_h": "rad",
+             "force": "N", "force_meas": "N", "force_des": "N", "rms_contact_force": "N", "max_contact_force": "N",
+             "rms_impedance_residual": "N m", "pressure": "bar", "pressure_cmd": "bar", "max_pressure": "bar"}
     for name, u in units.items():
-        ds[name].attrs["units"] = u
-    ds.attrs["config"] = json.dumps(result.config.to_dict())
-    ds.attrs["preset"] = result.config.preset or ""
+        if name in ds:
+            ds[name].attrs["units"] = u
+    ds.attrs["config"] = json.dumps(cfg.to_dict())
+    ds.attrs["preset"] = cfg.preset or ""
     ds.attrs["diverged"] = int(result.diverged)
     ds.attrs["diverged_at"] = json.dumps(result.diverged_at)
+    ds.attrs["events"] = json.dumps(result.events)
     return ds
 
 

@@ -208,10 +208,3 @@ class TwoLinkArm:
         out = np.empty((2, 2))
         jacobian_into(self.params, np.asarray(q, dtype=np.float64), out)
         return out
-
-    def min_inertia_eigenvalue(self) -> float:
-        """Smallest eigenvalue of M(q) over all q (kg m^2); M depends on q2 only, via cos q2."""
-        lo = np.inf
-        for q2 in np.linspace(-np.pi, np.pi, 721):
-            lo = min(lo, float(np.linalg.eigvalsh(self.mass_matrix((0.0, q2)))[0]))
-        return lo

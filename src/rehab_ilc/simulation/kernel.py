@@ -3,23 +3,32 @@
 At each sample ``t_i`` (READING.md, discrete-time conventions) the kernel
 
 1. checks the true state for divergence (non-finite, or ``|q_d - q|`` above the bound),
-2. forms the measurement ``q_m = quant(q + n_q)``, ``q_m' = quant(q' + n_qd)``,
+2. forms the measurements: ``q_m = quant(q + n_q)``, ``q_m' = quant(q' + n_qd)`` and the
+   contact force ``F_m`` (offset, noise, first-order low-pass),
 3. calls :func:`rehab_ilc.control.laws.control_step` once,
-4. holds that torque (zero-order hold) over ``[t_i, t_{i+1})`` while the arm is integrated
+4. turns the torque command into what the actuator receives (the torque itself, or valve
+   pressure commands by the inverse of eq. 3, delayed by the valve's dead time),
+5. holds that input (zero-order hold) over ``[t_i, t_{i+1})`` while the plant is integrated
    with ``substeps`` fixed RK4 steps of ``dt / substeps``.
 
-The disturbance ``tau_d(t_i)`` is held in the same way and enters eq. 1 as ``tau - tau_d``.
+The plant state is ``x = [q (2), q' (2), q_h (2), q_h' (2), P (4)]``: the arm, the patient's
+limb (when there is one) and the four muscle-group pressures (with muscles). The disturbance
+``tau_d(t_i)`` and the patient's voluntary torque are held like the input.
 """
 
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 from numba import njit
 
-from ..control.laws import control_step
-from ..models.arm import forward_dynamics_into
+from ..control.laws import N_CONTROLLER_STATE, S_YIELD, control_step
+from ..models.actuator import PAM, A_TLAG, pam_command_into, pam_torque_into
+from ..models.arm import forward_dynamics_into, forward_kinematics_into, jacobian_into
+from ..models.contact import cuff_force_into
+from ..models.patient import patient_torque_into
 
 OK, NONFINITE_STATE, ERROR_BOUND, NONFINITE_TORQUE = 0, 1, 2, 3
 STATUS_TEXT = {
@@ -28,28 +37,103 @@ STATUS_TEXT = {
     ERROR_BOUND: "position error above simulation.max_error",
     NONFINITE_TORQUE: "non-finite controller torque",
 }
+N_STATE = 12
+
+Plant = namedtuple(
+    "Plant",
+    [
+        "arm",          # (9,) arm parameters
+        "limb",         # (9,) patient limb inertial parameters (same layout)
+        "patient",      # (8,) patient impedance (models.patient), this trial's
+        "cuff",         # (2,) cuff stiffness N/m, damping N s/m
+        "has_patient",  # bool
+        "actuator",     # int, IDEAL or PAM
+        "pam",          # (12,) actuator parameters (models.actuator)
+        "tl_gain",      # float, Tondu-Lopez gain (N/bar)
+        "dead_steps",   # int, valve dead time in control periods
+    ],
+)
+
+Sensors = namedtuple(
+    "Sensors",
+    [
+        "quantum_q",    # rad, 0 = none
+        "quantum_qd",   # rad/s
+        "force_offset", # (2,) N
+        "force_alpha",  # low-pass coefficient a of y_i = a y_{i-1} + (1 - a) x_i
+    ],
+)
 
 
 @njit(cache=True)
-def _rk4_step(p, q, qd, tau_net, h, acc, kq, kv, qt, vt):
-    # kq[s], kv[s]: stage derivatives of q and q'
+def plant_derivative(plant, x, u, tau_d, tau_vol, dx, force, ws):
+    """dx/dt of the plant for the held input ``u`` (torque (2,) or pressure commands (4,)).
+
+    Writes the cuff force on the robot into ``force``; ``ws`` (8, 2) is scratch.
+    """
+    tau = ws[0]
+    if plant.actuator == PAM:
+        pam_torque_into(plant.pam, plant.tl_gain, x[8:12], x[0:2], tau)
+        for c in range(4):
+            dx[8 + c] = (u[c] - x[8 + c]) / plant.pam[A_TLAG]
+    else:
+        tau[0] = u[0]
+        tau[1] = u[1]
+        for c in range(4):
+            dx[8 + c] = 0.0
+    tau[0] -= tau_d[0]
+    tau[1] -= tau_d[1]
+    force[0] = 0.0
+    force[1] = 0.0
+    for j in range(2):
+        dx[j] = x[2 + j]
+        dx[4 + j] = x[6 + j]
+    if plant.has_patient:
+        q = x[0:2]
+        qd = x[2:4]
+        qh = x[4:6]
+        qdh = x[6:8]
+        p_r, v_r, p_h, v_h, tau_h = ws[1], ws[2], ws[3], ws[4], ws[5]
+        jr = np.empty((2, 2))
+        jh = np.empty((2, 2))
+        forward_kinematics_into(plant.arm, q, p_r)
+        jacobian_into(plant.arm, q, jr)
+        forward_kinematics_into(plant.limb, qh, p_h)
+        jacobian_into(plant.limb, qh, jh)
+        for a in range(2):
+            v_r[a] = jr[a, 0] * qd[0] + jr[a, 1] * qd[1]
+            v_h[a] = jh[a, 0] * qdh[0] + jh[a, 1] * qdh[1]
+        cuff_force_into(plant.cuff, p_r, v_r, p_h, v_h, force)
+        patient_torque_into(plant.patient, qh, qdh, tau_vol, tau_h)
+        for j in range(2):
+            tau[j] += jr[0, j] * force[0] + jr[1, j] * force[1]
+            tau_h[j] -= jh[0, j] * force[0] + jh[1, j] * force[1]
+        acc_h = ws[6]
+        forward_dynamics_into(plant.limb, qh, qdh, tau_h, acc_h)
+        dx[6] = acc_h[0]
+        dx[7] = acc_h[1]
+    else:
+        dx[6] = 0.0
+        dx[7] = 0.0
+    acc = ws[7]
+    forward_dynamics_into(plant.arm, x[0:2], x[2:4], tau, acc)
+    dx[2] = acc[0]
+    dx[3] = acc[1]
+
+
+@njit(cache=True)
+def _rk4_step(plant, x, u, tau_d, tau_vol, h, k, xt, force, ws):
     for s in range(4):
         if s == 0:
-            for j in range(2):
-                qt[j] = q[j]
-                vt[j] = qd[j]
+            for c in range(N_STATE):
+                xt[c] = x[c]
         else:
-            c = 0.5 * h if s < 3 else h
-            for j in range(2):
-                qt[j] = q[j] + c * kq[s - 1, j]
-                vt[j] = qd[j] + c * kv[s - 1, j]
-        forward_dynamics_into(p, qt, vt, tau_net, acc)
-        for j in range(2):
-            kq[s, j] = vt[j]
-            kv[s, j] = acc[j]
-    for j in range(2):
-        q[j] += h / 6.0 * (kq[0, j] + 2.0 * kq[1, j] + 2.0 * kq[2, j] + kq[3, j])
-        qd[j] += h / 6.0 * (kv[0, j] + 2.0 * kv[1, j] + 2.0 * kv[2, j] + kv[3, j])
+            w = 0.5 * h if s < 3 else h
+            for c in range(N_STATE):
+                xt[c] = x[c] + w * k[s - 1, c]
+        plant_derivative(plant, xt, u, tau_d, tau_vol, k[s], force, ws)
+    for c in range(N_STATE):
+        x[c] += h / 6.0 * (k[0, c] + 2.0 * k[1, c] + 2.0 * k[2, c] + k[3, c])
 
 
 @njit(cache=True)
@@ -60,66 +144,105 @@ def _quantize(x, quantum):
 
 
 @njit(cache=True)
-def run_trial(p, q_des, qd_des, dt, substeps, x0, tau_dist, noise_q, noise_qd, quantum_q, quantum_qd,
-              ctrl, u_ff, theta_prev, max_error,
-              out_q, out_qd, out_tau, out_theta, out_e_meas, out_ed_meas):
+def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_dist, tau_vol,
+              noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error,
+              out_x, out_qdd, out_tau_cmd, out_tau, out_force, out_force_meas, out_pressure_cmd,
+              out_theta, out_e_meas, out_ed_meas, out_yield):
     """Simulate one trial; fill the ``out_*`` logs (N+1 rows) and return ``(status, i, joint)``.
 
-    ``p`` arm parameters, ``q_des``/``qd_des`` (N+1, 2) desired trajectory, ``x0`` initial
-    ``[q1, q2, q1', q2']``, ``tau_dist`` (N+1, 2) disturbance torque, ``noise_*`` additive
-    sensor noise, ``quantum_*`` quantisation steps (0 = none). ``u_ff`` (N+1, 2) learned
-    feedforward (PID-ILC), ``theta_prev`` (N+1, m) theta_{k-1} (AILC). On a stop, rows from
-    ``i`` on are left as they were (NaN from the caller) except the offending one.
+    ``x0`` (12,) initial plant state (pressures are overwritten by the first command: the
+    valves start settled, as after the rest between trials in which the arm was held).
+    ``q_des``/``qd_des`` (N+1, 2) desired trajectory, ``f_des`` (N+1, 2) desired contact
+    force, ``tau_dist`` (N+1, 2) disturbance torque, ``tau_vol`` (N+1, 2) the patient's
+    voluntary torque, ``noise_*`` additive sensor noise per sample. ``u_ff`` (N+1, 2) learned
+    feedforward (PID-ILC), ``theta_prev`` (N+1, m) theta_{k-1} (AILC). Logs: ``out_x`` true
+    state, ``out_qdd`` true q'' after the input of the sample, ``out_tau_cmd`` the law's
+    torque, ``out_tau`` the torque the actuator delivers at the sample, ``out_force`` true and
+    ``out_force_meas`` measured contact force, ``out_pressure_cmd`` valve commands as sent,
+    ``out_yield`` 1 where the controller yielded. On a stop, rows from ``i`` on stay as the
+    caller set them (NaN) except the offending one.
     """
     n = q_des.shape[0]
     m = theta_prev.shape[1]
-    q = np.empty(2)
-    qd = np.empty(2)
-    q[0] = x0[0]
-    q[1] = x0[1]
-    qd[0] = x0[2]
-    qd[1] = x0[3]
+    x = x0.copy()
     q_m = np.empty(2)
     qd_m = np.empty(2)
+    f_m = np.empty(2)
+    f_filt = np.zeros(2)
     e = np.empty(2)
     ed = np.empty(2)
-    integral_e = np.zeros(2)
     tau = np.zeros(2)
-    tau_net = np.empty(2)
+    cstate = np.zeros(N_CONTROLLER_STATE)
     phi = np.zeros((2, m))
-    acc = np.empty(2)
-    kq = np.empty((4, 2))
-    kv = np.empty((4, 2))
-    qt = np.empty(2)
-    vt = np.empty(2)
+    u = np.zeros(4)
+    p_cmd = np.zeros(4)
+    delay = np.zeros((plant.dead_steps + 1, 4))
+    k = np.empty((4, N_STATE))
+    xt = np.empty(N_STATE)
+    dx = np.empty(N_STATE)
+    force = np.zeros(2)
+    ws = np.empty((8, 2))
     h = dt / substeps
     for i in range(n):
+        for c in range(N_STATE):
+            out_x[i, c] = x[c]
+        for j in range(4):
+            if not (math.isfinite(x[j]) and math.isfinite(x[4 + j])):
+                return NONFINITE_STATE, i, j % 2
         for j in range(2):
-            out_q[i, j] = q[j]
-            out_qd[i, j] = qd[j]
-        for j in range(2):
-            if not (math.isfinite(q[j]) and math.isfinite(qd[j])):
-                return NONFINITE_STATE, i, j
-        for j in range(2):
-            if abs(q_des[i, j] - q[j]) > max_error:
+            if abs(q_des[i, j] - x[j]) > max_error:
                 return ERROR_BOUND, i, j
+        # true contact force at this instant (does not depend on the input)
+        plant_derivative(plant, x, u, tau_dist[i], tau_vol[i], dx, force, ws)
+        for a in range(2):
+            out_force[i, a] = force[a]
+            raw = force[a] + sensors.force_offset[a] + noise_f[i, a]
+            f_filt[a] = raw if i == 0 else sensors.force_alpha * f_filt[a] + (1.0 - sensors.force_alpha) * raw
+            f_m[a] = f_filt[a] if plant.has_patient else 0.0
+            out_force_meas[i, a] = f_m[a]
         for j in range(2):
-            q_m[j] = _quantize(q[j] + noise_q[i, j], quantum_q)
-            qd_m[j] = _quantize(qd[j] + noise_qd[i, j], quantum_qd)
-            e[j] = q_des[i, j] - q_m[j]
-            ed[j] = qd_des[i, j] - qd_m[j]
-            integral_e[j] += e[j] * dt
+            q_m[j] = _quantize(x[j] + noise_q[i, j], sensors.quantum_q)
+            qd_m[j] = _quantize(x[2 + j] + noise_qd[i, j], sensors.quantum_qd)
+        control_step(ctrl, dt, q_des[i], qd_des[i], q_m, qd_m, f_m, f_des[i], cstate,
+                     u_ff[i], theta_prev[i], out_theta[i], phi, e, ed, tau)
+        out_yield[i] = cstate[S_YIELD]
+        for j in range(2):
             out_e_meas[i, j] = e[j]
             out_ed_meas[i, j] = ed[j]
-        control_step(ctrl, e, ed, q_m, qd_m, integral_e, u_ff[i], theta_prev[i], out_theta[i], phi, tau)
-        for j in range(2):
-            out_tau[i, j] = tau[j]
+            out_tau_cmd[i, j] = tau[j]
             if not math.isfinite(tau[j]):
                 return NONFINITE_TORQUE, i, j
+        if plant.actuator == PAM:
+            pam_command_into(plant.pam, plant.tl_gain, tau, q_m, p_cmd)
+            if i == 0:
+                for r in range(plant.dead_steps + 1):
+                    for c in range(4):
+                        delay[r, c] = p_cmd[c]
+                for c in range(4):
+                    x[8 + c] = p_cmd[c]
+            # ring buffer: write this period's command, apply the one sent dead_steps periods ago
+            ring = plant.dead_steps + 1
+            for c in range(4):
+                delay[i % ring, c] = p_cmd[c]
+                out_pressure_cmd[i, c] = p_cmd[c]
+            for c in range(4):
+                u[c] = delay[(i + 1) % ring, c] if plant.dead_steps > 0 else p_cmd[c]
+        else:
+            u[0] = tau[0]
+            u[1] = tau[1]
+        # true acceleration and delivered torque with the input now held
+        plant_derivative(plant, x, u, tau_dist[i], tau_vol[i], dx, force, ws)
+        out_qdd[i, 0] = dx[2]
+        out_qdd[i, 1] = dx[3]
+        if plant.actuator == PAM:
+            pam_torque_into(plant.pam, plant.tl_gain, x[8:12], x[0:2], ws[0])
+            out_tau[i, 0] = ws[0, 0]
+            out_tau[i, 1] = ws[0, 1]
+        else:
+            out_tau[i, 0] = tau[0]
+            out_tau[i, 1] = tau[1]
         if i == n - 1:
             break
-        for j in range(2):
-            tau_net[j] = tau[j] - tau_dist[i, j]
         for _ in range(substeps):
-            _rk4_step(p, q, qd, tau_net, h, acc, kq, kv, qt, vt)
+            _rk4_step(plant, x, u, tau_dist[i], tau_vol[i], h, k, xt, force, ws)
     return OK, n - 1, -1

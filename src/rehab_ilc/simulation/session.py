@@ -14,12 +14,16 @@ from typing import Callable
 
 import numpy as np
 
-from ..analysis.metrics import composite_energy, non_increasing, reference_theta, trial_metrics
+from ..analysis.metrics import composite_energy, interaction_metrics, non_increasing, reference_theta, trial_metrics
 from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParams, n_theta
 from ..control.learning import ZeroPhaseLowPass, pid_ilc_update, theta_update
 from ..control.stability import check_stability
+from ..models.actuator import ACTUATOR_CODES, MUSCLE_CODES, N_ACTUATOR_PARAMS, PAM, tondu_lopez_gain
+from ..models.arm import TwoLinkArm
+from ..models.contact import lowpass_coefficient
+from ..models.patient import N_PATIENT_PARAMS, stiffness_multipliers, voluntary_torque
 from ..trajectories import build_trajectory
-from .kernel import OK, STATUS_TEXT, run_trial
+from .kernel import N_STATE, OK, STATUS_TEXT, Plant, Sensors, run_trial
 
 
 def _uses_periodic_q_filter(cfg) -> bool:
@@ -45,7 +49,62 @@ def controller_params(cfg) -> ControllerParams:
         theta_min=-bound,
         theta_max=bound.copy(),
         regressor=REGRESSORS[c.regressor][0],
+        m_d=np.asarray(cfg.impedance.m_d, float),
+        c_d=np.asarray(cfg.impedance.c_d, float),
+        s_d=np.asarray(cfg.impedance.s_d, float),
+        lengths=np.asarray(cfg.arm.lengths, float),
+        force_feedforward=bool(cfg.impedance.force_feedforward),
+        f_yield=float(cfg.safety.yield_fraction * cfg.safety.max_contact_force) if cfg.patient.enabled else math.inf,
+        yield_scale=float(cfg.safety.yield_scale),
     )
+
+
+def patient_params(cfg, stiffness_factor: float = 1.0) -> np.ndarray:
+    """The patient impedance vector for one trial (stiffness scaled by this trial's factor)."""
+    pc = cfg.patient
+    k = np.asarray(pc.stiffness, float) * stiffness_factor
+    b = 0.05 * k if pc.damping is None else np.asarray(pc.damping, float) * stiffness_factor
+    pp = np.zeros(N_PATIENT_PARAMS)
+    pp[0:2], pp[2:4], pp[4:6] = k, b, pc.rest_posture
+    pp[6], pp[7] = pc.spasticity_gain, pc.spasticity_threshold
+    return pp
+
+
+def plant_params(cfg, patient=None) -> Plant:
+    """The compiled plant's parameters from a validated config."""
+    a = cfg.actuator
+    pa = np.zeros(N_ACTUATOR_PARAMS)
+    pa[:] = [MUSCLE_CODES[a.muscle], *a.moment_arm, *a.muscles_per_side, a.contraction, a.contraction_per_rad,
+             *a.mid_posture, a.max_contraction, a.max_pressure, a.lag]
+    limb = TwoLinkArm(masses=cfg.patient.masses, lengths=cfg.arm.lengths, com=cfg.patient.com,
+                      inertias=cfg.patient.inertias, gravity=cfg.patient.gravity)
+    return Plant(
+        arm=cfg.arm_model().params,
+        limb=limb.params,
+        patient=patient_params(cfg) if patient is None else patient,
+        cuff=np.array([cfg.contact.stiffness, cfg.contact.damping], float),
+        has_patient=bool(cfg.patient.enabled),
+        actuator=ACTUATOR_CODES[a.kind],
+        pam=pa,
+        tl_gain=float(tondu_lopez_gain(a.max_contraction)),
+        dead_steps=int(round(a.dead_time / cfg.simulation.dt)) if a.kind == "pam" else 0,
+    )
+
+
+def sensor_params(cfg) -> Sensors:
+    return Sensors(
+        quantum_q=float(cfg.noise.position_quantum),
+        quantum_qd=float(cfg.noise.velocity_quantum),
+        force_offset=np.asarray(cfg.contact.sensor_offset, float),
+        force_alpha=float(lowpass_coefficient(cfg.contact.sensor_cutoff, cfg.simulation.dt)),
+    )
+
+
+def desired_force(cfg, t) -> np.ndarray:
+    """F_d(t_i) (N+1, 2), task space (N): ``offset + amplitude sin(2 pi f t + phase)``."""
+    im = cfg.impedance
+    arg = 2 * math.pi * im.f_d_frequency * t[:, None] + np.asarray(im.f_d_phase)[None, :]
+    return np.asarray(im.f_d_offset)[None, :] + np.asarray(im.f_d_amplitude)[None, :] * np.sin(arg)
 
 
 def repeating_disturbance(cfg, t) -> np.ndarray:
@@ -73,16 +132,45 @@ def nonrepeating_disturbance(cfg, n, dt, rng) -> np.ndarray:
 
 @dataclass
 class TrialLog:
-    """What one trial recorded: true state, measured errors, torque and the learned estimate."""
+    """What one trial recorded, per sample (N+1 rows): true state, measurements, commands."""
 
-    q: np.ndarray
-    qd: np.ndarray
-    tau: np.ndarray
-    e_meas: np.ndarray
+    x: np.ndarray            # (N+1, 12) true plant state [q, q', q_h, q_h', P]
+    qdd: np.ndarray          # (N+1, 2) true q''
+    tau_cmd: np.ndarray      # (N+1, 2) the law's torque command
+    tau: np.ndarray          # (N+1, 2) torque the actuator delivered
+    force: np.ndarray        # (N+1, 2) true contact force on the robot (N)
+    force_meas: np.ndarray   # (N+1, 2) measured contact force (N)
+    pressure_cmd: np.ndarray # (N+1, 4) valve commands (bar)
+    theta: np.ndarray        # (N+1, m) AILC estimate (m = 0 for other laws)
+    e_meas: np.ndarray       # (N+1, 2) tracking errors the law used
     ed_meas: np.ndarray
-    theta: np.ndarray
-    u_ff: np.ndarray
-    completed: bool
+    yielded: np.ndarray      # (N+1,) 1 where the controller yielded to the force limit
+    u_ff: np.ndarray         # (N+1, 2) PID-ILC feedforward used in this trial
+    stiffness_factor: float = 1.0
+    completed: bool = False
+
+    @property
+    def q(self):
+        return self.x[:, 0:2]
+
+    @property
+    def qd(self):
+        return self.x[:, 2:4]
+
+    @property
+    def q_h(self):
+        return self.x[:, 4:6]
+
+    @property
+    def pressure(self):
+        return self.x[:, 8:12]
+
+    @classmethod
+    def empty(cls, n: int, m: int, u_ff, stiffness_factor: float):
+        nan = lambda *shape: np.full((n, *shape), np.nan)
+        return cls(x=nan(N_STATE), qdd=nan(2), tau_cmd=nan(2), tau=nan(2), force=nan(2), force_meas=nan(2),
+                   pressure_cmd=nan(4), theta=nan(m), e_meas=nan(2), ed_meas=nan(2), yielded=np.zeros(n),
+                   u_ff=u_ff.copy(), stiffness_factor=stiffness_factor)
 
 
 @dataclass
@@ -95,7 +183,9 @@ class SessionResult:
     iterations: list[dict] = field(default_factory=list)
     diverged: bool = False
     diverged_at: dict | None = None
+    events: list[dict] = field(default_factory=list)
     stability: object = None
+    desired_force: np.ndarray | None = None
 
     @property
     def energy_non_increasing(self) -> bool:
@@ -108,6 +198,7 @@ class SessionResult:
             "diverged": self.diverged,
             "diverged_at": self.diverged_at,
             "energy_non_increasing": self.energy_non_increasing,
+            "events": self.events,
             "iterations": self.iterations,
         }
 
@@ -123,7 +214,6 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
     ``progress(k, metrics)`` is called after each trial (metrics None for a diverged one).
     """
     arm = cfg.arm_model()
-    p = arm.params
     sim = cfg.simulation
     dt = sim.dt
     traj = build_trajectory(cfg.trajectory, dt)
@@ -136,35 +226,59 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
         )
     report = check_stability(cfg, traj, arm)
     ctrl = controller_params(cfg)
+    sensors = sensor_params(cfg)
     c = cfg.controller
     n = traj.n_samples
     m = n_theta(c.regressor)
     q_filter = ZeroPhaseLowPass(c.q_filter_cutoff, c.q_filter_order, dt, c.q_filter_edges)
     rng = np.random.default_rng(cfg.noise.seed)
+    # the patient's trial-to-trial change has its own stream, so that turning it on or off
+    # leaves the sensor noise of every trial as it was
+    factors = stiffness_multipliers(cfg.patient.variation, cfg.patient.variation_fraction, sim.iterations,
+                                    np.random.default_rng([cfg.noise.seed, 1]))
     tau_rep = repeating_disturbance(cfg, traj.t)
-    is_ailc = c.kind == "ailc"
-    theta_ref = reference_theta(arm, traj, c.regressor, ctrl.gamma, tau_rep) if is_ailc else None
-    x0 = np.concatenate([traj.q[0] + np.asarray(sim.initial_error), traj.qd[0] + np.asarray(sim.initial_velocity_error)])
+    f_des = desired_force(cfg, traj.t)
+    tau_vol = voluntary_torque(cfg.patient, traj.t) if cfg.patient.enabled else np.zeros((n, 2))
+    has_theta = c.kind in ("ailc", "combined")
+    theta_ref = reference_theta(arm, traj, c.regressor, ctrl.gamma, tau_rep) if has_theta else None
+    x0 = np.zeros(N_STATE)
+    x0[0:2] = traj.q[0] + np.asarray(sim.initial_error)
+    x0[2:4] = traj.qd[0] + np.asarray(sim.initial_velocity_error)
+    x0[4:8] = x0[0:4]  # the limb starts with the arm, the cuff relaxed
     q_des = np.ascontiguousarray(traj.q)
     qd_des = np.ascontiguousarray(traj.qd)
+    im = cfg.impedance
+    residual_gains = (np.asarray(im.m_d), np.asarray(im.c_d), np.asarray(im.s_d))
 
-    result = SessionResult(config=cfg, trajectory=traj, stability=report)
+    result = SessionResult(config=cfg, trajectory=traj, stability=report, desired_force=f_des)
     u_ff = np.zeros((n, 2))
     theta_prev = np.zeros((n, m))  # theta_{-1} = 0
     nz = cfg.noise
+    zeros = np.zeros((n, 2))
     for k in range(1, sim.iterations + 1):
-        noise_q = rng.standard_normal((n, 2)) * nz.position_std if nz.position_std > 0 else np.zeros((n, 2))
-        noise_qd = rng.standard_normal((n, 2)) * nz.velocity_std if nz.velocity_std > 0 else np.zeros((n, 2))
+        noise_q = rng.standard_normal((n, 2)) * nz.position_std if nz.position_std > 0 else zeros
+        noise_qd = rng.standard_normal((n, 2)) * nz.velocity_std if nz.velocity_std > 0 else zeros
         tau_d = tau_rep + nonrepeating_disturbance(cfg, n, dt, rng)
-        log = TrialLog(*(np.full((n, w), np.nan) for w in (2, 2, 2, 2, 2, m)), u_ff=u_ff.copy(), completed=False)
+        noise_f = (rng.standard_normal((n, 2)) * cfg.contact.sensor_std
+                   if cfg.patient.enabled and cfg.contact.sensor_std > 0 else zeros)
+        plant = plant_params(cfg, patient_params(cfg, factors[k - 1]))
+        log = TrialLog.empty(n, m, u_ff, float(factors[k - 1]))
         status, i_stop, j_stop = run_trial(
-            p, q_des, qd_des, dt, sim.substeps, x0, tau_d, noise_q, noise_qd,
-            nz.position_quantum, nz.velocity_quantum, ctrl, u_ff, theta_prev, sim.max_error,
-            log.q, log.qd, log.tau, log.theta, log.e_meas, log.ed_meas,
+            plant, sensors, ctrl, dt, sim.substeps, x0, q_des, qd_des, f_des, tau_d, tau_vol,
+            noise_q, noise_qd, noise_f, u_ff, theta_prev, sim.max_error,
+            log.x, log.qdd, log.tau_cmd, log.tau, log.force, log.force_meas, log.pressure_cmd,
+            log.theta, log.e_meas, log.ed_meas, log.yielded,
         )
-        if not is_ailc:
+        if not has_theta:
             log.theta = np.zeros((n, 0))
         result.trials.append(log)
+        if np.any(log.yielded > 0):
+            first = int(np.argmax(log.yielded > 0))
+            result.events.append({
+                "trial": k, "time": float(traj.t[first]), "event": "force_limit_yield",
+                "samples": int(np.sum(log.yielded > 0)),
+                "detail": f"measured contact force above {ctrl.f_yield:.3g} N; the controller yielded",
+            })
         if status != OK:
             result.diverged = True
             result.diverged_at = {
@@ -180,17 +294,22 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
         metrics = {"k": k, **trial_metrics(e, ed)}
         metrics["energy"] = composite_energy(
             arm, c.kp, log.q[-1], e[-1], ed[-1],
-            theta=log.theta if is_ailc else None, theta_ref=theta_ref, gamma=ctrl.gamma, dt=dt,
+            theta=log.theta if has_theta else None, theta_ref=theta_ref, gamma=ctrl.gamma, dt=dt,
         )
         # W_k <= W_{k-1}: the property the convergence proof (eq. 13) asserts
         metrics["energy_non_increasing"] = bool(
             not result.iterations or non_increasing([result.iterations[-1]["energy"], metrics["energy"]]))
+        if cfg.patient.enabled:
+            metrics.update(interaction_metrics(traj, log, f_des, cfg.arm.lengths, residual_gains))
+            metrics["patient_stiffness_factor"] = float(factors[k - 1])
+        if cfg.actuator.kind == "pam":
+            metrics["max_pressure"] = float(np.max(log.pressure))
         result.iterations.append(metrics)
         if progress:
             progress(k, metrics)
         # learning between trials, from the measured errors only
         if c.kind == "pid_ilc":
             u_ff = pid_ilc_update(u_ff, log.e_meas, log.ed_meas, dt, c.l_p, c.l_i, c.l_d, c.lookahead, q_filter)
-        elif is_ailc:
+        elif has_theta:
             theta_prev = np.ascontiguousarray(theta_update(log.theta, q_filter))
     return result

@@ -1,0 +1,106 @@
+"""Pneumatic artificial muscles (eq. 3) and their valves.
+
+Each joint has agonist/antagonist groups (READING.md decision 2): joint 1 four muscles (two
+per side), joint 2 two (one per side), all on a moment arm ``r`` (0.58 m in the paper's
+simulation section). A muscle's force for pressure P (bar):
+
+* ``"linear"`` (eq. 3): ``F = -296 + 2000 P zeta`` (N), fitted at 4 bar and ``zeta = 0.08``;
+  evaluated at the fit point's contraction ``zeta0`` (the paper gives no muscle length, so no
+  angle dependence can be derived; eq. 3's force rising with contraction is a local fit,
+  not a law to extrapolate).
+* ``"tondu_lopez"`` (Tondu & Lopez 2000): ``F = k P ((1 - eps)^2 / (1 - eps_max)^2 - 1)``,
+  falling with contraction and zero at ``eps_max`` (about 25 %); ``k`` is scaled so that it
+  matches eq. 3 at 4 bar and 8 %. Contraction depends on the joint angle:
+  ``eps = zeta0 +/- c (q - q_mid)`` (agonist +, antagonist -).
+
+A muscle cannot push: negative force is zero. The valve pressure follows its command with a
+dead time and a first-order lag: ``P' = (P_cmd(t - T_dead) - P) / T_lag``, command clipped to
+``[0, P_max]``. The torque command is realised by inverting the force law for the agonist
+group (both muscles of a group share one pressure); the antagonists are vented.
+
+Pressure vector layout: ``[j1 flexor, j1 extensor, j2 flexor, j2 extensor]`` (bar).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+IDEAL, PAM = 0, 1
+ACTUATOR_CODES = {"ideal": IDEAL, "pam": PAM}
+LINEAR, TONDU_LOPEZ = 0, 1
+MUSCLE_CODES = {"linear": LINEAR, "tondu_lopez": TONDU_LOPEZ}
+
+# Indices into the actuator vector.
+(A_MODEL, A_R1, A_R2, A_N1, A_N2, A_ZETA0, A_C, A_QMID1, A_QMID2, A_EPSMAX, A_PMAX, A_TLAG) = range(12)
+N_ACTUATOR_PARAMS = 12
+
+EQ3_OFFSET = -296.0  # N
+EQ3_GAIN = 2000.0    # N / (bar * unit contraction)
+
+
+def tondu_lopez_gain(eps_max: float) -> float:
+    """k (N/bar) so that Tondu-Lopez equals eq. 3 at 4 bar and 8 % contraction."""
+    f_fit = EQ3_OFFSET + EQ3_GAIN * 4.0 * 0.08
+    return f_fit / (4.0 * ((1 - 0.08) ** 2 / (1 - eps_max) ** 2 - 1.0))
+
+
+@njit(cache=True)
+def _contraction(pa, joint, q, sign):
+    return pa[A_ZETA0] + sign * pa[A_C] * (q[joint] - pa[A_QMID1 + joint])
+
+
+@njit(cache=True)
+def muscle_force(pa, tl_gain, pressure, eps):
+    """Force of one muscle (N, >= 0) at ``pressure`` (bar) and contraction ``eps``."""
+    if pa[A_MODEL] == LINEAR:
+        f = EQ3_OFFSET + EQ3_GAIN * pressure * pa[A_ZETA0]
+    else:
+        f = tl_gain * pressure * ((1.0 - eps) ** 2 / (1.0 - pa[A_EPSMAX]) ** 2 - 1.0)
+    return f if f > 0.0 else 0.0
+
+
+@njit(cache=True)
+def pam_torque_into(pa, tl_gain, P, q, out):
+    """Joint torques (N m) produced by the pressures ``P`` (4,) at joint angles ``q``."""
+    for j in range(2):
+        r = pa[A_R1 + j]
+        n = pa[A_N1 + j]
+        f_flex = muscle_force(pa, tl_gain, P[2 * j], _contraction(pa, j, q, 1.0))
+        f_ext = muscle_force(pa, tl_gain, P[2 * j + 1], _contraction(pa, j, q, -1.0))
+        out[j] = n * r * (f_flex - f_ext)
+
+
+@njit(cache=True)
+def pressure_for_force(pa, tl_gain, force, eps):
+    """Inverse of :func:`muscle_force`: the pressure (bar) giving ``force`` (N >= 0), clipped to the valve."""
+    if pa[A_MODEL] == LINEAR:
+        p = (force - EQ3_OFFSET) / (EQ3_GAIN * pa[A_ZETA0])
+    else:
+        shape = (1.0 - eps) ** 2 / (1.0 - pa[A_EPSMAX]) ** 2 - 1.0
+        p = force / (tl_gain * shape) if shape > 1e-6 else pa[A_PMAX]
+    if p < 0.0:
+        return 0.0
+    if p > pa[A_PMAX]:
+        return pa[A_PMAX]
+    return p
+
+
+@njit(cache=True)
+def pam_command_into(pa, tl_gain, tau, q, out):
+    """Valve pressure commands (4,) realising the torque ``tau`` (N m): agonists share one
+    pressure, antagonists vented (0 bar). ``q`` is the measured joint angle."""
+    for j in range(2):
+        f = abs(tau[j]) / (pa[A_N1 + j] * pa[A_R1 + j])
+        if tau[j] >= 0.0:
+            out[2 * j] = pressure_for_force(pa, tl_gain, f, _contraction(pa, j, q, 1.0))
+            out[2 * j + 1] = 0.0
+        else:
+            out[2 * j] = 0.0
+            out[2 * j + 1] = pressure_for_force(pa, tl_gain, f, _contraction(pa, j, q, -1.0))
+
+
+def lag_step_response(t, t_lag: float, t_dead: float):
+    """Analytic unit-step response of the valve model (for tests and docs)."""
+    t = np.asarray(t, float)
+    return np.where(t < t_dead, 0.0, 1.0 - np.exp(-(t - t_dead) / t_lag))

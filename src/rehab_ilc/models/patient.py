@@ -1,0 +1,70 @@
+"""The patient's impaired limb, held by the robot through a cuff at the end-effector.
+
+The limb is a second 2-link chain on the robot's base (shoulder on joint 1, elbow on
+joint 2), with its own segment inertia (the arm kernels of :mod:`rehab_ilc.models.arm` over a
+patient parameter vector) and a joint-space impedance of its own:
+
+    M_h(q_h) q_h'' + C_h q_h' + G_h = tau_h - J_h^T F
+    tau_h = -K (q_h - q_rest) - B q_h' - tau_spas(q_h') + tau_vol(t)
+
+``F`` is the cuff force on the robot (so ``-F`` acts on the limb). ``K``, ``B`` are the
+passive joint stiffness and damping (relaxed elbow 0.4-1.8 N m/rad, active up to about
+25 N m/rad; damping about 0.05 K unless given). The spasticity term is a velocity-dependent
+resistance that rises above a stretch-velocity threshold ``v_th``:
+``tau_spas = k_s (|q_h'| - v_th) sgn(q_h')`` for ``|q_h'| > v_th``, zero below (the
+velocity-dependent catch of a spastic muscle, Lance 1980). ``tau_vol`` is the patient's own
+voluntary torque profile (it fights back), given per sample.
+
+Between trials the stiffness (and with it the default damping) changes by a configured
+fraction: the "time-varying environment" of the paper.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# Indices into the patient impedance vector.
+K1, K2, B1, B2, QR1, QR2, KS, VTH = range(8)
+N_PATIENT_PARAMS = 8
+
+
+@njit(cache=True)
+def patient_torque_into(pp, qh, qdh, tau_vol, out):
+    """tau_h of the patient's own joints (N m), without the cuff force, into ``out``."""
+    for j in range(2):
+        t = -pp[K1 + j] * (qh[j] - pp[QR1 + j]) - pp[B1 + j] * qdh[j] + tau_vol[j]
+        v = abs(qdh[j])
+        if v > pp[VTH]:
+            t -= pp[KS] * (v - pp[VTH]) * (1.0 if qdh[j] > 0 else -1.0)
+        out[j] = t
+
+
+def stiffness_multipliers(mode: str, fraction: float, trials: int, rng) -> np.ndarray:
+    """Per-trial stiffness factors (trial 1 is always 1).
+
+    ``"jump"``: every trial independently ``1 + fraction * U(-1, 1)``;
+    ``"drift"``: a random walk with steps ``fraction/3 * N(0, 1)`` kept in ``[1 - fraction, 1 + fraction]``;
+    ``"none"``: constant.
+    """
+    out = np.ones(trials)
+    if mode == "none" or fraction == 0:
+        return out
+    for k in range(1, trials):
+        if mode == "jump":
+            out[k] = 1.0 + fraction * rng.uniform(-1.0, 1.0)
+        else:
+            out[k] = min(1.0 + fraction, max(1.0 - fraction, out[k - 1] + fraction / 3.0 * rng.standard_normal()))
+    return out
+
+
+def voluntary_torque(cfg, t) -> np.ndarray:
+    """tau_vol(t_i) (N+1, 2): ``amplitude sin(2 pi f t + phase)`` plus an optional pulse."""
+    arg = 2 * math.pi * cfg.voluntary_frequency * t[:, None] + np.asarray(cfg.voluntary_phase)[None, :]
+    tau = np.asarray(cfg.voluntary_amplitude)[None, :] * np.sin(arg)
+    if cfg.pulse_duration > 0:
+        on = (t >= cfg.pulse_start) & (t < cfg.pulse_start + cfg.pulse_duration)
+        tau = tau + on[:, None] * np.asarray(cfg.pulse_torque)[None, :]
+    return tau
