@@ -32,10 +32,12 @@ Laws (``kind``):
 
 Errors are ``e = q_d - q_m`` (rad) and ``e' = q_d' - q_m'`` (rad/s); torques in N m.
 
-Force limit (every kind): when ``|F_m|`` exceeds ``f_yield`` the controller yields until the
-force falls below 0.9 ``f_yield``: its feedback and adaptation act on errors scaled by
-``yield_scale``, and the combined law's target stiffness and damping are scaled by it too,
-so the arm gives way to the patient instead of pushing.
+Force limit (every kind): above ``f_yield`` the controller yields, more the closer ``|F_m|``
+comes to the limit ``f_max``: its feedback and adaptation act on errors scaled by
+``s = 1 - (1 - yield_scale)(|F_m| - f_yield)/(f_max - f_yield)`` (at least ``yield_scale``),
+and the combined law's target stiffness and damping are scaled by ``s`` too, so the arm gives
+way to the patient instead of pushing. Continuous in the force, so yielding excites no
+transient of its own. ``state[S_YIELD] = 1 - s`` records how much it yielded.
 """
 
 from __future__ import annotations
@@ -91,7 +93,8 @@ ControllerParams = namedtuple(
         "lengths",     # (2,) link lengths for J(q_m) (m): kinematics are known, dynamics are not
         "force_feedforward",  # bool, add -J^T F_m (COMBINED)
         "f_yield",     # float, contact force magnitude (N) above which the controller yields
-        "yield_scale", # float in (0, 1]
+        "f_max",       # float, the force limit (N), where the yield is complete
+        "yield_scale", # float in (0, 1], what is left of the push at f_max
     ],
 )
 
@@ -172,12 +175,14 @@ def control_step(ctrl, dt, q_d, qd_d, q_m, qd_m, f_m, f_d, state, u_ff_i, theta_
     theta_{k-1}(t_i) and ``theta_i`` (m,) receives theta_k(t_i); ``phi`` (2 x m) is scratch.
     ``e``, ``ed`` receive the tracking errors the law used (what the learning sees).
     """
+    # yield: from f_yield up to f_max the push is scaled down continuously to yield_scale
     fmag = math.sqrt(f_m[0] * f_m[0] + f_m[1] * f_m[1])
+    scale = 1.0
     if fmag > ctrl.f_yield:
-        state[S_YIELD] = 1.0
-    elif fmag < 0.9 * ctrl.f_yield:
-        state[S_YIELD] = 0.0
-    scale = ctrl.yield_scale if state[S_YIELD] > 0.0 else 1.0
+        scale = 1.0 - (1.0 - ctrl.yield_scale) * (fmag - ctrl.f_yield) / (ctrl.f_max - ctrl.f_yield)
+        if scale < ctrl.yield_scale:
+            scale = ctrl.yield_scale
+    state[S_YIELD] = 1.0 - scale
     jtf = np.empty(2)
     if ctrl.kind == COMBINED:
         # outer loop: eq. 4 as an admittance, e_c'' = M_d^-1 (J^T (F_d - F_m) - C_d e_c' - S_d e_c)

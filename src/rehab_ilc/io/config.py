@@ -186,11 +186,11 @@ class PatientConfig(_Section):
     """
 
     enabled: bool = False
-    masses: PosPair = [1.8, 1.2]
-    com: NonNegPair = [0.22, 0.22]
-    inertias: NonNegPair = [0.02, 0.015]
+    masses: PosPair = [0.6, 0.4]     # kg, what of the limb the cuff carries
+    com: NonNegPair = [0.2, 0.2]
+    inertias: NonNegPair = [0.005, 0.004]
     gravity: NonNeg = 0.0
-    stiffness: NonNegPair = [6.0, 6.0]
+    stiffness: NonNegPair = [5.0, 4.0]
     damping: Optional[NonNegPair] = None  # default 0.05 x stiffness
     rest_posture: Pair = [0.0, 0.5]
     spasticity_gain: NonNeg = 0.0
@@ -206,10 +206,12 @@ class PatientConfig(_Section):
 
 
 class ContactConfig(_Section):
-    """``[contact]``: the cuff (spring-damper) and the force sensor."""
+    """``[contact]``: the cuff (spring-damper), the upper-arm strap and the force sensor."""
 
     stiffness: Pos = 2000.0            # N/m
     damping: NonNeg = 20.0             # N s/m
+    strap_stiffness: NonNeg = 200.0    # N m/rad, upper arm on link 1
+    strap_damping: NonNeg = 2.0        # N m s/rad
     sensor_std: NonNeg = 0.0           # N, per axis
     sensor_offset: Pair = [0.0, 0.0]   # N
     sensor_cutoff: Optional[Pos] = 100.0  # Hz, first-order low-pass; none = raw
@@ -234,7 +236,7 @@ class ActuatorConfig(_Section):
 class ImpedanceConfig(_Section):
     """``[impedance]``: the target impedance of eq. 4 (joint space) and F_d(t) (task space, N)."""
 
-    m_d: PosPair = [0.5, 0.5]      # kg m^2
+    m_d: PosPair = [0.1, 0.1]      # kg m^2
     c_d: NonNegPair = [20.0, 20.0]  # N m s/rad
     s_d: NonNegPair = [100.0, 100.0]  # N m/rad
     f_d_offset: Pair = [0.0, 0.0]
@@ -248,8 +250,8 @@ class SafetyConfig(_Section):
     """``[safety]``: the contact-force limit (N) and how the controller yields before it."""
 
     max_contact_force: Pos = 40.0
-    yield_fraction: Annotated[float, Field(gt=0, le=1)] = 0.75
-    yield_scale: Annotated[float, Field(gt=0, le=1)] = 0.1
+    yield_fraction: Annotated[float, Field(gt=0, lt=1)] = 0.9   # yield from this fraction of the limit
+    yield_scale: Annotated[float, Field(gt=0, le=1)] = 0.05
 
 
 class Config(_Section):

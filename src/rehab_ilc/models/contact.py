@@ -5,7 +5,16 @@ point ``p_h`` (both from the kinematics of their chains):
 
     F = K_c (p_h - p_r) + B_c (p_h' - p_r')        (N, force of the cuff on the robot)
 
-It acts on the robot as ``J_r^T F`` and on the limb as ``-J_h^T F``. The 3-axis force sensor
+It acts on the robot as ``J_r^T F`` and on the limb as ``-J_h^T F``.
+
+The patient's upper arm also rests in a strap on the robot's first link: a rotational
+spring-damper ``tau_s = K_s (q_h1 - q1) + B_s (q_h1' - q1')`` on joint 1 (``+tau_s`` on the
+robot, ``-tau_s`` on the limb). Without it the coupling would be ill-posed: the paper's
+trajectory stretches the arm straight (q2 = cos 2 pi t crosses 0), where an endpoint-only
+coupling no longer fixes the limb's elbow and the limb can fold the other way. The strap
+torque is not measured (the sensor sits at the end-effector).
+
+The 3-axis force sensor
 between cuff and end-effector measures F in the plane (x, y) with an offset, Gaussian noise
 and a first-order low-pass (its anti-aliasing filter), sampled once per control period.
 """
@@ -16,8 +25,8 @@ import math
 
 from numba import njit
 
-# Indices into the cuff vector.
-C_K, C_B = range(2)
+# Indices into the coupling vector.
+C_K, C_B, C_KS, C_BS = range(4)
 
 
 @njit(cache=True)

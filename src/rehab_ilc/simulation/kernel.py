@@ -27,7 +27,7 @@ from numba import njit
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD, control_step
 from ..models.actuator import PAM, A_TLAG, pam_command_into, pam_torque_into
 from ..models.arm import forward_dynamics_into, forward_kinematics_into, jacobian_into
-from ..models.contact import cuff_force_into
+from ..models.contact import C_BS, C_KS, cuff_force_into
 from ..models.patient import patient_torque_into
 
 OK, NONFINITE_STATE, ERROR_BOUND, NONFINITE_TORQUE = 0, 1, 2, 3
@@ -45,7 +45,7 @@ Plant = namedtuple(
         "arm",          # (9,) arm parameters
         "limb",         # (9,) patient limb inertial parameters (same layout)
         "patient",      # (8,) patient impedance (models.patient), this trial's
-        "cuff",         # (2,) cuff stiffness N/m, damping N s/m
+        "cuff",         # (4,) cuff stiffness N/m, damping N s/m; upper-arm strap N m/rad, N m s/rad
         "has_patient",  # bool
         "actuator",     # int, IDEAL or PAM
         "pam",          # (12,) actuator parameters (models.actuator)
@@ -108,6 +108,9 @@ def plant_derivative(plant, x, u, tau_d, tau_vol, dx, force, ws):
         for j in range(2):
             tau[j] += jr[0, j] * force[0] + jr[1, j] * force[1]
             tau_h[j] -= jh[0, j] * force[0] + jh[1, j] * force[1]
+        strap = plant.cuff[C_KS] * (qh[0] - q[0]) + plant.cuff[C_BS] * (qdh[0] - qd[0])
+        tau[0] += strap
+        tau_h[0] -= strap
         acc_h = ws[6]
         forward_dynamics_into(plant.limb, qh, qdh, tau_h, acc_h)
         dx[6] = acc_h[0]

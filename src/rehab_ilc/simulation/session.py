@@ -55,6 +55,7 @@ def controller_params(cfg) -> ControllerParams:
         lengths=np.asarray(cfg.arm.lengths, float),
         force_feedforward=bool(cfg.impedance.force_feedforward),
         f_yield=float(cfg.safety.yield_fraction * cfg.safety.max_contact_force) if cfg.patient.enabled else math.inf,
+        f_max=float(cfg.safety.max_contact_force),
         yield_scale=float(cfg.safety.yield_scale),
     )
 
@@ -82,7 +83,8 @@ def plant_params(cfg, patient=None) -> Plant:
         arm=cfg.arm_model().params,
         limb=limb.params,
         patient=patient_params(cfg) if patient is None else patient,
-        cuff=np.array([cfg.contact.stiffness, cfg.contact.damping], float),
+        cuff=np.array([cfg.contact.stiffness, cfg.contact.damping, cfg.contact.strap_stiffness,
+                       cfg.contact.strap_damping], float),
         has_patient=bool(cfg.patient.enabled),
         actuator=ACTUATOR_CODES[a.kind],
         pam=pa,
@@ -277,7 +279,8 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
             result.events.append({
                 "trial": k, "time": float(traj.t[first]), "event": "force_limit_yield",
                 "samples": int(np.sum(log.yielded > 0)),
-                "detail": f"measured contact force above {ctrl.f_yield:.3g} N; the controller yielded",
+                "max_yield": float(np.max(log.yielded)),
+            "detail": f"measured contact force above {ctrl.f_yield:.3g} N; the controller yielded",
             })
         if status != OK:
             result.diverged = True
