@@ -17,7 +17,7 @@ def params(kind, switching=SWITCH_SIGN, forgetting=0.0, project=False, bound=100
     return ControllerParams(kind, np.array([8.0, 9.0]), np.array([2.0, 3.0]), np.array([4.0, 5.0]), gamma * np.eye(m),
                             switching, 0.1, forgetting, project, -bound * np.ones(m), bound * np.ones(m), REG_PAPER,
                             np.array([0.5, 0.4]), np.array([20.0, 10.0]), np.array([100.0, 50.0]), LENGTHS,
-                            force_feedforward, f_yield, 0.1)
+                            force_feedforward, f_yield, 2 * f_yield, 0.1)
 
 
 def step(ctrl, e, ed, q, qd, integ=np.zeros(2), u=np.zeros(2), theta_prev=np.zeros(5), f_m=np.zeros(2),
@@ -118,14 +118,12 @@ def test_admittance_yields_in_the_direction_of_the_force():
     np.testing.assert_allclose(ec, -(jacobian(q).T @ f) / np.array([100.0, 50.0]), rtol=1e-6)
 
 
-def test_yield_scales_the_push_and_has_hysteresis():
-    ctrl = params(PD, f_yield=10.0)
-    state = np.zeros(N_CONTROLLER_STATE)
+def test_yield_scales_the_push_continuously():
+    """Below f_yield nothing changes; from f_yield to f_max the push falls linearly to yield_scale."""
+    ctrl = params(PD, f_yield=10.0)  # f_max = 20, yield_scale = 0.1
     tau_free, _ = step(params(PD), [0.1, 0.1], [0, 0], [0, 0], [0, 0])
-    tau_yield, _ = step(ctrl, [0.1, 0.1], [0, 0], [0, 0], [0, 0], f_m=[11.0, 0.0], state=state)
-    assert state[S_YIELD] == 1.0
-    np.testing.assert_allclose(tau_yield, 0.1 * tau_free)
-    step(ctrl, [0.1, 0.1], [0, 0], [0, 0], [0, 0], f_m=[9.5, 0.0], state=state)
-    assert state[S_YIELD] == 1.0  # still above 0.9 f_yield
-    step(ctrl, [0.1, 0.1], [0, 0], [0, 0], [0, 0], f_m=[8.0, 0.0], state=state)
-    assert state[S_YIELD] == 0.0
+    for fx, s_expected in ((9.0, 1.0), (15.0, 1 - 0.9 * 0.5), (20.0, 0.1), (35.0, 0.1)):
+        state = np.zeros(N_CONTROLLER_STATE)
+        tau, _ = step(ctrl, [0.1, 0.1], [0, 0], [0, 0], [0, 0], f_m=[fx, 0.0], state=state)
+        np.testing.assert_allclose(tau, s_expected * tau_free, rtol=1e-12)
+        assert state[S_YIELD] == pytest.approx(1 - s_expected)
