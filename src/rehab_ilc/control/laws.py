@@ -95,6 +95,7 @@ ControllerParams = namedtuple(
         "f_yield",     # float, contact force magnitude (N) above which the controller yields
         "f_max",       # float, the force limit (N), where the yield is complete
         "yield_scale", # float in (0, 1], what is left of the push at f_max
+        "update_in_trial",  # bool: eq. 5 as printed (True) or the previous-trial form (False)
     ],
 )
 
@@ -208,21 +209,13 @@ def control_step(ctrl, dt, q_d, qd_d, q_m, qd_m, f_m, f_d, state, u_ff_i, theta_
             tau[j] += u_ff_i[j]
     elif ctrl.kind == AILC or ctrl.kind == COMBINED:
         m = theta_i.shape[0]
-        ea0 = scale * ed[0]
-        ea1 = scale * ed[1]
         phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m, qd_m, ed, phi)
-        keep = 1.0 - ctrl.forgetting
-        for a in range(m):
-            # theta_k = (1 - lambda) theta_{k-1} + Gamma phi^T e'
-            acc = keep * theta_prev_i[a]
-            for b in range(m):
-                acc += ctrl.gamma[a, b] * (phi[0, b] * ea0 + phi[1, b] * ea1)
-            if ctrl.project:
-                if acc > ctrl.theta_max[a]:
-                    acc = ctrl.theta_max[a]
-                elif acc < ctrl.theta_min[a]:
-                    acc = ctrl.theta_min[a]
-            theta_i[a] = acc
+        if ctrl.update_in_trial:
+            theta_update_at(ctrl, phi, scale * ed[0], scale * ed[1], theta_prev_i, theta_i)
+        else:
+            # previous-trial form: theta_k was learned between trials, it is only applied here
+            for a in range(m):
+                theta_i[a] = theta_prev_i[a]
         for j in range(2):
             s = 0.0
             for a in range(m):
@@ -232,6 +225,44 @@ def control_step(ctrl, dt, q_d, qd_d, q_m, qd_m, f_m, f_d, state, u_ff_i, theta_
             _jacobian_t_times(ctrl.lengths, q_m, f_m, jtf)
             tau[0] -= jtf[0]
             tau[1] -= jtf[1]
+
+
+@njit(cache=True)
+def theta_update_at(ctrl, phi, ed0, ed1, theta_prev_i, theta_i):
+    """The update of eq. 5 at one sample, with its robust variants:
+    ``theta = P[(1 - lambda) theta_prev + Gamma phi^T e']`` (P the box projection, if on)."""
+    m = theta_i.shape[0]
+    keep = 1.0 - ctrl.forgetting
+    for a in range(m):
+        acc = keep * theta_prev_i[a]
+        for b in range(m):
+            acc += ctrl.gamma[a, b] * (phi[0, b] * ed0 + phi[1, b] * ed1)
+        if ctrl.project:
+            if acc > ctrl.theta_max[a]:
+                acc = ctrl.theta_max[a]
+            elif acc < ctrl.theta_min[a]:
+                acc = ctrl.theta_min[a]
+        theta_i[a] = acc
+
+
+@njit(cache=True)
+def theta_update_between_trials(ctrl, q_m, qd_m, ed, theta, shift, out):
+    """Previous-trial adaptive ILC: ``theta_{k+1}(t) = P[(1-lambda) theta_k(t) + Gamma phi^T e_k'](t + shift)``.
+
+    The same update as eq. 5 (:func:`theta_update_at`), computed after trial k from its
+    measurements (``q_m``, ``qd_m``, the tracking error ``ed`` the law used) instead of inside
+    the trial, with the error taken ``shift`` samples later: the look-ahead that lets
+    learning see through an actuator's delay. The last ``shift`` samples reuse the final one.
+    """
+    n = q_m.shape[0]
+    m = theta.shape[1]
+    phi = np.zeros((2, m))
+    for i in range(n):
+        j = i + shift
+        if j > n - 1:
+            j = n - 1
+        phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m[j], qd_m[j], ed[j], phi)
+        theta_update_at(ctrl, phi, ed[j, 0], ed[j, 1], theta[i], out[i])
 
 
 @njit(cache=True)

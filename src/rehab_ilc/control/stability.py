@@ -1,20 +1,25 @@
 """Can a loop sampled at ``dt`` carry these gains? Checked before a session starts.
 
 The within-trial part of eq. 5 is a hidden derivative gain: ``phi theta_k`` contains
-``phi Gamma phi^T e'``, so the loop feels ``K_D + phi Gamma phi^T`` (READING.md, "what we
-found"). The check takes the worst case along the desired trajectory,
-``k_d,eff = lambda_max(K_D + max_t phi Gamma phi^T)`` with the switching column at magnitude 1
-(plus ``beta_max / eps`` for the boundary layer with projection: inside the layer
-``beta sat(e'/eps)`` is a derivative gain ``beta/eps``),
-puts it with ``K_P`` (and ``K_I``) around the arm's smallest inertia ``lambda_min(M)`` — the
-most sensitive axis — and computes the spectral radius of the exactly discretised
-zero-order-hold loop on that double integrator (RK4 integrates a double integrator exactly),
-with the muscles' pressure lag and valve dead time in the loop when ``actuator.kind = "pam"``.
-A radius >= 1 means the sampled loop diverges on that axis: the session is refused.
+``phi Gamma phi^T e'``, so the loop feels ``K_D,eff = K_D + phi Gamma phi^T`` (READING.md,
+"what we found"), with the switching column at magnitude 1, plus ``beta_max / eps`` for the
+boundary layer with projection (inside the layer ``beta sat(e'/eps)`` is a derivative gain
+``beta/eps``). Along the desired trajectory (frozen at each sampled posture), the check
+takes the inertia the loop drives, ``M(q_d)`` (plus the patient's limb, which the stiff cuff
+carries along), and the largest generalised eigenvalues ``lambda_d = max eig(K_D,eff, M)``,
+``lambda_p = max eig(K_P, M)`` (and ``lambda_i`` for K_I): the fastest mode of the loop, per
+unit inertia. It computes the spectral radius of that mode's exactly discretised
+zero-order-hold loop (RK4 integrates a double integrator exactly), with the muscles'
+pressure lag (or what the lag compensation leaves of it) and the valve dead time in the
+loop when ``actuator.kind = "pam"``. A radius >= 1 means the sampled loop diverges on that
+axis: the session is refused. Taking the largest eigenvalues of K_P and K_D,eff together is
+conservative when they point along different axes.
 
 For PID-type ILC with look-ahead it also checks the learning condition of the lifted
-system: every diagonal entry of ``I - L G``, ``1 - (L_P dt^2/2 + L_D dt) / m``, must lie in
-(-1, 1) for every inertia ``m`` the arm can present (Bristow, Tharayil & Alleyne 2006).
+system: every eigenvalue of the diagonal blocks of ``I - L G``,
+``1 - eig(M^-1 (L_P dt^2/2 + L_D dt))``, must lie in (-1, 1) along the trajectory
+(Bristow, Tharayil & Alleyne 2006). That condition is necessary, not sufficient: it rules out
+eventual divergence, not transient growth.
 """
 
 from __future__ import annotations
@@ -33,12 +38,12 @@ class StabilityError(ValueError):
 
 @dataclass(frozen=True)
 class StabilityReport:
-    spectral_radius: float
-    kp_eff: float
-    kd_eff: float
-    ki_eff: float
-    inertia_min: float
-    inertia_max: float
+    spectral_radius: float   # worst over the trajectory
+    time: float              # s, where along the trajectory it is worst
+    lambda_p: float          # 1/s^2, max eig(K_P, M) there
+    lambda_d: float          # 1/s, max eig(K_D,eff, M) there
+    kd_eff: float            # N m s/rad, max over the trajectory of lambda_max(K_D,eff)
+    inertia: float           # kg m^2, smallest eigenvalue of M there
     ilc_radius: float | None
     dt: float
 
@@ -91,88 +96,101 @@ def sampled_pid_radius(kp: float, kd: float, ki: float, inertia: float, dt: floa
     return float(np.max(np.abs(np.linalg.eigvals(A))))
 
 
-def max_regressor_gain(ctrl_cfg, trajectory) -> float:
-    """max over the trajectory of lambda_max(phi Gamma phi^T), switching column at 1 (N m s/rad)."""
+def derivative_gain_series(ctrl_cfg, trajectory) -> np.ndarray:
+    """K_D,eff(t_i) - K_D = phi Gamma phi^T (+ beta_max/eps I), worst sign pattern (N+1, 2, 2), N m s/rad."""
     from .laws import REGRESSORS, regressor_series
 
     m = n_theta(ctrl_cfg.regressor)
     gamma = ctrl_cfg.gamma_matrix(m)
     psi = np.zeros((trajectory.n_samples, 2, m - 1))
     regressor_series(REGRESSORS[ctrl_cfg.regressor][0], trajectory.q, trajectory.qd, psi)
-    worst = 0.0
+    best, worst = None, -1.0
     for signs in ((1.0, 1.0), (1.0, -1.0)):
         phi = np.concatenate([psi, np.broadcast_to(np.array(signs)[None, :, None], (psi.shape[0], 2, 1))], axis=2)
         gain = np.einsum("tia,ab,tjb->tij", phi, gamma, phi)
-        worst = max(worst, float(np.max(np.linalg.eigvalsh(gain)[:, -1])))
-    return worst
+        top = float(np.max(np.linalg.eigvalsh(gain)[:, -1]))
+        if top > worst:
+            best, worst = gain, top
+    if ctrl_cfg.switching == "sat" and ctrl_cfg.projection:
+        best = best + float(ctrl_cfg.theta_bound_vector(m)[-1]) / ctrl_cfg.eps * np.eye(2)
+    return best
 
 
-def _inertia_range(cfg, arm) -> tuple[float, float]:
-    """Smallest and largest eigenvalue of the inertia the loop drives, over all q2.
-
-    With a patient, the cuff is stiff enough at the loop's frequencies to carry the limb
-    along: its joint-space inertia adds to the arm's.
-    """
+def _driven_inertia(cfg, arm, trajectory, idx) -> np.ndarray:
+    """M(q_d(t_i)) for the sampled indices, plus the patient's limb when there is one."""
     from ..models.arm import TwoLinkArm
 
-    limb = None
+    Ms = np.array([arm.mass_matrix(trajectory.q[i]) for i in idx])
     if cfg.patient.enabled:
         p = cfg.patient
         limb = TwoLinkArm(masses=p.masses, lengths=cfg.arm.lengths, com=p.com, inertias=p.inertias, gravity=0.0)
-    lo, hi = np.inf, 0.0
-    for q2 in np.linspace(-np.pi, np.pi, 361):
-        M = arm.mass_matrix((0.0, q2))
-        if limb is not None:
-            M = M + limb.mass_matrix((0.0, q2))
-        ev = np.linalg.eigvalsh(M)
-        lo, hi = min(lo, float(ev[0])), max(hi, float(ev[-1]))
-    return lo, hi
+        Ms = Ms + np.array([limb.mass_matrix(trajectory.q[i]) for i in idx])
+    return Ms
 
 
-def check_stability(cfg, trajectory, arm, mode: str | None = None) -> StabilityReport:
+def _max_gen_eig(K, M) -> float:
+    from scipy.linalg import eigh
+
+    return float(eigh(K, M, eigvals_only=True)[-1])
+
+
+def check_stability(cfg, trajectory, arm, mode: str | None = None, samples: int = 100) -> StabilityReport:
     """Check ``cfg`` (a :class:`rehab_ilc.io.config.Config`); raise, warn or pass per ``mode``.
 
-    ``mode`` defaults to ``cfg.simulation.stability_check`` ("error", "warn" or "off").
+    ``mode`` defaults to ``cfg.simulation.stability_check`` ("error", "warn" or "off");
+    ``samples`` postures along the trajectory are checked.
     """
     mode = mode or cfg.simulation.stability_check
     c = cfg.controller
     dt = cfg.simulation.dt
-    kp = float(max(c.kp))
-    kd = float(max(c.kd))
-    ki = float(max(c.ki)) if c.kind == "pid" else 0.0
-    if c.kind in ("ailc", "combined"):
-        kd += max_regressor_gain(c, trajectory)
-        if c.switching == "sat" and c.projection:
-            # beta sat(e'/eps) is a derivative gain beta/eps inside the boundary layer
-            kd += float(c.theta_bound_vector(n_theta(c.regressor))[-1]) / c.eps
-    m_lo, m_hi = _inertia_range(cfg, arm)
-    pam = cfg.actuator.kind == "pam"
-    lag = cfg.actuator.lag if pam else 0.0
-    dead = int(round(cfg.actuator.dead_time / dt)) if pam else 0
-    radius = sampled_pid_radius(kp, kd, ki, m_lo, dt, lag, dead)
+    n = trajectory.n_samples
+    idx = np.unique(np.linspace(0, n - 1, min(samples, n)).round().astype(int))
+    Ms = _driven_inertia(cfg, arm, trajectory, idx)
+    Kp, Kd = np.diag(c.kp), np.diag(c.kd)
+    Ki = np.diag(c.ki) if c.kind == "pid" else np.zeros((2, 2))
+    hidden = None
+    if c.kind in ("ailc", "combined") and c.theta_update == "in_trial":
+        hidden = derivative_gain_series(c, trajectory)
+    a = cfg.actuator
+    pam = a.kind == "pam"
+    lag = (a.compensation_filter if a.lag_compensation else a.lag) if pam else 0.0
+    dead = int(round(a.dead_time / dt)) if pam else 0
+    worst = None
+    kd_eff = 0.0
+    for M, i in zip(Ms, idx):
+        Kd_eff = Kd if hidden is None else Kd + hidden[i]
+        kd_eff = max(kd_eff, float(np.linalg.eigvalsh(Kd_eff)[-1]))
+        lp, ld = _max_gen_eig(Kp, M), _max_gen_eig(Kd_eff, M)
+        li = _max_gen_eig(Ki, M) if c.kind == "pid" else 0.0
+        rho = sampled_pid_radius(lp, ld, li, 1.0, dt, lag, dead)
+        if worst is None or rho > worst[0]:
+            worst = (rho, float(trajectory.t[i]), lp, ld, float(np.linalg.eigvalsh(M)[0]))
     ilc_radius = None
     if c.kind == "pid_ilc" and c.lookahead:
-        g = (max(c.l_p) * dt * dt / 2 + max(c.l_d) * dt)
-        ilc_radius = max(abs(1 - g / m) for m in (m_lo, m_hi))
-    report = StabilityReport(radius, kp, kd, ki, m_lo, m_hi, ilc_radius, dt)
+        L = np.diag(np.asarray(c.l_p) * dt * dt / 2 + np.asarray(c.l_d) * dt)
+        from scipy.linalg import eigh
+
+        ilc_radius = max(float(np.max(np.abs(1 - eigh(L, M, eigvals_only=True)))) for M in Ms)
+    radius, t_worst, lp, ld, m_worst = worst
+    report = StabilityReport(radius, t_worst, lp, ld, kd_eff, m_worst, ilc_radius, dt)
     if mode == "off" or report.stable:
         return report
     if radius >= 1.0:
-        # largest derivative gain this dt carries on the smallest inertia, for the message
         msg = (
             f"controller gains: a loop sampled at simulation.dt = {dt:g} s"
             + (f" through muscles with a {lag * 1e3:g} ms pressure lag and a {dead}-period dead time" if pam else "")
-            + " cannot carry them: effective "
-            f"derivative gain K_D + phi Gamma phi^T = {kd:.4g} N m s/rad (K_P = {kp:.4g}) on the arm's smallest "
-            f"inertia {m_lo:.4g} kg m^2 gives a sampled-loop spectral radius {radius:.4f} >= 1. "
-            f"Reduce controller.kd / controller.gamma (the derivative gain must stay below about "
-            f"{2 * m_lo / dt:.4g} N m s/rad at this dt) or reduce simulation.dt."
+            + f" cannot carry them: at t = {t_worst:.3f} s of the trajectory the effective derivative gain "
+            f"K_D + phi Gamma phi^T (up to {kd_eff:.4g} N m s/rad) over the inertia it drives "
+            f"(smallest {m_worst:.4g} kg m^2) is {ld:.4g} 1/s, with K_P/M {lp:.4g} 1/s^2: sampled-loop spectral "
+            f"radius {radius:.4f} >= 1"
+            + ("" if pam else f" (without delay, a sampled loop carries K_D/M below about {2 / dt:.4g} 1/s)")
+            + ". Reduce controller.kd / controller.kp / controller.gamma, or reduce simulation.dt."
         )
     else:
         msg = (
             f"controller.l_p / controller.l_d: the PID-ILC learning gain is too large for dt = {dt:g} s: "
-            f"the lifted learning matrix has |1 - (L_P dt^2/2 + L_D dt)/m| = {ilc_radius:.4f} >= 1 "
-            f"for inertias in [{m_lo:.4g}, {m_hi:.4g}] kg m^2; keep L_D below about {2 * m_lo / dt:.4g}."
+            f"the lifted learning matrix has an eigenvalue 1 - eig(M^-1 (L_P dt^2/2 + L_D dt)) of magnitude "
+            f"{ilc_radius:.4f} >= 1 along the trajectory; reduce controller.l_d."
         )
     if mode == "warn":
         warnings.warn(msg, RuntimeWarning, stacklevel=2)

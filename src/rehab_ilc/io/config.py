@@ -84,6 +84,10 @@ class ControllerConfig(_Section):
     eps: Pos = 0.05
     regressor: Literal["paper", "gravity", "none"] = "paper"
     forgetting: Annotated[float, Field(ge=0, lt=1)] = 0.0
+    # "in_trial": eq. 5 as printed (theta_k(t) from the error at t in the same trial);
+    # "between_trials": the same update from trial k's logs after it, with a look-ahead
+    theta_update: Literal["in_trial", "between_trials"] = "in_trial"
+    learning_shift: NonNeg = 0.0   # s, look-ahead of the between-trials update
     projection: bool = False
     theta_bound: Union[Pos, list[Pos]] = 10.0
     # PID-type ILC
@@ -231,6 +235,8 @@ class ActuatorConfig(_Section):
     max_pressure: Pos = 6.0                    # bar
     lag: Pos = 0.09                            # s, first-order pressure lag
     dead_time: NonNeg = 0.03                   # s
+    lag_compensation: bool = True              # invert the lag with a lead-lag on the command
+    compensation_filter: Pos = 0.01            # s, T_f of the lead-lag
 
 
 class ImpedanceConfig(_Section):

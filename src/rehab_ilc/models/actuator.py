@@ -18,6 +18,12 @@ dead time and a first-order lag: ``P' = (P_cmd(t - T_dead) - P) / T_lag``, comma
 ``[0, P_max]``. The torque command is realised by inverting the force law for the agonist
 group (both muscles of a group share one pressure); the antagonists are vented.
 
+Lag compensation (on by default, controller side): the valve's first-order lag is inverted by
+a lead-lag ``(T_lag s + 1)/(T_f s + 1)`` on the pressure command, so the pressure follows the
+desired one with the short lag ``T_f`` (plus the dead time, which no filter removes) wherever
+the valve range allows. Discretely ``y = a y + (1 - a) P_des``, ``P_cmd = y + (T_lag/T_f)(P_des - y)``,
+``a = exp(-dt/T_f)``, then clipped to ``[0, P_max]``.
+
 Pressure vector layout: ``[j1 flexor, j1 extensor, j2 flexor, j2 extensor]`` (bar).
 """
 
@@ -32,8 +38,9 @@ LINEAR, TONDU_LOPEZ = 0, 1
 MUSCLE_CODES = {"linear": LINEAR, "tondu_lopez": TONDU_LOPEZ}
 
 # Indices into the actuator vector.
-(A_MODEL, A_R1, A_R2, A_N1, A_N2, A_ZETA0, A_C, A_QMID1, A_QMID2, A_EPSMAX, A_PMAX, A_TLAG) = range(12)
-N_ACTUATOR_PARAMS = 12
+(A_MODEL, A_R1, A_R2, A_N1, A_N2, A_ZETA0, A_C, A_QMID1, A_QMID2, A_EPSMAX, A_PMAX, A_TLAG,
+ A_LEAD, A_LEAD_ALPHA) = range(14)
+N_ACTUATOR_PARAMS = 14
 
 EQ3_OFFSET = -296.0  # N
 EQ3_GAIN = 2000.0    # N / (bar * unit contraction)
@@ -98,6 +105,21 @@ def pam_command_into(pa, tl_gain, tau, q, out):
         else:
             out[2 * j] = 0.0
             out[2 * j + 1] = pressure_for_force(pa, tl_gain, f, _contraction(pa, j, q, -1.0))
+
+
+@njit(cache=True)
+def lead_compensate(pa, p_des, y, first, out):
+    """Valve commands from desired pressures through the lag-inverting lead-lag; ``y`` (4,) is its state."""
+    for c in range(4):
+        if pa[A_LEAD] <= 0.0:
+            out[c] = p_des[c]
+            continue
+        if first:
+            y[c] = p_des[c]
+        else:
+            y[c] = pa[A_LEAD_ALPHA] * y[c] + (1.0 - pa[A_LEAD_ALPHA]) * p_des[c]
+        v = y[c] + pa[A_LEAD] * (p_des[c] - y[c])
+        out[c] = 0.0 if v < 0.0 else (pa[A_PMAX] if v > pa[A_PMAX] else v)
 
 
 def lag_step_response(t, t_lag: float, t_dead: float):

@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit
 
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD, control_step
-from ..models.actuator import PAM, A_TLAG, pam_command_into, pam_torque_into
+from ..models.actuator import PAM, A_TLAG, lead_compensate, pam_command_into, pam_torque_into
 from ..models.arm import forward_dynamics_into, forward_kinematics_into, jacobian_into
 from ..models.contact import C_BS, C_KS, cuff_force_into
 from ..models.patient import patient_torque_into
@@ -150,7 +150,7 @@ def _quantize(x, quantum):
 def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_dist, tau_vol,
               noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error,
               out_x, out_qdd, out_tau_cmd, out_tau, out_force, out_force_meas, out_pressure_cmd,
-              out_theta, out_e_meas, out_ed_meas, out_yield):
+              out_theta, out_q_meas, out_qd_meas, out_e_meas, out_ed_meas, out_yield):
     """Simulate one trial; fill the ``out_*`` logs (N+1 rows) and return ``(status, i, joint)``.
 
     ``x0`` (12,) initial plant state (pressures are overwritten by the first command: the
@@ -162,6 +162,7 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
     state, ``out_qdd`` true q'' after the input of the sample, ``out_tau_cmd`` the law's
     torque, ``out_tau`` the torque the actuator delivers at the sample, ``out_force`` true and
     ``out_force_meas`` measured contact force, ``out_pressure_cmd`` valve commands as sent,
+    ``out_q_meas``, ``out_qd_meas`` the measured angles and velocities,
     ``out_yield`` 1 where the controller yielded. On a stop, rows from ``i`` on stay as the
     caller set them (NaN) except the offending one.
     """
@@ -178,7 +179,9 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
     cstate = np.zeros(N_CONTROLLER_STATE)
     phi = np.zeros((2, m))
     u = np.zeros(4)
+    p_des = np.zeros(4)
     p_cmd = np.zeros(4)
+    lead_state = np.zeros(4)
     delay = np.zeros((plant.dead_steps + 1, 4))
     k = np.empty((4, N_STATE))
     xt = np.empty(N_STATE)
@@ -206,6 +209,8 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
         for j in range(2):
             q_m[j] = _quantize(x[j] + noise_q[i, j], sensors.quantum_q)
             qd_m[j] = _quantize(x[2 + j] + noise_qd[i, j], sensors.quantum_qd)
+            out_q_meas[i, j] = q_m[j]
+            out_qd_meas[i, j] = qd_m[j]
         control_step(ctrl, dt, q_des[i], qd_des[i], q_m, qd_m, f_m, f_des[i], cstate,
                      u_ff[i], theta_prev[i], out_theta[i], phi, e, ed, tau)
         out_yield[i] = cstate[S_YIELD]
@@ -216,13 +221,14 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
             if not math.isfinite(tau[j]):
                 return NONFINITE_TORQUE, i, j
         if plant.actuator == PAM:
-            pam_command_into(plant.pam, plant.tl_gain, tau, q_m, p_cmd)
+            pam_command_into(plant.pam, plant.tl_gain, tau, q_m, p_des)
+            lead_compensate(plant.pam, p_des, lead_state, i == 0, p_cmd)
             if i == 0:
                 for r in range(plant.dead_steps + 1):
                     for c in range(4):
                         delay[r, c] = p_cmd[c]
                 for c in range(4):
-                    x[8 + c] = p_cmd[c]
+                    x[8 + c] = p_des[c]
             # ring buffer: write this period's command, apply the one sent dead_steps periods ago
             ring = plant.dead_steps + 1
             for c in range(4):

@@ -15,7 +15,7 @@ from typing import Callable
 import numpy as np
 
 from ..analysis.metrics import composite_energy, interaction_metrics, non_increasing, reference_theta, trial_metrics
-from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParams, n_theta
+from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParams, n_theta, theta_update_between_trials
 from ..control.learning import ZeroPhaseLowPass, pid_ilc_update, theta_update
 from ..control.stability import check_stability
 from ..models.actuator import ACTUATOR_CODES, MUSCLE_CODES, N_ACTUATOR_PARAMS, PAM, tondu_lopez_gain
@@ -57,6 +57,7 @@ def controller_params(cfg) -> ControllerParams:
         f_yield=float(cfg.safety.yield_fraction * cfg.safety.max_contact_force) if cfg.patient.enabled else math.inf,
         f_max=float(cfg.safety.max_contact_force),
         yield_scale=float(cfg.safety.yield_scale),
+        update_in_trial=c.theta_update == "in_trial",
     )
 
 
@@ -75,8 +76,10 @@ def plant_params(cfg, patient=None) -> Plant:
     """The compiled plant's parameters from a validated config."""
     a = cfg.actuator
     pa = np.zeros(N_ACTUATOR_PARAMS)
+    lead = a.lag / a.compensation_filter if a.lag_compensation else 0.0
     pa[:] = [MUSCLE_CODES[a.muscle], *a.moment_arm, *a.muscles_per_side, a.contraction, a.contraction_per_rad,
-             *a.mid_posture, a.max_contraction, a.max_pressure, a.lag]
+             *a.mid_posture, a.max_contraction, a.max_pressure, a.lag, lead,
+             math.exp(-cfg.simulation.dt / a.compensation_filter)]
     limb = TwoLinkArm(masses=cfg.patient.masses, lengths=cfg.arm.lengths, com=cfg.patient.com,
                       inertias=cfg.patient.inertias, gravity=cfg.patient.gravity)
     return Plant(
@@ -144,6 +147,8 @@ class TrialLog:
     force_meas: np.ndarray   # (N+1, 2) measured contact force (N)
     pressure_cmd: np.ndarray # (N+1, 4) valve commands (bar)
     theta: np.ndarray        # (N+1, m) AILC estimate (m = 0 for other laws)
+    q_meas: np.ndarray       # (N+1, 2) measured angles
+    qd_meas: np.ndarray      # (N+1, 2) measured velocities
     e_meas: np.ndarray       # (N+1, 2) tracking errors the law used
     ed_meas: np.ndarray
     yielded: np.ndarray      # (N+1,) 1 where the controller yielded to the force limit
@@ -171,7 +176,7 @@ class TrialLog:
     def empty(cls, n: int, m: int, u_ff, stiffness_factor: float):
         nan = lambda *shape: np.full((n, *shape), np.nan)
         return cls(x=nan(N_STATE), qdd=nan(2), tau_cmd=nan(2), tau=nan(2), force=nan(2), force_meas=nan(2),
-                   pressure_cmd=nan(4), theta=nan(m), e_meas=nan(2), ed_meas=nan(2), yielded=np.zeros(n),
+                   pressure_cmd=nan(4), theta=nan(m), q_meas=nan(2), qd_meas=nan(2), e_meas=nan(2), ed_meas=nan(2), yielded=np.zeros(n),
                    u_ff=u_ff.copy(), stiffness_factor=stiffness_factor)
 
 
@@ -242,6 +247,7 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
     f_des = desired_force(cfg, traj.t)
     tau_vol = voluntary_torque(cfg.patient, traj.t) if cfg.patient.enabled else np.zeros((n, 2))
     has_theta = c.kind in ("ailc", "combined")
+    shift = int(round(c.learning_shift / dt))
     theta_ref = reference_theta(arm, traj, c.regressor, ctrl.gamma, tau_rep) if has_theta else None
     x0 = np.zeros(N_STATE)
     x0[0:2] = traj.q[0] + np.asarray(sim.initial_error)
@@ -269,7 +275,7 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
             plant, sensors, ctrl, dt, sim.substeps, x0, q_des, qd_des, f_des, tau_d, tau_vol,
             noise_q, noise_qd, noise_f, u_ff, theta_prev, sim.max_error,
             log.x, log.qdd, log.tau_cmd, log.tau, log.force, log.force_meas, log.pressure_cmd,
-            log.theta, log.e_meas, log.ed_meas, log.yielded,
+            log.theta, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas, log.yielded,
         )
         if not has_theta:
             log.theta = np.zeros((n, 0))
@@ -314,5 +320,9 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
         if c.kind == "pid_ilc":
             u_ff = pid_ilc_update(u_ff, log.e_meas, log.ed_meas, dt, c.l_p, c.l_i, c.l_d, c.lookahead, q_filter)
         elif has_theta:
-            theta_prev = np.ascontiguousarray(theta_update(log.theta, q_filter))
+            learned = log.theta
+            if not ctrl.update_in_trial:
+                learned = np.empty_like(log.theta)
+                theta_update_between_trials(ctrl, log.q_meas, log.qd_meas, log.ed_meas, log.theta, shift, learned)
+            theta_prev = np.ascontiguousarray(theta_update(learned, q_filter))
     return result
