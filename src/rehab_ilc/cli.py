@@ -119,6 +119,39 @@ def ablation(
     typer.echo((out / "ablation.md").read_text())
 
 
+@app.command()
+def compare(
+    config: Optional[Path] = typer.Argument(None, help="TOML config of the scenario."),
+    preset: Optional[str] = typer.Option(None, "--preset", "-p", help="Start from a preset."),
+    controllers: str = typer.Option("pd,pid_ilc,ailc,combined", "--controllers", "-c",
+                                    help="Comma-separated controller kinds."),
+    set_: List[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output directory."),
+):
+    """The same scenario under several controllers: compare.json, compare.md and compare.png in OUT."""
+    from rich.console import Console
+
+    from .control.laws import KIND_CODES
+    from .control.stability import StabilityError
+    from .io.config import ConfigError
+    from .studies import compare as run_compare, write_compare
+
+    kinds = [k.strip() for k in controllers.split(",") if k.strip()]
+    unknown = [k for k in kinds if k not in KIND_CODES]
+    if unknown or not kinds:
+        _fail(f"--controllers: unknown {', '.join(unknown) or '(none given)'}; choose from {', '.join(KIND_CODES)}")
+    console = Console()
+    try:
+        with console.status("running controllers") as status, warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            rows = run_compare(preset, kinds, config, set_, lambda k: status.update(f"{k} done"))
+    except (ConfigError, StabilityError) as err:
+        _fail(str(err))
+    title = f"{preset or config}: " + " vs ".join(kinds)
+    write_compare(rows, out, title)
+    typer.echo((out / "compare.md").read_text())
+
+
 @app.command("presets")
 def list_presets():
     """List the built-in presets."""

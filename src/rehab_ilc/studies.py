@@ -87,3 +87,57 @@ def write_ablation(rows: list[dict], out_dir) -> Path:
     comparison_figure({r["variant"]: r["iterations"] for r in rows}, out / "ablation.png",
                       "Adaptive ILC over many trials: faithful eq. 5 vs its robust variants")
     return out
+
+
+def compare(preset: str | None, controllers: list[str], config_path=None, overrides: list[str] | None = None,
+            progress=None) -> list[dict]:
+    """The same scenario under each controller kind: one row per controller.
+
+    Each run is the resolved scenario with ``controller.kind`` replaced; everything else
+    (arm, patient, noise seed, gains, impedance target) stays the same.
+    """
+    from .io.config import load_config
+    from .simulation.session import simulate
+
+    rows = []
+    for kind in controllers:
+        cfg = load_config(config_path, preset, [*(overrides or []), f"controller.kind={kind}"])
+        result = simulate(cfg)
+        it = result.iterations
+        row = {"controller": kind, "trials_completed": len(it), "diverged_at": result.diverged_at,
+               "events": len(result.events), "iterations": it}
+        if it:
+            last = it[-1]
+            row["rms_error_deg_first"] = np.degrees(it[0]["rms_error"]).round(4).tolist()
+            row["rms_error_deg_last"] = np.degrees(last["rms_error"]).round(4).tolist()
+            if "rms_contact_force" in last:
+                row["rms_contact_force_last"] = np.round(last["rms_contact_force"], 3).tolist()
+                row["max_contact_force_all"] = round(max(i["max_contact_force_norm"] for i in it), 3)
+                row["rms_impedance_residual_first"] = np.round(it[0]["rms_impedance_residual"], 3).tolist()
+                row["rms_impedance_residual_last"] = np.round(last["rms_impedance_residual"], 3).tolist()
+        rows.append(row)
+        if progress:
+            progress(kind)
+    return rows
+
+
+def write_compare(rows: list[dict], out_dir, title: str) -> Path:
+    from .analysis.figures import compare_figure
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "compare.json").write_text(json.dumps(rows, indent=2))
+    fmt = lambda v: "-" if v is None else (" / ".join(f"{x:.3f}" for x in v) if isinstance(v, list) else f"{v:.3f}")
+    lines = ["| controller | RMS e (deg) trial 1 | last trial | RMS F x / y (N), last | max \\|F\\| (N), all | "
+             "impedance residual (N m), trial 1 | last | stopped |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        d = r["diverged_at"]
+        stop = "-" if d is None else f"trial {d['trial']}, t = {d['time']:.3f} s"
+        lines.append(
+            f"| {r['controller']} | {fmt(r.get('rms_error_deg_first'))} | {fmt(r.get('rms_error_deg_last'))} | "
+            f"{fmt(r.get('rms_contact_force_last'))} | {fmt(r.get('max_contact_force_all'))} | "
+            f"{fmt(r.get('rms_impedance_residual_first'))} | {fmt(r.get('rms_impedance_residual_last'))} | {stop} |")
+    (out / "compare.md").write_text("\n".join(lines) + "\n")
+    compare_figure({r["controller"]: r["iterations"] for r in rows}, out / "compare.png", title)
+    return out

@@ -17,7 +17,7 @@ def params(kind, switching=SWITCH_SIGN, forgetting=0.0, project=False, bound=100
     return ControllerParams(kind, np.array([8.0, 9.0]), np.array([2.0, 3.0]), np.array([4.0, 5.0]), gamma * np.eye(m),
                             switching, 0.1, forgetting, project, -bound * np.ones(m), bound * np.ones(m), REG_PAPER,
                             np.array([0.5, 0.4]), np.array([20.0, 10.0]), np.array([100.0, 50.0]), LENGTHS,
-                            force_feedforward, f_yield, 2 * f_yield, 0.1, True)
+                            force_feedforward, f_yield, 2 * f_yield, 0.1, True, False)
 
 
 def step(ctrl, e, ed, q, qd, integ=np.zeros(2), u=np.zeros(2), theta_prev=np.zeros(5), f_m=np.zeros(2),

@@ -133,3 +133,90 @@ def comparison_figure(curves: dict, path, title: str) -> Path:
     ax[0].legend(fontsize=8)
     fig.suptitle(title)
     return _save(fig, Path(path))
+
+
+def interaction_figures(result, out_dir) -> list[Path]:
+    """With a patient: Figure 11 (contact force along x and y, first vs last trial), the
+    impedance residual per trial, and with muscles the pressures of the last trial."""
+    plt = _plt()
+    out = Path(out_dir)
+    t = result.trajectory.t
+    done = [tr for tr in result.trials if tr.completed]
+    if not done:
+        return []
+    first, last = done[0], done[-1]
+    paths = []
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
+    limit = result.config.safety.max_contact_force
+    for a, name in enumerate("XY"):
+        ax[a].plot(t, first.force[:, a], color="0.7", label="trial 1")
+        ax[a].plot(t, last.force[:, a], "b-", label=f"trial {len(done)}")
+        ax[a].axhline(limit, color="r", ls=":", lw=1, label="force limit")
+        ax[a].axhline(-limit, color="r", ls=":", lw=1)
+        ax[a].set_title(f"contact force along axis-{name}")
+        ax[a].set_xlabel("time (s)")
+        ax[a].set_ylabel("F (N)")
+        ax[a].legend(fontsize=8)
+    fig.suptitle("Figure 11: contact forces at the cuff (true)")
+    paths.append(_save(fig, out / "fig11_contact_force.png"))
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    k, res = _per_trial(result.iterations, "rms_impedance_residual")
+    _, fr = _per_trial(result.iterations, "rms_contact_force")
+    for j in range(2):
+        ax[0].semilogy(k, res[:, j], label=JOINT_NAMES[j])
+    ax[0].set_xlabel("trial k")
+    ax[0].set_ylabel("RMS of M_d e'' + C_d e' + S_d e - J^T(F_d - F) (N m)")
+    ax[0].set_title("target-impedance residual (eq. 4)")
+    ax[0].grid(True, which="both", alpha=0.3)
+    ax[0].legend(fontsize=8)
+    ax[1].plot(k, fr[:, 0], label="RMS F_x")
+    ax[1].plot(k, fr[:, 1], label="RMS F_y")
+    _, fm = _per_trial(result.iterations, "max_contact_force_norm")
+    ax[1].plot(k, fm, "r--", label="max |F|")
+    ax[1].axhline(limit, color="r", ls=":", lw=1)
+    ax[1].set_xlabel("trial k")
+    ax[1].set_ylabel("contact force (N)")
+    ax[1].set_title("contact force per trial")
+    ax[1].legend(fontsize=8)
+    paths.append(_save(fig, out / "impedance_residual.png"))
+
+    if result.config.actuator.kind == "pam":
+        fig, ax = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
+        names = ("flexor", "extensor")
+        for j in range(2):
+            for s in range(2):
+                ax[j].plot(t, last.pressure[:, 2 * j + s], label=f"{names[s]} (state)")
+                ax[j].plot(t, last.pressure_cmd[:, 2 * j + s], ls=":", label=f"{names[s]} (command)")
+            ax[j].set_title(f"{JOINT_NAMES[j]}, trial {len(done)}")
+            ax[j].set_xlabel("time (s)")
+            ax[j].set_ylabel("pressure (bar)")
+            ax[j].legend(fontsize=7)
+        paths.append(_save(fig, out / "pressures.png"))
+    return paths
+
+
+def compare_figure(rows: dict, path, title: str) -> Path:
+    """Side by side per trial: RMS position error (both joints) and contact force, ``{label: iterations}``."""
+    plt = _plt()
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    for label, iterations in rows.items():
+        if not iterations:
+            continue
+        k, rms = _per_trial(iterations, "rms_error")
+        ax[0].semilogy(k, np.degrees(rms[:, 0]), label=label)
+        ax[1].semilogy(k, np.degrees(rms[:, 1]), label=label)
+        if "rms_contact_force" in iterations[0]:
+            _, f = _per_trial(iterations, "rms_contact_force")
+            ax[2].plot(k, np.hypot(f[:, 0], f[:, 1]), label=label)
+    for a, name in zip(ax[:2], JOINT_NAMES):
+        a.set_title(name)
+        a.set_xlabel("trial k")
+        a.set_ylabel("true RMS position error (deg)")
+        a.grid(True, which="both", alpha=0.3)
+    ax[2].set_title("contact force")
+    ax[2].set_xlabel("trial k")
+    ax[2].set_ylabel("RMS |F| (N)")
+    ax[0].legend(fontsize=8)
+    fig.suptitle(title)
+    return _save(fig, Path(path))

@@ -71,7 +71,7 @@ def non_increasing(values, rtol: float = 1e-9) -> bool:
     return bool(np.all(v[1:] <= v[:-1] * (1 + rtol) + 1e-300))
 
 
-def interaction_metrics(trajectory, log, f_des, lengths, impedance_gains) -> dict:
+def interaction_metrics(trajectory, log, f_des, lengths, impedance_gains, valid=slice(None)) -> dict:
     """Contact-force and target-impedance metrics of one trial, from the true signals.
 
     ``rms_contact_force``, ``max_contact_force``: per axis x, y (N), of the true cuff force.
@@ -82,15 +82,16 @@ def interaction_metrics(trajectory, log, f_des, lengths, impedance_gains) -> dic
 
     m_d, c_d, s_d = impedance_gains
     kin = TwoLinkArm(lengths=tuple(lengths))
-    e = trajectory.q - log.q
-    ed = trajectory.qd - log.qd
-    edd = trajectory.qdd - log.qdd
-    df = f_des - log.force
-    jtf = np.array([kin.jacobian(q).T @ f for q, f in zip(log.q, df)])
+    q, force = log.q[valid], log.force[valid]
+    e = trajectory.q[valid] - q
+    ed = trajectory.qd[valid] - log.qd[valid]
+    edd = trajectory.qdd[valid] - log.qdd[valid]
+    df = f_des[valid] - force
+    jtf = np.array([kin.jacobian(qi).T @ f for qi, f in zip(q, df)])
     residual = m_d * edd + c_d * ed + s_d * e - jtf
     return {
-        "rms_contact_force": np.sqrt(np.mean(log.force**2, axis=0)).tolist(),
-        "max_contact_force": np.max(np.abs(log.force), axis=0).tolist(),
-        "max_contact_force_norm": float(np.max(np.hypot(log.force[:, 0], log.force[:, 1]))),
+        "rms_contact_force": np.sqrt(np.mean(force**2, axis=0)).tolist(),
+        "max_contact_force": np.max(np.abs(force), axis=0).tolist(),
+        "max_contact_force_norm": float(np.max(np.hypot(force[:, 0], force[:, 1]))),
         "rms_impedance_residual": np.sqrt(np.mean(residual**2, axis=0)).tolist(),
     }

@@ -33,10 +33,12 @@ Laws (``kind``):
 Errors are ``e = q_d - q_m`` (rad) and ``e' = q_d' - q_m'`` (rad/s); torques in N m.
 
 Force limit (every kind): above ``f_yield`` the controller yields, more the closer ``|F_m|``
-comes to the limit ``f_max``: its feedback and adaptation act on errors scaled by
-``s = 1 - (1 - yield_scale)(|F_m| - f_yield)/(f_max - f_yield)`` (at least ``yield_scale``),
-and the combined law's target stiffness and damping are scaled by ``s`` too, so the arm gives
-way to the patient instead of pushing. Continuous in the force, so yielding excites no
+comes to the limit ``f_max``, by ``s = 1 - (1 - yield_scale)(|F_m| - f_yield)/(f_max - f_yield)``
+(at least ``yield_scale``). The combined law yields through its admittance: target stiffness
+and damping and the cancelling of the measured force are scaled by ``s``, so the compliant
+reference gives way to the patient, while the inner loop stays stiff to follow it. Laws
+without an admittance can only push less: their feedback and adaptation act on errors
+scaled by ``s``. Continuous in the force, so yielding excites no
 transient of its own. ``state[S_YIELD] = 1 - s`` records how much it yielded.
 """
 
@@ -96,6 +98,7 @@ ControllerParams = namedtuple(
         "f_max",       # float, the force limit (N), where the yield is complete
         "yield_scale", # float in (0, 1], what is left of the push at f_max
         "update_in_trial",  # bool: eq. 5 as printed (True) or the previous-trial form (False)
+        "regressor_on_reference",  # bool: psi(q_r, q_r') on the tracked reference instead of psi(q_m, q_m')
     ],
 )
 
@@ -184,6 +187,10 @@ def control_step(ctrl, dt, q_d, qd_d, q_m, qd_m, f_m, f_d, state, u_ff_i, theta_
         if scale < ctrl.yield_scale:
             scale = ctrl.yield_scale
     state[S_YIELD] = 1.0 - scale
+    # the combined law yields through its admittance (softer target, no cancelling of the
+    # measured force) and keeps its inner loop stiff so that it can follow the yielding
+    # reference; laws without an admittance can only push less
+    inner = 1.0 if ctrl.kind == COMBINED else scale
     jtf = np.empty(2)
     if ctrl.kind == COMBINED:
         # outer loop: eq. 4 as an admittance, e_c'' = M_d^-1 (J^T (F_d - F_m) - C_d e_c' - S_d e_c)
@@ -200,18 +207,29 @@ def control_step(ctrl, dt, q_d, qd_d, q_m, qd_m, f_m, f_d, state, u_ff_i, theta_
         ed[j] = qd_d[j] - state[S_EDC + j] - qd_m[j]
         state[S_INTEG + j] += e[j] * dt
     for j in range(2):
-        tau[j] = scale * (ctrl.kp[j] * e[j] + ctrl.kd[j] * ed[j])
+        tau[j] = inner * (ctrl.kp[j] * e[j] + ctrl.kd[j] * ed[j])
     if ctrl.kind == PID:
         for j in range(2):
-            tau[j] += scale * ctrl.ki[j] * state[S_INTEG + j]
+            tau[j] += inner * ctrl.ki[j] * state[S_INTEG + j]
     elif ctrl.kind == PID_ILC:
         for j in range(2):
             tau[j] += u_ff_i[j]
     elif ctrl.kind == AILC or ctrl.kind == COMBINED:
         m = theta_i.shape[0]
-        phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m, qd_m, ed, phi)
+        if ctrl.regressor_on_reference:
+            # psi on the reference the loop tracks (q_d - e_c), not on the measured state:
+            # then phi theta is pure feedforward, with no feedback through the learned theta
+            # (the desired-compensation form of Sadegh & Horowitz 1990)
+            q_r = np.empty(2)
+            qd_r = np.empty(2)
+            for j in range(2):
+                q_r[j] = q_d[j] - state[S_EC + j]
+                qd_r[j] = qd_d[j] - state[S_EDC + j]
+            phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_r, qd_r, ed, phi)
+        else:
+            phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m, qd_m, ed, phi)
         if ctrl.update_in_trial:
-            theta_update_at(ctrl, phi, scale * ed[0], scale * ed[1], theta_prev_i, theta_i)
+            theta_update_at(ctrl, phi, inner * ed[0], inner * ed[1], theta_prev_i, theta_i)
         else:
             # previous-trial form: theta_k was learned between trials, it is only applied here
             for a in range(m):
@@ -223,8 +241,11 @@ def control_step(ctrl, dt, q_d, qd_d, q_m, qd_m, f_m, f_d, state, u_ff_i, theta_
             tau[j] += s
         if ctrl.kind == COMBINED and ctrl.force_feedforward:
             _jacobian_t_times(ctrl.lengths, q_m, f_m, jtf)
-            tau[0] -= jtf[0]
-            tau[1] -= jtf[1]
+            # cancel the measured force (2s - 1 = 1) when free; yielding fully, assist the
+            # patient's push instead (2s - 1 -> -0.9), so the arm moves out of its way
+            c = 2.0 * scale - 1.0
+            tau[0] -= c * jtf[0]
+            tau[1] -= c * jtf[1]
 
 
 @njit(cache=True)
@@ -250,7 +271,8 @@ def theta_update_between_trials(ctrl, q_m, qd_m, ed, theta, shift, out):
     """Previous-trial adaptive ILC: ``theta_{k+1}(t) = P[(1-lambda) theta_k(t) + Gamma phi^T e_k'](t + shift)``.
 
     The same update as eq. 5 (:func:`theta_update_at`), computed after trial k from its
-    measurements (``q_m``, ``qd_m``, the tracking error ``ed`` the law used) instead of inside
+    logs (``q_m``, ``qd_m`` the states psi was evaluated at: measured, or the tracked
+    reference; ``ed`` the tracking error the law used) instead of inside
     the trial, with the error taken ``shift`` samples later: the look-ahead that lets
     learning see through an actuator's delay. The last ``shift`` samples reuse the final one.
     """

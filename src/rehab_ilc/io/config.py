@@ -88,6 +88,8 @@ class ControllerConfig(_Section):
     # "between_trials": the same update from trial k's logs after it, with a look-ahead
     theta_update: Literal["in_trial", "between_trials"] = "in_trial"
     learning_shift: NonNeg = 0.0   # s, look-ahead of the between-trials update
+    # where psi is evaluated: "measured" state (eq. 5 as printed) or the "reference" the loop tracks
+    regressor_state: Literal["measured", "reference"] = "measured"
     projection: bool = False
     theta_bound: Union[Pos, list[Pos]] = 10.0
     # PID-type ILC
@@ -235,6 +237,7 @@ class ActuatorConfig(_Section):
     max_pressure: Pos = 6.0                    # bar
     lag: Pos = 0.09                            # s, first-order pressure lag
     dead_time: NonNeg = 0.03                   # s
+    antagonist: Literal["vent", "precharge"] = "vent"  # inactive muscles: 0 bar, or their zero-force pressure
     lag_compensation: bool = True              # invert the lag with a lead-lag on the command
     compensation_filter: Pos = 0.01            # s, T_f of the lead-lag
 

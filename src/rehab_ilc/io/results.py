@@ -122,9 +122,11 @@ def write_outputs(result, out_dir, figures: bool = True) -> Path:
     (out / "summary.json").write_text(json.dumps(result.summary(), indent=2))
     result.to_dataset().to_netcdf(out / "results.nc", engine="netcdf4")
     if figures:
-        from ..analysis.figures import session_figures
+        from ..analysis.figures import interaction_figures, session_figures
 
         session_figures(result, out)
+        if result.config.patient.enabled:
+            interaction_figures(result, out)
     return out
 
 

@@ -16,7 +16,10 @@ simulation section). A muscle's force for pressure P (bar):
 A muscle cannot push: negative force is zero. The valve pressure follows its command with a
 dead time and a first-order lag: ``P' = (P_cmd(t - T_dead) - P) / T_lag``, command clipped to
 ``[0, P_max]``. The torque command is realised by inverting the force law for the agonist
-group (both muscles of a group share one pressure); the antagonists are vented.
+group (both muscles of a group share one pressure); the antagonists are vented
+(``antagonist = "vent"``, 0 bar), or, with ``antagonist = "precharge"``, held at the pressure
+where they just carry no force (296/(2000 zeta0) = 1.85 bar for eq. 3): still no force, but
+no 0 -> 1.85 bar dead band to cross through the valve's lag when the torque changes sign.
 
 Lag compensation (on by default, controller side): the valve's first-order lag is inverted by
 a lead-lag ``(T_lag s + 1)/(T_f s + 1)`` on the pressure command, so the pressure follows the
@@ -39,8 +42,8 @@ MUSCLE_CODES = {"linear": LINEAR, "tondu_lopez": TONDU_LOPEZ}
 
 # Indices into the actuator vector.
 (A_MODEL, A_R1, A_R2, A_N1, A_N2, A_ZETA0, A_C, A_QMID1, A_QMID2, A_EPSMAX, A_PMAX, A_TLAG,
- A_LEAD, A_LEAD_ALPHA) = range(14)
-N_ACTUATOR_PARAMS = 14
+ A_LEAD, A_LEAD_ALPHA, A_PRECHARGE) = range(15)
+N_ACTUATOR_PARAMS = 15
 
 EQ3_OFFSET = -296.0  # N
 EQ3_GAIN = 2000.0    # N / (bar * unit contraction)
@@ -96,15 +99,18 @@ def pressure_for_force(pa, tl_gain, force, eps):
 @njit(cache=True)
 def pam_command_into(pa, tl_gain, tau, q, out):
     """Valve pressure commands (4,) realising the torque ``tau`` (N m): agonists share one
-    pressure, antagonists vented (0 bar). ``q`` is the measured joint angle."""
+    pressure; antagonists vented (0 bar) or precharged to their zero-force pressure.
+    ``q`` is the measured joint angle."""
     for j in range(2):
         f = abs(tau[j]) / (pa[A_N1 + j] * pa[A_R1 + j])
+        e_flex = _contraction(pa, j, q, 1.0)
+        e_ext = _contraction(pa, j, q, -1.0)
         if tau[j] >= 0.0:
-            out[2 * j] = pressure_for_force(pa, tl_gain, f, _contraction(pa, j, q, 1.0))
-            out[2 * j + 1] = 0.0
+            out[2 * j] = pressure_for_force(pa, tl_gain, f, e_flex)
+            out[2 * j + 1] = pressure_for_force(pa, tl_gain, 0.0, e_ext) if pa[A_PRECHARGE] > 0 else 0.0
         else:
-            out[2 * j] = 0.0
-            out[2 * j + 1] = pressure_for_force(pa, tl_gain, f, _contraction(pa, j, q, -1.0))
+            out[2 * j] = pressure_for_force(pa, tl_gain, 0.0, e_flex) if pa[A_PRECHARGE] > 0 else 0.0
+            out[2 * j + 1] = pressure_for_force(pa, tl_gain, f, e_ext)
 
 
 @njit(cache=True)

@@ -65,6 +65,7 @@ def voluntary_torque(cfg, t) -> np.ndarray:
     arg = 2 * math.pi * cfg.voluntary_frequency * t[:, None] + np.asarray(cfg.voluntary_phase)[None, :]
     tau = np.asarray(cfg.voluntary_amplitude)[None, :] * np.sin(arg)
     if cfg.pulse_duration > 0:
-        on = (t >= cfg.pulse_start) & (t < cfg.pulse_start + cfg.pulse_duration)
+        tol = 1e-9  # the grid i dt is not exact in binary
+        on = (t >= cfg.pulse_start - tol) & (t < cfg.pulse_start + cfg.pulse_duration - tol)
         tau = tau + on[:, None] * np.asarray(cfg.pulse_torque)[None, :]
     return tau

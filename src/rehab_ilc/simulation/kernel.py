@@ -11,6 +11,10 @@ At each sample ``t_i`` (READING.md, discrete-time conventions) the kernel
 5. holds that input (zero-order hold) over ``[t_i, t_{i+1})`` while the plant is integrated
    with ``substeps`` fixed RK4 steps of ``dt / substeps``.
 
+With a patient, a measured contact force above the limit cuts the trial at that sample
+(``FORCE_STOP``): the controller yields on the way up (:mod:`rehab_ilc.control.laws`), and a
+force that still reaches the limit ends the trial, as a protective stop would.
+
 The plant state is ``x = [q (2), q' (2), q_h (2), q_h' (2), P (4)]``: the arm, the patient's
 limb (when there is one) and the four muscle-group pressures (with muscles). The disturbance
 ``tau_d(t_i)`` and the patient's voluntary torque are held like the input.
@@ -30,12 +34,13 @@ from ..models.arm import forward_dynamics_into, forward_kinematics_into, jacobia
 from ..models.contact import C_BS, C_KS, cuff_force_into
 from ..models.patient import patient_torque_into
 
-OK, NONFINITE_STATE, ERROR_BOUND, NONFINITE_TORQUE = 0, 1, 2, 3
+OK, NONFINITE_STATE, ERROR_BOUND, NONFINITE_TORQUE, FORCE_STOP = 0, 1, 2, 3, 4
 STATUS_TEXT = {
     OK: "ok",
     NONFINITE_STATE: "non-finite state",
     ERROR_BOUND: "position error above simulation.max_error",
     NONFINITE_TORQUE: "non-finite controller torque",
+    FORCE_STOP: "measured contact force above safety.max_contact_force",
 }
 N_STATE = 12
 
@@ -206,6 +211,9 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
             f_filt[a] = raw if i == 0 else sensors.force_alpha * f_filt[a] + (1.0 - sensors.force_alpha) * raw
             f_m[a] = f_filt[a] if plant.has_patient else 0.0
             out_force_meas[i, a] = f_m[a]
+        if plant.has_patient and math.sqrt(f_m[0] * f_m[0] + f_m[1] * f_m[1]) > ctrl.f_max:
+            # yielding did not keep the force under the limit: cut the trial here
+            return FORCE_STOP, i, -1
         for j in range(2):
             q_m[j] = _quantize(x[j] + noise_q[i, j], sensors.quantum_q)
             qd_m[j] = _quantize(x[2 + j] + noise_qd[i, j], sensors.quantum_qd)

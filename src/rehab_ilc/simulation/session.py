@@ -23,7 +23,7 @@ from ..models.arm import TwoLinkArm
 from ..models.contact import lowpass_coefficient
 from ..models.patient import N_PATIENT_PARAMS, stiffness_multipliers, voluntary_torque
 from ..trajectories import build_trajectory
-from .kernel import N_STATE, OK, STATUS_TEXT, Plant, Sensors, run_trial
+from .kernel import FORCE_STOP, N_STATE, OK, STATUS_TEXT, Plant, Sensors, run_trial
 
 
 def _uses_periodic_q_filter(cfg) -> bool:
@@ -58,6 +58,7 @@ def controller_params(cfg) -> ControllerParams:
         f_max=float(cfg.safety.max_contact_force),
         yield_scale=float(cfg.safety.yield_scale),
         update_in_trial=c.theta_update == "in_trial",
+        regressor_on_reference=c.regressor_state == "reference",
     )
 
 
@@ -79,7 +80,7 @@ def plant_params(cfg, patient=None) -> Plant:
     lead = a.lag / a.compensation_filter if a.lag_compensation else 0.0
     pa[:] = [MUSCLE_CODES[a.muscle], *a.moment_arm, *a.muscles_per_side, a.contraction, a.contraction_per_rad,
              *a.mid_posture, a.max_contraction, a.max_pressure, a.lag, lead,
-             math.exp(-cfg.simulation.dt / a.compensation_filter)]
+             math.exp(-cfg.simulation.dt / a.compensation_filter), float(a.antagonist == "precharge")]
     limb = TwoLinkArm(masses=cfg.patient.masses, lengths=cfg.arm.lengths, com=cfg.patient.com,
                       inertias=cfg.patient.inertias, gravity=cfg.patient.gravity)
     return Plant(
@@ -286,9 +287,16 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
                 "trial": k, "time": float(traj.t[first]), "event": "force_limit_yield",
                 "samples": int(np.sum(log.yielded > 0)),
                 "max_yield": float(np.max(log.yielded)),
-            "detail": f"measured contact force above {ctrl.f_yield:.3g} N; the controller yielded",
+                "detail": f"measured contact force above {ctrl.f_yield:.3g} N; the controller yielded",
             })
-        if status != OK:
+        cut = status == FORCE_STOP
+        if cut:
+            result.events.append({
+                "trial": k, "time": float(traj.t[i_stop]), "event": "force_limit_stop",
+                "force": float(np.hypot(*log.force_meas[i_stop])),
+                "detail": f"measured contact force above safety.max_contact_force = {ctrl.f_max:g} N; trial cut",
+            })
+        elif status != OK:
             result.diverged = True
             result.diverged_at = {
                 "trial": k, "time": float(traj.t[i_stop]), "sample": int(i_stop),
@@ -297,32 +305,43 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
             if progress:
                 progress(k, None)
             break
-        log.completed = True
-        e = traj.q - log.q
-        ed = traj.qd - log.qd
+        log.completed = not cut
+        # metrics over what was recorded (all of it, or up to the cut)
+        valid = slice(0, i_stop + 1 if not cut else max(i_stop, 1))
+        e = traj.q[valid] - log.q[valid]
+        ed = traj.qd[valid] - log.qd[valid]
         metrics = {"k": k, **trial_metrics(e, ed)}
         metrics["energy"] = composite_energy(
-            arm, c.kp, log.q[-1], e[-1], ed[-1],
-            theta=log.theta if has_theta else None, theta_ref=theta_ref, gamma=ctrl.gamma, dt=dt,
+            arm, c.kp, log.q[valid][-1], e[-1], ed[-1],
+            theta=log.theta[valid] if has_theta else None,
+            theta_ref=theta_ref[valid] if has_theta else None, gamma=ctrl.gamma, dt=dt,
         )
         # W_k <= W_{k-1}: the property the convergence proof (eq. 13) asserts
         metrics["energy_non_increasing"] = bool(
             not result.iterations or non_increasing([result.iterations[-1]["energy"], metrics["energy"]]))
+        if cut:
+            metrics["cut_at"] = float(traj.t[i_stop])
         if cfg.patient.enabled:
-            metrics.update(interaction_metrics(traj, log, f_des, cfg.arm.lengths, residual_gains))
+            metrics.update(interaction_metrics(traj, log, f_des, cfg.arm.lengths, residual_gains, valid))
             metrics["patient_stiffness_factor"] = float(factors[k - 1])
         if cfg.actuator.kind == "pam":
-            metrics["max_pressure"] = float(np.max(log.pressure))
+            metrics["max_pressure"] = float(np.max(log.pressure[valid]))
         result.iterations.append(metrics)
         if progress:
             progress(k, metrics)
-        # learning between trials, from the measured errors only
+        # learning between trials, from the measured errors only; a cut trial teaches nothing
+        if cut:
+            continue
         if c.kind == "pid_ilc":
             u_ff = pid_ilc_update(u_ff, log.e_meas, log.ed_meas, dt, c.l_p, c.l_i, c.l_d, c.lookahead, q_filter)
         elif has_theta:
             learned = log.theta
             if not ctrl.update_in_trial:
                 learned = np.empty_like(log.theta)
-                theta_update_between_trials(ctrl, log.q_meas, log.qd_meas, log.ed_meas, log.theta, shift, learned)
+                if ctrl.regressor_on_reference:  # reference = measured + the error the law saw
+                    q_psi, qd_psi = log.q_meas + log.e_meas, log.qd_meas + log.ed_meas
+                else:
+                    q_psi, qd_psi = log.q_meas, log.qd_meas
+                theta_update_between_trials(ctrl, q_psi, qd_psi, log.ed_meas, log.theta, shift, learned)
             theta_prev = np.ascontiguousarray(theta_update(learned, q_filter))
     return result
