@@ -79,3 +79,36 @@ def test_divergence_exits_3_and_keeps_results(tmp_path):
 def test_presets_listed():
     res = runner.invoke(app, ["presets"])
     assert res.exit_code == 0 and "paper" in res.output and "robust" in res.output
+
+
+def test_compare_writes_table_and_figure(tmp_path):
+    out = tmp_path / "cmp"
+    res = runner.invoke(app, ["compare", "--preset", "impedance", "--controllers", "pd,combined",
+                              "--set", "simulation.iterations=3", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    rows = json.loads((out / "compare.json").read_text())
+    assert [r["controller"] for r in rows] == ["pd", "combined"]
+    assert all(len(r["iterations"]) == 3 for r in rows)
+    assert (out / "compare.png").is_file() and "| combined |" in (out / "compare.md").read_text()
+
+
+def test_compare_refuses_unknown_controllers(tmp_path):
+    res = runner.invoke(app, ["compare", "--preset", "impedance", "--controllers", "pd,mpc", "--out", str(tmp_path / "x")])
+    assert res.exit_code == 2 and "mpc" in res.output
+
+
+def test_impedance_preset_writes_figure_11_and_force_metrics(tmp_path):
+    out = tmp_path / "imp"
+    res = runner.invoke(app, ["simulate", "--preset", "impedance-pam", "--set", "simulation.iterations=2", "--out", str(out), "-q"])
+    assert res.exit_code == 0, res.output
+    for name in ("fig11_contact_force.png", "impedance_residual.png", "pressures.png"):
+        assert (out / name).is_file()
+    s = json.loads((out / "summary.json").read_text())
+    it = s["iterations"][0]
+    for key in ("rms_contact_force", "max_contact_force", "rms_impedance_residual", "max_pressure"):
+        assert key in it
+    assert len(it["rms_contact_force"]) == 2 and len(it["rms_impedance_residual"]) == 2
+    ds = open_results(out / "results.nc")
+    assert {"force", "force_meas", "pressure", "pressure_cmd", "q_h"} <= set(ds.data_vars)
+    assert ds["pressure"].dims == ("trial", "time", "muscle")
+    assert float(ds["pressure"][0, 0, 0]) > 1.0  # valves start settled, not at 0

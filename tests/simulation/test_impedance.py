@@ -28,6 +28,14 @@ def test_impedance_residual_falls_10x_by_trial_20(impedance):
     assert np.all(res[19:].max(axis=0) <= res[0] / 10)  # and stays there
 
 
+@pytest.mark.parametrize("seed", [2, 3, 4])
+def test_impedance_bar_holds_for_other_seeds(seed):
+    r = simulate(load_config(preset="impedance", overrides=[f"noise.seed={seed}", "simulation.iterations=20"]))
+    res = residual(r)
+    assert np.all(res[19] <= res[0] / 10)
+    assert max(it["max_contact_force_norm"] for it in r.iterations) < 40
+
+
 def test_impedance_force_never_above_the_limit(impedance):
     limit = impedance.config.safety.max_contact_force
     for tr in impedance.trials:
@@ -99,6 +107,7 @@ def test_a_push_beyond_the_limit_is_yielded_to_then_cut():
     assert any(e["event"] == "force_limit_yield" for e in r.events)
     for tr, it in zip(r.trials, r.iterations):
         assert not tr.completed and it["cut_at"] == pytest.approx(0.40, abs=0.02)
+        assert np.nanmax(np.hypot(tr.force[:, 0], tr.force[:, 1])) < 50  # within a period of the limit
         cut = int(round(it["cut_at"] / 1e-3))
         assert np.isnan(tr.x[cut + 1:, 0]).all()  # nothing after the stop
         assert np.isfinite(tr.x[:cut + 1, 0]).all()  # everything before it kept

@@ -237,6 +237,7 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
                         delay[r, c] = p_cmd[c]
                 for c in range(4):
                     x[8 + c] = p_des[c]
+                    out_x[0, 8 + c] = p_des[c]
             # ring buffer: write this period's command, apply the one sent dead_steps periods ago
             ring = plant.dead_steps + 1
             for c in range(4):
