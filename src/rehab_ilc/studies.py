@@ -9,7 +9,6 @@ faithful law both at the paper's 0.1 ms and at 1 ms, all for the same number of 
 from __future__ import annotations
 
 import json
-import math
 import warnings
 from pathlib import Path
 
@@ -85,7 +84,7 @@ def write_ablation(rows: list[dict], out_dir) -> Path:
                      f"{fmt(r['rms_deg_last'])} | {fmt(r['max_rms_deg_from_50'])} | {ratio} | {stop} |")
     (out / "ablation.md").write_text("\n".join(lines) + "\n")
     comparison_figure({r["variant"]: r["iterations"] for r in rows}, out / "ablation.png",
-                      "Adaptive ILC over many trials: faithful eq. 5 vs its robust variants")
+                      "Adaptive ILC over many trials: faithful eq. 5 vs its robust variants", bar_deg=0.2)
     return out
 
 
@@ -122,7 +121,7 @@ def compare(preset: str | None, controllers: list[str], config_path=None, overri
 
 
 def write_compare(rows: list[dict], out_dir, title: str) -> Path:
-    from .analysis.figures import compare_figure
+    from .analysis.figures import comparison_figure
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -139,5 +138,5 @@ def write_compare(rows: list[dict], out_dir, title: str) -> Path:
             f"{fmt(r.get('rms_contact_force_last'))} | {fmt(r.get('max_contact_force_all'))} | "
             f"{fmt(r.get('rms_impedance_residual_first'))} | {fmt(r.get('rms_impedance_residual_last'))} | {stop} |")
     (out / "compare.md").write_text("\n".join(lines) + "\n")
-    compare_figure({r["controller"]: r["iterations"] for r in rows}, out / "compare.png", title)
+    comparison_figure({r["controller"]: r["iterations"] for r in rows}, out / "compare.png", title)
     return out

@@ -1,6 +1,5 @@
 """The sampled-loop check: refuse what a loop at dt cannot carry, pass what it can."""
 
-import numpy as np
 import pytest
 
 from rehab_ilc.control.stability import StabilityError, check_stability, sampled_pid_radius

@@ -32,7 +32,7 @@ def mujoco_model(arm):
 
 
 def pinocchio_model(arm):
-    (m1, m2), (l1, l2), (lc1, lc2), (i1, i2) = arm.masses, arm.lengths, arm.com, arm.inertias
+    (m1, m2), (l1, _), (lc1, lc2), (i1, i2) = arm.masses, arm.lengths, arm.com, arm.inertias
     model = pin.Model()
     model.gravity.linear = np.array([0.0, -arm.gravity, 0.0])
     j1 = model.addJoint(0, pin.JointModelRZ(), pin.SE3.Identity(), "j1")

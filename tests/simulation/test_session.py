@@ -1,6 +1,5 @@
 """Sessions: the paper's numbers, the robust preset's bar, divergence handling, determinism."""
 
-import math
 
 import numpy as np
 import pytest

@@ -114,22 +114,33 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def comparison_figure(curves: dict, path, title: str) -> Path:
-    """RMS position error per trial for several labelled runs: ``{label: iterations}``."""
+def comparison_figure(curves: dict, path, title: str, bar_deg: float | None = None) -> Path:
+    """Several labelled runs side by side per trial, ``{label: iterations}``: true RMS position
+    error of each joint (with a dotted bar at ``bar_deg``), and the RMS contact force when the
+    runs have a patient."""
     plt = _plt()
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    has_force = any(its and "rms_contact_force" in its[0] for its in curves.values())
+    fig, ax = plt.subplots(1, 3 if has_force else 2, figsize=(15 if has_force else 11, 4))
     for label, iterations in curves.items():
         if not iterations:
             continue
         k, rms = _per_trial(iterations, "rms_error")
         for j in range(2):
             ax[j].semilogy(k, np.degrees(rms[:, j]), label=label)
+        if has_force:
+            _, f = _per_trial(iterations, "rms_contact_force")
+            ax[2].plot(k, np.hypot(f[:, 0], f[:, 1]), label=label)
     for j in range(2):
         ax[j].set_title(JOINT_NAMES[j])
         ax[j].set_xlabel("trial k")
         ax[j].set_ylabel("true RMS position error (deg)")
         ax[j].grid(True, which="both", alpha=0.3)
-        ax[j].axhline(0.2, color="k", ls=":", lw=1)
+        if bar_deg is not None:
+            ax[j].axhline(bar_deg, color="k", ls=":", lw=1)
+    if has_force:
+        ax[2].set_title("contact force")
+        ax[2].set_xlabel("trial k")
+        ax[2].set_ylabel("RMS |F| (N)")
     ax[0].legend(fontsize=8)
     fig.suptitle(title)
     return _save(fig, Path(path))
@@ -194,29 +205,3 @@ def interaction_figures(result, out_dir) -> list[Path]:
             ax[j].legend(fontsize=7)
         paths.append(_save(fig, out / "pressures.png"))
     return paths
-
-
-def compare_figure(rows: dict, path, title: str) -> Path:
-    """Side by side per trial: RMS position error (both joints) and contact force, ``{label: iterations}``."""
-    plt = _plt()
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
-    for label, iterations in rows.items():
-        if not iterations:
-            continue
-        k, rms = _per_trial(iterations, "rms_error")
-        ax[0].semilogy(k, np.degrees(rms[:, 0]), label=label)
-        ax[1].semilogy(k, np.degrees(rms[:, 1]), label=label)
-        if "rms_contact_force" in iterations[0]:
-            _, f = _per_trial(iterations, "rms_contact_force")
-            ax[2].plot(k, np.hypot(f[:, 0], f[:, 1]), label=label)
-    for a, name in zip(ax[:2], JOINT_NAMES):
-        a.set_title(name)
-        a.set_xlabel("trial k")
-        a.set_ylabel("true RMS position error (deg)")
-        a.grid(True, which="both", alpha=0.3)
-    ax[2].set_title("contact force")
-    ax[2].set_xlabel("trial k")
-    ax[2].set_ylabel("RMS |F| (N)")
-    ax[0].legend(fontsize=8)
-    fig.suptitle(title)
-    return _save(fig, Path(path))

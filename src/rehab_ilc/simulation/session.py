@@ -18,7 +18,7 @@ from ..analysis.metrics import composite_energy, interaction_metrics, non_increa
 from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParams, n_theta, theta_update_between_trials
 from ..control.learning import ZeroPhaseLowPass, pid_ilc_update, theta_update
 from ..control.stability import check_stability
-from ..models.actuator import ACTUATOR_CODES, MUSCLE_CODES, N_ACTUATOR_PARAMS, PAM, tondu_lopez_gain
+from ..models.actuator import ACTUATOR_CODES, MUSCLE_CODES, N_ACTUATOR_PARAMS, tondu_lopez_gain
 from ..models.arm import TwoLinkArm
 from ..models.contact import lowpass_coefficient
 from ..models.patient import N_PATIENT_PARAMS, stiffness_multipliers, voluntary_torque
