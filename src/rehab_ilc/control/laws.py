@@ -10,7 +10,7 @@ Laws (``kind``):
 * ``PID``:     ``tau = K_P e + K_I int_0^t e + K_D e'``
 * ``PID_ILC``: ``tau = K_P e + K_D e' + u_k(t)``, the feedforward ``u_k`` learned between trials
   (:mod:`rehab_ilc.control.learning`).
-* ``AILC``:    eq. 5 of the paper after Tayebi (2004), READING.md decision 4::
+* ``AILC``:    eq. 5 of the paper after Tayebi (2004), READING.md decision 4 (``e = q_d - q_m``)::
 
       tau_k(t)   = K_P e_k(t) + K_D e_k'(t) + phi(q_k, q_k', e_k') theta_k(t)
       theta_k(t) = theta_{k-1}(t) + Gamma phi^T e_k'(t),     theta_{-1} = 0
@@ -30,16 +30,23 @@ Laws (``kind``):
   the patient's trial-to-trial change is answered at once through the measurement. See
   README "The combined controller" for the reasoning.
 
-Errors are ``e = q_d - q_m`` (rad) and ``e' = q_d' - q_m'`` (rad/s); torques in N m.
+Errors are ``e = q_r - q_m`` (rad) and ``e' = q_r' - q_m'`` (rad/s) with the reference
+``q_r = q_d`` (``q_c`` for COMBINED); forces in N, torques in N m.
 
 Force limit (every kind): above ``f_yield`` the controller yields, more the closer ``|F_m|``
 comes to the limit ``f_max``, by ``s = 1 - (1 - yield_scale)(|F_m| - f_yield)/(f_max - f_yield)``
 (at least ``yield_scale``). The combined law yields through its admittance: target stiffness
-and damping and the cancelling of the measured force are scaled by ``s``, so the compliant
-reference gives way to the patient, while the inner loop stays stiff to follow it. Laws
-without an admittance can only push less: their feedback and adaptation act on errors
-scaled by ``s``. Continuous in the force, so yielding excites no
-transient of its own. ``state[S_YIELD] = 1 - s`` records how much it yielded.
+and damping are scaled by ``s`` and the force term ``-J^T F_m`` by ``2s - 1`` (cancelling
+when free, assisting the patient's push when fully yielded), so the compliant reference gives
+way to the patient while the inner loop stays stiff to follow it. Laws without an admittance
+can only push less: their feedback and adaptation act on errors scaled by ``s``. Continuous
+in the force, so yielding excites no transient of its own. ``state[S_YIELD] = 1 - s`` records
+how much it yielded. A force that reaches ``f_max`` all the same cuts the trial (the kernel).
+
+Loops with delay (the muscles' valves): ``update_in_trial = False`` applies theta_{k-1}
+unchanged during the trial and learns between trials (:func:`theta_update_between_trials`,
+the same update with a look-ahead); ``regressor_on_reference`` evaluates psi on the tracked
+reference, making ``phi theta`` pure feedforward.
 """
 
 from __future__ import annotations
@@ -187,9 +194,9 @@ def control_step(ctrl, dt, q_d, qd_d, q_m, qd_m, f_m, f_d, state, u_ff_i, theta_
         if scale < ctrl.yield_scale:
             scale = ctrl.yield_scale
     state[S_YIELD] = 1.0 - scale
-    # the combined law yields through its admittance (softer target, no cancelling of the
-    # measured force) and keeps its inner loop stiff so that it can follow the yielding
-    # reference; laws without an admittance can only push less
+    # the combined law yields through its admittance (softer target, the force cancellation
+    # turned into assistance) and keeps its inner loop stiff so that it can follow the
+    # yielding reference; laws without an admittance can only push less
     inner = 1.0 if ctrl.kind == COMBINED else scale
     jtf = np.empty(2)
     if ctrl.kind == COMBINED:
