@@ -27,12 +27,13 @@ def step(ctrl, e, ed, q, qd, integ=np.zeros(2), u=np.zeros(2), theta_prev=np.zer
     if state is None:
         state = np.zeros(N_CONTROLLER_STATE)
         state[S_INTEG:S_INTEG + 2] = np.asarray(integ, float) - e * dt  # the step adds e dt
-    theta = np.zeros(5)
+    theta = np.zeros((1, 5))
     tau = np.zeros(2)
     e_used, ed_used = np.zeros(2), np.zeros(2)
-    control_step(ctrl, dt, q + e, qd + ed, q, qd, np.asarray(f_m, float), np.asarray(f_d, float), state,
-                 np.asarray(u, float), np.asarray(theta_prev, float), theta, np.zeros((2, 5)), e_used, ed_used, tau)
-    return tau, theta
+    row = lambda v: np.asarray(v, float).reshape(1, -1)
+    control_step(ctrl, dt, 0, row(q + e), row(qd + ed), q, qd, np.asarray(f_m, float), row(f_d), state,
+                 row(u), row(theta_prev), theta, np.zeros((2, 5)), e_used, ed_used, tau)
+    return tau, theta[0]
 
 
 def test_sign_convention():
@@ -73,7 +74,7 @@ def test_ailc_forgetting_and_projection():
 
 def test_phi_shape_and_regressor():
     out = np.zeros((2, 5))
-    phi_into(REG_PAPER, SWITCH_SAT, 0.1, np.array([0.0, 0.0]), np.array([2.0, 3.0]), np.array([0.05, -1.0]), out)
+    phi_into(REG_PAPER, SWITCH_SAT, 0.1, 0.0, 0.0, 2.0, 3.0, 0.05, -1.0, out)
     np.testing.assert_allclose(out, [[1, 1, 2, 0, 0.5], [0, 1, 0, 3, -1]])
 
 

@@ -49,9 +49,9 @@ def test_energy_conserved_without_torque_or_gravity():
     x[0:4] = [0.2, 1.0, 3.0, -2.0]
     ke = lambda x: 0.5 * x[2:4] @ arm.mass_matrix(x[0:2]) @ x[2:4]
     ke0 = ke(x)
-    scratch = (np.empty((4, N_STATE)), np.empty(N_STATE), np.empty(2), np.empty((8, 2)))
+    scratch = (np.empty((4, N_STATE)), np.empty(N_STATE), np.empty(2))
     for _ in range(10000):
-        _rk4_step(plant, x, np.zeros(4), np.zeros(2), np.zeros(2), 1e-4, *scratch)
+        _rk4_step(plant, x, np.zeros(4), 0.0, 0.0, 0.0, 0.0, 1e-4, *scratch)
     assert abs(ke(x) - ke0) / ke0 < 1e-9
 
 

@@ -19,8 +19,9 @@ def test_static_cuff_deflection_gives_the_spring_force():
     x = np.zeros(N_STATE)
     x[0:2] = [0.3, 0.8]
     x[4:6] = [0.32, 0.77]
-    dx, force = np.zeros(N_STATE), np.zeros(2)
-    plant_derivative(plant, x, np.zeros(4), np.zeros(2), np.zeros(2), dx, force, np.empty((8, 2)))
+    k, force = np.zeros((1, N_STATE)), np.zeros(2)
+    plant_derivative(plant, x, np.zeros(4), 0.0, 0.0, 0.0, 0.0, k, 0, force)
+    dx = k[0]
     expected = 1500 * (arm.forward_kinematics(x[4:6]) - arm.forward_kinematics(x[0:2]))
     np.testing.assert_allclose(force, expected, rtol=1e-12)
     # the arm accelerates under J^T F alone (no torque, no gravity, at rest)
@@ -37,8 +38,9 @@ def test_cuff_damping_and_strap():
     x = np.zeros(N_STATE)
     x[0:2] = [0.3, 0.8]
     x[4:6] = [0.35, 0.8]
-    dx, force = np.zeros(N_STATE), np.zeros(2)
-    plant_derivative(plant, x, np.zeros(4), np.zeros(2), np.zeros(2), dx, force, np.empty((8, 2)))
+    k, force = np.zeros((1, N_STATE)), np.zeros(2)
+    plant_derivative(plant, x, np.zeros(4), 0.0, 0.0, 0.0, 0.0, k, 0, force)
+    dx = k[0]
     arm = cfg.arm_model()
     np.testing.assert_allclose(dx[2:4], np.linalg.solve(arm.mass_matrix(x[0:2]), [300 * 0.05, 0.0]), rtol=1e-6)
 

@@ -55,7 +55,7 @@ import math
 from collections import namedtuple
 
 import numpy as np
-from numba import njit
+from .._jit import kernel, leaf
 
 # Controller kinds.
 PD, PID, PID_ILC, AILC, COMBINED = 0, 1, 2, 3, 4
@@ -81,6 +81,8 @@ REGRESSORS = {
     "none": (REG_NONE, 0),
 }
 
+# Vectors are tuples of floats, matrices tuples of rows: no reference counting when the
+# compiled code reads them, which with arrays costs more than the law itself.
 ControllerParams = namedtuple(
     "ControllerParams",
     [
@@ -88,7 +90,7 @@ ControllerParams = namedtuple(
         "kp",          # (2,) N m/rad, diagonal of K_P
         "ki",          # (2,) N m/(rad s), diagonal of K_I (PID only)
         "kd",          # (2,) N m s/rad, diagonal of K_D
-        "gamma",       # (m, m) Gamma of eq. 5, symmetric positive definite
+        "gamma",       # (m, m) Gamma of eq. 5, symmetric positive definite, as rows
         "switching",   # int, SWITCH_SIGN or SWITCH_SAT
         "eps",         # float, boundary-layer width in rad/s (SWITCH_SAT)
         "forgetting",  # float in [0, 1), lambda
@@ -110,23 +112,23 @@ ControllerParams = namedtuple(
 )
 
 
-@njit(cache=True)
-def psi_into(regressor, q, qd, out):
+@leaf
+def psi_into(regressor, q0, q1, qd0, qd1, out):
     """Write psi(q, q') into the first columns of ``out`` (2 x m); returns its column count."""
     if regressor == REG_PAPER:
-        c12 = math.cos(q[0] + q[1])
-        out[0, 0] = math.cos(q[0])
+        c12 = math.cos(q0 + q1)
+        out[0, 0] = math.cos(q0)
         out[0, 1] = c12
-        out[0, 2] = qd[0]
+        out[0, 2] = qd0
         out[0, 3] = 0.0
         out[1, 0] = 0.0
         out[1, 1] = c12
         out[1, 2] = 0.0
-        out[1, 3] = qd[1]
+        out[1, 3] = qd1
         return 4
     if regressor == REG_GRAVITY:
-        c12 = math.cos(q[0] + q[1])
-        out[0, 0] = math.cos(q[0])
+        c12 = math.cos(q0 + q1)
+        out[0, 0] = math.cos(q0)
         out[0, 1] = c12
         out[1, 0] = 0.0
         out[1, 1] = c12
@@ -134,7 +136,7 @@ def psi_into(regressor, q, qd, out):
     return 0
 
 
-@njit(cache=True)
+@leaf
 def switching_value(switching, ed, eps):
     """sgn(e') with sgn(0) = 0, or the boundary layer sat(e'/eps)."""
     if switching == SWITCH_SAT:
@@ -151,40 +153,38 @@ def switching_value(switching, ed, eps):
     return 0.0
 
 
-@njit(cache=True)
-def phi_into(regressor, switching, eps, q, qd, ed, out):
+@leaf
+def phi_into(regressor, switching, eps, q0, q1, qd0, qd1, ed0, ed1, out):
     """phi(q, q', e') = [psi(q, q'), s(e')] of eq. 5, written into ``out`` (2 x m)."""
-    c = psi_into(regressor, q, qd, out)
-    out[0, c] = switching_value(switching, ed[0], eps)
-    out[1, c] = switching_value(switching, ed[1], eps)
+    c = psi_into(regressor, q0, q1, qd0, qd1, out)
+    out[0, c] = switching_value(switching, ed0, eps)
+    out[1, c] = switching_value(switching, ed1, eps)
 
 
-@njit(cache=True)
-def _jacobian_t_times(lengths, q, f, out):
-    """J(q)^T f for the planar 2-link chain (N m from N)."""
-    s1 = math.sin(q[0])
-    c1 = math.cos(q[0])
-    s12 = math.sin(q[0] + q[1])
-    c12 = math.cos(q[0] + q[1])
-    j00 = -lengths[0] * s1 - lengths[1] * s12
-    j01 = -lengths[1] * s12
-    j10 = lengths[0] * c1 + lengths[1] * c12
-    j11 = lengths[1] * c12
-    out[0] = j00 * f[0] + j10 * f[1]
-    out[1] = j01 * f[0] + j11 * f[1]
+@leaf
+def jacobian_t_times(lengths, q0, q1, f0, f1):
+    """J(q)^T f for the planar 2-link chain (N m from N), as a pair."""
+    s1 = math.sin(q0)
+    c1 = math.cos(q0)
+    s12 = math.sin(q0 + q1)
+    c12 = math.cos(q0 + q1)
+    a = -lengths[1] * s12
+    b = lengths[1] * c12
+    return (-lengths[0] * s1 + a) * f0 + (lengths[0] * c1 + b) * f1, a * f0 + b * f1
 
 
-@njit(cache=True)
-def control_step(ctrl, dt, q_d, qd_d, q_m, qd_m, f_m, f_d, state, u_ff_i, theta_prev_i, theta_i, phi, e, ed, tau):
-    """One control period of the law ``ctrl.kind``; writes the torque into ``tau`` (2,).
+@leaf
+def control_step(ctrl, dt, i, q_des, qd_des, q_m, qd_m, f_m, f_des, state, u_ff, theta_prev, theta, phi, e, ed, tau):
+    """One control period, sample ``i``, of the law ``ctrl.kind``; writes the torque into ``tau`` (2,).
 
-    Inputs at this sample: desired ``q_d``, ``qd_d`` (2,), measured ``q_m``, ``qd_m`` (2,) and
-    contact force ``f_m`` (2,, N, zeros without a patient), the desired contact force ``f_d``.
-    ``state`` (N_CONTROLLER_STATE,) is the controller's own state, updated in place: PID
-    integrator, the impedance filter's ``e_c, e_c'``, the yield flag. ``u_ff_i`` (2,) is the
-    PID-ILC feedforward at this sample; for AILC/COMBINED ``theta_prev_i`` (m,) is
-    theta_{k-1}(t_i) and ``theta_i`` (m,) receives theta_k(t_i); ``phi`` (2 x m) is scratch.
-    ``e``, ``ed`` receive the tracking errors the law used (what the learning sees).
+    Trajectories are whole arrays read at row ``i`` (no views in the hot path): desired
+    ``q_des``, ``qd_des`` (N+1, 2) and contact force ``f_des`` (N+1, 2, N), the PID-ILC
+    feedforward ``u_ff`` (N+1, 2), theta_{k-1} ``theta_prev`` (N+1, m) and ``theta`` (N+1, m)
+    that receives theta_k(t_i). Measured at this sample: ``q_m``, ``qd_m`` (2,) and the contact
+    force ``f_m`` (2,, N, zeros without a patient). ``state`` (N_CONTROLLER_STATE,) is the
+    controller's own state, updated in place: PID integrator, the impedance filter's
+    ``e_c, e_c'``, the yield. ``phi`` (2 x m) is scratch. ``e``, ``ed`` receive the tracking
+    errors the law used (what the learning sees).
     """
     # yield: from f_yield up to f_max the push is scaled down continuously to yield_scale
     fmag = math.sqrt(f_m[0] * f_m[0] + f_m[1] * f_m[1])
@@ -198,20 +198,17 @@ def control_step(ctrl, dt, q_d, qd_d, q_m, qd_m, f_m, f_d, state, u_ff_i, theta_
     # turned into assistance) and keeps its inner loop stiff so that it can follow the
     # yielding reference; laws without an admittance can only push less
     inner = 1.0 if ctrl.kind == COMBINED else scale
-    jtf = np.empty(2)
     if ctrl.kind == COMBINED:
         # outer loop: eq. 4 as an admittance, e_c'' = M_d^-1 (J^T (F_d - F_m) - C_d e_c' - S_d e_c)
-        df = np.empty(2)
-        df[0] = f_d[0] - f_m[0]
-        df[1] = f_d[1] - f_m[1]
-        _jacobian_t_times(ctrl.lengths, q_m, df, jtf)
+        jtf0, jtf1 = jacobian_t_times(ctrl.lengths, q_m[0], q_m[1], f_des[i, 0] - f_m[0], f_des[i, 1] - f_m[1])
         for j in range(2):
-            edd_c = (jtf[j] - scale * ctrl.c_d[j] * state[S_EDC + j] - scale * ctrl.s_d[j] * state[S_EC + j]) / ctrl.m_d[j]
+            jtf = jtf0 if j == 0 else jtf1
+            edd_c = (jtf - scale * ctrl.c_d[j] * state[S_EDC + j] - scale * ctrl.s_d[j] * state[S_EC + j]) / ctrl.m_d[j]
             state[S_EDC + j] += dt * edd_c
             state[S_EC + j] += dt * state[S_EDC + j]
     for j in range(2):
-        e[j] = q_d[j] - state[S_EC + j] - q_m[j]
-        ed[j] = qd_d[j] - state[S_EDC + j] - qd_m[j]
+        e[j] = q_des[i, j] - state[S_EC + j] - q_m[j]
+        ed[j] = qd_des[i, j] - state[S_EDC + j] - qd_m[j]
         state[S_INTEG + j] += e[j] * dt
     for j in range(2):
         tau[j] = inner * (ctrl.kp[j] * e[j] + ctrl.kd[j] * ed[j])
@@ -220,60 +217,56 @@ def control_step(ctrl, dt, q_d, qd_d, q_m, qd_m, f_m, f_d, state, u_ff_i, theta_
             tau[j] += inner * ctrl.ki[j] * state[S_INTEG + j]
     elif ctrl.kind == PID_ILC:
         for j in range(2):
-            tau[j] += u_ff_i[j]
+            tau[j] += u_ff[i, j]
     elif ctrl.kind == AILC or ctrl.kind == COMBINED:
-        m = theta_i.shape[0]
+        m = theta.shape[1]
         if ctrl.regressor_on_reference:
             # psi on the reference the loop tracks (q_d - e_c), not on the measured state:
             # then phi theta is pure feedforward, with no feedback through the learned theta
             # (the desired-compensation form of Sadegh & Horowitz 1990)
-            q_r = np.empty(2)
-            qd_r = np.empty(2)
-            for j in range(2):
-                q_r[j] = q_d[j] - state[S_EC + j]
-                qd_r[j] = qd_d[j] - state[S_EDC + j]
-            phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_r, qd_r, ed, phi)
+            phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_des[i, 0] - state[S_EC], q_des[i, 1] - state[S_EC + 1],
+                     qd_des[i, 0] - state[S_EDC], qd_des[i, 1] - state[S_EDC + 1], ed[0], ed[1], phi)
         else:
-            phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m, qd_m, ed, phi)
+            phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m[0], q_m[1], qd_m[0], qd_m[1], ed[0], ed[1], phi)
         if ctrl.update_in_trial:
-            theta_update_at(ctrl, phi, inner * ed[0], inner * ed[1], theta_prev_i, theta_i)
+            theta_update_at(ctrl, phi, inner * ed[0], inner * ed[1], theta_prev, theta, i)
         else:
             # previous-trial form: theta_k was learned between trials, it is only applied here
             for a in range(m):
-                theta_i[a] = theta_prev_i[a]
+                theta[i, a] = theta_prev[i, a]
         for j in range(2):
             s = 0.0
             for a in range(m):
-                s += phi[j, a] * theta_i[a]
+                s += phi[j, a] * theta[i, a]
             tau[j] += s
         if ctrl.kind == COMBINED and ctrl.force_feedforward:
-            _jacobian_t_times(ctrl.lengths, q_m, f_m, jtf)
+            jtf0, jtf1 = jacobian_t_times(ctrl.lengths, q_m[0], q_m[1], f_m[0], f_m[1])
             # cancel the measured force (2s - 1 = 1) when free; yielding fully, assist the
             # patient's push instead (2s - 1 -> -0.9), so the arm moves out of its way
             c = 2.0 * scale - 1.0
-            tau[0] -= c * jtf[0]
-            tau[1] -= c * jtf[1]
+            tau[0] -= c * jtf0
+            tau[1] -= c * jtf1
 
 
-@njit(cache=True)
-def theta_update_at(ctrl, phi, ed0, ed1, theta_prev_i, theta_i):
-    """The update of eq. 5 at one sample, with its robust variants:
-    ``theta = P[(1 - lambda) theta_prev + Gamma phi^T e']`` (P the box projection, if on)."""
-    m = theta_i.shape[0]
+@leaf
+def theta_update_at(ctrl, phi, ed0, ed1, theta_prev, theta, i):
+    """The update of eq. 5 at sample ``i``, with its robust variants:
+    ``theta[i] = P[(1 - lambda) theta_prev[i] + Gamma phi^T e']`` (P the box projection, if on)."""
+    m = theta.shape[1]
     keep = 1.0 - ctrl.forgetting
     for a in range(m):
-        acc = keep * theta_prev_i[a]
+        acc = keep * theta_prev[i, a]
         for b in range(m):
-            acc += ctrl.gamma[a, b] * (phi[0, b] * ed0 + phi[1, b] * ed1)
+            acc += ctrl.gamma[a][b] * (phi[0, b] * ed0 + phi[1, b] * ed1)
         if ctrl.project:
             if acc > ctrl.theta_max[a]:
                 acc = ctrl.theta_max[a]
             elif acc < ctrl.theta_min[a]:
                 acc = ctrl.theta_min[a]
-        theta_i[a] = acc
+        theta[i, a] = acc
 
 
-@njit(cache=True)
+@kernel
 def theta_update_between_trials(ctrl, q_m, qd_m, ed, theta, shift, out):
     """Previous-trial adaptive ILC: ``theta_{k+1}(t) = P[(1-lambda) theta_k(t) + Gamma phi^T e_k'](t + shift)``.
 
@@ -290,16 +283,18 @@ def theta_update_between_trials(ctrl, q_m, qd_m, ed, theta, shift, out):
         j = i + shift
         if j > n - 1:
             j = n - 1
-        phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m[j], qd_m[j], ed[j], phi)
-        theta_update_at(ctrl, phi, ed[j, 0], ed[j, 1], theta[i], out[i])
+        phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m[j, 0], q_m[j, 1], qd_m[j, 0], qd_m[j, 1],
+                 ed[j, 0], ed[j, 1], phi)
+        # theta_k(t_i) is updated with the error at t_j = t_{i + shift}
+        theta_update_at(ctrl, phi, ed[j, 0], ed[j, 1], theta, out, i)
 
 
-@njit(cache=True)
+@kernel
 def regressor_series(regressor, q, qd, out):
     """psi(q(t_i), q'(t_i)) for every sample: ``out`` is (N+1, 2, m-1)."""
     scratch = np.zeros((2, out.shape[2] + 1))
     for i in range(q.shape[0]):
-        psi_into(regressor, q[i], qd[i], scratch)
+        psi_into(regressor, q[i, 0], q[i, 1], qd[i, 0], qd[i, 1], scratch)
         for r in range(2):
             for c in range(out.shape[2]):
                 out[i, r, c] = scratch[r, c]

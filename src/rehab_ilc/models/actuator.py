@@ -33,7 +33,7 @@ Pressure vector layout: ``[j1 flexor, j1 extensor, j2 flexor, j2 extensor]`` (ba
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from .._jit import leaf
 
 IDEAL, PAM = 0, 1
 ACTUATOR_CODES = {"ideal": IDEAL, "pam": PAM}
@@ -55,12 +55,12 @@ def tondu_lopez_gain(eps_max: float) -> float:
     return f_fit / (4.0 * ((1 - 0.08) ** 2 / (1 - eps_max) ** 2 - 1.0))
 
 
-@njit(cache=True)
+@leaf
 def _contraction(pa, joint, q, sign):
     return pa[A_ZETA0] + sign * pa[A_C] * (q[joint] - pa[A_QMID1 + joint])
 
 
-@njit(cache=True)
+@leaf
 def muscle_force(pa, tl_gain, pressure, eps):
     """Force of one muscle (N, >= 0) at ``pressure`` (bar) and contraction ``eps``."""
     if pa[A_MODEL] == LINEAR:
@@ -70,18 +70,33 @@ def muscle_force(pa, tl_gain, pressure, eps):
     return f if f > 0.0 else 0.0
 
 
-@njit(cache=True)
-def pam_torque_into(pa, tl_gain, P, q, out):
-    """Joint torques (N m) produced by the pressures ``P`` (4,) at joint angles ``q``."""
+@leaf
+def pam_torque(pa, tl_gain, p0, p1, p2, p3, q0, q1):
+    """Joint torques (N m) produced by the pressures (bar) at joint angles ``q``, as a pair."""
+    q = (q0, q1)
+    P = (p0, p1, p2, p3)
+    out0 = 0.0
+    out1 = 0.0
     for j in range(2):
         r = pa[A_R1 + j]
         n = pa[A_N1 + j]
-        f_flex = muscle_force(pa, tl_gain, P[2 * j], _contraction(pa, j, q, 1.0))
-        f_ext = muscle_force(pa, tl_gain, P[2 * j + 1], _contraction(pa, j, q, -1.0))
-        out[j] = n * r * (f_flex - f_ext)
+        e_flex = pa[A_ZETA0] + pa[A_C] * (q[j] - pa[A_QMID1 + j])
+        e_ext = pa[A_ZETA0] - pa[A_C] * (q[j] - pa[A_QMID1 + j])
+        t = n * r * (muscle_force(pa, tl_gain, P[2 * j], e_flex) - muscle_force(pa, tl_gain, P[2 * j + 1], e_ext))
+        if j == 0:
+            out0 = t
+        else:
+            out1 = t
+    return out0, out1
 
 
-@njit(cache=True)
+@leaf
+def pam_torque_into(pa, tl_gain, P, q, out):
+    """Joint torques (N m) produced by the pressures ``P`` (4,) at joint angles ``q``."""
+    out[0], out[1] = pam_torque(pa, tl_gain, P[0], P[1], P[2], P[3], q[0], q[1])
+
+
+@leaf
 def pressure_for_force(pa, tl_gain, force, eps):
     """Inverse of :func:`muscle_force`: the pressure (bar) giving ``force`` (N >= 0), clipped to the valve."""
     if pa[A_MODEL] == LINEAR:
@@ -96,7 +111,7 @@ def pressure_for_force(pa, tl_gain, force, eps):
     return p
 
 
-@njit(cache=True)
+@leaf
 def pam_command_into(pa, tl_gain, tau, q, out):
     """Valve pressure commands (4,) realising the torque ``tau`` (N m): agonists share one
     pressure; antagonists vented (0 bar) or precharged to their zero-force pressure.
@@ -113,7 +128,7 @@ def pam_command_into(pa, tl_gain, tau, q, out):
             out[2 * j + 1] = pressure_for_force(pa, tl_gain, f, e_ext)
 
 
-@njit(cache=True)
+@leaf
 def lead_compensate(pa, p_des, y, first, out):
     """Valve commands from desired pressures through the lag-inverting lead-lag; ``y`` (4,) is its state."""
     for c in range(4):

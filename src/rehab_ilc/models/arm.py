@@ -20,14 +20,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from .._jit import leaf
 
 # Indices into the flat parameter vector.
 M1, M2, L1, L2, LC1, LC2, I1, I2, G = range(9)
 N_ARM_PARAMS = 9
 
 
-@njit(cache=True)
+@leaf
 def mass_matrix_into(p, q, out):
     """Inertia matrix M(q) (kg m^2) written into ``out`` (2x2)."""
     J2 = p[M2] * p[LC2] ** 2 + p[I2]
@@ -39,7 +39,7 @@ def mass_matrix_into(p, q, out):
     out[1, 1] = J2
 
 
-@njit(cache=True)
+@leaf
 def coriolis_matrix_into(p, q, qd, out):
     """Christoffel Coriolis/centrifugal matrix C(q, q') (kg m^2/s) written into ``out``."""
     h = p[M2] * p[L1] * p[LC2] * math.sin(q[1])
@@ -49,7 +49,7 @@ def coriolis_matrix_into(p, q, qd, out):
     out[1, 1] = 0.0
 
 
-@njit(cache=True)
+@leaf
 def gravity_torque_into(p, q, out):
     """Gravity torque G(q) (N m) written into ``out`` (2,)."""
     c12 = math.cos(q[0] + q[1])
@@ -57,16 +57,16 @@ def gravity_torque_into(p, q, out):
     out[1] = p[G] * p[M2] * p[LC2] * c12
 
 
-@njit(cache=True)
-def forward_dynamics_into(p, q, qd, tau, out):
-    """Joint accelerations q'' (rad/s^2) for the net joint torque ``tau`` (N m), into ``out``.
+@leaf
+def forward_dynamics(p, q0, q1, v0, v1, t0, t1):
+    """Joint accelerations (rad/s^2) for angles ``q``, velocities ``v`` and net torque ``t``.
 
-    Solves M q'' = tau - C q' - G with the closed-form 2x2 inverse (M is SPD, never inverted
-    numerically elsewhere).
+    M q'' = tau - C q' - G solved with the closed-form 2x2 inverse (M is SPD). Scalars in
+    and out: the integrator's hot path, with no arrays to create.
     """
     m2l1lc2 = p[M2] * p[L1] * p[LC2]
-    c2 = math.cos(q[1])
-    s2 = math.sin(q[1])
+    c2 = math.cos(q1)
+    s2 = math.sin(q1)
     J1 = p[M1] * p[LC1] ** 2 + p[I1]
     J2 = p[M2] * p[LC2] ** 2 + p[I2]
     m11 = J1 + J2 + p[M2] * p[L1] ** 2 + 2.0 * m2l1lc2 * c2
@@ -74,19 +74,24 @@ def forward_dynamics_into(p, q, qd, tau, out):
     m22 = J2
     h = m2l1lc2 * s2
     # C q'
-    cq0 = -h * qd[1] * qd[0] - h * (qd[0] + qd[1]) * qd[1]
-    cq1 = h * qd[0] * qd[0]
-    c12 = math.cos(q[0] + q[1])
-    g0 = p[G] * (p[M1] * p[LC1] + p[M2] * p[L1]) * math.cos(q[0]) + p[G] * p[M2] * p[LC2] * c12
+    cq0 = -h * v1 * v0 - h * (v0 + v1) * v1
+    cq1 = h * v0 * v0
+    c12 = math.cos(q0 + q1)
+    g0 = p[G] * (p[M1] * p[LC1] + p[M2] * p[L1]) * math.cos(q0) + p[G] * p[M2] * p[LC2] * c12
     g1 = p[G] * p[M2] * p[LC2] * c12
-    r0 = tau[0] - cq0 - g0
-    r1 = tau[1] - cq1 - g1
+    r0 = t0 - cq0 - g0
+    r1 = t1 - cq1 - g1
     det = m11 * m22 - m12 * m12
-    out[0] = (m22 * r0 - m12 * r1) / det
-    out[1] = (m11 * r1 - m12 * r0) / det
+    return (m22 * r0 - m12 * r1) / det, (m11 * r1 - m12 * r0) / det
 
 
-@njit(cache=True)
+@leaf
+def forward_dynamics_into(p, q, qd, tau, out):
+    """Joint accelerations q'' (rad/s^2) for the net joint torque ``tau`` (N m), into ``out``."""
+    out[0], out[1] = forward_dynamics(p, q[0], q[1], qd[0], qd[1], tau[0], tau[1])
+
+
+@leaf
 def forward_kinematics_into(p, q, out):
     """End-effector position (x, y) in metres, into ``out``."""
     q12 = q[0] + q[1]
@@ -94,7 +99,7 @@ def forward_kinematics_into(p, q, out):
     out[1] = p[L1] * math.sin(q[0]) + p[L2] * math.sin(q12)
 
 
-@njit(cache=True)
+@leaf
 def jacobian_into(p, q, out):
     """End-effector Jacobian d(x, y)/dq (m/rad), into ``out`` (2x2)."""
     q12 = q[0] + q[1]

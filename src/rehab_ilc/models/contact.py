@@ -23,13 +23,13 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from .._jit import leaf
 
 # Indices into the coupling vector.
 C_K, C_B, C_KS, C_BS = range(4)
 
 
-@njit(cache=True)
+@leaf
 def cuff_force_into(cuff, p_r, v_r, p_h, v_h, out):
     """Cuff force on the robot (N), into ``out`` (2,)."""
     for a in range(2):

@@ -24,22 +24,32 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from .._jit import leaf
 
 # Indices into the patient impedance vector.
 K1, K2, B1, B2, QR1, QR2, KS, VTH = range(8)
 N_PATIENT_PARAMS = 8
 
 
-@njit(cache=True)
+@leaf
+def _joint_torque(pp, j, qh, qdh, tau_vol):
+    t = -pp[K1 + j] * (qh - pp[QR1 + j]) - pp[B1 + j] * qdh + tau_vol
+    v = abs(qdh)
+    if v > pp[VTH]:
+        t -= pp[KS] * (v - pp[VTH]) * (1.0 if qdh > 0 else -1.0)
+    return t
+
+
+@leaf
+def patient_torque(pp, qh0, qh1, qdh0, qdh1, vol0, vol1):
+    """tau_h of the patient's own joints (N m), without the cuff force, as a pair."""
+    return _joint_torque(pp, 0, qh0, qdh0, vol0), _joint_torque(pp, 1, qh1, qdh1, vol1)
+
+
+@leaf
 def patient_torque_into(pp, qh, qdh, tau_vol, out):
     """tau_h of the patient's own joints (N m), without the cuff force, into ``out``."""
-    for j in range(2):
-        t = -pp[K1 + j] * (qh[j] - pp[QR1 + j]) - pp[B1 + j] * qdh[j] + tau_vol[j]
-        v = abs(qdh[j])
-        if v > pp[VTH]:
-            t -= pp[KS] * (v - pp[VTH]) * (1.0 if qdh[j] > 0 else -1.0)
-        out[j] = t
+    out[0], out[1] = patient_torque(pp, qh[0], qh[1], qdh[0], qdh[1], tau_vol[0], tau_vol[1])
 
 
 def stiffness_multipliers(mode: str, fraction: float, trials: int, rng) -> np.ndarray:

@@ -26,13 +26,13 @@ import math
 from collections import namedtuple
 
 import numpy as np
-from numba import njit
+from .._jit import kernel, leaf
 
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD, control_step
-from ..models.actuator import PAM, A_TLAG, lead_compensate, pam_command_into, pam_torque_into
-from ..models.arm import forward_dynamics_into, forward_kinematics_into, jacobian_into
-from ..models.contact import C_BS, C_KS, cuff_force_into
-from ..models.patient import patient_torque_into
+from ..models.actuator import PAM, A_TLAG, lead_compensate, pam_command_into, pam_torque
+from ..models.arm import L1, L2, forward_dynamics
+from ..models.contact import C_B, C_BS, C_K, C_KS
+from ..models.patient import patient_torque
 
 OK, NONFINITE_STATE, ERROR_BOUND, NONFINITE_TORQUE, FORCE_STOP = 0, 1, 2, 3, 4
 STATUS_TEXT = {
@@ -70,67 +70,80 @@ Sensors = namedtuple(
 )
 
 
-@njit(cache=True)
-def plant_derivative(plant, x, u, tau_d, tau_vol, dx, force, ws):
-    """dx/dt of the plant for the held input ``u`` (torque (2,) or pressure commands (4,)).
+@leaf
+def _chain_point(p, q0, q1, v0, v1):
+    """End point of a 2-link chain and its velocity, with the Jacobian: (x, y, vx, vy, j00, j01, j10, j11)."""
+    s1 = math.sin(q0)
+    c1 = math.cos(q0)
+    s12 = math.sin(q0 + q1)
+    c12 = math.cos(q0 + q1)
+    j00 = -p[L1] * s1 - p[L2] * s12
+    j01 = -p[L2] * s12
+    j10 = p[L1] * c1 + p[L2] * c12
+    j11 = p[L2] * c12
+    return (p[L1] * c1 + p[L2] * c12, p[L1] * s1 + p[L2] * s12,
+            j00 * v0 + j01 * v1, j10 * v0 + j11 * v1, j00, j01, j10, j11)
 
-    Writes the cuff force on the robot into ``force``; ``ws`` (8, 2) is scratch.
+
+@leaf
+def plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, s, force):
+    """dx/dt of the plant into row ``s`` of ``k``, for the held input ``u`` (torque (2,) or
+    pressure commands (4,)), disturbance torque ``td`` and the patient's voluntary torque.
+
+    Writes the cuff force on the robot into ``force``. Scalars and whole arrays with an index
+    on purpose: creating array views in this hot path costs more than the physics.
     """
-    tau = ws[0]
     if plant.actuator == PAM:
-        pam_torque_into(plant.pam, plant.tl_gain, x[8:12], x[0:2], tau)
+        t0, t1 = pam_torque(plant.pam, plant.tl_gain, x[8], x[9], x[10], x[11], x[0], x[1])
         for c in range(4):
-            dx[8 + c] = (u[c] - x[8 + c]) / plant.pam[A_TLAG]
+            k[s, 8 + c] = (u[c] - x[8 + c]) / plant.pam[A_TLAG]
     else:
-        tau[0] = u[0]
-        tau[1] = u[1]
+        t0 = u[0]
+        t1 = u[1]
         for c in range(4):
-            dx[8 + c] = 0.0
-    tau[0] -= tau_d[0]
-    tau[1] -= tau_d[1]
-    force[0] = 0.0
-    force[1] = 0.0
-    for j in range(2):
-        dx[j] = x[2 + j]
-        dx[4 + j] = x[6 + j]
+            k[s, 8 + c] = 0.0
+    t0 -= td0
+    t1 -= td1
+    k[s, 0] = x[2]
+    k[s, 1] = x[3]
+    k[s, 4] = x[6]
+    k[s, 5] = x[7]
     if plant.has_patient:
-        q = x[0:2]
-        qd = x[2:4]
-        qh = x[4:6]
-        qdh = x[6:8]
-        p_r, v_r, p_h, v_h, tau_h = ws[1], ws[2], ws[3], ws[4], ws[5]
-        jr = np.empty((2, 2))
-        jh = np.empty((2, 2))
-        forward_kinematics_into(plant.arm, q, p_r)
-        jacobian_into(plant.arm, q, jr)
-        forward_kinematics_into(plant.limb, qh, p_h)
-        jacobian_into(plant.limb, qh, jh)
-        for a in range(2):
-            v_r[a] = jr[a, 0] * qd[0] + jr[a, 1] * qd[1]
-            v_h[a] = jh[a, 0] * qdh[0] + jh[a, 1] * qdh[1]
-        cuff_force_into(plant.cuff, p_r, v_r, p_h, v_h, force)
-        patient_torque_into(plant.patient, qh, qdh, tau_vol, tau_h)
-        for j in range(2):
-            tau[j] += jr[0, j] * force[0] + jr[1, j] * force[1]
-            tau_h[j] -= jh[0, j] * force[0] + jh[1, j] * force[1]
-        strap = plant.cuff[C_KS] * (qh[0] - q[0]) + plant.cuff[C_BS] * (qdh[0] - qd[0])
-        tau[0] += strap
-        tau_h[0] -= strap
-        acc_h = ws[6]
-        forward_dynamics_into(plant.limb, qh, qdh, tau_h, acc_h)
-        dx[6] = acc_h[0]
-        dx[7] = acc_h[1]
+        pr0, pr1, vr0, vr1, r00, r01, r10, r11 = _chain_point(plant.arm, x[0], x[1], x[2], x[3])
+        ph0, ph1, vh0, vh1, h00, h01, h10, h11 = _chain_point(plant.limb, x[4], x[5], x[6], x[7])
+        f0 = plant.cuff[C_K] * (ph0 - pr0) + plant.cuff[C_B] * (vh0 - vr0)
+        f1 = plant.cuff[C_K] * (ph1 - pr1) + plant.cuff[C_B] * (vh1 - vr1)
+        force[0] = f0
+        force[1] = f1
+        th0, th1 = patient_torque(plant.patient, x[4], x[5], x[6], x[7], vol0, vol1)
+        strap = plant.cuff[C_KS] * (x[4] - x[0]) + plant.cuff[C_BS] * (x[6] - x[2])
+        t0 += r00 * f0 + r10 * f1 + strap
+        t1 += r01 * f0 + r11 * f1
+        th0 -= h00 * f0 + h10 * f1 + strap
+        th1 -= h01 * f0 + h11 * f1
+        k[s, 6], k[s, 7] = forward_dynamics(plant.limb, x[4], x[5], x[6], x[7], th0, th1)
     else:
-        dx[6] = 0.0
-        dx[7] = 0.0
-    acc = ws[7]
-    forward_dynamics_into(plant.arm, x[0:2], x[2:4], tau, acc)
-    dx[2] = acc[0]
-    dx[3] = acc[1]
+        force[0] = 0.0
+        force[1] = 0.0
+        k[s, 6] = 0.0
+        k[s, 7] = 0.0
+    k[s, 2], k[s, 3] = forward_dynamics(plant.arm, x[0], x[1], x[2], x[3], t0, t1)
 
 
-@njit(cache=True)
-def _rk4_step(plant, x, u, tau_d, tau_vol, h, k, xt, force, ws):
+@leaf
+def contact_force(plant, x):
+    """The cuff force on the robot (N) in state ``x``, as a pair (zero without a patient)."""
+    if not plant.has_patient:
+        return 0.0, 0.0
+    pr0, pr1, vr0, vr1, _, _, _, _ = _chain_point(plant.arm, x[0], x[1], x[2], x[3])
+    ph0, ph1, vh0, vh1, _, _, _, _ = _chain_point(plant.limb, x[4], x[5], x[6], x[7])
+    return (plant.cuff[C_K] * (ph0 - pr0) + plant.cuff[C_B] * (vh0 - vr0),
+            plant.cuff[C_K] * (ph1 - pr1) + plant.cuff[C_B] * (vh1 - vr1))
+
+
+@leaf
+def _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force):
+    """One RK4 step of ``h`` seconds; ``k[0]`` keeps the derivative at the start (q'' to log)."""
     for s in range(4):
         if s == 0:
             for c in range(N_STATE):
@@ -139,19 +152,19 @@ def _rk4_step(plant, x, u, tau_d, tau_vol, h, k, xt, force, ws):
             w = 0.5 * h if s < 3 else h
             for c in range(N_STATE):
                 xt[c] = x[c] + w * k[s - 1, c]
-        plant_derivative(plant, xt, u, tau_d, tau_vol, k[s], force, ws)
+        plant_derivative(plant, xt, u, td0, td1, vol0, vol1, k, s, force)
     for c in range(N_STATE):
         x[c] += h / 6.0 * (k[0, c] + 2.0 * k[1, c] + 2.0 * k[2, c] + k[3, c])
 
 
-@njit(cache=True)
+@leaf
 def _quantize(x, quantum):
     if quantum > 0.0:
         return quantum * math.floor(x / quantum + 0.5)
     return x
 
 
-@njit(cache=True)
+@kernel
 def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_dist, tau_vol,
               noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error,
               out_x, out_qdd, out_tau_cmd, out_tau, out_force, out_force_meas, out_pressure_cmd,
@@ -190,9 +203,7 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
     delay = np.zeros((plant.dead_steps + 1, 4))
     k = np.empty((4, N_STATE))
     xt = np.empty(N_STATE)
-    dx = np.empty(N_STATE)
     force = np.zeros(2)
-    ws = np.empty((8, 2))
     h = dt / substeps
     for i in range(n):
         for c in range(N_STATE):
@@ -203,8 +214,8 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
         for j in range(2):
             if abs(q_des[i, j] - x[j]) > max_error:
                 return ERROR_BOUND, i, j
-        # true contact force at this instant (does not depend on the input)
-        plant_derivative(plant, x, u, tau_dist[i], tau_vol[i], dx, force, ws)
+        # true contact force at this instant (it does not depend on the input)
+        force[0], force[1] = contact_force(plant, x)
         for a in range(2):
             out_force[i, a] = force[a]
             raw = force[a] + sensors.force_offset[a] + noise_f[i, a]
@@ -219,8 +230,8 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
             qd_m[j] = _quantize(x[2 + j] + noise_qd[i, j], sensors.quantum_qd)
             out_q_meas[i, j] = q_m[j]
             out_qd_meas[i, j] = qd_m[j]
-        control_step(ctrl, dt, q_des[i], qd_des[i], q_m, qd_m, f_m, f_des[i], cstate,
-                     u_ff[i], theta_prev[i], out_theta[i], phi, e, ed, tau)
+        control_step(ctrl, dt, i, q_des, qd_des, q_m, qd_m, f_m, f_des, cstate,
+                     u_ff, theta_prev, out_theta, phi, e, ed, tau)
         out_yield[i] = cstate[S_YIELD]
         for j in range(2):
             out_e_meas[i, j] = e[j]
@@ -245,22 +256,22 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
                 out_pressure_cmd[i, c] = p_cmd[c]
             for c in range(4):
                 u[c] = delay[(i + 1) % ring, c] if plant.dead_steps > 0 else p_cmd[c]
+            out_tau[i, 0], out_tau[i, 1] = pam_torque(plant.pam, plant.tl_gain, x[8], x[9], x[10], x[11], x[0], x[1])
         else:
             u[0] = tau[0]
             u[1] = tau[1]
-        # true acceleration and delivered torque with the input now held
-        plant_derivative(plant, x, u, tau_dist[i], tau_vol[i], dx, force, ws)
-        out_qdd[i, 0] = dx[2]
-        out_qdd[i, 1] = dx[3]
-        if plant.actuator == PAM:
-            pam_torque_into(plant.pam, plant.tl_gain, x[8:12], x[0:2], ws[0])
-            out_tau[i, 0] = ws[0, 0]
-            out_tau[i, 1] = ws[0, 1]
-        else:
             out_tau[i, 0] = tau[0]
             out_tau[i, 1] = tau[1]
         if i == n - 1:
+            # the true acceleration with the last input held (no step follows to compute it)
+            plant_derivative(plant, x, u, tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1], k, 0, force)
+            out_qdd[i, 0] = k[0, 2]
+            out_qdd[i, 1] = k[0, 3]
             break
-        for _ in range(substeps):
-            _rk4_step(plant, x, u, tau_dist[i], tau_vol[i], h, k, xt, force, ws)
+        for sub in range(substeps):
+            _rk4_step(plant, x, u, tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1], h, k, xt, force)
+            if sub == 0:
+                # the first stage is the derivative at t_i with the input held: the true q''
+                out_qdd[i, 0] = k[0, 2]
+                out_qdd[i, 1] = k[0, 3]
     return OK, n - 1, -1

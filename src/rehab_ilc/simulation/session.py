@@ -31,6 +31,12 @@ def _uses_periodic_q_filter(cfg) -> bool:
     return c.q_filter_cutoff is not None and c.q_filter_edges == "periodic"
 
 
+def _tup(values) -> tuple:
+    """A homogeneous tuple of floats: what the compiled laws take for small vectors (no
+    reference counting in the hot path, unlike arrays)."""
+    return tuple(float(v) for v in values)
+
+
 def controller_params(cfg) -> ControllerParams:
     """The compiled law's parameters from a validated config."""
     c = cfg.controller
@@ -38,21 +44,21 @@ def controller_params(cfg) -> ControllerParams:
     bound = c.theta_bound_vector(m)
     return ControllerParams(
         kind=KIND_CODES[c.kind],
-        kp=np.asarray(c.kp, float),
-        ki=np.asarray(c.ki, float),
-        kd=np.asarray(c.kd, float),
-        gamma=np.ascontiguousarray(c.gamma_matrix(m)),
+        kp=_tup(c.kp),
+        ki=_tup(c.ki),
+        kd=_tup(c.kd),
+        gamma=tuple(_tup(row) for row in c.gamma_matrix(m)),
         switching=SWITCH_CODES[c.switching],
         eps=float(c.eps),
         forgetting=float(c.forgetting),
         project=bool(c.projection),
-        theta_min=-bound,
-        theta_max=bound.copy(),
+        theta_min=_tup(-bound),
+        theta_max=_tup(bound),
         regressor=REGRESSORS[c.regressor][0],
-        m_d=np.asarray(cfg.impedance.m_d, float),
-        c_d=np.asarray(cfg.impedance.c_d, float),
-        s_d=np.asarray(cfg.impedance.s_d, float),
-        lengths=np.asarray(cfg.arm.lengths, float),
+        m_d=_tup(cfg.impedance.m_d),
+        c_d=_tup(cfg.impedance.c_d),
+        s_d=_tup(cfg.impedance.s_d),
+        lengths=_tup(cfg.arm.lengths),
         force_feedforward=bool(cfg.impedance.force_feedforward),
         f_yield=float(cfg.safety.yield_fraction * cfg.safety.max_contact_force) if cfg.patient.enabled else math.inf,
         f_max=float(cfg.safety.max_contact_force),
@@ -84,14 +90,13 @@ def plant_params(cfg, patient=None) -> Plant:
     limb = TwoLinkArm(masses=cfg.patient.masses, lengths=cfg.arm.lengths, com=cfg.patient.com,
                       inertias=cfg.patient.inertias, gravity=cfg.patient.gravity)
     return Plant(
-        arm=cfg.arm_model().params,
-        limb=limb.params,
-        patient=patient_params(cfg) if patient is None else patient,
-        cuff=np.array([cfg.contact.stiffness, cfg.contact.damping, cfg.contact.strap_stiffness,
-                       cfg.contact.strap_damping], float),
+        arm=_tup(cfg.arm_model().params),
+        limb=_tup(limb.params),
+        patient=_tup(patient_params(cfg) if patient is None else patient),
+        cuff=_tup([cfg.contact.stiffness, cfg.contact.damping, cfg.contact.strap_stiffness, cfg.contact.strap_damping]),
         has_patient=bool(cfg.patient.enabled),
         actuator=ACTUATOR_CODES[a.kind],
-        pam=pa,
+        pam=_tup(pa),
         tl_gain=float(tondu_lopez_gain(a.max_contraction)),
         dead_steps=int(round(a.dead_time / cfg.simulation.dt)) if a.kind == "pam" else 0,
     )
@@ -101,7 +106,7 @@ def sensor_params(cfg) -> Sensors:
     return Sensors(
         quantum_q=float(cfg.noise.position_quantum),
         quantum_qd=float(cfg.noise.velocity_quantum),
-        force_offset=np.asarray(cfg.contact.sensor_offset, float),
+        force_offset=_tup(cfg.contact.sensor_offset),
         force_alpha=float(lowpass_coefficient(cfg.contact.sensor_cutoff, cfg.simulation.dt)),
     )
 
@@ -249,7 +254,8 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
     tau_vol = voluntary_torque(cfg.patient, traj.t) if cfg.patient.enabled else np.zeros((n, 2))
     has_theta = c.kind in ("ailc", "combined")
     shift = int(round(c.learning_shift / dt))
-    theta_ref = reference_theta(arm, traj, c.regressor, ctrl.gamma, tau_rep) if has_theta else None
+    gamma = c.gamma_matrix(m)
+    theta_ref = reference_theta(arm, traj, c.regressor, gamma, tau_rep) if has_theta else None
     x0 = np.zeros(N_STATE)
     x0[0:2] = traj.q[0] + np.asarray(sim.initial_error)
     x0[2:4] = traj.qd[0] + np.asarray(sim.initial_velocity_error)
@@ -314,7 +320,7 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
         metrics["energy"] = composite_energy(
             arm, c.kp, log.q[valid][-1], e[-1], ed[-1],
             theta=log.theta[valid] if has_theta else None,
-            theta_ref=theta_ref[valid] if has_theta else None, gamma=ctrl.gamma, dt=dt,
+            theta_ref=theta_ref[valid] if has_theta else None, gamma=gamma, dt=dt,
         )
         # W_k <= W_{k-1}: the property the convergence proof (eq. 13) asserts
         metrics["energy_non_increasing"] = bool(

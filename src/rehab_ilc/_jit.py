@@ -1,0 +1,22 @@
+"""How the package compiles its kernels.
+
+``kernel``: ``numba.njit(cache=True)``, for functions that allocate.
+``leaf``: the same without numba's reference counting (``_nrt=False``), for the hot leaf
+functions that never allocate: the control laws, the plant's derivative and RK4 step, the
+actuator and patient models. In them, numba would otherwise increment and decrement the
+reference count of every array argument on every call (atomic operations that cost more
+than the physics: measured, a PD step went from 150 ns to a few ns). A leaf function that
+tried to allocate would fail to compile, so the promise is checked, not trusted.
+"""
+
+from __future__ import annotations
+
+from numba import njit
+
+kernel = njit(cache=True)
+
+try:  # _nrt is a numba target option; keep working (with reference counting) if it goes away
+    njit(_nrt=False)(lambda x: x)(1.0)
+    leaf = njit(cache=True, _nrt=False)
+except Exception:  # pragma: no cover
+    leaf = kernel
