@@ -18,5 +18,7 @@ kernel = njit(cache=True)
 try:  # _nrt is a numba target option; keep working (with reference counting) if it goes away
     njit(_nrt=False)(lambda x: x)(1.0)
     leaf = njit(cache=True, _nrt=False)
+    leaf_inline = njit(cache=True, _nrt=False, inline="always")
 except Exception:  # pragma: no cover
     leaf = kernel
+    leaf_inline = njit(cache=True, inline="always")

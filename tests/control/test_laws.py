@@ -14,9 +14,9 @@ LENGTHS = np.array([0.5, 0.4])
 def params(kind, switching=SWITCH_SIGN, forgetting=0.0, project=False, bound=100.0, gamma=15.0, f_yield=np.inf,
            force_feedforward=True):
     m = 5
-    return ControllerParams(kind, np.array([8.0, 9.0]), np.array([2.0, 3.0]), np.array([4.0, 5.0]), gamma * np.eye(m),
-                            switching, 0.1, forgetting, project, -bound * np.ones(m), bound * np.ones(m), REG_PAPER,
-                            np.array([0.5, 0.4]), np.array([20.0, 10.0]), np.array([100.0, 50.0]), LENGTHS,
+    return ControllerParams(kind, (8.0, 9.0), (2.0, 3.0), (4.0, 5.0), tuple((gamma * np.eye(m)).ravel()), True,
+                            switching, 0.1, forgetting, project, tuple(-bound * np.ones(m)), tuple(bound * np.ones(m)), REG_PAPER,
+                            (0.5, 0.4), (20.0, 10.0), (100.0, 50.0), tuple(LENGTHS),
                             force_feedforward, f_yield, 2 * f_yield, 0.1, True, False)
 
 

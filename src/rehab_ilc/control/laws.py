@@ -55,7 +55,7 @@ import math
 from collections import namedtuple
 
 import numpy as np
-from .._jit import kernel, leaf
+from .._jit import kernel, leaf, leaf_inline
 
 # Controller kinds.
 PD, PID, PID_ILC, AILC, COMBINED = 0, 1, 2, 3, 4
@@ -90,7 +90,8 @@ ControllerParams = namedtuple(
         "kp",          # (2,) N m/rad, diagonal of K_P
         "ki",          # (2,) N m/(rad s), diagonal of K_I (PID only)
         "kd",          # (2,) N m s/rad, diagonal of K_D
-        "gamma",       # (m, m) Gamma of eq. 5, symmetric positive definite, as rows
+        "gamma",       # (m*m,) Gamma of eq. 5, symmetric positive definite, row-major
+        "gamma_diagonal",  # bool: Gamma is diagonal (then only its diagonal is read)
         "switching",   # int, SWITCH_SIGN or SWITCH_SAT
         "eps",         # float, boundary-layer width in rad/s (SWITCH_SAT)
         "forgetting",  # float in [0, 1), lambda
@@ -112,7 +113,7 @@ ControllerParams = namedtuple(
 )
 
 
-@leaf
+@leaf_inline
 def psi_into(regressor, q0, q1, qd0, qd1, out):
     """Write psi(q, q') into the first columns of ``out`` (2 x m); returns its column count."""
     if regressor == REG_PAPER:
@@ -153,7 +154,7 @@ def switching_value(switching, ed, eps):
     return 0.0
 
 
-@leaf
+@leaf_inline
 def phi_into(regressor, switching, eps, q0, q1, qd0, qd1, ed0, ed1, out):
     """phi(q, q', e') = [psi(q, q'), s(e')] of eq. 5, written into ``out`` (2 x m)."""
     c = psi_into(regressor, q0, q1, qd0, qd1, out)
@@ -248,7 +249,7 @@ def control_step(ctrl, dt, i, q_des, qd_des, q_m, qd_m, f_m, f_des, state, u_ff,
             tau[1] -= c * jtf1
 
 
-@leaf
+@leaf_inline
 def theta_update_at(ctrl, phi, ed0, ed1, theta_prev, theta, i):
     """The update of eq. 5 at sample ``i``, with its robust variants:
     ``theta[i] = P[(1 - lambda) theta_prev[i] + Gamma phi^T e']`` (P the box projection, if on)."""
@@ -256,8 +257,11 @@ def theta_update_at(ctrl, phi, ed0, ed1, theta_prev, theta, i):
     keep = 1.0 - ctrl.forgetting
     for a in range(m):
         acc = keep * theta_prev[i, a]
-        for b in range(m):
-            acc += ctrl.gamma[a][b] * (phi[0, b] * ed0 + phi[1, b] * ed1)
+        if ctrl.gamma_diagonal:
+            acc += ctrl.gamma[a * m + a] * (phi[0, a] * ed0 + phi[1, a] * ed1)
+        else:
+            for b in range(m):
+                acc += ctrl.gamma[a * m + b] * (phi[0, b] * ed0 + phi[1, b] * ed1)
         if ctrl.project:
             if acc > ctrl.theta_max[a]:
                 acc = ctrl.theta_max[a]
