@@ -143,17 +143,21 @@ def contact_force(plant, x):
 
 @leaf
 def _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force):
-    """One RK4 step of ``h`` seconds; ``k[0]`` keeps the derivative at the start (q'' to log)."""
+    """One RK4 step of ``h`` seconds; ``k[0]`` keeps the derivative at the start (q'' to log).
+
+    Only the states in use are stepped: the arm's four alone for an ideal actuator without a
+    patient (the others stay exactly as they are, their derivative being zero)."""
+    na = N_STATE if (plant.has_patient or plant.actuator == PAM) else 4
     for s in range(4):
         if s == 0:
-            for c in range(N_STATE):
+            for c in range(na):
                 xt[c] = x[c]
         else:
             w = 0.5 * h if s < 3 else h
-            for c in range(N_STATE):
+            for c in range(na):
                 xt[c] = x[c] + w * k[s - 1, c]
         plant_derivative(plant, xt, u, td0, td1, vol0, vol1, k, s, force)
-    for c in range(N_STATE):
+    for c in range(na):
         x[c] += h / 6.0 * (k[0, c] + 2.0 * k[1, c] + 2.0 * k[2, c] + k[3, c])
 
 
@@ -202,7 +206,7 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
     lead_state = np.zeros(4)
     delay = np.zeros((plant.dead_steps + 1, 4))
     k = np.empty((4, N_STATE))
-    xt = np.empty(N_STATE)
+    xt = x0.copy()  # states beyond the active ones are read, never stepped
     force = np.zeros(2)
     h = dt / substeps
     for i in range(n):
