@@ -27,7 +27,7 @@ def test_simulate_paper_writes_everything(tmp_path):
     assert set(it) >= {"k", "rms_error", "max_error", "rms_velocity_error", "energy"}
     assert len(it["rms_error"]) == 2 and np.degrees(it["max_error"][0]) == pytest.approx(4.23, abs=0.01)
     ds = open_results(out / "results.nc")
-    assert dict(ds.sizes) == {"trial": 5, "time": 10001, "joint": 2, "param": 5}
+    assert dict(ds.sizes) == {"trial": 5, "k": 5, "time": 10001, "joint": 2, "param": 5}
     np.testing.assert_allclose(ds["max_error"].values[:, 0], [it["max_error"][0] for it in s["iterations"]])
     assert ds["q"].attrs["units"] == "rad"
     # the written config reproduces the run

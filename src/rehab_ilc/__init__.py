@@ -27,6 +27,8 @@ _EXPORTS = {
     "Config": "rehab_ilc.io.config",
     "ConfigError": "rehab_ilc.io.config",
     "simulate": "rehab_ilc.simulation.session",
+    "simulate_batch": "rehab_ilc.simulation.batch",
+    "BatchResult": "rehab_ilc.simulation.batch",
     "SessionResult": "rehab_ilc.simulation.session",
     "write_outputs": "rehab_ilc.io.results",
     "open_results": "rehab_ilc.io.results",

@@ -198,3 +198,16 @@ def test_paper_energy_parts(paper):
     assert np.all(np.diff(parts[:, :3], axis=0) < 0)
     assert np.all(np.diff(parts[:, 4]) > 0)
     assert paper.iterations[1]["energy"] < paper.iterations[0]["energy"]
+
+
+@pytest.mark.parametrize("keep, logged", [("ends", [1, 40]), (10, [1, 10, 20, 30, 40]), ("none", [])])
+def test_keep_trials_keeps_logs_only_where_asked_and_metrics_everywhere(keep, logged):
+    over = ["simulation.iterations=40"]
+    full = simulate(load_config(preset="robust", overrides=over))
+    some = simulate(load_config(preset="robust", overrides=over + [f"simulation.keep_trials={keep!r}" if isinstance(keep, str) else f"simulation.keep_trials={keep}"]))
+    assert [t.k for t in some.trials] == logged
+    assert some.iterations == full.iterations
+    for t in some.trials:
+        np.testing.assert_array_equal(t.x, full.trials[t.k - 1].x)
+    ds = some.to_dataset()
+    assert ds.sizes["k"] == 40 and ds.sizes.get("trial", 0) == len(logged)

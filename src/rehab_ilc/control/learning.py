@@ -14,8 +14,16 @@ non-repeating disturbances, without the phase lag that a causal filter would add
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
+
+
+@lru_cache(maxsize=64)
+def _butter(order: int, wn: float):
+    from scipy.signal import butter
+
+    return butter(order, wn)
 
 
 @dataclass(frozen=True)
@@ -42,7 +50,7 @@ class ZeroPhaseLowPass:
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if self.cutoff_hz is None:
             return x
-        from scipy.signal import butter, filtfilt
+        from scipy.signal import filtfilt
 
         nyquist = 0.5 / self.dt
         if not 0 < self.cutoff_hz < nyquist:
@@ -50,7 +58,7 @@ class ZeroPhaseLowPass:
                 f"controller.q_filter_cutoff: must be in (0, {nyquist:g}) Hz (below Nyquist at dt={self.dt}), "
                 f"got {self.cutoff_hz}"
             )
-        b, a = butter(self.order, self.cutoff_hz / nyquist)
+        b, a = _butter(self.order, self.cutoff_hz / nyquist)
         if self.edges == "periodic":
             # samples 0..N cover one period: x[N] repeats x[0]
             n = x.shape[0] - 1

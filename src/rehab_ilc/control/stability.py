@@ -128,10 +128,9 @@ def _driven_inertia(cfg, arm, trajectory, idx) -> np.ndarray:
     return Ms
 
 
-def _max_gen_eig(K, M) -> float:
-    from scipy.linalg import eigh
-
-    return float(eigh(K, M, eigvals_only=True)[-1])
+def _max_gen_eigs(K, M) -> np.ndarray:
+    """Largest generalised eigenvalue of each (K, M) pair, M SPD and K symmetric: (P,) from (P, 2, 2)."""
+    return np.max(np.linalg.eigvals(np.linalg.solve(M, K)).real, axis=-1)
 
 
 def check_stability(cfg, trajectory, arm, mode: str | None = None, samples: int = 100) -> StabilityReport:
@@ -155,22 +154,24 @@ def check_stability(cfg, trajectory, arm, mode: str | None = None, samples: int 
     pam = a.kind == "pam"
     lag = (a.compensation_filter if a.lag_compensation else a.lag) if pam else 0.0
     dead = int(round(a.dead_time / dt)) if pam else 0
+    Kd_eff = np.broadcast_to(Kd, (len(idx), 2, 2)) if hidden is None else Kd + hidden[idx]
+    kd_eff = float(np.max(np.linalg.eigvalsh(Kd_eff)[:, -1]))
+    lp = _max_gen_eigs(np.broadcast_to(Kp, Ms.shape), Ms)
+    ld = _max_gen_eigs(Kd_eff, Ms)
+    li = _max_gen_eigs(np.broadcast_to(Ki, Ms.shape), Ms) if c.kind == "pid" else np.zeros(len(idx))
+    # the radius grows with both gains: the worst posture is among those where one of them peaks
+    candidates = np.unique(np.concatenate([np.argsort(ld)[-3:], np.argsort(lp)[-3:], np.argsort(li)[-1:]]))
     worst = None
-    kd_eff = 0.0
-    for M, i in zip(Ms, idx):
-        Kd_eff = Kd if hidden is None else Kd + hidden[i]
-        kd_eff = max(kd_eff, float(np.linalg.eigvalsh(Kd_eff)[-1]))
-        lp, ld = _max_gen_eig(Kp, M), _max_gen_eig(Kd_eff, M)
-        li = _max_gen_eig(Ki, M) if c.kind == "pid" else 0.0
-        rho = sampled_pid_radius(lp, ld, li, 1.0, dt, lag, dead)
+    for c_i in candidates:
+        rho = sampled_pid_radius(lp[c_i], ld[c_i], li[c_i], 1.0, dt, lag, dead)
         if worst is None or rho > worst[0]:
-            worst = (rho, float(trajectory.t[i]), lp, ld, float(np.linalg.eigvalsh(M)[0]))
+            worst = (rho, float(trajectory.t[idx[c_i]]), float(lp[c_i]), float(ld[c_i]),
+                     float(np.linalg.eigvalsh(Ms[c_i])[0]))
     ilc_radius = None
     if c.kind == "pid_ilc" and c.lookahead:
         L = np.diag(np.asarray(c.l_p) * dt * dt / 2 + np.asarray(c.l_d) * dt)
-        from scipy.linalg import eigh
-
-        ilc_radius = max(float(np.max(np.abs(1 - eigh(L, M, eigvals_only=True)))) for M in Ms)
+        lam = np.linalg.eigvals(np.linalg.solve(Ms, np.broadcast_to(L, Ms.shape))).real
+        ilc_radius = float(np.max(np.abs(1 - lam)))
     radius, t_worst, lp, ld, m_worst = worst
     report = StabilityReport(radius, t_worst, lp, ld, kd_eff, m_worst, ilc_radius, dt)
     if mode == "off" or report.stable:

@@ -155,6 +155,9 @@ class SimulationConfig(_Section):
     initial_velocity_error: Pair = [0.0, 0.0]
     max_error: Pos = 1.0
     stability_check: Literal["error", "warn", "off"] = "error"
+    # which trials keep their full time series: "all", "none", "ends" (first and last), or
+    # every n-th (an integer, plus first and last); metrics are kept for every trial
+    keep_trials: Union[Literal["all", "none", "ends"], Annotated[int, Field(ge=1)]] = "all"
 
 
 class NoiseConfig(_Section):

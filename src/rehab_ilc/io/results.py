@@ -1,6 +1,7 @@
 """Results on disk: ``config.toml``, ``results.nc`` (netCDF via xarray), ``summary.json``.
 
-``results.nc`` has dimensions ``trial``, ``time``, ``joint`` (and ``param`` for theta):
+``results.nc`` has dimensions ``trial`` (the trials whose time series were kept), ``k``
+(every trial, for the per-trial metrics), ``time``, ``joint`` (and ``param`` for theta):
 
 * per sample: ``q_des``, ``qd_des`` (rad, rad/s);
 * per trial and sample: ``q``, ``qd``, ``qdd`` (true state), ``e``, ``ed`` (true errors
@@ -9,7 +10,8 @@
   feedforward), ``theta`` (AILC estimate); with a patient ``q_h`` (the limb), ``force``,
   ``force_meas`` (true and measured contact force, dimension ``axis`` x, y, N),
   ``yielded``; with muscles ``pressure``, ``pressure_cmd`` (bar, dimension ``muscle``);
-* per trial: ``rms_error``, ``max_error``, ``rms_velocity_error``, ``energy``, with a patient
+* per trial, on dimension ``k`` (every trial, also those whose time series were not kept,
+  ``simulation.keep_trials``): ``rms_error``, ``max_error``, ``rms_velocity_error``, ``energy``, with a patient
   ``rms_contact_force``, ``max_contact_force``, ``rms_impedance_residual``,
   ``patient_stiffness_factor``, with muscles ``max_pressure``, and ``completed`` (False for a
   trial cut by divergence, whose rows after the stop are NaN).
@@ -46,8 +48,7 @@ def session_dataset(result):
 
     traj = result.trajectory
     cfg = result.config
-    trials = result.trials
-    k = np.arange(1, len(trials) + 1)
+    trials = result.trials  # those that kept their time series (simulation.keep_trials)
 
     def stack(name):
         return np.stack([getattr(t, name) for t in trials])
@@ -80,18 +81,20 @@ def session_dataset(result):
         if cfg.actuator.kind == "pam":
             data["pressure"] = (("trial", "time", "muscle"), stack("pressure"))
             data["pressure_cmd"] = (("trial", "time", "muscle"), stack("pressure_cmd"))
+    # per-trial metrics on their own dimension k: every trial has them, kept or not
+    ks = np.array([it["k"] for it in result.iterations], dtype=int)
     per_trial = {"rms_error": 2, "max_error": 2, "rms_velocity_error": 2, "energy": 0,
                  "rms_contact_force": 2, "max_contact_force": 2, "rms_impedance_residual": 2, "max_pressure": 0}
     dims = {"rms_contact_force": "axis", "max_contact_force": "axis"}
     for name, width in per_trial.items():
         if not any(name in it for it in result.iterations) and name not in ("rms_error", "max_error", "rms_velocity_error", "energy"):
             continue
-        arr = np.full((len(trials), width) if width else len(trials), np.nan)
-        for it in result.iterations:
+        arr = np.full((len(ks), width) if width else len(ks), np.nan)
+        for row, it in enumerate(result.iterations):
             if name in it:
-                arr[it["k"] - 1] = it[name]
-        data[name] = (("trial", dims.get(name, "joint")) if width else ("trial",), arr)
-    coords = {"trial": k, "time": traj.t, "joint": [1, 2]}
+                arr[row] = it[name]
+        data[name] = (("k", dims.get(name, "joint")) if width else ("k",), arr)
+    coords = {"trial": np.array([t.k for t in trials], dtype=int), "k": ks, "time": traj.t, "joint": [1, 2]}
     if cfg.patient.enabled:
         coords["axis"] = ["x", "y"]
     if cfg.actuator.kind == "pam":

@@ -92,6 +92,24 @@ def forward_dynamics_into(p, q, qd, tau, out):
 
 
 @leaf
+def inverse_dynamics_series(p, q, qd, qdd, out):
+    """tau = M q'' + C q' + G (N m) at every sample: ``q``, ``qd``, ``qdd``, ``out`` are (N, 2)."""
+    for i in range(q.shape[0]):
+        J2 = p[M2] * p[LC2] ** 2 + p[I2]
+        J1 = p[M1] * p[LC1] ** 2 + p[I1]
+        a = p[M2] * p[L1] * p[LC2] * math.cos(q[i, 1])
+        h = p[M2] * p[L1] * p[LC2] * math.sin(q[i, 1])
+        m11 = J1 + J2 + p[M2] * p[L1] ** 2 + 2.0 * a
+        m12 = J2 + a
+        c12 = math.cos(q[i, 0] + q[i, 1])
+        g0 = p[G] * (p[M1] * p[LC1] + p[M2] * p[L1]) * math.cos(q[i, 0]) + p[G] * p[M2] * p[LC2] * c12
+        g1 = p[G] * p[M2] * p[LC2] * c12
+        v0, v1 = qd[i, 0], qd[i, 1]
+        out[i, 0] = m11 * qdd[i, 0] + m12 * qdd[i, 1] + (-h * v1) * v0 + (-h * (v0 + v1)) * v1 + g0
+        out[i, 1] = m12 * qdd[i, 0] + J2 * qdd[i, 1] + (h * v0) * v0 + g1
+
+
+@leaf
 def forward_kinematics_into(p, q, out):
     """End-effector position (x, y) in metres, into ``out``."""
     q12 = q[0] + q[1]

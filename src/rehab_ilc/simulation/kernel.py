@@ -26,6 +26,8 @@ import math
 from collections import namedtuple
 
 import numpy as np
+from numba import njit, prange
+
 from .._jit import kernel, leaf
 
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD, control_step
@@ -279,3 +281,27 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
                 out_qdd[i, 0] = k[0, 2]
                 out_qdd[i, 1] = k[0, 3]
     return OK, n - 1, -1
+
+
+@njit(cache=True, parallel=True)
+def run_trials(plants, sensors, ctrls, active, dt, substeps, x0, q_des, qd_des, f_des, tau_dist, tau_vol,
+               noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error,
+               out_x, out_qdd, out_tau_cmd, out_tau, out_force, out_force_meas, out_pressure_cmd,
+               out_theta, out_q_meas, out_qd_meas, out_e_meas, out_ed_meas, out_yield, status):
+    """:func:`run_trial` for many sessions at once, one per thread (``numba.prange``).
+
+    Every argument of :func:`run_trial` gains a leading member axis (``plants``, ``sensors``,
+    ``ctrls`` are typed lists); members with ``active[b] = False`` are skipped. ``status``
+    (B, 3) receives each member's ``(status, i, joint)``.
+    """
+    for b in prange(len(plants)):
+        if not active[b]:
+            continue
+        st, i, j = run_trial(plants[b], sensors[b], ctrls[b], dt, substeps[b], x0[b], q_des[b], qd_des[b], f_des[b],
+                             tau_dist[b], tau_vol[b], noise_q[b], noise_qd[b], noise_f[b], u_ff[b], theta_prev[b],
+                             max_error[b], out_x[b], out_qdd[b], out_tau_cmd[b], out_tau[b], out_force[b],
+                             out_force_meas[b], out_pressure_cmd[b], out_theta[b], out_q_meas[b], out_qd_meas[b],
+                             out_e_meas[b], out_ed_meas[b], out_yield[b])
+        status[b, 0] = st
+        status[b, 1] = i
+        status[b, 2] = j

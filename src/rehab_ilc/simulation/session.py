@@ -161,7 +161,18 @@ class TrialLog:
     yielded: np.ndarray      # (N+1,) 1 where the controller yielded to the force limit
     u_ff: np.ndarray         # (N+1, 2) PID-ILC feedforward used in this trial
     stiffness_factor: float = 1.0
+    k: int = 0               # trial number, 1-based
     completed: bool = False
+
+    _BUFFERS = ("x", "qdd", "tau_cmd", "tau", "force", "force_meas", "pressure_cmd", "theta", "q_meas",
+                "qd_meas", "e_meas", "ed_meas", "yielded")
+
+    def buffers(self) -> tuple:
+        """The arrays the kernel fills, in the order of :func:`~rehab_ilc.simulation.kernel.run_trial`."""
+        return tuple(getattr(self, name) for name in self._BUFFERS)
+
+    def copy(self) -> "TrialLog":
+        return TrialLog(**{f: (v.copy() if isinstance(v, np.ndarray) else v) for f, v in self.__dict__.items()})
 
     @property
     def q(self):
@@ -180,11 +191,11 @@ class TrialLog:
         return self.x[:, 8:12]
 
     @classmethod
-    def empty(cls, n: int, m: int, u_ff, stiffness_factor: float):
+    def empty(cls, n: int, m: int, u_ff, stiffness_factor: float, k: int = 0):
         nan = lambda *shape: np.full((n, *shape), np.nan)
         return cls(x=nan(N_STATE), qdd=nan(2), tau_cmd=nan(2), tau=nan(2), force=nan(2), force_meas=nan(2),
-                   pressure_cmd=nan(4), theta=nan(m), q_meas=nan(2), qd_meas=nan(2), e_meas=nan(2), ed_meas=nan(2), yielded=np.zeros(n),
-                   u_ff=u_ff.copy(), stiffness_factor=stiffness_factor)
+                   pressure_cmd=nan(4), theta=nan(m), q_meas=nan(2), qd_meas=nan(2), e_meas=nan(2), ed_meas=nan(2),
+                   yielded=np.zeros(n), u_ff=u_ff.copy(), stiffness_factor=stiffness_factor, k=k)
 
 
 @dataclass
@@ -222,72 +233,92 @@ class SessionResult:
         return session_dataset(self)
 
 
-def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) -> SessionResult:
-    """Run the session described by a validated :class:`~rehab_ilc.io.config.Config`.
+def keep_trial(keep, k: int, iterations: int) -> bool:
+    """Whether trial ``k`` (1-based) of ``iterations`` keeps its full log under ``simulation.keep_trials``."""
+    if keep == "all":
+        return True
+    if keep == "none":
+        return False
+    if k == 1 or k == iterations:
+        return True
+    return keep != "ends" and k % int(keep) == 0
 
-    ``progress(k, metrics)`` is called after each trial (metrics None for a diverged one).
-    """
-    arm = cfg.arm_model()
-    sim = cfg.simulation
-    dt = sim.dt
-    traj = build_trajectory(cfg.trajectory, dt)
-    if _uses_periodic_q_filter(cfg) and not np.allclose(traj.q[0], traj.q[-1], atol=1e-9):
-        from ..io.config import ConfigError
 
-        raise ConfigError(
-            "controller.q_filter_edges: \"periodic\" needs a trajectory that ends where it starts "
-            f"(q_d(0) = {traj.q[0].tolist()}, q_d(T) = {traj.q[-1].tolist()}); use \"gust\""
-        )
-    report = check_stability(cfg, traj, arm)
-    ctrl = controller_params(cfg)
-    sensors = sensor_params(cfg)
-    c = cfg.controller
-    n = traj.n_samples
-    m = n_theta(c.regressor)
-    q_filter = ZeroPhaseLowPass(c.q_filter_cutoff, c.q_filter_order, dt, c.q_filter_edges)
-    rng = np.random.default_rng(cfg.noise.seed)
-    # the patient's trial-to-trial change has its own stream, so that turning it on or off
-    # leaves the sensor noise of every trial as it was
-    factors = stiffness_multipliers(cfg.patient.variation, cfg.patient.variation_fraction, sim.iterations,
-                                    np.random.default_rng([cfg.noise.seed, 1]))
-    tau_rep = repeating_disturbance(cfg, traj.t)
-    f_des = desired_force(cfg, traj.t)
-    tau_vol = voluntary_torque(cfg.patient, traj.t) if cfg.patient.enabled else np.zeros((n, 2))
-    has_theta = c.kind in ("ailc", "combined")
-    shift = int(round(c.learning_shift / dt))
-    gamma = c.gamma_matrix(m)
-    theta_ref = reference_theta(arm, traj, c.regressor, gamma, tau_rep) if has_theta else None
-    x0 = np.zeros(N_STATE)
-    x0[0:2] = traj.q[0] + np.asarray(sim.initial_error)
-    x0[2:4] = traj.qd[0] + np.asarray(sim.initial_velocity_error)
-    x0[4:8] = x0[0:4]  # the limb starts with the arm, the cuff relaxed
-    q_des = np.ascontiguousarray(traj.q)
-    qd_des = np.ascontiguousarray(traj.qd)
-    im = cfg.impedance
-    residual_gains = (np.asarray(im.m_d), np.asarray(im.c_d), np.asarray(im.s_d))
+class Member:
+    """One session's setup, trial inputs and between-trial step: what :func:`simulate` and
+    :func:`rehab_ilc.simulation.batch.simulate_batch` share, so that both give the same numbers."""
 
-    result = SessionResult(config=cfg, trajectory=traj, stability=report, desired_force=f_des)
-    u_ff = np.zeros((n, 2))
-    theta_prev = np.zeros((n, m))  # theta_{-1} = 0
-    nz = cfg.noise
-    zeros = np.zeros((n, 2))
-    for k in range(1, sim.iterations + 1):
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.arm = cfg.arm_model()
+        sim = cfg.simulation
+        self.dt = dt = sim.dt
+        self.traj = traj = build_trajectory(cfg.trajectory, dt)
+        if _uses_periodic_q_filter(cfg) and not np.allclose(traj.q[0], traj.q[-1], atol=1e-9):
+            from ..io.config import ConfigError
+
+            raise ConfigError(
+                "controller.q_filter_edges: \"periodic\" needs a trajectory that ends where it starts "
+                f"(q_d(0) = {traj.q[0].tolist()}, q_d(T) = {traj.q[-1].tolist()}); use \"gust\""
+            )
+        self.report = check_stability(cfg, traj, self.arm)
+        self.ctrl = controller_params(cfg)
+        self.sensors = sensor_params(cfg)
+        c = cfg.controller
+        self.n = n = traj.n_samples
+        self.m = m = n_theta(c.regressor)
+        self.q_filter = ZeroPhaseLowPass(c.q_filter_cutoff, c.q_filter_order, dt, c.q_filter_edges)
+        self.rng = np.random.default_rng(cfg.noise.seed)
+        # the patient's trial-to-trial change has its own stream, so that turning it on or off
+        # leaves the sensor noise of every trial as it was
+        self.factors = stiffness_multipliers(cfg.patient.variation, cfg.patient.variation_fraction,
+                                             sim.iterations, np.random.default_rng([cfg.noise.seed, 1]))
+        self.tau_rep = repeating_disturbance(cfg, traj.t)
+        self.f_des = desired_force(cfg, traj.t)
+        self.tau_vol = voluntary_torque(cfg.patient, traj.t) if cfg.patient.enabled else np.zeros((n, 2))
+        self.has_theta = c.kind in ("ailc", "combined")
+        self.shift = int(round(c.learning_shift / dt))
+        self.gamma = c.gamma_matrix(m)
+        self.theta_ref = reference_theta(self.arm, traj, c.regressor, self.gamma, self.tau_rep) if self.has_theta else None
+        x0 = np.zeros(N_STATE)
+        x0[0:2] = traj.q[0] + np.asarray(sim.initial_error)
+        x0[2:4] = traj.qd[0] + np.asarray(sim.initial_velocity_error)
+        x0[4:8] = x0[0:4]  # the limb starts with the arm, the cuff relaxed
+        self.x0 = x0
+        self.q_des = np.ascontiguousarray(traj.q)
+        self.qd_des = np.ascontiguousarray(traj.qd)
+        im = cfg.impedance
+        self.residual_gains = (np.asarray(im.m_d), np.asarray(im.c_d), np.asarray(im.s_d))
+        self.u_ff = np.zeros((n, 2))
+        self.theta_prev = np.zeros((n, m))  # theta_{-1} = 0
+        self.result = SessionResult(config=cfg, trajectory=traj, stability=self.report, desired_force=self.f_des)
+        self.done = False
+
+    def trial_inputs(self, k: int):
+        """The plant and the random inputs of trial ``k``, drawn in a fixed order."""
+        cfg, n, rng, nz = self.cfg, self.n, self.rng, self.cfg.noise
+        zeros = np.zeros((n, 2))
         noise_q = rng.standard_normal((n, 2)) * nz.position_std if nz.position_std > 0 else zeros
         noise_qd = rng.standard_normal((n, 2)) * nz.velocity_std if nz.velocity_std > 0 else zeros
-        tau_d = tau_rep + nonrepeating_disturbance(cfg, n, dt, rng)
+        tau_d = self.tau_rep + nonrepeating_disturbance(cfg, n, self.dt, rng)
         noise_f = (rng.standard_normal((n, 2)) * cfg.contact.sensor_std
                    if cfg.patient.enabled and cfg.contact.sensor_std > 0 else zeros)
-        plant = plant_params(cfg, patient_params(cfg, factors[k - 1]))
-        log = TrialLog.empty(n, m, u_ff, float(factors[k - 1]))
-        status, i_stop, j_stop = run_trial(
-            plant, sensors, ctrl, dt, sim.substeps, x0, q_des, qd_des, f_des, tau_d, tau_vol,
-            noise_q, noise_qd, noise_f, u_ff, theta_prev, sim.max_error,
-            log.x, log.qdd, log.tau_cmd, log.tau, log.force, log.force_meas, log.pressure_cmd,
-            log.theta, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas, log.yielded,
-        )
-        if not has_theta:
-            log.theta = np.zeros((n, 0))
-        result.trials.append(log)
+        plant = plant_params(cfg, patient_params(cfg, self.factors[k - 1]))
+        return plant, noise_q, noise_qd, tau_d, noise_f
+
+    def finish_trial(self, k: int, log: TrialLog, status: int, i_stop: int, j_stop: int,
+                     owned: bool = False) -> dict | None:
+        """Metrics, events and the learning step after trial ``k``; None (and ``done``) if it diverged.
+
+        The result keeps ``log`` only when ``simulation.keep_trials`` keeps trial ``k`` (or the
+        trial diverged): as it is if ``owned``, else a copy (``log`` may view reused buffers).
+        """
+        cfg, traj, ctrl, c, dt = self.cfg, self.traj, self.ctrl, self.cfg.controller, self.dt
+        result = self.result
+        if not self.has_theta:
+            log.theta = np.zeros((self.n, 0))
+        if keep_trial(cfg.simulation.keep_trials, k, cfg.simulation.iterations) or status not in (OK, FORCE_STOP):
+            result.trials.append(log if owned else log.copy())
         if np.any(log.yielded > 0):
             first = int(np.argmax(log.yielded > 0))
             result.events.append({
@@ -309,19 +340,19 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
                 "trial": k, "time": float(traj.t[i_stop]), "sample": int(i_stop),
                 "joint": int(j_stop) + 1, "reason": STATUS_TEXT[status],
             }
-            if progress:
-                progress(k, None)
-            break
-        log.completed = not cut
+            self.done = True
+            return None
+        if result.trials and result.trials[-1].k == k:
+            result.trials[-1].completed = not cut
         # metrics over what was recorded (all of it, or up to the cut)
         valid = slice(0, i_stop + 1 if not cut else max(i_stop, 1))
         e = traj.q[valid] - log.q[valid]
         ed = traj.qd[valid] - log.qd[valid]
         metrics = {"k": k, **trial_metrics(e, ed)}
         metrics["energy"] = composite_energy(
-            arm, c.kp, log.q[valid][-1], e[-1], ed[-1],
-            theta=log.theta[valid] if has_theta else None,
-            theta_ref=theta_ref[valid] if has_theta else None, gamma=gamma, dt=dt,
+            self.arm, c.kp, log.q[valid][-1], e[-1], ed[-1],
+            theta=log.theta[valid] if self.has_theta else None,
+            theta_ref=self.theta_ref[valid] if self.has_theta else None, gamma=self.gamma, dt=dt,
         )
         # W_k <= W_{k-1}: the property the convergence proof (eq. 13) asserts
         metrics["energy_non_increasing"] = bool(
@@ -329,19 +360,20 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
         if cut:
             metrics["cut_at"] = float(traj.t[i_stop])
         if cfg.patient.enabled:
-            metrics.update(interaction_metrics(traj, log, f_des, cfg.arm.lengths, residual_gains, valid))
-            metrics["patient_stiffness_factor"] = float(factors[k - 1])
+            metrics.update(interaction_metrics(traj, log, self.f_des, cfg.arm.lengths, self.residual_gains, valid))
+            metrics["patient_stiffness_factor"] = float(self.factors[k - 1])
         if cfg.actuator.kind == "pam":
             metrics["max_pressure"] = float(np.max(log.pressure[valid]))
         result.iterations.append(metrics)
-        if progress:
-            progress(k, metrics)
+        if k == cfg.simulation.iterations:
+            self.done = True
         # learning between trials, from the measured errors only; a cut trial teaches nothing
         if cut:
-            continue
+            return metrics
         if c.kind == "pid_ilc":
-            u_ff = pid_ilc_update(u_ff, log.e_meas, log.ed_meas, dt, c.l_p, c.l_i, c.l_d, c.lookahead, q_filter)
-        elif has_theta:
+            self.u_ff = pid_ilc_update(self.u_ff, log.e_meas, log.ed_meas, dt, c.l_p, c.l_i, c.l_d, c.lookahead,
+                                       self.q_filter)
+        elif self.has_theta:
             learned = log.theta
             if not ctrl.update_in_trial:
                 learned = np.empty_like(log.theta)
@@ -349,6 +381,29 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
                     q_psi, qd_psi = log.q_meas + log.e_meas, log.qd_meas + log.ed_meas
                 else:
                     q_psi, qd_psi = log.q_meas, log.qd_meas
-                theta_update_between_trials(ctrl, q_psi, qd_psi, log.ed_meas, log.theta, shift, learned)
-            theta_prev = np.ascontiguousarray(theta_update(learned, q_filter))
-    return result
+                theta_update_between_trials(ctrl, q_psi, qd_psi, log.ed_meas, log.theta, self.shift, learned)
+            self.theta_prev = np.ascontiguousarray(theta_update(learned, self.q_filter))
+        return metrics
+
+
+def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) -> SessionResult:
+    """Run the session described by a validated :class:`~rehab_ilc.io.config.Config`.
+
+    ``progress(k, metrics)`` is called after each trial (metrics None for a diverged one).
+    """
+    mem = Member(cfg)
+    sim = cfg.simulation
+    for k in range(1, sim.iterations + 1):
+        plant, noise_q, noise_qd, tau_d, noise_f = mem.trial_inputs(k)
+        log = TrialLog.empty(mem.n, mem.m, mem.u_ff, float(mem.factors[k - 1]), k)
+        status, i_stop, j_stop = run_trial(
+            plant, mem.sensors, mem.ctrl, mem.dt, sim.substeps, mem.x0, mem.q_des, mem.qd_des, mem.f_des, tau_d,
+            mem.tau_vol, noise_q, noise_qd, noise_f, mem.u_ff, mem.theta_prev, sim.max_error,
+            *log.buffers(),
+        )
+        metrics = mem.finish_trial(k, log, status, i_stop, j_stop, owned=True)
+        if progress:
+            progress(k, metrics)
+        if mem.done:
+            break
+    return mem.result
