@@ -152,6 +152,22 @@ def compare(
     typer.echo((out / "compare.md").read_text())
 
 
+@app.command()
+def bench(
+    as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
+    quick: bool = typer.Option(False, "--quick", help="Fewer repetitions and a 100-session batch."),
+):
+    """Benchmarks against MuJoCo and python-control on the paper's arm (needs the bench extras)."""
+    try:
+        import control  # noqa: F401
+        import mujoco  # noqa: F401
+    except ImportError as err:
+        _fail(f"rehab-ilc bench needs the bench extras: pip install \"rehab_ilc[bench]\" ({err})")
+    from .bench import main as run_bench
+
+    run_bench(as_json, quick)
+
+
 @app.command("presets")
 def list_presets():
     """List the built-in presets."""

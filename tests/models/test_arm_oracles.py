@@ -6,40 +6,10 @@ import pytest
 mujoco = pytest.importorskip("mujoco")
 pin = pytest.importorskip("pinocchio")
 
+from rehab_ilc.models.oracles import mujoco_model, pinocchio_model  # noqa: E402
+
 N_STATES = 200
 TOL = 1e-9
-
-
-def mujoco_model(arm):
-    (m1, m2), (l1, l2), (lc1, lc2), (i1, i2) = arm.masses, arm.lengths, arm.com, arm.inertias
-    xml = f"""
-    <mujoco>
-      <option gravity="0 {-arm.gravity} 0"><flag contact="disable"/></option>
-      <worldbody>
-        <body name="link1">
-          <joint name="j1" type="hinge" axis="0 0 1"/>
-          <inertial pos="{lc1} 0 0" mass="{m1}" diaginertia="{i1} {i1} {i1}"/>
-          <body name="link2" pos="{l1} 0 0">
-            <joint name="j2" type="hinge" axis="0 0 1"/>
-            <inertial pos="{lc2} 0 0" mass="{m2}" diaginertia="{i2} {i2} {i2}"/>
-            <site name="tip" pos="{l2} 0 0"/>
-          </body>
-        </body>
-      </worldbody>
-    </mujoco>"""
-    model = mujoco.MjModel.from_xml_string(xml)
-    return model, mujoco.MjData(model)
-
-
-def pinocchio_model(arm):
-    (m1, m2), (l1, _), (lc1, lc2), (i1, i2) = arm.masses, arm.lengths, arm.com, arm.inertias
-    model = pin.Model()
-    model.gravity.linear = np.array([0.0, -arm.gravity, 0.0])
-    j1 = model.addJoint(0, pin.JointModelRZ(), pin.SE3.Identity(), "j1")
-    model.appendBodyToJoint(j1, pin.Inertia(m1, np.array([lc1, 0, 0]), np.eye(3) * i1), pin.SE3.Identity())
-    j2 = model.addJoint(j1, pin.JointModelRZ(), pin.SE3(np.eye(3), np.array([l1, 0, 0])), "j2")
-    model.appendBodyToJoint(j2, pin.Inertia(m2, np.array([lc2, 0, 0]), np.eye(3) * i2), pin.SE3.Identity())
-    return model, model.createData()
 
 
 def random_states(rng, n=N_STATES):

@@ -1,0 +1,231 @@
+"""Benchmarks, in one run, side by side on one scenario: the paper's arm, a 1 s trial at a
+1 ms control period with RK4 (``rehab-ilc bench [--json]``; method and results in
+``benchmarks/README.md``). Timings are medians of repeated runs on this machine; the figures
+that matter are the ratios, which a second process or a slower machine shifts much less.
+
+Needs the bench extras (``pip install ".[bench]"``: MuJoCo and python-control).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+TARGETS = {  # issue 4
+    "rollout_ratio": 25.0,          # trial at least 25x faster than mujoco.rollout without a controller
+    "python_control_ratio": 1000.0,  # and 1000x faster than python-control
+    "batch_steps_per_s": 10e6,
+    "warm_start_s": 3.0,
+    "cold_start_s": 20.0,
+}
+KP, KD = 8.0, 8.0  # the PD law of the MuJoCo and python-control loops (the paper's gains)
+
+
+def _median_time(fn, repeat: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def _scenario():
+    from .io.config import load_config
+
+    # the robust preset: the full adaptive law (sat, projection, forgetting) at 1 ms, with noise
+    return load_config(preset="robust", overrides=["simulation.iterations=1"])
+
+
+def bench_trial(repeat: int = 200) -> dict:
+    """One compiled trial (kernel only) and one trial of a session (with metrics and learning)."""
+    from .simulation.kernel import run_trial
+    from .simulation.session import Member, TrialLog, simulate
+
+    cfg = _scenario()
+    mem = Member(cfg)
+    plant, nq, nqd, td, nf = mem.trial_inputs(1)
+    log = TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
+    args = (plant, mem.sensors, mem.ctrl, mem.dt, 1, mem.x0, mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol,
+            nq, nqd, nf, mem.u_ff, mem.theta_prev, cfg.simulation.max_error, *log.buffers())
+    trial = _median_time(lambda: run_trial(*args), repeat)
+    from .io.config import load_config
+
+    cfg20 = load_config(preset="robust", overrides=["simulation.iterations=20", "simulation.keep_trials='none'"])
+    session = _median_time(lambda: simulate(cfg20), 5, warmup=1) / 20
+    return {"trial_ms": trial * 1e3, "session_trial_ms": session * 1e3, "steps": mem.n - 1}
+
+
+def bench_mujoco(repeat: int = 200) -> dict:
+    """MuJoCo on the same arm (RK4, 1 ms): ``mujoco.rollout`` open loop, and a PD loop from Python."""
+    import mujoco
+    from mujoco import rollout
+
+    from .models.oracles import mujoco_model
+    from .trajectories import paper_sinusoid, time_grid
+
+    cfg = _scenario()
+    arm = cfg.arm_model()
+    model, data = mujoco_model(arm, timestep=1e-3, integrator="RK4", actuated=True)
+    traj = paper_sinusoid(time_grid(1.0, 1e-3))
+    nstep = traj.n_samples - 1
+    data.qpos[:] = traj.q[0]
+    data.qvel[:] = traj.qd[0]
+    mujoco.mj_forward(model, data)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state0 = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, state0, spec)
+    ctrl0 = np.zeros((1, nstep, model.nu))
+    out_state = np.empty((1, nstep, state0.size))
+    out_sens = np.empty((1, nstep, 0))
+
+    def roll():
+        rollout.rollout([model], [data], state0[None], ctrl0, nstep=nstep, state=out_state, sensordata=out_sens,
+                        skip_checks=True)
+
+    rollout_s = _median_time(roll, repeat)
+
+    qd_des, vd_des = traj.q, traj.qd
+
+    def pd_loop():
+        mujoco.mj_setState(model, data, state0, spec)
+        for i in range(nstep):
+            data.ctrl[:] = KP * (qd_des[i] - data.qpos) + KD * (vd_des[i] - data.qvel)
+            mujoco.mj_step(model, data)
+
+    pd_s = _median_time(pd_loop, max(10, repeat // 10))
+    return {"mujoco_rollout_ms": rollout_s * 1e3, "mujoco_pd_ms": pd_s * 1e3, "mujoco": mujoco.__version__}
+
+
+def bench_python_control(repeat: int = 3) -> dict:
+    """The same PD closed loop as a python-control ``nlsys``, ``input_output_response`` with max_step 1 ms."""
+    import control as ct
+
+    from .trajectories import paper_sinusoid, time_grid
+
+    cfg = _scenario()
+    arm = cfg.arm_model()
+    w = 2 * math.pi
+
+    def update(t, x, u, params):
+        q, qd = x[:2], x[2:]
+        q_des = np.array([math.sin(w * t), math.cos(w * t)])
+        v_des = np.array([w * math.cos(w * t), -w * math.sin(w * t)])
+        tau = KP * (q_des - q) + KD * (v_des - qd)
+        return np.concatenate([qd, arm.forward_dynamics(q, qd, tau)])
+
+    sys_cl = ct.nlsys(update, None, inputs=0, outputs=4, states=4, name="arm_pd")
+    t = time_grid(1.0, 1e-3)
+    traj = paper_sinusoid(t)
+    x0 = np.concatenate([traj.q[0], traj.qd[0]])
+
+    def run():
+        ct.input_output_response(sys_cl, t, 0, x0, solve_ivp_kwargs={"max_step": 1e-3})
+
+    return {"python_control_ms": _median_time(run, repeat, warmup=1) * 1e3, "python_control": ct.__version__}
+
+
+def bench_batch(members: int = 1000, trials: int = 5) -> dict:
+    """``simulate_batch`` of ``members`` sessions (different noise and patient seeds and arm masses)."""
+    from .io.config import load_config
+    from .simulation import batch as batch_mod
+
+    def configs(n):
+        return [load_config(preset="robust", overrides=[f"simulation.iterations={trials}", f"noise.seed={s}",
+                                                        f"arm.masses=[{1.0 + 0.2 * (s % 7) / 7},1.0]"])
+                for s in range(n)]
+
+    batch_mod.simulate_batch(configs(4))  # compile
+    cfgs = configs(members)
+    kernel_time = [0.0]
+    run_trials = batch_mod.run_trials
+
+    def timed(*a):
+        t0 = time.perf_counter()
+        run_trials(*a)
+        kernel_time[0] += time.perf_counter() - t0
+
+    batch_mod.run_trials = timed
+    try:
+        t0 = time.perf_counter()
+        result = batch_mod.simulate_batch(cfgs)
+        total = time.perf_counter() - t0
+    finally:
+        batch_mod.run_trials = run_trials
+    import numba
+
+    return {"batch_steps_per_s": result.control_steps / total, "batch_kernel_steps_per_s": result.control_steps / kernel_time[0],
+            "batch_members": members, "batch_trials": trials, "batch_seconds": total, "threads": numba.get_num_threads()}
+
+
+def bench_start() -> dict:
+    """``rehab-ilc simulate --preset paper`` end to end in a fresh process: JIT cache empty, then warm."""
+    exe = [sys.executable, "-m", "rehab_ilc.cli", "simulate", "--preset", "paper", "--quiet"]
+    with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as out:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        times = []
+        for _ in range(3):  # cold, then warm twice (the median of the warm runs is reported)
+            t0 = time.perf_counter()
+            subprocess.run(exe + ["--out", out], env=env, check=True, capture_output=True)
+            times.append(time.perf_counter() - t0)
+    return {"cold_start_s": times[0], "warm_start_s": float(np.median(times[1:]))}
+
+
+def run_all(quick: bool = False) -> dict:
+    res = {}
+    res.update(bench_trial(50 if quick else 200))
+    res.update(bench_mujoco(50 if quick else 200))
+    res.update(bench_python_control(1 if quick else 3))
+    res.update(bench_batch(100 if quick else 1000))
+    res.update(bench_start())
+    res["rollout_ratio"] = res["mujoco_rollout_ms"] / res["trial_ms"]
+    res["mujoco_pd_ratio"] = res["mujoco_pd_ms"] / res["trial_ms"]
+    res["python_control_ratio"] = res["python_control_ms"] / res["trial_ms"]
+    res["date"] = time.strftime("%Y-%m-%d")
+    res["machine"] = f"{os.cpu_count()} cores, {platform_name()}"
+    return res
+
+
+def platform_name() -> str:
+    import platform
+
+    return f"{platform.processor() or platform.machine()}, Python {platform.python_version()}"
+
+
+def report(res: dict) -> str:
+    lines = [
+        f"scenario: paper arm, 1 s trial, 1 ms control period, RK4 ({res['steps']} steps); {res['machine']}",
+        f"  rehab_ilc trial (full adaptive ILC, compiled)   {res['trial_ms']:9.3f} ms",
+        f"  rehab_ilc trial inside a session (+ learning)   {res['session_trial_ms']:9.3f} ms",
+        f"  MuJoCo rollout, no controller                   {res['mujoco_rollout_ms']:9.3f} ms  "
+        f"-> trial is {res['rollout_ratio']:.1f}x faster (target >= {TARGETS['rollout_ratio']:.0f}x)",
+        f"  MuJoCo stepped from Python with a PD law        {res['mujoco_pd_ms']:9.3f} ms  -> {res['mujoco_pd_ratio']:.1f}x",
+        f"  python-control nlsys + input_output_response    {res['python_control_ms']:9.1f} ms  "
+        f"-> {res['python_control_ratio']:.0f}x (target >= {TARGETS['python_control_ratio']:.0f}x)",
+        f"  batch, {res['batch_members']} sessions x {res['batch_trials']} trials, {res['threads']} threads: "
+        f"{res['batch_steps_per_s'] / 1e6:.2f} M steps/s end to end, {res['batch_kernel_steps_per_s'] / 1e6:.2f} M in the "
+        f"kernel (target >= {TARGETS['batch_steps_per_s'] / 1e6:.0f} M)",
+        f"  rehab-ilc simulate --preset paper: cold {res['cold_start_s']:.2f} s (target < {TARGETS['cold_start_s']:.0f}), "
+        f"warm {res['warm_start_s']:.2f} s (target < {TARGETS['warm_start_s']:.0f})",
+    ]
+    return "\n".join(lines)
+
+
+def main(as_json: bool = False, quick: bool = False) -> dict:
+    res = run_all(quick)
+    if as_json:
+        keys = ("trial_ms", "mujoco_rollout_ms", "mujoco_pd_ms", "python_control_ms", "batch_steps_per_s",
+                "cold_start_s", "warm_start_s")
+        print(json.dumps({**{k: res[k] for k in keys}, **{k: v for k, v in res.items() if k not in keys}}, indent=2))
+    else:
+        print(report(res))
+    return res

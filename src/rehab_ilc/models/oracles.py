@@ -1,0 +1,60 @@
+"""The arm in code nobody here wrote, for oracle tests and benchmarks: MuJoCo and Pinocchio.
+
+Both are optional dependencies (``pip install ".[test]"`` or ``".[bench]"``): imported only
+when these functions are called.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def mujoco_xml(arm, timestep: float = 1e-3, integrator: str = "RK4", actuated: bool = False) -> str:
+    """MJCF of the 2-link arm: hinges about z, inertia ``I`` about the centre of mass, gravity -y.
+
+    ``actuated`` adds one motor per joint (gear 1, unlimited) so that ``ctrl`` is the joint torque.
+    """
+    (m1, m2), (l1, l2), (lc1, lc2), (i1, i2) = arm.masses, arm.lengths, arm.com, arm.inertias
+    motors = ""
+    if actuated:
+        motors = '<actuator><motor joint="j1" gear="1"/><motor joint="j2" gear="1"/></actuator>'
+    return f"""
+    <mujoco>
+      <option gravity="0 {-arm.gravity} 0" timestep="{timestep}" integrator="{integrator}">
+        <flag contact="disable"/>
+      </option>
+      <worldbody>
+        <body name="link1">
+          <joint name="j1" type="hinge" axis="0 0 1"/>
+          <inertial pos="{lc1} 0 0" mass="{m1}" diaginertia="{i1} {i1} {i1}"/>
+          <body name="link2" pos="{l1} 0 0">
+            <joint name="j2" type="hinge" axis="0 0 1"/>
+            <inertial pos="{lc2} 0 0" mass="{m2}" diaginertia="{i2} {i2} {i2}"/>
+            <site name="tip" pos="{l2} 0 0"/>
+          </body>
+        </body>
+      </worldbody>
+      {motors}
+    </mujoco>"""
+
+
+def mujoco_model(arm, **kwargs):
+    """(MjModel, MjData) of the arm."""
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_string(mujoco_xml(arm, **kwargs))
+    return model, mujoco.MjData(model)
+
+
+def pinocchio_model(arm):
+    """(Model, Data) of the arm in Pinocchio: two revolute-z joints."""
+    import pinocchio as pin
+
+    (m1, m2), (l1, _), (lc1, lc2), (i1, i2) = arm.masses, arm.lengths, arm.com, arm.inertias
+    model = pin.Model()
+    model.gravity.linear = np.array([0.0, -arm.gravity, 0.0])
+    j1 = model.addJoint(0, pin.JointModelRZ(), pin.SE3.Identity(), "j1")
+    model.appendBodyToJoint(j1, pin.Inertia(m1, np.array([lc1, 0, 0]), np.eye(3) * i1), pin.SE3.Identity())
+    j2 = model.addJoint(j1, pin.JointModelRZ(), pin.SE3(np.eye(3), np.array([l1, 0, 0])), "j2")
+    model.appendBodyToJoint(j2, pin.Inertia(m2, np.array([lc2, 0, 0]), np.eye(3) * i2), pin.SE3.Identity())
+    return model, model.createData()
