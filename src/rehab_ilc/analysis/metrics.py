@@ -42,9 +42,17 @@ def reference_theta(arm, trajectory, regressor: str, gamma: np.ndarray, tau_repe
     regressor_series(code, trajectory.q, trajectory.qd, psi)
     phi = np.concatenate([psi, np.zeros((n, 2, 1))], axis=2)
     tau_star = reference_torque(arm, trajectory, tau_repeating)
-    a = np.einsum("tia,ab,tjb->tij", phi, gamma, phi)
-    lam = np.einsum("tij,tj->ti", np.linalg.pinv(a), tau_star)
-    return np.einsum("ab,tjb,tj->ta", gamma, phi, lam)
+    a = phi @ gamma @ phi.transpose(0, 2, 1)  # (n, 2, 2), symmetric
+    det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
+    ok = np.abs(det) > 1e-12 * np.maximum(np.abs(a).max(axis=(1, 2)) ** 2, 1e-300)
+    inv = np.empty_like(a)
+    inv[:, 0, 0], inv[:, 1, 1] = a[:, 1, 1], a[:, 0, 0]
+    inv[:, 0, 1], inv[:, 1, 0] = -a[:, 0, 1], -a[:, 1, 0]
+    inv[ok] /= det[ok, None, None]
+    if not ok.all():  # singular samples (a regressor without columns there): the pseudo-inverse
+        inv[~ok] = np.linalg.pinv(a[~ok])
+    lam = (inv @ tau_star[:, :, None])[:, :, 0]
+    return (gamma @ (phi.transpose(0, 2, 1) @ lam[:, :, None]))[:, :, 0]
 
 
 def composite_energy(arm, kp, q_end, e_end, ed_end, theta=None, theta_ref=None, gamma=None, dt=None) -> float:
@@ -53,7 +61,7 @@ def composite_energy(arm, kp, q_end, e_end, ed_end, theta=None, theta_ref=None, 
     w = 0.5 * ed_end @ M @ ed_end + 0.5 * e_end @ (np.asarray(kp) * e_end)
     if theta is not None:
         err = theta_ref - theta
-        quad = np.einsum("ta,ab,tb->t", err, np.linalg.inv(gamma), err)
+        quad = ((err @ np.linalg.inv(gamma)) * err).sum(axis=1)
         w += 0.5 * float(np.trapezoid(quad, dx=dt))
     return float(w)
 

@@ -47,7 +47,9 @@ class ZeroPhaseLowPass:
     edges: str = "gust"
 
 
-    def __call__(self, x: np.ndarray) -> np.ndarray:
+    def __call__(self, x: np.ndarray, axis: int = 0) -> np.ndarray:
+        """Filter ``x`` along its time ``axis``; every other axis is filtered independently
+        (a batch stacks its members on one), with the same result as one by one."""
         if self.cutoff_hz is None:
             return x
         from scipy.signal import filtfilt
@@ -59,14 +61,17 @@ class ZeroPhaseLowPass:
                 f"got {self.cutoff_hz}"
             )
         b, a = _butter(self.order, self.cutoff_hz / nyquist)
+        # filter along a contiguous last axis: the fastest layout for lfilter
+        xt = np.ascontiguousarray(np.moveaxis(x, axis, -1))
         if self.edges == "periodic":
             # samples 0..N cover one period: x[N] repeats x[0]
-            n = x.shape[0] - 1
-            y = filtfilt(b, a, np.concatenate([x[:n], x[:n], x[:n]], axis=0), axis=0, padtype=None)
-            return y[n:2 * n + 1]
-        if self.edges == "gust":
-            return filtfilt(b, a, x, axis=0, method="gust")
-        return filtfilt(b, a, x, axis=0)
+            n = xt.shape[-1] - 1
+            y = filtfilt(b, a, np.concatenate([xt[..., :n]] * 3, axis=-1), axis=-1, padtype=None)[..., n:2 * n + 1]
+        elif self.edges == "gust":
+            y = filtfilt(b, a, xt, axis=-1, method="gust")
+        else:
+            y = filtfilt(b, a, xt, axis=-1)
+        return np.moveaxis(y, -1, axis)
 
 
 def cumulative_integral(e: np.ndarray, dt: float) -> np.ndarray:
@@ -74,14 +79,12 @@ def cumulative_integral(e: np.ndarray, dt: float) -> np.ndarray:
     return np.cumsum(e, axis=0) * dt
 
 
-def pid_ilc_update(u, e, ed, dt, l_p, l_i, l_d, lookahead: bool, q_filter: ZeroPhaseLowPass):
-    """PID-type ILC update: the feedforward ``u_{k+1}`` (N+1, 2) from trial k's measured errors."""
+def pid_ilc_update(u, e, ed, dt, l_p, l_i, l_d, lookahead: bool, q_filter: ZeroPhaseLowPass | None):
+    """PID-type ILC update: the feedforward ``u_{k+1}`` (N+1, 2) from trial k's measured errors.
+
+    ``q_filter=None`` returns the update before the Q-filter (a batch filters its members together).
+    """
     de = np.asarray(l_p) * e + np.asarray(l_i) * cumulative_integral(e, dt) + np.asarray(l_d) * ed
     if lookahead:
         de = np.concatenate([de[1:], de[-1:]], axis=0)
-    return q_filter(u + de)
-
-
-def theta_update(theta, q_filter: ZeroPhaseLowPass):
-    """Between-trial step of adaptive ILC: theta_k through the Q-filter (identity when off)."""
-    return q_filter(theta)
+    return u + de if q_filter is None else q_filter(u + de)

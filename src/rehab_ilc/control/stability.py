@@ -107,7 +107,7 @@ def derivative_gain_series(ctrl_cfg, trajectory) -> np.ndarray:
     best, worst = None, -1.0
     for signs in ((1.0, 1.0), (1.0, -1.0)):
         phi = np.concatenate([psi, np.broadcast_to(np.array(signs)[None, :, None], (psi.shape[0], 2, 1))], axis=2)
-        gain = np.einsum("tia,ab,tjb->tij", phi, gamma, phi)
+        gain = phi @ gamma @ phi.transpose(0, 2, 1)
         top = float(np.max(np.linalg.eigvalsh(gain)[:, -1]))
         if top > worst:
             best, worst = gain, top

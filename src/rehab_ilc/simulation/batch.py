@@ -18,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from .kernel import run_trials
+from .kernel import ERROR_BOUND, FORCE_STOP, NONFINITE_STATE, NONFINITE_TORQUE, run_trials
 from .session import Member, SessionResult, TrialLog
 
 
@@ -37,6 +37,15 @@ class BatchResult:
             it = (its[-1] if its else None) if k == -1 else next((i for i in its if i["k"] == k), None)
             rows.append(np.full(2, np.nan) if it is None else np.asarray(it[name], float))
         return np.array(rows)
+
+
+# what run_trial has written in the row of a stop, by status (the rest of that row is blank)
+_WRITTEN_AT_STOP = {
+    NONFINITE_STATE: ("x",),
+    ERROR_BOUND: ("x",),
+    FORCE_STOP: ("x", "force", "force_meas"),
+    NONFINITE_TORQUE: ("x", "force", "force_meas", "q_meas", "qd_meas", "theta", "yielded", "e_meas", "ed_meas"),
+}
 
 
 def _same(configs, path: str):
@@ -97,20 +106,31 @@ def _run_chunk(members) -> int:
         noise_q, noise_qd, tau_d, noise_f = (np.ascontiguousarray(np.stack([inp[j] for inp in inputs])) for j in (1, 2, 3, 4))
         u_ff = stack("u_ff")
         theta_prev = stack("theta_prev")
-        for arr in out.values():
-            arr.fill(np.nan)
-        out["yielded"].fill(0.0)
         run_trials(plants, sensors, ctrls, active, dt, substeps, x0, q_des, qd_des, f_des, tau_d, tau_vol,
                    noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error,
                    *(out[name] for name in TrialLog._BUFFERS), status)
         for b, mem in enumerate(members):
             if not active[b]:
                 continue
+            if status[b, 0] != 0:  # a stopped trial: blank what the kernel did not write this time
+                i_stop = status[b, 1]
+                for name in TrialLog._BUFFERS:
+                    first = i_stop if name not in _WRITTEN_AT_STOP.get(int(status[b, 0]), ()) else i_stop + 1
+                    out[name][b, first:] = 0.0 if name == "yielded" else np.nan
             log = TrialLog(**{name: out[name][b] for name in TrialLog._BUFFERS}, u_ff=u_ff[b],
                            stiffness_factor=float(mem.factors[k - 1]), k=k)
             st, i_stop, j_stop = (int(v) for v in status[b])
             steps += i_stop + 1
-            mem.finish_trial(k, log, st, i_stop, j_stop)
+            mem.finish_trial(k, log, st, i_stop, j_stop, defer_filter=True)
+        # the Q-filter for all members that share it, in one call (the same numbers as one by one)
+        groups: dict = {}
+        for mem in members:
+            if mem.pending is not None:
+                groups.setdefault(mem.q_filter, []).append(mem)
+        for q_filter, group in groups.items():
+            filtered = q_filter(np.stack([mem.pending for mem in group]), axis=1)
+            for mem, f in zip(group, filtered):
+                mem.learn(f)
     return steps
 
 

@@ -294,7 +294,8 @@ def run_trials(plants, sensors, ctrls, active, dt, substeps, x0, q_des, qd_des, 
     ``ctrls`` are typed lists); members with ``active[b] = False`` are skipped. ``status``
     (B, 3) receives each member's ``(status, i, joint)``.
     """
-    for b in prange(len(plants)):
+    for ub in prange(len(plants)):
+        b = np.int64(ub)  # prange counts unsigned; typed lists index signed
         if not active[b]:
             continue
         st, i, j = run_trial(plants[b], sensors[b], ctrls[b], dt, substeps[b], x0[b], q_des[b], qd_des[b], f_des[b],

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..analysis.metrics import composite_energy, interaction_metrics, non_increasing, reference_theta, trial_metrics
 from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParams, n_theta, theta_update_between_trials
-from ..control.learning import ZeroPhaseLowPass, pid_ilc_update, theta_update
+from ..control.learning import ZeroPhaseLowPass, pid_ilc_update
 from ..control.stability import check_stability
 from ..models.actuator import ACTUATOR_CODES, MUSCLE_CODES, N_ACTUATOR_PARAMS, tondu_lopez_gain
 from ..models.arm import TwoLinkArm
@@ -244,6 +244,39 @@ def keep_trial(keep, k: int, iterations: int) -> bool:
     return keep != "ends" and k % int(keep) == 0
 
 
+# Many sessions of a batch share their arm, exercise and gains (they differ in seed or
+# patient): the check and the reference theta depend on those alone, so they are computed
+# once per distinct set. Keyed on the validated config's sections that enter them.
+_SETUP_CACHE: dict = {}
+
+
+def _setup_key(cfg, *sections) -> str:
+    import json
+
+    d = cfg.to_dict()
+    return json.dumps({s: d[s] for s in sections}, sort_keys=True)
+
+
+def _cached(kind: str, key: str, make):
+    hit = _SETUP_CACHE.get((kind, key))
+    if hit is None:
+        if len(_SETUP_CACHE) > 256:
+            _SETUP_CACHE.clear()
+        hit = _SETUP_CACHE[(kind, key)] = make()
+    return hit
+
+
+def _cached_stability(cfg, traj, arm):
+    key = _setup_key(cfg, "arm", "trajectory", "controller", "simulation", "actuator", "patient")
+    return _cached("stability", key, lambda: check_stability(cfg, traj, arm))
+
+
+def _cached_theta_ref(cfg, arm, traj, gamma, tau_rep):
+    key = _setup_key(cfg, "arm", "trajectory", "controller", "simulation", "disturbance")
+    ref = _cached("theta_ref", key, lambda: reference_theta(arm, traj, cfg.controller.regressor, gamma, tau_rep))
+    return ref
+
+
 class Member:
     """One session's setup, trial inputs and between-trial step: what :func:`simulate` and
     :func:`rehab_ilc.simulation.batch.simulate_batch` share, so that both give the same numbers."""
@@ -261,7 +294,7 @@ class Member:
                 "controller.q_filter_edges: \"periodic\" needs a trajectory that ends where it starts "
                 f"(q_d(0) = {traj.q[0].tolist()}, q_d(T) = {traj.q[-1].tolist()}); use \"gust\""
             )
-        self.report = check_stability(cfg, traj, self.arm)
+        self.report = _cached_stability(cfg, traj, self.arm)
         self.ctrl = controller_params(cfg)
         self.sensors = sensor_params(cfg)
         c = cfg.controller
@@ -279,7 +312,7 @@ class Member:
         self.has_theta = c.kind in ("ailc", "combined")
         self.shift = int(round(c.learning_shift / dt))
         self.gamma = c.gamma_matrix(m)
-        self.theta_ref = reference_theta(self.arm, traj, c.regressor, self.gamma, self.tau_rep) if self.has_theta else None
+        self.theta_ref = _cached_theta_ref(cfg, self.arm, traj, self.gamma, self.tau_rep) if self.has_theta else None
         x0 = np.zeros(N_STATE)
         x0[0:2] = traj.q[0] + np.asarray(sim.initial_error)
         x0[2:4] = traj.qd[0] + np.asarray(sim.initial_velocity_error)
@@ -307,11 +340,13 @@ class Member:
         return plant, noise_q, noise_qd, tau_d, noise_f
 
     def finish_trial(self, k: int, log: TrialLog, status: int, i_stop: int, j_stop: int,
-                     owned: bool = False) -> dict | None:
+                     owned: bool = False, defer_filter: bool = False) -> dict | None:
         """Metrics, events and the learning step after trial ``k``; None (and ``done``) if it diverged.
 
         The result keeps ``log`` only when ``simulation.keep_trials`` keeps trial ``k`` (or the
         trial diverged): as it is if ``owned``, else a copy (``log`` may view reused buffers).
+        With ``defer_filter`` the learned update waits in ``pending`` for the Q-filter, which
+        the caller applies with :meth:`learn` (a batch filters its members together).
         """
         cfg, traj, ctrl, c, dt = self.cfg, self.traj, self.ctrl, self.cfg.controller, self.dt
         result = self.result
@@ -371,8 +406,8 @@ class Member:
         if cut:
             return metrics
         if c.kind == "pid_ilc":
-            self.u_ff = pid_ilc_update(self.u_ff, log.e_meas, log.ed_meas, dt, c.l_p, c.l_i, c.l_d, c.lookahead,
-                                       self.q_filter)
+            self.pending = pid_ilc_update(self.u_ff, log.e_meas, log.ed_meas, dt, c.l_p, c.l_i, c.l_d, c.lookahead,
+                                          None)
         elif self.has_theta:
             learned = log.theta
             if not ctrl.update_in_trial:
@@ -382,8 +417,21 @@ class Member:
                 else:
                     q_psi, qd_psi = log.q_meas, log.qd_meas
                 theta_update_between_trials(ctrl, q_psi, qd_psi, log.ed_meas, log.theta, self.shift, learned)
-            self.theta_prev = np.ascontiguousarray(theta_update(learned, self.q_filter))
+            self.pending = learned
+        if not defer_filter:
+            self.learn(self.q_filter(self.pending) if self.pending is not None else None)
         return metrics
+
+    pending = None
+
+    def learn(self, filtered) -> None:
+        """Take the Q-filtered update as what the next trial applies (u_ff or theta_{k-1})."""
+        if filtered is not None:
+            if self.cfg.controller.kind == "pid_ilc":
+                self.u_ff = filtered
+            else:
+                self.theta_prev = np.ascontiguousarray(filtered)
+        self.pending = None
 
 
 def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) -> SessionResult:
