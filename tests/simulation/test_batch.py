@@ -9,7 +9,7 @@ from rehab_ilc.simulation.session import simulate
 
 
 def configs():
-    base = ["simulation.iterations=6", "simulation.dt=1e-3"]
+    base = ["simulation.iterations=6", "simulation.dt=1e-3", "simulation.keep_trials='all'"]
     return [
         load_config(preset="robust", overrides=base + ["noise.seed=3"]),
         load_config(preset="robust", overrides=base + ["arm.masses=[1.3,0.8]", "controller.kp=[10,9]"]),
