@@ -203,7 +203,7 @@ def test_paper_energy_parts(paper):
 @pytest.mark.parametrize("keep, logged", [("ends", [1, 40]), (10, [1, 10, 20, 30, 40]), ("none", [])])
 def test_keep_trials_keeps_logs_only_where_asked_and_metrics_everywhere(keep, logged):
     over = ["simulation.iterations=40"]
-    full = simulate(load_config(preset="robust", overrides=over))
+    full = simulate(load_config(preset="robust", overrides=over + ["simulation.keep_trials='all'"]))
     some = simulate(load_config(preset="robust", overrides=over + [f"simulation.keep_trials={keep!r}" if isinstance(keep, str) else f"simulation.keep_trials={keep}"]))
     assert [t.k for t in some.trials] == logged
     assert some.iterations == full.iterations
