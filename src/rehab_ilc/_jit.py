@@ -15,10 +15,20 @@ from numba import njit
 
 kernel = njit(cache=True)
 
-try:  # _nrt is a numba target option; keep working (with reference counting) if it goes away
-    njit(_nrt=False)(lambda x: x)(1.0)
+
+def _has_nrt_option() -> bool:
+    # _nrt is a numba target option; keep working (with reference counting) if it goes away
+    try:
+        from numba.core.cpu import CPUTargetOptions
+
+        return hasattr(CPUTargetOptions, "_nrt")
+    except ImportError:  # pragma: no cover
+        return False
+
+
+if _has_nrt_option():
     leaf = njit(cache=True, _nrt=False)
     leaf_inline = njit(cache=True, _nrt=False, inline="always")
-except Exception:  # pragma: no cover
+else:  # pragma: no cover
     leaf = kernel
     leaf_inline = njit(cache=True, inline="always")

@@ -29,6 +29,28 @@ def _plt():
     return plt
 
 
+def _envelope(t, y, max_points: int = 3000):
+    """At most ``max_points`` points with the same look: per bin its min and max, so that
+    chattering at the control rate stays visible (plain striding would alias it away)."""
+    n = len(t)
+    if n <= max_points:
+        return t, y
+    bins = max_points // 2
+    edges = np.linspace(0, n, bins + 1).astype(int)
+    tt, yy = [], []
+    for a, b in zip(edges[:-1], edges[1:]):
+        seg = y[a:b]
+        i_min, i_max = a + int(np.argmin(seg)), a + int(np.argmax(seg))
+        for i in sorted((i_min, i_max)):
+            tt.append(t[i])
+            yy.append(y[i])
+    return np.array(tt), np.array(yy)
+
+
+def _line(ax, t, y, *args, **kwargs):
+    ax.plot(*_envelope(t, y), *args, **kwargs)
+
+
 def _per_trial(iterations, key):
     return np.array([it["k"] for it in iterations]), np.array([it[key] for it in iterations])
 
@@ -43,16 +65,16 @@ def session_figures(result, out_dir) -> list[Path]:
     if not done:
         return paths
     first, last = done[0], done[-1]
-    k_last = len(done)
+    k_first, k_last = first.k, last.k
 
     fig, ax = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
     for j in range(2):
-        ax[0, j].plot(t, np.degrees(traj.q[:, j]), "k-", label="desired")
-        ax[0, j].plot(t, np.degrees(last.q[:, j]), "r:", lw=2, label=f"actual, trial {k_last}")
+        _line(ax[0, j], t, np.degrees(traj.q[:, j]), "k-", label="desired")
+        _line(ax[0, j], t, np.degrees(last.q[:, j]), "r:", lw=2, label=f"actual, trial {k_last}")
         ax[0, j].set_title(JOINT_NAMES[j])
         ax[0, j].set_ylabel("angle (deg)")
-        ax[1, j].plot(t, np.degrees(traj.q[:, j] - first.q[:, j]), color="0.7", label="trial 1")
-        ax[1, j].plot(t, np.degrees(traj.q[:, j] - last.q[:, j]), "r-", label=f"trial {k_last}")
+        _line(ax[1, j], t, np.degrees(traj.q[:, j] - first.q[:, j]), color="0.7", label=f"trial {k_first}")
+        _line(ax[1, j], t, np.degrees(traj.q[:, j] - last.q[:, j]), "r-", label=f"trial {k_last}")
         ax[1, j].set_ylabel("angle error (deg)")
         ax[1, j].set_xlabel("time (s)")
         ax[0, j].legend(loc="upper right", fontsize=8)
@@ -72,8 +94,9 @@ def session_figures(result, out_dir) -> list[Path]:
                 _, mx = _per_trial(result.iterations, key_max)
                 ax[j].semilogy(k, np.degrees(mx[:, j]), mk[0], label="max |e|")
             else:
-                mx_v = [np.max(np.abs(traj.qd[:, j] - tr.qd[:, j])) for tr in done]
-                ax[j].semilogy(k, np.degrees(mx_v), mk[0], label="max |e'|")
+                kept = [tr for tr in done]
+                mx_v = [np.max(np.abs(traj.qd[:, j] - tr.qd[:, j])) for tr in kept]
+                ax[j].semilogy([tr.k for tr in kept], np.degrees(mx_v), mk[0], label="max |e'| (kept trials)")
             ax[j].semilogy(k, np.degrees(rms[:, j]), mk[1], label="RMS")
             ax[j].set_title(JOINT_NAMES[j])
             ax[j].set_xlabel("trial k")
@@ -85,8 +108,8 @@ def session_figures(result, out_dir) -> list[Path]:
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
     for j in range(2):
-        ax[j].plot(t, np.degrees(traj.qd[:, j] - first.qd[:, j]), color="0.7", label="trial 1")
-        ax[j].plot(t, np.degrees(traj.qd[:, j] - last.qd[:, j]), "b-", label=f"trial {k_last}")
+        _line(ax[j], t, np.degrees(traj.qd[:, j] - first.qd[:, j]), color="0.7", label=f"trial {k_first}")
+        _line(ax[j], t, np.degrees(traj.qd[:, j] - last.qd[:, j]), "b-", label=f"trial {k_last}")
         ax[j].set_title(JOINT_NAMES[j])
         ax[j].set_xlabel("time (s)")
         ax[j].set_ylabel("velocity error (deg/s)")
@@ -106,7 +129,8 @@ def session_figures(result, out_dir) -> list[Path]:
 
 
 def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
+    # fixed margins: tight_layout measured every tick label and took half the time of a run
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.12, top=0.86, wspace=0.28, hspace=0.3)
     fig.savefig(path, dpi=110)
     import matplotlib.pyplot as plt
 
@@ -160,8 +184,8 @@ def interaction_figures(result, out_dir) -> list[Path]:
     fig, ax = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
     limit = result.config.safety.max_contact_force
     for a, name in enumerate("XY"):
-        ax[a].plot(t, first.force[:, a], color="0.7", label="trial 1")
-        ax[a].plot(t, last.force[:, a], "b-", label=f"trial {len(done)}")
+        _line(ax[a], t, first.force[:, a], color="0.7", label=f"trial {first.k}")
+        _line(ax[a], t, last.force[:, a], "b-", label=f"trial {last.k}")
         ax[a].axhline(limit, color="r", ls=":", lw=1, label="force limit")
         ax[a].axhline(-limit, color="r", ls=":", lw=1)
         ax[a].set_title(f"contact force along axis-{name}")
@@ -197,9 +221,9 @@ def interaction_figures(result, out_dir) -> list[Path]:
         names = ("flexor", "extensor")
         for j in range(2):
             for s in range(2):
-                ax[j].plot(t, last.pressure[:, 2 * j + s], label=f"{names[s]} (state)")
-                ax[j].plot(t, last.pressure_cmd[:, 2 * j + s], ls=":", label=f"{names[s]} (command)")
-            ax[j].set_title(f"{JOINT_NAMES[j]}, trial {len(done)}")
+                _line(ax[j], t, last.pressure[:, 2 * j + s], label=f"{names[s]} (state)")
+                _line(ax[j], t, last.pressure_cmd[:, 2 * j + s], ls=":", label=f"{names[s]} (command)")
+            ax[j].set_title(f"{JOINT_NAMES[j]}, trial {last.k}")
             ax[j].set_xlabel("time (s)")
             ax[j].set_ylabel("pressure (bar)")
             ax[j].legend(fontsize=7)
