@@ -1,0 +1,106 @@
+"""What one control period costs, piece by piece (ns), on the robust preset's scenario:
+the arm's forward dynamics, the plant derivative, one RK4 step (4 derivatives), the control
+law, and a libm cosine for scale. Run: ``python benchmarks/pieces.py``."""
+
+import math
+import time
+
+import numpy as np
+from numba import njit
+
+from rehab_ilc.control.laws import control_step
+from rehab_ilc.io.config import load_config
+from rehab_ilc.models.arm import forward_dynamics
+from rehab_ilc.simulation import session as S
+from rehab_ilc.simulation.kernel import N_STATE, _rk4_step, plant_derivative
+
+
+@njit
+def _cos(n):
+    s = 0.0
+    for i in range(n):
+        s += math.cos(i * 1e-6)
+    return s
+
+
+@njit
+def _fd(p, n):
+    s = 0.0
+    for i in range(n):
+        a, b = forward_dynamics(p, 0.1 + i * 1e-9, 0.5, 0.3, -0.2, 1.0, 2.0)
+        s += a
+    return s
+
+
+@njit
+def _deriv(plant, n):
+    x = np.zeros(N_STATE)
+    x[1] = 0.5
+    u = np.array([1.0, 2.0, 0.0, 0.0])
+    k = np.empty((4, N_STATE))
+    f = np.zeros(2)
+    s = 0.0
+    for i in range(n):
+        x[0] = 0.1 + i * 1e-9
+        plant_derivative(plant, x, u, 0.0, 0.0, 0.0, 0.0, k, 1, f)
+        s += k[1, 2]
+    return s
+
+
+@njit
+def _rk4(plant, n):
+    x = np.zeros(N_STATE)
+    x[1] = 0.5
+    u = np.array([1.0, 2.0, 0.0, 0.0])
+    k = np.empty((4, N_STATE))
+    xt = x.copy()
+    f = np.zeros(2)
+    for _ in range(n):
+        _rk4_step(plant, x, u, 0.0, 0.0, 0.0, 0.0, 1e-6, k, xt, f)
+    return x[0]
+
+
+@njit
+def _ctrl(ctrl, n):
+    qd_ = np.array([[0.1, 0.5]])
+    v = np.array([[0.2, 0.3]])
+    qm = np.array([0.1, 0.49])
+    vm = np.array([0.21, 0.3])
+    fm = np.zeros(2)
+    fd = np.zeros((1, 2))
+    st = np.zeros(7)
+    u = np.zeros((1, 2))
+    th_p = np.ones((1, 5))
+    th = np.zeros((1, 5))
+    phi = np.zeros((2, 5))
+    e, ed, tau = np.zeros(2), np.zeros(2), np.zeros(2)
+    s = 0.0
+    for i in range(n):
+        qm[0] = 0.1 + i * 1e-9
+        control_step(ctrl, 1e-3, 0, qd_, v, qm, vm, fm, fd, st, u, th_p, th, phi, e, ed, tau)
+        s += tau[0]
+    return s
+
+
+def measure(n: int = 2_000_000) -> dict:
+    cfg = load_config(preset="robust")
+    plant, ctrl = S.plant_params(cfg), S.controller_params(cfg)
+    out = {}
+    for name, fn, arg in (("libm cos", _cos, None), ("forward dynamics", _fd, plant.arm),
+                          ("plant derivative", _deriv, plant), ("RK4 step", _rk4, plant),
+                          ("adaptive law (control_step)", _ctrl, ctrl)):
+        call = (lambda k: fn(k)) if arg is None else (lambda k: fn(arg, k))
+        call(10)
+        t = time.perf_counter()
+        call(n)
+        out[name] = (time.perf_counter() - t) / n * 1e9
+    return out
+
+
+def report():
+    for name, ns in measure().items():
+        print(f"  {name:30s} {ns:7.1f} ns")
+
+
+if __name__ == "__main__":
+    report()
