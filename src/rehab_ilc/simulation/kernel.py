@@ -28,7 +28,7 @@ from collections import namedtuple
 import numpy as np
 from numba import njit, prange
 
-from .._jit import kernel, leaf
+from .._jit import kernel, leaf, leaf_inline
 
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD, control_step
 from ..models.actuator import PAM, A_TLAG, lead_compensate, pam_command_into, pam_torque
@@ -87,7 +87,7 @@ def _chain_point(p, q0, q1, v0, v1):
             j00 * v0 + j01 * v1, j10 * v0 + j11 * v1, j00, j01, j10, j11)
 
 
-@leaf
+@leaf_inline
 def plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, s, force):
     """dx/dt of the plant into row ``s`` of ``k``, for the held input ``u`` (torque (2,) or
     pressure commands (4,)), disturbance torque ``td`` and the patient's voluntary torque.
@@ -190,26 +190,48 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
     ``out_yield`` 1 where the controller yielded. On a stop, rows from ``i`` on stay as the
     caller set them (NaN) except the offending one.
     """
-    n = q_des.shape[0]
     m = theta_prev.shape[1]
-    x = x0.copy()
-    q_m = np.empty(2)
-    qd_m = np.empty(2)
-    f_m = np.empty(2)
-    f_filt = np.zeros(2)
-    e = np.empty(2)
-    ed = np.empty(2)
-    tau = np.zeros(2)
-    cstate = np.zeros(N_CONTROLLER_STATE)
+    # all the trial's scratch is allocated here; the loop itself runs in a leaf function
+    # without reference counting (each array passed to a call in a counted function costs
+    # an increment and a decrement, every period)
+    work = np.zeros(WORK_SIZE)
     phi = np.zeros((2, m))
-    u = np.zeros(4)
-    p_des = np.zeros(4)
-    p_cmd = np.zeros(4)
-    lead_state = np.zeros(4)
     delay = np.zeros((plant.dead_steps + 1, 4))
     k = np.empty((4, N_STATE))
-    xt = x0.copy()  # states beyond the active ones are read, never stepped
-    force = np.zeros(2)
+    return _trial_loop(plant, sensors, ctrl, dt, substeps, x0.copy(), x0.copy(), q_des, qd_des, f_des, tau_dist,
+                       tau_vol, noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error, out_x, out_qdd, out_tau_cmd,
+                       out_tau, out_force, out_force_meas, out_pressure_cmd, out_theta, out_q_meas, out_qd_meas,
+                       out_e_meas, out_ed_meas, out_yield, work, phi, delay, k)
+
+
+# layout of the trial loop's small scratch vectors in one array
+(W_QM, W_QDM, W_FM, W_FFILT, W_E, W_ED, W_TAU, W_CSTATE, W_U, W_PDES, W_PCMD, W_LEAD, W_FORCE) = (
+    0, 2, 4, 6, 8, 10, 12, 14, 14 + N_CONTROLLER_STATE, 18 + N_CONTROLLER_STATE, 22 + N_CONTROLLER_STATE,
+    26 + N_CONTROLLER_STATE, 30 + N_CONTROLLER_STATE)
+WORK_SIZE = 32 + N_CONTROLLER_STATE
+
+
+@leaf
+def _trial_loop(plant, sensors, ctrl, dt, substeps, x, xt, q_des, qd_des, f_des, tau_dist, tau_vol,
+                noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error, out_x, out_qdd, out_tau_cmd,
+                out_tau, out_force, out_force_meas, out_pressure_cmd, out_theta, out_q_meas, out_qd_meas,
+                out_e_meas, out_ed_meas, out_yield, work, phi, delay, k):
+    """The body of :func:`run_trial` (``xt`` is RK4 scratch; states beyond the active ones are
+    read, never stepped)."""
+    n = q_des.shape[0]
+    q_m = work[W_QM:W_QM + 2]
+    qd_m = work[W_QDM:W_QDM + 2]
+    f_m = work[W_FM:W_FM + 2]
+    f_filt = work[W_FFILT:W_FFILT + 2]
+    e = work[W_E:W_E + 2]
+    ed = work[W_ED:W_ED + 2]
+    tau = work[W_TAU:W_TAU + 2]
+    cstate = work[W_CSTATE:W_CSTATE + N_CONTROLLER_STATE]
+    u = work[W_U:W_U + 4]
+    p_des = work[W_PDES:W_PDES + 4]
+    p_cmd = work[W_PCMD:W_PCMD + 4]
+    lead_state = work[W_LEAD:W_LEAD + 4]
+    force = work[W_FORCE:W_FORCE + 2]
     h = dt / substeps
     for i in range(n):
         for c in range(N_STATE):
