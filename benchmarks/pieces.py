@@ -86,7 +86,7 @@ def measure(n: int = 2_000_000) -> dict:
     cfg = load_config(preset="robust")
     plant, ctrl = S.plant_params(cfg), S.controller_params(cfg)
     out = {}
-    for name, fn, arg in (("libm cos", _cos, None), ("forward dynamics", _fd, plant.arm),
+    for name, fn, arg in (("libm cos", _cos, None), ("forward dynamics", _fd, plant.arm_dyn),
                           ("plant derivative", _deriv, plant), ("RK4 step", _rk4, plant),
                           ("adaptive law (control_step)", _ctrl, ctrl)):
         call = (lambda k: fn(k)) if arg is None else (lambda k: fn(arg, k))

@@ -28,15 +28,21 @@ TARGETS = {  # issue 4
 KP, KD = 8.0, 8.0  # the PD law of the MuJoCo and python-control loops (the paper's gains)
 
 
-def _median_time(fn, repeat: int, warmup: int = 2) -> float:
+def _median_time(fn, repeat: int, warmup: int = 2, rounds: int = 5) -> float:
+    """The best over ``rounds`` of the median of ``repeat`` timed calls (s): the median rejects
+    outliers within a round, the best of rounds a round disturbed by the rest of the machine.
+    Every contender is timed the same way."""
     for _ in range(warmup):
         fn()
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
+    best = math.inf
+    for _ in range(rounds):
+        ts = []
+        for _ in range(max(1, repeat // rounds)):
+            t = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t)
+        best = min(best, float(np.median(ts)))
+    return best
 
 
 def _scenario():
@@ -61,7 +67,7 @@ def bench_trial(repeat: int = 200) -> dict:
     from .io.config import load_config
 
     cfg20 = load_config(preset="robust", overrides=["simulation.iterations=20", "simulation.keep_trials='none'"])
-    session = _median_time(lambda: simulate(cfg20), 5, warmup=1) / 20
+    session = _median_time(lambda: simulate(cfg20), 5, warmup=1, rounds=5) / 20
     return {"trial_ms": trial * 1e3, "session_trial_ms": session * 1e3, "steps": mem.n - 1}
 
 
@@ -131,7 +137,8 @@ def bench_python_control(repeat: int = 3) -> dict:
     def run():
         ct.input_output_response(sys_cl, t, 0, x0, solve_ivp_kwargs={"max_step": 1e-3})
 
-    return {"python_control_ms": _median_time(run, repeat, warmup=1) * 1e3, "python_control": ct.__version__}
+    return {"python_control_ms": _median_time(run, repeat, warmup=1, rounds=repeat) * 1e3,
+            "python_control": ct.__version__}
 
 
 def bench_batch(members: int = 1000, trials: int = 5) -> dict:

@@ -58,27 +58,35 @@ def gravity_torque_into(p, q, out):
 
 
 @leaf
-def forward_dynamics(p, q0, q1, v0, v1, t0, t1):
-    """Joint accelerations (rad/s^2) for angles ``q``, velocities ``v`` and net torque ``t``.
+def dynamic_constants(p):
+    """The constant parts of M, C and G, computed once per arm:
+    ``(J1 + J2 + m2 l1^2, J2, m2 l1 lc2, g (m1 lc1 + m2 l1), g m2 lc2)``."""
+    J1 = p[M1] * p[LC1] ** 2 + p[I1]
+    J2 = p[M2] * p[LC2] ** 2 + p[I2]
+    return (J1 + J2 + p[M2] * p[L1] ** 2, J2, p[M2] * p[L1] * p[LC2],
+            p[G] * (p[M1] * p[LC1] + p[M2] * p[L1]), p[G] * p[M2] * p[LC2])
+
+
+@leaf
+def forward_dynamics(d, q0, q1, v0, v1, t0, t1):
+    """Joint accelerations (rad/s^2) for angles ``q``, velocities ``v`` and net torque ``t``;
+    ``d`` is :func:`dynamic_constants` of the arm.
 
     M q'' = tau - C q' - G solved with the closed-form 2x2 inverse (M is SPD). Scalars in
     and out: the integrator's hot path, with no arrays to create.
     """
-    m2l1lc2 = p[M2] * p[L1] * p[LC2]
+    m11c, m22, m2l1lc2, g1c, g2c = d
     c2 = math.cos(q1)
     s2 = math.sin(q1)
-    J1 = p[M1] * p[LC1] ** 2 + p[I1]
-    J2 = p[M2] * p[LC2] ** 2 + p[I2]
-    m11 = J1 + J2 + p[M2] * p[L1] ** 2 + 2.0 * m2l1lc2 * c2
-    m12 = J2 + m2l1lc2 * c2
-    m22 = J2
+    m11 = m11c + 2.0 * m2l1lc2 * c2
+    m12 = m22 + m2l1lc2 * c2
     h = m2l1lc2 * s2
     # C q'
     cq0 = -h * v1 * v0 - h * (v0 + v1) * v1
     cq1 = h * v0 * v0
     c12 = math.cos(q0 + q1)
-    g0 = p[G] * (p[M1] * p[LC1] + p[M2] * p[L1]) * math.cos(q0) + p[G] * p[M2] * p[LC2] * c12
-    g1 = p[G] * p[M2] * p[LC2] * c12
+    g0 = g1c * math.cos(q0) + g2c * c12
+    g1 = g2c * c12
     r0 = t0 - cq0 - g0
     r1 = t1 - cq1 - g1
     det = m11 * m22 - m12 * m12
@@ -88,7 +96,7 @@ def forward_dynamics(p, q0, q1, v0, v1, t0, t1):
 @leaf
 def forward_dynamics_into(p, q, qd, tau, out):
     """Joint accelerations q'' (rad/s^2) for the net joint torque ``tau`` (N m), into ``out``."""
-    out[0], out[1] = forward_dynamics(p, q[0], q[1], qd[0], qd[1], tau[0], tau[1])
+    out[0], out[1] = forward_dynamics(dynamic_constants(p), q[0], q[1], qd[0], qd[1], tau[0], tau[1])
 
 
 @leaf

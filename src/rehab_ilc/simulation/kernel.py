@@ -58,6 +58,8 @@ Plant = namedtuple(
         "pam",          # (12,) actuator parameters (models.actuator)
         "tl_gain",      # float, Tondu-Lopez gain (N/bar)
         "dead_steps",   # int, valve dead time in control periods
+        "arm_dyn",      # (5,) models.arm.dynamic_constants of the arm
+        "limb_dyn",     # (5,) and of the limb
     ],
 )
 
@@ -123,13 +125,13 @@ def plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, s, force):
         t1 += r01 * f0 + r11 * f1
         th0 -= h00 * f0 + h10 * f1 + strap
         th1 -= h01 * f0 + h11 * f1
-        k[s, 6], k[s, 7] = forward_dynamics(plant.limb, x[4], x[5], x[6], x[7], th0, th1)
+        k[s, 6], k[s, 7] = forward_dynamics(plant.limb_dyn, x[4], x[5], x[6], x[7], th0, th1)
     else:
         force[0] = 0.0
         force[1] = 0.0
         k[s, 6] = 0.0
         k[s, 7] = 0.0
-    k[s, 2], k[s, 3] = forward_dynamics(plant.arm, x[0], x[1], x[2], x[3], t0, t1)
+    k[s, 2], k[s, 3] = forward_dynamics(plant.arm_dyn, x[0], x[1], x[2], x[3], t0, t1)
 
 
 @leaf

@@ -19,7 +19,7 @@ from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParam
 from ..control.learning import ZeroPhaseLowPass, pid_ilc_update
 from ..control.stability import check_stability
 from ..models.actuator import ACTUATOR_CODES, MUSCLE_CODES, N_ACTUATOR_PARAMS, tondu_lopez_gain
-from ..models.arm import TwoLinkArm
+from ..models.arm import TwoLinkArm, dynamic_constants
 from ..models.contact import lowpass_coefficient
 from ..models.patient import N_PATIENT_PARAMS, stiffness_multipliers, voluntary_torque
 from ..trajectories import build_trajectory
@@ -100,6 +100,8 @@ def plant_params(cfg, patient=None) -> Plant:
         pam=_tup(pa),
         tl_gain=float(tondu_lopez_gain(a.max_contraction)),
         dead_steps=int(round(a.dead_time / cfg.simulation.dt)) if a.kind == "pam" else 0,
+        arm_dyn=dynamic_constants(_tup(cfg.arm_model().params)),
+        limb_dyn=dynamic_constants(_tup(limb.params)),
     )
 
 
