@@ -97,6 +97,14 @@ def plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, s, force):
     Writes the cuff force on the robot into ``force``. Scalars and whole arrays with an index
     on purpose: creating array views in this hot path costs more than the physics.
     """
+    if not plant.has_patient and plant.actuator != PAM:
+        # the arm alone with a torque actuator: the only states that move are q and q'
+        k[s, 0] = x[2]
+        k[s, 1] = x[3]
+        k[s, 2], k[s, 3] = forward_dynamics(plant.arm_dyn, x[0], x[1], x[2], x[3], u[0] - td0, u[1] - td1)
+        force[0] = 0.0
+        force[1] = 0.0
+        return
     if plant.actuator == PAM:
         t0, t1 = pam_torque(plant.pam, plant.tl_gain, x[8], x[9], x[10], x[11], x[0], x[1])
         for c in range(4):
