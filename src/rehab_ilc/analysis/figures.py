@@ -36,15 +36,12 @@ def _envelope(t, y, max_points: int = 3000):
     if n <= max_points:
         return t, y
     bins = max_points // 2
-    edges = np.linspace(0, n, bins + 1).astype(int)
-    tt, yy = [], []
-    for a, b in zip(edges[:-1], edges[1:]):
-        seg = y[a:b]
-        i_min, i_max = a + int(np.argmin(seg)), a + int(np.argmax(seg))
-        for i in sorted((i_min, i_max)):
-            tt.append(t[i])
-            yy.append(y[i])
-    return np.array(tt), np.array(yy)
+    width = n // bins
+    offsets = np.arange(bins) * width
+    block = y[: bins * width].reshape(bins, width)
+    idx = np.sort(np.stack([offsets + block.argmin(axis=1), offsets + block.argmax(axis=1)], axis=1), axis=1).ravel()
+    idx = np.concatenate([idx, np.arange(bins * width, n)])  # the tail that fills no whole bin
+    return t[idx], y[idx]
 
 
 def _line(ax, t, y, *args, **kwargs):
@@ -101,7 +98,7 @@ def session_figures(result, out_dir) -> list[Path]:
             ax[j].set_title(JOINT_NAMES[j])
             ax[j].set_xlabel("trial k")
             ax[j].set_ylabel(unit_label)
-            ax[j].grid(True, which="both", alpha=0.3)
+            ax[j].grid(True, which="major", alpha=0.3)
             ax[j].legend(fontsize=8)
         fig.suptitle(title)
         paths.append(_save(fig, out / name))
@@ -123,15 +120,15 @@ def session_figures(result, out_dir) -> list[Path]:
     ax.set_xlabel("trial k")
     ax.set_ylabel("W_k (eq. 6-7)")
     ax.set_title("Composite energy per trial")
-    ax.grid(True, which="both", alpha=0.3)
+    ax.grid(True, which="major", alpha=0.3)
     paths.append(_save(fig, out / "energy.png"))
     return paths
 
 
 def _save(fig, path: Path) -> Path:
     # fixed margins: tight_layout measured every tick label and took half the time of a run
-    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.12, top=0.86, wspace=0.28, hspace=0.3)
-    fig.savefig(path, dpi=110)
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.12, top=0.84, wspace=0.28, hspace=0.35)
+    fig.savefig(path, dpi=100)
     import matplotlib.pyplot as plt
 
     plt.close(fig)
@@ -158,7 +155,7 @@ def comparison_figure(curves: dict, path, title: str, bar_deg: float | None = No
         ax[j].set_title(JOINT_NAMES[j])
         ax[j].set_xlabel("trial k")
         ax[j].set_ylabel("true RMS position error (deg)")
-        ax[j].grid(True, which="both", alpha=0.3)
+        ax[j].grid(True, which="major", alpha=0.3)
         if bar_deg is not None:
             ax[j].axhline(bar_deg, color="k", ls=":", lw=1)
     if has_force:
@@ -203,7 +200,7 @@ def interaction_figures(result, out_dir) -> list[Path]:
     ax[0].set_xlabel("trial k")
     ax[0].set_ylabel("RMS of M_d e'' + C_d e' + S_d e - J^T(F_d - F) (N m)")
     ax[0].set_title("target-impedance residual (eq. 4)")
-    ax[0].grid(True, which="both", alpha=0.3)
+    ax[0].grid(True, which="major", alpha=0.3)
     ax[0].legend(fontsize=8)
     ax[1].plot(k, fr[:, 0], label="RMS F_x")
     ax[1].plot(k, fr[:, 1], label="RMS F_y")
