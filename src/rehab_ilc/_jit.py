@@ -27,8 +27,10 @@ def _has_nrt_option() -> bool:
 
 
 if _has_nrt_option():
-    leaf = njit(cache=True, _nrt=False)
-    leaf_inline = njit(cache=True, _nrt=False, inline="always")
+    # error_model="numpy": a division by zero gives inf/nan (which the trial loop stops on as a
+    # non-finite state or torque) instead of a Python exception, which needs a check per division
+    leaf = njit(cache=True, _nrt=False, error_model="numpy")
+    leaf_inline = njit(cache=True, _nrt=False, error_model="numpy", inline="always")
 else:  # pragma: no cover
     leaf = kernel
     leaf_inline = njit(cache=True, inline="always")

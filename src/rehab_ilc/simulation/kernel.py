@@ -246,23 +246,29 @@ def _trial_loop(plant, sensors, ctrl, dt, substeps, x, xt, q_des, qd_des, f_des,
     for i in range(n):
         for c in range(N_STATE):
             out_x[i, c] = x[c]
-        for j in range(4):
-            if not (math.isfinite(x[j]) and math.isfinite(x[4 + j])):
+        for j in range(8 if plant.has_patient else 4):
+            if not math.isfinite(x[j]):
                 return NONFINITE_STATE, i, j % 2
         for j in range(2):
             if abs(q_des[i, j] - x[j]) > max_error:
                 return ERROR_BOUND, i, j
-        # true contact force at this instant (it does not depend on the input)
-        force[0], force[1] = contact_force(plant, x)
-        for a in range(2):
-            out_force[i, a] = force[a]
-            raw = force[a] + sensors.force_offset[a] + noise_f[i, a]
-            f_filt[a] = raw if i == 0 else sensors.force_alpha * f_filt[a] + (1.0 - sensors.force_alpha) * raw
-            f_m[a] = f_filt[a] if plant.has_patient else 0.0
-            out_force_meas[i, a] = f_m[a]
-        if plant.has_patient and math.sqrt(f_m[0] * f_m[0] + f_m[1] * f_m[1]) > ctrl.f_max:
-            # yielding did not keep the force under the limit: cut the trial here
-            return FORCE_STOP, i, -1
+        if plant.has_patient:
+            # true contact force at this instant (it does not depend on the input), and its measurement
+            force[0], force[1] = contact_force(plant, x)
+            for a in range(2):
+                out_force[i, a] = force[a]
+                raw = force[a] + sensors.force_offset[a] + noise_f[i, a]
+                f_filt[a] = raw if i == 0 else sensors.force_alpha * f_filt[a] + (1.0 - sensors.force_alpha) * raw
+                f_m[a] = f_filt[a]
+                out_force_meas[i, a] = f_m[a]
+            if math.sqrt(f_m[0] * f_m[0] + f_m[1] * f_m[1]) > ctrl.f_max:
+                # yielding did not keep the force under the limit: cut the trial here
+                return FORCE_STOP, i, -1
+        else:
+            for a in range(2):
+                f_m[a] = 0.0
+                out_force[i, a] = 0.0
+                out_force_meas[i, a] = 0.0
         for j in range(2):
             q_m[j] = _quantize(x[j] + noise_q[i, j], sensors.quantum_q)
             qd_m[j] = _quantize(x[2 + j] + noise_qd[i, j], sensors.quantum_qd)
