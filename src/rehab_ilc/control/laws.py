@@ -174,7 +174,7 @@ def jacobian_t_times(lengths, q0, q1, f0, f1):
     return (-lengths[0] * s1 + a) * f0 + (lengths[0] * c1 + b) * f1, a * f0 + b * f1
 
 
-@leaf
+@leaf_inline
 def control_step(ctrl, dt, i, q_des, qd_des, q_m, qd_m, f_m, f_des, state, u_ff, theta_prev, theta, phi, e, ed, tau):
     """One control period, sample ``i``, of the law ``ctrl.kind``; writes the torque into ``tau`` (2,).
 
