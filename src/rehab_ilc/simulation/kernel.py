@@ -153,7 +153,7 @@ def contact_force(plant, x):
             plant.cuff[C_K] * (ph1 - pr1) + plant.cuff[C_B] * (vh1 - vr1))
 
 
-@leaf
+@leaf_inline
 def _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force):
     """One RK4 step of ``h`` seconds; ``k[0]`` keeps the derivative at the start (q'' to log).
 
