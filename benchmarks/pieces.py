@@ -6,7 +6,8 @@ import math
 import time
 
 import numpy as np
-from numba import njit
+
+from rehab_ilc._jit import leaf as njit  # as the package compiles them: no reference counting
 
 from rehab_ilc.control.laws import control_step
 from rehab_ilc.io.config import load_config
@@ -33,12 +34,7 @@ def _fd(p, n):
 
 
 @njit
-def _deriv(plant, n):
-    x = np.zeros(N_STATE)
-    x[1] = 0.5
-    u = np.array([1.0, 2.0, 0.0, 0.0])
-    k = np.empty((4, N_STATE))
-    f = np.zeros(2)
+def _deriv(plant, n, x, u, k, f):
     s = 0.0
     for i in range(n):
         x[0] = 0.1 + i * 1e-9
@@ -48,32 +44,14 @@ def _deriv(plant, n):
 
 
 @njit
-def _rk4(plant, n):
-    x = np.zeros(N_STATE)
-    x[1] = 0.5
-    u = np.array([1.0, 2.0, 0.0, 0.0])
-    k = np.empty((4, N_STATE))
-    xt = x.copy()
-    f = np.zeros(2)
+def _rk4(plant, n, x, u, k, xt, f):
     for _ in range(n):
         _rk4_step(plant, x, u, 0.0, 0.0, 0.0, 0.0, 1e-6, k, xt, f)
     return x[0]
 
 
 @njit
-def _ctrl(ctrl, n):
-    qd_ = np.array([[0.1, 0.5]])
-    v = np.array([[0.2, 0.3]])
-    qm = np.array([0.1, 0.49])
-    vm = np.array([0.21, 0.3])
-    fm = np.zeros(2)
-    fd = np.zeros((1, 2))
-    st = np.zeros(7)
-    u = np.zeros((1, 2))
-    th_p = np.ones((1, 5))
-    th = np.zeros((1, 5))
-    phi = np.zeros((2, 5))
-    e, ed, tau = np.zeros(2), np.zeros(2), np.zeros(2)
+def _ctrl(ctrl, n, qd_, v, qm, vm, fm, fd, st, u, th_p, th, phi, e, ed, tau):
     s = 0.0
     for i in range(n):
         qm[0] = 0.1 + i * 1e-9
@@ -85,11 +63,20 @@ def _ctrl(ctrl, n):
 def measure(n: int = 2_000_000) -> dict:
     cfg = load_config(preset="robust")
     plant, ctrl = S.plant_params(cfg), S.controller_params(cfg)
+    x = np.zeros(N_STATE)
+    x[1] = 0.5
+    u = np.array([1.0, 2.0, 0.0, 0.0])
+    k, f = np.empty((4, N_STATE)), np.zeros(2)
+    ctrl_args = (np.array([[0.1, 0.5]]), np.array([[0.2, 0.3]]), np.array([0.1, 0.49]), np.array([0.21, 0.3]),
+                 np.zeros(2), np.zeros((1, 2)), np.zeros(7), np.zeros((1, 2)), np.ones((1, 5)), np.zeros((1, 5)),
+                 np.zeros((2, 5)), np.zeros(2), np.zeros(2), np.zeros(2))
+    cases = (("libm cos", lambda m: _cos(m)),
+             ("forward dynamics", lambda m: _fd(plant.arm_dyn, m)),
+             ("plant derivative", lambda m: _deriv(plant, m, x, u, k, f)),
+             ("RK4 step", lambda m: _rk4(plant, m, x, u, k, x.copy(), f)),
+             ("adaptive law (control_step)", lambda m: _ctrl(ctrl, m, *ctrl_args)))
     out = {}
-    for name, fn, arg in (("libm cos", _cos, None), ("forward dynamics", _fd, plant.arm_dyn),
-                          ("plant derivative", _deriv, plant), ("RK4 step", _rk4, plant),
-                          ("adaptive law (control_step)", _ctrl, ctrl)):
-        call = (lambda k: fn(k)) if arg is None else (lambda k: fn(arg, k))
+    for name, call in cases:
         call(10)
         t = time.perf_counter()
         call(n)
