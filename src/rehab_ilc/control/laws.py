@@ -56,6 +56,7 @@ from collections import namedtuple
 
 import numpy as np
 from .._jit import kernel, leaf, leaf_inline
+from ..models.arm import chain_kinematics
 
 # Controller kinds.
 PD, PID, PID_ILC, AILC, COMBINED = 0, 1, 2, 3, 4
@@ -165,13 +166,8 @@ def phi_into(regressor, switching, eps, q0, q1, qd0, qd1, ed0, ed1, out):
 @leaf
 def jacobian_t_times(lengths, q0, q1, f0, f1):
     """J(q)^T f for the planar 2-link chain (N m from N), as a pair."""
-    s1 = math.sin(q0)
-    c1 = math.cos(q0)
-    s12 = math.sin(q0 + q1)
-    c12 = math.cos(q0 + q1)
-    a = -lengths[1] * s12
-    b = lengths[1] * c12
-    return (-lengths[0] * s1 + a) * f0 + (lengths[0] * c1 + b) * f1, a * f0 + b * f1
+    _, _, j00, j01, j10, j11 = chain_kinematics(lengths[0], lengths[1], q0, q1)
+    return j00 * f0 + j10 * f1, j01 * f0 + j11 * f1
 
 
 @leaf_inline

@@ -118,6 +118,21 @@ def inverse_dynamics_series(p, q, qd, qdd, out):
 
 
 @leaf
+def chain_kinematics(l1, l2, q0, q1):
+    """End point (x, y) of a planar 2-link chain (m) and its Jacobian, as scalars:
+    ``(x, y, j00, j01, j10, j11)``."""
+    s1 = math.sin(q0)
+    c1 = math.cos(q0)
+    s12 = math.sin(q0 + q1)
+    c12 = math.cos(q0 + q1)
+    j00 = -l1 * s1 - l2 * s12
+    j01 = -l2 * s12
+    j10 = l1 * c1 + l2 * c12
+    j11 = l2 * c12
+    return l1 * c1 + l2 * c12, l1 * s1 + l2 * s12, j00, j01, j10, j11
+
+
+@leaf
 def forward_kinematics_into(p, q, out):
     """End-effector position (x, y) in metres, into ``out``."""
     q12 = q[0] + q[1]

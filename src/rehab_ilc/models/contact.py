@@ -30,10 +30,15 @@ C_K, C_B, C_KS, C_BS = range(4)
 
 
 @leaf
+def cuff_force(cuff, pr0, pr1, vr0, vr1, ph0, ph1, vh0, vh1):
+    """Cuff force on the robot (N) from the end-effector ``pr``, ``vr`` and the limb point ``ph``, ``vh``."""
+    return cuff[C_K] * (ph0 - pr0) + cuff[C_B] * (vh0 - vr0), cuff[C_K] * (ph1 - pr1) + cuff[C_B] * (vh1 - vr1)
+
+
+@leaf
 def cuff_force_into(cuff, p_r, v_r, p_h, v_h, out):
     """Cuff force on the robot (N), into ``out`` (2,)."""
-    for a in range(2):
-        out[a] = cuff[C_K] * (p_h[a] - p_r[a]) + cuff[C_B] * (v_h[a] - v_r[a])
+    out[0], out[1] = cuff_force(cuff, p_r[0], p_r[1], v_r[0], v_r[1], p_h[0], p_h[1], v_h[0], v_h[1])
 
 
 def lowpass_coefficient(cutoff_hz, dt: float) -> float:

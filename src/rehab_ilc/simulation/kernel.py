@@ -32,8 +32,8 @@ from .._jit import kernel, leaf, leaf_inline
 
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD, control_step
 from ..models.actuator import PAM, A_TLAG, lead_compensate, pam_command_into, pam_torque
-from ..models.arm import L1, L2, forward_dynamics
-from ..models.contact import C_B, C_BS, C_K, C_KS
+from ..models.arm import L1, L2, chain_kinematics, forward_dynamics
+from ..models.contact import C_BS, C_KS, cuff_force
 from ..models.patient import patient_torque
 
 OK, NONFINITE_STATE, ERROR_BOUND, NONFINITE_TORQUE, FORCE_STOP = 0, 1, 2, 3, 4
@@ -77,16 +77,8 @@ Sensors = namedtuple(
 @leaf
 def _chain_point(p, q0, q1, v0, v1):
     """End point of a 2-link chain and its velocity, with the Jacobian: (x, y, vx, vy, j00, j01, j10, j11)."""
-    s1 = math.sin(q0)
-    c1 = math.cos(q0)
-    s12 = math.sin(q0 + q1)
-    c12 = math.cos(q0 + q1)
-    j00 = -p[L1] * s1 - p[L2] * s12
-    j01 = -p[L2] * s12
-    j10 = p[L1] * c1 + p[L2] * c12
-    j11 = p[L2] * c12
-    return (p[L1] * c1 + p[L2] * c12, p[L1] * s1 + p[L2] * s12,
-            j00 * v0 + j01 * v1, j10 * v0 + j11 * v1, j00, j01, j10, j11)
+    x, y, j00, j01, j10, j11 = chain_kinematics(p[L1], p[L2], q0, q1)
+    return x, y, j00 * v0 + j01 * v1, j10 * v0 + j11 * v1, j00, j01, j10, j11
 
 
 @leaf_inline
@@ -123,8 +115,7 @@ def plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, s, force):
     if plant.has_patient:
         pr0, pr1, vr0, vr1, r00, r01, r10, r11 = _chain_point(plant.arm, x[0], x[1], x[2], x[3])
         ph0, ph1, vh0, vh1, h00, h01, h10, h11 = _chain_point(plant.limb, x[4], x[5], x[6], x[7])
-        f0 = plant.cuff[C_K] * (ph0 - pr0) + plant.cuff[C_B] * (vh0 - vr0)
-        f1 = plant.cuff[C_K] * (ph1 - pr1) + plant.cuff[C_B] * (vh1 - vr1)
+        f0, f1 = cuff_force(plant.cuff, pr0, pr1, vr0, vr1, ph0, ph1, vh0, vh1)
         force[0] = f0
         force[1] = f1
         th0, th1 = patient_torque(plant.patient, x[4], x[5], x[6], x[7], vol0, vol1)
@@ -149,8 +140,7 @@ def contact_force(plant, x):
         return 0.0, 0.0
     pr0, pr1, vr0, vr1, _, _, _, _ = _chain_point(plant.arm, x[0], x[1], x[2], x[3])
     ph0, ph1, vh0, vh1, _, _, _, _ = _chain_point(plant.limb, x[4], x[5], x[6], x[7])
-    return (plant.cuff[C_K] * (ph0 - pr0) + plant.cuff[C_B] * (vh0 - vr0),
-            plant.cuff[C_K] * (ph1 - pr1) + plant.cuff[C_B] * (vh1 - vr1))
+    return cuff_force(plant.cuff, pr0, pr1, vr0, vr1, ph0, ph1, vh0, vh1)
 
 
 @leaf_inline
