@@ -45,3 +45,23 @@ def test_lookahead_shifts_by_one_sample():
     np.testing.assert_array_equal(u[:-1, 0], e[1:, 0])
     u0 = pid_ilc_update(np.zeros((10, 2)), e, 0 * e, 1.0, [1, 1], [0, 0], [0, 0], False, ZeroPhaseLowPass(None, 2, 1.0))
     np.testing.assert_array_equal(u0, e)
+
+
+@pytest.mark.parametrize("order", [1, 2, 4])
+@pytest.mark.parametrize("edges", ["odd", "periodic"])
+def test_compiled_q_filter_is_scipys_filtfilt_bit_for_bit(order, edges):
+    from scipy.signal import butter, filtfilt
+
+    dt, cutoff = 1e-3, 12.0
+    x = np.random.default_rng(order).standard_normal((1001, 3))
+    b, a = butter(order, cutoff / (0.5 / dt))
+    if edges == "odd":
+        want = filtfilt(b, a, x, axis=0)
+    else:
+        n = x.shape[0] - 1
+        want = filtfilt(b, a, np.concatenate([x[:n]] * 3), axis=0, padtype=None)[n:2 * n + 1]
+    got = ZeroPhaseLowPass(cutoff, order, dt, edges)(x)
+    np.testing.assert_array_equal(got, want)
+    # and stacked members along another axis give the same rows
+    stacked = ZeroPhaseLowPass(cutoff, order, dt, edges)(np.stack([x, 2 * x]), axis=1)
+    np.testing.assert_array_equal(stacked[0], want)

@@ -21,9 +21,21 @@ import numpy as np
 
 @lru_cache(maxsize=64)
 def _butter(order: int, wn: float):
-    from scipy.signal import butter
+    """Butterworth coefficients (a[0] = 1) and the steady-state initial conditions of lfilter."""
+    from scipy.signal import butter, lfilter_zi
 
-    return butter(order, wn)
+    b, a = butter(order, wn)
+    b, a = b / a[0], a / a[0]
+    return b, a, lfilter_zi(b, a)
+
+
+def _filtfilt_rows(b, a, zi, x, out):
+    """Forward-backward direct-form-II-transposed filter of every row of ``x`` (R, n) into
+    ``out``, each pass started from ``zi`` times its first sample: scipy's ``filtfilt`` after
+    padding, operation for operation (the tests check it is bit-identical), compiled."""
+    from .._kernels_learning import filtfilt_rows
+
+    return filtfilt_rows(b, a, zi, x, out)
 
 
 @dataclass(frozen=True)
@@ -60,18 +72,28 @@ class ZeroPhaseLowPass:
                 f"controller.q_filter_cutoff: must be in (0, {nyquist:g}) Hz (below Nyquist at dt={self.dt}), "
                 f"got {self.cutoff_hz}"
             )
-        b, a = _butter(self.order, self.cutoff_hz / nyquist)
-        # filter along a contiguous last axis: the fastest layout for lfilter
+        b, a, zi = _butter(self.order, self.cutoff_hz / nyquist)
+        # filter along a contiguous last axis: the fastest layout
         xt = np.ascontiguousarray(np.moveaxis(x, axis, -1))
-        if self.edges == "periodic":
-            # samples 0..N cover one period: x[N] repeats x[0]
-            n = xt.shape[-1] - 1
-            y = filtfilt(b, a, np.concatenate([xt[..., :n]] * 3, axis=-1), axis=-1, padtype=None)[..., n:2 * n + 1]
-        elif self.edges == "gust":
+        if self.edges == "gust":
             y = filtfilt(b, a, xt, axis=-1, method="gust")
-        else:
-            y = filtfilt(b, a, xt, axis=-1)
-        return np.moveaxis(y, -1, axis)
+            return np.moveaxis(y, -1, axis)
+        n = xt.shape[-1]
+        rows = xt.reshape(-1, n)
+        if self.edges == "periodic":
+            # samples 0..N cover one period: x[N] repeats x[0]; filter three periods, keep the middle
+            m = n - 1
+            ext = np.concatenate([rows[:, :m]] * 3, axis=1)
+            keep = slice(m, 2 * m + 1)
+        else:  # "odd": scipy's default padding, 3 max(len(a), len(b)) samples reflected about each end
+            edge = 3 * max(len(a), len(b))
+            if n <= edge:
+                raise ValueError(f"controller.q_filter_edges: \"odd\" needs more than {edge} samples, got {n}")
+            ext = np.concatenate([2 * rows[:, :1] - rows[:, edge:0:-1], rows,
+                                  2 * rows[:, -1:] - rows[:, -2:-(edge + 2):-1]], axis=1)
+            keep = slice(edge, edge + n)
+        y = _filtfilt_rows(b, a, zi, np.ascontiguousarray(ext), np.empty_like(ext))[:, keep]
+        return np.moveaxis(y.reshape(xt.shape), -1, axis)
 
 
 def cumulative_integral(e: np.ndarray, dt: float) -> np.ndarray:
