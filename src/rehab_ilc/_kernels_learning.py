@@ -4,21 +4,20 @@ so that importing the learning module does not load numba."""
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, prange
 
-from ._jit import kernel
 
-
-@kernel
+@njit(cache=True, parallel=True)
 def filtfilt_rows(b, a, zi, x, out):
     """Forward then backward filtering of every row of ``x`` by (b, a), a[0] = 1, each pass
     starting from ``zi`` times its first sample. The recurrence is scipy's ``lfilter``
     (direct form II transposed) with the same order of operations."""
     nz = b.shape[0] - 1
     n = x.shape[1]
-    z = np.empty(nz)
-    y = np.empty(n)
-    r = np.empty(n)
-    for row in range(x.shape[0]):
+    for row in prange(x.shape[0]):  # rows are independent: members and parameters, on every core
+        z = np.empty(nz)
+        y = np.empty(n)
+        r = np.empty(n)
         for pass_ in range(2):
             src = x[row] if pass_ == 0 else r
             for j in range(nz):

@@ -298,6 +298,7 @@ class Member:
             )
         self.report = _cached_stability(cfg, traj, self.arm)
         self.ctrl = controller_params(cfg)
+        self.plant = plant_params(cfg)  # each trial replaces only the patient's impedance
         self.sensors = sensor_params(cfg)
         c = cfg.controller
         self.n = n = traj.n_samples
@@ -338,7 +339,7 @@ class Member:
         tau_d = self.tau_rep + nonrepeating_disturbance(cfg, n, self.dt, rng)
         noise_f = (rng.standard_normal((n, 2)) * cfg.contact.sensor_std
                    if cfg.patient.enabled and cfg.contact.sensor_std > 0 else zeros)
-        plant = plant_params(cfg, patient_params(cfg, self.factors[k - 1]))
+        plant = self.plant._replace(patient=_tup(patient_params(cfg, self.factors[k - 1])))
         return plant, noise_q, noise_qd, tau_d, noise_f
 
     def finish_trial(self, k: int, log: TrialLog, status: int, i_stop: int, j_stop: int,
