@@ -91,9 +91,8 @@ def session_figures(result, out_dir) -> list[Path]:
                 _, mx = _per_trial(result.iterations, key_max)
                 ax[j].semilogy(k, np.degrees(mx[:, j]), mk[0], label="max |e|")
             else:
-                kept = [tr for tr in done]
-                mx_v = [np.max(np.abs(traj.qd[:, j] - tr.qd[:, j])) for tr in kept]
-                ax[j].semilogy([tr.k for tr in kept], np.degrees(mx_v), mk[0], label="max |e'| (kept trials)")
+                mx_v = [np.max(np.abs(traj.qd[:, j] - tr.qd[:, j])) for tr in done]
+                ax[j].semilogy([tr.k for tr in done], np.degrees(mx_v), mk[0], label="max |e'| (kept trials)")
             ax[j].semilogy(k, np.degrees(rms[:, j]), mk[1], label="RMS")
             ax[j].set_title(JOINT_NAMES[j])
             ax[j].set_xlabel("trial k")

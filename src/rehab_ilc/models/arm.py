@@ -28,12 +28,21 @@ N_ARM_PARAMS = 9
 
 
 @leaf
+def dynamic_constants(p):
+    """The constant parts of M, C and G, computed once per arm:
+    ``(J1 + J2 + m2 l1^2, J2, m2 l1 lc2, g (m1 lc1 + m2 l1), g m2 lc2)``."""
+    J1 = p[M1] * p[LC1] ** 2 + p[I1]
+    J2 = p[M2] * p[LC2] ** 2 + p[I2]
+    return (J1 + J2 + p[M2] * p[L1] ** 2, J2, p[M2] * p[L1] * p[LC2],
+            p[G] * (p[M1] * p[LC1] + p[M2] * p[L1]), p[G] * p[M2] * p[LC2])
+
+
+@leaf
 def mass_matrix_into(p, q, out):
     """Inertia matrix M(q) (kg m^2) written into ``out`` (2x2)."""
-    J2 = p[M2] * p[LC2] ** 2 + p[I2]
-    J1 = p[M1] * p[LC1] ** 2 + p[I1]
-    a = p[M2] * p[L1] * p[LC2] * math.cos(q[1])
-    out[0, 0] = J1 + J2 + p[M2] * p[L1] ** 2 + 2.0 * a
+    m11c, J2, m2l1lc2, _, _ = dynamic_constants(p)
+    a = m2l1lc2 * math.cos(q[1])
+    out[0, 0] = m11c + 2.0 * a
     out[0, 1] = J2 + a
     out[1, 0] = J2 + a
     out[1, 1] = J2
@@ -42,7 +51,7 @@ def mass_matrix_into(p, q, out):
 @leaf
 def coriolis_matrix_into(p, q, qd, out):
     """Christoffel Coriolis/centrifugal matrix C(q, q') (kg m^2/s) written into ``out``."""
-    h = p[M2] * p[L1] * p[LC2] * math.sin(q[1])
+    h = dynamic_constants(p)[2] * math.sin(q[1])
     out[0, 0] = -h * qd[1]
     out[0, 1] = -h * (qd[0] + qd[1])
     out[1, 0] = h * qd[0]
@@ -52,19 +61,10 @@ def coriolis_matrix_into(p, q, qd, out):
 @leaf
 def gravity_torque_into(p, q, out):
     """Gravity torque G(q) (N m) written into ``out`` (2,)."""
+    _, _, _, g1c, g2c = dynamic_constants(p)
     c12 = math.cos(q[0] + q[1])
-    out[0] = p[G] * (p[M1] * p[LC1] + p[M2] * p[L1]) * math.cos(q[0]) + p[G] * p[M2] * p[LC2] * c12
-    out[1] = p[G] * p[M2] * p[LC2] * c12
-
-
-@leaf
-def dynamic_constants(p):
-    """The constant parts of M, C and G, computed once per arm:
-    ``(J1 + J2 + m2 l1^2, J2, m2 l1 lc2, g (m1 lc1 + m2 l1), g m2 lc2)``."""
-    J1 = p[M1] * p[LC1] ** 2 + p[I1]
-    J2 = p[M2] * p[LC2] ** 2 + p[I2]
-    return (J1 + J2 + p[M2] * p[L1] ** 2, J2, p[M2] * p[L1] * p[LC2],
-            p[G] * (p[M1] * p[LC1] + p[M2] * p[L1]), p[G] * p[M2] * p[LC2])
+    out[0] = g1c * math.cos(q[0]) + g2c * c12
+    out[1] = g2c * c12
 
 
 @leaf
@@ -102,16 +102,15 @@ def forward_dynamics_into(p, q, qd, tau, out):
 @leaf
 def inverse_dynamics_series(p, q, qd, qdd, out):
     """tau = M q'' + C q' + G (N m) at every sample: ``q``, ``qd``, ``qdd``, ``out`` are (N, 2)."""
+    m11c, J2, m2l1lc2, g1c, g2c = dynamic_constants(p)
     for i in range(q.shape[0]):
-        J2 = p[M2] * p[LC2] ** 2 + p[I2]
-        J1 = p[M1] * p[LC1] ** 2 + p[I1]
-        a = p[M2] * p[L1] * p[LC2] * math.cos(q[i, 1])
-        h = p[M2] * p[L1] * p[LC2] * math.sin(q[i, 1])
-        m11 = J1 + J2 + p[M2] * p[L1] ** 2 + 2.0 * a
+        a = m2l1lc2 * math.cos(q[i, 1])
+        h = m2l1lc2 * math.sin(q[i, 1])
+        m11 = m11c + 2.0 * a
         m12 = J2 + a
         c12 = math.cos(q[i, 0] + q[i, 1])
-        g0 = p[G] * (p[M1] * p[LC1] + p[M2] * p[L1]) * math.cos(q[i, 0]) + p[G] * p[M2] * p[LC2] * c12
-        g1 = p[G] * p[M2] * p[LC2] * c12
+        g0 = g1c * math.cos(q[i, 0]) + g2c * c12
+        g1 = g2c * c12
         v0, v1 = qd[i, 0], qd[i, 1]
         out[i, 0] = m11 * qdd[i, 0] + m12 * qdd[i, 1] + (-h * v1) * v0 + (-h * (v0 + v1)) * v1 + g0
         out[i, 1] = m12 * qdd[i, 0] + J2 * qdd[i, 1] + (h * v0) * v0 + g1

@@ -18,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from .kernel import ERROR_BOUND, FORCE_STOP, NONFINITE_STATE, NONFINITE_TORQUE, run_trials
+from .kernel import ERROR_BOUND, FORCE_STOP, NONFINITE_STATE, NONFINITE_TORQUE, OK, run_trials
 from .session import Member, SessionResult, TrialLog
 
 
@@ -112,7 +112,7 @@ def _run_chunk(members) -> int:
         for b, mem in enumerate(members):
             if not active[b]:
                 continue
-            if status[b, 0] != 0:  # a stopped trial: blank what the kernel did not write this time
+            if status[b, 0] != OK:  # a stopped trial: blank what the kernel did not write this time
                 i_stop = status[b, 1]
                 for name in TrialLog._BUFFERS:
                     first = i_stop if name not in _WRITTEN_AT_STOP.get(int(status[b, 0]), ()) else i_stop + 1

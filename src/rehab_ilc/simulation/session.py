@@ -80,8 +80,8 @@ def patient_params(cfg, stiffness_factor: float = 1.0) -> np.ndarray:
     return pp
 
 
-def plant_params(cfg, patient=None) -> Plant:
-    """The compiled plant's parameters from a validated config."""
+def plant_params(cfg) -> Plant:
+    """The compiled plant's parameters from a validated config (the patient at trial 1's stiffness)."""
     a = cfg.actuator
     pa = np.zeros(N_ACTUATOR_PARAMS)
     lead = a.lag / a.compensation_filter if a.lag_compensation else 0.0
@@ -93,7 +93,7 @@ def plant_params(cfg, patient=None) -> Plant:
     return Plant(
         arm=_tup(cfg.arm_model().params),
         limb=_tup(limb.params),
-        patient=_tup(patient_params(cfg) if patient is None else patient),
+        patient=_tup(patient_params(cfg)),
         cuff=_tup([cfg.contact.stiffness, cfg.contact.damping, cfg.contact.strap_stiffness, cfg.contact.strap_damping]),
         has_patient=bool(cfg.patient.enabled),
         actuator=ACTUATOR_CODES[a.kind],
@@ -275,8 +275,7 @@ def _cached_stability(cfg, traj, arm):
 
 def _cached_theta_ref(cfg, arm, traj, gamma, tau_rep):
     key = _setup_key(cfg, "arm", "trajectory", "controller", "simulation", "disturbance")
-    ref = _cached("theta_ref", key, lambda: reference_theta(arm, traj, cfg.controller.regressor, gamma, tau_rep))
-    return ref
+    return _cached("theta_ref", key, lambda: reference_theta(arm, traj, cfg.controller.regressor, gamma, tau_rep))
 
 
 class Member:
@@ -328,6 +327,7 @@ class Member:
         self.u_ff = np.zeros((n, 2))
         self.theta_prev = np.zeros((n, m))  # theta_{-1} = 0
         self.result = SessionResult(config=cfg, trajectory=traj, stability=self.report, desired_force=self.f_des)
+        self.pending = None  # the learned update waiting for the Q-filter (see finish_trial)
         self.done = False
 
     def trial_inputs(self, k: int):
@@ -424,8 +424,6 @@ class Member:
         if not defer_filter:
             self.learn(self.q_filter(self.pending) if self.pending is not None else None)
         return metrics
-
-    pending = None
 
     def learn(self, filtered) -> None:
         """Take the Q-filtered update as what the next trial applies (u_ff or theta_{k-1})."""
