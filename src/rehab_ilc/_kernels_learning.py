@@ -1,37 +1,139 @@
-"""Compiled core of the zero-phase Q-filter (:mod:`rehab_ilc.control.learning`); kept apart
-so that importing the learning module does not load numba."""
+"""Compiled core of what is learned between trials (:mod:`rehab_ilc.control.learning`): the
+zero-phase Q-filter, the PID-type ILC update and the whole between-trial step. Kept apart so
+that importing the learning module does not load numba. :func:`learning_step` is the one
+implementation that :func:`rehab_ilc.simulation.session.simulate`, batches and the real-time
+loop all run.
+"""
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+
+from ._jit import kernel
+from .control.laws import theta_update_between_trials
+
+# what the Q-filter does at the trial's ends (control.learning.ZeroPhaseLowPass.edges);
+# QF_NONE: no filter. "gust" is not compiled (scipy's Gustafsson method).
+QF_NONE, QF_PERIODIC, QF_ODD = 0, 1, 2
+QF_CODES = {"periodic": QF_PERIODIC, "odd": QF_ODD}
+# what is learned: nothing, the PID-ILC feedforward u_ff, or theta (AILC, combined)
+LEARN_NONE, LEARN_PID_ILC, LEARN_THETA = 0, 1, 2
 
 
-@njit(cache=True, parallel=True)
-def filtfilt_rows(b, a, zi, x, out):
-    """Forward then backward filtering of every row of ``x`` by (b, a), a[0] = 1, each pass
-    starting from ``zi`` times its first sample. The recurrence is scipy's ``lfilter``
-    (direct form II transposed) with the same order of operations."""
+@kernel
+def filtfilt_columns(b, a, zi, x, out):
+    """Forward then backward filtering of every column of ``x`` (n, C) by (b, a), a[0] = 1,
+    into ``out``, each pass started from ``zi`` times its first sample: scipy's ``lfilter``
+    (direct form II transposed) with the same order of operations, so bit-identical to
+    ``filtfilt`` after padding (tested). The columns advance together, sample by sample, so
+    the independent recurrences overlap instead of waiting on one another."""
     nz = b.shape[0] - 1
-    n = x.shape[1]
-    for row in prange(x.shape[0]):  # rows are independent: members and parameters, on every core
-        z = np.empty(nz)
-        y = np.empty(n)
-        r = np.empty(n)
-        for pass_ in range(2):
-            src = x[row] if pass_ == 0 else r
-            for j in range(nz):
-                z[j] = zi[j] * src[0]
-            for k in range(n):
-                xn = src[k]
-                yn = z[0] + b[0] * xn
-                for j in range(nz - 1):
-                    z[j] = z[j + 1] + xn * b[j + 1] - yn * a[j + 1]
-                z[nz - 1] = xn * b[nz] - yn * a[nz]
-                y[k] = yn
-            if pass_ == 0:
-                for k in range(n):
-                    r[k] = y[n - 1 - k]
-        for k in range(n):
-            out[row, k] = y[n - 1 - k]
+    n, ncol = x.shape
+    z = np.empty((nz, ncol))
+    y = np.empty((n, ncol))
+    for c in range(ncol):
+        for j in range(nz):
+            z[j, c] = zi[j] * x[0, c]
+    for k in range(n):
+        for c in range(ncol):
+            xn = x[k, c]
+            yn = z[0, c] + b[0] * xn
+            for j in range(nz - 1):
+                z[j, c] = z[j + 1, c] + xn * b[j + 1] - yn * a[j + 1]
+            z[nz - 1, c] = xn * b[nz] - yn * a[nz]
+            y[k, c] = yn
+    # backward: the time-reversed forward output, written back in forward time
+    for c in range(ncol):
+        for j in range(nz):
+            z[j, c] = zi[j] * y[n - 1, c]
+    for k in range(n):
+        for c in range(ncol):
+            xn = y[n - 1 - k, c]
+            yn = z[0, c] + b[0] * xn
+            for j in range(nz - 1):
+                z[j, c] = z[j + 1, c] + xn * b[j + 1] - yn * a[j + 1]
+            z[nz - 1, c] = xn * b[nz] - yn * a[nz]
+            out[n - 1 - k, c] = yn
     return out
+
+
+@kernel
+def zero_phase_columns(edges, b, a, zi, x, out):
+    """The Q-filter of :class:`~rehab_ilc.control.learning.ZeroPhaseLowPass` on each column
+    of ``x`` (n, C), into ``out``. ``edges``: QF_PERIODIC (samples 0..n-1 are one period,
+    x[n-1] repeating x[0]: three periods end to end, the middle one kept) or QF_ODD (scipy's
+    default: ``3 max(len(a), len(b))`` samples reflected about each end)."""
+    n, ncol = x.shape
+    if edges == QF_PERIODIC:
+        m = n - 1
+        ext = np.empty((3 * m, ncol))
+        for r in range(3 * m):
+            for c in range(ncol):
+                ext[r, c] = x[r % m, c]
+        first = m
+    else:
+        edge = 3 * max(a.shape[0], b.shape[0])
+        ext = np.empty((n + 2 * edge, ncol))
+        for i in range(edge):
+            for c in range(ncol):
+                ext[i, c] = 2 * x[0, c] - x[edge - i, c]
+                ext[edge + n + i, c] = 2 * x[n - 1, c] - x[n - 2 - i, c]
+        for i in range(n):
+            for c in range(ncol):
+                ext[edge + i, c] = x[i, c]
+        first = edge
+    y = np.empty_like(ext)
+    filtfilt_columns(b, a, zi, ext, y)
+    for i in range(n):
+        for c in range(ncol):
+            out[i, c] = y[first + i, c]
+    return out
+
+
+@kernel
+def pid_ilc_update_into(u, e, ed, dt, l_p, l_i, l_d, lookahead, out):
+    """``out = u + L_P e(t+d) + L_I int_0^{t+d} e + L_D e'(t+d)`` (N+1, 2), before the Q-filter;
+    the integral is the running rectangle sum (``cumsum(e) dt``), ``d`` one sample with the
+    look-ahead (the last sample then repeats)."""
+    n = e.shape[0]
+    for j in range(2):
+        s = 0.0
+        for i in range(n):
+            s += e[i, j]
+            out[i, j] = l_p[j] * e[i, j] + l_i[j] * (s * dt) + l_d[j] * ed[i, j]
+    if lookahead:
+        for i in range(n - 1):
+            for j in range(2):
+                out[i, j] = out[i + 1, j]
+    for i in range(n):
+        for j in range(2):
+            out[i, j] = u[i, j] + out[i, j]
+    return out
+
+
+@kernel
+def learning_step(learn, ctrl, u_ff, theta_log, q_meas, qd_meas, e_meas, ed_meas, dt, l_p, l_i, l_d, lookahead,
+                  shift, q_edges, q_b, q_a, q_zi, u_ff_next, theta_next):
+    """What trial k teaches trial k+1, from its logs (measured signals only), Q-filter included:
+    ``u_ff_next`` (PID-ILC, LEARN_PID_ILC) or ``theta_next`` = theta_{k} for the next trial
+    (LEARN_THETA: the in-trial theta of eq. 5, or the between-trial update with look-ahead when
+    ``ctrl.update_in_trial`` is off). ``q_edges`` QF_NONE leaves the update unfiltered."""
+    if learn == LEARN_NONE:
+        return
+    if learn == LEARN_PID_ILC:
+        raw = np.empty_like(u_ff)
+        pid_ilc_update_into(u_ff, e_meas, ed_meas, dt, l_p, l_i, l_d, lookahead, raw)
+        dest = u_ff_next
+    else:
+        raw = np.empty_like(theta_log)
+        if ctrl.update_in_trial:
+            raw[:] = theta_log
+        elif ctrl.regressor_on_reference:  # reference = measured + the error the law saw
+            theta_update_between_trials(ctrl, q_meas + e_meas, qd_meas + ed_meas, ed_meas, theta_log, shift, raw)
+        else:
+            theta_update_between_trials(ctrl, q_meas, qd_meas, ed_meas, theta_log, shift, raw)
+        dest = theta_next
+    if q_edges == QF_NONE:
+        dest[:] = raw
+    else:
+        zero_phase_columns(q_edges, q_b, q_a, q_zi, raw, dest)

@@ -29,15 +29,6 @@ def _butter(order: int, wn: float):
     return b, a, lfilter_zi(b, a)
 
 
-def _filtfilt_rows(b, a, zi, x, out):
-    """Forward-backward direct-form-II-transposed filter of every row of ``x`` (R, n) into
-    ``out``, each pass started from ``zi`` times its first sample: scipy's ``filtfilt`` after
-    padding, operation for operation (the tests check it is bit-identical), compiled."""
-    from .._kernels_learning import filtfilt_rows
-
-    return filtfilt_rows(b, a, zi, x, out)
-
-
 @dataclass(frozen=True)
 class ZeroPhaseLowPass:
     """Zero-phase Butterworth low-pass ``Q`` over the trial's time axis.
@@ -66,34 +57,44 @@ class ZeroPhaseLowPass:
             return x
         from scipy.signal import filtfilt
 
+        self._check()
+        b, a, zi = _butter(self.order, self.cutoff_hz / (0.5 / self.dt))
+        if self.edges == "gust":
+            y = filtfilt(b, a, np.moveaxis(x, axis, -1), axis=-1, method="gust")
+            return np.moveaxis(y, -1, axis)
+        from .._kernels_learning import QF_CODES, zero_phase_columns
+
+        n = x.shape[axis]
+        if self.edges == "odd" and n <= 3 * max(len(a), len(b)):
+            raise ValueError(f"controller.q_filter_edges: \"odd\" needs more than {3 * max(len(a), len(b))} "
+                             f"samples, got {n}")
+        # time first, every other axis a column: the compiled filter runs the columns side by side
+        xt = np.moveaxis(np.asarray(x, float), axis, 0)
+        cols = np.ascontiguousarray(xt.reshape(n, -1))
+        y = zero_phase_columns(QF_CODES[self.edges], b, a, zi, cols, np.empty_like(cols))
+        return np.moveaxis(y.reshape(xt.shape), 0, axis)
+
+    def coefficients(self):
+        """``(edges code, b, a, zi)`` for the compiled between-trial step
+        (:func:`rehab_ilc._kernels_learning.learning_step`); edges QF_NONE without a filter."""
+        from .._kernels_learning import QF_CODES, QF_NONE
+
+        if self.cutoff_hz is None:
+            z = np.zeros(1)
+            return QF_NONE, z, z, z
+        if self.edges == "gust":
+            raise ValueError("the gust Q-filter is not compiled")
+        self._check()
+        b, a, zi = _butter(self.order, self.cutoff_hz / (0.5 / self.dt))
+        return QF_CODES[self.edges], b, a, zi
+
+    def _check(self):
         nyquist = 0.5 / self.dt
         if not 0 < self.cutoff_hz < nyquist:
             raise ValueError(
                 f"controller.q_filter_cutoff: must be in (0, {nyquist:g}) Hz (below Nyquist at dt={self.dt}), "
                 f"got {self.cutoff_hz}"
             )
-        b, a, zi = _butter(self.order, self.cutoff_hz / nyquist)
-        # filter along a contiguous last axis: the fastest layout
-        xt = np.ascontiguousarray(np.moveaxis(x, axis, -1))
-        if self.edges == "gust":
-            y = filtfilt(b, a, xt, axis=-1, method="gust")
-            return np.moveaxis(y, -1, axis)
-        n = xt.shape[-1]
-        rows = xt.reshape(-1, n)
-        if self.edges == "periodic":
-            # samples 0..N cover one period: x[N] repeats x[0]; filter three periods, keep the middle
-            m = n - 1
-            ext = np.concatenate([rows[:, :m]] * 3, axis=1)
-            keep = slice(m, 2 * m + 1)
-        else:  # "odd": scipy's default padding, 3 max(len(a), len(b)) samples reflected about each end
-            edge = 3 * max(len(a), len(b))
-            if n <= edge:
-                raise ValueError(f"controller.q_filter_edges: \"odd\" needs more than {edge} samples, got {n}")
-            ext = np.concatenate([2 * rows[:, :1] - rows[:, edge:0:-1], rows,
-                                  2 * rows[:, -1:] - rows[:, -2:-(edge + 2):-1]], axis=1)
-            keep = slice(edge, edge + n)
-        y = _filtfilt_rows(b, a, zi, np.ascontiguousarray(ext), np.empty_like(ext))[:, keep]
-        return np.moveaxis(y.reshape(xt.shape), -1, axis)
 
 
 def cumulative_integral(e: np.ndarray, dt: float) -> np.ndarray:
@@ -106,7 +107,9 @@ def pid_ilc_update(u, e, ed, dt, l_p, l_i, l_d, lookahead: bool, q_filter: ZeroP
 
     ``q_filter=None`` returns the update before the Q-filter (a batch filters its members together).
     """
-    de = np.asarray(l_p) * e + np.asarray(l_i) * cumulative_integral(e, dt) + np.asarray(l_d) * ed
-    if lookahead:
-        de = np.concatenate([de[1:], de[-1:]], axis=0)
-    return u + de if q_filter is None else q_filter(u + de)
+    from .._kernels_learning import pid_ilc_update_into
+
+    f = lambda v: np.ascontiguousarray(v, dtype=float)
+    new = pid_ilc_update_into(f(u), f(e), f(ed), float(dt), f(l_p), f(l_i), f(l_d), bool(lookahead),
+                              np.empty(np.shape(e)))
+    return new if q_filter is None else q_filter(new)

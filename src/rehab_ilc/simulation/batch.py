@@ -121,16 +121,7 @@ def _run_chunk(members) -> int:
                            stiffness_factor=float(mem.factors[k - 1]), k=k)
             st, i_stop, j_stop = (int(v) for v in status[b])
             steps += i_stop + 1
-            mem.finish_trial(k, log, st, i_stop, j_stop, defer_filter=True)
-        # the Q-filter for all members that share it, in one call (the same numbers as one by one)
-        groups: dict = {}
-        for mem in members:
-            if mem.pending is not None:
-                groups.setdefault(mem.q_filter, []).append(mem)
-        for q_filter, group in groups.items():
-            filtered = q_filter(np.stack([mem.pending for mem in group]), axis=1)
-            for mem, f in zip(group, filtered):
-                mem.learn(f)
+            mem.finish_trial(k, log, st, i_stop, j_stop)
     return steps
 
 

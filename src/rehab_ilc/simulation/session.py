@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Callable
 
 import numpy as np
 
-from ..analysis.metrics import composite_energy, interaction_metrics, non_increasing, reference_theta, trial_metrics
-from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParams, n_theta, theta_update_between_trials
-from ..control.learning import ZeroPhaseLowPass, pid_ilc_update
+from ..analysis.metrics import non_increasing, reference_theta
+from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParams, n_theta
+from ..control.learning import ZeroPhaseLowPass
 from ..control.stability import check_stability
 from ..models.actuator import ACTUATOR_CODES, MUSCLE_CODES, N_ACTUATOR_PARAMS, tondu_lopez_gain
 from ..models.arm import TwoLinkArm, dynamic_constants
@@ -324,10 +325,12 @@ class Member:
         self.qd_des = np.ascontiguousarray(traj.qd)
         im = cfg.impedance
         self.residual_gains = (np.asarray(im.m_d), np.asarray(im.c_d), np.asarray(im.s_d))
+        self.qdd_des = np.ascontiguousarray(traj.qdd)
         self.u_ff = np.zeros((n, 2))
         self.theta_prev = np.zeros((n, m))  # theta_{-1} = 0
+        self.u_ff_next = np.zeros((n, 2))  # where the learning step writes the next trial's
+        self.theta_next = np.zeros((n, m))
         self.result = SessionResult(config=cfg, trajectory=traj, stability=self.report, desired_force=self.f_des)
-        self.pending = None  # the learned update waiting for the Q-filter (see finish_trial)
         self.done = False
 
     def trial_inputs(self, k: int):
@@ -342,34 +345,57 @@ class Member:
         plant = self.plant._replace(patient=_tup(patient_params(cfg, self.factors[k - 1])))
         return plant, noise_q, noise_qd, tau_d, noise_f
 
-    def finish_trial(self, k: int, log: TrialLog, status: int, i_stop: int, j_stop: int,
-                     owned: bool = False, defer_filter: bool = False) -> dict | None:
-        """Metrics, events and the learning step after trial ``k``; None (and ``done``) if it diverged.
+    def learning_constants(self) -> tuple:
+        """What :func:`rehab_ilc._kernels_learning.learning_step` needs besides the logs:
+        ``(learn, l_p, l_i, l_d, lookahead, shift, edges, b, a, zi)``; the Q-filter's edges are
+        QF_NONE for "gust" (scipy filters those after the compiled step)."""
+        from .._kernels_learning import LEARN_NONE, LEARN_PID_ILC, LEARN_THETA, QF_NONE
 
-        The result keeps ``log`` only when ``simulation.keep_trials`` keeps trial ``k`` (or the
-        trial diverged): as it is if ``owned``, else a copy (``log`` may view reused buffers).
-        With ``defer_filter`` the learned update waits in ``pending`` for the Q-filter, which
-        the caller applies with :meth:`learn` (a batch filters its members together).
-        """
-        cfg, traj, ctrl, c, dt = self.cfg, self.traj, self.ctrl, self.cfg.controller, self.dt
-        result = self.result
-        if not self.has_theta:
-            log.theta = np.zeros((self.n, 0))
-        if keep_trial(cfg.simulation.keep_trials, k, cfg.simulation.iterations) or status not in (OK, FORCE_STOP):
-            result.trials.append(log if owned else log.copy())
-        if np.any(log.yielded > 0):
-            first = int(np.argmax(log.yielded > 0))
+        c = self.cfg.controller
+        learn = LEARN_PID_ILC if c.kind == "pid_ilc" else LEARN_THETA if self.has_theta else LEARN_NONE
+        if self.q_filter.cutoff_hz is not None and self.q_filter.edges == "gust":
+            z = np.zeros(1)
+            coeffs = (QF_NONE, z, z, z)
+        else:
+            coeffs = self.q_filter.coefficients()
+        return (learn, np.asarray(c.l_p, float), np.asarray(c.l_i, float), np.asarray(c.l_d, float),
+                bool(c.lookahead), self.shift, *coeffs)
+
+    @cached_property
+    def summary_constants(self) -> tuple:
+        """What :func:`rehab_ilc.analysis._kernels_metrics.trial_summary` needs besides the logs,
+        in its order: ``(q_des, qd_des, qdd_des, f_des, theta_ref, gamma_inv, arm_dyn, kp,
+        lengths, m_d, c_d, s_d, has_theta, has_patient, has_pressure, dt)``."""
+        cfg = self.cfg
+        theta_ref = self.theta_ref if self.has_theta else np.zeros((self.n, self.m))
+        return (self.q_des, self.qd_des, self.qdd_des, self.f_des, np.ascontiguousarray(theta_ref),
+                np.ascontiguousarray(np.linalg.inv(self.gamma)), self.plant.arm_dyn, _tup(cfg.controller.kp),
+                _tup(cfg.arm.lengths), *(_tup(g) for g in self.residual_gains), self.has_theta,
+                bool(cfg.patient.enabled), cfg.actuator.kind == "pam", self.dt)
+
+    def keeps(self, k: int, status: int) -> bool:
+        """Whether the result keeps trial ``k``'s full log (as configured, or because it diverged)."""
+        return (keep_trial(self.cfg.simulation.keep_trials, k, self.cfg.simulation.iterations)
+                or status not in (OK, FORCE_STOP))
+
+    def record(self, k: int, status: int, i_stop: int, j_stop: int, summary: np.ndarray) -> dict | None:
+        """Events, divergence and the metrics of trial ``k`` from its summary vector
+        (:func:`~rehab_ilc.analysis._kernels_metrics.trial_summary`); None (and ``done``) if it diverged."""
+        from ..analysis import _kernels_metrics as S
+
+        cfg, traj, ctrl, result = self.cfg, self.traj, self.ctrl, self.result
+        if summary[S.S_YIELD_N] > 0:
             result.events.append({
-                "trial": k, "time": float(traj.t[first]), "event": "force_limit_yield",
-                "samples": int(np.sum(log.yielded > 0)),
-                "max_yield": float(np.max(log.yielded)),
+                "trial": k, "time": float(traj.t[int(summary[S.S_YIELD_FIRST])]), "event": "force_limit_yield",
+                "samples": int(summary[S.S_YIELD_N]),
+                "max_yield": float(summary[S.S_YIELD_MAX]),
                 "detail": f"measured contact force above {ctrl.f_yield:.3g} N; the controller yielded",
             })
         cut = status == FORCE_STOP
         if cut:
             result.events.append({
                 "trial": k, "time": float(traj.t[i_stop]), "event": "force_limit_stop",
-                "force": float(np.hypot(*log.force_meas[i_stop])),
+                "force": float(summary[S.S_F_STOP]),
                 "detail": f"measured contact force above safety.max_contact_force = {ctrl.f_max:g} N; trial cut",
             })
         elif status != OK:
@@ -382,57 +408,69 @@ class Member:
             return None
         if result.trials and result.trials[-1].k == k:
             result.trials[-1].completed = not cut
-        # metrics over what was recorded (all of it, or up to the cut)
-        valid = slice(0, i_stop + 1 if not cut else max(i_stop, 1))
-        e = traj.q[valid] - log.q[valid]
-        ed = traj.qd[valid] - log.qd[valid]
-        metrics = {"k": k, **trial_metrics(e, ed)}
-        metrics["energy"] = composite_energy(
-            self.arm, c.kp, log.q[valid][-1], e[-1], ed[-1],
-            theta=log.theta[valid] if self.has_theta else None,
-            theta_ref=self.theta_ref[valid] if self.has_theta else None, gamma=self.gamma, dt=dt,
-        )
+        pair = lambda i: [float(summary[i]), float(summary[i + 1])]
+        metrics = {"k": k, "rms_error": pair(S.S_RMS_E), "max_error": pair(S.S_MAX_E),
+                   "rms_velocity_error": pair(S.S_RMS_ED), "energy": float(summary[S.S_ENERGY])}
         # W_k <= W_{k-1}: the property the convergence proof (eq. 13) asserts
         metrics["energy_non_increasing"] = bool(
             not result.iterations or non_increasing([result.iterations[-1]["energy"], metrics["energy"]]))
         if cut:
             metrics["cut_at"] = float(traj.t[i_stop])
         if cfg.patient.enabled:
-            metrics.update(interaction_metrics(traj, log, self.f_des, cfg.arm.lengths, self.residual_gains, valid))
+            metrics["rms_contact_force"] = pair(S.S_RMS_F)
+            metrics["max_contact_force"] = pair(S.S_MAX_F)
+            metrics["max_contact_force_norm"] = float(summary[S.S_MAX_F_NORM])
+            metrics["rms_impedance_residual"] = pair(S.S_RMS_RES)
             metrics["patient_stiffness_factor"] = float(self.factors[k - 1])
         if cfg.actuator.kind == "pam":
-            metrics["max_pressure"] = float(np.max(log.pressure[valid]))
+            metrics["max_pressure"] = float(summary[S.S_MAX_P])
         result.iterations.append(metrics)
         if k == cfg.simulation.iterations:
             self.done = True
-        # learning between trials, from the measured errors only; a cut trial teaches nothing
-        if cut:
-            return metrics
-        if c.kind == "pid_ilc":
-            self.pending = pid_ilc_update(self.u_ff, log.e_meas, log.ed_meas, dt, c.l_p, c.l_i, c.l_d, c.lookahead,
-                                          None)
-        elif self.has_theta:
-            learned = log.theta
-            if not ctrl.update_in_trial:
-                learned = np.empty_like(log.theta)
-                if ctrl.regressor_on_reference:  # reference = measured + the error the law saw
-                    q_psi, qd_psi = log.q_meas + log.e_meas, log.qd_meas + log.ed_meas
-                else:
-                    q_psi, qd_psi = log.q_meas, log.qd_meas
-                theta_update_between_trials(ctrl, q_psi, qd_psi, log.ed_meas, log.theta, self.shift, learned)
-            self.pending = learned
-        if not defer_filter:
-            self.learn(self.q_filter(self.pending) if self.pending is not None else None)
         return metrics
 
-    def learn(self, filtered) -> None:
-        """Take the Q-filtered update as what the next trial applies (u_ff or theta_{k-1})."""
-        if filtered is not None:
+    @staticmethod
+    def valid_samples(status: int, i_stop: int) -> int:
+        """Samples the metrics run over: all that were recorded, or up to a cut."""
+        return i_stop + 1 if status != FORCE_STOP else max(i_stop, 1)
+
+    def finish_trial(self, k: int, log: TrialLog, status: int, i_stop: int, j_stop: int,
+                     owned: bool = False) -> dict | None:
+        """Metrics, events and the learning step after trial ``k``; None (and ``done``) if it diverged.
+
+        The result keeps ``log`` only when ``simulation.keep_trials`` keeps trial ``k`` (or the
+        trial diverged): as it is if ``owned``, else a copy (``log`` may view reused buffers).
+        """
+        from .._kernels_learning import learning_step
+        from ..analysis._kernels_metrics import N_SUMMARY, trial_summary
+
+        if not self.has_theta:
+            log.theta = np.zeros((self.n, 0))
+        if self.keeps(k, status):
+            self.result.trials.append(log if owned else log.copy())
+        summary = np.empty(N_SUMMARY)
+        if status in (OK, FORCE_STOP):
+            trial_summary(log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded,
+                          *self.summary_constants,
+                          self.valid_samples(status, i_stop), i_stop, summary)
+        metrics = self.record(k, status, i_stop, j_stop, summary)
+        # learning between trials, from the measured errors only; a cut trial teaches nothing
+        if metrics is None or status == FORCE_STOP:
+            return metrics
+        learn, l_p, l_i, l_d, lookahead, shift, edges, b, a, zi = self.learning_constants()
+        theta_log = log.theta if self.has_theta else self.theta_prev
+        learning_step(learn, self.ctrl, self.u_ff, theta_log, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas,
+                      self.dt, l_p, l_i, l_d, lookahead, shift, edges, b, a, zi, self.u_ff_next, self.theta_next)
+        if learn:
+            nxt = self.u_ff_next if self.cfg.controller.kind == "pid_ilc" else self.theta_next
+            if self.q_filter.cutoff_hz is not None and self.q_filter.edges == "gust":
+                nxt = self.q_filter(nxt)
+            # swap: the next trial reads what was just learned, its buffer takes the next update
             if self.cfg.controller.kind == "pid_ilc":
-                self.u_ff = filtered
+                self.u_ff, self.u_ff_next = np.ascontiguousarray(nxt), self.u_ff
             else:
-                self.theta_prev = np.ascontiguousarray(filtered)
-        self.pending = None
+                self.theta_prev, self.theta_next = np.ascontiguousarray(nxt), self.theta_prev
+        return metrics
 
 
 def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) -> SessionResult:
