@@ -61,3 +61,47 @@ def test_batch_refuses_mismatched_grids():
     b = load_config(preset="robust", overrides=["simulation.dt=5e-4"])
     with pytest.raises(ValueError, match="simulation.dt"):
         simulate_batch([a, b])
+
+
+def compiled_configs():
+    """Members for the compiled whole-session path (nothing kept, compiled Q-filters): every
+    random input and stop the session knows."""
+    base = ["simulation.iterations=5"]
+    return [
+        load_config(preset="robust", overrides=base + ["noise.seed=3", "noise.position_std=0.001"]),
+        load_config(preset="robust", overrides=base + ["arm.masses=[1.3,0.8]", "controller.q_filter_edges=odd",
+                                                       "disturbance.nonrepeating_std=[0.2,0.1]",
+                                                       "disturbance.nonrepeating_cutoff=20"]),
+        load_config(preset="paper", overrides=base + ["controller.kind=pid_ilc", "controller.gamma=[1,1,0.1,0.1,0.1]",
+                                                      "simulation.dt=1e-3"]),
+        load_config(preset="paper", overrides=base + ["simulation.stability_check=off", "simulation.dt=1e-3"]),
+        load_config(preset="impedance", overrides=base + ["noise.seed=7"]),
+        load_config(preset="impedance", overrides=base + ["patient.pulse_start=0.4", "patient.pulse_duration=0.3",
+                                                          "patient.pulse_torque=[40,20]"]),
+        load_config(preset="impedance-pam", overrides=base),
+    ]
+
+
+@pytest.mark.parametrize("block_bytes", [None, 1])
+def test_compiled_sessions_equal_simulate(monkeypatch, block_bytes):
+    """The whole-session compiled path (one call per block of trials; block_bytes=1 forces one
+    trial per block) gives every member simulate's metrics, events and divergence, and keeps the
+    log of a trial that diverged, as simulate does."""
+    from rehab_ilc.simulation import batch as batch_mod
+
+    if block_bytes is not None:
+        monkeypatch.setattr(batch_mod, "_BLOCK_BYTES", block_bytes)
+    cfgs = compiled_configs()
+    batch = simulate_batch(cfgs, chunk=4)
+    alone = [simulate(c.model_copy(update={"simulation": c.simulation.model_copy(update={"keep_trials": "none"})}))
+             for c in cfgs]
+    assert any(e["event"] == "force_limit_stop" for e in alone[5].events)
+    assert alone[3].diverged and alone[3].trials
+    for b, a in zip(batch.sessions, alone):
+        assert b.iterations == a.iterations
+        assert b.events == a.events
+        assert b.diverged == a.diverged and b.diverged_at == a.diverged_at
+        assert [t.k for t in b.trials] == [t.k for t in a.trials]
+        for tb, ta in zip(b.trials, a.trials):
+            for name in ("x", "tau", "theta", "e_meas"):
+                np.testing.assert_array_equal(getattr(tb, name), getattr(ta, name), err_msg=name)

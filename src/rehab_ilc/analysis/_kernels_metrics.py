@@ -72,7 +72,7 @@ def trial_summary(x, qdd, force, force_meas, theta, yielded, q_des, qd_des, qdd_
         w += 0.5 * integral
     out[S_ENERGY] = w
     if has_patient:
-        l1, l2 = lengths
+        l1, l2 = lengths[0], lengths[1]
         fmax_norm = 0.0
         for a in range(2):
             sf = 0.0

@@ -29,6 +29,8 @@ import numpy as np
 from numba import njit, prange
 
 from .._jit import kernel, leaf, leaf_inline
+from .._kernels_learning import LEARN_PID_ILC, LEARN_THETA, learning_step
+from ..analysis._kernels_metrics import trial_summary
 
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD, control_step
 from ..models.actuator import PAM, A_TLAG, lead_compensate, pam_command_into, pam_torque
@@ -334,3 +336,107 @@ def run_trials(plants, sensors, ctrls, active, dt, substeps, x0, q_des, qd_des, 
         status[b, 0] = st
         status[b, 1] = i
         status[b, 2] = j
+
+
+@njit(cache=True, parallel=True)
+def run_sessions(plants, sensors, ctrls, active, k_first, iterations, patients, per_trial_patient, dt, substeps, x0,
+                 q_des, qd_des, qdd_des, f_des, tau_rep, nonrep, use_nonrep, tau_vol, noise_q, use_q, noise_qd,
+                 use_qd, noise_f, use_f, zeros, max_error, u_ff, theta_prev, theta_ref, gamma_inv, kp, lengths,
+                 m_d, c_d, s_d, flags, learn, l_p, l_i, l_d, lookahead, shift, q_edges, q_b, q_a, q_zi,
+                 out_summary, out_status):
+    """Trials ``k_first .. k_first + K - 1`` of many sessions, each whole on one thread:
+    trial (:func:`run_trial`'s loop), metrics (:func:`~rehab_ilc.analysis._kernels_metrics.trial_summary`)
+    and the learning step (:func:`~rehab_ilc._kernels_learning.learning_step`) one after the
+    other, with the logs in the thread's own buffers (they stay in its cache; nothing is kept).
+
+    Per member ``b`` (leading axis; ``plants``, ``sensors``, ``ctrls``, ``q_b``, ``q_a``, ``q_zi``
+    typed lists): its trial inputs for the ``K`` trials (``noise_*[b, kk]``, ``nonrep[b, kk]``,
+    ``patients[b, kk]`` when the flags say they are used, else ``zeros`` / ``plants[b]``'s
+    patient), its constants, and its learning state ``u_ff[b]``, ``theta_prev[b]``, updated in
+    place. ``flags[b]`` = (has_theta, has_patient, has_pressure). Out: ``out_summary[b, kk]``
+    and ``out_status[b, kk]`` = (status, i, joint) of each trial run (rows of trials not run are
+    left as they were). A member stops (``active[b] = False``) after its last trial or a
+    divergence; its learning state is then that of the trial that diverged, so the caller can
+    run that trial again to record it.
+    """
+    n = q_des.shape[1]
+    m = theta_prev.shape[2]
+    nk = out_status.shape[1]
+    for ub in prange(len(plants)):
+        b = np.int64(ub)  # prange counts unsigned; typed lists index signed
+        if not active[b]:
+            continue
+        plant0 = plants[b]
+        lx = np.empty((n, N_STATE))
+        lqdd = np.empty((n, 2))
+        ltau_cmd = np.empty((n, 2))
+        ltau = np.empty((n, 2))
+        lforce = np.empty((n, 2))
+        lforce_meas = np.empty((n, 2))
+        lpressure_cmd = np.full((n, 4), np.nan)
+        ltheta = np.empty((n, m))
+        lq_meas = np.empty((n, 2))
+        lqd_meas = np.empty((n, 2))
+        le_meas = np.empty((n, 2))
+        led_meas = np.empty((n, 2))
+        lyield = np.empty(n)
+        work = np.empty(WORK_SIZE)
+        phi = np.empty((2, m))
+        delay = np.empty((plant0.dead_steps + 1, 4))
+        kbuf = np.empty((4, N_STATE))
+        xs = np.empty(N_STATE)
+        xt = np.empty(N_STATE)
+        td = np.empty((n, 2))
+        u_next = np.empty((n, 2))
+        th_next = np.empty((n, m))
+        for kk in range(nk):
+            k = k_first + kk
+            plant = plant0
+            if per_trial_patient[b]:
+                p = patients[b, kk]
+                plant = Plant(plant0.arm, plant0.limb, (p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]), plant0.cuff,
+                              plant0.has_patient, plant0.actuator, plant0.pam, plant0.tl_gain, plant0.dead_steps,
+                              plant0.arm_dyn, plant0.limb_dyn)
+            if use_nonrep[b]:
+                for i in range(n):
+                    for j in range(2):
+                        td[i, j] = tau_rep[b, i, j] + nonrep[b, kk, i, j]
+            else:
+                td[:] = tau_rep[b]
+            # as a fresh run_trial: zeroed scratch, the rows a trial may leave unwritten blank
+            work[:] = 0.0
+            phi[:] = 0.0
+            delay[:] = 0.0
+            lyield[:] = 0.0
+            lqdd[0, :] = np.nan
+            ltheta[0, :] = np.nan
+            xs[:] = x0[b]
+            xt[:] = x0[b]
+            nq = noise_q[b, kk] if use_q[b] else zeros
+            nqd = noise_qd[b, kk] if use_qd[b] else zeros
+            nf = noise_f[b, kk] if use_f[b] else zeros
+            st, i_stop, j_stop = _trial_loop(
+                plant, sensors[b], ctrls[b], dt, substeps[b], xs, xt, q_des[b], qd_des[b], f_des[b], td, tau_vol[b],
+                nq, nqd, nf, u_ff[b], theta_prev[b], max_error[b], lx, lqdd, ltau_cmd, ltau, lforce, lforce_meas,
+                lpressure_cmd, ltheta, lq_meas, lqd_meas, le_meas, led_meas, lyield, work, phi, delay, kbuf)
+            out_status[b, kk, 0] = st
+            out_status[b, kk, 1] = i_stop
+            out_status[b, kk, 2] = j_stop
+            if st != OK and st != FORCE_STOP:
+                active[b] = False  # diverged: the caller records it
+                break
+            n_valid = i_stop + 1 if st != FORCE_STOP else max(i_stop, 1)
+            trial_summary(lx, lqdd, lforce, lforce_meas, ltheta, lyield, q_des[b], qd_des[b], qdd_des[b], f_des[b],
+                          theta_ref[b], gamma_inv[b], plant.arm_dyn, kp[b], lengths[b], m_d[b], c_d[b], s_d[b],
+                          flags[b, 0], flags[b, 1], flags[b, 2], dt, n_valid, i_stop, out_summary[b, kk])
+            if st == OK:  # a cut trial teaches nothing
+                learning_step(learn[b], ctrls[b], u_ff[b], ltheta, lq_meas, lqd_meas, le_meas, led_meas, dt, l_p[b],
+                              l_i[b], l_d[b], lookahead[b], shift[b], q_edges[b], q_b[b], q_a[b], q_zi[b], u_next,
+                              th_next)
+                if learn[b] == LEARN_PID_ILC:
+                    u_ff[b][:] = u_next
+                elif learn[b] == LEARN_THETA:
+                    theta_prev[b][:] = th_next
+            if k == iterations:
+                active[b] = False
+                break
