@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import kernel
+from ._jit import kernel, leaf
 from .control.laws import theta_update_between_trials
 
 # what the Q-filter does at the trial's ends (control.learning.ZeroPhaseLowPass.edges);
@@ -29,6 +29,10 @@ def filtfilt_columns(b, a, zi, x, out):
     the independent recurrences overlap instead of waiting on one another."""
     nz = b.shape[0] - 1
     n, ncol = x.shape
+    if nz == 2:  # second order, the common case: four columns at a time in registers
+        for c0 in range(0, ncol, 4):
+            _filtfilt2_4(b, a, zi, x, out, c0)
+        return out
     z = np.empty((nz, ncol))
     y = np.empty((n, ncol))
     for c in range(ncol):
@@ -55,6 +59,45 @@ def filtfilt_columns(b, a, zi, x, out):
             z[nz - 1, c] = xn * b[nz] - yn * a[nz]
             out[n - 1 - k, c] = yn
     return out
+
+
+@leaf
+def _filtfilt2_4(b, a, zi, x, out, c0):
+    """:func:`filtfilt_columns` for a second-order filter on columns ``c0 .. c0 + 3`` of ``x``
+    (past the last column, the last is filtered again: same values written twice), each
+    recurrence in registers and the four side by side. The same operations as the general loop."""
+    ncol = x.shape[1]
+    n = x.shape[0]
+    ca, cb, cc, cd = c0, min(c0 + 1, ncol - 1), min(c0 + 2, ncol - 1), min(c0 + 3, ncol - 1)
+    b0, b1, b2, a1, a2 = b[0], b[1], b[2], a[1], a[2]
+    for pass_ in range(2):
+        src = x if pass_ == 0 else out
+        first = 0 if pass_ == 0 else n - 1
+        za0, za1 = zi[0] * src[first, ca], zi[1] * src[first, ca]
+        zb0, zb1 = zi[0] * src[first, cb], zi[1] * src[first, cb]
+        zc0, zc1 = zi[0] * src[first, cc], zi[1] * src[first, cc]
+        zd0, zd1 = zi[0] * src[first, cd], zi[1] * src[first, cd]
+        for k in range(n):
+            i = k if pass_ == 0 else n - 1 - k
+            xa, xb, xc, xd = src[i, ca], src[i, cb], src[i, cc], src[i, cd]
+            ya = za0 + b0 * xa
+            yb = zb0 + b0 * xb
+            yc = zc0 + b0 * xc
+            yd = zd0 + b0 * xd
+            za0 = za1 + xa * b1 - ya * a1
+            zb0 = zb1 + xb * b1 - yb * a1
+            zc0 = zc1 + xc * b1 - yc * a1
+            zd0 = zd1 + xd * b1 - yd * a1
+            za1 = xa * b2 - ya * a2
+            zb1 = xb * b2 - yb * a2
+            zc1 = xc * b2 - yc * a2
+            zd1 = xd * b2 - yd * a2
+            # the forward pass leaves its output in ``out``; the backward pass reads it from the
+            # end and overwrites each sample after reading it
+            out[i, ca] = ya
+            out[i, cb] = yb
+            out[i, cc] = yc
+            out[i, cd] = yd
 
 
 @kernel

@@ -57,15 +57,24 @@ def trial_summary(x, qdd, force, force_meas, theta, yielded, q_des, qd_des, qdd_
     w = 0.5 * ((v0 * m11 + v1 * m12) * v0 + (v0 * m12 + v1 * m22) * v1) + 0.5 * (e0 * (kp[0] * e0) + e1 * (kp[1] * e1))
     if has_theta:
         m = theta.shape[1]
+        diagonal = True
+        for r in range(m):
+            for c in range(m):
+                if r != c and gamma_inv[r, c] != 0.0:
+                    diagonal = False
         integral = 0.0
         prev = 0.0
         for i in range(n):
             quad = 0.0
             for r in range(m):
-                acc = 0.0
-                for c in range(m):
-                    acc += (theta_ref[i, c] - theta[i, c]) * gamma_inv[c, r]
-                quad += acc * (theta_ref[i, r] - theta[i, r])
+                err = theta_ref[i, r] - theta[i, r]
+                if diagonal:  # the same sum without its zero terms
+                    acc = err * gamma_inv[r, r]
+                else:
+                    acc = 0.0
+                    for c in range(m):
+                        acc += (theta_ref[i, c] - theta[i, c]) * gamma_inv[c, r]
+                quad += acc * err
             if i > 0:
                 integral += dt * (quad + prev) / 2.0
             prev = quad

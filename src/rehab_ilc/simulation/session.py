@@ -248,84 +248,97 @@ def keep_trial(keep, k: int, iterations: int) -> bool:
 
 
 # Many sessions of a batch share their arm, exercise and gains (they differ in seed or
-# patient): the check and the reference theta depend on those alone, so they are computed
-# once per distinct set. Keyed on the validated config's sections that enter them.
+# patient): everything that depends on those alone (the trajectory and the signals on its
+# grid, the compiled parameters, the stability check, the reference theta) is computed once
+# per distinct set. Keyed on the JSON of the validated config's sections that enter it.
 _SETUP_CACHE: dict = {}
 
 
-def _setup_key(cfg, *sections) -> str:
-    import json
+def _setup_keys(cfg):
+    """``key(*sections)``: the cache key of those sections of ``cfg`` (each serialised once)."""
+    json: dict = {}
 
-    d = cfg.to_dict()
-    return json.dumps({s: d[s] for s in sections}, sort_keys=True)
+    def key(*sections) -> tuple:
+        for s in sections:
+            if s not in json:
+                section = getattr(cfg, s)
+                json[s] = section.__pydantic_serializer__.to_json(section)
+        return tuple(json[s] for s in sections)
+
+    return key
 
 
-def _cached(kind: str, key: str, make):
+def _cached(kind: str, key: tuple, make):
     hit = _SETUP_CACHE.get((kind, key))
     if hit is None:
-        if len(_SETUP_CACHE) > 256:
+        if len(_SETUP_CACHE) > 1024:
             _SETUP_CACHE.clear()
         hit = _SETUP_CACHE[(kind, key)] = make()
     return hit
 
 
-def _cached_stability(cfg, traj, arm):
-    key = _setup_key(cfg, "arm", "trajectory", "controller", "simulation", "actuator", "patient")
-    return _cached("stability", key, lambda: check_stability(cfg, traj, arm))
+def _exercise(cfg):
+    """The trajectory and the signals on its grid: ``(traj, q_d, q_d', q_d'', F_d, tau_rep, tau_vol)``."""
+    traj = build_trajectory(cfg.trajectory, cfg.simulation.dt)
+    if _uses_periodic_q_filter(cfg) and not np.allclose(traj.q[0], traj.q[-1], atol=1e-9):
+        from ..io.config import ConfigError
 
-
-def _cached_theta_ref(cfg, arm, traj, gamma, tau_rep):
-    key = _setup_key(cfg, "arm", "trajectory", "controller", "simulation", "disturbance")
-    return _cached("theta_ref", key, lambda: reference_theta(arm, traj, cfg.controller.regressor, gamma, tau_rep))
+        raise ConfigError(
+            "controller.q_filter_edges: \"periodic\" needs a trajectory that ends where it starts "
+            f"(q_d(0) = {traj.q[0].tolist()}, q_d(T) = {traj.q[-1].tolist()}); use \"gust\""
+        )
+    tau_vol = voluntary_torque(cfg.patient, traj.t) if cfg.patient.enabled else np.zeros((traj.n_samples, 2))
+    return (traj, np.ascontiguousarray(traj.q), np.ascontiguousarray(traj.qd), np.ascontiguousarray(traj.qdd),
+            desired_force(cfg, traj.t), repeating_disturbance(cfg, traj.t), tau_vol)
 
 
 class Member:
     """One session's setup, trial inputs and between-trial step: what :func:`simulate` and
-    :func:`rehab_ilc.simulation.batch.simulate_batch` share, so that both give the same numbers."""
+    :func:`rehab_ilc.simulation.batch.simulate_batch` share, so that both give the same numbers.
+    The arrays shared through the setup cache are never written."""
 
     def __init__(self, cfg):
         self.cfg = cfg
-        self.arm = cfg.arm_model()
         sim = cfg.simulation
         self.dt = dt = sim.dt
-        self.traj = traj = build_trajectory(cfg.trajectory, dt)
-        if _uses_periodic_q_filter(cfg) and not np.allclose(traj.q[0], traj.q[-1], atol=1e-9):
-            from ..io.config import ConfigError
-
-            raise ConfigError(
-                "controller.q_filter_edges: \"periodic\" needs a trajectory that ends where it starts "
-                f"(q_d(0) = {traj.q[0].tolist()}, q_d(T) = {traj.q[-1].tolist()}); use \"gust\""
-            )
-        self.report = _cached_stability(cfg, traj, self.arm)
-        self.ctrl = controller_params(cfg)
-        self.plant = plant_params(cfg)  # each trial replaces only the patient's impedance
-        self.sensors = sensor_params(cfg)
         c = cfg.controller
+        key = _setup_keys(cfg)
+        exercise = _cached("exercise", key("trajectory", "simulation", "controller", "impedance", "disturbance",
+                                           "patient"), lambda: _exercise(cfg))
+        self.traj, self.q_des, self.qd_des, self.qdd_des, self.f_des, self.tau_rep, self.tau_vol = exercise
+        traj = self.traj
+        self.arm = _cached("arm", key("arm"), cfg.arm_model)
+        self.report = _cached("stability", key("arm", "trajectory", "controller", "simulation", "actuator", "patient"),
+                              lambda: check_stability(cfg, traj, self.arm))
+        self.ctrl = _cached("ctrl", key("controller", "impedance", "arm", "safety", "patient"),
+                            lambda: controller_params(cfg))
+        # each trial replaces only the patient's impedance
+        self.plant = _cached("plant", key("arm", "patient", "contact", "actuator", "simulation"),
+                             lambda: plant_params(cfg))
+        self.sensors = _cached("sensors", key("noise", "contact", "simulation"), lambda: sensor_params(cfg))
         self.n = n = traj.n_samples
         self.m = m = n_theta(c.regressor)
         self.q_filter = ZeroPhaseLowPass(c.q_filter_cutoff, c.q_filter_order, dt, c.q_filter_edges)
         self.rng = np.random.default_rng(cfg.noise.seed)
         # the patient's trial-to-trial change has its own stream, so that turning it on or off
         # leaves the sensor noise of every trial as it was
-        self.factors = stiffness_multipliers(cfg.patient.variation, cfg.patient.variation_fraction,
-                                             sim.iterations, np.random.default_rng([cfg.noise.seed, 1]))
-        self.tau_rep = repeating_disturbance(cfg, traj.t)
-        self.f_des = desired_force(cfg, traj.t)
-        self.tau_vol = voluntary_torque(cfg.patient, traj.t) if cfg.patient.enabled else np.zeros((n, 2))
+        pc = cfg.patient
+        self.factors = (np.ones(sim.iterations) if pc.variation == "none" or pc.variation_fraction == 0 else
+                        stiffness_multipliers(pc.variation, pc.variation_fraction, sim.iterations,
+                                              np.random.default_rng([cfg.noise.seed, 1])))
         self.has_theta = c.kind in ("ailc", "combined")
         self.shift = int(round(c.learning_shift / dt))
         self.gamma = c.gamma_matrix(m)
-        self.theta_ref = _cached_theta_ref(cfg, self.arm, traj, self.gamma, self.tau_rep) if self.has_theta else None
+        self.theta_ref = (_cached("theta_ref", key("arm", "trajectory", "controller", "simulation", "disturbance"),
+                                  lambda: reference_theta(self.arm, traj, c.regressor, self.gamma, self.tau_rep))
+                          if self.has_theta else None)
         x0 = np.zeros(N_STATE)
         x0[0:2] = traj.q[0] + np.asarray(sim.initial_error)
         x0[2:4] = traj.qd[0] + np.asarray(sim.initial_velocity_error)
         x0[4:8] = x0[0:4]  # the limb starts with the arm, the cuff relaxed
         self.x0 = x0
-        self.q_des = np.ascontiguousarray(traj.q)
-        self.qd_des = np.ascontiguousarray(traj.qd)
         im = cfg.impedance
         self.residual_gains = (np.asarray(im.m_d), np.asarray(im.c_d), np.asarray(im.s_d))
-        self.qdd_des = np.ascontiguousarray(traj.qdd)
         self.u_ff = np.zeros((n, 2))
         self.theta_prev = np.zeros((n, m))  # theta_{-1} = 0
         self.u_ff_next = np.zeros((n, 2))  # where the learning step writes the next trial's
