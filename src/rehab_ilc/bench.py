@@ -154,23 +154,34 @@ def bench_batch(members: int = 1000, trials: int = 5) -> dict:
     batch_mod.simulate_batch(configs(4))  # compile
     cfgs = configs(members)
     kernel_time = [0.0]
-    run_trials = batch_mod.run_trials
+    originals = {name: getattr(batch_mod, name) for name in ("run_sessions", "run_trials")}
 
-    def timed(*a):
-        t0 = time.perf_counter()
-        run_trials(*a)
-        kernel_time[0] += time.perf_counter() - t0
+    def timing(fn):
+        def timed(*a):
+            t0 = time.perf_counter()
+            fn(*a)
+            kernel_time[0] += time.perf_counter() - t0
+        return timed
 
-    batch_mod.run_trials = timed
+    for name, fn in originals.items():
+        setattr(batch_mod, name, timing(fn))
+    from .simulation import session as session_mod
+
+    total, kernel = math.inf, math.inf
     try:
-        t0 = time.perf_counter()
-        result = batch_mod.simulate_batch(cfgs)
-        total = time.perf_counter() - t0
+        for _ in range(3):  # the best of three rounds, each from an empty setup cache
+            session_mod._SETUP_CACHE.clear()
+            kernel_time[0] = 0.0
+            t0 = time.perf_counter()
+            result = batch_mod.simulate_batch(cfgs)
+            if time.perf_counter() - t0 < total:
+                total, kernel = time.perf_counter() - t0, kernel_time[0]
     finally:
-        batch_mod.run_trials = run_trials
+        for name, fn in originals.items():
+            setattr(batch_mod, name, fn)
     import numba
 
-    return {"batch_steps_per_s": result.control_steps / total, "batch_kernel_steps_per_s": result.control_steps / kernel_time[0],
+    return {"batch_steps_per_s": result.control_steps / total, "batch_kernel_steps_per_s": result.control_steps / kernel,
             "batch_members": members, "batch_trials": trials, "batch_seconds": total, "threads": numba.get_num_threads()}
 
 

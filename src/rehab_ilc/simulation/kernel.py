@@ -213,6 +213,54 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
 WORK_SIZE = 32 + N_CONTROLLER_STATE
 
 
+@leaf_inline
+def sense(plant, sensors, x, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, q_m, qd_m, f_m):
+    """The sensors at one instant of the plant state ``x``: the true contact force into
+    ``force``, its measurement ``f_m`` (offset, noise ``nf``, first-order low-pass with state
+    ``f_filt``, started at the sample itself when ``first``), the measured angles ``q_m`` and
+    velocities ``qd_m`` (noise ``nq``, ``nqd``, then quantised). The simulated device of the
+    real-time loop and the rig measure with this same function."""
+    if plant.has_patient:
+        # the true contact force at this instant (it does not depend on the input)
+        force[0], force[1] = contact_force(plant, x)
+        for a in range(2):
+            raw = force[a] + sensors.force_offset[a] + (nf0 if a == 0 else nf1)
+            f_filt[a] = raw if first else sensors.force_alpha * f_filt[a] + (1.0 - sensors.force_alpha) * raw
+            f_m[a] = f_filt[a]
+    else:
+        for a in range(2):
+            force[a] = 0.0
+            f_m[a] = 0.0
+    q_m[0] = _quantize(x[0] + nq0, sensors.quantum_q)
+    q_m[1] = _quantize(x[1] + nq1, sensors.quantum_q)
+    qd_m[0] = _quantize(x[2] + nqd0, sensors.quantum_qd)
+    qd_m[1] = _quantize(x[3] + nqd1, sensors.quantum_qd)
+
+
+@leaf_inline
+def controller_cycle(ctrl, plant, dt, i, q_des, qd_des, q_m, qd_m, f_m, f_des, cstate, u_ff, theta_prev, theta,
+                     phi, e, ed, tau, p_des, lead_state, p_cmd):
+    """One period of the controller: the law (:func:`~rehab_ilc.control.laws.control_step`)
+    from the measurements, then, for muscles, the valve commands ``p_cmd`` (bar) that should
+    produce its torque (the inverse of eq. 3 into ``p_des``, then the lead compensation of the
+    valves' lag). What the simulation kernel and the real-time loop both run, once per period."""
+    control_step(ctrl, dt, i, q_des, qd_des, q_m, qd_m, f_m, f_des, cstate, u_ff, theta_prev, theta, phi, e, ed, tau)
+    if plant.actuator == PAM:
+        pam_command_into(plant.pam, plant.tl_gain, tau, q_m, p_des)
+        lead_compensate(plant.pam, p_des, lead_state, i == 0, p_cmd)
+
+
+@leaf_inline
+def valves_apply(plant, i, p_cmd, delay, u):
+    """The valves' dead time: this period's command enters the ring buffer ``delay``, and the
+    one sent ``dead_steps`` periods ago comes out into ``u`` (bar)."""
+    ring = plant.dead_steps + 1
+    for c in range(4):
+        delay[i % ring, c] = p_cmd[c]
+    for c in range(4):
+        u[c] = delay[(i + 1) % ring, c] if plant.dead_steps > 0 else p_cmd[c]
+
+
 @leaf
 def _trial_loop(plant, sensors, ctrl, dt, substeps, x, xt, q_des, qd_des, f_des, tau_dist, tau_vol,
                 noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error, out_x, out_qdd, out_tau_cmd,
@@ -244,30 +292,19 @@ def _trial_loop(plant, sensors, ctrl, dt, substeps, x, xt, q_des, qd_des, f_des,
         for j in range(2):
             if abs(q_des[i, j] - x[j]) > max_error:
                 return ERROR_BOUND, i, j
-        if plant.has_patient:
-            # true contact force at this instant (it does not depend on the input), and its measurement
-            force[0], force[1] = contact_force(plant, x)
-            for a in range(2):
-                out_force[i, a] = force[a]
-                raw = force[a] + sensors.force_offset[a] + noise_f[i, a]
-                f_filt[a] = raw if i == 0 else sensors.force_alpha * f_filt[a] + (1.0 - sensors.force_alpha) * raw
-                f_m[a] = f_filt[a]
-                out_force_meas[i, a] = f_m[a]
-            if math.sqrt(f_m[0] * f_m[0] + f_m[1] * f_m[1]) > ctrl.f_max:
-                # yielding did not keep the force under the limit: cut the trial here
-                return FORCE_STOP, i, -1
-        else:
-            for a in range(2):
-                f_m[a] = 0.0
-                out_force[i, a] = 0.0
-                out_force_meas[i, a] = 0.0
+        sense(plant, sensors, x, i == 0, noise_q[i, 0], noise_q[i, 1], noise_qd[i, 0], noise_qd[i, 1],
+              noise_f[i, 0], noise_f[i, 1], force, f_filt, q_m, qd_m, f_m)
+        for a in range(2):
+            out_force[i, a] = force[a]
+            out_force_meas[i, a] = f_m[a]
+        if plant.has_patient and math.sqrt(f_m[0] * f_m[0] + f_m[1] * f_m[1]) > ctrl.f_max:
+            # yielding did not keep the force under the limit: cut the trial here
+            return FORCE_STOP, i, -1
         for j in range(2):
-            q_m[j] = _quantize(x[j] + noise_q[i, j], sensors.quantum_q)
-            qd_m[j] = _quantize(x[2 + j] + noise_qd[i, j], sensors.quantum_qd)
             out_q_meas[i, j] = q_m[j]
             out_qd_meas[i, j] = qd_m[j]
-        control_step(ctrl, dt, i, q_des, qd_des, q_m, qd_m, f_m, f_des, cstate,
-                     u_ff, theta_prev, out_theta, phi, e, ed, tau)
+        controller_cycle(ctrl, plant, dt, i, q_des, qd_des, q_m, qd_m, f_m, f_des, cstate, u_ff, theta_prev,
+                         out_theta, phi, e, ed, tau, p_des, lead_state, p_cmd)
         out_yield[i] = cstate[S_YIELD]
         for j in range(2):
             out_e_meas[i, j] = e[j]
@@ -276,22 +313,17 @@ def _trial_loop(plant, sensors, ctrl, dt, substeps, x, xt, q_des, qd_des, f_des,
             if not math.isfinite(tau[j]):
                 return NONFINITE_TORQUE, i, j
         if plant.actuator == PAM:
-            pam_command_into(plant.pam, plant.tl_gain, tau, q_m, p_des)
-            lead_compensate(plant.pam, p_des, lead_state, i == 0, p_cmd)
             if i == 0:
+                # the valves start settled, as after the rest between trials in which the arm was held
                 for r in range(plant.dead_steps + 1):
                     for c in range(4):
                         delay[r, c] = p_cmd[c]
                 for c in range(4):
                     x[8 + c] = p_des[c]
                     out_x[0, 8 + c] = p_des[c]
-            # ring buffer: write this period's command, apply the one sent dead_steps periods ago
-            ring = plant.dead_steps + 1
+            valves_apply(plant, i, p_cmd, delay, u)
             for c in range(4):
-                delay[i % ring, c] = p_cmd[c]
                 out_pressure_cmd[i, c] = p_cmd[c]
-            for c in range(4):
-                u[c] = delay[(i + 1) % ring, c] if plant.dead_steps > 0 else p_cmd[c]
             out_tau[i, 0], out_tau[i, 1] = pam_torque(plant.pam, plant.tl_gain, x[8], x[9], x[10], x[11], x[0], x[1])
         else:
             u[0] = tau[0]
