@@ -259,11 +259,41 @@ class ImpedanceConfig(_Section):
 
 
 class SafetyConfig(_Section):
-    """``[safety]``: the contact-force limit (N) and how the controller yields before it."""
+    """``[safety]``: the contact-force limit (N) and how the controller yields before it; the
+    limits the real-time supervisor checks every cycle (rad, rad/s, bar), independent of the law."""
 
     max_contact_force: Pos = 40.0
     yield_fraction: Annotated[float, Field(gt=0, lt=1)] = 0.9   # yield from this fraction of the limit
     yield_scale: Annotated[float, Field(gt=0, le=1)] = 0.05
+    joint_min: Pair = [-2.5, -2.5]
+    joint_max: Pair = [2.5, 2.5]
+    max_velocity: Pos = 12.0
+    max_pressure: Pos = 6.5
+    # the protective stop on the contact force: hold the posture, or vent every muscle
+    force_stop: Literal["hold", "vent"] = "hold"
+    # lost or stale sensor data for this many cycles in a row: stop
+    stale_cycles: Annotated[int, Field(ge=1, le=1000)] = 5
+
+    @model_validator(mode="after")
+    def _check_limits(self):
+        for j in range(2):
+            if not self.joint_min[j] < self.joint_max[j]:
+                raise ValueError(f"safety.joint_min.{j}: must be below safety.joint_max.{j} "
+                                 f"({self.joint_max[j]}), got {self.joint_min[j]}")
+        return self
+
+
+class RealtimeConfig(_Section):
+    """``[realtime]``: the real-time loop against a device (``rehab-ilc rig``). Times in s.
+
+    The control period is ``simulation.dt`` (1 ms by default, 2-5 ms allowed)."""
+
+    rest: NonNeg = 1.0            # between trials, the arm held at the start posture; learning runs then
+    home_time: Pos = 2.0          # staged start: from the measured posture to the start posture
+    late_policy: Literal["skip", "run"] = "skip"  # a cycle past its deadline: skip the missed samples, or run late
+    watchdog: Annotated[float, Field(ge=0.002, le=1.0)] = 0.02  # the rig vents after this long without commands
+    spin: Annotated[float, Field(ge=0, le=0.005)] = 0.0003      # busy-wait this long before each deadline
+    seed: Annotated[int, Field(ge=0)] = 0                        # the rig's sensor noise
 
 
 class Config(_Section):
@@ -281,6 +311,7 @@ class Config(_Section):
     actuator: ActuatorConfig = ActuatorConfig()
     impedance: ImpedanceConfig = ImpedanceConfig()
     safety: SafetyConfig = SafetyConfig()
+    realtime: RealtimeConfig = RealtimeConfig()
 
     @model_validator(mode="after")
     def _cross_checks(self):

@@ -214,6 +214,7 @@ class SessionResult:
     events: list[dict] = field(default_factory=list)
     stability: object = None
     desired_force: np.ndarray | None = None
+    realtime: dict | None = None  # timing, supervisor and link of a real-time run (rehab_ilc.realtime)
 
     @property
     def energy_non_increasing(self) -> bool:
@@ -228,6 +229,7 @@ class SessionResult:
             "energy_non_increasing": self.energy_non_increasing,
             "events": self.events,
             "iterations": self.iterations,
+            **({"realtime": self.realtime} if self.realtime is not None else {}),
         }
 
     def to_dataset(self):

@@ -1,0 +1,69 @@
+"""Compiled entry points of the real-time loop: one call per control period on each side,
+each running the same leaf functions as the simulation kernel (:mod:`rehab_ilc.simulation.kernel`),
+so a law or a sensor model exists once."""
+
+from __future__ import annotations
+
+from .._jit import kernel
+from ..simulation.kernel import (W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU,
+                                 _rk4_step, controller_cycle, plant_derivative, sense, valves_apply)
+from ..control.laws import N_CONTROLLER_STATE
+from ..models.actuator import PAM, pam_command_into
+from ..models.arm import gravity_torque_into
+
+
+@kernel
+def controller_period(ctrl, plant, dt, i, q_des, qd_des, f_des, u_ff, theta_prev, theta, phi, work):
+    """The controller's period ``i``: measurements in ``work`` (W_QM, W_QDM, W_FM slots), the law
+    and the valve commands out (W_TAU torque, W_PCMD pressures), the law's state in W_CSTATE."""
+    controller_cycle(ctrl, plant, dt, i, q_des, qd_des, work[W_QM:W_QM + 2], work[W_QDM:W_QDM + 2],
+                     work[W_FM:W_FM + 2], f_des, work[W_CSTATE:W_CSTATE + N_CONTROLLER_STATE], u_ff, theta_prev,
+                     theta, phi, work[W_E:W_E + 2], work[W_ED:W_ED + 2], work[W_TAU:W_TAU + 2],
+                     work[W_PDES:W_PDES + 4], work[W_LEAD:W_LEAD + 4], work[W_PCMD:W_PCMD + 4])
+
+
+@kernel
+def plant_sense(plant, sensors, x, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, meas):
+    """The device's sensors at state ``x``: ``meas`` = (q_m (2), qd_m (2), f_m (2)); ``force`` the true force."""
+    sense(plant, sensors, x, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, meas[0:2], meas[2:4], meas[4:6])
+
+
+@kernel
+def plant_period(plant, dt, substeps, x, xt, k, u, td0, td1, vol0, vol1, force, qdd):
+    """One control period of the plant with the input ``u`` held (torques, or valve pressures
+    after their dead time): ``substeps`` RK4 steps; ``qdd`` the true q'' at the start."""
+    h = dt / substeps
+    for sub in range(substeps):
+        _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force)
+        if sub == 0:
+            qdd[0] = k[0, 2]
+            qdd[1] = k[0, 3]
+
+
+@kernel
+def plant_accel(plant, x, u, td0, td1, vol0, vol1, k, force, qdd):
+    """The true q'' at state ``x`` with ``u`` held, without stepping."""
+    plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, 0, force)
+    qdd[0] = k[0, 2]
+    qdd[1] = k[0, 3]
+
+
+@kernel
+def valves_period(plant, i, p_cmd, delay, u):
+    """The valves' dead time over one period: ``u`` the pressures that act now."""
+    valves_apply(plant, i, p_cmd, delay, u)
+
+
+@kernel
+def hold_period(plant, kp, kd, q_target, qd_target, work):
+    """The hold law of the rest, the homing and a protective stop "hold": ``tau = K_P (q* - q_m)
+    + K_D (q*' - q_m') + G(q_m)`` (the arm's gravity compensated) from the measurements in
+    ``work``; for muscles, valve commands by the inverse of eq. 3 (no lead: nothing fast here)."""
+    q_m = work[W_QM:W_QM + 2]
+    qd_m = work[W_QDM:W_QDM + 2]
+    tau = work[W_TAU:W_TAU + 2]
+    gravity_torque_into(plant.arm, q_m, tau)
+    for j in range(2):
+        tau[j] += kp[j] * (q_target[j] - q_m[j]) + kd[j] * (qd_target[j] - qd_m[j])
+    if plant.actuator == PAM:
+        pam_command_into(plant.pam, plant.tl_gain, tau, q_m, work[W_PCMD:W_PCMD + 4])

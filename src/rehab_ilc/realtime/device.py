@@ -1,0 +1,305 @@
+"""The device interface of the real-time loop, and two devices: in-process and over UDP.
+
+Shaped like ros2_control's hardware interface: each control period the loop calls
+``read() -> Measurement``, runs the supervisor and the law, then ``write(Command)``.
+
+Writing a backend for a real arm (e.g. NI-DAQmx, as in the paper: PCI-6289 analog outputs to
+the SMC proportional valves, analog inputs from the FESTO pressure sensors and the 3-axis
+force sensor, the joint angles from encoders or IMUs) means implementing :class:`Device`:
+
+* ``open()``: create and start the tasks (a hardware-timed analog-input task at the control
+  period, an analog-output task for the valves), and leave the valves vented.
+* ``read()``: the newest sample: angles (rad) and velocities (rad/s) in the model's joint
+  convention (READING.md decision 1), the four muscle-group pressures (bar), the contact
+  force in the base frame (N, x and y), the device's time stamp (s) and a sample counter
+  ``seq`` that increases by one per sample (the supervisor treats a repeated ``seq`` as stale
+  data). ``truth`` stays None: a real arm has no true state to give.
+* ``write(command)``: ``Command.mode`` M_PRESSURE with four valve set-points (bar, already
+  lead-compensated by the controller) for a muscle arm, M_TORQUE with two joint torques
+  (N m) for a torque-controlled one; M_VENT and M_HOLD as below.
+* ``safe_state()``: vent every muscle now (all valve set-points 0 bar, or zero torque), from
+  any state, also when called twice; it must not raise.
+* ``close()``: safe state, then release the hardware.
+
+Nothing in the controller changes with the backend: it sees :class:`Measurement` and sends
+:class:`Command`, the same law, supervisor and recording.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import packets as P
+from .packets import M_HOLD, M_PRESSURE, M_TORQUE, M_VENT  # noqa: F401  (part of the interface)
+
+
+class DeviceError(RuntimeError):
+    """The device cannot be reached or refused to start."""
+
+
+@dataclass
+class Measurement:
+    """One sample of the device's sensors (SI units, bar for pressures)."""
+
+    t: float               # device time stamp (s)
+    seq: int               # sample counter: +1 per sample
+    q: np.ndarray          # (2,) rad
+    qd: np.ndarray         # (2,) rad/s
+    pressure: np.ndarray   # (4,) bar
+    force: np.ndarray      # (2,) N, measured contact force
+    flags: int = 0         # packets.F_* (vented, watchdog, e-stop)
+    truth: np.ndarray | None = None  # simulated devices: x (12), F_true (2), q'' of the last period (2)
+    command_seq: int = -1  # the last command the device applied (-1: not known)
+
+
+@dataclass
+class Command:
+    mode: int              # M_TORQUE (values[0:2] N m), M_PRESSURE (values bar), M_VENT, M_HOLD
+    values: np.ndarray     # (4,)
+    trial: int = 0         # 1-based trial the command belongs to (0 outside trials)
+    sample: int = 0        # its sample within the trial
+
+
+class Device(ABC):
+    """What the real-time loop needs from an arm."""
+
+    @abstractmethod
+    def open(self) -> None: ...
+
+    @abstractmethod
+    def read(self) -> Measurement | None:
+        """The newest sample, or None if none has arrived yet (never blocks for long)."""
+
+    @abstractmethod
+    def write(self, command: Command) -> None: ...
+
+    @abstractmethod
+    def safe_state(self) -> None:
+        """Vent every muscle (zero torque) at once; idempotent; never raises."""
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+    def start_trial(self, k: int) -> None:
+        """Called before trial ``k``'s first sample (a simulated device may reset; a real one ignores it)."""
+
+    def __enter__(self):
+        self.open()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class SimulatedDevice(Device):
+    """The simulation's plant and sensors, in process: each ``write`` advances one control period.
+
+    With ``reset_each_trial`` (default) every trial starts from the simulation's initial state
+    with the random inputs that :func:`~rehab_ilc.simulation.session.simulate` draws for it
+    (same seed, same order), so the loop reproduces ``simulate`` sample for sample; between
+    trials (rest) there is no noise. Compiled pieces are the simulation kernel's own.
+    """
+
+    def __init__(self, cfg, reset_each_trial: bool = True):
+        from ..simulation.kernel import N_STATE
+        from ..simulation.session import Member
+
+        self.cfg = cfg
+        self.mem = Member(cfg)
+        self.reset_each_trial = reset_each_trial
+        self.x = self.mem.x0.copy()
+        self.xt = self.x.copy()
+        self.kbuf = np.zeros((4, N_STATE))
+        self.force = np.zeros(2)
+        self.f_filt = np.zeros(2)
+        self.meas = np.zeros(6)
+        self.qdd = np.full(2, np.nan)
+        self.u = np.zeros(4)
+        self.delay = np.zeros((self.mem.plant.dead_steps + 1, 4))
+        self.plant = self.mem.plant
+        self.inputs = None
+        self.i = 0
+        self.seq = 0
+        self.vented = True
+        self.settle = False
+        self.command_seq = -1
+        self.opened = False
+
+    def open(self) -> None:
+        self.opened = True
+
+    def start_trial(self, k: int) -> None:
+        self.plant, nq, nqd, td, nf = self.mem.trial_inputs(k)
+        self.inputs = (nq, nqd, td, nf, self.mem.tau_vol)
+        self.i = 0
+        if self.reset_each_trial:
+            self.x[:] = self.mem.x0
+            self.settle = True
+
+    def _noise(self):
+        if self.inputs is None or self.i >= self.mem.n:
+            return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        nq, nqd, _, nf, _ = self.inputs
+        i = self.i
+        return nq[i, 0], nq[i, 1], nqd[i, 0], nqd[i, 1], nf[i, 0], nf[i, 1]
+
+    def read(self) -> Measurement:
+        from ._kernels import plant_sense
+
+        first = self.i == 0 and self.inputs is not None
+        plant_sense(self.plant, self.mem.sensors, self.x, first, *self._noise(), self.force, self.f_filt, self.meas)
+        truth = np.concatenate([self.x, self.force, self.qdd])
+        return Measurement(t=self.seq * self.mem.dt, seq=self.seq, q=self.meas[0:2].copy(), qd=self.meas[2:4].copy(),
+                           pressure=self.x[8:12].copy(), force=self.meas[4:6].copy(),
+                           flags=P.F_VENTED if self.vented else 0, truth=truth, command_seq=self.command_seq)
+
+    def write(self, command: Command) -> None:
+        from ._kernels import plant_period, valves_period
+
+        pam = self.cfg.actuator.kind == "pam"
+        if command.mode == M_VENT:
+            self.vented = True
+        elif command.mode in (M_TORQUE, M_PRESSURE):
+            self.vented = False
+        if self.vented:
+            cmd = np.zeros(4)
+        else:
+            cmd = np.asarray(command.values, float)
+        if pam:
+            if self.settle:  # the valves start settled, as the simulation has them
+                self.delay[:] = cmd
+                self.x[8:12] = cmd
+            valves_period(self.plant, self.i, cmd, self.delay, self.u)
+        else:
+            self.u[:] = cmd
+        self.settle = False
+        in_trial = self.inputs is not None and self.i < self.mem.n
+        td = self.inputs[2][self.i] if in_trial else (0.0, 0.0)
+        vol = self.inputs[4][self.i] if in_trial else (0.0, 0.0)
+        plant_period(self.plant, self.mem.dt, self.cfg.simulation.substeps, self.x, self.xt, self.kbuf, self.u,
+                     float(td[0]), float(td[1]), float(vol[0]), float(vol[1]), self.force, self.qdd)
+        self.i += 1
+        self.seq += 1
+        self.command_seq += 1
+
+    def safe_state(self) -> None:
+        self.vented = True
+
+    def close(self) -> None:
+        self.vented = True
+        self.opened = False
+
+
+def parse_rig_url(url: str) -> tuple[str, int]:
+    """``udp://127.0.0.1:PORT`` -> (host, port); the rig serves loopback only."""
+    prefix = "udp://"
+    if not url.startswith(prefix):
+        raise ValueError(f"--rig: expected udp://127.0.0.1:PORT, got {url!r}")
+    host, _, port = url[len(prefix):].rpartition(":")
+    if host not in ("127.0.0.1", "localhost"):
+        raise ValueError(f"--rig: the rig serves 127.0.0.1 only, got host {host!r}")
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"--rig: port must be an integer in 1..65535, got {port!r}") from None
+    if not 1 <= p <= 65535:
+        raise ValueError(f"--rig: port must be in 1..65535, got {p}")
+    return "127.0.0.1", p
+
+
+class UdpDevice(Device):
+    """The rig server (:mod:`rehab_ilc.realtime.rig`) over UDP on loopback.
+
+    ``read`` drains every datagram that has arrived and returns the newest valid sensor
+    packet; malformed, truncated, stale (older ``seq``) and replayed packets are counted in
+    ``stats`` and dropped. ``write`` sends one command packet.
+    """
+
+    def __init__(self, url: str, connect_timeout: float = 2.0):
+        self.address = parse_rig_url(url)
+        self.connect_timeout = connect_timeout
+        self.sock = None
+        self.stats = P.LinkStats()
+        self.seq = 0
+        self.last = None
+        self.sent = 0
+
+    def open(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.sock.setblocking(False)
+        # announce ourselves with the safe command, then wait for the rig's first sample
+        deadline = time.monotonic() + self.connect_timeout
+        while time.monotonic() < deadline:
+            self._send(P.M_VENT, 0, 0, (0.0, 0.0, 0.0, 0.0))
+            time.sleep(0.005)
+            if self.read() is not None:
+                return
+        self.sock.close()
+        self.sock = None
+        raise DeviceError(f"no rig answers at udp://{self.address[0]}:{self.address[1]} "
+                          f"(start one with `rehab-ilc rig serve --port {self.address[1]}`)")
+
+    def _send(self, mode, trial, sample, values) -> None:
+        data = P.encode_command(self.seq, time.monotonic(), mode, trial, sample, values)
+        self.seq += 1
+        try:
+            self.sock.sendto(data, self.address)
+            self.sent += 1
+        except OSError:  # the rig is gone: the supervisor sees the data go stale
+            pass
+
+    def read(self) -> Measurement | None:
+        newest = None
+        while True:
+            try:
+                data = self.sock.recv(P.MAX_PACKET + 64)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. connection refused from a closed port: nothing to read
+                break
+            pkt, reason = P.decode(data)
+            if pkt is None:
+                self.stats.drop(reason)
+                continue
+            if not isinstance(pkt, P.SensorPacket):
+                self.stats.drop("unexpected kind")
+                continue
+            if self.stats.accept(pkt.seq):
+                newest = pkt
+        if newest is not None:
+            v = newest.values
+            self.last = Measurement(t=newest.stamp, seq=newest.seq, q=np.array(v[0:2]), qd=np.array(v[2:4]),
+                                    pressure=np.array(v[4:8]), force=np.array(v[8:10]), flags=newest.flags,
+                                    truth=None if newest.truth is None else np.array(newest.truth),
+                                    command_seq=newest.command_seq)
+        return self.last
+
+    def write(self, command: Command) -> None:
+        self._send(command.mode, command.trial, command.sample, tuple(float(v) for v in command.values))
+
+    def safe_state(self) -> None:
+        if self.sock is None:
+            return
+        for _ in range(3):  # UDP may drop one; venting twice is harmless
+            self._send(P.M_VENT, 0, 0, (0.0, 0.0, 0.0, 0.0))
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.safe_state()
+            self.sock.close()
+            self.sock = None
+
+
+def send_control(url: str, action: int, repeat: int = 3) -> None:
+    """Send a CONTROL packet (packets.C_ESTOP, C_RESET, C_SHUTDOWN) to the rig at ``url``."""
+    address = parse_rig_url(url)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for i in range(repeat):
+            s.sendto(P.encode_control(i, time.monotonic(), action), address)

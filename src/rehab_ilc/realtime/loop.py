@@ -1,0 +1,403 @@
+"""The real-time loop: the session of :func:`~rehab_ilc.simulation.session.simulate`, run
+against a :class:`~rehab_ilc.realtime.device.Device` at the control period.
+
+Each cycle: wait for its absolute deadline ``t0 + c dt`` (sleep, then spin for the last
+``realtime.spin`` s; deadlines never drift), ``read`` -> supervisor -> law -> supervisor ->
+``write``, then record. The law is the compiled one of the simulation
+(:func:`~rehab_ilc.simulation.kernel.controller_cycle`), the learning between trials the
+same :class:`~rehab_ilc.simulation.session.Member` step, run in the rest between trials
+(off the trial's cycles) while the arm is held at the start posture.
+
+Phases: ``home`` (a minimum-jerk move from the measured posture to the start posture,
+``realtime.home_time``), then per trial ``trial`` (N+1 samples of the exercise) and ``rest``
+(``realtime.rest`` s, at least one cycle). A cycle that starts after its deadline is late; a
+cycle whose command goes out after the next deadline has missed it. ``realtime.late_policy``:
+``"skip"`` drops the samples whose deadlines have passed (their rows repeat the last one and
+are flagged; the device holds the last command meanwhile), ``"run"`` runs them late, the
+following deadlines staying where they were.
+
+Against a UDP rig the loop locks its phase to the rig's samples: the deadlines sit a quarter
+period after the rig's ticks, so each command reaches the rig before its next tick.
+Metrics: from the device's true state when it gives one (a simulated device or rig),
+otherwise from the measurements (a real arm); ``summary.json`` says which.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from . import packets as P
+from .device import Command, M_HOLD, M_PRESSURE, M_TORQUE, M_VENT
+from .recording import FIELD, PHASES, Recorder
+from .supervisor import HOLD, RUNNING, STOPPED, Supervisor
+
+SUPERVISOR_CODES = {"running": 0, "stopped": 1, "armed": 2}
+
+
+class RealtimeError(ValueError):
+    """The configuration cannot run in real time; the message names the field."""
+
+
+def check_realtime_config(cfg) -> None:
+    dt = cfg.simulation.dt
+    if not (1e-3 - 1e-12 <= dt <= 5e-3 + 1e-12):
+        raise RealtimeError(f"simulation.dt: the real-time loop runs at a control period of 1 to 5 ms "
+                            f"(0.001 .. 0.005 s), got {dt:g}")
+
+
+def _min_jerk(s: float) -> float:
+    s = min(max(s, 0.0), 1.0)
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
+class RealtimeSession:
+    """One session of ``simulation.iterations`` trials against ``device``.
+
+    ``realtime=False`` runs the cycles back to back (a :class:`SimulatedDevice` steps on each
+    write): what the tests use to compare with :func:`simulate` sample for sample.
+    ``out_dir``: record there as it goes (:mod:`rehab_ilc.realtime.recording`).
+    ``progress(k, metrics)`` after each trial's learning step.
+    """
+
+    def __init__(self, cfg, device, out_dir=None, realtime: bool = True, progress=None, home: bool = True,
+                 stop_hold: float = 0.5):
+        from ..simulation.kernel import WORK_SIZE
+        from ..simulation.session import Member
+
+        if realtime:
+            check_realtime_config(cfg)
+        self.cfg = cfg
+        self.device = device
+        self.realtime = realtime
+        self.progress = progress
+        self.home = home
+        self.stop_hold = stop_hold
+        self.mem = Member(cfg)
+        self.dt = cfg.simulation.dt
+        self.pam = cfg.actuator.kind == "pam"
+        self.recorder = Recorder(out_dir) if out_dir is not None else None
+        self.supervisor = Supervisor(cfg.safety, log_event=self._log_event)
+        self.work = np.zeros(WORK_SIZE)
+        self.phi = np.zeros((2, self.mem.m))
+        self.kp = np.asarray(cfg.controller.kp, float)
+        self.kd = np.asarray(cfg.controller.kd, float)
+        self.q_start = self.mem.q_des[0].copy()
+        self.zero2 = np.zeros(2)
+        self.cycle = 0
+        self.t0 = None
+        self.hold_target = None
+        self.truth_seen = False
+        self.timing = {"compute_us": [], "lateness_us": [], "missed": 0, "skipped": 0, "late": 0}
+        self.learning_ms: list[float] = []
+        self.last_meas = None
+
+    # ---- plumbing ---------------------------------------------------------------------------
+    def _log_event(self, e: dict) -> None:
+        e = {**e, "time": None if self.t0 is None else time.perf_counter() - self.t0}
+        if self.recorder is not None:
+            self.recorder.event(e)
+
+    def _wait(self, deadline: float) -> float:
+        if not self.realtime:
+            return deadline
+        spin = self.cfg.realtime.spin
+        while True:
+            now = time.perf_counter()
+            rem = deadline - now
+            if rem <= 0:
+                return now
+            if rem > spin:
+                time.sleep(rem - spin)
+
+    def _align(self) -> None:
+        """Deadlines a quarter period after the device's samples (devices that stream on their own clock)."""
+        if not self.realtime:
+            self.t0 = 0.0
+            return
+        first = self.device.read()
+        end = time.perf_counter() + 0.5
+        while time.perf_counter() < end:
+            m = self.device.read()
+            if m is not None and first is not None and m.seq != first.seq:
+                self.t0 = time.perf_counter() + 0.25 * self.dt
+                return
+            if first is None:
+                first = m
+        self.t0 = time.perf_counter() + self.dt
+
+    def _set_measurement(self, meas) -> None:
+        from ..simulation.kernel import W_FM, W_QDM, W_QM
+
+        w = self.work
+        w[W_QM:W_QM + 2] = meas.q
+        w[W_QDM:W_QDM + 2] = meas.qd
+        w[W_FM:W_FM + 2] = meas.force if self.cfg.patient.enabled else 0.0
+
+    def _hold_command(self, q_target, qd_target, trial=0, sample=0) -> Command:
+        from ..simulation.kernel import W_PCMD, W_TAU
+        from ._kernels import hold_period
+
+        hold_period(self.mem.plant, self.kp, self.kd, q_target, qd_target, self.work)
+        if self.pam:
+            return Command(M_PRESSURE, self.work[W_PCMD:W_PCMD + 4].copy(), trial, sample)
+        return Command(M_TORQUE, np.concatenate([self.work[W_TAU:W_TAU + 2], self.zero2]), trial, sample)
+
+    def _stopped_command(self, meas) -> Command:
+        if self.supervisor.action == HOLD and meas is not None:
+            if self.hold_target is None:
+                self.hold_target = meas.q.copy()
+            self._set_measurement(meas)
+            cmd = self._hold_command(self.hold_target, self.zero2)
+            if all(math.isfinite(v) for v in cmd.values):
+                return cmd
+        return Command(M_VENT, np.zeros(4))
+
+    # ---- one cycle ------------------------------------------------------------------------
+    def _cycle(self, phase: str, trial: int, sample: int, law):
+        """One period. ``law(meas) -> Command`` for a running supervisor. Returns the measurement."""
+        deadline = self.t0 + self.cycle * self.dt
+        start = self._wait(deadline)
+        lateness = start - deadline
+        skipped = 0
+        if self.realtime and lateness > self.dt and self.cfg.realtime.late_policy == "skip":
+            skipped = int(lateness // self.dt)
+        meas = self.device.read()
+        sup = self.supervisor
+        ok = sup.check_measurement(self.cycle, trial, sample, meas)
+        if ok and meas is None:
+            ok = False  # nothing measured yet: hold nothing, vent
+            cmd = Command(M_VENT, np.zeros(4))
+        elif ok:
+            cmd = law(meas)  # on stale data (within stale_cycles) the law acts on the last good sample
+            if not sup.check_command(self.cycle, trial, sample, cmd.values):
+                cmd = self._stopped_command(meas)
+        else:
+            cmd = self._stopped_command(meas)
+        self.device.write(cmd)
+        end = time.perf_counter() if self.realtime else deadline
+        compute = end - start
+        if self.realtime:
+            self.timing["compute_us"].append(compute * 1e6)
+            self.timing["lateness_us"].append(lateness * 1e6)
+            if lateness > 0.5 * self.dt:
+                self.timing["late"] += 1
+            if end > deadline + self.dt:
+                self.timing["missed"] += 1
+        self.last_meas = meas
+        if self.recorder is not None:
+            r = self.recorder.row()
+            r[:] = np.nan
+            r[FIELD["cycle"]], r[FIELD["phase"]], r[FIELD["trial"]], r[FIELD["sample"]] = (
+                self.cycle, PHASES[phase], trial, sample)
+            r[FIELD["deadline"]] = deadline - self.t0
+            r[FIELD["lateness_us"]], r[FIELD["compute_us"]] = lateness * 1e6, compute * 1e6
+            if meas is not None:
+                r[FIELD["seq"]] = meas.seq
+                r[FIELD["q1"]:FIELD["q2"] + 1] = meas.q
+                r[FIELD["qd1"]:FIELD["qd2"] + 1] = meas.qd
+                r[FIELD["p1"]:FIELD["p4"] + 1] = meas.pressure
+                r[FIELD["f_x"]:FIELD["f_y"] + 1] = meas.force
+                r[FIELD["flags"]] = meas.flags
+            r[FIELD["cmd_mode"]] = cmd.mode
+            r[FIELD["cmd1"]:FIELD["cmd4"] + 1] = cmd.values
+            r[FIELD["supervisor"]] = SUPERVISOR_CODES[sup.state]
+            r[FIELD["skipped"]] = skipped
+        self.cycle += 1 + skipped
+        self.timing["skipped"] += skipped
+        return meas, skipped
+
+    # ---- phases ---------------------------------------------------------------------------
+    def _hold_phase(self, phase: str, duration: float, target_of, trial=0, work=None):
+        """Cycles of the hold law for ``duration`` s (at least one); ``work()`` runs once after
+        the first cycle's command went out (the learning step during a rest)."""
+        n = max(1, int(round(duration / self.dt)))
+        c = 0
+        while c < n:
+            if not self.supervisor.running:
+                return False
+            tq, tqd = target_of(c * self.dt)
+
+            def law(meas, tq=tq, tqd=tqd):
+                self._set_measurement(meas)
+                return self._hold_command(tq, tqd, trial, 0)
+
+            meas, skipped = self._cycle(phase, trial, c, law)
+            if c == 0 and work is not None:
+                work(meas)
+            c += 1 + skipped
+        return self.supervisor.running
+
+    def _home_targets(self, meas):
+        q_from = meas.q.copy() if meas is not None else self.q_start.copy()
+        T = self.cfg.realtime.home_time
+        q_to = self.q_start
+
+        def target(t):
+            s = _min_jerk(t / T)
+            sd = 30 * (t / T) ** 2 * (1 - t / T) ** 2 / T if t < T else 0.0
+            return q_from + s * (q_to - q_from), sd * (q_to - q_from)
+
+        return target
+
+    def _trial(self, k: int):
+        """Trial ``k``: returns (log, completed)."""
+        from ..control.laws import S_YIELD
+        from ..simulation.kernel import W_CSTATE, W_E, W_ED, W_LEAD, W_PCMD, W_TAU
+        from ..simulation.session import TrialLog
+        from ._kernels import controller_period
+
+        mem, w = self.mem, self.work
+        n = mem.n
+        log = TrialLog.empty(n, mem.m, mem.u_ff, float(mem.factors[k - 1]), k)
+        w[W_CSTATE:W_CSTATE + 7] = 0.0  # the law starts every trial afresh, as in the simulation
+        w[W_LEAD:W_LEAD + 4] = 0.0
+        self.phi[:] = 0.0
+        self.device.start_trial(k)
+        theta = log.theta
+        i = 0
+        last = -1
+        while i < n:
+            if not self.supervisor.running:
+                return log, False
+
+            def law(meas, i=i):
+                self._set_measurement(meas)
+                controller_period(mem.ctrl, mem.plant, self.dt, i, mem.q_des, mem.qd_des, mem.f_des, mem.u_ff,
+                                  mem.theta_prev, theta, self.phi, w)
+                if self.pam:
+                    return Command(M_PRESSURE, w[W_PCMD:W_PCMD + 4].copy(), k, i)
+                return Command(M_TORQUE, np.array([w[W_TAU], w[W_TAU + 1], 0.0, 0.0]), k, i)
+
+            meas, skipped = self._cycle("trial", k, i, law)
+            if meas is not None:
+                self._log_sample(log, i, meas, skipped, last)
+                log.yielded[i] = w[W_CSTATE + S_YIELD]
+                log.e_meas[i] = w[W_E:W_E + 2]
+                log.ed_meas[i] = w[W_ED:W_ED + 2]
+                log.tau_cmd[i] = w[W_TAU:W_TAU + 2]
+                if self.pam:
+                    log.pressure_cmd[i] = w[W_PCMD:W_PCMD + 4]
+                else:
+                    log.tau[i] = w[W_TAU:W_TAU + 2]
+            for s in range(1, skipped + 1):  # samples skipped by a late cycle repeat the last row
+                if i + s < n:
+                    for name in log._BUFFERS:
+                        getattr(log, name)[i + s] = getattr(log, name)[i]
+            last = i
+            i += 1 + skipped
+        return log, True
+
+    def _log_sample(self, log, i, meas, skipped, last):
+        log.q_meas[i] = meas.q
+        log.qd_meas[i] = meas.qd
+        log.force_meas[i] = meas.force if self.cfg.patient.enabled else 0.0
+        if meas.truth is not None:
+            self.truth_seen = True
+            log.x[i] = meas.truth[0:12]
+            log.force[i] = meas.truth[12:14] if self.cfg.patient.enabled else 0.0
+            if last >= 0 and last == i - 1:
+                log.qdd[last] = meas.truth[14:16]  # q'' of the period that just ended
+        else:  # a real arm: what was measured stands for the state
+            log.x[i, 0:2], log.x[i, 2:4], log.x[i, 8:12] = meas.q, meas.qd, meas.pressure
+            log.force[i] = log.force_meas[i]
+        if self.pam and meas.truth is not None:
+            from ..models.actuator import pam_torque
+
+            x = meas.truth
+            log.tau[i] = pam_torque(self.mem.plant.pam, self.mem.plant.tl_gain, x[8], x[9], x[10], x[11], x[0], x[1])
+
+    # ---- the session ----------------------------------------------------------------------
+    def run(self):
+        """Run the session; returns the :class:`SessionResult` (with ``realtime`` timing and events)."""
+        from ..simulation.kernel import OK
+
+        cfg, mem = self.cfg, self.mem
+        result = mem.result
+        rt = cfg.realtime
+        self.device.open()
+        try:
+            self._align()
+            meas = self.device.read()
+            if self.home:
+                self._hold_phase("home", rt.home_time, self._home_targets(meas))
+            k = 1
+            while self.supervisor.running and k <= cfg.simulation.iterations:
+                log, completed = self._trial(k)
+                if not completed:
+                    log.completed = False
+                    result.trials.append(log)
+                    if self.recorder is not None:
+                        self.recorder.trial(log, None)
+                    break
+                pending = {"log": log}
+
+                def learn(meas, k=k, pending=pending):
+                    # the last sample's q'' comes with the first measurement after the trial
+                    lg = pending["log"]
+                    if meas is not None and meas.truth is not None:
+                        lg.qdd[-1] = meas.truth[14:16]
+                    t0 = time.perf_counter()
+                    metrics = mem.finish_trial(k, lg, OK, mem.n - 1, -1, owned=True)
+                    self.learning_ms.append((time.perf_counter() - t0) * 1e3)
+                    if self.recorder is not None:
+                        self.recorder.trial(lg, metrics)
+                        self.recorder.event({"cycle": self.cycle, "trial": k, "event": "trial_done",
+                                             "metrics": metrics})
+                    if self.progress:
+                        self.progress(k, metrics)
+
+                rest_target = lambda t: (self.q_start, self.zero2)
+                self._hold_phase("rest", rt.rest, rest_target, trial=k, work=learn)
+                if self.recorder is not None:
+                    self.recorder.sync()
+                if len(result.iterations) < k:  # the rest was cut by a stop before the learning ran
+                    learn(None)
+                k += 1
+            if self.supervisor.state == STOPPED:
+                # hold (or vent) a moment so the stop settles, still supervised, then end
+                self._hold_phase("stopped", self.stop_hold, lambda t: (self.q_start, self.zero2))
+                n = max(1, int(round(self.stop_hold / self.dt)))
+                for c in range(n):
+                    self._cycle("stopped", 0, c, lambda m: Command(M_VENT, np.zeros(4)))
+        except KeyboardInterrupt:
+            self.supervisor.request_estop("Ctrl-C")
+            self.supervisor.check_measurement(self.cycle, 0, 0, None)
+        finally:
+            self.device.safe_state()
+            self.device.close()
+        result.events.extend(self.supervisor.events)
+        result.realtime = self.report()
+        if self.recorder is not None:
+            self.recorder.sync()
+            self.recorder.close()
+        return result
+
+    def report(self) -> dict:
+        """Timing, supervisor and link figures of the run (the ``realtime`` block of summary.json)."""
+        t = self.timing
+        comp = np.asarray(t["compute_us"])
+        late = np.asarray(t["lateness_us"])
+        out = {
+            "period_s": self.dt, "cycles": self.cycle, "realtime": self.realtime,
+            "metrics_from": "true state (simulated device)" if self.truth_seen else "measurements",
+            "supervisor": self.supervisor.state,
+            "stop_reason": self.supervisor.reason,
+            "learning_ms": [round(v, 3) for v in self.learning_ms],
+        }
+        if comp.size:
+            out.update({
+                "compute_us": {"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99)),
+                               "max": float(comp.max())},
+                "jitter_us": {"std": float(late.std()), "p99": float(np.percentile(late, 99)), "max": float(late.max())},
+                "late_cycles": t["late"], "missed_deadlines": t["missed"], "skipped_samples": t["skipped"],
+                "missed_fraction": t["missed"] / max(1, comp.size),
+            })
+        stats = getattr(self.device, "stats", None)
+        if stats is not None:
+            out["link"] = {"received": stats.to_dict(), "commands_sent": getattr(self.device, "sent", None)}
+            if self.last_meas is not None:
+                out["link"]["rig_commands_accepted"] = getattr(self.device, "rig_accepted", None)
+        return out

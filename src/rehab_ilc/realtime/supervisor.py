@@ -1,0 +1,140 @@
+"""The safety supervisor: checked every cycle, before and after the law, independent of it.
+
+States::
+
+    RUNNING --(any check fails, e-stop)--> STOPPED --acknowledge()--> ARMED --resume()--> RUNNING
+
+Checks, each cycle, on what the device measured and what the law commands:
+
+* lost or stale sensor data (no measurement, or the same ``seq`` again) for
+  ``safety.stale_cycles`` cycles in a row;
+* the device reports its own safe state (watchdog or e-stop on the rig);
+* joint angles outside ``[safety.joint_min, safety.joint_max]`` (rad), velocities above
+  ``safety.max_velocity`` (rad/s), a pressure above ``safety.max_pressure`` (bar);
+* the measured contact force above ``safety.max_contact_force`` (N): the protective stop,
+  ``safety.force_stop`` = "hold" (hold the posture of that instant) or "vent";
+* a non-finite command from the law;
+* an e-stop requested by the user (``rehab-ilc rig stop``, Ctrl-C, :meth:`request_estop`).
+
+A stop takes effect in the cycle that detects it: the command of that cycle is already the
+stop's (hold or vent). After a stop nothing moves until an explicit, staged restart:
+:meth:`acknowledge` (the operator has seen the event; the arm stays in its safe state), then
+:meth:`resume` (the loop homes the arm slowly to the start posture before any trial). Every
+stop, acknowledgement and resumption goes to ``events`` with its cycle and reason.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import packets as P
+
+RUNNING, STOPPED, ARMED = "running", "stopped", "armed"
+HOLD, VENT = "hold", "vent"
+
+
+class Supervisor:
+    def __init__(self, safety, log_event=None):
+        self.safety = safety
+        self.q_min = np.asarray(safety.joint_min, float)
+        self.q_max = np.asarray(safety.joint_max, float)
+        self.state = RUNNING
+        self.action = None        # HOLD or VENT while stopped
+        self.reason = None
+        self.stale = 0
+        self.last_seq = None
+        self.estop_requested = None
+        self.events: list[dict] = []
+        self._log_event = log_event
+
+    # ---- events -------------------------------------------------------------------------
+    def _event(self, cycle, trial, sample, event, detail, **extra) -> dict:
+        e = {"cycle": int(cycle), "trial": int(trial), "sample": int(sample), "event": event, "detail": detail, **extra}
+        self.events.append(e)
+        if self._log_event is not None:
+            self._log_event(e)
+        return e
+
+    def stop(self, cycle, trial, sample, reason: str, action: str = VENT, **extra) -> None:
+        if self.state == STOPPED:
+            return
+        self.state, self.action, self.reason = STOPPED, action, reason
+        self._event(cycle, trial, sample, "protective_stop", reason, action=action, **extra)
+
+    def request_estop(self, source: str) -> None:
+        """From a signal handler or another thread: the next check stops (vent)."""
+        self.estop_requested = source
+
+    def acknowledge(self, cycle=0, by: str = "operator") -> None:
+        if self.state != STOPPED:
+            raise RuntimeError(f"acknowledge: the supervisor is {self.state}, not stopped")
+        self.state = ARMED
+        self._event(cycle, 0, 0, "acknowledged", f"stop acknowledged by {by}; the arm stays in its safe state")
+
+    def resume(self, cycle=0) -> None:
+        if self.state != ARMED:
+            raise RuntimeError(f"resume: the supervisor is {self.state}; acknowledge the stop first")
+        self.state, self.action, self.reason = RUNNING, None, None
+        self.stale, self.estop_requested = 0, None
+        self._event(cycle, 0, 0, "resumed", "staged restart: homing to the start posture before any trial")
+
+    @property
+    def running(self) -> bool:
+        return self.state == RUNNING
+
+    # ---- per-cycle checks -----------------------------------------------------------------
+    def check_measurement(self, cycle, trial, sample, meas) -> bool:
+        """Before the law. False (and stopped) if the measurement may not be acted on."""
+        if self.state != RUNNING:
+            return False
+        s = self.safety
+        if self.estop_requested is not None:
+            self.stop(cycle, trial, sample, f"emergency stop ({self.estop_requested})", VENT)
+            return False
+        if meas is None or meas.seq == self.last_seq:
+            self.stale += 1
+            if self.stale >= s.stale_cycles:
+                self.stop(cycle, trial, sample, f"sensor data lost or stale for {self.stale} cycles", VENT)
+                return False
+            return True  # act on the last good sample for now (the law holds its output)
+        self.stale = 0
+        self.last_seq = meas.seq
+        if meas.flags & P.F_ESTOP:
+            self.stop(cycle, trial, sample, "the device reports an emergency stop", VENT)
+            return False
+        if meas.flags & P.F_WATCHDOG:
+            self.stop(cycle, trial, sample, "the device's watchdog vented the muscles", VENT)
+            return False
+        q, qd, p, f = meas.q, meas.qd, meas.pressure, meas.force
+        for j in range(2):
+            if not (self.q_min[j] <= q[j] <= self.q_max[j]):
+                self.stop(cycle, trial, sample, f"joint {j + 1} angle {q[j]:.4g} rad outside "
+                          f"[{self.q_min[j]:g}, {self.q_max[j]:g}] (safety.joint_min/joint_max)", HOLD
+                          if math.isfinite(q[j]) else VENT, joint=j + 1)
+                return False
+            if not abs(qd[j]) <= s.max_velocity:
+                self.stop(cycle, trial, sample, f"joint {j + 1} velocity {qd[j]:.4g} rad/s above "
+                          f"safety.max_velocity = {s.max_velocity:g}", VENT, joint=j + 1)
+                return False
+        if not np.all(p <= s.max_pressure):
+            c = int(np.argmax(~(p <= s.max_pressure)))
+            self.stop(cycle, trial, sample, f"pressure {p[c]:.4g} bar of muscle group {c + 1} above "
+                      f"safety.max_pressure = {s.max_pressure:g}", VENT)
+            return False
+        fn = math.hypot(f[0], f[1])
+        if not fn <= s.max_contact_force:
+            self.stop(cycle, trial, sample, f"contact force {fn:.4g} N above safety.max_contact_force = "
+                      f"{s.max_contact_force:g}", s.force_stop, force=float(fn))
+            return False
+        return True
+
+    def check_command(self, cycle, trial, sample, values) -> bool:
+        """After the law: a non-finite command stops (vent)."""
+        if self.state != RUNNING:
+            return False
+        if not all(math.isfinite(v) for v in values):
+            self.stop(cycle, trial, sample, "non-finite controller output", VENT)
+            return False
+        return True
