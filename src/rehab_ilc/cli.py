@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import warnings
 from pathlib import Path
@@ -175,6 +176,152 @@ def list_presets():
 
     for name in available_presets():
         typer.echo(name)
+
+
+rig_app = typer.Typer(no_args_is_help=True, help="The real-time loop against a rig: serve, run, stop, reset, recover.")
+app.add_typer(rig_app, name="rig")
+
+_RIG_URL = "udp://127.0.0.1:47800"
+
+
+def _rig_config(config, preset, set_):
+    from .io.config import ConfigError, load_config
+    from .realtime.loop import RealtimeError, check_realtime_config
+
+    try:
+        cfg = load_config(config, preset, set_)
+        check_realtime_config(cfg)
+    except (ConfigError, RealtimeError) as err:
+        _fail(str(err))
+    return cfg
+
+
+@rig_app.command("serve")
+def rig_serve(
+    config: Optional[Path] = typer.Argument(None, help="TOML config of the plant (arm, patient, actuator, noise)."),
+    preset: Optional[str] = typer.Option(None, "--preset", "-p", help="Start from a preset."),
+    set_: List[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
+    port: int = typer.Option(47800, "--port", help="UDP port on 127.0.0.1 (0: any free port, printed)."),
+    duration: Optional[float] = typer.Option(None, "--duration", help="Serve this many seconds, then exit."),
+):
+    """Run the simulated rig in real time on 127.0.0.1:PORT until Ctrl-C or a shutdown packet."""
+    from .realtime.rig import RigServer
+
+    cfg = _rig_config(config, preset, set_)
+    try:
+        rig = RigServer(cfg, port, log=lambda m: typer.echo(m, err=True))
+    except (OSError, ValueError) as err:
+        _fail(f"--port: cannot serve on 127.0.0.1:{port}: {err}")
+    rig.serve(duration)
+    typer.echo(json.dumps(rig.counters()), err=True)
+
+
+@rig_app.command("run")
+def rig_run(
+    config: Optional[Path] = typer.Argument(None, help="TOML config of the session."),
+    preset: Optional[str] = typer.Option(None, "--preset", "-p", help="Start from a preset."),
+    set_: List[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
+    rig: str = typer.Option(_RIG_URL, "--rig", help="Where the rig is: udp://127.0.0.1:PORT."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output directory (recorded as the session goes)."),
+    figures: bool = typer.Option(True, "--figures/--no-figures", help="Write PNG figures at the end."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress display."),
+):
+    """A session of trials in real time against the rig: summary.json, results.nc, cycles.bin, events.jsonl in OUT."""
+    import signal
+
+    from rich.console import Console
+
+    from .io.results import config_toml, write_outputs
+    from .realtime.device import DeviceError, UdpDevice
+    from .realtime.loop import RealtimeSession
+
+    cfg = _rig_config(config, preset, set_)
+    try:
+        device = UdpDevice(rig)
+    except ValueError as err:
+        _fail(str(err))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.toml").write_text(config_toml(cfg))
+    console = Console(stderr=True)
+
+    def progress(k, metrics):
+        if not quiet and metrics is not None:
+            e = [math.degrees(v) for v in metrics["rms_error"]]
+            line = f"trial {k}/{cfg.simulation.iterations}: RMS error {e[0]:.3f} / {e[1]:.3f} deg"
+            if "rms_impedance_residual" in metrics:
+                line += " , impedance residual {:.3f} / {:.3f} N m".format(*metrics["rms_impedance_residual"])
+            console.print(line)
+
+    session = RealtimeSession(cfg, device, out_dir=out, progress=progress)
+    # Ctrl-C is an e-stop: the supervisor vents in the next cycle, and everything is saved
+    signal.signal(signal.SIGINT, lambda *_: session.supervisor.request_estop("Ctrl-C"))
+    try:
+        result = session.run()
+    except DeviceError as err:
+        _fail(str(err))
+    write_outputs(result, out, figures=figures and bool(result.trials))
+    rt = result.realtime
+    if "compute_us" in rt:
+        c, j = rt["compute_us"], rt["jitter_us"]
+        console.print(f"cycles {rt['cycles']}: compute p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us, max {c['max']:.1f} us; "
+                      f"jitter p99 {j['p99']:.1f} us; missed deadlines {rt['missed_deadlines']} "
+                      f"({100 * rt['missed_fraction']:.3f} %)")
+    if rt["supervisor"] != "running":
+        typer.secho(f"stopped: {rt['stop_reason']}; {len(result.iterations)} completed trial(s) saved in {out}",
+                    fg=typer.colors.YELLOW, err=True)
+        raise typer.Exit(4)
+    console.print(f"wrote {out}/summary.json, results.nc, cycles.bin, events.jsonl, trials/")
+
+
+@rig_app.command("stop")
+def rig_stop(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT")):
+    """Emergency stop: the rig vents every muscle now and stays latched until `rig reset`."""
+    from .realtime.device import send_control
+    from .realtime.packets import C_ESTOP
+
+    try:
+        send_control(rig, C_ESTOP)
+    except ValueError as err:
+        _fail(str(err))
+    typer.echo(f"e-stop sent to {rig}")
+
+
+@rig_app.command("reset")
+def rig_reset(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT")):
+    """Stage 1 of a restart: clear the rig's latch (it stays vented until a session commands it)."""
+    from .realtime.device import send_control
+    from .realtime.packets import C_RESET
+
+    try:
+        send_control(rig, C_RESET)
+    except ValueError as err:
+        _fail(str(err))
+    typer.echo(f"reset sent to {rig}; the next `rehab-ilc rig run` homes the arm before its first trial")
+
+
+@rig_app.command("shutdown")
+def rig_shutdown(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT")):
+    """Ask the rig server to vent and exit."""
+    from .realtime.device import send_control
+    from .realtime.packets import C_ESTOP, C_SHUTDOWN
+
+    try:
+        send_control(rig, C_ESTOP)
+        send_control(rig, C_SHUTDOWN)
+    except ValueError as err:
+        _fail(str(err))
+
+
+@rig_app.command("recover")
+def rig_recover(out: Path = typer.Argument(..., help="The --out directory of a run that was killed.")):
+    """Rebuild summary.json and results.nc from the trials and events saved as the run went."""
+    from .realtime.recording import recover
+
+    try:
+        result = recover(out)
+    except FileNotFoundError as err:
+        _fail(str(err))
+    typer.echo(f"recovered {len(result.iterations)} trial(s) into {out}/summary.json and results.nc")
 
 
 def main():  # entry point

@@ -272,7 +272,7 @@ class SafetyConfig(_Section):
     # the protective stop on the contact force: hold the posture, or vent every muscle
     force_stop: Literal["hold", "vent"] = "hold"
     # lost or stale sensor data for this many cycles in a row: stop
-    stale_cycles: Annotated[int, Field(ge=1, le=1000)] = 5
+    stale_cycles: Annotated[int, Field(ge=1, le=1000)] = 20
 
     @model_validator(mode="after")
     def _check_limits(self):

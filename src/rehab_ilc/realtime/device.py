@@ -228,10 +228,15 @@ class UdpDevice(Device):
         self.seq = 0
         self.last = None
         self.sent = 0
+        self.first_seq = None     # the rig's first sensor packet seen
+        self.valid = 0            # valid sensor packets received (also those a newer one superseded)
+        self.rig_accepted = 0     # commands the rig says it accepted, from its newest packet
+        self.rig_dropped = 0
 
     def open(self) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.setblocking(False)
         # announce ourselves with the safe command, then wait for the rig's first sample
@@ -273,7 +278,11 @@ class UdpDevice(Device):
                 continue
             if self.stats.accept(pkt.seq):
                 newest = pkt
+                self.valid += 1
+                if self.first_seq is None:
+                    self.first_seq = pkt.seq
         if newest is not None:
+            self.rig_accepted, self.rig_dropped = newest.accepted, newest.dropped
             v = newest.values
             self.last = Measurement(t=newest.stamp, seq=newest.seq, q=np.array(v[0:2]), qd=np.array(v[2:4]),
                                     pressure=np.array(v[4:8]), force=np.array(v[8:10]), flags=newest.flags,
@@ -283,6 +292,14 @@ class UdpDevice(Device):
 
     def write(self, command: Command) -> None:
         self._send(command.mode, command.trial, command.sample, tuple(float(v) for v in command.values))
+
+    def link_report(self) -> dict:
+        """Packets each way: sensor packets the rig numbered vs those that arrived valid, commands
+        sent vs those the rig accepted (as of its newest packet; the last few may be in flight)."""
+        numbered = 0 if self.first_seq is None else self.stats.last_seq - self.first_seq + 1
+        return {"sensor_packets": numbered, "sensor_received": self.valid, "sensor_lost": numbered - self.valid,
+                "sensor_dropped": self.stats.to_dict()["dropped"], "commands_sent": self.sent,
+                "commands_accepted_by_rig": self.rig_accepted, "commands_dropped_by_rig": self.rig_dropped}
 
     def safe_state(self) -> None:
         if self.sock is None:

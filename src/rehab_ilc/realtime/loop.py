@@ -94,6 +94,24 @@ class RealtimeSession:
         self.learning_ms: list[float] = []
         self.last_meas = None
 
+    def warm_up(self) -> None:
+        """Load every compiled function the cycles and the rests call, with the types they will
+        see, before the first deadline: a first call loads from numba's cache (milliseconds)."""
+        from ..simulation.kernel import OK
+        from ..simulation.session import Member, TrialLog
+        from ._kernels import controller_period, hold_period
+
+        mem = Member(self.cfg)
+        work = self.work.copy()
+        hold_period(mem.plant, self.kp, self.kd, self.q_start, self.zero2, work)
+        log = TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
+        controller_period(mem.ctrl, mem.plant, self.dt, 0, mem.q_des, mem.qd_des, mem.f_des, mem.u_ff,
+                          mem.theta_prev, log.theta, self.phi.copy(), work)
+        for name in log._BUFFERS:
+            getattr(log, name)[:] = 0.0
+        log.x[:, 0:4] = np.concatenate([mem.q_des, mem.qd_des], axis=1)
+        mem.finish_trial(1, log, OK, mem.n - 1, -1, owned=True)
+
     # ---- plumbing ---------------------------------------------------------------------------
     def _log_event(self, e: dict) -> None:
         e = {**e, "time": None if self.t0 is None else time.perf_counter() - self.t0}
@@ -165,6 +183,11 @@ class RealtimeSession:
         if self.realtime and lateness > self.dt and self.cfg.realtime.late_policy == "skip":
             skipped = int(lateness // self.dt)
         meas = self.device.read()
+        if self.realtime and meas is not None and self.last_meas is not None and meas.seq == self.last_meas.seq:
+            # the device's sample is late: wait for it up to half a period before calling it stale
+            wait_until = deadline + 0.5 * self.dt
+            while meas.seq == self.last_meas.seq and time.perf_counter() < wait_until:
+                meas = self.device.read()
         sup = self.supervisor
         ok = sup.check_measurement(self.cycle, trial, sample, meas)
         if ok and meas is None:
@@ -298,8 +321,9 @@ class RealtimeSession:
             self.truth_seen = True
             log.x[i] = meas.truth[0:12]
             log.force[i] = meas.truth[12:14] if self.cfg.patient.enabled else 0.0
-            if last >= 0 and last == i - 1:
-                log.qdd[last] = meas.truth[14:16]  # q'' of the period that just ended
+            if last >= 0:
+                # q'' of the period that just ended (and of samples skipped since, which held the input)
+                log.qdd[last:i] = meas.truth[14:16]
         else:  # a real arm: what was measured stands for the state
             log.x[i, 0:2], log.x[i, 2:4], log.x[i, 8:12] = meas.q, meas.qd, meas.pressure
             log.force[i] = log.force_meas[i]
@@ -314,10 +338,17 @@ class RealtimeSession:
         """Run the session; returns the :class:`SessionResult` (with ``realtime`` timing and events)."""
         from ..simulation.kernel import OK
 
+        import gc
+
         cfg, mem = self.cfg, self.mem
         result = mem.result
         rt = cfg.realtime
+        self.warm_up()
         self.device.open()
+        # no collector pauses inside the cycles: it runs in the rests (learning step) instead
+        gc_was_enabled = gc.isenabled()
+        gc.collect()
+        gc.disable()
         try:
             self._align()
             meas = self.device.read()
@@ -341,6 +372,7 @@ class RealtimeSession:
                         lg.qdd[-1] = meas.truth[14:16]
                     t0 = time.perf_counter()
                     metrics = mem.finish_trial(k, lg, OK, mem.n - 1, -1, owned=True)
+                    gc.collect(0)
                     self.learning_ms.append((time.perf_counter() - t0) * 1e3)
                     if self.recorder is not None:
                         self.recorder.trial(lg, metrics)
@@ -368,6 +400,8 @@ class RealtimeSession:
         finally:
             self.device.safe_state()
             self.device.close()
+            if gc_was_enabled:
+                gc.enable()
         result.events.extend(self.supervisor.events)
         result.realtime = self.report()
         if self.recorder is not None:
@@ -395,9 +429,7 @@ class RealtimeSession:
                 "late_cycles": t["late"], "missed_deadlines": t["missed"], "skipped_samples": t["skipped"],
                 "missed_fraction": t["missed"] / max(1, comp.size),
             })
-        stats = getattr(self.device, "stats", None)
-        if stats is not None:
-            out["link"] = {"received": stats.to_dict(), "commands_sent": getattr(self.device, "sent", None)}
-            if self.last_meas is not None:
-                out["link"]["rig_commands_accepted"] = getattr(self.device, "rig_accepted", None)
+        link = getattr(self.device, "link_report", None)
+        if link is not None:
+            out["link"] = link()
         return out

@@ -1,0 +1,116 @@
+"""The real-time loop against the in-process SimulatedDevice (cycles back to back, no clock):
+it is the simulation, sample for sample; the supervisor acts within the cycle; what is
+recorded survives and reopens with the simulation's tools."""
+
+import json
+
+import numpy as np
+import pytest
+
+from rehab_ilc.io.config import load_config
+from rehab_ilc.realtime.device import M_TORQUE, M_VENT, SimulatedDevice
+from rehab_ilc.realtime.loop import RealtimeError, RealtimeSession, check_realtime_config
+from rehab_ilc.realtime.recording import FIELD, load_cycles, recover
+from rehab_ilc.simulation.session import simulate
+
+FAST = ["simulation.iterations=3", "realtime.rest=0.005"]
+
+
+def run(cfg, device=None, **kw):
+    return RealtimeSession(cfg, device or SimulatedDevice(cfg), realtime=False, home=False, **kw).run()
+
+
+@pytest.mark.parametrize("preset", ["impedance", "robust", "impedance-pam"])
+def test_loop_reproduces_simulate_per_trial(preset):
+    """The same seed gives simulate's per-trial metrics, bit for bit, and the same logs."""
+    cfg = load_config(preset=preset, overrides=FAST + ["simulation.keep_trials='all'"])
+    alone, loop = simulate(cfg), run(cfg)
+    assert loop.iterations == alone.iterations
+    for a, b in zip(alone.trials, loop.trials):
+        # one exception: the simulation writes the valves' settled pressures into row 0 after the
+        # first command (it starts them settled); the loop logs row 0 as measured, before it
+        a.x[0, 8:12] = b.x[0, 8:12]
+        for name in ("x", "theta", "e_meas", "force_meas", "tau_cmd", "qdd", "force"):
+            np.testing.assert_array_equal(getattr(b, name), getattr(a, name), err_msg=name)
+    assert loop.realtime["metrics_from"].startswith("true state")
+
+
+class SpikeDevice(SimulatedDevice):
+    """A force sensor that reads 50 N once, at its ``at``-th read."""
+
+    def __init__(self, cfg, at):
+        super().__init__(cfg)
+        self.at, self.reads = at, 0
+
+    def read(self):
+        m = super().read()
+        if self.reads == self.at:
+            m.force = np.array([50.0, 0.0])
+        self.reads += 1
+        return m
+
+
+@pytest.mark.parametrize("action", ["hold", "vent"])
+def test_force_spike_stops_within_the_cycle(tmp_path, action):
+    cfg = load_config(preset="impedance", overrides=FAST + [f'safety.force_stop="{action}"'])
+    n = 1001 + 5  # trial 1 and its rest: the spike comes in trial 2, sample 300
+    spike = n + 300
+    # (the loop reads once before its first cycle: the posture it homes from)
+    result = run(cfg, SpikeDevice(cfg, spike + 1), out_dir=tmp_path, stop_hold=0.02)
+    stops = [e for e in result.events if e["event"] == "protective_stop"]
+    assert len(stops) == 1 and stops[0]["cycle"] == spike and stops[0]["trial"] == 2 and stops[0]["sample"] == 300
+    assert "contact force 50 N" in stops[0]["detail"] and stops[0]["action"] == action
+    c = load_cycles(tmp_path / "cycles.bin")
+    row = int(np.flatnonzero(c["cycle"] == spike)[0])
+    law_before = c["cmd1"][row - 1]
+    # the spike's own cycle already sends the stop's command; nothing after it is the law's
+    after = c["cmd_mode"][row:]
+    if action == "vent":
+        assert np.all(after == M_VENT)
+    else:
+        assert after[0] == M_TORQUE and c["cmd1"][row] != law_before
+    assert np.all(c["supervisor"][row:] == 1)
+    # trial 1 complete and learned from, trial 2 kept as far as it went
+    assert [it["k"] for it in result.iterations] == [1]
+    assert [t.k for t in result.trials][-1] == 2 and not result.trials[-1].completed
+    assert np.isnan(result.trials[-1].x[301:, 0]).all() and np.isfinite(result.trials[-1].x[:300, 0]).all()
+
+
+def test_estop_request_vents_and_keeps_the_finished_trials(tmp_path):
+    cfg = load_config(preset="impedance", overrides=FAST)
+    dev = SimulatedDevice(cfg)
+    session = RealtimeSession(cfg, dev, realtime=False, home=False, out_dir=tmp_path, stop_hold=0.01)
+    session.progress = lambda k, m: session.supervisor.request_estop("test") if k == 1 else None
+    result = session.run()
+    assert result.realtime["supervisor"] == "stopped" and "emergency stop (test)" in result.realtime["stop_reason"]
+    assert len(result.iterations) == 1 and dev.vented
+    c = load_cycles(tmp_path / "cycles.bin")
+    stopped = c["supervisor"] == 1
+    assert stopped.any() and np.all(c["cmd_mode"][stopped] == M_VENT)
+
+
+def test_what_was_recorded_reopens_after_a_crash(tmp_path):
+    """Kill the controller's outputs (as a crash would leave them): the trials and events saved
+    as it went rebuild summary.json and results.nc."""
+    from rehab_ilc.io.results import config_toml, open_results
+
+    cfg = load_config(preset="impedance", overrides=FAST)
+    (tmp_path / "config.toml").write_text(config_toml(cfg))
+    result = run(cfg, out_dir=tmp_path)
+    assert sorted(p.name for p in (tmp_path / "trials").iterdir()) == [f"trial_000{k}.npz" for k in (1, 2, 3)]
+    recovered = recover(tmp_path)
+    assert recovered.iterations == json.loads(json.dumps(result.iterations))
+    ds = open_results(tmp_path / "results.nc")
+    np.testing.assert_allclose(ds["rms_error"].values, [it["rms_error"] for it in result.iterations])
+    c = load_cycles(tmp_path / "cycles.bin")
+    assert c["cycle"].size == result.realtime["cycles"] and np.all(np.diff(c["cycle"]) == 1)
+    # a cycle log cut in the middle of a record (a crash mid-write) still loads
+    raw = (tmp_path / "cycles.bin").read_bytes()
+    (tmp_path / "cut.bin").write_bytes(raw[:-13])
+    assert load_cycles(tmp_path / "cut.bin")["cycle"].size == c["cycle"].size - 1
+
+
+def test_realtime_refuses_periods_outside_1_to_5_ms():
+    with pytest.raises(RealtimeError, match=r"simulation.dt: .*1 to 5 ms"):
+        check_realtime_config(load_config(preset="paper"))
+    check_realtime_config(load_config(preset="impedance", overrides=["simulation.dt=0.005"]))
