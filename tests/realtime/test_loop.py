@@ -13,7 +13,7 @@ from rehab_ilc.realtime.loop import RealtimeError, RealtimeSession, check_realti
 from rehab_ilc.realtime.recording import FIELD, load_cycles, recover
 from rehab_ilc.simulation.session import simulate
 
-FAST = ["simulation.iterations=3", "realtime.rest=0.005"]
+FAST = ["simulation.iterations=3", "realtime.rest=0.005", "realtime.run_up=0"]
 
 
 def run(cfg, device=None, **kw):

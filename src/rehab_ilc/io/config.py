@@ -289,11 +289,25 @@ class RealtimeConfig(_Section):
     The control period is ``simulation.dt`` (1 ms by default, 2-5 ms allowed)."""
 
     rest: NonNeg = 1.0            # between trials, the arm held at the start posture; learning runs then
+    # the last part of the rest: a run-up from the start posture at rest into the trial's initial
+    # velocity and acceleration (a trial that starts moving, like the paper's sinusoid, then starts
+    # as in the simulation); 0: trials start from rest
+    run_up: NonNeg = 0.6
     home_time: Pos = 2.0          # staged start: from the measured posture to the start posture
+    # the hold law of rest, homing and run-up (hold_period): inverse-dynamics feedforward plus PID
+    hold_kp: PosPair = [300.0, 300.0]     # N m/rad
+    hold_kd: NonNegPair = [25.0, 25.0]    # N m s/rad
+    hold_ki: NonNegPair = [200.0, 200.0]  # N m/(rad s)
     late_policy: Literal["skip", "run"] = "skip"  # a cycle past its deadline: skip the missed samples, or run late
     watchdog: Annotated[float, Field(ge=0.002, le=1.0)] = 0.02  # the rig vents after this long without commands
     spin: Annotated[float, Field(ge=0, le=0.005)] = 0.0003      # busy-wait this long before each deadline
     seed: Annotated[int, Field(ge=0)] = 0                        # the rig's sensor noise
+
+    @model_validator(mode="after")
+    def _check_run_up(self):
+        if self.run_up > self.rest:
+            raise ValueError(f"realtime.run_up: must not exceed realtime.rest = {self.rest:g} s, got {self.run_up:g}")
+        return self
 
 
 class Config(_Section):

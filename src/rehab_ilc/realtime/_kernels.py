@@ -9,7 +9,7 @@ from ..simulation.kernel import (W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_PD
                                  _rk4_step, controller_cycle, plant_derivative, sense, valves_apply)
 from ..control.laws import N_CONTROLLER_STATE
 from ..models.actuator import PAM, pam_command_into
-from ..models.arm import gravity_torque_into
+from ..models.arm import inverse_dynamics_series
 
 
 @kernel
@@ -55,15 +55,21 @@ def valves_period(plant, i, p_cmd, delay, u):
 
 
 @kernel
-def hold_period(plant, kp, kd, q_target, qd_target, work):
-    """The hold law of the rest, the homing and a protective stop "hold": ``tau = K_P (q* - q_m)
-    + K_D (q*' - q_m') + G(q_m)`` (the arm's gravity compensated) from the measurements in
-    ``work``; for muscles, valve commands by the inverse of eq. 3 (no lead: nothing fast here)."""
+def hold_period(plant, kp, kd, ki, dt, ref, integ, work):
+    """The hold law of the rest, the homing and the run-up into a trial (and of a protective
+    stop "hold"): the arm's inverse dynamics along the reference, ``ref`` (3, 2) = (q*, q*', q*''),
+    plus PID on the measured error, ``tau = M q*'' + C q*' + G(q*) + K_P e + K_D e' + K_I int e``,
+    ``e = q* - q_m``; ``integ`` (2,) the integral, advanced here. For muscles, valve commands by
+    the inverse of eq. 3 (no lead: nothing fast here). The model feedforward keeps the run-up's
+    tracking error small and the integral removes what the model does not know (the patient's
+    weight and stiffness), so every trial starts from the same state."""
     q_m = work[W_QM:W_QM + 2]
     qd_m = work[W_QDM:W_QDM + 2]
     tau = work[W_TAU:W_TAU + 2]
-    gravity_torque_into(plant.arm, q_m, tau)
+    inverse_dynamics_series(plant.arm, ref[0:1], ref[1:2], ref[2:3], work[W_TAU:W_TAU + 2].reshape((1, 2)))
     for j in range(2):
-        tau[j] += kp[j] * (q_target[j] - q_m[j]) + kd[j] * (qd_target[j] - qd_m[j])
+        e = ref[0, j] - q_m[j]
+        integ[j] += e * dt
+        tau[j] += kp[j] * e + kd[j] * (ref[1, j] - qd_m[j]) + ki[j] * integ[j]
     if plant.actuator == PAM:
         pam_command_into(plant.pam, plant.tl_gain, tau, q_m, work[W_PCMD:W_PCMD + 4])

@@ -27,6 +27,7 @@ Nothing in the controller changes with the backend: it sees :class:`Measurement`
 
 from __future__ import annotations
 
+import math
 import socket
 import time
 from abc import ABC, abstractmethod
@@ -96,10 +97,41 @@ class Device(ABC):
         self.close()
 
 
+class Brakes:
+    """The joint brakes of a simulated arm: engaged while it is vented (the arm, and the limb
+    strapped to it, stay where they are), released only once commands have been applied for
+    ``release`` s, so that muscles fill before they must carry the arm (for an ideal torque
+    actuator ``release`` is 0). The pressures follow the valves throughout."""
+
+    def __init__(self, cfg):
+        a = cfg.actuator
+        self.release_steps = (int(math.ceil((a.dead_time + 3.0 * a.lag) / cfg.simulation.dt))
+                              if a.kind == "pam" else 0)
+        self.park = None
+        self.since = 0
+
+    def apply(self, x, qdd, vented: bool) -> None:
+        """After a period's integration: hold the arm if the brakes are on."""
+        if vented:
+            self.since = 0
+        else:
+            self.since += 1
+        if vented or self.since <= self.release_steps:
+            if self.park is None:
+                self.park = x[0:8].copy()
+                self.park[2:4] = 0.0
+                self.park[6:8] = 0.0
+            x[0:8] = self.park
+            qdd[:] = 0.0
+        else:
+            self.park = None
+
+
 class SimulatedDevice(Device):
     """The simulation's plant and sensors, in process: each ``write`` advances one control period.
 
-    With ``reset_each_trial`` (default) every trial starts from the simulation's initial state
+    While vented, and for the first moments after (:class:`Brakes`), the joint brakes hold the
+arm. With ``reset_each_trial`` (default) every trial starts from the simulation's initial state
     with the random inputs that :func:`~rehab_ilc.simulation.session.simulate` draws for it
     (same seed, same order), so the loop reproduces ``simulate`` sample for sample; between
     trials (rest) there is no noise. Compiled pieces are the simulation kernel's own.
@@ -107,6 +139,8 @@ class SimulatedDevice(Device):
 
     def __init__(self, cfg, reset_each_trial: bool = True):
         from ..simulation.kernel import N_STATE
+
+        self.brakes = Brakes(cfg)
         from ..simulation.session import Member
 
         self.cfg = cfg
@@ -140,6 +174,8 @@ class SimulatedDevice(Device):
         if self.reset_each_trial:
             self.x[:] = self.mem.x0
             self.settle = True
+            self.brakes.park = None
+            self.brakes.since = self.brakes.release_steps + 1
 
     def _noise(self):
         if self.inputs is None or self.i >= self.mem.n:
@@ -183,6 +219,8 @@ class SimulatedDevice(Device):
         vol = self.inputs[4][self.i] if in_trial else (0.0, 0.0)
         plant_period(self.plant, self.mem.dt, self.cfg.simulation.substeps, self.x, self.xt, self.kbuf, self.u,
                      float(td[0]), float(td[1]), float(vol[0]), float(vol[1]), self.force, self.qdd)
+        if not in_trial or not self.reset_each_trial:  # a trial reset from the simulation's state runs free
+            self.brakes.apply(self.x, self.qdd, self.vented)
         self.i += 1
         self.seq += 1
         self.command_seq += 1
@@ -283,15 +321,15 @@ class UdpDevice(Device):
                     self.first_seq = pkt.seq
         if newest is not None:
             self.rig_accepted, self.rig_dropped = newest.accepted, newest.dropped
-            v = newest.values
-            self.last = Measurement(t=newest.stamp, seq=newest.seq, q=np.array(v[0:2]), qd=np.array(v[2:4]),
-                                    pressure=np.array(v[4:8]), force=np.array(v[8:10]), flags=newest.flags,
+            v = np.array(newest.values)  # one array, the fields are views of it
+            self.last = Measurement(t=newest.stamp, seq=newest.seq, q=v[0:2], qd=v[2:4], pressure=v[4:8],
+                                    force=v[8:10], flags=newest.flags,
                                     truth=None if newest.truth is None else np.array(newest.truth),
                                     command_seq=newest.command_seq)
         return self.last
 
     def write(self, command: Command) -> None:
-        self._send(command.mode, command.trial, command.sample, tuple(float(v) for v in command.values))
+        self._send(command.mode, command.trial, command.sample, command.values.tolist())
 
     def link_report(self) -> dict:
         """Packets each way: sensor packets the rig numbered vs those that arrived valid, commands

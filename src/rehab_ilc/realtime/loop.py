@@ -48,9 +48,23 @@ def check_realtime_config(cfg) -> None:
                             f"(0.001 .. 0.005 s), got {dt:g}")
 
 
-def _min_jerk(s: float) -> float:
-    s = min(max(s, 0.0), 1.0)
-    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+def quintic(p0, v0, a0, p1, v1, a1, T: float):
+    """``ref(t) -> (3, 2)`` array of position, velocity, acceleration of the quintic that goes from
+    (p0, v0, a0) at t = 0 to (p1, v1, a1) at t = T, per joint (held at the ends outside [0, T])."""
+    p0, v0, a0, p1, v1, a1 = (np.broadcast_to(np.asarray(v, float), (2,)).copy() for v in (p0, v0, a0, p1, v1, a1))
+    A = np.array([[T**3, T**4, T**5], [3 * T**2, 4 * T**3, 5 * T**4], [6 * T, 12 * T**2, 20 * T**3]])
+    rhs = np.stack([p1 - p0 - v0 * T - 0.5 * a0 * T**2, v1 - v0 - a0 * T, a1 - a0])
+    c3, c4, c5 = np.linalg.solve(A, rhs)
+    out = np.zeros((3, 2))
+
+    def ref(t):
+        t = min(max(t, 0.0), T)
+        out[0] = p0 + v0 * t + 0.5 * a0 * t**2 + c3 * t**3 + c4 * t**4 + c5 * t**5
+        out[1] = v0 + a0 * t + 3 * c3 * t**2 + 4 * c4 * t**3 + 5 * c5 * t**4
+        out[2] = a0 + 6 * c3 * t + 12 * c4 * t**2 + 20 * c5 * t**3
+        return out
+
+    return ref
 
 
 class RealtimeSession:
@@ -82,9 +96,16 @@ class RealtimeSession:
         self.supervisor = Supervisor(cfg.safety, log_event=self._log_event)
         self.work = np.zeros(WORK_SIZE)
         self.phi = np.zeros((2, self.mem.m))
-        self.kp = np.asarray(cfg.controller.kp, float)
-        self.kd = np.asarray(cfg.controller.kd, float)
+        rt = cfg.realtime
+        self.hold_kp, self.hold_kd, self.hold_ki = (np.asarray(g, float) for g in (rt.hold_kp, rt.hold_kd, rt.hold_ki))
+        self.hold_integ = np.zeros(2)
         self.q_start = self.mem.q_des[0].copy()
+        self.start_ref = np.zeros((3, 2))
+        self.start_ref[0] = self.q_start
+        traj = self.mem.traj
+        # the run-up ends in the trial's initial state: q_d(0) (plus the configured initial error), q_d'(0), q_d''(0)
+        self.run_up = (quintic(self.q_start, 0.0, 0.0, self.mem.x0[0:2], self.mem.x0[2:4], traj.qdd[0], rt.run_up)
+                       if rt.run_up > 0 else None)
         self.zero2 = np.zeros(2)
         self.cycle = 0
         self.t0 = None
@@ -103,7 +124,7 @@ class RealtimeSession:
 
         mem = Member(self.cfg)
         work = self.work.copy()
-        hold_period(mem.plant, self.kp, self.kd, self.q_start, self.zero2, work)
+        hold_period(mem.plant, self.hold_kp, self.hold_kd, self.hold_ki, self.dt, self.start_ref, np.zeros(2), work)
         log = TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
         controller_period(mem.ctrl, mem.plant, self.dt, 0, mem.q_des, mem.qd_des, mem.f_des, mem.u_ff,
                           mem.theta_prev, log.theta, self.phi.copy(), work)
@@ -154,11 +175,11 @@ class RealtimeSession:
         w[W_QDM:W_QDM + 2] = meas.qd
         w[W_FM:W_FM + 2] = meas.force if self.cfg.patient.enabled else 0.0
 
-    def _hold_command(self, q_target, qd_target, trial=0, sample=0) -> Command:
+    def _hold_command(self, ref, trial=0, sample=0) -> Command:
         from ..simulation.kernel import W_PCMD, W_TAU
         from ._kernels import hold_period
 
-        hold_period(self.mem.plant, self.kp, self.kd, q_target, qd_target, self.work)
+        hold_period(self.mem.plant, self.hold_kp, self.hold_kd, self.hold_ki, self.dt, ref, self.hold_integ, self.work)
         if self.pam:
             return Command(M_PRESSURE, self.work[W_PCMD:W_PCMD + 4].copy(), trial, sample)
         return Command(M_TORQUE, np.concatenate([self.work[W_TAU:W_TAU + 2], self.zero2]), trial, sample)
@@ -166,9 +187,10 @@ class RealtimeSession:
     def _stopped_command(self, meas) -> Command:
         if self.supervisor.action == HOLD and meas is not None:
             if self.hold_target is None:
-                self.hold_target = meas.q.copy()
+                self.hold_target = np.zeros((3, 2))
+                self.hold_target[0] = meas.q
             self._set_measurement(meas)
-            cmd = self._hold_command(self.hold_target, self.zero2)
+            cmd = self._hold_command(self.hold_target)
             if all(math.isfinite(v) for v in cmd.values):
                 return cmd
         return Command(M_VENT, np.zeros(4))
@@ -241,11 +263,11 @@ class RealtimeSession:
         while c < n:
             if not self.supervisor.running:
                 return False
-            tq, tqd = target_of(c * self.dt)
+            ref = target_of(c * self.dt)
 
-            def law(meas, tq=tq, tqd=tqd):
+            def law(meas, ref=ref):
                 self._set_measurement(meas)
-                return self._hold_command(tq, tqd, trial, 0)
+                return self._hold_command(ref, trial, 0)
 
             meas, skipped = self._cycle(phase, trial, c, law)
             if c == 0 and work is not None:
@@ -254,14 +276,18 @@ class RealtimeSession:
         return self.supervisor.running
 
     def _home_targets(self, meas):
+        """A quintic from the measured posture at rest to the start posture at rest."""
         q_from = meas.q.copy() if meas is not None else self.q_start.copy()
-        T = self.cfg.realtime.home_time
-        q_to = self.q_start
+        return quintic(q_from, 0.0, 0.0, self.q_start, 0.0, 0.0, self.cfg.realtime.home_time)
+
+    def _rest_targets(self):
+        """Held at the start posture, then (realtime.run_up) the run-up into the trial's initial state."""
+        hold_for = self.cfg.realtime.rest - self.cfg.realtime.run_up
 
         def target(t):
-            s = _min_jerk(t / T)
-            sd = 30 * (t / T) ** 2 * (1 - t / T) ** 2 / T if t < T else 0.0
-            return q_from + s * (q_to - q_from), sd * (q_to - q_from)
+            if self.run_up is None or t < hold_for:
+                return self.start_ref
+            return self.run_up(t - hold_for)
 
         return target
 
@@ -353,7 +379,10 @@ class RealtimeSession:
             self._align()
             meas = self.device.read()
             if self.home:
+                self.hold_integ[:] = 0.0
                 self._hold_phase("home", rt.home_time, self._home_targets(meas))
+                # ... then the rest's run-up into the first trial
+                self._hold_phase("home", rt.rest, self._rest_targets())
             k = 1
             while self.supervisor.running and k <= cfg.simulation.iterations:
                 log, completed = self._trial(k)
@@ -381,16 +410,14 @@ class RealtimeSession:
                     if self.progress:
                         self.progress(k, metrics)
 
-                rest_target = lambda t: (self.q_start, self.zero2)
-                self._hold_phase("rest", rt.rest, rest_target, trial=k, work=learn)
+                self._hold_phase("rest", rt.rest, self._rest_targets(), trial=k, work=learn)
                 if self.recorder is not None:
                     self.recorder.sync()
                 if len(result.iterations) < k:  # the rest was cut by a stop before the learning ran
                     learn(None)
                 k += 1
             if self.supervisor.state == STOPPED:
-                # hold (or vent) a moment so the stop settles, still supervised, then end
-                self._hold_phase("stopped", self.stop_hold, lambda t: (self.q_start, self.zero2))
+                # hold (or vent, as the stop says) a moment so the stop settles, still supervised, then end
                 n = max(1, int(round(self.stop_hold / self.dt)))
                 for c in range(n):
                     self._cycle("stopped", 0, c, lambda m: Command(M_VENT, np.zeros(4)))

@@ -19,8 +19,9 @@
 Commands carry the trial and sample they belong to: the rig uses them for what the
 simulated patient does at that point of the exercise (voluntary torque, stiffness of that
 trial). While vented (before the first command, after a watchdog or e-stop) the joint brakes
-hold the arm where it is, as a vented rehabilitation arm rests on its brakes or stops; the
-pressures still follow the valves. Events (watchdog, e-stop, reset) are printed and kept in
+hold the arm where it is, as a vented rehabilitation arm rests on its brakes or stops, and
+release only once the muscles have had time to fill (:class:`~rehab_ilc.realtime.device.Brakes`);
+the pressures still follow the valves. Events (watchdog, e-stop, reset) are printed and kept in
 ``events``.
 """
 
@@ -84,7 +85,9 @@ class RigServer:
         self.log = log
         self.running = False
         self.first_sense = True
-        self.park = None  # the posture the brakes hold while vented
+        from .device import Brakes
+
+        self.brakes = Brakes(cfg)  # hold the arm while vented, and until the muscles have filled
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -130,6 +133,10 @@ class RigServer:
             if not isinstance(pkt, P.CommandPacket):
                 self.commands.drop("unexpected kind")
                 continue
+            if addr != self.peer:
+                # a controller (re)connecting numbers its commands afresh: sequence numbers are
+                # per sender; the newest sender becomes the one the rig answers
+                self.commands.last_seq = -1
             if not self.commands.accept(pkt.seq):
                 continue
             self.peer = addr
@@ -165,7 +172,6 @@ class RigServer:
         elif action == P.C_RESET:
             if self.state_flags & (P.F_ESTOP | P.F_WATCHDOG):
                 self.state_flags = P.F_VENTED
-                self.commands.last_seq = -1  # a new controller numbers its commands from 0
                 self._event("reset", "latch cleared; vented until new commands arrive")
         elif action == P.C_SHUTDOWN:
             self._event("shutdown", "asked to stop serving")
@@ -189,17 +195,7 @@ class RigServer:
         td = self.mem.tau_rep[i] if in_trial else (0.0, 0.0)
         plant_period(self.plant, self.dt, self.cfg.simulation.substeps, self.x, self.xt, self.kbuf, self.u,
                      float(td[0]), float(td[1]), float(vol[0]), float(vol[1]), self.force, self.qdd)
-        if vented or self.mode == P.M_HOLD:
-            # the brakes hold the arm (and the limb strapped to it) where it is while the
-            # muscles are vented; the pressures go on through the valves' dynamics
-            if self.park is None:
-                self.park = self.x[0:8].copy()
-                self.park[2:4] = 0.0
-                self.park[6:8] = 0.0
-            self.x[0:8] = self.park
-            self.qdd[:] = 0.0
-        else:
-            self.park = None
+        self.brakes.apply(self.x, self.qdd, vented or self.mode == P.M_HOLD)
 
     def _sense_and_send(self, now: float) -> None:
         from ._kernels import plant_sense

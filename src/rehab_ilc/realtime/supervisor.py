@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from . import packets as P
 
 RUNNING, STOPPED, ARMED = "running", "stopped", "armed"
@@ -38,8 +36,8 @@ HOLD, VENT = "hold", "vent"
 class Supervisor:
     def __init__(self, safety, log_event=None):
         self.safety = safety
-        self.q_min = np.asarray(safety.joint_min, float)
-        self.q_max = np.asarray(safety.joint_max, float)
+        self.q_lo = [float(v) for v in safety.joint_min]
+        self.q_hi = [float(v) for v in safety.joint_max]
         self.state = RUNNING
         self.action = None        # HOLD or VENT while stopped
         self.reason = None
@@ -107,22 +105,22 @@ class Supervisor:
         if meas.flags & P.F_WATCHDOG:
             self.stop(cycle, trial, sample, "the device's watchdog vented the muscles", VENT)
             return False
-        q, qd, p, f = meas.q, meas.qd, meas.pressure, meas.force
-        for j in range(2):
-            if not (self.q_min[j] <= q[j] <= self.q_max[j]):
+        q, qd, p, f = meas.q.tolist(), meas.qd.tolist(), meas.pressure.tolist(), meas.force.tolist()
+        for j in range(2):  # plain floats: a few numpy calls here would cost more than the law
+            if not (self.q_lo[j] <= q[j] <= self.q_hi[j]):
                 self.stop(cycle, trial, sample, f"joint {j + 1} angle {q[j]:.4g} rad outside "
-                          f"[{self.q_min[j]:g}, {self.q_max[j]:g}] (safety.joint_min/joint_max)", HOLD
+                          f"[{self.q_lo[j]:g}, {self.q_hi[j]:g}] (safety.joint_min/joint_max)", HOLD
                           if math.isfinite(q[j]) else VENT, joint=j + 1)
                 return False
             if not abs(qd[j]) <= s.max_velocity:
                 self.stop(cycle, trial, sample, f"joint {j + 1} velocity {qd[j]:.4g} rad/s above "
                           f"safety.max_velocity = {s.max_velocity:g}", VENT, joint=j + 1)
                 return False
-        if not np.all(p <= s.max_pressure):
-            c = int(np.argmax(~(p <= s.max_pressure)))
-            self.stop(cycle, trial, sample, f"pressure {p[c]:.4g} bar of muscle group {c + 1} above "
-                      f"safety.max_pressure = {s.max_pressure:g}", VENT)
-            return False
+        for c in range(4):
+            if not p[c] <= s.max_pressure:
+                self.stop(cycle, trial, sample, f"pressure {p[c]:.4g} bar of muscle group {c + 1} above "
+                          f"safety.max_pressure = {s.max_pressure:g}", VENT)
+                return False
         fn = math.hypot(f[0], f[1])
         if not fn <= s.max_contact_force:
             self.stop(cycle, trial, sample, f"contact force {fn:.4g} N above safety.max_contact_force = "
@@ -134,7 +132,7 @@ class Supervisor:
         """After the law: a non-finite command stops (vent)."""
         if self.state != RUNNING:
             return False
-        if not all(math.isfinite(v) for v in values):
+        if not all(math.isfinite(v) for v in (values.tolist() if hasattr(values, "tolist") else values)):
             self.stop(cycle, trial, sample, "non-finite controller output", VENT)
             return False
         return True

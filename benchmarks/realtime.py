@@ -1,0 +1,131 @@
+"""The real-time loop against the UDP rig, timed (issue 5, item 7): not a test.
+
+    python benchmarks/realtime.py [--seconds 60] [--json]
+
+1. Starts ``rehab-ilc rig serve --preset impedance`` in its own process (on CPU 0 when the
+   machine has two), then
+2. the anchor: the loop's own deadline scheduler (the same sleep-then-spin wait) with no work
+   at all for ``--baseline`` s, while the rig runs: what this machine gives any 1 kHz loop;
+3. ``rehab-ilc rig run --preset impedance`` for ``--seconds`` s of trials (1 s trial, 1 s
+   rest), in this process on the other CPU, and reports cycle compute time (read ->
+   supervisor -> law -> write) p50/p99/max in microseconds, period jitter (how late each
+   cycle started), missed deadlines (a command out after the next deadline) and the link
+   (sensor packets the rig numbered vs received; commands sent vs accepted by the rig).
+
+The supervisor's staleness and the rig's watchdog are relaxed here (200 cycles, 0.2 s) so
+that a pause of the machine does not end the measurement; the stops that would have
+happened at the defaults are counted from the cycle log (gaps over 20 ms).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+
+def empty_loop(seconds: float, dt: float, spin: float) -> dict:
+    """The loop's wait (sleep, then spin the last ``spin`` s) with nothing to do."""
+    n = int(seconds / dt)
+    late = np.empty(n)
+    t0 = time.perf_counter() + dt
+    for i in range(n):
+        deadline = t0 + i * dt
+        while True:
+            now = time.perf_counter()
+            rem = deadline - now
+            if rem <= 0:
+                break
+            if rem > spin:
+                time.sleep(rem - spin)
+        late[i] = now - deadline
+    late *= 1e6
+    return {"cycles": n, "lateness_p99_us": float(np.percentile(late, 99)), "lateness_max_us": float(late.max()),
+            "missed": int(np.sum(late > dt * 1e6)), "missed_fraction": float(np.mean(late > dt * 1e6)),
+            "pauses_over_20ms": int(np.sum(late > 20e3))}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--baseline", type=float, default=10.0)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+
+    from rehab_ilc.io.config import load_config
+    from rehab_ilc.realtime.device import UdpDevice
+    from rehab_ilc.realtime.loop import RealtimeSession
+    from rehab_ilc.realtime.recording import load_cycles
+
+    two = (os.cpu_count() or 1) >= 2
+    cmd = [sys.executable, "-m", "rehab_ilc.cli", "rig", "serve", "--preset", "impedance", "--port", "0",
+           "--set", "realtime.watchdog=0.2"]
+    rig = subprocess.Popen((["taskset", "-c", "0"] if two else []) + cmd, stderr=subprocess.PIPE, text=True)
+    lines, ready = [], threading.Event()
+
+    def pump():
+        for line in rig.stderr:
+            lines.append(line.rstrip())
+            if "serving:" in line:
+                ready.set()
+
+    threading.Thread(target=pump, daemon=True).start()
+    if not ready.wait(120):
+        rig.kill()
+        raise SystemExit("the rig did not start:\n" + "\n".join(lines))
+    port = int(re.search(r"127\.0\.0\.1:(\d+)", next(x for x in lines if "serving:" in x)).group(1))
+    if two:
+        os.sched_setaffinity(0, {1})
+    try:
+        cfg = load_config(preset="impedance", overrides=[
+            f"simulation.iterations={max(1, int(args.seconds // 2))}", "safety.stale_cycles=200"])
+        baseline = empty_loop(args.baseline, cfg.simulation.dt, cfg.realtime.spin)
+        with tempfile.TemporaryDirectory() as out:
+            session = RealtimeSession(cfg, UdpDevice(f"udp://127.0.0.1:{port}"), out_dir=out)
+            t0 = time.perf_counter()
+            result = session.run()
+            wall = time.perf_counter() - t0
+            c = load_cycles(os.path.join(out, "cycles.bin"))
+        rt = result.realtime
+        gaps = np.diff(c["deadline"] + c["lateness_us"] * 1e-6)
+        res = {
+            "date": time.strftime("%Y-%m-%d"), "machine": f"{os.cpu_count()} cores", "period_ms": cfg.simulation.dt * 1e3,
+            "seconds": wall, "trials_completed": len(result.iterations), "supervisor": rt["supervisor"],
+            "stop_reason": rt["stop_reason"], "cycles": rt["cycles"],
+            "compute_us": rt.get("compute_us"), "jitter_us": rt.get("jitter_us"),
+            "missed_deadlines": rt.get("missed_deadlines"), "missed_fraction": rt.get("missed_fraction"),
+            "skipped_samples": rt.get("skipped_samples"), "link": rt.get("link"),
+            "pauses_over_20ms": int(np.sum(gaps > 0.02)),
+            "baseline_empty_loop": baseline,
+            "rms_impedance_residual_first_last": [result.iterations[0]["rms_impedance_residual"],
+                                                  result.iterations[-1]["rms_impedance_residual"]]
+            if result.iterations else None,
+        }
+    finally:
+        rig.kill()
+        rig.wait(10)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        c, j, b = res["compute_us"] or {}, res["jitter_us"] or {}, res["baseline_empty_loop"]
+        print(f"{res['cycles']} cycles at {res['period_ms']:g} ms over {res['seconds']:.1f} s, "
+              f"{res['trials_completed']} trials, supervisor {res['supervisor']}")
+        print(f"  cycle compute p50 {c.get('p50', float('nan')):.1f} us, p99 {c.get('p99', float('nan')):.1f} us, "
+              f"max {c.get('max', float('nan')):.0f} us")
+        print(f"  jitter p99 {j.get('p99', float('nan')):.0f} us; missed deadlines {res['missed_deadlines']} "
+              f"({100 * (res['missed_fraction'] or 0):.2f} %); pauses over 20 ms {res['pauses_over_20ms']}")
+        print(f"  empty loop on this machine: missed {b['missed']} of {b['cycles']} ({100 * b['missed_fraction']:.2f} %),"
+              f" lateness p99 {b['lateness_p99_us']:.0f} us, max {b['lateness_max_us']:.0f} us")
+        print(f"  link: {res['link']}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,236 @@
+"""Against the rig server in its own process, over UDP on loopback: the faults of issue 5.
+
+Timing on a shared machine is not something a test may depend on: these tests use generous
+watchdog and staleness settings except where those are what is tested, and assert on events,
+counters and saved data, never on how long a cycle took."""
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from rehab_ilc.io.config import load_config
+from rehab_ilc.realtime import packets as P
+from rehab_ilc.realtime.device import Command, UdpDevice, send_control
+from rehab_ilc.realtime.loop import RealtimeSession
+
+SESSION = ["simulation.iterations=3", "realtime.rest=0.4", "realtime.run_up=0.4", "realtime.home_time=0.3",
+           "safety.stale_cycles=300", "safety.max_contact_force=50"]
+
+
+class Rig:
+    """``rehab-ilc rig serve`` on a free port; its event lines collected as they come."""
+
+    def __init__(self, *overrides):
+        args = [sys.executable, "-m", "rehab_ilc.cli", "rig", "serve", "--preset", "impedance", "--port", "0"]
+        for o in overrides:
+            args += ["--set", o]
+        self.proc = subprocess.Popen(args, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+        self.lines: list[str] = []
+        self.port = None
+        ready = threading.Event()
+
+        def pump():
+            for line in self.proc.stderr:
+                self.lines.append(line.rstrip())
+                m = re.search(r"serving: udp://127\.0\.0\.1:(\d+)", line)
+                if m:
+                    self.port = int(m.group(1))
+                    ready.set()
+
+        threading.Thread(target=pump, daemon=True).start()
+        if not ready.wait(60):
+            self.kill()
+            raise RuntimeError("rig did not start: " + "\n".join(self.lines))
+        self.url = f"udp://127.0.0.1:{self.port}"
+
+    def wait_for(self, pattern, timeout=5.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for line in self.lines:
+                if re.search(pattern, line):
+                    return line
+            time.sleep(0.01)
+        raise AssertionError(f"no rig line matching {pattern!r} in: {self.lines}")
+
+    def kill(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(10)
+
+
+@pytest.fixture
+def rig():
+    r = Rig("realtime.watchdog=0.3")
+    yield r
+    r.kill()
+
+
+def session_in_thread(cfg, device, out_dir, on_trial=None):
+    """A real-time session in a thread; returns (thread, holder) with holder["result"] at the end."""
+    holder = {}
+    session = RealtimeSession(cfg, device, out_dir=out_dir)
+    session.progress = on_trial
+
+    def target():
+        holder["result"] = session.run()
+
+    t = threading.Thread(target=target, daemon=True)
+    t.start()
+    return t, holder, session
+
+
+def test_a_session_against_the_rig_learns_and_reports_its_timing(rig, tmp_path):
+    cfg = load_config(preset="impedance", overrides=SESSION + ["simulation.iterations=4", "realtime.rest=1.0",
+                                                               "realtime.run_up=0.6"])
+    t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url), tmp_path)
+    t.join(60)
+    r = holder["result"]
+    assert r.realtime["supervisor"] == "running", (r.realtime["stop_reason"], r.iterations)
+    assert [it["k"] for it in r.iterations] == [1, 2, 3, 4]
+    res = [it["rms_impedance_residual"][0] for it in r.iterations]
+    assert res[-1] < 0.5 * res[0], res  # learning works through the link, as in the simulation (28 -> 5.2)
+    rt = r.realtime
+    assert rt["metrics_from"].startswith("true state")
+    for key in ("compute_us", "jitter_us", "missed_deadlines", "link"):
+        assert key in rt
+    assert rt["link"]["sensor_received"] > 0 and rt["link"]["commands_sent"] > 0
+    assert (tmp_path / "cycles.bin").stat().st_size > 0 and len(list((tmp_path / "trials").glob("*.npz"))) == 4
+
+
+def test_killing_the_rig_mid_trial_stops_cleanly_and_keeps_the_trials(rig, tmp_path):
+    cfg = load_config(preset="impedance", overrides=SESSION)
+    first_done = threading.Event()
+    t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url), tmp_path, lambda k, m: first_done.set())
+    assert first_done.wait(30)
+    time.sleep(0.5)  # into trial 2
+    rig.proc.send_signal(signal.SIGKILL)
+    t.join(30)
+    r = holder["result"]
+    assert r.realtime["supervisor"] == "stopped" and "stale" in r.realtime["stop_reason"]
+    stop = [e for e in r.events if e["event"] == "protective_stop"][0]
+    assert stop["trial"] == 2 and "sensor data lost or stale for 300 cycles" in stop["detail"]
+    assert [it["k"] for it in r.iterations] == [1]
+    assert (tmp_path / "trials" / "trial_0001.npz").is_file()
+    assert r.trials[-1].k == 2 and not r.trials[-1].completed
+    assert any('"protective_stop"' in line for line in (tmp_path / "events.jsonl").read_text().splitlines())
+
+
+def test_killing_the_controller_makes_the_rig_vent_within_its_watchdog(tmp_path):
+    """`rehab-ilc rig run` killed mid-trial (SIGKILL: no clean-up at all): the rig vents once
+    its watchdog time of its own periods passes without a command, and what the controller saved
+    reopens. (100 ms here rather than the default 20 ms: this machine's kind pauses processes for
+    tens of milliseconds now and then, which trips a 20 ms watchdog before the kill.)"""
+    from rehab_ilc.io.results import open_results
+
+    rig = Rig("realtime.watchdog=0.1")
+    try:
+        out = tmp_path / "run"
+        ctl = subprocess.Popen([sys.executable, "-m", "rehab_ilc.cli", "rig", "run", "--preset", "impedance",
+                                "--rig", rig.url, "--out", str(out), "--no-figures", "-q",
+                                *sum((["--set", s] for s in SESSION[1:] + ["simulation.iterations=20"]), [])],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        end = time.monotonic() + 60
+        while not (out / "trials" / "trial_0001.npz").is_file() and time.monotonic() < end:
+            assert ctl.poll() is None, (out / "events.jsonl").read_text()
+            time.sleep(0.02)
+        time.sleep(0.4)
+        assert ctl.poll() is None and not any(line.startswith("rig: watchdog") for line in rig.lines)
+        ctl.send_signal(signal.SIGKILL)
+        ctl.wait(10)
+        line = rig.wait_for(r"rig: watchdog")
+        ms = float(re.search(r"no command for (\d+) ms of the rig's periods", line).group(1))
+        assert 100 < ms <= 101
+        # the controller was killed: rebuild its results from what it saved as it went
+        done = subprocess.run([sys.executable, "-m", "rehab_ilc.cli", "rig", "recover", str(out)],
+                              capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        ds = open_results(out / "results.nc")
+        assert ds.sizes["k"] >= 1 and np.isfinite(ds["rms_error"].values).all()
+    finally:
+        rig.kill()
+
+
+def _raw_socket():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+def test_garbage_and_replayed_packets_are_dropped_and_counted_on_both_sides(rig):
+    dev = UdpDevice(rig.url)
+    dev.open()
+    try:
+        for i in range(20):
+            dev.write(Command(P.M_TORQUE, np.zeros(4), 0, i))
+            time.sleep(0.002)
+        base = dev.read()
+        assert base is not None
+        # to the rig, from the controller's own socket: four kinds of garbage and a replay
+        good = P.encode_command(dev.seq, time.monotonic(), P.M_TORQUE, 0, 0, (0.0,) * 4)
+        bad = [b"hello", good[:-3], b"XXXX" + good[4:], bytearray(good)]
+        bad[3][25] ^= 0xFF
+        for data in bad:
+            dev.sock.sendto(bytes(data), dev.address)
+        replay = P.encode_command(3, time.monotonic(), P.M_TORQUE, 0, 0, (99.0, 99.0, 0.0, 0.0))
+        dev.sock.sendto(replay, dev.address)
+        for i in range(10):
+            dev.write(Command(P.M_TORQUE, np.zeros(4), 0, i))
+            time.sleep(0.003)
+        dev.read()
+        assert dev.rig_dropped == 5  # 4 malformed + 1 replayed, and the rig went on
+        # to the controller: garbage, a replay of an old sensor packet, a packet of another kind
+        s = _raw_socket()
+        me = ("127.0.0.1", dev.port)
+        old = P.encode_sensor(0, 0.0, (9.0,) * 10, 0, 0, 0, 0, None)
+        for data in (b"\x00" * 7, old, P.encode_control(0, 0.0, P.C_RESET), os.urandom(120)):
+            s.sendto(data, me)
+        time.sleep(0.02)
+        m = dev.read()
+        assert m.q[0] != 9.0
+        d = dev.stats.dropped
+        assert d.get("truncated", 0) >= 1 and d.get("out of order or replayed", 0) >= 1
+        assert d.get("unexpected kind", 0) == 1 and dev.stats.n_dropped >= 4
+        s.close()
+    finally:
+        dev.close()
+
+
+def test_estop_stops_the_arm_and_latches_until_reset(rig, tmp_path):
+    cfg = load_config(preset="impedance", overrides=SESSION)
+    first_done = threading.Event()
+    t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url), tmp_path, lambda k, m: first_done.set())
+    assert first_done.wait(30)
+    time.sleep(0.5)
+    done = subprocess.run([sys.executable, "-m", "rehab_ilc.cli", "rig", "stop", "--rig", rig.url],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0
+    t.join(30)
+    r = holder["result"]
+    assert "emergency stop" in r.realtime["stop_reason"]
+    rig.wait_for(r"rig: estop")
+    # the arm stops (the vented arm rests on its brakes) and commands no longer move it
+    dev = UdpDevice(rig.url)
+    dev.open()
+    try:
+        for i in range(30):
+            dev.write(Command(P.M_TORQUE, np.array([5.0, 5.0, 0.0, 0.0]), 0, i))
+            time.sleep(0.002)
+        m = dev.read()
+        assert m.flags & P.F_ESTOP and np.all(m.truth[2:4] == 0.0)  # true velocities: the arm is still
+        send_control(rig.url, P.C_RESET)  # stage 1 of the restart
+        rig.wait_for(r"rig: reset")
+        for i in range(30):
+            dev.write(Command(P.M_TORQUE, np.array([5.0, 5.0, 0.0, 0.0]), 0, i))
+            time.sleep(0.002)
+        m = dev.read()
+        assert not m.flags & P.F_ESTOP and np.any(m.truth[2:4] != 0.0)  # it moves again
+    finally:
+        dev.close()
