@@ -407,12 +407,11 @@ class RealtimeSession:
                         self.recorder.trial(lg, metrics)
                         self.recorder.event({"cycle": self.cycle, "trial": k, "event": "trial_done",
                                              "metrics": metrics})
+                        self.recorder.sync()  # to the disk now, in the rest, not at the next trial's start
                     if self.progress:
                         self.progress(k, metrics)
 
                 self._hold_phase("rest", rt.rest, self._rest_targets(), trial=k, work=learn)
-                if self.recorder is not None:
-                    self.recorder.sync()
                 if len(result.iterations) < k:  # the rest was cut by a stop before the learning ran
                     learn(None)
                 k += 1
