@@ -100,7 +100,7 @@ def main(argv=None):
             "date": time.strftime("%Y-%m-%d"), "machine": f"{os.cpu_count()} cores", "period_ms": cfg.simulation.dt * 1e3,
             "seconds": wall, "trials_completed": len(result.iterations), "supervisor": rt["supervisor"],
             "stop_reason": rt["stop_reason"], "cycles": rt["cycles"],
-            "compute_us": rt.get("compute_us"), "jitter_us": rt.get("jitter_us"),
+            "compute_us": rt.get("compute_us"), "cpu_us": rt.get("cpu_us"), "jitter_us": rt.get("jitter_us"),
             "missed_deadlines": rt.get("missed_deadlines"), "missed_fraction": rt.get("missed_fraction"),
             "skipped_samples": rt.get("skipped_samples"), "link": rt.get("link"),
             "pauses_over_20ms": int(np.sum(gaps > 0.02)),
@@ -119,7 +119,8 @@ def main(argv=None):
         print(f"{res['cycles']} cycles at {res['period_ms']:g} ms over {res['seconds']:.1f} s, "
               f"{res['trials_completed']} trials, supervisor {res['supervisor']}")
         print(f"  cycle compute p50 {c.get('p50', float('nan')):.1f} us, p99 {c.get('p99', float('nan')):.1f} us, "
-              f"max {c.get('max', float('nan')):.0f} us")
+              f"max {c.get('max', float('nan')):.0f} us (wall); in CPU time p50 {res['cpu_us']['p50']:.1f}, "
+              f"p99 {res['cpu_us']['p99']:.1f} us")
         print(f"  jitter p99 {j.get('p99', float('nan')):.0f} us; missed deadlines {res['missed_deadlines']} "
               f"({100 * (res['missed_fraction'] or 0):.2f} %); pauses over 20 ms {res['pauses_over_20ms']}")
         print(f"  empty loop on this machine: missed {b['missed']} of {b['cycles']} ({100 * b['missed_fraction']:.2f} %),"

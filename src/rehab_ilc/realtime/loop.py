@@ -111,7 +111,7 @@ class RealtimeSession:
         self.t0 = None
         self.hold_target = None
         self.truth_seen = False
-        self.timing = {"compute_us": [], "lateness_us": [], "missed": 0, "skipped": 0, "late": 0}
+        self.timing = {"compute_us": [], "cpu_us": [], "lateness_us": [], "missed": 0, "skipped": 0, "late": 0}
         self.learning_ms: list[float] = []
         self.last_meas = None
 
@@ -200,6 +200,7 @@ class RealtimeSession:
         """One period. ``law(meas) -> Command`` for a running supervisor. Returns the measurement."""
         deadline = self.t0 + self.cycle * self.dt
         start = self._wait(deadline)
+        cpu_start = time.thread_time()
         lateness = start - deadline
         skipped = 0
         if self.realtime and lateness > self.dt and self.cfg.realtime.late_policy == "skip":
@@ -226,6 +227,7 @@ class RealtimeSession:
         compute = end - start
         if self.realtime:
             self.timing["compute_us"].append(compute * 1e6)
+            self.timing["cpu_us"].append((time.thread_time() - cpu_start) * 1e6)
             self.timing["lateness_us"].append(lateness * 1e6)
             if lateness > 0.5 * self.dt:
                 self.timing["late"] += 1
@@ -337,6 +339,7 @@ class RealtimeSession:
                         getattr(log, name)[i + s] = getattr(log, name)[i]
             last = i
             i += 1 + skipped
+        self.last_sample = last  # the last sample that ran (later ones were skipped by a late cycle)
         return log, True
 
     def _log_sample(self, log, i, meas, skipped, last):
@@ -398,7 +401,7 @@ class RealtimeSession:
                     # the last sample's q'' comes with the first measurement after the trial
                     lg = pending["log"]
                     if meas is not None and meas.truth is not None:
-                        lg.qdd[-1] = meas.truth[14:16]
+                        lg.qdd[self.last_sample:] = meas.truth[14:16]
                     t0 = time.perf_counter()
                     metrics = mem.finish_trial(k, lg, OK, mem.n - 1, -1, owned=True)
                     gc.collect(0)
@@ -439,6 +442,7 @@ class RealtimeSession:
         """Timing, supervisor and link figures of the run (the ``realtime`` block of summary.json)."""
         t = self.timing
         comp = np.asarray(t["compute_us"])
+        cpu = np.asarray(t["cpu_us"])
         late = np.asarray(t["lateness_us"])
         out = {
             "period_s": self.dt, "cycles": self.cycle, "realtime": self.realtime,
@@ -451,6 +455,10 @@ class RealtimeSession:
             out.update({
                 "compute_us": {"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99)),
                                "max": float(comp.max())},
+                # the same, in this thread's CPU time: what the cycle costs, without the
+                # time the machine took the CPU away in the middle of it
+                "cpu_us": {"p50": float(np.percentile(cpu, 50)), "p99": float(np.percentile(cpu, 99)),
+                           "max": float(cpu.max())},
                 "jitter_us": {"std": float(late.std()), "p99": float(np.percentile(late, 99)), "max": float(late.max())},
                 "late_cycles": t["late"], "missed_deadlines": t["missed"], "skipped_samples": t["skipped"],
                 "missed_fraction": t["missed"] / max(1, comp.size),
