@@ -456,8 +456,9 @@ class Member:
         The result keeps ``log`` only when ``simulation.keep_trials`` keeps trial ``k`` (or the
         trial diverged): as it is if ``owned``, else a copy (``log`` may view reused buffers).
         """
-        from .._kernels_learning import learning_step
+        from .._kernels_learning import LEARN_PID_ILC, LEARN_THETA, QF_NONE, pid_ilc_update_into, zero_phase_columns
         from ..analysis._kernels_metrics import N_SUMMARY, trial_summary
+        from ..control.laws import theta_update_between_trials
 
         if not self.has_theta:
             log.theta = np.zeros((self.n, 0))
@@ -473,9 +474,28 @@ class Member:
         if metrics is None or status == FORCE_STOP:
             return metrics
         learn, l_p, l_i, l_d, lookahead, shift, edges, b, a, zi = self.learning_constants()
-        theta_log = log.theta if self.has_theta else self.theta_prev
-        learning_step(learn, self.ctrl, self.u_ff, theta_log, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas,
-                      self.dt, l_p, l_i, l_d, lookahead, shift, edges, b, a, zi, self.u_ff_next, self.theta_next)
+        # learning_step's pieces, called one by one: a session compiles only those it uses
+        # (the cold start of `rehab-ilc simulate`); the batch runs learning_step itself, and the
+        # tests pin the two to the same numbers
+        if learn == LEARN_PID_ILC:
+            raw = pid_ilc_update_into(self.u_ff, log.e_meas, log.ed_meas, self.dt, l_p, l_i, l_d, lookahead,
+                                      np.empty_like(self.u_ff))
+        elif learn == LEARN_THETA:
+            if self.ctrl.update_in_trial:
+                raw = log.theta.copy()
+            else:
+                raw = np.empty_like(log.theta)
+                if self.ctrl.regressor_on_reference:  # reference = measured + the error the law saw
+                    q_psi, qd_psi = log.q_meas + log.e_meas, log.qd_meas + log.ed_meas
+                else:
+                    q_psi, qd_psi = log.q_meas, log.qd_meas
+                theta_update_between_trials(self.ctrl, q_psi, qd_psi, log.ed_meas, log.theta, shift, raw)
+        if learn:
+            dest = self.u_ff_next if learn == LEARN_PID_ILC else self.theta_next
+            if edges == QF_NONE:
+                dest[:] = raw
+            else:
+                zero_phase_columns(edges, b, a, zi, raw, dest)
         if learn:
             nxt = self.u_ff_next if self.cfg.controller.kind == "pid_ilc" else self.theta_next
             if self.q_filter.cutoff_hz is not None and self.q_filter.edges == "gust":
