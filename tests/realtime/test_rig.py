@@ -21,8 +21,10 @@ from rehab_ilc.realtime import packets as P
 from rehab_ilc.realtime.device import Command, UdpDevice, send_control
 from rehab_ilc.realtime.loop import RealtimeSession
 
+# wide supervisor limits: a pause of this shared machine mid-trial (tens of ms happen) can swing
+# the arm past the defaults; these tests are about the link, the faults and what is saved
 SESSION = ["simulation.iterations=3", "realtime.rest=0.4", "realtime.run_up=0.4", "realtime.home_time=0.3",
-           "safety.stale_cycles=300", "safety.max_contact_force=50"]
+           "safety.stale_cycles=300", "safety.max_contact_force=100", "safety.max_velocity=40"]
 
 
 class Rig:
@@ -90,11 +92,8 @@ def session_in_thread(cfg, device, out_dir, on_trial=None):
 
 
 def test_a_session_against_the_rig_learns_and_reports_its_timing(rig, tmp_path):
-    # supervisor limits wide: a pause of this shared machine mid-trial can swing the arm past the
-    # defaults, and this test is about the link, the learning and the report, not the limits
     cfg = load_config(preset="impedance", overrides=SESSION + ["simulation.iterations=4", "realtime.rest=1.0",
-                                                               "realtime.run_up=0.6", "safety.max_velocity=40",
-                                                               "safety.max_contact_force=100"])
+                                                               "realtime.run_up=0.6"])
     t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url), tmp_path)
     t.join(60)
     r = holder["result"]
@@ -121,7 +120,7 @@ def test_killing_the_rig_mid_trial_stops_cleanly_and_keeps_the_trials(rig, tmp_p
     rig.proc.send_signal(signal.SIGKILL)
     t.join(30)
     r = holder["result"]
-    assert r.realtime["supervisor"] == "stopped" and "stale" in r.realtime["stop_reason"]
+    assert r.realtime["supervisor"] == "stopped" and "stale" in r.realtime["stop_reason"], r.realtime["stop_reason"]
     stop = [e for e in r.events if e["event"] == "protective_stop"][0]
     assert stop["trial"] == 2 and "sensor data lost or stale for 300 cycles" in stop["detail"]
     assert [it["k"] for it in r.iterations] == [1]
