@@ -12,9 +12,10 @@
    cycle started), missed deadlines (a command out after the next deadline) and the link
    (sensor packets the rig numbered vs received; commands sent vs accepted by the rig).
 
-The supervisor's staleness and the rig's watchdog are relaxed here (200 cycles, 0.2 s) so
-that a pause of the machine does not end the measurement; the stops that would have
-happened at the defaults are counted from the cycle log (gaps over 20 ms).
+The supervisor's staleness, force and velocity limits and the rig's watchdog are relaxed here
+(200 cycles, 100 N, 40 rad/s, 0.2 s) so that a pause of the machine (tens of milliseconds
+happen on this machine's kind) does not end the measurement; pauses over 20 ms, which would
+have tripped the default watchdog, are counted from the cycle log.
 """
 
 from __future__ import annotations
@@ -86,7 +87,8 @@ def main(argv=None):
         os.sched_setaffinity(0, {1})
     try:
         cfg = load_config(preset="impedance", overrides=[
-            f"simulation.iterations={max(1, int(args.seconds // 2))}", "safety.stale_cycles=200"])
+            f"simulation.iterations={max(1, int(args.seconds // 2))}", "safety.stale_cycles=200",
+            "safety.max_contact_force=100", "safety.max_velocity=40"])
         baseline = empty_loop(args.baseline, cfg.simulation.dt, cfg.realtime.spin)
         with tempfile.TemporaryDirectory() as out:
             session = RealtimeSession(cfg, UdpDevice(f"udp://127.0.0.1:{port}"), out_dir=out)
