@@ -29,10 +29,9 @@ import time
 
 import numpy as np
 
-from . import packets as P
-from .device import Command, M_HOLD, M_PRESSURE, M_TORQUE, M_VENT
+from .device import Command, M_PRESSURE, M_TORQUE, M_VENT
 from .recording import FIELD, PHASES, Recorder
-from .supervisor import HOLD, RUNNING, STOPPED, Supervisor
+from .supervisor import HOLD, STOPPED, Supervisor
 
 SUPERVISOR_CODES = {"running": 0, "stopped": 1, "armed": 2}
 
@@ -65,6 +64,22 @@ def quintic(p0, v0, a0, p1, v1, a1, T: float):
         return out
 
     return ref
+
+
+def _fill_gaps(a) -> None:
+    """Fill NaN rows of ``a`` (N, c) in place with the next finite row (the last one's for a tail)."""
+    bad = np.isnan(a).any(axis=1)
+    if not bad.any() or bad.all():
+        return
+    nxt = None
+    for i in range(a.shape[0] - 1, -1, -1):
+        if bad[i]:
+            if nxt is not None:
+                a[i] = a[nxt]
+        else:
+            nxt = i
+    last_good = int(np.flatnonzero(~bad)[-1])
+    a[last_good + 1:] = a[last_good]
 
 
 class RealtimeSession:
@@ -197,7 +212,9 @@ class RealtimeSession:
 
     # ---- one cycle ------------------------------------------------------------------------
     def _cycle(self, phase: str, trial: int, sample: int, law):
-        """One period. ``law(meas) -> Command`` for a running supervisor. Returns the measurement."""
+        """One period. ``law(meas, skipped) -> Command`` for a running supervisor, ``skipped`` the
+        samples a late wake-up jumped over (the law runs sample ``sample + skipped``: the one
+        whose deadline is now). Returns ``(measurement, skipped)``."""
         deadline = self.t0 + self.cycle * self.dt
         start = self._wait(deadline)
         cpu_start = time.thread_time()
@@ -205,6 +222,7 @@ class RealtimeSession:
         skipped = 0
         if self.realtime and lateness > self.dt and self.cfg.realtime.late_policy == "skip":
             skipped = int(lateness // self.dt)
+            sample += skipped
         meas = self.device.read()
         if self.realtime and meas is not None and self.last_meas is not None and meas.seq == self.last_meas.seq:
             # the device's sample is late: wait for it up to half a period before calling it stale
@@ -217,7 +235,7 @@ class RealtimeSession:
             ok = False  # nothing measured yet: hold nothing, vent
             cmd = Command(M_VENT, np.zeros(4))
         elif ok:
-            cmd = law(meas)  # on stale data (within stale_cycles) the law acts on the last good sample
+            cmd = law(meas, skipped)  # on stale data (within stale_cycles) the law acts on the last good sample
             if not sup.check_command(self.cycle, trial, sample, cmd.values):
                 cmd = self._stopped_command(meas)
         else:
@@ -265,11 +283,9 @@ class RealtimeSession:
         while c < n:
             if not self.supervisor.running:
                 return False
-            ref = target_of(c * self.dt)
-
-            def law(meas, ref=ref):
+            def law(meas, skipped, c=c):
                 self._set_measurement(meas)
-                return self._hold_command(ref, trial, 0)
+                return self._hold_command(target_of((c + skipped) * self.dt), trial, 0)
 
             meas, skipped = self._cycle(phase, trial, c, law)
             if c == 0 and work is not None:
@@ -314,31 +330,37 @@ class RealtimeSession:
             if not self.supervisor.running:
                 return log, False
 
-            def law(meas, i=i):
+            def law(meas, skipped, i=i):
+                j = min(i + skipped, n - 1)  # a late cycle runs the sample whose deadline is now
                 self._set_measurement(meas)
-                controller_period(mem.ctrl, mem.plant, self.dt, i, mem.q_des, mem.qd_des, mem.f_des, mem.u_ff,
+                controller_period(mem.ctrl, mem.plant, self.dt, j, mem.q_des, mem.qd_des, mem.f_des, mem.u_ff,
                                   mem.theta_prev, theta, self.phi, w)
                 if self.pam:
-                    return Command(M_PRESSURE, w[W_PCMD:W_PCMD + 4].copy(), k, i)
-                return Command(M_TORQUE, np.array([w[W_TAU], w[W_TAU + 1], 0.0, 0.0]), k, i)
+                    return Command(M_PRESSURE, w[W_PCMD:W_PCMD + 4].copy(), k, j)
+                return Command(M_TORQUE, np.array([w[W_TAU], w[W_TAU + 1], 0.0, 0.0]), k, j)
 
             meas, skipped = self._cycle("trial", k, i, law)
-            if meas is not None:
-                self._log_sample(log, i, meas, skipped, last)
-                log.yielded[i] = w[W_CSTATE + S_YIELD]
-                log.e_meas[i] = w[W_E:W_E + 2]
-                log.ed_meas[i] = w[W_ED:W_ED + 2]
-                log.tau_cmd[i] = w[W_TAU:W_TAU + 2]
-                if self.pam:
-                    log.pressure_cmd[i] = w[W_PCMD:W_PCMD + 4]
-                else:
-                    log.tau[i] = w[W_TAU:W_TAU + 2]
-            for s in range(1, skipped + 1):  # samples skipped by a late cycle repeat the last row
-                if i + s < n:
+            j = min(i + skipped, n - 1)
+            if last >= 0:  # samples skipped by a late cycle repeat the last row that ran
+                for s in range(last + 1, j):
                     for name in log._BUFFERS:
-                        getattr(log, name)[i + s] = getattr(log, name)[i]
-            last = i
-            i += 1 + skipped
+                        getattr(log, name)[s] = getattr(log, name)[last]
+            if meas is not None:  # what was measured is kept, also in the cycle of a stop
+                self._log_sample(log, j, meas, skipped, last)
+            if meas is not None and self.supervisor.running:  # what the law did, when it ran
+                log.yielded[j] = w[W_CSTATE + S_YIELD]
+                log.e_meas[j] = w[W_E:W_E + 2]
+                log.ed_meas[j] = w[W_ED:W_ED + 2]
+                log.tau_cmd[j] = w[W_TAU:W_TAU + 2]
+                if self.pam:
+                    log.pressure_cmd[j] = w[W_PCMD:W_PCMD + 4]
+                else:
+                    log.tau[j] = w[W_TAU:W_TAU + 2]
+            if last < 0 and j > 0:  # the trial's first cycle was late: its first rows are the one that ran
+                for name in log._BUFFERS:
+                    getattr(log, name)[:j] = getattr(log, name)[j]
+            last = j
+            i = j + 1
         self.last_sample = last  # the last sample that ran (later ones were skipped by a late cycle)
         return log, True
 
@@ -402,6 +424,7 @@ class RealtimeSession:
                     lg = pending["log"]
                     if meas is not None and meas.truth is not None:
                         lg.qdd[self.last_sample:] = meas.truth[14:16]
+                    _fill_gaps(lg.qdd)  # rows of q'' a late first cycle left: the next one known
                     t0 = time.perf_counter()
                     metrics = mem.finish_trial(k, lg, OK, mem.n - 1, -1, owned=True)
                     gc.collect(0)
@@ -422,7 +445,7 @@ class RealtimeSession:
                 # hold (or vent, as the stop says) a moment so the stop settles, still supervised, then end
                 n = max(1, int(round(self.stop_hold / self.dt)))
                 for c in range(n):
-                    self._cycle("stopped", 0, c, lambda m: Command(M_VENT, np.zeros(4)))
+                    self._cycle("stopped", 0, c, lambda m, s: Command(M_VENT, np.zeros(4)))
         except KeyboardInterrupt:
             self.supervisor.request_estop("Ctrl-C")
             self.supervisor.check_measurement(self.cycle, 0, 0, None)

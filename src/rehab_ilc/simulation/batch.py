@@ -2,9 +2,13 @@
 
 ``simulate_batch(configs)`` runs each config's session exactly as
 :func:`rehab_ilc.simulation.session.simulate` would — the same :class:`Member` sets it up,
-draws its random inputs and learns between its trials — but the trials of all members run
-side by side in the compiled :func:`rehab_ilc.simulation.kernel.run_trials` (one member per
-thread), in chunks so that memory stays bounded. Members may differ in everything (arm,
+draws its random inputs and learns between its trials — but the members run side by side on
+every core, in chunks so that memory stays bounded. When nothing is kept (the default) and
+the Q-filter is compiled (not "gust"), each member's whole session runs on one thread in
+:func:`rehab_ilc.simulation.kernel.run_sessions` (trial, metrics and learning step compiled,
+the random inputs drawn beforehand in ``simulate``'s order); otherwise the trials of all
+members run in :func:`rehab_ilc.simulation.kernel.run_trials` and each learns in Python
+between them. Members may differ in everything (arm,
 patient, gains, controller, seed) except the time grid, the number of trials and the
 regressor, which fix the shape of the buffers; a member that diverges stops, the others go
 on. By default no time series is kept (``simulation.keep_trials = "none"`` for every member
@@ -123,7 +127,7 @@ def _run_sessions(members) -> int:
     from ..analysis._kernels_metrics import N_SUMMARY
     from .session import nonrepeating_disturbance, patient_params
 
-    B, n, m = len(members), members[0].n, members[0].m
+    B, n = len(members), members[0].n
     iterations = members[0].cfg.simulation.iterations
     dt = members[0].dt
     stack = lambda get, dtype=float: np.ascontiguousarray(np.array([get(mem) for mem in members], dtype=dtype))
