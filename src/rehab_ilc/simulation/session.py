@@ -491,17 +491,15 @@ class Member:
                     q_psi, qd_psi = log.q_meas, log.qd_meas
                 theta_update_between_trials(self.ctrl, q_psi, qd_psi, log.ed_meas, log.theta, shift, raw)
         if learn:
-            dest = self.u_ff_next if learn == LEARN_PID_ILC else self.theta_next
+            nxt = self.u_ff_next if learn == LEARN_PID_ILC else self.theta_next
             if edges == QF_NONE:
-                dest[:] = raw
+                nxt[:] = raw
             else:
-                zero_phase_columns(edges, b, a, zi, raw, dest)
-        if learn:
-            nxt = self.u_ff_next if self.cfg.controller.kind == "pid_ilc" else self.theta_next
+                zero_phase_columns(edges, b, a, zi, raw, nxt)
             if self.q_filter.cutoff_hz is not None and self.q_filter.edges == "gust":
-                nxt = self.q_filter(nxt)
+                nxt = self.q_filter(nxt)  # scipy's Gustafsson edges: not compiled
             # swap: the next trial reads what was just learned, its buffer takes the next update
-            if self.cfg.controller.kind == "pid_ilc":
+            if learn == LEARN_PID_ILC:
                 self.u_ff, self.u_ff_next = np.ascontiguousarray(nxt), self.u_ff
             else:
                 self.theta_prev, self.theta_next = np.ascontiguousarray(nxt), self.theta_prev
