@@ -259,7 +259,7 @@ class RigServer:
                 self.tick += 1
                 if end is not None and now >= end:
                     break
-                # a rig that fell behind by more than a period resynchronises instead of racing
+                # a rig that fell behind by more than five periods (a pause) resynchronises instead of racing
                 if time.perf_counter() - (t0 + self.tick * self.dt) > 5 * self.dt:
                     behind = int((time.perf_counter() - t0) / self.dt) - self.tick
                     t0 += behind * self.dt
