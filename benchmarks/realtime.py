@@ -34,20 +34,15 @@ import numpy as np
 
 
 def empty_loop(seconds: float, dt: float, spin: float) -> dict:
-    """The loop's wait (sleep, then spin the last ``spin`` s) with nothing to do."""
+    """The loop's own wait (``realtime.clock.wait_until``) with nothing to do."""
+    from rehab_ilc.realtime.clock import wait_until
+
     n = int(seconds / dt)
     late = np.empty(n)
     t0 = time.perf_counter() + dt
     for i in range(n):
         deadline = t0 + i * dt
-        while True:
-            now = time.perf_counter()
-            rem = deadline - now
-            if rem <= 0:
-                break
-            if rem > spin:
-                time.sleep(rem - spin)
-        late[i] = now - deadline
+        late[i] = wait_until(deadline, spin) - deadline
     late *= 1e6
     return {"cycles": n, "lateness_p99_us": float(np.percentile(late, 99)), "lateness_max_us": float(late.max()),
             "missed": int(np.sum(late > dt * 1e6)), "missed_fraction": float(np.mean(late > dt * 1e6)),

@@ -273,43 +273,36 @@ def rig_run(
     console.print(f"wrote {out}/summary.json, results.nc, cycles.bin, events.jsonl, trials/")
 
 
+def _control(rig: str, *actions: str) -> None:
+    """Send the rig these control packets (packets.C_ESTOP, ...), or fail naming --rig."""
+    from .realtime import packets
+    from .realtime.device import send_control
+
+    try:
+        for action in actions:
+            send_control(rig, getattr(packets, action))
+    except ValueError as err:
+        _fail(str(err))
+
+
 @rig_app.command("stop")
 def rig_stop(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT")):
     """Emergency stop: the rig vents every muscle now and stays latched until `rig reset`."""
-    from .realtime.device import send_control
-    from .realtime.packets import C_ESTOP
-
-    try:
-        send_control(rig, C_ESTOP)
-    except ValueError as err:
-        _fail(str(err))
+    _control(rig, "C_ESTOP")
     typer.echo(f"e-stop sent to {rig}")
 
 
 @rig_app.command("reset")
 def rig_reset(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT")):
     """Stage 1 of a restart: clear the rig's latch (it stays vented until a session commands it)."""
-    from .realtime.device import send_control
-    from .realtime.packets import C_RESET
-
-    try:
-        send_control(rig, C_RESET)
-    except ValueError as err:
-        _fail(str(err))
+    _control(rig, "C_RESET")
     typer.echo(f"reset sent to {rig}; the next `rehab-ilc rig run` homes the arm before its first trial")
 
 
 @rig_app.command("shutdown")
 def rig_shutdown(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT")):
     """Ask the rig server to vent and exit."""
-    from .realtime.device import send_control
-    from .realtime.packets import C_ESTOP, C_SHUTDOWN
-
-    try:
-        send_control(rig, C_ESTOP)
-        send_control(rig, C_SHUTDOWN)
-    except ValueError as err:
-        _fail(str(err))
+    _control(rig, "C_ESTOP", "C_SHUTDOWN")
 
 
 @rig_app.command("recover")

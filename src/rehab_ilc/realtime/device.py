@@ -127,35 +127,73 @@ class Brakes:
             self.park = None
 
 
+class SimulatedArm:
+    """The simulation's plant and sensors as a device has them, one control period at a time:
+    the state and the scratch the compiled pieces (:mod:`rehab_ilc.realtime._kernels`) work on,
+    the valves' dead-time ring and the :class:`Brakes`. What :class:`SimulatedDevice` and the
+    rig server (:mod:`rehab_ilc.realtime.rig`) both run, so they step the same arm."""
+
+    def __init__(self, cfg, mem, qdd0: float = 0.0):
+        from ..simulation.kernel import N_STATE
+
+        self.cfg, self.mem = cfg, mem
+        self.plant = mem.plant          # the trial's (the patient changes from trial to trial)
+        self.pam = cfg.actuator.kind == "pam"
+        self.x = mem.x0.copy()
+        self.xt = self.x.copy()
+        self.kbuf = np.zeros((4, N_STATE))
+        self.force = np.zeros(2)        # true contact force at the last sense or step
+        self.f_filt = np.zeros(2)       # the force sensor's low-pass state
+        self.meas = np.zeros(6)         # q_m (2), qd_m (2), f_m (2)
+        self.qdd = np.full(2, qdd0)     # true q'' at the start of the last period
+        self.u = np.zeros(4)
+        self.delay = np.zeros((mem.plant.dead_steps + 1, 4))
+        self.brakes = Brakes(cfg)
+
+    def sense(self, first: bool, nq0, nq1, nqd0, nqd1, nf0, nf1) -> None:
+        """The sensors at the present state, with this sample's noise, into ``meas``."""
+        from ._kernels import plant_sense
+
+        plant_sense(self.plant, self.mem.sensors, self.x, first, nq0, nq1, nqd0, nqd1, nf0, nf1, self.force,
+                    self.f_filt, self.meas)
+
+    def step(self, i: int, cmd, td, vol, brakes_on: bool | None) -> None:
+        """One period with ``cmd`` held (valve pressures through their dead time, slot ``i`` of
+        the ring, or torques), disturbance ``td`` and voluntary torque ``vol`` (2 each); then the
+        brakes hold the arm if ``brakes_on`` (None: no brakes, the arm runs free)."""
+        from ._kernels import plant_period, valves_period
+
+        if self.pam:
+            valves_period(self.plant, i, cmd, self.delay, self.u)
+        else:
+            self.u[:] = cmd
+        plant_period(self.plant, self.mem.dt, self.cfg.simulation.substeps, self.x, self.xt, self.kbuf, self.u,
+                     float(td[0]), float(td[1]), float(vol[0]), float(vol[1]), self.force, self.qdd)
+        if brakes_on is not None:
+            self.brakes.apply(self.x, self.qdd, brakes_on)
+
+    def truth(self) -> np.ndarray:
+        """x (12), F_true (2), q'' of the last period (2): what a simulated device can tell."""
+        return np.concatenate([self.x, self.force, self.qdd])
+
+
 class SimulatedDevice(Device):
     """The simulation's plant and sensors, in process: each ``write`` advances one control period.
 
     While vented, and for the first moments after (:class:`Brakes`), the joint brakes hold the
-arm. With ``reset_each_trial`` (default) every trial starts from the simulation's initial state
+    arm. With ``reset_each_trial`` (default) every trial starts from the simulation's initial state
     with the random inputs that :func:`~rehab_ilc.simulation.session.simulate` draws for it
     (same seed, same order), so the loop reproduces ``simulate`` sample for sample; between
     trials (rest) there is no noise. Compiled pieces are the simulation kernel's own.
     """
 
     def __init__(self, cfg, reset_each_trial: bool = True):
-        from ..simulation.kernel import N_STATE
-
-        self.brakes = Brakes(cfg)
         from ..simulation.session import Member
 
         self.cfg = cfg
         self.mem = Member(cfg)
+        self.arm = SimulatedArm(cfg, self.mem, qdd0=np.nan)
         self.reset_each_trial = reset_each_trial
-        self.x = self.mem.x0.copy()
-        self.xt = self.x.copy()
-        self.kbuf = np.zeros((4, N_STATE))
-        self.force = np.zeros(2)
-        self.f_filt = np.zeros(2)
-        self.meas = np.zeros(6)
-        self.qdd = np.full(2, np.nan)
-        self.u = np.zeros(4)
-        self.delay = np.zeros((self.mem.plant.dead_steps + 1, 4))
-        self.plant = self.mem.plant
         self.inputs = None
         self.i = 0
         self.seq = 0
@@ -168,14 +206,15 @@ arm. With ``reset_each_trial`` (default) every trial starts from the simulation'
         self.opened = True
 
     def start_trial(self, k: int) -> None:
-        self.plant, nq, nqd, td, nf = self.mem.trial_inputs(k)
+        arm = self.arm
+        arm.plant, nq, nqd, td, nf = self.mem.trial_inputs(k)
         self.inputs = (nq, nqd, td, nf, self.mem.tau_vol)
         self.i = 0
         if self.reset_each_trial:
-            self.x[:] = self.mem.x0
+            arm.x[:] = self.mem.x0
             self.settle = True
-            self.brakes.park = None
-            self.brakes.since = self.brakes.release_steps + 1
+            arm.brakes.park = None
+            arm.brakes.since = arm.brakes.release_steps + 1
 
     def _noise(self):
         if self.inputs is None or self.i >= self.mem.n:
@@ -185,42 +224,28 @@ arm. With ``reset_each_trial`` (default) every trial starts from the simulation'
         return nq[i, 0], nq[i, 1], nqd[i, 0], nqd[i, 1], nf[i, 0], nf[i, 1]
 
     def read(self) -> Measurement:
-        from ._kernels import plant_sense
-
-        first = self.i == 0 and self.inputs is not None
-        plant_sense(self.plant, self.mem.sensors, self.x, first, *self._noise(), self.force, self.f_filt, self.meas)
-        truth = np.concatenate([self.x, self.force, self.qdd])
-        return Measurement(t=self.seq * self.mem.dt, seq=self.seq, q=self.meas[0:2].copy(), qd=self.meas[2:4].copy(),
-                           pressure=self.x[8:12].copy(), force=self.meas[4:6].copy(),
-                           flags=P.F_VENTED if self.vented else 0, truth=truth, command_seq=self.command_seq)
+        arm = self.arm
+        arm.sense(self.i == 0 and self.inputs is not None, *self._noise())
+        return Measurement(t=self.seq * self.mem.dt, seq=self.seq, q=arm.meas[0:2].copy(), qd=arm.meas[2:4].copy(),
+                           pressure=arm.x[8:12].copy(), force=arm.meas[4:6].copy(),
+                           flags=P.F_VENTED if self.vented else 0, truth=arm.truth(), command_seq=self.command_seq)
 
     def write(self, command: Command) -> None:
-        from ._kernels import plant_period, valves_period
-
-        pam = self.cfg.actuator.kind == "pam"
+        arm = self.arm
         if command.mode == M_VENT:
             self.vented = True
         elif command.mode in (M_TORQUE, M_PRESSURE):
             self.vented = False
-        if self.vented:
-            cmd = np.zeros(4)
-        else:
-            cmd = np.asarray(command.values, float)
-        if pam:
-            if self.settle:  # the valves start settled, as the simulation has them
-                self.delay[:] = cmd
-                self.x[8:12] = cmd
-            valves_period(self.plant, self.i, cmd, self.delay, self.u)
-        else:
-            self.u[:] = cmd
+        cmd = np.zeros(4) if self.vented else np.asarray(command.values, float)
+        if arm.pam and self.settle:  # the valves start settled, as the simulation has them
+            arm.delay[:] = cmd
+            arm.x[8:12] = cmd
         self.settle = False
         in_trial = self.inputs is not None and self.i < self.mem.n
         td = self.inputs[2][self.i] if in_trial else (0.0, 0.0)
         vol = self.inputs[4][self.i] if in_trial else (0.0, 0.0)
-        plant_period(self.plant, self.mem.dt, self.cfg.simulation.substeps, self.x, self.xt, self.kbuf, self.u,
-                     float(td[0]), float(td[1]), float(vol[0]), float(vol[1]), self.force, self.qdd)
-        if not in_trial or not self.reset_each_trial:  # a trial reset from the simulation's state runs free
-            self.brakes.apply(self.x, self.qdd, self.vented)
+        # a trial reset from the simulation's state runs free, as in the simulation
+        arm.step(self.i, cmd, td, vol, None if in_trial and self.reset_each_trial else self.vented)
         self.i += 1
         self.seq += 1
         self.command_seq += 1

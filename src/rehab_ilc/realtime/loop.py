@@ -29,6 +29,7 @@ import time
 
 import numpy as np
 
+from .clock import wait_until
 from .device import Command, M_PRESSURE, M_TORQUE, M_VENT
 from .recording import FIELD, PHASES, Recorder
 from .supervisor import HOLD, STOPPED, Supervisor
@@ -157,14 +158,7 @@ class RealtimeSession:
     def _wait(self, deadline: float) -> float:
         if not self.realtime:
             return deadline
-        spin = self.cfg.realtime.spin
-        while True:
-            now = time.perf_counter()
-            rem = deadline - now
-            if rem <= 0:
-                return now
-            if rem > spin:
-                time.sleep(rem - spin)
+        return wait_until(deadline, self.cfg.realtime.spin)
 
     def _align(self) -> None:
         """Deadlines a quarter period after the device's samples (devices that stream on their own clock)."""
@@ -231,8 +225,7 @@ class RealtimeSession:
                 meas = self.device.read()
         sup = self.supervisor
         ok = sup.check_measurement(self.cycle, trial, sample, meas)
-        if ok and meas is None:
-            ok = False  # nothing measured yet: hold nothing, vent
+        if ok and meas is None:  # nothing measured yet: hold nothing, vent
             cmd = Command(M_VENT, np.zeros(4))
         elif ok:
             cmd = law(meas, skipped)  # on stale data (within stale_cycles) the law acts on the last good sample
@@ -346,7 +339,7 @@ class RealtimeSession:
                     for name in log._BUFFERS:
                         getattr(log, name)[s] = getattr(log, name)[last]
             if meas is not None:  # what was measured is kept, also in the cycle of a stop
-                self._log_sample(log, j, meas, skipped, last)
+                self._log_sample(log, j, meas, last)
             if meas is not None and self.supervisor.running:  # what the law did, when it ran
                 log.yielded[j] = w[W_CSTATE + S_YIELD]
                 log.e_meas[j] = w[W_E:W_E + 2]
@@ -364,7 +357,7 @@ class RealtimeSession:
         self.last_sample = last  # the last sample that ran (later ones were skipped by a late cycle)
         return log, True
 
-    def _log_sample(self, log, i, meas, skipped, last):
+    def _log_sample(self, log, i, meas, last):
         log.q_meas[i] = meas.q
         log.qd_meas[i] = meas.qd
         log.force_meas[i] = meas.force if self.cfg.patient.enabled else 0.0

@@ -33,12 +33,13 @@ import time
 import numpy as np
 
 from . import packets as P
+from .clock import wait_until
 
 
 class RigServer:
     def __init__(self, cfg, port: int, host: str = "127.0.0.1", log=print):
-        from ..simulation.kernel import N_STATE
         from ..simulation.session import Member, patient_params, _tup
+        from .device import SimulatedArm
 
         if host not in ("127.0.0.1", "localhost"):
             raise ValueError(f"--host: the rig serves 127.0.0.1 only, got {host!r}")
@@ -47,20 +48,12 @@ class RigServer:
         self.cfg = cfg
         self.mem = Member(cfg)
         self.dt = cfg.simulation.dt
-        self.pam = cfg.actuator.kind == "pam"
-        self.plant = self.mem.plant
-        self._patient_of = lambda k: self.plant._replace(
+        self._patient_of = lambda k: self.mem.plant._replace(
             patient=_tup(patient_params(cfg, self.mem.factors[min(max(k, 1), len(self.mem.factors)) - 1])))
-        self.x = self.mem.x0.copy()
-        self.xt = self.x.copy()
-        self.kbuf = np.zeros((4, N_STATE))
-        self.force = np.zeros(2)
-        self.f_filt = np.zeros(2)
-        self.meas = np.zeros(6)
-        self.qdd = np.zeros(2)
-        self.u = np.zeros(4)
+        # the arm as SimulatedDevice steps it; its brakes hold it while vented and until the
+        # muscles have filled
+        self.arm = SimulatedArm(cfg, self.mem)
         self.cmd = np.zeros(4)
-        self.delay = np.zeros((self.plant.dead_steps + 1, 4))
         self.rng = np.random.default_rng(cfg.realtime.seed)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
@@ -85,20 +78,11 @@ class RigServer:
         self.log = log
         self.running = False
         self.first_sense = True
-        from .device import Brakes
-
-        self.brakes = Brakes(cfg)  # hold the arm while vented, and until the muscles have filled
-        self._warm_up()
-
-    def _warm_up(self) -> None:
-        """Load the compiled pieces before the first tick (a first call reads numba's cache)."""
-        from ._kernels import plant_period, plant_sense, valves_period
-
-        x, f, q = self.x.copy(), np.zeros(2), np.zeros(2)
-        valves_period(self.plant, 0, np.zeros(4), self.delay.copy(), np.zeros(4))
-        plant_period(self.plant, self.dt, self.cfg.simulation.substeps, x, x.copy(), self.kbuf.copy(), np.zeros(4),
-                     0.0, 0.0, 0.0, 0.0, f, q)
-        plant_sense(self.plant, self.mem.sensors, x, True, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, f, np.zeros(2), np.zeros(6))
+        # load the compiled pieces before the first tick (a first call reads numba's cache), on
+        # a throwaway arm with the live one's types
+        spare = SimulatedArm(cfg, self.mem)
+        spare.sense(True, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), True)
         P.decode(P.encode_command(0, 0.0, P.M_VENT, 0, 0, (0.0,) * 4))
 
     def _event(self, event: str, detail: str) -> None:
@@ -179,41 +163,31 @@ class RigServer:
 
     # ---- plant ------------------------------------------------------------------------------
     def _step(self) -> None:
-        from ._kernels import plant_period, valves_period
-
         vented = bool(self.state_flags & P.F_VENTED) or self.mode == P.M_VENT
-        if self.pam:
-            valves_period(self.plant, self.tick, np.zeros(4) if vented else self.cmd, self.delay, self.u)
-        else:
-            self.u[:] = 0.0 if vented else self.cmd
         k, i = self.trial, self.sample
         if k != self.current_trial:
             self.current_trial = k
-            self.plant = self._patient_of(k) if k > 0 else self.mem.plant
+            self.arm.plant = self._patient_of(k) if k > 0 else self.mem.plant
         in_trial = 0 < k and 0 <= i < self.mem.n
         vol = self.mem.tau_vol[i] if in_trial else (0.0, 0.0)
         td = self.mem.tau_rep[i] if in_trial else (0.0, 0.0)
-        plant_period(self.plant, self.dt, self.cfg.simulation.substeps, self.x, self.xt, self.kbuf, self.u,
-                     float(td[0]), float(td[1]), float(vol[0]), float(vol[1]), self.force, self.qdd)
-        self.brakes.apply(self.x, self.qdd, vented or self.mode == P.M_HOLD)
+        self.arm.step(self.tick, np.zeros(4) if vented else self.cmd, td, vol, vented or self.mode == P.M_HOLD)
 
     def _sense_and_send(self, now: float) -> None:
-        from ._kernels import plant_sense
-
         nz, c = self.cfg.noise, self.cfg.contact
         r = self.rng
         nq = r.standard_normal(2) * nz.position_std if nz.position_std > 0 else (0.0, 0.0)
         nqd = r.standard_normal(2) * nz.velocity_std if nz.velocity_std > 0 else (0.0, 0.0)
         nf = r.standard_normal(2) * c.sensor_std if self.cfg.patient.enabled and c.sensor_std > 0 else (0.0, 0.0)
-        plant_sense(self.plant, self.mem.sensors, self.x, self.first_sense, float(nq[0]), float(nq[1]),
-                    float(nqd[0]), float(nqd[1]), float(nf[0]), float(nf[1]), self.force, self.f_filt, self.meas)
+        arm = self.arm
+        arm.sense(self.first_sense, float(nq[0]), float(nq[1]), float(nqd[0]), float(nqd[1]), float(nf[0]),
+                  float(nf[1]))
         self.first_sense = False
         if self.peer is None:
             return
-        values = (*self.meas[0:4], *self.x[8:12], *self.meas[4:6])
-        truth = (*self.x, *self.force, *self.qdd)
+        values = (*arm.meas[0:4], *arm.x[8:12], *arm.meas[4:6])
         data = P.encode_sensor(self.seq, now, values, self.state_flags, self.command_seq, self.commands.accepted,
-                               self.commands.n_dropped, truth)
+                               self.commands.n_dropped, arm.truth())
         self.seq += 1
         try:
             self.sock.sendto(data, self.peer)
@@ -236,14 +210,7 @@ class RigServer:
                     f"{watchdog * 1e3:g} ms, actuator {self.cfg.actuator.kind}")
         try:
             while self.running:
-                deadline = t0 + self.tick * self.dt
-                while True:
-                    now = time.perf_counter()
-                    rem = deadline - now
-                    if rem <= 0:
-                        break
-                    if rem > spin:
-                        time.sleep(rem - spin)
+                now = wait_until(t0 + self.tick * self.dt, spin)
                 self._drain(now)
                 # the watchdog counts the rig's own executed periods without a command: time as
                 # the rig lived it, so a pause of the whole machine does not trip it, while a
