@@ -84,9 +84,47 @@ def measure(n: int = 2_000_000) -> dict:
     return out
 
 
+def between_trials(repeat: int = 300) -> dict:
+    """What a robust member-trial costs besides the trial itself (us, median): the compiled
+    metrics, and the learning step with and without its Q-filter (theta, 5 columns)."""
+    from rehab_ilc._kernels_learning import QF_NONE, learning_step
+    from rehab_ilc.analysis._kernels_metrics import N_SUMMARY, trial_summary
+    from rehab_ilc.simulation.kernel import run_trial
+
+    mem = S.Member(load_config(preset="robust"))
+    plant, nq, nqd, td, nf = mem.trial_inputs(1)
+    log = S.TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
+    run_trial(plant, mem.sensors, mem.ctrl, mem.dt, 1, mem.x0, mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol,
+              nq, nqd, nf, mem.u_ff, mem.theta_prev, 1.0, *log.buffers())
+    out = np.empty(N_SUMMARY)
+    learn, l_p, l_i, l_d, lookahead, shift, edges, b, a, zi = mem.learning_constants()
+
+    def step(e):
+        learning_step(learn, mem.ctrl, mem.u_ff, log.theta, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas, mem.dt,
+                      l_p, l_i, l_d, lookahead, shift, e, b, a, zi, mem.u_ff_next, mem.theta_next)
+
+    cases = (("trial metrics (trial_summary)", lambda: trial_summary(
+                 log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded, *mem.summary_constants,
+                 mem.n, mem.n - 1, out)),
+             ("learning step with Q-filter", lambda: step(edges)),
+             ("learning step without Q-filter", lambda: step(QF_NONE)))
+    res = {}
+    for name, call in cases:
+        call()
+        ts = []
+        for _ in range(repeat):
+            t = time.perf_counter()
+            call()
+            ts.append(time.perf_counter() - t)
+        res[name] = float(np.median(ts)) * 1e6
+    return res
+
+
 def report():
     for name, ns in measure().items():
         print(f"  {name:30s} {ns:7.1f} ns")
+    for name, us in between_trials().items():
+        print(f"  {name:30s} {us:7.1f} us")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """The real-time loop against the UDP rig, timed (issue 5, item 7): not a test.
 
     python benchmarks/realtime.py [--seconds 60] [--json]
+    python benchmarks/realtime.py --offline     # the loop without a clock, next to simulate
 
 1. Starts ``rehab-ilc rig serve --preset impedance`` in its own process (on CPU 0 when the
    machine has two), then
@@ -49,12 +50,34 @@ def empty_loop(seconds: float, dt: float, spin: float) -> dict:
             "pauses_over_20ms": int(np.sum(late > 20e3))}
 
 
+def offline(trials: int = 6, preset: str = "impedance") -> dict:
+    """The same loop against a SimulatedDevice with a continuous plant (no reset between trials:
+    rests, holds and run-ups as over the rig) and no clock, next to ``simulate``: what the loop
+    does to convergence when nothing pauses. RMS impedance residual of joint 1 per trial (N m)."""
+    from rehab_ilc.io.config import load_config
+    from rehab_ilc.realtime.device import SimulatedDevice
+    from rehab_ilc.realtime.loop import RealtimeSession
+    from rehab_ilc.simulation.session import simulate
+
+    cfg = load_config(preset=preset, overrides=[f"simulation.iterations={trials}", "realtime.home_time=0.5"])
+    loop = RealtimeSession(cfg, SimulatedDevice(cfg, reset_each_trial=False), realtime=False).run()
+    alone = simulate(cfg)
+    res = lambda r: [round(it["rms_impedance_residual"][0], 2) for it in r.iterations]
+    return {"preset": preset, "loop_continuous_plant": res(loop), "simulate": res(alone),
+            "loop_stop": loop.realtime["stop_reason"], "loop_events": [e for e in loop.events if e["event"] == "protective_stop"]}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--baseline", type=float, default=10.0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--offline", action="store_true", help="only the loop against a continuous SimulatedDevice, no clock")
+    ap.add_argument("--preset", default="impedance", help="the preset of --offline")
     args = ap.parse_args(argv)
+    if args.offline:
+        print(json.dumps(offline(preset=args.preset), indent=2))
+        return
 
     from rehab_ilc.io.config import load_config
     from rehab_ilc.realtime.device import UdpDevice
