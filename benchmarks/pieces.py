@@ -101,7 +101,7 @@ def between_trials(repeat: int = 300) -> dict:
 
     def step(e):
         learning_step(learn, mem.ctrl, mem.u_ff, log.theta, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas, mem.dt,
-                      l_p, l_i, l_d, lookahead, shift, e, b, a, zi, mem.u_ff_next, mem.theta_next)
+                      l_p, l_i, l_d, lookahead, shift, e, b, a, zi, np.empty_like(mem.u_ff), np.empty_like(mem.theta_prev))
 
     cases = (("trial metrics (trial_summary)", lambda: trial_summary(
                  log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded, *mem.summary_constants,

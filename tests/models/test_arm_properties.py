@@ -1,5 +1,7 @@
 """Structural properties the convergence proof relies on."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -75,3 +77,28 @@ def test_frozen():
     arm = TwoLinkArm()
     with pytest.raises(Exception):
         arm.masses = (2.0, 2.0)
+
+
+def test_rotate_matches_libm_to_an_ulp_or_two():
+    """The RK4 stages' sines and cosines come from rotating the step's start by the small
+    stage increment (models.arm.rotate); they must be libm's to rounding, on both sides of
+    the series' range."""
+    from rehab_ilc.models.arm import ROTATE_MAX, rotate
+
+    rng = np.random.default_rng(4)
+    a = rng.uniform(-4.0, 4.0, 2000)
+    d = np.concatenate([rng.uniform(-ROTATE_MAX, ROTATE_MAX, 1800), rng.uniform(-0.5, 0.5, 200)])
+    worst = 0.0
+    for ai, di in zip(a, d):
+        c, s = rotate(math.cos(ai), math.sin(ai), di, ai + di)
+        worst = max(worst, abs(c - math.cos(ai + di)), abs(s - math.sin(ai + di)))
+    assert worst < 4 * np.finfo(float).eps
+
+
+def test_forward_dynamics_from_sines_is_forward_dynamics():
+    from rehab_ilc.models.arm import dynamic_constants, forward_dynamics, forward_dynamics_trig
+
+    d = dynamic_constants(TwoLinkArm().params)
+    q0, q1, v0, v1, t0, t1 = 0.3, -1.1, 0.7, -2.0, 1.5, -0.4
+    assert forward_dynamics(d, q0, q1, v0, v1, t0, t1) == forward_dynamics_trig(
+        d, math.cos(q0), math.cos(q1), math.sin(q1), math.cos(q0 + q1), v0, v1, t0, t1)

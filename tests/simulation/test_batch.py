@@ -74,7 +74,8 @@ def compiled_configs():
                                                        "disturbance.nonrepeating_cutoff=20"]),
         load_config(preset="paper", overrides=base + ["controller.kind=pid_ilc", "controller.gamma=[1,1,0.1,0.1,0.1]",
                                                       "simulation.dt=1e-3"]),
-        load_config(preset="paper", overrides=base + ["simulation.stability_check=off", "simulation.dt=1e-3"]),
+        load_config(preset="paper", overrides=base + ["simulation.stability_check=off", "simulation.dt=1e-3",
+                                                      "noise.position_std=1e-5"]),  # diverges, with noise to replay
         load_config(preset="impedance", overrides=base + ["noise.seed=7"]),
         load_config(preset="impedance", overrides=base + ["patient.pulse_start=0.4", "patient.pulse_duration=0.3",
                                                           "patient.pulse_torque=[40,20]"]),
@@ -105,3 +106,23 @@ def test_compiled_sessions_equal_simulate(monkeypatch, block_bytes):
         for tb, ta in zip(b.trials, a.trials):
             for name in ("x", "tau", "theta", "e_meas"):
                 np.testing.assert_array_equal(getattr(tb, name), getattr(ta, name), err_msg=name)
+
+
+def test_colored_noise_is_the_first_order_low_pass():
+    """The non-repeating disturbance (one compiled function for simulate and the batch
+    kernel) against the filter written out: y_0 = w_0, y_i = a y_{i-1} + sqrt(1 - a^2) w_i."""
+    import math
+
+    from rehab_ilc.simulation.kernel import colored_noise_into
+
+    w = np.random.default_rng(2).standard_normal((500, 2))
+    a, std = 0.9, (0.2, 0.05)
+    y = w.copy()
+    for i in range(1, 500):
+        y[i] = a * y[i - 1] + math.sqrt(1 - a * a) * w[i]
+    got = w.copy()
+    colored_noise_into(got, a, *std)
+    np.testing.assert_array_equal(got, y * np.array(std))
+    white = w.copy()
+    colored_noise_into(white, -1.0, *std)
+    np.testing.assert_array_equal(white, w * np.array(std))

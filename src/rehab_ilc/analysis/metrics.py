@@ -75,12 +75,15 @@ def trial_metrics(e: np.ndarray, ed: np.ndarray) -> dict:
     }
 
 
+def not_increased(before: float, after: float, rtol: float = 1e-9) -> bool:
+    """True when ``after <= before`` up to a relative tolerance (False for NaN)."""
+    return bool(after <= before * (1 + rtol) + 1e-300)
+
+
 def non_increasing(values, rtol: float = 1e-9) -> bool:
     """True when every value is <= the one before (up to a relative tolerance)."""
-    v = np.asarray(values, float)
-    if v.size < 2:
-        return True
-    return bool(np.all(v[1:] <= v[:-1] * (1 + rtol) + 1e-300))
+    v = [float(x) for x in values]
+    return all(not_increased(a, b, rtol) for a, b in zip(v, v[1:]))
 
 
 def interaction_metrics(trajectory, log, f_des, lengths, impedance_gains, valid=slice(None)) -> dict:

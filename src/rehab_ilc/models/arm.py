@@ -67,6 +67,51 @@ def gravity_torque_into(p, q, out):
     out[1] = g2c * c12
 
 
+# Largest angle increment (rad) that :func:`rotate` takes: its series are then exact to
+# well below an ulp (the first omitted term, d^9/9!, is 5e-18 at 0.05 rad).
+ROTATE_MAX = 0.05
+# Taylor coefficients of sin and cos (multiplications: a division costs several times more)
+_S3, _S5, _S7 = -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0
+_C4, _C6, _C8 = 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0
+
+
+@leaf
+def rotate(c, s, d, b):
+    """``(cos b, sin b)`` for ``b = a + d`` from ``c = cos a``, ``s = sin a`` and the small
+    increment ``d`` (rad): Taylor series of cos d - 1 and sin d to d^8, within an ulp or two
+    of libm for ``|d| <= ROTATE_MAX``; libm of ``b`` beyond.
+
+    Why: the stages of one RK4 step move the angles by at most ``h q'``, a few hundredths of
+    a radian, and rotating the start's sine and cosine by that costs a few multiplications
+    instead of a libm call per angle and stage (the trigonometric calls were a quarter of a
+    trial's time)."""
+    if abs(d) > ROTATE_MAX:
+        return math.cos(b), math.sin(b)
+    d2 = d * d
+    sd = d + d * d2 * (_S3 + d2 * (_S5 + d2 * _S7))
+    cm1 = d2 * (-0.5 + d2 * (_C4 + d2 * (_C6 + d2 * _C8)))
+    return c + (c * cm1 - s * sd), s + (s * cm1 + c * sd)
+
+
+@leaf
+def forward_dynamics_trig(d, c0, c1, s1, c01, v0, v1, t0, t1):
+    """:func:`forward_dynamics` from ``cos q1, cos q2, sin q2, cos(q1 + q2)`` (in the paper's
+    numbering; ``c0, c1, s1, c01`` here) instead of the angles."""
+    m11c, m22, m2l1lc2, g1c, g2c = d
+    m11 = m11c + 2.0 * m2l1lc2 * c1
+    m12 = m22 + m2l1lc2 * c1
+    h = m2l1lc2 * s1
+    # C q'
+    cq0 = -h * v1 * v0 - h * (v0 + v1) * v1
+    cq1 = h * v0 * v0
+    g0 = g1c * c0 + g2c * c01
+    g1 = g2c * c01
+    r0 = t0 - cq0 - g0
+    r1 = t1 - cq1 - g1
+    det = m11 * m22 - m12 * m12
+    return (m22 * r0 - m12 * r1) / det, (m11 * r1 - m12 * r0) / det
+
+
 @leaf
 def forward_dynamics(d, q0, q1, v0, v1, t0, t1):
     """Joint accelerations (rad/s^2) for angles ``q``, velocities ``v`` and net torque ``t``;
@@ -75,22 +120,7 @@ def forward_dynamics(d, q0, q1, v0, v1, t0, t1):
     M q'' = tau - C q' - G solved with the closed-form 2x2 inverse (M is SPD). Scalars in
     and out: the integrator's hot path, with no arrays to create.
     """
-    m11c, m22, m2l1lc2, g1c, g2c = d
-    c2 = math.cos(q1)
-    s2 = math.sin(q1)
-    m11 = m11c + 2.0 * m2l1lc2 * c2
-    m12 = m22 + m2l1lc2 * c2
-    h = m2l1lc2 * s2
-    # C q'
-    cq0 = -h * v1 * v0 - h * (v0 + v1) * v1
-    cq1 = h * v0 * v0
-    c12 = math.cos(q0 + q1)
-    g0 = g1c * math.cos(q0) + g2c * c12
-    g1 = g2c * c12
-    r0 = t0 - cq0 - g0
-    r1 = t1 - cq1 - g1
-    det = m11 * m22 - m12 * m12
-    return (m22 * r0 - m12 * r1) / det, (m11 * r1 - m12 * r0) / det
+    return forward_dynamics_trig(d, math.cos(q0), math.cos(q1), math.sin(q1), math.cos(q0 + q1), v0, v1, t0, t1)
 
 
 @leaf

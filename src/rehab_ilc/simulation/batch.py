@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from .kernel import ERROR_BOUND, FORCE_STOP, NONFINITE_STATE, NONFINITE_TORQUE, OK, run_sessions, run_trials
-from .session import Member, SessionResult, TrialLog
+from .session import Member, SessionResult, TrialLog, nonrepeating_pole
 
 
 @dataclass
@@ -97,98 +97,101 @@ def _compiled_session(mem) -> bool:
     return mem.cfg.simulation.keep_trials == "none" and (qf.cutoff_hz is None or qf.edges != "gust")
 
 
-def _noise_channels(cfg) -> list:
-    """The random inputs of a trial, in the order :meth:`Member.trial_inputs` draws them:
-    ``(name, scale)`` of each (n, 2) block of standard normals."""
+def _noise_plan(cfg):
+    """The random inputs of a trial, as :meth:`Member.trial_inputs` draws them (in this
+    order): ``(use, scale, a, std)`` with ``use`` = (angle, velocity, non-repeating
+    disturbance, force) noise on, ``scale`` their standard deviations (the disturbance's in
+    ``std``, per joint), ``a`` the disturbance's low-pass pole (-1: white)."""
     nz, d, c = cfg.noise, cfg.disturbance, cfg.contact
-    out = []
-    if nz.position_std > 0:
-        out.append(("q", nz.position_std))
-    if nz.velocity_std > 0:
-        out.append(("qd", nz.velocity_std))
-    if np.any(np.asarray(d.nonrepeating_std) > 0):
-        out.append(("nonrep", None))
-    if cfg.patient.enabled and c.sensor_std > 0:
-        out.append(("f", c.sensor_std))
-    return out
+    std = np.asarray(d.nonrepeating_std, dtype=float)
+    use = (nz.position_std > 0, nz.velocity_std > 0, bool(np.any(std > 0)),
+           cfg.patient.enabled and c.sensor_std > 0)
+    scale = (float(nz.position_std), float(nz.velocity_std), 0.0, float(c.sensor_std))
+    return use, scale, nonrepeating_pole(cfg), std
 
 
-# trial inputs drawn for at most this many bytes at a time (the rest of a session's trials
-# come in further blocks)
+def _distinct(members, get):
+    """The distinct objects ``get(member)`` of the members (members built from equal config
+    sections hold the very same ones: the setup cache), and each member's row among them."""
+    rows, table, index = {}, [], np.empty(len(members), dtype=np.int64)
+    for b, mem in enumerate(members):
+        a = get(mem)
+        r = rows.get(id(a))
+        if r is None:
+            r = rows[id(a)] = len(table)
+            table.append(a)
+        index[b] = r
+    return table, index
+
+
+def _stack(arrays):
+    return np.ascontiguousarray(np.stack(arrays))
+
+
+# per-trial patients are drawn beforehand for at most this many bytes at a time (the rest of
+# a session's trials come in further blocks)
 _BLOCK_BYTES = 64 * 2**20
 
 
 def _run_sessions(members) -> int:
-    """Every member's session in :func:`~rehab_ilc.simulation.kernel.run_sessions`, in blocks of
-    trials whose random inputs are drawn beforehand, member by member, in the order and from the
-    generator that :func:`~rehab_ilc.simulation.session.simulate` uses (so the numbers are the same)."""
+    """Every member's session in :func:`~rehab_ilc.simulation.kernel.run_sessions`, which draws
+    each trial's random inputs from the member's own generator in the order
+    :func:`~rehab_ilc.simulation.session.simulate` does (so the numbers are the same)."""
     from numba import typed
 
     from ..analysis._kernels_metrics import N_SUMMARY
-    from .session import nonrepeating_disturbance, patient_params
+    from .session import patient_params
 
     B, n = len(members), members[0].n
     iterations = members[0].cfg.simulation.iterations
     dt = members[0].dt
-    stack = lambda get, dtype=float: np.ascontiguousarray(np.array([get(mem) for mem in members], dtype=dtype))
-    channels = [_noise_channels(mem.cfg) for mem in members]
+    column = lambda get, dtype=float: np.array([get(mem) for mem in members], dtype=dtype)
     summ = [mem.summary_constants for mem in members]
     lrn = [mem.learning_constants() for mem in members]
-    args_const = dict(
-        x0=stack(lambda mm: mm.x0), q_des=stack(lambda mm: mm.q_des), qd_des=stack(lambda mm: mm.qd_des),
-        qdd_des=stack(lambda mm: mm.qdd_des), f_des=stack(lambda mm: mm.f_des), tau_rep=stack(lambda mm: mm.tau_rep),
-        tau_vol=stack(lambda mm: mm.tau_vol),
-    )
-    u_ff = stack(lambda mm: mm.u_ff)
-    theta_prev = stack(lambda mm: mm.theta_prev)
-    use = {name: np.array([any(ch == name for ch, _ in chs) for chs in channels]) for name in ("q", "qd", "nonrep", "f")}
+    # arrays members share are passed once, with each member's row
+    exercises, ex = _distinct(members, lambda mm: mm.exercise)
+    summaries, th = _distinct(members, lambda mm: mm.summary_constants)
+    plans = [_noise_plan(mem.cfg) for mem in members]
+    noise_use = np.array([p[0] for p in plans], dtype=np.bool_)
+    noise_scale = np.array([p[1] for p in plans])
+    nonrep_a = np.array([p[2] for p in plans])
+    nonrep_std = np.array([p[3] for p in plans])
+    u_ff = _stack([mem.u_ff for mem in members])
+    theta_prev = _stack([mem.theta_prev for mem in members])
     per_trial_patient = np.array([mem.cfg.patient.enabled for mem in members])
-    n_blocks_max = max(1, sum(len(chs) for chs in channels)) * n * 2 * 8
-    block = max(1, min(iterations, _BLOCK_BYTES // n_blocks_max))
+    block = max(1, min(iterations, _BLOCK_BYTES // (B * 8 * 8)))
     plants = typed.List([mem.plant for mem in members])
     sensors = typed.List([mem.sensors for mem in members])
     ctrls = typed.List([mem.ctrl for mem in members])
+    rngs = typed.List([mem.rng for mem in members])
     active = np.array([not mem.done for mem in members])
-    zeros = np.zeros((n, 2))
+    consts = (
+        column(lambda mm: mm.cfg.simulation.substeps, np.int64), _stack([mem.x0 for mem in members]), ex,
+        *(_stack([e[i] for e in exercises]) for i in range(1, 7)), rngs, noise_use, noise_scale, nonrep_a, nonrep_std,
+        column(lambda mm: mm.cfg.simulation.max_error), u_ff, theta_prev, th, _stack([s[4] for s in summaries]),
+        _stack([s[5] for s in summaries]),
+        *(np.array([s[i] for s in summ]) for i in (7, 8, 9, 10, 11)),
+        np.array([s[12:15] for s in summ], dtype=np.bool_),
+        np.array([l[0] for l in lrn], dtype=np.int64), *(np.array([l[i] for l in lrn]) for i in (1, 2, 3)),
+        np.array([l[4] for l in lrn], dtype=np.bool_), np.array([l[5] for l in lrn], dtype=np.int64),
+        np.array([l[6] for l in lrn], dtype=np.int64), typed.List([l[7] for l in lrn]),
+        typed.List([l[8] for l in lrn]), typed.List([l[9] for l in lrn]))
+    out_noise = np.empty((B, 4, n, 2))  # written (and its pages touched) only for a member that diverges
     steps = 0
     for k_first in range(1, iterations + 1, block):
         nk = min(block, iterations - k_first + 1)
         if not active.any():
             break
-        arrays = {name: np.zeros((B, nk, n, 2)) if use[name].any() else np.zeros((1, 1, n, 2))
-                  for name in ("q", "qd", "nonrep", "f")}
-        patients = np.zeros((B, nk, 8))
+        patients = np.zeros((B, nk if per_trial_patient.any() else 1, 8))
         for b, mem in enumerate(members):
-            if not active[b]:
-                continue
-            chs = channels[b]
-            if chs:
-                z = mem.rng.standard_normal((nk, len(chs), n, 2))  # = the per-trial draws, in sequence
-                for c, (name, scale) in enumerate(chs):
-                    if name == "nonrep":
-                        for kk in range(nk):
-                            arrays[name][b, kk] = nonrepeating_disturbance(mem.cfg, n, dt, _Replay(z[kk, c]))
-                    else:
-                        arrays[name][b] = z[:, c] * scale
-            if per_trial_patient[b]:
+            if active[b] and per_trial_patient[b]:
                 for kk in range(nk):
                     patients[b, kk] = patient_params(mem.cfg, mem.factors[k_first + kk - 1])
         was_active = active.copy()
         summary = np.full((B, nk, N_SUMMARY), np.nan)
         status = np.full((B, nk, 3), -1, dtype=np.int64)
-        run_sessions(
-            plants, sensors, ctrls, active, k_first, iterations, patients, per_trial_patient, dt,
-            stack(lambda mm: mm.cfg.simulation.substeps, np.int64), args_const["x0"], args_const["q_des"],
-            args_const["qd_des"], args_const["qdd_des"], args_const["f_des"], args_const["tau_rep"], arrays["nonrep"],
-            use["nonrep"], args_const["tau_vol"], arrays["q"], use["q"], arrays["qd"], use["qd"], arrays["f"], use["f"],
-            zeros, stack(lambda mm: mm.cfg.simulation.max_error), u_ff, theta_prev,
-            np.ascontiguousarray(np.stack([s[4] for s in summ])), np.ascontiguousarray(np.stack([s[5] for s in summ])),
-            *(np.array([s[i] for s in summ]) for i in (7, 8, 9, 10, 11)),
-            np.array([s[12:15] for s in summ], dtype=np.bool_),
-            np.array([l[0] for l in lrn], dtype=np.int64), *(np.array([l[i] for l in lrn]) for i in (1, 2, 3)),
-            np.array([l[4] for l in lrn], dtype=np.bool_), np.array([l[5] for l in lrn], dtype=np.int64),
-            np.array([l[6] for l in lrn], dtype=np.int64), typed.List([l[7] for l in lrn]),
-            typed.List([l[8] for l in lrn]), typed.List([l[9] for l in lrn]), summary, status)
+        run_sessions(plants, sensors, ctrls, active, k_first, iterations, patients, per_trial_patient, dt, *consts,
+                     summary, status, out_noise)
         for b, mem in enumerate(members):
             if not was_active[b]:
                 continue
@@ -201,25 +204,16 @@ def _run_sessions(members) -> int:
                 if st not in (OK, FORCE_STOP):
                     # diverged: run that trial again, with the same inputs, to record its log
                     mem.u_ff, mem.theta_prev = u_ff[b].copy(), theta_prev[b].copy()
-                    log = _rerun(mem, k, {name: arrays[name][b, kk] for name in arrays if use[name][b]},
+                    names = ("q", "qd", "nonrep", "f")
+                    log = _rerun(mem, k, {names[c]: out_noise[b, c] for c in range(4) if noise_use[b, c]},
                                  patients[b, kk] if per_trial_patient[b] else None)
                     mem.finish_trial(k, log, st, i_stop, j_stop, owned=True)
                 else:
                     mem.record(k, st, i_stop, j_stop, summary[b, kk])
     for b, mem in enumerate(members):
-        mem.u_ff, mem.theta_prev = u_ff[b].copy(), theta_prev[b].copy()
+        # views: the members are dropped with the chunk, the batch's arrays with them
+        mem.u_ff, mem.theta_prev = u_ff[b], theta_prev[b]
     return steps
-
-
-class _Replay:
-    """Stands in for a generator whose next ``standard_normal`` draw was already made."""
-
-    def __init__(self, z):
-        self.z = z
-
-    def standard_normal(self, shape):
-        assert self.z.shape == tuple(shape)
-        return self.z
 
 
 def _rerun(mem, k, noise, patient):

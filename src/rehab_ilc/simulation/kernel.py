@@ -34,7 +34,7 @@ from ..analysis._kernels_metrics import trial_summary
 
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD, control_step
 from ..models.actuator import PAM, A_TLAG, lead_compensate, pam_command_into, pam_torque
-from ..models.arm import L1, L2, chain_kinematics, forward_dynamics
+from ..models.arm import L1, L2, chain_kinematics, forward_dynamics, forward_dynamics_trig, rotate
 from ..models.contact import C_BS, C_KS, cuff_force
 from ..models.patient import patient_torque
 
@@ -151,7 +151,10 @@ def _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force):
 
     Only the states in use are stepped: the arm's four alone for an ideal actuator without a
     patient (the others stay exactly as they are, their derivative being zero)."""
-    na = N_STATE if (plant.has_patient or plant.actuator == PAM) else 4
+    if not plant.has_patient and plant.actuator != PAM:
+        _rk4_arm(plant.arm_dyn, x, u[0] - td0, u[1] - td1, h, k)
+        return
+    na = N_STATE
     for s in range(4):
         if s == 0:
             for c in range(na):
@@ -163,6 +166,40 @@ def _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force):
         plant_derivative(plant, xt, u, td0, td1, vol0, vol1, k, s, force)
     for c in range(na):
         x[c] += h / 6.0 * (k[0, c] + 2.0 * k[1, c] + 2.0 * k[2, c] + k[3, c])
+
+
+@leaf_inline
+def _rk4_arm(d, x, t0, t1, h, k):
+    """:func:`_rk4_step` for the arm alone with a torque actuator (net torque ``t`` held):
+    the four states in scalars, the stages' sines and cosines rotated from the step's start
+    (:func:`~rehab_ilc.models.arm.rotate`) instead of four libm calls per stage."""
+    q0, q1, v0, v1 = x[0], x[1], x[2], x[3]
+    c0, s0 = math.cos(q0), math.sin(q0)
+    c1, s1 = math.cos(q1), math.sin(q1)
+    a0, a1 = forward_dynamics_trig(d, c0, c1, s1, c0 * c1 - s0 * s1, v0, v1, t0, t1)
+    k[0, 2] = a0
+    k[0, 3] = a1
+    w = 0.5 * h
+    d0, d1 = w * v0, w * v1
+    c0b, s0b = rotate(c0, s0, d0, q0 + d0)
+    c1b, s1b = rotate(c1, s1, d1, q1 + d1)
+    v0b, v1b = v0 + w * a0, v1 + w * a1
+    b0, b1 = forward_dynamics_trig(d, c0b, c1b, s1b, c0b * c1b - s0b * s1b, v0b, v1b, t0, t1)
+    d0, d1 = w * v0b, w * v1b
+    c0c, s0c = rotate(c0, s0, d0, q0 + d0)
+    c1c, s1c = rotate(c1, s1, d1, q1 + d1)
+    v0c, v1c = v0 + w * b0, v1 + w * b1
+    e0, e1 = forward_dynamics_trig(d, c0c, c1c, s1c, c0c * c1c - s0c * s1c, v0c, v1c, t0, t1)
+    d0, d1 = h * v0c, h * v1c
+    c0d, s0d = rotate(c0, s0, d0, q0 + d0)
+    c1d, s1d = rotate(c1, s1, d1, q1 + d1)
+    v0d, v1d = v0 + h * e0, v1 + h * e1
+    f0, f1 = forward_dynamics_trig(d, c0d, c1d, s1d, c0d * c1d - s0d * s1d, v0d, v1d, t0, t1)
+    g = h / 6.0
+    x[0] = q0 + g * (v0 + 2.0 * v0b + 2.0 * v0c + v0d)
+    x[1] = q1 + g * (v1 + 2.0 * v1b + 2.0 * v1c + v1d)
+    x[2] = v0 + g * (a0 + 2.0 * b0 + 2.0 * e0 + f0)
+    x[3] = v1 + g * (a1 + 2.0 * b1 + 2.0 * e1 + f1)
 
 
 @leaf
@@ -370,26 +407,58 @@ def run_trials(plants, sensors, ctrls, active, dt, substeps, x0, q_des, qd_des, 
         status[b, 2] = j
 
 
+@kernel
+def _normals_into(g, scale, out):
+    """Standard normals from the generator ``g`` (numba draws numpy's own stream) times
+    ``scale``, into ``out`` (n, 2) row by row: ``g.standard_normal((n, 2)) * scale``."""
+    for i in range(out.shape[0]):
+        for j in range(2):
+            out[i, j] = g.standard_normal() * scale
+
+
+@leaf
+def colored_noise_into(w, a, std0, std1):
+    """White noise ``w`` (n, 2) turned in place into the non-repeating disturbance (N m): a
+    first-order low-pass ``y_i = a y_{i-1} + sqrt(1 - a^2) w_i`` (kept at unit variance; no
+    filter when ``a < 0``), times the standard deviation of each joint."""
+    if a >= 0.0:
+        s = math.sqrt(1.0 - a * a)
+        for i in range(1, w.shape[0]):
+            for j in range(2):
+                w[i, j] = a * w[i - 1, j] + s * w[i, j]
+    for i in range(w.shape[0]):
+        w[i, 0] *= std0
+        w[i, 1] *= std1
+
+
 @njit(cache=True, parallel=True)
 def run_sessions(plants, sensors, ctrls, active, k_first, iterations, patients, per_trial_patient, dt, substeps, x0,
-                 q_des, qd_des, qdd_des, f_des, tau_rep, nonrep, use_nonrep, tau_vol, noise_q, use_q, noise_qd,
-                 use_qd, noise_f, use_f, zeros, max_error, u_ff, theta_prev, theta_ref, gamma_inv, kp, lengths,
+                 ex, q_des, qd_des, qdd_des, f_des, tau_rep, tau_vol, rngs, noise_use, noise_scale, nonrep_a,
+                 nonrep_std, max_error, u_ff, theta_prev, th, theta_ref, gamma_inv, kp, lengths,
                  m_d, c_d, s_d, flags, learn, l_p, l_i, l_d, lookahead, shift, q_edges, q_b, q_a, q_zi,
-                 out_summary, out_status):
+                 out_summary, out_status, out_noise):
     """Trials ``k_first .. k_first + K - 1`` of many sessions, each whole on one thread:
     trial (:func:`run_trial`'s loop), metrics (:func:`~rehab_ilc.analysis._kernels_metrics.trial_summary`)
     and the learning step (:func:`~rehab_ilc._kernels_learning.learning_step`) one after the
     other, with the logs in the thread's own buffers (they stay in its cache; nothing is kept).
 
-    Per member ``b`` (leading axis; ``plants``, ``sensors``, ``ctrls``, ``q_b``, ``q_a``, ``q_zi``
-    typed lists): its trial inputs for the ``K`` trials (``noise_*[b, kk]``, ``nonrep[b, kk]``,
-    ``patients[b, kk]`` when the flags say they are used, else ``zeros`` / ``plants[b]``'s
-    patient), its constants, and its learning state ``u_ff[b]``, ``theta_prev[b]``, updated in
-    place. ``flags[b]`` = (has_theta, has_patient, has_pressure). Out: ``out_summary[b, kk]``
-    and ``out_status[b, kk]`` = (status, i, joint) of each trial run (rows of trials not run are
+    Per member ``b`` (leading axis; ``plants``, ``sensors``, ``ctrls``, ``rngs``, ``q_b``,
+    ``q_a``, ``q_zi`` typed lists): its constants, the patient of each trial
+    (``patients[b, kk]`` when ``per_trial_patient[b]``, else ``plants[b]``'s), and its learning
+    state ``u_ff[b]``, ``theta_prev[b]``, updated in place. Arrays members share are stored
+    once: the exercise's (``q_des``, ``qd_des``, ``qdd_des``, ``f_des``, ``tau_rep``,
+    ``tau_vol``) at row ``ex[b]``, ``theta_ref`` and ``gamma_inv`` at row ``th[b]``. The random
+    inputs of each trial are drawn here, from the member's own generator ``rngs[b]``, in the
+    order :meth:`~rehab_ilc.simulation.session.Member.trial_inputs` draws them (the numbers
+    are ``simulate``'s): the channels ``noise_use[b]`` = (angle, velocity, non-repeating
+    disturbance, force), scaled by ``noise_scale[b]`` (angle, velocity, -, force std), the
+    disturbance low-passed by :func:`colored_noise_into` (``nonrep_a[b]``, ``nonrep_std[b]``).
+    ``flags[b]`` = (has_theta, has_patient, has_pressure). Out: ``out_summary[b, kk]`` and
+    ``out_status[b, kk]`` = (status, i, joint) of each trial run (rows of trials not run are
     left as they were). A member stops (``active[b] = False``) after its last trial or a
-    divergence; its learning state is then that of the trial that diverged, so the caller can
-    run that trial again to record it.
+    divergence; its learning state is then that of the trial that diverged and
+    ``out_noise[b]`` holds that trial's random inputs (the four channels), so the caller can
+    run it again to record it.
     """
     n = q_des.shape[1]
     m = theta_prev.shape[2]
@@ -419,6 +488,12 @@ def run_sessions(plants, sensors, ctrls, active, k_first, iterations, patients, 
         xs = np.empty(N_STATE)
         xt = np.empty(N_STATE)
         td = np.empty((n, 2))
+        nq = np.zeros((n, 2))
+        nqd = np.zeros((n, 2))
+        nrep = np.zeros((n, 2))
+        nf = np.zeros((n, 2))
+        g = rngs[b]
+        e = ex[b]
         u_next = np.empty((n, 2))
         th_next = np.empty((n, m))
         for kk in range(nk):
@@ -429,12 +504,21 @@ def run_sessions(plants, sensors, ctrls, active, k_first, iterations, patients, 
                 plant = Plant(plant0.arm, plant0.limb, (p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]), plant0.cuff,
                               plant0.has_patient, plant0.actuator, plant0.pam, plant0.tl_gain, plant0.dead_steps,
                               plant0.arm_dyn, plant0.limb_dyn)
-            if use_nonrep[b]:
+            # this trial's random inputs, in Member.trial_inputs' order
+            if noise_use[b, 0]:
+                _normals_into(g, noise_scale[b, 0], nq)
+            if noise_use[b, 1]:
+                _normals_into(g, noise_scale[b, 1], nqd)
+            if noise_use[b, 2]:
+                _normals_into(g, 1.0, nrep)
+                colored_noise_into(nrep, nonrep_a[b], nonrep_std[b, 0], nonrep_std[b, 1])
                 for i in range(n):
                     for j in range(2):
-                        td[i, j] = tau_rep[b, i, j] + nonrep[b, kk, i, j]
+                        td[i, j] = tau_rep[e, i, j] + nrep[i, j]
             else:
-                td[:] = tau_rep[b]
+                td[:] = tau_rep[e]
+            if noise_use[b, 3]:
+                _normals_into(g, noise_scale[b, 3], nf)
             # as a fresh run_trial: zeroed scratch, the rows a trial may leave unwritten blank
             work[:] = 0.0
             phi[:] = 0.0
@@ -444,22 +528,23 @@ def run_sessions(plants, sensors, ctrls, active, k_first, iterations, patients, 
             ltheta[0, :] = np.nan
             xs[:] = x0[b]
             xt[:] = x0[b]
-            nq = noise_q[b, kk] if use_q[b] else zeros
-            nqd = noise_qd[b, kk] if use_qd[b] else zeros
-            nf = noise_f[b, kk] if use_f[b] else zeros
             st, i_stop, j_stop = _trial_loop(
-                plant, sensors[b], ctrls[b], dt, substeps[b], xs, xt, q_des[b], qd_des[b], f_des[b], td, tau_vol[b],
+                plant, sensors[b], ctrls[b], dt, substeps[b], xs, xt, q_des[e], qd_des[e], f_des[e], td, tau_vol[e],
                 nq, nqd, nf, u_ff[b], theta_prev[b], max_error[b], lx, lqdd, ltau_cmd, ltau, lforce, lforce_meas,
                 lpressure_cmd, ltheta, lq_meas, lqd_meas, le_meas, led_meas, lyield, work, phi, delay, kbuf)
             out_status[b, kk, 0] = st
             out_status[b, kk, 1] = i_stop
             out_status[b, kk, 2] = j_stop
             if st != OK and st != FORCE_STOP:
-                active[b] = False  # diverged: the caller records it
+                active[b] = False  # diverged: the caller records it, with these inputs
+                out_noise[b, 0] = nq
+                out_noise[b, 1] = nqd
+                out_noise[b, 2] = nrep
+                out_noise[b, 3] = nf
                 break
             n_valid = i_stop + 1 if st != FORCE_STOP else max(i_stop, 1)
-            trial_summary(lx, lqdd, lforce, lforce_meas, ltheta, lyield, q_des[b], qd_des[b], qdd_des[b], f_des[b],
-                          theta_ref[b], gamma_inv[b], plant.arm_dyn, kp[b], lengths[b], m_d[b], c_d[b], s_d[b],
+            trial_summary(lx, lqdd, lforce, lforce_meas, ltheta, lyield, q_des[e], qd_des[e], qdd_des[e], f_des[e],
+                          theta_ref[th[b]], gamma_inv[th[b]], plant.arm_dyn, kp[b], lengths[b], m_d[b], c_d[b], s_d[b],
                           flags[b, 0], flags[b, 1], flags[b, 2], dt, n_valid, i_stop, out_summary[b, kk])
             if st == OK:  # a cut trial teaches nothing
                 learning_step(learn[b], ctrls[b], u_ff[b], ltheta, lq_meas, lqd_meas, le_meas, led_meas, dt, l_p[b],

@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..analysis.metrics import non_increasing, reference_theta
+from ..analysis.metrics import non_increasing, not_increased, reference_theta
 from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParams, n_theta
 from ..control.learning import ZeroPhaseLowPass
 from ..control.stability import check_stability
@@ -24,7 +24,7 @@ from ..models.arm import TwoLinkArm, dynamic_constants
 from ..models.contact import lowpass_coefficient
 from ..models.patient import N_PATIENT_PARAMS, stiffness_multipliers, voluntary_torque
 from ..trajectories import build_trajectory
-from .kernel import FORCE_STOP, N_STATE, OK, STATUS_TEXT, Plant, Sensors, run_trial
+from .kernel import FORCE_STOP, N_STATE, OK, STATUS_TEXT, Plant, Sensors, colored_noise_into, run_trial
 
 
 def _uses_periodic_q_filter(cfg) -> bool:
@@ -128,21 +128,25 @@ def repeating_disturbance(cfg, t) -> np.ndarray:
     return np.asarray(d.repeating_offset)[None, :] + np.asarray(d.repeating_amplitude)[None, :] * np.sin(arg)
 
 
-def nonrepeating_disturbance(cfg, n, dt, rng) -> np.ndarray:
+def nonrepeating_pole(cfg) -> float:
+    """The pole of the non-repeating disturbance's first-order low-pass (-1: white noise)."""
     d = cfg.disturbance
-    std = np.asarray(d.nonrepeating_std)
+    if d.nonrepeating_cutoff is None:
+        return -1.0
+    return math.exp(-2 * math.pi * d.nonrepeating_cutoff * cfg.simulation.dt)
+
+
+def nonrepeating_disturbance(cfg, n, dt, rng) -> np.ndarray:
+    """The trial's non-repeating disturbance torque (n, 2) (N m): white noise from ``rng``,
+    low-passed to ``disturbance.nonrepeating_cutoff`` at unit variance, times the configured
+    standard deviation of each joint (:func:`~rehab_ilc.simulation.kernel.colored_noise_into`,
+    the batch kernel's own)."""
+    std = np.asarray(cfg.disturbance.nonrepeating_std, dtype=float)
     if not np.any(std > 0):
         return np.zeros((n, 2))
     w = rng.standard_normal((n, 2))
-    if d.nonrepeating_cutoff is not None:
-        # first-order low-pass, rescaled to keep the configured standard deviation
-        a = math.exp(-2 * math.pi * d.nonrepeating_cutoff * dt)
-        y = np.empty_like(w)
-        y[0] = w[0]
-        for i in range(1, n):
-            y[i] = a * y[i - 1] + math.sqrt(1 - a * a) * w[i]
-        w = y
-    return w * std[None, :]
+    colored_noise_into(w, nonrepeating_pole(cfg), std[0], std[1])
+    return w
 
 
 @dataclass
@@ -304,10 +308,11 @@ class Member:
         sim = cfg.simulation
         self.dt = dt = sim.dt
         c = cfg.controller
-        key = _setup_keys(cfg)
+        self._key = key = _setup_keys(cfg)
         exercise = _cached("exercise", key("trajectory", "simulation", "controller", "impedance", "disturbance",
                                            "patient"), lambda: _exercise(cfg))
         self.traj, self.q_des, self.qd_des, self.qdd_des, self.f_des, self.tau_rep, self.tau_vol = exercise
+        self.exercise = exercise  # the cached tuple itself: members with equal sections share it
         traj = self.traj
         self.arm = _cached("arm", key("arm"), cfg.arm_model)
         self.report = _cached("stability", key("arm", "trajectory", "controller", "simulation", "actuator", "patient"),
@@ -343,8 +348,8 @@ class Member:
         self.residual_gains = (np.asarray(im.m_d), np.asarray(im.c_d), np.asarray(im.s_d))
         self.u_ff = np.zeros((n, 2))
         self.theta_prev = np.zeros((n, m))  # theta_{-1} = 0
-        self.u_ff_next = np.zeros((n, 2))  # where the learning step writes the next trial's
-        self.theta_next = np.zeros((n, m))
+        # where the learning step writes the next trial's (allocated by the first step that needs it)
+        self.u_ff_next = self.theta_next = None
         self.result = SessionResult(config=cfg, trajectory=traj, stability=self.report, desired_force=self.f_des)
         self.done = False
 
@@ -382,11 +387,17 @@ class Member:
         in its order: ``(q_des, qd_des, qdd_des, f_des, theta_ref, gamma_inv, arm_dyn, kp,
         lengths, m_d, c_d, s_d, has_theta, has_patient, has_pressure, dt)``."""
         cfg = self.cfg
-        theta_ref = self.theta_ref if self.has_theta else np.zeros((self.n, self.m))
-        return (self.q_des, self.qd_des, self.qdd_des, self.f_des, np.ascontiguousarray(theta_ref),
-                np.ascontiguousarray(np.linalg.inv(self.gamma)), self.plant.arm_dyn, _tup(cfg.controller.kp),
-                _tup(cfg.arm.lengths), *(_tup(g) for g in self.residual_gains), self.has_theta,
-                bool(cfg.patient.enabled), cfg.actuator.kind == "pam", self.dt)
+
+        def make():
+            theta_ref = self.theta_ref if self.has_theta else np.zeros((self.n, self.m))
+            return (self.q_des, self.qd_des, self.qdd_des, self.f_des, np.ascontiguousarray(theta_ref),
+                    np.ascontiguousarray(np.linalg.inv(self.gamma)), self.plant.arm_dyn, _tup(cfg.controller.kp),
+                    _tup(cfg.arm.lengths), *(_tup(g) for g in self.residual_gains), self.has_theta,
+                    bool(cfg.patient.enabled), cfg.actuator.kind == "pam", self.dt)
+
+        # shared by members with the same sections (the batch then stores its arrays once)
+        return _cached("summary", self._key("trajectory", "simulation", "controller", "impedance", "disturbance",
+                                            "patient", "arm", "actuator"), make)
 
     def keeps(self, k: int, status: int) -> bool:
         """Whether the result keeps trial ``k``'s full log (as configured, or because it diverged)."""
@@ -427,8 +438,8 @@ class Member:
         metrics = {"k": k, "rms_error": pair(S.S_RMS_E), "max_error": pair(S.S_MAX_E),
                    "rms_velocity_error": pair(S.S_RMS_ED), "energy": float(summary[S.S_ENERGY])}
         # W_k <= W_{k-1}: the property the convergence proof (eq. 13) asserts
-        metrics["energy_non_increasing"] = bool(
-            not result.iterations or non_increasing([result.iterations[-1]["energy"], metrics["energy"]]))
+        metrics["energy_non_increasing"] = (not result.iterations
+                                            or not_increased(result.iterations[-1]["energy"], metrics["energy"]))
         if cut:
             metrics["cut_at"] = float(traj.t[i_stop])
         if cfg.patient.enabled:
@@ -464,7 +475,7 @@ class Member:
             log.theta = np.zeros((self.n, 0))
         if self.keeps(k, status):
             self.result.trials.append(log if owned else log.copy())
-        summary = np.empty(N_SUMMARY)
+        summary = np.full(N_SUMMARY, np.nan)  # a diverged trial has no metrics (and no yield event)
         if status in (OK, FORCE_STOP):
             trial_summary(log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded,
                           *self.summary_constants,
@@ -491,6 +502,8 @@ class Member:
                     q_psi, qd_psi = log.q_meas, log.qd_meas
                 theta_update_between_trials(self.ctrl, q_psi, qd_psi, log.ed_meas, log.theta, shift, raw)
         if learn:
+            if self.u_ff_next is None:
+                self.u_ff_next, self.theta_next = np.empty_like(self.u_ff), np.empty_like(self.theta_prev)
             nxt = self.u_ff_next if learn == LEARN_PID_ILC else self.theta_next
             if edges == QF_NONE:
                 nxt[:] = raw
