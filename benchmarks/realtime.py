@@ -8,8 +8,9 @@
 2. the anchor: the loop's own deadline scheduler (the same sleep-then-spin wait) with no work
    at all for ``--baseline`` s, while the rig runs: what this machine gives any 1 kHz loop;
 3. ``rehab-ilc rig run --preset impedance`` for ``--seconds`` s of trials (1 s trial, 1 s
-   rest), in this process on the other CPU, and reports cycle compute time (read ->
-   supervisor -> law -> write) p50/p99/max in microseconds, period jitter (how late each
+   rest), in this process on the other CPU, and reports cycle compute time (from the read
+   that brought the cycle's sample: read -> supervisor -> law -> write; the wait for a rig
+   sample that came late is reported apart) p50/p99/max in microseconds, period jitter (how late each
    cycle started), missed deadlines (a command out after the next deadline) and the link
    (sensor packets the rig numbered vs received; commands sent vs accepted by the rig).
 
@@ -120,7 +121,8 @@ def main(argv=None):
             "date": time.strftime("%Y-%m-%d"), "machine": f"{os.cpu_count()} cores", "period_ms": cfg.simulation.dt * 1e3,
             "seconds": wall, "trials_completed": len(result.iterations), "supervisor": rt["supervisor"],
             "stop_reason": rt["stop_reason"], "cycles": rt["cycles"],
-            "compute_us": rt.get("compute_us"), "cpu_us": rt.get("cpu_us"), "jitter_us": rt.get("jitter_us"),
+            "compute_us": rt.get("compute_us"), "cpu_us": rt.get("cpu_us"), "device_wait_us": rt.get("device_wait_us"),
+            "jitter_us": rt.get("jitter_us"),
             "missed_deadlines": rt.get("missed_deadlines"), "missed_fraction": rt.get("missed_fraction"),
             "skipped_samples": rt.get("skipped_samples"), "link": rt.get("link"),
             "pauses_over_20ms": int(np.sum(gaps > 0.02)),
@@ -141,6 +143,9 @@ def main(argv=None):
         print(f"  cycle compute p50 {c.get('p50', float('nan')):.1f} us, p99 {c.get('p99', float('nan')):.1f} us, "
               f"max {c.get('max', float('nan')):.0f} us (wall); in CPU time p50 {res['cpu_us']['p50']:.1f}, "
               f"p99 {res['cpu_us']['p99']:.1f} us")
+        w = res["device_wait_us"] or {}
+        print(f"  waiting for the rig's late samples (not in compute): p50 {w.get('p50', float('nan')):.1f} us, "
+              f"p99 {w.get('p99', float('nan')):.1f} us")
         print(f"  jitter p99 {j.get('p99', float('nan')):.0f} us; missed deadlines {res['missed_deadlines']} "
               f"({100 * (res['missed_fraction'] or 0):.2f} %); pauses over 20 ms {res['pauses_over_20ms']}")
         print(f"  empty loop on this machine: missed {b['missed']} of {b['cycles']} ({100 * b['missed_fraction']:.2f} %),"

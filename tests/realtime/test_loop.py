@@ -114,3 +114,21 @@ def test_realtime_refuses_periods_outside_1_to_5_ms():
     with pytest.raises(RealtimeError, match=r"simulation.dt: .*1 to 5 ms"):
         check_realtime_config(load_config(preset="paper"))
     check_realtime_config(load_config(preset="impedance", overrides=["simulation.dt=0.005"]))
+
+
+def test_quintic_meets_its_end_conditions_and_is_consistent():
+    """The hold law's moves (homing, run-up): position, velocity and acceleration at both ends
+    as asked, held outside [0, T], and the velocity the derivative of the position."""
+    from rehab_ilc.realtime.loop import quintic
+
+    p0, v0, a0, p1, v1, a1, T = [0.2, -0.4], [0.0, 1.0], [0.5, 0.0], [1.0, 0.3], [-0.7, 0.0], [0.0, 2.0], 0.6
+    ref = quintic(p0, v0, a0, p1, v1, a1, T)
+    np.testing.assert_allclose(ref(0.0), [p0, v0, a0], atol=1e-12)
+    np.testing.assert_allclose(ref(T), [p1, v1, a1], atol=1e-12)
+    np.testing.assert_allclose(ref(-1.0), [p0, v0, a0], atol=1e-12)
+    np.testing.assert_allclose(ref(T + 1.0), [p1, v1, a1], atol=1e-12)
+    h, t = 1e-6, 0.37
+    pos = lambda s: ref(s)[0].copy()
+    vel = lambda s: ref(s)[1].copy()
+    np.testing.assert_allclose((pos(t + h) - pos(t - h)) / (2 * h), vel(t), rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose((vel(t + h) - vel(t - h)) / (2 * h), ref(t)[2], rtol=1e-6, atol=1e-6)

@@ -135,7 +135,9 @@ class SimulatedArm:
 
     def __init__(self, cfg, mem, qdd0: float = 0.0):
         from ..simulation.kernel import N_STATE
+        from . import _kernels
 
+        self._kernels = _kernels  # imported once here, not in every period (and not with this module)
         self.cfg, self.mem = cfg, mem
         self.plant = mem.plant          # the trial's (the patient changes from trial to trial)
         self.pam = cfg.actuator.kind == "pam"
@@ -152,22 +154,19 @@ class SimulatedArm:
 
     def sense(self, first: bool, nq0, nq1, nqd0, nqd1, nf0, nf1) -> None:
         """The sensors at the present state, with this sample's noise, into ``meas``."""
-        from ._kernels import plant_sense
-
-        plant_sense(self.plant, self.mem.sensors, self.x, first, nq0, nq1, nqd0, nqd1, nf0, nf1, self.force,
+        self._kernels.plant_sense(self.plant, self.mem.sensors, self.x, first, nq0, nq1, nqd0, nqd1, nf0, nf1, self.force,
                     self.f_filt, self.meas)
 
     def step(self, i: int, cmd, td, vol, brakes_on: bool | None) -> None:
         """One period with ``cmd`` held (valve pressures through their dead time, slot ``i`` of
         the ring, or torques), disturbance ``td`` and voluntary torque ``vol`` (2 each); then the
         brakes hold the arm if ``brakes_on`` (None: no brakes, the arm runs free)."""
-        from ._kernels import plant_period, valves_period
-
+        k = self._kernels
         if self.pam:
-            valves_period(self.plant, i, cmd, self.delay, self.u)
+            k.valves_period(self.plant, i, cmd, self.delay, self.u)
         else:
             self.u[:] = cmd
-        plant_period(self.plant, self.mem.dt, self.cfg.simulation.substeps, self.x, self.xt, self.kbuf, self.u,
+        k.plant_period(self.plant, self.mem.dt, self.cfg.simulation.substeps, self.x, self.xt, self.kbuf, self.u,
                      float(td[0]), float(td[1]), float(vol[0]), float(vol[1]), self.force, self.qdd)
         if brakes_on is not None:
             self.brakes.apply(self.x, self.qdd, brakes_on)

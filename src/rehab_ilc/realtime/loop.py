@@ -29,6 +29,8 @@ import time
 
 import numpy as np
 
+from ..simulation.kernel import W_FM, W_PCMD, W_QDM, W_QM, W_TAU
+from ._kernels import hold_period
 from .clock import wait_until
 from .device import Command, M_PRESSURE, M_TORQUE, M_VENT
 from .recording import FIELD, PHASES, Recorder
@@ -56,12 +58,17 @@ def quintic(p0, v0, a0, p1, v1, a1, T: float):
     rhs = np.stack([p1 - p0 - v0 * T - 0.5 * a0 * T**2, v1 - v0 - a0 * T, a1 - a0])
     c3, c4, c5 = np.linalg.solve(A, rhs)
     out = np.zeros((3, 2))
+    # plain floats per joint, Horner: called every cycle of a hold, where a dozen numpy
+    # operations on 2-vectors would cost more than the control law
+    coef = [tuple(float(v[j]) for v in (p0, v0, 0.5 * a0, c3, c4, c5)) for j in range(2)]
 
     def ref(t):
         t = min(max(t, 0.0), T)
-        out[0] = p0 + v0 * t + 0.5 * a0 * t**2 + c3 * t**3 + c4 * t**4 + c5 * t**5
-        out[1] = v0 + a0 * t + 3 * c3 * t**2 + 4 * c4 * t**3 + 5 * c5 * t**4
-        out[2] = a0 + 6 * c3 * t + 12 * c4 * t**2 + 20 * c5 * t**3
+        for j in range(2):
+            e0, e1, e2, e3, e4, e5 = coef[j]
+            out[0, j] = e0 + t * (e1 + t * (e2 + t * (e3 + t * (e4 + t * e5))))
+            out[1, j] = e1 + t * (2.0 * e2 + t * (3.0 * e3 + t * (4.0 * e4 + t * 5.0 * e5)))
+            out[2, j] = 2.0 * e2 + t * (6.0 * e3 + t * (12.0 * e4 + t * 20.0 * e5))
         return out
 
     return ref
@@ -127,7 +134,7 @@ class RealtimeSession:
         self.t0 = None
         self.hold_target = None
         self.truth_seen = False
-        self.timing = {"compute_us": [], "cpu_us": [], "lateness_us": [], "missed": 0, "skipped": 0, "late": 0}
+        self.timing = {"compute_us": [], "device_wait_us": [], "cpu_us": [], "lateness_us": [], "missed": 0, "skipped": 0, "late": 0}
         self.learning_ms: list[float] = []
         self.last_meas = None
 
@@ -177,17 +184,12 @@ class RealtimeSession:
         self.t0 = time.perf_counter() + self.dt
 
     def _set_measurement(self, meas) -> None:
-        from ..simulation.kernel import W_FM, W_QDM, W_QM
-
         w = self.work
         w[W_QM:W_QM + 2] = meas.q
         w[W_QDM:W_QDM + 2] = meas.qd
         w[W_FM:W_FM + 2] = meas.force if self.cfg.patient.enabled else 0.0
 
     def _hold_command(self, ref, trial=0, sample=0) -> Command:
-        from ..simulation.kernel import W_PCMD, W_TAU
-        from ._kernels import hold_period
-
         hold_period(self.mem.plant, self.hold_kp, self.hold_kd, self.hold_ki, self.dt, ref, self.hold_integ, self.work)
         if self.pam:
             return Command(M_PRESSURE, self.work[W_PCMD:W_PCMD + 4].copy(), trial, sample)
@@ -217,11 +219,13 @@ class RealtimeSession:
         if self.realtime and lateness > self.dt and self.cfg.realtime.late_policy == "skip":
             skipped = int(lateness // self.dt)
             sample += skipped
+        t_read = start
         meas = self.device.read()
         if self.realtime and meas is not None and self.last_meas is not None and meas.seq == self.last_meas.seq:
             # the device's sample is late: wait for it up to half a period before calling it stale
             wait_until = deadline + 0.5 * self.dt
             while meas.seq == self.last_meas.seq and time.perf_counter() < wait_until:
+                t_read, cpu_start = time.perf_counter(), time.thread_time()
                 meas = self.device.read()
         sup = self.supervisor
         ok = sup.check_measurement(self.cycle, trial, sample, meas)
@@ -235,9 +239,14 @@ class RealtimeSession:
             cmd = self._stopped_command(meas)
         self.device.write(cmd)
         end = time.perf_counter() if self.realtime else deadline
-        compute = end - start
+        # compute: from the read that brought this cycle's sample to the command sent (read ->
+        # supervisor -> law -> write); the wait for a device's late sample before it is not
+        # the controller's work and is counted apart
+        compute = end - t_read if self.realtime else 0.0
+        device_wait = t_read - start if self.realtime else 0.0
         if self.realtime:
             self.timing["compute_us"].append(compute * 1e6)
+            self.timing["device_wait_us"].append(device_wait * 1e6)
             self.timing["cpu_us"].append((time.thread_time() - cpu_start) * 1e6)
             self.timing["lateness_us"].append(lateness * 1e6)
             if lateness > 0.5 * self.dt:
@@ -263,6 +272,7 @@ class RealtimeSession:
             r[FIELD["cmd1"]:FIELD["cmd4"] + 1] = cmd.values
             r[FIELD["supervisor"]] = SUPERVISOR_CODES[sup.state]
             r[FIELD["skipped"]] = skipped
+            r[FIELD["device_wait_us"]] = device_wait * 1e6
         self.cycle += 1 + skipped
         self.timing["skipped"] += skipped
         return meas, skipped
@@ -459,6 +469,7 @@ class RealtimeSession:
         t = self.timing
         comp = np.asarray(t["compute_us"])
         cpu = np.asarray(t["cpu_us"])
+        wait = np.asarray(t["device_wait_us"])
         late = np.asarray(t["lateness_us"])
         out = {
             "period_s": self.dt, "cycles": self.cycle, "realtime": self.realtime,
@@ -475,6 +486,9 @@ class RealtimeSession:
                 # time the machine took the CPU away in the middle of it
                 "cpu_us": {"p50": float(np.percentile(cpu, 50)), "p99": float(np.percentile(cpu, 99)),
                            "max": float(cpu.max())},
+                # the wait for a device's sample that came late (before the cycle's compute)
+                "device_wait_us": {"p50": float(np.percentile(wait, 50)), "p99": float(np.percentile(wait, 99)),
+                                   "max": float(wait.max())},
                 "jitter_us": {"std": float(late.std()), "p99": float(np.percentile(late, 99)), "max": float(late.max())},
                 "late_cycles": t["late"], "missed_deadlines": t["missed"], "skipped_samples": t["skipped"],
                 "missed_fraction": t["missed"] / max(1, comp.size),

@@ -24,7 +24,7 @@ import numpy as np
 
 CYCLE_FIELDS = ("cycle", "phase", "trial", "sample", "deadline", "lateness_us", "compute_us", "seq",
                 "q1", "q2", "qd1", "qd2", "p1", "p2", "p3", "p4", "f_x", "f_y",
-                "cmd_mode", "cmd1", "cmd2", "cmd3", "cmd4", "supervisor", "flags", "skipped")
+                "cmd_mode", "cmd1", "cmd2", "cmd3", "cmd4", "supervisor", "flags", "skipped", "device_wait_us")
 N_FIELDS = len(CYCLE_FIELDS)
 FIELD = {name: i for i, name in enumerate(CYCLE_FIELDS)}
 FLUSH_CYCLES = 50
