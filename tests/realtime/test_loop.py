@@ -13,7 +13,7 @@ from rehab_ilc.realtime.loop import RealtimeError, RealtimeSession, check_realti
 from rehab_ilc.realtime.recording import FIELD, load_cycles, recover
 from rehab_ilc.simulation.session import simulate
 
-FAST = ["simulation.iterations=3", "realtime.rest=0.005", "realtime.run_up=0"]
+FAST = ["simulation.iterations=3", "realtime.rest=0.005", "realtime.run_up=0", "realtime.run_down=0"]
 
 
 def run(cfg, device=None, **kw):
@@ -113,7 +113,12 @@ def test_what_was_recorded_reopens_after_a_crash(tmp_path):
 def test_realtime_refuses_periods_outside_1_to_5_ms():
     with pytest.raises(RealtimeError, match=r"simulation.dt: .*1 to 5 ms"):
         check_realtime_config(load_config(preset="paper"))
-    check_realtime_config(load_config(preset="impedance", overrides=["simulation.dt=0.005"]))
+    five_ms = ["simulation.dt=0.005"]
+    # at 5 ms the default hold gains (set for 1 ms) are more than the sampled loop carries
+    with pytest.raises(RealtimeError, match="realtime.hold_kp"):
+        check_realtime_config(load_config(preset="impedance", overrides=five_ms))
+    check_realtime_config(load_config(preset="impedance", overrides=five_ms + [
+        "realtime.hold_kp=[200,200]", "realtime.hold_kd=[10,10]", "realtime.hold_ki=[100,100]"]))
 
 
 def test_quintic_meets_its_end_conditions_and_is_consistent():
@@ -132,3 +137,24 @@ def test_quintic_meets_its_end_conditions_and_is_consistent():
     vel = lambda s: ref(s)[1].copy()
     np.testing.assert_allclose((pos(t + h) - pos(t - h)) / (2 * h), vel(t), rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose((vel(t + h) - vel(t - h)) / (2 * h), ref(t)[2], rtol=1e-6, atol=1e-6)
+
+
+def test_rest_phases_must_fit_the_rest():
+    from rehab_ilc.io.config import ConfigError
+
+    with pytest.raises(ConfigError, match="realtime.run_down"):
+        load_config(preset="impedance", overrides=["realtime.rest=0.5", "realtime.run_up=0.4"])
+
+
+def test_hold_gains_the_valves_cannot_carry_are_refused():
+    """The default hold gains are far beyond what a loop with the PAM preset's 30 ms dead time
+    carries; the preset's own pass; the error names the fields."""
+    from rehab_ilc.control.stability import hold_radius
+
+    pam = load_config(preset="impedance-pam")
+    check_realtime_config(pam)
+    assert hold_radius(pam, pam.arm_model())[0] < 1.0
+    with pytest.raises(RealtimeError, match=r"realtime.hold_kp / hold_kd / hold_ki.*30 ms dead time"):
+        check_realtime_config(load_config(preset="impedance-pam", overrides=[
+            "realtime.hold_kp=[300,300]", "realtime.hold_kd=[25,25]", "realtime.hold_ki=[200,200]"]))
+    check_realtime_config(load_config(preset="impedance"))  # the defaults, on torque actuators

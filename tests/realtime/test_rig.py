@@ -23,7 +23,7 @@ from rehab_ilc.realtime.loop import RealtimeSession
 
 # wide supervisor limits: a pause of this shared machine mid-trial (tens of ms happen) can swing
 # the arm past the defaults; these tests are about the link, the faults and what is saved
-SESSION = ["simulation.iterations=3", "realtime.rest=0.4", "realtime.run_up=0.4", "realtime.home_time=0.3",
+SESSION = ["simulation.iterations=3", "realtime.rest=0.4", "realtime.run_up=0.4", "realtime.run_down=0", "realtime.home_time=0.3",
            "safety.stale_cycles=300", "safety.max_contact_force=100", "safety.max_velocity=40",
            "safety.joint_min=[-6,-6]", "safety.joint_max=[6,6]"]
 

@@ -118,14 +118,36 @@ def derivative_gain_series(ctrl_cfg, trajectory) -> np.ndarray:
 
 def _driven_inertia(cfg, arm, trajectory, idx) -> np.ndarray:
     """M(q_d(t_i)) for the sampled indices, plus the patient's limb when there is one."""
+    return _driven_inertia_at(cfg, arm, trajectory.q[idx])
+
+
+def _driven_inertia_at(cfg, arm, postures) -> np.ndarray:
+    """M(q) at each posture (P, 2), plus the patient's limb when there is one: (P, 2, 2)."""
     from ..models.arm import TwoLinkArm
 
-    Ms = np.array([arm.mass_matrix(trajectory.q[i]) for i in idx])
+    Ms = np.array([arm.mass_matrix(q) for q in postures])
     if cfg.patient.enabled:
         p = cfg.patient
         limb = TwoLinkArm(masses=p.masses, lengths=cfg.arm.lengths, com=p.com, inertias=p.inertias, gravity=0.0)
-        Ms = Ms + np.array([limb.mass_matrix(trajectory.q[i]) for i in idx])
+        Ms = Ms + np.array([limb.mass_matrix(q) for q in postures])
     return Ms
+
+
+def hold_radius(cfg, arm, postures=25) -> tuple[float, float]:
+    """The sampled-loop spectral radius of the real-time loop's hold law (``realtime.hold_kp``,
+    ``hold_kd``, ``hold_ki``: PID around the inverse dynamics, through the valves' lag as the
+    lead compensation leaves it and their dead time) at the worst posture within the safety
+    joint limits (M depends on the elbow angle only): ``(radius, elbow angle)``; stable below 1."""
+    rt, sf, a, dt = cfg.realtime, cfg.safety, cfg.actuator, cfg.simulation.dt
+    pam = a.kind == "pam"
+    lag = (a.compensation_filter if a.lag_compensation else a.lag) if pam else 0.0
+    dead = int(round(a.dead_time / dt)) if pam else 0
+    elbow = np.linspace(sf.joint_min[1], sf.joint_max[1], postures)
+    Ms = _driven_inertia_at(cfg, arm, np.stack([np.zeros_like(elbow), elbow], axis=1))
+    gains = [_max_gen_eigs(np.broadcast_to(np.diag(g), Ms.shape), Ms) for g in (rt.hold_kp, rt.hold_kd, rt.hold_ki)]
+    radii = [sampled_pid_radius(lp, ld, li, 1.0, dt, lag, dead) for lp, ld, li in zip(*gains)]
+    i = int(np.argmax(radii))
+    return float(radii[i]), float(elbow[i])
 
 
 def _max_gen_eigs(K, M) -> np.ndarray:

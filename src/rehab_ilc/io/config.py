@@ -293,6 +293,9 @@ class RealtimeConfig(_Section):
     # velocity and acceleration (a trial that starts moving, like the paper's sinusoid, then starts
     # as in the simulation); 0: trials start from rest
     run_up: NonNeg = 0.6
+    # the first part of the rest: a run-down from the state a trial ended in (the paper's
+    # exercise ends moving) to the start posture at rest; 0: the hold stops the arm at once
+    run_down: NonNeg = 0.3
     home_time: Pos = 2.0          # staged start: from the measured posture to the start posture
     # the hold law of rest, homing and run-up (hold_period): inverse-dynamics feedforward plus PID
     hold_kp: PosPair = [300.0, 300.0]     # N m/rad
@@ -307,6 +310,9 @@ class RealtimeConfig(_Section):
     def _check_run_up(self):
         if self.run_up > self.rest:
             raise ValueError(f"realtime.run_up: must not exceed realtime.rest = {self.rest:g} s, got {self.run_up:g}")
+        if self.run_down + self.run_up > self.rest + 1e-12:
+            raise ValueError(f"realtime.run_down: run_down + run_up must not exceed realtime.rest = {self.rest:g} s, "
+                             f"so at most {self.rest - self.run_up:g} s, got {self.run_down:g}")
         return self
 
 

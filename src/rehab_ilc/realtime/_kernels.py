@@ -8,7 +8,7 @@ from .._jit import kernel
 from ..simulation.kernel import (W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU,
                                  _rk4_step, controller_cycle, plant_derivative, sense, valves_apply)
 from ..control.laws import N_CONTROLLER_STATE
-from ..models.actuator import PAM, pam_command_into
+from ..models.actuator import PAM, lead_compensate, pam_command_into
 from ..models.arm import inverse_dynamics_series
 
 
@@ -55,14 +55,18 @@ def valves_period(plant, i, p_cmd, delay, u):
 
 
 @kernel
-def hold_period(plant, kp, kd, ki, dt, ref, integ, work):
+def hold_period(plant, kp, kd, ki, dt, ref, integ, lead, first, work):
     """The hold law of the rest, the homing and the run-up into a trial (and of a protective
     stop "hold"): the arm's inverse dynamics along the reference, ``ref`` (3, 2) = (q*, q*', q*''),
     plus PID on the measured error, ``tau = M q*'' + C q*' + G(q*) + K_P e + K_D e' + K_I int e``,
     ``e = q* - q_m``; ``integ`` (2,) the integral, advanced here. For muscles, valve commands by
-    the inverse of eq. 3 (no lead: nothing fast here). The model feedforward keeps the run-up's
-    tracking error small and the integral removes what the model does not know (the patient's
-    weight and stiffness), so every trial starts from the same state."""
+    the inverse of eq. 3 (into W_PDES) through the same lead compensation of the valves' lag as
+    the trial's law (state ``lead`` (4,), started at the desired pressures when ``first``):
+    without it the lag and the dead time leave a hold no stable gains worth having
+    (``check_realtime_config`` checks the hold gains as the session check does the law's).
+    The model feedforward keeps the run-up's tracking error small and the integral removes
+    what the model does not know (the patient's weight and stiffness), so every trial starts
+    from the same state."""
     q_m = work[W_QM:W_QM + 2]
     qd_m = work[W_QDM:W_QDM + 2]
     tau = work[W_TAU:W_TAU + 2]
@@ -72,4 +76,5 @@ def hold_period(plant, kp, kd, ki, dt, ref, integ, work):
         integ[j] += e * dt
         tau[j] += kp[j] * e + kd[j] * (ref[1, j] - qd_m[j]) + ki[j] * integ[j]
     if plant.actuator == PAM:
-        pam_command_into(plant.pam, plant.tl_gain, tau, q_m, work[W_PCMD:W_PCMD + 4])
+        pam_command_into(plant.pam, plant.tl_gain, tau, q_m, work[W_PDES:W_PDES + 4])
+        lead_compensate(plant.pam, work[W_PDES:W_PDES + 4], lead, first, work[W_PCMD:W_PCMD + 4])

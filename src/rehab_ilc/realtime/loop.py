@@ -44,10 +44,23 @@ class RealtimeError(ValueError):
 
 
 def check_realtime_config(cfg) -> None:
+    """What the loop needs beyond the session's own checks: a control period of 1-5 ms, and
+    hold gains that the sampled loop (with the valves' lag and dead time) can carry."""
+    from ..control.stability import hold_radius
+
     dt = cfg.simulation.dt
     if not (1e-3 - 1e-12 <= dt <= 5e-3 + 1e-12):
         raise RealtimeError(f"simulation.dt: the real-time loop runs at a control period of 1 to 5 ms "
                             f"(0.001 .. 0.005 s), got {dt:g}")
+    radius, elbow = hold_radius(cfg, cfg.arm_model())
+    if radius >= 1.0:
+        a = cfg.actuator
+        through = (f" through muscles with a {a.dead_time * 1e3:g} ms dead time" if a.kind == "pam" else "")
+        raise RealtimeError(
+            f"realtime.hold_kp / hold_kd / hold_ki: the hold law of rests, homing and run-ups, sampled at "
+            f"{dt:g} s{through}, cannot carry gains {list(cfg.realtime.hold_kp)} / {list(cfg.realtime.hold_kd)} / "
+            f"{list(cfg.realtime.hold_ki)} at an elbow angle of {elbow:.3g} rad (spectral radius {radius:.4f} >= 1); "
+            f"lower them (the trial's controller.kp / kd are a safe start)")
 
 
 def quintic(p0, v0, a0, p1, v1, a1, T: float):
@@ -122,6 +135,8 @@ class RealtimeSession:
         rt = cfg.realtime
         self.hold_kp, self.hold_kd, self.hold_ki = (np.asarray(g, float) for g in (rt.hold_kp, rt.hold_kd, rt.hold_ki))
         self.hold_integ = np.zeros(2)
+        self.hold_lead = np.zeros(4)  # the hold law's lead compensation of the valves (muscles)
+        self.hold_first = True        # the next hold cycle starts a hold (after a trial, at homing, at a stop)
         self.q_start = self.mem.q_des[0].copy()
         self.start_ref = np.zeros((3, 2))
         self.start_ref[0] = self.q_start
@@ -147,7 +162,8 @@ class RealtimeSession:
 
         mem = Member(self.cfg)
         work = self.work.copy()
-        hold_period(mem.plant, self.hold_kp, self.hold_kd, self.hold_ki, self.dt, self.start_ref, np.zeros(2), work)
+        hold_period(mem.plant, self.hold_kp, self.hold_kd, self.hold_ki, self.dt, self.start_ref, np.zeros(2),
+                    np.zeros(4), True, work)
         log = TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
         controller_period(mem.ctrl, mem.plant, self.dt, 0, mem.q_des, mem.qd_des, mem.f_des, mem.u_ff,
                           mem.theta_prev, log.theta, self.phi.copy(), work)
@@ -190,7 +206,9 @@ class RealtimeSession:
         w[W_FM:W_FM + 2] = meas.force if self.cfg.patient.enabled else 0.0
 
     def _hold_command(self, ref, trial=0, sample=0) -> Command:
-        hold_period(self.mem.plant, self.hold_kp, self.hold_kd, self.hold_ki, self.dt, ref, self.hold_integ, self.work)
+        hold_period(self.mem.plant, self.hold_kp, self.hold_kd, self.hold_ki, self.dt, ref, self.hold_integ,
+                    self.hold_lead, self.hold_first, self.work)
+        self.hold_first = False
         if self.pam:
             return Command(M_PRESSURE, self.work[W_PCMD:W_PCMD + 4].copy(), trial, sample)
         return Command(M_TORQUE, np.concatenate([self.work[W_TAU:W_TAU + 2], self.zero2]), trial, sample)
@@ -301,14 +319,23 @@ class RealtimeSession:
         q_from = meas.q.copy() if meas is not None else self.q_start.copy()
         return quintic(q_from, 0.0, 0.0, self.q_start, 0.0, 0.0, self.cfg.realtime.home_time)
 
-    def _rest_targets(self):
-        """Held at the start posture, then (realtime.run_up) the run-up into the trial's initial state."""
-        hold_for = self.cfg.realtime.rest - self.cfg.realtime.run_up
+    def _rest_targets(self, meas=None):
+        """Back to the start posture, held there, then (realtime.run_up) the run-up into the
+        trial's initial state. From ``meas`` (the state a trial ended in: the paper's exercise
+        ends moving) the first ``realtime.run_down`` s of the rest are a quintic from that
+        position and velocity to the start posture at rest, so the hold does not stop the arm
+        (and the patient's limb) with a step in its reference."""
+        rt = self.cfg.realtime
+        hold_for = rt.rest - rt.run_up
+        run_down = (quintic(meas.q.copy(), meas.qd.copy(), 0.0, self.q_start, 0.0, 0.0, rt.run_down)
+                    if meas is not None and rt.run_down > 0 else None)
 
         def target(t):
-            if self.run_up is None or t < hold_for:
-                return self.start_ref
-            return self.run_up(t - hold_for)
+            if self.run_up is not None and t >= hold_for:
+                return self.run_up(t - hold_for)
+            if run_down is not None:
+                return run_down(t)
+            return self.start_ref
 
         return target
 
@@ -326,6 +353,7 @@ class RealtimeSession:
         w[W_LEAD:W_LEAD + 4] = 0.0
         self.phi[:] = 0.0
         self.device.start_trial(k)
+        self.hold_first = True  # a hold after this trial (rest, or a stop) starts afresh
         theta = log.theta
         i = 0
         last = -1
@@ -440,7 +468,7 @@ class RealtimeSession:
                     if self.progress:
                         self.progress(k, metrics)
 
-                self._hold_phase("rest", rt.rest, self._rest_targets(), trial=k, work=learn)
+                self._hold_phase("rest", rt.rest, self._rest_targets(self.last_meas), trial=k, work=learn)
                 if len(result.iterations) < k:  # the rest was cut by a stop before the learning ran
                     learn(None)
                 k += 1
