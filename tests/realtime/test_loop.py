@@ -158,3 +158,50 @@ def test_hold_gains_the_valves_cannot_carry_are_refused():
         check_realtime_config(load_config(preset="impedance-pam", overrides=[
             "realtime.hold_kp=[300,300]", "realtime.hold_kd=[25,25]", "realtime.hold_ki=[200,200]"]))
     check_realtime_config(load_config(preset="impedance"))  # the defaults, on torque actuators
+
+
+class StallDevice(SimulatedDevice):
+    """Its ``at``-th read takes ``stall`` s: the controller's cycles fall behind (a pause)."""
+
+    def __init__(self, cfg, at, stall):
+        super().__init__(cfg)
+        self.at, self.stall, self.reads = at, stall, 0
+
+    def read(self):
+        import time
+
+        if self.reads == self.at:
+            time.sleep(self.stall)
+        self.reads += 1
+        return super().read()
+
+
+def test_a_trial_that_could_not_run_on_time_is_not_learned_from(tmp_path):
+    """A 150 ms stall in trial 2 skips ~150 samples (> realtime.max_late_samples): the trial is
+    recorded with its metrics, an event says so, and the learning state stays as trial 1 left it.
+    (The limit sits well above what this machine's own pauses cost a trial.)"""
+    cfg = load_config(preset="impedance", overrides=["simulation.iterations=2", "realtime.max_late_samples=120",
+                                                     "safety.max_contact_force=100", "safety.max_velocity=40",
+                                                     "safety.stale_cycles=300"])
+    n = 1001 + 1000
+    session = RealtimeSession(cfg, StallDevice(cfg, n + 500, 0.15), out_dir=tmp_path, home=False)
+    seen = {}
+    original = session.mem.finish_trial
+
+    def finish(k, log, *a, **kw):
+        seen[k] = (kw.get("learn", True), session.mem.theta_prev.copy())
+        out = original(k, log, *a, **kw)
+        seen[k] += (session.mem.theta_prev.copy(),)
+        return out
+
+    session.mem.finish_trial = finish
+    result = session.run()
+    assert len(result.iterations) == 2
+    assert 2 in result.realtime["trials_not_learned"]
+    (event,) = [e for e in result.events if e["event"] == "trial_not_learned" and e["trial"] == 2]
+    assert event["late_samples"] > cfg.realtime.max_late_samples
+    learn, before, after = seen[2]
+    assert not learn
+    np.testing.assert_array_equal(before, after)
+    saved = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "trial_not_learned" and e["trial"] == 2 for e in saved)

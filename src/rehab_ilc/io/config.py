@@ -302,6 +302,11 @@ class RealtimeConfig(_Section):
     hold_kd: NonNegPair = [25.0, 25.0]    # N m s/rad
     hold_ki: NonNegPair = [200.0, 200.0]  # N m/(rad s)
     late_policy: Literal["skip", "run"] = "skip"  # a cycle past its deadline: skip the missed samples, or run late
+    # a trial with more samples than this whose cycles ran late (over half a period) or were
+    # skipped is recorded but not learned from: it was not the repetition the others were.
+    # None: learn from every trial (the default: on a machine that pauses, as the one this was
+    # measured on, nearly every trial has some and learning from none is worse)
+    max_late_samples: Optional[Annotated[int, Field(ge=0)]] = None
     watchdog: Annotated[float, Field(ge=0.002, le=1.0)] = 0.02  # the rig vents after this long without commands
     spin: Annotated[float, Field(ge=0, le=0.005)] = 0.0003      # busy-wait this long before each deadline
     seed: Annotated[int, Field(ge=0)] = 0                        # the rig's sensor noise

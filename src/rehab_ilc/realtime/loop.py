@@ -137,6 +137,8 @@ class RealtimeSession:
         self.hold_integ = np.zeros(2)
         self.hold_lead = np.zeros(4)  # the hold law's lead compensation of the valves (muscles)
         self.hold_first = True        # the next hold cycle starts a hold (after a trial, at homing, at a stop)
+        self.trial_late = 0
+        self.loop_events: list[dict] = []  # the loop's own events (the supervisor keeps its own)
         self.q_start = self.mem.q_des[0].copy()
         self.start_ref = np.zeros((3, 2))
         self.start_ref[0] = self.q_start
@@ -262,6 +264,8 @@ class RealtimeSession:
         # the controller's work and is counted apart
         compute = end - t_read if self.realtime else 0.0
         device_wait = t_read - start if self.realtime else 0.0
+        if phase == "trial":
+            self.trial_late += skipped + (1 if lateness > 0.5 * self.dt else 0)
         if self.realtime:
             self.timing["compute_us"].append(compute * 1e6)
             self.timing["device_wait_us"].append(device_wait * 1e6)
@@ -354,6 +358,7 @@ class RealtimeSession:
         self.phi[:] = 0.0
         self.device.start_trial(k)
         self.hold_first = True  # a hold after this trial (rest, or a stop) starts afresh
+        self.trial_late = 0     # its samples run late or skipped
         theta = log.theta
         i = 0
         last = -1
@@ -448,7 +453,7 @@ class RealtimeSession:
                     if self.recorder is not None:
                         self.recorder.trial(log, None)
                     break
-                pending = {"log": log}
+                pending = {"log": log, "late": self.trial_late}
 
                 def learn(meas, k=k, pending=pending):
                     # the last sample's q'' comes with the first measurement after the trial
@@ -457,7 +462,16 @@ class RealtimeSession:
                         lg.qdd[self.last_sample:] = meas.truth[14:16]
                     _fill_gaps(lg.qdd)  # rows of q'' a late first cycle left: the next one known
                     t0 = time.perf_counter()
-                    metrics = mem.finish_trial(k, lg, OK, mem.n - 1, -1, owned=True)
+                    taught = rt.max_late_samples is None or pending["late"] <= rt.max_late_samples
+                    metrics = mem.finish_trial(k, lg, OK, mem.n - 1, -1, owned=True, learn=taught)
+                    if not taught:
+                        e = {"cycle": self.cycle, "trial": k, "event": "trial_not_learned",
+                             "late_samples": pending["late"],
+                             "detail": f"{pending['late']} samples of the trial ran late or were skipped "
+                                       f"(realtime.max_late_samples = {rt.max_late_samples}): recorded, not learned from"}
+                        self.loop_events.append(e)
+                        if self.recorder is not None:
+                            self.recorder.event(e)
                     gc.collect(0)
                     self.learning_ms.append((time.perf_counter() - t0) * 1e3)
                     if self.recorder is not None:
@@ -486,6 +500,7 @@ class RealtimeSession:
             if gc_was_enabled:
                 gc.enable()
         result.events.extend(self.supervisor.events)
+        result.events.extend(self.loop_events)
         result.realtime = self.report()
         if self.recorder is not None:
             self.recorder.sync()
@@ -505,6 +520,7 @@ class RealtimeSession:
             "supervisor": self.supervisor.state,
             "stop_reason": self.supervisor.reason,
             "learning_ms": [round(v, 3) for v in self.learning_ms],
+            "trials_not_learned": [e["trial"] for e in self.loop_events if e["event"] == "trial_not_learned"],
         }
         if comp.size:
             out.update({

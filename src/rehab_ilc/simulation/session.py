@@ -461,11 +461,13 @@ class Member:
         return i_stop + 1 if status != FORCE_STOP else max(i_stop, 1)
 
     def finish_trial(self, k: int, log: TrialLog, status: int, i_stop: int, j_stop: int,
-                     owned: bool = False) -> dict | None:
+                     owned: bool = False, learn: bool = True) -> dict | None:
         """Metrics, events and the learning step after trial ``k``; None (and ``done``) if it diverged.
 
         The result keeps ``log`` only when ``simulation.keep_trials`` keeps trial ``k`` (or the
         trial diverged): as it is if ``owned``, else a copy (``log`` may view reused buffers).
+        ``learn=False``: metrics only, the next trial runs on what the previous ones taught (the
+        real-time loop's trials that could not run on time).
         """
         from .._kernels_learning import LEARN_PID_ILC, LEARN_THETA, QF_NONE, pid_ilc_update_into, zero_phase_columns
         from ..analysis._kernels_metrics import N_SUMMARY, trial_summary
@@ -482,7 +484,7 @@ class Member:
                           self.valid_samples(status, i_stop), i_stop, summary)
         metrics = self.record(k, status, i_stop, j_stop, summary)
         # learning between trials, from the measured errors only; a cut trial teaches nothing
-        if metrics is None or status == FORCE_STOP:
+        if metrics is None or status == FORCE_STOP or not learn:
             return metrics
         learn, l_p, l_i, l_d, lookahead, shift, edges, b, a, zi = self.learning_constants()
         # learning_step's pieces, called one by one: a session compiles only those it uses
