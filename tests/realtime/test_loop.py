@@ -161,16 +161,21 @@ def test_hold_gains_the_valves_cannot_carry_are_refused():
 
 
 class StallDevice(SimulatedDevice):
-    """Its ``at``-th read takes ``stall`` s: the controller's cycles fall behind (a pause)."""
+    """Its ``at``-th read in trial ``trial`` takes ``stall`` s: the controller's cycles fall
+    behind (a pause)."""
 
-    def __init__(self, cfg, at, stall):
+    def __init__(self, cfg, trial, at, stall):
         super().__init__(cfg)
-        self.at, self.stall, self.reads = at, stall, 0
+        self.trial, self.at, self.stall, self.k, self.reads = trial, at, stall, 0, 0
+
+    def start_trial(self, k):
+        super().start_trial(k)
+        self.k, self.reads = k, 0
 
     def read(self):
         import time
 
-        if self.reads == self.at:
+        if self.k == self.trial and self.reads == self.at:
             time.sleep(self.stall)
         self.reads += 1
         return super().read()
@@ -183,8 +188,7 @@ def test_a_trial_that_could_not_run_on_time_is_not_learned_from(tmp_path):
     cfg = load_config(preset="impedance", overrides=["simulation.iterations=2", "realtime.max_late_samples=120",
                                                      "safety.max_contact_force=100", "safety.max_velocity=40",
                                                      "safety.stale_cycles=300"])
-    n = 1001 + 1000
-    session = RealtimeSession(cfg, StallDevice(cfg, n + 500, 0.15), out_dir=tmp_path, home=False)
+    session = RealtimeSession(cfg, StallDevice(cfg, 2, 500, 0.15), out_dir=tmp_path, home=False)
     seen = {}
     original = session.mem.finish_trial
 
