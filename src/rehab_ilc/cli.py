@@ -252,7 +252,10 @@ def rig_run(
                 line += " , impedance residual {:.3f} / {:.3f} N m".format(*metrics["rms_impedance_residual"])
             console.print(line)
 
-    session = RealtimeSession(cfg, device, out_dir=out, progress=progress)
+    try:
+        session = RealtimeSession(cfg, device, out_dir=out, progress=progress)
+    except ImportError as err:  # realtime.lsl without pylsl
+        _fail(str(err))
     # Ctrl-C is an e-stop: the supervisor vents in the next cycle, and everything is saved
     signal.signal(signal.SIGINT, lambda *_: session.supervisor.request_estop("Ctrl-C"))
     try:

@@ -209,3 +209,47 @@ def test_a_trial_that_could_not_run_on_time_is_not_learned_from(tmp_path):
     np.testing.assert_array_equal(before, after)
     saved = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert any(e["event"] == "trial_not_learned" and e["trial"] == 2 for e in saved)
+
+
+def test_lsl_streams_carry_every_cycle(tmp_path):
+    """With realtime.lsl on, an LSL inlet (as a lab recorder, pulling while the session runs)
+    receives the state and force of every cycle, equal to the cycle log, one period apart."""
+    import threading
+
+    pylsl = pytest.importorskip("pylsl")
+    cfg = load_config(preset="impedance", overrides=["simulation.iterations=1", "realtime.rest=0.005",
+                                                     "realtime.run_up=0", "realtime.run_down=0",
+                                                     "realtime.lsl=true", "realtime.lsl_name=rehab_ilc_test"])
+    session = RealtimeSession(cfg, SimulatedDevice(cfg), realtime=False, home=False, out_dir=tmp_path)
+    got, done = {}, threading.Event()
+
+    def record(kind, inlet):
+        rows, stamps = [], []
+        while not (done.is_set() and len(rows) >= got["expected"]):
+            chunk, ts = inlet.pull_chunk(timeout=0.2)
+            rows += chunk
+            stamps += ts
+        got[kind] = (np.array(rows), np.array(stamps))
+
+    readers = []
+    for kind in ("state", "force"):
+        (info,) = pylsl.resolve_byprop("name", f"rehab_ilc_test_{kind}", timeout=10)
+        inlet = pylsl.StreamInlet(info, max_buflen=60)
+        inlet.open_stream(timeout=10)
+        readers.append(threading.Thread(target=record, args=(kind, inlet), daemon=True))
+    for r in readers:
+        r.start()
+    result = session.run()
+    c = load_cycles(tmp_path / "cycles.bin")
+    got["expected"] = c["cycle"].size
+    done.set()
+    for r in readers:
+        r.join(20)
+    assert result.realtime["lsl"] == {"samples": c["cycle"].size, "failed": 0}
+    state, stamps = got["state"]
+    assert state.shape == (c["cycle"].size, 17)
+    np.testing.assert_array_equal(state[:, 0], c["q1"])
+    np.testing.assert_array_equal(state[:, 9], c["cmd2"])
+    np.testing.assert_array_equal(state[:, 14], c["trial"])
+    np.testing.assert_array_equal(got["force"][0][:, 0], c["f_x"])
+    np.testing.assert_allclose(np.diff(stamps), cfg.simulation.dt, rtol=1e-6)

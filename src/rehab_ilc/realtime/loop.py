@@ -154,6 +154,14 @@ class RealtimeSession:
         self.timing = {"compute_us": [], "device_wait_us": [], "cpu_us": [], "lateness_us": [], "missed": 0, "skipped": 0, "late": 0}
         self.learning_ms: list[float] = []
         self.last_meas = None
+        self.lsl = None
+        self.lsl_report = None
+        if rt.lsl:
+            import os
+
+            from .lsl import LslOutlet
+
+            self.lsl = LslOutlet(rt.lsl_name, self.dt, source_id=f"{rt.lsl_name}-{os.getpid()}")
 
     def warm_up(self) -> None:
         """Load every compiled function the cycles and the rests call, with the types they will
@@ -295,6 +303,8 @@ class RealtimeSession:
             r[FIELD["supervisor"]] = SUPERVISOR_CODES[sup.state]
             r[FIELD["skipped"]] = skipped
             r[FIELD["device_wait_us"]] = device_wait * 1e6
+        if self.lsl is not None:
+            self.lsl.push(deadline - self.t0, meas, cmd, PHASES[phase], trial, sample, SUPERVISOR_CODES[sup.state])
         self.cycle += 1 + skipped
         self.timing["skipped"] += skipped
         return meas, skipped
@@ -438,6 +448,8 @@ class RealtimeSession:
         gc.disable()
         try:
             self._align()
+            if self.lsl is not None:  # the streams' stamps: LSL's clock at t0 plus each deadline
+                self.lsl.clock0 = self.lsl.clock() + ((self.t0 - time.perf_counter()) if self.realtime else 0.0)
             meas = self.device.read()
             if self.home:
                 self.hold_integ[:] = 0.0
@@ -497,6 +509,8 @@ class RealtimeSession:
         finally:
             self.device.safe_state()
             self.device.close()
+            if self.lsl is not None:
+                self.lsl_report = self.lsl.close()
             if gc_was_enabled:
                 gc.enable()
         result.events.extend(self.supervisor.events)
@@ -537,6 +551,8 @@ class RealtimeSession:
                 "late_cycles": t["late"], "missed_deadlines": t["missed"], "skipped_samples": t["skipped"],
                 "missed_fraction": t["missed"] / max(1, comp.size),
             })
+        if self.lsl_report is not None:
+            out["lsl"] = self.lsl_report
         link = getattr(self.device, "link_report", None)
         if link is not None:
             out["link"] = link()
