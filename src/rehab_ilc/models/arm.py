@@ -94,6 +94,22 @@ def rotate(c, s, d, b):
 
 
 @leaf
+def chain_trig(q0, q1):
+    """``(cos q1, sin q1, cos q2, sin q2, cos(q1 + q2), sin(q1 + q2))`` of a 2-link chain's
+    angles (paper's numbering), from libm."""
+    return math.cos(q0), math.sin(q0), math.cos(q1), math.sin(q1), math.cos(q0 + q1), math.sin(q0 + q1)
+
+
+@leaf
+def chain_trig_rotated(t, d0, d1, q0, q1):
+    """:func:`chain_trig` at the angles ``q = q_start + d`` from ``t``, the trig at
+    ``q_start``: both angles rotated by :func:`rotate`, the sum by the addition theorems."""
+    c0, s0 = rotate(t[0], t[1], d0, q0)
+    c1, s1 = rotate(t[2], t[3], d1, q1)
+    return c0, s0, c1, s1, c0 * c1 - s0 * s1, s0 * c1 + c0 * s1
+
+
+@leaf
 def forward_dynamics_trig(d, c0, c1, s1, c01, v0, v1, t0, t1):
     """:func:`forward_dynamics` from ``cos q1, cos q2, sin q2, cos(q1 + q2)`` (in the paper's
     numbering; ``c0, c1, s1, c01`` here) instead of the angles."""
@@ -150,10 +166,12 @@ def inverse_dynamics_series(p, q, qd, qdd, out):
 def chain_kinematics(l1, l2, q0, q1):
     """End point (x, y) of a planar 2-link chain (m) and its Jacobian, as scalars:
     ``(x, y, j00, j01, j10, j11)``."""
-    s1 = math.sin(q0)
-    c1 = math.cos(q0)
-    s12 = math.sin(q0 + q1)
-    c12 = math.cos(q0 + q1)
+    return chain_kinematics_trig(l1, l2, math.cos(q0), math.sin(q0), math.cos(q0 + q1), math.sin(q0 + q1))
+
+
+@leaf
+def chain_kinematics_trig(l1, l2, c1, s1, c12, s12):
+    """:func:`chain_kinematics` from ``cos q1, sin q1, cos(q1 + q2), sin(q1 + q2)``."""
     j00 = -l1 * s1 - l2 * s12
     j01 = -l2 * s12
     j10 = l1 * c1 + l2 * c12

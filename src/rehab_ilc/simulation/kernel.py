@@ -34,7 +34,8 @@ from ..analysis._kernels_metrics import trial_summary
 
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD, control_step
 from ..models.actuator import PAM, A_TLAG, lead_compensate, pam_command_into, pam_torque
-from ..models.arm import L1, L2, chain_kinematics, forward_dynamics, forward_dynamics_trig, rotate
+from ..models.arm import (L1, L2, chain_kinematics_trig, chain_trig, chain_trig_rotated, forward_dynamics,
+                          forward_dynamics_trig)
 from ..models.contact import C_BS, C_KS, cuff_force
 from ..models.patient import patient_torque
 
@@ -77,9 +78,10 @@ Sensors = namedtuple(
 
 
 @leaf
-def _chain_point(p, q0, q1, v0, v1):
-    """End point of a 2-link chain and its velocity, with the Jacobian: (x, y, vx, vy, j00, j01, j10, j11)."""
-    x, y, j00, j01, j10, j11 = chain_kinematics(p[L1], p[L2], q0, q1)
+def _chain_point(p, t, v0, v1):
+    """End point of a 2-link chain and its velocity, with the Jacobian: (x, y, vx, vy, j00, j01,
+    j10, j11); ``t`` the chain's :func:`~rehab_ilc.models.arm.chain_trig`."""
+    x, y, j00, j01, j10, j11 = chain_kinematics_trig(p[L1], p[L2], t[0], t[1], t[4], t[5])
     return x, y, j00 * v0 + j01 * v1, j10 * v0 + j11 * v1, j00, j01, j10, j11
 
 
@@ -99,6 +101,16 @@ def plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, s, force):
         force[0] = 0.0
         force[1] = 0.0
         return
+    ta = chain_trig(x[0], x[1])
+    plant_derivative_trig(plant, x, u, td0, td1, vol0, vol1, k, s, force, ta,
+                          chain_trig(x[4], x[5]) if plant.has_patient else ta)
+
+
+@leaf_inline
+def plant_derivative_trig(plant, x, u, td0, td1, vol0, vol1, k, s, force, ta, th):
+    """:func:`plant_derivative` with the sines and cosines of the arm's (``ta``) and the
+    limb's (``th``) angles given (:func:`~rehab_ilc.models.arm.chain_trig`): RK4 rotates them
+    from stage to stage instead of calling libm a dozen times per stage."""
     if plant.actuator == PAM:
         t0, t1 = pam_torque(plant.pam, plant.tl_gain, x[8], x[9], x[10], x[11], x[0], x[1])
         for c in range(4):
@@ -115,8 +127,8 @@ def plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, s, force):
     k[s, 4] = x[6]
     k[s, 5] = x[7]
     if plant.has_patient:
-        pr0, pr1, vr0, vr1, r00, r01, r10, r11 = _chain_point(plant.arm, x[0], x[1], x[2], x[3])
-        ph0, ph1, vh0, vh1, h00, h01, h10, h11 = _chain_point(plant.limb, x[4], x[5], x[6], x[7])
+        pr0, pr1, vr0, vr1, r00, r01, r10, r11 = _chain_point(plant.arm, ta, x[2], x[3])
+        ph0, ph1, vh0, vh1, h00, h01, h10, h11 = _chain_point(plant.limb, th, x[6], x[7])
         f0, f1 = cuff_force(plant.cuff, pr0, pr1, vr0, vr1, ph0, ph1, vh0, vh1)
         force[0] = f0
         force[1] = f1
@@ -126,13 +138,13 @@ def plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, s, force):
         t1 += r01 * f0 + r11 * f1
         th0 -= h00 * f0 + h10 * f1 + strap
         th1 -= h01 * f0 + h11 * f1
-        k[s, 6], k[s, 7] = forward_dynamics(plant.limb_dyn, x[4], x[5], x[6], x[7], th0, th1)
+        k[s, 6], k[s, 7] = forward_dynamics_trig(plant.limb_dyn, th[0], th[2], th[3], th[4], x[6], x[7], th0, th1)
     else:
         force[0] = 0.0
         force[1] = 0.0
         k[s, 6] = 0.0
         k[s, 7] = 0.0
-    k[s, 2], k[s, 3] = forward_dynamics(plant.arm_dyn, x[0], x[1], x[2], x[3], t0, t1)
+    k[s, 2], k[s, 3] = forward_dynamics_trig(plant.arm_dyn, ta[0], ta[2], ta[3], ta[4], x[2], x[3], t0, t1)
 
 
 @leaf
@@ -140,8 +152,8 @@ def contact_force(plant, x):
     """The cuff force on the robot (N) in state ``x``, as a pair (zero without a patient)."""
     if not plant.has_patient:
         return 0.0, 0.0
-    pr0, pr1, vr0, vr1, _, _, _, _ = _chain_point(plant.arm, x[0], x[1], x[2], x[3])
-    ph0, ph1, vh0, vh1, _, _, _, _ = _chain_point(plant.limb, x[4], x[5], x[6], x[7])
+    pr0, pr1, vr0, vr1, _, _, _, _ = _chain_point(plant.arm, chain_trig(x[0], x[1]), x[2], x[3])
+    ph0, ph1, vh0, vh1, _, _, _, _ = _chain_point(plant.limb, chain_trig(x[4], x[5]), x[6], x[7])
     return cuff_force(plant.cuff, pr0, pr1, vr0, vr1, ph0, ph1, vh0, vh1)
 
 
@@ -155,15 +167,21 @@ def _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force):
         _rk4_arm(plant.arm_dyn, x, u[0] - td0, u[1] - td1, h, k)
         return
     na = N_STATE
+    ta0 = chain_trig(x[0], x[1])
+    th0 = chain_trig(x[4], x[5]) if plant.has_patient else ta0
     for s in range(4):
         if s == 0:
             for c in range(na):
                 xt[c] = x[c]
+            ta, th = ta0, th0
         else:
             w = 0.5 * h if s < 3 else h
             for c in range(na):
                 xt[c] = x[c] + w * k[s - 1, c]
-        plant_derivative(plant, xt, u, td0, td1, vol0, vol1, k, s, force)
+            # the stage's angles are the step's start moved by w k: rotate the start's trig
+            ta = chain_trig_rotated(ta0, w * k[s - 1, 0], w * k[s - 1, 1], xt[0], xt[1])
+            th = chain_trig_rotated(th0, w * k[s - 1, 4], w * k[s - 1, 5], xt[4], xt[5]) if plant.has_patient else ta
+        plant_derivative_trig(plant, xt, u, td0, td1, vol0, vol1, k, s, force, ta, th)
     for c in range(na):
         x[c] += h / 6.0 * (k[0, c] + 2.0 * k[1, c] + 2.0 * k[2, c] + k[3, c])
 
@@ -174,27 +192,23 @@ def _rk4_arm(d, x, t0, t1, h, k):
     the four states in scalars, the stages' sines and cosines rotated from the step's start
     (:func:`~rehab_ilc.models.arm.rotate`) instead of four libm calls per stage."""
     q0, q1, v0, v1 = x[0], x[1], x[2], x[3]
-    c0, s0 = math.cos(q0), math.sin(q0)
-    c1, s1 = math.cos(q1), math.sin(q1)
-    a0, a1 = forward_dynamics_trig(d, c0, c1, s1, c0 * c1 - s0 * s1, v0, v1, t0, t1)
+    t = chain_trig(q0, q1)
+    a0, a1 = forward_dynamics_trig(d, t[0], t[2], t[3], t[4], v0, v1, t0, t1)
     k[0, 2] = a0
     k[0, 3] = a1
     w = 0.5 * h
     d0, d1 = w * v0, w * v1
-    c0b, s0b = rotate(c0, s0, d0, q0 + d0)
-    c1b, s1b = rotate(c1, s1, d1, q1 + d1)
+    tb = chain_trig_rotated(t, d0, d1, q0 + d0, q1 + d1)
     v0b, v1b = v0 + w * a0, v1 + w * a1
-    b0, b1 = forward_dynamics_trig(d, c0b, c1b, s1b, c0b * c1b - s0b * s1b, v0b, v1b, t0, t1)
+    b0, b1 = forward_dynamics_trig(d, tb[0], tb[2], tb[3], tb[4], v0b, v1b, t0, t1)
     d0, d1 = w * v0b, w * v1b
-    c0c, s0c = rotate(c0, s0, d0, q0 + d0)
-    c1c, s1c = rotate(c1, s1, d1, q1 + d1)
+    tc = chain_trig_rotated(t, d0, d1, q0 + d0, q1 + d1)
     v0c, v1c = v0 + w * b0, v1 + w * b1
-    e0, e1 = forward_dynamics_trig(d, c0c, c1c, s1c, c0c * c1c - s0c * s1c, v0c, v1c, t0, t1)
+    e0, e1 = forward_dynamics_trig(d, tc[0], tc[2], tc[3], tc[4], v0c, v1c, t0, t1)
     d0, d1 = h * v0c, h * v1c
-    c0d, s0d = rotate(c0, s0, d0, q0 + d0)
-    c1d, s1d = rotate(c1, s1, d1, q1 + d1)
+    td = chain_trig_rotated(t, d0, d1, q0 + d0, q1 + d1)
     v0d, v1d = v0 + h * e0, v1 + h * e1
-    f0, f1 = forward_dynamics_trig(d, c0d, c1d, s1d, c0d * c1d - s0d * s1d, v0d, v1d, t0, t1)
+    f0, f1 = forward_dynamics_trig(d, td[0], td[2], td[3], td[4], v0d, v1d, t0, t1)
     g = h / 6.0
     x[0] = q0 + g * (v0 + 2.0 * v0b + 2.0 * v0c + v0d)
     x[1] = q1 + g * (v1 + 2.0 * v1b + 2.0 * v1c + v1d)
