@@ -1,7 +1,8 @@
 """The real-time loop against the UDP rig, timed (issue 5, item 7): not a test.
 
     python benchmarks/realtime.py [--seconds 60] [--json]
-    python benchmarks/realtime.py --offline     # the loop without a clock, next to simulate
+    python benchmarks/realtime.py --offline [--preset P]   # the loop without a clock, next to simulate
+    python benchmarks/realtime.py --set realtime.spin=0.001  # any config override, repeatable
 
 1. Starts ``rehab-ilc rig serve --preset impedance`` in its own process (on CPU 0 when the
    machine has two), then
@@ -51,7 +52,7 @@ def empty_loop(seconds: float, dt: float, spin: float) -> dict:
             "pauses_over_20ms": int(np.sum(late > 20e3))}
 
 
-def offline(trials: int = 6, preset: str = "impedance") -> dict:
+def offline(trials: int = 6, preset: str = "impedance", overrides=()) -> dict:
     """The same loop against a SimulatedDevice with a continuous plant (no reset between trials:
     rests, holds and run-ups as over the rig) and no clock, next to ``simulate``: what the loop
     does to convergence when nothing pauses. RMS impedance residual of joint 1 per trial (N m)."""
@@ -60,7 +61,7 @@ def offline(trials: int = 6, preset: str = "impedance") -> dict:
     from rehab_ilc.realtime.loop import RealtimeSession
     from rehab_ilc.simulation.session import simulate
 
-    cfg = load_config(preset=preset, overrides=[f"simulation.iterations={trials}", "realtime.home_time=0.5"])
+    cfg = load_config(preset=preset, overrides=[f"simulation.iterations={trials}", "realtime.home_time=0.5", *overrides])
     loop = RealtimeSession(cfg, SimulatedDevice(cfg, reset_each_trial=False), realtime=False).run()
     alone = simulate(cfg)
     res = lambda r: [round(it["rms_impedance_residual"][0], 2) for it in r.iterations]
@@ -75,9 +76,11 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--offline", action="store_true", help="only the loop against a continuous SimulatedDevice, no clock")
     ap.add_argument("--preset", default="impedance", help="the preset of --offline")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="a config override for the session (repeatable), e.g. realtime.spin=0.001")
     args = ap.parse_args(argv)
     if args.offline:
-        print(json.dumps(offline(preset=args.preset), indent=2))
+        print(json.dumps(offline(preset=args.preset, overrides=args.overrides), indent=2))
         return
 
     from rehab_ilc.io.config import load_config
@@ -107,7 +110,7 @@ def main(argv=None):
     try:
         cfg = load_config(preset="impedance", overrides=[
             f"simulation.iterations={max(1, int(args.seconds // 2))}", "safety.stale_cycles=200",
-            "safety.max_contact_force=100", "safety.max_velocity=40"])
+            "safety.max_contact_force=100", "safety.max_velocity=40", *args.overrides])
         baseline = empty_loop(args.baseline, cfg.simulation.dt, cfg.realtime.spin)
         with tempfile.TemporaryDirectory() as out:
             session = RealtimeSession(cfg, UdpDevice(f"udp://127.0.0.1:{port}"), out_dir=out)
@@ -130,6 +133,18 @@ def main(argv=None):
             "rms_impedance_residual_first_last": [result.iterations[0]["rms_impedance_residual"],
                                                   result.iterations[-1]["rms_impedance_residual"]]
             if result.iterations else None,
+            # per trial, and the median of the last five: one trial a pause hit does not say
+            # where the learning is
+            "rms_impedance_residual_per_trial": [[round(v, 2) for v in it["rms_impedance_residual"]]
+                                                 for it in result.iterations],
+            "overrides": args.overrides,
+            "trials_not_learned": rt.get("trials_not_learned"),
+            "rms_impedance_residual_median_last5": np.median(
+                [it["rms_impedance_residual"] for it in result.iterations[-5:]], axis=0).round(2).tolist()
+            if result.iterations else None,
+            "compute_us_by_phase": {
+                name: dict(zip(("p50", "p99"), np.percentile(c["compute_us"][c["phase"] == ph], [50, 99]).round(1).tolist()))
+                for ph, name in ((0, "home"), (1, "trial"), (2, "rest")) if np.any(c["phase"] == ph)},
         }
     finally:
         rig.kill()
@@ -151,6 +166,9 @@ def main(argv=None):
         print(f"  empty loop on this machine: missed {b['missed']} of {b['cycles']} ({100 * b['missed_fraction']:.2f} %),"
               f" lateness p99 {b['lateness_p99_us']:.0f} us, max {b['lateness_max_us']:.0f} us")
         print(f"  link: {res['link']}")
+        print(f"  compute by phase: {res['compute_us_by_phase']}")
+        print(f"  RMS impedance residual per trial (N m): {res['rms_impedance_residual_per_trial']}")
+        print(f"  median of the last five trials: {res['rms_impedance_residual_median_last5']}")
 
 
 if __name__ == "__main__":
