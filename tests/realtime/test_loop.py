@@ -253,3 +253,17 @@ def test_lsl_streams_carry_every_cycle(tmp_path):
     np.testing.assert_array_equal(state[:, 14], c["trial"])
     np.testing.assert_array_equal(got["force"][0][:, 0], c["f_x"])
     np.testing.assert_allclose(np.diff(stamps), cfg.simulation.dt, rtol=1e-6)
+
+
+def test_muscle_arm_holds_through_homing_and_rests():
+    """impedance-pam over the loop (continuous plant, no clock): the hold law, through the
+    valves' lead compensation, homes the arm, holds it, runs it down after a trial and up into
+    the next without a stop (the first trial's swing itself needs wider velocity and force
+    limits: benchmarks/README.md)."""
+    cfg = load_config(preset="impedance-pam", overrides=["simulation.iterations=2", "realtime.home_time=0.5",
+                                                         "safety.max_velocity=25", "safety.max_contact_force=100"])
+    result = RealtimeSession(cfg, SimulatedDevice(cfg, reset_each_trial=False), realtime=False).run()
+    assert result.realtime["supervisor"] == "running", result.realtime["stop_reason"]
+    assert len(result.iterations) == 2
+    # the trial learned: the second has a smaller impedance residual than the first
+    assert result.iterations[1]["rms_impedance_residual"][0] < result.iterations[0]["rms_impedance_residual"][0]
