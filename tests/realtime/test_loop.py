@@ -161,23 +161,23 @@ def test_hold_gains_the_valves_cannot_carry_are_refused():
 
 
 class StallDevice(SimulatedDevice):
-    """Its ``at``-th read in trial ``trial`` takes ``stall`` s: the controller's cycles fall
-    behind (a pause)."""
+    """In trial ``trial``, the read after the command of sample ``at`` takes ``stall`` s: the
+    controller's cycles fall behind (a pause)."""
 
     def __init__(self, cfg, trial, at, stall):
         super().__init__(cfg)
-        self.trial, self.at, self.stall, self.k, self.reads = trial, at, stall, 0, 0
+        self.trial, self.at, self.stall, self.sample, self.stalled = trial, at, stall, -1, False
 
-    def start_trial(self, k):
-        super().start_trial(k)
-        self.k, self.reads = k, 0
+    def write(self, command):
+        super().write(command)
+        self.sample = command.sample if command.trial == self.trial else -1
 
     def read(self):
         import time
 
-        if self.k == self.trial and self.reads == self.at:
+        if not self.stalled and self.sample >= self.at:
+            self.stalled = True
             time.sleep(self.stall)
-        self.reads += 1
         return super().read()
 
 
@@ -193,7 +193,7 @@ def test_a_trial_that_could_not_run_on_time_is_not_learned_from(tmp_path):
     original = session.mem.finish_trial
 
     def finish(k, log, *a, **kw):
-        seen[k] = (kw.get("learn", True), session.mem.theta_prev.copy())
+        seen[k] = (kw.get("learn_from", True), session.mem.theta_prev.copy())
         out = original(k, log, *a, **kw)
         seen[k] += (session.mem.theta_prev.copy(),)
         return out
@@ -267,3 +267,33 @@ def test_muscle_arm_holds_through_homing_and_rests():
     assert len(result.iterations) == 2
     # the trial learned: the second has a smaller impedance residual than the first
     assert result.iterations[1]["rms_impedance_residual"][0] < result.iterations[0]["rms_impedance_residual"][0]
+
+
+def test_samples_a_pause_disturbed_are_not_learned_from():
+    """realtime.late_settle: the samples from a stall's late cycle to late_settle s after it
+    keep the previous trial's theta (no Q-filter here, to see it sample for sample); the
+    rest of the trial is learned from as usual."""
+    cfg = load_config(preset="impedance", overrides=[
+        "simulation.iterations=2", "realtime.late_settle=0.1", "controller.q_filter_cutoff=None",
+        "safety.max_contact_force=100", "safety.max_velocity=40", "safety.stale_cycles=300"])
+    session = RealtimeSession(cfg, StallDevice(cfg, 2, 500, 0.15), home=False)
+    seen = {}
+    original = session.mem.finish_trial
+
+    def finish(k, log, *a, **kw):
+        seen[k] = (kw.get("learn_mask"), session.mem.theta_prev.copy())
+        out = original(k, log, *a, **kw)
+        seen[k] += (session.mem.theta_prev.copy(),)
+        return out
+
+    session.mem.finish_trial = finish
+    result = session.run()
+    assert len(result.iterations) == 2
+    mask, before, after = seen[2]
+    held = np.flatnonzero(~mask)
+    # the stall: about 150 skipped samples from sample ~500 on, then 100 ms of settling (this
+    # machine's own pauses may hold more)
+    assert not mask[510:700].any() and mask.any(), held
+    np.testing.assert_array_equal(after[~mask], before[~mask])
+    assert not np.array_equal(after[mask], before[mask])  # learned everywhere else
+    assert result.realtime["samples_not_learned"][1] == held.size

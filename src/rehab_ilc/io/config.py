@@ -307,6 +307,10 @@ class RealtimeConfig(_Section):
     # None: learn from every trial (the default: on a machine that pauses, as the one this was
     # measured on, nearly every trial has some and learning from none is worse)
     max_late_samples: Optional[Annotated[int, Field(ge=0)]] = None
+    # the samples of a trial from a late or skipped one to this long after it (s) are not
+    # learned from: there the next trial keeps the previous one's u_ff / theta. None: learn
+    # from every sample
+    late_settle: Optional[Annotated[float, Field(ge=0, le=1.0)]] = None
     watchdog: Annotated[float, Field(ge=0.002, le=1.0)] = 0.02  # the rig vents after this long without commands
     spin: Annotated[float, Field(ge=0, le=0.005)] = 0.0003      # busy-wait this long before each deadline
     seed: Annotated[int, Field(ge=0)] = 0                        # the rig's sensor noise

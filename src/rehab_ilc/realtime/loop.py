@@ -138,6 +138,9 @@ class RealtimeSession:
         self.hold_lead = np.zeros(4)  # the hold law's lead compensation of the valves (muscles)
         self.hold_first = True        # the next hold cycle starts a hold (after a trial, at homing, at a stop)
         self.trial_late = 0
+        self.late_rows = None
+        self.last_late = False
+        self.not_learned_samples: list[int] = []  # per trial, the samples a late_settle mask kept out
         self.loop_events: list[dict] = []  # the loop's own events (the supervisor keeps its own)
         self.q_start = self.mem.q_des[0].copy()
         self.start_ref = np.zeros((3, 2))
@@ -272,8 +275,9 @@ class RealtimeSession:
         # the controller's work and is counted apart
         compute = end - t_read if self.realtime else 0.0
         device_wait = t_read - start if self.realtime else 0.0
+        self.last_late = lateness > 0.5 * self.dt
         if phase == "trial":
-            self.trial_late += skipped + (1 if lateness > 0.5 * self.dt else 0)
+            self.trial_late += skipped + (1 if self.last_late else 0)
         if self.realtime:
             self.timing["compute_us"].append(compute * 1e6)
             self.timing["device_wait_us"].append(device_wait * 1e6)
@@ -353,6 +357,21 @@ class RealtimeSession:
 
         return target
 
+    def _learn_mask(self):
+        """The samples of the trial just run that may be learned from: all but those from a
+        late or skipped sample to ``realtime.late_settle`` s after it (None: all, or no
+        setting). A pause leaves the arm a transient that is not the exercise's; learning it
+        would write a non-repeating disturbance into u_ff / theta."""
+        settle = self.cfg.realtime.late_settle
+        if settle is None or self.late_rows is None or not self.late_rows.any():
+            return None
+        late = self.late_rows
+        reach = int(round(settle / self.dt))
+        mask = np.ones(late.size, dtype=bool)
+        for i in np.flatnonzero(late):
+            mask[i:i + reach + 1] = False
+        return mask
+
     def _trial(self, k: int):
         """Trial ``k``: returns (log, completed)."""
         from ..control.laws import S_YIELD
@@ -369,6 +388,7 @@ class RealtimeSession:
         self.device.start_trial(k)
         self.hold_first = True  # a hold after this trial (rest, or a stop) starts afresh
         self.trial_late = 0     # its samples run late or skipped
+        self.late_rows = np.zeros(n, dtype=bool)  # ... which ones
         theta = log.theta
         i = 0
         last = -1
@@ -387,6 +407,8 @@ class RealtimeSession:
 
             meas, skipped = self._cycle("trial", k, i, law)
             j = min(i + skipped, n - 1)
+            if skipped or self.last_late:
+                self.late_rows[max(last + 1, 0):j + 1] = True
             if last >= 0:  # samples skipped by a late cycle repeat the last row that ran
                 for s in range(last + 1, j):
                     for name in log._BUFFERS:
@@ -465,7 +487,7 @@ class RealtimeSession:
                     if self.recorder is not None:
                         self.recorder.trial(log, None)
                     break
-                pending = {"log": log, "late": self.trial_late}
+                pending = {"log": log, "late": self.trial_late, "mask": self._learn_mask()}
 
                 def learn(meas, k=k, pending=pending):
                     # the last sample's q'' comes with the first measurement after the trial
@@ -475,7 +497,10 @@ class RealtimeSession:
                     _fill_gaps(lg.qdd)  # rows of q'' a late first cycle left: the next one known
                     t0 = time.perf_counter()
                     taught = rt.max_late_samples is None or pending["late"] <= rt.max_late_samples
-                    metrics = mem.finish_trial(k, lg, OK, mem.n - 1, -1, owned=True, learn=taught)
+                    mask = pending["mask"]
+                    self.not_learned_samples.append(0 if mask is None or not taught else int((~mask).sum()))
+                    metrics = mem.finish_trial(k, lg, OK, mem.n - 1, -1, owned=True, learn_from=taught,
+                                               learn_mask=mask)
                     if not taught:
                         e = {"cycle": self.cycle, "trial": k, "event": "trial_not_learned",
                              "late_samples": pending["late"],
@@ -535,6 +560,7 @@ class RealtimeSession:
             "stop_reason": self.supervisor.reason,
             "learning_ms": [round(v, 3) for v in self.learning_ms],
             "trials_not_learned": [e["trial"] for e in self.loop_events if e["event"] == "trial_not_learned"],
+            "samples_not_learned": self.not_learned_samples,
         }
         if comp.size:
             out.update({

@@ -461,13 +461,15 @@ class Member:
         return i_stop + 1 if status != FORCE_STOP else max(i_stop, 1)
 
     def finish_trial(self, k: int, log: TrialLog, status: int, i_stop: int, j_stop: int,
-                     owned: bool = False, learn: bool = True) -> dict | None:
+                     owned: bool = False, learn_from: bool = True, learn_mask=None) -> dict | None:
         """Metrics, events and the learning step after trial ``k``; None (and ``done``) if it diverged.
 
         The result keeps ``log`` only when ``simulation.keep_trials`` keeps trial ``k`` (or the
         trial diverged): as it is if ``owned``, else a copy (``log`` may view reused buffers).
-        ``learn=False``: metrics only, the next trial runs on what the previous ones taught (the
-        real-time loop's trials that could not run on time).
+        ``learn_from=False``: metrics only, the next trial runs on what the previous ones taught;
+        ``learn_mask`` (N+1,) bool: learn at those samples only, elsewhere the next trial keeps
+        the previous one's u_ff / theta (before the Q-filter). Both for the real-time loop's
+        samples that could not run on time.
         """
         from .._kernels_learning import LEARN_PID_ILC, LEARN_THETA, QF_NONE, pid_ilc_update_into, zero_phase_columns
         from ..analysis._kernels_metrics import N_SUMMARY, trial_summary
@@ -484,7 +486,7 @@ class Member:
                           self.valid_samples(status, i_stop), i_stop, summary)
         metrics = self.record(k, status, i_stop, j_stop, summary)
         # learning between trials, from the measured errors only; a cut trial teaches nothing
-        if metrics is None or status == FORCE_STOP or not learn:
+        if metrics is None or status == FORCE_STOP or not learn_from:
             return metrics
         learn, l_p, l_i, l_d, lookahead, shift, edges, b, a, zi = self.learning_constants()
         # learning_step's pieces, called one by one: a session compiles only those it uses
@@ -504,6 +506,9 @@ class Member:
                     q_psi, qd_psi = log.q_meas, log.qd_meas
                 theta_update_between_trials(self.ctrl, q_psi, qd_psi, log.ed_meas, log.theta, shift, raw)
         if learn:
+            if learn_mask is not None:  # where the trial did not run as the others, nothing is learned
+                keep = ~np.asarray(learn_mask, bool)
+                raw[keep] = (self.u_ff if learn == LEARN_PID_ILC else self.theta_prev)[keep]
             if self.u_ff_next is None:
                 self.u_ff_next, self.theta_next = np.empty_like(self.u_ff), np.empty_like(self.theta_prev)
             nxt = self.u_ff_next if learn == LEARN_PID_ILC else self.theta_next
