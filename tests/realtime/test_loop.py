@@ -181,6 +181,22 @@ class StallDevice(SimulatedDevice):
         return super().read()
 
 
+def _spy_learning(session) -> dict:
+    """Wraps the session's learning step: per trial k, (its keyword arguments, theta_prev
+    before, theta_prev after)."""
+    seen = {}
+    original = session.mem.finish_trial
+
+    def finish(k, log, *a, **kw):
+        before = session.mem.theta_prev.copy()
+        out = original(k, log, *a, **kw)
+        seen[k] = (kw, before, session.mem.theta_prev.copy())
+        return out
+
+    session.mem.finish_trial = finish
+    return seen
+
+
 def test_a_trial_that_could_not_run_on_time_is_not_learned_from(tmp_path):
     """A 150 ms stall in trial 2 skips ~150 samples (> realtime.max_late_samples): the trial is
     recorded with its metrics, an event says so, and the learning state stays as trial 1 left it.
@@ -189,23 +205,14 @@ def test_a_trial_that_could_not_run_on_time_is_not_learned_from(tmp_path):
                                                      "safety.max_contact_force=100", "safety.max_velocity=40",
                                                      "safety.stale_cycles=300"])
     session = RealtimeSession(cfg, StallDevice(cfg, 2, 500, 0.15), out_dir=tmp_path, home=False)
-    seen = {}
-    original = session.mem.finish_trial
-
-    def finish(k, log, *a, **kw):
-        seen[k] = (kw.get("learn_from", True), session.mem.theta_prev.copy())
-        out = original(k, log, *a, **kw)
-        seen[k] += (session.mem.theta_prev.copy(),)
-        return out
-
-    session.mem.finish_trial = finish
+    seen = _spy_learning(session)
     result = session.run()
     assert len(result.iterations) == 2
     assert 2 in result.realtime["trials_not_learned"]
     (event,) = [e for e in result.events if e["event"] == "trial_not_learned" and e["trial"] == 2]
     assert event["late_samples"] > cfg.realtime.max_late_samples
-    learn, before, after = seen[2]
-    assert not learn
+    kw, before, after = seen[2]
+    assert kw["learn_from"] is False
     np.testing.assert_array_equal(before, after)
     saved = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert any(e["event"] == "trial_not_learned" and e["trial"] == 2 for e in saved)
@@ -277,19 +284,11 @@ def test_samples_a_pause_disturbed_are_not_learned_from():
         "simulation.iterations=2", "realtime.late_settle=0.1", "controller.q_filter_cutoff=None",
         "safety.max_contact_force=100", "safety.max_velocity=40", "safety.stale_cycles=300"])
     session = RealtimeSession(cfg, StallDevice(cfg, 2, 500, 0.15), home=False)
-    seen = {}
-    original = session.mem.finish_trial
-
-    def finish(k, log, *a, **kw):
-        seen[k] = (kw.get("learn_mask"), session.mem.theta_prev.copy())
-        out = original(k, log, *a, **kw)
-        seen[k] += (session.mem.theta_prev.copy(),)
-        return out
-
-    session.mem.finish_trial = finish
+    seen = _spy_learning(session)
     result = session.run()
     assert len(result.iterations) == 2
-    mask, before, after = seen[2]
+    kw, before, after = seen[2]
+    mask = kw["learn_mask"]
     held = np.flatnonzero(~mask)
     # the stall: about 150 skipped samples from sample ~500 on, then 100 ms of settling (this
     # machine's own pauses may hold more)
