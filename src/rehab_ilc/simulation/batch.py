@@ -107,7 +107,7 @@ def _noise_plan(cfg):
     use = (nz.position_std > 0, nz.velocity_std > 0, bool(np.any(std > 0)),
            cfg.patient.enabled and c.sensor_std > 0)
     scale = (float(nz.position_std), float(nz.velocity_std), 0.0, float(c.sensor_std))
-    return use, scale, nonrepeating_pole(cfg), std
+    return use, scale, nonrepeating_pole(cfg, cfg.simulation.dt), std
 
 
 def _distinct(members, get):

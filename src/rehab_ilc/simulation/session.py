@@ -128,12 +128,13 @@ def repeating_disturbance(cfg, t) -> np.ndarray:
     return np.asarray(d.repeating_offset)[None, :] + np.asarray(d.repeating_amplitude)[None, :] * np.sin(arg)
 
 
-def nonrepeating_pole(cfg) -> float:
-    """The pole of the non-repeating disturbance's first-order low-pass (-1: white noise)."""
+def nonrepeating_pole(cfg, dt: float) -> float:
+    """The pole of the non-repeating disturbance's first-order low-pass sampled at ``dt`` s
+    (-1: white noise)."""
     d = cfg.disturbance
     if d.nonrepeating_cutoff is None:
         return -1.0
-    return math.exp(-2 * math.pi * d.nonrepeating_cutoff * cfg.simulation.dt)
+    return math.exp(-2 * math.pi * d.nonrepeating_cutoff * dt)
 
 
 def nonrepeating_disturbance(cfg, n, dt, rng) -> np.ndarray:
@@ -145,7 +146,7 @@ def nonrepeating_disturbance(cfg, n, dt, rng) -> np.ndarray:
     if not np.any(std > 0):
         return np.zeros((n, 2))
     w = rng.standard_normal((n, 2))
-    colored_noise_into(w, nonrepeating_pole(cfg), std[0], std[1])
+    colored_noise_into(w, nonrepeating_pole(cfg, dt), std[0], std[1])
     return w
 
 
