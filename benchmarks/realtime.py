@@ -35,21 +35,7 @@ import time
 
 import numpy as np
 
-
-def empty_loop(seconds: float, dt: float, spin: float) -> dict:
-    """The loop's own wait (``realtime.clock.wait_until``) with nothing to do."""
-    from rehab_ilc.realtime.clock import wait_until
-
-    n = int(seconds / dt)
-    late = np.empty(n)
-    t0 = time.perf_counter() + dt
-    for i in range(n):
-        deadline = t0 + i * dt
-        late[i] = wait_until(deadline, spin) - deadline
-    late *= 1e6
-    return {"cycles": n, "lateness_p99_us": float(np.percentile(late, 99)), "lateness_max_us": float(late.max()),
-            "missed": int(np.sum(late > dt * 1e6)), "missed_fraction": float(np.mean(late > dt * 1e6)),
-            "pauses_over_20ms": int(np.sum(late > 20e3))}
+from rehab_ilc.realtime.clock import empty_loop
 
 
 def offline(trials: int = 6, preset: str = "impedance", overrides=()) -> dict:
@@ -111,7 +97,7 @@ def main(argv=None):
         cfg = load_config(preset="impedance", overrides=[
             f"simulation.iterations={max(1, int(args.seconds // 2))}", "safety.stale_cycles=200",
             "safety.max_contact_force=100", "safety.max_velocity=40", *args.overrides])
-        baseline = empty_loop(args.baseline, cfg.simulation.dt, cfg.realtime.spin)
+        baseline = empty_loop(args.baseline, cfg.simulation.dt, cfg.realtime.spin)  # the loop's own preflight check
         with tempfile.TemporaryDirectory() as out:
             session = RealtimeSession(cfg, UdpDevice(f"udp://127.0.0.1:{port}"), out_dir=out)
             t0 = time.perf_counter()

@@ -252,8 +252,18 @@ def rig_run(
                 line += " , impedance residual {:.3f} / {:.3f} N m".format(*metrics["rms_impedance_residual"])
             console.print(line)
 
+    def preflight(fig):
+        pause_ms = fig["lateness_max_us"] / 1e3
+        line = (f"preflight: this machine missed {100 * fig['missed_fraction']:.2f} % of {cfg.simulation.dt * 1e3:g} ms "
+                f"deadlines with no work at all, longest pause {pause_ms:.1f} ms")
+        if fig["missed_fraction"] > 0.005 or pause_ms > 1e3 * cfg.safety.stale_cycles * cfg.simulation.dt:
+            typer.secho(line + f"; expect missed deadlines, and stops with these limits (safety.stale_cycles = "
+                        f"{cfg.safety.stale_cycles}, the rig's realtime.watchdog)", fg=typer.colors.YELLOW, err=True)
+        elif not quiet:
+            console.print(line)
+
     try:
-        session = RealtimeSession(cfg, device, out_dir=out, progress=progress)
+        session = RealtimeSession(cfg, device, out_dir=out, progress=progress, on_preflight=preflight)
     except ImportError as err:  # realtime.lsl without pylsl
         _fail(str(err))
     # Ctrl-C is an e-stop: the supervisor vents in the next cycle, and everything is saved

@@ -202,13 +202,16 @@ def test_a_trial_that_could_not_run_on_time_is_not_learned_from(tmp_path):
     recorded with its metrics, an event says so, and the learning state stays as trial 1 left it.
     (The limit sits well above what this machine's own pauses cost a trial.)"""
     cfg = load_config(preset="impedance", overrides=["simulation.iterations=2", "realtime.max_late_samples=120",
-                                                     "safety.max_contact_force=100", "safety.max_velocity=40",
+                                                     "safety.max_contact_force=1000", "safety.max_velocity=100",
                                                      "safety.stale_cycles=300"])
     session = RealtimeSession(cfg, StallDevice(cfg, 2, 500, 0.15), out_dir=tmp_path, home=False)
     seen = _spy_learning(session)
     result = session.run()
     assert len(result.iterations) == 2
     assert 2 in result.realtime["trials_not_learned"]
+    # the preflight check of the machine's deadlines ran before the device opened
+    pre = result.realtime["preflight_empty_loop"]
+    assert pre["cycles"] == 1000 and 0.0 <= pre["missed_fraction"] <= 1.0
     (event,) = [e for e in result.events if e["event"] == "trial_not_learned" and e["trial"] == 2]
     assert event["late_samples"] > cfg.realtime.max_late_samples
     kw, before, after = seen[2]
@@ -281,8 +284,8 @@ def test_samples_a_pause_disturbed_are_not_learned_from():
     keep the previous trial's theta (no Q-filter here, to see it sample for sample); the
     rest of the trial is learned from as usual."""
     cfg = load_config(preset="impedance", overrides=[
-        "simulation.iterations=2", "realtime.late_settle=0.1", "controller.q_filter_cutoff=None",
-        "safety.max_contact_force=100", "safety.max_velocity=40", "safety.stale_cycles=300"])
+        "simulation.iterations=2", "realtime.late_settle=0.1", "controller.q_filter_cutoff=None", "realtime.preflight=0",
+        "safety.max_contact_force=1000", "safety.max_velocity=100", "safety.stale_cycles=300"])
     session = RealtimeSession(cfg, StallDevice(cfg, 2, 500, 0.15), home=False)
     seen = _spy_learning(session)
     result = session.run()

@@ -22,9 +22,11 @@ from rehab_ilc.realtime.device import Command, UdpDevice, send_control
 from rehab_ilc.realtime.loop import RealtimeSession
 
 # wide supervisor limits: a pause of this shared machine mid-trial (tens of ms happen) can swing
-# the arm past the defaults; these tests are about the link, the faults and what is saved
-SESSION = ["simulation.iterations=3", "realtime.rest=0.4", "realtime.run_up=0.4", "realtime.run_down=0", "realtime.home_time=0.3",
-           "safety.stale_cycles=300", "safety.max_contact_force=100", "safety.max_velocity=40",
+# the arm past the defaults (once seen: 106.6 N against a limit of 100); these tests are about
+# the link, the faults and what is saved, the limits have their own (tests/realtime/test_supervisor.py)
+SESSION = ["simulation.iterations=3", "realtime.rest=0.4", "realtime.run_up=0.4", "realtime.run_down=0",
+           "realtime.preflight=0", "realtime.home_time=0.3",
+           "safety.stale_cycles=300", "safety.max_contact_force=1000", "safety.max_velocity=100",
            "safety.joint_min=[-6,-6]", "safety.joint_max=[6,6]"]
 
 

@@ -314,6 +314,9 @@ class RealtimeConfig(_Section):
     watchdog: Annotated[float, Field(ge=0.002, le=1.0)] = 0.02  # the rig vents after this long without commands
     spin: Annotated[float, Field(ge=0, le=0.005)] = 0.0003      # busy-wait this long before each deadline
     seed: Annotated[int, Field(ge=0)] = 0                        # the rig's sensor noise
+    # before the session: this long of the deadline wait with nothing to do, to tell whether
+    # the machine can hold the period at all (reported; the CLI warns). 0: skip
+    preflight: Annotated[float, Field(ge=0, le=60)] = 1.0
     # Lab Streaming Layer outlets of the state and force streams (needs pylsl: the "lsl" extra)
     lsl: bool = False
     lsl_name: Annotated[str, Field(min_length=1, max_length=64)] = "rehab_ilc"  # streams <name>_state, <name>_force

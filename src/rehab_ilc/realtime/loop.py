@@ -31,7 +31,7 @@ import numpy as np
 
 from ..simulation.kernel import W_FM, W_PCMD, W_QDM, W_QM, W_TAU
 from ._kernels import hold_period
-from .clock import wait_until
+from .clock import empty_loop, wait_until
 from .device import Command, M_PRESSURE, M_TORQUE, M_VENT
 from .recording import FIELD, PHASES, Recorder
 from .supervisor import HOLD, STOPPED, Supervisor
@@ -109,11 +109,12 @@ class RealtimeSession:
     ``realtime=False`` runs the cycles back to back (a :class:`SimulatedDevice` steps on each
     write): what the tests use to compare with :func:`simulate` sample for sample.
     ``out_dir``: record there as it goes (:mod:`rehab_ilc.realtime.recording`).
-    ``progress(k, metrics)`` after each trial's learning step.
+    ``progress(k, metrics)`` after each trial's learning step. ``on_preflight(figures)`` after
+    the ``realtime.preflight`` check of the machine's deadlines (before the device opens).
     """
 
     def __init__(self, cfg, device, out_dir=None, realtime: bool = True, progress=None, home: bool = True,
-                 stop_hold: float = 0.5):
+                 stop_hold: float = 0.5, on_preflight=None):
         from ..simulation.kernel import WORK_SIZE
         from ..simulation.session import Member
 
@@ -159,6 +160,8 @@ class RealtimeSession:
         self.last_meas = None
         self.lsl = None
         self.lsl_report = None
+        self.preflight = None
+        self.on_preflight = on_preflight  # called with the preflight figures before the device opens
         if rt.lsl:
             import os
 
@@ -463,6 +466,11 @@ class RealtimeSession:
         result = mem.result
         rt = cfg.realtime
         self.warm_up()
+        if self.realtime and rt.preflight > 0:
+            # what the machine gives a loop that does nothing, before the arm is touched
+            self.preflight = empty_loop(rt.preflight, self.dt, rt.spin)
+            if self.on_preflight is not None:
+                self.on_preflight(self.preflight)
         self.device.open()
         # no collector pauses inside the cycles: it runs in the rests (learning step) instead
         gc_was_enabled = gc.isenabled()
@@ -579,6 +587,8 @@ class RealtimeSession:
             })
         if self.lsl_report is not None:
             out["lsl"] = self.lsl_report
+        if self.preflight is not None:
+            out["preflight_empty_loop"] = self.preflight
         link = getattr(self.device, "link_report", None)
         if link is not None:
             out["link"] = link()
