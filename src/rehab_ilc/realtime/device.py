@@ -324,17 +324,7 @@ class UdpDevice(Device):
 
     def read(self) -> Measurement | None:
         newest = None
-        while True:
-            try:
-                data = self.sock.recv(P.MAX_PACKET + 64)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:  # e.g. connection refused from a closed port: nothing to read
-                break
-            pkt, reason = P.decode(data)
-            if pkt is None:
-                self.stats.drop(reason)
-                continue
+        for pkt, _ in P.receive(self.sock, self.stats):
             if not isinstance(pkt, P.SensorPacket):
                 self.stats.drop("unexpected kind")
                 continue

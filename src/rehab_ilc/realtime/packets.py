@@ -136,6 +136,22 @@ def decode(data: bytes):
     return ControlPacket(seq, stamp, action), None
 
 
+def receive(sock, stats):
+    """Every datagram waiting on the non-blocking ``sock``, decoded: yields ``(packet, address)``;
+    malformed ones are counted in ``stats`` (:class:`LinkStats`) and skipped. Never raises:
+    nothing more to read, an interrupted call or a refused port end the iteration."""
+    while True:
+        try:
+            data, addr = sock.recvfrom(MAX_PACKET + 64)
+        except OSError:  # BlockingIOError, InterruptedError and the rest
+            return
+        pkt, reason = decode(data)
+        if pkt is None:
+            stats.drop(reason)
+            continue
+        yield pkt, addr
+
+
 @dataclass
 class LinkStats:
     """What one side of the link received: accepted packets, and the dropped ones by reason."""

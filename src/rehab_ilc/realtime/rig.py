@@ -99,17 +99,7 @@ class RigServer:
 
     # ---- network ----------------------------------------------------------------------------
     def _drain(self, now: float) -> None:
-        while True:
-            try:
-                data, addr = self.sock.recvfrom(P.MAX_PACKET + 64)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                return
-            pkt, reason = P.decode(data)
-            if pkt is None:
-                self.commands.drop(reason)
-                continue
+        for pkt, addr in P.receive(self.sock, self.commands):
             if isinstance(pkt, P.ControlPacket):
                 self.controls.accepted += 1
                 self._control(pkt.action)
