@@ -29,8 +29,9 @@ import time
 
 import numpy as np
 
-from ..simulation.kernel import W_FM, W_PCMD, W_QDM, W_QM, W_TAU
-from ._kernels import hold_period
+from ..control.laws import S_YIELD
+from ..simulation.kernel import OK, W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_QDM, W_QM, W_TAU, WORK_SIZE
+from ._kernels import controller_period, hold_period
 from .clock import empty_loop, wait_until
 from .device import Command, M_PRESSURE, M_TORQUE, M_VENT
 from .recording import FIELD, PHASES, Recorder
@@ -115,7 +116,6 @@ class RealtimeSession:
 
     def __init__(self, cfg, device, out_dir=None, realtime: bool = True, progress=None, home: bool = True,
                  stop_hold: float = 0.5, on_preflight=None):
-        from ..simulation.kernel import WORK_SIZE
         from ..simulation.session import Member
 
         if realtime:
@@ -138,8 +138,7 @@ class RealtimeSession:
         self.hold_integ = np.zeros(2)
         self.hold_lead = np.zeros(4)  # the hold law's lead compensation of the valves (muscles)
         self.hold_first = True        # the next hold cycle starts a hold (after a trial, at homing, at a stop)
-        self.trial_late = 0
-        self.late_rows = None
+        self.late_rows = None  # the samples of the trial in progress that ran late or were skipped
         self.last_late = False
         self.not_learned_samples: list[int] = []  # per trial, the samples a late_settle mask kept out
         self.loop_events: list[dict] = []  # the loop's own events (the supervisor keeps its own)
@@ -172,9 +171,7 @@ class RealtimeSession:
     def warm_up(self) -> None:
         """Load every compiled function the cycles and the rests call, with the types they will
         see, before the first deadline: a first call loads from numba's cache (milliseconds)."""
-        from ..simulation.kernel import OK
         from ..simulation.session import Member, TrialLog
-        from ._kernels import controller_period, hold_period
 
         mem = Member(self.cfg)
         work = self.work.copy()
@@ -279,8 +276,6 @@ class RealtimeSession:
         compute = end - t_read if self.realtime else 0.0
         device_wait = t_read - start if self.realtime else 0.0
         self.last_late = lateness > 0.5 * self.dt
-        if phase == "trial":
-            self.trial_late += skipped + (1 if self.last_late else 0)
         if self.realtime:
             self.timing["compute_us"].append(compute * 1e6)
             self.timing["device_wait_us"].append(device_wait * 1e6)
@@ -377,10 +372,7 @@ class RealtimeSession:
 
     def _trial(self, k: int):
         """Trial ``k``: returns (log, completed)."""
-        from ..control.laws import S_YIELD
-        from ..simulation.kernel import W_CSTATE, W_E, W_ED, W_LEAD, W_PCMD, W_TAU
         from ..simulation.session import TrialLog
-        from ._kernels import controller_period
 
         mem, w = self.mem, self.work
         n = mem.n
@@ -390,8 +382,7 @@ class RealtimeSession:
         self.phi[:] = 0.0
         self.device.start_trial(k)
         self.hold_first = True  # a hold after this trial (rest, or a stop) starts afresh
-        self.trial_late = 0     # its samples run late or skipped
-        self.late_rows = np.zeros(n, dtype=bool)  # ... which ones
+        self.late_rows = np.zeros(n, dtype=bool)
         theta = log.theta
         i = 0
         last = -1
@@ -458,8 +449,6 @@ class RealtimeSession:
     # ---- the session ----------------------------------------------------------------------
     def run(self):
         """Run the session; returns the :class:`SessionResult` (with ``realtime`` timing and events)."""
-        from ..simulation.kernel import OK
-
         import gc
 
         cfg, mem = self.cfg, self.mem
@@ -495,7 +484,7 @@ class RealtimeSession:
                     if self.recorder is not None:
                         self.recorder.trial(log, None)
                     break
-                pending = {"log": log, "late": self.trial_late, "mask": self._learn_mask()}
+                pending = {"log": log, "late": int(self.late_rows.sum()), "mask": self._learn_mask()}
 
                 def learn(meas, k=k, pending=pending):
                     # the last sample's q'' comes with the first measurement after the trial
