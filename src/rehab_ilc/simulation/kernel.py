@@ -166,23 +166,22 @@ def _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force):
     if not plant.has_patient and plant.actuator != PAM:
         _rk4_arm(plant.arm_dyn, x, u[0] - td0, u[1] - td1, h, k)
         return
-    na = N_STATE
     ta0 = chain_trig(x[0], x[1])
     th0 = chain_trig(x[4], x[5]) if plant.has_patient else ta0
     for s in range(4):
         if s == 0:
-            for c in range(na):
+            for c in range(N_STATE):
                 xt[c] = x[c]
             ta, th = ta0, th0
         else:
             w = 0.5 * h if s < 3 else h
-            for c in range(na):
+            for c in range(N_STATE):
                 xt[c] = x[c] + w * k[s - 1, c]
             # the stage's angles are the step's start moved by w k: rotate the start's trig
             ta = chain_trig_rotated(ta0, w * k[s - 1, 0], w * k[s - 1, 1], xt[0], xt[1])
             th = chain_trig_rotated(th0, w * k[s - 1, 4], w * k[s - 1, 5], xt[4], xt[5]) if plant.has_patient else ta
         plant_derivative_trig(plant, xt, u, td0, td1, vol0, vol1, k, s, force, ta, th)
-    for c in range(na):
+    for c in range(N_STATE):
         x[c] += h / 6.0 * (k[0, c] + 2.0 * k[1, c] + 2.0 * k[2, c] + k[3, c])
 
 
@@ -421,6 +420,12 @@ def run_trials(plants, sensors, ctrls, active, dt, substeps, x0, q_des, qd_des, 
         status[b, 2] = j
 
 
+@leaf
+def valid_samples(status, i_stop):
+    """Samples a trial's metrics run over: all that were recorded, or up to a force cut."""
+    return i_stop + 1 if status != FORCE_STOP else max(i_stop, 1)
+
+
 @kernel
 def _normals_into(g, scale, out):
     """Standard normals from the generator ``g`` (numba draws numpy's own stream) times
@@ -556,7 +561,7 @@ def run_sessions(plants, sensors, ctrls, active, k_first, iterations, patients, 
                 out_noise[b, 2] = nrep
                 out_noise[b, 3] = nf
                 break
-            n_valid = i_stop + 1 if st != FORCE_STOP else max(i_stop, 1)
+            n_valid = valid_samples(st, i_stop)
             trial_summary(lx, lqdd, lforce, lforce_meas, ltheta, lyield, q_des[e], qd_des[e], qdd_des[e], f_des[e],
                           theta_ref[th[b]], gamma_inv[th[b]], plant.arm_dyn, kp[b], lengths[b], m_d[b], c_d[b], s_d[b],
                           flags[b, 0], flags[b, 1], flags[b, 2], dt, n_valid, i_stop, out_summary[b, kk])

@@ -24,7 +24,8 @@ from ..models.arm import TwoLinkArm, dynamic_constants
 from ..models.contact import lowpass_coefficient
 from ..models.patient import N_PATIENT_PARAMS, stiffness_multipliers, voluntary_torque
 from ..trajectories import build_trajectory
-from .kernel import FORCE_STOP, N_STATE, OK, STATUS_TEXT, Plant, Sensors, colored_noise_into, run_trial
+from .kernel import (FORCE_STOP, N_STATE, OK, STATUS_TEXT, Plant, Sensors, colored_noise_into, run_trial,
+                     valid_samples)
 
 
 def _uses_periodic_q_filter(cfg) -> bool:
@@ -91,9 +92,10 @@ def plant_params(cfg) -> Plant:
              math.exp(-cfg.simulation.dt / a.compensation_filter), float(a.antagonist == "precharge")]
     limb = TwoLinkArm(masses=cfg.patient.masses, lengths=cfg.arm.lengths, com=cfg.patient.com,
                       inertias=cfg.patient.inertias, gravity=cfg.patient.gravity)
+    arm_p, limb_p = _tup(cfg.arm_model().params), _tup(limb.params)
     return Plant(
-        arm=_tup(cfg.arm_model().params),
-        limb=_tup(limb.params),
+        arm=arm_p,
+        limb=limb_p,
         patient=_tup(patient_params(cfg)),
         cuff=_tup([cfg.contact.stiffness, cfg.contact.damping, cfg.contact.strap_stiffness, cfg.contact.strap_damping]),
         has_patient=bool(cfg.patient.enabled),
@@ -101,8 +103,8 @@ def plant_params(cfg) -> Plant:
         pam=_tup(pa),
         tl_gain=float(tondu_lopez_gain(a.max_contraction)),
         dead_steps=int(round(a.dead_time / cfg.simulation.dt)) if a.kind == "pam" else 0,
-        arm_dyn=dynamic_constants(_tup(cfg.arm_model().params)),
-        limb_dyn=dynamic_constants(_tup(limb.params)),
+        arm_dyn=dynamic_constants(arm_p),
+        limb_dyn=dynamic_constants(limb_p),
     )
 
 
@@ -456,11 +458,6 @@ class Member:
             self.done = True
         return metrics
 
-    @staticmethod
-    def valid_samples(status: int, i_stop: int) -> int:
-        """Samples the metrics run over: all that were recorded, or up to a cut."""
-        return i_stop + 1 if status != FORCE_STOP else max(i_stop, 1)
-
     def finish_trial(self, k: int, log: TrialLog, status: int, i_stop: int, j_stop: int,
                      owned: bool = False, learn_from: bool = True, learn_mask=None) -> dict | None:
         """Metrics, events and the learning step after trial ``k``; None (and ``done``) if it diverged.
@@ -484,7 +481,7 @@ class Member:
         if status in (OK, FORCE_STOP):
             trial_summary(log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded,
                           *self.summary_constants,
-                          self.valid_samples(status, i_stop), i_stop, summary)
+                          valid_samples(status, i_stop), i_stop, summary)
         metrics = self.record(k, status, i_stop, j_stop, summary)
         # learning between trials, from the measured errors only; a cut trial teaches nothing
         if metrics is None or status == FORCE_STOP or not learn_from:
