@@ -6,7 +6,8 @@ draws its random inputs and learns between its trials — but the members run si
 every core, in chunks so that memory stays bounded. When nothing is kept (the default) and
 the Q-filter is compiled (not "gust"), each member's whole session runs on one thread in
 :func:`rehab_ilc.simulation.kernel.run_sessions` (trial, metrics and learning step compiled,
-the random inputs drawn beforehand in ``simulate``'s order); otherwise the trials of all
+the random inputs drawn there from the member's own generator in ``simulate``'s order);
+otherwise the trials of all
 members run in :func:`rehab_ilc.simulation.kernel.run_trials` and each learns in Python
 between them. Members may differ in everything (arm,
 patient, gains, controller, seed) except the time grid, the number of trials and the
