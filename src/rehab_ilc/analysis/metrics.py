@@ -93,18 +93,16 @@ def interaction_metrics(trajectory, log, f_des, lengths, impedance_gains, valid=
     ``rms_impedance_residual``: per joint (N m), RMS over the trial of
     ``M_d e'' + C_d e' + S_d e - J(q)^T (F_d - F)`` with ``e = q_d - q`` (eq. 4 in joint space).
     """
+    from ..models.arm import TwoLinkArm
+
     m_d, c_d, s_d = impedance_gains
+    kin = TwoLinkArm(lengths=tuple(lengths))
     q, force = log.q[valid], log.force[valid]
     e = trajectory.q[valid] - q
     ed = trajectory.qd[valid] - log.qd[valid]
     edd = trajectory.qdd[valid] - log.qdd[valid]
     df = f_des[valid] - force
-    s1, c1 = np.sin(q[:, 0]), np.cos(q[:, 0])
-    s12, c12 = np.sin(q[:, 0] + q[:, 1]), np.cos(q[:, 0] + q[:, 1])
-    l1, l2 = lengths
-    # J^T df with J = [[-l1 s1 - l2 s12, -l2 s12], [l1 c1 + l2 c12, l2 c12]]
-    jtf = np.stack([(-l1 * s1 - l2 * s12) * df[:, 0] + (l1 * c1 + l2 * c12) * df[:, 1],
-                    -l2 * s12 * df[:, 0] + l2 * c12 * df[:, 1]], axis=1)
+    jtf = np.array([kin.jacobian(qi).T @ f for qi, f in zip(q, df)])
     residual = m_d * edd + c_d * ed + s_d * e - jtf
     return {
         "rms_contact_force": np.sqrt(np.mean(force**2, axis=0)).tolist(),

@@ -182,23 +182,13 @@ def chain_kinematics_trig(l1, l2, c1, s1, c12, s12):
 @leaf
 def forward_kinematics_into(p, q, out):
     """End-effector position (x, y) in metres, into ``out``."""
-    q12 = q[0] + q[1]
-    out[0] = p[L1] * math.cos(q[0]) + p[L2] * math.cos(q12)
-    out[1] = p[L1] * math.sin(q[0]) + p[L2] * math.sin(q12)
+    out[0], out[1], _, _, _, _ = chain_kinematics(p[L1], p[L2], q[0], q[1])
 
 
 @leaf
 def jacobian_into(p, q, out):
     """End-effector Jacobian d(x, y)/dq (m/rad), into ``out`` (2x2)."""
-    q12 = q[0] + q[1]
-    s1 = math.sin(q[0])
-    c1 = math.cos(q[0])
-    s12 = math.sin(q12)
-    c12 = math.cos(q12)
-    out[0, 0] = -p[L1] * s1 - p[L2] * s12
-    out[0, 1] = -p[L2] * s12
-    out[1, 0] = p[L1] * c1 + p[L2] * c12
-    out[1, 1] = p[L2] * c12
+    _, _, out[0, 0], out[0, 1], out[1, 0], out[1, 1] = chain_kinematics(p[L1], p[L2], q[0], q[1])
 
 
 def _pair(name: str, value, *, positive: bool = True, allow_zero: bool = False) -> tuple[float, float]:
