@@ -12,10 +12,23 @@ from ..models.actuator import PAM, lead_compensate, pam_command_into
 from ..models.arm import inverse_dynamics_series
 
 
+def loop_context(ctrl, plant, dt, q_des, qd_des, f_des, phi, work, kp, kd, ki, integ, lead):
+    """What the loop's compiled calls share for a whole session, boxed once: a typed list of one
+    tuple. Why: numba unboxes a tuple argument field by field on every call, and the law's and
+    the plant's parameters are some 120 of them (about 6 us a call, more than the law itself);
+    a typed list crosses as one pointer. The arrays are shared, not copied: the loop fills
+    ``work`` (measurements in, commands out) and resets ``phi``, ``integ``, ``lead`` in place."""
+    from numba import typed
+
+    return typed.List([(ctrl, plant, float(dt), q_des, qd_des, f_des, phi, work, kp, kd, ki, integ, lead)])
+
+
 @kernel
-def controller_period(ctrl, plant, dt, i, q_des, qd_des, f_des, u_ff, theta_prev, theta, phi, work):
-    """The controller's period ``i``: measurements in ``work`` (W_QM, W_QDM, W_FM slots), the law
+def controller_period(ctx, i, u_ff, theta_prev, theta):
+    """The controller's period ``i`` (``ctx`` from :func:`loop_context`; ``u_ff``, ``theta_prev``
+    of this trial, ``theta`` its log): measurements in ``work`` (W_QM, W_QDM, W_FM slots), the law
     and the valve commands out (W_TAU torque, W_PCMD pressures), the law's state in W_CSTATE."""
+    ctrl, plant, dt, q_des, qd_des, f_des, phi, work, _, _, _, _, _ = ctx[0]
     controller_cycle(ctrl, plant, dt, i, q_des, qd_des, work[W_QM:W_QM + 2], work[W_QDM:W_QDM + 2],
                      work[W_FM:W_FM + 2], f_des, work[W_CSTATE:W_CSTATE + N_CONTROLLER_STATE], u_ff, theta_prev,
                      theta, phi, work[W_E:W_E + 2], work[W_ED:W_ED + 2], work[W_TAU:W_TAU + 2],
@@ -55,7 +68,7 @@ def valves_period(plant, i, p_cmd, delay, u):
 
 
 @kernel
-def hold_period(plant, kp, kd, ki, dt, ref, integ, lead, first, work):
+def hold_period(ctx, ref, first):
     """The hold law of the rest, the homing and the run-up into a trial (and of a protective
     stop "hold"): the arm's inverse dynamics along the reference, ``ref`` (3, 2) = (q*, q*', q*''),
     plus PID on the measured error, ``tau = M q*'' + C q*' + G(q*) + K_P e + K_D e' + K_I int e``,
@@ -66,7 +79,8 @@ def hold_period(plant, kp, kd, ki, dt, ref, integ, lead, first, work):
     (``check_realtime_config`` checks the hold gains as the session check does the law's).
     The model feedforward keeps the run-up's tracking error small and the integral removes
     what the model does not know (the patient's weight and stiffness), so every trial starts
-    from the same state."""
+    from the same state. ``ctx`` from :func:`loop_context` (gains, ``integ``, ``lead``, ``work``)."""
+    _, plant, dt, _, _, _, _, work, kp, kd, ki, integ, lead = ctx[0]
     q_m = work[W_QM:W_QM + 2]
     qd_m = work[W_QDM:W_QDM + 2]
     tau = work[W_TAU:W_TAU + 2]

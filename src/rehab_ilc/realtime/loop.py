@@ -31,7 +31,7 @@ import numpy as np
 
 from ..control.laws import S_YIELD
 from ..simulation.kernel import OK, W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_QDM, W_QM, W_TAU, WORK_SIZE
-from ._kernels import controller_period, hold_period
+from ._kernels import controller_period, hold_period, loop_context
 from .clock import empty_loop, wait_until
 from .device import Command, M_PRESSURE, M_TORQUE, M_VENT
 from .recording import FIELD, PHASES, Recorder
@@ -138,6 +138,9 @@ class RealtimeSession:
         self.hold_integ = np.zeros(2)
         self.hold_lead = np.zeros(4)  # the hold law's lead compensation of the valves (muscles)
         self.hold_first = True        # the next hold cycle starts a hold (after a trial, at homing, at a stop)
+        self.ctx = loop_context(self.mem.ctrl, self.mem.plant, self.dt, self.mem.q_des, self.mem.qd_des,
+                                self.mem.f_des, self.phi, self.work, self.hold_kp, self.hold_kd, self.hold_ki,
+                                self.hold_integ, self.hold_lead)
         self.late_rows = None  # the samples of the trial in progress that ran late or were skipped
         self.last_late = False
         self.not_learned_samples: list[int] = []  # per trial, the samples a late_settle mask kept out
@@ -174,12 +177,11 @@ class RealtimeSession:
         from ..simulation.session import Member, TrialLog
 
         mem = Member(self.cfg)
-        work = self.work.copy()
-        hold_period(mem.plant, self.hold_kp, self.hold_kd, self.hold_ki, self.dt, self.start_ref, np.zeros(2),
-                    np.zeros(4), True, work)
+        ctx = loop_context(mem.ctrl, mem.plant, self.dt, mem.q_des, mem.qd_des, mem.f_des, self.phi.copy(),
+                           self.work.copy(), self.hold_kp, self.hold_kd, self.hold_ki, np.zeros(2), np.zeros(4))
+        hold_period(ctx, self.start_ref, True)
         log = TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
-        controller_period(mem.ctrl, mem.plant, self.dt, 0, mem.q_des, mem.qd_des, mem.f_des, mem.u_ff,
-                          mem.theta_prev, log.theta, self.phi.copy(), work)
+        controller_period(ctx, 0, mem.u_ff, mem.theta_prev, log.theta)
         for name in log._BUFFERS:
             getattr(log, name)[:] = 0.0
         log.x[:, 0:4] = np.concatenate([mem.q_des, mem.qd_des], axis=1)
@@ -219,8 +221,7 @@ class RealtimeSession:
         w[W_FM:W_FM + 2] = meas.force if self.cfg.patient.enabled else 0.0
 
     def _hold_command(self, ref, trial=0, sample=0) -> Command:
-        hold_period(self.mem.plant, self.hold_kp, self.hold_kd, self.hold_ki, self.dt, ref, self.hold_integ,
-                    self.hold_lead, self.hold_first, self.work)
+        hold_period(self.ctx, ref, self.hold_first)
         self.hold_first = False
         if self.pam:
             return Command(M_PRESSURE, self.work[W_PCMD:W_PCMD + 4].copy(), trial, sample)
@@ -393,8 +394,7 @@ class RealtimeSession:
             def law(meas, skipped, i=i):
                 j = min(i + skipped, n - 1)  # a late cycle runs the sample whose deadline is now
                 self._set_measurement(meas)
-                controller_period(mem.ctrl, mem.plant, self.dt, j, mem.q_des, mem.qd_des, mem.f_des, mem.u_ff,
-                                  mem.theta_prev, theta, self.phi, w)
+                controller_period(self.ctx, j, mem.u_ff, mem.theta_prev, theta)
                 if self.pam:
                     return Command(M_PRESSURE, w[W_PCMD:W_PCMD + 4].copy(), k, j)
                 return Command(M_TORQUE, np.array([w[W_TAU], w[W_TAU + 1], 0.0, 0.0]), k, j)
