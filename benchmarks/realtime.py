@@ -7,7 +7,8 @@
 1. Starts ``rehab-ilc rig serve --preset impedance`` in its own process (on CPU 0 when the
    machine has two), then
 2. the anchor: the loop's own deadline scheduler (the same sleep-then-spin wait) with no work
-   at all for ``--baseline`` s, while the rig runs: what this machine gives any 1 kHz loop;
+   at all for ``--baseline`` s, while the rig runs: what this machine gives any 1 kHz loop
+   (and, after the session, :func:`lean_cycle` for as long: the least a cycle can do);
 3. ``rehab-ilc rig run --preset impedance`` for ``--seconds`` s of trials (1 s trial, 1 s
    rest), in this process on the other CPU, and reports cycle compute time (from the read
    that brought the cycle's sample: read -> supervisor -> law -> write; the wait for a rig
@@ -53,6 +54,62 @@ def offline(trials: int = 6, preset: str = "impedance", overrides=()) -> dict:
     res = lambda r: [round(it["rms_impedance_residual"][0], 2) for it in r.iterations]
     return {"preset": preset, "loop_continuous_plant": res(loop), "simulate": res(alone),
             "loop_stop": loop.realtime["stop_reason"], "loop_events": [e for e in loop.events if e["event"] == "protective_stop"]}
+
+
+def lean_cycle(device, session, seconds: float) -> dict:
+    """The second anchor: the least a Python cycle against the rig can do, at the same deadlines,
+    against the same rig: drain the socket into a preallocated buffer and check each
+    datagram's checksum, copy the measurement into the law's slots, one call of the compiled
+    law (the session's own, through its context), and send a checksummed command packet
+    (vent) -- no Measurement or Command objects, no supervisor, no recording. Its compute time
+    is the floor the real cycle sits on, on this machine."""
+    import struct
+    import zlib
+
+    from rehab_ilc.realtime import packets as P
+    from rehab_ilc.realtime._kernels import controller_period
+    from rehab_ilc.realtime.clock import wait_until
+    from rehab_ilc.simulation.kernel import W_FM, W_QDM, W_QM
+
+    device.open()
+    sock, addr = device.sock, device.address
+    mem, work, cfg = session.mem, session.work, session.cfg
+    theta = np.zeros((mem.n, mem.m))
+    rx = bytearray(P.MAX_PACKET + 64)
+    rxv = memoryview(rx)
+    header = P._HEADER.size
+    tx = bytearray(P.encode_command(0, 0.0, P.M_VENT, 0, 0, (0.0, 0.0, 0.0, 0.0)))
+    txv = memoryview(tx)
+    dt, spin = cfg.simulation.dt, cfg.realtime.spin
+    n = max(1, int(seconds / dt))
+    comp = np.empty(n)
+    missed = 0
+    seq = device.seq
+    t0 = time.perf_counter() + dt
+    for c in range(n):
+        deadline = t0 + c * dt
+        start = wait_until(deadline, spin)
+        while True:
+            try:
+                size = sock.recv_into(rx)
+            except OSError:
+                break
+            if size > header + 4 and zlib.crc32(rxv[:size - 4]) == int.from_bytes(rxv[size - 4:size], "little"):
+                v = np.frombuffer(rx, np.float64, 10, header)
+                work[W_QM:W_QM + 2], work[W_QDM:W_QDM + 2], work[W_FM:W_FM + 2] = v[0:2], v[2:4], v[8:10]
+        controller_period(session.ctx, c % mem.n, mem.u_ff, mem.theta_prev, theta)
+        P._HEADER.pack_into(tx, 0, P.MAGIC, P.PROTOCOL_VERSION, P.COMMAND, len(tx) - header - 4, seq & 0xFFFFFFFF,
+                            start)
+        seq += 1
+        struct.pack_into("<I", tx, len(tx) - 4, zlib.crc32(txv[:len(tx) - 4]))
+        sock.sendto(tx, addr)
+        end = time.perf_counter()
+        comp[c] = end - start
+        missed += end > deadline + dt
+    device.close()
+    comp *= 1e6
+    return {"cycles": n, "compute_p50_us": float(np.percentile(comp, 50)), "compute_p99_us": float(np.percentile(comp, 99)),
+            "compute_max_us": float(comp.max()), "missed": int(missed), "missed_fraction": missed / n}
 
 
 def main(argv=None):
@@ -104,6 +161,8 @@ def main(argv=None):
             result = session.run()
             wall = time.perf_counter() - t0
             c = load_cycles(os.path.join(out, "cycles.bin"))
+        # after the session, against the same rig (now vented): the lean cycle's floor
+        lean = lean_cycle(UdpDevice(f"udp://127.0.0.1:{port}"), session, args.baseline)
         rt = result.realtime
         gaps = np.diff(c["deadline"] + c["lateness_us"] * 1e-6)
         res = {
@@ -113,9 +172,11 @@ def main(argv=None):
             "compute_us": rt.get("compute_us"), "cpu_us": rt.get("cpu_us"), "device_wait_us": rt.get("device_wait_us"),
             "jitter_us": rt.get("jitter_us"),
             "missed_deadlines": rt.get("missed_deadlines"), "missed_fraction": rt.get("missed_fraction"),
+            "late_commands": rt.get("late_commands"),
             "skipped_samples": rt.get("skipped_samples"), "link": rt.get("link"),
             "pauses_over_20ms": int(np.sum(gaps > 0.02)),
             "baseline_empty_loop": baseline,
+            "baseline_lean_cycle": lean,
             "rms_impedance_residual_first_last": [result.iterations[0]["rms_impedance_residual"],
                                                   result.iterations[-1]["rms_impedance_residual"]]
             if result.iterations else None,
@@ -148,9 +209,15 @@ def main(argv=None):
         print(f"  waiting for the rig's late samples (not in compute): p50 {w.get('p50', float('nan')):.1f} us, "
               f"p99 {w.get('p99', float('nan')):.1f} us")
         print(f"  jitter p99 {j.get('p99', float('nan')):.0f} us; missed deadlines {res['missed_deadlines']} "
-              f"({100 * (res['missed_fraction'] or 0):.2f} %); pauses over 20 ms {res['pauses_over_20ms']}")
+              f"({100 * (res['missed_fraction'] or 0):.2f} %: {res['late_commands']} commands sent after the next "
+              f"deadline, {res['skipped_samples']} deadlines skipped after a late wake-up); "
+              f"pauses over 20 ms {res['pauses_over_20ms']}")
         print(f"  empty loop on this machine: missed {b['missed']} of {b['cycles']} ({100 * b['missed_fraction']:.2f} %),"
               f" lateness p99 {b['lateness_p99_us']:.0f} us, max {b['lateness_max_us']:.0f} us")
+        lc = res["baseline_lean_cycle"]
+        print(f"  lean cycle (recv, checksum, one compiled law call, send) on this machine: compute p50 "
+              f"{lc['compute_p50_us']:.1f} us, p99 {lc['compute_p99_us']:.1f} us; missed {lc['missed']} of "
+              f"{lc['cycles']} ({100 * lc['missed_fraction']:.2f} %)")
         print(f"  link: {res['link']}")
         print(f"  compute by phase: {res['compute_us_by_phase']}")
         print(f"  RMS impedance residual per trial (N m): {res['rms_impedance_residual_per_trial']}")

@@ -110,6 +110,9 @@ def test_a_session_against_the_rig_learns_and_reports_its_timing(rig, tmp_path):
     assert rt["metrics_from"].startswith("true state")
     for key in ("compute_us", "jitter_us", "missed_deadlines", "link"):
         assert key in rt
+    # every deadline without an on-time command counts: the late ones and those a late wake-up skipped
+    assert rt["missed_deadlines"] == rt["late_commands"] + rt["skipped_samples"]
+    assert rt["missed_fraction"] == pytest.approx(rt["missed_deadlines"] / rt["cycles"])
     assert rt["link"]["sensor_received"] > 0 and rt["link"]["commands_sent"] > 0
     assert (tmp_path / "cycles.bin").stat().st_size > 0 and len(list((tmp_path / "trials").glob("*.npz"))) == 4
 

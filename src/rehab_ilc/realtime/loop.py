@@ -571,8 +571,12 @@ class RealtimeSession:
                 "device_wait_us": {"p50": float(np.percentile(wait, 50)), "p99": float(np.percentile(wait, 99)),
                                    "max": float(wait.max())},
                 "jitter_us": {"std": float(late.std()), "p99": float(np.percentile(late, 99)), "max": float(late.max())},
-                "late_cycles": t["late"], "missed_deadlines": t["missed"], "skipped_samples": t["skipped"],
-                "missed_fraction": t["missed"] / max(1, comp.size),
+                # a deadline is missed when no command went out for it in its period: the cycle
+                # ran but its command left after the next deadline, or a late wake-up skipped it
+                # (counted over every deadline, as the empty loop counts them)
+                "late_cycles": t["late"], "late_commands": t["missed"], "skipped_samples": t["skipped"],
+                "missed_deadlines": t["missed"] + t["skipped"],
+                "missed_fraction": (t["missed"] + t["skipped"]) / max(1, comp.size + t["skipped"]),
             })
         if self.lsl_report is not None:
             out["lsl"] = self.lsl_report
