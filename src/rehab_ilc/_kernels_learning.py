@@ -7,6 +7,8 @@ loop all run.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ._jit import kernel, leaf
@@ -30,8 +32,11 @@ def filtfilt_columns(b, a, zi, x, out):
     nz = b.shape[0] - 1
     n, ncol = x.shape
     if nz == 2:  # second order, the common case: four columns at a time in registers
-        for c0 in range(0, ncol, 4):
+        full = ncol - ncol % 4
+        for c0 in range(0, full, 4):
             _filtfilt2_4(b, a, zi, x, out, c0)
+        for c in range(full, ncol):  # the rest one by one (a group of four would filter some twice)
+            _filtfilt2_1(b, a, zi, x, out, c)
         return out
     z = np.empty((nz, ncol))
     y = np.empty((n, ncol))
@@ -100,6 +105,47 @@ def _filtfilt2_4(b, a, zi, x, out, c0):
             out[i, cd] = yd
 
 
+@leaf
+def _filtfilt2_1(b, a, zi, x, out, c):
+    """:func:`_filtfilt2_4` for the one column ``c``: the same operations, in the same order."""
+    n = x.shape[0]
+    b0, b1, b2, a1, a2 = b[0], b[1], b[2], a[1], a[2]
+    for pass_ in range(2):
+        src = x if pass_ == 0 else out
+        first = 0 if pass_ == 0 else n - 1
+        z0, z1 = zi[0] * src[first, c], zi[1] * src[first, c]
+        for k in range(n):
+            i = k if pass_ == 0 else n - 1 - k
+            xn = src[i, c]
+            yn = z0 + b0 * xn
+            z0 = z1 + xn * b1 - yn * a1
+            z1 = xn * b2 - yn * a2
+            out[i, c] = yn
+
+
+# the periodic Q-filter's run-in: how far the filter's start must lie before the samples kept,
+# so that what it remembers of that start has decayed below this fraction (far below a double's
+# resolution, with room for the oscillation of complex poles)
+PERIODIC_FORGET = 1e-20
+
+
+@kernel
+def periodic_run_in(a, m):
+    """Samples of run-in before (and after) the period for the periodic Q-filter with
+    denominator ``a``: until the slowest pole's response (radius r) has fallen below
+    :data:`PERIODIC_FORGET`, ``log(PERIODIC_FORGET) / log(r)``, at most one period ``m``."""
+    if a.shape[0] < 2:
+        return 1
+    r = 0.0
+    for z in np.roots(a.astype(np.complex128)):
+        r = max(r, abs(z))
+    if r >= 1.0:
+        return m
+    if r < 1e-300:
+        return 1
+    return max(1, min(m, int(math.ceil(math.log(PERIODIC_FORGET) / math.log(r)))))
+
+
 @kernel
 def zero_phase_columns(edges, b, a, zi, x, out):
     """The Q-filter of :class:`~rehab_ilc.control.learning.ZeroPhaseLowPass` on each column
@@ -108,12 +154,16 @@ def zero_phase_columns(edges, b, a, zi, x, out):
     default: ``3 max(len(a), len(b))`` samples reflected about each end)."""
     n, ncol = x.shape
     if edges == QF_PERIODIC:
+        # the period with ``run`` samples of the periods before and after it: with run = m, three
+        # periods end to end; a shorter run-in is the same to within rounding, since the
+        # filter has forgotten where it started (periodic_run_in)
         m = n - 1
-        ext = np.empty((3 * m, ncol))
-        for r in range(3 * m):
+        run = periodic_run_in(a, m)
+        ext = np.empty((m + 2 * run, ncol))
+        for r in range(m + 2 * run):
             for c in range(ncol):
-                ext[r, c] = x[r % m, c]
-        first = m
+                ext[r, c] = x[(r + m - run) % m, c]
+        first = run
     else:
         edge = 3 * max(a.shape[0], b.shape[0])
         ext = np.empty((n + 2 * edge, ncol))

@@ -61,7 +61,33 @@ def test_compiled_q_filter_is_scipys_filtfilt_bit_for_bit(order, edges):
         n = x.shape[0] - 1
         want = filtfilt(b, a, np.concatenate([x[:n]] * 3), axis=0, padtype=None)[n:2 * n + 1]
     got = ZeroPhaseLowPass(cutoff, order, dt, edges)(x)
-    np.testing.assert_array_equal(got, want)
+    if edges == "odd":
+        np.testing.assert_array_equal(got, want)
+    else:  # a shorter run-in than a whole period: the same to within rounding
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-14 * np.abs(want).max())
     # and stacked members along another axis give the same rows
     stacked = ZeroPhaseLowPass(cutoff, order, dt, edges)(np.stack([x, 2 * x]), axis=1)
-    np.testing.assert_array_equal(stacked[0], want)
+    np.testing.assert_array_equal(stacked[0], got)
+
+
+@pytest.mark.parametrize("cutoff", [2.0, 5.0, 15.0, 60.0])
+def test_periodic_q_filter_run_in_forgets_its_start(cutoff):
+    """The periodic filter starts ``periodic_run_in`` samples before the period: by then the
+    filter's response to its start (its impulse response) has decayed below PERIODIC_FORGET
+    of its peak; a filter too slow for that within a period runs in over a whole period, which
+    is three periods end to end, bit for bit."""
+    from scipy.signal import butter, filtfilt, lfilter
+
+    from rehab_ilc._kernels_learning import PERIODIC_FORGET, periodic_run_in
+
+    dt, n = 1e-3, 1001
+    b, a = butter(2, cutoff / (0.5 / dt))
+    run = periodic_run_in(a / a[0], n - 1)
+    h = lfilter(b, a, np.r_[1.0, np.zeros(4 * n)])
+    if run < n - 1:
+        assert np.abs(h[run:]).max() < 10 * PERIODIC_FORGET * np.abs(h).max()
+        assert np.abs(h[run // 2:]).max() > PERIODIC_FORGET * np.abs(h).max()  # and not far longer than needed
+    else:
+        x = np.random.default_rng(1).standard_normal((n, 2))
+        want = filtfilt(b, a, np.concatenate([x[:n - 1]] * 3), axis=0, padtype=None)[n - 1:2 * n - 1]
+        np.testing.assert_array_equal(ZeroPhaseLowPass(cutoff, 2, dt, "periodic")(x), want)
