@@ -76,6 +76,22 @@ def simulate_batch(configs, keep=None, chunk: int = 256,
     keep = "none" if keep is None else keep
     configs = [c.model_copy(update={"simulation": c.simulation.model_copy(update={"keep_trials": keep})})
                for c in configs]
+    # the collector off while the batch runs: the members' metrics are thousands of small
+    # dicts and lists, whose allocations would trigger full collections over everything the
+    # batch holds (measured: 0.08 s of 0.9 s for 1000 robust members x 5 trials); what they
+    # leave is collected when it is back on
+    import gc
+
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return _simulate_batch(configs, chunk, progress)
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
+def _simulate_batch(configs, chunk, progress) -> BatchResult:
     sessions, steps = [], 0
     for start in range(0, len(configs), chunk):
         members = [Member(c) for c in configs[start:start + chunk]]

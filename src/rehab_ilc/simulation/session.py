@@ -413,6 +413,7 @@ class Member:
         from ..analysis import _kernels_metrics as S
 
         cfg, traj, ctrl, result = self.cfg, self.traj, self.ctrl, self.result
+        summary = summary.tolist()  # plain floats: indexing an array element by element costs more
         if summary[S.S_YIELD_N] > 0:
             result.events.append({
                 "trial": k, "time": float(traj.t[int(summary[S.S_YIELD_FIRST])]), "event": "force_limit_yield",
@@ -437,7 +438,7 @@ class Member:
             return None
         if result.trials and result.trials[-1].k == k:
             result.trials[-1].completed = not cut
-        pair = lambda i: [float(summary[i]), float(summary[i + 1])]
+        pair = lambda i: summary[i:i + 2]
         metrics = {"k": k, "rms_error": pair(S.S_RMS_E), "max_error": pair(S.S_MAX_E),
                    "rms_velocity_error": pair(S.S_RMS_ED), "energy": float(summary[S.S_ENERGY])}
         # W_k <= W_{k-1}: the property the convergence proof (eq. 13) asserts
