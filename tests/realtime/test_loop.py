@@ -299,3 +299,30 @@ def test_samples_a_pause_disturbed_are_not_learned_from():
     np.testing.assert_array_equal(after[~mask], before[~mask])
     assert not np.array_equal(after[mask], before[mask])  # learned everywhere else
     assert result.realtime["samples_not_learned"][1] == held.size
+
+
+def test_over_a_continuous_plant_the_loop_converges_like_the_simulation():
+    """Rests, run-downs and run-ups between trials (the plant never reset, no clock): the hold
+    law with the cuff load cancelled starts every trial near the simulation's initial state,
+    and the session learns as the simulation does; without the cancellation the patient's
+    load drags each run-up 0.02 rad off, by an amount that varies, and the learning is worse."""
+    def session(comp):
+        cfg = load_config(preset="impedance", overrides=[
+            "simulation.iterations=12", "realtime.home_time=0.5", "simulation.keep_trials='all'",
+            f"realtime.hold_force_compensation={str(comp).lower()}"])
+        s = RealtimeSession(cfg, SimulatedDevice(cfg, reset_each_trial=False), realtime=False)
+        r = s.run()
+        assert r.realtime["supervisor"] == "running", r.realtime["stop_reason"]
+        start_error = np.array([np.abs(log.x[0, 0:2] - s.mem.x0[0:2]).max() for log in r.trials])
+        return cfg, start_error, np.array([it["rms_impedance_residual"][0] for it in r.iterations])
+
+    cfg, err, loop = session(True)
+    sim = np.array([it["rms_impedance_residual"][0] for it in simulate(cfg).iterations])
+    assert err.max() < 0.006, err
+    # trial by trial within 30 % of the simulation's over the last five (their spread from trial
+    # to trial, the patient's stiffness varying, is larger), and the same tenfold learning
+    assert np.median(loop[-5:]) < 1.3 * np.median(sim[-5:]), (loop, sim)
+    assert np.median(loop[-5:]) < 0.1 * loop[0]
+    _, err_off, loop_off = session(False)
+    assert err_off.min() > 3 * err.max(), (err_off, err)
+    assert np.median(loop_off[-5:]) > np.median(loop[-5:]), (loop_off, loop)

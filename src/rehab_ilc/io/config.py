@@ -301,6 +301,10 @@ class RealtimeConfig(_Section):
     hold_kp: PosPair = [300.0, 300.0]     # N m/rad
     hold_kd: NonNegPair = [25.0, 25.0]    # N m s/rad
     hold_ki: NonNegPair = [200.0, 200.0]  # N m/(rad s)
+    # with a patient, the hold law also cancels the measured cuff load (tau -= J^T F_m), so the
+    # limb's weight, stiffness and resistance do not drag the run-up off the trial's initial
+    # state; never during a protective stop's hold (a force spike would come back as torque)
+    hold_force_compensation: bool = True
     late_policy: Literal["skip", "run"] = "skip"  # a cycle past its deadline: skip the missed samples, or run late
     # a trial with more samples than this whose cycles ran late (over half a period) or were
     # skipped is recorded but not learned from: it was not the repetition the others were.

@@ -9,7 +9,7 @@ from ..simulation.kernel import (W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_PD
                                  _rk4_step, controller_cycle, plant_derivative, sense, valves_apply)
 from ..control.laws import N_CONTROLLER_STATE
 from ..models.actuator import PAM, lead_compensate, pam_command_into
-from ..models.arm import inverse_dynamics_series
+from ..models.arm import L1, L2, chain_kinematics, inverse_dynamics_series
 
 
 def loop_context(ctrl, plant, dt, q_des, qd_des, f_des, phi, work, kp, kd, ki, integ, lead):
@@ -68,7 +68,7 @@ def valves_period(plant, i, p_cmd, delay, u):
 
 
 @kernel
-def hold_period(ctx, ref, first):
+def hold_period(ctx, ref, first, force_comp):
     """The hold law of the rest, the homing and the run-up into a trial (and of a protective
     stop "hold"): the arm's inverse dynamics along the reference, ``ref`` (3, 2) = (q*, q*', q*''),
     plus PID on the measured error, ``tau = M q*'' + C q*' + G(q*) + K_P e + K_D e' + K_I int e``,
@@ -78,8 +78,12 @@ def hold_period(ctx, ref, first):
     without it the lag and the dead time leave a hold no stable gains worth having
     (``check_realtime_config`` checks the hold gains as the session check does the law's).
     The model feedforward keeps the run-up's tracking error small and the integral removes
-    what the model does not know (the patient's weight and stiffness), so every trial starts
-    from the same state. ``ctx`` from :func:`loop_context` (gains, ``integ``, ``lead``, ``work``)."""
+    what the model does not know, so every trial starts from the same state. ``force_comp``
+    (with a patient): minus ``J^T F_m``, the measured cuff load at the joints, so that the
+    patient's weight, stiffness and resistance do not drag the run-up off the trial's initial
+    state (without it the impedance preset's trials started 0.022 rad and 0.08 rad/s off, and
+    varying, which the learning cannot remove). ``ctx`` from :func:`loop_context` (gains,
+    ``integ``, ``lead``, ``work``)."""
     _, plant, dt, _, _, _, _, work, kp, kd, ki, integ, lead = ctx[0]
     q_m = work[W_QM:W_QM + 2]
     qd_m = work[W_QDM:W_QDM + 2]
@@ -89,6 +93,12 @@ def hold_period(ctx, ref, first):
         e = ref[0, j] - q_m[j]
         integ[j] += e * dt
         tau[j] += kp[j] * e + kd[j] * (ref[1, j] - qd_m[j]) + ki[j] * integ[j]
+    if plant.has_patient and force_comp:
+        # the measured cuff load cancelled: tau -= J^T F_m (F_m the force on the robot)
+        _, _, j00, j01, j10, j11 = chain_kinematics(plant.arm[L1], plant.arm[L2], q_m[0], q_m[1])
+        f0, f1 = work[W_FM], work[W_FM + 1]
+        tau[0] -= j00 * f0 + j10 * f1
+        tau[1] -= j01 * f0 + j11 * f1
     if plant.actuator == PAM:
         pam_command_into(plant.pam, plant.tl_gain, tau, q_m, work[W_PDES:W_PDES + 4])
         lead_compensate(plant.pam, work[W_PDES:W_PDES + 4], lead, first, work[W_PCMD:W_PCMD + 4])

@@ -179,7 +179,7 @@ class RealtimeSession:
         mem = Member(self.cfg)
         ctx = loop_context(mem.ctrl, mem.plant, self.dt, mem.q_des, mem.qd_des, mem.f_des, self.phi.copy(),
                            self.work.copy(), self.hold_kp, self.hold_kd, self.hold_ki, np.zeros(2), np.zeros(4))
-        hold_period(ctx, self.start_ref, True)
+        hold_period(ctx, self.start_ref, True, True)
         log = TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
         controller_period(ctx, 0, mem.u_ff, mem.theta_prev, log.theta)
         for name in log._BUFFERS:
@@ -220,8 +220,10 @@ class RealtimeSession:
         w[W_QDM:W_QDM + 2] = meas.qd
         w[W_FM:W_FM + 2] = meas.force if self.cfg.patient.enabled else 0.0
 
-    def _hold_command(self, ref, trial=0, sample=0) -> Command:
-        hold_period(self.ctx, ref, self.hold_first)
+    def _hold_command(self, ref, trial=0, sample=0, force_comp=None) -> Command:
+        if force_comp is None:
+            force_comp = self.cfg.realtime.hold_force_compensation
+        hold_period(self.ctx, ref, self.hold_first, force_comp)
         self.hold_first = False
         if self.pam:
             return Command(M_PRESSURE, self.work[W_PCMD:W_PCMD + 4].copy(), trial, sample)
@@ -233,7 +235,7 @@ class RealtimeSession:
                 self.hold_target = np.zeros((3, 2))
                 self.hold_target[0] = meas.q
             self._set_measurement(meas)
-            cmd = self._hold_command(self.hold_target)
+            cmd = self._hold_command(self.hold_target, force_comp=False)  # the stop's hold: position alone
             if all(math.isfinite(v) for v in cmd.values):
                 return cmd
         return Command(M_VENT, np.zeros(4))
