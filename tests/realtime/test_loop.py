@@ -266,17 +266,34 @@ def test_lsl_streams_carry_every_cycle(tmp_path):
 
 
 def test_muscle_arm_holds_through_homing_and_rests():
-    """impedance-pam over the loop (continuous plant, no clock): the hold law, through the
-    valves' lead compensation, homes the arm, holds it, runs it down after a trial and up into
-    the next without a stop (the first trial's swing itself needs wider velocity and force
-    limits: benchmarks/README.md)."""
+    """impedance-pam over the loop (continuous plant, no clock, the preset's own limits): the
+    hold law, through the valves' lead compensation and with its feedforward taken ahead by
+    the valves' delay (hold_preview), homes the arm, holds it, runs it down after a trial and
+    up into the next without a stop, and the first trial starts where the simulation's does:
+    it is the simulation's first trial."""
     cfg = load_config(preset="impedance-pam", overrides=["simulation.iterations=2", "realtime.home_time=0.5",
-                                                         "safety.max_velocity=25", "safety.max_contact_force=100"])
-    result = RealtimeSession(cfg, SimulatedDevice(cfg, reset_each_trial=False), realtime=False).run()
+                                                         "simulation.keep_trials='all'"])
+    s = RealtimeSession(cfg, SimulatedDevice(cfg, reset_each_trial=False), realtime=False)
+    result = s.run()
     assert result.realtime["supervisor"] == "running", result.realtime["stop_reason"]
     assert len(result.iterations) == 2
+    start = result.trials[0].x[0]
+    assert np.abs(start[0:2] - s.mem.x0[0:2]).max() < 0.1 and np.abs(start[2:4] - s.mem.x0[2:4]).max() < 1.0, start
+    sim = simulate(cfg).iterations
+    first, first_sim = result.iterations[0]["rms_impedance_residual"], sim[0]["rms_impedance_residual"]
+    np.testing.assert_allclose(first, first_sim, rtol=0.03)
     # the trial learned: the second has a smaller impedance residual than the first
     assert result.iterations[1]["rms_impedance_residual"][0] < result.iterations[0]["rms_impedance_residual"][0]
+
+
+def test_hold_feedforward_looks_ahead_by_the_valves_delay():
+    from rehab_ilc.realtime.loop import hold_preview
+
+    pam = load_config(preset="impedance-pam")
+    assert hold_preview(pam) == pytest.approx(pam.actuator.dead_time + pam.actuator.compensation_filter)
+    raw = load_config(preset="impedance-pam", overrides=["actuator.lag_compensation=false"])
+    assert hold_preview(raw) == pytest.approx(raw.actuator.dead_time + raw.actuator.lag)
+    assert hold_preview(load_config(preset="impedance")) == 0.0
 
 
 def test_samples_a_pause_disturbed_are_not_learned_from():

@@ -68,9 +68,9 @@ def valves_period(plant, i, p_cmd, delay, u):
 
 
 @kernel
-def hold_period(ctx, ref, first, force_comp):
+def hold_period(ctx, ref, ff_ref, first, force_comp):
     """The hold law of the rest, the homing and the run-up into a trial (and of a protective
-    stop "hold"): the arm's inverse dynamics along the reference, ``ref`` (3, 2) = (q*, q*', q*''),
+    stop "hold"): the arm's inverse dynamics along the reference ``ff_ref``, ``ref`` (3, 2) = (q*, q*', q*''),
     plus PID on the measured error, ``tau = M q*'' + C q*' + G(q*) + K_P e + K_D e' + K_I int e``,
     ``e = q* - q_m``; ``integ`` (2,) the integral, advanced here. For muscles, valve commands by
     the inverse of eq. 3 (into W_PDES) through the same lead compensation of the valves' lag as
@@ -82,16 +82,23 @@ def hold_period(ctx, ref, first, force_comp):
     (with a patient): minus ``J^T F_m``, the measured cuff load at the joints, so that the
     patient's weight, stiffness and resistance do not drag the run-up off the trial's initial
     state (without it the impedance preset's trials started 0.022 rad and 0.08 rad/s off, and
-    varying, which the learning cannot remove). ``ctx`` from :func:`loop_context` (gains,
+    varying, which the learning cannot remove). ``ff_ref``: the reference the feedforward is
+    taken from (:func:`~rehab_ilc.realtime.loop.hold_preview` ahead of ``ref`` for muscles,
+    ``ref`` itself otherwise). ``ctx`` from :func:`loop_context` (gains,
     ``integ``, ``lead``, ``work``)."""
     _, plant, dt, _, _, _, _, work, kp, kd, ki, integ, lead = ctx[0]
     q_m = work[W_QM:W_QM + 2]
     qd_m = work[W_QDM:W_QDM + 2]
     tau = work[W_TAU:W_TAU + 2]
-    inverse_dynamics_series(plant.arm, ref[0:1], ref[1:2], ref[2:3], work[W_TAU:W_TAU + 2].reshape((1, 2)))
+    inverse_dynamics_series(plant.arm, ff_ref[0:1], ff_ref[1:2], ff_ref[2:3], work[W_TAU:W_TAU + 2].reshape((1, 2)))
+    # the integral learns only while the reference stands still: what it is for is the static
+    # load the model does not know, and the errors of a run-down from a trial's violent end
+    # would otherwise wind it up into the run-up
+    still = ref[1, 0] == 0.0 and ref[1, 1] == 0.0
     for j in range(2):
         e = ref[0, j] - q_m[j]
-        integ[j] += e * dt
+        if still:
+            integ[j] += e * dt
         tau[j] += kp[j] * e + kd[j] * (ref[1, j] - qd_m[j]) + ki[j] * integ[j]
     if plant.has_patient and force_comp:
         # the measured cuff load cancelled: tau -= J^T F_m (F_m the force on the robot)

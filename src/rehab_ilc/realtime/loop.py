@@ -64,6 +64,18 @@ def check_realtime_config(cfg) -> None:
             f"lower them (the trial's controller.kp / kd are a safe start)")
 
 
+def hold_preview(cfg) -> float:
+    """How far ahead on its reference the hold law takes its model feedforward (s): what the
+    muscles' valves delay a command by, the dead time plus the lag left after the lead-lag
+    (``actuator.compensation_filter``, or the whole ``actuator.lag`` without it); 0 for a torque
+    actuator. Why: the run-up into a trial moves at the trial's speed, and a feedforward that
+    arrives 40 ms late (impedance-pam) left trials starting 0.2-0.3 rad off."""
+    a = cfg.actuator
+    if a.kind != "pam":
+        return 0.0
+    return a.dead_time + (a.compensation_filter if a.lag_compensation else a.lag)
+
+
 def quintic(p0, v0, a0, p1, v1, a1, T: float):
     """``ref(t) -> (3, 2)`` array of position, velocity, acceleration of the quintic that goes from
     (p0, v0, a0) at t = 0 to (p1, v1, a1) at t = T, per joint (held at the ends outside [0, T])."""
@@ -138,6 +150,7 @@ class RealtimeSession:
         self.hold_integ = np.zeros(2)
         self.hold_lead = np.zeros(4)  # the hold law's lead compensation of the valves (muscles)
         self.hold_first = True        # the next hold cycle starts a hold (after a trial, at homing, at a stop)
+        self.hold_preview = hold_preview(cfg)
         self.ctx = loop_context(self.mem.ctrl, self.mem.plant, self.dt, self.mem.q_des, self.mem.qd_des,
                                 self.mem.f_des, self.phi, self.work, self.hold_kp, self.hold_kd, self.hold_ki,
                                 self.hold_integ, self.hold_lead)
@@ -179,7 +192,7 @@ class RealtimeSession:
         mem = Member(self.cfg)
         ctx = loop_context(mem.ctrl, mem.plant, self.dt, mem.q_des, mem.qd_des, mem.f_des, self.phi.copy(),
                            self.work.copy(), self.hold_kp, self.hold_kd, self.hold_ki, np.zeros(2), np.zeros(4))
-        hold_period(ctx, self.start_ref, True, True)
+        hold_period(ctx, self.start_ref, self.start_ref, True, True)
         log = TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
         controller_period(ctx, 0, mem.u_ff, mem.theta_prev, log.theta)
         for name in log._BUFFERS:
@@ -220,10 +233,10 @@ class RealtimeSession:
         w[W_QDM:W_QDM + 2] = meas.qd
         w[W_FM:W_FM + 2] = meas.force if self.cfg.patient.enabled else 0.0
 
-    def _hold_command(self, ref, trial=0, sample=0, force_comp=None) -> Command:
+    def _hold_command(self, ref, trial=0, sample=0, force_comp=None, ff_ref=None) -> Command:
         if force_comp is None:
             force_comp = self.cfg.realtime.hold_force_compensation
-        hold_period(self.ctx, ref, self.hold_first, force_comp)
+        hold_period(self.ctx, ref, ref if ff_ref is None else ff_ref, self.hold_first, force_comp)
         self.hold_first = False
         if self.pam:
             return Command(M_PRESSURE, self.work[W_PCMD:W_PCMD + 4].copy(), trial, sample)
@@ -325,7 +338,10 @@ class RealtimeSession:
                 return False
             def law(meas, skipped, c=c):
                 self._set_measurement(meas)
-                return self._hold_command(target_of((c + skipped) * self.dt), trial, 0)
+                t = (c + skipped) * self.dt
+                # the model feedforward from ahead on the reference, by what the valves delay it
+                ff = target_of(t + self.hold_preview).copy() if self.hold_preview > 0 else None
+                return self._hold_command(target_of(t), trial, 0, ff_ref=ff)
 
             meas, skipped = self._cycle(phase, trial, c, law)
             if c == 0 and work is not None:
