@@ -118,7 +118,7 @@ def main(argv=None):
     ap.add_argument("--baseline", type=float, default=10.0)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--offline", action="store_true", help="only the loop against a continuous SimulatedDevice, no clock")
-    ap.add_argument("--preset", default="impedance", help="the preset of --offline")
+    ap.add_argument("--preset", default="impedance", help="the preset of the rig and the session (or of --offline)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="a config override for the session (repeatable), e.g. realtime.spin=0.001")
     args = ap.parse_args(argv)
@@ -132,7 +132,7 @@ def main(argv=None):
     from rehab_ilc.realtime.recording import load_cycles
 
     two = (os.cpu_count() or 1) >= 2
-    cmd = [sys.executable, "-m", "rehab_ilc.cli", "rig", "serve", "--preset", "impedance", "--port", "0",
+    cmd = [sys.executable, "-m", "rehab_ilc.cli", "rig", "serve", "--preset", args.preset, "--port", "0",
            "--set", "realtime.watchdog=0.2"]
     rig = subprocess.Popen((["taskset", "-c", "0"] if two else []) + cmd, stderr=subprocess.PIPE, text=True)
     lines, ready = [], threading.Event()
@@ -151,7 +151,7 @@ def main(argv=None):
     if two:
         os.sched_setaffinity(0, {1})
     try:
-        cfg = load_config(preset="impedance", overrides=[
+        cfg = load_config(preset=args.preset, overrides=[
             f"simulation.iterations={max(1, int(args.seconds // 2))}", "safety.stale_cycles=200",
             "safety.max_contact_force=100", "safety.max_velocity=40", *args.overrides])
         baseline = empty_loop(args.baseline, cfg.simulation.dt, cfg.realtime.spin)  # the loop's own preflight check
@@ -172,7 +172,7 @@ def main(argv=None):
             "compute_us": rt.get("compute_us"), "cpu_us": rt.get("cpu_us"), "device_wait_us": rt.get("device_wait_us"),
             "jitter_us": rt.get("jitter_us"),
             "missed_deadlines": rt.get("missed_deadlines"), "missed_fraction": rt.get("missed_fraction"),
-            "late_commands": rt.get("late_commands"),
+            "late_commands": rt.get("late_commands"), "deadlines_passed": rt.get("deadlines_passed"),
             "skipped_samples": rt.get("skipped_samples"), "link": rt.get("link"),
             "pauses_over_20ms": int(np.sum(gaps > 0.02)),
             "baseline_empty_loop": baseline,
@@ -210,7 +210,8 @@ def main(argv=None):
               f"p99 {w.get('p99', float('nan')):.1f} us")
         print(f"  jitter p99 {j.get('p99', float('nan')):.0f} us; missed deadlines {res['missed_deadlines']} "
               f"({100 * (res['missed_fraction'] or 0):.2f} %: {res['late_commands']} commands sent after the next "
-              f"deadline, {res['skipped_samples']} deadlines skipped after a late wake-up); "
+              f"deadline, {res['deadlines_passed']} deadlines passed in late wake-ups); trial samples skipped "
+              f"{res['skipped_samples']}; "
               f"pauses over 20 ms {res['pauses_over_20ms']}")
         print(f"  empty loop on this machine: missed {b['missed']} of {b['cycles']} ({100 * b['missed_fraction']:.2f} %),"
               f" lateness p99 {b['lateness_p99_us']:.0f} us, max {b['lateness_max_us']:.0f} us")

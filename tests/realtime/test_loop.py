@@ -203,7 +203,7 @@ def test_a_trial_that_could_not_run_on_time_is_not_learned_from(tmp_path):
     (The limit sits well above what this machine's own pauses cost a trial.)"""
     cfg = load_config(preset="impedance", overrides=["simulation.iterations=2", "realtime.max_late_samples=120",
                                                      "safety.max_contact_force=1000", "safety.max_velocity=100",
-                                                     "safety.stale_cycles=300"])
+                                                     "safety.stale_cycles=300", "realtime.late_policy='skip'"])
     session = RealtimeSession(cfg, StallDevice(cfg, 2, 500, 0.15), out_dir=tmp_path, home=False)
     seen = _spy_learning(session)
     result = session.run()
@@ -219,6 +219,25 @@ def test_a_trial_that_could_not_run_on_time_is_not_learned_from(tmp_path):
     np.testing.assert_array_equal(before, after)
     saved = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert any(e["event"] == "trial_not_learned" and e["trial"] == 2 for e in saved)
+
+
+def test_a_pause_the_device_stood_still_through_changes_nothing():
+    """late_policy "device" (the default) keeps the trial's time by the device's sample counter.
+    A simulated device takes a sample per command, so a 150 ms stall of the loop in trial 2 is
+    a pause it did not live either (as a rig paused with the controller by the machine): no
+    sample is skipped (the deadlines it passed are missed, not skipped), and the numbers are those
+    of the loop without a clock. By the wall clock ("skip") the same stall skips ~150 samples."""
+    over = ["simulation.iterations=2", "realtime.rest=0.2", "realtime.run_up=0", "realtime.run_down=0",
+            "realtime.preflight=0"]
+    cfg = load_config(preset="impedance", overrides=over)
+    stalled = RealtimeSession(cfg, StallDevice(cfg, 2, 500, 0.15), home=False).run()
+    rt = stalled.realtime
+    assert rt["skipped_samples"] == 0 and rt["deadlines_passed"] >= 140, rt
+    assert rt["missed_deadlines"] >= rt["deadlines_passed"]
+    assert stalled.iterations == run(cfg).iterations
+    skip_cfg = load_config(preset="impedance", overrides=over + ["realtime.late_policy='skip'"])
+    skipping = RealtimeSession(skip_cfg, StallDevice(skip_cfg, 2, 500, 0.15), home=False).run().realtime
+    assert skipping["skipped_samples"] >= 140 and skipping["deadlines_passed"] >= 140, skipping
 
 
 def test_lsl_streams_carry_every_cycle(tmp_path):
@@ -302,6 +321,7 @@ def test_samples_a_pause_disturbed_are_not_learned_from():
     rest of the trial is learned from as usual."""
     cfg = load_config(preset="impedance", overrides=[
         "simulation.iterations=2", "realtime.late_settle=0.1", "controller.q_filter_cutoff=None", "realtime.preflight=0",
+        "realtime.late_policy='skip'",
         "safety.max_contact_force=1000", "safety.max_velocity=100", "safety.stale_cycles=300"])
     session = RealtimeSession(cfg, StallDevice(cfg, 2, 500, 0.15), home=False)
     seen = _spy_learning(session)

@@ -110,11 +110,40 @@ def test_a_session_against_the_rig_learns_and_reports_its_timing(rig, tmp_path):
     assert rt["metrics_from"].startswith("true state")
     for key in ("compute_us", "jitter_us", "missed_deadlines", "link"):
         assert key in rt
-    # every deadline without an on-time command counts: the late ones and those a late wake-up skipped
-    assert rt["missed_deadlines"] == rt["late_commands"] + rt["skipped_samples"]
+    # every deadline without an on-time command counts: the late ones and those a late wake-up passed
+    assert rt["missed_deadlines"] == rt["late_commands"] + rt["deadlines_passed"]
     assert rt["missed_fraction"] == pytest.approx(rt["missed_deadlines"] / rt["cycles"])
     assert rt["link"]["sensor_received"] > 0 and rt["link"]["commands_sent"] > 0
     assert (tmp_path / "cycles.bin").stat().st_size > 0 and len(list((tmp_path / "trials").glob("*.npz"))) == 4
+
+
+class StallingUdp(UdpDevice):
+    """The controller stalls ``stall`` s once, at trial 1's sample ``at``, while the rig runs on."""
+
+    def __init__(self, url, at=300, stall=0.1):
+        super().__init__(url)
+        self.at, self.stall, self.done, self.sample = at, stall, False, -1
+
+    def write(self, command):
+        super().write(command)
+        self.sample = command.sample if command.trial == 1 else -1
+
+    def read(self):
+        if not self.done and self.sample >= self.at:
+            self.done = True
+            time.sleep(self.stall)
+        return super().read()
+
+
+def test_through_a_pause_of_the_controller_alone_the_trial_keeps_the_rigs_time(rig, tmp_path):
+    """late_policy "device": the rig's clock ran on through the controller's 100 ms stall, so the
+    trial skips the samples the rig took meanwhile (it does not fall behind the arm)."""
+    cfg = load_config(preset="impedance", overrides=SESSION + ["simulation.iterations=1"])
+    t, holder, _ = session_in_thread(cfg, StallingUdp(rig.url), tmp_path)
+    t.join(60)
+    rt = holder["result"].realtime
+    assert rt["supervisor"] == "running", rt["stop_reason"]
+    assert rt["skipped_samples"] >= 60, rt
 
 
 def test_killing_the_rig_mid_trial_stops_cleanly_and_keeps_the_trials(rig, tmp_path):

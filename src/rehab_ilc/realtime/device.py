@@ -48,7 +48,10 @@ class Measurement:
     """One sample of the device's sensors (SI units, bar for pressures)."""
 
     t: float               # device time stamp (s)
-    seq: int               # sample counter: +1 per sample
+    # the device's sample counter: +1 per sample the device takes on its own clock (for a
+    # hardware-timed DAQ its sample index), not per read; late_policy "device" keeps the
+    # trial's time by it
+    seq: int
     q: np.ndarray          # (2,) rad
     qd: np.ndarray         # (2,) rad/s
     pressure: np.ndarray   # (4,) bar

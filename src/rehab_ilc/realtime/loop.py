@@ -12,9 +12,13 @@ Phases: ``home`` (a minimum-jerk move from the measured posture to the start pos
 ``realtime.home_time``), then per trial ``trial`` (N+1 samples of the exercise) and ``rest``
 (``realtime.rest`` s, at least one cycle). A cycle that starts after its deadline is late; a
 cycle whose command goes out after the next deadline has missed it. ``realtime.late_policy``:
-``"skip"`` drops the samples whose deadlines have passed (their rows repeat the last one and
-are flagged; the device holds the last command meanwhile), ``"run"`` runs them late, the
-following deadlines staying where they were.
+``"device"`` (default) follows the device's sample counter (``Measurement.seq``): the samples
+the device took since the last cycle's are skipped (their rows repeat the last one and are
+flagged; the device holds the last command meanwhile), and the rest of a late wake-up, which
+the device did not live either (a simulated rig paused with the controller by the machine),
+is not skipped: the trial does not run ahead of the plant;
+``"skip"`` skips by the wall clock alone; ``"run"`` runs the samples late, the following
+deadlines staying where they were.
 
 Against a UDP rig the loop locks its phase to the rig's samples: the deadlines sit a quarter
 period after the rig's ticks, so each command reaches the rig before its next tick.
@@ -170,7 +174,8 @@ class RealtimeSession:
         self.t0 = None
         self.hold_target = None
         self.truth_seen = False
-        self.timing = {"compute_us": [], "device_wait_us": [], "cpu_us": [], "lateness_us": [], "missed": 0, "skipped": 0, "late": 0}
+        self.timing = {"compute_us": [], "device_wait_us": [], "cpu_us": [], "lateness_us": [], "missed": 0, "skipped": 0, "passed": 0,
+                       "late": 0}
         self.learning_ms: list[float] = []
         self.last_meas = None
         self.lsl = None
@@ -262,10 +267,10 @@ class RealtimeSession:
         start = self._wait(deadline)
         cpu_start = time.thread_time()
         lateness = start - deadline
-        skipped = 0
-        if self.realtime and lateness > self.dt and self.cfg.realtime.late_policy == "skip":
-            skipped = int(lateness // self.dt)
-            sample += skipped
+        policy = self.cfg.realtime.late_policy
+        # deadlines that passed while the loop was late (a pause), and of them the samples to skip
+        passed = int(lateness // self.dt) if self.realtime and lateness > self.dt and policy != "run" else 0
+        skipped = passed if policy == "skip" else 0
         t_read = start
         meas = self.device.read()
         if self.realtime and meas is not None and self.last_meas is not None and meas.seq == self.last_meas.seq:
@@ -274,6 +279,16 @@ class RealtimeSession:
             while meas.seq == self.last_meas.seq and time.perf_counter() < wait_until:
                 t_read, cpu_start = time.perf_counter(), time.thread_time()
                 meas = self.device.read()
+        if self.realtime and policy == "device":
+            # the trial runs on the device's clock: skip the samples the device took since the
+            # last cycle's (an arm keeps moving through the controller's pause), not the rest
+            # of the deadlines a late wake-up passed, which the device did not live either (a
+            # rig frozen with the controller by a pause of the whole machine)
+            lived = passed
+            if meas is not None and self.last_meas is not None:
+                lived = meas.seq - self.last_meas.seq - 1
+            skipped = max(0, lived)
+        sample += skipped
         sup = self.supervisor
         ok = sup.check_measurement(self.cycle, trial, sample, meas)
         if ok and meas is None:  # nothing measured yet: hold nothing, vent
@@ -323,8 +338,11 @@ class RealtimeSession:
             r[FIELD["device_wait_us"]] = device_wait * 1e6
         if self.lsl is not None:
             self.lsl.push(deadline - self.t0, meas, cmd, PHASES[phase], trial, sample, SUPERVISOR_CODES[sup.state])
-        self.cycle += 1 + skipped
+        # the deadlines stay on the wall clock's grid (the device's samples come on it too); the
+        # trial's samples advance by what the device took
+        self.cycle += 1 + passed
         self.timing["skipped"] += skipped
+        self.timing["passed"] += passed
         return meas, skipped
 
     # ---- phases ---------------------------------------------------------------------------
@@ -590,11 +608,13 @@ class RealtimeSession:
                                    "max": float(wait.max())},
                 "jitter_us": {"std": float(late.std()), "p99": float(np.percentile(late, 99)), "max": float(late.max())},
                 # a deadline is missed when no command went out for it in its period: the cycle
-                # ran but its command left after the next deadline, or a late wake-up skipped it
-                # (counted over every deadline, as the empty loop counts them)
+                # ran but its command left after the next deadline, or a late wake-up passed it;
+                # counted over every deadline of the wall clock (self.cycle), as the empty loop
+                # counts them. skipped_samples: the trial's samples a late wake-up (or, under
+                # late_policy "device", the device's clock) skipped
                 "late_cycles": t["late"], "late_commands": t["missed"], "skipped_samples": t["skipped"],
-                "missed_deadlines": t["missed"] + t["skipped"],
-                "missed_fraction": (t["missed"] + t["skipped"]) / max(1, comp.size + t["skipped"]),
+                "deadlines_passed": t["passed"], "missed_deadlines": t["missed"] + t["passed"],
+                "missed_fraction": (t["missed"] + t["passed"]) / max(1, self.cycle),
             })
         if self.lsl_report is not None:
             out["lsl"] = self.lsl_report
