@@ -1,7 +1,7 @@
 """The real-time loop against the UDP rig, timed (issue 5, item 7): not a test.
 
     python benchmarks/realtime.py [--seconds 60] [--json]
-    python benchmarks/realtime.py --offline [--preset P]   # the loop without a clock, next to simulate
+    python benchmarks/realtime.py --offline [--preset P] [--trials N]   # the loop without a clock, next to simulate
     python benchmarks/realtime.py --set realtime.spin=0.001  # any config override, repeatable
 
 1. Starts ``rehab-ilc rig serve --preset impedance`` in its own process (on CPU 0 when the
@@ -118,12 +118,13 @@ def main(argv=None):
     ap.add_argument("--baseline", type=float, default=10.0)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--offline", action="store_true", help="only the loop against a continuous SimulatedDevice, no clock")
+    ap.add_argument("--trials", type=int, default=6, help="trials of --offline")
     ap.add_argument("--preset", default="impedance", help="the preset of the rig and the session (or of --offline)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="a config override for the session (repeatable), e.g. realtime.spin=0.001")
     args = ap.parse_args(argv)
     if args.offline:
-        print(json.dumps(offline(preset=args.preset, overrides=args.overrides), indent=2))
+        print(json.dumps(offline(trials=args.trials, preset=args.preset, overrides=args.overrides), indent=2))
         return
 
     from rehab_ilc.io.config import load_config
