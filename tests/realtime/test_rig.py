@@ -120,7 +120,7 @@ def test_a_session_against_the_rig_learns_and_reports_its_timing(rig, tmp_path):
 class StallingUdp(UdpDevice):
     """The controller stalls ``stall`` s once, at trial 1's sample ``at``, while the rig runs on."""
 
-    def __init__(self, url, at=300, stall=0.1):
+    def __init__(self, url, at=300, stall=0.2):
         super().__init__(url)
         self.at, self.stall, self.done, self.sample = at, stall, False, -1
 
@@ -136,14 +136,15 @@ class StallingUdp(UdpDevice):
 
 
 def test_through_a_pause_of_the_controller_alone_the_trial_keeps_the_rigs_time(rig, tmp_path):
-    """late_policy "device": the rig's clock ran on through the controller's 100 ms stall, so the
-    trial skips the samples the rig took meanwhile (it does not fall behind the arm)."""
+    """late_policy "device": the rig's clock ran on through the controller's 200 ms stall, so the
+    trial skips the samples the rig took meanwhile (it does not fall behind the arm). (Less than
+    all 200: a pause of this machine inside the stall may freeze the rig too.)"""
     cfg = load_config(preset="impedance", overrides=SESSION + ["simulation.iterations=1"])
     t, holder, _ = session_in_thread(cfg, StallingUdp(rig.url), tmp_path)
     t.join(60)
     rt = holder["result"].realtime
     assert rt["supervisor"] == "running", rt["stop_reason"]
-    assert rt["skipped_samples"] >= 60, rt
+    assert rt["skipped_samples"] >= 80, rt
 
 
 def test_killing_the_rig_mid_trial_stops_cleanly_and_keeps_the_trials(rig, tmp_path):

@@ -305,9 +305,9 @@ class RealtimeConfig(_Section):
     # limb's weight, stiffness and resistance do not drag the run-up off the trial's initial
     # state; never during a protective stop's hold (a force spike would come back as torque)
     hold_force_compensation: bool = True
-    # a cycle past its deadline: "device" skips the samples the device took meanwhile (its
-    # sample counter) and moves the deadlines on by the rest, "skip" skips by the wall clock,
-    # "run" runs the missed samples late (rehab_ilc.realtime.loop)
+    # a cycle past its deadline: "device" skips the trial samples the device took meanwhile
+    # (its sample counter), not those of a pause it did not live either; "skip" skips by the
+    # wall clock; "run" runs the missed samples late (rehab_ilc.realtime.loop)
     late_policy: Literal["device", "skip", "run"] = "device"
     # a trial with more samples than this whose cycles ran late (over half a period) or were
     # skipped is recorded but not learned from: it was not the repetition the others were.

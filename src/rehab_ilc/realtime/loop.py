@@ -506,6 +506,9 @@ class RealtimeSession:
             if self.lsl is not None:  # the streams' stamps: LSL's clock at t0 plus each deadline
                 self.lsl.clock0 = self.lsl.clock() + ((self.t0 - time.perf_counter()) if self.realtime else 0.0)
             meas = self.device.read()
+            # the device's sample counter from here on: late_policy "device" counts what the
+            # device took since, from the very first cycle
+            self.last_meas = meas
             if self.home:
                 self.hold_integ[:] = 0.0
                 self._hold_phase("home", rt.home_time, self._home_targets(meas))
