@@ -153,7 +153,7 @@ def main(argv=None):
         os.sched_setaffinity(0, {1})
     try:
         cfg = load_config(preset=args.preset, overrides=[
-            f"simulation.iterations={max(1, int(args.seconds // 2))}", "safety.stale_cycles=200",
+            f"simulation.iterations={max(1, int(args.seconds // 2))}", "safety.stale_cycles=200", "safety.max_skipped_samples=200",
             "safety.max_contact_force=100", "safety.max_velocity=40", *args.overrides])
         baseline = empty_loop(args.baseline, cfg.simulation.dt, cfg.realtime.spin)  # the loop's own preflight check
         with tempfile.TemporaryDirectory() as out:

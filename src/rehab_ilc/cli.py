@@ -256,9 +256,11 @@ def rig_run(
         pause_ms = fig["lateness_max_us"] / 1e3
         line = (f"preflight: this machine missed {100 * fig['missed_fraction']:.2f} % of {cfg.simulation.dt * 1e3:g} ms "
                 f"deadlines with no work at all, longest pause {pause_ms:.1f} ms")
-        if fig["missed_fraction"] > 0.005 or pause_ms > 1e3 * cfg.safety.stale_cycles * cfg.simulation.dt:
+        budget = min(cfg.safety.stale_cycles, cfg.safety.max_skipped_samples) * cfg.simulation.dt
+        if fig["missed_fraction"] > 0.005 or pause_ms > 1e3 * budget:
             typer.secho(line + f"; expect missed deadlines, and stops with these limits (safety.stale_cycles = "
-                        f"{cfg.safety.stale_cycles}, the rig's realtime.watchdog)", fg=typer.colors.YELLOW, err=True)
+                        f"{cfg.safety.stale_cycles}, safety.max_skipped_samples = {cfg.safety.max_skipped_samples}, "
+                        f"the rig's realtime.watchdog)", fg=typer.colors.YELLOW, err=True)
         elif not quiet:
             console.print(line)
 

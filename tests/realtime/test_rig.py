@@ -26,7 +26,8 @@ from rehab_ilc.realtime.loop import RealtimeSession
 # the link, the faults and what is saved, the limits have their own (tests/realtime/test_supervisor.py)
 SESSION = ["simulation.iterations=3", "realtime.rest=0.4", "realtime.run_up=0.4", "realtime.run_down=0",
            "realtime.preflight=0", "realtime.home_time=0.3",
-           "safety.stale_cycles=300", "safety.max_contact_force=1000", "safety.max_velocity=100",
+           "safety.stale_cycles=300", "safety.max_skipped_samples=300", "safety.max_contact_force=1000",
+           "safety.max_velocity=100",
            "safety.joint_min=[-6,-6]", "safety.joint_max=[6,6]"]
 
 

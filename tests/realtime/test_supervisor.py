@@ -38,6 +38,14 @@ def test_each_limit_stops_with_its_reason(m, reason, action):
     assert (e["event"], e["cycle"], e["trial"], e["sample"]) == ("protective_stop", 7, 2, 11)
 
 
+def test_skipping_more_samples_than_allowed_stops():
+    s = sup(max_skipped_samples=5)
+    assert s.check_measurement(0, 1, 0, meas(seq=1), skipped=5)
+    assert not s.check_measurement(1, 1, 12, meas(seq=8), skipped=6)
+    assert "fell 6 samples behind" in s.reason and "safety.max_skipped_samples = 5" in s.reason
+    assert s.action == VENT and s.events[-1]["skipped"] == 6
+
+
 def test_force_stop_can_vent():
     s = sup(force_stop='"vent"')
     s.check_measurement(0, 1, 0, meas(f=(0.0, 41.0)))

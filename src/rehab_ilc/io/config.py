@@ -273,6 +273,9 @@ class SafetyConfig(_Section):
     force_stop: Literal["hold", "vent"] = "hold"
     # lost or stale sensor data for this many cycles in a row: stop
     stale_cycles: Annotated[int, Field(ge=1, le=1000)] = 20
+    # the real-time loop fell this many samples behind the device in one late cycle: stop
+    # (vent), since the law would act on a reference that jumped ahead of the arm
+    max_skipped_samples: Annotated[int, Field(ge=0, le=100000)] = 20
 
     @model_validator(mode="after")
     def _check_limits(self):

@@ -290,7 +290,7 @@ class RealtimeSession:
             skipped = max(0, lived)
         sample += skipped
         sup = self.supervisor
-        ok = sup.check_measurement(self.cycle, trial, sample, meas)
+        ok = sup.check_measurement(self.cycle, trial, sample, meas, skipped)
         if ok and meas is None:  # nothing measured yet: hold nothing, vent
             cmd = Command(M_VENT, np.zeros(4))
         elif ok:

@@ -8,6 +8,8 @@ Checks, each cycle, on what the device measured and what the law commands:
 
 * lost or stale sensor data (no measurement, or the same ``seq`` again) for
   ``safety.stale_cycles`` cycles in a row;
+* the loop fell more than ``safety.max_skipped_samples`` samples behind the device in one
+  late cycle (the trial's reference would jump ahead of the arm);
 * the device reports its own safe state (watchdog or e-stop on the rig);
 * joint angles outside ``[safety.joint_min, safety.joint_max]`` (rad), velocities above
   ``safety.max_velocity`` (rad/s), a pressure above ``safety.max_pressure`` (bar);
@@ -83,13 +85,19 @@ class Supervisor:
         return self.state == RUNNING
 
     # ---- per-cycle checks -----------------------------------------------------------------
-    def check_measurement(self, cycle, trial, sample, meas) -> bool:
-        """Before the law. False (and stopped) if the measurement may not be acted on."""
+    def check_measurement(self, cycle, trial, sample, meas, skipped: int = 0) -> bool:
+        """Before the law. False (and stopped) if the measurement may not be acted on.
+        ``skipped``: the samples the loop skipped to reach this one (a late cycle)."""
         if self.state != RUNNING:
             return False
         s = self.safety
         if self.estop_requested is not None:
             self.stop(cycle, trial, sample, f"emergency stop ({self.estop_requested})", VENT)
+            return False
+        if skipped > s.max_skipped_samples:
+            self.stop(cycle, trial, sample, f"the loop fell {skipped} samples behind the device in one cycle "
+                      f"(safety.max_skipped_samples = {s.max_skipped_samples}): the reference would jump "
+                      f"ahead of the arm", VENT, skipped=int(skipped))
             return False
         if meas is None or meas.seq == self.last_seq:
             self.stale += 1
