@@ -32,6 +32,7 @@ from __future__ import annotations
 import struct
 import zlib
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 MAGIC = b"RILC"
 PROTOCOL_VERSION = 1
@@ -54,8 +55,9 @@ _PAYLOAD = {SENSOR: (_SENSOR.size, _SENSOR.size + _TRUTH.size), COMMAND: (_COMMA
 MAX_PACKET = _HEADER.size + _SENSOR.size + _TRUTH.size + _CRC.size
 
 
-@dataclass(frozen=True)
-class SensorPacket:
+class SensorPacket(NamedTuple):
+    # named tuples, not dataclasses: one is built per packet, every cycle on both sides, and a
+    # frozen dataclass's __init__ costs several times as much
     seq: int
     stamp: float
     values: tuple        # q0, q1, qd0, qd1, P0..P3, F0, F1
@@ -66,8 +68,7 @@ class SensorPacket:
     truth: tuple | None  # x (12), qdd (2), F_true (2) from a simulated rig
 
 
-@dataclass(frozen=True)
-class CommandPacket:
+class CommandPacket(NamedTuple):
     seq: int
     stamp: float
     mode: int
@@ -76,8 +77,7 @@ class CommandPacket:
     values: tuple        # 4 floats
 
 
-@dataclass(frozen=True)
-class ControlPacket:
+class ControlPacket(NamedTuple):
     seq: int
     stamp: float
     action: int
@@ -117,14 +117,13 @@ def decode(data: bytes):
         return None, "bad kind or length"
     if len(data) != _HEADER.size + length + _CRC.size:
         return None, "truncated" if len(data) < _HEADER.size + length + _CRC.size else "bad length"
-    body = data[:_HEADER.size + length]
-    if _CRC.unpack_from(data, _HEADER.size + length)[0] != zlib.crc32(body):
+    if _CRC.unpack_from(data, _HEADER.size + length)[0] != zlib.crc32(memoryview(data)[:_HEADER.size + length]):
         return None, "bad checksum"
     p = _HEADER.size
     if kind == SENSOR:
-        *values, flags, cseq, acc, drop = _SENSOR.unpack_from(data, p)
+        fields = _SENSOR.unpack_from(data, p)
         truth = _TRUTH.unpack_from(data, p + _SENSOR.size) if length > _SENSOR.size else None
-        return SensorPacket(seq, stamp, tuple(values), flags, cseq, acc, drop, truth), None
+        return SensorPacket(seq, stamp, fields[:10], *fields[10:], truth), None
     if kind == COMMAND:
         mode, trial, sample, *values = _COMMAND.unpack_from(data, p)
         if mode not in (M_TORQUE, M_PRESSURE, M_VENT, M_HOLD):
