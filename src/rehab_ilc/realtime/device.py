@@ -12,8 +12,12 @@ force sensor, the joint angles from encoders or IMUs) means implementing :class:
 * ``read()``: the newest sample: angles (rad) and velocities (rad/s) in the model's joint
   convention (READING.md decision 1), the four muscle-group pressures (bar), the contact
   force in the base frame (N, x and y), the device's time stamp (s) and a sample counter
-  ``seq`` that increases by one per sample (the supervisor treats a repeated ``seq`` as stale
-  data). ``truth`` stays None: a real arm has no true state to give.
+  ``seq`` that increases by one per sample the hardware clock takes (the DAQ's sample
+  index: after a pause of the controller it has moved on by the samples taken meanwhile).
+  The supervisor treats a repeated ``seq`` as stale data, and the loop's default late policy
+  (``realtime.late_policy = "device"``) keeps the trial's time by it, so a counter that moved
+  by reads instead of by samples would keep the reference behind the arm after a pause.
+  ``truth`` stays None: a real arm has no true state to give.
 * ``write(command)``: ``Command.mode`` M_PRESSURE with four valve set-points (bar, already
   lead-compensated by the controller) for a muscle arm, M_TORQUE with two joint torques
   (N m) for a torque-controlled one; M_VENT and M_HOLD as below.
