@@ -211,3 +211,13 @@ def test_keep_trials_keeps_logs_only_where_asked_and_metrics_everywhere(keep, lo
         np.testing.assert_array_equal(t.x, full.trials[t.k - 1].x)
     ds = some.to_dataset()
     assert ds.sizes["k"] == 40 and ds.sizes.get("trial", 0) == len(logged)
+
+
+def test_an_unstable_config_warns_every_session_that_runs_it():
+    """The stability report is computed once per distinct config sections (the setup cache),
+    but the warning (or the error) is given to every session, not just the first."""
+    cfg = load_config(preset="paper", overrides=["simulation.dt=1e-3", "simulation.stability_check='warn'",
+                                                 "simulation.iterations=1"])
+    for _ in range(2):
+        with pytest.warns(RuntimeWarning, match="cannot carry"):
+            simulate(cfg)

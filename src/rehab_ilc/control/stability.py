@@ -196,8 +196,24 @@ def check_stability(cfg, trajectory, arm, mode: str | None = None, samples: int 
         ilc_radius = float(np.max(np.abs(1 - lam)))
     radius, t_worst, lp, ld, m_worst = worst
     report = StabilityReport(radius, t_worst, lp, ld, kd_eff, m_worst, ilc_radius, dt)
+    enforce_stability(report, cfg, mode)
+    return report
+
+
+def enforce_stability(report: StabilityReport, cfg, mode: str | None = None) -> None:
+    """Raise, warn or pass on ``report`` (of :func:`check_stability` for ``cfg``) per ``mode``
+    (default ``cfg.simulation.stability_check``): apart, so that a report computed once and
+    shared (the session's setup cache) still warns every session that runs it."""
+    mode = mode or cfg.simulation.stability_check
     if mode == "off" or report.stable:
-        return report
+        return
+    a = cfg.actuator
+    pam = a.kind == "pam"
+    dt = report.dt
+    lag = (a.compensation_filter if a.lag_compensation else a.lag) if pam else 0.0
+    dead = int(round(a.dead_time / dt)) if pam else 0
+    radius, t_worst, lp, ld = report.spectral_radius, report.time, report.lambda_p, report.lambda_d
+    kd_eff, m_worst, ilc_radius = report.kd_eff, report.inertia, report.ilc_radius
     if radius >= 1.0:
         msg = (
             f"controller gains: a loop sampled at simulation.dt = {dt:g} s"
@@ -216,6 +232,6 @@ def check_stability(cfg, trajectory, arm, mode: str | None = None, samples: int 
             f"{ilc_radius:.4f} >= 1 along the trajectory; reduce controller.l_d."
         )
     if mode == "warn":
-        warnings.warn(msg, RuntimeWarning, stacklevel=2)
-        return report
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+        return
     raise StabilityError(msg + " (set simulation.stability_check = \"warn\" to run anyway)")

@@ -42,10 +42,17 @@ def config_toml(cfg) -> str:
     return tomli_w.dumps(_drop_none(cfg.to_dict()))
 
 
-def session_dataset(result):
-    """xarray Dataset of a :class:`~rehab_ilc.simulation.session.SessionResult`."""
-    import xarray as xr
+_UNITS = {"q": "rad", "qd": "rad/s", "qdd": "rad/s^2", "q_des": "rad", "qd_des": "rad/s", "e": "rad",
+          "ed": "rad/s", "e_meas": "rad", "ed_meas": "rad/s", "tau": "N m", "tau_cmd": "N m", "u_ff": "N m",
+          "time": "s", "rms_error": "rad", "max_error": "rad", "rms_velocity_error": "rad/s", "q_h": "rad",
+          "force": "N", "force_meas": "N", "force_des": "N", "rms_contact_force": "N", "max_contact_force": "N",
+          "rms_impedance_residual": "N m", "pressure": "bar", "pressure_cmd": "bar", "max_pressure": "bar"}
 
+
+def _dataset_parts(result):
+    """What ``results.nc`` holds, for either writer: ``(data, coords, attrs)``, ``data`` as
+    ``{name: (dims, array)}``, ``coords`` as ``{dim: values}``, ``attrs`` the file's attributes
+    (the variables' units are :data:`_UNITS`)."""
     traj = result.trajectory
     cfg = result.config
     trials = result.trials  # those that kept their time series (simulation.keep_trials)
@@ -99,21 +106,57 @@ def session_dataset(result):
         coords["axis"] = ["x", "y"]
     if cfg.actuator.kind == "pam":
         coords["muscle"] = ["j1_flexor", "j1_extensor", "j2_flexor", "j2_extensor"]
+    attrs = {"config": json.dumps(cfg.to_dict()), "preset": cfg.preset or "", "diverged": int(result.diverged),
+             "diverged_at": json.dumps(result.diverged_at), "events": json.dumps(result.events)}
+    return data, coords, attrs
+
+
+def session_dataset(result):
+    """xarray Dataset of a :class:`~rehab_ilc.simulation.session.SessionResult`."""
+    import xarray as xr
+
+    data, coords, attrs = _dataset_parts(result)
     ds = xr.Dataset(data, coords=coords)
-    units = {"q": "rad", "qd": "rad/s", "qdd": "rad/s^2", "q_des": "rad", "qd_des": "rad/s", "e": "rad",
-             "ed": "rad/s", "e_meas": "rad", "ed_meas": "rad/s", "tau": "N m", "tau_cmd": "N m", "u_ff": "N m",
-             "time": "s", "rms_error": "rad", "max_error": "rad", "rms_velocity_error": "rad/s", "q_h": "rad",
-             "force": "N", "force_meas": "N", "force_des": "N", "rms_contact_force": "N", "max_contact_force": "N",
-             "rms_impedance_residual": "N m", "pressure": "bar", "pressure_cmd": "bar", "max_pressure": "bar"}
-    for name, u in units.items():
+    for name, u in _UNITS.items():
         if name in ds:
             ds[name].attrs["units"] = u
-    ds.attrs["config"] = json.dumps(cfg.to_dict())
-    ds.attrs["preset"] = cfg.preset or ""
-    ds.attrs["diverged"] = int(result.diverged)
-    ds.attrs["diverged_at"] = json.dumps(result.diverged_at)
-    ds.attrs["events"] = json.dumps(result.events)
+    ds.attrs.update(attrs)
     return ds
+
+
+def write_netcdf(result, path) -> None:
+    """``results.nc`` of ``result`` with netCDF4 itself: what ``session_dataset(result).to_netcdf``
+    writes, variable for variable, as :func:`open_results` reads it back (tested), without
+    importing xarray and pandas (half a second of every ``rehab-ilc simulate``)."""
+    import netCDF4
+
+    data, coords, attrs = _dataset_parts(result)
+    sizes = {dim: len(v) for dim, v in coords.items()}
+    for dims, arr in data.values():
+        sizes.update({d: n for d, n in zip(dims, np.shape(arr)) if d not in sizes})
+    with netCDF4.Dataset(path, "w", format="NETCDF4") as nc:
+        for dim, n in sizes.items():
+            # a dimension of length 0 (no trial kept) can only be an unlimited one in netCDF
+            nc.createDimension(dim, n if n > 0 else None)
+
+        def put(name, dims, arr):
+            arr = np.asarray(arr)
+            if arr.dtype.kind == "U":  # labels: variable-length strings, as xarray writes them
+                var = nc.createVariable(name, str, dims)
+                if arr.size:
+                    var[:] = arr.astype(object)
+            else:
+                var = nc.createVariable(name, arr.dtype, dims, fill_value=np.nan if arr.dtype.kind == "f" else None)
+                if arr.size:
+                    var[:] = arr
+            if name in _UNITS:
+                var.units = _UNITS[name]
+
+        for dim, values in coords.items():
+            put(dim, (dim,), np.asarray(values))
+        for name, (dims, arr) in data.items():
+            put(name, dims, arr)
+        nc.setncatts(attrs)
 
 
 def write_outputs(result, out_dir, figures: bool = True) -> Path:
@@ -123,7 +166,7 @@ def write_outputs(result, out_dir, figures: bool = True) -> Path:
     (out / "config.toml").write_text(config_toml(result.config))
     # summary first: it is small and must survive a failure further on
     (out / "summary.json").write_text(json.dumps(result.summary(), indent=2))
-    result.to_dataset().to_netcdf(out / "results.nc", engine="netcdf4")
+    write_netcdf(result, out / "results.nc")
     if figures:
         from ..analysis.figures import interaction_figures, session_figures
 

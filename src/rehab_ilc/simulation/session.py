@@ -18,7 +18,7 @@ import numpy as np
 from ..analysis.metrics import non_increasing, not_increased, reference_theta
 from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParams, n_theta
 from ..control.learning import ZeroPhaseLowPass
-from ..control.stability import check_stability
+from ..control.stability import check_stability, enforce_stability
 from ..models.actuator import ACTUATOR_CODES, MUSCLE_CODES, N_ACTUATOR_PARAMS, tondu_lopez_gain
 from ..models.arm import TwoLinkArm, dynamic_constants
 from ..models.contact import lowpass_coefficient
@@ -318,8 +318,10 @@ class Member:
         self.exercise = exercise  # the cached tuple itself: members with equal sections share it
         traj = self.traj
         self.arm = _cached("arm", key("arm"), cfg.arm_model)
+        # computed once per distinct sections, enforced (raise or warn) for every session
         self.report = _cached("stability", key("arm", "trajectory", "controller", "simulation", "actuator", "patient"),
-                              lambda: check_stability(cfg, traj, self.arm))
+                              lambda: check_stability(cfg, traj, self.arm, mode="off"))
+        enforce_stability(self.report, cfg)
         self.ctrl = _cached("ctrl", key("controller", "impedance", "arm", "safety", "patient"),
                             lambda: controller_params(cfg))
         # each trial replaces only the patient's impedance
