@@ -1,4 +1,4 @@
-"""Results on disk: ``config.toml``, ``results.nc`` (netCDF via xarray), ``summary.json``.
+"""Results on disk: ``config.toml``, ``results.nc`` (netCDF-4, written with netCDF4, read with xarray), ``summary.json``.
 
 ``results.nc`` has dimensions ``trial`` (the trials whose time series were kept), ``k``
 (every trial, for the per-trial metrics), ``time``, ``joint`` (and ``param`` for theta):
