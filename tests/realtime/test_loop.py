@@ -10,7 +10,7 @@ import pytest
 from rehab_ilc.io.config import load_config
 from rehab_ilc.realtime.device import M_TORQUE, M_VENT, SimulatedDevice
 from rehab_ilc.realtime.loop import RealtimeError, RealtimeSession, check_realtime_config
-from rehab_ilc.realtime.recording import FIELD, load_cycles, recover
+from rehab_ilc.realtime.recording import load_cycles, recover
 from rehab_ilc.simulation.session import simulate
 
 FAST = ["simulation.iterations=3", "realtime.rest=0.005", "realtime.run_up=0", "realtime.run_down=0"]

@@ -133,15 +133,23 @@ def _driven_inertia_at(cfg, arm, postures) -> np.ndarray:
     return Ms
 
 
+def valve_delay(actuator, dt: float) -> tuple[float, int]:
+    """What the valves put between a command and its pressure, as the sampled loop sees it:
+    the first-order lag left after the lead-lag compensation (s; the whole ``actuator.lag``
+    without it) and the dead time in whole periods of ``dt``; ``(0.0, 0)`` for a torque actuator."""
+    if actuator.kind != "pam":
+        return 0.0, 0
+    lag = actuator.compensation_filter if actuator.lag_compensation else actuator.lag
+    return lag, int(round(actuator.dead_time / dt))
+
+
 def hold_radius(cfg, arm, postures=25) -> tuple[float, float]:
     """The sampled-loop spectral radius of the real-time loop's hold law (``realtime.hold_kp``,
     ``hold_kd``, ``hold_ki``: PID around the inverse dynamics, through the valves' lag as the
     lead compensation leaves it and their dead time) at the worst posture within the safety
     joint limits (M depends on the elbow angle only): ``(radius, elbow angle)``; stable below 1."""
     rt, sf, a, dt = cfg.realtime, cfg.safety, cfg.actuator, cfg.simulation.dt
-    pam = a.kind == "pam"
-    lag = (a.compensation_filter if a.lag_compensation else a.lag) if pam else 0.0
-    dead = int(round(a.dead_time / dt)) if pam else 0
+    lag, dead = valve_delay(a, dt)
     elbow = np.linspace(sf.joint_min[1], sf.joint_max[1], postures)
     Ms = _driven_inertia_at(cfg, arm, np.stack([np.zeros_like(elbow), elbow], axis=1))
     gains = [_max_gen_eigs(np.broadcast_to(np.diag(g), Ms.shape), Ms) for g in (rt.hold_kp, rt.hold_kd, rt.hold_ki)]
@@ -173,9 +181,7 @@ def check_stability(cfg, trajectory, arm, mode: str | None = None, samples: int 
     if c.kind in ("ailc", "combined") and c.theta_update == "in_trial":
         hidden = derivative_gain_series(c, trajectory)
     a = cfg.actuator
-    pam = a.kind == "pam"
-    lag = (a.compensation_filter if a.lag_compensation else a.lag) if pam else 0.0
-    dead = int(round(a.dead_time / dt)) if pam else 0
+    lag, dead = valve_delay(a, dt)
     Kd_eff = np.broadcast_to(Kd, (len(idx), 2, 2)) if hidden is None else Kd + hidden[idx]
     kd_eff = float(np.max(np.linalg.eigvalsh(Kd_eff)[:, -1]))
     lp = _max_gen_eigs(np.broadcast_to(Kp, Ms.shape), Ms)
@@ -210,8 +216,7 @@ def enforce_stability(report: StabilityReport, cfg, mode: str | None = None) -> 
     a = cfg.actuator
     pam = a.kind == "pam"
     dt = report.dt
-    lag = (a.compensation_filter if a.lag_compensation else a.lag) if pam else 0.0
-    dead = int(round(a.dead_time / dt)) if pam else 0
+    lag, dead = valve_delay(a, dt)
     radius, t_worst, lp, ld = report.spectral_radius, report.time, report.lambda_p, report.lambda_d
     kd_eff, m_worst, ilc_radius = report.kd_eff, report.inertia, report.ilc_radius
     if radius >= 1.0:

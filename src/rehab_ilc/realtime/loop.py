@@ -74,10 +74,12 @@ def hold_preview(cfg) -> float:
     (``actuator.compensation_filter``, or the whole ``actuator.lag`` without it); 0 for a torque
     actuator. Why: the run-up into a trial moves at the trial's speed, and a feedforward that
     arrives 40 ms late (impedance-pam) left trials starting 0.2-0.3 rad off."""
+    from ..control.stability import valve_delay
+
     a = cfg.actuator
     if a.kind != "pam":
         return 0.0
-    return a.dead_time + (a.compensation_filter if a.lag_compensation else a.lag)
+    return a.dead_time + valve_delay(a, cfg.simulation.dt)[0]
 
 
 def quintic(p0, v0, a0, p1, v1, a1, T: float):
