@@ -237,20 +237,23 @@ def test_a_pause_the_device_stood_still_through_changes_nothing():
     assert rt["missed_deadlines"] >= rt["deadlines_passed"]
     assert stalled.iterations == run(cfg).iterations
     skip_cfg = load_config(preset="impedance", overrides=over + ["realtime.late_policy='skip'",
-                                                                 "safety.max_skipped_samples=300"])
+                                                                 "safety.max_skipped_samples=300",
+                                                                 "safety.max_contact_force=1000"])
     skipping = RealtimeSession(skip_cfg, StallDevice(skip_cfg, 2, 500, 0.15), home=False).run().realtime
     assert skipping["skipped_samples"] >= 140 and skipping["deadlines_passed"] >= 140, skipping
 
 
 def test_falling_far_behind_the_device_stops_before_the_reference_jumps():
     """A 600 ms stall in trial 2, skipped by the wall clock, past safety.max_skipped_samples
-    (300 here, above what this machine's own pauses skip; the default is 20): the supervisor
+    (300 here, above what this machine's own pauses skip; the default is 20; force and velocity
+    limits wide, as a CI pause's smaller skip can push the cuff past 40 N first): the supervisor
     stops (vent) in the late cycle instead of letting the law act on a reference 0.6 s ahead of
     the arm; the first trial is kept."""
     cfg = load_config(preset="impedance", overrides=["simulation.iterations=2", "realtime.rest=0.2",
                                                      "realtime.run_up=0", "realtime.run_down=0", "realtime.preflight=0",
                                                      "realtime.late_policy='skip'", "safety.max_skipped_samples=300",
-                                                     "safety.stale_cycles=300"])
+                                                     "safety.stale_cycles=300", "safety.max_contact_force=1000",
+                                                     "safety.max_velocity=100"])
     result = RealtimeSession(cfg, StallDevice(cfg, 2, 300, 0.6), home=False).run()
     (stop,) = [e for e in result.events if e["event"] == "protective_stop"]
     assert "samples behind the device" in stop["detail"] and stop["action"] == "vent"
