@@ -27,100 +27,94 @@ def filtfilt_columns(b, a, zi, x, out):
     """Forward then backward filtering of every column of ``x`` (n, C) by (b, a), a[0] = 1,
     into ``out``, each pass started from ``zi`` times its first sample: scipy's ``lfilter``
     (direct form II transposed) with the same order of operations, so bit-identical to
-    ``filtfilt`` after padding (tested). The columns advance together, sample by sample, so
-    the independent recurrences overlap instead of waiting on one another."""
+    ``filtfilt`` after padding (tested)."""
+    lfilter_columns(b, a, zi, x, out, False)
+    lfilter_columns(b, a, zi, out, out, True)  # in place: each sample is read before it is written
+    return out
+
+
+@kernel
+def lfilter_columns(b, a, zi, x, out, reverse):
+    """One pass of (b, a), a[0] = 1, over every column of ``x`` (n, C) into ``out`` (which may
+    be ``x``), forward in time or (``reverse``) backward, started from ``zi`` times the pass's
+    first sample; scipy's ``lfilter`` (direct form II transposed), the same order of operations.
+    The columns advance together, sample by sample, so the independent recurrences overlap
+    instead of waiting on one another."""
     nz = b.shape[0] - 1
     n, ncol = x.shape
     if nz == 2:  # second order, the common case: four columns at a time in registers
         full = ncol - ncol % 4
         for c0 in range(0, full, 4):
-            _filtfilt2_4(b, a, zi, x, out, c0)
+            _lfilter2_4(b, a, zi, x, out, c0, reverse)
         for c in range(full, ncol):  # the rest one by one (a group of four would filter some twice)
-            _filtfilt2_1(b, a, zi, x, out, c)
+            _lfilter2_1(b, a, zi, x, out, c, reverse)
         return out
     z = np.empty((nz, ncol))
-    y = np.empty((n, ncol))
+    first = n - 1 if reverse else 0
     for c in range(ncol):
         for j in range(nz):
-            z[j, c] = zi[j] * x[0, c]
+            z[j, c] = zi[j] * x[first, c]
     for k in range(n):
+        i = n - 1 - k if reverse else k
         for c in range(ncol):
-            xn = x[k, c]
+            xn = x[i, c]
             yn = z[0, c] + b[0] * xn
             for j in range(nz - 1):
                 z[j, c] = z[j + 1, c] + xn * b[j + 1] - yn * a[j + 1]
             z[nz - 1, c] = xn * b[nz] - yn * a[nz]
-            y[k, c] = yn
-    # backward: the time-reversed forward output, written back in forward time
-    for c in range(ncol):
-        for j in range(nz):
-            z[j, c] = zi[j] * y[n - 1, c]
-    for k in range(n):
-        for c in range(ncol):
-            xn = y[n - 1 - k, c]
-            yn = z[0, c] + b[0] * xn
-            for j in range(nz - 1):
-                z[j, c] = z[j + 1, c] + xn * b[j + 1] - yn * a[j + 1]
-            z[nz - 1, c] = xn * b[nz] - yn * a[nz]
-            out[n - 1 - k, c] = yn
+            out[i, c] = yn
     return out
 
 
 @leaf
-def _filtfilt2_4(b, a, zi, x, out, c0):
-    """:func:`filtfilt_columns` for a second-order filter on columns ``c0 .. c0 + 3`` of ``x``
+def _lfilter2_4(b, a, zi, x, out, c0, reverse):
+    """:func:`lfilter_columns` for a second-order filter on columns ``c0 .. c0 + 3`` of ``x``
     (past the last column, the last is filtered again: same values written twice), each
     recurrence in registers and the four side by side. The same operations as the general loop."""
     ncol = x.shape[1]
     n = x.shape[0]
     ca, cb, cc, cd = c0, min(c0 + 1, ncol - 1), min(c0 + 2, ncol - 1), min(c0 + 3, ncol - 1)
     b0, b1, b2, a1, a2 = b[0], b[1], b[2], a[1], a[2]
-    for pass_ in range(2):
-        src = x if pass_ == 0 else out
-        first = 0 if pass_ == 0 else n - 1
-        za0, za1 = zi[0] * src[first, ca], zi[1] * src[first, ca]
-        zb0, zb1 = zi[0] * src[first, cb], zi[1] * src[first, cb]
-        zc0, zc1 = zi[0] * src[first, cc], zi[1] * src[first, cc]
-        zd0, zd1 = zi[0] * src[first, cd], zi[1] * src[first, cd]
-        for k in range(n):
-            i = k if pass_ == 0 else n - 1 - k
-            xa, xb, xc, xd = src[i, ca], src[i, cb], src[i, cc], src[i, cd]
-            ya = za0 + b0 * xa
-            yb = zb0 + b0 * xb
-            yc = zc0 + b0 * xc
-            yd = zd0 + b0 * xd
-            za0 = za1 + xa * b1 - ya * a1
-            zb0 = zb1 + xb * b1 - yb * a1
-            zc0 = zc1 + xc * b1 - yc * a1
-            zd0 = zd1 + xd * b1 - yd * a1
-            za1 = xa * b2 - ya * a2
-            zb1 = xb * b2 - yb * a2
-            zc1 = xc * b2 - yc * a2
-            zd1 = xd * b2 - yd * a2
-            # the forward pass leaves its output in ``out``; the backward pass reads it from the
-            # end and overwrites each sample after reading it
-            out[i, ca] = ya
-            out[i, cb] = yb
-            out[i, cc] = yc
-            out[i, cd] = yd
+    first = n - 1 if reverse else 0
+    za0, za1 = zi[0] * x[first, ca], zi[1] * x[first, ca]
+    zb0, zb1 = zi[0] * x[first, cb], zi[1] * x[first, cb]
+    zc0, zc1 = zi[0] * x[first, cc], zi[1] * x[first, cc]
+    zd0, zd1 = zi[0] * x[first, cd], zi[1] * x[first, cd]
+    for k in range(n):
+        i = n - 1 - k if reverse else k
+        xa, xb, xc, xd = x[i, ca], x[i, cb], x[i, cc], x[i, cd]
+        ya = za0 + b0 * xa
+        yb = zb0 + b0 * xb
+        yc = zc0 + b0 * xc
+        yd = zd0 + b0 * xd
+        za0 = za1 + xa * b1 - ya * a1
+        zb0 = zb1 + xb * b1 - yb * a1
+        zc0 = zc1 + xc * b1 - yc * a1
+        zd0 = zd1 + xd * b1 - yd * a1
+        za1 = xa * b2 - ya * a2
+        zb1 = xb * b2 - yb * a2
+        zc1 = xc * b2 - yc * a2
+        zd1 = xd * b2 - yd * a2
+        out[i, ca] = ya
+        out[i, cb] = yb
+        out[i, cc] = yc
+        out[i, cd] = yd
 
 
 @leaf
-def _filtfilt2_1(b, a, zi, x, out, c):
-    """:func:`_filtfilt2_4` for the one column ``c``: the same operations, in the same order."""
+def _lfilter2_1(b, a, zi, x, out, c, reverse):
+    """:func:`_lfilter2_4` for the one column ``c``: the same operations, in the same order."""
     n = x.shape[0]
     b0, b1, b2, a1, a2 = b[0], b[1], b[2], a[1], a[2]
-    for pass_ in range(2):
-        src = x if pass_ == 0 else out
-        first = 0 if pass_ == 0 else n - 1
-        z0, z1 = zi[0] * src[first, c], zi[1] * src[first, c]
-        for k in range(n):
-            i = k if pass_ == 0 else n - 1 - k
-            xn = src[i, c]
-            yn = z0 + b0 * xn
-            z0 = z1 + xn * b1 - yn * a1
-            z1 = xn * b2 - yn * a2
-            out[i, c] = yn
+    first = n - 1 if reverse else 0
+    z0, z1 = zi[0] * x[first, c], zi[1] * x[first, c]
+    for k in range(n):
+        i = n - 1 - k if reverse else k
+        xn = x[i, c]
+        yn = z0 + b0 * xn
+        z0 = z1 + xn * b1 - yn * a1
+        z1 = xn * b2 - yn * a2
+        out[i, c] = yn
 
 
 # the periodic Q-filter's run-in: how far the filter's start must lie before the samples kept,
@@ -150,20 +144,40 @@ def periodic_run_in(a, m):
 def zero_phase_columns(edges, b, a, zi, x, out):
     """The Q-filter of :class:`~rehab_ilc.control.learning.ZeroPhaseLowPass` on each column
     of ``x`` (n, C), into ``out``. ``edges``: QF_PERIODIC (samples 0..n-1 are one period,
-    x[n-1] repeating x[0]: three periods end to end, the middle one kept) or QF_ODD (scipy's
+    x[n-1] repeating x[0]: the periodic steady state of both passes, as three periods end to
+    end with the middle one kept, to within rounding) or QF_ODD (scipy's
     default: ``3 max(len(a), len(b))`` samples reflected about each end)."""
     n, ncol = x.shape
     if edges == QF_PERIODIC:
-        # the period with ``run`` samples of the periods before and after it: with run = m, three
-        # periods end to end; a shorter run-in is the same to within rounding, since the
-        # filter has forgotten where it started (periodic_run_in)
         m = n - 1
         run = periodic_run_in(a, m)
-        ext = np.empty((m + 2 * run, ncol))
-        for r in range(m + 2 * run):
+        if run < m:
+            # each pass runs in over ``run`` samples of the periodic signal before the period
+            # (the filter has by then forgotten where it started: periodic_run_in), so what each
+            # pass keeps is its periodic steady state: forward over [-run, m), then backward over
+            # the forward output's [0, m + run), read periodically
+            ext = np.empty((m + run, ncol))
+            for r in range(m + run):
+                for c in range(ncol):
+                    ext[r, c] = x[(r + m - run) % m, c]
+            lfilter_columns(b, a, zi, ext, ext, False)
+            back = np.empty((m + run, ncol))
+            for r in range(m + run):
+                for c in range(ncol):
+                    back[r, c] = ext[run + r % m, c]
+            lfilter_columns(b, a, zi, back, back, True)
+            for i in range(m):
+                for c in range(ncol):
+                    out[i, c] = back[i, c]
             for c in range(ncol):
-                ext[r, c] = x[(r + m - run) % m, c]
-        first = run
+                out[m, c] = out[0, c]  # x[n-1] repeats x[0]
+            return out
+        # a filter that remembers longer than a period: three periods end to end, the middle kept
+        ext = np.empty((3 * m, ncol))
+        for r in range(3 * m):
+            for c in range(ncol):
+                ext[r, c] = x[r % m, c]
+        first = m
     else:
         edge = 3 * max(a.shape[0], b.shape[0])
         ext = np.empty((n + 2 * edge, ncol))
