@@ -173,8 +173,11 @@ def _run_sessions(members) -> int:
     noise_scale = np.array([p[1] for p in plans])
     nonrep_a = np.array([p[2] for p in plans])
     nonrep_std = np.array([p[3] for p in plans])
-    u_ff = _stack([mem.u_ff for mem in members])
-    theta_prev = _stack([mem.theta_prev for mem in members])
+    if all(mem.fresh for mem in members):  # as they come from _simulate_batch: zeros, in one block
+        u_ff, theta_prev = np.zeros((B, n, 2)), np.zeros((B, n, members[0].m))
+    else:
+        u_ff = _stack([mem.u_ff for mem in members])
+        theta_prev = _stack([mem.theta_prev for mem in members])
     per_trial_patient = np.array([mem.cfg.patient.enabled for mem in members])
     block = max(1, min(iterations, _BLOCK_BYTES // (B * 8 * 8)))
     plants = typed.List([mem.plant for mem in members])

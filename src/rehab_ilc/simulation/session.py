@@ -340,7 +340,7 @@ class Member:
                                               np.random.default_rng([cfg.noise.seed, 1])))
         self.has_theta = c.kind in ("ailc", "combined")
         self.shift = int(round(c.learning_shift / dt))
-        self.gamma = c.gamma_matrix(m)
+        self.gamma = _cached("gamma", key("controller"), lambda: c.gamma_matrix(m))
         self.theta_ref = (_cached("theta_ref", key("arm", "trajectory", "controller", "simulation", "disturbance"),
                                   lambda: reference_theta(self.arm, traj, c.regressor, self.gamma, self.tau_rep))
                           if self.has_theta else None)
@@ -351,12 +351,40 @@ class Member:
         self.x0 = x0
         im = cfg.impedance
         self.residual_gains = (np.asarray(im.m_d), np.asarray(im.c_d), np.asarray(im.s_d))
-        self.u_ff = np.zeros((n, 2))
-        self.theta_prev = np.zeros((n, m))  # theta_{-1} = 0
+        # the learning state, theta_{-1} = 0 and u_0 = 0, allocated when first used (a batch
+        # stacks its fresh members' into one block instead)
+        self._u_ff = self._theta_prev = None
         # where the learning step writes the next trial's (allocated by the first step that needs it)
         self.u_ff_next = self.theta_next = None
         self.result = SessionResult(config=cfg, trajectory=traj, stability=self.report, desired_force=self.f_des)
         self.done = False
+
+    @property
+    def u_ff(self) -> np.ndarray:
+        """The PID-ILC feedforward u_k (N+1, 2) of the next trial (N m)."""
+        if self._u_ff is None:
+            self._u_ff = np.zeros((self.n, 2))
+        return self._u_ff
+
+    @u_ff.setter
+    def u_ff(self, value):
+        self._u_ff = value
+
+    @property
+    def theta_prev(self) -> np.ndarray:
+        """theta_{k-1} (N+1, m), what the next trial starts from."""
+        if self._theta_prev is None:
+            self._theta_prev = np.zeros((self.n, self.m))
+        return self._theta_prev
+
+    @theta_prev.setter
+    def theta_prev(self, value):
+        self._theta_prev = value
+
+    @property
+    def fresh(self) -> bool:
+        """No trial has run and nothing has been set: the learning state is all zeros."""
+        return self._u_ff is None and self._theta_prev is None
 
     def trial_inputs(self, k: int):
         """The plant and the random inputs of trial ``k``, drawn in a fixed order."""
@@ -376,15 +404,18 @@ class Member:
         QF_NONE for "gust" (scipy filters those after the compiled step)."""
         from .._kernels_learning import LEARN_NONE, LEARN_PID_ILC, LEARN_THETA, QF_NONE
 
-        c = self.cfg.controller
-        learn = LEARN_PID_ILC if c.kind == "pid_ilc" else LEARN_THETA if self.has_theta else LEARN_NONE
-        if self.q_filter.cutoff_hz is not None and self.q_filter.edges == "gust":
-            z = np.zeros(1)
-            coeffs = (QF_NONE, z, z, z)
-        else:
-            coeffs = self.q_filter.coefficients()
-        return (learn, np.asarray(c.l_p, float), np.asarray(c.l_i, float), np.asarray(c.l_d, float),
-                bool(c.lookahead), self.shift, *coeffs)
+        def make():
+            c = self.cfg.controller
+            learn = LEARN_PID_ILC if c.kind == "pid_ilc" else LEARN_THETA if self.has_theta else LEARN_NONE
+            if self.q_filter.cutoff_hz is not None and self.q_filter.edges == "gust":
+                z = np.zeros(1)
+                coeffs = (QF_NONE, z, z, z)
+            else:
+                coeffs = self.q_filter.coefficients()
+            return (learn, np.asarray(c.l_p, float), np.asarray(c.l_i, float), np.asarray(c.l_d, float),
+                    bool(c.lookahead), self.shift, *coeffs)
+
+        return _cached("learning", self._key("controller", "simulation"), make)
 
     @cached_property
     def summary_constants(self) -> tuple:
