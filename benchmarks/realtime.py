@@ -39,12 +39,17 @@ import numpy as np
 from rehab_ilc.realtime.clock import empty_loop
 
 
-def offline(trials: int = 6, preset: str = "impedance", overrides=()) -> dict:
+def offline(trials: int = 6, preset: str = "impedance", overrides=(), pauses=None) -> dict:
     """The same loop against a SimulatedDevice with a continuous plant (no reset between trials:
     rests, holds and run-ups as over the rig) and no clock, next to ``simulate``: what the loop
-    does to convergence when nothing pauses. RMS impedance residual of joint 1 per trial (N m)."""
+    does to convergence when nothing pauses. RMS impedance residual of joint 1 per trial (N m).
+
+    ``pauses`` = (rate_hz, gap_min, gap_max, until_trial): the controller pauses as this machine
+    pauses it (PausingDevice, a random schedule, seed 0) through the device time of the first
+    ``until_trial`` trials; then the per-trial residual of both joints, the trial samples each
+    pause skipped, and the pause-free trials against the same trials of the loop without pauses."""
     from rehab_ilc.io.config import load_config
-    from rehab_ilc.realtime.device import SimulatedDevice
+    from rehab_ilc.realtime.device import PausingDevice, SimulatedDevice, random_pauses
     from rehab_ilc.realtime.loop import RealtimeSession
     from rehab_ilc.simulation.session import simulate
 
@@ -52,8 +57,35 @@ def offline(trials: int = 6, preset: str = "impedance", overrides=()) -> dict:
     loop = RealtimeSession(cfg, SimulatedDevice(cfg, reset_each_trial=False), realtime=False).run()
     alone = simulate(cfg)
     res = lambda r: [round(it["rms_impedance_residual"][0], 2) for it in r.iterations]
-    return {"preset": preset, "loop_continuous_plant": res(loop), "simulate": res(alone),
-            "loop_stop": loop.realtime["stop_reason"], "loop_events": [e for e in loop.events if e["event"] == "protective_stop"]}
+    out = {"preset": preset, "loop_continuous_plant": res(loop), "simulate": res(alone),
+           "loop_stop": loop.realtime["stop_reason"], "loop_events": [e for e in loop.events if e["event"] == "protective_stop"]}
+    if pauses:
+        rate, lo, hi, until = pauses
+        rt = cfg.realtime
+        seconds = rt.home_time + rt.rest + until * (cfg.trajectory.duration + rt.rest)
+        # a pause skips up to gap_max samples: the supervisor's skip and staleness limits above it
+        pcfg = load_config(preset=preset, overrides=[f"simulation.iterations={trials}", "realtime.home_time=0.5",
+                                                     "safety.max_skipped_samples=300", "safety.stale_cycles=300",
+                                                     *overrides])
+        dev = PausingDevice(pcfg, random_pauses(rate, lo, hi, seconds, cfg.simulation.dt))
+        paused = RealtimeSession(pcfg, dev, realtime=False).run()
+        both = lambda r: [[round(v, 2) for v in it["rms_impedance_residual"]] for it in r.iterations]
+        out.update({"pauses": {"rate_hz": rate, "gap": [lo, hi], "until_trial": until},
+                    "paused_per_trial": both(paused), "unpaused_per_trial": both(loop),
+                    "skipped_per_trial": [dev.skipped_in_trial.get(k, 0) for k in range(1, trials + 1)],
+                    "paused_stop": paused.realtime["stop_reason"]})
+    return out
+
+
+def pause_free_against(iterations, late_samples, reference) -> dict:
+    """The trials from the sixth on that no pause touched (``late_samples`` 0: the realtime
+    report's ``late_samples_per_trial``) against the same trials of ``reference`` (the
+    simulation): medians of the RMS impedance residual per joint."""
+    ks = [it["k"] for it, late in zip(iterations, late_samples) if it["k"] >= 6 and late == 0]
+    by_k = {it["k"]: it["rms_impedance_residual"] for it in reference}
+    med = lambda rows: np.median(rows, axis=0).round(2).tolist() if rows else None
+    return {"trials": ks, "link": med([it["rms_impedance_residual"] for it in iterations if it["k"] in ks]),
+            "simulation": med([by_k[k] for k in ks if k in by_k])}
 
 
 def lean_cycle(device, session, seconds: float) -> dict:
@@ -119,18 +151,24 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--offline", action="store_true", help="only the loop against a continuous SimulatedDevice, no clock")
     ap.add_argument("--trials", type=int, default=6, help="trials of --offline")
+    ap.add_argument("--pauses", type=float, nargs=4, metavar=("RATE_HZ", "GAP_MIN", "GAP_MAX", "UNTIL_TRIAL"),
+                    help="--offline: the controller also pauses (RATE_HZ per s, GAP_MIN..GAP_MAX periods each) "
+                         "through the first UNTIL_TRIAL trials")
     ap.add_argument("--preset", default="impedance", help="the preset of the rig and the session (or of --offline)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="a config override for the session (repeatable), e.g. realtime.spin=0.001")
     args = ap.parse_args(argv)
     if args.offline:
-        print(json.dumps(offline(trials=args.trials, preset=args.preset, overrides=args.overrides), indent=2))
+        pauses = None if args.pauses is None else (args.pauses[0], *(int(v) for v in args.pauses[1:]))
+        print(json.dumps(offline(trials=args.trials, preset=args.preset, overrides=args.overrides, pauses=pauses),
+                         indent=2))
         return
 
     from rehab_ilc.io.config import load_config
     from rehab_ilc.realtime.device import UdpDevice
     from rehab_ilc.realtime.loop import RealtimeSession
     from rehab_ilc.realtime.recording import load_cycles
+    from rehab_ilc.simulation.session import simulate
 
     two = (os.cpu_count() or 1) >= 2
     cmd = [sys.executable, "-m", "rehab_ilc.cli", "rig", "serve", "--preset", args.preset, "--port", "0",
@@ -187,6 +225,11 @@ def main(argv=None):
                                                  for it in result.iterations],
             "overrides": args.overrides,
             "trials_not_learned": rt.get("trials_not_learned"),
+            # trials no pause touched against the same trials of the simulation: what learning
+            # over the link does, apart from what a pause does to the trial it hits
+            "rms_impedance_residual_pause_free": pause_free_against(result.iterations, rt["late_samples_per_trial"],
+                                                                    simulate(cfg).iterations)
+            if result.iterations else None,
             "rms_impedance_residual_median_last5": np.median(
                 [it["rms_impedance_residual"] for it in result.iterations[-5:]], axis=0).round(2).tolist()
             if result.iterations else None,
@@ -224,6 +267,9 @@ def main(argv=None):
         print(f"  compute by phase: {res['compute_us_by_phase']}")
         print(f"  RMS impedance residual per trial (N m): {res['rms_impedance_residual_per_trial']}")
         print(f"  median of the last five trials: {res['rms_impedance_residual_median_last5']}")
+        pf = res["rms_impedance_residual_pause_free"] or {}
+        print(f"  trials 6+ without a late or skipped sample {pf.get('trials')}: median {pf.get('link')} "
+              f"against the simulation's same trials {pf.get('simulation')}")
 
 
 if __name__ == "__main__":

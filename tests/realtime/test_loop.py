@@ -385,3 +385,30 @@ def test_over_a_continuous_plant_the_loop_converges_like_the_simulation():
     _, err_off, loop_off = session(False)
     assert err_off.min() > 3 * err.max(), (err_off, err)
     assert np.median(loop_off[-5:]) > np.median(loop[-5:]), (loop_off, loop)
+
+
+def test_pauses_of_the_controller_do_not_stay_in_what_it_learned():
+    """A PausingDevice runs on with the last command through ~20 ms pauses of the controller
+    (4 per second, as this machine pauses it, through trials 1-6; deterministic): those trials
+    carry the pauses' own error, and the trials after them learn back to what the same loop
+    without pauses reaches, trial for trial (within 10 % from the third pause-free trial on).
+    Without a clock: the device's counter tells the loop what it skipped."""
+    from rehab_ilc.realtime.device import PausingDevice, random_pauses
+
+    over = ["simulation.iterations=11", "realtime.home_time=0.5", "safety.max_skipped_samples=300",
+            "safety.stale_cycles=300"]
+    cfg = load_config(preset="impedance", overrides=over)
+    rt = cfg.realtime
+    device_time = rt.home_time + rt.rest + 6 * (cfg.trajectory.duration + rt.rest)
+    dev = PausingDevice(cfg, random_pauses(4.0, 5, 35, device_time, cfg.simulation.dt, seed=3))
+    paused = RealtimeSession(cfg, dev, realtime=False).run()
+    clean = RealtimeSession(cfg, SimulatedDevice(cfg, reset_each_trial=False), realtime=False).run()
+    assert paused.realtime["stop_reason"] is None and len(paused.iterations) == 11
+    skipped = [dev.skipped_in_trial.get(k, 0) for k in range(1, 12)]
+    assert all(s > 0 for s in skipped[1:6]) and not any(skipped[6:]), skipped
+    # the loop saw what the device skipped: each trial's late samples cover its skips
+    assert all(late >= s for late, s in zip(paused.realtime["late_samples_per_trial"], skipped))
+    res = lambda r: np.array([it["rms_impedance_residual"] for it in r.iterations])
+    p, c = res(paused), res(clean)
+    assert (p[1:6] > 1.2 * c[1:6]).any(), (p, c)  # the pauses cost the trials they hit
+    np.testing.assert_allclose(p[8:], c[8:], rtol=0.10)

@@ -264,6 +264,62 @@ class SimulatedDevice(Device):
         self.opened = False
 
 
+class PausingDevice(SimulatedDevice):
+    """:class:`SimulatedDevice` with a continuous plant (no reset between trials) through which
+    the controller pauses, deterministically: before the read of device sample ``s`` in
+    ``pauses`` (a mapping ``{s: gap}``), the device runs on for ``gap`` periods with the last
+    command held, as an arm does while its controller is away (a pause of the controller's
+    machine that the device does not share), and its sample counter moves on by as many.
+
+    What this machine's pauses do to a session over the rig, reproduced without a clock, so
+    that what they cost (and what a late-cycle policy or a learning mask buys) can be measured
+    run against run. :func:`random_pauses` draws a schedule. ``skipped_in_trial[k]``: the trial
+    samples of trial ``k`` the device ran through unseen.
+    """
+
+    def __init__(self, cfg, pauses: dict):
+        super().__init__(cfg, reset_each_trial=False)
+        for s, gap in pauses.items():
+            if int(s) < 0 or int(gap) < 1:
+                raise ValueError(f"pauses: device samples >= 0 and gaps >= 1 period, got {s}: {gap}")
+        self.pauses = {int(s): int(g) for s, g in pauses.items()}
+        self.last_command = None
+        self.trial = 0
+        self.skipped_in_trial: dict[int, int] = {}
+
+    def start_trial(self, k: int) -> None:
+        self.trial = k
+        super().start_trial(k)
+
+    def write(self, command: Command) -> None:
+        self.last_command = command
+        super().write(command)
+
+    def read(self) -> Measurement:
+        gap = self.pauses.get(self.seq, 0)
+        if gap and self.last_command is not None:
+            for _ in range(gap):
+                if self.inputs is not None and self.i < self.mem.n:
+                    self.skipped_in_trial[self.trial] = self.skipped_in_trial.get(self.trial, 0) + 1
+                super().write(self.last_command)
+        return super().read()
+
+
+def random_pauses(rate_hz: float, gap_min: int, gap_max: int, seconds: float, dt: float, seed: int = 0) -> dict:
+    """A pause schedule for :class:`PausingDevice`: pauses at exponential intervals (mean
+    ``1/rate_hz`` s) over ``seconds`` of device time at period ``dt``, each of a uniform
+    ``gap_min .. gap_max`` periods."""
+    if rate_hz <= 0 or not 1 <= gap_min <= gap_max:
+        raise ValueError(f"random_pauses: rate_hz > 0 and 1 <= gap_min <= gap_max, got {rate_hz}, {gap_min}, {gap_max}")
+    rng = np.random.default_rng(seed)
+    out, s, end = {}, 0, int(seconds / dt)
+    while True:
+        s += 1 + int(rng.exponential(1.0 / (rate_hz * dt)))
+        if s >= end:
+            return out
+        out[s] = int(rng.integers(gap_min, gap_max + 1))
+
+
 def parse_rig_url(url: str) -> tuple[str, int]:
     """``udp://127.0.0.1:PORT`` -> (host, port); the rig serves loopback only."""
     prefix = "udp://"

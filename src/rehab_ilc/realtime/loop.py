@@ -163,6 +163,7 @@ class RealtimeSession:
         self.late_rows = None  # the samples of the trial in progress that ran late or were skipped
         self.last_late = False
         self.not_learned_samples: list[int] = []  # per trial, the samples a late_settle mask kept out
+        self.late_samples: list[int] = []  # per trial, the samples that ran late or were skipped
         self.loop_events: list[dict] = []  # the loop's own events (the supervisor keeps its own)
         self.q_start = self.mem.q_des[0].copy()
         self.start_ref = np.zeros((3, 2))
@@ -281,11 +282,12 @@ class RealtimeSession:
             while meas.seq == self.last_meas.seq and time.perf_counter() < wait_until:
                 t_read, cpu_start = time.perf_counter(), time.thread_time()
                 meas = self.device.read()
-        if self.realtime and policy == "device":
+        if policy == "device":
             # the trial runs on the device's clock: skip the samples the device took since the
             # last cycle's (an arm keeps moving through the controller's pause), not the rest
             # of the deadlines a late wake-up passed, which the device did not live either (a
-            # rig frozen with the controller by a pause of the whole machine)
+            # rig frozen with the controller by a pause of the whole machine). Without a clock
+            # too: a device whose counter jumps did take those samples
             lived = passed
             if meas is not None and self.last_meas is not None:
                 lived = meas.seq - self.last_meas.seq - 1
@@ -539,6 +541,9 @@ class RealtimeSession:
                     self.not_learned_samples.append(0 if mask is None or not taught else int((~mask).sum()))
                     metrics = mem.finish_trial(k, lg, OK, mem.n - 1, -1, owned=True, learn_from=taught,
                                                learn_mask=mask)
+                    # the trial's samples that ran late or that a late cycle skipped: what a
+                    # pause cost this trial (its metrics carry the pause's own error)
+                    self.late_samples.append(pending["late"])
                     if not taught:
                         e = {"cycle": self.cycle, "trial": k, "event": "trial_not_learned",
                              "late_samples": pending["late"],
@@ -599,6 +604,7 @@ class RealtimeSession:
             "learning_ms": [round(v, 3) for v in self.learning_ms],
             "trials_not_learned": [e["trial"] for e in self.loop_events if e["event"] == "trial_not_learned"],
             "samples_not_learned": self.not_learned_samples,
+            "late_samples_per_trial": self.late_samples,
         }
         if comp.size:
             out.update({

@@ -328,7 +328,7 @@ class Member:
         self.plant = _cached("plant", key("arm", "patient", "contact", "actuator", "simulation"),
                              lambda: plant_params(cfg))
         self.sensors = _cached("sensors", key("noise", "contact", "simulation"), lambda: sensor_params(cfg))
-        self.n = n = traj.n_samples
+        self.n = traj.n_samples
         self.m = m = n_theta(c.regressor)
         self.q_filter = ZeroPhaseLowPass(c.q_filter_cutoff, c.q_filter_order, dt, c.q_filter_edges)
         self.rng = np.random.default_rng(cfg.noise.seed)
