@@ -77,15 +77,20 @@ def offline(trials: int = 6, preset: str = "impedance", overrides=(), pauses=Non
     return out
 
 
-def pause_free_against(iterations, late_samples, reference) -> dict:
-    """The trials from the sixth on that no pause touched (``late_samples`` 0: the realtime
-    report's ``late_samples_per_trial``) against the same trials of ``reference`` (the
-    simulation): medians of the RMS impedance residual per joint."""
-    ks = [it["k"] for it, late in zip(iterations, late_samples) if it["k"] >= 6 and late == 0]
+def by_skipped(iterations, skipped, reference) -> dict:
+    """The trials from the sixth on grouped by how many of their samples the rig took while
+    the controller was paused (the realtime report's ``skipped_samples_per_trial``: 0, 1-20,
+    21-60, over 60), each group's median RMS impedance residual per joint against the same
+    trials of ``reference`` (the simulation): what learning over the link does, apart from
+    what a pause does to the trial it hits."""
     by_k = {it["k"]: it["rms_impedance_residual"] for it in reference}
     med = lambda rows: np.median(rows, axis=0).round(2).tolist() if rows else None
-    return {"trials": ks, "link": med([it["rms_impedance_residual"] for it in iterations if it["k"] in ks]),
-            "simulation": med([by_k[k] for k in ks if k in by_k])}
+    out = {}
+    for name, lo, hi in (("0", 0, 0), ("1-20", 1, 20), ("21-60", 21, 60), (">60", 61, 10**9)):
+        ks = [it["k"] for it, s in zip(iterations, skipped) if it["k"] >= 6 and lo <= s <= hi]
+        out[name] = {"trials": ks, "link": med([it["rms_impedance_residual"] for it in iterations if it["k"] in ks]),
+                     "simulation": med([by_k[k] for k in ks if k in by_k])}
+    return out
 
 
 def lean_cycle(device, session, seconds: float) -> dict:
@@ -225,10 +230,9 @@ def main(argv=None):
                                                  for it in result.iterations],
             "overrides": args.overrides,
             "trials_not_learned": rt.get("trials_not_learned"),
-            # trials no pause touched against the same trials of the simulation: what learning
-            # over the link does, apart from what a pause does to the trial it hits
-            "rms_impedance_residual_pause_free": pause_free_against(result.iterations, rt["late_samples_per_trial"],
-                                                                    simulate(cfg).iterations)
+            "skipped_samples_per_trial": rt.get("skipped_samples_per_trial"),
+            "rms_impedance_residual_by_skipped": by_skipped(result.iterations, rt["skipped_samples_per_trial"],
+                                                            simulate(cfg).iterations)
             if result.iterations else None,
             "rms_impedance_residual_median_last5": np.median(
                 [it["rms_impedance_residual"] for it in result.iterations[-5:]], axis=0).round(2).tolist()
@@ -267,9 +271,10 @@ def main(argv=None):
         print(f"  compute by phase: {res['compute_us_by_phase']}")
         print(f"  RMS impedance residual per trial (N m): {res['rms_impedance_residual_per_trial']}")
         print(f"  median of the last five trials: {res['rms_impedance_residual_median_last5']}")
-        pf = res["rms_impedance_residual_pause_free"] or {}
-        print(f"  trials 6+ without a late or skipped sample {pf.get('trials')}: median {pf.get('link')} "
-              f"against the simulation's same trials {pf.get('simulation')}")
+        print(f"  trial samples the rig took while the controller was paused, per trial: {res['skipped_samples_per_trial']}")
+        for name, g in (res["rms_impedance_residual_by_skipped"] or {}).items():
+            print(f"  trials 6+ with {name} skipped: {len(g['trials'])}, median {g['link']} against the "
+                  f"simulation's same trials {g['simulation']}")
 
 
 if __name__ == "__main__":

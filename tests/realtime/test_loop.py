@@ -412,3 +412,38 @@ def test_pauses_of_the_controller_do_not_stay_in_what_it_learned():
     p, c = res(paused), res(clean)
     assert (p[1:6] > 1.2 * c[1:6]).any(), (p, c)  # the pauses cost the trials they hit
     np.testing.assert_allclose(p[8:], c[8:], rtol=0.10)
+
+
+class FreezingDevice(SimulatedDevice):
+    """Stands still for ``length`` periods from each of its writes in ``at``: it takes no sample
+    and applies no command (a rig whose process the machine paused while the controller ran on)."""
+
+    def __init__(self, cfg, at, length):
+        super().__init__(cfg)
+        self.at, self.length, self.writes, self.frozen, self.last = at, length, 0, False, None
+
+    def write(self, command):
+        self.writes += 1
+        self.frozen = any(a <= self.writes < a + self.length for a in self.at)
+        if not self.frozen:
+            super().write(command)
+
+    def read(self):
+        if not (self.frozen and self.last is not None):  # frozen: the same packet again
+            self.last = super().read()
+        return self.last
+
+
+def test_while_the_device_stands_still_the_trial_waits_for_it():
+    """late_policy "device": cycles in which the device took no new sample send the last command
+    again and do not advance the trial (the law runs once per device sample), so a device that
+    stood still twice for 8 periods mid-trial gives simulate's numbers, bit for bit. Acting on
+    the stale sample instead ("skip", as before) ran the reference 8 ms ahead of a frozen arm."""
+    cfg = load_config(preset="impedance", overrides=FAST)
+    freezes = dict(at=(300, 1500), length=8)
+    waited = run(cfg, FreezingDevice(cfg, **freezes))
+    assert waited.realtime["device_stood_still"] == 16
+    assert waited.iterations == simulate(cfg).iterations
+    skip = load_config(preset="impedance", overrides=FAST + ["realtime.late_policy='skip'"])
+    ran_on = run(skip, FreezingDevice(skip, **freezes))
+    assert ran_on.iterations != simulate(skip).iterations

@@ -164,6 +164,8 @@ class RealtimeSession:
         self.last_late = False
         self.not_learned_samples: list[int] = []  # per trial, the samples a late_settle mask kept out
         self.late_samples: list[int] = []  # per trial, the samples that ran late or were skipped
+        self.skipped_samples: list[int] = []  # per trial, the samples skipped (the device took them unseen)
+        self.trial_skipped = 0
         self.loop_events: list[dict] = []  # the loop's own events (the supervisor keeps its own)
         self.q_start = self.mem.q_des[0].copy()
         self.start_ref = np.zeros((3, 2))
@@ -178,9 +180,11 @@ class RealtimeSession:
         self.hold_target = None
         self.truth_seen = False
         self.timing = {"compute_us": [], "device_wait_us": [], "cpu_us": [], "lateness_us": [], "missed": 0, "skipped": 0, "passed": 0,
-                       "late": 0}
+                       "late": 0, "waited": 0}
         self.learning_ms: list[float] = []
         self.last_meas = None
+        self.acted_seq = None  # the device sample the last cycle acted on (late_policy "device")
+        self.last_command = None
         self.lsl = None
         self.lsl_report = None
         self.preflight = None
@@ -265,7 +269,9 @@ class RealtimeSession:
     def _cycle(self, phase: str, trial: int, sample: int, law):
         """One period. ``law(meas, skipped) -> Command`` for a running supervisor, ``skipped`` the
         samples a late wake-up jumped over (the law runs sample ``sample + skipped``: the one
-        whose deadline is now). Returns ``(measurement, skipped)``."""
+        whose deadline is now). Returns ``(measurement, skipped)``; ``skipped`` -1: the device
+        took no sample since the last cycle's (late_policy "device"), the law did not run and the
+        caller's sample does not advance."""
         deadline = self.t0 + self.cycle * self.dt
         start = self._wait(deadline)
         cpu_start = time.thread_time()
@@ -282,21 +288,29 @@ class RealtimeSession:
             while meas.seq == self.last_meas.seq and time.perf_counter() < wait_until:
                 t_read, cpu_start = time.perf_counter(), time.thread_time()
                 meas = self.device.read()
+        new_sample = True
         if policy == "device":
             # the trial runs on the device's clock: skip the samples the device took since the
-            # last cycle's (an arm keeps moving through the controller's pause), not the rest
-            # of the deadlines a late wake-up passed, which the device did not live either (a
-            # rig frozen with the controller by a pause of the whole machine). Without a clock
-            # too: a device whose counter jumps did take those samples
+            # one the law last ran on (an arm keeps moving through the controller's pause), not
+            # the rest of the deadlines a late wake-up passed, which the device did not live
+            # either (a rig frozen with the controller by a pause of the whole machine); and
+            # where the device has taken no sample since (its clock stood still: a rig paused
+            # alone), the trial waits for it. Without a clock too: a device whose counter jumps
+            # did take those samples
             lived = passed
-            if meas is not None and self.last_meas is not None:
-                lived = meas.seq - self.last_meas.seq - 1
+            if meas is not None and self.acted_seq is not None:
+                lived = meas.seq - self.acted_seq - 1
+                new_sample = lived >= 0
             skipped = max(0, lived)
         sample += skipped
         sup = self.supervisor
         ok = sup.check_measurement(self.cycle, trial, sample, meas, skipped)
         if ok and meas is None:  # nothing measured yet: hold nothing, vent
             cmd = Command(M_VENT, np.zeros(4))
+        elif ok and not new_sample and self.last_command is not None:
+            # no new sample to act on: the last command again (the device holds it anyway; the
+            # watchdog wants a command every period), and the law runs on the device's next
+            cmd = self.last_command
         elif ok:
             cmd = law(meas, skipped)  # on stale data (within stale_cycles) the law acts on the last good sample
             if not sup.check_command(self.cycle, trial, sample, cmd.values):
@@ -304,6 +318,7 @@ class RealtimeSession:
         else:
             cmd = self._stopped_command(meas)
         self.device.write(cmd)
+        self.last_command = cmd
         end = time.perf_counter() if self.realtime else deadline
         # compute: from the read that brought this cycle's sample to the command sent (read ->
         # supervisor -> law -> write); the wait for a device's late sample before it is not
@@ -321,6 +336,8 @@ class RealtimeSession:
             if end > deadline + self.dt:
                 self.timing["missed"] += 1
         self.last_meas = meas
+        if meas is not None and new_sample:
+            self.acted_seq = meas.seq
         if self.recorder is not None:
             r = self.recorder.row()
             r[:] = np.nan
@@ -347,6 +364,9 @@ class RealtimeSession:
         self.cycle += 1 + passed
         self.timing["skipped"] += skipped
         self.timing["passed"] += passed
+        if not new_sample:
+            self.timing["waited"] += 1
+            return meas, -1
         return meas, skipped
 
     # ---- phases ---------------------------------------------------------------------------
@@ -366,8 +386,9 @@ class RealtimeSession:
                 return self._hold_command(target_of(t), trial, 0, ff_ref=ff)
 
             meas, skipped = self._cycle(phase, trial, c, law)
-            if c == 0 and work is not None:
+            if work is not None:  # once, after the first cycle
                 work(meas)
+                work = None
             c += 1 + skipped
         return self.supervisor.running
 
@@ -424,6 +445,7 @@ class RealtimeSession:
         self.device.start_trial(k)
         self.hold_first = True  # a hold after this trial (rest, or a stop) starts afresh
         self.late_rows = np.zeros(n, dtype=bool)
+        self.trial_skipped = 0
         theta = log.theta
         i = 0
         last = -1
@@ -440,6 +462,9 @@ class RealtimeSession:
                 return Command(M_TORQUE, np.array([w[W_TAU], w[W_TAU + 1], 0.0, 0.0]), k, j)
 
             meas, skipped = self._cycle("trial", k, i, law)
+            if skipped < 0:  # the device's clock stood still: the same sample next cycle
+                continue
+            self.trial_skipped += skipped
             j = min(i + skipped, n - 1)
             if skipped or self.last_late:
                 self.late_rows[max(last + 1, 0):j + 1] = True
@@ -511,8 +536,9 @@ class RealtimeSession:
                 self.lsl.clock0 = self.lsl.clock() + ((self.t0 - time.perf_counter()) if self.realtime else 0.0)
             meas = self.device.read()
             # the device's sample counter from here on: late_policy "device" counts what the
-            # device took since, from the very first cycle
+            # device took since, from the very first cycle (whose sample is this one or a later)
             self.last_meas = meas
+            self.acted_seq = None if meas is None else meas.seq - 1
             if self.home:
                 self.hold_integ[:] = 0.0
                 self._hold_phase("home", rt.home_time, self._home_targets(meas))
@@ -527,7 +553,8 @@ class RealtimeSession:
                     if self.recorder is not None:
                         self.recorder.trial(log, None)
                     break
-                pending = {"log": log, "late": int(self.late_rows.sum()), "mask": self._learn_mask()}
+                pending = {"log": log, "late": int(self.late_rows.sum()), "skipped": self.trial_skipped,
+                           "mask": self._learn_mask()}
 
                 def learn(meas, k=k, pending=pending):
                     # the last sample's q'' comes with the first measurement after the trial
@@ -541,9 +568,11 @@ class RealtimeSession:
                     self.not_learned_samples.append(0 if mask is None or not taught else int((~mask).sum()))
                     metrics = mem.finish_trial(k, lg, OK, mem.n - 1, -1, owned=True, learn_from=taught,
                                                learn_mask=mask)
-                    # the trial's samples that ran late or that a late cycle skipped: what a
-                    # pause cost this trial (its metrics carry the pause's own error)
+                    # what a pause cost this trial (its metrics carry the pause's own error): the
+                    # samples that ran late or were skipped, and of them those the device took
+                    # without the controller
                     self.late_samples.append(pending["late"])
+                    self.skipped_samples.append(pending["skipped"])
                     if not taught:
                         e = {"cycle": self.cycle, "trial": k, "event": "trial_not_learned",
                              "late_samples": pending["late"],
@@ -605,6 +634,10 @@ class RealtimeSession:
             "trials_not_learned": [e["trial"] for e in self.loop_events if e["event"] == "trial_not_learned"],
             "samples_not_learned": self.not_learned_samples,
             "late_samples_per_trial": self.late_samples,
+            "skipped_samples_per_trial": self.skipped_samples,
+            # cycles in which the device had taken no new sample (late_policy "device": the last
+            # command again, the trial waiting for the device's clock)
+            "device_stood_still": self.timing["waited"],
         }
         if comp.size:
             out.update({
