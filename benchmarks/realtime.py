@@ -217,7 +217,8 @@ def main(argv=None):
             "jitter_us": rt.get("jitter_us"),
             "missed_deadlines": rt.get("missed_deadlines"), "missed_fraction": rt.get("missed_fraction"),
             "late_commands": rt.get("late_commands"), "deadlines_passed": rt.get("deadlines_passed"),
-            "skipped_samples": rt.get("skipped_samples"), "link": rt.get("link"),
+            "skipped_samples": rt.get("skipped_samples"), "device_stood_still": rt.get("device_stood_still"),
+            "link": rt.get("link"),
             "pauses_over_20ms": int(np.sum(gaps > 0.02)),
             "baseline_empty_loop": baseline,
             "baseline_lean_cycle": lean,
@@ -259,7 +260,7 @@ def main(argv=None):
         print(f"  jitter p99 {j.get('p99', float('nan')):.0f} us; missed deadlines {res['missed_deadlines']} "
               f"({100 * (res['missed_fraction'] or 0):.2f} %: {res['late_commands']} commands sent after the next "
               f"deadline, {res['deadlines_passed']} deadlines passed in late wake-ups); trial samples skipped "
-              f"{res['skipped_samples']}; "
+              f"{res['skipped_samples']}; cycles without a new sample from the rig {res['device_stood_still']}; "
               f"pauses over 20 ms {res['pauses_over_20ms']}")
         print(f"  empty loop on this machine: missed {b['missed']} of {b['cycles']} ({100 * b['missed_fraction']:.2f} %),"
               f" lateness p99 {b['lateness_p99_us']:.0f} us, max {b['lateness_max_us']:.0f} us")

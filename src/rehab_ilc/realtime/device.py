@@ -1,4 +1,5 @@
-"""The device interface of the real-time loop, and two devices: in-process and over UDP.
+"""The device interface of the real-time loop, and its devices: in-process (also one through
+which the controller pauses) and over UDP.
 
 Shaped like ros2_control's hardware interface: each control period the loop calls
 ``read() -> Measurement``, runs the supervisor and the law, then ``write(Command)``.
@@ -16,7 +17,9 @@ force sensor, the joint angles from encoders or IMUs) means implementing :class:
   index: after a pause of the controller it has moved on by the samples taken meanwhile).
   The supervisor treats a repeated ``seq`` as stale data, and the loop's default late policy
   (``realtime.late_policy = "device"``) keeps the trial's time by it, so a counter that moved
-  by reads instead of by samples would keep the reference behind the arm after a pause.
+  by reads instead of by samples would keep the reference behind the arm after a pause; a
+  read with no new sample since the last (the same ``seq``) makes that cycle send its last
+  command again and the trial wait for the next sample.
   ``truth`` stays None: a real arm has no true state to give.
 * ``write(command)``: ``Command.mode`` M_PRESSURE with four valve set-points (bar, already
   lead-compensated by the controller) for a muscle arm, M_TORQUE with two joint torques
