@@ -42,11 +42,19 @@ def lfilter_columns(b, a, zi, x, out, reverse):
     instead of waiting on one another."""
     nz = b.shape[0] - 1
     n, ncol = x.shape
-    if nz == 2:  # second order, the common case: four columns at a time in registers
-        full = ncol - ncol % 4
-        for c0 in range(0, full, 4):
+    if nz == 2:  # second order, the common case: four or five columns at a time in registers
+        # (each recurrence alone waits on its own multiply and add every sample: side by side,
+        # four or five cost about what one does; five, theta with the paper's regressor, in one
+        # pass: 9.5 us over 1692 samples against 11.7 us for four and then one)
+        fives = 1 if ncol % 4 == 1 and ncol >= 5 else 0
+        c0 = 0
+        if fives:
+            _lfilter2_5(b, a, zi, x, out, 0, reverse)
+            c0 = 5
+        while c0 + 4 <= ncol:
             _lfilter2_4(b, a, zi, x, out, c0, reverse)
-        for c in range(full, ncol):  # the rest one by one (a group of four would filter some twice)
+            c0 += 4
+        for c in range(c0, ncol):  # the rest one by one (a group of four would filter some twice)
             _lfilter2_1(b, a, zi, x, out, c, reverse)
         return out
     z = np.empty((nz, ncol))
@@ -99,6 +107,43 @@ def _lfilter2_4(b, a, zi, x, out, c0, reverse):
         out[i, cb] = yb
         out[i, cc] = yc
         out[i, cd] = yd
+
+
+@leaf
+def _lfilter2_5(b, a, zi, x, out, c0, reverse):
+    """:func:`_lfilter2_4` for the five columns ``c0 .. c0 + 4``: the same operations."""
+    n = x.shape[0]
+    b0, b1, b2, a1, a2 = b[0], b[1], b[2], a[1], a[2]
+    ca, cb, cc, cd, ce = c0, c0 + 1, c0 + 2, c0 + 3, c0 + 4
+    first = n - 1 if reverse else 0
+    za0, za1 = zi[0] * x[first, ca], zi[1] * x[first, ca]
+    zb0, zb1 = zi[0] * x[first, cb], zi[1] * x[first, cb]
+    zc0, zc1 = zi[0] * x[first, cc], zi[1] * x[first, cc]
+    zd0, zd1 = zi[0] * x[first, cd], zi[1] * x[first, cd]
+    ze0, ze1 = zi[0] * x[first, ce], zi[1] * x[first, ce]
+    for k in range(n):
+        i = n - 1 - k if reverse else k
+        xa, xb, xc, xd, xe = x[i, ca], x[i, cb], x[i, cc], x[i, cd], x[i, ce]
+        ya = za0 + b0 * xa
+        yb = zb0 + b0 * xb
+        yc = zc0 + b0 * xc
+        yd = zd0 + b0 * xd
+        ye = ze0 + b0 * xe
+        za0 = za1 + xa * b1 - ya * a1
+        zb0 = zb1 + xb * b1 - yb * a1
+        zc0 = zc1 + xc * b1 - yc * a1
+        zd0 = zd1 + xd * b1 - yd * a1
+        ze0 = ze1 + xe * b1 - ye * a1
+        za1 = xa * b2 - ya * a2
+        zb1 = xb * b2 - yb * a2
+        zc1 = xc * b2 - yc * a2
+        zd1 = xd * b2 - yd * a2
+        ze1 = xe * b2 - ye * a2
+        out[i, ca] = ya
+        out[i, cb] = yb
+        out[i, cc] = yc
+        out[i, cd] = yd
+        out[i, ce] = ye
 
 
 @leaf

@@ -47,13 +47,15 @@ def test_lookahead_shifts_by_one_sample():
     np.testing.assert_array_equal(u0, e)
 
 
-@pytest.mark.parametrize("order", [1, 2, 4])
+@pytest.mark.parametrize("order, columns", [(1, 3), (2, 3), (2, 5), (2, 9), (4, 3)])
 @pytest.mark.parametrize("edges", ["odd", "periodic"])
-def test_compiled_q_filter_is_scipys_filtfilt_bit_for_bit(order, edges):
+def test_compiled_q_filter_is_scipys_filtfilt_bit_for_bit(order, columns, edges):
+    """Every grouping of the columns (second order: fives, fours and singles side by side)
+    does scipy's operations in scipy's order."""
     from scipy.signal import butter, filtfilt
 
     dt, cutoff = 1e-3, 12.0
-    x = np.random.default_rng(order).standard_normal((1001, 3))
+    x = np.random.default_rng(order).standard_normal((1001, columns))
     b, a = butter(order, cutoff / (0.5 / dt))
     if edges == "odd":
         want = filtfilt(b, a, x, axis=0)
