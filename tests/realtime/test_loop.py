@@ -447,3 +447,18 @@ def test_while_the_device_stands_still_the_trial_waits_for_it():
     skip = load_config(preset="impedance", overrides=FAST + ["realtime.late_policy='skip'"])
     ran_on = run(skip, FreezingDevice(skip, **freezes))
     assert ran_on.iterations != simulate(skip).iterations
+
+
+def test_random_pauses_are_a_reproducible_schedule_within_their_bounds():
+    from rehab_ilc.realtime.device import PausingDevice, random_pauses
+
+    a = random_pauses(4.0, 5, 35, 100.0, 1e-3, seed=2)
+    assert a == random_pauses(4.0, 5, 35, 100.0, 1e-3, seed=2)
+    assert 300 < len(a) < 500  # about 4 per second over 100 s
+    assert all(5 <= g <= 35 for g in a.values()) and max(a) < 100_000
+    with pytest.raises(ValueError, match="gap_min <= gap_max"):
+        random_pauses(4.0, 10, 5, 1.0, 1e-3)
+    with pytest.raises(ValueError, match="rate_hz > 0"):
+        random_pauses(0.0, 1, 5, 1.0, 1e-3)
+    with pytest.raises(ValueError, match="gaps >= 1 period"):
+        PausingDevice(load_config(preset="impedance"), {10: 0})
