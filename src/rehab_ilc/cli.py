@@ -250,6 +250,9 @@ def rig_run(
             line = f"trial {k}/{cfg.simulation.iterations}: RMS error {e[0]:.3f} / {e[1]:.3f} deg"
             if "rms_impedance_residual" in metrics:
                 line += " , impedance residual {:.3f} / {:.3f} N m".format(*metrics["rms_impedance_residual"])
+            skipped = session.skipped_samples[-1] if session.skipped_samples else 0
+            if skipped:  # what a pause of the controller cost this trial
+                line += f" ({skipped} samples skipped)"
             console.print(line)
 
     def preflight(fig):
@@ -280,7 +283,7 @@ def rig_run(
         c, j = rt["compute_us"], rt["jitter_us"]
         console.print(f"cycles {rt['cycles']}: compute p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us, max {c['max']:.1f} us; "
                       f"jitter p99 {j['p99']:.1f} us; missed deadlines {rt['missed_deadlines']} "
-                      f"({100 * rt['missed_fraction']:.3f} %)")
+                      f"({100 * rt['missed_fraction']:.3f} %); trial samples skipped {rt['skipped_samples']}")
     if rt["supervisor"] != "running":
         typer.secho(f"stopped: {rt['stop_reason']}; {len(result.iterations)} completed trial(s) saved in {out}",
                     fg=typer.colors.YELLOW, err=True)
