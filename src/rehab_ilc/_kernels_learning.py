@@ -42,20 +42,15 @@ def lfilter_columns(b, a, zi, x, out, reverse):
     instead of waiting on one another."""
     nz = b.shape[0] - 1
     n, ncol = x.shape
-    if nz == 2:  # second order, the common case: four or five columns at a time in registers
-        # (each recurrence alone waits on its own multiply and add every sample: side by side,
-        # four or five cost about what one does; five, theta with the paper's regressor, in one
-        # pass: 9.5 us over 1692 samples against 11.7 us for four and then one)
-        fives = 1 if ncol % 4 == 1 and ncol >= 5 else 0
-        c0 = 0
-        if fives:
-            _lfilter2_5(b, a, zi, x, out, 0, reverse)
-            c0 = 5
-        while c0 + 4 <= ncol:
-            _lfilter2_4(b, a, zi, x, out, c0, reverse)
-            c0 += 4
-        for c in range(c0, ncol):  # the rest one by one (a group of four would filter some twice)
-            _lfilter2_1(b, a, zi, x, out, c, reverse)
+    if nz == 2:  # second order, the common case: five columns at a time in registers
+        # (each recurrence alone waits on its own multiply and add every sample, so five side
+        # by side cost about twice what one alone does: theta with the paper's regressor has
+        # five columns, the PID-ILC feedforward two); a last column alone, alone
+        for c0 in range(0, ncol, 5):
+            if c0 == ncol - 1:
+                _lfilter2_1(b, a, zi, x, out, c0, reverse)
+            else:
+                _lfilter2_5(b, a, zi, x, out, c0, reverse)
         return out
     z = np.empty((nz, ncol))
     first = n - 1 if reverse else 0
@@ -75,46 +70,16 @@ def lfilter_columns(b, a, zi, x, out, reverse):
 
 
 @leaf
-def _lfilter2_4(b, a, zi, x, out, c0, reverse):
-    """:func:`lfilter_columns` for a second-order filter on columns ``c0 .. c0 + 3`` of ``x``
-    (past the last column, the last is filtered again: same values written twice), each
-    recurrence in registers and the four side by side. The same operations as the general loop."""
+def _lfilter2_5(b, a, zi, x, out, c0, reverse):
+    """:func:`lfilter_columns` for a second-order filter on columns ``c0 .. c0 + 4`` of ``x``,
+    each recurrence in registers and the five side by side; past the last column the last is
+    filtered again (the same values written twice: the five loads of a sample come before its
+    five stores, so also in place). The same operations as the general loop."""
     ncol = x.shape[1]
     n = x.shape[0]
-    ca, cb, cc, cd = c0, min(c0 + 1, ncol - 1), min(c0 + 2, ncol - 1), min(c0 + 3, ncol - 1)
+    ca, cb, cc = c0, min(c0 + 1, ncol - 1), min(c0 + 2, ncol - 1)
+    cd, ce = min(c0 + 3, ncol - 1), min(c0 + 4, ncol - 1)
     b0, b1, b2, a1, a2 = b[0], b[1], b[2], a[1], a[2]
-    first = n - 1 if reverse else 0
-    za0, za1 = zi[0] * x[first, ca], zi[1] * x[first, ca]
-    zb0, zb1 = zi[0] * x[first, cb], zi[1] * x[first, cb]
-    zc0, zc1 = zi[0] * x[first, cc], zi[1] * x[first, cc]
-    zd0, zd1 = zi[0] * x[first, cd], zi[1] * x[first, cd]
-    for k in range(n):
-        i = n - 1 - k if reverse else k
-        xa, xb, xc, xd = x[i, ca], x[i, cb], x[i, cc], x[i, cd]
-        ya = za0 + b0 * xa
-        yb = zb0 + b0 * xb
-        yc = zc0 + b0 * xc
-        yd = zd0 + b0 * xd
-        za0 = za1 + xa * b1 - ya * a1
-        zb0 = zb1 + xb * b1 - yb * a1
-        zc0 = zc1 + xc * b1 - yc * a1
-        zd0 = zd1 + xd * b1 - yd * a1
-        za1 = xa * b2 - ya * a2
-        zb1 = xb * b2 - yb * a2
-        zc1 = xc * b2 - yc * a2
-        zd1 = xd * b2 - yd * a2
-        out[i, ca] = ya
-        out[i, cb] = yb
-        out[i, cc] = yc
-        out[i, cd] = yd
-
-
-@leaf
-def _lfilter2_5(b, a, zi, x, out, c0, reverse):
-    """:func:`_lfilter2_4` for the five columns ``c0 .. c0 + 4``: the same operations."""
-    n = x.shape[0]
-    b0, b1, b2, a1, a2 = b[0], b[1], b[2], a[1], a[2]
-    ca, cb, cc, cd, ce = c0, c0 + 1, c0 + 2, c0 + 3, c0 + 4
     first = n - 1 if reverse else 0
     za0, za1 = zi[0] * x[first, ca], zi[1] * x[first, ca]
     zb0, zb1 = zi[0] * x[first, cb], zi[1] * x[first, cb]
@@ -148,7 +113,7 @@ def _lfilter2_5(b, a, zi, x, out, c0, reverse):
 
 @leaf
 def _lfilter2_1(b, a, zi, x, out, c, reverse):
-    """:func:`_lfilter2_4` for the one column ``c``: the same operations, in the same order."""
+    """:func:`_lfilter2_5` for the one column ``c``: the same operations, in the same order."""
     n = x.shape[0]
     b0, b1, b2, a1, a2 = b[0], b[1], b[2], a[1], a[2]
     first = n - 1 if reverse else 0
