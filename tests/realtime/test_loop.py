@@ -462,3 +462,33 @@ def test_random_pauses_are_a_reproducible_schedule_within_their_bounds():
         random_pauses(0.0, 1, 5, 1.0, 1e-3)
     with pytest.raises(ValueError, match="gaps >= 1 period"):
         PausingDevice(load_config(preset="impedance"), {10: 0})
+
+
+class RestartedCounterDevice(SimulatedDevice):
+    """Its sample counter starts again from 0 after its ``at``-th write (a device that restarted
+    its count); the arm itself runs on as before."""
+
+    def __init__(self, cfg, at):
+        super().__init__(cfg)
+        self.at, self.writes, self.offset = at, 0, 0
+
+    def write(self, command):
+        super().write(command)
+        self.writes += 1
+        if self.writes == self.at:
+            self.offset = self.seq
+
+    def read(self):
+        meas = super().read()
+        meas.seq -= self.offset
+        return meas
+
+
+def test_a_sample_counter_that_goes_back_does_not_hang_the_trial():
+    """late_policy "device" waits only while the counter repeats the sample acted on: one that
+    went back (counting again from 0) is acted on, as before, not waited for until it passes
+    its old count (which could be for ever, with nothing stale for the supervisor)."""
+    cfg = load_config(preset="impedance", overrides=FAST)
+    result = run(cfg, RestartedCounterDevice(cfg, 500))
+    assert result.realtime["device_stood_still"] == 0
+    assert result.iterations == simulate(cfg).iterations

@@ -300,7 +300,10 @@ class RealtimeSession:
             lived = passed
             if meas is not None and self.acted_seq is not None:
                 lived = meas.seq - self.acted_seq - 1
-                new_sample = lived >= 0
+                # the very sample acted on: none new (a counter that went back, a device that
+                # restarted, is acted on as before: waiting for it to pass the old count could
+                # wait for ever, with nothing stale for the supervisor to stop on)
+                new_sample = meas.seq != self.acted_seq
             skipped = max(0, lived)
         sample += skipped
         sup = self.supervisor
