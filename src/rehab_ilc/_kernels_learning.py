@@ -44,8 +44,9 @@ def lfilter_columns(b, a, zi, x, out, reverse):
     n, ncol = x.shape
     if nz == 2:  # second order, the common case: five columns at a time in registers
         # (each recurrence alone waits on its own multiply and add every sample, so five side
-        # by side cost about twice what one alone does: theta with the paper's regressor has
-        # five columns, the PID-ILC feedforward two); a last column alone, alone
+        # by side cost about one and a half times what one alone does: theta with the paper's
+        # regressor has five columns, the PID-ILC feedforward two); a single column left over
+        # runs alone
         for c0 in range(0, ncol, 5):
             if c0 == ncol - 1:
                 _lfilter2_1(b, a, zi, x, out, c0, reverse)
