@@ -47,11 +47,11 @@ def test_lookahead_shifts_by_one_sample():
     np.testing.assert_array_equal(u0, e)
 
 
-@pytest.mark.parametrize("order, columns", [(1, 3), (2, 3), (2, 5), (2, 9), (4, 3)])
+@pytest.mark.parametrize("order, columns", [(1, 3), (2, 1), (2, 3), (2, 5), (2, 6), (2, 9), (4, 3)])
 @pytest.mark.parametrize("edges", ["odd", "periodic"])
 def test_compiled_q_filter_is_scipys_filtfilt_bit_for_bit(order, columns, edges):
-    """Every grouping of the columns (second order: fives, fours and singles side by side)
-    does scipy's operations in scipy's order."""
+    """Every grouping of the columns (second order: five side by side, past the last column
+    the last again, and a single one left over) does scipy's operations in scipy's order."""
     from scipy.signal import butter, filtfilt
 
     dt, cutoff = 1e-3, 12.0
