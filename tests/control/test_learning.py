@@ -65,8 +65,12 @@ def test_compiled_q_filter_is_scipys_filtfilt_bit_for_bit(order, columns, edges)
     got = ZeroPhaseLowPass(cutoff, order, dt, edges)(x)
     if edges == "odd":
         np.testing.assert_array_equal(got, want)
-    else:  # a shorter run-in than a whole period: the same to within rounding
-        np.testing.assert_allclose(got, want, rtol=0, atol=1e-14 * np.abs(want).max())
+    else:
+        # a shorter run-in than a whole period: the same to within rounding. Both are that far
+        # from the periodic steady state itself (five periods in long double: each within
+        # 0.6-1.2e-14 of its largest value on these inputs, a filter with poles this slow
+        # carrying each rounding over hundreds of samples), so they may differ by both
+        np.testing.assert_allclose(got, want, rtol=0, atol=3e-14 * np.abs(want).max())
     # and stacked members along another axis give the same rows
     stacked = ZeroPhaseLowPass(cutoff, order, dt, edges)(np.stack([x, 2 * x]), axis=1)
     np.testing.assert_array_equal(stacked[0], got)
