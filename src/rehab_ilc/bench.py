@@ -167,22 +167,37 @@ def bench_batch(members: int = 1000, trials: int = 5) -> dict:
         setattr(batch_mod, name, timing(fn))
     from .simulation import session as session_mod
 
-    total, kernel = math.inf, math.inf
-    try:
+    import numba
+
+    threads = numba.get_num_threads()
+
+    def best_of_three():
+        best, best_kernel = math.inf, math.inf
         for _ in range(3):  # the best of three rounds, each from an empty setup cache
             session_mod._SETUP_CACHE.clear()
             kernel_time[0] = 0.0
             t0 = time.perf_counter()
             result = batch_mod.simulate_batch(cfgs)
-            if time.perf_counter() - t0 < total:
-                total, kernel = time.perf_counter() - t0, kernel_time[0]
+            if time.perf_counter() - t0 < best:
+                best, best_kernel = time.perf_counter() - t0, kernel_time[0]
+        return result, best, best_kernel
+
+    try:
+        result, total, kernel = best_of_three()
+        # the same kernel on one thread: what a member-trial costs one core, and what the
+        # second thread adds (a virtual CPU need not be a whole core)
+        numba.set_num_threads(1)
+        _, _, kernel_1 = best_of_three()
     finally:
+        numba.set_num_threads(threads)
         for name, fn in originals.items():
             setattr(batch_mod, name, fn)
-    import numba
-
+    member_trials = members * trials
     return {"batch_steps_per_s": result.control_steps / total, "batch_kernel_steps_per_s": result.control_steps / kernel,
-            "batch_members": members, "batch_trials": trials, "batch_seconds": total, "threads": numba.get_num_threads()}
+            "batch_kernel_1_thread_steps_per_s": result.control_steps / kernel_1,
+            "batch_kernel_us_per_member_trial_1_thread": kernel_1 / member_trials * 1e6,
+            "batch_thread_scaling": kernel_1 / kernel,
+            "batch_members": members, "batch_trials": trials, "batch_seconds": total, "threads": threads}
 
 
 def bench_start() -> dict:
@@ -231,7 +246,9 @@ def report(res: dict) -> str:
         f"-> {res['python_control_ratio']:.0f}x (target >= {TARGETS['python_control_ratio']:.0f}x)",
         f"  batch, {res['batch_members']} sessions x {res['batch_trials']} trials, {res['threads']} threads: "
         f"{res['batch_steps_per_s'] / 1e6:.2f} M steps/s end to end, {res['batch_kernel_steps_per_s'] / 1e6:.2f} M in the "
-        f"kernel (target >= {TARGETS['batch_steps_per_s'] / 1e6:.0f} M)",
+        f"kernel (target >= {TARGETS['batch_steps_per_s'] / 1e6:.0f} M); on one thread "
+        f"{res['batch_kernel_1_thread_steps_per_s'] / 1e6:.2f} M ({res['batch_kernel_us_per_member_trial_1_thread']:.0f} us "
+        f"per member-trial), {res['threads']} threads {res['batch_thread_scaling']:.2f}x that",
         f"  rehab-ilc simulate --preset paper: cold {res['cold_start_s']:.2f} s (target < {TARGETS['cold_start_s']:.0f}), "
         f"warm {res['warm_start_s']:.2f} s (target < {TARGETS['warm_start_s']:.0f})",
     ]
