@@ -309,8 +309,9 @@ class RealtimeConfig(_Section):
     # state; never during a protective stop's hold (a force spike would come back as torque)
     hold_force_compensation: bool = True
     # a cycle past its deadline: "device" skips the trial samples the device took meanwhile
-    # (its sample counter), not those of a pause it did not live either; "skip" skips by the
-    # wall clock; "run" runs the missed samples late (rehab_ilc.realtime.loop)
+    # (its sample counter), not those of a pause it did not live either, and waits (the last
+    # command again) while the device has no new sample; "skip" skips by the wall clock; "run"
+    # runs the missed samples late (rehab_ilc.realtime.loop)
     late_policy: Literal["device", "skip", "run"] = "device"
     # a trial with more samples than this whose cycles ran late (over half a period) or were
     # skipped is recorded but not learned from: it was not the repetition the others were.
