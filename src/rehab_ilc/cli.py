@@ -263,7 +263,10 @@ def rig_run(
         if fig["missed_fraction"] > 0.005 or pause_ms > 1e3 * budget:
             typer.secho(line + f"; expect missed deadlines, and stops with these limits (safety.stale_cycles = "
                         f"{cfg.safety.stale_cycles}, safety.max_skipped_samples = {cfg.safety.max_skipped_samples}, "
-                        f"the rig's realtime.watchdog)", fg=typer.colors.YELLOW, err=True)
+                        f"the rig's realtime.watchdog). To study the loop on such a machine, not to run a patient: "
+                        f"'rig serve ... --set realtime.watchdog=0.2' and 'rig run ... --set safety.stale_cycles=200 "
+                        f"--set safety.max_skipped_samples=200' (README, The real-time loop)",
+                        fg=typer.colors.YELLOW, err=True)
         elif not quiet:
             console.print(line)
 
