@@ -46,14 +46,15 @@ def offline(trials: int = 6, preset: str = "impedance", overrides=(), pauses=Non
 
     ``pauses`` = (rate_hz, gap_min, gap_max, until_trial): the controller pauses as this machine
     pauses it (PausingDevice, a random schedule, seed 0) through the device time of the first
-    ``until_trial`` trials; then the per-trial residual of both joints, the trial samples each
-    pause skipped, and the pause-free trials against the same trials of the loop without pauses."""
+    ``until_trial`` trials; then also the per-trial residual of both joints with and without
+    the pauses, and the trial samples the pauses skipped in each trial."""
     from rehab_ilc.io.config import load_config
     from rehab_ilc.realtime.device import PausingDevice, SimulatedDevice, random_pauses
     from rehab_ilc.realtime.loop import RealtimeSession
     from rehab_ilc.simulation.session import simulate
 
-    cfg = load_config(preset=preset, overrides=[f"simulation.iterations={trials}", "realtime.home_time=0.5", *overrides])
+    base = [f"simulation.iterations={trials}", "realtime.home_time=0.5"]
+    cfg = load_config(preset=preset, overrides=[*base, *overrides])
     loop = RealtimeSession(cfg, SimulatedDevice(cfg, reset_each_trial=False), realtime=False).run()
     alone = simulate(cfg)
     res = lambda r: [round(it["rms_impedance_residual"][0], 2) for it in r.iterations]
@@ -64,8 +65,7 @@ def offline(trials: int = 6, preset: str = "impedance", overrides=(), pauses=Non
         rt = cfg.realtime
         seconds = rt.home_time + rt.rest + until * (cfg.trajectory.duration + rt.rest)
         # a pause skips up to gap_max samples: the supervisor's skip and staleness limits above it
-        pcfg = load_config(preset=preset, overrides=[f"simulation.iterations={trials}", "realtime.home_time=0.5",
-                                                     "safety.max_skipped_samples=300", "safety.stale_cycles=300",
+        pcfg = load_config(preset=preset, overrides=[*base, "safety.max_skipped_samples=300", "safety.stale_cycles=300",
                                                      *overrides])
         dev = PausingDevice(pcfg, random_pauses(rate, lo, hi, seconds, cfg.simulation.dt))
         paused = RealtimeSession(pcfg, dev, realtime=False).run()
