@@ -164,10 +164,14 @@ def _run_sessions(members) -> int:
     dt = members[0].dt
     column = lambda get, dtype=float: np.array([get(mem) for mem in members], dtype=dtype)
     summ = [mem.summary_constants for mem in members]
-    lrn = [mem.learning_constants() for mem in members]
-    # arrays members share are passed once, with each member's row
+    # what members share (built from equal config sections, they hold the very same objects)
+    # is passed once, with each member's row: typed lists cost ~10 us an item to fill from Python
     exercises, ex = _distinct(members, lambda mm: mm.exercise)
     summaries, th = _distinct(members, lambda mm: mm.summary_constants)
+    plants, plant_of = _distinct(members, lambda mm: mm.plant)
+    sensors, sensors_of = _distinct(members, lambda mm: mm.sensors)
+    ctrls, ctrl_of = _distinct(members, lambda mm: mm.ctrl)
+    lrn, lrn_of = _distinct(members, lambda mm: mm.learning_constants())
     plans = [_noise_plan(mem.cfg) for mem in members]
     noise_use = np.array([p[0] for p in plans], dtype=np.bool_)
     noise_scale = np.array([p[1] for p in plans])
@@ -180,9 +184,7 @@ def _run_sessions(members) -> int:
         theta_prev = _stack([mem.theta_prev for mem in members])
     per_trial_patient = np.array([mem.cfg.patient.enabled for mem in members])
     block = max(1, min(iterations, _BLOCK_BYTES // (B * 8 * 8)))
-    plants = typed.List([mem.plant for mem in members])
-    sensors = typed.List([mem.sensors for mem in members])
-    ctrls = typed.List([mem.ctrl for mem in members])
+    tables = (typed.List(plants), plant_of, typed.List(sensors), sensors_of, typed.List(ctrls), ctrl_of)
     rngs = typed.List([mem.rng for mem in members])
     active = np.array([not mem.done for mem in members])
     consts = (
@@ -192,7 +194,7 @@ def _run_sessions(members) -> int:
         _stack([s[5] for s in summaries]),
         *(np.array([s[i] for s in summ]) for i in (7, 8, 9, 10, 11)),
         np.array([s[12:15] for s in summ], dtype=np.bool_),
-        np.array([l[0] for l in lrn], dtype=np.int64), *(np.array([l[i] for l in lrn]) for i in (1, 2, 3)),
+        lrn_of, np.array([l[0] for l in lrn], dtype=np.int64), *(_stack([l[i] for l in lrn]) for i in (1, 2, 3)),
         np.array([l[4] for l in lrn], dtype=np.bool_), np.array([l[5] for l in lrn], dtype=np.int64),
         np.array([l[6] for l in lrn], dtype=np.int64), typed.List([l[7] for l in lrn]),
         typed.List([l[8] for l in lrn]), typed.List([l[9] for l in lrn]))
@@ -210,7 +212,7 @@ def _run_sessions(members) -> int:
         was_active = active.copy()
         summary = np.full((B, nk, N_SUMMARY), np.nan)
         status = np.full((B, nk, 3), -1, dtype=np.int64)
-        run_sessions(plants, sensors, ctrls, active, k_first, iterations, patients, per_trial_patient, dt, *consts,
+        run_sessions(*tables, active, k_first, iterations, patients, per_trial_patient, dt, *consts,
                      summary, status, out_noise)
         for b, mem in enumerate(members):
             if not was_active[b]:

@@ -451,22 +451,25 @@ def colored_noise_into(w, a, std0, std1):
 
 
 @njit(cache=True, parallel=True)
-def run_sessions(plants, sensors, ctrls, active, k_first, iterations, patients, per_trial_patient, dt, substeps, x0,
-                 ex, q_des, qd_des, qdd_des, f_des, tau_rep, tau_vol, rngs, noise_use, noise_scale, nonrep_a,
-                 nonrep_std, max_error, u_ff, theta_prev, th, theta_ref, gamma_inv, kp, lengths,
-                 m_d, c_d, s_d, flags, learn, l_p, l_i, l_d, lookahead, shift, q_edges, q_b, q_a, q_zi,
-                 out_summary, out_status, out_noise):
+def run_sessions(plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, active, k_first, iterations, patients,
+                 per_trial_patient, dt, substeps, x0, ex, q_des, qd_des, qdd_des, f_des, tau_rep, tau_vol, rngs,
+                 noise_use, noise_scale, nonrep_a, nonrep_std, max_error, u_ff, theta_prev, th, theta_ref, gamma_inv,
+                 kp, lengths, m_d, c_d, s_d, flags, lrn, learn, l_p, l_i, l_d, lookahead, shift, q_edges, q_b, q_a,
+                 q_zi, out_summary, out_status, out_noise):
     """Trials ``k_first .. k_first + K - 1`` of many sessions, each whole on one thread:
     trial (:func:`run_trial`'s loop), metrics (:func:`~rehab_ilc.analysis._kernels_metrics.trial_summary`)
     and the learning step (:func:`~rehab_ilc._kernels_learning.learning_step`) one after the
     other, with the logs in the thread's own buffers (they stay in its cache; nothing is kept).
 
-    Per member ``b`` (leading axis; ``plants``, ``sensors``, ``ctrls``, ``rngs``, ``q_b``,
-    ``q_a``, ``q_zi`` typed lists): its constants, the patient of each trial
-    (``patients[b, kk]`` when ``per_trial_patient[b]``, else ``plants[b]``'s), and its learning
-    state ``u_ff[b]``, ``theta_prev[b]``, updated in place. Arrays members share are stored
-    once: the exercise's (``q_des``, ``qd_des``, ``qdd_des``, ``f_des``, ``tau_rep``,
-    ``tau_vol``) at row ``ex[b]``, ``theta_ref`` and ``gamma_inv`` at row ``th[b]``. The random
+    Per member ``b`` (leading axis; ``rngs`` a typed list): its constants, the patient of each
+    trial (``patients[b, kk]`` when ``per_trial_patient[b]``, else its plant's), and its
+    learning state ``u_ff[b]``, ``theta_prev[b]``, updated in place. What members share is
+    stored once, in tables with each member's row: its plant ``plants[plant_of[b]]``, sensors
+    ``sensors[sensors_of[b]]`` and controller ``ctrls[ctrl_of[b]]`` (typed lists), the exercise's
+    arrays (``q_des``, ``qd_des``, ``qdd_des``, ``f_des``, ``tau_rep``, ``tau_vol``) at row
+    ``ex[b]``, ``theta_ref`` and ``gamma_inv`` at row ``th[b]``, the learning constants (``learn``,
+    ``l_p``, ``l_i``, ``l_d``, ``lookahead``, ``shift``, ``q_edges``; ``q_b``, ``q_a``, ``q_zi``
+    typed lists) at row ``lrn[b]``. The random
     inputs of each trial are drawn here, from the member's own generator ``rngs[b]``, in the
     order :meth:`~rehab_ilc.simulation.session.Member.trial_inputs` draws them (the numbers
     are ``simulate``'s): the channels ``noise_use[b]`` = (angle, velocity, non-repeating
@@ -482,11 +485,14 @@ def run_sessions(plants, sensors, ctrls, active, k_first, iterations, patients, 
     n = q_des.shape[1]
     m = theta_prev.shape[2]
     nk = out_status.shape[1]
-    for ub in prange(len(plants)):
+    for ub in prange(active.shape[0]):
         b = np.int64(ub)  # prange counts unsigned; typed lists index signed
         if not active[b]:
             continue
-        plant0 = plants[b]
+        plant0 = plants[plant_of[b]]
+        sens = sensors[sensors_of[b]]
+        ctrl = ctrls[ctrl_of[b]]
+        r = lrn[b]
         lx = np.empty((n, N_STATE))
         lqdd = np.empty((n, 2))
         ltau_cmd = np.empty((n, 2))
@@ -548,7 +554,7 @@ def run_sessions(plants, sensors, ctrls, active, k_first, iterations, patients, 
             xs[:] = x0[b]
             xt[:] = x0[b]
             st, i_stop, j_stop = _trial_loop(
-                plant, sensors[b], ctrls[b], dt, substeps[b], xs, xt, q_des[e], qd_des[e], f_des[e], td, tau_vol[e],
+                plant, sens, ctrl, dt, substeps[b], xs, xt, q_des[e], qd_des[e], f_des[e], td, tau_vol[e],
                 nq, nqd, nf, u_ff[b], theta_prev[b], max_error[b], lx, lqdd, ltau_cmd, ltau, lforce, lforce_meas,
                 lpressure_cmd, ltheta, lq_meas, lqd_meas, le_meas, led_meas, lyield, work, phi, delay, kbuf)
             out_status[b, kk, 0] = st
@@ -566,12 +572,12 @@ def run_sessions(plants, sensors, ctrls, active, k_first, iterations, patients, 
                           theta_ref[th[b]], gamma_inv[th[b]], plant.arm_dyn, kp[b], lengths[b], m_d[b], c_d[b], s_d[b],
                           flags[b, 0], flags[b, 1], flags[b, 2], dt, n_valid, i_stop, out_summary[b, kk])
             if st == OK:  # a cut trial teaches nothing
-                learning_step(learn[b], ctrls[b], u_ff[b], ltheta, lq_meas, lqd_meas, le_meas, led_meas, dt, l_p[b],
-                              l_i[b], l_d[b], lookahead[b], shift[b], q_edges[b], q_b[b], q_a[b], q_zi[b], u_next,
+                learning_step(learn[r], ctrl, u_ff[b], ltheta, lq_meas, lqd_meas, le_meas, led_meas, dt, l_p[r],
+                              l_i[r], l_d[r], lookahead[r], shift[r], q_edges[r], q_b[r], q_a[r], q_zi[r], u_next,
                               th_next)
-                if learn[b] == LEARN_PID_ILC:
+                if learn[r] == LEARN_PID_ILC:
                     u_ff[b][:] = u_next
-                elif learn[b] == LEARN_THETA:
+                elif learn[r] == LEARN_THETA:
                     theta_prev[b][:] = th_next
             if k == iterations:
                 active[b] = False

@@ -108,6 +108,14 @@ def plant_params(cfg) -> Plant:
     )
 
 
+def sensor_key(cfg) -> tuple:
+    """What :func:`sensor_params` reads of ``cfg`` (its setup-cache key: not the whole noise
+    section, whose seed differs from member to member of a batch)."""
+    nz, c = cfg.noise, cfg.contact
+    return (float(nz.position_quantum), float(nz.velocity_quantum), tuple(c.sensor_offset), c.sensor_cutoff,
+            cfg.simulation.dt)
+
+
 def sensor_params(cfg) -> Sensors:
     return Sensors(
         quantum_q=float(cfg.noise.position_quantum),
@@ -327,7 +335,7 @@ class Member:
         # each trial replaces only the patient's impedance
         self.plant = _cached("plant", key("arm", "patient", "contact", "actuator", "simulation"),
                              lambda: plant_params(cfg))
-        self.sensors = _cached("sensors", key("noise", "contact", "simulation"), lambda: sensor_params(cfg))
+        self.sensors = _cached("sensors", sensor_key(cfg), lambda: sensor_params(cfg))
         self.n = traj.n_samples
         self.m = m = n_theta(c.regressor)
         self.q_filter = ZeroPhaseLowPass(c.q_filter_cutoff, c.q_filter_order, dt, c.q_filter_edges)
