@@ -13,7 +13,7 @@ from rehab_ilc.control.laws import control_step
 from rehab_ilc.io.config import load_config
 from rehab_ilc.models.arm import forward_dynamics
 from rehab_ilc.simulation import session as S
-from rehab_ilc.simulation.kernel import N_STATE, _rk4_step, plant_derivative
+from rehab_ilc.simulation.kernel import N_STATE, _rk4_step, fresh_trig, plant_derivative
 
 
 @njit
@@ -34,19 +34,19 @@ def _fd(p, n):
 
 
 @njit
-def _deriv(plant, n, x, u, k, f):
+def _deriv(plant, n, x, u, k, f, trig):
     s = 0.0
     for i in range(n):
         x[0] = 0.1 + i * 1e-9
-        plant_derivative(plant, x, u, 0.0, 0.0, 0.0, 0.0, k, 1, f)
+        plant_derivative(plant, x, u, 0.0, 0.0, 0.0, 0.0, k, 1, f, trig)
         s += k[1, 2]
     return s
 
 
 @njit
-def _rk4(plant, n, x, u, k, xt, f):
+def _rk4(plant, n, x, u, k, xt, f, trig):
     for _ in range(n):
-        _rk4_step(plant, x, u, 0.0, 0.0, 0.0, 0.0, 1e-6, k, xt, f)
+        _rk4_step(plant, x, u, 0.0, 0.0, 0.0, 0.0, 1e-6, k, xt, f, trig)
     return x[0]
 
 
@@ -72,8 +72,8 @@ def measure(n: int = 2_000_000) -> dict:
                  np.zeros((2, 5)), np.zeros(2), np.zeros(2), np.zeros(2))
     cases = (("libm cos", lambda m: _cos(m)),
              ("forward dynamics", lambda m: _fd(plant.arm_dyn, m)),
-             ("plant derivative", lambda m: _deriv(plant, m, x, u, k, f)),
-             ("RK4 step", lambda m: _rk4(plant, m, x, u, k, x.copy(), f)),
+             ("plant derivative", lambda m: _deriv(plant, m, x, u, k, f, fresh_trig())),
+             ("RK4 step", lambda m: _rk4(plant, m, x, u, k, x.copy(), f, fresh_trig())),
              ("adaptive law (control_step)", lambda m: _ctrl(ctrl, m, *ctrl_args)))
     out = {}
     for name, call in cases:

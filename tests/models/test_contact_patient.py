@@ -6,7 +6,7 @@ import pytest
 from rehab_ilc.io.config import load_config
 from rehab_ilc.models.contact import cuff_force_into, lowpass_coefficient
 from rehab_ilc.models.patient import patient_torque_into, stiffness_multipliers, voluntary_torque
-from rehab_ilc.simulation.kernel import N_STATE, plant_derivative
+from rehab_ilc.simulation.kernel import N_STATE, fresh_trig, plant_derivative
 from rehab_ilc.simulation.session import patient_params, plant_params
 
 
@@ -20,7 +20,7 @@ def test_static_cuff_deflection_gives_the_spring_force():
     x[0:2] = [0.3, 0.8]
     x[4:6] = [0.32, 0.77]
     k, force = np.zeros((1, N_STATE)), np.zeros(2)
-    plant_derivative(plant, x, np.zeros(4), 0.0, 0.0, 0.0, 0.0, k, 0, force)
+    plant_derivative(plant, x, np.zeros(4), 0.0, 0.0, 0.0, 0.0, k, 0, force, fresh_trig())
     dx = k[0]
     expected = 1500 * (arm.forward_kinematics(x[4:6]) - arm.forward_kinematics(x[0:2]))
     np.testing.assert_allclose(force, expected, rtol=1e-12)
@@ -39,7 +39,7 @@ def test_cuff_damping_and_strap():
     x[0:2] = [0.3, 0.8]
     x[4:6] = [0.35, 0.8]
     k, force = np.zeros((1, N_STATE)), np.zeros(2)
-    plant_derivative(plant, x, np.zeros(4), 0.0, 0.0, 0.0, 0.0, k, 0, force)
+    plant_derivative(plant, x, np.zeros(4), 0.0, 0.0, 0.0, 0.0, k, 0, force, fresh_trig())
     dx = k[0]
     arm = cfg.arm_model()
     np.testing.assert_allclose(dx[2:4], np.linalg.solve(arm.mass_matrix(x[0:2]), [300 * 0.05, 0.0]), rtol=1e-6)

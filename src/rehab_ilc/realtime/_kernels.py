@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from .._jit import kernel
 from ..simulation.kernel import (W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU,
-                                 _rk4_step, controller_cycle, plant_derivative, sense, valves_apply)
+                                 _rk4_step, controller_cycle, sense, valves_apply)
 from ..control.laws import N_CONTROLLER_STATE
 from ..models.actuator import PAM, lead_compensate, pam_command_into
 from ..models.arm import L1, L2, chain_kinematics, inverse_dynamics_series
@@ -36,29 +36,23 @@ def controller_period(ctx, i, u_ff, theta_prev, theta):
 
 
 @kernel
-def plant_sense(plant, sensors, x, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, meas):
-    """The device's sensors at state ``x``: ``meas`` = (q_m (2), qd_m (2), f_m (2)); ``force`` the true force."""
-    sense(plant, sensors, x, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, meas[0:2], meas[2:4], meas[4:6])
+def plant_sense(plant, sensors, x, trig, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, meas):
+    """The device's sensors at state ``x``: ``meas`` = (q_m (2), qd_m (2), f_m (2)); ``force`` the
+    true force; ``trig`` the sines and cosines carried with the state (simulation.kernel.plant_trig)."""
+    sense(plant, sensors, x, trig, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, meas[0:2], meas[2:4],
+          meas[4:6])
 
 
 @kernel
-def plant_period(plant, dt, substeps, x, xt, k, u, td0, td1, vol0, vol1, force, qdd):
+def plant_period(plant, dt, substeps, x, xt, k, trig, u, td0, td1, vol0, vol1, force, qdd):
     """One control period of the plant with the input ``u`` held (torques, or valve pressures
     after their dead time): ``substeps`` RK4 steps; ``qdd`` the true q'' at the start."""
     h = dt / substeps
     for sub in range(substeps):
-        _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force)
+        _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force, trig)
         if sub == 0:
             qdd[0] = k[0, 2]
             qdd[1] = k[0, 3]
-
-
-@kernel
-def plant_accel(plant, x, u, td0, td1, vol0, vol1, k, force, qdd):
-    """The true q'' at state ``x`` with ``u`` held, without stepping."""
-    plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, 0, force)
-    qdd[0] = k[0, 2]
-    qdd[1] = k[0, 3]
 
 
 @kernel

@@ -144,7 +144,7 @@ class SimulatedArm:
     rig server (:mod:`rehab_ilc.realtime.rig`) both run, so they step the same arm."""
 
     def __init__(self, cfg, mem, qdd0: float = 0.0):
-        from ..simulation.kernel import N_STATE
+        from ..simulation.kernel import N_STATE, fresh_trig
         from . import _kernels
 
         self._kernels = _kernels  # imported once here, not in every period (and not with this module)
@@ -154,6 +154,9 @@ class SimulatedArm:
         self.x = mem.x0.copy()
         self.xt = self.x.copy()
         self.kbuf = np.zeros((4, N_STATE))
+        # the angles' sines and cosines, carried from period to period as the simulation does
+        # (a state set from outside matches none of them and is recomputed)
+        self.trig = fresh_trig()
         self.force = np.zeros(2)        # true contact force at the last sense or step
         self.f_filt = np.zeros(2)       # the force sensor's low-pass state
         self.meas = np.zeros(6)         # q_m (2), qd_m (2), f_m (2)
@@ -164,8 +167,8 @@ class SimulatedArm:
 
     def sense(self, first: bool, nq0, nq1, nqd0, nqd1, nf0, nf1) -> None:
         """The sensors at the present state, with this sample's noise, into ``meas``."""
-        self._kernels.plant_sense(self.plant, self.mem.sensors, self.x, first, nq0, nq1, nqd0, nqd1, nf0, nf1, self.force,
-                    self.f_filt, self.meas)
+        self._kernels.plant_sense(self.plant, self.mem.sensors, self.x, self.trig, first, nq0, nq1, nqd0, nqd1, nf0,
+                                  nf1, self.force, self.f_filt, self.meas)
 
     def step(self, i: int, cmd, td, vol, brakes_on: bool | None) -> None:
         """One period with ``cmd`` held (valve pressures through their dead time, slot ``i`` of
@@ -176,7 +179,7 @@ class SimulatedArm:
             k.valves_period(self.plant, i, cmd, self.delay, self.u)
         else:
             self.u[:] = cmd
-        k.plant_period(self.plant, self.mem.dt, self.cfg.simulation.substeps, self.x, self.xt, self.kbuf, self.u,
+        k.plant_period(self.plant, self.mem.dt, self.cfg.simulation.substeps, self.x, self.xt, self.kbuf, self.trig, self.u,
                      float(td[0]), float(td[1]), float(vol[0]), float(vol[1]), self.force, self.qdd)
         if brakes_on is not None:
             self.brakes.apply(self.x, self.qdd, brakes_on)
@@ -221,6 +224,7 @@ class SimulatedDevice(Device):
         self.i = 0
         if self.reset_each_trial:
             arm.x[:] = self.mem.x0
+            arm.trig[:] = np.nan  # as a simulated trial starts: from libm's values
             self.settle = True
             arm.brakes.park = None
             arm.brakes.since = arm.brakes.release_steps + 1

@@ -34,7 +34,7 @@ from ..analysis._kernels_metrics import trial_summary
 
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD, control_step
 from ..models.actuator import PAM, A_TLAG, lead_compensate, pam_command_into, pam_torque
-from ..models.arm import (L1, L2, chain_kinematics_trig, chain_trig, chain_trig_rotated, forward_dynamics,
+from ..models.arm import (L1, L2, chain_kinematics_trig, chain_trig, chain_trig_rotated,
                           forward_dynamics_trig)
 from ..models.contact import C_BS, C_KS, cuff_force
 from ..models.patient import patient_torque
@@ -77,6 +77,53 @@ Sensors = namedtuple(
 )
 
 
+# The plant's sines and cosines, carried from step to step in an array of TRIG_SIZE: the arm's
+# chain_trig (T_ARM), the limb's (T_LIMB), and the angles (q1, q2, q_h1, q_h2) they are of
+# (T_ANGLES). Each RK4 step rotates them by its own increments (models.arm.rotate) instead of
+# calling libm six times per chain and sample; a state changed from outside (a trial's reset,
+# the brakes) no longer matches the angles and is recomputed from libm.
+T_ARM, T_LIMB, T_ANGLES = 0, 6, 12
+TRIG_SIZE = 16
+
+
+@leaf_inline
+def _trig_of(trig, at, q0, q1):
+    """The chain_trig of angles ``q0, q1`` stored at ``at`` in ``trig`` if it is theirs, else
+    from libm (and stored)."""
+    a = T_ANGLES + (0 if at == T_ARM else 2)
+    if not (trig[a] == q0 and trig[a + 1] == q1):
+        t = chain_trig(q0, q1)
+        for c in range(6):
+            trig[at + c] = t[c]
+        trig[a] = q0
+        trig[a + 1] = q1
+    return trig[at], trig[at + 1], trig[at + 2], trig[at + 3], trig[at + 4], trig[at + 5]
+
+
+@leaf_inline
+def plant_trig(plant, x, trig):
+    """The arm's and the limb's chain_trig at state ``x`` (the arm's twice without a patient),
+    carried in ``trig`` or from libm."""
+    ta = _trig_of(trig, T_ARM, x[0], x[1])
+    return ta, _trig_of(trig, T_LIMB, x[4], x[5]) if plant.has_patient else ta
+
+
+@leaf_inline
+def _carry_trig(trig, at, t, q0_before, q1_before, q0, q1):
+    """Store the chain_trig ``t`` of the angles ``q*_before`` rotated to the step's end ``q0, q1``."""
+    a = T_ANGLES + (0 if at == T_ARM else 2)
+    r = chain_trig_rotated(t, q0 - q0_before, q1 - q1_before, q0, q1)
+    for c in range(6):
+        trig[at + c] = r[c]
+    trig[a] = q0
+    trig[a + 1] = q1
+
+
+def fresh_trig() -> np.ndarray:
+    """A ``trig`` array that matches no state: the first use computes it from libm."""
+    return np.full(TRIG_SIZE, np.nan)
+
+
 @leaf
 def _chain_point(p, t, v0, v1):
     """End point of a 2-link chain and its velocity, with the Jacobian: (x, y, vx, vy, j00, j01,
@@ -86,24 +133,25 @@ def _chain_point(p, t, v0, v1):
 
 
 @leaf_inline
-def plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, s, force):
+def plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, s, force, trig):
     """dx/dt of the plant into row ``s`` of ``k``, for the held input ``u`` (torque (2,) or
-    pressure commands (4,)), disturbance torque ``td`` and the patient's voluntary torque.
+    pressure commands (4,)), disturbance torque ``td`` and the patient's voluntary torque;
+    ``trig`` the sines and cosines carried with the state (:func:`plant_trig`).
 
     Writes the cuff force on the robot into ``force``. Scalars and whole arrays with an index
     on purpose: creating array views in this hot path costs more than the physics.
     """
+    ta, th = plant_trig(plant, x, trig)
     if not plant.has_patient and plant.actuator != PAM:
         # the arm alone with a torque actuator: the only states that move are q and q'
         k[s, 0] = x[2]
         k[s, 1] = x[3]
-        k[s, 2], k[s, 3] = forward_dynamics(plant.arm_dyn, x[0], x[1], x[2], x[3], u[0] - td0, u[1] - td1)
+        k[s, 2], k[s, 3] = forward_dynamics_trig(plant.arm_dyn, ta[0], ta[2], ta[3], ta[4], x[2], x[3], u[0] - td0,
+                                                 u[1] - td1)
         force[0] = 0.0
         force[1] = 0.0
         return
-    ta = chain_trig(x[0], x[1])
-    plant_derivative_trig(plant, x, u, td0, td1, vol0, vol1, k, s, force, ta,
-                          chain_trig(x[4], x[5]) if plant.has_patient else ta)
+    plant_derivative_trig(plant, x, u, td0, td1, vol0, vol1, k, s, force, ta, th)
 
 
 @leaf_inline
@@ -148,26 +196,28 @@ def plant_derivative_trig(plant, x, u, td0, td1, vol0, vol1, k, s, force, ta, th
 
 
 @leaf
-def contact_force(plant, x):
-    """The cuff force on the robot (N) in state ``x``, as a pair (zero without a patient)."""
+def contact_force(plant, x, ta, th):
+    """The cuff force on the robot (N) in state ``x``, as a pair (zero without a patient);
+    ``ta``, ``th`` the arm's and the limb's chain_trig at ``x`` (:func:`plant_trig`)."""
     if not plant.has_patient:
         return 0.0, 0.0
-    pr0, pr1, vr0, vr1, _, _, _, _ = _chain_point(plant.arm, chain_trig(x[0], x[1]), x[2], x[3])
-    ph0, ph1, vh0, vh1, _, _, _, _ = _chain_point(plant.limb, chain_trig(x[4], x[5]), x[6], x[7])
+    pr0, pr1, vr0, vr1, _, _, _, _ = _chain_point(plant.arm, ta, x[2], x[3])
+    ph0, ph1, vh0, vh1, _, _, _, _ = _chain_point(plant.limb, th, x[6], x[7])
     return cuff_force(plant.cuff, pr0, pr1, vr0, vr1, ph0, ph1, vh0, vh1)
 
 
 @leaf_inline
-def _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force):
+def _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force, trig):
     """One RK4 step of ``h`` seconds; ``k[0]`` keeps the derivative at the start (q'' to log).
+    ``trig`` carries the sines and cosines of the angles (:func:`plant_trig`) from step to step.
 
     Only the states in use are stepped: the arm's four alone for an ideal actuator without a
     patient (the others stay exactly as they are, their derivative being zero)."""
+    ta0, th0 = plant_trig(plant, x, trig)
     if not plant.has_patient and plant.actuator != PAM:
-        _rk4_arm(plant.arm_dyn, x, u[0] - td0, u[1] - td1, h, k)
+        _rk4_arm(plant.arm_dyn, x, u[0] - td0, u[1] - td1, h, k, ta0, trig)
         return
-    ta0 = chain_trig(x[0], x[1])
-    th0 = chain_trig(x[4], x[5]) if plant.has_patient else ta0
+    q0, q1, qh0, qh1 = x[0], x[1], x[4], x[5]
     for s in range(4):
         if s == 0:
             for c in range(N_STATE):
@@ -183,15 +233,18 @@ def _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force):
         plant_derivative_trig(plant, xt, u, td0, td1, vol0, vol1, k, s, force, ta, th)
     for c in range(N_STATE):
         x[c] += h / 6.0 * (k[0, c] + 2.0 * k[1, c] + 2.0 * k[2, c] + k[3, c])
+    _carry_trig(trig, T_ARM, ta0, q0, q1, x[0], x[1])
+    if plant.has_patient:
+        _carry_trig(trig, T_LIMB, th0, qh0, qh1, x[4], x[5])
 
 
 @leaf_inline
-def _rk4_arm(d, x, t0, t1, h, k):
-    """:func:`_rk4_step` for the arm alone with a torque actuator (net torque ``t`` held):
+def _rk4_arm(d, x, t0, t1, h, k, t, trig):
+    """:func:`_rk4_step` for the arm alone with a torque actuator (net torque ``t0, t1`` held):
     the four states in scalars, the stages' sines and cosines rotated from the step's start
-    (:func:`~rehab_ilc.models.arm.rotate`) instead of four libm calls per stage."""
+    ``t`` (:func:`~rehab_ilc.models.arm.rotate`) instead of four libm calls per stage, and on
+    to the step's end into ``trig``."""
     q0, q1, v0, v1 = x[0], x[1], x[2], x[3]
-    t = chain_trig(q0, q1)
     a0, a1 = forward_dynamics_trig(d, t[0], t[2], t[3], t[4], v0, v1, t0, t1)
     k[0, 2] = a0
     k[0, 3] = a1
@@ -213,6 +266,7 @@ def _rk4_arm(d, x, t0, t1, h, k):
     x[1] = q1 + g * (v1 + 2.0 * v1b + 2.0 * v1c + v1d)
     x[2] = v0 + g * (a0 + 2.0 * b0 + 2.0 * e0 + f0)
     x[3] = v1 + g * (a1 + 2.0 * b1 + 2.0 * e1 + f1)
+    _carry_trig(trig, T_ARM, t, q0, q1, x[0], x[1])
 
 
 @leaf
@@ -250,10 +304,11 @@ def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_
     phi = np.zeros((2, m))
     delay = np.zeros((plant.dead_steps + 1, 4))
     k = np.empty((4, N_STATE))
+    trig = np.empty(TRIG_SIZE)
     return _trial_loop(plant, sensors, ctrl, dt, substeps, x0.copy(), x0.copy(), q_des, qd_des, f_des, tau_dist,
                        tau_vol, noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error, out_x, out_qdd, out_tau_cmd,
                        out_tau, out_force, out_force_meas, out_pressure_cmd, out_theta, out_q_meas, out_qd_meas,
-                       out_e_meas, out_ed_meas, out_yield, work, phi, delay, k)
+                       out_e_meas, out_ed_meas, out_yield, work, phi, delay, k, trig)
 
 
 # layout of the trial loop's small scratch vectors in one array
@@ -264,15 +319,16 @@ WORK_SIZE = 32 + N_CONTROLLER_STATE
 
 
 @leaf_inline
-def sense(plant, sensors, x, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, q_m, qd_m, f_m):
+def sense(plant, sensors, x, trig, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, q_m, qd_m, f_m):
     """The sensors at one instant of the plant state ``x``: the true contact force into
     ``force``, its measurement ``f_m`` (offset, noise ``nf``, first-order low-pass with state
     ``f_filt``, started at the sample itself when ``first``), the measured angles ``q_m`` and
     velocities ``qd_m`` (noise ``nq``, ``nqd``, then quantised). The simulated device of the
-    real-time loop and the rig measure with this same function."""
+    real-time loop and the rig measure with this same function. ``trig``: :func:`plant_trig`'s."""
     if plant.has_patient:
         # the true contact force at this instant (it does not depend on the input)
-        force[0], force[1] = contact_force(plant, x)
+        ta, th = plant_trig(plant, x, trig)
+        force[0], force[1] = contact_force(plant, x, ta, th)
         for a in range(2):
             raw = force[a] + sensors.force_offset[a] + (nf0 if a == 0 else nf1)
             f_filt[a] = raw if first else sensors.force_alpha * f_filt[a] + (1.0 - sensors.force_alpha) * raw
@@ -315,9 +371,9 @@ def valves_apply(plant, i, p_cmd, delay, u):
 def _trial_loop(plant, sensors, ctrl, dt, substeps, x, xt, q_des, qd_des, f_des, tau_dist, tau_vol,
                 noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error, out_x, out_qdd, out_tau_cmd,
                 out_tau, out_force, out_force_meas, out_pressure_cmd, out_theta, out_q_meas, out_qd_meas,
-                out_e_meas, out_ed_meas, out_yield, work, phi, delay, k):
+                out_e_meas, out_ed_meas, out_yield, work, phi, delay, k, trig):
     """The body of :func:`run_trial` (``xt`` is RK4 scratch; states beyond the active ones are
-    read, never stepped)."""
+    read, never stepped; ``trig`` (TRIG_SIZE,) scratch, :func:`plant_trig`'s, started afresh)."""
     n = q_des.shape[0]
     q_m = work[W_QM:W_QM + 2]
     qd_m = work[W_QDM:W_QDM + 2]
@@ -333,6 +389,8 @@ def _trial_loop(plant, sensors, ctrl, dt, substeps, x, xt, q_des, qd_des, f_des,
     lead_state = work[W_LEAD:W_LEAD + 4]
     force = work[W_FORCE:W_FORCE + 2]
     h = dt / substeps
+    for c in range(T_ANGLES, TRIG_SIZE):
+        trig[c] = np.nan  # matches no state: the trial's first sample takes libm's values
     for i in range(n):
         for c in range(N_STATE):
             out_x[i, c] = x[c]
@@ -342,7 +400,7 @@ def _trial_loop(plant, sensors, ctrl, dt, substeps, x, xt, q_des, qd_des, f_des,
         for j in range(2):
             if abs(q_des[i, j] - x[j]) > max_error:
                 return ERROR_BOUND, i, j
-        sense(plant, sensors, x, i == 0, noise_q[i, 0], noise_q[i, 1], noise_qd[i, 0], noise_qd[i, 1],
+        sense(plant, sensors, x, trig, i == 0, noise_q[i, 0], noise_q[i, 1], noise_qd[i, 0], noise_qd[i, 1],
               noise_f[i, 0], noise_f[i, 1], force, f_filt, q_m, qd_m, f_m)
         for a in range(2):
             out_force[i, a] = force[a]
@@ -382,12 +440,14 @@ def _trial_loop(plant, sensors, ctrl, dt, substeps, x, xt, q_des, qd_des, f_des,
             out_tau[i, 1] = tau[1]
         if i == n - 1:
             # the true acceleration with the last input held (no step follows to compute it)
-            plant_derivative(plant, x, u, tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1], k, 0, force)
+            plant_derivative(plant, x, u, tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1], k, 0, force,
+                             trig)
             out_qdd[i, 0] = k[0, 2]
             out_qdd[i, 1] = k[0, 3]
             break
         for sub in range(substeps):
-            _rk4_step(plant, x, u, tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1], h, k, xt, force)
+            _rk4_step(plant, x, u, tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1], h, k, xt, force,
+                      trig)
             if sub == 0:
                 # the first stage is the derivative at t_i with the input held: the true q''
                 out_qdd[i, 0] = k[0, 2]
@@ -510,6 +570,7 @@ def run_sessions(plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, active, 
         phi = np.empty((2, m))
         delay = np.empty((plant0.dead_steps + 1, 4))
         kbuf = np.empty((4, N_STATE))
+        trig = np.empty(TRIG_SIZE)
         xs = np.empty(N_STATE)
         xt = np.empty(N_STATE)
         td = np.empty((n, 2))
@@ -556,7 +617,7 @@ def run_sessions(plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, active, 
             st, i_stop, j_stop = _trial_loop(
                 plant, sens, ctrl, dt, substeps[b], xs, xt, q_des[e], qd_des[e], f_des[e], td, tau_vol[e],
                 nq, nqd, nf, u_ff[b], theta_prev[b], max_error[b], lx, lqdd, ltau_cmd, ltau, lforce, lforce_meas,
-                lpressure_cmd, ltheta, lq_meas, lqd_meas, le_meas, led_meas, lyield, work, phi, delay, kbuf)
+                lpressure_cmd, ltheta, lq_meas, lqd_meas, le_meas, led_meas, lyield, work, phi, delay, kbuf, trig)
             out_status[b, kk, 0] = st
             out_status[b, kk, 1] = i_stop
             out_status[b, kk, 2] = j_stop
