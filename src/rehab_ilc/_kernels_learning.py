@@ -167,19 +167,19 @@ def zero_phase_columns(edges, b, a, zi, x, out):
             # (the filter has by then forgotten where it started: periodic_run_in), so what each
             # pass keeps is its periodic steady state: forward over [-run, m), then backward over
             # the forward output's [0, m + run), read periodically
+            # (the periodic reads as two plain copies each: an integer modulo per sample cost
+            # as much as the filtering)
             ext = np.empty((m + run, ncol))
-            for r in range(m + run):
-                for c in range(ncol):
-                    ext[r, c] = x[(r + m - run) % m, c]
+            ext[:run] = x[m - run:m]
+            ext[run:] = x[:m]
             lfilter_columns(b, a, zi, ext, ext, False)
-            back = np.empty((m + run, ncol))
-            for r in range(m + run):
-                for c in range(ncol):
-                    back[r, c] = ext[run + r % m, c]
-            lfilter_columns(b, a, zi, back, back, True)
-            for i in range(m):
-                for c in range(ncol):
-                    out[i, c] = back[i, c]
+            # the forward output's period moved to the front (each row read before it is
+            # written), then its first ``run`` samples again after it
+            for r in range(m):
+                ext[r] = ext[run + r]
+            ext[m:] = ext[:run]
+            lfilter_columns(b, a, zi, ext, ext, True)
+            out[:m] = ext[:m]
             for c in range(ncol):
                 out[m, c] = out[0, c]  # x[n-1] repeats x[0]
             return out
@@ -243,13 +243,14 @@ def learning_step(learn, ctrl, u_ff, theta_log, q_meas, qd_meas, e_meas, ed_meas
         pid_ilc_update_into(u_ff, e_meas, ed_meas, dt, l_p, l_i, l_d, lookahead, raw)
         dest = u_ff_next
     else:
-        raw = np.empty_like(theta_log)
         if ctrl.update_in_trial:
-            raw[:] = theta_log
-        elif ctrl.regressor_on_reference:  # reference = measured + the error the law saw
-            theta_update_between_trials(ctrl, q_meas + e_meas, qd_meas + ed_meas, ed_meas, theta_log, shift, raw)
+            raw = theta_log  # what the trial learned, sample by sample (only read from here on)
         else:
-            theta_update_between_trials(ctrl, q_meas, qd_meas, ed_meas, theta_log, shift, raw)
+            raw = np.empty_like(theta_log)
+            if ctrl.regressor_on_reference:  # reference = measured + the error the law saw
+                theta_update_between_trials(ctrl, q_meas + e_meas, qd_meas + ed_meas, ed_meas, theta_log, shift, raw)
+            else:
+                theta_update_between_trials(ctrl, q_meas, qd_meas, ed_meas, theta_log, shift, raw)
         dest = theta_next
     if q_edges == QF_NONE:
         dest[:] = raw
