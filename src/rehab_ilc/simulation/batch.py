@@ -120,8 +120,8 @@ def _noise_plan(cfg):
     disturbance, force) noise on, ``scale`` their standard deviations (the disturbance's in
     ``std``, per joint), ``a`` the disturbance's low-pass pole (-1: white)."""
     nz, d, c = cfg.noise, cfg.disturbance, cfg.contact
-    std = np.asarray(d.nonrepeating_std, dtype=float)
-    use = (nz.position_std > 0, nz.velocity_std > 0, bool(np.any(std > 0)),
+    std = tuple(float(v) for v in d.nonrepeating_std)  # plain floats: numpy's calls cost more here
+    use = (nz.position_std > 0, nz.velocity_std > 0, any(v > 0 for v in std),
            cfg.patient.enabled and c.sensor_std > 0)
     scale = (float(nz.position_std), float(nz.velocity_std), 0.0, float(c.sensor_std))
     return use, scale, nonrepeating_pole(cfg, cfg.simulation.dt), std
@@ -214,11 +214,13 @@ def _run_sessions(members) -> int:
         status = np.full((B, nk, 3), -1, dtype=np.int64)
         run_sessions(*tables, active, k_first, iterations, patients, per_trial_patient, dt, *consts,
                      summary, status, out_noise)
+        # as plain ints and floats at once: read element by element, numpy scalars cost more
+        status_rows, summary_rows = status.tolist(), summary.tolist()
         for b, mem in enumerate(members):
             if not was_active[b]:
                 continue
             for kk in range(nk):
-                st, i_stop, j_stop = (int(v) for v in status[b, kk])
+                st, i_stop, j_stop = status_rows[b][kk]
                 if st < 0:
                     break
                 k = k_first + kk
@@ -231,7 +233,7 @@ def _run_sessions(members) -> int:
                                  patients[b, kk] if per_trial_patient[b] else None)
                     mem.finish_trial(k, log, st, i_stop, j_stop, owned=True)
                 else:
-                    mem.record(k, st, i_stop, j_stop, summary[b, kk])
+                    mem.record(k, st, i_stop, j_stop, summary_rows[b][kk])
     for b, mem in enumerate(members):
         # views: the members are dropped with the chunk, the batch's arrays with them
         mem.u_ff, mem.theta_prev = u_ff[b], theta_prev[b]

@@ -448,13 +448,15 @@ class Member:
         return (keep_trial(self.cfg.simulation.keep_trials, k, self.cfg.simulation.iterations)
                 or status not in (OK, FORCE_STOP))
 
-    def record(self, k: int, status: int, i_stop: int, j_stop: int, summary: np.ndarray) -> dict | None:
+    def record(self, k: int, status: int, i_stop: int, j_stop: int, summary) -> dict | None:
         """Events, divergence and the metrics of trial ``k`` from its summary vector
-        (:func:`~rehab_ilc.analysis._kernels_metrics.trial_summary`); None (and ``done``) if it diverged."""
+        (:func:`~rehab_ilc.analysis._kernels_metrics.trial_summary`, an array or a list of
+        floats); None (and ``done``) if it diverged."""
         from ..analysis import _kernels_metrics as S
 
         cfg, traj, ctrl, result = self.cfg, self.traj, self.ctrl, self.result
-        summary = summary.tolist()  # plain floats: indexing an array element by element costs more
+        if isinstance(summary, np.ndarray):
+            summary = summary.tolist()  # plain floats: indexing an array element by element costs more
         if summary[S.S_YIELD_N] > 0:
             result.events.append({
                 "trial": k, "time": float(traj.t[int(summary[S.S_YIELD_FIRST])]), "event": "force_limit_yield",
