@@ -86,7 +86,7 @@ T_ARM, T_LIMB, T_ANGLES = 0, 6, 12
 TRIG_SIZE = 16
 
 
-@leaf_inline
+@leaf
 def _trig_of(trig, at, q0, q1):
     """The chain_trig of angles ``q0, q1`` stored at ``at`` in ``trig`` if it is theirs, else
     from libm (and stored)."""
@@ -100,7 +100,7 @@ def _trig_of(trig, at, q0, q1):
     return trig[at], trig[at + 1], trig[at + 2], trig[at + 3], trig[at + 4], trig[at + 5]
 
 
-@leaf_inline
+@leaf
 def plant_trig(plant, x, trig):
     """The arm's and the limb's chain_trig at state ``x`` (the arm's twice without a patient),
     carried in ``trig`` or from libm."""
@@ -108,7 +108,7 @@ def plant_trig(plant, x, trig):
     return ta, _trig_of(trig, T_LIMB, x[4], x[5]) if plant.has_patient else ta
 
 
-@leaf_inline
+@leaf
 def _carry_trig(trig, at, t, q0_before, q1_before, q0, q1):
     """Store the chain_trig ``t`` of the angles ``q*_before`` rotated to the step's end ``q0, q1``."""
     a = T_ANGLES + (0 if at == T_ARM else 2)
