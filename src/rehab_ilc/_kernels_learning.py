@@ -167,8 +167,7 @@ def zero_phase_columns(edges, b, a, zi, x, out):
             # (the filter has by then forgotten where it started: periodic_run_in), so what each
             # pass keeps is its periodic steady state: forward over [-run, m), then backward over
             # the forward output's [0, m + run), read periodically
-            # (the periodic reads as two plain copies each: an integer modulo per sample cost
-            # as much as the filtering)
+            # (each periodic read as two block copies)
             ext = np.empty((m + run, ncol))
             ext[:run] = x[m - run:m]
             ext[run:] = x[:m]

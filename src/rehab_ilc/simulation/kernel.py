@@ -514,7 +514,7 @@ def colored_noise_into(w, a, std0, std1):
 def run_sessions(plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, active, k_first, iterations, patients,
                  per_trial_patient, dt, substeps, x0, ex, q_des, qd_des, qdd_des, f_des, tau_rep, tau_vol, rngs,
                  noise_use, noise_scale, nonrep_a, nonrep_std, max_error, u_ff, theta_prev, th, theta_ref, gamma_inv,
-                 kp, lengths, m_d, c_d, s_d, flags, lrn, learn, l_p, l_i, l_d, lookahead, shift, q_edges, q_b, q_a,
+                 kp, lengths, m_d, c_d, s_d, flags, lrn_of, learn, l_p, l_i, l_d, lookahead, shift, q_edges, q_b, q_a,
                  q_zi, out_summary, out_status, out_noise):
     """Trials ``k_first .. k_first + K - 1`` of many sessions, each whole on one thread:
     trial (:func:`run_trial`'s loop), metrics (:func:`~rehab_ilc.analysis._kernels_metrics.trial_summary`)
@@ -529,7 +529,7 @@ def run_sessions(plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, active, 
     arrays (``q_des``, ``qd_des``, ``qdd_des``, ``f_des``, ``tau_rep``, ``tau_vol``) at row
     ``ex[b]``, ``theta_ref`` and ``gamma_inv`` at row ``th[b]``, the learning constants (``learn``,
     ``l_p``, ``l_i``, ``l_d``, ``lookahead``, ``shift``, ``q_edges``; ``q_b``, ``q_a``, ``q_zi``
-    typed lists) at row ``lrn[b]``. The random
+    typed lists) at row ``lrn_of[b]``. The random
     inputs of each trial are drawn here, from the member's own generator ``rngs[b]``, in the
     order :meth:`~rehab_ilc.simulation.session.Member.trial_inputs` draws them (the numbers
     are ``simulate``'s): the channels ``noise_use[b]`` = (angle, velocity, non-repeating
@@ -552,7 +552,7 @@ def run_sessions(plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, active, 
         plant0 = plants[plant_of[b]]
         sens = sensors[sensors_of[b]]
         ctrl = ctrls[ctrl_of[b]]
-        r = lrn[b]
+        r = lrn_of[b]
         lx = np.empty((n, N_STATE))
         lqdd = np.empty((n, 2))
         ltau_cmd = np.empty((n, 2))
