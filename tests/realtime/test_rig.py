@@ -149,17 +149,21 @@ def test_through_a_pause_of_the_controller_alone_the_trial_keeps_the_rigs_time(r
 
 
 def test_killing_the_rig_mid_trial_stops_cleanly_and_keeps_the_trials(rig, tmp_path):
-    cfg = load_config(preset="impedance", overrides=SESSION)
+    # a staleness limit of 1 s, not 0.3: a pause of this machine's kind must not stop trial 1
+    # before the kill (a full-suite run failed here once, after about the 30 s of the wait
+    # below, its message lost; the assertion now says why trial 1 did not end)
+    cfg = load_config(preset="impedance", overrides=SESSION + ["safety.stale_cycles=1000",
+                                                               "safety.max_skipped_samples=1000"])
     first_done = threading.Event()
     t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url), tmp_path, lambda k, m: first_done.set())
-    assert first_done.wait(30)
+    assert first_done.wait(30), "result" in holder and holder["result"].realtime.get("stop_reason")
     time.sleep(0.5)  # into trial 2
     rig.proc.send_signal(signal.SIGKILL)
     t.join(30)
     r = holder["result"]
     assert r.realtime["supervisor"] == "stopped" and "stale" in r.realtime["stop_reason"], r.realtime["stop_reason"]
     stop = [e for e in r.events if e["event"] == "protective_stop"][0]
-    assert stop["trial"] == 2 and "sensor data lost or stale for 300 cycles" in stop["detail"]
+    assert stop["trial"] == 2 and "sensor data lost or stale for 1000 cycles" in stop["detail"]
     assert [it["k"] for it in r.iterations] == [1]
     assert (tmp_path / "trials" / "trial_0001.npz").is_file()
     assert r.trials[-1].k == 2 and not r.trials[-1].completed
