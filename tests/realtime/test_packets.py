@@ -1,26 +1,69 @@
-"""The wire format: round trips, and every corruption is a reason, never an exception."""
+"""The wire format: round trips, tags, and every corruption is a reason, never an exception."""
+
+import os
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from rehab_ilc.realtime import packets as P
+
+KEY = bytes(range(32))
+DESC = P.Description(1, 1, 1e-3, b"a" * 8, b"b" * 8, b"c" * 8, b"d" * 8)
+
+
+def _open(data, key=KEY):
+    """header -> tag -> payload, as both receivers do: ``(packet, None)`` or ``(None, reason)``."""
+    h, why = P.header(data)
+    if h is None:
+        return None, why
+    if not P.authentic(data, key, h.length):
+        return None, "bad tag"
+    return P.decode(h, data)
 
 
 def test_sensor_round_trip_with_and_without_truth():
     values = tuple(np.linspace(-1, 1, 10))
-    truth = tuple(np.arange(16.0))
+    truth = tuple(np.arange(20.0))
     for t in (truth, None):
-        pkt, reason = P.decode(P.encode_sensor(7, 1.25, values, P.F_VENTED, 41, 40, 2, t))
-        assert reason is None and pkt.seq == 7 and pkt.stamp == 1.25 and pkt.values == values
-        assert pkt.command_seq == 41 and pkt.accepted == 40 and pkt.dropped == 2
+        data = P.encode_sensor(KEY, 77, 2**40 + 7, 1.25, values, P.F_VENTED, 2**33 + 41, 40, 2, t)
+        h, _ = P.header(data)
+        assert (h.kind, h.session, h.seq) == (P.SENSOR, 77, 2**40 + 7)
+        pkt, reason = _open(data)
+        assert reason is None and pkt.seq == 2**40 + 7 and pkt.stamp == 1.25 and pkt.values == values
+        assert pkt.command_seq == 2**33 + 41 and pkt.accepted == 40 and pkt.dropped == 2
         assert pkt.truth == t and bool(pkt.flags & P.F_TRUTH) == (t is not None) and pkt.flags & P.F_VENTED
 
 
-def test_command_and_control_round_trip():
-    pkt, _ = P.decode(P.encode_command(3, 0.5, P.M_PRESSURE, 2, 999, (1.0, 2.0, 3.0, 4.0)))
+def test_every_kind_round_trips():
+    n1, n2 = os.urandom(16), os.urandom(16)
+    pkt, _ = _open(P.encode_command(KEY, 5, 3, 0.5, P.M_PRESSURE, 2, 999, (1.0, 2.0, 3.0, 4.0)))
     assert (pkt.mode, pkt.trial, pkt.sample, pkt.values) == (P.M_PRESSURE, 2, 999, (1.0, 2.0, 3.0, 4.0))
-    ctl, _ = P.decode(P.encode_control(1, 0.0, P.C_ESTOP))
-    assert isinstance(ctl, P.ControlPacket) and ctl.action == P.C_ESTOP
+    ctl, _ = _open(P.encode_control(KEY, 5, 4, 0.0, P.C_RESET, n1))
+    assert isinstance(ctl, P.ControlPacket) and ctl.action == P.C_RESET and ctl.nonce == n1
+    hello, _ = _open(P.encode_hello(KEY, 3.5, P.H_SESSION, n1, DESC))
+    assert hello.purpose == P.H_SESSION and hello.nonce == n1 and hello.description == DESC
+    welcome, _ = _open(P.encode_welcome(KEY, 9, 3.5, n1, n2, DESC))
+    assert (welcome.session, welcome.client_nonce, welcome.rig_nonce, welcome.description) == (9, n1, n2, DESC)
+    refuse, _ = _open(P.encode_refuse(KEY, 1.0, n1, P.R_BUSY, "busy: ünïcode"))
+    assert refuse.reason == "busy: ünïcode" and refuse.code == P.R_BUSY
+    long, _ = _open(P.encode_refuse(KEY, 1.0, n1, P.R_BUSY, "x" * 5000))
+    assert len(long.reason) == P.MAX_REASON
+    ack, _ = _open(P.encode_ack(KEY, 1.0, n2, P.C_ESTOP, P.F_ESTOP | P.F_VENTED))
+    assert ack.nonce == n2 and ack.flags == P.F_ESTOP | P.F_VENTED
+
+
+def test_a_tag_under_another_key_or_an_untagged_packet_is_not_authentic():
+    data = P.encode_command(KEY, 5, 3, 0.5, P.M_TORQUE, 1, 5, (1.0, 2.0, 0.0, 0.0))
+    assert _open(data)[0] is not None
+    assert _open(data, key=os.urandom(32)) == (None, "bad tag")
+    assert _open(P.encode_command(None, 5, 3, 0.5, P.M_TORQUE, 1, 5, (1.0, 2.0, 0.0, 0.0))) == (None, "bad tag")
+    # any one bit of header, payload or tag changed: not authentic
+    for i in range(len(data)):
+        b = bytearray(data)
+        b[i] ^= 0x10
+        pkt, reason = _open(bytes(b))
+        assert pkt is None, i
 
 
 def _corruptions(good: bytes):
@@ -30,30 +73,65 @@ def _corruptions(good: bytes):
     yield "protocol version", good[:4] + bytes([P.PROTOCOL_VERSION + 1]) + good[5:]
     flipped = bytearray(good)
     flipped[30] ^= 0x01
-    yield "bad checksum", bytes(flipped)
+    yield "bad tag", bytes(flipped)
     yield "bad length", good + b"\0"
 
 
 def test_every_corruption_is_named():
-    good = P.encode_command(3, 0.5, P.M_TORQUE, 1, 5, (1.0, 2.0, 0.0, 0.0))
+    good = P.encode_command(KEY, 1, 3, 0.5, P.M_TORQUE, 1, 5, (1.0, 2.0, 0.0, 0.0))
     for want, data in _corruptions(good):
-        pkt, reason = P.decode(data)
+        pkt, reason = _open(data)
         assert pkt is None and reason.startswith(want), (want, reason)
 
 
-def test_random_bytes_never_raise():
-    rng = np.random.default_rng(5)
-    good = P.encode_sensor(1, 0.0, tuple(range(10)), 0, 0, 0, 0, tuple(range(16)))
-    for _ in range(3000):
-        n = int(rng.integers(0, len(good) + 8))
-        data = bytes(rng.integers(0, 256, n, dtype=np.uint8))
-        if rng.random() < 0.5:  # mostly-valid packets with a few bytes changed
-            b = bytearray(good)
-            for j in rng.integers(0, len(b), 3):
-                b[j] = int(rng.integers(0, 256))
-            data = bytes(b)
-        pkt, reason = P.decode(data)
+_GOOD = [P.encode_sensor(KEY, 1, 0, 0.0, tuple(range(10)), 0, 0, 0, 0, tuple(range(20))),
+         P.encode_sensor(KEY, 1, 0, 0.0, tuple(range(10)), 0, 0, 0, 0, None),
+         P.encode_command(KEY, 1, 0, 0.0, P.M_TORQUE, 1, 2, (1.0, 2.0, 0.0, 0.0)),
+         P.encode_control(KEY, 1, 0, 0.0, P.C_BYE), P.encode_hello(KEY, 0.0, P.H_ADMIN, bytes(16), DESC),
+         P.encode_welcome(KEY, 3, 0.0, bytes(16), bytes(16), DESC), P.encode_refuse(KEY, 0.0, bytes(16), 1, "no"),
+         P.encode_ack(KEY, 0.0, bytes(16), 1, 5)]
+
+
+@settings(max_examples=1500, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(st.one_of(
+    st.binary(max_size=600),
+    # valid packets of each kind with bytes changed, cut or appended
+    st.tuples(st.sampled_from(_GOOD), st.lists(st.tuples(st.integers(0, 700), st.integers(0, 255)), max_size=6),
+              st.integers(-40, 40)).map(lambda t: _mutate(*t)),
+))
+def test_random_and_mutated_bytes_never_raise_and_never_pass_without_the_key(data):
+    h, why = P.header(data)
+    assert (h is None) != (why is None)
+    if h is not None:
+        pkt, reason = P.decode(h, data)
         assert (pkt is None) != (reason is None)
+    pkt, reason = _open(data)
+    assert (pkt is None) != (reason is None)
+    if pkt is not None:  # only an unchanged valid packet opens under the key
+        assert data in _GOOD
+
+
+def _mutate(good, edits, cut):
+    b = bytearray(good)
+    for pos, val in edits:
+        if b:
+            b[pos % len(b)] = val
+    if cut < 0:
+        b = b[:cut]
+    elif cut > 0:
+        b += bytes(cut)
+    return bytes(b)
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(st.integers(0, 2**32 - 1), st.integers(0, 2**64 - 1), st.floats(allow_nan=True),
+       st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=4, max_size=4),
+       st.sampled_from([P.M_TORQUE, P.M_PRESSURE, P.M_VENT, P.M_HOLD]))
+def test_any_command_round_trips_bit_for_bit(session, seq, stamp, values, mode):
+    data = P.encode_command(KEY, session, seq, stamp, mode, 1, 2, values)
+    pkt, _ = _open(data)
+    assert pkt.seq == seq and pkt.mode == mode
+    assert np.array(pkt.values).tobytes() == np.array(values, float).tobytes()
 
 
 def test_link_stats_refuse_old_and_repeated_sequence_numbers():

@@ -1,4 +1,5 @@
-"""Against the rig server in its own process, over UDP on loopback: the faults of issue 5.
+"""Against the rig server in its own process, over UDP on loopback: faults of the rig, the
+controller and the link.
 
 Timing on a shared machine is not something a test may depend on: these tests use generous
 watchdog and staleness settings except where those are what is tested, and assert on events,
@@ -18,7 +19,7 @@ import pytest
 
 from rehab_ilc.io.config import load_config
 from rehab_ilc.realtime import packets as P
-from rehab_ilc.realtime.device import Command, UdpDevice, send_control
+from rehab_ilc.realtime.device import Command, UdpDevice, admin
 from rehab_ilc.realtime.loop import RealtimeSession
 
 # wide supervisor limits: a pause of this shared machine mid-trial (tens of ms happen) can swing
@@ -34,8 +35,8 @@ SESSION = ["simulation.iterations=3", "realtime.rest=0.4", "realtime.run_up=0.4"
 class Rig:
     """``rehab-ilc rig serve`` on a free port; its event lines collected as they come."""
 
-    def __init__(self, *overrides):
-        args = [sys.executable, "-m", "rehab_ilc.cli", "rig", "serve", "--preset", "impedance", "--port", "0"]
+    def __init__(self, *overrides, preset="impedance"):
+        args = [sys.executable, "-m", "rehab_ilc.cli", "rig", "serve", "--preset", preset, "--port", "0"]
         for o in overrides:
             args += ["--set", o]
         self.proc = subprocess.Popen(args, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
@@ -98,7 +99,7 @@ def session_in_thread(cfg, device, out_dir, on_trial=None):
 def test_a_session_against_the_rig_learns_and_reports_its_timing(rig, tmp_path):
     cfg = load_config(preset="impedance", overrides=SESSION + ["simulation.iterations=4", "realtime.rest=1.0",
                                                                "realtime.run_up=0.6"])
-    t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url), tmp_path)
+    t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url, cfg), tmp_path)
     t.join(60)
     r = holder["result"]
     assert r.realtime["supervisor"] == "running", (r.realtime["stop_reason"], r.iterations)
@@ -121,8 +122,8 @@ def test_a_session_against_the_rig_learns_and_reports_its_timing(rig, tmp_path):
 class StallingUdp(UdpDevice):
     """The controller stalls ``stall`` s once, at trial 1's sample ``at``, while the rig runs on."""
 
-    def __init__(self, url, at=300, stall=0.2):
-        super().__init__(url)
+    def __init__(self, url, cfg, at=300, stall=0.2):
+        super().__init__(url, cfg)
         self.at, self.stall, self.done, self.sample = at, stall, False, -1
 
     def write(self, command):
@@ -141,7 +142,7 @@ def test_through_a_pause_of_the_controller_alone_the_trial_keeps_the_rigs_time(r
     trial skips the samples the rig took meanwhile (it does not fall behind the arm). (Less than
     all 200: a pause of this machine inside the stall may freeze the rig too.)"""
     cfg = load_config(preset="impedance", overrides=SESSION + ["simulation.iterations=1"])
-    t, holder, _ = session_in_thread(cfg, StallingUdp(rig.url), tmp_path)
+    t, holder, _ = session_in_thread(cfg, StallingUdp(rig.url, cfg), tmp_path)
     t.join(60)
     rt = holder["result"].realtime
     assert rt["supervisor"] == "running", rt["stop_reason"]
@@ -155,7 +156,7 @@ def test_killing_the_rig_mid_trial_stops_cleanly_and_keeps_the_trials(rig, tmp_p
     cfg = load_config(preset="impedance", overrides=SESSION + ["safety.stale_cycles=1000",
                                                                "safety.max_skipped_samples=1000"])
     first_done = threading.Event()
-    t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url), tmp_path, lambda k, m: first_done.set())
+    t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url, cfg), tmp_path, lambda k, m: first_done.set())
     assert first_done.wait(30), "result" in holder and holder["result"].realtime.get("stop_reason")
     time.sleep(0.5)  # into trial 2
     rig.proc.send_signal(signal.SIGKILL)
@@ -208,44 +209,254 @@ def test_killing_the_controller_makes_the_rig_vent_within_its_watchdog(tmp_path)
 def _raw_socket():
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
+    s.setblocking(False)
     return s
 
 
-def test_garbage_and_replayed_packets_are_dropped_and_counted_on_both_sides(rig):
-    dev = UdpDevice(rig.url)
+def _received(sock) -> list[bytes]:
+    return [data for data, _ in P.datagrams(sock)]
+
+
+class Recording(UdpDevice):
+    """A controller that keeps a copy of every packet it sends: what an eavesdropper would hold."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.sent_packets: list[bytes] = []
+
+    def _send(self, mode, trial, sample, values):
+        seq = self.seq
+        super()._send(mode, trial, sample, values)
+        self.sent_packets.append(P.encode_command(self.key, self.session, seq, 0.0, mode, trial, sample, values))
+
+
+def _attacks(sock, rig_port, session, captured, rng, n):
+    """``n`` hostile packets to the rig from ``sock``: garbage, forged commands of 500 N m (a
+    guessed and the real session id, random tags), forged resets, untagged controls, and replays
+    of the controller's own captured packets."""
+    addr = ("127.0.0.1", rig_port)
+    for i in range(n):
+        kind = i % 6
+        if kind == 0:
+            data = os.urandom(int(rng.integers(1, 200)))
+        elif kind == 1:
+            data = P.encode_command(os.urandom(32), session, 10**9 + i, 0.0, P.M_TORQUE, 1, 5, (500.0, 500.0, 0.0, 0.0))
+        elif kind == 2:
+            data = P.encode_command(os.urandom(32), int(rng.integers(1, 2**32)), i, 0.0, P.M_TORQUE, 1, 5,
+                                    (500.0, -500.0, 0.0, 0.0))
+        elif kind == 3:
+            data = P.encode_control(None, 0, i, 0.0, P.C_RESET)
+        elif kind == 4:
+            data = P.encode_control(os.urandom(32), session, 10**9 + i, 0.0, P.C_RESET)
+        else:
+            data = captured[int(rng.integers(0, len(captured)))] if captured else b"x"
+        try:
+            sock.sendto(data, addr)
+        except OSError:
+            pass
+
+
+def test_a_stranger_without_the_key_moves_nothing_and_cannot_clear_the_latch(rig):
+    """No controller running: a stranger e-stops the rig (anyone may), then tries to reset it and
+    to drive it with 20 N m for 0.4 s from its own socket. The latch holds, the arm does not move,
+    and the stranger never hears a sensor packet."""
+    cfg = load_config(preset="impedance")
+    dev = UdpDevice(rig.url, cfg)
     dev.open()
+    q0 = dev.read().truth[0:2].copy()  # where the vented arm rests on its brakes
+    dev.close()
+    s = _raw_socket()
+    try:
+        addr = ("127.0.0.1", rig.port)
+        s.sendto(P.encode_control(None, 0, 0, 0.0, P.C_ESTOP, os.urandom(16)), addr)
+        rig.wait_for(r"rig: estop")
+        rng = np.random.default_rng(3)
+        end = time.monotonic() + 0.4
+        i = 0
+        while time.monotonic() < end:
+            s.sendto(P.encode_control(None, 0, i, 0.0, P.C_RESET), addr)
+            s.sendto(P.encode_command(os.urandom(32), int(rng.integers(1, 2**32)), i, 0.0, P.M_TORQUE, 1, i,
+                                      (20.0, 20.0, 0.0, 0.0)), addr)
+            # a HELLO under a wrong key, and a command in session 0
+            s.sendto(P.encode_hello(os.urandom(32), time.monotonic(), P.H_SESSION, os.urandom(16),
+                                    P.Description(0, 1, 1e-3, *(bytes(8),) * 4)), addr)
+            s.sendto(P.encode_command(None, 0, i, 0.0, P.M_TORQUE, 1, i, (20.0, 20.0, 0.0, 0.0)), addr)
+            i += 1
+            time.sleep(0.002)
+        heard = _received(s)
+        # what the stranger heard: only the e-stop's acknowledgements, no sensor packet
+        assert heard and all(P.header(d)[0].kind == P.ACK for d in heard)
+        dev = UdpDevice(rig.url, cfg)
+        dev.open()
+        try:
+            m = dev.read()
+            assert m.flags & P.F_ESTOP and m.flags & P.F_VENTED  # the latch held
+            np.testing.assert_array_equal(m.truth[0:2], q0)  # not moved at all
+            assert np.all(m.truth[16:20] == 0.0)  # and carries no torque
+        finally:
+            dev.close()
+        assert not any(re.search(r"rig: (reset|session: .*:%d)" % s.getsockname()[1], line) for line in rig.lines)
+    finally:
+        s.close()
+
+
+def test_packets_of_strangers_and_replays_are_dropped_and_counted_on_both_sides(rig):
+    cfg = load_config(preset="impedance")
+    dev = Recording(rig.url, cfg)
+    dev.open()
+    s = _raw_socket()
     try:
         for i in range(20):
             dev.write(Command(P.M_TORQUE, np.zeros(4), 0, i))
             time.sleep(0.002)
-        base = dev.read()
-        assert base is not None
-        # to the rig, from the controller's own socket: four kinds of garbage and a replay
-        good = P.encode_command(dev.seq, time.monotonic(), P.M_TORQUE, 0, 0, (0.0,) * 4)
-        bad = [b"hello", good[:-3], b"XXXX" + good[4:], bytearray(good)]
-        bad[3][25] ^= 0xFF
-        for data in bad:
-            dev.sock.sendto(bytes(data), dev.address)
-        replay = P.encode_command(3, time.monotonic(), P.M_TORQUE, 0, 0, (99.0, 99.0, 0.0, 0.0))
-        dev.sock.sendto(replay, dev.address)
-        for i in range(10):
-            dev.write(Command(P.M_TORQUE, np.zeros(4), 0, i))
-            time.sleep(0.003)
         dev.read()
-        assert dev.rig_dropped == 5  # 4 malformed + 1 replayed, and the rig went on
-        # to the controller: garbage, a replay of an old sensor packet, a packet of another kind
-        s = _raw_socket()
+        accepted0, dropped0 = dev.rig_accepted, dev.rig_dropped
+        # to the rig: a replay of the controller's own command from another port, and from its own
+        s.sendto(dev.sent_packets[3], dev.address)
+        dev.sock.sendto(dev.sent_packets[3], dev.address)
+        # a forged 99 N m command in the right session with a wrong tag, from the controller's port
+        dev.sock.sendto(P.encode_command(os.urandom(32), dev.session, dev.seq + 5, 0.0, P.M_TORQUE, 1, 5,
+                                         (99.0, 99.0, 0.0, 0.0)), dev.address)
+        for i in range(10):
+            dev.write(Command(P.M_VENT, np.zeros(4), 0, i))
+            time.sleep(0.003)
+        m = dev.read()
+        assert dev.rig_dropped - dropped0 == 3, (dropped0, dev.rig_dropped)
+        assert dev.rig_accepted - accepted0 == 10  # the controller's own, and nothing else
+        assert np.all(m.truth[16:20] == 0.0) and np.all(m.truth[2:4] == 0.0)  # the 99 N m moved nothing
+        assert _received(s) == []  # the replaying stranger is not the rig's peer
+        # to the controller: garbage, a forged sensor packet (seq 2^64 - 1) from another port, the
+        # rig's own packet replayed, a packet of another kind
         me = ("127.0.0.1", dev.port)
-        old = P.encode_sensor(0, 0.0, (9.0,) * 10, 0, 0, 0, 0, None)
-        for data in (b"\x00" * 7, old, P.encode_control(0, 0.0, P.C_RESET), os.urandom(120)):
+        forged = P.encode_sensor(os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, 0, 0, 0, 0, None)
+        for data in (b"\x00" * 7, forged, P.encode_control(None, 0, 0, 0.0, P.C_RESET), os.urandom(120)):
             s.sendto(data, me)
         time.sleep(0.02)
         m = dev.read()
         assert m.q[0] != 9.0
         d = dev.stats.dropped
-        assert d.get("truncated", 0) >= 1 and d.get("out of order or replayed", 0) >= 1
-        assert d.get("unexpected kind", 0) == 1 and dev.stats.n_dropped >= 4
+        assert d.get("truncated", 0) + d.get("bad magic", 0) >= 2 and d.get("from another address", 0) == 2
+        # the session goes on: newer sensor packets still accepted after the forged huge seq
+        seq = m.seq
+        time.sleep(0.02)
+        assert dev.read().seq > seq
+    finally:
         s.close()
+        dev.close()
+
+
+def test_a_session_under_a_flood_of_hostile_packets_completes_and_learns(rig, tmp_path):
+    """Forged, replayed and 500 N m packets at about 2 kHz through a whole session: it completes,
+    learns as without them, the rig counts them dropped, and the stranger receives no sensor packet."""
+    cfg = load_config(preset="impedance", overrides=SESSION + ["simulation.iterations=4", "realtime.rest=1.0",
+                                                               "realtime.run_up=0.6"])
+    dev = Recording(rig.url, cfg)
+    t, holder, _ = session_in_thread(cfg, dev, tmp_path)
+    s = _raw_socket()
+    rng = np.random.default_rng(11)
+    sent = 0
+    heard = []
+    try:
+        while t.is_alive():
+            if dev.session:
+                _attacks(s, rig.port, dev.session, dev.sent_packets[-50:], rng, 4)
+                sent += 4
+            heard += _received(s)
+            time.sleep(0.002)
+        t.join(60)
+    finally:
+        heard += _received(s)
+        s.close()
+    r = holder["result"]
+    assert r.realtime["supervisor"] == "running", r.realtime["stop_reason"]
+    assert [it["k"] for it in r.iterations] == [1, 2, 3, 4]
+    res = [it["rms_impedance_residual"][0] for it in r.iterations]
+    assert min(res[1:]) < 0.7 * res[0], res
+    assert sent > 1000
+    assert all(P.header(d)[0].kind != P.SENSOR for d in heard)
+    link = r.realtime["link"]
+    assert link["packets_dropped_by_rig"] >= 0.9 * sent - 100, (link, sent)
+
+
+def test_a_second_controller_is_refused_while_one_holds_the_rig(rig):
+    from rehab_ilc.realtime.device import DeviceError
+
+    cfg = load_config(preset="impedance")
+    first = UdpDevice(rig.url, cfg)
+    first.open()
+    try:
+        second = UdpDevice(rig.url, cfg, connect_timeout=1.0)
+        with pytest.raises(DeviceError, match="serving another controller"):
+            second.open()
+        first.write(Command(P.M_VENT, np.zeros(4)))
+    finally:
+        first.close()
+    # released: the next controller gets the rig at once
+    third = UdpDevice(rig.url, cfg)
+    third.open()
+    third.close()
+
+
+@pytest.mark.parametrize("rig_preset, fields", [("robust", ["patient.enabled"]), ("impedance-pam", ["actuator.kind"])])
+def test_a_controller_configured_for_another_arm_is_refused_naming_the_fields(rig_preset, fields):
+    from rehab_ilc.realtime.device import DeviceError
+
+    other = Rig("realtime.watchdog=0.3", preset=rig_preset)
+    try:
+        dev = UdpDevice(other.url, load_config(preset="impedance"))
+        with pytest.raises(DeviceError, match="different arms") as err:
+            dev.open()
+        for f in fields:
+            assert f in str(err.value)
+        other.wait_for(r"rig: refused: .*configured differently")
+        assert not any("rig: session:" in line for line in other.lines)
+    finally:
+        other.kill()
+
+
+def test_the_rig_clamps_commands_and_vents_on_its_own_limits():
+    """Whatever the controller commands: torques beyond rig.max_torque are clamped, a velocity
+    beyond rig.max_velocity vents and latches the rig (the arm stops and carries no torque)."""
+    rig = Rig("realtime.watchdog=0.3", "rig.max_torque=[5,5]", "rig.max_velocity=1.5")
+    cfg = load_config(preset="impedance", overrides=["rig.max_torque=[5,5]", "rig.max_velocity=1.5"])
+    dev = UdpDevice(rig.url, cfg)
+    dev.open()
+    try:
+        for i in range(4):
+            dev.write(Command(P.M_TORQUE, np.array([500.0, -500.0, 0.0, 0.0]), 0, i))
+            time.sleep(0.002)
+        m = dev.read()
+        assert m.truth[16] == 5.0 and m.truth[17] == -5.0  # clamped, not applied
+        end = time.monotonic() + 5
+        while not dev.read().flags & P.F_LIMIT and time.monotonic() < end:
+            dev.write(Command(P.M_TORQUE, np.array([500.0, -500.0, 0.0, 0.0]), 0, 0))
+            time.sleep(0.002)
+        rig.wait_for(r"rig: limit: joint \d velocity .* above the rig's rig.max_velocity")
+        for _ in range(20):
+            dev.write(Command(P.M_TORQUE, np.array([5.0, 5.0, 0.0, 0.0]), 0, 0))
+            time.sleep(0.002)
+        m = dev.read()
+        assert m.flags & P.F_LIMIT and m.flags & P.F_VENTED
+        assert np.all(m.truth[16:20] == 0.0) and np.all(m.truth[2:4] == 0.0)
+    finally:
+        dev.close()
+        rig.kill()
+
+
+def test_after_the_watchdog_the_rig_is_vented_and_carries_no_torque(rig):
+    cfg = load_config(preset="impedance")
+    dev = UdpDevice(rig.url, cfg)
+    dev.open()
+    try:
+        for i in range(20):
+            dev.write(Command(P.M_TORQUE, np.array([3.0, 3.0, 0.0, 0.0]), 0, i))
+            time.sleep(0.002)
+        assert dev.read().truth[16] == 3.0
+        rig.wait_for(r"rig: watchdog", timeout=5)
+        time.sleep(0.05)
+        m = dev.read()
+        assert m.flags & P.F_WATCHDOG and m.flags & P.F_VENTED
+        assert np.all(m.truth[16:20] == 0.0) and np.all(m.truth[2:4] == 0.0)
     finally:
         dev.close()
 
@@ -253,7 +464,7 @@ def test_garbage_and_replayed_packets_are_dropped_and_counted_on_both_sides(rig)
 def test_estop_stops_the_arm_and_latches_until_reset(rig, tmp_path):
     cfg = load_config(preset="impedance", overrides=SESSION)
     first_done = threading.Event()
-    t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url), tmp_path, lambda k, m: first_done.set())
+    t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url, cfg), tmp_path, lambda k, m: first_done.set())
     assert first_done.wait(30)
     time.sleep(0.5)
     done = subprocess.run([sys.executable, "-m", "rehab_ilc.cli", "rig", "stop", "--rig", rig.url],
@@ -264,7 +475,7 @@ def test_estop_stops_the_arm_and_latches_until_reset(rig, tmp_path):
     assert "emergency stop" in r.realtime["stop_reason"]
     rig.wait_for(r"rig: estop")
     # the arm stops (the vented arm rests on its brakes) and commands no longer move it
-    dev = UdpDevice(rig.url)
+    dev = UdpDevice(rig.url, cfg)
     dev.open()
     try:
         for i in range(30):
@@ -272,7 +483,7 @@ def test_estop_stops_the_arm_and_latches_until_reset(rig, tmp_path):
             time.sleep(0.002)
         m = dev.read()
         assert m.flags & P.F_ESTOP and np.all(m.truth[2:4] == 0.0)  # true velocities: the arm is still
-        send_control(rig.url, P.C_RESET)  # stage 1 of the restart
+        admin(rig.url, P.C_RESET)  # stage 1 of the restart
         rig.wait_for(r"rig: reset")
         for i in range(30):
             dev.write(Command(P.M_TORQUE, np.array([5.0, 5.0, 0.0, 0.0]), 0, i))

@@ -35,6 +35,7 @@ Nothing in the controller changes with the backend: it sees :class:`Measurement`
 from __future__ import annotations
 
 import math
+import os
 import socket
 import time
 from abc import ABC, abstractmethod
@@ -64,7 +65,7 @@ class Measurement:
     pressure: np.ndarray   # (4,) bar
     force: np.ndarray      # (2,) N, measured contact force
     flags: int = 0         # packets.F_* (vented, watchdog, e-stop)
-    truth: np.ndarray | None = None  # simulated devices: x (12), F_true (2), q'' of the last period (2)
+    truth: np.ndarray | None = None  # simulated devices: x (12), F_true (2), q'' (2), actuator input (4) of the last period
     command_seq: int = -1  # the last command the device applied (-1: not known)
 
 
@@ -185,8 +186,10 @@ class SimulatedArm:
             self.brakes.apply(self.x, self.qdd, brakes_on)
 
     def truth(self) -> np.ndarray:
-        """x (12), F_true (2), q'' of the last period (2): what a simulated device can tell."""
-        return np.concatenate([self.x, self.force, self.qdd])
+        """x (12), F_true (2), q'' of the last period (2), the actuator's input over it (4:
+        torques N m, or the muscles' pressure set-points after the valves' dead time, bar):
+        what a simulated device can tell."""
+        return np.concatenate([self.x, self.force, self.qdd, self.u])
 
 
 class SimulatedDevice(Device):
@@ -345,18 +348,32 @@ def parse_rig_url(url: str) -> tuple[str, int]:
 
 
 class UdpDevice(Device):
-    """The rig server (:mod:`rehab_ilc.realtime.rig`) over UDP on loopback.
+    """The rig server (:mod:`rehab_ilc.realtime.rig`) over UDP on loopback, in an authenticated
+    session (:mod:`rehab_ilc.realtime.link`).
 
-    ``read`` drains every datagram that has arrived and returns the newest valid sensor
-    packet; malformed, truncated, stale (older ``seq``) and replayed packets are counted in
-    ``stats`` and dropped. ``write`` sends one command packet.
+    ``open`` proves to the rig that this controller holds its secret (the key file of the rig's
+    port, or ``key_file``, or ``$REHAB_ILC_RIG_KEY_FILE``), checks that the rig is configured as
+    ``cfg`` is (actuator, patient, control period, the plant's parameters), and opens the
+    session; it raises :class:`DeviceError` naming why when it cannot. ``read`` drains every
+    datagram that has arrived and returns the newest valid sensor packet of the session;
+    packets from another address, of another session, with a bad tag, malformed, truncated,
+    stale or replayed are counted in ``stats`` and dropped. ``write`` sends one command packet.
+    ``close`` vents and ends the session, so the rig is free for the next controller.
     """
 
-    def __init__(self, url: str, connect_timeout: float = 2.0):
+    def __init__(self, url: str, cfg, key_file=None, connect_timeout: float = 2.0):
+        from .link import describe, key_path
+
         self.address = parse_rig_url(url)
+        self.url = url
+        self.cfg = cfg
+        self.description = describe(cfg)
+        self.key_path = key_path(self.address[1], key_file)
         self.connect_timeout = connect_timeout
         self.sock = None
         self.stats = P.LinkStats()
+        self.session = 0
+        self.secret = self.key = None
         self.seq = 0
         self.last = None
         self.sent = 0
@@ -366,25 +383,36 @@ class UdpDevice(Device):
         self.rig_dropped = 0
 
     def open(self) -> None:
+        from .link import KeyFileError, load_key
+
+        try:
+            secret = self.secret = load_key(self.key_path)
+        except KeyFileError as err:
+            raise DeviceError(f"--key-file: {err}") from None
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.port = self.sock.getsockname()[1]
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.setblocking(False)
-        # announce ourselves with the safe command, then wait for the rig's first sample
-        deadline = time.monotonic() + self.connect_timeout
-        while time.monotonic() < deadline:
-            self._send(P.M_VENT, 0, 0, (0.0, 0.0, 0.0, 0.0))
-            time.sleep(0.005)
-            if self.read() is not None:
-                return
-        self.sock.close()
-        self.sock = None
-        raise DeviceError(f"no rig answers at udp://{self.address[0]}:{self.address[1]} "
-                          f"(start one with `rehab-ilc rig serve --port {self.address[1]}`)")
+        try:
+            self.session, self.key = handshake(self.sock, self.address, secret, P.H_SESSION, self.description,
+                                               self.connect_timeout, self.stats)
+            # the first command binds the rig to this session; then wait for its first sample
+            deadline = time.monotonic() + self.connect_timeout
+            while time.monotonic() < deadline:
+                self._send(P.M_VENT, 0, 0, (0.0, 0.0, 0.0, 0.0))
+                time.sleep(0.005)
+                if self.read() is not None:
+                    return
+            raise DeviceError(f"the rig at {self.url} opened a session but sent no sensor data within "
+                              f"{self.connect_timeout:g} s")
+        except BaseException:
+            self.sock.close()
+            self.sock = None
+            raise
 
     def _send(self, mode, trial, sample, values) -> None:
-        data = P.encode_command(self.seq, time.monotonic(), mode, trial, sample, values)
+        data = P.encode_command(self.key, self.session, self.seq, time.monotonic(), mode, trial, sample, values)
         self.seq += 1
         try:
             self.sock.sendto(data, self.address)
@@ -394,15 +422,24 @@ class UdpDevice(Device):
 
     def read(self) -> Measurement | None:
         newest = None
-        for pkt, _ in P.receive(self.sock, self.stats):
-            if not isinstance(pkt, P.SensorPacket):
-                self.stats.drop("unexpected kind")
-                continue
-            if self.stats.accept(pkt.seq):
-                newest = pkt
+        stats, rig, sid, key = self.stats, self.address, self.session, self.key
+        for data, addr in P.datagrams(self.sock):
+            h, why = P.header(data)
+            if h is None:
+                stats.drop(why)
+            elif addr != rig:
+                stats.drop("from another address")
+            elif h.kind != P.SENSOR:
+                stats.drop("unexpected kind")
+            elif h.session != sid:
+                stats.drop("no such session")
+            elif not P.authentic(data, key, h.length):
+                stats.drop("bad tag")
+            elif stats.accept(h.seq):
+                newest = P.decode(h, data)[0]
                 self.valid += 1
                 if self.first_seq is None:
-                    self.first_seq = pkt.seq
+                    self.first_seq = h.seq
         if newest is not None:
             self.rig_accepted, self.rig_dropped = newest.accepted, newest.dropped
             v = np.array(newest.values)  # one array, the fields are views of it
@@ -417,11 +454,12 @@ class UdpDevice(Device):
 
     def link_report(self) -> dict:
         """Packets each way: sensor packets the rig numbered vs those that arrived valid, commands
-        sent vs those the rig accepted (as of its newest packet; the last few may be in flight)."""
+        sent vs those the rig accepted (as of its newest packet; the last few may be in flight),
+        and what each side dropped, by reason on this side."""
         numbered = 0 if self.first_seq is None else self.stats.last_seq - self.first_seq + 1
         return {"sensor_packets": numbered, "sensor_received": self.valid, "sensor_lost": numbered - self.valid,
                 "sensor_dropped": self.stats.to_dict()["dropped"], "commands_sent": self.sent,
-                "commands_accepted_by_rig": self.rig_accepted, "commands_dropped_by_rig": self.rig_dropped}
+                "commands_accepted_by_rig": self.rig_accepted, "packets_dropped_by_rig": self.rig_dropped}
 
     def safe_state(self) -> None:
         if self.sock is None:
@@ -432,13 +470,136 @@ class UdpDevice(Device):
     def close(self) -> None:
         if self.sock is not None:
             self.safe_state()
+            # end the session, so the rig is free for the next controller at once (resent until
+            # acknowledged, a few times at most: a rig that is gone ends it on its own timeout)
+            nonce = os.urandom(P.NONCE_SIZE)
+            data = P.encode_control(self.key, self.session, self.seq, time.monotonic(), P.C_BYE, nonce)
+            self.seq += 1
+            for _ in range(3):
+                try:
+                    self.sock.sendto(data, self.address)
+                except OSError:
+                    break
+                if _wait_ack(self.sock, self.address, self.secret, nonce, time.monotonic() + 0.05) is not None:
+                    break
             self.sock.close()
             self.sock = None
 
 
-def send_control(url: str, action: int, repeat: int = 3) -> None:
-    """Send a CONTROL packet (packets.C_ESTOP, C_RESET, C_SHUTDOWN) to the rig at ``url``."""
+def handshake(sock, address, secret: bytes, purpose: int, description, timeout: float, stats=None):
+    """HELLO until the rig at ``address`` answers (every 50 ms, for ``timeout`` s): returns
+    ``(session id, session key)``; raises :class:`DeviceError` with the rig's reason when it
+    refuses, or when the descriptions differ (checked on this side too), or no rig answered."""
+    from .link import differences, session_key
+
+    nonce = os.urandom(P.NONCE_SIZE)
+    stats = P.LinkStats() if stats is None else stats
+    url = f"udp://{address[0]}:{address[1]}"
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            sock.sendto(P.encode_hello(secret, time.monotonic(), purpose, nonce, description), address)
+        except OSError:
+            pass
+        wait = min(deadline, time.monotonic() + 0.05)
+        while time.monotonic() < wait:
+            for data, addr in P.datagrams(sock):
+                h, why = P.header(data)
+                if h is None or addr != address or h.kind not in (P.WELCOME, P.REFUSE):
+                    stats.drop(why or ("from another address" if addr != address else "unexpected kind"))
+                    continue
+                if not P.authentic(data, secret, h.length):
+                    stats.drop("bad tag")
+                    continue
+                pkt, why = P.decode(h, data)
+                answer = None if pkt is None else pkt.nonce if h.kind == P.REFUSE else pkt.client_nonce
+                if answer != nonce:
+                    stats.drop(why or "not an answer to this hello")
+                    continue
+                if h.kind == P.REFUSE:
+                    raise DeviceError(f"the rig at {url} refused: {pkt.reason}")
+                if purpose == P.H_SESSION:
+                    diff = differences(pkt.description, description)
+                    if diff:
+                        raise DeviceError(f"the rig at {url} is configured for a different arm: {'; '.join(diff)}")
+                return pkt.session, session_key(secret, nonce, pkt.rig_nonce, pkt.session)
+            time.sleep(0.002)
+    raise DeviceError(f"no rig answers at {url} (a rig started with `rehab-ilc rig serve --port {address[1]}` "
+                      f"and this session's configuration, and the key of that rig)")
+
+
+def estop(url: str, timeout: float = 1.0, key_file=None) -> int:
+    """Emergency stop of the rig at ``url``, from any local process (no key needed): sends the
+    e-stop every 50 ms until the rig acknowledges it, and returns the rig's flags once they say
+    vented and latched. The acknowledgement echoes this request's random nonce; where the rig's
+    key file is readable its tag is checked too. Raises :class:`DeviceError` when no rig
+    confirmed within ``timeout`` s."""
+    from .link import KeyFileError, key_path, load_key
+
     address = parse_rig_url(url)
+    try:
+        secret = load_key(key_path(address[1], key_file))
+    except KeyFileError:
+        secret = None  # a stop button without the key: the nonce alone ties the answer to the request
+    nonce = os.urandom(P.NONCE_SIZE)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        for i in range(repeat):
-            s.sendto(P.encode_control(i, time.monotonic(), action), address)
+        s.bind(("127.0.0.1", 0))
+        s.setblocking(False)
+        deadline = time.monotonic() + timeout
+        seq = 0
+        while time.monotonic() < deadline:
+            try:
+                s.sendto(P.encode_control(None, 0, seq, time.monotonic(), P.C_ESTOP, nonce), address)
+            except OSError:
+                pass
+            seq += 1
+            ack = _wait_ack(s, address, secret, nonce, min(deadline, time.monotonic() + 0.05))
+            if ack is not None and ack.flags & P.F_ESTOP and ack.flags & P.F_VENTED:
+                return ack.flags
+    raise DeviceError(f"no rig confirmed the e-stop at {url} within {timeout:g} s: the arm may still be "
+                      f"powered; use the rig's own stop")
+
+
+def admin(url: str, action: int, key_file=None, timeout: float = 2.0) -> int:
+    """A reset (``packets.C_RESET``) or shutdown (``C_SHUTDOWN``) of the rig at ``url``, in an
+    authenticated exchange (needs the rig's key): returns the flags of the rig's
+    acknowledgement; raises :class:`DeviceError` when refused or unanswered."""
+    from .link import KeyFileError, key_path, load_key
+
+    address = parse_rig_url(url)
+    try:
+        secret = load_key(key_path(address[1], key_file))
+    except KeyFileError as err:
+        raise DeviceError(f"--key-file: {err}") from None
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        s.setblocking(False)
+        sid, key = handshake(s, address, secret, P.H_ADMIN, _NO_DESCRIPTION, timeout)
+        nonce = os.urandom(P.NONCE_SIZE)
+        deadline = time.monotonic() + timeout
+        # one request per exchange: resent unchanged (the rig acts once: its copies are replays)
+        data = P.encode_control(key, sid, 0, time.monotonic(), action, nonce)
+        while time.monotonic() < deadline:
+            s.sendto(data, address)
+            ack = _wait_ack(s, address, secret, nonce, min(deadline, time.monotonic() + 0.05))
+            if ack is not None and ack.action == action:
+                return ack.flags
+    raise DeviceError(f"the rig at {url} did not acknowledge within {timeout:g} s")
+
+
+_NO_DESCRIPTION = P.Description(0, 0, 0.0, bytes(8), bytes(8), bytes(8), bytes(8))
+
+
+def _wait_ack(sock, address, secret, nonce, until):
+    while time.monotonic() < until:
+        for data, addr in P.datagrams(sock):
+            h, _ = P.header(data)
+            if h is None or addr != address or h.kind != P.ACK:
+                continue
+            if secret is not None and not P.authentic(data, secret, h.length):
+                continue
+            pkt, _ = P.decode(h, data)
+            if pkt is not None and pkt.nonce == nonce:
+                return pkt
+        time.sleep(0.002)
+    return None

@@ -1,58 +1,116 @@
-"""The rig's wire format: versioned, checksummed binary packets over UDP.
+"""The rig's wire format: versioned binary packets over UDP, each authenticated by an HMAC.
 
-Every packet is ``header | payload | crc32`` (little endian)::
+Every packet is ``header | payload | tag`` (little endian)::
 
-    magic   4s   b"RILC"
-    version B    PROTOCOL_VERSION
-    kind    B    SENSOR (rig -> controller), COMMAND (controller -> rig), CONTROL (e-stop, reset)
-    length  H    payload bytes
-    seq     I    sender's sequence number, +1 per packet of that kind
-    stamp   d    sender's monotonic clock (s)
-    payload      fixed layout per kind (below)
-    crc     I    zlib.crc32 of header and payload
+    magic    4s   b"RILC"
+    version  B    PROTOCOL_VERSION
+    kind     B    SENSOR, COMMAND, CONTROL, HELLO, WELCOME, REFUSE, ACK
+    length   H    payload bytes
+    session  I    the session the packet belongs to (0 outside a session)
+    seq      Q    sender's sequence number in that session, +1 per packet
+    stamp    d    sender's monotonic clock (s)
+    payload       fixed layout per kind (below)
+    tag      16s  HMAC-SHA256 of header and payload under the packet's key, first 16 bytes
+
+Keys (:mod:`rehab_ilc.realtime.link`): HELLO, WELCOME, REFUSE and ACK are tagged with the
+rig's secret; SENSOR, COMMAND and the CONTROL packets of a session with the session key the
+handshake derived from the secret and both sides' nonces. The one packet whose tag is not
+checked is the e-stop (CONTROL ``C_ESTOP`` in session 0): any local process may stop the arm.
 
 Payloads (float64 unless noted):
 
-* SENSOR: ``q (2) rad, q' (2) rad/s, P (4) bar, F (2) N, flags (u32), command seq echoed
-  (u32: the last command the rig applied), commands accepted, commands dropped (u32 each)``,
-  then, from a simulated rig only (flag ``F_TRUTH``), its true state for the metrics:
-  ``x (12), q'' (2), F_true (2)``.
-* COMMAND: ``mode (u8: M_TORQUE, M_PRESSURE, M_VENT, M_HOLD), trial (u32), sample (u32),
-  values (4)``: joint torques N m (2, rest 0) or valve pressures bar (4).
-* CONTROL: ``action (u8: C_ESTOP, C_RESET, C_SHUTDOWN)``.
+* SENSOR (rig -> controller): ``q (2) rad, q' (2) rad/s, P (4) bar, F (2) N, flags (u32),
+  command seq echoed (u64: the last command the rig applied), commands accepted, packets
+  dropped (u32 each)``, then, from a simulated rig only (flag ``F_TRUTH``), its true state for
+  the metrics: ``x (12), F_true (2), q'' (2), u (4)`` (``u``: the torques, N m, or the muscle
+  pressures after the valves' dead time, bar, that the arm carried over the last period).
+* COMMAND (controller -> rig): ``mode (u8: M_TORQUE, M_PRESSURE, M_VENT, M_HOLD), trial
+  (u32), sample (u32), values (4)``: joint torques N m (2, rest 0) or valve pressures bar (4).
+* CONTROL: ``action (u8: C_ESTOP, C_RESET, C_SHUTDOWN, C_BYE), nonce (16 bytes)``.
+* HELLO (a client -> rig): ``purpose (u8: H_SESSION, H_ADMIN), nonce (16), description``.
+* WELCOME (rig -> client): ``the client's nonce (16), the rig's nonce (16), description``;
+  the header's ``session`` is the new session's id.
+* REFUSE (rig -> client): ``the client's nonce (16), code (u8), reason (UTF-8, variable)``.
+* ACK (rig -> client): ``the request's nonce (16), action (u8), the rig's flags (u32)``.
 
-:func:`decode` never raises on what arrives from the network: it returns ``(None, reason)``
-for a packet that is truncated, of another protocol or version, of the wrong length or with
-a bad checksum; the receiver counts and drops it (:class:`LinkStats`). Out-of-order and
-replayed packets (a ``seq`` not above the last accepted one) are the receiver's to drop.
+A description (:class:`Description`): ``actuator (u8: 0 ideal, 1 pam), patient (u8), control
+period (f64, s), hashes of the arm, actuator, patient and contact parameters (8 bytes each)``.
+
+:func:`header` and :func:`decode` never raise on what arrives from the network: they return
+``(None, reason)`` for a packet that is truncated, of another protocol or version, of the
+wrong kind or length; :func:`authentic` tells whether its tag is right under a key. The
+receiver counts and drops what fails (:class:`LinkStats`). Out-of-order and replayed packets
+(a ``seq`` not above the last accepted one of the session) are the receiver's to drop.
 """
 
 from __future__ import annotations
 
+import hmac
 import struct
-import zlib
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 MAGIC = b"RILC"
-PROTOCOL_VERSION = 1
-SENSOR, COMMAND, CONTROL = 1, 2, 3
+PROTOCOL_VERSION = 2
+SENSOR, COMMAND, CONTROL, HELLO, WELCOME, REFUSE, ACK = 1, 2, 3, 4, 5, 6, 7
 M_TORQUE, M_PRESSURE, M_VENT, M_HOLD = 0, 1, 2, 3
-C_ESTOP, C_RESET, C_SHUTDOWN = 1, 2, 3
+C_ESTOP, C_RESET, C_SHUTDOWN, C_BYE = 1, 2, 3, 4
+H_SESSION, H_ADMIN = 1, 2
+# refusal codes
+R_BUSY, R_MISMATCH, R_STALE = 1, 2, 3
 # sensor flags
 F_VENTED = 1 << 0      # the rig's safe state: every muscle vented, no torque
 F_WATCHDOG = 1 << 1    # vented because commands stopped for longer than the watchdog time
 F_ESTOP = 1 << 2       # vented by an emergency stop; latched until a reset
 F_TRUTH = 1 << 3       # the packet carries the simulated true state
+F_LIMIT = 1 << 4       # vented by the rig's own joint or velocity limits; latched until a reset
+F_CLAMPED = 1 << 5     # the command applied in the last period was clamped to the rig's limits
+F_LATCHED = F_WATCHDOG | F_ESTOP | F_LIMIT
 
-_HEADER = struct.Struct("<4sBBHId")
-_CRC = struct.Struct("<I")
-_SENSOR = struct.Struct("<10dIIII")
-_TRUTH = struct.Struct("<16d")
+TAG_SIZE = 16
+NONCE_SIZE = 16
+MAX_REASON = 400       # bytes of a refusal's reason
+
+_HEADER = struct.Struct("<4sBBHIQd")
+_SENSOR = struct.Struct("<10dIQII")
+_TRUTH = struct.Struct("<20d")
 _COMMAND = struct.Struct("<BII4d")
-_CONTROL = struct.Struct("<B")
-_PAYLOAD = {SENSOR: (_SENSOR.size, _SENSOR.size + _TRUTH.size), COMMAND: (_COMMAND.size,), CONTROL: (_CONTROL.size,)}
-MAX_PACKET = _HEADER.size + _SENSOR.size + _TRUTH.size + _CRC.size
+_CONTROL = struct.Struct(f"<B{NONCE_SIZE}s")
+_DESC = struct.Struct("<BBd8s8s8s8s")
+_HELLO = struct.Struct(f"<B{NONCE_SIZE}s")
+_WELCOME = struct.Struct(f"<{NONCE_SIZE}s{NONCE_SIZE}s")
+_REFUSE = struct.Struct(f"<{NONCE_SIZE}sB")
+_ACK = struct.Struct(f"<{NONCE_SIZE}sBI")
+HEADER_SIZE = _HEADER.size
+# allowed payload lengths per kind: a set, or a (min, max) range for the variable REFUSE
+_PAYLOAD = {SENSOR: {_SENSOR.size, _SENSOR.size + _TRUTH.size}, COMMAND: {_COMMAND.size},
+            CONTROL: {_CONTROL.size}, HELLO: {_HELLO.size + _DESC.size},
+            WELCOME: {_WELCOME.size + _DESC.size}, ACK: {_ACK.size}}
+_REFUSE_RANGE = (_REFUSE.size, _REFUSE.size + MAX_REASON)
+MAX_PACKET = _HEADER.size + _SENSOR.size + _TRUTH.size + TAG_SIZE
+_RECV_SIZE = max(MAX_PACKET, _HEADER.size + _REFUSE_RANGE[1] + TAG_SIZE) + 64
+_ZERO_TAG = bytes(TAG_SIZE)
+ACTUATORS = ("ideal", "pam")
+
+
+class Header(NamedTuple):
+    kind: int
+    length: int
+    session: int
+    seq: int
+    stamp: float
+
+
+class Description(NamedTuple):
+    """What one side of the link is configured as (the handshake compares the two)."""
+
+    actuator: int        # index into ACTUATORS
+    patient: int         # 1: a patient is strapped in (contact force is measured)
+    dt: float            # control period (s)
+    arm: bytes           # 8-byte hashes of the parameter sections
+    actuator_params: bytes
+    patient_params: bytes
+    contact_params: bytes
 
 
 class SensorPacket(NamedTuple):
@@ -65,7 +123,7 @@ class SensorPacket(NamedTuple):
     command_seq: int
     accepted: int
     dropped: int
-    truth: tuple | None  # x (12), qdd (2), F_true (2) from a simulated rig
+    truth: tuple | None  # x (12), F_true (2), qdd (2), u (4) from a simulated rig
 
 
 class CommandPacket(NamedTuple):
@@ -81,74 +139,155 @@ class ControlPacket(NamedTuple):
     seq: int
     stamp: float
     action: int
+    nonce: bytes
 
 
-def _frame(kind: int, seq: int, stamp: float, payload: bytes) -> bytes:
-    head = _HEADER.pack(MAGIC, PROTOCOL_VERSION, kind, len(payload), seq & 0xFFFFFFFF, stamp)
-    return head + payload + _CRC.pack(zlib.crc32(head + payload))
+class HelloPacket(NamedTuple):
+    seq: int
+    stamp: float
+    purpose: int
+    nonce: bytes
+    description: Description
 
 
-def encode_sensor(seq, stamp, values, flags, command_seq, accepted, dropped, truth=None) -> bytes:
-    payload = _SENSOR.pack(*values, flags | (F_TRUTH if truth is not None else 0), command_seq & 0xFFFFFFFF,
+class WelcomePacket(NamedTuple):
+    session: int
+    stamp: float
+    client_nonce: bytes
+    rig_nonce: bytes
+    description: Description
+
+
+class RefusePacket(NamedTuple):
+    stamp: float
+    nonce: bytes
+    code: int
+    reason: str
+
+
+class AckPacket(NamedTuple):
+    stamp: float
+    nonce: bytes
+    action: int
+    flags: int
+
+
+def tag(key: bytes, body) -> bytes:
+    """The first 16 bytes of HMAC-SHA256 of ``body`` under ``key``."""
+    return hmac.digest(key, body, "sha256")[:TAG_SIZE]
+
+
+def _frame(key: bytes | None, kind: int, session: int, seq: int, stamp: float, payload: bytes) -> bytes:
+    body = _HEADER.pack(MAGIC, PROTOCOL_VERSION, kind, len(payload), session & 0xFFFFFFFF,
+                        seq & 0xFFFFFFFFFFFFFFFF, stamp) + payload
+    return body + (_ZERO_TAG if key is None else tag(key, body))
+
+
+def encode_sensor(key, session, seq, stamp, values, flags, command_seq, accepted, dropped, truth=None) -> bytes:
+    payload = _SENSOR.pack(*values, flags | (F_TRUTH if truth is not None else 0), command_seq & 0xFFFFFFFFFFFFFFFF,
                            accepted & 0xFFFFFFFF, dropped & 0xFFFFFFFF)
     if truth is not None:
         payload += _TRUTH.pack(*truth)
-    return _frame(SENSOR, seq, stamp, payload)
+    return _frame(key, SENSOR, session, seq, stamp, payload)
 
 
-def encode_command(seq, stamp, mode, trial, sample, values) -> bytes:
-    return _frame(COMMAND, seq, stamp, _COMMAND.pack(mode, trial, sample, *values))
+def encode_command(key, session, seq, stamp, mode, trial, sample, values) -> bytes:
+    return _frame(key, COMMAND, session, seq, stamp, _COMMAND.pack(mode, trial, sample, *values))
 
 
-def encode_control(seq, stamp, action) -> bytes:
-    return _frame(CONTROL, seq, stamp, _CONTROL.pack(action))
+def encode_control(key, session, seq, stamp, action, nonce: bytes = _ZERO_TAG) -> bytes:
+    """A control packet; ``key`` None (an untagged e-stop) only for ``C_ESTOP`` in session 0."""
+    return _frame(key, CONTROL, session, seq, stamp, _CONTROL.pack(action, nonce))
 
 
-def decode(data: bytes):
-    """``(packet, None)`` or ``(None, reason)``; never raises."""
-    if len(data) < _HEADER.size + _CRC.size:
+def encode_hello(key, stamp, purpose, nonce, description: Description) -> bytes:
+    return _frame(key, HELLO, 0, 0, stamp, _HELLO.pack(purpose, nonce) + _DESC.pack(*description))
+
+
+def encode_welcome(key, session, stamp, client_nonce, rig_nonce, description: Description) -> bytes:
+    return _frame(key, WELCOME, session, 0, stamp, _WELCOME.pack(client_nonce, rig_nonce) + _DESC.pack(*description))
+
+
+def encode_refuse(key, stamp, nonce, code, reason: str) -> bytes:
+    text = reason.encode("utf-8")[:MAX_REASON]
+    return _frame(key, REFUSE, 0, 0, stamp, _REFUSE.pack(nonce, code) + text)
+
+
+def encode_ack(key, stamp, nonce, action, flags) -> bytes:
+    return _frame(key, ACK, 0, 0, stamp, _ACK.pack(nonce, action, flags))
+
+
+def header(data: bytes):
+    """``(Header, None)`` for a well-formed packet of this protocol, else ``(None, reason)``.
+    Checks structure only, not the tag (:func:`authentic`); never raises."""
+    if len(data) < _HEADER.size + TAG_SIZE:
         return None, "truncated"
-    magic, version, kind, length, seq, stamp = _HEADER.unpack_from(data)
+    magic, version, kind, length, session, seq, stamp = _HEADER.unpack_from(data)
     if magic != MAGIC:
         return None, "bad magic"
     if version != PROTOCOL_VERSION:
         return None, f"protocol version {version}"
-    if kind not in _PAYLOAD or length not in _PAYLOAD[kind]:
+    if kind == REFUSE:
+        if not _REFUSE_RANGE[0] <= length <= _REFUSE_RANGE[1]:
+            return None, "bad kind or length"
+    elif kind not in _PAYLOAD or length not in _PAYLOAD[kind]:
         return None, "bad kind or length"
-    if len(data) != _HEADER.size + length + _CRC.size:
-        return None, "truncated" if len(data) < _HEADER.size + length + _CRC.size else "bad length"
-    if _CRC.unpack_from(data, _HEADER.size + length)[0] != zlib.crc32(memoryview(data)[:_HEADER.size + length]):
-        return None, "bad checksum"
+    size = _HEADER.size + length + TAG_SIZE
+    if len(data) != size:
+        return None, "truncated" if len(data) < size else "bad length"
+    return Header(kind, length, session, seq, stamp), None
+
+
+def authentic(data: bytes, key: bytes, length: int) -> bool:
+    """Whether the tag of ``data`` (a packet whose payload is ``length`` bytes) is right under
+    ``key``, compared in constant time."""
+    end = _HEADER.size + length
+    return hmac.compare_digest(data[end:end + TAG_SIZE], tag(key, memoryview(data)[:end]))
+
+
+def decode(h: Header, data: bytes):
+    """The packet of ``data`` (whose :func:`header` is ``h``): ``(packet, None)`` or
+    ``(None, reason)``; never raises."""
     p = _HEADER.size
+    kind = h.kind
     if kind == SENSOR:
         fields = _SENSOR.unpack_from(data, p)
-        truth = _TRUTH.unpack_from(data, p + _SENSOR.size) if length > _SENSOR.size else None
-        return SensorPacket(seq, stamp, fields[:10], *fields[10:], truth), None
+        truth = _TRUTH.unpack_from(data, p + _SENSOR.size) if h.length > _SENSOR.size else None
+        return SensorPacket(h.seq, h.stamp, fields[:10], *fields[10:], truth), None
     if kind == COMMAND:
         mode, trial, sample, *values = _COMMAND.unpack_from(data, p)
         if mode not in (M_TORQUE, M_PRESSURE, M_VENT, M_HOLD):
             return None, "bad command mode"
-        return CommandPacket(seq, stamp, mode, trial, sample, tuple(values)), None
-    (action,) = _CONTROL.unpack_from(data, p)
-    if action not in (C_ESTOP, C_RESET, C_SHUTDOWN):
-        return None, "bad control action"
-    return ControlPacket(seq, stamp, action), None
+        return CommandPacket(h.seq, h.stamp, mode, trial, sample, tuple(values)), None
+    if kind == CONTROL:
+        action, nonce = _CONTROL.unpack_from(data, p)
+        if action not in (C_ESTOP, C_RESET, C_SHUTDOWN, C_BYE):
+            return None, "bad control action"
+        return ControlPacket(h.seq, h.stamp, action, nonce), None
+    if kind == HELLO:
+        purpose, nonce = _HELLO.unpack_from(data, p)
+        if purpose not in (H_SESSION, H_ADMIN):
+            return None, "bad hello purpose"
+        return HelloPacket(h.seq, h.stamp, purpose, nonce, Description(*_DESC.unpack_from(data, p + _HELLO.size))), None
+    if kind == WELCOME:
+        cn, rn = _WELCOME.unpack_from(data, p)
+        return WelcomePacket(h.session, h.stamp, cn, rn, Description(*_DESC.unpack_from(data, p + _WELCOME.size))), None
+    if kind == REFUSE:
+        nonce, code = _REFUSE.unpack_from(data, p)
+        text = bytes(data[p + _REFUSE.size:p + h.length]).decode("utf-8", "replace")
+        return RefusePacket(h.stamp, nonce, code, text), None
+    nonce, action, flags = _ACK.unpack_from(data, p)
+    return AckPacket(h.stamp, nonce, action, flags), None
 
 
-def receive(sock, stats):
-    """Every datagram waiting on the non-blocking ``sock``, decoded: yields ``(packet, address)``;
-    malformed ones are counted in ``stats`` (:class:`LinkStats`) and skipped. Never raises:
-    nothing more to read, an interrupted call or a refused port end the iteration."""
+def datagrams(sock):
+    """Every datagram waiting on the non-blocking ``sock``: yields ``(data, address)``. Never
+    raises: nothing more to read, an interrupted call or a refused port end the iteration."""
     while True:
         try:
-            data, addr = sock.recvfrom(MAX_PACKET + 64)
+            yield sock.recvfrom(_RECV_SIZE)
         except OSError:  # BlockingIOError, InterruptedError and the rest
             return
-        pkt, reason = decode(data)
-        if pkt is None:
-            stats.drop(reason)
-            continue
-        yield pkt, addr
 
 
 @dataclass
@@ -167,8 +306,8 @@ class LinkStats:
         return sum(self.dropped.values())
 
     def accept(self, seq: int) -> bool:
-        """True for a packet newer than every one accepted before; an older or repeated
-        ``seq`` (out of order, or replayed) is counted and refused."""
+        """True for a packet newer than every one accepted before in this session; an older or
+        repeated ``seq`` (out of order, or replayed) is counted and refused."""
         if seq <= self.last_seq:
             self.drop("out of order or replayed")
             return False

@@ -1,44 +1,76 @@
 """The simulated rig: the plant of the simulation in real time, behind UDP on 127.0.0.1.
 
-``rehab-ilc rig serve [CONFIG] --port P`` runs :class:`RigServer`. Every control period
-(absolute deadlines on the monotonic clock) it
+``rehab-ilc rig serve [CONFIG] --port P`` runs :class:`RigServer`. It serves one controller
+at a time, in an authenticated session (:mod:`rehab_ilc.realtime.link`): only a client that
+holds the rig's secret opens one, and only that session's packets, from that address, with a
+valid tag and newer than the last, are acted on; everything else is dropped and counted.
+Every control period (absolute deadlines on the monotonic clock) it
 
-1. drains the socket: command packets (the newest valid one is applied; malformed,
-   truncated, replayed and out-of-order ones are counted and dropped) and control packets
-   (e-stop, reset, shutdown);
+1. drains the socket: the session's command packets (the newest valid one is applied),
+   handshakes (HELLO: a second controller is refused while one holds the rig; a controller
+   configured for another arm is refused naming the differing fields), and control packets:
+   an e-stop from anyone (a separate stop button must always work), a reset or shutdown only
+   in an authenticated exchange; each is acknowledged with the rig's flags;
 2. runs its watchdog: once commands have started, none for ``realtime.watchdog`` s (20 ms by
    default) vents every muscle (zero torque for an ideal actuator) and latches ``F_WATCHDOG``;
    an e-stop does the same with ``F_ESTOP``. Latched, it ignores commands until a reset
    (``rehab-ilc rig reset``), after which it waits vented for new commands;
-3. integrates the plant (arm, patient, muscles with the valves' lag and dead time) over the
+3. enforces its own limits (``[rig]``): commands beyond its torque or pressure limits are
+   clamped (or vent, ``rig.on_excess``), a command in the other actuator's mode is refused,
+   and measured angles, velocities beyond its limits or a non-finite reading vent and latch
+   ``F_LIMIT``, whatever the controller's supervisor does;
+4. integrates the plant (arm, patient, muscles with the valves' lag and dead time) over the
    period with the command held, with the compiled pieces of the simulation kernel;
-4. measures (the simulation's sensor model, its own seeded noise) and sends one sensor packet
-   to the controller that last commanded it, with its flags, the sequence number of the
-   command it applied and its link counters, and its true state (a simulated rig can).
+5. measures (the simulation's sensor model, its own seeded noise) and sends one sensor packet
+   to the session's controller, with its flags, the sequence number of the command it
+   applied and its link counters, and its true state (a simulated rig can).
 
 Commands carry the trial and sample they belong to: the rig uses them for what the
 simulated patient does at that point of the exercise (voluntary torque, stiffness of that
 trial). While vented (before the first command, after a watchdog or e-stop) the joint brakes
 hold the arm where it is, as a vented rehabilitation arm rests on its brakes or stops, and
 release only once the muscles have had time to fill (:class:`~rehab_ilc.realtime.device.Brakes`);
-the pressures still follow the valves. Events (watchdog, e-stop, reset) are printed and kept in
-``events``.
+the pressures still follow the valves. Events (sessions, watchdog, e-stop, reset, limits) are
+printed and kept in ``events``.
 """
 
 from __future__ import annotations
 
+import math
+import os
+import secrets
 import socket
 import time
+from collections import OrderedDict
 
 import numpy as np
 
+from . import link as L
 from . import packets as P
 from .clock import wait_until
 
+_RECENT_NONCES = 4096   # HELLO nonces remembered, to drop replays
+_ADMIN_TIMEOUT = 2.0    # s an admin exchange (reset, shutdown) stays open after its WELCOME
+
+
+class _Session:
+    """One controller's session: its id, key, address, and what it sent."""
+
+    __slots__ = ("id", "key", "addr", "recv", "seq", "bound", "since", "last_valid", "purpose")
+
+    def __init__(self, sid, key, addr, purpose, now):
+        self.id, self.key, self.addr, self.purpose = sid, key, addr, purpose
+        self.recv = P.LinkStats()
+        self.seq = 0
+        self.bound = False          # a command tagged with the session key arrived from addr
+        self.since = now
+        self.last_valid = now
+
 
 class RigServer:
-    def __init__(self, cfg, port: int, host: str = "127.0.0.1", log=print):
-        from ..simulation.session import Member, patient_params, _tup
+    def __init__(self, cfg, port: int, host: str = "127.0.0.1", log=print, key_file=None):
+        from ..simulation.session import Member, patient_params
+        from ..simulation.session import _tup
         from .device import SimulatedArm
 
         if host not in ("127.0.0.1", "localhost"):
@@ -53,21 +85,42 @@ class RigServer:
         # the arm as SimulatedDevice steps it; its brakes hold it while vented and until the
         # muscles have filled
         self.arm = SimulatedArm(cfg, self.mem)
+        # a rig starts at rest on its brakes (the simulation's first state may be moving: the
+        # paper's exercise starts at speed)
+        self.arm.x[2:4] = 0.0
+        self.arm.x[6:8] = 0.0
+        self.pam = cfg.actuator.kind == "pam"
+        r = cfg.rig
+        self.max_torque = [float(v) for v in r.max_torque]
+        self.max_pressure = float(r.max_pressure if r.max_pressure is not None else cfg.actuator.max_pressure)
+        self.q_lo, self.q_hi = [float(v) for v in r.joint_min], [float(v) for v in r.joint_max]
         self.cmd = np.zeros(4)
         self.rng = np.random.default_rng(cfg.realtime.seed)
+        self.description = L.describe(cfg)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.bind(("127.0.0.1", port))
         self.sock.setblocking(False)
         self.port = self.sock.getsockname()[1]
-        self.commands = P.LinkStats()
-        self.controls = P.LinkStats()
-        self.peer = None
-        self.seq = 0
-        self.tick = 0
+        # the secret: an existing key file given by path or environment is used; otherwise a new
+        # one, removed again when the rig stops
+        self.key_path = L.key_path(self.port, key_file)
+        explicit = key_file is not None or os.environ.get(L.KEY_ENV)
+        if explicit and self.key_path.exists():
+            self.key = L.load_key(self.key_path)
+            self.owns_key = False
+        else:
+            self.key = L.create_key(self.key_path)
+            self.owns_key = not explicit
+        self.link = P.LinkStats()   # every packet received: accepted commands, drops by reason
+        self.controls = 0           # control packets acted on
+        self.clamped = 0            # commands clamped to the rig's limits
+        self.session: _Session | None = None
+        self.admin: OrderedDict[int, _Session] = OrderedDict()
+        self.nonces: OrderedDict[bytes, None] = OrderedDict()
+        self.sessions = 0           # sessions opened
         self.state_flags = P.F_VENTED
         self.active = False        # commands have started (the watchdog is armed)
-        self.last_command_time = None
         self.last_command_tick = None
         self.command_seen_tick = False
         self.command_seq = 0
@@ -78,12 +131,12 @@ class RigServer:
         self.log = log
         self.running = False
         self.first_sense = True
+        self.tick = 0
         # load the compiled pieces before the first tick (a first call reads numba's cache), on
         # a throwaway arm with the live one's types
         spare = SimulatedArm(cfg, self.mem)
         spare.sense(True, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), True)
-        P.decode(P.encode_command(0, 0.0, P.M_VENT, 0, 0, (0.0,) * 4))
 
     def _event(self, event: str, detail: str) -> None:
         e = {"tick": self.tick, "time": self.tick * self.dt, "event": event, "detail": detail}
@@ -98,58 +151,215 @@ class RigServer:
         self._event(event, detail)
 
     # ---- network ----------------------------------------------------------------------------
-    def _drain(self, now: float) -> None:
-        for pkt, addr in P.receive(self.sock, self.commands):
-            if isinstance(pkt, P.ControlPacket):
-                self.controls.accepted += 1
-                self._control(pkt.action)
-                continue
-            if not isinstance(pkt, P.CommandPacket):
-                self.commands.drop("unexpected kind")
-                continue
-            if addr != self.peer:
-                # a controller (re)connecting numbers its commands afresh: sequence numbers are
-                # per sender; the newest sender becomes the one the rig answers
-                self.commands.last_seq = -1
-            if not self.commands.accept(pkt.seq):
-                continue
-            self.peer = addr
-            self.command_seq = pkt.seq
-            if self.state_flags & (P.F_WATCHDOG | P.F_ESTOP):
-                continue  # latched: nothing moves until a reset
-            if pkt.mode == P.M_VENT:
-                if self.active:
-                    self._event("vent", "the controller commanded the safe state")
-                self.active = False
-                self.mode = P.M_VENT
-                self.state_flags = P.F_VENTED
-                self.last_command_time = now
-                self.command_seen_tick = True
-                continue
-            if not all(np.isfinite(pkt.values)):
-                self.commands.drop("non-finite values")
-                continue
-            self.mode = pkt.mode
-            self.cmd[:] = pkt.values
-            self.trial, self.sample = pkt.trial, pkt.sample
-            self.active = True
-            self.state_flags = 0
-            self.last_command_time = now
-            self.command_seen_tick = True
-            if self.last_command_tick is None:
-                self.last_command_tick = self.tick
+    def _send(self, data: bytes, addr) -> None:
+        try:
+            self.sock.sendto(data, addr)
+        except OSError:
+            pass
 
-    def _control(self, action: int) -> None:
-        if action == P.C_ESTOP:
+    def _drain(self, now: float) -> None:
+        for data, addr in P.datagrams(self.sock):
+            h, why = P.header(data)
+            if h is None:
+                self.link.drop(why)
+            elif h.kind == P.COMMAND:
+                self._session_packet(h, data, addr, now)
+            elif h.kind == P.CONTROL:
+                if h.session == 0:
+                    self._public_control(h, data, addr)
+                else:
+                    self._session_packet(h, data, addr, now)
+            elif h.kind == P.HELLO:
+                self._hello(h, data, addr, now)
+            else:
+                self.link.drop("unexpected kind")
+
+    def _session_packet(self, h, data, addr, now) -> None:
+        """A COMMAND or CONTROL of a session: acted on only from the session's own address, with
+        the session key's tag, newer than the last."""
+        s = self.session
+        if s is None or h.session != s.id:
+            s = self.admin.get(h.session) if h.kind == P.CONTROL else None
+            if s is None:
+                self.link.drop("no such session")
+                return
+        if addr != s.addr:
+            self.link.drop("from another address")
+            return
+        if not P.authentic(data, s.key, h.length):
+            self.link.drop("bad tag")
+            return
+        pkt, why = P.decode(h, data)
+        if pkt is None:
+            self.link.drop(why)
+            return
+        if not s.recv.accept(h.seq):
+            self.link.drop("out of order or replayed")
+            return
+        s.last_valid = now
+        if isinstance(pkt, P.ControlPacket):
+            self._session_control(s, pkt)
+            return
+        if s is not self.session:  # a command in an admin exchange
+            self.link.drop("command outside a controller's session")
+            return
+        if not s.bound:
+            s.bound = True
+            self.sessions += 1
+            self._event("session", f"controller at {addr[0]}:{addr[1]} holds the rig (session {s.id:08x})")
+        self._command(pkt, now)
+
+    def _command(self, pkt, now) -> None:
+        self.link.accepted += 1
+        self.command_seq = pkt.seq
+        if self.state_flags & P.F_LATCHED:
+            return  # latched: nothing moves until a reset
+        if pkt.mode == P.M_VENT:
+            if self.active:
+                self._event("vent", "the controller commanded the safe state")
+            self.active = False
+            self.mode = P.M_VENT
+            self.state_flags = P.F_VENTED
+            self.command_seen_tick = True
+            return
+        values = pkt.values
+        if not all(math.isfinite(v) for v in values):
+            self.link.drop("non-finite values")
+            return
+        if pkt.mode == P.M_PRESSURE and not self.pam or pkt.mode == P.M_TORQUE and self.pam:
+            self.link.drop("mode of another actuator")
+            return
+        clamped = self._clamp(pkt.mode, values)
+        if clamped and self.cfg.rig.on_excess == "vent":
+            self._vent(P.F_LIMIT, "limit", f"command {[round(v, 4) for v in values]} beyond the rig's limits "
+                       f"(rig.max_torque {self.max_torque} N m, rig.max_pressure {self.max_pressure:g} bar): "
+                       f"vented, latched until a reset")
+            return
+        self.mode = pkt.mode
+        self.trial, self.sample = pkt.trial, pkt.sample
+        self.active = True
+        self.state_flags = P.F_CLAMPED if clamped else 0
+        self.command_seen_tick = True
+        if self.last_command_tick is None:
+            self.last_command_tick = self.tick
+
+    def _clamp(self, mode, values) -> bool:
+        """Copy ``values`` into the held command within the rig's limits; True if any was beyond."""
+        c = self.cmd
+        out = False
+        if mode == P.M_PRESSURE:
+            for i in range(4):
+                v = min(max(values[i], 0.0), self.max_pressure)
+                out |= v != values[i]
+                c[i] = v
+        else:
+            for i in range(2):
+                lim = self.max_torque[i]
+                v = min(max(values[i], -lim), lim)
+                out |= v != values[i]
+                c[i] = v
+            c[2] = c[3] = 0.0
+        if out:
+            self.clamped += 1
+        return out
+
+    def _public_control(self, h, data, addr) -> None:
+        """Session 0: the e-stop, from anyone; acknowledged (tagged with the secret, the nonce
+        echoed) so the sender knows the rig is vented and latched."""
+        pkt, why = P.decode(h, data)
+        if pkt is None:
+            self.link.drop(why)
+            return
+        if pkt.action != P.C_ESTOP:
+            self.link.drop("control outside an authenticated exchange")
+            return
+        self.controls += 1
+        if not self.state_flags & P.F_ESTOP:
+            self._vent(P.F_ESTOP, "estop", f"emergency stop from {addr[0]}:{addr[1]}: every muscle vented, "
+                       f"latched until a reset")
+        self._send(P.encode_ack(self.key, time.monotonic(), pkt.nonce, pkt.action, self.state_flags), addr)
+
+    def _session_control(self, s: _Session, pkt) -> None:
+        self.controls += 1
+        a = pkt.action
+        if a == P.C_ESTOP:
             if not self.state_flags & P.F_ESTOP:
                 self._vent(P.F_ESTOP, "estop", "emergency stop: every muscle vented, latched until a reset")
-        elif action == P.C_RESET:
-            if self.state_flags & (P.F_ESTOP | P.F_WATCHDOG):
+        elif a == P.C_RESET:
+            if self.state_flags & P.F_LATCHED:
                 self.state_flags = P.F_VENTED
+                self.active = False
+                self.mode = P.M_VENT
                 self._event("reset", "latch cleared; vented until new commands arrive")
-        elif action == P.C_SHUTDOWN:
+        elif a == P.C_SHUTDOWN:
+            if self.active:
+                self._vent(0, "vent", "shutdown: every muscle vented")
             self._event("shutdown", "asked to stop serving")
             self.running = False
+        elif a == P.C_BYE:
+            if s is self.session:
+                self._end_session("the controller ended its session")
+        self._send(P.encode_ack(self.key, time.monotonic(), pkt.nonce, a, self.state_flags), s.addr)
+        if s is not self.session:
+            self.admin.pop(s.id, None)  # an admin exchange carries one request
+
+    def _end_session(self, why: str) -> None:
+        s = self.session
+        self.session = None
+        if self.active:
+            self.active = False
+            self.mode = P.M_VENT
+            self.state_flags = P.F_VENTED | (self.state_flags & P.F_LATCHED)
+        if s is not None and s.bound:
+            self._event("session_end", f"session {s.id:08x}: {why}")
+
+    def _hello(self, h, data, addr, now) -> None:
+        if not P.authentic(data, self.key, h.length):
+            self.link.drop("bad tag")
+            return
+        pkt, why = P.decode(h, data)
+        if pkt is None:
+            self.link.drop(why)
+            return
+        if abs(now - pkt.stamp) > L.HELLO_MAX_AGE or pkt.nonce in self.nonces:
+            self.link.drop("stale or replayed hello")
+            return
+        self.nonces[pkt.nonce] = None
+        if len(self.nonces) > _RECENT_NONCES:
+            self.nonces.popitem(last=False)
+        stamp = time.monotonic()
+        if pkt.purpose == P.H_SESSION:
+            s = self.session
+            if s is not None and s.bound and now - s.last_valid > self.cfg.rig.session_timeout:
+                self._end_session(f"nothing valid for {now - s.last_valid:.2f} s (rig.session_timeout)")
+                s = None
+            if s is not None and s.bound:
+                self._send(P.encode_refuse(self.key, stamp, pkt.nonce, P.R_BUSY,
+                                           f"the rig is serving another controller (at {s.addr[0]}:{s.addr[1]}, "
+                                           f"for {now - s.since:.1f} s); one controller at a time"), addr)
+                self._event("refused", f"a second controller at {addr[0]}:{addr[1]}: the rig is busy")
+                return
+            diff = L.differences(self.description, pkt.description)
+            if diff:
+                self._send(P.encode_refuse(self.key, stamp, pkt.nonce, P.R_MISMATCH,
+                                           "the rig and the controller are configured for different arms: "
+                                           + "; ".join(diff)), addr)
+                self._event("refused", f"controller at {addr[0]}:{addr[1]} configured differently: {'; '.join(diff)}")
+                return
+        sid = 0
+        while sid == 0 or sid in self.admin or (self.session is not None and sid == self.session.id):
+            sid = secrets.randbits(32)
+        rig_nonce = os.urandom(P.NONCE_SIZE)
+        s = _Session(sid, L.session_key(self.key, pkt.nonce, rig_nonce, sid), addr, pkt.purpose, now)
+        if pkt.purpose == P.H_SESSION:
+            # an unconfirmed session (a WELCOME not yet answered) does not hold the rig: a new
+            # HELLO replaces it, and no sensor packet goes out before it is bound
+            self.session = s
+        else:
+            self.admin[sid] = s
+            while self.admin and (len(self.admin) > 16 or now - next(iter(self.admin.values())).since > _ADMIN_TIMEOUT):
+                self.admin.popitem(last=False)
+        self._send(P.encode_welcome(self.key, sid, stamp, pkt.nonce, rig_nonce, self.description), addr)
 
     # ---- plant ------------------------------------------------------------------------------
     def _step(self) -> None:
@@ -163,6 +373,27 @@ class RigServer:
         td = self.mem.tau_rep[i] if in_trial else (0.0, 0.0)
         self.arm.step(self.tick, np.zeros(4) if vented else self.cmd, td, vol, vented or self.mode == P.M_HOLD)
 
+    def _check_limits(self) -> None:
+        """The rig's own joint and velocity limits, on what its sensors read: vent and latch."""
+        if self.state_flags & P.F_LATCHED:
+            return
+        m = self.arm.meas
+        r = self.cfg.rig
+        for j in range(2):
+            q, qd = float(m[j]), float(m[2 + j])
+            if not (math.isfinite(q) and math.isfinite(qd)):
+                self._vent(P.F_LIMIT, "limit", f"joint {j + 1} reads a non-finite angle or velocity: sensor fault, "
+                           f"vented, latched until a reset")
+                return
+            if not self.q_lo[j] <= q <= self.q_hi[j]:
+                self._vent(P.F_LIMIT, "limit", f"joint {j + 1} angle {q:.4g} rad outside the rig's "
+                           f"[{self.q_lo[j]:g}, {self.q_hi[j]:g}] (rig.joint_min/joint_max): vented, latched until a reset")
+                return
+            if abs(qd) > r.max_velocity:
+                self._vent(P.F_LIMIT, "limit", f"joint {j + 1} velocity {qd:.4g} rad/s above the rig's "
+                           f"rig.max_velocity = {r.max_velocity:g}: vented, latched until a reset")
+                return
+
     def _sense_and_send(self, now: float) -> None:
         nz, c = self.cfg.noise, self.cfg.contact
         r = self.rng
@@ -173,35 +404,45 @@ class RigServer:
         arm.sense(self.first_sense, float(nq[0]), float(nq[1]), float(nqd[0]), float(nqd[1]), float(nf[0]),
                   float(nf[1]))
         self.first_sense = False
-        if self.peer is None:
+        self._check_limits()
+        s = self.session
+        if s is None or not s.bound:
             return
         values = (*arm.meas[0:4], *arm.x[8:12], *arm.meas[4:6])
-        data = P.encode_sensor(self.seq, now, values, self.state_flags, self.command_seq, self.commands.accepted,
-                               self.commands.n_dropped, arm.truth())
-        self.seq += 1
-        try:
-            self.sock.sendto(data, self.peer)
-        except OSError:
-            pass
+        data = P.encode_sensor(s.key, s.id, s.seq, now, values, self.state_flags, self.command_seq, self.link.accepted,
+                               self.link.n_dropped, arm.truth())
+        s.seq += 1
+        self._send(data, s.addr)
 
     # ---- loop -------------------------------------------------------------------------------
     def serve(self, duration: float | None = None, spin: float | None = None) -> None:
-        """Serve until a shutdown packet, ``duration`` s, or Ctrl-C (which vents first)."""
+        """Serve until a shutdown packet, ``duration`` s, Ctrl-C or SIGTERM (which vent first)."""
+        import gc
+        import signal
+        import threading
+
+        if duration is not None and not (math.isfinite(duration) and duration > 0):
+            raise ValueError(f"--duration: a number of seconds > 0, got {duration}")
         spin = self.cfg.realtime.spin if spin is None else spin
         watchdog = self.cfg.realtime.watchdog
-        import gc
-
         self.running = True
+        terminated = []
+        previous = None
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.signal(signal.SIGTERM, lambda *_: terminated.append(True))
         gc.collect()
         gc.disable()  # no collector pauses between ticks (the rig allocates little)
         t0 = time.perf_counter()
         end = None if duration is None else t0 + duration
         self._event("serving", f"udp://127.0.0.1:{self.port}, period {self.dt * 1e3:g} ms, watchdog "
-                    f"{watchdog * 1e3:g} ms, actuator {self.cfg.actuator.kind}")
+                    f"{watchdog * 1e3:g} ms, actuator {self.cfg.actuator.kind}, key {self.key_path}")
         try:
             while self.running:
                 now = wait_until(t0 + self.tick * self.dt, spin)
-                self._drain(now)
+                mono = time.monotonic()
+                self._drain(mono)
+                if terminated:
+                    raise KeyboardInterrupt
                 # the watchdog counts the rig's own executed periods without a command: time as
                 # the rig lived it, so a pause of the whole machine does not trip it, while a
                 # controller that stops (or stalls) while the rig runs does
@@ -210,6 +451,9 @@ class RigServer:
                 if self.active and (self.tick - self.last_command_tick) * self.dt > watchdog:
                     self._vent(P.F_WATCHDOG, "watchdog", f"no command for {(self.tick - self.last_command_tick) * self.dt * 1e3:.0f} "
                                f"ms of the rig's periods (> {watchdog * 1e3:g} ms): every muscle vented, latched until a reset")
+                s = self.session
+                if s is not None and s.bound and mono - s.last_valid > self.cfg.rig.session_timeout:
+                    self._end_session(f"nothing valid for {mono - s.last_valid:.2f} s (rig.session_timeout)")
                 if self.tick > 0:
                     self._step()
                 self._sense_and_send(now)
@@ -221,11 +465,18 @@ class RigServer:
                     behind = int((time.perf_counter() - t0) / self.dt) - self.tick
                     t0 += behind * self.dt
         except KeyboardInterrupt:
-            self._vent(P.F_ESTOP, "estop", "Ctrl-C on the rig: vented")
+            self._vent(P.F_ESTOP, "estop", ("SIGTERM" if terminated else "Ctrl-C") + " on the rig: vented")
         finally:
             gc.enable()
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
             self.sock.close()
+            if self.owns_key:
+                try:
+                    self.key_path.unlink()
+                except OSError:
+                    pass
 
     def counters(self) -> dict:
-        return {"commands": self.commands.to_dict(), "controls": self.controls.accepted, "sent": self.seq,
-                "ticks": self.tick}
+        return {"link": self.link.to_dict(), "controls": self.controls, "clamped": self.clamped,
+                "sessions": self.sessions, "ticks": self.tick}

@@ -1,0 +1,150 @@
+"""The link's security: the rig's secret, the handshake that opens a session, and what the two
+sides must agree on before anything moves.
+
+**The secret.** ``rehab-ilc rig serve`` creates 32 random bytes in a key file readable by its
+owner alone (mode 0600) in a runtime directory of the user's (``$XDG_RUNTIME_DIR/rehab_ilc``,
+else ``/tmp/rehab_ilc-<uid>``, mode 0700), named after the port (``rig-47800.key``), and
+removes it when it stops. ``--key-file PATH`` (or the environment variable
+``REHAB_ILC_RIG_KEY_FILE``) names another file; ``rig serve`` creates it if it does not exist
+and keeps it. The controller (``rig run``, ``rig reset``, ``rig shutdown``) reads the same
+file. Keys never travel on a command line or over the link. A key file that others can read,
+or that another user owns, is refused.
+
+**The handshake** (challenge-response with nonces, as authenticated UDP protocols do it):
+
+1. client -> rig: HELLO (purpose, a fresh 16-byte nonce ``Nc``, the client's
+   :class:`~rehab_ilc.realtime.packets.Description`), tagged with the secret ``K``;
+2. rig -> client: WELCOME (``Nc``, a fresh nonce ``Nr``, the rig's description, the session
+   id in the header), tagged with ``K``; or REFUSE (``Nc``, why) when another controller
+   holds the rig or the descriptions differ;
+3. both derive the session key ``Ks = HMAC(K, "rehab_ilc session" | Nc | Nr | id)``; every
+   packet of the session is tagged with ``Ks`` and numbered from 0 by its sender.
+
+A HELLO replayed by a stranger gets a WELCOME it cannot use (it cannot derive ``Ks``), and the
+rig binds itself to the client's address only when the first command tagged with ``Ks``
+arrives from it. From then on packets of another address, of another session, with a wrong
+tag, or not newer than the last accepted one are dropped and counted, and never change the
+peer. HELLOs older than :data:`HELLO_MAX_AGE` or whose nonce was seen before are dropped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import os
+import stat
+import tempfile
+from pathlib import Path
+
+from . import packets as P
+
+KEY_ENV = "REHAB_ILC_RIG_KEY_FILE"
+KEY_SIZE = 32
+HELLO_MAX_AGE = 5.0     # s: a HELLO stamped longer ago (or ahead) on the machine's monotonic clock is stale
+
+
+class KeyFileError(PermissionError):
+    """The rig's key file cannot be used (missing, readable by others, of the wrong size)."""
+
+
+def runtime_dir() -> Path:
+    """The user's private directory for key files (created mode 0700; refused if another user
+    owns it or others may enter it: someone could otherwise plant a key there)."""
+    base = os.environ.get("XDG_RUNTIME_DIR")
+    d = Path(base) / "rehab_ilc" if base and Path(base).is_dir() else Path(tempfile.gettempdir()) / f"rehab_ilc-{os.getuid()}"
+    d.mkdir(mode=0o700, exist_ok=True)
+    st = d.lstat()
+    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o077:
+        raise KeyFileError(f"{d}: the key directory must be a directory of this user with mode 0700 "
+                        f"(found mode {stat.S_IMODE(st.st_mode):04o}, owner uid {st.st_uid})")
+    return d
+
+
+def default_key_path(port: int) -> Path:
+    return runtime_dir() / f"rig-{port}.key"
+
+
+def key_path(port: int, given: str | os.PathLike | None = None) -> Path:
+    """Where the key of the rig on ``port`` is: ``given``, else ``$REHAB_ILC_RIG_KEY_FILE``,
+    else :func:`default_key_path`."""
+    if given is not None:
+        return Path(given)
+    env = os.environ.get(KEY_ENV)
+    return Path(env) if env else default_key_path(port)
+
+
+def create_key(path: Path) -> bytes:
+    """A new random secret in ``path`` (mode 0600, written whole or not at all)."""
+    key = os.urandom(KEY_SIZE)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".key-")  # mkstemp creates it 0600
+    try:
+        os.write(fd, key)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    return key
+
+
+def load_key(path: Path) -> bytes:
+    """The secret in ``path``; refused unless it is a regular file of this user that nobody
+    else can read or write, holding exactly :data:`KEY_SIZE` bytes."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except FileNotFoundError:
+        raise KeyFileError(f"{path}: no key file (start the rig with `rehab-ilc rig serve`, which creates it, or "
+                        f"give its key with --key-file or ${KEY_ENV})") from None
+    except OSError as err:
+        raise KeyFileError(f"{path}: cannot open the key file: {err.strerror}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o077:
+            raise KeyFileError(f"{path}: the key file must be a regular file of this user with mode 0600 "
+                            f"(found mode {stat.S_IMODE(st.st_mode):04o}, owner uid {st.st_uid})")
+        key = os.read(fd, KEY_SIZE + 1)
+    finally:
+        os.close(fd)
+    if len(key) != KEY_SIZE:
+        raise KeyFileError(f"{path}: a key file holds {KEY_SIZE} bytes, this one {len(key)}")
+    return key
+
+
+def session_key(key: bytes, client_nonce: bytes, rig_nonce: bytes, session: int) -> bytes:
+    return hmac.digest(key, b"rehab_ilc session" + client_nonce + rig_nonce + session.to_bytes(4, "little"), "sha256")
+
+
+def _section_hash(section) -> bytes:
+    text = json.dumps(section.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).digest()[:8]
+
+
+def describe(cfg) -> P.Description:
+    """What a configuration says the arm is: actuator, patient, control period, and hashes of
+    the arm, actuator, patient and contact parameters."""
+    return P.Description(P.ACTUATORS.index(cfg.actuator.kind), int(cfg.patient.enabled), float(cfg.simulation.dt),
+                         _section_hash(cfg.arm), _section_hash(cfg.actuator), _section_hash(cfg.patient),
+                         _section_hash(cfg.contact))
+
+
+def differences(rig: P.Description, controller: P.Description) -> list[str]:
+    """The fields in which two descriptions differ, each as ``name (rig X, controller Y)``."""
+    out = []
+    if rig.actuator != controller.actuator:
+        name = lambda i: P.ACTUATORS[i] if 0 <= i < len(P.ACTUATORS) else str(i)
+        out.append(f"actuator.kind (rig {name(rig.actuator)!r}, controller {name(controller.actuator)!r})")
+    if rig.patient != controller.patient:
+        out.append(f"patient.enabled (rig {bool(rig.patient)}, controller {bool(controller.patient)})")
+    if abs(rig.dt - controller.dt) > 1e-12:
+        out.append(f"simulation.dt (rig {rig.dt:g} s, controller {controller.dt:g} s)")
+    sections = [("arm", rig.arm, controller.arm)]
+    if rig.actuator == controller.actuator:  # a different kind is named above already
+        sections.append(("actuator", rig.actuator_params, controller.actuator_params))
+    if rig.patient and controller.patient:  # without a patient its parameters are not used
+        sections += [("patient", rig.patient_params, controller.patient_params),
+                     ("contact", rig.contact_params, controller.contact_params)]
+    for section, a, b in sections:
+        if a != b:
+            out.append(f"[{section}] parameters (their hashes differ)")
+    return out

@@ -1,0 +1,341 @@
+"""The link's security, in process: key files, the handshake done by hand from its description,
+what the two sides compare, and fuzzing of both receivers with random, mutated, forged and
+replayed packets."""
+
+import os
+import socket
+import stat
+import threading
+import time
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from rehab_ilc.io.config import load_config
+from rehab_ilc.realtime import link as L
+from rehab_ilc.realtime import packets as P
+from rehab_ilc.realtime.device import Command, DeviceError, UdpDevice
+
+
+# ---- key files ----------------------------------------------------------------------------------
+def test_a_new_key_is_private_and_reads_back(tmp_path):
+    path = tmp_path / "k.key"
+    key = L.create_key(path)
+    assert len(key) == 32 and stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert L.load_key(path) == key
+    assert L.create_key(path) != key  # a new secret each time
+
+
+def test_a_key_others_can_read_or_of_the_wrong_size_is_refused(tmp_path):
+    path = tmp_path / "k.key"
+    L.create_key(path)
+    os.chmod(path, 0o644)
+    with pytest.raises(L.KeyFileError, match="mode 0600"):
+        L.load_key(path)
+    short = tmp_path / "short.key"
+    short.write_bytes(b"x" * 16)
+    os.chmod(short, 0o600)
+    with pytest.raises(L.KeyFileError, match="32 bytes"):
+        L.load_key(short)
+    link = tmp_path / "link.key"
+    os.symlink(short, link)
+    with pytest.raises(L.KeyFileError):
+        L.load_key(link)
+    with pytest.raises(L.KeyFileError, match="rig serve"):
+        L.load_key(tmp_path / "missing.key")
+
+
+def test_a_key_directory_others_can_enter_is_refused(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    (tmp_path / "rehab_ilc").mkdir(mode=0o777)
+    os.chmod(tmp_path / "rehab_ilc", 0o777)
+    with pytest.raises(L.KeyFileError, match="mode 0700"):
+        L.runtime_dir()
+    os.chmod(tmp_path / "rehab_ilc", 0o700)
+    assert L.default_key_path(47800) == tmp_path / "rehab_ilc" / "rig-47800.key"
+
+
+def test_the_key_is_found_by_option_then_environment_then_port(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    monkeypatch.delenv(L.KEY_ENV, raising=False)
+    assert L.key_path(5) == tmp_path / "rehab_ilc" / "rig-5.key"
+    monkeypatch.setenv(L.KEY_ENV, str(tmp_path / "env.key"))
+    assert L.key_path(5) == tmp_path / "env.key"
+    assert L.key_path(5, tmp_path / "given.key") == tmp_path / "given.key"
+
+
+# ---- descriptions ---------------------------------------------------------------------------
+@pytest.mark.parametrize("other, overrides, names", [
+    ("impedance", [], []),
+    ("robust", [], ["patient.enabled"]),
+    ("impedance-pam", [], ["actuator.kind"]),
+    ("impedance", ["simulation.dt=2e-3"], ["simulation.dt"]),
+    ("impedance", ["arm.masses=[1.5,1.0]"], ["[arm] parameters"]),
+    ("impedance", ["patient.stiffness=[9,4]"], ["[patient] parameters"]),
+    ("impedance", ["controller.kp=[9,9]", "realtime.rest=2"], []),  # the controller's own choices
+])
+def test_descriptions_differ_in_exactly_the_fields_that_make_another_arm(other, overrides, names):
+    a = L.describe(load_config(preset="impedance"))
+    b = L.describe(load_config(preset=other, overrides=overrides))
+    diff = L.differences(a, b)
+    assert len(diff) == len(names) and all(n in d for n, d in zip(names, diff)), diff
+
+
+# ---- the rig's receiver, in process ---------------------------------------------------------
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    from rehab_ilc.realtime.rig import RigServer
+
+    cfg = load_config(preset="impedance", overrides=["realtime.watchdog=1.0"])
+    r = RigServer(cfg, 0, log=None, key_file=tmp_path_factory.mktemp("key") / "rig.key")
+    yield r
+    r.sock.close()
+
+
+def _sock():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.setblocking(False)
+    return s
+
+
+def _exchange(rig, s, data):
+    s.sendto(data, ("127.0.0.1", rig.port))
+    time.sleep(0.0005)
+    rig._drain(time.monotonic())
+    time.sleep(0.0005)
+    return [d for d, _ in P.datagrams(s)]
+
+
+def _handshake_by_hand(rig, s, purpose=P.H_SESSION):
+    """The handshake from the link's documentation, done without the library's client."""
+    nonce = os.urandom(16)
+    replies = _exchange(rig, s, P.encode_hello(rig.key, time.monotonic(), purpose, nonce, L.describe(rig.cfg)))
+    h, _ = P.header(replies[-1])
+    assert h.kind == P.WELCOME and P.authentic(replies[-1], rig.key, h.length)
+    w, _ = P.decode(h, replies[-1])
+    assert w.client_nonce == nonce
+    return w.session, L.session_key(rig.key, nonce, w.rig_nonce, w.session)
+
+
+def test_a_session_opens_by_hand_binds_on_its_first_command_and_ends_with_bye(rig):
+    s = _sock()
+    try:
+        sid, ks = _handshake_by_hand(rig, s)
+        assert rig.session.id == sid and not rig.session.bound
+        _exchange(rig, s, P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 0, 0, (1.0, 2.0, 0.0, 0.0)))
+        assert rig.session.bound and rig.session.addr == s.getsockname() and list(rig.cmd[:2]) == [1.0, 2.0]
+        replies = _exchange(rig, s, P.encode_control(ks, sid, 1, 0.0, P.C_BYE, b"n" * 16))
+        ack = P.decode(P.header(replies[-1])[0], replies[-1])[0]
+        assert ack.action == P.C_BYE and ack.nonce == b"n" * 16 and rig.session is None and not rig.active
+    finally:
+        s.close()
+
+
+def _bound_session(rig):
+    """A session bound to a fresh socket (the controller), the rig vented and idle again."""
+    rig.state_flags, rig.active, rig.mode = P.F_VENTED, False, P.M_VENT
+    rig.session = None
+    ctl = _sock()
+    sid, ks = _handshake_by_hand(rig, ctl)
+    _exchange(rig, ctl, P.encode_command(ks, sid, 0, 0.0, P.M_VENT, 0, 0, (0.0,) * 4))
+    rig.cmd[:] = 0.0
+    return ctl, sid, ks
+
+
+_STRANGER = _sock()
+_WRONG = os.urandom(32)
+
+
+def _hostile(kind, sid, ks, captured, noise, seq):
+    """One hostile packet: random bytes; a forged command under a wrong key in the real session;
+    a command in a guessed session; an untagged reset; a HELLO under a wrong key; a replay of a
+    valid captured command; a valid command of the real session sent from another address."""
+    if kind == 0:
+        return noise
+    if kind == 1:
+        return P.encode_command(_WRONG, sid, seq, 0.0, P.M_TORQUE, 1, 1, (500.0, 500.0, 0.0, 0.0))
+    if kind == 2:
+        return P.encode_command(_WRONG, seq & 0xFFFFFFFF, seq, 0.0, P.M_TORQUE, 1, 1, (500.0, 0.0, 0.0, 0.0))
+    if kind == 3:
+        return P.encode_control(None, 0, seq, 0.0, P.C_RESET)
+    if kind == 4:
+        return P.encode_hello(_WRONG, time.monotonic(), P.H_SESSION, noise[:16].ljust(16, b"\0"), P.Description(0, 1, 1e-3, *(bytes(8),) * 4))
+    if kind == 5:
+        return captured
+    return P.encode_command(ks, sid, seq, 0.0, P.M_TORQUE, 1, 1, (500.0, 500.0, 0.0, 0.0))
+
+
+@settings(max_examples=400, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.integers(0, 6), st.binary(min_size=1, max_size=300), st.integers(0, 2**64 - 1)),
+                min_size=1, max_size=5))
+def test_no_hostile_packet_moves_the_rig_or_changes_its_peer(rig, attacks):
+    ctl, sid, ks = _bound_session(rig)
+    try:
+        captured = P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 1, 1, (99.0, 99.0, 0.0, 0.0))  # seq 0: used already
+        peer, accepted, dropped = rig.session.addr, rig.link.accepted, rig.link.n_dropped
+        for kind, noise, seq in attacks:
+            heard = _exchange(rig, _STRANGER, _hostile(kind, sid, ks, captured, noise, seq))
+            assert all(P.header(d)[0].kind != P.SENSOR for d in heard)
+        assert rig.session is not None and rig.session.id == sid and rig.session.addr == peer
+        assert rig.link.accepted == accepted and rig.link.n_dropped == dropped + len(attacks)
+        assert not rig.active and not rig.cmd.any() and rig.state_flags == P.F_VENTED
+        # the controller's own next command still works
+        _exchange(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        assert rig.active and rig.cmd[0] == 1.0
+    finally:
+        ctl.close()
+
+
+def test_a_replayed_hello_gets_nothing_and_a_stale_one_is_dropped(rig):
+    rig.session = None
+    s, other = _sock(), _sock()
+    try:
+        hello = P.encode_hello(rig.key, time.monotonic(), P.H_SESSION, os.urandom(16), L.describe(rig.cfg))
+        assert P.header(_exchange(rig, s, hello)[-1])[0].kind == P.WELCOME
+        dropped = rig.link.n_dropped
+        assert _exchange(rig, other, hello) == []  # replayed from elsewhere: its nonce was seen
+        old = P.encode_hello(rig.key, time.monotonic() - 60, P.H_SESSION, os.urandom(16), L.describe(rig.cfg))
+        assert _exchange(rig, other, old) == []
+        assert rig.link.n_dropped == dropped + 2 and rig.link.dropped["stale or replayed hello"] >= 2
+    finally:
+        s.close()
+        other.close()
+
+
+def test_an_untagged_estop_from_anyone_vents_and_latches_and_is_acknowledged(rig):
+    ctl, sid, ks = _bound_session(rig)
+    s = _sock()
+    try:
+        _exchange(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        assert rig.active
+        nonce = os.urandom(16)
+        replies = _exchange(rig, s, P.encode_control(None, 0, 0, 0.0, P.C_ESTOP, nonce))
+        h, _ = P.header(replies[-1])
+        ack = P.decode(h, replies[-1])[0]
+        assert P.authentic(replies[-1], rig.key, h.length) and ack.nonce == nonce
+        assert ack.flags & P.F_ESTOP and ack.flags & P.F_VENTED and not rig.active
+        # latched: the controller's commands move nothing; only an authenticated reset clears it
+        _exchange(rig, ctl, P.encode_command(ks, sid, 2, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        assert not rig.active
+        _exchange(rig, s, P.encode_control(None, 0, 1, 0.0, P.C_RESET))
+        assert rig.state_flags & P.F_ESTOP
+        asid, aks = _handshake_by_hand(rig, s, P.H_ADMIN)
+        replies = _exchange(rig, s, P.encode_control(aks, asid, 0, 0.0, P.C_RESET, nonce))
+        assert not rig.state_flags & P.F_LATCHED and rig.session.id == sid  # the session stays
+        # the same reset again (replayed) is no exchange any more
+        dropped = rig.link.n_dropped
+        _exchange(rig, s, P.encode_control(aks, asid, 0, 0.0, P.C_RESET, nonce))
+        assert rig.link.n_dropped == dropped + 1
+    finally:
+        ctl.close()
+        s.close()
+
+
+# ---- the controller's receiver, against a rig played by hand ---------------------------------
+class HandRig:
+    """Plays the rig's side of the handshake on a socket of its own, then sends what it is told."""
+
+    def __init__(self, cfg, key_file):
+        self.key = L.create_key(key_file)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.desc = L.describe(cfg)
+        self.sid = self.ks = self.peer = None
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self):
+        self.sock.settimeout(5)
+        data, addr = self.sock.recvfrom(2048)
+        hello = P.decode(P.header(data)[0], data)[0]
+        rn = os.urandom(16)
+        self.sid = 1234
+        self.ks = L.session_key(self.key, hello.nonce, rn, self.sid)
+        self.sock.sendto(P.encode_welcome(self.key, self.sid, time.monotonic(), hello.nonce, rn, self.desc), addr)
+        while True:  # the first command binds; answer with sensor packet 0
+            data, addr = self.sock.recvfrom(2048)
+            if P.header(data)[0].kind == P.COMMAND:
+                break
+        self.peer = addr
+        self.send(0)
+
+    def send(self, seq, values=(0.1,) * 10, key=None):
+        self.sock.sendto(P.encode_sensor(key or self.ks, self.sid, seq, 0.0, values, 0, 0, 0, 0, None), self.peer)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.tuples(st.integers(0, 3), st.binary(min_size=1, max_size=200), st.integers(0, 2**64 - 1)),
+                min_size=1, max_size=4))
+def test_the_controller_drops_forged_and_replayed_sensor_packets_from_the_rigs_own_address(hand_rig, attacks):
+    dev, rig = hand_rig
+    dev.stats.last_seq = 1000  # where the session stands
+    last = dev.last
+    before = dev.stats.n_dropped
+    for kind, noise, seq in attacks:
+        if kind == 0:
+            data = noise
+        elif kind == 1:  # a forged sensor packet, any seq (up to 2^64 - 1)
+            data = P.encode_sensor(_WRONG, rig.sid, seq, 0.0, (9.0,) * 10, 0, 0, 0, 0, None)
+        elif kind == 2:  # a valid one replayed (not newer than the last accepted)
+            data = P.encode_sensor(rig.ks, rig.sid, seq % 1001, 0.0, (9.0,) * 10, 0, 0, 0, 0, None)
+        else:  # valid, of another session
+            data = P.encode_sensor(rig.ks, rig.sid + 1, seq, 0.0, (9.0,) * 10, 0, 0, 0, 0, None)
+        rig.sock.sendto(data, rig.peer)
+    time.sleep(0.002)
+    assert dev.read() is last and dev.stats.n_dropped == before + len(attacks)
+    assert dev.stats.last_seq == 1000
+    rig.send(1001)
+    time.sleep(0.002)
+    assert dev.read().seq == 1001
+
+
+@pytest.fixture(scope="module")
+def hand_rig(tmp_path_factory):
+    cfg = load_config(preset="impedance")
+    key = tmp_path_factory.mktemp("hand") / "rig.key"
+    rig = HandRig(cfg, key)
+    dev = UdpDevice(f"udp://127.0.0.1:{rig.port}", cfg, key_file=key)
+    dev.open()
+    yield dev, rig
+    dev.sock.close()
+    rig.sock.close()
+
+
+def test_the_controller_checks_the_rigs_description_on_its_side_too(tmp_path):
+    """A rig that welcomes any controller (not this project's) is still refused by the controller."""
+    rig = HandRig(load_config(preset="robust"), tmp_path / "rig.key")
+    dev = UdpDevice(f"udp://127.0.0.1:{rig.port}", load_config(preset="impedance"), key_file=tmp_path / "rig.key",
+                    connect_timeout=1.0)
+    with pytest.raises(DeviceError, match="patient.enabled"):
+        dev.open()
+    rig.sock.close()
+
+
+def test_without_the_rigs_key_a_controller_does_not_get_in(tmp_path):
+    from rehab_ilc.realtime.rig import RigServer
+
+    cfg = load_config(preset="impedance")
+    rig = RigServer(cfg, 0, log=None, key_file=tmp_path / "rig.key")
+    stop = threading.Event()
+    t = threading.Thread(target=lambda: rig.serve(duration=3.0), daemon=True)
+    t.start()
+    try:
+        L.create_key(tmp_path / "wrong.key")
+        dev = UdpDevice(f"udp://127.0.0.1:{rig.port}", cfg, key_file=tmp_path / "wrong.key", connect_timeout=0.5)
+        with pytest.raises(DeviceError, match="no rig answers"):
+            dev.open()
+        dev = UdpDevice(f"udp://127.0.0.1:{rig.port}", cfg, key_file=tmp_path / "missing.key")
+        with pytest.raises(DeviceError, match="--key-file"):
+            dev.open()
+        good = UdpDevice(f"udp://127.0.0.1:{rig.port}", cfg, key_file=tmp_path / "rig.key")
+        good.open()
+        good.write(Command(P.M_VENT, np.zeros(4)))
+        good.close()
+    finally:
+        stop.set()
+        rig.running = False
+        t.join(5)
+    assert rig.link.dropped.get("bad tag", 0) >= 1 and rig.sessions == 1
