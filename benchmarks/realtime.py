@@ -1,4 +1,4 @@
-"""The real-time loop against the UDP rig, timed (issue 5, item 7): not a test.
+"""The real-time loop against the UDP rig, timed: not a test.
 
     python benchmarks/realtime.py [--seconds 60] [--json]
     python benchmarks/realtime.py --offline [--preset P] [--trials N]   # the loop without a clock, next to simulate
@@ -95,14 +95,11 @@ def by_skipped(iterations, skipped, reference) -> dict:
 
 def lean_cycle(device, session, seconds: float) -> dict:
     """The second anchor: the least a Python cycle against the rig can do, at the same deadlines,
-    against the same rig: drain the socket into a preallocated buffer and check each
-    datagram's checksum, copy the measurement into the law's slots, one call of the compiled
-    law (the session's own, through its context), and send a checksummed command packet
-    (vent) -- no Measurement or Command objects, no supervisor, no recording. Its compute time
-    is the floor the real cycle sits on, on this machine."""
-    import struct
-    import zlib
-
+    against the same rig: drain the socket, check each datagram's header and tag (the session
+    key's HMAC), copy the measurement into the law's slots, one call of the compiled law (the
+    session's own, through its context), and send a tagged command packet (vent) -- no
+    Measurement or Command objects, no supervisor, no recording. Its compute time is the floor
+    the real cycle sits on, on this machine."""
     from rehab_ilc.realtime import packets as P
     from rehab_ilc.realtime._kernels import controller_period
     from rehab_ilc.realtime.clock import wait_until
@@ -112,34 +109,23 @@ def lean_cycle(device, session, seconds: float) -> dict:
     sock, addr = device.sock, device.address
     mem, work, cfg = session.mem, session.work, session.cfg
     theta = np.zeros((mem.n, mem.m))
-    rx = bytearray(P.MAX_PACKET + 64)
-    rxv = memoryview(rx)
-    header = P._HEADER.size
-    tx = bytearray(P.encode_command(0, 0.0, P.M_VENT, 0, 0, (0.0, 0.0, 0.0, 0.0)))
-    txv = memoryview(tx)
     dt, spin = cfg.simulation.dt, cfg.realtime.spin
     n = max(1, int(seconds / dt))
     comp = np.empty(n)
     missed = 0
-    seq = device.seq
+    key, sid = device.key, device.session
     t0 = time.perf_counter() + dt
     for c in range(n):
         deadline = t0 + c * dt
         start = wait_until(deadline, spin)
-        while True:
-            try:
-                size = sock.recv_into(rx)
-            except OSError:
-                break
-            if size > header + 4 and zlib.crc32(rxv[:size - 4]) == int.from_bytes(rxv[size - 4:size], "little"):
-                v = np.frombuffer(rx, np.float64, 10, header)
+        for data, _ in P.datagrams(sock):
+            h, _ = P.header(data)
+            if h is not None and h.kind == P.SENSOR and P.authentic(data, key, h.length):
+                v = np.frombuffer(data, np.float64, 10, P.HEADER_SIZE)
                 work[W_QM:W_QM + 2], work[W_QDM:W_QDM + 2], work[W_FM:W_FM + 2] = v[0:2], v[2:4], v[8:10]
         controller_period(session.ctx, c % mem.n, mem.u_ff, mem.theta_prev, theta)
-        P._HEADER.pack_into(tx, 0, P.MAGIC, P.PROTOCOL_VERSION, P.COMMAND, len(tx) - header - 4, seq & 0xFFFFFFFF,
-                            start)
-        seq += 1
-        struct.pack_into("<I", tx, len(tx) - 4, zlib.crc32(txv[:len(tx) - 4]))
-        sock.sendto(tx, addr)
+        sock.sendto(P.encode_command(key, sid, device.seq, start, P.M_VENT, 0, 0, (0.0, 0.0, 0.0, 0.0)), addr)
+        device.seq += 1
         end = time.perf_counter()
         comp[c] = end - start
         missed += end > deadline + dt
@@ -200,13 +186,13 @@ def main(argv=None):
             "safety.max_contact_force=100", "safety.max_velocity=40", *args.overrides])
         baseline = empty_loop(args.baseline, cfg.simulation.dt, cfg.realtime.spin)  # the loop's own preflight check
         with tempfile.TemporaryDirectory() as out:
-            session = RealtimeSession(cfg, UdpDevice(f"udp://127.0.0.1:{port}"), out_dir=out)
+            session = RealtimeSession(cfg, UdpDevice(f"udp://127.0.0.1:{port}", cfg), out_dir=out)
             t0 = time.perf_counter()
             result = session.run()
             wall = time.perf_counter() - t0
             c = load_cycles(os.path.join(out, "cycles.bin"))
         # after the session, against the same rig (now vented): the lean cycle's floor
-        lean = lean_cycle(UdpDevice(f"udp://127.0.0.1:{port}"), session, args.baseline)
+        lean = lean_cycle(UdpDevice(f"udp://127.0.0.1:{port}", cfg), session, args.baseline)
         rt = result.realtime
         gaps = np.diff(c["deadline"] + c["lateness_us"] * 1e-6)
         res = {
@@ -265,7 +251,7 @@ def main(argv=None):
         print(f"  empty loop on this machine: missed {b['missed']} of {b['cycles']} ({100 * b['missed_fraction']:.2f} %),"
               f" lateness p99 {b['lateness_p99_us']:.0f} us, max {b['lateness_max_us']:.0f} us")
         lc = res["baseline_lean_cycle"]
-        print(f"  lean cycle (recv, checksum, one compiled law call, send) on this machine: compute p50 "
+        print(f"  lean cycle (recv, header and tag check, one compiled law call, tagged send) on this machine: compute p50 "
               f"{lc['compute_p50_us']:.1f} us, p99 {lc['compute_p99_us']:.1f} us; missed {lc['missed']} of "
               f"{lc['cycles']} ({100 * lc['missed_fraction']:.2f} %)")
         print(f"  link: {res['link']}")

@@ -147,3 +147,12 @@ def test_rig_url_errors_name_the_option(url):
 
     with pytest.raises(ValueError, match="--rig"):
         parse_rig_url(url)
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(st.binary(min_size=0, max_size=100), st.binary(max_size=300))
+def test_the_precomputed_key_tags_as_hmac_sha256_does(secret, body):
+    import hashlib
+    import hmac
+
+    assert P.MacKey(secret).tag(body) == hmac.new(secret, body, hashlib.sha256).digest()[:16] == P.tag(secret, body)

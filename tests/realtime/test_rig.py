@@ -492,3 +492,91 @@ def test_estop_stops_the_arm_and_latches_until_reset(rig, tmp_path):
         assert not m.flags & P.F_ESTOP and np.any(m.truth[2:4] != 0.0)  # it moves again
     finally:
         dev.close()
+
+
+# ---- the rig commands ---------------------------------------------------------------------------
+def _free_port():
+    s = _raw_socket()
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _cli(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "rehab_ilc.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_stop_and_reset_say_so_only_when_the_rig_confirmed(rig, tmp_path):
+    nobody = f"udp://127.0.0.1:{_free_port()}"
+    done = _cli("rig", "stop", "--rig", nobody, "--timeout", "0.3")
+    assert done.returncode == 1 and "no rig confirmed the e-stop" in done.stderr, done.stderr
+    done = _cli("rig", "reset", "--rig", nobody)
+    assert done.returncode == 1 and "--key-file" in done.stderr
+    # the stop needs no key: run it with a key path that does not exist
+    env = {**os.environ, "REHAB_ILC_RIG_KEY_FILE": str(tmp_path / "none.key")}
+    done = subprocess.run([sys.executable, "-m", "rehab_ilc.cli", "rig", "stop", "--rig", rig.url],
+                          capture_output=True, text=True, timeout=120, env=env)
+    assert done.returncode == 0 and "e-stop confirmed" in done.stdout, done.stderr
+    # a reset with another key is not one
+    from rehab_ilc.realtime.link import create_key
+
+    create_key(tmp_path / "wrong.key")
+    done = _cli("rig", "reset", "--rig", rig.url, "--key-file", str(tmp_path / "wrong.key"))
+    assert done.returncode == 1 and "no rig answers" in done.stderr
+    assert not any("rig: reset" in line for line in rig.lines)
+    done = _cli("rig", "reset", "--rig", rig.url)
+    assert done.returncode == 0 and "reset confirmed" in done.stdout, done.stderr
+    rig.wait_for(r"rig: reset")
+    done = _cli("rig", "shutdown", "--rig", rig.url)
+    assert done.returncode == 0 and "shutdown confirmed" in done.stdout, done.stderr
+    assert rig.proc.wait(10) == 0
+
+
+def test_rig_run_refuses_a_used_directory_and_leaves_none_when_no_rig_answers(tmp_path):
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "cycles.bin").write_bytes(b"\0" * 8)
+    done = _cli("rig", "run", "--preset", "impedance", "--out", str(used))
+    assert done.returncode == 2 and "--out" in done.stderr and "not empty" in done.stderr
+    assert sorted(p.name for p in used.iterdir()) == ["cycles.bin"]
+    out = tmp_path / "new"
+    port = _free_port()
+    # a key for that port, so that it is the rig that is missing, not the key
+    from rehab_ilc.realtime.link import create_key
+
+    create_key(tmp_path / "k.key")
+    done = _cli("rig", "run", "--preset", "impedance", "--rig", f"udp://127.0.0.1:{port}", "--key-file",
+                str(tmp_path / "k.key"), "--out", str(out), "--set", "realtime.preflight=0")
+    assert done.returncode == 2 and "no rig answers" in done.stderr, done.stderr
+    assert f"rig serve --preset impedance --port {port}" in done.stderr
+    assert not out.exists()
+    done = _cli("rig", "serve", "--preset", "impedance", "--duration", "nan")
+    assert done.returncode == 2 and "--duration" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_sigterm_to_rig_run_vents_the_arm_and_saves_the_completed_trials(tmp_path):
+    import json
+
+    rig = Rig("realtime.watchdog=0.3")
+    try:
+        out = tmp_path / "run"
+        ctl = subprocess.Popen([sys.executable, "-m", "rehab_ilc.cli", "rig", "run", "--preset", "impedance",
+                                "--rig", rig.url, "--out", str(out), "--no-figures", "-q",
+                                *sum((["--set", s] for s in SESSION[1:] + ["simulation.iterations=20"]), [])],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        end = time.monotonic() + 60
+        while not (out / "trials" / "trial_0001.npz").is_file() and time.monotonic() < end:
+            assert ctl.poll() is None, ctl.stderr.read()
+            time.sleep(0.02)
+        time.sleep(0.3)
+        ctl.send_signal(signal.SIGTERM)
+        assert ctl.wait(60) == 128 + signal.SIGTERM, ctl.stderr.read()
+        rig.wait_for(r"rig: vent: the controller commanded the safe state")
+        rig.wait_for(r"rig: session_end")
+        s = json.loads((out / "summary.json").read_text())
+        assert s["interrupted"] is True and "SIGTERM" in s["interrupted_reason"]
+        assert len(s["iterations"]) >= 1 and "emergency stop (SIGTERM)" in s["realtime"]["stop_reason"]
+        assert not any(line.startswith("rig: watchdog") for line in rig.lines)  # vented by the controller, in time
+    finally:
+        rig.kill()

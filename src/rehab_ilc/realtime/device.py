@@ -395,8 +395,11 @@ class UdpDevice(Device):
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.setblocking(False)
         try:
+            serve = f"--preset {self.cfg.preset}" if self.cfg.preset else "CONFIG"
+            advice = (f"start one with the same arm as this session, e.g. `rehab-ilc rig serve {serve} --port "
+                      f"{self.address[1]}`, and use that rig's key ({self.key_path})")
             self.session, self.key = handshake(self.sock, self.address, secret, P.H_SESSION, self.description,
-                                               self.connect_timeout, self.stats)
+                                               self.connect_timeout, self.stats, advice)
             # the first command binds the rig to this session; then wait for its first sample
             deadline = time.monotonic() + self.connect_timeout
             while time.monotonic() < deadline:
@@ -486,9 +489,9 @@ class UdpDevice(Device):
             self.sock = None
 
 
-def handshake(sock, address, secret: bytes, purpose: int, description, timeout: float, stats=None):
+def handshake(sock, address, secret: bytes, purpose: int, description, timeout: float, stats=None, advice=None):
     """HELLO until the rig at ``address`` answers (every 50 ms, for ``timeout`` s): returns
-    ``(session id, session key)``; raises :class:`DeviceError` with the rig's reason when it
+    ``(session id, session key as a packets.MacKey)``; raises :class:`DeviceError` with the rig's reason when it
     refuses, or when the descriptions differ (checked on this side too), or no rig answered."""
     from .link import differences, session_key
 
@@ -522,10 +525,10 @@ def handshake(sock, address, secret: bytes, purpose: int, description, timeout: 
                     diff = differences(pkt.description, description)
                     if diff:
                         raise DeviceError(f"the rig at {url} is configured for a different arm: {'; '.join(diff)}")
-                return pkt.session, session_key(secret, nonce, pkt.rig_nonce, pkt.session)
+                return pkt.session, P.MacKey(session_key(secret, nonce, pkt.rig_nonce, pkt.session))
             time.sleep(0.002)
-    raise DeviceError(f"no rig answers at {url} (a rig started with `rehab-ilc rig serve --port {address[1]}` "
-                      f"and this session's configuration, and the key of that rig)")
+    raise DeviceError(f"no rig answers at {url}: " + (advice or f"is a rig served there (`rehab-ilc rig serve --port "
+                                                              f"{address[1]}`), and is this its key?"))
 
 
 def estop(url: str, timeout: float = 1.0, key_file=None) -> int:

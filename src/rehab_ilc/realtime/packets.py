@@ -45,6 +45,7 @@ receiver counts and drops what fails (:class:`LinkStats`). Out-of-order and repl
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 import struct
 from dataclasses import dataclass, field
@@ -172,8 +173,33 @@ class AckPacket(NamedTuple):
     flags: int
 
 
-def tag(key: bytes, body) -> bytes:
-    """The first 16 bytes of HMAC-SHA256 of ``body`` under ``key``."""
+class MacKey:
+    """A key ready to tag: HMAC-SHA256 (RFC 2104) with its inner and outer SHA-256 states
+    computed once, so that each packet costs two hash continuations instead of four (about half
+    the time of :func:`hmac.digest`; the same tags, tested)."""
+
+    __slots__ = ("inner", "outer")
+
+    def __init__(self, secret: bytes):
+        if len(secret) > 64:
+            secret = hashlib.sha256(secret).digest()
+        secret = secret.ljust(64, b"\0")
+        self.inner = hashlib.sha256(bytes(b ^ 0x36 for b in secret))
+        self.outer = hashlib.sha256(bytes(b ^ 0x5C for b in secret))
+
+    def tag(self, body) -> bytes:
+        i = self.inner.copy()
+        i.update(body)
+        o = self.outer.copy()
+        o.update(i.digest())
+        return o.digest()[:TAG_SIZE]
+
+
+def tag(key, body) -> bytes:
+    """The first 16 bytes of HMAC-SHA256 of ``body`` under ``key`` (a :class:`MacKey`, or the
+    secret's bytes)."""
+    if isinstance(key, MacKey):
+        return key.tag(body)
     return hmac.digest(key, body, "sha256")[:TAG_SIZE]
 
 

@@ -350,7 +350,7 @@ class RigServer:
         while sid == 0 or sid in self.admin or (self.session is not None and sid == self.session.id):
             sid = secrets.randbits(32)
         rig_nonce = os.urandom(P.NONCE_SIZE)
-        s = _Session(sid, L.session_key(self.key, pkt.nonce, rig_nonce, sid), addr, pkt.purpose, now)
+        s = _Session(sid, P.MacKey(L.session_key(self.key, pkt.nonce, rig_nonce, sid)), addr, pkt.purpose, now)
         if pkt.purpose == P.H_SESSION:
             # an unconfirmed session (a WELCOME not yet answered) does not hold the rig: a new
             # HELLO replaces it, and no sensor packet goes out before it is bound

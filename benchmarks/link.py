@@ -1,0 +1,159 @@
+"""What authenticating the rig link costs: not a test.
+
+    python benchmarks/link.py [--trials 3] [--rounds 2] [--json]
+
+1. Per packet, in this process: building and tagging a command packet, and checking and opening
+   a sensor packet (header, HMAC-SHA256 tag in constant time, payload), against the anchor of
+   the same work with a CRC-32 in place of the HMAC (what an unauthenticated checksummed format
+   pays). Median of 20 repeats of 20 000 calls each.
+2. Per control cycle, against ``rehab-ilc rig serve --preset impedance`` in its own process:
+   a real-time session (``--trials`` trials) with the link as it is, and one with the tag
+   function replaced by that CRC-32 on both sides (the rig started with the same replacement),
+   alternated ``--rounds`` times in this one run. Reported: the cycles' compute time (read ->
+   supervisor -> law -> write, wall clock) and CPU time, p50 and p99, in microseconds, and the
+   difference of the medians: what the link's authentication adds to a cycle.
+
+The supervisor's staleness, force and velocity limits and the rig's watchdog are relaxed (as in
+``benchmarks/realtime.py``) so that a pause of the machine does not end a measurement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import timeit
+import zlib
+
+import numpy as np
+
+from rehab_ilc.realtime import packets as P
+
+_HMAC_TAG = P.tag
+
+
+def _crc_tag(key, body) -> bytes:
+    """The anchor: a CRC-32, padded to the tag's size (no key, no authentication)."""
+    return zlib.crc32(body).to_bytes(4, "little") * 4
+
+
+_PATCH = ("import zlib, rehab_ilc.realtime.packets as P; "
+          "P.tag = lambda key, body: zlib.crc32(body).to_bytes(4, 'little') * 4; "
+          "from rehab_ilc.cli import main; main()")
+
+
+def per_packet() -> dict:
+    key = P.MacKey(os.urandom(32))  # as the link holds its session key
+    values, truth = tuple(np.linspace(-1, 1, 10)), tuple(np.arange(20.0))
+    out = {}
+    for name, fn in (("hmac", _HMAC_TAG), ("crc32", _crc_tag)):
+        P.tag = fn
+        try:
+            sensor = P.encode_sensor(key, 7, 123, 0.5, values, 0, 5, 6, 0, truth)
+
+            def send():
+                P.encode_command(key, 7, 123, 0.5, P.M_TORQUE, 1, 2, (1.0, 2.0, 0.0, 0.0))
+
+            def receive():
+                h, _ = P.header(sensor)
+                if P.authentic(sensor, key, h.length):
+                    P.decode(h, sensor)
+
+            n = 20000
+            out[name] = {label: float(np.median(timeit.repeat(f, number=n, repeat=20))) / n * 1e6
+                         for label, f in (("command_encode_and_tag_us", send), ("sensor_check_and_decode_us", receive))}
+        finally:
+            P.tag = _HMAC_TAG
+    out["added_per_cycle_us"] = sum(out["hmac"].values()) - sum(out["crc32"].values())
+    return out
+
+
+def _serve(patched: bool):
+    args = ([sys.executable, "-c", _PATCH] if patched else [sys.executable, "-m", "rehab_ilc.cli"])
+    args += ["rig", "serve", "--preset", "impedance", "--port", "0", "--set", "realtime.watchdog=0.2"]
+    two = (os.cpu_count() or 1) >= 2
+    proc = subprocess.Popen((["taskset", "-c", "0"] if two else []) + args, stderr=subprocess.PIPE, text=True)
+    lines, ready = [], threading.Event()
+
+    def pump():
+        for line in proc.stderr:
+            lines.append(line.rstrip())
+            if "serving:" in line:
+                ready.set()
+
+    threading.Thread(target=pump, daemon=True).start()
+    if not ready.wait(120):
+        proc.kill()
+        raise SystemExit("the rig did not start:\n" + "\n".join(lines))
+    port = int(re.search(r"127\.0\.0\.1:(\d+)", next(x for x in lines if "serving:" in x)).group(1))
+    return proc, port
+
+
+def session(patched: bool, trials: int) -> dict:
+    from rehab_ilc.io.config import load_config
+    from rehab_ilc.realtime.device import UdpDevice
+    from rehab_ilc.realtime.loop import RealtimeSession
+
+    proc, port = _serve(patched)
+    if (os.cpu_count() or 1) >= 2:
+        os.sched_setaffinity(0, {1})
+    P.tag = _crc_tag if patched else _HMAC_TAG
+    try:
+        cfg = load_config(preset="impedance", overrides=[
+            f"simulation.iterations={trials}", "safety.stale_cycles=200", "safety.max_skipped_samples=200",
+            "safety.max_contact_force=100", "safety.max_velocity=40", "realtime.preflight=0"])
+        with tempfile.TemporaryDirectory() as out:
+            r = RealtimeSession(cfg, UdpDevice(f"udp://127.0.0.1:{port}", cfg), out_dir=out).run()
+        rt = r.realtime
+        return {"trials": len(r.iterations), "supervisor": rt["supervisor"], "cycles": rt["cycles"],
+                "compute_us": rt["compute_us"], "cpu_us": rt["cpu_us"], "link": rt["link"]}
+    finally:
+        P.tag = _HMAC_TAG
+        proc.kill()
+        proc.wait(10)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    import numba
+    import platform
+
+    res = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+                      f"numpy {np.__version__}, numba {numba.__version__}",
+           "per_packet": per_packet(), "sessions": {"hmac": [], "crc32": []}}
+    for _ in range(args.rounds):
+        for name, patched in (("crc32", True), ("hmac", False)):
+            res["sessions"][name].append(session(patched, args.trials))
+    med = {name: {q: float(np.median([s["compute_us"][q] for s in runs])) for q in ("p50", "p99")}
+           for name, runs in res["sessions"].items()}
+    cpu = {name: {q: float(np.median([s["cpu_us"][q] for s in runs])) for q in ("p50", "p99")}
+           for name, runs in res["sessions"].items()}
+    res["cycle_compute_us"], res["cycle_cpu_us"] = med, cpu
+    res["cycle_added_p50_us"] = med["hmac"]["p50"] - med["crc32"]["p50"]
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return
+    pp = res["per_packet"]
+    print(res["machine"])
+    print(f"per packet (us): command encode+tag {pp['hmac']['command_encode_and_tag_us']:.2f} (CRC-32 anchor "
+          f"{pp['crc32']['command_encode_and_tag_us']:.2f}); sensor check+decode {pp['hmac']['sensor_check_and_decode_us']:.2f} "
+          f"(anchor {pp['crc32']['sensor_check_and_decode_us']:.2f}); added per cycle {pp['added_per_cycle_us']:.2f}")
+    for name in ("crc32", "hmac"):
+        print(f"cycle compute, {name:5s}: p50 {med[name]['p50']:.1f} us, p99 {med[name]['p99']:.1f} us; CPU time p50 "
+              f"{cpu[name]['p50']:.1f}, p99 {cpu[name]['p99']:.1f} us "
+              f"({', '.join(str(s['trials']) + ' trials ' + s['supervisor'] for s in res['sessions'][name])})")
+    print(f"cycle compute added by the HMAC, p50: {res['cycle_added_p50_us']:.1f} us")
+
+
+if __name__ == "__main__":
+    main()
