@@ -357,10 +357,15 @@ def test_a_session_under_a_flood_of_hostile_packets_completes_and_learns(rig, tm
     sent = 0
     heard = []
     try:
+        forged_sensor = False
         while t.is_alive():
             if dev.session:
                 _attacks(s, rig.port, dev.session, dev.sent_packets[-50:], rng, 4)
                 sent += 4
+                if not forged_sensor and len(dev.sent_packets) > 2000:  # mid-session, to the controller
+                    s.sendto(P.encode_sensor(os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, 0, 0, 0, 0,
+                                             None), ("127.0.0.1", dev.port))
+                    forged_sensor = True
             heard += _received(s)
             time.sleep(0.002)
         t.join(60)
@@ -376,6 +381,7 @@ def test_a_session_under_a_flood_of_hostile_packets_completes_and_learns(rig, tm
     assert all(P.header(d)[0].kind != P.SENSOR for d in heard)
     link = r.realtime["link"]
     assert link["packets_dropped_by_rig"] >= 0.9 * sent - 100, (link, sent)
+    assert forged_sensor and link["sensor_dropped"] == {"from another address": 1}, link
 
 
 def test_a_second_controller_is_refused_while_one_holds_the_rig(rig):

@@ -7,7 +7,8 @@ import pytest
 
 from rehab_ilc.io.config import load_config
 from rehab_ilc.realtime import packets as P
-from rehab_ilc.realtime.device import Measurement
+from rehab_ilc.realtime.device import M_TORQUE, M_VENT, Measurement, SimulatedDevice
+from rehab_ilc.realtime.loop import RealtimeSession
 from rehab_ilc.realtime.supervisor import ARMED, HOLD, RUNNING, STOPPED, VENT, Supervisor
 
 
@@ -36,6 +37,101 @@ def test_each_limit_stops_with_its_reason(m, reason, action):
     assert s.state == STOPPED and reason in s.reason and s.action == action
     e = s.events[-1]
     assert (e["event"], e["cycle"], e["trial"], e["sample"]) == ("protective_stop", 7, 2, 11)
+
+
+# every measured reading: (Measurement field, its length, how the reason names entry i)
+READINGS = {
+    "q": (2, lambda i: f"joint {i + 1} angle"),
+    "qd": (2, lambda i: f"joint {i + 1} velocity"),
+    "pressure": (4, lambda i: f"muscle group {i + 1} pressure"),
+    "force": (2, lambda i: f"contact force axis {'xy'[i]}"),
+}
+UNITS = {"q": "rad", "qd": "rad/s", "pressure": "bar", "force": "N"}
+NON_FINITE = {"nan": (math.nan, "not a number"), "inf": (math.inf, "infinite"), "-inf": (-math.inf, "infinite")}
+
+
+@pytest.mark.parametrize("value", list(NON_FINITE))
+@pytest.mark.parametrize("field, index", [(f, i) for f, (n, _) in READINGS.items() for i in range(n)])
+def test_a_non_finite_reading_vents_in_the_cycle_it_arrives(field, index, value):
+    """NaN, +inf or -inf in any angle, velocity, pressure or force: the very cycle it is read
+    in stops, venting (a posture held from an untrusted sensor is no safe state), and the
+    reason names the reading, its index and its value."""
+    x, what = NON_FINITE[value]
+    m = meas(seq=2)
+    getattr(m, field)[index] = x
+    s = sup()  # force_stop "hold": a non-finite force vents all the same
+    assert s.check_measurement(6, 2, 10, meas(seq=1))
+    assert not s.check_measurement(7, 2, 11, m)
+    assert s.state == STOPPED and s.action == VENT
+    assert s.reason == f"{READINGS[field][1](index)} {value} {UNITS[field]} is {what}: sensor fault"
+    e = s.events[-1]
+    assert (e["event"], e["cycle"], e["trial"], e["sample"], e["action"]) == ("protective_stop", 7, 2, 11, VENT)
+    assert e["value"] == value and len(s.events) == 1
+
+
+def test_a_nan_force_is_caught_as_not_a_number_not_by_the_force_limit():
+    """The force limit, as a comparison, says nothing of a NaN (``nan > limit`` is False): the
+    NaN is stopped on by its own check, which says so, and vents although force_stop holds."""
+    s = sup(force_stop='"hold"')
+    assert not s.check_measurement(0, 1, 0, meas(f=(0.0, math.nan)))
+    assert "contact force axis y nan N is not a number" in s.reason and "max_contact_force" not in s.reason
+    assert s.action == VENT
+
+
+def test_finite_readings_keep_the_range_checks_and_their_messages():
+    """Finite but huge readings are out of range, not sensor faults: the limit's message and
+    action."""
+    s = sup()
+    assert not s.check_measurement(0, 1, 0, meas(f=(1e308, 1e308)))
+    assert s.reason == "contact force 1.414e+308 N above safety.max_contact_force = 40" and s.action == HOLD
+    s = sup()
+    assert not s.check_measurement(0, 1, 0, meas(q=(-1e300, 0.0)))
+    assert s.reason.startswith("joint 1 angle -1e+300 rad outside") and s.action == HOLD
+
+
+class NanVelocityDevice(SimulatedDevice):
+    """Reads NaN for joint 2's velocity once, at sample ``at`` of trial ``trial``; records every
+    command written to it with the trial sample it was applied at."""
+
+    def __init__(self, cfg, trial, at):
+        super().__init__(cfg)
+        self.trial, self.at, self.k = trial, at, 0
+        self.written: list[tuple[int, int, int, np.ndarray]] = []  # (trial, sample, mode, values)
+
+    def start_trial(self, k):
+        self.k = k
+        super().start_trial(k)
+
+    def read(self):
+        m = super().read()
+        if self.k == self.trial and self.i == self.at:
+            m.qd = np.array([m.qd[0], math.nan])
+        return m
+
+    def write(self, command):
+        self.written.append((self.k, self.i, command.mode, np.array(command.values, float)))
+        super().write(command)
+
+
+def test_a_nan_velocity_in_a_session_vents_the_arm_from_that_cycle_on():
+    """Through the real-time loop: the command written in the cycle that read the NaN already
+    vents every muscle, and so does every command after it; the trial ends there."""
+    cfg = load_config(preset="impedance", overrides=["simulation.iterations=2", "realtime.rest=0.005",
+                                                     "realtime.run_up=0", "realtime.run_down=0"])
+    dev = NanVelocityDevice(cfg, trial=1, at=400)
+    result = RealtimeSession(cfg, dev, realtime=False, home=False, stop_hold=0.02).run()
+    stops = [e for e in result.events if e["event"] == "protective_stop"]
+    assert len(stops) == 1 and (stops[0]["trial"], stops[0]["sample"], stops[0]["action"]) == (1, 400, VENT)
+    assert stops[0]["detail"] == "joint 2 velocity nan rad/s is not a number: sensor fault"
+    at = next(n for n, (k, i, _, _) in enumerate(dev.written) if (k, i) == (1, 400))
+    assert stops[0]["cycle"] == at  # one write per cycle (no homing): that write is the stop's cycle's
+    modes = [mode for _, _, mode, _ in dev.written]
+    assert set(modes[:at]) == {M_TORQUE}  # the law ran up to the NaN
+    assert modes[at] == M_VENT and not dev.written[at][3].any()
+    assert all(mode == M_VENT for mode in modes[at:]) and len(modes) > at + 10
+    assert all(not v.any() for _, _, _, v in dev.written[at:])
+    assert dev.vented and result.realtime["supervisor"] == "stopped"
+    assert not result.trials[-1].completed and len(result.iterations) == 0
 
 
 def test_skipping_more_samples_than_allowed_stops():

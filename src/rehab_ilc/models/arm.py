@@ -237,6 +237,13 @@ class TwoLinkArm:
         object.__setattr__(self, "gravity", g)
         # M must be positive definite for every q: J2 > 0 and J1 > 0 suffice for a 2-link arm
         # (det M = J1 J2 + m2 l1^2 J2 - (m2 l1 lc2 c2)^2 >= J1 J2 + m2 l1^2 I2 > 0).
+        m, lc, l1, inertia = self.masses, self.com, self.lengths[0], self.inertias
+        terms = {"masses": m[0] + m[1], "com": m[1] * lc[1] * lc[1] + m[0] * lc[0] * lc[0],
+                 "lengths": m[1] * l1 * l1, "inertias": inertia[0] + inertia[1]}
+        for name, v in terms.items():  # x * x, not x ** 2: a huge value gives inf, not OverflowError
+            if not math.isfinite(v):
+                raise ValueError(f"arm.{name}: the arm's inertia overflows (no arm has values this large), "
+                                 f"got {list(getattr(self, name))}")
         if self.masses[1] * self.com[1] ** 2 + self.inertias[1] <= 0:
             raise ValueError("arm.inertias: link 2 has zero inertia about joint 2 (set inertias[1] > 0 or com[1] > 0)")
         if self.masses[0] * self.com[0] ** 2 + self.inertias[0] <= 0:

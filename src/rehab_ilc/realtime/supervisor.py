@@ -15,6 +15,8 @@ Checks, each cycle, on what the device measured and what the law commands:
   ``safety.max_velocity`` (rad/s), a pressure above ``safety.max_pressure`` (bar);
 * the measured contact force above ``safety.max_contact_force`` (N): the protective stop,
   ``safety.force_stop`` = "hold" (hold the posture of that instant) or "vent";
+* a measured angle, velocity, pressure or force that is NaN or infinite: the sensor cannot
+  be trusted, nor a posture held from it (vent);
 * a non-finite command from the law;
 * an e-stop requested by the user (``rehab-ilc rig stop``, Ctrl-C, :meth:`request_estop`).
 
@@ -114,11 +116,20 @@ class Supervisor:
             self.stop(cycle, trial, sample, "the device's watchdog vented the muscles", VENT)
             return False
         q, qd, p, f = meas.q.tolist(), meas.qd.tolist(), meas.pressure.tolist(), meas.force.tolist()
-        for j in range(2):  # plain floats: a few numpy calls here would cost more than the law
+        # plain floats throughout: a few numpy calls here would cost more than the law.
+        # Non-finite readings first, each explicitly: a NaN fails every comparison, so a range
+        # check alone would catch it only if written the one right way round; and a sensor
+        # that reads NaN or inf cannot be trusted for the posture a hold would keep (vent).
+        # One chained test per cycle; which reading failed is looked up only then
+        isfinite = math.isfinite
+        if not (isfinite(q[0]) and isfinite(q[1]) and isfinite(qd[0]) and isfinite(qd[1])
+                and isfinite(p[0]) and isfinite(p[1]) and isfinite(p[2]) and isfinite(p[3])
+                and isfinite(f[0]) and isfinite(f[1])):
+            return self._sensor_fault(cycle, trial, sample, q, qd, p, f)
+        for j in range(2):
             if not (self.q_lo[j] <= q[j] <= self.q_hi[j]):
                 self.stop(cycle, trial, sample, f"joint {j + 1} angle {q[j]:.4g} rad outside "
-                          f"[{self.q_lo[j]:g}, {self.q_hi[j]:g}] (safety.joint_min/joint_max)", HOLD
-                          if math.isfinite(q[j]) else VENT, joint=j + 1)
+                          f"[{self.q_lo[j]:g}, {self.q_hi[j]:g}] (safety.joint_min/joint_max)", HOLD, joint=j + 1)
                 return False
             if not abs(qd[j]) <= s.max_velocity:
                 self.stop(cycle, trial, sample, f"joint {j + 1} velocity {qd[j]:.4g} rad/s above "
@@ -135,6 +146,24 @@ class Supervisor:
                       f"{s.max_contact_force:g}", s.force_stop, force=float(fn))
             return False
         return True
+
+    def _sensor_fault(self, cycle, trial, sample, q, qd, p, f) -> bool:
+        """Stop (vent) on the first non-finite reading, named with its index and value; returns
+        False, for :meth:`check_measurement` to return."""
+        readings = ([(f"joint {j + 1} angle", q[j], "rad", {"joint": j + 1}) for j in range(2)]
+                    + [(f"joint {j + 1} velocity", qd[j], "rad/s", {"joint": j + 1}) for j in range(2)]
+                    + [(f"muscle group {c + 1} pressure", p[c], "bar", {"muscle_group": c + 1}) for c in range(4)]
+                    + [(f"contact force axis {ax}", f[a], "N", {"axis": ax}) for a, ax in enumerate("xy")])
+        for quantity, value, unit, extra in readings:
+            if not math.isfinite(value):
+                what = "not a number" if math.isnan(value) else "infinite"
+                # the value as text in the event: strict JSON (events.jsonl, summary.json) has no NaN or inf
+                self.stop(cycle, trial, sample, f"{quantity} {value} {unit} is {what}: sensor fault", VENT,
+                          value=str(value), **extra)
+                return False
+        # not reached (the caller found a non-finite reading); a supervisor stops rather than raises
+        self.stop(cycle, trial, sample, "a non-finite reading: sensor fault", VENT)
+        return False
 
     def check_command(self, cycle, trial, sample, values) -> bool:
         """After the law: a non-finite command stops (vent)."""
