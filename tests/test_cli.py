@@ -112,3 +112,226 @@ def test_impedance_preset_writes_figure_11_and_force_metrics(tmp_path):
     assert {"force", "force_meas", "pressure", "pressure_cmd", "q_h"} <= set(ds.data_vars)
     assert ds["pressure"].dims == ("trial", "time", "muscle")
     assert float(ds["pressure"][0, 0, 0]) > 1.0  # valves start settled, not at 0
+
+
+# ---- outputs: complete or as they were ---------------------------------------------------------
+FAST = ["--preset", "robust", "--set", "simulation.iterations=2"]
+DIVERGES = ["--preset", "paper", "--set", "simulation.dt=1e-3", "--set", "simulation.stability_check='warn'"]
+
+
+def _tree(root):
+    """``{relative path: bytes}`` of every file under ``root``."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _error_lines(res):
+    return [line for line in res.output.splitlines() if line.strip()]
+
+
+def _good_run(out):
+    res = runner.invoke(app, ["simulate", *FAST, "--out", str(out), "-q"])
+    assert res.exit_code == 0, res.output
+    assert any(p.suffix == ".png" for p in out.iterdir())
+    return _tree(out)
+
+
+@pytest.mark.parametrize("command", [
+    ["simulate", *FAST, "--no-figures", "-q"],
+    ["compare", "--preset", "impedance", "--controllers", "pd", "--set", "simulation.iterations=2"],
+    ["ablation", "--iterations", "1"],
+])
+def test_a_non_empty_out_is_refused_before_any_work(tmp_path, command):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "precious.txt").write_text("mine")
+    res = runner.invoke(app, [*command, "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    lines = _error_lines(res)
+    assert len(lines) == 1 and lines[0].startswith("error: --out: ") and "--overwrite" in lines[0]
+    assert _tree(out) == {"precious.txt": b"mine"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]
+
+
+def test_overwrite_replaces_the_old_result_whole(tmp_path):
+    out = tmp_path / "run"
+    before = _good_run(out)
+    res = runner.invoke(app, ["simulate", *FAST, "--set", "noise.seed=3", "--no-figures", "-q", "--overwrite",
+                              "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "results.nc", "summary.json"]  # old figures gone
+    assert _tree(out)["summary.json"] != before["summary.json"]
+    assert json.loads((out / "summary.json").read_text())["config"]["noise"]["seed"] == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no temporary left
+
+
+def test_compare_overwrite_replaces_the_old_result_whole(tmp_path):
+    out = tmp_path / "cmp"
+    out.mkdir()
+    (out / "stale.png").write_bytes(b"old")
+    res = runner.invoke(app, ["compare", "--preset", "impedance", "--controllers", "pd", "--set",
+                              "simulation.iterations=2", "--overwrite", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in out.iterdir()) == ["compare.json", "compare.md", "compare.png"]
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_a_diverged_run_is_refused_over_a_good_result_and_replaces_it_whole_with_overwrite(tmp_path):
+    out = tmp_path / "run"
+    before = _good_run(out)
+    res = runner.invoke(app, ["simulate", *DIVERGES, "--no-figures", "-q", "--out", str(out)])
+    assert res.exit_code == 2 and "--overwrite" in res.output
+    assert _tree(out) == before
+    res = runner.invoke(app, ["simulate", *DIVERGES, "--no-figures", "-q", "--overwrite", "--out", str(out)])
+    assert res.exit_code == 3, res.output
+    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "results.nc", "summary.json"]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["diverged"] is True and s["preset"] == "paper"
+    assert open_results(out / "results.nc").attrs["diverged"] == 1
+
+
+@pytest.mark.parametrize("where", ["proc", "under_a_file"])
+def test_an_unusable_out_fails_at_once(tmp_path, where):
+    import time
+
+    (tmp_path / "f").write_text("f")
+    out = "/proc/rehab_ilc_out" if where == "proc" else str(tmp_path / "f" / "run")
+    t0 = time.perf_counter()
+    # a session of minutes, refused before its first trial
+    res = runner.invoke(app, ["simulate", "--preset", "paper", "--set", "simulation.iterations=5000", "--out", out])
+    elapsed = time.perf_counter() - t0
+    assert res.exit_code == 2, res.output
+    lines = _error_lines(res)
+    assert len(lines) == 1 and lines[0].startswith("error: --out: ") and out in lines[0]
+    assert elapsed < 1.0
+
+
+_KILL_MID_WRITE = """
+import sys, time
+from pathlib import Path
+
+import rehab_ilc.io.results as results
+
+marker = Path(sys.argv[1])
+
+
+def slow_netcdf(result, path):
+    # results.nc half written, then the process hangs in the middle of it until it is killed
+    with open(path, "wb") as f:
+        f.write(b"CDF\\x02 half a file")
+    marker.write_text(str(path))
+    time.sleep(120)
+
+
+results.write_netcdf = slow_netcdf
+from rehab_ilc.cli import app
+
+app(sys.argv[2:])
+"""
+
+
+def test_sigkill_while_writing_leaves_the_old_result_intact(tmp_path):
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    out = tmp_path / "run"
+    before = _good_run(out)
+    marker = tmp_path / "writing"
+    proc = subprocess.Popen([sys.executable, "-c", _KILL_MID_WRITE, str(marker), "simulate", *FAST,
+                             "--set", "noise.seed=3", "-q", "--overwrite", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not marker.is_file():
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "the writer never started"
+            time.sleep(0.05)
+        partial = Path(marker.read_text())
+        # the new summary.json is written by now, next to the half results.nc: both in the temporary
+        assert partial.parent != out and partial.parent.parent == tmp_path
+        assert (partial.parent / "summary.json").is_file()
+        proc.kill()  # SIGKILL: no cleanup runs
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+    assert _tree(out) == before
+    assert json.loads((out / "summary.json").read_text())["config"]["noise"]["seed"] != 3  # the old run's
+    assert open_results(out / "results.nc").sizes["k"] == 2
+
+
+# ---- bad input: one line naming the field, before any work --------------------------------------
+@pytest.mark.parametrize("args", [
+    ["--set", "simulation.dt=1e-9", "--set", "trajectory.duration=1e6"],
+    ["--preset", "robust", "--set", "simulation.max_memory=1000000"],
+])
+def test_a_session_beyond_the_memory_budget_is_refused_at_once(tmp_path, args):
+    import time
+
+    t0 = time.perf_counter()
+    res = runner.invoke(app, ["simulate", *args, "--out", str(tmp_path / "x"), "-q"])
+    assert res.exit_code == 2, res.output
+    lines = _error_lines(res)
+    assert len(lines) == 1 and lines[0].startswith("error: simulation.max_memory: "), lines
+    for what in ("estimate of", "budget", "simulation.dt", "trajectory.duration", "simulation.keep_trials"):
+        assert what in lines[0], what
+    assert time.perf_counter() - t0 < 5.0
+    assert not (tmp_path / "x").exists()
+
+
+def test_compare_checks_the_memory_budget_before_the_first_controller(tmp_path, monkeypatch):
+    import rehab_ilc.simulation.session as session
+
+    ran = []
+    monkeypatch.setattr(session, "simulate", lambda cfg, *a, **k: ran.append(cfg) or pytest.fail("ran"))
+    res = runner.invoke(app, ["compare", "--preset", "impedance", "--controllers", "pd,combined",
+                              "--set", "simulation.max_memory=1000", "--out", str(tmp_path / "x")])
+    assert res.exit_code == 2 and "error: simulation.max_memory: a session must fit in the memory budget" in res.output
+    assert not ran
+
+
+def test_a_non_utf8_config_is_one_line_naming_the_file(tmp_path):
+    f = tmp_path / "latin1.toml"
+    f.write_bytes('[controller]\nkind = "pd"  # réglage\n'.encode("latin-1"))
+    res = runner.invoke(app, ["simulate", str(f), "--out", str(tmp_path / "x")])
+    assert res.exit_code == 2
+    lines = _error_lines(res)
+    assert len(lines) == 1 and lines[0].startswith("error: CONFIG: ") and str(f) in lines[0] and "UTF-8" in lines[0]
+    assert not isinstance(res.exception, UnicodeDecodeError)
+
+
+def test_set_none_keeps_no_trial_and_unset_turns_a_feature_off(tmp_path):
+    out = tmp_path / "o"
+    res = runner.invoke(app, ["simulate", *FAST, "--set", "simulation.keep_trials=none",
+                              "--unset", "controller.q_filter_cutoff", "--no-figures", "-q", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    s = json.loads((out / "summary.json").read_text())
+    assert s["config"]["simulation"]["keep_trials"] == "none" and s["config"]["controller"]["q_filter_cutoff"] is None
+    assert open_results(out / "results.nc").sizes["trial"] == 0 and len(s["iterations"]) == 2
+
+
+def test_set_none_on_an_optional_number_says_to_unset_it(tmp_path):
+    res = runner.invoke(app, ["simulate", "--preset", "robust", "--set", "controller.q_filter_cutoff=none",
+                              "--out", str(tmp_path / "x")])
+    assert res.exit_code == 2
+    lines = _error_lines(res)
+    assert len(lines) == 1 and lines[0].startswith("error: controller.q_filter_cutoff: ")
+    assert "--unset controller.q_filter_cutoff" in lines[0]
+
+
+def test_compare_takes_unset(tmp_path):
+    out = tmp_path / "cmp"
+    res = runner.invoke(app, ["compare", "--preset", "robust", "--controllers", "ailc", "--set", "simulation.iterations=2",
+                              "--unset", "controller.q_filter_cutoff", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    rows = json.loads((out / "compare.json").read_text())
+    assert [r["controller"] for r in rows] == ["ailc"] and len(rows[0]["iterations"]) == 2
+
+
+@pytest.mark.parametrize("command", [["rig", "serve", "--duration", "1"], ["rig", "run", "--out", "unused"]])
+def test_rig_commands_take_unset(command):
+    res = runner.invoke(app, [*command, "--preset", "impedance", "--unset", "simulation.bogus"])
+    assert res.exit_code == 2
+    assert "--unset: must name a key of simulation" in res.output

@@ -208,7 +208,7 @@ def bench_start() -> dict:
         times = []
         for _ in range(3):  # cold, then warm twice (the median of the warm runs is reported)
             t0 = time.perf_counter()
-            subprocess.run(exe + ["--out", out], env=env, check=True, capture_output=True)
+            subprocess.run(exe + ["--out", out, "--overwrite"], env=env, check=True, capture_output=True)
             times.append(time.perf_counter() - t0)
     return {"cold_start_s": times[0], "warm_start_s": float(np.median(times[1:]))}
 

@@ -31,32 +31,43 @@ def _table(iterations, console):
     console.print(table)
 
 
+_UNSET_HELP = "Put one key back to its default (an optional feature: off): --unset controller.q_filter_cutoff"
+_OVERWRITE_HELP = "Replace a non-empty OUT whole, once the new result is complete."
+
+
 @app.command()
 def simulate(
     config: Optional[Path] = typer.Argument(None, help="TOML config; sections arm, trajectory, controller, simulation, noise, disturbance."),
     preset: Optional[str] = typer.Option(None, "--preset", "-p", help="Start from a preset: paper, robust."),
     set_: List[str] = typer.Option([], "--set", "-s", help="Override one key, value in TOML: --set arm.masses=[1.6,1.2]"),
-    out: Path = typer.Option(..., "--out", "-o", help="Output directory."),
+    unset: List[str] = typer.Option([], "--unset", help=_UNSET_HELP),
+    out: Path = typer.Option(..., "--out", "-o", help="Output directory: new or empty (or --overwrite)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=_OVERWRITE_HELP),
     figures: bool = typer.Option(True, "--figures/--no-figures", help="Write PNG figures."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No table, no progress."),
 ):
-    """Run a session of trials and write config.toml, results.nc, summary.json and figures to OUT."""
+    """Run a session of trials and write config.toml, results.nc, summary.json and figures to OUT.
+
+    OUT appears complete or not at all: everything is written into a temporary sibling and
+    renamed into place at the end (a diverged run too)."""
     from rich.console import Console
 
     from .io.config import ConfigError, load_config
+    from .io.outdir import OutputDirError, check_output_dir
     from .io.results import write_outputs
 
     console = Console(stderr=False)
     try:
-        cfg = load_config(config, preset, set_)
-    except ConfigError as err:
+        cfg = load_config(config, preset, set_, unset=unset)
+        check_output_dir(out, overwrite)
+    except (ConfigError, OutputDirError) as err:
         _fail(str(err))
     with warnings.catch_warnings(record=True) as warned:
         warnings.simplefilter("always", RuntimeWarning)
         result = _run_session(cfg, quiet, console)
     for w in warned:
         typer.secho(f"warning: {w.message}", fg=typer.colors.YELLOW, err=True)
-    write_outputs(result, out, figures=figures)
+    _write_atomically(out, overwrite, lambda tmp: write_outputs(result, tmp, figures=figures))
     if not quiet:
         _table(result.iterations, console)
     if result.diverged:
@@ -69,6 +80,20 @@ def simulate(
         raise typer.Exit(3)
     if not quiet:
         console.print(f"wrote {out}/config.toml, results.nc, summary.json" + (" and figures" if figures else ""))
+
+
+def _write_atomically(out: Path, overwrite: bool, write) -> None:
+    """``write(tmp)`` into a temporary sibling of OUT, renamed into place when complete
+    (:func:`rehab_ilc.io.outdir.atomic_output_dir`); a failure is one line naming --out."""
+    from .io.outdir import OutputDirError, atomic_output_dir
+
+    try:
+        with atomic_output_dir(out, overwrite) as tmp:
+            write(tmp)
+    except OutputDirError as err:
+        _fail(str(err))
+    except OSError as err:  # a full disk, a directory removed meanwhile: OUT is as it was
+        _fail(f"--out: could not write {out} ({err.strerror or err}); it was left as it was", 1)
 
 
 def _run_session(cfg, quiet, console):
@@ -99,14 +124,21 @@ def _run_session(cfg, quiet, console):
 
 @app.command()
 def ablation(
-    out: Path = typer.Option(..., "--out", "-o", help="Output directory."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output directory: new or empty (or --overwrite)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=_OVERWRITE_HELP),
     iterations: int = typer.Option(200, "--iterations", "-n", min=1, help="Trials per variant."),
 ):
     """Faithful eq. 5 vs each robust variant switched off in turn: ablation.json, .md and .png in OUT."""
     from rich.console import Console
 
+    from .io.config import ConfigError
+    from .io.outdir import OutputDirError, check_output_dir
     from .studies import ABLATION_VARIANTS, ablation as run_ablation, write_ablation
 
+    try:
+        check_output_dir(out, overwrite)
+    except OutputDirError as err:
+        _fail(str(err))
     console = Console()
     with console.status("running variants") as status:
         done = []
@@ -115,8 +147,11 @@ def ablation(
             done.append(label)
             status.update(f"{len(done)}/{len(ABLATION_VARIANTS)} variants done ({label})")
 
-        rows = run_ablation(iterations, progress)
-    write_ablation(rows, out)
+        try:
+            rows = run_ablation(iterations, progress)
+        except ConfigError as err:
+            _fail(str(err))
+    _write_atomically(out, overwrite, lambda tmp: write_ablation(rows, tmp))
     typer.echo((out / "ablation.md").read_text())
 
 
@@ -127,7 +162,9 @@ def compare(
     controllers: str = typer.Option("pd,pid_ilc,ailc,combined", "--controllers", "-c",
                                     help="Comma-separated controller kinds."),
     set_: List[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output directory."),
+    unset: List[str] = typer.Option([], "--unset", help=_UNSET_HELP),
+    out: Path = typer.Option(..., "--out", "-o", help="Output directory: new or empty (or --overwrite)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=_OVERWRITE_HELP),
 ):
     """The same scenario under several controllers: compare.json, compare.md and compare.png in OUT."""
     from rich.console import Console
@@ -135,21 +172,26 @@ def compare(
     from .control.laws import KIND_CODES
     from .control.stability import StabilityError
     from .io.config import ConfigError
+    from .io.outdir import OutputDirError, check_output_dir
     from .studies import compare as run_compare, write_compare
 
     kinds = [k.strip() for k in controllers.split(",") if k.strip()]
     unknown = [k for k in kinds if k not in KIND_CODES]
     if unknown or not kinds:
         _fail(f"--controllers: unknown {', '.join(unknown) or '(none given)'}; choose from {', '.join(KIND_CODES)}")
+    try:
+        check_output_dir(out, overwrite)
+    except OutputDirError as err:
+        _fail(str(err))
     console = Console()
     try:
         with console.status("running controllers") as status, warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            rows = run_compare(preset, kinds, config, set_, lambda k: status.update(f"{k} done"))
+            rows = run_compare(preset, kinds, config, set_, lambda k: status.update(f"{k} done"), unset=unset)
     except (ConfigError, StabilityError) as err:
         _fail(str(err))
     title = f"{preset or config}: " + " vs ".join(kinds)
-    write_compare(rows, out, title)
+    _write_atomically(out, overwrite, lambda tmp: write_compare(rows, tmp, title))
     typer.echo((out / "compare.md").read_text())
 
 
@@ -178,38 +220,52 @@ def list_presets():
         typer.echo(name)
 
 
-rig_app = typer.Typer(no_args_is_help=True, help="The real-time loop against a rig: serve, run, stop, reset, recover.")
+rig_app = typer.Typer(no_args_is_help=True, help="The real-time loop against a rig: serve, run, stop, reset, shutdown, recover.")
 app.add_typer(rig_app, name="rig")
 
 _RIG_URL = "udp://127.0.0.1:47800"
 
 
-def _rig_config(config, preset, set_):
+def _rig_config(config, preset, set_, unset=()):
     from .io.config import ConfigError, load_config
     from .realtime.loop import RealtimeError, check_realtime_config
 
     try:
-        cfg = load_config(config, preset, set_)
+        cfg = load_config(config, preset, set_, unset=list(unset))
         check_realtime_config(cfg)
     except (ConfigError, RealtimeError) as err:
         _fail(str(err))
     return cfg
 
 
+_KEY_HELP = ("The rig's key file (default: $REHAB_ILC_RIG_KEY_FILE, else the file `rig serve` created for the port "
+             "in the user's runtime directory).")
+
+
 @rig_app.command("serve")
 def rig_serve(
-    config: Optional[Path] = typer.Argument(None, help="TOML config of the plant (arm, patient, actuator, noise)."),
+    config: Optional[Path] = typer.Argument(None, help="TOML config of the plant (arm, patient, actuator, noise, rig limits)."),
     preset: Optional[str] = typer.Option(None, "--preset", "-p", help="Start from a preset."),
     set_: List[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
+    unset: List[str] = typer.Option([], "--unset", help=_UNSET_HELP),
     port: int = typer.Option(47800, "--port", help="UDP port on 127.0.0.1 (0: any free port, printed)."),
-    duration: Optional[float] = typer.Option(None, "--duration", help="Serve this many seconds, then exit."),
+    duration: Optional[float] = typer.Option(None, "--duration", help="Serve this many seconds (> 0, finite), then exit."),
+    key_file: Optional[Path] = typer.Option(None, "--key-file", help="Use this key file (created mode 0600 if missing) "
+                                            "instead of a new key in the runtime directory."),
 ):
-    """Run the simulated rig in real time on 127.0.0.1:PORT until Ctrl-C or a shutdown packet."""
+    """Run the simulated rig in real time on 127.0.0.1:PORT until Ctrl-C, SIGTERM or `rig shutdown`."""
+    from .realtime.link import KeyFileError
     from .realtime.rig import RigServer
 
-    cfg = _rig_config(config, preset, set_)
+    if duration is not None and not (math.isfinite(duration) and duration > 0):
+        _fail(f"--duration: a number of seconds > 0, got {duration}")
+    if not 0 <= port <= 65535:
+        _fail(f"--port: must be in 0..65535, got {port}")
+    cfg = _rig_config(config, preset, set_, unset)
     try:
-        rig = RigServer(cfg, port, log=lambda m: typer.echo(m, err=True))
+        rig = RigServer(cfg, port, log=lambda m: typer.echo(m, err=True), key_file=key_file)
+    except KeyFileError as err:
+        _fail(f"--key-file: {err}")
     except (OSError, ValueError) as err:
         _fail(f"--port: cannot serve on 127.0.0.1:{port}: {err}")
     rig.serve(duration)
@@ -221,27 +277,33 @@ def rig_run(
     config: Optional[Path] = typer.Argument(None, help="TOML config of the session."),
     preset: Optional[str] = typer.Option(None, "--preset", "-p", help="Start from a preset."),
     set_: List[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
+    unset: List[str] = typer.Option([], "--unset", help=_UNSET_HELP),
     rig: str = typer.Option(_RIG_URL, "--rig", help="Where the rig is: udp://127.0.0.1:PORT."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output directory (recorded as the session goes)."),
+    out: Path = typer.Option(..., "--out", "-o", help="New or empty output directory (recorded as the session goes)."),
+    key_file: Optional[Path] = typer.Option(None, "--key-file", help=_KEY_HELP),
     figures: bool = typer.Option(True, "--figures/--no-figures", help="Write PNG figures at the end."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress display."),
 ):
-    """A session of trials in real time against the rig: summary.json, results.nc, cycles.bin, events.jsonl in OUT."""
+    """A session of trials in real time against the rig: summary.json, results.nc, cycles.bin, events.jsonl in OUT.
+
+    Ctrl-C or SIGTERM: the supervisor vents the arm in the next cycle, the completed trials are
+    written (summary marked interrupted), and the command exits 128 + the signal's number."""
+    import shutil
     import signal
 
     from rich.console import Console
 
     from .io.results import config_toml, write_outputs
-    from .realtime.device import DeviceError, UdpDevice
+    from .realtime.device import DeviceError, UdpDevice, parse_rig_url
     from .realtime.loop import RealtimeSession
 
-    cfg = _rig_config(config, preset, set_)
     try:
-        device = UdpDevice(rig)
+        parse_rig_url(rig)
     except ValueError as err:
         _fail(str(err))
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.toml").write_text(config_toml(cfg))
+    cfg = _rig_config(config, preset, set_, unset)
+    created = _check_recording_dir(out)
+    device = UdpDevice(rig, cfg, key_file=key_file)
     console = Console(stderr=True)
 
     def progress(k, metrics):
@@ -265,7 +327,7 @@ def rig_run(
                         f"{cfg.safety.stale_cycles}, safety.max_skipped_samples = {cfg.safety.max_skipped_samples}, "
                         f"the rig's realtime.watchdog). To study the loop on such a machine, not to run a patient: "
                         f"'rig serve ... --set realtime.watchdog=0.2' and 'rig run ... --set safety.stale_cycles=200 "
-                        f"--set safety.max_skipped_samples=200' (README, The real-time loop)",
+                        f"--set safety.max_skipped_samples=200' (docs: the real-time loop)",
                         fg=typer.colors.YELLOW, err=True)
         elif not quiet:
             console.print(line)
@@ -274,12 +336,27 @@ def rig_run(
         session = RealtimeSession(cfg, device, out_dir=out, progress=progress, on_preflight=preflight)
     except ImportError as err:  # realtime.lsl without pylsl
         _fail(str(err))
-    # Ctrl-C is an e-stop: the supervisor vents in the next cycle, and everything is saved
-    signal.signal(signal.SIGINT, lambda *_: session.supervisor.request_estop("Ctrl-C"))
+    (out / "config.toml").write_text(config_toml(cfg))
+    # Ctrl-C and SIGTERM are an e-stop: the supervisor vents in the next cycle, and everything
+    # completed is saved before the command exits
+    caught: list[int] = []
+
+    def on_signal(signum, _frame):
+        caught.append(signum)
+        session.supervisor.request_estop(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
     try:
         result = session.run()
     except DeviceError as err:
+        if session.recorder is not None:
+            session.recorder.close()
+        if created:  # nothing was recorded: leave no empty directory behind
+            shutil.rmtree(out, ignore_errors=True)
         _fail(str(err))
+    if caught:
+        result.interrupted = f"{signal.Signals(caught[0]).name}: the arm was vented and the session ended"
     write_outputs(result, out, figures=figures and bool(result.trials))
     rt = result.realtime
     if "compute_us" in rt:
@@ -287,6 +364,10 @@ def rig_run(
         console.print(f"cycles {rt['cycles']}: compute p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us, max {c['max']:.1f} us; "
                       f"jitter p99 {j['p99']:.1f} us; missed deadlines {rt['missed_deadlines']} "
                       f"({100 * rt['missed_fraction']:.3f} %); trial samples skipped {rt['skipped_samples']}")
+    if caught:
+        typer.secho(f"interrupted ({signal.Signals(caught[0]).name}): the arm was vented; {len(result.iterations)} "
+                    f"completed trial(s) saved in {out}", fg=typer.colors.YELLOW, err=True)
+        raise typer.Exit(128 + caught[0])
     if rt["supervisor"] != "running":
         typer.secho(f"stopped: {rt['stop_reason']}; {len(result.iterations)} completed trial(s) saved in {out}",
                     fg=typer.colors.YELLOW, err=True)
@@ -294,48 +375,80 @@ def rig_run(
     console.print(f"wrote {out}/summary.json, results.nc, cycles.bin, events.jsonl, trials/")
 
 
-def _control(rig: str, *actions: str) -> None:
-    """Send the rig these control packets (packets.C_ESTOP, ...), or fail naming --rig."""
-    from .realtime import packets
-    from .realtime.device import send_control
+def _check_recording_dir(out: Path) -> bool:
+    """A recording goes into a new or empty directory (never appended to another) that this user
+    can write: checked, and created, before the session starts. Returns whether it is new."""
+    from .io.outdir import OutputDirError, check_output_dir
 
     try:
-        for action in actions:
-            send_control(rig, getattr(packets, action))
-    except ValueError as err:
-        _fail(str(err))
+        check_output_dir(out, can_overwrite=False)
+    except OutputDirError as err:
+        _fail(f"{err}: a recording is never appended to another")
+    created = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        _fail(f"--out: cannot create {out}: {err.strerror or err}")
+    return created
+
+
+def _device_call(fn, *args, **kw):
+    from .realtime.device import DeviceError
+
+    try:
+        return fn(*args, **kw)
+    except (ValueError, DeviceError) as err:
+        _fail(str(err), 1 if isinstance(err, DeviceError) else 2)
 
 
 @rig_app.command("stop")
-def rig_stop(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT")):
-    """Emergency stop: the rig vents every muscle now and stays latched until `rig reset`."""
-    _control(rig, "C_ESTOP")
-    typer.echo(f"e-stop sent to {rig}")
+def rig_stop(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT"),
+             timeout: float = typer.Option(1.0, "--timeout", min=0.05, max=60.0, help="Seconds to wait for the rig's confirmation.")):
+    """Emergency stop, from any local process (no key needed): the rig vents every muscle and stays
+    latched until `rig reset`. Exit 0 only once the rig confirmed it; 1 if no rig answered."""
+    from .realtime.device import estop
+
+    _device_call(estop, rig, timeout)
+    typer.echo(f"{rig}: e-stop confirmed: every muscle vented, latched until `rehab-ilc rig reset`")
 
 
 @rig_app.command("reset")
-def rig_reset(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT")):
-    """Stage 1 of a restart: clear the rig's latch (it stays vented until a session commands it)."""
-    _control(rig, "C_RESET")
-    typer.echo(f"reset sent to {rig}; the next `rehab-ilc rig run` homes the arm before its first trial")
+def rig_reset(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT"),
+              key_file: Optional[Path] = typer.Option(None, "--key-file", help=_KEY_HELP)):
+    """Stage 1 of a restart (needs the rig's key): clear the latch; the rig stays vented until a session commands it."""
+    from .realtime import packets as P
+    from .realtime.device import admin
+
+    flags = _device_call(admin, rig, P.C_RESET, key_file)
+    if flags & P.F_LATCHED:
+        _fail(f"{rig}: the rig acknowledged the reset but is still latched (flags {flags:#x})", 1)
+    typer.echo(f"{rig}: reset confirmed: latch cleared, vented; the next `rehab-ilc rig run` homes the arm before its first trial")
 
 
 @rig_app.command("shutdown")
-def rig_shutdown(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT")):
-    """Ask the rig server to vent and exit."""
-    _control(rig, "C_ESTOP", "C_SHUTDOWN")
+def rig_shutdown(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT"),
+                 key_file: Optional[Path] = typer.Option(None, "--key-file", help=_KEY_HELP)):
+    """Ask the rig server to vent and exit (needs the rig's key); exit 0 once it confirmed."""
+    from .realtime import packets as P
+    from .realtime.device import admin
+
+    _device_call(admin, rig, P.C_SHUTDOWN, key_file)
+    typer.echo(f"{rig}: shutdown confirmed: vented, the rig server stops")
 
 
 @rig_app.command("recover")
-def rig_recover(out: Path = typer.Argument(..., help="The --out directory of a run that was killed.")):
-    """Rebuild summary.json and results.nc from the trials and events saved as the run went."""
-    from .realtime.recording import recover
+def rig_recover(out: Path = typer.Argument(..., metavar="DIR", help="The --out directory of a run that was killed.")):
+    """Rebuild summary.json and results.nc from the trials and events saved as the run went.
+
+    Only adds: refuses a directory that is not a rig recording or whose config.toml does not
+    load (exit 2), and leaves a file that already holds as many trials as it was (exit 0)."""
+    from .realtime.recording import RecoveryError, recover
 
     try:
-        result = recover(out)
-    except FileNotFoundError as err:
+        recovery = recover(out)
+    except RecoveryError as err:
         _fail(str(err))
-    typer.echo(f"recovered {len(result.iterations)} trial(s) into {out}/summary.json and results.nc")
+    typer.echo(recovery.message)
 
 
 def main():  # entry point

@@ -14,17 +14,17 @@ from pathlib import Path
 
 import numpy as np
 
-# label -> (preset, --set overrides, what it shows)
+# label -> (preset, --set overrides, --unset keys, what it shows)
 ABLATION_VARIANTS = {
-    "robust (all variants)": ("robust", [], "sat + projection + forgetting + Q-filter"),
-    "robust, sgn instead of sat": ("robust", ["controller.switching=sign"], "faithful switching"),
-    "robust, no projection": ("robust", ["controller.projection=false"], "theta unbounded"),
-    "robust, no forgetting": ("robust", ["controller.forgetting=0.0"], "lambda = 0"),
-    "robust, no Q-filter": ("robust", ["controller.q_filter_cutoff=none"], "theta learned at every frequency"),
-    "faithful, 0.1 ms, no noise": ("paper", [], "the paper's setting, run past 5 trials"),
+    "robust (all variants)": ("robust", [], [], "sat + projection + forgetting + Q-filter"),
+    "robust, sgn instead of sat": ("robust", ["controller.switching=sign"], [], "faithful switching"),
+    "robust, no projection": ("robust", ["controller.projection=false"], [], "theta unbounded"),
+    "robust, no forgetting": ("robust", ["controller.forgetting=0.0"], [], "lambda = 0"),
+    "robust, no Q-filter": ("robust", [], ["controller.q_filter_cutoff"], "theta learned at every frequency"),
+    "faithful, 0.1 ms, no noise": ("paper", [], [], "the paper's setting, run past 5 trials"),
     "faithful, 1 ms, noise": ("robust", [
         "controller.switching=sign", "controller.projection=false", "controller.forgetting=0.0",
-        "controller.q_filter_cutoff=none", "controller.gamma=15.0", "simulation.stability_check=warn"],
+        "controller.gamma=15.0", "simulation.stability_check=warn"], ["controller.q_filter_cutoff"],
         "eq. 5 as printed, on a real valve loop"),
 }
 
@@ -50,14 +50,27 @@ def _row(label, what, result) -> dict:
     return row
 
 
-def ablation(iterations: int = 200, progress=None) -> list[dict]:
-    """Run every variant of :data:`ABLATION_VARIANTS` for ``iterations`` trials."""
+def ablation_configs(iterations: int = 200) -> dict:
+    """The validated config of every variant of :data:`ABLATION_VARIANTS`, by label."""
     from .io.config import load_config
+
+    return {label: load_config(preset=preset, overrides=[*overrides, f"simulation.iterations={iterations}"],
+                               unset=unset)
+            for label, (preset, overrides, unset, _what) in ABLATION_VARIANTS.items()}
+
+
+def ablation(iterations: int = 200, progress=None) -> list[dict]:
+    """Run every variant of :data:`ABLATION_VARIANTS` for ``iterations`` trials (each checked
+    against the memory budget before the first one runs)."""
+    from .simulation.memory import check_memory
     from .simulation.session import simulate
 
+    configs = ablation_configs(iterations)
+    for cfg in configs.values():
+        check_memory(cfg)
     rows = []
-    for label, (preset, overrides, what) in ABLATION_VARIANTS.items():
-        cfg = load_config(preset=preset, overrides=[*overrides, f"simulation.iterations={iterations}"])
+    for label, cfg in configs.items():
+        what = ABLATION_VARIANTS[label][3]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             result = simulate(cfg)
@@ -89,18 +102,23 @@ def write_ablation(rows: list[dict], out_dir) -> Path:
 
 
 def compare(preset: str | None, controllers: list[str], config_path=None, overrides: list[str] | None = None,
-            progress=None) -> list[dict]:
+            progress=None, unset: list[str] | None = None) -> list[dict]:
     """The same scenario under each controller kind: one row per controller.
 
     Each run is the resolved scenario with ``controller.kind`` replaced; everything else
-    (arm, patient, noise seed, gains, impedance target) stays the same.
+    (arm, patient, noise seed, gains, impedance target) stays the same. Every config is
+    resolved, and checked against the memory budget, before the first run.
     """
     from .io.config import load_config
+    from .simulation.memory import check_memory
     from .simulation.session import simulate
 
+    configs = [load_config(config_path, preset, [*(overrides or []), f"controller.kind={kind}"], unset=unset)
+               for kind in controllers]
+    for cfg in configs:
+        check_memory(cfg)
     rows = []
-    for kind in controllers:
-        cfg = load_config(config_path, preset, [*(overrides or []), f"controller.kind={kind}"])
+    for kind, cfg in zip(controllers, configs):
         result = simulate(cfg)
         it = result.iterations
         row = {"controller": kind, "trials_completed": len(it), "diverged_at": result.diverged_at,

@@ -25,15 +25,52 @@ def test_parse_set_takes_toml_values():
     assert parse_set("arm.masses=[1.6,1.2]") == {"arm": {"masses": [1.6, 1.2]}}
     assert parse_set("controller.kind=pd") == {"controller": {"kind": "pd"}}
     assert parse_set("controller.projection=true") == {"controller": {"projection": True}}
-    assert parse_set("controller.q_filter_cutoff=none") == {"controller": {"q_filter_cutoff": None}}
+    # none is a word like any other: TOML has no null
+    assert parse_set("controller.q_filter_cutoff=none") == {"controller": {"q_filter_cutoff": "none"}}
+    assert parse_set("simulation.keep_trials=None") == {"simulation": {"keep_trials": "None"}}
     with pytest.raises(ConfigError, match="--set"):
         parse_set("arm.masses")
 
 
-def test_set_none_turns_an_optional_feature_off_and_resets_others():
+def test_set_none_is_the_word_none():
+    assert load_config(preset="robust", overrides=["simulation.keep_trials=none"]).simulation.keep_trials == "none"
+    assert load_config(overrides=["patient.variation=none"]).patient.variation == "none"
+
+
+def test_set_none_on_an_optional_key_says_to_unset_it():
+    with pytest.raises(ConfigError) as info:
+        load_config(preset="robust", overrides=["controller.q_filter_cutoff=none"])
+    msg = str(info.value)
+    assert "\n" not in msg and msg.startswith("controller.q_filter_cutoff: ")
+    assert "got 'none'" in msg and "--unset controller.q_filter_cutoff" in msg
+
+
+def test_unset_turns_an_optional_feature_off_and_resets_others(tmp_path):
     assert load_config(preset="robust").controller.q_filter_cutoff == 15.0
-    assert load_config(preset="robust", overrides=["controller.q_filter_cutoff=none"]).controller.q_filter_cutoff is None
-    assert load_config(preset="robust", overrides=["simulation.dt=none"]).simulation.dt == 1e-4
+    assert load_config(preset="robust", unset=["controller.q_filter_cutoff"]).controller.q_filter_cutoff is None
+    assert load_config(preset="robust", unset=["simulation.dt"]).simulation.dt == 1e-4
+    # what a file sets too, and a whole section
+    f = tmp_path / "c.toml"
+    f.write_text("[simulation]\niterations = 7\nkeep_trials = 2\n")
+    cfg = load_config(f, "robust", unset=["simulation.iterations"])
+    assert cfg.simulation.iterations == 5 and cfg.simulation.keep_trials == 2
+    assert load_config(f, "robust", unset=["simulation"]).simulation == validate({}).simulation
+
+
+@pytest.mark.parametrize("key, shown", [
+    ("simulation.bogus", "must name a key of simulation (dt, "),
+    ("colour", "must name a key of the configuration (preset, arm, "),
+    ("arm.masses.0", "must name a key of arm.masses (no keys below it)"),
+])
+def test_unset_refuses_unknown_keys(key, shown):
+    with pytest.raises(ConfigError) as info:
+        load_config(unset=[key])
+    assert str(info.value).startswith(f"--unset: {shown}") and str(info.value).endswith(f"got {key!r}")
+
+
+def test_unset_and_set_of_one_key_are_refused():
+    with pytest.raises(ConfigError, match=r"--unset: must not name a key that --set also gives, got 'arm.masses'"):
+        load_config(overrides=["arm.masses=[1,1]"], unset=["arm.masses"])
 
 
 @pytest.mark.parametrize(

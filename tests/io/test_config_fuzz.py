@@ -19,10 +19,8 @@ from __future__ import annotations
 
 import math
 import re
-import traceback
 import types
 import typing
-from pathlib import Path
 
 import annotated_types as at
 import pytest

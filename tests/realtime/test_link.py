@@ -248,6 +248,12 @@ class HandRig:
         threading.Thread(target=self._serve, daemon=True).start()
 
     def _serve(self):
+        try:
+            self._handshake()
+        except OSError:  # the test closed the socket (a controller that refused this rig)
+            pass
+
+    def _handshake(self):
         self.sock.settimeout(5)
         data, addr = self.sock.recvfrom(2048)
         hello = P.decode(P.header(data)[0], data)[0]

@@ -98,7 +98,7 @@ def test_what_was_recorded_reopens_after_a_crash(tmp_path):
     (tmp_path / "config.toml").write_text(config_toml(cfg))
     result = run(cfg, out_dir=tmp_path)
     assert sorted(p.name for p in (tmp_path / "trials").iterdir()) == [f"trial_000{k}.npz" for k in (1, 2, 3)]
-    recovered = recover(tmp_path)
+    recovered = recover(tmp_path).result
     assert recovered.iterations == json.loads(json.dumps(result.iterations))
     ds = open_results(tmp_path / "results.nc")
     np.testing.assert_allclose(ds["rms_error"].values, [it["rms_error"] for it in result.iterations])
@@ -341,10 +341,10 @@ def test_samples_a_pause_disturbed_are_not_learned_from():
     keep the previous trial's theta (no Q-filter here, to see it sample for sample); the
     rest of the trial is learned from as usual."""
     cfg = load_config(preset="impedance", overrides=[
-        "simulation.iterations=2", "realtime.late_settle=0.1", "controller.q_filter_cutoff=None", "realtime.preflight=0",
+        "simulation.iterations=2", "realtime.late_settle=0.1", "realtime.preflight=0",
         "realtime.late_policy='skip'",
         "safety.max_contact_force=1000", "safety.max_velocity=100", "safety.stale_cycles=300",
-        "safety.max_skipped_samples=300"])
+        "safety.max_skipped_samples=300"], unset=["controller.q_filter_cutoff"])
     session = RealtimeSession(cfg, StallDevice(cfg, 2, 500, 0.15), home=False)
     seen = _spy_learning(session)
     result = session.run()

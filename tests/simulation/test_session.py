@@ -221,3 +221,13 @@ def test_an_unstable_config_warns_every_session_that_runs_it():
     for _ in range(2):
         with pytest.warns(RuntimeWarning, match="cannot carry"):
             simulate(cfg)
+
+
+def test_summary_says_whether_the_session_was_interrupted():
+    result = simulate(load_config(preset="robust", overrides=["simulation.iterations=1"]))
+    assert result.interrupted is None
+    s = result.summary()
+    assert s["interrupted"] is False and s["interrupted_reason"] is None
+    result.interrupted = "SIGTERM: the arm was vented and the session ended"
+    s = result.summary()
+    assert s["interrupted"] is True and s["interrupted_reason"] == "SIGTERM: the arm was vented and the session ended"

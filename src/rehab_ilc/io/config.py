@@ -1,8 +1,9 @@
 """Validated configuration: TOML in, frozen pydantic models out.
 
 Precedence (lowest first): field defaults (the paper's values) < preset < config file <
-``--set dotted.key=value`` overrides. Unknown keys are refused. Every error names the field
-(``controller.kp.0``) and the allowed range.
+``--set dotted.key=value`` overrides; ``--unset dotted.key`` puts a key back to its default.
+Unknown keys are refused. Every error is one line that names the field (``controller.kp.0``),
+the allowed range and the value given.
 """
 
 from __future__ import annotations
@@ -158,6 +159,9 @@ class SimulationConfig(_Section):
     # which trials keep their full time series: "all", "none", "ends" (first and last), or
     # every n-th (an integer, plus first and last); metrics are kept for every trial
     keep_trials: Union[Literal["all", "none", "ends"], Annotated[int, Field(ge=1)]] = "all"
+    # the memory a session's time series may take (bytes; rehab_ilc.simulation.memory): a
+    # session that would need more is refused before it allocates. None: half of the RAM
+    max_memory: Optional[Annotated[int, Field(ge=1)]] = None
 
 
 class NoiseConfig(_Section):
@@ -342,6 +346,34 @@ class RealtimeConfig(_Section):
         return self
 
 
+class RigConfig(_Section):
+    """``[rig]``: the limits the rig server enforces on its own side, whatever its controller
+    commands and independent of the controller's supervisor (defence in depth). SI units, bar.
+
+    Commands beyond ``max_torque`` (N m per joint) or ``max_pressure`` (bar; default
+    ``actuator.max_pressure``) are clamped to them (``on_excess = "clamp"``, counted) or vent
+    and latch the rig (``"vent"``). Measured angles outside ``[joint_min, joint_max]`` (rad),
+    velocities above ``max_velocity`` (rad/s) or a non-finite reading vent and latch it until a
+    reset. A session whose controller sent nothing valid for ``session_timeout`` s ends: the
+    rig is free for another controller (its watchdog vented long before)."""
+
+    max_torque: PosPair = [100.0, 100.0]
+    max_pressure: Optional[Pos] = None
+    on_excess: Literal["clamp", "vent"] = "clamp"
+    joint_min: Pair = [-3.0, -3.0]
+    joint_max: Pair = [3.0, 3.0]
+    max_velocity: Pos = 20.0
+    session_timeout: Annotated[float, Field(ge=0.05, le=60.0)] = 2.0
+
+    @model_validator(mode="after")
+    def _check_limits(self):
+        for j in range(2):
+            if not self.joint_min[j] < self.joint_max[j]:
+                raise ValueError(f"rig.joint_min.{j}: must be below rig.joint_max.{j} "
+                                 f"({self.joint_max[j]}), got {self.joint_min[j]}")
+        return self
+
+
 class Config(_Section):
     """A whole scenario."""
 
@@ -358,6 +390,7 @@ class Config(_Section):
     impedance: ImpedanceConfig = ImpedanceConfig()
     safety: SafetyConfig = SafetyConfig()
     realtime: RealtimeConfig = RealtimeConfig()
+    rig: RigConfig = RigConfig()
 
     @model_validator(mode="after")
     def _cross_checks(self):
@@ -376,7 +409,11 @@ class Config(_Section):
             )
         if self.controller.kind == "combined" and not self.patient.enabled:
             raise ValueError("controller.kind: \"combined\" acts on the contact force and needs patient.enabled = true")
-        if round(self.trajectory.duration / self.simulation.dt) < 2:
+        periods = self.trajectory.duration / self.simulation.dt
+        if not math.isfinite(periods):
+            raise ValueError(f"simulation.dt: must leave a finite number of control periods in trajectory.duration "
+                             f"= {self.trajectory.duration:g} s, got {self.simulation.dt:g} s")
+        if round(periods) < 2:
             raise ValueError("trajectory.duration: must span at least 2 control periods of simulation.dt")
         return self
 
@@ -420,9 +457,9 @@ def deep_merge(base: dict, over: dict) -> dict:
 def parse_set(item: str) -> dict:
     """``"arm.masses=[1.6,1.2]"`` -> ``{"arm": {"masses": [1.6, 1.2]}}``; the value is TOML.
 
-    A bare word is a string (``controller.kind=pd``); ``none`` stands for "no value" (TOML has
-    no null): the key goes back to its default, which for optional features such as
-    ``controller.q_filter_cutoff`` means off.
+    A bare word is a string (``controller.kind=pd``, ``simulation.keep_trials=none``). TOML
+    has no null: to put a key back to its default (for optional features such as
+    ``controller.q_filter_cutoff``, off) use ``--unset`` (:func:`load_config`'s ``unset``).
     """
     if "=" not in item:
         raise ConfigError(f"--set: expected dotted.key=value, got {item!r}")
@@ -430,16 +467,38 @@ def parse_set(item: str) -> dict:
     key = key.strip()
     if not key or any(not part for part in key.split(".")):
         raise ConfigError(f"--set: bad key in {item!r}")
-    if raw.strip().lower() == "none":
-        value = None
-    else:
+    try:
         value = _toml_value(raw)
+    except ValueError as err:  # TOML that tomllib reads but Python refuses: an integer past 4300 digits
+        raise ConfigError(f"--set: {key}: must be a value Python can hold, got {len(raw.strip())} characters "
+                          f"it refuses ({err})") from None
     out: dict = {}
     node = out
     parts = key.split(".")
     for part in parts[:-1]:
         node = node.setdefault(part, {})
     node[parts[-1]] = value
+    return out
+
+
+def _unset_key(data: dict, key: str) -> dict:
+    """``data`` without ``key`` (dotted), which must name a field of :class:`Config`."""
+    parts = key.strip().split(".")
+    model = Config
+    for i, part in enumerate(parts):
+        fields = model.model_fields if isinstance(model, type) and issubclass(model, BaseModel) else {}
+        if part not in fields:
+            where = ".".join(parts[:i]) or "the configuration"
+            allowed = ", ".join(fields) if fields else "no keys below it"
+            raise ConfigError(f"--unset: must name a key of {where} ({allowed}), got {key!r}")
+        model = fields[part].annotation
+    out = copy.deepcopy(data)
+    node = out
+    for part in parts[:-1]:
+        node = node.get(part)
+        if not isinstance(node, dict):
+            return out
+    node.pop(parts[-1], None)
     return out
 
 
@@ -451,17 +510,73 @@ def _toml_value(raw: str):
         return raw.strip()
 
 
+def _field_path(loc) -> str:
+    """The dotted field of a pydantic error location, walked along the models: a key of a
+    section (known or not) is kept as given; below a field, list indices are kept and the
+    union branch an error was tried as is dropped (``simulation.keep_trials.constrained-int``
+    -> ``simulation.keep_trials``)."""
+    parts, model = [], Config
+    for p in loc:
+        if model is not None:
+            parts.append(str(p))
+            fields = model.model_fields
+            model = fields[p].annotation if p in fields else None
+            if not (isinstance(model, type) and issubclass(model, BaseModel)):
+                model = None
+        elif isinstance(p, int):
+            parts.append(str(p))
+    return ".".join(parts)
+
+
+def _shown(value) -> str:
+    text = repr(value) if isinstance(value, str) else str(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 def _format_validation_error(err: ValidationError) -> str:
-    lines = []
+    """One line: ``field: what is allowed, got value`` for each bad field, joined by "; "."""
+    by_field: dict[str, dict] = {}
     for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"])
+        path = _field_path(e["loc"])
         msg = e["msg"]
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key"
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
-        lines.append(f"{loc}: {msg}" if loc and not msg.startswith(loc) else msg)
-    return "invalid configuration:\n  " + "\n  ".join(lines)
+        entry = by_field.setdefault(path, {"msgs": [], "input": e.get("input"), "types": set()})
+        entry["types"].add(e["type"])
+        if e["type"] == "extra_forbidden":
+            section = _section_model(path.rsplit(".", 1)[0]) if "." in path else Config
+            keys = ", ".join(section.model_fields) if section is not None else ""
+            msg = "unknown key" + (f" (allowed: {keys})" if keys else "")
+        if msg not in entry["msgs"]:
+            entry["msgs"].append(msg)
+    lines = []
+    for path, entry in by_field.items():
+        msg = " or ".join(entry["msgs"])
+        value = entry["input"]
+        line = msg if not path or msg.startswith(path) else f"{path}: {msg}"
+        if "extra_forbidden" not in entry["types"] and "got" not in msg and not isinstance(value, dict):
+            line += f", got {_shown(value)}"
+        if isinstance(value, str) and value.strip().lower() == "none" and "extra_forbidden" not in entry["types"]:
+            # --set key=none is the string "none": TOML has no null
+            section, _, key = path.rpartition(".")
+            model = _section_model(section) if section else Config
+            field = model.model_fields.get(key) if model is not None else None
+            if field is not None and field.default is None:
+                line += f" (TOML has no null: to turn {path} off, its default, use --unset {path})"
+            else:
+                line += f" (to put {path} back to its default, use --unset {path})"
+        lines.append(line)
+    return "; ".join(lines)
+
+
+def _section_model(path: str):
+    model = Config
+    for part in path.split("."):
+        fields = model.model_fields if isinstance(model, type) and issubclass(model, BaseModel) else {}
+        if part not in fields:
+            return None
+        model = fields[part].annotation
+    return model if isinstance(model, type) and issubclass(model, BaseModel) else None
 
 
 def validate(data: dict) -> Config:
@@ -471,11 +586,17 @@ def validate(data: dict) -> Config:
     except ValidationError as err:
         raise ConfigError(_format_validation_error(err)) from None
     except ValueError as err:  # raised by model constructors inside validators
-        raise ConfigError(f"invalid configuration:\n  {err}") from None
+        raise ConfigError(" ".join(str(err).split())) from None
 
 
-def load_config(path: str | Path | None = None, preset: str | None = None, overrides: list[str] | None = None) -> Config:
-    """Resolve defaults < preset < file < overrides into a validated :class:`Config`."""
+def load_config(path: str | Path | None = None, preset: str | None = None, overrides: list[str] | None = None,
+                unset: list[str] | None = None) -> Config:
+    """Resolve defaults < preset < file < overrides into a validated :class:`Config`.
+
+    ``overrides``: ``dotted.key=value`` items (:func:`parse_set`); ``unset``: dotted keys put
+    back to their defaults (whatever the preset or the file set), which must not also be
+    overridden.
+    """
     data: dict = {}
     if preset:
         data = preset_dict(preset)
@@ -487,7 +608,20 @@ def load_config(path: str | Path | None = None, preset: str | None = None, overr
             with path.open("rb") as f:
                 data = deep_merge(data, tomllib.load(f))
         except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"CONFIG: {path} is not valid TOML: {err}") from None
+            raise ConfigError(f"CONFIG: must be a TOML file, got {path}, which is not valid TOML: "
+                              f"{' '.join(str(err).split())}") from None
+        except UnicodeDecodeError as err:
+            raise ConfigError(f"CONFIG: must be UTF-8 text (TOML), got {path}, which is not: byte "
+                              f"0x{err.object[err.start]:02x} at offset {err.start}") from None
+        except ValueError as err:  # TOML that Python refuses: an integer past 4300 digits
+            raise ConfigError(f"CONFIG: must be a TOML file Python can read, got {path}, which it refuses: {err}") from None
+        except OSError as err:
+            raise ConfigError(f"CONFIG: must be a readable file, got {path} ({err.strerror or err})") from None
+    set_keys = [item.split("=", 1)[0].strip() for item in overrides or []]
+    for key in unset or []:
+        if key.strip() in set_keys:
+            raise ConfigError(f"--unset: must not name a key that --set also gives, got {key.strip()!r}")
+        data = _unset_key(data, key)
     for item in overrides or []:
         data = deep_merge(data, parse_set(item))
     return validate(data)

@@ -159,14 +159,42 @@ def write_netcdf(result, path) -> None:
         nc.setncatts(attrs)
 
 
+def write_summary(result, out_dir) -> Path:
+    """``summary.json`` of ``result`` in ``out_dir``, replaced in one step (the old file or the
+    whole new one, never a part)."""
+    from .outdir import write_text_atomic
+
+    path = Path(out_dir) / "summary.json"
+    write_text_atomic(path, json.dumps(result.summary(), indent=2))
+    return path
+
+
+def write_results(result, out_dir) -> Path:
+    """``results.nc`` of ``result`` in ``out_dir``, replaced in one step like :func:`write_summary`."""
+    from .outdir import atomic_file
+
+    path = Path(out_dir) / "results.nc"
+    with atomic_file(path) as tmp:
+        write_netcdf(result, tmp)
+    return path
+
+
 def write_outputs(result, out_dir, figures: bool = True) -> Path:
-    """Write config.toml, results.nc, summary.json and the figures into ``out_dir``."""
+    """Write config.toml, results.nc, summary.json and the figures into ``out_dir``.
+
+    Each of the first three replaces its file in one step, so a directory that is written
+    into in place (a real-time recording) never holds part of one. A command that writes a
+    fresh result writes it into :func:`rehab_ilc.io.outdir.atomic_output_dir`'s temporary
+    directory instead, so that the whole directory is one run's.
+    """
+    from .outdir import write_text_atomic
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.toml").write_text(config_toml(result.config))
+    write_text_atomic(out / "config.toml", config_toml(result.config))
     # summary first: it is small and must survive a failure further on
-    (out / "summary.json").write_text(json.dumps(result.summary(), indent=2))
-    write_netcdf(result, out / "results.nc")
+    write_summary(result, out)
+    write_results(result, out)
     if figures:
         from ..analysis.figures import interaction_figures, session_figures
 

@@ -11,13 +11,16 @@ the trial in progress:
   file and renamed (atomic), fsynced during the rest that follows it.
 * at the end (or after a stop): ``config.toml``, ``summary.json``, ``results.nc`` as
   ``rehab-ilc simulate`` writes them. If the controller was killed before, :func:`recover`
-  rebuilds those from ``trials/`` and ``events.jsonl`` (``rehab-ilc rig recover DIR``).
+  rebuilds those from ``trials/`` and ``events.jsonl`` (``rehab-ilc rig recover DIR``), adding
+  what is missing and never replacing a file that holds as many trials.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import zipfile
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,8 +38,12 @@ class Recorder:
     def __init__(self, out_dir):
         self.out = Path(out_dir)
         (self.out / "trials").mkdir(parents=True, exist_ok=True)
-        self.cycles = open(self.out / "cycles.bin", "ab", buffering=0)
-        self.events = open(self.out / "events.jsonl", "a", buffering=1)
+        # created, never appended to: a recording is never mixed with another run's
+        try:
+            self.cycles = open(self.out / "cycles.bin", "xb", buffering=0)
+            self.events = open(self.out / "events.jsonl", "x", buffering=1)
+        except FileExistsError:
+            raise FileExistsError(f"{self.out}: holds a recording already; record into a new directory") from None
         self.block = np.zeros((FLUSH_CYCLES, N_FIELDS))
         self.used = 0
         self.pending_sync: list[Path] = []
@@ -107,21 +114,100 @@ def load_trials(out_dir):
     return logs, metrics
 
 
-def recover(out_dir, cfg=None):
-    """Rebuild ``summary.json`` and ``results.nc`` of a run from what was saved as it went
-    (after a crash of the controller): the finished trials and the events. Returns the
-    :class:`~rehab_ilc.simulation.session.SessionResult`."""
-    from ..io.config import load_config
-    from ..io.results import write_outputs
-    from ..simulation.session import SessionResult
+class RecoveryError(ValueError):
+    """A directory cannot be recovered; the message names it and why."""
+
+
+# why a summary rebuilt by recover() is marked interrupted
+RECOVERED_REASON = ("the controller ended without writing its summary; rebuilt from trials/ and events.jsonl "
+                    "by rig recover")
+
+
+@dataclass
+class Recovery:
+    """What :func:`recover` did: the session rebuilt from the recording, the files it wrote
+    (none: the directory already held as much), and a one-line account of it."""
+
+    result: object  # SessionResult
+    written: list = field(default_factory=list)
+    message: str = ""
+
+
+def _read_summary(path: Path):
+    """``summary.json`` as a dict, None if absent, ``False`` if it cannot be read as one."""
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return data if isinstance(data, dict) and isinstance(data.get("iterations"), list) else False
+
+
+def _results_trials(path: Path):
+    """How many trials (dimension ``k``) ``results.nc`` holds; None if absent, ``False`` if it
+    cannot be read."""
+    if not path.is_file():
+        return None
+    import netCDF4
+
+    try:
+        with netCDF4.Dataset(path, "r") as nc:
+            return len(nc.dimensions["k"])
+    except (OSError, KeyError, RuntimeError):
+        return False
+
+
+def _set_aside(path: Path) -> None:
+    """Keep an unreadable file under another name instead of writing over it."""
+    aside = path.with_name(path.name + ".unreadable")
+    n = 1
+    while aside.exists():
+        n += 1
+        aside = path.with_name(f"{path.name}.unreadable-{n}")
+    os.replace(path, aside)
+
+
+def recover(out_dir, cfg=None) -> Recovery:
+    """Rebuild ``summary.json`` and ``results.nc`` of an interrupted ``rehab-ilc rig run``
+    (a crash or a kill of the controller) from what it saved as it went: the finished trials
+    and the events. Returns a :class:`Recovery`.
+
+    Only adds: ``out_dir`` must be a recording (``cycles.bin``, ``events.jsonl``, ``trials/``)
+    whose ``config.toml`` loads, else :class:`RecoveryError`, nothing touched. A file that
+    already holds at least as many completed trials as ``trials/`` is left as it is (both:
+    nothing to recover); a rebuilt summary keeps the existing one's ``realtime`` block and is
+    marked ``interrupted`` (:data:`RECOVERED_REASON`); an unreadable file is renamed
+    ``*.unreadable``, not written over. Each file is replaced in one step.
+    """
+    from ..io.config import ConfigError, load_config
+    from ..io.results import write_results, write_summary
+    from ..simulation.session import SessionResult, desired_force
     from ..trajectories import build_trajectory
 
     out = Path(out_dir)
+    what = "must be the --out directory of an interrupted `rehab-ilc rig run` (cycles.bin, events.jsonl, trials/)"
+    if not out.is_dir():
+        raise RecoveryError(f"DIR: {what}, got {out}, which is not a directory")
+    missing = [name for name, present in (("cycles.bin", (out / "cycles.bin").is_file()),
+                                          ("events.jsonl", (out / "events.jsonl").is_file()),
+                                          ("trials/", (out / "trials").is_dir())) if not present]
+    if missing:
+        kind = " (a `rehab-ilc simulate` or other finished result?)" if (out / "summary.json").is_file() else ""
+        raise RecoveryError(f"DIR: {what}, got {out}, which has no {', '.join(missing)}{kind}")
     if cfg is None:
         if not (out / "config.toml").is_file():
-            raise FileNotFoundError(f"{out}/config.toml: not found; is {out} a `rehab-ilc rig run` output?")
-        cfg = load_config(out / "config.toml")
-    logs, metrics = load_trials(out)
+            raise RecoveryError(f"DIR: {what} with its config.toml, got {out}, which has none; "
+                                f"the trials cannot be rebuilt without the configuration they ran")
+        try:
+            cfg = load_config(out / "config.toml")
+        except ConfigError as err:
+            detail = str(err).removeprefix("CONFIG: ")
+            raise RecoveryError(f"DIR: {what} with a config.toml that loads, got {out}/config.toml: {detail}") from None
+    try:
+        logs, metrics = load_trials(out)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+        raise RecoveryError(f"DIR: {what} with readable trials/, got {out}/trials: {err}") from None
     events = []
     if (out / "events.jsonl").is_file():
         for line in (out / "events.jsonl").read_text().splitlines():
@@ -129,11 +215,41 @@ def recover(out_dir, cfg=None):
                 events.append(json.loads(line))
             except json.JSONDecodeError:  # a line cut by the crash
                 break
-    from ..simulation.session import desired_force
-
     traj = build_trajectory(cfg.trajectory, cfg.simulation.dt)
     result = SessionResult(config=cfg, trajectory=traj, trials=logs, desired_force=desired_force(cfg, traj.t))
     result.iterations = [m for m in metrics if m is not None]
     result.events = events
-    write_outputs(result, out, figures=False)
-    return result
+    n = len(result.iterations)
+
+    old = _read_summary(out / "summary.json")
+    old_n = len(old["iterations"]) if old else None
+    held = _results_trials(out / "results.nc")
+    written, kept = [], []
+    if old_n is not None and old_n >= n:
+        kept.append(f"summary.json holds {old_n} completed trial(s)")
+    else:
+        if old is False:
+            _set_aside(out / "summary.json")
+        if old:  # fewer trials than were saved: rebuilt, with what the old one knew of the link
+            result.realtime = old.get("realtime")
+            before = old.get("interrupted_reason")
+            result.interrupted = (f"summary.json held {old_n} of the {n} completed trials; rebuilt from trials/ and "
+                                  f"events.jsonl by rig recover" + (f" (it said: {before})" if before else ""))
+        else:
+            result.interrupted = RECOVERED_REASON
+        write_summary(result, out)
+        written.append("summary.json")
+    if held is not None and held is not False and held >= n:
+        kept.append(f"results.nc holds {held}")
+    else:
+        if held is False:
+            _set_aside(out / "results.nc")
+        write_results(result, out)
+        written.append("results.nc")
+    if not written:
+        message = (f"nothing to recover: {' and '.join(kept)}, as many as trials/ has ({n}); {out} left as it was")
+    else:
+        message = f"recovered {n} trial(s) into {out}/{' and '.join(written)}"
+        if kept:
+            message += f" ({'; '.join(kept)}, as many as trials/: left as it was)"
+    return Recovery(result, written, message)

@@ -76,6 +76,7 @@ def simulate_batch(configs, keep=None, chunk: int = 256,
     keep = "none" if keep is None else keep
     configs = [c.model_copy(update={"simulation": c.simulation.model_copy(update={"keep_trials": keep})})
                for c in configs]
+    _check_chunk_memory(configs, chunk)
     # the collector off while the batch runs: the members' metrics are thousands of small
     # dicts and lists, whose allocations would trigger full collections over everything the
     # batch holds (measured: 0.08 s of 0.9 s for 1000 robust members x 5 trials); what they
@@ -89,6 +90,19 @@ def simulate_batch(configs, keep=None, chunk: int = 256,
     finally:
         if was_enabled:
             gc.enable()
+
+
+def _check_chunk_memory(configs, chunk: int) -> None:
+    """Refuse (:class:`~rehab_ilc.io.config.ConfigError`) a batch whose chunk of members,
+    held at once, would need more than the memory budget; checked on the member that needs
+    the most (they share the time grid and the number of trials, not patient or muscles)."""
+    from .memory import check_memory, session_memory
+
+    largest = {}
+    for c in configs:  # one estimate per kind of member: what sets the columns besides the grid
+        largest.setdefault((c.patient.enabled, c.actuator.kind), c)
+    worst = max(largest.values(), key=session_memory)
+    check_memory(worst, sessions=min(chunk, len(configs)))
 
 
 def _simulate_batch(configs, chunk, progress) -> BatchResult:

@@ -230,12 +230,17 @@ class SessionResult:
     stability: object = None
     desired_force: np.ndarray | None = None
     realtime: dict | None = None  # timing, supervisor and link of a real-time run (rehab_ilc.realtime)
+    # why the session ended before it could finish on its own terms (a signal, a crash the
+    # result was rebuilt after); None: it ran to its end (or its divergence)
+    interrupted: str | None = None
 
     @property
     def energy_non_increasing(self) -> bool:
         return non_increasing([it["energy"] for it in self.iterations])
 
     def summary(self) -> dict:
+        """What ``summary.json`` holds; ``interrupted`` is True (and ``interrupted_reason`` says
+        why) when the session did not end on its own terms."""
         return {
             "preset": self.config.preset,
             "config": self.config.to_dict(),
@@ -244,6 +249,8 @@ class SessionResult:
             "energy_non_increasing": self.energy_non_increasing,
             "events": self.events,
             "iterations": self.iterations,
+            "interrupted": self.interrupted is not None,
+            "interrupted_reason": self.interrupted,
             **({"realtime": self.realtime} if self.realtime is not None else {}),
         }
 
@@ -315,6 +322,9 @@ class Member:
     The arrays shared through the setup cache are never written."""
 
     def __init__(self, cfg):
+        from .memory import check_memory
+
+        check_memory(cfg)  # before any array of the session is allocated
         self.cfg = cfg
         sim = cfg.simulation
         self.dt = dt = sim.dt

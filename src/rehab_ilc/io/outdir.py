@@ -1,0 +1,231 @@
+"""Output directories that hold one complete result or nothing new: never files of two runs.
+
+:func:`atomic_output_dir` gives a command a temporary sibling of its ``--out`` directory
+(``.<name>.tmp-<random>``, in the same parent and so on the same file system) to write its
+whole result into. When the command is done, every file in it is fsynced and the directory
+is renamed into place, so ``--out`` appears complete or not at all. An ``--out`` that exists
+and holds anything is refused unless ``overwrite`` is given; then the old directory is
+replaced whole, and only after the new one is complete: on Linux both are swapped in one
+step (``renameat2`` with ``RENAME_EXCHANGE``), elsewhere the old one is first renamed aside
+(``.<name>.old-<random>``), the new one renamed in, and the old one removed. A process killed
+at any point leaves ``--out`` as it was or with the whole new result (on the fallback, also
+possibly absent for a moment, its old contents then complete in ``.<name>.old-*``), plus
+possibly a leftover hidden sibling, which is not a result.
+
+:func:`check_output_dir` is the same refusal and a probe that the location can be written,
+for a command to call before it starts any work; :func:`atomic_file` and
+:func:`write_text_atomic` replace one file in place the same way (temporary file in the same
+directory, fsync, :func:`os.replace`).
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import secrets
+import shutil
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+
+class OutputDirError(ValueError):
+    """An output location cannot be used; the message names ``--out``."""
+
+
+def _absolute(out) -> Path:
+    """``out`` as an absolute path with symlinks resolved: the renames act on the real
+    directory, not on a link to it."""
+    return Path(os.path.realpath(os.path.abspath(out)))
+
+
+def _probe(directory: Path, out) -> None:
+    """Create and remove a directory in ``directory``: permissions alone do not tell (a
+    read-only mount, ``/proc``, a process with privileges that the file system refuses)."""
+    try:
+        probe = directory / f".rehab_ilc-probe-{secrets.token_hex(4)}"
+        os.mkdir(probe)
+        os.rmdir(probe)
+    except OSError as err:
+        raise OutputDirError(f"--out: must be in a directory this process can write to, got {out} "
+                             f"(cannot create a directory in {directory}: {err.strerror or err})") from None
+
+
+def _nearest_existing(path: Path) -> Path:
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
+def check_output_dir(out, overwrite: bool = False, can_overwrite: bool = True) -> Path:
+    """Refuse an output location before any work starts; return it as a :class:`Path`.
+
+    ``out`` may be absent (it and its missing parents are created when the result is
+    written) or an empty directory; a non-empty one only with ``overwrite`` (and
+    ``can_overwrite``: False for a command that offers no ``--overwrite``, whose message then
+    does not suggest it). Its parent, or the nearest existing ancestor, and ``out`` itself if
+    it exists, must accept a new directory: that is tried, not guessed from permissions.
+    Raises :class:`OutputDirError`, one line naming ``--out``.
+    """
+    shown = out
+    out = Path(out)
+    real = _absolute(out)
+    if real.exists():
+        if not real.is_dir():
+            raise OutputDirError(f"--out: must be a directory, got {shown}, which is a file")
+        try:
+            with os.scandir(real) as it:
+                empty = next(it, None) is None
+        except OSError as err:
+            raise OutputDirError(f"--out: must be a directory this process can read, got {shown} "
+                                 f"({err.strerror or err})") from None
+        if not empty and not (overwrite and can_overwrite):
+            hint = "; pass --overwrite to replace it whole" if can_overwrite else ""
+            raise OutputDirError(f"--out: must be a new or empty directory{hint}, got {shown}, which is not empty")
+        if not empty:
+            # replacing whole removes everything in it: never the directory one works in (or
+            # one that holds it), the home directory or the root, a slip of `--out .`
+            cwd, home = _absolute(os.getcwd()), _absolute(os.path.expanduser("~"))
+            if real == cwd or real in cwd.parents or real == home or real == real.parent:
+                raise OutputDirError(f"--out: --overwrite replaces a result directory whole, so it must not be the "
+                                     f"current, home or root directory or one holding the current one, got {shown}")
+        _probe(real, shown)  # written into (a recording), or emptied when it is replaced
+    parent = _nearest_existing(real.parent)
+    if not parent.is_dir():
+        raise OutputDirError(f"--out: must be inside a directory, got {shown} ({parent} is a file)")
+    _probe(parent, shown)
+    return out
+
+
+def _fsync_path(path: Path, directory: bool = False) -> None:
+    flags = os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if directory else 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError:
+        if directory:  # directories cannot be opened on some systems (Windows): nothing to sync there
+            return
+        raise
+    try:
+        os.fsync(fd)
+    except OSError:
+        if not directory:
+            raise
+    finally:
+        os.close(fd)
+
+
+def fsync_tree(root) -> None:
+    """fsync every file and directory under ``root`` (and ``root``): on disk, not only in the
+    page cache, before a rename makes them the result."""
+    root = Path(root)
+    for dirpath, _dirnames, filenames in os.walk(root):
+        for name in filenames:
+            p = Path(dirpath) / name
+            if not p.is_symlink():
+                _fsync_path(p)
+        _fsync_path(Path(dirpath), directory=True)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap ``a`` and ``b`` in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False where
+    the system or the file system cannot, so that the caller falls back to two renames."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = (ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint)
+    renameat2.restype = ctypes.c_int
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP, getattr(errno, "ENOTSUP", errno.EOPNOTSUPP)):
+        return False
+    raise OSError(code, os.strerror(code), str(b))
+
+
+def _sibling(real: Path, kind: str) -> Path:
+    return real.parent / f".{real.name}.{kind}-{secrets.token_hex(4)}"
+
+
+def _commit(tmp: Path, real: Path, shown, overwrite: bool) -> None:
+    """Put the complete ``tmp`` where ``real`` is: renamed over an absent or empty directory,
+    or, with ``overwrite``, swapped with the old one, which is removed afterwards."""
+    parent = real.parent
+    try:
+        os.rename(tmp, real)  # atomic onto an absent path or an empty directory
+    except OSError as err:
+        if err.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+            raise
+        if not overwrite:  # filled by someone else meanwhile: keep the new result where it is
+            raise OutputDirError(f"--out: must be a new or empty directory; pass --overwrite to replace it whole, got "
+                                 f"{shown}, which was filled while this ran (the new result is in {tmp})") from None
+        if _exchange(tmp, real):
+            old = tmp
+        else:
+            old = _sibling(real, "old")
+            os.rename(real, old)
+            os.rename(tmp, real)
+        _fsync_path(parent, directory=True)
+        shutil.rmtree(old, ignore_errors=True)
+    _fsync_path(parent, directory=True)
+
+
+@contextmanager
+def atomic_output_dir(out, overwrite: bool = False) -> Iterator[Path]:
+    """``with atomic_output_dir(out, overwrite) as tmp: write everything into tmp``.
+
+    On a normal exit the files in ``tmp`` are fsynced and ``tmp`` becomes ``out`` (see the
+    module docstring for how an existing ``out`` is replaced); on an exception ``tmp`` is
+    removed and ``out`` is left as it was. Refuses as :func:`check_output_dir` does, raising
+    :class:`OutputDirError` before yielding.
+    """
+    check_output_dir(out, overwrite)
+    real = _absolute(out)
+    real.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        tmp = _sibling(real, "tmp")
+        try:
+            os.mkdir(tmp)  # not tempfile.mkdtemp: the result gets the usual mode (umask), not 0700
+            break
+        except FileExistsError:
+            continue
+    try:
+        yield tmp
+        fsync_tree(tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _commit(tmp, real, out, overwrite)
+
+
+@contextmanager
+def atomic_file(path) -> Iterator[Path]:
+    """``with atomic_file(path) as tmp: write tmp``: on a normal exit ``tmp`` is fsynced and
+    replaces ``path`` in one step (:func:`os.replace`), so ``path`` is the old file or the
+    whole new one, never a part; on an exception ``tmp`` is removed."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{secrets.token_hex(4)}")
+    try:
+        yield tmp
+        _fsync_path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            tmp.unlink()
+        except FileNotFoundError:
+            pass
+        raise
+    _fsync_path(path.parent, directory=True)
+
+
+def write_text_atomic(path, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` through :func:`atomic_file`."""
+    with atomic_file(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
