@@ -294,7 +294,9 @@ def rig_run(
     from rich.console import Console
 
     from .io.results import config_toml, write_outputs
+    from .io.config import ConfigError
     from .realtime.device import DeviceError, UdpDevice, parse_rig_url
+    from .realtime.link import KeyFileError
     from .realtime.loop import RealtimeSession
 
     try:
@@ -302,8 +304,11 @@ def rig_run(
     except ValueError as err:
         _fail(str(err))
     cfg = _rig_config(config, preset, set_, unset)
+    try:
+        device = UdpDevice(rig, cfg, key_file=key_file)
+    except KeyFileError as err:
+        _fail(f"--key-file: {err}")
     created = _check_recording_dir(out)
-    device = UdpDevice(rig, cfg, key_file=key_file)
     console = Console(stderr=True)
 
     def progress(k, metrics):
@@ -334,7 +339,9 @@ def rig_run(
 
     try:
         session = RealtimeSession(cfg, device, out_dir=out, progress=progress, on_preflight=preflight)
-    except ImportError as err:  # realtime.lsl without pylsl
+    except (ImportError, ConfigError) as err:  # realtime.lsl without pylsl; a session beyond the memory budget
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
         _fail(str(err))
     (out / "config.toml").write_text(config_toml(cfg))
     # Ctrl-C and SIGTERM are an e-stop: the supervisor vents in the next cycle, and everything

@@ -8,11 +8,6 @@ as it exists); the values either respect the field's declared type and bounds (s
 cross-field checks are reached) or are garbage: NaN, infinities, huge and subnormal numbers,
 negative values, strings, lists of the wrong length, nested tables. Runs are derandomised (the
 same examples every run, on CI as here) and sized to keep the file to a few seconds.
-
-What the fuzzing found and is not fixed yet is tolerated by the properties in one narrow
-place each (``known_defect``, and the two marked in ``assert_names_the_field`` and the
-round-trip test) and pinned by a strict xfail example at the end, which fails once the
-defect is fixed: then drop the example's mark and its tolerance.
 """
 
 from __future__ import annotations
@@ -169,12 +164,6 @@ def override(draw) -> str:
 
 
 # ---- the contract ------------------------------------------------------------------------------
-def known_defect(err: BaseException) -> str | None:
-    """An exception that still escapes instead of a ConfigError, pinned by a strict xfail
-    example below: drop its case here when that example passes."""
-    return None
-
-
 def assert_names_the_field(err: ConfigError, roots, path=None) -> None:
     """The message names where the problem is: the file (``path``), the ``--set``, ``--unset``
     or ``--preset`` token at fault, or a field path from a top-level key (``section.key.index``;
@@ -185,10 +174,8 @@ def assert_names_the_field(err: ConfigError, roots, path=None) -> None:
     if msg.startswith(("--set: ", "--unset: ", "--preset: ")):
         return
     body = msg.removeprefix("invalid configuration:").lstrip()
-    if body.startswith("unknown key") and "" in roots:
-        event("known defect: the empty key goes unnamed")  # pinned below
-        return
-    assert any(r and body.startswith(r) and body[len(r):len(r) + 1] in (".", ":") for r in roots), \
+    shown = ['""' if r == "" else r for r in roots]  # the empty key is named as TOML spells it
+    assert any(body.startswith(r) and body[len(r):len(r) + 1] in (".", ":") for r in shown), \
         f"no field path (nor the file) in {msg!r}"
 
 
@@ -205,11 +192,6 @@ def load_or_config_error(roots, tmp, path=None, **kw) -> Config | None:
         cfg = load_config(path, **kw)
     except ConfigError as err:
         assert_names_the_field(err, roots, path)
-        return None
-    except OverflowError as err:
-        if (why := known_defect(err)) is None:
-            raise
-        event(f"known defect: {why}")
         return None
     assert isinstance(cfg, Config)
     assert_round_trips(cfg, tmp)
@@ -255,19 +237,6 @@ def _optional(key: str) -> bool:
     return type(None) in typing.get_args(FIELDS[key][0])
 
 
-def _none_not_default(cfg: Config) -> list[str]:
-    """The optional fields ``cfg`` has at None whose default is not None."""
-    out = []
-    for key in KEYS:
-        *sections, leaf = key.split(".")
-        model, value = Config, cfg
-        for part in sections:
-            model, value = model.model_fields[part].annotation, getattr(value, part)
-        if getattr(value, leaf) is None and model.model_fields[leaf].default is not None:
-            out.append(key)
-    return out
-
-
 @FUZZ
 @given(preset=st.sampled_from(PRESETS), values=st.lists(st.sampled_from(KEYS).flatmap(
     lambda k: st.tuples(st.just(k), st.one_of(VALID[k], st.none()) if _optional(k) else VALID[k])),
@@ -285,15 +254,7 @@ def test_configs_that_validate_round_trip_through_config_toml(tmp, preset, value
         assert_names_the_field(err, _roots(k for k, _ in values))
         event("refused")
         return
-    except OverflowError as err:
-        if (why := known_defect(err)) is None:
-            raise
-        event(f"known defect: {why}")
-        return
     event("validated")
-    if _none_not_default(cfg):
-        event("known defect: None in an optional field with a default is written as no key")  # pinned below
-        return
     assert_round_trips(cfg, tmp)
 
 
@@ -418,18 +379,14 @@ def test_a_centre_of_mass_whose_square_overflows_is_no_crash():
     assert "arm.com" in str(err.value)
 
 
-@pytest.mark.xfail(strict=True, reason="config.py: the empty key of a TOML file (\"\" = 1) is named by nothing in "
-                                      "the error (\"unknown key (allowed: ...)\")")
 def test_the_empty_key_of_a_file_is_named(tmp):
     f = tmp / "empty_key.toml"
     f.write_text('"" = 1\n')
     with pytest.raises(ConfigError) as err:
         load_config(f)
-    assert not str(err.value).startswith("unknown key"), str(err.value)  # something names the key first
+    assert str(err.value).startswith('"": unknown key'), str(err.value)
 
 
-@pytest.mark.xfail(strict=True, reason="results.config_toml writes None as no key, which reads back as the "
-                                      "default: contact.sensor_cutoff None (the raw sensor) comes back 100 Hz")
 def test_an_optional_field_at_none_round_trips(tmp):
     cfg = validate({"contact": {"sensor_cutoff": None}})
     assert_round_trips(cfg, tmp)

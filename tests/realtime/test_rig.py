@@ -309,8 +309,9 @@ def test_packets_of_strangers_and_replays_are_dropped_and_counted_on_both_sides(
         for i in range(20):
             dev.write(Command(P.M_TORQUE, np.zeros(4), 0, i))
             time.sleep(0.002)
+        time.sleep(0.02)  # the rig's newest packet then counts every command sent so far
         dev.read()
-        accepted0, dropped0 = dev.rig_accepted, dev.rig_dropped
+        dropped0 = dev.rig_dropped
         # to the rig: a replay of the controller's own command from another port, and from its own
         s.sendto(dev.sent_packets[3], dev.address)
         dev.sock.sendto(dev.sent_packets[3], dev.address)
@@ -320,9 +321,10 @@ def test_packets_of_strangers_and_replays_are_dropped_and_counted_on_both_sides(
         for i in range(10):
             dev.write(Command(P.M_VENT, np.zeros(4), 0, i))
             time.sleep(0.003)
+        time.sleep(0.02)
         m = dev.read()
         assert dev.rig_dropped - dropped0 == 3, (dropped0, dev.rig_dropped)
-        assert dev.rig_accepted - accepted0 == 10  # the controller's own, and nothing else
+        assert dev.rig_accepted == dev.sent  # the controller's own commands, every one, and nothing else
         assert np.all(m.truth[16:20] == 0.0) and np.all(m.truth[2:4] == 0.0)  # the 99 N m moved nothing
         assert _received(s) == []  # the replaying stranger is not the rig's peer
         # to the controller: garbage, a forged sensor packet (seq 2^64 - 1) from another port, the
@@ -420,6 +422,19 @@ def test_a_controller_configured_for_another_arm_is_refused_naming_the_fields(ri
         other.kill()
 
 
+def _until(dev, done, command, timeout=5.0):
+    """Send ``command`` every 2 ms until a measurement satisfies ``done`` (the rig acts on the
+    commands at its own ticks, and a loaded machine may delay them); returns that measurement."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        dev.write(command)
+        time.sleep(0.002)
+        m = dev.read()
+        if done(m):
+            return m
+    raise AssertionError(f"no such measurement within {timeout} s: {m}")
+
+
 def test_the_rig_clamps_commands_and_vents_on_its_own_limits():
     """Whatever the controller commands: torques beyond rig.max_torque are clamped, a velocity
     beyond rig.max_velocity vents and latches the rig (the arm stops and carries no torque)."""
@@ -428,10 +443,7 @@ def test_the_rig_clamps_commands_and_vents_on_its_own_limits():
     dev = UdpDevice(rig.url, cfg)
     dev.open()
     try:
-        for i in range(4):
-            dev.write(Command(P.M_TORQUE, np.array([500.0, -500.0, 0.0, 0.0]), 0, i))
-            time.sleep(0.002)
-        m = dev.read()
+        m = _until(dev, lambda m: m.truth[16] != 0.0, Command(P.M_TORQUE, np.array([500.0, -500.0, 0.0, 0.0])))
         assert m.truth[16] == 5.0 and m.truth[17] == -5.0  # clamped, not applied
         end = time.monotonic() + 5
         while not dev.read().flags & P.F_LIMIT and time.monotonic() < end:
@@ -454,10 +466,7 @@ def test_after_the_watchdog_the_rig_is_vented_and_carries_no_torque(rig):
     dev = UdpDevice(rig.url, cfg)
     dev.open()
     try:
-        for i in range(20):
-            dev.write(Command(P.M_TORQUE, np.array([3.0, 3.0, 0.0, 0.0]), 0, i))
-            time.sleep(0.002)
-        assert dev.read().truth[16] == 3.0
+        assert _until(dev, lambda m: m.truth[16] != 0.0, Command(P.M_TORQUE, np.array([3.0, 3.0, 0.0, 0.0]))).truth[16] == 3.0
         rig.wait_for(r"rig: watchdog", timeout=5)
         time.sleep(0.05)
         m = dev.read()

@@ -227,7 +227,12 @@ class ContactConfig(_Section):
     strap_damping: NonNeg = 2.0        # N m s/rad
     sensor_std: NonNeg = 0.0           # N, per axis
     sensor_offset: Pair = [0.0, 0.0]   # N
-    sensor_cutoff: Optional[Pos] = 100.0  # Hz, first-order low-pass; none = raw
+    sensor_cutoff: NonNeg = 100.0      # Hz, first-order low-pass; 0 = raw (no filter)
+
+    @field_validator("sensor_cutoff", mode="before")
+    @classmethod
+    def _raw_sensor(cls, v):
+        return 0.0 if v is None else v  # None (from Python) is the raw sensor too: written as 0
 
 
 class ActuatorConfig(_Section):
@@ -518,7 +523,7 @@ def _field_path(loc) -> str:
     parts, model = [], Config
     for p in loc:
         if model is not None:
-            parts.append(str(p))
+            parts.append(str(p) if str(p) else '""')  # the empty key, as TOML spells it
             fields = model.model_fields
             model = fields[p].annotation if p in fields else None
             if not (isinstance(model, type) and issubclass(model, BaseModel)):

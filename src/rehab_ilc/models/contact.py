@@ -42,7 +42,8 @@ def cuff_force_into(cuff, p_r, v_r, p_h, v_h, out):
 
 
 def lowpass_coefficient(cutoff_hz, dt: float) -> float:
-    """``a`` of ``y_i = a y_{i-1} + (1 - a) x_i`` for a first-order low-pass; 0 = no filter."""
-    if cutoff_hz is None:
+    """``a`` of ``y_i = a y_{i-1} + (1 - a) x_i`` for a first-order low-pass of ``cutoff_hz``
+    (Hz); a cut-off of 0 or None is no filter (``a = 0``)."""
+    if cutoff_hz is None or cutoff_hz == 0:
         return 0.0
     return math.exp(-2.0 * math.pi * cutoff_hz * dt)

@@ -41,8 +41,12 @@ class Recorder:
         # created, never appended to: a recording is never mixed with another run's
         try:
             self.cycles = open(self.out / "cycles.bin", "xb", buffering=0)
+        except FileExistsError:
+            raise FileExistsError(f"{self.out}: holds a recording already; record into a new directory") from None
+        try:
             self.events = open(self.out / "events.jsonl", "x", buffering=1)
         except FileExistsError:
+            self.cycles.close()
             raise FileExistsError(f"{self.out}: holds a recording already; record into a new directory") from None
         self.block = np.zeros((FLUSH_CYCLES, N_FIELDS))
         self.used = 0

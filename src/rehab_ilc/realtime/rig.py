@@ -200,9 +200,6 @@ class RigServer:
         if isinstance(pkt, P.ControlPacket):
             self._session_control(s, pkt)
             return
-        if s is not self.session:  # a command in an admin exchange
-            self.link.drop("command outside a controller's session")
-            return
         if not s.bound:
             s.bound = True
             self.sessions += 1
