@@ -185,3 +185,21 @@ def test_a_read_only_file_system_is_refused(tmp_path, monkeypatch):
         check_output_dir(ro / "run")
     assert str(info.value) == (f"--out: must be in a directory this process can write to, got {ro / 'run'} "
                                f"(cannot create a directory in {ro}: Read-only file system)")
+
+
+def test_a_dead_writers_leftover_is_removed_by_the_next_run_and_a_live_ones_kept(tmp_path):
+    import subprocess
+    import sys
+
+    from rehab_ilc.io.outdir import atomic_output_dir
+
+    out = tmp_path / "run"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    gone = tmp_path / f".run.tmp-{int(dead.stdout)}-abcd"
+    alive = tmp_path / f".run.tmp-{os.getpid()}-beef"
+    for d in (gone, alive):
+        d.mkdir()
+        (d / "results.nc").write_bytes(b"partial")
+    with atomic_output_dir(out) as tmp:
+        (tmp / "summary.json").write_text("{}")
+    assert not gone.exists() and alive.is_dir() and (out / "summary.json").is_file()

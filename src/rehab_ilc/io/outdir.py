@@ -10,7 +10,8 @@ step (``renameat2`` with ``RENAME_EXCHANGE``), elsewhere the old one is first re
 (``.<name>.old-<random>``), the new one renamed in, and the old one removed. A process killed
 at any point leaves ``--out`` as it was or with the whole new result (on the fallback, also
 possibly absent for a moment, its old contents then complete in ``.<name>.old-*``), plus
-possibly a leftover hidden sibling, which is not a result.
+possibly a leftover hidden sibling, which is not a result (the next run into the same
+``--out`` removes those whose writer is dead).
 
 :func:`check_output_dir` is the same refusal and a probe that the location can be written,
 for a command to call before it starts any work; :func:`atomic_file` and
@@ -151,7 +152,33 @@ def _exchange(a: Path, b: Path) -> bool:
 
 
 def _sibling(real: Path, kind: str) -> Path:
-    return real.parent / f".{real.name}.{kind}-{secrets.token_hex(4)}"
+    # the writer's pid in the name: a later run can tell a dead writer's leftover from a live one's
+    return real.parent / f".{real.name}.{kind}-{os.getpid()}-{secrets.token_hex(4)}"
+
+
+def _remove_dead_leftovers(real: Path) -> None:
+    """Remove the temporary siblings (``.<name>.tmp-<pid>-*``) that writers killed before they
+    finished left beside ``real``: never a result (those are renamed into place whole), and
+    never one whose writer still runs."""
+    prefix = f".{real.name}.tmp-"
+    try:
+        entries = list(os.scandir(real.parent))
+    except OSError:
+        return
+    for e in entries:
+        if not e.name.startswith(prefix):
+            continue
+        pid = e.name[len(prefix):].split("-", 1)[0]
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # its writer is alive (or the pid was reused: left alone, harmless)
+        except ProcessLookupError:
+            pass
+        except OSError:
+            continue  # alive, another user's
+        shutil.rmtree(e.path, ignore_errors=True)
 
 
 def _commit(tmp: Path, real: Path, shown, overwrite: bool) -> None:
@@ -189,6 +216,7 @@ def atomic_output_dir(out, overwrite: bool = False) -> Iterator[Path]:
     check_output_dir(out, overwrite)
     real = _absolute(out)
     real.parent.mkdir(parents=True, exist_ok=True)
+    _remove_dead_leftovers(real)
     while True:
         tmp = _sibling(real, "tmp")
         try:
