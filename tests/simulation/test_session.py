@@ -231,3 +231,23 @@ def test_summary_says_whether_the_session_was_interrupted():
     result.interrupted = "SIGTERM: the arm was vented and the session ended"
     s = result.summary()
     assert s["interrupted"] is True and s["interrupted_reason"] == "SIGTERM: the arm was vented and the session ended"
+
+
+def test_the_q_filter_edges_follow_the_exercise_so_a_preset_carries_to_a_reach():
+    """``q_filter_edges = "auto"``: periodic edges for the presets' closed exercise (their
+    numbers are the golden ones), Gustafsson's for a minimum-jerk reach, which then runs and
+    learns with the preset as it is; an explicit "periodic" on a reach is still refused."""
+    from rehab_ilc.io.config import ConfigError
+    from rehab_ilc.simulation.session import Member
+
+    assert Member(load_config(preset="robust")).q_filter.edges == "periodic"
+    reach = ["trajectory.kind='minimum_jerk'", "simulation.iterations=20"]
+    cfg = load_config(preset="robust", overrides=reach)
+    assert Member(cfg).q_filter.edges == "gust"
+    r = simulate(cfg)
+    rms = [it["rms_error"][0] for it in r.iterations]
+    assert not r.diverged and rms[-1] < rms[0] / 5, rms
+    with pytest.raises(ConfigError, match='controller.q_filter_edges: "periodic" needs a trajectory that ends where'):
+        simulate(load_config(preset="robust", overrides=reach + ["controller.q_filter_edges=periodic"]))
+    # a sinusoid of 1.5 periods ends where it did not start: gust
+    assert Member(load_config(preset="robust", overrides=["trajectory.duration=1.5"])).q_filter.edges == "gust"

@@ -101,7 +101,9 @@ class ControllerConfig(_Section):
     # zero-phase Q-filter between trials (PID-ILC feedforward and AILC theta); None = off
     q_filter_cutoff: Optional[Pos] = None
     q_filter_order: Annotated[int, Field(ge=1, le=8)] = 2
-    q_filter_edges: Literal["gust", "odd", "periodic"] = "gust"
+    # the Q-filter's edges: "auto" is "periodic" for an exercise that ends as it starts (same
+    # position and velocity: the trials then repeat one period of it) and "gust" otherwise
+    q_filter_edges: Literal["auto", "gust", "odd", "periodic"] = "auto"
 
     @field_validator("gamma")
     @classmethod

@@ -28,9 +28,19 @@ from .kernel import (FORCE_STOP, N_STATE, OK, STATUS_TEXT, Plant, Sensors, color
                      valid_samples)
 
 
-def _uses_periodic_q_filter(cfg) -> bool:
-    c = cfg.controller
-    return c.q_filter_cutoff is not None and c.q_filter_edges == "periodic"
+def closed(traj) -> bool:
+    """Whether the exercise ends as it starts (position and velocity, to 1e-9): a trial is then
+    one period of a periodic motion."""
+    return bool(np.allclose(traj.q[0], traj.q[-1], atol=1e-9) and np.allclose(traj.qd[0], traj.qd[-1], atol=1e-9))
+
+
+def q_filter_edges(cfg, traj) -> str:
+    """The Q-filter's edge handling for this exercise: ``controller.q_filter_edges``, where
+    ``"auto"`` is ``"periodic"`` for a :func:`closed` exercise and ``"gust"`` otherwise."""
+    edges = cfg.controller.q_filter_edges
+    if edges == "auto":
+        return "periodic" if closed(traj) else "gust"
+    return edges
 
 
 def _tup(values) -> tuple:
@@ -304,12 +314,14 @@ def _cached(kind: str, key: tuple, make):
 def _exercise(cfg):
     """The trajectory and the signals on its grid: ``(traj, q_d, q_d', q_d'', F_d, tau_rep, tau_vol)``."""
     traj = build_trajectory(cfg.trajectory, cfg.simulation.dt)
-    if _uses_periodic_q_filter(cfg) and not np.allclose(traj.q[0], traj.q[-1], atol=1e-9):
+    c = cfg.controller
+    if c.q_filter_cutoff is not None and c.q_filter_edges == "periodic" and not np.allclose(traj.q[0], traj.q[-1],
+                                                                                            atol=1e-9):
         from ..io.config import ConfigError
 
         raise ConfigError(
             "controller.q_filter_edges: \"periodic\" needs a trajectory that ends where it starts "
-            f"(q_d(0) = {traj.q[0].tolist()}, q_d(T) = {traj.q[-1].tolist()}); use \"gust\""
+            f"(q_d(0) = {traj.q[0].tolist()}, q_d(T) = {traj.q[-1].tolist()}); use \"auto\" or \"gust\""
         )
     tau_vol = voluntary_torque(cfg.patient, traj.t) if cfg.patient.enabled else np.zeros((traj.n_samples, 2))
     return (traj, np.ascontiguousarray(traj.q), np.ascontiguousarray(traj.qd), np.ascontiguousarray(traj.qdd),
@@ -348,7 +360,7 @@ class Member:
         self.sensors = _cached("sensors", sensor_key(cfg), lambda: sensor_params(cfg))
         self.n = traj.n_samples
         self.m = m = n_theta(c.regressor)
-        self.q_filter = ZeroPhaseLowPass(c.q_filter_cutoff, c.q_filter_order, dt, c.q_filter_edges)
+        self.q_filter = ZeroPhaseLowPass(c.q_filter_cutoff, c.q_filter_order, dt, q_filter_edges(cfg, traj))
         self.rng = np.random.default_rng(cfg.noise.seed)
         # the patient's trial-to-trial change has its own stream, so that turning it on or off
         # leaves the sensor noise of every trial as it was
