@@ -7,9 +7,10 @@ discrete-time controller and fixed-step RK4.
 Quick use::
 
     import rehab_ilc
-    cfg = rehab_ilc.load_config(preset="paper")
+    cfg = rehab_ilc.load_config(preset="paper").replace(**{"simulation.iterations": 10})
     result = rehab_ilc.simulate(cfg)
-    result.iterations[-1]["max_error"]
+    result.metrics.max_error       # xarray: trial k x joint, rad
+    result.plot("fig5_angles")     # a matplotlib Figure
 
 Submodules load on first use so that ``import rehab_ilc`` stays light.
 """

@@ -1,4 +1,6 @@
-"""Figures from session results (PNG, matplotlib's Agg backend; no screen needed).
+"""Figures from session results: matplotlib :class:`~matplotlib.figure.Figure` objects made
+without pyplot (no global state, no backend chosen for the caller; nothing needs a screen),
+shown in a notebook as they are or written as PNG.
 
 The four figures of the paper's section 4:
 
@@ -8,7 +10,11 @@ The four figures of the paper's section 4:
 * ``fig7_velocity_errors.png``: angular-velocity errors of the first and last trial;
 * ``fig8_velocity_convergence.png``: peak and RMS velocity error per trial;
 
-and ``energy.png``: the composite energy W_k of eq. 6-7 per trial.
+and ``energy.png``: the composite energy W_k of eq. 6-7 per trial; with a patient
+``fig11_contact_force.png`` (Figure 11), ``impedance_residual.png``, and with muscles
+``pressures.png``. :func:`figure_names` lists those a result has, :func:`make_figure` makes
+one (what ``SessionResult.plot`` returns), :func:`session_figures` and
+:func:`interaction_figures` write them (what ``rehab-ilc simulate`` does).
 """
 
 from __future__ import annotations
@@ -20,13 +26,16 @@ import numpy as np
 JOINT_NAMES = ("joint 1 (upper limb)", "joint 2 (forearm)")
 
 
-def _plt():
-    import matplotlib
+def _figure(nrows=1, ncols=1, figsize=(10, 4), margins=None, **kw):
+    """A new Figure and its axes, with fixed margins (tight_layout measured every tick label
+    and took half the time of a run)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(figsize=figsize)
+    ax = fig.subplots(nrows, ncols, **kw)
+    fig.subplots_adjust(**{"left": 0.08, "right": 0.98, "bottom": 0.12, "top": 0.84, "wspace": 0.28, "hspace": 0.35,
+                           **(margins or {})})
+    return fig, ax
 
 
 def _envelope(t, y, max_points: int = 3000):
@@ -52,95 +61,204 @@ def _per_trial(iterations, key):
     return np.array([it["k"] for it in iterations]), np.array([it[key] for it in iterations])
 
 
-def session_figures(result, out_dir) -> list[Path]:
-    plt = _plt()
-    out = Path(out_dir)
-    traj = result.trajectory
-    t = traj.t
-    done = [tr for tr in result.trials if tr.completed]
-    paths: list[Path] = []
-    if not done:
-        return paths
-    first, last = done[0], done[-1]
-    k_first, k_last = first.k, last.k
+def _done(result):
+    return [tr for tr in result.trials if tr.completed]
 
-    fig, ax = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
+
+def _fig5(result):
+    traj, done = result.trajectory, _done(result)
+    t = traj.t
+    first, last = done[0], done[-1]
+    fig, ax = _figure(2, 2, figsize=(10, 6), sharex=True)
     for j in range(2):
         _line(ax[0, j], t, np.degrees(traj.q[:, j]), "k-", label="desired")
-        _line(ax[0, j], t, np.degrees(last.q[:, j]), "r:", lw=2, label=f"actual, trial {k_last}")
+        _line(ax[0, j], t, np.degrees(last.q[:, j]), "r:", lw=2, label=f"actual, trial {last.k}")
         ax[0, j].set_title(JOINT_NAMES[j])
         ax[0, j].set_ylabel("angle (deg)")
-        _line(ax[1, j], t, np.degrees(traj.q[:, j] - first.q[:, j]), color="0.7", label=f"trial {k_first}")
-        _line(ax[1, j], t, np.degrees(traj.q[:, j] - last.q[:, j]), "r-", label=f"trial {k_last}")
+        _line(ax[1, j], t, np.degrees(traj.q[:, j] - first.q[:, j]), color="0.7", label=f"trial {first.k}")
+        _line(ax[1, j], t, np.degrees(traj.q[:, j] - last.q[:, j]), "r-", label=f"trial {last.k}")
         ax[1, j].set_ylabel("angle error (deg)")
         ax[1, j].set_xlabel("time (s)")
         ax[0, j].legend(loc="upper right", fontsize=8)
         ax[1, j].legend(loc="upper right", fontsize=8)
     fig.suptitle("Figure 5: desired vs actual angles and angle errors")
-    paths.append(_save(fig, out / "fig5_angles.png"))
+    return fig
 
-    for key_max, key_rms, unit_label, name, title in (
-        ("max_error", "rms_error", "position error (deg)", "fig6_position_convergence.png", "Figure 6: convergence of position tracking"),
-        (None, "rms_velocity_error", "velocity error (deg/s)", "fig8_velocity_convergence.png", "Figure 8: convergence of velocity tracking"),
-    ):
-        fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-        k, rms = _per_trial(result.iterations, key_rms)
-        mk = ("o-", "s--") if len(k) <= 30 else ("-", "--")
-        for j in range(2):
-            if key_max:
-                _, mx = _per_trial(result.iterations, key_max)
-                ax[j].semilogy(k, np.degrees(mx[:, j]), mk[0], label="max |e|")
-            else:
-                mx_v = [np.max(np.abs(traj.qd[:, j] - tr.qd[:, j])) for tr in done]
-                ax[j].semilogy([tr.k for tr in done], np.degrees(mx_v), mk[0], label="max |e'| (kept trials)")
-            ax[j].semilogy(k, np.degrees(rms[:, j]), mk[1], label="RMS")
-            ax[j].set_title(JOINT_NAMES[j])
-            ax[j].set_xlabel("trial k")
-            ax[j].set_ylabel(unit_label)
-            ax[j].grid(True, which="major", alpha=0.3)
-            ax[j].legend(fontsize=8)
-        fig.suptitle(title)
-        paths.append(_save(fig, out / name))
 
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
+def _convergence(result, key_max, key_rms, unit_label, title):
+    traj, done = result.trajectory, _done(result)
+    fig, ax = _figure(1, 2, figsize=(10, 4))
+    k, rms = _per_trial(result.iterations, key_rms)
+    mk = ("o-", "s--") if len(k) <= 30 else ("-", "--")
     for j in range(2):
-        _line(ax[j], t, np.degrees(traj.qd[:, j] - first.qd[:, j]), color="0.7", label=f"trial {k_first}")
-        _line(ax[j], t, np.degrees(traj.qd[:, j] - last.qd[:, j]), "b-", label=f"trial {k_last}")
+        if key_max:
+            _, mx = _per_trial(result.iterations, key_max)
+            ax[j].semilogy(k, np.degrees(mx[:, j]), mk[0], label="max |e|")
+        else:
+            mx_v = [np.max(np.abs(traj.qd[:, j] - tr.qd[:, j])) for tr in done]
+            ax[j].semilogy([tr.k for tr in done], np.degrees(mx_v), mk[0], label="max |e'| (kept trials)")
+        ax[j].semilogy(k, np.degrees(rms[:, j]), mk[1], label="RMS")
+        ax[j].set_title(JOINT_NAMES[j])
+        ax[j].set_xlabel("trial k")
+        ax[j].set_ylabel(unit_label)
+        ax[j].grid(True, which="major", alpha=0.3)
+        ax[j].legend(fontsize=8)
+    fig.suptitle(title)
+    return fig
+
+
+def _fig6(result):
+    return _convergence(result, "max_error", "rms_error", "position error (deg)",
+                        "Figure 6: convergence of position tracking")
+
+
+def _fig8(result):
+    return _convergence(result, None, "rms_velocity_error", "velocity error (deg/s)",
+                        "Figure 8: convergence of velocity tracking")
+
+
+def _fig7(result):
+    traj, done = result.trajectory, _done(result)
+    t = traj.t
+    first, last = done[0], done[-1]
+    fig, ax = _figure(1, 2, figsize=(10, 4), sharex=True)
+    for j in range(2):
+        _line(ax[j], t, np.degrees(traj.qd[:, j] - first.qd[:, j]), color="0.7", label=f"trial {first.k}")
+        _line(ax[j], t, np.degrees(traj.qd[:, j] - last.qd[:, j]), "b-", label=f"trial {last.k}")
         ax[j].set_title(JOINT_NAMES[j])
         ax[j].set_xlabel("time (s)")
         ax[j].set_ylabel("velocity error (deg/s)")
         ax[j].legend(fontsize=8)
     fig.suptitle("Figure 7: angular velocity errors")
-    paths.append(_save(fig, out / "fig7_velocity_errors.png"))
+    return fig
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+
+def _energy(result):
+    # a narrow figure: room on the left for the y tick labels of a log axis and its label
+    fig, ax = _figure(figsize=(6, 4), margins={"left": 0.16, "right": 0.96, "top": 0.9})
     k, w = _per_trial(result.iterations, "energy")
     ax.semilogy(k, w, "o-" if len(k) <= 30 else "-")
     ax.set_xlabel("trial k")
     ax.set_ylabel("W_k (eq. 6-7)")
     ax.set_title("Composite energy per trial")
     ax.grid(True, which="major", alpha=0.3)
-    paths.append(_save(fig, out / "energy.png"))
-    return paths
+    return fig
+
+
+def _fig11(result):
+    t, done = result.trajectory.t, _done(result)
+    first, last = done[0], done[-1]
+    fig, ax = _figure(1, 2, figsize=(10, 4), sharex=True)
+    limit = result.config.safety.max_contact_force
+    for a, name in enumerate("XY"):
+        _line(ax[a], t, first.force[:, a], color="0.7", label=f"trial {first.k}")
+        _line(ax[a], t, last.force[:, a], "b-", label=f"trial {last.k}")
+        ax[a].axhline(limit, color="r", ls=":", lw=1, label="force limit")
+        ax[a].axhline(-limit, color="r", ls=":", lw=1)
+        ax[a].set_title(f"contact force along axis-{name}")
+        ax[a].set_xlabel("time (s)")
+        ax[a].set_ylabel("F (N)")
+        ax[a].legend(fontsize=8)
+    fig.suptitle("Figure 11: contact forces at the cuff (true)")
+    return fig
+
+
+def _impedance_residual(result):
+    limit = result.config.safety.max_contact_force
+    fig, ax = _figure(1, 2, figsize=(10, 4))
+    k, res = _per_trial(result.iterations, "rms_impedance_residual")
+    _, fr = _per_trial(result.iterations, "rms_contact_force")
+    for j in range(2):
+        ax[0].semilogy(k, res[:, j], label=JOINT_NAMES[j])
+    ax[0].set_xlabel("trial k")
+    ax[0].set_ylabel("RMS of M_d e'' + C_d e' + S_d e - J^T(F_d - F) (N m)")
+    ax[0].set_title("target-impedance residual (eq. 4)")
+    ax[0].grid(True, which="major", alpha=0.3)
+    ax[0].legend(fontsize=8)
+    ax[1].plot(k, fr[:, 0], label="RMS F_x")
+    ax[1].plot(k, fr[:, 1], label="RMS F_y")
+    _, fm = _per_trial(result.iterations, "max_contact_force_norm")
+    ax[1].plot(k, fm, "r--", label="max |F|")
+    ax[1].axhline(limit, color="r", ls=":", lw=1)
+    ax[1].set_xlabel("trial k")
+    ax[1].set_ylabel("contact force (N)")
+    ax[1].set_title("contact force per trial")
+    ax[1].legend(fontsize=8)
+    return fig
+
+
+def _pressures(result):
+    t, last = result.trajectory.t, _done(result)[-1]
+    fig, ax = _figure(1, 2, figsize=(10, 4), sharex=True)
+    names = ("flexor", "extensor")
+    for j in range(2):
+        for s in range(2):
+            _line(ax[j], t, last.pressure[:, 2 * j + s], label=f"{names[s]} (state)")
+            _line(ax[j], t, last.pressure_cmd[:, 2 * j + s], ls=":", label=f"{names[s]} (command)")
+        ax[j].set_title(f"{JOINT_NAMES[j]}, trial {last.k}")
+        ax[j].set_xlabel("time (s)")
+        ax[j].set_ylabel("pressure (bar)")
+        ax[j].legend(fontsize=7)
+    return fig
+
+
+_SESSION = {"fig5_angles": _fig5, "fig6_position_convergence": _fig6, "fig7_velocity_errors": _fig7,
+            "fig8_velocity_convergence": _fig8, "energy": _energy}
+_INTERACTION = {"fig11_contact_force": _fig11, "impedance_residual": _impedance_residual}
+
+
+def _builders(result) -> dict:
+    """The figures ``result`` has, by name (none before a trial has completed)."""
+    if not _done(result):
+        return {}
+    out = dict(_SESSION)
+    if result.config.patient.enabled:
+        out.update(_INTERACTION)
+        if result.config.actuator.kind == "pam":
+            out["pressures"] = _pressures
+    return out
+
+
+def figure_names(result) -> list[str]:
+    """The names of the figures :func:`make_figure` can make of ``result`` (the PNG files
+    ``rehab-ilc simulate`` writes, without ``.png``)."""
+    return list(_builders(result))
+
+
+def make_figure(result, name: str):
+    """The figure ``name`` of ``result`` (a :class:`~rehab_ilc.simulation.session.SessionResult`)
+    as a :class:`matplotlib.figure.Figure`; raises ValueError naming the figures it has."""
+    builders = _builders(result)
+    if name not in builders:
+        have = ", ".join(builders) or "none (no trial completed)"
+        raise ValueError(f"figure: unknown or not available for this result: {name!r}; available: {have}")
+    return builders[name](result)
 
 
 def _save(fig, path: Path) -> Path:
-    # fixed margins: tight_layout measured every tick label and took half the time of a run
-    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.12, top=0.84, wspace=0.28, hspace=0.35)
     fig.savefig(path, dpi=100)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
     return path
+
+
+def session_figures(result, out_dir) -> list[Path]:
+    """Write Figures 5-8 and ``energy.png`` of ``result`` into ``out_dir``."""
+    names = [n for n in figure_names(result) if n in _SESSION]
+    return [_save(make_figure(result, n), Path(out_dir) / f"{n}.png") for n in names]
+
+
+def interaction_figures(result, out_dir) -> list[Path]:
+    """With a patient: Figure 11 (contact force along x and y, first vs last trial), the
+    impedance residual per trial, and with muscles the pressures of the last trial."""
+    names = [n for n in figure_names(result) if n not in _SESSION]
+    return [_save(make_figure(result, n), Path(out_dir) / f"{n}.png") for n in names]
 
 
 def comparison_figure(curves: dict, path, title: str, bar_deg: float | None = None) -> Path:
     """Several labelled runs side by side per trial, ``{label: iterations}``: true RMS position
     error of each joint (with a dotted bar at ``bar_deg``), and the RMS contact force when the
     runs have a patient."""
-    plt = _plt()
     has_force = any(its and "rms_contact_force" in its[0] for its in curves.values())
-    fig, ax = plt.subplots(1, 3 if has_force else 2, figsize=(15 if has_force else 11, 4))
+    fig, ax = _figure(1, 3 if has_force else 2, figsize=(15 if has_force else 11, 4))
     for label, iterations in curves.items():
         if not iterations:
             continue
@@ -164,64 +282,3 @@ def comparison_figure(curves: dict, path, title: str, bar_deg: float | None = No
     ax[0].legend(fontsize=8)
     fig.suptitle(title)
     return _save(fig, Path(path))
-
-
-def interaction_figures(result, out_dir) -> list[Path]:
-    """With a patient: Figure 11 (contact force along x and y, first vs last trial), the
-    impedance residual per trial, and with muscles the pressures of the last trial."""
-    plt = _plt()
-    out = Path(out_dir)
-    t = result.trajectory.t
-    done = [tr for tr in result.trials if tr.completed]
-    if not done:
-        return []
-    first, last = done[0], done[-1]
-    paths = []
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
-    limit = result.config.safety.max_contact_force
-    for a, name in enumerate("XY"):
-        _line(ax[a], t, first.force[:, a], color="0.7", label=f"trial {first.k}")
-        _line(ax[a], t, last.force[:, a], "b-", label=f"trial {last.k}")
-        ax[a].axhline(limit, color="r", ls=":", lw=1, label="force limit")
-        ax[a].axhline(-limit, color="r", ls=":", lw=1)
-        ax[a].set_title(f"contact force along axis-{name}")
-        ax[a].set_xlabel("time (s)")
-        ax[a].set_ylabel("F (N)")
-        ax[a].legend(fontsize=8)
-    fig.suptitle("Figure 11: contact forces at the cuff (true)")
-    paths.append(_save(fig, out / "fig11_contact_force.png"))
-
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    k, res = _per_trial(result.iterations, "rms_impedance_residual")
-    _, fr = _per_trial(result.iterations, "rms_contact_force")
-    for j in range(2):
-        ax[0].semilogy(k, res[:, j], label=JOINT_NAMES[j])
-    ax[0].set_xlabel("trial k")
-    ax[0].set_ylabel("RMS of M_d e'' + C_d e' + S_d e - J^T(F_d - F) (N m)")
-    ax[0].set_title("target-impedance residual (eq. 4)")
-    ax[0].grid(True, which="major", alpha=0.3)
-    ax[0].legend(fontsize=8)
-    ax[1].plot(k, fr[:, 0], label="RMS F_x")
-    ax[1].plot(k, fr[:, 1], label="RMS F_y")
-    _, fm = _per_trial(result.iterations, "max_contact_force_norm")
-    ax[1].plot(k, fm, "r--", label="max |F|")
-    ax[1].axhline(limit, color="r", ls=":", lw=1)
-    ax[1].set_xlabel("trial k")
-    ax[1].set_ylabel("contact force (N)")
-    ax[1].set_title("contact force per trial")
-    ax[1].legend(fontsize=8)
-    paths.append(_save(fig, out / "impedance_residual.png"))
-
-    if result.config.actuator.kind == "pam":
-        fig, ax = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
-        names = ("flexor", "extensor")
-        for j in range(2):
-            for s in range(2):
-                _line(ax[j], t, last.pressure[:, 2 * j + s], label=f"{names[s]} (state)")
-                _line(ax[j], t, last.pressure_cmd[:, 2 * j + s], ls=":", label=f"{names[s]} (command)")
-            ax[j].set_title(f"{JOINT_NAMES[j]}, trial {last.k}")
-            ax[j].set_xlabel("time (s)")
-            ax[j].set_ylabel("pressure (bar)")
-            ax[j].legend(fontsize=7)
-        paths.append(_save(fig, out / "pressures.png"))
-    return paths

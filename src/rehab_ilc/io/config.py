@@ -431,7 +431,31 @@ class Config(_Section):
         return TwoLinkArm(masses=a.masses, lengths=a.lengths, com=a.com, inertias=a.inertias, gravity=a.gravity)
 
     def to_dict(self) -> dict:
+        """The configuration as plain data (what ``config.toml`` holds; None for optional keys unset)."""
         return self.model_dump(mode="json")
+
+    def replace(self, **changes) -> "Config":
+        """A new, validated configuration with ``changes`` applied, by dotted key:
+        ``cfg.replace(**{"simulation.dt": 1e-3, "controller.kp": [10, 10]})``; a section's
+        name takes a dict of its keys (``cfg.replace(noise={"seed": 3})``). None puts an
+        optional key to None (off). Raises :class:`ConfigError` naming the field, as a config
+        file's error does."""
+        data = self.to_dict()
+        for key, value in changes.items():
+            parts = key.split(".")
+            if not all(parts):
+                raise ConfigError(f"{key}: not a dotted config key")
+            node = data
+            for part in parts[:-1]:
+                child = node.get(part)
+                if not isinstance(child, dict):
+                    raise ConfigError(f"{key}: unknown key ({part!r} is not a section)")
+                node = child
+            if isinstance(value, dict) and isinstance(node.get(parts[-1]), dict):
+                node[parts[-1]] = {**node[parts[-1]], **value}
+            else:
+                node[parts[-1]] = value
+        return validate(data)
 
 
 def available_presets() -> list[str]:

@@ -111,6 +111,73 @@ def _dataset_parts(result):
     return data, coords, attrs
 
 
+# units of the per-trial metrics that _UNITS does not name
+_METRIC_UNITS = {**_UNITS, "max_contact_force_norm": "N", "energy": "1", "patient_stiffness_factor": "1"}
+# per-trial metrics of two values, on the joints unless named here
+_METRIC_AXIS = {"rms_contact_force": "axis", "max_contact_force": "axis"}
+
+
+def metrics_dataset(result):
+    """Every per-trial metric of ``result`` as an xarray Dataset on dimension ``k`` (the trial,
+    1-based), with ``joint`` (1, 2) or ``axis`` (x, y) for those of two values; units in each
+    variable's attrs. Booleans (``energy_non_increasing``) as bool."""
+    import xarray as xr
+
+    its = result.iterations
+    ks = np.array([it["k"] for it in its], dtype=int)
+    names = [n for n in dict.fromkeys(n for it in its for n in it) if n != "k"]
+    data = {}
+    for name in names:
+        values = [it.get(name) for it in its]
+        width = next((len(v) for v in values if isinstance(v, (list, tuple))), 0)
+        if any(isinstance(v, bool) for v in values):
+            data[name] = (("k",), np.array([bool(v) for v in values]))
+            continue
+        arr = np.full((len(ks), width) if width else len(ks), np.nan)
+        for row, v in enumerate(values):
+            if v is not None:
+                arr[row] = v
+        data[name] = ((("k", _METRIC_AXIS.get(name, "joint")) if width else ("k",)), arr)
+    coords = {"k": ks, "joint": [1, 2]}
+    if any(_METRIC_AXIS.get(n) for n in names):
+        coords["axis"] = ["x", "y"]
+    ds = xr.Dataset(data, coords=coords)
+    for name in ds.data_vars:
+        if name in _METRIC_UNITS:
+            ds[name].attrs["units"] = _METRIC_UNITS[name]
+    ds.attrs["preset"] = result.config.preset or ""
+    return ds
+
+
+def trial_dataset(result, k: int):
+    """The time series of trial ``k`` (1-based) as an xarray Dataset on ``time`` (s) with
+    ``joint``, ``axis``, ``muscle`` and ``param`` as :func:`session_dataset` names them, the
+    desired trajectory included; raises KeyError naming the trials kept
+    (``simulation.keep_trials``) when ``k`` is not one of them."""
+
+    log = next((t for t in result.trials if t.k == k), None)
+    if log is None:
+        kept = [t.k for t in result.trials]
+        ran = [t["k"] for t in result.iterations]
+        if not ran or not 1 <= k <= max(ran, default=0) + (not result.trials[-1].completed if result.trials else 0):
+            raise KeyError(f"trial {k}: the session ran trials 1 to {max(ran, default=0)}")
+        raise KeyError(f"trial {k}: its time series was not kept (simulation.keep_trials = "
+                       f"{result.config.simulation.keep_trials!r}); kept: {kept}")
+    ds = session_dataset(_OneTrial(result, log)).isel(trial=0).drop_vars("trial")
+    ds = ds.drop_dims("k")
+    ds.attrs = {"trial": k, "completed": int(log.completed), "preset": result.config.preset or ""}
+    return ds
+
+
+class _OneTrial:
+    """A view of ``result`` with one trial and no per-trial metrics (for :func:`trial_dataset`)."""
+
+    def __init__(self, result, log):
+        self.trajectory, self.config, self.desired_force = result.trajectory, result.config, result.desired_force
+        self.trials, self.iterations = [log], []
+        self.diverged, self.diverged_at, self.events = result.diverged, result.diverged_at, []
+
+
 def session_dataset(result):
     """xarray Dataset of a :class:`~rehab_ilc.simulation.session.SessionResult`."""
     import xarray as xr

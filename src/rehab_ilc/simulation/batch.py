@@ -34,6 +34,25 @@ class BatchResult:
     sessions: list[SessionResult]
     control_steps: int  # control periods simulated, over all members and trials
 
+    @property
+    def metrics(self):
+        """Every per-trial metric of every member as an xarray Dataset on ``member`` x ``k``
+        (x ``joint`` or ``axis``), NaN where a member has no such trial (it diverged or
+        stopped); the parameters that differ between members are coordinates on ``member``,
+        named by their dotted keys (``arm.masses``, ``noise.seed``, ...), with ``status`` the
+        reason each ended."""
+        import xarray as xr
+
+        from ..io.results import metrics_dataset
+
+        per = [metrics_dataset(s).expand_dims(member=[i]) for i, s in enumerate(self.sessions)]
+        ds = xr.concat(per, dim="member", join="outer", combine_attrs="drop_conflicts",
+                       data_vars="all", coords="different", compat="equals")
+        for key, values in _varied(self.sessions).items():
+            ds = ds.assign_coords({key: ("member", values)})
+        ds = ds.assign_coords(status=("member", [("diverged" if s.diverged else "ok") for s in self.sessions]))
+        return ds
+
     def metric(self, name: str, k: int = -1) -> np.ndarray:
         """``name`` of trial ``k`` (1-based; -1 = each member's last completed) for every member."""
         rows = []
@@ -42,6 +61,31 @@ class BatchResult:
             it = (its[-1] if its else None) if k == -1 else next((i for i in its if i["k"] == k), None)
             rows.append(np.full(2, np.nan) if it is None else np.asarray(it[name], float))
         return np.array(rows)
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = v
+    return out
+
+
+def _varied(sessions) -> dict:
+    """The dotted config keys whose values differ between the sessions, with each session's
+    value (a list of two is shown as an object array of lists)."""
+    flats = [_flat(s.config.to_dict()) for s in sessions]
+    out = {}
+    for key in flats[0] if flats else ():
+        values = [f.get(key) for f in flats]
+        if any(v != values[0] for v in values):
+            arr = np.empty(len(values), dtype=object) if isinstance(values[0], list) else None
+            if arr is not None:
+                arr[:] = [tuple(v) if isinstance(v, list) else v for v in values]
+            out[key] = arr if arr is not None else np.array(values)
+    return out
 
 
 # what run_trial has written in the row of a stop, by status (the rest of that row is blank)
@@ -74,6 +118,13 @@ def simulate_batch(configs, keep=None, chunk: int = 256,
     for path in ("simulation.dt", "simulation.iterations", "trajectory.duration", "controller.regressor"):
         _same(configs, path)
     keep = "none" if keep is None else keep
+    from ..io.config import ConfigError, SimulationConfig
+
+    try:  # validated as the config key it stands for (model_copy alone would not)
+        keep = SimulationConfig.model_validate({"keep_trials": keep}).keep_trials
+    except ValueError:
+        raise ConfigError(f"keep: one of 'all', 'none', 'ends' or an integer >= 1 (simulation.keep_trials), "
+                          f"got {keep!r}") from None
     configs = [c.model_copy(update={"simulation": c.simulation.model_copy(update={"keep_trials": keep})})
                for c in configs]
     _check_chunk_memory(configs, chunk)

@@ -265,9 +265,37 @@ class SessionResult:
         }
 
     def to_dataset(self):
+        """Everything of ``results.nc`` as an xarray Dataset (kept trials' time series on
+        ``trial`` x ``time``, per-trial metrics on ``k``)."""
         from ..io.results import session_dataset
 
         return session_dataset(self)
+
+    @property
+    def metrics(self):
+        """Every per-trial metric as an xarray Dataset on ``k`` (trial, 1-based) x ``joint``
+        (or ``axis`` for the contact force), SI units in each variable's ``units``:
+        ``result.metrics.rms_error.sel(joint=1)``."""
+        from ..io.results import metrics_dataset
+
+        return metrics_dataset(self)
+
+    def trial(self, k: int):
+        """The time series of trial ``k`` (1-based, as the CLI counts), named, on ``time`` (s):
+        ``q``, ``qd``, ``e`` (rad, rad/s), ``tau`` (N m), ... as an xarray Dataset; KeyError
+        when that trial's series was not kept (``simulation.keep_trials``)."""
+        from ..io.results import trial_dataset
+
+        return trial_dataset(self, k)
+
+    def plot(self, name: str = "fig6_position_convergence"):
+        """One of the figures ``rehab-ilc simulate`` writes (``fig5_angles``,
+        ``fig6_position_convergence``, ``fig7_velocity_errors``, ``fig8_velocity_convergence``,
+        ``energy``; with a patient ``fig11_contact_force``, ``impedance_residual``; with
+        muscles ``pressures``) as a :class:`matplotlib.figure.Figure`."""
+        from ..analysis.figures import make_figure
+
+        return make_figure(self, name)
 
 
 def keep_trial(keep, k: int, iterations: int) -> bool:
