@@ -11,9 +11,35 @@ carries along), and the largest generalised eigenvalues ``lambda_d = max eig(K_D
 unit inertia. It computes the spectral radius of that mode's exactly discretised
 zero-order-hold loop (RK4 integrates a double integrator exactly), with the muscles'
 pressure lag (or what the lag compensation leaves of it) and the valve dead time in the
-loop when ``actuator.kind = "pam"``. A radius >= 1 means the sampled loop diverges on that
+loop when ``actuator.kind = "pam"``. A radius >= 1 means the sampled loop is unstable on that
 axis: the session is refused. Taking the largest eigenvalues of K_P and K_D,eff together is
 conservative when they point along different axes.
+
+The boundary layer's beta is taken at its bound (``controller.theta_bound``'s last entry),
+because that is where it goes once the loop cannot carry it. Its update
+``gamma_beta sum_j sat(e_j'/eps) e_j'`` is never negative, so only forgetting pulls beta
+down; the first trials' errors push it up (on the ``robust`` preset to about 2 N m in its
+first trial, past 4 within ten). Once ``beta/eps`` is more than the loop carries at some
+posture, the loop oscillates there at half the sampling rate; the oscillation swings e'
+through the layer, feeds the update and drives beta on to its bound. It stays bounded (outside the layer
+``beta sat`` is no gain at all): a loop that cannot carry its boundary layer does not diverge,
+it chatters, e' swinging by about eps and the torque by about beta from one period to the
+next, while the position error can stay well inside the tracking bar. The ``robust`` preset
+with a bound of 20 at 1 ms (the loop carries 4.16) chatters from trial 10 on, and beta
+reaches 20 by trial 110; tests/control/test_stability.py checks refusal against chatter or
+divergence, and acceptance against convergence, over kd, Gamma, dt and the bound. Where the
+loop carries more than the errors ever push beta to (the ``robust`` preset at 0.5 ms
+carries 9.9; a quiet session leaves beta near 5), a refused bound can run clean: the check
+is conservative there, by a factor that depends on what the session meets (a non-repeating
+disturbance of 5 N m takes beta past 9.9 and the loop chatters). A refusal that the bound on
+beta alone causes names the bound that passes (:func:`largest_stable_beta`). Without
+projection nothing bounds beta and no boundary-layer gain is counted: such a law can pass
+and still chatter later, when beta has grown (README, the ablation). Not counted either: with
+psi on the measured state, ``theta_3 q_1' + theta_4 q_2'`` feeds the measured velocity back
+with gains ``-theta_3, -theta_4`` on e'. Their updates are not one-signed like beta's, and
+they settle where they fit the arm, far inside their bounds (on the ``robust`` preset within
+-5.2..1.2 and -1.3..2.0 N m s/rad along the trajectory, bounds 40 and 10), so the bounds would
+be no measure of them.
 
 For PID-type ILC with look-ahead it also checks the learning condition of the lifted
 system: every eigenvalue of the diagonal blocks of ``I - L G``,
@@ -46,6 +72,8 @@ class StabilityReport:
     inertia: float           # kg m^2, smallest eigenvalue of M there
     ilc_radius: float | None
     dt: float
+    beta_bound: float | None = None  # N m, the boundary layer's beta counted (its bound); None: no such term
+    beta_limit: float | None = None  # N m, the largest bound on beta that passes, when that bound is what fails
 
     @property
     def stable(self) -> bool:
@@ -96,8 +124,20 @@ def sampled_pid_radius(kp: float, kd: float, ki: float, inertia: float, dt: floa
     return float(np.max(np.abs(np.linalg.eigvals(A))))
 
 
-def derivative_gain_series(ctrl_cfg, trajectory) -> np.ndarray:
-    """K_D,eff(t_i) - K_D = phi Gamma phi^T (+ beta_max/eps I), worst sign pattern (N+1, 2, 2), N m s/rad."""
+def boundary_layer_beta(ctrl_cfg) -> float | None:
+    """The beta the check assumes in the boundary layer's derivative gain ``beta/eps``: the
+    projection's bound on theta's last entry (N m), or None when the law has no such term
+    (``switching = "sign"``, or no projection: then nothing bounds beta and none is counted)."""
+    if ctrl_cfg.switching == "sat" and ctrl_cfg.projection:
+        return float(ctrl_cfg.theta_bound_vector(n_theta(ctrl_cfg.regressor))[-1])
+    return None
+
+
+def derivative_gain_series(ctrl_cfg, trajectory, beta: float | None = None) -> np.ndarray:
+    """K_D,eff(t_i) - K_D = phi Gamma phi^T (+ beta/eps I), worst sign pattern (N+1, 2, 2), N m s/rad.
+
+    ``beta`` defaults to :func:`boundary_layer_beta` (the bound); give one to ask about another.
+    """
     from .laws import REGRESSORS, regressor_series
 
     m = n_theta(ctrl_cfg.regressor)
@@ -111,8 +151,10 @@ def derivative_gain_series(ctrl_cfg, trajectory) -> np.ndarray:
         top = float(np.max(np.linalg.eigvalsh(gain)[:, -1]))
         if top > worst:
             best, worst = gain, top
-    if ctrl_cfg.switching == "sat" and ctrl_cfg.projection:
-        best = best + float(ctrl_cfg.theta_bound_vector(m)[-1]) / ctrl_cfg.eps * np.eye(2)
+    if beta is None:
+        beta = boundary_layer_beta(ctrl_cfg)
+    if beta:
+        best = best + beta / ctrl_cfg.eps * np.eye(2)
     return best
 
 
@@ -163,47 +205,131 @@ def _max_gen_eigs(K, M) -> np.ndarray:
     return np.max(np.linalg.eigvals(np.linalg.solve(M, K)).real, axis=-1)
 
 
+class _SampledLoop:
+    """The sampled loop of :func:`check_stability` along the trajectory, with the boundary
+    layer's beta left free: ``loop(beta)`` is the worst posture's
+    ``(radius, t, lambda_p, lambda_d, kd_eff, inertia)``. Everything that does not depend on
+    beta (inertias, phi Gamma phi^T, lambda_p, lambda_i) is computed once, so that asking about
+    many betas (the largest that passes) costs one generalised eigenproblem per posture each."""
+
+    def __init__(self, cfg, trajectory, arm, samples: int):
+        c = cfg.controller
+        self.dt = dt = cfg.simulation.dt
+        n = trajectory.n_samples
+        idx = np.unique(np.linspace(0, n - 1, min(samples, n)).round().astype(int))
+        self.t = trajectory.t[idx]
+        self.Ms = Ms = _driven_inertia(cfg, arm, trajectory, idx)
+        self.lag, self.dead = valve_delay(cfg.actuator, dt)
+        Kd = np.broadcast_to(np.diag(c.kd), (len(idx), 2, 2))
+        Ki = np.diag(c.ki) if c.kind == "pid" else np.zeros((2, 2))
+        # the in-trial update of eq. 5 is the only one that feeds e' back within the trial
+        self.adaptive = c.kind in ("ailc", "combined") and c.theta_update == "in_trial"
+        self.kd_base = Kd + derivative_gain_series(c, trajectory, beta=0.0)[idx] if self.adaptive else Kd
+        self.eps = c.eps
+        self.lp = _max_gen_eigs(np.broadcast_to(np.diag(c.kp), Ms.shape), Ms)
+        self.li = _max_gen_eigs(np.broadcast_to(Ki, Ms.shape), Ms) if c.kind == "pid" else np.zeros(len(idx))
+
+    def __call__(self, beta: float = 0.0) -> tuple:
+        Kd_eff = self.kd_base + (beta / self.eps * np.eye(2) if beta else 0.0)
+        ld = _max_gen_eigs(Kd_eff, self.Ms)
+        lp, li = self.lp, self.li
+        # the radius grows with both gains: the worst posture is among those where one of them peaks
+        candidates = np.unique(np.concatenate([np.argsort(ld)[-3:], np.argsort(lp)[-3:], np.argsort(li)[-1:]]))
+        worst = None
+        for i in candidates:
+            rho = sampled_pid_radius(lp[i], ld[i], li[i], 1.0, self.dt, self.lag, self.dead)
+            if worst is None or rho > worst[0]:
+                worst = (rho, i)
+        rho, i = worst
+        kd_eff = float(np.max(np.linalg.eigvalsh(Kd_eff)[:, -1]))
+        return (float(rho), float(self.t[i]), float(lp[i]), float(ld[i]), kd_eff,
+                float(np.linalg.eigvalsh(self.Ms[i])[0]))
+
+    def largest_stable_beta(self, beta: float) -> float | None:
+        """The largest beta (N m) with radius < 1, to a relative 1e-6, searched from ``beta``
+        (below it if it fails, above if it passes); None if even beta = 0 fails."""
+        if self(0.0)[0] >= 1.0:
+            return None
+        lo, hi = 0.0, max(beta, 1e-9)
+        # beta/eps grows without bound and the radius with it: a few doublings find a failure
+        for _ in range(200):
+            if self(hi)[0] >= 1.0:
+                break
+            lo, hi = hi, 2.0 * hi
+        while hi - lo > 1e-6 * hi:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if self(mid)[0] < 1.0 else (lo, mid)
+        return lo  # checked to pass: what is reported from it rounds down
+
+
+def largest_stable_beta(cfg, trajectory, arm, samples: int = 100) -> float | None:
+    """The largest bound on beta (``controller.theta_bound``'s last entry, N m) with which
+    :func:`check_stability` passes the sampled loop of ``cfg``, its other gains as configured.
+
+    None when the law has no boundary-layer term (not the in-trial AILC update, not
+    ``switching = "sat"`` with projection) or when the loop fails without it.
+    """
+    beta = boundary_layer_beta(cfg.controller)
+    loop = _SampledLoop(cfg, trajectory, arm, samples)
+    if beta is None or not loop.adaptive:
+        return None
+    return loop.largest_stable_beta(beta)
+
+
 def check_stability(cfg, trajectory, arm, mode: str | None = None, samples: int = 100) -> StabilityReport:
     """Check ``cfg`` (a :class:`rehab_ilc.io.config.Config`); raise, warn or pass per ``mode``.
 
     ``mode`` defaults to ``cfg.simulation.stability_check`` ("error", "warn" or "off");
-    ``samples`` postures along the trajectory are checked.
+    ``samples`` postures along the trajectory are checked. The boundary layer's beta is taken
+    at its bound (module docstring: beta gets there whenever the layer cannot carry it).
     """
     mode = mode or cfg.simulation.stability_check
     c = cfg.controller
     dt = cfg.simulation.dt
-    n = trajectory.n_samples
-    idx = np.unique(np.linspace(0, n - 1, min(samples, n)).round().astype(int))
-    Ms = _driven_inertia(cfg, arm, trajectory, idx)
-    Kp, Kd = np.diag(c.kp), np.diag(c.kd)
-    Ki = np.diag(c.ki) if c.kind == "pid" else np.zeros((2, 2))
-    hidden = None
-    if c.kind in ("ailc", "combined") and c.theta_update == "in_trial":
-        hidden = derivative_gain_series(c, trajectory)
-    a = cfg.actuator
-    lag, dead = valve_delay(a, dt)
-    Kd_eff = np.broadcast_to(Kd, (len(idx), 2, 2)) if hidden is None else Kd + hidden[idx]
-    kd_eff = float(np.max(np.linalg.eigvalsh(Kd_eff)[:, -1]))
-    lp = _max_gen_eigs(np.broadcast_to(Kp, Ms.shape), Ms)
-    ld = _max_gen_eigs(Kd_eff, Ms)
-    li = _max_gen_eigs(np.broadcast_to(Ki, Ms.shape), Ms) if c.kind == "pid" else np.zeros(len(idx))
-    # the radius grows with both gains: the worst posture is among those where one of them peaks
-    candidates = np.unique(np.concatenate([np.argsort(ld)[-3:], np.argsort(lp)[-3:], np.argsort(li)[-1:]]))
-    worst = None
-    for c_i in candidates:
-        rho = sampled_pid_radius(lp[c_i], ld[c_i], li[c_i], 1.0, dt, lag, dead)
-        if worst is None or rho > worst[0]:
-            worst = (rho, float(trajectory.t[idx[c_i]]), float(lp[c_i]), float(ld[c_i]),
-                     float(np.linalg.eigvalsh(Ms[c_i])[0]))
+    loop = _SampledLoop(cfg, trajectory, arm, samples)
+    beta = boundary_layer_beta(c) if loop.adaptive else None
+    radius, t_worst, lp, ld, kd_eff, m_worst = loop(beta or 0.0)
+    beta_limit = None
+    if beta and radius >= 1.0:
+        # is the bound on beta what makes it fail? Then the advice is the bound that passes
+        beta_limit = loop.largest_stable_beta(beta)
     ilc_radius = None
     if c.kind == "pid_ilc" and c.lookahead:
         L = np.diag(np.asarray(c.l_p) * dt * dt / 2 + np.asarray(c.l_d) * dt)
-        lam = np.linalg.eigvals(np.linalg.solve(Ms, np.broadcast_to(L, Ms.shape))).real
+        lam = np.linalg.eigvals(np.linalg.solve(loop.Ms, np.broadcast_to(L, loop.Ms.shape))).real
         ilc_radius = float(np.max(np.abs(1 - lam)))
-    radius, t_worst, lp, ld, m_worst = worst
-    report = StabilityReport(radius, t_worst, lp, ld, kd_eff, m_worst, ilc_radius, dt)
+    report = StabilityReport(radius, t_worst, lp, ld, kd_eff, m_worst, ilc_radius, dt, beta, beta_limit)
     enforce_stability(report, cfg, mode)
     return report
+
+
+def _round_sig(x: float, up: bool, digits: int = 3) -> float:
+    """``x`` to ``digits`` significant digits, rounded up or down (so that advice derived from a
+    value known to pass still passes)."""
+    q = 10.0 ** (np.floor(np.log10(x)) - (digits - 1))
+    # a representation error can only move the result one step further in the safe direction
+    return float((np.ceil if up else np.floor)(x / q) * q)
+
+
+def _beta_bound_advice(report: StabilityReport, cfg) -> str:
+    """What to change when the bound on beta is what the loop cannot carry: the entry of
+    ``controller.theta_bound`` and the value that passes, or the boundary layer that does."""
+    c = cfg.controller
+    m = n_theta(c.regressor)
+    bound = c.theta_bound_vector(m)
+    beta, limit = report.beta_bound, report.beta_limit
+    ok = _round_sig(limit, up=False)
+    eps_ok = _round_sig(c.eps * beta / limit, up=True)  # beta/eps is what counts
+    vector = ", ".join(f"{v:g}" for v in [*bound[:-1], ok])
+    return (
+        f"controller.theta_bound[{m - 1}] = {beta:g} N m, the bound on beta (the switching column's entry), "
+        f"is what the loop cannot carry: inside the boundary layer beta sat(e'/eps) is a derivative gain "
+        f"beta/eps of up to {beta / c.eps:.4g} N m s/rad (eps = {c.eps:g} rad/s), and beta does reach its bound: "
+        "its update sat(e'/eps) e' is never negative, and once beta/eps is more than the loop carries, the "
+        "oscillation the layer sustains at half the sampling rate drives beta there. "
+        f"Set controller.theta_bound[{m - 1}] <= {ok:g} (theta_bound = [{vector}]) "
+        f"or controller.eps >= {eps_ok:g} rad/s"
+    )
 
 
 def enforce_stability(report: StabilityReport, cfg, mode: str | None = None) -> None:
@@ -219,17 +345,25 @@ def enforce_stability(report: StabilityReport, cfg, mode: str | None = None) -> 
     lag, dead = valve_delay(a, dt)
     radius, t_worst, lp, ld = report.spectral_radius, report.time, report.lambda_p, report.lambda_d
     kd_eff, m_worst, ilc_radius = report.kd_eff, report.inertia, report.ilc_radius
+    layer = report.beta_bound is not None
     if radius >= 1.0:
         msg = (
             f"controller gains: a loop sampled at simulation.dt = {dt:g} s"
             + (f" through muscles with a {lag * 1e3:g} ms pressure lag and a {dead}-period dead time" if pam else "")
             + f" cannot carry them: at t = {t_worst:.3f} s of the trajectory the effective derivative gain "
-            f"K_D + phi Gamma phi^T (up to {kd_eff:.4g} N m s/rad) over the inertia it drives "
+            f"K_D + phi Gamma phi^T" + (" + beta/eps" if layer else "")
+            + f" (up to {kd_eff:.4g} N m s/rad) over the inertia it drives "
             f"(smallest {m_worst:.4g} kg m^2) is {ld:.4g} 1/s, with K_P/M {lp:.4g} 1/s^2: sampled-loop spectral "
             f"radius {radius:.4f} >= 1"
             + ("" if pam else f" (without delay, a sampled loop carries K_D/M below about {2 / dt:.4g} 1/s)")
-            + ". Reduce controller.kd / controller.kp / controller.gamma, or reduce simulation.dt."
+            + ". "
         )
+        if report.beta_limit is not None:
+            msg += _beta_bound_advice(report, cfg) + ", or reduce simulation.dt."
+        else:
+            msg += ("Reduce controller.kd / controller.kp / controller.gamma"
+                    + (" / the bound on beta (controller.theta_bound's last entry)" if layer else "")
+                    + ", or reduce simulation.dt.")
     else:
         msg = (
             f"controller.l_p / controller.l_d: the PID-ILC learning gain is too large for dt = {dt:g} s: "
