@@ -299,7 +299,6 @@ def test_a_non_utf8_config_is_one_line_naming_the_file(tmp_path):
     assert res.exit_code == 2
     lines = _error_lines(res)
     assert len(lines) == 1 and lines[0].startswith("error: CONFIG: ") and str(f) in lines[0] and "UTF-8" in lines[0]
-    assert not isinstance(res.exception, UnicodeDecodeError)
 
 
 def test_set_none_keeps_no_trial_and_unset_turns_a_feature_off(tmp_path):

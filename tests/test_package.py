@@ -14,6 +14,13 @@ def test_import_is_light():
 
 
 def test_lazy_exports_resolve():
+    """Each name of __all__ is the object of that name in the submodule that defines it (not a
+    stand-in, nor another object under that name), kept in the package once looked up."""
+    import importlib
+
     for name in rehab_ilc.__all__:
-        assert getattr(rehab_ilc, name) is not None
+        obj = getattr(rehab_ilc, name)
+        assert obj.__name__ == name and obj.__module__.startswith("rehab_ilc."), (name, obj)
+        assert getattr(importlib.import_module(obj.__module__), name) is obj, name
+        assert vars(rehab_ilc)[name] is obj, name
     assert callable(rehab_ilc.simulate_batch)

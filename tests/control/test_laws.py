@@ -72,6 +72,33 @@ def test_ailc_forgetting_and_projection():
     assert np.all(np.abs(th) <= 2.0) and th[0] == 2.0
 
 
+def test_projection_clamps_theta_from_below_as_from_above():
+    """P[.] is the box [theta_min, theta_max] entry by entry, both sides: an update that drives
+    an entry under its lower bound leaves it at that bound exactly, one already under it is
+    brought back to it, one inside is left alone. Asymmetric bounds, so that each entry is
+    seen to take its own. The in-trial update of eq. 5 and the between-trial one share it."""
+    from rehab_ilc.control.laws import theta_update_between_trials
+
+    lo, hi = (-1.0, -2.0, -3.0, -4.0, -5.0), (5.0, 4.0, 3.0, 2.0, 1.0)
+    ctrl = params(AILC, project=True)._replace(theta_min=lo, theta_max=hi)
+    # at q = q' = 0, phi = [[1, 1, 0, 0, sgn e1'], [0, 1, 0, 0, sgn e2']]; Gamma = 15
+    ed = np.array([-0.5, -0.5])
+    theta_prev = np.array([-0.9, 0.0, -7.0, -3.5, 0.0])
+    unprojected = theta_prev + 15 * np.array([-0.5, -1.0, 0.0, 0.0, 1.0])
+    np.testing.assert_allclose(unprojected, [-8.4, -15.0, -7.0, -3.5, 15.0])
+    want = [-1.0, -2.0, -3.0, -3.5, 1.0]  # driven under, driven under, was under, inside, over
+    _, th = step(ctrl, [0, 0], ed, [0, 0], [0, 0], theta_prev=theta_prev)
+    np.testing.assert_array_equal(th, want)
+    n = 3
+    out = np.full((n, 5), np.nan)
+    theta_update_between_trials(ctrl, np.zeros((n, 2)), np.zeros((n, 2)), np.tile(ed, (n, 1)),
+                                np.tile(theta_prev, (n, 1)), 0, out)
+    np.testing.assert_array_equal(out, np.tile(want, (n, 1)))
+    # without projection the same update goes through the box
+    _, th = step(params(AILC, project=False), [0, 0], ed, [0, 0], [0, 0], theta_prev=theta_prev)
+    np.testing.assert_allclose(th, unprojected, rtol=1e-15)
+
+
 def test_phi_shape_and_regressor():
     out = np.zeros((2, 5))
     phi_into(REG_PAPER, SWITCH_SAT, 0.1, 0.0, 0.0, 2.0, 3.0, 0.05, -1.0, out)

@@ -97,3 +97,84 @@ def test_periodic_q_filter_run_in_forgets_its_start(cutoff):
         x = np.random.default_rng(1).standard_normal((n, 2))
         want = filtfilt(b, a, np.concatenate([x[:n - 1]] * 3), axis=0, padtype=None)[n - 1:2 * n - 1]
         np.testing.assert_array_equal(ZeroPhaseLowPass(cutoff, 2, dt, "periodic")(x), want)
+
+
+# what the session is configured with below: an odd order and a cut-off of no preset's, so
+# that a filter built from a default or a preset's numbers cannot pass for it
+CUTOFF, ORDER, DT = 7.5, 3, 1e-3
+
+
+@pytest.mark.parametrize("edges, exercise, used", [
+    ("odd", [], "odd"),
+    ("periodic", [], "periodic"),
+    ("gust", [], "gust"),
+    ("auto", [], "periodic"),  # the paper's sinusoid ends as it starts
+    ("auto", ["trajectory.kind='minimum_jerk'"], "gust"),
+])
+def test_the_session_filters_with_the_configured_butterworth(edges, exercise, used):
+    """The Q-filter a session applies between trials is scipy's Butterworth of the configured
+    order and cut-off (``butter(order, cutoff / (0.5 / dt))``) under the configured edges:
+
+    * the coefficients the compiled step runs on (``Member.learning_constants``) are scipy's,
+      with lfilter's steady-state initial conditions, and the edges' code is the one asked for
+      (Gustafsson's edges are not compiled: the step runs unfiltered and scipy filters after);
+    * a PID-ILC session's second feedforward is ``filtfilt`` of the first trial's update
+      (recomputed from its logged errors), with those edges.
+    """
+    from scipy.signal import butter, filtfilt, lfilter_zi
+
+    from rehab_ilc._kernels_learning import QF_CODES, QF_NONE
+    from rehab_ilc.io.config import load_config
+    from rehab_ilc.simulation.session import Member, simulate
+
+    cfg = load_config(preset="paper", overrides=[
+        "controller.kind='pid_ilc'", f"simulation.dt={DT}", "simulation.iterations=2",
+        f"controller.q_filter_cutoff={CUTOFF}", f"controller.q_filter_order={ORDER}",
+        f"controller.q_filter_edges='{edges}'", *exercise])
+    b, a = butter(ORDER, CUTOFF / (0.5 / DT))
+    assert a[0] == 1.0 and len(a) == ORDER + 1
+    code, b_c, a_c, zi_c = Member(cfg).learning_constants()[6:10]
+    if used == "gust":
+        assert code == QF_NONE
+    else:
+        assert code == QF_CODES[used]
+        np.testing.assert_allclose(b_c, b, rtol=1e-13, atol=0)
+        np.testing.assert_allclose(a_c, a, rtol=1e-13, atol=0)
+        np.testing.assert_allclose(zi_c, lfilter_zi(b, a), rtol=1e-12, atol=0)
+
+    r = simulate(cfg)
+    assert not r.diverged
+    first, second = r.trials
+    c = cfg.controller
+    raw = pid_ilc_update(first.u_ff, first.e_meas, first.ed_meas, DT, c.l_p, c.l_i, c.l_d, c.lookahead, None)
+    if used == "odd":
+        want = filtfilt(b, a, raw, axis=0)
+    elif used == "gust":
+        want = filtfilt(b, a, raw, axis=0, method="gust")
+    else:  # one period of a periodic signal: the middle of three periods end to end
+        m = raw.shape[0] - 1
+        want = filtfilt(b, a, np.concatenate([raw[:m]] * 3), axis=0, padtype=None)[m:2 * m + 1]
+    np.testing.assert_allclose(second.u_ff, want, rtol=0, atol=1e-12 * np.abs(want).max())
+    # and the filter did something: the update has content above the cut-off
+    assert np.abs(raw - want).max() > 1e-3 * np.abs(want).max()
+
+
+def test_the_q_filter_follows_each_sessions_own_exercise(monkeypatch):
+    """Under ``q_filter_edges = "auto"`` two sessions alike in all but the exercise filter
+    differently: a closed one with periodic edges, a reach with Gustafsson's. The setup cache
+    they share (keyed on config sections) must not hand the reach the closed exercise's
+    filter: a session's numbers may not depend on what ran before it in the process."""
+    from rehab_ilc._kernels_learning import QF_NONE, QF_PERIODIC
+    from rehab_ilc.io.config import load_config
+    from rehab_ilc.simulation import session
+    from rehab_ilc.simulation.session import Member, simulate
+
+    over = ["simulation.iterations=3"]
+    closed = load_config(preset="robust", overrides=over)
+    reach = load_config(preset="robust", overrides=over + ["trajectory.kind='minimum_jerk'"])
+    monkeypatch.setattr(session, "_SETUP_CACHE", {})
+    alone = simulate(reach).iterations
+    monkeypatch.setattr(session, "_SETUP_CACHE", {})
+    assert Member(closed).learning_constants()[6] == QF_PERIODIC
+    assert Member(reach).learning_constants()[6] == QF_NONE
+    assert simulate(reach).iterations == alone

@@ -126,9 +126,12 @@ def test_missing_and_malformed_files(tmp_path):
 
 
 def test_config_is_frozen():
+    from pydantic import ValidationError
+
     cfg = validate({})
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError, match="frozen"):
         cfg.simulation.dt = 1.0
+    assert cfg.simulation.dt == 1e-4
 
 
 def test_resolved_config_round_trips_through_toml(tmp_path):

@@ -43,12 +43,14 @@ def test_torque_command_round_trips(muscle, antagonist):
         assert np.all((P >= 0) & (P <= 6.0))
         pam_torque_into(pl.pam, pl.tl_gain, P, q, tau_out)
         np.testing.assert_allclose(tau_out, tau, rtol=1e-9, atol=1e-9)
-        # one muscle group per joint pulls; the antagonist carries no force
+        # one muscle group per joint pulls; the antagonist carries no force: vented (0 bar), or
+        # precharged to where it just carries none (eq. 3: 296 / (2000 zeta0) = 1.85 bar;
+        # Tondu-Lopez has no offset, so that is 0 bar)
+        precharge = 296.0 / (2000.0 * 0.08) if antagonist == "precharge" and muscle == "linear" else 0.0
         for j in range(2):
             idle = 2 * j + (1 if tau[j] >= 0 else 0)
-            eps = 0.08  # force at the idle pressure is zero either way
-            assert muscle_force(pl.pam, pl.tl_gain, P[idle], eps if muscle == "linear" else 0.0) == pytest.approx(0.0, abs=1e-9) \
-                or P[idle] == 0.0
+            assert P[idle] == pytest.approx(precharge, abs=1e-12)
+            assert muscle_force(pl.pam, pl.tl_gain, P[idle], 0.08) == pytest.approx(0.0, abs=1e-9)
 
 
 def test_command_saturates_at_the_valve_range():

@@ -81,9 +81,12 @@ def test_bad_parameters_name_the_field(kwargs, field):
 
 
 def test_frozen():
+    from dataclasses import FrozenInstanceError
+
     arm = TwoLinkArm()
-    with pytest.raises(Exception):
+    with pytest.raises(FrozenInstanceError):
         arm.masses = (2.0, 2.0)
+    assert arm.masses == (1.0, 1.0)
 
 
 def test_rotate_matches_libm_to_an_ulp_or_two():

@@ -212,7 +212,7 @@ def test_a_trial_that_could_not_run_on_time_is_not_learned_from(tmp_path):
     assert 2 in result.realtime["trials_not_learned"]
     # the preflight check of the machine's deadlines ran before the device opened
     pre = result.realtime["preflight_empty_loop"]
-    assert pre["cycles"] == 1000 and 0.0 <= pre["missed_fraction"] <= 1.0
+    assert pre["cycles"] == 1000 and pre["missed_fraction"] == pytest.approx(pre["missed"] / pre["cycles"])
     (event,) = [e for e in result.events if e["event"] == "trial_not_learned" and e["trial"] == 2]
     assert event["late_samples"] > cfg.realtime.max_late_samples
     kw, before, after = seen[2]

@@ -125,7 +125,7 @@ def test_a_recording_whose_config_does_not_load_is_refused_in_one_line(interrupt
         (interrupted / "config.toml").write_bytes(config)
     before = _tree(interrupted)
     res = runner.invoke(app, ["rig", "recover", str(interrupted)])
-    assert res.exit_code == 2 and isinstance(res.exception, SystemExit)
+    assert res.exit_code == 2
     lines = [line for line in res.output.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: DIR: ") and why in lines[0], lines
     assert _tree(interrupted) == before

@@ -1,4 +1,7 @@
-"""Issue 3's presets and the force limit, measured."""
+"""The impedance presets, the target impedance of eq. 4 with a desired force, and the force
+limit, measured."""
+
+import math
 
 import numpy as np
 import pytest
@@ -122,3 +125,102 @@ def test_yield_lowers_the_force_of_a_push():
     stiff = simulate(load_config(preset="impedance", overrides=over + ["safety.yield_scale=1.0"]))
     soft = simulate(load_config(preset="impedance", overrides=over + ["safety.yield_fraction=0.5"]))
     assert soft.iterations[0]["max_contact_force_norm"] < stiff.iterations[0]["max_contact_force_norm"] - 2
+
+
+# ---- a desired force F_d != 0, held on a still posture ------------------------------------------
+# The exercise holds q_d still at the patient's rest posture, so that with F_d = 0 nothing
+# pushes anywhere and every newton of contact force comes from F_d. The arm's gravity is off
+# (the first trial's theta has learned nothing to hold it up with) and so is the sensor noise
+# (F_m is then the true force, once the sensor's low-pass has settled).
+POSTURE = (0.2, 1.0)
+HOLD_STILL = ["trajectory.amplitude=[0,0]", f"trajectory.offset={list(POSTURE)}",
+              f"patient.rest_posture={list(POSTURE)}", "trajectory.duration=12.0", "simulation.iterations=1",
+              "arm.gravity=0", "noise.velocity_std=0", "noise.position_quantum=0", "contact.sensor_std=0"]
+
+
+def _tip(lengths, q):
+    l1, l2 = lengths
+    return np.array([l1 * math.cos(q[0]) + l2 * math.cos(q[0] + q[1]), l1 * math.sin(q[0]) + l2 * math.sin(q[0] + q[1])])
+
+
+def _jac(lengths, q):
+    l1, l2 = lengths
+    s1, c1, s12, c12 = math.sin(q[0]), math.cos(q[0]), math.sin(q[0] + q[1]), math.cos(q[0] + q[1])
+    return np.array([[-l1 * s1 - l2 * s12, -l2 * s12], [l1 * c1 + l2 * c12, l2 * c12]])
+
+
+def static_equilibrium(cfg, f_d):
+    """The state the combined controller and the patient come to rest in under a constant F_d:
+    ``(F, q, q_h)``, the cuff force on the robot (N) and both chains' angles (rad).
+
+    At rest (q' = q_h' = e_c' = e_c'' = 0, F_m = F) the equations of the model reduce to:
+
+    * the target impedance (eq. 4 as the admittance of control.laws, in joint space):
+      ``S_d e_c = J(q)^T (F_d - F)``;
+    * the inner loop tracking q_c = q_d - e_c, its torque ``K_P (q_c - q) + phi theta - J^T F_m``
+      holding the arm against the cuff (``+J^T F``) and the strap (``+tau_s`` on joint 1):
+      ``K_P (q_d - e_c - q) + tau_s e_1 = 0``. In the first trial ``theta_0(t) = Gamma phi^T e'(t)``
+      (theta_{-1} = 0), so phi theta vanishes with e' at rest; no gravity, no disturbance;
+    * the limb (models.patient, no gravity): ``-K (q_h - q_rest) - J(q_h)^T F - tau_s e_1 = 0``;
+    * the cuff and the strap (models.contact): ``F = K_c (p(q_h) - p(q))``,
+      ``tau_s = K_s (q_h1 - q1)``.
+
+    Six equations in q, q_h, e_c, solved numerically (the kinematics are not linearised).
+    With ``S_d = 0`` the first alone gives ``F = F_d``, whatever the patient: eq. 4 as a force
+    regulator. With ``S_d > 0`` the target spring takes part of F_d: the stiffer the target
+    against the patient's own (about K in series with the cuff), the smaller the force.
+    """
+    from scipy.optimize import fsolve
+
+    lengths = cfg.arm.lengths
+    q_d, q_rest = np.asarray(cfg.trajectory.offset, float), np.asarray(cfg.patient.rest_posture, float)
+    k, s_d, kp = (np.asarray(v, float) for v in (cfg.patient.stiffness, cfg.impedance.s_d, cfg.controller.kp))
+    k_c, k_s = cfg.contact.stiffness, cfg.contact.strap_stiffness
+
+    def residual(z):
+        q, q_h, e_c = z[0:2], z[2:4], z[4:6]
+        f = k_c * (_tip(lengths, q_h) - _tip(lengths, q))
+        strap = np.array([k_s * (q_h[0] - q[0]), 0.0])
+        return np.concatenate([s_d * e_c - _jac(lengths, q).T @ (f_d - f),
+                               kp * (q_d - e_c - q) + strap,
+                               -k * (q_h - q_rest) - _jac(lengths, q_h).T @ f - strap])
+
+    z, info, ok, msg = fsolve(residual, np.concatenate([q_d, q_d, [0.0, 0.0]]), full_output=True, xtol=1e-13)
+    assert ok == 1 and np.abs(residual(z)).max() < 1e-9, msg
+    q, q_h = z[0:2], z[2:4]
+    return k_c * (_tip(lengths, q_h) - _tip(lengths, q)), q, q_h
+
+
+@pytest.mark.parametrize("target, f_d", [
+    # S_d = 0: eq. 4 integrates the force error until F = F_d
+    (["impedance.s_d=[0,0]", "impedance.c_d=[2,2]", "impedance.f_d_offset=[3.0,-2.0]"], [3.0, -2.0]),
+    # a soft target spring: part of F_d is taken by it, the rest reaches the patient
+    (["impedance.s_d=[10,10]", "impedance.c_d=[2,2]", "impedance.f_d_offset=[3.0,-2.0]"], [3.0, -2.0]),
+    # the preset's target (S_d = 100 N m/rad, far stiffer than the patient): a small force
+    (["impedance.f_d_offset=[3.0,-2.0]"], [3.0, -2.0]),
+    # the same F_d as offset + amplitude sin(phase), at frequency 0: [1 + 2, -3 + 2 * 0.5]
+    (["impedance.s_d=[10,10]", "impedance.c_d=[2,2]", "impedance.f_d_offset=[1.0,-3.0]",
+      "impedance.f_d_amplitude=[2.0,2.0]", "impedance.f_d_frequency=0",
+      f"impedance.f_d_phase=[{math.pi / 2!r},{math.pi / 6!r}]"], [3.0, -2.0]),
+], ids=["force_regulator", "soft_target", "preset_target", "zero_frequency_sinusoid"])
+def test_a_desired_force_on_a_still_posture_gives_the_force_eq4_predicts(target, f_d):
+    """F_d (task space, the force the cuff is to exert on the robot, as the sensor measures
+    it) enters the simulation: on a posture held still, the contact force settles where the
+    target impedance of eq. 4 and the patient's stiffness balance (:func:`static_equilibrium`),
+    within 1 % of it, and the arm has moved to where that balance puts it. With F_d = 0 the
+    force would be 0; with F_d's sign flipped it would be the opposite."""
+    r = simulate(load_config(preset="impedance", overrides=HOLD_STILL + target))
+    assert not r.diverged and not r.events
+    tr = r.trials[0]
+    f_pred, q_pred, q_h_pred = static_equilibrium(r.config, np.asarray(f_d))
+    scale = np.abs(f_pred).max()
+    np.testing.assert_allclose(tr.force[-1], f_pred, rtol=0, atol=0.01 * scale)
+    np.testing.assert_allclose(tr.force_meas[-1], f_pred, rtol=0, atol=0.01 * scale)
+    np.testing.assert_allclose(tr.q[-1], q_pred, rtol=0, atol=1e-3)
+    np.testing.assert_allclose(tr.q_h[-1], q_h_pred, rtol=0, atol=1e-3)
+    # the arm was pushed off the posture it was told to hold, by F_d alone
+    assert np.abs(q_pred - POSTURE).max() > 0.01
+    if r.config.impedance.s_d == [0.0, 0.0]:
+        np.testing.assert_allclose(tr.force[-1], f_d, rtol=0, atol=0.01 * np.abs(f_d).max())
+    # and F_d(t) is what the result reports
+    np.testing.assert_allclose(r.desired_force, np.broadcast_to(f_d, r.desired_force.shape), rtol=1e-12, atol=1e-12)

@@ -473,7 +473,8 @@ class Member:
             return (learn, np.asarray(c.l_p, float), np.asarray(c.l_i, float), np.asarray(c.l_d, float),
                     bool(c.lookahead), self.shift, *coeffs)
 
-        return _cached("learning", self._key("controller", "simulation"), make)
+        # the trajectory too: with q_filter_edges "auto" the filter's edges follow the exercise
+        return _cached("learning", self._key("controller", "simulation", "trajectory"), make)
 
     @cached_property
     def summary_constants(self) -> tuple:
