@@ -1,3 +1,20 @@
+"""Shared fixtures; and a fresh numba cache for every test run.
+
+numba's ``cache=True`` does not recompile a cached kernel when a function it calls in another
+module changes, so a stale cache can run old code under new tests. Every run of the suite
+compiles into a new, empty cache directory (``NUMBA_CACHE_DIR``, set before numba is first
+imported; the processes the tests start inherit it), so the tests test the code on disk.
+"""
+
+import atexit
+import os
+import shutil
+import tempfile
+
+_CACHE = tempfile.mkdtemp(prefix="rehab_ilc-numba-cache-")
+os.environ["NUMBA_CACHE_DIR"] = _CACHE
+atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+
 import numpy as np
 import pytest
 

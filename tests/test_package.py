@@ -24,3 +24,16 @@ def test_lazy_exports_resolve():
         assert getattr(importlib.import_module(obj.__module__), name) is obj, name
         assert vars(rehab_ilc)[name] is obj, name
     assert callable(rehab_ilc.simulate_batch)
+
+
+def test_the_suite_compiles_into_a_fresh_numba_cache():
+    """The kernels this run tests were compiled from the code on disk, not loaded from a cache
+    an older version of it left (tests/conftest.py)."""
+    import os
+    import tempfile
+
+    import numba
+
+    cache = os.environ["NUMBA_CACHE_DIR"]
+    assert numba.config.CACHE_DIR == cache
+    assert os.path.dirname(cache) == tempfile.gettempdir() and os.path.basename(cache).startswith("rehab_ilc-numba-cache-")

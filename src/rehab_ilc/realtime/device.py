@@ -100,6 +100,11 @@ class Device(ABC):
     def start_trial(self, k: int) -> None:
         """Called before trial ``k``'s first sample (a simulated device may reset; a real one ignores it)."""
 
+    def warm_up(self) -> None:
+        """Called before the session's first deadline, before ``open``: load whatever the
+        device runs per period (a simulated device's compiled pieces), so that no first call
+        lands inside a trial. Touches no hardware."""
+
     def __enter__(self):
         self.open()
         return self
@@ -219,6 +224,12 @@ class SimulatedDevice(Device):
 
     def open(self) -> None:
         self.opened = True
+
+    def warm_up(self) -> None:
+        spare = SimulatedArm(self.cfg, self.mem)  # the live arm's types, not its state
+        spare.sense(True, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), True)
+        spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), None)
 
     def start_trial(self, k: int) -> None:
         arm = self.arm

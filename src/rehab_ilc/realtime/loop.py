@@ -211,6 +211,7 @@ class RealtimeSession:
             getattr(log, name)[:] = 0.0
         log.x[:, 0:4] = np.concatenate([mem.q_des, mem.qd_des], axis=1)
         mem.finish_trial(1, log, OK, mem.n - 1, -1, owned=True)
+        self.device.warm_up()  # a simulated device's own compiled pieces too
 
     # ---- plumbing ---------------------------------------------------------------------------
     def _log_event(self, e: dict) -> None:
