@@ -7,13 +7,13 @@ import time
 
 import numpy as np
 
-from rehab_ilc._jit import leaf as njit  # as the package compiles them: no reference counting
+from rehab_ilc.core.jit import leaf as njit  # as the package compiles them: no reference counting
 
 from rehab_ilc.control.laws import control_step
 from rehab_ilc.io.config import load_config
 from rehab_ilc.models.arm import forward_dynamics
 from rehab_ilc.simulation import session as S
-from rehab_ilc.simulation.kernel import N_STATE, _rk4_step, fresh_trig, plant_derivative
+from rehab_ilc.core.plant import N_STATE, fresh_trig, plant_derivative, rk4_step
 
 
 @njit
@@ -46,7 +46,7 @@ def _deriv(plant, n, x, u, k, f, trig):
 @njit
 def _rk4(plant, n, x, u, k, xt, f, trig):
     for _ in range(n):
-        _rk4_step(plant, x, u, 0.0, 0.0, 0.0, 0.0, 1e-6, k, xt, f, trig)
+        rk4_step(plant, x, u, 0.0, 0.0, 0.0, 0.0, 1e-6, k, xt, f, trig)
     return x[0]
 
 
@@ -87,8 +87,8 @@ def measure(n: int = 2_000_000) -> dict:
 def between_trials(repeat: int = 300) -> dict:
     """What a robust member-trial costs besides the trial itself (us, median): the compiled
     metrics, and the learning step with and without its Q-filter (theta, 5 columns)."""
-    from rehab_ilc._kernels_learning import QF_NONE, learning_step
-    from rehab_ilc.analysis._kernels_metrics import N_SUMMARY, trial_summary
+    from rehab_ilc.control.learning_kernels import QF_NONE, learning_step
+    from rehab_ilc.analysis.metric_kernels import N_SUMMARY, trial_summary
     from rehab_ilc.simulation.kernel import run_trial
 
     mem = S.Member(load_config(preset="robust"))

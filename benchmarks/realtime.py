@@ -103,7 +103,7 @@ def lean_cycle(device, session, seconds: float) -> dict:
     from rehab_ilc.realtime import packets as P
     from rehab_ilc.realtime._kernels import controller_period
     from rehab_ilc.realtime.clock import wait_until
-    from rehab_ilc.simulation.kernel import W_FM, W_QDM, W_QM
+    from rehab_ilc.core.cycle import W_FM, W_QDM, W_QM
 
     device.open()
     sock, addr = device.sock, device.address

@@ -76,7 +76,7 @@ def bench_mujoco(repeat: int = 200) -> dict:
     import mujoco
     from mujoco import rollout
 
-    from .models.oracles import mujoco_model
+    from .testing.oracles import mujoco_model
     from .trajectories import paper_sinusoid, time_grid
 
     cfg = _scenario()

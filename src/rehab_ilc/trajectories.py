@@ -94,3 +94,27 @@ def build_trajectory(cfg, dt: float) -> Trajectory:
     if cfg.kind == "periodic_spline":
         return periodic_spline(t, cfg.via_points, cfg.duration)
     raise ValueError(f"trajectory.kind: unknown {cfg.kind!r}")
+
+
+def quintic(p0, v0, a0, p1, v1, a1, T: float):
+    """``ref(t) -> (3, 2)`` array of position, velocity, acceleration of the quintic that goes from
+    (p0, v0, a0) at t = 0 to (p1, v1, a1) at t = T, per joint (held at the ends outside [0, T])."""
+    p0, v0, a0, p1, v1, a1 = (np.broadcast_to(np.asarray(v, float), (2,)).copy() for v in (p0, v0, a0, p1, v1, a1))
+    A = np.array([[T**3, T**4, T**5], [3 * T**2, 4 * T**3, 5 * T**4], [6 * T, 12 * T**2, 20 * T**3]])
+    rhs = np.stack([p1 - p0 - v0 * T - 0.5 * a0 * T**2, v1 - v0 - a0 * T, a1 - a0])
+    c3, c4, c5 = np.linalg.solve(A, rhs)
+    out = np.zeros((3, 2))
+    # plain floats per joint, Horner: called every cycle of a hold, where a dozen numpy
+    # operations on 2-vectors would cost more than the control law
+    coef = [tuple(float(v[j]) for v in (p0, v0, 0.5 * a0, c3, c4, c5)) for j in range(2)]
+
+    def ref(t):
+        t = min(max(t, 0.0), T)
+        for j in range(2):
+            e0, e1, e2, e3, e4, e5 = coef[j]
+            out[0, j] = e0 + t * (e1 + t * (e2 + t * (e3 + t * (e4 + t * e5))))
+            out[1, j] = e1 + t * (2.0 * e2 + t * (3.0 * e3 + t * (4.0 * e4 + t * 5.0 * e5)))
+            out[2, j] = 2.0 * e2 + t * (6.0 * e3 + t * (12.0 * e4 + t * 20.0 * e5))
+        return out
+
+    return ref

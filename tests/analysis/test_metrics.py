@@ -8,7 +8,7 @@ import pytest
 def test_compiled_trial_summary_matches_the_readable_metrics():
     """The compiled metrics every path uses (trial_summary) and the numpy definitions in
     analysis.metrics give the same numbers (1e-12), on a trial with a patient and theta."""
-    from rehab_ilc.analysis import _kernels_metrics as S
+    from rehab_ilc.analysis import metric_kernels as S
     from rehab_ilc.analysis.metrics import composite_energy, interaction_metrics, trial_metrics
     from rehab_ilc.io.config import load_config
     from rehab_ilc.simulation.session import Member, simulate

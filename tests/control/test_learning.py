@@ -84,7 +84,7 @@ def test_periodic_q_filter_run_in_forgets_its_start(cutoff):
     is three periods end to end, bit for bit."""
     from scipy.signal import butter, filtfilt, lfilter
 
-    from rehab_ilc._kernels_learning import PERIODIC_FORGET, periodic_run_in
+    from rehab_ilc.control.learning_kernels import PERIODIC_FORGET, periodic_run_in
 
     dt, n = 1e-3, 1001
     b, a = butter(2, cutoff / (0.5 / dt))
@@ -123,7 +123,7 @@ def test_the_session_filters_with_the_configured_butterworth(edges, exercise, us
     """
     from scipy.signal import butter, filtfilt, lfilter_zi
 
-    from rehab_ilc._kernels_learning import QF_CODES, QF_NONE
+    from rehab_ilc.control.learning_kernels import QF_CODES, QF_NONE
     from rehab_ilc.io.config import load_config
     from rehab_ilc.simulation.session import Member, simulate
 
@@ -164,7 +164,7 @@ def test_the_q_filter_follows_each_sessions_own_exercise(monkeypatch):
     differently: a closed one with periodic edges, a reach with Gustafsson's. The setup cache
     they share (keyed on config sections) must not hand the reach the closed exercise's
     filter: a session's numbers may not depend on what ran before it in the process."""
-    from rehab_ilc._kernels_learning import QF_NONE, QF_PERIODIC
+    from rehab_ilc.control.learning_kernels import QF_NONE, QF_PERIODIC
     from rehab_ilc.io.config import load_config
     from rehab_ilc.simulation import session
     from rehab_ilc.simulation.session import Member, simulate

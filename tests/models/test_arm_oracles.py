@@ -6,7 +6,7 @@ import pytest
 mujoco = pytest.importorskip("mujoco")
 pin = pytest.importorskip("pinocchio")
 
-from rehab_ilc.models.oracles import mujoco_model, pinocchio_model  # noqa: E402
+from rehab_ilc.testing.oracles import mujoco_model, pinocchio_model  # noqa: E402
 
 N_STATES = 200
 TOL = 1e-9

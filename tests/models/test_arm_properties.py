@@ -42,7 +42,7 @@ def test_paper_printed_c11_would_break_skew_symmetry():
 def test_energy_conserved_without_torque_or_gravity():
     """RK4 of the free arm conserves kinetic energy: a check of M, C and the integrator together."""
     from rehab_ilc.io.config import validate
-    from rehab_ilc.simulation.kernel import N_STATE, _rk4_step, fresh_trig
+    from rehab_ilc.core.plant import N_STATE, fresh_trig, rk4_step
     from rehab_ilc.simulation.session import plant_params
 
     arm = TwoLinkArm(gravity=0.0)
@@ -54,7 +54,7 @@ def test_energy_conserved_without_torque_or_gravity():
     trig = fresh_trig()
     scratch = (np.empty((4, N_STATE)), np.empty(N_STATE), np.empty(2), trig)
     for _ in range(10000):
-        _rk4_step(plant, x, np.zeros(4), 0.0, 0.0, 0.0, 0.0, 1e-4, *scratch)
+        rk4_step(plant, x, np.zeros(4), 0.0, 0.0, 0.0, 0.0, 1e-4, *scratch)
     assert abs(ke(x) - ke0) / ke0 < 1e-9
     # the sines and cosines carried by rotation from step to step are still libm's to rounding
     # (the angles have turned by 2 and 1 rad, the elbow through 0.1 rad steps of 3e-4 rad)

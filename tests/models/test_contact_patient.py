@@ -6,7 +6,7 @@ import pytest
 from rehab_ilc.io.config import load_config
 from rehab_ilc.models.contact import cuff_force_into, lowpass_coefficient
 from rehab_ilc.models.patient import patient_torque_into, stiffness_multipliers, voluntary_torque
-from rehab_ilc.simulation.kernel import N_STATE, fresh_trig, plant_derivative
+from rehab_ilc.core.plant import N_STATE, fresh_trig, plant_derivative
 from rehab_ilc.simulation.session import patient_params, plant_params
 
 

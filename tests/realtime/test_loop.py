@@ -124,7 +124,7 @@ def test_realtime_refuses_periods_outside_1_to_5_ms():
 def test_quintic_meets_its_end_conditions_and_is_consistent():
     """The hold law's moves (homing, run-up): position, velocity and acceleration at both ends
     as asked, held outside [0, T], and the velocity the derivative of the position."""
-    from rehab_ilc.realtime.loop import quintic
+    from rehab_ilc.trajectories import quintic
 
     p0, v0, a0, p1, v1, a1, T = [0.2, -0.4], [0.0, 1.0], [0.5, 0.0], [1.0, 0.3], [-0.7, 0.0], [0.0, 2.0], 0.6
     ref = quintic(p0, v0, a0, p1, v1, a1, T)

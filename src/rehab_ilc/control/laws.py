@@ -55,7 +55,7 @@ import math
 from collections import namedtuple
 
 import numpy as np
-from .._jit import kernel, leaf, leaf_inline
+from ..core.jit import kernel, leaf, leaf_inline
 from ..models.arm import chain_kinematics
 
 # Controller kinds.

@@ -62,7 +62,7 @@ class ZeroPhaseLowPass:
         if self.edges == "gust":
             y = filtfilt(b, a, np.moveaxis(x, axis, -1), axis=-1, method="gust")
             return np.moveaxis(y, -1, axis)
-        from .._kernels_learning import QF_CODES, zero_phase_columns
+        from .learning_kernels import QF_CODES, zero_phase_columns
 
         n = x.shape[axis]
         if self.edges == "odd" and n <= 3 * max(len(a), len(b)):
@@ -76,8 +76,8 @@ class ZeroPhaseLowPass:
 
     def coefficients(self):
         """``(edges code, b, a, zi)`` for the compiled between-trial step
-        (:func:`rehab_ilc._kernels_learning.learning_step`); edges QF_NONE without a filter."""
-        from .._kernels_learning import QF_CODES, QF_NONE
+        (:func:`rehab_ilc.control.learning_kernels.learning_step`); edges QF_NONE without a filter."""
+        from .learning_kernels import QF_CODES, QF_NONE
 
         if self.cutoff_hz is None:
             z = np.zeros(1)
@@ -107,7 +107,7 @@ def pid_ilc_update(u, e, ed, dt, l_p, l_i, l_d, lookahead: bool, q_filter: ZeroP
 
     ``q_filter=None`` returns the update before the Q-filter (a batch filters its members together).
     """
-    from .._kernels_learning import pid_ilc_update_into
+    from .learning_kernels import pid_ilc_update_into
 
     f = lambda v: np.ascontiguousarray(v, dtype=float)
     new = pid_ilc_update_into(f(u), f(e), f(ed), float(dt), f(l_p), f(l_i), f(l_d), bool(lookahead),

@@ -33,7 +33,7 @@ Pressure vector layout: ``[j1 flexor, j1 extensor, j2 flexor, j2 extensor]`` (ba
 from __future__ import annotations
 
 import numpy as np
-from .._jit import leaf
+from ..core.jit import leaf
 
 IDEAL, PAM = 0, 1
 ACTUATOR_CODES = {"ideal": IDEAL, "pam": PAM}

@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from .._jit import leaf
+from ..core.jit import leaf
 
 # Indices into the flat parameter vector.
 M1, M2, L1, L2, LC1, LC2, I1, I2, G = range(9)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from .._jit import leaf
+from ..core.jit import leaf
 
 # Indices into the patient impedance vector.
 K1, K2, B1, B2, QR1, QR2, KS, VTH = range(8)

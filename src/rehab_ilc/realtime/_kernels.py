@@ -1,12 +1,12 @@
 """Compiled entry points of the real-time loop: one call per control period on each side,
-each running the same leaf functions as the simulation kernel (:mod:`rehab_ilc.simulation.kernel`),
+each running the same leaf functions as the simulation kernel (:mod:`rehab_ilc.core`),
 so a law or a sensor model exists once."""
 
 from __future__ import annotations
 
-from .._jit import kernel
-from ..simulation.kernel import (W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU,
-                                 _rk4_step, controller_cycle, sense, valves_apply)
+from ..core.cycle import W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU, controller_cycle
+from ..core.jit import kernel
+from ..core.plant import rk4_step, sense, valves_apply
 from ..control.laws import N_CONTROLLER_STATE
 from ..models.actuator import PAM, lead_compensate, pam_command_into
 from ..models.arm import L1, L2, chain_kinematics, inverse_dynamics_series
@@ -38,7 +38,7 @@ def controller_period(ctx, i, u_ff, theta_prev, theta):
 @kernel
 def plant_sense(plant, sensors, x, trig, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, meas):
     """The device's sensors at state ``x``: ``meas`` = (q_m (2), qd_m (2), f_m (2)); ``force`` the
-    true force; ``trig`` the sines and cosines carried with the state (simulation.kernel.plant_trig)."""
+    true force; ``trig`` the sines and cosines carried with the state (core.plant.plant_trig)."""
     sense(plant, sensors, x, trig, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, meas[0:2], meas[2:4],
           meas[4:6])
 
@@ -49,7 +49,7 @@ def plant_period(plant, dt, substeps, x, xt, k, trig, u, td0, td1, vol0, vol1, f
     after their dead time): ``substeps`` RK4 steps; ``qdd`` the true q'' at the start."""
     h = dt / substeps
     for sub in range(substeps):
-        _rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force, trig)
+        rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force, trig)
         if sub == 0:
             qdd[0] = k[0, 2]
             qdd[1] = k[0, 3]

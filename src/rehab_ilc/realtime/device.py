@@ -150,7 +150,7 @@ class SimulatedArm:
     rig server (:mod:`rehab_ilc.realtime.rig`) both run, so they step the same arm."""
 
     def __init__(self, cfg, mem, qdd0: float = 0.0):
-        from ..simulation.kernel import N_STATE, fresh_trig
+        from ..core.plant import N_STATE, fresh_trig
         from . import _kernels
 
         self._kernels = _kernels  # imported once here, not in every period (and not with this module)

@@ -4,7 +4,7 @@ against a :class:`~rehab_ilc.realtime.device.Device` at the control period.
 Each cycle: wait for its absolute deadline ``t0 + c dt`` (sleep, then spin for the last
 ``realtime.spin`` s; deadlines never drift), ``read`` -> supervisor -> law -> supervisor ->
 ``write``, then record. The law is the compiled one of the simulation
-(:func:`~rehab_ilc.simulation.kernel.controller_cycle`), the learning between trials the
+(:func:`~rehab_ilc.core.cycle.controller_cycle`), the learning between trials the
 same :class:`~rehab_ilc.simulation.session.Member` step, run in the rest between trials
 (off the trial's cycles) while the arm is held at the start posture.
 
@@ -34,7 +34,9 @@ import time
 import numpy as np
 
 from ..control.laws import S_YIELD
-from ..simulation.kernel import OK, W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_QDM, W_QM, W_TAU, WORK_SIZE
+from ..core.cycle import W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_QDM, W_QM, W_TAU, WORK_SIZE
+from ..simulation.kernel import OK
+from ..trajectories import quintic
 from ._kernels import controller_period, hold_period, loop_context
 from .clock import empty_loop, wait_until
 from .device import Command, M_PRESSURE, M_TORQUE, M_VENT
@@ -80,30 +82,6 @@ def hold_preview(cfg) -> float:
     if a.kind != "pam":
         return 0.0
     return a.dead_time + valve_delay(a, cfg.simulation.dt)[0]
-
-
-def quintic(p0, v0, a0, p1, v1, a1, T: float):
-    """``ref(t) -> (3, 2)`` array of position, velocity, acceleration of the quintic that goes from
-    (p0, v0, a0) at t = 0 to (p1, v1, a1) at t = T, per joint (held at the ends outside [0, T])."""
-    p0, v0, a0, p1, v1, a1 = (np.broadcast_to(np.asarray(v, float), (2,)).copy() for v in (p0, v0, a0, p1, v1, a1))
-    A = np.array([[T**3, T**4, T**5], [3 * T**2, 4 * T**3, 5 * T**4], [6 * T, 12 * T**2, 20 * T**3]])
-    rhs = np.stack([p1 - p0 - v0 * T - 0.5 * a0 * T**2, v1 - v0 - a0 * T, a1 - a0])
-    c3, c4, c5 = np.linalg.solve(A, rhs)
-    out = np.zeros((3, 2))
-    # plain floats per joint, Horner: called every cycle of a hold, where a dozen numpy
-    # operations on 2-vectors would cost more than the control law
-    coef = [tuple(float(v[j]) for v in (p0, v0, 0.5 * a0, c3, c4, c5)) for j in range(2)]
-
-    def ref(t):
-        t = min(max(t, 0.0), T)
-        for j in range(2):
-            e0, e1, e2, e3, e4, e5 = coef[j]
-            out[0, j] = e0 + t * (e1 + t * (e2 + t * (e3 + t * (e4 + t * e5))))
-            out[1, j] = e1 + t * (2.0 * e2 + t * (3.0 * e3 + t * (4.0 * e4 + t * 5.0 * e5)))
-            out[2, j] = 2.0 * e2 + t * (6.0 * e3 + t * (12.0 * e4 + t * 20.0 * e5))
-        return out
-
-    return ref
 
 
 def _fill_gaps(a) -> None:

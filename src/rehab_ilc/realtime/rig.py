@@ -70,7 +70,7 @@ class _Session:
 class RigServer:
     def __init__(self, cfg, port: int, host: str = "127.0.0.1", log=print, key_file=None):
         from ..simulation.session import Member, patient_params
-        from ..simulation.session import _tup
+        from ..simulation.session import float_tuple
         from .device import SimulatedArm
 
         if host not in ("127.0.0.1", "localhost"):
@@ -81,7 +81,7 @@ class RigServer:
         self.mem = Member(cfg)
         self.dt = cfg.simulation.dt
         self._patient_of = lambda k: self.mem.plant._replace(
-            patient=_tup(patient_params(cfg, self.mem.factors[min(max(k, 1), len(self.mem.factors)) - 1])))
+            patient=float_tuple(patient_params(cfg, self.mem.factors[min(max(k, 1), len(self.mem.factors)) - 1])))
         # the arm as SimulatedDevice steps it; its brakes hold it while vented and until the
         # muscles have filled
         self.arm = SimulatedArm(cfg, self.mem)

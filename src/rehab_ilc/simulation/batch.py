@@ -221,7 +221,7 @@ def _run_sessions(members) -> int:
     :func:`~rehab_ilc.simulation.session.simulate` does (so the numbers are the same)."""
     from numba import typed
 
-    from ..analysis._kernels_metrics import N_SUMMARY
+    from ..analysis.metric_kernels import N_SUMMARY
     from .session import patient_params
 
     B, n = len(members), members[0].n
@@ -308,11 +308,11 @@ def _run_sessions(members) -> int:
 def _rerun(mem, k, noise, patient):
     """Trial ``k`` of ``mem`` through :func:`run_trial`, with the random inputs it had."""
     from .kernel import run_trial
-    from .session import _tup
+    from .session import float_tuple
 
     n = mem.n
     zeros = np.zeros((n, 2))
-    plant = mem.plant if patient is None else mem.plant._replace(patient=_tup(patient))
+    plant = mem.plant if patient is None else mem.plant._replace(patient=float_tuple(patient))
     tau_d = mem.tau_rep + noise["nonrep"] if "nonrep" in noise else mem.tau_rep + zeros
     log = TrialLog.empty(n, mem.m, mem.u_ff, float(mem.factors[k - 1]), k)
     sim = mem.cfg.simulation

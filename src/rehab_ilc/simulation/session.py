@@ -24,8 +24,8 @@ from ..models.arm import TwoLinkArm, dynamic_constants
 from ..models.contact import lowpass_coefficient
 from ..models.patient import N_PATIENT_PARAMS, stiffness_multipliers, voluntary_torque
 from ..trajectories import build_trajectory
-from .kernel import (FORCE_STOP, N_STATE, OK, STATUS_TEXT, Plant, Sensors, colored_noise_into, run_trial,
-                     valid_samples)
+from ..core.plant import N_STATE, Plant, Sensors
+from .kernel import FORCE_STOP, OK, STATUS_TEXT, colored_noise_into, run_trial, valid_samples
 
 
 def closed(traj) -> bool:
@@ -43,7 +43,7 @@ def q_filter_edges(cfg, traj) -> str:
     return edges
 
 
-def _tup(values) -> tuple:
+def float_tuple(values) -> tuple:
     """A homogeneous tuple of floats: what the compiled laws take for small vectors (no
     reference counting in the hot path, unlike arrays)."""
     return tuple(float(v) for v in values)
@@ -56,22 +56,22 @@ def controller_params(cfg) -> ControllerParams:
     bound = c.theta_bound_vector(m)
     return ControllerParams(
         kind=KIND_CODES[c.kind],
-        kp=_tup(c.kp),
-        ki=_tup(c.ki),
-        kd=_tup(c.kd),
-        gamma=_tup(c.gamma_matrix(m).ravel()),
+        kp=float_tuple(c.kp),
+        ki=float_tuple(c.ki),
+        kd=float_tuple(c.kd),
+        gamma=float_tuple(c.gamma_matrix(m).ravel()),
         gamma_diagonal=bool(np.count_nonzero(c.gamma_matrix(m) - np.diag(np.diag(c.gamma_matrix(m)))) == 0),
         switching=SWITCH_CODES[c.switching],
         eps=float(c.eps),
         forgetting=float(c.forgetting),
         project=bool(c.projection),
-        theta_min=_tup(-bound),
-        theta_max=_tup(bound),
+        theta_min=float_tuple(-bound),
+        theta_max=float_tuple(bound),
         regressor=REGRESSORS[c.regressor][0],
-        m_d=_tup(cfg.impedance.m_d),
-        c_d=_tup(cfg.impedance.c_d),
-        s_d=_tup(cfg.impedance.s_d),
-        lengths=_tup(cfg.arm.lengths),
+        m_d=float_tuple(cfg.impedance.m_d),
+        c_d=float_tuple(cfg.impedance.c_d),
+        s_d=float_tuple(cfg.impedance.s_d),
+        lengths=float_tuple(cfg.arm.lengths),
         force_feedforward=bool(cfg.impedance.force_feedforward),
         f_yield=float(cfg.safety.yield_fraction * cfg.safety.max_contact_force) if cfg.patient.enabled else math.inf,
         f_max=float(cfg.safety.max_contact_force),
@@ -102,15 +102,15 @@ def plant_params(cfg) -> Plant:
              math.exp(-cfg.simulation.dt / a.compensation_filter), float(a.antagonist == "precharge")]
     limb = TwoLinkArm(masses=cfg.patient.masses, lengths=cfg.arm.lengths, com=cfg.patient.com,
                       inertias=cfg.patient.inertias, gravity=cfg.patient.gravity)
-    arm_p, limb_p = _tup(cfg.arm_model().params), _tup(limb.params)
+    arm_p, limb_p = float_tuple(cfg.arm_model().params), float_tuple(limb.params)
     return Plant(
         arm=arm_p,
         limb=limb_p,
-        patient=_tup(patient_params(cfg)),
-        cuff=_tup([cfg.contact.stiffness, cfg.contact.damping, cfg.contact.strap_stiffness, cfg.contact.strap_damping]),
+        patient=float_tuple(patient_params(cfg)),
+        cuff=float_tuple([cfg.contact.stiffness, cfg.contact.damping, cfg.contact.strap_stiffness, cfg.contact.strap_damping]),
         has_patient=bool(cfg.patient.enabled),
         actuator=ACTUATOR_CODES[a.kind],
-        pam=_tup(pa),
+        pam=float_tuple(pa),
         tl_gain=float(tondu_lopez_gain(a.max_contraction)),
         dead_steps=int(round(a.dead_time / cfg.simulation.dt)) if a.kind == "pam" else 0,
         arm_dyn=dynamic_constants(arm_p),
@@ -130,7 +130,7 @@ def sensor_params(cfg) -> Sensors:
     return Sensors(
         quantum_q=float(cfg.noise.position_quantum),
         quantum_qd=float(cfg.noise.velocity_quantum),
-        force_offset=_tup(cfg.contact.sensor_offset),
+        force_offset=float_tuple(cfg.contact.sensor_offset),
         force_alpha=float(lowpass_coefficient(cfg.contact.sensor_cutoff, cfg.simulation.dt)),
     )
 
@@ -453,14 +453,14 @@ class Member:
         tau_d = self.tau_rep + nonrepeating_disturbance(cfg, n, self.dt, rng)
         noise_f = (rng.standard_normal((n, 2)) * cfg.contact.sensor_std
                    if cfg.patient.enabled and cfg.contact.sensor_std > 0 else zeros)
-        plant = self.plant._replace(patient=_tup(patient_params(cfg, self.factors[k - 1])))
+        plant = self.plant._replace(patient=float_tuple(patient_params(cfg, self.factors[k - 1])))
         return plant, noise_q, noise_qd, tau_d, noise_f
 
     def learning_constants(self) -> tuple:
-        """What :func:`rehab_ilc._kernels_learning.learning_step` needs besides the logs:
+        """What :func:`rehab_ilc.control.learning_kernels.learning_step` needs besides the logs:
         ``(learn, l_p, l_i, l_d, lookahead, shift, edges, b, a, zi)``; the Q-filter's edges are
         QF_NONE for "gust" (scipy filters those after the compiled step)."""
-        from .._kernels_learning import LEARN_NONE, LEARN_PID_ILC, LEARN_THETA, QF_NONE
+        from ..control.learning_kernels import LEARN_NONE, LEARN_PID_ILC, LEARN_THETA, QF_NONE
 
         def make():
             c = self.cfg.controller
@@ -478,7 +478,7 @@ class Member:
 
     @cached_property
     def summary_constants(self) -> tuple:
-        """What :func:`rehab_ilc.analysis._kernels_metrics.trial_summary` needs besides the logs,
+        """What :func:`rehab_ilc.analysis.metric_kernels.trial_summary` needs besides the logs,
         in its order: ``(q_des, qd_des, qdd_des, f_des, theta_ref, gamma_inv, arm_dyn, kp,
         lengths, m_d, c_d, s_d, has_theta, has_patient, has_pressure, dt)``."""
         cfg = self.cfg
@@ -486,8 +486,8 @@ class Member:
         def make():
             theta_ref = self.theta_ref if self.has_theta else np.zeros((self.n, self.m))
             return (self.q_des, self.qd_des, self.qdd_des, self.f_des, np.ascontiguousarray(theta_ref),
-                    np.ascontiguousarray(np.linalg.inv(self.gamma)), self.plant.arm_dyn, _tup(cfg.controller.kp),
-                    _tup(cfg.arm.lengths), *(_tup(g) for g in self.residual_gains), self.has_theta,
+                    np.ascontiguousarray(np.linalg.inv(self.gamma)), self.plant.arm_dyn, float_tuple(cfg.controller.kp),
+                    float_tuple(cfg.arm.lengths), *(float_tuple(g) for g in self.residual_gains), self.has_theta,
                     bool(cfg.patient.enabled), cfg.actuator.kind == "pam", self.dt)
 
         # shared by members with the same sections (the batch then stores its arrays once)
@@ -501,9 +501,9 @@ class Member:
 
     def record(self, k: int, status: int, i_stop: int, j_stop: int, summary) -> dict | None:
         """Events, divergence and the metrics of trial ``k`` from its summary vector
-        (:func:`~rehab_ilc.analysis._kernels_metrics.trial_summary`, an array or a list of
+        (:func:`~rehab_ilc.analysis.metric_kernels.trial_summary`, an array or a list of
         floats); None (and ``done``) if it diverged."""
-        from ..analysis import _kernels_metrics as S
+        from ..analysis import metric_kernels as S
 
         cfg, traj, ctrl, result = self.cfg, self.traj, self.ctrl, self.result
         if isinstance(summary, np.ndarray):
@@ -564,8 +564,8 @@ class Member:
         the previous one's u_ff / theta (before the Q-filter). Both for the real-time loop's
         samples that could not run on time.
         """
-        from .._kernels_learning import LEARN_PID_ILC, LEARN_THETA, QF_NONE, pid_ilc_update_into, zero_phase_columns
-        from ..analysis._kernels_metrics import N_SUMMARY, trial_summary
+        from ..control.learning_kernels import LEARN_PID_ILC, LEARN_THETA, QF_NONE, pid_ilc_update_into, zero_phase_columns
+        from ..analysis.metric_kernels import N_SUMMARY, trial_summary
         from ..control.laws import theta_update_between_trials
 
         if not self.has_theta:

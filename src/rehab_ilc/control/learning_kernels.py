@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 
-from ._jit import kernel, leaf
-from .control.laws import theta_update_between_trials
+from ..core.jit import kernel, leaf
+from .laws import theta_update_between_trials
 
 # what the Q-filter does at the trial's ends (control.learning.ZeroPhaseLowPass.edges);
 # QF_NONE: no filter. "gust" is not compiled (scipy's Gustafsson method).

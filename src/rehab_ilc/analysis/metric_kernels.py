@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from .._jit import kernel
+from ..core.jit import kernel
 
 # layout of the summary vector of one trial
 (S_RMS_E, S_MAX_E, S_RMS_ED, S_ENERGY, S_RMS_F, S_MAX_F, S_MAX_F_NORM, S_RMS_RES, S_MAX_P, S_YIELD_N,

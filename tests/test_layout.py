@@ -1,0 +1,50 @@
+"""The package's layout, checked with ``ast``: no module imports a private name, or a private
+module, of another package (the shared compiled core, :mod:`rehab_ilc.core`, has public names
+for what simulation and the real-time loop both use)."""
+
+import ast
+from pathlib import Path
+
+import rehab_ilc
+
+SRC = Path(rehab_ilc.__file__).parent
+
+
+def _imports(path: Path):
+    """``(module the import names, names imported)`` of each ``from ... import`` in ``path``,
+    relative imports resolved."""
+    package = ".".join(("rehab_ilc", *path.relative_to(SRC).parent.parts)).rstrip(".")
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            yield package, target, [a.name for a in node.names]
+
+
+def _package_of(module: str) -> str:
+    return module if (SRC.parent / module.replace(".", "/")).is_dir() else module.rsplit(".", 1)[0]
+
+
+def test_no_module_imports_a_private_name_of_another_package():
+    bad = []
+    for path in sorted(SRC.rglob("*.py")):
+        for package, target, names in _imports(path):
+            if not target.startswith("rehab_ilc") or _package_of(target) == package:
+                continue
+            private_module = any(part.startswith("_") for part in target.split(".")[1:])
+            private = [n for n in names if n.startswith("_")]
+            imported_modules = [n for n in names if (SRC.parent / target.replace(".", "/") / f"{n}.py").is_file()]
+            private += [n for n in imported_modules if n.startswith("_")]
+            if private_module or private:
+                bad.append(f"{path.relative_to(SRC)}: from {target} import {', '.join(names)}")
+    assert not bad, "\n".join(bad)
+
+
+def test_the_check_sees_a_private_import():
+    """The test above is not blind: a module that imports a private name across packages is found."""
+    found = list(_imports(SRC / "realtime" / "loop.py"))
+    assert any(t == "rehab_ilc.realtime._kernels" for _, t, _ in found)  # its own package's: allowed
+    assert ("rehab_ilc.realtime", "rehab_ilc.core.cycle") in {(p, t) for p, t, _ in found}
