@@ -159,22 +159,21 @@ def test_the_session_filters_with_the_configured_butterworth(edges, exercise, us
     assert np.abs(raw - want).max() > 1e-3 * np.abs(want).max()
 
 
-def test_the_q_filter_follows_each_sessions_own_exercise(monkeypatch):
+def test_the_q_filter_follows_each_sessions_own_exercise():
     """Under ``q_filter_edges = "auto"`` two sessions alike in all but the exercise filter
-    differently: a closed one with periodic edges, a reach with Gustafsson's. The setup cache
-    they share (keyed on config sections) must not hand the reach the closed exercise's
-    filter: a session's numbers may not depend on what ran before it in the process."""
+    differently: a closed one with periodic edges, a reach with Gustafsson's. A set-up they
+    share (keyed on config sections, as a batch's members share one) must not hand the reach
+    the closed exercise's filter: a session's numbers may not depend on what ran before it."""
     from rehab_ilc.control.learning_kernels import QF_NONE, QF_PERIODIC
     from rehab_ilc.io.config import load_config
-    from rehab_ilc.simulation import session
-    from rehab_ilc.simulation.session import Member, simulate
+    from rehab_ilc.simulation.batch import simulate_batch
+    from rehab_ilc.simulation.session import Member, Setup, simulate
 
     over = ["simulation.iterations=3"]
     closed = load_config(preset="robust", overrides=over)
     reach = load_config(preset="robust", overrides=over + ["trajectory.kind='minimum_jerk'"])
-    monkeypatch.setattr(session, "_SETUP_CACHE", {})
     alone = simulate(reach).iterations
-    monkeypatch.setattr(session, "_SETUP_CACHE", {})
-    assert Member(closed).learning_constants()[6] == QF_PERIODIC
-    assert Member(reach).learning_constants()[6] == QF_NONE
-    assert simulate(reach).iterations == alone
+    shared = Setup()
+    assert Member(closed, shared).learning_constants()[6] == QF_PERIODIC
+    assert Member(reach, shared).learning_constants()[6] == QF_NONE
+    assert simulate_batch([closed, reach]).sessions[1].iterations == alone

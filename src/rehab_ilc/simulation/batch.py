@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 
 from .kernel import ERROR_BOUND, FORCE_STOP, NONFINITE_STATE, NONFINITE_TORQUE, OK, run_sessions, run_trials
-from .session import Member, SessionResult, TrialLog, nonrepeating_pole
+from .session import Member, SessionResult, Setup, TrialLog, nonrepeating_pole
 
 
 @dataclass
@@ -158,8 +158,9 @@ def _check_chunk_memory(configs, chunk: int) -> None:
 
 def _simulate_batch(configs, chunk, progress) -> BatchResult:
     sessions, steps = [], 0
+    setup = Setup()  # what members with equal sections share, for this batch
     for start in range(0, len(configs), chunk):
-        members = [Member(c) for c in configs[start:start + chunk]]
+        members = [Member(c, setup) for c in configs[start:start + chunk]]
         # whole sessions in the compiled loop when nothing is kept and the Q-filter is compiled;
         # the rest trial by trial, with the learning step between trials in Python
         whole = [m for m in members if _compiled_session(m)]

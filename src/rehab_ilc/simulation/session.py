@@ -309,11 +309,32 @@ def keep_trial(keep, k: int, iterations: int) -> bool:
     return keep != "ends" and k % int(keep) == 0
 
 
-# Many sessions of a batch share their arm, exercise and gains (they differ in seed or
-# patient): everything that depends on those alone (the trajectory and the signals on its
-# grid, the compiled parameters, the stability check, the reference theta) is computed once
-# per distinct set. Keyed on the JSON of the validated config's sections that enter it.
-_SETUP_CACHE: dict = {}
+class Setup:
+    """What sessions with equal configuration sections share, computed once per distinct set:
+    the trajectory and the signals on its grid, the compiled parameters, the stability check,
+    the reference theta, the learning and summary constants (many members of a batch differ
+    only in a seed or a patient). Keyed on the JSON of the validated sections that enter each.
+
+    An explicit object, not a hidden module-level cache: :func:`~rehab_ilc.simulation.batch.simulate_batch`
+    makes one for its members, a :class:`Member` made alone its own, and a caller who runs many
+    sessions may pass one to each. What it holds is never written.
+    """
+
+    def __init__(self, max_entries: int = 1024):
+        self._store: dict = {}
+        self.max_entries = max_entries
+
+    def get(self, kind: str, key: tuple, make):
+        """The entry ``kind`` of ``key``, made by ``make()`` the first time."""
+        hit = self._store.get((kind, key))
+        if hit is None:
+            if len(self._store) >= self.max_entries:
+                self._store.clear()
+            hit = self._store[(kind, key)] = make()
+        return hit
+
+    def clear(self) -> None:
+        self._store.clear()
 
 
 def _setup_keys(cfg):
@@ -328,15 +349,6 @@ def _setup_keys(cfg):
         return tuple(json[s] for s in sections)
 
     return key
-
-
-def _cached(kind: str, key: tuple, make):
-    hit = _SETUP_CACHE.get((kind, key))
-    if hit is None:
-        if len(_SETUP_CACHE) > 1024:
-            _SETUP_CACHE.clear()
-        hit = _SETUP_CACHE[(kind, key)] = make()
-    return hit
 
 
 def _exercise(cfg):
@@ -359,13 +371,15 @@ def _exercise(cfg):
 class Member:
     """One session's setup, trial inputs and between-trial step: what :func:`simulate` and
     :func:`rehab_ilc.simulation.batch.simulate_batch` share, so that both give the same numbers.
-    The arrays shared through the setup cache are never written."""
+    The arrays shared through its :class:`Setup` are never written."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg, setup: Setup | None = None):
         from .memory import check_memory
 
         check_memory(cfg)  # before any array of the session is allocated
         self.cfg = cfg
+        self.setup = setup = Setup() if setup is None else setup
+        _cached = setup.get
         sim = cfg.simulation
         self.dt = dt = sim.dt
         c = cfg.controller
@@ -474,7 +488,7 @@ class Member:
                     bool(c.lookahead), self.shift, *coeffs)
 
         # the trajectory too: with q_filter_edges "auto" the filter's edges follow the exercise
-        return _cached("learning", self._key("controller", "simulation", "trajectory"), make)
+        return self.setup.get("learning", self._key("controller", "simulation", "trajectory"), make)
 
     @cached_property
     def summary_constants(self) -> tuple:
@@ -491,7 +505,7 @@ class Member:
                     bool(cfg.patient.enabled), cfg.actuator.kind == "pam", self.dt)
 
         # shared by members with the same sections (the batch then stores its arrays once)
-        return _cached("summary", self._key("trajectory", "simulation", "controller", "impedance", "disturbance",
+        return self.setup.get("summary", self._key("trajectory", "simulation", "controller", "impedance", "disturbance",
                                             "patient", "arm", "actuator"), make)
 
     def keeps(self, k: int, status: int) -> bool:
