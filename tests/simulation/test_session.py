@@ -214,13 +214,21 @@ def test_keep_trials_keeps_logs_only_where_asked_and_metrics_everywhere(keep, lo
 
 
 def test_an_unstable_config_warns_every_session_that_runs_it():
-    """The stability report is computed once per distinct config sections (the setup cache),
-    but the warning (or the error) is given to every session, not just the first."""
+    """The stability report is computed once per distinct config sections (the members of a
+    batch share it through their Setup), but the warning (or the error) is given to every
+    session, not just the first."""
+    import warnings
+
+    from rehab_ilc.simulation.session import Member, Setup
+
     cfg = load_config(preset="paper", overrides=["simulation.dt=1e-3", "simulation.stability_check='warn'",
                                                  "simulation.iterations=1"])
-    for _ in range(2):
-        with pytest.warns(RuntimeWarning, match="cannot carry"):
-            simulate(cfg)
+    shared = Setup()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        members = [Member(cfg, shared) for _ in range(3)]
+    assert members[0].report is members[2].report  # computed once
+    assert sum("cannot carry" in str(w.message) for w in caught) == 3
 
 
 def test_summary_says_whether_the_session_was_interrupted():

@@ -335,7 +335,7 @@ def _beta_bound_advice(report: StabilityReport, cfg) -> str:
 def enforce_stability(report: StabilityReport, cfg, mode: str | None = None) -> None:
     """Raise, warn or pass on ``report`` (of :func:`check_stability` for ``cfg``) per ``mode``
     (default ``cfg.simulation.stability_check``): apart, so that a report computed once and
-    shared (the session's setup cache) still warns every session that runs it."""
+    shared (through a session's Setup) still warns every session that runs it."""
     mode = mode or cfg.simulation.stability_check
     if mode == "off" or report.stable:
         return

@@ -195,7 +195,7 @@ def _noise_plan(cfg):
 
 def _distinct(members, get):
     """The distinct objects ``get(member)`` of the members (members built from equal config
-    sections hold the very same ones: the setup cache), and each member's row among them."""
+    sections hold the very same ones: their Setup), and each member's row among them."""
     rows, table, index = {}, [], np.empty(len(members), dtype=np.int64)
     for b, mem in enumerate(members):
         a = get(mem)
