@@ -87,7 +87,7 @@ def measure(n: int = 2_000_000) -> dict:
 def between_trials(repeat: int = 300) -> dict:
     """What a robust member-trial costs besides the trial itself (us, median): the compiled
     metrics, and the learning step with and without its Q-filter (theta, 5 columns)."""
-    from rehab_ilc.control.learning_kernels import QF_NONE, learning_step
+    from rehab_ilc.control.learning_kernels import NO_MASK, QF_NONE, TrialSignals, learning_step
     from rehab_ilc.analysis.metric_kernels import N_SUMMARY, trial_summary
     from rehab_ilc.simulation.kernel import run_trial
 
@@ -97,16 +97,17 @@ def between_trials(repeat: int = 300) -> dict:
     run_trial(plant, mem.sensors, mem.ctrl, mem.dt, 1, mem.x0, mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol,
               nq, nqd, nf, mem.u_ff, mem.theta_prev, 1.0, *log.buffers())
     out = np.empty(N_SUMMARY)
-    learn, l_p, l_i, l_d, lookahead, shift, edges, b, a, zi = mem.learning_constants()
+    lc = mem.learning_constants()
+    signals = TrialSignals(log.theta, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas)
 
     def step(e):
-        learning_step(learn, mem.ctrl, mem.u_ff, log.theta, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas, mem.dt,
-                      l_p, l_i, l_d, lookahead, shift, e, b, a, zi, np.empty_like(mem.u_ff), np.empty_like(mem.theta_prev))
+        learning_step(lc._replace(edges=e), mem.ctrl, mem.dt, mem.u_ff, mem.theta_prev, signals, NO_MASK,
+                      np.empty_like(mem.u_ff), np.empty_like(mem.theta_prev))
 
     cases = (("trial metrics (trial_summary)", lambda: trial_summary(
                  log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded, *mem.summary_constants,
                  mem.n, mem.n - 1, out)),
-             ("learning step with Q-filter", lambda: step(edges)),
+             ("learning step with Q-filter", lambda: step(lc.edges)),
              ("learning step without Q-filter", lambda: step(QF_NONE)))
     res = {}
     for name, call in cases:

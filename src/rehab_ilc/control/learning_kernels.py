@@ -8,6 +8,7 @@ loop all run.
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 
@@ -228,30 +229,56 @@ def pid_ilc_update_into(u, e, ed, dt, l_p, l_i, l_d, lookahead, out):
     return out
 
 
+# What a session's between-trial step is made of, by name: the constants of its learning law
+# and Q-filter (the model: Member.learning_constants), and the signals a trial logged that it
+# learns from (the data)
+Learning = namedtuple("Learning", [
+    "learn",      # LEARN_NONE, LEARN_PID_ILC or LEARN_THETA
+    "l_p", "l_i", "l_d",  # (2,) PID-ILC learning gains
+    "lookahead",  # bool: PID-ILC learns e(t + dt) (the paper's look-ahead)
+    "shift",      # int: samples of look-ahead of the between-trial theta update
+    "edges", "b", "a", "zi",  # the Q-filter: QF_* edges, its coefficients and initial state
+])
+TrialSignals = namedtuple("TrialSignals", ["theta", "q_meas", "qd_meas", "e_meas", "ed_meas"])
+NO_MASK = np.ones(0, dtype=np.bool_)  # learning_step's mask that learns at every sample
+
+
 @kernel
-def learning_step(learn, ctrl, u_ff, theta_log, q_meas, qd_meas, e_meas, ed_meas, dt, l_p, l_i, l_d, lookahead,
-                  shift, q_edges, q_b, q_a, q_zi, u_ff_next, theta_next):
+def learning_step(lc, ctrl, dt, u_ff, theta_prev, log, mask, u_ff_next, theta_next):
     """What trial k teaches trial k+1, from its logs (measured signals only), Q-filter included:
     ``u_ff_next`` (PID-ILC, LEARN_PID_ILC) or ``theta_next`` = theta_{k} for the next trial
     (LEARN_THETA: the in-trial theta of eq. 5, or the between-trial update with look-ahead when
-    ``ctrl.update_in_trial`` is off). ``q_edges`` QF_NONE leaves the update unfiltered."""
+    ``ctrl.update_in_trial`` is off). ``lc`` a :data:`Learning`, ``log`` a :data:`TrialSignals`
+    of the trial; ``u_ff``, ``theta_prev`` (N+1, .) what the trial ran on. ``mask`` (N+1,)
+    bool, or :data:`NO_MASK`: learn at the samples where it is True only, elsewhere the next
+    trial keeps what this one ran on (before the Q-filter). ``lc.edges`` QF_NONE leaves the
+    update unfiltered. The one implementation every path runs: :func:`simulate`, batches, the
+    real-time loop's rests."""
+    learn = lc.learn
     if learn == LEARN_NONE:
         return
     if learn == LEARN_PID_ILC:
         raw = np.empty_like(u_ff)
-        pid_ilc_update_into(u_ff, e_meas, ed_meas, dt, l_p, l_i, l_d, lookahead, raw)
-        dest = u_ff_next
+        pid_ilc_update_into(u_ff, log.e_meas, log.ed_meas, dt, lc.l_p, lc.l_i, lc.l_d, lc.lookahead, raw)
+        dest, before = u_ff_next, u_ff
     else:
         if ctrl.update_in_trial:
-            raw = theta_log  # what the trial learned, sample by sample (only read from here on)
+            # what the trial learned, sample by sample: only read from here on, unless masked
+            raw = log.theta.copy() if mask.shape[0] > 0 else log.theta
         else:
-            raw = np.empty_like(theta_log)
+            raw = np.empty_like(log.theta)
             if ctrl.regressor_on_reference:  # reference = measured + the error the law saw
-                theta_update_between_trials(ctrl, q_meas + e_meas, qd_meas + ed_meas, ed_meas, theta_log, shift, raw)
+                theta_update_between_trials(ctrl, log.q_meas + log.e_meas, log.qd_meas + log.ed_meas, log.ed_meas,
+                                            log.theta, lc.shift, raw)
             else:
-                theta_update_between_trials(ctrl, q_meas, qd_meas, ed_meas, theta_log, shift, raw)
-        dest = theta_next
-    if q_edges == QF_NONE:
+                theta_update_between_trials(ctrl, log.q_meas, log.qd_meas, log.ed_meas, log.theta, lc.shift, raw)
+        dest, before = theta_next, theta_prev
+    if mask.shape[0] > 0:  # where the trial did not run as the others, nothing is learned
+        for i in range(raw.shape[0]):
+            if not mask[i]:
+                for c in range(raw.shape[1]):
+                    raw[i, c] = before[i, c]
+    if lc.edges == QF_NONE:
         dest[:] = raw
     else:
-        zero_phase_columns(q_edges, q_b, q_a, q_zi, raw, dest)
+        zero_phase_columns(lc.edges, lc.b, lc.a, lc.zi, raw, dest)

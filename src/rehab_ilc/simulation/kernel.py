@@ -29,7 +29,7 @@ from numba import njit, prange
 
 from ..analysis.metric_kernels import trial_summary
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD
-from ..control.learning_kernels import LEARN_PID_ILC, LEARN_THETA, learning_step
+from ..control.learning_kernels import LEARN_PID_ILC, LEARN_THETA, Learning, TrialSignals, learning_step
 from ..core.cycle import (W_CSTATE, W_E, W_ED, W_FFILT, W_FM, W_FORCE, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU,
                           W_U, WORK_SIZE, controller_cycle)
 from ..core.jit import kernel, leaf
@@ -294,6 +294,7 @@ def run_sessions(plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, active, 
         e = ex[b]
         u_next = np.empty((n, 2))
         th_next = np.empty((n, m))
+        no_mask = np.ones(0, dtype=np.bool_)  # a batch learns at every sample
         for kk in range(nk):
             k = k_first + kk
             plant = plant0
@@ -345,9 +346,10 @@ def run_sessions(plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, active, 
                           theta_ref[th[b]], gamma_inv[th[b]], plant.arm_dyn, kp[b], lengths[b], m_d[b], c_d[b], s_d[b],
                           flags[b, 0], flags[b, 1], flags[b, 2], dt, n_valid, i_stop, out_summary[b, kk])
             if st == OK:  # a cut trial teaches nothing
-                learning_step(learn[r], ctrl, u_ff[b], ltheta, lq_meas, lqd_meas, le_meas, led_meas, dt, l_p[r],
-                              l_i[r], l_d[r], lookahead[r], shift[r], q_edges[r], q_b[r], q_a[r], q_zi[r], u_next,
-                              th_next)
+                lc = Learning(learn[r], l_p[r], l_i[r], l_d[r], lookahead[r], shift[r], q_edges[r], q_b[r], q_a[r],
+                              q_zi[r])
+                learning_step(lc, ctrl, dt, u_ff[b], theta_prev[b], TrialSignals(ltheta, lq_meas, lqd_meas, le_meas,
+                                                                                led_meas), no_mask, u_next, th_next)
                 if learn[r] == LEARN_PID_ILC:
                     u_ff[b][:] = u_next
                 elif learn[r] == LEARN_THETA:

@@ -471,10 +471,10 @@ class Member:
         return plant, noise_q, noise_qd, tau_d, noise_f
 
     def learning_constants(self) -> tuple:
-        """What :func:`rehab_ilc.control.learning_kernels.learning_step` needs besides the logs:
-        ``(learn, l_p, l_i, l_d, lookahead, shift, edges, b, a, zi)``; the Q-filter's edges are
+        """What :func:`rehab_ilc.control.learning_kernels.learning_step` needs besides the logs,
+        a :data:`~rehab_ilc.control.learning_kernels.Learning`; the Q-filter's edges are
         QF_NONE for "gust" (scipy filters those after the compiled step)."""
-        from ..control.learning_kernels import LEARN_NONE, LEARN_PID_ILC, LEARN_THETA, QF_NONE
+        from ..control.learning_kernels import LEARN_NONE, LEARN_PID_ILC, LEARN_THETA, QF_NONE, Learning
 
         def make():
             c = self.cfg.controller
@@ -484,8 +484,8 @@ class Member:
                 coeffs = (QF_NONE, z, z, z)
             else:
                 coeffs = self.q_filter.coefficients()
-            return (learn, np.asarray(c.l_p, float), np.asarray(c.l_i, float), np.asarray(c.l_d, float),
-                    bool(c.lookahead), self.shift, *coeffs)
+            return Learning(learn, np.asarray(c.l_p, float), np.asarray(c.l_i, float), np.asarray(c.l_d, float),
+                            bool(c.lookahead), self.shift, *coeffs)
 
         # the trajectory too: with q_filter_edges "auto" the filter's edges follow the exercise
         return self.setup.get("learning", self._key("controller", "simulation", "trajectory"), make)
@@ -578,9 +578,8 @@ class Member:
         the previous one's u_ff / theta (before the Q-filter). Both for the real-time loop's
         samples that could not run on time.
         """
-        from ..control.learning_kernels import LEARN_PID_ILC, LEARN_THETA, QF_NONE, pid_ilc_update_into, zero_phase_columns
         from ..analysis.metric_kernels import N_SUMMARY, trial_summary
-        from ..control.laws import theta_update_between_trials
+        from ..control.learning_kernels import LEARN_PID_ILC, NO_MASK, TrialSignals, learning_step
 
         if not self.has_theta:
             log.theta = np.zeros((self.n, 0))
@@ -595,38 +594,20 @@ class Member:
         # learning between trials, from the measured errors only; a cut trial teaches nothing
         if metrics is None or status == FORCE_STOP or not learn_from:
             return metrics
-        learn, l_p, l_i, l_d, lookahead, shift, edges, b, a, zi = self.learning_constants()
-        # learning_step's pieces, called one by one: a session compiles only those it uses
-        # (the cold start of `rehab-ilc simulate`); the batch runs learning_step itself, and the
-        # tests pin the two to the same numbers
-        if learn == LEARN_PID_ILC:
-            raw = pid_ilc_update_into(self.u_ff, log.e_meas, log.ed_meas, self.dt, l_p, l_i, l_d, lookahead,
-                                      np.empty_like(self.u_ff))
-        elif learn == LEARN_THETA:
-            if self.ctrl.update_in_trial:
-                raw = log.theta.copy()
-            else:
-                raw = np.empty_like(log.theta)
-                if self.ctrl.regressor_on_reference:  # reference = measured + the error the law saw
-                    q_psi, qd_psi = log.q_meas + log.e_meas, log.qd_meas + log.ed_meas
-                else:
-                    q_psi, qd_psi = log.q_meas, log.qd_meas
-                theta_update_between_trials(self.ctrl, q_psi, qd_psi, log.ed_meas, log.theta, shift, raw)
-        if learn:
-            if learn_mask is not None:  # where the trial did not run as the others, nothing is learned
-                keep = ~np.asarray(learn_mask, bool)
-                raw[keep] = (self.u_ff if learn == LEARN_PID_ILC else self.theta_prev)[keep]
+        lc = self.learning_constants()
+        if lc.learn:
             if self.u_ff_next is None:
                 self.u_ff_next, self.theta_next = np.empty_like(self.u_ff), np.empty_like(self.theta_prev)
-            nxt = self.u_ff_next if learn == LEARN_PID_ILC else self.theta_next
-            if edges == QF_NONE:
-                nxt[:] = raw
-            else:
-                zero_phase_columns(edges, b, a, zi, raw, nxt)
+            mask = NO_MASK if learn_mask is None else np.ascontiguousarray(learn_mask, dtype=np.bool_)
+            signals = TrialSignals(log.theta, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas)
+            # the compiled step a batch runs too: one implementation of what a trial teaches
+            learning_step(lc, self.ctrl, self.dt, self.u_ff, self.theta_prev, signals, mask, self.u_ff_next,
+                          self.theta_next)
+            nxt = self.u_ff_next if lc.learn == LEARN_PID_ILC else self.theta_next
             if self.q_filter.cutoff_hz is not None and self.q_filter.edges == "gust":
                 nxt = self.q_filter(nxt)  # scipy's Gustafsson edges: not compiled
             # swap: the next trial reads what was just learned, its buffer takes the next update
-            if learn == LEARN_PID_ILC:
+            if lc.learn == LEARN_PID_ILC:
                 self.u_ff, self.u_ff_next = np.ascontiguousarray(nxt), self.u_ff
             else:
                 self.theta_prev, self.theta_next = np.ascontiguousarray(nxt), self.theta_prev
