@@ -88,7 +88,7 @@ def between_trials(repeat: int = 300) -> dict:
     """What a robust member-trial costs besides the trial itself (us, median): the compiled
     metrics, and the learning step with and without its Q-filter (theta, 5 columns)."""
     from rehab_ilc.control.learning_kernels import NO_MASK, QF_NONE, TrialSignals, learning_step
-    from rehab_ilc.analysis.metric_kernels import N_SUMMARY, trial_summary
+    from rehab_ilc.analysis.metric_kernels import N_SUMMARY, SummaryLogs, trial_summary
     from rehab_ilc.simulation.kernel import run_trial
 
     mem = S.Member(load_config(preset="robust"))
@@ -104,9 +104,9 @@ def between_trials(repeat: int = 300) -> dict:
         learning_step(lc._replace(edges=e), mem.ctrl, mem.dt, mem.u_ff, mem.theta_prev, signals, NO_MASK,
                       np.empty_like(mem.u_ff), np.empty_like(mem.theta_prev))
 
-    cases = (("trial metrics (trial_summary)", lambda: trial_summary(
-                 log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded, *mem.summary_constants,
-                 mem.n, mem.n - 1, out)),
+    logs = SummaryLogs(log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded)
+    cases = (("trial metrics (trial_summary)", lambda: trial_summary(logs, mem.summary_constants, mem.n, mem.n - 1,
+                                                                      out)),
              ("learning step with Q-filter", lambda: step(lc.edges)),
              ("learning step without Q-filter", lambda: step(QF_NONE)))
     res = {}

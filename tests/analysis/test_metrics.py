@@ -18,8 +18,8 @@ def test_compiled_trial_summary_matches_the_readable_metrics():
     mem = Member(cfg)
     log = res.trials[-1]
     out = np.empty(S.N_SUMMARY)
-    S.trial_summary(log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded, *mem.summary_constants,
-                    mem.n, mem.n - 1, out)
+    logs = S.SummaryLogs(log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded)
+    S.trial_summary(logs, mem.summary_constants, mem.n, mem.n - 1, out)
     e, ed = mem.traj.q - log.q, mem.traj.qd - log.qd
     ref = trial_metrics(e, ed)
     np.testing.assert_allclose(out[S.S_RMS_E:S.S_RMS_E + 2], ref["rms_error"], rtol=1e-12)
@@ -36,9 +36,8 @@ def test_compiled_trial_summary_matches_the_readable_metrics():
     # and a full (non-diagonal) Gamma^-1 takes the general branch of the energy integral
     g = mem.gamma.copy()
     g[0, 1] = g[1, 0] = 0.5
-    consts = list(mem.summary_constants)
-    consts[5] = np.ascontiguousarray(np.linalg.inv(g))
-    S.trial_summary(log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded, *consts, mem.n, mem.n - 1, out)
+    consts = mem.summary_constants._replace(gamma_inv=np.ascontiguousarray(np.linalg.inv(g)))
+    S.trial_summary(logs, consts, mem.n, mem.n - 1, out)
     w = composite_energy(mem.arm, cfg.controller.kp, log.q[-1], e[-1], ed[-1], theta=log.theta,
                          theta_ref=mem.theta_ref, gamma=g, dt=mem.dt)
     assert out[S.S_ENERGY] == pytest.approx(w, rel=1e-12)

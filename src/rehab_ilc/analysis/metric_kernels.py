@@ -6,6 +6,7 @@ pinned to it by the tests). Definitions in :mod:`rehab_ilc.analysis.metrics`.
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 
@@ -17,19 +18,35 @@ from ..core.jit import kernel
 N_SUMMARY = 19
 
 
-@kernel
-def trial_summary(x, qdd, force, force_meas, theta, yielded, q_des, qd_des, qdd_des, f_des, theta_ref, gamma_inv,
-                  arm_dyn, kp, lengths, m_d, c_d, s_d, has_theta, has_patient, has_pressure, dt, n_valid, i_stop,
-                  out):
-    """The metrics of one trial over its first ``n_valid`` samples, into ``out`` (N_SUMMARY,).
+# what a trial's metrics are computed from: the trial's logs (the data) ...
+SummaryLogs = namedtuple("SummaryLogs", [
+    "x",           # (N+1, 12) true state
+    "qdd",         # (N+1, 2) true q''
+    "force", "force_meas",  # (N+1, 2) true and measured contact force (N)
+    "theta",       # (N+1, m) the trial's estimate
+    "yielded",     # (N+1,) how much the controller yielded
+])
+# ... and what is the same for every trial of a session (the model)
+SummaryConstants = namedtuple("SummaryConstants", [
+    "q_des", "qd_des", "qdd_des", "f_des",  # (N+1, 2) the exercise and the desired force
+    "theta_ref",   # (N+1, m) the reference theta of the energy's integral
+    "gamma_inv",   # (m, m) Gamma^-1
+    "arm_dyn",     # the arm's dynamic constants (models.arm.dynamic_constants)
+    "kp", "lengths", "m_d", "c_d", "s_d",  # per joint: K_P, link lengths, the target impedance
+    "has_theta", "has_patient", "has_pressure",  # bool: which metrics exist
+    "dt",          # s
+])
 
-    ``x`` (N+1, 12) true state, ``qdd`` true q'', ``force``/``force_meas`` true and measured
-    contact force, ``theta`` (N+1, m) the trial's estimate, ``yielded`` (N+1,); the desired
-    ``q_des``, ``qd_des``, ``qdd_des`` and ``f_des``; ``theta_ref`` (N+1, m) and ``gamma_inv``
-    (m, m) for the energy's integral; ``arm_dyn`` the arm's dynamic constants; ``kp``,
-    ``lengths``, ``m_d``, ``c_d``, ``s_d`` per joint. Entries not computed are NaN.
-    ``i_stop``: the sample where the trial ended (the force at it is reported).
-    """
+
+@kernel
+def trial_summary(logs, constants, n_valid, i_stop, out):
+    """The metrics of one trial over its first ``n_valid`` samples, into ``out`` (N_SUMMARY,),
+    from its :data:`SummaryLogs` and the session's :data:`SummaryConstants`. Entries not
+    computed are NaN. ``i_stop``: the sample where the trial ended (the force at it is
+    reported)."""
+    x, qdd, force, force_meas, theta, yielded = logs
+    (q_des, qd_des, qdd_des, f_des, theta_ref, gamma_inv, arm_dyn, kp, lengths, m_d, c_d, s_d, has_theta,
+     has_patient, has_pressure, dt) = constants
     out[:] = np.nan
     n = n_valid
     for j in range(2):

@@ -27,7 +27,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from ..analysis.metric_kernels import trial_summary
+from ..analysis.metric_kernels import SummaryConstants, SummaryLogs, trial_summary
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD
 from ..control.learning_kernels import LEARN_PID_ILC, LEARN_THETA, Learning, TrialSignals, learning_step
 from ..core.cycle import (W_CSTATE, W_E, W_ED, W_FFILT, W_FM, W_FORCE, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU,
@@ -342,9 +342,11 @@ def run_sessions(plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, active, 
                 out_noise[b, 3] = nf
                 break
             n_valid = valid_samples(st, i_stop)
-            trial_summary(lx, lqdd, lforce, lforce_meas, ltheta, lyield, q_des[e], qd_des[e], qdd_des[e], f_des[e],
-                          theta_ref[th[b]], gamma_inv[th[b]], plant.arm_dyn, kp[b], lengths[b], m_d[b], c_d[b], s_d[b],
-                          flags[b, 0], flags[b, 1], flags[b, 2], dt, n_valid, i_stop, out_summary[b, kk])
+            constants = SummaryConstants(q_des[e], qd_des[e], qdd_des[e], f_des[e], theta_ref[th[b]], gamma_inv[th[b]],
+                                         plant.arm_dyn, kp[b], lengths[b], m_d[b], c_d[b], s_d[b], flags[b, 0],
+                                         flags[b, 1], flags[b, 2], dt)
+            trial_summary(SummaryLogs(lx, lqdd, lforce, lforce_meas, ltheta, lyield), constants, n_valid, i_stop,
+                          out_summary[b, kk])
             if st == OK:  # a cut trial teaches nothing
                 lc = Learning(learn[r], l_p[r], l_i[r], l_d[r], lookahead[r], shift[r], q_edges[r], q_b[r], q_a[r],
                               q_zi[r])

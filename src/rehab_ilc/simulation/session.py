@@ -491,15 +491,16 @@ class Member:
         return self.setup.get("learning", self._key("controller", "simulation", "trajectory"), make)
 
     @cached_property
-    def summary_constants(self) -> tuple:
-        """What :func:`rehab_ilc.analysis.metric_kernels.trial_summary` needs besides the logs,
-        in its order: ``(q_des, qd_des, qdd_des, f_des, theta_ref, gamma_inv, arm_dyn, kp,
-        lengths, m_d, c_d, s_d, has_theta, has_patient, has_pressure, dt)``."""
+    def summary_constants(self):
+        """What :func:`rehab_ilc.analysis.metric_kernels.trial_summary` needs besides the logs:
+        a :data:`~rehab_ilc.analysis.metric_kernels.SummaryConstants`."""
+        from ..analysis.metric_kernels import SummaryConstants
+
         cfg = self.cfg
 
         def make():
             theta_ref = self.theta_ref if self.has_theta else np.zeros((self.n, self.m))
-            return (self.q_des, self.qd_des, self.qdd_des, self.f_des, np.ascontiguousarray(theta_ref),
+            return SummaryConstants(self.q_des, self.qd_des, self.qdd_des, self.f_des, np.ascontiguousarray(theta_ref),
                     np.ascontiguousarray(np.linalg.inv(self.gamma)), self.plant.arm_dyn, float_tuple(cfg.controller.kp),
                     float_tuple(cfg.arm.lengths), *(float_tuple(g) for g in self.residual_gains), self.has_theta,
                     bool(cfg.patient.enabled), cfg.actuator.kind == "pam", self.dt)
@@ -578,7 +579,7 @@ class Member:
         the previous one's u_ff / theta (before the Q-filter). Both for the real-time loop's
         samples that could not run on time.
         """
-        from ..analysis.metric_kernels import N_SUMMARY, trial_summary
+        from ..analysis.metric_kernels import N_SUMMARY, SummaryLogs, trial_summary
         from ..control.learning_kernels import LEARN_PID_ILC, NO_MASK, TrialSignals, learning_step
 
         if not self.has_theta:
@@ -587,9 +588,8 @@ class Member:
             self.result.trials.append(log if owned else log.copy())
         summary = np.full(N_SUMMARY, np.nan)  # a diverged trial has no metrics (and no yield event)
         if status in (OK, FORCE_STOP):
-            trial_summary(log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded,
-                          *self.summary_constants,
-                          valid_samples(status, i_stop), i_stop, summary)
+            logs = SummaryLogs(log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded)
+            trial_summary(logs, self.summary_constants, valid_samples(status, i_stop), i_stop, summary)
         metrics = self.record(k, status, i_stop, j_stop, summary)
         # learning between trials, from the measured errors only; a cut trial teaches nothing
         if metrics is None or status == FORCE_STOP or not learn_from:
