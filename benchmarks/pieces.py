@@ -89,13 +89,14 @@ def between_trials(repeat: int = 300) -> dict:
     metrics, and the learning step with and without its Q-filter (theta, 5 columns)."""
     from rehab_ilc.control.learning_kernels import NO_MASK, QF_NONE, TrialSignals, learning_step
     from rehab_ilc.analysis.metric_kernels import N_SUMMARY, SummaryLogs, trial_summary
-    from rehab_ilc.simulation.kernel import run_trial
+    from rehab_ilc.simulation.kernel import Exercise, Learned, Stepping, TrialNoise, run_trial
 
     mem = S.Member(load_config(preset="robust"))
     plant, nq, nqd, td, nf = mem.trial_inputs(1)
     log = S.TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
-    run_trial(plant, mem.sensors, mem.ctrl, mem.dt, 1, mem.x0, mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol,
-              nq, nqd, nf, mem.u_ff, mem.theta_prev, 1.0, *log.buffers())
+    run_trial(plant, mem.sensors, mem.ctrl, Stepping(mem.dt, 1, 1.0), mem.x0,
+              Exercise(mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol), TrialNoise(nq, nqd, nf),
+              Learned(mem.u_ff, mem.theta_prev), log.buffers())
     out = np.empty(N_SUMMARY)
     lc = mem.learning_constants()
     signals = TrialSignals(log.theta, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas)

@@ -54,15 +54,16 @@ def _scenario():
 
 def bench_trial(repeat: int = 200) -> dict:
     """One compiled trial (kernel only) and one trial of a session (with metrics and learning)."""
-    from .simulation.kernel import run_trial
+    from .simulation.kernel import Exercise, Learned, Stepping, TrialNoise, run_trial
     from .simulation.session import Member, TrialLog, simulate
 
     cfg = _scenario()
     mem = Member(cfg)
     plant, nq, nqd, td, nf = mem.trial_inputs(1)
     log = TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
-    args = (plant, mem.sensors, mem.ctrl, mem.dt, 1, mem.x0, mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol,
-            nq, nqd, nf, mem.u_ff, mem.theta_prev, cfg.simulation.max_error, *log.buffers())
+    args = (plant, mem.sensors, mem.ctrl, Stepping(mem.dt, 1, cfg.simulation.max_error), mem.x0,
+            Exercise(mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol), TrialNoise(nq, nqd, nf),
+            Learned(mem.u_ff, mem.theta_prev), log.buffers())
     trial = _median_time(lambda: run_trial(*args), repeat)
     from .io.config import load_config
 

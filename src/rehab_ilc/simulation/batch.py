@@ -308,7 +308,7 @@ def _run_sessions(members) -> int:
 
 def _rerun(mem, k, noise, patient):
     """Trial ``k`` of ``mem`` through :func:`run_trial`, with the random inputs it had."""
-    from .kernel import run_trial
+    from .kernel import Exercise, Learned, Stepping, TrialNoise, run_trial
     from .session import float_tuple
 
     n = mem.n
@@ -317,9 +317,10 @@ def _rerun(mem, k, noise, patient):
     tau_d = mem.tau_rep + noise["nonrep"] if "nonrep" in noise else mem.tau_rep + zeros
     log = TrialLog.empty(n, mem.m, mem.u_ff, float(mem.factors[k - 1]), k)
     sim = mem.cfg.simulation
-    status = run_trial(plant, mem.sensors, mem.ctrl, mem.dt, sim.substeps, mem.x0, mem.q_des, mem.qd_des, mem.f_des,
-                       tau_d, mem.tau_vol, noise.get("q", zeros), noise.get("qd", zeros), noise.get("f", zeros),
-                       mem.u_ff, mem.theta_prev, sim.max_error, *log.buffers())
+    status = run_trial(plant, mem.sensors, mem.ctrl, Stepping(mem.dt, sim.substeps, sim.max_error), mem.x0,
+                       Exercise(mem.q_des, mem.qd_des, mem.f_des, tau_d, mem.tau_vol),
+                       TrialNoise(noise.get("q", zeros), noise.get("qd", zeros), noise.get("f", zeros)),
+                       Learned(mem.u_ff, mem.theta_prev), log.buffers())
     assert status[0] not in (OK, FORCE_STOP)
     return log
 

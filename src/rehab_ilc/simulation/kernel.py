@@ -23,6 +23,7 @@ disturbance ``tau_d(t_i)`` and the patient's voluntary torque are held like the 
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 from numba import njit, prange
@@ -44,48 +45,68 @@ STATUS_TEXT = {
     NONFINITE_TORQUE: "non-finite controller torque",
     FORCE_STOP: "measured contact force above safety.max_contact_force",
 }
+# What a trial runs on and writes, by name (the model: the plant, sensors and controller
+# parameters are frozen tuples; the data: these arrays, passed in and out)
+Stepping = namedtuple("Stepping", [
+    "dt",          # s, the control period
+    "substeps",    # RK4 steps per period
+    "max_error",   # rad, |q_d - q| beyond which the trial diverged
+])
+Exercise = namedtuple("Exercise", [
+    "q_des", "qd_des",  # (N+1, 2) desired trajectory, rad, rad/s
+    "f_des",       # (N+1, 2) desired contact force, N
+    "tau_dist",    # (N+1, 2) disturbance torque, N m
+    "tau_vol",     # (N+1, 2) the patient's voluntary torque, N m
+])
+TrialNoise = namedtuple("TrialNoise", ["q", "qd", "f"])  # (N+1, 2) additive sensor noise per sample
+Learned = namedtuple("Learned", [
+    "u_ff",        # (N+1, 2) learned feedforward (PID-ILC), N m
+    "theta_prev",  # (N+1, m) theta_{k-1} (AILC)
+])
+# the logs a trial fills (N+1 rows each; TrialLog's buffers, in this order)
+TrialOut = namedtuple("TrialOut", ["x", "qdd", "tau_cmd", "tau", "force", "force_meas", "pressure_cmd", "theta",
+                                   "q_meas", "qd_meas", "e_meas", "ed_meas", "yielded"])
+# the trial loop's own scratch: the state and RK4's copy, the small vectors (core.cycle's
+# layout), the regressor, the valves' ring, RK4's stages, the carried sines and cosines
+TrialScratch = namedtuple("TrialScratch", ["x", "xt", "work", "phi", "delay", "k", "trig"])
+
+
 @kernel
-def run_trial(plant, sensors, ctrl, dt, substeps, x0, q_des, qd_des, f_des, tau_dist, tau_vol,
-              noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error,
-              out_x, out_qdd, out_tau_cmd, out_tau, out_force, out_force_meas, out_pressure_cmd,
-              out_theta, out_q_meas, out_qd_meas, out_e_meas, out_ed_meas, out_yield):
-    """Simulate one trial; fill the ``out_*`` logs (N+1 rows) and return ``(status, i, joint)``.
+def run_trial(plant, sensors, ctrl, stepping, x0, exercise, noise, learned, out):
+    """Simulate one trial; fill the logs ``out`` (a :data:`TrialOut`, N+1 rows) and return
+    ``(status, i, joint)``.
 
     ``x0`` (12,) initial plant state (pressures are overwritten by the first command: the
     valves start settled, as after the rest between trials in which the arm was held).
-    ``q_des``/``qd_des`` (N+1, 2) desired trajectory, ``f_des`` (N+1, 2) desired contact
-    force, ``tau_dist`` (N+1, 2) disturbance torque, ``tau_vol`` (N+1, 2) the patient's
-    voluntary torque, ``noise_*`` additive sensor noise per sample. ``u_ff`` (N+1, 2) learned
-    feedforward (PID-ILC), ``theta_prev`` (N+1, m) theta_{k-1} (AILC). Logs: ``out_x`` true
-    state, ``out_qdd`` true q'' after the input of the sample, ``out_tau_cmd`` the law's
-    torque, ``out_tau`` the torque the actuator delivers at the sample, ``out_force`` true and
-    ``out_force_meas`` measured contact force, ``out_pressure_cmd`` valve commands as sent,
-    ``out_q_meas``, ``out_qd_meas`` the measured angles and velocities,
-    ``out_yield`` 1 where the controller yielded. On a stop, rows from ``i`` on stay as the
-    caller set them (NaN) except the offending one.
+    ``stepping`` a :data:`Stepping`, ``exercise`` an :data:`Exercise`, ``noise`` a
+    :data:`TrialNoise`, ``learned`` what earlier trials taught (:data:`Learned`). Logs: ``x``
+    true state, ``qdd`` true q'' after the input of the sample, ``tau_cmd`` the law's torque,
+    ``tau`` the torque the actuator delivers at the sample, ``force`` true and ``force_meas``
+    measured contact force, ``pressure_cmd`` valve commands as sent, ``q_meas``, ``qd_meas``
+    the measured angles and velocities, ``e_meas``, ``ed_meas`` the errors the law saw,
+    ``yielded`` 1 where the controller yielded. On a stop, rows from ``i`` on stay as the caller
+    set them (NaN) except the offending one.
     """
-    m = theta_prev.shape[1]
+    m = learned.theta_prev.shape[1]
     # all the trial's scratch is allocated here; the loop itself runs in a leaf function
     # without reference counting (each array passed to a call in a counted function costs
     # an increment and a decrement, every period)
-    work = np.zeros(WORK_SIZE)
-    phi = np.zeros((2, m))
-    delay = np.zeros((plant.dead_steps + 1, 4))
-    k = np.empty((4, N_STATE))
-    trig = np.empty(TRIG_SIZE)
-    return _trial_loop(plant, sensors, ctrl, dt, substeps, x0.copy(), x0.copy(), q_des, qd_des, f_des, tau_dist,
-                       tau_vol, noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error, out_x, out_qdd, out_tau_cmd,
-                       out_tau, out_force, out_force_meas, out_pressure_cmd, out_theta, out_q_meas, out_qd_meas,
-                       out_e_meas, out_ed_meas, out_yield, work, phi, delay, k, trig)
+    scratch = TrialScratch(x0.copy(), x0.copy(), np.zeros(WORK_SIZE), np.zeros((2, m)),
+                           np.zeros((plant.dead_steps + 1, 4)), np.empty((4, N_STATE)), np.empty(TRIG_SIZE))
+    return _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, scratch)
 
 
 @leaf
-def _trial_loop(plant, sensors, ctrl, dt, substeps, x, xt, q_des, qd_des, f_des, tau_dist, tau_vol,
-                noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error, out_x, out_qdd, out_tau_cmd,
-                out_tau, out_force, out_force_meas, out_pressure_cmd, out_theta, out_q_meas, out_qd_meas,
-                out_e_meas, out_ed_meas, out_yield, work, phi, delay, k, trig):
-    """The body of :func:`run_trial` (``xt`` is RK4 scratch; states beyond the active ones are
-    read, never stepped; ``trig`` (TRIG_SIZE,) scratch, :func:`plant_trig`'s, started afresh)."""
+def _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, scratch):
+    """The body of :func:`run_trial` (``scratch.xt`` is RK4's; states beyond the active ones are
+    read, never stepped; ``scratch.trig`` (TRIG_SIZE,) :func:`plant_trig`'s, started afresh)."""
+    dt, substeps, max_error = stepping
+    q_des, qd_des, f_des, tau_dist, tau_vol = exercise
+    noise_q, noise_qd, noise_f = noise
+    u_ff, theta_prev = learned
+    (out_x, out_qdd, out_tau_cmd, out_tau, out_force, out_force_meas, out_pressure_cmd, out_theta, out_q_meas,
+     out_qd_meas, out_e_meas, out_ed_meas, out_yield) = out
+    x, xt, work, phi, delay, k, trig = scratch
     n = q_des.shape[0]
     q_m = work[W_QM:W_QM + 2]
     qd_m = work[W_QDM:W_QDM + 2]
@@ -182,11 +203,12 @@ def run_trials(plants, sensors, ctrls, active, dt, substeps, x0, q_des, qd_des, 
         b = np.int64(ub)  # prange counts unsigned; typed lists index signed
         if not active[b]:
             continue
-        st, i, j = run_trial(plants[b], sensors[b], ctrls[b], dt, substeps[b], x0[b], q_des[b], qd_des[b], f_des[b],
-                             tau_dist[b], tau_vol[b], noise_q[b], noise_qd[b], noise_f[b], u_ff[b], theta_prev[b],
-                             max_error[b], out_x[b], out_qdd[b], out_tau_cmd[b], out_tau[b], out_force[b],
-                             out_force_meas[b], out_pressure_cmd[b], out_theta[b], out_q_meas[b], out_qd_meas[b],
-                             out_e_meas[b], out_ed_meas[b], out_yield[b])
+        st, i, j = run_trial(plants[b], sensors[b], ctrls[b], Stepping(dt, substeps[b], max_error[b]), x0[b],
+                             Exercise(q_des[b], qd_des[b], f_des[b], tau_dist[b], tau_vol[b]),
+                             TrialNoise(noise_q[b], noise_qd[b], noise_f[b]), Learned(u_ff[b], theta_prev[b]),
+                             TrialOut(out_x[b], out_qdd[b], out_tau_cmd[b], out_tau[b], out_force[b],
+                                      out_force_meas[b], out_pressure_cmd[b], out_theta[b], out_q_meas[b],
+                                      out_qd_meas[b], out_e_meas[b], out_ed_meas[b], out_yield[b]))
         status[b, 0] = st
         status[b, 1] = i
         status[b, 2] = j
@@ -328,9 +350,12 @@ def run_sessions(plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, active, 
             xs[:] = x0[b]
             xt[:] = x0[b]
             st, i_stop, j_stop = _trial_loop(
-                plant, sens, ctrl, dt, substeps[b], xs, xt, q_des[e], qd_des[e], f_des[e], td, tau_vol[e],
-                nq, nqd, nf, u_ff[b], theta_prev[b], max_error[b], lx, lqdd, ltau_cmd, ltau, lforce, lforce_meas,
-                lpressure_cmd, ltheta, lq_meas, lqd_meas, le_meas, led_meas, lyield, work, phi, delay, kbuf, trig)
+                plant, sens, ctrl, Stepping(dt, substeps[b], max_error[b]),
+                Exercise(q_des[e], qd_des[e], f_des[e], td, tau_vol[e]), TrialNoise(nq, nqd, nf),
+                Learned(u_ff[b], theta_prev[b]),
+                TrialOut(lx, lqdd, ltau_cmd, ltau, lforce, lforce_meas, lpressure_cmd, ltheta, lq_meas, lqd_meas,
+                         le_meas, led_meas, lyield),
+                TrialScratch(xs, xt, work, phi, delay, kbuf, trig))
             out_status[b, kk, 0] = st
             out_status[b, kk, 1] = i_stop
             out_status[b, kk, 2] = j_stop

@@ -25,7 +25,8 @@ from ..models.contact import lowpass_coefficient
 from ..models.patient import N_PATIENT_PARAMS, stiffness_multipliers, voluntary_torque
 from ..trajectories import build_trajectory
 from ..core.plant import N_STATE, Plant, Sensors
-from .kernel import FORCE_STOP, OK, STATUS_TEXT, colored_noise_into, run_trial, valid_samples
+from .kernel import (FORCE_STOP, OK, STATUS_TEXT, Exercise, Learned, Stepping, TrialNoise, TrialOut, colored_noise_into,
+                     run_trial, valid_samples)
 
 
 def closed(traj) -> bool:
@@ -195,9 +196,10 @@ class TrialLog:
     _BUFFERS = ("x", "qdd", "tau_cmd", "tau", "force", "force_meas", "pressure_cmd", "theta", "q_meas",
                 "qd_meas", "e_meas", "ed_meas", "yielded")
 
-    def buffers(self) -> tuple:
-        """The arrays the kernel fills, in the order of :func:`~rehab_ilc.simulation.kernel.run_trial`."""
-        return tuple(getattr(self, name) for name in self._BUFFERS)
+    def buffers(self):
+        """The arrays the kernel fills, as :func:`~rehab_ilc.simulation.kernel.run_trial`'s
+        :data:`~rehab_ilc.simulation.kernel.TrialOut`."""
+        return TrialOut(*(getattr(self, name) for name in self._BUFFERS))
 
     def copy(self) -> "TrialLog":
         return TrialLog(**{f: (v.copy() if isinstance(v, np.ndarray) else v) for f, v in self.__dict__.items()})
@@ -625,10 +627,9 @@ def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) ->
         plant, noise_q, noise_qd, tau_d, noise_f = mem.trial_inputs(k)
         log = TrialLog.empty(mem.n, mem.m, mem.u_ff, float(mem.factors[k - 1]), k)
         status, i_stop, j_stop = run_trial(
-            plant, mem.sensors, mem.ctrl, mem.dt, sim.substeps, mem.x0, mem.q_des, mem.qd_des, mem.f_des, tau_d,
-            mem.tau_vol, noise_q, noise_qd, noise_f, mem.u_ff, mem.theta_prev, sim.max_error,
-            *log.buffers(),
-        )
+            plant, mem.sensors, mem.ctrl, Stepping(mem.dt, sim.substeps, sim.max_error), mem.x0,
+            Exercise(mem.q_des, mem.qd_des, mem.f_des, tau_d, mem.tau_vol), TrialNoise(noise_q, noise_qd, noise_f),
+            Learned(mem.u_ff, mem.theta_prev), log.buffers())
         metrics = mem.finish_trial(k, log, status, i_stop, j_stop, owned=True)
         if progress:
             progress(k, metrics)
