@@ -23,7 +23,8 @@ from typing import Callable
 
 import numpy as np
 
-from .kernel import ERROR_BOUND, FORCE_STOP, NONFINITE_STATE, NONFINITE_TORQUE, OK, run_sessions, run_trials
+from .kernel import (ERROR_BOUND, FORCE_STOP, NONFINITE_STATE, NONFINITE_TORQUE, OK, Exercise, Learned, Stepping,
+                     TrialNoise, TrialOut, run_sessions, run_trials)
 from .session import Member, SessionResult, Setup, TrialLog, nonrepeating_pole
 
 
@@ -308,7 +309,7 @@ def _run_sessions(members) -> int:
 
 def _rerun(mem, k, noise, patient):
     """Trial ``k`` of ``mem`` through :func:`run_trial`, with the random inputs it had."""
-    from .kernel import Exercise, Learned, Stepping, TrialNoise, run_trial
+    from .kernel import run_trial
     from .session import float_tuple
 
     n = mem.n
@@ -350,9 +351,9 @@ def _run_chunk(members) -> int:
         noise_q, noise_qd, tau_d, noise_f = (np.ascontiguousarray(np.stack([inp[j] for inp in inputs])) for j in (1, 2, 3, 4))
         u_ff = stack("u_ff")
         theta_prev = stack("theta_prev")
-        run_trials(plants, sensors, ctrls, active, dt, substeps, x0, q_des, qd_des, f_des, tau_d, tau_vol,
-                   noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error,
-                   *(out[name] for name in TrialLog._BUFFERS), status)
+        run_trials((plants, sensors, ctrls), active, Stepping(dt, substeps, max_error), x0,
+                   Exercise(q_des, qd_des, f_des, tau_d, tau_vol), TrialNoise(noise_q, noise_qd, noise_f),
+                   Learned(u_ff, theta_prev), TrialOut(*(out[name] for name in TrialLog._BUFFERS)), status)
         for b, mem in enumerate(members):
             if not active[b]:
                 continue

@@ -189,26 +189,27 @@ def _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, s
 
 
 @njit(cache=True, parallel=True)
-def run_trials(plants, sensors, ctrls, active, dt, substeps, x0, q_des, qd_des, f_des, tau_dist, tau_vol,
-               noise_q, noise_qd, noise_f, u_ff, theta_prev, max_error,
-               out_x, out_qdd, out_tau_cmd, out_tau, out_force, out_force_meas, out_pressure_cmd,
-               out_theta, out_q_meas, out_qd_meas, out_e_meas, out_ed_meas, out_yield, status):
+def run_trials(models, active, stepping, x0, exercise, noise, learned, out, status):
     """:func:`run_trial` for many sessions at once, one per thread (``numba.prange``).
 
-    Every argument of :func:`run_trial` gains a leading member axis (``plants``, ``sensors``,
-    ``ctrls`` are typed lists); members with ``active[b] = False`` are skipped. ``status``
-    (B, 3) receives each member's ``(status, i, joint)``.
+    ``models`` = ``(plants, sensors, ctrls)``, typed lists of each member's; every array of
+    :func:`run_trial`'s named arguments gains a leading member axis (``stepping``'s
+    ``substeps`` and ``max_error`` too; its ``dt`` is shared); members with ``active[b] =
+    False`` are skipped. ``status`` (B, 3) receives each member's ``(status, i, joint)``.
     """
+    plants, sensors, ctrls = models
     for ub in prange(len(plants)):
         b = np.int64(ub)  # prange counts unsigned; typed lists index signed
         if not active[b]:
             continue
-        st, i, j = run_trial(plants[b], sensors[b], ctrls[b], Stepping(dt, substeps[b], max_error[b]), x0[b],
-                             Exercise(q_des[b], qd_des[b], f_des[b], tau_dist[b], tau_vol[b]),
-                             TrialNoise(noise_q[b], noise_qd[b], noise_f[b]), Learned(u_ff[b], theta_prev[b]),
-                             TrialOut(out_x[b], out_qdd[b], out_tau_cmd[b], out_tau[b], out_force[b],
-                                      out_force_meas[b], out_pressure_cmd[b], out_theta[b], out_q_meas[b],
-                                      out_qd_meas[b], out_e_meas[b], out_ed_meas[b], out_yield[b]))
+        ex, nz, ln, o = exercise, noise, learned, out
+        st, i, j = run_trial(plants[b], sensors[b], ctrls[b], Stepping(stepping.dt, stepping.substeps[b],
+                                                                      stepping.max_error[b]), x0[b],
+                             Exercise(ex.q_des[b], ex.qd_des[b], ex.f_des[b], ex.tau_dist[b], ex.tau_vol[b]),
+                             TrialNoise(nz.q[b], nz.qd[b], nz.f[b]), Learned(ln.u_ff[b], ln.theta_prev[b]),
+                             TrialOut(o.x[b], o.qdd[b], o.tau_cmd[b], o.tau[b], o.force[b], o.force_meas[b],
+                                      o.pressure_cmd[b], o.theta[b], o.q_meas[b], o.qd_meas[b], o.e_meas[b],
+                                      o.ed_meas[b], o.yielded[b]))
         status[b, 0] = st
         status[b, 1] = i
         status[b, 2] = j
