@@ -23,8 +23,9 @@ from typing import Callable
 
 import numpy as np
 
-from .kernel import (ERROR_BOUND, FORCE_STOP, NONFINITE_STATE, NONFINITE_TORQUE, OK, Exercise, Learned, Stepping,
-                     TrialNoise, TrialOut, run_sessions, run_trials)
+from .kernel import (ERROR_BOUND, FORCE_STOP, NONFINITE_STATE, NONFINITE_TORQUE, OK, Exercise, Learned, LearningTables,
+                     SessionInputs, SessionOut, SessionTables, Stepping, SummaryTables, TrialBlock, TrialNoise,
+                     TrialOut, run_sessions, run_trials)
 from .session import Member, SessionResult, Setup, TrialLog, nonrepeating_pole
 
 
@@ -251,7 +252,7 @@ def _run_sessions(members) -> int:
         theta_prev = _stack([mem.theta_prev for mem in members])
     per_trial_patient = np.array([mem.cfg.patient.enabled for mem in members])
     block = max(1, min(iterations, _BLOCK_BYTES // (B * 8 * 8)))
-    tables = (typed.List(plants), plant_of, typed.List(sensors), sensors_of, typed.List(ctrls), ctrl_of)
+    tables = SessionTables(typed.List(plants), plant_of, typed.List(sensors), sensors_of, typed.List(ctrls), ctrl_of)
     rngs = typed.List([mem.rng for mem in members])
     active = np.array([not mem.done for mem in members])
     consts = (
@@ -279,8 +280,9 @@ def _run_sessions(members) -> int:
         was_active = active.copy()
         summary = np.full((B, nk, N_SUMMARY), np.nan)
         status = np.full((B, nk, 3), -1, dtype=np.int64)
-        run_sessions(*tables, active, k_first, iterations, patients, per_trial_patient, dt, *consts,
-                     summary, status, out_noise)
+        run_sessions(tables, TrialBlock(active, k_first, iterations, patients, per_trial_patient),
+                     SessionInputs(dt, *consts[0:15]), Learned(*consts[15:17]), SummaryTables(*consts[17:26]),
+                     LearningTables(*consts[26:37]), SessionOut(summary, status, out_noise))
         # as plain ints and floats at once: read element by element, numpy scalars cost more
         status_rows, summary_rows = status.tolist(), summary.tolist()
         for b, mem in enumerate(members):

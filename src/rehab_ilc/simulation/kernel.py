@@ -245,13 +245,34 @@ def colored_noise_into(w, a, std0, std1):
         w[i, 1] *= std1
 
 
+# run_sessions' arguments, by name: per distinct set of sections a table and each member's
+# row in it (a batch's members share their arm, exercise and gains, so these are few), and per
+# member its own arrays (a leading member axis)
+SessionTables = namedtuple("SessionTables", ["plants", "plant_of", "sensors", "sensors_of", "ctrls", "ctrl_of"])
+TrialBlock = namedtuple("TrialBlock", [
+    "active",      # (B,) bool, cleared as members end
+    "k_first",     # the block's first trial (1-based)
+    "iterations",  # the session's last trial
+    "patients",    # (B, K or 1, 8) each trial's patient impedance
+    "per_trial_patient",  # (B,) bool: the patient changes from trial to trial
+])
+SessionInputs = namedtuple("SessionInputs", [
+    "dt", "substeps", "x0",
+    "ex",          # (B,) each member's row of the exercise tables that follow
+    "q_des", "qd_des", "qdd_des", "f_des", "tau_rep", "tau_vol",
+    "rngs", "noise_use", "noise_scale", "nonrep_a", "nonrep_std",  # the random inputs' plan
+    "max_error",
+])
+SummaryTables = namedtuple("SummaryTables", ["th", "theta_ref", "gamma_inv", "kp", "lengths", "m_d", "c_d", "s_d",
+                                             "flags"])
+LearningTables = namedtuple("LearningTables", ["lrn_of", "learn", "l_p", "l_i", "l_d", "lookahead", "shift",
+                                               "q_edges", "q_b", "q_a", "q_zi"])
+SessionOut = namedtuple("SessionOut", ["summary", "status", "noise"])
+
+
 @njit(cache=True, parallel=True)
-def run_sessions(plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, active, k_first, iterations, patients,
-                 per_trial_patient, dt, substeps, x0, ex, q_des, qd_des, qdd_des, f_des, tau_rep, tau_vol, rngs,
-                 noise_use, noise_scale, nonrep_a, nonrep_std, max_error, u_ff, theta_prev, th, theta_ref, gamma_inv,
-                 kp, lengths, m_d, c_d, s_d, flags, lrn_of, learn, l_p, l_i, l_d, lookahead, shift, q_edges, q_b, q_a,
-                 q_zi, out_summary, out_status, out_noise):
-    """Trials ``k_first .. k_first + K - 1`` of many sessions, each whole on one thread:
+def run_sessions(tables, block, inputs, learned, summaries, learning, out):
+    """Trials ``block.k_first .. k_first + K - 1`` of many sessions, each whole on one thread:
     trial (:func:`run_trial`'s loop), metrics (:func:`~rehab_ilc.analysis.metric_kernels.trial_summary`)
     and the learning step (:func:`~rehab_ilc.control.learning_kernels.learning_step`) one after the
     other, with the logs in the thread's own buffers (they stay in its cache; nothing is kept).
@@ -277,6 +298,14 @@ def run_sessions(plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, active, 
     ``out_noise[b]`` holds that trial's random inputs (the four channels), so the caller can
     run it again to record it.
     """
+    plants, plant_of, sensors, sensors_of, ctrls, ctrl_of = tables
+    active, k_first, iterations, patients, per_trial_patient = block
+    (dt, substeps, x0, ex, q_des, qd_des, qdd_des, f_des, tau_rep, tau_vol, rngs, noise_use, noise_scale, nonrep_a,
+     nonrep_std, max_error) = inputs
+    u_ff, theta_prev = learned
+    th, theta_ref, gamma_inv, kp, lengths, m_d, c_d, s_d, flags = summaries
+    lrn_of, learn, l_p, l_i, l_d, lookahead, shift, q_edges, q_b, q_a, q_zi = learning
+    out_summary, out_status, out_noise = out
     n = q_des.shape[1]
     m = theta_prev.shape[2]
     nk = out_status.shape[1]
