@@ -22,11 +22,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
-import subprocess
 import sys
 import tempfile
-import threading
 import timeit
 import zlib
 
@@ -73,35 +70,15 @@ def per_packet() -> dict:
     return out
 
 
-def _serve(patched: bool):
-    args = ([sys.executable, "-c", _PATCH] if patched else [sys.executable, "-m", "rehab_ilc.cli"])
-    args += ["rig", "serve", "--preset", "impedance", "--port", "0", "--set", "realtime.watchdog=0.2"]
-    two = (os.cpu_count() or 1) >= 2
-    proc = subprocess.Popen((["taskset", "-c", "0"] if two else []) + args, stderr=subprocess.PIPE, text=True)
-    lines, ready = [], threading.Event()
-
-    def pump():
-        for line in proc.stderr:
-            lines.append(line.rstrip())
-            if "serving:" in line:
-                ready.set()
-
-    threading.Thread(target=pump, daemon=True).start()
-    if not ready.wait(120):
-        proc.kill()
-        raise SystemExit("the rig did not start:\n" + "\n".join(lines))
-    port = int(re.search(r"127\.0\.0\.1:(\d+)", next(x for x in lines if "serving:" in x)).group(1))
-    return proc, port
-
-
 def session(patched: bool, trials: int) -> dict:
     from rehab_ilc.io.config import load_config
     from rehab_ilc.realtime.device import UdpDevice
     from rehab_ilc.realtime.loop import RealtimeSession
 
-    proc, port = _serve(patched)
-    if (os.cpu_count() or 1) >= 2:
-        os.sched_setaffinity(0, {1})
+    from realtime import serve_rig  # benchmarks/realtime.py
+
+    proc, port = serve_rig([sys.executable, "-c", _PATCH] if patched else [sys.executable, "-m", "rehab_ilc.cli"],
+                           "impedance")
     P.tag = _crc_tag if patched else _HMAC_TAG
     try:
         cfg = load_config(preset="impedance", overrides=[

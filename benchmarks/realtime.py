@@ -135,6 +135,30 @@ def lean_cycle(device, session, seconds: float) -> dict:
             "compute_max_us": float(comp.max()), "missed": int(missed), "missed_fraction": missed / n}
 
 
+def serve_rig(python, preset: str):
+    """``rig serve --preset PRESET`` on a free port (with ``python``, the interpreter and its
+    first arguments), pinned to CPU 0 when the machine has two, this process then on CPU 1;
+    returns ``(process, port)`` once it serves."""
+    two = (os.cpu_count() or 1) >= 2
+    cmd = [*python, "rig", "serve", "--preset", preset, "--port", "0", "--set", "realtime.watchdog=0.2"]
+    proc = subprocess.Popen((["taskset", "-c", "0"] if two else []) + cmd, stderr=subprocess.PIPE, text=True)
+    lines, ready = [], threading.Event()
+
+    def pump():
+        for line in proc.stderr:
+            lines.append(line.rstrip())
+            if "serving:" in line:
+                ready.set()
+
+    threading.Thread(target=pump, daemon=True).start()
+    if not ready.wait(120):
+        proc.kill()
+        raise SystemExit("the rig did not start:\n" + "\n".join(lines))
+    if two:
+        os.sched_setaffinity(0, {1})
+    return proc, int(re.search(r"127\.0\.0\.1:(\d+)", next(x for x in lines if "serving:" in x)).group(1))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
@@ -161,25 +185,7 @@ def main(argv=None):
     from rehab_ilc.realtime.recording import load_cycles
     from rehab_ilc.simulation.session import simulate
 
-    two = (os.cpu_count() or 1) >= 2
-    cmd = [sys.executable, "-m", "rehab_ilc.cli", "rig", "serve", "--preset", args.preset, "--port", "0",
-           "--set", "realtime.watchdog=0.2"]
-    rig = subprocess.Popen((["taskset", "-c", "0"] if two else []) + cmd, stderr=subprocess.PIPE, text=True)
-    lines, ready = [], threading.Event()
-
-    def pump():
-        for line in rig.stderr:
-            lines.append(line.rstrip())
-            if "serving:" in line:
-                ready.set()
-
-    threading.Thread(target=pump, daemon=True).start()
-    if not ready.wait(120):
-        rig.kill()
-        raise SystemExit("the rig did not start:\n" + "\n".join(lines))
-    port = int(re.search(r"127\.0\.0\.1:(\d+)", next(x for x in lines if "serving:" in x)).group(1))
-    if two:
-        os.sched_setaffinity(0, {1})
+    rig, port = serve_rig([sys.executable, "-m", "rehab_ilc.cli"], args.preset)
     try:
         cfg = load_config(preset=args.preset, overrides=[
             f"simulation.iterations={max(1, int(args.seconds // 2))}", "safety.stale_cycles=200", "safety.max_skipped_samples=200",

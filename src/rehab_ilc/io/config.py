@@ -35,6 +35,13 @@ class ConfigError(ValueError):
     """A configuration value is invalid; the message names the field."""
 
 
+def _check_joint_range(section: str, lo, hi) -> None:
+    """``[section].joint_min`` below ``joint_max`` for each joint."""
+    for j in range(2):
+        if not lo[j] < hi[j]:
+            raise ValueError(f"{section}.joint_min.{j}: must be below {section}.joint_max.{j} ({hi[j]}), got {lo[j]}")
+
+
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -290,10 +297,7 @@ class SafetyConfig(_Section):
 
     @model_validator(mode="after")
     def _check_limits(self):
-        for j in range(2):
-            if not self.joint_min[j] < self.joint_max[j]:
-                raise ValueError(f"safety.joint_min.{j}: must be below safety.joint_max.{j} "
-                                 f"({self.joint_max[j]}), got {self.joint_min[j]}")
+        _check_joint_range("safety", self.joint_min, self.joint_max)
         return self
 
 
@@ -374,10 +378,7 @@ class RigConfig(_Section):
 
     @model_validator(mode="after")
     def _check_limits(self):
-        for j in range(2):
-            if not self.joint_min[j] < self.joint_max[j]:
-                raise ValueError(f"rig.joint_min.{j}: must be below rig.joint_max.{j} "
-                                 f"({self.joint_max[j]}), got {self.joint_min[j]}")
+        _check_joint_range("rig", self.joint_min, self.joint_max)
         return self
 
 

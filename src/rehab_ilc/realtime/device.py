@@ -190,6 +190,14 @@ class SimulatedArm:
         if brakes_on is not None:
             self.brakes.apply(self.x, self.qdd, brakes_on)
 
+    def warm_up(self) -> None:
+        """Load the compiled pieces :meth:`sense` and :meth:`step` run (a first call reads
+        numba's cache, milliseconds), on a throwaway arm with this one's types."""
+        spare = SimulatedArm(self.cfg, self.mem)
+        spare.sense(True, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), True)
+        spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), None)
+
     def truth(self) -> np.ndarray:
         """x (12), F_true (2), q'' of the last period (2), the actuator's input over it (4:
         torques N m, or the muscles' pressure set-points after the valves' dead time, bar):
@@ -226,10 +234,7 @@ class SimulatedDevice(Device):
         self.opened = True
 
     def warm_up(self) -> None:
-        spare = SimulatedArm(self.cfg, self.mem)  # the live arm's types, not its state
-        spare.sense(True, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), True)
-        spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), None)
+        self.arm.warm_up()
 
     def start_trial(self, k: int) -> None:
         arm = self.arm

@@ -179,7 +179,7 @@ class RealtimeSession:
         see, before the first deadline: a first call loads from numba's cache (milliseconds)."""
         from ..simulation.session import Member, TrialLog
 
-        mem = Member(self.cfg)
+        mem = Member(self.cfg, self.mem.setup)  # its own learning state; the shared set-up is not recomputed
         ctx = loop_context(mem.ctrl, mem.plant, self.dt, mem.q_des, mem.qd_des, mem.f_des, self.phi.copy(),
                            self.work.copy(), self.hold_kp, self.hold_kd, self.hold_ki, np.zeros(2), np.zeros(4))
         hold_period(ctx, self.start_ref, self.start_ref, True, True)

@@ -132,11 +132,7 @@ class RigServer:
         self.running = False
         self.first_sense = True
         self.tick = 0
-        # load the compiled pieces before the first tick (a first call reads numba's cache), on
-        # a throwaway arm with the live one's types
-        spare = SimulatedArm(cfg, self.mem)
-        spare.sense(True, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), True)
+        self.arm.warm_up()  # the compiled pieces loaded before the first tick
 
     def _event(self, event: str, detail: str) -> None:
         e = {"tick": self.tick, "time": self.tick * self.dt, "event": event, "detail": detail}
@@ -144,11 +140,26 @@ class RigServer:
         if self.log:
             self.log(f"rig: {event}: {detail}")
 
-    def _vent(self, flag: int, event: str, detail: str) -> None:
-        self.state_flags = P.F_VENTED | flag
+    def _safe_state(self, flags: int) -> None:
+        """Every muscle vented (zero torque), the watchdog disarmed; ``flags`` besides F_VENTED."""
+        self.state_flags = P.F_VENTED | flags
         self.active = False
         self.mode = P.M_VENT
+
+    def _vent(self, flag: int, event: str, detail: str) -> None:
+        self._safe_state(flag)
         self._event(event, detail)
+
+    def _verified(self, h, data, key):
+        """The packet of ``data`` if its tag is right under ``key`` and it decodes; else None,
+        the drop counted with its reason."""
+        if not P.authentic(data, key, h.length):
+            self.link.drop("bad tag")
+            return None
+        pkt, why = P.decode(h, data)
+        if pkt is None:
+            self.link.drop(why)
+        return pkt
 
     # ---- network ----------------------------------------------------------------------------
     def _send(self, data: bytes, addr) -> None:
@@ -186,12 +197,8 @@ class RigServer:
         if addr != s.addr:
             self.link.drop("from another address")
             return
-        if not P.authentic(data, s.key, h.length):
-            self.link.drop("bad tag")
-            return
-        pkt, why = P.decode(h, data)
+        pkt = self._verified(h, data, s.key)
         if pkt is None:
-            self.link.drop(why)
             return
         if not s.recv.accept(h.seq):
             self.link.drop("out of order or replayed")
@@ -214,9 +221,7 @@ class RigServer:
         if pkt.mode == P.M_VENT:
             if self.active:
                 self._event("vent", "the controller commanded the safe state")
-            self.active = False
-            self.mode = P.M_VENT
-            self.state_flags = P.F_VENTED
+            self._safe_state(0)
             self.command_seen_tick = True
             return
         values = pkt.values
@@ -284,9 +289,7 @@ class RigServer:
                 self._vent(P.F_ESTOP, "estop", "emergency stop: every muscle vented, latched until a reset")
         elif a == P.C_RESET:
             if self.state_flags & P.F_LATCHED:
-                self.state_flags = P.F_VENTED
-                self.active = False
-                self.mode = P.M_VENT
+                self._safe_state(0)
                 self._event("reset", "latch cleared; vented until new commands arrive")
         elif a == P.C_SHUTDOWN:
             if self.active:
@@ -304,19 +307,13 @@ class RigServer:
         s = self.session
         self.session = None
         if self.active:
-            self.active = False
-            self.mode = P.M_VENT
-            self.state_flags = P.F_VENTED | (self.state_flags & P.F_LATCHED)
+            self._safe_state(self.state_flags & P.F_LATCHED)
         if s is not None and s.bound:
             self._event("session_end", f"session {s.id:08x}: {why}")
 
     def _hello(self, h, data, addr, now) -> None:
-        if not P.authentic(data, self.key, h.length):
-            self.link.drop("bad tag")
-            return
-        pkt, why = P.decode(h, data)
+        pkt = self._verified(h, data, self.key)
         if pkt is None:
-            self.link.drop(why)
             return
         if abs(now - pkt.stamp) > L.HELLO_MAX_AGE or pkt.nonce in self.nonces:
             self.link.drop("stale or replayed hello")
