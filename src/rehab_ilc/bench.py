@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-TARGETS = {  # issue 4
+TARGETS = {  # what the benchmark is held to (the report says met or not met)
     "rollout_ratio": 25.0,          # trial at least 25x faster than mujoco.rollout without a controller
     "python_control_ratio": 1000.0,  # and 1000x faster than python-control
     "batch_steps_per_s": 10e6,

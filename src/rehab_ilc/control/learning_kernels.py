@@ -244,26 +244,20 @@ NO_MASK = np.ones(0, dtype=np.bool_)  # learning_step's mask that learns at ever
 
 
 @kernel
-def learning_step(lc, ctrl, dt, u_ff, theta_prev, log, mask, u_ff_next, theta_next):
-    """What trial k teaches trial k+1, from its logs (measured signals only), Q-filter included:
-    ``u_ff_next`` (PID-ILC, LEARN_PID_ILC) or ``theta_next`` = theta_{k} for the next trial
-    (LEARN_THETA: the in-trial theta of eq. 5, or the between-trial update with look-ahead when
-    ``ctrl.update_in_trial`` is off). ``lc`` a :data:`Learning`, ``log`` a :data:`TrialSignals`
-    of the trial; ``u_ff``, ``theta_prev`` (N+1, .) what the trial ran on. ``mask`` (N+1,)
-    bool, or :data:`NO_MASK`: learn at the samples where it is True only, elsewhere the next
-    trial keeps what this one ran on (before the Q-filter). ``lc.edges`` QF_NONE leaves the
-    update unfiltered. The one implementation every path runs: :func:`simulate`, batches, the
-    real-time loop's rests."""
-    learn = lc.learn
-    if learn == LEARN_NONE:
-        return
-    if learn == LEARN_PID_ILC:
+def learning_update(lc, ctrl, dt, u_ff, theta_prev, log, mask):
+    """What trial k teaches trial k+1 before the Q-filter, from its logs (measured signals
+    only): the raw next ``u_ff`` (PID-ILC, LEARN_PID_ILC) or theta (LEARN_THETA: the in-trial
+    theta of eq. 5, then a view of ``log.theta`` to be read only, or the between-trial update
+    with look-ahead when ``ctrl.update_in_trial`` is off), (N+1, .). ``lc`` a :data:`Learning`,
+    ``log`` a :data:`TrialSignals` of the trial; ``u_ff``, ``theta_prev`` what the trial ran on.
+    ``mask`` (N+1,) bool, or :data:`NO_MASK`: learn at the samples where it is True only,
+    elsewhere the next trial keeps what this one ran on."""
+    if lc.learn == LEARN_PID_ILC:
         raw = np.empty_like(u_ff)
         pid_ilc_update_into(u_ff, log.e_meas, log.ed_meas, dt, lc.l_p, lc.l_i, lc.l_d, lc.lookahead, raw)
-        dest, before = u_ff_next, u_ff
-    else:
+        before = u_ff
+    elif lc.learn == LEARN_THETA:
         if ctrl.update_in_trial:
-            # what the trial learned, sample by sample: only read from here on, unless masked
             raw = log.theta.copy() if mask.shape[0] > 0 else log.theta
         else:
             raw = np.empty_like(log.theta)
@@ -272,12 +266,28 @@ def learning_step(lc, ctrl, dt, u_ff, theta_prev, log, mask, u_ff_next, theta_ne
                                             log.theta, lc.shift, raw)
             else:
                 theta_update_between_trials(ctrl, log.q_meas, log.qd_meas, log.ed_meas, log.theta, lc.shift, raw)
-        dest, before = theta_next, theta_prev
+        before = theta_prev
+    else:
+        return np.empty((0, 0))
     if mask.shape[0] > 0:  # where the trial did not run as the others, nothing is learned
         for i in range(raw.shape[0]):
             if not mask[i]:
                 for c in range(raw.shape[1]):
                     raw[i, c] = before[i, c]
+    return raw
+
+
+@kernel
+def learning_step(lc, ctrl, dt, u_ff, theta_prev, log, mask, u_ff_next, theta_next):
+    """:func:`learning_update`, then the Q-filter (``lc.edges``; QF_NONE leaves the update
+    unfiltered), into ``u_ff_next`` (PID-ILC) or ``theta_next``: the whole between-trial step
+    of a session, as :func:`~rehab_ilc.simulation.kernel.run_sessions` runs it. A session stepped
+    from Python (:meth:`~rehab_ilc.simulation.session.Member.finish_trial`) calls the same two
+    pieces itself, so that it compiles the Q-filter (seconds) only when it has one."""
+    if lc.learn == LEARN_NONE:
+        return
+    raw = learning_update(lc, ctrl, dt, u_ff, theta_prev, log, mask)
+    dest = u_ff_next if lc.learn == LEARN_PID_ILC else theta_next
     if lc.edges == QF_NONE:
         dest[:] = raw
     else:

@@ -582,7 +582,8 @@ class Member:
         samples that could not run on time.
         """
         from ..analysis.metric_kernels import N_SUMMARY, SummaryLogs, trial_summary
-        from ..control.learning_kernels import LEARN_PID_ILC, NO_MASK, TrialSignals, learning_step
+        from ..control.learning_kernels import (LEARN_PID_ILC, NO_MASK, QF_NONE, TrialSignals, learning_update,
+                                                zero_phase_columns)
 
         if not self.has_theta:
             log.theta = np.zeros((self.n, 0))
@@ -602,10 +603,14 @@ class Member:
                 self.u_ff_next, self.theta_next = np.empty_like(self.u_ff), np.empty_like(self.theta_prev)
             mask = NO_MASK if learn_mask is None else np.ascontiguousarray(learn_mask, dtype=np.bool_)
             signals = TrialSignals(log.theta, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas)
-            # the compiled step a batch runs too: one implementation of what a trial teaches
-            learning_step(lc, self.ctrl, self.dt, self.u_ff, self.theta_prev, signals, mask, self.u_ff_next,
-                          self.theta_next)
+            # the pieces of learning_step, the compiled step a batch runs; called one by one so
+            # that a session without a Q-filter never compiles it (seconds of a cold start)
+            raw = learning_update(lc, self.ctrl, self.dt, self.u_ff, self.theta_prev, signals, mask)
             nxt = self.u_ff_next if lc.learn == LEARN_PID_ILC else self.theta_next
+            if lc.edges == QF_NONE:
+                nxt[:] = raw
+            else:
+                zero_phase_columns(lc.edges, lc.b, lc.a, lc.zi, raw, nxt)
             if self.q_filter.cutoff_hz is not None and self.q_filter.edges == "gust":
                 nxt = self.q_filter(nxt)  # scipy's Gustafsson edges: not compiled
             # swap: the next trial reads what was just learned, its buffer takes the next update
