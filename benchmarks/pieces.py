@@ -87,7 +87,7 @@ def measure(n: int = 2_000_000) -> dict:
 def between_trials(repeat: int = 300) -> dict:
     """What a robust member-trial costs besides the trial itself (us, median): the compiled
     metrics, and the learning step with and without its Q-filter (theta, 5 columns)."""
-    from rehab_ilc.control.learning_kernels import NO_MASK, QF_NONE, TrialSignals, learning_step
+    from rehab_ilc.control.learning_kernels import NO_MASK, TrialSignals, learning_update, q_filter_into
     from rehab_ilc.analysis.metric_kernels import N_SUMMARY, SummaryLogs, trial_summary
     from rehab_ilc.simulation.kernel import Exercise, Learned, Stepping, TrialNoise, run_trial
 
@@ -101,15 +101,15 @@ def between_trials(repeat: int = 300) -> dict:
     lc = mem.learning_constants()
     signals = TrialSignals(log.theta, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas)
 
-    def step(e):
-        learning_step(lc._replace(edges=e), mem.ctrl, mem.dt, mem.u_ff, mem.theta_prev, signals, NO_MASK,
-                      np.empty_like(mem.u_ff), np.empty_like(mem.theta_prev))
+    def step(qf):
+        raw = learning_update(lc, mem.ctrl, mem.dt, mem.u_ff, mem.theta_prev, signals, NO_MASK)
+        q_filter_into(qf, raw, np.empty_like(raw))
 
     logs = SummaryLogs(log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded)
     cases = (("trial metrics (trial_summary)", lambda: trial_summary(logs, mem.summary_constants, mem.n, mem.n - 1,
                                                                       out)),
-             ("learning step with Q-filter", lambda: step(lc.edges)),
-             ("learning step without Q-filter", lambda: step(QF_NONE)))
+             ("learning step with Q-filter", lambda: step(lc.q_filter)),
+             ("learning step without Q-filter", lambda: step(None)))
     res = {}
     for name, call in cases:
         call()

@@ -155,7 +155,9 @@ def bench_batch(members: int = 1000, trials: int = 5) -> dict:
     batch_mod.simulate_batch(configs(4))  # compile
     cfgs = configs(members)
     kernel_time = [0.0]
-    originals = {name: getattr(batch_mod, name) for name in ("run_sessions", "run_trials")}
+    from .simulation import kernel as kernel_mod
+
+    originals = {name: getattr(kernel_mod, name) for name in ("run_sessions",)}
 
     def timing(fn):
         def timed(*a):
@@ -165,7 +167,7 @@ def bench_batch(members: int = 1000, trials: int = 5) -> dict:
         return timed
 
     for name, fn in originals.items():
-        setattr(batch_mod, name, timing(fn))
+        setattr(kernel_mod, name, timing(fn))
 
     import numba
 
@@ -190,7 +192,7 @@ def bench_batch(members: int = 1000, trials: int = 5) -> dict:
     finally:
         numba.set_num_threads(threads)
         for name, fn in originals.items():
-            setattr(batch_mod, name, fn)
+            setattr(kernel_mod, name, fn)
     member_trials = members * trials
     return {"batch_steps_per_s": result.control_steps / total, "batch_kernel_steps_per_s": result.control_steps / kernel,
             "batch_kernel_1_thread_steps_per_s": result.control_steps / kernel_1,

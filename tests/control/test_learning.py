@@ -76,6 +76,25 @@ def test_compiled_q_filter_is_scipys_filtfilt_bit_for_bit(order, columns, edges)
     np.testing.assert_array_equal(stacked[0], got)
 
 
+@pytest.mark.parametrize("order, cutoff, n", [(1, 3.0, 2001), (2, 15.0, 1001), (2, 2.0, 1001), (3, 60.0, 501),
+                                               (4, 15.0, 1001)])
+def test_compiled_gust_q_filter_is_scipys(order, cutoff, n):
+    """The compiled Gustafsson edges (two matrices made once, then products) give
+    ``scipy.signal.filtfilt(method="gust")``: the same least-squares initial conditions, to
+    rounding (lstsq against a pseudo-inverse: 5e-13 of the largest value at fourth order)."""
+    from scipy.signal import butter, filtfilt
+
+    dt = 1e-3
+    x = np.random.default_rng(n + order).standard_normal((n, 5)).cumsum(axis=0)
+    b, a = butter(order, cutoff / (0.5 / dt))
+    want = filtfilt(b, a, x, axis=0, method="gust")
+    got = ZeroPhaseLowPass(cutoff, order, dt, "gust")(x)
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-12 * np.abs(want).max())
+    # and it is not the naive forward-backward pass: the edges matter
+    naive = filtfilt(b, a, x, axis=0, padtype=None)
+    assert np.abs(naive - want).max() > 1e3 * np.abs(got - want).max()
+
+
 @pytest.mark.parametrize("cutoff", [2.0, 5.0, 15.0, 60.0])
 def test_periodic_q_filter_run_in_forgets_its_start(cutoff):
     """The periodic filter starts ``periodic_run_in`` samples before the period: by then the
@@ -84,7 +103,7 @@ def test_periodic_q_filter_run_in_forgets_its_start(cutoff):
     is three periods end to end, bit for bit."""
     from scipy.signal import butter, filtfilt, lfilter
 
-    from rehab_ilc.control.learning_kernels import PERIODIC_FORGET, periodic_run_in
+    from rehab_ilc.control.learning import PERIODIC_FORGET, periodic_run_in
 
     dt, n = 1e-3, 1001
     b, a = butter(2, cutoff / (0.5 / dt))
@@ -116,14 +135,13 @@ def test_the_session_filters_with_the_configured_butterworth(edges, exercise, us
     order and cut-off (``butter(order, cutoff / (0.5 / dt))``) under the configured edges:
 
     * the coefficients the compiled step runs on (``Member.learning_constants``) are scipy's,
-      with lfilter's steady-state initial conditions, and the edges' code is the one asked for
-      (Gustafsson's edges are not compiled: the step runs unfiltered and scipy filters after);
+      with lfilter's steady-state initial conditions, and the edges' code is the one asked for;
     * a PID-ILC session's second feedforward is ``filtfilt`` of the first trial's update
       (recomputed from its logged errors), with those edges.
     """
     from scipy.signal import butter, filtfilt, lfilter_zi
 
-    from rehab_ilc.control.learning_kernels import QF_CODES, QF_NONE
+    from rehab_ilc.control.learning_kernels import QF_CODES
     from rehab_ilc.io.config import load_config
     from rehab_ilc.simulation.session import Member, simulate
 
@@ -133,14 +151,11 @@ def test_the_session_filters_with_the_configured_butterworth(edges, exercise, us
         f"controller.q_filter_edges='{edges}'", *exercise])
     b, a = butter(ORDER, CUTOFF / (0.5 / DT))
     assert a[0] == 1.0 and len(a) == ORDER + 1
-    code, b_c, a_c, zi_c = Member(cfg).learning_constants()[6:10]
-    if used == "gust":
-        assert code == QF_NONE
-    else:
-        assert code == QF_CODES[used]
-        np.testing.assert_allclose(b_c, b, rtol=1e-13, atol=0)
-        np.testing.assert_allclose(a_c, a, rtol=1e-13, atol=0)
-        np.testing.assert_allclose(zi_c, lfilter_zi(b, a), rtol=1e-12, atol=0)
+    code, b_c, a_c, zi_c = Member(cfg).learning_constants().q_filter[:4]
+    assert code == QF_CODES[used]
+    np.testing.assert_allclose(b_c, b, rtol=1e-13, atol=0)
+    np.testing.assert_allclose(a_c, a, rtol=1e-13, atol=0)
+    np.testing.assert_allclose(zi_c, lfilter_zi(b, a), rtol=1e-12, atol=0)
 
     r = simulate(cfg)
     assert not r.diverged
@@ -164,7 +179,7 @@ def test_the_q_filter_follows_each_sessions_own_exercise():
     differently: a closed one with periodic edges, a reach with Gustafsson's. A set-up they
     share (keyed on config sections, as a batch's members share one) must not hand the reach
     the closed exercise's filter: a session's numbers may not depend on what ran before it."""
-    from rehab_ilc.control.learning_kernels import QF_NONE, QF_PERIODIC
+    from rehab_ilc.control.learning_kernels import QF_GUST, QF_PERIODIC
     from rehab_ilc.io.config import load_config
     from rehab_ilc.simulation.batch import simulate_batch
     from rehab_ilc.simulation.session import Member, Setup, simulate
@@ -174,6 +189,6 @@ def test_the_q_filter_follows_each_sessions_own_exercise():
     reach = load_config(preset="robust", overrides=over + ["trajectory.kind='minimum_jerk'"])
     alone = simulate(reach).iterations
     shared = Setup()
-    assert Member(closed, shared).learning_constants()[6] == QF_PERIODIC
-    assert Member(reach, shared).learning_constants()[6] == QF_NONE
+    assert Member(closed, shared).learning_constants().q_filter.edges == QF_PERIODIC
+    assert Member(reach, shared).learning_constants().q_filter.edges == QF_GUST
     assert simulate_batch([closed, reach]).sessions[1].iterations == alone

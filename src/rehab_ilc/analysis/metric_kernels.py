@@ -10,6 +10,7 @@ from collections import namedtuple
 
 import numpy as np
 
+from ..core.buffers import fill_1d
 from ..core.jit import kernel
 
 # layout of the summary vector of one trial
@@ -47,7 +48,7 @@ def trial_summary(logs, constants, n_valid, i_stop, out):
     x, qdd, force, force_meas, theta, yielded = logs
     (q_des, qd_des, qdd_des, f_des, theta_ref, gamma_inv, arm_dyn, kp, lengths, m_d, c_d, s_d, has_theta,
      has_patient, has_pressure, dt) = constants
-    out[:] = np.nan
+    fill_1d(out, np.nan)
     n = n_valid
     for j in range(2):
         se = 0.0

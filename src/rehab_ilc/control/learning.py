@@ -13,6 +13,7 @@ non-repeating disturbances, without the phase lag that a causal filter would add
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -52,41 +53,27 @@ class ZeroPhaseLowPass:
 
     def __call__(self, x: np.ndarray, axis: int = 0) -> np.ndarray:
         """Filter ``x`` along its time ``axis``; every other axis is filtered independently
-        (a batch stacks its members on one), with the same result as one by one."""
+        (a batch stacks its members on one), with the same result as one by one. The compiled
+        filter of the between-trial step (:meth:`compiled`)."""
         if self.cutoff_hz is None:
             return x
-        from scipy.signal import filtfilt
-
-        self._check()
-        b, a, zi = _butter(self.order, self.cutoff_hz / (0.5 / self.dt))
-        if self.edges == "gust":
-            y = filtfilt(b, a, np.moveaxis(x, axis, -1), axis=-1, method="gust")
-            return np.moveaxis(y, -1, axis)
-        from .learning_kernels import QF_CODES, zero_phase_columns
+        from .learning_kernels import zero_phase_columns
 
         n = x.shape[axis]
-        if self.edges == "odd" and n <= 3 * max(len(a), len(b)):
-            raise ValueError(f"controller.q_filter_edges: \"odd\" needs more than {3 * max(len(a), len(b))} "
-                             f"samples, got {n}")
+        qf = self.compiled(n)
+        if qf is None:
+            return x
         # time first, every other axis a column: the compiled filter runs the columns side by side
         xt = np.moveaxis(np.asarray(x, float), axis, 0)
         cols = np.ascontiguousarray(xt.reshape(n, -1))
-        y = zero_phase_columns(QF_CODES[self.edges], b, a, zi, cols, np.empty_like(cols))
+        y = zero_phase_columns(qf, cols, np.empty_like(cols))
         return np.moveaxis(y.reshape(xt.shape), 0, axis)
 
-    def coefficients(self):
-        """``(edges code, b, a, zi)`` for the compiled between-trial step
-        (:func:`rehab_ilc.control.learning_kernels.learning_step`); edges QF_NONE without a filter."""
-        from .learning_kernels import QF_CODES, QF_NONE
-
-        if self.cutoff_hz is None:
-            z = np.zeros(1)
-            return QF_NONE, z, z, z
-        if self.edges == "gust":
-            raise ValueError("the gust Q-filter is not compiled")
-        self._check()
-        b, a, zi = _butter(self.order, self.cutoff_hz / (0.5 / self.dt))
-        return QF_CODES[self.edges], b, a, zi
+    def compiled(self, n: int):
+        """The filter for trials of ``n`` samples as the compiled between-trial step runs it:
+        a :data:`rehab_ilc.control.learning_kernels.QFilter`, None without a cutoff. ValueError, naming ``controller.q_filter_cutoff`` or ``q_filter_edges``,
+        when the filter cannot run on such a trial."""
+        return _compiled(self.cutoff_hz, self.order, self.dt, self.edges, int(n))
 
     def _check(self):
         nyquist = 0.5 / self.dt
@@ -95,6 +82,65 @@ class ZeroPhaseLowPass:
                 f"controller.q_filter_cutoff: must be in (0, {nyquist:g}) Hz (below Nyquist at dt={self.dt}), "
                 f"got {self.cutoff_hz}"
             )
+
+
+@lru_cache(maxsize=64)
+def _compiled(cutoff_hz, order, dt, edges, n):
+    from .learning_kernels import QF_CODES, QFilter
+
+    if cutoff_hz is None:
+        return None
+    empty = np.zeros((0, 0))
+    ZeroPhaseLowPass(cutoff_hz, order, dt, edges)._check()
+    b, a, zi = _butter(order, cutoff_hz / (0.5 / dt))
+    if edges == "odd" and n <= 3 * max(len(a), len(b)):
+        raise ValueError(f"controller.q_filter_edges: \"odd\" needs more than {3 * max(len(a), len(b))} "
+                         f"samples, got {n}")
+    p, w = gust_matrices(b, a, n) if edges == "gust" else (empty, empty)
+    return QFilter(QF_CODES[edges], b, a, zi, periodic_run_in(a, n - 1), p, w)
+
+
+# the periodic Q-filter's run-in: how far the filter's start must lie before the samples kept,
+# so that what it remembers of that start has decayed below this fraction (far below a double's
+# resolution, with room for the oscillation of complex poles)
+PERIODIC_FORGET = 1e-20
+
+
+def periodic_run_in(a, m: int) -> int:
+    """Samples of run-in before (and after) the period for the periodic Q-filter with
+    denominator ``a``: until the slowest pole's response (radius r) has fallen below
+    :data:`PERIODIC_FORGET`, ``log(PERIODIC_FORGET) / log(r)``, at most one period ``m``."""
+    if len(a) < 2:
+        return 1
+    r = float(np.max(np.abs(np.roots(np.asarray(a, float)))))
+    if r >= 1.0:
+        return m
+    if r < 1e-300:
+        return 1
+    return max(1, min(m, math.ceil(math.log(PERIODIC_FORGET) / math.log(r))))
+
+
+def gust_matrices(b, a, n: int):
+    """Gustafsson's method for ``n`` samples as two matrices (the construction of scipy's
+    ``_filtfilt_gust`` with the whole impulse response): ``P`` (2 order, n), the least-squares
+    solution map ``pinv(M)`` from the disagreement of the backward-forward and forward-backward
+    passes to the optimal initial conditions, and ``W`` (n, 2 order), what those conditions
+    add to the forward-backward pass. Both depend on the filter and ``n`` only, so they are
+    made once and the compiled step only multiplies."""
+    from scipy.signal import lfilter
+
+    order = max(len(b), len(a)) - 1
+    obs = np.zeros((n, order))
+    zi = np.zeros(order)
+    zi[0] = 1.0
+    obs[:, 0] = lfilter(b, a, np.zeros(n), zi=zi)[0]
+    for k in range(1, order):
+        obs[k:, k] = obs[:-k, 0]
+    obs_r = obs[::-1]
+    s = lfilter(b, a, obs[::-1], axis=0)
+    s_r = s[::-1]
+    m = np.hstack((s_r - obs, obs_r - s))
+    return np.ascontiguousarray(np.linalg.pinv(m)), np.ascontiguousarray(np.hstack((s_r, obs_r)))
 
 
 def cumulative_integral(e: np.ndarray, dt: float) -> np.ndarray:

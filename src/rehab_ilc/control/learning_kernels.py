@@ -1,37 +1,35 @@
 """Compiled core of what is learned between trials (:mod:`rehab_ilc.control.learning`): the
-zero-phase Q-filter, the PID-type ILC update and the whole between-trial step. Kept apart so
-that importing the learning module does not load numba. :func:`learning_step` is the one
-implementation that :func:`rehab_ilc.simulation.session.simulate`, batches and the real-time
+zero-phase Q-filter, the PID-type ILC update and the between-trial update. Kept apart so
+that importing the learning module does not load numba. :func:`learning_update`, then
+:func:`q_filter_into`, is the learning half of the compiled session step
+(:func:`rehab_ilc.simulation.kernel.trial_end`) that ``simulate``, batches and the real-time
 loop all run.
 """
 
 from __future__ import annotations
 
-import math
 from collections import namedtuple
 
 import numpy as np
 
+from ..core.buffers import copy_2d, copy_rows
 from ..core.jit import kernel, leaf
 from .laws import theta_update_between_trials
 
 # what the Q-filter does at the trial's ends (control.learning.ZeroPhaseLowPass.edges);
-# QF_NONE: no filter. "gust" is not compiled (scipy's Gustafsson method).
-QF_NONE, QF_PERIODIC, QF_ODD = 0, 1, 2
-QF_CODES = {"periodic": QF_PERIODIC, "odd": QF_ODD}
+# QF_NONE: a filter that passes everything (what a batch gives a member without a filter when
+# others have one: one type for all); a session without a filter has None instead, and then
+# never compiles the filter
+QF_NONE, QF_PERIODIC, QF_ODD, QF_GUST = 0, 1, 2, 3
+QF_CODES = {"periodic": QF_PERIODIC, "odd": QF_ODD, "gust": QF_GUST}
+# The Q-filter as the compiled step runs it, for one trial length (the model:
+# ZeroPhaseLowPass.compiled makes it): Butterworth (b, a) with a[0] = 1 and lfilter's
+# steady-state initial conditions zi; the periodic edges' run-in (samples); for Gustafsson's
+# edges the least-squares map from the naive passes' disagreement to the optimal initial
+# conditions (gust_p, (2 order, N+1)) and from those to the output (gust_w, (N+1, 2 order))
+QFilter = namedtuple("QFilter", ["edges", "b", "a", "zi", "run_in", "gust_p", "gust_w"])
 # what is learned: nothing, the PID-ILC feedforward u_ff, or theta (AILC, combined)
 LEARN_NONE, LEARN_PID_ILC, LEARN_THETA = 0, 1, 2
-
-
-@kernel
-def filtfilt_columns(b, a, zi, x, out):
-    """Forward then backward filtering of every column of ``x`` (n, C) by (b, a), a[0] = 1,
-    into ``out``, each pass started from ``zi`` times its first sample: scipy's ``lfilter``
-    (direct form II transposed) with the same order of operations, so bit-identical to
-    ``filtfilt`` after padding (tested)."""
-    lfilter_columns(b, a, zi, x, out, False)
-    lfilter_columns(b, a, zi, out, out, True)  # in place: each sample is read before it is written
-    return out
 
 
 @kernel
@@ -136,50 +134,37 @@ PERIODIC_FORGET = 1e-20
 
 
 @kernel
-def periodic_run_in(a, m):
-    """Samples of run-in before (and after) the period for the periodic Q-filter with
-    denominator ``a``: until the slowest pole's response (radius r) has fallen below
-    :data:`PERIODIC_FORGET`, ``log(PERIODIC_FORGET) / log(r)``, at most one period ``m``."""
-    if a.shape[0] < 2:
-        return 1
-    r = 0.0
-    for z in np.roots(a.astype(np.complex128)):
-        r = max(r, abs(z))
-    if r >= 1.0:
-        return m
-    if r < 1e-300:
-        return 1
-    return max(1, min(m, int(math.ceil(math.log(PERIODIC_FORGET) / math.log(r)))))
-
-
-@kernel
-def zero_phase_columns(edges, b, a, zi, x, out):
-    """The Q-filter of :class:`~rehab_ilc.control.learning.ZeroPhaseLowPass` on each column
-    of ``x`` (n, C), into ``out``. ``edges``: QF_PERIODIC (samples 0..n-1 are one period,
-    x[n-1] repeating x[0]: the periodic steady state of both passes, as three periods end to
-    end with the middle one kept, to within rounding) or QF_ODD (scipy's
-    default: ``3 max(len(a), len(b))`` samples reflected about each end)."""
+def zero_phase_columns(qf, x, out):
+    """The Q-filter ``qf`` (a :data:`QFilter`) of :class:`~rehab_ilc.control.learning.ZeroPhaseLowPass`
+    on each column of ``x`` (n, C), into ``out``. ``qf.edges``: QF_PERIODIC (samples 0..n-1
+    are one period, x[n-1] repeating x[0]: the periodic steady state of both passes, as three
+    periods end to end with the middle one kept, to within rounding), QF_ODD (scipy's default:
+    ``3 max(len(a), len(b))`` samples reflected about each end) or QF_GUST (Gustafsson's
+    initial conditions, as ``scipy.signal.filtfilt(method="gust")``)."""
+    b, a, zi = qf.b, qf.a, qf.zi
     n, ncol = x.shape
-    if edges == QF_PERIODIC:
+    if qf.edges == QF_GUST:
+        _gust_columns(qf, x, out)
+        return out
+    if qf.edges == QF_PERIODIC:
         m = n - 1
-        run = periodic_run_in(a, m)
+        run = qf.run_in
         if run < m:
             # each pass runs in over ``run`` samples of the periodic signal before the period
-            # (the filter has by then forgotten where it started: periodic_run_in), so what each
+            # (the filter has by then forgotten where it started: QFilter.run_in), so what each
             # pass keeps is its periodic steady state: forward over [-run, m), then backward over
             # the forward output's [0, m + run), read periodically
             # (each periodic read as two block copies)
             ext = np.empty((m + run, ncol))
-            ext[:run] = x[m - run:m]
-            ext[run:] = x[:m]
+            copy_rows(x, m - run, run, ext, 0)
+            copy_rows(x, 0, m, ext, run)
             lfilter_columns(b, a, zi, ext, ext, False)
             # the forward output's period moved to the front (each row read before it is
             # written), then its first ``run`` samples again after it
-            for r in range(m):
-                ext[r] = ext[run + r]
-            ext[m:] = ext[:run]
+            copy_rows(ext, run, m, ext, 0)
+            copy_rows(ext, 0, run, ext, m)
             lfilter_columns(b, a, zi, ext, ext, True)
-            out[:m] = ext[:m]
+            copy_rows(ext, 0, m, out, 0)
             for c in range(ncol):
                 out[m, c] = out[0, c]  # x[n-1] repeats x[0]
             return out
@@ -200,12 +185,43 @@ def zero_phase_columns(edges, b, a, zi, x, out):
             for c in range(ncol):
                 ext[edge + i, c] = x[i, c]
         first = edge
-    y = np.empty_like(ext)
-    filtfilt_columns(b, a, zi, ext, y)
+    lfilter_columns(b, a, zi, ext, ext, False)
+    lfilter_columns(b, a, zi, ext, ext, True)  # in place: each sample is read before it is written
     for i in range(n):
         for c in range(ncol):
-            out[i, c] = y[first + i, c]
+            out[i, c] = ext[first + i, c]
     return out
+
+
+@kernel
+def _gust_columns(qf, x, out):
+    """Gustafsson's forward-backward filter (F. Gustafsson, IEEE Trans. Signal Processing 44(4),
+    1996), as scipy's ``_filtfilt_gust`` computes it: the forward-backward and backward-forward
+    passes from zero initial conditions, the initial conditions that make them agree in the
+    least-squares sense (``qf.gust_p`` times their difference), and the forward-backward pass
+    corrected by what those initial conditions add (``qf.gust_w`` times them)."""
+    n, ncol = x.shape
+    zero = np.zeros(qf.zi.shape[0])
+    fb = np.empty((n, ncol))
+    bf = np.empty((n, ncol))
+    lfilter_columns(qf.b, qf.a, zero, x, fb, False)
+    lfilter_columns(qf.b, qf.a, zero, fb, fb, True)
+    lfilter_columns(qf.b, qf.a, zero, x, bf, True)
+    lfilter_columns(qf.b, qf.a, zero, bf, bf, False)
+    p, w = qf.gust_p, qf.gust_w
+    n_ic = p.shape[0]
+    ic = np.empty(n_ic)
+    for c in range(ncol):
+        for r in range(n_ic):
+            s = 0.0
+            for i in range(n):
+                s += p[r, i] * (bf[i, c] - fb[i, c])
+            ic[r] = s
+        for i in range(n):
+            s = fb[i, c]
+            for r in range(n_ic):
+                s += w[i, r] * ic[r]
+            out[i, c] = s
 
 
 @kernel
@@ -237,10 +253,10 @@ Learning = namedtuple("Learning", [
     "l_p", "l_i", "l_d",  # (2,) PID-ILC learning gains
     "lookahead",  # bool: PID-ILC learns e(t + dt) (the paper's look-ahead)
     "shift",      # int: samples of look-ahead of the between-trial theta update
-    "edges", "b", "a", "zi",  # the Q-filter: QF_* edges, its coefficients and initial state
+    "q_filter",   # a QFilter, or None: no Q-filter
 ])
 TrialSignals = namedtuple("TrialSignals", ["theta", "q_meas", "qd_meas", "e_meas", "ed_meas"])
-NO_MASK = np.ones(0, dtype=np.bool_)  # learning_step's mask that learns at every sample
+NO_MASK = np.ones(0, dtype=np.bool_)  # learning_update's mask that learns at every sample
 
 
 @kernel
@@ -278,17 +294,13 @@ def learning_update(lc, ctrl, dt, u_ff, theta_prev, log, mask):
 
 
 @kernel
-def learning_step(lc, ctrl, dt, u_ff, theta_prev, log, mask, u_ff_next, theta_next):
-    """:func:`learning_update`, then the Q-filter (``lc.edges``; QF_NONE leaves the update
-    unfiltered), into ``u_ff_next`` (PID-ILC) or ``theta_next``: the whole between-trial step
-    of a session, as :func:`~rehab_ilc.simulation.kernel.run_sessions` runs it. A session stepped
-    from Python (:meth:`~rehab_ilc.simulation.session.Member.finish_trial`) calls the same two
-    pieces itself, so that it compiles the Q-filter (seconds) only when it has one."""
-    if lc.learn == LEARN_NONE:
-        return
-    raw = learning_update(lc, ctrl, dt, u_ff, theta_prev, log, mask)
-    dest = u_ff_next if lc.learn == LEARN_PID_ILC else theta_next
-    if lc.edges == QF_NONE:
-        dest[:] = raw
+def q_filter_into(qf, x, out):
+    """``out`` = the Q-filter ``qf`` of ``x``; ``qf`` None (or edges QF_NONE): ``x`` itself.
+    With ``qf`` None numba prunes the filter's branch at compile time, so a session without a
+    Q-filter never compiles it (seconds of a cold start)."""
+    if qf is None:
+        copy_2d(x, out)
+    elif qf.edges == QF_NONE:
+        copy_2d(x, out)
     else:
-        zero_phase_columns(lc.edges, lc.b, lc.a, lc.zi, raw, dest)
+        zero_phase_columns(qf, x, out)

@@ -28,11 +28,13 @@ from collections import namedtuple
 import numpy as np
 from numba import njit, prange
 
-from ..analysis.metric_kernels import SummaryConstants, SummaryLogs, trial_summary
+from ..analysis.metric_kernels import SummaryLogs, trial_summary
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD
-from ..control.learning_kernels import LEARN_PID_ILC, LEARN_THETA, Learning, TrialSignals, learning_step
+from ..control.learning_kernels import (LEARN_NONE, LEARN_PID_ILC, LEARN_THETA, TrialSignals, learning_update,
+                                        q_filter_into)
 from ..core.cycle import (W_CSTATE, W_E, W_ED, W_FFILT, W_FM, W_FORCE, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU,
                           W_U, WORK_SIZE, controller_cycle)
+from ..core.buffers import copy_1d, copy_2d, fill_1d, fill_2d
 from ..core.jit import kernel, leaf
 from ..core.plant import N_STATE, T_ANGLES, TRIG_SIZE, Plant, plant_derivative, rk4_step, sense, valves_apply
 from ..models.actuator import PAM, pam_torque
@@ -188,33 +190,6 @@ def _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, s
     return OK, n - 1, -1
 
 
-@njit(cache=True, parallel=True)
-def run_trials(models, active, stepping, x0, exercise, noise, learned, out, status):
-    """:func:`run_trial` for many sessions at once, one per thread (``numba.prange``).
-
-    ``models`` = ``(plants, sensors, ctrls)``, typed lists of each member's; every array of
-    :func:`run_trial`'s named arguments gains a leading member axis (``stepping``'s
-    ``substeps`` and ``max_error`` too; its ``dt`` is shared); members with ``active[b] =
-    False`` are skipped. ``status`` (B, 3) receives each member's ``(status, i, joint)``.
-    """
-    plants, sensors, ctrls = models
-    for ub in prange(len(plants)):
-        b = np.int64(ub)  # prange counts unsigned; typed lists index signed
-        if not active[b]:
-            continue
-        ex, nz, ln, o = exercise, noise, learned, out
-        st, i, j = run_trial(plants[b], sensors[b], ctrls[b], Stepping(stepping.dt, stepping.substeps[b],
-                                                                      stepping.max_error[b]), x0[b],
-                             Exercise(ex.q_des[b], ex.qd_des[b], ex.f_des[b], ex.tau_dist[b], ex.tau_vol[b]),
-                             TrialNoise(nz.q[b], nz.qd[b], nz.f[b]), Learned(ln.u_ff[b], ln.theta_prev[b]),
-                             TrialOut(o.x[b], o.qdd[b], o.tau_cmd[b], o.tau[b], o.force[b], o.force_meas[b],
-                                      o.pressure_cmd[b], o.theta[b], o.q_meas[b], o.qd_meas[b], o.e_meas[b],
-                                      o.ed_meas[b], o.yielded[b]))
-        status[b, 0] = st
-        status[b, 1] = i
-        status[b, 2] = j
-
-
 @leaf
 def valid_samples(status, i_stop):
     """Samples a trial's metrics run over: all that were recorded, or up to a force cut."""
@@ -245,172 +220,262 @@ def colored_noise_into(w, a, std0, std1):
         w[i, 1] *= std1
 
 
+# The random inputs of a trial, as a plan (the model: which channels are on and their scale)
+# and the arrays they are drawn into (the data)
+NoisePlan = namedtuple("NoisePlan", [
+    "use",         # (4,) bool: angle, velocity, non-repeating disturbance, force-sensor noise on
+    "scale",       # (4,) their standard deviations (the disturbance's in nonrep_std)
+    "nonrep_a",    # the disturbance's low-pass pole (-1: white)
+    "nonrep_std",  # (2,) the disturbance's standard deviation per joint, N m
+])
+TrialDraws = namedtuple("TrialDraws", ["q", "qd", "nonrep", "f"])  # (N+1, 2) each
+
+
+@kernel
+def draw_inputs(g, plan, draws):
+    """A trial's random inputs from the member's generator ``g`` (numba draws numpy's own
+    stream), in one fixed order: angle noise, velocity noise, the non-repeating disturbance
+    (white, then :func:`colored_noise_into`), the force sensor's noise; a channel that is
+    off draws nothing and is zero. The one place a session's random inputs are drawn."""
+    if plan.use[0]:
+        _normals_into(g, plan.scale[0], draws.q)
+    else:
+        fill_2d(draws.q, 0.0)
+    if plan.use[1]:
+        _normals_into(g, plan.scale[1], draws.qd)
+    else:
+        fill_2d(draws.qd, 0.0)
+    if plan.use[2]:
+        _normals_into(g, 1.0, draws.nonrep)
+        colored_noise_into(draws.nonrep, plan.nonrep_a, plan.nonrep_std[0], plan.nonrep_std[1])
+    else:
+        fill_2d(draws.nonrep, 0.0)
+    if plan.use[3]:
+        _normals_into(g, plan.scale[3], draws.f)
+    else:
+        fill_2d(draws.f, 0.0)
+
+
+@kernel
+def trial_end(summary_constants, lc, ctrl, logs, stop, learned, mask, summary, nxt):
+    """What follows a trial: its metrics, then what it teaches the next one. The between-trial
+    half of :func:`session_trials`, and what the real-time loop runs in its rests.
+
+    ``logs`` the trial's :data:`TrialOut`, ``stop`` its ``(status, i_stop)``; ``summary``
+    (N_SUMMARY,) receives the metrics (NaN for a diverged trial); ``learned`` what the trial ran
+    on, ``nxt`` (a :data:`Learned`) receives the next trial's (Q-filtered) ``u_ff`` or theta
+    (``lc`` a :data:`~rehab_ilc.control.learning_kernels.Learning`; its ``learn`` LEARN_NONE
+    learns nothing; ``mask`` as in :func:`~rehab_ilc.control.learning_kernels.learning_update`).
+    Returns what was learned: LEARN_NONE (a diverged or cut trial teaches nothing),
+    LEARN_PID_ILC (into ``nxt.u_ff``) or LEARN_THETA (into ``nxt.theta_prev``).
+    """
+    status, i_stop = stop
+    if status != OK and status != FORCE_STOP:
+        fill_1d(summary, np.nan)
+        return LEARN_NONE
+    trial_summary(SummaryLogs(logs.x, logs.qdd, logs.force, logs.force_meas, logs.theta, logs.yielded),
+                  summary_constants, valid_samples(status, i_stop), i_stop, summary)
+    if status != OK or lc.learn == LEARN_NONE:
+        return LEARN_NONE
+    # the learning step: the update, then the Q-filter (called here directly, not through a
+    # function of their own: each level of calls between compiled functions optimizes its
+    # callees' code once more when first compiled)
+    raw = learning_update(lc, ctrl, summary_constants.dt, learned.u_ff, learned.theta_prev,
+                          TrialSignals(logs.theta, logs.q_meas, logs.qd_meas, logs.e_meas, logs.ed_meas), mask)
+    q_filter_into(lc.q_filter, raw, nxt.u_ff if lc.learn == LEARN_PID_ILC else nxt.theta_prev)
+    return lc.learn
+
+
+# One member's session as the compiled session step takes it, by name: its models (frozen
+# parameter tuples), its inputs, the block of trials to run, and where the results go
+MemberModels = namedtuple("MemberModels", [
+    "plant", "sensors", "ctrl",
+    "summary",     # the SummaryConstants of its metrics
+    "learning",    # its Learning constants
+])
+MemberInputs = namedtuple("MemberInputs", [
+    "stepping",    # a Stepping
+    "x0",          # (12,) initial state of every trial
+    "exercise",    # an Exercise whose tau_dist is the repeating disturbance only
+    "rng",         # its numpy Generator
+    "plan",        # its NoisePlan
+])
+TrialBlock = namedtuple("TrialBlock", [
+    "k_first",     # the block's first trial (1-based)
+    "iterations",  # the session's last trial
+    "patients",    # (K, 8) each trial's patient impedance (per_trial_patient), else unused
+    "per_trial_patient",  # bool: the patient changes from trial to trial
+    "keep_slot",   # (K,) int: the slot of kept that receives a trial's logs, -1: not kept
+])
+MemberOut = namedtuple("MemberOut", [
+    "summary",     # (K, N_SUMMARY) each trial's metrics
+    "status",      # (K, 3) each trial's (status, i, joint); rows of trials not run left as they were
+    "noise",       # (4, N+1, 2) a diverged trial's draws (TrialDraws' order), for its rerun
+    "kept",        # a TrialOut of (S, N+1, .) arrays: the logs of kept trials
+    "kept_u_ff",   # (S, N+1, 2) the feedforward each kept trial ran on
+])
+
+
+@kernel
+def session_trials(models, inputs, block, learned, out):
+    """The compiled session step, for trials ``block.k_first ..`` of one session: the trial's
+    random inputs (:func:`draw_inputs`), the trial (:func:`run_trial`'s loop), its metrics and
+    learning step (:func:`trial_end`), one trial after the other. What ``simulate`` runs for its
+    session, what :func:`run_sessions` runs for each member of a batch, on its own thread.
+
+    ``learned`` (a :data:`Learned`) is updated in place after each trial. The logs of a trial
+    go to ``out.kept`` at its ``keep_slot``, else to buffers of this call that stay in cache.
+    Returns True while the session goes on; False after its last trial or a divergence (its
+    learning state is then that of the trial that diverged, and ``out.noise`` holds that
+    trial's draws when it had no slot, so the caller can run it again to record it).
+    """
+    plant0, sens, ctrl, summ, lc = models
+    stepping, x0, ex, g, plan = inputs
+    n = ex.q_des.shape[0]
+    m = learned.theta_prev.shape[1]
+    nk = out.status.shape[0]
+    local = TrialOut(np.empty((n, N_STATE)), np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)),
+                     np.empty((n, 2)), np.full((n, 4), np.nan), np.empty((n, m)), np.empty((n, 2)),
+                     np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)), np.empty(n))
+    scratch = TrialScratch(np.empty(N_STATE), np.empty(N_STATE), np.empty(WORK_SIZE), np.empty((2, m)),
+                           np.empty((plant0.dead_steps + 1, 4)), np.empty((4, N_STATE)), np.empty(TRIG_SIZE))
+    draws = TrialDraws(np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)))
+    td = np.empty((n, 2))
+    nxt = Learned(np.empty((n, 2)), np.empty((n, m)))
+    no_mask = np.ones(0, dtype=np.bool_)  # learn at every sample (an argument: a global would be read-only, another type)
+    for kk in range(nk):
+        k = block.k_first + kk
+        plant = plant0
+        if block.per_trial_patient:
+            p = block.patients[kk]
+            plant = Plant(plant0.arm, plant0.limb, (p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]), plant0.cuff,
+                          plant0.has_patient, plant0.actuator, plant0.pam, plant0.tl_gain, plant0.dead_steps,
+                          plant0.arm_dyn, plant0.limb_dyn)
+        draw_inputs(g, plan, draws)
+        for i in range(n):
+            for j in range(2):
+                td[i, j] = ex.tau_dist[i, j] + draws.nonrep[i, j]
+        logs = local
+        slot = block.keep_slot[kk]
+        if slot >= 0:
+            # a kept trial's logs as a fresh run_trial leaves them (blank where not written)
+            _blank(logs)
+            copy_2d(learned.u_ff, out.kept_u_ff[slot])
+        else:
+            # only the rows a trial may leave unwritten blank: what its metrics read
+            fill_1d(logs.yielded, 0.0)
+            fill_1d(logs.qdd[0], np.nan)
+            fill_1d(logs.theta[0], np.nan)
+        # as a fresh run_trial: zeroed scratch
+        fill_1d(scratch.work, 0.0)
+        fill_2d(scratch.phi, 0.0)
+        fill_2d(scratch.delay, 0.0)
+        copy_1d(x0, scratch.x)
+        copy_1d(x0, scratch.xt)
+        st, i_stop, j_stop = _trial_loop(plant, sens, ctrl, stepping,
+                                         Exercise(ex.q_des, ex.qd_des, ex.f_des, td, ex.tau_vol),
+                                         TrialNoise(draws.q, draws.qd, draws.f), learned, logs, scratch)
+        out.status[kk, 0] = st
+        out.status[kk, 1] = i_stop
+        out.status[kk, 2] = j_stop
+        if slot >= 0:
+            _keep(logs, out.kept, slot)
+        if st != OK and st != FORCE_STOP:
+            if slot < 0:  # diverged: the caller records it, with these inputs
+                copy_2d(draws.q, out.noise[0])
+                copy_2d(draws.qd, out.noise[1])
+                copy_2d(draws.nonrep, out.noise[2])
+                copy_2d(draws.f, out.noise[3])
+            return False
+        learned_what = trial_end(summ, lc, ctrl, logs, (st, i_stop), learned, no_mask, out.summary[kk], nxt)
+        if learned_what == LEARN_PID_ILC:
+            copy_2d(nxt.u_ff, learned.u_ff)
+        elif learned_what == LEARN_THETA:
+            copy_2d(nxt.theta_prev, learned.theta_prev)
+        if k == block.iterations:
+            return False
+    return True
+
+
+@kernel
+def _blank(logs):
+    """Every log as TrialLog.empty leaves it: NaN, ``yielded`` zero."""
+    for a in (logs.x, logs.qdd, logs.tau_cmd, logs.tau, logs.force, logs.force_meas, logs.pressure_cmd, logs.theta,
+              logs.q_meas, logs.qd_meas, logs.e_meas, logs.ed_meas):
+        fill_2d(a, np.nan)
+    fill_1d(logs.yielded, 0.0)
+
+
+@kernel
+def _keep(logs, kept, slot):
+    """A kept trial's logs (:func:`_blank` before it ran) into ``kept`` at ``slot``."""
+    copy_2d(logs.x, kept.x[slot])
+    copy_2d(logs.qdd, kept.qdd[slot])
+    copy_2d(logs.tau_cmd, kept.tau_cmd[slot])
+    copy_2d(logs.tau, kept.tau[slot])
+    copy_2d(logs.force, kept.force[slot])
+    copy_2d(logs.force_meas, kept.force_meas[slot])
+    copy_2d(logs.pressure_cmd, kept.pressure_cmd[slot])
+    copy_2d(logs.theta, kept.theta[slot])
+    copy_2d(logs.q_meas, kept.q_meas[slot])
+    copy_2d(logs.qd_meas, kept.qd_meas[slot])
+    copy_2d(logs.e_meas, kept.e_meas[slot])
+    copy_2d(logs.ed_meas, kept.ed_meas[slot])
+    copy_1d(logs.yielded, kept.yielded[slot])
+
+
 # run_sessions' arguments, by name: per distinct set of sections a table and each member's
 # row in it (a batch's members share their arm, exercise and gains, so these are few), and per
 # member its own arrays (a leading member axis)
-SessionTables = namedtuple("SessionTables", ["plants", "plant_of", "sensors", "sensors_of", "ctrls", "ctrl_of"])
-TrialBlock = namedtuple("TrialBlock", [
+SessionTables = namedtuple("SessionTables", [
+    "plants", "plant_of", "sensors", "sensors_of", "ctrls", "ctrl_of",
+    "summaries", "summary_of",   # SummaryConstants, typed list
+    "learnings", "learning_of",  # Learning constants, typed list
+    "exercises", "exercise_of",  # Exercise (tau_dist the repeating disturbance), typed list
+])
+BatchInputs = namedtuple("BatchInputs", [
+    "dt", "substeps", "max_error", "x0",  # (B,) each, x0 (B, 12)
+    "rngs",        # typed list of Generators
+    "use", "scale", "nonrep_a", "nonrep_std",  # (B, .) each member's NoisePlan
+])
+BatchBlock = namedtuple("BatchBlock", [
     "active",      # (B,) bool, cleared as members end
-    "k_first",     # the block's first trial (1-based)
-    "iterations",  # the session's last trial
-    "patients",    # (B, K or 1, 8) each trial's patient impedance
-    "per_trial_patient",  # (B,) bool: the patient changes from trial to trial
+    "k_first", "iterations",
+    "patients",    # (B, K or 1, 8)
+    "per_trial_patient",  # (B,) bool
+    "keep_slot",   # (B, K) int
 ])
-SessionInputs = namedtuple("SessionInputs", [
-    "dt", "substeps", "x0",
-    "ex",          # (B,) each member's row of the exercise tables that follow
-    "q_des", "qd_des", "qdd_des", "f_des", "tau_rep", "tau_vol",
-    "rngs", "noise_use", "noise_scale", "nonrep_a", "nonrep_std",  # the random inputs' plan
-    "max_error",
-])
-SummaryTables = namedtuple("SummaryTables", ["th", "theta_ref", "gamma_inv", "kp", "lengths", "m_d", "c_d", "s_d",
-                                             "flags"])
-LearningTables = namedtuple("LearningTables", ["lrn_of", "learn", "l_p", "l_i", "l_d", "lookahead", "shift",
-                                               "q_edges", "q_b", "q_a", "q_zi"])
-SessionOut = namedtuple("SessionOut", ["summary", "status", "noise"])
+BatchOut = namedtuple("BatchOut", ["summary", "status", "noise", "kept", "kept_u_ff"])  # MemberOut's, per member
 
 
 @njit(cache=True, parallel=True)
-def run_sessions(tables, block, inputs, learned, summaries, learning, out):
-    """Trials ``block.k_first .. k_first + K - 1`` of many sessions, each whole on one thread:
-    trial (:func:`run_trial`'s loop), metrics (:func:`~rehab_ilc.analysis.metric_kernels.trial_summary`)
-    and the learning step (:func:`~rehab_ilc.control.learning_kernels.learning_step`) one after the
-    other, with the logs in the thread's own buffers (they stay in its cache; nothing is kept).
-
-    Per member ``b`` (leading axis; ``rngs`` a typed list): its constants, the patient of each
-    trial (``patients[b, kk]`` when ``per_trial_patient[b]``, else its plant's), and its
-    learning state ``u_ff[b]``, ``theta_prev[b]``, updated in place. What members share is
-    stored once, in tables with each member's row: its plant ``plants[plant_of[b]]``, sensors
-    ``sensors[sensors_of[b]]`` and controller ``ctrls[ctrl_of[b]]`` (typed lists), the exercise's
-    arrays (``q_des``, ``qd_des``, ``qdd_des``, ``f_des``, ``tau_rep``, ``tau_vol``) at row
-    ``ex[b]``, ``theta_ref`` and ``gamma_inv`` at row ``th[b]``, the learning constants (``learn``,
-    ``l_p``, ``l_i``, ``l_d``, ``lookahead``, ``shift``, ``q_edges``; ``q_b``, ``q_a``, ``q_zi``
-    typed lists) at row ``lrn_of[b]``. The random
-    inputs of each trial are drawn here, from the member's own generator ``rngs[b]``, in the
-    order :meth:`~rehab_ilc.simulation.session.Member.trial_inputs` draws them (the numbers
-    are ``simulate``'s): the channels ``noise_use[b]`` = (angle, velocity, non-repeating
-    disturbance, force), scaled by ``noise_scale[b]`` (angle, velocity, -, force std), the
-    disturbance low-passed by :func:`colored_noise_into` (``nonrep_a[b]``, ``nonrep_std[b]``).
-    ``flags[b]`` = (has_theta, has_patient, has_pressure). Out: ``out_summary[b, kk]`` and
-    ``out_status[b, kk]`` = (status, i, joint) of each trial run (rows of trials not run are
-    left as they were). A member stops (``active[b] = False``) after its last trial or a
-    divergence; its learning state is then that of the trial that diverged and
-    ``out_noise[b]`` holds that trial's random inputs (the four channels), so the caller can
-    run it again to record it.
-    """
-    plants, plant_of, sensors, sensors_of, ctrls, ctrl_of = tables
-    active, k_first, iterations, patients, per_trial_patient = block
-    (dt, substeps, x0, ex, q_des, qd_des, qdd_des, f_des, tau_rep, tau_vol, rngs, noise_use, noise_scale, nonrep_a,
-     nonrep_std, max_error) = inputs
+def run_sessions(tables, inputs, block, learned, out):
+    """:func:`session_trials` for many sessions at once, each whole on one thread
+    (``numba.prange``): the members ``b`` with ``block.active[b]``, each cleared when its
+    session ends. What members share is stored once, in tables with each member's row
+    (``plants[plant_of[b]]``, ...); what is each member's own has a leading member axis
+    (``learned.u_ff[b]``, ``out.summary[b]``, ...; ``out.kept`` is indexed by the slots in
+    ``block.keep_slot[b]``)."""
+    # parfor passes plain arrays and typed lists into its loop body, not tuples holding arrays:
+    # unpacked here, the member's named things rebuilt inside
+    plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, summaries, summary_of, learnings, learning_of, exercises, \
+        exercise_of = tables
+    dt, substeps, max_error, x0, rngs, use, scale, nonrep_a, nonrep_std = inputs
+    active, k_first, iterations, patients, per_trial_patient, keep_slot = block
     u_ff, theta_prev = learned
-    th, theta_ref, gamma_inv, kp, lengths, m_d, c_d, s_d, flags = summaries
-    lrn_of, learn, l_p, l_i, l_d, lookahead, shift, q_edges, q_b, q_a, q_zi = learning
-    out_summary, out_status, out_noise = out
-    n = q_des.shape[1]
-    m = theta_prev.shape[2]
-    nk = out_status.shape[1]
+    summary, status, noise, kept_u_ff = out.summary, out.status, out.noise, out.kept_u_ff
+    (kx, kqdd, ktau_cmd, ktau, kforce, kforce_meas, kpressure_cmd, ktheta, kq_meas, kqd_meas, ke_meas, ked_meas,
+     kyielded) = out.kept
     for ub in prange(active.shape[0]):
         b = np.int64(ub)  # prange counts unsigned; typed lists index signed
         if not active[b]:
             continue
-        plant0 = plants[plant_of[b]]
-        sens = sensors[sensors_of[b]]
-        ctrl = ctrls[ctrl_of[b]]
-        r = lrn_of[b]
-        lx = np.empty((n, N_STATE))
-        lqdd = np.empty((n, 2))
-        ltau_cmd = np.empty((n, 2))
-        ltau = np.empty((n, 2))
-        lforce = np.empty((n, 2))
-        lforce_meas = np.empty((n, 2))
-        lpressure_cmd = np.full((n, 4), np.nan)
-        ltheta = np.empty((n, m))
-        lq_meas = np.empty((n, 2))
-        lqd_meas = np.empty((n, 2))
-        le_meas = np.empty((n, 2))
-        led_meas = np.empty((n, 2))
-        lyield = np.empty(n)
-        work = np.empty(WORK_SIZE)
-        phi = np.empty((2, m))
-        delay = np.empty((plant0.dead_steps + 1, 4))
-        kbuf = np.empty((4, N_STATE))
-        trig = np.empty(TRIG_SIZE)
-        xs = np.empty(N_STATE)
-        xt = np.empty(N_STATE)
-        td = np.empty((n, 2))
-        nq = np.zeros((n, 2))
-        nqd = np.zeros((n, 2))
-        nrep = np.zeros((n, 2))
-        nf = np.zeros((n, 2))
-        g = rngs[b]
-        e = ex[b]
-        u_next = np.empty((n, 2))
-        th_next = np.empty((n, m))
-        no_mask = np.ones(0, dtype=np.bool_)  # a batch learns at every sample
-        for kk in range(nk):
-            k = k_first + kk
-            plant = plant0
-            if per_trial_patient[b]:
-                p = patients[b, kk]
-                plant = Plant(plant0.arm, plant0.limb, (p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]), plant0.cuff,
-                              plant0.has_patient, plant0.actuator, plant0.pam, plant0.tl_gain, plant0.dead_steps,
-                              plant0.arm_dyn, plant0.limb_dyn)
-            # this trial's random inputs, in Member.trial_inputs' order
-            if noise_use[b, 0]:
-                _normals_into(g, noise_scale[b, 0], nq)
-            if noise_use[b, 1]:
-                _normals_into(g, noise_scale[b, 1], nqd)
-            if noise_use[b, 2]:
-                _normals_into(g, 1.0, nrep)
-                colored_noise_into(nrep, nonrep_a[b], nonrep_std[b, 0], nonrep_std[b, 1])
-                for i in range(n):
-                    for j in range(2):
-                        td[i, j] = tau_rep[e, i, j] + nrep[i, j]
-            else:
-                td[:] = tau_rep[e]
-            if noise_use[b, 3]:
-                _normals_into(g, noise_scale[b, 3], nf)
-            # as a fresh run_trial: zeroed scratch, the rows a trial may leave unwritten blank
-            work[:] = 0.0
-            phi[:] = 0.0
-            delay[:] = 0.0
-            lyield[:] = 0.0
-            lqdd[0, :] = np.nan
-            ltheta[0, :] = np.nan
-            xs[:] = x0[b]
-            xt[:] = x0[b]
-            st, i_stop, j_stop = _trial_loop(
-                plant, sens, ctrl, Stepping(dt, substeps[b], max_error[b]),
-                Exercise(q_des[e], qd_des[e], f_des[e], td, tau_vol[e]), TrialNoise(nq, nqd, nf),
-                Learned(u_ff[b], theta_prev[b]),
-                TrialOut(lx, lqdd, ltau_cmd, ltau, lforce, lforce_meas, lpressure_cmd, ltheta, lq_meas, lqd_meas,
-                         le_meas, led_meas, lyield),
-                TrialScratch(xs, xt, work, phi, delay, kbuf, trig))
-            out_status[b, kk, 0] = st
-            out_status[b, kk, 1] = i_stop
-            out_status[b, kk, 2] = j_stop
-            if st != OK and st != FORCE_STOP:
-                active[b] = False  # diverged: the caller records it, with these inputs
-                out_noise[b, 0] = nq
-                out_noise[b, 1] = nqd
-                out_noise[b, 2] = nrep
-                out_noise[b, 3] = nf
-                break
-            n_valid = valid_samples(st, i_stop)
-            constants = SummaryConstants(q_des[e], qd_des[e], qdd_des[e], f_des[e], theta_ref[th[b]], gamma_inv[th[b]],
-                                         plant.arm_dyn, kp[b], lengths[b], m_d[b], c_d[b], s_d[b], flags[b, 0],
-                                         flags[b, 1], flags[b, 2], dt)
-            trial_summary(SummaryLogs(lx, lqdd, lforce, lforce_meas, ltheta, lyield), constants, n_valid, i_stop,
-                          out_summary[b, kk])
-            if st == OK:  # a cut trial teaches nothing
-                lc = Learning(learn[r], l_p[r], l_i[r], l_d[r], lookahead[r], shift[r], q_edges[r], q_b[r], q_a[r],
-                              q_zi[r])
-                learning_step(lc, ctrl, dt, u_ff[b], theta_prev[b], TrialSignals(ltheta, lq_meas, lqd_meas, le_meas,
-                                                                                led_meas), no_mask, u_next, th_next)
-                if learn[r] == LEARN_PID_ILC:
-                    u_ff[b][:] = u_next
-                elif learn[r] == LEARN_THETA:
-                    theta_prev[b][:] = th_next
-            if k == iterations:
-                active[b] = False
-                break
+        models = MemberModels(plants[plant_of[b]], sensors[sensors_of[b]], ctrls[ctrl_of[b]], summaries[summary_of[b]],
+                              learnings[learning_of[b]])
+        member = MemberInputs(Stepping(dt, substeps[b], max_error[b]), x0[b], exercises[exercise_of[b]], rngs[b],
+                              NoisePlan(use[b], scale[b], nonrep_a[b], nonrep_std[b]))
+        mb = TrialBlock(k_first, iterations, patients[b], per_trial_patient[b], keep_slot[b])
+        kept = TrialOut(kx, kqdd, ktau_cmd, ktau, kforce, kforce_meas, kpressure_cmd, ktheta, kq_meas, kqd_meas, ke_meas,
+                        ked_meas, kyielded)
+        active[b] = session_trials(models, member, mb, Learned(u_ff[b], theta_prev[b]),
+                                   MemberOut(summary[b], status[b], noise[b], kept, kept_u_ff))

@@ -25,8 +25,7 @@ from ..models.contact import lowpass_coefficient
 from ..models.patient import N_PATIENT_PARAMS, stiffness_multipliers, voluntary_torque
 from ..trajectories import build_trajectory
 from ..core.plant import N_STATE, Plant, Sensors
-from .kernel import (FORCE_STOP, OK, STATUS_TEXT, Exercise, Learned, Stepping, TrialNoise, TrialOut, colored_noise_into,
-                     run_trial, valid_samples)
+from .kernel import FORCE_STOP, OK, STATUS_TEXT, Exercise, Learned, TrialOut, colored_noise_into
 
 
 def closed(traj) -> bool:
@@ -386,8 +385,8 @@ class Member:
         self.dt = dt = sim.dt
         c = cfg.controller
         self._key = key = _setup_keys(cfg)
-        exercise = _cached("exercise", key("trajectory", "simulation", "controller", "impedance", "disturbance",
-                                           "patient"), lambda: _exercise(cfg))
+        self._exercise_key = key("trajectory", "simulation", "controller", "impedance", "disturbance", "patient")
+        exercise = _cached("exercise", self._exercise_key, lambda: _exercise(cfg))
         self.traj, self.q_des, self.qd_des, self.qdd_des, self.f_des, self.tau_rep, self.tau_vol = exercise
         self.exercise = exercise  # the cached tuple itself: members with equal sections share it
         traj = self.traj
@@ -461,36 +460,49 @@ class Member:
         return self._u_ff is None and self._theta_prev is None
 
     def trial_inputs(self, k: int):
-        """The plant and the random inputs of trial ``k``, drawn in a fixed order."""
-        cfg, n, rng, nz = self.cfg, self.n, self.rng, self.cfg.noise
-        zeros = np.zeros((n, 2))
-        noise_q = rng.standard_normal((n, 2)) * nz.position_std if nz.position_std > 0 else zeros
-        noise_qd = rng.standard_normal((n, 2)) * nz.velocity_std if nz.velocity_std > 0 else zeros
-        tau_d = self.tau_rep + nonrepeating_disturbance(cfg, n, self.dt, rng)
-        noise_f = (rng.standard_normal((n, 2)) * cfg.contact.sensor_std
-                   if cfg.patient.enabled and cfg.contact.sensor_std > 0 else zeros)
-        plant = self.plant._replace(patient=float_tuple(patient_params(cfg, self.factors[k - 1])))
-        return plant, noise_q, noise_qd, tau_d, noise_f
+        """The plant and the random inputs of trial ``k``, ``(plant, noise_q, noise_qd, tau_d,
+        noise_f)``, drawn by the compiled session step's own :func:`~rehab_ilc.simulation.kernel.draw_inputs`
+        (what a simulated device runs on; call once per trial, in order)."""
+        from .kernel import TrialDraws, draw_inputs
 
-    def learning_constants(self) -> tuple:
-        """What :func:`rehab_ilc.control.learning_kernels.learning_step` needs besides the logs,
-        a :data:`~rehab_ilc.control.learning_kernels.Learning`; the Q-filter's edges are
-        QF_NONE for "gust" (scipy filters those after the compiled step)."""
-        from ..control.learning_kernels import LEARN_NONE, LEARN_PID_ILC, LEARN_THETA, QF_NONE, Learning
+        n = self.n
+        draws = TrialDraws(*(np.empty((n, 2)) for _ in range(4)))
+        draw_inputs(self.rng, self.noise_plan(), draws)
+        plant = self.plant._replace(patient=float_tuple(patient_params(self.cfg, self.factors[k - 1])))
+        return plant, draws.q, draws.qd, self.tau_rep + draws.nonrep, draws.f
+
+    def learning_constants(self):
+        """What the learning step (:func:`rehab_ilc.simulation.kernel.trial_end`) needs besides the logs,
+        a :data:`~rehab_ilc.control.learning_kernels.Learning` (with the Q-filter for this
+        session's trial length)."""
+        from ..control.learning_kernels import LEARN_NONE, LEARN_PID_ILC, LEARN_THETA, Learning
 
         def make():
             c = self.cfg.controller
             learn = LEARN_PID_ILC if c.kind == "pid_ilc" else LEARN_THETA if self.has_theta else LEARN_NONE
-            if self.q_filter.cutoff_hz is not None and self.q_filter.edges == "gust":
-                z = np.zeros(1)
-                coeffs = (QF_NONE, z, z, z)
-            else:
-                coeffs = self.q_filter.coefficients()
             return Learning(learn, np.asarray(c.l_p, float), np.asarray(c.l_i, float), np.asarray(c.l_d, float),
-                            bool(c.lookahead), self.shift, *coeffs)
+                            bool(c.lookahead), self.shift, self.q_filter.compiled(self.n))
 
         # the trajectory too: with q_filter_edges "auto" the filter's edges follow the exercise
         return self.setup.get("learning", self._key("controller", "simulation", "trajectory"), make)
+
+    def noise_plan(self):
+        """The random inputs of each trial (:data:`~rehab_ilc.simulation.kernel.NoisePlan`)."""
+        from .kernel import NoisePlan
+
+        cfg = self.cfg
+        nz, d, c = cfg.noise, cfg.disturbance, cfg.contact
+        std = np.asarray(d.nonrepeating_std, dtype=float)
+        use = np.array([nz.position_std > 0, nz.velocity_std > 0, bool(np.any(std > 0)),
+                        cfg.patient.enabled and c.sensor_std > 0])
+        scale = np.array([nz.position_std, nz.velocity_std, 0.0, c.sensor_std], dtype=float)
+        return NoisePlan(use, scale, nonrepeating_pole(cfg, self.dt), std)
+
+    def compiled_exercise(self):
+        """The exercise as the compiled step takes it (an :data:`~rehab_ilc.simulation.kernel.Exercise`
+        whose ``tau_dist`` is the repeating disturbance), shared through the Setup."""
+        return self.setup.get("compiled_exercise", self._exercise_key,
+                              lambda: Exercise(self.q_des, self.qd_des, self.f_des, self.tau_rep, self.tau_vol))
 
     @cached_property
     def summary_constants(self):
@@ -581,63 +593,45 @@ class Member:
         the previous one's u_ff / theta (before the Q-filter). Both for the real-time loop's
         samples that could not run on time.
         """
-        from ..analysis.metric_kernels import N_SUMMARY, SummaryLogs, trial_summary
-        from ..control.learning_kernels import (LEARN_PID_ILC, NO_MASK, QF_NONE, TrialSignals, learning_update,
-                                                zero_phase_columns)
+        from ..analysis.metric_kernels import N_SUMMARY
+        from ..control.learning_kernels import LEARN_NONE, LEARN_PID_ILC, NO_MASK
+        from .kernel import trial_end
 
         if not self.has_theta:
             log.theta = np.zeros((self.n, 0))
         if self.keeps(k, status):
             self.result.trials.append(log if owned else log.copy())
-        summary = np.full(N_SUMMARY, np.nan)  # a diverged trial has no metrics (and no yield event)
-        if status in (OK, FORCE_STOP):
-            logs = SummaryLogs(log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded)
-            trial_summary(logs, self.summary_constants, valid_samples(status, i_stop), i_stop, summary)
-        metrics = self.record(k, status, i_stop, j_stop, summary)
-        # learning between trials, from the measured errors only; a cut trial teaches nothing
-        if metrics is None or status == FORCE_STOP or not learn_from:
-            return metrics
         lc = self.learning_constants()
-        if lc.learn:
-            if self.u_ff_next is None:
-                self.u_ff_next, self.theta_next = np.empty_like(self.u_ff), np.empty_like(self.theta_prev)
-            mask = NO_MASK if learn_mask is None else np.ascontiguousarray(learn_mask, dtype=np.bool_)
-            signals = TrialSignals(log.theta, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas)
-            # the pieces of learning_step, the compiled step a batch runs; called one by one so
-            # that a session without a Q-filter never compiles it (seconds of a cold start)
-            raw = learning_update(lc, self.ctrl, self.dt, self.u_ff, self.theta_prev, signals, mask)
-            nxt = self.u_ff_next if lc.learn == LEARN_PID_ILC else self.theta_next
-            if lc.edges == QF_NONE:
-                nxt[:] = raw
-            else:
-                zero_phase_columns(lc.edges, lc.b, lc.a, lc.zi, raw, nxt)
-            if self.q_filter.cutoff_hz is not None and self.q_filter.edges == "gust":
-                nxt = self.q_filter(nxt)  # scipy's Gustafsson edges: not compiled
-            # swap: the next trial reads what was just learned, its buffer takes the next update
-            if lc.learn == LEARN_PID_ILC:
-                self.u_ff, self.u_ff_next = np.ascontiguousarray(nxt), self.u_ff
-            else:
-                self.theta_prev, self.theta_next = np.ascontiguousarray(nxt), self.theta_prev
+        if not learn_from:
+            lc = lc._replace(learn=LEARN_NONE)
+        if lc.learn != LEARN_NONE and self.u_ff_next is None:
+            self.u_ff_next, self.theta_next = np.empty_like(self.u_ff), np.empty_like(self.theta_prev)
+        nxt = Learned(self.u_ff if self.u_ff_next is None else self.u_ff_next,
+                      self.theta_prev if self.theta_next is None else self.theta_next)
+        mask = NO_MASK if learn_mask is None else np.ascontiguousarray(learn_mask, dtype=np.bool_)
+        summary = np.empty(N_SUMMARY)
+        # the compiled session step's own between-trial half: metrics, then learning (from the
+        # measured errors only; a diverged or cut trial teaches nothing)
+        learned = trial_end(self.summary_constants, lc, self.ctrl, log.buffers(), (status, i_stop),
+                            Learned(self.u_ff, self.theta_prev), mask, summary, nxt)
+        metrics = self.record(k, status, i_stop, j_stop, summary)
+        # swap: the next trial reads what was just learned, its buffer takes the next update
+        if learned == LEARN_PID_ILC:
+            self.u_ff, self.u_ff_next = self.u_ff_next, self.u_ff
+        elif learned != LEARN_NONE:
+            self.theta_prev, self.theta_next = self.theta_next, self.theta_prev
         return metrics
 
 
 def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) -> SessionResult:
-    """Run the session described by a validated :class:`~rehab_ilc.io.config.Config`.
+    """Run the session described by a validated :class:`~rehab_ilc.io.config.Config`: a batch
+    of one, through the same compiled session step as
+    :func:`~rehab_ilc.simulation.batch.simulate_batch`.
 
     ``progress(k, metrics)`` is called after each trial (metrics None for a diverged one).
     """
+    from .batch import run_members
+
     mem = Member(cfg)
-    sim = cfg.simulation
-    for k in range(1, sim.iterations + 1):
-        plant, noise_q, noise_qd, tau_d, noise_f = mem.trial_inputs(k)
-        log = TrialLog.empty(mem.n, mem.m, mem.u_ff, float(mem.factors[k - 1]), k)
-        status, i_stop, j_stop = run_trial(
-            plant, mem.sensors, mem.ctrl, Stepping(mem.dt, sim.substeps, sim.max_error), mem.x0,
-            Exercise(mem.q_des, mem.qd_des, mem.f_des, tau_d, mem.tau_vol), TrialNoise(noise_q, noise_qd, noise_f),
-            Learned(mem.u_ff, mem.theta_prev), log.buffers())
-        metrics = mem.finish_trial(k, log, status, i_stop, j_stop, owned=True)
-        if progress:
-            progress(k, metrics)
-        if mem.done:
-            break
+    run_members([mem], progress=progress)
     return mem.result
