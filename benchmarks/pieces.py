@@ -9,7 +9,7 @@ import numpy as np
 
 from rehab_ilc.core.jit import leaf as njit  # as the package compiles them: no reference counting
 
-from rehab_ilc.control.laws import control_step
+from rehab_ilc.control.laws import LawOut, Learned, Measured, Reference, control_step
 from rehab_ilc.io.config import load_config
 from rehab_ilc.models.arm import forward_dynamics
 from rehab_ilc.simulation import session as S
@@ -38,7 +38,7 @@ def _deriv(plant, n, x, u, k, f, trig):
     s = 0.0
     for i in range(n):
         x[0] = 0.1 + i * 1e-9
-        plant_derivative(plant, x, u, 0.0, 0.0, 0.0, 0.0, k, 1, f, trig)
+        plant_derivative(plant, x, u, (0.0, 0.0, 0.0, 0.0), k, 1, f, trig)
         s += k[1, 2]
     return s
 
@@ -46,7 +46,7 @@ def _deriv(plant, n, x, u, k, f, trig):
 @njit
 def _rk4(plant, n, x, u, k, xt, f, trig):
     for _ in range(n):
-        rk4_step(plant, x, u, 0.0, 0.0, 0.0, 0.0, 1e-6, k, xt, f, trig)
+        rk4_step(plant, x, u, (0.0, 0.0, 0.0, 0.0), 1e-6, k, xt, f, trig)
     return x[0]
 
 
@@ -55,7 +55,8 @@ def _ctrl(ctrl, n, qd_, v, qm, vm, fm, fd, st, u, th_p, th, phi, e, ed, tau):
     s = 0.0
     for i in range(n):
         qm[0] = 0.1 + i * 1e-9
-        control_step(ctrl, 1e-3, 0, qd_, v, qm, vm, fm, fd, st, u, th_p, th, phi, e, ed, tau)
+        control_step(ctrl, 1e-3, 0, Reference(qd_, v, fd), Measured(qm, vm, fm), st, Learned(u, th_p),
+                     LawOut(th, phi, e, ed, tau))
         s += tau[0]
     return s
 

@@ -48,3 +48,27 @@ def test_the_check_sees_a_private_import():
     found = list(_imports(SRC / "realtime" / "loop.py"))
     assert any(t == "rehab_ilc.realtime._kernels" for _, t, _ in found)  # its own package's: allowed
     assert ("rehab_ilc.realtime", "rehab_ilc.core.cycle") in {(p, t) for p, t, _ in found}
+
+
+def _parameter_counts(path: Path):
+    """``(function name, line, parameter count)`` of every function and lambda in ``path``."""
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+            a = node.args
+            count = len(a.posonlyargs) + len(a.args) + len(a.kwonlyargs) + bool(a.vararg) + bool(a.kwarg)
+            yield getattr(node, "name", "<lambda>"), node.lineno, count
+
+
+def test_no_function_takes_more_than_ten_parameters():
+    """Kernels take a few named things (parameter tuples, named tuples of arrays), not dozens of
+    positional arrays."""
+    bad = [f"{path.relative_to(SRC)}:{line} {name} takes {count}"
+           for path in sorted(SRC.rglob("*.py")) for name, line, count in _parameter_counts(path) if count > 10]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_parameter_count_sees_a_long_signature(tmp_path):
+    """The test above is not blind: eleven parameters, keyword-only and starred ones included."""
+    src = tmp_path / "m.py"
+    src.write_text("def f(a, b, c, d, e, f, g, h, *i, j, k=1, **kw):\n    pass\nlam = lambda x, y: x\n")
+    assert [(n, c) for n, _, c in _parameter_counts(src)] == [("f", 12), ("<lambda>", 2)]

@@ -5,7 +5,7 @@ import pytest
 
 from rehab_ilc.control.laws import (
     AILC, COMBINED, N_CONTROLLER_STATE, PD, PID, PID_ILC, REG_PAPER, S_EC, S_EDC, S_INTEG, S_YIELD, SWITCH_SAT,
-    SWITCH_SIGN, ControllerParams, control_step, phi_into, switching_value,
+    SWITCH_SIGN, ControllerParams, LawOut, Learned, Measured, Reference, control_step, phi_into, switching_value,
 )
 
 LENGTHS = np.array([0.5, 0.4])
@@ -31,8 +31,8 @@ def step(ctrl, e, ed, q, qd, integ=np.zeros(2), u=np.zeros(2), theta_prev=np.zer
     tau = np.zeros(2)
     e_used, ed_used = np.zeros(2), np.zeros(2)
     row = lambda v: np.asarray(v, float).reshape(1, -1)
-    control_step(ctrl, dt, 0, row(q + e), row(qd + ed), q, qd, np.asarray(f_m, float), row(f_d), state,
-                 row(u), row(theta_prev), theta, np.zeros((2, 5)), e_used, ed_used, tau)
+    control_step(ctrl, dt, 0, Reference(row(q + e), row(qd + ed), row(f_d)), Measured(q, qd, np.asarray(f_m, float)),
+                 state, Learned(row(u), row(theta_prev)), LawOut(theta, np.zeros((2, 5)), e_used, ed_used, tau))
     return tau, theta[0]
 
 

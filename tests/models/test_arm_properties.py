@@ -54,7 +54,7 @@ def test_energy_conserved_without_torque_or_gravity():
     trig = fresh_trig()
     scratch = (np.empty((4, N_STATE)), np.empty(N_STATE), np.empty(2), trig)
     for _ in range(10000):
-        rk4_step(plant, x, np.zeros(4), 0.0, 0.0, 0.0, 0.0, 1e-4, *scratch)
+        rk4_step(plant, x, np.zeros(4), (0.0, 0.0, 0.0, 0.0), 1e-4, *scratch)
     assert abs(ke(x) - ke0) / ke0 < 1e-9
     # the sines and cosines carried by rotation from step to step are still libm's to rounding
     # (the angles have turned by 2 and 1 rad, the elbow through 0.1 rad steps of 3e-4 rad)

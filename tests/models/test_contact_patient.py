@@ -20,7 +20,7 @@ def test_static_cuff_deflection_gives_the_spring_force():
     x[0:2] = [0.3, 0.8]
     x[4:6] = [0.32, 0.77]
     k, force = np.zeros((1, N_STATE)), np.zeros(2)
-    plant_derivative(plant, x, np.zeros(4), 0.0, 0.0, 0.0, 0.0, k, 0, force, fresh_trig())
+    plant_derivative(plant, x, np.zeros(4), (0.0, 0.0, 0.0, 0.0), k, 0, force, fresh_trig())
     dx = k[0]
     expected = 1500 * (arm.forward_kinematics(x[4:6]) - arm.forward_kinematics(x[0:2]))
     np.testing.assert_allclose(force, expected, rtol=1e-12)
@@ -39,7 +39,7 @@ def test_cuff_damping_and_strap():
     x[0:2] = [0.3, 0.8]
     x[4:6] = [0.35, 0.8]
     k, force = np.zeros((1, N_STATE)), np.zeros(2)
-    plant_derivative(plant, x, np.zeros(4), 0.0, 0.0, 0.0, 0.0, k, 0, force, fresh_trig())
+    plant_derivative(plant, x, np.zeros(4), (0.0, 0.0, 0.0, 0.0), k, 0, force, fresh_trig())
     dx = k[0]
     arm = cfg.arm_model()
     np.testing.assert_allclose(dx[2:4], np.linalg.solve(arm.mass_matrix(x[0:2]), [300 * 0.05, 0.0]), rtol=1e-6)
@@ -55,7 +55,7 @@ def _limb(cfg):
 
 def _derivative(cfg, x, vol=(0.0, 0.0)):
     k, force = np.zeros((1, N_STATE)), np.zeros(2)
-    plant_derivative(plant_params(cfg), x, np.zeros(4), 0.0, 0.0, vol[0], vol[1], k, 0, force, fresh_trig())
+    plant_derivative(plant_params(cfg), x, np.zeros(4), (0.0, 0.0, vol[0], vol[1]), k, 0, force, fresh_trig())
     return k[0], force
 
 

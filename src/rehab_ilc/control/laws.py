@@ -114,6 +114,24 @@ ControllerParams = namedtuple(
 )
 
 
+# What a law reads and writes each period, by name (its parameters are ControllerParams)
+Reference = namedtuple("Reference", [
+    "q_des", "qd_des",  # (N+1, 2) the desired trajectory, rad, rad/s, read at row i
+    "f_des",       # (N+1, 2) the desired contact force, N
+])
+Measured = namedtuple("Measured", ["q", "qd", "f"])  # (2,) each: q_m (rad), q_m' (rad/s), F_m (N)
+Learned = namedtuple("Learned", [
+    "u_ff",        # (N+1, 2) the PID-ILC feedforward of this trial, N m
+    "theta_prev",  # (N+1, m) theta_{k-1} (AILC)
+])
+LawOut = namedtuple("LawOut", [
+    "theta",       # (N+1, m) receives theta_k(t_i)
+    "phi",         # (2, m) scratch
+    "e", "ed",     # (2,) receive the tracking errors the law used (what the learning sees)
+    "tau",         # (2,) receives the torque, N m
+])
+
+
 @leaf_inline
 def psi_into(regressor, q0, q1, qd0, qd1, out):
     """Write psi(q, q') into the first columns of ``out`` (2 x m); returns its column count."""
@@ -171,18 +189,22 @@ def jacobian_t_times(lengths, q0, q1, f0, f1):
 
 
 @leaf_inline
-def control_step(ctrl, dt, i, q_des, qd_des, q_m, qd_m, f_m, f_des, state, u_ff, theta_prev, theta, phi, e, ed, tau):
-    """One control period, sample ``i``, of the law ``ctrl.kind``; writes the torque into ``tau`` (2,).
+def control_step(ctrl, dt, i, ref, meas, state, learned, out):
+    """One control period, sample ``i``, of the law ``ctrl.kind``; writes the torque into ``out.tau`` (2,).
 
-    Trajectories are whole arrays read at row ``i`` (no views in the hot path): desired
-    ``q_des``, ``qd_des`` (N+1, 2) and contact force ``f_des`` (N+1, 2, N), the PID-ILC
-    feedforward ``u_ff`` (N+1, 2), theta_{k-1} ``theta_prev`` (N+1, m) and ``theta`` (N+1, m)
-    that receives theta_k(t_i). Measured at this sample: ``q_m``, ``qd_m`` (2,) and the contact
-    force ``f_m`` (2,, N, zeros without a patient). ``state`` (N_CONTROLLER_STATE,) is the
+    Trajectories are whole arrays read at row ``i`` (no views in the hot path): the
+    :data:`Reference` ``ref`` (desired angles, velocities and contact force) and the
+    :data:`Learned` ``learned`` (the PID-ILC feedforward ``u_ff``, theta_{k-1}). Measured at
+    this sample (:data:`Measured` ``meas``): ``q_m``, ``qd_m`` (2,) and the contact force
+    ``f_m`` (2,, N, zeros without a patient). ``state`` (N_CONTROLLER_STATE,) is the
     controller's own state, updated in place: PID integrator, the impedance filter's
-    ``e_c, e_c'``, the yield. ``phi`` (2 x m) is scratch. ``e``, ``ed`` receive the tracking
-    errors the law used (what the learning sees).
+    ``e_c, e_c'``, the yield. ``out`` (:data:`LawOut`) receives theta_k(t_i), the tracking
+    errors the law used (what the learning sees) and the torque.
     """
+    q_des, qd_des, f_des = ref
+    q_m, qd_m, f_m = meas
+    u_ff, theta_prev = learned
+    theta, phi, e, ed, tau = out
     # yield: from f_yield up to f_max the push is scaled down continuously to yield_scale
     fmag = math.sqrt(f_m[0] * f_m[0] + f_m[1] * f_m[1])
     scale = 1.0

@@ -16,13 +16,15 @@ WORK_SIZE = 32 + N_CONTROLLER_STATE
 
 
 @leaf_inline
-def controller_cycle(ctrl, plant, dt, i, q_des, qd_des, q_m, qd_m, f_m, f_des, cstate, u_ff, theta_prev, theta,
-                     phi, e, ed, tau, p_des, lead_state, p_cmd):
-    """One period of the controller: the law (:func:`~rehab_ilc.control.laws.control_step`)
-    from the measurements, then, for muscles, the valve commands ``p_cmd`` (bar) that should
-    produce its torque (the inverse of eq. 3 into ``p_des``, then the lead compensation of the
-    valves' lag). What the simulation kernel and the real-time loop both run, once per period."""
-    control_step(ctrl, dt, i, q_des, qd_des, q_m, qd_m, f_m, f_des, cstate, u_ff, theta_prev, theta, phi, e, ed, tau)
+def controller_cycle(ctrl, plant, dt, i, ref, meas, cstate, learned, out, valves):
+    """One period of the controller: the law (:func:`~rehab_ilc.control.laws.control_step`,
+    whose arguments these are) from the measurements, then, for muscles, the valve commands
+    ``p_cmd`` (bar) that should produce its torque (the inverse of eq. 3 into ``p_des``, then
+    the lead compensation of the valves' lag, state ``lead_state``); ``valves`` = ``(p_des,
+    lead_state, p_cmd)``, (4,) each. What the simulation kernel and the real-time loop both
+    run, once per period."""
+    control_step(ctrl, dt, i, ref, meas, cstate, learned, out)
     if plant.actuator == PAM:
-        pam_command_into(plant.pam, plant.tl_gain, tau, q_m, p_des)
+        p_des, lead_state, p_cmd = valves
+        pam_command_into(plant.pam, plant.tl_gain, out.tau, meas.q, p_des)
         lead_compensate(plant.pam, p_des, lead_state, i == 0, p_cmd)

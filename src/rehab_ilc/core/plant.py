@@ -108,10 +108,11 @@ def _chain_point(p, t, v0, v1):
 
 
 @leaf_inline
-def plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, s, force, trig):
+def plant_derivative(plant, x, u, ext, k, s, force, trig):
     """dx/dt of the plant into row ``s`` of ``k``, for the held input ``u`` (torque (2,) or
-    pressure commands (4,)), disturbance torque ``td`` and the patient's voluntary torque;
-    ``trig`` the sines and cosines carried with the state (:func:`plant_trig`).
+    pressure commands (4,)) and the external torques ``ext`` = (disturbance torque on the
+    arm (2), the patient's voluntary torque (2)), N m; ``trig`` the sines and cosines carried
+    with the state (:func:`plant_trig`).
 
     Writes the cuff force on the robot into ``force``. Scalars and whole arrays with an index
     on purpose: creating array views in this hot path costs more than the physics.
@@ -119,6 +120,7 @@ def plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, s, force, trig):
     ta, th = plant_trig(plant, x, trig)
     if not plant.has_patient and plant.actuator != PAM:
         # the arm alone with a torque actuator: the only states that move are q and q'
+        td0, td1 = ext[0], ext[1]
         k[s, 0] = x[2]
         k[s, 1] = x[3]
         k[s, 2], k[s, 3] = forward_dynamics_trig(plant.arm_dyn, ta[0], ta[2], ta[3], ta[4], x[2], x[3], u[0] - td0,
@@ -126,14 +128,15 @@ def plant_derivative(plant, x, u, td0, td1, vol0, vol1, k, s, force, trig):
         force[0] = 0.0
         force[1] = 0.0
         return
-    plant_derivative_trig(plant, x, u, td0, td1, vol0, vol1, k, s, force, ta, th)
+    plant_derivative_trig(plant, x, u, ext, k, s, force, ta, th)
 
 
 @leaf_inline
-def plant_derivative_trig(plant, x, u, td0, td1, vol0, vol1, k, s, force, ta, th):
+def plant_derivative_trig(plant, x, u, ext, k, s, force, ta, th):
     """:func:`plant_derivative` with the sines and cosines of the arm's (``ta``) and the
     limb's (``th``) angles given (:func:`~rehab_ilc.models.arm.chain_trig`): RK4 rotates them
     from stage to stage instead of calling libm a dozen times per stage."""
+    td0, td1, vol0, vol1 = ext
     if plant.actuator == PAM:
         t0, t1 = pam_torque(plant.pam, plant.tl_gain, x[8], x[9], x[10], x[11], x[0], x[1])
         for c in range(4):
@@ -182,15 +185,16 @@ def contact_force(plant, x, ta, th):
 
 
 @leaf_inline
-def rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force, trig):
-    """One RK4 step of ``h`` seconds; ``k[0]`` keeps the derivative at the start (q'' to log).
+def rk4_step(plant, x, u, ext, h, k, xt, force, trig):
+    """One RK4 step of ``h`` seconds, the input ``u`` and the external torques ``ext`` held
+    (:func:`plant_derivative`); ``k[0]`` keeps the derivative at the start (q'' to log).
     ``trig`` carries the sines and cosines of the angles (:func:`plant_trig`) from step to step.
 
     Only the states in use are stepped: the arm's four alone for an ideal actuator without a
     patient (the others stay exactly as they are, their derivative being zero)."""
     ta0, th0 = plant_trig(plant, x, trig)
     if not plant.has_patient and plant.actuator != PAM:
-        _rk4_arm(plant.arm_dyn, x, u[0] - td0, u[1] - td1, h, k, ta0, trig)
+        _rk4_arm(plant.arm_dyn, x, u[0] - ext[0], u[1] - ext[1], h, k, ta0, trig)
         return
     q0, q1, qh0, qh1 = x[0], x[1], x[4], x[5]
     for s in range(4):
@@ -205,7 +209,7 @@ def rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force, trig):
             # the stage's angles are the step's start moved by w k: rotate the start's trig
             ta = chain_trig_rotated(ta0, w * k[s - 1, 0], w * k[s - 1, 1], xt[0], xt[1])
             th = chain_trig_rotated(th0, w * k[s - 1, 4], w * k[s - 1, 5], xt[4], xt[5]) if plant.has_patient else ta
-        plant_derivative_trig(plant, xt, u, td0, td1, vol0, vol1, k, s, force, ta, th)
+        plant_derivative_trig(plant, xt, u, ext, k, s, force, ta, th)
     for c in range(N_STATE):
         x[c] += h / 6.0 * (k[0, c] + 2.0 * k[1, c] + 2.0 * k[2, c] + k[3, c])
     _carry_trig(trig, T_ARM, ta0, q0, q1, x[0], x[1])
@@ -252,12 +256,15 @@ def quantize(x, quantum):
 
 
 @leaf_inline
-def sense(plant, sensors, x, trig, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, q_m, qd_m, f_m):
+def sense(plant, sensors, x, trig, first, noise, force, f_filt, meas):
     """The sensors at one instant of the plant state ``x``: the true contact force into
-    ``force``, its measurement ``f_m`` (offset, noise ``nf``, first-order low-pass with state
+    ``force``, its measurement ``f_m`` (offset, noise, first-order low-pass with state
     ``f_filt``, started at the sample itself when ``first``), the measured angles ``q_m`` and
-    velocities ``qd_m`` (noise ``nq``, ``nqd``, then quantised). The simulated device of the
-    real-time loop and the rig measure with this same function. ``trig``: :func:`plant_trig`'s."""
+    velocities ``qd_m`` (noise, then quantised); ``meas`` = ``(q_m, qd_m, f_m)`` (2,) each,
+    ``noise`` = ``(nq0, nq1, nqd0, nqd1, nf0, nf1)``. The simulated device of the real-time
+    loop and the rig measure with this same function. ``trig``: :func:`plant_trig`'s."""
+    nq0, nq1, nqd0, nqd1, nf0, nf1 = noise
+    q_m, qd_m, f_m = meas
     if plant.has_patient:
         # the true contact force at this instant (it does not depend on the input)
         ta, th = plant_trig(plant, x, trig)

@@ -7,19 +7,21 @@ from __future__ import annotations
 from ..core.cycle import W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU, controller_cycle
 from ..core.jit import kernel
 from ..core.plant import rk4_step, sense, valves_apply
-from ..control.laws import N_CONTROLLER_STATE
+from ..control.laws import N_CONTROLLER_STATE, LawOut, Learned, Measured, Reference
 from ..models.actuator import PAM, lead_compensate, pam_command_into
 from ..models.arm import L1, L2, chain_kinematics, inverse_dynamics_series
 
 
-def loop_context(ctrl, plant, dt, q_des, qd_des, f_des, phi, work, kp, kd, ki, integ, lead):
+def loop_context(ctrl, plant, dt, ref, phi, work, hold_gains, integ, lead):
     """What the loop's compiled calls share for a whole session, boxed once: a typed list of one
-    tuple. Why: numba unboxes a tuple argument field by field on every call, and the law's and
+    tuple (``ref`` = ``(q_des, qd_des, f_des)``, ``hold_gains`` = ``(kp, kd, ki)`` of the hold law). Why: numba unboxes a tuple argument field by field on every call, and the law's and
     the plant's parameters are some 120 of them (about 6 us a call, more than the law itself);
     a typed list crosses as one pointer. The arrays are shared, not copied: the loop fills
     ``work`` (measurements in, commands out) and resets ``phi``, ``integ``, ``lead`` in place."""
     from numba import typed
 
+    q_des, qd_des, f_des = ref
+    kp, kd, ki = hold_gains
     return typed.List([(ctrl, plant, float(dt), q_des, qd_des, f_des, phi, work, kp, kd, ki, integ, lead)])
 
 
@@ -29,27 +31,31 @@ def controller_period(ctx, i, u_ff, theta_prev, theta):
     of this trial, ``theta`` its log): measurements in ``work`` (W_QM, W_QDM, W_FM slots), the law
     and the valve commands out (W_TAU torque, W_PCMD pressures), the law's state in W_CSTATE."""
     ctrl, plant, dt, q_des, qd_des, f_des, phi, work, _, _, _, _, _ = ctx[0]
-    controller_cycle(ctrl, plant, dt, i, q_des, qd_des, work[W_QM:W_QM + 2], work[W_QDM:W_QDM + 2],
-                     work[W_FM:W_FM + 2], f_des, work[W_CSTATE:W_CSTATE + N_CONTROLLER_STATE], u_ff, theta_prev,
-                     theta, phi, work[W_E:W_E + 2], work[W_ED:W_ED + 2], work[W_TAU:W_TAU + 2],
-                     work[W_PDES:W_PDES + 4], work[W_LEAD:W_LEAD + 4], work[W_PCMD:W_PCMD + 4])
+    controller_cycle(ctrl, plant, dt, i, Reference(q_des, qd_des, f_des),
+                     Measured(work[W_QM:W_QM + 2], work[W_QDM:W_QDM + 2], work[W_FM:W_FM + 2]),
+                     work[W_CSTATE:W_CSTATE + N_CONTROLLER_STATE], Learned(u_ff, theta_prev),
+                     LawOut(theta, phi, work[W_E:W_E + 2], work[W_ED:W_ED + 2], work[W_TAU:W_TAU + 2]),
+                     (work[W_PDES:W_PDES + 4], work[W_LEAD:W_LEAD + 4], work[W_PCMD:W_PCMD + 4]))
 
 
 @kernel
-def plant_sense(plant, sensors, x, trig, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, meas):
-    """The device's sensors at state ``x``: ``meas`` = (q_m (2), qd_m (2), f_m (2)); ``force`` the
-    true force; ``trig`` the sines and cosines carried with the state (core.plant.plant_trig)."""
-    sense(plant, sensors, x, trig, first, nq0, nq1, nqd0, nqd1, nf0, nf1, force, f_filt, meas[0:2], meas[2:4],
-          meas[4:6])
+def plant_sense(plant, sensors, x, trig, first, noise, force, f_filt, meas):
+    """The device's sensors at state ``x``: ``meas`` = (q_m (2), qd_m (2), f_m (2)) in one
+    array; ``noise`` as :func:`~rehab_ilc.core.plant.sense` takes it; ``force`` the true force;
+    ``trig`` the sines and cosines carried with the state (core.plant.plant_trig)."""
+    sense(plant, sensors, x, trig, first, noise, force, f_filt, (meas[0:2], meas[2:4], meas[4:6]))
 
 
 @kernel
-def plant_period(plant, dt, substeps, x, xt, k, trig, u, td0, td1, vol0, vol1, force, qdd):
-    """One control period of the plant with the input ``u`` held (torques, or valve pressures
-    after their dead time): ``substeps`` RK4 steps; ``qdd`` the true q'' at the start."""
+def plant_period(plant, dt, substeps, state, u, ext, force, qdd):
+    """One control period of the plant with the input ``u`` and the external torques ``ext``
+    held (torques, or valve pressures after their dead time; core.plant.plant_derivative):
+    ``substeps`` RK4 steps of ``state`` = ``(x, xt, k, trig)`` (the state, RK4's copy and
+    stages, the carried sines and cosines); ``qdd`` the true q'' at the start."""
+    x, xt, k, trig = state
     h = dt / substeps
     for sub in range(substeps):
-        rk4_step(plant, x, u, td0, td1, vol0, vol1, h, k, xt, force, trig)
+        rk4_step(plant, x, u, ext, h, k, xt, force, trig)
         if sub == 0:
             qdd[0] = k[0, 2]
             qdd[1] = k[0, 3]

@@ -173,8 +173,8 @@ class SimulatedArm:
 
     def sense(self, first: bool, nq0, nq1, nqd0, nqd1, nf0, nf1) -> None:
         """The sensors at the present state, with this sample's noise, into ``meas``."""
-        self._kernels.plant_sense(self.plant, self.mem.sensors, self.x, self.trig, first, nq0, nq1, nqd0, nqd1, nf0,
-                                  nf1, self.force, self.f_filt, self.meas)
+        self._kernels.plant_sense(self.plant, self.mem.sensors, self.x, self.trig, first,
+                                  (nq0, nq1, nqd0, nqd1, nf0, nf1), self.force, self.f_filt, self.meas)
 
     def step(self, i: int, cmd, td, vol, brakes_on: bool | None) -> None:
         """One period with ``cmd`` held (valve pressures through their dead time, slot ``i`` of
@@ -185,8 +185,8 @@ class SimulatedArm:
             k.valves_period(self.plant, i, cmd, self.delay, self.u)
         else:
             self.u[:] = cmd
-        k.plant_period(self.plant, self.mem.dt, self.cfg.simulation.substeps, self.x, self.xt, self.kbuf, self.trig, self.u,
-                     float(td[0]), float(td[1]), float(vol[0]), float(vol[1]), self.force, self.qdd)
+        k.plant_period(self.plant, self.mem.dt, self.cfg.simulation.substeps, (self.x, self.xt, self.kbuf, self.trig),
+                       self.u, (float(td[0]), float(td[1]), float(vol[0]), float(vol[1])), self.force, self.qdd)
         if brakes_on is not None:
             self.brakes.apply(self.x, self.qdd, brakes_on)
 

@@ -135,9 +135,9 @@ class RealtimeSession:
         self.hold_lead = np.zeros(4)  # the hold law's lead compensation of the valves (muscles)
         self.hold_first = True        # the next hold cycle starts a hold (after a trial, at homing, at a stop)
         self.hold_preview = hold_preview(cfg)
-        self.ctx = loop_context(self.mem.ctrl, self.mem.plant, self.dt, self.mem.q_des, self.mem.qd_des,
-                                self.mem.f_des, self.phi, self.work, self.hold_kp, self.hold_kd, self.hold_ki,
-                                self.hold_integ, self.hold_lead)
+        self.ctx = loop_context(self.mem.ctrl, self.mem.plant, self.dt, (self.mem.q_des, self.mem.qd_des, self.mem.f_des),
+                                self.phi, self.work, (self.hold_kp, self.hold_kd, self.hold_ki), self.hold_integ,
+                                self.hold_lead)
         self.late_rows = None  # the samples of the trial in progress that ran late or were skipped
         self.last_late = False
         self.not_learned_samples: list[int] = []  # per trial, the samples a late_settle mask kept out
@@ -180,8 +180,8 @@ class RealtimeSession:
         from ..simulation.session import Member, TrialLog
 
         mem = Member(self.cfg, self.mem.setup)  # its own learning state; the shared set-up is not recomputed
-        ctx = loop_context(mem.ctrl, mem.plant, self.dt, mem.q_des, mem.qd_des, mem.f_des, self.phi.copy(),
-                           self.work.copy(), self.hold_kp, self.hold_kd, self.hold_ki, np.zeros(2), np.zeros(4))
+        ctx = loop_context(mem.ctrl, mem.plant, self.dt, (mem.q_des, mem.qd_des, mem.f_des), self.phi.copy(),
+                           self.work.copy(), (self.hold_kp, self.hold_kd, self.hold_ki), np.zeros(2), np.zeros(4))
         hold_period(ctx, self.start_ref, self.start_ref, True, True)
         log = TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
         controller_period(ctx, 0, mem.u_ff, mem.theta_prev, log.theta)

@@ -112,22 +112,11 @@ def simulate_batch(configs, keep=None, chunk: int = 256,
     except ValueError:
         raise ConfigError(f"keep: one of 'all', 'none', 'ends' or an integer >= 1 (simulation.keep_trials), "
                           f"got {keep!r}") from None
-    configs = [c.model_copy(update={"simulation": c.simulation.model_copy(update={"keep_trials": keep})})
+    configs = [c if c.simulation.keep_trials == keep else
+               c.model_copy(update={"simulation": c.simulation.model_copy(update={"keep_trials": keep})})
                for c in configs]
     _check_chunk_memory(configs, chunk)
-    # the collector off while the batch runs: the members' metrics are thousands of small
-    # dicts and lists, whose allocations would trigger full collections over everything the
-    # batch holds (measured: 0.08 s of 0.9 s for 1000 robust members x 5 trials); what they
-    # leave is collected when it is back on
-    import gc
-
-    was_enabled = gc.isenabled()
-    gc.disable()
-    try:
-        return _simulate_batch(configs, chunk, progress)
-    finally:
-        if was_enabled:
-            gc.enable()
+    return _simulate_batch(configs, chunk, progress)
 
 
 def _check_chunk_memory(configs, chunk: int) -> None:
@@ -211,7 +200,7 @@ def run_members(members, progress: Callable[[int, dict | None], None] | None = N
         block = 1  # progress after each trial
     else:
         kept_share = max(sum(keep_trial(kp, k, iterations) for k in range(1, iterations + 1)) / iterations
-                         for kp in keeps)
+                         for kp in set(keeps))
         per_trial = B * (64 + kept_share * row_bytes)
         block = max(1, min(iterations, int(_BLOCK_BYTES // per_trial)))
     if B == 1:
@@ -259,9 +248,10 @@ def run_members(members, progress: Callable[[int, dict | None], None] | None = N
                     patients[b, kk] = patient_params(mem.cfg, mem.factors[k_first + kk - 1])
         keep_slot = np.full((B, nk), -1, dtype=np.int64)
         slots = 0
+        kept_ks = {kp: [kk for kk in range(nk) if keep_trial(kp, k_first + kk, iterations)] for kp in set(keeps)}
         for b in range(B):
-            for kk in range(nk):
-                if active[b] and keep_trial(keeps[b], k_first + kk, iterations):
+            if active[b]:
+                for kk in kept_ks[keeps[b]]:
                     keep_slot[b, kk] = slots
                     slots += 1
         kept_logs = TrialLog.empty(0, m, np.zeros((0, 2)), 1.0)  # the shapes of a trial's logs
@@ -279,7 +269,7 @@ def run_members(members, progress: Callable[[int, dict | None], None] | None = N
             run_sessions(tables, inputs, BatchBlock(active, k_first, iterations, patients, per_trial_patient, keep_slot),
                          Learned(u_ff, theta_prev), BatchOut(summary, status, out_noise, kept, kept_u_ff))
         # as plain ints and floats at once: read element by element, numpy scalars cost more
-        status_rows, summary_rows = status.tolist(), summary.tolist()
+        status_rows, summary_rows, slot_rows = status.tolist(), summary.tolist(), keep_slot.tolist()
         for b, mem in enumerate(members):
             if not was_active[b]:
                 continue
@@ -289,7 +279,7 @@ def run_members(members, progress: Callable[[int, dict | None], None] | None = N
                     break
                 k = k_first + kk
                 steps += i_stop + 1
-                slot = keep_slot[b, kk]
+                slot = slot_rows[b][kk]
                 if slot >= 0:
                     mem.result.trials.append(TrialLog(**{name: arr[slot] for name, arr in zip(TrialLog._BUFFERS, kept)},
                                                       u_ff=kept_u_ff[slot], stiffness_factor=float(mem.factors[k - 1]),

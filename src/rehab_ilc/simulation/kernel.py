@@ -29,7 +29,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..analysis.metric_kernels import SummaryLogs, trial_summary
-from ..control.laws import N_CONTROLLER_STATE, S_YIELD
+from ..control.laws import N_CONTROLLER_STATE, S_YIELD, LawOut, Learned, Measured, Reference
 from ..control.learning_kernels import (LEARN_NONE, LEARN_PID_ILC, LEARN_THETA, TrialSignals, learning_update,
                                         q_filter_into)
 from ..core.cycle import (W_CSTATE, W_E, W_ED, W_FFILT, W_FM, W_FORCE, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU,
@@ -61,10 +61,6 @@ Exercise = namedtuple("Exercise", [
     "tau_vol",     # (N+1, 2) the patient's voluntary torque, N m
 ])
 TrialNoise = namedtuple("TrialNoise", ["q", "qd", "f"])  # (N+1, 2) additive sensor noise per sample
-Learned = namedtuple("Learned", [
-    "u_ff",        # (N+1, 2) learned feedforward (PID-ILC), N m
-    "theta_prev",  # (N+1, m) theta_{k-1} (AILC)
-])
 # the logs a trial fills (N+1 rows each; TrialLog's buffers, in this order)
 TrialOut = namedtuple("TrialOut", ["x", "qdd", "tau_cmd", "tau", "force", "force_meas", "pressure_cmd", "theta",
                                    "q_meas", "qd_meas", "e_meas", "ed_meas", "yielded"])
@@ -135,8 +131,8 @@ def _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, s
         for j in range(2):
             if abs(q_des[i, j] - x[j]) > max_error:
                 return ERROR_BOUND, i, j
-        sense(plant, sensors, x, trig, i == 0, noise_q[i, 0], noise_q[i, 1], noise_qd[i, 0], noise_qd[i, 1],
-              noise_f[i, 0], noise_f[i, 1], force, f_filt, q_m, qd_m, f_m)
+        sense(plant, sensors, x, trig, i == 0, (noise_q[i, 0], noise_q[i, 1], noise_qd[i, 0], noise_qd[i, 1],
+                                               noise_f[i, 0], noise_f[i, 1]), force, f_filt, (q_m, qd_m, f_m))
         for a in range(2):
             out_force[i, a] = force[a]
             out_force_meas[i, a] = f_m[a]
@@ -146,8 +142,8 @@ def _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, s
         for j in range(2):
             out_q_meas[i, j] = q_m[j]
             out_qd_meas[i, j] = qd_m[j]
-        controller_cycle(ctrl, plant, dt, i, q_des, qd_des, q_m, qd_m, f_m, f_des, cstate, u_ff, theta_prev,
-                         out_theta, phi, e, ed, tau, p_des, lead_state, p_cmd)
+        controller_cycle(ctrl, plant, dt, i, Reference(q_des, qd_des, f_des), Measured(q_m, qd_m, f_m), cstate,
+                         learned, LawOut(out_theta, phi, e, ed, tau), (p_des, lead_state, p_cmd))
         out_yield[i] = cstate[S_YIELD]
         for j in range(2):
             out_e_meas[i, j] = e[j]
@@ -175,14 +171,14 @@ def _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, s
             out_tau[i, 1] = tau[1]
         if i == n - 1:
             # the true acceleration with the last input held (no step follows to compute it)
-            plant_derivative(plant, x, u, tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1], k, 0, force,
+            plant_derivative(plant, x, u, (tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1]), k, 0, force,
                              trig)
             out_qdd[i, 0] = k[0, 2]
             out_qdd[i, 1] = k[0, 3]
             break
         for sub in range(substeps):
-            rk4_step(plant, x, u, tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1], h, k, xt, force,
-                      trig)
+            rk4_step(plant, x, u, (tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1]), h, k, xt, force,
+                     trig)
             if sub == 0:
                 # the first stage is the derivative at t_i with the input held: the true q''
                 out_qdd[i, 0] = k[0, 2]

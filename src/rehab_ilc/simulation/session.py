@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import cached_property
 from typing import Callable
 
 import numpy as np
@@ -380,6 +379,32 @@ class Member:
         check_memory(cfg)  # before any array of the session is allocated
         self.cfg = cfg
         self.setup = setup = Setup() if setup is None else setup
+        # what follows from the config but not from its seed, made once for sessions alike
+        # in all but the seed (a batch's members often are: then only the generator is new)
+        seedless = cfg.__pydantic_serializer__.to_json(cfg, exclude={"noise": {"seed"}})
+        self.__dict__.update(setup.get("member", (seedless,), self._derived))
+        enforce_stability(self.report, cfg)  # computed once, enforced (raise or warn) for every session
+        sim, pc = cfg.simulation, cfg.patient
+        self.rng = np.random.default_rng(cfg.noise.seed)
+        # the patient's trial-to-trial change has its own stream, so that turning it on or off
+        # leaves the sensor noise of every trial as it was
+        self.factors = (np.ones(sim.iterations) if pc.variation == "none" or pc.variation_fraction == 0 else
+                        stiffness_multipliers(pc.variation, pc.variation_fraction, sim.iterations,
+                                              np.random.default_rng([cfg.noise.seed, 1])))
+        # the learning state, theta_{-1} = 0 and u_0 = 0, allocated when first used (a batch
+        # stacks its fresh members' into one block instead)
+        self._u_ff = self._theta_prev = None
+        # where the learning step writes the next trial's (allocated by the first step that needs it)
+        self.u_ff_next = self.theta_next = None
+        self.result = SessionResult(config=cfg, trajectory=self.traj, stability=self.report, desired_force=self.f_des)
+        self.done = False
+
+    def _derived(self) -> dict:
+        """Everything of a Member that its config's sections fix (its seed aside): the
+        exercise, the compiled parameters, the stability report, the reference theta, the
+        summary and learning constants, shared piecewise through the Setup with members that
+        have some sections in common."""
+        cfg, setup = self.cfg, self.setup
         _cached = setup.get
         sim = cfg.simulation
         self.dt = dt = sim.dt
@@ -394,7 +419,6 @@ class Member:
         # computed once per distinct sections, enforced (raise or warn) for every session
         self.report = _cached("stability", key("arm", "trajectory", "controller", "simulation", "actuator", "patient"),
                               lambda: check_stability(cfg, traj, self.arm, mode="off"))
-        enforce_stability(self.report, cfg)
         self.ctrl = _cached("ctrl", key("controller", "impedance", "arm", "safety", "patient"),
                             lambda: controller_params(cfg))
         # each trial replaces only the patient's impedance
@@ -404,13 +428,6 @@ class Member:
         self.n = traj.n_samples
         self.m = m = n_theta(c.regressor)
         self.q_filter = ZeroPhaseLowPass(c.q_filter_cutoff, c.q_filter_order, dt, q_filter_edges(cfg, traj))
-        self.rng = np.random.default_rng(cfg.noise.seed)
-        # the patient's trial-to-trial change has its own stream, so that turning it on or off
-        # leaves the sensor noise of every trial as it was
-        pc = cfg.patient
-        self.factors = (np.ones(sim.iterations) if pc.variation == "none" or pc.variation_fraction == 0 else
-                        stiffness_multipliers(pc.variation, pc.variation_fraction, sim.iterations,
-                                              np.random.default_rng([cfg.noise.seed, 1])))
         self.has_theta = c.kind in ("ailc", "combined")
         self.shift = int(round(c.learning_shift / dt))
         self.gamma = _cached("gamma", key("controller"), lambda: c.gamma_matrix(m))
@@ -424,13 +441,14 @@ class Member:
         self.x0 = x0
         im = cfg.impedance
         self.residual_gains = (np.asarray(im.m_d), np.asarray(im.c_d), np.asarray(im.s_d))
-        # the learning state, theta_{-1} = 0 and u_0 = 0, allocated when first used (a batch
-        # stacks its fresh members' into one block instead)
-        self._u_ff = self._theta_prev = None
-        # where the learning step writes the next trial's (allocated by the first step that needs it)
-        self.u_ff_next = self.theta_next = None
-        self.result = SessionResult(config=cfg, trajectory=traj, stability=self.report, desired_force=self.f_des)
-        self.done = False
+        self.summary_constants = self._summary_constants()
+        self._learning = self._learning_constants()
+        self._noise_plan = self._make_noise_plan()
+        self._compiled_exercise = _cached("compiled_exercise", self._exercise_key,
+                                          lambda: Exercise(self.q_des, self.qd_des, self.f_des, self.tau_rep,
+                                                           self.tau_vol))
+        del self._key  # keys this config's sections: not to be used for another's
+        return {k: v for k, v in self.__dict__.items() if k not in ("cfg", "setup")}
 
     @property
     def u_ff(self) -> np.ndarray:
@@ -472,6 +490,12 @@ class Member:
         return plant, draws.q, draws.qd, self.tau_rep + draws.nonrep, draws.f
 
     def learning_constants(self):
+        """What the learning step (:func:`rehab_ilc.simulation.kernel.trial_end`) needs besides
+        the logs, a :data:`~rehab_ilc.control.learning_kernels.Learning` (with the Q-filter for
+        this session's trial length)."""
+        return self._learning
+
+    def _learning_constants(self):
         """What the learning step (:func:`rehab_ilc.simulation.kernel.trial_end`) needs besides the logs,
         a :data:`~rehab_ilc.control.learning_kernels.Learning` (with the Q-filter for this
         session's trial length)."""
@@ -488,6 +512,9 @@ class Member:
 
     def noise_plan(self):
         """The random inputs of each trial (:data:`~rehab_ilc.simulation.kernel.NoisePlan`)."""
+        return self._noise_plan
+
+    def _make_noise_plan(self):
         from .kernel import NoisePlan
 
         cfg = self.cfg
@@ -501,11 +528,9 @@ class Member:
     def compiled_exercise(self):
         """The exercise as the compiled step takes it (an :data:`~rehab_ilc.simulation.kernel.Exercise`
         whose ``tau_dist`` is the repeating disturbance), shared through the Setup."""
-        return self.setup.get("compiled_exercise", self._exercise_key,
-                              lambda: Exercise(self.q_des, self.qd_des, self.f_des, self.tau_rep, self.tau_vol))
+        return self._compiled_exercise
 
-    @cached_property
-    def summary_constants(self):
+    def _summary_constants(self):
         """What :func:`rehab_ilc.analysis.metric_kernels.trial_summary` needs besides the logs:
         a :data:`~rehab_ilc.analysis.metric_kernels.SummaryConstants`."""
         from ..analysis.metric_kernels import SummaryConstants
