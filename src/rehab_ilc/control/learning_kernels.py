@@ -297,7 +297,7 @@ def learning_update(lc, ctrl, dt, u_ff, theta_prev, log, mask):
 def q_filter_into(qf, x, out):
     """``out`` = the Q-filter ``qf`` of ``x``; ``qf`` None (or edges QF_NONE): ``x`` itself.
     With ``qf`` None numba prunes the filter's branch at compile time, so a session without a
-    Q-filter never compiles it (seconds of a cold start)."""
+    Q-filter never compiles it (seconds of a cold start); not inlined, which would lose that."""
     if qf is None:
         copy_2d(x, out)
     elif qf.edges == QF_NONE:

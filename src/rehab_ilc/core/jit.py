@@ -1,6 +1,7 @@
 """How the package compiles its kernels.
 
-``kernel``: ``numba.njit(cache=True)``, for functions that allocate.
+``kernel``: ``numba.njit(cache=True)``, for functions that allocate; ``kernel_inline`` the
+same, inlined into the compiled functions that call it.
 ``leaf``: the same without numba's reference counting (``_nrt=False``), for the hot leaf
 functions that never allocate: the control laws, the plant's derivative and RK4 step, the
 actuator and patient models. In them, numba would otherwise increment and decrement the
@@ -14,6 +15,10 @@ from __future__ import annotations
 from numba import njit
 
 kernel = njit(cache=True)
+# a kernel whose body numba inlines into its compiled callers (it is compiled on its own only
+# when called from Python): each compiled function a caller calls is optimized once more,
+# whole, inside the caller's module, so a cold start pays for every level of calls
+kernel_inline = njit(cache=True, inline="always")
 
 
 def _has_nrt_option() -> bool:

@@ -35,7 +35,7 @@ from ..control.learning_kernels import (LEARN_NONE, LEARN_PID_ILC, LEARN_THETA, 
 from ..core.cycle import (W_CSTATE, W_E, W_ED, W_FFILT, W_FM, W_FORCE, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU,
                           W_U, WORK_SIZE, controller_cycle)
 from ..core.buffers import copy_1d, copy_2d, fill_1d, fill_2d
-from ..core.jit import kernel, leaf
+from ..core.jit import kernel, kernel_inline, leaf
 from ..core.plant import N_STATE, T_ANGLES, TRIG_SIZE, Plant, plant_derivative, rk4_step, sense, valves_apply
 from ..models.actuator import PAM, pam_torque
 
@@ -227,7 +227,7 @@ NoisePlan = namedtuple("NoisePlan", [
 TrialDraws = namedtuple("TrialDraws", ["q", "qd", "nonrep", "f"])  # (N+1, 2) each
 
 
-@kernel
+@kernel_inline
 def draw_inputs(g, plan, draws):
     """A trial's random inputs from the member's generator ``g`` (numba draws numpy's own
     stream), in one fixed order: angle noise, velocity noise, the non-repeating disturbance
@@ -252,7 +252,7 @@ def draw_inputs(g, plan, draws):
         fill_2d(draws.f, 0.0)
 
 
-@kernel
+@kernel_inline
 def trial_end(summary_constants, lc, ctrl, logs, stop, learned, mask, summary, nxt):
     """What follows a trial: its metrics, then what it teaches the next one. The between-trial
     half of :func:`session_trials`, and what the real-time loop runs in its rests.
@@ -393,7 +393,7 @@ def session_trials(models, inputs, block, learned, out):
     return True
 
 
-@kernel
+@kernel_inline
 def _blank(logs):
     """Every log as TrialLog.empty leaves it: NaN, ``yielded`` zero."""
     for a in (logs.x, logs.qdd, logs.tau_cmd, logs.tau, logs.force, logs.force_meas, logs.pressure_cmd, logs.theta,
@@ -402,7 +402,7 @@ def _blank(logs):
     fill_1d(logs.yielded, 0.0)
 
 
-@kernel
+@kernel_inline
 def _keep(logs, kept, slot):
     """A kept trial's logs (:func:`_blank` before it ran) into ``kept`` at ``slot``."""
     copy_2d(logs.x, kept.x[slot])
