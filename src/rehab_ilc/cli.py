@@ -169,7 +169,7 @@ def compare(
     """The same scenario under several controllers: compare.json, compare.md and compare.png in OUT."""
     from rich.console import Console
 
-    from .control.laws import KIND_CODES
+    from .control.registry import LAWS as KIND_CODES
     from .control.stability import StabilityError
     from .io.config import ConfigError
     from .io.outdir import OutputDirError, check_output_dir

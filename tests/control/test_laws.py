@@ -5,7 +5,7 @@ import pytest
 
 from rehab_ilc.control.laws import (
     AILC, COMBINED, N_CONTROLLER_STATE, PD, PID, PID_ILC, REG_PAPER, S_EC, S_EDC, S_INTEG, S_YIELD, SWITCH_SAT,
-    SWITCH_SIGN, ControllerParams, LawOut, Learned, Measured, Reference, control_step, phi_into, switching_value,
+    SWITCH_SIGN, KIND_CODES, ControllerParams, LawOut, Learned, Measured, Reference, control_step, phi_into, switching_value,
 )
 
 LENGTHS = np.array([0.5, 0.4])
@@ -17,7 +17,7 @@ def params(kind, switching=SWITCH_SIGN, forgetting=0.0, project=False, bound=100
     return ControllerParams(kind, (8.0, 9.0), (2.0, 3.0), (4.0, 5.0), tuple((gamma * np.eye(m)).ravel()), True,
                             switching, 0.1, forgetting, project, tuple(-bound * np.ones(m)), tuple(bound * np.ones(m)), REG_PAPER,
                             (0.5, 0.4), (20.0, 10.0), (100.0, 50.0), tuple(LENGTHS),
-                            force_feedforward, f_yield, 2 * f_yield, 0.1, True, False)
+                            force_feedforward, f_yield, 2 * f_yield, 0.1, True, False, tuple(KIND_CODES.values()))
 
 
 def step(ctrl, e, ed, q, qd, integ=np.zeros(2), u=np.zeros(2), theta_prev=np.zeros(5), f_m=np.zeros(2),

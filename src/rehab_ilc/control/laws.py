@@ -1,15 +1,17 @@
 """The control laws, one compiled implementation each.
 
 Every law is evaluated once per control period by :func:`control_step`, which the
-simulation kernel, batches and the real-time loop all call. A law sees only measurements
-(``q_m``, ``q_m'``) and the desired trajectory, never the plant's true state.
+simulation kernel, batches and the real-time loop all call; it dispatches to the law's own
+step, by the registry of :mod:`rehab_ilc.control.registry` (where a law is added). A law sees
+only measurements (``q_m``, ``q_m'``) and the desired trajectory, never the plant's true state.
 
 Laws (``kind``):
 
 * ``PD``:      ``tau = K_P e + K_D e'``
 * ``PID``:     ``tau = K_P e + K_I int_0^t e + K_D e'``
 * ``PID_ILC``: ``tau = K_P e + K_D e' + u_k(t)``, the feedforward ``u_k`` learned between trials
-  (:mod:`rehab_ilc.control.learning`).
+  (:mod:`rehab_ilc.control.learning`); ``d_ilc`` is the same step learning from ``e'`` alone
+  (D-type ILC).
 * ``AILC``:    eq. 5 of the paper after Tayebi (2004), READING.md decision 4 (``e = q_d - q_m``)::
 
       tau_k(t)   = K_P e_k(t) + K_D e_k'(t) + phi(q_k, q_k', e_k') theta_k(t)
@@ -57,14 +59,17 @@ from collections import namedtuple
 import numpy as np
 from ..core.jit import kernel, leaf, leaf_inline
 from ..models.arm import chain_kinematics
+from . import registry
 
-# Controller kinds.
-PD, PID, PID_ILC, AILC, COMBINED = 0, 1, 2, 3, 4
-KIND_CODES = {"pd": PD, "pid": PID, "pid_ilc": PID_ILC, "ailc": AILC, "combined": COMBINED}
+# Controller kinds: each registered law's code (rehab_ilc.control.registry)
+KIND_CODES = {name: registry.code(name) for name in registry.LAWS}
+PD, PID, PID_ILC, AILC, COMBINED = (KIND_CODES[k] for k in ("pd", "pid", "pid_ilc", "ailc", "combined"))
 
-# Layout of the controller's own state (explicit, passed in and out every period).
+# Layout of the controller's own state (explicit, passed in and out every period): what every
+# law has, then from S_OWN on each law's own entries (Law.state)
 S_INTEG, S_EC, S_EDC, S_YIELD = 0, 2, 4, 6
-N_CONTROLLER_STATE = 7
+S_OWN = 7
+N_CONTROLLER_STATE = S_OWN + max(len(law.state) for law in registry.LAWS.values())
 
 # Switching function of the last column of phi.
 SWITCH_SIGN, SWITCH_SAT = 0, 1
@@ -87,7 +92,7 @@ REGRESSORS = {
 ControllerParams = namedtuple(
     "ControllerParams",
     [
-        "kind",        # int, one of PD, PID, PID_ILC, AILC
+        "kind",        # int, the law's code (KIND_CODES)
         "kp",          # (2,) N m/rad, diagonal of K_P
         "ki",          # (2,) N m/(rad s), diagonal of K_I (PID only)
         "kd",          # (2,) N m s/rad, diagonal of K_D
@@ -110,6 +115,9 @@ ControllerParams = namedtuple(
         "yield_scale", # float in (0, 1], what is left of the push at f_max
         "update_in_trial",  # bool: eq. 5 as printed (True) or the previous-trial form (False)
         "regressor_on_reference",  # bool: psi(q_r, q_r') on the tracked reference instead of psi(q_m, q_m')
+        # (L,) the codes of the registered laws: its length is part of the compiled type, so a
+        # kernel cached before another law was registered is compiled anew, not reused
+        "laws",
     ],
 )
 
@@ -188,24 +196,55 @@ def jacobian_t_times(lengths, q0, q1, f0, f1):
     return j00 * f0 + j10 * f1, j01 * f0 + j11 * f1
 
 
-@leaf_inline
-def control_step(ctrl, dt, i, ref, meas, state, learned, out):
-    """One control period, sample ``i``, of the law ``ctrl.kind``; writes the torque into ``out.tau`` (2,).
+def _dispatch_source() -> str:
+    """The source of :func:`control_step`: one branch per registered law, calling its step."""
+    lines = ["def control_step(ctrl, dt, i, ref, meas, state, learned, out):"]
+    for name, law in registry.LAWS.items():
+        lines += [f"    if ctrl.kind == {KIND_CODES[name]}:", f"        {_step_name(law)}(ctrl, dt, i, ref, meas, state, learned, out)",
+                  "        return"]
+    return "\n".join(lines) + "\n"
 
-    Trajectories are whole arrays read at row ``i`` (no views in the hot path): the
-    :data:`Reference` ``ref`` (desired angles, velocities and contact force) and the
-    :data:`Learned` ``learned`` (the PID-ILC feedforward ``u_ff``, theta_{k-1}). Measured at
-    this sample (:data:`Measured` ``meas``): ``q_m``, ``qd_m`` (2,) and the contact force
-    ``f_m`` (2,, N, zeros without a patient). ``state`` (N_CONTROLLER_STATE,) is the
-    controller's own state, updated in place: PID integrator, the impedance filter's
-    ``e_c, e_c'``, the yield. ``out`` (:data:`LawOut`) receives theta_k(t_i), the tracking
-    errors the law used (what the learning sees) and the torque.
+
+def _step_name(law) -> str:
+    return law.step.replace(".", "_").replace(":", "__")
+
+
+def _make_control_step():
+    """:func:`control_step` generated from the registry (numba inlines it into the loops that
+    call it; it is not cached itself, they are)."""
+    import importlib
+
+    from numba import njit
+
+    namespace = {}
+    for law in registry.LAWS.values():
+        module, function = law.step.split(":")
+        namespace[_step_name(law)] = (globals()[function] if module == __name__
+                                      else getattr(importlib.import_module(module), function))
+    exec(compile(_dispatch_source(), __file__, "exec"), namespace)
+    step = njit(_nrt=False, error_model="numpy", inline="always")(namespace["control_step"])
+    step.__doc__ = _CONTROL_STEP_DOC
+    return step
+
+
+_CONTROL_STEP_DOC = """One control period, sample ``i``, of the law ``ctrl.kind``; writes the torque into ``out.tau`` (2,).
+
+    Dispatches to the registered law's step (:mod:`rehab_ilc.control.registry`). Trajectories
+    are whole arrays read at row ``i`` (no views in the hot path): the :data:`Reference` ``ref``
+    (desired angles, velocities and contact force) and the :data:`Learned` ``learned`` (the
+    PID-ILC feedforward ``u_ff``, theta_{k-1}). Measured at this sample (:data:`Measured`
+    ``meas``): ``q_m``, ``qd_m`` (2,) and the contact force ``f_m`` (2,, N, zeros without a
+    patient). ``state`` (N_CONTROLLER_STATE,) is the controller's own state, updated in place:
+    PID integrator, the impedance filter's ``e_c, e_c'``, the yield, each law's own entries.
+    ``out`` (:data:`LawOut`) receives theta_k(t_i), the tracking errors the law used (what the
+    learning sees) and the torque.
     """
-    q_des, qd_des, f_des = ref
-    q_m, qd_m, f_m = meas
-    u_ff, theta_prev = learned
-    theta, phi, e, ed, tau = out
-    # yield: from f_yield up to f_max the push is scaled down continuously to yield_scale
+
+
+@leaf_inline
+def yield_scale(ctrl, f_m, state):
+    """What is left of the push at the measured force ``f_m``: 1 up to ``f_yield``, down
+    continuously to ``yield_scale`` at ``f_max``; ``state[S_YIELD]`` records ``1 - s``."""
     fmag = math.sqrt(f_m[0] * f_m[0] + f_m[1] * f_m[1])
     scale = 1.0
     if fmag > ctrl.f_yield:
@@ -213,58 +252,112 @@ def control_step(ctrl, dt, i, ref, meas, state, learned, out):
         if scale < ctrl.yield_scale:
             scale = ctrl.yield_scale
     state[S_YIELD] = 1.0 - scale
-    # the combined law yields through its admittance (softer target, the force cancellation
-    # turned into assistance) and keeps its inner loop stiff so that it can follow the
-    # yielding reference; laws without an admittance can only push less
-    inner = 1.0 if ctrl.kind == COMBINED else scale
-    if ctrl.kind == COMBINED:
-        # outer loop: eq. 4 as an admittance, e_c'' = M_d^-1 (J^T (F_d - F_m) - C_d e_c' - S_d e_c)
-        jtf0, jtf1 = jacobian_t_times(ctrl.lengths, q_m[0], q_m[1], f_des[i, 0] - f_m[0], f_des[i, 1] - f_m[1])
-        for j in range(2):
-            jtf = jtf0 if j == 0 else jtf1
-            edd_c = (jtf - scale * ctrl.c_d[j] * state[S_EDC + j] - scale * ctrl.s_d[j] * state[S_EC + j]) / ctrl.m_d[j]
-            state[S_EDC + j] += dt * edd_c
-            state[S_EC + j] += dt * state[S_EDC + j]
+    return scale
+
+
+@leaf_inline
+def tracking_pd(ctrl, dt, i, ref, meas, state, out, inner):
+    """The errors against the tracked reference ``q_d - e_c`` into ``out.e``, ``out.ed``, the
+    integrator advanced, and ``out.tau = inner (K_P e + K_D e')``."""
+    q_des, qd_des, _ = ref
+    q_m, qd_m, _ = meas
+    e, ed, tau = out.e, out.ed, out.tau
     for j in range(2):
         e[j] = q_des[i, j] - state[S_EC + j] - q_m[j]
         ed[j] = qd_des[i, j] - state[S_EDC + j] - qd_m[j]
         state[S_INTEG + j] += e[j] * dt
     for j in range(2):
         tau[j] = inner * (ctrl.kp[j] * e[j] + ctrl.kd[j] * ed[j])
-    if ctrl.kind == PID:
-        for j in range(2):
-            tau[j] += inner * ctrl.ki[j] * state[S_INTEG + j]
-    elif ctrl.kind == PID_ILC:
-        for j in range(2):
-            tau[j] += u_ff[i, j]
-    elif ctrl.kind == AILC or ctrl.kind == COMBINED:
-        m = theta.shape[1]
-        if ctrl.regressor_on_reference:
-            # psi on the reference the loop tracks (q_d - e_c), not on the measured state:
-            # then phi theta is pure feedforward, with no feedback through the learned theta
-            # (the desired-compensation form of Sadegh & Horowitz 1990)
-            phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_des[i, 0] - state[S_EC], q_des[i, 1] - state[S_EC + 1],
-                     qd_des[i, 0] - state[S_EDC], qd_des[i, 1] - state[S_EDC + 1], ed[0], ed[1], phi)
-        else:
-            phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m[0], q_m[1], qd_m[0], qd_m[1], ed[0], ed[1], phi)
-        if ctrl.update_in_trial:
-            theta_update_at(ctrl, phi, inner * ed[0], inner * ed[1], theta_prev, theta, i)
-        else:
-            # previous-trial form: theta_k was learned between trials, it is only applied here
-            for a in range(m):
-                theta[i, a] = theta_prev[i, a]
-        for j in range(2):
-            s = 0.0
-            for a in range(m):
-                s += phi[j, a] * theta[i, a]
-            tau[j] += s
-        if ctrl.kind == COMBINED and ctrl.force_feedforward:
-            jtf0, jtf1 = jacobian_t_times(ctrl.lengths, q_m[0], q_m[1], f_m[0], f_m[1])
-            # cancel the measured force (2s - 1 = 1) when free; yielding fully, assist the
-            # patient's push instead (2s - 1 -> -0.9), so the arm moves out of its way
-            c = 2.0 * scale - 1.0
-            tau[0] -= c * jtf0
-            tau[1] -= c * jtf1
+
+
+@leaf_inline
+def pd_step(ctrl, dt, i, ref, meas, state, learned, out):
+    """``pd``: ``tau = K_P e + K_D e'`` (pushing less above the yield force)."""
+    tracking_pd(ctrl, dt, i, ref, meas, state, out, yield_scale(ctrl, meas.f, state))
+
+
+@leaf_inline
+def pid_step(ctrl, dt, i, ref, meas, state, learned, out):
+    """``pid``: ``tau = K_P e + K_I int e + K_D e'``."""
+    scale = yield_scale(ctrl, meas.f, state)
+    tracking_pd(ctrl, dt, i, ref, meas, state, out, scale)
+    for j in range(2):
+        out.tau[j] += scale * ctrl.ki[j] * state[S_INTEG + j]
+
+
+@leaf_inline
+def feedforward_step(ctrl, dt, i, ref, meas, state, learned, out):
+    """``pid_ilc``, ``d_ilc``: ``tau = K_P e + K_D e' + u_k(t)``, the feedforward learned
+    between trials."""
+    tracking_pd(ctrl, dt, i, ref, meas, state, out, yield_scale(ctrl, meas.f, state))
+    for j in range(2):
+        out.tau[j] += learned.u_ff[i, j]
+
+
+@leaf_inline
+def adaptive_term(ctrl, i, ref, meas, state, learned, out, inner):
+    """eq. 5's ``phi theta_k`` added to ``out.tau``, theta_k(t_i) into ``out.theta`` (updated
+    from the velocity error scaled by ``inner``, or theta_{k-1} applied as it is)."""
+    q_des, qd_des, _ = ref
+    q_m, qd_m, _ = meas
+    theta_prev = learned.theta_prev
+    theta, phi, ed, tau = out.theta, out.phi, out.ed, out.tau
+    m = theta.shape[1]
+    if ctrl.regressor_on_reference:
+        # psi on the reference the loop tracks (q_d - e_c), not on the measured state:
+        # then phi theta is pure feedforward, with no feedback through the learned theta
+        # (the desired-compensation form of Sadegh & Horowitz 1990)
+        phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_des[i, 0] - state[S_EC], q_des[i, 1] - state[S_EC + 1],
+                 qd_des[i, 0] - state[S_EDC], qd_des[i, 1] - state[S_EDC + 1], ed[0], ed[1], phi)
+    else:
+        phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m[0], q_m[1], qd_m[0], qd_m[1], ed[0], ed[1], phi)
+    if ctrl.update_in_trial:
+        theta_update_at(ctrl, phi, inner * ed[0], inner * ed[1], theta_prev, theta, i)
+    else:
+        # previous-trial form: theta_k was learned between trials, it is only applied here
+        for a in range(m):
+            theta[i, a] = theta_prev[i, a]
+    for j in range(2):
+        s = 0.0
+        for a in range(m):
+            s += phi[j, a] * theta[i, a]
+        tau[j] += s
+
+
+@leaf_inline
+def ailc_step(ctrl, dt, i, ref, meas, state, learned, out):
+    """``ailc``: eq. 5, ``tau = K_P e + K_D e' + phi theta_k``."""
+    scale = yield_scale(ctrl, meas.f, state)
+    tracking_pd(ctrl, dt, i, ref, meas, state, out, scale)
+    adaptive_term(ctrl, i, ref, meas, state, learned, out, scale)
+
+
+@leaf_inline
+def combined_step(ctrl, dt, i, ref, meas, state, learned, out):
+    """``combined``: Figure 4, the target impedance of eq. 4 as an admittance (the compliant
+    reference ``q_c = q_d - e_c``) around eq. 5 tracking it, plus ``-J^T F_m``.
+
+    It yields through its admittance (softer target, the force cancellation turned into
+    assistance) and keeps its inner loop stiff so that it can follow the yielding reference."""
+    q_m, f_m = meas.q, meas.f
+    f_des = ref.f_des
+    scale = yield_scale(ctrl, f_m, state)
+    # outer loop: eq. 4 as an admittance, e_c'' = M_d^-1 (J^T (F_d - F_m) - C_d e_c' - S_d e_c)
+    jtf0, jtf1 = jacobian_t_times(ctrl.lengths, q_m[0], q_m[1], f_des[i, 0] - f_m[0], f_des[i, 1] - f_m[1])
+    for j in range(2):
+        jtf = jtf0 if j == 0 else jtf1
+        edd_c = (jtf - scale * ctrl.c_d[j] * state[S_EDC + j] - scale * ctrl.s_d[j] * state[S_EC + j]) / ctrl.m_d[j]
+        state[S_EDC + j] += dt * edd_c
+        state[S_EC + j] += dt * state[S_EDC + j]
+    tracking_pd(ctrl, dt, i, ref, meas, state, out, 1.0)
+    adaptive_term(ctrl, i, ref, meas, state, learned, out, 1.0)
+    if ctrl.force_feedforward:
+        jtf0, jtf1 = jacobian_t_times(ctrl.lengths, q_m[0], q_m[1], f_m[0], f_m[1])
+        # cancel the measured force (2s - 1 = 1) when free; yielding fully, assist the
+        # patient's push instead (2s - 1 -> -0.9), so the arm moves out of its way
+        c = 2.0 * scale - 1.0
+        out.tau[0] -= c * jtf0
+        out.tau[1] -= c * jtf1
 
 
 @leaf_inline
@@ -325,3 +418,6 @@ def regressor_series(regressor, q, qd, out):
 def n_theta(regressor_name: str) -> int:
     """m, the length of theta: the regressor's columns plus the switching column."""
     return REGRESSORS[regressor_name][1] + 1
+
+
+control_step = _make_control_step()

@@ -56,6 +56,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .laws import n_theta
+from .registry import get as get_law
 
 
 class StabilityError(ValueError):
@@ -223,7 +224,7 @@ class _SampledLoop:
         Kd = np.broadcast_to(np.diag(c.kd), (len(idx), 2, 2))
         Ki = np.diag(c.ki) if c.kind == "pid" else np.zeros((2, 2))
         # the in-trial update of eq. 5 is the only one that feeds e' back within the trial
-        self.adaptive = c.kind in ("ailc", "combined") and c.theta_update == "in_trial"
+        self.adaptive = get_law(c.kind).learns == "theta" and c.theta_update == "in_trial"
         self.kd_base = Kd + derivative_gain_series(c, trajectory, beta=0.0)[idx] if self.adaptive else Kd
         self.eps = c.eps
         self.lp = _max_gen_eigs(np.broadcast_to(np.diag(c.kp), Ms.shape), Ms)
@@ -294,8 +295,10 @@ def check_stability(cfg, trajectory, arm, mode: str | None = None, samples: int 
         # is the bound on beta what makes it fail? Then the advice is the bound that passes
         beta_limit = loop.largest_stable_beta(beta)
     ilc_radius = None
-    if c.kind == "pid_ilc" and c.lookahead:
-        L = np.diag(np.asarray(c.l_p) * dt * dt / 2 + np.asarray(c.l_d) * dt)
+    law = get_law(c.kind)
+    if law.learns == "feedforward" and c.lookahead:
+        l_p, _, l_d = law.gains(c)
+        L = np.diag(np.asarray(l_p) * dt * dt / 2 + np.asarray(l_d) * dt)
         lam = np.linalg.eigvals(np.linalg.solve(loop.Ms, np.broadcast_to(L, loop.Ms.shape))).real
         ilc_radius = float(np.max(np.abs(1 - lam)))
     report = StabilityReport(radius, t_worst, lp, ld, kd_eff, m_worst, ilc_radius, dt, beta, beta_limit)

@@ -82,7 +82,7 @@ class TrajectoryConfig(_Section):
 class ControllerConfig(_Section):
     """``[controller]``: the law and its gains (per-joint diagonals, SI units)."""
 
-    kind: Literal["pd", "pid", "pid_ilc", "ailc", "combined"] = "ailc"
+    kind: str = "ailc"  # a law of rehab_ilc.control.registry
     kp: PosPair = [8.0, 8.0]
     kd: PosPair = [8.0, 8.0]
     ki: NonNegPair = [0.0, 0.0]
@@ -111,6 +111,15 @@ class ControllerConfig(_Section):
     # the Q-filter's edges: "auto" is "periodic" for an exercise that ends as it starts (same
     # position and velocity: the trials then repeat one period of it) and "gust" otherwise
     q_filter_edges: Literal["auto", "gust", "odd", "periodic"] = "auto"
+
+    @field_validator("kind")
+    @classmethod
+    def _registered(cls, v):
+        from ..control.registry import LAWS
+
+        if v not in LAWS:
+            raise ValueError(f"one of {', '.join(LAWS)}, got {v!r}")
+        return v
 
     @field_validator("gamma")
     @classmethod
@@ -415,8 +424,11 @@ class Config(_Section):
                 f"controller.q_filter_cutoff: must be below the Nyquist frequency {0.5 / self.simulation.dt:g} Hz, "
                 f"got {self.controller.q_filter_cutoff}"
             )
-        if self.controller.kind == "combined" and not self.patient.enabled:
-            raise ValueError("controller.kind: \"combined\" acts on the contact force and needs patient.enabled = true")
+        from ..control.registry import get as get_law
+
+        if get_law(self.controller.kind).needs_patient and not self.patient.enabled:
+            raise ValueError(f"controller.kind: \"{self.controller.kind}\" acts on the contact force and needs "
+                             "patient.enabled = true")
         periods = self.trajectory.duration / self.simulation.dt
         if not math.isfinite(periods):
             raise ValueError(f"simulation.dt: must leave a finite number of control periods in trajectory.duration "

@@ -17,6 +17,7 @@ import numpy as np
 from ..analysis.metrics import non_increasing, not_increased, reference_theta
 from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParams, n_theta
 from ..control.learning import ZeroPhaseLowPass
+from ..control.registry import get as get_law
 from ..control.stability import check_stability, enforce_stability
 from ..models.actuator import ACTUATOR_CODES, MUSCLE_CODES, N_ACTUATOR_PARAMS, tondu_lopez_gain
 from ..models.arm import TwoLinkArm, dynamic_constants
@@ -77,6 +78,7 @@ def controller_params(cfg) -> ControllerParams:
         yield_scale=float(cfg.safety.yield_scale),
         update_in_trial=c.theta_update == "in_trial",
         regressor_on_reference=c.regressor_state == "reference",
+        laws=tuple(KIND_CODES.values()),
     )
 
 
@@ -428,7 +430,8 @@ class Member:
         self.n = traj.n_samples
         self.m = m = n_theta(c.regressor)
         self.q_filter = ZeroPhaseLowPass(c.q_filter_cutoff, c.q_filter_order, dt, q_filter_edges(cfg, traj))
-        self.has_theta = c.kind in ("ailc", "combined")
+        self.law = get_law(c.kind)
+        self.has_theta = self.law.learns == "theta"
         self.shift = int(round(c.learning_shift / dt))
         self.gamma = _cached("gamma", key("controller"), lambda: c.gamma_matrix(m))
         self.theta_ref = (_cached("theta_ref", key("arm", "trajectory", "controller", "simulation", "disturbance"),
@@ -503,8 +506,10 @@ class Member:
 
         def make():
             c = self.cfg.controller
-            learn = LEARN_PID_ILC if c.kind == "pid_ilc" else LEARN_THETA if self.has_theta else LEARN_NONE
-            return Learning(learn, np.asarray(c.l_p, float), np.asarray(c.l_i, float), np.asarray(c.l_d, float),
+            law = self.law
+            learn = {"feedforward": LEARN_PID_ILC, "theta": LEARN_THETA, "nothing": LEARN_NONE}[law.learns]
+            l_p, l_i, l_d = law.gains(c)
+            return Learning(learn, np.asarray(l_p, float), np.asarray(l_i, float), np.asarray(l_d, float),
                             bool(c.lookahead), self.shift, self.q_filter.compiled(self.n))
 
         # the trajectory too: with q_filter_edges "auto" the filter's edges follow the exercise
