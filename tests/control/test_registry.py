@@ -25,9 +25,14 @@ def test_the_dispatch_is_generated_from_the_registry():
     from rehab_ilc.control import laws
 
     src = laws._dispatch_source()
+    lines = src.splitlines()
     for name, law in registry.LAWS.items():
-        assert f"ctrl.kind == {laws.KIND_CODES[name]}:" in src
-        assert laws._step_name(law) in src
+        for term in law.terms:  # each term is called under a branch that names this law's code
+            at = next(n for n, line in enumerate(lines) if laws._name(term) in line)
+            assert f"ctrl.kind == {laws.KIND_CODES[name]}" in lines[at - 1]
+    # laws sharing a term share its branch: each term is compiled once
+    for term in ("feedforward_term", "adaptive_term"):
+        assert src.count(laws._name(f"rehab_ilc.control.laws:{term}")) == 1
     assert list(laws.KIND_CODES) == list(registry.LAWS)
 
 
@@ -35,7 +40,7 @@ def test_registering_after_the_laws_are_compiled_is_refused():
     import rehab_ilc.control.laws  # noqa: F401  (the dispatch exists)
 
     with pytest.raises(RuntimeError, match="before rehab_ilc.control.laws is imported"):
-        registry.register(registry.Law("late", "rehab_ilc.control.laws:pd_step", "too late"))
+        registry.register(registry.Law("late", (), "too late"))
     assert "late" not in registry.LAWS
 
 
@@ -78,12 +83,10 @@ def test_d_type_ilc_learns_the_repeating_part():
 LAW_MODULE = '''
 """A law defined outside the package: tau = clip(K_P e + K_D e', +-limit), limit = ki[0]."""
 from rehab_ilc.core.jit import leaf_inline
-from rehab_ilc.control.laws import tracking_pd, yield_scale
 
 
 @leaf_inline
-def saturated_step(ctrl, dt, i, ref, meas, state, learned, out):
-    tracking_pd(ctrl, dt, i, ref, meas, state, out, yield_scale(ctrl, meas.f, state))
+def saturate(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
     for j in range(2):
         if out.tau[j] > ctrl.ki[0]:
             out.tau[j] = ctrl.ki[0]
@@ -94,7 +97,7 @@ def saturated_step(ctrl, dt, i, ref, meas, state, learned, out):
 SCRIPT = '''
 import json, sys
 from rehab_ilc.control import registry
-registry.register(registry.Law("saturated_pd", "mylaw:saturated_step", "PD, saturated at ki[0]"))
+registry.register(registry.Law("saturated_pd", ("mylaw:saturate",), "PD, saturated at ki[0]"))
 from rehab_ilc.io.config import load_config
 from rehab_ilc.simulation.session import simulate
 cfg = load_config(preset="paper", overrides=["controller.kind='saturated_pd'", "controller.ki=[0.5, 0.5]",

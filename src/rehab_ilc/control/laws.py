@@ -10,7 +10,7 @@ Laws (``kind``):
 * ``PD``:      ``tau = K_P e + K_D e'``
 * ``PID``:     ``tau = K_P e + K_I int_0^t e + K_D e'``
 * ``PID_ILC``: ``tau = K_P e + K_D e' + u_k(t)``, the feedforward ``u_k`` learned between trials
-  (:mod:`rehab_ilc.control.learning`); ``d_ilc`` is the same step learning from ``e'`` alone
+  (:mod:`rehab_ilc.control.learning`); ``d_ilc`` is the same law learning from ``e'`` alone
   (D-type ILC).
 * ``AILC``:    eq. 5 of the paper after Tayebi (2004), READING.md decision 4 (``e = q_d - q_m``)::
 
@@ -197,16 +197,33 @@ def jacobian_t_times(lengths, q0, q1, f0, f1):
 
 
 def _dispatch_source() -> str:
-    """The source of :func:`control_step`: one branch per registered law, calling its step."""
-    lines = ["def control_step(ctrl, dt, i, ref, meas, state, learned, out):"]
-    for name, law in registry.LAWS.items():
-        lines += [f"    if ctrl.kind == {KIND_CODES[name]}:", f"        {_step_name(law)}(ctrl, dt, i, ref, meas, state, learned, out)",
-                  "        return"]
+    """The source of :func:`control_step` from the registry: the yield, each law's reference
+    hook, the PD tracking every law shares, then each law's own term; laws that share a
+    hook or a term share its branch, so each is compiled once."""
+    def grouped(attr):
+        groups: dict = {}
+        for name, law in registry.LAWS.items():
+            for path in law.terms if attr == "terms" else (law.reference,) if law.reference else ():
+                groups.setdefault(path, []).append(KIND_CODES[name])
+        return groups
+
+    def test(codes):
+        return " or ".join(f"ctrl.kind == {c}" for c in codes)
+
+    lines = ["def control_step(ctrl, dt, i, ref, meas, state, learned, out):",
+             "    scale = yield_scale(ctrl, meas.f, state)"]
+    for hook, codes in grouped("reference").items():
+        lines += [f"    if {test(codes)}:", f"        {_name(hook)}(ctrl, dt, i, ref, meas, state, scale)"]
+    stiff = [KIND_CODES[n] for n, law in registry.LAWS.items() if law.stiff_inner]
+    lines += [f"    inner = 1.0 if {test(stiff)} else scale" if stiff else "    inner = scale",
+              "    tracking_pd(ctrl, dt, i, ref, meas, state, out, inner)"]
+    for term, codes in grouped("terms").items():
+        lines += [f"    if {test(codes)}:", f"        {_name(term)}(ctrl, dt, i, ref, meas, state, learned, out, scale, inner)"]
     return "\n".join(lines) + "\n"
 
 
-def _step_name(law) -> str:
-    return law.step.replace(".", "_").replace(":", "__")
+def _name(path: str) -> str:
+    return path.replace(".", "_").replace(":", "__")
 
 
 def _make_control_step():
@@ -216,11 +233,13 @@ def _make_control_step():
 
     from numba import njit
 
-    namespace = {}
+    namespace = {"yield_scale": yield_scale, "tracking_pd": tracking_pd}
     for law in registry.LAWS.values():
-        module, function = law.step.split(":")
-        namespace[_step_name(law)] = (globals()[function] if module == __name__
-                                      else getattr(importlib.import_module(module), function))
+        for path in ((law.reference,) if law.reference else ()) + law.terms:
+            if path:
+                module, function = path.split(":")
+                namespace[_name(path)] = (globals()[function] if module == __name__
+                                          else getattr(importlib.import_module(module), function))
     exec(compile(_dispatch_source(), __file__, "exec"), namespace)
     step = njit(_nrt=False, error_model="numpy", inline="always")(namespace["control_step"])
     step.__doc__ = _CONTROL_STEP_DOC
@@ -229,8 +248,10 @@ def _make_control_step():
 
 _CONTROL_STEP_DOC = """One control period, sample ``i``, of the law ``ctrl.kind``; writes the torque into ``out.tau`` (2,).
 
-    Dispatches to the registered law's step (:mod:`rehab_ilc.control.registry`). Trajectories
-    are whole arrays read at row ``i`` (no views in the hot path): the :data:`Reference` ``ref``
+    Generated from the registry (:mod:`rehab_ilc.control.registry`): the yield
+    (:func:`yield_scale`), the law's reference hook if it has one, the PD tracking of the
+    reference every law shares (:func:`tracking_pd`), the law's own term. Trajectories are
+    whole arrays read at row ``i`` (no views in the hot path): the :data:`Reference` ``ref``
     (desired angles, velocities and contact force) and the :data:`Learned` ``learned`` (the
     PID-ILC feedforward ``u_ff``, theta_{k-1}). Measured at this sample (:data:`Measured`
     ``meas``): ``q_m``, ``qd_m`` (2,) and the contact force ``f_m`` (2,, N, zeros without a
@@ -241,7 +262,7 @@ _CONTROL_STEP_DOC = """One control period, sample ``i``, of the law ``ctrl.kind`
     """
 
 
-@leaf_inline
+@leaf
 def yield_scale(ctrl, f_m, state):
     """What is left of the push at the measured force ``f_m``: 1 up to ``f_yield``, down
     continuously to ``yield_scale`` at ``f_max``; ``state[S_YIELD]`` records ``1 - s``."""
@@ -255,7 +276,7 @@ def yield_scale(ctrl, f_m, state):
     return scale
 
 
-@leaf_inline
+@leaf
 def tracking_pd(ctrl, dt, i, ref, meas, state, out, inner):
     """The errors against the tracked reference ``q_d - e_c`` into ``out.e``, ``out.ed``, the
     integrator advanced, and ``out.tau = inner (K_P e + K_D e')``."""
@@ -270,34 +291,24 @@ def tracking_pd(ctrl, dt, i, ref, meas, state, out, inner):
         tau[j] = inner * (ctrl.kp[j] * e[j] + ctrl.kd[j] * ed[j])
 
 
-@leaf_inline
-def pd_step(ctrl, dt, i, ref, meas, state, learned, out):
-    """``pd``: ``tau = K_P e + K_D e'`` (pushing less above the yield force)."""
-    tracking_pd(ctrl, dt, i, ref, meas, state, out, yield_scale(ctrl, meas.f, state))
-
-
-@leaf_inline
-def pid_step(ctrl, dt, i, ref, meas, state, learned, out):
-    """``pid``: ``tau = K_P e + K_I int e + K_D e'``."""
-    scale = yield_scale(ctrl, meas.f, state)
-    tracking_pd(ctrl, dt, i, ref, meas, state, out, scale)
+@leaf
+def pid_term(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
+    """``pid``: ``+ K_I int e``."""
     for j in range(2):
-        out.tau[j] += scale * ctrl.ki[j] * state[S_INTEG + j]
+        out.tau[j] += inner * ctrl.ki[j] * state[S_INTEG + j]
 
 
-@leaf_inline
-def feedforward_step(ctrl, dt, i, ref, meas, state, learned, out):
-    """``pid_ilc``, ``d_ilc``: ``tau = K_P e + K_D e' + u_k(t)``, the feedforward learned
-    between trials."""
-    tracking_pd(ctrl, dt, i, ref, meas, state, out, yield_scale(ctrl, meas.f, state))
+@leaf
+def feedforward_term(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
+    """``pid_ilc``, ``d_ilc``: ``+ u_k(t)``, the feedforward learned between trials."""
     for j in range(2):
         out.tau[j] += learned.u_ff[i, j]
 
 
 @leaf_inline
-def adaptive_term(ctrl, i, ref, meas, state, learned, out, inner):
-    """eq. 5's ``phi theta_k`` added to ``out.tau``, theta_k(t_i) into ``out.theta`` (updated
-    from the velocity error scaled by ``inner``, or theta_{k-1} applied as it is)."""
+def adaptive_term(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
+    """``ailc``: eq. 5's ``+ phi theta_k``, theta_k(t_i) into ``out.theta`` (updated from the
+    velocity error scaled by ``inner``, or theta_{k-1} applied as it is)."""
     q_des, qd_des, _ = ref
     q_m, qd_m, _ = meas
     theta_prev = learned.theta_prev
@@ -324,34 +335,27 @@ def adaptive_term(ctrl, i, ref, meas, state, learned, out, inner):
         tau[j] += s
 
 
-@leaf_inline
-def ailc_step(ctrl, dt, i, ref, meas, state, learned, out):
-    """``ailc``: eq. 5, ``tau = K_P e + K_D e' + phi theta_k``."""
-    scale = yield_scale(ctrl, meas.f, state)
-    tracking_pd(ctrl, dt, i, ref, meas, state, out, scale)
-    adaptive_term(ctrl, i, ref, meas, state, learned, out, scale)
-
-
-@leaf_inline
-def combined_step(ctrl, dt, i, ref, meas, state, learned, out):
-    """``combined``: Figure 4, the target impedance of eq. 4 as an admittance (the compliant
-    reference ``q_c = q_d - e_c``) around eq. 5 tracking it, plus ``-J^T F_m``.
-
-    It yields through its admittance (softer target, the force cancellation turned into
-    assistance) and keeps its inner loop stiff so that it can follow the yielding reference."""
+@leaf
+def admittance_reference(ctrl, dt, i, ref, meas, state, scale):
+    """``combined``'s reference hook: eq. 4 as an admittance moves the tracked reference to
+    ``q_c = q_d - e_c``, ``e_c'' = M_d^-1 (J^T (F_d - F_m) - C_d e_c' - S_d e_c)``, integrated once
+    per period (semi-implicit Euler); it yields by softening the target (``scale``)."""
     q_m, f_m = meas.q, meas.f
     f_des = ref.f_des
-    scale = yield_scale(ctrl, f_m, state)
-    # outer loop: eq. 4 as an admittance, e_c'' = M_d^-1 (J^T (F_d - F_m) - C_d e_c' - S_d e_c)
     jtf0, jtf1 = jacobian_t_times(ctrl.lengths, q_m[0], q_m[1], f_des[i, 0] - f_m[0], f_des[i, 1] - f_m[1])
     for j in range(2):
         jtf = jtf0 if j == 0 else jtf1
         edd_c = (jtf - scale * ctrl.c_d[j] * state[S_EDC + j] - scale * ctrl.s_d[j] * state[S_EC + j]) / ctrl.m_d[j]
         state[S_EDC + j] += dt * edd_c
         state[S_EC + j] += dt * state[S_EDC + j]
-    tracking_pd(ctrl, dt, i, ref, meas, state, out, 1.0)
-    adaptive_term(ctrl, i, ref, meas, state, learned, out, 1.0)
+
+
+@leaf
+def force_term(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
+    """``combined``, after eq. 5's term: ``-J^T F_m`` (``impedance.force_feedforward``),
+    turned into assistance as it yields."""
     if ctrl.force_feedforward:
+        q_m, f_m = meas.q, meas.f
         jtf0, jtf1 = jacobian_t_times(ctrl.lengths, q_m[0], q_m[1], f_m[0], f_m[1])
         # cancel the measured force (2s - 1 = 1) when free; yielding fully, assist the
         # patient's push instead (2s - 1 -> -0.9), so the arm moves out of its way

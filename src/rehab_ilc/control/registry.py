@@ -10,9 +10,13 @@ step. A law is a :class:`Law`:
 * its **state**: the controller's own state every law shares (PID integrator, the impedance
   filter's ``e_c, e_c'``, the yield: ``laws.S_*``) plus ``state`` named entries of its own,
   from ``laws.S_OWN`` on, kept from period to period and reset at each trial;
-* its **step**: a compiled function called once per control period,
-  ``step(ctrl, dt, i, ref, meas, state, learned, out)`` (the arguments of
-  :func:`~rehab_ilc.control.laws.control_step`), that writes the torque into ``out.tau``;
+* its **step**, what :func:`~rehab_ilc.control.laws.control_step` runs once per control
+  period: every law tracks a reference with PD feedback, ``tau = s (K_P e + K_D e')`` (errors
+  against ``q_d - e_c``, pushing less by the yield ``s`` above the yield force), and adds its
+  own **terms**, each a compiled ``term(ctrl, dt, i, ref, meas, state, learned, out, scale,
+  inner)`` that adds to ``out.tau`` (laws that share a term share its compiled code); a law may also move the reference first (``reference``, a
+  compiled ``hook(ctrl, dt, i, ref, meas, state, scale)``: the combined law's admittance) and
+  keep its PD loop stiff while it yields (``stiff_inner``);
 * its **learning** between trials: ``"nothing"``, ``"feedforward"`` (the PID-type update of the
   feedforward ``u_ff`` it adds, with the gains ``learning_gains`` picks from the config) or
   ``"theta"`` (eq. 5's theta, updated in the trial or between trials).
@@ -33,9 +37,11 @@ class Law:
     """A control law as the package runs it (see the module's docstring)."""
 
     name: str                # controller.kind
-    step: str                # "module:function" of its compiled step
+    terms: tuple[str, ...]   # "module:function" of each compiled term added to the PD tracking, in order
     summary: str             # one line: what it does
     learns: str = "nothing"  # one of LEARNS
+    reference: str | None = None  # "module:function": its compiled hook that moves the reference
+    stiff_inner: bool = False     # the PD tracking does not yield (the law yields otherwise)
     # (l_p, l_i, l_d) of the feedforward update, from the [controller] section; the default
     # is controller.l_p, l_i, l_d
     learning_gains: Callable | None = None
@@ -79,21 +85,22 @@ def code(name: str) -> int:
     return list(LAWS).index(get(name).name)
 
 
-register(Law("pd", "rehab_ilc.control.laws:pd_step", "tau = K_P e + K_D e'"))
-register(Law("pid", "rehab_ilc.control.laws:pid_step", "tau = K_P e + K_I int e + K_D e'"))
-register(Law("pid_ilc", "rehab_ilc.control.laws:feedforward_step",
+register(Law("pd", (), "tau = K_P e + K_D e'"))
+register(Law("pid", ("rehab_ilc.control.laws:pid_term",), "tau = K_P e + K_I int e + K_D e'"))
+register(Law("pid_ilc", ("rehab_ilc.control.laws:feedforward_term",),
              "tau = K_P e + K_D e' + u_k(t); u_{k+1} = Q[u_k + L_P e_k + L_I int e_k + L_D e_k'] (PID-type ILC)",
              learns="feedforward"))
-register(Law("ailc", "rehab_ilc.control.laws:ailc_step",
+register(Law("ailc", ("rehab_ilc.control.laws:adaptive_term",),
              "eq. 5: tau = K_P e + K_D e' + phi theta_k, theta_k = theta_{k-1} + Gamma phi^T e' (adaptive ILC)",
              learns="theta"))
-register(Law("combined", "rehab_ilc.control.laws:combined_step",
-             "Figure 4: eq. 4's target impedance as an admittance around eq. 5", learns="theta", needs_patient=True))
-# D-type ILC (Arimoto, Kawamura & Miyazaki 1984, the first ILC): the PID-type law's step,
+register(Law("combined", ("rehab_ilc.control.laws:adaptive_term", "rehab_ilc.control.laws:force_term"),
+             "Figure 4: eq. 4's target impedance as an admittance around eq. 5", learns="theta",
+             reference="rehab_ilc.control.laws:admittance_reference", stiff_inner=True, needs_patient=True))
+# D-type ILC (Arimoto, Kawamura & Miyazaki 1984, the first ILC): the PID-type law,
 # learning from the velocity error alone, u_{k+1}(t) = Q[u_k(t) + L_D e_k'(t + d)]. A P-type
 # update on the angle alone contracts only as |1 - L_P dt^2 / (2 M)| per trial (the input
 # reaches the angle through two integrations), so it needs gains near M / dt^2 and grows
 # large transients first; on the velocity the first Markov parameter is dt / M
-register(Law("d_ilc", "rehab_ilc.control.laws:feedforward_step",
+register(Law("d_ilc", ("rehab_ilc.control.laws:feedforward_term",),
              "tau = K_P e + K_D e' + u_k(t); u_{k+1} = Q[u_k + L_D e_k'] (D-type ILC)", learns="feedforward",
              learning_gains=lambda c: ((0.0, 0.0), (0.0, 0.0), c.l_d)))

@@ -107,7 +107,7 @@ def _chain_point(p, t, v0, v1):
     return x, y, j00 * v0 + j01 * v1, j10 * v0 + j11 * v1, j00, j01, j10, j11
 
 
-@leaf_inline
+@leaf
 def plant_derivative(plant, x, u, ext, k, s, force, trig):
     """dx/dt of the plant into row ``s`` of ``k``, for the held input ``u`` (torque (2,) or
     pressure commands (4,)) and the external torques ``ext`` = (disturbance torque on the
@@ -115,7 +115,9 @@ def plant_derivative(plant, x, u, ext, k, s, force, trig):
     with the state (:func:`plant_trig`).
 
     Writes the cuff force on the robot into ``force``. Scalars and whole arrays with an index
-    on purpose: creating array views in this hot path costs more than the physics.
+    on purpose: creating array views in this hot path costs more than the physics. Not inlined
+    into its callers: the trial loop calls it once a trial (RK4 has its own stages), and
+    inlining the whole derivative a second time there cost a cold start about a second.
     """
     ta, th = plant_trig(plant, x, trig)
     if not plant.has_patient and plant.actuator != PAM:
