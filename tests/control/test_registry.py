@@ -109,6 +109,7 @@ print(json.dumps({"tau": t.tau_cmd[:200].tolist(), "e": t.e_meas[:200].tolist(),
 '''
 
 
+@pytest.mark.slow
 def test_a_law_added_in_one_place_runs_end_to_end(tmp_path):
     """A law registered from the user's own module (its step and one register call) runs in a
     session, torque by its own equation, and kernels cached before it existed (this run's

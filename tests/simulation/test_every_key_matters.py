@@ -34,6 +34,8 @@ from rehab_ilc.realtime.device import PausingDevice, SimulatedDevice
 from rehab_ilc.realtime.loop import RealtimeSession
 from rehab_ilc.simulation.session import simulate
 
+pytestmark = pytest.mark.slow  # a session per config key
+
 # A relative change below this is rounding, not a key acting: the same computation in another
 # order, or through another cache, moves the last bits of a result without changing it.
 REL_CHANGE = 1e-6

@@ -1,0 +1,12 @@
+"""Tests that run a session against the wall clock, a rig process or UDP sockets are marked
+``realtime`` (``pytest -m "not realtime"`` leaves them out for a quick loop; CI runs them all)."""
+
+import pytest
+
+_REALTIME_MODULES = {"test_loop.py", "test_rig.py", "test_link.py", "test_recording.py"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in _REALTIME_MODULES:
+            item.add_marker(pytest.mark.realtime)
