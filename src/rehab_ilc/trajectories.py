@@ -1,6 +1,6 @@
 """Desired joint trajectories on the control grid: q_d, q_d', q_d''.
 
-The grid is ``t_i = i dt, i = 0..N, N = round(duration / dt)`` (READING.md, discrete-time
+The grid is ``t_i = i dt, i = 0..N, N = round(duration / dt)`` (docs/decisions.md, discrete-time
 conventions). Every builder returns a :class:`Trajectory` with analytic derivatives (no
 numerical differentiation), in radians, rad/s and rad/s^2.
 """

@@ -27,7 +27,7 @@ def test_mdot_minus_2c_is_skew_symmetric(arm, rng):
 
 
 def test_paper_printed_c11_would_break_skew_symmetry():
-    """READING.md decision 1: the printed C11 = -2 m2 d1 c2 q2' sin q2 is a typo."""
+    """docs/decisions.md decision 1: the printed C11 = -2 m2 d1 c2 q2' sin q2 is a typo."""
     arm = TwoLinkArm()
     q, qd = np.array([0.3, 0.9]), np.array([1.1, -2.0])
     C = arm.coriolis_matrix(q, qd)

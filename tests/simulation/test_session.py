@@ -24,7 +24,7 @@ def deg(x):
 
 
 def test_paper_reproduces_reading_md_peak_errors(paper):
-    """READING.md: joint-1 peak errors about 4.23, 1.08, 0.41, 0.17, 0.15 deg."""
+    """docs/decisions.md: joint-1 peak errors about 4.23, 1.08, 0.41, 0.17, 0.15 deg."""
     peaks = deg([it["max_error"][0] for it in paper.iterations])
     np.testing.assert_allclose(peaks, [4.23, 1.08, 0.41, 0.17, 0.15], atol=0.006)
     assert peaks[0] / peaks[-1] > 25  # "falls about 25x in 5 trials"
@@ -46,7 +46,7 @@ def test_paper_first_trial_starts_on_the_desired_state(paper):
 
 
 def test_paper_faithful_sign_estimate_only_grows(paper):
-    """READING.md: the sgn column estimate beta(t) only ever grows from trial to trial (its update is Gamma |e'| >= 0)."""
+    """docs/decisions.md: the sgn column estimate beta(t) only ever grows from trial to trial (its update is Gamma |e'| >= 0)."""
     beta = np.array([tr.theta[:, -1] for tr in paper.trials])
     assert np.all(np.diff(beta, axis=0) >= -1e-12)
 

@@ -12,7 +12,7 @@ Laws (``kind``):
 * ``PID_ILC``: ``tau = K_P e + K_D e' + u_k(t)``, the feedforward ``u_k`` learned between trials
   (:mod:`rehab_ilc.control.learning`); ``d_ilc`` is the same law learning from ``e'`` alone
   (D-type ILC).
-* ``AILC``:    eq. 5 of the paper after Tayebi (2004), READING.md decision 4 (``e = q_d - q_m``)::
+* ``AILC``:    eq. 5 of the paper after Tayebi (2004), docs/decisions.md (``e = q_d - q_m``)::
 
       tau_k(t)   = K_P e_k(t) + K_D e_k'(t) + phi(q_k, q_k', e_k') theta_k(t)
       theta_k(t) = theta_{k-1}(t) + Gamma phi^T e_k'(t),     theta_{-1} = 0
@@ -79,7 +79,7 @@ SWITCH_CODES = {"sign": SWITCH_SIGN, "sat": SWITCH_SAT}
 # a branch in ``psi_into``; the rest of the package picks it up by name.
 REG_PAPER, REG_GRAVITY, REG_NONE = 0, 1, 2
 REGRESSORS = {
-    # READING.md decision 4: [[cos q1, cos(q1+q2), q1', 0], [0, cos(q1+q2), 0, q2']]
+    # docs/decisions.md: [[cos q1, cos(q1+q2), q1', 0], [0, cos(q1+q2), 0, q2']]
     "paper": (REG_PAPER, 4),
     # gravity only: [[cos q1, cos(q1+q2)], [0, cos(q1+q2)]]
     "gravity": (REG_GRAVITY, 2),

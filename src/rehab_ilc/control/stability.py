@@ -1,7 +1,7 @@
 """Can a loop sampled at ``dt`` carry these gains? Checked before a session starts.
 
 The within-trial part of eq. 5 is a hidden derivative gain: ``phi theta_k`` contains
-``phi Gamma phi^T e'``, so the loop feels ``K_D,eff = K_D + phi Gamma phi^T`` (READING.md,
+``phi Gamma phi^T e'``, so the loop feels ``K_D,eff = K_D + phi Gamma phi^T`` (docs/decisions.md,
 "what we found"), with the switching column at magnitude 1, plus ``beta_max / eps`` for the
 boundary layer with projection (inside the layer ``beta sat(e'/eps)`` is a derivative gain
 ``beta/eps``). Along the desired trajectory (frozen at each sampled posture), the check

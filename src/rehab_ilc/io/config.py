@@ -47,7 +47,7 @@ class _Section(BaseModel):
 
 
 class ArmConfig(_Section):
-    """``[arm]``: the 2-link arm (READING.md decision 1). SI units."""
+    """``[arm]``: the 2-link arm (docs/decisions.md). SI units."""
 
     masses: PosPair = [1.0, 1.0]
     lengths: PosPair = [0.5, 0.5]

@@ -1,6 +1,6 @@
 """Pneumatic artificial muscles (eq. 3) and their valves.
 
-Each joint has agonist/antagonist groups (READING.md decision 2): joint 1 four muscles (two
+Each joint has agonist/antagonist groups (docs/decisions.md): joint 1 four muscles (two
 per side), joint 2 two (one per side), all on a moment arm ``r`` (0.58 m in the paper's
 simulation section). A muscle's force for pressure P (bar):
 

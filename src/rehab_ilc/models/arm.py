@@ -2,7 +2,7 @@
 
     M(q) q'' + C(q, q') q' + G(q) = tau - tau_d
 
-Conventions (READING.md, decision 1): angles from the +x axis, q2 relative to link 1,
+Conventions (docs/decisions.md): angles from the +x axis, q2 relative to link 1,
 gravity along -y; link lengths ``l1, l2``; centre-of-mass distances ``lc1, lc2`` from each
 link's proximal joint; ``I_i`` the inertia about the centre of mass, so ``J_i = m_i lc_i^2 + I_i``.
 ``C`` is the standard Christoffel form (the paper's printed ``C11`` is a typo), which makes
@@ -207,17 +207,21 @@ def _pair(name: str, value, *, positive: bool = True, allow_zero: bool = False) 
 
 @dataclass(frozen=True)
 class TwoLinkArm:
-    """Frozen, validated parameters of the 2-DOF arm.
+    """Frozen, validated parameters of the 2-DOF arm. The defaults are the paper's section 4
+    values (docs/decisions.md).
 
     Parameters
     ----------
-    masses : (m1, m2) in kg, > 0
-    lengths : (l1, l2) link lengths in m, > 0
-    com : (lc1, lc2) centre-of-mass distance from the proximal joint in m, >= 0
-    inertias : (I1, I2) inertia about the centre of mass in kg m^2, >= 0
-    gravity : g in m/s^2 (acts along -y), >= 0
-
-    Defaults are the paper's section 4 values (READING.md decision 1).
+    masses : tuple of float
+        (m1, m2) in kg, > 0.
+    lengths : tuple of float
+        (l1, l2) link lengths in m, > 0.
+    com : tuple of float
+        (lc1, lc2) centre-of-mass distance from the proximal joint in m, >= 0.
+    inertias : tuple of float
+        (I1, I2) inertia about the centre of mass in kg m^2, >= 0.
+    gravity : float
+        g in m/s^2 (acts along -y), >= 0.
     """
 
     masses: tuple[float, float] = (1.0, 1.0)

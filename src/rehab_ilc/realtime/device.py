@@ -11,7 +11,7 @@ force sensor, the joint angles from encoders or IMUs) means implementing :class:
 * ``open()``: create and start the tasks (a hardware-timed analog-input task at the control
   period, an analog-output task for the valves), and leave the valves vented.
 * ``read()``: the newest sample: angles (rad) and velocities (rad/s) in the model's joint
-  convention (READING.md decision 1), the four muscle-group pressures (bar), the contact
+  convention (docs/decisions.md), the four muscle-group pressures (bar), the contact
   force in the base frame (N, x and y), the device's time stamp (s) and a sample counter
   ``seq`` that increases by one per sample the hardware clock takes (the DAQ's sample
   index: after a pause of the controller it has moved on by the samples taken meanwhile).

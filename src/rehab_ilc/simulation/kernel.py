@@ -1,6 +1,6 @@
 """The compiled trial loop: sample, control, hold, integrate.
 
-At each sample ``t_i`` (READING.md, discrete-time conventions) the kernel
+At each sample ``t_i`` (docs/decisions.md, discrete-time conventions) the kernel
 
 1. checks the true state for divergence (non-finite, or ``|q_d - q|`` above the bound),
 2. forms the measurements: ``q_m = quant(q + n_q)``, ``q_m' = quant(q' + n_qd)`` and the

@@ -1,0 +1,56 @@
+site_name: rehab_ilc
+site_description: Iterative learning and adaptive iterative-learning impedance control for rehabilitation robots
+repo_url: https://github.com/rehab-ilc/rehab_ilc
+docs_dir: docs
+strict: true
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Theory: theory.md
+  - Controllers: controllers.md
+  - The patient, the cuff and the muscles: patient.md
+  - Presets:
+      - paper: presets/paper.md
+      - robust: presets/robust.md
+      - impedance: presets/impedance.md
+      - impedance-pam: presets/impedance-pam.md
+  - Batches and speed: batches.md
+  - The real-time loop: realtime.md
+  - Configuration: configuration.md
+  - Outputs: outputs.md
+  - Decisions on the paper: decisions.md
+  - Benchmarks: benchmarks.md
+  - Architecture: architecture.md
+  - API reference: api.md
+  - Changelog: changelog.md
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.superfences
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [src]
+          options:
+            docstring_style: numpy
+            show_source: false
+            show_root_heading: true
+            heading_level: 2
+            members_order: source

@@ -1,0 +1,262 @@
+"""The configuration reference, generated from the config models: every key with its type,
+allowed values, default and meaning (``docs/configuration.md``; ``python -m
+rehab_ilc.io.config_reference docs/configuration.md`` writes it, and a test checks that the
+page is what this module makes, so it cannot drift from the models)."""
+
+from __future__ import annotations
+
+import sys
+import typing
+
+# what each key means (SI units, radians); a test checks that every key of the models has one
+DESCRIPTIONS = {
+    'arm.masses': 'link masses m_i (kg)',
+    'arm.lengths': 'link lengths l_i (m)',
+    'arm.com': 'centre-of-mass distances lc_i from the proximal joint (m)',
+    'arm.inertias': 'inertias I_i about the centres of mass (kg m^2)',
+    'arm.gravity': 'g (m/s^2)',
+    'trajectory.kind': '`paper_sinusoid`, `minimum_jerk`, `periodic_spline`',
+    'trajectory.duration': 'trial length T (s)',
+    'trajectory.amplitude': 'sinusoid amplitude per joint (rad): `offset + amplitude sin(2 pi f t + phase)`',
+    'trajectory.frequency': 'sinusoid frequency f (Hz)',
+    'trajectory.phase': 'sinusoid phase per joint (rad)',
+    'trajectory.offset': 'sinusoid offset per joint (rad)',
+    'trajectory.start': 'minimum-jerk reach: start posture (rad)',
+    'trajectory.goal': 'minimum-jerk reach: goal posture (rad)',
+    'trajectory.via_points': 'periodic spline via points [[q1, q2], ...]',
+    'controller.kind': 'the control law (see Controllers)',
+    'controller.kp': 'diagonal of K_P (N m/rad)',
+    'controller.kd': 'diagonal of K_D (N m s/rad)',
+    'controller.ki': 'diagonal of K_I (N m/(rad s)), the `pid` law',
+    'controller.gamma': 'Gamma: scalar, diagonal list or SPD matrix',
+    'controller.switching': "the switching column of phi: `sign` (eq. 5 as printed) or the boundary layer `sat(e'/eps)`",
+    'controller.eps': 'boundary-layer width (rad/s)',
+    'controller.regressor': 'psi: `paper`, `gravity`, `none`',
+    'controller.projection': 'project theta onto the box [-theta_bound, theta_bound]',
+    'controller.theta_bound': "the box's half-width: a scalar or one value per component of theta",
+    'controller.forgetting': 'lambda in [0, 1)',
+    'controller.l_p': 'PID-type ILC learning gain on e (N m/rad)',
+    'controller.l_i': 'PID-type ILC learning gain on int e (N m/(rad s))',
+    'controller.l_d': "PID-type ILC learning gain on e' (N m s/rad); the D-type ILC's gain",
+    'controller.lookahead': 'the feedforward learns e(t + dt): the torque held over [t_i, t_i+1) first shows at t_i+1',
+    'controller.q_filter_cutoff': 'zero-phase Butterworth Q-filter between trials, -3 dB frequency of one pass (Hz); absent: no filter',
+    'controller.q_filter_order': "the Q-filter's Butterworth order (one pass)",
+    'controller.q_filter_edges': "the Q-filter at the trial's ends: `auto` (`periodic` for an exercise that ends as it starts, else `gust`), `gust` (Gustafsson's initial conditions), `odd` (odd reflection), `periodic`",
+    'simulation.dt': 'control period (s)',
+    'simulation.substeps': 'fixed RK4 steps per control period',
+    'simulation.iterations': 'trials in the session',
+    'simulation.initial_error': 'added to the desired initial angles at every trial (rad)',
+    'simulation.initial_velocity_error': 'added to the desired initial velocities at every trial (rad/s)',
+    'simulation.max_error': 'divergence bound on \\',
+    'simulation.stability_check': '`error`, `warn`, `off`',
+    'simulation.keep_trials': 'full time series kept for `all`, `none`, `ends` (first and last) or every n-th trial',
+    'simulation.max_memory': "bytes a session's time series may take (refused beyond, before allocating)",
+    'noise.position_std': 'angle sensor noise, standard deviation (rad)',
+    'noise.position_quantum': 'angle quantisation step (rad; 0: none)',
+    'noise.velocity_std': 'velocity sensor noise, standard deviation (rad/s)',
+    'noise.velocity_quantum': 'velocity quantisation step (rad/s; 0: none)',
+    'noise.seed': "seed of the session's random inputs",
+    'disturbance.repeating_amplitude': 'disturbance torque the same every trial, amplitude per joint (N m)',
+    'disturbance.repeating_frequency': 'its frequency (Hz)',
+    'disturbance.repeating_phase': 'its phase per joint (rad)',
+    'disturbance.repeating_offset': 'its offset per joint (N m)',
+    'disturbance.nonrepeating_std': 'disturbance torque new every trial, Gaussian, standard deviation per joint (N m)',
+    'disturbance.nonrepeating_cutoff': 'its first-order low-pass (Hz; absent: white)',
+    'patient.enabled': "the patient's limb through the cuff",
+    'patient.masses': 'limb segment masses (kg)',
+    'patient.com': 'limb centre-of-mass distances (m)',
+    'patient.inertias': 'limb segment inertias (kg m^2)',
+    'patient.gravity': 'gravity on the limb (m/s^2; 0: the weight carried in a sling)',
+    'patient.stiffness': 'joint stiffness K (N m/rad)',
+    'patient.damping': 'joint damping B (N m s/rad; absent: 0.05 K)',
+    'patient.rest_posture': 'posture the stiffness pulls towards, q_rest (rad)',
+    'patient.spasticity_gain': 'velocity-dependent resistance k_s above the threshold (N m s/rad)',
+    'patient.spasticity_threshold': "the spasticity's velocity threshold v_th (rad/s)",
+    'patient.voluntary_amplitude': "the patient's voluntary torque, sinusoid amplitude per joint (N m)",
+    'patient.voluntary_frequency': 'its frequency (Hz)',
+    'patient.voluntary_phase': 'its phase per joint (rad)',
+    'patient.pulse_start': 'a voluntary torque pulse (the patient fights back): its start (s)',
+    'patient.pulse_duration': "the pulse's duration (s)",
+    'patient.pulse_torque': "the pulse's torque per joint (N m)",
+    'patient.variation': 'the stiffness from trial to trial: `none`, `drift` or `jump`',
+    'patient.variation_fraction': 'how much of K varies',
+    'contact.stiffness': 'cuff stiffness K_c (N/m)',
+    'contact.damping': 'cuff damping B_c (N s/m)',
+    'contact.strap_stiffness': 'upper-arm strap on joint 1, stiffness (N m/rad)',
+    'contact.strap_damping': "the strap's damping (N m s/rad)",
+    'contact.sensor_std': 'force sensor noise, standard deviation (N)',
+    'contact.sensor_offset': 'force sensor offset per axis (N)',
+    'contact.sensor_cutoff': 'force sensor first-order low-pass (Hz; 0: raw)',
+    'actuator.kind': '`ideal` torque or `pam` (pneumatic muscles, eq. 3)',
+    'actuator.muscle': 'muscle model: `linear` (eq. 3) or `tondu_lopez`',
+    'actuator.moment_arm': 'pulley radius per joint (m)',
+    'actuator.muscles_per_side': 'muscles per side of each joint',
+    'actuator.contraction': "the muscles' contraction at the mid posture, zeta_0",
+    'actuator.contraction_per_rad': 'contraction per radian of the joint, d eps / d q',
+    'actuator.mid_posture': 'the posture of equal contraction (rad)',
+    'actuator.max_contraction': 'maximum contraction eps_max',
+    'actuator.max_pressure': "the valves' range (bar)",
+    'actuator.lag': "the valves' first-order lag (s)",
+    'actuator.dead_time': "the valves' dead time (s)",
+    'actuator.antagonist': 'the antagonist group: `vent` or `precharge`',
+    'actuator.lag_compensation': "lead-lag compensation of the valves' lag on the command",
+    'actuator.compensation_filter': "the compensation's filter time constant T_f (s)",
+    'impedance.m_d': 'target inertia M_d of eq. 4, per joint (kg m^2)',
+    'impedance.c_d': 'target damping C_d (N m s/rad)',
+    'impedance.s_d': 'target stiffness S_d (N m/rad)',
+    'impedance.f_d_offset': 'desired contact force F_d in task space, offset per axis (N)',
+    'impedance.f_d_amplitude': "F_d's sinusoid amplitude per axis (N)",
+    'impedance.f_d_frequency': "F_d's frequency (Hz)",
+    'impedance.f_d_phase': "F_d's phase per axis (rad)",
+    'impedance.force_feedforward': 'the combined law cancels the measured force',
+    'safety.max_contact_force': 'contact force limit (N): the trial is cut at it',
+    'safety.yield_fraction': 'the controller yields from this fraction of the limit',
+    'safety.yield_scale': 'what is left of the push at the limit',
+    'safety.joint_min': "the real-time supervisor's lower joint limits (rad)",
+    'safety.joint_max': 'its upper joint limits (rad)',
+    'safety.max_velocity': 'its velocity limit (rad/s)',
+    'safety.max_pressure': 'its pressure limit (bar)',
+    'safety.force_stop': 'protective stop on the force limit: `hold` or `vent`',
+    'safety.stale_cycles': 'cycles of lost or stale data before a stop',
+    'safety.max_skipped_samples': 'samples a late cycle may skip before a stop',
+    'realtime.rest': 'rest between trials (s)',
+    'realtime.run_down': "the rest's first part, a run-down from the trial's end state (s)",
+    'realtime.run_up': "the rest's last part, a run-up into the next trial (s; run_down + run_up <= rest)",
+    'realtime.home_time': 'homing at the start (s)',
+    'realtime.hold_kp': "the hold law's K_P (inverse dynamics + PID, in rests, run-ups and homing)",
+    'realtime.hold_kd': "the hold law's K_D",
+    'realtime.hold_ki': "the hold law's K_I",
+    'realtime.hold_force_compensation': 'with a patient, the hold law subtracts the measured cuff load J^T F_m',
+    'realtime.late_policy': "a late cycle: skip the samples the `device`'s own counter moved past, `skip` by the wall clock, or `run` them late",
+    'realtime.max_late_samples': 'a trial with more late samples is not learned from (absent: learn from all)',
+    'realtime.late_settle': 'the samples from a late one to this many seconds after it are not learned from (absent: all are)',
+    'realtime.spin': 'busy-wait before each deadline (s)',
+    'realtime.watchdog': "the rig's watchdog (s)",
+    'realtime.seed': "the rig's noise seed",
+    'realtime.preflight': 'the empty deadline loop run before a session, to tell whether the machine holds the period (s; 0: skip)',
+    'realtime.lsl': 'Lab Streaming Layer outlets of the state and force (needs `pylsl`)',
+    'realtime.lsl_name': "the streams' name prefix",
+    'rig.max_torque': "the rig's own torque limit per joint (N m)",
+    'rig.max_pressure': "the rig's own pressure limit (bar; absent: `actuator.max_pressure`)",
+    'rig.on_excess': 'a command beyond the limits: `clamp` it, or `vent` and latch the rig',
+    'rig.joint_min': "the rig's lower joint limits on what its sensors read (rad): beyond, it vents and latches until a reset",
+    'rig.joint_max': 'its upper joint limits (rad)',
+    'rig.max_velocity': 'its velocity limit (rad/s)',
+    'rig.session_timeout': 'a session that sent nothing valid for this long ends, and the rig is free for another controller (s)',
+    'controller.theta_update': '`in_trial` (eq. 5 as printed) or `between_trials` (the previous-trial form, with look-ahead)',
+    'controller.learning_shift': 'look-ahead of the between-trial theta update (s)',
+    'controller.regressor_state': 'psi evaluated on the `measured` state or on the tracked `reference`',
+}
+
+INTRO = """# Configuration
+
+A configuration is TOML. `--preset` starts from a preset, a CONFIG file overrides it, and
+`--set dotted.key=value` overrides both (the value in TOML: `--set arm.masses=[1.6,1.2]`; a
+bare word is a string, `--set controller.kind=pd`); `--unset dotted.key` puts a key back to its
+default, which turns an optional feature off (`--unset controller.q_filter_cutoff`). From
+Python, `rehab_ilc.load_config(preset=...)` and `Config.replace(**{"dotted.key": value})` do
+the same, each result validated.
+
+Unknown keys and invalid values are refused in one line naming the field, the allowed range and
+the value (`controller.kp.1: Input should be greater than 0, got 0`; exit code 2 on the command
+line), before any work starts. A session whose time series would not fit in
+`simulation.max_memory` is refused the same way, with the estimate and the settings that set
+it. `rehab-ilc presets` lists the presets; a run writes its resolved configuration to
+`config.toml`, which reproduces it.
+
+This page is generated from the configuration models (`python -m rehab_ilc.io.config_reference
+docs/configuration.md`); "pair" is a list of two values, one per joint (or per axis x, y for
+forces).
+"""
+
+
+def _number(x) -> str:
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
+def _constraints(metadata) -> list[str]:
+    out = []
+    for m in metadata:
+        for attr, sym in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
+            if hasattr(m, attr) and getattr(m, attr) is not None:
+                out.append(f"{sym} {_number(getattr(m, attr))}")
+    return out
+
+
+def _type(annotation, metadata=()) -> tuple[str, str]:
+    """``(type, allowed)`` of a field's annotation, in words."""
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin is typing.Annotated:
+        return _type(args[0], tuple(metadata) + tuple(m for a in args[1:] for m in getattr(a, "metadata", [a])))
+    if origin is typing.Literal:
+        return "string", ", ".join(f"`{a}`" for a in args)
+    if origin is typing.Union:
+        parts = [_type(a) for a in args if a is not type(None)]
+        optional = type(None) in args
+        kind = " or ".join(p[0] for p in parts) + (" or absent" if optional else "")
+        allowed = "; ".join(p[1] for p in parts if p[1])
+        return kind, allowed
+    if origin is list:
+        inner, allowed = _type(args[0]) if args else ("value", "")
+        lengths = [getattr(m, "min_length", None) for m in metadata] + [getattr(m, "max_length", None) for m in metadata]
+        if 2 in lengths:
+            return f"pair of {inner}s", allowed
+        return f"list of {inner}s", allowed
+    if annotation is bool:
+        return "bool", "true, false"
+    names = {float: "float", int: "integer", str: "string"}
+    return names.get(annotation, getattr(annotation, "__name__", str(annotation))), ", ".join(_constraints(metadata))
+
+
+def _default(field) -> str:
+    value = field.default_factory() if field.default_factory is not None else field.default
+    if value is None:
+        return "absent (off)"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f"`{value}`"
+    if isinstance(value, list):
+        return "[" + ", ".join(_number(v) if not isinstance(v, list) else "[" + ", ".join(map(_number, v)) + "]"
+                               for v in value) + "]"
+    return _number(value)
+
+
+def sections():
+    """``(section name, its model)`` of every section of :class:`~rehab_ilc.io.config.Config`."""
+    from .config import Config
+
+    return [(name, f.annotation) for name, f in Config.model_fields.items() if hasattr(f.annotation, "model_fields")]
+
+
+def keys() -> list[str]:
+    """Every dotted key of the configuration models."""
+    return [f"{name}.{key}" for name, model in sections() for key in model.model_fields]
+
+
+def reference_markdown() -> str:
+    """The configuration reference page."""
+    from ..control.registry import LAWS
+
+    out = [INTRO]
+    for name, model in sections():
+        doc = (model.__doc__ or "").strip().splitlines()[0] if model.__doc__ else ""
+        out += [f"## `[{name}]`", "", doc, "", "| key | type | allowed | default | meaning |", "|---|---|---|---|---|"]
+        for key, field in model.model_fields.items():
+            kind, allowed = _type(field.annotation, field.metadata)
+            if f"{name}.{key}" == "controller.kind":
+                allowed = ", ".join(f"`{law}`" for law in LAWS)
+            meaning = DESCRIPTIONS.get(f"{name}.{key}", "").replace("|", "\\|")
+            out.append(f"| `{key}` | {kind} | {allowed.replace('|', '/')} | {_default(field)} | {meaning} |")
+        out.append("")
+    return "\n".join(out).rstrip() + "\n"
+
+
+if __name__ == "__main__":  # pragma: no cover
+    text = reference_markdown()
+    if len(sys.argv) > 1:
+        with open(sys.argv[1], "w", encoding="utf-8") as f:
+            f.write(text)
+    else:
+        sys.stdout.write(text)
