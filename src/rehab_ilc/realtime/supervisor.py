@@ -115,6 +115,11 @@ class Supervisor:
         if meas.flags & P.F_WATCHDOG:
             self.stop(cycle, trial, sample, "the device's watchdog vented the muscles", VENT)
             return False
+        if meas.flags & P.F_LIMIT:
+            # the rig vented and latched on its own limits: the arm no longer follows commands
+            self.stop(cycle, trial, sample, "the device vented on its own limits and latched (rig reset to clear)",
+                      VENT)
+            return False
         q, qd, p, f = meas.q.tolist(), meas.qd.tolist(), meas.pressure.tolist(), meas.force.tolist()
         # plain floats throughout: a few numpy calls here would cost more than the law.
         # Non-finite readings first, each explicitly: a NaN fails every comparison, so a range
