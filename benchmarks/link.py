@@ -39,9 +39,11 @@ def _crc_tag(key, body) -> bytes:
     return zlib.crc32(body).to_bytes(4, "little") * 4
 
 
-_PATCH = ("import zlib, rehab_ilc.realtime.packets as P; "
-          "P.tag = lambda key, body: zlib.crc32(body).to_bytes(4, 'little') * 4; "
-          "from rehab_ilc.cli import main; main()")
+_PATCH = (
+    "import zlib, rehab_ilc.realtime.packets as P; "
+    "P.tag = lambda key, body: zlib.crc32(body).to_bytes(4, 'little') * 4; "
+    "from rehab_ilc.cli import main; main()"
+)
 
 
 def per_packet() -> dict:
@@ -56,14 +58,16 @@ def per_packet() -> dict:
             def send():
                 P.encode_command(key, 7, 123, 0.5, P.M_TORQUE, 1, 2, (1.0, 2.0, 0.0, 0.0))
 
-            def receive():
+            def receive(sensor=sensor):
                 h, _ = P.header(sensor)
                 if P.authentic(sensor, key, h.length):
                     P.decode(h, sensor)
 
             n = 20000
-            out[name] = {label: float(np.median(timeit.repeat(f, number=n, repeat=20))) / n * 1e6
-                         for label, f in (("command_encode_and_tag_us", send), ("sensor_check_and_decode_us", receive))}
+            out[name] = {
+                label: float(np.median(timeit.repeat(f, number=n, repeat=20))) / n * 1e6
+                for label, f in (("command_encode_and_tag_us", send), ("sensor_check_and_decode_us", receive))
+            }
         finally:
             P.tag = _HMAC_TAG
     out["added_per_cycle_us"] = sum(out["hmac"].values()) - sum(out["crc32"].values())
@@ -71,24 +75,39 @@ def per_packet() -> dict:
 
 
 def session(patched: bool, trials: int) -> dict:
+    from realtime import serve_rig  # benchmarks/realtime.py
+
     from rehab_ilc.io.config import load_config
     from rehab_ilc.realtime.device import UdpDevice
     from rehab_ilc.realtime.loop import RealtimeSession
 
-    from realtime import serve_rig  # benchmarks/realtime.py
-
-    proc, port = serve_rig([sys.executable, "-c", _PATCH] if patched else [sys.executable, "-m", "rehab_ilc.cli"],
-                           "impedance")
+    proc, port = serve_rig(
+        [sys.executable, "-c", _PATCH] if patched else [sys.executable, "-m", "rehab_ilc.cli"], "impedance"
+    )
     P.tag = _crc_tag if patched else _HMAC_TAG
     try:
-        cfg = load_config(preset="impedance", overrides=[
-            f"simulation.iterations={trials}", "safety.stale_cycles=200", "safety.max_skipped_samples=200",
-            "safety.max_contact_force=100", "safety.max_velocity=40", "realtime.preflight=0"])
+        cfg = load_config(
+            preset="impedance",
+            overrides=[
+                f"simulation.iterations={trials}",
+                "safety.stale_cycles=200",
+                "safety.max_skipped_samples=200",
+                "safety.max_contact_force=100",
+                "safety.max_velocity=40",
+                "realtime.preflight=0",
+            ],
+        )
         with tempfile.TemporaryDirectory() as out:
             r = RealtimeSession(cfg, UdpDevice(f"udp://127.0.0.1:{port}", cfg), out_dir=out).run()
         rt = r.realtime
-        return {"trials": len(r.iterations), "supervisor": rt["supervisor"], "cycles": rt["cycles"],
-                "compute_us": rt["compute_us"], "cpu_us": rt["cpu_us"], "link": rt["link"]}
+        return {
+            "trials": len(r.iterations),
+            "supervisor": rt["supervisor"],
+            "cycles": rt["cycles"],
+            "compute_us": rt["compute_us"],
+            "cpu_us": rt["cpu_us"],
+            "link": rt["link"],
+        }
     finally:
         P.tag = _HMAC_TAG
         proc.kill()
@@ -101,19 +120,27 @@ def main(argv=None):
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    import numba
     import platform
 
-    res = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-                      f"numpy {np.__version__}, numba {numba.__version__}",
-           "per_packet": per_packet(), "sessions": {"hmac": [], "crc32": []}}
+    import numba
+
+    res = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"numpy {np.__version__}, numba {numba.__version__}",
+        "per_packet": per_packet(),
+        "sessions": {"hmac": [], "crc32": []},
+    }
     for _ in range(args.rounds):
         for name, patched in (("crc32", True), ("hmac", False)):
             res["sessions"][name].append(session(patched, args.trials))
-    med = {name: {q: float(np.median([s["compute_us"][q] for s in runs])) for q in ("p50", "p99")}
-           for name, runs in res["sessions"].items()}
-    cpu = {name: {q: float(np.median([s["cpu_us"][q] for s in runs])) for q in ("p50", "p99")}
-           for name, runs in res["sessions"].items()}
+    med = {
+        name: {q: float(np.median([s["compute_us"][q] for s in runs])) for q in ("p50", "p99")}
+        for name, runs in res["sessions"].items()
+    }
+    cpu = {
+        name: {q: float(np.median([s["cpu_us"][q] for s in runs])) for q in ("p50", "p99")}
+        for name, runs in res["sessions"].items()
+    }
     res["cycle_compute_us"], res["cycle_cpu_us"] = med, cpu
     res["cycle_added_p50_us"] = med["hmac"]["p50"] - med["crc32"]["p50"]
     if args.json:
@@ -121,13 +148,17 @@ def main(argv=None):
         return
     pp = res["per_packet"]
     print(res["machine"])
-    print(f"per packet (us): command encode+tag {pp['hmac']['command_encode_and_tag_us']:.2f} (CRC-32 anchor "
-          f"{pp['crc32']['command_encode_and_tag_us']:.2f}); sensor check+decode {pp['hmac']['sensor_check_and_decode_us']:.2f} "
-          f"(anchor {pp['crc32']['sensor_check_and_decode_us']:.2f}); added per cycle {pp['added_per_cycle_us']:.2f}")
+    print(
+        f"per packet (us): command encode+tag {pp['hmac']['command_encode_and_tag_us']:.2f} (CRC-32 anchor "
+        f"{pp['crc32']['command_encode_and_tag_us']:.2f}); sensor check+decode {pp['hmac']['sensor_check_and_decode_us']:.2f} "
+        f"(anchor {pp['crc32']['sensor_check_and_decode_us']:.2f}); added per cycle {pp['added_per_cycle_us']:.2f}"
+    )
     for name in ("crc32", "hmac"):
-        print(f"cycle compute, {name:5s}: p50 {med[name]['p50']:.1f} us, p99 {med[name]['p99']:.1f} us; CPU time p50 "
-              f"{cpu[name]['p50']:.1f}, p99 {cpu[name]['p99']:.1f} us "
-              f"({', '.join(str(s['trials']) + ' trials ' + s['supervisor'] for s in res['sessions'][name])})")
+        print(
+            f"cycle compute, {name:5s}: p50 {med[name]['p50']:.1f} us, p99 {med[name]['p99']:.1f} us; CPU time p50 "
+            f"{cpu[name]['p50']:.1f}, p99 {cpu[name]['p99']:.1f} us "
+            f"({', '.join(str(s['trials']) + ' trials ' + s['supervisor'] for s in res['sessions'][name])})"
+        )
     print(f"cycle compute added by the HMAC, p50: {res['cycle_added_p50_us']:.1f} us")
 
 

@@ -7,13 +7,12 @@ import time
 
 import numpy as np
 
-from rehab_ilc.core.jit import leaf as njit  # as the package compiles them: no reference counting
-
 from rehab_ilc.control.laws import LawOut, Learned, Measured, Reference, control_step
+from rehab_ilc.core.jit import leaf as njit  # as the package compiles them: no reference counting
+from rehab_ilc.core.plant import N_STATE, fresh_trig, plant_derivative, rk4_step
 from rehab_ilc.io.config import load_config
 from rehab_ilc.models.arm import forward_dynamics
 from rehab_ilc.simulation import session as S
-from rehab_ilc.core.plant import N_STATE, fresh_trig, plant_derivative, rk4_step
 
 
 @njit
@@ -55,8 +54,16 @@ def _ctrl(ctrl, n, qd_, v, qm, vm, fm, fd, st, u, th_p, th, phi, e, ed, tau):
     s = 0.0
     for i in range(n):
         qm[0] = 0.1 + i * 1e-9
-        control_step(ctrl, 1e-3, 0, Reference(qd_, v, fd), Measured(qm, vm, fm), st, Learned(u, th_p),
-                     LawOut(th, phi, e, ed, tau))
+        control_step(
+            ctrl,
+            1e-3,
+            0,
+            Reference(qd_, v, fd),
+            Measured(qm, vm, fm),
+            st,
+            Learned(u, th_p),
+            LawOut(th, phi, e, ed, tau),
+        )
         s += tau[0]
     return s
 
@@ -68,14 +75,29 @@ def measure(n: int = 2_000_000) -> dict:
     x[1] = 0.5
     u = np.array([1.0, 2.0, 0.0, 0.0])
     k, f = np.empty((4, N_STATE)), np.zeros(2)
-    ctrl_args = (np.array([[0.1, 0.5]]), np.array([[0.2, 0.3]]), np.array([0.1, 0.49]), np.array([0.21, 0.3]),
-                 np.zeros(2), np.zeros((1, 2)), np.zeros(7), np.zeros((1, 2)), np.ones((1, 5)), np.zeros((1, 5)),
-                 np.zeros((2, 5)), np.zeros(2), np.zeros(2), np.zeros(2))
-    cases = (("libm cos", lambda m: _cos(m)),
-             ("forward dynamics", lambda m: _fd(plant.arm_dyn, m)),
-             ("plant derivative", lambda m: _deriv(plant, m, x, u, k, f, fresh_trig())),
-             ("RK4 step", lambda m: _rk4(plant, m, x, u, k, x.copy(), f, fresh_trig())),
-             ("adaptive law (control_step)", lambda m: _ctrl(ctrl, m, *ctrl_args)))
+    ctrl_args = (
+        np.array([[0.1, 0.5]]),
+        np.array([[0.2, 0.3]]),
+        np.array([0.1, 0.49]),
+        np.array([0.21, 0.3]),
+        np.zeros(2),
+        np.zeros((1, 2)),
+        np.zeros(7),
+        np.zeros((1, 2)),
+        np.ones((1, 5)),
+        np.zeros((1, 5)),
+        np.zeros((2, 5)),
+        np.zeros(2),
+        np.zeros(2),
+        np.zeros(2),
+    )
+    cases = (
+        ("libm cos", lambda m: _cos(m)),
+        ("forward dynamics", lambda m: _fd(plant.arm_dyn, m)),
+        ("plant derivative", lambda m: _deriv(plant, m, x, u, k, f, fresh_trig())),
+        ("RK4 step", lambda m: _rk4(plant, m, x, u, k, x.copy(), f, fresh_trig())),
+        ("adaptive law (control_step)", lambda m: _ctrl(ctrl, m, *ctrl_args)),
+    )
     out = {}
     for name, call in cases:
         call(10)
@@ -88,16 +110,24 @@ def measure(n: int = 2_000_000) -> dict:
 def between_trials(repeat: int = 300) -> dict:
     """What a robust member-trial costs besides the trial itself (us, median): the compiled
     metrics, and the learning step with and without its Q-filter (theta, 5 columns)."""
-    from rehab_ilc.control.learning_kernels import NO_MASK, TrialSignals, learning_update, q_filter_into
     from rehab_ilc.analysis.metric_kernels import N_SUMMARY, SummaryLogs, trial_summary
+    from rehab_ilc.control.learning_kernels import NO_MASK, TrialSignals, learning_update, q_filter_into
     from rehab_ilc.simulation.kernel import Exercise, Learned, Stepping, TrialNoise, run_trial
 
     mem = S.Member(load_config(preset="robust"))
     plant, nq, nqd, td, nf = mem.trial_inputs(1)
     log = S.TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
-    run_trial(plant, mem.sensors, mem.ctrl, Stepping(mem.dt, 1, 1.0), mem.x0,
-              Exercise(mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol), TrialNoise(nq, nqd, nf),
-              Learned(mem.u_ff, mem.theta_prev), log.buffers())
+    run_trial(
+        plant,
+        mem.sensors,
+        mem.ctrl,
+        Stepping(mem.dt, 1, 1.0),
+        mem.x0,
+        Exercise(mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol),
+        TrialNoise(nq, nqd, nf),
+        Learned(mem.u_ff, mem.theta_prev),
+        log.buffers(),
+    )
     out = np.empty(N_SUMMARY)
     lc = mem.learning_constants()
     signals = TrialSignals(log.theta, log.q_meas, log.qd_meas, log.e_meas, log.ed_meas)
@@ -107,10 +137,11 @@ def between_trials(repeat: int = 300) -> dict:
         q_filter_into(qf, raw, np.empty_like(raw))
 
     logs = SummaryLogs(log.x, log.qdd, log.force, log.force_meas, log.theta, log.yielded)
-    cases = (("trial metrics (trial_summary)", lambda: trial_summary(logs, mem.summary_constants, mem.n, mem.n - 1,
-                                                                      out)),
-             ("learning step with Q-filter", lambda: step(lc.q_filter)),
-             ("learning step without Q-filter", lambda: step(None)))
+    cases = (
+        ("trial metrics (trial_summary)", lambda: trial_summary(logs, mem.summary_constants, mem.n, mem.n - 1, out)),
+        ("learning step with Q-filter", lambda: step(lc.q_filter)),
+        ("learning step without Q-filter", lambda: step(None)),
+    )
     res = {}
     for name, call in cases:
         call()

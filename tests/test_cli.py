@@ -17,8 +17,15 @@ def test_simulate_paper_writes_everything(tmp_path):
     res = runner.invoke(app, ["simulate", "--preset", "paper", "--out", str(out)])
     assert res.exit_code == 0, res.output
     assert "per-trial errors" in res.output and "4.2323" in res.output
-    for name in ("config.toml", "results.nc", "summary.json", "fig5_angles.png", "fig6_position_convergence.png",
-                 "fig7_velocity_errors.png", "fig8_velocity_convergence.png"):
+    for name in (
+        "config.toml",
+        "results.nc",
+        "summary.json",
+        "fig5_angles.png",
+        "fig6_position_convergence.png",
+        "fig7_velocity_errors.png",
+        "fig8_velocity_convergence.png",
+    ):
         assert (out / name).is_file(), name
     s = json.loads((out / "summary.json").read_text())
     assert s["preset"] == "paper" and s["diverged"] is False and s["diverged_at"] is None
@@ -31,7 +38,9 @@ def test_simulate_paper_writes_everything(tmp_path):
     np.testing.assert_allclose(ds["max_error"].values[:, 0], [it["max_error"][0] for it in s["iterations"]])
     assert ds["q"].attrs["units"] == "rad"
     # the written config reproduces the run
-    res2 = runner.invoke(app, ["simulate", str(out / "config.toml"), "--out", str(tmp_path / "again"), "--no-figures", "-q"])
+    res2 = runner.invoke(
+        app, ["simulate", str(out / "config.toml"), "--out", str(tmp_path / "again"), "--no-figures", "-q"]
+    )
     assert res2.exit_code == 0, res2.output
     s2 = json.loads((tmp_path / "again" / "summary.json").read_text())
     assert s2["iterations"] == s["iterations"]
@@ -39,9 +48,13 @@ def test_simulate_paper_writes_everything(tmp_path):
 
 def test_set_overrides_and_config_file(tmp_path):
     cfg = tmp_path / "my_arm.toml"
-    cfg.write_text('[arm]\nmasses = [1.6, 1.2]\n[controller]\nkind = "pid_ilc"\n[simulation]\ndt = 1e-3\niterations = 3\n')
+    cfg.write_text(
+        '[arm]\nmasses = [1.6, 1.2]\n[controller]\nkind = "pid_ilc"\n[simulation]\ndt = 1e-3\niterations = 3\n'
+    )
     out = tmp_path / "o"
-    res = runner.invoke(app, ["simulate", str(cfg), "--set", "controller.l_p=[10,10]", "--out", str(out), "--no-figures", "-q"])
+    res = runner.invoke(
+        app, ["simulate", str(cfg), "--set", "controller.l_p=[10,10]", "--out", str(out), "--no-figures", "-q"]
+    )
     assert res.exit_code == 0, res.output
     s = json.loads((out / "summary.json").read_text())
     assert s["config"]["arm"]["masses"] == [1.6, 1.2]
@@ -49,14 +62,17 @@ def test_set_overrides_and_config_file(tmp_path):
     assert len(s["iterations"]) == 3
 
 
-@pytest.mark.parametrize("args, field", [
-    (["--set", "arm.masses=[-1,1]"], "arm.masses.0"),
-    (["--set", "controller.kp=[0,8]"], "controller.kp.0"),
-    (["--set", "simulation.dt=0"], "simulation.dt"),
-    (["--set", "simulation.bogus=1"], "simulation.bogus: unknown key"),
-    (["--preset", "nope"], "unknown preset"),
-    (["--preset", "paper", "--set", "simulation.dt=1e-3"], "cannot carry"),
-])
+@pytest.mark.parametrize(
+    "args, field",
+    [
+        (["--set", "arm.masses=[-1,1]"], "arm.masses.0"),
+        (["--set", "controller.kp=[0,8]"], "controller.kp.0"),
+        (["--set", "simulation.dt=0"], "simulation.dt"),
+        (["--set", "simulation.bogus=1"], "simulation.bogus: unknown key"),
+        (["--preset", "nope"], "unknown preset"),
+        (["--preset", "paper", "--set", "simulation.dt=1e-3"], "cannot carry"),
+    ],
+)
 def test_bad_configs_exit_nonzero_naming_the_field(tmp_path, args, field):
     res = runner.invoke(app, ["simulate", *args, "--out", str(tmp_path / "x")])
     assert res.exit_code == 2
@@ -67,8 +83,21 @@ def test_bad_configs_exit_nonzero_naming_the_field(tmp_path, args, field):
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 def test_divergence_exits_3_and_keeps_results(tmp_path):
     out = tmp_path / "d"
-    res = runner.invoke(app, ["simulate", "--preset", "paper", "--set", "simulation.dt=1e-3", "--set",
-                              "simulation.stability_check='warn'", "--out", str(out), "-q"])
+    res = runner.invoke(
+        app,
+        [
+            "simulate",
+            "--preset",
+            "paper",
+            "--set",
+            "simulation.dt=1e-3",
+            "--set",
+            "simulation.stability_check='warn'",
+            "--out",
+            str(out),
+            "-q",
+        ],
+    )
     assert res.exit_code == 3
     assert "diverged in trial 1" in res.output
     s = json.loads((out / "summary.json").read_text())
@@ -83,8 +112,20 @@ def test_presets_listed():
 
 def test_compare_writes_table_and_figure(tmp_path):
     out = tmp_path / "cmp"
-    res = runner.invoke(app, ["compare", "--preset", "impedance", "--controllers", "pd,combined",
-                              "--set", "simulation.iterations=3", "--out", str(out)])
+    res = runner.invoke(
+        app,
+        [
+            "compare",
+            "--preset",
+            "impedance",
+            "--controllers",
+            "pd,combined",
+            "--set",
+            "simulation.iterations=3",
+            "--out",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     rows = json.loads((out / "compare.json").read_text())
     assert [r["controller"] for r in rows] == ["pd", "combined"]
@@ -93,13 +134,17 @@ def test_compare_writes_table_and_figure(tmp_path):
 
 
 def test_compare_refuses_unknown_controllers(tmp_path):
-    res = runner.invoke(app, ["compare", "--preset", "impedance", "--controllers", "pd,mpc", "--out", str(tmp_path / "x")])
+    res = runner.invoke(
+        app, ["compare", "--preset", "impedance", "--controllers", "pd,mpc", "--out", str(tmp_path / "x")]
+    )
     assert res.exit_code == 2 and "mpc" in res.output
 
 
 def test_impedance_preset_writes_figure_11_and_force_metrics(tmp_path):
     out = tmp_path / "imp"
-    res = runner.invoke(app, ["simulate", "--preset", "impedance-pam", "--set", "simulation.iterations=2", "--out", str(out), "-q"])
+    res = runner.invoke(
+        app, ["simulate", "--preset", "impedance-pam", "--set", "simulation.iterations=2", "--out", str(out), "-q"]
+    )
     assert res.exit_code == 0, res.output
     for name in ("fig11_contact_force.png", "impedance_residual.png", "pressures.png"):
         assert (out / name).is_file()
@@ -135,11 +180,14 @@ def _good_run(out):
     return _tree(out)
 
 
-@pytest.mark.parametrize("command", [
-    ["simulate", *FAST, "--no-figures", "-q"],
-    ["compare", "--preset", "impedance", "--controllers", "pd", "--set", "simulation.iterations=2"],
-    ["ablation", "--iterations", "1"],
-])
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["simulate", *FAST, "--no-figures", "-q"],
+        ["compare", "--preset", "impedance", "--controllers", "pd", "--set", "simulation.iterations=2"],
+        ["ablation", "--iterations", "1"],
+    ],
+)
 def test_a_non_empty_out_is_refused_before_any_work(tmp_path, command):
     out = tmp_path / "o"
     out.mkdir()
@@ -155,8 +203,9 @@ def test_a_non_empty_out_is_refused_before_any_work(tmp_path, command):
 def test_overwrite_replaces_the_old_result_whole(tmp_path):
     out = tmp_path / "run"
     before = _good_run(out)
-    res = runner.invoke(app, ["simulate", *FAST, "--set", "noise.seed=3", "--no-figures", "-q", "--overwrite",
-                              "--out", str(out)])
+    res = runner.invoke(
+        app, ["simulate", *FAST, "--set", "noise.seed=3", "--no-figures", "-q", "--overwrite", "--out", str(out)]
+    )
     assert res.exit_code == 0, res.output
     assert sorted(p.name for p in out.iterdir()) == ["config.toml", "results.nc", "summary.json"]  # old figures gone
     assert _tree(out)["summary.json"] != before["summary.json"]
@@ -168,8 +217,21 @@ def test_compare_overwrite_replaces_the_old_result_whole(tmp_path):
     out = tmp_path / "cmp"
     out.mkdir()
     (out / "stale.png").write_bytes(b"old")
-    res = runner.invoke(app, ["compare", "--preset", "impedance", "--controllers", "pd", "--set",
-                              "simulation.iterations=2", "--overwrite", "--out", str(out)])
+    res = runner.invoke(
+        app,
+        [
+            "compare",
+            "--preset",
+            "impedance",
+            "--controllers",
+            "pd",
+            "--set",
+            "simulation.iterations=2",
+            "--overwrite",
+            "--out",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert sorted(p.name for p in out.iterdir()) == ["compare.json", "compare.md", "compare.png"]
 
@@ -238,9 +300,25 @@ def test_sigkill_while_writing_leaves_the_old_result_intact(tmp_path):
     out = tmp_path / "run"
     before = _good_run(out)
     marker = tmp_path / "writing"
-    proc = subprocess.Popen([sys.executable, "-c", _KILL_MID_WRITE, str(marker), "simulate", *FAST,
-                             "--set", "noise.seed=3", "-q", "--overwrite", "--out", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            _KILL_MID_WRITE,
+            str(marker),
+            "simulate",
+            *FAST,
+            "--set",
+            "noise.seed=3",
+            "-q",
+            "--overwrite",
+            "--out",
+            str(out),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 120
         while not marker.is_file():
@@ -263,10 +341,13 @@ def test_sigkill_while_writing_leaves_the_old_result_intact(tmp_path):
 
 
 # ---- bad input: one line naming the field, before any work --------------------------------------
-@pytest.mark.parametrize("args", [
-    ["--set", "simulation.dt=1e-9", "--set", "trajectory.duration=1e6"],
-    ["--preset", "robust", "--set", "simulation.max_memory=1000000"],
-])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--set", "simulation.dt=1e-9", "--set", "trajectory.duration=1e6"],
+        ["--preset", "robust", "--set", "simulation.max_memory=1000000"],
+    ],
+)
 def test_a_session_beyond_the_memory_budget_is_refused_at_once(tmp_path, args):
     import time
 
@@ -286,8 +367,20 @@ def test_compare_checks_the_memory_budget_before_the_first_controller(tmp_path, 
 
     ran = []
     monkeypatch.setattr(session, "simulate", lambda cfg, *a, **k: ran.append(cfg) or pytest.fail("ran"))
-    res = runner.invoke(app, ["compare", "--preset", "impedance", "--controllers", "pd,combined",
-                              "--set", "simulation.max_memory=1000", "--out", str(tmp_path / "x")])
+    res = runner.invoke(
+        app,
+        [
+            "compare",
+            "--preset",
+            "impedance",
+            "--controllers",
+            "pd,combined",
+            "--set",
+            "simulation.max_memory=1000",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+    )
     assert res.exit_code == 2 and "error: simulation.max_memory: a session must fit in the memory budget" in res.output
     assert not ran
 
@@ -303,8 +396,21 @@ def test_a_non_utf8_config_is_one_line_naming_the_file(tmp_path):
 
 def test_set_none_keeps_no_trial_and_unset_turns_a_feature_off(tmp_path):
     out = tmp_path / "o"
-    res = runner.invoke(app, ["simulate", *FAST, "--set", "simulation.keep_trials=none",
-                              "--unset", "controller.q_filter_cutoff", "--no-figures", "-q", "--out", str(out)])
+    res = runner.invoke(
+        app,
+        [
+            "simulate",
+            *FAST,
+            "--set",
+            "simulation.keep_trials=none",
+            "--unset",
+            "controller.q_filter_cutoff",
+            "--no-figures",
+            "-q",
+            "--out",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     s = json.loads((out / "summary.json").read_text())
     assert s["config"]["simulation"]["keep_trials"] == "none" and s["config"]["controller"]["q_filter_cutoff"] is None
@@ -312,8 +418,10 @@ def test_set_none_keeps_no_trial_and_unset_turns_a_feature_off(tmp_path):
 
 
 def test_set_none_on_an_optional_number_says_to_unset_it(tmp_path):
-    res = runner.invoke(app, ["simulate", "--preset", "robust", "--set", "controller.q_filter_cutoff=none",
-                              "--out", str(tmp_path / "x")])
+    res = runner.invoke(
+        app,
+        ["simulate", "--preset", "robust", "--set", "controller.q_filter_cutoff=none", "--out", str(tmp_path / "x")],
+    )
     assert res.exit_code == 2
     lines = _error_lines(res)
     assert len(lines) == 1 and lines[0].startswith("error: controller.q_filter_cutoff: ")
@@ -322,8 +430,22 @@ def test_set_none_on_an_optional_number_says_to_unset_it(tmp_path):
 
 def test_compare_takes_unset(tmp_path):
     out = tmp_path / "cmp"
-    res = runner.invoke(app, ["compare", "--preset", "robust", "--controllers", "ailc", "--set", "simulation.iterations=2",
-                              "--unset", "controller.q_filter_cutoff", "--out", str(out)])
+    res = runner.invoke(
+        app,
+        [
+            "compare",
+            "--preset",
+            "robust",
+            "--controllers",
+            "ailc",
+            "--set",
+            "simulation.iterations=2",
+            "--unset",
+            "controller.q_filter_cutoff",
+            "--out",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     rows = json.loads((out / "compare.json").read_text())
     assert [r["controller"] for r in rows] == ["ailc"] and len(rows[0]["iterations"]) == 2

@@ -18,8 +18,12 @@ def _relative_links(page: Path):
 
 
 def test_every_relative_link_of_the_readme_and_the_docs_exists():
-    missing = [f"{page.relative_to(ROOT)} -> {target}" for page in PAGES for target in _relative_links(page)
-               if target and not (page.parent / target).exists()]
+    missing = [
+        f"{page.relative_to(ROOT)} -> {target}"
+        for page in PAGES
+        for target in _relative_links(page)
+        if target and not (page.parent / target).exists()
+    ]
     assert not missing, "\n".join(missing)
 
 
@@ -29,13 +33,21 @@ def test_the_link_check_sees_a_broken_link(tmp_path):
     assert list(_relative_links(page)) == ["missing.md", "p.md"]
 
 
-HISTORY = re.compile(r"\bissues?\s*#?\d+\b|\b(?:first|second|third|fourth|fifth|sixth|seventh|eighth) session\b"
-                     r"|\b\d{1,2}:\d{2}(?:-\d{1,2}:\d{2})? UTC\b", re.I)
+HISTORY = re.compile(
+    r"\bissues?\s*#?\d+\b|\b(?:first|second|third|fourth|fifth|sixth|seventh|eighth) session\b"
+    r"|\b\d{1,2}:\d{2}(?:-\d{1,2}:\d{2})? UTC\b",
+    re.I,
+)
 
 
 def test_no_file_speaks_of_issues_work_sessions_or_run_times():
-    files = [*PAGES, *sorted((ROOT / "src").rglob("*.py")), *sorted((ROOT / "tests").rglob("*.py")),
-             *sorted((ROOT / "benchmarks").rglob("*.py")), *sorted((ROOT / "src").rglob("*.toml"))]
+    files = [
+        *PAGES,
+        *sorted((ROOT / "src").rglob("*.py")),
+        *sorted((ROOT / "tests").rglob("*.py")),
+        *sorted((ROOT / "benchmarks").rglob("*.py")),
+        *sorted((ROOT / "src").rglob("*.toml")),
+    ]
     found = []
     for path in files:
         if path == Path(__file__).resolve():

@@ -62,8 +62,12 @@ def _parameter_counts(path: Path):
 def test_no_function_takes_more_than_ten_parameters():
     """Kernels take a few named things (parameter tuples, named tuples of arrays), not dozens of
     positional arrays."""
-    bad = [f"{path.relative_to(SRC)}:{line} {name} takes {count}"
-           for path in sorted(SRC.rglob("*.py")) for name, line, count in _parameter_counts(path) if count > 10]
+    bad = [
+        f"{path.relative_to(SRC)}:{line} {name} takes {count}"
+        for path in sorted(SRC.rglob("*.py"))
+        for name, line, count in _parameter_counts(path)
+        if count > 10
+    ]
     assert not bad, "\n".join(bad)
 
 

@@ -36,4 +36,6 @@ def test_the_suite_compiles_into_a_fresh_numba_cache():
 
     cache = os.environ["NUMBA_CACHE_DIR"]
     assert numba.config.CACHE_DIR == cache
-    assert os.path.dirname(cache) == tempfile.gettempdir() and os.path.basename(cache).startswith("rehab_ilc-numba-cache-")
+    assert os.path.dirname(cache) == tempfile.gettempdir() and os.path.basename(cache).startswith(
+        "rehab_ilc-numba-cache-"
+    )

@@ -25,8 +25,11 @@ def test_paper_sinusoid_is_the_paper():
 def test_derivatives_are_consistent(kind):
     dt = 1e-4
     t = time_grid(1.0, dt)
-    tr = {"paper": lambda: paper_sinusoid(t), "mj": lambda: minimum_jerk(t, [0, 0.5], [0.8, 1.2], 1.0),
-          "spline": lambda: periodic_spline(t, [[0, 0.5], [0.6, 1.0], [0.2, 1.4], [-0.3, 0.9]], 1.0)}[kind]()
+    tr = {
+        "paper": lambda: paper_sinusoid(t),
+        "mj": lambda: minimum_jerk(t, [0, 0.5], [0.8, 1.2], 1.0),
+        "spline": lambda: periodic_spline(t, [[0, 0.5], [0.6, 1.0], [0.2, 1.4], [-0.3, 0.9]], 1.0),
+    }[kind]()
     np.testing.assert_allclose(fd(tr.q, dt)[2:-2], tr.qd[2:-2], atol=1e-5)
     # a cubic spline's q'' is piecewise linear with kinks at the knots: looser there
     np.testing.assert_allclose(fd(tr.qd, dt)[2:-2], tr.qdd[2:-2], atol=1e-2 if kind == "spline" else 1e-3)

@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 TARGETS = {  # what the benchmark is held to (the report says met or not met)
-    "rollout_ratio": 25.0,          # trial at least 25x faster than mujoco.rollout without a controller
+    "rollout_ratio": 25.0,  # trial at least 25x faster than mujoco.rollout without a controller
     "python_control_ratio": 1000.0,  # and 1000x faster than python-control
     "batch_steps_per_s": 10e6,
     "warm_start_s": 3.0,
@@ -61,9 +61,17 @@ def bench_trial(repeat: int = 200) -> dict:
     mem = Member(cfg)
     plant, nq, nqd, td, nf = mem.trial_inputs(1)
     log = TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
-    args = (plant, mem.sensors, mem.ctrl, Stepping(mem.dt, 1, cfg.simulation.max_error), mem.x0,
-            Exercise(mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol), TrialNoise(nq, nqd, nf),
-            Learned(mem.u_ff, mem.theta_prev), log.buffers())
+    args = (
+        plant,
+        mem.sensors,
+        mem.ctrl,
+        Stepping(mem.dt, 1, cfg.simulation.max_error),
+        mem.x0,
+        Exercise(mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol),
+        TrialNoise(nq, nqd, nf),
+        Learned(mem.u_ff, mem.theta_prev),
+        log.buffers(),
+    )
     trial = _median_time(lambda: run_trial(*args), repeat)
     from .io.config import load_config
 
@@ -96,8 +104,9 @@ def bench_mujoco(repeat: int = 200) -> dict:
     out_sens = np.empty((1, nstep, 0))
 
     def roll():
-        rollout.rollout([model], [data], state0[None], ctrl0, nstep=nstep, state=out_state, sensordata=out_sens,
-                        skip_checks=True)
+        rollout.rollout(
+            [model], [data], state0[None], ctrl0, nstep=nstep, state=out_state, sensordata=out_sens, skip_checks=True
+        )
 
     rollout_s = _median_time(roll, repeat)
 
@@ -138,8 +147,10 @@ def bench_python_control(repeat: int = 3) -> dict:
     def run():
         ct.input_output_response(sys_cl, t, 0, x0, solve_ivp_kwargs={"max_step": 1e-3})
 
-    return {"python_control_ms": _median_time(run, repeat, warmup=1, rounds=repeat) * 1e3,
-            "python_control": ct.__version__}
+    return {
+        "python_control_ms": _median_time(run, repeat, warmup=1, rounds=repeat) * 1e3,
+        "python_control": ct.__version__,
+    }
 
 
 def bench_batch(members: int = 1000, trials: int = 5) -> dict:
@@ -148,9 +159,17 @@ def bench_batch(members: int = 1000, trials: int = 5) -> dict:
     from .simulation import batch as batch_mod
 
     def configs(n):
-        return [load_config(preset="robust", overrides=[f"simulation.iterations={trials}", f"noise.seed={s}",
-                                                        f"arm.masses=[{1.0 + 0.2 * (s % 7) / 7},1.0]"])
-                for s in range(n)]
+        return [
+            load_config(
+                preset="robust",
+                overrides=[
+                    f"simulation.iterations={trials}",
+                    f"noise.seed={s}",
+                    f"arm.masses=[{1.0 + 0.2 * (s % 7) / 7},1.0]",
+                ],
+            )
+            for s in range(n)
+        ]
 
     batch_mod.simulate_batch(configs(4))  # compile
     cfgs = configs(members)
@@ -164,6 +183,7 @@ def bench_batch(members: int = 1000, trials: int = 5) -> dict:
             t0 = time.perf_counter()
             fn(*a)
             kernel_time[0] += time.perf_counter() - t0
+
         return timed
 
     for name, fn in originals.items():
@@ -194,11 +214,17 @@ def bench_batch(members: int = 1000, trials: int = 5) -> dict:
         for name, fn in originals.items():
             setattr(kernel_mod, name, fn)
     member_trials = members * trials
-    return {"batch_steps_per_s": result.control_steps / total, "batch_kernel_steps_per_s": result.control_steps / kernel,
-            "batch_kernel_1_thread_steps_per_s": result.control_steps / kernel_1,
-            "batch_kernel_us_per_member_trial_1_thread": kernel_1 / member_trials * 1e6,
-            "batch_thread_scaling": kernel_1 / kernel,
-            "batch_members": members, "batch_trials": trials, "batch_seconds": total, "threads": threads}
+    return {
+        "batch_steps_per_s": result.control_steps / total,
+        "batch_kernel_steps_per_s": result.control_steps / kernel,
+        "batch_kernel_1_thread_steps_per_s": result.control_steps / kernel_1,
+        "batch_kernel_us_per_member_trial_1_thread": kernel_1 / member_trials * 1e6,
+        "batch_thread_scaling": kernel_1 / kernel,
+        "batch_members": members,
+        "batch_trials": trials,
+        "batch_seconds": total,
+        "threads": threads,
+    }
 
 
 def bench_start() -> dict:
@@ -242,15 +268,19 @@ def report(res: dict) -> str:
         f"  rehab_ilc trial inside a session (+ learning)   {res['session_trial_ms']:9.3f} ms",
         f"  MuJoCo rollout, no controller                   {res['mujoco_rollout_ms']:9.3f} ms  "
         f"-> trial is {res['rollout_ratio']:.1f}x faster (target >= {TARGETS['rollout_ratio']:.0f}x)",
-        f"  MuJoCo stepped from Python with a PD law        {res['mujoco_pd_ms']:9.3f} ms  -> {res['mujoco_pd_ratio']:.1f}x",
+        f"  MuJoCo stepped from Python with a PD law        {res['mujoco_pd_ms']:9.3f} ms  "
+        f"-> {res['mujoco_pd_ratio']:.1f}x",
         f"  python-control nlsys + input_output_response    {res['python_control_ms']:9.1f} ms  "
         f"-> {res['python_control_ratio']:.0f}x (target >= {TARGETS['python_control_ratio']:.0f}x)",
         f"  batch, {res['batch_members']} sessions x {res['batch_trials']} trials, {res['threads']} threads: "
-        f"{res['batch_steps_per_s'] / 1e6:.2f} M steps/s end to end, {res['batch_kernel_steps_per_s'] / 1e6:.2f} M in the "
+        f"{res['batch_steps_per_s'] / 1e6:.2f} M steps/s end to end, "
+        f"{res['batch_kernel_steps_per_s'] / 1e6:.2f} M in the "
         f"kernel (target >= {TARGETS['batch_steps_per_s'] / 1e6:.0f} M); on one thread "
-        f"{res['batch_kernel_1_thread_steps_per_s'] / 1e6:.2f} M ({res['batch_kernel_us_per_member_trial_1_thread']:.0f} us "
+        f"{res['batch_kernel_1_thread_steps_per_s'] / 1e6:.2f} M "
+        f"({res['batch_kernel_us_per_member_trial_1_thread']:.0f} us "
         f"per member-trial), {res['threads']} threads {res['batch_thread_scaling']:.2f}x that",
-        f"  rehab-ilc simulate --preset paper: cold {res['cold_start_s']:.2f} s (target < {TARGETS['cold_start_s']:.0f}), "
+        f"  rehab-ilc simulate --preset paper: cold {res['cold_start_s']:.2f} s "
+        f"(target < {TARGETS['cold_start_s']:.0f}), "
         f"warm {res['warm_start_s']:.2f} s (target < {TARGETS['warm_start_s']:.0f})",
     ]
     return "\n".join(lines)
@@ -259,8 +289,15 @@ def report(res: dict) -> str:
 def main(as_json: bool = False, quick: bool = False) -> dict:
     res = run_all(quick)
     if as_json:
-        keys = ("trial_ms", "mujoco_rollout_ms", "mujoco_pd_ms", "python_control_ms", "batch_steps_per_s",
-                "cold_start_s", "warm_start_s")
+        keys = (
+            "trial_ms",
+            "mujoco_rollout_ms",
+            "mujoco_pd_ms",
+            "python_control_ms",
+            "batch_steps_per_s",
+            "cold_start_s",
+            "warm_start_s",
+        )
         print(json.dumps({**{k: res[k] for k in keys}, **{k: v for k, v in res.items() if k not in keys}}, indent=2))
     else:
         print(report(res))

@@ -6,12 +6,15 @@ import json
 import math
 import warnings
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="Iterative learning and adaptive iterative-learning control of a 2-DOF rehabilitation arm.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Iterative learning and adaptive iterative-learning control of a 2-DOF rehabilitation arm.",
+)
 
 
 def _fail(msg: str, code: int = 2):
@@ -37,10 +40,14 @@ _OVERWRITE_HELP = "Replace a non-empty OUT whole, once the new result is complet
 
 @app.command()
 def simulate(
-    config: Optional[Path] = typer.Argument(None, help="TOML config; sections arm, trajectory, controller, simulation, noise, disturbance."),
-    preset: Optional[str] = typer.Option(None, "--preset", "-p", help="Start from a preset: paper, robust."),
-    set_: List[str] = typer.Option([], "--set", "-s", help="Override one key, value in TOML: --set arm.masses=[1.6,1.2]"),
-    unset: List[str] = typer.Option([], "--unset", help=_UNSET_HELP),
+    config: Path | None = typer.Argument(
+        None, help="TOML config; sections arm, trajectory, controller, simulation, noise, disturbance."
+    ),
+    preset: str | None = typer.Option(None, "--preset", "-p", help="Start from a preset: paper, robust."),
+    set_: list[str] = typer.Option(
+        [], "--set", "-s", help="Override one key, value in TOML: --set arm.masses=[1.6,1.2]"
+    ),
+    unset: list[str] = typer.Option([], "--unset", help=_UNSET_HELP),
     out: Path = typer.Option(..., "--out", "-o", help="Output directory: new or empty (or --overwrite)."),
     overwrite: bool = typer.Option(False, "--overwrite", help=_OVERWRITE_HELP),
     figures: bool = typer.Option(True, "--figures/--no-figures", help="Write PNG figures."),
@@ -75,7 +82,8 @@ def simulate(
         typer.secho(
             f"diverged in trial {d['trial']} at t = {d['time']:.4f} s, joint {d['joint']}: {d['reason']}; "
             f"{len(result.iterations)} completed trial(s) saved in {out}",
-            fg=typer.colors.YELLOW, err=True,
+            fg=typer.colors.YELLOW,
+            err=True,
         )
         raise typer.Exit(3)
     if not quiet:
@@ -108,12 +116,21 @@ def _run_session(cfg, quiet, console):
         if quiet:
             result = run_session(cfg)
         else:
-            with Progress(TextColumn("[bold]trials"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                          TextColumn("{task.fields[status]}"), console=console, transient=True) as prog:
+            with Progress(
+                TextColumn("[bold]trials"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                TextColumn("{task.fields[status]}"),
+                console=console,
+                transient=True,
+            ) as prog:
                 task = prog.add_task("trials", total=cfg.simulation.iterations, status="")
 
                 def progress(k, metrics):
-                    status = "diverged" if metrics is None else f"RMS e1 {math.degrees(metrics['rms_error'][0]):.4f} deg"
+                    status = (
+                        "diverged" if metrics is None else f"RMS e1 {math.degrees(metrics['rms_error'][0]):.4f} deg"
+                    )
                     prog.update(task, completed=k, status=status)
 
                 result = run_session(cfg, progress)
@@ -133,7 +150,8 @@ def ablation(
 
     from .io.config import ConfigError
     from .io.outdir import OutputDirError, check_output_dir
-    from .studies import ABLATION_VARIANTS, ablation as run_ablation, write_ablation
+    from .studies import ABLATION_VARIANTS, write_ablation
+    from .studies import ablation as run_ablation
 
     try:
         check_output_dir(out, overwrite)
@@ -157,12 +175,13 @@ def ablation(
 
 @app.command()
 def compare(
-    config: Optional[Path] = typer.Argument(None, help="TOML config of the scenario."),
-    preset: Optional[str] = typer.Option(None, "--preset", "-p", help="Start from a preset."),
-    controllers: str = typer.Option("pd,pid_ilc,ailc,combined", "--controllers", "-c",
-                                    help="Comma-separated controller kinds."),
-    set_: List[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
-    unset: List[str] = typer.Option([], "--unset", help=_UNSET_HELP),
+    config: Path | None = typer.Argument(None, help="TOML config of the scenario."),
+    preset: str | None = typer.Option(None, "--preset", "-p", help="Start from a preset."),
+    controllers: str = typer.Option(
+        "pd,pid_ilc,ailc,combined", "--controllers", "-c", help="Comma-separated controller kinds."
+    ),
+    set_: list[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
+    unset: list[str] = typer.Option([], "--unset", help=_UNSET_HELP),
     out: Path = typer.Option(..., "--out", "-o", help="Output directory: new or empty (or --overwrite)."),
     overwrite: bool = typer.Option(False, "--overwrite", help=_OVERWRITE_HELP),
 ):
@@ -173,7 +192,8 @@ def compare(
     from .control.stability import StabilityError
     from .io.config import ConfigError
     from .io.outdir import OutputDirError, check_output_dir
-    from .studies import compare as run_compare, write_compare
+    from .studies import compare as run_compare
+    from .studies import write_compare
 
     kinds = [k.strip() for k in controllers.split(",") if k.strip()]
     unknown = [k for k in kinds if k not in KIND_CODES]
@@ -205,7 +225,7 @@ def bench(
         import control  # noqa: F401
         import mujoco  # noqa: F401
     except ImportError as err:
-        _fail(f"rehab-ilc bench needs the bench extras: pip install \"rehab_ilc[bench]\" ({err})")
+        _fail(f'rehab-ilc bench needs the bench extras: pip install "rehab_ilc[bench]" ({err})')
     from .bench import main as run_bench
 
     run_bench(as_json, quick)
@@ -220,7 +240,9 @@ def list_presets():
         typer.echo(name)
 
 
-rig_app = typer.Typer(no_args_is_help=True, help="The real-time loop against a rig: serve, run, stop, reset, shutdown, recover.")
+rig_app = typer.Typer(
+    no_args_is_help=True, help="The real-time loop against a rig: serve, run, stop, reset, shutdown, recover."
+)
 app.add_typer(rig_app, name="rig")
 
 _RIG_URL = "udp://127.0.0.1:47800"
@@ -238,20 +260,27 @@ def _rig_config(config, preset, set_, unset=()):
     return cfg
 
 
-_KEY_HELP = ("The rig's key file (default: $REHAB_ILC_RIG_KEY_FILE, else the file `rig serve` created for the port "
-             "in the user's runtime directory).")
+_KEY_HELP = (
+    "The rig's key file (default: $REHAB_ILC_RIG_KEY_FILE, else the file `rig serve` created for the port "
+    "in the user's runtime directory)."
+)
 
 
 @rig_app.command("serve")
 def rig_serve(
-    config: Optional[Path] = typer.Argument(None, help="TOML config of the plant (arm, patient, actuator, noise, rig limits)."),
-    preset: Optional[str] = typer.Option(None, "--preset", "-p", help="Start from a preset."),
-    set_: List[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
-    unset: List[str] = typer.Option([], "--unset", help=_UNSET_HELP),
+    config: Path | None = typer.Argument(
+        None, help="TOML config of the plant (arm, patient, actuator, noise, rig limits)."
+    ),
+    preset: str | None = typer.Option(None, "--preset", "-p", help="Start from a preset."),
+    set_: list[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
+    unset: list[str] = typer.Option([], "--unset", help=_UNSET_HELP),
     port: int = typer.Option(47800, "--port", help="UDP port on 127.0.0.1 (0: any free port, printed)."),
-    duration: Optional[float] = typer.Option(None, "--duration", help="Serve this many seconds (> 0, finite), then exit."),
-    key_file: Optional[Path] = typer.Option(None, "--key-file", help="Use this key file (created mode 0600 if missing) "
-                                            "instead of a new key in the runtime directory."),
+    duration: float | None = typer.Option(None, "--duration", help="Serve this many seconds (> 0, finite), then exit."),
+    key_file: Path | None = typer.Option(
+        None,
+        "--key-file",
+        help="Use this key file (created mode 0600 if missing) instead of a new key in the runtime directory.",
+    ),
 ):
     """Run the simulated rig in real time on 127.0.0.1:PORT until Ctrl-C, SIGTERM or `rig shutdown`."""
     from .realtime.link import KeyFileError
@@ -274,13 +303,13 @@ def rig_serve(
 
 @rig_app.command("run")
 def rig_run(
-    config: Optional[Path] = typer.Argument(None, help="TOML config of the session."),
-    preset: Optional[str] = typer.Option(None, "--preset", "-p", help="Start from a preset."),
-    set_: List[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
-    unset: List[str] = typer.Option([], "--unset", help=_UNSET_HELP),
+    config: Path | None = typer.Argument(None, help="TOML config of the session."),
+    preset: str | None = typer.Option(None, "--preset", "-p", help="Start from a preset."),
+    set_: list[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
+    unset: list[str] = typer.Option([], "--unset", help=_UNSET_HELP),
     rig: str = typer.Option(_RIG_URL, "--rig", help="Where the rig is: udp://127.0.0.1:PORT."),
     out: Path = typer.Option(..., "--out", "-o", help="New or empty output directory (recorded as the session goes)."),
-    key_file: Optional[Path] = typer.Option(None, "--key-file", help=_KEY_HELP),
+    key_file: Path | None = typer.Option(None, "--key-file", help=_KEY_HELP),
     figures: bool = typer.Option(True, "--figures/--no-figures", help="Write PNG figures at the end."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress display."),
 ):
@@ -293,8 +322,8 @@ def rig_run(
 
     from rich.console import Console
 
-    from .io.results import config_toml, write_outputs
     from .io.config import ConfigError
+    from .io.results import config_toml, write_outputs
     from .realtime.device import DeviceError, UdpDevice, parse_rig_url
     from .realtime.link import KeyFileError
     from .realtime.loop import RealtimeSession
@@ -324,16 +353,21 @@ def rig_run(
 
     def preflight(fig):
         pause_ms = fig["lateness_max_us"] / 1e3
-        line = (f"preflight: this machine missed {100 * fig['missed_fraction']:.2f} % of {cfg.simulation.dt * 1e3:g} ms "
-                f"deadlines with no work at all, longest pause {pause_ms:.1f} ms")
+        line = (
+            f"preflight: this machine missed {100 * fig['missed_fraction']:.2f} % of {cfg.simulation.dt * 1e3:g} ms "
+            f"deadlines with no work at all, longest pause {pause_ms:.1f} ms"
+        )
         budget = min(cfg.safety.stale_cycles, cfg.safety.max_skipped_samples) * cfg.simulation.dt
         if fig["missed_fraction"] > 0.005 or pause_ms > 1e3 * budget:
-            typer.secho(line + f"; expect missed deadlines, and stops with these limits (safety.stale_cycles = "
-                        f"{cfg.safety.stale_cycles}, safety.max_skipped_samples = {cfg.safety.max_skipped_samples}, "
-                        f"the rig's realtime.watchdog). To study the loop on such a machine, not to run a patient: "
-                        f"'rig serve ... --set realtime.watchdog=0.2' and 'rig run ... --set safety.stale_cycles=200 "
-                        f"--set safety.max_skipped_samples=200' (docs: the real-time loop)",
-                        fg=typer.colors.YELLOW, err=True)
+            typer.secho(
+                line + f"; expect missed deadlines, and stops with these limits (safety.stale_cycles = "
+                f"{cfg.safety.stale_cycles}, safety.max_skipped_samples = {cfg.safety.max_skipped_samples}, "
+                f"the rig's realtime.watchdog). To study the loop on such a machine, not to run a patient: "
+                f"'rig serve ... --set realtime.watchdog=0.2' and 'rig run ... --set safety.stale_cycles=200 "
+                f"--set safety.max_skipped_samples=200' (docs: the real-time loop)",
+                fg=typer.colors.YELLOW,
+                err=True,
+            )
         elif not quiet:
             console.print(line)
 
@@ -368,16 +402,25 @@ def rig_run(
     rt = result.realtime
     if "compute_us" in rt:
         c, j = rt["compute_us"], rt["jitter_us"]
-        console.print(f"cycles {rt['cycles']}: compute p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us, max {c['max']:.1f} us; "
-                      f"jitter p99 {j['p99']:.1f} us; missed deadlines {rt['missed_deadlines']} "
-                      f"({100 * rt['missed_fraction']:.3f} %); trial samples skipped {rt['skipped_samples']}")
+        console.print(
+            f"cycles {rt['cycles']}: compute p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us, max {c['max']:.1f} us; "
+            f"jitter p99 {j['p99']:.1f} us; missed deadlines {rt['missed_deadlines']} "
+            f"({100 * rt['missed_fraction']:.3f} %); trial samples skipped {rt['skipped_samples']}"
+        )
     if caught:
-        typer.secho(f"interrupted ({signal.Signals(caught[0]).name}): the arm was vented; {len(result.iterations)} "
-                    f"completed trial(s) saved in {out}", fg=typer.colors.YELLOW, err=True)
+        typer.secho(
+            f"interrupted ({signal.Signals(caught[0]).name}): the arm was vented; {len(result.iterations)} "
+            f"completed trial(s) saved in {out}",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
         raise typer.Exit(128 + caught[0])
     if rt["supervisor"] != "running":
-        typer.secho(f"stopped: {rt['stop_reason']}; {len(result.iterations)} completed trial(s) saved in {out}",
-                    fg=typer.colors.YELLOW, err=True)
+        typer.secho(
+            f"stopped: {rt['stop_reason']}; {len(result.iterations)} completed trial(s) saved in {out}",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
         raise typer.Exit(4)
     console.print(f"wrote {out}/summary.json, results.nc, cycles.bin, events.jsonl, trials/")
 
@@ -409,8 +452,12 @@ def _device_call(fn, *args, **kw):
 
 
 @rig_app.command("stop")
-def rig_stop(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT"),
-             timeout: float = typer.Option(1.0, "--timeout", min=0.05, max=60.0, help="Seconds to wait for the rig's confirmation.")):
+def rig_stop(
+    rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT"),
+    timeout: float = typer.Option(
+        1.0, "--timeout", min=0.05, max=60.0, help="Seconds to wait for the rig's confirmation."
+    ),
+):
     """Emergency stop, from any local process (no key needed): the rig vents every muscle and stays
     latched until `rig reset`. Exit 0 only once the rig confirmed it; 1 if no rig answered."""
     from .realtime.device import estop
@@ -420,8 +467,10 @@ def rig_stop(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PO
 
 
 @rig_app.command("reset")
-def rig_reset(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT"),
-              key_file: Optional[Path] = typer.Option(None, "--key-file", help=_KEY_HELP)):
+def rig_reset(
+    rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT"),
+    key_file: Path | None = typer.Option(None, "--key-file", help=_KEY_HELP),
+):
     """Stage 1 of a restart (needs the rig's key): clear the latch; the rig stays vented until a session commands it."""
     from .realtime import packets as P
     from .realtime.device import admin
@@ -429,12 +478,17 @@ def rig_reset(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:P
     flags = _device_call(admin, rig, P.C_RESET, key_file)
     if flags & P.F_LATCHED:
         _fail(f"{rig}: the rig acknowledged the reset but is still latched (flags {flags:#x})", 1)
-    typer.echo(f"{rig}: reset confirmed: latch cleared, vented; the next `rehab-ilc rig run` homes the arm before its first trial")
+    typer.echo(
+        f"{rig}: reset confirmed: latch cleared, vented; the next `rehab-ilc rig run` homes the arm "
+        "before its first trial"
+    )
 
 
 @rig_app.command("shutdown")
-def rig_shutdown(rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT"),
-                 key_file: Optional[Path] = typer.Option(None, "--key-file", help=_KEY_HELP)):
+def rig_shutdown(
+    rig: str = typer.Option(_RIG_URL, "--rig", help="udp://127.0.0.1:PORT"),
+    key_file: Path | None = typer.Option(None, "--key-file", help=_KEY_HELP),
+):
     """Ask the rig server to vent and exit (needs the rig's key); exit 0 once it confirmed."""
     from .realtime import packets as P
     from .realtime.device import admin

@@ -22,17 +22,29 @@ ABLATION_VARIANTS = {
     "robust, no forgetting": ("robust", ["controller.forgetting=0.0"], [], "lambda = 0"),
     "robust, no Q-filter": ("robust", [], ["controller.q_filter_cutoff"], "theta learned at every frequency"),
     "faithful, 0.1 ms, no noise": ("paper", [], [], "the paper's setting, run past 5 trials"),
-    "faithful, 1 ms, noise": ("robust", [
-        "controller.switching=sign", "controller.projection=false", "controller.forgetting=0.0",
-        "controller.gamma=15.0", "simulation.stability_check=warn"], ["controller.q_filter_cutoff"],
-        "eq. 5 as printed, on a real valve loop"),
+    "faithful, 1 ms, noise": (
+        "robust",
+        [
+            "controller.switching=sign",
+            "controller.projection=false",
+            "controller.forgetting=0.0",
+            "controller.gamma=15.0",
+            "simulation.stability_check=warn",
+        ],
+        ["controller.q_filter_cutoff"],
+        "eq. 5 as printed, on a real valve loop",
+    ),
 }
 
 
 def _row(label, what, result) -> dict:
     rms = np.degrees(np.array([it["rms_error"] for it in result.iterations])) if result.iterations else np.zeros((0, 2))
-    row = {"variant": label, "what": what, "trials_completed": len(result.iterations),
-           "diverged_at": result.diverged_at}
+    row = {
+        "variant": label,
+        "what": what,
+        "trials_completed": len(result.iterations),
+        "diverged_at": result.diverged_at,
+    }
 
     def at(k):
         return rms[k - 1].round(4).tolist() if len(rms) >= k else None
@@ -54,9 +66,10 @@ def ablation_configs(iterations: int = 200) -> dict:
     """The validated config of every variant of :data:`ABLATION_VARIANTS`, by label."""
     from .io.config import load_config
 
-    return {label: load_config(preset=preset, overrides=[*overrides, f"simulation.iterations={iterations}"],
-                               unset=unset)
-            for label, (preset, overrides, unset, _what) in ABLATION_VARIANTS.items()}
+    return {
+        label: load_config(preset=preset, overrides=[*overrides, f"simulation.iterations={iterations}"], unset=unset)
+        for label, (preset, overrides, unset, _what) in ABLATION_VARIANTS.items()
+    }
 
 
 def ablation(iterations: int = 200, progress=None) -> list[dict]:
@@ -86,23 +99,37 @@ def write_ablation(rows: list[dict], out_dir) -> Path:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "ablation.json").write_text(json.dumps(rows, indent=2))
-    lines = ["| variant | RMS e (deg) trial 5 | trial 50 | last | worst from 50 | worst / best-so-far | stopped |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| variant | RMS e (deg) trial 5 | trial 50 | last | worst from 50 | worst / best-so-far | stopped |",
+        "|---|---|---|---|---|---|---|",
+    ]
     fmt = lambda v: "-" if v is None else " / ".join(f"{x:.3f}" for x in v)
     for r in rows:
         d = r["diverged_at"]
         stop = "-" if d is None else f"trial {d['trial']}, t = {d['time']:.3f} s, joint {d['joint']}"
         ratio = "-" if r["worst_ratio_to_best_so_far"] is None else f"{r['worst_ratio_to_best_so_far']:.2f}"
-        lines.append(f"| {r['variant']} | {fmt(r['rms_deg_trial_5'])} | {fmt(r['rms_deg_trial_50'])} | "
-                     f"{fmt(r['rms_deg_last'])} | {fmt(r['max_rms_deg_from_50'])} | {ratio} | {stop} |")
+        lines.append(
+            f"| {r['variant']} | {fmt(r['rms_deg_trial_5'])} | {fmt(r['rms_deg_trial_50'])} | "
+            f"{fmt(r['rms_deg_last'])} | {fmt(r['max_rms_deg_from_50'])} | {ratio} | {stop} |"
+        )
     (out / "ablation.md").write_text("\n".join(lines) + "\n")
-    comparison_figure({r["variant"]: r["iterations"] for r in rows}, out / "ablation.png",
-                      "Adaptive ILC over many trials: faithful eq. 5 vs its robust variants", bar_deg=0.2)
+    comparison_figure(
+        {r["variant"]: r["iterations"] for r in rows},
+        out / "ablation.png",
+        "Adaptive ILC over many trials: faithful eq. 5 vs its robust variants",
+        bar_deg=0.2,
+    )
     return out
 
 
-def compare(preset: str | None, controllers: list[str], config_path=None, overrides: list[str] | None = None,
-            progress=None, unset: list[str] | None = None) -> list[dict]:
+def compare(
+    preset: str | None,
+    controllers: list[str],
+    config_path=None,
+    overrides: list[str] | None = None,
+    progress=None,
+    unset: list[str] | None = None,
+) -> list[dict]:
     """The same scenario under each controller kind: one row per controller.
 
     Each run is the resolved scenario with ``controller.kind`` replaced; everything else
@@ -113,16 +140,23 @@ def compare(preset: str | None, controllers: list[str], config_path=None, overri
     from .simulation.memory import check_memory
     from .simulation.session import simulate
 
-    configs = [load_config(config_path, preset, [*(overrides or []), f"controller.kind={kind}"], unset=unset)
-               for kind in controllers]
+    configs = [
+        load_config(config_path, preset, [*(overrides or []), f"controller.kind={kind}"], unset=unset)
+        for kind in controllers
+    ]
     for cfg in configs:
         check_memory(cfg)
     rows = []
-    for kind, cfg in zip(controllers, configs):
+    for kind, cfg in zip(controllers, configs, strict=False):
         result = simulate(cfg)
         it = result.iterations
-        row = {"controller": kind, "trials_completed": len(it), "diverged_at": result.diverged_at,
-               "events": len(result.events), "iterations": it}
+        row = {
+            "controller": kind,
+            "trials_completed": len(it),
+            "diverged_at": result.diverged_at,
+            "events": len(result.events),
+            "iterations": it,
+        }
         if it:
             last = it[-1]
             row["rms_error_deg_first"] = np.degrees(it[0]["rms_error"]).round(4).tolist()
@@ -145,16 +179,19 @@ def write_compare(rows: list[dict], out_dir, title: str) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     (out / "compare.json").write_text(json.dumps(rows, indent=2))
     fmt = lambda v: "-" if v is None else (" / ".join(f"{x:.3f}" for x in v) if isinstance(v, list) else f"{v:.3f}")
-    lines = ["| controller | RMS e (deg) trial 1 | last trial | RMS F x / y (N), last | max \\|F\\| (N), all | "
-             "impedance residual (N m), trial 1 | last | stopped |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| controller | RMS e (deg) trial 1 | last trial | RMS F x / y (N), last | max \\|F\\| (N), all | "
+        "impedance residual (N m), trial 1 | last | stopped |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         d = r["diverged_at"]
         stop = "-" if d is None else f"trial {d['trial']}, t = {d['time']:.3f} s"
         lines.append(
             f"| {r['controller']} | {fmt(r.get('rms_error_deg_first'))} | {fmt(r.get('rms_error_deg_last'))} | "
             f"{fmt(r.get('rms_contact_force_last'))} | {fmt(r.get('max_contact_force_all'))} | "
-            f"{fmt(r.get('rms_impedance_residual_first'))} | {fmt(r.get('rms_impedance_residual_last'))} | {stop} |")
+            f"{fmt(r.get('rms_impedance_residual_first'))} | {fmt(r.get('rms_impedance_residual_last'))} | {stop} |"
+        )
     (out / "compare.md").write_text("\n".join(lines) + "\n")
     comparison_figure({r["controller"]: r["iterations"] for r in rows}, out / "compare.png", title)
     return out

@@ -61,7 +61,7 @@ def test_compiled_q_filter_is_scipys_filtfilt_bit_for_bit(order, columns, edges)
         want = filtfilt(b, a, x, axis=0)
     else:
         n = x.shape[0] - 1
-        want = filtfilt(b, a, np.concatenate([x[:n]] * 3), axis=0, padtype=None)[n:2 * n + 1]
+        want = filtfilt(b, a, np.concatenate([x[:n]] * 3), axis=0, padtype=None)[n : 2 * n + 1]
     got = ZeroPhaseLowPass(cutoff, order, dt, edges)(x)
     if edges == "odd":
         np.testing.assert_array_equal(got, want)
@@ -76,8 +76,9 @@ def test_compiled_q_filter_is_scipys_filtfilt_bit_for_bit(order, columns, edges)
     np.testing.assert_array_equal(stacked[0], got)
 
 
-@pytest.mark.parametrize("order, cutoff, n", [(1, 3.0, 2001), (2, 15.0, 1001), (2, 2.0, 1001), (3, 60.0, 501),
-                                               (4, 15.0, 1001)])
+@pytest.mark.parametrize(
+    "order, cutoff, n", [(1, 3.0, 2001), (2, 15.0, 1001), (2, 2.0, 1001), (3, 60.0, 501), (4, 15.0, 1001)]
+)
 def test_compiled_gust_q_filter_is_scipys(order, cutoff, n):
     """The compiled Gustafsson edges (two matrices made once, then products) give
     ``scipy.signal.filtfilt(method="gust")``: the same least-squares initial conditions, to
@@ -111,10 +112,10 @@ def test_periodic_q_filter_run_in_forgets_its_start(cutoff):
     h = lfilter(b, a, np.r_[1.0, np.zeros(4 * n)])
     if run < n - 1:
         assert np.abs(h[run:]).max() < 10 * PERIODIC_FORGET * np.abs(h).max()
-        assert np.abs(h[run // 2:]).max() > PERIODIC_FORGET * np.abs(h).max()  # and not far longer than needed
+        assert np.abs(h[run // 2 :]).max() > PERIODIC_FORGET * np.abs(h).max()  # and not far longer than needed
     else:
         x = np.random.default_rng(1).standard_normal((n, 2))
-        want = filtfilt(b, a, np.concatenate([x[:n - 1]] * 3), axis=0, padtype=None)[n - 1:2 * n - 1]
+        want = filtfilt(b, a, np.concatenate([x[: n - 1]] * 3), axis=0, padtype=None)[n - 1 : 2 * n - 1]
         np.testing.assert_array_equal(ZeroPhaseLowPass(cutoff, 2, dt, "periodic")(x), want)
 
 
@@ -123,13 +124,16 @@ def test_periodic_q_filter_run_in_forgets_its_start(cutoff):
 CUTOFF, ORDER, DT = 7.5, 3, 1e-3
 
 
-@pytest.mark.parametrize("edges, exercise, used", [
-    ("odd", [], "odd"),
-    ("periodic", [], "periodic"),
-    ("gust", [], "gust"),
-    ("auto", [], "periodic"),  # the paper's sinusoid ends as it starts
-    ("auto", ["trajectory.kind='minimum_jerk'"], "gust"),
-])
+@pytest.mark.parametrize(
+    "edges, exercise, used",
+    [
+        ("odd", [], "odd"),
+        ("periodic", [], "periodic"),
+        ("gust", [], "gust"),
+        ("auto", [], "periodic"),  # the paper's sinusoid ends as it starts
+        ("auto", ["trajectory.kind='minimum_jerk'"], "gust"),
+    ],
+)
 def test_the_session_filters_with_the_configured_butterworth(edges, exercise, used):
     """The Q-filter a session applies between trials is scipy's Butterworth of the configured
     order and cut-off (``butter(order, cutoff / (0.5 / dt))``) under the configured edges:
@@ -145,10 +149,18 @@ def test_the_session_filters_with_the_configured_butterworth(edges, exercise, us
     from rehab_ilc.io.config import load_config
     from rehab_ilc.simulation.session import Member, simulate
 
-    cfg = load_config(preset="paper", overrides=[
-        "controller.kind='pid_ilc'", f"simulation.dt={DT}", "simulation.iterations=2",
-        f"controller.q_filter_cutoff={CUTOFF}", f"controller.q_filter_order={ORDER}",
-        f"controller.q_filter_edges='{edges}'", *exercise])
+    cfg = load_config(
+        preset="paper",
+        overrides=[
+            "controller.kind='pid_ilc'",
+            f"simulation.dt={DT}",
+            "simulation.iterations=2",
+            f"controller.q_filter_cutoff={CUTOFF}",
+            f"controller.q_filter_order={ORDER}",
+            f"controller.q_filter_edges='{edges}'",
+            *exercise,
+        ],
+    )
     b, a = butter(ORDER, CUTOFF / (0.5 / DT))
     assert a[0] == 1.0 and len(a) == ORDER + 1
     code, b_c, a_c, zi_c = Member(cfg).learning_constants().q_filter[:4]
@@ -168,7 +180,7 @@ def test_the_session_filters_with_the_configured_butterworth(edges, exercise, us
         want = filtfilt(b, a, raw, axis=0, method="gust")
     else:  # one period of a periodic signal: the middle of three periods end to end
         m = raw.shape[0] - 1
-        want = filtfilt(b, a, np.concatenate([raw[:m]] * 3), axis=0, padtype=None)[m:2 * m + 1]
+        want = filtfilt(b, a, np.concatenate([raw[:m]] * 3), axis=0, padtype=None)[m : 2 * m + 1]
     np.testing.assert_allclose(second.u_ff, want, rtol=0, atol=1e-12 * np.abs(want).max())
     # and the filter did something: the update has content above the cut-off
     assert np.abs(raw - want).max() > 1e-3 * np.abs(want).max()

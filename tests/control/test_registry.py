@@ -15,9 +15,17 @@ from rehab_ilc.io.config import ConfigError, load_config
 
 def test_every_registered_law_is_a_valid_kind_and_nothing_else_is():
     for name in registry.LAWS:
-        assert load_config(preset="paper", overrides=[f"controller.kind='{name}'"] +
-                           (["patient.enabled=true"] if registry.get(name).needs_patient else [])).controller.kind == name
-    with pytest.raises(ConfigError, match=r"controller\.kind: .*one of pd, pid, pid_ilc, ailc, combined, d_ilc.*'bogus'"):
+        assert (
+            load_config(
+                preset="paper",
+                overrides=[f"controller.kind='{name}'"]
+                + (["patient.enabled=true"] if registry.get(name).needs_patient else []),
+            ).controller.kind
+            == name
+        )
+    with pytest.raises(
+        ConfigError, match=r"controller\.kind: .*one of pd, pid, pid_ilc, ailc, combined, d_ilc.*'bogus'"
+    ):
         load_config(preset="paper", overrides=["controller.kind='bogus'"])
 
 
@@ -47,8 +55,10 @@ def test_registering_after_the_laws_are_compiled_is_refused():
 def _session(kind, *over):
     from rehab_ilc.simulation.session import simulate
 
-    cfg = load_config(preset="robust", overrides=[f"controller.kind='{kind}'", "simulation.iterations=12",
-                                                   "simulation.keep_trials='none'", *over])
+    cfg = load_config(
+        preset="robust",
+        overrides=[f"controller.kind='{kind}'", "simulation.iterations=12", "simulation.keep_trials='none'", *over],
+    )
     return simulate(cfg)
 
 
@@ -94,7 +104,7 @@ def saturate(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
             out.tau[j] = -ctrl.ki[0]
 '''
 
-SCRIPT = '''
+SCRIPT = """
 import json, sys
 from rehab_ilc.control import registry
 registry.register(registry.Law("saturated_pd", ("mylaw:saturate",), "PD, saturated at ki[0]"))
@@ -106,7 +116,7 @@ cfg = load_config(preset="paper", overrides=["controller.kind='saturated_pd'", "
 t = simulate(cfg).trials[0]
 print(json.dumps({"tau": t.tau_cmd[:200].tolist(), "e": t.e_meas[:200].tolist(), "ed": t.ed_meas[:200].tolist(),
                   "kp": cfg.controller.kp, "kd": cfg.controller.kd}))
-'''
+"""
 
 
 @pytest.mark.slow

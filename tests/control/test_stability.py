@@ -112,8 +112,15 @@ def converged(result) -> tuple[bool, str]:
 
 def session(overrides, iterations=200, preset="robust"):
     """The session forced past the check, keeping the first and last trials' time series."""
-    cfg = load_config(preset=preset, overrides=[*overrides, f"simulation.iterations={iterations}",
-                                                "simulation.keep_trials='ends'", "simulation.stability_check='warn'"])
+    cfg = load_config(
+        preset=preset,
+        overrides=[
+            *overrides,
+            f"simulation.iterations={iterations}",
+            "simulation.keep_trials='ends'",
+            "simulation.stability_check='warn'",
+        ],
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the refusal, turned into a warning
         return simulate(cfg)
@@ -177,10 +184,13 @@ GRID_KD, GRID_GAMMA, GRID_DT, GRID_F = (8.0, 30.0, 100.0), (1.0, 3.0), (1e-3, 1.
 
 def _grid():
     for kd, g, dt in itertools.product(GRID_KD, GRID_GAMMA, GRID_DT):
-        base = [f"controller.kd=[{kd},{kd}]", f"simulation.dt={dt}",
-                f"controller.gamma=[{10 * g},{10 * g},{0.5 * g},{0.5 * g},{g}]"]
+        base = [
+            f"controller.kd=[{kd},{kd}]",
+            f"simulation.dt={dt}",
+            f"controller.gamma=[{10 * g},{10 * g},{0.5 * g},{0.5 * g},{g}]",
+        ]
         limit = beta_limit(base)
-        for f in (GRID_F if limit else (None,)):
+        for f in GRID_F if limit else (None,):
             yield base, limit, f, (f * limit if limit else 1.0)
 
 

@@ -57,11 +57,14 @@ def test_unset_turns_an_optional_feature_off_and_resets_others(tmp_path):
     assert load_config(f, "robust", unset=["simulation"]).simulation == validate({}).simulation
 
 
-@pytest.mark.parametrize("key, shown", [
-    ("simulation.bogus", "must name a key of simulation (dt, "),
-    ("colour", "must name a key of the configuration (preset, arm, "),
-    ("arm.masses.0", "must name a key of arm.masses (no keys below it)"),
-])
+@pytest.mark.parametrize(
+    "key, shown",
+    [
+        ("simulation.bogus", "must name a key of simulation (dt, "),
+        ("colour", "must name a key of the configuration (preset, arm, "),
+        ("arm.masses.0", "must name a key of arm.masses (no keys below it)"),
+    ],
+)
 def test_unset_refuses_unknown_keys(key, shown):
     with pytest.raises(ConfigError) as info:
         load_config(unset=[key])

@@ -25,12 +25,25 @@ from hypothesis import strategies as st
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
-from rehab_ilc.io.config import (Config, ConfigError, available_presets, deep_merge, load_config, preset_dict, tomllib,
-                                 validate)
+from rehab_ilc.io.config import (
+    Config,
+    ConfigError,
+    available_presets,
+    deep_merge,
+    load_config,
+    preset_dict,
+    tomllib,
+    validate,
+)
 from rehab_ilc.io.results import config_toml
 
-FUZZ = settings(max_examples=400, deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+FUZZ = settings(
+    max_examples=400,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
 
 
 # ---- the model's keys and a strategy per field ------------------------------------------------
@@ -57,8 +70,14 @@ def _bounds(metadata) -> dict:
     for m in metadata:
         if isinstance(m, FieldInfo):
             out.update(_bounds(m.metadata))
-        for kind, name in ((at.Gt, "gt"), (at.Ge, "ge"), (at.Lt, "lt"), (at.Le, "le"),
-                           (at.MinLen, "min_length"), (at.MaxLen, "max_length")):
+        for kind, name in (
+            (at.Gt, "gt"),
+            (at.Ge, "ge"),
+            (at.Lt, "lt"),
+            (at.Le, "le"),
+            (at.MinLen, "min_length"),
+            (at.MaxLen, "max_length"),
+        ):
             if isinstance(m, kind):
                 out[name] = getattr(m, name)
     return out
@@ -80,16 +99,25 @@ def valid_value(annotation, metadata=()) -> st.SearchStrategy:
     if annotation is bool:
         return st.booleans()
     if annotation is int:
-        return st.integers(min_value=b.get("ge", b["gt"] + 1 if "gt" in b else None),
-                           max_value=b.get("le", b["lt"] - 1 if "lt" in b else None))
+        return st.integers(
+            min_value=b.get("ge", b["gt"] + 1 if "gt" in b else None),
+            max_value=b.get("le", b["lt"] - 1 if "lt" in b else None),
+        )
     if annotation is float:
         lo, hi = b.get("ge", b.get("gt")), b.get("le", b.get("lt"))
-        wide = st.floats(min_value=lo, max_value=hi, exclude_min="gt" in b, exclude_max="lt" in b,
-                         allow_nan=False, allow_infinity=False)
+        wide = st.floats(
+            min_value=lo,
+            max_value=hi,
+            exclude_min="gt" in b,
+            exclude_max="lt" in b,
+            allow_nan=False,
+            allow_infinity=False,
+        )
         # values of a plausible size too, not only the edges of the float range
         lo_n, hi_n = max(-1e3 if lo is None else lo, -1e3), min(1e3 if hi is None else hi, 1e3)
-        narrow = st.floats(min_value=lo_n, max_value=hi_n, exclude_min="gt" in b and lo_n == lo,
-                           exclude_max="lt" in b and hi_n == hi)
+        narrow = st.floats(
+            min_value=lo_n, max_value=hi_n, exclude_min="gt" in b and lo_n == lo, exclude_max="lt" in b and hi_n == hi
+        )
         return st.one_of(narrow, wide)
     if annotation is str:
         return st.text(min_size=b.get("min_length", 0), max_size=b.get("max_length", 16))
@@ -100,16 +128,38 @@ VALID = {k: valid_value(a, m) for k, (a, m) in FIELDS.items()}
 
 names = st.text(max_size=8)  # unknown keys and table names
 
-NASTY_NUMBERS = [math.nan, math.inf, -math.inf, 0.0, -0.0, 5e-324, -5e-324, 1e-300, 1e300, -1e300,
-                 1.7976931348623157e308, -1, 2**63, -(2**63) - 1, 2**64, 10**30]
+NASTY_NUMBERS = [
+    math.nan,
+    math.inf,
+    -math.inf,
+    0.0,
+    -0.0,
+    5e-324,
+    -5e-324,
+    1e-300,
+    1e300,
+    -1e300,
+    1.7976931348623157e308,
+    -1,
+    2**63,
+    -(2**63) - 1,
+    2**64,
+    10**30,
+]
 scalars = st.one_of(
-    st.floats(), st.integers(), st.sampled_from(NASTY_NUMBERS), st.booleans(), st.text(max_size=12),
+    st.floats(),
+    st.integers(),
+    st.sampled_from(NASTY_NUMBERS),
+    st.booleans(),
+    st.text(max_size=12),
     st.sampled_from(["pd", "ailc", "hold", "vent", "none", "all", "paper", "", " "]),
 )
 # nested garbage: lists (of any length and mixed types) and tables of it
-garbage = st.recursive(scalars, lambda inner: st.one_of(st.lists(inner, max_size=5),
-                                                         st.dictionaries(names, inner, max_size=3)),
-                       max_leaves=10)
+garbage = st.recursive(
+    scalars,
+    lambda inner: st.one_of(st.lists(inner, max_size=5), st.dictionaries(names, inner, max_size=3)),
+    max_leaves=10,
+)
 
 
 def toml_string(s: str) -> str:
@@ -136,10 +186,36 @@ def toml_inline(v) -> str:
 
 
 # tokens that are TOML of other kinds (dates, hex, tables), half of it, or none of it
-RAW_TOKENS = ["none", "None", "", "[", "]", "{", "}", "nan", "+inf", "-nan", "1e400", "-1e400", "0x1F", "0o17",
-              "1_000", "TRUE", "'a'", '"a', "[1,", "[[1, 2], [3]]", "{a = 1", "1979-05-27", "1979-05-27T07:32:00Z",
-              "07:32:00", "1 # comment", "1\nx = 2", "\"\\u0000\"",
-              "9" * 4301]  # an integer past Python's limit on the digits it converts (4300)
+RAW_TOKENS = [
+    "none",
+    "None",
+    "",
+    "[",
+    "]",
+    "{",
+    "}",
+    "nan",
+    "+inf",
+    "-nan",
+    "1e400",
+    "-1e400",
+    "0x1F",
+    "0o17",
+    "1_000",
+    "TRUE",
+    "'a'",
+    '"a',
+    "[1,",
+    "[[1, 2], [3]]",
+    "{a = 1",
+    "1979-05-27",
+    "1979-05-27T07:32:00Z",
+    "07:32:00",
+    "1 # comment",
+    "1\nx = 2",
+    '"\\u0000"',
+    "9" * 4301,
+]  # an integer past Python's limit on the digits it converts (4300)
 
 
 @st.composite
@@ -147,19 +223,28 @@ def override(draw) -> str:
     """One ``dotted.key=value``: mostly an existing key, with a valid value, garbage, or a raw
     token (not TOML: it is taken as a bare word); sometimes an element path, an unknown key or
     a malformed one."""
-    key = draw(st.one_of(
-        st.sampled_from(KEYS), st.sampled_from(KEYS), st.sampled_from(KEYS),
-        st.builds(lambda k, i: f"{k}.{i}", st.sampled_from(KEYS), st.integers(0, 3)),
-        st.builds(lambda s, w: f"{s}.{w}", st.sampled_from(SECTIONS), st.from_regex(r"[a-z_]{1,8}", fullmatch=True)),
-        st.sampled_from(SECTIONS), names,
-    ))
-    raw = draw(st.one_of(
-        VALID[key].map(toml_inline) if key in VALID else st.nothing(),
-        VALID[key].map(toml_inline) if key in VALID else st.nothing(),
-        garbage.map(toml_inline),
-        st.text(max_size=12),
-        st.sampled_from(RAW_TOKENS),
-    ))
+    key = draw(
+        st.one_of(
+            st.sampled_from(KEYS),
+            st.sampled_from(KEYS),
+            st.sampled_from(KEYS),
+            st.builds(lambda k, i: f"{k}.{i}", st.sampled_from(KEYS), st.integers(0, 3)),
+            st.builds(
+                lambda s, w: f"{s}.{w}", st.sampled_from(SECTIONS), st.from_regex(r"[a-z_]{1,8}", fullmatch=True)
+            ),
+            st.sampled_from(SECTIONS),
+            names,
+        )
+    )
+    raw = draw(
+        st.one_of(
+            VALID[key].map(toml_inline) if key in VALID else st.nothing(),
+            VALID[key].map(toml_inline) if key in VALID else st.nothing(),
+            garbage.map(toml_inline),
+            st.text(max_size=12),
+            st.sampled_from(RAW_TOKENS),
+        )
+    )
     return f"{key}={raw}"
 
 
@@ -175,8 +260,9 @@ def assert_names_the_field(err: ConfigError, roots, path=None) -> None:
         return
     body = msg.removeprefix("invalid configuration:").lstrip()
     shown = ['""' if r == "" else r for r in roots]  # the empty key is named as TOML spells it
-    assert any(body.startswith(r) and body[len(r):len(r) + 1] in (".", ":") for r in shown), \
+    assert any(body.startswith(r) and body[len(r) : len(r) + 1] in (".", ":") for r in shown), (
         f"no field path (nor the file) in {msg!r}"
+    )
 
 
 def assert_round_trips(cfg: Config, tmp) -> None:
@@ -238,9 +324,16 @@ def _optional(key: str) -> bool:
 
 
 @FUZZ
-@given(preset=st.sampled_from(PRESETS), values=st.lists(st.sampled_from(KEYS).flatmap(
-    lambda k: st.tuples(st.just(k), st.one_of(VALID[k], st.none()) if _optional(k) else VALID[k])),
-    min_size=1, max_size=6))
+@given(
+    preset=st.sampled_from(PRESETS),
+    values=st.lists(
+        st.sampled_from(KEYS).flatmap(
+            lambda k: st.tuples(st.just(k), st.one_of(VALID[k], st.none()) if _optional(k) else VALID[k])
+        ),
+        min_size=1,
+        max_size=6,
+    ),
+)
 @example(preset=None, values=[("contact.sensor_cutoff", None)])
 @example(preset=None, values=[("arm.com", [1e155, 0.25])])
 def test_configs_that_validate_round_trip_through_config_toml(tmp, preset, values):
@@ -267,20 +360,45 @@ def test_every_preset_round_trips(tmp):
 def _table(section: str) -> st.SearchStrategy:
     """A section's table: some of its keys (valid values or garbage) and unknown ones."""
     own = [k for k in KEYS if k.startswith(section + ".")]
-    entry = (st.sampled_from(own).flatmap(
-        lambda k: st.tuples(st.just(k.split(".", 1)[1]), st.one_of(VALID[k], garbage))) if own else st.nothing())
+    entry = (
+        st.sampled_from(own).flatmap(lambda k: st.tuples(st.just(k.split(".", 1)[1]), st.one_of(VALID[k], garbage)))
+        if own
+        else st.nothing()
+    )
     return st.lists(st.one_of(entry, entry, st.tuples(names, garbage)), max_size=5).map(dict)
 
 
 documents = st.dictionaries(st.one_of(st.sampled_from(SECTIONS), names), garbage, max_size=2).flatmap(
-    lambda extra: st.lists(st.sampled_from(SECTIONS).flatmap(lambda s: st.tuples(st.just(s), _table(s))), max_size=5)
-    .map(lambda tables: {**extra, **dict(tables)}))
+    lambda extra: st.lists(
+        st.sampled_from(SECTIONS).flatmap(lambda s: st.tuples(st.just(s), _table(s))), max_size=5
+    ).map(lambda tables: {**extra, **dict(tables)})
+)
 
 
-TOML_PIECES = ["[arm]", "[[arm]]", "[simulation]", "[controller]", "[arm.masses]", "masses = [1.0, 2.0]",
-               "dt = 1e-300", "dt = 5e-324", "iterations = 9" + "9" * 4300, "kind = 'pd'", "gamma = [[1, 2], [2, 1]]",
-               "x = ", "= 1", '"', "'''", "kp = [8, nan]", "arm.masses = [inf, 1]", "a.b.c = 1", "\t", "#", "\\",
-               "\r\n"]
+TOML_PIECES = [
+    "[arm]",
+    "[[arm]]",
+    "[simulation]",
+    "[controller]",
+    "[arm.masses]",
+    "masses = [1.0, 2.0]",
+    "dt = 1e-300",
+    "dt = 5e-324",
+    "iterations = 9" + "9" * 4300,
+    "kind = 'pd'",
+    "gamma = [[1, 2], [2, 1]]",
+    "x = ",
+    "= 1",
+    '"',
+    "'''",
+    "kp = [8, nan]",
+    "arm.masses = [inf, 1]",
+    "a.b.c = 1",
+    "\t",
+    "#",
+    "\\",
+    "\r\n",
+]
 toml_like = st.lists(st.one_of(st.sampled_from(TOML_PIECES), st.text(max_size=10)), max_size=8).map("\n".join)
 
 
@@ -292,9 +410,12 @@ def _doc_roots(data: bytes) -> set:
 
 
 @FUZZ
-@given(preset=st.sampled_from(PRESETS), doc=st.one_of(
-    documents.map(lambda d: _tomli_w_or_none(d)).filter(lambda s: s is not None),
-    toml_like, st.text(max_size=60)))
+@given(
+    preset=st.sampled_from(PRESETS),
+    doc=st.one_of(
+        documents.map(lambda d: _tomli_w_or_none(d)).filter(lambda s: s is not None), toml_like, st.text(max_size=60)
+    ),
+)
 @example(preset=None, doc="[simulation]\ndt = nan\n")
 @example(preset=None, doc="[arm\nmasses = 1")
 def test_utf8_documents_give_a_config_or_a_config_error(tmp, preset, doc):
@@ -365,8 +486,10 @@ def test_an_integer_past_the_digit_limit_is_a_config_error(tmp, where):
             load_config(f)
 
 
-@pytest.mark.parametrize("item, field", [("0=1", "0"), ("bool=1", "bool"), ("arm.1x=2", "arm.1x"),
-                                         ("arm.a b=2", "arm.a b"), ("arm.list=2", "arm.list")])
+@pytest.mark.parametrize(
+    "item, field",
+    [("0=1", "0"), ("bool=1", "bool"), ("arm.1x=2", "arm.1x"), ("arm.a b=2", "arm.a b"), ("arm.list=2", "arm.list")],
+)
 def test_an_unknown_key_is_named_whatever_its_characters(item, field):
     with pytest.raises(ConfigError) as err:
         load_config(overrides=[item])

@@ -31,7 +31,8 @@ def test_the_page_lists_every_key_once_under_its_section():
 
 def test_the_page_is_what_the_generator_makes():
     assert PAGE.read_text(encoding="utf-8") == ref.reference_markdown(), (
-        "docs/configuration.md is stale: python -m rehab_ilc.io.config_reference docs/configuration.md")
+        "docs/configuration.md is stale: python -m rehab_ilc.io.config_reference docs/configuration.md"
+    )
 
 
 def test_the_reference_shows_ranges_and_defaults_from_the_models():

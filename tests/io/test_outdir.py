@@ -183,8 +183,10 @@ def test_a_read_only_file_system_is_refused(tmp_path, monkeypatch):
     monkeypatch.setattr(outdir.os, "mkdir", mkdir)
     with pytest.raises(OutputDirError) as info:
         check_output_dir(ro / "run")
-    assert str(info.value) == (f"--out: must be in a directory this process can write to, got {ro / 'run'} "
-                               f"(cannot create a directory in {ro}: Read-only file system)")
+    assert str(info.value) == (
+        f"--out: must be in a directory this process can write to, got {ro / 'run'} "
+        f"(cannot create a directory in {ro}: Read-only file system)"
+    )
 
 
 def test_a_dead_writers_leftover_is_removed_by_the_next_run_and_a_live_ones_kept(tmp_path):

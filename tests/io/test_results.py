@@ -9,12 +9,15 @@ from rehab_ilc.io.results import open_results, session_dataset, write_netcdf
 from rehab_ilc.simulation.session import simulate
 
 
-@pytest.mark.parametrize("preset, overrides, unset", [
-    ("paper", ["simulation.iterations=2"], []),
-    ("impedance", ["simulation.iterations=3", "simulation.keep_trials='ends'"], []),
-    ("impedance-pam", ["simulation.iterations=2", "simulation.keep_trials='none'"], []),
-    ("robust", ["simulation.iterations=2", "simulation.max_error=1e-4"], ["controller.q_filter_cutoff"]),
-])
+@pytest.mark.parametrize(
+    "preset, overrides, unset",
+    [
+        ("paper", ["simulation.iterations=2"], []),
+        ("impedance", ["simulation.iterations=3", "simulation.keep_trials='ends'"], []),
+        ("impedance-pam", ["simulation.iterations=2", "simulation.keep_trials='none'"], []),
+        ("robust", ["simulation.iterations=2", "simulation.max_error=1e-4"], ["controller.q_filter_cutoff"]),
+    ],
+)
 def test_direct_netcdf_reads_back_as_the_xarray_file(tmp_path, preset, overrides, unset):
     """Every variable, coordinate, unit and attribute, for a session with kept trials, with a
     patient, with muscles, with no trial kept (a dimension of length 0) and with a diverged one."""
@@ -30,8 +33,13 @@ def test_direct_netcdf_reads_back_as_the_xarray_file(tmp_path, preset, overrides
 
 
 def test_direct_netcdf_keeps_nan_rows_of_a_cut_trial(tmp_path):
-    result = simulate(load_config(preset="robust", overrides=["simulation.iterations=2", "simulation.max_error=1e-4"],
-                                  unset=["controller.q_filter_cutoff"]))
+    result = simulate(
+        load_config(
+            preset="robust",
+            overrides=["simulation.iterations=2", "simulation.max_error=1e-4"],
+            unset=["controller.q_filter_cutoff"],
+        )
+    )
     assert result.diverged
     write_netcdf(result, tmp_path / "r.nc")
     ds = open_results(tmp_path / "r.nc")

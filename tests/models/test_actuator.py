@@ -5,7 +5,12 @@ import pytest
 
 from rehab_ilc.io.config import load_config
 from rehab_ilc.models.actuator import (
-    lag_step_response, lead_compensate, muscle_force, pam_command_into, pam_torque_into, pressure_for_force,
+    lag_step_response,
+    lead_compensate,
+    muscle_force,
+    pam_command_into,
+    pam_torque_into,
+    pressure_for_force,
 )
 from rehab_ilc.simulation.session import plant_params, simulate
 
@@ -26,7 +31,7 @@ def test_tondu_lopez_falls_with_contraction_and_matches_eq3_at_the_fit():
     pl = pam("actuator.muscle=tondu_lopez")
     assert muscle_force(pl.pam, pl.tl_gain, 4.0, 0.08) == pytest.approx(344.0)
     f = [muscle_force(pl.pam, pl.tl_gain, 4.0, e) for e in (0.0, 0.08, 0.16, 0.24, 0.25, 0.3)]
-    assert all(a > b for a, b in zip(f[:4], f[1:5]))
+    assert all(a > b for a, b in zip(f[:4], f[1:5], strict=False))
     assert f[4] == pytest.approx(0.0, abs=1e-9) and f[5] == 0.0  # zero at 25 %, never negative
 
 
@@ -66,10 +71,22 @@ def test_pressure_lag_step_response_has_the_configured_time_constant():
     """Through the real kernel: a constant torque, so a constant command; the pressure state
     follows P_cmd(t - T_dead) with the first-order lag: P[i+1] = a P[i] + (1 - a) P_cmd[i - D]."""
     lag, dead, dt = 0.09, 0.03, 1e-3
-    cfg = load_config(preset="paper", overrides=[
-        "actuator.kind=pam", f"actuator.lag={lag}", f"actuator.dead_time={dead}", "actuator.lag_compensation=false",
-        "controller.kind=pd", "controller.kp=[1e-6,1e-6]", "controller.kd=[1e-6,1e-6]", "simulation.dt=1e-3",
-        "simulation.iterations=1", "simulation.max_error=10", "simulation.stability_check=off"])
+    cfg = load_config(
+        preset="paper",
+        overrides=[
+            "actuator.kind=pam",
+            f"actuator.lag={lag}",
+            f"actuator.dead_time={dead}",
+            "actuator.lag_compensation=false",
+            "controller.kind=pd",
+            "controller.kp=[1e-6,1e-6]",
+            "controller.kd=[1e-6,1e-6]",
+            "simulation.dt=1e-3",
+            "simulation.iterations=1",
+            "simulation.max_error=10",
+            "simulation.stability_check=off",
+        ],
+    )
     r = simulate(cfg)
     tr = r.trials[0]
     P, cmd = tr.pressure, tr.pressure_cmd

@@ -22,7 +22,7 @@ def random_states(rng, n=N_STATES):
 def test_against_mujoco(arm, rng):
     model, data = mujoco_model(arm)
     M_mj = np.zeros((2, 2))
-    for q, qd, tau in zip(*random_states(rng)):
+    for q, qd, tau in zip(*random_states(rng), strict=False):
         data.qpos[:] = q
         data.qvel[:] = qd
         data.qfrc_applied[:] = tau
@@ -30,7 +30,9 @@ def test_against_mujoco(arm, rng):
         mujoco.mj_fullM(model, data, M_mj)
         np.testing.assert_allclose(arm.mass_matrix(q), M_mj, rtol=0, atol=TOL)
         bias = data.qfrc_bias.copy()  # C q' + G
-        np.testing.assert_allclose(arm.coriolis_matrix(q, qd) @ qd + arm.gravity_torque(q), bias, rtol=0, atol=TOL * 100)
+        np.testing.assert_allclose(
+            arm.coriolis_matrix(q, qd) @ qd + arm.gravity_torque(q), bias, rtol=0, atol=TOL * 100
+        )
         np.testing.assert_allclose(arm.forward_dynamics(q, qd, tau), data.qacc, rtol=1e-9, atol=TOL * 100)
         np.testing.assert_allclose(arm.forward_kinematics(q), data.site_xpos[0][:2], rtol=0, atol=TOL)
         jacp = np.zeros((3, 2))
@@ -46,12 +48,20 @@ def test_against_mujoco(arm, rng):
 
 def test_against_pinocchio(arm, rng):
     model, data = pinocchio_model(arm)
-    for q, qd, tau in zip(*random_states(rng)):
+    for q, qd, tau in zip(*random_states(rng), strict=False):
         M = pin.crba(model, data, q)
         M = np.triu(M) + np.triu(M, 1).T
         np.testing.assert_allclose(arm.mass_matrix(q), M, rtol=0, atol=TOL)
         # Pinocchio's Coriolis matrix is the Christoffel one: compare C itself, not just C q'
-        np.testing.assert_allclose(arm.coriolis_matrix(q, qd), pin.computeCoriolisMatrix(model, data, q, qd), rtol=0, atol=TOL)
-        np.testing.assert_allclose(arm.gravity_torque(q), pin.computeGeneralizedGravity(model, data, q), rtol=0, atol=TOL)
-        np.testing.assert_allclose(arm.forward_dynamics(q, qd, tau), pin.aba(model, data, q, qd, tau), rtol=1e-9, atol=TOL * 100)
-        np.testing.assert_allclose(arm.inverse_dynamics(q, qd, arm.forward_dynamics(q, qd, tau)), tau, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(
+            arm.coriolis_matrix(q, qd), pin.computeCoriolisMatrix(model, data, q, qd), rtol=0, atol=TOL
+        )
+        np.testing.assert_allclose(
+            arm.gravity_torque(q), pin.computeGeneralizedGravity(model, data, q), rtol=0, atol=TOL
+        )
+        np.testing.assert_allclose(
+            arm.forward_dynamics(q, qd, tau), pin.aba(model, data, q, qd, tau), rtol=1e-9, atol=TOL * 100
+        )
+        np.testing.assert_allclose(
+            arm.inverse_dynamics(q, qd, arm.forward_dynamics(q, qd, tau)), tau, rtol=0, atol=1e-9
+        )

@@ -17,7 +17,7 @@ def test_mass_matrix_symmetric_positive_definite(arm, rng):
 
 def test_mdot_minus_2c_is_skew_symmetric(arm, rng):
     h = 1e-6
-    for q, qd in zip(rng.uniform(-np.pi, np.pi, (200, 2)), rng.uniform(-6, 6, (200, 2))):
+    for q, qd in zip(rng.uniform(-np.pi, np.pi, (200, 2)), rng.uniform(-6, 6, (200, 2)), strict=False):
         Mdot = (arm.mass_matrix(q + h * qd) - arm.mass_matrix(q - h * qd)) / (2 * h)
         S = Mdot - 2 * arm.coriolis_matrix(q, qd)
         np.testing.assert_allclose(S, -S.T, atol=1e-7)
@@ -41,8 +41,8 @@ def test_paper_printed_c11_would_break_skew_symmetry():
 
 def test_energy_conserved_without_torque_or_gravity():
     """RK4 of the free arm conserves kinetic energy: a check of M, C and the integrator together."""
-    from rehab_ilc.io.config import validate
     from rehab_ilc.core.plant import N_STATE, fresh_trig, rk4_step
+    from rehab_ilc.io.config import validate
     from rehab_ilc.simulation.session import plant_params
 
     arm = TwoLinkArm(gravity=0.0)
@@ -99,7 +99,7 @@ def test_rotate_matches_libm_to_an_ulp_or_two():
     a = rng.uniform(-4.0, 4.0, 2000)
     d = np.concatenate([rng.uniform(-ROTATE_MAX, ROTATE_MAX, 1800), rng.uniform(-0.5, 0.5, 200)])
     worst = 0.0
-    for ai, di in zip(a, d):
+    for ai, di in zip(a, d, strict=False):
         c, s = rotate(math.cos(ai), math.sin(ai), di, ai + di)
         worst = max(worst, abs(c - math.cos(ai + di)), abs(s - math.sin(ai + di)))
     assert worst < 4 * np.finfo(float).eps
@@ -111,4 +111,5 @@ def test_forward_dynamics_from_sines_is_forward_dynamics():
     d = dynamic_constants(TwoLinkArm().params)
     q0, q1, v0, v1, t0, t1 = 0.3, -1.1, 0.7, -2.0, 1.5, -0.4
     assert forward_dynamics(d, q0, q1, v0, v1, t0, t1) == forward_dynamics_trig(
-        d, math.cos(q0), math.cos(q1), math.sin(q1), math.cos(q0 + q1), v0, v1, t0, t1)
+        d, math.cos(q0), math.cos(q1), math.sin(q1), math.cos(q0 + q1), v0, v1, t0, t1
+    )

@@ -10,7 +10,8 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from rehab_ilc.io.config import load_config
 from rehab_ilc.realtime import link as L
@@ -66,20 +67,23 @@ def test_the_key_is_found_by_option_then_environment_then_port(tmp_path, monkeyp
 
 
 # ---- descriptions ---------------------------------------------------------------------------
-@pytest.mark.parametrize("other, overrides, names", [
-    ("impedance", [], []),
-    ("robust", [], ["patient.enabled"]),
-    ("impedance-pam", [], ["actuator.kind"]),
-    ("impedance", ["simulation.dt=2e-3"], ["simulation.dt"]),
-    ("impedance", ["arm.masses=[1.5,1.0]"], ["[arm] parameters"]),
-    ("impedance", ["patient.stiffness=[9,4]"], ["[patient] parameters"]),
-    ("impedance", ["controller.kp=[9,9]", "realtime.rest=2"], []),  # the controller's own choices
-])
+@pytest.mark.parametrize(
+    "other, overrides, names",
+    [
+        ("impedance", [], []),
+        ("robust", [], ["patient.enabled"]),
+        ("impedance-pam", [], ["actuator.kind"]),
+        ("impedance", ["simulation.dt=2e-3"], ["simulation.dt"]),
+        ("impedance", ["arm.masses=[1.5,1.0]"], ["[arm] parameters"]),
+        ("impedance", ["patient.stiffness=[9,4]"], ["[patient] parameters"]),
+        ("impedance", ["controller.kp=[9,9]", "realtime.rest=2"], []),  # the controller's own choices
+    ],
+)
 def test_descriptions_differ_in_exactly_the_fields_that_make_another_arm(other, overrides, names):
     a = L.describe(load_config(preset="impedance"))
     b = L.describe(load_config(preset=other, overrides=overrides))
     diff = L.differences(a, b)
-    assert len(diff) == len(names) and all(n in d for n, d in zip(names, diff)), diff
+    assert len(diff) == len(names) and all(n in d for n, d in zip(names, diff, strict=False)), diff
 
 
 # ---- the rig's receiver, in process ---------------------------------------------------------
@@ -161,16 +165,31 @@ def _hostile(kind, sid, ks, captured, noise, seq):
     if kind == 3:
         return P.encode_control(None, 0, seq, 0.0, P.C_RESET)
     if kind == 4:
-        return P.encode_hello(_WRONG, time.monotonic(), P.H_SESSION, noise[:16].ljust(16, b"\0"), P.Description(0, 1, 1e-3, *(bytes(8),) * 4))
+        return P.encode_hello(
+            _WRONG,
+            time.monotonic(),
+            P.H_SESSION,
+            noise[:16].ljust(16, b"\0"),
+            P.Description(0, 1, 1e-3, *(bytes(8),) * 4),
+        )
     if kind == 5:
         return captured
     return P.encode_command(ks, sid, seq, 0.0, P.M_TORQUE, 1, 1, (500.0, 500.0, 0.0, 0.0))
 
 
-@settings(max_examples=400, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
-@given(st.lists(st.tuples(st.integers(0, 6), st.binary(min_size=1, max_size=300), st.integers(0, 2**64 - 1)),
-                min_size=1, max_size=5))
+@settings(
+    max_examples=400,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 6), st.binary(min_size=1, max_size=300), st.integers(0, 2**64 - 1)),
+        min_size=1,
+        max_size=5,
+    )
+)
 def test_no_hostile_packet_moves_the_rig_or_changes_its_peer(rig, attacks):
     ctl, sid, ks = _bound_session(rig)
     try:
@@ -272,9 +291,16 @@ class HandRig:
         self.sock.sendto(P.encode_sensor(key or self.ks, self.sid, seq, 0.0, values, 0, 0, 0, 0, None), self.peer)
 
 
-@settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.lists(st.tuples(st.integers(0, 3), st.binary(min_size=1, max_size=200), st.integers(0, 2**64 - 1)),
-                min_size=1, max_size=4))
+@settings(
+    max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 3), st.binary(min_size=1, max_size=200), st.integers(0, 2**64 - 1)),
+        min_size=1,
+        max_size=4,
+    )
+)
 def test_the_controller_drops_forged_and_replayed_sensor_packets_from_the_rigs_own_address(hand_rig, attacks):
     dev, rig = hand_rig
     dev.stats.last_seq = 1000  # where the session stands
@@ -313,8 +339,12 @@ def hand_rig(tmp_path_factory):
 def test_the_controller_checks_the_rigs_description_on_its_side_too(tmp_path):
     """A rig that welcomes any controller (not this project's) is still refused by the controller."""
     rig = HandRig(load_config(preset="robust"), tmp_path / "rig.key")
-    dev = UdpDevice(f"udp://127.0.0.1:{rig.port}", load_config(preset="impedance"), key_file=tmp_path / "rig.key",
-                    connect_timeout=1.0)
+    dev = UdpDevice(
+        f"udp://127.0.0.1:{rig.port}",
+        load_config(preset="impedance"),
+        key_file=tmp_path / "rig.key",
+        connect_timeout=1.0,
+    )
     with pytest.raises(DeviceError, match="patient.enabled"):
         dev.open()
     rig.sock.close()

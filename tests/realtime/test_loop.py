@@ -26,7 +26,7 @@ def test_loop_reproduces_simulate_per_trial(preset):
     cfg = load_config(preset=preset, overrides=FAST + ["simulation.keep_trials='all'"])
     alone, loop = simulate(cfg), run(cfg)
     assert loop.iterations == alone.iterations
-    for a, b in zip(alone.trials, loop.trials):
+    for a, b in zip(alone.trials, loop.trials, strict=False):
         # one exception: the simulation writes the valves' settled pressures into row 0 after the
         # first command (it starts them settled); the loop logs row 0 as measured, before it
         a.x[0, 8:12] = b.x[0, 8:12]
@@ -117,8 +117,13 @@ def test_realtime_refuses_periods_outside_1_to_5_ms():
     # at 5 ms the default hold gains (set for 1 ms) are more than the sampled loop carries
     with pytest.raises(RealtimeError, match="realtime.hold_kp"):
         check_realtime_config(load_config(preset="impedance", overrides=five_ms))
-    check_realtime_config(load_config(preset="impedance", overrides=five_ms + [
-        "realtime.hold_kp=[200,200]", "realtime.hold_kd=[10,10]", "realtime.hold_ki=[100,100]"]))
+    check_realtime_config(
+        load_config(
+            preset="impedance",
+            overrides=five_ms
+            + ["realtime.hold_kp=[200,200]", "realtime.hold_kd=[10,10]", "realtime.hold_ki=[100,100]"],
+        )
+    )
 
 
 def test_quintic_meets_its_end_conditions_and_is_consistent():
@@ -155,8 +160,12 @@ def test_hold_gains_the_valves_cannot_carry_are_refused():
     check_realtime_config(pam)
     assert hold_radius(pam, pam.arm_model())[0] < 1.0
     with pytest.raises(RealtimeError, match=r"realtime.hold_kp / hold_kd / hold_ki.*30 ms dead time"):
-        check_realtime_config(load_config(preset="impedance-pam", overrides=[
-            "realtime.hold_kp=[300,300]", "realtime.hold_kd=[25,25]", "realtime.hold_ki=[200,200]"]))
+        check_realtime_config(
+            load_config(
+                preset="impedance-pam",
+                overrides=["realtime.hold_kp=[300,300]", "realtime.hold_kd=[25,25]", "realtime.hold_ki=[200,200]"],
+            )
+        )
     check_realtime_config(load_config(preset="impedance"))  # the defaults, on torque actuators
 
 
@@ -201,10 +210,18 @@ def test_a_trial_that_could_not_run_on_time_is_not_learned_from(tmp_path):
     """A 150 ms stall in trial 2 skips ~150 samples (> realtime.max_late_samples): the trial is
     recorded with its metrics, an event says so, and the learning state stays as trial 1 left it.
     (The limit sits well above what this machine's own pauses cost a trial.)"""
-    cfg = load_config(preset="impedance", overrides=["simulation.iterations=2", "realtime.max_late_samples=120",
-                                                     "safety.max_contact_force=1000", "safety.max_velocity=100",
-                                                     "safety.stale_cycles=300", "realtime.late_policy='skip'",
-                                                     "safety.max_skipped_samples=300"])
+    cfg = load_config(
+        preset="impedance",
+        overrides=[
+            "simulation.iterations=2",
+            "realtime.max_late_samples=120",
+            "safety.max_contact_force=1000",
+            "safety.max_velocity=100",
+            "safety.stale_cycles=300",
+            "realtime.late_policy='skip'",
+            "safety.max_skipped_samples=300",
+        ],
+    )
     session = RealtimeSession(cfg, StallDevice(cfg, 2, 500, 0.15), out_dir=tmp_path, home=False)
     seen = _spy_learning(session)
     result = session.run()
@@ -228,17 +245,24 @@ def test_a_pause_the_device_stood_still_through_changes_nothing():
     a pause it did not live either (as a rig paused with the controller by the machine): no
     sample is skipped (the deadlines it passed are missed, not skipped), and the numbers are those
     of the loop without a clock. By the wall clock ("skip") the same stall skips ~150 samples."""
-    over = ["simulation.iterations=2", "realtime.rest=0.2", "realtime.run_up=0", "realtime.run_down=0",
-            "realtime.preflight=0"]
+    over = [
+        "simulation.iterations=2",
+        "realtime.rest=0.2",
+        "realtime.run_up=0",
+        "realtime.run_down=0",
+        "realtime.preflight=0",
+    ]
     cfg = load_config(preset="impedance", overrides=over)
     stalled = RealtimeSession(cfg, StallDevice(cfg, 2, 500, 0.15), home=False).run()
     rt = stalled.realtime
     assert rt["skipped_samples"] == 0 and rt["deadlines_passed"] >= 140, rt
     assert rt["missed_deadlines"] >= rt["deadlines_passed"]
     assert stalled.iterations == run(cfg).iterations
-    skip_cfg = load_config(preset="impedance", overrides=over + ["realtime.late_policy='skip'",
-                                                                 "safety.max_skipped_samples=300",
-                                                                 "safety.max_contact_force=1000"])
+    skip_cfg = load_config(
+        preset="impedance",
+        overrides=over
+        + ["realtime.late_policy='skip'", "safety.max_skipped_samples=300", "safety.max_contact_force=1000"],
+    )
     skipping = RealtimeSession(skip_cfg, StallDevice(skip_cfg, 2, 500, 0.15), home=False).run().realtime
     assert skipping["skipped_samples"] >= 140 and skipping["deadlines_passed"] >= 140, skipping
 
@@ -249,11 +273,21 @@ def test_falling_far_behind_the_device_stops_before_the_reference_jumps():
     limits wide, as a CI pause's smaller skip can push the cuff past 40 N first): the supervisor
     stops (vent) in the late cycle instead of letting the law act on a reference 0.6 s ahead of
     the arm; the first trial is kept."""
-    cfg = load_config(preset="impedance", overrides=["simulation.iterations=2", "realtime.rest=0.2",
-                                                     "realtime.run_up=0", "realtime.run_down=0", "realtime.preflight=0",
-                                                     "realtime.late_policy='skip'", "safety.max_skipped_samples=300",
-                                                     "safety.stale_cycles=300", "safety.max_contact_force=1000",
-                                                     "safety.max_velocity=100"])
+    cfg = load_config(
+        preset="impedance",
+        overrides=[
+            "simulation.iterations=2",
+            "realtime.rest=0.2",
+            "realtime.run_up=0",
+            "realtime.run_down=0",
+            "realtime.preflight=0",
+            "realtime.late_policy='skip'",
+            "safety.max_skipped_samples=300",
+            "safety.stale_cycles=300",
+            "safety.max_contact_force=1000",
+            "safety.max_velocity=100",
+        ],
+    )
     result = RealtimeSession(cfg, StallDevice(cfg, 2, 300, 0.6), home=False).run()
     (stop,) = [e for e in result.events if e["event"] == "protective_stop"]
     assert "samples behind the device" in stop["detail"] and stop["action"] == "vent"
@@ -267,9 +301,17 @@ def test_lsl_streams_carry_every_cycle(tmp_path):
     import threading
 
     pylsl = pytest.importorskip("pylsl")
-    cfg = load_config(preset="impedance", overrides=["simulation.iterations=1", "realtime.rest=0.005",
-                                                     "realtime.run_up=0", "realtime.run_down=0",
-                                                     "realtime.lsl=true", "realtime.lsl_name=rehab_ilc_test"])
+    cfg = load_config(
+        preset="impedance",
+        overrides=[
+            "simulation.iterations=1",
+            "realtime.rest=0.005",
+            "realtime.run_up=0",
+            "realtime.run_down=0",
+            "realtime.lsl=true",
+            "realtime.lsl_name=rehab_ilc_test",
+        ],
+    )
     session = RealtimeSession(cfg, SimulatedDevice(cfg), realtime=False, home=False, out_dir=tmp_path)
     got, done = {}, threading.Event()
 
@@ -311,8 +353,10 @@ def test_muscle_arm_holds_through_homing_and_rests():
     the valves' delay (hold_preview), homes the arm, holds it, runs it down after a trial and
     up into the next without a stop, and the first trial starts where the simulation's does:
     it is the simulation's first trial."""
-    cfg = load_config(preset="impedance-pam", overrides=["simulation.iterations=2", "realtime.home_time=0.5",
-                                                         "simulation.keep_trials='all'"])
+    cfg = load_config(
+        preset="impedance-pam",
+        overrides=["simulation.iterations=2", "realtime.home_time=0.5", "simulation.keep_trials='all'"],
+    )
     s = RealtimeSession(cfg, SimulatedDevice(cfg, reset_each_trial=False), realtime=False)
     result = s.run()
     assert result.realtime["supervisor"] == "running", result.realtime["stop_reason"]
@@ -340,11 +384,20 @@ def test_samples_a_pause_disturbed_are_not_learned_from():
     """realtime.late_settle: the samples from a stall's late cycle to late_settle s after it
     keep the previous trial's theta (no Q-filter here, to see it sample for sample); the
     rest of the trial is learned from as usual."""
-    cfg = load_config(preset="impedance", overrides=[
-        "simulation.iterations=2", "realtime.late_settle=0.1", "realtime.preflight=0",
-        "realtime.late_policy='skip'",
-        "safety.max_contact_force=1000", "safety.max_velocity=100", "safety.stale_cycles=300",
-        "safety.max_skipped_samples=300"], unset=["controller.q_filter_cutoff"])
+    cfg = load_config(
+        preset="impedance",
+        overrides=[
+            "simulation.iterations=2",
+            "realtime.late_settle=0.1",
+            "realtime.preflight=0",
+            "realtime.late_policy='skip'",
+            "safety.max_contact_force=1000",
+            "safety.max_velocity=100",
+            "safety.stale_cycles=300",
+            "safety.max_skipped_samples=300",
+        ],
+        unset=["controller.q_filter_cutoff"],
+    )
     session = RealtimeSession(cfg, StallDevice(cfg, 2, 500, 0.15), home=False)
     seen = _spy_learning(session)
     result = session.run()
@@ -365,10 +418,17 @@ def test_over_a_continuous_plant_the_loop_converges_like_the_simulation():
     law with the cuff load cancelled starts every trial near the simulation's initial state,
     and the session learns as the simulation does; without the cancellation the patient's
     load drags each run-up 0.02 rad off, by an amount that varies, and the learning is worse."""
+
     def session(comp):
-        cfg = load_config(preset="impedance", overrides=[
-            "simulation.iterations=12", "realtime.home_time=0.5", "simulation.keep_trials='all'",
-            f"realtime.hold_force_compensation={str(comp).lower()}"])
+        cfg = load_config(
+            preset="impedance",
+            overrides=[
+                "simulation.iterations=12",
+                "realtime.home_time=0.5",
+                "simulation.keep_trials='all'",
+                f"realtime.hold_force_compensation={str(comp).lower()}",
+            ],
+        )
         s = RealtimeSession(cfg, SimulatedDevice(cfg, reset_each_trial=False), realtime=False)
         r = s.run()
         assert r.realtime["supervisor"] == "running", r.realtime["stop_reason"]
@@ -395,8 +455,12 @@ def test_pauses_of_the_controller_do_not_stay_in_what_it_learned():
     Without a clock: the device's counter tells the loop what it skipped."""
     from rehab_ilc.realtime.device import PausingDevice, random_pauses
 
-    over = ["simulation.iterations=11", "realtime.home_time=0.5", "safety.max_skipped_samples=300",
-            "safety.stale_cycles=300"]
+    over = [
+        "simulation.iterations=11",
+        "realtime.home_time=0.5",
+        "safety.max_skipped_samples=300",
+        "safety.stale_cycles=300",
+    ]
     cfg = load_config(preset="impedance", overrides=over)
     rt = cfg.realtime
     device_time = rt.home_time + rt.rest + 6 * (cfg.trajectory.duration + rt.rest)
@@ -407,7 +471,7 @@ def test_pauses_of_the_controller_do_not_stay_in_what_it_learned():
     skipped = [dev.skipped_in_trial.get(k, 0) for k in range(1, 12)]
     assert all(s > 0 for s in skipped[1:6]) and not any(skipped[6:]), skipped
     # the loop saw what the device skipped: each trial's late samples cover its skips
-    assert all(late >= s for late, s in zip(paused.realtime["late_samples_per_trial"], skipped))
+    assert all(late >= s for late, s in zip(paused.realtime["late_samples_per_trial"], skipped, strict=False))
     res = lambda r: np.array([it["rms_impedance_residual"] for it in r.iterations])
     p, c = res(paused), res(clean)
     assert (p[1:6] > 1.2 * c[1:6]).any(), (p, c)  # the pauses cost the trials they hit

@@ -4,7 +4,8 @@ import os
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from rehab_ilc.realtime import packets as P
 
@@ -84,21 +85,30 @@ def test_every_corruption_is_named():
         assert pkt is None and reason.startswith(want), (want, reason)
 
 
-_GOOD = [P.encode_sensor(KEY, 1, 0, 0.0, tuple(range(10)), 0, 0, 0, 0, tuple(range(20))),
-         P.encode_sensor(KEY, 1, 0, 0.0, tuple(range(10)), 0, 0, 0, 0, None),
-         P.encode_command(KEY, 1, 0, 0.0, P.M_TORQUE, 1, 2, (1.0, 2.0, 0.0, 0.0)),
-         P.encode_control(KEY, 1, 0, 0.0, P.C_BYE), P.encode_hello(KEY, 0.0, P.H_ADMIN, bytes(16), DESC),
-         P.encode_welcome(KEY, 3, 0.0, bytes(16), bytes(16), DESC), P.encode_refuse(KEY, 0.0, bytes(16), 1, "no"),
-         P.encode_ack(KEY, 0.0, bytes(16), 1, 5)]
+_GOOD = [
+    P.encode_sensor(KEY, 1, 0, 0.0, tuple(range(10)), 0, 0, 0, 0, tuple(range(20))),
+    P.encode_sensor(KEY, 1, 0, 0.0, tuple(range(10)), 0, 0, 0, 0, None),
+    P.encode_command(KEY, 1, 0, 0.0, P.M_TORQUE, 1, 2, (1.0, 2.0, 0.0, 0.0)),
+    P.encode_control(KEY, 1, 0, 0.0, P.C_BYE),
+    P.encode_hello(KEY, 0.0, P.H_ADMIN, bytes(16), DESC),
+    P.encode_welcome(KEY, 3, 0.0, bytes(16), bytes(16), DESC),
+    P.encode_refuse(KEY, 0.0, bytes(16), 1, "no"),
+    P.encode_ack(KEY, 0.0, bytes(16), 1, 5),
+]
 
 
 @settings(max_examples=1500, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(st.one_of(
-    st.binary(max_size=600),
-    # valid packets of each kind with bytes changed, cut or appended
-    st.tuples(st.sampled_from(_GOOD), st.lists(st.tuples(st.integers(0, 700), st.integers(0, 255)), max_size=6),
-              st.integers(-40, 40)).map(lambda t: _mutate(*t)),
-))
+@given(
+    st.one_of(
+        st.binary(max_size=600),
+        # valid packets of each kind with bytes changed, cut or appended
+        st.tuples(
+            st.sampled_from(_GOOD),
+            st.lists(st.tuples(st.integers(0, 700), st.integers(0, 255)), max_size=6),
+            st.integers(-40, 40),
+        ).map(lambda t: _mutate(*t)),
+    )
+)
 def test_random_and_mutated_bytes_never_raise_and_never_pass_without_the_key(data):
     h, why = P.header(data)
     assert (h is None) != (why is None)
@@ -124,9 +134,13 @@ def _mutate(good, edits, cut):
 
 
 @settings(max_examples=300, deadline=None, derandomize=True)
-@given(st.integers(0, 2**32 - 1), st.integers(0, 2**64 - 1), st.floats(allow_nan=True),
-       st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=4, max_size=4),
-       st.sampled_from([P.M_TORQUE, P.M_PRESSURE, P.M_VENT, P.M_HOLD]))
+@given(
+    st.integers(0, 2**32 - 1),
+    st.integers(0, 2**64 - 1),
+    st.floats(allow_nan=True),
+    st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=4, max_size=4),
+    st.sampled_from([P.M_TORQUE, P.M_PRESSURE, P.M_VENT, P.M_HOLD]),
+)
 def test_any_command_round_trips_bit_for_bit(session, seq, stamp, values, mode):
     data = P.encode_command(KEY, session, seq, stamp, mode, 1, 2, values)
     pkt, _ = _open(data)

@@ -100,8 +100,10 @@ def test_an_unreadable_summary_is_set_aside_not_written_over(interrupted):
 
 def test_a_simulate_result_is_refused_without_changing_a_byte(tmp_path):
     out = tmp_path / "sim"
-    res = runner.invoke(app, ["simulate", "--preset", "robust", "--set", "simulation.iterations=2", "--no-figures", "-q",
-                              "--out", str(out)])
+    res = runner.invoke(
+        app,
+        ["simulate", "--preset", "robust", "--set", "simulation.iterations=2", "--no-figures", "-q", "--out", str(out)],
+    )
     assert res.exit_code == 0, res.output
     before = _tree(out)
     res = runner.invoke(app, ["rig", "recover", str(out)])
@@ -112,12 +114,15 @@ def test_a_simulate_result_is_refused_without_changing_a_byte(tmp_path):
     assert _tree(out) == before
 
 
-@pytest.mark.parametrize("config, why", [
-    (b"[arm\nmasses = 1", "not valid TOML"),
-    ('[controller]\nkind = "pd"  # réglage\n'.encode("latin-1"), "UTF-8"),
-    (b"[simulation]\ndt = -1.0\n", "simulation.dt: "),
-    (None, "config.toml"),
-])
+@pytest.mark.parametrize(
+    "config, why",
+    [
+        (b"[arm\nmasses = 1", "not valid TOML"),
+        ('[controller]\nkind = "pd"  # réglage\n'.encode("latin-1"), "UTF-8"),
+        (b"[simulation]\ndt = -1.0\n", "simulation.dt: "),
+        (None, "config.toml"),
+    ],
+)
 def test_a_recording_whose_config_does_not_load_is_refused_in_one_line(interrupted, config, why):
     if config is None:
         (interrupted / "config.toml").unlink()

@@ -25,11 +25,20 @@ from rehab_ilc.realtime.loop import RealtimeSession
 # wide supervisor limits: a pause of this shared machine mid-trial (tens of ms happen) can swing
 # the arm past the defaults (once seen: 106.6 N against a limit of 100); these tests are about
 # the link, the faults and what is saved, the limits have their own (tests/realtime/test_supervisor.py)
-SESSION = ["simulation.iterations=3", "realtime.rest=0.4", "realtime.run_up=0.4", "realtime.run_down=0",
-           "realtime.preflight=0", "realtime.home_time=0.3",
-           "safety.stale_cycles=300", "safety.max_skipped_samples=300", "safety.max_contact_force=1000",
-           "safety.max_velocity=100",
-           "safety.joint_min=[-6,-6]", "safety.joint_max=[6,6]"]
+SESSION = [
+    "simulation.iterations=3",
+    "realtime.rest=0.4",
+    "realtime.run_up=0.4",
+    "realtime.run_down=0",
+    "realtime.preflight=0",
+    "realtime.home_time=0.3",
+    "safety.stale_cycles=300",
+    "safety.max_skipped_samples=300",
+    "safety.max_contact_force=1000",
+    "safety.max_velocity=100",
+    "safety.joint_min=[-6,-6]",
+    "safety.joint_max=[6,6]",
+]
 
 
 class Rig:
@@ -97,8 +106,9 @@ def session_in_thread(cfg, device, out_dir, on_trial=None):
 
 
 def test_a_session_against_the_rig_learns_and_reports_its_timing(rig, tmp_path):
-    cfg = load_config(preset="impedance", overrides=SESSION + ["simulation.iterations=4", "realtime.rest=1.0",
-                                                               "realtime.run_up=0.6"])
+    cfg = load_config(
+        preset="impedance", overrides=SESSION + ["simulation.iterations=4", "realtime.rest=1.0", "realtime.run_up=0.6"]
+    )
     t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url, cfg), tmp_path)
     t.join(60)
     r = holder["result"]
@@ -153,8 +163,9 @@ def test_killing_the_rig_mid_trial_stops_cleanly_and_keeps_the_trials(rig, tmp_p
     # a staleness limit of 1 s, not 0.3: a pause of this machine's kind must not stop trial 1
     # before the kill (a full-suite run failed here once, after about the 30 s of the wait
     # below, its message lost; the assertion now says why trial 1 did not end)
-    cfg = load_config(preset="impedance", overrides=SESSION + ["safety.stale_cycles=1000",
-                                                               "safety.max_skipped_samples=1000"])
+    cfg = load_config(
+        preset="impedance", overrides=SESSION + ["safety.stale_cycles=1000", "safety.max_skipped_samples=1000"]
+    )
     first_done = threading.Event()
     t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url, cfg), tmp_path, lambda k, m: first_done.set())
     assert first_done.wait(30), "result" in holder and holder["result"].realtime.get("stop_reason")
@@ -181,10 +192,26 @@ def test_killing_the_controller_makes_the_rig_vent_within_its_watchdog(tmp_path)
     rig = Rig("realtime.watchdog=0.1")
     try:
         out = tmp_path / "run"
-        ctl = subprocess.Popen([sys.executable, "-m", "rehab_ilc.cli", "rig", "run", "--preset", "impedance",
-                                "--rig", rig.url, "--out", str(out), "--no-figures", "-q",
-                                *sum((["--set", s] for s in SESSION[1:] + ["simulation.iterations=20"]), [])],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        ctl = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "rehab_ilc.cli",
+                "rig",
+                "run",
+                "--preset",
+                "impedance",
+                "--rig",
+                rig.url,
+                "--out",
+                str(out),
+                "--no-figures",
+                "-q",
+                *sum((["--set", s] for s in SESSION[1:] + ["simulation.iterations=20"]), []),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         end = time.monotonic() + 60
         while not (out / "trials" / "trial_0001.npz").is_file() and time.monotonic() < end:
             assert ctl.poll() is None, (out / "events.jsonl").read_text()
@@ -197,8 +224,12 @@ def test_killing_the_controller_makes_the_rig_vent_within_its_watchdog(tmp_path)
         ms = float(re.search(r"no command for (\d+) ms of the rig's periods", line).group(1))
         assert 100 < ms <= 101
         # the controller was killed: rebuild its results from what it saved as it went
-        done = subprocess.run([sys.executable, "-m", "rehab_ilc.cli", "rig", "recover", str(out)],
-                              capture_output=True, text=True, timeout=120)
+        done = subprocess.run(
+            [sys.executable, "-m", "rehab_ilc.cli", "rig", "recover", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert done.returncode == 0, done.stderr
         ds = open_results(out / "results.nc")
         assert ds.sizes["k"] >= 1 and np.isfinite(ds["rms_error"].values).all()
@@ -242,8 +273,9 @@ def _attacks(sock, rig_port, session, captured, rng, n):
         elif kind == 1:
             data = P.encode_command(os.urandom(32), session, 10**9 + i, 0.0, P.M_TORQUE, 1, 5, (500.0, 500.0, 0.0, 0.0))
         elif kind == 2:
-            data = P.encode_command(os.urandom(32), int(rng.integers(1, 2**32)), i, 0.0, P.M_TORQUE, 1, 5,
-                                    (500.0, -500.0, 0.0, 0.0))
+            data = P.encode_command(
+                os.urandom(32), int(rng.integers(1, 2**32)), i, 0.0, P.M_TORQUE, 1, 5, (500.0, -500.0, 0.0, 0.0)
+            )
         elif kind == 3:
             data = P.encode_control(None, 0, i, 0.0, P.C_RESET)
         elif kind == 4:
@@ -275,11 +307,23 @@ def test_a_stranger_without_the_key_moves_nothing_and_cannot_clear_the_latch(rig
         i = 0
         while time.monotonic() < end:
             s.sendto(P.encode_control(None, 0, i, 0.0, P.C_RESET), addr)
-            s.sendto(P.encode_command(os.urandom(32), int(rng.integers(1, 2**32)), i, 0.0, P.M_TORQUE, 1, i,
-                                      (20.0, 20.0, 0.0, 0.0)), addr)
+            s.sendto(
+                P.encode_command(
+                    os.urandom(32), int(rng.integers(1, 2**32)), i, 0.0, P.M_TORQUE, 1, i, (20.0, 20.0, 0.0, 0.0)
+                ),
+                addr,
+            )
             # a HELLO under a wrong key, and a command in session 0
-            s.sendto(P.encode_hello(os.urandom(32), time.monotonic(), P.H_SESSION, os.urandom(16),
-                                    P.Description(0, 1, 1e-3, *(bytes(8),) * 4)), addr)
+            s.sendto(
+                P.encode_hello(
+                    os.urandom(32),
+                    time.monotonic(),
+                    P.H_SESSION,
+                    os.urandom(16),
+                    P.Description(0, 1, 1e-3, *(bytes(8),) * 4),
+                ),
+                addr,
+            )
             s.sendto(P.encode_command(None, 0, i, 0.0, P.M_TORQUE, 1, i, (20.0, 20.0, 0.0, 0.0)), addr)
             i += 1
             time.sleep(0.002)
@@ -295,7 +339,8 @@ def test_a_stranger_without_the_key_moves_nothing_and_cannot_clear_the_latch(rig
             assert np.all(m.truth[16:20] == 0.0)  # and carries no torque
         finally:
             dev.close()
-        assert not any(re.search(r"rig: (reset|session: .*:%d)" % s.getsockname()[1], line) for line in rig.lines)
+        port = s.getsockname()[1]
+        assert not any(re.search(rf"rig: (reset|session: .*:{port})", line) for line in rig.lines)
     finally:
         s.close()
 
@@ -316,8 +361,10 @@ def test_packets_of_strangers_and_replays_are_dropped_and_counted_on_both_sides(
         s.sendto(dev.sent_packets[3], dev.address)
         dev.sock.sendto(dev.sent_packets[3], dev.address)
         # a forged 99 N m command in the right session with a wrong tag, from the controller's port
-        dev.sock.sendto(P.encode_command(os.urandom(32), dev.session, dev.seq + 5, 0.0, P.M_TORQUE, 1, 5,
-                                         (99.0, 99.0, 0.0, 0.0)), dev.address)
+        dev.sock.sendto(
+            P.encode_command(os.urandom(32), dev.session, dev.seq + 5, 0.0, P.M_TORQUE, 1, 5, (99.0, 99.0, 0.0, 0.0)),
+            dev.address,
+        )
         for i in range(10):
             dev.write(Command(P.M_VENT, np.zeros(4), 0, i))
             time.sleep(0.003)
@@ -350,8 +397,9 @@ def test_packets_of_strangers_and_replays_are_dropped_and_counted_on_both_sides(
 def test_a_session_under_a_flood_of_hostile_packets_completes_and_learns(rig, tmp_path):
     """Forged, replayed and 500 N m packets at about 2 kHz through a whole session: it completes,
     learns as without them, the rig counts them dropped, and the stranger receives no sensor packet."""
-    cfg = load_config(preset="impedance", overrides=SESSION + ["simulation.iterations=4", "realtime.rest=1.0",
-                                                               "realtime.run_up=0.6"])
+    cfg = load_config(
+        preset="impedance", overrides=SESSION + ["simulation.iterations=4", "realtime.rest=1.0", "realtime.run_up=0.6"]
+    )
     dev = Recording(rig.url, cfg)
     t, holder, _ = session_in_thread(cfg, dev, tmp_path)
     s = _raw_socket()
@@ -365,8 +413,10 @@ def test_a_session_under_a_flood_of_hostile_packets_completes_and_learns(rig, tm
                 _attacks(s, rig.port, dev.session, dev.sent_packets[-50:], rng, 4)
                 sent += 4
                 if not forged_sensor and len(dev.sent_packets) > 2000:  # mid-session, to the controller
-                    s.sendto(P.encode_sensor(os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, 0, 0, 0, 0,
-                                             None), ("127.0.0.1", dev.port))
+                    s.sendto(
+                        P.encode_sensor(os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, 0, 0, 0, 0, None),
+                        ("127.0.0.1", dev.port),
+                    )
                     forged_sensor = True
             heard += _received(s)
             time.sleep(0.002)
@@ -466,7 +516,10 @@ def test_after_the_watchdog_the_rig_is_vented_and_carries_no_torque(rig):
     dev = UdpDevice(rig.url, cfg)
     dev.open()
     try:
-        assert _until(dev, lambda m: m.truth[16] != 0.0, Command(P.M_TORQUE, np.array([3.0, 3.0, 0.0, 0.0]))).truth[16] == 3.0
+        assert (
+            _until(dev, lambda m: m.truth[16] != 0.0, Command(P.M_TORQUE, np.array([3.0, 3.0, 0.0, 0.0]))).truth[16]
+            == 3.0
+        )
         rig.wait_for(r"rig: watchdog", timeout=5)
         time.sleep(0.05)
         m = dev.read()
@@ -482,8 +535,12 @@ def test_estop_stops_the_arm_and_latches_until_reset(rig, tmp_path):
     t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url, cfg), tmp_path, lambda k, m: first_done.set())
     assert first_done.wait(30)
     time.sleep(0.5)
-    done = subprocess.run([sys.executable, "-m", "rehab_ilc.cli", "rig", "stop", "--rig", rig.url],
-                          capture_output=True, text=True, timeout=60)
+    done = subprocess.run(
+        [sys.executable, "-m", "rehab_ilc.cli", "rig", "stop", "--rig", rig.url],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert done.returncode == 0
     t.join(30)
     r = holder["result"]
@@ -518,8 +575,9 @@ def _free_port():
 
 
 def _cli(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "rehab_ilc.cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "rehab_ilc.cli", *args], capture_output=True, text=True, timeout=timeout
+    )
 
 
 def test_stop_and_reset_say_so_only_when_the_rig_confirmed(rig, tmp_path):
@@ -530,8 +588,13 @@ def test_stop_and_reset_say_so_only_when_the_rig_confirmed(rig, tmp_path):
     assert done.returncode == 1 and "--key-file" in done.stderr
     # the stop needs no key: run it with a key path that does not exist
     env = {**os.environ, "REHAB_ILC_RIG_KEY_FILE": str(tmp_path / "none.key")}
-    done = subprocess.run([sys.executable, "-m", "rehab_ilc.cli", "rig", "stop", "--rig", rig.url],
-                          capture_output=True, text=True, timeout=120, env=env)
+    done = subprocess.run(
+        [sys.executable, "-m", "rehab_ilc.cli", "rig", "stop", "--rig", rig.url],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
     assert done.returncode == 0 and "e-stop confirmed" in done.stdout, done.stderr
     # a reset with another key is not one
     from rehab_ilc.realtime.link import create_key
@@ -561,8 +624,20 @@ def test_rig_run_refuses_a_used_directory_and_leaves_none_when_no_rig_answers(tm
     from rehab_ilc.realtime.link import create_key
 
     create_key(tmp_path / "k.key")
-    done = _cli("rig", "run", "--preset", "impedance", "--rig", f"udp://127.0.0.1:{port}", "--key-file",
-                str(tmp_path / "k.key"), "--out", str(out), "--set", "realtime.preflight=0")
+    done = _cli(
+        "rig",
+        "run",
+        "--preset",
+        "impedance",
+        "--rig",
+        f"udp://127.0.0.1:{port}",
+        "--key-file",
+        str(tmp_path / "k.key"),
+        "--out",
+        str(out),
+        "--set",
+        "realtime.preflight=0",
+    )
     assert done.returncode == 2 and "no rig answers" in done.stderr, done.stderr
     assert f"rig serve --preset impedance --port {port}" in done.stderr
     assert not out.exists()
@@ -576,10 +651,27 @@ def test_sigterm_to_rig_run_vents_the_arm_and_saves_the_completed_trials(tmp_pat
     rig = Rig("realtime.watchdog=0.3")
     try:
         out = tmp_path / "run"
-        ctl = subprocess.Popen([sys.executable, "-m", "rehab_ilc.cli", "rig", "run", "--preset", "impedance",
-                                "--rig", rig.url, "--out", str(out), "--no-figures", "-q",
-                                *sum((["--set", s] for s in SESSION[1:] + ["simulation.iterations=20"]), [])],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        ctl = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "rehab_ilc.cli",
+                "rig",
+                "run",
+                "--preset",
+                "impedance",
+                "--rig",
+                rig.url,
+                "--out",
+                str(out),
+                "--no-figures",
+                "-q",
+                *sum((["--set", s] for s in SESSION[1:] + ["simulation.iterations=20"]), []),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         end = time.monotonic() + 60
         while not (out / "trials" / "trial_0001.npz").is_file() and time.monotonic() < end:
             assert ctl.poll() is None, ctl.stderr.read()

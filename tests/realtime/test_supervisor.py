@@ -21,16 +21,19 @@ def sup(**safety):
     return Supervisor(cfg.safety)
 
 
-@pytest.mark.parametrize("m, reason, action", [
-    (meas(q=(2.6, 0.0)), "joint 1 angle", HOLD),
-    (meas(q=(0.0, math.nan)), "joint 2 angle", VENT),
-    (meas(qd=(0.0, -13.0)), "joint 2 velocity", VENT),
-    (meas(p=(1.0, 7.0, 1.0, 1.0)), "pressure 7 bar of muscle group 2", VENT),
-    (meas(f=(30.0, 30.0)), "contact force 42.43 N above safety.max_contact_force = 40", HOLD),
-    (meas(flags=P.F_ESTOP), "emergency stop", VENT),
-    (meas(flags=P.F_WATCHDOG), "watchdog", VENT),
-    (meas(flags=P.F_LIMIT | P.F_VENTED), "vented on its own limits", VENT),
-])
+@pytest.mark.parametrize(
+    "m, reason, action",
+    [
+        (meas(q=(2.6, 0.0)), "joint 1 angle", HOLD),
+        (meas(q=(0.0, math.nan)), "joint 2 angle", VENT),
+        (meas(qd=(0.0, -13.0)), "joint 2 velocity", VENT),
+        (meas(p=(1.0, 7.0, 1.0, 1.0)), "pressure 7 bar of muscle group 2", VENT),
+        (meas(f=(30.0, 30.0)), "contact force 42.43 N above safety.max_contact_force = 40", HOLD),
+        (meas(flags=P.F_ESTOP), "emergency stop", VENT),
+        (meas(flags=P.F_WATCHDOG), "watchdog", VENT),
+        (meas(flags=P.F_LIMIT | P.F_VENTED), "vented on its own limits", VENT),
+    ],
+)
 def test_each_limit_stops_with_its_reason(m, reason, action):
     s = sup()
     assert s.check_measurement(0, 1, 0, meas(seq=0))
@@ -117,8 +120,10 @@ class NanVelocityDevice(SimulatedDevice):
 def test_a_nan_velocity_in_a_session_vents_the_arm_from_that_cycle_on():
     """Through the real-time loop: the command written in the cycle that read the NaN already
     vents every muscle, and so does every command after it; the trial ends there."""
-    cfg = load_config(preset="impedance", overrides=["simulation.iterations=2", "realtime.rest=0.005",
-                                                     "realtime.run_up=0", "realtime.run_down=0"])
+    cfg = load_config(
+        preset="impedance",
+        overrides=["simulation.iterations=2", "realtime.rest=0.005", "realtime.run_up=0", "realtime.run_down=0"],
+    )
     dev = NanVelocityDevice(cfg, trial=1, at=400)
     result = RealtimeSession(cfg, dev, realtime=False, home=False, stop_hold=0.02).run()
     stops = [e for e in result.events if e["event"] == "protective_stop"]
@@ -152,8 +157,8 @@ def test_force_stop_can_vent():
 def test_stale_data_stops_after_the_configured_cycles():
     s = sup(stale_cycles=3)
     assert s.check_measurement(0, 1, 0, meas(seq=4))
-    assert s.check_measurement(1, 1, 1, meas(seq=4))   # same sample again: stale 1
-    assert s.check_measurement(2, 1, 2, None)          # nothing: stale 2
+    assert s.check_measurement(1, 1, 1, meas(seq=4))  # same sample again: stale 1
+    assert s.check_measurement(2, 1, 2, None)  # nothing: stale 2
     assert not s.check_measurement(3, 1, 3, meas(seq=4))
     assert "stale for 3 cycles" in s.reason
 

@@ -61,8 +61,16 @@ def test_plot_returns_the_figures_the_cli_writes(pam, tmp_path):
     from rehab_ilc.analysis.figures import figure_names, interaction_figures, session_figures
 
     names = figure_names(pam)
-    assert names == ["fig5_angles", "fig6_position_convergence", "fig7_velocity_errors", "fig8_velocity_convergence",
-                     "energy", "fig11_contact_force", "impedance_residual", "pressures"]
+    assert names == [
+        "fig5_angles",
+        "fig6_position_convergence",
+        "fig7_velocity_errors",
+        "fig8_velocity_convergence",
+        "energy",
+        "fig11_contact_force",
+        "impedance_residual",
+        "pressures",
+    ]
     written = sorted(p.stem for p in session_figures(pam, tmp_path) + interaction_figures(pam, tmp_path))
     assert written == sorted(names)
     fig = pam.plot("fig6_position_convergence")

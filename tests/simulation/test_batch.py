@@ -31,7 +31,7 @@ def pair():
 def test_batch_metrics_equal_simulate(pair):
     cfgs, batch, alone = pair
     assert len(batch.sessions) == len(cfgs)
-    for b, a in zip(batch.sessions, alone):
+    for b, a in zip(batch.sessions, alone, strict=False):
         assert b.iterations == a.iterations
         assert b.diverged == a.diverged and b.diverged_at == a.diverged_at
         assert b.events == a.events
@@ -40,9 +40,9 @@ def test_batch_metrics_equal_simulate(pair):
 
 def test_batch_logs_equal_simulate(pair):
     _, batch, alone = pair
-    for b, a in zip(batch.sessions, alone):
+    for b, a in zip(batch.sessions, alone, strict=False):
         assert [t.k for t in b.trials] == [t.k for t in a.trials]
-        for tb, ta in zip(b.trials, a.trials):
+        for tb, ta in zip(b.trials, a.trials, strict=False):
             for name in ("x", "tau", "theta", "force", "e_meas"):
                 np.testing.assert_array_equal(getattr(tb, name), getattr(ta, name), err_msg=name)
 
@@ -69,16 +69,29 @@ def compiled_configs():
     base = ["simulation.iterations=5"]
     return [
         load_config(preset="robust", overrides=base + ["noise.seed=3", "noise.position_std=0.001"]),
-        load_config(preset="robust", overrides=base + ["arm.masses=[1.3,0.8]", "controller.q_filter_edges=odd",
-                                                       "disturbance.nonrepeating_std=[0.2,0.1]",
-                                                       "disturbance.nonrepeating_cutoff=20"]),
-        load_config(preset="paper", overrides=base + ["controller.kind=pid_ilc", "controller.gamma=[1,1,0.1,0.1,0.1]",
-                                                      "simulation.dt=1e-3"]),
-        load_config(preset="paper", overrides=base + ["simulation.stability_check=off", "simulation.dt=1e-3",
-                                                      "noise.position_std=1e-5"]),  # diverges, with noise to replay
+        load_config(
+            preset="robust",
+            overrides=base
+            + [
+                "arm.masses=[1.3,0.8]",
+                "controller.q_filter_edges=odd",
+                "disturbance.nonrepeating_std=[0.2,0.1]",
+                "disturbance.nonrepeating_cutoff=20",
+            ],
+        ),
+        load_config(
+            preset="paper",
+            overrides=base + ["controller.kind=pid_ilc", "controller.gamma=[1,1,0.1,0.1,0.1]", "simulation.dt=1e-3"],
+        ),
+        load_config(
+            preset="paper",
+            overrides=base + ["simulation.stability_check=off", "simulation.dt=1e-3", "noise.position_std=1e-5"],
+        ),  # diverges, with noise to replay
         load_config(preset="impedance", overrides=base + ["noise.seed=7"]),
-        load_config(preset="impedance", overrides=base + ["patient.pulse_start=0.4", "patient.pulse_duration=0.3",
-                                                          "patient.pulse_torque=[40,20]"]),
+        load_config(
+            preset="impedance",
+            overrides=base + ["patient.pulse_start=0.4", "patient.pulse_duration=0.3", "patient.pulse_torque=[40,20]"],
+        ),
         load_config(preset="impedance-pam", overrides=base),
     ]
 
@@ -94,16 +107,18 @@ def test_compiled_sessions_equal_simulate(monkeypatch, block_bytes):
         monkeypatch.setattr(batch_mod, "_BLOCK_BYTES", block_bytes)
     cfgs = compiled_configs()
     batch = simulate_batch(cfgs, chunk=4)
-    alone = [simulate(c.model_copy(update={"simulation": c.simulation.model_copy(update={"keep_trials": "none"})}))
-             for c in cfgs]
+    alone = [
+        simulate(c.model_copy(update={"simulation": c.simulation.model_copy(update={"keep_trials": "none"})}))
+        for c in cfgs
+    ]
     assert any(e["event"] == "force_limit_stop" for e in alone[5].events)
     assert alone[3].diverged and alone[3].trials
-    for b, a in zip(batch.sessions, alone):
+    for b, a in zip(batch.sessions, alone, strict=False):
         assert b.iterations == a.iterations
         assert b.events == a.events
         assert b.diverged == a.diverged and b.diverged_at == a.diverged_at
         assert [t.k for t in b.trials] == [t.k for t in a.trials]
-        for tb, ta in zip(b.trials, a.trials):
+        for tb, ta in zip(b.trials, a.trials, strict=False):
             for name in ("x", "tau", "theta", "e_meas"):
                 np.testing.assert_array_equal(getattr(tb, name), getattr(ta, name), err_msg=name)
 

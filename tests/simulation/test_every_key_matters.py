@@ -55,7 +55,8 @@ def assert_changes(a, b, what: str) -> None:
     scale = float(max(np.max(np.abs(a[ok]), initial=0.0), np.max(np.abs(b[ok]), initial=0.0)))
     assert change > REL_CHANGE * scale and change > 0.0, (
         f"{what}: changed by {change:.3g} against a magnitude of {scale:.3g} "
-        f"(relative {change / scale if scale else 0.0:.3g}, needs > {REL_CHANGE:g})")
+        f"(relative {change / scale if scale else 0.0:.3g}, needs > {REL_CHANGE:g})"
+    )
 
 
 def config_keys(model: type[BaseModel] = Config, prefix: str = "") -> list[str]:
@@ -63,8 +64,11 @@ def config_keys(model: type[BaseModel] = Config, prefix: str = "") -> list[str]:
     whose type is a pydantic model, also inside Optional)."""
     keys = []
     for name, field in model.model_fields.items():
-        sections = [t for t in (field.annotation, *typing.get_args(field.annotation))
-                    if isinstance(t, type) and issubclass(t, BaseModel)]
+        sections = [
+            t
+            for t in (field.annotation, *typing.get_args(field.annotation))
+            if isinstance(t, type) and issubclass(t, BaseModel)
+        ]
         if sections:
             keys += config_keys(sections[0], f"{prefix}{name}.")
         else:
@@ -218,8 +222,9 @@ SCENARIOS = {
     # the Gustafsson edges take trajectories that do not end where they start
     "gust": Scenario("robust", SHORT + ("controller.q_filter_edges='gust'",)),
     "reach": Scenario("robust", SHORT + ("controller.q_filter_edges='gust'", "trajectory.kind='minimum_jerk'")),
-    "spline": Scenario("robust", SHORT + ("controller.q_filter_edges='gust'", "trajectory.kind='periodic_spline'",
-                                          SPLINE)),
+    "spline": Scenario(
+        "robust", SHORT + ("controller.q_filter_edges='gust'", "trajectory.kind='periodic_spline'", SPLINE)
+    ),
     "scalar-gains": Scenario("robust", SHORT + ("controller.gamma=0.5", "controller.theta_bound=1.0")),
     "between-trials": Scenario("robust", SHORT + ("controller.theta_update='between_trials'",)),
     "tight-box": Scenario("robust", SHORT + ("controller.theta_bound=0.2",)),
@@ -229,8 +234,10 @@ SCENARIOS = {
     "nonrepeating": Scenario("robust", SHORT + ("disturbance.nonrepeating_std=[0.3,0.3]",)),
     "impedance": Scenario("impedance", SHORT),
     "voluntary": Scenario("impedance", SHORT + ("patient.voluntary_amplitude=[1.0,0.5]",)),
-    "pulse": Scenario("impedance", SHORT + ("patient.pulse_start=0.3", "patient.pulse_duration=0.2",
-                                            "patient.pulse_torque=[1.0,-0.5]")),
+    "pulse": Scenario(
+        "impedance",
+        SHORT + ("patient.pulse_start=0.3", "patient.pulse_duration=0.2", "patient.pulse_torque=[1.0,-0.5]"),
+    ),
     "force-target": Scenario("impedance", SHORT + ("impedance.f_d_amplitude=[5.0,3.0]",)),
     # a force limit the trials come near: the controller yields above 0.9 x 25 N
     "yielding": Scenario("impedance", SHORT + ("safety.max_contact_force=25",)),
@@ -242,9 +249,13 @@ SCENARIOS = {
     # the stability check refuses the valves' 90 ms lag uncompensated at any gain, and the first
     # trial then tracks worse than the preset's 3 rad allow; whether the loop is stable is the
     # check's business (tests/control/test_stability.py), here whether the key reaches the valves
-    "pam-unchecked": Scenario("impedance-pam", SHORT + ("safety.max_contact_force=1000", "simulation.max_error=10",
-                                                        "simulation.stability_check='off'")),
-    "tondu-lopez": Scenario("impedance-pam", SHORT + ("safety.max_contact_force=1000", "actuator.muscle='tondu_lopez'")),
+    "pam-unchecked": Scenario(
+        "impedance-pam",
+        SHORT + ("safety.max_contact_force=1000", "simulation.max_error=10", "simulation.stability_check='off'"),
+    ),
+    "tondu-lopez": Scenario(
+        "impedance-pam", SHORT + ("safety.max_contact_force=1000", "actuator.muscle='tondu_lopez'")
+    ),
     "loop": Scenario("impedance", LOOP, "loop"),
     "loop-pam": Scenario("impedance-pam", LOOP, "loop"),
     # a force limit the first trial reaches through the loop: a protective stop (hold)
@@ -353,6 +364,7 @@ def arm_at_end(o):
 
 def stop_by(limit: str):
     """The cycle of the supervisor's protective stop whose reason names ``limit`` (-1: none)."""
+
     def quantity(o):
         cycles = [e["cycle"] for e in o.result.events if e["event"] == "protective_stop" and limit in e["detail"]]
         return cycles[0] if cycles else -1
@@ -518,18 +530,18 @@ CASES = [
 EXEMPT = {
     "preset": "a label: the name of the preset the values came from, not a value",
     "simulation.stability_check": "refuses, warns or stays silent before a session, never changes one: "
-                                  "test_stability_check_refuses_warns_or_stays_silent",
+    "test_stability_check_refuses_warns_or_stays_silent",
     "simulation.keep_trials": "changes which trials keep their time series, not the result: "
-                              "test_keep_trials_changes_what_is_kept_not_the_result",
+    "test_keep_trials_changes_what_is_kept_not_the_result",
     "simulation.max_memory": "a budget: refuses a session that would not fit, never changes one: "
-                             "tests/simulation/test_memory.py",
+    "tests/simulation/test_memory.py",
     "realtime.spin": "timing only: how the wait for a deadline ends (busy-wait), with a clock; no number depends on it",
     "realtime.preflight": "timing only: an empty loop before the session, with a clock, reported: tests/realtime/"
-                          "test_loop.py::test_a_trial_that_could_not_run_on_time_is_not_learned_from",
+    "test_loop.py::test_a_trial_that_could_not_run_on_time_is_not_learned_from",
     "realtime.watchdog": "the rig server's, on its wall clock: tests/realtime/test_rig.py::"
-                         "test_killing_the_controller_makes_the_rig_vent_within_its_watchdog",
+    "test_killing_the_controller_makes_the_rig_vent_within_its_watchdog",
     "realtime.lsl": "outlets of what the loop does, not the loop: "
-                    "tests/realtime/test_loop.py::test_lsl_streams_carry_every_cycle",
+    "tests/realtime/test_loop.py::test_lsl_streams_carry_every_cycle",
     "realtime.lsl_name": "the outlets' name: tests/realtime/test_loop.py::test_lsl_streams_carry_every_cycle",
 }
 
@@ -550,8 +562,11 @@ def test_key_changes_what_it_configures(key, scenario, value, quantity):
     before = base(scenario)
     after = run(scenario, (f"{key}={value}",))
     s = SCENARIOS[scenario]
-    assert_changes(quantity(before), quantity(after),
-                   f"{key}={value} on {s.preset} + {list(s.overrides)} ({s.run}), compared on {quantity.__name__}")
+    assert_changes(
+        quantity(before),
+        quantity(after),
+        f"{key}={value} on {s.preset} + {list(s.overrides)} ({s.run}), compared on {quantity.__name__}",
+    )
 
 
 def test_assert_changes_takes_rounding_for_no_change():

@@ -18,13 +18,15 @@ def test_preset_numbers_are_unchanged(preset):
     golden = json.loads((DATA / f"golden_{preset}.json").read_text())
     r = simulate(load_config(preset=preset, overrides=[f"simulation.iterations={len(golden)}"]))
     assert len(r.iterations) == len(golden)
-    for got, want in zip(r.iterations, golden):
+    for got, want in zip(r.iterations, golden, strict=False):
         assert set(got) == set(want)
         for key, value in want.items():
             if isinstance(value, (bool, str)) or value is None:
                 assert got[key] == value, (preset, got["k"], key)
             else:
-                np.testing.assert_allclose(got[key], value, rtol=1e-12, atol=0, err_msg=f"{preset} trial {got['k']} {key}")
+                np.testing.assert_allclose(
+                    got[key], value, rtol=1e-12, atol=0, err_msg=f"{preset} trial {got['k']} {key}"
+                )
 
 
 def test_all_presets_are_pinned():

@@ -59,7 +59,7 @@ def test_impedance_metrics_from_the_logs(impedance):
     arm = impedance.config.arm_model()
     im = impedance.config.impedance
     e, ed, edd = traj.q - tr.q, traj.qd - tr.qd, traj.qdd - tr.qdd
-    jtf = np.array([arm.jacobian(q).T @ (-f) for q, f in zip(tr.q, tr.force)])  # F_d = 0
+    jtf = np.array([arm.jacobian(q).T @ (-f) for q, f in zip(tr.q, tr.force, strict=False)])  # F_d = 0
     r = np.asarray(im.m_d) * edd + np.asarray(im.c_d) * ed + np.asarray(im.s_d) * e - jtf
     np.testing.assert_allclose(it["rms_impedance_residual"], np.sqrt(np.mean(r**2, axis=0)), rtol=1e-10)
     np.testing.assert_allclose(it["max_contact_force"], np.abs(tr.force).max(axis=0))
@@ -100,28 +100,39 @@ def test_pam_with_vented_antagonists_is_worse():
 def test_a_push_beyond_the_limit_is_yielded_to_then_cut():
     """The patient fights back with a torque pulse the cuff cannot pass under 40 N: the
     controller yields first, then the trial is cut at the limit; the session goes on."""
-    cfg = load_config(preset="impedance", overrides=[
-        "simulation.iterations=3", "patient.pulse_start=0.4", "patient.pulse_duration=0.3", "patient.pulse_torque=[40,20]",
-        "controller.theta_update=between_trials"])  # so that the log shows the theta each trial applied
+    cfg = load_config(
+        preset="impedance",
+        overrides=[
+            "simulation.iterations=3",
+            "patient.pulse_start=0.4",
+            "patient.pulse_duration=0.3",
+            "patient.pulse_torque=[40,20]",
+            "controller.theta_update=between_trials",
+        ],
+    )  # so that the log shows the theta each trial applied
     r = simulate(cfg)
     assert not r.diverged and len(r.iterations) == 3
     stops = [e for e in r.events if e["event"] == "force_limit_stop"]
     assert len(stops) == 3 and all(0.4 <= e["time"] < 0.42 for e in stops)
     assert any(e["event"] == "force_limit_yield" for e in r.events)
-    for tr, it in zip(r.trials, r.iterations):
+    for tr, it in zip(r.trials, r.iterations, strict=False):
         assert not tr.completed and it["cut_at"] == pytest.approx(0.40, abs=0.02)
         assert np.nanmax(np.hypot(tr.force[:, 0], tr.force[:, 1])) < 50  # within a period of the limit
         cut = int(round(it["cut_at"] / 1e-3))
-        assert np.isnan(tr.x[cut + 1:, 0]).all()  # nothing after the stop
-        assert np.isfinite(tr.x[:cut + 1, 0]).all()  # everything before it kept
+        assert np.isnan(tr.x[cut + 1 :, 0]).all()  # nothing after the stop
+        assert np.isfinite(tr.x[: cut + 1, 0]).all()  # everything before it kept
     # a cut trial teaches nothing: every trial applies theta_{-1} = 0
     for tr in r.trials:
         assert np.all(tr.theta[np.isfinite(tr.theta[:, 0])] == 0)
 
 
 def test_yield_lowers_the_force_of_a_push():
-    over = ["simulation.iterations=1", "patient.pulse_start=0.4", "patient.pulse_duration=0.3",
-            "patient.pulse_torque=[20,10]"]
+    over = [
+        "simulation.iterations=1",
+        "patient.pulse_start=0.4",
+        "patient.pulse_duration=0.3",
+        "patient.pulse_torque=[20,10]",
+    ]
     stiff = simulate(load_config(preset="impedance", overrides=over + ["safety.yield_scale=1.0"]))
     soft = simulate(load_config(preset="impedance", overrides=over + ["safety.yield_fraction=0.5"]))
     assert soft.iterations[0]["max_contact_force_norm"] < stiff.iterations[0]["max_contact_force_norm"] - 2
@@ -133,14 +144,24 @@ def test_yield_lowers_the_force_of_a_push():
 # (the first trial's theta has learned nothing to hold it up with) and so is the sensor noise
 # (F_m is then the true force, once the sensor's low-pass has settled).
 POSTURE = (0.2, 1.0)
-HOLD_STILL = ["trajectory.amplitude=[0,0]", f"trajectory.offset={list(POSTURE)}",
-              f"patient.rest_posture={list(POSTURE)}", "trajectory.duration=12.0", "simulation.iterations=1",
-              "arm.gravity=0", "noise.velocity_std=0", "noise.position_quantum=0", "contact.sensor_std=0"]
+HOLD_STILL = [
+    "trajectory.amplitude=[0,0]",
+    f"trajectory.offset={list(POSTURE)}",
+    f"patient.rest_posture={list(POSTURE)}",
+    "trajectory.duration=12.0",
+    "simulation.iterations=1",
+    "arm.gravity=0",
+    "noise.velocity_std=0",
+    "noise.position_quantum=0",
+    "contact.sensor_std=0",
+]
 
 
 def _tip(lengths, q):
     l1, l2 = lengths
-    return np.array([l1 * math.cos(q[0]) + l2 * math.cos(q[0] + q[1]), l1 * math.sin(q[0]) + l2 * math.sin(q[0] + q[1])])
+    return np.array(
+        [l1 * math.cos(q[0]) + l2 * math.cos(q[0] + q[1]), l1 * math.sin(q[0]) + l2 * math.sin(q[0] + q[1])]
+    )
 
 
 def _jac(lengths, q):
@@ -181,9 +202,13 @@ def static_equilibrium(cfg, f_d):
         q, q_h, e_c = z[0:2], z[2:4], z[4:6]
         f = k_c * (_tip(lengths, q_h) - _tip(lengths, q))
         strap = np.array([k_s * (q_h[0] - q[0]), 0.0])
-        return np.concatenate([s_d * e_c - _jac(lengths, q).T @ (f_d - f),
-                               kp * (q_d - e_c - q) + strap,
-                               -k * (q_h - q_rest) - _jac(lengths, q_h).T @ f - strap])
+        return np.concatenate(
+            [
+                s_d * e_c - _jac(lengths, q).T @ (f_d - f),
+                kp * (q_d - e_c - q) + strap,
+                -k * (q_h - q_rest) - _jac(lengths, q_h).T @ f - strap,
+            ]
+        )
 
     z, info, ok, msg = fsolve(residual, np.concatenate([q_d, q_d, [0.0, 0.0]]), full_output=True, xtol=1e-13)
     assert ok == 1 and np.abs(residual(z)).max() < 1e-9, msg
@@ -191,18 +216,30 @@ def static_equilibrium(cfg, f_d):
     return k_c * (_tip(lengths, q_h) - _tip(lengths, q)), q, q_h
 
 
-@pytest.mark.parametrize("target, f_d", [
-    # S_d = 0: eq. 4 integrates the force error until F = F_d
-    (["impedance.s_d=[0,0]", "impedance.c_d=[2,2]", "impedance.f_d_offset=[3.0,-2.0]"], [3.0, -2.0]),
-    # a soft target spring: part of F_d is taken by it, the rest reaches the patient
-    (["impedance.s_d=[10,10]", "impedance.c_d=[2,2]", "impedance.f_d_offset=[3.0,-2.0]"], [3.0, -2.0]),
-    # the preset's target (S_d = 100 N m/rad, far stiffer than the patient): a small force
-    (["impedance.f_d_offset=[3.0,-2.0]"], [3.0, -2.0]),
-    # the same F_d as offset + amplitude sin(phase), at frequency 0: [1 + 2, -3 + 2 * 0.5]
-    (["impedance.s_d=[10,10]", "impedance.c_d=[2,2]", "impedance.f_d_offset=[1.0,-3.0]",
-      "impedance.f_d_amplitude=[2.0,2.0]", "impedance.f_d_frequency=0",
-      f"impedance.f_d_phase=[{math.pi / 2!r},{math.pi / 6!r}]"], [3.0, -2.0]),
-], ids=["force_regulator", "soft_target", "preset_target", "zero_frequency_sinusoid"])
+@pytest.mark.parametrize(
+    "target, f_d",
+    [
+        # S_d = 0: eq. 4 integrates the force error until F = F_d
+        (["impedance.s_d=[0,0]", "impedance.c_d=[2,2]", "impedance.f_d_offset=[3.0,-2.0]"], [3.0, -2.0]),
+        # a soft target spring: part of F_d is taken by it, the rest reaches the patient
+        (["impedance.s_d=[10,10]", "impedance.c_d=[2,2]", "impedance.f_d_offset=[3.0,-2.0]"], [3.0, -2.0]),
+        # the preset's target (S_d = 100 N m/rad, far stiffer than the patient): a small force
+        (["impedance.f_d_offset=[3.0,-2.0]"], [3.0, -2.0]),
+        # the same F_d as offset + amplitude sin(phase), at frequency 0: [1 + 2, -3 + 2 * 0.5]
+        (
+            [
+                "impedance.s_d=[10,10]",
+                "impedance.c_d=[2,2]",
+                "impedance.f_d_offset=[1.0,-3.0]",
+                "impedance.f_d_amplitude=[2.0,2.0]",
+                "impedance.f_d_frequency=0",
+                f"impedance.f_d_phase=[{math.pi / 2!r},{math.pi / 6!r}]",
+            ],
+            [3.0, -2.0],
+        ),
+    ],
+    ids=["force_regulator", "soft_target", "preset_target", "zero_frequency_sinusoid"],
+)
 def test_a_desired_force_on_a_still_posture_gives_the_force_eq4_predicts(target, f_d):
     """F_d (task space, the force the cuff is to exert on the robot, as the sensor measures
     it) enters the simulation: on a posture held still, the contact force settles where the

@@ -16,11 +16,14 @@ def test_kept_trials_counts_what_keep_trial_keeps(keep, iterations):
     assert kept_trials(keep, iterations) == sum(keep_trial(keep, k, iterations) for k in range(1, iterations + 1))
 
 
-@pytest.mark.parametrize("preset, overrides", [
-    ("robust", ["simulation.keep_trials='all'"]),
-    ("impedance-pam", ["simulation.keep_trials='ends'"]),
-    ("paper", []),
-])
+@pytest.mark.parametrize(
+    "preset, overrides",
+    [
+        ("robust", ["simulation.keep_trials='all'"]),
+        ("impedance-pam", ["simulation.keep_trials='ends'"]),
+        ("paper", []),
+    ],
+)
 def test_the_estimate_is_at_least_what_the_kept_trials_hold(preset, overrides):
     cfg = load_config(preset=preset, overrides=["simulation.iterations=3", *overrides])
     result = simulate(cfg)
@@ -33,10 +36,15 @@ def test_the_estimate_is_at_least_what_the_kept_trials_hold(preset, overrides):
 def test_the_estimate_grows_with_the_settings_that_set_it():
     base = load_config(preset="robust", overrides=["simulation.iterations=20"])  # every 10th kept
     est = session_memory(base)
-    for override in ("simulation.dt=5e-4", "trajectory.duration=2.0", "simulation.iterations=50",
-                     "simulation.keep_trials='all'"):
-        assert session_memory(load_config(preset="robust", overrides=["simulation.iterations=20", override])) > est, \
+    for override in (
+        "simulation.dt=5e-4",
+        "trajectory.duration=2.0",
+        "simulation.iterations=50",
+        "simulation.keep_trials='all'",
+    ):
+        assert session_memory(load_config(preset="robust", overrides=["simulation.iterations=20", override])) > est, (
             override
+        )
     assert session_memory(base, sessions=10) == 10 * est
 
 
@@ -61,8 +69,14 @@ def test_a_session_beyond_the_budget_is_refused_before_it_allocates(monkeypatch)
         simulate(cfg)
     msg = str(info.value)
     assert msg.startswith("simulation.max_memory: ") and "\n" not in msg
-    for what in ("estimate of", "0.5 of this machine's RAM", "simulation.dt", "trajectory.duration",
-                 "simulation.iterations", "simulation.keep_trials"):
+    for what in (
+        "estimate of",
+        "0.5 of this machine's RAM",
+        "simulation.dt",
+        "trajectory.duration",
+        "simulation.iterations",
+        "simulation.keep_trials",
+    ):
         assert what in msg, what
     with pytest.raises(ConfigError, match="simulation.max_memory"):
         Member(cfg)
@@ -70,7 +84,9 @@ def test_a_session_beyond_the_budget_is_refused_before_it_allocates(monkeypatch)
 
 def test_a_batch_is_refused_when_its_chunk_does_not_fit():
     cfg = load_config(preset="robust", overrides=["simulation.iterations=2"])
-    one = session_memory(cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"keep_trials": "none"})}))
+    one = session_memory(
+        cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"keep_trials": "none"})})
+    )
     tight = cfg.model_copy(update={"simulation": cfg.simulation.model_copy(update={"max_memory": 3 * one})})
     check_memory(tight)  # one session fits
     with pytest.raises(ConfigError, match=r"simulation.max_memory: 8 sessions held at once .*smaller chunk"):

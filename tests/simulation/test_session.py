@@ -1,6 +1,5 @@
 """Sessions: the paper's numbers, the robust preset's bar, divergence handling, determinism."""
 
-
 import numpy as np
 import pytest
 
@@ -105,9 +104,16 @@ def test_divergence_stops_cleanly_and_keeps_completed_trials():
 
 def test_divergence_after_some_trials_keeps_them():
     # PID-ILC with a learning gain far too large for the weak PD loop diverges in trial 2
-    cfg = load_config(preset="paper", overrides=[
-        "controller.kind='pid_ilc'", "controller.l_p=[100,100]", "controller.l_d=[20,20]", "simulation.dt=1e-3",
-        "simulation.iterations=10"])
+    cfg = load_config(
+        preset="paper",
+        overrides=[
+            "controller.kind='pid_ilc'",
+            "controller.l_p=[100,100]",
+            "controller.l_d=[20,20]",
+            "simulation.dt=1e-3",
+            "simulation.iterations=10",
+        ],
+    )
     r = simulate(cfg)
     assert r.diverged and r.diverged_at["trial"] >= 2
     assert len(r.iterations) == r.diverged_at["trial"] - 1
@@ -118,7 +124,9 @@ def test_divergence_after_some_trials_keeps_them():
 
 
 def test_pid_ilc_converges():
-    cfg = load_config(preset="paper", overrides=["controller.kind='pid_ilc'", "simulation.dt=1e-3", "simulation.iterations=30"])
+    cfg = load_config(
+        preset="paper", overrides=["controller.kind='pid_ilc'", "simulation.dt=1e-3", "simulation.iterations=30"]
+    )
     r = simulate(cfg)
     rms = deg([it["rms_error"][0] for it in r.iterations])
     assert rms[-1] < rms[0] / 50
@@ -128,8 +136,15 @@ def test_pid_ilc_converges():
 def test_pid_ilc_update_law_from_logs():
     from rehab_ilc.control.learning import cumulative_integral
 
-    cfg = load_config(preset="paper", overrides=["controller.kind='pid_ilc'", "controller.l_i=[3,4]", "simulation.dt=1e-3",
-                                                 "simulation.iterations=2"])
+    cfg = load_config(
+        preset="paper",
+        overrides=[
+            "controller.kind='pid_ilc'",
+            "controller.l_i=[3,4]",
+            "simulation.dt=1e-3",
+            "simulation.iterations=2",
+        ],
+    )
     r = simulate(cfg)
     tr0, tr1 = r.trials
     de = 20 * tr0.e_meas + np.array([3, 4]) * cumulative_integral(tr0.e_meas, 1e-3) + 5 * tr0.ed_meas
@@ -138,7 +153,9 @@ def test_pid_ilc_update_law_from_logs():
 
 
 def test_pd_is_not_learning():
-    r = simulate(load_config(preset="paper", overrides=["controller.kind='pd'", "simulation.dt=1e-3", "simulation.iterations=3"]))
+    r = simulate(
+        load_config(preset="paper", overrides=["controller.kind='pd'", "simulation.dt=1e-3", "simulation.iterations=3"])
+    )
     e = [it["rms_error"] for it in r.iterations]
     assert e[0] == e[1] == e[2]
 
@@ -160,19 +177,33 @@ def test_metrics_use_true_not_measured_errors(robust):
 
 
 def test_initial_state_error_and_disturbances_are_applied():
-    cfg = load_config(preset="paper", overrides=[
-        "simulation.initial_error=[0.01,-0.02]", "simulation.iterations=2",
-        "disturbance.repeating_amplitude=[0.5,0.2]", "disturbance.nonrepeating_std=[0.1,0.1]"])
+    cfg = load_config(
+        preset="paper",
+        overrides=[
+            "simulation.initial_error=[0.01,-0.02]",
+            "simulation.iterations=2",
+            "disturbance.repeating_amplitude=[0.5,0.2]",
+            "disturbance.nonrepeating_std=[0.1,0.1]",
+        ],
+    )
     r = simulate(cfg)
     np.testing.assert_allclose(r.trials[0].q[0] - r.trajectory.q[0], [0.01, -0.02])
     np.testing.assert_allclose(r.trials[1].q[0] - r.trajectory.q[0], [0.01, -0.02])
-    clean = simulate(load_config(preset="paper", overrides=["simulation.initial_error=[0.01,-0.02]", "simulation.iterations=2"]))
+    clean = simulate(
+        load_config(preset="paper", overrides=["simulation.initial_error=[0.01,-0.02]", "simulation.iterations=2"])
+    )
     assert r.iterations[0]["rms_error"] != clean.iterations[0]["rms_error"]
 
 
 def test_substeps_converge_to_the_same_trajectory():
     """Fixed-step RK4 with the torque held: more substeps change the answer only at RK4's error level."""
-    base = ["simulation.iterations=1", "simulation.dt=1e-3", "controller.kind='pd'", "controller.kp=[300,300]", "controller.kd=[10,10]"]
+    base = [
+        "simulation.iterations=1",
+        "simulation.dt=1e-3",
+        "controller.kind='pd'",
+        "controller.kp=[300,300]",
+        "controller.kd=[10,10]",
+    ]
     r1 = simulate(load_config(preset="paper", overrides=base + ["simulation.substeps=1"]))
     r8 = simulate(load_config(preset="paper", overrides=base + ["simulation.substeps=8"]))
     assert not r1.diverged and not r8.diverged
@@ -183,7 +214,7 @@ def test_robust_energy_decreases_while_learning(robust):
     """Eq. 13: W_k <= W_{k-1}. With projection and forgetting the proof no longer applies exactly,
     but while the error is far above the noise floor the energy must still fall every trial."""
     w = [it["energy"] for it in robust.iterations[:15]]
-    assert all(b < a for a, b in zip(w, w[1:])), w
+    assert all(b < a for a, b in zip(w, w[1:], strict=False)), w
     assert all(it["energy_non_increasing"] for it in robust.iterations[1:15])
 
 
@@ -193,8 +224,9 @@ def test_paper_energy_parts(paper):
     from rehab_ilc.analysis.metrics import reference_theta
 
     theta_ref = reference_theta(paper.config.arm_model(), paper.trajectory, "paper", 15.0 * np.eye(5))
-    parts = np.array([[np.trapezoid((theta_ref[:, a] - tr.theta[:, a]) ** 2, dx=1e-4) / 30 for a in range(5)]
-                      for tr in paper.trials])
+    parts = np.array(
+        [[np.trapezoid((theta_ref[:, a] - tr.theta[:, a]) ** 2, dx=1e-4) / 30 for a in range(5)] for tr in paper.trials]
+    )
     assert np.all(np.diff(parts[:, :3], axis=0) < 0)
     assert np.all(np.diff(parts[:, 4]) > 0)
     assert paper.iterations[1]["energy"] < paper.iterations[0]["energy"]
@@ -204,7 +236,13 @@ def test_paper_energy_parts(paper):
 def test_keep_trials_keeps_logs_only_where_asked_and_metrics_everywhere(keep, logged):
     over = ["simulation.iterations=40"]
     full = simulate(load_config(preset="robust", overrides=over + ["simulation.keep_trials='all'"]))
-    some = simulate(load_config(preset="robust", overrides=over + [f"simulation.keep_trials={keep!r}" if isinstance(keep, str) else f"simulation.keep_trials={keep}"]))
+    some = simulate(
+        load_config(
+            preset="robust",
+            overrides=over
+            + [f"simulation.keep_trials={keep!r}" if isinstance(keep, str) else f"simulation.keep_trials={keep}"],
+        )
+    )
     assert [t.k for t in some.trials] == logged
     assert some.iterations == full.iterations
     for t in some.trials:
@@ -221,8 +259,9 @@ def test_an_unstable_config_warns_every_session_that_runs_it():
 
     from rehab_ilc.simulation.session import Member, Setup
 
-    cfg = load_config(preset="paper", overrides=["simulation.dt=1e-3", "simulation.stability_check='warn'",
-                                                 "simulation.iterations=1"])
+    cfg = load_config(
+        preset="paper", overrides=["simulation.dt=1e-3", "simulation.stability_check='warn'", "simulation.iterations=1"]
+    )
     shared = Setup()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

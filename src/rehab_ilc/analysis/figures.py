@@ -33,8 +33,9 @@ def _figure(nrows=1, ncols=1, figsize=(10, 4), margins=None, **kw):
 
     fig = Figure(figsize=figsize)
     ax = fig.subplots(nrows, ncols, **kw)
-    fig.subplots_adjust(**{"left": 0.08, "right": 0.98, "bottom": 0.12, "top": 0.84, "wspace": 0.28, "hspace": 0.35,
-                           **(margins or {})})
+    fig.subplots_adjust(
+        **{"left": 0.08, "right": 0.98, "bottom": 0.12, "top": 0.84, "wspace": 0.28, "hspace": 0.35, **(margins or {})}
+    )
     return fig, ax
 
 
@@ -108,13 +109,15 @@ def _convergence(result, key_max, key_rms, unit_label, title):
 
 
 def _fig6(result):
-    return _convergence(result, "max_error", "rms_error", "position error (deg)",
-                        "Figure 6: convergence of position tracking")
+    return _convergence(
+        result, "max_error", "rms_error", "position error (deg)", "Figure 6: convergence of position tracking"
+    )
 
 
 def _fig8(result):
-    return _convergence(result, None, "rms_velocity_error", "velocity error (deg/s)",
-                        "Figure 8: convergence of velocity tracking")
+    return _convergence(
+        result, None, "rms_velocity_error", "velocity error (deg/s)", "Figure 8: convergence of velocity tracking"
+    )
 
 
 def _fig7(result):
@@ -202,8 +205,13 @@ def _pressures(result):
     return fig
 
 
-_SESSION = {"fig5_angles": _fig5, "fig6_position_convergence": _fig6, "fig7_velocity_errors": _fig7,
-            "fig8_velocity_convergence": _fig8, "energy": _energy}
+_SESSION = {
+    "fig5_angles": _fig5,
+    "fig6_position_convergence": _fig6,
+    "fig7_velocity_errors": _fig7,
+    "fig8_velocity_convergence": _fig8,
+    "energy": _energy,
+}
 _INTERACTION = {"fig11_contact_force": _fig11, "impedance_residual": _impedance_residual}
 
 

@@ -14,29 +14,58 @@ from ..core.buffers import fill_1d
 from ..core.jit import kernel
 
 # layout of the summary vector of one trial
-(S_RMS_E, S_MAX_E, S_RMS_ED, S_ENERGY, S_RMS_F, S_MAX_F, S_MAX_F_NORM, S_RMS_RES, S_MAX_P, S_YIELD_N,
- S_YIELD_FIRST, S_YIELD_MAX, S_F_STOP) = (0, 2, 4, 6, 7, 9, 11, 12, 14, 15, 16, 17, 18)
+(
+    S_RMS_E,
+    S_MAX_E,
+    S_RMS_ED,
+    S_ENERGY,
+    S_RMS_F,
+    S_MAX_F,
+    S_MAX_F_NORM,
+    S_RMS_RES,
+    S_MAX_P,
+    S_YIELD_N,
+    S_YIELD_FIRST,
+    S_YIELD_MAX,
+    S_F_STOP,
+) = (0, 2, 4, 6, 7, 9, 11, 12, 14, 15, 16, 17, 18)
 N_SUMMARY = 19
 
 
 # what a trial's metrics are computed from: the trial's logs (the data) ...
-SummaryLogs = namedtuple("SummaryLogs", [
-    "x",           # (N+1, 12) true state
-    "qdd",         # (N+1, 2) true q''
-    "force", "force_meas",  # (N+1, 2) true and measured contact force (N)
-    "theta",       # (N+1, m) the trial's estimate
-    "yielded",     # (N+1,) how much the controller yielded
-])
+SummaryLogs = namedtuple(
+    "SummaryLogs",
+    [
+        "x",  # (N+1, 12) true state
+        "qdd",  # (N+1, 2) true q''
+        "force",
+        "force_meas",  # (N+1, 2) true and measured contact force (N)
+        "theta",  # (N+1, m) the trial's estimate
+        "yielded",  # (N+1,) how much the controller yielded
+    ],
+)
 # ... and what is the same for every trial of a session (the model)
-SummaryConstants = namedtuple("SummaryConstants", [
-    "q_des", "qd_des", "qdd_des", "f_des",  # (N+1, 2) the exercise and the desired force
-    "theta_ref",   # (N+1, m) the reference theta of the energy's integral
-    "gamma_inv",   # (m, m) Gamma^-1
-    "arm_dyn",     # the arm's dynamic constants (models.arm.dynamic_constants)
-    "kp", "lengths", "m_d", "c_d", "s_d",  # per joint: K_P, link lengths, the target impedance
-    "has_theta", "has_patient", "has_pressure",  # bool: which metrics exist
-    "dt",          # s
-])
+SummaryConstants = namedtuple(
+    "SummaryConstants",
+    [
+        "q_des",
+        "qd_des",
+        "qdd_des",
+        "f_des",  # (N+1, 2) the exercise and the desired force
+        "theta_ref",  # (N+1, m) the reference theta of the energy's integral
+        "gamma_inv",  # (m, m) Gamma^-1
+        "arm_dyn",  # the arm's dynamic constants (models.arm.dynamic_constants)
+        "kp",
+        "lengths",
+        "m_d",
+        "c_d",
+        "s_d",  # per joint: K_P, link lengths, the target impedance
+        "has_theta",
+        "has_patient",
+        "has_pressure",  # bool: which metrics exist
+        "dt",  # s
+    ],
+)
 
 
 @kernel
@@ -46,8 +75,24 @@ def trial_summary(logs, constants, n_valid, i_stop, out):
     computed are NaN. ``i_stop``: the sample where the trial ended (the force at it is
     reported)."""
     x, qdd, force, force_meas, theta, yielded = logs
-    (q_des, qd_des, qdd_des, f_des, theta_ref, gamma_inv, arm_dyn, kp, lengths, m_d, c_d, s_d, has_theta,
-     has_patient, has_pressure, dt) = constants
+    (
+        q_des,
+        qd_des,
+        qdd_des,
+        f_des,
+        theta_ref,
+        gamma_inv,
+        arm_dyn,
+        kp,
+        lengths,
+        m_d,
+        c_d,
+        s_d,
+        has_theta,
+        has_patient,
+        has_pressure,
+        dt,
+    ) = constants
     fill_1d(out, np.nan)
     n = n_valid
     for j in range(2):
@@ -120,10 +165,18 @@ def trial_summary(logs, constants, n_valid, i_stop, out):
             df0, df1 = f_des[i, 0] - force[i, 0], f_des[i, 1] - force[i, 1]
             jtf0 = (-l1 * s1 - l2 * s12) * df0 + (l1 * c1 + l2 * c12) * df1
             jtf1 = -l2 * s12 * df0 + l2 * c12 * df1
-            res0 = (m_d[0] * (qdd_des[i, 0] - qdd[i, 0]) + c_d[0] * (qd_des[i, 0] - x[i, 2])
-                    + s_d[0] * (q_des[i, 0] - x[i, 0]) - jtf0)
-            res1 = (m_d[1] * (qdd_des[i, 1] - qdd[i, 1]) + c_d[1] * (qd_des[i, 1] - x[i, 3])
-                    + s_d[1] * (q_des[i, 1] - x[i, 1]) - jtf1)
+            res0 = (
+                m_d[0] * (qdd_des[i, 0] - qdd[i, 0])
+                + c_d[0] * (qd_des[i, 0] - x[i, 2])
+                + s_d[0] * (q_des[i, 0] - x[i, 0])
+                - jtf0
+            )
+            res1 = (
+                m_d[1] * (qdd_des[i, 1] - qdd[i, 1])
+                + c_d[1] * (qd_des[i, 1] - x[i, 3])
+                + s_d[1] * (q_des[i, 1] - x[i, 1])
+                - jtf1
+            )
             r0 += res0 * res0
             r1 += res1 * res1
         out[S_MAX_F_NORM] = fmax_norm

@@ -25,8 +25,13 @@ def reference_torque(arm, trajectory, tau_repeating=None) -> np.ndarray:
     from ..models.arm import inverse_dynamics_series
 
     tau = np.empty_like(trajectory.q)
-    inverse_dynamics_series(arm.params, np.ascontiguousarray(trajectory.q), np.ascontiguousarray(trajectory.qd),
-                            np.ascontiguousarray(trajectory.qdd), tau)
+    inverse_dynamics_series(
+        arm.params,
+        np.ascontiguousarray(trajectory.q),
+        np.ascontiguousarray(trajectory.qd),
+        np.ascontiguousarray(trajectory.qdd),
+        tau,
+    )
     if tau_repeating is not None:
         tau = tau + tau_repeating
     return tau
@@ -83,7 +88,7 @@ def not_increased(before: float, after: float, rtol: float = 1e-9) -> bool:
 def non_increasing(values, rtol: float = 1e-9) -> bool:
     """True when every value is <= the one before (up to a relative tolerance)."""
     v = [float(x) for x in values]
-    return all(not_increased(a, b, rtol) for a, b in zip(v, v[1:]))
+    return all(not_increased(a, b, rtol) for a, b in zip(v, v[1:], strict=False))
 
 
 def interaction_metrics(trajectory, log, f_des, lengths, impedance_gains, valid=slice(None)) -> dict:
@@ -102,7 +107,7 @@ def interaction_metrics(trajectory, log, f_des, lengths, impedance_gains, valid=
     ed = trajectory.qd[valid] - log.qd[valid]
     edd = trajectory.qdd[valid] - log.qdd[valid]
     df = f_des[valid] - force
-    jtf = np.array([kin.jacobian(qi).T @ f for qi, f in zip(q, df)])
+    jtf = np.array([kin.jacobian(qi).T @ f for qi, f in zip(q, df, strict=False)])
     residual = m_d * edd + c_d * ed + s_d * e - jtf
     return {
         "rms_contact_force": np.sqrt(np.mean(force**2, axis=0)).tolist(),

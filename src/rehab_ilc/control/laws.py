@@ -57,6 +57,7 @@ import math
 from collections import namedtuple
 
 import numpy as np
+
 from ..core.jit import kernel, leaf, leaf_inline
 from ..models.arm import chain_kinematics
 from . import registry
@@ -92,27 +93,27 @@ REGRESSORS = {
 ControllerParams = namedtuple(
     "ControllerParams",
     [
-        "kind",        # int, the law's code (KIND_CODES)
-        "kp",          # (2,) N m/rad, diagonal of K_P
-        "ki",          # (2,) N m/(rad s), diagonal of K_I (PID only)
-        "kd",          # (2,) N m s/rad, diagonal of K_D
-        "gamma",       # (m*m,) Gamma of eq. 5, symmetric positive definite, row-major
+        "kind",  # int, the law's code (KIND_CODES)
+        "kp",  # (2,) N m/rad, diagonal of K_P
+        "ki",  # (2,) N m/(rad s), diagonal of K_I (PID only)
+        "kd",  # (2,) N m s/rad, diagonal of K_D
+        "gamma",  # (m*m,) Gamma of eq. 5, symmetric positive definite, row-major
         "gamma_diagonal",  # bool: Gamma is diagonal (then only its diagonal is read)
-        "switching",   # int, SWITCH_SIGN or SWITCH_SAT
-        "eps",         # float, boundary-layer width in rad/s (SWITCH_SAT)
+        "switching",  # int, SWITCH_SIGN or SWITCH_SAT
+        "eps",  # float, boundary-layer width in rad/s (SWITCH_SAT)
         "forgetting",  # float in [0, 1), lambda
-        "project",     # bool, project theta onto [theta_min, theta_max]
-        "theta_min",   # (m,)
-        "theta_max",   # (m,)
-        "regressor",   # int, a code of REGRESSORS
-        "m_d",         # (2,) target inertia of eq. 4 (kg m^2), COMBINED
-        "c_d",         # (2,) target damping (N m s/rad)
-        "s_d",         # (2,) target stiffness (N m/rad)
-        "lengths",     # (2,) link lengths for J(q_m) (m): kinematics are known, dynamics are not
+        "project",  # bool, project theta onto [theta_min, theta_max]
+        "theta_min",  # (m,)
+        "theta_max",  # (m,)
+        "regressor",  # int, a code of REGRESSORS
+        "m_d",  # (2,) target inertia of eq. 4 (kg m^2), COMBINED
+        "c_d",  # (2,) target damping (N m s/rad)
+        "s_d",  # (2,) target stiffness (N m/rad)
+        "lengths",  # (2,) link lengths for J(q_m) (m): kinematics are known, dynamics are not
         "force_feedforward",  # bool, add -J^T F_m (COMBINED)
-        "f_yield",     # float, contact force magnitude (N) above which the controller yields
-        "f_max",       # float, the force limit (N), where the yield is complete
-        "yield_scale", # float in (0, 1], what is left of the push at f_max
+        "f_yield",  # float, contact force magnitude (N) above which the controller yields
+        "f_max",  # float, the force limit (N), where the yield is complete
+        "yield_scale",  # float in (0, 1], what is left of the push at f_max
         "update_in_trial",  # bool: eq. 5 as printed (True) or the previous-trial form (False)
         "regressor_on_reference",  # bool: psi(q_r, q_r') on the tracked reference instead of psi(q_m, q_m')
         # (L,) the codes of the registered laws: its length is part of the compiled type, so a
@@ -123,21 +124,32 @@ ControllerParams = namedtuple(
 
 
 # What a law reads and writes each period, by name (its parameters are ControllerParams)
-Reference = namedtuple("Reference", [
-    "q_des", "qd_des",  # (N+1, 2) the desired trajectory, rad, rad/s, read at row i
-    "f_des",       # (N+1, 2) the desired contact force, N
-])
+Reference = namedtuple(
+    "Reference",
+    [
+        "q_des",
+        "qd_des",  # (N+1, 2) the desired trajectory, rad, rad/s, read at row i
+        "f_des",  # (N+1, 2) the desired contact force, N
+    ],
+)
 Measured = namedtuple("Measured", ["q", "qd", "f"])  # (2,) each: q_m (rad), q_m' (rad/s), F_m (N)
-Learned = namedtuple("Learned", [
-    "u_ff",        # (N+1, 2) the PID-ILC feedforward of this trial, N m
-    "theta_prev",  # (N+1, m) theta_{k-1} (AILC)
-])
-LawOut = namedtuple("LawOut", [
-    "theta",       # (N+1, m) receives theta_k(t_i)
-    "phi",         # (2, m) scratch
-    "e", "ed",     # (2,) receive the tracking errors the law used (what the learning sees)
-    "tau",         # (2,) receives the torque, N m
-])
+Learned = namedtuple(
+    "Learned",
+    [
+        "u_ff",  # (N+1, 2) the PID-ILC feedforward of this trial, N m
+        "theta_prev",  # (N+1, m) theta_{k-1} (AILC)
+    ],
+)
+LawOut = namedtuple(
+    "LawOut",
+    [
+        "theta",  # (N+1, m) receives theta_k(t_i)
+        "phi",  # (2, m) scratch
+        "e",
+        "ed",  # (2,) receive the tracking errors the law used (what the learning sees)
+        "tau",  # (2,) receives the torque, N m
+    ],
+)
 
 
 @leaf_inline
@@ -200,6 +212,7 @@ def _dispatch_source() -> str:
     """The source of :func:`control_step` from the registry: the yield, each law's reference
     hook, the PD tracking every law shares, then each law's own term; laws that share a
     hook or a term share its branch, so each is compiled once."""
+
     def grouped(attr):
         groups: dict = {}
         for name, law in registry.LAWS.items():
@@ -210,15 +223,22 @@ def _dispatch_source() -> str:
     def test(codes):
         return " or ".join(f"ctrl.kind == {c}" for c in codes)
 
-    lines = ["def control_step(ctrl, dt, i, ref, meas, state, learned, out):",
-             "    scale = yield_scale(ctrl, meas.f, state)"]
+    lines = [
+        "def control_step(ctrl, dt, i, ref, meas, state, learned, out):",
+        "    scale = yield_scale(ctrl, meas.f, state)",
+    ]
     for hook, codes in grouped("reference").items():
         lines += [f"    if {test(codes)}:", f"        {_name(hook)}(ctrl, dt, i, ref, meas, state, scale)"]
     stiff = [KIND_CODES[n] for n, law in registry.LAWS.items() if law.stiff_inner]
-    lines += [f"    inner = 1.0 if {test(stiff)} else scale" if stiff else "    inner = scale",
-              "    tracking_pd(ctrl, dt, i, ref, meas, state, out, inner)"]
+    lines += [
+        f"    inner = 1.0 if {test(stiff)} else scale" if stiff else "    inner = scale",
+        "    tracking_pd(ctrl, dt, i, ref, meas, state, out, inner)",
+    ]
     for term, codes in grouped("terms").items():
-        lines += [f"    if {test(codes)}:", f"        {_name(term)}(ctrl, dt, i, ref, meas, state, learned, out, scale, inner)"]
+        lines += [
+            f"    if {test(codes)}:",
+            f"        {_name(term)}(ctrl, dt, i, ref, meas, state, learned, out, scale, inner)",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -238,15 +258,17 @@ def _make_control_step():
         for path in ((law.reference,) if law.reference else ()) + law.terms:
             if path:
                 module, function = path.split(":")
-                namespace[_name(path)] = (globals()[function] if module == __name__
-                                          else getattr(importlib.import_module(module), function))
+                namespace[_name(path)] = (
+                    globals()[function] if module == __name__ else getattr(importlib.import_module(module), function)
+                )
     exec(compile(_dispatch_source(), __file__, "exec"), namespace)
     step = njit(_nrt=False, error_model="numpy", inline="always")(namespace["control_step"])
     step.__doc__ = _CONTROL_STEP_DOC
     return step
 
 
-_CONTROL_STEP_DOC = """One control period, sample ``i``, of the law ``ctrl.kind``; writes the torque into ``out.tau`` (2,).
+_CONTROL_STEP_DOC = """One control period, sample ``i``, of the law ``ctrl.kind``; writes the torque into
+    ``out.tau`` (2,).
 
     Generated from the registry (:mod:`rehab_ilc.control.registry`): the yield
     (:func:`yield_scale`), the law's reference hook if it has one, the PD tracking of the
@@ -318,8 +340,18 @@ def adaptive_term(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
         # psi on the reference the loop tracks (q_d - e_c), not on the measured state:
         # then phi theta is pure feedforward, with no feedback through the learned theta
         # (the desired-compensation form of Sadegh & Horowitz 1990)
-        phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_des[i, 0] - state[S_EC], q_des[i, 1] - state[S_EC + 1],
-                 qd_des[i, 0] - state[S_EDC], qd_des[i, 1] - state[S_EDC + 1], ed[0], ed[1], phi)
+        phi_into(
+            ctrl.regressor,
+            ctrl.switching,
+            ctrl.eps,
+            q_des[i, 0] - state[S_EC],
+            q_des[i, 1] - state[S_EC + 1],
+            qd_des[i, 0] - state[S_EDC],
+            qd_des[i, 1] - state[S_EDC + 1],
+            ed[0],
+            ed[1],
+            phi,
+        )
     else:
         phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m[0], q_m[1], qd_m[0], qd_m[1], ed[0], ed[1], phi)
     if ctrl.update_in_trial:
@@ -402,8 +434,18 @@ def theta_update_between_trials(ctrl, q_m, qd_m, ed, theta, shift, out):
         j = i + shift
         if j > n - 1:
             j = n - 1
-        phi_into(ctrl.regressor, ctrl.switching, ctrl.eps, q_m[j, 0], q_m[j, 1], qd_m[j, 0], qd_m[j, 1],
-                 ed[j, 0], ed[j, 1], phi)
+        phi_into(
+            ctrl.regressor,
+            ctrl.switching,
+            ctrl.eps,
+            q_m[j, 0],
+            q_m[j, 1],
+            qd_m[j, 0],
+            qd_m[j, 1],
+            ed[j, 0],
+            ed[j, 1],
+            phi,
+        )
         # theta_k(t_i) is updated with the error at t_j = t_{i + shift}
         theta_update_at(ctrl, phi, ed[j, 0], ed[j, 1], theta, out, i)
 

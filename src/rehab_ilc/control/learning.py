@@ -50,7 +50,6 @@ class ZeroPhaseLowPass:
     dt: float
     edges: str = "gust"
 
-
     def __call__(self, x: np.ndarray, axis: int = 0) -> np.ndarray:
         """Filter ``x`` along its time ``axis``; every other axis is filtered independently
         (a batch stacks its members on one), with the same result as one by one. The compiled
@@ -71,8 +70,9 @@ class ZeroPhaseLowPass:
 
     def compiled(self, n: int):
         """The filter for trials of ``n`` samples as the compiled between-trial step runs it:
-        a :data:`rehab_ilc.control.learning_kernels.QFilter`, None without a cutoff. ValueError, naming ``controller.q_filter_cutoff`` or ``q_filter_edges``,
-        when the filter cannot run on such a trial."""
+        a :data:`rehab_ilc.control.learning_kernels.QFilter`, None without a cutoff.
+        ValueError, naming ``controller.q_filter_cutoff`` or ``q_filter_edges``, when the
+        filter cannot run on such a trial."""
         return _compiled(self.cutoff_hz, self.order, self.dt, self.edges, int(n))
 
     def _check(self):
@@ -94,8 +94,7 @@ def _compiled(cutoff_hz, order, dt, edges, n):
     ZeroPhaseLowPass(cutoff_hz, order, dt, edges)._check()
     b, a, zi = _butter(order, cutoff_hz / (0.5 / dt))
     if edges == "odd" and n <= 3 * max(len(a), len(b)):
-        raise ValueError(f"controller.q_filter_edges: \"odd\" needs more than {3 * max(len(a), len(b))} "
-                         f"samples, got {n}")
+        raise ValueError(f'controller.q_filter_edges: "odd" needs more than {3 * max(len(a), len(b))} samples, got {n}')
     p, w = gust_matrices(b, a, n) if edges == "gust" else (empty, empty)
     return QFilter(QF_CODES[edges], b, a, zi, periodic_run_in(a, n - 1), p, w)
 
@@ -156,6 +155,7 @@ def pid_ilc_update(u, e, ed, dt, l_p, l_i, l_d, lookahead: bool, q_filter: ZeroP
     from .learning_kernels import pid_ilc_update_into
 
     f = lambda v: np.ascontiguousarray(v, dtype=float)
-    new = pid_ilc_update_into(f(u), f(e), f(ed), float(dt), f(l_p), f(l_i), f(l_d), bool(lookahead),
-                              np.empty(np.shape(e)))
+    new = pid_ilc_update_into(
+        f(u), f(e), f(ed), float(dt), f(l_p), f(l_i), f(l_d), bool(lookahead), np.empty(np.shape(e))
+    )
     return new if q_filter is None else q_filter(new)

@@ -248,13 +248,18 @@ def pid_ilc_update_into(u, e, ed, dt, l_p, l_i, l_d, lookahead, out):
 # What a session's between-trial step is made of, by name: the constants of its learning law
 # and Q-filter (the model: Member.learning_constants), and the signals a trial logged that it
 # learns from (the data)
-Learning = namedtuple("Learning", [
-    "learn",      # LEARN_NONE, LEARN_PID_ILC or LEARN_THETA
-    "l_p", "l_i", "l_d",  # (2,) PID-ILC learning gains
-    "lookahead",  # bool: PID-ILC learns e(t + dt) (the paper's look-ahead)
-    "shift",      # int: samples of look-ahead of the between-trial theta update
-    "q_filter",   # a QFilter, or None: no Q-filter
-])
+Learning = namedtuple(
+    "Learning",
+    [
+        "learn",  # LEARN_NONE, LEARN_PID_ILC or LEARN_THETA
+        "l_p",
+        "l_i",
+        "l_d",  # (2,) PID-ILC learning gains
+        "lookahead",  # bool: PID-ILC learns e(t + dt) (the paper's look-ahead)
+        "shift",  # int: samples of look-ahead of the between-trial theta update
+        "q_filter",  # a QFilter, or None: no Q-filter
+    ],
+)
 TrialSignals = namedtuple("TrialSignals", ["theta", "q_meas", "qd_meas", "e_meas", "ed_meas"])
 NO_MASK = np.ones(0, dtype=np.bool_)  # learning_update's mask that learns at every sample
 
@@ -278,8 +283,9 @@ def learning_update(lc, ctrl, dt, u_ff, theta_prev, log, mask):
         else:
             raw = np.empty_like(log.theta)
             if ctrl.regressor_on_reference:  # reference = measured + the error the law saw
-                theta_update_between_trials(ctrl, log.q_meas + log.e_meas, log.qd_meas + log.ed_meas, log.ed_meas,
-                                            log.theta, lc.shift, raw)
+                theta_update_between_trials(
+                    ctrl, log.q_meas + log.e_meas, log.qd_meas + log.ed_meas, log.ed_meas, log.theta, lc.shift, raw
+                )
             else:
                 theta_update_between_trials(ctrl, log.q_meas, log.qd_meas, log.ed_meas, log.theta, lc.shift, raw)
         before = theta_prev

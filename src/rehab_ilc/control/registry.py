@@ -14,9 +14,10 @@ step. A law is a :class:`Law`:
   period: every law tracks a reference with PD feedback, ``tau = s (K_P e + K_D e')`` (errors
   against ``q_d - e_c``, pushing less by the yield ``s`` above the yield force), and adds its
   own **terms**, each a compiled ``term(ctrl, dt, i, ref, meas, state, learned, out, scale,
-  inner)`` that adds to ``out.tau`` (laws that share a term share its compiled code); a law may also move the reference first (``reference``, a
-  compiled ``hook(ctrl, dt, i, ref, meas, state, scale)``: the combined law's admittance) and
-  keep its PD loop stiff while it yields (``stiff_inner``);
+  inner)`` that adds to ``out.tau`` (laws that share a term share its compiled code); a law
+  may also move the reference first (``reference``, a compiled ``hook(ctrl, dt, i, ref, meas,
+  state, scale)``: the combined law's admittance) and keep its PD loop stiff while it yields
+  (``stiff_inner``);
 * its **learning** between trials: ``"nothing"``, ``"feedforward"`` (the PID-type update of the
   feedforward ``u_ff`` it adds, with the gains ``learning_gains`` picks from the config) or
   ``"theta"`` (eq. 5's theta, updated in the trial or between trials).
@@ -26,8 +27,8 @@ This module imports nothing heavy: the configuration validates ``controller.kind
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 LEARNS = ("nothing", "feedforward", "theta")
 
@@ -36,12 +37,12 @@ LEARNS = ("nothing", "feedforward", "theta")
 class Law:
     """A control law as the package runs it (see the module's docstring)."""
 
-    name: str                # controller.kind
-    terms: tuple[str, ...]   # "module:function" of each compiled term added to the PD tracking, in order
-    summary: str             # one line: what it does
+    name: str  # controller.kind
+    terms: tuple[str, ...]  # "module:function" of each compiled term added to the PD tracking, in order
+    summary: str  # one line: what it does
     learns: str = "nothing"  # one of LEARNS
     reference: str | None = None  # "module:function": its compiled hook that moves the reference
-    stiff_inner: bool = False     # the PD tracking does not yield (the law yields otherwise)
+    stiff_inner: bool = False  # the PD tracking does not yield (the law yields otherwise)
     # (l_p, l_i, l_d) of the feedforward update, from the [controller] section; the default
     # is controller.l_p, l_i, l_d
     learning_gains: Callable | None = None
@@ -62,8 +63,10 @@ def register(law: Law) -> Law:
     import sys
 
     if hasattr(sys.modules.get("rehab_ilc.control.laws"), "control_step"):
-        raise RuntimeError(f"register({law.name!r}): laws must be registered before rehab_ilc.control.laws is "
-                           "imported (its dispatch is generated at import)")
+        raise RuntimeError(
+            f"register({law.name!r}): laws must be registered before rehab_ilc.control.laws is "
+            "imported (its dispatch is generated at import)"
+        )
     if law.learns not in LEARNS:
         raise ValueError(f"Law.learns: one of {', '.join(LEARNS)}, got {law.learns!r}")
     if law.name in LAWS:
@@ -87,20 +90,44 @@ def code(name: str) -> int:
 
 register(Law("pd", (), "tau = K_P e + K_D e'"))
 register(Law("pid", ("rehab_ilc.control.laws:pid_term",), "tau = K_P e + K_I int e + K_D e'"))
-register(Law("pid_ilc", ("rehab_ilc.control.laws:feedforward_term",),
-             "tau = K_P e + K_D e' + u_k(t); u_{k+1} = Q[u_k + L_P e_k + L_I int e_k + L_D e_k'] (PID-type ILC)",
-             learns="feedforward"))
-register(Law("ailc", ("rehab_ilc.control.laws:adaptive_term",),
-             "eq. 5: tau = K_P e + K_D e' + phi theta_k, theta_k = theta_{k-1} + Gamma phi^T e' (adaptive ILC)",
-             learns="theta"))
-register(Law("combined", ("rehab_ilc.control.laws:adaptive_term", "rehab_ilc.control.laws:force_term"),
-             "Figure 4: eq. 4's target impedance as an admittance around eq. 5", learns="theta",
-             reference="rehab_ilc.control.laws:admittance_reference", stiff_inner=True, needs_patient=True))
+register(
+    Law(
+        "pid_ilc",
+        ("rehab_ilc.control.laws:feedforward_term",),
+        "tau = K_P e + K_D e' + u_k(t); u_{k+1} = Q[u_k + L_P e_k + L_I int e_k + L_D e_k'] (PID-type ILC)",
+        learns="feedforward",
+    )
+)
+register(
+    Law(
+        "ailc",
+        ("rehab_ilc.control.laws:adaptive_term",),
+        "eq. 5: tau = K_P e + K_D e' + phi theta_k, theta_k = theta_{k-1} + Gamma phi^T e' (adaptive ILC)",
+        learns="theta",
+    )
+)
+register(
+    Law(
+        "combined",
+        ("rehab_ilc.control.laws:adaptive_term", "rehab_ilc.control.laws:force_term"),
+        "Figure 4: eq. 4's target impedance as an admittance around eq. 5",
+        learns="theta",
+        reference="rehab_ilc.control.laws:admittance_reference",
+        stiff_inner=True,
+        needs_patient=True,
+    )
+)
 # D-type ILC (Arimoto, Kawamura & Miyazaki 1984, the first ILC): the PID-type law,
 # learning from the velocity error alone, u_{k+1}(t) = Q[u_k(t) + L_D e_k'(t + d)]. A P-type
 # update on the angle alone contracts only as |1 - L_P dt^2 / (2 M)| per trial (the input
 # reaches the angle through two integrations), so it needs gains near M / dt^2 and grows
 # large transients first; on the velocity the first Markov parameter is dt / M
-register(Law("d_ilc", ("rehab_ilc.control.laws:feedforward_term",),
-             "tau = K_P e + K_D e' + u_k(t); u_{k+1} = Q[u_k + L_D e_k'] (D-type ILC)", learns="feedforward",
-             learning_gains=lambda c: ((0.0, 0.0), (0.0, 0.0), c.l_d)))
+register(
+    Law(
+        "d_ilc",
+        ("rehab_ilc.control.laws:feedforward_term",),
+        "tau = K_P e + K_D e' + u_k(t); u_{k+1} = Q[u_k + L_D e_k'] (D-type ILC)",
+        learns="feedforward",
+        learning_gains=lambda c: ((0.0, 0.0), (0.0, 0.0), c.l_d),
+    )
+)

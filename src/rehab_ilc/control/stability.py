@@ -65,12 +65,12 @@ class StabilityError(ValueError):
 
 @dataclass(frozen=True)
 class StabilityReport:
-    spectral_radius: float   # worst over the trajectory
-    time: float              # s, where along the trajectory it is worst
-    lambda_p: float          # 1/s^2, max eig(K_P, M) there
-    lambda_d: float          # 1/s, max eig(K_D,eff, M) there
-    kd_eff: float            # N m s/rad, max over the trajectory of lambda_max(K_D,eff)
-    inertia: float           # kg m^2, smallest eigenvalue of M there
+    spectral_radius: float  # worst over the trajectory
+    time: float  # s, where along the trajectory it is worst
+    lambda_p: float  # 1/s^2, max eig(K_P, M) there
+    lambda_d: float  # 1/s, max eig(K_D,eff, M) there
+    kd_eff: float  # N m s/rad, max over the trajectory of lambda_max(K_D,eff)
+    inertia: float  # kg m^2, smallest eigenvalue of M there
     ilc_radius: float | None
     dt: float
     beta_bound: float | None = None  # N m, the boundary layer's beta counted (its bound); None: no such term
@@ -81,8 +81,9 @@ class StabilityReport:
         return self.spectral_radius < 1.0 and (self.ilc_radius is None or self.ilc_radius < 1.0)
 
 
-def sampled_pid_radius(kp: float, kd: float, ki: float, inertia: float, dt: float,
-                       lag: float = 0.0, dead_steps: int = 0) -> float:
+def sampled_pid_radius(
+    kp: float, kd: float, ki: float, inertia: float, dt: float, lag: float = 0.0, dead_steps: int = 0
+) -> float:
     """Spectral radius of a sampled PID loop around ``inertia * x'' = tau`` at period ``dt``.
 
     At each sample ``z+ = z + dt x``, ``u = -kp x - kd v - ki z+``; ``u`` reaches the actuator
@@ -196,7 +197,7 @@ def hold_radius(cfg, arm, postures=25) -> tuple[float, float]:
     elbow = np.linspace(sf.joint_min[1], sf.joint_max[1], postures)
     Ms = _driven_inertia_at(cfg, arm, np.stack([np.zeros_like(elbow), elbow], axis=1))
     gains = [_max_gen_eigs(np.broadcast_to(np.diag(g), Ms.shape), Ms) for g in (rt.hold_kp, rt.hold_kd, rt.hold_ki)]
-    radii = [sampled_pid_radius(lp, ld, li, 1.0, dt, lag, dead) for lp, ld, li in zip(*gains)]
+    radii = [sampled_pid_radius(lp, ld, li, 1.0, dt, lag, dead) for lp, ld, li in zip(*gains, strict=False)]
     i = int(np.argmax(radii))
     return float(radii[i]), float(elbow[i])
 
@@ -243,8 +244,14 @@ class _SampledLoop:
                 worst = (rho, i)
         rho, i = worst
         kd_eff = float(np.max(np.linalg.eigvalsh(Kd_eff)[:, -1]))
-        return (float(rho), float(self.t[i]), float(lp[i]), float(ld[i]), kd_eff,
-                float(np.linalg.eigvalsh(self.Ms[i])[0]))
+        return (
+            float(rho),
+            float(self.t[i]),
+            float(lp[i]),
+            float(ld[i]),
+            kd_eff,
+            float(np.linalg.eigvalsh(self.Ms[i])[0]),
+        )
 
     def largest_stable_beta(self, beta: float) -> float | None:
         """The largest beta (N m) with radius < 1, to a relative 1e-6, searched from ``beta``
@@ -354,7 +361,8 @@ def enforce_stability(report: StabilityReport, cfg, mode: str | None = None) -> 
             f"controller gains: a loop sampled at simulation.dt = {dt:g} s"
             + (f" through muscles with a {lag * 1e3:g} ms pressure lag and a {dead}-period dead time" if pam else "")
             + f" cannot carry them: at t = {t_worst:.3f} s of the trajectory the effective derivative gain "
-            f"K_D + phi Gamma phi^T" + (" + beta/eps" if layer else "")
+            f"K_D + phi Gamma phi^T"
+            + (" + beta/eps" if layer else "")
             + f" (up to {kd_eff:.4g} N m s/rad) over the inertia it drives "
             f"(smallest {m_worst:.4g} kg m^2) is {ld:.4g} 1/s, with K_P/M {lp:.4g} 1/s^2: sampled-loop spectral "
             f"radius {radius:.4f} >= 1"
@@ -364,9 +372,11 @@ def enforce_stability(report: StabilityReport, cfg, mode: str | None = None) -> 
         if report.beta_limit is not None:
             msg += _beta_bound_advice(report, cfg) + ", or reduce simulation.dt."
         else:
-            msg += ("Reduce controller.kd / controller.kp / controller.gamma"
-                    + (" / the bound on beta (controller.theta_bound's last entry)" if layer else "")
-                    + ", or reduce simulation.dt.")
+            msg += (
+                "Reduce controller.kd / controller.kp / controller.gamma"
+                + (" / the bound on beta (controller.theta_bound's last entry)" if layer else "")
+                + ", or reduce simulation.dt."
+            )
     else:
         msg = (
             f"controller.l_p / controller.l_d: the PID-ILC learning gain is too large for dt = {dt:g} s: "
@@ -376,4 +386,4 @@ def enforce_stability(report: StabilityReport, cfg, mode: str | None = None) -> 
     if mode == "warn":
         warnings.warn(msg, RuntimeWarning, stacklevel=3)
         return
-    raise StabilityError(msg + " (set simulation.stability_check = \"warn\" to run anyway)")
+    raise StabilityError(msg + ' (set simulation.stability_check = "warn" to run anyway)')

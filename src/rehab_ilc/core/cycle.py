@@ -10,8 +10,20 @@ from .jit import leaf_inline
 
 # layout of the trial loop's small scratch vectors in one array
 (W_QM, W_QDM, W_FM, W_FFILT, W_E, W_ED, W_TAU, W_CSTATE, W_U, W_PDES, W_PCMD, W_LEAD, W_FORCE) = (
-    0, 2, 4, 6, 8, 10, 12, 14, 14 + N_CONTROLLER_STATE, 18 + N_CONTROLLER_STATE, 22 + N_CONTROLLER_STATE,
-    26 + N_CONTROLLER_STATE, 30 + N_CONTROLLER_STATE)
+    0,
+    2,
+    4,
+    6,
+    8,
+    10,
+    12,
+    14,
+    14 + N_CONTROLLER_STATE,
+    18 + N_CONTROLLER_STATE,
+    22 + N_CONTROLLER_STATE,
+    26 + N_CONTROLLER_STATE,
+    30 + N_CONTROLLER_STATE,
+)
 WORK_SIZE = 32 + N_CONTROLLER_STATE
 
 

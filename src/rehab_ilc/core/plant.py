@@ -15,9 +15,8 @@ from collections import namedtuple
 
 import numpy as np
 
-from ..models.actuator import PAM, A_TLAG, pam_torque
-from ..models.arm import (L1, L2, chain_kinematics_trig, chain_trig, chain_trig_rotated,
-                          forward_dynamics_trig)
+from ..models.actuator import A_TLAG, PAM, pam_torque
+from ..models.arm import L1, L2, chain_kinematics_trig, chain_trig, chain_trig_rotated, forward_dynamics_trig
 from ..models.contact import C_BS, C_KS, cuff_force
 from ..models.patient import patient_torque
 from .jit import leaf, leaf_inline
@@ -27,26 +26,26 @@ N_STATE = 12
 Plant = namedtuple(
     "Plant",
     [
-        "arm",          # (9,) arm parameters
-        "limb",         # (9,) patient limb inertial parameters (same layout)
-        "patient",      # (8,) patient impedance (models.patient), this trial's
-        "cuff",         # (4,) cuff stiffness N/m, damping N s/m; upper-arm strap N m/rad, N m s/rad
+        "arm",  # (9,) arm parameters
+        "limb",  # (9,) patient limb inertial parameters (same layout)
+        "patient",  # (8,) patient impedance (models.patient), this trial's
+        "cuff",  # (4,) cuff stiffness N/m, damping N s/m; upper-arm strap N m/rad, N m s/rad
         "has_patient",  # bool
-        "actuator",     # int, IDEAL or PAM
-        "pam",          # (12,) actuator parameters (models.actuator)
-        "tl_gain",      # float, Tondu-Lopez gain (N/bar)
-        "dead_steps",   # int, valve dead time in control periods
-        "arm_dyn",      # (5,) models.arm.dynamic_constants of the arm
-        "limb_dyn",     # (5,) and of the limb
+        "actuator",  # int, IDEAL or PAM
+        "pam",  # (12,) actuator parameters (models.actuator)
+        "tl_gain",  # float, Tondu-Lopez gain (N/bar)
+        "dead_steps",  # int, valve dead time in control periods
+        "arm_dyn",  # (5,) models.arm.dynamic_constants of the arm
+        "limb_dyn",  # (5,) and of the limb
     ],
 )
 
 Sensors = namedtuple(
     "Sensors",
     [
-        "quantum_q",    # rad, 0 = none
-        "quantum_qd",   # rad/s
-        "force_offset", # (2,) N
+        "quantum_q",  # rad, 0 = none
+        "quantum_qd",  # rad/s
+        "force_offset",  # (2,) N
         "force_alpha",  # low-pass coefficient a of y_i = a y_{i-1} + (1 - a) x_i
     ],
 )
@@ -125,8 +124,9 @@ def plant_derivative(plant, x, u, ext, k, s, force, trig):
         td0, td1 = ext[0], ext[1]
         k[s, 0] = x[2]
         k[s, 1] = x[3]
-        k[s, 2], k[s, 3] = forward_dynamics_trig(plant.arm_dyn, ta[0], ta[2], ta[3], ta[4], x[2], x[3], u[0] - td0,
-                                                 u[1] - td1)
+        k[s, 2], k[s, 3] = forward_dynamics_trig(
+            plant.arm_dyn, ta[0], ta[2], ta[3], ta[4], x[2], x[3], u[0] - td0, u[1] - td1
+        )
         force[0] = 0.0
         force[1] = 0.0
         return

@@ -12,7 +12,7 @@ import copy
 import math
 import sys
 from pathlib import Path
-from typing import Annotated, Literal, Optional, Union
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -70,7 +70,7 @@ class TrajectoryConfig(_Section):
     start: Pair = [0.0, 0.5]
     goal: Pair = [0.8, 1.2]
     # periodic_spline
-    via_points: Optional[list[Pair]] = None
+    via_points: list[Pair] | None = None
 
     @model_validator(mode="after")
     def _check_kind(self):
@@ -87,7 +87,7 @@ class ControllerConfig(_Section):
     kd: PosPair = [8.0, 8.0]
     ki: NonNegPair = [0.0, 0.0]
     # adaptive ILC (eq. 5)
-    gamma: Union[Pos, list[Pos], list[list[Finite]]] = 15.0
+    gamma: Pos | list[Pos] | list[list[Finite]] = 15.0
     switching: Literal["sign", "sat"] = "sign"
     eps: Pos = 0.05
     regressor: Literal["paper", "gravity", "none"] = "paper"
@@ -95,18 +95,18 @@ class ControllerConfig(_Section):
     # "in_trial": eq. 5 as printed (theta_k(t) from the error at t in the same trial);
     # "between_trials": the same update from trial k's logs after it, with a look-ahead
     theta_update: Literal["in_trial", "between_trials"] = "in_trial"
-    learning_shift: NonNeg = 0.0   # s, look-ahead of the between-trials update
+    learning_shift: NonNeg = 0.0  # s, look-ahead of the between-trials update
     # where psi is evaluated: "measured" state (eq. 5 as printed) or the "reference" the loop tracks
     regressor_state: Literal["measured", "reference"] = "measured"
     projection: bool = False
-    theta_bound: Union[Pos, list[Pos]] = 10.0
+    theta_bound: Pos | list[Pos] = 10.0
     # PID-type ILC
     l_p: NonNegPair = [20.0, 20.0]
     l_i: NonNegPair = [0.0, 0.0]
     l_d: NonNegPair = [5.0, 5.0]
     lookahead: bool = True
     # zero-phase Q-filter between trials (PID-ILC feedforward and AILC theta); None = off
-    q_filter_cutoff: Optional[Pos] = None
+    q_filter_cutoff: Pos | None = None
     q_filter_order: Annotated[int, Field(ge=1, le=8)] = 2
     # the Q-filter's edges: "auto" is "periodic" for an exercise that ends as it starts (same
     # position and velocity: the trials then repeat one period of it) and "gust" otherwise
@@ -147,10 +147,14 @@ class ControllerConfig(_Section):
             mat = np.asarray(g, float)
         else:
             if len(g) != m:
-                raise ConfigError(f"controller.gamma: diagonal needs {m} entries for regressor {self.regressor!r}, got {len(g)}")
+                raise ConfigError(
+                    f"controller.gamma: diagonal needs {m} entries for regressor {self.regressor!r}, got {len(g)}"
+                )
             mat = np.diag(np.asarray(g, float))
         if mat.shape != (m, m):
-            raise ConfigError(f"controller.gamma: needs shape ({m}, {m}) for regressor {self.regressor!r}, got {mat.shape}")
+            raise ConfigError(
+                f"controller.gamma: needs shape ({m}, {m}) for regressor {self.regressor!r}, got {mat.shape}"
+            )
         return mat
 
     def theta_bound_vector(self, m: int):
@@ -160,7 +164,9 @@ class ControllerConfig(_Section):
         if isinstance(b, (int, float)):
             return float(b) * np.ones(m)
         if len(b) != m:
-            raise ConfigError(f"controller.theta_bound: needs 1 or {m} entries for regressor {self.regressor!r}, got {len(b)}")
+            raise ConfigError(
+                f"controller.theta_bound: needs 1 or {m} entries for regressor {self.regressor!r}, got {len(b)}"
+            )
         return np.asarray(b, float)
 
 
@@ -176,10 +182,10 @@ class SimulationConfig(_Section):
     stability_check: Literal["error", "warn", "off"] = "error"
     # which trials keep their full time series: "all", "none", "ends" (first and last), or
     # every n-th (an integer, plus first and last); metrics are kept for every trial
-    keep_trials: Union[Literal["all", "none", "ends"], Annotated[int, Field(ge=1)]] = "all"
+    keep_trials: Literal["all", "none", "ends"] | Annotated[int, Field(ge=1)] = "all"
     # the memory a session's time series may take (bytes; rehab_ilc.simulation.memory): a
     # session that would need more is refused before it allocates. None: half of the RAM
-    max_memory: Optional[Annotated[int, Field(ge=1)]] = None
+    max_memory: Annotated[int, Field(ge=1)] | None = None
 
 
 class NoiseConfig(_Section):
@@ -205,7 +211,7 @@ class DisturbanceConfig(_Section):
     repeating_phase: Pair = [0.0, 0.0]
     repeating_offset: Pair = [0.0, 0.0]
     nonrepeating_std: NonNegPair = [0.0, 0.0]
-    nonrepeating_cutoff: Optional[Pos] = None
+    nonrepeating_cutoff: Pos | None = None
 
 
 class PatientConfig(_Section):
@@ -217,12 +223,12 @@ class PatientConfig(_Section):
     """
 
     enabled: bool = False
-    masses: PosPair = [0.6, 0.4]     # kg, what of the limb the cuff carries
+    masses: PosPair = [0.6, 0.4]  # kg, what of the limb the cuff carries
     com: NonNegPair = [0.2, 0.2]
     inertias: NonNegPair = [0.005, 0.004]
     gravity: NonNeg = 0.0
     stiffness: NonNegPair = [5.0, 4.0]
-    damping: Optional[NonNegPair] = None  # default 0.05 x stiffness
+    damping: NonNegPair | None = None  # default 0.05 x stiffness
     rest_posture: Pair = [0.0, 0.5]
     spasticity_gain: NonNeg = 0.0
     spasticity_threshold: NonNeg = 3.0
@@ -239,13 +245,13 @@ class PatientConfig(_Section):
 class ContactConfig(_Section):
     """``[contact]``: the cuff (spring-damper), the upper-arm strap and the force sensor."""
 
-    stiffness: Pos = 2000.0            # N/m
-    damping: NonNeg = 20.0             # N s/m
-    strap_stiffness: NonNeg = 200.0    # N m/rad, upper arm on link 1
-    strap_damping: NonNeg = 2.0        # N m s/rad
-    sensor_std: NonNeg = 0.0           # N, per axis
-    sensor_offset: Pair = [0.0, 0.0]   # N
-    sensor_cutoff: NonNeg = 100.0      # Hz, first-order low-pass; 0 = raw (no filter)
+    stiffness: Pos = 2000.0  # N/m
+    damping: NonNeg = 20.0  # N s/m
+    strap_stiffness: NonNeg = 200.0  # N m/rad, upper arm on link 1
+    strap_damping: NonNeg = 2.0  # N m s/rad
+    sensor_std: NonNeg = 0.0  # N, per axis
+    sensor_offset: Pair = [0.0, 0.0]  # N
+    sensor_cutoff: NonNeg = 100.0  # Hz, first-order low-pass; 0 = raw (no filter)
 
     @field_validator("sensor_cutoff", mode="before")
     @classmethod
@@ -258,24 +264,24 @@ class ActuatorConfig(_Section):
 
     kind: Literal["ideal", "pam"] = "ideal"
     muscle: Literal["linear", "tondu_lopez"] = "linear"
-    moment_arm: PosPair = [0.58, 0.58]         # m
+    moment_arm: PosPair = [0.58, 0.58]  # m
     muscles_per_side: Annotated[list[Annotated[int, Field(ge=1, le=8)]], Field(min_length=2, max_length=2)] = [2, 1]
-    contraction: Annotated[float, Field(gt=0, lt=1)] = 0.08      # zeta at the fit point of eq. 3
-    contraction_per_rad: NonNeg = 0.1          # Tondu-Lopez: d(eps)/dq
-    mid_posture: Pair = [0.0, 0.0]             # rad, where both muscles of a joint have zeta0
+    contraction: Annotated[float, Field(gt=0, lt=1)] = 0.08  # zeta at the fit point of eq. 3
+    contraction_per_rad: NonNeg = 0.1  # Tondu-Lopez: d(eps)/dq
+    mid_posture: Pair = [0.0, 0.0]  # rad, where both muscles of a joint have zeta0
     max_contraction: Annotated[float, Field(gt=0, lt=1)] = 0.25
-    max_pressure: Pos = 6.0                    # bar
-    lag: Pos = 0.09                            # s, first-order pressure lag
-    dead_time: NonNeg = 0.03                   # s
+    max_pressure: Pos = 6.0  # bar
+    lag: Pos = 0.09  # s, first-order pressure lag
+    dead_time: NonNeg = 0.03  # s
     antagonist: Literal["vent", "precharge"] = "vent"  # inactive muscles: 0 bar, or their zero-force pressure
-    lag_compensation: bool = True              # invert the lag with a lead-lag on the command
-    compensation_filter: Pos = 0.01            # s, T_f of the lead-lag
+    lag_compensation: bool = True  # invert the lag with a lead-lag on the command
+    compensation_filter: Pos = 0.01  # s, T_f of the lead-lag
 
 
 class ImpedanceConfig(_Section):
     """``[impedance]``: the target impedance of eq. 4 (joint space) and F_d(t) (task space, N)."""
 
-    m_d: PosPair = [0.1, 0.1]      # kg m^2
+    m_d: PosPair = [0.1, 0.1]  # kg m^2
     c_d: NonNegPair = [20.0, 20.0]  # N m s/rad
     s_d: NonNegPair = [100.0, 100.0]  # N m/rad
     f_d_offset: Pair = [0.0, 0.0]
@@ -290,7 +296,7 @@ class SafetyConfig(_Section):
     limits the real-time supervisor checks every cycle (rad, rad/s, bar), independent of the law."""
 
     max_contact_force: Pos = 40.0
-    yield_fraction: Annotated[float, Field(gt=0, lt=1)] = 0.9   # yield from this fraction of the limit
+    yield_fraction: Annotated[float, Field(gt=0, lt=1)] = 0.9  # yield from this fraction of the limit
     yield_scale: Annotated[float, Field(gt=0, le=1)] = 0.05
     joint_min: Pair = [-2.5, -2.5]
     joint_max: Pair = [2.5, 2.5]
@@ -315,7 +321,7 @@ class RealtimeConfig(_Section):
 
     The control period is ``simulation.dt`` (1 ms by default, 2-5 ms allowed)."""
 
-    rest: NonNeg = 1.0            # between trials, the arm held at the start posture; learning runs then
+    rest: NonNeg = 1.0  # between trials, the arm held at the start posture; learning runs then
     # the last part of the rest: a run-up from the start posture at rest into the trial's initial
     # velocity and acceleration (a trial that starts moving, like the paper's sinusoid, then starts
     # as in the simulation); 0: trials start from rest
@@ -323,10 +329,10 @@ class RealtimeConfig(_Section):
     # the first part of the rest: a run-down from the state a trial ended in (the paper's
     # exercise ends moving) to the start posture at rest; 0: the hold stops the arm at once
     run_down: NonNeg = 0.3
-    home_time: Pos = 2.0          # staged start: from the measured posture to the start posture
+    home_time: Pos = 2.0  # staged start: from the measured posture to the start posture
     # the hold law of rest, homing and run-up (hold_period): inverse-dynamics feedforward plus PID
-    hold_kp: PosPair = [300.0, 300.0]     # N m/rad
-    hold_kd: NonNegPair = [25.0, 25.0]    # N m s/rad
+    hold_kp: PosPair = [300.0, 300.0]  # N m/rad
+    hold_kd: NonNegPair = [25.0, 25.0]  # N m s/rad
     hold_ki: NonNegPair = [200.0, 200.0]  # N m/(rad s)
     # with a patient, the hold law also cancels the measured cuff load (tau -= J^T F_m), so the
     # limb's weight, stiffness and resistance do not drag the run-up off the trial's initial
@@ -341,14 +347,14 @@ class RealtimeConfig(_Section):
     # skipped is recorded but not learned from: it was not the repetition the others were.
     # None: learn from every trial (the default: on a machine that pauses, as the one this was
     # measured on, nearly every trial has some and learning from none is worse)
-    max_late_samples: Optional[Annotated[int, Field(ge=0)]] = None
+    max_late_samples: Annotated[int, Field(ge=0)] | None = None
     # the samples of a trial from a late or skipped one to this long after it (s) are not
     # learned from: there the next trial keeps the previous one's u_ff / theta. None: learn
     # from every sample
-    late_settle: Optional[Annotated[float, Field(ge=0, le=1.0)]] = None
+    late_settle: Annotated[float, Field(ge=0, le=1.0)] | None = None
     watchdog: Annotated[float, Field(ge=0.002, le=1.0)] = 0.02  # the rig vents after this long without commands
-    spin: Annotated[float, Field(ge=0, le=0.005)] = 0.0003      # busy-wait this long before each deadline
-    seed: Annotated[int, Field(ge=0)] = 0                        # the rig's sensor noise
+    spin: Annotated[float, Field(ge=0, le=0.005)] = 0.0003  # busy-wait this long before each deadline
+    seed: Annotated[int, Field(ge=0)] = 0  # the rig's sensor noise
     # before the session: this long of the deadline wait with nothing to do, to tell whether
     # the machine can hold the period at all (reported; the CLI warns). 0: skip
     preflight: Annotated[float, Field(ge=0, le=60)] = 1.0
@@ -361,8 +367,10 @@ class RealtimeConfig(_Section):
         if self.run_up > self.rest:
             raise ValueError(f"realtime.run_up: must not exceed realtime.rest = {self.rest:g} s, got {self.run_up:g}")
         if self.run_down + self.run_up > self.rest + 1e-12:
-            raise ValueError(f"realtime.run_down: run_down + run_up must not exceed realtime.rest = {self.rest:g} s, "
-                             f"so at most {self.rest - self.run_up:g} s, got {self.run_down:g}")
+            raise ValueError(
+                f"realtime.run_down: run_down + run_up must not exceed realtime.rest = {self.rest:g} s, "
+                f"so at most {self.rest - self.run_up:g} s, got {self.run_down:g}"
+            )
         return self
 
 
@@ -378,7 +386,7 @@ class RigConfig(_Section):
     rig is free for another controller (its watchdog vented long before)."""
 
     max_torque: PosPair = [100.0, 100.0]
-    max_pressure: Optional[Pos] = None
+    max_pressure: Pos | None = None
     on_excess: Literal["clamp", "vent"] = "clamp"
     joint_min: Pair = [-3.0, -3.0]
     joint_max: Pair = [3.0, 3.0]
@@ -394,7 +402,7 @@ class RigConfig(_Section):
 class Config(_Section):
     """A whole scenario."""
 
-    preset: Optional[str] = None
+    preset: str | None = None
     arm: ArmConfig = ArmConfig()
     trajectory: TrajectoryConfig = TrajectoryConfig()
     controller: ControllerConfig = ControllerConfig()
@@ -411,11 +419,16 @@ class Config(_Section):
 
     @model_validator(mode="after")
     def _cross_checks(self):
-        from ..models.arm import TwoLinkArm
         from ..control.laws import n_theta
+        from ..models.arm import TwoLinkArm
 
-        TwoLinkArm(masses=self.arm.masses, lengths=self.arm.lengths, com=self.arm.com,
-                   inertias=self.arm.inertias, gravity=self.arm.gravity)
+        TwoLinkArm(
+            masses=self.arm.masses,
+            lengths=self.arm.lengths,
+            com=self.arm.com,
+            inertias=self.arm.inertias,
+            gravity=self.arm.gravity,
+        )
         m = n_theta(self.controller.regressor)
         self.controller.gamma_matrix(m)
         self.controller.theta_bound_vector(m)
@@ -427,12 +440,15 @@ class Config(_Section):
         from ..control.registry import get as get_law
 
         if get_law(self.controller.kind).needs_patient and not self.patient.enabled:
-            raise ValueError(f"controller.kind: \"{self.controller.kind}\" acts on the contact force and needs "
-                             "patient.enabled = true")
+            raise ValueError(
+                f'controller.kind: "{self.controller.kind}" acts on the contact force and needs patient.enabled = true'
+            )
         periods = self.trajectory.duration / self.simulation.dt
         if not math.isfinite(periods):
-            raise ValueError(f"simulation.dt: must leave a finite number of control periods in trajectory.duration "
-                             f"= {self.trajectory.duration:g} s, got {self.simulation.dt:g} s")
+            raise ValueError(
+                f"simulation.dt: must leave a finite number of control periods in trajectory.duration "
+                f"= {self.trajectory.duration:g} s, got {self.simulation.dt:g} s"
+            )
         if round(periods) < 2:
             raise ValueError("trajectory.duration: must span at least 2 control periods of simulation.dt")
         return self
@@ -447,7 +463,7 @@ class Config(_Section):
         """The configuration as plain data (what ``config.toml`` holds; None for optional keys unset)."""
         return self.model_dump(mode="json")
 
-    def replace(self, **changes) -> "Config":
+    def replace(self, **changes) -> Config:
         """A new, validated configuration with ``changes`` applied, by dotted key:
         ``cfg.replace(**{"simulation.dt": 1e-3, "controller.kp": [10, 10]})``; a section's
         name takes a dict of its keys (``cfg.replace(noise={"seed": 3})``). None puts an
@@ -514,8 +530,9 @@ def parse_set(item: str) -> dict:
     try:
         value = _toml_value(raw)
     except ValueError as err:  # TOML that tomllib reads but Python refuses: an integer past 4300 digits
-        raise ConfigError(f"--set: {key}: must be a value Python can hold, got {len(raw.strip())} characters "
-                          f"it refuses ({err})") from None
+        raise ConfigError(
+            f"--set: {key}: must be a value Python can hold, got {len(raw.strip())} characters it refuses ({err})"
+        ) from None
     out: dict = {}
     node = out
     parts = key.split(".")
@@ -584,7 +601,7 @@ def _format_validation_error(err: ValidationError) -> str:
         path = _field_path(e["loc"])
         msg = e["msg"]
         if msg.startswith("Value error, "):
-            msg = msg[len("Value error, "):]
+            msg = msg[len("Value error, ") :]
         entry = by_field.setdefault(path, {"msgs": [], "input": e.get("input"), "types": set()})
         entry["types"].add(e["type"])
         if e["type"] == "extra_forbidden":
@@ -633,8 +650,12 @@ def validate(data: dict) -> Config:
         raise ConfigError(" ".join(str(err).split())) from None
 
 
-def load_config(path: str | Path | None = None, preset: str | None = None, overrides: list[str] | None = None,
-                unset: list[str] | None = None) -> Config:
+def load_config(
+    path: str | Path | None = None,
+    preset: str | None = None,
+    overrides: list[str] | None = None,
+    unset: list[str] | None = None,
+) -> Config:
     """Resolve defaults < preset < file < overrides into a validated :class:`Config`.
 
     ``overrides``: ``dotted.key=value`` items (:func:`parse_set`); ``unset``: dotted keys put
@@ -652,13 +673,18 @@ def load_config(path: str | Path | None = None, preset: str | None = None, overr
             with path.open("rb") as f:
                 data = deep_merge(data, tomllib.load(f))
         except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"CONFIG: must be a TOML file, got {path}, which is not valid TOML: "
-                              f"{' '.join(str(err).split())}") from None
+            raise ConfigError(
+                f"CONFIG: must be a TOML file, got {path}, which is not valid TOML: {' '.join(str(err).split())}"
+            ) from None
         except UnicodeDecodeError as err:
-            raise ConfigError(f"CONFIG: must be UTF-8 text (TOML), got {path}, which is not: byte "
-                              f"0x{err.object[err.start]:02x} at offset {err.start}") from None
+            raise ConfigError(
+                f"CONFIG: must be UTF-8 text (TOML), got {path}, which is not: byte "
+                f"0x{err.object[err.start]:02x} at offset {err.start}"
+            ) from None
         except ValueError as err:  # TOML that Python refuses: an integer past 4300 digits
-            raise ConfigError(f"CONFIG: must be a TOML file Python can read, got {path}, which it refuses: {err}") from None
+            raise ConfigError(
+                f"CONFIG: must be a TOML file Python can read, got {path}, which it refuses: {err}"
+            ) from None
         except OSError as err:
             raise ConfigError(f"CONFIG: must be a readable file, got {path} ({err.strerror or err})") from None
     set_keys = [item.split("=", 1)[0].strip() for item in overrides or []]

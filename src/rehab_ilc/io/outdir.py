@@ -26,9 +26,9 @@ import os
 import secrets
 import shutil
 import sys
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 
 class OutputDirError(ValueError):
@@ -49,8 +49,10 @@ def _probe(directory: Path, out) -> None:
         os.mkdir(probe)
         os.rmdir(probe)
     except OSError as err:
-        raise OutputDirError(f"--out: must be in a directory this process can write to, got {out} "
-                             f"(cannot create a directory in {directory}: {err.strerror or err})") from None
+        raise OutputDirError(
+            f"--out: must be in a directory this process can write to, got {out} "
+            f"(cannot create a directory in {directory}: {err.strerror or err})"
+        ) from None
 
 
 def _nearest_existing(path: Path) -> Path:
@@ -79,8 +81,9 @@ def check_output_dir(out, overwrite: bool = False, can_overwrite: bool = True) -
             with os.scandir(real) as it:
                 empty = next(it, None) is None
         except OSError as err:
-            raise OutputDirError(f"--out: must be a directory this process can read, got {shown} "
-                                 f"({err.strerror or err})") from None
+            raise OutputDirError(
+                f"--out: must be a directory this process can read, got {shown} ({err.strerror or err})"
+            ) from None
         if not empty and not (overwrite and can_overwrite):
             hint = "; pass --overwrite to replace it whole" if can_overwrite else ""
             raise OutputDirError(f"--out: must be a new or empty directory{hint}, got {shown}, which is not empty")
@@ -89,8 +92,10 @@ def check_output_dir(out, overwrite: bool = False, can_overwrite: bool = True) -
             # one that holds it), the home directory or the root, a slip of `--out .`
             cwd, home = _absolute(os.getcwd()), _absolute(os.path.expanduser("~"))
             if real == cwd or real in cwd.parents or real == home or real == real.parent:
-                raise OutputDirError(f"--out: --overwrite replaces a result directory whole, so it must not be the "
-                                     f"current, home or root directory or one holding the current one, got {shown}")
+                raise OutputDirError(
+                    f"--out: --overwrite replaces a result directory whole, so it must not be the "
+                    f"current, home or root directory or one holding the current one, got {shown}"
+                )
         _probe(real, shown)  # written into (a recording), or emptied when it is replaced
     parent = _nearest_existing(real.parent)
     if not parent.is_dir():
@@ -168,7 +173,7 @@ def _remove_dead_leftovers(real: Path) -> None:
     for e in entries:
         if not e.name.startswith(prefix):
             continue
-        pid = e.name[len(prefix):].split("-", 1)[0]
+        pid = e.name[len(prefix) :].split("-", 1)[0]
         if not pid.isdigit():
             continue
         try:
@@ -191,8 +196,10 @@ def _commit(tmp: Path, real: Path, shown, overwrite: bool) -> None:
         if err.errno not in (errno.EEXIST, errno.ENOTEMPTY):
             raise
         if not overwrite:  # filled by someone else meanwhile: keep the new result where it is
-            raise OutputDirError(f"--out: must be a new or empty directory; pass --overwrite to replace it whole, got "
-                                 f"{shown}, which was filled while this ran (the new result is in {tmp})") from None
+            raise OutputDirError(
+                f"--out: must be a new or empty directory; pass --overwrite to replace it whole, got "
+                f"{shown}, which was filled while this ran (the new result is in {tmp})"
+            ) from None
         if _exchange(tmp, real):
             old = tmp
         else:

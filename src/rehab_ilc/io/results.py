@@ -1,4 +1,5 @@
-"""Results on disk: ``config.toml``, ``results.nc`` (netCDF-4, written with netCDF4, read with xarray), ``summary.json``.
+"""Results on disk: ``config.toml``, ``results.nc`` (netCDF-4, written with netCDF4, read with
+xarray), ``summary.json``.
 
 ``results.nc`` has dimensions ``trial`` (the trials whose time series were kept), ``k``
 (every trial, for the per-trial metrics), ``time``, ``joint`` (and ``param`` for theta):
@@ -42,11 +43,34 @@ def config_toml(cfg) -> str:
     return tomli_w.dumps(_drop_none(cfg.to_dict()))
 
 
-_UNITS = {"q": "rad", "qd": "rad/s", "qdd": "rad/s^2", "q_des": "rad", "qd_des": "rad/s", "e": "rad",
-          "ed": "rad/s", "e_meas": "rad", "ed_meas": "rad/s", "tau": "N m", "tau_cmd": "N m", "u_ff": "N m",
-          "time": "s", "rms_error": "rad", "max_error": "rad", "rms_velocity_error": "rad/s", "q_h": "rad",
-          "force": "N", "force_meas": "N", "force_des": "N", "rms_contact_force": "N", "max_contact_force": "N",
-          "rms_impedance_residual": "N m", "pressure": "bar", "pressure_cmd": "bar", "max_pressure": "bar"}
+_UNITS = {
+    "q": "rad",
+    "qd": "rad/s",
+    "qdd": "rad/s^2",
+    "q_des": "rad",
+    "qd_des": "rad/s",
+    "e": "rad",
+    "ed": "rad/s",
+    "e_meas": "rad",
+    "ed_meas": "rad/s",
+    "tau": "N m",
+    "tau_cmd": "N m",
+    "u_ff": "N m",
+    "time": "s",
+    "rms_error": "rad",
+    "max_error": "rad",
+    "rms_velocity_error": "rad/s",
+    "q_h": "rad",
+    "force": "N",
+    "force_meas": "N",
+    "force_des": "N",
+    "rms_contact_force": "N",
+    "max_contact_force": "N",
+    "rms_impedance_residual": "N m",
+    "pressure": "bar",
+    "pressure_cmd": "bar",
+    "max_pressure": "bar",
+}
 
 
 def _dataset_parts(result):
@@ -68,33 +92,56 @@ def _dataset_parts(result):
     }
     if trials:
         q, qd = stack("q"), stack("qd")
-        data.update({
-            "q": (tj, q), "qd": (tj, qd), "qdd": (tj, stack("qdd")),
-            "e": (tj, traj.q[None] - q), "ed": (tj, traj.qd[None] - qd),
-            "e_meas": (tj, stack("e_meas")), "ed_meas": (tj, stack("ed_meas")),
-            "tau_cmd": (tj, stack("tau_cmd")), "tau": (tj, stack("tau")), "u_ff": (tj, stack("u_ff")),
-        })
+        data.update(
+            {
+                "q": (tj, q),
+                "qd": (tj, qd),
+                "qdd": (tj, stack("qdd")),
+                "e": (tj, traj.q[None] - q),
+                "ed": (tj, traj.qd[None] - qd),
+                "e_meas": (tj, stack("e_meas")),
+                "ed_meas": (tj, stack("ed_meas")),
+                "tau_cmd": (tj, stack("tau_cmd")),
+                "tau": (tj, stack("tau")),
+                "u_ff": (tj, stack("u_ff")),
+            }
+        )
         if trials[0].theta.shape[1] > 0:
             data["theta"] = (("trial", "time", "param"), stack("theta"))
         if cfg.patient.enabled:
-            data.update({
-                "q_h": (tj, stack("q_h")),
-                "force": (("trial", "time", "axis"), stack("force")),
-                "force_meas": (("trial", "time", "axis"), stack("force_meas")),
-                "force_des": (("time", "axis"), result.desired_force),
-                "yielded": (("trial", "time"), stack("yielded").astype(np.int8)),
-                "patient_stiffness_factor": (("trial",), np.array([t.stiffness_factor for t in trials])),
-            })
+            data.update(
+                {
+                    "q_h": (tj, stack("q_h")),
+                    "force": (("trial", "time", "axis"), stack("force")),
+                    "force_meas": (("trial", "time", "axis"), stack("force_meas")),
+                    "force_des": (("time", "axis"), result.desired_force),
+                    "yielded": (("trial", "time"), stack("yielded").astype(np.int8)),
+                    "patient_stiffness_factor": (("trial",), np.array([t.stiffness_factor for t in trials])),
+                }
+            )
         if cfg.actuator.kind == "pam":
             data["pressure"] = (("trial", "time", "muscle"), stack("pressure"))
             data["pressure_cmd"] = (("trial", "time", "muscle"), stack("pressure_cmd"))
     # per-trial metrics on their own dimension k: every trial has them, kept or not
     ks = np.array([it["k"] for it in result.iterations], dtype=int)
-    per_trial = {"rms_error": 2, "max_error": 2, "rms_velocity_error": 2, "energy": 0,
-                 "rms_contact_force": 2, "max_contact_force": 2, "rms_impedance_residual": 2, "max_pressure": 0}
+    per_trial = {
+        "rms_error": 2,
+        "max_error": 2,
+        "rms_velocity_error": 2,
+        "energy": 0,
+        "rms_contact_force": 2,
+        "max_contact_force": 2,
+        "rms_impedance_residual": 2,
+        "max_pressure": 0,
+    }
     dims = {"rms_contact_force": "axis", "max_contact_force": "axis"}
     for name, width in per_trial.items():
-        if not any(name in it for it in result.iterations) and name not in ("rms_error", "max_error", "rms_velocity_error", "energy"):
+        if not any(name in it for it in result.iterations) and name not in (
+            "rms_error",
+            "max_error",
+            "rms_velocity_error",
+            "energy",
+        ):
             continue
         arr = np.full((len(ks), width) if width else len(ks), np.nan)
         for row, it in enumerate(result.iterations):
@@ -106,8 +153,13 @@ def _dataset_parts(result):
         coords["axis"] = ["x", "y"]
     if cfg.actuator.kind == "pam":
         coords["muscle"] = ["j1_flexor", "j1_extensor", "j2_flexor", "j2_extensor"]
-    attrs = {"config": json.dumps(cfg.to_dict()), "preset": cfg.preset or "", "diverged": int(result.diverged),
-             "diverged_at": json.dumps(result.diverged_at), "events": json.dumps(result.events)}
+    attrs = {
+        "config": json.dumps(cfg.to_dict()),
+        "preset": cfg.preset or "",
+        "diverged": int(result.diverged),
+        "diverged_at": json.dumps(result.diverged_at),
+        "events": json.dumps(result.events),
+    }
     return data, coords, attrs
 
 
@@ -161,8 +213,10 @@ def trial_dataset(result, k: int):
         ran = [t["k"] for t in result.iterations]
         if not ran or not 1 <= k <= max(ran, default=0) + (not result.trials[-1].completed if result.trials else 0):
             raise KeyError(f"trial {k}: the session ran trials 1 to {max(ran, default=0)}")
-        raise KeyError(f"trial {k}: its time series was not kept (simulation.keep_trials = "
-                       f"{result.config.simulation.keep_trials!r}); kept: {kept}")
+        raise KeyError(
+            f"trial {k}: its time series was not kept (simulation.keep_trials = "
+            f"{result.config.simulation.keep_trials!r}); kept: {kept}"
+        )
     ds = session_dataset(_OneTrial(result, log)).isel(trial=0).drop_vars("trial")
     ds = ds.drop_dims("k")
     ds.attrs = {"trial": k, "completed": int(log.completed), "preset": result.config.preset or ""}
@@ -200,7 +254,7 @@ def write_netcdf(result, path) -> None:
     data, coords, attrs = _dataset_parts(result)
     sizes = {dim: len(v) for dim, v in coords.items()}
     for dims, arr in data.values():
-        sizes.update({d: n for d, n in zip(dims, np.shape(arr)) if d not in sizes})
+        sizes.update({d: n for d, n in zip(dims, np.shape(arr), strict=False) if d not in sizes})
     with netCDF4.Dataset(path, "w", format="NETCDF4") as nc:
         for dim, n in sizes.items():
             # a dimension of length 0 (no trial kept) can only be an unlimited one in netCDF

@@ -33,6 +33,7 @@ Pressure vector layout: ``[j1 flexor, j1 extensor, j2 flexor, j2 extensor]`` (ba
 from __future__ import annotations
 
 import numpy as np
+
 from ..core.jit import leaf
 
 IDEAL, PAM = 0, 1
@@ -41,12 +42,27 @@ LINEAR, TONDU_LOPEZ = 0, 1
 MUSCLE_CODES = {"linear": LINEAR, "tondu_lopez": TONDU_LOPEZ}
 
 # Indices into the actuator vector.
-(A_MODEL, A_R1, A_R2, A_N1, A_N2, A_ZETA0, A_C, A_QMID1, A_QMID2, A_EPSMAX, A_PMAX, A_TLAG,
- A_LEAD, A_LEAD_ALPHA, A_PRECHARGE) = range(15)
+(
+    A_MODEL,
+    A_R1,
+    A_R2,
+    A_N1,
+    A_N2,
+    A_ZETA0,
+    A_C,
+    A_QMID1,
+    A_QMID2,
+    A_EPSMAX,
+    A_PMAX,
+    A_TLAG,
+    A_LEAD,
+    A_LEAD_ALPHA,
+    A_PRECHARGE,
+) = range(15)
 N_ACTUATOR_PARAMS = 15
 
 EQ3_OFFSET = -296.0  # N
-EQ3_GAIN = 2000.0    # N / (bar * unit contraction)
+EQ3_GAIN = 2000.0  # N / (bar * unit contraction)
 
 
 def tondu_lopez_gain(eps_max: float) -> float:

@@ -20,6 +20,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
 from ..core.jit import leaf
 
 # Indices into the flat parameter vector.
@@ -33,8 +34,13 @@ def dynamic_constants(p):
     ``(J1 + J2 + m2 l1^2, J2, m2 l1 lc2, g (m1 lc1 + m2 l1), g m2 lc2)``."""
     J1 = p[M1] * p[LC1] ** 2 + p[I1]
     J2 = p[M2] * p[LC2] ** 2 + p[I2]
-    return (J1 + J2 + p[M2] * p[L1] ** 2, J2, p[M2] * p[L1] * p[LC2],
-            p[G] * (p[M1] * p[LC1] + p[M2] * p[L1]), p[G] * p[M2] * p[LC2])
+    return (
+        J1 + J2 + p[M2] * p[L1] ** 2,
+        J2,
+        p[M2] * p[L1] * p[LC2],
+        p[G] * (p[M1] * p[LC1] + p[M2] * p[L1]),
+        p[G] * p[M2] * p[LC2],
+    )
 
 
 @leaf
@@ -242,12 +248,18 @@ class TwoLinkArm:
         # M must be positive definite for every q: J2 > 0 and J1 > 0 suffice for a 2-link arm
         # (det M = J1 J2 + m2 l1^2 J2 - (m2 l1 lc2 c2)^2 >= J1 J2 + m2 l1^2 I2 > 0).
         m, lc, l1, inertia = self.masses, self.com, self.lengths[0], self.inertias
-        terms = {"masses": m[0] + m[1], "com": m[1] * lc[1] * lc[1] + m[0] * lc[0] * lc[0],
-                 "lengths": m[1] * l1 * l1, "inertias": inertia[0] + inertia[1]}
+        terms = {
+            "masses": m[0] + m[1],
+            "com": m[1] * lc[1] * lc[1] + m[0] * lc[0] * lc[0],
+            "lengths": m[1] * l1 * l1,
+            "inertias": inertia[0] + inertia[1],
+        }
         for name, v in terms.items():  # x * x, not x ** 2: a huge value gives inf, not OverflowError
             if not math.isfinite(v):
-                raise ValueError(f"arm.{name}: the arm's inertia overflows (no arm has values this large), "
-                                 f"got {list(getattr(self, name))}")
+                raise ValueError(
+                    f"arm.{name}: the arm's inertia overflows (no arm has values this large), "
+                    f"got {list(getattr(self, name))}"
+                )
         if self.masses[1] * self.com[1] ** 2 + self.inertias[1] <= 0:
             raise ValueError("arm.inertias: link 2 has zero inertia about joint 2 (set inertias[1] > 0 or com[1] > 0)")
         if self.masses[0] * self.com[0] ** 2 + self.inertias[0] <= 0:
@@ -280,8 +292,11 @@ class TwoLinkArm:
         """q'' (rad/s^2) for net joint torque ``tau`` (N m), i.e. tau - tau_d of eq. 1."""
         out = np.empty(2)
         forward_dynamics_into(
-            self.params, np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64),
-            np.asarray(tau, dtype=np.float64), out,
+            self.params,
+            np.asarray(q, dtype=np.float64),
+            np.asarray(qd, dtype=np.float64),
+            np.asarray(tau, dtype=np.float64),
+            out,
         )
         return out
 
@@ -289,7 +304,11 @@ class TwoLinkArm:
         """tau = M q'' + C q' + G (N m)."""
         q = np.asarray(q, dtype=np.float64)
         qd = np.asarray(qd, dtype=np.float64)
-        return self.mass_matrix(q) @ np.asarray(qdd, dtype=np.float64) + self.coriolis_matrix(q, qd) @ qd + self.gravity_torque(q)
+        return (
+            self.mass_matrix(q) @ np.asarray(qdd, dtype=np.float64)
+            + self.coriolis_matrix(q, qd) @ qd
+            + self.gravity_torque(q)
+        )
 
     def forward_kinematics(self, q) -> np.ndarray:
         """End-effector (x, y), m."""

@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from ..core.jit import leaf
 
 # Indices into the patient impedance vector.

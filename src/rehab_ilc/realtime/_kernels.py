@@ -4,17 +4,18 @@ so a law or a sensor model exists once."""
 
 from __future__ import annotations
 
+from ..control.laws import N_CONTROLLER_STATE, LawOut, Learned, Measured, Reference
 from ..core.cycle import W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU, controller_cycle
 from ..core.jit import kernel
 from ..core.plant import rk4_step, sense, valves_apply
-from ..control.laws import N_CONTROLLER_STATE, LawOut, Learned, Measured, Reference
 from ..models.actuator import PAM, lead_compensate, pam_command_into
 from ..models.arm import L1, L2, chain_kinematics, inverse_dynamics_series
 
 
 def loop_context(ctrl, plant, dt, ref, phi, work, hold_gains, integ, lead):
     """What the loop's compiled calls share for a whole session, boxed once: a typed list of one
-    tuple (``ref`` = ``(q_des, qd_des, f_des)``, ``hold_gains`` = ``(kp, kd, ki)`` of the hold law). Why: numba unboxes a tuple argument field by field on every call, and the law's and
+    tuple (``ref`` = ``(q_des, qd_des, f_des)``, ``hold_gains`` = ``(kp, kd, ki)`` of the hold
+    law). Why: numba unboxes a tuple argument field by field on every call, and the law's and
     the plant's parameters are some 120 of them (about 6 us a call, more than the law itself);
     a typed list crosses as one pointer. The arrays are shared, not copied: the loop fills
     ``work`` (measurements in, commands out) and resets ``phi``, ``integ``, ``lead`` in place."""
@@ -31,11 +32,18 @@ def controller_period(ctx, i, u_ff, theta_prev, theta):
     of this trial, ``theta`` its log): measurements in ``work`` (W_QM, W_QDM, W_FM slots), the law
     and the valve commands out (W_TAU torque, W_PCMD pressures), the law's state in W_CSTATE."""
     ctrl, plant, dt, q_des, qd_des, f_des, phi, work, _, _, _, _, _ = ctx[0]
-    controller_cycle(ctrl, plant, dt, i, Reference(q_des, qd_des, f_des),
-                     Measured(work[W_QM:W_QM + 2], work[W_QDM:W_QDM + 2], work[W_FM:W_FM + 2]),
-                     work[W_CSTATE:W_CSTATE + N_CONTROLLER_STATE], Learned(u_ff, theta_prev),
-                     LawOut(theta, phi, work[W_E:W_E + 2], work[W_ED:W_ED + 2], work[W_TAU:W_TAU + 2]),
-                     (work[W_PDES:W_PDES + 4], work[W_LEAD:W_LEAD + 4], work[W_PCMD:W_PCMD + 4]))
+    controller_cycle(
+        ctrl,
+        plant,
+        dt,
+        i,
+        Reference(q_des, qd_des, f_des),
+        Measured(work[W_QM : W_QM + 2], work[W_QDM : W_QDM + 2], work[W_FM : W_FM + 2]),
+        work[W_CSTATE : W_CSTATE + N_CONTROLLER_STATE],
+        Learned(u_ff, theta_prev),
+        LawOut(theta, phi, work[W_E : W_E + 2], work[W_ED : W_ED + 2], work[W_TAU : W_TAU + 2]),
+        (work[W_PDES : W_PDES + 4], work[W_LEAD : W_LEAD + 4], work[W_PCMD : W_PCMD + 4]),
+    )
 
 
 @kernel
@@ -87,10 +95,10 @@ def hold_period(ctx, ref, ff_ref, first, force_comp):
     ``ref`` itself otherwise). ``ctx`` from :func:`loop_context` (gains,
     ``integ``, ``lead``, ``work``)."""
     _, plant, dt, _, _, _, _, work, kp, kd, ki, integ, lead = ctx[0]
-    q_m = work[W_QM:W_QM + 2]
-    qd_m = work[W_QDM:W_QDM + 2]
-    tau = work[W_TAU:W_TAU + 2]
-    inverse_dynamics_series(plant.arm, ff_ref[0:1], ff_ref[1:2], ff_ref[2:3], work[W_TAU:W_TAU + 2].reshape((1, 2)))
+    q_m = work[W_QM : W_QM + 2]
+    qd_m = work[W_QDM : W_QDM + 2]
+    tau = work[W_TAU : W_TAU + 2]
+    inverse_dynamics_series(plant.arm, ff_ref[0:1], ff_ref[1:2], ff_ref[2:3], work[W_TAU : W_TAU + 2].reshape((1, 2)))
     # the integral learns only while the reference stands still: what it is for is the static
     # load the model does not know, and the errors of a run-down from a trial's violent end
     # would otherwise wind it up into the run-up
@@ -107,5 +115,5 @@ def hold_period(ctx, ref, ff_ref, first, force_comp):
         tau[0] -= j00 * f0 + j10 * f1
         tau[1] -= j01 * f0 + j11 * f1
     if plant.actuator == PAM:
-        pam_command_into(plant.pam, plant.tl_gain, tau, q_m, work[W_PDES:W_PDES + 4])
-        lead_compensate(plant.pam, work[W_PDES:W_PDES + 4], lead, first, work[W_PCMD:W_PCMD + 4])
+        pam_command_into(plant.pam, plant.tl_gain, tau, q_m, work[W_PDES : W_PDES + 4])
+        lead_compensate(plant.pam, work[W_PDES : W_PDES + 4], lead, first, work[W_PCMD : W_PCMD + 4])

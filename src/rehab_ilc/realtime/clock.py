@@ -31,6 +31,11 @@ def empty_loop(seconds: float, dt: float, spin: float) -> dict:
         deadline = t0 + i * dt
         late[i] = wait_until(deadline, spin) - deadline
     late *= 1e6
-    return {"cycles": n, "lateness_p99_us": float(np.percentile(late, 99)), "lateness_max_us": float(late.max()),
-            "missed": int(np.sum(late > dt * 1e6)), "missed_fraction": float(np.mean(late > dt * 1e6)),
-            "pauses_over_20ms": int(np.sum(late > 20e3))}
+    return {
+        "cycles": n,
+        "lateness_p99_us": float(np.percentile(late, 99)),
+        "lateness_max_us": float(late.max()),
+        "missed": int(np.sum(late > dt * 1e6)),
+        "missed_fraction": float(np.mean(late > dt * 1e6)),
+        "pauses_over_20ms": int(np.sum(late > 20e3)),
+    }

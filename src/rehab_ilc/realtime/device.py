@@ -55,26 +55,28 @@ class DeviceError(RuntimeError):
 class Measurement:
     """One sample of the device's sensors (SI units, bar for pressures)."""
 
-    t: float               # device time stamp (s)
+    t: float  # device time stamp (s)
     # the device's sample counter: +1 per sample the device takes on its own clock (for a
     # hardware-timed DAQ its sample index), not per read; late_policy "device" keeps the
     # trial's time by it
     seq: int
-    q: np.ndarray          # (2,) rad
-    qd: np.ndarray         # (2,) rad/s
-    pressure: np.ndarray   # (4,) bar
-    force: np.ndarray      # (2,) N, measured contact force
-    flags: int = 0         # packets.F_* (vented, watchdog, e-stop)
-    truth: np.ndarray | None = None  # simulated devices: x (12), F_true (2), q'' (2), actuator input (4) of the last period
+    q: np.ndarray  # (2,) rad
+    qd: np.ndarray  # (2,) rad/s
+    pressure: np.ndarray  # (4,) bar
+    force: np.ndarray  # (2,) N, measured contact force
+    flags: int = 0  # packets.F_* (vented, watchdog, e-stop)
+    truth: np.ndarray | None = (
+        None  # simulated devices: x (12), F_true (2), q'' (2), actuator input (4) of the last period
+    )
     command_seq: int = -1  # the last command the device applied (-1: not known)
 
 
 @dataclass
 class Command:
-    mode: int              # M_TORQUE (values[0:2] N m), M_PRESSURE (values bar), M_VENT, M_HOLD
-    values: np.ndarray     # (4,)
-    trial: int = 0         # 1-based trial the command belongs to (0 outside trials)
-    sample: int = 0        # its sample within the trial
+    mode: int  # M_TORQUE (values[0:2] N m), M_PRESSURE (values bar), M_VENT, M_HOLD
+    values: np.ndarray  # (4,)
+    trial: int = 0  # 1-based trial the command belongs to (0 outside trials)
+    sample: int = 0  # its sample within the trial
 
 
 class Device(ABC):
@@ -97,10 +99,10 @@ class Device(ABC):
     @abstractmethod
     def close(self) -> None: ...
 
-    def start_trial(self, k: int) -> None:
+    def start_trial(self, k: int) -> None:  # noqa: B027 (optional hook: a real device ignores it)
         """Called before trial ``k``'s first sample (a simulated device may reset; a real one ignores it)."""
 
-    def warm_up(self) -> None:
+    def warm_up(self) -> None:  # noqa: B027 (optional hook)
         """Called before the session's first deadline, before ``open``: load whatever the
         device runs per period (a simulated device's compiled pieces), so that no first call
         lands inside a trial. Touches no hardware."""
@@ -121,8 +123,7 @@ class Brakes:
 
     def __init__(self, cfg):
         a = cfg.actuator
-        self.release_steps = (int(math.ceil((a.dead_time + 3.0 * a.lag) / cfg.simulation.dt))
-                              if a.kind == "pam" else 0)
+        self.release_steps = int(math.ceil((a.dead_time + 3.0 * a.lag) / cfg.simulation.dt)) if a.kind == "pam" else 0
         self.park = None
         self.since = 0
 
@@ -155,7 +156,7 @@ class SimulatedArm:
 
         self._kernels = _kernels  # imported once here, not in every period (and not with this module)
         self.cfg, self.mem = cfg, mem
-        self.plant = mem.plant          # the trial's (the patient changes from trial to trial)
+        self.plant = mem.plant  # the trial's (the patient changes from trial to trial)
         self.pam = cfg.actuator.kind == "pam"
         self.x = mem.x0.copy()
         self.xt = self.x.copy()
@@ -163,18 +164,27 @@ class SimulatedArm:
         # the angles' sines and cosines, carried from period to period as the simulation does
         # (a state set from outside matches none of them and is recomputed)
         self.trig = fresh_trig()
-        self.force = np.zeros(2)        # true contact force at the last sense or step
-        self.f_filt = np.zeros(2)       # the force sensor's low-pass state
-        self.meas = np.zeros(6)         # q_m (2), qd_m (2), f_m (2)
-        self.qdd = np.full(2, qdd0)     # true q'' at the start of the last period
+        self.force = np.zeros(2)  # true contact force at the last sense or step
+        self.f_filt = np.zeros(2)  # the force sensor's low-pass state
+        self.meas = np.zeros(6)  # q_m (2), qd_m (2), f_m (2)
+        self.qdd = np.full(2, qdd0)  # true q'' at the start of the last period
         self.u = np.zeros(4)
         self.delay = np.zeros((mem.plant.dead_steps + 1, 4))
         self.brakes = Brakes(cfg)
 
     def sense(self, first: bool, nq0, nq1, nqd0, nqd1, nf0, nf1) -> None:
         """The sensors at the present state, with this sample's noise, into ``meas``."""
-        self._kernels.plant_sense(self.plant, self.mem.sensors, self.x, self.trig, first,
-                                  (nq0, nq1, nqd0, nqd1, nf0, nf1), self.force, self.f_filt, self.meas)
+        self._kernels.plant_sense(
+            self.plant,
+            self.mem.sensors,
+            self.x,
+            self.trig,
+            first,
+            (nq0, nq1, nqd0, nqd1, nf0, nf1),
+            self.force,
+            self.f_filt,
+            self.meas,
+        )
 
     def step(self, i: int, cmd, td, vol, brakes_on: bool | None) -> None:
         """One period with ``cmd`` held (valve pressures through their dead time, slot ``i`` of
@@ -185,8 +195,16 @@ class SimulatedArm:
             k.valves_period(self.plant, i, cmd, self.delay, self.u)
         else:
             self.u[:] = cmd
-        k.plant_period(self.plant, self.mem.dt, self.cfg.simulation.substeps, (self.x, self.xt, self.kbuf, self.trig),
-                       self.u, (float(td[0]), float(td[1]), float(vol[0]), float(vol[1])), self.force, self.qdd)
+        k.plant_period(
+            self.plant,
+            self.mem.dt,
+            self.cfg.simulation.substeps,
+            (self.x, self.xt, self.kbuf, self.trig),
+            self.u,
+            (float(td[0]), float(td[1]), float(vol[0]), float(vol[1])),
+            self.force,
+            self.qdd,
+        )
         if brakes_on is not None:
             self.brakes.apply(self.x, self.qdd, brakes_on)
 
@@ -258,9 +276,17 @@ class SimulatedDevice(Device):
     def read(self) -> Measurement:
         arm = self.arm
         arm.sense(self.i == 0 and self.inputs is not None, *self._noise())
-        return Measurement(t=self.seq * self.mem.dt, seq=self.seq, q=arm.meas[0:2].copy(), qd=arm.meas[2:4].copy(),
-                           pressure=arm.x[8:12].copy(), force=arm.meas[4:6].copy(),
-                           flags=P.F_VENTED if self.vented else 0, truth=arm.truth(), command_seq=self.command_seq)
+        return Measurement(
+            t=self.seq * self.mem.dt,
+            seq=self.seq,
+            q=arm.meas[0:2].copy(),
+            qd=arm.meas[2:4].copy(),
+            pressure=arm.x[8:12].copy(),
+            force=arm.meas[4:6].copy(),
+            flags=P.F_VENTED if self.vented else 0,
+            truth=arm.truth(),
+            command_seq=self.command_seq,
+        )
 
     def write(self, command: Command) -> None:
         arm = self.arm
@@ -351,7 +377,7 @@ def parse_rig_url(url: str) -> tuple[str, int]:
     prefix = "udp://"
     if not url.startswith(prefix):
         raise ValueError(f"--rig: expected udp://127.0.0.1:PORT, got {url!r}")
-    host, _, port = url[len(prefix):].rpartition(":")
+    host, _, port = url[len(prefix) :].rpartition(":")
     if host not in ("127.0.0.1", "localhost"):
         raise ValueError(f"--rig: the rig serves 127.0.0.1 only, got host {host!r}")
     try:
@@ -393,9 +419,9 @@ class UdpDevice(Device):
         self.seq = 0
         self.last = None
         self.sent = 0
-        self.first_seq = None     # the rig's first sensor packet seen
-        self.valid = 0            # valid sensor packets received (also those a newer one superseded)
-        self.rig_accepted = 0     # commands the rig says it accepted, from its newest packet
+        self.first_seq = None  # the rig's first sensor packet seen
+        self.valid = 0  # valid sensor packets received (also those a newer one superseded)
+        self.rig_accepted = 0  # commands the rig says it accepted, from its newest packet
         self.rig_dropped = 0
 
     def open(self) -> None:
@@ -412,10 +438,13 @@ class UdpDevice(Device):
         self.sock.setblocking(False)
         try:
             serve = f"--preset {self.cfg.preset}" if self.cfg.preset else "CONFIG"
-            advice = (f"start one with the same arm as this session, e.g. `rehab-ilc rig serve {serve} --port "
-                      f"{self.address[1]}`, and use that rig's key ({self.key_path})")
-            self.session, self.key = handshake(self.sock, self.address, secret, P.H_SESSION, self.description,
-                                               self.connect_timeout, self.stats, advice)
+            advice = (
+                f"start one with the same arm as this session, e.g. `rehab-ilc rig serve {serve} --port "
+                f"{self.address[1]}`, and use that rig's key ({self.key_path})"
+            )
+            self.session, self.key = handshake(
+                self.sock, self.address, secret, P.H_SESSION, self.description, self.connect_timeout, self.stats, advice
+            )
             # the first command binds the rig to this session; then wait for its first sample
             deadline = time.monotonic() + self.connect_timeout
             while time.monotonic() < deadline:
@@ -423,8 +452,9 @@ class UdpDevice(Device):
                 time.sleep(0.005)
                 if self.read() is not None:
                     return
-            raise DeviceError(f"the rig at {self.url} opened a session but sent no sensor data within "
-                              f"{self.connect_timeout:g} s")
+            raise DeviceError(
+                f"the rig at {self.url} opened a session but sent no sensor data within {self.connect_timeout:g} s"
+            )
         except BaseException:
             self.sock.close()
             self.sock = None
@@ -462,10 +492,17 @@ class UdpDevice(Device):
         if newest is not None:
             self.rig_accepted, self.rig_dropped = newest.accepted, newest.dropped
             v = np.array(newest.values)  # one array, the fields are views of it
-            self.last = Measurement(t=newest.stamp, seq=newest.seq, q=v[0:2], qd=v[2:4], pressure=v[4:8],
-                                    force=v[8:10], flags=newest.flags,
-                                    truth=None if newest.truth is None else np.array(newest.truth),
-                                    command_seq=newest.command_seq)
+            self.last = Measurement(
+                t=newest.stamp,
+                seq=newest.seq,
+                q=v[0:2],
+                qd=v[2:4],
+                pressure=v[4:8],
+                force=v[8:10],
+                flags=newest.flags,
+                truth=None if newest.truth is None else np.array(newest.truth),
+                command_seq=newest.command_seq,
+            )
         return self.last
 
     def write(self, command: Command) -> None:
@@ -476,9 +513,15 @@ class UdpDevice(Device):
         sent vs those the rig accepted (as of its newest packet; the last few may be in flight),
         and what each side dropped, by reason on this side."""
         numbered = 0 if self.first_seq is None else self.stats.last_seq - self.first_seq + 1
-        return {"sensor_packets": numbered, "sensor_received": self.valid, "sensor_lost": numbered - self.valid,
-                "sensor_dropped": self.stats.to_dict()["dropped"], "commands_sent": self.sent,
-                "commands_accepted_by_rig": self.rig_accepted, "packets_dropped_by_rig": self.rig_dropped}
+        return {
+            "sensor_packets": numbered,
+            "sensor_received": self.valid,
+            "sensor_lost": numbered - self.valid,
+            "sensor_dropped": self.stats.to_dict()["dropped"],
+            "commands_sent": self.sent,
+            "commands_accepted_by_rig": self.rig_accepted,
+            "packets_dropped_by_rig": self.rig_dropped,
+        }
 
     def safe_state(self) -> None:
         if self.sock is None:
@@ -543,8 +586,10 @@ def handshake(sock, address, secret: bytes, purpose: int, description, timeout: 
                         raise DeviceError(f"the rig at {url} is configured for a different arm: {'; '.join(diff)}")
                 return pkt.session, P.MacKey(session_key(secret, nonce, pkt.rig_nonce, pkt.session))
             time.sleep(0.002)
-    raise DeviceError(f"no rig answers at {url}: " + (advice or f"is a rig served there (`rehab-ilc rig serve --port "
-                                                              f"{address[1]}`), and is this its key?"))
+    raise DeviceError(
+        f"no rig answers at {url}: "
+        + (advice or f"is a rig served there (`rehab-ilc rig serve --port {address[1]}`), and is this its key?")
+    )
 
 
 def estop(url: str, timeout: float = 1.0, key_file=None) -> int:
@@ -575,8 +620,10 @@ def estop(url: str, timeout: float = 1.0, key_file=None) -> int:
             ack = _wait_ack(s, address, secret, nonce, min(deadline, time.monotonic() + 0.05))
             if ack is not None and ack.flags & P.F_ESTOP and ack.flags & P.F_VENTED:
                 return ack.flags
-    raise DeviceError(f"no rig confirmed the e-stop at {url} within {timeout:g} s: the arm may still be "
-                      f"powered; use the rig's own stop")
+    raise DeviceError(
+        f"no rig confirmed the e-stop at {url} within {timeout:g} s: the arm may still be "
+        f"powered; use the rig's own stop"
+    )
 
 
 def admin(url: str, action: int, key_file=None, timeout: float = 2.0) -> int:

@@ -41,7 +41,7 @@ from . import packets as P
 
 KEY_ENV = "REHAB_ILC_RIG_KEY_FILE"
 KEY_SIZE = 32
-HELLO_MAX_AGE = 5.0     # s: a HELLO stamped longer ago (or ahead) on the machine's monotonic clock is stale
+HELLO_MAX_AGE = 5.0  # s: a HELLO stamped longer ago (or ahead) on the machine's monotonic clock is stale
 
 
 class KeyFileError(PermissionError):
@@ -52,12 +52,18 @@ def runtime_dir() -> Path:
     """The user's private directory for key files (created mode 0700; refused if another user
     owns it or others may enter it: someone could otherwise plant a key there)."""
     base = os.environ.get("XDG_RUNTIME_DIR")
-    d = Path(base) / "rehab_ilc" if base and Path(base).is_dir() else Path(tempfile.gettempdir()) / f"rehab_ilc-{os.getuid()}"
+    d = (
+        Path(base) / "rehab_ilc"
+        if base and Path(base).is_dir()
+        else Path(tempfile.gettempdir()) / f"rehab_ilc-{os.getuid()}"
+    )
     d.mkdir(mode=0o700, exist_ok=True)
     st = d.lstat()
     if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o077:
-        raise KeyFileError(f"{d}: the key directory must be a directory of this user with mode 0700 "
-                        f"(found mode {stat.S_IMODE(st.st_mode):04o}, owner uid {st.st_uid})")
+        raise KeyFileError(
+            f"{d}: the key directory must be a directory of this user with mode 0700 "
+            f"(found mode {stat.S_IMODE(st.st_mode):04o}, owner uid {st.st_uid})"
+        )
     return d
 
 
@@ -94,15 +100,19 @@ def load_key(path: Path) -> bytes:
     try:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
     except FileNotFoundError:
-        raise KeyFileError(f"{path}: no key file (start the rig with `rehab-ilc rig serve`, which creates it, or "
-                        f"give its key with --key-file or ${KEY_ENV})") from None
+        raise KeyFileError(
+            f"{path}: no key file (start the rig with `rehab-ilc rig serve`, which creates it, or "
+            f"give its key with --key-file or ${KEY_ENV})"
+        ) from None
     except OSError as err:
         raise KeyFileError(f"{path}: cannot open the key file: {err.strerror}") from None
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o077:
-            raise KeyFileError(f"{path}: the key file must be a regular file of this user with mode 0600 "
-                            f"(found mode {stat.S_IMODE(st.st_mode):04o}, owner uid {st.st_uid})")
+            raise KeyFileError(
+                f"{path}: the key file must be a regular file of this user with mode 0600 "
+                f"(found mode {stat.S_IMODE(st.st_mode):04o}, owner uid {st.st_uid})"
+            )
         key = os.read(fd, KEY_SIZE + 1)
     finally:
         os.close(fd)
@@ -123,9 +133,15 @@ def _section_hash(section) -> bytes:
 def describe(cfg) -> P.Description:
     """What a configuration says the arm is: actuator, patient, control period, and hashes of
     the arm, actuator, patient and contact parameters."""
-    return P.Description(P.ACTUATORS.index(cfg.actuator.kind), int(cfg.patient.enabled), float(cfg.simulation.dt),
-                         _section_hash(cfg.arm), _section_hash(cfg.actuator), _section_hash(cfg.patient),
-                         _section_hash(cfg.contact))
+    return P.Description(
+        P.ACTUATORS.index(cfg.actuator.kind),
+        int(cfg.patient.enabled),
+        float(cfg.simulation.dt),
+        _section_hash(cfg.arm),
+        _section_hash(cfg.actuator),
+        _section_hash(cfg.patient),
+        _section_hash(cfg.contact),
+    )
 
 
 def differences(rig: P.Description, controller: P.Description) -> list[str]:
@@ -142,8 +158,10 @@ def differences(rig: P.Description, controller: P.Description) -> list[str]:
     if rig.actuator == controller.actuator:  # a different kind is named above already
         sections.append(("actuator", rig.actuator_params, controller.actuator_params))
     if rig.patient and controller.patient:  # without a patient its parameters are not used
-        sections += [("patient", rig.patient_params, controller.patient_params),
-                     ("contact", rig.contact_params, controller.contact_params)]
+        sections += [
+            ("patient", rig.patient_params, controller.patient_params),
+            ("contact", rig.contact_params, controller.contact_params),
+        ]
     for section, a, b in sections:
         if a != b:
             out.append(f"[{section}] parameters (their hashes differ)")

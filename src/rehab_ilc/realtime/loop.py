@@ -39,7 +39,7 @@ from ..simulation.kernel import OK
 from ..trajectories import quintic
 from ._kernels import controller_period, hold_period, loop_context
 from .clock import empty_loop, wait_until
-from .device import Command, M_PRESSURE, M_TORQUE, M_VENT
+from .device import M_PRESSURE, M_TORQUE, M_VENT, Command
 from .recording import FIELD, PHASES, Recorder
 from .supervisor import HOLD, STOPPED, Supervisor
 
@@ -57,17 +57,19 @@ def check_realtime_config(cfg) -> None:
 
     dt = cfg.simulation.dt
     if not (1e-3 - 1e-12 <= dt <= 5e-3 + 1e-12):
-        raise RealtimeError(f"simulation.dt: the real-time loop runs at a control period of 1 to 5 ms "
-                            f"(0.001 .. 0.005 s), got {dt:g}")
+        raise RealtimeError(
+            f"simulation.dt: the real-time loop runs at a control period of 1 to 5 ms (0.001 .. 0.005 s), got {dt:g}"
+        )
     radius, elbow = hold_radius(cfg, cfg.arm_model())
     if radius >= 1.0:
         a = cfg.actuator
-        through = (f" through muscles with a {a.dead_time * 1e3:g} ms dead time" if a.kind == "pam" else "")
+        through = f" through muscles with a {a.dead_time * 1e3:g} ms dead time" if a.kind == "pam" else ""
         raise RealtimeError(
             f"realtime.hold_kp / hold_kd / hold_ki: the hold law of rests, homing and run-ups, sampled at "
             f"{dt:g} s{through}, cannot carry gains {list(cfg.realtime.hold_kp)} / {list(cfg.realtime.hold_kd)} / "
             f"{list(cfg.realtime.hold_ki)} at an elbow angle of {elbow:.3g} rad (spectral radius {radius:.4f} >= 1); "
-            f"lower them (the trial's controller.kp / kd are a safe start)")
+            f"lower them (the trial's controller.kp / kd are a safe start)"
+        )
 
 
 def hold_preview(cfg) -> float:
@@ -97,7 +99,7 @@ def _fill_gaps(a) -> None:
         else:
             nxt = i
     last_good = int(np.flatnonzero(~bad)[-1])
-    a[last_good + 1:] = a[last_good]
+    a[last_good + 1 :] = a[last_good]
 
 
 class RealtimeSession:
@@ -110,8 +112,17 @@ class RealtimeSession:
     the ``realtime.preflight`` check of the machine's deadlines (before the device opens).
     """
 
-    def __init__(self, cfg, device, out_dir=None, realtime: bool = True, progress=None, home: bool = True,
-                 stop_hold: float = 0.5, on_preflight=None):
+    def __init__(
+        self,
+        cfg,
+        device,
+        out_dir=None,
+        realtime: bool = True,
+        progress=None,
+        home: bool = True,
+        stop_hold: float = 0.5,
+        on_preflight=None,
+    ):
         from ..simulation.session import Member
 
         if realtime:
@@ -133,11 +144,19 @@ class RealtimeSession:
         self.hold_kp, self.hold_kd, self.hold_ki = (np.asarray(g, float) for g in (rt.hold_kp, rt.hold_kd, rt.hold_ki))
         self.hold_integ = np.zeros(2)
         self.hold_lead = np.zeros(4)  # the hold law's lead compensation of the valves (muscles)
-        self.hold_first = True        # the next hold cycle starts a hold (after a trial, at homing, at a stop)
+        self.hold_first = True  # the next hold cycle starts a hold (after a trial, at homing, at a stop)
         self.hold_preview = hold_preview(cfg)
-        self.ctx = loop_context(self.mem.ctrl, self.mem.plant, self.dt, (self.mem.q_des, self.mem.qd_des, self.mem.f_des),
-                                self.phi, self.work, (self.hold_kp, self.hold_kd, self.hold_ki), self.hold_integ,
-                                self.hold_lead)
+        self.ctx = loop_context(
+            self.mem.ctrl,
+            self.mem.plant,
+            self.dt,
+            (self.mem.q_des, self.mem.qd_des, self.mem.f_des),
+            self.phi,
+            self.work,
+            (self.hold_kp, self.hold_kd, self.hold_ki),
+            self.hold_integ,
+            self.hold_lead,
+        )
         self.late_rows = None  # the samples of the trial in progress that ran late or were skipped
         self.last_late = False
         self.not_learned_samples: list[int] = []  # per trial, the samples a late_settle mask kept out
@@ -150,15 +169,27 @@ class RealtimeSession:
         self.start_ref[0] = self.q_start
         traj = self.mem.traj
         # the run-up ends in the trial's initial state: q_d(0) (plus the configured initial error), q_d'(0), q_d''(0)
-        self.run_up = (quintic(self.q_start, 0.0, 0.0, self.mem.x0[0:2], self.mem.x0[2:4], traj.qdd[0], rt.run_up)
-                       if rt.run_up > 0 else None)
+        self.run_up = (
+            quintic(self.q_start, 0.0, 0.0, self.mem.x0[0:2], self.mem.x0[2:4], traj.qdd[0], rt.run_up)
+            if rt.run_up > 0
+            else None
+        )
         self.zero2 = np.zeros(2)
         self.cycle = 0
         self.t0 = None
         self.hold_target = None
         self.truth_seen = False
-        self.timing = {"compute_us": [], "device_wait_us": [], "cpu_us": [], "lateness_us": [], "missed": 0, "skipped": 0, "passed": 0,
-                       "late": 0, "waited": 0}
+        self.timing = {
+            "compute_us": [],
+            "device_wait_us": [],
+            "cpu_us": [],
+            "lateness_us": [],
+            "missed": 0,
+            "skipped": 0,
+            "passed": 0,
+            "late": 0,
+            "waited": 0,
+        }
         self.learning_ms: list[float] = []
         self.last_meas = None
         self.acted_seq = None  # the device sample the last cycle acted on (late_policy "device")
@@ -180,8 +211,17 @@ class RealtimeSession:
         from ..simulation.session import Member, TrialLog
 
         mem = Member(self.cfg, self.mem.setup)  # its own learning state; the shared set-up is not recomputed
-        ctx = loop_context(mem.ctrl, mem.plant, self.dt, (mem.q_des, mem.qd_des, mem.f_des), self.phi.copy(),
-                           self.work.copy(), (self.hold_kp, self.hold_kd, self.hold_ki), np.zeros(2), np.zeros(4))
+        ctx = loop_context(
+            mem.ctrl,
+            mem.plant,
+            self.dt,
+            (mem.q_des, mem.qd_des, mem.f_des),
+            self.phi.copy(),
+            self.work.copy(),
+            (self.hold_kp, self.hold_kd, self.hold_ki),
+            np.zeros(2),
+            np.zeros(4),
+        )
         hold_period(ctx, self.start_ref, self.start_ref, True, True)
         log = TrialLog.empty(mem.n, mem.m, mem.u_ff, 1.0, 1)
         controller_period(ctx, 0, mem.u_ff, mem.theta_prev, log.theta)
@@ -220,9 +260,9 @@ class RealtimeSession:
 
     def _set_measurement(self, meas) -> None:
         w = self.work
-        w[W_QM:W_QM + 2] = meas.q
-        w[W_QDM:W_QDM + 2] = meas.qd
-        w[W_FM:W_FM + 2] = meas.force if self.cfg.patient.enabled else 0.0
+        w[W_QM : W_QM + 2] = meas.q
+        w[W_QDM : W_QDM + 2] = meas.qd
+        w[W_FM : W_FM + 2] = meas.force if self.cfg.patient.enabled else 0.0
 
     def _hold_command(self, ref, trial=0, sample=0, force_comp=None, ff_ref=None) -> Command:
         if force_comp is None:
@@ -230,8 +270,8 @@ class RealtimeSession:
         hold_period(self.ctx, ref, ref if ff_ref is None else ff_ref, self.hold_first, force_comp)
         self.hold_first = False
         if self.pam:
-            return Command(M_PRESSURE, self.work[W_PCMD:W_PCMD + 4].copy(), trial, sample)
-        return Command(M_TORQUE, np.concatenate([self.work[W_TAU:W_TAU + 2], self.zero2]), trial, sample)
+            return Command(M_PRESSURE, self.work[W_PCMD : W_PCMD + 4].copy(), trial, sample)
+        return Command(M_TORQUE, np.concatenate([self.work[W_TAU : W_TAU + 2], self.zero2]), trial, sample)
 
     def _stopped_command(self, meas) -> Command:
         if self.supervisor.action == HOLD and meas is not None:
@@ -324,18 +364,22 @@ class RealtimeSession:
             r = self.recorder.row()
             r[:] = np.nan
             r[FIELD["cycle"]], r[FIELD["phase"]], r[FIELD["trial"]], r[FIELD["sample"]] = (
-                self.cycle, PHASES[phase], trial, sample)
+                self.cycle,
+                PHASES[phase],
+                trial,
+                sample,
+            )
             r[FIELD["deadline"]] = deadline - self.t0
             r[FIELD["lateness_us"]], r[FIELD["compute_us"]] = lateness * 1e6, compute * 1e6
             if meas is not None:
                 r[FIELD["seq"]] = meas.seq
-                r[FIELD["q1"]:FIELD["q2"] + 1] = meas.q
-                r[FIELD["qd1"]:FIELD["qd2"] + 1] = meas.qd
-                r[FIELD["p1"]:FIELD["p4"] + 1] = meas.pressure
-                r[FIELD["f_x"]:FIELD["f_y"] + 1] = meas.force
+                r[FIELD["q1"] : FIELD["q2"] + 1] = meas.q
+                r[FIELD["qd1"] : FIELD["qd2"] + 1] = meas.qd
+                r[FIELD["p1"] : FIELD["p4"] + 1] = meas.pressure
+                r[FIELD["f_x"] : FIELD["f_y"] + 1] = meas.force
                 r[FIELD["flags"]] = meas.flags
             r[FIELD["cmd_mode"]] = cmd.mode
-            r[FIELD["cmd1"]:FIELD["cmd4"] + 1] = cmd.values
+            r[FIELD["cmd1"] : FIELD["cmd4"] + 1] = cmd.values
             r[FIELD["supervisor"]] = SUPERVISOR_CODES[sup.state]
             r[FIELD["skipped"]] = skipped
             r[FIELD["device_wait_us"]] = device_wait * 1e6
@@ -360,6 +404,7 @@ class RealtimeSession:
         while c < n:
             if not self.supervisor.running:
                 return False
+
             def law(meas, skipped, c=c):
                 self._set_measurement(meas)
                 t = (c + skipped) * self.dt
@@ -387,8 +432,11 @@ class RealtimeSession:
         (and the patient's limb) with a step in its reference."""
         rt = self.cfg.realtime
         hold_for = rt.rest - rt.run_up
-        run_down = (quintic(meas.q.copy(), meas.qd.copy(), 0.0, self.q_start, 0.0, 0.0, rt.run_down)
-                    if meas is not None and rt.run_down > 0 else None)
+        run_down = (
+            quintic(meas.q.copy(), meas.qd.copy(), 0.0, self.q_start, 0.0, 0.0, rt.run_down)
+            if meas is not None and rt.run_down > 0
+            else None
+        )
 
         def target(t):
             if self.run_up is not None and t >= hold_for:
@@ -411,7 +459,7 @@ class RealtimeSession:
         reach = int(round(settle / self.dt))
         mask = np.ones(late.size, dtype=bool)
         for i in np.flatnonzero(late):
-            mask[i:i + reach + 1] = False
+            mask[i : i + reach + 1] = False
         return mask
 
     def _trial(self, k: int):
@@ -421,8 +469,8 @@ class RealtimeSession:
         mem, w = self.mem, self.work
         n = mem.n
         log = TrialLog.empty(n, mem.m, mem.u_ff, float(mem.factors[k - 1]), k)
-        w[W_CSTATE:W_CSTATE + 7] = 0.0  # the law starts every trial afresh, as in the simulation
-        w[W_LEAD:W_LEAD + 4] = 0.0
+        w[W_CSTATE : W_CSTATE + 7] = 0.0  # the law starts every trial afresh, as in the simulation
+        w[W_LEAD : W_LEAD + 4] = 0.0
         self.phi[:] = 0.0
         self.device.start_trial(k)
         self.hold_first = True  # a hold after this trial (rest, or a stop) starts afresh
@@ -440,7 +488,7 @@ class RealtimeSession:
                 self._set_measurement(meas)
                 controller_period(self.ctx, j, mem.u_ff, mem.theta_prev, theta)
                 if self.pam:
-                    return Command(M_PRESSURE, w[W_PCMD:W_PCMD + 4].copy(), k, j)
+                    return Command(M_PRESSURE, w[W_PCMD : W_PCMD + 4].copy(), k, j)
                 return Command(M_TORQUE, np.array([w[W_TAU], w[W_TAU + 1], 0.0, 0.0]), k, j)
 
             meas, skipped = self._cycle("trial", k, i, law)
@@ -449,7 +497,7 @@ class RealtimeSession:
             self.trial_skipped += skipped
             j = min(i + skipped, n - 1)
             if skipped or self.last_late:
-                self.late_rows[max(last + 1, 0):j + 1] = True
+                self.late_rows[max(last + 1, 0) : j + 1] = True
             if last >= 0:  # samples skipped by a late cycle repeat the last row that ran
                 for s in range(last + 1, j):
                     for name in log._BUFFERS:
@@ -458,13 +506,13 @@ class RealtimeSession:
                 self._log_sample(log, j, meas, last)
             if meas is not None and self.supervisor.running:  # what the law did, when it ran
                 log.yielded[j] = w[W_CSTATE + S_YIELD]
-                log.e_meas[j] = w[W_E:W_E + 2]
-                log.ed_meas[j] = w[W_ED:W_ED + 2]
-                log.tau_cmd[j] = w[W_TAU:W_TAU + 2]
+                log.e_meas[j] = w[W_E : W_E + 2]
+                log.ed_meas[j] = w[W_ED : W_ED + 2]
+                log.tau_cmd[j] = w[W_TAU : W_TAU + 2]
                 if self.pam:
-                    log.pressure_cmd[j] = w[W_PCMD:W_PCMD + 4]
+                    log.pressure_cmd[j] = w[W_PCMD : W_PCMD + 4]
                 else:
-                    log.tau[j] = w[W_TAU:W_TAU + 2]
+                    log.tau[j] = w[W_TAU : W_TAU + 2]
             if last < 0 and j > 0:  # the trial's first cycle was late: its first rows are the one that ran
                 for name in log._BUFFERS:
                     getattr(log, name)[:j] = getattr(log, name)[j]
@@ -535,31 +583,38 @@ class RealtimeSession:
                     if self.recorder is not None:
                         self.recorder.trial(log, None)
                     break
-                pending = {"log": log, "late": int(self.late_rows.sum()), "skipped": self.trial_skipped,
-                           "mask": self._learn_mask()}
+                pending = {
+                    "log": log,
+                    "late": int(self.late_rows.sum()),
+                    "skipped": self.trial_skipped,
+                    "mask": self._learn_mask(),
+                }
 
                 def learn(meas, k=k, pending=pending):
                     # the last sample's q'' comes with the first measurement after the trial
                     lg = pending["log"]
                     if meas is not None and meas.truth is not None:
-                        lg.qdd[self.last_sample:] = meas.truth[14:16]
+                        lg.qdd[self.last_sample :] = meas.truth[14:16]
                     _fill_gaps(lg.qdd)  # rows of q'' a late first cycle left: the next one known
                     t0 = time.perf_counter()
                     taught = rt.max_late_samples is None or pending["late"] <= rt.max_late_samples
                     mask = pending["mask"]
                     self.not_learned_samples.append(0 if mask is None or not taught else int((~mask).sum()))
-                    metrics = mem.finish_trial(k, lg, OK, mem.n - 1, -1, owned=True, learn_from=taught,
-                                               learn_mask=mask)
+                    metrics = mem.finish_trial(k, lg, OK, mem.n - 1, -1, owned=True, learn_from=taught, learn_mask=mask)
                     # what a pause cost this trial (its metrics carry the pause's own error): the
                     # samples that ran late or were skipped, and of them those the device took
                     # without the controller
                     self.late_samples.append(pending["late"])
                     self.skipped_samples.append(pending["skipped"])
                     if not taught:
-                        e = {"cycle": self.cycle, "trial": k, "event": "trial_not_learned",
-                             "late_samples": pending["late"],
-                             "detail": f"{pending['late']} samples of the trial ran late or were skipped "
-                                       f"(realtime.max_late_samples = {rt.max_late_samples}): recorded, not learned from"}
+                        e = {
+                            "cycle": self.cycle,
+                            "trial": k,
+                            "event": "trial_not_learned",
+                            "late_samples": pending["late"],
+                            "detail": f"{pending['late']} samples of the trial ran late or were skipped "
+                            f"(realtime.max_late_samples = {rt.max_late_samples}): recorded, not learned from",
+                        }
                         self.loop_events.append(e)
                         if self.recorder is not None:
                             self.recorder.event(e)
@@ -567,8 +622,9 @@ class RealtimeSession:
                     self.learning_ms.append((time.perf_counter() - t0) * 1e3)
                     if self.recorder is not None:
                         self.recorder.trial(lg, metrics)
-                        self.recorder.event({"cycle": self.cycle, "trial": k, "event": "trial_done",
-                                             "metrics": metrics})
+                        self.recorder.event(
+                            {"cycle": self.cycle, "trial": k, "event": "trial_done", "metrics": metrics}
+                        )
                         self.recorder.sync()  # to the disk now, in the rest, not at the next trial's start
                     if self.progress:
                         self.progress(k, metrics)
@@ -608,7 +664,9 @@ class RealtimeSession:
         wait = np.asarray(t["device_wait_us"])
         late = np.asarray(t["lateness_us"])
         out = {
-            "period_s": self.dt, "cycles": self.cycle, "realtime": self.realtime,
+            "period_s": self.dt,
+            "cycles": self.cycle,
+            "realtime": self.realtime,
             "metrics_from": "true state (simulated device)" if self.truth_seen else "measurements",
             "supervisor": self.supervisor.state,
             "stop_reason": self.supervisor.reason,
@@ -622,26 +680,44 @@ class RealtimeSession:
             "device_stood_still": self.timing["waited"],
         }
         if comp.size:
-            out.update({
-                "compute_us": {"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99)),
-                               "max": float(comp.max())},
-                # the same, in this thread's CPU time: what the cycle costs, without the
-                # time the machine took the CPU away in the middle of it
-                "cpu_us": {"p50": float(np.percentile(cpu, 50)), "p99": float(np.percentile(cpu, 99)),
-                           "max": float(cpu.max())},
-                # the wait for a device's sample that came late (before the cycle's compute)
-                "device_wait_us": {"p50": float(np.percentile(wait, 50)), "p99": float(np.percentile(wait, 99)),
-                                   "max": float(wait.max())},
-                "jitter_us": {"std": float(late.std()), "p99": float(np.percentile(late, 99)), "max": float(late.max())},
-                # a deadline is missed when no command went out for it in its period: the cycle
-                # ran but its command left after the next deadline, or a late wake-up passed it;
-                # counted over every deadline of the wall clock (self.cycle), as the empty loop
-                # counts them. skipped_samples: the trial's samples a late wake-up (or, under
-                # late_policy "device", the device's clock) skipped
-                "late_cycles": t["late"], "late_commands": t["missed"], "skipped_samples": t["skipped"],
-                "deadlines_passed": t["passed"], "missed_deadlines": t["missed"] + t["passed"],
-                "missed_fraction": (t["missed"] + t["passed"]) / max(1, self.cycle),
-            })
+            out.update(
+                {
+                    "compute_us": {
+                        "p50": float(np.percentile(comp, 50)),
+                        "p99": float(np.percentile(comp, 99)),
+                        "max": float(comp.max()),
+                    },
+                    # the same, in this thread's CPU time: what the cycle costs, without the
+                    # time the machine took the CPU away in the middle of it
+                    "cpu_us": {
+                        "p50": float(np.percentile(cpu, 50)),
+                        "p99": float(np.percentile(cpu, 99)),
+                        "max": float(cpu.max()),
+                    },
+                    # the wait for a device's sample that came late (before the cycle's compute)
+                    "device_wait_us": {
+                        "p50": float(np.percentile(wait, 50)),
+                        "p99": float(np.percentile(wait, 99)),
+                        "max": float(wait.max()),
+                    },
+                    "jitter_us": {
+                        "std": float(late.std()),
+                        "p99": float(np.percentile(late, 99)),
+                        "max": float(late.max()),
+                    },
+                    # a deadline is missed when no command went out for it in its period: the cycle
+                    # ran but its command left after the next deadline, or a late wake-up passed it;
+                    # counted over every deadline of the wall clock (self.cycle), as the empty loop
+                    # counts them. skipped_samples: the trial's samples a late wake-up (or, under
+                    # late_policy "device", the device's clock) skipped
+                    "late_cycles": t["late"],
+                    "late_commands": t["missed"],
+                    "skipped_samples": t["skipped"],
+                    "deadlines_passed": t["passed"],
+                    "missed_deadlines": t["missed"] + t["passed"],
+                    "missed_fraction": (t["missed"] + t["passed"]) / max(1, self.cycle),
+                }
+            )
         if self.lsl_report is not None:
             out["lsl"] = self.lsl_report
         if self.preflight is not None:

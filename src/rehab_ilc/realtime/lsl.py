@@ -19,19 +19,45 @@ from __future__ import annotations
 
 import numpy as np
 
-STATE_CHANNELS = ("q1", "q2", "qd1", "qd2", "p1", "p2", "p3", "p4", "cmd1", "cmd2", "cmd3", "cmd4",
-                  "cmd_mode", "phase", "trial", "sample", "supervisor")
+STATE_CHANNELS = (
+    "q1",
+    "q2",
+    "qd1",
+    "qd2",
+    "p1",
+    "p2",
+    "p3",
+    "p4",
+    "cmd1",
+    "cmd2",
+    "cmd3",
+    "cmd4",
+    "cmd_mode",
+    "phase",
+    "trial",
+    "sample",
+    "supervisor",
+)
 FORCE_CHANNELS = ("f_x", "f_y")
-UNITS = {"q1": "radians", "q2": "radians", "qd1": "radians/second", "qd2": "radians/second",
-         **{f"p{c}": "bar" for c in range(1, 5)}, "f_x": "newtons", "f_y": "newtons"}
+UNITS = {
+    "q1": "radians",
+    "q2": "radians",
+    "qd1": "radians/second",
+    "qd2": "radians/second",
+    **{f"p{c}": "bar" for c in range(1, 5)},
+    "f_x": "newtons",
+    "f_y": "newtons",
+}
 
 
 def _import_pylsl():
     try:
         import pylsl
     except ImportError as err:  # pragma: no cover - depends on the environment
-        raise ImportError("realtime.lsl: the Lab Streaming Layer outlet needs pylsl "
-                          "(pip install \"rehab_ilc[lsl]\" or pip install pylsl)") from err
+        raise ImportError(
+            "realtime.lsl: the Lab Streaming Layer outlet needs pylsl "
+            '(pip install "rehab_ilc[lsl]" or pip install pylsl)'
+        ) from err
     return pylsl
 
 
@@ -54,10 +80,12 @@ class LslOutlet:
         pylsl = _import_pylsl()
         self._pylsl = pylsl
         rate = 1.0 / dt
-        self.state = pylsl.StreamOutlet(_info(pylsl, f"{name}_state", "Control", STATE_CHANNELS, rate,
-                                              f"{source_id}_state"), chunk)
-        self.force = pylsl.StreamOutlet(_info(pylsl, f"{name}_force", "Force", FORCE_CHANNELS, rate,
-                                              f"{source_id}_force"), chunk)
+        self.state = pylsl.StreamOutlet(
+            _info(pylsl, f"{name}_state", "Control", STATE_CHANNELS, rate, f"{source_id}_state"), chunk
+        )
+        self.force = pylsl.StreamOutlet(
+            _info(pylsl, f"{name}_force", "Force", FORCE_CHANNELS, rate, f"{source_id}_force"), chunk
+        )
         self.chunk = chunk
         self.buf_state = np.zeros((chunk, len(STATE_CHANNELS)))
         self.buf_force = np.zeros((chunk, len(FORCE_CHANNELS)))
@@ -93,7 +121,7 @@ class LslOutlet:
     def flush(self) -> None:
         if not self.used:
             return
-        n, stamps = self.used, self.stamps[:self.used]
+        n, stamps = self.used, self.stamps[: self.used]
         self.used = 0
         try:
             self.state.push_chunk(self.buf_state[:n], stamps)

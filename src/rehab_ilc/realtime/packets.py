@@ -60,17 +60,17 @@ H_SESSION, H_ADMIN = 1, 2
 # refusal codes
 R_BUSY, R_MISMATCH, R_STALE = 1, 2, 3
 # sensor flags
-F_VENTED = 1 << 0      # the rig's safe state: every muscle vented, no torque
-F_WATCHDOG = 1 << 1    # vented because commands stopped for longer than the watchdog time
-F_ESTOP = 1 << 2       # vented by an emergency stop; latched until a reset
-F_TRUTH = 1 << 3       # the packet carries the simulated true state
-F_LIMIT = 1 << 4       # vented by the rig's own joint or velocity limits; latched until a reset
-F_CLAMPED = 1 << 5     # the command applied in the last period was clamped to the rig's limits
+F_VENTED = 1 << 0  # the rig's safe state: every muscle vented, no torque
+F_WATCHDOG = 1 << 1  # vented because commands stopped for longer than the watchdog time
+F_ESTOP = 1 << 2  # vented by an emergency stop; latched until a reset
+F_TRUTH = 1 << 3  # the packet carries the simulated true state
+F_LIMIT = 1 << 4  # vented by the rig's own joint or velocity limits; latched until a reset
+F_CLAMPED = 1 << 5  # the command applied in the last period was clamped to the rig's limits
 F_LATCHED = F_WATCHDOG | F_ESTOP | F_LIMIT
 
 TAG_SIZE = 16
 NONCE_SIZE = 16
-MAX_REASON = 400       # bytes of a refusal's reason
+MAX_REASON = 400  # bytes of a refusal's reason
 
 _HEADER = struct.Struct("<4sBBHIQd")
 _SENSOR = struct.Struct("<10dIQII")
@@ -84,9 +84,14 @@ _REFUSE = struct.Struct(f"<{NONCE_SIZE}sB")
 _ACK = struct.Struct(f"<{NONCE_SIZE}sBI")
 HEADER_SIZE = _HEADER.size
 # allowed payload lengths per kind: a set, or a (min, max) range for the variable REFUSE
-_PAYLOAD = {SENSOR: {_SENSOR.size, _SENSOR.size + _TRUTH.size}, COMMAND: {_COMMAND.size},
-            CONTROL: {_CONTROL.size}, HELLO: {_HELLO.size + _DESC.size},
-            WELCOME: {_WELCOME.size + _DESC.size}, ACK: {_ACK.size}}
+_PAYLOAD = {
+    SENSOR: {_SENSOR.size, _SENSOR.size + _TRUTH.size},
+    COMMAND: {_COMMAND.size},
+    CONTROL: {_CONTROL.size},
+    HELLO: {_HELLO.size + _DESC.size},
+    WELCOME: {_WELCOME.size + _DESC.size},
+    ACK: {_ACK.size},
+}
 _REFUSE_RANGE = (_REFUSE.size, _REFUSE.size + MAX_REASON)
 MAX_PACKET = _HEADER.size + _SENSOR.size + _TRUTH.size + TAG_SIZE
 _RECV_SIZE = max(MAX_PACKET, _HEADER.size + _REFUSE_RANGE[1] + TAG_SIZE) + 64
@@ -105,10 +110,10 @@ class Header(NamedTuple):
 class Description(NamedTuple):
     """What one side of the link is configured as (the handshake compares the two)."""
 
-    actuator: int        # index into ACTUATORS
-    patient: int         # 1: a patient is strapped in (contact force is measured)
-    dt: float            # control period (s)
-    arm: bytes           # 8-byte hashes of the parameter sections
+    actuator: int  # index into ACTUATORS
+    patient: int  # 1: a patient is strapped in (contact force is measured)
+    dt: float  # control period (s)
+    arm: bytes  # 8-byte hashes of the parameter sections
     actuator_params: bytes
     patient_params: bytes
     contact_params: bytes
@@ -119,7 +124,7 @@ class SensorPacket(NamedTuple):
     # frozen dataclass's __init__ costs several times as much
     seq: int
     stamp: float
-    values: tuple        # q0, q1, qd0, qd1, P0..P3, F0, F1
+    values: tuple  # q0, q1, qd0, qd1, P0..P3, F0, F1
     flags: int
     command_seq: int
     accepted: int
@@ -133,7 +138,7 @@ class CommandPacket(NamedTuple):
     mode: int
     trial: int
     sample: int
-    values: tuple        # 4 floats
+    values: tuple  # 4 floats
 
 
 class ControlPacket(NamedTuple):
@@ -204,14 +209,21 @@ def tag(key, body) -> bytes:
 
 
 def _frame(key: bytes | None, kind: int, session: int, seq: int, stamp: float, payload: bytes) -> bytes:
-    body = _HEADER.pack(MAGIC, PROTOCOL_VERSION, kind, len(payload), session & 0xFFFFFFFF,
-                        seq & 0xFFFFFFFFFFFFFFFF, stamp) + payload
+    body = (
+        _HEADER.pack(MAGIC, PROTOCOL_VERSION, kind, len(payload), session & 0xFFFFFFFF, seq & 0xFFFFFFFFFFFFFFFF, stamp)
+        + payload
+    )
     return body + (_ZERO_TAG if key is None else tag(key, body))
 
 
 def encode_sensor(key, session, seq, stamp, values, flags, command_seq, accepted, dropped, truth=None) -> bytes:
-    payload = _SENSOR.pack(*values, flags | (F_TRUTH if truth is not None else 0), command_seq & 0xFFFFFFFFFFFFFFFF,
-                           accepted & 0xFFFFFFFF, dropped & 0xFFFFFFFF)
+    payload = _SENSOR.pack(
+        *values,
+        flags | (F_TRUTH if truth is not None else 0),
+        command_seq & 0xFFFFFFFFFFFFFFFF,
+        accepted & 0xFFFFFFFF,
+        dropped & 0xFFFFFFFF,
+    )
     if truth is not None:
         payload += _TRUTH.pack(*truth)
     return _frame(key, SENSOR, session, seq, stamp, payload)
@@ -268,7 +280,7 @@ def authentic(data: bytes, key: bytes, length: int) -> bool:
     """Whether the tag of ``data`` (a packet whose payload is ``length`` bytes) is right under
     ``key``, compared in constant time."""
     end = _HEADER.size + length
-    return hmac.compare_digest(data[end:end + TAG_SIZE], tag(key, memoryview(data)[:end]))
+    return hmac.compare_digest(data[end : end + TAG_SIZE], tag(key, memoryview(data)[:end]))
 
 
 def decode(h: Header, data: bytes):
@@ -300,7 +312,7 @@ def decode(h: Header, data: bytes):
         return WelcomePacket(h.session, h.stamp, cn, rn, Description(*_DESC.unpack_from(data, p + _WELCOME.size))), None
     if kind == REFUSE:
         nonce, code = _REFUSE.unpack_from(data, p)
-        text = bytes(data[p + _REFUSE.size:p + h.length]).decode("utf-8", "replace")
+        text = bytes(data[p + _REFUSE.size : p + h.length]).decode("utf-8", "replace")
         return RefusePacket(h.stamp, nonce, code, text), None
     nonce, action, flags = _ACK.unpack_from(data, p)
     return AckPacket(h.stamp, nonce, action, flags), None

@@ -25,9 +25,35 @@ from pathlib import Path
 
 import numpy as np
 
-CYCLE_FIELDS = ("cycle", "phase", "trial", "sample", "deadline", "lateness_us", "compute_us", "seq",
-                "q1", "q2", "qd1", "qd2", "p1", "p2", "p3", "p4", "f_x", "f_y",
-                "cmd_mode", "cmd1", "cmd2", "cmd3", "cmd4", "supervisor", "flags", "skipped", "device_wait_us")
+CYCLE_FIELDS = (
+    "cycle",
+    "phase",
+    "trial",
+    "sample",
+    "deadline",
+    "lateness_us",
+    "compute_us",
+    "seq",
+    "q1",
+    "q2",
+    "qd1",
+    "qd2",
+    "p1",
+    "p2",
+    "p3",
+    "p4",
+    "f_x",
+    "f_y",
+    "cmd_mode",
+    "cmd1",
+    "cmd2",
+    "cmd3",
+    "cmd4",
+    "supervisor",
+    "flags",
+    "skipped",
+    "device_wait_us",
+)
 N_FIELDS = len(CYCLE_FIELDS)
 FIELD = {name: i for i, name in enumerate(CYCLE_FIELDS)}
 FLUSH_CYCLES = 50
@@ -62,7 +88,7 @@ class Recorder:
 
     def flush(self) -> None:
         if self.used:
-            self.cycles.write(self.block[:self.used].tobytes())
+            self.cycles.write(self.block[: self.used].tobytes())
             self.used = 0
 
     def event(self, e: dict) -> None:
@@ -73,8 +99,15 @@ class Recorder:
         path = self.out / "trials" / f"trial_{log.k:04d}.npz"
         tmp = path.with_suffix(".tmp.npz")
         arrays = {name: getattr(log, name) for name in log._BUFFERS}
-        np.savez(tmp, **arrays, u_ff=log.u_ff, k=log.k, stiffness_factor=log.stiffness_factor,
-                 completed=log.completed, metrics=json.dumps(metrics))
+        np.savez(
+            tmp,
+            **arrays,
+            u_ff=log.u_ff,
+            k=log.k,
+            stiffness_factor=log.stiffness_factor,
+            completed=log.completed,
+            metrics=json.dumps(metrics),
+        )
         os.replace(tmp, path)
         self.pending_sync.append(path)
         return path
@@ -111,8 +144,13 @@ def load_trials(out_dir):
     logs, metrics = [], []
     for path in sorted((Path(out_dir) / "trials").glob("trial_[0-9][0-9][0-9][0-9].npz")):
         with np.load(path) as z:
-            log = TrialLog(**{name: z[name] for name in TrialLog._BUFFERS}, u_ff=z["u_ff"], k=int(z["k"]),
-                           stiffness_factor=float(z["stiffness_factor"]), completed=bool(z["completed"]))
+            log = TrialLog(
+                **{name: z[name] for name in TrialLog._BUFFERS},
+                u_ff=z["u_ff"],
+                k=int(z["k"]),
+                stiffness_factor=float(z["stiffness_factor"]),
+                completed=bool(z["completed"]),
+            )
             logs.append(log)
             metrics.append(json.loads(str(z["metrics"])))
     return logs, metrics
@@ -123,8 +161,9 @@ class RecoveryError(ValueError):
 
 
 # why a summary rebuilt by recover() is marked interrupted
-RECOVERED_REASON = ("the controller ended without writing its summary; rebuilt from trials/ and events.jsonl "
-                    "by rig recover")
+RECOVERED_REASON = (
+    "the controller ended without writing its summary; rebuilt from trials/ and events.jsonl by rig recover"
+)
 
 
 @dataclass
@@ -193,16 +232,24 @@ def recover(out_dir, cfg=None) -> Recovery:
     what = "must be the --out directory of an interrupted `rehab-ilc rig run` (cycles.bin, events.jsonl, trials/)"
     if not out.is_dir():
         raise RecoveryError(f"DIR: {what}, got {out}, which is not a directory")
-    missing = [name for name, present in (("cycles.bin", (out / "cycles.bin").is_file()),
-                                          ("events.jsonl", (out / "events.jsonl").is_file()),
-                                          ("trials/", (out / "trials").is_dir())) if not present]
+    missing = [
+        name
+        for name, present in (
+            ("cycles.bin", (out / "cycles.bin").is_file()),
+            ("events.jsonl", (out / "events.jsonl").is_file()),
+            ("trials/", (out / "trials").is_dir()),
+        )
+        if not present
+    ]
     if missing:
         kind = " (a `rehab-ilc simulate` or other finished result?)" if (out / "summary.json").is_file() else ""
         raise RecoveryError(f"DIR: {what}, got {out}, which has no {', '.join(missing)}{kind}")
     if cfg is None:
         if not (out / "config.toml").is_file():
-            raise RecoveryError(f"DIR: {what} with its config.toml, got {out}, which has none; "
-                                f"the trials cannot be rebuilt without the configuration they ran")
+            raise RecoveryError(
+                f"DIR: {what} with its config.toml, got {out}, which has none; "
+                f"the trials cannot be rebuilt without the configuration they ran"
+            )
         try:
             cfg = load_config(out / "config.toml")
         except ConfigError as err:
@@ -237,8 +284,10 @@ def recover(out_dir, cfg=None) -> Recovery:
         if old:  # fewer trials than were saved: rebuilt, with what the old one knew of the link
             result.realtime = old.get("realtime")
             before = old.get("interrupted_reason")
-            result.interrupted = (f"summary.json held {old_n} of the {n} completed trials; rebuilt from trials/ and "
-                                  f"events.jsonl by rig recover" + (f" (it said: {before})" if before else ""))
+            result.interrupted = (
+                f"summary.json held {old_n} of the {n} completed trials; rebuilt from trials/ and "
+                f"events.jsonl by rig recover" + (f" (it said: {before})" if before else "")
+            )
         else:
             result.interrupted = RECOVERED_REASON
         write_summary(result, out)
@@ -251,7 +300,7 @@ def recover(out_dir, cfg=None) -> Recovery:
         write_results(result, out)
         written.append("results.nc")
     if not written:
-        message = (f"nothing to recover: {' and '.join(kept)}, as many as trials/ has ({n}); {out} left as it was")
+        message = f"nothing to recover: {' and '.join(kept)}, as many as trials/ has ({n}); {out} left as it was"
     else:
         message = f"recovered {n} trial(s) into {out}/{' and '.join(written)}"
         if kept:

@@ -49,8 +49,8 @@ from . import link as L
 from . import packets as P
 from .clock import wait_until
 
-_RECENT_NONCES = 4096   # HELLO nonces remembered, to drop replays
-_ADMIN_TIMEOUT = 2.0    # s an admin exchange (reset, shutdown) stays open after its WELCOME
+_RECENT_NONCES = 4096  # HELLO nonces remembered, to drop replays
+_ADMIN_TIMEOUT = 2.0  # s an admin exchange (reset, shutdown) stays open after its WELCOME
 
 
 class _Session:
@@ -62,15 +62,14 @@ class _Session:
         self.id, self.key, self.addr, self.purpose = sid, key, addr, purpose
         self.recv = P.LinkStats()
         self.seq = 0
-        self.bound = False          # a command tagged with the session key arrived from addr
+        self.bound = False  # a command tagged with the session key arrived from addr
         self.since = now
         self.last_valid = now
 
 
 class RigServer:
     def __init__(self, cfg, port: int, host: str = "127.0.0.1", log=print, key_file=None):
-        from ..simulation.session import Member, patient_params
-        from ..simulation.session import float_tuple
+        from ..simulation.session import Member, float_tuple, patient_params
         from .device import SimulatedArm
 
         if host not in ("127.0.0.1", "localhost"):
@@ -81,7 +80,8 @@ class RigServer:
         self.mem = Member(cfg)
         self.dt = cfg.simulation.dt
         self._patient_of = lambda k: self.mem.plant._replace(
-            patient=float_tuple(patient_params(cfg, self.mem.factors[min(max(k, 1), len(self.mem.factors)) - 1])))
+            patient=float_tuple(patient_params(cfg, self.mem.factors[min(max(k, 1), len(self.mem.factors)) - 1]))
+        )
         # the arm as SimulatedDevice steps it; its brakes hold it while vented and until the
         # muscles have filled
         self.arm = SimulatedArm(cfg, self.mem)
@@ -112,15 +112,15 @@ class RigServer:
         else:
             self.key = L.create_key(self.key_path)
             self.owns_key = not explicit
-        self.link = P.LinkStats()   # every packet received: accepted commands, drops by reason
-        self.controls = 0           # control packets acted on
-        self.clamped = 0            # commands clamped to the rig's limits
+        self.link = P.LinkStats()  # every packet received: accepted commands, drops by reason
+        self.controls = 0  # control packets acted on
+        self.clamped = 0  # commands clamped to the rig's limits
         self.session: _Session | None = None
         self.admin: OrderedDict[int, _Session] = OrderedDict()
         self.nonces: OrderedDict[bytes, None] = OrderedDict()
-        self.sessions = 0           # sessions opened
+        self.sessions = 0  # sessions opened
         self.state_flags = P.F_VENTED
-        self.active = False        # commands have started (the watchdog is armed)
+        self.active = False  # commands have started (the watchdog is armed)
         self.last_command_tick = None
         self.command_seen_tick = False
         self.command_seq = 0
@@ -233,9 +233,13 @@ class RigServer:
             return
         clamped = self._clamp(pkt.mode, values)
         if clamped and self.cfg.rig.on_excess == "vent":
-            self._vent(P.F_LIMIT, "limit", f"command {[round(v, 4) for v in values]} beyond the rig's limits "
-                       f"(rig.max_torque {self.max_torque} N m, rig.max_pressure {self.max_pressure:g} bar): "
-                       f"vented, latched until a reset")
+            self._vent(
+                P.F_LIMIT,
+                "limit",
+                f"command {[round(v, 4) for v in values]} beyond the rig's limits "
+                f"(rig.max_torque {self.max_torque} N m, rig.max_pressure {self.max_pressure:g} bar): "
+                f"vented, latched until a reset",
+            )
             return
         self.mode = pkt.mode
         self.trial, self.sample = pkt.trial, pkt.sample
@@ -277,8 +281,11 @@ class RigServer:
             return
         self.controls += 1
         if not self.state_flags & P.F_ESTOP:
-            self._vent(P.F_ESTOP, "estop", f"emergency stop from {addr[0]}:{addr[1]}: every muscle vented, "
-                       f"latched until a reset")
+            self._vent(
+                P.F_ESTOP,
+                "estop",
+                f"emergency stop from {addr[0]}:{addr[1]}: every muscle vented, latched until a reset",
+            )
         self._send(P.encode_ack(self.key, time.monotonic(), pkt.nonce, pkt.action, self.state_flags), addr)
 
     def _session_control(self, s: _Session, pkt) -> None:
@@ -328,16 +335,31 @@ class RigServer:
                 self._end_session(f"nothing valid for {now - s.last_valid:.2f} s (rig.session_timeout)")
                 s = None
             if s is not None and s.bound:
-                self._send(P.encode_refuse(self.key, stamp, pkt.nonce, P.R_BUSY,
-                                           f"the rig is serving another controller (at {s.addr[0]}:{s.addr[1]}, "
-                                           f"for {now - s.since:.1f} s); one controller at a time"), addr)
+                self._send(
+                    P.encode_refuse(
+                        self.key,
+                        stamp,
+                        pkt.nonce,
+                        P.R_BUSY,
+                        f"the rig is serving another controller (at {s.addr[0]}:{s.addr[1]}, "
+                        f"for {now - s.since:.1f} s); one controller at a time",
+                    ),
+                    addr,
+                )
                 self._event("refused", f"a second controller at {addr[0]}:{addr[1]}: the rig is busy")
                 return
             diff = L.differences(self.description, pkt.description)
             if diff:
-                self._send(P.encode_refuse(self.key, stamp, pkt.nonce, P.R_MISMATCH,
-                                           "the rig and the controller are configured for different arms: "
-                                           + "; ".join(diff)), addr)
+                self._send(
+                    P.encode_refuse(
+                        self.key,
+                        stamp,
+                        pkt.nonce,
+                        P.R_MISMATCH,
+                        "the rig and the controller are configured for different arms: " + "; ".join(diff),
+                    ),
+                    addr,
+                )
                 self._event("refused", f"controller at {addr[0]}:{addr[1]} configured differently: {'; '.join(diff)}")
                 return
         sid = 0
@@ -376,16 +398,27 @@ class RigServer:
         for j in range(2):
             q, qd = float(m[j]), float(m[2 + j])
             if not (math.isfinite(q) and math.isfinite(qd)):
-                self._vent(P.F_LIMIT, "limit", f"joint {j + 1} reads a non-finite angle or velocity: sensor fault, "
-                           f"vented, latched until a reset")
+                self._vent(
+                    P.F_LIMIT,
+                    "limit",
+                    f"joint {j + 1} reads a non-finite angle or velocity: sensor fault, vented, latched until a reset",
+                )
                 return
             if not self.q_lo[j] <= q <= self.q_hi[j]:
-                self._vent(P.F_LIMIT, "limit", f"joint {j + 1} angle {q:.4g} rad outside the rig's "
-                           f"[{self.q_lo[j]:g}, {self.q_hi[j]:g}] (rig.joint_min/joint_max): vented, latched until a reset")
+                self._vent(
+                    P.F_LIMIT,
+                    "limit",
+                    f"joint {j + 1} angle {q:.4g} rad outside the rig's "
+                    f"[{self.q_lo[j]:g}, {self.q_hi[j]:g}] (rig.joint_min/joint_max): vented, latched until a reset",
+                )
                 return
             if abs(qd) > r.max_velocity:
-                self._vent(P.F_LIMIT, "limit", f"joint {j + 1} velocity {qd:.4g} rad/s above the rig's "
-                           f"rig.max_velocity = {r.max_velocity:g}: vented, latched until a reset")
+                self._vent(
+                    P.F_LIMIT,
+                    "limit",
+                    f"joint {j + 1} velocity {qd:.4g} rad/s above the rig's "
+                    f"rig.max_velocity = {r.max_velocity:g}: vented, latched until a reset",
+                )
                 return
 
     def _sense_and_send(self, now: float) -> None:
@@ -395,16 +428,27 @@ class RigServer:
         nqd = r.standard_normal(2) * nz.velocity_std if nz.velocity_std > 0 else (0.0, 0.0)
         nf = r.standard_normal(2) * c.sensor_std if self.cfg.patient.enabled and c.sensor_std > 0 else (0.0, 0.0)
         arm = self.arm
-        arm.sense(self.first_sense, float(nq[0]), float(nq[1]), float(nqd[0]), float(nqd[1]), float(nf[0]),
-                  float(nf[1]))
+        arm.sense(
+            self.first_sense, float(nq[0]), float(nq[1]), float(nqd[0]), float(nqd[1]), float(nf[0]), float(nf[1])
+        )
         self.first_sense = False
         self._check_limits()
         s = self.session
         if s is None or not s.bound:
             return
         values = (*arm.meas[0:4], *arm.x[8:12], *arm.meas[4:6])
-        data = P.encode_sensor(s.key, s.id, s.seq, now, values, self.state_flags, self.command_seq, self.link.accepted,
-                               self.link.n_dropped, arm.truth())
+        data = P.encode_sensor(
+            s.key,
+            s.id,
+            s.seq,
+            now,
+            values,
+            self.state_flags,
+            self.command_seq,
+            self.link.accepted,
+            self.link.n_dropped,
+            arm.truth(),
+        )
         s.seq += 1
         self._send(data, s.addr)
 
@@ -428,8 +472,11 @@ class RigServer:
         gc.disable()  # no collector pauses between ticks (the rig allocates little)
         t0 = time.perf_counter()
         end = None if duration is None else t0 + duration
-        self._event("serving", f"udp://127.0.0.1:{self.port}, period {self.dt * 1e3:g} ms, watchdog "
-                    f"{watchdog * 1e3:g} ms, actuator {self.cfg.actuator.kind}, key {self.key_path}")
+        self._event(
+            "serving",
+            f"udp://127.0.0.1:{self.port}, period {self.dt * 1e3:g} ms, watchdog "
+            f"{watchdog * 1e3:g} ms, actuator {self.cfg.actuator.kind}, key {self.key_path}",
+        )
         try:
             while self.running:
                 now = wait_until(t0 + self.tick * self.dt, spin)
@@ -443,8 +490,13 @@ class RigServer:
                 if self.last_command_tick is not None and self.command_seen_tick:
                     self.last_command_tick, self.command_seen_tick = self.tick, False
                 if self.active and (self.tick - self.last_command_tick) * self.dt > watchdog:
-                    self._vent(P.F_WATCHDOG, "watchdog", f"no command for {(self.tick - self.last_command_tick) * self.dt * 1e3:.0f} "
-                               f"ms of the rig's periods (> {watchdog * 1e3:g} ms): every muscle vented, latched until a reset")
+                    self._vent(
+                        P.F_WATCHDOG,
+                        "watchdog",
+                        f"no command for {(self.tick - self.last_command_tick) * self.dt * 1e3:.0f} "
+                        f"ms of the rig's periods (> {watchdog * 1e3:g} ms): every muscle vented, latched until a "
+                        "reset",
+                    )
                 s = self.session
                 if s is not None and s.bound and mono - s.last_valid > self.cfg.rig.session_timeout:
                     self._end_session(f"nothing valid for {mono - s.last_valid:.2f} s (rig.session_timeout)")
@@ -472,5 +524,10 @@ class RigServer:
                     pass
 
     def counters(self) -> dict:
-        return {"link": self.link.to_dict(), "controls": self.controls, "clamped": self.clamped,
-                "sessions": self.sessions, "ticks": self.tick}
+        return {
+            "link": self.link.to_dict(),
+            "controls": self.controls,
+            "clamped": self.clamped,
+            "sessions": self.sessions,
+            "ticks": self.tick,
+        }

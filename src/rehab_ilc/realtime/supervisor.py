@@ -43,7 +43,7 @@ class Supervisor:
         self.q_lo = [float(v) for v in safety.joint_min]
         self.q_hi = [float(v) for v in safety.joint_max]
         self.state = RUNNING
-        self.action = None        # HOLD or VENT while stopped
+        self.action = None  # HOLD or VENT while stopped
         self.reason = None
         self.stale = 0
         self.last_seq = None
@@ -97,9 +97,16 @@ class Supervisor:
             self.stop(cycle, trial, sample, f"emergency stop ({self.estop_requested})", VENT)
             return False
         if skipped > s.max_skipped_samples:
-            self.stop(cycle, trial, sample, f"the loop fell {skipped} samples behind the device in one cycle "
-                      f"(safety.max_skipped_samples = {s.max_skipped_samples}): the reference would jump "
-                      f"ahead of the arm", VENT, skipped=int(skipped))
+            self.stop(
+                cycle,
+                trial,
+                sample,
+                f"the loop fell {skipped} samples behind the device in one cycle "
+                f"(safety.max_skipped_samples = {s.max_skipped_samples}): the reference would jump "
+                f"ahead of the arm",
+                VENT,
+                skipped=int(skipped),
+            )
             return False
         if meas is None or meas.seq == self.last_seq:
             self.stale += 1
@@ -117,8 +124,9 @@ class Supervisor:
             return False
         if meas.flags & P.F_LIMIT:
             # the rig vented and latched on its own limits: the arm no longer follows commands
-            self.stop(cycle, trial, sample, "the device vented on its own limits and latched (rig reset to clear)",
-                      VENT)
+            self.stop(
+                cycle, trial, sample, "the device vented on its own limits and latched (rig reset to clear)", VENT
+            )
             return False
         q, qd, p, f = meas.q.tolist(), meas.qd.tolist(), meas.pressure.tolist(), meas.force.tolist()
         # plain floats throughout: a few numpy calls here would cost more than the law.
@@ -127,44 +135,86 @@ class Supervisor:
         # that reads NaN or inf cannot be trusted for the posture a hold would keep (vent).
         # One chained test per cycle; which reading failed is looked up only then
         isfinite = math.isfinite
-        if not (isfinite(q[0]) and isfinite(q[1]) and isfinite(qd[0]) and isfinite(qd[1])
-                and isfinite(p[0]) and isfinite(p[1]) and isfinite(p[2]) and isfinite(p[3])
-                and isfinite(f[0]) and isfinite(f[1])):
+        if not (
+            isfinite(q[0])
+            and isfinite(q[1])
+            and isfinite(qd[0])
+            and isfinite(qd[1])
+            and isfinite(p[0])
+            and isfinite(p[1])
+            and isfinite(p[2])
+            and isfinite(p[3])
+            and isfinite(f[0])
+            and isfinite(f[1])
+        ):
             return self._sensor_fault(cycle, trial, sample, q, qd, p, f)
         for j in range(2):
             if not (self.q_lo[j] <= q[j] <= self.q_hi[j]):
-                self.stop(cycle, trial, sample, f"joint {j + 1} angle {q[j]:.4g} rad outside "
-                          f"[{self.q_lo[j]:g}, {self.q_hi[j]:g}] (safety.joint_min/joint_max)", HOLD, joint=j + 1)
+                self.stop(
+                    cycle,
+                    trial,
+                    sample,
+                    f"joint {j + 1} angle {q[j]:.4g} rad outside "
+                    f"[{self.q_lo[j]:g}, {self.q_hi[j]:g}] (safety.joint_min/joint_max)",
+                    HOLD,
+                    joint=j + 1,
+                )
                 return False
             if not abs(qd[j]) <= s.max_velocity:
-                self.stop(cycle, trial, sample, f"joint {j + 1} velocity {qd[j]:.4g} rad/s above "
-                          f"safety.max_velocity = {s.max_velocity:g}", VENT, joint=j + 1)
+                self.stop(
+                    cycle,
+                    trial,
+                    sample,
+                    f"joint {j + 1} velocity {qd[j]:.4g} rad/s above safety.max_velocity = {s.max_velocity:g}",
+                    VENT,
+                    joint=j + 1,
+                )
                 return False
         for c in range(4):
             if not p[c] <= s.max_pressure:
-                self.stop(cycle, trial, sample, f"pressure {p[c]:.4g} bar of muscle group {c + 1} above "
-                          f"safety.max_pressure = {s.max_pressure:g}", VENT)
+                self.stop(
+                    cycle,
+                    trial,
+                    sample,
+                    f"pressure {p[c]:.4g} bar of muscle group {c + 1} above safety.max_pressure = {s.max_pressure:g}",
+                    VENT,
+                )
                 return False
         fn = math.hypot(f[0], f[1])
         if not fn <= s.max_contact_force:
-            self.stop(cycle, trial, sample, f"contact force {fn:.4g} N above safety.max_contact_force = "
-                      f"{s.max_contact_force:g}", s.force_stop, force=float(fn))
+            self.stop(
+                cycle,
+                trial,
+                sample,
+                f"contact force {fn:.4g} N above safety.max_contact_force = {s.max_contact_force:g}",
+                s.force_stop,
+                force=float(fn),
+            )
             return False
         return True
 
     def _sensor_fault(self, cycle, trial, sample, q, qd, p, f) -> bool:
         """Stop (vent) on the first non-finite reading, named with its index and value; returns
         False, for :meth:`check_measurement` to return."""
-        readings = ([(f"joint {j + 1} angle", q[j], "rad", {"joint": j + 1}) for j in range(2)]
-                    + [(f"joint {j + 1} velocity", qd[j], "rad/s", {"joint": j + 1}) for j in range(2)]
-                    + [(f"muscle group {c + 1} pressure", p[c], "bar", {"muscle_group": c + 1}) for c in range(4)]
-                    + [(f"contact force axis {ax}", f[a], "N", {"axis": ax}) for a, ax in enumerate("xy")])
+        readings = (
+            [(f"joint {j + 1} angle", q[j], "rad", {"joint": j + 1}) for j in range(2)]
+            + [(f"joint {j + 1} velocity", qd[j], "rad/s", {"joint": j + 1}) for j in range(2)]
+            + [(f"muscle group {c + 1} pressure", p[c], "bar", {"muscle_group": c + 1}) for c in range(4)]
+            + [(f"contact force axis {ax}", f[a], "N", {"axis": ax}) for a, ax in enumerate("xy")]
+        )
         for quantity, value, unit, extra in readings:
             if not math.isfinite(value):
                 what = "not a number" if math.isnan(value) else "infinite"
                 # the value as text in the event: strict JSON (events.jsonl, summary.json) has no NaN or inf
-                self.stop(cycle, trial, sample, f"{quantity} {value} {unit} is {what}: sensor fault", VENT,
-                          value=str(value), **extra)
+                self.stop(
+                    cycle,
+                    trial,
+                    sample,
+                    f"{quantity} {value} {unit} is {what}: sensor fault",
+                    VENT,
+                    value=str(value),
+                    **extra,
+                )
                 return False
         # not reached (the caller found a non-finite reading); a supervisor stops rather than raises
         self.stop(cycle, trial, sample, "a non-finite reading: sensor fault", VENT)

@@ -14,8 +14,8 @@ per-trial metrics are kept for every member.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -42,8 +42,15 @@ class BatchResult:
         from ..io.results import metrics_dataset
 
         per = [metrics_dataset(s).expand_dims(member=[i]) for i, s in enumerate(self.sessions)]
-        ds = xr.concat(per, dim="member", join="outer", combine_attrs="drop_conflicts",
-                       data_vars="all", coords="different", compat="equals")
+        ds = xr.concat(
+            per,
+            dim="member",
+            join="outer",
+            combine_attrs="drop_conflicts",
+            data_vars="all",
+            coords="different",
+            compat="equals",
+        )
         for key, values in _varied(self.sessions).items():
             ds = ds.assign_coords({key: ("member", values)})
         ds = ds.assign_coords(status=("member", [("diverged" if s.diverged else "ok") for s in self.sessions]))
@@ -91,8 +98,9 @@ def _same(configs, path: str):
         raise ValueError(f"{path}: every member of a batch needs the same value, got {sorted(values)}")
 
 
-def simulate_batch(configs, keep=None, chunk: int = 256,
-                   progress: Callable[[int, int], None] | None = None) -> BatchResult:
+def simulate_batch(
+    configs, keep=None, chunk: int = 256, progress: Callable[[int, int], None] | None = None
+) -> BatchResult:
     """Run one session per config (validated :class:`~rehab_ilc.io.config.Config`) in parallel.
 
     ``keep``: ``simulation.keep_trials`` for every member (default ``"none"``: metrics only).
@@ -110,11 +118,15 @@ def simulate_batch(configs, keep=None, chunk: int = 256,
     try:  # validated as the config key it stands for (model_copy alone would not)
         keep = SimulationConfig.model_validate({"keep_trials": keep}).keep_trials
     except ValueError:
-        raise ConfigError(f"keep: one of 'all', 'none', 'ends' or an integer >= 1 (simulation.keep_trials), "
-                          f"got {keep!r}") from None
-    configs = [c if c.simulation.keep_trials == keep else
-               c.model_copy(update={"simulation": c.simulation.model_copy(update={"keep_trials": keep})})
-               for c in configs]
+        raise ConfigError(
+            f"keep: one of 'all', 'none', 'ends' or an integer >= 1 (simulation.keep_trials), got {keep!r}"
+        ) from None
+    configs = [
+        c
+        if c.simulation.keep_trials == keep
+        else c.model_copy(update={"simulation": c.simulation.model_copy(update={"keep_trials": keep})})
+        for c in configs
+    ]
     _check_chunk_memory(configs, chunk)
     return _simulate_batch(configs, chunk, progress)
 
@@ -136,7 +148,7 @@ def _simulate_batch(configs, chunk, progress) -> BatchResult:
     sessions, steps = [], 0
     setup = Setup()  # what members with equal sections share, for this batch
     for start in range(0, len(configs), chunk):
-        members = [Member(c, setup) for c in configs[start:start + chunk]]
+        members = [Member(c, setup) for c in configs[start : start + chunk]]
         steps += run_members(members)
         sessions.extend(m.result for m in members)
         if progress:
@@ -177,8 +189,19 @@ def run_members(members, progress: Callable[[int, dict | None], None] | None = N
     from numba import typed
 
     from ..analysis.metric_kernels import N_SUMMARY
-    from .kernel import (BatchBlock, BatchInputs, BatchOut, MemberInputs, MemberModels, MemberOut, SessionTables,
-                         Stepping, TrialBlock, run_sessions, session_trials)
+    from .kernel import (
+        BatchBlock,
+        BatchInputs,
+        BatchOut,
+        MemberInputs,
+        MemberModels,
+        MemberOut,
+        SessionTables,
+        Stepping,
+        TrialBlock,
+        run_sessions,
+        session_trials,
+    )
     from .session import keep_trial, patient_params
 
     B, n, m = len(members), members[0].n, members[0].m
@@ -199,15 +222,21 @@ def run_members(members, progress: Callable[[int, dict | None], None] | None = N
     if progress is not None and B == 1:
         block = 1  # progress after each trial
     else:
-        kept_share = max(sum(keep_trial(kp, k, iterations) for k in range(1, iterations + 1)) / iterations
-                         for kp in set(keeps))
+        kept_share = max(
+            sum(keep_trial(kp, k, iterations) for k in range(1, iterations + 1)) / iterations for kp in set(keeps)
+        )
         per_trial = B * (64 + kept_share * row_bytes)
         block = max(1, min(iterations, int(_BLOCK_BYTES // per_trial)))
     if B == 1:
         mem = first
         models = MemberModels(mem.plant, mem.sensors, mem.ctrl, mem.summary_constants, mem.learning_constants())
-        inputs = MemberInputs(Stepping(dt, mem.cfg.simulation.substeps, mem.cfg.simulation.max_error), mem.x0,
-                              mem.compiled_exercise(), mem.rng, mem.noise_plan())
+        inputs = MemberInputs(
+            Stepping(dt, mem.cfg.simulation.substeps, mem.cfg.simulation.max_error),
+            mem.x0,
+            mem.compiled_exercise(),
+            mem.rng,
+            mem.noise_plan(),
+        )
     else:
         plants, plant_of = _distinct(members, lambda mm: mm.plant)
         sensors, sensors_of = _distinct(members, lambda mm: mm.sensors)
@@ -219,21 +248,40 @@ def run_members(members, progress: Callable[[int, dict | None], None] | None = N
             from ..control.learning_kernels import QF_NONE, QFilter
 
             z, e = np.zeros(1), np.zeros((0, 0))
-            learnings = [lc if lc.q_filter is not None else lc._replace(q_filter=QFilter(QF_NONE, z, z, z, 0, e, e))
-                         for lc in learnings]
+            learnings = [
+                lc if lc.q_filter is not None else lc._replace(q_filter=QFilter(QF_NONE, z, z, z, 0, e, e))
+                for lc in learnings
+            ]
         exercises, exercise_of = _distinct(members, lambda mm: mm.compiled_exercise())
         # what members share is passed once, with each member's row: typed lists cost ~10 us an
         # item to fill from Python
-        tables = SessionTables(typed.List(plants), plant_of, typed.List(sensors), sensors_of, typed.List(ctrls),
-                               ctrl_of, typed.List(summaries), summary_of, typed.List(learnings), learning_of,
-                               typed.List(exercises), exercise_of)
+        tables = SessionTables(
+            typed.List(plants),
+            plant_of,
+            typed.List(sensors),
+            sensors_of,
+            typed.List(ctrls),
+            ctrl_of,
+            typed.List(summaries),
+            summary_of,
+            typed.List(learnings),
+            learning_of,
+            typed.List(exercises),
+            exercise_of,
+        )
         plans = [mem.noise_plan() for mem in members]
         column = lambda get, dtype=float: np.array([get(mem) for mem in members], dtype=dtype)
-        inputs = BatchInputs(dt, column(lambda mm: mm.cfg.simulation.substeps, np.int64),
-                             column(lambda mm: mm.cfg.simulation.max_error), _stack([mem.x0 for mem in members]),
-                             typed.List([mem.rng for mem in members]), _stack([p.use for p in plans]),
-                             _stack([p.scale for p in plans]), np.array([p.nonrep_a for p in plans]),
-                             _stack([p.nonrep_std for p in plans]))
+        inputs = BatchInputs(
+            dt,
+            column(lambda mm: mm.cfg.simulation.substeps, np.int64),
+            column(lambda mm: mm.cfg.simulation.max_error),
+            _stack([mem.x0 for mem in members]),
+            typed.List([mem.rng for mem in members]),
+            _stack([p.use for p in plans]),
+            _stack([p.scale for p in plans]),
+            np.array([p.nonrep_a for p in plans]),
+            _stack([p.nonrep_std for p in plans]),
+        )
     active = np.array([not mem.done for mem in members])
     out_noise = np.empty((B, 4, n, 2))  # written (and its pages touched) only for a member that diverges
     steps = 0
@@ -255,19 +303,27 @@ def run_members(members, progress: Callable[[int, dict | None], None] | None = N
                     keep_slot[b, kk] = slots
                     slots += 1
         kept_logs = TrialLog.empty(0, m, np.zeros((0, 2)), 1.0)  # the shapes of a trial's logs
-        kept = TrialOut(*(np.empty((slots, n, *getattr(kept_logs, name).shape[1:]))
-                          for name in TrialLog._BUFFERS))
+        kept = TrialOut(*(np.empty((slots, n, *getattr(kept_logs, name).shape[1:])) for name in TrialLog._BUFFERS))
         kept_u_ff = np.empty((slots, n, 2))
         was_active = active.copy()
         summary = np.full((B, nk, N_SUMMARY), np.nan)
         status = np.full((B, nk, 3), -1, dtype=np.int64)
         if B == 1:
             active[0] = session_trials(
-                models, inputs, TrialBlock(k_first, iterations, patients[0], bool(per_trial_patient[0]), keep_slot[0]),
-                Learned(u_ff[0], theta_prev[0]), MemberOut(summary[0], status[0], out_noise[0], kept, kept_u_ff))
+                models,
+                inputs,
+                TrialBlock(k_first, iterations, patients[0], bool(per_trial_patient[0]), keep_slot[0]),
+                Learned(u_ff[0], theta_prev[0]),
+                MemberOut(summary[0], status[0], out_noise[0], kept, kept_u_ff),
+            )
         else:
-            run_sessions(tables, inputs, BatchBlock(active, k_first, iterations, patients, per_trial_patient, keep_slot),
-                         Learned(u_ff, theta_prev), BatchOut(summary, status, out_noise, kept, kept_u_ff))
+            run_sessions(
+                tables,
+                inputs,
+                BatchBlock(active, k_first, iterations, patients, per_trial_patient, keep_slot),
+                Learned(u_ff, theta_prev),
+                BatchOut(summary, status, out_noise, kept, kept_u_ff),
+            )
         # as plain ints and floats at once: read element by element, numpy scalars cost more
         status_rows, summary_rows, slot_rows = status.tolist(), summary.tolist(), keep_slot.tolist()
         for b, mem in enumerate(members):
@@ -281,15 +337,26 @@ def run_members(members, progress: Callable[[int, dict | None], None] | None = N
                 steps += i_stop + 1
                 slot = slot_rows[b][kk]
                 if slot >= 0:
-                    mem.result.trials.append(TrialLog(**{name: arr[slot] for name, arr in zip(TrialLog._BUFFERS, kept)},
-                                                      u_ff=kept_u_ff[slot], stiffness_factor=float(mem.factors[k - 1]),
-                                                      k=k))
+                    mem.result.trials.append(
+                        TrialLog(
+                            **{name: arr[slot] for name, arr in zip(TrialLog._BUFFERS, kept, strict=False)},
+                            u_ff=kept_u_ff[slot],
+                            stiffness_factor=float(mem.factors[k - 1]),
+                            k=k,
+                        )
+                    )
                 elif st not in (OK, FORCE_STOP):
                     # diverged: run that trial again, with the same inputs, to record its log
                     names = ("q", "qd", "nonrep", "f")
-                    mem.result.trials.append(_rerun(mem, k, {names[c]: out_noise[b, c] for c in range(4)},
-                                                    patients[b, kk] if per_trial_patient[b] else None,
-                                                    Learned(u_ff[b], theta_prev[b])))
+                    mem.result.trials.append(
+                        _rerun(
+                            mem,
+                            k,
+                            {names[c]: out_noise[b, c] for c in range(4)},
+                            patients[b, kk] if per_trial_patient[b] else None,
+                            Learned(u_ff[b], theta_prev[b]),
+                        )
+                    )
                 metrics = mem.record(k, st, i_stop, j_stop, summary_rows[b][kk])
                 if progress is not None:
                     progress(k, metrics)
@@ -311,8 +378,16 @@ def _rerun(mem, k, noise, patient, learned):
     plant = mem.plant if patient is None else mem.plant._replace(patient=float_tuple(patient))
     log = TrialLog.empty(mem.n, mem.m, learned.u_ff, float(mem.factors[k - 1]), k)
     sim = mem.cfg.simulation
-    status = run_trial(plant, mem.sensors, mem.ctrl, Stepping(mem.dt, sim.substeps, sim.max_error), mem.x0,
-                       Exercise(mem.q_des, mem.qd_des, mem.f_des, mem.tau_rep + noise["nonrep"], mem.tau_vol),
-                       TrialNoise(noise["q"], noise["qd"], noise["f"]), learned, log.buffers())
+    status = run_trial(
+        plant,
+        mem.sensors,
+        mem.ctrl,
+        Stepping(mem.dt, sim.substeps, sim.max_error),
+        mem.x0,
+        Exercise(mem.q_des, mem.qd_des, mem.f_des, mem.tau_rep + noise["nonrep"], mem.tau_vol),
+        TrialNoise(noise["q"], noise["qd"], noise["f"]),
+        learned,
+        log.buffers(),
+    )
     assert status[0] not in (OK, FORCE_STOP)
     return log

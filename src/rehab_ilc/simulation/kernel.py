@@ -30,11 +30,32 @@ from numba import njit, prange
 
 from ..analysis.metric_kernels import SummaryLogs, trial_summary
 from ..control.laws import N_CONTROLLER_STATE, S_YIELD, LawOut, Learned, Measured, Reference
-from ..control.learning_kernels import (LEARN_NONE, LEARN_PID_ILC, LEARN_THETA, TrialSignals, learning_update,
-                                        q_filter_into)
-from ..core.cycle import (W_CSTATE, W_E, W_ED, W_FFILT, W_FM, W_FORCE, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU,
-                          W_U, WORK_SIZE, controller_cycle)
+from ..control.learning_kernels import (
+    LEARN_NONE,
+    LEARN_PID_ILC,
+    LEARN_THETA,
+    TrialSignals,
+    learning_update,
+    q_filter_into,
+)
 from ..core.buffers import copy_1d, copy_2d, fill_1d, fill_2d
+from ..core.cycle import (
+    W_CSTATE,
+    W_E,
+    W_ED,
+    W_FFILT,
+    W_FM,
+    W_FORCE,
+    W_LEAD,
+    W_PCMD,
+    W_PDES,
+    W_QDM,
+    W_QM,
+    W_TAU,
+    W_U,
+    WORK_SIZE,
+    controller_cycle,
+)
 from ..core.jit import kernel, kernel_inline, leaf
 from ..core.plant import N_STATE, T_ANGLES, TRIG_SIZE, Plant, plant_derivative, rk4_step, sense, valves_apply
 from ..models.actuator import PAM, pam_torque
@@ -49,21 +70,44 @@ STATUS_TEXT = {
 }
 # What a trial runs on and writes, by name (the model: the plant, sensors and controller
 # parameters are frozen tuples; the data: these arrays, passed in and out)
-Stepping = namedtuple("Stepping", [
-    "dt",          # s, the control period
-    "substeps",    # RK4 steps per period
-    "max_error",   # rad, |q_d - q| beyond which the trial diverged
-])
-Exercise = namedtuple("Exercise", [
-    "q_des", "qd_des",  # (N+1, 2) desired trajectory, rad, rad/s
-    "f_des",       # (N+1, 2) desired contact force, N
-    "tau_dist",    # (N+1, 2) disturbance torque, N m
-    "tau_vol",     # (N+1, 2) the patient's voluntary torque, N m
-])
+Stepping = namedtuple(
+    "Stepping",
+    [
+        "dt",  # s, the control period
+        "substeps",  # RK4 steps per period
+        "max_error",  # rad, |q_d - q| beyond which the trial diverged
+    ],
+)
+Exercise = namedtuple(
+    "Exercise",
+    [
+        "q_des",
+        "qd_des",  # (N+1, 2) desired trajectory, rad, rad/s
+        "f_des",  # (N+1, 2) desired contact force, N
+        "tau_dist",  # (N+1, 2) disturbance torque, N m
+        "tau_vol",  # (N+1, 2) the patient's voluntary torque, N m
+    ],
+)
 TrialNoise = namedtuple("TrialNoise", ["q", "qd", "f"])  # (N+1, 2) additive sensor noise per sample
 # the logs a trial fills (N+1 rows each; TrialLog's buffers, in this order)
-TrialOut = namedtuple("TrialOut", ["x", "qdd", "tau_cmd", "tau", "force", "force_meas", "pressure_cmd", "theta",
-                                   "q_meas", "qd_meas", "e_meas", "ed_meas", "yielded"])
+TrialOut = namedtuple(
+    "TrialOut",
+    [
+        "x",
+        "qdd",
+        "tau_cmd",
+        "tau",
+        "force",
+        "force_meas",
+        "pressure_cmd",
+        "theta",
+        "q_meas",
+        "qd_meas",
+        "e_meas",
+        "ed_meas",
+        "yielded",
+    ],
+)
 # the trial loop's own scratch: the state and RK4's copy, the small vectors (core.cycle's
 # layout), the regressor, the valves' ring, RK4's stages, the carried sines and cosines
 TrialScratch = namedtuple("TrialScratch", ["x", "xt", "work", "phi", "delay", "k", "trig"])
@@ -89,8 +133,15 @@ def run_trial(plant, sensors, ctrl, stepping, x0, exercise, noise, learned, out)
     # all the trial's scratch is allocated here; the loop itself runs in a leaf function
     # without reference counting (each array passed to a call in a counted function costs
     # an increment and a decrement, every period)
-    scratch = TrialScratch(x0.copy(), x0.copy(), np.zeros(WORK_SIZE), np.zeros((2, m)),
-                           np.zeros((plant.dead_steps + 1, 4)), np.empty((4, N_STATE)), np.empty(TRIG_SIZE))
+    scratch = TrialScratch(
+        x0.copy(),
+        x0.copy(),
+        np.zeros(WORK_SIZE),
+        np.zeros((2, m)),
+        np.zeros((plant.dead_steps + 1, 4)),
+        np.empty((4, N_STATE)),
+        np.empty(TRIG_SIZE),
+    )
     return _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, scratch)
 
 
@@ -102,23 +153,36 @@ def _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, s
     q_des, qd_des, f_des, tau_dist, tau_vol = exercise
     noise_q, noise_qd, noise_f = noise
     u_ff, theta_prev = learned
-    (out_x, out_qdd, out_tau_cmd, out_tau, out_force, out_force_meas, out_pressure_cmd, out_theta, out_q_meas,
-     out_qd_meas, out_e_meas, out_ed_meas, out_yield) = out
+    (
+        out_x,
+        out_qdd,
+        out_tau_cmd,
+        out_tau,
+        out_force,
+        out_force_meas,
+        out_pressure_cmd,
+        out_theta,
+        out_q_meas,
+        out_qd_meas,
+        out_e_meas,
+        out_ed_meas,
+        out_yield,
+    ) = out
     x, xt, work, phi, delay, k, trig = scratch
     n = q_des.shape[0]
-    q_m = work[W_QM:W_QM + 2]
-    qd_m = work[W_QDM:W_QDM + 2]
-    f_m = work[W_FM:W_FM + 2]
-    f_filt = work[W_FFILT:W_FFILT + 2]
-    e = work[W_E:W_E + 2]
-    ed = work[W_ED:W_ED + 2]
-    tau = work[W_TAU:W_TAU + 2]
-    cstate = work[W_CSTATE:W_CSTATE + N_CONTROLLER_STATE]
-    u = work[W_U:W_U + 4]
-    p_des = work[W_PDES:W_PDES + 4]
-    p_cmd = work[W_PCMD:W_PCMD + 4]
-    lead_state = work[W_LEAD:W_LEAD + 4]
-    force = work[W_FORCE:W_FORCE + 2]
+    q_m = work[W_QM : W_QM + 2]
+    qd_m = work[W_QDM : W_QDM + 2]
+    f_m = work[W_FM : W_FM + 2]
+    f_filt = work[W_FFILT : W_FFILT + 2]
+    e = work[W_E : W_E + 2]
+    ed = work[W_ED : W_ED + 2]
+    tau = work[W_TAU : W_TAU + 2]
+    cstate = work[W_CSTATE : W_CSTATE + N_CONTROLLER_STATE]
+    u = work[W_U : W_U + 4]
+    p_des = work[W_PDES : W_PDES + 4]
+    p_cmd = work[W_PCMD : W_PCMD + 4]
+    lead_state = work[W_LEAD : W_LEAD + 4]
+    force = work[W_FORCE : W_FORCE + 2]
     h = dt / substeps
     for c in range(T_ANGLES, TRIG_SIZE):
         trig[c] = np.nan  # matches no state: the trial's first sample takes libm's values
@@ -131,8 +195,17 @@ def _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, s
         for j in range(2):
             if abs(q_des[i, j] - x[j]) > max_error:
                 return ERROR_BOUND, i, j
-        sense(plant, sensors, x, trig, i == 0, (noise_q[i, 0], noise_q[i, 1], noise_qd[i, 0], noise_qd[i, 1],
-                                               noise_f[i, 0], noise_f[i, 1]), force, f_filt, (q_m, qd_m, f_m))
+        sense(
+            plant,
+            sensors,
+            x,
+            trig,
+            i == 0,
+            (noise_q[i, 0], noise_q[i, 1], noise_qd[i, 0], noise_qd[i, 1], noise_f[i, 0], noise_f[i, 1]),
+            force,
+            f_filt,
+            (q_m, qd_m, f_m),
+        )
         for a in range(2):
             out_force[i, a] = force[a]
             out_force_meas[i, a] = f_m[a]
@@ -142,8 +215,18 @@ def _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, s
         for j in range(2):
             out_q_meas[i, j] = q_m[j]
             out_qd_meas[i, j] = qd_m[j]
-        controller_cycle(ctrl, plant, dt, i, Reference(q_des, qd_des, f_des), Measured(q_m, qd_m, f_m), cstate,
-                         learned, LawOut(out_theta, phi, e, ed, tau), (p_des, lead_state, p_cmd))
+        controller_cycle(
+            ctrl,
+            plant,
+            dt,
+            i,
+            Reference(q_des, qd_des, f_des),
+            Measured(q_m, qd_m, f_m),
+            cstate,
+            learned,
+            LawOut(out_theta, phi, e, ed, tau),
+            (p_des, lead_state, p_cmd),
+        )
         out_yield[i] = cstate[S_YIELD]
         for j in range(2):
             out_e_meas[i, j] = e[j]
@@ -171,14 +254,14 @@ def _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, s
             out_tau[i, 1] = tau[1]
         if i == n - 1:
             # the true acceleration with the last input held (no step follows to compute it)
-            plant_derivative(plant, x, u, (tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1]), k, 0, force,
-                             trig)
+            plant_derivative(
+                plant, x, u, (tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1]), k, 0, force, trig
+            )
             out_qdd[i, 0] = k[0, 2]
             out_qdd[i, 1] = k[0, 3]
             break
         for sub in range(substeps):
-            rk4_step(plant, x, u, (tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1]), h, k, xt, force,
-                     trig)
+            rk4_step(plant, x, u, (tau_dist[i, 0], tau_dist[i, 1], tau_vol[i, 0], tau_vol[i, 1]), h, k, xt, force, trig)
             if sub == 0:
                 # the first stage is the derivative at t_i with the input held: the true q''
                 out_qdd[i, 0] = k[0, 2]
@@ -218,12 +301,15 @@ def colored_noise_into(w, a, std0, std1):
 
 # The random inputs of a trial, as a plan (the model: which channels are on and their scale)
 # and the arrays they are drawn into (the data)
-NoisePlan = namedtuple("NoisePlan", [
-    "use",         # (4,) bool: angle, velocity, non-repeating disturbance, force-sensor noise on
-    "scale",       # (4,) their standard deviations (the disturbance's in nonrep_std)
-    "nonrep_a",    # the disturbance's low-pass pole (-1: white)
-    "nonrep_std",  # (2,) the disturbance's standard deviation per joint, N m
-])
+NoisePlan = namedtuple(
+    "NoisePlan",
+    [
+        "use",  # (4,) bool: angle, velocity, non-repeating disturbance, force-sensor noise on
+        "scale",  # (4,) their standard deviations (the disturbance's in nonrep_std)
+        "nonrep_a",  # the disturbance's low-pass pole (-1: white)
+        "nonrep_std",  # (2,) the disturbance's standard deviation per joint, N m
+    ],
+)
 TrialDraws = namedtuple("TrialDraws", ["q", "qd", "nonrep", "f"])  # (N+1, 2) each
 
 
@@ -269,47 +355,73 @@ def trial_end(summary_constants, lc, ctrl, logs, stop, learned, mask, summary, n
     if status != OK and status != FORCE_STOP:
         fill_1d(summary, np.nan)
         return LEARN_NONE
-    trial_summary(SummaryLogs(logs.x, logs.qdd, logs.force, logs.force_meas, logs.theta, logs.yielded),
-                  summary_constants, valid_samples(status, i_stop), i_stop, summary)
+    trial_summary(
+        SummaryLogs(logs.x, logs.qdd, logs.force, logs.force_meas, logs.theta, logs.yielded),
+        summary_constants,
+        valid_samples(status, i_stop),
+        i_stop,
+        summary,
+    )
     if status != OK or lc.learn == LEARN_NONE:
         return LEARN_NONE
     # the learning step: the update, then the Q-filter (called here directly, not through a
     # function of their own: each level of calls between compiled functions optimizes its
     # callees' code once more when first compiled)
-    raw = learning_update(lc, ctrl, summary_constants.dt, learned.u_ff, learned.theta_prev,
-                          TrialSignals(logs.theta, logs.q_meas, logs.qd_meas, logs.e_meas, logs.ed_meas), mask)
+    raw = learning_update(
+        lc,
+        ctrl,
+        summary_constants.dt,
+        learned.u_ff,
+        learned.theta_prev,
+        TrialSignals(logs.theta, logs.q_meas, logs.qd_meas, logs.e_meas, logs.ed_meas),
+        mask,
+    )
     q_filter_into(lc.q_filter, raw, nxt.u_ff if lc.learn == LEARN_PID_ILC else nxt.theta_prev)
     return lc.learn
 
 
 # One member's session as the compiled session step takes it, by name: its models (frozen
 # parameter tuples), its inputs, the block of trials to run, and where the results go
-MemberModels = namedtuple("MemberModels", [
-    "plant", "sensors", "ctrl",
-    "summary",     # the SummaryConstants of its metrics
-    "learning",    # its Learning constants
-])
-MemberInputs = namedtuple("MemberInputs", [
-    "stepping",    # a Stepping
-    "x0",          # (12,) initial state of every trial
-    "exercise",    # an Exercise whose tau_dist is the repeating disturbance only
-    "rng",         # its numpy Generator
-    "plan",        # its NoisePlan
-])
-TrialBlock = namedtuple("TrialBlock", [
-    "k_first",     # the block's first trial (1-based)
-    "iterations",  # the session's last trial
-    "patients",    # (K, 8) each trial's patient impedance (per_trial_patient), else unused
-    "per_trial_patient",  # bool: the patient changes from trial to trial
-    "keep_slot",   # (K,) int: the slot of kept that receives a trial's logs, -1: not kept
-])
-MemberOut = namedtuple("MemberOut", [
-    "summary",     # (K, N_SUMMARY) each trial's metrics
-    "status",      # (K, 3) each trial's (status, i, joint); rows of trials not run left as they were
-    "noise",       # (4, N+1, 2) a diverged trial's draws (TrialDraws' order), for its rerun
-    "kept",        # a TrialOut of (S, N+1, .) arrays: the logs of kept trials
-    "kept_u_ff",   # (S, N+1, 2) the feedforward each kept trial ran on
-])
+MemberModels = namedtuple(
+    "MemberModels",
+    [
+        "plant",
+        "sensors",
+        "ctrl",
+        "summary",  # the SummaryConstants of its metrics
+        "learning",  # its Learning constants
+    ],
+)
+MemberInputs = namedtuple(
+    "MemberInputs",
+    [
+        "stepping",  # a Stepping
+        "x0",  # (12,) initial state of every trial
+        "exercise",  # an Exercise whose tau_dist is the repeating disturbance only
+        "rng",  # its numpy Generator
+        "plan",  # its NoisePlan
+    ],
+)
+TrialBlock = namedtuple(
+    "TrialBlock",
+    [
+        "k_first",  # the block's first trial (1-based)
+        "iterations",  # the session's last trial
+        "patients",  # (K, 8) each trial's patient impedance (per_trial_patient), else unused
+        "per_trial_patient",  # bool: the patient changes from trial to trial
+        "keep_slot",  # (K,) int: the slot of kept that receives a trial's logs, -1: not kept
+    ],
+)
+MemberOut = namedtuple(
+    "MemberOut",
+    [
+        "summary",  # (K, N_SUMMARY) each trial's metrics
+        "status",  # (K, 3) each trial's (status, i, joint); rows of trials not run left as they were
+        "noise",  # (4, N+1, 2) a diverged trial's draws (TrialDraws' order), for its rerun
+        "kept",  # a TrialOut of (S, N+1, .) arrays: the logs of kept trials
+        "kept_u_ff",  # (S, N+1, 2) the feedforward each kept trial ran on
+    ],
+)
 
 
 @kernel
@@ -330,23 +442,54 @@ def session_trials(models, inputs, block, learned, out):
     n = ex.q_des.shape[0]
     m = learned.theta_prev.shape[1]
     nk = out.status.shape[0]
-    local = TrialOut(np.empty((n, N_STATE)), np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)),
-                     np.empty((n, 2)), np.full((n, 4), np.nan), np.empty((n, m)), np.empty((n, 2)),
-                     np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)), np.empty(n))
-    scratch = TrialScratch(np.empty(N_STATE), np.empty(N_STATE), np.empty(WORK_SIZE), np.empty((2, m)),
-                           np.empty((plant0.dead_steps + 1, 4)), np.empty((4, N_STATE)), np.empty(TRIG_SIZE))
+    local = TrialOut(
+        np.empty((n, N_STATE)),
+        np.empty((n, 2)),
+        np.empty((n, 2)),
+        np.empty((n, 2)),
+        np.empty((n, 2)),
+        np.empty((n, 2)),
+        np.full((n, 4), np.nan),
+        np.empty((n, m)),
+        np.empty((n, 2)),
+        np.empty((n, 2)),
+        np.empty((n, 2)),
+        np.empty((n, 2)),
+        np.empty(n),
+    )
+    scratch = TrialScratch(
+        np.empty(N_STATE),
+        np.empty(N_STATE),
+        np.empty(WORK_SIZE),
+        np.empty((2, m)),
+        np.empty((plant0.dead_steps + 1, 4)),
+        np.empty((4, N_STATE)),
+        np.empty(TRIG_SIZE),
+    )
     draws = TrialDraws(np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)))
     td = np.empty((n, 2))
     nxt = Learned(np.empty((n, 2)), np.empty((n, m)))
-    no_mask = np.ones(0, dtype=np.bool_)  # learn at every sample (an argument: a global would be read-only, another type)
+    no_mask = np.ones(
+        0, dtype=np.bool_
+    )  # learn at every sample (an argument: a global would be read-only, another type)
     for kk in range(nk):
         k = block.k_first + kk
         plant = plant0
         if block.per_trial_patient:
             p = block.patients[kk]
-            plant = Plant(plant0.arm, plant0.limb, (p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]), plant0.cuff,
-                          plant0.has_patient, plant0.actuator, plant0.pam, plant0.tl_gain, plant0.dead_steps,
-                          plant0.arm_dyn, plant0.limb_dyn)
+            plant = Plant(
+                plant0.arm,
+                plant0.limb,
+                (p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]),
+                plant0.cuff,
+                plant0.has_patient,
+                plant0.actuator,
+                plant0.pam,
+                plant0.tl_gain,
+                plant0.dead_steps,
+                plant0.arm_dyn,
+                plant0.limb_dyn,
+            )
         draw_inputs(g, plan, draws)
         for i in range(n):
             for j in range(2):
@@ -368,9 +511,17 @@ def session_trials(models, inputs, block, learned, out):
         fill_2d(scratch.delay, 0.0)
         copy_1d(x0, scratch.x)
         copy_1d(x0, scratch.xt)
-        st, i_stop, j_stop = _trial_loop(plant, sens, ctrl, stepping,
-                                         Exercise(ex.q_des, ex.qd_des, ex.f_des, td, ex.tau_vol),
-                                         TrialNoise(draws.q, draws.qd, draws.f), learned, logs, scratch)
+        st, i_stop, j_stop = _trial_loop(
+            plant,
+            sens,
+            ctrl,
+            stepping,
+            Exercise(ex.q_des, ex.qd_des, ex.f_des, td, ex.tau_vol),
+            TrialNoise(draws.q, draws.qd, draws.f),
+            learned,
+            logs,
+            scratch,
+        )
         out.status[kk, 0] = st
         out.status[kk, 1] = i_stop
         out.status[kk, 2] = j_stop
@@ -396,8 +547,20 @@ def session_trials(models, inputs, block, learned, out):
 @kernel_inline
 def _blank(logs):
     """Every log as TrialLog.empty leaves it: NaN, ``yielded`` zero."""
-    for a in (logs.x, logs.qdd, logs.tau_cmd, logs.tau, logs.force, logs.force_meas, logs.pressure_cmd, logs.theta,
-              logs.q_meas, logs.qd_meas, logs.e_meas, logs.ed_meas):
+    for a in (
+        logs.x,
+        logs.qdd,
+        logs.tau_cmd,
+        logs.tau,
+        logs.force,
+        logs.force_meas,
+        logs.pressure_cmd,
+        logs.theta,
+        logs.q_meas,
+        logs.qd_meas,
+        logs.e_meas,
+        logs.ed_meas,
+    ):
         fill_2d(a, np.nan)
     fill_1d(logs.yielded, 0.0)
 
@@ -423,24 +586,48 @@ def _keep(logs, kept, slot):
 # run_sessions' arguments, by name: per distinct set of sections a table and each member's
 # row in it (a batch's members share their arm, exercise and gains, so these are few), and per
 # member its own arrays (a leading member axis)
-SessionTables = namedtuple("SessionTables", [
-    "plants", "plant_of", "sensors", "sensors_of", "ctrls", "ctrl_of",
-    "summaries", "summary_of",   # SummaryConstants, typed list
-    "learnings", "learning_of",  # Learning constants, typed list
-    "exercises", "exercise_of",  # Exercise (tau_dist the repeating disturbance), typed list
-])
-BatchInputs = namedtuple("BatchInputs", [
-    "dt", "substeps", "max_error", "x0",  # (B,) each, x0 (B, 12)
-    "rngs",        # typed list of Generators
-    "use", "scale", "nonrep_a", "nonrep_std",  # (B, .) each member's NoisePlan
-])
-BatchBlock = namedtuple("BatchBlock", [
-    "active",      # (B,) bool, cleared as members end
-    "k_first", "iterations",
-    "patients",    # (B, K or 1, 8)
-    "per_trial_patient",  # (B,) bool
-    "keep_slot",   # (B, K) int
-])
+SessionTables = namedtuple(
+    "SessionTables",
+    [
+        "plants",
+        "plant_of",
+        "sensors",
+        "sensors_of",
+        "ctrls",
+        "ctrl_of",
+        "summaries",
+        "summary_of",  # SummaryConstants, typed list
+        "learnings",
+        "learning_of",  # Learning constants, typed list
+        "exercises",
+        "exercise_of",  # Exercise (tau_dist the repeating disturbance), typed list
+    ],
+)
+BatchInputs = namedtuple(
+    "BatchInputs",
+    [
+        "dt",
+        "substeps",
+        "max_error",
+        "x0",  # (B,) each, x0 (B, 12)
+        "rngs",  # typed list of Generators
+        "use",
+        "scale",
+        "nonrep_a",
+        "nonrep_std",  # (B, .) each member's NoisePlan
+    ],
+)
+BatchBlock = namedtuple(
+    "BatchBlock",
+    [
+        "active",  # (B,) bool, cleared as members end
+        "k_first",
+        "iterations",
+        "patients",  # (B, K or 1, 8)
+        "per_trial_patient",  # (B,) bool
+        "keep_slot",  # (B, K) int
+    ],
+)
 BatchOut = namedtuple("BatchOut", ["summary", "status", "noise", "kept", "kept_u_ff"])  # MemberOut's, per member
 
 
@@ -454,24 +641,77 @@ def run_sessions(tables, inputs, block, learned, out):
     ``block.keep_slot[b]``)."""
     # parfor passes plain arrays and typed lists into its loop body, not tuples holding arrays:
     # unpacked here, the member's named things rebuilt inside
-    plants, plant_of, sensors, sensors_of, ctrls, ctrl_of, summaries, summary_of, learnings, learning_of, exercises, \
-        exercise_of = tables
+    (
+        plants,
+        plant_of,
+        sensors,
+        sensors_of,
+        ctrls,
+        ctrl_of,
+        summaries,
+        summary_of,
+        learnings,
+        learning_of,
+        exercises,
+        exercise_of,
+    ) = tables
     dt, substeps, max_error, x0, rngs, use, scale, nonrep_a, nonrep_std = inputs
     active, k_first, iterations, patients, per_trial_patient, keep_slot = block
     u_ff, theta_prev = learned
     summary, status, noise, kept_u_ff = out.summary, out.status, out.noise, out.kept_u_ff
-    (kx, kqdd, ktau_cmd, ktau, kforce, kforce_meas, kpressure_cmd, ktheta, kq_meas, kqd_meas, ke_meas, ked_meas,
-     kyielded) = out.kept
+    (
+        kx,
+        kqdd,
+        ktau_cmd,
+        ktau,
+        kforce,
+        kforce_meas,
+        kpressure_cmd,
+        ktheta,
+        kq_meas,
+        kqd_meas,
+        ke_meas,
+        ked_meas,
+        kyielded,
+    ) = out.kept
     for ub in prange(active.shape[0]):
         b = np.int64(ub)  # prange counts unsigned; typed lists index signed
         if not active[b]:
             continue
-        models = MemberModels(plants[plant_of[b]], sensors[sensors_of[b]], ctrls[ctrl_of[b]], summaries[summary_of[b]],
-                              learnings[learning_of[b]])
-        member = MemberInputs(Stepping(dt, substeps[b], max_error[b]), x0[b], exercises[exercise_of[b]], rngs[b],
-                              NoisePlan(use[b], scale[b], nonrep_a[b], nonrep_std[b]))
+        models = MemberModels(
+            plants[plant_of[b]],
+            sensors[sensors_of[b]],
+            ctrls[ctrl_of[b]],
+            summaries[summary_of[b]],
+            learnings[learning_of[b]],
+        )
+        member = MemberInputs(
+            Stepping(dt, substeps[b], max_error[b]),
+            x0[b],
+            exercises[exercise_of[b]],
+            rngs[b],
+            NoisePlan(use[b], scale[b], nonrep_a[b], nonrep_std[b]),
+        )
         mb = TrialBlock(k_first, iterations, patients[b], per_trial_patient[b], keep_slot[b])
-        kept = TrialOut(kx, kqdd, ktau_cmd, ktau, kforce, kforce_meas, kpressure_cmd, ktheta, kq_meas, kqd_meas, ke_meas,
-                        ked_meas, kyielded)
-        active[b] = session_trials(models, member, mb, Learned(u_ff[b], theta_prev[b]),
-                                   MemberOut(summary[b], status[b], noise[b], kept, kept_u_ff))
+        kept = TrialOut(
+            kx,
+            kqdd,
+            ktau_cmd,
+            ktau,
+            kforce,
+            kforce_meas,
+            kpressure_cmd,
+            ktheta,
+            kq_meas,
+            kqd_meas,
+            ke_meas,
+            ked_meas,
+            kyielded,
+        )
+        active[b] = session_trials(
+            models,
+            member,
+            mb,
+            Learned(u_ff[b], theta_prev[b]),
+            MemberOut(summary[b], status[b], noise[b], kept, kept_u_ff),
+        )

@@ -112,8 +112,11 @@ def check_memory(cfg, sessions: int = 1) -> int:
     from ..io.config import ConfigError
 
     sim = cfg.simulation
-    of = (f"{_size(budget)}, {RAM_FRACTION:g} of this machine's RAM" if sim.max_memory is None
-          else f"{_size(budget)}, simulation.max_memory")
+    of = (
+        f"{_size(budget)}, {RAM_FRACTION:g} of this machine's RAM"
+        if sim.max_memory is None
+        else f"{_size(budget)}, simulation.max_memory"
+    )
     who = "a session" if sessions == 1 else f"{sessions} sessions held at once (a batch chunk)"
     smaller = "" if sessions == 1 else ", or pass a smaller chunk"
     raise ConfigError(
@@ -122,4 +125,5 @@ def check_memory(cfg, sessions: int = 1) -> int:
         f"(trajectory.duration = {cfg.trajectory.duration:g} s / simulation.dt = {sim.dt:g} s), "
         f"{kept_trials(sim.keep_trials, sim.iterations)} of simulation.iterations = {sim.iterations} trials kept "
         f"(simulation.keep_trials = {sim.keep_trials!r}); raise simulation.dt, shorten trajectory.duration, "
-        f"keep fewer trials or run fewer simulation.iterations{smaller}")
+        f"keep fewer trials or run fewer simulation.iterations{smaller}"
+    )

@@ -9,8 +9,8 @@ is kept too (its rows after the stop are NaN) so nothing recorded is lost.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -19,12 +19,12 @@ from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParam
 from ..control.learning import ZeroPhaseLowPass
 from ..control.registry import get as get_law
 from ..control.stability import check_stability, enforce_stability
+from ..core.plant import N_STATE, Plant, Sensors
 from ..models.actuator import ACTUATOR_CODES, MUSCLE_CODES, N_ACTUATOR_PARAMS, tondu_lopez_gain
 from ..models.arm import TwoLinkArm, dynamic_constants
 from ..models.contact import lowpass_coefficient
 from ..models.patient import N_PATIENT_PARAMS, stiffness_multipliers, voluntary_torque
 from ..trajectories import build_trajectory
-from ..core.plant import N_STATE, Plant, Sensors
 from .kernel import FORCE_STOP, OK, STATUS_TEXT, Exercise, Learned, TrialOut, colored_noise_into
 
 
@@ -98,17 +98,35 @@ def plant_params(cfg) -> Plant:
     a = cfg.actuator
     pa = np.zeros(N_ACTUATOR_PARAMS)
     lead = a.lag / a.compensation_filter if a.lag_compensation else 0.0
-    pa[:] = [MUSCLE_CODES[a.muscle], *a.moment_arm, *a.muscles_per_side, a.contraction, a.contraction_per_rad,
-             *a.mid_posture, a.max_contraction, a.max_pressure, a.lag, lead,
-             math.exp(-cfg.simulation.dt / a.compensation_filter), float(a.antagonist == "precharge")]
-    limb = TwoLinkArm(masses=cfg.patient.masses, lengths=cfg.arm.lengths, com=cfg.patient.com,
-                      inertias=cfg.patient.inertias, gravity=cfg.patient.gravity)
+    pa[:] = [
+        MUSCLE_CODES[a.muscle],
+        *a.moment_arm,
+        *a.muscles_per_side,
+        a.contraction,
+        a.contraction_per_rad,
+        *a.mid_posture,
+        a.max_contraction,
+        a.max_pressure,
+        a.lag,
+        lead,
+        math.exp(-cfg.simulation.dt / a.compensation_filter),
+        float(a.antagonist == "precharge"),
+    ]
+    limb = TwoLinkArm(
+        masses=cfg.patient.masses,
+        lengths=cfg.arm.lengths,
+        com=cfg.patient.com,
+        inertias=cfg.patient.inertias,
+        gravity=cfg.patient.gravity,
+    )
     arm_p, limb_p = float_tuple(cfg.arm_model().params), float_tuple(limb.params)
     return Plant(
         arm=arm_p,
         limb=limb_p,
         patient=float_tuple(patient_params(cfg)),
-        cuff=float_tuple([cfg.contact.stiffness, cfg.contact.damping, cfg.contact.strap_stiffness, cfg.contact.strap_damping]),
+        cuff=float_tuple(
+            [cfg.contact.stiffness, cfg.contact.damping, cfg.contact.strap_stiffness, cfg.contact.strap_damping]
+        ),
         has_patient=bool(cfg.patient.enabled),
         actuator=ACTUATOR_CODES[a.kind],
         pam=float_tuple(pa),
@@ -123,8 +141,13 @@ def sensor_key(cfg) -> tuple:
     """What :func:`sensor_params` reads of ``cfg`` (its setup-cache key: not the whole noise
     section, whose seed differs from member to member of a batch)."""
     nz, c = cfg.noise, cfg.contact
-    return (float(nz.position_quantum), float(nz.velocity_quantum), tuple(c.sensor_offset), c.sensor_cutoff,
-            cfg.simulation.dt)
+    return (
+        float(nz.position_quantum),
+        float(nz.velocity_quantum),
+        tuple(c.sensor_offset),
+        c.sensor_cutoff,
+        cfg.simulation.dt,
+    )
 
 
 def sensor_params(cfg) -> Sensors:
@@ -175,33 +198,46 @@ def nonrepeating_disturbance(cfg, n, dt, rng) -> np.ndarray:
 class TrialLog:
     """What one trial recorded, per sample (N+1 rows): true state, measurements, commands."""
 
-    x: np.ndarray            # (N+1, 12) true plant state [q, q', q_h, q_h', P]
-    qdd: np.ndarray          # (N+1, 2) true q''
-    tau_cmd: np.ndarray      # (N+1, 2) the law's torque command
-    tau: np.ndarray          # (N+1, 2) torque the actuator delivered
-    force: np.ndarray        # (N+1, 2) true contact force on the robot (N)
-    force_meas: np.ndarray   # (N+1, 2) measured contact force (N)
-    pressure_cmd: np.ndarray # (N+1, 4) valve commands (bar)
-    theta: np.ndarray        # (N+1, m) AILC estimate (m = 0 for other laws)
-    q_meas: np.ndarray       # (N+1, 2) measured angles
-    qd_meas: np.ndarray      # (N+1, 2) measured velocities
-    e_meas: np.ndarray       # (N+1, 2) tracking errors the law used
+    x: np.ndarray  # (N+1, 12) true plant state [q, q', q_h, q_h', P]
+    qdd: np.ndarray  # (N+1, 2) true q''
+    tau_cmd: np.ndarray  # (N+1, 2) the law's torque command
+    tau: np.ndarray  # (N+1, 2) torque the actuator delivered
+    force: np.ndarray  # (N+1, 2) true contact force on the robot (N)
+    force_meas: np.ndarray  # (N+1, 2) measured contact force (N)
+    pressure_cmd: np.ndarray  # (N+1, 4) valve commands (bar)
+    theta: np.ndarray  # (N+1, m) AILC estimate (m = 0 for other laws)
+    q_meas: np.ndarray  # (N+1, 2) measured angles
+    qd_meas: np.ndarray  # (N+1, 2) measured velocities
+    e_meas: np.ndarray  # (N+1, 2) tracking errors the law used
     ed_meas: np.ndarray
-    yielded: np.ndarray      # (N+1,) 1 where the controller yielded to the force limit
-    u_ff: np.ndarray         # (N+1, 2) PID-ILC feedforward used in this trial
+    yielded: np.ndarray  # (N+1,) 1 where the controller yielded to the force limit
+    u_ff: np.ndarray  # (N+1, 2) PID-ILC feedforward used in this trial
     stiffness_factor: float = 1.0
-    k: int = 0               # trial number, 1-based
+    k: int = 0  # trial number, 1-based
     completed: bool = False
 
-    _BUFFERS = ("x", "qdd", "tau_cmd", "tau", "force", "force_meas", "pressure_cmd", "theta", "q_meas",
-                "qd_meas", "e_meas", "ed_meas", "yielded")
+    _BUFFERS = (
+        "x",
+        "qdd",
+        "tau_cmd",
+        "tau",
+        "force",
+        "force_meas",
+        "pressure_cmd",
+        "theta",
+        "q_meas",
+        "qd_meas",
+        "e_meas",
+        "ed_meas",
+        "yielded",
+    )
 
     def buffers(self):
         """The arrays the kernel fills, as :func:`~rehab_ilc.simulation.kernel.run_trial`'s
         :data:`~rehab_ilc.simulation.kernel.TrialOut`."""
         return TrialOut(*(getattr(self, name) for name in self._BUFFERS))
 
-    def copy(self) -> "TrialLog":
+    def copy(self) -> TrialLog:
         return TrialLog(**{f: (v.copy() if isinstance(v, np.ndarray) else v) for f, v in self.__dict__.items()})
 
     @property
@@ -223,9 +259,24 @@ class TrialLog:
     @classmethod
     def empty(cls, n: int, m: int, u_ff, stiffness_factor: float, k: int = 0):
         nan = lambda *shape: np.full((n, *shape), np.nan)
-        return cls(x=nan(N_STATE), qdd=nan(2), tau_cmd=nan(2), tau=nan(2), force=nan(2), force_meas=nan(2),
-                   pressure_cmd=nan(4), theta=nan(m), q_meas=nan(2), qd_meas=nan(2), e_meas=nan(2), ed_meas=nan(2),
-                   yielded=np.zeros(n), u_ff=u_ff.copy(), stiffness_factor=stiffness_factor, k=k)
+        return cls(
+            x=nan(N_STATE),
+            qdd=nan(2),
+            tau_cmd=nan(2),
+            tau=nan(2),
+            force=nan(2),
+            force_meas=nan(2),
+            pressure_cmd=nan(4),
+            theta=nan(m),
+            q_meas=nan(2),
+            qd_meas=nan(2),
+            e_meas=nan(2),
+            ed_meas=nan(2),
+            yielded=np.zeros(n),
+            u_ff=u_ff.copy(),
+            stiffness_factor=stiffness_factor,
+            k=k,
+        )
 
 
 @dataclass
@@ -357,17 +408,27 @@ def _exercise(cfg):
     """The trajectory and the signals on its grid: ``(traj, q_d, q_d', q_d'', F_d, tau_rep, tau_vol)``."""
     traj = build_trajectory(cfg.trajectory, cfg.simulation.dt)
     c = cfg.controller
-    if c.q_filter_cutoff is not None and c.q_filter_edges == "periodic" and not np.allclose(traj.q[0], traj.q[-1],
-                                                                                            atol=1e-9):
+    if (
+        c.q_filter_cutoff is not None
+        and c.q_filter_edges == "periodic"
+        and not np.allclose(traj.q[0], traj.q[-1], atol=1e-9)
+    ):
         from ..io.config import ConfigError
 
         raise ConfigError(
-            "controller.q_filter_edges: \"periodic\" needs a trajectory that ends where it starts "
-            f"(q_d(0) = {traj.q[0].tolist()}, q_d(T) = {traj.q[-1].tolist()}); use \"auto\" or \"gust\""
+            'controller.q_filter_edges: "periodic" needs a trajectory that ends where it starts '
+            f'(q_d(0) = {traj.q[0].tolist()}, q_d(T) = {traj.q[-1].tolist()}); use "auto" or "gust"'
         )
     tau_vol = voluntary_torque(cfg.patient, traj.t) if cfg.patient.enabled else np.zeros((traj.n_samples, 2))
-    return (traj, np.ascontiguousarray(traj.q), np.ascontiguousarray(traj.qd), np.ascontiguousarray(traj.qdd),
-            desired_force(cfg, traj.t), repeating_disturbance(cfg, traj.t), tau_vol)
+    return (
+        traj,
+        np.ascontiguousarray(traj.q),
+        np.ascontiguousarray(traj.qd),
+        np.ascontiguousarray(traj.qdd),
+        desired_force(cfg, traj.t),
+        repeating_disturbance(cfg, traj.t),
+        tau_vol,
+    )
 
 
 class Member:
@@ -390,9 +451,13 @@ class Member:
         self.rng = np.random.default_rng(cfg.noise.seed)
         # the patient's trial-to-trial change has its own stream, so that turning it on or off
         # leaves the sensor noise of every trial as it was
-        self.factors = (np.ones(sim.iterations) if pc.variation == "none" or pc.variation_fraction == 0 else
-                        stiffness_multipliers(pc.variation, pc.variation_fraction, sim.iterations,
-                                              np.random.default_rng([cfg.noise.seed, 1])))
+        self.factors = (
+            np.ones(sim.iterations)
+            if pc.variation == "none" or pc.variation_fraction == 0
+            else stiffness_multipliers(
+                pc.variation, pc.variation_fraction, sim.iterations, np.random.default_rng([cfg.noise.seed, 1])
+            )
+        )
         # the learning state, theta_{-1} = 0 and u_0 = 0, allocated when first used (a batch
         # stacks its fresh members' into one block instead)
         self._u_ff = self._theta_prev = None
@@ -419,13 +484,18 @@ class Member:
         traj = self.traj
         self.arm = _cached("arm", key("arm"), cfg.arm_model)
         # computed once per distinct sections, enforced (raise or warn) for every session
-        self.report = _cached("stability", key("arm", "trajectory", "controller", "simulation", "actuator", "patient"),
-                              lambda: check_stability(cfg, traj, self.arm, mode="off"))
-        self.ctrl = _cached("ctrl", key("controller", "impedance", "arm", "safety", "patient"),
-                            lambda: controller_params(cfg))
+        self.report = _cached(
+            "stability",
+            key("arm", "trajectory", "controller", "simulation", "actuator", "patient"),
+            lambda: check_stability(cfg, traj, self.arm, mode="off"),
+        )
+        self.ctrl = _cached(
+            "ctrl", key("controller", "impedance", "arm", "safety", "patient"), lambda: controller_params(cfg)
+        )
         # each trial replaces only the patient's impedance
-        self.plant = _cached("plant", key("arm", "patient", "contact", "actuator", "simulation"),
-                             lambda: plant_params(cfg))
+        self.plant = _cached(
+            "plant", key("arm", "patient", "contact", "actuator", "simulation"), lambda: plant_params(cfg)
+        )
         self.sensors = _cached("sensors", sensor_key(cfg), lambda: sensor_params(cfg))
         self.n = traj.n_samples
         self.m = m = n_theta(c.regressor)
@@ -434,9 +504,15 @@ class Member:
         self.has_theta = self.law.learns == "theta"
         self.shift = int(round(c.learning_shift / dt))
         self.gamma = _cached("gamma", key("controller"), lambda: c.gamma_matrix(m))
-        self.theta_ref = (_cached("theta_ref", key("arm", "trajectory", "controller", "simulation", "disturbance"),
-                                  lambda: reference_theta(self.arm, traj, c.regressor, self.gamma, self.tau_rep))
-                          if self.has_theta else None)
+        self.theta_ref = (
+            _cached(
+                "theta_ref",
+                key("arm", "trajectory", "controller", "simulation", "disturbance"),
+                lambda: reference_theta(self.arm, traj, c.regressor, self.gamma, self.tau_rep),
+            )
+            if self.has_theta
+            else None
+        )
         x0 = np.zeros(N_STATE)
         x0[0:2] = traj.q[0] + np.asarray(sim.initial_error)
         x0[2:4] = traj.qd[0] + np.asarray(sim.initial_velocity_error)
@@ -447,9 +523,11 @@ class Member:
         self.summary_constants = self._summary_constants()
         self._learning = self._learning_constants()
         self._noise_plan = self._make_noise_plan()
-        self._compiled_exercise = _cached("compiled_exercise", self._exercise_key,
-                                          lambda: Exercise(self.q_des, self.qd_des, self.f_des, self.tau_rep,
-                                                           self.tau_vol))
+        self._compiled_exercise = _cached(
+            "compiled_exercise",
+            self._exercise_key,
+            lambda: Exercise(self.q_des, self.qd_des, self.f_des, self.tau_rep, self.tau_vol),
+        )
         del self._key  # keys this config's sections: not to be used for another's
         return {k: v for k, v in self.__dict__.items() if k not in ("cfg", "setup")}
 
@@ -509,8 +587,15 @@ class Member:
             law = self.law
             learn = {"feedforward": LEARN_PID_ILC, "theta": LEARN_THETA, "nothing": LEARN_NONE}[law.learns]
             l_p, l_i, l_d = law.gains(c)
-            return Learning(learn, np.asarray(l_p, float), np.asarray(l_i, float), np.asarray(l_d, float),
-                            bool(c.lookahead), self.shift, self.q_filter.compiled(self.n))
+            return Learning(
+                learn,
+                np.asarray(l_p, float),
+                np.asarray(l_i, float),
+                np.asarray(l_d, float),
+                bool(c.lookahead),
+                self.shift,
+                self.q_filter.compiled(self.n),
+            )
 
         # the trajectory too: with q_filter_edges "auto" the filter's edges follow the exercise
         return self.setup.get("learning", self._key("controller", "simulation", "trajectory"), make)
@@ -525,8 +610,9 @@ class Member:
         cfg = self.cfg
         nz, d, c = cfg.noise, cfg.disturbance, cfg.contact
         std = np.asarray(d.nonrepeating_std, dtype=float)
-        use = np.array([nz.position_std > 0, nz.velocity_std > 0, bool(np.any(std > 0)),
-                        cfg.patient.enabled and c.sensor_std > 0])
+        use = np.array(
+            [nz.position_std > 0, nz.velocity_std > 0, bool(np.any(std > 0)), cfg.patient.enabled and c.sensor_std > 0]
+        )
         scale = np.array([nz.position_std, nz.velocity_std, 0.0, c.sensor_std], dtype=float)
         return NoisePlan(use, scale, nonrepeating_pole(cfg, self.dt), std)
 
@@ -544,19 +630,38 @@ class Member:
 
         def make():
             theta_ref = self.theta_ref if self.has_theta else np.zeros((self.n, self.m))
-            return SummaryConstants(self.q_des, self.qd_des, self.qdd_des, self.f_des, np.ascontiguousarray(theta_ref),
-                    np.ascontiguousarray(np.linalg.inv(self.gamma)), self.plant.arm_dyn, float_tuple(cfg.controller.kp),
-                    float_tuple(cfg.arm.lengths), *(float_tuple(g) for g in self.residual_gains), self.has_theta,
-                    bool(cfg.patient.enabled), cfg.actuator.kind == "pam", self.dt)
+            return SummaryConstants(
+                self.q_des,
+                self.qd_des,
+                self.qdd_des,
+                self.f_des,
+                np.ascontiguousarray(theta_ref),
+                np.ascontiguousarray(np.linalg.inv(self.gamma)),
+                self.plant.arm_dyn,
+                float_tuple(cfg.controller.kp),
+                float_tuple(cfg.arm.lengths),
+                *(float_tuple(g) for g in self.residual_gains),
+                self.has_theta,
+                bool(cfg.patient.enabled),
+                cfg.actuator.kind == "pam",
+                self.dt,
+            )
 
         # shared by members with the same sections (the batch then stores its arrays once)
-        return self.setup.get("summary", self._key("trajectory", "simulation", "controller", "impedance", "disturbance",
-                                            "patient", "arm", "actuator"), make)
+        return self.setup.get(
+            "summary",
+            self._key(
+                "trajectory", "simulation", "controller", "impedance", "disturbance", "patient", "arm", "actuator"
+            ),
+            make,
+        )
 
     def keeps(self, k: int, status: int) -> bool:
         """Whether the result keeps trial ``k``'s full log (as configured, or because it diverged)."""
-        return (keep_trial(self.cfg.simulation.keep_trials, k, self.cfg.simulation.iterations)
-                or status not in (OK, FORCE_STOP))
+        return keep_trial(self.cfg.simulation.keep_trials, k, self.cfg.simulation.iterations) or status not in (
+            OK,
+            FORCE_STOP,
+        )
 
     def record(self, k: int, status: int, i_stop: int, j_stop: int, summary) -> dict | None:
         """Events, divergence and the metrics of trial ``k`` from its summary vector
@@ -568,35 +673,52 @@ class Member:
         if isinstance(summary, np.ndarray):
             summary = summary.tolist()  # plain floats: indexing an array element by element costs more
         if summary[S.S_YIELD_N] > 0:
-            result.events.append({
-                "trial": k, "time": float(traj.t[int(summary[S.S_YIELD_FIRST])]), "event": "force_limit_yield",
-                "samples": int(summary[S.S_YIELD_N]),
-                "max_yield": float(summary[S.S_YIELD_MAX]),
-                "detail": f"measured contact force above {ctrl.f_yield:.3g} N; the controller yielded",
-            })
+            result.events.append(
+                {
+                    "trial": k,
+                    "time": float(traj.t[int(summary[S.S_YIELD_FIRST])]),
+                    "event": "force_limit_yield",
+                    "samples": int(summary[S.S_YIELD_N]),
+                    "max_yield": float(summary[S.S_YIELD_MAX]),
+                    "detail": f"measured contact force above {ctrl.f_yield:.3g} N; the controller yielded",
+                }
+            )
         cut = status == FORCE_STOP
         if cut:
-            result.events.append({
-                "trial": k, "time": float(traj.t[i_stop]), "event": "force_limit_stop",
-                "force": float(summary[S.S_F_STOP]),
-                "detail": f"measured contact force above safety.max_contact_force = {ctrl.f_max:g} N; trial cut",
-            })
+            result.events.append(
+                {
+                    "trial": k,
+                    "time": float(traj.t[i_stop]),
+                    "event": "force_limit_stop",
+                    "force": float(summary[S.S_F_STOP]),
+                    "detail": f"measured contact force above safety.max_contact_force = {ctrl.f_max:g} N; trial cut",
+                }
+            )
         elif status != OK:
             result.diverged = True
             result.diverged_at = {
-                "trial": k, "time": float(traj.t[i_stop]), "sample": int(i_stop),
-                "joint": int(j_stop) + 1, "reason": STATUS_TEXT[status],
+                "trial": k,
+                "time": float(traj.t[i_stop]),
+                "sample": int(i_stop),
+                "joint": int(j_stop) + 1,
+                "reason": STATUS_TEXT[status],
             }
             self.done = True
             return None
         if result.trials and result.trials[-1].k == k:
             result.trials[-1].completed = not cut
-        pair = lambda i: summary[i:i + 2]
-        metrics = {"k": k, "rms_error": pair(S.S_RMS_E), "max_error": pair(S.S_MAX_E),
-                   "rms_velocity_error": pair(S.S_RMS_ED), "energy": float(summary[S.S_ENERGY])}
+        pair = lambda i: summary[i : i + 2]
+        metrics = {
+            "k": k,
+            "rms_error": pair(S.S_RMS_E),
+            "max_error": pair(S.S_MAX_E),
+            "rms_velocity_error": pair(S.S_RMS_ED),
+            "energy": float(summary[S.S_ENERGY]),
+        }
         # W_k <= W_{k-1}: the property the convergence proof (eq. 13) asserts
-        metrics["energy_non_increasing"] = (not result.iterations
-                                            or not_increased(result.iterations[-1]["energy"], metrics["energy"]))
+        metrics["energy_non_increasing"] = not result.iterations or not_increased(
+            result.iterations[-1]["energy"], metrics["energy"]
+        )
         if cut:
             metrics["cut_at"] = float(traj.t[i_stop])
         if cfg.patient.enabled:
@@ -612,8 +734,17 @@ class Member:
             self.done = True
         return metrics
 
-    def finish_trial(self, k: int, log: TrialLog, status: int, i_stop: int, j_stop: int,
-                     owned: bool = False, learn_from: bool = True, learn_mask=None) -> dict | None:
+    def finish_trial(
+        self,
+        k: int,
+        log: TrialLog,
+        status: int,
+        i_stop: int,
+        j_stop: int,
+        owned: bool = False,
+        learn_from: bool = True,
+        learn_mask=None,
+    ) -> dict | None:
         """Metrics, events and the learning step after trial ``k``; None (and ``done``) if it diverged.
 
         The result keeps ``log`` only when ``simulation.keep_trials`` keeps trial ``k`` (or the
@@ -636,14 +767,25 @@ class Member:
             lc = lc._replace(learn=LEARN_NONE)
         if lc.learn != LEARN_NONE and self.u_ff_next is None:
             self.u_ff_next, self.theta_next = np.empty_like(self.u_ff), np.empty_like(self.theta_prev)
-        nxt = Learned(self.u_ff if self.u_ff_next is None else self.u_ff_next,
-                      self.theta_prev if self.theta_next is None else self.theta_next)
+        nxt = Learned(
+            self.u_ff if self.u_ff_next is None else self.u_ff_next,
+            self.theta_prev if self.theta_next is None else self.theta_next,
+        )
         mask = NO_MASK if learn_mask is None else np.ascontiguousarray(learn_mask, dtype=np.bool_)
         summary = np.empty(N_SUMMARY)
         # the compiled session step's own between-trial half: metrics, then learning (from the
         # measured errors only; a diverged or cut trial teaches nothing)
-        learned = trial_end(self.summary_constants, lc, self.ctrl, log.buffers(), (status, i_stop),
-                            Learned(self.u_ff, self.theta_prev), mask, summary, nxt)
+        learned = trial_end(
+            self.summary_constants,
+            lc,
+            self.ctrl,
+            log.buffers(),
+            (status, i_stop),
+            Learned(self.u_ff, self.theta_prev),
+            mask,
+            summary,
+            nxt,
+        )
         metrics = self.record(k, status, i_stop, j_stop, summary)
         # swap: the next trial reads what was just learned, its buffer takes the next update
         if learned == LEARN_PID_ILC:
