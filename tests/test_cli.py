@@ -456,3 +456,24 @@ def test_rig_commands_take_unset(command):
     res = runner.invoke(app, [*command, "--preset", "impedance", "--unset", "simulation.bogus"])
     assert res.exit_code == 2
     assert "--unset: must name a key of simulation" in res.output
+
+
+def test_the_help_names_the_allowed_values_from_what_validates_them():
+    """``--preset`` lists the presets on disk, ``--controllers`` the law registry, the config
+    argument the configuration's sections: the same sources the validation uses."""
+    from typer.testing import CliRunner
+
+    from rehab_ilc.cli import app
+    from rehab_ilc.control.registry import LAWS
+    from rehab_ilc.io.config import available_presets
+    from rehab_ilc.io.config_reference import sections
+
+    runner = CliRunner()
+    for command in (["simulate"], ["compare"], ["rig", "serve"], ["rig", "run"]):
+        text = " ".join(runner.invoke(app, [*command, "--help"], terminal_width=400).output.split())
+        for preset in available_presets():
+            assert preset in text, (command, preset)
+    compare = " ".join(runner.invoke(app, ["compare", "--help"], terminal_width=400).output.split())
+    assert all(law in compare for law in LAWS)
+    simulate = " ".join(runner.invoke(app, ["simulate", "--help"], terminal_width=400).output.split())
+    assert all(name in simulate for name, _ in sections())

@@ -34,6 +34,29 @@ def _table(iterations, console):
     console.print(table)
 
 
+def _presets() -> str:
+    from .io.config import available_presets
+
+    return ", ".join(available_presets())
+
+
+def _laws() -> str:
+    from .control.registry import LAWS
+
+    return ", ".join(LAWS)
+
+
+def _sections() -> str:
+    from .io.config_reference import sections
+
+    return ", ".join(name for name, _ in sections())
+
+
+# the allowed values in the help texts come from what validates them: the presets on disk, the
+# law registry, the configuration models
+_PRESET_HELP = f"Start from a preset: {_presets()}."
+_CONFIG_HELP = f"TOML config; sections {_sections()}."
+_LAWS_HELP = f"Comma-separated controller kinds: {_laws()}."
 _UNSET_HELP = "Put one key back to its default (an optional feature: off): --unset controller.q_filter_cutoff"
 _OVERWRITE_HELP = "Replace a non-empty OUT whole, once the new result is complete."
 
@@ -41,9 +64,9 @@ _OVERWRITE_HELP = "Replace a non-empty OUT whole, once the new result is complet
 @app.command()
 def simulate(
     config: Path | None = typer.Argument(
-        None, help="TOML config; sections arm, trajectory, controller, simulation, noise, disturbance."
+        None, help=_CONFIG_HELP
     ),
-    preset: str | None = typer.Option(None, "--preset", "-p", help="Start from a preset: paper, robust."),
+    preset: str | None = typer.Option(None, "--preset", "-p", help=_PRESET_HELP),
     set_: list[str] = typer.Option(
         [], "--set", "-s", help="Override one key, value in TOML: --set arm.masses=[1.6,1.2]"
     ),
@@ -176,9 +199,9 @@ def ablation(
 @app.command()
 def compare(
     config: Path | None = typer.Argument(None, help="TOML config of the scenario."),
-    preset: str | None = typer.Option(None, "--preset", "-p", help="Start from a preset."),
+    preset: str | None = typer.Option(None, "--preset", "-p", help=_PRESET_HELP),
     controllers: str = typer.Option(
-        "pd,pid_ilc,ailc,combined", "--controllers", "-c", help="Comma-separated controller kinds."
+        "pd,pid_ilc,ailc,combined", "--controllers", "-c", help=_LAWS_HELP
     ),
     set_: list[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
     unset: list[str] = typer.Option([], "--unset", help=_UNSET_HELP),
@@ -271,7 +294,7 @@ def rig_serve(
     config: Path | None = typer.Argument(
         None, help="TOML config of the plant (arm, patient, actuator, noise, rig limits)."
     ),
-    preset: str | None = typer.Option(None, "--preset", "-p", help="Start from a preset."),
+    preset: str | None = typer.Option(None, "--preset", "-p", help=_PRESET_HELP),
     set_: list[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
     unset: list[str] = typer.Option([], "--unset", help=_UNSET_HELP),
     port: int = typer.Option(47800, "--port", help="UDP port on 127.0.0.1 (0: any free port, printed)."),
@@ -304,7 +327,7 @@ def rig_serve(
 @rig_app.command("run")
 def rig_run(
     config: Path | None = typer.Argument(None, help="TOML config of the session."),
-    preset: str | None = typer.Option(None, "--preset", "-p", help="Start from a preset."),
+    preset: str | None = typer.Option(None, "--preset", "-p", help=_PRESET_HELP),
     set_: list[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
     unset: list[str] = typer.Option([], "--unset", help=_UNSET_HELP),
     rig: str = typer.Option(_RIG_URL, "--rig", help="Where the rig is: udp://127.0.0.1:PORT."),
