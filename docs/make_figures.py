@@ -51,8 +51,19 @@ def main() -> None:
         exe = [sys.executable, "-m", "rehab_ilc.cli"]
         subprocess.run([*exe, "ablation", "--out", f"{tmp}/ablation"], check=True)
         shutil.copy(f"{tmp}/ablation/ablation.png", FIGURES / "ablation.png")
-        subprocess.run([*exe, "compare", "--preset", "impedance", "--controllers", "pd,pid_ilc,ailc,combined",
-                        "--out", f"{tmp}/compare"], check=True)
+        subprocess.run(
+            [
+                *exe,
+                "compare",
+                "--preset",
+                "impedance",
+                "--controllers",
+                "pd,pid_ilc,ailc,combined",
+                "--out",
+                f"{tmp}/compare",
+            ],
+            check=True,
+        )
         shutil.copy(f"{tmp}/compare/compare.png", FIGURES / "compare_impedance.png")
     print(FIGURES / "ablation.png", FIGURES / "compare_impedance.png", sep="\n")
 

@@ -63,9 +63,7 @@ _OVERWRITE_HELP = "Replace a non-empty OUT whole, once the new result is complet
 
 @app.command()
 def simulate(
-    config: Path | None = typer.Argument(
-        None, help=_CONFIG_HELP
-    ),
+    config: Path | None = typer.Argument(None, help=_CONFIG_HELP),
     preset: str | None = typer.Option(None, "--preset", "-p", help=_PRESET_HELP),
     set_: list[str] = typer.Option(
         [], "--set", "-s", help="Override one key, value in TOML: --set arm.masses=[1.6,1.2]"
@@ -200,9 +198,7 @@ def ablation(
 def compare(
     config: Path | None = typer.Argument(None, help="TOML config of the scenario."),
     preset: str | None = typer.Option(None, "--preset", "-p", help=_PRESET_HELP),
-    controllers: str = typer.Option(
-        "pd,pid_ilc,ailc,combined", "--controllers", "-c", help=_LAWS_HELP
-    ),
+    controllers: str = typer.Option("pd,pid_ilc,ailc,combined", "--controllers", "-c", help=_LAWS_HELP),
     set_: list[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
     unset: list[str] = typer.Option([], "--unset", help=_UNSET_HELP),
     out: Path = typer.Option(..., "--out", "-o", help="Output directory: new or empty (or --overwrite)."),

@@ -213,7 +213,7 @@ def _dispatch_source() -> str:
     hook, the PD tracking every law shares, then each law's own term; laws that share a
     hook or a term share its branch, so each is compiled once."""
 
-    def grouped(attr):
+    def grouped(attr: str) -> dict:
         groups: dict = {}
         for name, law in registry.LAWS.items():
             for path in law.terms if attr == "terms" else (law.reference,) if law.reference else ():

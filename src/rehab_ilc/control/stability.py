@@ -146,13 +146,17 @@ def derivative_gain_series(ctrl_cfg, trajectory, beta: float | None = None) -> n
     gamma = ctrl_cfg.gamma_matrix(m)
     psi = np.zeros((trajectory.n_samples, 2, m - 1))
     regressor_series(REGRESSORS[ctrl_cfg.regressor][0], trajectory.q, trajectory.qd, psi)
-    best, worst = None, -1.0
+    best: np.ndarray | None = None
+    worst = -1.0
     for signs in ((1.0, 1.0), (1.0, -1.0)):
         phi = np.concatenate([psi, np.broadcast_to(np.array(signs)[None, :, None], (psi.shape[0], 2, 1))], axis=2)
         gain = phi @ gamma @ phi.transpose(0, 2, 1)
         top = float(np.max(np.linalg.eigvalsh(gain)[:, -1]))
         if top > worst:
             best, worst = gain, top
+    # phi Gamma phi^T is positive semidefinite (Gamma SPD): its top eigenvalue is >= 0 > -1, so
+    # the first sign pattern already set best (unless the trajectory is not finite)
+    assert best is not None
     if beta is None:
         beta = boundary_layer_beta(ctrl_cfg)
     if beta:
@@ -237,11 +241,12 @@ class _SampledLoop:
         lp, li = self.lp, self.li
         # the radius grows with both gains: the worst posture is among those where one of them peaks
         candidates = np.unique(np.concatenate([np.argsort(ld)[-3:], np.argsort(lp)[-3:], np.argsort(li)[-1:]]))
-        worst = None
+        worst: tuple | None = None
         for i in candidates:
             rho = sampled_pid_radius(lp[i], ld[i], li[i], 1.0, self.dt, self.lag, self.dead)
             if worst is None or rho > worst[0]:
                 worst = (rho, i)
+        assert worst is not None  # candidates is never empty: at least one posture is sampled
         rho, i = worst
         kd_eff = float(np.max(np.linalg.eigvalsh(Kd_eff)[:, -1]))
         return (
@@ -328,6 +333,8 @@ def _beta_bound_advice(report: StabilityReport, cfg) -> str:
     m = n_theta(c.regressor)
     bound = c.theta_bound_vector(m)
     beta, limit = report.beta_bound, report.beta_limit
+    # only asked for when check_stability searched a limit: for a bound on beta, which it had
+    assert beta is not None and limit is not None
     ok = _round_sig(limit, up=False)
     eps_ok = _round_sig(c.eps * beta / limit, up=True)  # beta/eps is what counts
     vector = ", ".join(f"{v:g}" for v in [*bound[:-1], ok])

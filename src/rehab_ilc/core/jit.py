@@ -12,7 +12,14 @@ tried to allocate would fail to compile, so the promise is checked, not trusted.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 from numba import njit
+
+# numba's stubs do not list the ``_nrt`` target option: the calls that pass it go through this
+# alias of njit, typed loosely (the decorators it makes are then Any to the type checker)
+_njit_any_options: Callable[..., Any] = njit
 
 kernel = njit(cache=True)
 # a kernel whose body numba inlines into its compiled callers (it is compiled on its own only
@@ -34,8 +41,8 @@ def _has_nrt_option() -> bool:
 if _has_nrt_option():
     # error_model="numpy": a division by zero gives inf/nan (which the trial loop stops on as a
     # non-finite state or torque) instead of a Python exception, which needs a check per division
-    leaf = njit(cache=True, _nrt=False, error_model="numpy")
-    leaf_inline = njit(cache=True, _nrt=False, error_model="numpy", inline="always")
+    leaf = _njit_any_options(cache=True, _nrt=False, error_model="numpy")
+    leaf_inline = _njit_any_options(cache=True, _nrt=False, error_model="numpy", inline="always")
 else:  # pragma: no cover
     leaf = kernel
     leaf_inline = njit(cache=True, inline="always")

@@ -545,7 +545,7 @@ def parse_set(item: str) -> dict:
 def _unset_key(data: dict, key: str) -> dict:
     """``data`` without ``key`` (dotted), which must name a field of :class:`Config`."""
     parts = key.strip().split(".")
-    model = Config
+    model: object = Config  # then each field's annotation: a section's model, or a value's type
     for i, part in enumerate(parts):
         fields = model.model_fields if isinstance(model, type) and issubclass(model, BaseModel) else {}
         if part not in fields:
@@ -556,9 +556,10 @@ def _unset_key(data: dict, key: str) -> dict:
     out = copy.deepcopy(data)
     node = out
     for part in parts[:-1]:
-        node = node.get(part)
-        if not isinstance(node, dict):
+        child = node.get(part)
+        if not isinstance(child, dict):
             return out
+        node = child
     node.pop(parts[-1], None)
     return out
 
@@ -576,14 +577,14 @@ def _field_path(loc) -> str:
     section (known or not) is kept as given; below a field, list indices are kept and the
     union branch an error was tried as is dropped (``simulation.keep_trials.constrained-int``
     -> ``simulation.keep_trials``)."""
-    parts, model = [], Config
+    parts: list[str] = []
+    model: type[BaseModel] | None = Config
     for p in loc:
         if model is not None:
             parts.append(str(p) if str(p) else '""')  # the empty key, as TOML spells it
             fields = model.model_fields
-            model = fields[p].annotation if p in fields else None
-            if not (isinstance(model, type) and issubclass(model, BaseModel)):
-                model = None
+            annotation = fields[p].annotation if p in fields else None
+            model = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
         elif isinstance(p, int):
             parts.append(str(p))
     return ".".join(parts)
@@ -605,8 +606,8 @@ def _format_validation_error(err: ValidationError) -> str:
         entry = by_field.setdefault(path, {"msgs": [], "input": e.get("input"), "types": set()})
         entry["types"].add(e["type"])
         if e["type"] == "extra_forbidden":
-            section = _section_model(path.rsplit(".", 1)[0]) if "." in path else Config
-            keys = ", ".join(section.model_fields) if section is not None else ""
+            section_model = _section_model(path.rsplit(".", 1)[0]) if "." in path else Config
+            keys = ", ".join(section_model.model_fields) if section_model is not None else ""
             msg = "unknown key" + (f" (allowed: {keys})" if keys else "")
         if msg not in entry["msgs"]:
             entry["msgs"].append(msg)
@@ -630,8 +631,8 @@ def _format_validation_error(err: ValidationError) -> str:
     return "; ".join(lines)
 
 
-def _section_model(path: str):
-    model = Config
+def _section_model(path: str) -> type[BaseModel] | None:
+    model: object = Config
     for part in path.split("."):
         fields = model.model_fields if isinstance(model, type) and issubclass(model, BaseModel) else {}
         if part not in fields:

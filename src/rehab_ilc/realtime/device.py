@@ -240,7 +240,8 @@ class SimulatedDevice(Device):
         self.mem = Member(cfg)
         self.arm = SimulatedArm(cfg, self.mem, qdd0=np.nan)
         self.reset_each_trial = reset_each_trial
-        self.inputs = None
+        # the trial's (noise_q, noise_qd, tau_d, noise_f, tau_vol), from start_trial on
+        self.inputs: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         self.i = 0
         self.seq = 0
         self.vented = True
@@ -299,9 +300,10 @@ class SimulatedDevice(Device):
             arm.delay[:] = cmd
             arm.x[8:12] = cmd
         self.settle = False
-        in_trial = self.inputs is not None and self.i < self.mem.n
-        td = self.inputs[2][self.i] if in_trial else (0.0, 0.0)
-        vol = self.inputs[4][self.i] if in_trial else (0.0, 0.0)
+        inputs = self.inputs if self.i < self.mem.n else None  # the trial's, while it runs
+        in_trial = inputs is not None
+        td = inputs[2][self.i] if inputs is not None else (0.0, 0.0)
+        vol = inputs[4][self.i] if inputs is not None else (0.0, 0.0)
         # a trial reset from the simulation's state runs free, as in the simulation
         arm.step(self.i, cmd, td, vol, None if in_trial and self.reset_each_trial else self.vented)
         self.i += 1
@@ -335,7 +337,7 @@ class PausingDevice(SimulatedDevice):
             if int(s) < 0 or int(gap) < 1:
                 raise ValueError(f"pauses: device samples >= 0 and gaps >= 1 period, got {s}: {gap}")
         self.pauses = {int(s): int(g) for s, g in pauses.items()}
-        self.last_command = None
+        self.last_command: Command | None = None
         self.trial = 0
         self.skipped_in_trial: dict[int, int] = {}
 
@@ -364,7 +366,8 @@ def random_pauses(rate_hz: float, gap_min: int, gap_max: int, seconds: float, dt
     if rate_hz <= 0 or not 1 <= gap_min <= gap_max:
         raise ValueError(f"random_pauses: rate_hz > 0 and 1 <= gap_min <= gap_max, got {rate_hz}, {gap_min}, {gap_max}")
     rng = np.random.default_rng(seed)
-    out, s, end = {}, 0, int(seconds / dt)
+    out: dict[int, int] = {}
+    s, end = 0, int(seconds / dt)
     while True:
         s += 1 + int(rng.exponential(1.0 / (rate_hz * dt)))
         if s >= end:
@@ -412,14 +415,15 @@ class UdpDevice(Device):
         self.description = describe(cfg)
         self.key_path = key_path(self.address[1], key_file)
         self.connect_timeout = connect_timeout
-        self.sock = None
+        self.sock: socket.socket | None = None
         self.stats = P.LinkStats()
         self.session = 0
-        self.secret = self.key = None
+        self.secret: bytes | None = None
+        self.key: P.MacKey | None = None  # the session's, from the handshake
         self.seq = 0
-        self.last = None
+        self.last: Measurement | None = None
         self.sent = 0
-        self.first_seq = None  # the rig's first sensor packet seen
+        self.first_seq: int | None = None  # the rig's first sensor packet seen
         self.valid = 0  # valid sensor packets received (also those a newer one superseded)
         self.rig_accepted = 0  # commands the rig says it accepted, from its newest packet
         self.rig_dropped = 0
@@ -463,6 +467,7 @@ class UdpDevice(Device):
     def _send(self, mode, trial, sample, values) -> None:
         data = P.encode_command(self.key, self.session, self.seq, time.monotonic(), mode, trial, sample, values)
         self.seq += 1
+        assert self.sock is not None, "UdpDevice: open() first"
         try:
             self.sock.sendto(data, self.address)
             self.sent += 1
@@ -472,6 +477,7 @@ class UdpDevice(Device):
     def read(self) -> Measurement | None:
         newest = None
         stats, rig, sid, key = self.stats, self.address, self.session, self.key
+        assert key is not None, "UdpDevice: open() first"  # the handshake made it before the first read
         for data, addr in P.datagrams(self.sock):
             h, why = P.header(data)
             if h is None:

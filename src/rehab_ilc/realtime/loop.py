@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import TYPE_CHECKING, TypedDict
 
 import numpy as np
 
@@ -39,11 +40,28 @@ from ..simulation.kernel import OK
 from ..trajectories import quintic
 from ._kernels import controller_period, hold_period, loop_context
 from .clock import empty_loop, wait_until
-from .device import M_PRESSURE, M_TORQUE, M_VENT, Command
+from .device import M_PRESSURE, M_TORQUE, M_VENT, Command, Measurement
 from .recording import FIELD, PHASES, Recorder
 from .supervisor import HOLD, STOPPED, Supervisor
 
+if TYPE_CHECKING:
+    from .lsl import LslOutlet
+
 SUPERVISOR_CODES = {"running": 0, "stopped": 1, "armed": 2}
+
+
+class _Timing(TypedDict):
+    """What the cycles measure (microseconds) and count, for :meth:`RealtimeSession.report`."""
+
+    compute_us: list[float]
+    device_wait_us: list[float]
+    cpu_us: list[float]
+    lateness_us: list[float]
+    missed: int
+    skipped: int
+    passed: int
+    late: int
+    waited: int
 
 
 class RealtimeError(ValueError):
@@ -157,7 +175,7 @@ class RealtimeSession:
             self.hold_integ,
             self.hold_lead,
         )
-        self.late_rows = None  # the samples of the trial in progress that ran late or were skipped
+        self.late_rows: np.ndarray | None = None  # the samples of the trial in progress that ran late or were skipped
         self.last_late = False
         self.not_learned_samples: list[int] = []  # per trial, the samples a late_settle mask kept out
         self.late_samples: list[int] = []  # per trial, the samples that ran late or were skipped
@@ -176,10 +194,10 @@ class RealtimeSession:
         )
         self.zero2 = np.zeros(2)
         self.cycle = 0
-        self.t0 = None
-        self.hold_target = None
+        self.t0: float | None = None  # the first deadline's clock time, set by _align
+        self.hold_target: np.ndarray | None = None
         self.truth_seen = False
-        self.timing = {
+        self.timing: _Timing = {
             "compute_us": [],
             "device_wait_us": [],
             "cpu_us": [],
@@ -191,12 +209,12 @@ class RealtimeSession:
             "waited": 0,
         }
         self.learning_ms: list[float] = []
-        self.last_meas = None
-        self.acted_seq = None  # the device sample the last cycle acted on (late_policy "device")
-        self.last_command = None
-        self.lsl = None
-        self.lsl_report = None
-        self.preflight = None
+        self.last_meas: Measurement | None = None
+        self.acted_seq: int | None = None  # the device sample the last cycle acted on (late_policy "device")
+        self.last_command: Command | None = None
+        self.lsl: LslOutlet | None = None
+        self.lsl_report: dict | None = None
+        self.preflight: dict | None = None
         self.on_preflight = on_preflight  # called with the preflight figures before the device opens
         if rt.lsl:
             import os

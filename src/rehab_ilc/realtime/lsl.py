@@ -93,7 +93,7 @@ class LslOutlet:
         self.used = 0
         self.pushed = 0
         self.failed = 0
-        self.clock0 = None  # LSL's clock at the loop's t0 (s)
+        self.clock0: float | None = None  # LSL's clock at the loop's t0 (s)
 
     def clock(self) -> float:
         """LSL's clock now (s)."""

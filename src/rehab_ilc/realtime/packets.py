@@ -208,7 +208,7 @@ def tag(key, body) -> bytes:
     return hmac.digest(key, body, "sha256")[:TAG_SIZE]
 
 
-def _frame(key: bytes | None, kind: int, session: int, seq: int, stamp: float, payload: bytes) -> bytes:
+def _frame(key: bytes | MacKey | None, kind: int, session: int, seq: int, stamp: float, payload: bytes) -> bytes:
     body = (
         _HEADER.pack(MAGIC, PROTOCOL_VERSION, kind, len(payload), session & 0xFFFFFFFF, seq & 0xFFFFFFFFFFFFFFFF, stamp)
         + payload
@@ -276,7 +276,7 @@ def header(data: bytes):
     return Header(kind, length, session, seq, stamp), None
 
 
-def authentic(data: bytes, key: bytes, length: int) -> bool:
+def authentic(data: bytes, key: bytes | MacKey, length: int) -> bool:
     """Whether the tag of ``data`` (a packet whose payload is ``length`` bytes) is right under
     ``key``, compared in constant time."""
     end = _HEADER.size + length
@@ -291,7 +291,8 @@ def decode(h: Header, data: bytes):
     if kind == SENSOR:
         fields = _SENSOR.unpack_from(data, p)
         truth = _TRUTH.unpack_from(data, p + _SENSOR.size) if h.length > _SENSOR.size else None
-        return SensorPacket(h.seq, h.stamp, fields[:10], *fields[10:], truth), None
+        # _SENSOR's 14 fields: the 10 values, then flags, command_seq, accepted, dropped
+        return SensorPacket(h.seq, h.stamp, fields[:10], fields[10], fields[11], fields[12], fields[13], truth), None
     if kind == COMMAND:
         mode, trial, sample, *values = _COMMAND.unpack_from(data, p)
         if mode not in (M_TORQUE, M_PRESSURE, M_VENT, M_HOLD):

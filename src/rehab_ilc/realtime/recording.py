@@ -61,7 +61,7 @@ PHASES = {"home": 0, "trial": 1, "rest": 2, "stopped": 3}
 
 
 class Recorder:
-    def __init__(self, out_dir):
+    def __init__(self, out_dir) -> None:
         self.out = Path(out_dir)
         (self.out / "trials").mkdir(parents=True, exist_ok=True)
         # created, never appended to: a recording is never mixed with another run's

@@ -121,12 +121,12 @@ class RigServer:
         self.sessions = 0  # sessions opened
         self.state_flags = P.F_VENTED
         self.active = False  # commands have started (the watchdog is armed)
-        self.last_command_tick = None
+        self.last_command_tick: int | None = None  # set with active, at the first command
         self.command_seen_tick = False
         self.command_seq = 0
         self.mode = P.M_VENT
         self.trial, self.sample = 0, 0
-        self.current_trial = None
+        self.current_trial: int | None = None
         self.events: list[dict] = []
         self.log = log
         self.running = False
@@ -489,7 +489,11 @@ class RigServer:
                 # controller that stops (or stalls) while the rig runs does
                 if self.last_command_tick is not None and self.command_seen_tick:
                     self.last_command_tick, self.command_seen_tick = self.tick, False
-                if self.active and (self.tick - self.last_command_tick) * self.dt > watchdog:
+                if (
+                    self.active
+                    and self.last_command_tick is not None  # set when active was
+                    and (self.tick - self.last_command_tick) * self.dt > watchdog
+                ):
                     self._vent(
                         P.F_WATCHDOG,
                         "watchdog",

@@ -38,16 +38,16 @@ HOLD, VENT = "hold", "vent"
 
 
 class Supervisor:
-    def __init__(self, safety, log_event=None):
+    def __init__(self, safety, log_event=None) -> None:
         self.safety = safety
         self.q_lo = [float(v) for v in safety.joint_min]
         self.q_hi = [float(v) for v in safety.joint_max]
         self.state = RUNNING
-        self.action = None  # HOLD or VENT while stopped
-        self.reason = None
+        self.action: str | None = None  # HOLD or VENT while stopped
+        self.reason: str | None = None
         self.stale = 0
-        self.last_seq = None
-        self.estop_requested = None
+        self.last_seq: int | None = None
+        self.estop_requested: str | None = None  # the source of an e-stop requested
         self.events: list[dict] = []
         self._log_event = log_event
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -137,7 +138,7 @@ def _check_chunk_memory(configs, chunk: int) -> None:
     the most (they share the time grid and the number of trials, not patient or muscles)."""
     from .memory import check_memory, session_memory
 
-    largest = {}
+    largest: dict[tuple[bool, str], Any] = {}
     for c in configs:  # one estimate per kind of member: what sets the columns besides the grid
         largest.setdefault((c.patient.enabled, c.actuator.kind), c)
     worst = max(largest.values(), key=session_memory)
@@ -145,7 +146,8 @@ def _check_chunk_memory(configs, chunk: int) -> None:
 
 
 def _simulate_batch(configs, chunk, progress) -> BatchResult:
-    sessions, steps = [], 0
+    sessions: list[SessionResult] = []
+    steps = 0
     setup = Setup()  # what members with equal sections share, for this batch
     for start in range(0, len(configs), chunk):
         members = [Member(c, setup) for c in configs[start : start + chunk]]
@@ -227,6 +229,7 @@ def run_members(members, progress: Callable[[int, dict | None], None] | None = N
         )
         per_trial = B * (64 + kept_share * row_bytes)
         block = max(1, min(iterations, int(_BLOCK_BYTES // per_trial)))
+    inputs: MemberInputs | BatchInputs
     if B == 1:
         mem = first
         models = MemberModels(mem.plant, mem.sensors, mem.ctrl, mem.summary_constants, mem.learning_constants())

@@ -93,10 +93,11 @@ def session_memory(cfg, sessions: int = 1) -> int:
 
 
 def _size(n: float) -> str:
-    for unit in ("B", "kB", "MB", "GB", "TB"):
-        if n < 1000 or unit == "TB":
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000:
             return f"{n:.3g} {unit}" if unit != "B" else f"{int(n)} B"
         n /= 1000
+    return f"{n:.3g} TB"
 
 
 def check_memory(cfg, sessions: int = 1) -> int:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,6 +27,9 @@ from ..models.contact import lowpass_coefficient
 from ..models.patient import N_PATIENT_PARAMS, stiffness_multipliers, voluntary_torque
 from ..trajectories import build_trajectory
 from .kernel import FORCE_STOP, OK, STATUS_TEXT, Exercise, Learned, TrialOut, colored_noise_into
+
+if TYPE_CHECKING:
+    from ..io.config import Config
 
 
 def closed(traj) -> bool:
@@ -238,7 +242,8 @@ class TrialLog:
         return TrialOut(*(getattr(self, name) for name in self._BUFFERS))
 
     def copy(self) -> TrialLog:
-        return TrialLog(**{f: (v.copy() if isinstance(v, np.ndarray) else v) for f, v in self.__dict__.items()})
+        values: dict[str, Any] = {f: (v.copy() if isinstance(v, np.ndarray) else v) for f, v in self.__dict__.items()}
+        return TrialLog(**values)
 
     @property
     def q(self):
@@ -283,7 +288,7 @@ class TrialLog:
 class SessionResult:
     """Everything a session produced. ``to_dataset()`` gives the xarray form."""
 
-    config: object
+    config: Config
     trajectory: object
     trials: list[TrialLog] = field(default_factory=list)
     iterations: list[dict] = field(default_factory=list)
@@ -390,7 +395,7 @@ class Setup:
         self._store.clear()
 
 
-def _setup_keys(cfg):
+def _setup_keys(cfg) -> Callable[..., tuple]:
     """``key(*sections)``: the cache key of those sections of ``cfg`` (each serialised once)."""
     json: dict = {}
 
@@ -435,6 +440,12 @@ class Member:
     """One session's setup, trial inputs and between-trial step: what :func:`simulate` and
     :func:`rehab_ilc.simulation.batch.simulate_batch` share, so that both give the same numbers.
     The arrays shared through its :class:`Setup` are never written."""
+
+    # the learning state and the buffers the learning step writes: None until first used
+    _u_ff: np.ndarray | None
+    _theta_prev: np.ndarray | None
+    u_ff_next: np.ndarray | None
+    theta_next: np.ndarray | None
 
     def __init__(self, cfg, setup: Setup | None = None):
         from .memory import check_memory
