@@ -9,7 +9,9 @@ faithful law both at the paper's 0.1 ms and at 1 ms, all for the same number of 
 from __future__ import annotations
 
 import json
+import os
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -72,9 +74,9 @@ def ablation_configs(iterations: int = 200) -> dict:
     }
 
 
-def ablation(iterations: int = 200, progress=None) -> list[dict]:
+def ablation(iterations: int = 200, progress: Callable[[str], None] | None = None) -> list[dict]:
     """Run every variant of :data:`ABLATION_VARIANTS` for ``iterations`` trials (each checked
-    against the memory budget before the first one runs)."""
+    against the memory budget before the first one runs); ``progress(label)`` after each."""
     from .simulation.memory import check_memory
     from .simulation.session import simulate
 
@@ -93,7 +95,9 @@ def ablation(iterations: int = 200, progress=None) -> list[dict]:
     return rows
 
 
-def write_ablation(rows: list[dict], out_dir) -> Path:
+def write_ablation(rows: list[dict], out_dir: str | os.PathLike[str]) -> Path:
+    """Write the rows of :func:`ablation` into ``out_dir`` as ``ablation.json``, ``ablation.md``
+    (RMS position errors in deg) and ``ablation.png``; returns the directory."""
     from .analysis.figures import comparison_figure
 
     out = Path(out_dir)
@@ -125,9 +129,9 @@ def write_ablation(rows: list[dict], out_dir) -> Path:
 def compare(
     preset: str | None,
     controllers: list[str],
-    config_path=None,
+    config_path: str | Path | None = None,
     overrides: list[str] | None = None,
-    progress=None,
+    progress: Callable[[str], None] | None = None,
     unset: list[str] | None = None,
 ) -> list[dict]:
     """The same scenario under each controller kind: one row per controller.
@@ -135,6 +139,7 @@ def compare(
     Each run is the resolved scenario with ``controller.kind`` replaced; everything else
     (arm, patient, noise seed, gains, impedance target) stays the same. Every config is
     resolved, and checked against the memory budget, before the first run.
+    ``progress(kind)`` after each run.
     """
     from .io.config import load_config
     from .simulation.memory import check_memory
@@ -172,7 +177,10 @@ def compare(
     return rows
 
 
-def write_compare(rows: list[dict], out_dir, title: str) -> Path:
+def write_compare(rows: list[dict], out_dir: str | os.PathLike[str], title: str) -> Path:
+    """Write the rows of :func:`compare` into ``out_dir`` as ``compare.json``, ``compare.md``
+    (RMS errors in deg, forces in N, residuals in N m) and ``compare.png`` titled ``title``;
+    returns the directory."""
     from .analysis.figures import comparison_figure
 
     out = Path(out_dir)

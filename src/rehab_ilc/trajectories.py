@@ -8,9 +8,16 @@ numerical differentiation), in radians, rad/s and rad/s^2.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from .io.config import TrajectoryConfig
 
 
 @dataclass(frozen=True)
@@ -24,6 +31,7 @@ class Trajectory:
 
     @property
     def n_samples(self) -> int:
+        """The number of samples N+1 on the grid."""
         return self.t.shape[0]
 
 
@@ -39,8 +47,17 @@ def time_grid(duration: float, dt: float) -> np.ndarray:
     return np.arange(n + 1) * dt
 
 
-def paper_sinusoid(t, amplitude=(1.0, 1.0), frequency=1.0, phase=(0.0, math.pi / 2), offset=(0.0, 0.0)) -> Trajectory:
+def paper_sinusoid(
+    t: np.ndarray,
+    amplitude: ArrayLike = (1.0, 1.0),
+    frequency: float = 1.0,
+    phase: ArrayLike = (0.0, math.pi / 2),
+    offset: ArrayLike = (0.0, 0.0),
+) -> Trajectory:
     """``q_j = offset_j + amplitude_j sin(2 pi f t + phase_j)``.
+
+    On the (N+1,) time grid ``t`` (s); ``amplitude``, ``phase`` and ``offset`` are (2,), one
+    per joint (rad), ``frequency`` f in Hz.
 
     The defaults are the paper's section 4: ``q1 = sin(2 pi t)``, ``q2 = cos(2 pi t)``.
     """
@@ -52,8 +69,9 @@ def paper_sinusoid(t, amplitude=(1.0, 1.0), frequency=1.0, phase=(0.0, math.pi /
     return Trajectory(t=t, q=off + a * np.sin(arg), qd=a * w * np.cos(arg), qdd=-a * w * w * np.sin(arg))
 
 
-def minimum_jerk(t, start, goal, duration) -> Trajectory:
-    """Point-to-point reach from ``start`` to ``goal`` (rad) in ``duration`` s (Flash & Hogan 1985).
+def minimum_jerk(t: np.ndarray, start: ArrayLike, goal: ArrayLike, duration: float) -> Trajectory:
+    """Point-to-point reach from ``start`` to ``goal`` ((2,) arrays, rad) in ``duration`` s (Flash & Hogan 1985),
+    on the (N+1,) time grid ``t`` (s).
 
     ``q = start + (goal - start)(10 s^3 - 15 s^4 + 6 s^5)``, ``s = t/duration`` clipped to [0, 1];
     rest at both ends, the shape of a healthy human reach.
@@ -68,11 +86,13 @@ def minimum_jerk(t, start, goal, duration) -> Trajectory:
     return Trajectory(t=t, q=q0 + d * pos, qd=d * vel, qdd=d * acc)
 
 
-def periodic_spline(t, via_points, duration) -> Trajectory:
-    """Periodic cubic spline through ``via_points`` (K x 2, rad), equally spaced over ``duration``.
+def periodic_spline(t: np.ndarray, via_points: ArrayLike | None, duration: float) -> Trajectory:
+    """Periodic cubic spline through ``via_points`` (K x 2, rad), equally spaced over ``duration`` (s),
+    on the (N+1,) time grid ``t`` (s).
 
     The path closes on itself (the first point is reached again at ``t = duration``) with
-    continuous velocity and acceleration, so repeated trials join smoothly.
+    continuous velocity and acceleration, so repeated trials join smoothly. ValueError when
+    ``via_points`` is None or not at least 2 points.
     """
     from scipy.interpolate import CubicSpline
 
@@ -84,7 +104,7 @@ def periodic_spline(t, via_points, duration) -> Trajectory:
     return Trajectory(t=t, q=spline(t), qd=spline(t, 1), qdd=spline(t, 2))
 
 
-def build_trajectory(cfg, dt: float) -> Trajectory:
+def build_trajectory(cfg: TrajectoryConfig, dt: float) -> Trajectory:
     """Trajectory from a validated ``TrajectoryConfig`` on the grid of control period ``dt``."""
     t = time_grid(cfg.duration, dt)
     if cfg.kind == "paper_sinusoid":
@@ -96,9 +116,14 @@ def build_trajectory(cfg, dt: float) -> Trajectory:
     raise ValueError(f"trajectory.kind: unknown {cfg.kind!r}")
 
 
-def quintic(p0, v0, a0, p1, v1, a1, T: float):
+def quintic(
+    p0: ArrayLike, v0: ArrayLike, a0: ArrayLike, p1: ArrayLike, v1: ArrayLike, a1: ArrayLike, T: float
+) -> Callable[[float], np.ndarray]:
     """``ref(t) -> (3, 2)`` array of position, velocity, acceleration of the quintic that goes from
-    (p0, v0, a0) at t = 0 to (p1, v1, a1) at t = T, per joint (held at the ends outside [0, T])."""
+    (p0, v0, a0) at t = 0 to (p1, v1, a1) at t = T, per joint (held at the ends outside [0, T]).
+
+    Each boundary value is a scalar or a (2,) array (rad, rad/s, rad/s^2), ``T`` and ``t`` in s;
+    the array ``ref`` returns is reused from call to call."""
     p0, v0, a0, p1, v1, a1 = (np.broadcast_to(np.asarray(v, float), (2,)).copy() for v in (p0, v0, a0, p1, v1, a1))
     A = np.array([[T**3, T**4, T**5], [3 * T**2, 4 * T**3, 5 * T**4], [6 * T, 12 * T**2, 20 * T**3]])
     rhs = np.stack([p1 - p0 - v0 * T - 0.5 * a0 * T**2, v1 - v0 - a0 * T, a1 - a0])

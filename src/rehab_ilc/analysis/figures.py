@@ -19,9 +19,16 @@ one (what ``SessionResult.plot`` returns), :func:`session_figures` and
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+    from ..simulation.session import SessionResult
 
 JOINT_NAMES = ("joint 1 (upper limb)", "joint 2 (forearm)")
 
@@ -227,13 +234,13 @@ def _builders(result) -> dict:
     return out
 
 
-def figure_names(result) -> list[str]:
+def figure_names(result: SessionResult) -> list[str]:
     """The names of the figures :func:`make_figure` can make of ``result`` (the PNG files
     ``rehab-ilc simulate`` writes, without ``.png``)."""
     return list(_builders(result))
 
 
-def make_figure(result, name: str):
+def make_figure(result: SessionResult, name: str) -> Figure:
     """The figure ``name`` of ``result`` (a :class:`~rehab_ilc.simulation.session.SessionResult`)
     as a :class:`matplotlib.figure.Figure`; raises ValueError naming the figures it has."""
     builders = _builders(result)
@@ -248,20 +255,22 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def session_figures(result, out_dir) -> list[Path]:
+def session_figures(result: SessionResult, out_dir: str | os.PathLike[str]) -> list[Path]:
     """Write Figures 5-8 and ``energy.png`` of ``result`` into ``out_dir``."""
     names = [n for n in figure_names(result) if n in _SESSION]
     return [_save(make_figure(result, n), Path(out_dir) / f"{n}.png") for n in names]
 
 
-def interaction_figures(result, out_dir) -> list[Path]:
+def interaction_figures(result: SessionResult, out_dir: str | os.PathLike[str]) -> list[Path]:
     """With a patient: Figure 11 (contact force along x and y, first vs last trial), the
     impedance residual per trial, and with muscles the pressures of the last trial."""
     names = [n for n in figure_names(result) if n not in _SESSION]
     return [_save(make_figure(result, n), Path(out_dir) / f"{n}.png") for n in names]
 
 
-def comparison_figure(curves: dict, path, title: str, bar_deg: float | None = None) -> Path:
+def comparison_figure(
+    curves: dict[str, list[dict]], path: str | os.PathLike[str], title: str, bar_deg: float | None = None
+) -> Path:
     """Several labelled runs side by side per trial, ``{label: iterations}``: true RMS position
     error of each joint (with a dotted bar at ``bar_deg``), and the RMS contact force when the
     runs have a patient."""

@@ -17,11 +17,22 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING
+
 import numpy as np
 
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
-def reference_torque(arm, trajectory, tau_repeating=None) -> np.ndarray:
-    """tau*(t_i) (N+1, 2): the torque that produces the desired motion exactly (N m)."""
+    from ..models.arm import TwoLinkArm
+    from ..simulation.session import TrialLog
+    from ..trajectories import Trajectory
+
+
+def reference_torque(arm: TwoLinkArm, trajectory: Trajectory, tau_repeating: np.ndarray | None = None) -> np.ndarray:
+    """tau*(t_i) (N+1, 2): the torque that produces the desired motion exactly (N m), with the
+    repeating disturbance ``tau_repeating`` ((N+1, 2) array, N m) when given."""
     from ..models.arm import inverse_dynamics_series
 
     tau = np.empty_like(trajectory.q)
@@ -37,8 +48,11 @@ def reference_torque(arm, trajectory, tau_repeating=None) -> np.ndarray:
     return tau
 
 
-def reference_theta(arm, trajectory, regressor: str, gamma: np.ndarray, tau_repeating=None) -> np.ndarray:
-    """theta_ref(t_i) (N+1, m), see the module docstring."""
+def reference_theta(
+    arm: TwoLinkArm, trajectory: Trajectory, regressor: str, gamma: np.ndarray, tau_repeating: np.ndarray | None = None
+) -> np.ndarray:
+    """theta_ref(t_i) (N+1, m), see the module docstring; ``gamma`` is the (m, m) learning gain,
+    ``tau_repeating`` the repeating disturbance ((N+1, 2) array, N m) when given."""
     from ..control.laws import REGRESSORS, regressor_series
 
     code, ncols = REGRESSORS[regressor]
@@ -60,8 +74,22 @@ def reference_theta(arm, trajectory, regressor: str, gamma: np.ndarray, tau_repe
     return (gamma @ (phi.transpose(0, 2, 1) @ lam[:, :, None]))[:, :, 0]
 
 
-def composite_energy(arm, kp, q_end, e_end, ed_end, theta=None, theta_ref=None, gamma=None, dt=None) -> float:
-    """W_k of eq. 6-7 at t = T (J-like units: N m rad)."""
+def composite_energy(
+    arm: TwoLinkArm,
+    kp: ArrayLike,
+    q_end: np.ndarray,
+    e_end: np.ndarray,
+    ed_end: np.ndarray,
+    theta: np.ndarray | None = None,
+    theta_ref: np.ndarray | None = None,
+    gamma=None,
+    dt=None,
+) -> float:
+    """W_k of eq. 6-7 at t = T (J-like units: N m rad).
+
+    ``kp`` is K_P ((2,) array, N m/rad), ``q_end``, ``e_end`` (rad) and ``ed_end`` (rad/s) the
+    final angles and errors ((2,) arrays); with ``theta`` and ``theta_ref`` ((N+1, m) arrays)
+    also the (m, m) ``gamma`` and the sample period ``dt`` (s)."""
     M = arm.mass_matrix(q_end)
     w = 0.5 * ed_end @ M @ ed_end + 0.5 * e_end @ (np.asarray(kp) * e_end)
     if theta is not None:
@@ -85,14 +113,24 @@ def not_increased(before: float, after: float, rtol: float = 1e-9) -> bool:
     return bool(after <= before * (1 + rtol) + 1e-300)
 
 
-def non_increasing(values, rtol: float = 1e-9) -> bool:
+def non_increasing(values: Iterable[float], rtol: float = 1e-9) -> bool:
     """True when every value is <= the one before (up to a relative tolerance)."""
     v = [float(x) for x in values]
     return all(not_increased(a, b, rtol) for a, b in zip(v, v[1:], strict=False))
 
 
-def interaction_metrics(trajectory, log, f_des, lengths, impedance_gains, valid=slice(None)) -> dict:
+def interaction_metrics(
+    trajectory: Trajectory,
+    log: TrialLog,
+    f_des: np.ndarray,
+    lengths: Sequence[float],
+    impedance_gains: tuple[np.ndarray, np.ndarray, np.ndarray],
+    valid: slice | np.ndarray = slice(None),
+) -> dict:
     """Contact-force and target-impedance metrics of one trial, from the true signals.
+
+    ``f_des`` is the desired force ((N+1, 2) array, N), ``lengths`` the link lengths (m),
+    ``impedance_gains`` the (2,) arrays ``(M_d, C_d, S_d)``, ``valid`` the samples counted.
 
     ``rms_contact_force``, ``max_contact_force``: per axis x, y (N), of the true cuff force.
     ``rms_impedance_residual``: per joint (N m), RMS over the trial of

@@ -16,8 +16,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from .learning_kernels import QFilter
 
 
 @lru_cache(maxsize=64)
@@ -68,7 +74,7 @@ class ZeroPhaseLowPass:
         y = zero_phase_columns(qf, cols, np.empty_like(cols))
         return np.moveaxis(y.reshape(xt.shape), 0, axis)
 
-    def compiled(self, n: int):
+    def compiled(self, n: int) -> QFilter | None:
         """The filter for trials of ``n`` samples as the compiled between-trial step runs it:
         a :data:`rehab_ilc.control.learning_kernels.QFilter`, None without a cutoff.
         ValueError, naming ``controller.q_filter_cutoff`` or ``q_filter_edges``, when the
@@ -105,7 +111,7 @@ def _compiled(cutoff_hz, order, dt, edges, n):
 PERIODIC_FORGET = 1e-20
 
 
-def periodic_run_in(a, m: int) -> int:
+def periodic_run_in(a: np.ndarray, m: int) -> int:
     """Samples of run-in before (and after) the period for the periodic Q-filter with
     denominator ``a``: until the slowest pole's response (radius r) has fallen below
     :data:`PERIODIC_FORGET`, ``log(PERIODIC_FORGET) / log(r)``, at most one period ``m``."""
@@ -119,7 +125,7 @@ def periodic_run_in(a, m: int) -> int:
     return max(1, min(m, math.ceil(math.log(PERIODIC_FORGET) / math.log(r))))
 
 
-def gust_matrices(b, a, n: int):
+def gust_matrices(b: np.ndarray, a: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Gustafsson's method for ``n`` samples as two matrices (the construction of scipy's
     ``_filtfilt_gust`` with the whole impulse response): ``P`` (2 order, n), the least-squares
     solution map ``pinv(M)`` from the disagreement of the backward-forward and forward-backward
@@ -147,8 +153,22 @@ def cumulative_integral(e: np.ndarray, dt: float) -> np.ndarray:
     return np.cumsum(e, axis=0) * dt
 
 
-def pid_ilc_update(u, e, ed, dt, l_p, l_i, l_d, lookahead: bool, q_filter: ZeroPhaseLowPass | None):
+def pid_ilc_update(
+    u: ArrayLike,
+    e: ArrayLike,
+    ed: ArrayLike,
+    dt: float,
+    l_p: ArrayLike,
+    l_i: ArrayLike,
+    l_d: ArrayLike,
+    lookahead: bool,
+    q_filter: ZeroPhaseLowPass | None,
+) -> np.ndarray:
     """PID-type ILC update: the feedforward ``u_{k+1}`` (N+1, 2) from trial k's measured errors.
+
+    ``u`` is trial k's feedforward ((N+1, 2) array, N m), ``e`` and ``ed`` its measured errors
+    ((N+1, 2) arrays, rad and rad/s), ``dt`` the sample period (s), ``l_p``, ``l_i``, ``l_d``
+    the learning gains ((2,) arrays, one per joint).
 
     ``q_filter=None`` returns the update before the Q-filter (a batch filters its members together).
     """

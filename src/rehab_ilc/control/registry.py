@@ -29,6 +29,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from ..io.config import ControllerConfig
 
 LEARNS = ("nothing", "feedforward", "theta")
 
@@ -49,7 +53,7 @@ class Law:
     state: tuple[str, ...] = ()  # names of its own state entries
     needs_patient: bool = False  # it acts on the contact force: patient.enabled must be true
 
-    def gains(self, c) -> tuple:
+    def gains(self, c: ControllerConfig) -> tuple:
         """The feedforward update's ``(l_p, l_i, l_d)`` from the ``[controller]`` section ``c``."""
         return self.learning_gains(c) if self.learning_gains is not None else (c.l_p, c.l_i, c.l_d)
 

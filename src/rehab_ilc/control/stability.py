@@ -52,11 +52,17 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .laws import n_theta
 from .registry import get as get_law
+
+if TYPE_CHECKING:
+    from ..io.config import ActuatorConfig, Config, ControllerConfig
+    from ..models.arm import TwoLinkArm
+    from ..trajectories import Trajectory
 
 
 class StabilityError(ValueError):
@@ -78,6 +84,8 @@ class StabilityReport:
 
     @property
     def stable(self) -> bool:
+        """Whether the sampled loop (spectral radius) and, when checked, the ILC learning
+        condition are both below 1."""
         return self.spectral_radius < 1.0 and (self.ilc_radius is None or self.ilc_radius < 1.0)
 
 
@@ -126,7 +134,7 @@ def sampled_pid_radius(
     return float(np.max(np.abs(np.linalg.eigvals(A))))
 
 
-def boundary_layer_beta(ctrl_cfg) -> float | None:
+def boundary_layer_beta(ctrl_cfg: ControllerConfig) -> float | None:
     """The beta the check assumes in the boundary layer's derivative gain ``beta/eps``: the
     projection's bound on theta's last entry (N m), or None when the law has no such term
     (``switching = "sign"``, or no projection: then nothing bounds beta and none is counted)."""
@@ -135,7 +143,7 @@ def boundary_layer_beta(ctrl_cfg) -> float | None:
     return None
 
 
-def derivative_gain_series(ctrl_cfg, trajectory, beta: float | None = None) -> np.ndarray:
+def derivative_gain_series(ctrl_cfg: ControllerConfig, trajectory: Trajectory, beta: float | None = None) -> np.ndarray:
     """K_D,eff(t_i) - K_D = phi Gamma phi^T (+ beta/eps I), worst sign pattern (N+1, 2, 2), N m s/rad.
 
     ``beta`` defaults to :func:`boundary_layer_beta` (the bound); give one to ask about another.
@@ -181,7 +189,7 @@ def _driven_inertia_at(cfg, arm, postures) -> np.ndarray:
     return Ms
 
 
-def valve_delay(actuator, dt: float) -> tuple[float, int]:
+def valve_delay(actuator: ActuatorConfig, dt: float) -> tuple[float, int]:
     """What the valves put between a command and its pressure, as the sampled loop sees it:
     the first-order lag left after the lead-lag compensation (s; the whole ``actuator.lag``
     without it) and the dead time in whole periods of ``dt``; ``(0.0, 0)`` for a torque actuator."""
@@ -191,7 +199,7 @@ def valve_delay(actuator, dt: float) -> tuple[float, int]:
     return lag, int(round(actuator.dead_time / dt))
 
 
-def hold_radius(cfg, arm, postures=25) -> tuple[float, float]:
+def hold_radius(cfg: Config, arm: TwoLinkArm, postures: int = 25) -> tuple[float, float]:
     """The sampled-loop spectral radius of the real-time loop's hold law (``realtime.hold_kp``,
     ``hold_kd``, ``hold_ki``: PID around the inverse dynamics, through the valves' lag as the
     lead compensation leaves it and their dead time) at the worst posture within the safety
@@ -275,7 +283,7 @@ class _SampledLoop:
         return lo  # checked to pass: what is reported from it rounds down
 
 
-def largest_stable_beta(cfg, trajectory, arm, samples: int = 100) -> float | None:
+def largest_stable_beta(cfg: Config, trajectory: Trajectory, arm: TwoLinkArm, samples: int = 100) -> float | None:
     """The largest bound on beta (``controller.theta_bound``'s last entry, N m) with which
     :func:`check_stability` passes the sampled loop of ``cfg``, its other gains as configured.
 
@@ -289,7 +297,9 @@ def largest_stable_beta(cfg, trajectory, arm, samples: int = 100) -> float | Non
     return loop.largest_stable_beta(beta)
 
 
-def check_stability(cfg, trajectory, arm, mode: str | None = None, samples: int = 100) -> StabilityReport:
+def check_stability(
+    cfg: Config, trajectory: Trajectory, arm: TwoLinkArm, mode: str | None = None, samples: int = 100
+) -> StabilityReport:
     """Check ``cfg`` (a :class:`rehab_ilc.io.config.Config`); raise, warn or pass per ``mode``.
 
     ``mode`` defaults to ``cfg.simulation.stability_check`` ("error", "warn" or "off");
@@ -349,7 +359,7 @@ def _beta_bound_advice(report: StabilityReport, cfg) -> str:
     )
 
 
-def enforce_stability(report: StabilityReport, cfg, mode: str | None = None) -> None:
+def enforce_stability(report: StabilityReport, cfg: Config, mode: str | None = None) -> None:
     """Raise, warn or pass on ``report`` (of :func:`check_stability` for ``cfg``) per ``mode``
     (default ``cfg.simulation.stability_check``): apart, so that a report computed once and
     shared (through a session's Setup) still warns every session that runs it."""

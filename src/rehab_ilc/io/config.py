@@ -12,7 +12,7 @@ import copy
 import math
 import sys
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -20,6 +20,11 @@ if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from ..models.arm import TwoLinkArm
 
 PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
 
@@ -136,7 +141,7 @@ class ControllerConfig(_Section):
                 raise ValueError("must be positive definite (all eigenvalues > 0)")
         return v
 
-    def gamma_matrix(self, m: int):
+    def gamma_matrix(self, m: int) -> np.ndarray:
         """Gamma as an (m, m) matrix from a scalar, a diagonal list or a full matrix."""
         import numpy as np
 
@@ -157,7 +162,8 @@ class ControllerConfig(_Section):
             )
         return mat
 
-    def theta_bound_vector(self, m: int):
+    def theta_bound_vector(self, m: int) -> np.ndarray:
+        """The bound on each theta estimate as an (m,) array, from a scalar or a list of m entries."""
         import numpy as np
 
         b = self.theta_bound
@@ -453,7 +459,8 @@ class Config(_Section):
             raise ValueError("trajectory.duration: must span at least 2 control periods of simulation.dt")
         return self
 
-    def arm_model(self):
+    def arm_model(self) -> TwoLinkArm:
+        """The robot arm of ``[arm]`` as a :class:`~rehab_ilc.models.arm.TwoLinkArm` (SI units)."""
         from ..models.arm import TwoLinkArm
 
         a = self.arm
@@ -463,7 +470,7 @@ class Config(_Section):
         """The configuration as plain data (what ``config.toml`` holds; None for optional keys unset)."""
         return self.model_dump(mode="json")
 
-    def replace(self, **changes) -> Config:
+    def replace(self, **changes: Any) -> Config:
         """A new, validated configuration with ``changes`` applied, by dotted key:
         ``cfg.replace(**{"simulation.dt": 1e-3, "controller.kp": [10, 10]})``; a section's
         name takes a dict of its keys (``cfg.replace(noise={"seed": 3})``). None puts an
@@ -488,10 +495,12 @@ class Config(_Section):
 
 
 def available_presets() -> list[str]:
+    """The names of the bundled presets (``--preset``), sorted."""
     return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
 
 
 def preset_dict(name: str) -> dict:
+    """The raw data of preset ``name`` (its TOML, with ``preset`` set to the name)."""
     path = PRESET_DIR / f"{name}.toml"
     if not path.is_file():
         raise ConfigError(f"--preset: unknown preset {name!r}; available: {', '.join(available_presets())}")

@@ -23,9 +23,17 @@ Attributes carry the resolved configuration (JSON) and the divergence record.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import xarray as xr
+
+    from ..simulation.session import SessionResult
+    from .config import Config
 
 
 def _drop_none(d):
@@ -36,7 +44,7 @@ def _drop_none(d):
     return d
 
 
-def config_toml(cfg) -> str:
+def config_toml(cfg: Config) -> str:
     """The resolved configuration as TOML (keys left at None are omitted: TOML has no null)."""
     import tomli_w
 
@@ -169,7 +177,7 @@ _METRIC_UNITS = {**_UNITS, "max_contact_force_norm": "N", "energy": "1", "patien
 _METRIC_AXIS = {"rms_contact_force": "axis", "max_contact_force": "axis"}
 
 
-def metrics_dataset(result):
+def metrics_dataset(result: SessionResult) -> xr.Dataset:
     """Every per-trial metric of ``result`` as an xarray Dataset on dimension ``k`` (the trial,
     1-based), with ``joint`` (1, 2) or ``axis`` (x, y) for those of two values; units in each
     variable's attrs. Booleans (``energy_non_increasing``) as bool."""
@@ -178,7 +186,7 @@ def metrics_dataset(result):
     its = result.iterations
     ks = np.array([it["k"] for it in its], dtype=int)
     names = [n for n in dict.fromkeys(n for it in its for n in it) if n != "k"]
-    data = {}
+    data: dict[str, tuple[tuple[str, ...], np.ndarray]] = {}
     for name in names:
         values = [it.get(name) for it in its]
         width = next((len(v) for v in values if isinstance(v, (list, tuple))), 0)
@@ -201,7 +209,7 @@ def metrics_dataset(result):
     return ds
 
 
-def trial_dataset(result, k: int):
+def trial_dataset(result: SessionResult, k: int) -> xr.Dataset:
     """The time series of trial ``k`` (1-based) as an xarray Dataset on ``time`` (s) with
     ``joint``, ``axis``, ``muscle`` and ``param`` as :func:`session_dataset` names them, the
     desired trajectory included; raises KeyError naming the trials kept
@@ -232,7 +240,7 @@ class _OneTrial:
         self.diverged, self.diverged_at, self.events = result.diverged, result.diverged_at, []
 
 
-def session_dataset(result):
+def session_dataset(result: SessionResult | _OneTrial) -> xr.Dataset:
     """xarray Dataset of a :class:`~rehab_ilc.simulation.session.SessionResult`."""
     import xarray as xr
 
@@ -245,7 +253,7 @@ def session_dataset(result):
     return ds
 
 
-def write_netcdf(result, path) -> None:
+def write_netcdf(result: SessionResult, path: str | os.PathLike[str]) -> None:
     """``results.nc`` of ``result`` with netCDF4 itself: what ``session_dataset(result).to_netcdf``
     writes, variable for variable, as :func:`open_results` reads it back (tested), without
     importing xarray and pandas (half a second of every ``rehab-ilc simulate``)."""
@@ -280,7 +288,7 @@ def write_netcdf(result, path) -> None:
         nc.setncatts(attrs)
 
 
-def write_summary(result, out_dir) -> Path:
+def write_summary(result: SessionResult, out_dir: str | os.PathLike[str]) -> Path:
     """``summary.json`` of ``result`` in ``out_dir``, replaced in one step (the old file or the
     whole new one, never a part)."""
     from .outdir import write_text_atomic
@@ -290,7 +298,7 @@ def write_summary(result, out_dir) -> Path:
     return path
 
 
-def write_results(result, out_dir) -> Path:
+def write_results(result: SessionResult, out_dir: str | os.PathLike[str]) -> Path:
     """``results.nc`` of ``result`` in ``out_dir``, replaced in one step like :func:`write_summary`."""
     from .outdir import atomic_file
 
@@ -300,7 +308,7 @@ def write_results(result, out_dir) -> Path:
     return path
 
 
-def write_outputs(result, out_dir, figures: bool = True) -> Path:
+def write_outputs(result: SessionResult, out_dir: str | os.PathLike[str], figures: bool = True) -> Path:
     """Write config.toml, results.nc, summary.json and the figures into ``out_dir``.
 
     Each of the first three replaces its file in one step, so a directory that is written
@@ -325,7 +333,7 @@ def write_outputs(result, out_dir, figures: bool = True) -> Path:
     return out
 
 
-def open_results(path):
+def open_results(path: str | os.PathLike[str]) -> xr.Dataset:
     """Open a ``results.nc`` written by :func:`write_outputs` as an xarray Dataset."""
     import xarray as xr
 

@@ -17,11 +17,16 @@ parameter object and its methods are thin wrappers for use from Python.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..core.jit import leaf
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 # Indices into the flat parameter vector.
 M1, M2, L1, L2, LC1, LC2, I1, I2, G = range(9)
@@ -230,10 +235,10 @@ class TwoLinkArm:
         g in m/s^2 (acts along -y), >= 0.
     """
 
-    masses: tuple[float, float] = (1.0, 1.0)
-    lengths: tuple[float, float] = (0.5, 0.5)
-    com: tuple[float, float] = (0.25, 0.25)
-    inertias: tuple[float, float] = (0.1, 0.1)
+    masses: tuple[float, float] | Sequence[float] = (1.0, 1.0)
+    lengths: tuple[float, float] | Sequence[float] = (0.5, 0.5)
+    com: tuple[float, float] | Sequence[float] = (0.25, 0.25)
+    inertias: tuple[float, float] | Sequence[float] = (0.1, 0.1)
     gravity: float = 9.8
 
     def __post_init__(self):
@@ -270,26 +275,28 @@ class TwoLinkArm:
         """Flat parameter vector ``[m1, m2, l1, l2, lc1, lc2, I1, I2, g]`` used by the kernels."""
         return np.array([*self.masses, *self.lengths, *self.com, *self.inertias, self.gravity], dtype=np.float64)
 
-    def mass_matrix(self, q) -> np.ndarray:
-        """M(q), kg m^2."""
+    def mass_matrix(self, q: ArrayLike) -> np.ndarray:
+        """M(q), a (2, 2) array, kg m^2, at the joint angles ``q`` ((2,) array, rad)."""
         out = np.empty((2, 2))
         mass_matrix_into(self.params, np.asarray(q, dtype=np.float64), out)
         return out
 
-    def coriolis_matrix(self, q, qd) -> np.ndarray:
-        """C(q, q') in the Christoffel form, kg m^2/s."""
+    def coriolis_matrix(self, q: ArrayLike, qd: ArrayLike) -> np.ndarray:
+        """C(q, q') in the Christoffel form, a (2, 2) array, kg m^2/s, at the joint angles ``q``
+        ((2,) array, rad) and velocities ``qd`` ((2,) array, rad/s)."""
         out = np.empty((2, 2))
         coriolis_matrix_into(self.params, np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64), out)
         return out
 
-    def gravity_torque(self, q) -> np.ndarray:
-        """G(q), N m."""
+    def gravity_torque(self, q: ArrayLike) -> np.ndarray:
+        """G(q), a (2,) array, N m, at the joint angles ``q`` ((2,) array, rad)."""
         out = np.empty(2)
         gravity_torque_into(self.params, np.asarray(q, dtype=np.float64), out)
         return out
 
-    def forward_dynamics(self, q, qd, tau) -> np.ndarray:
-        """q'' (rad/s^2) for net joint torque ``tau`` (N m), i.e. tau - tau_d of eq. 1."""
+    def forward_dynamics(self, q: ArrayLike, qd: ArrayLike, tau: ArrayLike) -> np.ndarray:
+        """q'', a (2,) array (rad/s^2), for net joint torque ``tau`` ((2,) array, N m), i.e.
+        tau - tau_d of eq. 1, at ``q`` ((2,) array, rad) and ``qd`` ((2,) array, rad/s)."""
         out = np.empty(2)
         forward_dynamics_into(
             self.params,
@@ -300,8 +307,9 @@ class TwoLinkArm:
         )
         return out
 
-    def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
-        """tau = M q'' + C q' + G (N m)."""
+    def inverse_dynamics(self, q: ArrayLike, qd: ArrayLike, qdd: ArrayLike) -> np.ndarray:
+        """tau = M q'' + C q' + G, a (2,) array (N m), for ``q`` (rad), ``qd`` (rad/s) and
+        ``qdd`` (rad/s^2), each a (2,) array."""
         q = np.asarray(q, dtype=np.float64)
         qd = np.asarray(qd, dtype=np.float64)
         return (
@@ -310,14 +318,15 @@ class TwoLinkArm:
             + self.gravity_torque(q)
         )
 
-    def forward_kinematics(self, q) -> np.ndarray:
-        """End-effector (x, y), m."""
+    def forward_kinematics(self, q: ArrayLike) -> np.ndarray:
+        """End-effector (x, y), a (2,) array, m, at the joint angles ``q`` ((2,) array, rad)."""
         out = np.empty(2)
         forward_kinematics_into(self.params, np.asarray(q, dtype=np.float64), out)
         return out
 
-    def jacobian(self, q) -> np.ndarray:
-        """End-effector Jacobian d(x, y)/dq, m/rad."""
+    def jacobian(self, q: ArrayLike) -> np.ndarray:
+        """End-effector Jacobian d(x, y)/dq, a (2, 2) array, m/rad, at the joint angles ``q``
+        ((2,) array, rad)."""
         out = np.empty((2, 2))
         jacobian_into(self.params, np.asarray(q, dtype=np.float64), out)
         return out

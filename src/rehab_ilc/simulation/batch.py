@@ -14,14 +14,19 @@ per-trial metrics are kept for every member.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .kernel import FORCE_STOP, OK, Learned, TrialOut
 from .session import Member, SessionResult, Setup, TrialLog
+
+if TYPE_CHECKING:
+    import xarray as xr
+
+    from ..io.config import Config
 
 
 @dataclass
@@ -32,7 +37,7 @@ class BatchResult:
     control_steps: int  # control periods simulated, over all members and trials
 
     @property
-    def metrics(self):
+    def metrics(self) -> xr.Dataset:
         """Every per-trial metric of every member as an xarray Dataset on ``member`` x ``k``
         (x ``joint`` or ``axis``), NaN where a member has no such trial (it diverged or
         stopped); the parameters that differ between members are coordinates on ``member``,
@@ -100,7 +105,10 @@ def _same(configs, path: str):
 
 
 def simulate_batch(
-    configs, keep=None, chunk: int = 256, progress: Callable[[int, int], None] | None = None
+    configs: Iterable[Config],
+    keep: str | int | None = None,
+    chunk: int = 256,
+    progress: Callable[[int, int], None] | None = None,
 ) -> BatchResult:
     """Run one session per config (validated :class:`~rehab_ilc.io.config.Config`) in parallel.
 
@@ -181,7 +189,7 @@ def _stack(arrays):
 _BLOCK_BYTES = 64 * 2**20
 
 
-def run_members(members, progress: Callable[[int, dict | None], None] | None = None) -> int:
+def run_members(members: list[Member], progress: Callable[[int, dict | None], None] | None = None) -> int:
     """Every member's session (the rest of it, from the trial after its last) through the
     compiled session step, :func:`~rehab_ilc.simulation.kernel.session_trials`: one member
     directly, several side by side in :func:`~rehab_ilc.simulation.kernel.run_sessions`. The

@@ -9,7 +9,7 @@ is kept too (its rows after the stop are NaN) so nothing recorded is lost.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -29,16 +29,22 @@ from ..trajectories import build_trajectory
 from .kernel import FORCE_STOP, OK, STATUS_TEXT, Exercise, Learned, TrialOut, colored_noise_into
 
 if TYPE_CHECKING:
+    import xarray as xr
+    from matplotlib.figure import Figure
+
+    from ..control.learning_kernels import Learning
     from ..io.config import Config
+    from ..trajectories import Trajectory
+    from .kernel import NoisePlan
 
 
-def closed(traj) -> bool:
+def closed(traj: Trajectory) -> bool:
     """Whether the exercise ends as it starts (position and velocity, to 1e-9): a trial is then
     one period of a periodic motion."""
     return bool(np.allclose(traj.q[0], traj.q[-1], atol=1e-9) and np.allclose(traj.qd[0], traj.qd[-1], atol=1e-9))
 
 
-def q_filter_edges(cfg, traj) -> str:
+def q_filter_edges(cfg: Config, traj: Trajectory) -> str:
     """The Q-filter's edge handling for this exercise: ``controller.q_filter_edges``, where
     ``"auto"`` is ``"periodic"`` for a :func:`closed` exercise and ``"gust"`` otherwise."""
     edges = cfg.controller.q_filter_edges
@@ -47,13 +53,13 @@ def q_filter_edges(cfg, traj) -> str:
     return edges
 
 
-def float_tuple(values) -> tuple:
+def float_tuple(values: Iterable[float]) -> tuple[float, ...]:
     """A homogeneous tuple of floats: what the compiled laws take for small vectors (no
     reference counting in the hot path, unlike arrays)."""
     return tuple(float(v) for v in values)
 
 
-def controller_params(cfg) -> ControllerParams:
+def controller_params(cfg: Config) -> ControllerParams:
     """The compiled law's parameters from a validated config."""
     c = cfg.controller
     m = n_theta(c.regressor)
@@ -86,8 +92,10 @@ def controller_params(cfg) -> ControllerParams:
     )
 
 
-def patient_params(cfg, stiffness_factor: float = 1.0) -> np.ndarray:
-    """The patient impedance vector for one trial (stiffness scaled by this trial's factor)."""
+def patient_params(cfg: Config, stiffness_factor: float = 1.0) -> np.ndarray:
+    """The patient impedance vector for one trial (stiffness scaled by this trial's factor), an
+    (N_PATIENT_PARAMS,) array: stiffness (N m/rad), damping (N m s/rad), rest posture (rad),
+    spasticity gain and threshold."""
     pc = cfg.patient
     k = np.asarray(pc.stiffness, float) * stiffness_factor
     b = 0.05 * k if pc.damping is None else np.asarray(pc.damping, float) * stiffness_factor
@@ -97,7 +105,7 @@ def patient_params(cfg, stiffness_factor: float = 1.0) -> np.ndarray:
     return pp
 
 
-def plant_params(cfg) -> Plant:
+def plant_params(cfg: Config) -> Plant:
     """The compiled plant's parameters from a validated config (the patient at trial 1's stiffness)."""
     a = cfg.actuator
     pa = np.zeros(N_ACTUATOR_PARAMS)
@@ -141,7 +149,7 @@ def plant_params(cfg) -> Plant:
     )
 
 
-def sensor_key(cfg) -> tuple:
+def sensor_key(cfg: Config) -> tuple:
     """What :func:`sensor_params` reads of ``cfg`` (its setup-cache key: not the whole noise
     section, whose seed differs from member to member of a batch)."""
     nz, c = cfg.noise, cfg.contact
@@ -154,7 +162,9 @@ def sensor_key(cfg) -> tuple:
     )
 
 
-def sensor_params(cfg) -> Sensors:
+def sensor_params(cfg: Config) -> Sensors:
+    """The compiled sensors' parameters from a validated config: the position (rad) and
+    velocity (rad/s) quanta, the force sensor's offset (N) and its low-pass coefficient."""
     return Sensors(
         quantum_q=float(cfg.noise.position_quantum),
         quantum_qd=float(cfg.noise.velocity_quantum),
@@ -163,20 +173,23 @@ def sensor_params(cfg) -> Sensors:
     )
 
 
-def desired_force(cfg, t) -> np.ndarray:
-    """F_d(t_i) (N+1, 2), task space (N): ``offset + amplitude sin(2 pi f t + phase)``."""
+def desired_force(cfg: Config, t: np.ndarray) -> np.ndarray:
+    """F_d(t_i) (N+1, 2), task space (N), on the (N+1,) time grid ``t`` (s):
+    ``offset + amplitude sin(2 pi f t + phase)``."""
     im = cfg.impedance
     arg = 2 * math.pi * im.f_d_frequency * t[:, None] + np.asarray(im.f_d_phase)[None, :]
     return np.asarray(im.f_d_offset)[None, :] + np.asarray(im.f_d_amplitude)[None, :] * np.sin(arg)
 
 
-def repeating_disturbance(cfg, t) -> np.ndarray:
+def repeating_disturbance(cfg: Config, t: np.ndarray) -> np.ndarray:
+    """The repeating disturbance torque tau_d(t_i), an (N+1, 2) array (N m) on the (N+1,) time
+    grid ``t`` (s): ``offset + amplitude sin(2 pi f t + phase)`` per joint."""
     d = cfg.disturbance
     arg = 2 * math.pi * d.repeating_frequency * t[:, None] + np.asarray(d.repeating_phase)[None, :]
     return np.asarray(d.repeating_offset)[None, :] + np.asarray(d.repeating_amplitude)[None, :] * np.sin(arg)
 
 
-def nonrepeating_pole(cfg, dt: float) -> float:
+def nonrepeating_pole(cfg: Config, dt: float) -> float:
     """The pole of the non-repeating disturbance's first-order low-pass sampled at ``dt`` s
     (-1: white noise)."""
     d = cfg.disturbance
@@ -185,7 +198,7 @@ def nonrepeating_pole(cfg, dt: float) -> float:
     return math.exp(-2 * math.pi * d.nonrepeating_cutoff * dt)
 
 
-def nonrepeating_disturbance(cfg, n, dt, rng) -> np.ndarray:
+def nonrepeating_disturbance(cfg: Config, n: int, dt: float, rng: np.random.Generator) -> np.ndarray:
     """The trial's non-repeating disturbance torque (n, 2) (N m): white noise from ``rng``,
     low-passed to ``disturbance.nonrepeating_cutoff`` at unit variance, times the configured
     standard deviation of each joint (:func:`~rehab_ilc.simulation.kernel.colored_noise_into`,
@@ -236,33 +249,40 @@ class TrialLog:
         "yielded",
     )
 
-    def buffers(self):
+    def buffers(self) -> TrialOut:
         """The arrays the kernel fills, as :func:`~rehab_ilc.simulation.kernel.run_trial`'s
         :data:`~rehab_ilc.simulation.kernel.TrialOut`."""
         return TrialOut(*(getattr(self, name) for name in self._BUFFERS))
 
     def copy(self) -> TrialLog:
+        """A copy of the log with its own arrays."""
         values: dict[str, Any] = {f: (v.copy() if isinstance(v, np.ndarray) else v) for f, v in self.__dict__.items()}
         return TrialLog(**values)
 
     @property
-    def q(self):
+    def q(self) -> np.ndarray:
+        """The true joint angles q, an (N+1, 2) array view of ``x``, rad."""
         return self.x[:, 0:2]
 
     @property
-    def qd(self):
+    def qd(self) -> np.ndarray:
+        """The true joint velocities q', an (N+1, 2) array view of ``x``, rad/s."""
         return self.x[:, 2:4]
 
     @property
-    def q_h(self):
+    def q_h(self) -> np.ndarray:
+        """The patient limb's joint angles q_h, an (N+1, 2) array view of ``x``, rad."""
         return self.x[:, 4:6]
 
     @property
-    def pressure(self):
+    def pressure(self) -> np.ndarray:
+        """The muscles' pressures P, an (N+1, 4) array view of ``x``, bar."""
         return self.x[:, 8:12]
 
     @classmethod
-    def empty(cls, n: int, m: int, u_ff, stiffness_factor: float, k: int = 0):
+    def empty(cls, n: int, m: int, u_ff: np.ndarray, stiffness_factor: float, k: int = 0) -> TrialLog:
+        """A log of ``n`` samples (N+1) for ``m`` theta estimates, all NaN (``yielded`` zero),
+        with a copy of the trial's (n, 2) feedforward ``u_ff`` (N m)."""
         nan = lambda *shape: np.full((n, *shape), np.nan)
         return cls(
             x=nan(N_STATE),
@@ -304,6 +324,7 @@ class SessionResult:
 
     @property
     def energy_non_increasing(self) -> bool:
+        """Whether the composite energy W_k never increased from one trial to the next."""
         return non_increasing([it["energy"] for it in self.iterations])
 
     def summary(self) -> dict:
@@ -322,7 +343,7 @@ class SessionResult:
             **({"realtime": self.realtime} if self.realtime is not None else {}),
         }
 
-    def to_dataset(self):
+    def to_dataset(self) -> xr.Dataset:
         """Everything of ``results.nc`` as an xarray Dataset (kept trials' time series on
         ``trial`` x ``time``, per-trial metrics on ``k``)."""
         from ..io.results import session_dataset
@@ -330,7 +351,7 @@ class SessionResult:
         return session_dataset(self)
 
     @property
-    def metrics(self):
+    def metrics(self) -> xr.Dataset:
         """Every per-trial metric as an xarray Dataset on ``k`` (trial, 1-based) x ``joint``
         (or ``axis`` for the contact force), SI units in each variable's ``units``:
         ``result.metrics.rms_error.sel(joint=1)``."""
@@ -338,7 +359,7 @@ class SessionResult:
 
         return metrics_dataset(self)
 
-    def trial(self, k: int):
+    def trial(self, k: int) -> xr.Dataset:
         """The time series of trial ``k`` (1-based, as the CLI counts), named, on ``time`` (s):
         ``q``, ``qd``, ``e`` (rad, rad/s), ``tau`` (N m), ... as an xarray Dataset; KeyError
         when that trial's series was not kept (``simulation.keep_trials``)."""
@@ -346,7 +367,7 @@ class SessionResult:
 
         return trial_dataset(self, k)
 
-    def plot(self, name: str = "fig6_position_convergence"):
+    def plot(self, name: str = "fig6_position_convergence") -> Figure:
         """One of the figures ``rehab-ilc simulate`` writes (``fig5_angles``,
         ``fig6_position_convergence``, ``fig7_velocity_errors``, ``fig8_velocity_convergence``,
         ``energy``; with a patient ``fig11_contact_force``, ``impedance_residual``; with
@@ -356,7 +377,7 @@ class SessionResult:
         return make_figure(self, name)
 
 
-def keep_trial(keep, k: int, iterations: int) -> bool:
+def keep_trial(keep: str | int, k: int, iterations: int) -> bool:
     """Whether trial ``k`` (1-based) of ``iterations`` keeps its full log under ``simulation.keep_trials``."""
     if keep == "all":
         return True
@@ -382,7 +403,7 @@ class Setup:
         self._store: dict = {}
         self.max_entries = max_entries
 
-    def get(self, kind: str, key: tuple, make):
+    def get(self, kind: str, key: tuple, make: Callable[[], Any]) -> Any:
         """The entry ``kind`` of ``key``, made by ``make()`` the first time."""
         hit = self._store.get((kind, key))
         if hit is None:
@@ -392,6 +413,7 @@ class Setup:
         return hit
 
     def clear(self) -> None:
+        """Drop every entry."""
         self._store.clear()
 
 
@@ -550,7 +572,8 @@ class Member:
         return self._u_ff
 
     @u_ff.setter
-    def u_ff(self, value):
+    def u_ff(self, value: np.ndarray | None) -> None:
+        """Set the next trial's feedforward, an (N+1, 2) array (N m); None: zeros."""
         self._u_ff = value
 
     @property
@@ -561,7 +584,8 @@ class Member:
         return self._theta_prev
 
     @theta_prev.setter
-    def theta_prev(self, value):
+    def theta_prev(self, value: np.ndarray | None) -> None:
+        """Set theta_{k-1}, an (N+1, m) array; None: zeros."""
         self._theta_prev = value
 
     @property
@@ -569,7 +593,7 @@ class Member:
         """No trial has run and nothing has been set: the learning state is all zeros."""
         return self._u_ff is None and self._theta_prev is None
 
-    def trial_inputs(self, k: int):
+    def trial_inputs(self, k: int) -> tuple[Plant, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The plant and the random inputs of trial ``k``, ``(plant, noise_q, noise_qd, tau_d,
         noise_f)``, drawn by the compiled session step's own :func:`~rehab_ilc.simulation.kernel.draw_inputs`
         (what a simulated device runs on; call once per trial, in order)."""
@@ -581,7 +605,7 @@ class Member:
         plant = self.plant._replace(patient=float_tuple(patient_params(self.cfg, self.factors[k - 1])))
         return plant, draws.q, draws.qd, self.tau_rep + draws.nonrep, draws.f
 
-    def learning_constants(self):
+    def learning_constants(self) -> Learning:
         """What the learning step (:func:`rehab_ilc.simulation.kernel.trial_end`) needs besides
         the logs, a :data:`~rehab_ilc.control.learning_kernels.Learning` (with the Q-filter for
         this session's trial length)."""
@@ -611,7 +635,7 @@ class Member:
         # the trajectory too: with q_filter_edges "auto" the filter's edges follow the exercise
         return self.setup.get("learning", self._key("controller", "simulation", "trajectory"), make)
 
-    def noise_plan(self):
+    def noise_plan(self) -> NoisePlan:
         """The random inputs of each trial (:data:`~rehab_ilc.simulation.kernel.NoisePlan`)."""
         return self._noise_plan
 
@@ -627,7 +651,7 @@ class Member:
         scale = np.array([nz.position_std, nz.velocity_std, 0.0, c.sensor_std], dtype=float)
         return NoisePlan(use, scale, nonrepeating_pole(cfg, self.dt), std)
 
-    def compiled_exercise(self):
+    def compiled_exercise(self) -> Exercise:
         """The exercise as the compiled step takes it (an :data:`~rehab_ilc.simulation.kernel.Exercise`
         whose ``tau_dist`` is the repeating disturbance), shared through the Setup."""
         return self._compiled_exercise
@@ -674,7 +698,7 @@ class Member:
             FORCE_STOP,
         )
 
-    def record(self, k: int, status: int, i_stop: int, j_stop: int, summary) -> dict | None:
+    def record(self, k: int, status: int, i_stop: int, j_stop: int, summary: np.ndarray | list[float]) -> dict | None:
         """Events, divergence and the metrics of trial ``k`` from its summary vector
         (:func:`~rehab_ilc.analysis.metric_kernels.trial_summary`, an array or a list of
         floats); None (and ``done``) if it diverged."""
@@ -719,7 +743,7 @@ class Member:
         if result.trials and result.trials[-1].k == k:
             result.trials[-1].completed = not cut
         pair = lambda i: summary[i : i + 2]
-        metrics = {
+        metrics: dict[str, Any] = {
             "k": k,
             "rms_error": pair(S.S_RMS_E),
             "max_error": pair(S.S_MAX_E),
@@ -754,7 +778,7 @@ class Member:
         j_stop: int,
         owned: bool = False,
         learn_from: bool = True,
-        learn_mask=None,
+        learn_mask: np.ndarray | None = None,
     ) -> dict | None:
         """Metrics, events and the learning step after trial ``k``; None (and ``done``) if it diverged.
 
@@ -806,7 +830,7 @@ class Member:
         return metrics
 
 
-def simulate(cfg, progress: Callable[[int, dict | None], None] | None = None) -> SessionResult:
+def simulate(cfg: Config, progress: Callable[[int, dict | None], None] | None = None) -> SessionResult:
     """Run the session described by a validated :class:`~rehab_ilc.io.config.Config`: a batch
     of one, through the same compiled session step as
     :func:`~rehab_ilc.simulation.batch.simulate_batch`.
