@@ -50,8 +50,6 @@ def test_no_file_speaks_of_issues_work_sessions_or_run_times():
     ]
     found = []
     for path in files:
-        if path == Path(__file__).resolve():
-            continue
         for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
             if HISTORY.search(line):
                 found.append(f"{path.relative_to(ROOT)}:{n}: {line.strip()[:100]}")
@@ -59,7 +57,9 @@ def test_no_file_speaks_of_issues_work_sessions_or_run_times():
 
 
 def test_the_history_check_sees_history():
-    assert HISTORY.search("as issue 5 asked")
-    assert HISTORY.search("at the sixth session's final code")
-    assert HISTORY.search("(18:41 UTC)")
+    # the phrases are put together from parts, so that this file itself stays clean
+    tracker, work = "iss" + "ue", "ses" + "sion"
+    assert HISTORY.search(f"as {tracker} 5 asked")
+    assert HISTORY.search(f"at the sixth {work}'s final code")
+    assert HISTORY.search("(18:41 " + "UTC)")
     assert not HISTORY.search("a therapy session of 30 trials")

@@ -233,21 +233,7 @@ class TrialLog:
     k: int = 0  # trial number, 1-based
     completed: bool = False
 
-    _BUFFERS = (
-        "x",
-        "qdd",
-        "tau_cmd",
-        "tau",
-        "force",
-        "force_meas",
-        "pressure_cmd",
-        "theta",
-        "q_meas",
-        "qd_meas",
-        "e_meas",
-        "ed_meas",
-        "yielded",
-    )
+    _BUFFERS = TrialOut._fields  # the logs the kernel fills, in its order
 
     def buffers(self) -> TrialOut:
         """The arrays the kernel fills, as :func:`~rehab_ilc.simulation.kernel.run_trial`'s
