@@ -172,9 +172,9 @@ def _dataset_parts(result):
 
 
 # units of the per-trial metrics that _UNITS does not name
-_METRIC_UNITS = {**_UNITS, "max_contact_force_norm": "N", "energy": "1", "patient_stiffness_factor": "1"}
+METRIC_UNITS = {**_UNITS, "max_contact_force_norm": "N", "energy": "1", "patient_stiffness_factor": "1"}
 # per-trial metrics of two values, on the joints unless named here
-_METRIC_AXIS = {"rms_contact_force": "axis", "max_contact_force": "axis"}
+METRIC_AXIS = {"rms_contact_force": "axis", "max_contact_force": "axis"}
 
 
 def metrics_dataset(result: SessionResult) -> xr.Dataset:
@@ -197,14 +197,14 @@ def metrics_dataset(result: SessionResult) -> xr.Dataset:
         for row, v in enumerate(values):
             if v is not None:
                 arr[row] = v
-        data[name] = ((("k", _METRIC_AXIS.get(name, "joint")) if width else ("k",)), arr)
+        data[name] = ((("k", METRIC_AXIS.get(name, "joint")) if width else ("k",)), arr)
     coords = {"k": ks, "joint": [1, 2]}
-    if any(_METRIC_AXIS.get(n) for n in names):
+    if any(METRIC_AXIS.get(n) for n in names):
         coords["axis"] = ["x", "y"]
     ds = xr.Dataset(data, coords=coords)
     for name in ds.data_vars:
-        if name in _METRIC_UNITS:
-            ds[name].attrs["units"] = _METRIC_UNITS[name]
+        if name in METRIC_UNITS:
+            ds[name].attrs["units"] = METRIC_UNITS[name]
     ds.attrs["preset"] = result.config.preset or ""
     return ds
 

@@ -66,7 +66,7 @@ def _row(label, what, result) -> dict:
 
 def ablation_configs(iterations: int = 200) -> dict:
     """The validated config of every variant of :data:`ABLATION_VARIANTS`, by label."""
-    from .io.config import load_config
+    from ..io.config import load_config
 
     return {
         label: load_config(preset=preset, overrides=[*overrides, f"simulation.iterations={iterations}"], unset=unset)
@@ -77,8 +77,8 @@ def ablation_configs(iterations: int = 200) -> dict:
 def ablation(iterations: int = 200, progress: Callable[[str], None] | None = None) -> list[dict]:
     """Run every variant of :data:`ABLATION_VARIANTS` for ``iterations`` trials (each checked
     against the memory budget before the first one runs); ``progress(label)`` after each."""
-    from .simulation.memory import check_memory
-    from .simulation.session import simulate
+    from ..simulation.memory import check_memory
+    from ..simulation.session import simulate
 
     configs = ablation_configs(iterations)
     for cfg in configs.values():
@@ -98,7 +98,7 @@ def ablation(iterations: int = 200, progress: Callable[[str], None] | None = Non
 def write_ablation(rows: list[dict], out_dir: str | os.PathLike[str]) -> Path:
     """Write the rows of :func:`ablation` into ``out_dir`` as ``ablation.json``, ``ablation.md``
     (RMS position errors in deg) and ``ablation.png``; returns the directory."""
-    from .analysis.figures import comparison_figure
+    from ..analysis.figures import comparison_figure
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -141,9 +141,9 @@ def compare(
     resolved, and checked against the memory budget, before the first run.
     ``progress(kind)`` after each run.
     """
-    from .io.config import load_config
-    from .simulation.memory import check_memory
-    from .simulation.session import simulate
+    from ..io.config import load_config
+    from ..simulation.memory import check_memory
+    from ..simulation.session import simulate
 
     configs = [
         load_config(config_path, preset, [*(overrides or []), f"controller.kind={kind}"], unset=unset)
@@ -181,7 +181,7 @@ def write_compare(rows: list[dict], out_dir: str | os.PathLike[str], title: str)
     """Write the rows of :func:`compare` into ``out_dir`` as ``compare.json``, ``compare.md``
     (RMS errors in deg, forces in N, residuals in N m) and ``compare.png`` titled ``title``;
     returns the directory."""
-    from .analysis.figures import comparison_figure
+    from ..analysis.figures import comparison_figure
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

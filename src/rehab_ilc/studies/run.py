@@ -1,0 +1,240 @@
+"""A study's members in chunks on a Dask cluster, into a run store that survives.
+
+``run_study("STUDY.toml", "DIR")`` resolves the study (:mod:`~rehab_ilc.studies.spec`),
+validates every member's config before any work starts, opens the run store in ``DIR``
+(:mod:`~rehab_ilc.studies.store`: a new one, or the same study's to resume), and sends the
+chunks not yet done to a Dask distributed cluster: by default a ``LocalCluster`` of one
+single-threaded worker process per core started here and stopped at the end, or the
+scheduler at ``scheduler="tcp://HOST:PORT"`` (``dask scheduler`` and ``dask worker``, or
+any dask-jobqueue / dask-kubernetes cluster's address). Each worker first compiles (or loads
+from numba's cache) the batch kernels once; each chunk then runs on one worker through the
+compiled batch path (:func:`~rehab_ilc.studies.chunk.run_chunk`) and is written to the store
+by this process as it completes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
+
+from .chunk import INVARIANT, run_chunk, warm
+from .spec import MemberPlan, StudyError, StudySpec, read_toml, check_members, parse_study, plan_members, resolve_base
+from .store import RunStore
+
+if TYPE_CHECKING:
+    from distributed import Client
+
+
+class Progress(Protocol):
+    """What a study tells its caller while it runs (the CLI shows it on the terminal)."""
+
+    def start(self, total: int, done: int, dashboard: str | None, workers: int) -> None: ...
+
+    def advance(self, members: int) -> None: ...
+
+
+@dataclass
+class StudyOutcome:
+    """What :func:`run_study` did: the members in all, the chunks it ran and those it found
+    done (resumed), its wall time (s), the control periods it simulated and the dashboard's address."""
+
+    out: Path
+    members: int
+    chunks: int
+    chunks_run: int
+    chunks_skipped: int
+    seconds: float
+    steps: int
+    dashboard: str | None
+
+
+@dataclass(frozen=True)
+class PreparedStudy:
+    """A study resolved and checked: its spec, the base config's plain data (metrics only:
+    ``simulation.keep_trials = "none"``), the members' plan and the resolved form ``study.toml`` holds."""
+
+    spec: StudySpec
+    base: dict
+    plan: MemberPlan
+    resolved: dict
+
+    @property
+    def trials(self) -> int:
+        """Trials per member (``simulation.iterations``)."""
+        return int(self.base["simulation"]["iterations"])
+
+    def chunk_overrides(self, members: range) -> list[dict[str, Any]]:
+        """The varied keys' values of ``members``."""
+        return [self.plan.overrides(i) for i in members]
+
+
+def prepare_study(spec: StudySpec, root: str | os.PathLike[str] = ".") -> PreparedStudy:
+    """Resolve ``spec`` (paths relative to ``root``) and validate every member's config:
+    :class:`~rehab_ilc.studies.spec.StudyError` naming the member and the field on the first
+    that is not valid, before any work starts."""
+    base = resolve_base(spec.base, Path(root))
+    base["simulation"]["keep_trials"] = "none"  # a study keeps metrics, not time series
+    plan = plan_members(spec.grid, spec.population, spec.seeds)
+    check_members(base, plan, INVARIANT)
+    resolved = {"study": spec.model_dump(mode="json", by_alias=True, exclude_none=True), "base_config": base}
+    return PreparedStudy(spec, base, plan, resolved)
+
+
+def load_study(path: str | os.PathLike[str]) -> PreparedStudy:
+    """:func:`prepare_study` of the study file at ``path``."""
+    path = Path(path)
+    return prepare_study(parse_study(read_toml(path, "STUDY")), path.parent)
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str | None = None, workers: int | None = None) -> Iterator[Client]:
+    """A Dask client: of the scheduler at ``scheduler`` (``tcp://HOST:PORT``), or of a
+    ``LocalCluster`` started here with ``workers`` single-threaded worker processes (default:
+    one per core), each with numba on one thread, stopped on exit."""
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        try:
+            client = Client(scheduler, timeout="20s")
+        except OSError as err:
+            raise StudyError(f"--scheduler: no Dask scheduler answers at {scheduler} ({err})") from None
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    n = workers or os.cpu_count() or 1
+    with (
+        LocalCluster(
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address="127.0.0.1:0",
+            host="127.0.0.1",
+            silence_logs=logging.ERROR,
+            # a chunk runs on its worker's one thread: numba's prange would only oversubscribe
+            env={"NUMBA_NUM_THREADS": "1"},
+        ) as cluster,
+        Client(cluster) as client,
+    ):
+        yield client
+
+
+def _warm_workers(client: Client, prepared: PreparedStudy, members: list[range]) -> None:
+    """Every worker compiles (or loads) the kernels before its first chunk: one first, so that
+    the others load what it wrote to numba's cache instead of all compiling at once."""
+    addresses = list(client.scheduler_info()["workers"])
+    sizes = sorted({len(m) for m in members})
+    overrides = {s: prepared.chunk_overrides(range(s)) for s in sizes if s <= 2}
+    if any(s >= 2 for s in sizes):
+        overrides[2] = prepared.chunk_overrides(range(min(2, prepared.plan.size)))
+    for batch in (addresses[:1], addresses[1:]):
+        futures = [
+            client.submit(warm, prepared.base, ov, workers=[a], allow_other_workers=False, pure=False)
+            for a in batch
+            for ov in overrides.values()
+        ]
+        client.gather(futures)
+
+
+def run_study(
+    study: PreparedStudy | str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    scheduler: str | None = None,
+    workers: int | None = None,
+    progress: Progress | None = None,
+    client: Client | None = None,
+) -> StudyOutcome:
+    """Run (or resume) a study into ``out``; returns a :class:`StudyOutcome`.
+
+    Parameters
+    ----------
+    study : PreparedStudy or path
+        A study file's path, or :func:`prepare_study`'s result.
+    out : path
+        The run store's directory (``DIR``): new, empty, or holding this same study.
+    scheduler : str, optional
+        A Dask scheduler's address; default a ``LocalCluster`` started here.
+    workers : int, optional
+        The ``LocalCluster``'s worker processes (default: one per core).
+    progress : Progress, optional
+        Told the total and each chunk's members as they complete.
+    client : distributed.Client, optional
+        A client to use instead of starting one (``scheduler`` and ``workers`` are then unused).
+    """
+    prepared = study if isinstance(study, PreparedStudy) else load_study(study)
+    spec, plan = prepared.spec, prepared.plan
+    store = RunStore.open(out, prepared.resolved, plan.size, spec.chunk)
+    done = store.done()
+    todo = [c for c in range(store.n_chunks) if c not in done]
+    t0 = time.perf_counter()
+    steps = 0
+    dashboard = None
+    if todo:
+        ctx = contextlib.nullcontext(client) if client is not None else dask_client(scheduler, workers)
+        with ctx as cl:
+            dashboard = _dashboard(cl)
+            n_workers = len(cl.scheduler_info()["workers"])
+            if progress is not None:
+                progress.start(plan.size, sum(len(store.chunk_members(c)) for c in done), dashboard, n_workers)
+            steps = _run_chunks(cl, prepared, store, todo, progress)
+    elif progress is not None:
+        progress.start(plan.size, plan.size, None, 0)
+    return StudyOutcome(
+        Path(out), plan.size, store.n_chunks, len(todo), len(done), time.perf_counter() - t0, steps, dashboard
+    )
+
+
+def _dashboard(client: Client) -> str | None:
+    try:
+        return str(client.dashboard_link)
+    except (AttributeError, KeyError):
+        return None
+
+
+def _run_chunks(client: Client, prepared: PreparedStudy, store: RunStore, todo: list[int], progress) -> int:
+    from distributed import as_completed
+
+    members = [store.chunk_members(c) for c in todo]
+    _warm_workers(client, prepared, members)
+    [base] = client.scatter([prepared.base], broadcast=True)
+    futures = [
+        client.submit(run_chunk, base, prepared.chunk_overrides(m), c, m.start, pure=False)
+        for c, m in zip(todo, members, strict=True)
+    ]
+    steps = 0
+    try:
+        for future in as_completed(futures):
+            res = future.result()
+            if not store.exists():
+                store.create(prepared.plan, res, _attrs(prepared))
+            store.write(res)
+            steps += res.steps
+            future.release()
+            if progress is not None:
+                progress.advance(res.size)
+    except BaseException:
+        client.cancel(futures)
+        raise
+    return steps
+
+
+def _attrs(prepared: PreparedStudy) -> dict:
+    import importlib.metadata as md
+
+    return {
+        "trials": prepared.trials,
+        "study": prepared.resolved["study"],
+        "base_config": prepared.base,
+        "varied": {key: origin for key, origin in prepared.plan.keys_from.items()},
+        "grid": prepared.spec.grid,
+        "rehab_ilc": md.version("rehab_ilc"),
+        "python": sys.version.split()[0],
+    }
