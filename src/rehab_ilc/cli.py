@@ -250,6 +250,162 @@ def bench(
     run_bench(as_json, quick)
 
 
+_SCHEDULER_HELP = (
+    "A Dask scheduler's address (tcp://HOST:PORT: dask scheduler / dask worker, dask-jobqueue, "
+    "dask-kubernetes); default: a LocalCluster on this machine."
+)
+_WORKERS_HELP = "The LocalCluster's worker processes (default: one per core)."
+
+
+class _StudyProgress:
+    """Members done, rate and ETA on the terminal, and the Dask dashboard's address."""
+
+    def __init__(self, console, quiet: bool):
+        self.console, self.quiet, self.bar, self.task = console, quiet, None, None
+
+    def start(self, total: int, done: int, dashboard: str | None, workers: int) -> None:
+        if self.quiet:
+            return
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TaskProgressColumn,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        if done:
+            self.console.print(f"resuming: {done} of {total} members already in the store")
+        if dashboard:
+            self.console.print(f"{workers} Dask worker(s); dashboard: {dashboard}")
+        self.bar = Progress(
+            TextColumn("members"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TaskProgressColumn(),
+            TextColumn("{task.fields[rate]}"),
+            TimeElapsedColumn(),
+            TextColumn("ETA"),
+            TimeRemainingColumn(),
+            console=self.console,
+        )
+        self.bar.start()
+        self.task = self.bar.add_task("members", total=total, completed=done, rate="")
+        import time
+
+        self._t0, self._done0 = time.perf_counter(), done
+
+    def advance(self, members: int) -> None:
+        if self.bar is None:
+            return
+        import time
+
+        self.bar.advance(self.task, members)
+        done = self.bar.tasks[0].completed - self._done0
+        self.bar.update(self.task, rate=f"{done / max(time.perf_counter() - self._t0, 1e-9):.1f} members/s")
+
+    def stop(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+@app.command()
+def study(
+    study_file: Path = typer.Argument(..., metavar="STUDY.toml", help="The study: base, population, grid, seeds."),
+    out: Path = typer.Option(..., "--out", "-o", help="The run store: new or empty, or this study's (resumed)."),
+    scheduler: str | None = typer.Option(None, "--scheduler", help=_SCHEDULER_HELP),
+    workers: int | None = typer.Option(None, "--workers", "-w", min=1, help=_WORKERS_HELP),
+    report: bool = typer.Option(True, "--report/--no-report", help="Write OUT/report.html at the end."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress."),
+):
+    """Run a study on Dask: OUT/results.zarr (per member and trial every metric), OUT/study.toml and
+    OUT/report.html. Rerunning it on the same OUT resumes: finished chunks are not run again."""
+    from rich.console import Console
+
+    from .studies.run import load_study, run_study
+    from .studies.spec import StudyError
+
+    console = Console()
+    try:
+        prepared = load_study(study_file)
+    except StudyError as err:
+        _fail(str(err))
+    shown = _StudyProgress(console, quiet)
+    try:
+        outcome = run_study(prepared, out, scheduler, workers, progress=shown)
+    except StudyError as err:
+        _fail(str(err))
+    finally:
+        shown.stop()
+    if report:
+        from .studies.report import write_report
+
+        write_report(out)
+    if not quiet:
+        console.print(
+            f"{outcome.members} members in {outcome.chunks} chunks: {outcome.chunks_run} run, "
+            f"{outcome.chunks_skipped} already done; {outcome.seconds:.1f} s; wrote {out}/results.zarr"
+            + (" and report.html" if report else "")
+        )
+
+
+@app.command()
+def tune(
+    tune_file: Path = typer.Argument(..., metavar="TUNE.toml", help="The search: base, population, search, objective."),
+    out: Path = typer.Option(..., "--out", "-o", help="New or empty, or this tuning's (resumed)."),
+    scheduler: str | None = typer.Option(None, "--scheduler", help=_SCHEDULER_HELP),
+    workers: int | None = typer.Option(None, "--workers", "-w", min=1, help=_WORKERS_HELP),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress."),
+):
+    """Tune gains with Optuna over a population: OUT/best.toml (a config rehab-ilc simulate runs),
+    OUT/tune.json, OUT/optuna.sqlite3 (resumable) and OUT/report.html with the held-out validation."""
+    from rich.console import Console
+
+    from .studies.report import write_report
+    from .studies.spec import StudyError
+    from .studies.tune import load_tune
+    from .studies.tune import tune as run_tune
+
+    console = Console()
+    try:
+        prepared = load_tune(tune_file)
+    except StudyError as err:
+        _fail(str(err))
+
+    def progress(done, total, best):
+        if not quiet:
+            console.print(f"trial {done}/{total}: best {best:.4g}" if best is not None else f"trial {done}/{total}")
+
+    try:
+        outcome = run_tune(prepared, out, scheduler, workers, progress=progress)
+    except StudyError as err:
+        _fail(str(err))
+    write_report(out)
+    v = outcome.validation
+    console.print(
+        f"best trial {outcome.best_number}: {prepared.spec.objective.statistic} {prepared.metric} at trial "
+        f"{prepared.trial} = {outcome.best_value:.4g}"
+        + (f" (base gains {outcome.base_value:.4g})" if outcome.base_value is not None else "")
+        + f"; held out ({v['size']} members): tuned {v['tuned']:.4g}, base {v['base']:.4g}, {v['ratio']:.3g}x lower; "
+        f"wrote {out}/best.toml, tune.json and report.html"
+    )
+
+
+@app.command("report")
+def report_cmd(out: Path = typer.Argument(..., metavar="DIR", help="A study's or a tuning's --out directory.")):
+    """Rebuild DIR/report.html from what DIR holds."""
+    from .studies.report import write_report
+    from .studies.spec import StudyError
+
+    try:
+        path = write_report(out)
+    except StudyError as err:
+        _fail(str(err))
+    typer.echo(f"wrote {path}")
+
+
 @app.command("presets")
 def list_presets():
     """List the built-in presets."""

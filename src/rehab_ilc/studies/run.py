@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 from .chunk import INVARIANT, run_chunk, warm
-from .spec import MemberPlan, StudyError, StudySpec, read_toml, check_members, parse_study, plan_members, resolve_base
+from .spec import MemberPlan, StudyError, StudySpec, check_members, parse_study, plan_members, read_toml, resolve_base
 from .store import RunStore
 
 if TYPE_CHECKING:
@@ -81,7 +81,7 @@ def prepare_study(spec: StudySpec, root: str | os.PathLike[str] = ".") -> Prepar
     that is not valid, before any work starts."""
     base = resolve_base(spec.base, Path(root))
     base["simulation"]["keep_trials"] = "none"  # a study keeps metrics, not time series
-    plan = plan_members(spec.grid, spec.population, spec.seeds)
+    plan = plan_members(spec.grid, spec.population, spec.seeds, base=base)
     check_members(base, plan, INVARIANT)
     resolved = {"study": spec.model_dump(mode="json", by_alias=True, exclude_none=True), "base_config": base}
     return PreparedStudy(spec, base, plan, resolved)

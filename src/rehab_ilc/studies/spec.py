@@ -78,7 +78,9 @@ def _shape(*values) -> tuple[int, ...]:
     try:
         return np.broadcast_shapes(*(np.shape(v) for v in values if v is not None))
     except ValueError:
-        raise ValueError(f"the parameters must have the same length, got {[v for v in values if v is not None]}") from None
+        raise ValueError(
+            f"the parameters must have the same length, got {[v for v in values if v is not None]}"
+        ) from None
 
 
 def _check_bounds(low, high, strict: bool = True) -> None:
@@ -102,8 +104,8 @@ class Uniform(_Strict):
         _check_bounds(self.low, self.high)
         return self
 
-    def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
-        shape = _shape(self.low, self.high)
+    def sample(self, rng: np.random.Generator, size: int, shape: tuple[int, ...] = ()) -> np.ndarray:
+        shape = _shape(self.low, self.high) or shape
         return rng.uniform(np.asarray(self.low, float), np.asarray(self.high, float), (size, *shape))
 
 
@@ -135,8 +137,8 @@ class Normal(_Strict):
         _check_bounds(self.low, self.high)
         return self
 
-    def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
-        shape = _shape(self.mean, self.std, self.low, self.high)
+    def sample(self, rng: np.random.Generator, size: int, shape: tuple[int, ...] = ()) -> np.ndarray:
+        shape = _shape(self.mean, self.std, self.low, self.high) or shape
         mean, std = np.asarray(self.mean, float), np.asarray(self.std, float)
         return _truncated(rng, size, shape, lambda n: rng.normal(mean, std, (n, *shape)), self.low, self.high)
 
@@ -146,9 +148,7 @@ class LogNormal(_Strict):
 
     dist: Literal["lognormal"]
     mean: Annotated[float, Field(gt=0, allow_inf_nan=False)] | list[Annotated[float, Field(gt=0, allow_inf_nan=False)]]
-    sigma: (
-        Annotated[float, Field(gt=0, allow_inf_nan=False)] | list[Annotated[float, Field(gt=0, allow_inf_nan=False)]]
-    )
+    sigma: Annotated[float, Field(gt=0, allow_inf_nan=False)] | list[Annotated[float, Field(gt=0, allow_inf_nan=False)]]
     low: Vec | None = None
     high: Vec | None = None
 
@@ -158,8 +158,8 @@ class LogNormal(_Strict):
         _check_bounds(self.low, self.high)
         return self
 
-    def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
-        shape = _shape(self.mean, self.sigma, self.low, self.high)
+    def sample(self, rng: np.random.Generator, size: int, shape: tuple[int, ...] = ()) -> np.ndarray:
+        shape = _shape(self.mean, self.sigma, self.low, self.high) or shape
         sigma = np.asarray(self.sigma, float)
         mu = np.log(np.asarray(self.mean, float)) - sigma**2 / 2  # E[exp(N(mu, sigma))] = mean
         return _truncated(rng, size, shape, lambda n: rng.lognormal(mu, sigma, (n, *shape)), self.low, self.high)
@@ -171,7 +171,7 @@ class Choice(_Strict):
     dist: Literal["choice"]
     values: Annotated[list[Any], Field(min_length=1)]
 
-    def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
+    def sample(self, rng: np.random.Generator, size: int, shape: tuple[int, ...] = ()) -> np.ndarray:
         idx = rng.integers(0, len(self.values), size)
         out = np.empty(size, dtype=object)
         out[:] = [self.values[i] for i in idx]
@@ -190,8 +190,8 @@ class Integers(_Strict):
         _check_bounds(self.low, self.high, strict=False)
         return self
 
-    def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
-        return rng.integers(self.low, self.high + 1, size)
+    def sample(self, rng: np.random.Generator, size: int, shape: tuple[int, ...] = ()) -> np.ndarray:
+        return rng.integers(self.low, self.high + 1, (size, *shape))
 
 
 Distribution = Annotated[Uniform | Normal | LogNormal | Choice | Integers, Field(discriminator="dist")]
@@ -294,7 +294,8 @@ class ValidateSpec(_Strict):
 
 class TuneSpec(_Strict):
     """A tuning file: ``base`` and ``population`` (the training population) as a study, the
-    ``search`` space over ``controller.*`` keys, the ``objective``, the ``budget``, the
+    ``search`` space over the controller's keys (``controller.*``, and the target impedance
+    ``impedance.*`` of the impedance laws), the ``objective``, the ``budget``, the
     ``validate`` population, the ``sampler`` (``tpe`` or ``cmaes``) and its ``seed``."""
 
     base: BaseSpec = BaseSpec()
@@ -313,8 +314,8 @@ class TuneSpec(_Strict):
     @classmethod
     def _controller_keys(cls, v):
         for key in v:
-            if not key.startswith("controller."):
-                raise ValueError(f"searches controller.* keys only, got {key!r}")
+            if not key.startswith(("controller.", "impedance.")):
+                raise ValueError(f"searches the controller's keys only (controller.*, impedance.*), got {key!r}")
         return v
 
 
@@ -481,21 +482,31 @@ class MemberPlan:
         return f"member {i}" + (f" ({vals})" if vals else "")
 
 
-def sample_population(pop: PopulationSpec, seed: int | None = None) -> dict[str, np.ndarray]:
+def sample_population(
+    pop: PopulationSpec, seed: int | None = None, base: dict | None = None
+) -> dict[str, np.ndarray]:
     """``pop.size`` draws of every key of ``pop.vary``: dotted key -> array (size, ...).
-    ``seed`` replaces ``pop.seed`` (a held-out population)."""
+    ``seed`` replaces ``pop.seed`` (a held-out population); with ``base`` (a config's plain
+    data), scalar parameters of a key whose value is a list draw each of its entries."""
     seed = pop.seed if seed is None else seed
     out = {}
     for key, dist in pop.vary.items():
         rng = np.random.default_rng([seed, zlib.crc32(key.encode())])
-        out[key] = dist.sample(rng, pop.size)
+        value = _get_dotted(base, key) if base is not None else None
+        shape = (len(value),) if isinstance(value, list) and not isinstance(dist, Choice) else ()
+        out[key] = dist.sample(rng, pop.size, shape)
     return out
 
 
 def plan_members(
-    grid: dict[str, list], population: PopulationSpec, seeds: list[int] | None = None, seed: int | None = None
+    grid: dict[str, list],
+    population: PopulationSpec,
+    seeds: list[int] | None = None,
+    seed: int | None = None,
+    base: dict | None = None,
 ) -> MemberPlan:
-    """The members of ``grid x population x seeds`` (seeds fastest), each with its values."""
+    """The members of ``grid x population x seeds`` (seeds fastest), each with its values
+    (``seed`` replaces the population's; ``base`` gives the vector keys' lengths)."""
     for key in grid:
         _check_key(key, "grid")
     for key in population.vary:
@@ -510,7 +521,7 @@ def plan_members(
         col = np.empty(G, dtype=object)
         col[:] = [pt[j] for pt in points]
         values[key], keys_from[key] = _column(col[g]), "grid"
-    for key, draws in sample_population(population, seed).items():
+    for key, draws in sample_population(population, seed, base).items():
         values[key], keys_from[key] = _column(draws[p]), "population"
     if seeds:
         values["noise.seed"], keys_from["noise.seed"] = np.asarray(seeds, dtype=np.int64)[s], "seeds"

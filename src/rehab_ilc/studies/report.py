@@ -1,0 +1,1111 @@
+"""The self-contained HTML report of a study or a gain tuning.
+
+``write_report("DIR")`` writes ``DIR/report.html``: one file that opens offline (its figures
+are inline PNG, its style inline CSS; no script, font or stylesheet is fetched), for a
+reviewer of the controller rather than of the code.
+
+- A study directory (:func:`~rehab_ilc.studies.run.run_study`): what the study is (preset,
+  controller, population, varied keys, grid), the members' status, the convergence bands of
+  the primary metric per grid point, the failure rates per grid point, the sensitivity of the
+  final error to every varied parameter, and the chunks' log.
+- A tuning directory (``DIR/tune.json``, :mod:`~rehab_ilc.studies.tune`): the objective, the
+  optimisation history, the parameters' importances, the best parameters beside the base's,
+  the validation of the tuned gains against the base's on the held-out population, then the
+  study sections of that population with the tuned gains.
+
+The primary metric is ``rms_impedance_residual`` (N m) when the study has it (an impedance
+law), otherwise ``rms_error``; angles are shown in degrees. The numbers the report shows come
+from small functions that return plain data (:func:`convergence_bands`, :func:`failure_table`,
+:func:`sensitivity`, :func:`study_summary`, :func:`optimisation_history`,
+:func:`validation_table`), so that they can be checked without reading HTML.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import itertools
+import json
+import math
+import os
+import warnings
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .spec import StudyError, read_toml
+from .store import CHUNKS, RESULTS, STUDY_FILE
+
+if TYPE_CHECKING:
+    import xarray as xr
+    from matplotlib.figure import Figure
+
+REPORT = "report.html"
+TUNE_FILE = "tune.json"
+OPTUNA_FILE = "optuna.sqlite3"
+OPTUNA_STUDY = "rehab_ilc"
+# the statuses in the order a reader takes them in: finished, then the ways a member fails
+STATUS_ORDER = ("ok", "force_stop", "diverged", "refused", "pending")
+STATUS_COLORS = {
+    "ok": "#2e7d32",
+    "force_stop": "#ef6c00",
+    "diverged": "#c62828",
+    "refused": "#757575",
+    "pending": "#cfd8dc",
+}
+# the members whose trials the bands summarise: those that ran to the end (a force stop cuts a
+# trial short but the member goes on learning)
+COMPLETED = ("ok", "force_stop")
+METRIC_NAMES = {
+    "rms_error": "RMS position error",
+    "max_error": "peak position error",
+    "rms_velocity_error": "RMS velocity error",
+    "rms_impedance_residual": "RMS impedance residual",
+    "max_contact_force": "peak contact force",
+    "rms_contact_force": "RMS contact force",
+    "max_contact_force_norm": "peak contact force magnitude",
+    "energy": "composite energy",
+}
+DPI = 110
+# a figure of more panel rows than this is unreadable; the tables still hold every grid point
+MAX_BAND_ROWS = 24
+STATISTICS = {"p90": "90th percentile", "p50": "median", "mean": "mean", "max": "maximum"}
+
+CSS = """
+body { font-family: system-ui, -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; color: #212121;
+       max-width: 1150px; margin: 1.5em auto; padding: 0 1em; line-height: 1.45; }
+h1 { font-size: 1.6em; border-bottom: 2px solid #37474f; padding-bottom: .2em; }
+h2 { font-size: 1.3em; margin-top: 1.8em; border-bottom: 1px solid #b0bec5; }
+h3 { font-size: 1.1em; margin-top: 1.4em; }
+table { border-collapse: collapse; margin: .6em 0 1em; font-size: .9em; }
+th, td { border: 1px solid #cfd8dc; padding: .25em .6em; text-align: left; vertical-align: top; }
+th { background: #eceff1; }
+td.num { text-align: right; font-variant-numeric: tabular-nums; }
+img { max-width: 100%; height: auto; display: block; margin: .5em 0; }
+p.note { color: #546e7a; font-size: .9em; }
+pre { background: #f5f5f5; padding: .6em; overflow-x: auto; font-size: .8em; }
+code { background: #f5f5f5; padding: 0 .2em; }
+"""
+
+
+# ---------------------------------------------------------------- reading a study directory
+
+
+def open_results(out: str | os.PathLike[str]) -> xr.Dataset:
+    """``DIR/results.zarr`` of a study, read without Dask (a report reads each array once).
+
+    Raises :class:`~rehab_ilc.studies.spec.StudyError` when ``DIR`` holds no results."""
+    import xarray as xr
+
+    path = Path(out) / RESULTS
+    if not path.exists():
+        raise StudyError(f"DIR: {out} holds no {RESULTS} (no chunk of a study has finished there)")
+    return xr.open_zarr(path, chunks=None)
+
+
+def _json_attr(ds: xr.Dataset, name: str, default: Any = None) -> Any:
+    try:
+        return json.loads(ds.attrs[name])
+    except (KeyError, TypeError, ValueError):
+        return default
+
+
+def primary_metric(ds: xr.Dataset) -> str | None:
+    """``rms_impedance_residual`` when the study has it, otherwise ``rms_error`` (``None`` when
+    no member has run a trial, so that no metric was laid out)."""
+    for name in ("rms_impedance_residual", "rms_error"):
+        if name in ds.data_vars:
+            return name
+    return None
+
+
+def unit_scale(units: str | None) -> tuple[float, str]:
+    """The factor from a stored unit to the unit shown, and the shown unit's name: radians are
+    shown in degrees (what a clinician and a controls reviewer read), everything else as stored."""
+    if units == "rad":
+        return 180.0 / math.pi, "deg"
+    if units == "rad/s":
+        return 180.0 / math.pi, "deg/s"
+    if units in (None, "1"):
+        return 1.0, ""
+    return 1.0, units
+
+
+def metric_scale(ds: xr.Dataset, metric: str) -> tuple[float, str]:
+    """:func:`unit_scale` of ``metric``'s units (its ``units`` attribute)."""
+    from ..io.results import METRIC_UNITS
+
+    return unit_scale(ds[metric].attrs.get("units", METRIC_UNITS.get(metric)))
+
+
+def metric_label(metric: str, unit: str) -> str:
+    """An axis label: the metric's name and its unit (``RMS position error (deg)``)."""
+    name = METRIC_NAMES.get(metric, metric.replace("_", " "))
+    return f"{name} ({unit})" if unit else name
+
+
+def _columns(ds: xr.Dataset, metric: str) -> list[str]:
+    dims = ds[metric].dims
+    if "joint" in dims:
+        return [f"joint {int(j)}" for j in ds["joint"].values]
+    if "axis" in dims:
+        return [f"axis {a}" for a in ds["axis"].values]
+    return [""]
+
+
+def _metric_array(ds: xr.Dataset, metric: str) -> np.ndarray:
+    """``metric`` as (members, trials, columns) in its stored unit (one column without a pair)."""
+    arr = np.asarray(ds[metric].values, dtype=float)
+    return arr[:, :, None] if arr.ndim == 2 else arr
+
+
+def grid_points(ds: xr.Dataset) -> list[dict[str, Any]]:
+    """Every grid point's values (dotted key -> value), in the order of ``grid_point``: the
+    product of the grid's values in the order of its keys (one empty point without a grid)."""
+    grid = _json_attr(ds, "grid", {}) or {}
+    points = [dict(zip(grid, values, strict=True)) for values in itertools.product(*grid.values())]
+    points = points or [{}]
+    n = int(np.max(ds["grid_point"].values)) + 1 if ds.sizes.get("member", 0) else 1
+    # a store without its grid attribute still has grid_point: name the points by their index
+    points += [{"grid_point": g} for g in range(len(points), n)]
+    return points
+
+
+def _fmt_value(v: Any) -> str:
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt_value(x) for x in v) + "]"
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def grid_label(point: dict[str, Any]) -> str:
+    """A grid point as text (``controller.kd = [8, 8]``); ``all members`` without a grid."""
+    return ", ".join(f"{k} = {_fmt_value(v)}" for k, v in point.items()) or "all members"
+
+
+# ---------------------------------------------------------------- the numbers of a study
+
+
+def convergence_bands(ds: xr.Dataset, metric: str | None = None, pooled: bool = False) -> dict[str, Any]:
+    """The median and the 10-90 % band of ``metric`` versus trial, per grid point, over the
+    members that ran to the end (status ``ok`` or ``force_stop``).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A study's ``results.zarr`` (:func:`open_results`).
+    metric : str, optional
+        A per-trial metric; default :func:`primary_metric`.
+    pooled : bool
+        One band over every grid point's members instead of one per grid point.
+
+    Returns
+    -------
+    dict
+        ``metric``, ``unit`` (shown unit: deg for angles), ``scale`` (stored unit -> shown
+        unit), ``k`` (trials, 1-based), ``columns`` (``joint 1``, ``joint 2``, or one empty
+        column for a metric without a pair) and ``points``: per grid point its ``grid_point``
+        index (-1 when pooled), ``label``, ``n`` (members summarised) and ``median``, ``p10``,
+        ``p90`` and ``count`` (finite values), each (trials, columns) in the shown unit; NaN
+        where no member has a value.
+    """
+    metric = metric or primary_metric(ds)
+    if metric is None or metric not in ds.data_vars:
+        raise StudyError(f"the study has no metric {metric!r} (no member has run a trial)")
+    scale, unit = metric_scale(ds, metric)
+    values = _metric_array(ds, metric) * scale
+    status = np.asarray(ds["status"].values).astype(str)
+    done = np.isin(status, COMPLETED)
+    gp = np.asarray(ds["grid_point"].values)
+    groups = [(-1, "all members", np.ones(len(status), bool))]
+    if not pooled:
+        groups = [(g, grid_label(pt), gp == g) for g, pt in enumerate(grid_points(ds))]
+    points = []
+    for g, label, sel in groups:
+        v = values[sel & done]
+        with warnings.catch_warnings():
+            # a grid point whose members all failed has no band: NaN, and the figure says so
+            warnings.simplefilter("ignore", RuntimeWarning)
+            median = np.nanmedian(v, axis=0) if len(v) else np.full(values.shape[1:], np.nan)
+            p10, p90 = np.nanpercentile(v, [10, 90], axis=0) if len(v) else (median, median)
+        points.append(
+            {
+                "grid_point": g,
+                "label": label,
+                "n": int(len(v)),
+                "median": median,
+                "p10": p10,
+                "p90": p90,
+                "count": np.isfinite(v).sum(axis=0),
+            }
+        )
+    return {
+        "metric": metric,
+        "unit": unit,
+        "scale": scale,
+        "k": np.asarray(ds["k"].values),
+        "columns": _columns(ds, metric),
+        "points": points,
+    }
+
+
+def failure_table(ds: xr.Dataset) -> list[dict[str, Any]]:
+    """Per grid point: its ``grid_point`` index, ``label``, ``members`` and the count of each
+    status (``ok``, ``force_stop``, ``diverged``, ``refused``, ``pending``), and ``refusal``: the
+    most frequent reason the stability check gave for refusing a member there (empty if none)."""
+    status = np.asarray(ds["status"].values).astype(str)
+    refusal = np.asarray(ds["refusal"].values).astype(str) if "refusal" in ds else np.full(len(status), "")
+    gp = np.asarray(ds["grid_point"].values)
+    rows = []
+    for g, pt in enumerate(grid_points(ds)):
+        sel = gp == g
+        row: dict[str, Any] = {"grid_point": g, "label": grid_label(pt), "members": int(sel.sum())}
+        for s in STATUS_ORDER:
+            row[s] = int(np.sum(status[sel] == s))
+        reasons, counts = np.unique(refusal[sel & (status == "refused")], return_counts=True)
+        row["refusal"] = str(reasons[np.argmax(counts)]) if len(reasons) else ""
+        rows.append(row)
+    return rows
+
+
+def final_values(
+    ds: xr.Dataset, metric: str | None = None, trial: int | None = None, joints: str = "max", scaled: bool = True
+) -> np.ndarray:
+    """Each member's ``metric`` at ``trial`` (default the last), its worse joint (``joints =
+    "max"``) or the joints' mean (``"mean"``): an array (members,), NaN where the member has no
+    such trial (pending, refused, diverged before it). In the shown unit (degrees for angles)
+    when ``scaled``, else in the stored unit."""
+    metric = metric or primary_metric(ds)
+    if metric is None or metric not in ds.data_vars:
+        raise StudyError(f"the study has no metric {metric!r} (no member has run a trial)")
+    ks = list(np.asarray(ds["k"].values))
+    trial = int(ks[-1]) if trial is None else int(trial)
+    if trial not in ks:
+        raise StudyError(f"trial {trial}: the study ran trials {ks[0]}..{ks[-1]}")
+    v = _metric_array(ds, metric)[:, ks.index(trial), :]
+    # a member with one joint missing has no final value: NaN stays NaN in max and mean
+    out = v.max(axis=1) if joints == "max" else v.mean(axis=1)
+    return out * (metric_scale(ds, metric)[0] if scaled else 1.0)
+
+
+def varied_parameters(ds: xr.Dataset) -> list[tuple[str, str, np.ndarray]]:
+    """The numeric varied parameters, one per vector component: ``(label, origin, values)``
+    with ``label`` the dotted key, indexed from 0 as in a config's list for a vector
+    (``arm.masses[0]`` is joint 1's), ``origin`` ``population``, ``grid`` or ``seeds``, and
+    ``values`` an array (members,). Keys whose values are not numbers (stored as JSON text)
+    are left out, and ``noise.seed`` when it takes fewer than 3 values (a seed is no parameter
+    to correlate with, only a spread of them says something)."""
+    varied = _json_attr(ds, "varied", {}) or {}
+    out = []
+    for key, origin in varied.items():
+        if key not in ds.coords:
+            continue
+        arr = np.asarray(ds.coords[key].values)
+        if arr.dtype.kind not in "biuf":
+            continue
+        arr = arr.astype(float)
+        if key == "noise.seed" and len(np.unique(arr[np.isfinite(arr)])) < 3:
+            continue
+        if arr.ndim == 1:
+            out.append((key, origin, arr))
+        else:
+            flat = arr.reshape(len(arr), -1)
+            out += [(f"{key}[{i}]", origin, flat[:, i]) for i in range(flat.shape[1])]
+    return out
+
+
+def sensitivity(ds: xr.Dataset, metric: str | None = None) -> list[dict[str, Any]]:
+    """The Spearman rank correlation between each varied parameter (:func:`varied_parameters`)
+    and each member's final ``metric`` (its worse joint), over the members with finite values.
+
+    Returns one row per parameter that varies over those members (at least 3 of them):
+    ``parameter``, ``origin``, ``rho`` (NaN when the final metric is constant), ``p`` (its
+    p-value) and ``n``; sorted by ``|rho|``, largest first. A rank correlation, not a linear
+    one: it says whether a larger parameter goes with a larger final error, whatever the shape.
+    """
+    from scipy.stats import spearmanr
+
+    y = final_values(ds, metric)
+    rows = []
+    for label, origin, x in varied_parameters(ds):
+        ok = np.isfinite(x) & np.isfinite(y)
+        if ok.sum() < 3 or np.ptp(x[ok]) == 0:
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a constant final metric: rho is NaN, shown as such
+            res = spearmanr(x[ok], y[ok])
+        rows.append(
+            {
+                "parameter": label,
+                "origin": origin,
+                "rho": float(res.statistic),
+                "p": float(res.pvalue),
+                "n": int(ok.sum()),
+            }
+        )
+    rows.sort(key=lambda r: -abs(r["rho"]) if math.isfinite(r["rho"]) else math.inf)
+    return rows
+
+
+def chunk_log(out: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """What each chunk done recorded (``DIR/chunks/*.json``): ``chunk``, ``members`` [start,
+    stop), ``steps`` (control periods), ``seconds`` (its wall time) and ``worker``."""
+    rows = []
+    for p in sorted((Path(out) / CHUNKS).glob("*.json")):
+        try:
+            rows.append(json.loads(p.read_text()))
+        except (OSError, ValueError):
+            continue
+    return rows
+
+
+def study_summary(ds: xr.Dataset, out: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """The study in a few numbers: ``members``, ``completed`` (whose chunk has run: not
+    pending), the count of each status (``statuses``), the primary ``metric`` and its ``unit``,
+    ``final_median`` and ``final_p90`` of each member's final value (worse joint, in the shown
+    unit) over the ``final_n`` members that have one, and, with ``out``, the chunks' log:
+    ``chunks`` done, ``steps`` (control periods simulated) and ``seconds`` (the chunks' wall
+    times summed: the compute spent, not the study's elapsed time)."""
+    status = np.asarray(ds["status"].values).astype(str)
+    counts = {s: int(np.sum(status == s)) for s in STATUS_ORDER}
+    summary: dict[str, Any] = {
+        "members": int(len(status)),
+        "completed": int(len(status) - counts["pending"]),
+        "statuses": counts,
+        "trials": int(ds.sizes.get("k", 0)),
+    }
+    metric = primary_metric(ds)
+    summary["metric"] = metric
+    summary["unit"] = metric_scale(ds, metric)[1] if metric else ""
+    final = final_values(ds, metric) if metric else np.array([])
+    final = final[np.isfinite(final)]
+    summary["final_n"] = int(len(final))
+    summary["final_median"] = float(np.median(final)) if len(final) else math.nan
+    summary["final_p90"] = float(np.percentile(final, 90)) if len(final) else math.nan
+    if out is not None:
+        log = chunk_log(out)
+        summary["chunks"] = len(log)
+        summary["steps"] = int(sum(int(r.get("steps", 0)) for r in log))
+        summary["seconds"] = float(sum(float(r.get("seconds", 0.0)) for r in log))
+    return summary
+
+
+def read_study(out: str | os.PathLike[str], ds: xr.Dataset | None = None) -> dict[str, Any]:
+    """The resolved study of ``DIR``: ``study.toml``'s tables ``study`` and ``base_config``
+    (from ``results.zarr``'s attributes when ``study.toml`` is missing)."""
+    path = Path(out) / STUDY_FILE
+    if path.is_file():
+        return read_toml(path, "DIR")
+    if ds is None:
+        raise StudyError(f"DIR: {out} holds no {STUDY_FILE}")
+    return {"study": _json_attr(ds, "study", {}), "base_config": _json_attr(ds, "base_config", {})}
+
+
+def _describe_dist(dist: dict[str, Any]) -> str:
+    kind = dist.get("dist", "?")
+    rest = {k: v for k, v in dist.items() if k != "dist"}
+    f = _fmt_value
+    vector = any(isinstance(rest.get(k), list | tuple) for k in ("low", "high"))
+    if kind == "uniform" and vector:
+        text = f"uniform, per component on [low, high): low {f(rest.get('low'))}, high {f(rest.get('high'))}"
+    elif kind == "uniform":
+        text = f"uniform on [{f(rest.get('low'))}, {f(rest.get('high'))})"
+    elif kind == "integers":
+        text = f"integers in [{f(rest.get('low'))}, {f(rest.get('high'))}]"
+    elif kind == "choice":
+        text = f"one of {f(rest.get('values'))}"
+    elif kind == "normal":
+        text = f"normal, mean {f(rest.get('mean'))}, std {f(rest.get('std'))}"
+    elif kind == "lognormal":
+        text = f"log-normal, mean {f(rest.get('mean'))}, sigma of the log {f(rest.get('sigma'))}"
+    else:
+        text = f"{kind}: " + ", ".join(f"{k} = {f(v)}" for k, v in rest.items())
+    if kind in ("normal", "lognormal") and ("low" in rest or "high" in rest):
+        text += f", truncated to [{f(rest.get('low', '-inf'))}, {f(rest.get('high', 'inf'))}]"
+    return text
+
+
+def describe_study(resolved: dict[str, Any], ds: xr.Dataset) -> list[tuple[str, str]]:
+    """What a study is, as (what, value) rows: its base (preset, config file, keys set), the
+    controller, trials per member, the population and its varied keys, the grid, the seeds,
+    the members in all and the chunk size."""
+    study = resolved.get("study", {})
+    cfg = resolved.get("base_config", {})
+    base = study.get("base", {})
+    pop = study.get("population", {})
+    grid = study.get("grid", {})
+    rows: list[tuple[str, str]] = [("preset", str(base.get("preset") or cfg.get("preset") or "(none)"))]
+    if base.get("config"):
+        rows.append(("base config file", str(base["config"])))
+    for key, value in base.get("set", {}).items():
+        rows.append((f"base: {key}", _fmt_value(value)))
+    ctl = cfg.get("controller", {})
+    rows.append(("controller", str(ctl.get("kind", "?"))))
+    for gain in ("kp", "kd", "gamma"):
+        if gain in ctl and f"controller.{gain}" not in grid:
+            rows.append((f"controller.{gain} (base)", _fmt_value(ctl[gain])))
+    sim = cfg.get("simulation", {})
+    rows.append(("trials per member", str(sim.get("iterations", ds.sizes.get("k", "?")))))
+    if "dt" in sim:
+        rows.append(("control period", f"{float(sim['dt']) * 1e3:g} ms"))
+    if cfg.get("patient", {}).get("enabled"):
+        rows.append(("patient", "enabled (interaction with a simulated patient)"))
+    rows.append(("population", f"{pop.get('size', 1)} members, seed {pop.get('seed', 0)}"))
+    for key, dist in pop.get("vary", {}).items():
+        rows.append((f"varied: {key}", _describe_dist(dist)))
+    for key, values in grid.items():
+        rows.append((f"grid: {key}", ", ".join(_fmt_value(v) for v in values)))
+    if study.get("seeds"):
+        rows.append(("noise seeds", ", ".join(str(s) for s in study["seeds"])))
+    n_points = len(grid_points(ds))
+    size, seeds = int(pop.get("size", 1)), len(study.get("seeds") or [1])
+    rows.append(("members", f"{ds.sizes.get('member', 0)} = {n_points} grid point(s) x {size} x {seeds} seed(s)"))
+    rows.append(("members per chunk", str(study.get("chunk", "?"))))
+    version = _json_attr(ds, "rehab_ilc")
+    if version:
+        rows.append(("rehab_ilc", str(version)))
+    return rows
+
+
+# ---------------------------------------------------------------- the numbers of a tuning
+
+
+def read_tune(out: str | os.PathLike[str]) -> dict[str, Any]:
+    """``DIR/tune.json`` of a tuning."""
+    path = Path(out) / TUNE_FILE
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise StudyError(f"DIR: cannot read {path} ({err.strerror or err})") from None
+    except ValueError as err:
+        raise StudyError(f"DIR: {path} is not valid JSON ({err})") from None
+
+
+def _num(v: Any) -> float:
+    try:
+        return math.nan if v is None else float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def optimisation_history(tune: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Every trial of a tuning in order: ``number``, ``value`` (the objective, in the tuning's
+    stored unit; NaN for a trial that failed), ``feasible`` (met the constraints), ``complete``
+    (state ``COMPLETE``) and ``best`` (the lowest value of the complete feasible trials so far;
+    NaN before the first)."""
+    trials = sorted(tune.get("trials", []), key=lambda t: int(t.get("number", 0)))
+    number = np.array([int(t.get("number", i)) for i, t in enumerate(trials)], dtype=int)
+    value = np.array([_num(t.get("value")) for t in trials], dtype=float)
+    feasible = np.array([bool(t.get("feasible", True)) for t in trials], dtype=bool)
+    complete = np.array([t.get("state", "COMPLETE") == "COMPLETE" for t in trials], dtype=bool)
+    counted = np.where(feasible & complete & np.isfinite(value), value, np.inf)
+    best = np.minimum.accumulate(counted) if len(counted) else counted
+    best = np.where(np.isfinite(best), best, np.nan)
+    return {"number": number, "value": value, "feasible": feasible, "complete": complete, "best": best}
+
+
+def parameter_importances(out: str | os.PathLike[str]) -> dict[str, float] | None:
+    """The searched parameters' importances (Optuna's ``get_param_importances`` on the
+    tuning's storage, normalised to sum to 1), largest first; ``None`` when there is no storage,
+    Optuna is missing or there are too few complete trials to tell."""
+    path = Path(out) / OPTUNA_FILE
+    if not path.is_file():
+        return None
+    try:
+        import optuna
+
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        study = optuna.load_study(study_name=OPTUNA_STUDY, storage=f"sqlite:///{path.resolve()}")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # experimental-feature notices: not the reader's concern
+            imp = optuna.importance.get_param_importances(study)
+    except Exception:  # any failure here only costs the report one figure
+        return None
+    if not imp:
+        return None
+    return dict(sorted(((str(k), float(v)) for k, v in imp.items()), key=lambda kv: -kv[1]))
+
+
+def objective_value(ds: xr.Dataset, objective: dict[str, Any]) -> tuple[float, int]:
+    """A tuning's objective recomputed from a study's store: ``statistic`` over the members of
+    ``metric`` at ``trial`` (worse joint or their mean, as ``joints`` says), in the stored unit,
+    over the members with a finite value; returns ``(value, members counted)``."""
+    metric = objective.get("metric") or primary_metric(ds)
+    v = final_values(ds, metric, objective.get("trial"), objective.get("joints", "max"), scaled=False)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return math.nan, 0
+    stat = objective.get("statistic", "p90")
+    f = {"p90": lambda a: np.percentile(a, 90), "p50": np.median, "mean": np.mean, "max": np.max}[stat]
+    return float(f(v)), int(len(v))
+
+
+def validation_table(tune: dict[str, Any], out: str | os.PathLike[str] | None = None) -> list[dict[str, Any]]:
+    """The tuned gains against the base's on the held-out population, as rows of ``quantity``,
+    ``tuned``, ``base``, ``ratio`` (base / tuned: above 1 the tuned gains do better) and
+    ``unit``: the objective as ``tune.json`` has it, the peak contact force (when recorded),
+    and, with ``out``, the objective recomputed from the two validation stores over their
+    members with a finite value (so that a reader can check the first row). Values in the
+    tuning's stored unit (``tune.json``'s ``units``)."""
+    val = tune.get("validation") or {}
+    obj = tune.get("objective", {})
+    units = tune.get("units", "")
+    stat = STATISTICS.get(obj.get("statistic", ""), obj.get("statistic", ""))
+    joints = obj.get("joints", "max")
+    what = f"{stat} of {obj.get('metric', '?')} at trial {obj.get('trial', 'last')} ({joints} over joints)"
+    rows = []
+    if val:
+        rows.append(
+            {
+                "quantity": f"objective: {what}",
+                "tuned": _num(val.get("tuned")),
+                "base": _num(val.get("base")),
+                "ratio": _num(val.get("ratio")),
+                "unit": units,
+            }
+        )
+        tf, bf = _num(val.get("tuned_max_force")), _num(val.get("base_max_force"))
+        if math.isfinite(tf) or math.isfinite(bf):
+            rows.append(
+                {
+                    "quantity": f"peak contact force (limit {_fmt_value(_num(val.get('force_limit')))} N)",
+                    "tuned": tf,
+                    "base": bf,
+                    "ratio": bf / tf if tf else math.nan,
+                    "unit": "N",
+                }
+            )
+    if out is not None:
+        dirs = {s: Path(out) / val.get(f"{s}_dir", f"validation/{s}") for s in ("tuned", "base")}
+        if all((d / RESULTS).exists() for d in dirs.values()):
+            got = {s: objective_value(open_results(d), obj) for s, d in dirs.items()}
+            (t, nt), (b, nb) = got["tuned"], got["base"]
+            rows.append(
+                {
+                    "quantity": f"objective recomputed from results.zarr (members counted: {nt} tuned, {nb} base)",
+                    "tuned": t,
+                    "base": b,
+                    "ratio": b / t if t else math.nan,
+                    "unit": units,
+                }
+            )
+    return rows
+
+
+def _dotted_value(config: dict[str, Any], name: str) -> Any:
+    """The value of a searched parameter's name (``controller.kp[0]``) in a config's plain data."""
+    key, _, index = name.partition("[")
+    node: Any = config
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    if index:
+        try:
+            return node[int(index.rstrip("]"))]
+        except (TypeError, ValueError, IndexError):
+            return None
+    return node
+
+
+# ---------------------------------------------------------------- figures
+
+
+def _figure(nrows: int = 1, ncols: int = 1, figsize=(10, 4), **kw):
+    """A Figure on the Agg canvas (no pyplot: no global state, nothing needs a screen)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=DPI)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots(nrows, ncols, squeeze=False, **kw)
+    return fig, ax
+
+
+def _png(fig: Figure) -> str:
+    """The figure as base64 PNG text; the figure is cleared (its memory freed) afterwards."""
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, format="png", dpi=DPI)
+    finally:
+        fig.clear()
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _img(fig: Figure, alt: str) -> str:
+    return f'<img src="data:image/png;base64,{_png(fig)}" alt="{html.escape(alt, quote=True)}">'
+
+
+def _log_if_positive(ax, arrays) -> None:
+    """A log y axis when every value is positive (errors fall by decades over the trials),
+    labelled with plain numbers rather than powers of ten."""
+    from matplotlib.ticker import LogFormatter
+
+    vals = np.concatenate([np.ravel(a) for a in arrays]) if arrays else np.array([])
+    vals = vals[np.isfinite(vals)]
+    if len(vals) and np.all(vals > 0):
+        ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(LogFormatter(labelOnlyBase=False))
+        ax.yaxis.set_minor_formatter(LogFormatter(labelOnlyBase=False, minor_thresholds=(1.5, 0.6)))
+        ax.tick_params(axis="y", which="minor", labelsize=7)
+
+
+def _integer_x(ax) -> None:
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+
+
+def _band(ax, k, median, p10, p90, color, label="") -> None:
+    prefix = f"{label}: " if label else ""
+    ax.fill_between(k, p10, p90, color=color, alpha=0.25, lw=0, label=f"{prefix}10-90 %")
+    ax.plot(k, median, "-", color=color, marker="o" if len(k) <= 30 else None, ms=3, label=f"{prefix}median")
+    _integer_x(ax)
+
+
+def _bands_figure(bands: dict[str, Any]) -> Figure:
+    points = bands["points"][:MAX_BAND_ROWS]
+    cols = bands["columns"]
+    ylabel = metric_label(bands["metric"], bands["unit"])
+    fig, ax = _figure(len(points), len(cols), figsize=(10, 0.9 + 2.5 * len(points)), sharex=True)
+    k = bands["k"]
+    for r, pt in enumerate(points):
+        for c, col in enumerate(cols):
+            a = ax[r, c]
+            med, lo, hi = pt["median"][:, c], pt["p10"][:, c], pt["p90"][:, c]
+            title = " - ".join(s for s in (pt["label"], col) if s) + f" (n = {pt['n']})"
+            a.set_title(title, fontsize=9)
+            if not np.isfinite(med).any():
+                a.text(0.5, 0.5, "no member ran to the end here", ha="center", va="center", transform=a.transAxes)
+                a.set_yticks([])
+            else:
+                _band(a, k, med, lo, hi, "#1565c0")
+                _log_if_positive(a, [lo, hi, med])
+                a.grid(True, which="major", alpha=0.3)
+            a.set_ylabel(ylabel, fontsize=8)
+            if r == len(points) - 1:
+                a.set_xlabel("trial k")
+    ax[0, 0].legend(fontsize=8, loc="upper right")
+    fig.suptitle(f"{METRIC_NAMES.get(bands['metric'], bands['metric'])} per trial: median and 10-90 % band")
+    h = fig.get_figheight()
+    fig.subplots_adjust(left=0.09, right=0.98, bottom=0.55 / h, top=1 - 0.6 / h, hspace=0.45, wspace=0.25)
+    return fig
+
+
+def _failure_figure(rows: list[dict[str, Any]]) -> Figure:
+    n = len(rows)
+    fig, ax = _figure(1, 1, figsize=(min(14.0, max(6.0, 1.0 + 0.55 * n)), 4.2))
+    a = ax[0, 0]
+    x = np.arange(n)
+    bottom = np.zeros(n)
+    for s in STATUS_ORDER:
+        frac = np.array([r[s] / r["members"] if r["members"] else 0.0 for r in rows])
+        a.bar(x, frac, bottom=bottom, color=STATUS_COLORS[s], label=s.replace("_", " "), width=0.7)
+        bottom += frac
+    a.set_xticks(x)
+    labels = [r["label"] if len(r["label"]) <= 28 else f"point {r['grid_point']}" for r in rows]
+    a.set_xticklabels(labels, rotation=30 if n > 2 else 0, ha="right" if n > 2 else "center", fontsize=8)
+    a.set_ylim(0, 1)
+    a.set_ylabel("fraction of the grid point's members")
+    a.set_xlabel("grid point")
+    a.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    a.set_title("How the members ended, per grid point")
+    fig.subplots_adjust(left=0.1, right=0.83, bottom=0.3 if n > 2 else 0.15, top=0.9)
+    return fig
+
+
+def _sensitivity_figure(rows: list[dict[str, Any]], xlabel: str) -> Figure:
+    n = len(rows)
+    fig, ax = _figure(1, 1, figsize=(9, 1.2 + 0.35 * n))
+    a = ax[0, 0]
+    y = np.arange(n)[::-1]
+    rho = np.array([r["rho"] for r in rows])
+    colors = ["#c62828" if v > 0 else "#1565c0" for v in np.nan_to_num(rho)]
+    a.barh(y, np.nan_to_num(rho), color=colors, height=0.6)
+    a.set_yticks(y)
+    a.set_yticklabels([r["parameter"] for r in rows], fontsize=8)
+    a.axvline(0, color="k", lw=0.8)
+    a.set_xlim(-1, 1)
+    a.set_xlabel(xlabel)
+    a.grid(True, axis="x", alpha=0.3)
+    fig.subplots_adjust(left=0.3, right=0.97, bottom=0.7 / fig.get_figheight(), top=1 - 0.25 / fig.get_figheight())
+    return fig
+
+
+def _history_figure(hist: dict[str, np.ndarray], scale: float, ylabel: str) -> Figure:
+    fig, ax = _figure(1, 1, figsize=(10, 4.2))
+    a = ax[0, 0]
+    num, val, best = hist["number"], hist["value"] * scale, hist["best"] * scale
+    ok = hist["complete"] & np.isfinite(val)
+    feas = ok & hist["feasible"]
+    a.plot(num[feas], val[feas], "o", color="#1565c0", ms=4, label="feasible trial")
+    a.plot(
+        num[ok & ~hist["feasible"]], val[ok & ~hist["feasible"]], "x", color="#c62828", ms=5, label="infeasible trial"
+    )
+    a.step(num, best, where="post", color="k", lw=1.2, label="best feasible so far")
+    _log_if_positive(a, [val[ok], best])
+    a.set_xlabel("trial number")
+    _integer_x(a)
+    a.set_ylabel(ylabel)
+    a.grid(True, which="major", alpha=0.3)
+    a.legend(fontsize=8)
+    a.set_title("Optimisation history")
+    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.13, top=0.9)
+    return fig
+
+
+def _importance_figure(imp: dict[str, float]) -> Figure:
+    n = len(imp)
+    fig, ax = _figure(1, 1, figsize=(9, 1.2 + 0.35 * n))
+    a = ax[0, 0]
+    y = np.arange(n)[::-1]
+    a.barh(y, list(imp.values()), color="#455a64", height=0.6)
+    a.set_yticks(y)
+    a.set_yticklabels(list(imp), fontsize=8)
+    a.set_xlabel("importance (normalised: the parameters' importances sum to 1)")
+    a.set_xlim(0, max(1e-12, max(imp.values())) * 1.1)
+    a.grid(True, axis="x", alpha=0.3)
+    fig.subplots_adjust(left=0.3, right=0.97, bottom=0.7 / fig.get_figheight(), top=1 - 0.25 / fig.get_figheight())
+    return fig
+
+
+def _validation_figure(tuned: dict[str, Any], base: dict[str, Any]) -> Figure:
+    cols = tuned["columns"]
+    fig, ax = _figure(1, len(cols), figsize=(10, 4.2))
+    k = tuned["k"]
+    t, b = tuned["points"][0], base["points"][0]
+    for c, col in enumerate(cols):
+        a = ax[0, c]
+        _band(a, base["k"], b["median"][:, c], b["p10"][:, c], b["p90"][:, c], "#757575", f"base (n = {b['n']})")
+        _band(a, k, t["median"][:, c], t["p10"][:, c], t["p90"][:, c], "#1565c0", f"tuned (n = {t['n']})")
+        _log_if_positive(a, [t["p10"][:, c], t["p90"][:, c], b["p10"][:, c], b["p90"][:, c]])
+        a.set_title(col or tuned["metric"], fontsize=9)
+        a.set_xlabel("trial k")
+        a.set_ylabel(metric_label(tuned["metric"], tuned["unit"]), fontsize=8)
+        a.grid(True, which="major", alpha=0.3)
+    ax[0, 0].legend(fontsize=7)
+    fig.suptitle("Held-out population: tuned gains vs the base's (median and 10-90 % band)")
+    fig.subplots_adjust(left=0.09, right=0.98, bottom=0.13, top=0.85, wspace=0.28)
+    return fig
+
+
+# ---------------------------------------------------------------- HTML
+
+
+def _fmt(v: Any, digits: int = 4) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, (bool, np.bool_)):
+        return "yes" if v else "no"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return f"{float(v):.{digits}g}" if math.isfinite(v) else "-"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt(x, digits) for x in v) + "]"
+    return str(v)
+
+
+def _table(headers: list[str] | None, rows: list[list[Any]]) -> str:
+    """An HTML table of ``rows`` (every cell escaped); ``headers=None``: a table of (what, value) rows."""
+    head = "<thead><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in headers) + "</tr></thead>" if headers else ""
+    body = []
+    for row in rows:
+        cells = []
+        for v in row:
+            numeric = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+            cls = ' class="num"' if numeric else ""
+            cells.append(f"<td{cls}>{html.escape(_fmt(v))}</td>")
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    return f"<table>{head}<tbody>{''.join(body)}</tbody></table>"
+
+
+def _h(level: int, text: str) -> str:
+    return f"<h{level}>{html.escape(text)}</h{level}>"
+
+
+def _p(text: str, cls: str = "") -> str:
+    return f'<p class="{cls}">{html.escape(text)}</p>' if cls else f"<p>{html.escape(text)}</p>"
+
+
+def _page(title: str, subtitle: str, body: list[str]) -> str:
+    return (
+        "<!DOCTYPE html>\n"
+        '<html lang="en"><head><meta charset="utf-8">'
+        f"<title>{html.escape(title)}</title><style>{CSS}</style></head><body>\n"
+        f"<h1>{html.escape(title)}</h1>\n{_p(subtitle, 'note')}\n" + "\n".join(body) + "\n</body></html>\n"
+    )
+
+
+def study_sections(out: str | os.PathLike[str], level: int = 2) -> list[str]:
+    """The HTML sections of the study in ``out`` (headings at ``level``): what it is, its
+    status, the convergence bands, the failure rates, the sensitivity and the chunks' log."""
+    out = Path(out)
+    ds = open_results(out)
+    resolved = read_study(out, ds)
+    summary = study_summary(ds, out)
+    metric = summary["metric"]
+    parts = [_h(level, "The study"), _table(None, [list(r) for r in describe_study(resolved, ds)])]
+    with_toml = out / STUDY_FILE
+    if with_toml.is_file():
+        text = with_toml.read_text(encoding="utf-8")
+        parts.append(f"<details><summary>study.toml</summary><pre>{html.escape(text)}</pre></details>")
+
+    parts.append(_h(level, "Status"))
+    counts = summary["statuses"]
+    unit = summary["unit"]
+    what = metric_label(metric, unit) if metric else "primary metric"
+    rows: list[list[Any]] = [
+        ["members", summary["members"]],
+        ["completed (chunk run)", summary["completed"]],
+        *[[f"status {s.replace('_', ' ')}", counts[s]] for s in STATUS_ORDER],
+        ["trials per member", summary["trials"]],
+        [f"final {what}: median (worse joint)", summary["final_median"]],
+        [f"final {what}: 90th percentile (worse joint)", summary["final_p90"]],
+        ["members with a final value", summary["final_n"]],
+    ]
+    if summary.get("chunks"):
+        rows += [
+            ["chunks done", summary["chunks"]],
+            ["control steps simulated", summary["steps"]],
+            ["chunk compute time summed (s)", summary["seconds"]],
+        ]
+    parts.append(_table(None, rows))
+    if counts["pending"]:
+        parts.append(
+            _p(f"{counts['pending']} members are pending: the study has not finished (or is running).", "note")
+        )
+
+    parts.append(_h(level, "Convergence"))
+    if metric is None:
+        parts.append(_p("No member has run a trial: there is nothing to plot."))
+    else:
+        bands = convergence_bands(ds, metric)
+        parts.append(
+            _p(
+                f"{what} versus trial k, per grid point and joint: the median and the 10-90 % band over the members "
+                f"that ran every trial (status ok or force stop); log scale."
+            )
+        )
+        parts.append(_img(_bands_figure(bands), f"convergence of {metric} per grid point"))
+        if len(bands["points"]) > MAX_BAND_ROWS:
+            parts.append(_p(f"The first {MAX_BAND_ROWS} of {len(bands['points'])} grid points are shown.", "note"))
+        last = [
+            [pt["label"], pt["n"], *[pt["median"][-1, c] for c in range(len(bands["columns"]))]]
+            for pt in bands["points"]
+        ]
+        heads = [f"final median, {c or metric} ({unit})" for c in bands["columns"]]
+        parts.append(_table(["grid point", "members", *heads], last))
+
+    parts.append(_h(level, "Failure rates by grid point"))
+    failures = failure_table(ds)
+    parts.append(_img(_failure_figure(failures), "fractions of members per status and grid point"))
+    parts.append(
+        _table(
+            ["grid point", "members", *[s.replace("_", " ") for s in STATUS_ORDER]],
+            [[r["label"], r["members"], *[r[s] for s in STATUS_ORDER]] for r in failures],
+        )
+    )
+    reasons = [[r["label"], r["refusal"]] for r in failures if r["refusal"]]
+    if reasons:
+        parts.append(_p("Why the stability check refused members (the most frequent reason per grid point):"))
+        parts.append(_table(["grid point", "refusal"], reasons))
+
+    parts.append(_h(level, "Sensitivity of the final error"))
+    if metric is None:
+        parts.append(_p("No member has run a trial."))
+    else:
+        sens = sensitivity(ds, metric)
+        parts.append(
+            _p(
+                f"Spearman rank correlation between each varied parameter and each member's final {what} (its "
+                "worse joint), over the members with a final value; rho > 0: a larger value goes with a larger "
+                "error. A vector key is shown per component, indexed from 0 as in the config (index 0 is joint 1). "
+                "Parameters constant over those members are left out."
+            )
+        )
+        if sens:
+            xlabel = f"Spearman rank correlation rho with the final {METRIC_NAMES.get(metric, metric)}"
+            parts.append(_img(_sensitivity_figure(sens, xlabel), "Spearman rank correlations"))
+            parts.append(
+                _table(
+                    ["parameter", "varied by", "rho", "p-value", "members"],
+                    [[r["parameter"], r["origin"], r["rho"], r["p"], r["n"]] for r in sens],
+                )
+            )
+        else:
+            parts.append(_p("No numeric parameter varies over the members with a final value.", "note"))
+
+    log = chunk_log(out)
+    if log:
+        parts.append(_h(level, "Chunks"))
+        parts.append(
+            _table(
+                ["chunk", "members", "control steps", "seconds", "worker"],
+                [
+                    [
+                        int(r.get("chunk", -1)),
+                        f"{r.get('members', ['?', '?'])[0]}-{r.get('members', ['?', '?'])[1]}",
+                        int(r.get("steps", 0)),
+                        float(r.get("seconds", math.nan)),
+                        str(r.get("worker", "")),
+                    ]
+                    for r in log
+                ],
+            )
+        )
+    return parts
+
+
+def tuning_sections(out: str | os.PathLike[str]) -> list[str]:
+    """The HTML sections of the tuning in ``out``: its objective, history, importances, best
+    parameters and the validation, then the study sections of the held-out population with the
+    tuned gains."""
+    out = Path(out)
+    tune = read_tune(out)
+    obj = tune.get("objective", {})
+    units = tune.get("units", "")
+    scale, shown = unit_scale(units or None)
+    metric = obj.get("metric", "?")
+    ylabel = f"{STATISTICS.get(obj.get('statistic', ''), obj.get('statistic', ''))} of " + metric_label(metric, shown)
+    hist = optimisation_history(tune)
+    best = tune.get("best") or {}
+    n_complete = int(hist["complete"].sum())
+    parts = [_h(2, "The tuning")]
+    parts.append(
+        _table(
+            None,
+            [
+                ["objective", f"minimise the {ylabel}"],
+                ["at trial", obj.get("trial", "last")],
+                ["over the joints", obj.get("joints", "max")],
+                ["sampler", tune.get("sampler", "?")],
+                ["trials", len(hist["number"])],
+                ["complete", n_complete],
+                ["complete and feasible", int((hist["complete"] & hist["feasible"]).sum())],
+                ["best trial", best.get("number")],
+                [f"best value ({shown})" if shown else "best value", _num(best.get("value")) * scale],
+                [
+                    f"base gains' value ({shown})" if shown else "base gains' value",
+                    _num(tune.get("base_value")) * scale,
+                ],
+            ],
+        )
+    )
+
+    parts.append(_h(2, "Optimisation history"))
+    if len(hist["number"]):
+        parts.append(
+            _p(
+                "The objective of every trial (gain set) on the training population; a trial is infeasible when it "
+                "broke a constraint (a member diverged or exceeded the force limit). Failed trials have no value."
+            )
+        )
+        parts.append(_img(_history_figure(hist, scale, ylabel), "optimisation history"))
+    else:
+        parts.append(_p("No trial has run."))
+
+    parts.append(_h(2, "Parameter importances"))
+    imp = parameter_importances(out)
+    if imp:
+        parts.append(_p("How much of the objective's variation over the trials each searched parameter explains."))
+        parts.append(_img(_importance_figure(imp), "parameter importances"))
+        parts.append(_table(["parameter", "importance"], [[k, v] for k, v in imp.items()]))
+    else:
+        parts.append(_p("Not enough trials to estimate the importances (or no Optuna storage).", "note"))
+
+    parts.append(_h(2, "Best parameters"))
+    base_dir = out / (tune.get("validation") or {}).get("base_dir", "validation/base")
+    base_cfg = read_study(base_dir).get("base_config", {}) if (base_dir / STUDY_FILE).is_file() else {}
+    params = best.get("params") or {}
+    if params:
+        parts.append(
+            _table(
+                ["parameter", "best", "base"],
+                [[name, v, _dotted_value(base_cfg, name)] for name, v in params.items()],
+            )
+        )
+    else:
+        parts.append(_p("No complete feasible trial: there are no best parameters."))
+
+    parts.append(_h(2, "Validation on the held-out population"))
+    val = tune.get("validation") or {}
+    if val:
+        parts.append(
+            _p(
+                f"The tuned gains and the base's on a population of {val.get('size', '?')} members drawn with seed "
+                f"{val.get('seed', '?')}, not used in the search. Ratio: base / tuned (above 1: the tuned gains do "
+                "better)."
+            )
+        )
+        rows = validation_table(tune, out)
+        show = [
+            [
+                r["quantity"],
+                r["tuned"] * (scale if r["unit"] == units else 1.0),
+                r["base"] * (scale if r["unit"] == units else 1.0),
+                r["ratio"],
+                shown if r["unit"] == units else r["unit"],
+            ]
+            for r in rows
+        ]
+        parts.append(_table(["", "tuned", "base", "ratio", "unit"], show))
+        dirs = {s: out / val.get(f"{s}_dir", f"validation/{s}") for s in ("tuned", "base")}
+        if all((d / RESULTS).exists() for d in dirs.values()):
+            dsets = {s: open_results(d) for s, d in dirs.items()}
+            vm = obj.get("metric")
+            if not vm or any(vm not in d.data_vars for d in dsets.values()):
+                vm = primary_metric(dsets["tuned"])
+            if vm and all(vm in d.data_vars for d in dsets.values()):
+                tb, bb = (convergence_bands(dsets[s], vm, pooled=True) for s in ("tuned", "base"))
+                parts.append(_img(_validation_figure(tb, bb), "tuned vs base convergence on the held-out population"))
+            parts.append(_h(2, "The held-out population with the tuned gains"))
+            parts += study_sections(dirs["tuned"], level=3)
+        else:
+            parts.append(_p("The validation stores are missing: the tuning has not finished its validation.", "note"))
+    else:
+        parts.append(_p("The tuning has not been validated yet.", "note"))
+    return parts
+
+
+def render_report(out: str | os.PathLike[str]) -> str:
+    """The HTML text of the report of the study or the tuning in ``out``."""
+    out = Path(out)
+    name = out.resolve().name
+    if (out / TUNE_FILE).is_file():
+        tune = read_tune(out)
+        obj = tune.get("objective", {})
+        title = f"Gain tuning report: {obj.get('metric', '?')}, {STATISTICS.get(obj.get('statistic', ''), '?')}"
+        return _page(title, f"Tuning directory {name}", tuning_sections(out))
+    ds = open_results(out)
+    resolved = read_study(out, ds)
+    preset = resolved.get("base_config", {}).get("preset") or "custom"
+    kind = resolved.get("base_config", {}).get("controller", {}).get("kind", "?")
+    title = f"Study report: {preset} preset, {kind} controller, {ds.sizes.get('member', 0)} members"
+    return _page(title, f"Study directory {name}", study_sections(out))
+
+
+def write_report(out: str | os.PathLike[str]) -> Path:
+    """Write ``out/report.html``, the self-contained report of the study or the tuning (when
+    ``out/tune.json`` exists) in ``out``; returns its path.
+
+    Parameters
+    ----------
+    out : path
+        A study directory (``study.toml``, ``results.zarr``) or a tuning directory
+        (``tune.json``, ``validation/tuned``, ``validation/base``).
+
+    Returns
+    -------
+    pathlib.Path
+        ``out/report.html``.
+    """
+    text = render_report(out)
+    path = Path(out) / REPORT
+    tmp = path.with_name(REPORT + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,599 @@
+"""Gain tuning over a population of arms and patients, with Optuna, on Dask.
+
+``tune("TUNE.toml", "DIR")`` searches the controller keys of ``[search]`` for the gains that
+minimise ``[objective]`` (default: the 90th percentile over the training population of each
+member's worse joint's ``rms_error`` at the last trial; ``rms_impedance_residual`` for a law
+that controls the impedance), subject to constraints that every member must meet: its gains
+pass the stability check, it does not diverge, and its contact force stays under
+``safety.max_contact_force``. A gain set that breaks a constraint is infeasible: Optuna's
+TPE sampler (the default) is told so through its constraints; under CMA-ES (``sampler =
+"cmaes"``) it scores :data:`PENALTY` plus its violations.
+
+The first trial evaluates the base config's own gains (when they lie inside the search
+ranges), so the history starts from them. Each trial runs the whole training population as
+Dask tasks, ``budget.parallel`` trials at once (default: one per worker); Optuna's storage is
+SQLite in ``DIR/optuna.sqlite3``, so a killed tuning resumes where it stopped (trials that
+were running are marked failed and asked again). At the end it writes ``DIR/best.toml`` (a
+complete config: ``rehab-ilc simulate DIR/best.toml`` runs it), validates the best gains
+against the base's on a held-out population (``[validate]``: the training population's
+distributions with another seed) as two studies in ``DIR/validation/{tuned,base}``, and
+writes ``DIR/tune.json``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .chunk import INVARIANT, ChunkResult, run_chunk
+from .spec import (
+    MemberPlan,
+    PopulationSpec,
+    StudyError,
+    StudySpec,
+    TuneSpec,
+    canonical,
+    check_members,
+    member_config,
+    parse_tune,
+    plan_members,
+    read_toml,
+    resolve_base,
+)
+
+if TYPE_CHECKING:
+    from distributed import Client
+
+STUDY_NAME = "rehab_ilc"
+STORAGE = "optuna.sqlite3"
+TUNE_FILE = "tune.toml"
+# what every member must meet, each <= 0 when met (Evaluation.constraints, in this order)
+CONSTRAINTS = ("members_refused", "members_diverged", "force_over_limit_N", "trials_cut_at_force_limit")
+# the score of an infeasible gain set under a sampler without constraints (CMA-ES), plus its violations
+PENALTY = 1e3
+
+
+@dataclass(frozen=True)
+class Param:
+    """One searched parameter: ``name`` (``controller.kp[0]``, or the key itself for a scalar
+    or a categorical), the config ``key``, its entry ``index`` (None for the whole key) and
+    its Optuna distribution."""
+
+    name: str
+    key: str
+    index: int | None
+    distribution: Any
+    json_choices: bool = False  # categorical values that are lists, given to Optuna as their JSON
+
+
+@dataclass(frozen=True)
+class PreparedTune:
+    """A tuning resolved and checked: its spec, the base config's plain data as the user gave
+    it and as the trials run it (metrics only), the training population's plan, the searched
+    parameters and the resolved form ``tune.toml`` holds."""
+
+    spec: TuneSpec
+    user_base: dict
+    base: dict
+    plan: MemberPlan
+    params: list[Param]
+    resolved: dict
+    metric: str
+    trial: int
+
+    def gains(self, values: dict[str, Any]) -> dict[str, Any]:
+        """The config keys (dotted) of a trial's parameter values."""
+        out: dict[str, Any] = {}
+        for p in self.params:
+            v = values[p.name]
+            if p.index is None:
+                out[p.key] = json.loads(v) if p.json_choices else v
+            else:
+                out.setdefault(p.key, list(_as_list(_get(self.base, p.key), len(self._entries(p.key)))))
+                out[p.key][p.index] = v
+        return out
+
+    def _entries(self, key: str) -> list[Param]:
+        return [p for p in self.params if p.key == key and p.index is not None]
+
+    def base_values(self) -> dict[str, Any] | None:
+        """The base config's gains as parameter values, or None when one lies outside its range."""
+        out = {}
+        for p in self.params:
+            v = _get(self.base, p.key)
+            if p.index is not None:
+                v = _as_list(v, len(self._entries(p.key)))[p.index]
+            d = p.distribution
+            if hasattr(d, "choices"):
+                v = json.dumps(v) if isinstance(v, (list, dict)) else v
+                if v not in d.choices:
+                    return None
+            elif not (d.low <= v <= d.high):
+                return None
+            out[p.name] = v
+        return out
+
+
+def _get(data: dict, key: str):
+    node: Any = data
+    for part in key.split("."):
+        node = node.get(part) if isinstance(node, dict) else None
+    return node
+
+
+def _as_list(v, n: int) -> list:
+    if isinstance(v, list):
+        if len(v) != n:
+            raise StudyError(f"search: the base's value has {len(v)} entries, the range {n}")
+        return list(v)
+    return [v] * n
+
+
+def _params(spec: TuneSpec, base: dict) -> list[Param]:
+    import optuna.distributions as od
+
+    out = []
+    for key, rng in spec.search.items():
+        value = _get(base, key)
+        if value is None and rng.choice is None:
+            raise StudyError(f'search."{key}": the base config has no value there to search around')
+        if rng.choice is not None:
+            encoded = [json.dumps(c) if isinstance(c, (list, dict)) else c for c in rng.choice]
+            d = od.CategoricalDistribution(encoded)
+            out.append(Param(key, key, None, d, any(isinstance(c, (list, dict)) for c in rng.choice)))
+            continue
+        low, high = np.asarray(rng.low, float), np.asarray(rng.high, float)
+        shape = np.broadcast_shapes(low.shape, high.shape)
+        if shape == () and isinstance(value, list):
+            shape = (len(value),)
+        if shape == ():
+            out.append(Param(key, key, None, _dist(od, float(low), float(high), rng)))
+            continue
+        if not isinstance(value, list) or len(value) != shape[0]:
+            n = len(value) if isinstance(value, list) else 1
+            raise StudyError(f'search."{key}": the range has {shape[0]} entries, the base value {n}')
+        lo, hi = np.broadcast_to(low, shape), np.broadcast_to(high, shape)
+        for i in range(shape[0]):
+            out.append(Param(f"{key}[{i}]", key, i, _dist(od, float(lo[i]), float(hi[i]), rng)))
+    return out
+
+
+def _dist(od, low, high, rng):
+    if rng.integer:
+        return od.IntDistribution(int(low), int(high), log=rng.log)
+    return od.FloatDistribution(low, high, log=rng.log)
+
+
+def prepare_tune(spec: TuneSpec, root: str | os.PathLike[str] = ".") -> PreparedTune:
+    """Resolve ``spec`` (paths relative to ``root``), validate the training population's
+    configs and the search space (:class:`StudyError` naming the field) before any work."""
+    user_base = resolve_base(spec.base, Path(root))
+    base = copy.deepcopy(user_base)
+    base["simulation"]["keep_trials"] = "none"
+    plan = plan_members({}, spec.population, base=base)
+    for key in spec.search:
+        if key in plan.values:
+            raise StudyError(f'search."{key}": also varied by population.vary')
+        if key in INVARIANT:
+            raise StudyError(f'search."{key}": fixes the shape of a batch and cannot be searched')
+    check_members(base, plan, INVARIANT)
+    params = _params(spec, base)
+    obj = spec.objective
+    from ..control.registry import get as get_law
+
+    law = get_law(base["controller"]["kind"])
+    metric = obj.metric or ("rms_impedance_residual" if law.reference is not None else "rms_error")
+    K = int(base["simulation"]["iterations"])
+    trial = obj.trial or K
+    if trial > K:
+        raise StudyError(f"objective.trial: at most simulation.iterations = {K}, got {trial}")
+    resolved = {"tune": spec.model_dump(mode="json", by_alias=True, exclude_none=True), "base_config": user_base}
+    prepared = PreparedTune(spec, user_base, base, plan, params, resolved, metric, trial)
+    # a corner of the space, checked as a member config: a key the search cannot set is found now
+    corner = {
+        p.name: (p.distribution.choices[0] if hasattr(p.distribution, "choices") else p.distribution.low)
+        for p in params
+    }
+    try:
+        member_config(base, {**plan.overrides(0), **prepared.gains(corner)})
+    except Exception as err:
+        raise StudyError(f"search: {err}") from None
+    return prepared
+
+
+def load_tune(path: str | os.PathLike[str]) -> PreparedTune:
+    """:func:`prepare_tune` of the tuning file at ``path``."""
+    path = Path(path)
+    return prepare_tune(parse_tune(read_toml(path, "TUNE")), path.parent)
+
+
+@dataclass
+class Evaluation:
+    """A gain set on a population: the objective's ``value`` (NaN if no member completed the
+    trial), the ``constraints`` (each <= 0 when met: members refused, members diverged, the
+    largest contact force over its limit in N) and what was counted."""
+
+    value: float
+    constraints: list[float]
+    counts: dict[str, int] = field(default_factory=dict)
+    max_force: float | None = None
+
+    @property
+    def feasible(self) -> bool:
+        """Whether every constraint is met."""
+        return all(c <= 0 for c in self.constraints)
+
+
+def statistic(values: np.ndarray, name: str) -> float:
+    """``p50``, ``p90``, ``mean`` or ``max`` of ``values`` (members), NaN members counted as
+    infinitely bad (a member without the trial cannot be better than one with it)."""
+    v = np.where(np.isfinite(values), values, np.inf)
+    if v.size == 0:
+        return float("nan")
+    if name == "mean":
+        return float(np.mean(v))
+    if name == "max":
+        return float(np.max(v))
+    q = {"p50": 50, "p90": 90}[name]
+    return float(np.percentile(v, q, method="higher" if np.isinf(v).any() else "linear"))
+
+
+def member_values(res: ChunkResult, metric: str, trial: int, joints: str = "max") -> np.ndarray:
+    """Each member's ``metric`` at ``trial`` (1-based), its joints reduced by ``joints``."""
+    arr = res.metrics.get(metric)
+    if arr is None:
+        return np.full(res.size, np.nan)
+    col = arr[:, trial - 1]
+    if col.ndim == 2:
+        with np.errstate(all="ignore"):
+            col = np.max(col, axis=1) if joints == "max" else np.mean(col, axis=1)
+    return col
+
+
+def evaluate(res: ChunkResult, prepared: PreparedTune) -> Evaluation:
+    """The objective and the constraints of one gain set's population run."""
+    obj = prepared.spec.objective
+    values = member_values(res, prepared.metric, prepared.trial, obj.joints)
+    value = statistic(values, obj.statistic)
+    counts = {s: res.status.count(s) for s in ("ok", "diverged", "force_stop", "refused")}
+    limit = float(prepared.base["safety"]["max_contact_force"])
+    force = res.metrics.get("max_contact_force_norm")
+    max_force = float(np.nanmax(force)) if force is not None and np.isfinite(force).any() else None
+    constraints = [
+        float(counts["refused"]),
+        float(counts["diverged"]),
+        (max_force - limit) if max_force is not None else -limit,
+        float(counts["force_stop"]),
+    ]
+    return Evaluation(value, constraints, counts, max_force)
+
+
+def _merge(results: list[ChunkResult]) -> ChunkResult:
+    results = sorted(results, key=lambda r: r.start)
+    names = {n for r in results for n in r.metrics}
+    metrics, pairs = {}, {}
+    for name in names:
+        parts = []
+        for r in results:
+            arr = r.metrics.get(name)
+            if arr is None:
+                shape = next(x.metrics[name].shape[1:] for x in results if name in x.metrics)
+                arr = np.full((r.size, *shape), np.nan)
+            parts.append(arr)
+        metrics[name] = np.concatenate(parts)
+        pairs.update({k: v for r in results for k, v in r.pairs.items()})
+    cat = lambda attr: np.concatenate([getattr(r, attr) for r in results])
+    return ChunkResult(
+        0,
+        0,
+        metrics,
+        pairs,
+        [s for r in results for s in r.status],
+        cat("diverged_at"),
+        cat("force_stops"),
+        cat("yield_trials"),
+        [s for r in results for s in r.refusal],
+        sum(r.steps for r in results),
+        sum(r.seconds for r in results),
+    )
+
+
+def _claim(out: Path, resolved: dict) -> None:
+    from .store import _atomic_write, _first_difference, _toml
+
+    path = out / TUNE_FILE
+    text = _toml(resolved)
+    import tomllib
+
+    if path.exists():
+        with path.open("rb") as f:
+            held = canonical(tomllib.load(f))
+        new = canonical(tomllib.loads(text))
+        if held != new:
+            raise StudyError(
+                f"--out: {out} holds another tuning (its tune.toml differs at {_first_difference(held, new)}); "
+                "give another --out, or rerun the tuning that is there"
+            )
+        return
+    if out.exists() and any(out.iterdir()):
+        raise StudyError(f"--out: {out} is not empty and holds no tune.toml: give a new or empty directory")
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_write(path, text)
+
+
+@dataclass
+class TuneOutcome:
+    """What :func:`tune` produced: the best trial's number, value and gains (config keys), the
+    base's value on the training population (None when its gains lie outside the ranges), the
+    validation on the held-out population and the wall time (s)."""
+
+    out: Path
+    best_number: int
+    best_value: float
+    best_gains: dict[str, Any]
+    base_value: float | None
+    validation: dict
+    seconds: float
+    trials_run: int
+
+
+def _optuna_study(prepared: PreparedTune, out: Path):
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    spec = prepared.spec
+    if spec.sampler == "cmaes":
+        sampler = optuna.samplers.CmaEsSampler(seed=spec.seed, warn_independent_sampling=False)
+    else:
+        sampler = optuna.samplers.TPESampler(seed=spec.seed)  # reads the constraints each trial sets
+    return optuna.create_study(
+        study_name=STUDY_NAME,
+        storage=f"sqlite:///{out / STORAGE}",
+        sampler=sampler,
+        direction="minimize",
+        load_if_exists=True,
+    )
+
+
+def tune(
+    tuning: PreparedTune | str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    scheduler: str | None = None,
+    workers: int | None = None,
+    progress: Any = None,
+    client: Client | None = None,
+) -> TuneOutcome:
+    """Run (or resume) a gain tuning into ``out``; returns a :class:`TuneOutcome`.
+
+    Parameters
+    ----------
+    tuning : PreparedTune or path
+        A tuning file's path, or :func:`prepare_tune`'s result.
+    out : path
+        New, empty, or holding this same tuning (resumed).
+    scheduler, workers, client
+        Where the trials run, as for :func:`~rehab_ilc.studies.run.run_study`.
+    progress : callable, optional
+        ``progress(done, total, best)`` after each trial.
+    """
+    from .run import dask_client
+
+    prepared = tuning if isinstance(tuning, PreparedTune) else load_tune(tuning)
+    out = Path(out)
+    _claim(out, prepared.resolved)
+    t0 = time.perf_counter()
+    ctx = contextlib.nullcontext(client) if client is not None else dask_client(scheduler, workers)
+    with ctx as cl:
+        study = _optuna_study(prepared, out)
+        ran = _search(cl, prepared, study, progress)
+        best = _best(study)
+        if best is None:
+            raise StudyError("tune: no trial found gains that meet every constraint; widen the search ranges")
+        gains = prepared.gains(best.params)
+        _write_best(prepared, gains, out)
+        validation = _validate(cl, prepared, gains, out)
+    base_value = _base_value(study)
+    summary = _summary(prepared, study, best, base_value, validation)
+    from .store import _atomic_write
+
+    _atomic_write(out / "tune.json", json.dumps(summary, indent=1))
+    return TuneOutcome(
+        out, best.number, float(best.value), gains, base_value, validation, time.perf_counter() - t0, ran
+    )
+
+
+def _search(client: Client, prepared: PreparedTune, study, progress) -> int:
+    import optuna
+    from distributed import wait
+
+    from .chunk import warm
+
+    spec = prepared.spec
+    TrialState = optuna.trial.TrialState
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING, TrialState.WAITING)):
+        if t.state == TrialState.RUNNING:  # from a run that was killed: asked again
+            study.tell(t.number, state=TrialState.FAIL)
+    finished = lambda: len(
+        study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL, TrialState.PRUNED))
+    )
+    if finished() == 0 and not study.get_trials(deepcopy=False):
+        start = prepared.base_values()
+        if start is not None:
+            study.enqueue_trial(start, user_attrs={"base": True})
+    distributions = {p.name: p.distribution for p in prepared.params}
+    n_workers = max(1, len(client.scheduler_info()["workers"]))
+    parallel = spec.budget.parallel or n_workers
+    chunks = [range(a, min(a + spec.chunk, prepared.plan.size)) for a in range(0, prepared.plan.size, spec.chunk)]
+    population = [prepared.plan.overrides(i) for i in range(prepared.plan.size)]
+    if finished() < spec.budget.trials:
+        client.gather(
+            [
+                client.submit(warm, prepared.base, population[:2], pure=False, workers=[a], allow_other_workers=False)
+                for a in client.scheduler_info()["workers"]
+            ]
+        )
+    [base] = client.scatter([prepared.base], broadcast=True)
+    pending: dict[int, tuple[Any, list]] = {}
+    ran = 0
+    while finished() + len(pending) < spec.budget.trials or pending:
+        while len(pending) < parallel and finished() + len(pending) < spec.budget.trials:
+            trial = study.ask(distributions)
+            gains = prepared.gains(trial.params)
+            try:
+                member_config(prepared.base, {**population[0], **gains})
+            except Exception as err:  # a point of the space the config refuses (a malformed Gamma, say)
+                trial.set_user_attr("error", str(err)[:400])
+                study.tell(trial, state=TrialState.FAIL)
+                continue
+            futures = [
+                client.submit(run_chunk, base, [{**population[i], **gains} for i in m], c, m.start, pure=False)
+                for c, m in enumerate(chunks)
+            ]
+            pending[trial.number] = (trial, futures)
+        if not pending:
+            break
+        wait([f for _, fs in pending.values() for f in fs], return_when="FIRST_COMPLETED")
+        for number in [n for n, (_, fs) in pending.items() if all(f.done() for f in fs)]:
+            trial, futures = pending.pop(number)
+            ev = evaluate(_merge(client.gather(futures)), prepared)
+            for name, c in zip(CONSTRAINTS, ev.constraints, strict=True):
+                trial.set_constraint(name, c)
+            trial.set_user_attr("constraints", ev.constraints)
+            trial.set_user_attr("counts", ev.counts)
+            trial.set_user_attr("max_force", ev.max_force)
+            trial.set_user_attr("feasible", ev.feasible)
+            value = ev.value if np.isfinite(ev.value) else PENALTY
+            if spec.sampler == "cmaes" and not ev.feasible:
+                value = PENALTY + sum(max(c, 0.0) for c in ev.constraints)
+            study.tell(trial, value)
+            ran += 1
+            if progress is not None:
+                best = _best(study)
+                progress(finished(), spec.budget.trials, None if best is None else best.value)
+    return ran
+
+
+def _best(study):
+    """The feasible complete trial with the lowest value."""
+    import optuna
+
+    ok = [
+        t
+        for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+        if t.user_attrs.get("feasible") and t.value is not None and np.isfinite(t.value)
+    ]
+    return min(ok, key=lambda t: (t.value, t.number)) if ok else None
+
+
+def _base_value(study) -> float | None:
+    for t in study.get_trials(deepcopy=False):
+        if t.user_attrs.get("base") and t.value is not None:
+            return float(t.value)
+    return None
+
+
+def _write_best(prepared: PreparedTune, gains: dict[str, Any], out: Path) -> None:
+    from ..io.results import config_toml
+    from .store import _atomic_write
+
+    cfg = member_config(prepared.user_base, gains)
+    _atomic_write(out / "best.toml", config_toml(cfg))
+
+
+def _validate(client: Client, prepared: PreparedTune, gains: dict[str, Any], out: Path) -> dict:
+    """The best gains and the base's on the held-out population, as two studies."""
+    from .run import PreparedStudy, run_study
+    from .store import open_study
+
+    v = prepared.spec.validate_
+    pop = PopulationSpec(size=v.size, seed=v.seed, vary=prepared.spec.population.vary)
+    plan = plan_members({}, pop, base=prepared.base)
+    result = {"size": v.size, "seed": v.seed}
+    for name, base in (("tuned", _with(prepared.base, gains)), ("base", prepared.base)):
+        check_members(base, plan, INVARIANT)
+        spec = StudySpec(population=pop, chunk=prepared.spec.chunk)
+        resolved = {"study": spec.model_dump(mode="json", exclude_none=True), "base_config": base}
+        run_study(PreparedStudy(spec, base, plan, resolved), out / "validation" / name, client=client)
+        ds = open_study(out / "validation" / name).load()
+        res = _from_dataset(ds)
+        ev = evaluate(res, prepared)
+        result[name] = ev.value
+        result[f"{name}_max_force"] = ev.max_force
+        result[f"{name}_counts"] = ev.counts
+        result[f"{name}_dir"] = f"validation/{name}"
+    result["ratio"] = result["base"] / result["tuned"] if result["tuned"] > 0 else float("inf")
+    result["force_limit"] = float(prepared.base["safety"]["max_contact_force"])
+    return result
+
+
+def _with(base: dict, gains: dict[str, Any]) -> dict:
+    from .spec import _set_dotted
+
+    out = copy.deepcopy(base)
+    for key, value in gains.items():
+        _set_dotted(out, key, value)
+    return out
+
+
+def _from_dataset(ds) -> ChunkResult:
+    """A study's results.zarr (loaded) as one ChunkResult, for :func:`evaluate`."""
+    metrics = {name: ds[name].values for name in ds.data_vars if ds[name].dims[:2] == ("member", "k")}
+    pairs = {name: ds[name].dims[2] for name in metrics if ds[name].ndim == 3}
+    n = ds.sizes["member"]
+    return ChunkResult(
+        0,
+        0,
+        metrics,
+        pairs,
+        [str(s) for s in ds["status"].values],
+        ds["diverged_at"].values,
+        ds["force_stops"].values,
+        ds["yield_trials"].values,
+        [""] * n,
+    )
+
+
+def _summary(prepared: PreparedTune, study, best, base_value, validation) -> dict:
+    obj = prepared.spec.objective
+    from ..io.results import METRIC_UNITS
+
+    trials = []
+    for t in study.get_trials(deepcopy=False):
+        trials.append(
+            {
+                "number": t.number,
+                "state": t.state.name,
+                "value": t.value,
+                "feasible": bool(t.user_attrs.get("feasible", False)),
+                "params": t.params,
+                "constraints": t.user_attrs.get("constraints"),
+                "base": bool(t.user_attrs.get("base", False)),
+            }
+        )
+    return {
+        "objective": {
+            "metric": prepared.metric,
+            "trial": prepared.trial,
+            "statistic": obj.statistic,
+            "joints": obj.joints,
+        },
+        "units": METRIC_UNITS.get(prepared.metric, ""),
+        "best": {
+            "number": best.number,
+            "value": best.value,
+            "params": best.params,
+            "gains": prepared.gains(best.params),
+        },
+        "base_value": base_value,
+        "validation": validation,
+        "trials": trials,
+        "sampler": prepared.spec.sampler,
+    }

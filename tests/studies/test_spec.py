@@ -1,0 +1,172 @@
+"""Study and tuning files: one-line errors naming the field, distributions against theory,
+the members' plan, resolution of the base."""
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from rehab_ilc.studies.spec import (
+    StudyError,
+    check_members,
+    member_config,
+    parse_study,
+    parse_tune,
+    plan_members,
+    resolve_base,
+    sample_population,
+)
+
+
+def _study(**over):
+    data = {
+        "base": {"preset": "robust", "set": {"simulation.iterations": 3}},
+        "population": {"size": 4, "seed": 7, "vary": {}},
+    }
+    data.update(over)
+    return data
+
+
+@pytest.mark.parametrize(
+    "data, expect",
+    [
+        ({"population": {"size": 0}}, "population.size: Input should be greater than or equal to 1"),
+        ({"population": {"vary": {"arm.masses": {"dist": "beta"}}}}, 'population.vary."arm.masses": dist must be'),
+        ({"population": {"vary": {"arm.masses": {"low": 1}}}}, 'population.vary."arm.masses": needs dist'),
+        (
+            {"population": {"vary": {"arm.masses": {"dist": "uniform", "low": [1, 1], "high": [0.5, 2]}}}},
+            'population.vary."arm.masses": high must be > low',
+        ),
+        (
+            {"population": {"vary": {"arm.masses": {"dist": "uniform", "low": [1, 1], "high": [2, 2, 2]}}}},
+            "same length",
+        ),
+        ({"population": {"vary": {"arm.masses": {"dist": "normal", "mean": 1, "std": 0}}}}, ".std"),
+        ({"grid": {"controller.kp": []}}, 'grid."controller.kp": List should have at least 1 item'),
+        ({"chunk": 0}, "chunk: Input should be greater than or equal to 1"),
+        ({"bogus": 1}, "bogus: unknown key"),
+        (
+            {"grid": {"noise.seed": [1]}, "population": {"vary": {"noise.seed": {"dist": "choice", "values": [1]}}}},
+            "either in grid or in population.vary",
+        ),
+    ],
+)
+def test_bad_study_files_are_one_line_naming_the_field(data, expect):
+    with pytest.raises(StudyError) as err:
+        parse_study(data)
+    msg = str(err.value)
+    assert expect in msg and "\n" not in msg
+
+
+def test_unknown_config_keys_are_refused_before_any_work():
+    spec = parse_study(_study(grid={"controller.forgeting": [0.0]}))
+    with pytest.raises(StudyError, match=r'grid."controller.forgeting": not a config key \(controller has kind'):
+        plan_members(spec.grid, spec.population)
+    spec = parse_study(_study(population={"size": 2, "vary": {"arm": {"dist": "choice", "values": [1]}}}))
+    with pytest.raises(StudyError, match='population.vary."arm": names a section'):
+        plan_members(spec.grid, spec.population)
+
+
+def test_a_member_config_out_of_range_names_the_member_and_the_field():
+    spec = parse_study(_study(grid={"controller.forgetting": [0.0, 1.5]}))
+    base = resolve_base(spec.base, ".")
+    plan = plan_members(spec.grid, spec.population)
+    with pytest.raises(StudyError) as err:
+        check_members(base, plan)
+    msg = str(err.value)
+    assert msg.startswith("member 4 (controller.forgetting=1.5): controller.forgetting: Input should be less than 1")
+    with pytest.raises(StudyError, match="fixes the shape of a batch"):
+        check_members(base, plan_members({"simulation.dt": [1e-3]}, spec.population), ("simulation.dt",))
+
+
+def test_base_resolution_and_its_errors(tmp_path):
+    (tmp_path / "arm.toml").write_text("[arm]\nmasses = [1.5, 1.1]\n")
+    spec = parse_study({"base": {"preset": "robust", "config": "arm.toml", "set": {"controller.kp": [9, 9]}}})
+    base = resolve_base(spec.base, tmp_path)
+    assert base["arm"]["masses"] == [1.5, 1.1] and base["controller"]["kp"] == [9, 9]
+    assert base["controller"]["kind"] == "ailc"  # the preset underneath
+    with pytest.raises(StudyError, match="base.config: no such file"):
+        resolve_base(parse_study({"base": {"config": "nope.toml"}}).base, tmp_path)
+    with pytest.raises(StudyError, match=r"base: controller.kp.0: Input should be greater than 0"):
+        resolve_base(parse_study({"base": {"set": {"controller.kp": [-1, 1]}}}).base, tmp_path)
+    with pytest.raises(StudyError, match="base: --preset: unknown preset 'nope'"):
+        resolve_base(parse_study({"base": {"preset": "nope"}}).base, tmp_path)
+
+
+def _draws(dist: dict, size=20000, seed=3):
+    spec = parse_study({"population": {"size": size, "seed": seed, "vary": {"x.y": dist}}})
+    return sample_population(spec.population)["x.y"]
+
+
+def test_distributions_against_theory():
+    u = _draws({"dist": "uniform", "low": [0.8, 2.0], "high": [1.2, 3.0]})
+    assert u.shape == (20000, 2)
+    for j, (lo, hi) in enumerate([(0.8, 1.2), (2.0, 3.0)]):
+        assert stats.kstest(u[:, j], stats.uniform(lo, hi - lo).cdf).pvalue > 1e-3
+    ln = _draws({"dist": "lognormal", "mean": [5.0, 4.0], "sigma": 0.3})
+    # mean is the values' mean; sigma the standard deviation of their logarithm
+    assert np.allclose(ln.mean(axis=0), [5.0, 4.0], rtol=0.01)
+    assert np.allclose(np.log(ln).std(axis=0), 0.3, rtol=0.03)
+    tn = _draws({"dist": "normal", "mean": 1.0, "std": 0.5, "low": 0.5, "high": 2.0})
+    assert tn.min() >= 0.5 and tn.max() <= 2.0
+    ref = stats.truncnorm((0.5 - 1.0) / 0.5, (2.0 - 1.0) / 0.5, loc=1.0, scale=0.5)
+    assert stats.kstest(tn, ref.cdf).pvalue > 1e-3
+    ints = _draws({"dist": "integers", "low": 2, "high": 4})
+    assert set(np.unique(ints)) == {2, 3, 4}
+    ch = _draws({"dist": "choice", "values": [[1, 2], [3, 4]]}, size=2000)
+    assert {tuple(v) for v in ch.tolist()} == {(1, 2), (3, 4)}
+
+
+def test_each_key_has_its_own_stream():
+    """Adding a varied key leaves the others' draws as they were."""
+    one = {"arm.masses": {"dist": "uniform", "low": [0.8, 0.8], "high": [1.2, 1.2]}}
+    two = {**one, "noise.seed": {"dist": "integers", "low": 0, "high": 100}}
+    a = sample_population(parse_study({"population": {"size": 50, "seed": 1, "vary": one}}).population)
+    b = sample_population(parse_study({"population": {"size": 50, "seed": 1, "vary": two}}).population)
+    assert np.array_equal(a["arm.masses"], b["arm.masses"])
+    c = sample_population(parse_study({"population": {"size": 50, "seed": 2, "vary": one}}).population)
+    assert not np.array_equal(a["arm.masses"], c["arm.masses"])
+
+
+def test_members_are_grid_x_population_x_seeds_seed_fastest():
+    spec = parse_study(
+        _study(
+            population={"size": 3, "seed": 1, "vary": {"arm.masses": {"dist": "uniform", "low": 0.8, "high": 1.2}}},
+            grid={"controller.forgetting": [0.0, 0.002], "controller.kp": [[8, 8], [9, 9]]},
+            seeds=[5, 6],
+        )
+    )
+    base = resolve_base(spec.base, ".")
+    plan = plan_members(spec.grid, spec.population, spec.seeds, base=base)
+    assert plan.size == 4 * 3 * 2
+    assert plan.values["arm.masses"].shape == (24, 2)  # scalar bounds: each entry drawn
+    assert plan.values["noise.seed"].tolist()[:4] == [5, 6, 5, 6]
+    assert plan.replicate.tolist()[:6] == [0, 0, 1, 1, 2, 2]
+    assert plan.grid_point.tolist()[::6] == [0, 1, 2, 3]
+    # the grid's product, first key slowest
+    assert [plan.overrides(i)["controller.forgetting"] for i in (0, 6, 12, 18)] == [0.0, 0.0, 0.002, 0.002]
+    assert [plan.overrides(i)["controller.kp"] for i in (0, 6)] == [[8, 8], [9, 9]]
+    # the same population member has the same arm at every grid point and seed
+    masses = plan.values["arm.masses"]
+    assert np.array_equal(masses[0], masses[6]) and np.array_equal(masses[0], masses[1])
+    cfg = member_config(base, plan.overrides(7))
+    assert cfg.noise.seed == 6 and cfg.controller.kp == [9, 9] and cfg.arm.masses == list(masses[7])
+
+
+def test_tune_files():
+    ok = {
+        "base": {"preset": "robust"},
+        "search": {"controller.kp": {"low": [2, 2], "high": [60, 60], "log": True}},
+    }
+    spec = parse_tune(ok)
+    assert spec.objective.statistic == "p90" and spec.budget.trials == 60 and spec.validate_.seed == 99
+    for bad, expect in [
+        ({"search": {}}, "search: Dictionary should have at least 1 item"),
+        ({"search": {"arm.masses": {"low": 1, "high": 2}}}, "searches the controller's keys only"),
+        ({"search": {"controller.kp": {"low": 2}}}, 'search."controller.kp": needs low and high'),
+        ({"search": {"controller.kp": {"low": 0, "high": 2, "log": True}}}, "log = true needs low > 0"),
+        ({**ok, "objective": {"statistic": "p99"}}, "objective.statistic: Input should be 'p50', 'p90', 'mean'"),
+        ({**ok, "validate": {"size": 0}}, "validate.size: Input should be greater than or equal to 1"),
+    ]:
+        with pytest.raises(StudyError) as err:
+            parse_tune({**ok, **bad})
+        assert expect in str(err.value), str(err.value)
