@@ -9,6 +9,7 @@ session step as ``simulate``) and returns every per-trial metric as arrays.
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,7 +19,11 @@ import numpy as np
 # the reasons a member ended, as results.zarr's ``status`` holds them
 STATUSES = ("pending", "ok", "diverged", "force_stop", "refused")
 # what a refusal's text keeps (the whole message is one line naming the gains)
-REFUSAL_CHARS = 400
+REFUSAL_CHARS = 1200
+# one batch kernel at a time in a process: numba's default threading layer (workqueue) cannot
+# take parallel kernels launched from two threads at once (a Dask worker with --nthreads > 1);
+# the kernel's own threads use the cores
+_KERNEL_LOCK = threading.Lock()
 # the keys that fix the shape of a batch's buffers: the same for every member
 INVARIANT = ("simulation.dt", "simulation.iterations", "trajectory.duration", "controller.regressor")
 
@@ -98,7 +103,8 @@ def run_chunk(base: dict, overrides: list[dict[str, Any]], index: int = 0, start
             continue
         members.append(mem)
         rows.append(i)
-    steps = run_members(members) if members else 0
+    with _KERNEL_LOCK:
+        steps = run_members(members) if members else 0
     metrics: dict[str, np.ndarray] = {}
     pairs: dict[str, str] = {}
     diverged_at = np.zeros(n, dtype=np.int64)

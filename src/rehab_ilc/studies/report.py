@@ -257,7 +257,11 @@ def failure_table(ds: xr.Dataset) -> list[dict[str, Any]]:
     status (``ok``, ``force_stop``, ``diverged``, ``refused``, ``pending``), and ``refusal``: the
     most frequent reason the stability check gave for refusing a member there (empty if none)."""
     status = np.asarray(ds["status"].values).astype(str)
-    refusal = np.asarray(ds["refusal"].values).astype(str) if "refusal" in ds else np.full(len(status), "")
+    refusal = np.full(len(status), "", dtype=object)
+    refused = np.flatnonzero(status == "refused")
+    if len(refused) and "refusal" in ds:
+        # only the refused members' texts are read: the whole column is 1.6 kB per member
+        refusal[refused] = np.asarray(ds["refusal"].isel(member=refused).values).astype(str)
     gp = np.asarray(ds["grid_point"].values)
     rows = []
     for g, pt in enumerate(grid_points(ds)):
@@ -329,7 +333,7 @@ def sensitivity(ds: xr.Dataset, metric: str | None = None) -> list[dict[str, Any
     from scipy.stats import spearmanr
 
     y = final_values(ds, metric)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for label, origin, x in varied_parameters(ds):
         ok = np.isfinite(x) & np.isfinite(y)
         if ok.sum() < 3 or np.ptp(x[ok]) == 0:
@@ -346,7 +350,7 @@ def sensitivity(ds: xr.Dataset, metric: str | None = None) -> list[dict[str, Any
                 "n": int(ok.sum()),
             }
         )
-    rows.sort(key=lambda r: -abs(r["rho"]) if math.isfinite(r["rho"]) else math.inf)
+    rows.sort(key=lambda r: -abs(float(r["rho"])) if math.isfinite(r["rho"]) else math.inf)
     return rows
 
 
@@ -445,8 +449,8 @@ def describe_study(resolved: dict[str, Any], ds: xr.Dataset) -> list[tuple[str, 
     ctl = cfg.get("controller", {})
     rows.append(("controller", str(ctl.get("kind", "?"))))
     for gain in ("kp", "kd", "gamma"):
-        if gain in ctl and f"controller.{gain}" not in grid:
-            rows.append((f"controller.{gain} (base)", _fmt_value(ctl[gain])))
+        if gain in ctl and f"controller.{gain}" not in grid and f"controller.{gain}" not in pop.get("vary", {}):
+            rows.append((f"controller.{gain}", _fmt_value(ctl[gain])))
     sim = cfg.get("simulation", {})
     rows.append(("trials per member", str(sim.get("iterations", ds.sizes.get("k", "?")))))
     if "dt" in sim:
@@ -462,7 +466,8 @@ def describe_study(resolved: dict[str, Any], ds: xr.Dataset) -> list[tuple[str, 
         rows.append(("noise seeds", ", ".join(str(s) for s in study["seeds"])))
     n_points = len(grid_points(ds))
     size, seeds = int(pop.get("size", 1)), len(study.get("seeds") or [1])
-    rows.append(("members", f"{ds.sizes.get('member', 0)} = {n_points} grid point(s) x {size} x {seeds} seed(s)"))
+    product = f"{n_points} grid point(s) x {size} population member(s) x {seeds} seed(s)"
+    rows.append(("members", f"{ds.sizes.get('member', 0)} ({product})"))
     rows.append(("members per chunk", str(study.get("chunk", "?"))))
     version = _json_attr(ds, "rehab_ilc")
     if version:
@@ -530,26 +535,26 @@ def parameter_importances(out: str | os.PathLike[str]) -> dict[str, float] | Non
 
 
 def objective_value(ds: xr.Dataset, objective: dict[str, Any]) -> tuple[float, int]:
-    """A tuning's objective recomputed from a study's store: ``statistic`` over the members of
-    ``metric`` at ``trial`` (worse joint or their mean, as ``joints`` says), in the stored unit,
-    over the members with a finite value; returns ``(value, members counted)``."""
+    """A tuning's objective recomputed from a study's store, by the tuning's own rule
+    (:func:`~rehab_ilc.studies.tune.statistic`: a member without the trial counts as infinitely
+    bad): ``statistic`` over the members of ``metric`` at ``trial`` (worse joint or their mean,
+    as ``joints`` says), in the stored unit. Returns ``(value, members with a finite value)``."""
+    from .tune import statistic
+
     metric = objective.get("metric") or primary_metric(ds)
+    if metric is None or metric not in ds.data_vars:
+        return math.inf, 0
     v = final_values(ds, metric, objective.get("trial"), objective.get("joints", "max"), scaled=False)
-    v = v[np.isfinite(v)]
-    if not len(v):
-        return math.nan, 0
-    stat = objective.get("statistic", "p90")
-    f = {"p90": lambda a: np.percentile(a, 90), "p50": np.median, "mean": np.mean, "max": np.max}[stat]
-    return float(f(v)), int(len(v))
+    return statistic(v, objective.get("statistic", "p90")), int(np.isfinite(v).sum())
 
 
 def validation_table(tune: dict[str, Any], out: str | os.PathLike[str] | None = None) -> list[dict[str, Any]]:
     """The tuned gains against the base's on the held-out population, as rows of ``quantity``,
     ``tuned``, ``base``, ``ratio`` (base / tuned: above 1 the tuned gains do better) and
     ``unit``: the objective as ``tune.json`` has it, the peak contact force (when recorded),
-    and, with ``out``, the objective recomputed from the two validation stores over their
-    members with a finite value (so that a reader can check the first row). Values in the
-    tuning's stored unit (``tune.json``'s ``units``)."""
+    the members per status (when recorded) and, with ``out``, the objective recomputed from
+    the two validation stores (:func:`objective_value`: a reader can check the first row
+    against the stores). Values in the tuning's stored unit (``tune.json``'s ``units``)."""
     val = tune.get("validation") or {}
     obj = tune.get("objective", {})
     units = tune.get("units", "")
@@ -578,6 +583,11 @@ def validation_table(tune: dict[str, Any], out: str | os.PathLike[str] | None = 
                     "unit": "N",
                 }
             )
+        tc, bc = val.get("tuned_counts") or {}, val.get("base_counts") or {}
+        for s in STATUS_ORDER:
+            if s in tc or s in bc:
+                row = {"tuned": tc.get(s), "base": bc.get(s), "ratio": math.nan, "unit": "members"}
+                rows.append({"quantity": f"members {s.replace('_', ' ')}", **row})
     if out is not None:
         dirs = {s: Path(out) / val.get(f"{s}_dir", f"validation/{s}") for s in ("tuned", "base")}
         if all((d / RESULTS).exists() for d in dirs.values()):
@@ -585,7 +595,7 @@ def validation_table(tune: dict[str, Any], out: str | os.PathLike[str] | None = 
             (t, nt), (b, nb) = got["tuned"], got["base"]
             rows.append(
                 {
-                    "quantity": f"objective recomputed from results.zarr (members counted: {nt} tuned, {nb} base)",
+                    "quantity": f"objective recomputed from results.zarr (with the trial: {nt} tuned, {nb} base)",
                     "tuned": t,
                     "base": b,
                     "ratio": b / t if t else math.nan,
@@ -735,7 +745,7 @@ def _sensitivity_figure(rows: list[dict[str, Any]], xlabel: str) -> Figure:
     return fig
 
 
-def _history_figure(hist: dict[str, np.ndarray], scale: float, ylabel: str) -> Figure:
+def _history_figure(hist: dict[str, np.ndarray], scale: float, ylabel: str, base_value: float) -> Figure:
     fig, ax = _figure(1, 1, figsize=(10, 4.2))
     a = ax[0, 0]
     num, val, best = hist["number"], hist["value"] * scale, hist["best"] * scale
@@ -746,6 +756,8 @@ def _history_figure(hist: dict[str, np.ndarray], scale: float, ylabel: str) -> F
         num[ok & ~hist["feasible"]], val[ok & ~hist["feasible"]], "x", color="#c62828", ms=5, label="infeasible trial"
     )
     a.step(num, best, where="post", color="k", lw=1.2, label="best feasible so far")
+    if math.isfinite(base_value):
+        a.axhline(base_value * scale, color="#757575", ls="--", lw=1, label="the base's gains")
     _log_if_positive(a, [val[ok], best])
     a.set_xlabel("trial number")
     _integer_x(a)
@@ -803,7 +815,7 @@ def _fmt(v: Any, digits: int = 4) -> str:
     if isinstance(v, (int, np.integer)):
         return str(int(v))
     if isinstance(v, (float, np.floating)):
-        return f"{float(v):.{digits}g}" if math.isfinite(v) else "-"
+        return f"{float(v):.{digits}g}" if not math.isnan(v) else "-"
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_fmt(x, digits) for x in v) + "]"
     return str(v)
@@ -844,10 +856,12 @@ def study_sections(out: str | os.PathLike[str], level: int = 2) -> list[str]:
     """The HTML sections of the study in ``out`` (headings at ``level``): what it is, its
     status, the convergence bands, the failure rates, the sensitivity and the chunks' log."""
     out = Path(out)
-    ds = open_results(out)
-    resolved = read_study(out, ds)
+    full = open_results(out)
+    resolved = read_study(out, full)
+    metric = primary_metric(full)
+    # the primary metric read once, for every section (a large study's store is read lazily)
+    ds = full.drop_vars([v for v in full.data_vars if v not in (metric, "status")]).load()
     summary = study_summary(ds, out)
-    metric = summary["metric"]
     parts = [_h(level, "The study"), _table(None, [list(r) for r in describe_study(resolved, ds)])]
     with_toml = out / STUDY_FILE
     if with_toml.is_file():
@@ -875,9 +889,8 @@ def study_sections(out: str | os.PathLike[str], level: int = 2) -> list[str]:
         ]
     parts.append(_table(None, rows))
     if counts["pending"]:
-        parts.append(
-            _p(f"{counts['pending']} members are pending: the study has not finished (or is running).", "note")
-        )
+        pending = f"Pending members: {counts['pending']} of {summary['members']}"
+        parts.append(_p(f"{pending} (the study has not finished, or is still running).", "note"))
 
     parts.append(_h(level, "Convergence"))
     if metric is None:
@@ -901,7 +914,7 @@ def study_sections(out: str | os.PathLike[str], level: int = 2) -> list[str]:
         parts.append(_table(["grid point", "members", *heads], last))
 
     parts.append(_h(level, "Failure rates by grid point"))
-    failures = failure_table(ds)
+    failures = failure_table(full)
     parts.append(_img(_failure_figure(failures), "fractions of members per status and grid point"))
     parts.append(
         _table(
@@ -948,7 +961,7 @@ def study_sections(out: str | os.PathLike[str], level: int = 2) -> list[str]:
                 [
                     [
                         int(r.get("chunk", -1)),
-                        f"{r.get('members', ['?', '?'])[0]}-{r.get('members', ['?', '?'])[1]}",
+                        _span(r.get("members")),
                         int(r.get("steps", 0)),
                         float(r.get("seconds", math.nan)),
                         str(r.get("worker", "")),
@@ -958,6 +971,15 @@ def study_sections(out: str | os.PathLike[str], level: int = 2) -> list[str]:
             )
         )
     return parts
+
+
+def _span(members: Any) -> str:
+    """A chunk's members [start, stop) as its first and last index."""
+    try:
+        start, stop = (int(m) for m in members)
+    except (TypeError, ValueError):
+        return "?"
+    return f"{start}..{stop - 1}" if stop - start > 1 else str(start)
 
 
 def tuning_sections(out: str | os.PathLike[str]) -> list[str]:
@@ -1001,10 +1023,12 @@ def tuning_sections(out: str | os.PathLike[str]) -> list[str]:
         parts.append(
             _p(
                 "The objective of every trial (gain set) on the training population; a trial is infeasible when it "
-                "broke a constraint (a member diverged or exceeded the force limit). Failed trials have no value."
+                "broke a constraint (a member was refused by the stability check, diverged, had a trial cut at the "
+                "contact-force limit or exceeded it). Failed trials have no value."
             )
         )
-        parts.append(_img(_history_figure(hist, scale, ylabel), "optimisation history"))
+        fig = _history_figure(hist, scale, ylabel, _num(tune.get("base_value")))
+        parts.append(_img(fig, "optimisation history"))
     else:
         parts.append(_p("No trial has run."))
 
@@ -1028,6 +1052,12 @@ def tuning_sections(out: str | os.PathLike[str]) -> list[str]:
                 [[name, v, _dotted_value(base_cfg, name)] for name, v in params.items()],
             )
         )
+        gains = best.get("gains") or {}
+        if gains:
+            parts.append(_p("The gains they make, beside the base config's:"))
+            parts.append(
+                _table(["config key", "tuned", "base"], [[k, v, _dotted_value(base_cfg, k)] for k, v in gains.items()])
+            )
     else:
         parts.append(_p("No complete feasible trial: there are no best parameters."))
 
@@ -1042,11 +1072,15 @@ def tuning_sections(out: str | os.PathLike[str]) -> list[str]:
             )
         )
         rows = validation_table(tune, out)
+
+        def in_shown_unit(r, v):
+            return v * scale if r["unit"] == units and isinstance(v, (int, float)) else v
+
         show = [
             [
                 r["quantity"],
-                r["tuned"] * (scale if r["unit"] == units else 1.0),
-                r["base"] * (scale if r["unit"] == units else 1.0),
+                in_shown_unit(r, r["tuned"]),
+                in_shown_unit(r, r["base"]),
                 r["ratio"],
                 shown if r["unit"] == units else r["unit"],
             ]

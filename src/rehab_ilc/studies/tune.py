@@ -464,8 +464,9 @@ def _search(client: Client, prepared: PreparedTune, study, progress) -> int:
         for number in [n for n, (_, fs) in pending.items() if all(f.done() for f in fs)]:
             trial, futures = pending.pop(number)
             ev = evaluate(_merge(client.gather(futures)), prepared)
-            for name, c in zip(CONSTRAINTS, ev.constraints, strict=True):
-                trial.set_constraint(name, c)
+            if spec.sampler == "tpe":  # CMA-ES takes no constraints: it gets the penalty below
+                for name, c in zip(CONSTRAINTS, ev.constraints, strict=True):
+                    trial.set_constraint(name, c)
             trial.set_user_attr("constraints", ev.constraints)
             trial.set_user_attr("counts", ev.counts)
             trial.set_user_attr("max_force", ev.max_force)

@@ -1,0 +1,181 @@
+"""Studies on a real Dask LocalCluster: the results equal simulate_batch's, a study killed
+(its client, or one of its workers) resumes without recomputing finished chunks, and a run
+store never mixes two studies."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from rehab_ilc.simulation.batch import simulate_batch
+from rehab_ilc.studies.run import load_study, prepare_study, run_study
+from rehab_ilc.studies.spec import StudyError, member_configs, parse_study
+from rehab_ilc.studies.store import RunStore
+
+pytestmark = pytest.mark.slow
+
+STUDY = """
+chunk = 2
+[base]
+preset = "robust"
+[base.set]
+"simulation.iterations" = 12
+"simulation.dt" = 2e-4
+[population]
+size = 40
+seed = 7
+[population.vary]
+"arm.masses" = {dist = "uniform", low = [0.8, 0.8], high = [1.2, 1.2]}
+"noise.seed" = {dist = "integers", low = 0, high = 1000}
+[grid]
+"controller.kd" = [[8.0, 8.0], [2000.0, 2000.0]]
+"""
+
+
+def _cli(*args, **kw):
+    return subprocess.Popen(
+        [sys.executable, "-m", "rehab_ilc.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # the client and its LocalCluster's workers: one group to kill
+        **kw,
+    )
+
+
+def _marks(out):
+    d = out / "chunks"
+    return sorted(d.glob("*.json")) if d.exists() else []
+
+
+def _workers(pid):
+    import psutil
+
+    return [
+        p
+        for p in psutil.Process(pid).children(recursive=True)
+        if any("spawn_main" in part or "forkserver" in part for part in p.cmdline())
+    ]
+
+
+def test_a_study_killed_twice_resumes_to_simulate_batchs_numbers(tmp_path):
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY)
+    out = tmp_path / "run"
+    prepared = load_study(study)
+    store_chunks = -(-prepared.plan.size // 2)
+    proc = _cli("study", str(study), "--out", str(out), "--workers", "2", "--no-report")
+    try:
+        deadline = time.monotonic() + 600
+        while not _marks(out) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert proc.poll() is None, proc.communicate()
+        # a worker dies mid-study: Dask runs its chunks elsewhere
+        workers = _workers(proc.pid)
+        assert len(workers) == 2
+        workers[0].kill()
+        seen = len(_marks(out))
+        while len(_marks(out)) < seen + 3 and proc.poll() is None:
+            time.sleep(0.005)
+        assert proc.poll() is None, "the study ended before it could be killed"
+        os.killpg(proc.pid, signal.SIGKILL)  # then the client, and everything it started
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    before = {p.name: p.read_bytes() for p in _marks(out)}
+    assert 0 < len(before) < store_chunks
+    again = _cli("study", str(study), "--out", str(out), "--workers", "2", "--no-report")
+    stdout, stderr = again.communicate(timeout=600)
+    assert again.returncode == 0, stderr
+    done = len(before) * 2
+    assert f"resuming: {done} of {prepared.plan.size} members already in the store" in stdout
+    assert f"{store_chunks - len(before)} run, {len(before)} already done" in " ".join(stdout.split())
+    after = {p.name: p.read_bytes() for p in _marks(out)}
+    assert len(after) == store_chunks
+    assert all(after[name] == data for name, data in before.items())  # finished chunks not rerun
+
+    ds = xr.open_zarr(out / "results.zarr").load()
+    status = ds.status.values
+    # kd = 2000 is past what a 0.2 ms loop carries: the second grid point is refused, not run
+    assert set(status[ds.grid_point.values == 1]) == {"refused"}
+    assert all("controller.kd" in r for r in ds.refusal.values[ds.grid_point.values == 1])
+    assert set(status[ds.grid_point.values == 0]) == {"ok"}
+    assert np.isnan(ds.rms_error.values[ds.grid_point.values == 1]).all()
+    # the study's numbers are simulate_batch's, bit for bit, whatever chunk or worker ran them
+    ok = np.flatnonzero(ds.grid_point.values == 0)
+    configs = list(member_configs(prepared.base, prepared.plan, list(ok)))
+    batch = simulate_batch(configs)
+    for name in ("rms_error", "max_error", "energy"):
+        expect = batch.metrics[name].values
+        assert np.array_equal(ds[name].values[ok], expect), name
+    assert np.array_equal(ds["arm.masses"].values, prepared.plan.values["arm.masses"])
+    assert ds.rms_error.attrs["units"] == "rad"
+    assert json.loads(ds.attrs["varied"]) == {
+        "arm.masses": "population",
+        "noise.seed": "population",
+        "controller.kd": "grid",
+    }
+
+
+def test_a_run_store_holds_one_study(tmp_path):
+    data = parse_study({"base": {"preset": "robust"}, "population": {"size": 3, "seed": 1}})
+    prepared = prepare_study(data)
+    RunStore.open(tmp_path / "a", prepared.resolved, 3, 64)
+    RunStore.open(tmp_path / "a", prepared.resolved, 3, 64)  # the same study: reopened
+    other = prepare_study(parse_study({"base": {"preset": "robust"}, "population": {"size": 4, "seed": 1}}))
+    with pytest.raises(StudyError, match=r"holds another study \(its study.toml differs at study.population.size\)"):
+        RunStore.open(tmp_path / "a", other.resolved, 4, 64)
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "notes.txt").write_text("mine")
+    with pytest.raises(StudyError, match="is not empty and holds no study.toml"):
+        RunStore.open(tmp_path / "b", prepared.resolved, 3, 64)
+    assert (tmp_path / "b" / "notes.txt").read_text() == "mine"
+
+
+def test_a_different_study_file_for_a_dir_is_refused_by_the_command(tmp_path):
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY.replace("size = 40", "size = 2").replace('"controller.kd"', '"controller.kp"'))
+    out = tmp_path / "run"
+    RunStore.open(out, load_study(study).resolved, 4, 2)
+    study.write_text(STUDY.replace("size = 40", "size = 3"))
+    proc = _cli("study", str(study), "--out", str(out))
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 2
+    assert "holds another study" in stderr and len(stderr.strip().splitlines()) == 1
+
+
+def test_bad_study_file_is_one_line_before_any_work(tmp_path):
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY.replace('dist = "uniform"', 'dist = "unifrom"'))
+    proc = _cli("study", str(study), "--out", str(tmp_path / "run"))
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and not (tmp_path / "run").exists()
+    assert len(stderr.strip().splitlines()) == 1
+    assert stderr.startswith('error: population.vary."arm.masses": dist must be one of uniform, normal, lognormal')
+
+
+def test_run_study_in_process_with_a_given_client(tmp_path):
+    from distributed import Client, LocalCluster
+
+    spec = parse_study(
+        {
+            "base": {"preset": "robust", "set": {"simulation.iterations": 2}},
+            "population": {"size": 3, "seed": 2},
+            "seeds": [1, 2],
+            "chunk": 4,
+        }
+    )
+    prepared = prepare_study(spec)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False) as cluster, Client(cluster) as client:
+        outcome = run_study(prepared, tmp_path / "s", client=client)
+    assert (outcome.members, outcome.chunks, outcome.chunks_run) == (6, 2, 2)
+    ds = xr.open_zarr(tmp_path / "s" / "results.zarr")
+    assert ds["noise.seed"].values.tolist() == [1, 2, 1, 2, 1, 2]
+    assert (ds.status.values == "ok").all()

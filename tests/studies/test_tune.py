@@ -1,0 +1,101 @@
+"""Gain tuning on a real Dask LocalCluster: the objective is what the population's sessions
+give, best.toml is a config that runs, a tuning resumes and refuses another's directory."""
+
+import json
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from rehab_ilc.io.config import load_config
+from rehab_ilc.simulation.batch import simulate_batch
+from rehab_ilc.studies.spec import StudyError, member_configs, parse_tune
+from rehab_ilc.studies.tune import prepare_tune, tune
+
+pytestmark = pytest.mark.slow
+
+TUNE = {
+    "base": {"preset": "robust", "set": {"simulation.iterations": 3}},
+    "population": {
+        "size": 5,
+        "seed": 3,
+        "vary": {"arm.masses": {"dist": "uniform", "low": [0.8, 0.8], "high": [1.2, 1.2]}},
+    },
+    "search": {
+        "controller.kp": {"low": 4, "high": 40, "log": True},
+        "controller.gamma": {"low": [5, 5, 0.2, 0.2, 0.5], "high": [40, 40, 1, 1, 1.5], "log": True},
+        "controller.switching": {"choice": ["sat", "sign"]},
+    },
+    "objective": {"statistic": "p90"},
+    "budget": {"trials": 5},
+    "validate": {"size": 4, "seed": 42},
+    "chunk": 3,
+    "seed": 1,
+}
+
+
+@pytest.fixture(scope="module")
+def client():
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False) as cluster, Client(cluster) as c:
+        yield c
+
+
+def _p90_worse_joint(metrics, k):
+    per_member = metrics.rms_error.sel(k=k).max("joint").values
+    return float(np.percentile(per_member, 90))
+
+
+def test_tuning_objective_best_toml_validation_and_resume(tmp_path, client):
+    prepared = prepare_tune(parse_tune(TUNE))
+    out = tmp_path / "t"
+    outcome = tune(prepared, out, client=client)
+    summary = json.loads((out / "tune.json").read_text())
+    assert outcome.trials_run == 5 and len(summary["trials"]) == 5
+    # the first trial is the base's own gains, so the best is never worse than them
+    assert summary["trials"][0]["base"] and summary["trials"][0]["params"]["controller.kp[0]"] == 8.0
+    assert outcome.best_value <= outcome.base_value
+    # the objective is the p90 over the population of each member's worse joint at the last trial:
+    # recomputed here with simulate_batch from best.toml's gains
+    best = load_config(out / "best.toml")
+    assert best.controller.kp == outcome.best_gains["controller.kp"]
+    assert best.simulation.keep_trials == load_config(preset="robust").simulation.keep_trials  # the user's own
+    configs = [c.replace(**outcome.best_gains) for c in member_configs(prepared.base, prepared.plan)]
+    assert _p90_worse_joint(simulate_batch(configs).metrics, 3) == pytest.approx(outcome.best_value, rel=1e-12)
+    # the held-out validation is what its two studies hold
+    v = summary["validation"]
+    for name in ("tuned", "base"):
+        ds = xr.open_zarr(out / "validation" / name / "results.zarr").load()
+        assert ds.sizes["member"] == 4 and (ds.status.values == "ok").all()
+        assert v[name] == pytest.approx(_p90_worse_joint(ds, 3), rel=1e-12)
+    assert v["ratio"] == pytest.approx(v["base"] / v["tuned"])
+    # resumed: nothing more to run, the same best
+    again = tune(prepared, out, client=client)
+    assert again.trials_run == 0 and again.best_number == outcome.best_number
+    other = prepare_tune(parse_tune({**TUNE, "budget": {"trials": 6}}))
+    with pytest.raises(StudyError, match=r"holds another tuning \(its tune.toml differs at tune.budget.trials\)"):
+        tune(other, out, client=client)
+
+
+def test_gains_that_break_a_constraint_are_never_best(tmp_path, client):
+    data = {**TUNE, "search": {"controller.kd": {"low": 3000, "high": 4000}}, "budget": {"trials": 2}}
+    with pytest.raises(StudyError, match="no trial found gains that meet every constraint"):
+        tune(prepare_tune(parse_tune(data)), tmp_path / "t", client=client)
+    trials = (
+        json.loads((tmp_path / "t" / "tune.json").read_text())["trials"]
+        if (tmp_path / "t" / "tune.json").exists()
+        else None
+    )
+    assert trials is None  # nothing feasible: no best.toml, no summary claiming one
+    assert not (tmp_path / "t" / "best.toml").exists()
+
+
+def test_search_errors_name_the_key():
+    with pytest.raises(StudyError, match=r'search."controller.kp": the range has 3 entries, the base value 2'):
+        prepare_tune(parse_tune({**TUNE, "search": {"controller.kp": {"low": [1, 1, 1], "high": 5}}}))
+    with pytest.raises(StudyError, match=r"objective.trial: at most simulation.iterations = 3, got 9"):
+        prepare_tune(parse_tune({**TUNE, "objective": {"trial": 9}}))
+    with pytest.raises(StudyError, match=r'search."controller.kp": also varied by population.vary'):
+        pop = {**TUNE["population"], "vary": {"controller.kp": {"dist": "uniform", "low": 5, "high": 6}}}
+        prepare_tune(parse_tune({**TUNE, "population": pop}))
