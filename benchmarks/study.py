@@ -113,15 +113,23 @@ def main() -> None:
         print(json.dumps(res, indent=1))
         return
     print(f"{args.members} robust members x {args.trials} trials, {args.workers} workers, chunks of {args.chunk}")
-    print(f"  simulate_batch (numba on {res['cores']} cores): {res['batch_s']:.2f} s, "
-          f"{res['batch_steps_per_s'] / 1e6:.2f} M steps/s")
-    print(f"  study on a LocalCluster (started in {res['cluster_start_s']:.1f} s): {res['study_s']:.2f} s, "
-          f"{res['study_steps_per_s'] / 1e6:.2f} M steps/s: {res['study_vs_batch']:.2f}x simulate_batch (target >= 0.8)")
-    print(f"  overhead per chunk: {res['overhead_per_chunk_ms']:.1f} ms ({res['chunks']} chunks, "
-          f"{res['chunk_busy_s']:.2f} s inside run_chunk)")
+    print(
+        f"  simulate_batch (numba on {res['cores']} cores): {res['batch_s']:.2f} s, "
+        f"{res['batch_steps_per_s'] / 1e6:.2f} M steps/s"
+    )
+    print(
+        f"  study on a LocalCluster (started in {res['cluster_start_s']:.1f} s): {res['study_s']:.2f} s, "
+        f"{res['study_steps_per_s'] / 1e6:.2f} M steps/s: {res['study_vs_batch']:.2f}x simulate_batch (target >= 0.8)"
+    )
+    print(
+        f"  overhead per chunk: {res['overhead_per_chunk_ms']:.1f} ms ({res['chunks']} chunks, "
+        f"{res['chunk_busy_s']:.2f} s inside run_chunk)"
+    )
     if args.big:
-        print(f"  {args.big}-member study, end to end with its cluster: {res['big_s']:.1f} s "
-              f"({res['big_steps_per_s'] / 1e6:.2f} M steps/s)")
+        print(
+            f"  {args.big}-member study, end to end with its cluster: {res['big_s']:.1f} s "
+            f"({res['big_steps_per_s'] / 1e6:.2f} M steps/s)"
+        )
 
 
 if __name__ == "__main__":

@@ -482,9 +482,7 @@ class MemberPlan:
         return f"member {i}" + (f" ({vals})" if vals else "")
 
 
-def sample_population(
-    pop: PopulationSpec, seed: int | None = None, base: dict | None = None
-) -> dict[str, np.ndarray]:
+def sample_population(pop: PopulationSpec, seed: int | None = None, base: dict | None = None) -> dict[str, np.ndarray]:
     """``pop.size`` draws of every key of ``pop.vary``: dotted key -> array (size, ...).
     ``seed`` replaces ``pop.seed`` (a held-out population); with ``base`` (a config's plain
     data), scalar parameters of a key whose value is a list draw each of its entries."""
