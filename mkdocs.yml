@@ -20,6 +20,7 @@ nav:
       - impedance: presets/impedance.md
       - impedance-pam: presets/impedance-pam.md
   - Batches and speed: batches.md
+  - Studies and gain tuning: studies.md
   - The real-time loop: realtime.md
   - Configuration: configuration.md
   - Outputs: outputs.md

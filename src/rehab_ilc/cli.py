@@ -6,6 +6,7 @@ import json
 import math
 import warnings
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -261,7 +262,9 @@ class _StudyProgress:
     """Members done, rate and ETA on the terminal, and the Dask dashboard's address."""
 
     def __init__(self, console, quiet: bool):
-        self.console, self.quiet, self.bar, self.task = console, quiet, None, None
+        self.console, self.quiet = console, quiet
+        self.bar: Any = None  # a rich Progress once started
+        self.task: Any = None
 
     def start(self, total: int, done: int, dashboard: str | None, workers: int) -> None:
         if self.quiet:

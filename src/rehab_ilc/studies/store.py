@@ -183,13 +183,19 @@ class RunStore:
             self._add(missing, res.pairs)
             group = zarr.open_group(str(self.results), mode="r+", zarr_format=2)
         sl = slice(res.start, res.start + res.size)
+
+        def put(name: str, values: np.ndarray) -> None:
+            array = group[name]
+            assert isinstance(array, zarr.Array)  # laid out by create: every name is an array
+            array[sl] = values
+
         for name, arr in res.metrics.items():
-            group[name][sl] = arr
-        group["diverged_at"][sl] = res.diverged_at
-        group["force_stops"][sl] = res.force_stops
-        group["yield_trials"][sl] = res.yield_trials
-        group["refusal"][sl] = np.array(res.refusal, dtype=f"<U{REFUSAL_CHARS}")
-        group["status"][sl] = np.array(res.status, dtype="<U10")  # last: a member is pending until here
+            put(name, arr)
+        put("diverged_at", res.diverged_at)
+        put("force_stops", res.force_stops)
+        put("yield_trials", res.yield_trials)
+        put("refusal", np.array(res.refusal, dtype=f"<U{REFUSAL_CHARS}"))
+        put("status", np.array(res.status, dtype="<U10"))  # last: a member is pending until here
         mark = {
             "chunk": res.index,
             "members": [res.start, res.start + res.size],
@@ -209,10 +215,10 @@ class RunStore:
             dims = ("member", "k", pairs[name]) if arr.ndim == 3 else ("member", "k")
             data[name] = (dims, np.full((self.n_members, *arr.shape[1:]), np.nan))
         ds = xr.Dataset(data)
-        for name in ds.data_vars:
+        for name in metrics:
             if name in METRIC_UNITS:
                 ds[name].attrs["units"] = METRIC_UNITS[name]
-        encoding = {name: {"chunks": (self.chunk, *ds[name].shape[1:])} for name in ds.data_vars}
+        encoding = {str(name): {"chunks": (self.chunk, *ds[name].shape[1:])} for name in ds.data_vars}
         ds.to_zarr(self.results, mode="a", zarr_format=2, encoding=encoding, consolidated=True)
 
     def chunk_log(self) -> list[dict]:

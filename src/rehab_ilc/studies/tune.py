@@ -350,6 +350,7 @@ def _optuna_study(prepared: PreparedTune, out: Path):
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     spec = prepared.spec
+    sampler: optuna.samplers.BaseSampler
     if spec.sampler == "cmaes":
         sampler = optuna.samplers.CmaEsSampler(seed=spec.seed, warn_independent_sampling=False)
     else:
@@ -517,7 +518,7 @@ def _validate(client: Client, prepared: PreparedTune, gains: dict[str, Any], out
     v = prepared.spec.validate_
     pop = PopulationSpec(size=v.size, seed=v.seed, vary=prepared.spec.population.vary)
     plan = plan_members({}, pop, base=prepared.base)
-    result = {"size": v.size, "seed": v.seed}
+    result: dict[str, Any] = {"size": v.size, "seed": v.seed}
     for name, base in (("tuned", _with(prepared.base, gains)), ("base", prepared.base)):
         check_members(base, plan, INVARIANT)
         spec = StudySpec(population=pop, chunk=prepared.spec.chunk)
