@@ -27,12 +27,14 @@ preset = "robust"
 [base.set]
 "simulation.iterations" = 12
 "simulation.dt" = 2e-4
+"patient.enabled" = true
 [population]
 size = 40
 seed = 7
 [population.vary]
 "arm.masses" = {dist = "uniform", low = [0.8, 0.8], high = [1.2, 1.2]}
 "noise.seed" = {dist = "integers", low = 0, high = 1000}
+"patient.stiffness" = {dist = "lognormal", mean = [5.0, 4.0], sigma = 0.3}
 [grid]
 "controller.kd" = [[8.0, 8.0], [2000.0, 2000.0]]
 """
@@ -91,12 +93,13 @@ def test_a_study_killed_twice_resumes_to_simulate_batchs_numbers(tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)
     before = {p.name: p.read_bytes() for p in _marks(out)}
     assert 0 < len(before) < store_chunks
-    again = _cli("study", str(study), "--out", str(out), "--workers", "2", "--no-report")
+    again = _cli("study", str(study), "--out", str(out), "--workers", "2")
     stdout, stderr = again.communicate(timeout=600)
     assert again.returncode == 0, stderr
     done = len(before) * 2
     assert f"resuming: {done} of {prepared.plan.size} members already in the store" in stdout
     assert f"{store_chunks - len(before)} run, {len(before)} already done" in " ".join(stdout.split())
+    assert "report.html" in stdout and (out / "report.html").stat().st_size > 10_000
     after = {p.name: p.read_bytes() for p in _marks(out)}
     assert len(after) == store_chunks
     assert all(after[name] == data for name, data in before.items())  # finished chunks not rerun
@@ -112,7 +115,7 @@ def test_a_study_killed_twice_resumes_to_simulate_batchs_numbers(tmp_path):
     ok = np.flatnonzero(ds.grid_point.values == 0)
     configs = list(member_configs(prepared.base, prepared.plan, list(ok)))
     batch = simulate_batch(configs)
-    for name in ("rms_error", "max_error", "energy"):
+    for name in ("rms_error", "max_error", "energy", "max_contact_force", "rms_impedance_residual"):
         expect = batch.metrics[name].values
         assert np.array_equal(ds[name].values[ok], expect), name
     assert np.array_equal(ds["arm.masses"].values, prepared.plan.values["arm.masses"])
@@ -120,6 +123,7 @@ def test_a_study_killed_twice_resumes_to_simulate_batchs_numbers(tmp_path):
     assert json.loads(ds.attrs["varied"]) == {
         "arm.masses": "population",
         "noise.seed": "population",
+        "patient.stiffness": "population",
         "controller.kd": "grid",
     }
 

@@ -99,3 +99,20 @@ def test_search_errors_name_the_key():
     with pytest.raises(StudyError, match=r'search."controller.kp": also varied by population.vary'):
         pop = {**TUNE["population"], "vary": {"controller.kp": {"dist": "uniform", "low": 5, "high": 6}}}
         prepare_tune(parse_tune({**TUNE, "population": pop}))
+
+
+def test_a_trial_a_kill_interrupted_is_asked_again(tmp_path, client):
+    """A trial left running by a killed tuning is marked failed and does not use the budget."""
+    import optuna
+
+    from rehab_ilc.studies.tune import STORAGE, STUDY_NAME, _claim, _optuna_study
+
+    prepared = prepare_tune(parse_tune({**TUNE, "budget": {"trials": 3}}))
+    out = tmp_path / "t"
+    _claim(out, prepared.resolved)
+    study = _optuna_study(prepared, out)
+    study.ask({p.name: p.distribution for p in prepared.params})  # running when the process died
+    outcome = tune(prepared, out, client=client)
+    states = [t.state for t in optuna.load_study(study_name=STUDY_NAME, storage=f"sqlite:///{out / STORAGE}").trials]
+    assert states.count(optuna.trial.TrialState.FAIL) == 1 and states[0] == optuna.trial.TrialState.FAIL
+    assert states.count(optuna.trial.TrialState.COMPLETE) == 3 and outcome.trials_run == 3

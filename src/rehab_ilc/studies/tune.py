@@ -422,9 +422,12 @@ def _search(client: Client, prepared: PreparedTune, study, progress) -> int:
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING, TrialState.WAITING)):
         if t.state == TrialState.RUNNING:  # from a run that was killed: asked again
             study.tell(t.number, state=TrialState.FAIL)
-    finished = lambda: len(
-        study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL, TrialState.PRUNED))
-    )
+    def finished() -> int:
+        # the budget counts evaluated gain sets and those the config refused; a trial a kill
+        # interrupted (marked failed above) is asked again
+        done = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL))
+        return sum(t.state == TrialState.COMPLETE or "error" in t.user_attrs for t in done)
+
     if finished() == 0 and not study.get_trials(deepcopy=False):
         start = prepared.base_values()
         if start is not None:
