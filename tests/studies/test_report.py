@@ -261,11 +261,18 @@ def test_varied_parameters_skip_text_few_seeds_and_split_vectors():
         attrs={
             "varied": json.dumps(
                 {"noise.seed": "population", "patient.stiffness": "population", "controller.switching": "grid"}
-            )
+            ),
+            "base_config": json.dumps({"controller": {"kind": "combined"}}),
         },
     )
     ds["rms_impedance_residual"].attrs["units"] = "N m"
     assert primary_metric(ds) == "rms_impedance_residual"
+    # a tracking law carrying a patient has the residual too, but is judged by its tracking
+    tracking = ds.assign(rms_error=ds.rms_impedance_residual.copy()).assign_attrs(
+        base_config=json.dumps({"controller": {"kind": "ailc"}})
+    )
+    assert primary_metric(tracking) == "rms_error"
+    assert primary_metric(tracking.drop_vars("rms_error")) is None
     assert [label for label, _, _ in varied_parameters(ds)] == ["patient.stiffness[0]", "patient.stiffness[1]"]
     ds = ds.assign_coords({"noise.seed": ("member", [1, 2, 3, 1, 2, 3])})
     assert [label for label, _, _ in varied_parameters(ds)][0] == "noise.seed"

@@ -37,6 +37,7 @@ import numpy as np
 
 from .spec import StudyError, read_toml
 from .store import CHUNKS, RESULTS, STUDY_FILE
+from .tune import STORAGE, STUDY_NAME
 
 if TYPE_CHECKING:
     import xarray as xr
@@ -44,8 +45,6 @@ if TYPE_CHECKING:
 
 REPORT = "report.html"
 TUNE_FILE = "tune.json"
-OPTUNA_FILE = "optuna.sqlite3"
-OPTUNA_STUDY = "rehab_ilc"
 # the statuses in the order a reader takes them in: finished, then the ways a member fails
 STATUS_ORDER = ("ok", "force_stop", "diverged", "refused", "pending")
 STATUS_COLORS = {
@@ -113,9 +112,16 @@ def _json_attr(ds: xr.Dataset, name: str, default: Any = None) -> Any:
 
 
 def primary_metric(ds: xr.Dataset) -> str | None:
-    """``rms_impedance_residual`` when the study has it, otherwise ``rms_error`` (``None`` when
-    no member has run a trial, so that no metric was laid out)."""
-    for name in ("rms_impedance_residual", "rms_error"):
+    """``rms_impedance_residual`` for a law that controls the impedance (the one a tuning of it
+    minimises by default), otherwise ``rms_error`` (``None`` when no member has run a trial, so
+    that no metric was laid out). A tracking law that carries a patient also has the residual,
+    but its job is the trajectory."""
+    from ..control.registry import LAWS
+
+    kind = (_json_attr(ds, "base_config", {}) or {}).get("controller", {}).get("kind")
+    law = LAWS.get(kind) if kind else None
+    impedance = law is not None and law.reference is not None
+    for name in ("rms_impedance_residual", "rms_error") if impedance else ("rms_error",):
         if name in ds.data_vars:
             return name
     return None
@@ -516,14 +522,14 @@ def parameter_importances(out: str | os.PathLike[str]) -> dict[str, float] | Non
     """The searched parameters' importances (Optuna's ``get_param_importances`` on the
     tuning's storage, normalised to sum to 1), largest first; ``None`` when there is no storage,
     Optuna is missing or there are too few complete trials to tell."""
-    path = Path(out) / OPTUNA_FILE
+    path = Path(out) / STORAGE
     if not path.is_file():
         return None
     try:
         import optuna
 
         optuna.logging.set_verbosity(optuna.logging.WARNING)
-        study = optuna.load_study(study_name=OPTUNA_STUDY, storage=f"sqlite:///{path.resolve()}")
+        study = optuna.load_study(study_name=STUDY_NAME, storage=f"sqlite:///{path.resolve()}")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # experimental-feature notices: not the reader's concern
             imp = optuna.importance.get_param_importances(study)

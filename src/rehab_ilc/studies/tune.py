@@ -422,6 +422,7 @@ def _search(client: Client, prepared: PreparedTune, study, progress) -> int:
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING, TrialState.WAITING)):
         if t.state == TrialState.RUNNING:  # from a run that was killed: asked again
             study.tell(t.number, state=TrialState.FAIL)
+
     def finished() -> int:
         # the budget counts evaluated gain sets and those the config refused; a trial a kill
         # interrupted (marked failed above) is asked again
