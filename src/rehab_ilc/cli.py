@@ -281,8 +281,7 @@ class _StudyProgress:
 
         if done:
             self.console.print(f"resuming: {done} of {total} members already in the store")
-        if dashboard:
-            self.console.print(f"{workers} Dask worker(s); dashboard: {dashboard}")
+        self.console.print(f"{workers} Dask worker(s)" + (f"; dashboard: {dashboard}" if dashboard else ""))
         self.bar = Progress(
             TextColumn("members"),
             BarColumn(),

@@ -183,3 +183,76 @@ def test_run_study_in_process_with_a_given_client(tmp_path):
     ds = xr.open_zarr(tmp_path / "s" / "results.zarr")
     assert ds["noise.seed"].values.tolist() == [1, 2, 1, 2, 1, 2]
     assert (ds.status.values == "ok").all()
+
+
+def test_a_study_on_a_scheduler_started_apart(tmp_path):
+    """``dask scheduler`` and ``dask worker`` as the docs start them, the study given --scheduler."""
+    bin_dir = os.path.dirname(sys.executable)
+    sched_file = tmp_path / "scheduler.json"
+    env = dict(os.environ, NUMBA_NUM_THREADS="1")
+    procs = [
+        subprocess.Popen(
+            [
+                os.path.join(bin_dir, "dask"),
+                "scheduler",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                "0",
+                "--no-dashboard",
+                "--scheduler-file",
+                str(sched_file),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+            env=env,
+        )
+    ]
+    try:
+        deadline = time.monotonic() + 60
+        while not sched_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        address = json.loads(sched_file.read_text())["address"]
+        procs.append(
+            subprocess.Popen(
+                [
+                    os.path.join(bin_dir, "dask"),
+                    "worker",
+                    address,
+                    "--nworkers",
+                    "1",
+                    "--nthreads",
+                    "1",
+                    "--no-dashboard",
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                start_new_session=True,
+                env=env,
+            )
+        )
+        study = tmp_path / "study.toml"
+        study.write_text(STUDY.replace("size = 40", "size = 3").replace('"simulation.dt" = 2e-4', ""))
+        proc = _cli("study", str(study), "--out", str(tmp_path / "run"), "--scheduler", address, "--no-report")
+        stdout, stderr = proc.communicate(timeout=600)
+        assert proc.returncode == 0, stderr
+        assert "1 Dask worker(s)" in stdout
+        ds = xr.open_zarr(tmp_path / "run" / "results.zarr")
+        assert ds.sizes["member"] == 6 and set(ds.status.values[:3]) == {"ok"}
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            p.wait(timeout=30)
+
+
+def test_no_scheduler_at_the_address_is_one_line(tmp_path):
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY.replace("size = 40", "size = 2"))
+    proc = _cli("study", str(study), "--out", str(tmp_path / "run"), "--scheduler", "tcp://127.0.0.1:9")
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 2
+    assert stderr.startswith("error: --scheduler: no Dask scheduler answers at tcp://127.0.0.1:9")
+    assert len(stderr.strip().splitlines()) == 1

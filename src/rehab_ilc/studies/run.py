@@ -32,6 +32,10 @@ if TYPE_CHECKING:
     from distributed import Client
 
 
+# how long a study waits for the first worker of a scheduler given by address (s)
+WORKER_WAIT = 120.0
+
+
 class Progress(Protocol):
     """What a study tells its caller while it runs (the CLI shows it on the terminal)."""
 
@@ -106,6 +110,13 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
         except OSError as err:
             raise StudyError(f"--scheduler: no Dask scheduler answers at {scheduler} ({err})") from None
         try:
+            try:  # its workers may still be joining
+                client.wait_for_workers(1, timeout=WORKER_WAIT)
+            except TimeoutError:
+                raise StudyError(
+                    f"--scheduler: no worker joined the scheduler at {scheduler} within {WORKER_WAIT:g} s "
+                    "(start one: dask worker ADDRESS)"
+                ) from None
             yield client
         finally:
             client.close()
@@ -193,6 +204,9 @@ def run_study(
 
 
 def _dashboard(client: Client) -> str | None:
+    """The dashboard's address, when the scheduler serves one."""
+    if "dashboard" not in client.scheduler_info().get("services", {}):
+        return None
     try:
         return str(client.dashboard_link)
     except (AttributeError, KeyError):
