@@ -170,3 +170,14 @@ def test_tune_files():
         with pytest.raises(StudyError) as err:
             parse_tune({**ok, **bad})
         assert expect in str(err.value), str(err.value)
+
+
+def test_member_config_leaves_the_base_as_it_was():
+    import copy
+
+    base = resolve_base(parse_study(_study()).base, ".")
+    before = copy.deepcopy(base)
+    cfg = member_config(base, {"arm.masses": [1.5, 1.1], "controller.kp": [9, 9], "arm.lengths": [0.4, 0.4]})
+    assert base == before
+    assert cfg.arm.masses == [1.5, 1.1] and cfg.arm.lengths == [0.4, 0.4] and cfg.controller.kp == [9, 9]
+    assert cfg.arm.com == base["arm"]["com"] and cfg.controller.kd == base["controller"]["kd"]

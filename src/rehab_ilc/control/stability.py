@@ -156,10 +156,16 @@ def derivative_gain_series(ctrl_cfg: ControllerConfig, trajectory: Trajectory, b
     regressor_series(REGRESSORS[ctrl_cfg.regressor][0], trajectory.q, trajectory.qd, psi)
     best: np.ndarray | None = None
     worst = -1.0
+    n = psi.shape[0]
     for signs in ((1.0, 1.0), (1.0, -1.0)):
-        phi = np.concatenate([psi, np.broadcast_to(np.array(signs)[None, :, None], (psi.shape[0], 2, 1))], axis=2)
-        gain = phi @ gamma @ phi.transpose(0, 2, 1)
-        top = float(np.max(np.linalg.eigvalsh(gain)[:, -1]))
+        phi = np.concatenate([psi, np.broadcast_to(np.array(signs)[None, :, None], (n, 2, 1))], axis=2)
+        # phi Gamma phi^T: one matrix product for all samples, then the 2 x 2 contractions
+        pg = (phi.reshape(2 * n, m) @ gamma).reshape(n, 2, m)
+        gain = np.empty((n, 2, 2))
+        gain[:, 0, 0] = np.einsum("ij,ij->i", pg[:, 0], phi[:, 0])
+        gain[:, 1, 1] = np.einsum("ij,ij->i", pg[:, 1], phi[:, 1])
+        gain[:, 0, 1] = gain[:, 1, 0] = np.einsum("ij,ij->i", pg[:, 0], phi[:, 1])  # Gamma is symmetric
+        top = float(np.max(_sym2_top_eig(gain)))
         if top > worst:
             best, worst = gain, top
     # phi Gamma phi^T is positive semidefinite (Gamma SPD): its top eigenvalue is >= 0 > -1, so
@@ -179,13 +185,19 @@ def _driven_inertia(cfg, arm, trajectory, idx) -> np.ndarray:
 
 def _driven_inertia_at(cfg, arm, postures) -> np.ndarray:
     """M(q) at each posture (P, 2), plus the patient's limb when there is one: (P, 2, 2)."""
-    from ..models.arm import TwoLinkArm
+    from ..models.arm import TwoLinkArm, mass_matrix_into
 
-    Ms = np.array([arm.mass_matrix(q) for q in postures])
+    def inertias(model: TwoLinkArm) -> np.ndarray:
+        params, out = model.params, np.empty((len(postures), 2, 2))
+        for i, q in enumerate(np.asarray(postures, dtype=np.float64)):
+            mass_matrix_into(params, q, out[i])
+        return out
+
+    Ms = inertias(arm)
     if cfg.patient.enabled:
         p = cfg.patient
         limb = TwoLinkArm(masses=p.masses, lengths=cfg.arm.lengths, com=p.com, inertias=p.inertias, gravity=0.0)
-        Ms = Ms + np.array([limb.mass_matrix(q) for q in postures])
+        Ms = Ms + inertias(limb)
     return Ms
 
 
@@ -212,6 +224,13 @@ def hold_radius(cfg: Config, arm: TwoLinkArm, postures: int = 25) -> tuple[float
     radii = [sampled_pid_radius(lp, ld, li, 1.0, dt, lag, dead) for lp, ld, li in zip(*gains, strict=False)]
     i = int(np.argmax(radii))
     return float(radii[i]), float(elbow[i])
+
+
+def _sym2_top_eig(S: np.ndarray) -> np.ndarray:
+    """The largest eigenvalue of each symmetric 2 x 2 matrix of ``S`` (..., 2, 2), in closed
+    form (what ``eigvalsh(S)[..., -1]`` gives, to rounding, without a LAPACK call per matrix)."""
+    a, b, d = S[..., 0, 0], 0.5 * (S[..., 0, 1] + S[..., 1, 0]), S[..., 1, 1]
+    return 0.5 * (a + d) + np.hypot(0.5 * (a - d), b)
 
 
 def _max_gen_eigs(K, M) -> np.ndarray:
@@ -256,7 +275,7 @@ class _SampledLoop:
                 worst = (rho, i)
         assert worst is not None  # candidates is never empty: at least one posture is sampled
         rho, i = worst
-        kd_eff = float(np.max(np.linalg.eigvalsh(Kd_eff)[:, -1]))
+        kd_eff = float(np.max(_sym2_top_eig(Kd_eff)))
         return (
             float(rho),
             float(self.t[i]),

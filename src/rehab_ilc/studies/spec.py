@@ -38,7 +38,6 @@ A tuning file (``TUNE.toml``) has ``[base]`` and ``[population]`` as a study, pl
 
 from __future__ import annotations
 
-import copy
 import itertools
 import math
 import sys
@@ -538,10 +537,26 @@ def _column(arr: np.ndarray) -> np.ndarray:
 
 
 def member_config(base: dict, overrides: dict[str, Any]) -> Config:
-    """The validated config of a member: ``base`` (plain data) with ``overrides`` (dotted keys)."""
-    data = copy.deepcopy(base)
+    """The validated config of a member: ``base`` (plain data, left as it is) with ``overrides``
+    (dotted keys)."""
+    # copy on write: only the sections an override reaches are copied (validation reads the
+    # data and builds its own models: nothing of it is written or kept)
+    data = dict(base)
+    copied: set[tuple[str, ...]] = set()
     for key, value in overrides.items():
-        _set_dotted(data, key, value)
+        parts = key.split(".")
+        node = data
+        for depth, part in enumerate(parts[:-1]):
+            path = tuple(parts[: depth + 1])
+            child = node.get(part)
+            if not isinstance(child, dict):
+                child = {}
+            elif path not in copied:
+                child = dict(child)
+            copied.add(path)
+            node[part] = child
+            node = child
+        node[parts[-1]] = value
     return validate(data)
 
 
