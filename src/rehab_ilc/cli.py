@@ -299,6 +299,15 @@ class _StudyProgress:
 
         self._t0, self._done0 = time.perf_counter(), done
 
+    def checked(self, members: int, refused: int, first: str | None) -> None:
+        if self.quiet:
+            return
+        if refused:
+            shown = first if first is None or len(first) <= 160 else first[:157] + "..."
+            self.console.print(f"stability check: {refused} of {members} members refused, not run (first: {shown})")
+        else:
+            self.console.print(f"stability check: all {members} members pass")
+
     def advance(self, members: int) -> None:
         if self.bar is None:
             return

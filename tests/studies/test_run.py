@@ -256,3 +256,30 @@ def test_no_scheduler_at_the_address_is_one_line(tmp_path):
     assert proc.returncode == 2
     assert stderr.startswith("error: --scheduler: no Dask scheduler answers at tcp://127.0.0.1:9")
     assert len(stderr.strip().splitlines()) == 1
+
+
+def test_members_checked_up_front_as_simulate_checks_them(tmp_path):
+    from rehab_ilc.control.stability import StabilityError
+    from rehab_ilc.simulation.session import Member
+    from rehab_ilc.studies.chunk import check_chunk, run_chunk
+
+    study = tmp_path / "study.toml"
+    study.write_text(
+        STUDY.replace("size = 40", "size = 2").replace('"simulation.iterations" = 12', '"simulation.iterations" = 2')
+    )
+    prepared = load_study(study)
+    overrides = prepared.chunk_overrides(range(prepared.plan.size))
+    checked = check_chunk(prepared.base, overrides)
+    assert [isinstance(r, str) for r in checked] == [False, False, True, True]  # kd = 2000 refused
+    for values, r in zip(overrides, checked, strict=True):
+        cfg = next(member_configs(prepared.base, prepared.plan, [overrides.index(values)]))
+        if isinstance(r, str):
+            with pytest.raises(StabilityError) as err:
+                Member(cfg)
+            assert str(err.value).startswith(r) and "controller.kd" in r
+        else:
+            assert Member(cfg).report == r
+    up_front, here = run_chunk(prepared.base, overrides, checked=checked), run_chunk(prepared.base, overrides)
+    assert up_front.status == here.status == ["ok", "ok", "refused", "refused"]
+    assert up_front.refusal == here.refusal
+    assert np.array_equal(up_front.metrics["rms_error"], here.metrics["rms_error"], equal_nan=True)

@@ -19,7 +19,7 @@ from ..analysis.metrics import non_increasing, not_increased, reference_theta
 from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParams, n_theta
 from ..control.learning import ZeroPhaseLowPass
 from ..control.registry import get as get_law
-from ..control.stability import check_stability, enforce_stability
+from ..control.stability import StabilityReport, check_stability, enforce_stability
 from ..core.plant import N_STATE, Plant, Sensors
 from ..models.actuator import ACTUATOR_CODES, MUSCLE_CODES, N_ACTUATOR_PARAMS, tondu_lopez_gain
 from ..models.arm import TwoLinkArm, dynamic_constants
@@ -455,12 +455,15 @@ class Member:
     u_ff_next: np.ndarray | None
     theta_next: np.ndarray | None
 
-    def __init__(self, cfg, setup: Setup | None = None):
+    def __init__(self, cfg, setup: Setup | None = None, stability: StabilityReport | None = None):
         from .memory import check_memory
 
         check_memory(cfg)  # before any array of the session is allocated
         self.cfg = cfg
         self.setup = setup = Setup() if setup is None else setup
+        # the stability check of this config when it was made already (a study checks its
+        # members up front, on its workers), else made here
+        self._stability = stability
         # what follows from the config but not from its seed, made once for sessions alike
         # in all but the seed (a batch's members often are: then only the generator is new)
         seedless = cfg.__pydantic_serializer__.to_json(cfg, exclude={"noise": {"seed"}})
@@ -503,10 +506,14 @@ class Member:
         traj = self.traj
         self.arm = _cached("arm", key("arm"), cfg.arm_model)
         # computed once per distinct sections, enforced (raise or warn) for every session
-        self.report = _cached(
-            "stability",
-            key("arm", "trajectory", "controller", "simulation", "actuator", "patient"),
-            lambda: check_stability(cfg, traj, self.arm, mode="off"),
+        self.report = (
+            self._stability
+            if self._stability is not None
+            else _cached(
+                "stability",
+                key("arm", "trajectory", "controller", "simulation", "actuator", "patient"),
+                lambda: check_stability(cfg, traj, self.arm, mode="off"),
+            )
         )
         self.ctrl = _cached(
             "ctrl", key("controller", "impedance", "arm", "safety", "patient"), lambda: controller_params(cfg)
@@ -548,7 +555,7 @@ class Member:
             lambda: Exercise(self.q_des, self.qd_des, self.f_des, self.tau_rep, self.tau_vol),
         )
         del self._key  # keys this config's sections: not to be used for another's
-        return {k: v for k, v in self.__dict__.items() if k not in ("cfg", "setup")}
+        return {k: v for k, v in self.__dict__.items() if k not in ("cfg", "setup", "_stability")}
 
     @property
     def u_ff(self) -> np.ndarray:

@@ -68,7 +68,40 @@ def _worker_name() -> str:
         return "local"
 
 
-def run_chunk(base: dict, overrides: list[dict[str, Any]], index: int = 0, start: int = 0) -> ChunkResult:
+def check_chunk(base: dict, overrides: list[dict[str, Any]]) -> list[Any]:
+    """The stability check of each member ``base`` + ``overrides[i]``, as
+    :func:`~rehab_ilc.simulation.session.simulate` makes it: its
+    :class:`~rehab_ilc.control.stability.StabilityReport` when the member may run, or the
+    refusal's text (at most :data:`REFUSAL_CHARS` characters) when the check refuses it."""
+    import warnings
+
+    from ..control.stability import StabilityError, check_stability, enforce_stability
+    from ..trajectories import build_trajectory
+    from .spec import member_config
+
+    out: list[Any] = []
+    trajectories: dict[str, Any] = {}
+    for values in overrides:
+        cfg = member_config(base, values)
+        tkey = cfg.trajectory.model_dump_json() + repr(cfg.simulation.dt)
+        traj = trajectories.get(tkey)
+        if traj is None:
+            traj = trajectories[tkey] = build_trajectory(cfg.trajectory, cfg.simulation.dt)
+        report = check_stability(cfg, traj, cfg.arm_model(), mode="off")
+        try:
+            with warnings.catch_warnings():  # a member set to "warn" warns when it runs
+                warnings.simplefilter("ignore", RuntimeWarning)
+                enforce_stability(report, cfg)
+        except StabilityError as err:
+            out.append(str(err)[:REFUSAL_CHARS])
+            continue
+        out.append(report)
+    return out
+
+
+def run_chunk(
+    base: dict, overrides: list[dict[str, Any]], index: int = 0, start: int = 0, checked: list[Any] | None = None
+) -> ChunkResult:
     """Run the members ``base`` + ``overrides[i]`` (dotted keys) and return their metrics.
 
     Parameters
@@ -80,6 +113,9 @@ def run_chunk(base: dict, overrides: list[dict[str, Any]], index: int = 0, start
         Each member's values of the varied keys.
     index, start : int
         The chunk's number and its first member's index in the study (carried into the result).
+    checked : list, optional
+        :func:`check_chunk` of these members, made before: a refusal is recorded without
+        checking again, a report is the member's; without it each member is checked here.
     """
     from ..control.stability import StabilityError
     from ..io.results import METRIC_AXIS
@@ -95,9 +131,13 @@ def run_chunk(base: dict, overrides: list[dict[str, Any]], index: int = 0, start
     status = ["pending"] * n
     refusal = [""] * n
     for i, values in enumerate(overrides):
+        done = checked[i] if checked is not None else None
+        if isinstance(done, str):
+            status[i], refusal[i] = "refused", done
+            continue
         cfg = member_config(base, values)
         try:
-            mem = Member(cfg, setup)
+            mem = Member(cfg, setup, stability=done)
         except StabilityError as err:
             status[i], refusal[i] = "refused", str(err)[:REFUSAL_CHARS]
             continue

@@ -7,9 +7,11 @@ chunks not yet done to a Dask distributed cluster: by default a ``LocalCluster``
 single-threaded worker process per core started here and stopped at the end, or the
 scheduler at ``scheduler="tcp://HOST:PORT"`` (``dask scheduler`` and ``dask worker``, or
 any dask-jobqueue / dask-kubernetes cluster's address). Each worker first compiles (or loads
-from numba's cache) the batch kernels once; each chunk then runs on one worker through the
-compiled batch path (:func:`~rehab_ilc.studies.chunk.run_chunk`) and is written to the store
-by this process as it completes.
+from numba's cache) the batch kernels once; every member is then stability-checked up front, on
+the workers (:func:`~rehab_ilc.studies.chunk.check_chunk`: a refused member is recorded as
+refused and not run); each chunk then runs on one worker through the compiled batch path
+(:func:`~rehab_ilc.studies.chunk.run_chunk`, with its members' checks) and is written to the
+store by this process as it completes.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
-from .chunk import INVARIANT, run_chunk, warm
+from .chunk import INVARIANT, check_chunk, run_chunk, warm
 from .spec import MemberPlan, StudyError, StudySpec, check_members, parse_study, plan_members, read_toml, resolve_base
 from .store import RunStore
 
@@ -40,6 +42,8 @@ class Progress(Protocol):
     """What a study tells its caller while it runs (the CLI shows it on the terminal)."""
 
     def start(self, total: int, done: int, dashboard: str | None, workers: int) -> None: ...
+
+    def checked(self, members: int, refused: int, first: str | None) -> None: ...
 
     def advance(self, members: int) -> None: ...
 
@@ -219,9 +223,18 @@ def _run_chunks(client: Client, prepared: PreparedStudy, store: RunStore, todo: 
     members = [store.chunk_members(c) for c in todo]
     _warm_workers(client, prepared, members)
     [base] = client.scatter([prepared.base], broadcast=True)
+    overrides = [prepared.chunk_overrides(m) for m in members]
+    # every member stability-checked up front, on the workers, before any member runs
+    checked = client.gather([client.submit(check_chunk, base, ov, pure=False) for ov in overrides])
+    refused = [
+        (m.start + i, r) for m, rs in zip(members, checked, strict=True) for i, r in enumerate(rs) if isinstance(r, str)
+    ]
+    if progress is not None:
+        first = f"member {refused[0][0]}: {refused[0][1]}" if refused else None
+        progress.checked(sum(len(m) for m in members), len(refused), first)
     futures = [
-        client.submit(run_chunk, base, prepared.chunk_overrides(m), c, m.start, pure=False)
-        for c, m in zip(todo, members, strict=True)
+        client.submit(run_chunk, base, ov, c, m.start, ch, pure=False)
+        for c, m, ov, ch in zip(todo, members, overrides, checked, strict=True)
     ]
     steps = 0
     try:
