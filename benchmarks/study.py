@@ -7,8 +7,9 @@
 2. The same members as a study (``run_study``) on a ``LocalCluster`` of ``--workers``
    single-threaded workers, the cluster started beforehand (its start is timed apart), the
    run store written as chunks complete: the throughput ratio is anchor time / study time.
-3. The overhead per chunk: the study's wall time x workers, less the seconds the chunks spent
-   in ``run_chunk`` on their workers, over the number of chunks.
+3. The up-front stability check of every member (on the workers, before any member runs), and
+   the overhead per chunk: the rest of the study's wall time x workers, less the seconds the
+   chunks spent in ``run_chunk`` on their workers, over the number of chunks.
 4. ``--big N``: a study of N members of the ``robust`` preset (``--trials`` trials), end to end
    with its cluster, and its wall time.
 
@@ -41,6 +42,21 @@ def _study(members: int, trials: int, chunk: int) -> dict:
         },
         "chunk": chunk,
     }
+
+
+class _Marks:
+    """When the study started its chunks and when its up-front stability check ended."""
+
+    started_at = checked_at = 0.0
+
+    def start(self, total, done, dashboard, workers):
+        self.started_at = time.perf_counter()
+
+    def checked(self, members, refused, first):
+        self.checked_at = time.perf_counter()
+
+    def advance(self, members):
+        pass
 
 
 def main() -> None:
@@ -88,9 +104,11 @@ def main() -> None:
             # once per worker, whatever its size): a study of two members
             warm = prepare_study(parse_study(_study(2, 1, 2)))
             run_study(warm, Path(tmp) / "warm", client=client)
+            marks = _Marks()
             t0 = time.perf_counter()
-            outcome = run_study(prepared, Path(tmp) / "study", client=client)
+            outcome = run_study(prepared, Path(tmp) / "study", client=client, progress=marks)
             res["study_s"] = time.perf_counter() - t0
+            res["check_s"] = marks.checked_at - marks.started_at  # the members' stability checks, up front
         store = RunStore(Path(tmp) / "study", prepared.plan.size, args.chunk)
         log = store.chunk_log()
         busy = sum(c["seconds"] for c in log)
@@ -98,7 +116,8 @@ def main() -> None:
         res["study_vs_batch"] = res["batch_s"] / res["study_s"]
         res["chunks"] = len(log)
         res["chunk_busy_s"] = busy
-        res["overhead_per_chunk_ms"] = (res["study_s"] * args.workers - busy) / len(log) * 1e3
+        # what is neither the up-front check nor a chunk's own work, per chunk
+        res["overhead_per_chunk_ms"] = ((res["study_s"] - res["check_s"]) * args.workers - busy) / len(log) * 1e3
         assert outcome.steps == batch.control_steps
 
         if args.big:
@@ -121,6 +140,7 @@ def main() -> None:
         f"  study on a LocalCluster (started in {res['cluster_start_s']:.1f} s): {res['study_s']:.2f} s, "
         f"{res['study_steps_per_s'] / 1e6:.2f} M steps/s: {res['study_vs_batch']:.2f}x simulate_batch (target >= 0.8)"
     )
+    print(f"  of which the stability check of every member, up front: {res['check_s']:.2f} s")
     print(
         f"  overhead per chunk: {res['overhead_per_chunk_ms']:.1f} ms ({res['chunks']} chunks, "
         f"{res['chunk_busy_s']:.2f} s inside run_chunk)"
