@@ -698,6 +698,110 @@ def rig_recover(out: Path = typer.Argument(..., metavar="DIR", help="The --out d
     typer.echo(recovery.message)
 
 
+therapy_app = typer.Typer(
+    no_args_is_help=True,
+    help="Therapy sessions: protocols run into a patient record, learning carried from session to session.",
+)
+app.add_typer(therapy_app, name="therapy")
+
+_DB_HELP = "The patient record: a SQLite file (made if new) or a postgresql://USER@HOST/DB URL."
+
+
+def _open_record(db: str):
+    from .therapy.record import Record, RecordError
+
+    try:
+        return Record(db)
+    except RecordError as err:
+        _fail(str(err))
+
+
+@therapy_app.command("protocols")
+def therapy_protocols():
+    """List the shipped protocols, with what each does."""
+    from .therapy.protocol import available_protocols, load_protocol
+
+    for name in available_protocols():
+        protocol, _ = load_protocol(name)
+        typer.echo(f"{name}: {protocol.description}")
+
+
+@therapy_app.command("run")
+def therapy_run(
+    protocol: str = typer.Argument(..., metavar="PROTOCOL", help="A protocol file, or a shipped protocol's name."),
+    patient: str = typer.Option(..., "--patient", help="The patient's ID."),
+    db: str = typer.Option(..., "--db", help=_DB_HELP),
+    sessions: int = typer.Option(1, "--sessions", "-n", min=1, max=1000, help="Sessions in a row (one per day)."),
+    rig: str | None = typer.Option(None, "--rig", help="Run on the rig at this address instead of simulating."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress."),
+):
+    """Run sessions of PROTOCOL for a patient: each phase, repetition and event goes into the record as it
+    happens; the next session starts from what the controller learned (when the calibration allows)."""
+    from rich.console import Console
+
+    from .therapy.protocol import ProtocolError, load_protocol
+    from .therapy.runner import SimulatedDevice, SimulatedPatient, TherapyRunner
+
+    try:
+        proto, text = load_protocol(protocol)
+    except ProtocolError as err:
+        _fail(str(err))
+    if rig is not None:
+        _fail("--rig: running a protocol on a rig is not available yet; run it in simulation (no --rig)")
+    console = Console()
+    record = _open_record(db)
+
+    def progress(event, info):
+        if quiet:
+            return
+        if event == "phase":
+            console.print(f"session {info['session']}: {info['name']}")
+        elif event == "calibration":
+            prom = ", ".join(f"[{lo:.2f}, {hi:.2f}]" for lo, hi in zip(*info["prom"], strict=True))
+            k = ", ".join(f"{v:.2f}" for v in info["stiffness"])
+            console.print(f"  range of motion (rad) {prom}; passive stiffness {k} N m/rad")
+        elif event == "repetition":
+            res = info.get("rms_impedance_residual")
+            err = info.get("rms_error")
+            line = f"  {info['phase']} {info['k']}/{info['of']}"
+            if err is not None:
+                line += f": RMS error {max(err) * 180 / math.pi:.3f} deg"
+            if res is not None:
+                line += f", impedance residual {max(res):.3f} N m"
+            if info.get("peak_force") is not None:
+                line += f", peak force {info['peak_force']:.1f} N"
+            console.print(line)
+
+    runner = TherapyRunner(
+        proto, text, record, patient, SimulatedDevice(), SimulatedPatient.for_patient(patient), progress
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for _ in range(sessions):
+            outcome = runner.run_session()
+            console.print(
+                f"session {outcome.number} done: {outcome.repetitions} repetitions, starts {', '.join(outcome.starts)}"
+                + (
+                    f"; impedance residual {outcome.first_residual:.3f} -> {outcome.last_residual:.3f} N m"
+                    if outcome.first_residual is not None and outcome.last_residual is not None
+                    else ""
+                )
+            )
+    record.close()
+
+
+@therapy_app.command("patients")
+def therapy_patients(db: str = typer.Option(..., "--db", help=_DB_HELP)):
+    """The patients in the record, with their sessions."""
+    record = _open_record(db)
+    for p in record.patients():
+        typer.echo(
+            f"{p['id']}: {p.get('sessions', 0)} session(s)"
+            + (f", last {p['last_session']}" if p.get("last_session") else "")
+        )
+    record.close()
+
+
 def main():  # entry point
     app()
 

@@ -1,0 +1,530 @@
+"""A therapy session: the protocol's phases run in order by one state machine, into the record.
+
+:class:`TherapyRunner` runs a :class:`~rehab_ilc.therapy.protocol.Protocol` for one patient,
+session after session. Each phase becomes trials of the compiled session step on a device:
+in simulation the patient's limb is simulated (:class:`SimulatedPatient` changes from day to
+day), on the rig the same trials run through the real-time loop. Every repetition is
+assessed (:mod:`rehab_ilc.analysis.assessment`) and written to the patient record
+(:class:`~rehab_ilc.therapy.record.Record`) as it completes, so an interrupted session keeps
+every finished repetition.
+
+The phases:
+
+- ``zero_force_sensor``: the arm held at the rest posture; the measured force's mean is the
+  sensor's offset, taken off every force the session assesses.
+- ``prom_check``: each joint moved slowly (a minimum-jerk move, the other joint held) from the
+  rest posture towards each of its therapist limits, cut when the contact force reaches the
+  threshold; the angles reached are the passive range of motion. The torque the limb exerts
+  on the arm during the moves (the arm's inverse dynamics less the torque applied) is fitted
+  by least squares to a stiffness and a damping per joint
+  (:func:`~rehab_ilc.analysis.assessment.passive_impedance`): the calibration.
+- ``warm_up``, ``exercise``, ``cool_down``: repetitions of the exercise, centred in the range
+  of motion and scaled to a fraction of it; the controller learns from repetition to
+  repetition. An exercise block starts from the learned state (theta, u_ff) of the last block
+  of the same exercise, in this session or, when the protocol carries learning and the
+  calibration finds the patient's stiffness within the tolerance of the stored one, the last
+  session's; otherwise cold. Progression widens or narrows the range after each block.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .protocol import Exercise, PromCheck, Protocol, ZeroForceSensor, exercise_trajectory
+
+if TYPE_CHECKING:
+    from ..io.config import Config
+    from ..simulation.session import SessionResult
+    from .record import Record
+
+
+# the position loop of the range-of-motion moves (N m/rad, N m s/rad): stiff against a limb of
+# up to about 20 N m/rad, well inside what a 1 ms loop carries
+PROM_KP, PROM_KD = (80.0, 80.0), (6.0, 6.0)
+
+
+@dataclass(frozen=True)
+class SimulatedPatient:
+    """A simulated patient who changes from day to day: on session ``s`` (1-based) the passive
+    stiffness and the spasticity gain are the first day's times ``(1 - rate)^(s - 1)``, each
+    times ``1 + noise N(0, 1)`` (seeded by the patient's ID and the session), so the range of
+    motion a force threshold allows widens as they fall. ``stiffness`` N m/rad per joint,
+    ``spasticity_gain`` N m s/rad above ``spasticity_threshold`` rad/s."""
+
+    stiffness: tuple[float, float] = (8.0, 6.0)
+    spasticity_gain: float = 0.8
+    spasticity_threshold: float = 2.5
+    voluntary_amplitude: tuple[float, float] = (0.0, 0.0)
+    rate: float = 0.08
+    noise: float = 0.02
+    seed: int = 0
+
+    def day(self, session: int) -> dict[str, Any]:
+        """The ``patient.*`` config keys of session ``session``."""
+        rng = np.random.default_rng([self.seed, session])
+        fall = (1.0 - self.rate) ** (session - 1)
+        k = np.asarray(self.stiffness) * fall * (1.0 + self.noise * rng.standard_normal(2))
+        spas = self.spasticity_gain * fall * (1.0 + self.noise * rng.standard_normal())
+        return {
+            "patient.enabled": True,
+            "patient.stiffness": [float(v) for v in np.maximum(k, 0.0)],
+            "patient.spasticity_gain": float(max(spas, 0.0)),
+            "patient.spasticity_threshold": float(self.spasticity_threshold),
+            "patient.voluntary_amplitude": [float(v) for v in self.voluntary_amplitude],
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        """As plain data (what the record's patient notes hold)."""
+        return {
+            "stiffness": list(self.stiffness),
+            "spasticity_gain": self.spasticity_gain,
+            "spasticity_threshold": self.spasticity_threshold,
+            "voluntary_amplitude": list(self.voluntary_amplitude),
+            "rate": self.rate,
+            "noise": self.noise,
+            "seed": self.seed,
+        }
+
+    @classmethod
+    def for_patient(cls, patient_id: str, **over: Any) -> SimulatedPatient:
+        """The simulated patient of ``patient_id`` (its seed from the ID)."""
+        return cls(seed=zlib.crc32(patient_id.encode()), **over)
+
+
+@dataclass
+class Block:
+    """One phase's trials as they ran: the result, and the learned state after its last trial."""
+
+    result: SessionResult
+    theta: np.ndarray | None
+    u_ff: np.ndarray | None
+
+
+class SimulatedDevice:
+    """Phases' trials in simulation: each block a session of the compiled step (the same as
+    ``simulate``), started from a given learned state."""
+
+    simulated = True
+
+    def run(self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None) -> Block:
+        """Trials of ``cfg`` (``simulation.iterations`` of them) from ``learned`` ``(theta,
+        u_ff)`` (None: zeros); ``on_trial(k, log, metrics)`` after each (``metrics`` None for a
+        trial that diverged)."""
+        from ..simulation.batch import run_members
+        from ..simulation.session import Member
+
+        mem = Member(cfg)
+        if learned is not None:
+            theta, u_ff = learned
+            if theta is not None and theta.shape == (mem.n, mem.m):
+                mem.theta_prev = np.array(theta)
+            if u_ff is not None and u_ff.shape == (mem.n, 2):
+                mem.u_ff = np.array(u_ff)
+
+        def progress(k, metrics):
+            if on_trial is not None:
+                log = next((t for t in reversed(mem.result.trials) if t.k == k), None)
+                on_trial(k, log, metrics)
+
+        run_members([mem], progress=progress)
+        return Block(mem.result, np.array(mem.theta_prev) if mem.has_theta else None, np.array(mem.u_ff))
+
+
+@dataclass
+class SessionOutcome:
+    """What one session did: its record id and number, the range of motion and calibration it
+    measured, how each block started (warm or cold), the final range fraction and its events."""
+
+    session_id: int
+    number: int
+    prom: list[list[float]] = field(default_factory=list)
+    stiffness: list[float] = field(default_factory=list)
+    damping: list[float] = field(default_factory=list)
+    starts: list[str] = field(default_factory=list)
+    range_fraction: float = 0.0
+    repetitions: int = 0
+    events: int = 0
+    first_residual: float | None = None
+    last_residual: float | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+def _plain(v):
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _plain(v.tolist())
+    if isinstance(v, (np.floating, float)):
+        return float(v) if math.isfinite(v) else None
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
+
+
+class TherapyRunner:
+    """Run sessions of ``protocol`` for ``patient_id`` into ``record`` on ``device``.
+
+    Parameters
+    ----------
+    protocol : Protocol
+        The protocol; ``protocol_text`` its TOML (kept in the record).
+    record : Record
+        The patient record.
+    patient_id : str
+        The patient.
+    device : SimulatedDevice or a rig device
+        Where the trials run.
+    patient : SimulatedPatient, optional
+        The simulated patient (with the simulated device).
+    progress : callable, optional
+        ``progress(event, info)``: ``"phase"``, ``"repetition"`` (with its metrics), ``"session"``.
+    """
+
+    def __init__(
+        self,
+        protocol: Protocol,
+        protocol_text: str,
+        record: Record,
+        patient_id: str,
+        device: Any,
+        patient: SimulatedPatient | None = None,
+        progress: Callable[[str, dict], None] | None = None,
+    ):
+        from ..io.config import load_config
+
+        self.protocol, self.text, self.record, self.patient_id = protocol, protocol_text, record, patient_id
+        self.device, self.patient, self.progress = device, patient, progress
+        overrides = [f"{k}={_toml(v)}" for k, v in protocol.set.items()]
+        self.base = load_config(preset=protocol.preset, overrides=overrides)
+        self.record.add_patient(patient_id, {"simulated": patient.to_dict()} if patient is not None else {})
+
+    # ------------------------------------------------------------------ configs
+
+    def _day_config(self, number: int) -> Config:
+        lim = self.protocol.limits
+        changes: dict[str, Any] = {"simulation.keep_trials": "all", "patient.enabled": True}
+        if lim.max_contact_force is not None:
+            changes["safety.max_contact_force"] = min(lim.max_contact_force, self.base.safety.max_contact_force)
+        if lim.joint_min is not None:
+            changes["safety.joint_min"] = lim.joint_min
+        if lim.joint_max is not None:
+            changes["safety.joint_max"] = lim.joint_max
+        if lim.max_velocity is not None:
+            changes["safety.max_velocity"] = min(lim.max_velocity, self.base.safety.max_velocity)
+        if self.patient is not None:
+            changes.update(self.patient.day(number))
+        return self.base.replace(**changes)
+
+    def _emit(self, event: str, info: dict) -> None:
+        if self.progress is not None:
+            self.progress(event, info)
+
+    # ------------------------------------------------------------------ a session
+
+    def run_session(self) -> SessionOutcome:
+        """One session of the protocol: the next session number of the patient."""
+        rec = self.record
+        prior = rec.sessions(self.patient_id)
+        number = len(prior) + 1
+        cfg = self._day_config(number)
+        session_id = rec.start_session(
+            self.patient_id, self.protocol.name, self.text, self.device.simulated, _plain(cfg.to_dict())
+        )
+        out = SessionOutcome(session_id, number)
+        last = next((s for s in reversed(prior) if s.get("summary")), None)
+        fraction = None if last is None else (last["summary"] or {}).get("range_fraction")
+        state = _SessionState(cfg=cfg, offset=np.zeros(2), fraction=fraction)
+        try:
+            for index, (phase, name) in enumerate(zip(self.protocol.phases, self.protocol.phase_names(), strict=True)):
+                phase_id = rec.start_phase(session_id, index, name, phase.kind)
+                self._emit("phase", {"session": number, "index": index, "name": name, "kind": phase.kind})
+                if isinstance(phase, ZeroForceSensor):
+                    summary = self._zero_force(phase, state)
+                elif isinstance(phase, PromCheck):
+                    summary = self._prom_check(phase, state, phase_id, session_id, out)
+                else:
+                    summary = self._exercise(phase, name, state, phase_id, session_id, out)
+                rec.end_phase(phase_id, _plain(summary))
+        except BaseException as err:
+            rec.interrupted(session_id, f"{type(err).__name__}: {err}"[:500])
+            raise
+        out.range_fraction = state.fraction if state.fraction is not None else 0.0
+        out.summary = _plain(
+            {
+                "prom_min": state.prom[0] if state.prom else None,
+                "prom_max": state.prom[1] if state.prom else None,
+                "stiffness": out.stiffness,
+                "damping": out.damping,
+                "simulated_stiffness": cfg.patient.stiffness if self.device.simulated else None,
+                "simulated_spasticity_gain": cfg.patient.spasticity_gain if self.device.simulated else None,
+                "range_fraction": out.range_fraction,
+                "starts": out.starts,
+                "repetitions": out.repetitions,
+                "first_residual": out.first_residual,
+                "last_residual": out.last_residual,
+            }
+        )
+        rec.end_session(session_id, "completed", out.summary)
+        self._emit("session", {"session": number, **out.summary})
+        return out
+
+    # ------------------------------------------------------------------ phases
+
+    def _hold(self, cfg: Config, duration: float) -> Config:
+        rest = list(cfg.patient.rest_posture)
+        return cfg.replace(
+            **{
+                "trajectory": {"kind": "minimum_jerk", "start": rest, "goal": rest, "duration": duration},
+                "controller.kind": "pd",
+                "controller.q_filter_cutoff": None,
+                "simulation.iterations": 1,
+            }
+        )
+
+    def _zero_force(self, phase: ZeroForceSensor, state: _SessionState) -> dict:
+        block = self.device.run(self._hold(state.cfg, phase.duration), None)
+        log = block.result.trials[-1]
+        # the arm is still and the limb at rest: what the sensor reads is its offset
+        state.offset = np.mean(log.force_meas, axis=0)
+        return {"force_offset": state.offset}
+
+    def _prom_check(self, phase: PromCheck, state: _SessionState, phase_id: int, session_id: int, out) -> dict:
+        from ..analysis.assessment import passive_impedance
+
+        cfg = state.cfg
+        rest = np.asarray(cfg.patient.rest_posture, float)
+        lo, hi = np.asarray(cfg.safety.joint_min, float), np.asarray(cfg.safety.joint_max, float)
+        reached = [[float(lo[0]), float(lo[1])], [float(hi[0]), float(hi[1])]]
+        fits_q: list[list[np.ndarray]] = [[], []]
+        fits_qd: list[list[np.ndarray]] = [[], []]
+        fits_tau: list[list[np.ndarray]] = [[], []]
+        arm = cfg.arm_model()
+        rep = 0
+        for j in range(2):
+            for side, limit in ((0, lo[j]), (1, hi[j])):
+                goal = rest.copy()
+                # stop short of the supervisor's limit: the move ends inside it
+                goal[j] = rest[j] + 0.98 * (limit - rest[j])
+                distance = abs(goal[j] - rest[j])
+                duration = max(1.875 * distance / phase.speed, 0.2)  # a minimum-jerk move's peak speed
+                move = cfg.replace(
+                    **{
+                        "trajectory": {
+                            "kind": "minimum_jerk",
+                            "start": rest.tolist(),
+                            "goal": goal.tolist(),
+                            "duration": duration,
+                        },
+                        # a stiff position loop: the limb's resistance must not hold the arm back
+                        "controller.kind": "pd",
+                        "controller.kp": list(PROM_KP),
+                        "controller.kd": list(PROM_KD),
+                        "controller.q_filter_cutoff": None,
+                        "simulation.iterations": 1,
+                        "safety.max_contact_force": phase.force_threshold,
+                        "safety.yield_fraction": 0.99,
+                        "safety.force_stop": "hold",
+                    }
+                )
+                block = self.device.run(move, None)
+                log = block.result.trials[-1]
+                stop = next((e for e in block.result.events if e["event"] == "force_limit_stop"), None)
+                # a cut trial's log ends where it was cut (the rest is not a number)
+                valid = np.isfinite(log.q).all(axis=1) & np.isfinite(log.qdd).all(axis=1) & np.isfinite(log.tau).all(axis=1)
+                end = int(np.argmin(valid)) if not valid.all() else len(log.q)
+                end = max(2, end)
+                q, qd = log.q[:end], log.qd[:end]
+                angle = float(q[-1, j])
+                reached[side][j] = angle
+                force = np.linalg.norm(log.force_meas[:end] - state.offset, axis=1)
+                self.record.add_repetition(
+                    phase_id,
+                    rep,
+                    0,
+                    _plain(
+                        {
+                            "joint": j + 1,
+                            "direction": "extension" if side == 0 else "flexion",
+                            "reached": angle,
+                            "stopped_by_force": stop is not None,
+                            "peak_force": float(force.max()),
+                        }
+                    ),
+                )
+                rep += 1
+                tau_ext = _interaction_torque(arm, log, end)
+                fits_q[j].append(q[:, j])
+                fits_qd[j].append(qd[:, j])
+                fits_tau[j].append(tau_ext[:, j])
+        stiffness, damping, r2 = [], [], []
+        for j in range(2):
+            qj, qdj, tj = (np.concatenate(x[j]) for x in (fits_q, fits_qd, fits_tau))
+            qq = np.stack([qj, qj], axis=1)
+            fit = passive_impedance(qq, np.stack([qdj, qdj], axis=1), np.stack([tj, tj], axis=1), rest=rest)
+            stiffness.append(float(fit.stiffness[j]))
+            damping.append(float(fit.damping[j]))
+            r2.append(float(fit.r2[j]))
+        state.prom = reached
+        state.stiffness = np.asarray(stiffness)
+        out.prom, out.stiffness, out.damping = reached, stiffness, damping
+        self._emit("calibration", {"prom": reached, "stiffness": stiffness})
+        return {"prom_min": reached[0], "prom_max": reached[1], "stiffness": stiffness, "damping": damping, "r2": r2}
+
+    def _exercise(self, phase: Exercise, name: str, state: _SessionState, phase_id, session_id, out) -> dict:
+        from ..analysis.assessment import assess_repetition
+
+        prog = self.protocol.progression
+        if state.prom is None:
+            raise RuntimeError("an exercise phase needs the passive range of motion (a prom_check before it)")
+        lo, hi = np.asarray(state.prom[0]), np.asarray(state.prom[1])
+        learns = phase.kind == "exercise"
+        fraction = phase.range
+        if learns and state.fraction is not None:
+            fraction = float(np.clip(state.fraction, prog.min_range, prog.max_range))
+        center = 0.5 * (lo + hi)
+        half = 0.5 * fraction * (hi - lo)
+        traj = exercise_trajectory(center.tolist(), half.tolist(), phase.frequency)
+        cfg = state.cfg.replace(**{"trajectory": traj, "simulation.iterations": phase.repetitions})
+        key = f"{traj['kind']} {phase.frequency:g} Hz"
+        learned, start = None, "cold"
+        if learns:
+            if key in state.learned:
+                learned, start = state.learned[key], "warm (this session)"
+            elif self.protocol.carry.learning:
+                stored = self.record.load_learned(self.patient_id, key)
+                if stored is not None:
+                    before = np.asarray((stored.calibration or {}).get("stiffness") or [np.nan, np.nan], float)
+                    now = state.stiffness
+                    close = (
+                        now is not None
+                        and np.all(np.isfinite(before))
+                        and np.all(np.abs(now - before) <= self.protocol.carry.stiffness_tolerance * before)
+                    )
+                    if close:
+                        learned, start = (stored.theta, stored.u_ff), f"warm (session {stored.session_id})"
+                    else:
+                        start = "cold (the patient's stiffness changed beyond the tolerance)"
+        offset = state.offset
+        fs = 1.0 / cfg.simulation.dt
+        residuals: list[float] = []
+        errors: list[float] = []
+        forces: list[float] = []
+
+        from ..trajectories import build_trajectory
+
+        q_des = build_trajectory(cfg.trajectory, cfg.simulation.dt).q
+
+        def on_trial(k, log, it):
+            metrics: dict[str, Any] = {key: v for key, v in (it or {}).items() if key != "k"}
+            if log is not None:
+                t = np.arange(len(log.q)) / fs
+                force = log.force_meas - offset if log.force_meas is not None else None
+                metrics.update(assess_repetition(t, log.q, log.qd, q_des, force=force, fs=fs))
+            rid = self.record.add_repetition(phase_id, k - 1, state.block, _plain(metrics), completed=it is not None)
+            res = metrics.get("rms_impedance_residual")
+            if res is not None:
+                residuals.append(float(np.max(res)))
+            if metrics.get("rms_error") is not None:
+                errors.append(float(np.max(metrics["rms_error"])))
+            if metrics.get("peak_force") is not None:
+                forces.append(float(metrics["peak_force"]))
+            self._emit("repetition", {"phase": name, "k": k, "of": phase.repetitions, "id": rid, **_plain(metrics)})
+
+        block = self.device.run(cfg, learned, on_trial)
+        result = block.result
+        for e in result.events:
+            self.record.add_event(session_id, e["event"], float(e.get("time", 0.0)), _plain(e), phase_id)
+        out.events += len(result.events)
+        out.repetitions += len(result.iterations)
+        state.block += 1
+        summary: dict[str, Any] = {
+            "range_fraction": fraction,
+            "center": center,
+            "half_range": half,
+            "start": start,
+            "repetitions": len(result.iterations),
+        }
+        if learns:
+            out.starts.append(start)
+            if residuals:
+                if out.first_residual is None:
+                    out.first_residual = residuals[0]
+                out.last_residual = residuals[-1]
+            state.learned[key] = (block.theta, block.u_ff)
+            self.record.save_learned(
+                self.patient_id,
+                key,
+                session_id,
+                block.theta,
+                block.u_ff,
+                _plain({"stiffness": state.stiffness, "range_fraction": fraction}),
+            )
+            yielded = any(e["event"] in ("force_limit_yield", "force_limit_stop") for e in result.events)
+            window_err = errors[-prog.window :]
+            window_force = forces[-prog.window :]
+            if yielded:
+                new = max(prog.min_range, fraction - prog.back_off)
+                self.record.add_event(session_id, "back_off", 0.0, {"from": fraction, "to": new}, phase_id)
+            elif (
+                len(window_err) >= prog.window
+                and max(window_err) <= prog.max_rms_error
+                and (not window_force or max(window_force) <= prog.max_force)
+            ):
+                new = min(prog.max_range, fraction + prog.widen)
+                self.record.add_event(session_id, "progression", 0.0, {"from": fraction, "to": new}, phase_id)
+            else:
+                new = fraction
+            state.fraction = new
+            summary["next_range_fraction"] = new
+            summary["first_residual"] = residuals[0] if residuals else None
+            summary["last_residual"] = residuals[-1] if residuals else None
+        return summary
+
+
+@dataclass
+class _SessionState:
+    cfg: Config
+    offset: np.ndarray
+    fraction: float | None
+    prom: list[list[float]] | None = None
+    stiffness: np.ndarray | None = None
+    block: int = 0
+    learned: dict[str, tuple] = field(default_factory=dict)
+
+
+def _interaction_torque(arm, log, end: int) -> np.ndarray:
+    """The torque the limb exerts on the arm (N m, per joint) over the first ``end`` samples:
+    the arm's inverse dynamics ``M q'' + C q' + G`` less the torque applied."""
+    from ..models.arm import coriolis_matrix_into, gravity_torque_into, mass_matrix_into
+
+    p = arm.params
+    out = np.empty((end, 2))
+    M, C, G = np.empty((2, 2)), np.empty((2, 2)), np.empty(2)
+    for i in range(end):
+        q, qd = log.q[i], log.qd[i]
+        mass_matrix_into(p, q, M)
+        coriolis_matrix_into(p, q, qd, C)
+        gravity_torque_into(p, q, G)
+        out[i] = M @ log.qdd[i] + C @ qd + G - log.tau[i]
+    return out
+
+
+def _toml(v) -> str:
+    import tomli_w
+
+    return tomli_w.dumps({"v": v}).split("=", 1)[1].strip()
+
+
+def run_course(runner: TherapyRunner, sessions: int) -> list[SessionOutcome]:
+    """``sessions`` sessions in a row (a simulated course: the patient changes from day to day)."""
+    return [runner.run_session() for _ in range(sessions)]
+
+

@@ -1,0 +1,68 @@
+"""Therapy protocols: the shipped ones load, bad ones are one line naming the field."""
+
+import pytest
+
+from rehab_ilc.therapy.protocol import (
+    ProtocolError,
+    available_protocols,
+    exercise_trajectory,
+    load_protocol,
+    parse_protocol,
+)
+
+
+def _ok(**over):
+    data = {
+        "name": "p",
+        "phases": [
+            {"kind": "prom_check"},
+            {"kind": "exercise", "repetitions": 3},
+        ],
+    }
+    data.update(over)
+    return data
+
+
+def test_shipped_protocols_load():
+    assert "passive-standard" in available_protocols()
+    protocol, text = load_protocol("passive-standard")
+    assert protocol.preset == "impedance" and "prom_check" in text
+    assert [p.kind for p in protocol.phases][:2] == ["zero_force_sensor", "prom_check"]
+    assert protocol.phase_names()[3] == "block 1"
+
+
+@pytest.mark.parametrize(
+    "data, expect",
+    [
+        (_ok(phases=[]), "phases: List should have at least 1 item"),
+        (_ok(phases=[{"kind": "stretch"}]), "phases.0: kind must be one of zero_force_sensor, prom_check"),
+        (_ok(phases=[{"kind": "prom_check", "speed": 0}]), "phases.0.speed: Input should be greater than 0"),
+        (_ok(phases=[{"kind": "exercise"}]), "add a prom_check phase"),
+        (_ok(phases=[{"kind": "exercise"}, {"kind": "prom_check"}]), "the prom_check must come before"),
+        (_ok(phases=[{"kind": "prom_check"}, {"kind": "exercise", "range": 1.5}]), "phases.1.range: Input should be"),
+        (_ok(limits={"joint_min": [0, 0], "joint_max": [1, -1]}), "limits: joint_min[1] must be below"),
+        (_ok(limits={"max_contact_force": -1}), "limits.max_contact_force: Input should be greater than 0"),
+        (_ok(bogus=1), "bogus: unknown key"),
+        ({"phases": [{"kind": "prom_check"}]}, "name: Field required"),
+    ],
+)
+def test_bad_protocols_are_one_line_naming_the_field(data, expect):
+    with pytest.raises(ProtocolError) as err:
+        parse_protocol(data)
+    msg = str(err.value)
+    assert expect in msg and "\n" not in msg, msg
+
+
+def test_a_missing_protocol_names_the_shipped_ones(tmp_path):
+    with pytest.raises(ProtocolError, match="no such file or shipped protocol 'nope'; shipped: passive-standard"):
+        load_protocol("nope")
+    bad = tmp_path / "p.toml"
+    bad.write_text("name = ")
+    with pytest.raises(ProtocolError, match="is not valid TOML"):
+        load_protocol(bad)
+
+
+def test_the_exercise_is_centred_and_scaled():
+    t = exercise_trajectory([0.1, 0.8], [0.3, 0.5], 0.5)
+    assert t["kind"] == "paper_sinusoid" and t["duration"] == 2.0
+    assert t["offset"] == [0.1, 0.8] and t["amplitude"] == [0.3, 0.5]
