@@ -363,3 +363,20 @@ def test_assess_repetition_of_a_still_limb_and_at_a_slow_rate():
     zeros = np.zeros((t.size, 2))
     out = assess_repetition(t, zeros, np.column_stack([speed, 0 * speed]), zeros)
     assert out["sparc"] == pytest.approx(sparc(speed, 12.0, fc=6.0), rel=1e-9)
+
+
+def test_passive_impedance_with_the_limbs_inertia_recovers_it():
+    """Brisk moves: without the inertia term the stiffness is biased, with it K, B, I come back."""
+    from rehab_ilc.analysis.assessment import passive_impedance
+
+    t = np.linspace(0.0, 2.0, 2001)
+    q = np.stack([0.5 * np.sin(2 * np.pi * 1.5 * t), 0.3 + 0.4 * np.sin(2 * np.pi * 1.1 * t + 0.4)], axis=1)
+    qd = np.gradient(q, t, axis=0)
+    qdd = np.gradient(qd, t, axis=0)
+    K, B, I, q0 = np.array([5.0, 4.0]), np.array([0.25, 0.2]), np.array([0.25, 0.05]), np.array([0.0, 0.3])
+    tau = -K * (q - q0) - B * qd - I * qdd
+    fit = passive_impedance(q, qd, tau, rest=q0, qdd=qdd)
+    assert np.allclose(fit.stiffness, K, rtol=1e-9) and np.allclose(fit.damping, B, rtol=1e-9)
+    assert np.allclose(fit.inertia, I, rtol=1e-9)
+    biased = passive_impedance(q, qd, tau, rest=q0)
+    assert biased.inertia is None and abs(biased.stiffness[0] - K[0]) > 0.2 * K[0]

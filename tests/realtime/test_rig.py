@@ -21,6 +21,7 @@ from rehab_ilc.io.config import load_config
 from rehab_ilc.realtime import packets as P
 from rehab_ilc.realtime.device import Command, UdpDevice, admin
 from rehab_ilc.realtime.loop import RealtimeSession
+from rehab_ilc.testing.rig import Rig
 
 # wide supervisor limits: a pause of this shared machine mid-trial (tens of ms happen) can swing
 # the arm past the defaults (once seen: 106.6 N against a limit of 100); these tests are about
@@ -39,49 +40,6 @@ SESSION = [
     "safety.joint_min=[-6,-6]",
     "safety.joint_max=[6,6]",
 ]
-
-
-class Rig:
-    """``rehab-ilc rig serve`` on a free port; its event lines collected as they come."""
-
-    def __init__(self, *overrides, preset="impedance"):
-        args = [sys.executable, "-m", "rehab_ilc.cli", "rig", "serve", "--preset", preset, "--port", "0"]
-        for o in overrides:
-            args += ["--set", o]
-        self.proc = subprocess.Popen(args, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
-        self.lines: list[str] = []
-        self.port = None
-        ready = threading.Event()
-
-        def pump():
-            for line in self.proc.stderr:
-                self.lines.append(line.rstrip())
-                m = re.search(r"serving: udp://127\.0\.0\.1:(\d+)", line)
-                if m:
-                    self.port = int(m.group(1))
-                    ready.set()
-
-        threading.Thread(target=pump, daemon=True).start()
-        if not ready.wait(60):
-            self.kill()
-            raise RuntimeError("rig did not start: " + "\n".join(self.lines))
-        self.url = f"udp://127.0.0.1:{self.port}"
-
-    def wait_for(self, pattern, timeout=5.0):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            for line in self.lines:
-                if re.search(pattern, line):
-                    return line
-            time.sleep(0.01)
-        raise AssertionError(f"no rig line matching {pattern!r} in: {self.lines}")
-
-    def kill(self):
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(10)
-        if self.proc.stderr:
-            self.proc.stderr.close()
 
 
 @pytest.fixture

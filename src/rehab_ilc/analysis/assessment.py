@@ -324,6 +324,8 @@ class PassiveImpedance(NamedTuple):
     """``q0`` (2,) rad; NaN where it was estimated and ``K`` is zero (no rest angle to find)."""
     r2: np.ndarray
     """Coefficient of determination of each joint's fit (2,); NaN where ``tau`` is constant."""
+    inertia: np.ndarray | None = None
+    """``I`` (2,) kg m^2, the limb's inertia about each joint, when the fit was given ``qdd``."""
 
     def torque(self, q: ArrayLike, qd: ArrayLike) -> np.ndarray:
         """The model's torque ``-K (q - q0) - B qd`` (n, 2) N m at angles ``q`` (n, 2) rad and
@@ -336,7 +338,9 @@ class PassiveImpedance(NamedTuple):
         return elastic - self.damping * v
 
 
-def passive_impedance(q: ArrayLike, qd: ArrayLike, tau: ArrayLike, rest: ArrayLike | None = None) -> PassiveImpedance:
+def passive_impedance(
+    q: ArrayLike, qd: ArrayLike, tau: ArrayLike, rest: ArrayLike | None = None, qdd: ArrayLike | None = None
+) -> PassiveImpedance:
     """Least-squares fit of the limb's passive stiffness, damping and rest angle, per joint.
 
     Fits ``tau_j = -K_j (q_j - q0_j) - B_j qd_j`` to each joint's samples with
@@ -358,6 +362,11 @@ def passive_impedance(q: ArrayLike, qd: ArrayLike, tau: ArrayLike, rest: ArrayLi
         Torque the limb exerts at each joint (N m).
     rest : array_like, shape (2,), optional
         Known rest angles ``q0`` (rad); estimated through the constant when None.
+    qdd : array_like, shape (n, 2), optional
+        Joint accelerations (rad/s^2): the model then has the limb's inertia too,
+        ``tau_j = -K_j (q_j - q0_j) - B_j qd_j - I_j qdd_j``, so that moves brisk enough for the
+        limb's inertia to matter do not bias K and B (a limb of 0.25 kg m^2 at 5 rad/s^2 resists
+        with 1.25 N m, half of what 5 N m/rad does at 0.5 rad).
 
     Returns
     -------
@@ -375,11 +384,15 @@ def passive_impedance(q: ArrayLike, qd: ArrayLike, tau: ArrayLike, rest: ArrayLi
     """
     func = "passive_impedance"
     with_const = rest is None
-    n_par = 3 if with_const else 2
+    n_par = (3 if with_const else 2) + (qdd is not None)
     a = _joints(q, "q", func, n_par)
     v = _joints(qd, "qd", func, n_par)
     t = _joints(tau, "tau", func, n_par)
     _same_length(func, q=a, qd=v, tau=t)
+    acc = None
+    if qdd is not None:
+        acc = _joints(qdd, "qdd", func, n_par)
+        _same_length(func, q=a, qdd=acc)
     if rest is None:
         q0 = np.zeros(2)
     else:
@@ -388,10 +401,13 @@ def passive_impedance(q: ArrayLike, qd: ArrayLike, tau: ArrayLike, rest: ArrayLi
             raise ValueError(f"{func}: rest must be 2 finite angles (rad), got {rest!r}")
 
     stiffness, damping, rest_out, r2 = np.empty(2), np.empty(2), q0.copy(), np.empty(2)
+    inertia = np.empty(2) if acc is not None else None
     for j in range(2):
         cols = [-(a[:, j] - q0[j]), -v[:, j]]
         if with_const:
             cols.append(np.ones(a.shape[0]))
+        if acc is not None:
+            cols.append(-acc[:, j])
         x = np.column_stack(cols)
         # scale the columns to unit norm so that the rank test compares like with like
         norms = np.linalg.norm(x, axis=0)
@@ -404,10 +420,12 @@ def passive_impedance(q: ArrayLike, qd: ArrayLike, tau: ArrayLike, rest: ArrayLi
         stiffness[j], damping[j] = coef[0], coef[1]
         if with_const:
             rest_out[j] = coef[2] / coef[0] if coef[0] != 0.0 else np.nan
+        if inertia is not None:
+            inertia[j] = coef[-1]
         resid = t[:, j] - x @ coef
         ss_tot = float(np.sum((t[:, j] - t[:, j].mean()) ** 2))
         r2[j] = 1.0 - float(np.sum(resid**2)) / ss_tot if ss_tot > 0.0 else np.nan
-    return PassiveImpedance(stiffness=stiffness, damping=damping, rest=rest_out, r2=r2)
+    return PassiveImpedance(stiffness=stiffness, damping=damping, rest=rest_out, r2=r2, inertia=inertia)
 
 
 def spasticity_index(

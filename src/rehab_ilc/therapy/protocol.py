@@ -189,7 +189,8 @@ class Protocol(_Strict):
 
     def phase_names(self) -> list[str]:
         """Each phase's name (its own, or its kind and number)."""
-        out, seen = [], {}
+        out: list[str] = []
+        seen: dict[str, int] = {}
         for p in self.phases:
             seen[p.kind] = seen.get(p.kind, 0) + 1
             out.append(p.name or f"{p.kind.replace('_', ' ')} {seen[p.kind]}")

@@ -44,9 +44,21 @@ if TYPE_CHECKING:
     from .record import Record
 
 
-# the position loop of the range-of-motion moves (N m/rad, N m s/rad): stiff against a limb of
-# up to about 20 N m/rad, well inside what a 1 ms loop carries
-PROM_KP, PROM_KD = (80.0, 80.0), (6.0, 6.0)
+# the position loop of the sensor's zeroing and the range-of-motion moves (N m/rad, N m/(rad s),
+# N m s/rad): PID, its integral taking up the arm's weight (10 N m and more at the shoulder, which
+# would make a PD loop of these gains sag 0.12 rad) within a few tenths of a second; stiff against
+# a limb of up to about 20 N m/rad, well damped, well inside what a 1 ms loop carries
+PROM_KP, PROM_KI, PROM_KD = (80.0, 80.0), (400.0, 400.0), (12.0, 12.0)
+POSITION_LOOP = {
+    "controller.kind": "pid",
+    "controller.kp": list(PROM_KP),
+    "controller.ki": list(PROM_KI),
+    "controller.kd": list(PROM_KD),
+    "controller.q_filter_cutoff": None,
+}
+# how far towards the therapist's joint limit a range-of-motion move goes (the supervisor stops
+# the arm at the limit itself)
+PROM_REACH = 0.85
 
 
 @dataclass(frozen=True)
@@ -134,6 +146,65 @@ class SimulatedDevice:
 
         run_members([mem], progress=progress)
         return Block(mem.result, np.array(mem.theta_prev) if mem.has_theta else None, np.array(mem.u_ff))
+
+
+class RigDevice:
+    """Phases' trials through the real-time loop (:class:`~rehab_ilc.realtime.loop.RealtimeSession`),
+    each block one real-time session behind the safety supervisor: against the rig at ``url``
+    (``udp://HOST:PORT``, its key from ``key_file`` or where ``rig serve`` put it), or against
+    ``device(cfg)`` when given (a :class:`~rehab_ilc.realtime.device.SimulatedDevice`, say, with
+    ``realtime=False`` to run the cycles back to back). The patient is the rig's: the rig must run
+    the protocol's preset and ``set`` (its handshake refuses another arm or patient). A range-of-
+    motion move ends at the supervisor's stop on the force threshold, as it does in simulation;
+    any other stop ends the session (interrupted, with every finished repetition recorded)."""
+
+    simulated = False
+
+    def __init__(
+        self,
+        url: str | None = None,
+        key_file: str | None = None,
+        device: Callable[[Config], Any] | None = None,
+        realtime: bool = True,
+    ):
+        if url is None and device is None:
+            raise ValueError("RigDevice: give the rig's url or a device")
+        self.url, self.key_file, self.make, self.realtime = url, key_file, device, realtime
+
+    def run(self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None) -> Block:
+        """As :meth:`SimulatedDevice.run`, in real time on the rig."""
+        from ..realtime.device import UdpDevice
+        from ..realtime.loop import RealtimeSession
+
+        device = self.make(cfg) if self.make is not None else UdpDevice(self.url, cfg, key_file=self.key_file)
+        holder: dict[str, Any] = {}
+
+        def progress(k, metrics):
+            if on_trial is not None:
+                mem = holder["session"].mem
+                log = next((t for t in reversed(mem.result.trials) if t.k == k), None)
+                on_trial(k, log, metrics)
+
+        session = RealtimeSession(cfg, device, realtime=self.realtime, progress=progress)
+        holder["session"] = session
+        mem = session.mem
+        if learned is not None:
+            theta, u_ff = learned
+            if theta is not None and theta.shape == (mem.n, mem.m):
+                mem.theta_prev = np.array(theta)
+            if u_ff is not None and u_ff.shape == (mem.n, 2):
+                mem.u_ff = np.array(u_ff)
+        result = session.run()
+        rt = result.realtime or {}
+        # a range-of-motion move (one trial) ends at the supervisor's stop on the force threshold
+        force_stop = any("contact force" in str(e.get("detail", "")) for e in result.events)
+        if rt.get("supervisor") not in (None, "running") and not (cfg.simulation.iterations == 1 and force_stop):
+            raise RigStopped(f"the supervisor stopped the arm: {rt.get('stop_reason')}")
+        return Block(result, np.array(mem.theta_prev) if mem.has_theta else None, np.array(mem.u_ff))
+
+
+class RigStopped(RuntimeError):
+    """The supervisor stopped the arm during a phase: the session ends there."""
 
 
 @dataclass
@@ -283,8 +354,7 @@ class TherapyRunner:
         return cfg.replace(
             **{
                 "trajectory": {"kind": "minimum_jerk", "start": rest, "goal": rest, "duration": duration},
-                "controller.kind": "pd",
-                "controller.q_filter_cutoff": None,
+                **POSITION_LOOP,
                 "simulation.iterations": 1,
             }
         )
@@ -292,8 +362,9 @@ class TherapyRunner:
     def _zero_force(self, phase: ZeroForceSensor, state: _SessionState) -> dict:
         block = self.device.run(self._hold(state.cfg, phase.duration), None)
         log = block.result.trials[-1]
-        # the arm is still and the limb at rest: what the sensor reads is its offset
-        state.offset = np.mean(log.force_meas, axis=0)
+        # the arm still at the rest posture (the loop's integral has taken up its weight by the
+        # second half) and the limb at rest: what the sensor reads there is its offset
+        state.offset = np.mean(log.force_meas[len(log.force_meas) // 2 :], axis=0)
         return {"force_offset": state.offset}
 
     def _prom_check(self, phase: PromCheck, state: _SessionState, phase_id: int, session_id: int, out) -> dict:
@@ -306,13 +377,14 @@ class TherapyRunner:
         fits_q: list[list[np.ndarray]] = [[], []]
         fits_qd: list[list[np.ndarray]] = [[], []]
         fits_tau: list[list[np.ndarray]] = [[], []]
+        fits_qdd: list[list[np.ndarray]] = [[], []]
         arm = cfg.arm_model()
         rep = 0
         for j in range(2):
             for side, limit in ((0, lo[j]), (1, hi[j])):
                 goal = rest.copy()
-                # stop short of the supervisor's limit: the move ends inside it
-                goal[j] = rest[j] + 0.98 * (limit - rest[j])
+                # stop short of the supervisor's limit: the move, and its overshoot, end inside it
+                goal[j] = rest[j] + PROM_REACH * (limit - rest[j])
                 distance = abs(goal[j] - rest[j])
                 duration = max(1.875 * distance / phase.speed, 0.2)  # a minimum-jerk move's peak speed
                 move = cfg.replace(
@@ -324,10 +396,7 @@ class TherapyRunner:
                             "duration": duration,
                         },
                         # a stiff position loop: the limb's resistance must not hold the arm back
-                        "controller.kind": "pd",
-                        "controller.kp": list(PROM_KP),
-                        "controller.kd": list(PROM_KD),
-                        "controller.q_filter_cutoff": None,
+                        **POSITION_LOOP,
                         "simulation.iterations": 1,
                         "safety.max_contact_force": phase.force_threshold,
                         "safety.yield_fraction": 0.99,
@@ -335,10 +404,18 @@ class TherapyRunner:
                     }
                 )
                 block = self.device.run(move, None)
+                if not block.result.trials:
+                    raise RigStopped(f"the range-of-motion move of joint {j + 1} did not start: {block.result.events}")
                 log = block.result.trials[-1]
+                if not self.device.simulated:
+                    # the arm stays where the threshold stopped it, against the limb: back to the
+                    # rest posture under the session's own limits before the next move
+                    self.device.run(self._hold(cfg, 0.3), None)
                 stop = next((e for e in block.result.events if e["event"] == "force_limit_stop"), None)
                 # a cut trial's log ends where it was cut (the rest is not a number)
-                valid = np.isfinite(log.q).all(axis=1) & np.isfinite(log.qdd).all(axis=1) & np.isfinite(log.tau).all(axis=1)
+                valid = (
+                    np.isfinite(log.q).all(axis=1) & np.isfinite(log.qdd).all(axis=1) & np.isfinite(log.tau).all(axis=1)
+                )
                 end = int(np.argmin(valid)) if not valid.all() else len(log.q)
                 end = max(2, end)
                 q, qd = log.q[:end], log.qd[:end]
@@ -364,11 +441,13 @@ class TherapyRunner:
                 fits_q[j].append(q[:, j])
                 fits_qd[j].append(qd[:, j])
                 fits_tau[j].append(tau_ext[:, j])
+                fits_qdd[j].append(log.qdd[:end, j])
         stiffness, damping, r2 = [], [], []
         for j in range(2):
-            qj, qdj, tj = (np.concatenate(x[j]) for x in (fits_q, fits_qd, fits_tau))
-            qq = np.stack([qj, qj], axis=1)
-            fit = passive_impedance(qq, np.stack([qdj, qdj], axis=1), np.stack([tj, tj], axis=1), rest=rest)
+            qj, qdj, tj, qddj = (np.concatenate(x[j]) for x in (fits_q, fits_qd, fits_tau, fits_qdd))
+            pair = lambda x: np.stack([x, x], axis=1)
+            # the limb's inertia fitted too: brisk moves would otherwise bias the stiffness
+            fit = passive_impedance(pair(qj), pair(qdj), pair(tj), rest=rest, qdd=pair(qddj))
             stiffness.append(float(fit.stiffness[j]))
             damping.append(float(fit.damping[j]))
             r2.append(float(fit.r2[j]))
@@ -389,29 +468,43 @@ class TherapyRunner:
         fraction = phase.range
         if learns and state.fraction is not None:
             fraction = float(np.clip(state.fraction, prog.min_range, prog.max_range))
-        center = 0.5 * (lo + hi)
-        half = 0.5 * fraction * (hi - lo)
-        traj = exercise_trajectory(center.tolist(), half.tolist(), phase.frequency)
-        cfg = state.cfg.replace(**{"trajectory": traj, "simulation.iterations": phase.repetitions})
-        key = f"{traj['kind']} {phase.frequency:g} Hz"
+        center, half = 0.5 * (lo + hi), 0.5 * fraction * (hi - lo)
+        key = f"paper_sinusoid {phase.frequency:g} Hz"
         learned, start = None, "cold"
-        if learns:
-            if key in state.learned:
-                learned, start = state.learned[key], "warm (this session)"
-            elif self.protocol.carry.learning:
-                stored = self.record.load_learned(self.patient_id, key)
-                if stored is not None:
-                    before = np.asarray((stored.calibration or {}).get("stiffness") or [np.nan, np.nan], float)
-                    now = state.stiffness
-                    close = (
-                        now is not None
-                        and np.all(np.isfinite(before))
-                        and np.all(np.abs(now - before) <= self.protocol.carry.stiffness_tolerance * before)
-                    )
-                    if close:
-                        learned, start = (stored.theta, stored.u_ff), f"warm (session {stored.session_id})"
-                    else:
-                        start = "cold (the patient's stiffness changed beyond the tolerance)"
+        if learns and key in state.learned:
+            # the block before: its learned state, on its own exercise unless the range progressed
+            theta, u_ff, c_prev, h_prev, f_prev = state.learned[key]
+            learned = (theta, u_ff)
+            if abs(f_prev - fraction) < 1e-12:
+                center, half, start = c_prev, h_prev, "warm (this session)"
+            else:
+                start = "warm (this session, the range changed)"
+        elif learns and self.protocol.carry.learning:
+            stored = self.record.load_learned(self.patient_id, key)
+            if stored is not None:
+                cal = stored.calibration or {}
+                before = np.asarray(cal.get("stiffness") or [np.nan, np.nan], float)
+                now = state.stiffness
+                close = (
+                    now is not None
+                    and bool(np.all(np.isfinite(before)))
+                    and bool(np.all(np.abs(now - before) <= self.protocol.carry.stiffness_tolerance * before))
+                )
+                c_old = np.asarray(cal.get("center") or [np.nan, np.nan], float)
+                h_old = np.asarray(cal.get("half_range") or [np.nan, np.nan], float)
+                # the same exercise as last time, if it still lies inside today's range of motion
+                inside = bool(np.all(c_old - h_old >= lo - 1e-9) and np.all(c_old + h_old <= hi + 1e-9))
+                if not close:
+                    start = "cold (the patient's stiffness changed beyond the tolerance)"
+                elif not inside:
+                    start = "cold (last session's exercise lies outside today's range of motion)"
+                else:
+                    learned = (stored.theta, stored.u_ff)
+                    center, half = c_old, h_old
+                    fraction = float(cal.get("range_fraction", fraction))
+                    start = "warm (last session)"
+        traj = exercise_trajectory(np.asarray(center).tolist(), np.asarray(half).tolist(), phase.frequency)
+        cfg = state.cfg.replace(**{"trajectory": traj, "simulation.iterations": phase.repetitions})
         offset = state.offset
         fs = 1.0 / cfg.simulation.dt
         residuals: list[float] = []
@@ -458,15 +551,14 @@ class TherapyRunner:
                 if out.first_residual is None:
                     out.first_residual = residuals[0]
                 out.last_residual = residuals[-1]
-            state.learned[key] = (block.theta, block.u_ff)
-            self.record.save_learned(
-                self.patient_id,
-                key,
-                session_id,
-                block.theta,
-                block.u_ff,
-                _plain({"stiffness": state.stiffness, "range_fraction": fraction}),
-            )
+            state.learned[key] = (block.theta, block.u_ff, center, half, fraction)
+            calibration = {
+                "stiffness": state.stiffness,
+                "range_fraction": fraction,
+                "center": center,
+                "half_range": half,
+            }
+            self.record.save_learned(self.patient_id, key, session_id, block.theta, block.u_ff, _plain(calibration))
             yielded = any(e["event"] in ("force_limit_yield", "force_limit_stop") for e in result.events)
             window_err = errors[-prog.window :]
             window_force = forces[-prog.window :]
@@ -526,5 +618,3 @@ def _toml(v) -> str:
 def run_course(runner: TherapyRunner, sessions: int) -> list[SessionOutcome]:
     """``sessions`` sessions in a row (a simulated course: the patient changes from day to day)."""
     return [runner.run_session() for _ in range(sessions)]
-
-

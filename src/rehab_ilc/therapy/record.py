@@ -1,0 +1,1048 @@
+"""The patient record: patients, therapy sessions, their phases, repetitions and events, and the
+learned state carried from one session to the next, in a relational database.
+
+SQLite is the embedded default (a file path); PostgreSQL is reached by URL. The schema is kept by
+Alembic migrations shipped inside the package (``rehab_ilc/therapy/migrations``): opening a
+:class:`Record` applies ``alembic upgrade head``, so a record written by an older version of the
+package is brought up to date, and a new file or an empty database becomes a record.
+
+Every public method of :class:`Record` is one transaction that has committed when the method
+returns: a process that dies mid-session loses nothing that a call had finished, and leaves
+nothing half-written (its session stays ``"running"``, which :meth:`Record.interrupted` mends).
+
+Values stored as JSON (notes, configs, summaries, metrics, event details, calibrations) must be
+JSON-able. numpy scalars and arrays become plain Python numbers and (nested) lists; NaN and
+±inf become JSON ``null`` (JSON has no NaN and PostgreSQL's ``jsonb`` refuses it), so a list of
+metrics read back as ``np.asarray(values, dtype=float)`` has NaN where it had a non-finite value.
+Mappings need string keys (a JSON object has no others, and converting an integer key to a
+string would not round-trip). Anything else (a datetime, bytes, a complex number) is a
+``TypeError``. Timestamps are timezone-aware UTC datetimes, written and read.
+
+Examples
+--------
+>>> with Record(tmp / "record.sqlite") as record:  # doctest: +SKIP
+...     record.add_patient("P-0042", {"stiffness": [2.0, 1.5]})
+...     sid = record.start_session("P-0042", "passive-standard", toml_text, simulated=True, config={})
+...     pid = record.start_phase(sid, 0, "warm up", "warm_up")
+...     record.add_repetition(pid, 0, block=0, metrics={"rom": 0.8, "rms_error": 0.01})
+...     record.end_phase(pid, {"repetitions": 1})
+...     record.end_session(sid, "completed", {"repetitions": 1})
+"""
+
+from __future__ import annotations
+
+import functools
+import io
+import json
+import math
+import os
+import re
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import sqlalchemy as sa
+from sqlalchemy import orm
+from sqlalchemy.dialects import postgresql
+from sqlalchemy.engine import URL, make_url
+
+if TYPE_CHECKING:
+    from alembic.config import Config
+
+__all__ = [
+    "EVENT_KINDS",
+    "MIGRATIONS",
+    "PHASE_KINDS",
+    "STATUSES",
+    "LearnedState",
+    "Record",
+    "RecordError",
+    "alembic_config",
+    "open_engine",
+    "resolve_url",
+]
+
+MIGRATIONS = Path(__file__).resolve().parent / "migrations"
+"""The Alembic script directory shipped with the package (``env.py``, ``versions/``)."""
+
+STATUSES = ("running", "completed", "interrupted", "stopped")
+"""A session's status: ``"running"`` until it ends as one of the other three."""
+
+PHASE_KINDS = ("zero_force_sensor", "prom_check", "warm_up", "exercise", "cool_down", "rest")
+"""The kinds of phase a session is made of, in the order a protocol usually runs them."""
+
+EVENT_KINDS = ("force_limit_yield", "force_limit_stop", "progression", "back_off", "interrupted")
+"""Event kinds the package writes; an event's kind is free text, these are the known ones."""
+
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+# one key for the whole package: two processes opening one PostgreSQL record at once take turns
+# to migrate it instead of both creating the tables
+_MIGRATION_LOCK = 0x72656861  # "reha"
+_PASSWORD_IN_URL = re.compile(r"(://[^:/@]*:)[^@]*@")
+
+
+class RecordError(RuntimeError):
+    """The record cannot be opened or written: a one-line message that names ``--db`` (the
+    command-line option that gives the record) and never the password."""
+
+
+# --- column types ------------------------------------------------------------------------------
+
+
+class UTCDateTime(sa.TypeDecorator[datetime]):
+    """A timezone-aware UTC timestamp on every backend.
+
+    SQLite has no timezone-aware type: the value is stored as naive UTC and given its timezone
+    back when read. PostgreSQL's ``timestamptz`` is read in the server's zone and converted.
+    """
+
+    impl = sa.DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: sa.Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError(f"a naive datetime ({value}) has no timezone: give it one (UTC)")
+        value = value.astimezone(timezone.utc)
+        return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
+
+    def process_result_value(self, value: datetime | None, dialect: sa.Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            return value.replace(tzinfo=timezone.utc)
+        return value.astimezone(timezone.utc)
+
+
+def _json_type() -> sa.types.TypeEngine[Any]:
+    # jsonb on PostgreSQL (indexable, compact); SQL NULL, not JSON null, for an absent value
+    return sa.JSON(none_as_null=True).with_variant(postgresql.JSONB(none_as_null=True), "postgresql")
+
+
+# --- the schema -------------------------------------------------------------------------------
+
+
+class Base(orm.DeclarativeBase):
+    """The record's tables. The migrations in :data:`MIGRATIONS` create the same schema (a test
+    compares the two), so a change here goes with a new revision there."""
+
+    metadata = sa.MetaData(
+        naming_convention={
+            "ix": "ix_%(table_name)s_%(column_0_N_name)s",
+            "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+            "ck": "ck_%(table_name)s_%(constraint_name)s",
+            "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+            "pk": "pk_%(table_name)s",
+        }
+    )
+    type_annotation_map = {datetime: UTCDateTime(), dict[str, Any]: _json_type()}
+
+
+def _in(column: str, values: tuple[str, ...]) -> str:
+    return f"{column} IN ({', '.join(repr(v) for v in values)})"
+
+
+class Patient(Base):
+    """A patient, by the ID the clinic gives them."""
+
+    __tablename__ = "patients"
+    id: orm.Mapped[str] = orm.mapped_column(sa.String(128), primary_key=True)
+    created_at: orm.Mapped[datetime]
+    notes: orm.Mapped[dict[str, Any]]
+
+
+class TherapySession(Base):
+    """One therapy session of a patient, numbered 1, 2, ... per patient."""
+
+    __tablename__ = "sessions"
+    __table_args__ = (
+        sa.UniqueConstraint("patient_id", "number"),
+        sa.CheckConstraint(_in("status", STATUSES), name="status"),
+        sa.Index(None, "status"),
+    )
+    id: orm.Mapped[int] = orm.mapped_column(primary_key=True)
+    patient_id: orm.Mapped[str] = orm.mapped_column(sa.ForeignKey("patients.id"))
+    number: orm.Mapped[int]
+    protocol: orm.Mapped[str] = orm.mapped_column(sa.String(200))
+    protocol_toml: orm.Mapped[str] = orm.mapped_column(sa.Text)
+    started_at: orm.Mapped[datetime]
+    ended_at: orm.Mapped[datetime | None]
+    status: orm.Mapped[str] = orm.mapped_column(sa.String(16))
+    simulated: orm.Mapped[bool]
+    config: orm.Mapped[dict[str, Any]]
+    summary: orm.Mapped[dict[str, Any] | None]
+
+
+class Phase(Base):
+    """A phase of a session, at its place (``index``) in the session."""
+
+    __tablename__ = "phases"
+    __table_args__ = (
+        sa.UniqueConstraint("session_id", "index"),
+        sa.CheckConstraint(_in("kind", PHASE_KINDS), name="kind"),
+    )
+    id: orm.Mapped[int] = orm.mapped_column(primary_key=True)
+    session_id: orm.Mapped[int] = orm.mapped_column(sa.ForeignKey("sessions.id"))
+    index: orm.Mapped[int]
+    name: orm.Mapped[str] = orm.mapped_column(sa.String(200))
+    kind: orm.Mapped[str] = orm.mapped_column(sa.String(32))
+    started_at: orm.Mapped[datetime]
+    ended_at: orm.Mapped[datetime | None]
+    summary: orm.Mapped[dict[str, Any] | None]
+
+
+class Repetition(Base):
+    """A repetition of a phase, with its metrics."""
+
+    __tablename__ = "repetitions"
+    __table_args__ = (sa.UniqueConstraint("phase_id", "index"),)
+    id: orm.Mapped[int] = orm.mapped_column(primary_key=True)
+    phase_id: orm.Mapped[int] = orm.mapped_column(sa.ForeignKey("phases.id"))
+    index: orm.Mapped[int]
+    block: orm.Mapped[int]
+    started_at: orm.Mapped[datetime]
+    metrics: orm.Mapped[dict[str, Any]]
+    completed: orm.Mapped[bool]
+
+
+class Event(Base):
+    """Something that happened in a session: the safety supervisor acting, a progression step."""
+
+    __tablename__ = "events"
+    __table_args__ = (sa.Index(None, "session_id", "time"), sa.Index(None, "phase_id"), sa.Index(None, "kind"))
+    id: orm.Mapped[int] = orm.mapped_column(primary_key=True)
+    session_id: orm.Mapped[int] = orm.mapped_column(sa.ForeignKey("sessions.id"))
+    phase_id: orm.Mapped[int | None] = orm.mapped_column(sa.ForeignKey("phases.id"))
+    time: orm.Mapped[float] = orm.mapped_column(sa.Float)
+    at: orm.Mapped[datetime]
+    kind: orm.Mapped[str] = orm.mapped_column(sa.String(64))
+    detail: orm.Mapped[dict[str, Any]]
+
+
+class LearnedStateRow(Base):
+    """What a session learned for an exercise, to start the patient's next session from."""
+
+    __tablename__ = "learned_states"
+    __table_args__ = (sa.Index(None, "patient_id", "exercise"), sa.Index(None, "session_id"))
+    id: orm.Mapped[int] = orm.mapped_column(primary_key=True)
+    patient_id: orm.Mapped[str] = orm.mapped_column(sa.ForeignKey("patients.id"))
+    exercise: orm.Mapped[str] = orm.mapped_column(sa.Text)
+    session_id: orm.Mapped[int] = orm.mapped_column(sa.ForeignKey("sessions.id"))
+    saved_at: orm.Mapped[datetime]
+    theta: orm.Mapped[bytes | None] = orm.mapped_column(sa.LargeBinary)
+    u_ff: orm.Mapped[bytes | None] = orm.mapped_column(sa.LargeBinary)
+    shapes: orm.Mapped[dict[str, Any]]
+    calibration: orm.Mapped[dict[str, Any]]
+
+
+@dataclass(frozen=True, eq=False)
+class LearnedState:
+    """A learned state as stored: the arrays exactly as saved (bit for bit), the calibration of
+    the session that learned them, and where they come from.
+
+    Attributes
+    ----------
+    theta, u_ff : numpy.ndarray or None
+        The adaptive law's parameter estimates and the learned feedforward, as saved.
+    calibration : dict
+        The calibration measured in that session (e.g. passive stiffness per joint).
+    session_id : int
+        The session that learned them.
+    saved_at : datetime
+        When they were saved (UTC).
+    patient_id, exercise : str
+        Whose and for which exercise.
+    id : int
+        The row's ID.
+    """
+
+    theta: np.ndarray | None
+    u_ff: np.ndarray | None
+    calibration: dict[str, Any]
+    session_id: int
+    saved_at: datetime
+    patient_id: str
+    exercise: str
+    id: int
+
+
+# --- values -----------------------------------------------------------------------------------
+
+
+def _now() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+def _plain(value: Any, where: str) -> Any:
+    """``value`` as plain JSON-able Python: numpy made plain, non-finite floats made ``None``."""
+    if isinstance(value, np.generic):
+        value = value.item()
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, int):
+        return int(value)
+    if isinstance(value, float):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist(), where)
+    if isinstance(value, Mapping):
+        bad = [k for k in value if not isinstance(k, str)]
+        if bad:
+            raise TypeError(f"{where}: the key {bad[0]!r} is not a string (JSON objects have string keys only)")
+        return {str(k): _plain(v, f"{where}[{k!r}]") for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    raise TypeError(f"{where}: a {type(value).__name__} is not JSON-able")
+
+
+def _mapping(value: Mapping[str, Any] | None, where: str) -> dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise TypeError(f"{where} must be a mapping, not a {type(value).__name__}")
+    result: dict[str, Any] = _plain(value, where)
+    return result
+
+
+def _encode(array: Any, name: str) -> tuple[bytes | None, dict[str, Any] | None]:
+    if array is None:
+        return None, None
+    a = np.asarray(array)
+    if a.dtype.hasobject:
+        raise TypeError(f"{name}: an array of Python objects cannot be stored (numeric arrays only)")
+    buffer = io.BytesIO()
+    np.save(buffer, a, allow_pickle=False)
+    return buffer.getvalue(), {"shape": list(a.shape), "dtype": a.dtype.str}
+
+
+def _decode(data: bytes | None) -> np.ndarray | None:
+    if data is None:
+        return None
+    array: np.ndarray = np.load(io.BytesIO(data), allow_pickle=False)
+    return array
+
+
+def _one_line(err: BaseException) -> str:
+    """The first line of a driver's message, which may run to several (hints, a caret line)."""
+    orig = getattr(err, "orig", None) or err
+    lines = [line.strip() for line in str(orig).splitlines() if line.strip()]
+    return lines[0] if lines else type(orig).__name__
+
+
+def _mask(text: str) -> str:
+    return _PASSWORD_IN_URL.sub(r"\1***@", text)
+
+
+# --- opening ----------------------------------------------------------------------------------
+
+
+def resolve_url(url_or_path: str | os.PathLike[str]) -> URL:
+    """The SQLAlchemy URL of a record given as a path or a URL, checked as far as can be done
+    without connecting.
+
+    Parameters
+    ----------
+    url_or_path : str or os.PathLike
+        A file path (``record.sqlite``: made absolute, its directory must exist), a
+        ``sqlite:///PATH`` URL, or a ``postgresql://`` / ``postgresql+psycopg://`` URL
+        (plain ``postgresql://`` and ``postgres://`` mean the psycopg 3 driver).
+
+    Returns
+    -------
+    sqlalchemy.engine.URL
+
+    Raises
+    ------
+    RecordError
+        Not a URL of a supported database, a directory that does not exist, a path that is a
+        directory, or a file that is not an SQLite database.
+    """
+    text = os.fspath(url_or_path)
+    if "://" not in text:
+        path = Path(text).expanduser().absolute()
+        _check_sqlite_path(path, text)
+        return URL.create("sqlite", database=str(path))
+    try:
+        url = make_url(text)
+    except sa.exc.ArgumentError:
+        raise RecordError(f"--db {_mask(text)}: not a database URL (give a file path or a postgresql:// URL)") from None
+    if url.drivername in ("postgresql", "postgres", "postgresql+psycopg"):
+        return url.set(drivername="postgresql+psycopg")
+    if url.drivername in ("sqlite", "sqlite+pysqlite"):
+        if url.database and url.database != ":memory:" and not url.database.startswith("file:"):
+            _check_sqlite_path(Path(url.database).absolute(), _mask(text))
+        return url
+    raise RecordError(
+        f"--db {_mask(text)}: {url.drivername} is not supported (give a file path, sqlite:///PATH or postgresql://...)"
+    )
+
+
+def _check_sqlite_path(path: Path, given: str) -> None:
+    if path.is_dir():
+        raise RecordError(f"--db {given}: is a directory, not a record file")
+    if not path.parent.is_dir():
+        raise RecordError(f"--db {given}: the directory {path.parent} does not exist")
+    if path.is_file() and path.stat().st_size:
+        try:
+            with path.open("rb") as f:
+                head = f.read(len(_SQLITE_MAGIC))
+        except OSError as err:
+            raise RecordError(f"--db {given}: cannot read it ({err.strerror})") from None
+        if head != _SQLITE_MAGIC:
+            raise RecordError(f"--db {given}: is not a patient record (not an SQLite database)")
+
+
+def open_engine(url_or_path: str | os.PathLike[str] | URL) -> sa.Engine:
+    """An engine for a record: on SQLite, foreign keys enforced, transactions that take the
+    write lock at ``BEGIN`` and DDL inside them; on PostgreSQL, psycopg 3 with a connect timeout.
+
+    Parameters
+    ----------
+    url_or_path : str, os.PathLike or sqlalchemy.engine.URL
+        As for :func:`resolve_url`.
+
+    Returns
+    -------
+    sqlalchemy.Engine
+    """
+    url = url_or_path if isinstance(url_or_path, URL) else resolve_url(url_or_path)
+    dumps = functools.partial(json.dumps, allow_nan=False)  # values are made plain first: a NaN here is a bug
+    if url.get_backend_name() == "postgresql":
+        # an unreachable host fails within seconds rather than at the operating system's timeout
+        connect_args = {} if "connect_timeout" in url.query else {"connect_timeout": 10}
+        return sa.create_engine(url, json_serializer=dumps, pool_pre_ping=True, connect_args=connect_args)
+    engine = sa.create_engine(url, json_serializer=dumps, connect_args={"timeout": 30.0})
+
+    @sa.event.listens_for(engine, "connect")
+    def _connect(dbapi_connection: Any, _record: Any) -> None:
+        # the sqlite3 module's own transaction handling leaves DDL outside transactions: turn it
+        # off and begin them ourselves (below), so that a migration is all or nothing
+        dbapi_connection.isolation_level = None
+        cursor = dbapi_connection.cursor()
+        cursor.execute("PRAGMA foreign_keys = ON")
+        cursor.close()
+
+    @sa.event.listens_for(engine, "begin")
+    def _begin(connection: sa.Connection) -> None:
+        # IMMEDIATE takes the write lock at once: two writers wait for each other (busy timeout)
+        # instead of one failing when its read lock cannot be upgraded
+        connection.exec_driver_sql("BEGIN IMMEDIATE")
+
+    return engine
+
+
+def alembic_config(url_or_path: str | os.PathLike[str] | URL, connection: sa.Connection | None = None) -> Config:
+    """An Alembic configuration for a record, with the migrations shipped in the package: no
+    ``alembic.ini`` needed.
+
+    Parameters
+    ----------
+    url_or_path : str, os.PathLike or sqlalchemy.engine.URL
+        The record, as for :func:`resolve_url`.
+    connection : sqlalchemy.Connection, optional
+        A connection the migrations run on (in its transaction); without one, ``env.py`` opens
+        its own with :func:`open_engine`.
+
+    Returns
+    -------
+    alembic.config.Config
+        For ``alembic.command``: ``command.upgrade(alembic_config("record.sqlite"), "head")``.
+    """
+    from alembic.config import Config
+
+    url = url_or_path if isinstance(url_or_path, URL) else resolve_url(url_or_path)
+    config = Config()
+    config.set_main_option("script_location", str(MIGRATIONS))
+    # the option is interpolated by configparser: a % in the URL (an escaped password) is doubled
+    config.set_main_option("sqlalchemy.url", url.render_as_string(hide_password=False).replace("%", "%%"))
+    if connection is not None:
+        config.attributes["connection"] = connection
+    return config
+
+
+# --- the record -------------------------------------------------------------------------------
+
+
+class _Conflict(RecordError):
+    """A unique constraint refused a row (a race that a retry can settle)."""
+
+
+class Record:
+    """A patient record in an SQLite file or a PostgreSQL database.
+
+    Opening it migrates the schema to the newest revision. Each method is a transaction that
+    has committed when it returns.
+
+    Parameters
+    ----------
+    url_or_path : str or os.PathLike
+        ``record.sqlite`` or any path (an SQLite file, created if absent; its directory must
+        exist), ``sqlite:///PATH``, or ``postgresql://user:password@host:port/database``
+        (``postgresql://`` means psycopg 3; ``postgresql+psycopg://`` is the same).
+
+    Attributes
+    ----------
+    url : str
+        The database URL with any password masked (``***``).
+
+    Raises
+    ------
+    RecordError
+        A one-line message naming ``--db``: a directory that does not exist, a file that is not
+        a record, a server that cannot be reached or refuses the login, a record written by a
+        newer version of the package.
+    """
+
+    def __init__(self, url_or_path: str | os.PathLike[str]) -> None:
+        self._url = resolve_url(url_or_path)
+        self.url: str = self._url.render_as_string(hide_password=True)
+        self._engine: sa.Engine | None = open_engine(self._url)
+        self._sessions = orm.sessionmaker(self._engine, expire_on_commit=False)
+        try:
+            self._migrate()
+        except BaseException:
+            self._engine.dispose()
+            self._engine = None
+            raise
+
+    def __repr__(self) -> str:
+        return f"Record({self.url!r})"
+
+    def __enter__(self) -> Record:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the record's connections (again: nothing)."""
+        if self._engine is not None:
+            self._engine.dispose()
+            self._engine = None
+
+    # --- internals ----------------------------------------------------------------------------
+
+    def _db_error(self, err: BaseException) -> RecordError:
+        message = _one_line(err)
+        if self._url.password:
+            message = message.replace(str(self._url.password), "***")
+        if isinstance(err, sa.exc.OperationalError) and self._url.get_backend_name() == "postgresql":
+            return RecordError(f"--db {self.url}: cannot use the database server: {message}")
+        return RecordError(f"--db {self.url}: {message}")
+
+    @contextmanager
+    def _tx(self) -> Iterator[orm.Session]:
+        """One transaction, committed on leaving; database errors as :class:`RecordError`."""
+        if self._engine is None:
+            raise RecordError(f"--db {self.url}: the record is closed")
+        try:
+            with self._sessions.begin() as session:
+                yield session
+        except sa.exc.IntegrityError as err:
+            raise _Conflict(
+                f"--db {self.url}: refused (a duplicate or a dangling reference): {_one_line(err)}"
+            ) from None
+        except sa.exc.DBAPIError as err:
+            raise self._db_error(err) from None
+
+    def _migrate(self) -> None:
+        from alembic import command
+        from alembic.runtime.migration import MigrationContext
+        from alembic.script import ScriptDirectory
+
+        assert self._engine is not None
+        try:
+            with self._engine.begin() as connection:
+                if connection.dialect.name == "postgresql":
+                    connection.execute(sa.select(sa.func.pg_advisory_xact_lock(_MIGRATION_LOCK)))
+                config = alembic_config(self._url, connection)
+                current = MigrationContext.configure(connection).get_current_revision()
+                if current is None:
+                    # an empty alembic_version is a record downgraded to nothing: it may be upgraded
+                    tables = [t for t in sa.inspect(connection).get_table_names() if t != "alembic_version"]
+                    if tables:
+                        raise RecordError(
+                            f"--db {self.url}: is not a patient record (it holds other tables: {', '.join(tables[:3])})"
+                        )
+                elif current not in {s.revision for s in ScriptDirectory.from_config(config).walk_revisions()}:
+                    raise RecordError(
+                        f"--db {self.url}: the record's schema ({current}) is newer than this rehab_ilc knows: "
+                        "upgrade rehab_ilc"
+                    )
+                command.upgrade(config, "head")
+        except RecordError:
+            raise
+        except sa.exc.DBAPIError as err:
+            if isinstance(err, sa.exc.DatabaseError) and "not a database" in str(err.orig):
+                raise RecordError(f"--db {self.url}: is not a patient record ({_one_line(err)})") from None
+            raise self._db_error(err) from None
+        except Exception as err:  # alembic's CommandError, an unknown revision in the history
+            from alembic.util import CommandError
+
+            if isinstance(err, CommandError):
+                raise RecordError(f"--db {self.url}: cannot migrate the record: {_one_line(err)}") from None
+            raise
+
+    @staticmethod
+    def _get(session: orm.Session, cls: type[Any], key: Any, what: str) -> Any:
+        row = session.get(cls, key)
+        if row is None:
+            raise RecordError(f"no {what} {key!r} in the record")
+        return row
+
+    @staticmethod
+    def _running(row: TherapySession) -> None:
+        if row.status != "running":
+            raise RecordError(f"session {row.id} of patient {row.patient_id} has ended ({row.status})")
+
+    # --- patients -----------------------------------------------------------------------------
+
+    def add_patient(self, patient_id: str, notes: Mapping[str, Any] | None = None) -> bool:
+        """Add a patient unless they are in the record already (get-or-create).
+
+        An existing patient is left exactly as they are: their notes are not updated, whatever
+        ``notes`` says; compare with :meth:`patient` where that matters.
+
+        Parameters
+        ----------
+        patient_id : str
+            The patient's ID as the clinic gives it (1 to 128 characters, no surrounding spaces).
+        notes : mapping, optional
+            JSON-able notes, e.g. a simulated patient's parameters.
+
+        Returns
+        -------
+        bool
+            Whether the patient was added (False: they were there).
+        """
+        _check_patient_id(patient_id)
+        plain = _mapping(notes, "notes")
+        try:
+            with self._tx() as session:
+                if session.get(Patient, patient_id) is not None:
+                    return False
+                session.add(Patient(id=patient_id, created_at=_now(), notes=plain))
+        except _Conflict:  # added meanwhile by another process: got, not created
+            return False
+        return True
+
+    def patient(self, patient_id: str) -> dict[str, Any] | None:
+        """The patient as ``{"id", "created_at", "notes"}``, or None if not in the record."""
+        with self._tx() as session:
+            row = session.get(Patient, patient_id)
+            return None if row is None else {"id": row.id, "created_at": row.created_at, "notes": row.notes}
+
+    def patients(self) -> list[dict[str, Any]]:
+        """Every patient, by ID: ``{"id", "created_at", "notes", "sessions" (how many),
+        "last_session_at" (when the latest started, or None)}``."""
+        count = sa.func.count(TherapySession.id)
+        last = sa.func.max(TherapySession.started_at)
+        query = (
+            sa.select(Patient, count, last)
+            .outerjoin(TherapySession, TherapySession.patient_id == Patient.id)
+            .group_by(Patient.id)
+            .order_by(Patient.id)
+        )
+        with self._tx() as session:
+            return [
+                {"id": p.id, "created_at": p.created_at, "notes": p.notes, "sessions": n, "last_session_at": t}
+                for p, n, t in session.execute(query)
+            ]
+
+    # --- sessions -----------------------------------------------------------------------------
+
+    def start_session(
+        self, patient_id: str, protocol: str, protocol_toml: str, simulated: bool, config: Mapping[str, Any]
+    ) -> int:
+        """Start a session of a patient: numbered one more than their latest, status running.
+
+        Parameters
+        ----------
+        patient_id : str
+            A patient in the record.
+        protocol : str
+            The protocol's name.
+        protocol_toml : str
+            The resolved protocol, as TOML text.
+        simulated : bool
+            Whether the session runs on a simulated patient.
+        config : mapping
+            JSON-able configuration the session runs with.
+
+        Returns
+        -------
+        int
+            The session's ID (not its number: see :meth:`sessions`).
+        """
+        plain = _mapping(config, "config")
+        if not isinstance(protocol_toml, str):
+            raise TypeError(f"protocol_toml must be TOML text, not a {type(protocol_toml).__name__}")
+        for attempt in range(5):
+            try:
+                with self._tx() as session:
+                    self._get(session, Patient, patient_id, "patient")
+                    latest = session.scalar(
+                        sa.select(sa.func.max(TherapySession.number)).where(TherapySession.patient_id == patient_id)
+                    )
+                    row = TherapySession(
+                        patient_id=patient_id,
+                        number=(latest or 0) + 1,
+                        protocol=str(protocol),
+                        protocol_toml=protocol_toml,
+                        started_at=_now(),
+                        ended_at=None,
+                        status="running",
+                        simulated=bool(simulated),
+                        config=plain,
+                        summary=None,
+                    )
+                    session.add(row)
+                    session.flush()
+                    return row.id
+            except _Conflict:  # another process took the same number: count again
+                if attempt == 4:
+                    raise
+        raise AssertionError("unreachable")
+
+    def end_session(self, session_id: int, status: str, summary: Mapping[str, Any]) -> None:
+        """End a running session as ``"completed"``, ``"stopped"`` or ``"interrupted"``.
+
+        Raises
+        ------
+        RecordError
+            No such session, or it has ended already.
+        """
+        if status not in STATUSES[1:]:
+            raise ValueError(f"a session ends as one of {', '.join(STATUSES[1:])}, not {status!r}")
+        plain = _mapping(summary, "summary")
+        with self._tx() as session:
+            row: TherapySession = self._get(session, TherapySession, session_id, "session")
+            self._running(row)
+            row.status, row.ended_at, row.summary = status, _now(), plain
+
+    def interrupted(self, session_id: int, reason: str) -> None:
+        """Mark a session that never ended (its process died) as interrupted.
+
+        Sets the status and the end time and adds an ``"interrupted"`` event whose ``time`` is
+        the seconds since the session started and whose detail is ``{"reason": reason}``. Its
+        phases, repetitions and events stay; a phase that never ended keeps ``ended_at`` None.
+
+        Raises
+        ------
+        RecordError
+            No such session, or it has ended already.
+        """
+        now = _now()
+        with self._tx() as session:
+            row: TherapySession = self._get(session, TherapySession, session_id, "session")
+            self._running(row)
+            row.status, row.ended_at = "interrupted", now
+            elapsed = (now - row.started_at).total_seconds()
+            session.add(Event(session_id=row.id, time=elapsed, at=now, kind="interrupted", detail={"reason": reason}))
+
+    def sessions(self, patient_id: str) -> list[dict[str, Any]]:
+        """A patient's sessions by number: ``{"id", "patient_id", "number", "protocol",
+        "protocol_toml", "started_at", "ended_at", "status", "simulated", "config", "summary"}``."""
+        query = sa.select(TherapySession).where(TherapySession.patient_id == patient_id).order_by(TherapySession.number)
+        with self._tx() as session:
+            return [
+                {
+                    "id": s.id,
+                    "patient_id": s.patient_id,
+                    "number": s.number,
+                    "protocol": s.protocol,
+                    "protocol_toml": s.protocol_toml,
+                    "started_at": s.started_at,
+                    "ended_at": s.ended_at,
+                    "status": s.status,
+                    "simulated": s.simulated,
+                    "config": s.config,
+                    "summary": s.summary,
+                }
+                for s in session.scalars(query)
+            ]
+
+    # --- phases, repetitions, events ----------------------------------------------------------
+
+    def start_phase(self, session_id: int, index: int, name: str, kind: str) -> int:
+        """Start a phase of a running session at place ``index``; returns the phase's ID."""
+        if kind not in PHASE_KINDS:
+            raise ValueError(f"a phase's kind is one of {', '.join(PHASE_KINDS)}, not {kind!r}")
+        with self._tx() as session:
+            self._running(self._get(session, TherapySession, session_id, "session"))
+            taken = session.scalar(sa.select(Phase.id).where(Phase.session_id == session_id, Phase.index == index))
+            if taken is not None:
+                raise RecordError(f"session {session_id} has a phase {index} already")
+            row = Phase(
+                session_id=session_id,
+                index=int(index),
+                name=str(name),
+                kind=kind,
+                started_at=_now(),
+                ended_at=None,
+                summary=None,
+            )
+            session.add(row)
+            session.flush()
+            return row.id
+
+    def end_phase(self, phase_id: int, summary: Mapping[str, Any]) -> None:
+        """End a phase with its summary."""
+        plain = _mapping(summary, "summary")
+        with self._tx() as session:
+            row: Phase = self._get(session, Phase, phase_id, "phase")
+            if row.ended_at is not None:
+                raise RecordError(f"phase {phase_id} has ended already")
+            row.ended_at, row.summary = _now(), plain
+
+    def _open_phase(self, session: orm.Session, phase_id: int) -> Phase:
+        row: Phase = self._get(session, Phase, phase_id, "phase")
+        if row.ended_at is not None:
+            raise RecordError(f"phase {phase_id} has ended")
+        self._running(self._get(session, TherapySession, row.session_id, "session"))
+        return row
+
+    def add_repetition(
+        self,
+        phase_id: int,
+        index: int,
+        block: int,
+        metrics: Mapping[str, Any],
+        completed: bool = True,
+        started_at: datetime | None = None,
+    ) -> int:
+        """Add a repetition to a phase that has not ended (of a running session).
+
+        Parameters
+        ----------
+        phase_id : int
+            The phase.
+        index : int
+            Its place in the phase (unique there).
+        block : int
+            The progression block it belongs to.
+        metrics : mapping
+            JSON-able metrics: floats and lists of floats (rom, rms_error, sparc, ...).
+        completed : bool
+            False for a repetition cut short (by the safety supervisor, a stop).
+        started_at : datetime, optional
+            When it started (timezone-aware); by default, now.
+
+        Returns
+        -------
+        int
+            The repetition's ID.
+        """
+        plain = _mapping(metrics, "metrics")
+        with self._tx() as session:
+            self._open_phase(session, phase_id)
+            taken = session.scalar(
+                sa.select(Repetition.id).where(Repetition.phase_id == phase_id, Repetition.index == index)
+            )
+            if taken is not None:
+                raise RecordError(f"phase {phase_id} has a repetition {index} already")
+            row = Repetition(
+                phase_id=phase_id,
+                index=int(index),
+                block=int(block),
+                started_at=started_at or _now(),
+                metrics=plain,
+                completed=bool(completed),
+            )
+            session.add(row)
+            session.flush()
+            return row.id
+
+    def add_event(
+        self, session_id: int, kind: str, time: float, detail: Mapping[str, Any], phase_id: int | None = None
+    ) -> int:
+        """Add an event to a running session (optionally to one of its phases).
+
+        Parameters
+        ----------
+        session_id : int
+            The session.
+        kind : str
+            What happened (:data:`EVENT_KINDS` lists those the package writes).
+        time : float
+            Seconds since the session started (its own clock: simulated time in a simulation).
+        detail : mapping
+            JSON-able detail.
+        phase_id : int, optional
+            The phase it happened in, one of the session's.
+
+        Returns
+        -------
+        int
+            The event's ID.
+        """
+        plain = _mapping(detail, "detail")
+        seconds = float(time)
+        if not math.isfinite(seconds):
+            raise ValueError(f"an event's time must be finite seconds, not {time!r}")
+        with self._tx() as session:
+            self._running(self._get(session, TherapySession, session_id, "session"))
+            if phase_id is not None:
+                phase: Phase = self._get(session, Phase, phase_id, "phase")
+                if phase.session_id != session_id:
+                    raise RecordError(f"phase {phase_id} is not a phase of session {session_id}")
+            row = Event(session_id=session_id, phase_id=phase_id, time=seconds, at=_now(), kind=str(kind), detail=plain)
+            session.add(row)
+            session.flush()
+            return row.id
+
+    def phases(self, session_id: int) -> list[dict[str, Any]]:
+        """A session's phases in order: ``{"id", "session_id", "index", "name", "kind",
+        "started_at", "ended_at", "summary"}``."""
+        query = sa.select(Phase).where(Phase.session_id == session_id).order_by(Phase.index)
+        with self._tx() as session:
+            return [
+                {
+                    "id": p.id,
+                    "session_id": p.session_id,
+                    "index": p.index,
+                    "name": p.name,
+                    "kind": p.kind,
+                    "started_at": p.started_at,
+                    "ended_at": p.ended_at,
+                    "summary": p.summary,
+                }
+                for p in session.scalars(query)
+            ]
+
+    def repetitions(self, session_id: int) -> list[dict[str, Any]]:
+        """A session's repetitions, by phase and then by index: ``{"id", "phase_id",
+        "phase_index", "phase_name", "phase_kind", "index", "block", "started_at", "metrics",
+        "completed"}``."""
+        query = (
+            sa.select(Repetition, Phase.index, Phase.name, Phase.kind)
+            .join(Phase, Repetition.phase_id == Phase.id)
+            .where(Phase.session_id == session_id)
+            .order_by(Phase.index, Repetition.index)
+        )
+        with self._tx() as session:
+            return [
+                {
+                    "id": r.id,
+                    "phase_id": r.phase_id,
+                    "phase_index": phase_index,
+                    "phase_name": name,
+                    "phase_kind": kind,
+                    "index": r.index,
+                    "block": r.block,
+                    "started_at": r.started_at,
+                    "metrics": r.metrics,
+                    "completed": r.completed,
+                }
+                for r, phase_index, name, kind in session.execute(query)
+            ]
+
+    def events(self, session_id: int) -> list[dict[str, Any]]:
+        """A session's events by time: ``{"id", "session_id", "phase_id", "time", "at", "kind",
+        "detail"}``."""
+        query = sa.select(Event).where(Event.session_id == session_id).order_by(Event.time, Event.id)
+        with self._tx() as session:
+            return [
+                {
+                    "id": e.id,
+                    "session_id": e.session_id,
+                    "phase_id": e.phase_id,
+                    "time": e.time,
+                    "at": e.at,
+                    "kind": e.kind,
+                    "detail": e.detail,
+                }
+                for e in session.scalars(query)
+            ]
+
+    # --- learned state ------------------------------------------------------------------------
+
+    def save_learned(
+        self,
+        patient_id: str,
+        exercise: str,
+        session_id: int,
+        theta: np.ndarray | None,
+        u_ff: np.ndarray | None,
+        calibration: Mapping[str, Any],
+    ) -> int:
+        """Save what a session of the patient learned for an exercise.
+
+        The arrays are stored as ``numpy.save`` bytes (no pickles) and come back bit for bit;
+        earlier states of the same exercise stay in the record.
+
+        Parameters
+        ----------
+        patient_id : str
+            The patient.
+        exercise : str
+            A key naming the exercise (trajectory kind and parameters): what is learned for one
+            exercise does not carry to another.
+        session_id : int
+            The patient's session that learned it.
+        theta, u_ff : numpy.ndarray or None
+            The parameter estimates and the learned feedforward (numeric arrays).
+        calibration : mapping
+            JSON-able calibration of that session, e.g. the passive stiffness per joint.
+
+        Returns
+        -------
+        int
+            The saved state's ID.
+        """
+        if not isinstance(exercise, str) or not exercise:
+            raise ValueError(f"an exercise is named by a non-empty string, not {exercise!r}")
+        plain = _mapping(calibration, "calibration")
+        theta_bytes, theta_shape = _encode(theta, "theta")
+        u_ff_bytes, u_ff_shape = _encode(u_ff, "u_ff")
+        with self._tx() as session:
+            self._get(session, Patient, patient_id, "patient")
+            owner: TherapySession = self._get(session, TherapySession, session_id, "session")
+            if owner.patient_id != patient_id:
+                raise RecordError(f"session {session_id} is not a session of patient {patient_id}")
+            row = LearnedStateRow(
+                patient_id=patient_id,
+                exercise=exercise,
+                session_id=session_id,
+                saved_at=_now(),
+                theta=theta_bytes,
+                u_ff=u_ff_bytes,
+                shapes={"theta": theta_shape, "u_ff": u_ff_shape},
+                calibration=plain,
+            )
+            session.add(row)
+            session.flush()
+            return row.id
+
+    def load_learned(self, patient_id: str, exercise: str) -> LearnedState | None:
+        """The latest state saved for the patient and the exercise, or None if there is none."""
+        query = (
+            sa.select(LearnedStateRow)
+            .where(LearnedStateRow.patient_id == patient_id, LearnedStateRow.exercise == exercise)
+            .order_by(LearnedStateRow.id.desc())  # the order of saving, whatever the clock did
+            .limit(1)
+        )
+        with self._tx() as session:
+            row = session.scalar(query)
+            if row is None:
+                return None
+            return LearnedState(
+                theta=_decode(row.theta),
+                u_ff=_decode(row.u_ff),
+                calibration=row.calibration,
+                session_id=row.session_id,
+                saved_at=row.saved_at,
+                patient_id=row.patient_id,
+                exercise=row.exercise,
+                id=row.id,
+            )
+
+
+def _check_patient_id(patient_id: object) -> None:
+    if not isinstance(patient_id, str) or not patient_id or len(patient_id) > 128 or patient_id != patient_id.strip():
+        raise ValueError(f"a patient ID is 1 to 128 characters without surrounding spaces, not {patient_id!r}")

@@ -1,0 +1,1178 @@
+"""The patient's progress report: one self-contained HTML page of their course of therapy.
+
+``write_progress_report(record, "P001", "P001.html")`` writes a page for a therapist and a
+clinical engineer that opens offline: its style is inline CSS, its figures inline PNG (drawn
+on matplotlib's Agg canvas, without pyplot), and it has no script, font, stylesheet or image
+to fetch. Every text that comes from the record is HTML-escaped. Angles are in degrees.
+
+The sections:
+
+1. The patient: ID, number of sessions, dates, protocols, simulated or on the rig, the
+   therapist's limits and, for a simulated patient, the simulated patient's parameters.
+2. Across sessions (x = session number): an overview table; the passive range of motion per
+   joint; the estimated passive stiffness per joint beside the simulated one, with the
+   relative error in a table; spasticity (the simulated gain); smoothness (median SPARC and
+   LDLJ); tracking error; interaction force; impedance residual (first and last exercise
+   repetition); repetitions done; events per session by kind.
+3. Each session: the exercise repetitions' tracking error and impedance residual against the
+   repetition number (every session on one figure), and per session its phases, its
+   range-of-motion moves and its events.
+4. The learning carried: how each exercise block started (warm or cold, and why), session N's
+   first impedance residual over session N-1's last, and the residual over the whole course.
+
+The numbers across sessions come from :func:`progress_table` (plain data), so they can be
+checked without reading HTML. "Exercise repetitions" are those of the ``exercise`` phases (the
+blocks the controller learns in); the warm-up and cool-down count as repetitions done but
+not in the medians. A value the record lacks (an interrupted session, a diverged repetition)
+is left out of a median and shown as a dash.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import math
+import re
+from collections import Counter
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .record import EVENT_KINDS
+
+if TYPE_CHECKING:
+    import os
+
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+    from .record import Record
+
+__all__ = ["progress_table", "render_progress_report", "write_progress_report"]
+
+DEG = 180.0 / math.pi
+DPI = 100
+JOINTS = ("joint 1 (shoulder)", "joint 2 (elbow)")
+JOINT_COLORS = ("#1565c0", "#c62828")
+GUIDED = ("warm_up", "exercise", "cool_down")
+"""The phase kinds whose repetitions guide the patient's arm through the exercise."""
+PHASE_LABELS = {
+    "zero_force_sensor": "force sensor zeroing",
+    "prom_check": "range-of-motion check",
+    "warm_up": "warm-up",
+    "exercise": "exercise (learning)",
+    "cool_down": "cool-down",
+    "rest": "rest",
+}
+EVENT_LABELS = {
+    "force_limit_yield": "arm gave way at the force limit",
+    "force_limit_stop": "arm stopped at the force limit",
+    "progression": "range widened",
+    "back_off": "range narrowed",
+    "interrupted": "session interrupted",
+}
+EVENT_HELP = {
+    "force_limit_yield": "the contact force neared the safety limit and the safety supervisor let the arm give way",
+    "force_limit_stop": "the contact force reached the safety limit and the safety supervisor stopped the arm",
+    "progression": "a block went well (small tracking error and force): the next block's range is wider",
+    "back_off": "the arm gave way or stopped at the force limit in a block: the next block's range is narrower",
+    "interrupted": "the session ended before its last phase (a fault or a stop); what it finished is kept",
+}
+# the plain meaning of the reasons the runner gives for how an exercise block started
+START_REASONS = {
+    ("warm", "last session"): (
+        "started from what the last session learned (today's stiffness close enough to last time's)"
+    ),
+    ("warm", "this session"): "continued from the block before, in this session",
+    ("warm", "this session, the range changed"): (
+        "continued from the block before, in this session; the range was changed by progression"
+    ),
+}
+_START = re.compile(r"^\s*(warm|cold)\b\s*(?:\((.*)\))?\s*$", re.IGNORECASE)
+
+CSS = """
+body { font-family: system-ui, -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; color: #212121;
+       max-width: 1100px; margin: 1.5em auto; padding: 0 1em; line-height: 1.45; }
+h1 { font-size: 1.6em; border-bottom: 2px solid #37474f; padding-bottom: .2em; }
+h2 { font-size: 1.3em; margin-top: 2em; border-bottom: 1px solid #b0bec5; }
+h3 { font-size: 1.1em; margin-top: 1.5em; }
+table { border-collapse: collapse; margin: .6em 0 1em; font-size: .9em; }
+th, td { border: 1px solid #cfd8dc; padding: .25em .6em; text-align: left; vertical-align: top; }
+th { background: #eceff1; }
+td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
+img { max-width: 100%; height: auto; display: block; margin: .5em 0; }
+p.note { color: #546e7a; font-size: .9em; max-width: 60em; }
+details { margin: .4em 0; border: 1px solid #cfd8dc; border-radius: 4px; padding: .3em .8em; }
+summary { cursor: pointer; font-weight: 600; }
+.warm { color: #2e7d32; font-weight: 600; }
+.cold { color: #1565c0; font-weight: 600; }
+"""
+
+
+# ---------------------------------------------------------------- numbers
+
+
+@dataclass
+class _Session:
+    """A session as the record holds it: the session, its phases, repetitions and events."""
+
+    info: dict[str, Any]
+    phases: list[dict[str, Any]]
+    reps: list[dict[str, Any]]
+    events: list[dict[str, Any]]
+
+    def of(self, *kinds: str) -> list[dict[str, Any]]:
+        """The repetitions of the phases of ``kinds``."""
+        return [r for r in self.reps if r["phase_kind"] in kinds]
+
+
+def _course(record: Record, patient_id: str) -> tuple[dict[str, Any], list[_Session]]:
+    patient = record.patient(patient_id)
+    if patient is None:
+        raise ValueError(f"patient {patient_id!r} is not in the record")
+    sessions = [
+        _Session(s, record.phases(s["id"]), record.repetitions(s["id"]), record.events(s["id"]))
+        for s in record.sessions(patient_id)
+    ]
+    return patient, sessions
+
+
+def _number(v: Any) -> float:
+    """A stored number as a float; NaN for what is not one (JSON null stands for NaN or inf)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return math.nan
+    return float(v)
+
+
+def _pair(v: Any) -> list[float] | None:
+    """A stored per-joint value as a list of floats (NaN where missing); None when absent."""
+    if not isinstance(v, (list, tuple)) or not v:
+        return None
+    return [_number(x) for x in v]
+
+
+def _two(v: Any) -> list[float]:
+    """A stored per-joint value as exactly two floats (NaN where missing)."""
+    a = (_pair(v) or [])[:2]
+    return a + [math.nan] * (2 - len(a))
+
+
+def _finite(values: list[float]) -> np.ndarray:
+    a = np.asarray(values, dtype=float)
+    return a[np.isfinite(a)]
+
+
+def _median(values: list[float]) -> float | None:
+    a = _finite(values)
+    return float(np.median(a)) if a.size else None
+
+
+def _max(values: list[float]) -> float | None:
+    a = _finite(values)
+    return float(np.max(a)) if a.size else None
+
+
+def _worse(v: Any) -> float:
+    """The worse joint's value of a per-joint metric (its larger finite entry), NaN if none."""
+    a = _finite(_pair(v) or [])
+    return float(np.max(a)) if a.size else math.nan
+
+
+def _deg(v: list[float] | None) -> list[float] | None:
+    return None if v is None else [x * DEG for x in v]
+
+
+def _start(text: Any, first_time: bool) -> tuple[str, str]:
+    """How a block started: ``("warm" | "cold" | "", why)`` in plain words."""
+    if not isinstance(text, str) or not text.strip():
+        return "", "not recorded"
+    m = _START.match(text)
+    if m is None:
+        return "", text
+    how, reason = m.group(1).lower(), (m.group(2) or "").strip()
+    if (how, reason) in START_REASONS:
+        return how, START_REASONS[how, reason]
+    if reason:
+        return how, reason
+    if how == "warm":
+        return how, "started from a learned state"
+    if first_time:
+        return how, "the first session of this exercise: nothing learned yet"
+    return how, "nothing learned to start from (the protocol does not carry learning, or the exercise is new)"
+
+
+def _blocks(s: _Session, first_time: bool) -> list[dict[str, Any]]:
+    """The session's exercise blocks: name, how each started, its range and residuals."""
+    out: list[dict[str, Any]] = []
+    for p in s.phases:
+        if p["kind"] != "exercise":
+            continue
+        summary = p.get("summary") or {}
+        reps = [r for r in s.reps if r["phase_id"] == p["id"]]
+        residuals = [_worse(r["metrics"].get("rms_impedance_residual")) for r in reps]
+        finite = [x for x in residuals if math.isfinite(x)]
+        how, why = _start(summary.get("start"), first_time and not out)
+        out.append(
+            {
+                "name": p["name"],
+                "start": summary.get("start"),
+                "warm": how == "warm" if how else None,
+                "why": why,
+                "range_fraction": _number(summary.get("range_fraction")) if "range_fraction" in summary else None,
+                "repetitions": len(reps),
+                "first_residual": finite[0] if finite else None,
+                "last_residual": finite[-1] if finite else None,
+            }
+        )
+    return out
+
+
+def _session_row(s: _Session, before: dict[str, Any] | None, first_time: bool) -> dict[str, Any]:
+    info = s.info
+    summary = info.get("summary") or {}
+    config = info.get("config") or {}
+    # the calibration as the range-of-motion phase wrote it: also there for a session cut short
+    prom: dict[str, Any] = next((p["summary"] for p in s.phases if p["kind"] == "prom_check" and p.get("summary")), {})
+
+    def measured(key: str) -> Any:
+        v = summary.get(key)
+        return v if v is not None else prom.get(key)
+
+    simulated = bool(info.get("simulated"))
+    day = (config.get("patient") or {}) if simulated else {}
+    sim_k = summary.get("simulated_stiffness")
+    sim_k = _pair(sim_k if sim_k is not None else day.get("stiffness")) if simulated else None
+    sim_s = summary.get("simulated_spasticity_gain")
+    sim_s = sim_s if sim_s is not None else day.get("spasticity_gain")
+    stiffness = _pair(measured("stiffness"))
+    rel = None
+    if stiffness is not None and sim_k is not None:
+        rel = [(e - t) / t if t else math.nan for e, t in zip(stiffness, sim_k, strict=False)]
+
+    exercise = s.of("exercise")
+    metrics = [r["metrics"] for r in exercise]
+    rms = np.array([_two(m.get("rms_error")) for m in metrics], dtype=float).reshape(-1, 2)
+    rms_joint = [_median(list(rms[:, j])) for j in range(2)]
+    joint_values = [v for v in rms_joint if v is not None]
+    rms_joint_deg = [math.nan if v is None else v * DEG for v in rms_joint]
+    residuals = [x for x in (_worse(m.get("rms_impedance_residual")) for m in metrics) if math.isfinite(x)]
+    peak = [_number(m.get("peak_force")) for m in metrics]
+    first = residuals[0] if residuals else None
+    last_before = before.get("last_residual") if before is not None else None
+    kinds = Counter(e["kind"] for e in s.events)
+    safety = config.get("safety") or {}
+    return {
+        "number": int(info["number"]),
+        "session_id": info["id"],
+        "date": info["started_at"],
+        "status": info["status"],
+        "protocol": info["protocol"],
+        "simulated": simulated,
+        "prom_min_deg": _deg(_pair(measured("prom_min"))),
+        "prom_max_deg": _deg(_pair(measured("prom_max"))),
+        "limit_min_deg": _deg(_pair(safety.get("joint_min"))),
+        "limit_max_deg": _deg(_pair(safety.get("joint_max"))),
+        "force_limit": _number(safety["max_contact_force"]) if "max_contact_force" in safety else None,
+        "stiffness": stiffness,
+        "damping": _pair(measured("damping")),
+        "stiffness_simulated": sim_k,
+        "stiffness_rel_error": rel,
+        "spasticity_gain_simulated": _number(sim_s) if simulated and sim_s is not None else None,
+        "sparc_median": _median([_number(m.get("sparc")) for m in metrics]),
+        "ldlj_median": _median([_number(m.get("ldlj")) for m in metrics]),
+        "rms_error_median_deg": max(joint_values) * DEG if joint_values else None,
+        "rms_error_median_joint_deg": rms_joint_deg,
+        "peak_force_median": _median(peak),
+        "peak_force_max": _max(peak),
+        "first_residual": first,
+        "last_residual": residuals[-1] if residuals else None,
+        "carry_ratio": first / last_before if first is not None and last_before else None,
+        "repetitions": len(s.of(*GUIDED)),
+        "exercise_repetitions": len(exercise),
+        "events": len(s.events),
+        "events_by_kind": dict(kinds),
+        "range_fraction": _number(summary["range_fraction"]) if "range_fraction" in summary else None,
+        "blocks": _blocks(s, first_time),
+    }
+
+
+def _rows(sessions: list[_Session]) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    seen_exercise = False
+    for s in sessions:
+        rows.append(_session_row(s, rows[-1] if rows else None, not seen_exercise))
+        seen_exercise = seen_exercise or any(p["kind"] == "exercise" for p in s.phases)
+    return rows
+
+
+def progress_table(record: Record, patient_id: str) -> list[dict[str, Any]]:
+    """The per-session numbers of the progress report, one dict per session by number.
+
+    Parameters
+    ----------
+    record : Record
+        The patient record.
+    patient_id : str
+        The patient.
+
+    Returns
+    -------
+    list of dict
+        Per session: ``number``, ``session_id``, ``date`` (when it started, UTC datetime),
+        ``status``, ``protocol``, ``simulated``;
+        ``prom_min_deg``, ``prom_max_deg``: the passive range of motion measured, per joint (deg);
+        ``limit_min_deg``, ``limit_max_deg``, ``force_limit``: the therapist's limits (deg, N);
+        ``stiffness``, ``damping``: the estimated passive stiffness (N m/rad) and damping
+        (N m s/rad) per joint; ``stiffness_simulated``: the simulated patient's (None on a rig);
+        ``stiffness_rel_error``: ``(estimated - simulated) / simulated`` per joint;
+        ``spasticity_gain_simulated`` (N m s/rad, None on a rig);
+        ``sparc_median``, ``ldlj_median``: the median smoothness of the exercise repetitions;
+        ``rms_error_median_deg``: the median RMS tracking error of the exercise repetitions of
+        the worse joint (deg), ``rms_error_median_joint_deg`` of each joint;
+        ``peak_force_median``, ``peak_force_max``: of the repetitions' peak contact force (N);
+        ``first_residual``, ``last_residual``: the RMS impedance residual (worse joint, N m) of
+        the first and the last exercise repetition; ``carry_ratio``: this session's first
+        residual over the previous session's last; ``repetitions`` (warm-up, exercise and
+        cool-down), ``exercise_repetitions``; ``events`` (how many), ``events_by_kind``;
+        ``range_fraction``: the range the next session starts from (of the range of motion);
+        ``blocks``: the exercise blocks (``name``, ``start``, ``warm``, ``why``,
+        ``range_fraction``, ``repetitions``, ``first_residual``, ``last_residual``).
+        A per-joint value is a list of two floats (NaN where the record has none); a value the
+        record does not have at all is None.
+
+    Raises
+    ------
+    ValueError
+        The patient is not in the record.
+    """
+    _, sessions = _course(record, patient_id)
+    return _rows(sessions)
+
+
+# ---------------------------------------------------------------- figures
+
+
+def _figure(ncols: int = 1, figsize: tuple[float, float] = (9.0, 3.0), **kw: Any) -> tuple[Figure, list[Axes]]:
+    """A Figure on the Agg canvas (no pyplot: no global state, nothing needs a screen)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, ncols, squeeze=False, **kw)
+    return fig, list(axes[0])
+
+
+def _img(fig: Figure, alt: str) -> str:
+    """The figure as an inline PNG ``<img>``; the figure is cleared (its memory freed) after."""
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, format="png", dpi=DPI)
+    finally:
+        fig.clear()
+    data = base64.b64encode(buf.getvalue()).decode("ascii")
+    return f'<img src="data:image/png;base64,{data}" alt="{_e(alt)}">'
+
+
+def _sessions_x(ax: Axes, label: bool = True) -> None:
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    if label:
+        ax.set_xlabel("session")
+    ax.grid(True, alpha=0.3)
+
+
+def _series(rows: list[dict[str, Any]], key: str, j: int | None = None) -> np.ndarray:
+    """A column of the table as floats (NaN where missing): ``rows[i][key]`` or its joint ``j``."""
+    out = []
+    for r in rows:
+        v = r.get(key)
+        if j is not None:
+            v = v[j] if isinstance(v, list) and len(v) > j else None
+        out.append(math.nan if v is None else float(v))
+    return np.asarray(out, dtype=float)
+
+
+def _log_y(ax: Axes, values: list[np.ndarray]) -> None:
+    """A log y axis when every value is positive (a residual falls by decades), its ticks
+    labelled as plain numbers (0.5, 1, 2, 10) rather than powers of ten."""
+    from matplotlib.ticker import FuncFormatter
+
+    vals = _finite(list(np.concatenate(values))) if values else np.array([])
+    if not vals.size or np.any(vals <= 0):
+        return
+    ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+
+    def minor(v: float, _: Any) -> str:
+        # only the twos and fives between the decades: every minor tick would crowd the axis
+        mantissa = v / 10 ** math.floor(math.log10(v) + 1e-9)
+        return f"{v:g}" if round(mantissa) in (2, 5) and abs(mantissa - round(mantissa)) < 1e-6 else ""
+
+    ax.yaxis.set_minor_formatter(FuncFormatter(minor))
+    ax.tick_params(axis="y", which="minor", labelsize=7)
+
+
+def _marker(n: int) -> str | None:
+    return "o" if n <= 40 else None
+
+
+def _prom_figure(rows: list[dict[str, Any]]) -> Figure:
+    x = _series(rows, "number")
+    fig, axes = _figure(2, sharex=True)
+    for j, ax in enumerate(axes):
+        lo, hi = _series(rows, "prom_min_deg", j), _series(rows, "prom_max_deg", j)
+        c = JOINT_COLORS[j]
+        ax.fill_between(x, lo, hi, color=c, alpha=0.2, lw=0, label="passive range of motion")
+        ax.plot(x, lo, "-", color=c, marker=_marker(len(x)), ms=3)
+        ax.plot(x, hi, "-", color=c, marker=_marker(len(x)), ms=3)
+        lim_lo, lim_hi = _series(rows, "limit_min_deg", j), _series(rows, "limit_max_deg", j)
+        if np.isfinite(lim_lo).any():
+            ax.plot(x, lim_lo, "--", color="#757575", lw=1, label="therapist's limits")
+            ax.plot(x, lim_hi, "--", color="#757575", lw=1)
+        ax.set_title(JOINTS[j], fontsize=10)
+        ax.set_ylabel("angle (deg)")
+        _sessions_x(ax)
+        ax.legend(fontsize=8, loc="best")
+    return fig
+
+
+def _stiffness_figure(rows: list[dict[str, Any]]) -> Figure:
+    x = _series(rows, "number")
+    fig, axes = _figure(2, sharex=True)
+    for j, ax in enumerate(axes):
+        ax.plot(x, _series(rows, "stiffness", j), "-", marker="o", ms=4, color=JOINT_COLORS[j], label="estimated")
+        sim = _series(rows, "stiffness_simulated", j)
+        if np.isfinite(sim).any():
+            ax.plot(x, sim, "--", marker="s", ms=4, color="#757575", label="simulated patient")
+        ax.set_title(JOINTS[j], fontsize=10)
+        ax.set_ylabel("stiffness (N m/rad)")
+        _sessions_x(ax)
+        ax.legend(fontsize=8, loc="best")
+    return fig
+
+
+def _line_figure(
+    rows: list[dict[str, Any]], lines: list[tuple[str, str, str]], ylabel: str, log: bool = False
+) -> Figure:
+    """One panel of columns against the session: ``lines`` of ``(key, label, style)``."""
+    x = _series(rows, "number")
+    fig, [ax] = _figure(1, figsize=(9.0, 3.0))
+    for key, label, style in lines:
+        ax.plot(x, _series(rows, key), style, marker=_marker(len(x)), ms=4, label=label)
+    if log:
+        _log_y(ax, [_series(rows, key) for key, _, _ in lines])
+    ax.set_ylabel(ylabel)
+    _sessions_x(ax)
+    if len(lines) > 1:
+        ax.legend(fontsize=8, loc="best")
+    return fig
+
+
+def _smoothness_figure(rows: list[dict[str, Any]]) -> Figure:
+    x = _series(rows, "number")
+    fig, axes = _figure(2, sharex=True)
+    for ax, key, title in zip(axes, ("sparc_median", "ldlj_median"), ("SPARC", "LDLJ"), strict=True):
+        ax.plot(x, _series(rows, key), "-", marker=_marker(len(x)), ms=4, color="#6a1b9a")
+        ax.set_title(f"{title} (median of the exercise repetitions)", fontsize=10)
+        ax.set_ylabel(f"{title} (higher = smoother)")
+        _sessions_x(ax)
+    return fig
+
+
+def _tracking_figure(rows: list[dict[str, Any]]) -> Figure:
+    x = _series(rows, "number")
+    fig, [ax] = _figure(1)
+    ax.plot(x, _series(rows, "rms_error_median_deg"), "-", marker=_marker(len(x)), ms=4, color="k", label="worse joint")
+    for j in range(2):
+        y = _series(rows, "rms_error_median_joint_deg", j)
+        ax.plot(x, y, ":", color=JOINT_COLORS[j], lw=1.2, label=JOINTS[j])
+    ax.set_ylabel("RMS tracking error (deg)")
+    ax.set_ylim(bottom=0)
+    _sessions_x(ax)
+    ax.legend(fontsize=8, loc="best")
+    return fig
+
+
+def _force_figure(rows: list[dict[str, Any]]) -> Figure:
+    x = _series(rows, "number")
+    fig, [ax] = _figure(1)
+    ax.plot(x, _series(rows, "peak_force_median"), "-", marker=_marker(len(x)), ms=4, label="median peak force")
+    ax.plot(x, _series(rows, "peak_force_max"), "-", marker=_marker(len(x)), ms=4, label="largest peak force")
+    limit = _series(rows, "force_limit")
+    if np.isfinite(limit).any():
+        ax.plot(x, limit, "--", color="#c62828", lw=1, label="safety limit")
+    ax.set_ylabel("contact force (N)")
+    ax.set_ylim(bottom=0)
+    _sessions_x(ax)
+    ax.legend(fontsize=8, loc="best")
+    return fig
+
+
+def _repetitions_figure(rows: list[dict[str, Any]]) -> Figure:
+    x = _series(rows, "number")
+    ex = _series(rows, "exercise_repetitions")
+    other = _series(rows, "repetitions") - ex
+    fig, [ax] = _figure(1, figsize=(9.0, 2.6))
+    ax.bar(x, ex, color="#1565c0", label="exercise (learning)")
+    ax.bar(x, other, bottom=ex, color="#90caf9", label="warm-up and cool-down")
+    ax.set_ylabel("repetitions")
+    _sessions_x(ax)
+    ax.legend(fontsize=8, loc="best")
+    return fig
+
+
+def _per_repetition(s: _Session) -> tuple[np.ndarray, np.ndarray]:
+    """The session's exercise repetitions: RMS tracking error (worse joint, deg) and impedance
+    residual (worse joint, N m), in the order they ran."""
+    metrics = [r["metrics"] for r in s.of("exercise")]
+    err = np.array([_worse(m.get("rms_error")) * DEG for m in metrics], dtype=float)
+    res = np.array([_worse(m.get("rms_impedance_residual")) for m in metrics], dtype=float)
+    return err, res
+
+
+def _repetition_figure(sessions: list[_Session]) -> Figure:
+    """Every session's exercise repetitions on one figure per quantity, coloured by session."""
+    from matplotlib import colormaps
+    from matplotlib.colors import Normalize
+
+    fig, axes = _figure(2, figsize=(10.0, 3.4))
+    numbers = [int(s.info["number"]) for s in sessions]
+    norm = Normalize(min(numbers), max(max(numbers), min(numbers) + 1))
+    cmap = colormaps["viridis"]
+    positive = []
+    for s, n in zip(sessions, numbers, strict=True):
+        err, res = _per_repetition(s)
+        if not len(err):
+            continue
+        k = np.arange(1, len(err) + 1)
+        color = cmap(norm(n))
+        label = f"session {n}" if len(sessions) <= 8 else None
+        axes[0].plot(k, err, "-", color=color, lw=1.2, label=label)
+        axes[1].plot(k, res, "-", color=color, lw=1.2, label=label)
+        positive.append(res)
+    axes[0].set_ylabel("RMS tracking error (deg)")
+    axes[0].set_ylim(bottom=0)
+    axes[1].set_ylabel("impedance residual (N m)")
+    _log_y(axes[1], positive)
+    for ax in axes:
+        ax.set_xlabel("exercise repetition in the session")
+        _sessions_x(ax, label=False)
+    if len(sessions) <= 8:
+        axes[1].legend(fontsize=7, loc="best")
+    else:
+        from matplotlib.cm import ScalarMappable
+        from matplotlib.ticker import MaxNLocator
+
+        mappable = ScalarMappable(norm=norm, cmap=cmap)
+        fig.colorbar(mappable, ax=axes, label="session", shrink=0.9, ticks=MaxNLocator(integer=True))
+    return fig
+
+
+def _course_figure(sessions: list[_Session], rows: list[dict[str, Any]]) -> Figure:
+    """The impedance residual of every exercise repetition of the course in order, the session
+    boundaries marked, each block's first repetition marked warm or cold."""
+    fig, [ax] = _figure(1, figsize=(10.0, 3.2))
+    offset = 0
+    ticks, labels = [], []
+    warm_x: list[float] = []
+    warm_y: list[float] = []
+    cold_x: list[float] = []
+    cold_y: list[float] = []
+    values = []
+    for s, row in zip(sessions, rows, strict=True):
+        _, res = _per_repetition(s)
+        k = offset + np.arange(1, len(res) + 1)
+        ax.plot(k, res, "-", color="#37474f", lw=1)
+        values.append(res)
+        # the first repetition of each block: where it started from
+        at = 0
+        for block in row["blocks"]:
+            if at < len(res) and block["warm"] is not None:
+                (warm_x if block["warm"] else cold_x).append(float(k[at]))
+                (warm_y if block["warm"] else cold_y).append(float(res[at]))
+            at += block["repetitions"]
+        if len(res):
+            ticks.append(offset + 0.5 * (len(res) + 1))
+            labels.append(str(row["number"]))
+        offset += len(res)
+        ax.axvline(offset + 0.5, color="#b0bec5", lw=0.8)
+    ax.plot(warm_x, warm_y, "o", color="#2e7d32", ms=5, label="block started warm")
+    ax.plot(cold_x, cold_y, "s", color="#1565c0", ms=5, label="block started cold")
+    _log_y(ax, values)
+    # at most about 20 session labels: more would overlap
+    step = max(1, math.ceil(len(ticks) / 20))
+    ax.set_xticks(ticks[::step], labels[::step])
+    ax.set_xlabel("session (its exercise repetitions in order)")
+    ax.set_ylabel("impedance residual (N m)")
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    return fig
+
+
+# ---------------------------------------------------------------- HTML
+
+
+def _e(v: Any) -> str:
+    return html.escape(str(v), quote=True)
+
+
+def _f(v: Any, digits: int = 2) -> str:
+    """A number for a table; a dash for one the record does not have."""
+    if v is None or isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        return "&ndash;"
+    return f"{v:.{digits}f}"
+
+
+def _pct(v: Any, digits: int = 0, sign: bool = False) -> str:
+    if v is None or not isinstance(v, (int, float)) or not math.isfinite(v):
+        return "&ndash;"
+    return f"{100 * v:{'+' if sign else ''}.{digits}f} %"
+
+
+def _j(v: Any, j: int) -> Any:
+    return v[j] if isinstance(v, list) and len(v) > j else None
+
+
+def _date(d: Any, time: bool = True) -> str:
+    if not isinstance(d, datetime):
+        return "&ndash;"
+    return _e(d.strftime("%Y-%m-%d %H:%M UTC" if time else "%Y-%m-%d"))
+
+
+def _table(head: list[str], body: list[list[str]], num: set[int] | None = None) -> str:
+    """A table of cells given as HTML (already escaped); columns in ``num`` right-aligned."""
+    num = num or set()
+    out = ["<table>"]
+    if head:
+        out += ["<thead><tr>", *(f"<th>{h}</th>" for h in head), "</tr></thead>"]
+    out.append("<tbody>")
+    for row in body:
+        out.append(
+            "<tr>" + "".join(f'<td class="num">{c}</td>' if i in num else f"<td>{c}</td>" for i, c in enumerate(row))
+        )
+        out.append("</tr>")
+    out.append("</tbody></table>")
+    return "".join(out)
+
+
+def _note(text: str) -> str:
+    return f'<p class="note">{text}</p>'
+
+
+def _header(patient: dict[str, Any], rows: list[dict[str, Any]]) -> str:
+    pid = patient["id"]
+    out = [f"<h1>Progress report: patient {_e(pid)}</h1>", "<h2>1. The patient</h2>"]
+    facts: list[list[str]] = [["Patient ID", _e(pid)]]
+    statuses = Counter(r["status"] for r in rows)
+    status = ", ".join(f"{n} {_e(k)}" for k, n in statuses.items())
+    facts.append(["Sessions", f"{len(rows)}" + (f" ({status})" if rows else "")])
+    if rows:
+        facts.append(["Dates", f"{_date(rows[0]['date'])} to {_date(rows[-1]['date'])}"])
+        protocols = list(dict.fromkeys(r["protocol"] for r in rows))
+        facts.append(["Protocol" + ("s" if len(protocols) > 1 else ""), ", ".join(_e(p) for p in protocols)])
+        sim = [r["number"] for r in rows if r["simulated"]]
+        if len(sim) == len(rows):
+            where = "simulation: a simulated patient's arm, not a person"
+        elif not sim:
+            where = "the rehabilitation robot (rig)"
+        else:
+            where = f"both: sessions {', '.join(str(n) for n in sim)} in simulation, the others on the rig"
+        facts.append(["Run on", _e(where)])
+        last = rows[-1]
+        limits = []
+        if last["force_limit"] is not None:
+            limits.append(f"contact force up to {_f(last['force_limit'], 0)} N")
+        for j in range(2):
+            lo, hi = _j(last["limit_min_deg"], j), _j(last["limit_max_deg"], j)
+            if lo is not None and hi is not None:
+                limits.append(f"{_e(JOINTS[j])} from {_f(lo, 0)}&deg; to {_f(hi, 0)}&deg;")
+        if limits:
+            facts.append(["Therapist's limits (latest session)", "; ".join(limits)])
+    facts.append(["Patient added to the record", _date(patient.get("created_at"))])
+    out.append(_table([], facts))
+    notes = dict(patient.get("notes") or {})
+    simulated = notes.pop("simulated", None)
+    if isinstance(simulated, dict):
+        out.append("<h3>The simulated patient</h3>")
+        out.append(
+            _note(
+                "The sessions ran against a simulated arm whose stiffness and spasticity fall from day to day "
+                "(each day's values: the first day's times (1 &minus; daily fall)<sup>session &minus; 1</sup>, "
+                "with a small random day-to-day variation). The report compares what the robot measured with "
+                "these known values."
+            )
+        )
+        out.append(_table(["Parameter", "Value"], _simulated_rows(simulated)))
+    if notes:
+        out.append("<h3>Notes on the patient</h3>")
+        out.append(_table([], [[_e(k), _e(_text(v))] for k, v in notes.items()]))
+    return "\n".join(out)
+
+
+def _text(v: Any) -> str:
+    return v if isinstance(v, str) else json.dumps(v, ensure_ascii=False)
+
+
+def _simulated_rows(p: dict[str, Any]) -> list[list[str]]:
+    known = {"stiffness", "spasticity_gain", "spasticity_threshold", "voluntary_amplitude", "rate", "noise", "seed"}
+    rows = []
+    k = _pair(p.get("stiffness"))
+    if k is not None:
+        rows.append(
+            [
+                "passive stiffness on the first day (N m/rad)",
+                "; ".join(f"{_e(JOINTS[j])}: {_f(_j(k, j), 2)}" for j in range(min(2, len(k)))),
+            ]
+        )
+    if "spasticity_gain" in p:
+        rows.append(
+            [
+                "spasticity gain on the first day (N m s/rad): extra resistance per rad/s of stretch speed "
+                "above the threshold",
+                _f(_number(p["spasticity_gain"]), 2),
+            ]
+        )
+    if "spasticity_threshold" in p:
+        v = _number(p["spasticity_threshold"])
+        rows.append(["spasticity threshold (stretch speed)", f"{_f(v, 2)} rad/s ({_f(v * DEG, 0)}&deg;/s)"])
+    a = _pair(p.get("voluntary_amplitude"))
+    if a is not None:
+        rows.append(
+            [
+                "the patient's own effort, amplitude per joint (N m; 0: fully passive)",
+                "; ".join(f"{_e(JOINTS[j])}: {_f(_j(a, j), 2)}" for j in range(min(2, len(a)))),
+            ]
+        )
+    if "rate" in p:
+        rows.append(["daily fall of stiffness and spasticity", _pct(_number(p["rate"]), 1)])
+    if "noise" in p:
+        rows.append(["day-to-day random variation (standard deviation)", _pct(_number(p["noise"]), 1)])
+    if "seed" in p:
+        rows.append(["random seed", _e(p["seed"])])
+    rows.extend([_e(key), _e(_text(v))] for key, v in p.items() if key not in known)
+    return rows
+
+
+def _overview(rows: list[dict[str, Any]]) -> str:
+    head = [
+        "Session",
+        "Date",
+        "Status",
+        f"Range of motion, {JOINTS[0]} (deg)",
+        f"Range of motion, {JOINTS[1]} (deg)",
+        "Stiffness est. (N m/rad)",
+        "SPARC",
+        "RMS error (deg)",
+        "Peak force, median (N)",
+        "Impedance residual first &rarr; last (N m)",
+        "Repetitions",
+        "Events",
+    ]
+    body = []
+    for r in rows:
+        prom = [
+            f"{_f(_j(r['prom_min_deg'], j), 0)} to {_f(_j(r['prom_max_deg'], j), 0)}"
+            if r["prom_min_deg"] is not None and r["prom_max_deg"] is not None
+            else "&ndash;"
+            for j in range(2)
+        ]
+        k = r["stiffness"]
+        body.append(
+            [
+                str(r["number"]),
+                _date(r["date"], time=False),
+                _e(r["status"]),
+                *prom,
+                " / ".join(_f(_j(k, j), 2) for j in range(2)) if k is not None else "&ndash;",
+                _f(r["sparc_median"], 2),
+                _f(r["rms_error_median_deg"], 2),
+                _f(r["peak_force_median"], 1),
+                f"{_f(r['first_residual'], 2)} &rarr; {_f(r['last_residual'], 2)}",
+                str(r["repetitions"]),
+                str(r["events"]),
+            ]
+        )
+    return _table(head, body, num=set(range(3, 12)))
+
+
+def _stiffness_table(rows: list[dict[str, Any]]) -> str:
+    head = ["Session"]
+    for name in JOINTS:
+        head += [f"{name}: estimated", "simulated", "relative error"]
+    body = []
+    for r in rows:
+        cells = [str(r["number"])]
+        for j in range(2):
+            cells += [
+                _f(_j(r["stiffness"], j), 2),
+                _f(_j(r["stiffness_simulated"], j), 2),
+                _pct(_j(r["stiffness_rel_error"], j), 1, sign=True),
+            ]
+        body.append(cells)
+    return _table(head, body, num=set(range(1, 7)))
+
+
+def _events_table(rows: list[dict[str, Any]]) -> str:
+    kinds = list(EVENT_KINDS) + sorted({k for r in rows for k in r["events_by_kind"]} - set(EVENT_KINDS))
+    head = ["Session", *(_e(EVENT_LABELS.get(k, k)) for k in kinds), "All"]
+    body = [[str(r["number"]), *(str(r["events_by_kind"].get(k, 0)) for k in kinds), str(r["events"])] for r in rows]
+    table = _table(head, body, num=set(range(1, len(kinds) + 2)))
+    items = "".join(
+        f"<li><b>{_e(EVENT_LABELS.get(k, k))}</b>: {_e(EVENT_HELP[k])}</li>" for k in kinds if k in EVENT_HELP
+    )
+    return table + f'<ul class="note">{items}</ul>'
+
+
+def _across(rows: list[dict[str, Any]]) -> str:
+    out = ["<h2>2. Across sessions</h2>", _overview(rows)]
+    out.append(
+        _note(
+            "Range of motion: the angles reached (from extension to flexion). Stiffness: joint 1 / joint 2. "
+            "SPARC: smoothness, higher (nearer zero) is smoother. RMS error: the worse joint. "
+            "Medians are over the exercise repetitions of the session."
+        )
+    )
+
+    out.append("<h3>Passive range of motion</h3>")
+    out.append(_img(_prom_figure(rows), "passive range of motion per joint across sessions"))
+    out.append(
+        _note(
+            "The shaded band spans the angles the robot reached moving each joint slowly from the rest posture "
+            "towards each limit, until the contact force reached the protocol's threshold or the move reached the "
+            "therapist's limit (dashed). A wider band: a larger passive range of motion. The exercises are "
+            "centred in it and scaled to a fraction of it."
+        )
+    )
+
+    out.append("<h3>Passive stiffness</h3>")
+    out.append(_img(_stiffness_figure(rows), "estimated passive stiffness per joint across sessions"))
+    simulated = any(r["stiffness_simulated"] is not None for r in rows)
+    out.append(
+        _note(
+            "How strongly the relaxed limb resists being moved away from its rest posture, per joint: estimated "
+            "from the range-of-motion moves by fitting the torque the limb exerted to "
+            "stiffness &times; angle from rest + damping &times; speed (least squares). Lower: a less stiff "
+            "limb."
+            + (
+                " The simulated patient's true value is drawn beside it; the table gives the relative error "
+                "(estimated &minus; simulated) / simulated."
+                if simulated
+                else ""
+            )
+        )
+    )
+    out.append(_stiffness_table(rows))
+
+    out.append("<h3>Spasticity</h3>")
+    if any(r["spasticity_gain_simulated"] is not None for r in rows):
+        fig = _line_figure(rows, [("spasticity_gain_simulated", "simulated gain", "-")], "gain (N m s/rad)")
+        out.append(_img(fig, "simulated spasticity gain across sessions"))
+        out.append(
+            _note(
+                "Spasticity: the extra resistance a spastic muscle puts up against a fast stretch, which grows "
+                "with the stretch speed above a threshold. This is the simulated patient's setting of each day; "
+                "the protocol itself does not measure spasticity."
+            )
+        )
+    else:
+        out.append(_note("The protocol does not measure spasticity, and these sessions have no simulated value."))
+
+    out.append("<h3>Smoothness of the movement</h3>")
+    out.append(_img(_smoothness_figure(rows), "median SPARC and LDLJ across sessions"))
+    out.append(
+        _note(
+            "Two standard measures of how smooth the movement is, computed on the speed of the two joints "
+            "together: SPARC (spectral arc length: how simple the speed profile's frequency content is) and "
+            "LDLJ (log dimensionless jerk: how little the acceleration changes). Both are negative numbers "
+            "without units; higher (nearer zero) is smoother. Compare them between sessions of the same "
+            "exercise, not with values published for hand movements."
+        )
+    )
+
+    out.append("<h3>Tracking error</h3>")
+    out.append(_img(_tracking_figure(rows), "median RMS tracking error across sessions"))
+    out.append(
+        _note(
+            "How far the arm's joints were from the exercise's planned path: the root-mean-square (RMS) "
+            "difference over a repetition, the median over the session's exercise repetitions, for the worse "
+            "of the two joints (thick line) and each joint (dotted)."
+        )
+    )
+
+    out.append("<h3>Interaction force</h3>")
+    out.append(_img(_force_figure(rows), "median and largest peak contact force across sessions"))
+    out.append(
+        _note(
+            "The largest contact force between the patient's arm and the robot's cuff in each exercise "
+            "repetition (the force sensor's offset taken off): the median and the largest over the session. "
+            "The dashed line is the safety limit, at which the safety supervisor stops the arm."
+        )
+    )
+
+    out.append("<h3>Impedance residual</h3>")
+    fig = _line_figure(
+        rows,
+        [("first_residual", "first exercise repetition", "-"), ("last_residual", "last exercise repetition", "-")],
+        "impedance residual (N m)",
+        log=True,
+    )
+    out.append(_img(fig, "impedance residual of the first and last exercise repetition across sessions"))
+    out.append(
+        _note(
+            "The controller is asked to make the arm behave like a soft spring and damper around the planned "
+            "path (a compliant guide rather than a rigid one). The impedance residual is how far the arm's "
+            "behaviour was from that target (RMS over a repetition, the worse joint; zero when realised "
+            "exactly). The learning controller lowers it from repetition to repetition: the last value is "
+            "what a session achieved, the first shows where it started (log scale)."
+        )
+    )
+
+    out.append("<h3>Repetitions done</h3>")
+    out.append(_img(_repetitions_figure(rows), "repetitions per session"))
+
+    out.append("<h3>Events</h3>")
+    out.append(_events_table(rows))
+    return "\n".join(out)
+
+
+_NOT_LEARNING = {"warm_up": "does not learn", "cool_down": "does not learn"}
+
+
+def _phase_table(s: _Session) -> str:
+    counts = Counter(r["phase_id"] for r in s.reps)
+    body = []
+    for p in s.phases:
+        summary = p.get("summary") or {}
+        start = summary.get("start")
+        how = _start(start, False)[0] if p["kind"] == "exercise" else ""
+        frac = summary.get("range_fraction")
+        nxt = summary.get("next_range_fraction")
+        state = "" if p.get("ended_at") is not None else " (not finished)"
+        body.append(
+            [
+                str(p["index"] + 1),
+                _e(p["name"]) + state,
+                _e(PHASE_LABELS.get(p["kind"], p["kind"])),
+                str(counts.get(p["id"], 0)),
+                f'<span class="{how}">{_e(how)}</span>' if how else _NOT_LEARNING.get(p["kind"], "&ndash;"),
+                _pct(_number(frac)) if frac is not None else "&ndash;",
+                _pct(_number(nxt)) if nxt is not None else "&ndash;",
+            ]
+        )
+    head = ["#", "Phase", "Kind", "Repetitions", "Started", "Range", "Next block's range"]
+    return _table(head, body, num={0, 3, 5, 6})
+
+
+def _prom_moves_table(s: _Session) -> str:
+    body = []
+    for r in s.of("prom_check"):
+        m = r["metrics"]
+        joint = m.get("joint")
+        name = JOINTS[joint - 1] if isinstance(joint, int) and 1 <= joint <= 2 else _text(joint)
+        stopped = m.get("stopped_by_force")
+        by = "force threshold" if stopped else "therapist's limit" if stopped is not None else "&ndash;"
+        body.append(
+            [
+                _e(name),
+                _e(m.get("direction", "")),
+                _f(_number(m.get("reached")) * DEG, 1),
+                by,
+                _f(_number(m.get("peak_force")), 1),
+            ]
+        )
+    if not body:
+        return ""
+    return _table(["Joint", "Towards", "Reached (deg)", "Stopped by", "Peak force (N)"], body, num={2, 4})
+
+
+def _session_events(s: _Session) -> str:
+    if not s.events:
+        return _note("No events.")
+    names = {p["id"]: p["name"] for p in s.phases}
+    body = []
+    shown = s.events[:50]  # a session that hit the force limit every sample would bury the page
+    for e in shown:
+        detail = e.get("detail") or {}
+        if e["kind"] in ("progression", "back_off") and {"from", "to"} <= set(detail):
+            text = f"range {_pct(_number(detail['from']))} &rarr; {_pct(_number(detail['to']))}"
+        else:
+            text = _e(_text({k: v for k, v in detail.items() if k != "event"}))
+        body.append(
+            [
+                _f(_number(e.get("time")), 2),
+                _e(names.get(e.get("phase_id"), "")),
+                _e(EVENT_LABELS.get(e["kind"], e["kind"])),
+                text,
+            ]
+        )
+    more = _note(f"... and {len(s.events) - len(shown)} more.") if len(s.events) > len(shown) else ""
+    return _table(["Time (s)", "Phase", "What", "Detail"], body, num={0}) + more
+
+
+def _per_session(sessions: list[_Session], rows: list[dict[str, Any]]) -> str:
+    out = ["<h2>3. Each session</h2>"]
+    if any(len(s.of("exercise")) for s in sessions):
+        out.append(_img(_repetition_figure(sessions), "RMS tracking error and impedance residual per repetition"))
+        out.append(
+            _note(
+                "Each line is one session's exercise repetitions in the order they ran (all its exercise blocks "
+                "one after another): the RMS tracking error of the worse joint (left) and the impedance "
+                "residual (right, log scale). Within a session both fall as the controller learns."
+            )
+        )
+    for i, (s, r) in enumerate(zip(sessions, rows, strict=True)):
+        opened = " open" if i == len(sessions) - 1 else ""
+        title = (
+            f"Session {r['number']}: {_date(r['date'])}, {_e(r['protocol'])}, {_e(r['status'])}, "
+            f"{r['repetitions']} repetitions, {r['events']} events"
+        )
+        out.append(f"<details{opened}><summary>{title}</summary>")
+        out.append(_phase_table(s))
+        out.append(
+            _note(
+                "Started: warm when the controller began from what it had learned before, cold when it began "
+                "from nothing (the warm-up and cool-down guide the arm without learning). Range: the exercise's "
+                "size, as a share of the passive range of motion."
+            )
+        )
+        moves = _prom_moves_table(s)
+        if moves:
+            out.append("<h3>Range-of-motion moves</h3>" + moves)
+        out.append("<h3>Events</h3>" + _session_events(s))
+        out.append("</details>")
+    return "\n".join(out)
+
+
+def _carried(sessions: list[_Session], rows: list[dict[str, Any]]) -> str:
+    out = ["<h2>4. The learning carried</h2>"]
+    out.append(
+        _note(
+            "The controller learns, from repetition to repetition, the extra effort this patient's arm needs. "
+            "A block that starts <b>warm</b> begins from what was learned before (in the block before, or "
+            "in the last session when the protocol carries learning and today's stiffness is close to last "
+            "time's); one that starts <b>cold</b> begins from nothing. The ratio compares a session's first "
+            "impedance residual with the last session's last one: near 1 or below, the session picked up "
+            "where the last one ended; much larger, it started again."
+        )
+    )
+    head = [
+        "Session",
+        "Block",
+        "Started",
+        "Why",
+        "Residual, first &rarr; last (N m)",
+        "This session's first / last session's last residual",
+    ]
+    body = []
+    for r in rows:
+        blocks = r["blocks"] or [None]
+        span = f' rowspan="{len(blocks)}"' if len(blocks) > 1 else ""
+        for i, b in enumerate(blocks):
+            cells = []
+            if i == 0:
+                cells.append(f"<td{span}>{r['number']}</td>")
+            if b is None:
+                cells.append('<td colspan="4">no exercise block</td>')
+            else:
+                how = "warm" if b["warm"] else "cold" if b["warm"] is not None else ""
+                cells += [
+                    f"<td>{_e(b['name'])}</td>",
+                    f'<td><span class="{how}">{_e(how)}</span></td>' if how else "<td>&ndash;</td>",
+                    f"<td>{_e(b['why'])}</td>",
+                    f'<td class="num">{_f(b["first_residual"], 2)} &rarr; {_f(b["last_residual"], 2)}</td>',
+                ]
+            if i == 0:
+                ratio = _f(r["carry_ratio"], 2) if r["carry_ratio"] is not None else "&ndash;"
+                cells.append(f'<td class="num"{span}>{ratio}</td>')
+            body.append("<tr>" + "".join(cells) + "</tr>")
+    out.append(
+        "<table><thead><tr>"
+        + "".join(f"<th>{h}</th>" for h in head)
+        + "</tr></thead><tbody>"
+        + "".join(body)
+        + "</tbody></table>"
+    )
+    if any(len(s.of("exercise")) for s in sessions):
+        out.append(_img(_course_figure(sessions, rows), "impedance residual over the whole course"))
+        out.append(
+            _note(
+                "Every exercise repetition of the course in order, sessions separated by the vertical lines; the "
+                "first repetition of each block is marked by how it started. Learning carried across sessions "
+                "shows as a residual that stays low from one session to the next."
+            )
+        )
+    return "\n".join(out)
+
+
+def render_progress_report(record: Record, patient_id: str) -> str:
+    """The patient's progress report as one self-contained HTML document.
+
+    Parameters
+    ----------
+    record : Record
+        The patient record.
+    patient_id : str
+        The patient.
+
+    Returns
+    -------
+    str
+        The HTML: inline CSS, inline PNG figures, no script and nothing fetched.
+
+    Raises
+    ------
+    ValueError
+        The patient is not in the record.
+    """
+    patient, sessions = _course(record, patient_id)
+    rows = _rows(sessions)
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
+        f"<title>Progress report: patient {_e(patient_id)}</title>",
+        f"<style>{CSS}</style></head><body>",
+        _header(patient, rows),
+    ]
+    if rows:
+        parts += [_across(rows), _per_session(sessions, rows), _carried(sessions, rows)]
+    else:
+        parts.append(_note("No sessions are recorded for this patient yet."))
+    parts.append(_note("Angles in degrees; times in UTC. Made from the patient record by rehab_ilc."))
+    parts.append("</body></html>")
+    return "\n".join(parts) + "\n"
+
+
+def write_progress_report(record: Record, patient_id: str, out_path: str | os.PathLike[str]) -> Path:
+    """Write the patient's progress report (:func:`render_progress_report`) to ``out_path``.
+
+    Parameters
+    ----------
+    record : Record
+        The patient record.
+    patient_id : str
+        The patient.
+    out_path : str or os.PathLike
+        The HTML file to write (its directory must exist); replaced if it exists.
+
+    Returns
+    -------
+    pathlib.Path
+        The file written.
+
+    Raises
+    ------
+    ValueError
+        The patient is not in the record.
+    """
+    text = render_progress_report(record, patient_id)
+    path = Path(out_path)
+    path.write_text(text, encoding="utf-8")
+    return path

@@ -1,0 +1,491 @@
+"""The patient record on SQLite and PostgreSQL: the schema the migrations make, a session's round
+trip, learned state bit for bit, commits per call, interrupted sessions, and one-line errors."""
+
+import math
+import subprocess
+import sys
+import textwrap
+from datetime import datetime, timedelta, timezone
+
+import numpy as np
+import pytest
+import sqlalchemy as sa
+from alembic import command
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+
+from rehab_ilc.therapy.record import MIGRATIONS, Base, Record, RecordError, alembic_config, open_engine
+
+TABLES = {"patients", "sessions", "phases", "repetitions", "events", "learned_states"}
+TOML = 'name = "passive-standard"\npreset = "impedance"\n'
+
+
+def _head() -> str:
+    head = ScriptDirectory.from_config(alembic_config("sqlite://")).get_current_head()
+    assert head is not None
+    return head
+
+
+def _version(url: str) -> list[str]:
+    engine = open_engine(url)
+    try:
+        with engine.connect() as connection:
+            return list(connection.scalars(sa.text("SELECT version_num FROM alembic_version")))
+    finally:
+        engine.dispose()
+
+
+def _tables(url: str) -> set[str]:
+    engine = open_engine(url)
+    try:
+        return set(sa.inspect(engine).get_table_names())
+    finally:
+        engine.dispose()
+
+
+def _one_line_error(err: RecordError, *absent: str) -> str:
+    message = str(err)
+    assert "\n" not in message and "Traceback" not in message, message
+    assert message.startswith("--db "), message
+    assert err.__cause__ is None and (err.__context__ is None or err.__suppress_context__), "no chain is shown"
+    for text in absent:
+        assert text not in message, message
+    return message
+
+
+# --- the schema -------------------------------------------------------------------------------
+
+
+def test_the_migration_creates_every_table_at_head(db_url):
+    with Record(db_url):
+        pass
+    assert TABLES | {"alembic_version"} <= _tables(db_url)
+    assert _version(db_url) == [_head()]
+
+
+def test_the_migrations_create_the_schema_of_the_models(db_url):
+    """Autogenerate finds nothing to do: the revision and the ORM models describe one schema."""
+    with Record(db_url):
+        pass
+    engine = open_engine(db_url)
+    try:
+        with engine.connect() as connection:
+            assert compare_metadata(MigrationContext.configure(connection), Base.metadata) == []
+    finally:
+        engine.dispose()
+
+
+def test_upgrading_to_head_again_changes_nothing(db_url):
+    with Record(db_url) as record:
+        record.add_patient("P-1", {"k": 2.0})
+    config = alembic_config(db_url)
+    command.upgrade(config, "head")
+    command.upgrade(config, "head")
+    with Record(db_url) as record:  # and opening migrates once more
+        assert record.patient("P-1")["notes"] == {"k": 2.0}
+    assert _version(db_url) == [_head()]
+
+
+def test_a_downgrade_to_base_and_an_upgrade_again_work(db_url):
+    with Record(db_url) as record:
+        record.add_patient("P-1")
+    config = alembic_config(db_url)
+    command.downgrade(config, "base")
+    assert not (TABLES & _tables(db_url))
+    assert _version(db_url) == []
+    with Record(db_url) as record:  # opening upgrades it again
+        assert record.patients() == []
+        record.add_patient("P-2")
+    assert _version(db_url) == [_head()]
+    command.downgrade(config, "base")
+    command.upgrade(config, "head")  # and so does alembic
+    with Record(db_url) as record:
+        assert record.patients() == []
+        record.add_patient("P-3")
+        assert [p["id"] for p in record.patients()] == ["P-3"]
+
+
+def test_the_migrations_are_shipped_in_the_package():
+    assert (MIGRATIONS / "env.py").is_file()
+    assert (MIGRATIONS / "script.py.mako").is_file()
+    assert list((MIGRATIONS / "versions").glob("*.py"))
+
+
+# --- a session's round trip -------------------------------------------------------------------
+
+
+def _run_session(record: Record, patient: str, reps: int = 3) -> int:
+    sid = record.start_session(patient, "passive-standard", TOML, simulated=True, config={"dt": 0.001})
+    zero = record.start_phase(sid, 0, "zero the force sensor", "zero_force_sensor")
+    record.end_phase(zero, {"offset": [0.1, -0.2]})
+    exercise = record.start_phase(sid, 1, "exercise", "exercise")
+    for i in range(reps):
+        record.add_repetition(exercise, i, block=i // 2, metrics={"rom": [0.5 + i, 0.4], "rms_error": 0.01 * (i + 1)})
+    record.add_event(sid, "progression", 12.5, {"range": 0.7}, phase_id=exercise)
+    record.add_event(sid, "force_limit_yield", 3.25, {"force": 31.0})
+    record.end_phase(exercise, {"repetitions": reps})
+    record.end_session(sid, "completed", {"repetitions": reps})
+    return sid
+
+
+def test_a_full_session_round_trips(db_url):
+    with Record(db_url) as record:
+        assert record.add_patient("P-0042", {"stiffness": [2.0, 1.5]}) is True
+        first = _run_session(record, "P-0042")
+        later = _run_session(record, "P-0042", reps=2)
+
+    with Record(db_url) as record:  # read back by a fresh connection
+        (patient,) = record.patients()
+        assert patient["id"] == "P-0042" and patient["notes"] == {"stiffness": [2.0, 1.5]}
+        assert patient["sessions"] == 2
+        sessions = record.sessions("P-0042")
+        assert [s["number"] for s in sessions] == [1, 2]
+        assert [s["id"] for s in sessions] == [first, later]
+        assert patient["last_session_at"] == sessions[1]["started_at"]
+        s = sessions[0]
+        assert (s["protocol"], s["protocol_toml"], s["status"], s["simulated"]) == (
+            "passive-standard",
+            TOML,
+            "completed",
+            True,
+        )
+        assert s["config"] == {"dt": 0.001} and s["summary"] == {"repetitions": 3}
+        assert s["started_at"] <= s["ended_at"]
+
+        phases = record.phases(first)
+        assert [(p["index"], p["name"], p["kind"]) for p in phases] == [
+            (0, "zero the force sensor", "zero_force_sensor"),
+            (1, "exercise", "exercise"),
+        ]
+        assert phases[0]["summary"] == {"offset": [0.1, -0.2]} and phases[1]["summary"] == {"repetitions": 3}
+        assert all(p["ended_at"] is not None for p in phases)
+
+        reps = record.repetitions(first)
+        assert [(r["phase_name"], r["phase_kind"], r["phase_index"], r["index"], r["block"]) for r in reps] == [
+            ("exercise", "exercise", 1, 0, 0),
+            ("exercise", "exercise", 1, 1, 0),
+            ("exercise", "exercise", 1, 2, 1),
+        ]
+        assert reps[2]["metrics"] == {"rom": [2.5, 0.4], "rms_error": 0.03}
+        assert all(r["completed"] for r in reps)
+        assert len(record.repetitions(later)) == 2
+
+        events = record.events(first)
+        assert [(e["kind"], e["time"], e["detail"]) for e in events] == [
+            ("force_limit_yield", 3.25, {"force": 31.0}),  # by time, not by writing order
+            ("progression", 12.5, {"range": 0.7}),
+        ]
+        assert events[0]["phase_id"] is None and events[1]["phase_id"] == phases[1]["id"]
+
+
+def test_session_numbers_count_per_patient(db_url):
+    with Record(db_url) as record:
+        for patient in ("A", "B"):
+            record.add_patient(patient)
+        record.start_session("A", "p", TOML, False, {})
+        record.start_session("A", "p", TOML, False, {})
+        record.start_session("B", "p", TOML, False, {})
+        assert [s["number"] for s in record.sessions("A")] == [1, 2]
+        assert [s["number"] for s in record.sessions("B")] == [1]
+        assert [(p["id"], p["sessions"]) for p in record.patients()] == [("A", 2), ("B", 1)]
+
+
+def test_adding_a_patient_again_gets_them_and_changes_nothing(db_url):
+    with Record(db_url) as record:
+        assert record.add_patient("P-1", {"mass": 70.0})
+        created = record.patient("P-1")
+        assert record.add_patient("P-1", {"mass": 99.0}) is False
+        assert record.patient("P-1") == created
+        assert record.patient("nobody") is None
+        with pytest.raises(ValueError, match="patient ID"):
+            record.add_patient(" P-1")
+
+
+def test_timestamps_are_utc_and_aware(db_url):
+    before = datetime.now(timezone.utc)
+    with Record(db_url) as record:
+        record.add_patient("P-1")
+        sid = record.start_session("P-1", "p", TOML, True, {})
+        phase = record.start_phase(sid, 0, "w", "warm_up")
+        given = datetime(2030, 5, 6, 7, 8, 9, 123456, tzinfo=timezone(timedelta(hours=2)))
+        record.add_repetition(phase, 0, 0, {}, started_at=given)
+        record.add_event(sid, "progression", 0.0, {})
+        stamps = [
+            record.patient("P-1")["created_at"],
+            record.sessions("P-1")[0]["started_at"],
+            record.phases(sid)[0]["started_at"],
+            record.events(sid)[0]["at"],
+        ]
+        rep_started = record.repetitions(sid)[0]["started_at"]
+    after = datetime.now(timezone.utc)
+    for stamp in stamps:
+        assert stamp.tzinfo is not None and stamp.utcoffset() == timedelta(0)
+        assert before <= stamp <= after
+    assert rep_started == given and rep_started.utcoffset() == timedelta(0)
+
+
+# --- values -----------------------------------------------------------------------------------
+
+
+def test_metrics_are_made_plain_and_nan_is_stored_as_null(db_url):
+    with Record(db_url) as record:
+        record.add_patient("P-1")
+        sid = record.start_session("P-1", "p", TOML, True, {"gains": np.array([1.0, 2.0])})
+        phase = record.start_phase(sid, 0, "ex", "exercise")
+        metrics = {
+            "rom": np.array([0.5, np.nan]),
+            "sparc": np.float64(-1.5),
+            "ldlj": float("inf"),
+            "count": np.int64(3),
+            "ok": np.bool_(True),
+            "nested": {"a": (1, 2.0)},
+        }
+        record.add_repetition(phase, 0, 0, metrics)
+        stored = record.repetitions(sid)[0]["metrics"]
+        assert stored == {
+            "rom": [0.5, None],
+            "sparc": -1.5,
+            "ldlj": None,
+            "count": 3,
+            "ok": True,
+            "nested": {"a": [1, 2.0]},
+        }
+        assert type(stored["count"]) is int and type(stored["ok"]) is bool
+        assert np.isnan(np.asarray(stored["rom"], dtype=float)[1])
+        assert record.sessions("P-1")[0]["config"] == {"gains": [1.0, 2.0]}
+
+        with pytest.raises(TypeError, match=r"metrics\['when'\].*datetime"):
+            record.add_repetition(phase, 1, 0, {"when": datetime.now(timezone.utc)})
+        with pytest.raises(TypeError, match="key 1 is not a string"):
+            record.add_event(sid, "progression", 1.0, {1: "one"})
+        with pytest.raises(TypeError, match="mapping"):
+            record.add_repetition(phase, 1, 0, [1.0])  # type: ignore[arg-type]
+        assert len(record.repetitions(sid)) == 1  # the refused ones wrote nothing
+
+
+def test_the_life_cycle_is_enforced(db_url):
+    with Record(db_url) as record:
+        with pytest.raises(RecordError, match="no patient 'ghost'"):
+            record.start_session("ghost", "p", TOML, True, {})
+        record.add_patient("P-1")
+        sid = record.start_session("P-1", "p", TOML, True, {})
+        with pytest.raises(ValueError, match="kind"):
+            record.start_phase(sid, 0, "x", "juggling")
+        phase = record.start_phase(sid, 0, "ex", "exercise")
+        with pytest.raises(RecordError, match="phase 0 already"):
+            record.start_phase(sid, 0, "again", "exercise")
+        record.add_repetition(phase, 0, 0, {})
+        with pytest.raises(RecordError, match="repetition 0 already"):
+            record.add_repetition(phase, 0, 0, {})
+        record.end_phase(phase, {})
+        with pytest.raises(RecordError, match="has ended"):
+            record.add_repetition(phase, 1, 0, {})
+        with pytest.raises(ValueError, match="ends as one of"):
+            record.end_session(sid, "running", {})
+        record.end_session(sid, "stopped", {"why": "therapist"})
+        with pytest.raises(RecordError, match="has ended"):
+            record.end_session(sid, "completed", {})
+        with pytest.raises(RecordError, match="has ended"):
+            record.add_event(sid, "progression", 1.0, {})
+        with pytest.raises(RecordError, match="has ended"):
+            record.interrupted(sid, "late")
+        assert record.sessions("P-1")[0]["status"] == "stopped"
+
+
+# --- learned state ----------------------------------------------------------------------------
+
+
+def test_learned_state_round_trips_bit_for_bit(db_url):
+    rng = np.random.default_rng(7)
+    theta = rng.standard_normal((1001, 5))
+    theta[0, :3] = [np.nan, -0.0, 5e-324]  # a NaN, a negative zero, a subnormal
+    u_ff = rng.standard_normal((1001, 2))
+    with Record(db_url) as record:
+        record.add_patient("P-1")
+        s1 = record.start_session("P-1", "p", TOML, True, {})
+        record.save_learned("P-1", "sine:a=0.5,f=1", s1, theta, u_ff, {"stiffness": [2.0, 1.5]})
+        s2 = record.start_session("P-1", "p", TOML, True, {})
+        record.save_learned("P-1", "sine:a=0.5,f=1", s2, theta * 2, None, {"stiffness": [2.2, 1.4]})
+        record.save_learned("P-1", "sine:a=0.8,f=1", s1, theta[:10], u_ff[:10], {})
+
+    with Record(db_url) as record:
+        latest = record.load_learned("P-1", "sine:a=0.5,f=1")
+        assert latest is not None
+        assert (latest.session_id, latest.calibration, latest.u_ff) == (s2, {"stiffness": [2.2, 1.4]}, None)
+        assert latest.theta.tobytes() == (theta * 2).tobytes()
+        other = record.load_learned("P-1", "sine:a=0.8,f=1")
+        assert other.theta.shape == (10, 5) and other.session_id == s1
+        assert record.load_learned("P-1", "sine:a=0.5,f=2") is None
+        assert record.load_learned("P-2", "sine:a=0.5,f=1") is None
+        assert latest.saved_at.utcoffset() == timedelta(0)
+
+    # the earlier state is still there, exactly: read it through the same call on a record
+    # in which it is the latest
+    with Record(db_url) as record:
+        record.add_patient("P-3")
+        s3 = record.start_session("P-3", "p", TOML, True, {})
+        record.save_learned("P-3", "x", s3, theta, u_ff, {})
+        state = record.load_learned("P-3", "x")
+    assert state.theta.dtype == theta.dtype and state.theta.shape == (1001, 5)
+    assert state.u_ff.dtype == u_ff.dtype and state.u_ff.shape == (1001, 2)
+    assert state.theta.tobytes() == theta.tobytes() and state.u_ff.tobytes() == u_ff.tobytes()
+    assert math.copysign(1.0, state.theta[0, 1]) == -1.0
+
+
+def test_learned_state_belongs_to_the_patient_and_their_session(db_url):
+    with Record(db_url) as record:
+        record.add_patient("P-1")
+        record.add_patient("P-2")
+        s1 = record.start_session("P-1", "p", TOML, True, {})
+        with pytest.raises(RecordError, match="not a session of patient P-2"):
+            record.save_learned("P-2", "x", s1, np.zeros(3), None, {})
+        with pytest.raises(TypeError, match="Python objects"):
+            record.save_learned("P-1", "x", s1, np.array([object()]), None, {})
+        assert record.load_learned("P-1", "x") is None
+
+
+# --- commits and crashes ----------------------------------------------------------------------
+
+
+def test_a_repetition_is_visible_to_another_record_while_the_session_runs(db_url):
+    with Record(db_url) as writer, Record(db_url) as reader:
+        writer.add_patient("P-1")
+        sid = writer.start_session("P-1", "p", TOML, True, {})
+        phase = writer.start_phase(sid, 0, "ex", "exercise")
+        writer.add_repetition(phase, 0, 0, {"rom": 0.5})
+        assert [r["metrics"] for r in reader.repetitions(sid)] == [{"rom": 0.5}]
+        writer.add_repetition(phase, 1, 0, {"rom": 0.6})
+        assert len(reader.repetitions(sid)) == 2
+        assert reader.sessions("P-1")[0]["status"] == "running"
+
+
+KILLED = textwrap.dedent(
+    """
+    import os, signal, sys
+    from rehab_ilc.therapy.record import Record
+
+    record = Record(sys.argv[1])
+    record.add_patient("P-1")
+    sid = record.start_session("P-1", "p", "", True, {})
+    phase = record.start_phase(sid, 0, "ex", "exercise")
+    for i in range(3):
+        record.add_repetition(phase, i, 0, {"rom": 0.1 * i})
+    print(sid, flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)  # no end_session, no close, no exit handlers
+    """
+)
+
+
+def test_a_session_left_running_by_a_killed_process_is_marked_interrupted(db_url):
+    done = subprocess.run([sys.executable, "-c", KILLED, db_url], capture_output=True, text=True, timeout=120)
+    assert done.returncode == -9, done.stderr
+    sid = int(done.stdout)
+    with Record(db_url) as record:
+        (session,) = record.sessions("P-1")
+        assert (session["id"], session["status"], session["ended_at"]) == (sid, "running", None)
+        record.interrupted(sid, "the process died")
+        (session,) = record.sessions("P-1")
+        assert session["status"] == "interrupted" and session["ended_at"] is not None
+        assert [r["metrics"]["rom"] for r in record.repetitions(sid)] == pytest.approx([0.0, 0.1, 0.2])
+        (event,) = record.events(sid)
+        assert event["kind"] == "interrupted" and event["detail"] == {"reason": "the process died"}
+        assert event["time"] >= 0.0
+        assert record.phases(sid)[0]["ended_at"] is None  # the phase never ended
+
+
+# --- opening: paths, URLs and one-line errors -------------------------------------------------
+
+
+def test_a_path_is_made_absolute(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with Record("record.sqlite") as record:
+        assert record.url == f"sqlite:///{tmp_path / 'record.sqlite'}"
+        record.add_patient("P-1")
+    with Record(tmp_path / "record.sqlite") as record, Record(f"sqlite:///{tmp_path}/record.sqlite") as same:
+        assert [p["id"] for p in record.patients()] == [p["id"] for p in same.patients()] == ["P-1"]
+
+
+def test_a_directory_that_does_not_exist_is_one_line(tmp_path):
+    with pytest.raises(RecordError) as caught:
+        Record(tmp_path / "missing" / "record.sqlite")
+    assert "does not exist" in _one_line_error(caught.value)
+    with pytest.raises(RecordError) as caught:
+        Record(tmp_path)
+    assert "is a directory" in _one_line_error(caught.value)
+
+
+def test_a_file_that_is_not_a_record_is_one_line(tmp_path):
+    text = tmp_path / "notes.txt"
+    text.write_text("not a database\n" * 20)
+    with pytest.raises(RecordError) as caught:
+        Record(text)
+    assert "not a patient record" in _one_line_error(caught.value)
+    assert text.read_text() == "not a database\n" * 20  # left alone
+
+    import sqlite3
+
+    other = tmp_path / "other.sqlite"
+    with sqlite3.connect(other) as connection:
+        connection.execute("CREATE TABLE accounts (id INTEGER)")
+    connection.close()
+    with pytest.raises(RecordError) as caught:
+        Record(other)
+    assert "not a patient record" in _one_line_error(caught.value) and "accounts" in str(caught.value)
+
+
+def test_an_empty_file_becomes_a_record(tmp_path):
+    empty = tmp_path / "record.sqlite"
+    empty.touch()
+    with Record(empty) as record:
+        record.add_patient("P-1")
+
+
+def test_a_record_from_a_newer_version_is_one_line(db_url):
+    with Record(db_url):
+        pass
+    engine = open_engine(db_url)
+    with engine.begin() as connection:
+        connection.execute(sa.text("UPDATE alembic_version SET version_num = 'ffff9999'"))
+    engine.dispose()
+    with pytest.raises(RecordError) as caught:
+        Record(db_url)
+    assert "(ffff9999) is newer than this rehab_ilc knows" in _one_line_error(caught.value)
+
+
+def test_a_server_where_nothing_listens_is_one_line_without_the_password():
+    url = "postgresql://clinic:hunter2@127.0.0.1:9/record"
+    with pytest.raises(RecordError) as caught:
+        Record(url)
+    message = _one_line_error(caught.value, "hunter2")
+    assert "cannot use the database server" in message and "clinic:***@127.0.0.1:9" in message
+
+
+def test_an_unsupported_url_is_one_line_without_the_password():
+    with pytest.raises(RecordError) as caught:
+        Record("mysql://clinic:hunter2@localhost/record")
+    assert "not supported" in _one_line_error(caught.value, "hunter2")
+
+
+def test_postgresql_urls_mean_psycopg_and_mask_the_password(postgres_server):
+    name = postgres_server.new_database()
+    try:
+        for url in (postgres_server.url(name), postgres_server.url(name).replace("postgresql:", "postgresql+psycopg:")):
+            with Record(url) as record:
+                assert record.url.startswith("postgresql+psycopg://postgres:***@")
+                assert postgres_server.password not in repr(record) and postgres_server.password not in record.url
+                record.add_patient("P-1")
+        with pytest.raises(RecordError) as caught:
+            Record(postgres_server.url(name, password="wrong-password"))
+        message = _one_line_error(caught.value, "wrong-password", postgres_server.password)
+        assert "password authentication failed" in message
+    finally:
+        postgres_server.drop_database(name)
+
+
+def test_a_closed_record_says_so(tmp_path):
+    record = Record(tmp_path / "record.sqlite")
+    record.close()
+    record.close()
+    with pytest.raises(RecordError, match="closed"):
+        record.patients()

@@ -1,0 +1,55 @@
+"""A protocol on the rig over UDP, through the same runner as in simulation: the phases, the
+calibration and the repetitions go into the record, behind the supervisor."""
+
+import pytest
+
+from rehab_ilc.testing.rig import Rig
+from rehab_ilc.therapy.protocol import parse_protocol
+from rehab_ilc.therapy.record import Record
+from rehab_ilc.therapy.runner import RigDevice, TherapyRunner
+
+pytestmark = [pytest.mark.realtime, pytest.mark.slow]
+
+# the rig and the controller run the same arm and patient (the handshake compares them);
+# generous staleness limits: a pause of this shared machine must not end the session
+SHARED = ["patient.variation=none"]
+LOOP = {
+    "realtime.rest": 0.3,
+    "realtime.run_up": 0.3,
+    "realtime.run_down": 0.0,
+    "realtime.preflight": 0.0,
+    "realtime.home_time": 0.3,
+    "safety.stale_cycles": 300,
+    "safety.max_skipped_samples": 300,
+}
+PROTOCOL = {
+    "name": "rig-short",
+    "preset": "impedance",
+    "set": {"patient.variation": "none", **LOOP},
+    "limits": {"max_contact_force": 60.0, "joint_min": [-0.6, 0.0], "joint_max": [0.6, 1.2]},
+    "phases": [
+        {"kind": "zero_force_sensor", "duration": 0.3},
+        {"kind": "prom_check", "speed": 1.0, "force_threshold": 8.0},
+        {"kind": "exercise", "name": "block 1", "repetitions": 3, "range": 0.5, "frequency": 1.0},
+    ],
+}
+
+
+def test_a_protocol_runs_on_the_rig_through_the_runner(tmp_path):
+    rig = Rig("realtime.watchdog=0.3", *SHARED)
+    try:
+        record = Record(tmp_path / "record.sqlite")
+        runner = TherapyRunner(parse_protocol(PROTOCOL), "rig-short", record, "RIG1", RigDevice(rig.url))
+        outcome = runner.run_session()
+    finally:
+        rig.kill()
+    [session] = record.sessions("RIG1")
+    assert session["status"] == "completed" and session["simulated"] is False
+    assert [p["kind"] for p in record.phases(session["id"])] == ["zero_force_sensor", "prom_check", "exercise"]
+    reps = record.repetitions(session["id"])
+    exercise = [r for r in reps if "rms_impedance_residual" in r["metrics"]]
+    assert len(reps) == 4 + 3 and len(exercise) == 3
+    # the rig simulates the preset's patient (5 / 4 N m/rad): the calibration through the link finds it
+    assert outcome.stiffness[0] == pytest.approx(5.0, rel=0.15) and outcome.stiffness[1] == pytest.approx(4.0, rel=0.15)
+    assert all(r["metrics"]["sparc"] < 0 for r in exercise)
+    record.close()

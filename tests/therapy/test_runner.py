@@ -1,0 +1,135 @@
+"""A simulated course of a protocol into a patient record: the phases in order, every
+repetition assessed and kept, the calibration against the simulated patient, learning carried
+from session to session, an interrupted session keeping what it finished."""
+
+import numpy as np
+import pytest
+
+from rehab_ilc.therapy.protocol import parse_protocol
+from rehab_ilc.therapy.record import Record
+from rehab_ilc.therapy.runner import SimulatedDevice, SimulatedPatient, TherapyRunner
+
+pytestmark = pytest.mark.slow
+
+SHORT = {
+    "name": "short",
+    "preset": "impedance",
+    "set": {"patient.variation": "none"},
+    "limits": {"max_contact_force": 35.0, "joint_min": [-1.0, -0.2], "joint_max": [1.2, 1.9]},
+    "progression": {"window": 3, "max_rms_error": 0.03},
+    "phases": [
+        {"kind": "zero_force_sensor", "duration": 0.3},
+        {"kind": "prom_check", "speed": 0.5, "force_threshold": 15.0},
+        {"kind": "warm_up", "repetitions": 1, "range": 0.4},
+        {"kind": "exercise", "name": "block 1", "repetitions": 6, "range": 0.6, "frequency": 1.0},
+        {"kind": "exercise", "name": "block 2", "repetitions": 6, "range": 0.6, "frequency": 1.0},
+        {"kind": "cool_down", "repetitions": 1, "range": 0.4},
+    ],
+}
+
+
+def _runner(db, data=SHORT, patient_id="P1", device=None):
+    protocol = parse_protocol(data)
+    record = Record(db)
+    runner = TherapyRunner(
+        protocol,
+        "name = 'short'",
+        record,
+        patient_id,
+        device or SimulatedDevice(),
+        SimulatedPatient.for_patient(patient_id),
+    )
+    return runner, record
+
+
+@pytest.fixture(scope="module")
+def course(tmp_path_factory):
+    db = tmp_path_factory.mktemp("record") / "record.sqlite"
+    runner, record = _runner(db)
+    outcomes = [runner.run_session() for _ in range(3)]
+    yield outcomes, record, db
+    record.close()
+
+
+def test_the_phases_and_repetitions_are_in_the_record(course):
+    outcomes, record, _ = course
+    sessions = record.sessions("P1")
+    assert [s["number"] for s in sessions] == [1, 2, 3] and all(s["status"] == "completed" for s in sessions)
+    phases = record.phases(sessions[0]["id"])
+    assert [p["kind"] for p in phases] == [
+        "zero_force_sensor",
+        "prom_check",
+        "warm_up",
+        "exercise",
+        "exercise",
+        "cool_down",
+    ]
+    reps = record.repetitions(sessions[0]["id"])
+    # four range-of-motion moves, then every repetition of the exercise phases
+    assert len(reps) == 4 + 1 + 6 + 6 + 1
+    exercise = [r for r in reps if r["metrics"].get("rms_impedance_residual") is not None]
+    assert len(exercise) == 14
+    for r in exercise:
+        m = r["metrics"]
+        assert m["sparc"] < 0 and np.isfinite(m["ldlj"]) and len(m["rom"]) == 2 and m["peak_force"] > 0
+
+
+def test_the_calibration_finds_the_simulated_patient(course):
+    outcomes, record, _ = course
+    for s in record.sessions("P1"):
+        est, true = np.array(s["summary"]["stiffness"]), np.array(s["summary"]["simulated_stiffness"])
+        assert np.all(np.abs(est - true) <= 0.15 * true), (est, true)
+    # the simulated patient's stiffness falls from session to session, and so does the estimate
+    est = np.array([s["summary"]["stiffness"] for s in record.sessions("P1")])
+    assert np.all(np.diff(est, axis=0) < 0)
+
+
+def test_learning_is_carried_from_session_to_session(course, tmp_path):
+    outcomes, record, _ = course
+    assert outcomes[0].starts[0] == "cold" and outcomes[1].starts[0] == "warm (last session)"
+    warm = outcomes[1].first_residual / outcomes[0].last_residual
+    assert warm <= 2.0
+    # the same second session without carrying: cold
+    cold_runner, cold_record = _runner(tmp_path / "cold.sqlite", {**SHORT, "carry": {"learning": False}})
+    first = cold_runner.run_session()
+    second = cold_runner.run_session()
+    cold_record.close()
+    assert second.starts[0] == "cold"
+    assert second.first_residual / first.last_residual > 5 * warm
+
+
+def test_therapist_limits_are_the_sessions_hard_limits(course):
+    _, record, _ = course
+    cfg = record.sessions("P1")[0]["config"]
+    assert cfg["safety"]["max_contact_force"] == 35.0
+    assert cfg["safety"]["joint_min"] == [-1.0, -0.2] and cfg["safety"]["joint_max"] == [1.2, 1.9]
+
+
+class _Crash(SimulatedDevice):
+    """A device that fails after a number of trials, as a rig link lost mid-session."""
+
+    def __init__(self, after):
+        self.left = after
+
+    def run(self, cfg, learned, on_trial=None):
+        def counting(k, log, metrics):
+            if on_trial is not None:
+                on_trial(k, log, metrics)
+            self.left -= 1
+            if self.left <= 0:
+                raise ConnectionError("link lost")
+
+        return super().run(cfg, learned, counting)
+
+
+def test_an_interrupted_session_keeps_every_finished_repetition(tmp_path):
+    # the sensor's zeroing and the four range-of-motion moves, the warm-up, then two repetitions
+    runner, record = _runner(tmp_path / "r.sqlite", device=_Crash(after=1 + 4 + 1 + 2))
+    with pytest.raises(ConnectionError):
+        runner.run_session()
+    [session] = record.sessions("P1")
+    assert session["status"] == "interrupted"
+    reps = record.repetitions(session["id"])
+    assert sum(r["metrics"].get("rms_impedance_residual") is not None for r in reps) == 1 + 2
+    assert any(e["kind"] == "interrupted" for e in record.events(session["id"]))
+    record.close()
