@@ -732,7 +732,12 @@ def therapy_run(
     patient: str = typer.Option(..., "--patient", help="The patient's ID."),
     db: str = typer.Option(..., "--db", help=_DB_HELP),
     sessions: int = typer.Option(1, "--sessions", "-n", min=1, max=1000, help="Sessions in a row (one per day)."),
-    rig: str | None = typer.Option(None, "--rig", help="Run on the rig at this address instead of simulating."),
+    rig: str | None = typer.Option(
+        None,
+        "--rig",
+        help="Run on the rig at udp://HOST:PORT instead of simulating (the rig runs the protocol's preset).",
+    ),
+    key_file: Path | None = typer.Option(None, "--key-file", help=_KEY_HELP),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress."),
 ):
     """Run sessions of PROTOCOL for a patient: each phase, repetition and event goes into the record as it
@@ -740,14 +745,23 @@ def therapy_run(
     from rich.console import Console
 
     from .therapy.protocol import ProtocolError, load_protocol
-    from .therapy.runner import SimulatedDevice, SimulatedPatient, TherapyRunner
+    from .therapy.runner import RigDevice, RigStopped, SimulatedDevice, SimulatedPatient, TherapyRunner
 
     try:
         proto, text = load_protocol(protocol)
     except ProtocolError as err:
         _fail(str(err))
+    device: Any
     if rig is not None:
-        _fail("--rig: running a protocol on a rig is not available yet; run it in simulation (no --rig)")
+        from .realtime.device import parse_rig_url
+
+        try:
+            parse_rig_url(rig)
+        except ValueError as err:
+            _fail(str(err))
+        device, simulated_patient = RigDevice(rig, key_file=str(key_file) if key_file else None), None
+    else:
+        device, simulated_patient = SimulatedDevice(), SimulatedPatient.for_patient(patient)
     console = Console()
     record = _open_record(db)
 
@@ -772,13 +786,15 @@ def therapy_run(
                 line += f", peak force {info['peak_force']:.1f} N"
             console.print(line)
 
-    runner = TherapyRunner(
-        proto, text, record, patient, SimulatedDevice(), SimulatedPatient.for_patient(patient), progress
-    )
+    runner = TherapyRunner(proto, text, record, patient, device, simulated_patient, progress)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         for _ in range(sessions):
-            outcome = runner.run_session()
+            try:
+                outcome = runner.run_session()
+            except RigStopped as err:
+                record.close()
+                _fail(f"--rig: {err}; the session is recorded as interrupted with every finished repetition", 4)
             console.print(
                 f"session {outcome.number} done: {outcome.repetitions} repetitions, starts {', '.join(outcome.starts)}"
                 + (
@@ -790,6 +806,26 @@ def therapy_run(
     record.close()
 
 
+@therapy_app.command("report")
+def therapy_report(
+    patient: str = typer.Option(..., "--patient", help="The patient's ID."),
+    db: str = typer.Option(..., "--db", help=_DB_HELP),
+    out: Path = typer.Option(..., "--out", "-o", help="The HTML file to write (self-contained: opens offline)."),
+):
+    """A patient's progress across sessions as one HTML page: range of motion, stiffness, spasticity,
+    smoothness, tracking error, interaction force, repetitions and events."""
+    from .therapy.report import write_progress_report
+
+    record = _open_record(db)
+    try:
+        path = write_progress_report(record, patient, out)
+    except ValueError as err:
+        _fail(f"--patient: {err}")
+    finally:
+        record.close()
+    typer.echo(f"wrote {path}")
+
+
 @therapy_app.command("patients")
 def therapy_patients(db: str = typer.Option(..., "--db", help=_DB_HELP)):
     """The patients in the record, with their sessions."""
@@ -797,7 +833,7 @@ def therapy_patients(db: str = typer.Option(..., "--db", help=_DB_HELP)):
     for p in record.patients():
         typer.echo(
             f"{p['id']}: {p.get('sessions', 0)} session(s)"
-            + (f", last {p['last_session']}" if p.get("last_session") else "")
+            + (f", last {p['last_session_at']:%Y-%m-%d %H:%M} UTC" if p.get("last_session_at") else "")
         )
     record.close()
 

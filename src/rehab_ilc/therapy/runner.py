@@ -176,7 +176,11 @@ class RigDevice:
         from ..realtime.device import UdpDevice
         from ..realtime.loop import RealtimeSession
 
-        device = self.make(cfg) if self.make is not None else UdpDevice(self.url, cfg, key_file=self.key_file)
+        if self.make is not None:
+            device = self.make(cfg)
+        else:
+            assert self.url is not None  # the constructor asks for one of the two
+            device = UdpDevice(self.url, cfg, key_file=self.key_file)
         holder: dict[str, Any] = {}
 
         def progress(k, metrics):
