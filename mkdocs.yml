@@ -21,6 +21,7 @@ nav:
       - impedance-pam: presets/impedance-pam.md
   - Batches and speed: batches.md
   - Studies and gain tuning: studies.md
+  - Therapy sessions: therapy.md
   - The real-time loop: realtime.md
   - Configuration: configuration.md
   - Outputs: outputs.md

@@ -373,10 +373,10 @@ def test_passive_impedance_with_the_limbs_inertia_recovers_it():
     q = np.stack([0.5 * np.sin(2 * np.pi * 1.5 * t), 0.3 + 0.4 * np.sin(2 * np.pi * 1.1 * t + 0.4)], axis=1)
     qd = np.gradient(q, t, axis=0)
     qdd = np.gradient(qd, t, axis=0)
-    K, B, I, q0 = np.array([5.0, 4.0]), np.array([0.25, 0.2]), np.array([0.25, 0.05]), np.array([0.0, 0.3])
-    tau = -K * (q - q0) - B * qd - I * qdd
+    K, B, inertia, q0 = np.array([5.0, 4.0]), np.array([0.25, 0.2]), np.array([0.25, 0.05]), np.array([0.0, 0.3])
+    tau = -K * (q - q0) - B * qd - inertia * qdd
     fit = passive_impedance(q, qd, tau, rest=q0, qdd=qdd)
     assert np.allclose(fit.stiffness, K, rtol=1e-9) and np.allclose(fit.damping, B, rtol=1e-9)
-    assert np.allclose(fit.inertia, I, rtol=1e-9)
+    assert np.allclose(fit.inertia, inertia, rtol=1e-9)
     biased = passive_impedance(q, qd, tau, rest=q0)
     assert biased.inertia is None and abs(biased.stiffness[0] - K[0]) > 0.2 * K[0]

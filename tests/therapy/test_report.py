@@ -118,7 +118,7 @@ def test_the_simulated_stiffness_falls_from_session_to_session(course):
 def test_the_learning_carried_is_reported(course):
     record, _ = course
     table = progress_table(record, PATIENT)
-    assert table[0]["blocks"][0]["warm"] is False and "first session" in table[0]["blocks"][0]["why"]
+    assert table[0]["blocks"][0]["warm"] is False and "nothing learned" in table[0]["blocks"][0]["why"]
     assert table[1]["blocks"][0]["warm"] is True and "last session" in table[1]["blocks"][0]["why"]
 
 

@@ -89,7 +89,7 @@ def test_learning_is_carried_from_session_to_session(course, tmp_path):
     assert outcomes[0].starts[0] == "cold" and outcomes[1].starts[0] == "warm (last session)"
     warm = outcomes[1].first_residual / outcomes[0].last_residual
     assert warm <= 2.0
-    # the same second session without carrying: cold
+    # the same course without carrying: the next one starts cold
     cold_runner, cold_record = _runner(tmp_path / "cold.sqlite", {**SHORT, "carry": {"learning": False}})
     first = cold_runner.run_session()
     second = cold_runner.run_session()

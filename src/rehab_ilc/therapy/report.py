@@ -202,7 +202,7 @@ def _start(text: Any, first_time: bool) -> tuple[str, str]:
     if how == "warm":
         return how, "started from a learned state"
     if first_time:
-        return how, "the first session of this exercise: nothing learned yet"
+        return how, "nothing learned for this exercise yet"
     return how, "nothing learned to start from (the protocol does not carry learning, or the exercise is new)"
 
 
