@@ -744,13 +744,24 @@ def therapy_run(
     happens; the next session starts from what the controller learned (when the calibration allows)."""
     from rich.console import Console
 
+    from .io.config import ConfigError
     from .therapy.protocol import ProtocolError, load_protocol
-    from .therapy.runner import RigDevice, RigStopped, SimulatedDevice, SimulatedPatient, TherapyRunner
+    from .therapy.runner import (
+        RigDevice,
+        RigStopped,
+        SimulatedDevice,
+        SimulatedPatient,
+        TherapyRunner,
+        protocol_config,
+    )
 
     try:
         proto, text = load_protocol(protocol)
+        protocol_config(proto)  # its preset and set, checked before anything is opened or moves
     except ProtocolError as err:
         _fail(str(err))
+    except ConfigError as err:
+        _fail(f"PROTOCOL: {err}")
     device: Any
     if rig is not None:
         from .realtime.device import parse_rig_url
@@ -786,6 +797,8 @@ def therapy_run(
                 line += f", peak force {info['peak_force']:.1f} N"
             console.print(line)
 
+    from .control.stability import StabilityError
+
     runner = TherapyRunner(proto, text, record, patient, device, simulated_patient, progress)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -795,6 +808,9 @@ def therapy_run(
             except RigStopped as err:
                 record.close()
                 _fail(f"--rig: {err}; the session is recorded as interrupted with every finished repetition", 4)
+            except (ConfigError, StabilityError) as err:  # a phase's settings the config refuses
+                record.close()
+                _fail(f"PROTOCOL: {err}; the session is recorded as interrupted")
             console.print(
                 f"session {outcome.number} done: {outcome.repetitions} repetitions, starts {', '.join(outcome.starts)}"
                 + (

@@ -47,6 +47,11 @@ def test_protocols_and_errors(tmp_path):
     res = _cli("run", str(bad), "--patient", "P", "--db", str(tmp_path / "r.sqlite"))
     assert res.returncode == 2 and not (tmp_path / "r.sqlite").exists()
     assert res.stderr.strip() == "error: phases.0.speed: Input should be greater than 0, got -1"
+    gains = tmp_path / "gains.toml"
+    gains.write_text('name = "x"\n[set]\n"controller.kp" = [-1, 1]\n[[phases]]\nkind = "prom_check"\n')
+    res = _cli("run", str(gains), "--patient", "P", "--db", str(tmp_path / "g.sqlite"))
+    assert res.returncode == 2 and not (tmp_path / "g.sqlite").exists()
+    assert res.stderr.strip() == "error: PROTOCOL: controller.kp.0: Input should be greater than 0, got -1"
     res = _cli("run", "passive-standard", "--patient", "P", "--db", str(tmp_path / "no" / "such" / "r.sqlite"))
     assert res.returncode == 2 and res.stderr.startswith("error: --db ") and len(res.stderr.strip().splitlines()) == 1
     res = _cli("report", "--patient", "nobody", "--db", str(tmp_path / "e.sqlite"), "--out", str(tmp_path / "x.html"))

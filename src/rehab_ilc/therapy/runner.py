@@ -244,6 +244,14 @@ def _plain(v):
     return v
 
 
+def protocol_config(protocol: Protocol) -> Config:
+    """The validated config a protocol runs with: its preset and ``set`` (a
+    :class:`~rehab_ilc.io.config.ConfigError` naming the field otherwise)."""
+    from ..io.config import load_config
+
+    return load_config(preset=protocol.preset, overrides=[f"{k}={_toml(v)}" for k, v in protocol.set.items()])
+
+
 class TherapyRunner:
     """Run sessions of ``protocol`` for ``patient_id`` into ``record`` on ``device``.
 
@@ -273,12 +281,9 @@ class TherapyRunner:
         patient: SimulatedPatient | None = None,
         progress: Callable[[str, dict], None] | None = None,
     ):
-        from ..io.config import load_config
-
         self.protocol, self.text, self.record, self.patient_id = protocol, protocol_text, record, patient_id
         self.device, self.patient, self.progress = device, patient, progress
-        overrides = [f"{k}={_toml(v)}" for k, v in protocol.set.items()]
-        self.base = load_config(preset=protocol.preset, overrides=overrides)
+        self.base = protocol_config(protocol)
         self.record.add_patient(patient_id, {"simulated": patient.to_dict()} if patient is not None else {})
 
     # ------------------------------------------------------------------ configs
