@@ -4,6 +4,7 @@ progress report, the patients, the shipped protocols, and one-line errors."""
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from rehab_ilc.therapy.record import Record
@@ -16,7 +17,7 @@ def _cli(*args):
 
 
 def _course(db, tmp_path):
-    run = _cli("run", "passive-standard", "--patient", "P9", "--db", db, "--sessions", "2", "--quiet")
+    run = _cli("run", "passive-standard", "--patient", "P9", "--db", db, "--sessions", "5", "--quiet")
     assert run.returncode == 0, run.stderr
     assert "session 2 done: 35 repetitions, starts warm (last session)" in " ".join(run.stdout.split())
     report = tmp_path / "report.html"
@@ -24,7 +25,7 @@ def _course(db, tmp_path):
     assert rep.returncode == 0, rep.stderr
     assert report.stat().st_size > 20_000 and "P9" in report.read_text()
     patients = _cli("patients", "--db", db)
-    assert patients.stdout.startswith("P9: 2 session(s), last ")
+    assert patients.stdout.startswith("P9: 5 session(s), last ")
     record = Record(db)
     sessions = record.sessions("P9")
     record.close()
@@ -37,6 +38,10 @@ def test_a_course_into_sqlite_and_into_postgresql(tmp_path, postgres_server):
     # the same simulated patient and protocol: the same numbers in both databases
     assert lite == pg
     assert lite[1]["first_residual"] <= 2 * lite[0]["last_residual"]
+    for s in lite:  # the calibration finds the simulated patient's stiffness, session by session
+        est, true = np.array(s["stiffness"]), np.array(s["simulated_stiffness"])
+        assert np.all(np.abs(est - true) <= 0.15 * true)
+    assert np.all(np.diff([s["simulated_stiffness"] for s in lite], axis=0) < 0)
 
 
 def test_protocols_and_errors(tmp_path):

@@ -462,12 +462,13 @@ class TherapyRunner:
             r2.append(float(fit.r2[j]))
         state.prom = reached
         state.stiffness = np.asarray(stiffness)
+        state.passive = (np.asarray(stiffness), np.asarray(damping), rest)
         out.prom, out.stiffness, out.damping = reached, stiffness, damping
         self._emit("calibration", {"prom": reached, "stiffness": stiffness})
         return {"prom_min": reached[0], "prom_max": reached[1], "stiffness": stiffness, "damping": damping, "r2": r2}
 
     def _exercise(self, phase: Exercise, name: str, state: _SessionState, phase_id, session_id, out) -> dict:
-        from ..analysis.assessment import assess_repetition
+        from ..analysis.assessment import assess_repetition, spasticity_index
 
         prog = self.protocol.progression
         if state.prom is None:
@@ -516,6 +517,7 @@ class TherapyRunner:
         cfg = state.cfg.replace(**{"trajectory": traj, "simulation.iterations": phase.repetitions})
         offset = state.offset
         fs = 1.0 / cfg.simulation.dt
+        arm = cfg.arm_model()
         residuals: list[float] = []
         errors: list[float] = []
         forces: list[float] = []
@@ -529,7 +531,26 @@ class TherapyRunner:
             if log is not None:
                 t = np.arange(len(log.q)) / fs
                 force = log.force_meas - offset if log.force_meas is not None else None
-                metrics.update(assess_repetition(t, log.q, log.qd, q_des, force=force, fs=fs))
+                n = int(np.argmin(np.isfinite(log.tau).all(axis=1))) if not np.isfinite(log.tau).all() else len(log.q)
+                tau_limb = _interaction_torque(arm, log, n)  # what the limb exerts on the arm
+                metrics.update(
+                    assess_repetition(
+                        t[:n],
+                        log.q[:n],
+                        log.qd[:n],
+                        q_des[:n],
+                        force=force[:n] if force is not None else None,
+                        tau_patient=tau_limb,
+                        fs=fs,
+                    )
+                )
+                if state.passive is not None:
+                    # the resistance left after the passive fit, against speed: velocity-dependent (spastic)
+                    k_fit, b_fit, q0 = state.passive
+                    passive = -k_fit * (log.q[:n] - q0) - b_fit * log.qd[:n]
+                    metrics["spasticity_index"] = [
+                        spasticity_index(log.qd[:n, j], tau_limb[:, j], passive[:, j]) for j in range(2)
+                    ]
             rid = self.record.add_repetition(phase_id, k - 1, state.block, _plain(metrics), completed=it is not None)
             res = metrics.get("rms_impedance_residual")
             if res is not None:
@@ -597,6 +618,7 @@ class _SessionState:
     fraction: float | None
     prom: list[list[float]] | None = None
     stiffness: np.ndarray | None = None
+    passive: tuple | None = None  # the calibration's (stiffness, damping, rest), per joint
     block: int = 0
     learned: dict[str, tuple] = field(default_factory=dict)
 
