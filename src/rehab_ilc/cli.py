@@ -738,6 +738,13 @@ def therapy_run(
         help="Run on the rig at udp://HOST:PORT instead of simulating (the rig runs the protocol's preset).",
     ),
     key_file: Path | None = typer.Option(None, "--key-file", help=_KEY_HELP),
+    daily_change: float = typer.Option(
+        0.08,
+        "--daily-change",
+        min=0.0,
+        max=0.5,
+        help="The simulated patient's stiffness and spasticity fall by this fraction per session.",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress."),
 ):
     """Run sessions of PROTOCOL for a patient: each phase, repetition and event goes into the record as it
@@ -772,7 +779,7 @@ def therapy_run(
             _fail(str(err))
         device, simulated_patient = RigDevice(rig, key_file=str(key_file) if key_file else None), None
     else:
-        device, simulated_patient = SimulatedDevice(), SimulatedPatient.for_patient(patient)
+        device, simulated_patient = SimulatedDevice(), SimulatedPatient.for_patient(patient, rate=daily_change)
     console = Console()
     record = _open_record(db)
 
