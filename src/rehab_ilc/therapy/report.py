@@ -283,6 +283,9 @@ def _session_row(s: _Session, before: dict[str, Any] | None, first_time: bool) -
         "stiffness_simulated": sim_k,
         "stiffness_rel_error": rel,
         "spasticity_gain_simulated": _number(sim_s) if simulated and sim_s is not None else None,
+        # the velocity-dependent resistance each exercise repetition measured, per joint (N m s/rad)
+        "resistance_index_j1": _median([_number(_two(m.get("spasticity_index"))[0]) for m in metrics]),
+        "resistance_index_j2": _median([_number(_two(m.get("spasticity_index"))[1]) for m in metrics]),
         "sparc_median": _median([_number(m.get("sparc")) for m in metrics]),
         "ldlj_median": _median([_number(m.get("ldlj")) for m in metrics]),
         "rms_error_median_deg": max(joint_values) * DEG if joint_values else None,
@@ -871,18 +874,25 @@ def _across(rows: list[dict[str, Any]]) -> str:
     out.append(_stiffness_table(rows))
 
     out.append("<h3>Spasticity</h3>")
+    lines = [
+        ("resistance_index_j1", "measured: velocity-dependent resistance, joint 1", "-"),
+        ("resistance_index_j2", "measured: velocity-dependent resistance, joint 2", "-"),
+    ]
     if any(r["spasticity_gain_simulated"] is not None for r in rows):
-        fig = _line_figure(rows, [("spasticity_gain_simulated", "simulated gain", "-")], "gain (N m s/rad)")
-        out.append(_img(fig, "simulated spasticity gain across sessions"))
-        out.append(
-            _note(
-                "Spasticity: the extra resistance a spastic muscle puts up against a fast stretch, which grows "
-                "with the stretch speed above a threshold. This is the simulated patient's setting of each day; "
-                "the protocol itself does not measure spasticity."
-            )
+        lines.append(("spasticity_gain_simulated", "simulated spasticity gain", "--"))
+    if any(r[key] is not None for r in rows for key, _, _ in lines):
+        fig = _line_figure(rows, lines, "N m s/rad")
+        out.append(_img(fig, "velocity-dependent resistance across sessions"))
+    out.append(
+        _note(
+            "Spasticity: the extra resistance a spastic muscle puts up against a fast stretch, which grows with "
+            "the stretch speed above a threshold. Measured: the median over the exercise repetitions of the "
+            "slope of the limb's resistance against speed, once the passive stiffness and damping of the "
+            "calibration are taken off, over the samples faster than a tenth of the repetition's peak speed; "
+            "near zero when the exercise stays below the reflex's threshold speed."
+            + (" Simulated: the patient's spasticity gain of each day." if simulated else "")
         )
-    else:
-        out.append(_note("The protocol does not measure spasticity, and these sessions have no simulated value."))
+    )
 
     out.append("<h3>Smoothness of the movement</h3>")
     out.append(_img(_smoothness_figure(rows), "median SPARC and LDLJ across sessions"))
