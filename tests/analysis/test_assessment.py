@@ -380,3 +380,20 @@ def test_passive_impedance_with_the_limbs_inertia_recovers_it():
     assert np.allclose(fit.inertia, inertia, rtol=1e-9)
     biased = passive_impedance(q, qd, tau, rest=q0)
     assert biased.inertia is None and abs(biased.stiffness[0] - K[0]) > 0.2 * K[0]
+
+
+def test_spasticity_hinge_recovers_the_catch():
+    from rehab_ilc.analysis.assessment import spasticity_hinge
+
+    t = np.linspace(0.0, 2.0, 4001)
+    qd = np.stack([4.0 * np.sin(2 * np.pi * 0.5 * t), 3.0 * np.sin(2 * np.pi * 0.7 * t)], axis=1)
+    gain, vth = np.array([0.8, 0.0]), 2.5
+    tau = -gain * np.maximum(np.abs(qd) - vth, 0.0) * np.sign(qd)
+    fit = spasticity_hinge(qd, tau, thresholds=np.arange(0.0, 4.0, 0.05))
+    assert fit.gain[0] == pytest.approx(0.8, rel=1e-9) and fit.threshold[0] == pytest.approx(2.5)
+    assert fit.gain[1] == 0.0 and np.isnan(fit.threshold[1])  # no catch at joint 2
+    noisy = tau + np.random.default_rng(3).normal(0.0, 0.05, tau.shape)
+    fit = spasticity_hinge(qd, noisy)
+    assert fit.gain[0] == pytest.approx(0.8, rel=0.1) and fit.threshold[0] == pytest.approx(2.5, abs=0.2)
+    with pytest.raises(ValueError, match="spasticity_hinge: thresholds must be finite and >= 0"):
+        spasticity_hinge(qd, tau, thresholds=[-1.0])

@@ -27,18 +27,24 @@ def test_shipped_protocols_load():
     assert "passive-standard" in available_protocols()
     protocol, text = load_protocol("passive-standard")
     assert protocol.preset == "impedance" and "prom_check" in text
-    assert [p.kind for p in protocol.phases][:2] == ["zero_force_sensor", "prom_check"]
-    assert protocol.phase_names()[3] == "block 1"
+    assert [p.kind for p in protocol.phases][:3] == ["zero_force_sensor", "prom_check", "stretch_test"]
+    assert protocol.phase_names()[4] == "block 1"
 
 
 @pytest.mark.parametrize(
     "data, expect",
     [
         (_ok(phases=[]), "phases: List should have at least 1 item"),
-        (_ok(phases=[{"kind": "stretch"}]), "phases.0: kind must be one of zero_force_sensor, prom_check"),
+        (
+            _ok(phases=[{"kind": "stretch"}]),
+            "phases.0: kind must be one of zero_force_sensor, prom_check, stretch_test",
+        ),
         (_ok(phases=[{"kind": "prom_check", "speed": 0}]), "phases.0.speed: Input should be greater than 0"),
         (_ok(phases=[{"kind": "exercise"}]), "add a prom_check phase"),
-        (_ok(phases=[{"kind": "exercise"}, {"kind": "prom_check"}]), "the prom_check must come before"),
+        (
+            _ok(phases=[{"kind": "exercise"}, {"kind": "prom_check"}]),
+            "the prom_check must come before the first repetitions",
+        ),
         (_ok(phases=[{"kind": "prom_check"}, {"kind": "exercise", "range": 1.5}]), "phases.1.range: Input should be"),
         (_ok(limits={"joint_min": [0, 0], "joint_max": [1, -1]}), "limits: joint_min[1] must be below"),
         (_ok(limits={"max_contact_force": -1}), "limits.max_contact_force: Input should be greater than 0"),

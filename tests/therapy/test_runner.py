@@ -20,6 +20,7 @@ SHORT = {
     "phases": [
         {"kind": "zero_force_sensor", "duration": 0.3},
         {"kind": "prom_check", "speed": 0.5, "force_threshold": 15.0},
+        {"kind": "stretch_test", "speed": 4.0, "range": 0.6},
         {"kind": "warm_up", "repetitions": 1, "range": 0.4},
         {"kind": "exercise", "name": "block 1", "repetitions": 6, "range": 0.6, "frequency": 1.0},
         {"kind": "exercise", "name": "block 2", "repetitions": 6, "range": 0.6, "frequency": 1.0},
@@ -59,14 +60,15 @@ def test_the_phases_and_repetitions_are_in_the_record(course):
     assert [p["kind"] for p in phases] == [
         "zero_force_sensor",
         "prom_check",
+        "stretch_test",
         "warm_up",
         "exercise",
         "exercise",
         "cool_down",
     ]
     reps = record.repetitions(sessions[0]["id"])
-    # four range-of-motion moves, then every repetition of the exercise phases
-    assert len(reps) == 4 + 1 + 6 + 6 + 1
+    # four range-of-motion moves, four fast stretches, then every repetition of the exercise phases
+    assert len(reps) == 4 + 4 + 1 + 6 + 6 + 1
     exercise = [r for r in reps if r["metrics"].get("rms_impedance_residual") is not None]
     assert len(exercise) == 14
     for r in exercise:
@@ -79,6 +81,9 @@ def test_the_calibration_finds_the_simulated_patient(course):
     for s in record.sessions("P1"):
         est, true = np.array(s["summary"]["stiffness"]), np.array(s["summary"]["simulated_stiffness"])
         assert np.all(np.abs(est - true) <= 0.15 * true), (est, true)
+        # the fast stretches find the simulated catch (the same gain at both joints)
+        gain, true_gain = np.array(s["summary"]["spasticity_gain"]), s["summary"]["simulated_spasticity_gain"]
+        assert np.all(np.abs(gain - true_gain) <= 0.4 * true_gain), (gain, true_gain)
     # the simulated patient's stiffness falls from session to session, and so does the estimate
     est = np.array([s["summary"]["stiffness"] for s in record.sessions("P1")])
     assert np.all(np.diff(est, axis=0) < 0)
@@ -123,8 +128,8 @@ class _Crash(SimulatedDevice):
 
 
 def test_an_interrupted_session_keeps_every_finished_repetition(tmp_path):
-    # the sensor's zeroing and the four range-of-motion moves, the warm-up, then two repetitions
-    runner, record = _runner(tmp_path / "r.sqlite", device=_Crash(after=1 + 4 + 1 + 2))
+    # the sensor's zeroing, the four range-of-motion moves, the four stretches, the warm-up, then two repetitions
+    runner, record = _runner(tmp_path / "r.sqlite", device=_Crash(after=1 + 4 + 4 + 1 + 2))
     with pytest.raises(ConnectionError):
         runner.run_session()
     [session] = record.sessions("P1")

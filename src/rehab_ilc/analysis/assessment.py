@@ -502,6 +502,73 @@ def spasticity_index(
     return float(coef[1])
 
 
+class StretchReflex(NamedTuple):
+    """A velocity-dependent catch fitted by :func:`spasticity_hinge`, per joint."""
+
+    gain: np.ndarray
+    """``k_s`` (2,) N m s/rad: the extra resistance per rad/s of stretch speed above the threshold."""
+    threshold: np.ndarray
+    """``v_th`` (2,) rad/s: the stretch speed the catch starts at (NaN where no catch was found)."""
+    r2: np.ndarray
+    """Coefficient of determination of each joint's fit (2,)."""
+
+
+def spasticity_hinge(qd: ArrayLike, tau_residual: ArrayLike, thresholds: ArrayLike | None = None) -> StretchReflex:
+    """The stretch reflex as a hinge: ``tau_res_j = -k_j max(|qd_j| - v_j, 0) sgn(qd_j)``, per joint.
+
+    ``tau_residual`` is the torque the limb exerts (N m) with its passive model taken off (the
+    stiffness, damping and inertia of :func:`passive_impedance`): what is left of a fast stretch
+    is the velocity-dependent catch of a spastic muscle (Lance 1980), zero below a threshold
+    speed and rising with the speed above it (the Tardieu scale's fast stretch, Tardieu 1954;
+    Gracies et al. 2010). For each candidate threshold (``thresholds``, rad/s; default 0 to
+    the peak speed in 50 steps) the gain is the least-squares slope through the origin of the
+    hinge; the threshold and gain of the best fit are kept. A joint whose best gain is not
+    positive has no catch: gain 0, threshold NaN.
+
+    Parameters
+    ----------
+    qd : array_like, shape (n, 2)
+        Joint velocities (rad/s) of fast stretches.
+    tau_residual : array_like, shape (n, 2)
+        The limb's torque less its passive model (N m).
+    thresholds : array_like, optional
+        Candidate thresholds (rad/s), >= 0.
+
+    Returns
+    -------
+    StretchReflex
+        ``gain`` (2,) N m s/rad, ``threshold`` (2,) rad/s and ``r2`` (2,).
+    """
+    func = "spasticity_hinge"
+    v = _joints(qd, "qd", func, 2)
+    t = _joints(tau_residual, "tau_residual", func, 2)
+    _same_length(func, qd=v, tau_residual=t)
+    gain, threshold, r2 = np.zeros(2), np.full(2, np.nan), np.full(2, np.nan)
+    for j in range(2):
+        speed = np.abs(v[:, j])
+        cands = (
+            np.linspace(0.0, float(speed.max()), 51)[:-1] if thresholds is None else np.asarray(thresholds, dtype=float)
+        )
+        if np.any(cands < 0) or not np.all(np.isfinite(cands)):
+            raise ValueError(f"{func}: thresholds must be finite and >= 0 (rad/s), got {thresholds!r}")
+        best = (np.inf, 0.0, np.nan)
+        for vth in cands:
+            x = -np.maximum(speed - vth, 0.0) * np.sign(v[:, j])
+            xx = float(x @ x)
+            if xx == 0.0:
+                continue
+            k = float(x @ t[:, j]) / xx
+            sse = float(np.sum((t[:, j] - k * x) ** 2))
+            if sse < best[0]:
+                best = (sse, k, float(vth))
+        sse, k, vth = best
+        ss_tot = float(np.sum((t[:, j] - t[:, j].mean()) ** 2))
+        if k > 0:
+            gain[j], threshold[j] = k, vth
+            r2[j] = 1.0 - sse / ss_tot if ss_tot > 0 else np.nan
+    return StretchReflex(gain=gain, threshold=threshold, r2=r2)
+
+
 def patient_work(tau_patient: ArrayLike, qd: ArrayLike, dt: float) -> np.ndarray:
     """Work done by the patient's own torque on the limb, per joint.
 

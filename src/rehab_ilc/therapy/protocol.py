@@ -29,6 +29,10 @@ session to the next, the progression rules, and the phases in order::
     speed = 0.4                       # rad/s, the moves' peak speed
     force_threshold = 15.0            # N: a move stops there; its angle bounds the range
     [[phases]]
+    kind = "stretch_test"
+    speed = 4.0                       # rad/s: fast, to find a velocity-dependent catch
+    range = 0.6                       # of the passive range of motion
+    [[phases]]
     kind = "warm_up"
     repetitions = 3
     range = 0.4                       # of the passive range of motion
@@ -144,6 +148,18 @@ class PromCheck(_Strict):
     force_threshold: Pos = 15.0
 
 
+class StretchTest(_Strict):
+    """Each joint stretched fast (a minimum-jerk move at ``speed`` peak, the other held) across
+    ``range`` of its passive range of motion, both ways: the torque the limb exerts, less the
+    calibration's passive model, is fitted to a velocity-dependent catch (the Tardieu scale's
+    fast stretch): the spasticity gain and threshold speed per joint."""
+
+    kind: Literal["stretch_test"]
+    name: str = "fast stretch"
+    speed: Annotated[float, Field(gt=0, le=8)] = 4.0
+    range: Fraction = 0.6
+
+
 class Exercise(_Strict):
     """Repetitions of the exercise: ``range`` of the passive range of motion, ``frequency``
     (Hz: one period per repetition), rests in s. ``kind`` ``warm_up``, ``exercise`` or
@@ -158,7 +174,7 @@ class Exercise(_Strict):
     rest_after: NonNeg = 0.0
 
 
-Phase = Annotated[ZeroForceSensor | PromCheck | Exercise, Field(discriminator="kind")]
+Phase = Annotated[ZeroForceSensor | PromCheck | StretchTest | Exercise, Field(discriminator="kind")]
 
 
 class Protocol(_Strict):
@@ -177,12 +193,11 @@ class Protocol(_Strict):
     @model_validator(mode="after")
     def _shape(self):
         kinds = [p.kind for p in self.phases]
-        if any(k in ("warm_up", "exercise", "cool_down") for k in kinds) and "prom_check" not in kinds:
+        scaled = ("warm_up", "exercise", "cool_down", "stretch_test")
+        if any(k in scaled for k in kinds) and "prom_check" not in kinds:
             raise ValueError("phases: the exercise is scaled to the passive range of motion: add a prom_check phase")
-        if "prom_check" in kinds and any(
-            k in ("warm_up", "exercise", "cool_down") for k in kinds[: kinds.index("prom_check")]
-        ):
-            raise ValueError("phases: the prom_check must come before the first repetitions")
+        if "prom_check" in kinds and any(k in scaled for k in kinds[: kinds.index("prom_check")]):
+            raise ValueError("phases: the prom_check must come before the first repetitions and stretches")
         if self.progression.min_range > self.progression.max_range:
             raise ValueError("progression.min_range must not exceed progression.max_range")
         return self
@@ -200,7 +215,7 @@ class Protocol(_Strict):
 def _path(loc) -> str:
     parts: list[str] = []
     for p in loc:
-        if p in ("zero_force_sensor", "prom_check", "warm_up", "exercise", "cool_down") and parts:
+        if p in ("zero_force_sensor", "prom_check", "stretch_test", "warm_up", "exercise", "cool_down") and parts:
             continue
         if p.__class__ is str and p.startswith("function-"):
             continue
@@ -219,7 +234,7 @@ def parse_protocol(data: dict) -> Protocol:
             if e["type"] == "extra_forbidden":
                 msg = "unknown key"
             elif e["type"] == "union_tag_invalid":
-                msg = "kind must be one of zero_force_sensor, prom_check, warm_up, exercise, cool_down"
+                msg = "kind must be one of zero_force_sensor, prom_check, stretch_test, warm_up, exercise, cool_down"
             path = _path(e["loc"])
             line = f"{path}: {msg}" if path else msg
             if "got" not in msg and e["type"] != "missing" and not isinstance(e.get("input"), dict):

@@ -72,7 +72,7 @@ MIGRATIONS = Path(__file__).resolve().parent / "migrations"
 STATUSES = ("running", "completed", "interrupted", "stopped")
 """A session's status: ``"running"`` until it ends as one of the other three."""
 
-PHASE_KINDS = ("zero_force_sensor", "prom_check", "warm_up", "exercise", "cool_down", "rest")
+PHASE_KINDS = ("zero_force_sensor", "prom_check", "stretch_test", "warm_up", "exercise", "cool_down", "rest")
 """The kinds of phase a session is made of, in the order a protocol usually runs them."""
 
 EVENT_KINDS = ("force_limit_yield", "force_limit_stop", "progression", "back_off", "interrupted")

@@ -232,6 +232,14 @@ def _blocks(s: _Session, first_time: bool) -> list[dict[str, Any]]:
     return out
 
 
+def measured_stretch(s: _Session, key: str) -> Any:
+    """``key`` of the session's stretch test (its summary, or its phase's), None without one."""
+    v = (s.info.get("summary") or {}).get(key)
+    if v is not None:
+        return v
+    return next((p["summary"].get(key) for p in s.phases if p["kind"] == "stretch_test" and p.get("summary")), None)
+
+
 def _session_row(s: _Session, before: dict[str, Any] | None, first_time: bool) -> dict[str, Any]:
     info = s.info
     summary = info.get("summary") or {}
@@ -283,6 +291,9 @@ def _session_row(s: _Session, before: dict[str, Any] | None, first_time: bool) -
         "stiffness_simulated": sim_k,
         "stiffness_rel_error": rel,
         "spasticity_gain_simulated": _number(sim_s) if simulated and sim_s is not None else None,
+        # the spastic catch the fast stretches found, per joint (N m s/rad; None without a stretch test)
+        "spasticity_gain_j1": _two(measured_stretch(s, "spasticity_gain"))[0],
+        "spasticity_gain_j2": _two(measured_stretch(s, "spasticity_gain"))[1],
         # the velocity-dependent resistance each exercise repetition measured, per joint (N m s/rad)
         "resistance_index_j1": _median([_number(_two(m.get("spasticity_index"))[0]) for m in metrics]),
         "resistance_index_j2": _median([_number(_two(m.get("spasticity_index"))[1]) for m in metrics]),
@@ -875,8 +886,10 @@ def _across(rows: list[dict[str, Any]]) -> str:
 
     out.append("<h3>Spasticity</h3>")
     lines = [
-        ("resistance_index_j1", "measured: velocity-dependent resistance, joint 1", "-"),
-        ("resistance_index_j2", "measured: velocity-dependent resistance, joint 2", "-"),
+        ("spasticity_gain_j1", "fast stretches: spastic catch, joint 1", "-"),
+        ("spasticity_gain_j2", "fast stretches: spastic catch, joint 2", "-"),
+        ("resistance_index_j1", "exercise: velocity-dependent resistance, joint 1", ":"),
+        ("resistance_index_j2", "exercise: velocity-dependent resistance, joint 2", ":"),
     ]
     if any(r["spasticity_gain_simulated"] is not None for r in rows):
         lines.append(("spasticity_gain_simulated", "simulated spasticity gain", "--"))
@@ -886,9 +899,10 @@ def _across(rows: list[dict[str, Any]]) -> str:
     out.append(
         _note(
             "Spasticity: the extra resistance a spastic muscle puts up against a fast stretch, which grows with "
-            "the stretch speed above a threshold. Measured: the median over the exercise repetitions of the "
-            "slope of the limb's resistance against speed, once the passive stiffness and damping of the "
-            "calibration are taken off, over the samples faster than a tenth of the repetition's peak speed; "
+            "the stretch speed above a threshold. Fast stretches: the gain of the catch fitted to the "
+            "torque the limb exerted in the stretch test, once the calibration's passive stiffness, damping "
+            "and inertia are taken off. Exercise: the median over the exercise repetitions of the slope of "
+            "that torque against speed over the samples faster than a tenth of the repetition's peak speed; "
             "near zero when the exercise stays below the reflex's threshold speed."
             + (" Simulated: the patient's spasticity gain of each day." if simulated else "")
         )

@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .protocol import Exercise, PromCheck, Protocol, ZeroForceSensor, exercise_trajectory
+from .protocol import Exercise, PromCheck, Protocol, StretchTest, ZeroForceSensor, exercise_trajectory
 
 if TYPE_CHECKING:
     from ..io.config import Config
@@ -221,6 +221,8 @@ class SessionOutcome:
     prom: list[list[float]] = field(default_factory=list)
     stiffness: list[float] = field(default_factory=list)
     damping: list[float] = field(default_factory=list)
+    spasticity: list[float] | None = None
+    spasticity_threshold: list[float] | None = None
     starts: list[str] = field(default_factory=list)
     range_fraction: float = 0.0
     repetitions: int = 0
@@ -330,6 +332,8 @@ class TherapyRunner:
                     summary = self._zero_force(phase, state)
                 elif isinstance(phase, PromCheck):
                     summary = self._prom_check(phase, state, phase_id, session_id, out)
+                elif isinstance(phase, StretchTest):
+                    summary = self._stretch_test(phase, state, phase_id, out)
                 else:
                     summary = self._exercise(phase, name, state, phase_id, session_id, out)
                 rec.end_phase(phase_id, _plain(summary))
@@ -343,8 +347,11 @@ class TherapyRunner:
                 "prom_max": state.prom[1] if state.prom else None,
                 "stiffness": out.stiffness,
                 "damping": out.damping,
+                "spasticity_gain": out.spasticity,
+                "spasticity_threshold": out.spasticity_threshold,
                 "simulated_stiffness": cfg.patient.stiffness if self.device.simulated else None,
                 "simulated_spasticity_gain": cfg.patient.spasticity_gain if self.device.simulated else None,
+                "simulated_spasticity_threshold": cfg.patient.spasticity_threshold if self.device.simulated else None,
                 "range_fraction": out.range_fraction,
                 "starts": out.starts,
                 "repetitions": out.repetitions,
@@ -451,7 +458,7 @@ class TherapyRunner:
                 fits_qd[j].append(qd[:, j])
                 fits_tau[j].append(tau_ext[:, j])
                 fits_qdd[j].append(log.qdd[:end, j])
-        stiffness, damping, r2 = [], [], []
+        stiffness, damping, r2, inertia = [], [], [], []
         for j in range(2):
             qj, qdj, tj, qddj = (np.concatenate(x[j]) for x in (fits_q, fits_qd, fits_tau, fits_qdd))
             pair = lambda x: np.stack([x, x], axis=1)
@@ -460,12 +467,73 @@ class TherapyRunner:
             stiffness.append(float(fit.stiffness[j]))
             damping.append(float(fit.damping[j]))
             r2.append(float(fit.r2[j]))
+            inertia.append(float(fit.inertia[j]) if fit.inertia is not None else 0.0)
         state.prom = reached
         state.stiffness = np.asarray(stiffness)
         state.passive = (np.asarray(stiffness), np.asarray(damping), rest)
+        state.inertia = np.asarray(inertia)
         out.prom, out.stiffness, out.damping = reached, stiffness, damping
         self._emit("calibration", {"prom": reached, "stiffness": stiffness})
         return {"prom_min": reached[0], "prom_max": reached[1], "stiffness": stiffness, "damping": damping, "r2": r2}
+
+    def _stretch_test(self, phase: StretchTest, state: _SessionState, phase_id: int, out) -> dict:
+        from ..analysis.assessment import spasticity_hinge
+
+        if state.prom is None or state.passive is None:
+            raise RuntimeError("a stretch test needs the calibration (a prom_check before it)")
+        cfg = state.cfg
+        lo, hi = np.asarray(state.prom[0]), np.asarray(state.prom[1])
+        rest = np.asarray(cfg.patient.rest_posture, float)
+        k_fit, b_fit, q0 = state.passive
+        inertia = state.inertia if state.inertia is not None else np.zeros(2)
+        arm = cfg.arm_model()
+        speeds: list[list[np.ndarray]] = [[], []]
+        residuals: list[list[np.ndarray]] = [[], []]
+        rep = 0
+        for j in range(2):
+            center, half = 0.5 * (lo[j] + hi[j]), 0.5 * phase.range * (hi[j] - lo[j])
+            for a, b in ((center - half, center + half), (center + half, center - half)):
+                start, goal = rest.copy(), rest.copy()
+                start[j], goal[j] = a, b
+                duration = max(1.875 * abs(b - a) / phase.speed, 0.1)
+                move = cfg.replace(
+                    **{
+                        "trajectory": {
+                            "kind": "minimum_jerk",
+                            "start": start.tolist(),
+                            "goal": goal.tolist(),
+                            "duration": duration,
+                        },
+                        **POSITION_LOOP,
+                        "simulation.iterations": 1,
+                    }
+                )
+                block = self.device.run(move, None)
+                if not block.result.trials:
+                    raise RigStopped(f"the stretch of joint {j + 1} did not start: {block.result.events}")
+                log = block.result.trials[-1]
+                valid = np.isfinite(log.q).all(axis=1) & np.isfinite(log.tau).all(axis=1)
+                n = int(np.argmin(valid)) if not valid.all() else len(log.q)
+                tau_limb = _interaction_torque(arm, log, n)
+                passive = -k_fit[j] * (log.q[:n, j] - q0[j]) - b_fit[j] * log.qd[:n, j] - inertia[j] * log.qdd[:n, j]
+                speeds[j].append(log.qd[:n, j])
+                residuals[j].append(tau_limb[:, j] - passive)
+                self.record.add_repetition(
+                    phase_id,
+                    rep,
+                    0,
+                    _plain({"joint": j + 1, "from": a, "to": b, "peak_speed": float(np.max(np.abs(log.qd[:n, j])))}),
+                )
+                rep += 1
+        gain, threshold, r2 = np.zeros(2), np.full(2, np.nan), np.full(2, np.nan)
+        for j in range(2):  # each joint's stretches on their own (the other joint was held)
+            v, r = np.concatenate(speeds[j]), np.concatenate(residuals[j])
+            fit_j = spasticity_hinge(np.stack([v, v], axis=1), np.stack([r, r], axis=1))
+            gain[j], threshold[j], r2[j] = fit_j.gain[j], fit_j.threshold[j], fit_j.r2[j]
+        out.spasticity = [float(g) for g in gain]
+        out.spasticity_threshold = [float(v) for v in threshold]
+        self._emit("stretch", {"spasticity_gain": out.spasticity, "threshold": out.spasticity_threshold})
+        return {"spasticity_gain": gain, "spasticity_threshold": threshold, "r2": r2}
 
     def _exercise(self, phase: Exercise, name: str, state: _SessionState, phase_id, session_id, out) -> dict:
         from ..analysis.assessment import assess_repetition, spasticity_index
@@ -619,6 +687,7 @@ class _SessionState:
     prom: list[list[float]] | None = None
     stiffness: np.ndarray | None = None
     passive: tuple | None = None  # the calibration's (stiffness, damping, rest), per joint
+    inertia: np.ndarray | None = None  # the limb's inertia about each joint, from the calibration
     block: int = 0
     learned: dict[str, tuple] = field(default_factory=dict)
 
