@@ -22,9 +22,7 @@ from small functions that return plain data (:func:`convergence_bands`, :func:`f
 
 from __future__ import annotations
 
-import base64
 import html
-import io
 import itertools
 import json
 import math
@@ -631,28 +629,17 @@ def _dotted_value(config: dict[str, Any], name: str) -> Any:
 
 
 def _figure(nrows: int = 1, ncols: int = 1, figsize=(10, 4), **kw):
-    """A Figure on the Agg canvas (no pyplot: no global state, nothing needs a screen)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from ..io.html import agg_figure
 
-    fig = Figure(figsize=figsize, dpi=DPI)
-    FigureCanvasAgg(fig)
+    fig = agg_figure(figsize, DPI)
     ax = fig.subplots(nrows, ncols, squeeze=False, **kw)
     return fig, ax
 
 
-def _png(fig: Figure) -> str:
-    """The figure as base64 PNG text; the figure is cleared (its memory freed) afterwards."""
-    buf = io.BytesIO()
-    try:
-        fig.savefig(buf, format="png", dpi=DPI)
-    finally:
-        fig.clear()
-    return base64.b64encode(buf.getvalue()).decode("ascii")
-
-
 def _img(fig: Figure, alt: str) -> str:
-    return f'<img src="data:image/png;base64,{_png(fig)}" alt="{html.escape(alt, quote=True)}">'
+    from ..io.html import figure_img
+
+    return figure_img(fig, alt, DPI)
 
 
 def _log_if_positive(ax, arrays) -> None:

@@ -29,9 +29,7 @@ is left out of a median and shown as a dash.
 
 from __future__ import annotations
 
-import base64
 import html
-import io
 import json
 import math
 import re
@@ -351,7 +349,7 @@ def progress_table(record: Record, patient_id: str) -> list[dict[str, Any]]:
         ``peak_force_median``, ``peak_force_max``: of the repetitions' peak contact force (N);
         ``first_residual``, ``last_residual``: the RMS impedance residual (worse joint, N m) of
         the first and the last exercise repetition; ``carry_ratio``: this session's first
-        residual over the previous session's last; ``repetitions`` (warm-up, exercise and
+        residual over the last residual of the patient's session before it; ``repetitions`` (warm-up, exercise and
         cool-down), ``exercise_repetitions``; ``events`` (how many), ``events_by_kind``;
         ``range_fraction``: the range the next session starts from (of the range of motion);
         ``blocks``: the exercise blocks (``name``, ``start``, ``warm``, ``why``,
@@ -372,25 +370,17 @@ def progress_table(record: Record, patient_id: str) -> list[dict[str, Any]]:
 
 
 def _figure(ncols: int = 1, figsize: tuple[float, float] = (9.0, 3.0), **kw: Any) -> tuple[Figure, list[Axes]]:
-    """A Figure on the Agg canvas (no pyplot: no global state, nothing needs a screen)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from ..io.html import agg_figure
 
-    fig = Figure(figsize=figsize, dpi=DPI, layout="constrained")
-    FigureCanvasAgg(fig)
+    fig = agg_figure(figsize, DPI, layout="constrained")
     axes = fig.subplots(1, ncols, squeeze=False, **kw)
     return fig, list(axes[0])
 
 
 def _img(fig: Figure, alt: str) -> str:
-    """The figure as an inline PNG ``<img>``; the figure is cleared (its memory freed) after."""
-    buf = io.BytesIO()
-    try:
-        fig.savefig(buf, format="png", dpi=DPI)
-    finally:
-        fig.clear()
-    data = base64.b64encode(buf.getvalue()).decode("ascii")
-    return f'<img src="data:image/png;base64,{data}" alt="{_e(alt)}">'
+    from ..io.html import figure_img
+
+    return figure_img(fig, alt, DPI)
 
 
 def _sessions_x(ax: Axes, label: bool = True) -> None:
