@@ -118,6 +118,27 @@ class Block:
     u_ff: np.ndarray | None
 
 
+def _start_from(mem: Any, learned: tuple | None) -> None:
+    """Start ``mem`` (a :class:`~rehab_ilc.simulation.session.Member`) from ``learned`` ``(theta,
+    u_ff)``: each taken when it fits this exercise's grid, zeros otherwise (and without one)."""
+    if learned is None:
+        return
+    theta, u_ff = learned
+    if theta is not None and theta.shape == (mem.n, mem.m):
+        mem.theta_prev = np.array(theta)
+    if u_ff is not None and u_ff.shape == (mem.n, 2):
+        mem.u_ff = np.array(u_ff)
+
+
+def _recorded(log: Any) -> int:
+    """How many samples of a trial's log hold numbers: all of them, or up to where the trial was
+    cut (the rest of a cut trial's log is not a number)."""
+    valid = np.ones(len(log.q), dtype=bool)
+    for a in (log.q, log.qd, log.qdd, log.tau):
+        valid &= np.isfinite(a).all(axis=1)
+    return len(valid) if valid.all() else int(np.argmin(valid))
+
+
 class SimulatedDevice:
     """Phases' trials in simulation: each block a session of the compiled step (the same as
     ``simulate``), started from a given learned state."""
@@ -132,12 +153,7 @@ class SimulatedDevice:
         from ..simulation.session import Member
 
         mem = Member(cfg)
-        if learned is not None:
-            theta, u_ff = learned
-            if theta is not None and theta.shape == (mem.n, mem.m):
-                mem.theta_prev = np.array(theta)
-            if u_ff is not None and u_ff.shape == (mem.n, 2):
-                mem.u_ff = np.array(u_ff)
+        _start_from(mem, learned)
 
         def progress(k, metrics):
             if on_trial is not None:
@@ -192,12 +208,7 @@ class RigDevice:
         session = RealtimeSession(cfg, device, realtime=self.realtime, progress=progress)
         holder["session"] = session
         mem = session.mem
-        if learned is not None:
-            theta, u_ff = learned
-            if theta is not None and theta.shape == (mem.n, mem.m):
-                mem.theta_prev = np.array(theta)
-            if u_ff is not None and u_ff.shape == (mem.n, 2):
-                mem.u_ff = np.array(u_ff)
+        _start_from(mem, learned)
         result = session.run()
         rt = result.realtime or {}
         # a range-of-motion move (one trial) ends at the supervisor's stop on the force threshold
@@ -428,12 +439,7 @@ class TherapyRunner:
                     # rest posture under the session's own limits before the next move
                     self.device.run(self._hold(cfg, 0.3), None)
                 stop = next((e for e in block.result.events if e["event"] == "force_limit_stop"), None)
-                # a cut trial's log ends where it was cut (the rest is not a number)
-                valid = (
-                    np.isfinite(log.q).all(axis=1) & np.isfinite(log.qdd).all(axis=1) & np.isfinite(log.tau).all(axis=1)
-                )
-                end = int(np.argmin(valid)) if not valid.all() else len(log.q)
-                end = max(2, end)
+                end = max(2, _recorded(log))
                 q, qd = log.q[:end], log.qd[:end]
                 angle = float(q[-1, j])
                 reached[side][j] = angle
@@ -512,8 +518,7 @@ class TherapyRunner:
                 if not block.result.trials:
                     raise RigStopped(f"the stretch of joint {j + 1} did not start: {block.result.events}")
                 log = block.result.trials[-1]
-                valid = np.isfinite(log.q).all(axis=1) & np.isfinite(log.tau).all(axis=1)
-                n = int(np.argmin(valid)) if not valid.all() else len(log.q)
+                n = _recorded(log)
                 tau_limb = _interaction_torque(arm, log, n)
                 passive = -k_fit[j] * (log.q[:n, j] - q0[j]) - b_fit[j] * log.qd[:n, j] - inertia[j] * log.qdd[:n, j]
                 speeds[j].append(log.qd[:n, j])
@@ -599,7 +604,7 @@ class TherapyRunner:
             if log is not None:
                 t = np.arange(len(log.q)) / fs
                 force = log.force_meas - offset if log.force_meas is not None else None
-                n = int(np.argmin(np.isfinite(log.tau).all(axis=1))) if not np.isfinite(log.tau).all() else len(log.q)
+                n = _recorded(log)
                 tau_limb = _interaction_torque(arm, log, n)  # what the limb exerts on the arm
                 metrics.update(
                     assess_repetition(
