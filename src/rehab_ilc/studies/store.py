@@ -68,6 +68,27 @@ def _atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def claim_directory(out: Path, filename: str, resolved: dict, what: str) -> None:
+    """``out`` for the resolved ``what`` (a study, a tuning), which ``out/filename`` holds: made
+    (and the file written) when ``out`` is new or empty, kept when the file holds the same;
+    :class:`StudyError` when it holds another one (naming the first key that differs) or
+    ``out`` holds something else. A directory is never shared by two runs."""
+    path = out / filename
+    text = _toml(resolved)
+    if path.exists():
+        held, new = canonical(_read(path)), canonical(_read_text(text))
+        if held != new:
+            raise StudyError(
+                f"--out: {out} holds another {what} (its {filename} differs at {_first_difference(held, new)}); "
+                f"give another --out, or rerun the {what} that is there"
+            )
+        return
+    if out.exists() and any(out.iterdir()):
+        raise StudyError(f"--out: {out} is not empty and holds no {filename}: give a new or empty directory")
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_write(path, text)
+
+
 class RunStore:
     """The run store in ``out``; :meth:`open` makes or reopens it for a resolved study."""
 
@@ -88,22 +109,7 @@ class RunStore:
         reopened when it holds the same study; :class:`StudyError` when it holds another one
         or something that is not a study."""
         out = Path(out)
-        study = out / STUDY_FILE
-        text = _toml(resolved)
-        if study.exists():
-            held = canonical(_read(study))
-            if held != canonical(_read_text(text)):
-                key = _first_difference(held, canonical(_read_text(text)))
-                raise StudyError(
-                    f"--out: {out} holds another study (its study.toml differs at {key}); "
-                    "give another --out, or rerun the study that is there"
-                )
-        elif out.exists() and any(out.iterdir()):
-            raise StudyError(f"--out: {out} is not empty and holds no study.toml: give a new or empty directory")
-        else:
-            out.mkdir(parents=True, exist_ok=True)
-            (out / CHUNKS).mkdir(exist_ok=True)
-            _atomic_write(study, text)
+        claim_directory(out, STUDY_FILE, resolved, "study")
         (out / CHUNKS).mkdir(exist_ok=True)
         return cls(out, n_members, chunk)
 

@@ -40,7 +40,6 @@ from .spec import (
     StudyError,
     StudySpec,
     TuneSpec,
-    canonical,
     check_members,
     member_config,
     parse_tune,
@@ -307,26 +306,9 @@ def _merge(results: list[ChunkResult]) -> ChunkResult:
 
 
 def _claim(out: Path, resolved: dict) -> None:
-    from .store import _atomic_write, _first_difference, _toml
+    from .store import claim_directory
 
-    path = out / TUNE_FILE
-    text = _toml(resolved)
-    import tomllib
-
-    if path.exists():
-        with path.open("rb") as f:
-            held = canonical(tomllib.load(f))
-        new = canonical(tomllib.loads(text))
-        if held != new:
-            raise StudyError(
-                f"--out: {out} holds another tuning (its tune.toml differs at {_first_difference(held, new)}); "
-                "give another --out, or rerun the tuning that is there"
-            )
-        return
-    if out.exists() and any(out.iterdir()):
-        raise StudyError(f"--out: {out} is not empty and holds no tune.toml: give a new or empty directory")
-    out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, text)
+    claim_directory(out, TUNE_FILE, resolved, "tuning")
 
 
 @dataclass
