@@ -401,7 +401,8 @@ def _set_dotted(data: dict, key: str, value) -> None:
     node[parts[-1]] = value
 
 
-def _get_dotted(data: dict, key: str):
+def get_dotted(data: dict, key: str) -> Any:
+    """The value of dotted ``key`` in the plain data ``data``, None where it has none."""
     node: Any = data
     for part in key.split("."):
         if not isinstance(node, dict) or part not in node:
@@ -489,7 +490,7 @@ def sample_population(pop: PopulationSpec, seed: int | None = None, base: dict |
     out = {}
     for key, dist in pop.vary.items():
         rng = np.random.default_rng([seed, zlib.crc32(key.encode())])
-        value = _get_dotted(base, key) if base is not None else None
+        value = get_dotted(base, key) if base is not None else None
         shape = (len(value),) if isinstance(value, list) and not isinstance(dist, Choice) else ()
         out[key] = dist.sample(rng, pop.size, shape)
     return out
@@ -536,11 +537,10 @@ def _column(arr: np.ndarray) -> np.ndarray:
     return out if out.dtype.kind in "biuf" else arr
 
 
-def member_config(base: dict, overrides: dict[str, Any]) -> Config:
-    """The validated config of a member: ``base`` (plain data, left as it is) with ``overrides``
-    (dotted keys)."""
-    # copy on write: only the sections an override reaches are copied (validation reads the
-    # data and builds its own models: nothing of it is written or kept)
+def with_values(base: dict, overrides: dict[str, Any]) -> dict:
+    """``base`` (plain data, left as it is) with ``overrides`` (dotted keys) set: a new dict that
+    copies only the sections an override reaches and shares the rest with ``base`` (so neither
+    is to be written afterwards)."""
     data = dict(base)
     copied: set[tuple[str, ...]] = set()
     for key, value in overrides.items():
@@ -557,7 +557,14 @@ def member_config(base: dict, overrides: dict[str, Any]) -> Config:
             node[part] = child
             node = child
         node[parts[-1]] = value
-    return validate(data)
+    return data
+
+
+def member_config(base: dict, overrides: dict[str, Any]) -> Config:
+    """The validated config of a member: ``base`` (plain data, left as it is) with ``overrides``
+    (dotted keys)."""
+    # validation reads the data and builds its own models: nothing of it is written or kept
+    return validate(with_values(base, overrides))
 
 
 def member_configs(base: dict, plan: MemberPlan, members: range | list[int] | None = None) -> Iterator[Config]:

@@ -41,11 +41,13 @@ from .spec import (
     StudySpec,
     TuneSpec,
     check_members,
+    get_dotted,
     member_config,
     parse_tune,
     plan_members,
     read_toml,
     resolve_base,
+    with_values,
 )
 
 if TYPE_CHECKING:
@@ -96,7 +98,7 @@ class PreparedTune:
             if p.index is None:
                 out[p.key] = json.loads(v) if p.json_choices else v
             else:
-                out.setdefault(p.key, list(_as_list(_get(self.base, p.key), len(self._entries(p.key)))))
+                out.setdefault(p.key, list(_as_list(get_dotted(self.base, p.key), len(self._entries(p.key)))))
                 out[p.key][p.index] = v
         return out
 
@@ -107,7 +109,7 @@ class PreparedTune:
         """The base config's gains as parameter values, or None when one lies outside its range."""
         out = {}
         for p in self.params:
-            v = _get(self.base, p.key)
+            v = get_dotted(self.base, p.key)
             if p.index is not None:
                 v = _as_list(v, len(self._entries(p.key)))[p.index]
             d = p.distribution
@@ -119,13 +121,6 @@ class PreparedTune:
                 return None
             out[p.name] = v
         return out
-
-
-def _get(data: dict, key: str):
-    node: Any = data
-    for part in key.split("."):
-        node = node.get(part) if isinstance(node, dict) else None
-    return node
 
 
 def _as_list(v, n: int) -> list:
@@ -141,7 +136,7 @@ def _params(spec: TuneSpec, base: dict) -> list[Param]:
 
     out = []
     for key, rng in spec.search.items():
-        value = _get(base, key)
+        value = get_dotted(base, key)
         if value is None and rng.choice is None:
             raise StudyError(f'search."{key}": the base config has no value there to search around')
         if rng.choice is not None:
@@ -505,7 +500,7 @@ def _validate(client: Client, prepared: PreparedTune, gains: dict[str, Any], out
     pop = PopulationSpec(size=v.size, seed=v.seed, vary=prepared.spec.population.vary)
     plan = plan_members({}, pop, base=prepared.base)
     result: dict[str, Any] = {"size": v.size, "seed": v.seed}
-    for name, base in (("tuned", _with(prepared.base, gains)), ("base", prepared.base)):
+    for name, base in (("tuned", with_values(prepared.base, gains)), ("base", prepared.base)):
         check_members(base, plan, INVARIANT)
         spec = StudySpec(population=pop, chunk=prepared.spec.chunk)
         resolved = {"study": spec.model_dump(mode="json", exclude_none=True), "base_config": base}
@@ -520,15 +515,6 @@ def _validate(client: Client, prepared: PreparedTune, gains: dict[str, Any], out
     result["ratio"] = result["base"] / result["tuned"] if result["tuned"] > 0 else float("inf")
     result["force_limit"] = float(prepared.base["safety"]["max_contact_force"])
     return result
-
-
-def _with(base: dict, gains: dict[str, Any]) -> dict:
-    from .spec import _set_dotted
-
-    out = copy.deepcopy(base)
-    for key, value in gains.items():
-        _set_dotted(out, key, value)
-    return out
 
 
 def _from_dataset(ds) -> ChunkResult:
