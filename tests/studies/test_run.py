@@ -85,7 +85,7 @@ def test_a_study_killed_twice_resumes_to_simulate_batchs_numbers(tmp_path):
         seen = len(_marks(out))
         while len(_marks(out)) < seen + 3 and proc.poll() is None:
             time.sleep(0.005)
-        assert proc.poll() is None, "the study ended before it could be killed"
+        assert proc.poll() is None, f"the study ended before it could be killed: {proc.communicate()}"
         os.killpg(proc.pid, signal.SIGKILL)  # then the client, and everything it started
         proc.wait()
     finally:

@@ -222,7 +222,9 @@ def _run_chunks(client: Client, prepared: PreparedStudy, store: RunStore, todo: 
 
     members = [store.chunk_members(c) for c in todo]
     _warm_workers(client, prepared, members)
-    [base] = client.scatter([prepared.base], broadcast=True)
+    # the base config (a few kB) goes in every task rather than scattered once: the scheduler
+    # counts scattered data as lost, and fails the tasks needing it, when a worker holding it dies
+    base = prepared.base
     overrides = [prepared.chunk_overrides(m) for m in members]
     # every member stability-checked up front, on the workers, before any member runs
     checked = client.gather([client.submit(check_chunk, base, ov, pure=False) for ov in overrides])

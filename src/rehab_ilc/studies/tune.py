@@ -422,7 +422,7 @@ def _search(client: Client, prepared: PreparedTune, study, progress) -> int:
                 for a in client.scheduler_info()["workers"]
             ]
         )
-    [base] = client.scatter([prepared.base], broadcast=True)
+    base = prepared.base  # in every task, not scattered: see studies.run._run_chunks
     pending: dict[int, tuple[Any, list]] = {}
     ran = 0
     while finished() + len(pending) < spec.budget.trials or pending:
