@@ -833,10 +833,10 @@ def therapy_run(
 def therapy_report(
     patient: str = typer.Option(..., "--patient", help="The patient's ID."),
     db: str = typer.Option(..., "--db", help=_DB_HELP),
-    out: Path = typer.Option(..., "--out", "-o", help="The HTML file to write (self-contained: opens offline)."),
+    out: Path = typer.Option(..., "--out", "-o", help="The report: FILE.html (opens offline) or FILE.pdf."),
 ):
-    """A patient's progress across sessions as one HTML page: range of motion, stiffness, spasticity,
-    smoothness, tracking error, interaction force, repetitions and events."""
+    """A patient's progress across sessions as one HTML page (or a PDF, for --out FILE.pdf): range of
+    motion, stiffness, spasticity, smoothness, tracking error, interaction force, repetitions and events."""
     from .therapy.report import write_progress_report
 
     record = _open_record(db)

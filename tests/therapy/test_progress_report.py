@@ -139,6 +139,27 @@ def test_an_unknown_patient_is_refused(course):
         render_progress_report(record, "nobody")
 
 
+def _pdf_pages(data: bytes) -> int:
+    return int(re.search(rb"/Type /Pages\s*/Kids \[[^\]]*\]\s*/Count (\d+)", data).group(1))
+
+
+def test_the_pdf_has_the_pages_tables_and_every_figure_of_the_html(course, tmp_path):
+    record, html_path = course
+    out = tmp_path / "report.pdf"
+    out.write_bytes(b"an older report")
+    assert write_progress_report(record, PATIENT, out) == out  # by its name: a PDF
+    data = out.read_bytes()
+    assert data.startswith(b"%PDF-") and data.rstrip().endswith(b"%%EOF")
+    assert f"/Title (Progress report: patient {PATIENT})".encode() in data
+    figures = html_path.read_text(encoding="utf-8").count("<img ")
+    # the facts, the overview and the stiffness table (3 sessions: a page each), then the figures
+    assert _pdf_pages(data) == 3 + figures
+    assert [p.name for p in tmp_path.iterdir()] == ["report.pdf"]  # written beside, renamed in
+    with pytest.raises(ValueError, match="not in the record"):
+        write_progress_report(record, "nobody", out)
+    assert out.read_bytes() == data and [p.name for p in tmp_path.iterdir()] == ["report.pdf"]
+
+
 def test_a_rig_session_cut_short_is_reported(tmp_path):
     # written by hand: a session on the rig (no simulated values) that stopped in its first exercise block
     with Record(tmp_path / "rig.sqlite") as record:

@@ -24,6 +24,10 @@ def _course(db, tmp_path):
     rep = _cli("report", "--patient", "P9", "--db", db, "--out", str(report))
     assert rep.returncode == 0, rep.stderr
     assert report.stat().st_size > 20_000 and "P9" in report.read_text()
+    pdf = tmp_path / "report.pdf"
+    rep = _cli("report", "--patient", "P9", "--db", db, "--out", str(pdf))
+    assert rep.returncode == 0 and rep.stdout.strip() == f"wrote {pdf}", rep.stderr
+    assert pdf.read_bytes().startswith(b"%PDF-") and b"/Title (Progress report: patient P9)" in pdf.read_bytes()
     patients = _cli("patients", "--db", db)
     assert patients.stdout.startswith("P9: 5 session(s), last ")
     record = Record(db)

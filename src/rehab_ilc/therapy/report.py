@@ -4,6 +4,8 @@
 clinical engineer that opens offline: its style is inline CSS, its figures inline PNG (drawn
 on matplotlib's Agg canvas, without pyplot), and it has no script, font, stylesheet or image
 to fetch. Every text that comes from the record is HTML-escaped. Angles are in degrees.
+``write_progress_report(record, "P001", "P001.pdf")`` writes the same report as a PDF
+(:func:`write_progress_pdf`: its tables, then the page's figures in the page's order).
 
 The sections:
 
@@ -34,6 +36,7 @@ import json
 import math
 import re
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -51,7 +54,11 @@ if TYPE_CHECKING:
 
     from .record import Record
 
-__all__ = ["progress_table", "render_progress_report", "write_progress_report"]
+__all__ = ["progress_table", "render_progress_report", "write_progress_pdf", "write_progress_report"]
+
+# where a section puts each of its figures: by default an inline <img> of the HTML page; the
+# PDF passes one that adds the figure as a page (so both show the same figures, in one order)
+_Sink = Callable[["Figure", str], str] | None
 
 DEG = 180.0 / math.pi
 DPI = 100
@@ -92,6 +99,12 @@ START_REASONS = {
     ),
 }
 _START = re.compile(r"^\s*(warm|cold)\b\s*(?:\((.*)\))?\s*$", re.IGNORECASE)
+
+OVERVIEW_NOTE = (
+    "Range of motion: the angles reached (from extension to flexion). Stiffness: joint 1 / joint 2. "
+    "SPARC: smoothness, higher (nearer zero) is smoother. RMS error: the worse joint. "
+    "Medians are over the exercise repetitions of the session."
+)
 
 CSS = """
 body { font-family: system-ui, -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; color: #212121;
@@ -670,9 +683,9 @@ def _note(text: str) -> str:
     return f'<p class="note">{text}</p>'
 
 
-def _header(patient: dict[str, Any], rows: list[dict[str, Any]]) -> str:
+def _facts(patient: dict[str, Any], rows: list[dict[str, Any]]) -> list[list[str]]:
+    """The patient's facts as (label, value) rows of HTML cells."""
     pid = patient["id"]
-    out = [f"<h1>Progress report: patient {_e(pid)}</h1>", "<h2>1. The patient</h2>"]
     facts: list[list[str]] = [["Patient ID", _e(pid)]]
     statuses = Counter(r["status"] for r in rows)
     status = ", ".join(f"{n} {_e(k)}" for k, n in statuses.items())
@@ -700,7 +713,12 @@ def _header(patient: dict[str, Any], rows: list[dict[str, Any]]) -> str:
         if limits:
             facts.append(["Therapist's limits (latest session)", "; ".join(limits)])
     facts.append(["Patient added to the record", _date(patient.get("created_at"))])
-    out.append(_table([], facts))
+    return facts
+
+
+def _header(patient: dict[str, Any], rows: list[dict[str, Any]]) -> str:
+    out = [f"<h1>Progress report: patient {_e(patient['id'])}</h1>", "<h2>1. The patient</h2>"]
+    out.append(_table([], _facts(patient, rows)))
     notes = dict(patient.get("notes") or {})
     simulated = notes.pop("simulated", None)
     if isinstance(simulated, dict):
@@ -764,7 +782,8 @@ def _simulated_rows(p: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
-def _overview(rows: list[dict[str, Any]]) -> str:
+def _overview_cells(rows: list[dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """The overview table's head and body, as HTML cells."""
     head = [
         "Session",
         "Date",
@@ -803,10 +822,15 @@ def _overview(rows: list[dict[str, Any]]) -> str:
                 str(r["events"]),
             ]
         )
-    return _table(head, body, num=set(range(3, 12)))
+    return head, body
 
 
-def _stiffness_table(rows: list[dict[str, Any]]) -> str:
+def _overview(rows: list[dict[str, Any]]) -> str:
+    return _table(*_overview_cells(rows), num=set(range(3, 12)))
+
+
+def _stiffness_cells(rows: list[dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """The stiffness table's head and body, as HTML cells."""
     head = ["Session"]
     for name in JOINTS:
         head += [f"{name}: estimated", "simulated", "relative error"]
@@ -820,7 +844,11 @@ def _stiffness_table(rows: list[dict[str, Any]]) -> str:
                 _pct(_j(r["stiffness_rel_error"], j), 1, sign=True),
             ]
         body.append(cells)
-    return _table(head, body, num=set(range(1, 7)))
+    return head, body
+
+
+def _stiffness_table(rows: list[dict[str, Any]]) -> str:
+    return _table(*_stiffness_cells(rows), num=set(range(1, 7)))
 
 
 def _events_table(rows: list[dict[str, Any]]) -> str:
@@ -834,18 +862,13 @@ def _events_table(rows: list[dict[str, Any]]) -> str:
     return table + f'<ul class="note">{items}</ul>'
 
 
-def _across(rows: list[dict[str, Any]]) -> str:
+def _across(rows: list[dict[str, Any]], img: _Sink = None) -> str:
+    img = img or _img
     out = ["<h2>2. Across sessions</h2>", _overview(rows)]
-    out.append(
-        _note(
-            "Range of motion: the angles reached (from extension to flexion). Stiffness: joint 1 / joint 2. "
-            "SPARC: smoothness, higher (nearer zero) is smoother. RMS error: the worse joint. "
-            "Medians are over the exercise repetitions of the session."
-        )
-    )
+    out.append(_note(OVERVIEW_NOTE))
 
     out.append("<h3>Passive range of motion</h3>")
-    out.append(_img(_prom_figure(rows), "passive range of motion per joint across sessions"))
+    out.append(img(_prom_figure(rows), "passive range of motion per joint across sessions"))
     out.append(
         _note(
             "The shaded band spans the angles the robot reached moving each joint slowly from the rest posture "
@@ -856,7 +879,7 @@ def _across(rows: list[dict[str, Any]]) -> str:
     )
 
     out.append("<h3>Passive stiffness</h3>")
-    out.append(_img(_stiffness_figure(rows), "estimated passive stiffness per joint across sessions"))
+    out.append(img(_stiffness_figure(rows), "estimated passive stiffness per joint across sessions"))
     simulated = any(r["stiffness_simulated"] is not None for r in rows)
     out.append(
         _note(
@@ -885,7 +908,7 @@ def _across(rows: list[dict[str, Any]]) -> str:
         lines.append(("spasticity_gain_simulated", "simulated spasticity gain", "--"))
     if any(r[key] is not None for r in rows for key, _, _ in lines):
         fig = _line_figure(rows, lines, "N m s/rad")
-        out.append(_img(fig, "velocity-dependent resistance across sessions"))
+        out.append(img(fig, "velocity-dependent resistance across sessions"))
     out.append(
         _note(
             "Spasticity: the extra resistance a spastic muscle puts up against a fast stretch, which grows with "
@@ -899,7 +922,7 @@ def _across(rows: list[dict[str, Any]]) -> str:
     )
 
     out.append("<h3>Smoothness of the movement</h3>")
-    out.append(_img(_smoothness_figure(rows), "median SPARC and LDLJ across sessions"))
+    out.append(img(_smoothness_figure(rows), "median SPARC and LDLJ across sessions"))
     out.append(
         _note(
             "Two standard measures of how smooth the movement is, computed on the speed of the two joints "
@@ -911,7 +934,7 @@ def _across(rows: list[dict[str, Any]]) -> str:
     )
 
     out.append("<h3>Tracking error</h3>")
-    out.append(_img(_tracking_figure(rows), "median RMS tracking error across sessions"))
+    out.append(img(_tracking_figure(rows), "median RMS tracking error across sessions"))
     out.append(
         _note(
             "How far the arm's joints were from the exercise's planned path: the root-mean-square (RMS) "
@@ -921,7 +944,7 @@ def _across(rows: list[dict[str, Any]]) -> str:
     )
 
     out.append("<h3>Interaction force</h3>")
-    out.append(_img(_force_figure(rows), "median and largest peak contact force across sessions"))
+    out.append(img(_force_figure(rows), "median and largest peak contact force across sessions"))
     out.append(
         _note(
             "The largest contact force between the patient's arm and the robot's cuff in each exercise "
@@ -937,7 +960,7 @@ def _across(rows: list[dict[str, Any]]) -> str:
         "impedance residual (N m)",
         log=True,
     )
-    out.append(_img(fig, "impedance residual of the first and last exercise repetition across sessions"))
+    out.append(img(fig, "impedance residual of the first and last exercise repetition across sessions"))
     out.append(
         _note(
             "The controller is asked to make the arm behave like a soft spring and damper around the planned "
@@ -949,7 +972,7 @@ def _across(rows: list[dict[str, Any]]) -> str:
     )
 
     out.append("<h3>Repetitions done</h3>")
-    out.append(_img(_repetitions_figure(rows), "repetitions per session"))
+    out.append(img(_repetitions_figure(rows), "repetitions per session"))
 
     out.append("<h3>Events</h3>")
     out.append(_events_table(rows))
@@ -1030,10 +1053,11 @@ def _session_events(s: _Session) -> str:
     return _table(["Time (s)", "Phase", "What", "Detail"], body, num={0}) + more
 
 
-def _per_session(sessions: list[_Session], rows: list[dict[str, Any]]) -> str:
+def _per_session(sessions: list[_Session], rows: list[dict[str, Any]], img: _Sink = None) -> str:
+    img = img or _img
     out = ["<h2>3. Each session</h2>"]
     if any(len(s.of("exercise")) for s in sessions):
-        out.append(_img(_repetition_figure(sessions), "RMS tracking error and impedance residual per repetition"))
+        out.append(img(_repetition_figure(sessions), "RMS tracking error and impedance residual per repetition"))
         out.append(
             _note(
                 "Each line is one session's exercise repetitions in the order they ran (all its exercise blocks "
@@ -1064,7 +1088,8 @@ def _per_session(sessions: list[_Session], rows: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
-def _carried(sessions: list[_Session], rows: list[dict[str, Any]]) -> str:
+def _carried(sessions: list[_Session], rows: list[dict[str, Any]], img: _Sink = None) -> str:
+    img = img or _img
     out = ["<h2>4. The learning carried</h2>"]
     out.append(
         _note(
@@ -1114,7 +1139,7 @@ def _carried(sessions: list[_Session], rows: list[dict[str, Any]]) -> str:
         + "</tbody></table>"
     )
     if any(len(s.of("exercise")) for s in sessions):
-        out.append(_img(_course_figure(sessions, rows), "impedance residual over the whole course"))
+        out.append(img(_course_figure(sessions, rows), "impedance residual over the whole course"))
         out.append(
             _note(
                 "Every exercise repetition of the course in order, sessions separated by the vertical lines; the "
@@ -1165,7 +1190,8 @@ def render_progress_report(record: Record, patient_id: str) -> str:
 
 
 def write_progress_report(record: Record, patient_id: str, out_path: str | os.PathLike[str]) -> Path:
-    """Write the patient's progress report (:func:`render_progress_report`) to ``out_path``.
+    """Write the patient's progress report to ``out_path``: a PDF (:func:`write_progress_pdf`)
+    when its name ends in ``.pdf``, else the HTML page (:func:`render_progress_report`).
 
     Parameters
     ----------
@@ -1174,7 +1200,8 @@ def write_progress_report(record: Record, patient_id: str, out_path: str | os.Pa
     patient_id : str
         The patient.
     out_path : str or os.PathLike
-        The HTML file to write (its directory must exist); replaced if it exists.
+        The file to write (its directory must exist). Written beside and renamed into place:
+        an existing file is replaced whole or, on a failure, left as it was.
 
     Returns
     -------
@@ -1186,7 +1213,130 @@ def write_progress_report(record: Record, patient_id: str, out_path: str | os.Pa
     ValueError
         The patient is not in the record.
     """
-    text = render_progress_report(record, patient_id)
     path = Path(out_path)
-    path.write_text(text, encoding="utf-8")
+    if path.suffix.lower() == ".pdf":
+        return write_progress_pdf(record, patient_id, path)
+    from ..io.outdir import write_text_atomic
+
+    write_text_atomic(path, render_progress_report(record, patient_id))
+    return path
+
+
+# ---------------------------------------------------------------- PDF
+
+A4_LANDSCAPE = (11.69, 8.27)  # in
+ROWS_PER_PAGE = 18  # sessions per page of the overview table
+
+
+def _plain(cell: str) -> str:
+    """An HTML cell as plain text: tags dropped, entities decoded."""
+    return html.unescape(re.sub(r"<[^>]+>", "", cell))
+
+
+def _text_page(title: str) -> Figure:
+    from ..io.html import agg_figure
+
+    fig = agg_figure(A4_LANDSCAPE, DPI)
+    fig.text(0.05, 0.95, title, fontsize=15, weight="bold", va="top")
+    return fig
+
+
+def _table_page(fig: Figure, head: list[str], body: list[list[str]], top: float, font: float = 7.5) -> None:
+    """A table of HTML cells drawn on ``fig`` from ``top`` (figure fraction) down."""
+    import textwrap
+
+    ax = fig.add_axes((0.05, 0.05, 0.9, top - 0.05))
+    ax.axis("off")
+    cells = [[textwrap.fill(_plain(c), 38) for c in row] for row in body]
+    labels = [textwrap.fill(_plain(h), 14) for h in head] if head else None
+    table = ax.table(cellText=cells, colLabels=labels, loc="upper left", cellLoc="left")
+    table.auto_set_font_size(False)
+    table.set_fontsize(font)
+    table.auto_set_column_width(list(range(len(cells[0]) if cells else 0)))
+    cellmap = table.get_celld()
+    lines: dict[int, int] = {}  # a row is as tall as its tallest cell
+    for (r, _), cell in cellmap.items():
+        lines[r] = max(lines.get(r, 1), cell.get_text().get_text().count("\n") + 1)
+    for (r, _), cell in cellmap.items():
+        cell.set_edgecolor("#cfd8dc")
+        cell.set_height(0.021 * (lines[r] + 0.4) * font / 7.5)
+        if head and r == 0:
+            cell.set_facecolor("#eceff1")
+
+
+def write_progress_pdf(record: Record, patient_id: str, out_path: str | os.PathLike[str]) -> Path:
+    """Write the patient's progress report as a PDF (A4 landscape) to ``out_path``: the
+    patient's facts, the overview table and the per-session stiffness table, then every
+    figure of the HTML page (:func:`render_progress_report`), in its order, one per page
+    with its caption as the title. Drawn with matplotlib's PDF backend (no pyplot); the
+    document's title is "Progress report: patient ID".
+
+    Parameters
+    ----------
+    record : Record
+        The patient record.
+    patient_id : str
+        The patient.
+    out_path : str or os.PathLike
+        The PDF to write (its directory must exist); written beside and renamed into place.
+
+    Returns
+    -------
+    pathlib.Path
+        The file written.
+
+    Raises
+    ------
+    ValueError
+        The patient is not in the record.
+    """
+    from matplotlib.backends.backend_pdf import PdfPages
+
+    from ..io.outdir import atomic_file
+
+    patient, sessions = _course(record, patient_id)
+    rows = _rows(sessions)
+    title = f"Progress report: patient {patient_id}"
+
+    path = Path(out_path)
+    with atomic_file(path) as tmp:
+        meta = {"Title": title, "Subject": "progress across therapy sessions", "Creator": "rehab_ilc"}
+        with PdfPages(tmp, metadata=meta) as pdf:
+
+            def page(fig: Figure) -> None:
+                try:
+                    pdf.savefig(fig)
+                finally:
+                    fig.clear()
+
+            def add(fig: Figure, caption: str) -> str:
+                fig.suptitle(caption[:1].upper() + caption[1:], fontsize=11)
+                page(fig)
+                return ""
+
+            fig = _text_page(title)
+            facts = _facts(patient, rows)
+            simulated = (patient.get("notes") or {}).get("simulated")
+            if isinstance(simulated, dict):
+                facts += [["Simulated patient: " + _plain(k), v] for k, v in _simulated_rows(simulated)]
+            _table_page(fig, [], facts, 0.88, font=9)
+            page(fig)
+            if not rows:
+                page(_text_page("No sessions are recorded for this patient yet."))
+                return path
+            head, body = _overview_cells(rows)
+            for start in range(0, len(body), ROWS_PER_PAGE):
+                fig = _text_page("Across sessions" + (" (continued)" if start else ""))
+                _table_page(fig, head, body[start : start + ROWS_PER_PAGE], 0.9)
+                fig.text(0.05, 0.03, OVERVIEW_NOTE, fontsize=8, color="#546e7a", wrap=True)
+                page(fig)
+            stiffness = _stiffness_cells(rows)
+            for start in range(0, len(stiffness[1]), ROWS_PER_PAGE):
+                fig = _text_page("Passive stiffness: estimated and simulated (N m/rad)")
+                _table_page(fig, stiffness[0], stiffness[1][start : start + ROWS_PER_PAGE], 0.9, font=9)
+                page(fig)
+            # the HTML's sections, with their figures sent to the PDF instead of the page
+            _across(rows, add)
+            _per_session(sessions, rows, add)
+            _carried(sessions, rows, add)
     return path
