@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..io.outdir import write_text_atomic
 from .spec import StudyError, read_toml
 from .store import CHUNKS, RESULTS, STUDY_FILE
 from .tune import STORAGE, STUDY_NAME
@@ -1132,7 +1133,5 @@ def write_report(out: str | os.PathLike[str]) -> Path:
     """
     text = render_report(out)
     path = Path(out) / REPORT
-    tmp = path.with_name(REPORT + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    write_text_atomic(path, text)
     return path

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..io.outdir import write_text_atomic
 from .chunk import REFUSAL_CHARS, ChunkResult
 from .spec import MemberPlan, StudyError, canonical
 
@@ -59,15 +60,6 @@ def _first_difference(a: Any, b: Any, path: str = "") -> str:
     return path or "(the whole file)"
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def claim_directory(out: Path, filename: str, resolved: dict, what: str) -> None:
     """``out`` for the resolved ``what`` (a study, a tuning), which ``out/filename`` holds: made
     (and the file written) when ``out`` is new or empty, kept when the file holds the same;
@@ -86,7 +78,7 @@ def claim_directory(out: Path, filename: str, resolved: dict, what: str) -> None
     if out.exists() and any(out.iterdir()):
         raise StudyError(f"--out: {out} is not empty and holds no {filename}: give a new or empty directory")
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, text)
+    write_text_atomic(path, text)
 
 
 class RunStore:
@@ -209,7 +201,7 @@ class RunStore:
             "seconds": res.seconds,
             "worker": res.worker,
         }
-        _atomic_write(self.out / CHUNKS / f"{res.index:06d}.json", json.dumps(mark))
+        write_text_atomic(self.out / CHUNKS / f"{res.index:06d}.json", json.dumps(mark))
 
     def _add(self, metrics: dict[str, np.ndarray], pairs: dict[str, str]) -> None:
         import xarray as xr

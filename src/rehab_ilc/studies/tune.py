@@ -380,9 +380,9 @@ def tune(
         validation = _validate(cl, prepared, gains, out)
     base_value = _base_value(study)
     summary = _summary(prepared, study, best, base_value, validation)
-    from .store import _atomic_write
+    from ..io.outdir import write_text_atomic
 
-    _atomic_write(out / "tune.json", json.dumps(summary, indent=1))
+    write_text_atomic(out / "tune.json", json.dumps(summary, indent=1))
     return TuneOutcome(
         out, best.number, float(best.value), gains, base_value, validation, time.perf_counter() - t0, ran
     )
@@ -484,11 +484,11 @@ def _base_value(study) -> float | None:
 
 
 def _write_best(prepared: PreparedTune, gains: dict[str, Any], out: Path) -> None:
+    from ..io.outdir import write_text_atomic
     from ..io.results import config_toml
-    from .store import _atomic_write
 
     cfg = member_config(prepared.user_base, gains)
-    _atomic_write(out / "best.toml", config_toml(cfg))
+    write_text_atomic(out / "best.toml", config_toml(cfg))
 
 
 def _validate(client: Client, prepared: PreparedTune, gains: dict[str, Any], out: Path) -> dict:
