@@ -181,3 +181,6 @@ def test_a_rig_session_cut_short_is_reported(tmp_path):
         text = write_progress_report(record, "R1", tmp_path / "rig.html").read_text(encoding="utf-8")
         assert "the rehabilitation robot (rig)" in text and "B &lt;2&gt;" in text
         assert "(not finished)" in text and "<script" not in text
+        # the PDF of a record with figures missing (no residual, no simulated values) has the page's own
+        data = write_progress_report(record, "R1", tmp_path / "rig.pdf").read_bytes()
+        assert _pdf_pages(data) == 3 + text.count("<img ")

@@ -1316,9 +1316,11 @@ def write_progress_pdf(record: Record, patient_id: str, out_path: str | os.PathL
 
             fig = _text_page(title)
             facts = _facts(patient, rows)
-            simulated = (patient.get("notes") or {}).get("simulated")
+            notes = dict(patient.get("notes") or {})
+            simulated = notes.pop("simulated", None)
             if isinstance(simulated, dict):
-                facts += [["Simulated patient: " + _plain(k), v] for k, v in _simulated_rows(simulated)]
+                facts += [["Simulated patient: " + k, v] for k, v in _simulated_rows(simulated)]
+            facts += [["Note: " + _e(k), _e(_text(v))] for k, v in notes.items()]  # as the page's notes
             _table_page(fig, [], facts, 0.88, font=9)
             page(fig)
             if not rows:
@@ -1332,7 +1334,7 @@ def write_progress_pdf(record: Record, patient_id: str, out_path: str | os.PathL
                 page(fig)
             stiffness = _stiffness_cells(rows)
             for start in range(0, len(stiffness[1]), ROWS_PER_PAGE):
-                fig = _text_page("Passive stiffness: estimated and simulated (N m/rad)")
+                fig = _text_page("Passive stiffness per session (N m/rad)")
                 _table_page(fig, stiffness[0], stiffness[1][start : start + ROWS_PER_PAGE], 0.9, font=9)
                 page(fig)
             # the HTML's sections, with their figures sent to the PDF instead of the page
