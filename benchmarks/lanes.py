@@ -39,7 +39,7 @@ def _measure(lanes: int, steps: int, raised: bool) -> dict:
     import numpy as np
     from numba import njit
 
-    from rehab_ilc.core.plant import N_STATE, rk4_step
+    from rehab_ilc.core.plant import N_STATE, TRIG_SIZE, rk4_step
     from rehab_ilc.io.config import load_config
     from rehab_ilc.models import arm
     from rehab_ilc.models.arm import chain_trig
@@ -142,14 +142,14 @@ def _measure(lanes: int, steps: int, raised: bool) -> dict:
         S0[4:10, ln] = chain_trig(X0[0, ln], X0[1, ln])
         S0[12:17, ln] = plants[ln].arm_dyn
     S0[10:12] = U
-    k, xt, force, trig = np.empty((4, N_STATE)), np.empty(N_STATE), np.empty(2), np.empty(16)
+    k, xt, force, trig = np.empty((4, N_STATE)), np.empty(N_STATE), np.empty(2), np.empty(TRIG_SIZE)
 
     S = S0.copy()
     run_lanes(S, h, steps)
     X = X0.copy()
     run_scalar(plants, X, U, h, steps, k, xt, force, trig)
     equal = bool(np.array_equal(S[0:4], X[0:4]))
-    in_series = bool(S[17].max() <= 0.05)
+    in_series = bool(S[17].max() <= arm.ROTATE_MAX)
 
     def best(fn, rounds=7):
         t = float("inf")
