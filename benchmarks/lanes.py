@@ -42,7 +42,7 @@ def _measure(lanes: int, steps: int, raised: bool) -> dict:
     from rehab_ilc.core.plant import N_STATE, TRIG_SIZE, rk4_step
     from rehab_ilc.io.config import load_config
     from rehab_ilc.models import arm
-    from rehab_ilc.models.arm import chain_trig
+    from rehab_ilc.models.arm import chain_trig, forward_dynamics_trig
     from rehab_ilc.simulation.session import Member
 
     # the series of models.arm.rotate, its coefficients
@@ -57,18 +57,8 @@ def _measure(lanes: int, steps: int, raised: bool) -> dict:
 
     @njit(inline="always")
     def accel(d0, d1, d2, d3, d4, c0, c1, s1, c01, v0, v1, t0, t1):
-        # models.arm.forward_dynamics_trig, the same operations in the same order
-        m11 = d0 + 2.0 * d2 * c1
-        m12 = d1 + d2 * c1
-        h = d2 * s1
-        cq0 = -h * v1 * v0 - h * (v0 + v1) * v1
-        cq1 = h * v0 * v0
-        g0 = d3 * c0 + d4 * c01
-        g1 = d4 * c01
-        r0 = t0 - cq0 - g0
-        r1 = t1 - cq1 - g1
-        det = m11 * d1 - m12 * m12
-        return (d1 * r0 - m12 * r1) / det, (m11 * r1 - m12 * r0) / det
+        # the package's own accelerations, on one lane's scalars
+        return forward_dynamics_trig((d0, d1, d2, d3, d4), c0, c1, s1, c01, v0, v1, t0, t1)
 
     @njit(error_model="numpy")
     def rk4_lanes(S, h):
