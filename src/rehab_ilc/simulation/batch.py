@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..core.random import N_RNG_STATE, pcg64_states
 from .kernel import FORCE_STOP, OK, Learned, TrialOut
 from .session import Member, SessionResult, Setup, TrialLog
 
@@ -281,13 +282,22 @@ def run_members(members: list[Member], progress: Callable[[int, dict | None], No
             exercise_of,
         )
         plans = [mem.noise_plan() for mem in members]
+        # the members' random streams as one array (numba unboxes a numpy Generator object
+        # through ctypes, tens of microseconds each); fresh ones seeded at once
+        rngs = np.empty((B, N_RNG_STATE), dtype=np.uint64)
+        fresh = [b for b, mem in enumerate(members) if not mem.rng_started]
+        if fresh:
+            rngs[fresh] = pcg64_states([members[b].cfg.noise.seed for b in fresh])
+        for b, mem in enumerate(members):
+            if mem.rng_started:
+                rngs[b] = mem.rng
         column = lambda get, dtype=float: np.array([get(mem) for mem in members], dtype=dtype)
         inputs = BatchInputs(
             dt,
             column(lambda mm: mm.cfg.simulation.substeps, np.int64),
             column(lambda mm: mm.cfg.simulation.max_error),
             _stack([mem.x0 for mem in members]),
-            typed.List([mem.rng for mem in members]),
+            rngs,
             _stack([p.use for p in plans]),
             _stack([p.scale for p in plans]),
             np.array([p.nonrep_a for p in plans]),
@@ -377,6 +387,8 @@ def run_members(members: list[Member], progress: Callable[[int, dict | None], No
                 log.theta = np.zeros((n, 0))
         # views: the members are dropped with the chunk, the batch's arrays with them
         mem.u_ff, mem.theta_prev = u_ff[b], theta_prev[b]
+        if B > 1:
+            mem.rng = rngs[b]
     return steps
 
 

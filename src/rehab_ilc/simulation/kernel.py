@@ -58,6 +58,7 @@ from ..core.cycle import (
 )
 from ..core.jit import kernel, kernel_inline, leaf
 from ..core.plant import N_STATE, T_ANGLES, TRIG_SIZE, Plant, plant_derivative, rk4_step, sense, valves_apply
+from ..core.random import standard_normal
 from ..models.actuator import PAM, pam_torque
 
 OK, NONFINITE_STATE, ERROR_BOUND, NONFINITE_TORQUE, FORCE_STOP = 0, 1, 2, 3, 4
@@ -277,11 +278,12 @@ def valid_samples(status, i_stop):
 
 @kernel
 def _normals_into(g, scale, out):
-    """Standard normals from the generator ``g`` (numba draws numpy's own stream) times
-    ``scale``, into ``out`` (n, 2) row by row: ``g.standard_normal((n, 2)) * scale``."""
+    """Standard normals from the generator state ``g`` (:mod:`rehab_ilc.core.random`: numpy's
+    default stream) times ``scale``, into ``out`` (n, 2) row by row:
+    ``default_rng(seed).standard_normal((n, 2)) * scale``."""
     for i in range(out.shape[0]):
         for j in range(2):
-            out[i, j] = g.standard_normal() * scale
+            out[i, j] = standard_normal(g) * scale
 
 
 @leaf
@@ -315,8 +317,8 @@ TrialDraws = namedtuple("TrialDraws", ["q", "qd", "nonrep", "f"])  # (N+1, 2) ea
 
 @kernel_inline
 def draw_inputs(g, plan, draws):
-    """A trial's random inputs from the member's generator ``g`` (numba draws numpy's own
-    stream), in one fixed order: angle noise, velocity noise, the non-repeating disturbance
+    """A trial's random inputs from the member's generator state ``g`` (a
+    :func:`~rehab_ilc.core.random.pcg64_state`, advanced in place), in one fixed order: angle noise, velocity noise, the non-repeating disturbance
     (white, then :func:`colored_noise_into`), the force sensor's noise; a channel that is
     off draws nothing and is zero. The one place a session's random inputs are drawn."""
     if plan.use[0]:
@@ -398,7 +400,7 @@ MemberInputs = namedtuple(
         "stepping",  # a Stepping
         "x0",  # (12,) initial state of every trial
         "exercise",  # an Exercise whose tau_dist is the repeating disturbance only
-        "rng",  # its numpy Generator
+        "rng",  # its generator state (N_RNG_STATE,) uint64, rehab_ilc.core.random
         "plan",  # its NoisePlan
     ],
 )
@@ -610,7 +612,7 @@ BatchInputs = namedtuple(
         "substeps",
         "max_error",
         "x0",  # (B,) each, x0 (B, 12)
-        "rngs",  # typed list of Generators
+        "rngs",  # (B, N_RNG_STATE) uint64: each member's generator state
         "use",
         "scale",
         "nonrep_a",

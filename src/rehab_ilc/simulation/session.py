@@ -21,6 +21,7 @@ from ..control.learning import ZeroPhaseLowPass
 from ..control.registry import get as get_law
 from ..control.stability import StabilityReport, check_stability, enforce_stability
 from ..core.plant import N_STATE, Plant, Sensors
+from ..core.random import pcg64_state
 from ..models.actuator import ACTUATOR_CODES, MUSCLE_CODES, N_ACTUATOR_PARAMS, tondu_lopez_gain
 from ..models.arm import TwoLinkArm, dynamic_constants
 from ..models.contact import lowpass_coefficient
@@ -470,7 +471,9 @@ class Member:
         self.__dict__.update(setup.get("member", (seedless,), self._derived))
         enforce_stability(self.report, cfg)  # computed once, enforced (raise or warn) for every session
         sim, pc = cfg.simulation, cfg.patient
-        self.rng = np.random.default_rng(cfg.noise.seed)
+        # the generator's state (numpy's default_rng(seed) stream, drawn by the kernels), made
+        # when first used (a batch makes its fresh members' at once)
+        self._rng: np.ndarray | None = None
         # the patient's trial-to-trial change has its own stream, so that turning it on or off
         # leaves the sensor noise of every trial as it was
         self.factors = (
@@ -580,6 +583,24 @@ class Member:
     def theta_prev(self, value: np.ndarray | None) -> None:
         """Set theta_{k-1}, an (N+1, m) array; None: zeros."""
         self._theta_prev = value
+
+    @property
+    def rng(self) -> np.ndarray:
+        """The state (:data:`~rehab_ilc.core.random.N_RNG_STATE`,) uint64 of this session's
+        random stream, ``np.random.default_rng(noise.seed)``'s, as the next trial draws from it."""
+        if self._rng is None:
+            self._rng = pcg64_state(self.cfg.noise.seed)
+        return self._rng
+
+    @rng.setter
+    def rng(self, value: np.ndarray) -> None:
+        """Set the stream's state, an (N_RNG_STATE,) uint64 array."""
+        self._rng = value
+
+    @property
+    def rng_started(self) -> bool:
+        """Whether the stream's state exists yet (else it is the seed's, made when first used)."""
+        return self._rng is not None
 
     @property
     def fresh(self) -> bool:

@@ -1,0 +1,134 @@
+"""numpy's default random stream, drawn inside the compiled kernels from a state array.
+
+``np.random.default_rng(seed).standard_normal()`` is a PCG64 generator (a 128-bit LCG with
+the XSL-RR output) and numpy's 256-layer ziggurat. The kernels draw the very same numbers
+from a member's state, four uint64 words ``(state_high, state_low, inc_high, inc_low)``
+(:func:`pcg64_state`), advanced in place. A batch then passes every member's generator as
+one ``(B, 4)`` array instead of one numpy ``Generator`` object each, which numba unboxes
+one by one through ctypes (tens of microseconds a member). The tests hold the stream to
+numpy's, bit for bit, over every branch of the ziggurat.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# numpy's ziggurat tables for the standard normal, as numba's own Generator support carries
+# them (the same values as numpy's ziggurat_constants.h)
+from numba.np.random._constants import fi_double, ki_double, wi_double, ziggurat_nor_inv_r, ziggurat_nor_r
+
+from .jit import kernel, leaf
+
+N_RNG_STATE = 4  # uint64 words: state (high, low), increment (high, low)
+
+_MASK32 = np.uint64(0xFFFFFFFF)
+_S32 = np.uint64(32)
+_MULT_HIGH = np.uint64(2549297995355413924)  # PCG's default 128-bit multiplier
+_MULT_LOW = np.uint64(4865540595714422341)
+_KI = np.asarray(ki_double, dtype=np.uint64)
+_WI = np.asarray(wi_double, dtype=np.float64)
+_FI = np.asarray(fi_double, dtype=np.float64)
+_NOR_R = float(ziggurat_nor_r)
+_NOR_INV_R = float(ziggurat_nor_inv_r)
+_TWO_M53 = 1.0 / 9007199254740992.0
+
+
+@leaf
+def _mul_high(a, b):
+    """The high 64 bits of the 128-bit product of two uint64 (from 32-bit halves)."""
+    a0, a1 = a & _MASK32, a >> _S32
+    b0, b1 = b & _MASK32, b >> _S32
+    p00, p01, p10, p11 = a0 * b0, a0 * b1, a1 * b0, a1 * b1
+    mid = (p00 >> _S32) + (p01 & _MASK32) + (p10 & _MASK32)
+    return p11 + (p01 >> _S32) + (p10 >> _S32) + (mid >> _S32)
+
+
+@leaf
+def _step(s):
+    """state <- state * multiplier + increment (mod 2^128), in place."""
+    hi, lo = s[0], s[1]
+    new_lo = lo * _MULT_LOW
+    new_hi = _mul_high(lo, _MULT_LOW) + lo * _MULT_HIGH + hi * _MULT_LOW
+    out_lo = new_lo + s[3]
+    carry = np.uint64(1) if out_lo < new_lo else np.uint64(0)
+    s[0] = new_hi + s[2] + carry
+    s[1] = out_lo
+
+
+@leaf
+def next_uint64(s):
+    """The next 64 random bits of the stream of state ``s`` (advanced in place)."""
+    _step(s)
+    hi, lo = s[0], s[1]
+    x = hi ^ lo
+    rot = hi >> np.uint64(58)
+    return (x >> rot) | (x << ((np.uint64(64) - rot) & np.uint64(63)))
+
+
+@leaf
+def next_double(s):
+    """A uniform double in [0, 1) from the stream of state ``s``, as numpy makes it."""
+    return np.float64(next_uint64(s) >> np.uint64(11)) * _TWO_M53
+
+
+@leaf
+def standard_normal(s):
+    """One standard normal from the stream of state ``s``: numpy's ziggurat, the same
+    number ``Generator.standard_normal()`` gives."""
+    while True:
+        r = next_uint64(s)
+        idx = np.int64(r & np.uint64(0xFF))
+        r = r >> np.uint64(8)
+        sign = r & np.uint64(1)
+        rabs = (r >> np.uint64(1)) & np.uint64(0x000FFFFFFFFFFFFF)
+        x = np.float64(rabs) * _WI[idx]
+        if sign == np.uint64(1):
+            x = -x
+        if rabs < _KI[idx]:
+            return x  # 99.3 % of draws
+        if idx == 0:
+            while True:  # the tail beyond the base layer
+                xx = -_NOR_INV_R * math.log1p(-next_double(s))
+                yy = -math.log1p(-next_double(s))
+                if yy + yy > xx * xx:
+                    return -(_NOR_R + xx) if ((rabs >> np.uint64(8)) & np.uint64(1)) else _NOR_R + xx
+        elif (_FI[idx - 1] - _FI[idx]) * next_double(s) + _FI[idx] < math.exp(-0.5 * x * x):
+            return x
+
+
+@kernel
+def _seed_rows(words, out):
+    """PCG64's seeding from SeedSequence words: ``words`` (B, 4) uint64 -> ``out`` (B, 4)."""
+    one = np.uint64(1)
+    for b in range(words.shape[0]):
+        s = out[b]
+        # increment = (initseq << 1) | 1, from the 128-bit initseq (words 2, 3)
+        s[2] = (words[b, 2] << one) | (words[b, 3] >> np.uint64(63))
+        s[3] = (words[b, 3] << one) | one
+        s[0] = np.uint64(0)
+        s[1] = np.uint64(0)
+        _step(s)
+        lo = s[1] + words[b, 1]  # state += initstate (words 0, 1)
+        s[0] = s[0] + words[b, 0] + (one if lo < s[1] else np.uint64(0))
+        s[1] = lo
+        _step(s)
+
+
+def pcg64_states(seeds) -> np.ndarray:
+    """The states (B, :data:`N_RNG_STATE`) uint64 of ``np.random.default_rng(seed)`` for each
+    seed (an int >= 0 or a sequence of them, as numpy's ``SeedSequence`` takes it)."""
+    seeds = list(seeds)
+    words = np.empty((len(seeds), N_RNG_STATE), dtype=np.uint64)
+    for b, seed in enumerate(seeds):
+        words[b] = np.random.SeedSequence(seed).generate_state(N_RNG_STATE, np.uint64)
+    out = np.empty_like(words)
+    if len(seeds):
+        _seed_rows(words, out)
+    return out
+
+
+def pcg64_state(seed) -> np.ndarray:
+    """The state (:data:`N_RNG_STATE`,) uint64 of ``np.random.default_rng(seed)``."""
+    return pcg64_states([seed])[0]
