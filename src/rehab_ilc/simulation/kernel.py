@@ -318,9 +318,10 @@ TrialDraws = namedtuple("TrialDraws", ["q", "qd", "nonrep", "f"])  # (N+1, 2) ea
 @kernel_inline
 def draw_inputs(g, plan, draws):
     """A trial's random inputs from the member's generator state ``g`` (a
-    :func:`~rehab_ilc.core.random.pcg64_state`, advanced in place), in one fixed order: angle noise, velocity noise, the non-repeating disturbance
-    (white, then :func:`colored_noise_into`), the force sensor's noise; a channel that is
-    off draws nothing and is zero. The one place a session's random inputs are drawn."""
+    :func:`~rehab_ilc.core.random.pcg64_state`, advanced in place), in one fixed order: angle
+    noise, velocity noise, the non-repeating disturbance (white, then
+    :func:`colored_noise_into`), the force sensor's noise; a channel that is off draws nothing
+    and is zero. The one place a session's random inputs are drawn."""
     if plan.use[0]:
         _normals_into(g, plan.scale[0], draws.q)
     else:
