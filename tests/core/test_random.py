@@ -62,3 +62,18 @@ def test_many_seeds_at_once_equal_one_at_a_time():
     for seed, row in zip(seeds, rows, strict=True):
         assert np.array_equal(row, pcg64_state(seed))
     assert pcg64_states([]).shape == (0, N_RNG_STATE)
+
+
+def test_compiled_seeding_is_numpys_seed_sequence_for_every_integer_width():
+    """Integer seeds below 2^64 are hashed by the compiled SeedSequence: one 32-bit word or two,
+    around each boundary, and thousands in a row, all equal numpy's."""
+    edges = [0, 1, 2**31, 2**32 - 1, 2**32, 2**32 + 1, 2**63, 2**64 - 1, 123456789012345]
+    seeds = list(range(3000)) + edges + [np.uint32(5), np.int64(77)]
+    got = pcg64_states(seeds)
+    for seed, row in zip(seeds, got, strict=True):
+        ref = np.random.PCG64(int(seed)).state["state"]
+        assert (int(row[0]) << 64 | int(row[1]), int(row[2]) << 64 | int(row[3])) == (ref["state"], ref["inc"]), seed
+    # seeds past 64 bits and sequences go through numpy's SeedSequence, in the same call
+    mixed = [3, 2**64, [7, 1], 4]
+    assert np.array_equal(pcg64_states(mixed), np.array([pcg64_state(s) for s in mixed]))
+    assert np.array_equal(pcg64_states(mixed)[[0, 3]], pcg64_states([3, 4]))

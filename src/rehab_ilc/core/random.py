@@ -116,13 +116,75 @@ def _seed_rows(words, out):
         _step(s)
 
 
+# numpy's SeedSequence (its hash constants; a pool of four 32-bit words), in uint64 arithmetic
+# masked to 32 bits (numba widens 32-bit integer products to 64 bits)
+_INIT_A, _MULT_A = np.uint64(0x43B0D7E5), np.uint64(0x931E8875)
+_INIT_B, _MULT_B = np.uint64(0x8B51F9DD), np.uint64(0x58F38DED)
+_MIX_L, _MIX_R = np.uint64(0xCA01F9DD), np.uint64(0x4973F715)
+_X16 = np.uint64(16)
+_POOL = 4
+
+
+@leaf
+def _hashmix(value, h):
+    value = value ^ h[0]
+    h[0] = (h[0] * _MULT_A) & _MASK32
+    value = (value * h[0]) & _MASK32
+    return value ^ (value >> _X16)
+
+
+@leaf
+def _mix(x, y):
+    r = ((_MIX_L * x) - (_MIX_R * y)) & _MASK32
+    return r ^ (r >> _X16)
+
+
+@kernel
+def _seed_sequence_words(seeds, words):
+    """``SeedSequence(seed).generate_state(4, np.uint64)`` for each seed 0 <= seed < 2^64
+    (``seeds`` (B,) uint64) into ``words`` (B, 4) uint64: numpy's hashing of the seed's 32-bit
+    words into the pool, then of the pool into the state words."""
+    h = np.empty(1, dtype=np.uint64)
+    entropy = np.empty(2, dtype=np.uint64)
+    pool = np.empty(_POOL, dtype=np.uint64)
+    out = np.empty(2 * N_RNG_STATE, dtype=np.uint64)
+    for b in range(seeds.shape[0]):
+        seed = seeds[b]
+        entropy[0] = seed & _MASK32
+        entropy[1] = seed >> _S32
+        n_entropy = 2 if entropy[1] != 0 else 1  # the seed's words, least significant first
+        h[0] = _INIT_A
+        for i in range(_POOL):
+            pool[i] = _hashmix(entropy[i] if i < n_entropy else np.uint64(0), h)
+        for i_src in range(_POOL):
+            for i_dst in range(_POOL):
+                if i_src != i_dst:
+                    pool[i_dst] = _mix(pool[i_dst], _hashmix(pool[i_src], h))
+        c = _INIT_B
+        for i in range(2 * N_RNG_STATE):
+            v = pool[i % _POOL] ^ c
+            c = (c * _MULT_B) & _MASK32
+            v = (v * c) & _MASK32
+            out[i] = v ^ (v >> _X16)
+        for i in range(N_RNG_STATE):  # little-endian pairs of 32-bit words
+            words[b, i] = out[2 * i] | (out[2 * i + 1] << _S32)
+
+
 def pcg64_states(seeds) -> np.ndarray:
     """The states (B, :data:`N_RNG_STATE`) uint64 of ``np.random.default_rng(seed)`` for each
-    seed (an int >= 0 or a sequence of them, as numpy's ``SeedSequence`` takes it)."""
+    seed (an int >= 0 or a sequence of them, as numpy's ``SeedSequence`` takes it). Integer
+    seeds below 2^64 are hashed here, compiled, all at once; others by numpy's SeedSequence."""
     seeds = list(seeds)
     words = np.empty((len(seeds), N_RNG_STATE), dtype=np.uint64)
-    for b, seed in enumerate(seeds):
-        words[b] = np.random.SeedSequence(seed).generate_state(N_RNG_STATE, np.uint64)
+    small = [b for b, seed in enumerate(seeds) if isinstance(seed, (int, np.integer)) and 0 <= seed < 2**64]
+    if small:
+        rows = np.empty((len(small), N_RNG_STATE), dtype=np.uint64)
+        _seed_sequence_words(np.array([seeds[b] for b in small], dtype=np.uint64), rows)
+        words[small] = rows
+    if len(small) < len(seeds):
+        others = set(range(len(seeds))) - set(small)
+        for b in sorted(others):
+            words[b] = np.random.SeedSequence(seeds[b]).generate_state(N_RNG_STATE, np.uint64)
     out = np.empty_like(words)
     if len(seeds):
         _seed_rows(words, out)

@@ -14,7 +14,7 @@ per-trial metrics are kept for every member.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -105,40 +105,159 @@ def _same(configs, path: str):
         raise ValueError(f"{path}: every member of a batch needs the same value, got {sorted(values)}")
 
 
-def simulate_batch(
-    configs: Iterable[Config],
-    keep: str | int | None = None,
-    chunk: int = 256,
-    progress: Callable[[int, int], None] | None = None,
-) -> BatchResult:
-    """Run one session per config (validated :class:`~rehab_ilc.io.config.Config`) in parallel.
+# the keys that fix the shape of a batch's buffers: equal for every member
+_SHAPE_KEYS = ("simulation.dt", "simulation.iterations", "trajectory.duration", "controller.regressor")
+# at most this many members' buffers at once by default (fewer when the memory budget says so)
+_CHUNK = 1024
 
-    ``keep``: ``simulation.keep_trials`` for every member (default ``"none"``: metrics only).
-    ``chunk``: members whose buffers are in memory at once. ``progress(done, total)`` after
-    each chunk.
+
+def simulate_batch(
+    configs: Iterable[Config] | Config,
+    keep: str | int | None = None,
+    chunk: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    *,
+    vary: Mapping[str, Sequence[Any]] | None = None,
+) -> BatchResult:
+    """Run many sessions in parallel: one per config, or one base config with ``vary``.
+
+    Parameters
+    ----------
+    configs : iterable of Config, or Config
+        The members' validated :class:`~rehab_ilc.io.config.Config`; with ``vary``, the one
+        base config every member starts from.
+    keep : str or int, optional
+        ``simulation.keep_trials`` for every member (default ``"none"``: metrics only).
+    chunk : int, optional
+        Members whose buffers are in memory at once (default: up to 1024, as many as a
+        quarter of the memory budget holds).
+    progress : callable, optional
+        ``progress(done, total)`` after each chunk.
+    vary : mapping of str to sequence, optional
+        Dotted config keys, each with one value per member (all of one length B): member
+        ``i`` runs ``configs.replace(**{key: values[i] for key, values in vary.items()})``.
+        Each distinct combination of values besides ``noise.seed`` is validated once, and the
+        members that share it share their set-up, so thousands of members cost little Python:
+        ``simulate_batch(cfg, vary={"noise.seed": range(1000)})``.
+
+    Returns
+    -------
+    BatchResult
+        One :class:`SessionResult` per member, in order.
     """
-    configs = list(configs)
-    if not configs:
+    keep = _keep_value(keep)
+    if vary is not None:
+        from ..io.config import Config as ConfigType
+
+        if not isinstance(configs, ConfigType):
+            raise TypeError("simulate_batch: with vary, pass one base Config (not a list of configs)")
+        groups, group_of, seeds = _resolve_vary(configs, vary)
+        groups = [_keeping(c, keep, {}) for c in groups]
+        count = len(group_of)
+    else:
+        kept_sim: dict[bytes, Any] = {}  # one copy of each distinct simulation section
+        groups = [_keeping(c, keep, kept_sim) for c in configs]  # type: ignore[union-attr]
+        group_of, seeds, count = None, None, len(groups)
+    if not count:
         return BatchResult([], 0)
-    for path in ("simulation.dt", "simulation.iterations", "trajectory.duration", "controller.regressor"):
-        _same(configs, path)
-    keep = "none" if keep is None else keep
+    for path in _SHAPE_KEYS:
+        _same(groups, path)
+    chunk = _chunk_size(groups, count, chunk)
+    _check_chunk_memory(groups, chunk)
+    return _simulate_batch(groups, group_of, seeds, chunk, progress)
+
+
+def _keep_value(keep):
     from ..io.config import ConfigError, SimulationConfig
 
+    keep = "none" if keep is None else keep
     try:  # validated as the config key it stands for (model_copy alone would not)
-        keep = SimulationConfig.model_validate({"keep_trials": keep}).keep_trials
+        return SimulationConfig.model_validate({"keep_trials": keep}).keep_trials
     except ValueError:
         raise ConfigError(
             f"keep: one of 'all', 'none', 'ends' or an integer >= 1 (simulation.keep_trials), got {keep!r}"
         ) from None
-    configs = [
-        c
-        if c.simulation.keep_trials == keep
-        else c.model_copy(update={"simulation": c.simulation.model_copy(update={"keep_trials": keep})})
-        for c in configs
-    ]
-    _check_chunk_memory(configs, chunk)
-    return _simulate_batch(configs, chunk, progress)
+
+
+def _keeping(c, keep, kept_sim: dict):
+    """``c`` with ``simulation.keep_trials = keep`` (the new simulation section shared
+    through ``kept_sim`` by configs whose sections are equal)."""
+    if c.simulation.keep_trials == keep:
+        return c
+    sim = c.simulation
+    key = sim.__pydantic_serializer__.to_json(sim)
+    new = kept_sim.get(key)
+    if new is None:
+        new = kept_sim[key] = sim.model_copy(update={"keep_trials": keep})
+    return c.model_copy(update={"simulation": new})
+
+
+def _plain(value):
+    """A value as plain Python data (numpy arrays and scalars to lists and numbers)."""
+    if isinstance(value, (np.ndarray, np.generic)):
+        return value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _hashable(value):
+    return tuple(_hashable(v) for v in value) if isinstance(value, list) else value
+
+
+def _resolve_vary(base: Config, vary: Mapping[str, Sequence[Any]]) -> tuple[list[Config], np.ndarray, list[int] | None]:
+    """``vary`` resolved: the distinct configs (``base`` with each distinct combination of the
+    values besides ``noise.seed``, validated once each), each member's row among them, and
+    each member's seed (None when ``noise.seed`` does not vary)."""
+    from pydantic import TypeAdapter, ValidationError
+
+    from ..io.config import ConfigError, NoiseConfig
+
+    columns = {key: list(values) for key, values in vary.items()}
+    lengths = {key: len(values) for key, values in columns.items()}
+    if len(set(lengths.values())) > 1:
+        raise ConfigError(f"vary: every key needs one value per member, the same number, got {lengths}")
+    count = next(iter(lengths.values()), 0)
+    seeds = None
+    if "noise.seed" in columns:
+        raw = _plain(columns.pop("noise.seed"))
+        seed_of = TypeAdapter(NoiseConfig.model_fields["seed"].rebuild_annotation())  # the field's constraints
+        seeds = []
+        for at, value in enumerate(raw):
+            try:
+                seeds.append(seed_of.validate_python(value))
+            except ValidationError as err:
+                msg = err.errors()[0]["msg"].lower()
+                raise ConfigError(f"noise.seed: {msg} (member {at}), got {value!r}") from None
+    keys = list(columns)
+    plain = {key: _plain(values) for key, values in columns.items()}
+    rows: dict[tuple, int] = {}
+    groups: list[Config] = []
+    group_of = np.empty(count, dtype=np.int64)
+    for i in range(count):
+        combo = tuple(_hashable(plain[key][i]) for key in keys)
+        g = rows.get(combo)
+        if g is None:
+            g = rows[combo] = len(groups)
+            try:
+                groups.append(base.replace(**{key: plain[key][i] for key in keys}) if keys else base)
+            except ConfigError as err:
+                raise ConfigError(f"{err} (vary, member {i})") from None
+        group_of[i] = g
+    return groups, group_of, seeds
+
+
+def _chunk_size(configs, count: int, chunk: int | None) -> int:
+    """``chunk``, or by default as many members as a quarter of the memory budget holds (at
+    least one, at most :data:`_CHUNK`), never more than the batch."""
+    if chunk is not None:
+        return min(int(chunk), count)
+    from .memory import memory_budget, session_memory
+
+    worst = max(configs, key=session_memory)
+    budget = memory_budget(worst)
+    fits = _CHUNK if budget is None else max(1, budget // (4 * session_memory(worst)))
+    return int(min(_CHUNK, fits, count))
 
 
 def _check_chunk_memory(configs, chunk: int) -> None:
@@ -154,31 +273,66 @@ def _check_chunk_memory(configs, chunk: int) -> None:
     check_memory(worst, sessions=min(chunk, len(configs)))
 
 
-def _simulate_batch(configs, chunk, progress) -> BatchResult:
+def _simulate_batch(groups, group_of, seeds, chunk, progress) -> BatchResult:
+    """The batch's members chunk by chunk: one per config of ``groups``, or (``group_of``)
+    member ``i`` from ``groups[group_of[i]]`` with the seed ``seeds[i]``, set up as the first
+    member of its group was (:class:`Member`'s ``derived``)."""
     sessions: list[SessionResult] = []
     steps = 0
     setup = Setup()  # what members with equal sections share, for this batch
-    for start in range(0, len(configs), chunk):
-        members = [Member(c, setup) for c in configs[start : start + chunk]]
+    count = len(groups) if group_of is None else len(group_of)
+    shared: list[dict | None] = [None] * len(groups)
+    for start in range(0, count, chunk):
+        stop = min(count, start + chunk)
+        if group_of is None:
+            members = [Member(c, setup) for c in groups[start:stop]]
+        else:
+            members = []
+            for i in range(start, stop):
+                g = int(group_of[i])
+                cfg = groups[g] if seeds is None else _with_seed(groups[g], seeds[i])
+                mem = Member(cfg, setup, derived=shared[g])
+                shared[g] = mem.derived
+                members.append(mem)
         steps += run_members(members)
         sessions.extend(m.result for m in members)
         if progress:
-            progress(len(sessions), len(configs))
+            progress(len(sessions), count)
     return BatchResult(sessions, steps)
 
 
-def _distinct(members, get):
-    """The distinct objects ``get(member)`` of the members (members built from equal config
-    sections hold the very same ones: their Setup), and each member's row among them."""
-    rows, table, index = {}, [], np.empty(len(members), dtype=np.int64)
+def _with_seed(cfg, seed: int):
+    """``cfg`` with ``noise.seed = seed``, an int already validated as that key."""
+    return cfg.model_copy(update={"noise": cfg.noise.model_copy(update={"seed": seed})})
+
+
+def _groups(members):
+    """The members set up alike (one shared ``derived``), as the first member of each group and
+    each member's group."""
+    rows: dict[int, int] = {}
+    protos, index = [], np.empty(len(members), dtype=np.int64)
     for b, mem in enumerate(members):
+        r = rows.get(id(mem.derived))
+        if r is None:
+            r = rows[id(mem.derived)] = len(protos)
+            protos.append(mem)
+        index[b] = r
+    return protos, index
+
+
+def _distinct(protos, get, group_of):
+    """The distinct objects ``get(proto)`` of the groups' first members (members built from
+    equal config sections hold the very same ones: their Setup), and each member's row among
+    them (through its group, ``group_of``)."""
+    rows, table, index = {}, [], np.empty(len(protos), dtype=np.int64)
+    for g, mem in enumerate(protos):
         a = get(mem)
         r = rows.get(id(a))
         if r is None:
             r = rows[id(a)] = len(table)
             table.append(a)
-        index[b] = r
-    return table, index
+        index[g] = r
+    return table, index[group_of]
 
 
 def _stack(arrays):
@@ -250,11 +404,14 @@ def run_members(members: list[Member], progress: Callable[[int, dict | None], No
             mem.noise_plan(),
         )
     else:
-        plants, plant_of = _distinct(members, lambda mm: mm.plant)
-        sensors, sensors_of = _distinct(members, lambda mm: mm.sensors)
-        ctrls, ctrl_of = _distinct(members, lambda mm: mm.ctrl)
-        summaries, summary_of = _distinct(members, lambda mm: mm.summary_constants)
-        learnings, learning_of = _distinct(members, lambda mm: mm.learning_constants())
+        # members set up alike (one ``derived``: equal configs but for the seed) share every
+        # row below, made once per such group
+        protos, group_of = _groups(members)
+        plants, plant_of = _distinct(protos, lambda mm: mm.plant, group_of)
+        sensors, sensors_of = _distinct(protos, lambda mm: mm.sensors, group_of)
+        ctrls, ctrl_of = _distinct(protos, lambda mm: mm.ctrl, group_of)
+        summaries, summary_of = _distinct(protos, lambda mm: mm.summary_constants, group_of)
+        learnings, learning_of = _distinct(protos, lambda mm: mm.learning_constants(), group_of)
         if any(lc.q_filter is None for lc in learnings) and any(lc.q_filter is not None for lc in learnings):
             # one type for the typed list: a filter that passes everything for those without
             from ..control.learning_kernels import QF_NONE, QFilter
@@ -264,7 +421,7 @@ def run_members(members: list[Member], progress: Callable[[int, dict | None], No
                 lc if lc.q_filter is not None else lc._replace(q_filter=QFilter(QF_NONE, z, z, z, 0, e, e))
                 for lc in learnings
             ]
-        exercises, exercise_of = _distinct(members, lambda mm: mm.compiled_exercise())
+        exercises, exercise_of = _distinct(protos, lambda mm: mm.compiled_exercise(), group_of)
         # what members share is passed once, with each member's row: typed lists cost ~10 us an
         # item to fill from Python
         tables = SessionTables(
@@ -281,27 +438,28 @@ def run_members(members: list[Member], progress: Callable[[int, dict | None], No
             typed.List(exercises),
             exercise_of,
         )
-        plans = [mem.noise_plan() for mem in members]
+        plans = [mem.noise_plan() for mem in protos]
         # the members' random streams as one array (numba unboxes a numpy Generator object
         # through ctypes, tens of microseconds each); fresh ones seeded at once
         rngs = np.empty((B, N_RNG_STATE), dtype=np.uint64)
         fresh = [b for b, mem in enumerate(members) if not mem.rng_started]
         if fresh:
             rngs[fresh] = pcg64_states([members[b].cfg.noise.seed for b in fresh])
-        for b, mem in enumerate(members):
-            if mem.rng_started:
-                rngs[b] = mem.rng
-        column = lambda get, dtype=float: np.array([get(mem) for mem in members], dtype=dtype)
+        if len(fresh) < B:
+            for b, mem in enumerate(members):
+                if mem.rng_started:
+                    rngs[b] = mem.rng
+        per_group = lambda get, dtype=float: np.array([get(mem) for mem in protos], dtype=dtype)[group_of]
         inputs = BatchInputs(
             dt,
-            column(lambda mm: mm.cfg.simulation.substeps, np.int64),
-            column(lambda mm: mm.cfg.simulation.max_error),
-            _stack([mem.x0 for mem in members]),
+            per_group(lambda mm: mm.cfg.simulation.substeps, np.int64),
+            per_group(lambda mm: mm.cfg.simulation.max_error),
+            _stack([mem.x0 for mem in protos])[group_of],
             rngs,
-            _stack([p.use for p in plans]),
-            _stack([p.scale for p in plans]),
-            np.array([p.nonrep_a for p in plans]),
-            _stack([p.nonrep_std for p in plans]),
+            _stack([p.use for p in plans])[group_of],
+            _stack([p.scale for p in plans])[group_of],
+            np.array([p.nonrep_a for p in plans])[group_of],
+            _stack([p.nonrep_std for p in plans])[group_of],
         )
     active = np.array([not mem.done for mem in members])
     out_noise = np.empty((B, 4, n, 2))  # written (and its pages touched) only for a member that diverges
@@ -345,17 +503,31 @@ def run_members(members: list[Member], progress: Callable[[int, dict | None], No
                 Learned(u_ff, theta_prev),
                 BatchOut(summary, status, out_noise, kept, kept_u_ff),
             )
-        # as plain ints and floats at once: read element by element, numpy scalars cost more
-        status_rows, summary_rows, slot_rows = status.tolist(), summary.tolist(), keep_slot.tolist()
+        st = status[..., 0]
+        steps += int(np.sum(status[..., 1] + 1, where=st >= 0))
+        # the members with a trial to log (kept, or diverged: run again for its log) or a
+        # progress to report go trial by trial; the others' summaries go in at once
+        by_trial = (
+            np.ones(B, dtype=bool)
+            if progress is not None
+            else ((keep_slot >= 0) | ((st >= 0) & (st != OK) & (st != FORCE_STOP))).any(axis=1)
+        )
+        # the others' rows as plain ints and floats: read element by element, numpy scalars cost more
+        rows = np.flatnonzero(by_trial & was_active)
+        status_rows = dict(zip(rows.tolist(), status[rows].tolist(), strict=True))
+        summary_rows = dict(zip(rows.tolist(), summary[rows].tolist(), strict=True))
+        slot_rows = dict(zip(rows.tolist(), keep_slot[rows].tolist(), strict=True))
         for b, mem in enumerate(members):
             if not was_active[b]:
                 continue
+            if not by_trial[b]:
+                mem.record_trials(k_first, status[b], summary[b])
+                continue
             for kk in range(nk):
-                st, i_stop, j_stop = status_rows[b][kk]
-                if st < 0:
+                st_k, i_stop, j_stop = status_rows[b][kk]
+                if st_k < 0:
                     break
                 k = k_first + kk
-                steps += i_stop + 1
                 slot = slot_rows[b][kk]
                 if slot >= 0:
                     mem.result.trials.append(
@@ -366,7 +538,7 @@ def run_members(members: list[Member], progress: Callable[[int, dict | None], No
                             k=k,
                         )
                     )
-                elif st not in (OK, FORCE_STOP):
+                elif st_k not in (OK, FORCE_STOP):
                     # diverged: run that trial again, with the same inputs, to record its log
                     names = ("q", "qd", "nonrep", "f")
                     mem.result.trials.append(
@@ -378,7 +550,7 @@ def run_members(members: list[Member], progress: Callable[[int, dict | None], No
                             Learned(u_ff[b], theta_prev[b]),
                         )
                     )
-                metrics = mem.record(k, st, i_stop, j_stop, summary_rows[b][kk])
+                metrics = mem.record(k, st_k, i_stop, j_stop, summary_rows[b][kk], defer=progress is None)
                 if progress is not None:
                     progress(k, metrics)
     for b, mem in enumerate(members):

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..analysis import metric_kernels as S
 from ..analysis.metrics import non_increasing, not_increased, reference_theta
 from ..control.laws import KIND_CODES, REGRESSORS, SWITCH_CODES, ControllerParams, n_theta
 from ..control.learning import ZeroPhaseLowPass
@@ -291,6 +292,79 @@ class TrialLog:
         )
 
 
+@dataclass(frozen=True)
+class Recorder:
+    """What turns a session's trial summaries into its metrics and events (:attr:`SessionResult.iterations`,
+    :attr:`SessionResult.events`): the force limits the events quote (N)."""
+
+    f_yield: float
+    f_max: float
+
+    def materialize(self, result: SessionResult, blocks: list[tuple]) -> None:
+        """Append the metrics and events of ``blocks`` to ``result``'s own lists, in order. A
+        block is trials ``k_first, k_first + 1, ..``: ``(k_first, status, summary, factors)``
+        with ``status`` ``[status, i_stop, joint]`` per trial (up to the first whose status is
+        -1: not run), ``summary`` their summary vectors
+        (:func:`~rehab_ilc.analysis.metric_kernels.trial_summary`), arrays or lists, and
+        ``factors`` the session's patient stiffness factor of each trial."""
+        for k_first, statuses, summaries, factors in blocks:
+            if isinstance(statuses, np.ndarray):  # plain ints and floats: cheaper to index one by one
+                statuses, summaries = statuses.tolist(), summaries.tolist()
+            for j, (status, i_stop, _) in enumerate(statuses):
+                if status < 0:
+                    break
+                self._trial(result, k_first + j, status, i_stop, summaries[j], factors)
+
+    def _trial(self, result: SessionResult, k: int, status: int, i_stop: int, summary: list, factors) -> None:
+        """Trial ``k``'s events and (unless it diverged) metrics into ``result``."""
+        cfg, t = result.config, result.trajectory.t  # type: ignore[attr-defined]
+        if summary[S.S_YIELD_N] > 0:
+            result._events.append(
+                {
+                    "trial": k,
+                    "time": float(t[int(summary[S.S_YIELD_FIRST])]),
+                    "event": "force_limit_yield",
+                    "samples": int(summary[S.S_YIELD_N]),
+                    "max_yield": float(summary[S.S_YIELD_MAX]),
+                    "detail": f"measured contact force above {self.f_yield:.3g} N; the controller yielded",
+                }
+            )
+        cut = status == FORCE_STOP
+        if cut:
+            result._events.append(
+                {
+                    "trial": k,
+                    "time": float(t[i_stop]),
+                    "event": "force_limit_stop",
+                    "force": float(summary[S.S_F_STOP]),
+                    "detail": f"measured contact force above safety.max_contact_force = {self.f_max:g} N; trial cut",
+                }
+            )
+        elif status != OK:
+            return  # diverged: its events, no metrics
+        iterations = result._iterations
+        metrics: dict[str, Any] = {
+            "k": k,
+            "rms_error": summary[S.S_RMS_E : S.S_RMS_E + 2],
+            "max_error": summary[S.S_MAX_E : S.S_MAX_E + 2],
+            "rms_velocity_error": summary[S.S_RMS_ED : S.S_RMS_ED + 2],
+            "energy": float(summary[S.S_ENERGY]),
+        }
+        # W_k <= W_{k-1}: the property the convergence proof (eq. 13) asserts
+        metrics["energy_non_increasing"] = not iterations or not_increased(iterations[-1]["energy"], metrics["energy"])
+        if cut:
+            metrics["cut_at"] = float(t[i_stop])
+        if cfg.patient.enabled:
+            metrics["rms_contact_force"] = summary[S.S_RMS_F : S.S_RMS_F + 2]
+            metrics["max_contact_force"] = summary[S.S_MAX_F : S.S_MAX_F + 2]
+            metrics["max_contact_force_norm"] = float(summary[S.S_MAX_F_NORM])
+            metrics["rms_impedance_residual"] = summary[S.S_RMS_RES : S.S_RMS_RES + 2]
+            metrics["patient_stiffness_factor"] = float(factors[k - 1])
+        if cfg.actuator.kind == "pam":
+            metrics["max_pressure"] = float(summary[S.S_MAX_P])
+        iterations.append(metrics)
+
+
 @dataclass
 class SessionResult:
     """Everything a session produced. ``to_dataset()`` gives the xarray form."""
@@ -298,16 +372,56 @@ class SessionResult:
     config: Config
     trajectory: object
     trials: list[TrialLog] = field(default_factory=list)
-    iterations: list[dict] = field(default_factory=list)
     diverged: bool = False
     diverged_at: dict | None = None
-    events: list[dict] = field(default_factory=list)
     stability: object = None
     desired_force: np.ndarray | None = None
     realtime: dict | None = None  # timing, supervisor and link of a real-time run (rehab_ilc.realtime)
     # why the session ended before it could finish on its own terms (a signal, a crash the
     # result was rebuilt after); None: it ran to its end (or its divergence)
     interrupted: str | None = None
+    # the per-trial metrics and events, made from the trials' summary vectors when first read:
+    # a batch of thousands of sessions builds no dictionary nobody reads
+    _iterations: list[dict] = field(default_factory=list, repr=False)
+    _events: list[dict] = field(default_factory=list, repr=False)
+    _pending: list[tuple] = field(default_factory=list, repr=False)  # blocks of trials, Recorder.materialize's
+    _recorder: Recorder | None = field(default=None, repr=False)
+
+    @property
+    def iterations(self) -> list[dict]:
+        """One dictionary of metrics per completed (or force-cut) trial, in order: ``k``
+        (1-based), ``rms_error`` and ``max_error`` (rad, per joint), ``rms_velocity_error``
+        (rad/s), ``energy`` (the composite energy W_k), ``energy_non_increasing``; with a
+        patient the contact force (N) and impedance residual (N m) metrics, with muscles
+        ``max_pressure`` (bar)."""
+        self._materialize()
+        return self._iterations
+
+    @iterations.setter
+    def iterations(self, value: list[dict]) -> None:
+        """Replace the per-trial metrics."""
+        self._materialize()
+        self._iterations = list(value)
+
+    @property
+    def events(self) -> list[dict]:
+        """What happened during the session, in order (``force_limit_yield``,
+        ``force_limit_stop``, and a real-time run's supervisor and loop events), each a
+        dictionary with its ``trial``, ``time`` (s), ``event`` and ``detail``."""
+        self._materialize()
+        return self._events
+
+    @events.setter
+    def events(self, value: list[dict]) -> None:
+        """Replace the events."""
+        self._materialize()
+        self._events = list(value)
+
+    def _materialize(self) -> None:
+        if self._pending:
+            pending, self._pending = self._pending, []
+            assert self._recorder is not None
+            self._recorder.materialize(self, pending)
 
     @property
     def energy_non_increasing(self) -> bool:
@@ -456,19 +570,27 @@ class Member:
     u_ff_next: np.ndarray | None
     theta_next: np.ndarray | None
 
-    def __init__(self, cfg, setup: Setup | None = None, stability: StabilityReport | None = None):
-        from .memory import check_memory
-
-        check_memory(cfg)  # before any array of the session is allocated
+    def __init__(
+        self,
+        cfg,
+        setup: Setup | None = None,
+        stability: StabilityReport | None = None,
+        derived: dict | None = None,
+    ):
         self.cfg = cfg
         self.setup = setup = Setup() if setup is None else setup
         # the stability check of this config when it was made already (a study checks its
         # members up front, on its workers), else made here
         self._stability = stability
         # what follows from the config but not from its seed, made once for sessions alike
-        # in all but the seed (a batch's members often are: then only the generator is new)
-        seedless = cfg.__pydantic_serializer__.to_json(cfg, exclude={"noise": {"seed"}})
-        self.__dict__.update(setup.get("member", (seedless,), self._derived))
+        # in all but the seed (a batch's members often are: then only the generator is new);
+        # ``derived``: another member's, whose config the caller vouches differs from this one
+        # in noise.seed at most (a batch given one config and the values that vary)
+        if derived is None:
+            seedless = cfg.__pydantic_serializer__.to_json(cfg, exclude={"noise": {"seed"}})
+            derived = setup.get("member", (seedless,), self._derived)
+        self.derived = derived
+        self.__dict__.update(derived)
         enforce_stability(self.report, cfg)  # computed once, enforced (raise or warn) for every session
         sim, pc = cfg.simulation, cfg.patient
         # the generator's state (numpy's default_rng(seed) stream, drawn by the kernels), made
@@ -488,7 +610,9 @@ class Member:
         self._u_ff = self._theta_prev = None
         # where the learning step writes the next trial's (allocated by the first step that needs it)
         self.u_ff_next = self.theta_next = None
-        self.result = SessionResult(config=cfg, trajectory=self.traj, stability=self.report, desired_force=self.f_des)
+        self.result = SessionResult(
+            config=cfg, trajectory=self.traj, stability=self.report, desired_force=self.f_des, _recorder=self.recorder
+        )
         self.done = False
 
     def _derived(self) -> dict:
@@ -496,7 +620,12 @@ class Member:
         exercise, the compiled parameters, the stability report, the reference theta, the
         summary and learning constants, shared piecewise through the Setup with members that
         have some sections in common."""
+        from .memory import check_memory
+
         cfg, setup = self.cfg, self.setup
+        # before any array of the session is allocated; sessions alike in all but the seed
+        # need the same memory against the same budget
+        check_memory(cfg)
         _cached = setup.get
         sim = cfg.simulation
         self.dt = dt = sim.dt
@@ -550,6 +679,7 @@ class Member:
         im = cfg.impedance
         self.residual_gains = (np.asarray(im.m_d), np.asarray(im.c_d), np.asarray(im.s_d))
         self.summary_constants = self._summary_constants()
+        self.recorder = Recorder(float(self.ctrl.f_yield), float(self.ctrl.f_max))
         self._learning = self._learning_constants()
         self._noise_plan = self._make_noise_plan()
         self._compiled_exercise = _cached(
@@ -558,7 +688,7 @@ class Member:
             lambda: Exercise(self.q_des, self.qd_des, self.f_des, self.tau_rep, self.tau_vol),
         )
         del self._key  # keys this config's sections: not to be used for another's
-        return {k: v for k, v in self.__dict__.items() if k not in ("cfg", "setup", "_stability")}
+        return {k: v for k, v in self.__dict__.items() if k not in ("cfg", "setup", "_stability", "derived")}
 
     @property
     def u_ff(self) -> np.ndarray:
@@ -712,38 +842,19 @@ class Member:
             FORCE_STOP,
         )
 
-    def record(self, k: int, status: int, i_stop: int, j_stop: int, summary: np.ndarray | list[float]) -> dict | None:
-        """Events, divergence and the metrics of trial ``k`` from its summary vector
+    def record(
+        self, k: int, status: int, i_stop: int, j_stop: int, summary: np.ndarray | list[float], defer: bool = False
+    ) -> dict | None:
+        """Trial ``k``'s outcome from its summary vector
         (:func:`~rehab_ilc.analysis.metric_kernels.trial_summary`, an array or a list of
-        floats); None (and ``done``) if it diverged."""
-        from ..analysis import metric_kernels as S
-
-        cfg, traj, ctrl, result = self.cfg, self.traj, self.ctrl, self.result
+        floats): the divergence and ``done`` now, its metrics and events into the result
+        (built when first read if ``defer``). Returns the trial's metrics; None if it
+        diverged (then ``done``) or if ``defer``."""
+        traj, result = self.traj, self.result
         if isinstance(summary, np.ndarray):
             summary = summary.tolist()  # plain floats: indexing an array element by element costs more
-        if summary[S.S_YIELD_N] > 0:
-            result.events.append(
-                {
-                    "trial": k,
-                    "time": float(traj.t[int(summary[S.S_YIELD_FIRST])]),
-                    "event": "force_limit_yield",
-                    "samples": int(summary[S.S_YIELD_N]),
-                    "max_yield": float(summary[S.S_YIELD_MAX]),
-                    "detail": f"measured contact force above {ctrl.f_yield:.3g} N; the controller yielded",
-                }
-            )
-        cut = status == FORCE_STOP
-        if cut:
-            result.events.append(
-                {
-                    "trial": k,
-                    "time": float(traj.t[i_stop]),
-                    "event": "force_limit_stop",
-                    "force": float(summary[S.S_F_STOP]),
-                    "detail": f"measured contact force above safety.max_contact_force = {ctrl.f_max:g} N; trial cut",
-                }
-            )
-        elif status != OK:
+        result._pending.append((k, [[status, i_stop, j_stop]], [summary], self.factors))
+        if status not in (OK, FORCE_STOP):
             result.diverged = True
             result.diverged_at = {
                 "trial": k,
@@ -755,33 +866,21 @@ class Member:
             self.done = True
             return None
         if result.trials and result.trials[-1].k == k:
-            result.trials[-1].completed = not cut
-        pair = lambda i: summary[i : i + 2]
-        metrics: dict[str, Any] = {
-            "k": k,
-            "rms_error": pair(S.S_RMS_E),
-            "max_error": pair(S.S_MAX_E),
-            "rms_velocity_error": pair(S.S_RMS_ED),
-            "energy": float(summary[S.S_ENERGY]),
-        }
-        # W_k <= W_{k-1}: the property the convergence proof (eq. 13) asserts
-        metrics["energy_non_increasing"] = not result.iterations or not_increased(
-            result.iterations[-1]["energy"], metrics["energy"]
-        )
-        if cut:
-            metrics["cut_at"] = float(traj.t[i_stop])
-        if cfg.patient.enabled:
-            metrics["rms_contact_force"] = pair(S.S_RMS_F)
-            metrics["max_contact_force"] = pair(S.S_MAX_F)
-            metrics["max_contact_force_norm"] = float(summary[S.S_MAX_F_NORM])
-            metrics["rms_impedance_residual"] = pair(S.S_RMS_RES)
-            metrics["patient_stiffness_factor"] = float(self.factors[k - 1])
-        if cfg.actuator.kind == "pam":
-            metrics["max_pressure"] = float(summary[S.S_MAX_P])
-        result.iterations.append(metrics)
-        if k == cfg.simulation.iterations:
+            result.trials[-1].completed = status != FORCE_STOP
+        if k == self.cfg.simulation.iterations:
             self.done = True
-        return metrics
+        return None if defer else result.iterations[-1]
+
+    def record_trials(self, k_first: int, status: np.ndarray, summary: np.ndarray) -> None:
+        """The trials from ``k_first`` on that ran, none of which diverged or kept its log:
+        ``status`` (K, 3) int, ``[status, i_stop, joint]`` per trial (status -1: not run), and
+        ``summary`` (K, N_SUMMARY) their summary vectors. Their metrics and events go into the
+        result, built when first read, as :meth:`record` with ``defer`` would put them; the
+        arrays are kept, not copied."""
+        self.result._pending.append((k_first, status, summary, self.factors))
+        ran = int(np.count_nonzero(status[:, 0] >= 0))
+        if k_first + ran - 1 == self.cfg.simulation.iterations:
+            self.done = True
 
     def finish_trial(
         self,
