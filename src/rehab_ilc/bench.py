@@ -22,6 +22,7 @@ TARGETS = {  # what the benchmark is held to (the report says met or not met)
     "rollout_ratio": 25.0,  # trial at least 25x faster than mujoco.rollout without a controller
     "python_control_ratio": 1000.0,  # and 1000x faster than python-control
     "batch_steps_per_s": 10e6,
+    "batch_end_to_end_share": 0.9,  # end to end at least 0.9x the kernel's throughput
     "warm_start_s": 3.0,
     "cold_start_s": 20.0,
 }
@@ -154,25 +155,22 @@ def bench_python_control(repeat: int = 3) -> dict:
 
 
 def bench_batch(members: int = 1000, trials: int = 5) -> dict:
-    """``simulate_batch`` of ``members`` sessions (different noise and patient seeds and arm masses)."""
+    """``simulate_batch`` of ``members`` sessions of the robust preset that differ in their
+    noise seed and arm masses: given as one config and the values that vary (``vary=``, the
+    ``batch_*`` figures), and as one config per member (``batch_configs_*``)."""
     from .io.config import load_config
     from .simulation import batch as batch_mod
 
-    def configs(n):
-        return [
-            load_config(
-                preset="robust",
-                overrides=[
-                    f"simulation.iterations={trials}",
-                    f"noise.seed={s}",
-                    f"arm.masses=[{1.0 + 0.2 * (s % 7) / 7},1.0]",
-                ],
-            )
-            for s in range(n)
-        ]
+    base = load_config(preset="robust", overrides=[f"simulation.iterations={trials}"])
 
-    batch_mod.simulate_batch(configs(4))  # compile
-    cfgs = configs(members)
+    def vary(n):
+        return {"noise.seed": list(range(n)), "arm.masses": [[1.0 + 0.2 * (s % 7) / 7, 1.0] for s in range(n)]}
+
+    batch_mod.simulate_batch(base, vary=vary(4))  # compile
+    varied = vary(members)
+    cfgs = [
+        base.replace(**{key: values[i] for key, values in varied.items()}) for i in range(members)
+    ]  # the same members, validated one by one (not timed)
     kernel_time = [0.0]
     from .simulation import kernel as kernel_mod
 
@@ -193,30 +191,40 @@ def bench_batch(members: int = 1000, trials: int = 5) -> dict:
 
     threads = numba.get_num_threads()
 
-    def best_of_three():
+    def best_of_three(run):
         best, best_kernel = math.inf, math.inf
         for _ in range(3):  # the best of three rounds, each with its own setup (simulate_batch makes one)
             kernel_time[0] = 0.0
             t0 = time.perf_counter()
-            result = batch_mod.simulate_batch(cfgs)
+            result = run()
             if time.perf_counter() - t0 < best:
                 best, best_kernel = time.perf_counter() - t0, kernel_time[0]
         return result, best, best_kernel
 
+    def by_vary():
+        return batch_mod.simulate_batch(base, vary=varied)
+
     try:
-        result, total, kernel = best_of_three()
+        result, total, kernel = best_of_three(by_vary)
+        listed, total_list, kernel_list = best_of_three(lambda: batch_mod.simulate_batch(cfgs))
         # the same kernel on one thread: what a member-trial costs one core, and what the
         # second thread adds (a virtual CPU need not be a whole core)
         numba.set_num_threads(1)
-        _, _, kernel_1 = best_of_three()
+        _, _, kernel_1 = best_of_three(by_vary)
     finally:
         numba.set_num_threads(threads)
         for name, fn in originals.items():
             setattr(kernel_mod, name, fn)
+    assert listed.control_steps == result.control_steps
     member_trials = members * trials
     return {
         "batch_steps_per_s": result.control_steps / total,
         "batch_kernel_steps_per_s": result.control_steps / kernel,
+        "batch_end_to_end_share": kernel / total,
+        "batch_python_us_per_member": (total - kernel) / members * 1e6,
+        "batch_configs_steps_per_s": listed.control_steps / total_list,
+        "batch_configs_kernel_steps_per_s": listed.control_steps / kernel_list,
+        "batch_configs_python_us_per_member": (total_list - kernel_list) / members * 1e6,
         "batch_kernel_1_thread_steps_per_s": result.control_steps / kernel_1,
         "batch_kernel_us_per_member_trial_1_thread": kernel_1 / member_trials * 1e6,
         "batch_thread_scaling": kernel_1 / kernel,
@@ -272,10 +280,13 @@ def report(res: dict) -> str:
         f"-> {res['mujoco_pd_ratio']:.1f}x",
         f"  python-control nlsys + input_output_response    {res['python_control_ms']:9.1f} ms  "
         f"-> {res['python_control_ratio']:.0f}x (target >= {TARGETS['python_control_ratio']:.0f}x)",
-        f"  batch, {res['batch_members']} sessions x {res['batch_trials']} trials, {res['threads']} threads: "
-        f"{res['batch_steps_per_s'] / 1e6:.2f} M steps/s end to end, "
+        f"  batch, {res['batch_members']} sessions x {res['batch_trials']} trials, {res['threads']} threads, "
+        f"one config and vary=: {res['batch_steps_per_s'] / 1e6:.2f} M steps/s end to end, "
         f"{res['batch_kernel_steps_per_s'] / 1e6:.2f} M in the "
-        f"kernel (target >= {TARGETS['batch_steps_per_s'] / 1e6:.0f} M); on one thread "
+        f"kernel, {res['batch_end_to_end_share']:.2f}x (targets >= {TARGETS['batch_steps_per_s'] / 1e6:.0f} M "
+        f"and >= {TARGETS['batch_end_to_end_share']:.1f}x; Python {res['batch_python_us_per_member']:.0f} us "
+        f"a member); a config per member {res['batch_configs_steps_per_s'] / 1e6:.2f} M end to end "
+        f"(Python {res['batch_configs_python_us_per_member']:.0f} us a member); on one thread "
         f"{res['batch_kernel_1_thread_steps_per_s'] / 1e6:.2f} M "
         f"({res['batch_kernel_us_per_member_trial_1_thread']:.0f} us "
         f"per member-trial), {res['threads']} threads {res['batch_thread_scaling']:.2f}x that",

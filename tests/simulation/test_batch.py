@@ -141,3 +141,100 @@ def test_colored_noise_is_the_first_order_low_pass():
     white = w.copy()
     colored_noise_into(white, -1.0, *std)
     np.testing.assert_array_equal(white, w * np.array(std))
+
+
+def _vary_members():
+    """Six members from one impedance config: seeds, two patients' pulses (force cuts in one)
+    and a trial-to-trial stiffness change, so that each member's own stream and factors matter."""
+    base = load_config(
+        preset="impedance",
+        overrides=["simulation.iterations=4", "patient.variation='jump'", "patient.variation_fraction=0.2"],
+    )
+    vary = {
+        "noise.seed": [5, 6, 7, 5, 8, 9],
+        "patient.pulse_torque": [[0, 0], [0, 0], [40, 20], [40, 20], [0, 0], [40, 20]],
+        "patient.pulse_start": [0.4] * 6,
+        "patient.pulse_duration": [0.3] * 6,
+    }
+    return base, vary
+
+
+def test_vary_gives_the_numbers_of_a_config_per_member():
+    """One config and the values that vary: every member's config, metrics, events and logs are
+    those of the same member given as its own validated config (and so simulate's)."""
+    base, vary = _vary_members()
+    listed = [base.replace(**{key: values[i] for key, values in vary.items()}) for i in range(6)]
+    by_vary = simulate_batch(base, vary=vary, keep="ends")
+    by_list = simulate_batch(listed, keep="ends")
+    assert any(e["event"] == "force_limit_stop" for s in by_list.sessions for e in s.events)
+    assert len({tuple(s.iterations[-1]["rms_error"]) for s in by_list.sessions}) == 6  # all differ
+    for v, c in zip(by_vary.sessions, by_list.sessions, strict=True):
+        assert v.config == c.config
+        assert v.iterations == c.iterations and v.events == c.events
+        assert [t.k for t in v.trials] == [t.k for t in c.trials] == [1, 4]
+        for tv, tc in zip(v.trials, c.trials, strict=True):
+            np.testing.assert_array_equal(tv.x, tc.x)
+    assert by_vary.control_steps == by_list.control_steps
+    # members alike but for the seed share their set-up: one stability check per pulse
+    reports = {id(s.stability) for s in by_vary.sessions}
+    assert len(reports) == 2
+    alone = simulate(listed[2].replace(**{"simulation.keep_trials": "ends"}))
+    assert alone.iterations == by_vary.sessions[2].iterations
+
+
+def test_vary_refuses_bad_values_naming_the_key_and_the_member():
+    from rehab_ilc.io.config import ConfigError
+
+    base = load_config(preset="paper")
+    with pytest.raises(ConfigError, match=r"noise\.seed: input should be greater than or equal to 0 \(member 1\)"):
+        simulate_batch(base, vary={"noise.seed": [1, -2]})
+    with pytest.raises(ConfigError, match=r"noise\.seed: .*integer.*\(member 2\), got 2\.5"):
+        simulate_batch(base, vary={"noise.seed": [1, 2, 2.5]})
+    with pytest.raises(ConfigError, match=r"vary: every key needs one value per member"):
+        simulate_batch(base, vary={"noise.seed": [1, 2], "arm.masses": [[1, 1]]})
+    with pytest.raises(ConfigError, match=r"arm\.masses.*greater than 0.*\(vary, member 1\)"):
+        simulate_batch(base, vary={"arm.masses": [[1, 1], [1, -1]]})
+    with pytest.raises(ConfigError, match=r"arm\.bogus: unknown key"):
+        simulate_batch(base, vary={"arm.bogus": [1]})
+    with pytest.raises(ValueError, match=r"simulation\.dt: every member"):
+        simulate_batch(base, vary={"simulation.dt": [1e-3, 5e-4]})
+    with pytest.raises(TypeError, match="one base Config"):
+        simulate_batch([base], vary={"noise.seed": [1]})
+
+
+def test_vary_takes_numpy_values():
+    base = load_config(preset="paper", overrides=["simulation.iterations=2"])
+    a = simulate_batch(base, vary={"noise.seed": np.arange(3), "controller.kp": np.array([[8.0, 8.0]] * 3)})
+    b = simulate_batch(base, vary={"noise.seed": [0, 1, 2]})
+    assert [s.config for s in a.sessions] == [s.config for s in b.sessions]
+    assert [s.iterations for s in a.sessions] == [s.iterations for s in b.sessions]
+
+
+def test_the_default_chunk_fits_a_quarter_of_the_memory_budget():
+    from rehab_ilc.simulation.batch import _chunk_size
+    from rehab_ilc.simulation.memory import session_memory
+
+    cfg = load_config(preset="paper")
+    need = session_memory(cfg)
+    tight = cfg.replace(**{"simulation.max_memory": 4 * 3 * need + 1})
+    roomy = cfg.replace(**{"simulation.max_memory": 10**15})
+    assert _chunk_size([tight], 100, None) == 3
+    assert _chunk_size([roomy, tight], 100, None) == 3  # the member that needs the most
+    assert _chunk_size([roomy], 100, None) == 100
+    assert _chunk_size([roomy], 5000, None) == 1024
+    assert _chunk_size([tight], 100, 7) == 7
+
+
+def test_metrics_are_built_once_when_first_read_and_in_order_with_later_events():
+    """A batch's per-trial metrics and events wait in the summary arrays until read; reading them
+    again gives the same lists, and an event added afterwards comes after them."""
+    cfgs = compiled_configs()[4:6]
+    batch = simulate_batch(cfgs)
+    s = batch.sessions[1]
+    assert s._pending and not s._iterations
+    first = s.iterations
+    assert not s._pending and s.iterations is first and len(first) == 5
+    assert [it["k"] for it in first] == [1, 2, 3, 4, 5]
+    n = len(s.events)
+    s.events.append({"trial": 6, "event": "later"})
+    assert s.events[n]["event"] == "later" and len(s.events) == n + 1

@@ -248,16 +248,22 @@ def _resolve_vary(base: Config, vary: Mapping[str, Sequence[Any]]) -> tuple[list
 
 
 def _chunk_size(configs, count: int, chunk: int | None) -> int:
-    """``chunk``, or by default as many members as a quarter of the memory budget holds (at
-    least one, at most :data:`_CHUNK`), never more than the batch."""
+    """``chunk``, or by default as many members as a quarter of the memory budget holds (each
+    kind of member against its own budget; at least one, at most :data:`_CHUNK`), never more
+    than the batch."""
     if chunk is not None:
         return min(int(chunk), count)
     from .memory import memory_budget, session_memory
 
-    worst = max(configs, key=session_memory)
-    budget = memory_budget(worst)
-    fits = _CHUNK if budget is None else max(1, budget // (4 * session_memory(worst)))
-    return int(min(_CHUNK, fits, count))
+    kinds: dict[tuple, Any] = {}
+    for c in configs:  # one per kind of member: what sets the columns besides the grid, and the budget
+        kinds.setdefault((c.patient.enabled, c.actuator.kind, c.simulation.max_memory), c)
+    fits = _CHUNK
+    for c in kinds.values():
+        budget = memory_budget(c)
+        if budget is not None:
+            fits = min(fits, max(1, budget // (4 * session_memory(c))))
+    return int(min(fits, count))
 
 
 def _check_chunk_memory(configs, chunk: int) -> None:
