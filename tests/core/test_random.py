@@ -5,7 +5,14 @@ import numpy as np
 import pytest
 from numba import njit
 
-from rehab_ilc.core.random import N_RNG_STATE, next_uint64, pcg64_state, pcg64_states, standard_normal
+from rehab_ilc.core.random import (
+    N_RNG_STATE,
+    next_uint64,
+    pcg64_state,
+    pcg64_states,
+    standard_normal,
+    standard_normals_into,
+)
 
 
 @njit
@@ -77,3 +84,15 @@ def test_compiled_seeding_is_numpys_seed_sequence_for_every_integer_width():
     mixed = [3, 2**64, [7, 1], 4]
     assert np.array_equal(pcg64_states(mixed), np.array([pcg64_state(s) for s in mixed]))
     assert np.array_equal(pcg64_states(mixed)[[0, 3]], pcg64_states([3, 4]))
+
+
+@pytest.mark.parametrize("seed", [0, 12345, 2**63 + 5])
+def test_a_block_of_normals_is_numpys_and_leaves_the_state_where_numpy_does(seed):
+    """The register-held loop (every branch of the ziggurat taken, the rare ones through the
+    state array) fills a block as numpy does, scaled, and its state then goes on as numpy's."""
+    s, g = pcg64_state(seed), np.random.default_rng(seed)
+    for rows, cols, scale in [(100_000, 2, 1.0), (1, 2, 0.5), (333, 3, 1e-3), (0, 2, 1.0)]:
+        out = np.empty((rows, cols))
+        standard_normals_into(s, scale, out)
+        assert np.array_equal(out, g.standard_normal((rows, cols)) * scale)
+    assert np.array_equal(_normals(s, 500), g.standard_normal(500))

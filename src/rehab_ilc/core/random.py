@@ -14,6 +14,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from llvmlite import ir
+from numba.core import types
+from numba.extending import intrinsic
 
 # numpy's ziggurat tables for the standard normal, as numba's own Generator support carries
 # them (the same values as numpy's ziggurat_constants.h)
@@ -35,14 +38,18 @@ _NOR_INV_R = float(ziggurat_nor_inv_r)
 _TWO_M53 = 1.0 / 9007199254740992.0
 
 
-@leaf
-def _mul_high(a, b):
-    """The high 64 bits of the 128-bit product of two uint64 (from 32-bit halves)."""
-    a0, a1 = a & _MASK32, a >> _S32
-    b0, b1 = b & _MASK32, b >> _S32
-    p00, p01, p10, p11 = a0 * b0, a0 * b1, a1 * b0, a1 * b1
-    mid = (p00 >> _S32) + (p01 & _MASK32) + (p10 & _MASK32)
-    return p11 + (p01 >> _S32) + (p10 >> _S32) + (mid >> _S32)
+@intrinsic
+def _mul_high(typingctx, a, b):
+    """The high 64 bits of the 128-bit product of two uint64, as one LLVM i128 multiply (one
+    ``mul`` instruction on x86-64 and AArch64)."""
+    sig = types.uint64(types.uint64, types.uint64)
+
+    def codegen(context, builder, signature, args):
+        wide = ir.IntType(128)
+        product = builder.mul(builder.zext(args[0], wide), builder.zext(args[1], wide))
+        return builder.trunc(builder.lshr(product, ir.Constant(wide, 64)), ir.IntType(64))
+
+    return sig, codegen
 
 
 @leaf
@@ -74,28 +81,63 @@ def next_double(s):
 
 
 @leaf
-def standard_normal(s):
-    """One standard normal from the stream of state ``s``: numpy's ziggurat, the same
-    number ``Generator.standard_normal()`` gives."""
+def _ziggurat(s, r):
+    """numpy's ziggurat for the standard normal from its first 64-bit word ``r`` (drawn from
+    the stream of ``s``): the layer, sign and magnitude from ``r``; a rejected draw goes on
+    with further words of ``s``."""
     while True:
-        r = next_uint64(s)
-        idx = np.int64(r & np.uint64(0xFF))
+        idx = r & np.uint64(0xFF)  # unsigned: indexing needs no negative-index wraparound
         r = r >> np.uint64(8)
-        sign = r & np.uint64(1)
         rabs = (r >> np.uint64(1)) & np.uint64(0x000FFFFFFFFFFFFF)
         x = np.float64(rabs) * _WI[idx]
-        if sign == np.uint64(1):
+        if r & np.uint64(1):
             x = -x
         if rabs < _KI[idx]:
             return x  # 99.3 % of draws
-        if idx == 0:
+        if idx == np.uint64(0):
             while True:  # the tail beyond the base layer
                 xx = -_NOR_INV_R * math.log1p(-next_double(s))
                 yy = -math.log1p(-next_double(s))
                 if yy + yy > xx * xx:
                     return -(_NOR_R + xx) if ((rabs >> np.uint64(8)) & np.uint64(1)) else _NOR_R + xx
-        elif (_FI[idx - 1] - _FI[idx]) * next_double(s) + _FI[idx] < math.exp(-0.5 * x * x):
+        elif (_FI[idx - np.uint64(1)] - _FI[idx]) * next_double(s) + _FI[idx] < math.exp(-0.5 * x * x):
             return x
+        r = next_uint64(s)
+
+
+@leaf
+def standard_normal(s):
+    """One standard normal from the stream of state ``s``: numpy's ziggurat, the same
+    number ``Generator.standard_normal()`` gives."""
+    return _ziggurat(s, next_uint64(s))
+
+
+@leaf
+def standard_normals_into(s, scale, out):
+    """``out`` (n, c) filled row by row with standard normals from the stream of ``s`` times
+    ``scale``: ``default_rng(seed).standard_normal((n, c)) * scale``. The state stays in
+    registers while the ziggurat's first test accepts (99.3 % of draws), which is what makes
+    this faster than one :func:`standard_normal` call per value."""
+    hi, lo, inc_hi, inc_lo = s[0], s[1], s[2], s[3]
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            new_lo = lo * _MULT_LOW
+            new_hi = _mul_high(lo, _MULT_LOW) + lo * _MULT_HIGH + hi * _MULT_LOW
+            lo = new_lo + inc_lo
+            hi = new_hi + inc_hi + (np.uint64(1) if lo < new_lo else np.uint64(0))
+            x = hi ^ lo  # XSL-RR output
+            rot = hi >> np.uint64(58)
+            r = (x >> rot) | (x << ((np.uint64(64) - rot) & np.uint64(63)))
+            idx = r & np.uint64(0xFF)
+            rabs = (r >> np.uint64(9)) & np.uint64(0x000FFFFFFFFFFFFF)
+            if rabs < _KI[idx]:
+                v = np.float64(rabs) * _WI[idx]
+                out[i, j] = (-v if (r >> np.uint64(8)) & np.uint64(1) else v) * scale
+            else:  # the rest of the ziggurat, on the state array
+                s[0], s[1] = hi, lo
+                out[i, j] = _ziggurat(s, r) * scale
+                hi, lo = s[0], s[1]
+    s[0], s[1] = hi, lo
 
 
 @kernel

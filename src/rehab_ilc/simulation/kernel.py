@@ -58,7 +58,7 @@ from ..core.cycle import (
 )
 from ..core.jit import kernel, kernel_inline, leaf
 from ..core.plant import N_STATE, T_ANGLES, TRIG_SIZE, Plant, plant_derivative, rk4_step, sense, valves_apply
-from ..core.random import standard_normal
+from ..core.random import standard_normals_into
 from ..models.actuator import PAM, pam_torque
 
 OK, NONFINITE_STATE, ERROR_BOUND, NONFINITE_TORQUE, FORCE_STOP = 0, 1, 2, 3, 4
@@ -281,9 +281,7 @@ def _normals_into(g, scale, out):
     """Standard normals from the generator state ``g`` (:mod:`rehab_ilc.core.random`: numpy's
     default stream) times ``scale``, into ``out`` (n, 2) row by row:
     ``default_rng(seed).standard_normal((n, 2)) * scale``."""
-    for i in range(out.shape[0]):
-        for j in range(2):
-            out[i, j] = standard_normal(g) * scale
+    standard_normals_into(g, scale, out)
 
 
 @leaf
