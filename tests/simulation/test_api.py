@@ -102,3 +102,35 @@ def test_batch_metrics_have_members_with_their_parameters():
 def test_a_batch_refuses_a_keep_that_is_no_keep_trials(keep):
     with pytest.raises(ConfigError, match=r"^keep: one of 'all', 'none', 'ends' or an integer >= 1"):
         simulate_batch([load_config(preset="robust")], keep=keep)
+
+
+def test_batch_metrics_are_the_members_datasets_stacked():
+    """``BatchResult.metrics``, filled array by array, is what xarray gives when it stacks each
+    member's own ``metrics`` along ``member``: members that diverged early, were cut by the
+    force limit or have a patient and muscles, with units and NaN where a trial is missing."""
+    import xarray as xr
+
+    from rehab_ilc.io.results import batch_metrics_dataset
+
+    base = ["simulation.iterations=4"]
+    cfgs = [
+        load_config(preset="impedance", overrides=base + ["noise.seed=7"]),
+        load_config(
+            preset="impedance",
+            overrides=base + ["patient.pulse_start=0.4", "patient.pulse_duration=0.3", "patient.pulse_torque=[40,20]"],
+        ),
+        load_config(preset="impedance-pam", overrides=base),
+    ]
+    runs = [simulate_batch(cfgs).sessions]
+    paper = load_config(preset="paper", overrides=["simulation.iterations=4", "simulation.dt=1e-3"])
+    ok = paper.replace(**{"controller.kind": "pid_ilc", "controller.gamma": [1, 1, 0.1, 0.1, 0.1]})
+    runs.append(simulate_batch([ok, paper.replace(**{"simulation.stability_check": "off"})]).sessions)
+    assert runs[1][1].diverged and len(runs[1][1].iterations) < 4
+    assert any("cut_at" in it for it in runs[0][1].iterations)
+    for sessions in runs:
+        per = [s.metrics.expand_dims(member=[i]) for i, s in enumerate(sessions)]
+        ref = xr.concat(per, dim="member", join="outer", combine_attrs="drop_conflicts", data_vars="all")
+        got = batch_metrics_dataset(sessions)
+        xr.testing.assert_identical(got, ref.transpose(*got.dims).astype({n: got[n].dtype for n in got.data_vars}))
+        assert got.energy.dtype == float and got.rms_error.attrs["units"] == "rad"
+    assert batch_metrics_dataset(runs[0]).energy_non_increasing.dtype == bool

@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -206,6 +206,45 @@ def metrics_dataset(result: SessionResult) -> xr.Dataset:
         if name in METRIC_UNITS:
             ds[name].attrs["units"] = METRIC_UNITS[name]
     ds.attrs["preset"] = result.config.preset or ""
+    return ds
+
+
+def batch_metrics_dataset(sessions: list[SessionResult]) -> xr.Dataset:
+    """Every per-trial metric of many sessions as one xarray Dataset on ``member`` x ``k``
+    (x ``joint`` or ``axis``), filled array by array: what stacking each session's
+    :func:`metrics_dataset` along ``member`` gives (NaN where a member has no such trial; a
+    boolean metric becomes float when some member lacks a trial), without a Dataset per member."""
+    import xarray as xr
+
+    per = [s.iterations for s in sessions]
+    ks = np.array(sorted({it["k"] for its in per for it in its}), dtype=int)
+    row = {int(k): r for r, k in enumerate(ks)}
+    names = [n for n in dict.fromkeys(n for its in per for it in its for n in it) if n != "k"]
+    data: dict[str, tuple[tuple[str, ...], np.ndarray]] = {}
+    for name in names:
+        sample = next(it[name] for its in per for it in its if it.get(name) is not None)
+        width = len(sample) if isinstance(sample, (list, tuple)) else 0
+        flag = isinstance(sample, bool)
+        arr = np.full((len(per), len(ks), width) if width else (len(per), len(ks)), np.nan)
+        for b, its in enumerate(per):
+            for it in its:
+                v = it.get(name)
+                if v is not None:
+                    arr[b, row[it["k"]]] = v
+        if flag and not np.isnan(arr).any():
+            arr = arr.astype(bool)
+        dims = ("member", "k", METRIC_AXIS.get(name, "joint")) if width else ("member", "k")
+        data[name] = (dims, arr)
+    coords: dict[str, Any] = {"member": np.arange(len(per)), "k": ks, "joint": [1, 2]}
+    if any(METRIC_AXIS.get(n) for n in names):
+        coords["axis"] = ["x", "y"]
+    ds = xr.Dataset(data, coords=coords)
+    for name in ds.data_vars:
+        if name in METRIC_UNITS:
+            ds[name].attrs["units"] = METRIC_UNITS[name]
+    presets = {s.config.preset or "" for s in sessions}
+    if len(presets) == 1:
+        ds.attrs["preset"] = presets.pop()
     return ds
 
 

@@ -44,20 +44,9 @@ class BatchResult:
         stopped); the parameters that differ between members are coordinates on ``member``,
         named by their dotted keys (``arm.masses``, ``noise.seed``, ...), with ``status`` the
         reason each ended."""
-        import xarray as xr
+        from ..io.results import batch_metrics_dataset
 
-        from ..io.results import metrics_dataset
-
-        per = [metrics_dataset(s).expand_dims(member=[i]) for i, s in enumerate(self.sessions)]
-        ds = xr.concat(
-            per,
-            dim="member",
-            join="outer",
-            combine_attrs="drop_conflicts",
-            data_vars="all",
-            coords="different",
-            compat="equals",
-        )
+        ds = batch_metrics_dataset(self.sessions)
         for key, values in _varied(self.sessions).items():
             ds = ds.assign_coords({key: ("member", values)})
         ds = ds.assign_coords(status=("member", [("diverged" if s.diverged else "ok") for s in self.sessions]))
