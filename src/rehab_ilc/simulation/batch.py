@@ -75,7 +75,22 @@ def _flat(d: dict, prefix: str = "") -> dict:
 def _varied(sessions) -> dict:
     """The dotted config keys whose values differ between the sessions, with each session's
     value (a list of two is shown as an object array of lists)."""
-    flats = [_flat(s.config.to_dict()) for s in sessions]
+    # section by section, each distinct section object once (a batch given one config and
+    # vary= shares every section but the varied ones between its members)
+    memo: dict[int, tuple[Any, dict]] = {}
+
+    def flat(cfg) -> dict:
+        out: dict = {}
+        for name in type(cfg).model_fields:
+            section = getattr(cfg, name)
+            hit = memo.get(id(section))
+            if hit is None:
+                dump = section.model_dump(mode="json") if hasattr(section, "model_dump") else section
+                hit = memo[id(section)] = (section, _flat(dump, f"{name}.") if isinstance(dump, dict) else {name: dump})
+            out.update(hit[1])
+        return out
+
+    flats = [flat(s.config) for s in sessions]
     out = {}
     for key in flats[0] if flats else ():
         values = [f.get(key) for f in flats]
