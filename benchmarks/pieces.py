@@ -1,15 +1,18 @@
 """What one control period costs, piece by piece (ns), on the robust preset's scenario:
 the arm's forward dynamics, the plant derivative, one RK4 step (4 derivatives), the control
-law, and a libm cosine for scale. Run: ``python benchmarks/pieces.py``."""
+law, a standard normal as a trial draws them (and, as its anchor, the same normal through a
+numpy Generator in numba), and a libm cosine for scale. Run: ``python benchmarks/pieces.py``."""
 
 import math
 import time
 
+import numba
 import numpy as np
 
 from rehab_ilc.control.laws import LawOut, Learned, Measured, Reference, control_step
 from rehab_ilc.core.jit import leaf as njit  # as the package compiles them: no reference counting
 from rehab_ilc.core.plant import N_STATE, fresh_trig, plant_derivative, rk4_step
+from rehab_ilc.core.random import pcg64_state, standard_normals_into
 from rehab_ilc.io.config import load_config
 from rehab_ilc.models.arm import forward_dynamics
 from rehab_ilc.simulation import session as S
@@ -68,6 +71,20 @@ def _ctrl(ctrl, n, qd_, v, qm, vm, fm, fd, st, u, th_p, th, phi, e, ed, tau):
     return s
 
 
+@njit
+def _normals(s, n, out):
+    for _ in range(n // out.size):  # blocks of a trial's (N+1, 2) channel, as draw_inputs draws them
+        standard_normals_into(s, 1.0, out)
+
+
+@numba.njit  # a Generator argument needs numba's reference counting
+def _generator_normals(g, n, out):
+    for _ in range(n // out.size):
+        for i in range(out.shape[0]):
+            for j in range(2):
+                out[i, j] = g.standard_normal()
+
+
 def measure(n: int = 2_000_000) -> dict:
     cfg = load_config(preset="robust")
     plant, ctrl = S.plant_params(cfg), S.controller_params(cfg)
@@ -75,6 +92,7 @@ def measure(n: int = 2_000_000) -> dict:
     x[1] = 0.5
     u = np.array([1.0, 2.0, 0.0, 0.0])
     k, f = np.empty((4, N_STATE)), np.zeros(2)
+    block = np.empty((1001, 2))
     ctrl_args = (
         np.array([[0.1, 0.5]]),
         np.array([[0.2, 0.3]]),
@@ -97,6 +115,8 @@ def measure(n: int = 2_000_000) -> dict:
         ("plant derivative", lambda m: _deriv(plant, m, x, u, k, f, fresh_trig())),
         ("RK4 step", lambda m: _rk4(plant, m, x, u, k, x.copy(), f, fresh_trig())),
         ("adaptive law (control_step)", lambda m: _ctrl(ctrl, m, *ctrl_args)),
+        ("standard normal (core.random)", lambda m: _normals(pcg64_state(1), m, block)),
+        ("standard normal (Generator)", lambda m: _generator_normals(np.random.default_rng(1), m, block)),
     )
     out = {}
     for name, call in cases:

@@ -10,6 +10,10 @@ seed) except the time grid, the number of trials and the regressor, which fix th
 the buffers; a member that diverges stops, the others go on. By default no time series is
 kept (``simulation.keep_trials = "none"`` for every member unless ``keep`` says otherwise);
 per-trial metrics are kept for every member.
+
+``simulate_batch(base, vary={key: values})`` takes one config and the values that vary: each
+distinct combination of the non-seed values is validated and set up once, for all the members
+that share it, so that a batch's Python stays a small share of its time.
 """
 
 from __future__ import annotations
@@ -209,6 +213,20 @@ def _hashable(value):
     return tuple(_hashable(v) for v in value) if isinstance(value, list) else value
 
 
+def _column(values: list) -> tuple[list, list]:
+    """One varied key's values as plain data and as hashable keys (numbers and vectors of
+    numbers through numpy at once, anything else value by value)."""
+    try:
+        arr = np.asarray(values)
+    except ValueError:  # ragged
+        arr = None
+    if arr is not None and arr.dtype.kind in "biuf" and arr.ndim in (1, 2):
+        plain = arr.tolist()
+        return plain, plain if arr.ndim == 1 else [tuple(row) for row in plain]
+    plain = _plain(values)
+    return plain, [_hashable(v) for v in plain]
+
+
 def _resolve_vary(base: Config, vary: Mapping[str, Sequence[Any]]) -> tuple[list[Config], np.ndarray, list[int] | None]:
     """``vary`` resolved: the distinct configs (``base`` with each distinct combination of the
     values besides ``noise.seed``, validated once each), each member's row among them, and
@@ -234,12 +252,14 @@ def _resolve_vary(base: Config, vary: Mapping[str, Sequence[Any]]) -> tuple[list
                 msg = err.errors()[0]["msg"].lower()
                 raise ConfigError(f"noise.seed: {msg} (member {at}), got {value!r}") from None
     keys = list(columns)
-    plain = {key: _plain(values) for key, values in columns.items()}
+    plain, hashed = {}, []
+    for key, values in columns.items():
+        plain[key], h = _column(values)
+        hashed.append(h)
     rows: dict[tuple, int] = {}
     groups: list[Config] = []
     group_of = np.empty(count, dtype=np.int64)
-    for i in range(count):
-        combo = tuple(_hashable(plain[key][i]) for key in keys)
+    for i, combo in enumerate(zip(*hashed, strict=True) if hashed else [()] * count):
         g = rows.get(combo)
         if g is None:
             g = rows[combo] = len(groups)
@@ -522,6 +542,7 @@ def run_members(members: list[Member], progress: Callable[[int, dict | None], No
             if progress is not None
             else ((keep_slot >= 0) | ((st >= 0) & (st != OK) & (st != FORCE_STOP))).any(axis=1)
         )
+        ran = (st >= 0).sum(axis=1).tolist()
         # the others' rows as plain ints and floats: read element by element, numpy scalars cost more
         rows = np.flatnonzero(by_trial & was_active)
         status_rows = dict(zip(rows.tolist(), status[rows].tolist(), strict=True))
@@ -531,7 +552,7 @@ def run_members(members: list[Member], progress: Callable[[int, dict | None], No
             if not was_active[b]:
                 continue
             if not by_trial[b]:
-                mem.record_trials(k_first, status[b], summary[b])
+                mem.record_trials(k_first, ran[b], status[b], summary[b])
                 continue
             for kk in range(nk):
                 st_k, i_stop, j_stop = status_rows[b][kk]

@@ -599,7 +599,7 @@ class Member:
         # the patient's trial-to-trial change has its own stream, so that turning it on or off
         # leaves the sensor noise of every trial as it was
         self.factors = (
-            np.ones(sim.iterations)
+            self.unit_factors  # shared by the members set up alike, read-only
             if pc.variation == "none" or pc.variation_fraction == 0
             else stiffness_multipliers(
                 pc.variation, pc.variation_fraction, sim.iterations, np.random.default_rng([cfg.noise.seed, 1])
@@ -678,6 +678,8 @@ class Member:
         self.x0 = x0
         im = cfg.impedance
         self.residual_gains = (np.asarray(im.m_d), np.asarray(im.c_d), np.asarray(im.s_d))
+        self.unit_factors = np.ones(sim.iterations)  # every trial at the configured stiffness
+        self.unit_factors.flags.writeable = False
         self.summary_constants = self._summary_constants()
         self.recorder = Recorder(float(self.ctrl.f_yield), float(self.ctrl.f_max))
         self._learning = self._learning_constants()
@@ -871,14 +873,13 @@ class Member:
             self.done = True
         return None if defer else result.iterations[-1]
 
-    def record_trials(self, k_first: int, status: np.ndarray, summary: np.ndarray) -> None:
-        """The trials from ``k_first`` on that ran, none of which diverged or kept its log:
-        ``status`` (K, 3) int, ``[status, i_stop, joint]`` per trial (status -1: not run), and
-        ``summary`` (K, N_SUMMARY) their summary vectors. Their metrics and events go into the
-        result, built when first read, as :meth:`record` with ``defer`` would put them; the
-        arrays are kept, not copied."""
+    def record_trials(self, k_first: int, ran: int, status: np.ndarray, summary: np.ndarray) -> None:
+        """The ``ran`` trials from ``k_first`` on that ran, none of which diverged or kept its
+        log: ``status`` (K, 3) int, ``[status, i_stop, joint]`` per trial (status -1 after
+        the last that ran), and ``summary`` (K, N_SUMMARY) their summary vectors. Their metrics
+        and events go into the result, built when first read, as :meth:`record` with
+        ``defer`` would put them; the arrays are kept, not copied."""
         self.result._pending.append((k_first, status, summary, self.factors))
-        ran = int(np.count_nonzero(status[:, 0] >= 0))
         if k_first + ran - 1 == self.cfg.simulation.iterations:
             self.done = True
 
