@@ -181,7 +181,6 @@ def metrics_dataset(result: SessionResult) -> xr.Dataset:
     """Every per-trial metric of ``result`` as an xarray Dataset on dimension ``k`` (the trial,
     1-based), with ``joint`` (1, 2) or ``axis`` (x, y) for those of two values; units in each
     variable's attrs. Booleans (``energy_non_increasing``) as bool."""
-    import xarray as xr
 
     its = result.iterations
     ks = np.array([it["k"] for it in its], dtype=int)
@@ -198,14 +197,22 @@ def metrics_dataset(result: SessionResult) -> xr.Dataset:
             if v is not None:
                 arr[row] = v
         data[name] = ((("k", METRIC_AXIS.get(name, "joint")) if width else ("k",)), arr)
-    coords = {"k": ks, "joint": [1, 2]}
+    ds = _metrics_with_units(data, {"k": ks, "joint": [1, 2]}, names)
+    ds.attrs["preset"] = result.config.preset or ""
+    return ds
+
+
+def _metrics_with_units(data: dict, coords: dict[str, Any], names: list[str]) -> xr.Dataset:
+    """The metrics' Dataset: ``axis`` (x, y) among the coordinates when a metric is per axis,
+    units in each variable's attrs."""
+    import xarray as xr
+
     if any(METRIC_AXIS.get(n) for n in names):
         coords["axis"] = ["x", "y"]
     ds = xr.Dataset(data, coords=coords)
     for name in ds.data_vars:
         if name in METRIC_UNITS:
             ds[name].attrs["units"] = METRIC_UNITS[name]
-    ds.attrs["preset"] = result.config.preset or ""
     return ds
 
 
@@ -214,7 +221,6 @@ def batch_metrics_dataset(sessions: list[SessionResult]) -> xr.Dataset:
     (x ``joint`` or ``axis``), filled array by array: what stacking each session's
     :func:`metrics_dataset` along ``member`` gives (NaN where a member has no such trial; a
     boolean metric becomes float when some member lacks a trial), without a Dataset per member."""
-    import xarray as xr
 
     per = [s.iterations for s in sessions]
     ks = np.array(sorted({it["k"] for its in per for it in its}), dtype=int)
@@ -235,13 +241,7 @@ def batch_metrics_dataset(sessions: list[SessionResult]) -> xr.Dataset:
             arr = arr.astype(bool)
         dims = ("member", "k", METRIC_AXIS.get(name, "joint")) if width else ("member", "k")
         data[name] = (dims, arr)
-    coords: dict[str, Any] = {"member": np.arange(len(per)), "k": ks, "joint": [1, 2]}
-    if any(METRIC_AXIS.get(n) for n in names):
-        coords["axis"] = ["x", "y"]
-    ds = xr.Dataset(data, coords=coords)
-    for name in ds.data_vars:
-        if name in METRIC_UNITS:
-            ds[name].attrs["units"] = METRIC_UNITS[name]
+    ds = _metrics_with_units(data, {"member": np.arange(len(per)), "k": ks, "joint": [1, 2]}, names)
     presets = {s.config.preset or "" for s in sessions}
     if len(presets) == 1:
         ds.attrs["preset"] = presets.pop()
