@@ -154,16 +154,16 @@ def simulate_batch(
         One :class:`SessionResult` per member, in order.
     """
     keep = _keep_value(keep)
+    kept_sim: dict[bytes, Any] = {}  # one copy of each distinct simulation section
     if vary is not None:
         from ..io.config import Config as ConfigType
 
         if not isinstance(configs, ConfigType):
             raise TypeError("simulate_batch: with vary, pass one base Config (not a list of configs)")
         groups, group_of, seeds = _resolve_vary(configs, vary)
-        groups = [_keeping(c, keep, {}) for c in groups]
+        groups = [_keeping(c, keep, kept_sim) for c in groups]
         count = len(group_of)
     else:
-        kept_sim: dict[bytes, Any] = {}  # one copy of each distinct simulation section
         groups = [_keeping(c, keep, kept_sim) for c in configs]  # type: ignore[union-attr]
         group_of, seeds, count = None, None, len(groups)
     if not count:

@@ -276,14 +276,6 @@ def valid_samples(status, i_stop):
     return i_stop + 1 if status != FORCE_STOP else max(i_stop, 1)
 
 
-@kernel
-def _normals_into(g, scale, out):
-    """Standard normals from the generator state ``g`` (:mod:`rehab_ilc.core.random`: numpy's
-    default stream) times ``scale``, into ``out`` (n, 2) row by row:
-    ``default_rng(seed).standard_normal((n, 2)) * scale``."""
-    standard_normals_into(g, scale, out)
-
-
 @leaf
 def colored_noise_into(w, a, std0, std1):
     """White noise ``w`` (n, 2) turned in place into the non-repeating disturbance (N m): a
@@ -321,20 +313,20 @@ def draw_inputs(g, plan, draws):
     :func:`colored_noise_into`), the force sensor's noise; a channel that is off draws nothing
     and is zero. The one place a session's random inputs are drawn."""
     if plan.use[0]:
-        _normals_into(g, plan.scale[0], draws.q)
+        standard_normals_into(g, plan.scale[0], draws.q)
     else:
         fill_2d(draws.q, 0.0)
     if plan.use[1]:
-        _normals_into(g, plan.scale[1], draws.qd)
+        standard_normals_into(g, plan.scale[1], draws.qd)
     else:
         fill_2d(draws.qd, 0.0)
     if plan.use[2]:
-        _normals_into(g, 1.0, draws.nonrep)
+        standard_normals_into(g, 1.0, draws.nonrep)
         colored_noise_into(draws.nonrep, plan.nonrep_a, plan.nonrep_std[0], plan.nonrep_std[1])
     else:
         fill_2d(draws.nonrep, 0.0)
     if plan.use[3]:
-        _normals_into(g, plan.scale[3], draws.f)
+        standard_normals_into(g, plan.scale[3], draws.f)
     else:
         fill_2d(draws.f, 0.0)
 
