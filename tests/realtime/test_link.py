@@ -112,14 +112,16 @@ def _exchange(rig, s, data):
     return [d for d, _ in P.datagrams(s)]
 
 
-def _handshake_by_hand(rig, s, purpose=P.H_SESSION):
+def _handshake_by_hand(rig, s, purpose=P.H_SESSION, limits=P.NO_LIMITS, welcome=None):
     """The handshake from the link's documentation, done without the library's client."""
     nonce = os.urandom(16)
-    replies = _exchange(rig, s, P.encode_hello(rig.key, time.monotonic(), purpose, nonce, L.describe(rig.cfg)))
+    replies = _exchange(rig, s, P.encode_hello(rig.key, time.monotonic(), purpose, nonce, L.describe(rig.cfg), limits))
     h, _ = P.header(replies[-1])
     assert h.kind == P.WELCOME and P.authentic(replies[-1], rig.key, h.length)
     w, _ = P.decode(h, replies[-1])
     assert w.client_nonce == nonce
+    if welcome is not None:
+        welcome.append(w)
     return w.session, L.session_key(rig.key, nonce, w.rig_nonce, w.session)
 
 
@@ -253,6 +255,94 @@ def test_an_untagged_estop_from_anyone_vents_and_latches_and_is_acknowledged(rig
         s.close()
 
 
+# ---- the session's limits, enforced by the rig -----------------------------------------------
+THERAPIST = P.Limits((-0.6, 0.0), (0.6, 1.2), 3.5)
+
+
+def test_a_session_narrows_the_rigs_limits_by_its_own_and_never_widens_them(rig):
+    own = rig.own_limits  # the impedance preset's rig: +-3 rad, 20 rad/s; margins 0.1 rad, 2 rad/s
+    assert own == P.Limits((-3.0, -3.0), (3.0, 3.0), 20.0)
+    narrowed = rig.session_limits(THERAPIST)
+    assert np.allclose(narrowed.joint_min, (-0.7, -0.1)) and np.allclose(narrowed.joint_max, (0.7, 1.3))
+    assert narrowed.max_velocity == 5.5
+    assert rig.session_limits(P.Limits((-10.0, -1.0), (10.0, 9.0), 100.0)) == P.Limits((-3.0, -1.1), (3.0, 3.0), 20.0)
+    assert rig.session_limits(P.NO_LIMITS) == own
+    # the WELCOME says what the rig enforces for the session
+    ctl = _sock()
+    try:
+        rig.session = None
+        got = []
+        _handshake_by_hand(rig, ctl, limits=THERAPIST, welcome=got)
+        assert got[0].limits == narrowed == rig.session.limits
+    finally:
+        ctl.close()
+        rig.session = None
+
+
+def test_a_bound_session_vents_at_its_limits_and_the_rig_alone_at_its_own(rig):
+    ctl = _sock()
+    try:
+        rig.state_flags, rig.active, rig.mode, rig.session = P.F_VENTED, False, P.M_VENT, None
+        sid, ks = _handshake_by_hand(rig, ctl, limits=THERAPIST)
+        rig.arm.meas[0:4] = [0.75, 0.5, 0.0, 0.0]  # past the therapist's 0.6 rad and its margin
+        rig._check_limits()
+        assert not rig.state_flags & P.F_LIMIT  # not bound yet: the rig's own +-3 rad hold
+        _exchange(rig, ctl, P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        assert rig.session.bound and rig.active
+        rig.arm.meas[0:4] = [0.65, 0.5, 0.0, 0.0]  # within the margin: the supervisor's to stop
+        rig._check_limits()
+        assert rig.active and not rig.state_flags & P.F_LIMIT
+        rig.arm.meas[0:4] = [0.75, 0.5, 0.0, 0.0]
+        rig._check_limits()
+        assert rig.state_flags & P.F_LIMIT and rig.state_flags & P.F_VENTED and not rig.active
+        detail = rig.events[-1]["detail"]
+        assert "joint 1 angle 0.75 rad outside the session's" in detail and "[-0.7, 0.7]" in detail, detail
+        # the velocity: the session's 3.5 rad/s + 2
+        rig._safe_state(0)
+        _exchange(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        rig.arm.meas[0:4] = [0.1, 0.5, 0.0, -6.0]
+        rig._check_limits()
+        assert rig.state_flags & P.F_LIMIT
+        assert "joint 2 velocity -6 rad/s above the session's safety.max_velocity" in rig.events[-1]["detail"]
+        # the session ended: the rig's own limits again
+        _exchange(rig, ctl, P.encode_control(ks, sid, 2, 0.0, P.C_BYE, b"b" * 16))
+        rig._safe_state(0)
+        rig.arm.meas[0:4] = [2.9, 0.5, 0.0, 19.0]
+        rig._check_limits()
+        assert not rig.state_flags & P.F_LIMIT
+    finally:
+        ctl.close()
+        rig.session = None
+        rig._safe_state(0)
+        rig.arm.meas[0:4] = 0.0
+
+
+@pytest.mark.parametrize(
+    "limits, reason",
+    [
+        (P.Limits((-0.6, 1.2), (0.6, 1.2), 3.5), "safety.joint_min[1] must be below safety.joint_max[1]"),
+        (P.Limits((-0.6, 0.0), (0.6, 1.2), 0.0), "safety.max_velocity must be above 0"),
+        (P.Limits((float("nan"), 0.0), (0.6, 1.2), 3.5), "must be numbers"),
+        (P.Limits((3.5, 0.0), (4.0, 1.2), 3.5), "lies outside the rig's"),
+    ],
+)
+def test_a_session_whose_limits_are_no_range_is_refused_naming_the_field(rig, limits, reason):
+    s = _sock()
+    try:
+        rig.session = None
+        nonce = os.urandom(16)
+        replies = _exchange(
+            rig, s, P.encode_hello(rig.key, time.monotonic(), P.H_SESSION, nonce, L.describe(rig.cfg), limits)
+        )
+        h, _ = P.header(replies[-1])
+        refuse = P.decode(h, replies[-1])[0]
+        assert h.kind == P.REFUSE and refuse.code == P.R_LIMITS and refuse.nonce == nonce
+        assert reason in refuse.reason, refuse.reason
+        assert rig.session is None
+    finally:
+        s.close()
+
+
 # ---- the controller's receiver, against a rig played by hand ---------------------------------
 class HandRig:
     """Plays the rig's side of the handshake on a socket of its own, then sends what it is told."""
@@ -279,7 +369,9 @@ class HandRig:
         rn = os.urandom(16)
         self.sid = 1234
         self.ks = L.session_key(self.key, hello.nonce, rn, self.sid)
-        self.sock.sendto(P.encode_welcome(self.key, self.sid, time.monotonic(), hello.nonce, rn, self.desc), addr)
+        self.sock.sendto(
+            P.encode_welcome(self.key, self.sid, time.monotonic(), hello.nonce, rn, self.desc, hello.limits), addr
+        )
         while True:  # the first command binds; answer with sensor packet 0
             data, addr = self.sock.recvfrom(2048)
             if P.header(data)[0].kind == P.COMMAND:

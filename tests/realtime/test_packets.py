@@ -11,6 +11,7 @@ from rehab_ilc.realtime import packets as P
 
 KEY = bytes(range(32))
 DESC = P.Description(1, 1, 1e-3, b"a" * 8, b"b" * 8, b"c" * 8, b"d" * 8)
+LIMITS = P.Limits((-0.6, 0.0), (0.6, 1.2), 3.5)
 
 
 def _open(data, key=KEY):
@@ -42,10 +43,14 @@ def test_every_kind_round_trips():
     assert (pkt.mode, pkt.trial, pkt.sample, pkt.values) == (P.M_PRESSURE, 2, 999, (1.0, 2.0, 3.0, 4.0))
     ctl, _ = _open(P.encode_control(KEY, 5, 4, 0.0, P.C_RESET, n1))
     assert isinstance(ctl, P.ControlPacket) and ctl.action == P.C_RESET and ctl.nonce == n1
-    hello, _ = _open(P.encode_hello(KEY, 3.5, P.H_SESSION, n1, DESC))
+    hello, _ = _open(P.encode_hello(KEY, 3.5, P.H_SESSION, n1, DESC, LIMITS))
     assert hello.purpose == P.H_SESSION and hello.nonce == n1 and hello.description == DESC
-    welcome, _ = _open(P.encode_welcome(KEY, 9, 3.5, n1, n2, DESC))
+    assert hello.limits == LIMITS
+    admin, _ = _open(P.encode_hello(KEY, 3.5, P.H_ADMIN, n1, DESC))
+    assert admin.limits == P.NO_LIMITS
+    welcome, _ = _open(P.encode_welcome(KEY, 9, 3.5, n1, n2, DESC, LIMITS))
     assert (welcome.session, welcome.client_nonce, welcome.rig_nonce, welcome.description) == (9, n1, n2, DESC)
+    assert welcome.limits == LIMITS
     refuse, _ = _open(P.encode_refuse(KEY, 1.0, n1, P.R_BUSY, "busy: ünïcode"))
     assert refuse.reason == "busy: ünïcode" and refuse.code == P.R_BUSY
     long, _ = _open(P.encode_refuse(KEY, 1.0, n1, P.R_BUSY, "x" * 5000))
@@ -91,7 +96,7 @@ _GOOD = [
     P.encode_command(KEY, 1, 0, 0.0, P.M_TORQUE, 1, 2, (1.0, 2.0, 0.0, 0.0)),
     P.encode_control(KEY, 1, 0, 0.0, P.C_BYE),
     P.encode_hello(KEY, 0.0, P.H_ADMIN, bytes(16), DESC),
-    P.encode_welcome(KEY, 3, 0.0, bytes(16), bytes(16), DESC),
+    P.encode_welcome(KEY, 3, 0.0, bytes(16), bytes(16), DESC, LIMITS),
     P.encode_refuse(KEY, 0.0, bytes(16), 1, "no"),
     P.encode_ack(KEY, 0.0, bytes(16), 1, 5),
 ]

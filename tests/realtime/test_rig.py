@@ -469,6 +469,42 @@ def test_the_rig_clamps_commands_and_vents_on_its_own_limits():
         rig.kill()
 
 
+def test_a_stalled_controller_cannot_take_the_arm_past_its_sessions_limits():
+    """The session's own limits (the controller's safety.joint_min/joint_max, a therapist's)
+    hold on the rig's side: a controller that commands a large torque and then stalls, within
+    a long watchdog, finds the arm vented at its joint limit plus rig.limit_margin, not at the
+    rig's own +-3 rad."""
+    rig = Rig("realtime.watchdog=1.0", preset="robust")
+    limits = ["safety.joint_min=[-0.6,-3]", "safety.joint_max=[0.6,3]", "safety.max_velocity=18"]
+    cfg = load_config(preset="robust", overrides=limits)
+    dev = UdpDevice(rig.url, cfg)
+    dev.open()
+    try:
+        assert np.allclose(dev.rig_limits.joint_min, (-0.7, -3.0)) and np.allclose(dev.rig_limits.joint_max, (0.7, 3.0))
+        assert dev.link_report()["rig_limits"]["joint_max"] == list(dev.rig_limits.joint_max)
+        push = Command(P.M_TORQUE, np.array([20.0, 0.0, 0.0, 0.0]))
+        _until(dev, lambda m: m.truth is not None and m.truth[16] == 20.0, push)
+        # the controller stalls: no command from here on; the rig's watchdog (1 s) would vent
+        # only after the arm had passed its own 3 rad
+        t0, q_max, m = time.monotonic(), 0.0, None
+        while time.monotonic() - t0 < 0.9:
+            m = dev.read()
+            q_max = max(q_max, abs(float(m.truth[0])))
+            if m.flags & P.F_LIMIT:
+                break
+            time.sleep(0.001)
+        assert m.flags & P.F_LIMIT and m.flags & P.F_VENTED and not m.flags & P.F_WATCHDOG, m.flags
+        line = rig.wait_for(r"rig: limit: joint 1 angle .* outside the session's")
+        assert "[-0.7, 0.7]" in line, line
+        # vented within a period of crossing 0.7 rad: the arm went no further than a period's travel
+        time.sleep(0.05)
+        q_max = max(q_max, abs(float(dev.read().truth[0])))
+        assert 0.7 < q_max < 0.75, q_max
+    finally:
+        dev.close()
+        rig.kill()
+
+
 def test_after_the_watchdog_the_rig_is_vented_and_carries_no_torque(rig):
     cfg = load_config(preset="impedance")
     dev = UdpDevice(rig.url, cfg)

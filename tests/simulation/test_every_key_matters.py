@@ -154,6 +154,28 @@ def _limits(rig):
     return [rig.state_flags]
 
 
+def _session_limits(rig):
+    """A bound session whose limits are a therapist's (joint 1 within +-0.6 rad, 12 rad/s)
+    checked on a reading of q = (0.65, 0.5) rad, q' = (13, 0) rad/s: past them, not past the
+    rig's margins beyond them (by default)."""
+    from rehab_ilc.realtime import packets as P
+    from rehab_ilc.realtime.rig import _Session
+
+    s = _Session(
+        1,
+        None,
+        ("127.0.0.1", 9),
+        P.H_SESSION,
+        time.monotonic(),
+        rig.session_limits(P.Limits((-0.6, 0.0), (0.6, 1.2), 12.0)),
+    )
+    s.bound = True
+    rig.session = s
+    rig.arm.meas[0:4] = [0.65, 0.5, 13.0, 0.0]
+    rig._check_limits()
+    return [rig.state_flags]
+
+
 def _sensor_noise(rig):
     """The rig's first measurement: its sensor noise is drawn from realtime.seed."""
     rig._sense_and_send(time.monotonic())
@@ -172,7 +194,7 @@ def _silent_session(rig):
     try:
         addr = peer.getsockname()
         now = time.monotonic()
-        old = _Session(1, None, addr, P.H_SESSION, now - 5.0)
+        old = _Session(1, None, addr, P.H_SESSION, now - 5.0, rig.own_limits)
         old.bound = True
         rig.session = old
         data = P.encode_hello(rig.key, now, P.H_SESSION, os.urandom(P.NONCE_SIZE), L.describe(rig.cfg))
@@ -195,6 +217,7 @@ RUNNERS = {
     "rig-pressure": lambda cfg: _rig(cfg, _clamp_pressure),
     "rig-excess": lambda cfg: _rig(cfg, _excess_command),
     "rig-limits": lambda cfg: _rig(cfg, _limits),
+    "rig-session-limits": lambda cfg: _rig(cfg, _session_limits),
     "rig-noise": lambda cfg: _rig(cfg, _sensor_noise),
     "rig-silent": lambda cfg: _rig(cfg, _silent_session),
 }
@@ -267,6 +290,7 @@ SCENARIOS = {
     "rig-pam": Scenario("impedance-pam", (), "rig-pressure"),
     "rig-excess": Scenario("impedance", (), "rig-excess"),
     "rig-limits": Scenario("impedance", (), "rig-limits"),
+    "rig-session-limits": Scenario("impedance", (), "rig-session-limits"),
     "rig-noise": Scenario("impedance", (), "rig-noise"),
     "rig-silent": Scenario("impedance", (), "rig-silent"),
 }
@@ -523,6 +547,8 @@ CASES = [
     ("rig.joint_min", "rig-limits", "[-3.0,-1.5]", probe),
     ("rig.joint_max", "rig-limits", "[1.5,3.0]", probe),
     ("rig.max_velocity", "rig-limits", "4.0", probe),
+    ("rig.limit_margin", "rig-session-limits", "0.0", probe),
+    ("rig.velocity_margin", "rig-session-limits", "0.5", probe),
     ("rig.session_timeout", "rig-silent", "10.0", probe),
 ]
 

@@ -57,9 +57,9 @@ def test_a_protocol_runs_on_the_rig_through_the_runner(tmp_path):
     except RigStopped as err:
         # the rig and the controller are two processes on a shared VM: when the hypervisor holds
         # the controller's CPU for a large part of the rig's 0.3 s watchdog, the rig goes on
-        # applying the last command and the supervisor then stops on the angle it finds. Once,
-        # with a new rig and record, the session must then run whole (a fault of the code
-        # fails both times)
+        # applying the last command until it vents at the session's joint limits (plus its
+        # margin), and the supervisor stops. Once, with a new rig and record, the session must
+        # then run whole (a fault of the code fails both times)
         warnings.warn(f"the rig session stopped ({err}); ran it once more", RuntimeWarning, stacklevel=1)
         record, outcome = _session_on_a_new_rig(tmp_path / "record-again.sqlite")
     [session] = record.sessions("RIG1")

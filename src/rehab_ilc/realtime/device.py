@@ -425,6 +425,7 @@ class UdpDevice(Device):
         self.sent = 0
         self.first_seq: int | None = None  # the rig's first sensor packet seen
         self.valid = 0  # valid sensor packets received (also those a newer one superseded)
+        self.rig_limits: P.Limits | None = None  # what the rig enforces for the session (its WELCOME)
         self.rig_accepted = 0  # commands the rig says it accepted, from its newest packet
         self.rig_dropped = 0
 
@@ -446,8 +447,16 @@ class UdpDevice(Device):
                 f"start one with the same arm as this session, e.g. `rehab-ilc rig serve {serve} --port "
                 f"{self.address[1]}`, and use that rig's key ({self.key_path})"
             )
-            self.session, self.key = handshake(
-                self.sock, self.address, secret, P.H_SESSION, self.description, self.connect_timeout, self.stats, advice
+            self.session, self.key, self.rig_limits = handshake(
+                self.sock,
+                self.address,
+                secret,
+                P.H_SESSION,
+                self.description,
+                self.connect_timeout,
+                self.stats,
+                advice,
+                P.Limits.of(self.cfg.safety),
             )
             # the first command binds the rig to this session; then wait for its first sample
             deadline = time.monotonic() + self.connect_timeout
@@ -517,7 +526,8 @@ class UdpDevice(Device):
     def link_report(self) -> dict:
         """Packets each way: sensor packets the rig numbered vs those that arrived valid, commands
         sent vs those the rig accepted (as of its newest packet; the last few may be in flight),
-        and what each side dropped, by reason on this side."""
+        and what each side dropped, by reason on this side; the limits the rig enforces for the
+        session (rad, rad/s)."""
         numbered = 0 if self.first_seq is None else self.stats.last_seq - self.first_seq + 1
         return {
             "sensor_packets": numbered,
@@ -527,6 +537,14 @@ class UdpDevice(Device):
             "commands_sent": self.sent,
             "commands_accepted_by_rig": self.rig_accepted,
             "packets_dropped_by_rig": self.rig_dropped,
+            # what the rig vents beyond for this session (the session's limits within its own)
+            "rig_limits": None
+            if self.rig_limits is None
+            else {
+                "joint_min": list(self.rig_limits.joint_min),
+                "joint_max": list(self.rig_limits.joint_max),
+                "max_velocity": self.rig_limits.max_velocity,
+            },
         }
 
     def safe_state(self) -> None:
@@ -554,19 +572,25 @@ class UdpDevice(Device):
             self.sock = None
 
 
-def handshake(sock, address, secret: bytes, purpose: int, description, timeout: float, stats=None, advice=None):
+def handshake(
+    sock, address, secret: bytes, purpose: int, description, timeout: float, stats=None, advice=None, limits=None
+):
     """HELLO until the rig at ``address`` answers (every 50 ms, for ``timeout`` s): returns
-    ``(session id, session key as a packets.MacKey)``; raises :class:`DeviceError` with the rig's reason when it
-    refuses, or when the descriptions differ (checked on this side too), or no rig answered."""
+    ``(session id, session key as a packets.MacKey, the limits the rig enforces)``; raises
+    :class:`DeviceError` with the rig's reason when it refuses, or when the descriptions differ
+    (checked on this side too), or no rig answered. ``limits``: a session's
+    :class:`~rehab_ilc.realtime.packets.Limits`, which the rig enforces too (None: an admin
+    exchange's, unused)."""
     from .link import differences, session_key
 
+    limits = P.NO_LIMITS if limits is None else limits
     nonce = os.urandom(P.NONCE_SIZE)
     stats = P.LinkStats() if stats is None else stats
     url = f"udp://{address[0]}:{address[1]}"
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
-            sock.sendto(P.encode_hello(secret, time.monotonic(), purpose, nonce, description), address)
+            sock.sendto(P.encode_hello(secret, time.monotonic(), purpose, nonce, description, limits), address)
         except OSError:
             pass
         wait = min(deadline, time.monotonic() + 0.05)
@@ -590,7 +614,7 @@ def handshake(sock, address, secret: bytes, purpose: int, description, timeout: 
                     diff = differences(pkt.description, description)
                     if diff:
                         raise DeviceError(f"the rig at {url} is configured for a different arm: {'; '.join(diff)}")
-                return pkt.session, P.MacKey(session_key(secret, nonce, pkt.rig_nonce, pkt.session))
+                return pkt.session, P.MacKey(session_key(secret, nonce, pkt.rig_nonce, pkt.session)), pkt.limits
             time.sleep(0.002)
     raise DeviceError(
         f"no rig answers at {url}: "
@@ -646,7 +670,7 @@ def admin(url: str, action: int, key_file=None, timeout: float = 2.0) -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         s.setblocking(False)
-        sid, key = handshake(s, address, secret, P.H_ADMIN, _NO_DESCRIPTION, timeout)
+        sid, key, _ = handshake(s, address, secret, P.H_ADMIN, _NO_DESCRIPTION, timeout)
         nonce = os.urandom(P.NONCE_SIZE)
         deadline = time.monotonic() + timeout
         # one request per exchange: resent unchanged (the rig acts once: its copies are replays)

@@ -27,9 +27,12 @@ Payloads (float64 unless noted):
 * COMMAND (controller -> rig): ``mode (u8: M_TORQUE, M_PRESSURE, M_VENT, M_HOLD), trial
   (u32), sample (u32), values (4)``: joint torques N m (2, rest 0) or valve pressures bar (4).
 * CONTROL: ``action (u8: C_ESTOP, C_RESET, C_SHUTDOWN, C_BYE), nonce (16 bytes)``.
-* HELLO (a client -> rig): ``purpose (u8: H_SESSION, H_ADMIN), nonce (16), description``.
-* WELCOME (rig -> client): ``the client's nonce (16), the rig's nonce (16), description``;
-  the header's ``session`` is the new session's id.
+* HELLO (a client -> rig): ``purpose (u8: H_SESSION, H_ADMIN), nonce (16), description,
+  limits``: the session's joint and velocity limits (:class:`Limits`), which the rig enforces
+  too while the session holds it, as far as they are within its own (an admin exchange's are
+  unused).
+* WELCOME (rig -> client): ``the client's nonce (16), the rig's nonce (16), description,
+  limits``: the limits the rig enforces for the new session; the header's ``session`` is its id.
 * REFUSE (rig -> client): ``the client's nonce (16), code (u8), reason (UTF-8, variable)``.
 * ACK (rig -> client): ``the request's nonce (16), action (u8), the rig's flags (u32)``.
 
@@ -47,18 +50,19 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import math
 import struct
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 MAGIC = b"RILC"
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 SENSOR, COMMAND, CONTROL, HELLO, WELCOME, REFUSE, ACK = 1, 2, 3, 4, 5, 6, 7
 M_TORQUE, M_PRESSURE, M_VENT, M_HOLD = 0, 1, 2, 3
 C_ESTOP, C_RESET, C_SHUTDOWN, C_BYE = 1, 2, 3, 4
 H_SESSION, H_ADMIN = 1, 2
 # refusal codes
-R_BUSY, R_MISMATCH, R_STALE = 1, 2, 3
+R_BUSY, R_MISMATCH, R_STALE, R_LIMITS = 1, 2, 3, 4
 # sensor flags
 F_VENTED = 1 << 0  # the rig's safe state: every muscle vented, no torque
 F_WATCHDOG = 1 << 1  # vented because commands stopped for longer than the watchdog time
@@ -79,6 +83,7 @@ _COMMAND = struct.Struct("<BII4d")
 _CONTROL = struct.Struct(f"<B{NONCE_SIZE}s")
 _DESC = struct.Struct("<BBd8s8s8s8s")
 _HELLO = struct.Struct(f"<B{NONCE_SIZE}s")
+_LIMITS = struct.Struct("<5d")
 _WELCOME = struct.Struct(f"<{NONCE_SIZE}s{NONCE_SIZE}s")
 _REFUSE = struct.Struct(f"<{NONCE_SIZE}sB")
 _ACK = struct.Struct(f"<{NONCE_SIZE}sBI")
@@ -88,8 +93,8 @@ _PAYLOAD = {
     SENSOR: {_SENSOR.size, _SENSOR.size + _TRUTH.size},
     COMMAND: {_COMMAND.size},
     CONTROL: {_CONTROL.size},
-    HELLO: {_HELLO.size + _DESC.size},
-    WELCOME: {_WELCOME.size + _DESC.size},
+    HELLO: {_HELLO.size + _DESC.size + _LIMITS.size},
+    WELCOME: {_WELCOME.size + _DESC.size + _LIMITS.size},
     ACK: {_ACK.size},
 }
 _REFUSE_RANGE = (_REFUSE.size, _REFUSE.size + MAX_REASON)
@@ -117,6 +122,53 @@ class Description(NamedTuple):
     actuator_params: bytes
     patient_params: bytes
     contact_params: bytes
+
+
+class Limits(NamedTuple):
+    """A session's joint and velocity limits, as the supervisor enforces them (``safety.*``)."""
+
+    joint_min: tuple  # (2,) rad
+    joint_max: tuple  # (2,) rad
+    max_velocity: float  # rad/s, per joint
+
+    @classmethod
+    def of(cls, safety) -> Limits:
+        """The limits of a config's ``[safety]`` section."""
+        return cls(
+            (float(safety.joint_min[0]), float(safety.joint_min[1])),
+            (float(safety.joint_max[0]), float(safety.joint_max[1])),
+            float(safety.max_velocity),
+        )
+
+    def problem(self) -> str | None:
+        """Why these cannot be a session's limits (NaN, an empty range, a speed not above 0),
+        naming the field; None when they can (an infinite bound leaves the rig's own)."""
+        values = (*self.joint_min, *self.joint_max, self.max_velocity)
+        if any(math.isnan(v) for v in values):
+            return f"the session's limits (safety.joint_min, joint_max, max_velocity) must be numbers, got {self}"
+        for j in range(2):
+            if not self.joint_min[j] < self.joint_max[j]:
+                return (
+                    f"safety.joint_min[{j}] must be below safety.joint_max[{j}], "
+                    f"got {self.joint_min[j]:g} >= {self.joint_max[j]:g}"
+                )
+        if not self.max_velocity > 0:
+            return f"safety.max_velocity must be above 0 rad/s, got {self.max_velocity:g}"
+        return None
+
+
+# no limits of the session's own (the rig's apply); what an admin exchange, which moves
+# nothing, sends
+NO_LIMITS = Limits((-math.inf, -math.inf), (math.inf, math.inf), math.inf)
+
+
+def _pack_limits(limits: Limits) -> bytes:
+    return _LIMITS.pack(*limits.joint_min, *limits.joint_max, limits.max_velocity)
+
+
+def _unpack_limits(data, offset: int) -> Limits:
+    a, b, c, d, v = _LIMITS.unpack_from(data, offset)
+    return Limits((a, b), (c, d), v)
 
 
 class SensorPacket(NamedTuple):
@@ -154,6 +206,7 @@ class HelloPacket(NamedTuple):
     purpose: int
     nonce: bytes
     description: Description
+    limits: Limits
 
 
 class WelcomePacket(NamedTuple):
@@ -162,6 +215,7 @@ class WelcomePacket(NamedTuple):
     client_nonce: bytes
     rig_nonce: bytes
     description: Description
+    limits: Limits  # what the rig enforces for the session
 
 
 class RefusePacket(NamedTuple):
@@ -238,12 +292,14 @@ def encode_control(key, session, seq, stamp, action, nonce: bytes = _ZERO_TAG) -
     return _frame(key, CONTROL, session, seq, stamp, _CONTROL.pack(action, nonce))
 
 
-def encode_hello(key, stamp, purpose, nonce, description: Description) -> bytes:
-    return _frame(key, HELLO, 0, 0, stamp, _HELLO.pack(purpose, nonce) + _DESC.pack(*description))
+def encode_hello(key, stamp, purpose, nonce, description: Description, limits: Limits = NO_LIMITS) -> bytes:
+    payload = _HELLO.pack(purpose, nonce) + _DESC.pack(*description) + _pack_limits(limits)
+    return _frame(key, HELLO, 0, 0, stamp, payload)
 
 
-def encode_welcome(key, session, stamp, client_nonce, rig_nonce, description: Description) -> bytes:
-    return _frame(key, WELCOME, session, 0, stamp, _WELCOME.pack(client_nonce, rig_nonce) + _DESC.pack(*description))
+def encode_welcome(key, session, stamp, client_nonce, rig_nonce, description: Description, limits: Limits) -> bytes:
+    payload = _WELCOME.pack(client_nonce, rig_nonce) + _DESC.pack(*description) + _pack_limits(limits)
+    return _frame(key, WELCOME, session, 0, stamp, payload)
 
 
 def encode_refuse(key, stamp, nonce, code, reason: str) -> bytes:
@@ -307,10 +363,14 @@ def decode(h: Header, data: bytes):
         purpose, nonce = _HELLO.unpack_from(data, p)
         if purpose not in (H_SESSION, H_ADMIN):
             return None, "bad hello purpose"
-        return HelloPacket(h.seq, h.stamp, purpose, nonce, Description(*_DESC.unpack_from(data, p + _HELLO.size))), None
+        q = p + _HELLO.size
+        desc = Description(*_DESC.unpack_from(data, q))
+        return HelloPacket(h.seq, h.stamp, purpose, nonce, desc, _unpack_limits(data, q + _DESC.size)), None
     if kind == WELCOME:
         cn, rn = _WELCOME.unpack_from(data, p)
-        return WelcomePacket(h.session, h.stamp, cn, rn, Description(*_DESC.unpack_from(data, p + _WELCOME.size))), None
+        q = p + _WELCOME.size
+        desc = Description(*_DESC.unpack_from(data, q))
+        return WelcomePacket(h.session, h.stamp, cn, rn, desc, _unpack_limits(data, q + _DESC.size)), None
     if kind == REFUSE:
         nonce, code = _REFUSE.unpack_from(data, p)
         text = bytes(data[p + _REFUSE.size : p + h.length]).decode("utf-8", "replace")

@@ -18,7 +18,10 @@ Every control period (absolute deadlines on the monotonic clock) it
 3. enforces its own limits (``[rig]``): commands beyond its torque or pressure limits are
    clamped (or vent, ``rig.on_excess``), a command in the other actuator's mode is refused,
    and measured angles, velocities beyond its limits or a non-finite reading vent and latch
-   ``F_LIMIT``, whatever the controller's supervisor does;
+   ``F_LIMIT``, whatever the controller's supervisor does. While a session holds the rig, its
+   joint and velocity limits are the session's own (sent in its HELLO: the controller's
+   ``safety`` limits, a therapist's) widened by ``rig.limit_margin`` / ``velocity_margin``,
+   within the rig's (:meth:`RigServer.session_limits`);
 4. integrates the plant (arm, patient, muscles with the valves' lag and dead time) over the
    period with the command held, with the compiled pieces of the simulation kernel;
 5. measures (the simulation's sensor model, its own seeded noise) and sends one sensor packet
@@ -54,12 +57,14 @@ _ADMIN_TIMEOUT = 2.0  # s an admin exchange (reset, shutdown) stays open after i
 
 
 class _Session:
-    """One controller's session: its id, key, address, and what it sent."""
+    """One controller's session: its id, key, address, the limits it holds the rig to, and what it
+    sent."""
 
-    __slots__ = ("id", "key", "addr", "recv", "seq", "bound", "since", "last_valid", "purpose")
+    __slots__ = ("id", "key", "addr", "recv", "seq", "bound", "since", "last_valid", "purpose", "limits")
 
-    def __init__(self, sid, key, addr, purpose, now):
+    def __init__(self, sid, key, addr, purpose, now, limits: P.Limits):
         self.id, self.key, self.addr, self.purpose = sid, key, addr, purpose
+        self.limits = limits  # the joint and velocity limits enforced while it holds the rig
         self.recv = P.LinkStats()
         self.seq = 0
         self.bound = False  # a command tagged with the session key arrived from addr
@@ -94,6 +99,7 @@ class RigServer:
         self.max_torque = [float(v) for v in r.max_torque]
         self.max_pressure = float(r.max_pressure if r.max_pressure is not None else cfg.actuator.max_pressure)
         self.q_lo, self.q_hi = [float(v) for v in r.joint_min], [float(v) for v in r.joint_max]
+        self.own_limits = P.Limits(tuple(self.q_lo), tuple(self.q_hi), float(r.max_velocity))
         self.cmd = np.zeros(4)
         self.rng = np.random.default_rng(cfg.realtime.seed)
         self.description = L.describe(cfg)
@@ -210,7 +216,13 @@ class RigServer:
         if not s.bound:
             s.bound = True
             self.sessions += 1
-            self._event("session", f"controller at {addr[0]}:{addr[1]} holds the rig (session {s.id:08x})")
+            lim = s.limits
+            self._event(
+                "session",
+                f"controller at {addr[0]}:{addr[1]} holds the rig (session {s.id:08x}); its limits: joints "
+                f"[{lim.joint_min[0]:g}, {lim.joint_max[0]:g}] and [{lim.joint_min[1]:g}, {lim.joint_max[1]:g}] rad, "
+                f"{lim.max_velocity:g} rad/s",
+            )
         self._command(pkt, now)
 
     def _command(self, pkt, now) -> None:
@@ -362,11 +374,25 @@ class RigServer:
                 )
                 self._event("refused", f"controller at {addr[0]}:{addr[1]} configured differently: {'; '.join(diff)}")
                 return
+            problem = pkt.limits.problem()
+            limits = self.session_limits(pkt.limits)
+            if problem is None and not all(limits.joint_min[j] < limits.joint_max[j] for j in range(2)):
+                problem = (
+                    f"the session's joint range [{list(pkt.limits.joint_min)}, {list(pkt.limits.joint_max)}] "
+                    f"(safety.joint_min/joint_max) lies outside the rig's "
+                    f"[{list(self.own_limits.joint_min)}, {list(self.own_limits.joint_max)}] (rig.joint_min/joint_max)"
+                )
+            if problem is not None:
+                self._send(P.encode_refuse(self.key, stamp, pkt.nonce, P.R_LIMITS, problem), addr)
+                self._event("refused", f"controller at {addr[0]}:{addr[1]}: {problem}")
+                return
+        else:
+            limits = self.own_limits  # an admin exchange moves nothing
         sid = 0
         while sid == 0 or sid in self.admin or (self.session is not None and sid == self.session.id):
             sid = secrets.randbits(32)
         rig_nonce = os.urandom(P.NONCE_SIZE)
-        s = _Session(sid, P.MacKey(L.session_key(self.key, pkt.nonce, rig_nonce, sid)), addr, pkt.purpose, now)
+        s = _Session(sid, P.MacKey(L.session_key(self.key, pkt.nonce, rig_nonce, sid)), addr, pkt.purpose, now, limits)
         if pkt.purpose == P.H_SESSION:
             # an unconfirmed session (a WELCOME not yet answered) does not hold the rig: a new
             # HELLO replaces it, and no sensor packet goes out before it is bound
@@ -375,7 +401,7 @@ class RigServer:
             self.admin[sid] = s
             while self.admin and (len(self.admin) > 16 or now - next(iter(self.admin.values())).since > _ADMIN_TIMEOUT):
                 self.admin.popitem(last=False)
-        self._send(P.encode_welcome(self.key, sid, stamp, pkt.nonce, rig_nonce, self.description), addr)
+        self._send(P.encode_welcome(self.key, sid, stamp, pkt.nonce, rig_nonce, self.description, limits), addr)
 
     # ---- plant ------------------------------------------------------------------------------
     def _step(self) -> None:
@@ -389,12 +415,26 @@ class RigServer:
         td = self.mem.tau_rep[i] if in_trial else (0.0, 0.0)
         self.arm.step(self.tick, np.zeros(4) if vented else self.cmd, td, vol, vented or self.mode == P.M_HOLD)
 
+    def session_limits(self, asked: P.Limits) -> P.Limits:
+        """What the rig enforces for a session that asked for ``asked``: its own limits, narrowed
+        to the session's widened by ``rig.limit_margin`` (rad) and ``rig.velocity_margin``
+        (rad/s). A session can narrow them, never widen them."""
+        r, own = self.cfg.rig, self.own_limits
+        return P.Limits(
+            tuple(max(own.joint_min[j], asked.joint_min[j] - r.limit_margin) for j in range(2)),
+            tuple(min(own.joint_max[j], asked.joint_max[j] + r.limit_margin) for j in range(2)),
+            min(own.max_velocity, asked.max_velocity + r.velocity_margin),
+        )
+
     def _check_limits(self) -> None:
-        """The rig's own joint and velocity limits, on what its sensors read: vent and latch."""
+        """The joint and velocity limits in force (the bound session's, else the rig's own), on
+        what the rig's sensors read: vent and latch, naming the limit and whose it is."""
         if self.state_flags & P.F_LATCHED:
             return
         m = self.arm.meas
-        r = self.cfg.rig
+        s = self.session
+        own = self.own_limits
+        lim = s.limits if s is not None and s.bound else own
         for j in range(2):
             q, qd = float(m[j]), float(m[2 + j])
             if not (math.isfinite(q) and math.isfinite(qd)):
@@ -404,20 +444,30 @@ class RigServer:
                     f"joint {j + 1} reads a non-finite angle or velocity: sensor fault, vented, latched until a reset",
                 )
                 return
-            if not self.q_lo[j] <= q <= self.q_hi[j]:
+            if not lim.joint_min[j] <= q <= lim.joint_max[j]:
+                lo, hi = lim.joint_min[j], lim.joint_max[j]
+                rigs = (lo, hi) == (own.joint_min[j], own.joint_max[j])
+                whose = (
+                    "the rig's (rig.joint_min/joint_max)"
+                    if rigs
+                    else "the session's (its safety.joint_min/joint_max widened by rig.limit_margin, within the rig's)"
+                )
                 self._vent(
                     P.F_LIMIT,
                     "limit",
-                    f"joint {j + 1} angle {q:.4g} rad outside the rig's "
-                    f"[{self.q_lo[j]:g}, {self.q_hi[j]:g}] (rig.joint_min/joint_max): vented, latched until a reset",
+                    f"joint {j + 1} angle {q:.4g} rad outside {whose} [{lo:g}, {hi:g}]: vented, latched until a reset",
                 )
                 return
-            if abs(qd) > r.max_velocity:
+            if abs(qd) > lim.max_velocity:
+                whose = (
+                    f"the rig's rig.max_velocity = {lim.max_velocity:g}"
+                    if lim.max_velocity == own.max_velocity
+                    else f"the session's safety.max_velocity + rig.velocity_margin = {lim.max_velocity:g}"
+                )
                 self._vent(
                     P.F_LIMIT,
                     "limit",
-                    f"joint {j + 1} velocity {qd:.4g} rad/s above the rig's "
-                    f"rig.max_velocity = {r.max_velocity:g}: vented, latched until a reset",
+                    f"joint {j + 1} velocity {qd:.4g} rad/s above {whose}: vented, latched until a reset",
                 )
                 return
 
