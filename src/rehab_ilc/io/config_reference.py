@@ -143,6 +143,8 @@ DESCRIPTIONS = {
     "rig.joint_min": "the rig's lower joint limits on what its sensors read (rad): beyond, it vents and latches until a reset",
     "rig.joint_max": "its upper joint limits (rad)",
     "rig.max_velocity": "its velocity limit (rad/s)",
+    "rig.limit_margin": "how far past a session's own joint limits (its safety.joint_min/joint_max) the rig lets the arm go before it vents and latches (rad)",
+    "rig.velocity_margin": "how far past a session's safety.max_velocity the rig lets a joint go before it vents and latches (rad/s)",
     "rig.session_timeout": "a session that sent nothing valid for this long ends, and the rig is free for another controller (s)",
     "controller.theta_update": "`in_trial` (eq. 5 as printed) or `between_trials` (the previous-trial form, with look-ahead)",
     "controller.learning_shift": "look-ahead of the between-trial theta update (s)",
