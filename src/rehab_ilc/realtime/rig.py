@@ -98,8 +98,12 @@ class RigServer:
         r = cfg.rig
         self.max_torque = [float(v) for v in r.max_torque]
         self.max_pressure = float(r.max_pressure if r.max_pressure is not None else cfg.actuator.max_pressure)
-        self.q_lo, self.q_hi = [float(v) for v in r.joint_min], [float(v) for v in r.joint_max]
-        self.own_limits = P.Limits(tuple(self.q_lo), tuple(self.q_hi), float(r.max_velocity))
+        # its own joint and velocity limits; a session narrows them (session_limits)
+        self.own_limits = P.Limits(
+            (float(r.joint_min[0]), float(r.joint_min[1])),
+            (float(r.joint_max[0]), float(r.joint_max[1])),
+            float(r.max_velocity),
+        )
         self.cmd = np.zeros(4)
         self.rng = np.random.default_rng(cfg.realtime.seed)
         self.description = L.describe(cfg)
