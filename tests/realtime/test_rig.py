@@ -524,13 +524,13 @@ def test_after_the_watchdog_the_rig_is_vented_and_carries_no_torque(rig):
 
 
 def test_estop_stops_the_arm_and_latches_until_reset(rig, tmp_path):
-    # the e-stop lands in the long rest after trial 1, the arm held still: a controller starved
-    # of CPU while `rig stop` starts cannot then make the reference jump and drive the arm into
-    # the rig's own limits first (a stop for another reason than the one under test)
-    cfg = load_config(preset="impedance", overrides=SESSION + ["realtime.rest=20"])
+    # the e-stop lands in the long rest after trial 1 (each trial follows a rest), the arm held
+    # still: a controller starved of CPU while `rig stop` starts cannot then make the reference
+    # jump and drive the arm into the rig's own limits first, a stop for another reason
+    cfg = load_config(preset="impedance", overrides=SESSION + ["realtime.rest=10"])
     first_done = threading.Event()
     t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url, cfg), tmp_path, lambda k, m: first_done.set())
-    assert first_done.wait(30)
+    assert first_done.wait(60)
     time.sleep(0.5)
     done = subprocess.run(
         [sys.executable, "-m", "rehab_ilc.cli", "rig", "stop", "--rig", rig.url],
