@@ -256,16 +256,18 @@ def test_an_untagged_estop_from_anyone_vents_and_latches_and_is_acknowledged(rig
 
 
 # ---- the session's limits, enforced by the rig -----------------------------------------------
-THERAPIST = P.Limits((-0.6, 0.0), (0.6, 1.2), 3.5)
+THERAPIST = P.Limits((-0.6, 0.0), (0.6, 1.2), 3.5, 25.0)
 
 
 def test_a_session_narrows_the_rigs_limits_by_its_own_and_never_widens_them(rig):
-    own = rig.own_limits  # the impedance preset's rig: +-3 rad, 20 rad/s; margins 0.1 rad, 2 rad/s
-    assert own == P.Limits((-3.0, -3.0), (3.0, 3.0), 20.0)
+    # the impedance preset's rig: +-3 rad, 20 rad/s, 150 N; margins 0.1 rad, 2 rad/s, 5 N
+    own = rig.own_limits
+    assert own == P.Limits((-3.0, -3.0), (3.0, 3.0), 20.0, 150.0)
     narrowed = rig.session_limits(THERAPIST)
     assert np.allclose(narrowed.joint_min, (-0.7, -0.1)) and np.allclose(narrowed.joint_max, (0.7, 1.3))
-    assert narrowed.max_velocity == 5.5
-    assert rig.session_limits(P.Limits((-10.0, -1.0), (10.0, 9.0), 100.0)) == P.Limits((-3.0, -1.1), (3.0, 3.0), 20.0)
+    assert narrowed.max_velocity == 5.5 and narrowed.max_contact_force == 30.0
+    wide = P.Limits((-10.0, -1.0), (10.0, 9.0), 100.0, 1000.0)
+    assert rig.session_limits(wide) == P.Limits((-3.0, -1.1), (3.0, 3.0), 20.0, 150.0)
     assert rig.session_limits(P.NO_LIMITS) == own
     # the WELCOME says what the rig enforces for the session
     ctl = _sock()
@@ -304,26 +306,48 @@ def test_a_bound_session_vents_at_its_limits_and_the_rig_alone_at_its_own(rig):
         rig._check_limits()
         assert rig.state_flags & P.F_LIMIT
         assert "joint 2 velocity -6 rad/s above the session's safety.max_velocity" in rig.events[-1]["detail"]
-        # the session ended: the rig's own limits again
-        _exchange(rig, ctl, P.encode_control(ks, sid, 2, 0.0, P.C_BYE, b"b" * 16))
+        # the contact force's magnitude: the session's 25 N + 5; within the margin, the supervisor's
         rig._safe_state(0)
-        rig.arm.meas[0:4] = [2.9, 0.5, 0.0, 19.0]
+        _exchange(rig, ctl, P.encode_command(ks, sid, 3, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        rig.arm.meas[0:6] = [0.1, 0.5, 0.0, 0.0, 18.0, -24.0]  # |F| = 30 N: at the limit, not past it
+        rig._check_limits()
+        assert rig.active and not rig.state_flags & P.F_LIMIT
+        rig.arm.meas[0:6] = [0.1, 0.5, 0.0, 0.0, 18.0, -24.5]
+        rig._check_limits()
+        assert rig.state_flags & P.F_LIMIT and not rig.active
+        detail = rig.events[-1]["detail"]
+        assert "contact force 30.4 N above the session's safety.max_contact_force + rig.force_margin = 30" in detail
+        rig._safe_state(0)
+        _exchange(rig, ctl, P.encode_command(ks, sid, 4, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        rig.arm.meas[4:6] = [float("nan"), 0.0]
+        rig._check_limits()
+        assert rig.state_flags & P.F_LIMIT and "non-finite force" in rig.events[-1]["detail"]
+        rig.arm.meas[4:6] = 0.0
+        # the session ended: the rig's own limits again
+        _exchange(rig, ctl, P.encode_control(ks, sid, 5, 0.0, P.C_BYE, b"b" * 16))
+        rig._safe_state(0)
+        rig.arm.meas[0:6] = [2.9, 0.5, 0.0, 19.0, 140.0, 0.0]
         rig._check_limits()
         assert not rig.state_flags & P.F_LIMIT
+        rig.arm.meas[4] = 151.0
+        rig._check_limits()
+        assert rig.state_flags & P.F_LIMIT and "the rig's rig.max_contact_force = 150" in rig.events[-1]["detail"]
     finally:
         ctl.close()
         rig.session = None
         rig._safe_state(0)
-        rig.arm.meas[0:4] = 0.0
+        rig.arm.meas[0:6] = 0.0
 
 
 @pytest.mark.parametrize(
     "limits, reason",
     [
-        (P.Limits((-0.6, 1.2), (0.6, 1.2), 3.5), "safety.joint_min[1] must be below safety.joint_max[1]"),
-        (P.Limits((-0.6, 0.0), (0.6, 1.2), 0.0), "safety.max_velocity must be above 0"),
-        (P.Limits((float("nan"), 0.0), (0.6, 1.2), 3.5), "must be numbers"),
-        (P.Limits((3.5, 0.0), (4.0, 1.2), 3.5), "lies outside the rig's"),
+        (P.Limits((-0.6, 1.2), (0.6, 1.2), 3.5, 25.0), "safety.joint_min[1] must be below safety.joint_max[1]"),
+        (P.Limits((-0.6, 0.0), (0.6, 1.2), 0.0, 25.0), "safety.max_velocity must be above 0"),
+        (P.Limits((-0.6, 0.0), (0.6, 1.2), 3.5, -1.0), "safety.max_contact_force must be above 0 N"),
+        (P.Limits((float("nan"), 0.0), (0.6, 1.2), 3.5, 25.0), "must be numbers"),
+        (P.Limits((-0.6, 0.0), (0.6, 1.2), 3.5, float("nan")), "must be numbers"),
+        (P.Limits((3.5, 0.0), (4.0, 1.2), 3.5, 25.0), "lies outside the rig's"),
     ],
 )
 def test_a_session_whose_limits_are_no_range_is_refused_naming_the_field(rig, limits, reason):

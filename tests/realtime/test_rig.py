@@ -505,6 +505,43 @@ def test_a_stalled_controller_cannot_take_the_arm_past_its_sessions_limits():
         rig.kill()
 
 
+def test_a_stalled_controller_cannot_press_on_the_patient_past_its_sessions_force_limit():
+    """The session's force cap (the controller's safety.max_contact_force, a therapist's) holds
+    on the rig's side: a controller that pushes the arm against the patient and then stalls,
+    within a long watchdog, finds the rig vented at the cap plus rig.force_margin (5 N), the
+    force no further than a period's rise past it."""
+    rig = Rig("realtime.watchdog=1.0")
+    cfg = load_config(preset="impedance", overrides=["safety.max_contact_force=8"])
+    dev = UdpDevice(rig.url, cfg)
+    dev.open()
+    try:
+        assert dev.rig_limits.max_contact_force == 13.0
+        assert dev.link_report()["rig_limits"]["max_contact_force"] == 13.0
+        push = Command(P.M_TORQUE, np.array([0.0, 6.0, 0.0, 0.0]))
+        _until(dev, lambda m: m.truth is not None and m.truth[17] == 6.0, push)
+        t0, f_max, m = time.monotonic(), 0.0, None
+        while time.monotonic() - t0 < 0.9:
+            m = dev.read()
+            f_max = max(f_max, float(np.hypot(*m.force)))
+            if m.flags & P.F_LIMIT:
+                break
+            time.sleep(0.001)
+        assert m.flags & P.F_LIMIT and m.flags & P.F_VENTED and not m.flags & P.F_WATCHDOG, (m.flags, f_max)
+        line = rig.wait_for(r"rig: limit: contact force .* above the session's")
+        assert "safety.max_contact_force + rig.force_margin = 13" in line, line
+        # vented on the first reading past 13 N (which this side may not have read), and the
+        # force this side read stayed within a period's rise of it
+        assert 13.0 < float(re.search(r"contact force ([\d.]+) N", line).group(1)) < 14.0, line
+        time.sleep(0.05)
+        for _ in range(20):
+            f_max = max(f_max, float(np.hypot(*dev.read().force)))
+            time.sleep(0.002)
+        assert f_max < 14.0, f_max
+    finally:
+        dev.close()
+        rig.kill()
+
+
 def test_after_the_watchdog_the_rig_is_vented_and_carries_no_torque(rig):
     cfg = load_config(preset="impedance")
     dev = UdpDevice(rig.url, cfg)

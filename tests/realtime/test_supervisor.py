@@ -31,7 +31,7 @@ def sup(**safety):
         (meas(f=(30.0, 30.0)), "contact force 42.43 N above safety.max_contact_force = 40", HOLD),
         (meas(flags=P.F_ESTOP), "emergency stop", VENT),
         (meas(flags=P.F_WATCHDOG), "watchdog", VENT),
-        (meas(flags=P.F_LIMIT | P.F_VENTED), "vented on its own limits", VENT),
+        (meas(flags=P.F_LIMIT | P.F_VENTED), "vented on the limits it enforces", VENT),
     ],
 )
 def test_each_limit_stops_with_its_reason(m, reason, action):

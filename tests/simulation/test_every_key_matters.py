@@ -148,16 +148,17 @@ def _excess_command(rig):
 
 
 def _limits(rig):
-    """The rig's own limits checked on a reading of q = (2, -2) rad, q' = (5, 0) rad/s."""
-    rig.arm.meas[0:4] = [2.0, -2.0, 5.0, 0.0]
+    """The rig's own limits checked on a reading of q = (2, -2) rad, q' = (5, 0) rad/s and a
+    contact force of (100, 0) N."""
+    rig.arm.meas[0:6] = [2.0, -2.0, 5.0, 0.0, 100.0, 0.0]
     rig._check_limits()
     return [rig.state_flags]
 
 
 def _session_limits(rig):
-    """A bound session whose limits are a therapist's (joint 1 within +-0.6 rad, 12 rad/s)
-    checked on a reading of q = (0.65, 0.5) rad, q' = (13, 0) rad/s: past them, not past the
-    rig's margins beyond them (by default)."""
+    """A bound session whose limits are a therapist's (joint 1 within +-0.6 rad, 12 rad/s,
+    25 N) checked on a reading of q = (0.65, 0.5) rad, q' = (13, 0) rad/s, F = (28, 0) N: past
+    them, not past the rig's margins beyond them (by default)."""
     from rehab_ilc.realtime import packets as P
     from rehab_ilc.realtime.rig import _Session
 
@@ -167,11 +168,11 @@ def _session_limits(rig):
         ("127.0.0.1", 9),
         P.H_SESSION,
         time.monotonic(),
-        rig.session_limits(P.Limits((-0.6, 0.0), (0.6, 1.2), 12.0)),
+        rig.session_limits(P.Limits((-0.6, 0.0), (0.6, 1.2), 12.0, 25.0)),
     )
     s.bound = True
     rig.session = s
-    rig.arm.meas[0:4] = [0.65, 0.5, 13.0, 0.0]
+    rig.arm.meas[0:6] = [0.65, 0.5, 13.0, 0.0, 28.0, 0.0]
     rig._check_limits()
     return [rig.state_flags]
 
@@ -547,8 +548,10 @@ CASES = [
     ("rig.joint_min", "rig-limits", "[-3.0,-1.5]", probe),
     ("rig.joint_max", "rig-limits", "[1.5,3.0]", probe),
     ("rig.max_velocity", "rig-limits", "4.0", probe),
+    ("rig.max_contact_force", "rig-limits", "80.0", probe),
     ("rig.limit_margin", "rig-session-limits", "0.0", probe),
     ("rig.velocity_margin", "rig-session-limits", "0.5", probe),
+    ("rig.force_margin", "rig-session-limits", "1.0", probe),
     ("rig.session_timeout", "rig-silent", "10.0", probe),
 ]
 

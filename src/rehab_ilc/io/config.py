@@ -388,13 +388,14 @@ class RigConfig(_Section):
     ``actuator.max_pressure``) are clamped to them (``on_excess = "clamp"``, counted) or vent
     and latch the rig (``"vent"``). Measured angles outside ``[joint_min, joint_max]`` (rad),
     velocities above ``max_velocity`` (rad/s) or a non-finite reading vent and latch it until a
-    reset. While a session holds it, the rig also enforces that session's own joint and
-    velocity limits (its controller's ``safety.joint_min``, ``joint_max``, ``max_velocity``,
-    sent in the handshake: for therapy, the therapist's) widened by ``limit_margin`` rad and
-    ``velocity_margin`` rad/s, where they are narrower than its own: a stalled or faulty
-    controller cannot take the arm past them. A session whose controller sent nothing valid
-    for ``session_timeout`` s ends: the rig is free for another controller (its watchdog
-    vented long before)."""
+    reset, and so does a measured contact force above ``max_contact_force`` (N, its magnitude).
+    While a session holds it, the rig also enforces that session's own joint, velocity and
+    force limits (its controller's ``safety.joint_min``, ``joint_max``, ``max_velocity``,
+    ``max_contact_force``, sent in the handshake: for therapy, the therapist's) widened by
+    ``limit_margin`` rad, ``velocity_margin`` rad/s and ``force_margin`` N, where they are
+    narrower than its own: a stalled or faulty controller cannot take the arm past them. A
+    session whose controller sent nothing valid for ``session_timeout`` s ends: the rig is
+    free for another controller (its watchdog vented long before)."""
 
     max_torque: PosPair = [100.0, 100.0]
     max_pressure: Pos | None = None
@@ -402,9 +403,11 @@ class RigConfig(_Section):
     joint_min: Pair = [-3.0, -3.0]
     joint_max: Pair = [3.0, 3.0]
     max_velocity: Pos = 20.0
+    max_contact_force: Pos = 150.0
     # beyond the session's own limits (where its supervisor stops first), before the rig vents
     limit_margin: Annotated[float, Field(ge=0.0, le=1.0)] = 0.1
     velocity_margin: Annotated[float, Field(ge=0.0, le=20.0)] = 2.0
+    force_margin: Annotated[float, Field(ge=0.0, le=100.0)] = 5.0
     session_timeout: Annotated[float, Field(ge=0.05, le=60.0)] = 2.0
 
     @model_validator(mode="after")

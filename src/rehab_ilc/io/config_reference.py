@@ -145,6 +145,8 @@ DESCRIPTIONS = {
     "rig.max_velocity": "its velocity limit (rad/s)",
     "rig.limit_margin": "how far past a session's own joint limits (its safety.joint_min/joint_max) the rig lets the arm go before it vents and latches (rad)",
     "rig.velocity_margin": "how far past a session's safety.max_velocity the rig lets a joint go before it vents and latches (rad/s)",
+    "rig.max_contact_force": "the rig's own limit on the magnitude of the measured contact force: above it the rig vents and latches (N)",
+    "rig.force_margin": "how far past a session's safety.max_contact_force the measured contact force may go before the rig vents and latches (N)",
     "rig.session_timeout": "a session that sent nothing valid for this long ends, and the rig is free for another controller (s)",
     "controller.theta_update": "`in_trial` (eq. 5 as printed) or `between_trials` (the previous-trial form, with look-ahead)",
     "controller.learning_shift": "look-ahead of the between-trial theta update (s)",

@@ -527,7 +527,7 @@ class UdpDevice(Device):
         """Packets each way: sensor packets the rig numbered vs those that arrived valid, commands
         sent vs those the rig accepted (as of its newest packet; the last few may be in flight),
         and what each side dropped, by reason on this side; the limits the rig enforces for the
-        session (rad, rad/s)."""
+        session (rad, rad/s, N)."""
         numbered = 0 if self.first_seq is None else self.stats.last_seq - self.first_seq + 1
         return {
             "sensor_packets": numbered,
@@ -544,6 +544,7 @@ class UdpDevice(Device):
                 "joint_min": list(self.rig_limits.joint_min),
                 "joint_max": list(self.rig_limits.joint_max),
                 "max_velocity": self.rig_limits.max_velocity,
+                "max_contact_force": self.rig_limits.max_contact_force,
             },
         }
 

@@ -28,7 +28,8 @@ Payloads (float64 unless noted):
   (u32), sample (u32), values (4)``: joint torques N m (2, rest 0) or valve pressures bar (4).
 * CONTROL: ``action (u8: C_ESTOP, C_RESET, C_SHUTDOWN, C_BYE), nonce (16 bytes)``.
 * HELLO (a client -> rig): ``purpose (u8: H_SESSION, H_ADMIN), nonce (16), description,
-  limits``: the session's joint and velocity limits (:class:`Limits`), which the rig enforces
+  limits``: the session's joint, velocity and contact force limits (:class:`Limits`: ``joint_min
+  (2) rad, joint_max (2) rad, max_velocity rad/s, max_contact_force N``), which the rig enforces
   too while the session holds it, as far as they are within its own (an admin exchange's are
   unused).
 * WELCOME (rig -> client): ``the client's nonce (16), the rig's nonce (16), description,
@@ -68,7 +69,7 @@ F_VENTED = 1 << 0  # the rig's safe state: every muscle vented, no torque
 F_WATCHDOG = 1 << 1  # vented because commands stopped for longer than the watchdog time
 F_ESTOP = 1 << 2  # vented by an emergency stop; latched until a reset
 F_TRUTH = 1 << 3  # the packet carries the simulated true state
-F_LIMIT = 1 << 4  # vented by the rig's own joint or velocity limits; latched until a reset
+F_LIMIT = 1 << 4  # vented on the joint, velocity or contact force limits the rig enforces; latched until a reset
 F_CLAMPED = 1 << 5  # the command applied in the last period was clamped to the rig's limits
 F_LATCHED = F_WATCHDOG | F_ESTOP | F_LIMIT
 
@@ -83,7 +84,7 @@ _COMMAND = struct.Struct("<BII4d")
 _CONTROL = struct.Struct(f"<B{NONCE_SIZE}s")
 _DESC = struct.Struct("<BBd8s8s8s8s")
 _HELLO = struct.Struct(f"<B{NONCE_SIZE}s")
-_LIMITS = struct.Struct("<5d")
+_LIMITS = struct.Struct("<6d")
 _WELCOME = struct.Struct(f"<{NONCE_SIZE}s{NONCE_SIZE}s")
 _REFUSE = struct.Struct(f"<{NONCE_SIZE}sB")
 _ACK = struct.Struct(f"<{NONCE_SIZE}sBI")
@@ -125,11 +126,13 @@ class Description(NamedTuple):
 
 
 class Limits(NamedTuple):
-    """A session's joint and velocity limits, as the supervisor enforces them (``safety.*``)."""
+    """A session's joint, velocity and contact force limits, as the supervisor enforces them
+    (``safety.*``)."""
 
     joint_min: tuple  # (2,) rad
     joint_max: tuple  # (2,) rad
     max_velocity: float  # rad/s, per joint
+    max_contact_force: float  # N, on the magnitude of the measured contact force
 
     @classmethod
     def of(cls, safety) -> Limits:
@@ -138,14 +141,18 @@ class Limits(NamedTuple):
             (float(safety.joint_min[0]), float(safety.joint_min[1])),
             (float(safety.joint_max[0]), float(safety.joint_max[1])),
             float(safety.max_velocity),
+            float(safety.max_contact_force),
         )
 
     def problem(self) -> str | None:
-        """Why these cannot be a session's limits (NaN, an empty range, a speed not above 0),
-        naming the field; None when they can (an infinite bound leaves the rig's own)."""
-        values = (*self.joint_min, *self.joint_max, self.max_velocity)
+        """Why these cannot be a session's limits (NaN, an empty range, a speed or a force not
+        above 0), naming the field; None when they can (an infinite bound leaves the rig's own)."""
+        values = (*self.joint_min, *self.joint_max, self.max_velocity, self.max_contact_force)
         if any(math.isnan(v) for v in values):
-            return f"the session's limits (safety.joint_min, joint_max, max_velocity) must be numbers, got {self}"
+            return (
+                "the session's limits (safety.joint_min, joint_max, max_velocity, max_contact_force) "
+                f"must be numbers, got {self}"
+            )
         for j in range(2):
             if not self.joint_min[j] < self.joint_max[j]:
                 return (
@@ -154,21 +161,23 @@ class Limits(NamedTuple):
                 )
         if not self.max_velocity > 0:
             return f"safety.max_velocity must be above 0 rad/s, got {self.max_velocity:g}"
+        if not self.max_contact_force > 0:
+            return f"safety.max_contact_force must be above 0 N, got {self.max_contact_force:g}"
         return None
 
 
 # no limits of the session's own (the rig's apply); what an admin exchange, which moves
 # nothing, sends
-NO_LIMITS = Limits((-math.inf, -math.inf), (math.inf, math.inf), math.inf)
+NO_LIMITS = Limits((-math.inf, -math.inf), (math.inf, math.inf), math.inf, math.inf)
 
 
 def _pack_limits(limits: Limits) -> bytes:
-    return _LIMITS.pack(*limits.joint_min, *limits.joint_max, limits.max_velocity)
+    return _LIMITS.pack(*limits.joint_min, *limits.joint_max, limits.max_velocity, limits.max_contact_force)
 
 
 def _unpack_limits(data, offset: int) -> Limits:
-    a, b, c, d, v = _LIMITS.unpack_from(data, offset)
-    return Limits((a, b), (c, d), v)
+    a, b, c, d, v, f = _LIMITS.unpack_from(data, offset)
+    return Limits((a, b), (c, d), v, f)
 
 
 class SensorPacket(NamedTuple):

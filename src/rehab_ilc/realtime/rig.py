@@ -18,9 +18,10 @@ Every control period (absolute deadlines on the monotonic clock) it
 3. enforces its own limits (``[rig]``): commands beyond its torque or pressure limits are
    clamped (or vent, ``rig.on_excess``), a command in the other actuator's mode is refused,
    and measured angles, velocities beyond its limits or a non-finite reading vent and latch
-   ``F_LIMIT``, whatever the controller's supervisor does. While a session holds the rig, its
-   joint and velocity limits are the session's own (sent in its HELLO: the controller's
-   ``safety`` limits, a therapist's) widened by ``rig.limit_margin`` / ``velocity_margin``,
+   ``F_LIMIT``, whatever the controller's supervisor does; so does a contact force above
+   ``rig.max_contact_force``. While a session holds the rig, its joint, velocity and force
+   limits are the session's own (sent in its HELLO: the controller's ``safety`` limits, a
+   therapist's) widened by ``rig.limit_margin`` / ``velocity_margin`` / ``force_margin``,
    within the rig's (:meth:`RigServer.session_limits`);
 4. integrates the plant (arm, patient, muscles with the valves' lag and dead time) over the
    period with the command held, with the compiled pieces of the simulation kernel;
@@ -64,7 +65,7 @@ class _Session:
 
     def __init__(self, sid, key, addr, purpose, now, limits: P.Limits):
         self.id, self.key, self.addr, self.purpose = sid, key, addr, purpose
-        self.limits = limits  # the joint and velocity limits enforced while it holds the rig
+        self.limits = limits  # the joint, velocity and force limits enforced while it holds the rig
         self.recv = P.LinkStats()
         self.seq = 0
         self.bound = False  # a command tagged with the session key arrived from addr
@@ -98,11 +99,12 @@ class RigServer:
         r = cfg.rig
         self.max_torque = [float(v) for v in r.max_torque]
         self.max_pressure = float(r.max_pressure if r.max_pressure is not None else cfg.actuator.max_pressure)
-        # its own joint and velocity limits; a session narrows them (session_limits)
+        # its own joint, velocity and contact force limits; a session narrows them (session_limits)
         self.own_limits = P.Limits(
             (float(r.joint_min[0]), float(r.joint_min[1])),
             (float(r.joint_max[0]), float(r.joint_max[1])),
             float(r.max_velocity),
+            float(r.max_contact_force),
         )
         self.cmd = np.zeros(4)
         self.rng = np.random.default_rng(cfg.realtime.seed)
@@ -225,7 +227,7 @@ class RigServer:
                 "session",
                 f"controller at {addr[0]}:{addr[1]} holds the rig (session {s.id:08x}); its limits: joints "
                 f"[{lim.joint_min[0]:g}, {lim.joint_max[0]:g}] and [{lim.joint_min[1]:g}, {lim.joint_max[1]:g}] rad, "
-                f"{lim.max_velocity:g} rad/s",
+                f"{lim.max_velocity:g} rad/s, {lim.max_contact_force:g} N",
             )
         self._command(pkt, now)
 
@@ -421,18 +423,20 @@ class RigServer:
 
     def session_limits(self, asked: P.Limits) -> P.Limits:
         """What the rig enforces for a session that asked for ``asked``: its own limits, narrowed
-        to the session's widened by ``rig.limit_margin`` (rad) and ``rig.velocity_margin``
-        (rad/s). A session can narrow them, never widen them."""
+        to the session's widened by ``rig.limit_margin`` (rad), ``rig.velocity_margin`` (rad/s)
+        and ``rig.force_margin`` (N). A session can narrow them, never widen them."""
         r, own = self.cfg.rig, self.own_limits
         return P.Limits(
             tuple(max(own.joint_min[j], asked.joint_min[j] - r.limit_margin) for j in range(2)),
             tuple(min(own.joint_max[j], asked.joint_max[j] + r.limit_margin) for j in range(2)),
             min(own.max_velocity, asked.max_velocity + r.velocity_margin),
+            min(own.max_contact_force, asked.max_contact_force + r.force_margin),
         )
 
     def _check_limits(self) -> None:
-        """The joint and velocity limits in force (the bound session's, else the rig's own), on
-        what the rig's sensors read: vent and latch, naming the limit and whose it is."""
+        """The joint, velocity and contact force limits in force (the bound session's, else the
+        rig's own), on what the rig's sensors read: vent and latch, naming the limit and whose
+        it is."""
         if self.state_flags & P.F_LATCHED:
             return
         m = self.arm.meas
@@ -474,6 +478,21 @@ class RigServer:
                     f"joint {j + 1} velocity {qd:.4g} rad/s above {whose}: vented, latched until a reset",
                 )
                 return
+        # the contact force's magnitude, as the supervisor checks it (a NaN fails the test too)
+        fn = math.hypot(float(m[4]), float(m[5]))
+        if not fn <= lim.max_contact_force:
+            whose = (
+                f"the rig's rig.max_contact_force = {lim.max_contact_force:g}"
+                if lim.max_contact_force == own.max_contact_force
+                else f"the session's safety.max_contact_force + rig.force_margin = {lim.max_contact_force:g}"
+            )
+            self._vent(
+                P.F_LIMIT,
+                "limit",
+                f"contact force {fn:.4g} N above {whose}: vented, latched until a reset"
+                if math.isfinite(fn)
+                else "the force sensor reads a non-finite force: sensor fault, vented, latched until a reset",
+            )
 
     def _sense_and_send(self, now: float) -> None:
         nz, c = self.cfg.noise, self.cfg.contact

@@ -123,9 +123,15 @@ class Supervisor:
             self.stop(cycle, trial, sample, "the device's watchdog vented the muscles", VENT)
             return False
         if meas.flags & P.F_LIMIT:
-            # the rig vented and latched on its own limits: the arm no longer follows commands
+            # the rig vented and latched on the limits it enforces (its own, or the session's
+            # within them): the arm no longer follows commands
             self.stop(
-                cycle, trial, sample, "the device vented on its own limits and latched (rig reset to clear)", VENT
+                cycle,
+                trial,
+                sample,
+                "the device vented on the limits it enforces and latched (its event log names which; "
+                "rig reset to clear)",
+                VENT,
             )
             return False
         q, qd, p, f = meas.q.tolist(), meas.qd.tolist(), meas.pressure.tolist(), meas.force.tolist()
