@@ -57,6 +57,14 @@ _RECENT_NONCES = 4096  # HELLO nonces remembered, to drop replays
 _ADMIN_TIMEOUT = 2.0  # s an admin exchange (reset, shutdown) stays open after its WELCOME
 
 
+def _whose(limit: float, own: float, key: str, margin: str) -> str:
+    """A limit in force named as the rig's own (``rig.<key>``) or the session's (its
+    ``safety.<key>`` plus ``rig.<margin>``), with its value."""
+    if limit == own:
+        return f"the rig's rig.{key} = {limit:g}"
+    return f"the session's safety.{key} + rig.{margin} = {limit:g}"
+
+
 class _Session:
     """One controller's session: its id, key, address, the limits it holds the rig to, and what it
     sent."""
@@ -467,11 +475,7 @@ class RigServer:
                 )
                 return
             if abs(qd) > lim.max_velocity:
-                whose = (
-                    f"the rig's rig.max_velocity = {lim.max_velocity:g}"
-                    if lim.max_velocity == own.max_velocity
-                    else f"the session's safety.max_velocity + rig.velocity_margin = {lim.max_velocity:g}"
-                )
+                whose = _whose(lim.max_velocity, own.max_velocity, "max_velocity", "velocity_margin")
                 self._vent(
                     P.F_LIMIT,
                     "limit",
@@ -481,11 +485,7 @@ class RigServer:
         # the contact force's magnitude, as the supervisor checks it (a NaN fails the test too)
         fn = math.hypot(float(m[4]), float(m[5]))
         if not fn <= lim.max_contact_force:
-            whose = (
-                f"the rig's rig.max_contact_force = {lim.max_contact_force:g}"
-                if lim.max_contact_force == own.max_contact_force
-                else f"the session's safety.max_contact_force + rig.force_margin = {lim.max_contact_force:g}"
-            )
+            whose = _whose(lim.max_contact_force, own.max_contact_force, "max_contact_force", "force_margin")
             self._vent(
                 P.F_LIMIT,
                 "limit",
