@@ -469,6 +469,20 @@ def test_the_rig_clamps_commands_and_vents_on_its_own_limits():
         rig.kill()
 
 
+def _stall_until_vented(dev, reading, within=0.9):
+    """The controller stalls: no command from here on. Reads the rig until it vents on a limit
+    (or ``within`` s pass, short of a 1 s watchdog); returns the last measurement and the
+    largest ``reading(m)`` seen."""
+    t0, peak, m = time.monotonic(), 0.0, None
+    while time.monotonic() - t0 < within:
+        m = dev.read()
+        peak = max(peak, reading(m))
+        if m.flags & P.F_LIMIT:
+            break
+        time.sleep(0.001)
+    return m, peak
+
+
 def test_a_stalled_controller_cannot_take_the_arm_past_its_sessions_limits():
     """The session's own limits (the controller's safety.joint_min/joint_max, a therapist's)
     hold on the rig's side: a controller that commands a large torque and then stalls, within
@@ -484,15 +498,8 @@ def test_a_stalled_controller_cannot_take_the_arm_past_its_sessions_limits():
         assert dev.link_report()["rig_limits"]["joint_max"] == list(dev.rig_limits.joint_max)
         push = Command(P.M_TORQUE, np.array([20.0, 0.0, 0.0, 0.0]))
         _until(dev, lambda m: m.truth is not None and m.truth[16] == 20.0, push)
-        # the controller stalls: no command from here on; the rig's watchdog (1 s) would vent
-        # only after the arm had passed its own 3 rad
-        t0, q_max, m = time.monotonic(), 0.0, None
-        while time.monotonic() - t0 < 0.9:
-            m = dev.read()
-            q_max = max(q_max, abs(float(m.truth[0])))
-            if m.flags & P.F_LIMIT:
-                break
-            time.sleep(0.001)
+        # the rig's watchdog (1 s) would vent only after the arm had passed its own 3 rad
+        m, q_max = _stall_until_vented(dev, lambda m: abs(float(m.truth[0])))
         assert m.flags & P.F_LIMIT and m.flags & P.F_VENTED and not m.flags & P.F_WATCHDOG, m.flags
         line = rig.wait_for(r"rig: limit: joint 1 angle .* outside the session's")
         assert "[-0.7, 0.7]" in line, line
@@ -519,13 +526,7 @@ def test_a_stalled_controller_cannot_press_on_the_patient_past_its_sessions_forc
         assert dev.link_report()["rig_limits"]["max_contact_force"] == 13.0
         push = Command(P.M_TORQUE, np.array([0.0, 6.0, 0.0, 0.0]))
         _until(dev, lambda m: m.truth is not None and m.truth[17] == 6.0, push)
-        t0, f_max, m = time.monotonic(), 0.0, None
-        while time.monotonic() - t0 < 0.9:
-            m = dev.read()
-            f_max = max(f_max, float(np.hypot(*m.force)))
-            if m.flags & P.F_LIMIT:
-                break
-            time.sleep(0.001)
+        m, f_max = _stall_until_vented(dev, lambda m: float(np.hypot(*m.force)))
         assert m.flags & P.F_LIMIT and m.flags & P.F_VENTED and not m.flags & P.F_WATCHDOG, (m.flags, f_max)
         line = rig.wait_for(r"rig: limit: contact force .* above the session's")
         assert "safety.max_contact_force + rig.force_margin = 13" in line, line

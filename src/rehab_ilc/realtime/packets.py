@@ -136,7 +136,8 @@ class Limits(NamedTuple):
 
     @classmethod
     def of(cls, safety) -> Limits:
-        """The limits of a config's ``[safety]`` section."""
+        """The limits of a config's ``[safety]`` section (or of ``[rig]``, the rig's own: the
+        same keys)."""
         return cls(
             (float(safety.joint_min[0]), float(safety.joint_min[1])),
             (float(safety.joint_max[0]), float(safety.joint_max[1])),

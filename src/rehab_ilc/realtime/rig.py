@@ -108,12 +108,7 @@ class RigServer:
         self.max_torque = [float(v) for v in r.max_torque]
         self.max_pressure = float(r.max_pressure if r.max_pressure is not None else cfg.actuator.max_pressure)
         # its own joint, velocity and contact force limits; a session narrows them (session_limits)
-        self.own_limits = P.Limits(
-            (float(r.joint_min[0]), float(r.joint_min[1])),
-            (float(r.joint_max[0]), float(r.joint_max[1])),
-            float(r.max_velocity),
-            float(r.max_contact_force),
-        )
+        self.own_limits = P.Limits.of(r)
         self.cmd = np.zeros(4)
         self.rng = np.random.default_rng(cfg.realtime.seed)
         self.description = L.describe(cfg)
