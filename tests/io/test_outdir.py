@@ -1,18 +1,55 @@
 """Output directories: complete or as they were, never a mix; refused before any work when
-they cannot be used."""
+they cannot be used; and never a directory rehab-ilc did not write replaced, nor a link's target."""
 
 import os
+import shutil
 import stat
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
 
 import pytest
 
 from rehab_ilc.io import outdir
-from rehab_ilc.io.outdir import OutputDirError, atomic_file, atomic_output_dir, check_output_dir, write_text_atomic
+from rehab_ilc.io.outdir import (
+    MARKER,
+    OutputDirError,
+    atomic_file,
+    atomic_output_dir,
+    check_output_dir,
+    has_marker,
+    mark_output_dir,
+    write_marker,
+    write_text_atomic,
+)
+from rehab_ilc.testing import unprivileged
 
 
 def _tree(root):
-    """``{relative path: bytes}`` of every file under ``root``."""
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    """``{relative path: bytes}`` of every file under ``root``, rehab-ilc's marker left out."""
+    return {
+        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file() and p.name != MARKER
+    }
+
+
+def _result(path, files):
+    """A directory as rehab-ilc writes it: ``files`` and the marker."""
+    path.mkdir(parents=True)
+    write_marker(path)
+    for name, text in files.items():
+        (path / name).parent.mkdir(parents=True, exist_ok=True)
+        (path / name).write_text(text)
+    return path
+
+
+def _foreign(path):
+    """A directory somebody else wrote: what --overwrite must never remove."""
+    path.mkdir(parents=True)
+    (path / "thesis.tex").write_text("years of work")
+    (path / "data").mkdir()
+    (path / "data" / "raw.csv").write_text("1,2,3")
+    return path
 
 
 def _siblings(path):
@@ -28,6 +65,7 @@ def test_a_new_directory_appears_complete_with_the_usual_mode(tmp_path):
         (tmp / "sub" / "y.txt").write_text("y")
         assert not out.exists()  # nothing at OUT until the end
     assert _tree(out) == {"x.txt": b"x", "sub/y.txt": b"y"}
+    assert has_marker(out)  # rehab-ilc's own, and so the only kind --overwrite will replace
     assert _siblings(out) == []  # no temporary left
     umask = os.umask(0)
     os.umask(umask)
@@ -66,11 +104,7 @@ def test_a_non_empty_directory_is_refused_and_left_alone(tmp_path):
 def test_overwrite_replaces_the_old_directory_whole(tmp_path, monkeypatch, exchange):
     if not exchange:  # where renameat2 is not available: rename the old one aside first
         monkeypatch.setattr(outdir, "_exchange", lambda a, b: False)
-    out = tmp_path / "run"
-    out.mkdir()
-    (out / "old.txt").write_text("old")
-    (out / "figs").mkdir()
-    (out / "figs" / "f.png").write_bytes(b"png")
+    out = _result(tmp_path / "run", {"old.txt": "old", "figs/f.png": "png"})
     with atomic_output_dir(out, overwrite=True) as tmp:
         (tmp / "new.txt").write_text("new")
         assert _tree(out) == {"old.txt": b"old", "figs/f.png": b"png"}  # intact until the new one is complete
@@ -79,9 +113,7 @@ def test_overwrite_replaces_the_old_directory_whole(tmp_path, monkeypatch, excha
 
 
 def test_a_failure_while_writing_leaves_the_old_directory_and_no_temporary(tmp_path):
-    out = tmp_path / "run"
-    out.mkdir()
-    (out / "old.txt").write_text("old")
+    out = _result(tmp_path / "run", {"old.txt": "old"})
     with pytest.raises(RuntimeError, match="disk on fire"):
         with atomic_output_dir(out, overwrite=True) as tmp:
             (tmp / "half.txt").write_text("half")
@@ -101,15 +133,154 @@ def test_a_directory_filled_meanwhile_is_not_written_over(tmp_path):
     assert len(kept) == 1 and str(kept[0]) in str(info.value) and _tree(kept[0]) == {"mine.txt": b"mine"}
 
 
-def test_a_symlink_to_a_directory_replaces_its_target(tmp_path):
-    real = tmp_path / "real"
-    real.mkdir()
-    (real / "old.txt").write_text("old")
-    link = tmp_path / "link"
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_overwrite_never_replaces_a_directory_rehab_ilc_did_not_write(tmp_path, overwrite):
+    """As root too (the suite runs as root in CI): permissions do not decide, the marker does."""
+    out = _foreign(tmp_path / "thesis")
+    before = _tree(out)
+    with pytest.raises(OutputDirError) as info:
+        with atomic_output_dir(out, overwrite=overwrite):
+            pytest.fail("a foreign directory must not be offered for writing")
+    msg = str(info.value)
+    assert msg.startswith("--out: ") and str(out) in msg and "\n" not in msg
+    if overwrite:  # says why, and what is in it
+        assert "only a directory rehab-ilc wrote" in msg and "data, thesis.tex" in msg
+    assert _tree(out) == before and not (out / MARKER).exists() and _siblings(out) == []
+
+
+def test_a_marker_that_is_a_link_or_not_ours_does_not_count(tmp_path):
+    out = _foreign(tmp_path / "d")
+    elsewhere = _result(tmp_path / "ours", {})
+    (out / MARKER).symlink_to(elsewhere / MARKER)  # a link to a real marker
+    assert not has_marker(out)
+    (out / MARKER).unlink()
+    (out / MARKER).write_text('{"written_by": "someone else"}')
+    assert not has_marker(out)
+    with pytest.raises(OutputDirError, match="only a directory rehab-ilc wrote"):
+        check_output_dir(out, overwrite=True)
+
+
+@pytest.mark.parametrize("target", ["foreign", "ours"])
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_out_that_is_a_symlink_is_refused_and_its_target_left_alone(tmp_path, target, overwrite):
+    real = _foreign(tmp_path / "disk") if target == "foreign" else _result(tmp_path / "disk", {"old.txt": "old"})
+    before = _tree(real)
+    link = tmp_path / "runs"
     link.symlink_to(real)
-    with atomic_output_dir(link, overwrite=True) as tmp:
-        (tmp / "new.txt").write_text("new")
-    assert link.is_symlink() and _tree(real) == {"new.txt": b"new"}
+    with pytest.raises(OutputDirError) as info:
+        with atomic_output_dir(link, overwrite=overwrite):
+            pytest.fail("a link must not be offered for writing")
+    msg = str(info.value)
+    assert msg.startswith("--out: must not be a symbolic link") and str(link) in msg and str(real) in msg
+    assert link.is_symlink() and os.readlink(link) == str(real) and _tree(real) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["disk", "runs"]  # no temporary anywhere
+    # a dangling link is refused as well (it would be created through)
+    dangling = tmp_path / "dangling"
+    dangling.symlink_to(tmp_path / "nowhere")
+    with pytest.raises(OutputDirError, match="must not be a symbolic link"):
+        check_output_dir(dangling)
+    assert not (tmp_path / "nowhere").exists()
+
+
+def test_a_link_in_the_parent_path_is_followed_and_only_the_last_entry_replaced(tmp_path):
+    """``runs -> /data/runs`` is an ordinary place to write: the result goes into the link's
+    target directory, and --overwrite replaces the result there, never the linked directory."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    (disk / "notes.txt").write_text("keep")
+    link = tmp_path / "runs"
+    link.symlink_to(disk)
+    with atomic_output_dir(link / "paper") as tmp:
+        (tmp / "a.txt").write_text("1")
+    assert _tree(disk / "paper") == {"a.txt": b"1"}
+    with atomic_output_dir(link / "paper", overwrite=True) as tmp:
+        (tmp / "b.txt").write_text("2")
+    assert _tree(disk) == {"notes.txt": b"keep", "paper/b.txt": b"2"} and link.is_symlink()
+    # nested: a link inside the linked directory, to a foreign one, as the last component
+    _foreign(tmp_path / "other")
+    (disk / "inner").symlink_to(tmp_path / "other")
+    with pytest.raises(OutputDirError, match="must not be a symbolic link"):
+        check_output_dir(link / "inner", overwrite=True)
+    # and `..` through a link: the foreign parent of the link's target is not ours either
+    with pytest.raises(OutputDirError):
+        check_output_dir(link / "inner" / ".." / "notes.txt", overwrite=True)
+    assert _tree(tmp_path / "other") == {"thesis.tex": b"years of work", "data/raw.csv": b"1,2,3"}
+
+
+@pytest.fixture
+def shared_dir():
+    """A world-writable sticky directory like /tmp, inside a temporary directory of this test's
+    own, where an unprivileged user can put a link while root writes a result."""
+    why = unprivileged.reason_unavailable()
+    if why:
+        pytest.skip(why)
+    base = tempfile.mkdtemp(prefix="rehab_ilc-shared-")
+    os.chmod(base, 0o755)
+    shared = os.path.join(base, "tmp")
+    os.mkdir(shared)
+    os.chmod(shared, 0o1777)
+    yield base, shared
+    shutil.rmtree(base, ignore_errors=True)
+
+
+def _as_nobody(code: str) -> None:
+    unprivileged.run_as_nobody(code)
+
+
+@pytest.mark.parametrize("exchange", [True, False], ids=["exchange", "rename-aside"])
+def test_a_link_swapped_in_while_a_result_is_written_is_never_followed(shared_dir, monkeypatch, exchange):
+    """The attack of a local user: between root's check and root's rename, the result directory
+    in a shared place is replaced by a link to a directory of root's. Nothing of it is removed."""
+    if not exchange:
+        monkeypatch.setattr(outdir, "_exchange", lambda a, b: False)
+    base, shared = shared_dir
+    precious = _foreign(Path(base) / "etc")  # root's, outside the shared directory
+    before = _tree(precious)
+    out = Path(shared) / "run"
+    _as_nobody(  # the attacker's own result directory, marked as rehab-ilc's
+        f"import os; os.mkdir({str(out)!r}); open(os.path.join({str(out)!r}, {MARKER!r}), 'w')"
+        f'.write(\'{{"written_by": "rehab_ilc"}}\')'
+    )
+    with pytest.raises(OutputDirError, match="was replaced by another while this ran") as info:
+        with atomic_output_dir(out, overwrite=True) as tmp:
+            (tmp / "new.txt").write_text("new")
+            _as_nobody(f"import os, shutil; shutil.rmtree({str(out)!r}); os.symlink({str(precious)!r}, {str(out)!r})")
+    assert _tree(precious) == before and has_marker(precious) is False
+    assert out.is_symlink() and os.readlink(out) == str(precious)
+    kept = [p for p in out.parent.iterdir() if p.name.startswith(".run.tmp-")]
+    assert len(kept) == 1 and str(kept[0]) in str(info.value) and _tree(kept[0]) == {"new.txt": b"new"}
+
+
+def test_a_foreign_directory_swapped_in_while_a_result_is_written_is_kept(tmp_path):
+    out = _result(tmp_path / "run", {"old.txt": "old"})
+    with pytest.raises(OutputDirError, match="was replaced by another while this ran"):
+        with atomic_output_dir(out, overwrite=True) as tmp:
+            (tmp / "new.txt").write_text("new")
+            shutil.rmtree(out)
+            _foreign(out)
+    assert _tree(out) == {"thesis.tex": b"years of work", "data/raw.csv": b"1,2,3"}
+
+
+def test_the_home_directory_and_one_in_it_that_is_not_ours_are_never_emptied(tmp_path, monkeypatch):
+    home = tmp_path / "home"
+    docs = _foreign(home / "Documents")
+    monkeypatch.setenv("HOME", str(home))
+    (home / "x").write_text("x")
+    for out in (home, docs, "~/Documents"):
+        with pytest.raises(OutputDirError):
+            check_output_dir(os.path.expanduser(str(out)), overwrite=True)
+    write_marker(home)  # a marker does not make the home directory a result
+    with pytest.raises(OutputDirError, match="must not be the current, home or root"):
+        check_output_dir(home, overwrite=True)
+    with pytest.raises(OutputDirError):
+        check_output_dir("/", overwrite=True)
+    assert _tree(docs) == {"thesis.tex": b"years of work", "data/raw.csv": b"1,2,3"}
+
+
+def test_a_directory_filled_in_place_is_marked(tmp_path):
+    out = tmp_path / "study"
+    mark_output_dir(out, "study")
+    assert has_marker(out) and '"what": "study"' in (out / MARKER).read_text()
 
 
 @pytest.mark.parametrize("where", ["proc", "under_a_file", "a_file"])
@@ -190,8 +361,6 @@ def test_a_read_only_file_system_is_refused(tmp_path, monkeypatch):
 
 
 def test_a_dead_writers_leftover_is_removed_by_the_next_run_and_a_live_ones_kept(tmp_path):
-    import subprocess
-    import sys
 
     from rehab_ilc.io.outdir import atomic_output_dir
 
@@ -200,8 +369,20 @@ def test_a_dead_writers_leftover_is_removed_by_the_next_run_and_a_live_ones_kept
     gone = tmp_path / f".run.tmp-{int(dead.stdout)}-abcd"
     alive = tmp_path / f".run.tmp-{os.getpid()}-beef"
     for d in (gone, alive):
-        d.mkdir()
-        (d / "results.nc").write_bytes(b"partial")
+        _result(d, {"results.nc": "partial"})
+    # named like a leftover, but not ours: never removed
+    stranger = _foreign(tmp_path / f".run.tmp-{int(dead.stdout)}-cafe")
     with atomic_output_dir(out) as tmp:
         (tmp / "summary.json").write_text("{}")
     assert not gone.exists() and alive.is_dir() and (out / "summary.json").is_file()
+    assert _tree(stranger) == {"thesis.tex": b"years of work", "data/raw.csv": b"1,2,3"}
+
+
+def test_a_marked_directory_with_nothing_else_is_an_empty_result(tmp_path):
+    """A command killed right after it made and marked its --out: the next run uses it."""
+    out = tmp_path / "run"
+    mark_output_dir(out, "recording")
+    assert check_output_dir(out, can_overwrite=False) == out
+    with atomic_output_dir(out) as tmp:
+        (tmp / "x.txt").write_text("x")
+    assert _tree(out) == {"x.txt": b"x"} and has_marker(out) and _siblings(out) == []

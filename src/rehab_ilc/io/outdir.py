@@ -1,20 +1,33 @@
-"""Output directories that hold one complete result or nothing new: never files of two runs.
+"""Output directories that hold one complete result or nothing new: never files of two runs,
+and never a directory rehab-ilc did not write.
 
 :func:`atomic_output_dir` gives a command a temporary sibling of its ``--out`` directory
-(``.<name>.tmp-<random>``, in the same parent and so on the same file system) to write its
+(``.<name>.tmp-<pid>-<random>``, in the same parent and so on the same file system) to write its
 whole result into. When the command is done, every file in it is fsynced and the directory
-is renamed into place, so ``--out`` appears complete or not at all. An ``--out`` that exists
-and holds anything is refused unless ``overwrite`` is given; then the old directory is
-replaced whole, and only after the new one is complete: on Linux both are swapped in one
-step (``renameat2`` with ``RENAME_EXCHANGE``), elsewhere the old one is first renamed aside
-(``.<name>.old-<random>``), the new one renamed in, and the old one removed. A process killed
-at any point leaves ``--out`` as it was or with the whole new result (on the fallback, also
-possibly absent for a moment, its old contents then complete in ``.<name>.old-*``), plus
-possibly a leftover hidden sibling, which is not a result (the next run into the same
-``--out`` removes those whose writer is dead).
+is renamed into place, so ``--out`` appears complete or not at all.
+
+Every output directory rehab-ilc writes carries a marker file, :data:`MARKER`
+(``.rehab_ilc-output``, a line of JSON naming the writer). ``--overwrite`` replaces only a
+directory that carries it: any other non-empty directory is refused, naming some of what is in
+it, whoever runs the command (root included). ``--out`` that is a symbolic link is refused
+(the link's target is never replaced or emptied; give the target itself), and so are the root,
+the home and the current directory and any directory holding the current one, marker or not.
+Links in the parent path are followed (``runs -> /data/runs`` is an ordinary place to write to);
+the entry replaced is the last component itself, never what a link points at.
+
+An old directory is replaced only after the new one is complete: on Linux both are swapped in
+one step (``renameat2`` with ``RENAME_EXCHANGE``), elsewhere the old one is first renamed aside
+(``.<name>.old-<pid>-<random>``) and the new one renamed in. What was swapped out is checked
+once more before it is removed (a real directory with the marker, not a link put there while the
+command ran); otherwise it is put back and the command refused, the new result kept beside it.
+A process killed at any point leaves ``--out`` as it was or with the whole new result (on the
+fallback, also possibly absent for a moment, its old contents then complete in
+``.<name>.old-*``), plus possibly a leftover hidden sibling, which is not a result (the next run
+into the same ``--out`` removes the temporaries whose writer is dead and that carry the marker).
 
 :func:`check_output_dir` is the same refusal and a probe that the location can be written,
-for a command to call before it starts any work; :func:`atomic_file` and
+for a command to call before it starts any work; :func:`mark_output_dir` marks a directory a
+command fills in place (a study, a tuning, a real-time recording); :func:`atomic_file` and
 :func:`write_text_atomic` replace one file in place the same way (temporary file in the same
 directory, fsync, :func:`os.replace`).
 """
@@ -22,13 +35,20 @@ directory, fsync, :func:`os.replace`).
 from __future__ import annotations
 
 import errno
+import json
 import os
 import secrets
 import shutil
+import stat
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+MARKER = ".rehab_ilc-output"
+"""The file that marks a directory as one rehab-ilc wrote (the only kind ``--overwrite`` replaces)."""
+
+_SHOWN_ENTRIES = 5  # what a refusal lists of a foreign directory's contents
 
 
 class OutputDirError(ValueError):
@@ -36,9 +56,73 @@ class OutputDirError(ValueError):
 
 
 def _absolute(out) -> Path:
-    """``out`` as an absolute path with symlinks resolved: the renames act on the real
-    directory, not on a link to it."""
-    return Path(os.path.realpath(os.path.abspath(out)))
+    """``out`` as an absolute path whose parent has its symlinks resolved and whose last
+    component is kept as it is: the renames act on that entry (a link there is refused, never
+    followed), in the real parent directory."""
+    path = os.path.abspath(out)
+    parent, name = os.path.split(path)
+    if not name:  # the root
+        return Path(path)
+    return Path(os.path.realpath(parent)) / name
+
+
+def write_marker(directory, what: str = "output") -> None:
+    """Mark ``directory`` as written by rehab-ilc (:data:`MARKER`); ``what`` names the command's
+    kind of result (``simulate``, ``study``, ...)."""
+    from .. import __version__
+
+    text = json.dumps({"written_by": "rehab_ilc", "version": __version__, "what": what}) + "\n"
+    with open(Path(directory) / MARKER, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def has_marker(directory) -> bool:
+    """Whether ``directory`` is a real directory (not a link) holding rehab-ilc's marker: a
+    regular file (not a link) whose JSON names rehab_ilc as its writer."""
+    directory = Path(directory)
+    try:
+        if not stat.S_ISDIR(os.lstat(directory).st_mode):
+            return False
+        marker = directory / MARKER
+        if not stat.S_ISREG(os.lstat(marker).st_mode):
+            return False
+        with open(marker, encoding="utf-8") as f:
+            data = json.loads(f.read(4096))
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and data.get("written_by") == "rehab_ilc"
+
+
+def mark_output_dir(directory, what: str) -> None:
+    """Create ``directory`` (and its parents) if absent and mark it as rehab-ilc's, for a
+    command that fills its ``--out`` in place (a study, a tuning, a recording)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    if not has_marker(directory):
+        write_marker(directory, what)
+
+
+def refuse_link(out) -> Path:
+    """Refuse an ``--out`` that is a symbolic link (:class:`OutputDirError`); return it as the
+    absolute path the renames act on (its parent's links resolved, its last component kept)."""
+    real = _absolute(out)
+    if real.is_symlink():
+        raise OutputDirError(
+            f"--out: must not be a symbolic link (its target is never written into or replaced), got {out} "
+            f"-> {os.readlink(real)}; give the directory itself"
+        )
+    return real
+
+
+def _listing(directory: Path) -> str:
+    try:
+        names = sorted(os.listdir(directory))
+    except OSError:
+        return "(cannot be listed)"
+    shown = ", ".join(names[:_SHOWN_ENTRIES])
+    return shown + (f" and {len(names) - _SHOWN_ENTRIES} more" if len(names) > _SHOWN_ENTRIES else "")
 
 
 def _probe(directory: Path, out) -> None:
@@ -73,13 +157,13 @@ def check_output_dir(out, overwrite: bool = False, can_overwrite: bool = True) -
     """
     shown = out
     out = Path(out)
-    real = _absolute(out)
+    real = refuse_link(out)
     if real.exists():
         if not real.is_dir():
             raise OutputDirError(f"--out: must be a directory, got {shown}, which is a file")
         try:
-            with os.scandir(real) as it:
-                empty = next(it, None) is None
+            with os.scandir(real) as it:  # a directory holding only the marker is an empty result
+                empty = all(e.name == MARKER for e in it)
         except OSError as err:
             raise OutputDirError(
                 f"--out: must be a directory this process can read, got {shown} ({err.strerror or err})"
@@ -90,11 +174,19 @@ def check_output_dir(out, overwrite: bool = False, can_overwrite: bool = True) -
         if not empty:
             # replacing whole removes everything in it: never the directory one works in (or
             # one that holds it), the home directory or the root, a slip of `--out .`
-            cwd, home = _absolute(os.getcwd()), _absolute(os.path.expanduser("~"))
+            cwd = Path(os.path.realpath(os.getcwd()))
+            home = Path(os.path.realpath(os.path.expanduser("~")))
             if real == cwd or real in cwd.parents or real == home or real == real.parent:
                 raise OutputDirError(
                     f"--out: --overwrite replaces a result directory whole, so it must not be the "
                     f"current, home or root directory or one holding the current one, got {shown}"
+                )
+            # only what rehab-ilc wrote: a directory of anything else is never emptied, whoever
+            # runs this (root can write everywhere; the marker, not permissions, decides)
+            if not has_marker(real):
+                raise OutputDirError(
+                    f"--out: --overwrite replaces only a directory rehab-ilc wrote (it holds {MARKER}), got "
+                    f"{shown}, which holds {_listing(real)}; give a new directory"
                 )
         _probe(real, shown)  # written into (a recording), or emptied when it is replaced
     parent = _nearest_existing(real.parent)
@@ -163,8 +255,8 @@ def _sibling(real: Path, kind: str) -> Path:
 
 def _remove_dead_leftovers(real: Path) -> None:
     """Remove the temporary siblings (``.<name>.tmp-<pid>-*``) that writers killed before they
-    finished left beside ``real``: never a result (those are renamed into place whole), and
-    never one whose writer still runs."""
+    finished left beside ``real``: never a result (those are renamed into place whole), never
+    one whose writer still runs, and never one without the marker (not ours, whatever its name)."""
     prefix = f".{real.name}.tmp-"
     try:
         entries = list(os.scandir(real.parent))
@@ -183,7 +275,8 @@ def _remove_dead_leftovers(real: Path) -> None:
             pass
         except OSError:
             continue  # alive, another user's
-        shutil.rmtree(e.path, ignore_errors=True)
+        if has_marker(e.path):
+            shutil.rmtree(e.path, ignore_errors=True)
 
 
 def _commit(tmp: Path, real: Path, shown, overwrite: bool) -> None:
@@ -193,22 +286,45 @@ def _commit(tmp: Path, real: Path, shown, overwrite: bool) -> None:
     try:
         os.rename(tmp, real)  # atomic onto an absent path or an empty directory
     except OSError as err:
-        if err.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+        if err.errno not in (errno.EEXIST, errno.ENOTEMPTY, errno.ENOTDIR):  # ENOTDIR: a link or file there
             raise
-        if not overwrite:  # filled by someone else meanwhile: keep the new result where it is
+        if not overwrite and not _only_marker(real):  # filled meanwhile: keep the new result where it is
             raise OutputDirError(
                 f"--out: must be a new or empty directory; pass --overwrite to replace it whole, got "
                 f"{shown}, which was filled while this ran (the new result is in {tmp})"
             ) from None
+        if not has_marker(real):  # replaced by something else (a link, a foreign directory) meanwhile
+            raise _not_ours(shown, tmp) from None
         if _exchange(tmp, real):
             old = tmp
+            if not has_marker(old):  # what was swapped out in that instant is not ours: put it back
+                _exchange(tmp, real)
+                raise _not_ours(shown, tmp) from None
         else:
             old = _sibling(real, "old")
             os.rename(real, old)
+            if not has_marker(old):
+                os.rename(old, real)
+                raise _not_ours(shown, tmp) from None
             os.rename(tmp, real)
         _fsync_path(parent, directory=True)
         shutil.rmtree(old, ignore_errors=True)
     _fsync_path(parent, directory=True)
+
+
+def _only_marker(directory: Path) -> bool:
+    """An empty result: a directory rehab-ilc made and marked, with nothing else in it yet."""
+    try:
+        return has_marker(directory) and os.listdir(directory) == [MARKER]
+    except OSError:
+        return False
+
+
+def _not_ours(shown, tmp: Path) -> OutputDirError:
+    return OutputDirError(
+        f"--out: --overwrite replaces only a directory rehab-ilc wrote, and {shown} was replaced by another "
+        f"while this ran; it was left alone (the new result is in {tmp})"
+    )
 
 
 @contextmanager
@@ -232,6 +348,7 @@ def atomic_output_dir(out, overwrite: bool = False) -> Iterator[Path]:
         except FileExistsError:
             continue
     try:
+        write_marker(tmp)  # first: a leftover of this run is recognisably ours, and so is the result
         yield tmp
         fsync_tree(tmp)
     except BaseException:
