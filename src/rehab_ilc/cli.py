@@ -59,7 +59,7 @@ _PRESET_HELP = f"Start from a preset: {_presets()}."
 _CONFIG_HELP = f"TOML config; sections {_sections()}."
 _LAWS_HELP = f"Comma-separated controller kinds: {_laws()}."
 _UNSET_HELP = "Put one key back to its default (an optional feature: off): --unset controller.q_filter_cutoff"
-_OVERWRITE_HELP = "Replace a non-empty OUT whole, once the new result is complete."
+_OVERWRITE_HELP = "Replace a non-empty OUT that rehab-ilc wrote, whole, once the new result is complete."
 
 
 @app.command()
@@ -614,7 +614,7 @@ def rig_run(
 def _check_recording_dir(out: Path) -> bool:
     """A recording goes into a new or empty directory (never appended to another) that this user
     can write: checked, and created, before the session starts. Returns whether it is new."""
-    from .io.outdir import OutputDirError, check_output_dir
+    from .io.outdir import OutputDirError, check_output_dir, mark_output_dir
 
     try:
         check_output_dir(out, can_overwrite=False)
@@ -622,7 +622,7 @@ def _check_recording_dir(out: Path) -> bool:
         _fail(f"{err}: a recording is never appended to another")
     created = not out.exists()
     try:
-        out.mkdir(parents=True, exist_ok=True)
+        mark_output_dir(out, "recording")
     except OSError as err:
         _fail(f"--out: cannot create {out}: {err.strerror or err}")
     return created

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..io.outdir import write_text_atomic
+from ..io.outdir import MARKER, OutputDirError, mark_output_dir, refuse_link, write_text_atomic
 from .chunk import REFUSAL_CHARS, ChunkResult
 from .spec import MemberPlan, StudyError, canonical
 
@@ -67,6 +67,10 @@ def claim_directory(out: Path, filename: str, resolved: dict, what: str) -> None
     ``out`` holds something else. A directory is never shared by two runs."""
     path = out / filename
     text = _toml(resolved)
+    try:
+        refuse_link(out)
+    except OutputDirError as err:
+        raise StudyError(str(err)) from None
     if path.exists():
         held, new = canonical(_read(path)), canonical(_read_text(text))
         if held != new:
@@ -75,9 +79,9 @@ def claim_directory(out: Path, filename: str, resolved: dict, what: str) -> None
                 f"give another --out, or rerun the {what} that is there"
             )
         return
-    if out.exists() and any(out.iterdir()):
+    if out.exists() and any(e.name != MARKER for e in out.iterdir()):
         raise StudyError(f"--out: {out} is not empty and holds no {filename}: give a new or empty directory")
-    out.mkdir(parents=True, exist_ok=True)
+    mark_output_dir(out, what)
     write_text_atomic(path, text)
 
 
