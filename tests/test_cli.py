@@ -7,6 +7,7 @@ import pytest
 from typer.testing import CliRunner
 
 from rehab_ilc.cli import app
+from rehab_ilc.io.outdir import MARKER, write_marker
 from rehab_ilc.io.results import open_results
 
 runner = CliRunner()
@@ -207,7 +208,7 @@ def test_overwrite_replaces_the_old_result_whole(tmp_path):
         app, ["simulate", *FAST, "--set", "noise.seed=3", "--no-figures", "-q", "--overwrite", "--out", str(out)]
     )
     assert res.exit_code == 0, res.output
-    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "results.nc", "summary.json"]  # old figures gone
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "config.toml", "results.nc", "summary.json"]  # no figures
     assert _tree(out)["summary.json"] != before["summary.json"]
     assert json.loads((out / "summary.json").read_text())["config"]["noise"]["seed"] == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no temporary left
@@ -216,6 +217,7 @@ def test_overwrite_replaces_the_old_result_whole(tmp_path):
 def test_compare_overwrite_replaces_the_old_result_whole(tmp_path):
     out = tmp_path / "cmp"
     out.mkdir()
+    write_marker(out)  # an earlier result of rehab-ilc's
     (out / "stale.png").write_bytes(b"old")
     res = runner.invoke(
         app,
@@ -233,7 +235,35 @@ def test_compare_overwrite_replaces_the_old_result_whole(tmp_path):
         ],
     )
     assert res.exit_code == 0, res.output
-    assert sorted(p.name for p in out.iterdir()) == ["compare.json", "compare.md", "compare.png"]
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "compare.json", "compare.md", "compare.png"]
+
+
+@pytest.mark.parametrize("link", [False, True], ids=["directory", "link"])
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["simulate", *FAST, "--no-figures", "-q"],
+        ["compare", "--preset", "impedance", "--controllers", "pd", "--set", "simulation.iterations=2"],
+        ["ablation", "--iterations", "1"],
+    ],
+)
+def test_overwrite_refuses_what_rehab_ilc_did_not_write_before_any_work(tmp_path, command, link):
+    """``--out DIR --overwrite`` where DIR (or the link DIR's target) is somebody else's: one line,
+    exit 2, the directory and the link as they were (the suite runs as root in CI)."""
+    theirs = tmp_path / "disk"
+    theirs.mkdir()
+    (theirs / "precious.txt").write_text("mine")
+    out = theirs
+    if link:
+        out = tmp_path / "runs"
+        out.symlink_to(theirs)
+    res = runner.invoke(app, [*command, "--overwrite", "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    lines = _error_lines(res)
+    assert len(lines) == 1 and lines[0].startswith("error: --out: ")
+    assert ("symbolic link" if link else "only a directory rehab-ilc wrote") in lines[0]
+    assert _tree(theirs) == {"precious.txt": b"mine"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == (["disk", "runs"] if link else ["disk"])
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
@@ -245,7 +275,7 @@ def test_a_diverged_run_is_refused_over_a_good_result_and_replaces_it_whole_with
     assert _tree(out) == before
     res = runner.invoke(app, ["simulate", *DIVERGES, "--no-figures", "-q", "--overwrite", "--out", str(out)])
     assert res.exit_code == 3, res.output
-    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "results.nc", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "config.toml", "results.nc", "summary.json"]
     s = json.loads((out / "summary.json").read_text())
     assert s["diverged"] is True and s["preset"] == "paper"
     assert open_results(out / "results.nc").attrs["diverged"] == 1
