@@ -397,3 +397,24 @@ def test_spasticity_hinge_recovers_the_catch():
     assert fit.gain[0] == pytest.approx(0.8, rel=0.1) and fit.threshold[0] == pytest.approx(2.5, abs=0.2)
     with pytest.raises(ValueError, match="spasticity_hinge: thresholds must be finite and >= 0"):
         spasticity_hinge(qd, tau, thresholds=[-1.0])
+
+
+def test_assess_repetition_uses_the_documented_smoothness_parameters_end_to_end(rng):
+    """The per-repetition SPARC is the authors' ``sparc(speed, fs, padlevel=4, fc=10 Hz,
+    amp_th=0.05)`` and LDLJ their ``log_dimensionless_jerk(speed, fs, 'vel')``, on the joint-space
+    speed of a reaching movement with a 14 Hz tremor: a component that a cutoff other than 10 Hz
+    would count (the test checks that it does), so a changed cutoff cannot pass."""
+    ref = pytest.importorskip("monalysa.quality.smoothness")
+    fs = 1000.0
+    t = np.arange(0.0, 2.0, 1.0 / fs)
+    s = t / t[-1]
+    reach = 10 * s**3 - 15 * s**4 + 6 * s**5  # minimum-jerk, 0 to 1
+    tremor = 0.004 * np.sin(2 * np.pi * 14.0 * t) + 1e-4 * rng.standard_normal(t.size)
+    q = np.column_stack([0.8 * reach + tremor, 0.5 * reach - tremor])
+    qd = np.gradient(q, 1.0 / fs, axis=0)
+    out = assess_repetition(t, q, qd, q, fs=fs)
+    speed = np.hypot(qd[:, 0], qd[:, 1])
+    assert out["sparc"] == pytest.approx(ref.sparc(speed, fs, 4, 10.0, 0.05)[0], abs=1e-9)
+    assert out["ldlj"] == pytest.approx(ref.log_dimensionless_jerk(speed, fs, data_type="vel"), abs=1e-9)
+    for fc in (15.0, 20.0, 40.0):  # a higher cutoff counts the tremor: it matters on this movement
+        assert abs(ref.sparc(speed, fs, 4, fc, 0.05)[0] - out["sparc"]) > 1e-3, fc
