@@ -386,3 +386,59 @@ def test_a_marked_directory_with_nothing_else_is_an_empty_result(tmp_path):
     with atomic_output_dir(out) as tmp:
         (tmp / "x.txt").write_text("x")
     assert _tree(out) == {"x.txt": b"x"} and has_marker(out) and _siblings(out) == []
+
+
+def _observe_durability(monkeypatch):
+    """Record, in order, what ``os.fsync`` was called on (the path behind each descriptor) and
+    each rename that publishes a result: observed, not assumed."""
+    seen: list[tuple[str, str]] = []
+    real_fsync, real_rename, real_replace, real_exchange = os.fsync, os.rename, os.replace, outdir._exchange
+
+    def fsync(fd):
+        seen.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
+        return real_fsync(fd)
+
+    def rename(a, b, *args, **kw):
+        seen.append(("rename", str(b)))
+        return real_rename(a, b, *args, **kw)
+
+    def replace(a, b, *args, **kw):
+        seen.append(("rename", str(b)))
+        return real_replace(a, b, *args, **kw)
+
+    def exchange(a, b):
+        seen.append(("rename", str(b)))
+        return real_exchange(a, b)
+
+    monkeypatch.setattr(outdir.os, "fsync", fsync)
+    monkeypatch.setattr(outdir.os, "rename", rename)
+    monkeypatch.setattr(outdir.os, "replace", replace)
+    monkeypatch.setattr(outdir, "_exchange", exchange)
+    return seen
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc to name a descriptor's file")
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_every_file_and_directory_is_fsynced_before_the_rename_and_the_parent_after(tmp_path, monkeypatch, overwrite):
+    out = _result(tmp_path / "run", {"old.txt": "old"}) if overwrite else tmp_path / "run"
+    seen = _observe_durability(monkeypatch)
+    with atomic_output_dir(out, overwrite=overwrite) as tmp:
+        (tmp / "summary.json").write_text("{}")
+        (tmp / "trials").mkdir()
+        (tmp / "trials" / "1.nc").write_bytes(b"nc")
+        names = [tmp / MARKER, tmp / "summary.json", tmp / "trials" / "1.nc", tmp / "trials", tmp]
+    first_rename = next(i for i, (what, _) in enumerate(seen) if what == "rename")
+    synced_before = {p for what, p in seen[:first_rename] if what == "fsync"}
+    assert {str(p) for p in names} <= synced_before, synced_before
+    last_rename = max(i for i, (what, _) in enumerate(seen) if what == "rename")
+    assert ("fsync", str(tmp_path)) in seen[last_rename + 1 :]  # the rename itself made durable
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc to name a descriptor's file")
+def test_a_file_is_fsynced_before_it_replaces_the_old_one_and_its_directory_after(tmp_path, monkeypatch):
+    path = tmp_path / "summary.json"
+    seen = _observe_durability(monkeypatch)
+    write_text_atomic(path, "new")
+    (i,) = [i for i, (what, _) in enumerate(seen) if what == "rename"]
+    assert [w for w, p in seen[:i] if w == "fsync" and p.startswith(str(tmp_path / ".summary.json.tmp-"))]
+    assert ("fsync", str(tmp_path)) in seen[i + 1 :]

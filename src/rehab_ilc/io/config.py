@@ -16,6 +16,8 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from . import tomlfile
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
@@ -547,12 +549,14 @@ def parse_set(item: str) -> dict:
     key = key.strip()
     if not key or any(not part for part in key.split(".")):
         raise ConfigError(f"--set: bad key in {item!r}")
+    if key.count(".") >= tomlfile.MAX_NESTING:  # every key has a few parts; the merge recurses per part
+        raise ConfigError(
+            f"--set: {tomlfile.dotted(key.split('.'))}: a key may have at most {tomlfile.MAX_NESTING} dotted parts"
+        )
     try:
         value = _toml_value(raw)
-    except ValueError as err:  # TOML that tomllib reads but Python refuses: an integer past 4300 digits
-        raise ConfigError(
-            f"--set: {key}: must be a value Python can hold, got {len(raw.strip())} characters it refuses ({err})"
-        ) from None
+    except tomlfile.TomlLimitError as err:  # nested too deep, or an integer past 4300 digits
+        raise ConfigError(f"--set: {key}: {err.what}") from None
     out: dict = {}
     node = out
     parts = key.split(".")
@@ -586,7 +590,7 @@ def _unset_key(data: dict, key: str) -> dict:
 
 def _toml_value(raw: str):
     try:
-        return tomllib.loads(f"v = {raw.strip()}")["v"]
+        return tomlfile.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         # a bare word is taken as a string: --set controller.kind=pd
         return raw.strip()
@@ -691,8 +695,9 @@ def load_config(
         if not path.is_file():
             raise ConfigError(f"CONFIG: no such file {str(path)!r}")
         try:
-            with path.open("rb") as f:
-                data = deep_merge(data, tomllib.load(f))
+            data = deep_merge(data, tomlfile.read(path))
+        except tomlfile.TomlLimitError as err:  # too large, nested too deep, an integer past 4300 digits
+            raise ConfigError(f"CONFIG: {path}: {err}") from None
         except tomllib.TOMLDecodeError as err:
             raise ConfigError(
                 f"CONFIG: must be a TOML file, got {path}, which is not valid TOML: {' '.join(str(err).split())}"
@@ -701,10 +706,6 @@ def load_config(
             raise ConfigError(
                 f"CONFIG: must be UTF-8 text (TOML), got {path}, which is not: byte "
                 f"0x{err.object[err.start]:02x} at offset {err.start}"
-            ) from None
-        except ValueError as err:  # TOML that Python refuses: an integer past 4300 digits
-            raise ConfigError(
-                f"CONFIG: must be a TOML file Python can read, got {path}, which it refuses: {err}"
             ) from None
         except OSError as err:
             raise ConfigError(f"CONFIG: must be a readable file, got {path} ({err.strerror or err})") from None
