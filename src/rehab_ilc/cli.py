@@ -708,12 +708,29 @@ _DB_HELP = "The patient record: a SQLite file (made if new) or a postgresql://US
 
 
 def _open_record(db: str):
-    from .therapy.record import Record, RecordError
+    from .therapy.record import Record, RecordError, shown_patient_id
 
     try:
-        return Record(db)
+        record = Record(db)
     except RecordError as err:
         _fail(str(err))
+    for s in record.reaped:  # sessions whose process died: marked interrupted on opening
+        typer.secho(
+            f"session {s['number']} of patient {shown_patient_id(s['patient_id'])} was {s['reason']}: "
+            "marked interrupted, everything it recorded kept",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
+    return record
+
+
+def _patient_id(patient: str) -> None:
+    from .therapy.record import check_patient_id
+
+    try:
+        check_patient_id(patient)
+    except ValueError as err:
+        _fail(f"--patient: {str(err).removeprefix('patient ID: ')}")
 
 
 @therapy_app.command("protocols")
@@ -748,20 +765,29 @@ def therapy_run(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress."),
 ):
     """Run sessions of PROTOCOL for a patient: each phase, repetition and event goes into the record as it
-    happens; the next session starts from what the controller learned (when the calibration allows)."""
+    happens; the next session starts from what the controller learned (when the calibration allows).
+
+    SIGTERM or Ctrl-C: the session is recorded as interrupted with everything it finished, and the
+    command exits 128 + the signal's number. A second run for a patient whose session is running
+    is refused."""
+    import signal
+
     from rich.console import Console
 
     from .io.config import ConfigError
     from .therapy.protocol import ProtocolError, load_protocol
+    from .therapy.record import RecordError
     from .therapy.runner import (
         RigDevice,
         RigStopped,
         SimulatedDevice,
         SimulatedPatient,
+        Terminated,
         TherapyRunner,
         protocol_config,
     )
 
+    _patient_id(patient)
     try:
         proto, text = load_protocol(protocol)
         protocol_config(proto)  # its preset and set, checked before anything is opened or moves
@@ -782,6 +808,9 @@ def therapy_run(
         device, simulated_patient = SimulatedDevice(), SimulatedPatient.for_patient(patient, rate=daily_change)
     console = Console()
     record = _open_record(db)
+    if record.read_only:
+        record.close()
+        _fail(f"--db {record.url}: the record is read-only for this user; a session writes to it (give a writable one)")
 
     def progress(event, info):
         if quiet:
@@ -806,27 +835,82 @@ def therapy_run(
 
     from .control.stability import StabilityError
 
-    runner = TherapyRunner(proto, text, record, patient, device, simulated_patient, progress)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        for _ in range(sessions):
-            try:
-                outcome = runner.run_session()
-            except RigStopped as err:
-                record.close()
-                _fail(f"--rig: {err}; the session is recorded as interrupted with every finished repetition", 4)
-            except (ConfigError, StabilityError) as err:  # a phase's settings the config refuses
-                record.close()
-                _fail(f"PROTOCOL: {err}; the session is recorded as interrupted")
-            console.print(
-                f"session {outcome.number} done: {outcome.repetitions} repetitions, starts {', '.join(outcome.starts)}"
-                + (
-                    f"; impedance residual {outcome.first_residual:.3f} -> {outcome.last_residual:.3f} N m"
-                    if outcome.first_residual is not None and outcome.last_residual is not None
-                    else ""
+    # SIGTERM (a service manager, a closed terminal) and Ctrl-C end the session as interrupted: the
+    # handler raises in the main thread, the runner marks the session, and the command says what it kept
+    caught: list[int] = []
+
+    def on_signal(signum, _frame):
+        caught.append(signum)
+        if len(caught) == 1:  # a second signal while the session is being marked: ignored
+            raise Terminated(signum, signal.Signals(signum).name)
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, on_signal)
+    runner = None
+    done = 0
+    try:
+        runner = TherapyRunner(proto, text, record, patient, device, simulated_patient, progress)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            for _ in range(sessions):
+                try:
+                    outcome = runner.run_session()
+                except RigStopped as err:
+                    record.close()
+                    _fail(f"--rig: {err}; the session is recorded as interrupted with every finished repetition", 4)
+                except (ConfigError, StabilityError) as err:  # a phase's settings the config refuses
+                    record.close()
+                    _fail(f"PROTOCOL: {err}; the session is recorded as interrupted")
+                done += 1
+                console.print(
+                    f"session {outcome.number} done: {outcome.repetitions} repetitions, "
+                    f"starts {', '.join(outcome.starts)}"
+                    + (
+                        f"; impedance residual {outcome.first_residual:.3f} -> {outcome.last_residual:.3f} N m"
+                        if outcome.first_residual is not None and outcome.last_residual is not None
+                        else ""
+                    )
                 )
-            )
+    except Terminated as stop:
+        _interrupted(record, runner, stop, sessions - done)
+    except RecordError as err:  # refused (a session running), or the record cannot be written
+        record.close()
+        _fail(str(err))
     record.close()
+
+
+def _interrupted(record, runner, stop, left: int) -> None:
+    """The one line a signal's end of ``therapy run`` prints, after the session is marked."""
+    from .therapy.record import RecordError, shown_patient_id
+
+    name, code = stop.name, 128 + stop.signum
+    if runner is None or runner.current is None:
+        record.close()
+        _fail(f"interrupted ({name}) before a session started: nothing recorded", code)
+    session_id, number = runner.current
+    try:
+        # the signal may have come between the session's start and its phases, or as it ended
+        record.interrupted(session_id, f"{name}: the process was asked to stop")
+    except RecordError:
+        pass  # marked already (the usual case), or ended
+    try:
+        status = next((s["status"] for s in record.sessions(runner.patient_id) if s["id"] == session_id), "?")
+        kept = len(record.repetitions(session_id))
+        phases = sum(p["ended_at"] is not None for p in record.phases(session_id))
+    except RecordError as err:
+        record.close()
+        _fail(f"interrupted ({name}): session {number} could not be read back: {err}", code)
+    record.close()
+    again = "the same command again" + (f" with --sessions {left}" if left > 1 else "")
+    who = shown_patient_id(runner.patient_id)
+    typer.secho(
+        f"interrupted ({name}): session {number} of patient {who} is recorded as {status} with its {kept} "
+        f"finished repetition(s) and {phases} completed phase(s); to continue, run {again} "
+        f"(session {number + 1} starts from what was learned)",
+        fg=typer.colors.YELLOW,
+        err=True,
+    )
+    raise typer.Exit(code)
 
 
 @therapy_app.command("report")
@@ -837,13 +921,25 @@ def therapy_report(
 ):
     """A patient's progress across sessions as one HTML page (or a PDF, for --out FILE.pdf): range of
     motion, stiffness, spasticity, smoothness, tracking error, interaction force, repetitions and events."""
+    import os
+
     from .therapy.report import write_progress_report
 
+    _patient_id(patient)
+    where = out.absolute().parent
+    if out.is_dir():
+        _fail(f"--out {out}: is a directory; give FILE.html or FILE.pdf")
+    if not where.is_dir():
+        _fail(f"--out {out}: the directory {where} does not exist")
+    if not os.access(where, os.W_OK | os.X_OK):
+        _fail(f"--out {out}: this user cannot write in {where} (its permissions)")
     record = _open_record(db)
     try:
         path = write_progress_report(record, patient, out)
     except ValueError as err:
         _fail(f"--patient: {err}")
+    except OSError as err:  # the directory changed since the check
+        _fail(f"--out {out}: cannot write it ({err.strerror or err})")
     finally:
         record.close()
     typer.echo(f"wrote {path}")
@@ -852,10 +948,12 @@ def therapy_report(
 @therapy_app.command("patients")
 def therapy_patients(db: str = typer.Option(..., "--db", help=_DB_HELP)):
     """The patients in the record, with their sessions."""
+    from .therapy.record import shown_patient_id
+
     record = _open_record(db)
     for p in record.patients():
-        typer.echo(
-            f"{p['id']}: {p.get('sessions', 0)} session(s)"
+        typer.echo(  # an ID that breaks the rules (recorded by an older version) is shown escaped
+            f"{shown_patient_id(p['id'])}: {p.get('sessions', 0)} session(s)"
             + (f", last {p['last_session_at']:%Y-%m-%d %H:%M} UTC" if p.get("last_session_at") else "")
         )
     record.close()

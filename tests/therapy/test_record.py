@@ -5,6 +5,8 @@ import math
 import subprocess
 import sys
 import textwrap
+import threading
+import time
 from datetime import datetime, timedelta, timezone
 
 import numpy as np
@@ -15,7 +17,16 @@ from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 
-from rehab_ilc.therapy.record import MIGRATIONS, Base, Record, RecordError, alembic_config, open_engine
+from rehab_ilc.therapy.record import (
+    MIGRATIONS,
+    Base,
+    Record,
+    RecordError,
+    SessionRunning,
+    alembic_config,
+    check_patient_id,
+    open_engine,
+)
 
 TABLES = {"patients", "sessions", "phases", "repetitions", "events", "learned_states"}
 TOML = 'name = "passive-standard"\npreset = "impedance"\n'
@@ -183,9 +194,9 @@ def test_session_numbers_count_per_patient(db_url):
     with Record(db_url) as record:
         for patient in ("A", "B"):
             record.add_patient(patient)
+        record.end_session(record.start_session("A", "p", TOML, False, {}), "completed", {})
         record.start_session("A", "p", TOML, False, {})
-        record.start_session("A", "p", TOML, False, {})
-        record.start_session("B", "p", TOML, False, {})
+        record.start_session("B", "p", TOML, False, {})  # another patient's runs beside it
         assert [s["number"] for s in record.sessions("A")] == [1, 2]
         assert [s["number"] for s in record.sessions("B")] == [1]
         assert [(p["id"], p["sessions"]) for p in record.patients()] == [("A", 2), ("B", 1)]
@@ -200,6 +211,40 @@ def test_adding_a_patient_again_gets_them_and_changes_nothing(db_url):
         assert record.patient("nobody") is None
         with pytest.raises(ValueError, match="patient ID"):
             record.add_patient(" P-1")
+
+
+@pytest.mark.parametrize(
+    ("patient_id", "why"),
+    [
+        ("P" * 129, "129 characters, longer than 128"),
+        ("", "empty"),
+        (" P-1", "character 1 is a space at its end"),
+        ("P-1\t", "character 4 is U+0009 (Cc), not printable"),
+        ("P-1 ", "character 4 is a space at its end"),
+        ("P-1\nP-2: 9 session(s)", "character 4 is U+000A (Cc), not printable"),
+        ("P-\u202e1-P", "character 3 is U+202E (RIGHT-TO-LEFT OVERRIDE), not printable"),
+        ("\u2066P-1", "character 1 is U+2066 (LEFT-TO-RIGHT ISOLATE), not printable"),
+        ("P\u200b1", "character 2 is U+200B (ZERO WIDTH SPACE), not printable"),
+        ("P\x00", "character 2 is U+0000 (Cc), not printable"),
+        ("P\u00a01", "character 2 is U+00A0 (NO-BREAK SPACE), not printable"),
+    ],
+)
+def test_a_patient_id_is_printable_and_bounded(tmp_path, patient_id, why):
+    with Record(tmp_path / "record.sqlite") as record:
+        with pytest.raises(ValueError) as refused:
+            record.add_patient(patient_id)
+        message = str(refused.value)
+        assert message == f"patient ID: {why}; give 1 to 128 printable characters, no spaces at either end"
+        assert record.patients() == []
+
+
+def test_printable_ids_of_any_script_are_patient_ids(tmp_path):
+    ids = ["P" * 128, "Müller-Łukasz 7", "患者-0042", "P 1 (left arm)"]
+    with Record(tmp_path / "record.sqlite") as record:
+        for patient_id in ids:
+            assert check_patient_id(patient_id) == patient_id
+            assert record.add_patient(patient_id)
+        assert sorted(p["id"] for p in record.patients()) == sorted(ids)
 
 
 def test_timestamps_are_utc_and_aware(db_url):
@@ -305,6 +350,7 @@ def test_learned_state_round_trips_bit_for_bit(db_url):
         record.add_patient("P-1")
         s1 = record.start_session("P-1", "p", TOML, True, {})
         record.save_learned("P-1", "sine:a=0.5,f=1", s1, theta, u_ff, {"stiffness": [2.0, 1.5]})
+        record.end_session(s1, "completed", {})
         s2 = record.start_session("P-1", "p", TOML, True, {})
         record.save_learned("P-1", "sine:a=0.5,f=1", s2, theta * 2, None, {"stiffness": [2.2, 1.4]})
         record.save_learned("P-1", "sine:a=0.8,f=1", s1, theta[:10], u_ff[:10], {})
@@ -377,21 +423,186 @@ KILLED = textwrap.dedent(
 )
 
 
-def test_a_session_left_running_by_a_killed_process_is_marked_interrupted(db_url):
+def test_a_session_left_running_by_a_killed_process_is_marked_interrupted_on_opening(db_url):
+    """SIGKILL: no handler runs. Its lease still holds (30 s), but its process is gone from this
+    machine: the next opening finds it at once and marks it, keeping what it recorded."""
     done = subprocess.run([sys.executable, "-c", KILLED, db_url], capture_output=True, text=True, timeout=120)
     assert done.returncode == -9, done.stderr
     sid = int(done.stdout)
     with Record(db_url) as record:
-        (session,) = record.sessions("P-1")
-        assert (session["id"], session["status"], session["ended_at"]) == (sid, "running", None)
-        record.interrupted(sid, "the process died")
+        (found,) = record.reaped
+        assert (found["id"], found["patient_id"], found["number"]) == (sid, "P-1", 1)
         (session,) = record.sessions("P-1")
         assert session["status"] == "interrupted" and session["ended_at"] is not None
+        assert session["lease_expires"] > session["ended_at"]  # found by the process check, not the lease
         assert [r["metrics"]["rom"] for r in record.repetitions(sid)] == pytest.approx([0.0, 0.1, 0.2])
         (event,) = record.events(sid)
-        assert event["kind"] == "interrupted" and event["detail"] == {"reason": "the process died"}
-        assert event["time"] >= 0.0
+        assert event["kind"] == "interrupted" and event["time"] >= 0.0
+        assert "its process (pid " in event["detail"]["reason"] and "has ended" in event["detail"]["reason"]
         assert record.phases(sid)[0]["ended_at"] is None  # the phase never ended
+        # the patient's next session starts: the dead one no longer holds them
+        assert record.start_session("P-1", "p", TOML, True, {}) > sid
+    with Record(db_url) as record:
+        assert record.reaped == []  # found once
+
+
+def test_an_interrupted_session_can_be_marked_by_hand(db_url):
+    with Record(db_url) as record:
+        record.add_patient("P-1")
+        sid = record.start_session("P-1", "p", TOML, True, {})
+        record.interrupted(sid, "the therapist stopped it")
+        (event,) = record.events(sid)
+        assert event["detail"] == {"reason": "the therapist stopped it"}
+        assert record.sessions("P-1")[0]["status"] == "interrupted"
+
+
+def _elsewhere(db_url: str, sid: int) -> None:
+    """Make a session's holder a process of another machine, whose liveness only the lease tells."""
+    engine = open_engine(db_url)
+    holder = {"host": "ward-3", "pid": 4242, "start": "77", "boot": "another-boot", "pid_ns": "pid:[1]"}
+    try:
+        with engine.begin() as connection:
+            table = sa.table("sessions", sa.column("id"), sa.column("holder", sa.JSON()))
+            connection.execute(table.update().where(table.c.id == sid).values(holder=holder))
+    finally:
+        engine.dispose()
+
+
+def test_a_lease_that_holds_refuses_the_patients_next_session_and_an_expired_one_is_found(db_url):
+    with Record(db_url) as record:
+        record.add_patient("P-1")
+        record.add_patient("P-2")
+        sid = record.start_session("P-1", "p", TOML, True, {}, lease=3.0)
+        other = record.start_session("P-2", "p", TOML, True, {})  # another patient is not held
+        started = datetime.now(timezone.utc)
+    _elsewhere(db_url, sid)
+    with Record(db_url) as record:
+        assert record.reaped == []  # a process elsewhere: its lease says it lives
+        with pytest.raises(SessionRunning) as refused:
+            record.start_session("P-1", "p", TOML, True, {})
+        message = _one_line_error(refused.value)
+        assert "patient P-1 has session 1 running (pid 4242 on ward-3, its lease renewed until" in message
+        assert [s["status"] for s in record.sessions("P-1")] == ["running"]  # the refusal wrote nothing
+    left = 3.0 - (datetime.now(timezone.utc) - started).total_seconds()
+    time.sleep(max(left, 0.0) + 0.5)
+    with Record(db_url) as record:
+        (found,) = record.reaped
+        assert found["id"] == sid and "its lease expired at" in found["reason"] and "ward-3" in found["reason"]
+        assert [s["status"] for s in record.sessions("P-1")] == ["interrupted"]
+        assert [s["status"] for s in record.sessions("P-2")] == ["running"]  # its own process lives: here
+        record.end_session(other, "completed", {})
+
+
+def test_renewing_keeps_the_lease_and_says_when_the_session_is_no_longer_running(db_url):
+    with Record(db_url) as record:
+        record.add_patient("P-1")
+        sid = record.start_session("P-1", "p", TOML, True, {}, lease=1.0)
+        _elsewhere(db_url, sid)
+        for _ in range(8):  # 2 s: twice the lease
+            time.sleep(0.25)
+            assert record.renew(sid, lease=1.0)
+        with Record(db_url) as other:
+            assert other.reaped == []
+        record.end_session(sid, "completed", {})
+        assert record.renew(sid) is False
+        assert record.renew(10**6) is False
+        with pytest.raises(ValueError, match="lease: a positive"):
+            record.renew(sid, lease=float("nan"))
+
+
+def _start_at_once(db_url: str, patient: str, n: int) -> list[str]:
+    """``n`` records (each its own engine and connections, as processes have) start a session of
+    ``patient`` at the same moment: what each got."""
+    barrier = threading.Barrier(n)
+    outcomes: list[str] = []
+
+    def start() -> None:
+        with Record(db_url) as record:
+            barrier.wait()
+            try:
+                record.start_session(patient, "p", TOML, True, {})
+                outcomes.append("started")
+            except SessionRunning:
+                outcomes.append("refused")
+
+    threads = [threading.Thread(target=start) for _ in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    return outcomes
+
+
+def test_of_sessions_started_at_the_same_moment_one_runs_and_the_others_are_refused(db_url):
+    with Record(db_url) as record:
+        for i in range(4):
+            record.add_patient(f"P-{i}")
+    for i in range(4):
+        outcomes = _start_at_once(db_url, f"P-{i}", 4)
+        assert sorted(outcomes) == ["refused", "refused", "refused", "started"], outcomes
+    with Record(db_url) as record:
+        for i in range(4):
+            assert [s["status"] for s in record.sessions(f"P-{i}")] == ["running"]
+
+
+def test_the_database_itself_refuses_a_second_running_session_of_a_patient(db_url):
+    """The unique index, not the check before it, is what makes two at once impossible."""
+    with Record(db_url) as record:
+        record.add_patient("P-1")
+        record.start_session("P-1", "p", TOML, True, {})
+    engine = open_engine(db_url)
+    row = (
+        "INSERT INTO sessions (patient_id, number, protocol, protocol_toml, started_at, status, simulated, config) "
+        "VALUES ('P-1', {}, 'p', '', '2030-01-01 00:00:00', '{}', true, '{{}}')"
+    )
+    try:
+        with pytest.raises(sa.exc.IntegrityError, match="uq_sessions_running_patient_id|UNIQUE"):
+            with engine.begin() as connection:
+                connection.execute(sa.text(row.format(2, "running")))
+        with engine.begin() as connection:  # an ended one is no hold
+            connection.execute(sa.text(row.format(3, "completed")))
+    finally:
+        engine.dispose()
+
+
+def test_a_record_written_before_leases_is_upgraded_and_its_running_sessions_marked(db_url):
+    """A record at the revision before leases, with two sessions of one patient left running (which
+    that schema allowed): the upgrade marks both interrupted and keeps what they recorded."""
+    command.upgrade(alembic_config(db_url), "0002")
+    engine = open_engine(db_url)
+    t = "'2030-01-01 00:00:00'"
+    rows = [
+        f"INSERT INTO patients (id, created_at, notes) VALUES ('P-1', {t}, '{{}}')",
+        *(
+            "INSERT INTO sessions (patient_id, number, protocol, protocol_toml, started_at, status, simulated, "
+            f"config) VALUES ('P-1', {n}, 'p', '', {t}, '{status}', true, '{{}}')"
+            for n, status in ((1, "running"), (2, "completed"), (3, "running"))
+        ),
+        f"""INSERT INTO phases (session_id, "index", name, kind, started_at)
+            VALUES ((SELECT id FROM sessions WHERE number = 3), 0, 'ex', 'exercise', {t})""",
+        f"""INSERT INTO repetitions (phase_id, "index", block, started_at, metrics, completed)
+            VALUES ((SELECT id FROM phases), 0, 0, {t}, '{{"rom": 0.5}}', true)""",
+    ]
+    try:
+        with engine.begin() as connection:
+            for sql in rows:
+                connection.execute(sa.text(sql))
+    finally:
+        engine.dispose()
+    with Record(db_url) as record:
+        sessions = record.sessions("P-1")
+        assert [(s["number"], s["status"]) for s in sessions] == [
+            (1, "interrupted"),
+            (2, "completed"),
+            (3, "interrupted"),
+        ]
+        for s in (sessions[0], sessions[2]):
+            (event,) = record.events(s["id"])
+            assert event["kind"] == "interrupted" and "holds no lease" in event["detail"]["reason"]
+        assert [r["metrics"] for r in record.repetitions(sessions[2]["id"])] == [{"rom": 0.5}]
+        record.start_session("P-1", "p", TOML, True, {})
+        assert [s["number"] for s in record.sessions("P-1")] == [1, 2, 3, 4]
+    assert _version(db_url) == [_head()]
 
 
 # --- opening: paths, URLs and one-line errors -------------------------------------------------

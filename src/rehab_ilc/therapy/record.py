@@ -8,7 +8,16 @@ package is brought up to date, and a new file or an empty database becomes a rec
 
 Every public method of :class:`Record` is one transaction that has committed when the method
 returns: a process that dies mid-session loses nothing that a call had finished, and leaves
-nothing half-written (its session stays ``"running"``, which :meth:`Record.interrupted` mends).
+nothing half-written.
+
+A running session holds a *lease*: :meth:`Record.start_session` gives it one of :data:`LEASE`
+seconds and the process that runs it renews it (:meth:`Record.renew`, every :data:`RENEW_EVERY`
+s). While the lease holds, the patient's next session is refused (:class:`SessionRunning`): a
+patient has at most one running session, which a unique index on the running sessions makes
+race-free on both databases. A session whose lease has expired, or whose process is known to
+have ended (the same machine: same boot, same process namespace, and no process of that ID and
+start time), was left running by a process that died: opening the record marks it interrupted
+(:meth:`Record.reap`), keeping everything it recorded.
 
 Values stored as JSON (notes, configs, summaries, metrics, event details, calibrations) must be
 JSON-able. numpy scalars and arrays become plain Python numbers and (nested) lists; NaN and
@@ -37,10 +46,12 @@ import json
 import math
 import os
 import re
+import socket
+import unicodedata
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -55,15 +66,22 @@ if TYPE_CHECKING:
 
 __all__ = [
     "EVENT_KINDS",
+    "LEASE",
+    "LOCK_WAIT",
     "MIGRATIONS",
+    "PATIENT_ID_LENGTH",
     "PHASE_KINDS",
+    "RENEW_EVERY",
     "STATUSES",
     "LearnedState",
     "Record",
     "RecordError",
+    "SessionRunning",
     "alembic_config",
+    "check_patient_id",
     "open_engine",
     "resolve_url",
+    "shown_patient_id",
 ]
 
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
@@ -78,6 +96,20 @@ PHASE_KINDS = ("zero_force_sensor", "prom_check", "stretch_test", "warm_up", "ex
 EVENT_KINDS = ("force_limit_yield", "force_limit_stop", "progression", "back_off", "interrupted")
 """Event kinds the package writes; an event's kind is free text, these are the known ones."""
 
+PATIENT_ID_LENGTH = 128
+"""The longest patient ID, in characters (the ``patients.id`` column's length)."""
+
+LEASE = 30.0
+"""How long a running session's lease lasts (s) unless its process renews it."""
+
+RENEW_EVERY = 5.0
+"""How often the process running a session renews its lease (s): six renewals may be missed (a
+process starved of CPU, a database busy for a while) before the lease expires."""
+
+LOCK_WAIT = 10.0
+"""How long a write waits for an SQLite record that another process holds locked (s) before it
+gives up with a one-line error."""
+
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 # one key for the whole package: two processes opening one PostgreSQL record at once take turns
 # to migrate it instead of both creating the tables
@@ -88,6 +120,10 @@ _PASSWORD_IN_URL = re.compile(r"(://[^:/@]*:)[^@]*@")
 class RecordError(RuntimeError):
     """The record cannot be opened or written: a one-line message that names ``--db`` (the
     command-line option that gives the record) and never the password."""
+
+
+class SessionRunning(RecordError):
+    """The patient has a session running in another process, which holds its lease."""
 
 
 # --- column types ------------------------------------------------------------------------------
@@ -156,14 +192,27 @@ class Patient(Base):
     notes: orm.Mapped[dict[str, Any]]
 
 
+_RUNNING = sa.text("status = 'running'")
+
+
 class TherapySession(Base):
-    """One therapy session of a patient, numbered 1, 2, ... per patient."""
+    """One therapy session of a patient, numbered 1, 2, ... per patient; while it runs, the lease
+    its process renews (``lease_expires``) and who that process is (``holder``: host, pid and
+    what identifies the process on its machine)."""
 
     __tablename__ = "sessions"
     __table_args__ = (
         sa.UniqueConstraint("patient_id", "number"),
         sa.CheckConstraint(_in("status", STATUSES), name="status"),
         sa.Index(None, "status"),
+        # one running session per patient, whatever two processes do at the same moment
+        sa.Index(
+            "uq_sessions_running_patient_id",
+            "patient_id",
+            unique=True,
+            sqlite_where=_RUNNING,
+            postgresql_where=_RUNNING,
+        ),
     )
     id: orm.Mapped[int] = orm.mapped_column(primary_key=True)
     patient_id: orm.Mapped[str] = orm.mapped_column(sa.ForeignKey("patients.id"))
@@ -176,6 +225,8 @@ class TherapySession(Base):
     simulated: orm.Mapped[bool]
     config: orm.Mapped[dict[str, Any]]
     summary: orm.Mapped[dict[str, Any] | None]
+    lease_expires: orm.Mapped[datetime | None]
+    holder: orm.Mapped[dict[str, Any] | None]
 
 
 class Phase(Base):
@@ -300,6 +351,13 @@ def _plain(value: Any, where: str) -> Any:
     raise TypeError(f"{where}: a {type(value).__name__} is not JSON-able")
 
 
+def _seconds(value: Any, name: str) -> float:
+    seconds = float(value)
+    if not 0.0 < seconds < math.inf:
+        raise ValueError(f"{name}: a positive, finite number of seconds, not {value!r}")
+    return seconds
+
+
 def _mapping(value: Mapping[str, Any] | None, where: str) -> dict[str, Any]:
     if value is None:
         return {}
@@ -397,6 +455,17 @@ def _check_sqlite_path(path: Path, given: str) -> None:
             raise RecordError(f"--db {given}: is not a patient record (not an SQLite database)")
 
 
+def _sqlite_read_only(url: URL) -> bool:
+    """Whether this user cannot write an SQLite record's file or its directory (the journal)."""
+    if url.get_backend_name() != "sqlite" or not url.database or url.database == ":memory:":
+        return False
+    if url.database.startswith("file:"):
+        return "mode=ro" in url.database
+    path = Path(url.database)
+    target = path if path.exists() else path.parent
+    return not (os.access(target, os.W_OK) and os.access(path.parent, os.W_OK | os.X_OK))
+
+
 def open_engine(url_or_path: str | os.PathLike[str] | URL) -> sa.Engine:
     """An engine for a record: on SQLite, foreign keys enforced, transactions that take the
     write lock at ``BEGIN`` and DDL inside them; on PostgreSQL, psycopg 3 with a connect timeout.
@@ -416,7 +485,8 @@ def open_engine(url_or_path: str | os.PathLike[str] | URL) -> sa.Engine:
         # an unreachable host fails within seconds rather than at the operating system's timeout
         connect_args = {} if "connect_timeout" in url.query else {"connect_timeout": 10}
         return sa.create_engine(url, json_serializer=dumps, pool_pre_ping=True, connect_args=connect_args)
-    engine = sa.create_engine(url, json_serializer=dumps, connect_args={"timeout": 30.0})
+    # a record another process holds locked: wait a bounded time, then a one-line error
+    engine = sa.create_engine(url, json_serializer=dumps, connect_args={"timeout": LOCK_WAIT})
 
     @sa.event.listens_for(engine, "connect")
     def _connect(dbapi_connection: Any, _record: Any) -> None:
@@ -489,22 +559,33 @@ class Record:
     ----------
     url : str
         The database URL with any password masked (``***``).
+    read_only : bool
+        Whether this user cannot write the SQLite file (or its directory, where SQLite keeps its
+        journal): the record can be read, nothing written, nothing mended.
+    reaped : list of dict
+        The sessions that opening the record found left running by a process that ended, now
+        marked interrupted: ``{"id", "patient_id", "number", "reason"}``.
 
     Raises
     ------
     RecordError
         A one-line message naming ``--db``: a directory that does not exist, a file that is not
         a record, a server that cannot be reached or refuses the login, a record written by a
-        newer version of the package.
+        newer version of the package, a record another process holds locked for longer than
+        :data:`LOCK_WAIT`.
     """
 
     def __init__(self, url_or_path: str | os.PathLike[str]) -> None:
         self._url = resolve_url(url_or_path)
         self.url: str = self._url.render_as_string(hide_password=True)
+        self.read_only: bool = _sqlite_read_only(self._url)
+        self.reaped: list[dict[str, Any]] = []
         self._engine: sa.Engine | None = open_engine(self._url)
         self._sessions = orm.sessionmaker(self._engine, expire_on_commit=False)
         try:
             self._migrate()
+            if not self.read_only:
+                self.reaped = self.reap()
         except BaseException:
             self._engine.dispose()
             self._engine = None
@@ -533,6 +614,13 @@ class Record:
             message = message.replace(str(self._url.password), "***")
         if isinstance(err, sa.exc.OperationalError) and self._url.get_backend_name() == "postgresql":
             return RecordError(f"--db {self.url}: cannot use the database server: {message}")
+        if "database is locked" in message:
+            return RecordError(
+                f"--db {self.url}: another process holds the record locked (waited {LOCK_WAIT:g} s): try again "
+                "when it has finished"
+            )
+        if "readonly database" in message:
+            return RecordError(f"--db {self.url}: the record is read-only for this user ({message})")
         return RecordError(f"--db {self.url}: {message}")
 
     @contextmanager
@@ -600,6 +688,80 @@ class Record:
         if row.status != "running":
             raise RecordError(f"session {row.id} of patient {row.patient_id} has ended ({row.status})")
 
+    @staticmethod
+    def _clock(session: orm.Session) -> datetime:
+        """Now, by the database server's clock on PostgreSQL (the one every process that shares
+        the record reads: leases do not depend on the clients' clocks agreeing), else this
+        machine's."""
+        if session.get_bind().dialect.name == "postgresql":
+            now: datetime = session.scalar(sa.select(sa.func.clock_timestamp()))
+            return now.astimezone(timezone.utc)
+        return _now()
+
+    @staticmethod
+    def _left_running(row: TherapySession, now: datetime) -> str | None:
+        """Why a running session's process is taken to have died, or None while it holds its lease."""
+        if row.lease_expires is None:
+            return "it holds no lease"
+        if row.lease_expires <= now:
+            expired = f"{row.lease_expires:%Y-%m-%d %H:%M:%S} UTC"
+            return f"its lease expired at {expired} ({_who(row.holder)} stopped renewing it)"
+        if _holder_ended(row.holder):
+            return f"its process ({_who(row.holder)}) has ended"
+        return None
+
+    @staticmethod
+    def _mark_interrupted(session: orm.Session, row: TherapySession, now: datetime, reason: str) -> None:
+        row.status, row.ended_at = "interrupted", now
+        elapsed = max((now - row.started_at).total_seconds(), 0.0)
+        session.add(Event(session_id=row.id, time=elapsed, at=now, kind="interrupted", detail={"reason": reason}))
+
+    def reap(self) -> list[dict[str, Any]]:
+        """Mark interrupted every running session whose process has died: its lease expired, or
+        its process (on this machine) has ended. Opening the record does this.
+
+        Each gets an ``"interrupted"`` event whose reason says how it was found; everything it
+        recorded stays.
+
+        Returns
+        -------
+        list of dict
+            The sessions marked: ``{"id", "patient_id", "number", "reason"}``.
+        """
+        query = (
+            sa.select(TherapySession).where(TherapySession.status == "running").order_by(TherapySession.id)
+        ).with_for_update()
+        found = []
+        with self._tx() as session:
+            rows = list(session.scalars(query))
+            if not rows:
+                return []
+            now = self._clock(session)
+            for row in rows:
+                reason = self._left_running(row, now)
+                if reason is not None:
+                    reason = f"left running: {reason}; found when the record was opened"
+                    self._mark_interrupted(session, row, now, reason)
+                    found.append({"id": row.id, "patient_id": row.patient_id, "number": row.number, "reason": reason})
+        return found
+
+    def renew(self, session_id: int, lease: float = LEASE) -> bool:
+        """Renew a running session's lease for ``lease`` seconds from now.
+
+        Returns
+        -------
+        bool
+            False when the session is no longer running (it ended, or was found dead and marked
+            interrupted): its process must stop writing to it.
+        """
+        seconds = _seconds(lease, "lease")
+        with self._tx() as session:
+            row = session.get(TherapySession, session_id, with_for_update=True)
+            if row is None or row.status != "running":
+                return False
+            row.lease_expires = self._clock(session) + timedelta(seconds=seconds)
+            return True
+
     # --- patients -----------------------------------------------------------------------------
 
     def add_patient(self, patient_id: str, notes: Mapping[str, Any] | None = None) -> bool:
@@ -611,7 +773,8 @@ class Record:
         Parameters
         ----------
         patient_id : str
-            The patient's ID as the clinic gives it (1 to 128 characters, no surrounding spaces).
+            The patient's ID as the clinic gives it (:func:`check_patient_id`: 1 to 128
+            printable characters, no spaces at either end; a ``ValueError`` otherwise).
         notes : mapping, optional
             JSON-able notes, e.g. a simulated patient's parameters.
 
@@ -620,7 +783,7 @@ class Record:
         bool
             Whether the patient was added (False: they were there).
         """
-        _check_patient_id(patient_id)
+        check_patient_id(patient_id)
         plain = _mapping(notes, "notes")
         try:
             with self._tx() as session:
@@ -657,9 +820,21 @@ class Record:
     # --- sessions -----------------------------------------------------------------------------
 
     def start_session(
-        self, patient_id: str, protocol: str, protocol_toml: str, simulated: bool, config: Mapping[str, Any]
+        self,
+        patient_id: str,
+        protocol: str,
+        protocol_toml: str,
+        simulated: bool,
+        config: Mapping[str, Any],
+        lease: float = LEASE,
     ) -> int:
-        """Start a session of a patient: numbered one more than their latest, status running.
+        """Start a session of a patient: numbered one more than their latest, status running,
+        holding a lease of ``lease`` seconds that its process renews (:meth:`renew`).
+
+        A running session of the patient whose lease holds refuses the new one
+        (:class:`SessionRunning`); one whose process has died is marked interrupted first. The
+        check and the new row are one transaction, and a unique index on the running sessions
+        settles two processes that start at the same moment: one of them is refused.
 
         Parameters
         ----------
@@ -673,19 +848,50 @@ class Record:
             Whether the session runs on a simulated patient.
         config : mapping
             JSON-able configuration the session runs with.
+        lease : float
+            Seconds the lease lasts unless renewed (:data:`LEASE`).
 
         Returns
         -------
         int
             The session's ID (not its number: see :meth:`sessions`).
+
+        Raises
+        ------
+        SessionRunning
+            The patient has a session running whose lease holds.
         """
         plain = _mapping(config, "config")
         if not isinstance(protocol_toml, str):
             raise TypeError(f"protocol_toml must be TOML text, not a {type(protocol_toml).__name__}")
+        seconds = _seconds(lease, "lease")
+        holder = _this_process()
+        running = (
+            sa.select(TherapySession)
+            .where(TherapySession.patient_id == patient_id, TherapySession.status == "running")
+            .with_for_update()
+        )
         for attempt in range(5):
             try:
                 with self._tx() as session:
                     self._get(session, Patient, patient_id, "patient")
+                    others = list(session.scalars(running))
+                    now = self._clock(session)
+                    for other in others:
+                        reason = self._left_running(other, now)
+                        if reason is None:
+                            assert other.lease_expires is not None
+                            raise SessionRunning(
+                                f"--db {self.url}: patient {patient_id} has session {other.number} running "
+                                f"({_who(other.holder)}, its lease renewed until "
+                                f"{other.lease_expires:%Y-%m-%d %H:%M:%S} UTC): one session per patient at a time; "
+                                "wait for it to end, or stop it"
+                            )
+                        reason = f"left running: {reason}; found when the patient's next session started"
+                        self._mark_interrupted(session, other, now, reason)
+                        self.reaped.append(
+                            {"id": other.id, "patient_id": patient_id, "number": other.number, "reason": reason}
+                        )
                     latest = session.scalar(
                         sa.select(sa.func.max(TherapySession.number)).where(TherapySession.patient_id == patient_id)
                     )
@@ -700,11 +906,13 @@ class Record:
                         simulated=bool(simulated),
                         config=plain,
                         summary=None,
+                        lease_expires=now + timedelta(seconds=seconds),
+                        holder=holder,
                     )
                     session.add(row)
                     session.flush()
                     return row.id
-            except _Conflict:  # another process took the same number: count again
+            except _Conflict:  # another process started one at the same moment: look again
                 if attempt == 4:
                     raise
         raise AssertionError("unreachable")
@@ -737,17 +945,15 @@ class Record:
         RecordError
             No such session, or it has ended already.
         """
-        now = _now()
         with self._tx() as session:
             row: TherapySession = self._get(session, TherapySession, session_id, "session")
             self._running(row)
-            row.status, row.ended_at = "interrupted", now
-            elapsed = (now - row.started_at).total_seconds()
-            session.add(Event(session_id=row.id, time=elapsed, at=now, kind="interrupted", detail={"reason": reason}))
+            self._mark_interrupted(session, row, self._clock(session), str(reason))
 
     def sessions(self, patient_id: str) -> list[dict[str, Any]]:
         """A patient's sessions by number: ``{"id", "patient_id", "number", "protocol",
-        "protocol_toml", "started_at", "ended_at", "status", "simulated", "config", "summary"}``."""
+        "protocol_toml", "started_at", "ended_at", "status", "simulated", "config", "summary",
+        "lease_expires", "holder"}``."""
         query = sa.select(TherapySession).where(TherapySession.patient_id == patient_id).order_by(TherapySession.number)
         with self._tx() as session:
             return [
@@ -763,6 +969,8 @@ class Record:
                     "simulated": s.simulated,
                     "config": s.config,
                     "summary": s.summary,
+                    "lease_expires": s.lease_expires,
+                    "holder": s.holder,
                 }
                 for s in session.scalars(query)
             ]
@@ -1043,6 +1251,98 @@ class Record:
             )
 
 
-def _check_patient_id(patient_id: object) -> None:
-    if not isinstance(patient_id, str) or not patient_id or len(patient_id) > 128 or patient_id != patient_id.strip():
-        raise ValueError(f"a patient ID is 1 to 128 characters without surrounding spaces, not {patient_id!r}")
+# --- patient IDs ------------------------------------------------------------------------------
+
+_ID_RULE = f"1 to {PATIENT_ID_LENGTH} printable characters, no spaces at either end"
+
+
+def _char(c: str) -> str:
+    return f"U+{ord(c):04X} ({unicodedata.name(c, unicodedata.category(c))})"
+
+
+def check_patient_id(patient_id: object) -> str:
+    """``patient_id`` if it is a patient ID, else a one-line ``ValueError`` that says why.
+
+    A patient ID is 1 to :data:`PATIENT_ID_LENGTH` characters, each printable
+    (:meth:`str.isprintable`: no control characters such as a newline, no format characters such
+    as the bidirectional overrides U+202E and U+2066-U+2069 or a zero-width space, no separator
+    but the plain space), with no whitespace at either end: what a listing prints is then what
+    the record holds, one line per patient. The message never shows the ID itself.
+    """
+    if not isinstance(patient_id, str):
+        raise ValueError(f"patient ID: a string of {_ID_RULE}, not a {type(patient_id).__name__}")
+    if not patient_id:
+        raise ValueError(f"patient ID: empty; give {_ID_RULE}")
+    if len(patient_id) > PATIENT_ID_LENGTH:
+        raise ValueError(f"patient ID: {len(patient_id)} characters, longer than {PATIENT_ID_LENGTH}; give {_ID_RULE}")
+    bad = next((i for i, c in enumerate(patient_id) if not c.isprintable()), None)
+    if bad is not None:
+        raise ValueError(f"patient ID: character {bad + 1} is {_char(patient_id[bad])}, not printable; give {_ID_RULE}")
+    if patient_id != patient_id.strip():
+        end = 1 if patient_id[0].isspace() else len(patient_id)
+        raise ValueError(f"patient ID: character {end} is a space at its end; give {_ID_RULE}")
+    return patient_id
+
+
+def shown_patient_id(patient_id: str) -> str:
+    """A patient ID as a listing prints it: as it is when it follows :func:`check_patient_id`'s
+    rules, else escaped (``ascii``, quoted), so that an ID recorded by an older version cannot
+    break a line or reorder what a terminal shows."""
+    try:
+        return check_patient_id(patient_id)
+    except ValueError:
+        return ascii(patient_id)
+
+
+# --- who runs a session -----------------------------------------------------------------------
+
+
+def _read(path: str) -> str | None:
+    try:
+        with open(path) as f:
+            return f.read().strip()
+    except OSError:
+        return None
+
+
+def _proc_stat(pid: int) -> tuple[str, str] | None:
+    """A process's state letter and start time (clock ticks since boot) from ``/proc``, or None
+    when there is no such process (or no ``/proc``)."""
+    text = _read(f"/proc/{pid}/stat")
+    if text is None or ")" not in text:
+        return None
+    fields = text.rsplit(")", 1)[1].split()  # the name in parentheses may hold spaces
+    return (fields[0], fields[19]) if len(fields) > 19 else None
+
+
+def _machine() -> dict[str, str | None]:
+    """What makes two processes' IDs comparable: the same boot of the same kernel and the same
+    process namespace (a container has its own)."""
+    try:
+        pid_ns = os.readlink("/proc/self/ns/pid")
+    except OSError:
+        pid_ns = None
+    return {"boot": _read("/proc/sys/kernel/random/boot_id"), "pid_ns": pid_ns}
+
+
+def _this_process() -> dict[str, Any]:
+    stat = _proc_stat(os.getpid())
+    return {"host": socket.gethostname(), "pid": os.getpid(), "start": stat[1] if stat else None, **_machine()}
+
+
+def _holder_ended(holder: Mapping[str, Any] | None) -> bool:
+    """Whether the process that holds a lease is known to have ended: only a process of this
+    machine can be checked (anything else: not known, the lease decides)."""
+    if not holder or holder.get("start") is None or holder.get("boot") is None or holder.get("pid_ns") is None:
+        return False
+    if {"boot": holder["boot"], "pid_ns": holder["pid_ns"]} != _machine():
+        return False
+    stat = _proc_stat(int(holder["pid"]))
+    # gone, a zombie (killed, not yet reaped by its parent), or the ID reused by a newer process
+    return stat is None or stat[0] in ("Z", "X") or stat[1] != str(holder["start"])
+
+
+def _who(holder: Mapping[str, Any] | None) -> str:
+    if not holder:
+        return "an unknown process"
+    return f"pid {holder.get('pid')} on {holder.get('host')}"

@@ -29,6 +29,7 @@ The phases:
 from __future__ import annotations
 
 import math
+import threading
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -222,6 +223,50 @@ class RigStopped(RuntimeError):
     """The supervisor stopped the arm during a phase: the session ends there."""
 
 
+class Terminated(BaseException):
+    """A signal ended the session (SIGTERM, SIGINT): raised by the command's signal handler.
+
+    A ``BaseException``, as ``KeyboardInterrupt`` is, so that no ``except Exception`` on the way
+    swallows it; not a ``KeyboardInterrupt``, which the real-time loop takes as an e-stop and
+    returns from (its ``finally`` still vents the arm on the way out)."""
+
+    def __init__(self, signum: int, name: str):
+        super().__init__(name)
+        self.signum, self.name = signum, name
+
+
+class _Lease:
+    """Renews a running session's lease every ``every`` seconds from a thread of its own, so that
+    a phase that writes nothing for a while (a kernel compiling, a long rest) keeps it; stops when
+    the session ends. A renewal that fails (the record busy) is tried again at the next tick; one
+    that finds the session no longer running stops renewing (``lost``)."""
+
+    def __init__(self, record: Record, session_id: int, lease: float, every: float):
+        self.record, self.session_id, self.lease, self.every = record, session_id, lease, every
+        self.lost = False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"lease of session {session_id}", daemon=True)
+
+    def _run(self) -> None:
+        from .record import RecordError
+
+        while not self._stop.wait(self.every):
+            try:
+                if not self.record.renew(self.session_id, self.lease):
+                    self.lost = True
+                    return
+            except RecordError:
+                continue
+
+    def __enter__(self) -> _Lease:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
 @dataclass
 class SessionOutcome:
     """What one session did: its record id and number, the range of motion and calibration it
@@ -282,6 +327,14 @@ class TherapyRunner:
         The simulated patient (with the simulated device).
     progress : callable, optional
         ``progress(event, info)``: ``"phase"``, ``"repetition"`` (with its metrics), ``"session"``.
+    lease, renew_every : float
+        The running session's lease and how often it is renewed (s): :data:`~rehab_ilc.therapy.record.LEASE`,
+        :data:`~rehab_ilc.therapy.record.RENEW_EVERY`.
+
+    Attributes
+    ----------
+    current : tuple of int or None
+        ``(session_id, number)`` of the session running, or of the last one started.
     """
 
     def __init__(
@@ -293,9 +346,16 @@ class TherapyRunner:
         device: Any,
         patient: SimulatedPatient | None = None,
         progress: Callable[[str, dict], None] | None = None,
+        lease: float | None = None,
+        renew_every: float | None = None,
     ):
+        from .record import LEASE, RENEW_EVERY
+
         self.protocol, self.text, self.record, self.patient_id = protocol, protocol_text, record, patient_id
         self.device, self.patient, self.progress = device, patient, progress
+        self.lease = LEASE if lease is None else float(lease)
+        self.renew_every = RENEW_EVERY if renew_every is None else float(renew_every)
+        self.current: tuple[int, int] | None = None
         self.base = protocol_config(protocol)
         self.record.add_patient(patient_id, {"simulated": patient.to_dict()} if patient is not None else {})
 
@@ -329,8 +389,16 @@ class TherapyRunner:
         number = len(prior) + 1
         cfg = self._day_config(number)
         session_id = rec.start_session(
-            self.patient_id, self.protocol.name, self.text, self.device.simulated, _plain(cfg.to_dict())
+            self.patient_id, self.protocol.name, self.text, self.device.simulated, _plain(cfg.to_dict()), self.lease
         )
+        self.current = (session_id, number)
+        with _Lease(rec, session_id, self.lease, self.renew_every):
+            return self._session(session_id, number, cfg, prior)
+
+    def _session(self, session_id: int, number: int, cfg: Config, prior: list[dict[str, Any]]) -> SessionOutcome:
+        from .record import RecordError
+
+        rec = self.record
         out = SessionOutcome(session_id, number)
         last = next((s for s in reversed(prior) if s.get("summary")), None)
         fraction = None if last is None else (last["summary"] or {}).get("range_fraction")
@@ -349,7 +417,13 @@ class TherapyRunner:
                     summary = self._exercise(phase, name, state, phase_id, session_id, out)
                 rec.end_phase(phase_id, _plain(summary))
         except BaseException as err:
-            rec.interrupted(session_id, f"{type(err).__name__}: {err}"[:500])
+            reason = f"{err.name}: the process was asked to stop" if isinstance(err, Terminated) else f"{err}"
+            try:
+                rec.interrupted(session_id, f"{type(err).__name__}: {reason}"[:500])
+            except RecordError:
+                # the record cannot be written (locked, gone, read-only) or the session was ended
+                # meanwhile: its lease runs out and the next opening marks it
+                pass
             raise
         out.range_fraction = state.fraction if state.fraction is not None else 0.0
         out.summary = _plain(
