@@ -145,3 +145,10 @@ def test_resolved_config_round_trips_through_toml(tmp_path):
     f.write_text(config_toml(cfg))
     again = load_config(f)
     assert again == cfg
+
+
+def test_thousands_of_bad_entries_are_one_short_line():
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides=["controller.gamma=[" + ",".join(["-1"] * 5000) + "]"])
+    msg = str(err.value)
+    assert msg.startswith("controller.gamma") and msg.endswith(" more") and len(msg) < 1000, msg[:1000]

@@ -12,6 +12,7 @@ from rehab_ilc.studies.spec import (
     parse_study,
     parse_tune,
     plan_members,
+    read_toml,
     resolve_base,
     sample_population,
 )
@@ -181,3 +182,34 @@ def test_member_config_leaves_the_base_as_it_was():
     assert base == before
     assert cfg.arm.masses == [1.5, 1.1] and cfg.arm.lengths == [0.4, 0.4] and cfg.controller.kp == [9, 9]
     assert cfg.arm.com == base["arm"]["com"] and cfg.controller.kd == base["controller"]["kd"]
+
+
+@pytest.mark.parametrize("what", ["STUDY", "TUNE", "base.config"])
+@pytest.mark.parametrize(
+    "text, expect",
+    [
+        ('[grid]\n"controller.kp" = ' + "[" * 5000 + "]" * 5000, r'line 2 \(grid\."controller\.kp"\): arrays and tables'),
+        ("[population]\nsize = " + "9" * 4400, r"line 2 \(population\.size\): integers may have at most 4300"),
+    ],
+    ids=["nested 5000 deep", "4400 digits"],
+)
+def test_a_file_python_cannot_read_is_one_line_naming_the_file_and_the_key(tmp_path, what, text, expect):
+    f = tmp_path / "s.toml"
+    f.write_text(text + "\n")
+    with pytest.raises(StudyError, match=rf"^{what}: {f}: {expect}") as err:
+        read_toml(f, what)
+    assert "\n" not in str(err.value)
+
+
+def test_a_base_config_python_cannot_read_names_it(tmp_path):
+    (tmp_path / "deep.toml").write_text("[controller]\nkp = " + "[" * 5000 + "]" * 5000 + "\n")
+    spec = parse_study({"base": {"config": "deep.toml"}})
+    with pytest.raises(StudyError, match=r"^base: base\.config: .*deep\.toml: line 2 \(controller\.kp\)"):
+        resolve_base(spec.base, tmp_path)
+
+
+def test_a_long_value_in_a_study_error_is_cut():
+    with pytest.raises(StudyError) as err:
+        parse_study(_study(seeds=[-1] * 5000))
+    msg = str(err.value)
+    assert len(msg) < 600 and msg.endswith("; and 4995 more"), msg[:600]

@@ -72,3 +72,25 @@ def test_the_exercise_is_centred_and_scaled():
     t = exercise_trajectory([0.1, 0.8], [0.3, 0.5], 0.5)
     assert t["kind"] == "paper_sinusoid" and t["duration"] == 2.0
     assert t["offset"] == [0.1, 0.8] and t["amplitude"] == [0.3, 0.5]
+
+
+@pytest.mark.parametrize(
+    "line, expect",
+    [
+        ('"controller.kp" = ' + "[" * 5000 + "]" * 5000, r'\(set\."controller\.kp"\): arrays and tables may nest at most'),
+        ('"simulation.iterations" = ' + "9" * 4400, r'\(set\."simulation\.iterations"\): integers may have at most 4300'),
+    ],
+    ids=["nested 5000 deep", "4400 digits"],
+)
+def test_a_protocol_python_cannot_read_is_one_line_naming_the_file_and_the_key(tmp_path, line, expect):
+    f = tmp_path / "p.toml"
+    f.write_text(f'name = "p"\n[[phases]]\nkind = "prom_check"\n[set]\n{line}\n')
+    with pytest.raises(ProtocolError, match=rf"^PROTOCOL: {f}: line 5 {expect}") as err:
+        load_protocol(f)
+    assert "\n" not in str(err.value)
+
+
+def test_a_long_value_in_a_protocol_error_is_cut():
+    with pytest.raises(ProtocolError) as err:
+        parse_protocol(_ok(name=list(range(10000))))
+    assert len(str(err.value)) < 200, str(err.value)[:600]

@@ -652,7 +652,14 @@ def _format_validation_error(err: ValidationError) -> str:
             else:
                 line += f" (to put {path} back to its default, use --unset {path})"
         lines.append(line)
-    return "; ".join(lines)
+    return join_errors(lines)
+
+
+def join_errors(lines: list[str], shown: int = 5) -> str:
+    """The first ``shown`` of ``lines`` joined by "; ", and how many more there are (a list of
+    thousands of bad entries is one short line, not thousands)."""
+    more = len(lines) - shown
+    return "; ".join(lines[:shown]) + (f"; and {more} more" if more > 0 else "")
 
 
 def _section_model(path: str) -> type[BaseModel] | None:

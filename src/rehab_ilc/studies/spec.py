@@ -50,7 +50,8 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from ..io.config import ConfigError, deep_merge, preset_dict, validate
+from ..io import tomlfile
+from ..io.config import ConfigError, deep_merge, join_errors, preset_dict, validate
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -337,6 +338,12 @@ def _error_path(loc) -> str:
     return ".".join(parts)
 
 
+def shown(value, limit: int = 60) -> str:
+    """``repr(value)``, cut to ``limit`` characters (a value can be a list of thousands)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _format(err: ValidationError) -> str:
     lines = []
     for e in err.errors():
@@ -351,18 +358,21 @@ def _format(err: ValidationError) -> str:
         value = e.get("input")
         line = f"{path}: {msg}" if path else msg
         if "got" not in msg and not isinstance(value, dict) and e["type"] != "missing":
-            line += f", got {value!r}"
+            line += f", got {shown(value)}"
         if line not in lines:
             lines.append(line)
-    return "; ".join(lines)
+    return join_errors(lines)
 
 
 def read_toml(path: Path, what: str) -> dict:
+    """The TOML file at ``path`` (:func:`rehab_ilc.io.tomlfile.read`); :class:`StudyError`
+    naming ``what`` (the argument or key that gave the path) and the file otherwise."""
     if not path.is_file():
         raise StudyError(f"{what}: no such file {str(path)!r}")
     try:
-        with path.open("rb") as f:
-            return tomllib.load(f)
+        return tomlfile.read(path)
+    except tomlfile.TomlLimitError as err:  # too large, nested too deep, an integer past 4300 digits
+        raise StudyError(f"{what}: {path}: {err}") from None
     except tomllib.TOMLDecodeError as err:
         raise StudyError(f"{what}: {path} is not valid TOML: {' '.join(str(err).split())}") from None
     except UnicodeDecodeError:

@@ -64,7 +64,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from ..io.config import ConfigError
+from ..io import tomlfile
+from ..io.config import ConfigError, join_errors
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -238,10 +239,11 @@ def parse_protocol(data: dict) -> Protocol:
             path = _path(e["loc"])
             line = f"{path}: {msg}" if path else msg
             if "got" not in msg and e["type"] != "missing" and not isinstance(e.get("input"), dict):
-                line += f", got {e.get('input')!r}"
+                text = repr(e.get("input"))
+                line += f", got {text if len(text) <= 60 else text[:57] + '...'}"
             if line not in lines:
                 lines.append(line)
-        raise ProtocolError("; ".join(lines)) from None
+        raise ProtocolError(join_errors(lines)) from None
 
 
 def available_protocols() -> list[str]:
@@ -262,10 +264,18 @@ def load_protocol(name_or_path: str | Path) -> tuple[Protocol, str]:
             )
         path = shipped
     try:
-        text = path.read_text(encoding="utf-8")
-        data = tomllib.loads(text)
+        with path.open("rb") as f:
+            raw = f.read(tomlfile.MAX_BYTES + 1)
+        if len(raw) > tomlfile.MAX_BYTES:
+            raise tomlfile.TomlLimitError(f"a protocol may hold at most {tomlfile.MAX_BYTES // 2**20} MiB")
+        text = raw.decode("utf-8")
+        data = tomlfile.loads(text)
+    except tomlfile.TomlLimitError as err:  # too large, nested too deep, an integer past 4300 digits
+        raise ProtocolError(f"PROTOCOL: {path}: {err}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ProtocolError(f"PROTOCOL: {path} is not valid TOML: {' '.join(str(err).split())}") from None
+    except OSError as err:
+        raise ProtocolError(f"PROTOCOL: {path} must be a readable file ({err.strerror or err})") from None
     return parse_protocol(data), text
 
 
