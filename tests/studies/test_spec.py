@@ -188,7 +188,10 @@ def test_member_config_leaves_the_base_as_it_was():
 @pytest.mark.parametrize(
     "text, expect",
     [
-        ('[grid]\n"controller.kp" = ' + "[" * 5000 + "]" * 5000, r'line 2 \(grid\."controller\.kp"\): arrays and tables'),
+        (
+            '[grid]\n"controller.kp" = ' + "[" * 5000 + "]" * 5000,
+            r'line 2 \(grid\."controller\.kp"\): arrays and tables',
+        ),
         ("[population]\nsize = " + "9" * 4400, r"line 2 \(population\.size\): integers may have at most 4300"),
     ],
     ids=["nested 5000 deep", "4400 digits"],

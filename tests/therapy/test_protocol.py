@@ -77,8 +77,14 @@ def test_the_exercise_is_centred_and_scaled():
 @pytest.mark.parametrize(
     "line, expect",
     [
-        ('"controller.kp" = ' + "[" * 5000 + "]" * 5000, r'\(set\."controller\.kp"\): arrays and tables may nest at most'),
-        ('"simulation.iterations" = ' + "9" * 4400, r'\(set\."simulation\.iterations"\): integers may have at most 4300'),
+        (
+            '"controller.kp" = ' + "[" * 5000 + "]" * 5000,
+            r'\(set\."controller\.kp"\): arrays and tables may nest at most',
+        ),
+        (
+            '"simulation.iterations" = ' + "9" * 4400,
+            r'\(set\."simulation\.iterations"\): integers may have at most 4300',
+        ),
     ],
     ids=["nested 5000 deep", "4400 digits"],
 )

@@ -35,7 +35,7 @@ _TOKENS = re.compile(
     r'"""(?:[^\\]|\\.)*?"""|\'\'\'.*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'[^\'\n]*\'|#[^\n]*|[\[\]{}]',
     re.S,
 )
-_LONG_INTEGER = re.compile(r"(?<![\w.])[+-]?(?:\d_?){%d,}(?![\w.])" % (MAX_INT_DIGITS + 1))
+_LONG_INTEGER = re.compile(r"(?<![\w.])[+-]?(?:\d_?){" + str(MAX_INT_DIGITS + 1) + r",}(?![\w.])")
 
 
 class TomlLimitError(ValueError):
