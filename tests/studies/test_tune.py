@@ -9,7 +9,7 @@ import xarray as xr
 
 from rehab_ilc.io.config import load_config
 from rehab_ilc.simulation.batch import simulate_batch
-from rehab_ilc.studies.spec import StudyError, member_configs, parse_tune
+from rehab_ilc.studies.spec import PopulationSpec, StudyError, member_configs, parse_tune, plan_members
 from rehab_ilc.studies.tune import prepare_tune, tune
 
 pytestmark = pytest.mark.slow
@@ -70,6 +70,16 @@ def test_tuning_objective_best_toml_validation_and_resume(tmp_path, client):
         assert ds.sizes["member"] == 4 and (ds.status.values == "ok").all()
         assert v[name] == pytest.approx(_p90_worse_joint(ds, 3), rel=1e-12)
     assert v["ratio"] == pytest.approx(v["base"] / v["tuned"])
+    # held out: the members are [validate]'s own draw of the training distributions (its seed and
+    # size), none of them a training member, and the same for the tuned and the base gains
+    vary = TUNE["population"]["vary"]
+    held_out = plan_members({}, PopulationSpec(size=4, seed=42, vary=vary)).values["arm.masses"]
+    training = plan_members({}, PopulationSpec(size=5, seed=3, vary=vary)).values["arm.masses"]
+    assert np.array_equal(np.asarray(prepared.plan.values["arm.masses"], float), np.asarray(training, float))
+    for name in ("tuned", "base"):
+        ds = xr.open_zarr(out / "validation" / name / "results.zarr")
+        np.testing.assert_array_equal(np.asarray(ds["arm.masses"].values, float), np.asarray(held_out, float))
+    assert not {tuple(m) for m in np.asarray(held_out, float)} & {tuple(m) for m in np.asarray(training, float)}
     # resumed: nothing more to run, the same best
     again = tune(prepared, out, client=client)
     assert again.trials_run == 0 and again.best_number == outcome.best_number
