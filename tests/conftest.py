@@ -3,7 +3,8 @@
 numba's ``cache=True`` does not recompile a cached kernel when a function it calls in another
 module changes, so a stale cache can run old code under new tests. Every run of the suite
 compiles into a new, empty cache directory (``NUMBA_CACHE_DIR``, set before numba is first
-imported; the processes the tests start inherit it), so the tests test the code on disk.
+imported; the processes the tests start inherit it), so the tests test the code on disk. Only ``REHAB_ILC_NUMBA_CACHE_DIR``, set on purpose by a run
+that changes no compiled code between its test runs (``tools/mutation.py``), shares one cache.
 """
 
 import atexit
@@ -11,9 +12,14 @@ import os
 import shutil
 import tempfile
 
-_CACHE = tempfile.mkdtemp(prefix="rehab_ilc-numba-cache-")
-os.environ["NUMBA_CACHE_DIR"] = _CACHE
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+if os.environ.get("REHAB_ILC_NUMBA_CACHE_DIR"):
+    # a run that changes no compiled code shares one cache between its test runs (the mutation
+    # run of tools/mutation.py, whose mutated modules define no kernel): set on purpose, kept
+    os.environ["NUMBA_CACHE_DIR"] = os.environ["REHAB_ILC_NUMBA_CACHE_DIR"]
+else:
+    _CACHE = tempfile.mkdtemp(prefix="rehab_ilc-numba-cache-")
+    os.environ["NUMBA_CACHE_DIR"] = _CACHE
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 
 import numpy as np
 import pytest
