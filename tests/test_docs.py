@@ -46,6 +46,7 @@ def test_no_file_speaks_of_issues_work_sessions_or_run_times():
         *sorted((ROOT / "src").rglob("*.py")),
         *sorted((ROOT / "tests").rglob("*.py")),
         *sorted((ROOT / "benchmarks").rglob("*.py")),
+        *sorted((ROOT / "tools").rglob("*.py")),
         *sorted((ROOT / "src").rglob("*.toml")),
     ]
     found = []
