@@ -308,6 +308,11 @@ class _StudyProgress:
         else:
             self.console.print(f"stability check: all {members} members pass")
 
+    def damaged(self, lines: list[str]) -> None:
+        # shown even with --quiet: the store did not hold what it said it did
+        for line in lines:
+            self.console.print(f"store: {line}", markup=False, highlight=False)
+
     def advance(self, members: int) -> None:
         if self.bar is None:
             return

@@ -22,13 +22,13 @@ import os
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 from .chunk import INVARIANT, check_chunk, run_chunk, warm
 from .spec import MemberPlan, StudyError, StudySpec, check_members, parse_study, plan_members, read_toml, resolve_base
-from .store import RunStore
+from .store import RunStore, Verification
 
 if TYPE_CHECKING:
     from distributed import Client
@@ -47,11 +47,15 @@ class Progress(Protocol):
 
     def advance(self, members: int) -> None: ...
 
+    def damaged(self, lines: list[str]) -> None: ...
+
 
 @dataclass
 class StudyOutcome:
     """What :func:`run_study` did: the members in all, the chunks it ran and those it found
-    done (resumed), its wall time (s), the control periods it simulated and the dashboard's address."""
+    done (resumed), its wall time (s), the control periods it simulated, the dashboard's address,
+    the chunks it recomputed because the store did not hold what their markers recorded, and
+    what it said of the store's damage (one line each)."""
 
     out: Path
     members: int
@@ -61,6 +65,8 @@ class StudyOutcome:
     seconds: float
     steps: int
     dashboard: str | None
+    recomputed: list[int] = field(default_factory=list)
+    damage: list[str] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -187,8 +193,12 @@ def run_study(
     prepared = study if isinstance(study, PreparedStudy) else load_study(study)
     spec, plan = prepared.spec, prepared.plan
     store = RunStore.open(out, prepared.resolved, plan.size, spec.chunk)
-    done = store.done()
+    found = store.verify(plan, _attrs(prepared))  # before a marker is trusted
+    done = found.done
     todo = [c for c in range(store.n_chunks) if c not in done]
+    damage = _damage_lines(store, found)
+    if damage and progress is not None:
+        progress.damaged(damage)
     t0 = time.perf_counter()
     steps = 0
     dashboard = None
@@ -203,8 +213,48 @@ def run_study(
     elif progress is not None:
         progress.start(plan.size, plan.size, None, 0)
     return StudyOutcome(
-        Path(out), plan.size, store.n_chunks, len(todo), len(done), time.perf_counter() - t0, steps, dashboard
+        Path(out),
+        plan.size,
+        store.n_chunks,
+        len(todo),
+        len(done),
+        time.perf_counter() - t0,
+        steps,
+        dashboard,
+        sorted(found.damaged),
+        damage,
     )
+
+
+def _damage_lines(store: RunStore, found: Verification) -> list[str]:
+    """What :meth:`RunStore.verify` found, one line each: its repairs, then the damaged chunks
+    (one line per chunk, or one for all the chunks of one reason when there are more than 3)."""
+    lines = list(found.repaired)
+    reasons: dict[str, list[int]] = {}
+    for c, why in sorted(found.damaged.items()):
+        reasons.setdefault(why, []).append(c)
+    for why, chunks in reasons.items():
+        if len(chunks) <= 3:
+            for c in chunks:
+                m = store.chunk_members(c)
+                lines.append(f"chunk {c} (members {m.start}-{m.stop - 1}): {why}; recomputing it")
+        else:
+            lines.append(f"{len(chunks)} chunks ({_spans(chunks)}): {why}; recomputing them")
+    return lines
+
+
+def _spans(values: list[int]) -> str:
+    """Sorted integers as spans: ``0-3, 7, 9-10``."""
+    out: list[str] = []
+    start = prev = values[0]
+    for v in [*values[1:], None]:
+        if v is not None and v == prev + 1:
+            prev = v
+            continue
+        out.append(f"{start}-{prev}" if prev > start else str(start))
+        if v is not None:
+            start = prev = v
+    return ", ".join(out)
 
 
 def _dashboard(client: Client) -> str | None:

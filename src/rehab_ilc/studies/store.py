@@ -9,19 +9,28 @@ with ``joint`` for a pair), and ``grid_point``, ``replicate`` and ``seed_index``
 each member comes from. Its Zarr chunks are the study's chunks: each chunk of members is
 written to files of its own.
 
-A chunk counts as done when ``DIR/chunks/NNNNNN.json`` exists: written (by a rename) after its
-metrics and status are in ``results.zarr``. A study killed at any moment therefore loses at
-most the chunks in flight; rerunning it recomputes exactly the chunks without that file (a
-member's result does not depend on its chunk or worker, so a chunk half-written when the
-process died is overwritten with the same numbers). ``study.toml`` holds the resolved study
-(the study file, and the base config it resolved to); a directory holding another study is
-refused.
+A chunk's marker ``DIR/chunks/NNNNNN.json`` is written (by a rename) after its metrics and
+status are in ``results.zarr``; it records the chunk's members and, per variable, a SHA-256
+digest of the values written. A study killed at any moment therefore loses at most the chunks
+in flight. Before a rerun trusts a marker, :meth:`RunStore.verify` reads the chunk back from
+``results.zarr`` and compares digests: a chunk whose marker is missing, unreadable or whose
+values differ (a deleted, truncated or overwritten Zarr chunk file) is recomputed (a member's
+result does not depend on its chunk or worker, so it is rewritten with the same numbers). A
+missing ``.zgroup``, group attributes or consolidated metadata are rewritten; a store whose
+arrays cannot be read at all is laid out again and every chunk recomputed (only when it holds
+nothing but what a study writes). ``study.toml`` holds the resolved study (the study file, and
+the base config it resolved to); a directory holding another study is refused, and so is one
+whose ``study.toml`` cannot be read.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
+import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -71,8 +80,12 @@ def claim_directory(out: Path, filename: str, resolved: dict, what: str) -> None
         refuse_link(out)
     except OutputDirError as err:
         raise StudyError(str(err)) from None
-    if path.exists():
-        held, new = canonical(_read(path)), canonical(_read_text(text))
+    if path.exists() or path.is_symlink():
+        new = canonical(_read_text(text))
+        held = canonical(_read_held(path, out))
+        if not set(new) <= set(held):
+            missing = ", ".join(f"[{k}]" for k in new if k not in held)
+            raise StudyError(_damaged(path, out, f"it has no {missing}"))
         if held != new:
             raise StudyError(
                 f"--out: {out} holds another {what} (its {filename} differs at {_first_difference(held, new)}); "
@@ -83,6 +96,65 @@ def claim_directory(out: Path, filename: str, resolved: dict, what: str) -> None
         raise StudyError(f"--out: {out} is not empty and holds no {filename}: give a new or empty directory")
     mark_output_dir(out, what)
     write_text_atomic(path, text)
+
+
+def _damaged(path: Path, out: Path, why: str) -> str:
+    return (
+        f"--out: {path} is damaged ({why}); it says what {out} holds, so nothing is resumed: "
+        f"restore it, or remove {out} or choose another --out"
+    )
+
+
+def _read_held(path: Path, out: Path) -> dict:
+    """The TOML at ``path`` (a run directory's own file); :class:`StudyError` in one line when
+    it cannot be read."""
+    import tomllib
+
+    try:
+        return _read(path)
+    except tomllib.TOMLDecodeError as err:
+        raise StudyError(_damaged(path, out, f"not valid TOML: {' '.join(str(err).split())}")) from None
+    except UnicodeDecodeError:
+        raise StudyError(_damaged(path, out, "not UTF-8 text")) from None
+    except RecursionError:
+        raise StudyError(_damaged(path, out, "nested too deep")) from None
+    except OSError as err:
+        raise StudyError(_damaged(path, out, f"cannot be read: {err.strerror or err}")) from None
+
+
+def digest(values: np.ndarray) -> str:
+    """A SHA-256 digest of an array's values, dtype and shape (every NaN counted as one: a
+    chunk of NaN is read back as Zarr's fill value, whatever NaN was written)."""
+    a = np.asarray(values)
+    if a.dtype.kind == "f":
+        a = np.where(np.isnan(a), np.nan, a)
+    a = np.ascontiguousarray(a)
+    h = hashlib.sha256(f"{a.dtype.str}{a.shape}".encode())
+    h.update(a.tobytes())
+    return h.hexdigest()
+
+
+# the variables every chunk writes (the metrics besides)
+CORE = ("diverged_at", "force_stops", "yield_trials", "refusal", "status")
+# what a study's results.zarr holds: its metadata files, and arrays of metadata and chunk keys
+_ZARR_FILES = (".zgroup", ".zattrs", ".zmetadata")
+_ARRAY_FILES = (".zarray", ".zattrs")
+_CHUNK_KEY = re.compile(r"\d+(\.\d+)*")
+
+
+@dataclass
+class Verification:
+    """What :meth:`RunStore.verify` found: the chunks ``done`` (verified), the chunks
+    ``damaged`` (chunk -> why; their markers removed, to be recomputed) and what it
+    ``repaired`` in the store's metadata, one line each."""
+
+    done: set[int] = field(default_factory=set)
+    damaged: dict[int, str] = field(default_factory=dict)
+    repaired: list[str] = field(default_factory=list)
+
+
+class _Unreadable(Exception):
+    """results.zarr's arrays cannot be read: it is laid out again."""
 
 
 class RunStore:
@@ -109,15 +181,159 @@ class RunStore:
         (out / CHUNKS).mkdir(exist_ok=True)
         return cls(out, n_members, chunk)
 
+    def marker(self, c: int) -> Path:
+        """``DIR/chunks/NNNNNN.json``: chunk ``c``'s marker."""
+        return self.out / CHUNKS / f"{c:06d}.json"
+
     def done(self) -> set[int]:
-        """The chunks whose results are in the store."""
-        out = set()
-        for p in (self.out / CHUNKS).glob("*.json"):
+        """The chunks with a marker (not verified: see :meth:`verify`)."""
+        return {c for c in range(self.n_chunks) if self.marker(c).exists()}
+
+    def verify(self, plan: MemberPlan, attrs: dict) -> Verification:
+        """Check ``results.zarr`` against the chunks' markers before a resume trusts them.
+
+        Each chunk with a marker is read back and its values' digests compared with what the
+        marker recorded; every other variable of the chunk must read back as unwritten (NaN).
+        A chunk that fails (or whose marker cannot be read) is damaged: its marker is removed
+        so that it is recomputed. ``.zgroup``, the group's attributes (``attrs``) and the
+        consolidated metadata are rewritten when missing or unreadable. A store whose arrays
+        cannot be read, or whose coordinates are not the study's (``plan``), is removed to be
+        laid out again, every chunk damaged; :class:`StudyError` when it holds anything a study
+        does not write (it is then left as it is).
+        """
+        found = Verification()
+        marks = sorted(self.done())
+        if not self.results.exists() and not self.results.is_symlink():
+            found.damaged = {c: f"{RESULTS} is missing" for c in marks}
+        else:
             try:
-                out.add(int(p.stem))
-            except ValueError:
-                continue
-        return out
+                arrays = self._open_checked(plan, attrs, found.repaired)
+            except _Unreadable as err:
+                self._remove_results(str(err))
+                found.repaired.append(f"{RESULTS} could not be read ({err}): laid out again")
+                found.damaged = {c: f"{RESULTS} was laid out again" for c in marks}
+            else:
+                coords = set(_coordinates(plan))
+                for c in marks:
+                    why = self._check_chunk(arrays, c, coords)
+                    if why is None:
+                        found.done.add(c)
+                    else:
+                        found.damaged[c] = why
+                if found.repaired or found.damaged:  # the consolidated listing: what is on disk now
+                    self._consolidate()
+        for c in found.damaged:
+            self.marker(c).unlink(missing_ok=True)
+        return found
+
+    def _open_checked(self, plan: MemberPlan, attrs: dict, repaired: list[str]) -> dict[str, Any]:
+        """``results.zarr``'s arrays by name, read from their own metadata (not the consolidated
+        copy), after rewriting a missing or unreadable ``.zgroup`` or ``.zattrs``;
+        :class:`_Unreadable` when an array cannot be read or a coordinate is not the study's."""
+        import zarr
+
+        root = self.results
+        if not root.is_dir() or root.is_symlink():
+            raise _Unreadable("it is not a directory")
+        if _json_file(root / ".zgroup") != {"zarr_format": 2}:
+            write_text_atomic(root / ".zgroup", json.dumps({"zarr_format": 2}))
+            repaired.append(f"{RESULTS}/.zgroup was missing or unreadable: rewritten")
+        held = _json_file(root / ".zattrs")
+        expect = {k: json.dumps(v) for k, v in attrs.items()}
+        if not isinstance(held, dict) or set(held) != set(expect):
+            write_text_atomic(root / ".zattrs", json.dumps(expect))
+            repaired.append(f"{RESULTS}/.zattrs was missing or unreadable: rewritten")
+        if not isinstance(_json_file(root / ".zmetadata"), dict):
+            repaired.append(f"{RESULTS}/.zmetadata was missing or unreadable: rewritten")
+        try:
+            group = zarr.open_group(str(root), mode="r+", zarr_format=2, use_consolidated=False)
+            # listed from the directory: zarr's own listing trips on a file it does not know
+            arrays: dict[str, Any] = {e.name: group[e.name] for e in root.iterdir() if (e / ".zarray").is_file()}
+        except Exception as err:  # a damaged .zarray/.zattrs: whatever zarr or json raises
+            raise _Unreadable(f"its arrays' metadata cannot be read: {_short(err)}") from None
+        for name, (_, values) in _coordinates(plan).items():
+            if name not in arrays or arrays[name].shape != values.shape:
+                raise _Unreadable(f"the coordinate {name} is missing")
+            try:
+                same = np.array_equal(np.asarray(arrays[name][...]), values)
+            except Exception:  # a damaged chunk file of it: rewritten below
+                same = False
+            if not same:  # the study's plan says what it holds
+                try:
+                    arrays[name][...] = values
+                except Exception as err:
+                    raise _Unreadable(f"the coordinate {name} cannot be rewritten: {_short(err)}") from None
+                repaired.append(f"{RESULTS}: the coordinate {name} was not the study's: rewritten")
+        for name in CORE:
+            if name not in arrays or arrays[name].shape != (self.n_members,):
+                raise _Unreadable(f"the variable {name} is missing")
+        return arrays
+
+    def _check_chunk(self, arrays: dict, c: int, coords: set[str]) -> str | None:
+        """Why chunk ``c`` is not what its marker says was written (None when it is);
+        ``coords``: the store's coordinates (checked with the store, not per chunk)."""
+        mark = _json_file(self.marker(c))
+        members = self.chunk_members(c)
+        if not isinstance(mark, dict):
+            return "its marker cannot be read"
+        if mark.get("members") != [members.start, members.stop]:
+            return "its marker names other members"
+        digests = mark.get("digests")
+        if not isinstance(digests, dict) or not all(name in digests for name in CORE):
+            return "its marker records no digests of the values written"
+        sl = slice(members.start, members.stop)
+        for name in sorted(set(digests) | set(arrays)):
+            if name not in arrays:
+                return f"{name} is missing from {RESULTS}"
+            array = arrays[name]
+            if name in coords or array.attrs.get("_ARRAY_DIMENSIONS", [None])[0] != "member":
+                continue  # a coordinate, checked with the store
+            try:
+                values = np.asarray(array[sl])
+            except Exception as err:  # a truncated or garbage chunk file: whatever its codec raises
+                return f"{name} cannot be read: {_short(err)}"
+            if name in digests:
+                if digest(values) != digests[name]:
+                    return f"{name} is not what the chunk wrote"
+            elif values.dtype.kind != "f" or not np.isnan(values).all():
+                return f"{name} holds values the chunk did not write"
+        return None
+
+    def _consolidate(self) -> None:
+        import zarr
+
+        zarr.consolidate_metadata(str(self.results), zarr_format=2)
+
+    def _remove_results(self, why: str) -> None:
+        """Remove ``results.zarr`` to lay it out again: only when it holds nothing but what a
+        study writes (its metadata, and arrays of metadata and chunk files)."""
+        root = self.results
+        foreign = None
+        if root.is_symlink() or not root.is_dir():
+            foreign = root.name
+        else:
+            for entry in root.iterdir():
+                if entry.name in _ZARR_FILES and entry.is_file() and not entry.is_symlink():
+                    continue
+                if entry.is_dir() and not entry.is_symlink():
+                    inner = [
+                        e
+                        for e in entry.iterdir()
+                        if e.is_symlink()
+                        or not e.is_file()
+                        or not (e.name in _ARRAY_FILES or _CHUNK_KEY.fullmatch(e.name))
+                    ]
+                    if not inner:
+                        continue
+                    entry = inner[0]
+                foreign = str(entry.relative_to(self.out))
+                break
+        if foreign is not None:
+            raise StudyError(
+                f"--out: {root} cannot be read ({why}) and holds {foreign}, which a study does not write: "
+                f"move it out of {self.out}, or choose another --out"
+            )
+        shutil.rmtree(root)
 
     def chunk_members(self, c: int) -> range:
         """The members of chunk ``c``."""
@@ -141,17 +357,7 @@ class RunStore:
         data["force_stops"] = (("member",), np.zeros(N, dtype=np.int64))
         data["yield_trials"] = (("member",), np.zeros(N, dtype=np.int64))
         data["refusal"] = (("member",), np.full(N, "", dtype=f"<U{REFUSAL_CHARS}"))
-        coords: dict[str, Any] = {
-            "member": np.arange(N),
-            "k": np.arange(1, K + 1),
-            "joint": [1, 2],
-            "axis": ["x", "y"],
-            "grid_point": (("member",), plan.grid_point),
-            "replicate": (("member",), plan.replicate),
-            "seed_index": (("member",), plan.seed_index),
-        }
-        for key, values in plan.values.items():
-            coords[key] = _coordinate(key, values)
+        coords: dict[str, Any] = {"k": np.arange(1, K + 1), "joint": [1, 2], "axis": ["x", "y"], **_coordinates(plan)}
         ds = xr.Dataset(data, coords=coords, attrs={k: json.dumps(v) for k, v in attrs.items()})
         from ..io.results import METRIC_UNITS
 
@@ -186,10 +392,13 @@ class RunStore:
             group = zarr.open_group(str(self.results), mode="r+", zarr_format=2)
         sl = slice(res.start, res.start + res.size)
 
+        written: dict[str, str] = {}
+
         def put(name: str, values: np.ndarray) -> None:
             array = group[name]
             assert isinstance(array, zarr.Array)  # laid out by create: every name is an array
             array[sl] = values
+            written[name] = digest(np.asarray(values).astype(array.dtype, copy=False))
 
         for name, arr in res.metrics.items():
             put(name, arr)
@@ -201,11 +410,12 @@ class RunStore:
         mark = {
             "chunk": res.index,
             "members": [res.start, res.start + res.size],
+            "digests": written,
             "steps": res.steps,
             "seconds": res.seconds,
             "worker": res.worker,
         }
-        write_text_atomic(self.out / CHUNKS / f"{res.index:06d}.json", json.dumps(mark))
+        write_text_atomic(self.marker(res.index), json.dumps(mark))
 
     def _add(self, metrics: dict[str, np.ndarray], pairs: dict[str, str]) -> None:
         import xarray as xr
@@ -216,7 +426,11 @@ class RunStore:
         for name, arr in metrics.items():
             dims = ("member", "k", pairs[name]) if arr.ndim == 3 else ("member", "k")
             data[name] = (dims, np.full((self.n_members, *arr.shape[1:]), np.nan))
-        ds = xr.Dataset(data)
+        import zarr
+
+        # appending sets the group's attributes to the dataset's: the study's are carried over
+        held = dict(zarr.open_group(str(self.results), mode="r", zarr_format=2).attrs)
+        ds = xr.Dataset(data, attrs=held)
         for name in metrics:
             if name in METRIC_UNITS:
                 ds[name].attrs["units"] = METRIC_UNITS[name]
@@ -235,6 +449,32 @@ def _read_text(text: str) -> dict:
     import tomllib
 
     return tomllib.loads(text)
+
+
+def _json_file(path: Path) -> Any:
+    """The JSON in ``path``, or None when it is missing or cannot be read."""
+    try:
+        return json.loads(path.read_bytes())
+    except (OSError, ValueError, RecursionError):
+        return None
+
+
+def _short(err: BaseException) -> str:
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= 160 else text[:157] + "..."
+
+
+def _coordinates(plan: MemberPlan) -> dict[str, tuple]:
+    """The coordinates on ``member`` a study's store holds: (dims, values) by name."""
+    coords: dict[str, tuple] = {
+        "member": (("member",), np.arange(plan.size)),
+        "grid_point": (("member",), plan.grid_point),
+        "replicate": (("member",), plan.replicate),
+        "seed_index": (("member",), plan.seed_index),
+    }
+    for key, values in plan.values.items():
+        coords[key] = _coordinate(key, values)
+    return coords
 
 
 def _coordinate(key: str, values: np.ndarray):
