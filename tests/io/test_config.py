@@ -152,3 +152,61 @@ def test_thousands_of_bad_entries_are_one_short_line():
         load_config(overrides=["controller.gamma=[" + ",".join(["-1"] * 5000) + "]"])
     msg = str(err.value)
     assert msg.startswith("controller.gamma") and msg.endswith(" more") and len(msg) < 1000, msg[:1000]
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        # a 1 Hz force filter lags a force rising at the exercise's pace by 160 ms
+        (
+            ["contact.sensor_cutoff=1"],
+            "contact.sensor_cutoff: must be 0 (the raw sensor) or at least 10 Hz (the larger of 10 Hz and 10 x the "
+            "exercise's highest frequency 1 Hz",
+        ),
+        (["contact.sensor_cutoff=0.01"], "contact.sensor_cutoff: must be 0 (the raw sensor) or at least 10 Hz"),
+        # an exercise at 3 Hz needs 30 Hz
+        (["trajectory.frequency=3", "contact.sensor_cutoff=20"], "or at least 30 Hz"),
+        (
+            ["patient.voluntary_amplitude=[1,0]", "patient.voluntary_frequency=4", "contact.sensor_cutoff=20"],
+            "or at least 40 Hz",
+        ),
+        (
+            ["noise.position_quantum=4"],
+            "noise.position_quantum: must be at most 0.1 rad (2% of the narrowest joint range of "
+            "safety.joint_min/joint_max, 5 rad), got 4",
+        ),
+        (
+            ["noise.velocity_quantum=30", "safety.max_velocity=4"],
+            "noise.velocity_quantum: must be at most 0.08 rad/s (2% of safety.max_velocity = 4 rad/s), got 30",
+        ),
+    ],
+)
+def test_sensor_settings_that_would_hide_a_limit_are_refused(overrides, message):
+    with pytest.raises(ConfigError) as err:
+        load_config(preset="impedance", overrides=overrides)
+    text = str(err.value)
+    assert message in text and "\n" not in text
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["contact.sensor_cutoff=0"],  # the raw sensor
+        ["contact.sensor_cutoff=10"],
+        ["noise.position_quantum=0.1"],
+        ["noise.velocity_quantum=0.24"],
+    ],
+)
+def test_sensor_settings_at_their_bounds_are_accepted(overrides):
+    load_config(preset="impedance", overrides=overrides)
+
+
+def test_every_preset_and_protocol_keeps_its_sensors_within_the_bounds():
+    from rehab_ilc.io.config import available_presets
+    from rehab_ilc.therapy.protocol import available_protocols, load_protocol
+    from rehab_ilc.therapy.runner import protocol_config
+
+    for name in available_presets():
+        load_config(preset=name)
+    for name in available_protocols():
+        protocol_config(load_protocol(name)[0])

@@ -282,19 +282,21 @@ def test_a_session_narrows_the_rigs_limits_by_its_own_and_never_widens_them(rig)
 
 
 def test_a_bound_session_vents_at_its_limits_and_the_rig_alone_at_its_own(rig):
+    """On the rig's fast channel (arm.meas[6:12]: angles, velocities, force unquantised and
+    unfiltered), which its checks read."""
     ctl = _sock()
     try:
         rig.state_flags, rig.active, rig.mode, rig.session = P.F_VENTED, False, P.M_VENT, None
         sid, ks = _handshake_by_hand(rig, ctl, limits=THERAPIST)
-        rig.arm.meas[0:4] = [0.75, 0.5, 0.0, 0.0]  # past the therapist's 0.6 rad and its margin
+        rig.arm.meas[6:10] = [0.75, 0.5, 0.0, 0.0]  # past the therapist's 0.6 rad and its margin
         rig._check_limits()
         assert not rig.state_flags & P.F_LIMIT  # not bound yet: the rig's own +-3 rad hold
         _exchange(rig, ctl, P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         assert rig.session.bound and rig.active
-        rig.arm.meas[0:4] = [0.65, 0.5, 0.0, 0.0]  # within the margin: the supervisor's to stop
+        rig.arm.meas[6:10] = [0.65, 0.5, 0.0, 0.0]  # within the margin: the supervisor's to stop
         rig._check_limits()
         assert rig.active and not rig.state_flags & P.F_LIMIT
-        rig.arm.meas[0:4] = [0.75, 0.5, 0.0, 0.0]
+        rig.arm.meas[6:10] = [0.75, 0.5, 0.0, 0.0]
         rig._check_limits()
         assert rig.state_flags & P.F_LIMIT and rig.state_flags & P.F_VENTED and not rig.active
         detail = rig.events[-1]["detail"]
@@ -302,41 +304,41 @@ def test_a_bound_session_vents_at_its_limits_and_the_rig_alone_at_its_own(rig):
         # the velocity: the session's 3.5 rad/s + 2
         rig._safe_state(0)
         _exchange(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
-        rig.arm.meas[0:4] = [0.1, 0.5, 0.0, -6.0]
+        rig.arm.meas[6:10] = [0.1, 0.5, 0.0, -6.0]
         rig._check_limits()
         assert rig.state_flags & P.F_LIMIT
         assert "joint 2 velocity -6 rad/s above the session's safety.max_velocity" in rig.events[-1]["detail"]
         # the contact force's magnitude: the session's 25 N + 5; within the margin, the supervisor's
         rig._safe_state(0)
         _exchange(rig, ctl, P.encode_command(ks, sid, 3, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
-        rig.arm.meas[0:6] = [0.1, 0.5, 0.0, 0.0, 18.0, -24.0]  # |F| = 30 N: at the limit, not past it
+        rig.arm.meas[6:12] = [0.1, 0.5, 0.0, 0.0, 18.0, -24.0]  # |F| = 30 N: at the limit, not past it
         rig._check_limits()
         assert rig.active and not rig.state_flags & P.F_LIMIT
-        rig.arm.meas[0:6] = [0.1, 0.5, 0.0, 0.0, 18.0, -24.5]
+        rig.arm.meas[6:12] = [0.1, 0.5, 0.0, 0.0, 18.0, -24.5]
         rig._check_limits()
         assert rig.state_flags & P.F_LIMIT and not rig.active
         detail = rig.events[-1]["detail"]
         assert "contact force 30.4 N above the session's safety.max_contact_force + rig.force_margin = 30" in detail
         rig._safe_state(0)
         _exchange(rig, ctl, P.encode_command(ks, sid, 4, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
-        rig.arm.meas[4:6] = [float("nan"), 0.0]
+        rig.arm.meas[10:12] = [float("nan"), 0.0]
         rig._check_limits()
         assert rig.state_flags & P.F_LIMIT and "non-finite force" in rig.events[-1]["detail"]
-        rig.arm.meas[4:6] = 0.0
+        rig.arm.meas[10:12] = 0.0
         # the session ended: the rig's own limits again
         _exchange(rig, ctl, P.encode_control(ks, sid, 5, 0.0, P.C_BYE, b"b" * 16))
         rig._safe_state(0)
-        rig.arm.meas[0:6] = [2.9, 0.5, 0.0, 19.0, 140.0, 0.0]
+        rig.arm.meas[6:12] = [2.9, 0.5, 0.0, 19.0, 140.0, 0.0]
         rig._check_limits()
         assert not rig.state_flags & P.F_LIMIT
-        rig.arm.meas[4] = 151.0
+        rig.arm.meas[10] = 151.0
         rig._check_limits()
         assert rig.state_flags & P.F_LIMIT and "the rig's rig.max_contact_force = 150" in rig.events[-1]["detail"]
     finally:
         ctl.close()
         rig.session = None
         rig._safe_state(0)
-        rig.arm.meas[0:6] = 0.0
+        rig.arm.meas[6:12] = 0.0
 
 
 @pytest.mark.parametrize(

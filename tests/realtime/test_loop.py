@@ -76,6 +76,91 @@ def test_force_spike_stops_within_the_cycle(tmp_path, action):
     assert np.isnan(result.trials[-1].x[301:, 0]).all() and np.isfinite(result.trials[-1].x[:300, 0]).all()
 
 
+class TruthDevice(SimulatedDevice):
+    """The simulated device, keeping the peaks of its true state over every read: contact force
+    (N), elbow angle (rad), joint speed (rad/s)."""
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        self.force = self.elbow = self.speed = 0.0
+
+    def read(self):
+        m = super().read()
+        x, f = m.truth[0:4], m.truth[12:14]
+        self.force = max(self.force, float(np.hypot(f[0], f[1])))
+        self.elbow = max(self.elbow, float(x[1]))
+        self.speed = max(self.speed, float(np.max(np.abs(x[2:4]))))
+        return m
+
+
+def _past_validation(cfg, section, **values):
+    """``cfg`` with ``values`` in ``section`` set past validation (which refuses them)."""
+    return cfg.model_copy(update={section: getattr(cfg, section).model_copy(update=values)})
+
+
+def test_a_slow_force_filter_does_not_hide_the_limit_from_the_supervisor():
+    """A 1 Hz force filter reads a third of the true force; the supervisor checks the device's
+    unfiltered channel too: it vents where that passes 20 N, and the true force stays within
+    1 N of the limit. Without it the true force reached 29 N in three trials with no stop."""
+    cfg = load_config(preset="impedance", overrides=FAST + ["safety.max_contact_force=20", "safety.force_stop='vent'"])
+    cfg = _past_validation(cfg, "contact", sensor_cutoff=1.0)
+    dev = TruthDevice(cfg)
+    result = run(cfg, dev, stop_hold=0.5)
+    stops = [e for e in result.events if e["event"] == "protective_stop"]
+    assert len(stops) == 1 and "(raw channel) above safety.max_contact_force = 20" in stops[0]["detail"]
+    assert dev.force <= 20.0 + 1.0
+
+
+def test_a_hold_against_a_pushing_patient_vents_before_the_force_passes_the_limit_and_its_margin():
+    """force_stop "hold" at 20 N, safety.hold_force_margin 2 N, a patient pushing with up to
+    25 N m: the hold turns into a vent (the arm on its brakes) where the force passes 22 N, and
+    the true force stays within 1 N of that (sensor noise, one period's rise). Holding on, it
+    rose to 30.7 N."""
+    cfg = load_config(
+        preset="impedance",
+        overrides=FAST
+        + [
+            "safety.max_contact_force=20",
+            "safety.hold_force_margin=2",
+            "patient.voluntary_amplitude=[25.0,15.0]",
+            "patient.voluntary_frequency=0.5",
+        ],
+    )
+    dev = TruthDevice(cfg)
+    result = run(cfg, dev, stop_hold=1.0)
+    events = [e["event"] for e in result.events if e["event"] in ("protective_stop", "hold_vented")]
+    assert events == ["protective_stop", "hold_vented"]
+    assert dev.force <= 20.0 + 2.0 + 1.0
+
+
+@pytest.mark.parametrize(
+    "section, values, limits, peak, bound, reason",
+    [
+        # a 4 rad angle quantum reads the elbow as 0 rad: the limit is seen on the raw channel
+        (
+            "noise",
+            {"position_quantum": 4.0},
+            ["safety.joint_max=[2.5,1.1]"],
+            "elbow",
+            1.1 + 0.03,
+            "rad (raw channel) outside",
+        ),
+        # a 30 rad/s velocity quantum reads every speed below 15 rad/s as 0
+        ("noise", {"velocity_quantum": 30.0}, ["safety.max_velocity=8"], "speed", 8.0 + 0.5, "rad/s (raw channel)"),
+    ],
+)
+def test_a_coarse_quantum_does_not_hide_a_joint_or_velocity_limit(section, values, limits, peak, bound, reason):
+    """The true elbow angle (speed) stays within 0.03 rad (0.5 rad/s: a period's motion, the
+    sensor noise) of its limit; without the raw channel it passed 1.157 rad (10.8 rad/s)."""
+    cfg = _past_validation(load_config(preset="impedance", overrides=FAST + limits), section, **values)
+    dev = TruthDevice(cfg)
+    result = run(cfg, dev, stop_hold=0.5)
+    assert getattr(dev, peak) <= bound
+    if peak == "speed":
+        stops = [e for e in result.events if e["event"] == "protective_stop"]
+        assert len(stops) == 1 and reason in stops[0]["detail"]
+
+
 def test_estop_request_vents_and_keeps_the_finished_trials(tmp_path):
     cfg = load_config(preset="impedance", overrides=FAST)
     dev = SimulatedDevice(cfg)

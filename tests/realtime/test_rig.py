@@ -335,7 +335,7 @@ def test_packets_of_strangers_and_replays_are_dropped_and_counted_on_both_sides(
         # to the controller: garbage, a forged sensor packet (seq 2^64 - 1) from another port, the
         # rig's own packet replayed, a packet of another kind
         me = ("127.0.0.1", dev.port)
-        forged = P.encode_sensor(os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, 0, 0, 0, 0, None)
+        forged = P.encode_sensor(os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, (9.0,) * 6, 0, 0, 0, 0, None)
         for data in (b"\x00" * 7, forged, P.encode_control(None, 0, 0, 0.0, P.C_RESET), os.urandom(120)):
             s.sendto(data, me)
         time.sleep(0.02)
@@ -372,7 +372,9 @@ def test_a_session_under_a_flood_of_hostile_packets_completes_and_learns(rig, tm
                 sent += 4
                 if not forged_sensor and len(dev.sent_packets) > 2000:  # mid-session, to the controller
                     s.sendto(
-                        P.encode_sensor(os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, 0, 0, 0, 0, None),
+                        P.encode_sensor(
+                            os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, (9.0,) * 6, 0, 0, 0, 0, None
+                        ),
                         ("127.0.0.1", dev.port),
                     )
                     forged_sensor = True
@@ -722,3 +724,35 @@ def test_sigterm_to_rig_run_vents_the_arm_and_saves_the_completed_trials(tmp_pat
         assert not any(line.startswith("rig: watchdog") for line in rig.lines)  # vented by the controller, in time
     finally:
         rig.kill()
+
+
+def test_the_rigs_force_check_reads_its_unfiltered_sensor(tmp_path):
+    """A rig whose force filter is at 0.01 Hz (a setting the config refuses, built here past
+    validation) reads the controller's force at a tenth of the true one; its own check reads the
+    sensor before that filter, so the elbow pushing the patient with 6 N m vents the rig where
+    the true force passes its 25 N (within 1 N: the 0.2 N sensor noise, one period's rise).
+    In process, period by period; without it the true force reached 28 N, unseen."""
+    import math
+
+    from rehab_ilc.realtime.rig import RigServer
+
+    cfg = load_config(preset="impedance", overrides=["rig.max_contact_force=25"])
+    cfg = cfg.model_copy(update={"contact": cfg.contact.model_copy(update={"sensor_cutoff": 0.01})})
+    rig = RigServer(cfg, 0, log=None, key_file=tmp_path / "rig.key")
+    try:
+        rig.state_flags, rig.active, rig.mode = 0, True, P.M_TORQUE
+        rig.cmd[:] = [0.0, -6.0, 0.0, 0.0]
+        true_peak = filtered_peak = 0.0
+        for _ in range(3000):
+            rig.tick += 1
+            rig._step()
+            rig._sense_and_send(0.0)
+            true_peak = max(true_peak, math.hypot(*rig.arm.force))
+            filtered_peak = max(filtered_peak, math.hypot(*rig.arm.meas[4:6]))
+            if rig.state_flags & P.F_LIMIT:
+                break
+        assert rig.state_flags & P.F_LIMIT and rig.state_flags & P.F_VENTED
+        assert "above the rig's rig.max_contact_force = 25" in rig.events[-1]["detail"]
+        assert true_peak <= 25.0 + 1.0 and filtered_peak < 5.0
+    finally:
+        rig.close()

@@ -210,3 +210,59 @@ def test_safety_config_errors_name_the_field():
         load_config(overrides=["safety.stale_cycles=0"])
     with pytest.raises(ConfigError, match="realtime.watchdog"):
         load_config(overrides=["realtime.watchdog=0.0001"])
+
+
+def raw_meas(raw, seq=1, **kw):
+    """A measurement whose fast channel (q (2), qd (2), F (2), unfiltered) is ``raw``."""
+    m = meas(seq=seq, **kw)
+    m.raw = np.array(raw, float)
+    return m
+
+
+@pytest.mark.parametrize(
+    "raw, reason, action",
+    [
+        ((2.6, 0.2, 0.0, 0.0, 0.0, 0.0), "joint 1 angle 2.6 rad (raw channel) outside", HOLD),
+        ((0.1, 0.2, 0.0, 13.0, 0.0, 0.0), "joint 2 velocity 13 rad/s (raw channel) above", VENT),
+        ((0.1, 0.2, 0.0, 0.0, 30.0, 30.0), "contact force 42.43 N (raw channel) above", HOLD),
+        ((0.1, 0.2, 0.0, 0.0, math.nan, 0.0), "contact force axis x nan N (raw channel) is not a number", VENT),
+    ],
+)
+def test_a_limit_the_measurement_hides_is_stopped_on_the_raw_channel(raw, reason, action):
+    """The measurement within every limit (a slow filter, a coarse quantum), the device's raw
+    channel past one: the supervisor stops on it, naming the channel."""
+    s = sup()
+    assert s.check_measurement(0, 1, 0, raw_meas((0.1, 0.2, 0.0, 0.0, 0.0, 0.0), seq=0))
+    assert not s.check_measurement(1, 1, 1, raw_meas(raw))
+    assert s.state == STOPPED and reason in s.reason and s.action == action
+
+
+def test_a_hold_vents_once_the_force_passes_the_limit_plus_its_margin():
+    """force_stop "hold" at 40 N, safety.hold_force_margin 3 N: a force that keeps rising while
+    the posture is held turns the hold into a vent above 43 N (measured or raw), with an event."""
+    s = sup(force_stop='"hold"', hold_force_margin=3)
+    assert not s.check_measurement(1, 1, 5, raw_meas((0.1, 0.2, 0, 0, 40.5, 0), seq=1))
+    assert s.action == HOLD
+    for seq, f in enumerate((41.0, 42.0, 43.0), start=2):
+        s.check_measurement(seq, 1, 5 + seq, raw_meas((0.1, 0.2, 0, 0, f, 0), seq=seq, f=(f - 5, 0.0)))
+        assert s.action == HOLD  # within the margin: the hold stands
+    s.check_measurement(5, 1, 10, raw_meas((0.1, 0.2, 0, 0, 43.2, 0), seq=5, f=(38.0, 0.0)))
+    assert s.state == STOPPED and s.action == VENT and "contact force 40.5 N" in s.reason
+    e = s.events[-1]
+    assert e["event"] == "hold_vented" and e["action"] == VENT and e["cycle"] == 5
+    assert "43.2 N above safety.max_contact_force + safety.hold_force_margin = 43" in e["detail"]
+
+
+def test_a_hold_vents_on_a_force_the_sensor_cannot_read():
+    s = sup(force_stop='"hold"')
+    s.check_measurement(1, 1, 1, meas(q=(2.6, 0.0)))  # a joint stop: hold
+    assert s.action == HOLD
+    s.check_measurement(2, 1, 2, meas(seq=2, f=(math.nan, 0.0)))
+    assert s.action == VENT and s.events[-1]["event"] == "hold_vented"
+
+
+def test_hold_force_margin_is_range_checked():
+    from rehab_ilc.io.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"safety.hold_force_margin: .*50"):
+        sup(hold_force_margin=60)

@@ -398,6 +398,12 @@ def stop_by(limit: str):
     return quantity
 
 
+def hold_vented(o):
+    """The cycle in which a protective stop's hold turned into a vent (-1: it held)."""
+    cycles = [e["cycle"] for e in o.result.events if e["event"] == "hold_vented"]
+    return cycles[0] if cycles else -1
+
+
 def probe(o):
     """What the rig did with the probe's command or reading."""
     return o.probe
@@ -526,6 +532,7 @@ CASES = [
     ("safety.max_velocity", "loop", "4.0", stop_by("safety.max_velocity")),
     ("safety.max_pressure", "loop-pam", "2.0", stop_by("safety.max_pressure")),
     ("safety.force_stop", "loop-force-stop", "'vent'", arm_at_end),
+    ("safety.hold_force_margin", "loop-force-stop", "0.0", hold_vented),
     ("safety.stale_cycles", "frozen", "5", stop_by("stale")),
     ("safety.max_skipped_samples", "paused", "5", stop_by("safety.max_skipped_samples")),
     # [realtime]: the loop between and around the trials, against a continuous plant

@@ -1,12 +1,17 @@
 """A simulated course of a protocol into a patient record: the phases in order, every
 repetition assessed and kept, the calibration against the simulated patient, learning carried
-from session to session, an interrupted session keeping what it finished."""
+from session to session, an interrupted session keeping what it finished, the running session's
+lease kept while it runs."""
+
+import threading
+import time
+from datetime import timedelta
 
 import numpy as np
 import pytest
 
 from rehab_ilc.therapy.protocol import parse_protocol
-from rehab_ilc.therapy.record import Record
+from rehab_ilc.therapy.record import Record, SessionRunning
 from rehab_ilc.therapy.runner import SimulatedDevice, SimulatedPatient, TherapyRunner
 
 pytestmark = pytest.mark.slow
@@ -137,4 +142,58 @@ def test_an_interrupted_session_keeps_every_finished_repetition(tmp_path):
     reps = record.repetitions(session["id"])
     assert sum(r["metrics"].get("rms_impedance_residual") is not None for r in reps) == 1 + 2
     assert any(e["kind"] == "interrupted" for e in record.events(session["id"]))
+    record.close()
+
+
+class _Quiet(SimulatedDevice):
+    """A device whose first phase writes nothing to the record for a while (a kernel compiling, a
+    long hold), then loses its link."""
+
+    def __init__(self, seconds):
+        self.seconds, self.started = seconds, threading.Event()
+
+    def run(self, cfg, learned, on_trial=None):
+        self.started.set()
+        time.sleep(self.seconds)
+        raise ConnectionError("link lost")
+
+
+def test_the_lease_is_kept_while_a_phase_writes_nothing(tmp_path):
+    """A 1 s lease renewed every 0.2 s: a phase that writes nothing for 3 s keeps it, so another
+    process neither takes the session for dead nor starts the patient's next one; once the
+    session has ended, nothing renews it."""
+    db = tmp_path / "r.sqlite"
+    record = Record(db)
+    device = _Quiet(3.0)
+    runner = TherapyRunner(
+        parse_protocol(SHORT), "name = 'short'", record, "P1", device, None, lease=1.0, renew_every=0.2
+    )
+    failed: list[BaseException] = []
+
+    def run():
+        try:
+            runner.run_session()
+        except BaseException as err:
+            failed.append(err)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    try:
+        assert device.started.wait(60)
+        time.sleep(2.0)  # twice the lease, no repetition written
+        with Record(db) as other:
+            assert other.reaped == []
+            with pytest.raises(SessionRunning, match="patient P1 has session 1 running"):
+                other.start_session("P1", "p", "", True, {})
+            [session] = other.sessions("P1")
+            assert session["status"] == "running"
+            assert session["lease_expires"] > session["started_at"] + timedelta(seconds=1.5)  # renewed
+    finally:
+        thread.join(timeout=60)
+    assert [type(e) for e in failed] == [ConnectionError]
+    assert not any(t.name.startswith("lease of session") for t in threading.enumerate())
+    [session] = record.sessions("P1")
+    assert session["status"] == "interrupted"
+    [event] = record.events(session["id"])
+    assert event["detail"]["reason"] == "ConnectionError: link lost"
     record.close()

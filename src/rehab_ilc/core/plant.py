@@ -285,6 +285,38 @@ def sense(plant, sensors, x, trig, first, noise, force, f_filt, meas):
     qd_m[1] = quantize(x[3] + nqd1, sensors.quantum_qd)
 
 
+@leaf
+def raw_force_norm(sensors, force, nf0, nf1):
+    """The magnitude (N) of the force sensor's unfiltered reading: the true contact force
+    ``force`` (2,) plus the sensor's offset and this sample's noise ``nf0, nf1``, before the
+    low-pass of :func:`sense`. What the limit checks read: the filter slows the force the law
+    acts on, and a check behind it would see a rising force late, or never."""
+    r0 = force[0] + sensors.force_offset[0] + nf0
+    r1 = force[1] + sensors.force_offset[1] + nf1
+    return math.sqrt(r0 * r0 + r1 * r1)
+
+
+@leaf
+def sense_raw(plant, sensors, x, force, noise, raw):
+    """The fast channel beside :func:`sense`'s measurement, into ``raw`` (6,): the angles and
+    velocities with their noise but not quantised (rad, rad/s), and the force sensor's reading
+    before its low-pass (N, x and y; zero without a patient), from the true state ``x`` and
+    the true force ``force`` :func:`sense` left. ``noise`` as :func:`sense` takes it. What a
+    redundant sensor gives the limit checks (the supervisor's and the rig's): a quantum or a
+    filter that the law's measurement goes through cannot hide a limit from them."""
+    nq0, nq1, nqd0, nqd1, nf0, nf1 = noise
+    raw[0] = x[0] + nq0
+    raw[1] = x[1] + nq1
+    raw[2] = x[2] + nqd0
+    raw[3] = x[3] + nqd1
+    if plant.has_patient:
+        raw[4] = force[0] + sensors.force_offset[0] + nf0
+        raw[5] = force[1] + sensors.force_offset[1] + nf1
+    else:
+        raw[4] = 0.0
+        raw[5] = 0.0
+
+
 @leaf_inline
 def valves_apply(plant, i, p_cmd, delay, u):
     """The valves' dead time: this period's command enters the ring buffer ``delay``, and the

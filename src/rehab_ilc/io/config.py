@@ -49,6 +49,77 @@ def _check_joint_range(section: str, lo, hi) -> None:
             raise ValueError(f"{section}.joint_min.{j}: must be below {section}.joint_max.{j} ({hi[j]}), got {lo[j]}")
 
 
+# What the sensors' settings may be so that they do not hide a limit (Config's cross-check).
+# A first-order low-pass at cut-off f_c passes a force at frequency f with the gain
+# 1/sqrt(1 + (f/f_c)^2) and lags a ramp by its time constant 1/(2 pi f_c). At f_c >= 10 f the
+# exercise's force reaches the law (whose yield acts on it before the limit) at 99.5 % of its
+# amplitude, 5.7 degrees late; the floor keeps the time constant at most 16 ms whatever the
+# exercise (a push or a spastic catch is faster than the exercise itself): a force rising at
+# 100 N/s is read at most 1.6 N low. The limit checks read the sensor before this filter
+# (Measurement.raw, core.plant.sense_raw); the bound keeps the law's view of the force honest.
+SENSOR_CUTOFF_PER_EXERCISE_FREQUENCY = 10.0
+SENSOR_CUTOFF_MIN_HZ = 10.0
+# A quantised reading is up to half a quantum off the true value: a quantum of 2 % of the
+# joint range (of the velocity limit) keeps that within 1 % of it.
+QUANTUM_FRACTION = 0.02
+
+
+def exercise_frequency(cfg) -> float:
+    """The highest frequency (Hz) of what the exercise drives: the trajectory (the sinusoid's
+    frequency; one move per duration for a minimum-jerk reach; the via points per duration for a
+    periodic spline), and where their amplitude is not zero the target force, the patient's
+    voluntary torque and the repeating disturbance."""
+    t = cfg.trajectory
+    if t.kind == "paper_sinusoid":
+        f = t.frequency
+    elif t.kind == "periodic_spline":
+        f = len(t.via_points or ()) / t.duration
+    else:
+        f = 1.0 / t.duration
+    if any(a != 0 for a in cfg.impedance.f_d_amplitude):
+        f = max(f, cfg.impedance.f_d_frequency)
+    if cfg.patient.enabled and any(a != 0 for a in cfg.patient.voluntary_amplitude):
+        f = max(f, cfg.patient.voluntary_frequency)
+    if any(a != 0 for a in cfg.disturbance.repeating_amplitude):
+        f = max(f, cfg.disturbance.repeating_frequency)
+    return float(f)
+
+
+def _check_sensors_show_limits(cfg) -> None:
+    """Refuse a force filter slower than the exercise and the limit need, and angle or velocity
+    quanta coarse against the joint range or the velocity limit (the bounds above), naming the
+    key and the bound."""
+    cutoff = cfg.contact.sensor_cutoff
+    if cutoff:
+        f_ex = exercise_frequency(cfg)
+        bound = max(SENSOR_CUTOFF_MIN_HZ, SENSOR_CUTOFF_PER_EXERCISE_FREQUENCY * f_ex)
+        if cutoff < bound:
+            raise ValueError(
+                f"contact.sensor_cutoff: must be 0 (the raw sensor) or at least {bound:g} Hz "
+                f"(the larger of {SENSOR_CUTOFF_MIN_HZ:g} Hz and {SENSOR_CUTOFF_PER_EXERCISE_FREQUENCY:g} x the "
+                f"exercise's highest frequency {f_ex:g} Hz: a slower filter hides how fast the contact force "
+                f"rises), got {cutoff:g}"
+            )
+    s = cfg.safety
+    span = min(s.joint_max[j] - s.joint_min[j] for j in range(2))
+    bound = QUANTUM_FRACTION * span
+    if cfg.noise.position_quantum > bound:
+        raise ValueError(
+            f"noise.position_quantum: must be at most {bound:.4g} rad ({QUANTUM_FRACTION:.0%} of the narrowest joint "
+            f"range of safety.joint_min/joint_max, {span:g} rad), got {cfg.noise.position_quantum:g}"
+        )
+    bound = QUANTUM_FRACTION * s.max_velocity
+    if cfg.noise.velocity_quantum > bound:
+        raise ValueError(
+            f"noise.velocity_quantum: must be at most {bound:.4g} rad/s ({QUANTUM_FRACTION:.0%} of "
+            f"safety.max_velocity = {s.max_velocity:g} rad/s), got {cfg.noise.velocity_quantum:g}"
+        )
+
+
+# the valves' dead time, in control periods, that a session (and its stability check) may model
+MAX_DEAD_PERIODS = 1000
+
+
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -312,6 +383,9 @@ class SafetyConfig(_Section):
     max_pressure: Pos = 6.5
     # the protective stop on the contact force: hold the posture, or vent every muscle
     force_stop: Literal["hold", "vent"] = "hold"
+    # N: while a stop holds the posture, a contact force above max_contact_force plus this vents
+    # (a patient pushing against the held arm must not push the force on past the limit)
+    hold_force_margin: Annotated[float, Field(ge=0.0, le=50.0)] = 5.0
     # lost or stale sensor data for this many cycles in a row: stop
     stale_cycles: Annotated[int, Field(ge=1, le=1000)] = 20
     # the real-time loop fell this many samples behind the device in one late cycle: stop
@@ -470,6 +544,7 @@ class Config(_Section):
             )
         if round(periods) < 2:
             raise ValueError("trajectory.duration: must span at least 2 control periods of simulation.dt")
+        _check_sensors_show_limits(self)
         return self
 
     def arm_model(self) -> TwoLinkArm:

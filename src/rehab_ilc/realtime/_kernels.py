@@ -7,7 +7,7 @@ from __future__ import annotations
 from ..control.laws import N_CONTROLLER_STATE, LawOut, Learned, Measured, Reference
 from ..core.cycle import W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU, controller_cycle
 from ..core.jit import kernel
-from ..core.plant import rk4_step, sense, valves_apply
+from ..core.plant import rk4_step, sense, sense_raw, valves_apply
 from ..models.actuator import PAM, lead_compensate, pam_command_into
 from ..models.arm import L1, L2, chain_kinematics, inverse_dynamics_series
 
@@ -48,10 +48,13 @@ def controller_period(ctx, i, u_ff, theta_prev, theta):
 
 @kernel
 def plant_sense(plant, sensors, x, trig, first, noise, force, f_filt, meas):
-    """The device's sensors at state ``x``: ``meas`` = (q_m (2), qd_m (2), f_m (2)) in one
+    """The device's sensors at state ``x``: ``meas`` (12,) = (q_m (2), qd_m (2), f_m (2)), the
+    measurement the law acts on, then the fast channel beside it the limit checks read (angles
+    and velocities not quantised, the force before its low-pass: core.plant.sense_raw), in one
     array; ``noise`` as :func:`~rehab_ilc.core.plant.sense` takes it; ``force`` the true force;
     ``trig`` the sines and cosines carried with the state (core.plant.plant_trig)."""
     sense(plant, sensors, x, trig, first, noise, force, f_filt, (meas[0:2], meas[2:4], meas[4:6]))
+    sense_raw(plant, sensors, x, force, noise, meas[6:12])
 
 
 @kernel

@@ -20,7 +20,11 @@ force sensor, the joint angles from encoders or IMUs) means implementing :class:
   by reads instead of by samples would keep the reference behind the arm after a pause; a
   read with no new sample since the last (the same ``seq``) makes that cycle send its last
   command again and the trial wait for the next sample.
-  ``truth`` stays None: a real arm has no true state to give.
+  ``truth`` stays None: a real arm has no true state to give. ``raw``: where the arm has a
+  second, fast channel (a redundant force sensor or encoder read before the anti-aliasing
+  filter, as ARMin-style rigs have), its angles, velocities and force unfiltered: the
+  supervisor's limits are checked on it as well as on the measurement, so that a filter or
+  a quantum the law's measurement goes through cannot hide a limit; None if there is none.
 * ``write(command)``: ``Command.mode`` M_PRESSURE with four valve set-points (bar, already
   lead-compensated by the controller) for a muscle arm, M_TORQUE with two joint torques
   (N m) for a torque-controlled one; M_VENT and M_HOLD as below.
@@ -69,6 +73,11 @@ class Measurement:
         None  # simulated devices: x (12), F_true (2), q'' (2), actuator input (4) of the last period
     )
     command_seq: int = -1  # the last command the device applied (-1: not known)
+    # the device's fast channel beside the measurement, for the limit checks: angles (2) rad,
+    # velocities (2) rad/s and contact force (2) N as the sensors read them before any filter
+    # or quantisation the law's measurement goes through (a redundant sensor on a real arm);
+    # None: the device has none, and the supervisor checks the measurement alone
+    raw: np.ndarray | None = None
 
 
 @dataclass
@@ -166,7 +175,9 @@ class SimulatedArm:
         self.trig = fresh_trig()
         self.force = np.zeros(2)  # true contact force at the last sense or step
         self.f_filt = np.zeros(2)  # the force sensor's low-pass state
-        self.meas = np.zeros(6)  # q_m (2), qd_m (2), f_m (2)
+        # q_m (2), qd_m (2), f_m (2): the measurement; then the fast channel beside it (not
+        # quantised, not filtered: what the limit checks read), q (2), qd (2), F (2)
+        self.meas = np.zeros(12)
         self.qdd = np.full(2, qdd0)  # true q'' at the start of the last period
         self.u = np.zeros(4)
         self.delay = np.zeros((mem.plant.dead_steps + 1, 4))
@@ -287,6 +298,7 @@ class SimulatedDevice(Device):
             flags=P.F_VENTED if self.vented else 0,
             truth=arm.truth(),
             command_seq=self.command_seq,
+            raw=arm.meas[6:12].copy(),
         )
 
     def write(self, command: Command) -> None:
@@ -304,8 +316,11 @@ class SimulatedDevice(Device):
         in_trial = inputs is not None
         td = inputs[2][self.i] if inputs is not None else (0.0, 0.0)
         vol = inputs[4][self.i] if inputs is not None else (0.0, 0.0)
-        # a trial reset from the simulation's state runs free, as in the simulation
-        arm.step(self.i, cmd, td, vol, None if in_trial and self.reset_each_trial else self.vented)
+        # a trial reset from the simulation's state runs free, as in the simulation, until a stop
+        # vents it: then it rests on its brakes as a vented arm does (and the rig's), rather than
+        # fall under its weight with the limb strapped to it
+        free = in_trial and self.reset_each_trial and not self.vented
+        arm.step(self.i, cmd, td, vol, None if free else self.vented)
         self.i += 1
         self.seq += 1
         self.command_seq += 1
@@ -517,6 +532,7 @@ class UdpDevice(Device):
                 flags=newest.flags,
                 truth=None if newest.truth is None else np.array(newest.truth),
                 command_seq=newest.command_seq,
+                raw=np.array(newest.raw),
             )
         return self.last
 

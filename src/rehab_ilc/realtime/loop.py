@@ -293,6 +293,10 @@ class RealtimeSession:
 
     def _stopped_command(self, meas) -> Command:
         if self.supervisor.action == HOLD and meas is not None:
+            if meas.raw is not None:
+                # the stop's hold on the device's fast channel, where it has one: a coarse
+                # quantum in the law's measurement would hold a posture the arm is not in
+                meas = Measurement(meas.t, meas.seq, meas.raw[0:2], meas.raw[2:4], meas.pressure, meas.raw[4:6])
             if self.hold_target is None:
                 self.hold_target = np.zeros((3, 2))
                 self.hold_target[0] = meas.q

@@ -19,11 +19,14 @@ checked is the e-stop (CONTROL ``C_ESTOP`` in session 0): any local process may 
 
 Payloads (float64 unless noted):
 
-* SENSOR (rig -> controller): ``q (2) rad, q' (2) rad/s, P (4) bar, F (2) N, flags (u32),
-  command seq echoed (u64: the last command the rig applied), commands accepted, packets
-  dropped (u32 each)``, then, from a simulated rig only (flag ``F_TRUTH``), its true state for
-  the metrics: ``x (12), F_true (2), q'' (2), u (4)`` (``u``: the torques, N m, or the muscle
-  pressures after the valves' dead time, bar, that the arm carried over the last period).
+* SENSOR (rig -> controller): ``q (2) rad, q' (2) rad/s, P (4) bar, F (2) N`` (the measurement
+  the law acts on: quantised angles and velocities, the filtered force), ``raw q (2) rad, raw q'
+  (2) rad/s, raw F (2) N`` (the fast channel the limit checks read: the same sensors before
+  quantisation and filter), ``flags (u32), command seq echoed (u64: the last command the rig
+  applied), commands accepted, packets dropped (u32 each)``, then, from a simulated rig only
+  (flag ``F_TRUTH``), its true state for the metrics: ``x (12), F_true (2), q'' (2), u (4)``
+  (``u``: the torques, N m, or the muscle pressures after the valves' dead time, bar, that the
+  arm carried over the last period).
 * COMMAND (controller -> rig): ``mode (u8: M_TORQUE, M_PRESSURE, M_VENT, M_HOLD), trial
   (u32), sample (u32), values (4)``: joint torques N m (2, rest 0) or valve pressures bar (4).
 * CONTROL: ``action (u8: C_ESTOP, C_RESET, C_SHUTDOWN, C_BYE), nonce (16 bytes)``.
@@ -78,7 +81,7 @@ NONCE_SIZE = 16
 MAX_REASON = 400  # bytes of a refusal's reason
 
 _HEADER = struct.Struct("<4sBBHIQd")
-_SENSOR = struct.Struct("<10dIQII")
+_SENSOR = struct.Struct("<16dIQII")
 _TRUTH = struct.Struct("<20d")
 _COMMAND = struct.Struct("<BII4d")
 _CONTROL = struct.Struct(f"<B{NONCE_SIZE}s")
@@ -187,6 +190,7 @@ class SensorPacket(NamedTuple):
     seq: int
     stamp: float
     values: tuple  # q0, q1, qd0, qd1, P0..P3, F0, F1
+    raw: tuple  # the fast channel for the limit checks: q0, q1, qd0, qd1, F0, F1 unquantised, unfiltered
     flags: int
     command_seq: int
     accepted: int
@@ -280,9 +284,12 @@ def _frame(key: bytes | MacKey | None, kind: int, session: int, seq: int, stamp:
     return body + (_ZERO_TAG if key is None else tag(key, body))
 
 
-def encode_sensor(key, session, seq, stamp, values, flags, command_seq, accepted, dropped, truth=None) -> bytes:
+def encode_sensor(key, session, seq, stamp, values, raw, flags, command_seq, accepted, dropped, truth=None) -> bytes:
+    """A sensor packet: ``values`` (10) the measurement, ``raw`` (6) the fast channel (the
+    module's layout)."""
     payload = _SENSOR.pack(
         *values,
+        *raw,
         flags | (F_TRUTH if truth is not None else 0),
         command_seq & 0xFFFFFFFFFFFFFFFF,
         accepted & 0xFFFFFFFF,
@@ -357,8 +364,13 @@ def decode(h: Header, data: bytes):
     if kind == SENSOR:
         fields = _SENSOR.unpack_from(data, p)
         truth = _TRUTH.unpack_from(data, p + _SENSOR.size) if h.length > _SENSOR.size else None
-        # _SENSOR's 14 fields: the 10 values, then flags, command_seq, accepted, dropped
-        return SensorPacket(h.seq, h.stamp, fields[:10], fields[10], fields[11], fields[12], fields[13], truth), None
+        # _SENSOR's 20 fields: the 10 values, the 6 raw ones, then flags, command_seq, accepted, dropped
+        return (
+            SensorPacket(
+                h.seq, h.stamp, fields[:10], fields[10:16], fields[16], fields[17], fields[18], fields[19], truth
+            ),
+            None,
+        )
     if kind == COMMAND:
         mode, trial, sample, *values = _COMMAND.unpack_from(data, p)
         if mode not in (M_TORQUE, M_PRESSURE, M_VENT, M_HOLD):

@@ -19,15 +19,18 @@ Every control period (absolute deadlines on the monotonic clock) it
    clamped (or vent, ``rig.on_excess``), a command in the other actuator's mode is refused,
    and measured angles, velocities beyond its limits or a non-finite reading vent and latch
    ``F_LIMIT``, whatever the controller's supervisor does; so does a contact force above
-   ``rig.max_contact_force``. While a session holds the rig, its joint, velocity and force
+   ``rig.max_contact_force``. These checks read the sensors' fast channel (angles not
+   quantised, the force before the low-pass the controller's measurement goes through), never
+   the filtered value it sends for the law. While a session holds the rig, its joint, velocity and force
    limits are the session's own (sent in its HELLO: the controller's ``safety`` limits, a
    therapist's) widened by ``rig.limit_margin`` / ``velocity_margin`` / ``force_margin``,
    within the rig's (:meth:`RigServer.session_limits`);
 4. integrates the plant (arm, patient, muscles with the valves' lag and dead time) over the
    period with the command held, with the compiled pieces of the simulation kernel;
 5. measures (the simulation's sensor model, its own seeded noise) and sends one sensor packet
-   to the session's controller, with its flags, the sequence number of the command it
-   applied and its link counters, and its true state (a simulated rig can).
+   to the session's controller (the measurement, and the fast channel beside it), with its
+   flags, the sequence number of the command it applied and its link counters, and its true
+   state (a simulated rig can).
 
 Commands carry the trial and sample they belong to: the rig uses them for what the
 simulated patient does at that point of the exercise (voluntary torque, stiffness of that
@@ -438,11 +441,13 @@ class RigServer:
 
     def _check_limits(self) -> None:
         """The joint, velocity and contact force limits in force (the bound session's, else the
-        rig's own), on what the rig's sensors read: vent and latch, naming the limit and whose
-        it is."""
+        rig's own), on what the rig's sensors read on their fast channel (angles and velocities
+        before quantisation, the force before the low-pass it filters the controller's with:
+        core.plant.sense_raw), so that no quantum or filter setting hides a limit from the rig:
+        vent and latch, naming the limit and whose it is."""
         if self.state_flags & P.F_LATCHED:
             return
-        m = self.arm.meas
+        m = self.arm.meas[6:12]  # the raw channel: q (2), qd (2), F (2)
         s = self.session
         own = self.own_limits
         lim = s.limits if s is not None and s.bound else own
@@ -511,6 +516,7 @@ class RigServer:
             s.seq,
             now,
             values,
+            arm.meas[6:12],
             self.state_flags,
             self.command_seq,
             self.link.accepted,

@@ -13,8 +13,16 @@ Checks, each cycle, on what the device measured and what the law commands:
 * the device reports its own safe state (watchdog or e-stop on the rig);
 * joint angles outside ``[safety.joint_min, safety.joint_max]`` (rad), velocities above
   ``safety.max_velocity`` (rad/s), a pressure above ``safety.max_pressure`` (bar);
-* the measured contact force above ``safety.max_contact_force`` (N): the protective stop,
+* the contact force above ``safety.max_contact_force`` (N): the protective stop,
   ``safety.force_stop`` = "hold" (hold the posture of that instant) or "vent";
+* the angle, velocity and force limits on the measurement the law acts on and, where the
+  device gives one (``Measurement.raw``: a simulated device and the rig do), on its fast
+  channel too: the sensors before the quantisation and the low-pass of the measurement, so
+  that a coarse quantum or a slow filter does not hide a limit (the measured force lags the
+  true one by the filter's time constant);
+* while a stop holds the posture, a contact force above ``safety.max_contact_force +
+  safety.hold_force_margin`` (on either channel) turns the hold into a vent (event
+  ``hold_vented``): holding against a patient who pushes must not let the force grow on;
 * a measured angle, velocity, pressure or force that is NaN or infinite: the sensor cannot
   be trusted, nor a posture held from it (vent);
 * a non-finite command from the law;
@@ -91,6 +99,8 @@ class Supervisor:
         """Before the law. False (and stopped) if the measurement may not be acted on.
         ``skipped``: the samples the loop skipped to reach this one (a late cycle)."""
         if self.state != RUNNING:
+            if self.action == HOLD:
+                self._check_hold(cycle, trial, sample, meas)
             return False
         s = self.safety
         if self.estop_requested is not None:
@@ -154,28 +164,8 @@ class Supervisor:
             and isfinite(f[1])
         ):
             return self._sensor_fault(cycle, trial, sample, q, qd, p, f)
-        for j in range(2):
-            if not (self.q_lo[j] <= q[j] <= self.q_hi[j]):
-                self.stop(
-                    cycle,
-                    trial,
-                    sample,
-                    f"joint {j + 1} angle {q[j]:.4g} rad outside "
-                    f"[{self.q_lo[j]:g}, {self.q_hi[j]:g}] (safety.joint_min/joint_max)",
-                    HOLD,
-                    joint=j + 1,
-                )
-                return False
-            if not abs(qd[j]) <= s.max_velocity:
-                self.stop(
-                    cycle,
-                    trial,
-                    sample,
-                    f"joint {j + 1} velocity {qd[j]:.4g} rad/s above safety.max_velocity = {s.max_velocity:g}",
-                    VENT,
-                    joint=j + 1,
-                )
-                return False
+        if not self._joint_limits(cycle, trial, sample, q, qd, ""):
+            return False
         for c in range(4):
             if not p[c] <= s.max_pressure:
                 self.stop(
@@ -186,22 +176,93 @@ class Supervisor:
                     VENT,
                 )
                 return False
+        if not self._force_limit(cycle, trial, sample, f, ""):
+            return False
+        raw = meas.raw
+        if raw is not None:
+            r = raw.tolist()
+            if not all(isfinite(v) for v in r):
+                return self._sensor_fault(cycle, trial, sample, r[0:2], r[2:4], p, r[4:6], " (raw channel)")
+            channel = " (raw channel)"
+            if not (
+                self._joint_limits(cycle, trial, sample, r[0:2], r[2:4], channel)
+                and self._force_limit(cycle, trial, sample, r[4:6], channel)
+            ):
+                return False
+        return True
+
+    def _joint_limits(self, cycle, trial, sample, q, qd, channel: str) -> bool:
+        """The joint and velocity limits on one channel's readings (plain floats); stops and
+        returns False on the first broken, named with ``channel``."""
+        s = self.safety
+        for j in range(2):
+            if not (self.q_lo[j] <= q[j] <= self.q_hi[j]):
+                self.stop(
+                    cycle,
+                    trial,
+                    sample,
+                    f"joint {j + 1} angle {q[j]:.4g} rad{channel} outside "
+                    f"[{self.q_lo[j]:g}, {self.q_hi[j]:g}] (safety.joint_min/joint_max)",
+                    HOLD,
+                    joint=j + 1,
+                )
+                return False
+            if not abs(qd[j]) <= s.max_velocity:
+                self.stop(
+                    cycle,
+                    trial,
+                    sample,
+                    f"joint {j + 1} velocity {qd[j]:.4g} rad/s{channel} above safety.max_velocity = {s.max_velocity:g}",
+                    VENT,
+                    joint=j + 1,
+                )
+                return False
+        return True
+
+    def _force_limit(self, cycle, trial, sample, f, channel: str) -> bool:
+        """The contact force limit on one channel's reading (its magnitude); stops (with
+        ``safety.force_stop``) and returns False above it."""
+        s = self.safety
         fn = math.hypot(f[0], f[1])
         if not fn <= s.max_contact_force:
             self.stop(
                 cycle,
                 trial,
                 sample,
-                f"contact force {fn:.4g} N above safety.max_contact_force = {s.max_contact_force:g}",
+                f"contact force {fn:.4g} N{channel} above safety.max_contact_force = {s.max_contact_force:g}",
                 s.force_stop,
                 force=float(fn),
             )
             return False
         return True
 
-    def _sensor_fault(self, cycle, trial, sample, q, qd, p, f) -> bool:
-        """Stop (vent) on the first non-finite reading, named with its index and value; returns
-        False, for :meth:`check_measurement` to return."""
+    def _check_hold(self, cycle, trial, sample, meas) -> None:
+        """While a stop holds the posture: a contact force (measured or raw) above
+        ``safety.max_contact_force + safety.hold_force_margin``, or a non-finite one, turns the
+        hold into a vent, with an event."""
+        if meas is None:
+            return
+        s = self.safety
+        bound = s.max_contact_force + s.hold_force_margin
+        fn = math.hypot(float(meas.force[0]), float(meas.force[1]))
+        if meas.raw is not None:
+            fn = max(fn, math.hypot(float(meas.raw[4]), float(meas.raw[5])))
+        if not fn <= bound:  # a NaN vents too
+            self.action = VENT
+            self._event(
+                cycle,
+                trial,
+                sample,
+                "hold_vented",
+                f"contact force {fn:.4g} N above safety.max_contact_force + safety.hold_force_margin = {bound:g} "
+                f"while holding: vented",
+                action=VENT,
+                force=str(fn) if not math.isfinite(fn) else float(fn),
+            )
+
+    def _sensor_fault(self, cycle, trial, sample, q, qd, p, f, channel: str = "") -> bool:
+        """Stop (vent) on the first non-finite reading, named with its index and value (and
+        ``channel``); returns False, for :meth:`check_measurement` to return."""
         readings = (
             [(f"joint {j + 1} angle", q[j], "rad", {"joint": j + 1}) for j in range(2)]
             + [(f"joint {j + 1} velocity", qd[j], "rad/s", {"joint": j + 1}) for j in range(2)]
@@ -216,7 +277,7 @@ class Supervisor:
                     cycle,
                     trial,
                     sample,
-                    f"{quantity} {value} {unit} is {what}: sensor fault",
+                    f"{quantity} {value} {unit}{channel} is {what}: sensor fault",
                     VENT,
                     value=str(value),
                     **extra,

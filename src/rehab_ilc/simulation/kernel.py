@@ -11,7 +11,8 @@ At each sample ``t_i`` (docs/decisions.md, discrete-time conventions) the kernel
 5. holds that input (zero-order hold) over ``[t_i, t_{i+1})`` while the plant is integrated
    with ``substeps`` fixed RK4 steps of ``dt / substeps``.
 
-With a patient, a measured contact force above the limit cuts the trial at that sample
+With a patient, a contact force above the limit, measured or read before the sensor's
+low-pass (:func:`~rehab_ilc.core.plant.raw_force_norm`), cuts the trial at that sample
 (``FORCE_STOP``): the controller yields on the way up (:mod:`rehab_ilc.control.laws`), and a
 force that still reaches the limit ends the trial, as a protective stop would.
 
@@ -57,7 +58,17 @@ from ..core.cycle import (
     controller_cycle,
 )
 from ..core.jit import kernel, kernel_inline, leaf
-from ..core.plant import N_STATE, T_ANGLES, TRIG_SIZE, Plant, plant_derivative, rk4_step, sense, valves_apply
+from ..core.plant import (
+    N_STATE,
+    T_ANGLES,
+    TRIG_SIZE,
+    Plant,
+    plant_derivative,
+    raw_force_norm,
+    rk4_step,
+    sense,
+    valves_apply,
+)
 from ..core.random import standard_normals_into
 from ..models.actuator import PAM, pam_torque
 
@@ -67,7 +78,7 @@ STATUS_TEXT = {
     NONFINITE_STATE: "non-finite state",
     ERROR_BOUND: "position error above simulation.max_error",
     NONFINITE_TORQUE: "non-finite controller torque",
-    FORCE_STOP: "measured contact force above safety.max_contact_force",
+    FORCE_STOP: "contact force (measured or unfiltered) above safety.max_contact_force",
 }
 # What a trial runs on and writes, by name (the model: the plant, sensors and controller
 # parameters are frozen tuples; the data: these arrays, passed in and out)
@@ -210,8 +221,13 @@ def _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, s
         for a in range(2):
             out_force[i, a] = force[a]
             out_force_meas[i, a] = f_m[a]
-        if plant.has_patient and math.sqrt(f_m[0] * f_m[0] + f_m[1] * f_m[1]) > ctrl.f_max:
-            # yielding did not keep the force under the limit: cut the trial here
+        if plant.has_patient and (
+            math.sqrt(f_m[0] * f_m[0] + f_m[1] * f_m[1]) > ctrl.f_max
+            or raw_force_norm(sensors, force, noise_f[i, 0], noise_f[i, 1]) > ctrl.f_max
+        ):
+            # yielding did not keep the force under the limit: cut the trial here. The check
+            # reads the sensor before its low-pass too (the law acts on the filtered force):
+            # a slow filter would otherwise let the true force far past the limit unseen
             return FORCE_STOP, i, -1
         for j in range(2):
             out_q_meas[i, j] = q_m[j]

@@ -337,7 +337,8 @@ class Recorder:
                     "time": float(t[i_stop]),
                     "event": "force_limit_stop",
                     "force": float(summary[S.S_F_STOP]),
-                    "detail": f"measured contact force above safety.max_contact_force = {self.f_max:g} N; trial cut",
+                    "detail": f"contact force (measured, or the sensor unfiltered) above safety.max_contact_force = "
+                    f"{self.f_max:g} N; trial cut",
                 }
             )
         elif status != OK:
