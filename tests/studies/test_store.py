@@ -4,6 +4,7 @@ damaged, the whole store gone) is found, the damaged chunks are recomputed and n
 resumed store holds the numbers of a clean run; what cannot be read is refused in one line and
 nothing a study did not write is removed."""
 
+import json
 import os
 import shutil
 
@@ -186,14 +187,15 @@ def test_a_damaged_store_resumes_to_a_clean_runs_numbers(case, tmp_path, client,
 
     own = zarr.open_group(str(out / Z), mode="r", zarr_format=2, use_consolidated=False)
     assert np.array_equal(own["rms_error"][...], expect.rms_error.values)
+    # every chunk has a marker that reads, naming its members
+    marks = [json.loads(p.read_text()) for p in sorted((out / "chunks").glob("*.json"))]
+    assert [m["members"] for m in marks] == [[0, 2], [2, 4], [4, 5]]
     # and it checks out now: a second resume runs nothing and finds nothing to say
     again = _Shown()
     assert run_study(prepared, out, client=client, progress=again).chunks_run == 0 and again.damage == []
 
 
 def test_each_marker_records_its_members_and_the_digest_of_every_value_written(clean, prepared):
-    import json
-
     import zarr
 
     group = zarr.open_group(str(clean / Z), mode="r", zarr_format=2)

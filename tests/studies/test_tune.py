@@ -126,3 +126,43 @@ def test_a_trial_a_kill_interrupted_is_asked_again(tmp_path, client):
     states = [t.state for t in optuna.load_study(study_name=STUDY_NAME, storage=f"sqlite:///{out / STORAGE}").trials]
     assert states.count(optuna.trial.TrialState.FAIL) == 1 and states[0] == optuna.trial.TrialState.FAIL
     assert states.count(optuna.trial.TrialState.COMPLETE) == 3 and outcome.trials_run == 3
+
+
+@pytest.mark.parametrize("damage", ["truncated", "overwritten"])
+def test_a_damaged_optuna_storage_is_refused_in_one_line_before_any_work(tmp_path, damage):
+    """A tuning's trials live in its SQLite storage: one that is truncated or overwritten is
+    refused (no traceback, no cluster started, nothing removed) rather than resumed."""
+    import os
+    import subprocess
+    import sys
+
+    import tomli_w
+
+    from rehab_ilc.studies.tune import STORAGE, _claim, _optuna_study
+
+    spec = tmp_path / "tune.toml"
+    spec.write_text(tomli_w.dumps(TUNE))
+    prepared = prepare_tune(parse_tune(TUNE), tmp_path)
+    out = tmp_path / "t"
+    _claim(out, prepared.resolved)
+    study = _optuna_study(prepared, out)
+    for _ in range(3):  # a history, as a killed tuning leaves it
+        trial = study.ask({p.name: p.distribution for p in prepared.params})
+        study.tell(trial, 1.0)
+    path = out / STORAGE
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2] if damage == "truncated" else os.urandom(len(data)))
+    held, files = path.read_bytes(), sorted(p.name for p in out.iterdir())
+    with pytest.raises(StudyError) as err:
+        tune(prepared, out, scheduler="tcp://127.0.0.1:9")  # refused before it looks for a cluster
+    assert str(err.value).startswith(f"--out: {path} is damaged (")
+    assert "choose another --out" in str(err.value)
+    proc = subprocess.run(
+        [sys.executable, "-m", "rehab_ilc.cli", "tune", str(spec), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert proc.stderr.startswith(f"error: --out: {path} is damaged (")
+    assert path.read_bytes() == held and sorted(p.name for p in out.iterdir()) == files

@@ -322,8 +322,33 @@ class TuneOutcome:
     trials_run: int
 
 
+def check_storage(out: Path) -> None:
+    """:class:`StudyError` in one line when ``out``'s Optuna storage exists but is not a sound
+    SQLite database (truncated, overwritten): the tuning's history cannot be resumed from it,
+    and a new one is not started over it."""
+    import sqlite3
+
+    path = out / STORAGE
+    if not path.exists() and not path.is_symlink():
+        return
+    why = None
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
+            rows = db.execute("PRAGMA quick_check").fetchall()
+        if rows != [("ok",)]:
+            why = "; ".join(str(r[0]) for r in rows[:2])
+    except sqlite3.Error as err:
+        why = str(err)
+    if why is not None:
+        raise StudyError(
+            f"--out: {path} is damaged ({' '.join(why.split())[:160]}); it holds the tuning's trials, so nothing "
+            f"is resumed: restore it, or remove {out} or choose another --out"
+        )
+
+
 def _optuna_study(prepared: PreparedTune, out: Path):
     import optuna
+    import sqlalchemy.exc
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     spec = prepared.spec
@@ -332,13 +357,20 @@ def _optuna_study(prepared: PreparedTune, out: Path):
         sampler = optuna.samplers.CmaEsSampler(seed=spec.seed, warn_independent_sampling=False)
     else:
         sampler = optuna.samplers.TPESampler(seed=spec.seed)  # reads the constraints each trial sets
-    return optuna.create_study(
-        study_name=STUDY_NAME,
-        storage=f"sqlite:///{out / STORAGE}",
-        sampler=sampler,
-        direction="minimize",
-        load_if_exists=True,
-    )
+    try:
+        return optuna.create_study(
+            study_name=STUDY_NAME,
+            storage=f"sqlite:///{out / STORAGE}",
+            sampler=sampler,
+            direction="minimize",
+            load_if_exists=True,
+        )
+    except sqlalchemy.exc.SQLAlchemyError as err:  # sound SQLite, but not the storage Optuna wrote
+        why = " ".join(str(getattr(err, "orig", None) or err).split())[:160]
+        raise StudyError(
+            f"--out: {out / STORAGE} cannot be read as the tuning's trials ({why}): restore it, or remove {out} "
+            "or choose another --out"
+        ) from None
 
 
 def tune(
@@ -367,6 +399,7 @@ def tune(
     prepared = tuning if isinstance(tuning, PreparedTune) else load_tune(tuning)
     out = Path(out)
     _claim(out, prepared.resolved)
+    check_storage(out)  # before any work starts
     t0 = time.perf_counter()
     ctx = contextlib.nullcontext(client) if client is not None else dask_client(scheduler, workers)
     with ctx as cl:
