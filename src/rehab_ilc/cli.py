@@ -721,7 +721,7 @@ def _open_record(db: str):
         _fail(str(err))
     for s in record.reaped:  # sessions whose process died: marked interrupted on opening
         typer.secho(
-            f"session {s['number']} of patient {shown_patient_id(s['patient_id'])} was {s['reason']}: "
+            f"session {s['number']} of patient {shown_patient_id(s['patient_id'])} was left running ({s['reason']}): "
             "marked interrupted, everything it recorded kept",
             fg=typer.colors.YELLOW,
             err=True,
@@ -881,6 +881,9 @@ def therapy_run(
     except RecordError as err:  # refused (a session running), or the record cannot be written
         record.close()
         _fail(str(err))
+    finally:  # no session runs any more: a signal now does not cut the closing short
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, signal.SIG_IGN)
     record.close()
 
 
@@ -891,7 +894,7 @@ def _interrupted(record, runner, stop, left: int) -> None:
     name, code = stop.name, 128 + stop.signum
     if runner is None or runner.current is None:
         record.close()
-        _fail(f"interrupted ({name}) before a session started: nothing recorded", code)
+        _fail(f"interrupted ({name}) before a session started: no session recorded", code)
     session_id, number = runner.current
     try:
         # the signal may have come between the session's start and its phases, or as it ended

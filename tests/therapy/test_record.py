@@ -438,7 +438,8 @@ def test_a_session_left_running_by_a_killed_process_is_marked_interrupted_on_ope
         assert [r["metrics"]["rom"] for r in record.repetitions(sid)] == pytest.approx([0.0, 0.1, 0.2])
         (event,) = record.events(sid)
         assert event["kind"] == "interrupted" and event["time"] >= 0.0
-        assert "its process (pid " in event["detail"]["reason"] and "has ended" in event["detail"]["reason"]
+        assert event["detail"]["reason"].startswith("its process, pid ")
+        assert event["detail"]["reason"].endswith(", has ended; found when the record was opened")
         assert record.phases(sid)[0]["ended_at"] is None  # the phase never ended
         # the patient's next session starts: the dead one no longer holds them
         assert record.start_session("P-1", "p", TOML, True, {}) > sid

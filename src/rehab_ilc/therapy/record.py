@@ -707,7 +707,7 @@ class Record:
             expired = f"{row.lease_expires:%Y-%m-%d %H:%M:%S} UTC"
             return f"its lease expired at {expired} ({_who(row.holder)} stopped renewing it)"
         if _holder_ended(row.holder):
-            return f"its process ({_who(row.holder)}) has ended"
+            return f"its process, {_who(row.holder)}, has ended"
         return None
 
     @staticmethod
@@ -740,7 +740,7 @@ class Record:
             for row in rows:
                 reason = self._left_running(row, now)
                 if reason is not None:
-                    reason = f"left running: {reason}; found when the record was opened"
+                    reason = f"{reason}; found when the record was opened"
                     self._mark_interrupted(session, row, now, reason)
                     found.append({"id": row.id, "patient_id": row.patient_id, "number": row.number, "reason": reason})
         return found
@@ -887,7 +887,7 @@ class Record:
                                 f"{other.lease_expires:%Y-%m-%d %H:%M:%S} UTC): one session per patient at a time; "
                                 "wait for it to end, or stop it"
                             )
-                        reason = f"left running: {reason}; found when the patient's next session started"
+                        reason = f"{reason}; found when the patient's next session started"
                         self._mark_interrupted(session, other, now, reason)
                         self.reaped.append(
                             {"id": other.id, "patient_id": patient_id, "number": other.number, "reason": reason}

@@ -22,7 +22,7 @@ down_revision: str | Sequence[str] | None = "0002"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
-REASON = "left running: it holds no lease (the record was upgraded to session leases); found on the upgrade"
+REASON = "it holds no lease (the record was upgraded to session leases); found on the upgrade"
 RUNNING = sa.text("status = 'running'")
 
 
