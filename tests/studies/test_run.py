@@ -283,3 +283,44 @@ def test_members_checked_up_front_as_simulate_checks_them(tmp_path):
     assert up_front.status == here.status == ["ok", "ok", "refused", "refused"]
     assert up_front.refusal == here.refusal
     assert np.array_equal(up_front.metrics["rms_error"], here.metrics["rms_error"], equal_nan=True)
+
+
+def test_a_damaged_store_is_recomputed_where_damaged_and_the_command_says_where(tmp_path):
+    """A chunk file of rms_error deleted: the resume recomputes that chunk (not the others), names
+    it, and ends with the first run's numbers (every kind of damage: test_store)."""
+    study = tmp_path / "study.toml"
+    study.write_text(
+        STUDY.replace("size = 40", "size = 3").replace('"simulation.iterations" = 12', '"simulation.iterations" = 2')
+    )
+    out = tmp_path / "run"
+    args = ("study", str(study), "--out", str(out), "--workers", "1", "--no-report")
+    first = _cli(*args)
+    _, stderr = first.communicate(timeout=900)
+    assert first.returncode == 0, stderr
+    clean = xr.open_zarr(out / "results.zarr").load()
+    # 3 members at 2 grid points in chunks of 2: chunk 1 holds members 2 (ok) and 3 (refused)
+    (out / "results.zarr" / "rms_error" / "1.0.0").unlink()
+    again = _cli(*args)
+    stdout, stderr = again.communicate(timeout=900)
+    assert again.returncode == 0, stderr
+    said = " ".join(stdout.split())
+    assert "store: chunk 1 (members 2-3): rms_error is not what the chunk wrote; recomputing it" in said
+    assert "6 members in 3 chunks: 1 run, 2 already done" in said
+    ds = xr.open_zarr(out / "results.zarr").load()
+    for name in clean.data_vars:
+        assert np.array_equal(ds[name].values, clean[name].values, equal_nan=ds[name].dtype.kind == "f"), name
+    assert not np.isnan(ds.rms_error.values[ds.status.values == "ok"]).any()
+
+
+def test_a_damaged_study_toml_is_one_line_from_the_command(tmp_path):
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY.replace("size = 40", "size = 2"))
+    out = tmp_path / "run"
+    RunStore.open(out, load_study(study).resolved, 4, 2)
+    text = (out / "study.toml").read_text()
+    (out / "study.toml").write_text(text[: len(text) // 2])
+    proc = _cli("study", str(study), "--out", str(out))
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and len(stderr.strip().splitlines()) == 1, stderr
+    assert stderr.startswith(f"error: --out: {out / 'study.toml'} is damaged (not valid TOML")
+    assert "restore it, or remove" in stderr and (out / "study.toml").read_text() == text[: len(text) // 2]

@@ -186,7 +186,9 @@ def test_a_damaged_store_resumes_to_a_clean_runs_numbers(case, tmp_path, client,
     import zarr
 
     own = zarr.open_group(str(out / Z), mode="r", zarr_format=2, use_consolidated=False)
-    assert np.array_equal(own["rms_error"][...], expect.rms_error.values)
+    for name in expect.variables:
+        values = np.asarray(own[str(name)][...])
+        assert np.array_equal(values, expect[name].values, equal_nan=values.dtype.kind == "f"), name
     # every chunk has a marker that reads, naming its members
     marks = [json.loads(p.read_text()) for p in sorted((out / "chunks").glob("*.json"))]
     assert [m["members"] for m in marks] == [[0, 2], [2, 4], [4, 5]]
