@@ -284,6 +284,17 @@ SCENARIOS = {
     "loop-pam": Scenario("impedance-pam", LOOP, "loop"),
     # a force limit the first trial reaches through the loop: a protective stop (hold)
     "loop-force-stop": Scenario("impedance", LOOP + ("safety.max_contact_force=15",), "loop"),
+    # a patient who pushes on against the stop's hold (up to 25 N m): the force rises while held
+    "loop-hold-push": Scenario(
+        "impedance",
+        LOOP
+        + (
+            "safety.max_contact_force=20",
+            "patient.voluntary_amplitude=[25.0,15.0]",
+            "patient.voluntary_frequency=0.5",
+        ),
+        "loop",
+    ),
     "continuous": Scenario("impedance", CONTINUOUS, "continuous"),
     "paused": Scenario("impedance", CONTINUOUS, "paused"),
     "frozen": Scenario("impedance", LOOP, "frozen"),
@@ -532,7 +543,7 @@ CASES = [
     ("safety.max_velocity", "loop", "4.0", stop_by("safety.max_velocity")),
     ("safety.max_pressure", "loop-pam", "2.0", stop_by("safety.max_pressure")),
     ("safety.force_stop", "loop-force-stop", "'vent'", arm_at_end),
-    ("safety.hold_force_margin", "loop-force-stop", "0.0", hold_vented),
+    ("safety.hold_force_margin", "loop-hold-push", "2.0", hold_vented),
     ("safety.stale_cycles", "frozen", "5", stop_by("stale")),
     ("safety.max_skipped_samples", "paused", "5", stop_by("safety.max_skipped_samples")),
     # [realtime]: the loop between and around the trials, against a continuous plant
