@@ -507,3 +507,59 @@ def test_the_help_names_the_allowed_values_from_what_validates_them():
     assert all(law in compare for law in LAWS)
     simulate = " ".join(runner.invoke(app, ["simulate", "--help"], terminal_width=400).output.split())
     assert all(name in simulate for name, _ in sections())
+
+
+# ---- hostile input: one line naming the key, exit 2, before any work ----------------------------
+_DEEP = "[" * 5000 + "]" * 5000
+_DIGITS = "9" * 4400
+
+
+def _refused(args, *expect):
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2 and isinstance(res.exception, SystemExit), (res.exit_code, res.exception, res.output)
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.output[-2000:]
+    assert all(e in lines[0] for e in expect), lines[0]
+    return lines[0]
+
+
+def test_nesting_and_digits_python_cannot_read_are_one_line(tmp_path):
+    cfg = tmp_path / "deep.toml"
+    cfg.write_text(f"[controller]\nkp = {_DEEP}\n")
+    out = str(tmp_path / "out")
+    _refused(["simulate", str(cfg), "--out", out], str(cfg), "controller.kp", "at most 32 levels")
+    _refused(["simulate", "--set", f"controller.kp={_DEEP}", "--out", out], "--set: controller.kp")
+    _refused(["compare", "--set", f"controller.kp={_DEEP}", "--out", out], "--set: controller.kp")
+    _refused(["rig", "serve", "--set", f"simulation.iterations={_DIGITS}"], "at most 4300 digits")
+    study = tmp_path / "study.toml"
+    study.write_text(f"[population]\nsize = {_DIGITS}\n")
+    _refused(["study", str(study), "--out", out], "population.size", "at most 4300 digits")
+    tune = tmp_path / "tune.toml"
+    tune.write_text(f'[search]\n"controller.kp" = {{low = {_DEEP}, high = 1}}\n')
+    _refused(["tune", str(tune), "--out", out], 'search."controller.kp"', "at most 32 levels")
+    protocol = tmp_path / "protocol.toml"
+    protocol.write_text(f'name = "p"\n[[phases]]\nkind = "prom_check"\n[limits]\nmax_velocity = {_DIGITS}\n')
+    db = tmp_path / "record.sqlite"
+    _refused(["therapy", "run", str(protocol), "--patient", "P1", "--db", str(db)], "limits.max_velocity")
+    assert not (tmp_path / "out").exists() and not db.exists()
+
+
+def test_a_boundary_layer_too_thin_to_compute_is_refused_naming_its_range(tmp_path):
+    _refused(
+        ["simulate", "--preset", "robust", "--set", "controller.eps=5e-324", "--out", str(tmp_path / "o")],
+        "controller.eps",
+        "greater than or equal to 0.000001",
+    )
+
+
+@pytest.mark.parametrize("command", ["study", "tune"])
+def test_a_study_or_tuning_out_that_is_a_file_is_refused_before_any_work(tmp_path, command):
+    spec = tmp_path / "spec.toml"
+    spec.write_text(
+        "[population]\nsize = 1\n" + ('[search]\n"controller.kp" = {low = 1, high = 2}\n' * (command == "tune"))
+    )
+    a_file = tmp_path / "results"
+    a_file.write_text("mine\n")
+    _refused([command, str(spec), "--out", str(a_file)], f"--out: {a_file} is a file, not a directory")
+    _refused([command, str(spec), "--out", str(a_file / "sub")], f"cannot create {a_file / 'sub'}", "is a file")
+    assert a_file.read_text() == "mine\n"

@@ -343,6 +343,7 @@ def study(
     from .studies.run import load_study, run_study
     from .studies.spec import StudyError
 
+    _check_store_dir(out, "study")
     console = Console()
     try:
         prepared = load_study(study_file)
@@ -353,12 +354,17 @@ def study(
         outcome = run_study(prepared, out, scheduler, workers, progress=shown)
     except StudyError as err:
         _fail(str(err))
+    except OSError as err:
+        _store_write_failed(out, err)
     finally:
         shown.stop()
     if report:
         from .studies.report import write_report
 
-        write_report(out)
+        try:
+            write_report(out)
+        except OSError as err:
+            _store_write_failed(out, err)
     if not quiet:
         console.print(
             f"{outcome.members} members in {outcome.chunks} chunks: {outcome.chunks_run} run, "
@@ -384,6 +390,7 @@ def tune(
     from .studies.tune import load_tune
     from .studies.tune import tune as run_tune
 
+    _check_store_dir(out, "tuning")
     console = Console()
     try:
         prepared = load_tune(tune_file)
@@ -396,9 +403,11 @@ def tune(
 
     try:
         outcome = run_tune(prepared, out, scheduler, workers, progress=progress)
+        write_report(out)
     except StudyError as err:
         _fail(str(err))
-    write_report(out)
+    except OSError as err:
+        _store_write_failed(out, err)
     v = outcome.validation
     console.print(
         f"best trial {outcome.best_number}: {prepared.spec.objective.statistic} {prepared.metric} at trial "
@@ -419,7 +428,44 @@ def report_cmd(out: Path = typer.Argument(..., metavar="DIR", help="A study's or
         path = write_report(out)
     except StudyError as err:
         _fail(str(err))
+    except OSError as err:
+        _store_write_failed(out, err, "DIR")
     typer.echo(f"wrote {path}")
+
+
+def _check_store_dir(out: Path, what: str) -> None:
+    """A study's or a tuning's --out, checked before any work (loading a large study takes a
+    while): an existing directory this user can write, or a path it can create. Links and
+    what the directory holds are the store's to check."""
+    import os
+
+    if out.is_symlink():
+        return
+    if out.exists():
+        if not out.is_dir():
+            _fail(f"--out: {out} is a file, not a directory: give a new or empty directory, or this {what}'s to resume")
+        if not os.access(out, os.W_OK | os.X_OK):
+            _fail(f"--out: {out} is not writable for this user: give a directory it can write")
+        return
+    ancestor = out.absolute().parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        _fail(f"--out: cannot create {out}: {ancestor} is a file, not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        _fail(f"--out: cannot create {out}: {ancestor} is not writable for this user")
+
+
+def _store_write_failed(out: Path, err: OSError, option: str = "--out") -> None:
+    """A file of a study's or tuning's directory that could not be written (a full disk, a
+    directory made read-only meanwhile): one line naming it; what is done stays done."""
+    if not err.filename:
+        raise err  # not the directory's (a cluster that cannot start, say): not ours to word
+    _fail(
+        f"{option}: could not write {err.filename} in {out} ({err.strerror or err}); "
+        "what was finished before is kept, rerun to resume",
+        1,
+    )
 
 
 @app.command("presets")

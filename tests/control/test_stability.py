@@ -241,3 +241,49 @@ def test_a_quiet_session_can_stay_below_a_refused_bound():
     assert r.trials[-1].theta[:, -1].max() > limit and chatter(r) > ROBUST_EPS / 2
     r = session([*half, *shaken, f"controller.theta_bound=[60,60,40,10,{0.8 * limit:.6g}]"])
     assert r.stability.stable and chatter(r) < ROBUST_EPS / 2
+
+
+def _unchecked(cfg, section, **values):
+    """``cfg`` with ``values`` in ``section`` as given, past validation (what the check must survive)."""
+    return cfg.model_copy(update={section: getattr(cfg, section).model_copy(update=values)})
+
+
+@pytest.mark.parametrize(
+    "preset, section, values",
+    [
+        ("robust", "controller", {"eps": 5e-324}),  # beta/eps overflows to inf
+        ("robust", "controller", {"eps": 1e-300}),
+        ("robust", "controller", {"theta_bound": 1.7e308}),
+        ("paper", "controller", {"kp": [1.7e308, 1.7e308]}),
+        ("paper", "controller", {"kd": [1.7e308, 1.7e308]}),
+        ("paper", "controller", {"kind": "pid_ilc", "l_p": [1.7e308, 1.7e308]}),
+    ],
+)
+def test_gains_past_what_a_float_holds_are_refused_not_a_crash(preset, section, values):
+    """A gain that overflows (or a layer, a lag too thin to compute with) is a loop nothing
+    carries: refused in one line as any other, never a LinAlgError."""
+    cfg = _unchecked(load_config(preset=preset), section, **values)
+    traj = build_trajectory(cfg.trajectory, cfg.simulation.dt)
+    r = check_stability(cfg, traj, cfg.arm_model(), mode="off")
+    assert not r.stable
+    with pytest.raises(StabilityError, match="cannot carry|too large") as err:
+        check_stability(cfg, traj, cfg.arm_model(), mode="error")
+    assert "\n" not in str(err.value) and len(str(err.value)) < 2000
+
+
+def test_a_lag_far_shorter_than_the_period_is_the_ideal_loop():
+    ideal = sampled_pid_radius(300.0, 25.0, 200.0, 0.1, 1e-3)
+    for lag in (1e-12, 1e-300, 5e-324):
+        assert sampled_pid_radius(300.0, 25.0, 200.0, 0.1, 1e-3, lag=lag) == pytest.approx(ideal, rel=1e-6)
+    cfg = load_config(preset="impedance-pam")
+    thin = _unchecked(cfg, "actuator", compensation_filter=5e-324)
+    traj = build_trajectory(cfg.trajectory, cfg.simulation.dt)
+    assert check_stability(thin, traj, cfg.arm_model(), mode="off").spectral_radius < 1
+
+
+@pytest.mark.parametrize("eps", ["5e-324", "1e-300", "1e-7", "101"])
+def test_a_boundary_layer_outside_its_range_is_refused_naming_it(eps):
+    from rehab_ilc.io.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"^controller\.eps: Input should be (greater|less) than or equal to"):
+        load_config(preset="robust", overrides=[f"controller.eps={eps}"])

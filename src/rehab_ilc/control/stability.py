@@ -50,6 +50,7 @@ eventual divergence, not transient growth.
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -63,6 +64,11 @@ if TYPE_CHECKING:
     from ..io.config import ActuatorConfig, Config, ControllerConfig
     from ..models.arm import TwoLinkArm
     from ..trajectories import Trajectory
+
+
+# a first-order lag shorter than a millionth of the control period is taken as none: its
+# exact discretisation differs from the ideal loop's by about lag/dt, and exp(-dt/lag) underflows
+_LAG_RESOLVED = 1e6
 
 
 class StabilityError(ValueError):
@@ -101,6 +107,10 @@ def sampled_pid_radius(
     """
     from scipy.linalg import expm
 
+    if not all(np.isfinite(g) for g in (kp, kd, ki, inertia)):
+        return math.inf  # a gain past what a float holds (a huge gain, a layer eps near 0): no loop carries it
+    if lag > 0 and dt / lag > _LAG_RESOLVED:
+        lag = 0.0  # a lag this short is over within the period: the ideal loop, to rounding
     if lag > 0:
         ac = np.array([[0, 1, 0], [0, 0, 1 / inertia], [0, 0, -1 / lag]], float)
         bc = np.array([0, 0, 1 / lag], float)
@@ -168,13 +178,17 @@ def derivative_gain_series(ctrl_cfg: ControllerConfig, trajectory: Trajectory, b
         top = float(np.max(_sym2_top_eig(gain)))
         if top > worst:
             best, worst = gain, top
-    # phi Gamma phi^T is positive semidefinite (Gamma SPD): its top eigenvalue is >= 0 > -1, so
-    # the first sign pattern already set best (unless the trajectory is not finite)
-    assert best is not None
+    if best is None:
+        # phi Gamma phi^T is positive semidefinite (Gamma SPD): its top eigenvalue is >= 0 > -1, so
+        # the first sign pattern sets best unless it is not finite (a gain or an exercise past what a
+        # float holds): then the gain is unbounded, and no loop carries it
+        best = np.full((n, 2, 2), np.inf)
     if beta is None:
         beta = boundary_layer_beta(ctrl_cfg)
     if beta:
-        best = best + beta / ctrl_cfg.eps * np.eye(2)
+        best = best.copy()
+        with np.errstate(over="ignore"):  # a thin layer's beta/eps may overflow: inf, refused
+            best[:, [0, 1], [0, 1]] += beta / ctrl_cfg.eps
     return best
 
 
@@ -230,12 +244,24 @@ def _sym2_top_eig(S: np.ndarray) -> np.ndarray:
     """The largest eigenvalue of each symmetric 2 x 2 matrix of ``S`` (..., 2, 2), in closed
     form (what ``eigvalsh(S)[..., -1]`` gives, to rounding, without a LAPACK call per matrix)."""
     a, b, d = S[..., 0, 0], 0.5 * (S[..., 0, 1] + S[..., 1, 0]), S[..., 1, 1]
-    return 0.5 * (a + d) + np.hypot(0.5 * (a - d), b)
+    with np.errstate(over="ignore", invalid="ignore"):  # a gain past what a float holds: inf (or nan), refused
+        return 0.5 * (a + d) + np.hypot(0.5 * (a - d), b)
 
 
 def _max_gen_eigs(K, M) -> np.ndarray:
-    """Largest generalised eigenvalue of each (K, M) pair, M SPD and K symmetric: (P,) from (P, 2, 2)."""
-    return np.max(np.linalg.eigvals(np.linalg.solve(M, K)).real, axis=-1)
+    """Largest generalised eigenvalue of each (K, M) pair, M SPD and K symmetric: (P,) from (P, 2, 2);
+    infinite where K (or M^-1 K) is not finite: a gain past what a float holds."""
+    K, M = np.broadcast_arrays(np.asarray(K, float), np.asarray(M, float))
+    out = np.full(K.shape[0], np.inf)
+    with np.errstate(all="ignore"):
+        finite = np.isfinite(K).all(axis=(1, 2)) & np.isfinite(M).all(axis=(1, 2))
+        if finite.any():
+            X = np.linalg.solve(M[finite], K[finite])
+            ok = np.isfinite(X).all(axis=(1, 2))
+            top = np.full(len(X), np.inf)
+            top[ok] = np.max(np.linalg.eigvals(X[ok]).real, axis=-1)
+            out[finite] = top
+    return out
 
 
 class _SampledLoop:
@@ -263,7 +289,10 @@ class _SampledLoop:
         self.li = _max_gen_eigs(np.broadcast_to(Ki, Ms.shape), Ms) if c.kind == "pid" else np.zeros(len(idx))
 
     def __call__(self, beta: float = 0.0) -> tuple:
-        Kd_eff = self.kd_base + (beta / self.eps * np.eye(2) if beta else 0.0)
+        Kd_eff = self.kd_base.copy()
+        if beta:
+            with np.errstate(over="ignore"):  # a thin layer's beta/eps may overflow: inf, refused
+                Kd_eff[:, [0, 1], [0, 1]] += beta / self.eps
         ld = _max_gen_eigs(Kd_eff, self.Ms)
         lp, li = self.lp, self.li
         # the radius grows with both gains: the worst posture is among those where one of them peaks
@@ -275,7 +304,9 @@ class _SampledLoop:
                 worst = (rho, i)
         assert worst is not None  # candidates is never empty: at least one posture is sampled
         rho, i = worst
-        kd_eff = float(np.max(_sym2_top_eig(Kd_eff)))
+        with np.errstate(invalid="ignore"):
+            kd_eff = float(np.max(_sym2_top_eig(Kd_eff)))
+        kd_eff = kd_eff if math.isfinite(kd_eff) else math.inf  # inf - inf inside: unbounded all the same
         return (
             float(rho),
             float(self.t[i]),
@@ -296,10 +327,12 @@ class _SampledLoop:
             if self(hi)[0] >= 1.0:
                 break
             lo, hi = hi, 2.0 * hi
-        while hi - lo > 1e-6 * hi:
+        for _ in range(200):  # to 1e-6 relative, or as far as floats resolve the interval
+            if hi - lo <= 1e-6 * hi:
+                break
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if self(mid)[0] < 1.0 else (lo, mid)
-        return lo  # checked to pass: what is reported from it rounds down
+        return lo if lo > 0 else None  # checked to pass: what is reported from it rounds down
 
 
 def largest_stable_beta(cfg: Config, trajectory: Trajectory, arm: TwoLinkArm, samples: int = 100) -> float | None:
@@ -340,8 +373,10 @@ def check_stability(
     if law.learns == "feedforward" and c.lookahead:
         l_p, _, l_d = law.gains(c)
         L = np.diag(np.asarray(l_p) * dt * dt / 2 + np.asarray(l_d) * dt)
-        lam = np.linalg.eigvals(np.linalg.solve(loop.Ms, np.broadcast_to(L, loop.Ms.shape))).real
-        ilc_radius = float(np.max(np.abs(1 - lam)))
+        with np.errstate(all="ignore"):
+            X = np.linalg.solve(loop.Ms, np.broadcast_to(L, loop.Ms.shape))
+        # a learning gain past what a float holds (over the inertia) is unbounded: refused as such
+        ilc_radius = float(np.max(np.abs(1 - np.linalg.eigvals(X).real))) if np.isfinite(X).all() else math.inf
     report = StabilityReport(radius, t_worst, lp, ld, kd_eff, m_worst, ilc_radius, dt, beta, beta_limit)
     enforce_stability(report, cfg, mode)
     return report
@@ -401,7 +436,7 @@ def enforce_stability(report: StabilityReport, cfg: Config, mode: str | None = N
             + (" + beta/eps" if layer else "")
             + f" (up to {kd_eff:.4g} N m s/rad) over the inertia it drives "
             f"(smallest {m_worst:.4g} kg m^2) is {ld:.4g} 1/s, with K_P/M {lp:.4g} 1/s^2: sampled-loop spectral "
-            f"radius {radius:.4f} >= 1"
+            f"radius {radius:{'.4f' if radius < 1e4 else '.4g'}} >= 1"
             + ("" if pam else f" (without delay, a sampled loop carries K_D/M below about {2 / dt:.4g} 1/s)")
             + ". "
         )

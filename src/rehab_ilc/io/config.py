@@ -167,13 +167,15 @@ class ControllerConfig(_Section):
     # adaptive ILC (eq. 5)
     gamma: Pos | list[Pos] | list[list[Finite]] = 15.0
     switching: Literal["sign", "sat"] = "sign"
-    eps: Pos = 0.05
+    # rad/s, the boundary layer of sat(e'/eps): from far below any sensor's velocity resolution to
+    # past any velocity the arm reaches (beyond it sat is linear everywhere)
+    eps: Annotated[float, Field(ge=1e-6, le=100.0)] = 0.05
     regressor: Literal["paper", "gravity", "none"] = "paper"
     forgetting: Annotated[float, Field(ge=0, lt=1)] = 0.0
     # "in_trial": eq. 5 as printed (theta_k(t) from the error at t in the same trial);
     # "between_trials": the same update from trial k's logs after it, with a look-ahead
     theta_update: Literal["in_trial", "between_trials"] = "in_trial"
-    learning_shift: NonNeg = 0.0  # s, look-ahead of the between-trials update
+    learning_shift: Annotated[float, Field(ge=0.0, le=10.0)] = 0.0  # s, look-ahead of the between-trials update
     # where psi is evaluated: "measured" state (eq. 5 as printed) or the "reference" the loop tracks
     regressor_state: Literal["measured", "reference"] = "measured"
     projection: bool = False
@@ -184,7 +186,8 @@ class ControllerConfig(_Section):
     l_d: NonNegPair = [5.0, 5.0]
     lookahead: bool = True
     # zero-phase Q-filter between trials (PID-ILC feedforward and AILC theta); None = off
-    q_filter_cutoff: Pos | None = None
+    # Hz; from 0.01 Hz (far below any exercise's frequency: the filter's design stays well posed) to Nyquist
+    q_filter_cutoff: Annotated[float, Field(ge=0.01, allow_inf_nan=False)] | None = None
     q_filter_order: Annotated[int, Field(ge=1, le=8)] = 2
     # the Q-filter's edges: "auto" is "periodic" for an exercise that ends as it starts (same
     # position and velocity: the trials then repeat one period of it) and "gust" otherwise
@@ -350,11 +353,11 @@ class ActuatorConfig(_Section):
     mid_posture: Pair = [0.0, 0.0]  # rad, where both muscles of a joint have zeta0
     max_contraction: Annotated[float, Field(gt=0, lt=1)] = 0.25
     max_pressure: Pos = 6.0  # bar
-    lag: Pos = 0.09  # s, first-order pressure lag
-    dead_time: NonNeg = 0.03  # s
+    lag: Annotated[float, Field(ge=1e-6, le=10.0)] = 0.09  # s, first-order pressure lag
+    dead_time: Annotated[float, Field(ge=0.0, le=1.0)] = 0.03  # s (and at most MAX_DEAD_PERIODS control periods)
     antagonist: Literal["vent", "precharge"] = "vent"  # inactive muscles: 0 bar, or their zero-force pressure
     lag_compensation: bool = True  # invert the lag with a lead-lag on the command
-    compensation_filter: Pos = 0.01  # s, T_f of the lead-lag
+    compensation_filter: Annotated[float, Field(ge=1e-6, le=10.0)] = 0.01  # s, T_f of the lead-lag
 
 
 class ImpedanceConfig(_Section):
@@ -545,6 +548,14 @@ class Config(_Section):
         if round(periods) < 2:
             raise ValueError("trajectory.duration: must span at least 2 control periods of simulation.dt")
         _check_sensors_show_limits(self)
+        a = self.actuator
+        if a.kind == "pam" and a.dead_time > MAX_DEAD_PERIODS * self.simulation.dt:
+            # the dead time is a delay line of that many periods, in the loop and in its stability check
+            raise ValueError(
+                f"actuator.dead_time: must be at most {MAX_DEAD_PERIODS} control periods "
+                f"({MAX_DEAD_PERIODS} x simulation.dt = {MAX_DEAD_PERIODS * self.simulation.dt:g} s), "
+                f"got {a.dead_time:g}"
+            )
         return self
 
     def arm_model(self) -> TwoLinkArm:
