@@ -442,3 +442,138 @@ def test_a_file_is_fsynced_before_it_replaces_the_old_one_and_its_directory_afte
     (i,) = [i for i, (what, _) in enumerate(seen) if what == "rename"]
     assert [w for w, p in seen[:i] if w == "fsync" and p.startswith(str(tmp_path / ".summary.json.tmp-"))]
     assert ("fsync", str(tmp_path)) in seen[i + 1 :]
+
+
+@pytest.mark.parametrize(("n", "tail"), [(5, ""), (6, " and 1 more"), (8, " and 3 more")])
+def test_a_refusal_lists_five_entries_and_counts_the_rest(tmp_path, n, tail):
+    out = tmp_path / "d"
+    out.mkdir()
+    names = [f"f{i}" for i in range(n)]
+    for name in names:
+        (out / name).write_text("x")
+    with pytest.raises(OutputDirError) as info:
+        check_output_dir(out, overwrite=True)
+    assert f"which holds {', '.join(names[:5])}{tail}; give a new directory" in str(info.value)
+
+
+def test_a_directory_that_cannot_be_listed_is_named_so(tmp_path, monkeypatch):
+    out = _foreign(tmp_path / "d")
+
+    def listdir(path):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(outdir.os, "listdir", listdir)
+    with pytest.raises(OutputDirError, match=r"which holds \(cannot be listed\)"):
+        check_output_dir(out, overwrite=True)
+
+
+def test_a_result_of_ours_is_refused_without_overwrite(tmp_path):
+    out = _result(tmp_path / "run", {"old.txt": "old"})
+    with pytest.raises(OutputDirError, match="pass --overwrite to replace it whole"):
+        check_output_dir(out)
+    assert _tree(out) == {"old.txt": b"old"}
+
+
+def test_a_result_of_ours_written_meanwhile_is_not_replaced_without_overwrite(tmp_path):
+    """Another run filled OUT while this one wrote: without --overwrite it is kept, marker or not."""
+    out = tmp_path / "run"
+    with pytest.raises(OutputDirError, match="filled while this ran"):
+        with atomic_output_dir(out) as tmp:
+            (tmp / "mine.txt").write_text("mine")
+            _result(out, {"theirs.txt": "theirs"})
+    assert _tree(out) == {"theirs.txt": b"theirs"}
+
+
+def test_the_working_directory_reached_through_a_linked_parent_is_never_replaced(tmp_path, monkeypatch):
+    project = _result(tmp_path / "real" / "project", {"code.py": "precious"})
+    (project / "src").mkdir()
+    monkeypatch.chdir(project / "src")
+    (tmp_path / "alias").symlink_to(tmp_path / "real")
+    with pytest.raises(OutputDirError, match="must not be the current, home or root directory or one holding"):
+        check_output_dir(tmp_path / "alias" / "project", overwrite=True)
+    assert (project / "code.py").read_text() == "precious"
+
+
+def test_an_existing_directory_on_a_read_only_file_system_is_refused(tmp_path, monkeypatch):
+    import errno
+
+    out = tmp_path / "mnt"
+    out.mkdir()
+    real_mkdir = os.mkdir
+
+    def mkdir(path, *args, **kw):
+        if str(path).startswith(str(out) + os.sep):
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
+        return real_mkdir(path, *args, **kw)
+
+    monkeypatch.setattr(outdir.os, "mkdir", mkdir)
+    with pytest.raises(OutputDirError, match=f"cannot create a directory in {out}: Read-only file system"):
+        check_output_dir(out)
+
+
+def test_marking_makes_missing_parents_and_the_marker_is_on_disk(tmp_path, monkeypatch):
+    sizes = {}
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        sizes[os.readlink(f"/proc/self/fd/{fd}")] = os.fstat(fd).st_size
+        return real_fsync(fd)
+
+    monkeypatch.setattr(outdir.os, "fsync", fsync)
+    out = tmp_path / "a" / "b" / "recording"
+    mark_output_dir(out, "recording")
+    assert has_marker(out)
+    # fsynced with its whole content written (flushed first), not an empty file
+    assert sizes[str(out / MARKER)] == (out / MARKER).stat().st_size > 0
+
+
+def test_fsyncing_a_tree_leaves_no_descriptor_open(tmp_path):
+    for i in range(50):
+        (tmp_path / f"f{i}").write_text("x")
+    before = len(os.listdir("/proc/self/fd"))
+    outdir.fsync_tree(tmp_path)
+    assert len(os.listdir("/proc/self/fd")) == before
+
+
+def test_a_file_that_cannot_be_made_durable_is_never_published(tmp_path, monkeypatch):
+    import errno
+
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        if not os.path.isdir(os.readlink(f"/proc/self/fd/{fd}")):
+            raise OSError(errno.EIO, os.strerror(errno.EIO))
+        return real_fsync(fd)
+
+    out = tmp_path / "run"
+    with pytest.raises(OSError, match="Input/output error"):
+        with atomic_output_dir(out) as tmp:
+            monkeypatch.setattr(outdir.os, "fsync", fsync)
+            (tmp / "results.nc").write_text("data")
+    assert not out.exists() and _siblings(out) == []
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="renameat2 is Linux's")
+def test_exchange_swaps_two_directories_in_one_step_on_linux(tmp_path):
+    a, b = _result(tmp_path / "a", {"x": "a"}), _result(tmp_path / "b", {"x": "b"})
+    assert outdir._exchange(a, b) is True
+    assert (a / "x").read_text() == "b" and (b / "x").read_text() == "a"
+    with pytest.raises(FileNotFoundError):  # an error other than "cannot swap here" is raised, not hidden
+        outdir._exchange(a, tmp_path / "missing")
+
+
+def test_the_swap_is_made_durable_before_the_old_result_is_removed(tmp_path, monkeypatch):
+    out = _result(tmp_path / "run", {"old.txt": "old"})
+    seen = _observe_durability(monkeypatch)
+    real_rmtree = shutil.rmtree
+
+    def rmtree(path, *args, **kw):
+        seen.append(("rmtree", str(path)))
+        return real_rmtree(path, *args, **kw)
+
+    monkeypatch.setattr(outdir.shutil, "rmtree", rmtree)
+    with atomic_output_dir(out, overwrite=True) as tmp:
+        (tmp / "new.txt").write_text("new")
+    swap = max(i for i, (what, _) in enumerate(seen) if what == "rename")
+    removal = next(i for i, (what, _) in enumerate(seen) if what == "rmtree")
+    assert ("fsync", str(tmp_path)) in seen[swap:removal]
