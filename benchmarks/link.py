@@ -1,6 +1,7 @@
 """What authenticating the rig link costs: not a test.
 
     python benchmarks/link.py [--trials 3] [--rounds 2] [--json]
+    python benchmarks/link.py --flood [--trials 3] [--rounds 2] [--rate 100000] [--json]
 
 1. Per packet, in this process: building and tagging a command packet, and checking and opening
    a sensor packet (header, HMAC-SHA256 tag in constant time, payload), against the anchor of
@@ -13,8 +14,18 @@
    supervisor -> law -> write, wall clock) and CPU time, p50 and p99, in microseconds, and the
    difference of the medians: what the link's authentication adds to a cycle.
 
+3. ``--flood`` (instead of 1 and 2): the same session (with the HMAC) without a flood, and
+   under a flood of wrong-key HELLOs from another local user (``nobody`` when run as root,
+   :mod:`rehab_ilc.testing.flood`): ``--rate`` per second at the rig's handshake port and a
+   tenth as many at its session port, its sender at niceness 19 (the CPU the machine has to
+   spare) and at 0 (competing for the CPU with the controller, whose core it inherits),
+   alternated ``--rounds`` times. Reported per variant: the cycles' compute time p50 / p99 and
+   its ratio to the session without a flood (the target: p99 within 10 %), missed deadlines,
+   the supervisor's state, the flood's achieved rate and what the rig dropped.
+
 The supervisor's staleness, force and velocity limits and the rig's watchdog are relaxed (as in
 ``benchmarks/realtime.py``) so that a pause of the machine does not end a measurement.
+Run it with nothing else running: the numbers are the machine's as much as the link's.
 """
 
 from __future__ import annotations
@@ -74,12 +85,15 @@ def per_packet() -> dict:
     return out
 
 
-def session(patched: bool, trials: int) -> dict:
+def session(patched: bool, trials: int, flood: int | None = None, rate: int = 100_000) -> dict:
+    """One session against a new rig; ``flood``: None, or the niceness of a flood's sender."""
     from realtime import serve_rig  # benchmarks/realtime.py
 
     from rehab_ilc.io.config import load_config
     from rehab_ilc.realtime.device import UdpDevice
+    from rehab_ilc.realtime.link import describe
     from rehab_ilc.realtime.loop import RealtimeSession
+    from rehab_ilc.testing.flood import Flood
 
     proc, port = serve_rig(
         [sys.executable, "-c", _PATCH] if patched else [sys.executable, "-m", "rehab_ilc.cli"], "impedance"
@@ -97,17 +111,30 @@ def session(patched: bool, trials: int) -> dict:
                 "realtime.preflight=0",
             ],
         )
-        with tempfile.TemporaryDirectory() as out:
-            r = RealtimeSession(cfg, UdpDevice(f"udp://127.0.0.1:{port}", cfg), out_dir=out).run()
+        attack = None if flood is None else Flood(port, describe(cfg), rate=rate, nice=flood)
+        try:
+            with tempfile.TemporaryDirectory() as out:
+                r = RealtimeSession(cfg, UdpDevice(f"udp://127.0.0.1:{port}", cfg), out_dir=out).run()
+        finally:
+            sent = None if attack is None else attack.stop()
         rt = r.realtime
-        return {
+        out = {
             "trials": len(r.iterations),
             "supervisor": rt["supervisor"],
             "cycles": rt["cycles"],
             "compute_us": rt["compute_us"],
             "cpu_us": rt["cpu_us"],
+            "missed_fraction": rt["missed_fraction"],
             "link": rt["link"],
         }
+        if sent is not None:
+            out["flood"] = {
+                "sent": sent[0],
+                "seconds": sent[1],
+                "rate": sent[0] / sent[1],
+                "as_nobody": attack.as_nobody,
+            }
+        return out
     finally:
         P.tag = _HMAC_TAG
         proc.kill()
@@ -119,14 +146,21 @@ def main(argv=None):
     ap.add_argument("--trials", type=int, default=3)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--flood", action="store_true", help="the session with and without a flood of HELLOs")
+    ap.add_argument("--rate", type=int, default=100_000, help="the flood's datagrams per second")
     args = ap.parse_args(argv)
     import platform
 
     import numba
 
+    machine = (
+        f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"numpy {np.__version__}, numba {numba.__version__}"
+    )
+    if args.flood:
+        return flood_main(args, machine)
     res = {
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-        f"numpy {np.__version__}, numba {numba.__version__}",
+        "machine": machine,
         "per_packet": per_packet(),
         "sessions": {"hmac": [], "crc32": []},
     }
@@ -160,6 +194,38 @@ def main(argv=None):
             f"({', '.join(str(s['trials']) + ' trials ' + s['supervisor'] for s in res['sessions'][name])})"
         )
     print(f"cycle compute added by the HMAC, p50: {res['cycle_added_p50_us']:.1f} us")
+
+
+def flood_main(args, machine: str) -> None:
+    variants = {"none": None, "flood_nice19": 19, "flood_nice0": 0}
+    runs: dict = {name: [] for name in variants}
+    for _ in range(args.rounds):
+        for name, nice in variants.items():
+            runs[name].append(session(False, args.trials, nice, args.rate))
+    med = {
+        name: {q: float(np.median([s["compute_us"][q] for s in rs])) for q in ("p50", "p99")}
+        for name, rs in runs.items()
+    }
+    res = {
+        "machine": machine,
+        "sessions": runs,
+        "cycle_compute_us": med,
+        "p99_ratio_to_none": {name: med[name]["p99"] / med["none"]["p99"] for name in variants},
+    }
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return
+    print(machine)
+    for name, rs in runs.items():
+        floods = [s["flood"] for s in rs if "flood" in s]
+        rate = f", flood {np.median([f['rate'] for f in floods]) / 1e3:.0f} k/s" if floods else ""
+        print(
+            f"{name:13s}: compute p50 {med[name]['p50']:.1f} us, p99 {med[name]['p99']:.1f} us "
+            f"(x{res['p99_ratio_to_none'][name]:.2f} of no flood); missed "
+            f"{np.median([s['missed_fraction'] for s in rs]):.2%}{rate}; rig dropped "
+            f"{int(np.median([s['link']['packets_dropped_by_rig'] for s in rs]))}; "
+            + ", ".join(f"{s['trials']} trials {s['supervisor']}" for s in rs)
+        )
 
 
 if __name__ == "__main__":

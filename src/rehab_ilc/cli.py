@@ -511,7 +511,9 @@ def rig_serve(
     preset: str | None = typer.Option(None, "--preset", "-p", help=_PRESET_HELP),
     set_: list[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
     unset: list[str] = typer.Option([], "--unset", help=_UNSET_HELP),
-    port: int = typer.Option(47800, "--port", help="UDP port on 127.0.0.1 (0: any free port, printed)."),
+    port: int = typer.Option(
+        47800, "--port", help="UDP port on 127.0.0.1 (0: any free port, printed); sessions use PORT + 1."
+    ),
     duration: float | None = typer.Option(None, "--duration", help="Serve this many seconds (> 0, finite), then exit."),
     key_file: Path | None = typer.Option(
         None,
@@ -525,8 +527,8 @@ def rig_serve(
 
     if duration is not None and not (math.isfinite(duration) and duration > 0):
         _fail(f"--duration: a number of seconds > 0, got {duration}")
-    if not 0 <= port <= 65535:
-        _fail(f"--port: must be in 0..65535, got {port}")
+    if not 0 <= port <= 65534:
+        _fail(f"--port: must be in 0..65534 (a session uses PORT + 1), got {port}")
     cfg = _rig_config(config, preset, set_, unset)
     try:
         rig = RigServer(cfg, port, log=lambda m: typer.echo(m, err=True), key_file=key_file)

@@ -1,6 +1,7 @@
 """The link's security, in process: key files, the handshake done by hand from its description,
 what the two sides compare, and fuzzing of both receivers with random, mutated, forged and
-replayed packets."""
+replayed packets; then the link under load against the rig in its own process: a flood of
+HELLOs from another user, a lost WELCOME or ACK, a slow link."""
 
 import os
 import socket
@@ -94,7 +95,7 @@ def rig(tmp_path_factory):
     cfg = load_config(preset="impedance", overrides=["realtime.watchdog=1.0"])
     r = RigServer(cfg, 0, log=None, key_file=tmp_path_factory.mktemp("key") / "rig.key")
     yield r
-    r.sock.close()
+    r.close()
 
 
 def _sock():
@@ -104,12 +105,18 @@ def _sock():
     return s
 
 
-def _exchange(rig, s, data):
-    s.sendto(data, ("127.0.0.1", rig.port))
+def _exchange(rig, s, data, port=None):
+    """``data`` to the rig's handshake port (or ``port``), one period's reads, the answers."""
+    s.sendto(data, ("127.0.0.1", rig.port if port is None else port))
     time.sleep(0.0005)
     rig._drain(time.monotonic())
     time.sleep(0.0005)
     return [d for d, _ in P.datagrams(s)]
+
+
+def _session(rig, s, data):
+    """``data`` to the rig's session port: where a session's commands and controls go."""
+    return _exchange(rig, s, data, L.session_port(rig.port))
 
 
 def _handshake_by_hand(rig, s, purpose=P.H_SESSION, limits=P.NO_LIMITS, welcome=None):
@@ -130,9 +137,9 @@ def test_a_session_opens_by_hand_binds_on_its_first_command_and_ends_with_bye(ri
     try:
         sid, ks = _handshake_by_hand(rig, s)
         assert rig.session.id == sid and not rig.session.bound
-        _exchange(rig, s, P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 0, 0, (1.0, 2.0, 0.0, 0.0)))
+        _session(rig, s, P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 0, 0, (1.0, 2.0, 0.0, 0.0)))
         assert rig.session.bound and rig.session.addr == s.getsockname() and list(rig.cmd[:2]) == [1.0, 2.0]
-        replies = _exchange(rig, s, P.encode_control(ks, sid, 1, 0.0, P.C_BYE, b"n" * 16))
+        replies = _session(rig, s, P.encode_control(ks, sid, 1, 0.0, P.C_BYE, b"n" * 16))
         ack = P.decode(P.header(replies[-1])[0], replies[-1])[0]
         assert ack.action == P.C_BYE and ack.nonce == b"n" * 16 and rig.session is None and not rig.active
     finally:
@@ -145,7 +152,7 @@ def _bound_session(rig):
     rig.session = None
     ctl = _sock()
     sid, ks = _handshake_by_hand(rig, ctl)
-    _exchange(rig, ctl, P.encode_command(ks, sid, 0, 0.0, P.M_VENT, 0, 0, (0.0,) * 4))
+    _session(rig, ctl, P.encode_command(ks, sid, 0, 0.0, P.M_VENT, 0, 0, (0.0,) * 4))
     rig.cmd[:] = 0.0
     return ctl, sid, ks
 
@@ -198,13 +205,16 @@ def test_no_hostile_packet_moves_the_rig_or_changes_its_peer(rig, attacks):
         captured = P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 1, 1, (99.0, 99.0, 0.0, 0.0))  # seq 0: used already
         peer, accepted, dropped = rig.session.addr, rig.link.accepted, rig.link.n_dropped
         for kind, noise, seq in attacks:
-            heard = _exchange(rig, _STRANGER, _hostile(kind, sid, ks, captured, noise, seq))
+            packet = _hostile(kind, sid, ks, captured, noise, seq)
+            heard = _exchange(rig, _STRANGER, packet)
+            # the same at the session port: connected to the controller, it is not even delivered
+            heard += _session(rig, _STRANGER, packet)
             assert all(P.header(d)[0].kind != P.SENSOR for d in heard)
         assert rig.session is not None and rig.session.id == sid and rig.session.addr == peer
         assert rig.link.accepted == accepted and rig.link.n_dropped == dropped + len(attacks)
         assert not rig.active and not rig.cmd.any() and rig.state_flags == P.F_VENTED
         # the controller's own next command still works
-        _exchange(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         assert rig.active and rig.cmd[0] == 1.0
     finally:
         ctl.close()
@@ -214,14 +224,28 @@ def test_a_replayed_hello_gets_nothing_and_a_stale_one_is_dropped(rig):
     rig.session = None
     s, other = _sock(), _sock()
     try:
-        hello = P.encode_hello(rig.key, time.monotonic(), P.H_SESSION, os.urandom(16), L.describe(rig.cfg))
-        assert P.header(_exchange(rig, s, hello)[-1])[0].kind == P.WELCOME
+        nonce = os.urandom(16)
+        hello = P.encode_hello(rig.key, time.monotonic(), P.H_SESSION, nonce, L.describe(rig.cfg))
+        welcome = _exchange(rig, s, hello)
+        assert P.header(welcome[-1])[0].kind == P.WELCOME
+        sid = rig.session.id
         dropped = rig.link.n_dropped
         assert _exchange(rig, other, hello) == []  # replayed from elsewhere: its nonce was seen
         old = P.encode_hello(rig.key, time.monotonic() - 60, P.H_SESSION, os.urandom(16), L.describe(rig.cfg))
         assert _exchange(rig, other, old) == []
         assert rig.link.n_dropped == dropped + 2 and rig.link.dropped["stale or replayed hello"] >= 2
+        # the same client asking again (its WELCOME lost; resent with a new stamp, the same
+        # nonce) gets the same WELCOME, and no second session
+        again = P.encode_hello(rig.key, time.monotonic(), P.H_SESSION, nonce, L.describe(rig.cfg))
+        assert _exchange(rig, s, again) == welcome and rig.session.id == sid
+        assert _exchange(rig, other, again) == []  # still not from elsewhere
+        # once its session has started (bound by a command), the same HELLO gets nothing
+        ks = L.session_key(rig.key, nonce, P.decode(P.header(welcome[-1])[0], welcome[-1])[0].rig_nonce, sid)
+        _session(rig, s, P.encode_command(ks, sid, 0, 0.0, P.M_VENT, 0, 0, (0.0,) * 4))
+        assert rig.session.bound
+        assert _exchange(rig, s, again) == [] and rig.session.id == sid
     finally:
+        rig.session = None
         s.close()
         other.close()
 
@@ -230,7 +254,7 @@ def test_an_untagged_estop_from_anyone_vents_and_latches_and_is_acknowledged(rig
     ctl, sid, ks = _bound_session(rig)
     s = _sock()
     try:
-        _exchange(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         assert rig.active
         nonce = os.urandom(16)
         replies = _exchange(rig, s, P.encode_control(None, 0, 0, 0.0, P.C_ESTOP, nonce))
@@ -239,20 +263,90 @@ def test_an_untagged_estop_from_anyone_vents_and_latches_and_is_acknowledged(rig
         assert P.authentic(replies[-1], rig.key, h.length) and ack.nonce == nonce
         assert ack.flags & P.F_ESTOP and ack.flags & P.F_VENTED and not rig.active
         # latched: the controller's commands move nothing; only an authenticated reset clears it
-        _exchange(rig, ctl, P.encode_command(ks, sid, 2, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, P.encode_command(ks, sid, 2, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         assert not rig.active
         _exchange(rig, s, P.encode_control(None, 0, 1, 0.0, P.C_RESET))
         assert rig.state_flags & P.F_ESTOP
         asid, aks = _handshake_by_hand(rig, s, P.H_ADMIN)
         replies = _exchange(rig, s, P.encode_control(aks, asid, 0, 0.0, P.C_RESET, nonce))
         assert not rig.state_flags & P.F_LATCHED and rig.session.id == sid  # the session stays
-        # the same reset again (replayed) is no exchange any more
+        # the same reset again (its ACK lost, or replayed) is no exchange any more: the same
+        # ACK goes back to the same address, and nothing is done again (here: a new e-stop
+        # stays latched); from another address it is dropped unanswered
+        _exchange(rig, s, P.encode_control(None, 0, 2, 0.0, P.C_ESTOP, os.urandom(16)))
+        assert rig.state_flags & P.F_ESTOP
         dropped = rig.link.n_dropped
-        _exchange(rig, s, P.encode_control(aks, asid, 0, 0.0, P.C_RESET, nonce))
-        assert rig.link.n_dropped == dropped + 1
+        assert _exchange(rig, s, P.encode_control(aks, asid, 0, 0.0, P.C_RESET, nonce)) == replies
+        assert rig.state_flags & P.F_ESTOP and rig.link.n_dropped == dropped + 1
+        other = _sock()
+        try:
+            assert _exchange(rig, other, P.encode_control(aks, asid, 0, 0.0, P.C_RESET, nonce)) == []
+        finally:
+            other.close()
+        assert rig.state_flags & P.F_ESTOP and rig.link.n_dropped == dropped + 2
+        rig._safe_state(0)
     finally:
         ctl.close()
         s.close()
+
+
+def test_the_session_port_hears_its_controller_alone(rig):
+    """A stranger who knows the session port and holds a valid command of the session (seq
+    newer than any) gets nothing delivered: the port is connected to the controller."""
+    ctl, sid, ks = _bound_session(rig)
+    stranger = _sock()
+    try:
+        accepted, dropped = rig.link.accepted, rig.link.n_dropped
+        _session(rig, stranger, P.encode_command(ks, sid, 10**6, 0.0, P.M_TORQUE, 0, 0, (5.0, 0.0, 0.0, 0.0)))
+        assert (rig.link.accepted, rig.link.n_dropped) == (accepted, dropped) and not rig.active
+        _session(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        assert rig.active and rig.cmd[0] == 1.0 and rig.link.accepted == accepted + 1
+    finally:
+        ctl.close()
+        stranger.close()
+        rig.session = None
+        rig._safe_state(0)
+
+
+def test_a_flood_at_the_handshake_port_costs_one_bounded_read_per_period_and_is_reported(rig):
+    """500 wrong-key HELLOs from one sender: one period reads the handshake port's budget of
+    datagrams, checks the tags of the sender's budget alone, acts on the controller's command at
+    the session port all the same, and logs the flood naming the sender."""
+    from rehab_ilc.realtime import rig as R
+
+    ctl, sid, ks = _bound_session(rig)
+    flood = _sock()
+    try:
+        hello = P.encode_hello(_WRONG, time.monotonic(), P.H_SESSION, os.urandom(16), L.describe(rig.cfg))
+        for _ in range(500):
+            try:
+                flood.sendto(hello, ("127.0.0.1", rig.port))
+            except OSError:  # the rig's short queue is full: the kernel drops the rest
+                pass
+        ctl.sendto(
+            P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)),
+            ("127.0.0.1", L.session_port(rig.port)),
+        )
+        time.sleep(0.01)
+        dropped, tags = rig.link.n_dropped, rig.link.dropped.get("bad tag", 0)
+        rig.flood_since = time.monotonic() - 2 * R._REPORT_EVERY  # a report is due
+        rig._drain(time.monotonic())
+        assert rig.active and rig.cmd[0] == 1.0
+        assert rig.link.n_dropped - dropped == R._PUBLIC_BUDGET
+        assert rig.link.dropped["bad tag"] - tags == R._SOURCE_BUDGET
+        e = rig.events[-1]
+        port = flood.getsockname()[1]
+        assert (
+            e["event"] == "flood"
+            and f"{R._PUBLIC_BUDGET - R._SOURCE_BUDGET} of them from 127.0.0.1:{port}" in e["detail"]
+        ), e
+    finally:
+        for _ in P.datagrams(rig.sock):  # what is left of the flood, out of the next tests' way
+            pass
+        ctl.close()
+        flood.close()
+        rig.session = None
+        rig._safe_state(0)
 
 
 # ---- the session's limits, enforced by the rig -----------------------------------------------
@@ -291,7 +385,7 @@ def test_a_bound_session_vents_at_its_limits_and_the_rig_alone_at_its_own(rig):
         rig.arm.meas[6:10] = [0.75, 0.5, 0.0, 0.0]  # past the therapist's 0.6 rad and its margin
         rig._check_limits()
         assert not rig.state_flags & P.F_LIMIT  # not bound yet: the rig's own +-3 rad hold
-        _exchange(rig, ctl, P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         assert rig.session.bound and rig.active
         rig.arm.meas[6:10] = [0.65, 0.5, 0.0, 0.0]  # within the margin: the supervisor's to stop
         rig._check_limits()
@@ -303,14 +397,14 @@ def test_a_bound_session_vents_at_its_limits_and_the_rig_alone_at_its_own(rig):
         assert "joint 1 angle 0.75 rad outside the session's" in detail and "[-0.7, 0.7]" in detail, detail
         # the velocity: the session's 3.5 rad/s + 2
         rig._safe_state(0)
-        _exchange(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         rig.arm.meas[6:10] = [0.1, 0.5, 0.0, -6.0]
         rig._check_limits()
         assert rig.state_flags & P.F_LIMIT
         assert "joint 2 velocity -6 rad/s above the session's safety.max_velocity" in rig.events[-1]["detail"]
         # the contact force's magnitude: the session's 25 N + 5; within the margin, the supervisor's
         rig._safe_state(0)
-        _exchange(rig, ctl, P.encode_command(ks, sid, 3, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, P.encode_command(ks, sid, 3, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         rig.arm.meas[6:12] = [0.1, 0.5, 0.0, 0.0, 18.0, -24.0]  # |F| = 30 N: at the limit, not past it
         rig._check_limits()
         assert rig.active and not rig.state_flags & P.F_LIMIT
@@ -320,13 +414,13 @@ def test_a_bound_session_vents_at_its_limits_and_the_rig_alone_at_its_own(rig):
         detail = rig.events[-1]["detail"]
         assert "contact force 30.4 N above the session's safety.max_contact_force + rig.force_margin = 30" in detail
         rig._safe_state(0)
-        _exchange(rig, ctl, P.encode_command(ks, sid, 4, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, P.encode_command(ks, sid, 4, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         rig.arm.meas[10:12] = [float("nan"), 0.0]
         rig._check_limits()
         assert rig.state_flags & P.F_LIMIT and "non-finite force" in rig.events[-1]["detail"]
         rig.arm.meas[10:12] = 0.0
         # the session ended: the rig's own limits again
-        _exchange(rig, ctl, P.encode_control(ks, sid, 5, 0.0, P.C_BYE, b"b" * 16))
+        _session(rig, ctl, P.encode_control(ks, sid, 5, 0.0, P.C_BYE, b"b" * 16))
         rig._safe_state(0)
         rig.arm.meas[6:12] = [2.9, 0.5, 0.0, 19.0, 140.0, 0.0]
         rig._check_limits()
@@ -375,8 +469,9 @@ class HandRig:
 
     def __init__(self, cfg, key_file):
         self.key = L.create_key(key_file)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
+        self.sock, self.session_sock = L.bind_ports(0)
+        for sock in (self.sock, self.session_sock):
+            sock.setblocking(True)
         self.port = self.sock.getsockname()[1]
         self.desc = L.describe(cfg)
         self.sid = self.ks = self.peer = None
@@ -398,15 +493,22 @@ class HandRig:
         self.sock.sendto(
             P.encode_welcome(self.key, self.sid, time.monotonic(), hello.nonce, rn, self.desc, hello.limits), addr
         )
-        while True:  # the first command binds; answer with sensor packet 0
-            data, addr = self.sock.recvfrom(2048)
+        self.session_sock.settimeout(5)
+        while True:  # the first command binds (at the session port); answer with sensor packet 0
+            data, addr = self.session_sock.recvfrom(2048)
             if P.header(data)[0].kind == P.COMMAND:
                 break
         self.peer = addr
         self.send(0)
 
     def send(self, seq, values=(0.1,) * 10, key=None):
-        self.sock.sendto(P.encode_sensor(key or self.ks, self.sid, seq, 0.0, values, 0, 0, 0, 0, None), self.peer)
+        self.session_sock.sendto(
+            P.encode_sensor(key or self.ks, self.sid, seq, 0.0, values, (0.1,) * 6, 0, 0, 0, 0, None), self.peer
+        )
+
+    def close(self):
+        self.sock.close()
+        self.session_sock.close()
 
 
 @settings(
@@ -428,12 +530,12 @@ def test_the_controller_drops_forged_and_replayed_sensor_packets_from_the_rigs_o
         if kind == 0:
             data = noise
         elif kind == 1:  # a forged sensor packet, any seq (up to 2^64 - 1)
-            data = P.encode_sensor(_WRONG, rig.sid, seq, 0.0, (9.0,) * 10, 0, 0, 0, 0, None)
+            data = P.encode_sensor(_WRONG, rig.sid, seq, 0.0, (9.0,) * 10, (9.0,) * 6, 0, 0, 0, 0, None)
         elif kind == 2:  # a valid one replayed (not newer than the last accepted)
-            data = P.encode_sensor(rig.ks, rig.sid, seq % 1001, 0.0, (9.0,) * 10, 0, 0, 0, 0, None)
+            data = P.encode_sensor(rig.ks, rig.sid, seq % 1001, 0.0, (9.0,) * 10, (9.0,) * 6, 0, 0, 0, 0, None)
         else:  # valid, of another session
-            data = P.encode_sensor(rig.ks, rig.sid + 1, seq, 0.0, (9.0,) * 10, 0, 0, 0, 0, None)
-        rig.sock.sendto(data, rig.peer)
+            data = P.encode_sensor(rig.ks, rig.sid + 1, seq, 0.0, (9.0,) * 10, (9.0,) * 6, 0, 0, 0, 0, None)
+        rig.session_sock.sendto(data, rig.peer)  # from the rig's own session address
     time.sleep(0.002)
     assert dev.read() is last and dev.stats.n_dropped == before + len(attacks)
     assert dev.stats.last_seq == 1000
@@ -451,7 +553,7 @@ def hand_rig(tmp_path_factory):
     dev.open()
     yield dev, rig
     dev.sock.close()
-    rig.sock.close()
+    rig.close()
 
 
 def test_the_controller_checks_the_rigs_description_on_its_side_too(tmp_path):
@@ -465,7 +567,7 @@ def test_the_controller_checks_the_rigs_description_on_its_side_too(tmp_path):
     )
     with pytest.raises(DeviceError, match="patient.enabled"):
         dev.open()
-    rig.sock.close()
+    rig.close()
 
 
 def test_without_the_rigs_key_a_controller_does_not_get_in(tmp_path):
@@ -493,3 +595,172 @@ def test_without_the_rigs_key_a_controller_does_not_get_in(tmp_path):
         rig.running = False
         t.join(5)
     assert rig.link.dropped.get("bad tag", 0) >= 1 and rig.sessions == 1
+
+
+# ---- under load: against the rig in its own process ------------------------------------------
+# wide supervisor limits except the link's own (as in test_rig.py: a pause of this shared
+# machine must not end a session these tests are not about); the round trip keeps its default
+# where it is what is tested
+SESSION = [
+    "simulation.iterations=2",
+    "realtime.rest=0.4",
+    "realtime.run_up=0.4",
+    "realtime.run_down=0",
+    "realtime.preflight=0",
+    "realtime.home_time=0.3",
+    "safety.stale_cycles=300",
+    "safety.max_skipped_samples=300",
+    "safety.max_contact_force=1000",
+    "safety.max_velocity=100",
+    "safety.joint_min=[-6,-6]",
+    "safety.joint_max=[6,6]",
+]
+
+
+def _session_in_thread(cfg, device, out, start=None):
+    """A real-time session in a thread, its compiled pieces loaded first (slow on a loaded
+    machine: not inside what the test measures); ``start()`` runs just before it starts."""
+    from rehab_ilc.realtime.loop import RealtimeSession
+
+    holder = {}
+    session = RealtimeSession(cfg, device, out_dir=out)
+    session.warm_up()
+    if start is not None:
+        start()
+
+    def target():
+        try:
+            holder["r"] = session.run()
+        except BaseException as err:  # the test's assertion says what
+            holder["r"] = err
+
+    t = threading.Thread(target=target, daemon=True)
+    t.start()
+    return t, holder
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_a_session_under_a_flood_of_hellos_from_another_user_completes_without_a_stop(tmp_path):
+    """A local user (nobody) floods the rig with up to 100 k wrong-key HELLOs per second at its
+    handshake port (and 10 k at its session port) through a whole session: the session
+    completes, no stale-data stop, no watchdog, no vent, and the rig logs the flood. (At
+    niceness 19: a sender that takes the CPU is load, not an attack on the link; see
+    rehab_ilc.testing.flood.)"""
+    from rehab_ilc.testing import unprivileged
+    from rehab_ilc.testing.flood import Flood
+    from rehab_ilc.testing.rig import Rig
+
+    why = unprivileged.reason_unavailable()
+    if why:
+        pytest.skip(why)
+    rig = Rig("realtime.watchdog=0.3")
+    floods = []
+    try:
+        cfg = load_config(preset="impedance", overrides=SESSION)
+
+        def start():
+            floods.append(Flood(rig.port, L.describe(cfg), rate=100_000, nice=19))
+            time.sleep(0.5)  # under way before the session starts
+
+        t, holder = _session_in_thread(cfg, UdpDevice(rig.url, cfg), tmp_path, start)
+        t.join(600)
+        sent, seconds = floods[0].stop()
+    finally:
+        if floods and floods[0].proc.poll() is None:
+            floods[0].proc.kill()
+        rig.kill()
+    assert floods[0].as_nobody
+    r = holder.get("r")
+    assert hasattr(r, "realtime"), (r, sent, seconds, rig.lines[-5:])
+    rt = r.realtime
+    assert rt["supervisor"] == "running", rt["stop_reason"]
+    assert [it["k"] for it in r.iterations] == [1, 2]
+    assert not [e for e in r.events if e["event"] == "protective_stop"]
+    assert not [line for line in rig.lines if line.startswith(("rig: watchdog", "rig: limit", "rig: estop"))]
+    assert any("the controller ended its session" in line for line in rig.lines)
+    flooded = [line for line in rig.lines if line.startswith("rig: flood:")]
+    assert flooded and sent > 0, (sent, seconds, rig.lines[-5:])
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_rig_run_and_rig_reset_succeed_when_the_first_welcome_or_ack_is_lost(tmp_path):
+    """Through a relay that drops exactly the rig's first WELCOME, `rig run` opens its session
+    (the resent HELLO gets the same WELCOME) and completes; through one that drops the first
+    ACK, `rig reset` reports the reset the rig made (the resent request gets the same ACK), and
+    the rig resets once."""
+    import json
+    import subprocess
+    import sys
+
+    from rehab_ilc.realtime.device import estop
+    from rehab_ilc.testing.relay import Relay, drop_first
+    from rehab_ilc.testing.rig import Rig
+
+    rig = Rig("realtime.watchdog=0.3")
+    key = str(L.default_key_path(rig.port))
+    try:
+        relay = Relay(rig.port, drop=drop_first(P.WELCOME))
+        try:
+            out = tmp_path / "run"
+            overrides = SESSION + ["simulation.iterations=1", "safety.max_round_trip=1"]
+            done = subprocess.run(
+                [sys.executable, "-m", "rehab_ilc.cli", "rig", "run", "--preset", "impedance", "--rig", relay.url]
+                + ["--key-file", key, "--out", str(out), "--no-figures", "-q"]
+                + sum((["--set", o] for o in overrides), []),
+                capture_output=True,
+                text=True,
+                timeout=600,
+            )
+            assert relay.dropped == [P.WELCOME]
+        finally:
+            relay.close()
+        assert done.returncode == 0, done.stderr
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["realtime"]["supervisor"] == "running" and len(summary["iterations"]) == 1
+        estop(rig.url)
+        rig.wait_for(r"rig: estop")
+        relay = Relay(rig.port, drop=drop_first(P.ACK))
+        try:
+            done = subprocess.run(
+                [sys.executable, "-m", "rehab_ilc.cli", "rig", "reset", "--rig", relay.url, "--key-file", key],
+                capture_output=True,
+                text=True,
+                timeout=600,
+            )
+            assert relay.dropped == [P.ACK]
+        finally:
+            relay.close()
+        assert done.returncode == 0 and "reset confirmed" in done.stdout, done.stderr
+        rig.wait_for(r"rig: reset")
+        assert len([line for line in rig.lines if line.startswith("rig: reset")]) == 1
+    finally:
+        rig.kill()
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_a_slow_link_stops_the_session_on_its_round_trip_before_the_rig_vents(tmp_path):
+    """50 ms each way (a relay delaying every datagram): the supervisor stops the session on
+    the round trip it measures from the command each sample echoes, above the default
+    safety.max_round_trip (20 ms), in homing, before the loop could swing the arm to the rig's
+    limits."""
+    from rehab_ilc.testing.relay import RelayProcess
+    from rehab_ilc.testing.rig import Rig
+
+    rig = Rig("realtime.watchdog=0.3")
+    relay = RelayProcess(rig.port, delay=0.05)  # its own process: the session's thread here spins
+    try:
+        cfg = load_config(preset="impedance", overrides=SESSION)
+        dev = UdpDevice(relay.url, cfg, key_file=L.default_key_path(rig.port), connect_timeout=5.0)
+        t, holder = _session_in_thread(cfg, dev, tmp_path)
+        t.join(600)
+    finally:
+        relay.close()
+        rig.kill()
+    rt = holder["r"].realtime
+    assert rt["supervisor"] == "stopped" and "safety.max_round_trip = 20 ms" in rt["stop_reason"], rt["stop_reason"]
+    stop = next(e for e in holder["r"].events if e["event"] == "protective_stop")
+    assert stop["trial"] == 0 and stop["round_trip"] >= 0.1, stop  # in homing; 2 x 50 ms at least
+    assert not [line for line in rig.lines if line.startswith("rig: limit")]

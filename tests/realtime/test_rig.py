@@ -333,7 +333,8 @@ def test_packets_of_strangers_and_replays_are_dropped_and_counted_on_both_sides(
         assert np.all(m.truth[16:20] == 0.0) and np.all(m.truth[2:4] == 0.0)  # the 99 N m moved nothing
         assert _received(s) == []  # the replaying stranger is not the rig's peer
         # to the controller: garbage, a forged sensor packet (seq 2^64 - 1) from another port, the
-        # rig's own packet replayed, a packet of another kind
+        # rig's own packet replayed, a packet of another kind: its socket is connected to the
+        # rig's session port, so the kernel delivers none of them
         me = ("127.0.0.1", dev.port)
         forged = P.encode_sensor(os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, (9.0,) * 6, 0, 0, 0, 0, None)
         for data in (b"\x00" * 7, forged, P.encode_control(None, 0, 0, 0.0, P.C_RESET), os.urandom(120)):
@@ -342,7 +343,7 @@ def test_packets_of_strangers_and_replays_are_dropped_and_counted_on_both_sides(
         m = dev.read()
         assert m.q[0] != 9.0
         d = dev.stats.dropped
-        assert d.get("truncated", 0) + d.get("bad magic", 0) >= 2 and d.get("from another address", 0) == 2
+        assert d == {}, d
         # the session goes on: newer sensor packets still accepted after the forged huge seq
         seq = m.seq
         time.sleep(0.02)
@@ -393,7 +394,8 @@ def test_a_session_under_a_flood_of_hostile_packets_completes_and_learns(rig, tm
     assert all(P.header(d)[0].kind != P.SENSOR for d in heard)
     link = r.realtime["link"]
     assert link["packets_dropped_by_rig"] >= 0.9 * sent - 100, (link, sent)
-    assert forged_sensor and link["sensor_dropped"] == {"from another address": 1}, link
+    # the forged sensor packet never reached the controller (its socket is connected to the rig)
+    assert forged_sensor and link["sensor_dropped"] == {}, link
 
 
 def test_a_second_controller_is_refused_while_one_holds_the_rig(rig):

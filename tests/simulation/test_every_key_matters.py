@@ -97,6 +97,15 @@ class FreezingDevice(SimulatedDevice):
         return self.last
 
 
+class SlowLinkDevice(SimulatedDevice):
+    """Every sample read reports a round trip of 15 ms: a slow link to the device."""
+
+    def read(self):
+        m = super().read()
+        m.round_trip = 0.015
+        return m
+
+
 def _pauses(cfg) -> dict:
     """Two 10-period pauses of the controller in trial 1 (after homing and the first rest):
     the device runs on with the last command, its counter moving on."""
@@ -121,7 +130,7 @@ def _rig(cfg, probe):
         try:
             return SimpleNamespace(probe=np.asarray(probe(rig), dtype=float))
         finally:
-            rig.sock.close()
+            rig.close()
 
 
 def _clamp_torque(rig):
@@ -214,6 +223,7 @@ RUNNERS = {
     "continuous": lambda cfg: _loop(cfg, SimulatedDevice(cfg, reset_each_trial=False)),
     "paused": lambda cfg: _loop(cfg, PausingDevice(cfg, _pauses(cfg))),
     "frozen": lambda cfg: _loop(cfg, FreezingDevice(cfg), home=False),
+    "slow-link": lambda cfg: _loop(cfg, SlowLinkDevice(cfg), home=False),
     "rig-torque": lambda cfg: _rig(cfg, _clamp_torque),
     "rig-pressure": lambda cfg: _rig(cfg, _clamp_pressure),
     "rig-excess": lambda cfg: _rig(cfg, _excess_command),
@@ -298,6 +308,7 @@ SCENARIOS = {
     "continuous": Scenario("impedance", CONTINUOUS, "continuous"),
     "paused": Scenario("impedance", CONTINUOUS, "paused"),
     "frozen": Scenario("impedance", LOOP, "frozen"),
+    "slow-link": Scenario("impedance", LOOP, "slow-link"),
     "rig": Scenario("impedance", (), "rig-torque"),
     "rig-pam": Scenario("impedance-pam", (), "rig-pressure"),
     "rig-excess": Scenario("impedance", (), "rig-excess"),
@@ -545,6 +556,7 @@ CASES = [
     ("safety.force_stop", "loop-force-stop", "'vent'", arm_at_end),
     ("safety.hold_force_margin", "loop-hold-push", "2.0", hold_vented),
     ("safety.stale_cycles", "frozen", "5", stop_by("stale")),
+    ("safety.max_round_trip", "slow-link", "0.01", stop_by("safety.max_round_trip")),
     ("safety.max_skipped_samples", "paused", "5", stop_by("safety.max_skipped_samples")),
     # [realtime]: the loop between and around the trials, against a continuous plant
     ("realtime.rest", "continuous", "1.2", loop_rms_error),

@@ -394,6 +394,9 @@ class SafetyConfig(_Section):
     # the real-time loop fell this many samples behind the device in one late cycle: stop
     # (vent), since the law would act on a reference that jumped ahead of the arm
     max_skipped_samples: Annotated[int, Field(ge=0, le=100000)] = 20
+    # s: the link's round trip (a command to the device until the sample that echoes it is read;
+    # one to two control periods on loopback) above this on 10 new samples in a row: stop (vent)
+    max_round_trip: Annotated[float, Field(ge=0.002, le=10.0)] = 0.02
 
     @model_validator(mode="after")
     def _check_limits(self):
@@ -547,6 +550,12 @@ class Config(_Section):
             )
         if round(periods) < 2:
             raise ValueError("trajectory.duration: must span at least 2 control periods of simulation.dt")
+        if self.safety.max_round_trip < 3 * self.simulation.dt:
+            # the round trip read once per cycle is one to two periods on any link
+            raise ValueError(
+                f"safety.max_round_trip: must be at least 3 control periods (3 x simulation.dt = "
+                f"{3 * self.simulation.dt:g} s), got {self.safety.max_round_trip:g}"
+            )
         _check_sensors_show_limits(self)
         a = self.actuator
         if a.kind == "pam" and a.dead_time > MAX_DEAD_PERIODS * self.simulation.dt:

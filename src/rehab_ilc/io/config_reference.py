@@ -122,6 +122,8 @@ DESCRIPTIONS = {
     "safety.hold_force_margin": "a stop's hold vents once the force passes max_contact_force plus this (N)",
     "safety.stale_cycles": "cycles of lost or stale data before a stop",
     "safety.max_skipped_samples": "samples a late cycle may skip before a stop",
+    "safety.max_round_trip": "the link's round trip (s: a command sent until the sample echoing it is read) "
+    "above this on 10 new samples in a row stops the session (vent); at least 3 x `simulation.dt`",
     "realtime.rest": "rest between trials (s)",
     "realtime.run_down": "the rest's first part, a run-down from the trial's end state (s)",
     "realtime.run_up": "the rest's last part, a run-up into the next trial (s; run_down + run_up <= rest)",

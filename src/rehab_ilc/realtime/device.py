@@ -73,6 +73,10 @@ class Measurement:
         None  # simulated devices: x (12), F_true (2), q'' (2), actuator input (4) of the last period
     )
     command_seq: int = -1  # the last command the device applied (-1: not known)
+    # s: from sending the command the device echoes (command_seq) to reading this sample, the
+    # link's round trip as this controller saw it (at least one control period: the loop reads
+    # once per cycle); NaN: not known (a device in process)
+    round_trip: float = math.nan
     # the device's fast channel beside the measurement, for the limit checks: angles (2) rad,
     # velocities (2) rad/s and contact force (2) N as the sensors read them before any filter
     # or quantisation the law's measurement goes through (a redundant sensor on a real arm);
@@ -401,9 +405,9 @@ def parse_rig_url(url: str) -> tuple[str, int]:
     try:
         p = int(port)
     except ValueError:
-        raise ValueError(f"--rig: port must be an integer in 1..65535, got {port!r}") from None
-    if not 1 <= p <= 65535:
-        raise ValueError(f"--rig: port must be in 1..65535, got {p}")
+        raise ValueError(f"--rig: port must be an integer in 1..65534, got {port!r}") from None
+    if not 1 <= p <= 65534:
+        raise ValueError(f"--rig: port must be in 1..65534 (a session uses PORT + 1), got {p}")
     return "127.0.0.1", p
 
 
@@ -414,12 +418,18 @@ class UdpDevice(Device):
     ``open`` proves to the rig that this controller holds its secret (the key file of the rig's
     port, or ``key_file``, or ``$REHAB_ILC_RIG_KEY_FILE``), checks that the rig is configured as
     ``cfg`` is (actuator, patient, control period, the plant's parameters), and opens the
-    session; it raises :class:`DeviceError` naming why when it cannot. ``read`` drains every
-    datagram that has arrived and returns the newest valid sensor packet of the session;
-    packets from another address, of another session, with a bad tag, malformed, truncated,
-    stale or replayed are counted in ``stats`` and dropped. ``write`` sends one command packet.
-    ``close`` vents and ends the session, so the rig is free for the next controller.
+    session; it raises :class:`DeviceError` naming why when it cannot. The session then runs on
+    the rig's session port (``PORT + 1``), with this side's socket connected to it: the kernel
+    delivers nothing from anyone else. ``read`` takes up to :data:`READ_BUDGET` datagrams that
+    have arrived and returns the newest valid sensor packet of the session, with the round trip
+    of the command it echoes (``Measurement.round_trip``); packets of another session, with a bad
+    tag, malformed, truncated, stale or replayed are counted in ``stats`` and dropped. ``write``
+    sends one command packet. ``close`` vents and ends the session, so the rig is free for the
+    next controller.
     """
+
+    READ_BUDGET = 64  # datagrams per read (the rig sends one per period)
+    _RING = 4096  # commands whose send time is kept, for the round trip of the one echoed
 
     def __init__(self, url: str, cfg, key_file=None, connect_timeout: float = 2.0):
         from .link import describe, key_path
@@ -443,6 +453,10 @@ class UdpDevice(Device):
         self.rig_limits: P.Limits | None = None  # what the rig enforces for the session (its WELCOME)
         self.rig_accepted = 0  # commands the rig says it accepted, from its newest packet
         self.rig_dropped = 0
+        self.session_address = (self.address[0], self.address[1] + 1)  # the rig's session port
+        # when each of the last _RING commands went out (perf_counter, s), by seq modulo _RING
+        self._sent_seq = [-1] * self._RING
+        self._sent_time = [0.0] * self._RING
 
     def open(self) -> None:
         from .link import KeyFileError, load_key
@@ -473,6 +487,8 @@ class UdpDevice(Device):
                 advice,
                 P.Limits.of(self.cfg.safety),
             )
+            # the session's traffic: the session port alone (connected: nothing else is delivered)
+            self.sock.connect(self.session_address)
             # the first command binds the rig to this session; then wait for its first sample
             deadline = time.monotonic() + self.connect_timeout
             while time.monotonic() < deadline:
@@ -489,20 +505,23 @@ class UdpDevice(Device):
             raise
 
     def _send(self, mode, trial, sample, values) -> None:
-        data = P.encode_command(self.key, self.session, self.seq, time.monotonic(), mode, trial, sample, values)
+        seq = self.seq
+        data = P.encode_command(self.key, self.session, seq, time.monotonic(), mode, trial, sample, values)
         self.seq += 1
         assert self.sock is not None, "UdpDevice: open() first"
+        i = seq % self._RING
+        self._sent_seq[i], self._sent_time[i] = seq, time.perf_counter()
         try:
-            self.sock.sendto(data, self.address)
+            self.sock.send(data)
             self.sent += 1
         except OSError:  # the rig is gone: the supervisor sees the data go stale
             pass
 
     def read(self) -> Measurement | None:
         newest = None
-        stats, rig, sid, key = self.stats, self.address, self.session, self.key
+        stats, rig, sid, key = self.stats, self.session_address, self.session, self.key
         assert key is not None, "UdpDevice: open() first"  # the handshake made it before the first read
-        for data, addr in P.datagrams(self.sock):
+        for data, addr in P.datagrams(self.sock, self.READ_BUDGET):
             h, why = P.header(data)
             if h is None:
                 stats.drop(why)
@@ -521,6 +540,15 @@ class UdpDevice(Device):
                     self.first_seq = h.seq
         if newest is not None:
             self.rig_accepted, self.rig_dropped = newest.accepted, newest.dropped
+            # the round trip of the command the rig echoes; one older than the ring: at least that
+            cs = newest.command_seq
+            i = cs % self._RING
+            if self._sent_seq[i] == cs:
+                round_trip = time.perf_counter() - self._sent_time[i]
+            elif cs < self.seq - self._RING:
+                round_trip = time.perf_counter() - self._sent_time[self.seq % self._RING]
+            else:
+                round_trip = math.nan
             v = np.array(newest.values)  # one array, the fields are views of it
             self.last = Measurement(
                 t=newest.stamp,
@@ -533,6 +561,7 @@ class UdpDevice(Device):
                 truth=None if newest.truth is None else np.array(newest.truth),
                 command_seq=newest.command_seq,
                 raw=np.array(newest.raw),
+                round_trip=round_trip,
             )
         return self.last
 
@@ -580,10 +609,10 @@ class UdpDevice(Device):
             self.seq += 1
             for _ in range(3):
                 try:
-                    self.sock.sendto(data, self.address)
+                    self.sock.send(data)
                 except OSError:
                     break
-                if _wait_ack(self.sock, self.address, self.secret, nonce, time.monotonic() + 0.05) is not None:
+                if _wait_ack(self.sock, self.session_address, self.secret, nonce, time.monotonic() + 0.05) is not None:
                     break
             self.sock.close()
             self.sock = None

@@ -24,7 +24,15 @@ A HELLO replayed by a stranger gets a WELCOME it cannot use (it cannot derive ``
 rig binds itself to the client's address only when the first command tagged with ``Ks``
 arrives from it. From then on packets of another address, of another session, with a wrong
 tag, or not newer than the last accepted one are dropped and counted, and never change the
-peer. HELLOs older than :data:`HELLO_MAX_AGE` or whose nonce was seen before are dropped.
+peer. HELLOs older than :data:`HELLO_MAX_AGE` are dropped; so is one whose nonce was seen
+before, unless it is the same client asking again (from the HELLO's address, before the
+session it opened has started): a lost WELCOME is resent, the same bytes again.
+
+**Two ports.** Handshakes, admin exchanges (``rig reset``, ``rig shutdown``) and the public
+e-stop use the rig's port ``P`` (the one in ``udp://127.0.0.1:P``); a session's commands and
+sensor packets use the session port ``P + 1`` (:func:`session_port`), whose socket each side
+connects to the other's address once the WELCOME is out, so that the kernel delivers nothing
+from anyone else to it. A flood at ``P`` then never reaches the session's queue.
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ import hashlib
 import hmac
 import json
 import os
+import socket
 import stat
 import tempfile
 from pathlib import Path
@@ -42,6 +51,40 @@ from . import packets as P
 KEY_ENV = "REHAB_ILC_RIG_KEY_FILE"
 KEY_SIZE = 32
 HELLO_MAX_AGE = 5.0  # s: a HELLO stamped longer ago (or ahead) on the machine's monotonic clock is stale
+
+
+def session_port(port: int) -> int:
+    """The rig's session port: its handshake port + 1."""
+    return port + 1
+
+
+def bind_ports(port: int, rcvbuf: tuple[int, int] = (1 << 16, 1 << 20)) -> tuple[socket.socket, socket.socket]:
+    """The rig's two non-blocking sockets on 127.0.0.1: the handshake port ``port`` and the
+    session port ``port + 1``; ``port`` 0 takes a free pair. ``rcvbuf``: their receive buffers
+    (bytes): a short queue at the handshake port, so that what waits there under a flood is
+    not old by the time it is read. Raises ValueError for a port without a successor, OSError
+    when either is taken."""
+    if not 0 <= port <= 65534:
+        raise ValueError(f"--port: must be in 0..65534 (a session uses PORT + 1), got {port}")
+    for _ in range(100 if port == 0 else 1):
+        pair = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)]
+        try:
+            pair[0].bind(("127.0.0.1", port))
+            p = pair[0].getsockname()[1]
+            if p == 65535:
+                raise OSError(f"port {p} has no successor")
+            pair[1].bind(("127.0.0.1", p + 1))
+        except OSError:
+            for s in pair:
+                s.close()
+            if port:
+                raise
+            continue
+        for s, size in zip(pair, rcvbuf, strict=True):
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+            s.setblocking(False)
+        return pair[0], pair[1]
+    raise OSError("no free pair of ports P, P + 1 on 127.0.0.1")
 
 
 class KeyFileError(PermissionError):

@@ -401,14 +401,17 @@ def decode(h: Header, data: bytes):
     return AckPacket(h.stamp, nonce, action, flags), None
 
 
-def datagrams(sock):
-    """Every datagram waiting on the non-blocking ``sock``: yields ``(data, address)``. Never
-    raises: nothing more to read, an interrupted call or a refused port end the iteration."""
-    while True:
+def datagrams(sock, limit: int | None = None):
+    """The datagrams waiting on the non-blocking ``sock``, at most ``limit`` (None: every one):
+    yields ``(data, address)``. Never raises: nothing more to read, an interrupted call or a
+    refused port end the iteration."""
+    n = 0
+    while limit is None or n < limit:
         try:
             yield sock.recvfrom(_RECV_SIZE)
         except OSError:  # BlockingIOError, InterruptedError and the rest
             return
+        n += 1
 
 
 @dataclass

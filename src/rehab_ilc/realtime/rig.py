@@ -6,11 +6,17 @@ holds the rig's secret opens one, and only that session's packets, from that add
 valid tag and newer than the last, are acted on; everything else is dropped and counted.
 Every control period (absolute deadlines on the monotonic clock) it
 
-1. drains the socket: the session's command packets (the newest valid one is applied),
+1. reads its two sockets (:func:`~rehab_ilc.realtime.link.bind_ports`), each a bounded number
+   of datagrams per period: the session port (``PORT + 1``, connected to the session's
+   controller, so that the kernel delivers nothing else to it) for the session's commands
+   (the newest valid one is applied) and controls; then the handshake port ``PORT``, at most
+   :data:`_PUBLIC_BUDGET` datagrams of which at most :data:`_SOURCE_BUDGET` per sender are
+   looked at (the rest are dropped unread, counted, and reported once a second as a flood):
    handshakes (HELLO: a second controller is refused while one holds the rig; a controller
    configured for another arm is refused naming the differing fields), and control packets:
    an e-stop from anyone (a separate stop button must always work), a reset or shutdown only
-   in an authenticated exchange; each is acknowledged with the rig's flags;
+   in an authenticated exchange; each is acknowledged with the rig's flags, and a request
+   repeated because its answer was lost gets the same answer again;
 2. runs its watchdog: once commands have started, none for ``realtime.watchdog`` s (20 ms by
    default) vents every muscle (zero torque for an ideal actuator) and latches ``F_WATCHDOG``;
    an e-stop does the same with ``F_ESTOP``. Latched, it ignores commands until a reset
@@ -37,8 +43,8 @@ simulated patient does at that point of the exercise (voluntary torque, stiffnes
 trial). While vented (before the first command, after a watchdog or e-stop) the joint brakes
 hold the arm where it is, as a vented rehabilitation arm rests on its brakes or stops, and
 release only once the muscles have had time to fill (:class:`~rehab_ilc.realtime.device.Brakes`);
-the pressures still follow the valves. Events (sessions, watchdog, e-stop, reset, limits) are
-printed and kept in ``events``.
+the pressures still follow the valves. Events (sessions, watchdog, e-stop, reset, limits, a
+flood at the handshake port, periods the rig itself ran late) are printed and kept in ``events``.
 """
 
 from __future__ import annotations
@@ -46,7 +52,6 @@ from __future__ import annotations
 import math
 import os
 import secrets
-import socket
 import time
 from collections import OrderedDict
 
@@ -56,8 +61,16 @@ from . import link as L
 from . import packets as P
 from .clock import wait_until
 
-_RECENT_NONCES = 4096  # HELLO nonces remembered, to drop replays
+_RECENT_NONCES = 4096  # HELLO nonces remembered (with their answers), to drop replays
 _ADMIN_TIMEOUT = 2.0  # s an admin exchange (reset, shutdown) stays open after its WELCOME
+# per period: datagrams read from the handshake port, and of them looked at per sender (a
+# tag checked costs microseconds: a flood from one sender costs the rig a recvfrom per
+# datagram, and only up to the first budget); datagrams read from the session port (only its
+# controller's arrive, one per period)
+_PUBLIC_BUDGET = 16
+_SOURCE_BUDGET = 2
+_SESSION_BUDGET = 32
+_REPORT_EVERY = 1.0  # s: a flood, or the rig's own late periods, are reported at most this often
 
 
 def _whose(limit: float, own: float, key: str, margin: str) -> str:
@@ -91,8 +104,8 @@ class RigServer:
 
         if host not in ("127.0.0.1", "localhost"):
             raise ValueError(f"--host: the rig serves 127.0.0.1 only, got {host!r}")
-        if not 0 <= port <= 65535:
-            raise ValueError(f"--port: must be in 0..65535, got {port}")
+        if not 0 <= port <= 65534:
+            raise ValueError(f"--port: must be in 0..65534 (a session uses PORT + 1), got {port}")
         self.cfg = cfg
         self.mem = Member(cfg)
         self.dt = cfg.simulation.dt
@@ -115,10 +128,9 @@ class RigServer:
         self.cmd = np.zeros(4)
         self.rng = np.random.default_rng(cfg.realtime.seed)
         self.description = L.describe(cfg)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        self.sock.bind(("127.0.0.1", port))
-        self.sock.setblocking(False)
+        # the handshake port (HELLOs, admin exchanges, the public e-stop) and the session port
+        # beside it, connected to each session's controller from its WELCOME on
+        self.sock, self.session_sock = L.bind_ports(port)
         self.port = self.sock.getsockname()[1]
         # the secret: an existing key file given by path or environment is used; otherwise a new
         # one, removed again when the rig stops
@@ -135,7 +147,19 @@ class RigServer:
         self.clamped = 0  # commands clamped to the rig's limits
         self.session: _Session | None = None
         self.admin: OrderedDict[int, _Session] = OrderedDict()
-        self.nonces: OrderedDict[bytes, None] = OrderedDict()
+        # HELLO nonces seen, each with (its address, the answer sent, the session it opened or
+        # None): the same client asking again before its session started gets the same answer
+        self.nonces: OrderedDict[bytes, tuple | None] = OrderedDict()
+        # the last control acted on: (socket, address, the packet, its ACK, when); a copy of it
+        # from the same address (its ACK was lost) gets the ACK again, and is not acted on again
+        self.last_control: tuple | None = None
+        # what the handshake port dropped over its senders' budgets since the last report
+        self.flood: dict = {}
+        self.flood_full = 0  # periods whose read budget of the handshake port was used up
+        self.flood_since = 0.0
+        self.late_periods = 0  # the rig's own periods run late since the last report, and how late
+        self.late_worst = 0.0
+        self.late_since = 0.0
         self.sessions = 0  # sessions opened
         self.state_flags = P.F_VENTED
         self.active = False  # commands have started (the watchdog is armed)
@@ -180,38 +204,88 @@ class RigServer:
         return pkt
 
     # ---- network ----------------------------------------------------------------------------
-    def _send(self, data: bytes, addr) -> None:
+    def _send(self, data: bytes, addr, sock=None) -> None:
         try:
-            self.sock.sendto(data, addr)
+            (sock or self.sock).sendto(data, addr)
         except OSError:
             pass
 
     def _drain(self, now: float) -> None:
-        for data, addr in P.datagrams(self.sock):
+        """One period's reads: the session port, then the handshake port, each bounded (the
+        module's step 1)."""
+        for data, addr in P.datagrams(self.session_sock, _SESSION_BUDGET):
             h, why = P.header(data)
             if h is None:
                 self.link.drop(why)
-            elif h.kind == P.COMMAND:
-                self._session_packet(h, data, addr, now)
-            elif h.kind == P.CONTROL:
-                if h.session == 0:
-                    self._public_control(h, data, addr)
-                else:
-                    self._session_packet(h, data, addr, now)
+            elif h.kind == P.CONTROL and self._repeated(data, addr):
+                pass
+            elif h.kind in (P.COMMAND, P.CONTROL) and self.session is not None and h.session == self.session.id:
+                self._session_packet(h, data, addr, now, self.session)
+            else:
+                self.link.drop("no such session" if h.kind in (P.COMMAND, P.CONTROL) else "unexpected kind")
+        per_sender: dict = {}
+        n = 0
+        for data, addr in P.datagrams(self.sock, _PUBLIC_BUDGET):
+            n += 1
+            k = per_sender[addr] = per_sender.get(addr, 0) + 1
+            if k > _SOURCE_BUDGET:
+                self.link.drop("over its sender's budget")
+                self.flood[addr] = self.flood.get(addr, 0) + 1
+                continue
+            h, why = P.header(data)
+            if h is None:
+                self.link.drop(why)
             elif h.kind == P.HELLO:
                 self._hello(h, data, addr, now)
+            elif h.kind == P.CONTROL and h.session == 0:
+                self._public_control(h, data, addr)
+            elif h.kind == P.CONTROL and self._repeated(data, addr):
+                pass
+            elif h.kind == P.CONTROL and h.session in self.admin:
+                self._session_packet(h, data, addr, now, self.admin[h.session])
+            elif h.kind == P.COMMAND and self.session is not None and h.session == self.session.id:
+                self.link.drop("a session's packet at the handshake port")
             else:
-                self.link.drop("unexpected kind")
+                self.link.drop("no such session" if h.kind in (P.COMMAND, P.CONTROL) else "unexpected kind")
+        if n == _PUBLIC_BUDGET:
+            self.flood_full += 1
+        if (self.flood or self.flood_full) and now - self.flood_since >= _REPORT_EVERY:
+            self._report_flood(now)
 
-    def _session_packet(self, h, data, addr, now) -> None:
-        """A COMMAND or CONTROL of a session: acted on only from the session's own address, with
-        the session key's tag, newer than the last."""
-        s = self.session
-        if s is None or h.session != s.id:
-            s = self.admin.get(h.session) if h.kind == P.CONTROL else None
-            if s is None:
-                self.link.drop("no such session")
-                return
+    def _report_flood(self, now: float) -> None:
+        """A flood at the handshake port, once per :data:`_REPORT_EVERY`: what was dropped
+        unread, from whom."""
+        dropped = sum(self.flood.values())
+        if dropped:
+            addr, most = max(self.flood.items(), key=lambda kv: kv[1])
+            self._event(
+                "flood",
+                f"{dropped} datagrams at the handshake port dropped unread over their senders' budget of "
+                f"{_SOURCE_BUDGET} per period in the last {now - self.flood_since:.1f} s, {most} of them from "
+                f"{addr[0]}:{addr[1]} ({len(self.flood)} senders); its read budget of {_PUBLIC_BUDGET} per period "
+                f"was used up in {self.flood_full} periods (the kernel drops what does not fit its queue); "
+                "the session port is not affected",
+            )
+        self.flood.clear()
+        self.flood_full = 0
+        self.flood_since = now
+
+    def _repeated(self, data, addr) -> bool:
+        """Whether ``data`` from ``addr`` is the last control acted on, again (its ACK was lost):
+        then the same ACK goes back and nothing is done again."""
+        last = self.last_control
+        if last is None or data != last[2] or addr != last[1]:
+            return False
+        if time.monotonic() - last[4] > _ADMIN_TIMEOUT:
+            self.last_control = None
+            return False
+        self.link.drop("request repeated: acknowledged again")
+        self._send(last[3], addr, last[0])
+        return True
+
+    def _session_packet(self, h, data, addr, now, s: _Session) -> None:
+        """A COMMAND or CONTROL of session ``s`` (the session's, or an admin exchange's): acted
+        on only from its own address, with its key's tag, newer than the last."""
         if addr != s.addr:
             self.link.drop("from another address")
             return
@@ -223,7 +297,7 @@ class RigServer:
             return
         s.last_valid = now
         if isinstance(pkt, P.ControlPacket):
-            self._session_control(s, pkt)
+            self._session_control(s, pkt, data)
             return
         if not s.bound:
             s.bound = True
@@ -312,7 +386,7 @@ class RigServer:
             )
         self._send(P.encode_ack(self.key, time.monotonic(), pkt.nonce, pkt.action, self.state_flags), addr)
 
-    def _session_control(self, s: _Session, pkt) -> None:
+    def _session_control(self, s: _Session, pkt, data: bytes) -> None:
         self.controls += 1
         a = pkt.action
         if a == P.C_ESTOP:
@@ -330,8 +404,12 @@ class RigServer:
         elif a == P.C_BYE:
             if s is self.session:
                 self._end_session("the controller ended its session")
-        self._send(P.encode_ack(self.key, time.monotonic(), pkt.nonce, a, self.state_flags), s.addr)
-        if s is not self.session:
+        # the session's controls come and go at the session port, an admin exchange's at the handshake port
+        sock = self.sock if s.purpose == P.H_ADMIN else self.session_sock
+        ack = P.encode_ack(self.key, time.monotonic(), pkt.nonce, a, self.state_flags)
+        self._send(ack, s.addr, sock)
+        self.last_control = (sock, s.addr, bytes(data), ack, time.monotonic())
+        if s.purpose == P.H_ADMIN:
             self.admin.pop(s.id, None)  # an admin exchange carries one request
 
     def _end_session(self, why: str) -> None:
@@ -346,7 +424,14 @@ class RigServer:
         pkt = self._verified(h, data, self.key)
         if pkt is None:
             return
-        if abs(now - pkt.stamp) > L.HELLO_MAX_AGE or pkt.nonce in self.nonces:
+        fresh = pkt.nonce not in self.nonces
+        seen = self.nonces.get(pkt.nonce)
+        if abs(now - pkt.stamp) <= L.HELLO_MAX_AGE and seen is not None and self._asks_again(seen, addr):
+            # the same client again (its answer was lost): the same answer, nothing opened anew
+            self.link.drop("hello repeated: answered again")
+            self._send(seen[1], addr)
+            return
+        if abs(now - pkt.stamp) > L.HELLO_MAX_AGE or not fresh:
             self.link.drop("stale or replayed hello")
             return
         self.nonces[pkt.nonce] = None
@@ -359,7 +444,8 @@ class RigServer:
                 self._end_session(f"nothing valid for {now - s.last_valid:.2f} s (rig.session_timeout)")
                 s = None
             if s is not None and s.bound:
-                self._send(
+                self._answer(
+                    pkt.nonce,
                     P.encode_refuse(
                         self.key,
                         stamp,
@@ -374,7 +460,8 @@ class RigServer:
                 return
             diff = L.differences(self.description, pkt.description)
             if diff:
-                self._send(
+                self._answer(
+                    pkt.nonce,
                     P.encode_refuse(
                         self.key,
                         stamp,
@@ -395,7 +482,7 @@ class RigServer:
                     f"[{list(self.own_limits.joint_min)}, {list(self.own_limits.joint_max)}] (rig.joint_min/joint_max)"
                 )
             if problem is not None:
-                self._send(P.encode_refuse(self.key, stamp, pkt.nonce, P.R_LIMITS, problem), addr)
+                self._answer(pkt.nonce, P.encode_refuse(self.key, stamp, pkt.nonce, P.R_LIMITS, problem), addr)
                 self._event("refused", f"controller at {addr[0]}:{addr[1]}: {problem}")
                 return
         else:
@@ -407,13 +494,37 @@ class RigServer:
         s = _Session(sid, P.MacKey(L.session_key(self.key, pkt.nonce, rig_nonce, sid)), addr, pkt.purpose, now, limits)
         if pkt.purpose == P.H_SESSION:
             # an unconfirmed session (a WELCOME not yet answered) does not hold the rig: a new
-            # HELLO replaces it, and no sensor packet goes out before it is bound
+            # HELLO replaces it, and no sensor packet goes out before it is bound. The session
+            # port hears this client alone from now on (connected: the kernel drops the rest)
             self.session = s
+            try:
+                self.session_sock.connect(addr)
+            except OSError:
+                pass
         else:
             self.admin[sid] = s
             while self.admin and (len(self.admin) > 16 or now - next(iter(self.admin.values())).since > _ADMIN_TIMEOUT):
                 self.admin.popitem(last=False)
-        self._send(P.encode_welcome(self.key, sid, stamp, pkt.nonce, rig_nonce, self.description, limits), addr)
+        welcome = P.encode_welcome(self.key, sid, stamp, pkt.nonce, rig_nonce, self.description, limits)
+        self._answer(pkt.nonce, welcome, addr, s)
+
+    def _answer(self, nonce: bytes, reply: bytes, addr, s: _Session | None = None) -> None:
+        """Send a HELLO's answer and remember it with the nonce, for the client asking again."""
+        self.nonces[nonce] = (addr, reply, s)
+        self._send(reply, addr)
+
+    def _asks_again(self, seen, addr) -> bool:
+        """Whether a HELLO whose nonce was answered before (``seen``: its address, answer,
+        session) is the same client asking again: from the same address, and the session it
+        opened has not started (bound by a command, replaced, or its one request made)."""
+        if seen is None or seen[0] != addr:
+            return False
+        s = seen[2]
+        if s is None:
+            return True  # a refusal: the same again
+        if s.purpose == P.H_SESSION:
+            return not s.bound and self.session is s
+        return self.admin.get(s.id) is s
 
     # ---- plant ------------------------------------------------------------------------------
     def _step(self) -> None:
@@ -524,7 +635,7 @@ class RigServer:
             arm.truth(),
         )
         s.seq += 1
-        self._send(data, s.addr)
+        self._send(data, s.addr, self.session_sock)
 
     # ---- loop -------------------------------------------------------------------------------
     def serve(self, duration: float | None = None, spin: float | None = None) -> None:
@@ -548,8 +659,9 @@ class RigServer:
         end = None if duration is None else t0 + duration
         self._event(
             "serving",
-            f"udp://127.0.0.1:{self.port}, period {self.dt * 1e3:g} ms, watchdog "
-            f"{watchdog * 1e3:g} ms, actuator {self.cfg.actuator.kind}, key {self.key_path}",
+            f"udp://127.0.0.1:{self.port} (sessions at port {L.session_port(self.port)}), period "
+            f"{self.dt * 1e3:g} ms, watchdog {watchdog * 1e3:g} ms, actuator {self.cfg.actuator.kind}, "
+            f"key {self.key_path}",
         )
         try:
             while self.running:
@@ -584,22 +696,42 @@ class RigServer:
                 self.tick += 1
                 if end is not None and now >= end:
                     break
-                # a rig that fell behind by more than five periods (a pause) resynchronises instead of racing
-                if time.perf_counter() - (t0 + self.tick * self.dt) > 5 * self.dt:
+                # a rig that fell behind by more than five periods (a pause) resynchronises instead of
+                # racing; said in its log (once a second at most), since its watchdog counts the
+                # periods it ran and so does not vent for a pause of the rig itself
+                late = time.perf_counter() - (t0 + self.tick * self.dt)
+                if late > 5 * self.dt:
                     behind = int((time.perf_counter() - t0) / self.dt) - self.tick
                     t0 += behind * self.dt
+                    self.late_periods += behind
+                    self.late_worst = max(self.late_worst, late)
+                if self.late_periods and mono - self.late_since >= _REPORT_EVERY:
+                    self._event(
+                        "late",
+                        f"the rig ran {self.late_periods} periods late in the last {mono - self.late_since:.1f} s "
+                        f"(at worst {self.late_worst * 1e3:.0f} ms: this machine or the rig paused) and skipped them; "
+                        "its watchdog counts the periods it runs, so it did not vent for this",
+                    )
+                    self.late_periods, self.late_worst = 0, 0.0
+                if not self.late_periods:
+                    self.late_since = mono
         except KeyboardInterrupt:
             self._vent(P.F_ESTOP, "estop", ("SIGTERM" if terminated else "Ctrl-C") + " on the rig: vented")
         finally:
             gc.enable()
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
-            self.sock.close()
+            self.close()
             if self.owns_key:
                 try:
                     self.key_path.unlink()
                 except OSError:
                     pass
+
+    def close(self) -> None:
+        """Close both sockets."""
+        self.sock.close()
+        self.session_sock.close()
 
     def counters(self) -> dict:
         return {

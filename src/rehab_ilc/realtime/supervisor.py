@@ -25,6 +25,9 @@ Checks, each cycle, on what the device measured and what the law commands:
   ``hold_vented``): holding against a patient who pushes must not let the force grow on;
 * a measured angle, velocity, pressure or force that is NaN or infinite: the sensor cannot
   be trusted, nor a posture held from it (vent);
+* the link's round trip (``Measurement.round_trip``, from the command number each sample
+  echoes) above ``safety.max_round_trip`` (s) on :data:`ROUND_TRIP_SAMPLES` new samples in a
+  row (vent);
 * a non-finite command from the law;
 * an e-stop requested by the user (``rehab-ilc rig stop``, Ctrl-C, :meth:`request_estop`).
 
@@ -43,6 +46,9 @@ from . import packets as P
 
 RUNNING, STOPPED, ARMED = "running", "stopped", "armed"
 HOLD, VENT = "hold", "vent"
+# new samples in a row whose round trip exceeds safety.max_round_trip before the link counts
+# as too slow: one late sample (a pause of the machine) is not a slow link, a constant delay is
+ROUND_TRIP_SAMPLES = 10
 
 
 class Supervisor:
@@ -54,6 +60,7 @@ class Supervisor:
         self.action: str | None = None  # HOLD or VENT while stopped
         self.reason: str | None = None
         self.stale = 0
+        self.slow = 0  # new samples in a row whose round trip exceeded safety.max_round_trip
         self.last_seq: int | None = None
         self.estop_requested: str | None = None  # the source of an e-stop requested
         self.events: list[dict] = []
@@ -87,7 +94,7 @@ class Supervisor:
         if self.state != ARMED:
             raise RuntimeError(f"resume: the supervisor is {self.state}; acknowledge the stop first")
         self.state, self.action, self.reason = RUNNING, None, None
-        self.stale, self.estop_requested = 0, None
+        self.stale, self.slow, self.estop_requested = 0, 0, None
         self._event(cycle, 0, 0, "resumed", "staged restart: homing to the start posture before any trial")
 
     @property
@@ -143,6 +150,8 @@ class Supervisor:
                 "rig reset to clear)",
                 VENT,
             )
+            return False
+        if not self._round_trip(cycle, trial, sample, meas):
             return False
         q, qd, p, f = meas.q.tolist(), meas.qd.tolist(), meas.pressure.tolist(), meas.force.tolist()
         # plain floats throughout: a few numpy calls here would cost more than the law.
@@ -259,6 +268,30 @@ class Supervisor:
                 action=VENT,
                 force=str(fn) if not math.isfinite(fn) else float(fn),
             )
+
+    def _round_trip(self, cycle, trial, sample, meas) -> bool:
+        """The link's round trip (``Measurement.round_trip``: from sending a command to reading
+        the sample that echoes it) above ``safety.max_round_trip`` on :data:`ROUND_TRIP_SAMPLES`
+        new samples in a row: stop (vent: the loop would act on the arm too late, the hold law
+        as much as the trial's). False when stopped; a round trip not known (NaN) passes."""
+        rt = getattr(meas, "round_trip", math.nan)
+        bound = self.safety.max_round_trip
+        if not rt > bound:
+            self.slow = 0
+            return True
+        self.slow += 1
+        if self.slow < ROUND_TRIP_SAMPLES:
+            return True
+        self.stop(
+            cycle,
+            trial,
+            sample,
+            f"the link's round trip {rt * 1e3:.1f} ms above safety.max_round_trip = {bound * 1e3:g} ms on "
+            f"{self.slow} samples in a row: the loop would act on the arm too late",
+            VENT,
+            round_trip=float(rt),
+        )
+        return False
 
     def _sensor_fault(self, cycle, trial, sample, q, qd, p, f, channel: str = "") -> bool:
         """Stop (vent) on the first non-finite reading, named with its index and value (and

@@ -1,0 +1,81 @@
+"""A flood of wrong-key HELLOs at the rig, from another local user, for tests and benchmarks of
+the link under load (not for applications).
+
+The attacker cannot read the rig's key: its HELLOs carry random tags. It sends ``rate`` per
+second to the rig's handshake port and a tenth as many to its session port, for at most
+``seconds`` or until SIGTERM, and prints ``flooding`` when it starts and ``SENT SECONDS`` at the
+end. It runs as ``nobody`` when this process is root (:mod:`rehab_ilc.testing.unprivileged`),
+with the standard library only. ``nice``: its niceness. A process that takes the CPU from the
+rig at the same priority delays it as any load does, whatever it sends; at niceness 19 it
+floods with the CPU the machine has to spare, and what is measured is the link."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+from ..realtime import link as L
+from ..realtime import packets as P
+from . import unprivileged
+
+_CODE = """
+import os, signal, socket, time
+os.nice({nice})
+packets = [bytes.fromhex(h) for h in {packets!r}]
+port, rate, seconds = {port}, {rate}, {seconds}
+stop = []
+signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+hand, sess = ("127.0.0.1", port), ("127.0.0.1", port + 1)
+print("flooding", flush=True)
+t0 = time.monotonic()
+n = 0
+while not stop and time.monotonic() - t0 < seconds:
+    due = min(int((time.monotonic() - t0) * rate), n + 2000)  # a slow machine: behind, not stuck
+    while n < due:
+        try:
+            s.sendto(packets[n % len(packets)], sess if n % 10 == 9 else hand)
+        except OSError:
+            pass
+        n += 1
+    time.sleep(0.0002)
+print(n, time.monotonic() - t0, flush=True)
+"""
+
+
+class Flood:
+    """The flood at the rig on ``port`` (see the module); :meth:`stop` ends it and returns
+    ``(datagrams sent, seconds)``."""
+
+    def __init__(self, port: int, description, rate: int = 100_000, seconds: float = 600.0, nice: int = 19):
+        hellos = [
+            P.encode_hello(os.urandom(L.KEY_SIZE), time.monotonic(), P.H_SESSION, os.urandom(16), description).hex()
+            for _ in range(16)
+        ]
+        code = _CODE.format(nice=int(nice), packets=hellos, port=int(port), rate=int(rate), seconds=float(seconds))
+        self.as_nobody = os.geteuid() == 0 and unprivileged.reason_unavailable() is None
+        if self.as_nobody:
+            self.proc = unprivileged.popen_as_nobody(code, stdout=subprocess.PIPE, text=True)
+        else:
+            self.proc = subprocess.Popen([sys.executable, "-I", "-c", code], stdout=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None
+        if self.proc.stdout.readline().strip() != "flooding":
+            self.proc.kill()
+            raise RuntimeError("the flood did not start")
+
+    def stop(self) -> tuple[int, float]:
+        assert self.proc.stdout is not None
+        try:
+            self.proc.terminate()
+            sent, seconds = self.proc.stdout.readline().split()
+            return int(sent), float(seconds)
+        finally:
+            if self.proc.poll() is None:
+                try:
+                    self.proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    self.proc.wait(10)
+            self.proc.stdout.close()
