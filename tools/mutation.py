@@ -13,6 +13,7 @@ Run from the repository root, on demand (it is not part of CI)::
     python tools/mutation.py                         # every module, every mutant
     python tools/mutation.py --module realtime/link.py --module io/outdir.py
     python tools/mutation.py --sample 40 --seed 1    # 40 mutants drawn per module
+    python tools/mutation.py --rerun mutation.json   # only what survived that run, after new tests
     python tools/mutation.py --list                  # the mutants, without running them
 
 It prints one line per mutant and writes ``mutation.json`` (``--out``): every mutant with its
@@ -242,15 +243,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--module", action="append", choices=sorted(TESTS), help="a module to mutate (repeatable)")
     ap.add_argument("--sample", type=int, default=0, help="mutants drawn per module (0: all)")
     ap.add_argument("--seed", type=int, default=0, help="the draw's seed")
+    ap.add_argument("--rerun", type=Path, help="only the mutants that survived in this earlier mutation.json")
     ap.add_argument("--list", action="store_true", help="list the mutants and stop")
     ap.add_argument("--out", type=Path, default=Path("mutation.json"), help="where the results go")
     ap.add_argument("--timeout-factor", type=float, default=3.0, help="a run longer than this x the clean run hangs")
     args = ap.parse_args(argv)
 
     modules = args.module or sorted(TESTS)
+    survivors = None
+    if args.rerun:  # the same mutant: the same module, candidate, operator and source line
+        earlier = json.loads(args.rerun.read_text())
+        survivors = {
+            (m["module"], m["index"], m["operator"], m["original"]) for m in earlier if m["outcome"] == "survived"
+        }
+        modules = [m for m in modules if any(s[0] == m for s in survivors)]
     plan: list[Mutant] = []
     for m in modules:
         ms = mutants_of(m)
+        if survivors is not None:
+            ms = [x for x in ms if (x.module, x.index, x.operator, x.original) in survivors]
         if args.sample and len(ms) > args.sample:
             ms = sorted(random.Random(f"{args.seed}:{m}").sample(ms, args.sample), key=lambda x: x.index)
         plan += ms

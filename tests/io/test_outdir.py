@@ -577,3 +577,49 @@ def test_the_swap_is_made_durable_before_the_old_result_is_removed(tmp_path, mon
     swap = max(i for i, (what, _) in enumerate(seen) if what == "rename")
     removal = next(i for i, (what, _) in enumerate(seen) if what == "rmtree")
     assert ("fsync", str(tmp_path)) in seen[swap:removal]
+
+
+def test_a_result_of_ours_is_refused_for_a_command_without_overwrite(tmp_path):
+    out = _result(tmp_path / "rec", {"cycles.bin": "x"})
+    with pytest.raises(OutputDirError, match="must be a new or empty directory, got"):
+        check_output_dir(out, overwrite=True, can_overwrite=False)
+
+
+@pytest.mark.parametrize("exchange", [True, False], ids=["exchange", "rename-aside"])
+def test_a_directory_replaced_in_the_instant_of_the_swap_is_put_back(tmp_path, monkeypatch, exchange):
+    """The narrowest window: OUT is checked, then replaced by a foreign directory just before the
+    swap. What was swapped out is checked again, put back where it was, and left whole."""
+    out = _result(tmp_path / "run", {"old.txt": "old"})
+    aside = tmp_path / "aside"
+    first: list[int] = []
+
+    def intrude():
+        first.append(1)
+        os.rename(out, aside)
+        _foreign(out)
+
+    if exchange:
+        real_exchange = outdir._exchange
+
+        def late_exchange(a, b):
+            if not first:
+                intrude()
+            return real_exchange(a, b)
+
+        monkeypatch.setattr(outdir, "_exchange", late_exchange)
+    else:
+        monkeypatch.setattr(outdir, "_exchange", lambda a, b: False)
+        real_rename = os.rename
+
+        def late_rename(a, b, *args, **kw):
+            if Path(a) == out and not first:
+                intrude()
+            return real_rename(a, b, *args, **kw)
+
+        monkeypatch.setattr(outdir.os, "rename", late_rename)
+    with pytest.raises(OutputDirError, match="was replaced by another while this ran"):
+        with atomic_output_dir(out, overwrite=True) as tmp:
+            (tmp / "new.txt").write_text("new")
+    assert _tree(out) == {"thesis.tex": b"years of work", "data/raw.csv": b"1,2,3"} and not has_marker(out)
+    kept = [p for p in tmp_path.iterdir() if p.name.startswith(".run.tmp-")]
+    assert len(kept) == 1 and _tree(kept[0]) == {"new.txt": b"new"}
