@@ -258,6 +258,41 @@ _SCHEDULER_HELP = (
 _WORKERS_HELP = "The LocalCluster's worker processes (default: one per core)."
 
 
+class _CheckProgress:
+    """Members validated so far, with an ETA, while a large population is checked before the
+    work starts (a population of 100 000 takes about a minute)."""
+
+    SHOWN_FROM = 5000  # members: below, the check is over before a bar would help
+
+    def __init__(self, console, quiet: bool):
+        self.console, self.quiet = console, quiet
+        self.bar: Any = None
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.quiet or total < self.SHOWN_FROM:
+            return
+        if self.bar is None:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.bar = Progress(
+                TextColumn("checking members"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("ETA"),
+                TimeRemainingColumn(),
+                console=self.console,
+                transient=True,
+            )
+            self.bar.start()
+            self.task = self.bar.add_task("check", total=total)
+        self.bar.update(self.task, completed=done)
+
+    def stop(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+            self.bar = None
+
+
 class _StudyProgress:
     """Members done, rate and ETA on the terminal, and the Dask dashboard's address."""
 
@@ -345,10 +380,13 @@ def study(
 
     _check_store_dir(out, "study")
     console = Console()
+    checking = _CheckProgress(console, quiet)
     try:
-        prepared = load_study(study_file)
+        prepared = load_study(study_file, progress=checking)
     except StudyError as err:
         _fail(str(err))
+    finally:
+        checking.stop()
     shown = _StudyProgress(console, quiet)
     try:
         outcome = run_study(prepared, out, scheduler, workers, progress=shown)
@@ -392,10 +430,13 @@ def tune(
 
     _check_store_dir(out, "tuning")
     console = Console()
+    checking = _CheckProgress(console, quiet)
     try:
-        prepared = load_tune(tune_file)
+        prepared = load_tune(tune_file, progress=checking)
     except StudyError as err:
         _fail(str(err))
+    finally:
+        checking.stop()
 
     def progress(done, total, best):
         if not quiet:

@@ -216,3 +216,58 @@ def test_a_long_value_in_a_study_error_is_cut():
         parse_study(_study(seeds=[-1] * 5000))
     msg = str(err.value)
     assert len(msg) < 600 and msg.endswith("; and 4995 more"), msg[:600]
+
+
+def test_a_population_beyond_the_memory_budget_is_refused_before_it_is_drawn():
+    import time
+    import tracemalloc
+
+    spec = parse_study(_study(population={"size": 10_000_000, "vary": {"arm.masses": _U}}, grid={"noise.seed": [1, 2]}))
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    with pytest.raises(StudyError) as err:
+        plan_members(spec.grid, spec.population, base={"simulation": {"iterations": 20}})
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    msg = str(err.value)
+    assert msg.startswith("population.size: 20000000 members (2 grid points x population.size = 10000000 x 1 seeds)")
+    assert "population.max_memory" in msg and "\n" not in msg, msg
+    assert time.perf_counter() - t0 < 5 and peak < 10_000_000  # nothing of the population was allocated
+
+
+def test_the_budget_is_population_max_memory_when_set():
+    from rehab_ilc.studies.spec import members_memory
+
+    need = members_memory(100, 3, 1)
+    fits = parse_study(_study(population={"size": 100, "vary": {"arm.masses": _U}, "max_memory": need}))
+    assert plan_members({}, fits.population, base={"simulation": {"iterations": 3}}).size == 100
+    over = parse_study(_study(population={"size": 101, "vary": {"arm.masses": _U}, "max_memory": need}))
+    with pytest.raises(StudyError, match=r"budget of .* \(population\.max_memory\): at most 100 members fit"):
+        plan_members({}, over.population, base={"simulation": {"iterations": 3}})
+
+
+def test_a_held_out_population_beyond_the_budget_is_refused_before_the_tuning_starts():
+    from rehab_ilc.studies.tune import prepare_tune
+
+    spec = parse_tune(
+        {
+            "base": {"preset": "robust", "set": {"simulation.iterations": 3}},
+            "population": {"size": 2, "max_memory": 10**6},
+            "validate": {"size": 10_000},
+            "search": {"controller.kp": {"low": 1, "high": 2}},
+        }
+    )
+    with pytest.raises(StudyError, match=r"^population\.size: 10000 members .*population\.max_memory"):
+        prepare_tune(spec)
+
+
+def test_checking_members_tells_its_progress():
+    spec = parse_study(_study(population={"size": 2500, "seed": 1, "vary": {"arm.masses": _U}}))
+    base = resolve_base(spec.base, ".")
+    plan = plan_members({}, spec.population, base=base)
+    calls = []
+    check_members(base, plan, progress=lambda done, total: calls.append((done, total)))
+    assert calls == [(1000, 2500), (2000, 2500), (2500, 2500)]
+
+
+_U = {"dist": "uniform", "low": [0.8, 0.8], "high": [1.2, 1.2]}

@@ -89,22 +89,23 @@ class PreparedStudy:
         return [self.plan.overrides(i) for i in members]
 
 
-def prepare_study(spec: StudySpec, root: str | os.PathLike[str] = ".") -> PreparedStudy:
+def prepare_study(spec: StudySpec, root: str | os.PathLike[str] = ".", progress=None) -> PreparedStudy:
     """Resolve ``spec`` (paths relative to ``root``) and validate every member's config:
     :class:`~rehab_ilc.studies.spec.StudyError` naming the member and the field on the first
-    that is not valid, before any work starts."""
+    that is not valid, before any work starts; ``progress(done, total)`` is told how many
+    members are checked (:func:`~rehab_ilc.studies.spec.check_members`)."""
     base = resolve_base(spec.base, Path(root))
     base["simulation"]["keep_trials"] = "none"  # a study keeps metrics, not time series
     plan = plan_members(spec.grid, spec.population, spec.seeds, base=base)
-    check_members(base, plan, INVARIANT)
+    check_members(base, plan, INVARIANT, progress)
     resolved = {"study": spec.model_dump(mode="json", by_alias=True, exclude_none=True), "base_config": base}
     return PreparedStudy(spec, base, plan, resolved)
 
 
-def load_study(path: str | os.PathLike[str]) -> PreparedStudy:
+def load_study(path: str | os.PathLike[str], progress=None) -> PreparedStudy:
     """:func:`prepare_study` of the study file at ``path``."""
     path = Path(path)
-    return prepare_study(parse_study(read_toml(path, "STUDY")), path.parent)
+    return prepare_study(parse_study(read_toml(path, "STUDY")), path.parent, progress)
 
 
 @contextlib.contextmanager

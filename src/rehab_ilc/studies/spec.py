@@ -42,7 +42,7 @@ import itertools
 import math
 import sys
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
@@ -208,11 +208,13 @@ class BaseSpec(_Strict):
 
 class PopulationSpec(_Strict):
     """``[population]``: ``size`` members, sampled with ``seed``, each key of ``vary`` drawn
-    from its distribution."""
+    from its distribution; ``max_memory``: the bytes the process that plans and stores the
+    members may hold for them (:func:`members_memory`; default half of this machine's RAM)."""
 
     size: Annotated[int, Field(ge=1, le=10_000_000)] = 1
     seed: Annotated[int, Field(ge=0)] = 0
     vary: dict[str, Distribution] = {}
+    max_memory: Annotated[int, Field(ge=1)] | None = None
 
 
 class StudySpec(_Strict):
@@ -506,6 +508,60 @@ def sample_population(pop: PopulationSpec, seed: int | None = None, base: dict |
     return out
 
 
+# What the process that plans a study (or a tuning) and keeps its store holds per member, from
+# above: the store's layout of results.zarr (the status and the 1200-character refusal text,
+# with the copies encoding them makes: 11-14 kB per member at 20 trials measured with tracemalloc
+# and the peak RSS of RunStore.create, 30 metric values per trial), the member's stability report
+# (about 200 B) and its values as sent to the workers (about 150 B per key).
+MEMBER_BYTES = 12_000
+KEY_BYTES = 1_000  # per varied key: its column in the plan, the values sent, the store's coordinate
+TRIAL_BYTES = 48 * 8  # per trial: its metrics (at most 48 float64 values) in the store's layout
+
+
+def members_memory(members: int, trials: int, keys: int) -> int:
+    """Bytes (an estimate from above) that ``members`` members of ``trials`` trials each, with
+    ``keys`` varied keys, take in the process that plans them and keeps their store."""
+    return int(members) * (MEMBER_BYTES + KEY_BYTES * int(keys) + TRIAL_BYTES * int(trials))
+
+
+def check_members_memory(grid: dict[str, list], population: PopulationSpec, seeds, trials: int) -> int:
+    """Refuse (:class:`StudyError`, one line: the estimate, the budget and the key that sets it)
+    a plan of ``grid x population x seeds`` members that would take more than
+    ``population.max_memory`` (default half of the RAM), before anything of it is allocated.
+    Returns the number of members."""
+    from ..simulation.memory import RAM_FRACTION, ram_bytes
+
+    G = math.prod(len(v) for v in grid.values())
+    S = len(seeds) if seeds else 1
+    members = G * population.size * S
+    keys = len(grid) + len(population.vary) + (1 if seeds else 0)
+    need = members_memory(members, trials, keys)
+    ram = ram_bytes()
+    budget = population.max_memory if population.max_memory is not None else None if ram is None else ram // 2
+    if budget is None or need <= budget:
+        return members
+    of = (
+        "population.max_memory"
+        if population.max_memory is not None
+        else f"{RAM_FRACTION:g} of this machine's RAM; set population.max_memory in bytes to change it"
+    )
+    per = need / members
+    raise StudyError(
+        f"population.size: {members} members ({G} grid points x population.size = {population.size} x {S} seeds) "
+        f"need about {_bytes(need)} to plan and store ({_bytes(per)} each at {trials} trials), more than the memory "
+        f"budget of {_bytes(budget)} ({of}): at most {budget // max(int(per), 1)} members fit; reduce "
+        "population.size, the grid or the seeds"
+    )
+
+
+def _bytes(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000:
+            return f"{n:.3g} {unit}"
+        n /= 1000
+    return f"{n:.3g} TB"
+
+
 def plan_members(
     grid: dict[str, list],
     population: PopulationSpec,
@@ -514,11 +570,14 @@ def plan_members(
     base: dict | None = None,
 ) -> MemberPlan:
     """The members of ``grid x population x seeds`` (seeds fastest), each with its values
-    (``seed`` replaces the population's; ``base`` gives the vector keys' lengths)."""
+    (``seed`` replaces the population's; ``base`` gives the vector keys' lengths and the trials).
+    A plan beyond the memory budget is refused before it is drawn (:func:`check_members_memory`)."""
     for key in grid:
         _check_key(key, "grid")
     for key in population.vary:
         _check_key(key, "population.vary")
+    trials = get_dotted(base, "simulation.iterations") if base is not None else None
+    check_members_memory(grid, population, seeds, int(trials) if isinstance(trials, int) else 1)
     points = list(itertools.product(*grid.values())) if grid else [()]
     G, P, S = len(points), population.size, len(seeds) if seeds else 1
     idx = np.arange(G * P * S)
@@ -586,14 +645,22 @@ def member_configs(base: dict, plan: MemberPlan, members: range | list[int] | No
             raise StudyError(f"{plan.describe(i)}: {err}") from None
 
 
-def check_members(base: dict, plan: MemberPlan, invariant: tuple[str, ...] = ()) -> None:
+def check_members(
+    base: dict,
+    plan: MemberPlan,
+    invariant: tuple[str, ...] = (),
+    progress: Callable[[int, int], None] | None = None,
+) -> None:
     """Validate every member's config before any work starts (:class:`StudyError` on the first
-    bad one). ``invariant``: dotted keys that must not be varied (those that fix a batch's shape)."""
+    bad one). ``invariant``: dotted keys that must not be varied (those that fix a batch's shape).
+    ``progress(done, total)`` is told how far it is, every 1000 members and at the end (a large
+    population takes minutes)."""
     for key in invariant:
         if key in plan.values:
             raise StudyError(f'{plan.keys_from[key]}."{key}": fixes the shape of a batch: the same for every member')
-    for _ in member_configs(base, plan):
-        pass
+    for i, _ in enumerate(member_configs(base, plan), 1):
+        if progress is not None and (i % 1000 == 0 or i == plan.size):
+            progress(i, plan.size)
 
 
 def canonical(data: Any) -> Any:

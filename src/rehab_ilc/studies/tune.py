@@ -41,6 +41,7 @@ from .spec import (
     StudySpec,
     TuneSpec,
     check_members,
+    check_members_memory,
     get_dotted,
     member_config,
     parse_tune,
@@ -166,19 +167,22 @@ def _dist(od, low, high, rng):
     return od.FloatDistribution(low, high, log=rng.log)
 
 
-def prepare_tune(spec: TuneSpec, root: str | os.PathLike[str] = ".") -> PreparedTune:
+def prepare_tune(spec: TuneSpec, root: str | os.PathLike[str] = ".", progress=None) -> PreparedTune:
     """Resolve ``spec`` (paths relative to ``root``), validate the training population's
-    configs and the search space (:class:`StudyError` naming the field) before any work."""
+    configs and the search space (:class:`StudyError` naming the field) before any work;
+    ``progress(done, total)`` is told how many members are checked. The held-out population
+    must fit the memory budget too (it runs at the end)."""
     user_base = resolve_base(spec.base, Path(root))
     base = copy.deepcopy(user_base)
     base["simulation"]["keep_trials"] = "none"
+    check_members_memory({}, _validation_population(spec), None, int(base["simulation"]["iterations"]))
     plan = plan_members({}, spec.population, base=base)
     for key in spec.search:
         if key in plan.values:
             raise StudyError(f'search."{key}": also varied by population.vary')
         if key in INVARIANT:
             raise StudyError(f'search."{key}": fixes the shape of a batch and cannot be searched')
-    check_members(base, plan, INVARIANT)
+    check_members(base, plan, INVARIANT, progress)
     params = _params(spec, base)
     obj = spec.objective
     from ..control.registry import get as get_law
@@ -203,10 +207,17 @@ def prepare_tune(spec: TuneSpec, root: str | os.PathLike[str] = ".") -> Prepared
     return prepared
 
 
-def load_tune(path: str | os.PathLike[str]) -> PreparedTune:
+def load_tune(path: str | os.PathLike[str], progress=None) -> PreparedTune:
     """:func:`prepare_tune` of the tuning file at ``path``."""
     path = Path(path)
-    return prepare_tune(parse_tune(read_toml(path, "TUNE")), path.parent)
+    return prepare_tune(parse_tune(read_toml(path, "TUNE")), path.parent, progress)
+
+
+def _validation_population(spec: TuneSpec) -> PopulationSpec:
+    """The held-out population: the training population's distributions and memory budget,
+    ``validate``'s size and seed."""
+    v, p = spec.validate_, spec.population
+    return PopulationSpec(size=v.size, seed=v.seed, vary=p.vary, max_memory=p.max_memory)
 
 
 @dataclass
@@ -530,7 +541,7 @@ def _validate(client: Client, prepared: PreparedTune, gains: dict[str, Any], out
     from .store import open_study
 
     v = prepared.spec.validate_
-    pop = PopulationSpec(size=v.size, seed=v.seed, vary=prepared.spec.population.vary)
+    pop = _validation_population(prepared.spec)
     plan = plan_members({}, pop, base=prepared.base)
     result: dict[str, Any] = {"size": v.size, "seed": v.seed}
     for name, base in (("tuned", with_values(prepared.base, gains)), ("base", prepared.base)):
