@@ -251,7 +251,10 @@ class RunStore:
             arrays: dict[str, Any] = {e.name: group[e.name] for e in root.iterdir() if (e / ".zarray").is_file()}
         except Exception as err:  # a damaged .zarray/.zattrs: whatever zarr or json raises
             raise _Unreadable(f"its arrays' metadata cannot be read: {_short(err)}") from None
-        for name, (_, values) in _coordinates(plan).items():
+        K = int(attrs["trials"])
+        expected = {"k": np.arange(1, K + 1), "joint": np.array([1, 2]), "axis": np.array(["x", "y"])}
+        expected.update({name: values for name, (_, values) in _coordinates(plan).items()})
+        for name, values in expected.items():
             if name not in arrays or arrays[name].shape != values.shape:
                 raise _Unreadable(f"the coordinate {name} is missing")
             try:
