@@ -176,6 +176,10 @@ def run_study(
 ) -> StudyOutcome:
     """Run (or resume) a study into ``out``; returns a :class:`StudyOutcome`.
 
+    A resume first verifies the store against the chunks' markers
+    (:meth:`~rehab_ilc.studies.store.RunStore.verify`): the chunks it finds damaged are
+    recomputed, and ``progress.damaged`` is told what it found, one line each.
+
     Parameters
     ----------
     study : PreparedStudy or path
@@ -187,7 +191,7 @@ def run_study(
     workers : int, optional
         The ``LocalCluster``'s worker processes (default: one per core).
     progress : Progress, optional
-        Told the total and each chunk's members as they complete.
+        Told the total, the store's damage and each chunk's members as they complete.
     client : distributed.Client, optional
         A client to use instead of starting one (``scheduler`` and ``workers`` are then unused).
     """
