@@ -214,8 +214,11 @@ RAW_TOKENS = [
     "1 # comment",
     "1\nx = 2",
     '"\\u0000"',
-    "9" * 4301,
-]  # an integer past Python's limit on the digits it converts (4300)
+    "9" * 4301,  # an integer past Python's limit on the digits it converts (4300)
+    "[" * 5000 + "]" * 5000,  # nested past what Python's TOML parser recurses through
+    "{a = " * 3000 + "1" + "}" * 3000,
+    "[" * 33 + "]" * 33,  # one level past the limit
+]
 
 
 @st.composite
@@ -303,6 +306,9 @@ def _roots(keys) -> set:
 @example(preset=None, items=["simulation.dt=nan"])
 @example(preset=None, items=["safety.max_velocity=-inf", "arm.masses=[1.0]"])
 @example(preset="impedance", items=["controller.gamma={a = [1, {b = 2}]}"])
+@example(preset=None, items=["controller.kp=" + "[" * 5000 + "]" * 5000])
+@example(preset=None, items=["arm." + "x." * 5000 + "y=1"])
+@example(preset="robust", items=["controller.eps=5e-324"])
 def test_overrides_give_a_config_or_a_config_error_naming_the_field(tmp, preset, items):
     keys = [i.split("=", 1)[0] for i in items]
     load_or_config_error(_roots(keys), tmp, preset=preset, overrides=items)
@@ -385,6 +391,9 @@ TOML_PIECES = [
     "dt = 1e-300",
     "dt = 5e-324",
     "iterations = 9" + "9" * 4300,
+    "kp = " + "[" * 5000 + "]" * 5000,
+    "a." * 3000 + "b = 1",
+    "[" + "a." * 3000 + "b]",
     "kind = 'pd'",
     "gamma = [[1, 2], [2, 1]]",
     "x = ",
@@ -418,6 +427,7 @@ def _doc_roots(data: bytes) -> set:
 )
 @example(preset=None, doc="[simulation]\ndt = nan\n")
 @example(preset=None, doc="[arm\nmasses = 1")
+@example(preset=None, doc="[controller]\nkp = " + "[" * 5000 + "]" * 5000)
 def test_utf8_documents_give_a_config_or_a_config_error(tmp, preset, doc):
     data = doc.encode("utf-8")
     f = tmp / "doc.toml"

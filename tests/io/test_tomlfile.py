@@ -99,3 +99,13 @@ def test_a_deep_config_file_and_set_value_are_a_config_error(tmp_path):
         load_config(overrides=["controller.kp=" + "[" * DEEP + "]" * DEEP])
     with pytest.raises(ConfigError, match=rf"^--set: arm\.x\.x.*at most {MAX_NESTING} dotted parts"):
         load_config(overrides=["arm." + "x." * DEEP + "y=1"])
+
+
+def test_a_parse_error_naming_a_long_key_path_is_cut_keeping_where():
+    text = "[" + "a." * 2000 + "b]\n[" + "a." * 2000 + "b]\n"
+    with pytest.raises(tomllib.TOMLDecodeError) as err:
+        tomllib.loads(text)
+    assert len(str(err.value)) > 5000  # what tomllib alone says
+    with pytest.raises(tomllib.TOMLDecodeError) as err:
+        loads(text)
+    assert len(str(err.value)) <= tomlfile.MAX_MESSAGE and str(err.value).endswith("(at line 2, column 4003)")

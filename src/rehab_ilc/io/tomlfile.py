@@ -27,6 +27,8 @@ else:  # pragma: no cover
 MAX_NESTING = 32
 # the digits Python converts to an integer (its default of sys.get_int_max_str_digits)
 MAX_INT_DIGITS = 4300
+# characters of a parse error kept (the rest of a long key path is cut)
+MAX_MESSAGE = 300
 # bytes of a file read as TOML (configurations, studies, tunings and protocols are a few kB)
 MAX_BYTES = 16 * 1024 * 1024
 
@@ -130,8 +132,13 @@ def loads(text: str) -> dict:
         raise TomlLimitError(nesting_message(), _statement(text, pos))
     try:
         data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError:
-        raise
+    except tomllib.TOMLDecodeError as err:
+        msg = " ".join(str(err).split())
+        if len(msg) <= MAX_MESSAGE:
+            raise
+        # tomllib names a key declared twice by its whole path: cut, keeping where it is
+        tail = msg[msg.rfind(" (at line ") :] if " (at line " in msg else ""
+        raise tomllib.TOMLDecodeError(msg[: MAX_MESSAGE - len(tail) - 3] + "..." + tail) from None
     except RecursionError:  # what the scan missed (a bracket it took for a string's): still one line
         raise TomlLimitError(nesting_message()) from None
     except ValueError:  # the only other ValueError tomllib lets through: an integer Python will not convert
