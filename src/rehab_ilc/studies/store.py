@@ -213,9 +213,10 @@ class RunStore:
                 found.repaired.append(f"{RESULTS} could not be read ({err}): laid out again")
                 found.damaged = {c: f"{RESULTS} was laid out again" for c in marks}
             else:
-                coords = set(_coordinates(plan))
+                coords = set(_coordinates(plan)) | {"k", "joint", "axis"}
+                whole = _read_whole(arrays, coords)
                 for c in marks:
-                    why = self._check_chunk(arrays, c, coords)
+                    why = self._check_chunk(arrays, c, coords, whole)
                     if why is None:
                         found.done.add(c)
                     else:
@@ -272,9 +273,10 @@ class RunStore:
                 raise _Unreadable(f"the variable {name} is missing")
         return arrays
 
-    def _check_chunk(self, arrays: dict, c: int, coords: set[str]) -> str | None:
+    def _check_chunk(self, arrays: dict, c: int, coords: set[str], whole: dict[str, np.ndarray]) -> str | None:
         """Why chunk ``c`` is not what its marker says was written (None when it is);
-        ``coords``: the store's coordinates (checked with the store, not per chunk)."""
+        ``coords``: the store's coordinates (checked with the store, not per chunk); ``whole``:
+        the variables read whole (the others are read chunk by chunk)."""
         mark = _json_file(self.marker(c))
         members = self.chunk_members(c)
         if not isinstance(mark, dict):
@@ -292,7 +294,7 @@ class RunStore:
             if name in coords or array.attrs.get("_ARRAY_DIMENSIONS", [None])[0] != "member":
                 continue  # a coordinate, checked with the store
             try:
-                values = np.asarray(array[sl])
+                values = whole[name][sl] if name in whole else np.asarray(array[sl])
             except Exception as err:  # a truncated or garbage chunk file: whatever its codec raises
                 return f"{name} cannot be read: {_short(err)}"
             if name in digests:
@@ -460,6 +462,21 @@ def _json_file(path: Path) -> Any:
         return json.loads(path.read_bytes())
     except (OSError, ValueError, RecursionError):
         return None
+
+
+def _read_whole(arrays: dict[str, Any], coords: set[str]) -> dict[str, np.ndarray]:
+    """Each data variable on ``member`` read at once (Zarr reads its chunks concurrently: one
+    read per chunk is much slower); one with a chunk that cannot be read is left out, to be
+    read chunk by chunk."""
+    out = {}
+    for name, array in arrays.items():
+        if name in coords or array.attrs.get("_ARRAY_DIMENSIONS", [None])[0] != "member":
+            continue
+        try:
+            out[name] = np.asarray(array[...])
+        except Exception:  # a damaged chunk: found when its chunk is checked
+            continue
+    return out
 
 
 def _short(err: BaseException) -> str:
