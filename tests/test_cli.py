@@ -563,3 +563,8 @@ def test_a_study_or_tuning_out_that_is_a_file_is_refused_before_any_work(tmp_pat
     _refused([command, str(spec), "--out", str(a_file)], f"--out: {a_file} is a file, not a directory")
     _refused([command, str(spec), "--out", str(a_file / "sub")], f"cannot create {a_file / 'sub'}", "is a file")
     assert a_file.read_text() == "mine\n"
+
+
+def test_a_controller_named_twice_is_refused_before_any_session(tmp_path):
+    _refused(["compare", "--controllers", "pd," * 10000, "--out", str(tmp_path / "c")], "pd 10000 times")
+    assert not (tmp_path / "c").exists()

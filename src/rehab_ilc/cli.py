@@ -219,6 +219,10 @@ def compare(
     unknown = [k for k in kinds if k not in KIND_CODES]
     if unknown or not kinds:
         _fail(f"--controllers: unknown {', '.join(unknown) or '(none given)'}; choose from {', '.join(KIND_CODES)}")
+    repeated = sorted({k for k in kinds if kinds.count(k) > 1})
+    if repeated:  # each would run the same sessions again (a long list would run for hours)
+        times = ", ".join(f"{k} {kinds.count(k)} times" for k in repeated)
+        _fail(f"--controllers: each kind at most once, got {times}")
     try:
         check_output_dir(out, overwrite)
     except OutputDirError as err:
