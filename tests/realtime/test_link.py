@@ -235,7 +235,7 @@ def test_a_replayed_hello_gets_nothing_and_a_stale_one_is_dropped(rig):
         assert _exchange(rig, other, old) == []
         assert rig.link.n_dropped == dropped + 2 and rig.link.dropped["stale or replayed hello"] >= 2
         # the same client asking again (its WELCOME lost; resent with a new stamp, the same
-        # nonce) gets the same WELCOME, and no second session
+        # nonce) gets the same WELCOME, and no other session opened
         again = P.encode_hello(rig.key, time.monotonic(), P.H_SESSION, nonce, L.describe(rig.cfg))
         assert _exchange(rig, s, again) == welcome and rig.session.id == sid
         assert _exchange(rig, other, again) == []  # still not from elsewhere
