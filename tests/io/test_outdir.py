@@ -623,3 +623,44 @@ def test_a_directory_replaced_in_the_instant_of_the_swap_is_put_back(tmp_path, m
     assert _tree(out) == {"thesis.tex": b"years of work", "data/raw.csv": b"1,2,3"} and not has_marker(out)
     kept = [p for p in tmp_path.iterdir() if p.name.startswith(".run.tmp-")]
     assert len(kept) == 1 and _tree(kept[0]) == {"new.txt": b"new"}
+
+
+def _unremovable(monkeypatch, name):
+    """Make every file called ``name`` impossible to remove (a file busy on a network file
+    system, a permission an administrator set): removing an old result or a leftover fails."""
+    import errno
+
+    real_unlink = os.unlink
+
+    def unlink(path, *args, **kw):
+        if os.path.basename(path) == name:
+            raise OSError(errno.EBUSY, os.strerror(errno.EBUSY), str(path))
+        return real_unlink(path, *args, **kw)
+
+    monkeypatch.setattr(os, "unlink", unlink)
+
+
+def test_an_old_result_that_cannot_be_removed_does_not_fail_the_new_one(tmp_path, monkeypatch):
+    out = _result(tmp_path / "run", {"busy.nc": "old"})
+    _unremovable(monkeypatch, "busy.nc")
+    with atomic_output_dir(out, overwrite=True) as tmp:
+        (tmp / "new.txt").write_text("new")
+    assert _tree(out) == {"new.txt": b"new"}  # published; what could not be removed stays hidden beside it
+
+
+def test_a_leftover_that_cannot_be_removed_does_not_stop_the_next_run(tmp_path, monkeypatch):
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    _result(tmp_path / f".run.tmp-{int(dead.stdout)}-abcd", {"busy.nc": "partial"})
+    _unremovable(monkeypatch, "busy.nc")
+    with atomic_output_dir(tmp_path / "run") as tmp:
+        (tmp / "x.txt").write_text("x")
+    assert _tree(tmp_path / "run") == {"x.txt": b"x"}
+
+
+def test_a_failure_while_writing_is_the_error_reported_even_if_cleaning_up_fails(tmp_path, monkeypatch):
+    _unremovable(monkeypatch, "half.nc")
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        with atomic_output_dir(tmp_path / "run") as tmp:
+            (tmp / "half.nc").write_text("half")
+            raise RuntimeError("disk on fire")
+    assert not (tmp_path / "run").exists()
