@@ -112,7 +112,7 @@ def _wait_for_repetitions(db, proc, n, timeout=600):
 
 _REFUSED = re.compile(
     r"error: --db \S+: patient P1 has session (\d+) running \(pid (\d+) on \S+, its lease renewed until "
-    r"\S+ \S+ UTC\): one session per patient at a time; wait for it to end, or stop it"
+    r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ\): one session per patient at a time; wait for it to end, or stop it"
 )
 
 
@@ -230,7 +230,7 @@ def test_the_patients_listing_cannot_be_spoofed_by_an_id(tmp_path):
     db = tmp_path / "r.sqlite"
     with Record(db) as record:
         record.add_patient("P-1")
-    forged = ["P-2\nP-9: 99 session(s), last 2030-01-01 00:00 UTC", "\u202eP-3", "P-4 ", "P-5\x1b[2J"]
+    forged = ["P-2\nP-9: 99 session(s)", "\u202eP-3", "P-4 ", "P-5\x1b[2J"]
     engine = open_engine(db)
     try:
         with engine.begin() as connection:

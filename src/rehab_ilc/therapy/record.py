@@ -704,7 +704,7 @@ class Record:
         if row.lease_expires is None:
             return "it holds no lease"
         if row.lease_expires <= now:
-            expired = f"{row.lease_expires:%Y-%m-%d %H:%M:%S} UTC"
+            expired = f"{row.lease_expires:%Y-%m-%dT%H:%M:%SZ}"
             return f"its lease expired at {expired} ({_who(row.holder)} stopped renewing it)"
         if _holder_ended(row.holder):
             return f"its process, {_who(row.holder)}, has ended"
@@ -884,7 +884,7 @@ class Record:
                             raise SessionRunning(
                                 f"--db {self.url}: patient {patient_id} has session {other.number} running "
                                 f"({_who(other.holder)}, its lease renewed until "
-                                f"{other.lease_expires:%Y-%m-%d %H:%M:%S} UTC): one session per patient at a time; "
+                                f"{other.lease_expires:%Y-%m-%dT%H:%M:%SZ}): one session per patient at a time; "
                                 "wait for it to end, or stop it"
                             )
                         reason = f"{reason}; found when the patient's next session started"
