@@ -69,9 +69,13 @@ def _absolute(out) -> Path:
 def write_marker(directory, what: str = "output") -> None:
     """Mark ``directory`` as written by rehab-ilc (:data:`MARKER`); ``what`` names the command's
     kind of result (``simulate``, ``study``, ...)."""
-    from .. import __version__
+    from importlib.metadata import PackageNotFoundError, version
 
-    text = json.dumps({"written_by": "rehab_ilc", "version": __version__, "what": what}) + "\n"
+    try:
+        release = version("rehab_ilc")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        release = None
+    text = json.dumps({"written_by": "rehab_ilc", "version": release, "what": what}) + "\n"
     with open(Path(directory) / MARKER, "w", encoding="utf-8") as f:
         f.write(text)
         f.flush()
