@@ -210,3 +210,22 @@ def test_every_preset_and_protocol_keeps_its_sensors_within_the_bounds():
         load_config(preset=name)
     for name in available_protocols():
         protocol_config(load_protocol(name)[0])
+
+
+@pytest.mark.parametrize(
+    "items, field",
+    [
+        (["controller.gamma=1.7e308"], "controller.gamma: entries must be at most"),
+        (["controller.gamma=[[1e13, 0], [0, 1]]"], "controller.gamma: entries must be at most"),
+        (["trajectory.amplitude=[1.7e308, 1]"], "trajectory.amplitude: must be within"),
+        (["trajectory.offset=[0, -1e4]"], "trajectory.offset: must be within"),
+        (["patient.masses=[1.7e308, 1.7e308]"], "patient.masses: the limb's inertia overflows"),
+        (["patient.enabled=true", "patient.com=[1e300, 1e300]"], "patient.com: the limb's inertia overflows"),
+    ],
+)
+def test_values_whose_exercise_or_model_overflows_are_refused_naming_the_key(items, field):
+    # each passed validation and then failed inside the session's set-up (an SVD that did not
+    # converge, a ValueError naming arm.masses for the patient's limb)
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides=items)
+    assert str(err.value).startswith(field), str(err.value)

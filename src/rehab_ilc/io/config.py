@@ -116,6 +116,10 @@ def _check_sensors_show_limits(cfg) -> None:
         )
 
 
+# rad: what an exercise's angles (amplitude, offset, start, goal, via points) may be
+MAX_EXERCISE_ANGLE = 1000.0
+# what an entry of controller.gamma may be
+MAX_GAMMA = 1e12
 # the valves' dead time, in control periods, that a session (and its stability check) may model
 MAX_DEAD_PERIODS = 1000
 
@@ -154,6 +158,14 @@ class TrajectoryConfig(_Section):
     def _check_kind(self):
         if self.kind == "periodic_spline" and (self.via_points is None or len(self.via_points) < 2):
             raise ValueError("trajectory.via_points: periodic_spline needs at least 2 via points [[q1, q2], ...]")
+        for key in ("amplitude", "offset", "start", "goal"):
+            # far past any joint's range; beyond, the exercise's velocity and acceleration overflow
+            if any(abs(a) > MAX_EXERCISE_ANGLE for a in getattr(self, key)):
+                raise ValueError(
+                    f"trajectory.{key}: must be within +-{MAX_EXERCISE_ANGLE:g} rad, got {getattr(self, key)}"
+                )
+        if any(abs(a) > MAX_EXERCISE_ANGLE for p in self.via_points or () for a in p):
+            raise ValueError(f"trajectory.via_points: must be within +-{MAX_EXERCISE_ANGLE:g} rad")
         return self
 
 
@@ -207,6 +219,10 @@ class ControllerConfig(_Section):
     def _gamma_spd(cls, v):
         import numpy as np
 
+        # far past any learning gain; beyond, phi Gamma phi^T and the reference theta overflow
+        rows = v if isinstance(v, list) and v and isinstance(v[0], list) else [v if isinstance(v, list) else [v]]
+        if any(abs(x) > MAX_GAMMA for row in rows for x in row):
+            raise ValueError(f"entries must be at most {MAX_GAMMA:g} in magnitude")
         if isinstance(v, list) and v and isinstance(v[0], list):
             g = np.asarray(v, float)
             if g.ndim != 2 or g.shape[0] != g.shape[1]:
@@ -528,6 +544,11 @@ class Config(_Section):
             inertias=self.arm.inertias,
             gravity=self.arm.gravity,
         )
+        p = self.patient  # the limb is a 2-link arm too, along the robot's links (its model is built even when off)
+        try:
+            TwoLinkArm(masses=p.masses, lengths=self.arm.lengths, com=p.com, inertias=p.inertias, gravity=0.0)
+        except ValueError as err:
+            raise ValueError(str(err).replace("arm.", "patient.", 1).replace("the arm's", "the limb's")) from None
         m = n_theta(self.controller.regressor)
         self.controller.gamma_matrix(m)
         self.controller.theta_bound_vector(m)
