@@ -420,15 +420,15 @@ class UdpDevice(Device):
     ``cfg`` is (actuator, patient, control period, the plant's parameters), and opens the
     session; it raises :class:`DeviceError` naming why when it cannot. The session then runs on
     the rig's session port (``PORT + 1``), with this side's socket connected to it: the kernel
-    delivers nothing from anyone else. ``read`` takes up to :data:`READ_BUDGET` datagrams that
-    have arrived and returns the newest valid sensor packet of the session, with the round trip
+    delivers nothing from anyone else. ``read`` takes every datagram that has arrived (the rig's
+    alone, one per period: a read after a pause must reach the newest) and returns the newest
+    valid sensor packet of the session, with the round trip
     of the command it echoes (``Measurement.round_trip``); packets of another session, with a bad
     tag, malformed, truncated, stale or replayed are counted in ``stats`` and dropped. ``write``
     sends one command packet. ``close`` vents and ends the session, so the rig is free for the
     next controller.
     """
 
-    READ_BUDGET = 64  # datagrams per read (the rig sends one per period)
     _RING = 4096  # commands whose send time is kept, for the round trip of the one echoed
 
     def __init__(self, url: str, cfg, key_file=None, connect_timeout: float = 2.0):
@@ -521,7 +521,7 @@ class UdpDevice(Device):
         newest = None
         stats, rig, sid, key = self.stats, self.session_address, self.session, self.key
         assert key is not None, "UdpDevice: open() first"  # the handshake made it before the first read
-        for data, addr in P.datagrams(self.sock, self.READ_BUDGET):
+        for data, addr in P.datagrams(self.sock):
             h, why = P.header(data)
             if h is None:
                 stats.drop(why)
