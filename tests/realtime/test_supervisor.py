@@ -266,3 +266,28 @@ def test_hold_force_margin_is_range_checked():
 
     with pytest.raises(ConfigError, match=r"safety.hold_force_margin: .*50"):
         sup(hold_force_margin=60)
+
+
+def test_a_slow_link_stops_on_its_round_trip_and_one_late_sample_does_not():
+    """safety.max_round_trip (20 ms): one sample 0.5 s late (a pause of the machine) between fast
+    ones passes; 10 new samples in a row above it stop (vent), naming the round trip; a round
+    trip not known (NaN) and a repeated sample are not counted."""
+    s = sup()
+    seq = 0
+    for rt in [0.001] * 5 + [0.5] + [0.002] * 5 + [math.nan] * 3:
+        m = meas(seq=seq)
+        m.round_trip = rt
+        assert s.check_measurement(seq, 1, seq, m)
+        seq += 1
+    for _ in range(9):
+        m = meas(seq=seq)
+        m.round_trip = 0.03
+        assert s.check_measurement(seq, 1, seq, m)
+        assert s.check_measurement(seq, 1, seq, m)  # the same sample again: stale, not slower
+        seq += 1
+    m = meas(seq=seq)
+    m.round_trip = 0.03
+    assert not s.check_measurement(seq, 1, seq, m)
+    assert s.state == STOPPED and s.action == VENT
+    assert "round trip 30.0 ms above safety.max_round_trip = 20 ms on 10 samples in a row" in s.reason
+    assert s.events[-1]["round_trip"] == 0.03
