@@ -503,7 +503,7 @@ class HandRig:
 
     def send(self, seq, values=(0.1,) * 10, key=None):
         self.session_sock.sendto(
-            P.encode_sensor(key or self.ks, self.sid, seq, 0.0, values, (0.1,) * 6, 0, 0, 0, 0, None), self.peer
+            P.encode_sensor(key or self.ks, self.sid, seq, 0.0, values, (0.1,) * 6, 0, (0, 0, 0), None), self.peer
         )
 
     def close(self):
@@ -530,11 +530,11 @@ def test_the_controller_drops_forged_and_replayed_sensor_packets_from_the_rigs_o
         if kind == 0:
             data = noise
         elif kind == 1:  # a forged sensor packet, any seq (up to 2^64 - 1)
-            data = P.encode_sensor(_WRONG, rig.sid, seq, 0.0, (9.0,) * 10, (9.0,) * 6, 0, 0, 0, 0, None)
+            data = P.encode_sensor(_WRONG, rig.sid, seq, 0.0, (9.0,) * 10, (9.0,) * 6, 0, (0, 0, 0), None)
         elif kind == 2:  # a valid one replayed (not newer than the last accepted)
-            data = P.encode_sensor(rig.ks, rig.sid, seq % 1001, 0.0, (9.0,) * 10, (9.0,) * 6, 0, 0, 0, 0, None)
+            data = P.encode_sensor(rig.ks, rig.sid, seq % 1001, 0.0, (9.0,) * 10, (9.0,) * 6, 0, (0, 0, 0), None)
         else:  # valid, of another session
-            data = P.encode_sensor(rig.ks, rig.sid + 1, seq, 0.0, (9.0,) * 10, (9.0,) * 6, 0, 0, 0, 0, None)
+            data = P.encode_sensor(rig.ks, rig.sid + 1, seq, 0.0, (9.0,) * 10, (9.0,) * 6, 0, (0, 0, 0), None)
         rig.session_sock.sendto(data, rig.peer)  # from the rig's own session address
     time.sleep(0.002)
     assert dev.read() is last and dev.stats.n_dropped == before + len(attacks)
@@ -609,6 +609,7 @@ SESSION = [
     "realtime.preflight=0",
     "realtime.home_time=0.3",
     "safety.stale_cycles=300",
+    "safety.max_round_trip=0.3",
     "safety.max_skipped_samples=300",
     "safety.max_contact_force=1000",
     "safety.max_velocity=100",

@@ -303,6 +303,7 @@ def test_a_trial_that_could_not_run_on_time_is_not_learned_from(tmp_path):
             "safety.max_contact_force=1000",
             "safety.max_velocity=100",
             "safety.stale_cycles=300",
+            "safety.max_round_trip=0.3",
             "realtime.late_policy='skip'",
             "safety.max_skipped_samples=300",
         ],
@@ -369,6 +370,7 @@ def test_falling_far_behind_the_device_stops_before_the_reference_jumps():
             "realtime.late_policy='skip'",
             "safety.max_skipped_samples=300",
             "safety.stale_cycles=300",
+            "safety.max_round_trip=0.3",
             "safety.max_contact_force=1000",
             "safety.max_velocity=100",
         ],
@@ -479,6 +481,7 @@ def test_samples_a_pause_disturbed_are_not_learned_from():
             "safety.max_contact_force=1000",
             "safety.max_velocity=100",
             "safety.stale_cycles=300",
+            "safety.max_round_trip=0.3",
             "safety.max_skipped_samples=300",
         ],
         unset=["controller.q_filter_cutoff"],
@@ -545,6 +548,7 @@ def test_pauses_of_the_controller_do_not_stay_in_what_it_learned():
         "realtime.home_time=0.5",
         "safety.max_skipped_samples=300",
         "safety.stale_cycles=300",
+        "safety.max_round_trip=0.3",
     ]
     cfg = load_config(preset="impedance", overrides=over)
     rt = cfg.realtime

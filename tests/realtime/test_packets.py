@@ -29,7 +29,7 @@ def test_sensor_round_trip_with_and_without_truth():
     truth = tuple(np.arange(20.0))
     raw = tuple(np.linspace(2, 3, 6))
     for t in (truth, None):
-        data = P.encode_sensor(KEY, 77, 2**40 + 7, 1.25, values, raw, P.F_VENTED, 2**33 + 41, 40, 2, t)
+        data = P.encode_sensor(KEY, 77, 2**40 + 7, 1.25, values, raw, P.F_VENTED, (2**33 + 41, 40, 2), t)
         h, _ = P.header(data)
         assert (h.kind, h.session, h.seq) == (P.SENSOR, 77, 2**40 + 7)
         pkt, reason = _open(data)
@@ -42,7 +42,7 @@ def test_sensor_round_trip_with_and_without_truth():
 def test_a_sensor_packet_without_the_raw_channel_is_refused():
     """The layout without the fast channel (16 values short of 48 bytes) is a bad length, not a
     measurement whose limits cannot be checked."""
-    good = P.encode_sensor(KEY, 1, 0, 0.0, tuple(range(10)), tuple(range(6)), 0, 0, 0, 0, None)
+    good = P.encode_sensor(KEY, 1, 0, 0.0, tuple(range(10)), tuple(range(6)), 0, (0, 0, 0), None)
     h, _ = P.header(good)
     cut = 6 * 8
     body = bytearray(good[: P.HEADER_SIZE + h.length - cut])
@@ -105,8 +105,8 @@ def test_every_corruption_is_named():
 
 
 _GOOD = [
-    P.encode_sensor(KEY, 1, 0, 0.0, tuple(range(10)), tuple(range(6)), 0, 0, 0, 0, tuple(range(20))),
-    P.encode_sensor(KEY, 1, 0, 0.0, tuple(range(10)), tuple(range(6)), 0, 0, 0, 0, None),
+    P.encode_sensor(KEY, 1, 0, 0.0, tuple(range(10)), tuple(range(6)), 0, (0, 0, 0), tuple(range(20))),
+    P.encode_sensor(KEY, 1, 0, 0.0, tuple(range(10)), tuple(range(6)), 0, (0, 0, 0), None),
     P.encode_command(KEY, 1, 0, 0.0, P.M_TORQUE, 1, 2, (1.0, 2.0, 0.0, 0.0)),
     P.encode_control(KEY, 1, 0, 0.0, P.C_BYE),
     P.encode_hello(KEY, 0.0, P.H_ADMIN, bytes(16), DESC),

@@ -34,6 +34,7 @@ SESSION = [
     "realtime.preflight=0",
     "realtime.home_time=0.3",
     "safety.stale_cycles=300",
+    "safety.max_round_trip=0.3",
     "safety.max_skipped_samples=300",
     "safety.max_contact_force=1000",
     "safety.max_velocity=100",
@@ -122,7 +123,8 @@ def test_killing_the_rig_mid_trial_stops_cleanly_and_keeps_the_trials(rig, tmp_p
     # before the kill (a full-suite run failed here once, after about the 30 s of the wait
     # below, its message lost; the assertion now says why trial 1 did not end)
     cfg = load_config(
-        preset="impedance", overrides=SESSION + ["safety.stale_cycles=1000", "safety.max_skipped_samples=1000"]
+        preset="impedance",
+        overrides=SESSION + ["safety.stale_cycles=1000", "safety.max_skipped_samples=1000", "safety.max_round_trip=1"],
     )
     first_done = threading.Event()
     t, holder, _ = session_in_thread(cfg, UdpDevice(rig.url, cfg), tmp_path, lambda k, m: first_done.set())
@@ -336,7 +338,9 @@ def test_packets_of_strangers_and_replays_are_dropped_and_counted_on_both_sides(
         # rig's own packet replayed, a packet of another kind: its socket is connected to the
         # rig's session port, so the kernel delivers none of them
         me = ("127.0.0.1", dev.port)
-        forged = P.encode_sensor(os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, (9.0,) * 6, 0, 0, 0, 0, None)
+        forged = P.encode_sensor(
+            os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, (9.0,) * 6, 0, (0, 0, 0), None
+        )
         for data in (b"\x00" * 7, forged, P.encode_control(None, 0, 0, 0.0, P.C_RESET), os.urandom(120)):
             s.sendto(data, me)
         time.sleep(0.02)
@@ -374,7 +378,7 @@ def test_a_session_under_a_flood_of_hostile_packets_completes_and_learns(rig, tm
                 if not forged_sensor and len(dev.sent_packets) > 2000:  # mid-session, to the controller
                     s.sendto(
                         P.encode_sensor(
-                            os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, (9.0,) * 6, 0, 0, 0, 0, None
+                            os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, (9.0,) * 6, 0, (0, 0, 0), None
                         ),
                         ("127.0.0.1", dev.port),
                     )

@@ -13,7 +13,7 @@ from rehab_ilc.therapy.runner import RigDevice, RigStopped, TherapyRunner
 pytestmark = [pytest.mark.realtime, pytest.mark.slow]
 
 # the rig and the controller run the same arm and patient (the handshake compares them);
-# generous staleness limits: a pause of this shared machine must not end the session
+# generous staleness and round-trip limits: a pause of this shared machine must not end the session
 SHARED = ["patient.variation=none"]
 LOOP = {
     "realtime.rest": 0.3,
@@ -23,6 +23,7 @@ LOOP = {
     "realtime.home_time": 0.3,
     "safety.stale_cycles": 300,
     "safety.max_skipped_samples": 300,
+    "safety.max_round_trip": 0.3,
 }
 PROTOCOL = {
     "name": "rig-short",

@@ -284,9 +284,10 @@ def _frame(key: bytes | MacKey | None, kind: int, session: int, seq: int, stamp:
     return body + (_ZERO_TAG if key is None else tag(key, body))
 
 
-def encode_sensor(key, session, seq, stamp, values, raw, flags, command_seq, accepted, dropped, truth=None) -> bytes:
-    """A sensor packet: ``values`` (10) the measurement, ``raw`` (6) the fast channel (the
-    module's layout)."""
+def encode_sensor(key, session, seq, stamp, values, raw, flags, counters, truth=None) -> bytes:
+    """A sensor packet: ``values`` (10) the measurement, ``raw`` (6) the fast channel, ``counters``
+    the link's ``(command_seq, accepted, dropped)`` (the module's layout)."""
+    command_seq, accepted, dropped = counters
     payload = _SENSOR.pack(
         *values,
         *raw,

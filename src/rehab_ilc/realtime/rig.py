@@ -629,9 +629,7 @@ class RigServer:
             values,
             arm.meas[6:12],
             self.state_flags,
-            self.command_seq,
-            self.link.accepted,
-            self.link.n_dropped,
+            (self.command_seq, self.link.accepted, self.link.n_dropped),
             arm.truth(),
         )
         s.seq += 1
