@@ -664,3 +664,16 @@ def test_a_failure_while_writing_is_the_error_reported_even_if_cleaning_up_fails
             (tmp / "half.nc").write_text("half")
             raise RuntimeError("disk on fire")
     assert not (tmp_path / "run").exists()
+
+
+def test_a_leftover_of_another_host_is_never_removed(tmp_path):
+    """On a disk shared between machines, a pid that is dead here may be writing there."""
+    import json
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    theirs = _result(tmp_path / f".run.tmp-{int(dead.stdout)}-abcd", {"results.nc": "partial"})
+    mark = json.loads((theirs / MARKER).read_text())
+    (theirs / MARKER).write_text(json.dumps({**mark, "host": "another-machine"}))
+    with atomic_output_dir(tmp_path / "run") as tmp:
+        (tmp / "x.txt").write_text("x")
+    assert _tree(theirs) == {"results.nc": b"partial"}

@@ -23,7 +23,8 @@ command ran); otherwise it is put back and the command refused, the new result k
 A process killed at any point leaves ``--out`` as it was or with the whole new result (on the
 fallback, also possibly absent for a moment, its old contents then complete in
 ``.<name>.old-*``), plus possibly a leftover hidden sibling, which is not a result (the next run
-into the same ``--out`` removes the temporaries whose writer is dead and that carry the marker).
+into the same ``--out`` removes the temporaries that carry the marker of this host and whose
+writer is dead).
 
 :func:`check_output_dir` is the same refusal and a probe that the location can be written,
 for a command to call before it starts any work; :func:`mark_output_dir` marks a directory a
@@ -39,6 +40,7 @@ import json
 import os
 import secrets
 import shutil
+import socket
 import stat
 import sys
 from collections.abc import Iterator
@@ -75,7 +77,10 @@ def write_marker(directory, what: str = "output") -> None:
         release = version("rehab_ilc")
     except PackageNotFoundError:  # run from a source tree that was never installed
         release = None
-    text = json.dumps({"written_by": "rehab_ilc", "version": release, "what": what}) + "\n"
+    # the host: a writer's pid means something only on the machine it runs on (an output
+    # directory on a shared disk can hold another machine's temporaries)
+    mark = {"written_by": "rehab_ilc", "version": release, "what": what, "host": socket.gethostname()}
+    text = json.dumps(mark) + "\n"
     with open(Path(directory) / MARKER, "w", encoding="utf-8") as f:
         f.write(text)
         f.flush()
@@ -260,7 +265,8 @@ def _sibling(real: Path, kind: str) -> Path:
 def _remove_dead_leftovers(real: Path) -> None:
     """Remove the temporary siblings (``.<name>.tmp-<pid>-*``) that writers killed before they
     finished left beside ``real``: never a result (those are renamed into place whole), never
-    one whose writer still runs, and never one without the marker (not ours, whatever its name)."""
+    one whose writer still runs, and never one without the marker (not ours, whatever its name) or
+    whose marker another host wrote (its writer's pid is that host's: it may be running there)."""
     prefix = f".{real.name}.tmp-"
     try:
         entries = list(os.scandir(real.parent))
@@ -279,8 +285,18 @@ def _remove_dead_leftovers(real: Path) -> None:
             pass
         except OSError:
             continue  # alive, another user's
-        if has_marker(e.path):
+        if has_marker(e.path) and _marker_host(e.path) == socket.gethostname():
             shutil.rmtree(e.path, ignore_errors=True)
+
+
+def _marker_host(directory) -> str | None:
+    """The host that wrote ``directory``'s marker (None when it does not say)."""
+    try:
+        with open(Path(directory) / MARKER, encoding="utf-8") as f:
+            host = json.loads(f.read(4096)).get("host")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return host if isinstance(host, str) else None
 
 
 def _commit(tmp: Path, real: Path, shown, overwrite: bool) -> None:
