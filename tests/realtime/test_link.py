@@ -765,3 +765,23 @@ def test_a_slow_link_stops_the_session_on_its_round_trip_before_the_rig_vents(tm
     stop = next(e for e in holder["r"].events if e["event"] == "protective_stop")
     assert stop["trial"] == 0 and stop["round_trip"] >= 0.1, stop  # in homing; 2 x 50 ms at least
     assert not [line for line in rig.lines if line.startswith("rig: limit")]
+
+
+def test_the_session_key_binds_the_secret_both_nonces_and_the_session():
+    """``Ks = HMAC-SHA256(K, "rehab_ilc session" | Nc | Nr | id)``, checked against hmac itself,
+    and changed by each of its inputs: a HELLO captured and replayed gets a new rig nonce, so
+    the session key of the session it came from is never derived again."""
+    import hashlib
+    import hmac as reference
+
+    key, nc, nr, sid = os.urandom(32), os.urandom(16), os.urandom(16), 0x01020304
+    expect = reference.new(key, b"rehab_ilc session" + nc + nr + sid.to_bytes(4, "little"), hashlib.sha256).digest()
+    assert L.session_key(key, nc, nr, sid) == expect
+    others = {
+        "secret": L.session_key(os.urandom(32), nc, nr, sid),
+        "client nonce": L.session_key(key, os.urandom(16), nr, sid),
+        "rig nonce": L.session_key(key, nc, os.urandom(16), sid),
+        "session": L.session_key(key, nc, nr, sid + 1),
+        "nonces swapped": L.session_key(key, nr, nc, sid),
+    }
+    assert all(k != expect for k in others.values()), [name for name, k in others.items() if k == expect]
