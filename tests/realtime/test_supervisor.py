@@ -261,6 +261,18 @@ def test_a_hold_vents_on_a_force_the_sensor_cannot_read():
     assert s.action == VENT and s.events[-1]["event"] == "hold_vented"
 
 
+def test_a_hold_vents_on_a_raw_force_the_sensor_cannot_read():
+    """The measured force finite and within the limit, the raw channel's force NaN while the
+    posture is held: each channel is checked on its own, so the hold turns into a vent."""
+    s = sup(force_stop='"hold"')
+    s.check_measurement(1, 1, 1, meas(q=(2.6, 0.0)))  # a joint stop: hold
+    assert s.action == HOLD
+    s.check_measurement(2, 1, 2, raw_meas((0.1, 0.2, 0, 0, math.nan, 0), seq=2, f=(15.0, 0.0)))
+    e = s.events[-1]
+    assert s.action == VENT and e["event"] == "hold_vented" and e["force"] == "nan"
+    assert "(raw channel)" in e["detail"]
+
+
 def test_hold_force_margin_is_range_checked():
     from rehab_ilc.io.config import ConfigError
 

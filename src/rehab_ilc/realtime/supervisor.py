@@ -253,10 +253,11 @@ class Supervisor:
             return
         s = self.safety
         bound = s.max_contact_force + s.hold_force_margin
-        fn = math.hypot(float(meas.force[0]), float(meas.force[1]))
-        if meas.raw is not None:
-            fn = max(fn, math.hypot(float(meas.raw[4]), float(meas.raw[5])))
-        if not fn <= bound:  # a NaN vents too
+        fm = math.hypot(float(meas.force[0]), float(meas.force[1]))
+        fr = 0.0 if meas.raw is None else math.hypot(float(meas.raw[4]), float(meas.raw[5]))
+        # each channel on its own: max() would drop a NaN (max(15.0, nan) is 15.0)
+        if not (fm <= bound and fr <= bound):  # a NaN vents too
+            fn, channel = (fm, "") if not fm <= bound else (fr, " (raw channel)")
             self.action = VENT
             self._event(
                 cycle,
@@ -264,7 +265,7 @@ class Supervisor:
                 sample,
                 "hold_vented",
                 f"contact force {fn:.4g} N above safety.max_contact_force + safety.hold_force_margin = {bound:g} "
-                f"while holding: vented",
+                f"while holding{channel}: vented",
                 action=VENT,
                 force=str(fn) if not math.isfinite(fn) else float(fn),
             )
