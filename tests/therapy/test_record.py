@@ -2,11 +2,12 @@
 trip, learned state bit for bit, commits per call, interrupted sessions, and one-line errors."""
 
 import math
+import os
 import subprocess
 import sys
 import textwrap
 import threading
-import time
+import uuid
 from datetime import datetime, timedelta, timezone
 
 import numpy as np
@@ -16,6 +17,7 @@ from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
+from sqlalchemy import orm
 
 from rehab_ilc.therapy.record import (
     MIGRATIONS,
@@ -23,6 +25,7 @@ from rehab_ilc.therapy.record import (
     Record,
     RecordError,
     SessionRunning,
+    TherapySession,
     alembic_config,
     check_patient_id,
     open_engine,
@@ -469,13 +472,27 @@ def _elsewhere(db_url: str, sid: int) -> None:
         engine.dispose()
 
 
+def _lease_expires(db_url: str, sid: int, when: datetime | None = None) -> datetime | None:
+    """A session's lease expiry, set to ``when`` first when given (as a clock that has moved on
+    would find it)."""
+    engine = open_engine(db_url)
+    try:
+        with orm.Session(engine) as session, session.begin():
+            row = session.get(TherapySession, sid)
+            assert row is not None
+            if when is not None:
+                row.lease_expires = when
+            return row.lease_expires
+    finally:
+        engine.dispose()
+
+
 def test_a_lease_that_holds_refuses_the_patients_next_session_and_an_expired_one_is_found(db_url):
     with Record(db_url) as record:
         record.add_patient("P-1")
         record.add_patient("P-2")
-        sid = record.start_session("P-1", "p", TOML, True, {}, lease=3.0)
+        sid = record.start_session("P-1", "p", TOML, True, {}, lease=30.0)
         other = record.start_session("P-2", "p", TOML, True, {})  # another patient is not held
-        started = datetime.now(timezone.utc)
     _elsewhere(db_url, sid)
     with Record(db_url) as record:
         assert record.reaped == []  # a process elsewhere: its lease says it lives
@@ -484,8 +501,7 @@ def test_a_lease_that_holds_refuses_the_patients_next_session_and_an_expired_one
         message = _one_line_error(refused.value)
         assert "patient P-1 has session 1 running (pid 4242 on ward-3, its lease renewed until" in message
         assert [s["status"] for s in record.sessions("P-1")] == ["running"]  # the refusal wrote nothing
-    left = 3.0 - (datetime.now(timezone.utc) - started).total_seconds()
-    time.sleep(max(left, 0.0) + 0.5)
+    _lease_expires(db_url, sid, datetime.now(timezone.utc) - timedelta(seconds=1))  # 30 s later, unrenewed
     with Record(db_url) as record:
         (found,) = record.reaped
         assert found["id"] == sid and "its lease expired at" in found["reason"] and "ward-3" in found["reason"]
@@ -497,11 +513,14 @@ def test_a_lease_that_holds_refuses_the_patients_next_session_and_an_expired_one
 def test_renewing_keeps_the_lease_and_says_when_the_session_is_no_longer_running(db_url):
     with Record(db_url) as record:
         record.add_patient("P-1")
-        sid = record.start_session("P-1", "p", TOML, True, {}, lease=1.0)
+        sid = record.start_session("P-1", "p", TOML, True, {}, lease=30.0)
         _elsewhere(db_url, sid)
-        for _ in range(8):  # 2 s: twice the lease
-            time.sleep(0.25)
-            assert record.renew(sid, lease=1.0)
+        # the lease has run out (as 30 s without a renewal would leave it), but no one has reaped it yet
+        expired = _lease_expires(db_url, sid, datetime.now(timezone.utc) - timedelta(seconds=1))
+        assert record.renew(sid, lease=30.0)
+        renewed = _lease_expires(db_url, sid)
+        assert expired is not None and renewed is not None
+        assert renewed > datetime.now(timezone.utc) + timedelta(seconds=20)  # 30 s from the renewal
         with Record(db_url) as other:
             assert other.reaped == []
         record.end_session(sid, "completed", {})
@@ -509,6 +528,63 @@ def test_renewing_keeps_the_lease_and_says_when_the_session_is_no_longer_running
         assert record.renew(10**6) is False
         with pytest.raises(ValueError, match="lease: a positive"):
             record.renew(sid, lease=float("nan"))
+
+
+def test_a_live_holder_whose_process_cannot_be_read_is_not_taken_for_dead(tmp_path, monkeypatch):
+    """``/proc`` mounted ``hidepid`` or another user's process: its stat unreadable is no evidence
+    that it ended. The lease decides: the session is not reaped and the patient's next is refused."""
+    import rehab_ilc.therapy.record as record_module
+
+    db = tmp_path / "record.sqlite"
+    with Record(db) as holder:  # this process holds the session: alive
+        holder.add_patient("P-1")
+        sid = holder.start_session("P-1", "p", TOML, True, {})
+        stat = f"/proc/{os.getpid()}/stat"
+
+        def unreadable(path, *args, **kwargs):
+            if str(path) == stat:
+                raise PermissionError(13, "Permission denied", path)
+            return open(path, *args, **kwargs)
+
+        monkeypatch.setattr(record_module, "open", unreadable, raising=False)
+        with Record(db) as other:
+            assert other.reaped == []
+            with pytest.raises(SessionRunning):
+                other.start_session("P-1", "p", TOML, True, {})
+            assert [s["status"] for s in other.sessions("P-1")] == ["running"]
+        holder.end_session(sid, "completed", {})
+
+
+def test_a_role_that_may_only_read_opens_the_record_read_only_without_reaping(postgres_server):
+    """A PostgreSQL role with ``SELECT`` only: reaping (which locks rows to update them) is skipped
+    and the record opens read-only, its running session read as it is."""
+    import psycopg
+
+    database = postgres_server.new_database()
+    role, password = f"reader_{uuid.uuid4().hex[:8]}", "reader-pw"
+    url = postgres_server.url(database)
+    try:
+        with Record(url) as record:
+            record.add_patient("P-1")
+            sid = record.start_session("P-1", "p", TOML, True, {})
+        _elsewhere(url, sid)
+        _lease_expires(url, sid, datetime.now(timezone.utc) - timedelta(seconds=1))  # one that a writer reaps
+        with psycopg.connect(url, autocommit=True) as admin:
+            admin.execute(f"CREATE ROLE {role} LOGIN PASSWORD '{password}'")
+            admin.execute(f"GRANT USAGE ON SCHEMA public TO {role}")
+            admin.execute(f"GRANT SELECT ON ALL TABLES IN SCHEMA public TO {role}")
+        reader_url = url.replace(f"postgres:{postgres_server.password}@", f"{role}:{password}@")
+        with Record(reader_url) as reader:
+            assert reader.read_only and reader.reaped == []
+            [session] = reader.sessions("P-1")
+            assert session["id"] == sid and session["status"] == "running"
+            assert reader.events(sid) == []
+        with Record(url) as writer:  # a role that may write reaps it
+            assert [found["id"] for found in writer.reaped] == [sid]
+    finally:
+        postgres_server.drop_database(database)
+        with psycopg.connect(postgres_server.url(), autocommit=True) as admin:
+            admin.execute(f"DROP ROLE IF EXISTS {role}")
 
 
 def _start_at_once(db_url: str, patient: str, n: int) -> list[str]:

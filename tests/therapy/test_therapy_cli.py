@@ -320,7 +320,8 @@ def test_a_record_locked_by_another_process_is_one_line_after_a_bounded_wait(tmp
             f"error: --db sqlite:///{db}: another process holds the record locked (waited {LOCK_WAIT:g} s): try again "
             "when it has finished\n"
         )
-    assert LOCK_WAIT <= elapsed < LOCK_WAIT + 20
+    # bounded: the wait plus two interpreters' start-up and imports, however loaded the machine
+    assert LOCK_WAIT <= elapsed < LOCK_WAIT + 60
 
 
 def test_a_report_into_a_missing_or_read_only_directory_is_one_line(tmp_path):

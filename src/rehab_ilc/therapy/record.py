@@ -542,6 +542,10 @@ class _Conflict(RecordError):
     """A unique constraint refused a row (a race that a retry can settle)."""
 
 
+class _NoPrivilege(RecordError):
+    """The database refused this user a write (PostgreSQL's ``insufficient_privilege``)."""
+
+
 class Record:
     """A patient record in an SQLite file or a PostgreSQL database.
 
@@ -561,7 +565,8 @@ class Record:
         The database URL with any password masked (``***``).
     read_only : bool
         Whether this user cannot write the SQLite file (or its directory, where SQLite keeps its
-        journal): the record can be read, nothing written, nothing mended.
+        journal), or is a PostgreSQL role that may only read it (``SELECT``): the record can be
+        read, nothing written, nothing mended (no running session is reaped).
     reaped : list of dict
         The sessions that opening the record found left running by a process that ended, now
         marked interrupted: ``{"id", "patient_id", "number", "reason"}``.
@@ -585,7 +590,10 @@ class Record:
         try:
             self._migrate()
             if not self.read_only:
-                self.reaped = self.reap()
+                try:
+                    self.reaped = self.reap()
+                except _NoPrivilege:  # a role that may only read (the reaping locks rows to update them)
+                    self.read_only = True
         except BaseException:
             self._engine.dispose()
             self._engine = None
@@ -612,6 +620,8 @@ class Record:
         message = _one_line(err)
         if self._url.password:
             message = message.replace(str(self._url.password), "***")
+        if getattr(getattr(err, "orig", None), "sqlstate", None) == "42501":  # insufficient_privilege
+            return _NoPrivilege(f"--db {self.url}: this database user may not write the record ({message})")
         if isinstance(err, sa.exc.OperationalError) and self._url.get_backend_name() == "postgresql":
             return RecordError(f"--db {self.url}: cannot use the database server: {message}")
         if "database is locked" in message:
@@ -1307,7 +1317,7 @@ def _read(path: str) -> str | None:
 
 def _proc_stat(pid: int) -> tuple[str, str] | None:
     """A process's state letter and start time (clock ticks since boot) from ``/proc``, or None
-    when there is no such process (or no ``/proc``)."""
+    when it cannot be read (no such process, no ``/proc``, or not this user's to read)."""
     text = _read(f"/proc/{pid}/stat")
     if text is None or ")" not in text:
         return None
@@ -1332,14 +1342,28 @@ def _this_process() -> dict[str, Any]:
 
 def _holder_ended(holder: Mapping[str, Any] | None) -> bool:
     """Whether the process that holds a lease is known to have ended: only a process of this
-    machine can be checked (anything else: not known, the lease decides)."""
+    machine can be checked, and only evidence counts: no process of that ID, or its ``/proc``
+    stat read, showing a zombie or a later start (the ID reused). A stat this user may not read
+    (``/proc`` mounted ``hidepid``, another user's process) is not known: the lease decides."""
     if not holder or holder.get("start") is None or holder.get("boot") is None or holder.get("pid_ns") is None:
         return False
     if {"boot": holder["boot"], "pid_ns": holder["pid_ns"]} != _machine():
         return False
-    stat = _proc_stat(int(holder["pid"]))
-    # gone, a zombie (killed, not yet reaped by its parent), or the ID reused by a newer process
-    return stat is None or stat[0] in ("Z", "X") or stat[1] != str(holder["start"])
+    try:
+        pid = int(holder["pid"])
+    except (TypeError, ValueError):
+        return False
+    if pid <= 0:  # 0 and negative IDs name process groups to os.kill
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # PermissionError: it exists (another user's)
+        pass
+    stat = _proc_stat(pid)
+    # a zombie (killed, not yet reaped by its parent), or the ID reused by a newer process
+    return stat is not None and (stat[0] in ("Z", "X") or stat[1] != str(holder["start"]))
 
 
 def _who(holder: Mapping[str, Any] | None) -> str:
