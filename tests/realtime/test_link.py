@@ -270,13 +270,21 @@ def test_an_untagged_estop_from_anyone_vents_and_latches_and_is_acknowledged(rig
         asid, aks = _handshake_by_hand(rig, s, P.H_ADMIN)
         replies = _exchange(rig, s, P.encode_control(aks, asid, 0, 0.0, P.C_RESET, nonce))
         assert not rig.state_flags & P.F_LATCHED and rig.session.id == sid  # the session stays
-        # the same reset again (its ACK lost, or replayed) is no exchange any more: the same
-        # ACK goes back to the same address, and nothing is done again (here: a new e-stop
-        # stays latched); from another address it is dropped unanswered
+        first = P.decode(P.header(replies[-1])[0], replies[-1])[0]
+        assert first.action == P.C_RESET and not first.flags & P.F_LATCHED
+        # the same reset again (its ACK lost, or replayed) is no exchange any more: its ACK goes
+        # back to the same address (same nonce and action, the rig's flags now: the new e-stop's
+        # latch shows, so the sender does not read it cleared), and nothing is done again (the
+        # new e-stop stays latched); from another address it is dropped unanswered
         _exchange(rig, s, P.encode_control(None, 0, 2, 0.0, P.C_ESTOP, os.urandom(16)))
         assert rig.state_flags & P.F_ESTOP
         dropped = rig.link.n_dropped
-        assert _exchange(rig, s, P.encode_control(aks, asid, 0, 0.0, P.C_RESET, nonce)) == replies
+        again = _exchange(rig, s, P.encode_control(aks, asid, 0, 0.0, P.C_RESET, nonce))
+        h, _ = P.header(again[-1])
+        ack = P.decode(h, again[-1])[0]
+        assert len(again) == 1 and P.authentic(again[-1], rig.key, h.length)
+        assert ack.nonce == nonce and ack.action == P.C_RESET
+        assert ack.flags & P.F_ESTOP and ack.flags & P.F_LATCHED
         assert rig.state_flags & P.F_ESTOP and rig.link.n_dropped == dropped + 1
         other = _sock()
         try:
@@ -306,6 +314,35 @@ def test_the_session_port_hears_its_controller_alone(rig):
         stranger.close()
         rig.session = None
         rig._safe_state(0)
+
+
+def test_what_waits_at_the_session_port_before_the_hello_is_dropped_unread(tmp_path):
+    """100 datagrams a stranger queued at the session port while no session held it (more than
+    a period's read budget of the port): the HELLO that opens the session drops what is left of
+    them unread, counted, so the controller's first command is acted on in the next period."""
+    from rehab_ilc.realtime import rig as R
+
+    cfg = load_config(preset="impedance", overrides=["realtime.watchdog=1.0"])
+    r = R.RigServer(cfg, 0, log=None, key_file=tmp_path / "rig.key")
+    stranger, ctl = _sock(), _sock()
+    try:
+        junk = P.encode_command(_WRONG, 1, 0, 0.0, P.M_TORQUE, 0, 0, (5.0, 0.0, 0.0, 0.0))
+        n = 2 * R._SESSION_BUDGET + 36
+        for _ in range(n):
+            stranger.sendto(junk, ("127.0.0.1", L.session_port(r.port)))
+        time.sleep(0.01)
+        dropped = r.link.n_dropped
+        sid, ks = _handshake_by_hand(r, ctl)
+        # the HELLO's period read the port's budget of them first (no session yet), the HELLO the rest
+        assert r.link.dropped["at the session port before its session"] == n - R._SESSION_BUDGET
+        assert r.link.n_dropped - dropped == n
+        assert list(P.datagrams(r.session_sock)) == []
+        _session(r, ctl, P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        assert r.session.bound and r.active and r.cmd[0] == 1.0 and r.link.n_dropped - dropped == n
+    finally:
+        stranger.close()
+        ctl.close()
+        r.close()
 
 
 def test_a_flood_at_the_handshake_port_costs_one_bounded_read_per_period_and_is_reported(rig):
@@ -753,7 +790,8 @@ def test_a_slow_link_stops_the_session_on_its_round_trip_before_the_rig_vents(tm
     rig = Rig("realtime.watchdog=0.3")
     relay = RelayProcess(rig.port, delay=0.05)  # its own process: the session's thread here spins
     try:
-        cfg = load_config(preset="impedance", overrides=SESSION)
+        # SESSION allows 0.3 s; the last override wins: the default bound again
+        cfg = load_config(preset="impedance", overrides=SESSION + ["safety.max_round_trip=0.02"])
         dev = UdpDevice(relay.url, cfg, key_file=L.default_key_path(rig.port), connect_timeout=5.0)
         t, holder = _session_in_thread(cfg, dev, tmp_path)
         t.join(600)

@@ -150,8 +150,9 @@ class RigServer:
         # HELLO nonces seen, each with (its address, the answer sent, the session it opened or
         # None): the same client asking again before its session started gets the same answer
         self.nonces: OrderedDict[bytes, tuple | None] = OrderedDict()
-        # the last control acted on: (socket, address, the packet, its ACK, when); a copy of it
-        # from the same address (its ACK was lost) gets the ACK again, and is not acted on again
+        # the last control acted on: (socket, address, the packet, its nonce, its action, when); a
+        # copy of it from the same address (its ACK was lost) is acknowledged again with the rig's
+        # flags as they are then, and is not acted on again
         self.last_control: tuple | None = None
         # what the handshake port dropped over its senders' budgets since the last report
         self.flood: dict = {}
@@ -272,15 +273,16 @@ class RigServer:
 
     def _repeated(self, data, addr) -> bool:
         """Whether ``data`` from ``addr`` is the last control acted on, again (its ACK was lost):
-        then the same ACK goes back and nothing is done again."""
+        then its ACK goes back (same nonce and action, the rig's flags as they are now: a latch
+        set since then shows) and nothing is done again."""
         last = self.last_control
         if last is None or data != last[2] or addr != last[1]:
             return False
-        if time.monotonic() - last[4] > _ADMIN_TIMEOUT:
+        if time.monotonic() - last[5] > _ADMIN_TIMEOUT:
             self.last_control = None
             return False
         self.link.drop("request repeated: acknowledged again")
-        self._send(last[3], addr, last[0])
+        self._send(P.encode_ack(self.key, time.monotonic(), last[3], last[4], self.state_flags), addr, last[0])
         return True
 
     def _session_packet(self, h, data, addr, now, s: _Session) -> None:
@@ -408,7 +410,7 @@ class RigServer:
         sock = self.sock if s.purpose == P.H_ADMIN else self.session_sock
         ack = P.encode_ack(self.key, time.monotonic(), pkt.nonce, a, self.state_flags)
         self._send(ack, s.addr, sock)
-        self.last_control = (sock, s.addr, bytes(data), ack, time.monotonic())
+        self.last_control = (sock, s.addr, bytes(data), pkt.nonce, a, time.monotonic())
         if s.purpose == P.H_ADMIN:
             self.admin.pop(s.id, None)  # an admin exchange carries one request
 
@@ -501,6 +503,10 @@ class RigServer:
                 self.session_sock.connect(addr)
             except OSError:
                 pass
+            # connect() filters what arrives from now on; what others queued before stays queued
+            # and would take the first periods' reads: drop it unread (the kernel bounds it)
+            for _ in P.datagrams(self.session_sock):
+                self.link.drop("at the session port before its session")
         else:
             self.admin[sid] = s
             while self.admin and (len(self.admin) > 16 or now - next(iter(self.admin.values())).since > _ADMIN_TIMEOUT):
