@@ -59,12 +59,13 @@ _PATCH = (
 
 def per_packet() -> dict:
     key = P.MacKey(os.urandom(32))  # as the link holds its session key
-    values, truth = tuple(np.linspace(-1, 1, 10)), tuple(np.arange(20.0))
+    values, raw, truth = tuple(np.linspace(-1, 1, 10)), tuple(np.linspace(-1, 1, 6)), tuple(np.arange(20.0))
     out = {}
     for name, fn in (("hmac", _HMAC_TAG), ("crc32", _crc_tag)):
         P.tag = fn
         try:
-            sensor = P.encode_sensor(key, 7, 123, 0.5, values, 0, 5, 6, 0, truth)
+            # flags 0; the link's counters: command seq 5, 6 accepted, 0 dropped
+            sensor = P.encode_sensor(key, 7, 123, 0.5, values, raw, 0, (5, 6, 0), truth)
 
             def send():
                 P.encode_command(key, 7, 123, 0.5, P.M_TORQUE, 1, 2, (1.0, 2.0, 0.0, 0.0))

@@ -120,7 +120,8 @@ def lean_cycle(device, session, seconds: float) -> dict:
     from rehab_ilc.realtime.clock import wait_until
 
     device.open()
-    sock, addr = device.sock, device.address
+    # open() connected the socket to the rig's session port (the handshake port drops commands)
+    sock = device.sock
     mem, work, cfg = session.mem, session.work, session.cfg
     theta = np.zeros((mem.n, mem.m))
     dt, spin = cfg.simulation.dt, cfg.realtime.spin
@@ -138,7 +139,7 @@ def lean_cycle(device, session, seconds: float) -> dict:
                 v = np.frombuffer(data, np.float64, 10, P.HEADER_SIZE)
                 work[W_QM : W_QM + 2], work[W_QDM : W_QDM + 2], work[W_FM : W_FM + 2] = v[0:2], v[2:4], v[8:10]
         controller_period(session.ctx, c % mem.n, mem.u_ff, mem.theta_prev, theta)
-        sock.sendto(P.encode_command(key, sid, device.seq, start, P.M_VENT, 0, 0, (0.0, 0.0, 0.0, 0.0)), addr)
+        sock.send(P.encode_command(key, sid, device.seq, start, P.M_VENT, 0, 0, (0.0, 0.0, 0.0, 0.0)))
         device.seq += 1
         end = time.perf_counter()
         comp[c] = end - start
