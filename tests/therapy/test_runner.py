@@ -12,7 +12,7 @@ import pytest
 
 from rehab_ilc.therapy.protocol import parse_protocol
 from rehab_ilc.therapy.record import Record, SessionRunning
-from rehab_ilc.therapy.runner import SimulatedDevice, SimulatedPatient, TherapyRunner
+from rehab_ilc.therapy.runner import LeaseLost, RigStopped, SimulatedDevice, SimulatedPatient, TherapyRunner
 
 pytestmark = pytest.mark.slow
 
@@ -146,27 +146,27 @@ def test_an_interrupted_session_keeps_every_finished_repetition(tmp_path):
 
 
 class _Quiet(SimulatedDevice):
-    """A device whose first phase writes nothing to the record for a while (a kernel compiling, a
-    long hold), then loses its link."""
+    """A device whose first phase writes nothing to the record until ``done`` is set (a kernel
+    compiling, a long hold), then loses its link."""
 
-    def __init__(self, seconds):
-        self.seconds, self.started = seconds, threading.Event()
+    def __init__(self):
+        self.started, self.done = threading.Event(), threading.Event()
 
     def run(self, cfg, learned, on_trial=None):
         self.started.set()
-        time.sleep(self.seconds)
+        self.done.wait(120)
         raise ConnectionError("link lost")
 
 
 def test_the_lease_is_kept_while_a_phase_writes_nothing(tmp_path):
-    """A 1 s lease renewed every 0.2 s: a phase that writes nothing for 3 s keeps it, so another
+    """A lease renewed every 0.2 s: while a phase writes nothing, its expiry moves on, so another
     process neither takes the session for dead nor starts the patient's next one; once the
     session has ended, nothing renews it."""
     db = tmp_path / "r.sqlite"
     record = Record(db)
-    device = _Quiet(3.0)
+    device = _Quiet()
     runner = TherapyRunner(
-        parse_protocol(SHORT), "name = 'short'", record, "P1", device, None, lease=1.0, renew_every=0.2
+        parse_protocol(SHORT), "name = 'short'", record, "P1", device, None, lease=20.0, renew_every=0.2
     )
     failed: list[BaseException] = []
 
@@ -180,15 +180,21 @@ def test_the_lease_is_kept_while_a_phase_writes_nothing(tmp_path):
     thread.start()
     try:
         assert device.started.wait(60)
-        time.sleep(2.0)  # twice the lease, no repetition written
+        with Record(db) as other:
+            [session] = other.sessions("P1")
+            first = session["lease_expires"]
+            deadline = time.monotonic() + 60
+            while session["lease_expires"] < first + timedelta(seconds=1):  # renewed, nothing written
+                assert time.monotonic() < deadline, "the lease was not renewed in 60 s"
+                time.sleep(0.1)
+                [session] = other.sessions("P1")
+            assert session["status"] == "running" and other.repetitions(session["id"]) == []
         with Record(db) as other:
             assert other.reaped == []
             with pytest.raises(SessionRunning, match="patient P1 has session 1 running"):
                 other.start_session("P1", "p", "", True, {})
-            [session] = other.sessions("P1")
-            assert session["status"] == "running"
-            assert session["lease_expires"] > session["started_at"] + timedelta(seconds=1.5)  # renewed
     finally:
+        device.done.set()
         thread.join(timeout=60)
     assert [type(e) for e in failed] == [ConnectionError]
     assert not any(t.name.startswith("lease of session") for t in threading.enumerate())
@@ -197,3 +203,99 @@ def test_the_lease_is_kept_while_a_phase_writes_nothing(tmp_path):
     [event] = record.events(session["id"])
     assert event["detail"]["reason"] == "ConnectionError: link lost"
     record.close()
+
+
+class _Stranded(SimulatedDevice):
+    """A device whose first trial is under way when another process marks the session interrupted
+    (it found the lease expired). As the simulation, it reports trials until one is refused; as
+    the rig (``rig=True``), it runs until the runner asks it to stop (the supervisor's e-stop),
+    then reports the stop as the rig does."""
+
+    def __init__(self, db, rig=False):
+        self.db, self.rig = db, rig
+        self.runs, self.trials_after = 0, 0
+        self.stop_reason = None
+        self.stopped = threading.Event()
+        if rig:
+            self.request_stop = self._request_stop
+
+    def _request_stop(self, reason):
+        self.stop_reason = reason
+        self.stopped.set()
+
+    def run(self, cfg, learned, on_trial=None):
+        self.runs += 1
+        with Record(self.db) as other:
+            [session] = other.sessions("P1")
+            other.interrupted(session["id"], "its lease expired (found by another process)")
+        if self.rig:
+            assert self.stopped.wait(60), "the runner did not stop the arm"
+            raise RigStopped(f"the supervisor stopped the arm: emergency stop ({self.stop_reason})")
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # trials of a few milliseconds each
+            on_trial(1, None, None)
+            self.trials_after += 1
+            time.sleep(0.005)
+        raise AssertionError("the runner went on with the session for 60 s")
+
+
+@pytest.mark.parametrize("rig", [False, True], ids=["simulation", "rig"])
+def test_a_session_another_process_marked_interrupted_stops_at_once(tmp_path, rig):
+    """The lease thread's renewal finds the session no longer running: the rig is stopped at its
+    next cycle (simulation: at the next trial), nothing more is run or written, and the session
+    ends in one line, keeping the reason the other process wrote."""
+    db = tmp_path / "r.sqlite"
+    record = Record(db)
+    device = _Stranded(db, rig=rig)
+    runner = TherapyRunner(
+        parse_protocol(SHORT), "name = 'short'", record, "P1", device, None, lease=20.0, renew_every=0.05
+    )
+    with pytest.raises(LeaseLost) as lost:
+        runner.run_session()
+    message = str(lost.value)
+    assert "\n" not in message and "session 1 of patient P1 was marked interrupted by another process" in message
+    assert device.runs == 1  # no block after
+    if rig:
+        assert "its lease was lost" in device.stop_reason
+    [session] = record.sessions("P1")
+    assert session["status"] == "interrupted"
+    [event] = record.events(session["id"])
+    assert event["detail"]["reason"] == "its lease expired (found by another process)"
+    assert record.repetitions(session["id"]) == []
+    assert not any(t.name.startswith("lease of session") for t in threading.enumerate())
+    record.close()
+
+
+def test_a_stop_asked_of_the_rig_vents_the_arm_at_the_next_cycle():
+    """What the runner asks of the rig when the lease is lost, on the real-time loop against a
+    simulated arm (cycles back to back): the supervisor's e-stop, from the next cycle on nothing
+    but vent commands, and the block ends as the supervisor's stop; a block started after the
+    request stops at its first cycle."""
+    from rehab_ilc.io.config import load_config
+    from rehab_ilc.realtime.device import M_VENT
+    from rehab_ilc.realtime.device import SimulatedDevice as SimulatedArm
+    from rehab_ilc.therapy.runner import RigDevice
+
+    cfg = load_config(
+        preset="impedance", overrides=["patient.variation='none'", "simulation.iterations=3", "realtime.preflight=0"]
+    )
+    modes: list[int] = []
+    asked: list[int] = []
+
+    class Arm(SimulatedArm):
+        def write(self, command):
+            modes.append(command.mode)
+            if len(modes) == 300:  # within the first trial or the homing before it
+                asked.append(len(modes))
+                rig.request_stop("its lease was lost")
+            super().write(command)
+
+    rig = RigDevice(device=Arm, realtime=False)
+    with pytest.raises(RigStopped, match=r"emergency stop \(its lease was lost\)"):
+        rig.run(cfg, None)
+    assert asked == [300] and 300 < len(modes) < 300 + 2000  # the stop's short vented hold, then the end
+    assert set(modes[301:]) == {M_VENT}
+    modes.clear()
+    with pytest.raises(RigStopped, match="its lease was lost"):
+        rig.run(cfg, None)
+    assert set(modes) <= {M_VENT} and len(modes) < 2000

@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .protocol import Exercise, PromCheck, Protocol, StretchTest, ZeroForceSensor, exercise_trajectory
+from .record import RecordError
 
 if TYPE_CHECKING:
     from ..io.config import Config
@@ -187,6 +188,20 @@ class RigDevice:
         if url is None and device is None:
             raise ValueError("RigDevice: give the rig's url or a device")
         self.url, self.key_file, self.make, self.realtime = url, key_file, device, realtime
+        self._active: Any = None  # the real-time session running a block
+        self._stop_reason: str | None = None
+
+    def request_stop(self, reason: str) -> None:
+        """From another thread: stop the arm at the next cycle (the supervisor's e-stop: vent),
+        and every block after this one at its first cycle."""
+        self._stop_reason = reason
+        active = self._active
+        if active is not None:
+            active.supervisor.request_estop(reason)
+
+    def clear_stop(self) -> None:
+        """Forget a stop asked for: a new session's blocks run."""
+        self._stop_reason = None
 
     def run(self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None) -> Block:
         """As :meth:`SimulatedDevice.run`, in real time on the rig."""
@@ -210,7 +225,13 @@ class RigDevice:
         holder["session"] = session
         mem = session.mem
         _start_from(mem, learned)
-        result = session.run()
+        self._active = session
+        try:
+            if self._stop_reason is not None:  # asked to stop between two blocks
+                session.supervisor.request_estop(self._stop_reason)
+            result = session.run()
+        finally:
+            self._active = None
         rt = result.realtime or {}
         # a range-of-motion move (one trial) ends at the supervisor's stop on the force threshold
         force_stop = any("contact force" in str(e.get("detail", "")) for e in result.events)
@@ -235,14 +256,23 @@ class Terminated(BaseException):
         self.signum, self.name = signum, name
 
 
+class LeaseLost(RecordError):
+    """The running session is no longer running in the record (another process found its lease
+    expired and marked it interrupted): this process stops it at once and writes nothing more."""
+
+
 class _Lease:
     """Renews a running session's lease every ``every`` seconds from a thread of its own, so that
     a phase that writes nothing for a while (a kernel compiling, a long rest) keeps it; stops when
     the session ends. A renewal that fails (the record busy) is tried again at the next tick; one
-    that finds the session no longer running stops renewing (``lost``)."""
+    that finds the session no longer running stops renewing (``lost``) and calls ``on_lost()``
+    (the rig's e-stop: the arm stops at the next cycle, not at the next write)."""
 
-    def __init__(self, record: Record, session_id: int, lease: float, every: float):
+    def __init__(
+        self, record: Record, session_id: int, lease: float, every: float, on_lost: Callable[[], None] | None = None
+    ):
         self.record, self.session_id, self.lease, self.every = record, session_id, lease, every
+        self.on_lost = on_lost
         self.lost = False
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"lease of session {session_id}", daemon=True)
@@ -254,6 +284,8 @@ class _Lease:
             try:
                 if not self.record.renew(self.session_id, self.lease):
                     self.lost = True
+                    if self.on_lost is not None:
+                        self.on_lost()
                     return
             except RecordError:
                 continue
@@ -356,6 +388,7 @@ class TherapyRunner:
         self.lease = LEASE if lease is None else float(lease)
         self.renew_every = RENEW_EVERY if renew_every is None else float(renew_every)
         self.current: tuple[int, int] | None = None
+        self._lease: _Lease | None = None
         self.base = protocol_config(protocol)
         self.record.add_patient(patient_id, {"simulated": patient.to_dict()} if patient is not None else {})
 
@@ -392,8 +425,50 @@ class TherapyRunner:
             self.patient_id, self.protocol.name, self.text, self.device.simulated, _plain(cfg.to_dict()), self.lease
         )
         self.current = (session_id, number)
-        with _Lease(rec, session_id, self.lease, self.renew_every):
-            return self._session(session_id, number, cfg, prior)
+        if hasattr(self.device, "clear_stop"):
+            self.device.clear_stop()
+
+        def on_lost() -> None:
+            if hasattr(self.device, "request_stop"):
+                self.device.request_stop(f"session {number} of the record is no longer running: its lease was lost")
+
+        with _Lease(rec, session_id, self.lease, self.renew_every, on_lost) as lease:
+            self._lease = lease
+            try:
+                return self._session(session_id, number, cfg, prior)
+            finally:
+                self._lease = None
+
+    def _check_lease(self) -> None:
+        """Stop here when the running session's lease was lost (another process took the session
+        for dead and marked it interrupted): nothing more is driven or written."""
+        lease = self._lease
+        if lease is not None and lease.lost:
+            assert self.current is not None
+            session_id, number = self.current
+            raise LeaseLost(
+                f"--db {self.record.url}: session {number} of patient {self.patient_id} was marked interrupted by "
+                f"another process (its lease expired: this process did not renew it within {self.lease:g} s); "
+                "stopped here, with every finished repetition recorded"
+            )
+
+    def _run(self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None) -> Block:
+        """``self.device.run`` with the lease checked before the block, after each trial and after
+        the block (a block the rig's e-stop cut because the lease was lost ends as :class:`LeaseLost`)."""
+        self._check_lease()
+
+        def checked(k, log, metrics):
+            self._check_lease()
+            if on_trial is not None:
+                on_trial(k, log, metrics)
+
+        try:
+            block = self.device.run(cfg, learned, checked)
+        except RigStopped:
+            self._check_lease()
+            raise
+        self._check_lease()
+        return block
 
     def _session(self, session_id: int, number: int, cfg: Config, prior: list[dict[str, Any]]) -> SessionOutcome:
         from .record import RecordError
@@ -461,7 +536,7 @@ class TherapyRunner:
         )
 
     def _zero_force(self, phase: ZeroForceSensor, state: _SessionState) -> dict:
-        block = self.device.run(self._hold(state.cfg, phase.duration), None)
+        block = self._run(self._hold(state.cfg, phase.duration), None)
         log = block.result.trials[-1]
         # the arm still at the rest posture (the loop's integral has taken up its weight by the
         # second half) and the limb at rest: what the sensor reads there is its offset
@@ -504,14 +579,14 @@ class TherapyRunner:
                         "safety.force_stop": "hold",
                     }
                 )
-                block = self.device.run(move, None)
+                block = self._run(move, None)
                 if not block.result.trials:
                     raise RigStopped(f"the range-of-motion move of joint {j + 1} did not start: {block.result.events}")
                 log = block.result.trials[-1]
                 if not self.device.simulated:
                     # the arm stays where the threshold stopped it, against the limb: back to the
                     # rest posture under the session's own limits before the next move
-                    self.device.run(self._hold(cfg, 0.3), None)
+                    self._run(self._hold(cfg, 0.3), None)
                 stop = next((e for e in block.result.events if e["event"] == "force_limit_stop"), None)
                 end = max(2, _recorded(log))
                 q, qd = log.q[:end], log.qd[:end]
@@ -588,7 +663,7 @@ class TherapyRunner:
                         "simulation.iterations": 1,
                     }
                 )
-                block = self.device.run(move, None)
+                block = self._run(move, None)
                 if not block.result.trials:
                     raise RigStopped(f"the stretch of joint {j + 1} did not start: {block.result.events}")
                 log = block.result.trials[-1]
@@ -708,7 +783,7 @@ class TherapyRunner:
                 forces.append(float(metrics["peak_force"]))
             self._emit("repetition", {"phase": name, "k": k, "of": phase.repetitions, "id": rid, **_plain(metrics)})
 
-        block = self.device.run(cfg, learned, on_trial)
+        block = self._run(cfg, learned, on_trial)
         result = block.result
         for e in result.events:
             self.record.add_event(session_id, e["event"], float(e.get("time", 0.0)), _plain(e), phase_id)
