@@ -100,8 +100,8 @@ def _past_validation(cfg, section, **values):
 
 def test_a_slow_force_filter_does_not_hide_the_limit_from_the_supervisor():
     """A 1 Hz force filter reads a third of the true force; the supervisor checks the device's
-    unfiltered channel too: it vents where that passes 20 N, and the true force stays within
-    1 N of the limit. Without it the true force reached 29 N in three trials with no stop."""
+    unfiltered channel too: it vents where that passes 20 N, naming the raw channel, and the
+    true force stays at most 1 N above the limit."""
     cfg = load_config(preset="impedance", overrides=FAST + ["safety.max_contact_force=20", "safety.force_stop='vent'"])
     cfg = _past_validation(cfg, "contact", sensor_cutoff=1.0)
     dev = TruthDevice(cfg)
@@ -114,8 +114,7 @@ def test_a_slow_force_filter_does_not_hide_the_limit_from_the_supervisor():
 def test_a_hold_against_a_pushing_patient_vents_before_the_force_passes_the_limit_and_its_margin():
     """force_stop "hold" at 20 N, safety.hold_force_margin 2 N, a patient pushing with up to
     25 N m: the hold turns into a vent (the arm on its brakes) where the force passes 22 N, and
-    the true force stays within 1 N of that (sensor noise, one period's rise). Holding on, it
-    rose to 30.7 N."""
+    the true force stays at most 1 N above that (sensor noise, one period's rise)."""
     cfg = load_config(
         preset="impedance",
         overrides=FAST
@@ -136,29 +135,30 @@ def test_a_hold_against_a_pushing_patient_vents_before_the_force_passes_the_limi
 @pytest.mark.parametrize(
     "section, values, limits, peak, bound, reason",
     [
-        # a 4 rad angle quantum reads the elbow as 0 rad: the limit is seen on the raw channel
+        # a 4 rad angle quantum reads the elbow as 0 rad: the session stops on the raw channel
+        # (its contact force, the first limit it passes), the elbow within its limit
         (
             "noise",
             {"position_quantum": 4.0},
             ["safety.joint_max=[2.5,1.1]"],
             "elbow",
             1.1 + 0.03,
-            "rad (raw channel) outside",
+            "N (raw channel) above safety.max_contact_force",
         ),
         # a 30 rad/s velocity quantum reads every speed below 15 rad/s as 0
         ("noise", {"velocity_quantum": 30.0}, ["safety.max_velocity=8"], "speed", 8.0 + 0.5, "rad/s (raw channel)"),
     ],
 )
 def test_a_coarse_quantum_does_not_hide_a_joint_or_velocity_limit(section, values, limits, peak, bound, reason):
-    """The true elbow angle (speed) stays within 0.03 rad (0.5 rad/s: a period's motion, the
-    sensor noise) of its limit; without the raw channel it passed 1.157 rad (10.8 rad/s)."""
+    """The supervisor stops once, on the raw channel (the reason names it and the limit), and
+    the true elbow angle (speed) stays within 0.03 rad (0.5 rad/s: a period's motion, the
+    sensor noise) of its limit."""
     cfg = _past_validation(load_config(preset="impedance", overrides=FAST + limits), section, **values)
     dev = TruthDevice(cfg)
     result = run(cfg, dev, stop_hold=0.5)
     assert getattr(dev, peak) <= bound
-    if peak == "speed":
-        stops = [e for e in result.events if e["event"] == "protective_stop"]
-        assert len(stops) == 1 and reason in stops[0]["detail"]
+    stops = [e for e in result.events if e["event"] == "protective_stop"]
+    assert len(stops) == 1 and reason in stops[0]["detail"], stops
 
 
 def test_estop_request_vents_and_keeps_the_finished_trials(tmp_path):

@@ -736,8 +736,8 @@ def test_the_rigs_force_check_reads_its_unfiltered_sensor(tmp_path):
     """A rig whose force filter is at 0.01 Hz (a setting the config refuses, built here past
     validation) reads the controller's force at a tenth of the true one; its own check reads the
     sensor before that filter, so the elbow pushing the patient with 6 N m vents the rig where
-    the true force passes its 25 N (within 1 N: the 0.2 N sensor noise, one period's rise).
-    In process, period by period; without it the true force reached 28 N, unseen."""
+    the true force passes its 25 N (at most 1 N above: the 0.2 N sensor noise, one period's
+    rise), while the filtered force stays below 5 N. In process, period by period."""
     import math
 
     from rehab_ilc.realtime.rig import RigServer

@@ -10,8 +10,8 @@ from rehab_ilc.simulation.session import simulate
 def test_a_slow_force_filter_does_not_hide_the_limit_from_the_cut():
     """A 1 Hz force filter (which the config refuses; built here past validation) reads a third
     of the true force: the trial is still cut where the unfiltered sensor passes the 20 N limit,
-    and the true force (its log) stays within 1 N of it (0.2 N sensor noise, one sample's
-    rise). Without the unfiltered check it peaked near 30 N and no trial was cut."""
+    and the true force (its log) stays at most 1 N above it (0.2 N sensor noise, one sample's
+    rise), while the filtered force the law saw stays below 10 N."""
     cfg = load_config(
         preset="impedance",
         overrides=["simulation.iterations=3", "safety.max_contact_force=20", "simulation.keep_trials='all'"],
