@@ -27,6 +27,7 @@ nav:
   - Outputs: outputs.md
   - Decisions on the paper: decisions.md
   - Benchmarks: benchmarks.md
+  - Mutation testing: mutation.md
   - Architecture: architecture.md
   - API reference: api.md
   - Changelog: changelog.md

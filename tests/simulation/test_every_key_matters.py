@@ -158,8 +158,8 @@ def _excess_command(rig):
 
 def _limits(rig):
     """The rig's own limits checked on a reading of q = (2, -2) rad, q' = (5, 0) rad/s and a
-    contact force of (100, 0) N."""
-    rig.arm.meas[0:6] = [2.0, -2.0, 5.0, 0.0, 100.0, 0.0]
+    contact force of (100, 0) N on the raw channel its limits read."""
+    rig.arm.meas[6:12] = [2.0, -2.0, 5.0, 0.0, 100.0, 0.0]
     rig._check_limits()
     return [rig.state_flags]
 
@@ -181,7 +181,7 @@ def _session_limits(rig):
     )
     s.bound = True
     rig.session = s
-    rig.arm.meas[0:6] = [0.65, 0.5, 13.0, 0.0, 28.0, 0.0]
+    rig.arm.meas[6:12] = [0.65, 0.5, 13.0, 0.0, 28.0, 0.0]  # the raw channel its limits read
     rig._check_limits()
     return [rig.state_flags]
 

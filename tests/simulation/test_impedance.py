@@ -99,10 +99,14 @@ def test_pam_with_vented_antagonists_is_worse():
 
 def test_a_push_beyond_the_limit_is_yielded_to_then_cut():
     """The patient fights back with a torque pulse the cuff cannot pass under 40 N: the
-    controller yields first, then the trial is cut at the limit; the session goes on."""
+    controller yields first, then the trial is cut at the limit; the session goes on. The force
+    sensor is read unfiltered here, so that the law's yield and the cut see the same force (behind
+    the preset's 100 Hz filter the law sees this push only after the cut, which reads the raw
+    sensor, has already ended the trial)."""
     cfg = load_config(
         preset="impedance",
         overrides=[
+            "contact.sensor_cutoff=0",
             "simulation.iterations=3",
             "patient.pulse_start=0.4",
             "patient.pulse_duration=0.3",
