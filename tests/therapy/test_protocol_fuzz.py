@@ -102,6 +102,7 @@ def _load(tmp_path, data: bytes):
 @example(text=HOSTILE[0])
 @example(text=HOSTILE[1])
 @example(text=HOSTILE[3])
+@example(text="[" + ".".join(["a"] * 3000) + "]\nx = " + "{a = " * 40 + "1" + "}" * 40)  # a long key, too deep
 def test_protocol_files_give_a_protocol_or_a_protocol_error(tmp_path, text):
     _load(tmp_path, text.encode("utf-8"))
 

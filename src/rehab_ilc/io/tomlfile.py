@@ -25,6 +25,7 @@ else:  # pragma: no cover
 # arrays and tables nested deeper than this are refused: no configuration, study, tuning or
 # protocol needs more than 6 (a study's base.set value of a Gamma matrix), tomllib fails near 490
 MAX_NESTING = 32
+_MAX_NAME = 120  # characters of a key shown in a message
 # the digits Python converts to an integer (its default of sys.get_int_max_str_digits)
 MAX_INT_DIGITS = 4300
 # characters of a parse error kept (the rest of a long key path is cut)
@@ -73,6 +74,8 @@ def _statement(text: str, pos: int) -> str:
         here = text[line_start : text.find("\n", pos) if "\n" in text[pos:] else len(text)]
         key = here.split("=", 1)[0].strip() if "=" in here else ""
     name = f"{table}.{key}" if table and key else key
+    if len(name) > _MAX_NAME:  # a key of thousands of parts: its start names it, a line stays short
+        name = name[:_MAX_NAME] + "..."
     line = text.count("\n", 0, pos) + 1
     return f"line {line}" + (f" ({name})" if name else "")
 
