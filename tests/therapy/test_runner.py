@@ -299,3 +299,46 @@ def test_a_stop_asked_of_the_rig_vents_the_arm_at_the_next_cycle():
     with pytest.raises(RigStopped, match="its lease was lost"):
         rig.run(cfg, None)
     assert set(modes) <= {M_VENT} and len(modes) < 2000
+
+
+class _Capturing(SimulatedDevice):
+    """The simulated arm, keeping every trial log of each block that reports its trials."""
+
+    def __init__(self):
+        self.blocks: list[list] = []
+
+    def run(self, cfg, learned, on_trial=None):
+        if on_trial is None:
+            return super().run(cfg, learned, on_trial)
+        logs: list = []
+        self.blocks.append(logs)
+
+        def keeping(k, log, metrics):
+            logs.append((k, log))
+            on_trial(k, log, metrics)
+
+        return super().run(cfg, learned, keeping)
+
+
+def test_each_stored_repetition_holds_the_metrics_of_its_own_samples(tmp_path):
+    """Every repetition of the exercise phases is stored under its own index (0, 1, ... in the
+    order performed), and its range of motion is the one its own trial's samples give: a
+    repetition's metrics stored under another's index cannot pass."""
+    device = _Capturing()
+    runner, record = _runner(tmp_path / "r.sqlite", device=device)
+    runner.run_session()
+    reps = [r for r in record.repetitions(record.sessions("P1")[0]["id"]) if "rms_impedance_residual" in r["metrics"]]
+    phases = [p for p in SHORT["phases"] if p["kind"] in ("warm_up", "exercise", "cool_down")]
+    blocks = device.blocks[-len(phases) :]  # the protocol's exercise phases come last, after the measurements
+    assert [len(b) for b in blocks] == [p["repetitions"] for p in phases]
+    by_phase: dict[int, list] = {}
+    for r in reps:
+        by_phase.setdefault(r["phase_index"], []).append(r)
+    assert len(by_phase) == len(phases)
+    for stored, block in zip([by_phase[i] for i in sorted(by_phase)], blocks, strict=True):
+        assert [r["index"] for r in stored] == list(range(len(block)))
+        for r, (k, log) in zip(stored, block, strict=True):
+            assert k == r["index"] + 1
+            q = log.q[np.isfinite(log.q).all(axis=1)]
+            np.testing.assert_allclose(r["metrics"]["rom"], q.max(axis=0) - q.min(axis=0), rtol=1e-12)
+    record.close()
