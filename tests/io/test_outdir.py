@@ -338,20 +338,25 @@ def test_overwrite_never_replaces_the_working_directory_or_what_holds_it(tmp_pat
     assert (work / "code.py").read_text() == "precious"
 
 
-def test_a_read_only_file_system_is_refused(tmp_path, monkeypatch):
-    """As a read-only mount answers (permissions do not tell: root may pass them), tried."""
+def _read_only_mount(root, monkeypatch):
+    """``root``, made, where creating anything inside answers as a read-only mount does."""
     import errno
 
-    ro = tmp_path / "mnt"
-    ro.mkdir()
+    root.mkdir()
     real_mkdir = os.mkdir
 
     def mkdir(path, *args, **kw):
-        if str(path).startswith(str(ro)):
+        if str(path).startswith(str(root) + os.sep):
             raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
         return real_mkdir(path, *args, **kw)
 
     monkeypatch.setattr(outdir.os, "mkdir", mkdir)
+    return root
+
+
+def test_a_read_only_file_system_is_refused(tmp_path, monkeypatch):
+    """As a read-only mount answers (permissions do not tell: root may pass them), tried."""
+    ro = _read_only_mount(tmp_path / "mnt", monkeypatch)
     with pytest.raises(OutputDirError) as info:
         check_output_dir(ro / "run")
     assert str(info.value) == (
@@ -495,18 +500,7 @@ def test_the_working_directory_reached_through_a_linked_parent_is_never_replaced
 
 
 def test_an_existing_directory_on_a_read_only_file_system_is_refused(tmp_path, monkeypatch):
-    import errno
-
-    out = tmp_path / "mnt"
-    out.mkdir()
-    real_mkdir = os.mkdir
-
-    def mkdir(path, *args, **kw):
-        if str(path).startswith(str(out) + os.sep):
-            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
-        return real_mkdir(path, *args, **kw)
-
-    monkeypatch.setattr(outdir.os, "mkdir", mkdir)
+    out = _read_only_mount(tmp_path / "mnt", monkeypatch)
     with pytest.raises(OutputDirError, match=f"cannot create a directory in {out}: Read-only file system"):
         check_output_dir(out)
 
