@@ -1,7 +1,7 @@
 """What authenticating the rig link costs: not a test.
 
     python benchmarks/link.py [--trials 3] [--rounds 2] [--json]
-    python benchmarks/link.py --flood [--trials 3] [--rounds 2] [--rate 100000] [--json]
+    python benchmarks/link.py --flood [--trials 3] [--rounds 2] [--rate 100000] [--priority P] [--json]
 
 1. Per packet, in this process: building and tagging a command packet, and checking and opening
    a sensor packet (header, HMAC-SHA256 tag in constant time, payload), against the anchor of
@@ -21,7 +21,9 @@
    spare) and at 0 (competing for the CPU with the controller, whose core it inherits),
    alternated ``--rounds`` times. Reported per variant: the cycles' compute time p50 / p99 and
    its ratio to the session without a flood (the target: p99 within 10 %), missed deadlines,
-   the supervisor's state, the flood's achieved rate and what the rig dropped.
+   the supervisor's state, the flood's achieved rate and what the rig dropped. With
+   ``--priority P``, two more variants run the controller and the rig under ``SCHED_FIFO``
+   (``realtime.priority = P``): without a flood, and with the flood's sender at niceness 0.
 
 The supervisor's staleness, force and velocity limits and the rig's watchdog are relaxed (as in
 ``benchmarks/realtime.py``) so that a pause of the machine does not end a measurement.
@@ -86,8 +88,9 @@ def per_packet() -> dict:
     return out
 
 
-def session(patched: bool, trials: int, flood: int | None = None, rate: int = 100_000) -> dict:
-    """One session against a new rig; ``flood``: None, or the niceness of a flood's sender."""
+def session(patched: bool, trials: int, flood: int | None = None, rate: int = 100_000, priority: int = 0) -> dict:
+    """One session against a new rig; ``flood``: None, or the niceness of a flood's sender;
+    ``priority``: ``realtime.priority`` of both the controller and the rig."""
     from realtime import serve_rig  # benchmarks/realtime.py
 
     from rehab_ilc.io.config import load_config
@@ -97,7 +100,9 @@ def session(patched: bool, trials: int, flood: int | None = None, rate: int = 10
     from rehab_ilc.testing.flood import Flood
 
     proc, port = serve_rig(
-        [sys.executable, "-c", _PATCH] if patched else [sys.executable, "-m", "rehab_ilc.cli"], "impedance"
+        [sys.executable, "-c", _PATCH] if patched else [sys.executable, "-m", "rehab_ilc.cli"],
+        "impedance",
+        [f"realtime.priority={priority}"],
     )
     P.tag = _crc_tag if patched else _HMAC_TAG
     try:
@@ -110,6 +115,7 @@ def session(patched: bool, trials: int, flood: int | None = None, rate: int = 10
                 "safety.max_contact_force=100",
                 "safety.max_velocity=40",
                 "realtime.preflight=0",
+                f"realtime.priority={priority}",
             ],
         )
         attack = None if flood is None else Flood(port, describe(cfg), rate=rate, nice=flood)
@@ -149,6 +155,12 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--flood", action="store_true", help="the session with and without a flood of HELLOs")
     ap.add_argument("--rate", type=int, default=100_000, help="the flood's datagrams per second")
+    ap.add_argument(
+        "--priority",
+        type=int,
+        default=0,
+        help="with --flood: also run controller and rig under SCHED_FIFO at this realtime.priority (needs root)",
+    )
     args = ap.parse_args(argv)
     import platform
 
@@ -198,11 +210,14 @@ def main(argv=None):
 
 
 def flood_main(args, machine: str) -> None:
-    variants = {"none": None, "flood_nice19": 19, "flood_nice0": 0}
+    # name -> (the flood sender's niceness or no flood, realtime.priority of controller and rig)
+    variants: dict[str, tuple[int | None, int]] = {"none": (None, 0), "flood_nice19": (19, 0), "flood_nice0": (0, 0)}
+    if args.priority:
+        variants |= {"fifo_none": (None, args.priority), "fifo_flood_nice0": (0, args.priority)}
     runs: dict = {name: [] for name in variants}
     for _ in range(args.rounds):
-        for name, nice in variants.items():
-            runs[name].append(session(False, args.trials, nice, args.rate))
+        for name, (nice, priority) in variants.items():
+            runs[name].append(session(False, args.trials, nice, args.rate, priority))
     med = {
         name: {q: float(np.median([s["compute_us"][q] for s in rs])) for q in ("p50", "p99")}
         for name, rs in runs.items()
@@ -213,6 +228,8 @@ def flood_main(args, machine: str) -> None:
         "cycle_compute_us": med,
         "p99_ratio_to_none": {name: med[name]["p99"] / med["none"]["p99"] for name in variants},
     }
+    if args.priority:  # each scheduling against its own session without a flood
+        res["p99_ratio_fifo_flood_to_fifo_none"] = med["fifo_flood_nice0"]["p99"] / med["fifo_none"]["p99"]
     if args.json:
         print(json.dumps(res, indent=2))
         return
@@ -227,6 +244,8 @@ def flood_main(args, machine: str) -> None:
             f"{int(np.median([s['link']['packets_dropped_by_rig'] for s in rs]))}; "
             + ", ".join(f"{s['trials']} trials {s['supervisor']}" for s in rs)
         )
+    if args.priority:
+        print(f"fifo_flood_nice0 p99 against fifo_none: x{res['p99_ratio_fifo_flood_to_fifo_none']:.2f}")
 
 
 if __name__ == "__main__":

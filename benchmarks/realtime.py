@@ -156,12 +156,14 @@ def lean_cycle(device, session, seconds: float) -> dict:
     }
 
 
-def serve_rig(python, preset: str):
+def serve_rig(python, preset: str, overrides=()):
     """``rig serve --preset PRESET`` on a free port (with ``python``, the interpreter and its
-    first arguments), pinned to CPU 0 when the machine has two, this process then on CPU 1;
-    returns ``(process, port)`` once it serves."""
+    first arguments, and ``overrides``, each a ``--set``), pinned to CPU 0 when the machine has
+    two, this process then on CPU 1; returns ``(process, port)`` once it serves."""
     two = (os.cpu_count() or 1) >= 2
     cmd = [*python, "rig", "serve", "--preset", preset, "--port", "0", "--set", "realtime.watchdog=0.2"]
+    for o in overrides:
+        cmd += ["--set", o]
     proc = subprocess.Popen((["taskset", "-c", "0"] if two else []) + cmd, stderr=subprocess.PIPE, text=True)
     lines, ready = [], threading.Event()
 

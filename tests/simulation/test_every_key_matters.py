@@ -595,6 +595,7 @@ EXEMPT = {
     "simulation.max_memory": "a budget: refuses a session that would not fit, never changes one: "
     "tests/simulation/test_memory.py",
     "realtime.spin": "timing only: how the wait for a deadline ends (busy-wait), with a clock; no number depends on it",
+    "realtime.priority": "timing only: the scheduling class the loop runs in (tests/realtime/test_clock.py)",
     "realtime.preflight": "timing only: an empty loop before the session, with a clock, reported: tests/realtime/"
     "test_loop.py::test_a_trial_that_could_not_run_on_time_is_not_learned_from",
     "realtime.watchdog": "the rig server's, on its wall clock: tests/realtime/test_rig.py::"

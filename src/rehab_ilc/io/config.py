@@ -458,6 +458,11 @@ class RealtimeConfig(_Section):
     late_settle: Annotated[float, Field(ge=0, le=1.0)] | None = None
     watchdog: Annotated[float, Field(ge=0.002, le=1.0)] = 0.02  # the rig vents after this long without commands
     spin: Annotated[float, Field(ge=0, le=0.005)] = 0.0003  # busy-wait this long before each deadline
+    # the loop's scheduling: 0 the normal scheduler; 1-99 SCHED_FIFO at that priority, so that no
+    # normal process (another user's included) can make its cycles late (needs root or
+    # CAP_SYS_NICE; rehab_ilc.realtime.clock.realtime_priority). The rig's serve loop reads its
+    # own config's value
+    priority: Annotated[int, Field(ge=0, le=99)] = 0
     seed: Annotated[int, Field(ge=0)] = 0  # the rig's sensor noise
     # before the session: this long of the deadline wait with nothing to do, to tell whether
     # the machine can hold the period at all (reported; the CLI warns). 0: skip

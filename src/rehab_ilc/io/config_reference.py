@@ -136,6 +136,7 @@ DESCRIPTIONS = {
     "realtime.max_late_samples": "a trial with more late samples is not learned from (absent: learn from all)",
     "realtime.late_settle": "the samples from a late one to this many seconds after it are not learned from (absent: all are)",
     "realtime.spin": "busy-wait before each deadline (s)",
+    "realtime.priority": "the loop's scheduling: 0 the normal scheduler, 1-99 SCHED_FIFO at that priority (needs root or CAP_SYS_NICE); the rig's serve loop takes its own config's",
     "realtime.watchdog": "the rig's watchdog (s)",
     "realtime.seed": "the rig's noise seed",
     "realtime.preflight": "the empty deadline loop run before a session, to tell whether the machine holds the period (s; 0: skip)",

@@ -1,8 +1,60 @@
-"""The deadline wait both sides of the link use (and the benchmark's empty-loop anchor)."""
+"""The deadline wait both sides of the link use (and the benchmark's empty-loop anchor), and
+the scheduling class a loop runs in (``realtime.priority``)."""
 
 from __future__ import annotations
 
+import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+
+class PriorityError(ValueError):
+    """``realtime.priority`` cannot be had in this process; the message names the key."""
+
+
+def check_priority(priority: int) -> None:
+    """Refuse, in one line naming ``realtime.priority``, a real-time priority this process may
+    not take: the system has no ``SCHED_FIFO``, or the process lacks the right (root,
+    ``CAP_SYS_NICE`` or an ``rtprio`` limit). Tried and undone at once, before any work starts.
+    0 (the normal scheduler) always passes."""
+    if priority == 0:
+        return
+    with realtime_priority(priority):
+        pass
+
+
+@contextmanager
+def realtime_priority(priority: int) -> Iterator[None]:
+    """Run the block in the calling thread under ``SCHED_FIFO`` at ``priority`` (1-99), then
+    put back the scheduling it had; 0 leaves the scheduling alone.
+
+    Why: at the normal priority any other process of the machine, an unprivileged user's
+    included, shares the CPU with the loop by the kernel's fair share, and a busy one (a flood
+    of packets being sent, a build) makes the loop's cycles late. A ``SCHED_FIFO`` thread runs
+    whenever it is ready, before every normal one; the loop sleeps most of each period, so the
+    rest of the machine keeps the CPU the loop does not use (and the kernel's real-time
+    throttling, ``/proc/sys/kernel/sched_rt_runtime_us``, keeps at least 5 % for it even so)."""
+    if priority == 0:
+        yield
+        return
+    if not hasattr(os, "sched_setscheduler"):
+        raise PriorityError(f"realtime.priority: this system has no SCHED_FIFO scheduling; use 0, got {priority}")
+    top = os.sched_get_priority_max(os.SCHED_FIFO)
+    if not 1 <= priority <= top:
+        raise PriorityError(f"realtime.priority: 0 (normal) or 1..{top} (SCHED_FIFO), got {priority}")
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError as err:
+        raise PriorityError(
+            f"realtime.priority: this process may not run under SCHED_FIFO at {priority} ({err.strerror}): it "
+            "needs root, CAP_SYS_NICE or an rtprio limit of at least that (limits.conf); or use 0"
+        ) from None
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, policy, param)
 
 
 def wait_until(deadline: float, spin: float) -> float:

@@ -39,7 +39,7 @@ from ..core.cycle import W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_QDM, W_QM,
 from ..simulation.kernel import OK
 from ..trajectories import quintic
 from ._kernels import controller_period, hold_period, loop_context
-from .clock import empty_loop, wait_until
+from .clock import PriorityError, check_priority, empty_loop, realtime_priority, wait_until
 from .device import M_PRESSURE, M_TORQUE, M_VENT, Command, Measurement
 from .recording import FIELD, PHASES, Recorder
 from .supervisor import HOLD, STOPPED, Supervisor
@@ -69,8 +69,9 @@ class RealtimeError(ValueError):
 
 
 def check_realtime_config(cfg) -> None:
-    """What the loop needs beyond the session's own checks: a control period of 1-5 ms, and
-    hold gains that the sampled loop (with the valves' lag and dead time) can carry."""
+    """What the loop needs beyond the session's own checks: a control period of 1-5 ms, the
+    scheduling ``realtime.priority`` asks for, and hold gains that the sampled loop (with the
+    valves' lag and dead time) can carry."""
     from ..control.stability import hold_radius
 
     dt = cfg.simulation.dt
@@ -78,6 +79,10 @@ def check_realtime_config(cfg) -> None:
         raise RealtimeError(
             f"simulation.dt: the real-time loop runs at a control period of 1 to 5 ms (0.001 .. 0.005 s), got {dt:g}"
         )
+    try:
+        check_priority(cfg.realtime.priority)
+    except PriorityError as err:
+        raise RealtimeError(str(err)) from None
     radius, elbow = hold_radius(cfg, cfg.arm_model())
     if radius >= 1.0:
         a = cfg.actuator
@@ -565,7 +570,14 @@ class RealtimeSession:
 
     # ---- the session ----------------------------------------------------------------------
     def run(self):
-        """Run the session; returns the :class:`SessionResult` (with ``realtime`` timing and events)."""
+        """Run the session; returns the :class:`SessionResult` (with ``realtime`` timing and events).
+
+        In real time, the whole session (preflight included) runs under the scheduling
+        ``realtime.priority`` asks for, and the calling thread's own is put back after."""
+        with realtime_priority(self.cfg.realtime.priority if self.realtime else 0):
+            return self._run()
+
+    def _run(self):
         import gc
 
         cfg, mem = self.cfg, self.mem

@@ -59,7 +59,7 @@ import numpy as np
 
 from . import link as L
 from . import packets as P
-from .clock import wait_until
+from .clock import check_priority, realtime_priority, wait_until
 
 _RECENT_NONCES = 4096  # HELLO nonces remembered (with their answers), to drop replays
 _ADMIN_TIMEOUT = 2.0  # s an admin exchange (reset, shutdown) stays open after its WELCOME
@@ -650,6 +650,7 @@ class RigServer:
 
         if duration is not None and not (math.isfinite(duration) and duration > 0):
             raise ValueError(f"--duration: a number of seconds > 0, got {duration}")
+        check_priority(self.cfg.realtime.priority)  # before anything changes: a refusal leaves all as it was
         spin = self.cfg.realtime.spin if spin is None else spin
         watchdog = self.cfg.realtime.watchdog
         self.running = True
@@ -659,6 +660,13 @@ class RigServer:
             previous = signal.signal(signal.SIGTERM, lambda *_: terminated.append(True))
         gc.collect()
         gc.disable()  # no collector pauses between ticks (the rig allocates little)
+        with realtime_priority(self.cfg.realtime.priority):
+            self._serve_loop(duration, spin, watchdog, terminated, previous)
+
+    def _serve_loop(self, duration, spin, watchdog, terminated, previous) -> None:
+        import gc
+        import signal
+
         t0 = time.perf_counter()
         end = None if duration is None else t0 + duration
         self._event(
