@@ -41,6 +41,7 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "src" / "rehab_ilc"
@@ -65,6 +66,28 @@ TESTS: dict[str, list[str]] = {
     "studies/report.py": ["tests/studies/test_report.py"],
     "therapy/record.py": ["tests/therapy/test_record.py", "tests/therapy/test_runner.py"],
     "analysis/assessment.py": ["tests/analysis/test_assessment.py"],
+}
+
+# modules whose tests run the module's code in the test process (or in processes that end
+# normally, which coverage follows): one run of the tests under coverage, recorded per test
+# function, says which tests execute each line, and a mutant of a line runs those tests only. A
+# line no test executes, or one executed outside a test function (at import, in a fixture, in a
+# process of its own), runs all the module's tests as before. The other modules' tests kill the
+# processes that run the module (a rig, a study's workers), whose coverage is then lost: they
+# always run all their tests.
+NARROWED = {
+    "analysis/assessment.py",
+    "realtime/supervisor.py",
+    "studies/compare.py",
+    "studies/report.py",
+    "studies/spec.py",
+    "therapy/record.py",
+}
+# tests that run the module in a process they kill: added to every narrowed selection
+ALWAYS = {
+    "therapy/record.py": [
+        "tests/therapy/test_record.py::test_a_session_left_running_by_a_killed_process_is_marked_interrupted_on_opening"
+    ],
 }
 
 _COMPARE_SWAP = {
@@ -93,6 +116,7 @@ class Mutant:
     outcome: str = "pending"
     killed_by: str = ""
     seconds: float = 0.0
+    tests: int = 0  # the test functions run when narrowed by coverage; 0: all the module's tests
 
 
 def _docstring_nodes(tree: ast.AST) -> set[int]:
@@ -164,7 +188,7 @@ def _apply(node: ast.AST, operator: str, payload: object) -> None:
     elif isinstance(node, ast.BinOp):
         node.op = _BINOP_SWAP[type(node.op)]()
     elif isinstance(node, ast.Constant):
-        v = node.value
+        v: Any = node.value  # only bool, int and float constants are candidates
         node.value = (not v) if isinstance(v, bool) else (v + 1 if isinstance(v, int) else (v * 2 if v else 1.0))
     elif isinstance(node, ast.Return):
         node.value = ast.Constant(None)
@@ -223,9 +247,60 @@ def _copy_tree(dest: Path) -> None:
     shutil.copy2(ROOT / "pyproject.toml", dest / "pyproject.toml")
 
 
+def _coverage_by_line(tree: Path, module: str, env: dict, work: Path) -> dict[int, list[str]] | None:
+    """line -> the tests (pytest node ids of test functions) that execute it, from one run of
+    the module's tests under coverage with per-test contexts; a line also executed outside a
+    test function maps to ``[]`` (run everything). None if the run fails."""
+    from coverage import CoverageData
+
+    target = tree / "src" / "rehab_ilc" / module
+    cov_dir = work / "coverage"
+    shutil.rmtree(cov_dir, ignore_errors=True)
+    cov_dir.mkdir()
+    rc = cov_dir / "coveragerc"
+    rc.write_text(
+        "[run]\n"
+        f"data_file = {cov_dir / 'data'}\n"
+        "parallel = true\n"
+        "dynamic_context = test_function\n"
+        "patch = subprocess\n"
+        "sigterm = true\n"
+        f"include = {target}\n"
+    )
+    py = [sys.executable, "-m", "coverage"]
+    run = [*py, "run", f"--rcfile={rc}", "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider", *TESTS[module]]
+    if subprocess.run(run, cwd=tree, env=env, capture_output=True, text=True).returncode != 0:
+        return None
+    subprocess.run([*py, "combine", f"--rcfile={rc}"], cwd=tree, env=env, capture_output=True, check=True)
+    data = CoverageData(basename=str(cov_dir / "data"))
+    data.read()
+    # a test function's context is "<test module>.<function>" or "<test module>.<Class>.<method>"
+    files = {Path(t).stem: t for t in TESTS[module]}
+    out: dict[int, list[str]] = {}
+    for line, contexts in data.contexts_by_lineno(str(target)).items():
+        ids: list[str] = []
+        for ctx in contexts:
+            head, _, rest = ctx.partition(".")
+            if not ctx or head not in files or not rest:
+                ids = []  # outside a test function: no narrowing for this line
+                break
+            ids.append(files[head] + "::" + rest.replace(".", "::"))
+        out[line] = sorted(set(ids))
+    return out
+
+
+def _selection(mu: Mutant, by_line: dict[int, list[str]] | None) -> list[str]:
+    """The tests a mutant runs: those that execute its line when the module is narrowed and
+    they are known, else all the module's tests."""
+    if by_line is None or not by_line.get(mu.line):
+        return TESTS[mu.module]
+    return by_line[mu.line] + [t for t in ALWAYS.get(mu.module, []) if t not in by_line[mu.line]]
+
+
 def _run_tests(tree: Path, tests: list[str], env: dict, timeout: float) -> tuple[str, str, float]:
     """Run ``tests`` in ``tree``; (outcome, the first failing test, seconds)."""
-    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-p", "no:randomly", *tests]
+    # -n 0: in one process (the suite's addopts run it on two workers), so that -x stops at once
+    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-n", "0", "-p", "no:cacheprovider", "-p", "no:randomly", *tests]
     t0 = time.perf_counter()
     try:
         proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True, timeout=timeout)
@@ -246,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rerun", type=Path, help="only the mutants that survived in this earlier mutation.json")
     ap.add_argument("--list", action="store_true", help="list the mutants and stop")
     ap.add_argument("--out", type=Path, default=Path("mutation.json"), help="where the results go")
+    ap.add_argument("--no-narrow", action="store_true", help="run all of a module's tests for every mutant")
     ap.add_argument("--timeout-factor", type=float, default=3.0, help="a run longer than this x the clean run hangs")
     args = ap.parse_args(argv)
 
@@ -278,20 +354,28 @@ def main(argv: list[str] | None = None) -> int:
         tree = work / "tree"
         env = {**os.environ, "PYTHONPATH": str(tree / "src"), "REHAB_ILC_NUMBA_CACHE_DIR": str(cache)}
         clean: dict[str, float] = {}
+        narrowed: dict[str, dict[int, list[str]] | None] = {}
         for m in modules:  # the unmutated tests must pass, and time them (which fills the cache)
             outcome, failed, seconds = _run_tests(tree, TESTS[m], env, timeout=3600)
             if outcome != "survived":
                 print(f"{m}: its tests fail on the unmutated tree ({failed}); fix that first", file=sys.stderr)
                 return 2
             clean[m] = seconds
-            print(f"{m}: tests pass unmutated in {seconds:.0f} s")
+            narrowed[m] = None
+            if m in NARROWED and not args.no_narrow and any(mu.module == m for mu in plan):
+                narrowed[m] = _coverage_by_line(tree, m, env, work)
+                if narrowed[m] is None:
+                    print(f"{m}: its tests fail under coverage; running all of them for every mutant", file=sys.stderr)
+            print(f"{m}: tests pass unmutated in {seconds:.0f} s" + ("; narrowed by coverage" if narrowed[m] else ""))
         for n, mu in enumerate(plan, 1):
             target = tree / "src" / "rehab_ilc" / mu.module
             original = target.read_text()
             try:
                 target.write_text(_mutated(original, mu.index)[0])
                 timeout = max(60.0, args.timeout_factor * clean[mu.module])
-                mu.outcome, mu.killed_by, mu.seconds = _run_tests(tree, TESTS[mu.module], env, timeout)
+                tests = _selection(mu, narrowed[mu.module])
+                mu.tests = len(tests) if tests is not TESTS[mu.module] else 0
+                mu.outcome, mu.killed_by, mu.seconds = _run_tests(tree, tests, env, timeout)
             finally:
                 target.write_text(original)
             print(f"[{n}/{len(plan)}] {mu.outcome:8s} {mu.module}:{mu.line} {mu.operator}: {mu.original}")
@@ -299,8 +383,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     done = [m for m in plan if m.outcome != "pending"]
-    survivors = [m for m in done if m.outcome == "survived"]
-    print(f"{len(done)} mutants: {len(done) - len(survivors)} killed, {len(survivors)} survived; wrote {args.out}")
+    alive = [m for m in done if m.outcome == "survived"]
+    print(f"{len(done)} mutants: {len(done) - len(alive)} killed, {len(alive)} survived; wrote {args.out}")
     return 0
 
 

@@ -10,3 +10,14 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.path.name in _REALTIME_MODULES:
             item.add_marker(pytest.mark.realtime)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _under_real_time_priority(request):
+    """Every module here runs at the real-time tests' priority (tests/conftest.py), but for
+    test_clock.py, whose tests set and check the scheduling themselves."""
+    if request.path.name == "test_clock.py":
+        yield
+        return
+    request.getfixturevalue("realtime_priority_for_the_module")
+    yield

@@ -145,20 +145,33 @@ def test_a_hold_against_a_pushing_patient_vents_before_the_force_passes_the_limi
             1.1 + 0.03,
             "N (raw channel) above safety.max_contact_force",
         ),
+        # the force limit out of reach, and an elbow limit the exercise keeps clear of (1.01 rad
+        # at most with exact angles) but the arm, steered by angles read as 0, passes (1.07):
+        # the raw joint check is the one that stops, and the hold brings the elbow to rest
+        # within 0.05 rad of the limit (its stopping distance from the speed it had; measured 0.042)
+        (
+            "noise",
+            {"position_quantum": 4.0},
+            ["safety.joint_max=[2.5,1.04]", "safety.max_contact_force=1000"],
+            "elbow",
+            1.04 + 0.05,
+            "joint 2 angle",
+        ),
         # a 30 rad/s velocity quantum reads every speed below 15 rad/s as 0
         ("noise", {"velocity_quantum": 30.0}, ["safety.max_velocity=8"], "speed", 8.0 + 0.5, "rad/s (raw channel)"),
     ],
 )
 def test_a_coarse_quantum_does_not_hide_a_joint_or_velocity_limit(section, values, limits, peak, bound, reason):
     """The supervisor stops once, on the raw channel (the reason names it and the limit), and
-    the true elbow angle (speed) stays within 0.03 rad (0.5 rad/s: a period's motion, the
-    sensor noise) of its limit."""
+    the true elbow angle (speed) stays within the stated margin of its limit: 0.03 rad where
+    another limit stops the arm first, 0.05 rad where the joint's own stop must bring it to
+    rest, 0.5 rad/s (a period's motion, the sensor noise)."""
     cfg = _past_validation(load_config(preset="impedance", overrides=FAST + limits), section, **values)
     dev = TruthDevice(cfg)
     result = run(cfg, dev, stop_hold=0.5)
     assert getattr(dev, peak) <= bound
     stops = [e for e in result.events if e["event"] == "protective_stop"]
-    assert len(stops) == 1 and reason in stops[0]["detail"], stops
+    assert len(stops) == 1 and reason in stops[0]["detail"] and "(raw channel)" in stops[0]["detail"], stops
 
 
 def test_estop_request_vents_and_keeps_the_finished_trials(tmp_path):

@@ -10,7 +10,7 @@ from rehab_ilc.therapy.protocol import parse_protocol
 from rehab_ilc.therapy.record import Record
 from rehab_ilc.therapy.runner import RigDevice, RigStopped, TherapyRunner
 
-pytestmark = [pytest.mark.realtime, pytest.mark.slow]
+pytestmark = [pytest.mark.realtime, pytest.mark.slow, pytest.mark.usefixtures("realtime_priority_for_the_module")]
 
 # the rig and the controller run the same arm and patient (the handshake compares them);
 # generous staleness and round-trip limits: a pause of this shared machine must not end the session

@@ -22,6 +22,9 @@ from . import unprivileged
 
 _CODE = """
 import os, signal, socket, time
+# the normal scheduler, whatever the starting process ran under: another user's process has no
+# real-time priority
+os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 os.nice({nice})
 packets = [bytes.fromhex(h) for h in {packets!r}]
 port, rate, seconds = {port}, {rate}, {seconds}

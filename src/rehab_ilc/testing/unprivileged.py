@@ -49,22 +49,30 @@ def reason_unavailable() -> str | None:
     return None
 
 
+# first in every piece of code run as nobody: the normal scheduler, whatever the starting
+# process runs under (a test at a real-time priority), since another user's process has none
+_NORMAL_SCHEDULING = "import os as _os; _os.sched_setscheduler(0, _os.SCHED_OTHER, _os.sched_param(0))\n"
+
+
 def popen_as_nobody(code: str, **kw) -> subprocess.Popen:
-    """Start ``code`` as the user ``nobody`` (group ``nogroup``, no supplementary groups)."""
+    """Start ``code`` as the user ``nobody`` (group ``nogroup``, no supplementary groups), under
+    the normal scheduler."""
     python = interpreter_for(NOBODY)
     if python is None:
         raise RuntimeError(reason_unavailable() or "no interpreter for nobody")
-    return subprocess.Popen([python, "-I", "-c", code], user=NOBODY, group=NOBODY, extra_groups=[], cwd="/", **kw)
+    return subprocess.Popen(
+        [python, "-I", "-c", _NORMAL_SCHEDULING + code], user=NOBODY, group=NOBODY, extra_groups=[], cwd="/", **kw
+    )
 
 
 def run_as_nobody(code: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    """Run ``code`` as ``nobody`` to its end (``check``: a failure of the attacker's code is the
-    test's failure, not a silent pass)."""
+    """Run ``code`` as ``nobody``, under the normal scheduler, to its end (``check``: a failure
+    of the attacker's code is the test's failure, not a silent pass)."""
     python = interpreter_for(NOBODY)
     if python is None:
         raise RuntimeError(reason_unavailable() or "no interpreter for nobody")
     return subprocess.run(
-        [python, "-I", "-c", code],
+        [python, "-I", "-c", _NORMAL_SCHEDULING + code],
         user=NOBODY,
         group=NOBODY,
         extra_groups=[],
