@@ -23,7 +23,10 @@
    its ratio to the session without a flood (the target: p99 within 10 %), missed deadlines,
    the supervisor's state, the flood's achieved rate and what the rig dropped. With
    ``--priority P``, two more variants run the controller and the rig under ``SCHED_FIFO``
-   (``realtime.priority = P``): without a flood, and with the flood's sender at niceness 0.
+   (``realtime.priority = P``): without a flood, and with the flood's sender at niceness 0
+   (``--fifo-only``: only these two). ``--spin S`` sets ``realtime.spin`` on both sides;
+   ``--anywhere`` lets the flood's sender run on every core instead of inheriting this
+   process's.
 
 The supervisor's staleness, force and velocity limits and the rig's watchdog are relaxed (as in
 ``benchmarks/realtime.py``) so that a pause of the machine does not end a measurement.
@@ -88,9 +91,19 @@ def per_packet() -> dict:
     return out
 
 
-def session(patched: bool, trials: int, flood: int | None = None, rate: int = 100_000, priority: int = 0) -> dict:
-    """One session against a new rig; ``flood``: None, or the niceness of a flood's sender;
-    ``priority``: ``realtime.priority`` of both the controller and the rig."""
+def session(
+    patched: bool,
+    trials: int,
+    flood: int | None = None,
+    rate: int = 100_000,
+    priority: int = 0,
+    spin: float | None = None,
+    anywhere: bool = False,
+) -> dict:
+    """One session against a new rig; ``flood``: None, or the niceness of a flood's sender (on
+    every core with ``anywhere``, else on this process's); ``priority``, ``spin``:
+    ``realtime.priority`` and ``realtime.spin`` of both the controller and the rig."""
+    extra = [f"realtime.priority={priority}"] + ([] if spin is None else [f"realtime.spin={spin}"])
     from realtime import serve_rig  # benchmarks/realtime.py
 
     from rehab_ilc.io.config import load_config
@@ -102,7 +115,7 @@ def session(patched: bool, trials: int, flood: int | None = None, rate: int = 10
     proc, port = serve_rig(
         [sys.executable, "-c", _PATCH] if patched else [sys.executable, "-m", "rehab_ilc.cli"],
         "impedance",
-        [f"realtime.priority={priority}"],
+        extra,
     )
     P.tag = _crc_tag if patched else _HMAC_TAG
     try:
@@ -115,10 +128,10 @@ def session(patched: bool, trials: int, flood: int | None = None, rate: int = 10
                 "safety.max_contact_force=100",
                 "safety.max_velocity=40",
                 "realtime.preflight=0",
-                f"realtime.priority={priority}",
+                *extra,
             ],
         )
-        attack = None if flood is None else Flood(port, describe(cfg), rate=rate, nice=flood)
+        attack = None if flood is None else Flood(port, describe(cfg), rate=rate, nice=flood, anywhere=anywhere)
         try:
             with tempfile.TemporaryDirectory() as out:
                 r = RealtimeSession(cfg, UdpDevice(f"udp://127.0.0.1:{port}", cfg), out_dir=out).run()
@@ -161,6 +174,9 @@ def main(argv=None):
         default=0,
         help="with --flood: also run controller and rig under SCHED_FIFO at this realtime.priority (needs root)",
     )
+    ap.add_argument("--fifo-only", action="store_true", help="with --priority: only the SCHED_FIFO variants")
+    ap.add_argument("--spin", type=float, default=None, help="realtime.spin of controller and rig (s)")
+    ap.add_argument("--anywhere", action="store_true", help="the flood's sender on every core, not this process's")
     args = ap.parse_args(argv)
     import platform
 
@@ -213,11 +229,12 @@ def flood_main(args, machine: str) -> None:
     # name -> (the flood sender's niceness or no flood, realtime.priority of controller and rig)
     variants: dict[str, tuple[int | None, int]] = {"none": (None, 0), "flood_nice19": (19, 0), "flood_nice0": (0, 0)}
     if args.priority:
-        variants |= {"fifo_none": (None, args.priority), "fifo_flood_nice0": (0, args.priority)}
+        fifo = {"fifo_none": (None, args.priority), "fifo_flood_nice0": (0, args.priority)}
+        variants = fifo if args.fifo_only else variants | fifo
     runs: dict = {name: [] for name in variants}
     for _ in range(args.rounds):
         for name, (nice, priority) in variants.items():
-            runs[name].append(session(False, args.trials, nice, args.rate, priority))
+            runs[name].append(session(False, args.trials, nice, args.rate, priority, args.spin, args.anywhere))
     med = {
         name: {q: float(np.median([s["compute_us"][q] for s in rs])) for q in ("p50", "p99")}
         for name, rs in runs.items()
@@ -226,7 +243,7 @@ def flood_main(args, machine: str) -> None:
         "machine": machine,
         "sessions": runs,
         "cycle_compute_us": med,
-        "p99_ratio_to_none": {name: med[name]["p99"] / med["none"]["p99"] for name in variants},
+        "p99_ratio_to_none": {name: med[name]["p99"] / med["none"]["p99"] for name in variants if "none" in med},
     }
     if args.priority:  # each scheduling against its own session without a flood
         res["p99_ratio_fifo_flood_to_fifo_none"] = med["fifo_flood_nice0"]["p99"] / med["fifo_none"]["p99"]
@@ -239,7 +256,7 @@ def flood_main(args, machine: str) -> None:
         rate = f", flood {np.median([f['rate'] for f in floods]) / 1e3:.0f} k/s" if floods else ""
         print(
             f"{name:13s}: compute p50 {med[name]['p50']:.1f} us, p99 {med[name]['p99']:.1f} us "
-            f"(x{res['p99_ratio_to_none'][name]:.2f} of no flood); missed "
+            f"(x{res['p99_ratio_to_none'].get(name, float('nan')):.2f} of no flood); missed "
             f"{np.median([s['missed_fraction'] for s in rs]):.2%}{rate}; rig dropped "
             f"{int(np.median([s['link']['packets_dropped_by_rig'] for s in rs]))}; "
             + ", ".join(f"{s['trials']} trials {s['supervisor']}" for s in rs)

@@ -7,7 +7,9 @@ second to the rig's handshake port and a tenth as many to its session port, for 
 end. It runs as ``nobody`` when this process is root (:mod:`rehab_ilc.testing.unprivileged`),
 with the standard library only. ``nice``: its niceness. A process that takes the CPU from the
 rig at the same priority delays it as any load does, whatever it sends; at niceness 19 it
-floods with the CPU the machine has to spare, and what is measured is the link."""
+floods with the CPU the machine has to spare, and what is measured is the link. ``anywhere``:
+it may run on every core, not only on those of the process that starts it (which it inherits
+otherwise)."""
 
 from __future__ import annotations
 
@@ -26,6 +28,8 @@ import os, signal, socket, time
 # real-time priority
 os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 os.nice({nice})
+if {anywhere}:  # on any core the scheduler likes, not only those of the process that started it
+    os.sched_setaffinity(0, range(os.cpu_count()))
 packets = [bytes.fromhex(h) for h in {packets!r}]
 port, rate, seconds = {port}, {rate}, {seconds}
 stop = []
@@ -52,12 +56,27 @@ class Flood:
     """The flood at the rig on ``port`` (see the module); :meth:`stop` ends it and returns
     ``(datagrams sent, seconds)``."""
 
-    def __init__(self, port: int, description, rate: int = 100_000, seconds: float = 600.0, nice: int = 19):
+    def __init__(
+        self,
+        port: int,
+        description,
+        rate: int = 100_000,
+        seconds: float = 600.0,
+        nice: int = 19,
+        anywhere: bool = False,
+    ):
         hellos = [
             P.encode_hello(os.urandom(L.KEY_SIZE), time.monotonic(), P.H_SESSION, os.urandom(16), description).hex()
             for _ in range(16)
         ]
-        code = _CODE.format(nice=int(nice), packets=hellos, port=int(port), rate=int(rate), seconds=float(seconds))
+        code = _CODE.format(
+            nice=int(nice),
+            anywhere=bool(anywhere),
+            packets=hellos,
+            port=int(port),
+            rate=int(rate),
+            seconds=float(seconds),
+        )
         self.as_nobody = os.geteuid() == 0 and unprivileged.reason_unavailable() is None
         if self.as_nobody:
             self.proc = unprivileged.popen_as_nobody(code, stdout=subprocess.PIPE, text=True)
