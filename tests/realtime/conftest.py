@@ -14,9 +14,9 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="module", autouse=True)
 def _under_real_time_priority(request):
-    """Every module here runs at the real-time tests' priority (tests/conftest.py), but for
+    """The real-time modules run at the real-time tests' priority (tests/conftest.py), but for
     test_clock.py, whose tests set and check the scheduling themselves."""
-    if request.path.name == "test_clock.py":
+    if request.path.name not in _REALTIME_MODULES - {"test_clock.py"}:
         yield
         return
     request.getfixturevalue("realtime_priority_for_the_module")
