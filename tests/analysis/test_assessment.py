@@ -243,6 +243,10 @@ def test_passive_impedance_is_exact_without_noise(rng):
     np.testing.assert_allclose(known.stiffness, K, rtol=1e-10)
     np.testing.assert_allclose(known.damping, B, rtol=1e-10)
     np.testing.assert_array_equal(known.rest, Q0)
+    # a weak limb: torques of a few hundredths of a N m (a spread below 1 in any unit) fit as well
+    weak = passive_impedance(q, qd, tau * 1e-3)
+    np.testing.assert_allclose(weak.stiffness, K * 1e-3, rtol=1e-10)
+    np.testing.assert_allclose(weak.r2, 1.0, atol=1e-12)
 
 
 def test_passive_impedance_recovers_the_parameters_from_noisy_torque(rng):
@@ -349,6 +353,14 @@ def test_assess_repetition_gathers_the_metrics_as_plain_json_values(rng):
     short = assess_repetition(t, q, qd, q_des, fs=fs)
     assert set(short) == {"rom", "rms_error", "max_error", "sparc", "ldlj"}
     assert short["sparc"] == pytest.approx(out["sparc"], rel=1e-9)
+    # fs from t is (n - 1) / (t[-1] - t[0]). SPARC and LDLJ are free of the time scale but for
+    # SPARC's 10 Hz cut-off: a 9.5 Hz tremor at 50 Hz, where the rate moves where the cut falls
+    t = np.arange(0.0, 3.0, 1 / 50)
+    speed = min_jerk_speed(t, 1.0, 2.0, 0.5) * (1.0 + 0.5 * np.sin(2 * np.pi * 9.5 * t))
+    zeros, qd = np.zeros((t.size, 2)), np.column_stack([speed, 0 * speed])
+    taken = assess_repetition(t, zeros, qd, zeros)
+    assert taken["sparc"] == pytest.approx(assess_repetition(t, zeros, qd, zeros, fs=50.0)["sparc"], rel=1e-12)
+    assert taken["sparc"] != pytest.approx(assess_repetition(t, zeros, qd, zeros, fs=50.7)["sparc"], rel=1e-3)
 
 
 def test_assess_repetition_of_a_still_limb_and_at_a_slow_rate():
@@ -392,9 +404,15 @@ def test_spasticity_hinge_recovers_the_catch():
     fit = spasticity_hinge(qd, tau, thresholds=np.arange(0.0, 4.0, 0.05))
     assert fit.gain[0] == pytest.approx(0.8, rel=1e-9) and fit.threshold[0] == pytest.approx(2.5)
     assert fit.gain[1] == 0.0 and np.isnan(fit.threshold[1])  # no catch at joint 2
+    assert fit.r2[0] == pytest.approx(1.0, abs=1e-12) and np.isnan(fit.r2[1])
+    # a weak catch (torques of thousandths of a N m) fits as well
+    weak = spasticity_hinge(qd, tau * 1e-3, thresholds=np.arange(0.0, 4.0, 0.05))
+    assert weak.gain[0] == pytest.approx(0.8e-3, rel=1e-9) and weak.r2[0] == pytest.approx(1.0, abs=1e-12)
     noisy = tau + np.random.default_rng(3).normal(0.0, 0.05, tau.shape)
     fit = spasticity_hinge(qd, noisy)
     assert fit.gain[0] == pytest.approx(0.8, rel=0.1) and fit.threshold[0] == pytest.approx(2.5, abs=0.2)
+    # its R^2 is the noise-limited one, 1 - sigma^2 / var(tau), up to the threshold grid's fit
+    assert fit.r2[0] == pytest.approx(1.0 - 0.05**2 / noisy[:, 0].var(), abs=0.01)
     with pytest.raises(ValueError, match="spasticity_hinge: thresholds must be finite and >= 0"):
         spasticity_hinge(qd, tau, thresholds=[-1.0])
 
