@@ -71,6 +71,21 @@ def test_a_non_finite_reading_vents_in_the_cycle_it_arrives(field, index, value)
     e = s.events[-1]
     assert (e["event"], e["cycle"], e["trial"], e["sample"], e["action"]) == ("protective_stop", 7, 2, 11, VENT)
     assert e["value"] == value and len(s.events) == 1
+    # the event names the reading by its number too, as the reason does (joint 1-2, muscle group 1-4, axis x/y)
+    key, number = {"q": "joint", "qd": "joint", "pressure": "muscle_group", "force": "axis"}[field], index + 1
+    assert e[key] == (number if field != "force" else "xy"[index])
+
+
+def test_readings_at_their_limits_are_within_them():
+    """A joint exactly at safety.joint_min or joint_max, a speed exactly at max_velocity and a
+    force exactly at max_contact_force pass: the limits are the last allowed values."""
+    s = sup()
+    lo, hi = s.q_lo, s.q_hi
+    assert s.check_measurement(0, 1, 0, meas(seq=1, q=(lo[0], lo[1])))
+    assert s.check_measurement(1, 1, 1, meas(seq=2, q=(hi[0], hi[1])))
+    assert s.check_measurement(2, 1, 2, meas(seq=3, qd=(s.safety.max_velocity, -s.safety.max_velocity)))
+    assert s.check_measurement(3, 1, 3, meas(seq=4, f=(s.safety.max_contact_force, 0.0)))
+    assert s.state == RUNNING and not s.events
 
 
 def test_a_nan_force_is_caught_as_not_a_number_not_by_the_force_limit():
