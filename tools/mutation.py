@@ -62,7 +62,7 @@ TESTS: dict[str, list[str]] = {
     "studies/chunk.py": ["tests/studies/test_run.py"],
     "studies/spec.py": ["tests/studies/test_spec.py"],
     "studies/tune.py": ["tests/studies/test_tune.py"],
-    "studies/compare.py": ["tests/studies/test_report.py"],
+    "studies/compare.py": ["tests/studies/test_compare.py", "tests/studies/test_report.py"],
     "studies/report.py": ["tests/studies/test_report.py"],
     "therapy/record.py": ["tests/therapy/test_record.py", "tests/therapy/test_runner.py"],
     "analysis/assessment.py": ["tests/analysis/test_assessment.py"],

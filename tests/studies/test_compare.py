@@ -1,0 +1,63 @@
+"""The rows of ``rehab-ilc ablation`` and ``rehab-ilc compare``: every figure is the one its
+run's per-trial metrics give."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from rehab_ilc.io.config import load_config
+from rehab_ilc.simulation.session import simulate
+from rehab_ilc.studies.compare import _row, compare
+
+
+def _result(rms: np.ndarray, diverged_at=None):
+    return SimpleNamespace(iterations=[{"rms_error": list(r)} for r in rms], diverged_at=diverged_at)
+
+
+def test_an_ablation_row_is_what_its_trials_give():
+    """60 trials whose RMS errors fall, jump once and fall again: each column of the row, in
+    degrees, from those numbers."""
+    k = np.arange(1, 61)
+    rms = np.column_stack([0.02 / k, 0.01 / np.sqrt(k)])
+    rms[54] *= 3.0  # a bad trial late on: the worst ratio to the best so far, and the worst from 50
+    row = _row("faithful", "eq. 5", _result(rms, {"trial": 61, "time": 0.5, "joint": 2}))
+    deg = np.degrees(rms)
+    assert (row["variant"], row["what"], row["trials_completed"]) == ("faithful", "eq. 5", 60)
+    assert row["diverged_at"] == {"trial": 61, "time": 0.5, "joint": 2}
+    np.testing.assert_allclose(row["rms_deg_trial_5"], deg[4], atol=5e-5)
+    np.testing.assert_allclose(row["rms_deg_trial_50"], deg[49], atol=5e-5)
+    np.testing.assert_allclose(row["rms_deg_last"], deg[-1], atol=5e-5)
+    np.testing.assert_allclose(row["best_rms_deg"], deg.min(axis=0), atol=5e-5)
+    np.testing.assert_allclose(row["max_rms_deg_from_50"], deg[49:].max(axis=0), atol=5e-5)
+    ratio = (rms / np.minimum.accumulate(rms, axis=0)).max()
+    assert row["worst_ratio_to_best_so_far"] == pytest.approx(ratio, abs=5e-4) and 2.9 < ratio < 3.0
+    assert row["iterations"] is not None and len(row["iterations"]) == 60
+
+
+def test_a_short_or_empty_run_leaves_the_trials_it_did_not_reach_empty():
+    short = _row("s", "", _result(np.full((7, 2), 0.01)))
+    assert short["rms_deg_trial_5"] is not None and short["rms_deg_trial_50"] is None
+    assert short["max_rms_deg_from_50"] is None
+    empty = _row("e", "", _result(np.zeros((0, 2))))
+    assert empty["trials_completed"] == 0
+    assert all(
+        empty[k] is None for k in ("rms_deg_trial_5", "rms_deg_last", "best_rms_deg", "worst_ratio_to_best_so_far")
+    )
+
+
+def test_a_comparison_row_is_its_controllers_own_run():
+    overrides = ["simulation.iterations=2"]
+    rows = compare("impedance", ["pd", "combined"], overrides=overrides)
+    assert [r["controller"] for r in rows] == ["pd", "combined"]
+    for row in rows:
+        result = simulate(
+            load_config(preset="impedance", overrides=[*overrides, f"controller.kind={row['controller']}"])
+        )
+        it = result.iterations
+        assert row["trials_completed"] == len(it) == 2 and row["iterations"] == it
+        np.testing.assert_allclose(row["rms_error_deg_first"], np.degrees(it[0]["rms_error"]), atol=5e-5)
+        np.testing.assert_allclose(row["rms_error_deg_last"], np.degrees(it[-1]["rms_error"]), atol=5e-5)
+        np.testing.assert_allclose(row["rms_impedance_residual_first"], it[0]["rms_impedance_residual"], atol=5e-4)
+        np.testing.assert_allclose(row["rms_impedance_residual_last"], it[-1]["rms_impedance_residual"], atol=5e-4)
+        assert row["max_contact_force_all"] == pytest.approx(max(i["max_contact_force_norm"] for i in it), abs=5e-4)
