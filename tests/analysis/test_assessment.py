@@ -357,6 +357,7 @@ def test_assess_repetition_gathers_the_metrics_as_plain_json_values(rng):
     # SPARC's 10 Hz cut-off: a 9.5 Hz tremor at 50 Hz, where the rate moves where the cut falls
     t = np.arange(0.0, 3.0, 1 / 50)
     speed = min_jerk_speed(t, 1.0, 2.0, 0.5) * (1.0 + 0.5 * np.sin(2 * np.pi * 9.5 * t))
+    t = t + 4.0  # a repetition recorded mid-session: its clock does not start at 0
     zeros, qd = np.zeros((t.size, 2)), np.column_stack([speed, 0 * speed])
     taken = assess_repetition(t, zeros, qd, zeros)
     assert taken["sparc"] == pytest.approx(assess_repetition(t, zeros, qd, zeros, fs=50.0)["sparc"], rel=1e-12)
