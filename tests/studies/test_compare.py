@@ -33,6 +33,10 @@ def test_an_ablation_row_is_what_its_trials_give():
     ratio = (rms / np.minimum.accumulate(rms, axis=0)).max()
     assert row["worst_ratio_to_best_so_far"] == pytest.approx(ratio, abs=5e-4) and 2.9 < ratio < 3.0
     assert row["iterations"] is not None and len(row["iterations"]) == 60
+    # "from trial 50" includes trial 50 itself
+    rms[49] *= 10.0
+    row = _row("faithful", "eq. 5", _result(rms))
+    np.testing.assert_allclose(row["max_rms_deg_from_50"], np.degrees(rms[49]), atol=5e-5)
 
 
 def test_a_short_or_empty_run_leaves_the_trials_it_did_not_reach_empty():
