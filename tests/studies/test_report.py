@@ -154,6 +154,9 @@ def test_the_study_report_is_one_self_contained_file(study_dir):
         assert f">{heading}" in text
     assert "RMS position error (deg)" in text and "controller.kd = [400, 400]" in text
     assert "robust" in text and "arm.masses[0]" in text
+    # the set-up says how many trials each member ran: the store's own count
+    trials = xr.open_zarr(study_dir / "results.zarr").sizes["k"]
+    assert f"<tr><td>trials per member</td><td>{trials}</td></tr>" in text
 
 
 def test_the_failure_table_counts_the_stores_statuses(study_dir):
