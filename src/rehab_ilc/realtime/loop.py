@@ -572,8 +572,11 @@ class RealtimeSession:
     def run(self):
         """Run the session; returns the :class:`SessionResult` (with ``realtime`` timing and events).
 
-        In real time, the whole session (preflight included) runs under the scheduling
-        ``realtime.priority`` asks for, and the calling thread's own is put back after."""
+        In real time, the session (preflight included) runs under the scheduling
+        ``realtime.priority`` asks for, and the calling thread's own is put back after. The
+        warm-up before it does not: loading (or, on a cold cache, compiling) the kernels is
+        CPU-bound work that a real-time priority would run ahead of everything else."""
+        self.warm_up()
         with realtime_priority(self.cfg.realtime.priority if self.realtime else 0):
             return self._run()
 
@@ -583,7 +586,6 @@ class RealtimeSession:
         cfg, mem = self.cfg, self.mem
         result = mem.result
         rt = cfg.realtime
-        self.warm_up()
         if self.realtime and rt.preflight > 0:
             # what the machine gives a loop that does nothing, before the arm is touched
             self.preflight = empty_loop(rt.preflight, self.dt, rt.spin)
