@@ -36,7 +36,7 @@ import numpy as np
 import pytest
 
 from rehab_ilc.models.arm import TwoLinkArm
-from rehab_ilc.realtime.clock import PriorityError, check_priority, realtime_priority
+from rehab_ilc.realtime.clock import may_take_priority, realtime_priority
 
 PAPER_ARM = TwoLinkArm()
 # a deliberately asymmetric arm so that swapped indices cannot hide
@@ -65,14 +65,6 @@ def pytest_collection_modifyitems(config, items):
 TEST_PRIORITY = 10
 
 
-def _may_take(priority: int) -> bool:
-    try:
-        check_priority(priority)
-    except PriorityError:
-        return False
-    return True
-
-
 @pytest.fixture(scope="module")
 def realtime_priority_for_the_module():
     """The module's tests, and every process they start (a rig, ``rig run``), under SCHED_FIFO
@@ -80,7 +72,7 @@ def realtime_priority_for_the_module():
     rig, and what keeps the other worker's load (a compile, a batch) from making a session's
     cycles late. The code run as another user resets itself to the normal scheduler
     (:mod:`rehab_ilc.testing.unprivileged`). Elsewhere the tests run as they are."""
-    if not _may_take(TEST_PRIORITY):
+    if not may_take_priority(TEST_PRIORITY):
         yield
         return
     with realtime_priority(TEST_PRIORITY):

@@ -10,21 +10,12 @@ import sys
 import pytest
 
 from rehab_ilc.io.config import ConfigError, load_config
-from rehab_ilc.realtime.clock import PriorityError, check_priority, realtime_priority
+from rehab_ilc.realtime.clock import may_take_priority, realtime_priority
 from rehab_ilc.realtime.device import SimulatedDevice
 from rehab_ilc.realtime.loop import RealtimeSession, check_realtime_config
 from rehab_ilc.testing.rig import Rig
 
-
-def _may_use_fifo() -> bool:
-    try:
-        check_priority(1)
-    except PriorityError:
-        return False
-    return True
-
-
-needs_fifo = pytest.mark.skipif(not _may_use_fifo(), reason="this process may not use SCHED_FIFO")
+needs_fifo = pytest.mark.skipif(not may_take_priority(1), reason="this process may not use SCHED_FIFO")
 # root without CAP_SYS_NICE (and with the rtprio limit 0 it has by default): a process that may
 # not take a real-time priority, as any user's is
 _WITHOUT_SYS_NICE = ["setpriv", "--inh-caps=-sys_nice", "--bounding-set=-sys_nice"]

@@ -24,6 +24,15 @@ def check_priority(priority: int) -> None:
         pass
 
 
+def may_take_priority(priority: int) -> bool:
+    """Whether this process may run under ``SCHED_FIFO`` at ``priority`` (see :func:`check_priority`)."""
+    try:
+        check_priority(priority)
+    except PriorityError:
+        return False
+    return True
+
+
 @contextmanager
 def realtime_priority(priority: int) -> Iterator[None]:
     """Run the block in the calling thread under ``SCHED_FIFO`` at ``priority`` (1-99), then
