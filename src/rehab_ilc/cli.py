@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import warnings
@@ -18,20 +19,105 @@ app = typer.Typer(
 )
 
 
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        from . import __version__
+
+        try:
+            installed = version("rehab_ilc")
+        except PackageNotFoundError:  # run from a source tree that was not installed
+            installed = __version__
+        typer.echo(f"rehab-ilc {installed}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    _version_flag: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
+    """Iterative learning and adaptive iterative-learning control of a 2-DOF rehabilitation arm."""
+
+
+def _console(stderr: bool = False):
+    """The console a command prints to. On a terminal, lines wrap at its width; piped or redirected
+    (a log, ``| tee``), nothing wraps: a path or a number is never split across lines."""
+    from rich.console import Console
+
+    console = Console(stderr=stderr, soft_wrap=True)
+    if not console.is_terminal:  # rich would assume 80 columns
+        console = Console(stderr=stderr, soft_wrap=True, width=max(console.width, 240))
+    return console
+
+
+class _Interrupted(BaseException):
+    """SIGINT or SIGTERM, raised in the main thread by :func:`_stop_on_signals`' handler: a
+    ``BaseException``, as ``KeyboardInterrupt`` is, so no ``except Exception`` swallows it."""
+
+    def __init__(self, signum: int):
+        import signal
+
+        super().__init__(signum)
+        self.signum, self.name = signum, signal.Signals(signum).name
+
+
+@contextlib.contextmanager
+def _stop_on_signals(raise_now=lambda: True):
+    """While the block runs, SIGINT (Ctrl-C) and SIGTERM end it: the first raises
+    :class:`_Interrupted` in the main thread when ``raise_now()`` says so (otherwise it is only
+    recorded, in the list this yields, for the block to stop at its next step), a second one
+    always raises. Afterwards both are ignored until the command has said what it kept."""
+    import signal
+
+    caught: list[int] = []
+
+    def on_signal(signum, _frame):
+        caught.append(signum)
+        if len(caught) > 1 or raise_now():
+            raise _Interrupted(signum)
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield caught
+    finally:
+        for sig in previous:
+            signal.signal(sig, signal.SIG_IGN)
+
+
+def signal_name(signum: int) -> str:
+    import signal
+
+    return signal.Signals(signum).name
+
+
 def _fail(msg: str, code: int = 2):
     typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
     raise typer.Exit(code)
 
 
 def _table(iterations, console):
+    """The per-trial table: the tracking errors, and, with a patient, what the impedance law is
+    judged by (the residual of eq. 4) and the contact force."""
     from rich.table import Table
 
-    table = Table(title="per-trial errors (true, deg)")
-    for col in ("k", "RMS e1", "RMS e2", "max e1", "max e2", "RMS e1'", "RMS e2'", "W_k"):
+    patient = bool(iterations) and "rms_impedance_residual" in iterations[0]
+    title = "per-trial errors (true, deg)" + ("; impedance residual (N m) and contact force (N)" if patient else "")
+    table = Table(title=title)
+    cols = ["k", "RMS e1", "RMS e2", "max e1", "max e2", "RMS e1'", "RMS e2'"]
+    cols += ["resid 1", "resid 2", "max |F|"] if patient else ["W_k"]
+    for col in cols:
         table.add_column(col, justify="right")
     for it in iterations:
         d = [math.degrees(v) for v in (*it["rms_error"], *it["max_error"], *it["rms_velocity_error"])]
-        table.add_row(str(it["k"]), *(f"{v:.4f}" for v in d), f"{it['energy']:.4g}")
+        row = [str(it["k"]), *(f"{v:.4f}" for v in d)]
+        if patient:
+            row += [*(f"{v:.3f}" for v in it["rms_impedance_residual"]), f"{it['max_contact_force_norm']:.1f}"]
+        else:
+            row.append(f"{it['energy']:.4g}")
+        table.add_row(*row)
     console.print(table)
 
 
@@ -79,26 +165,44 @@ def simulate(
 
     OUT appears complete or not at all: everything is written into a temporary sibling and
     renamed into place at the end (a diverged run too)."""
-    from rich.console import Console
 
     from .io.config import ConfigError, load_config
     from .io.outdir import OutputDirError, check_output_dir
     from .io.results import write_outputs
 
-    console = Console(stderr=False)
+    console = _console()
     try:
         cfg = load_config(config, preset, set_, unset=unset)
         check_output_dir(out, overwrite)
     except (ConfigError, OutputDirError) as err:
         _fail(str(err))
-    with warnings.catch_warnings(record=True) as warned:
-        warnings.simplefilter("always", RuntimeWarning)
-        result = _run_session(cfg, quiet, console)
+    # Ctrl-C or SIGTERM: the session ends after the trial that is running, and the trials
+    # completed are written as an interrupted session; before the first trial (while the kernels
+    # compile) nothing is written
+    started: list[int] = []
+    try:
+        with warnings.catch_warnings(record=True) as warned, _stop_on_signals(lambda: not started) as caught:
+            warnings.simplefilter("always", RuntimeWarning)
+            result = _run_session(cfg, quiet, console, started, stop=lambda: bool(caught))
+    except _Interrupted as stop:
+        typer.secho(f"interrupted ({stop.name}) before the first trial ended: nothing written", fg="yellow", err=True)
+        raise typer.Exit(128 + stop.signum) from None
     for w in warned:
         typer.secho(f"warning: {w.message}", fg=typer.colors.YELLOW, err=True)
+    if caught:
+        name = signal_name(caught[0])
+        result.interrupted = f"{name}: stopped after trial {len(result.iterations)} of {cfg.simulation.iterations}"
     _write_atomically(out, overwrite, lambda tmp: write_outputs(result, tmp, figures=figures))
     if not quiet:
         _table(result.iterations, console)
+    if caught:
+        typer.secho(
+            f"interrupted ({name}) after trial {len(result.iterations)} of {cfg.simulation.iterations}: the completed "
+            f"trials are written to {out} (summary.json: interrupted); a session does not resume, rerun it whole",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
+        raise typer.Exit(128 + caught[0])
     if result.diverged:
         d = result.diverged_at
         typer.secho(
@@ -126,17 +230,52 @@ def _write_atomically(out: Path, overwrite: bool, write) -> None:
         _fail(f"--out: could not write {out} ({err.strerror or err}); it was left as it was", 1)
 
 
-def _run_session(cfg, quiet, console):
-    """The session, with a progress bar unless quiet; refusals become a clean exit 2."""
+COMPILE_NOTICE = (
+    "compiling the kernels: the first run after installing or changing rehab_ilc, about 30-60 s on two cores; "
+    "later runs load them from numba's cache"
+)
+
+
+def _compile_notice(quiet: bool) -> str:
+    """Say, before a first run, that the kernels are being compiled (a run is otherwise silent
+    for its first minute): a line on stderr, where a pipe or a log sees it too, and the text
+    for a progress bar's status. Nothing when they are cached, or with --quiet."""
+    from .core.jit import is_cached
+    from .simulation.kernel import session_trials
+
+    if quiet or is_cached(session_trials):
+        return ""
+    typer.secho(COMPILE_NOTICE, fg=typer.colors.CYAN, err=True)
+    return "compiling the kernels (first run only)"
+
+
+def _run_session(cfg, quiet, console, started: list[int], stop=None):
+    """The session, with a progress bar unless quiet; refusals become a clean exit 2.
+    ``started`` receives each trial's number as it ends; ``stop`` as for ``simulate``."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from .control.stability import StabilityError
     from .io.config import ConfigError
     from .simulation.session import simulate as run_session
 
+    compiling = _compile_notice(quiet)
+    n = cfg.simulation.iterations
+
+    def status(metrics):
+        return "diverged" if metrics is None else f"RMS e1 {math.degrees(metrics['rms_error'][0]):.4f} deg"
+
     try:
         if quiet:
-            result = run_session(cfg)
+            result = run_session(cfg, lambda k, _metrics: started.append(k), stop)
+        elif not console.is_terminal:  # a pipe or a log: a line on stderr every tenth of the session
+            every = max(1, n // 10)
+
+            def lines(k, metrics):
+                started.append(k)
+                if k == 1 or k % every == 0 or k == n or metrics is None:
+                    typer.echo(f"trial {k}/{n}: {status(metrics)}", err=True)
+
+            result = run_session(cfg, lines, stop)
         else:
             with Progress(
                 TextColumn("[bold]trials"),
@@ -147,15 +286,13 @@ def _run_session(cfg, quiet, console):
                 console=console,
                 transient=True,
             ) as prog:
-                task = prog.add_task("trials", total=cfg.simulation.iterations, status="")
+                task = prog.add_task("trials", total=n, status=compiling)
 
                 def progress(k, metrics):
-                    status = (
-                        "diverged" if metrics is None else f"RMS e1 {math.degrees(metrics['rms_error'][0]):.4f} deg"
-                    )
-                    prog.update(task, completed=k, status=status)
+                    started.append(k)
+                    prog.update(task, completed=k, status=status(metrics))
 
-                result = run_session(cfg, progress)
+                result = run_session(cfg, progress, stop)
     except (StabilityError, ConfigError) as err:
         _fail(str(err))
     return result
@@ -168,7 +305,6 @@ def ablation(
     iterations: int = typer.Option(200, "--iterations", "-n", min=1, help="Trials per variant."),
 ):
     """Faithful eq. 5 vs each robust variant switched off in turn: ablation.json, .md and .png in OUT."""
-    from rich.console import Console
 
     from .io.config import ConfigError
     from .io.outdir import OutputDirError, check_output_dir
@@ -179,7 +315,7 @@ def ablation(
         check_output_dir(out, overwrite)
     except OutputDirError as err:
         _fail(str(err))
-    console = Console()
+    console = _console()
     with console.status("running variants") as status:
         done = []
 
@@ -206,7 +342,6 @@ def compare(
     overwrite: bool = typer.Option(False, "--overwrite", help=_OVERWRITE_HELP),
 ):
     """The same scenario under several controllers: compare.json, compare.md and compare.png in OUT."""
-    from rich.console import Console
 
     from .control.registry import LAWS as KIND_CODES
     from .control.stability import StabilityError
@@ -227,7 +362,7 @@ def compare(
         check_output_dir(out, overwrite)
     except OutputDirError as err:
         _fail(str(err))
-    console = Console()
+    console = _console()
     try:
         with console.status("running controllers") as status, warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -249,7 +384,7 @@ def bench(
         import control  # noqa: F401
         import mujoco  # noqa: F401
     except ImportError as err:
-        _fail(f'rehab-ilc bench needs the bench extras: pip install "rehab_ilc[bench]" ({err})')
+        _fail(f'rehab-ilc bench needs the bench extras ({err}): in the repository\'s checkout, pip install ".[bench]"')
     from .bench import main as run_bench
 
     run_bench(as_json, quick)
@@ -377,13 +512,12 @@ def study(
 ):
     """Run a study on Dask: OUT/results.zarr (per member and trial every metric), OUT/study.toml and
     OUT/report.html. Rerunning it on the same OUT resumes: finished chunks are not run again."""
-    from rich.console import Console
 
     from .studies.run import load_study, run_study
     from .studies.spec import StudyError
 
     _check_store_dir(out, "study")
-    console = Console()
+    console = _console()
     checking = _CheckProgress(console, quiet)
     try:
         prepared = load_study(study_file, progress=checking)
@@ -393,7 +527,11 @@ def study(
         checking.stop()
     shown = _StudyProgress(console, quiet)
     try:
-        outcome = run_study(prepared, out, scheduler, workers, progress=shown)
+        with _stop_on_signals():
+            outcome = run_study(prepared, out, scheduler, workers, progress=shown)
+    except _Interrupted as stop:
+        shown.stop()
+        _study_interrupted(stop, prepared, study_file, out)
     except StudyError as err:
         _fail(str(err))
     except OSError as err:
@@ -415,6 +553,21 @@ def study(
         )
 
 
+def _study_interrupted(stop: _Interrupted, prepared, study_file: Path, out: Path) -> None:
+    """The one line a study's end on a signal prints: what the store kept, and how to resume."""
+    from .studies.store import RunStore
+
+    store = RunStore(out, prepared.plan.size, prepared.spec.chunk)
+    done = len(store.done())
+    typer.secho(
+        f"interrupted ({stop.name}): {done} of {store.n_chunks} chunks kept in {out}/results.zarr; "
+        f"resume with: rehab-ilc study {study_file} --out {out}",
+        fg=typer.colors.YELLOW,
+        err=True,
+    )
+    raise typer.Exit(128 + stop.signum)
+
+
 @app.command()
 def tune(
     tune_file: Path = typer.Argument(..., metavar="TUNE.toml", help="The search: base, population, search, objective."),
@@ -425,7 +578,6 @@ def tune(
 ):
     """Tune gains with Optuna over a population: OUT/best.toml (a config rehab-ilc simulate runs),
     OUT/tune.json, OUT/optuna.sqlite3 (resumable) and OUT/report.html with the held-out validation."""
-    from rich.console import Console
 
     from .studies.report import write_report
     from .studies.spec import StudyError
@@ -433,7 +585,7 @@ def tune(
     from .studies.tune import tune as run_tune
 
     _check_store_dir(out, "tuning")
-    console = Console()
+    console = _console()
     checking = _CheckProgress(console, quiet)
     try:
         prepared = load_tune(tune_file, progress=checking)
@@ -442,25 +594,49 @@ def tune(
     finally:
         checking.stop()
 
+    from .io.results import METRIC_UNITS
+    from .studies.report import unit_scale
+
+    # the objective as the report shows it: radians in degrees, with its unit
+    scale, unit = unit_scale(METRIC_UNITS.get(prepared.metric))
+    shown = lambda v: f"{v * scale:.4g}" + (f" {unit}" if unit else "")  # noqa: E731
+
     def progress(done, total, best):
         if not quiet:
-            console.print(f"trial {done}/{total}: best {best:.4g}" if best is not None else f"trial {done}/{total}")
+            console.print(f"trial {done}/{total}: best {shown(best)}" if best is not None else f"trial {done}/{total}")
 
     try:
-        outcome = run_tune(prepared, out, scheduler, workers, progress=progress)
+        with _stop_on_signals():
+            outcome = run_tune(prepared, out, scheduler, workers, progress=progress)
         write_report(out)
+    except _Interrupted as stop:
+        _tune_interrupted(stop, prepared, tune_file, out)
     except StudyError as err:
         _fail(str(err))
     except OSError as err:
         _store_write_failed(out, err)
     v = outcome.validation
     console.print(
-        f"best trial {outcome.best_number}: {prepared.spec.objective.statistic} {prepared.metric} at trial "
-        f"{prepared.trial} = {outcome.best_value:.4g}"
-        + (f" (base gains {outcome.base_value:.4g})" if outcome.base_value is not None else "")
-        + f"; held out ({v['size']} members): tuned {v['tuned']:.4g}, base {v['base']:.4g}, {v['ratio']:.3g}x lower; "
-        f"wrote {out}/best.toml, tune.json and report.html"
+        f"best: trial {outcome.best_trial}, {prepared.spec.objective.statistic} {prepared.metric} at session "
+        f"trial {prepared.trial} = {shown(outcome.best_value)}"
+        + (f" (base gains {shown(outcome.base_value)})" if outcome.base_value is not None else "")
+        + f"; held out ({v['size']} members): tuned {shown(v['tuned'])}, base {shown(v['base'])}, "
+        f"{v['ratio']:.3g}x lower; wrote {out}/best.toml, tune.json and report.html"
     )
+
+
+def _tune_interrupted(stop: _Interrupted, prepared, tune_file: Path, out: Path) -> None:
+    """The one line a tuning's end on a signal prints: the trials its storage kept, and how to resume."""
+    from .studies.tune import trials_done
+
+    done = trials_done(out)
+    typer.secho(
+        f"interrupted ({stop.name}): {done} of {prepared.spec.budget.trials} trials kept in {out}; the ones "
+        f"running are run again on resuming, with: rehab-ilc tune {tune_file} --out {out}",
+        fg=typer.colors.YELLOW,
+        err=True,
+    )
+    raise typer.Exit(128 + stop.signum)
 
 
 @app.command("report")
@@ -604,8 +780,6 @@ def rig_run(
     import shutil
     import signal
 
-    from rich.console import Console
-
     from .io.config import ConfigError
     from .io.results import config_toml, write_outputs
     from .realtime.device import DeviceError, UdpDevice, parse_rig_url
@@ -622,7 +796,7 @@ def rig_run(
     except KeyFileError as err:
         _fail(f"--key-file: {err}")
     created = _check_recording_dir(out)
-    console = Console(stderr=True)
+    console = _console(stderr=True)
 
     def progress(k, metrics):
         if not quiet and metrics is not None:
@@ -805,11 +979,12 @@ app.add_typer(therapy_app, name="therapy")
 _DB_HELP = "The patient record: a SQLite file (made if new) or a postgresql://USER@HOST/DB URL."
 
 
-def _open_record(db: str):
+def _open_record(db: str, create: bool = False):
+    """The record at --db; only a command that writes sessions (``create=True``) may make one."""
     from .therapy.record import Record, RecordError, shown_patient_id
 
     try:
-        record = Record(db)
+        record = Record(db, create=create)
     except RecordError as err:
         _fail(str(err))
     for s in record.reaped:  # sessions whose process died: marked interrupted on opening
@@ -870,8 +1045,6 @@ def therapy_run(
     is refused."""
     import signal
 
-    from rich.console import Console
-
     from .io.config import ConfigError
     from .therapy.protocol import ProtocolError, load_protocol
     from .therapy.record import RecordError
@@ -904,8 +1077,8 @@ def therapy_run(
         device, simulated_patient = RigDevice(rig, key_file=str(key_file) if key_file else None), None
     else:
         device, simulated_patient = SimulatedDevice(), SimulatedPatient.for_patient(patient, rate=daily_change)
-    console = Console()
-    record = _open_record(db)
+    console = _console()
+    record = _open_record(db, create=True)
     if record.read_only:
         record.close()
         _fail(f"--db {record.url}: the record is read-only for this user; a session writes to it (give a writable one)")
@@ -1024,12 +1197,14 @@ def therapy_report(
     motion, stiffness, spasticity, smoothness, tracking error, interaction force, repetitions and events."""
     import os
 
-    from .therapy.report import write_progress_report
+    from .therapy.report import REPORT_SUFFIXES, write_progress_report
 
     _patient_id(patient)
     where = out.absolute().parent
     if out.is_dir():
         _fail(f"--out {out}: is a directory; give FILE.html or FILE.pdf")
+    if out.suffix.lower() not in REPORT_SUFFIXES:
+        _fail(f"--out {out}: give FILE.html or FILE.pdf (the report is written as HTML, or as a PDF)")
     if not where.is_dir():
         _fail(f"--out {out}: the directory {where} does not exist")
     if not os.access(where, os.W_OK | os.X_OK):

@@ -259,7 +259,7 @@ def assert_names_the_field(err: ConfigError, roots, path=None) -> None:
     msg = str(err)
     if path is not None and str(path) in msg:
         return
-    if msg.startswith(("--set: ", "--unset: ", "--preset: ")):
+    if msg.startswith(("--set: ", "--unset: ", "preset: ")):
         return
     body = msg.removeprefix("invalid configuration:").lstrip()
     shown = ['""' if r == "" else r for r in roots]  # the empty key is named as TOML spells it

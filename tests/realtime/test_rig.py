@@ -598,6 +598,19 @@ def test_estop_stops_the_arm_and_latches_until_reset(rig, tmp_path):
             time.sleep(0.002)
         m = dev.read()
         assert m.flags & P.F_ESTOP and np.all(m.truth[2:4] == 0.0)  # true velocities: the arm is still
+    finally:
+        dev.close()
+    # a session on the latched rig is refused, saying why and what clears it, and records nothing
+    out = tmp_path / "latched"
+    sets = sum((["--set", s] for s in SESSION), [])
+    done = _cli("rig", "run", "--preset", "impedance", "--rig", rig.url, "--out", str(out), "-q", *sets)
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert "the rig is latched (vented by an emergency stop) since before this session" in done.stderr
+    assert f"rehab-ilc rig reset --rig {rig.url}" in done.stderr and "watchdog" not in done.stderr
+    assert not out.exists()
+    dev = UdpDevice(rig.url, cfg)
+    dev.open()
+    try:
         admin(rig.url, P.C_RESET)  # stage 1 of the restart
         rig.wait_for(r"rig: reset")
         for i in range(30):

@@ -287,7 +287,7 @@ def test_varied_parameters_skip_text_few_seeds_and_split_vectors():
 def test_the_tuning_report_has_the_history_the_validation_and_the_tuned_study(tuning_dir):
     out, tune = tuning_dir
     hist = optimisation_history(tune)
-    assert list(hist["number"]) == list(range(10)) and np.isnan(hist["value"][4])
+    assert list(hist["number"]) == list(range(1, 11)) and np.isnan(hist["value"][4])
     feasible = [t["value"] if t["feasible"] and t["value"] is not None else np.inf for t in tune["trials"]]
     assert np.allclose(hist["best"], np.minimum.accumulate(feasible))
 

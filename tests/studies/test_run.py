@@ -128,6 +128,36 @@ def test_a_study_killed_twice_resumes_to_simulate_batchs_numbers(tmp_path):
     }
 
 
+def test_ctrl_c_ends_a_study_with_one_line_and_it_resumes(tmp_path):
+    """Ctrl-C at the terminal reaches the whole process group, the LocalCluster's workers too:
+    the command says in one line what the store kept and how to resume, with no worker's
+    traceback, exits 130, and the command it names finishes the study."""
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY)
+    out = tmp_path / "run"
+    proc = _cli("study", str(study), "--out", str(out), "--workers", "2", "--no-report")
+    try:
+        deadline = time.monotonic() + 600
+        while not _marks(out) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert proc.poll() is None, proc.communicate()
+        os.killpg(proc.pid, signal.SIGINT)  # what the terminal does on Ctrl-C
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    kept, chunks = len(_marks(out)), -(-load_study(study).plan.size // 2)
+    assert proc.returncode == 130
+    assert stderr.strip().splitlines() == [
+        f"interrupted (SIGINT): {kept} of {chunks} chunks kept in {out}/results.zarr; "
+        f"resume with: rehab-ilc study {study} --out {out}"
+    ], stderr
+    again = _cli("study", str(study), "--out", str(out), "--workers", "2", "--no-report")
+    stdout, stderr = again.communicate(timeout=600)
+    assert again.returncode == 0, stderr
+    assert f"{chunks - kept} run, {kept} already done" in " ".join(stdout.split())
+
+
 def test_a_run_store_holds_one_study(tmp_path):
     data = parse_study({"base": {"preset": "robust"}, "population": {"size": 3, "seed": 1}})
     prepared = prepare_study(data)

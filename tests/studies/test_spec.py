@@ -89,7 +89,7 @@ def test_base_resolution_and_its_errors(tmp_path):
         resolve_base(parse_study({"base": {"config": "nope.toml"}}).base, tmp_path)
     with pytest.raises(StudyError, match=r"base: controller.kp.0: Input should be greater than 0"):
         resolve_base(parse_study({"base": {"set": {"controller.kp": [-1, 1]}}}).base, tmp_path)
-    with pytest.raises(StudyError, match="base: --preset: unknown preset 'nope'"):
+    with pytest.raises(StudyError, match="base: preset: unknown preset 'nope'"):
         resolve_base(parse_study({"base": {"preset": "nope"}}).base, tmp_path)
 
 

@@ -111,8 +111,9 @@ def test_search_errors_name_the_key():
         prepare_tune(parse_tune({**TUNE, "population": pop}))
 
 
-def test_a_trial_a_kill_interrupted_is_asked_again(tmp_path, client):
-    """A trial left running by a killed tuning is marked failed and does not use the budget."""
+def test_a_trial_a_kill_interrupted_is_run_again_under_its_own_number(tmp_path, client):
+    """A trial left running by a killed or interrupted tuning is evaluated on resuming, with the
+    gains it was asked with, under its own number: the numbers stay within the budget."""
     import optuna
 
     from rehab_ilc.studies.tune import STORAGE, STUDY_NAME, _claim, _optuna_study
@@ -121,11 +122,86 @@ def test_a_trial_a_kill_interrupted_is_asked_again(tmp_path, client):
     out = tmp_path / "t"
     _claim(out, prepared.resolved)
     study = _optuna_study(prepared, out)
-    study.ask({p.name: p.distribution for p in prepared.params})  # running when the process died
+    asked = study.ask({p.name: p.distribution for p in prepared.params})  # running when the process died
     outcome = tune(prepared, out, client=client)
-    states = [t.state for t in optuna.load_study(study_name=STUDY_NAME, storage=f"sqlite:///{out / STORAGE}").trials]
-    assert states.count(optuna.trial.TrialState.FAIL) == 1 and states[0] == optuna.trial.TrialState.FAIL
-    assert states.count(optuna.trial.TrialState.COMPLETE) == 3 and outcome.trials_run == 3
+    trials = optuna.load_study(study_name=STUDY_NAME, storage=f"sqlite:///{out / STORAGE}").trials
+    assert [t.state for t in trials] == [optuna.trial.TrialState.COMPLETE] * 3 and outcome.trials_run == 3
+    assert trials[0].params == asked.params and trials[0].value is not None
+    assert max(t.number for t in trials) == 2 and outcome.best_number <= 2
+
+
+def test_a_fixed_order_gives_the_same_tuning_twice_with_trials_in_parallel(tmp_path, client):
+    """budget.order = "fixed" (the default): rounds of `parallel` trials told in trial order, so
+    the same file gives the same trials, values and best, whichever trial finishes first."""
+    data = {**TUNE, "budget": {"trials": 6, "parallel": 3}}
+    runs = []
+    for name in ("a", "b"):
+        tune(prepare_tune(parse_tune(data)), tmp_path / name, client=client)
+        summary = json.loads((tmp_path / name / "tune.json").read_text())
+        runs.append(summary)
+    assert runs[0]["order"] == "fixed"
+    assert [(t["params"], t["value"]) for t in runs[0]["trials"]] == [
+        (t["params"], t["value"]) for t in runs[1]["trials"]
+    ]
+    assert runs[0]["best"] == runs[1]["best"] and runs[0]["best"]["trial"] == runs[0]["best"]["number"] + 1
+    with pytest.raises(StudyError, match="budget.order"):
+        parse_tune({**TUNE, "budget": {"trials": 6, "order": "random"}})
+
+
+def test_ctrl_c_ends_a_tuning_with_one_line_and_it_resumes_within_its_budget(tmp_path):
+    """Ctrl-C (SIGINT to the process group, the workers too) mid-search: one line with the trials
+    kept and the command that resumes, exit 130; the resumed tuning finishes its budget, the
+    trials it found running evaluated under their own numbers, so no trial number passes the
+    budget; the objective is printed in the report's unit."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import tomli_w
+
+    from rehab_ilc.studies.tune import trials_done
+
+    data = {
+        **TUNE,
+        "base": {"preset": "robust", "set": {"simulation.iterations": 150}},
+        "population": {**TUNE["population"], "size": 8},
+        "budget": {"trials": 16, "parallel": 2},
+    }
+    path, out = tmp_path / "tune.toml", tmp_path / "t"
+    path.write_text(tomli_w.dumps(data))
+    cmd = [sys.executable, "-m", "rehab_ilc.cli", "tune", str(path), "--out", str(out), "--workers", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 600
+        while trials_done(out) < 2 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.communicate()
+        os.killpg(proc.pid, signal.SIGINT)
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    kept = trials_done(out)
+    assert proc.returncode == 130 and 2 <= kept < 16
+    assert stderr.strip().splitlines() == [
+        f"interrupted (SIGINT): {kept} of 16 trials kept in {out}; the ones running are run again on resuming, "
+        f"with: rehab-ilc tune {path} --out {out}"
+    ], stderr
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    summary = json.loads((out / "tune.json").read_text())
+    counted = [t for t in summary["trials"] if t["trial"] is not None]
+    assert [t["trial"] for t in counted] == list(range(1, 17)) and {t["state"] for t in counted} == {"COMPLETE"}
+    # at most the one trial the signal caught while it was being asked is failed, and not counted
+    assert len(summary["trials"]) - len(counted) <= 1
+    assert all(t["state"] == "FAIL" for t in summary["trials"] if t["trial"] is None)
+    best = summary["best"]
+    last = again.stdout.strip().splitlines()[-1]
+    shown = f"{best['value'] * 180 / np.pi:.4g} deg"
+    assert last.startswith(f"best: trial {best['trial']}, p90 rms_error at session trial 150 = {shown}"), last
+    assert 1 <= best["trial"] <= 16
 
 
 @pytest.mark.parametrize("damage", ["truncated", "overwritten"])

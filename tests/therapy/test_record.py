@@ -9,6 +9,7 @@ import textwrap
 import threading
 import uuid
 from datetime import datetime, timedelta, timezone
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -727,6 +728,48 @@ def test_an_empty_file_becomes_a_record(tmp_path):
     empty.touch()
     with Record(empty) as record:
         record.add_patient("P-1")
+
+
+def test_reading_a_record_that_is_not_there_makes_none(db_url, tmp_path):
+    """``create=False`` (what reading commands ask): a file that does not exist, or a database
+    without the record's schema, is refused in one line and left as it was; a record is found."""
+    sqlite = "://" not in db_url
+    with pytest.raises(RecordError) as caught:
+        Record(db_url, create=False)
+    assert "no record there" in _one_line_error(caught.value) and "therapy run` makes one" in str(caught.value)
+    if sqlite:
+        assert not Path(db_url).exists()  # nothing made
+    else:
+        assert _tables(db_url) == set()
+    empty = tmp_path / "empty.sqlite"
+    empty.touch()
+    with pytest.raises(RecordError, match="no patient record's schema"):
+        Record(empty, create=False)
+    assert empty.stat().st_size == 0
+    with Record(db_url) as record:  # the default: a record is made here
+        record.add_patient("P-1")
+    with Record(db_url, create=False) as record:
+        assert [p["id"] for p in record.patients()] == ["P-1"]
+
+
+def test_a_password_is_masked_where_it_is_quoted_and_nowhere_else():
+    """A short password is masked in a URL or a DSN the driver quotes, not where its letters happen
+    to occur in the message ("port" stays "port" for the password "p")."""
+    import sqlalchemy.exc
+
+    from rehab_ilc.therapy.record import _PASSWORD_IN_DSN, _mask
+
+    record = object.__new__(Record)
+    record._url = sa.engine.make_url("postgresql+psycopg://clinic:p@127.0.0.1:1/record")
+    record.url = record._url.render_as_string(hide_password=True)
+    orig = Exception(
+        'connection to server at "127.0.0.1", port 1 failed: password=p host=x dsn postgresql://clinic:p@h/d'
+    )
+    err = sqlalchemy.exc.OperationalError("connect", {}, orig)
+    message = str(record._db_error(err))
+    assert "port 1 failed" in message
+    assert "password=***" in message and "postgresql://clinic:***@h/d" in message
+    assert _PASSWORD_IN_DSN.sub(r"\1***", _mask("password = 'a b'")) == "password = ***"
 
 
 def test_a_record_from_a_newer_version_is_one_line(db_url):

@@ -108,6 +108,40 @@ def test_learning_is_carried_from_session_to_session(course, tmp_path):
     assert second.first_residual / first.last_residual > 5 * warm
 
 
+def _first_residual(record, phase):
+    reps = [r for r in record.repetitions(phase["session_id"]) if r["phase_id"] == phase["id"]]
+    return max(reps[0]["metrics"]["rms_impedance_residual"]), max(reps[-1]["metrics"]["rms_impedance_residual"])
+
+
+def test_the_cool_down_and_the_next_warm_up_start_from_what_the_blocks_learned(course, tmp_path):
+    """A cool-down starts from this session's blocks, the next session's warm-up from the last
+    session's, each on its own smaller range of the same exercise; a phase at another frequency
+    (the course's, 0.5 Hz against blocks at 1 Hz) starts cold."""
+    same = {
+        **SHORT,
+        "phases": [dict(p, frequency=1.0) if p["kind"] in ("warm_up", "cool_down") else p for p in SHORT["phases"]],
+    }
+    runner, record = _runner(tmp_path / "r.sqlite", same)
+    runner.run_session()
+    runner.run_session()
+    one, two = (record.phases(s["id"]) for s in record.sessions("P1"))
+    by = lambda phases, kind: next(p for p in phases if p["kind"] == kind)  # noqa: E731
+    cool, warm1, warm2 = by(one, "cool_down"), by(one, "warm_up"), by(two, "warm_up")
+    assert cool["summary"]["start"] == "warm (this session's exercise, at this phase's range)"
+    assert warm1["summary"]["start"] == "cold"
+    assert warm2["summary"]["start"] == "warm (last session's exercise, at this phase's range)"
+    blocks_last = _first_residual(record, [p for p in one if p["kind"] == "exercise"][-1])[1]
+    cold_first = _first_residual(record, warm1)[0]
+    # cold, the first repetition is far off; from the blocks' state, near where they ended
+    assert _first_residual(record, cool)[0] < 0.2 * cold_first and _first_residual(record, cool)[0] < 3 * blocks_last
+    assert _first_residual(record, warm2)[0] < 0.2 * cold_first
+    record.close()
+    _, record, _ = course
+    for s in record.sessions("P1"):
+        phases = record.phases(s["id"])
+        assert by(phases, "cool_down")["summary"]["start"] == "cold"  # its 0.5 Hz against the blocks' 1 Hz
+
+
 def test_therapist_limits_are_the_sessions_hard_limits(course):
     _, record, _ = course
     cfg = record.sessions("P1")[0]["config"]

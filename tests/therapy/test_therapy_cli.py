@@ -72,8 +72,48 @@ def test_protocols_and_errors(tmp_path):
     assert res.stderr.strip() == "error: PROTOCOL: controller.kp.0: Input should be greater than 0, got -1"
     res = _cli("run", "passive-standard", "--patient", "P", "--db", str(tmp_path / "no" / "such" / "r.sqlite"))
     assert res.returncode == 2 and res.stderr.startswith("error: --db ") and len(res.stderr.strip().splitlines()) == 1
+    Record(tmp_path / "e.sqlite").close()
     res = _cli("report", "--patient", "nobody", "--db", str(tmp_path / "e.sqlite"), "--out", str(tmp_path / "x.html"))
     assert res.returncode == 2 and res.stderr.startswith("error: --patient:")
+
+
+def test_a_mistyped_record_is_refused_and_never_made(tmp_path, postgres_server):
+    """Only `therapy run` makes a record: `patients` and `report` refuse a file that does not
+    exist, or a database without the record's tables, in one line, and leave nothing behind."""
+    typo = tmp_path / "typo.sqlite"
+    name = postgres_server.new_database()
+    try:
+        for db, why in (
+            (str(typo), "the file does not exist"),
+            (postgres_server.url(name), "no patient record's schema"),
+        ):
+            for args in (("patients",), ("report", "--patient", "P1", "--out", str(tmp_path / "r.html"))):
+                res = _cli(*args, "--db", db)
+                assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+                assert "no record there" in res.stderr and why in res.stderr
+                assert "therapy run` makes one" in res.stderr and postgres_server.password not in res.stderr
+        assert not typo.exists() and not (tmp_path / "r.html").exists()
+        engine = open_engine(postgres_server.url(name))
+        assert sa.inspect(engine).get_table_names() == []
+        engine.dispose()
+    finally:
+        postgres_server.drop_database(name)
+
+
+def test_a_report_of_an_unknown_kind_is_refused_before_the_record_is_read(tmp_path):
+    db = tmp_path / "r.sqlite"
+    with Record(db) as record:
+        record.add_patient("P1")
+    for name in ("P1.docx", "P1"):
+        res = _cli("report", "--patient", "P1", "--db", str(db), "--out", str(tmp_path / name))
+        assert res.returncode == 2 and res.stderr.startswith(
+            f"error: --out {tmp_path / name}: give FILE.html or FILE.pdf"
+        )
+        assert not (tmp_path / name).exists()
+    from rehab_ilc.therapy.report import write_progress_report
+
+    with Record(db) as record, pytest.raises(ValueError, match="a report is FILE.html or FILE.pdf, not .docx"):
+        write_progress_report(record, "P1", tmp_path / "P1.docx")
 
 
 # --- a run ended by a signal or a kill; a second run at once ------------------------------------

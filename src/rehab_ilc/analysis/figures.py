@@ -272,10 +272,14 @@ def comparison_figure(
     curves: dict[str, list[dict]], path: str | os.PathLike[str], title: str, bar_deg: float | None = None
 ) -> Path:
     """Several labelled runs side by side per trial, ``{label: iterations}``: true RMS position
-    error of each joint (with a dotted bar at ``bar_deg``), and the RMS contact force when the
-    runs have a patient."""
+    error of each joint (with a dotted bar at ``bar_deg``), and, when the runs have a patient, the
+    RMS impedance residual (what the impedance laws are judged by) and the RMS contact force."""
     has_force = any(its and "rms_contact_force" in its[0] for its in curves.values())
-    fig, ax = _figure(1, 3 if has_force else 2, figsize=(15 if has_force else 11, 4))
+    if has_force:
+        fig, grid = _figure(2, 2, figsize=(12, 7.5), margins={"top": 0.9, "bottom": 0.08, "hspace": 0.4})
+        ax = list(grid.ravel())
+    else:
+        fig, ax = _figure(1, 2, figsize=(11, 4))
     for label, iterations in curves.items():
         if not iterations:
             continue
@@ -283,19 +287,23 @@ def comparison_figure(
         for j in range(2):
             ax[j].semilogy(k, np.degrees(rms[:, j]), label=label)
         if has_force:
+            _, r = _per_trial(iterations, "rms_impedance_residual")
+            ax[2].semilogy(k, np.hypot(r[:, 0], r[:, 1]), label=label)
             _, f = _per_trial(iterations, "rms_contact_force")
-            ax[2].plot(k, np.hypot(f[:, 0], f[:, 1]), label=label)
+            ax[3].plot(k, np.hypot(f[:, 0], f[:, 1]), label=label)
     for j in range(2):
         ax[j].set_title(JOINT_NAMES[j])
-        ax[j].set_xlabel("trial k")
         ax[j].set_ylabel("true RMS position error (deg)")
-        ax[j].grid(True, which="major", alpha=0.3)
         if bar_deg is not None:
             ax[j].axhline(bar_deg, color="k", ls=":", lw=1)
     if has_force:
-        ax[2].set_title("contact force")
-        ax[2].set_xlabel("trial k")
-        ax[2].set_ylabel("RMS |F| (N)")
+        ax[2].set_title("impedance residual (against each controller's own target)")
+        ax[2].set_ylabel("RMS residual of eq. 4, |joints 1, 2| (N m)")
+        ax[3].set_title("contact force")
+        ax[3].set_ylabel("RMS |F| (N)")
+    for a in ax:
+        a.set_xlabel("trial k")
+        a.grid(True, which="major", alpha=0.3)
     ax[0].legend(fontsize=8)
     fig.suptitle(title)
     return _save(fig, Path(path))

@@ -46,3 +46,14 @@ if _has_nrt_option():
 else:  # pragma: no cover
     leaf = kernel
     leaf_inline = njit(cache=True, inline="always")
+
+
+def is_cached(dispatcher: Any) -> bool:
+    """Whether numba's cache holds a compiled version of ``dispatcher`` (a ``cache=True``
+    kernel) for its source as it is on disk, that is whether calling it loads code rather than
+    compiling it. Asks the cache's own index, as numba does when it loads: an index written for
+    another version of the source file counts as empty. False when that cannot be told."""
+    try:
+        return bool(dispatcher._cache._cache_file._load_index())
+    except Exception:  # numba's cache internals moved: say nothing is cached (a message, no more)
+        return False

@@ -637,7 +637,12 @@ def preset_dict(name: str) -> dict:
     """The raw data of preset ``name`` (its TOML, with ``preset`` set to the name)."""
     path = PRESET_DIR / f"{name}.toml"
     if not path.is_file():
-        raise ConfigError(f"--preset: unknown preset {name!r}; available: {', '.join(available_presets())}")
+        import difflib
+
+        names = available_presets()
+        close = difflib.get_close_matches(name.lower() if isinstance(name, str) else "", names, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ConfigError(f"preset: unknown preset {name!r}{hint}; available: {', '.join(names)}")
     with path.open("rb") as f:
         data = tomllib.load(f)
     data["preset"] = name

@@ -500,8 +500,9 @@ class UdpDevice(Device):
                 f"the rig at {self.url} opened a session but sent no sensor data within {self.connect_timeout:g} s"
             )
         except BaseException:
-            self.sock.close()
-            self.sock = None
+            if self.sock is not None:
+                self.sock.close()
+                self.sock = None
             raise
 
     def _send(self, mode, trial, sample, values) -> None:
@@ -616,6 +617,20 @@ class UdpDevice(Device):
                     break
             self.sock.close()
             self.sock = None
+
+
+def latch_cause(flags: int) -> str:
+    """What latched a rig, from its sensor flags (``packets.F_*``), in words."""
+    causes = [
+        what
+        for bit, what in (
+            (P.F_ESTOP, "an emergency stop"),
+            (P.F_LIMIT, "one of its limits"),
+            (P.F_WATCHDOG, "its watchdog: commands stopped"),
+        )
+        if flags & bit
+    ]
+    return "vented by " + " and ".join(causes) if causes else "not latched"
 
 
 def handshake(

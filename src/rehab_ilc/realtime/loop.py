@@ -40,7 +40,8 @@ from ..simulation.kernel import OK
 from ..trajectories import quintic
 from ._kernels import controller_period, hold_period, loop_context
 from .clock import PriorityError, check_priority, empty_loop, realtime_priority, wait_until
-from .device import M_PRESSURE, M_TORQUE, M_VENT, Command, Measurement
+from .device import M_PRESSURE, M_TORQUE, M_VENT, Command, DeviceError, Measurement, latch_cause
+from .packets import F_LATCHED
 from .recording import FIELD, PHASES, Recorder
 from .supervisor import HOLD, STOPPED, Supervisor
 
@@ -601,6 +602,14 @@ class RealtimeSession:
             if self.lsl is not None:  # the streams' stamps: LSL's clock at t0 plus each deadline
                 self.lsl.clock0 = self.lsl.clock() + ((self.t0 - time.perf_counter()) if self.realtime else 0.0)
             meas = self.device.read()
+            if meas is not None and meas.flags & F_LATCHED:
+                # vented and latched by the device before this session: no command would move the
+                # arm, and the session would end on its first check as if it had done it
+                url = getattr(self.device, "url", "URL")
+                raise DeviceError(
+                    f"the rig is latched ({latch_cause(meas.flags)}) since before this session and moves nothing "
+                    f"until it is cleared: once the arm and the patient are checked, rehab-ilc rig reset --rig {url}"
+                )
             # the device's sample counter from here on: late_policy "device" counts what the
             # device took since, from the very first cycle (whose sample is this one or a later)
             self.last_meas = meas

@@ -107,10 +107,15 @@ def _varied(sessions) -> dict:
 
 
 def _same(configs, path: str):
+    from ..io.config import ConfigError
+
     section, key = path.split(".")
     values = {getattr(getattr(c, section), key) for c in configs}
     if len(values) > 1:
-        raise ValueError(f"{path}: every member of a batch needs the same value, got {sorted(values)}")
+        raise ConfigError(
+            f"{path}: every member of a batch needs the same value (it fixes the shape of the batch's buffers), "
+            f"got {sorted(values)}: run one batch per value"
+        )
 
 
 # the keys that fix the shape of a batch's buffers: equal for every member
@@ -160,6 +165,14 @@ def simulate_batch(
 
         if not isinstance(configs, ConfigType):
             raise TypeError("simulate_batch: with vary, pass one base Config (not a list of configs)")
+        fixed = [key for key in vary if key in _SHAPE_KEYS]
+        if fixed:
+            from ..io.config import ConfigError
+
+            raise ConfigError(
+                f"vary: {fixed[0]}: cannot vary within a batch (it fixes the shape of the batch's buffers, as "
+                f"{', '.join(k for k in _SHAPE_KEYS if k != fixed[0])} do): run one batch per value"
+            )
         groups, group_of, seeds = _resolve_vary(configs, vary)
         groups = [_keeping(c, keep, kept_sim) for c in groups]
         count = len(group_of)
@@ -374,13 +387,19 @@ def _stack(arrays):
 _BLOCK_BYTES = 64 * 2**20
 
 
-def run_members(members: list[Member], progress: Callable[[int, dict | None], None] | None = None) -> int:
+def run_members(
+    members: list[Member],
+    progress: Callable[[int, dict | None], None] | None = None,
+    stop: Callable[[], bool] | None = None,
+) -> int:
     """Every member's session (the rest of it, from the trial after its last) through the
     compiled session step, :func:`~rehab_ilc.simulation.kernel.session_trials`: one member
     directly, several side by side in :func:`~rehab_ilc.simulation.kernel.run_sessions`. The
     members' results receive each trial's metrics and the logs their ``keep_trials`` keeps;
-    ``progress(k, metrics)`` after each trial of a single member. Returns the control periods
-    simulated. Members share the time grid, the number of trials and the regressor."""
+    ``progress(k, metrics)`` after each trial of a single member. ``stop()``, asked before
+    each trial of a single member (before each block of trials of several), ends the sessions
+    there: the members keep the trials they completed. Returns the control periods simulated.
+    Members share the time grid, the number of trials and the regressor."""
     from numba import typed
 
     from ..analysis.metric_kernels import N_SUMMARY
@@ -414,8 +433,8 @@ def run_members(members: list[Member], progress: Callable[[int, dict | None], No
     keeps = [mem.cfg.simulation.keep_trials for mem in members]
     per_trial_patient = np.array([mem.cfg.patient.enabled for mem in members])
     row_bytes = 8 * n * (40 + m)  # a kept trial's logs
-    if progress is not None and B == 1:
-        block = 1  # progress after each trial
+    if (progress is not None or stop is not None) and B == 1:
+        block = 1  # progress, or a stop, after each trial
     else:
         kept_share = max(
             sum(keep_trial(kp, k, iterations) for k in range(1, iterations + 1)) / iterations for kp in set(keeps)
@@ -496,7 +515,7 @@ def run_members(members: list[Member], progress: Callable[[int, dict | None], No
     steps = 0
     for k_first in range(k_start, iterations + 1, block):
         nk = min(block, iterations - k_first + 1)
-        if not active.any():
+        if not active.any() or (stop is not None and stop()):
             break
         patients = np.zeros((B, nk if per_trial_patient.any() else 1, 8))
         for b, mem in enumerate(members):

@@ -945,15 +945,21 @@ class Member:
         return metrics
 
 
-def simulate(cfg: Config, progress: Callable[[int, dict | None], None] | None = None) -> SessionResult:
+def simulate(
+    cfg: Config,
+    progress: Callable[[int, dict | None], None] | None = None,
+    stop: Callable[[], bool] | None = None,
+) -> SessionResult:
     """Run the session described by a validated :class:`~rehab_ilc.io.config.Config`: a batch
     of one, through the same compiled session step as
     :func:`~rehab_ilc.simulation.batch.simulate_batch`.
 
     ``progress(k, metrics)`` is called after each trial (metrics None for a diverged one).
+    ``stop()`` is asked before each trial: when it returns True the session ends there, and
+    the result holds the trials completed (a Ctrl-C of ``rehab-ilc simulate``).
     """
     from .batch import run_members
 
     mem = Member(cfg)
-    run_members([mem], progress=progress)
+    run_members([mem], progress=progress, stop=stop)
     return mem.result

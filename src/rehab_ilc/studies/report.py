@@ -27,6 +27,7 @@ import itertools
 import json
 import math
 import os
+import textwrap
 import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -502,12 +503,15 @@ def _num(v: Any) -> float:
 
 
 def optimisation_history(tune: dict[str, Any]) -> dict[str, np.ndarray]:
-    """Every trial of a tuning in order: ``number``, ``value`` (the objective, in the tuning's
+    """Every trial of a tuning in order: ``number`` (from 1), ``value`` (the objective, in the tuning's
     stored unit; NaN for a trial that failed), ``feasible`` (met the constraints), ``complete``
     (state ``COMPLETE``) and ``best`` (the lowest value of the complete feasible trials so far;
     NaN before the first)."""
     trials = sorted(tune.get("trials", []), key=lambda t: int(t.get("number", 0)))
-    number = np.array([int(t.get("number", i)) for i, t in enumerate(trials)], dtype=int)
+    # numbered from 1 as the command's progress and summary count them; a trial an interruption
+    # failed is not counted (a summary without "trial": Optuna's number, from 0, plus 1)
+    trials = [t for t in trials if "trial" not in t or t["trial"] is not None]
+    number = np.array([int(t.get("trial") or int(t.get("number", i)) + 1) for i, t in enumerate(trials)], dtype=int)
     value = np.array([_num(t.get("value")) for t in trials], dtype=float)
     feasible = np.array([bool(t.get("feasible", True)) for t in trials], dtype=bool)
     complete = np.array([t.get("state", "COMPLETE") == "COMPLETE" for t in trials], dtype=bool)
@@ -710,7 +714,8 @@ def _failure_figure(rows: list[dict[str, Any]]) -> Figure:
         a.bar(x, frac, bottom=bottom, color=STATUS_COLORS[s], label=s.replace("_", " "), width=0.7)
         bottom += frac
     a.set_xticks(x)
-    labels = [r["label"] if len(r["label"]) <= 28 else f"point {r['grid_point']}" for r in rows]
+    # every point by its values, a long one wrapped over lines (not some by value, some by number)
+    labels = [textwrap.fill(r["label"], 28) or f"point {r['grid_point']}" for r in rows]
     a.set_xticklabels(labels, rotation=30 if n > 2 else 0, ha="right" if n > 2 else "center", fontsize=8)
     a.set_ylim(0, 1)
     a.set_ylabel("fraction of the grid point's members")
@@ -1002,7 +1007,7 @@ def tuning_sections(out: str | os.PathLike[str]) -> list[str]:
                 ["trials", len(hist["number"])],
                 ["complete", n_complete],
                 ["complete and feasible", int((hist["complete"] & hist["feasible"]).sum())],
-                ["best trial", best.get("number")],
+                ["best trial", best.get("trial", None if best.get("number") is None else int(best["number"]) + 1)],
                 [f"best value ({shown})" if shown else "best value", _num(best.get("value")) * scale],
                 [
                     f"base gains' value ({shown})" if shown else "base gains' value",

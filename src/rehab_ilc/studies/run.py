@@ -109,6 +109,26 @@ def load_study(path: str | os.PathLike[str], progress=None) -> PreparedStudy:
 
 
 @contextlib.contextmanager
+def _interrupts_ignored() -> Iterator[None]:
+    """SIGINT ignored while the block starts processes, which keep ignoring it (an ignored
+    signal stays ignored across ``exec``, and Python then installs no handler of its own): a
+    Ctrl-C at the terminal reaches the whole process group, and the ``LocalCluster``'s
+    workers would each die of it with a traceback, while the client stops them itself. Off
+    the main thread (where no handler can be set) nothing changes."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextlib.contextmanager
 def dask_client(scheduler: str | None = None, workers: int | None = None) -> Iterator[Client]:
     """A Dask client: of the scheduler at ``scheduler`` (``tcp://HOST:PORT``), or of a
     ``LocalCluster`` started here with ``workers`` single-threaded worker processes (default:
@@ -133,8 +153,8 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
             client.close()
         return
     n = workers or os.cpu_count() or 1
-    with (
-        LocalCluster(
+    with _interrupts_ignored():  # by the workers it starts: a Ctrl-C is the client's to handle
+        cluster = LocalCluster(
             n_workers=n,
             threads_per_worker=1,
             processes=True,
@@ -143,9 +163,8 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
             silence_logs=logging.ERROR,
             # a chunk runs on its worker's one thread: numba's prange would only oversubscribe
             env={"NUMBA_NUM_THREADS": "1"},
-        ) as cluster,
-        Client(cluster) as client,
-    ):
+        )
+    with cluster, Client(cluster) as client:
         yield client
 
 

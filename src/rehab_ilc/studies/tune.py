@@ -11,9 +11,11 @@ TPE sampler (the default) is told so through its constraints; under CMA-ES (``sa
 
 The first trial evaluates the base config's own gains (when they lie inside the search
 ranges), so the history starts from them. Each trial runs the whole training population as
-Dask tasks, ``budget.parallel`` trials at once (default: one per worker); Optuna's storage is
-SQLite in ``DIR/optuna.sqlite3``, so a killed tuning resumes where it stopped (trials that
-were running are marked failed and asked again). At the end it writes ``DIR/best.toml`` (a
+Dask tasks, ``budget.parallel`` trials at once (default: one per worker), told to the sampler
+in rounds in trial order (``budget.order = "fixed"``: reproducible) or as they finish
+(``"completion"``); Optuna's storage is SQLite in ``DIR/optuna.sqlite3``, so a killed tuning
+resumes where it stopped (trials that were running are evaluated again under their numbers).
+At the end it writes ``DIR/best.toml`` (a
 complete config: ``rehab-ilc simulate DIR/best.toml`` runs it), validates the best gains
 against the base's on a held-out population (``[validate]``: the training population's
 distributions with another seed) as two studies in ``DIR/validation/{tuned,base}``, and
@@ -319,9 +321,10 @@ def _claim(out: Path, resolved: dict) -> None:
 
 @dataclass
 class TuneOutcome:
-    """What :func:`tune` produced: the best trial's number, value and gains (config keys), the
-    base's value on the training population (None when its gains lie outside the ranges), the
-    validation on the held-out population and the wall time (s)."""
+    """What :func:`tune` produced: the best trial's number (Optuna's, from 0), value and gains
+    (config keys), the base's value on the training population (None when its gains lie outside
+    the ranges), the validation on the held-out population, the wall time (s), the trials this
+    run evaluated and the best trial's number as shown (from 1, :func:`trial_numbers`)."""
 
     out: Path
     best_number: int
@@ -331,6 +334,7 @@ class TuneOutcome:
     validation: dict
     seconds: float
     trials_run: int
+    best_trial: int = 0
 
 
 def check_storage(out: Path) -> None:
@@ -428,7 +432,15 @@ def tune(
 
     write_text_atomic(out / "tune.json", json.dumps(summary, indent=1))
     return TuneOutcome(
-        out, best.number, float(best.value), gains, base_value, validation, time.perf_counter() - t0, ran
+        out,
+        best.number,
+        float(best.value),
+        gains,
+        base_value,
+        validation,
+        time.perf_counter() - t0,
+        ran,
+        summary["best"]["trial"],
     )
 
 
@@ -440,21 +452,24 @@ def _search(client: Client, prepared: PreparedTune, study, progress) -> int:
 
     spec = prepared.spec
     TrialState = optuna.trial.TrialState
-    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING, TrialState.WAITING)):
-        if t.state == TrialState.RUNNING:  # from a run that was killed: asked again
+    distributions = {p.name: p.distribution for p in prepared.params}
+    # the trials a killed or interrupted run left running are evaluated again first, under their
+    # own numbers and gains; one stopped while it was being asked (some of its gains not yet
+    # drawn) is failed, not counted, and another asked in its place
+    resumed = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if set(t.params) == set(distributions):
+            resumed.append(optuna.trial.Trial(study, t._trial_id))
+        else:
             study.tell(t.number, state=TrialState.FAIL)
 
     def finished() -> int:
-        # the budget counts evaluated gain sets and those the config refused; a trial a kill
-        # interrupted (marked failed above) is asked again
-        done = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL))
-        return sum(t.state == TrialState.COMPLETE or "error" in t.user_attrs for t in done)
+        return _counted(study)
 
     if finished() == 0 and not study.get_trials(deepcopy=False):
         start = prepared.base_values()
         if start is not None:
             study.enqueue_trial(start, user_attrs={"base": True})
-    distributions = {p.name: p.distribution for p in prepared.params}
     n_workers = max(1, len(client.scheduler_info()["workers"]))
     parallel = spec.budget.parallel or n_workers
     chunks = [range(a, min(a + spec.chunk, prepared.plan.size)) for a in range(0, prepared.plan.size, spec.chunk)]
@@ -467,11 +482,14 @@ def _search(client: Client, prepared: PreparedTune, study, progress) -> int:
             ]
         )
     base = prepared.base  # in every task, not scattered: see studies.run._run_chunks
+    fixed = spec.budget.order == "fixed"
     pending: dict[int, tuple[Any, list]] = {}
     ran = 0
     while finished() + len(pending) < spec.budget.trials or pending:
-        while len(pending) < parallel and finished() + len(pending) < spec.budget.trials:
-            trial = study.ask(distributions)
+        # in a fixed order a new round is asked only when the last one has been told
+        asking = not fixed or not pending
+        while asking and len(pending) < parallel and finished() + len(pending) < spec.budget.trials:
+            trial = resumed.pop(0) if resumed else study.ask(distributions)
             gains = prepared.gains(trial.params)
             try:
                 member_config(prepared.base, {**population[0], **gains})
@@ -486,8 +504,8 @@ def _search(client: Client, prepared: PreparedTune, study, progress) -> int:
             pending[trial.number] = (trial, futures)
         if not pending:
             break
-        wait([f for _, fs in pending.values() for f in fs], return_when="FIRST_COMPLETED")
-        for number in [n for n, (_, fs) in pending.items() if all(f.done() for f in fs)]:
+        wait([f for _, fs in pending.values() for f in fs], return_when="ALL_COMPLETED" if fixed else "FIRST_COMPLETED")
+        for number in sorted(n for n, (_, fs) in pending.items() if all(f.done() for f in fs)):
             trial, futures = pending.pop(number)
             ev = evaluate(_merge(client.gather(futures)), prepared)
             if spec.sampler == "tpe":  # CMA-ES takes no constraints: it gets the penalty below
@@ -506,6 +524,46 @@ def _search(client: Client, prepared: PreparedTune, study, progress) -> int:
                 best = _best(study)
                 progress(finished(), spec.budget.trials, None if best is None else best.value)
     return ran
+
+
+def _counted(study) -> int:
+    """The trials the budget counts: evaluated gain sets, and those the config refused (a trial
+    failed by a kill, as older runs marked them, is not counted: it was asked again)."""
+    import optuna
+
+    TrialState = optuna.trial.TrialState
+    done = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL))
+    return sum(t.state == TrialState.COMPLETE or "error" in t.user_attrs for t in done)
+
+
+def trial_numbers(study) -> dict[int, int]:
+    """Optuna's trial number (from 0) -> the trial's number as shown (from 1), for the trials the
+    budget counts, in the order they were asked: the progress's ``trial k/N``, the summary's and
+    the report's numbers (a trial failed by an interruption has none)."""
+    import optuna
+
+    TrialState = optuna.trial.TrialState
+    counted = [
+        t.number
+        for t in study.get_trials(deepcopy=False)
+        if t.state == TrialState.COMPLETE or (t.state == TrialState.FAIL and "error" in t.user_attrs)
+    ]
+    return {number: i + 1 for i, number in enumerate(sorted(counted))}
+
+
+def trials_done(out: str | os.PathLike[str]) -> int:
+    """How many of a tuning's trials ``out``'s storage holds finished (0 when it has none yet)."""
+    import optuna
+
+    path = Path(out) / STORAGE
+    if not path.is_file():
+        return 0
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    try:
+        study = optuna.load_study(study_name=STUDY_NAME, storage=f"sqlite:///{path}")
+    except KeyError:  # the storage was made, the study not yet
+        return 0
+    return _counted(study)
 
 
 def _best(study):
@@ -583,11 +641,13 @@ def _summary(prepared: PreparedTune, study, best, base_value, validation) -> dic
     obj = prepared.spec.objective
     from ..io.results import METRIC_UNITS
 
+    shown = trial_numbers(study)
     trials = []
     for t in study.get_trials(deepcopy=False):
         trials.append(
             {
-                "number": t.number,
+                "number": t.number,  # Optuna's, from 0
+                "trial": shown.get(t.number),  # as shown, from 1 (None: not counted)
                 "state": t.state.name,
                 "value": t.value,
                 "feasible": bool(t.user_attrs.get("feasible", False)),
@@ -606,6 +666,7 @@ def _summary(prepared: PreparedTune, study, best, base_value, validation) -> dic
         "units": METRIC_UNITS.get(prepared.metric, ""),
         "best": {
             "number": best.number,
+            "trial": shown[best.number],
             "value": best.value,
             "params": best.params,
             "gains": prepared.gains(best.params),
@@ -614,4 +675,5 @@ def _summary(prepared: PreparedTune, study, best, base_value, validation) -> dic
         "validation": validation,
         "trials": trials,
         "sampler": prepared.spec.sampler,
+        "order": prepared.spec.budget.order,
     }

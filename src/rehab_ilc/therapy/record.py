@@ -115,6 +115,7 @@ _SQLITE_MAGIC = b"SQLite format 3\x00"
 # to migrate it instead of both creating the tables
 _MIGRATION_LOCK = 0x72656861  # "reha"
 _PASSWORD_IN_URL = re.compile(r"(://[^:/@]*:)[^@]*@")
+_PASSWORD_IN_DSN = re.compile(r"(password\s*=\s*)('[^']*'|\S+)", re.IGNORECASE)
 
 
 class RecordError(RuntimeError):
@@ -558,6 +559,11 @@ class Record:
         ``record.sqlite`` or any path (an SQLite file, created if absent; its directory must
         exist), ``sqlite:///PATH``, or ``postgresql://user:password@host:port/database``
         (``postgresql://`` means psycopg 3; ``postgresql+psycopg://`` is the same).
+    create : bool, default True
+        Whether a record may be made here: an SQLite file created and an empty database given
+        the record's schema. ``False`` (what reading a record asks for) refuses a file that
+        does not exist and a database without the schema, so that a mistyped name is an error,
+        not a new, empty record.
 
     Attributes
     ----------
@@ -577,11 +583,19 @@ class Record:
         A one-line message naming ``--db``: a directory that does not exist, a file that is not
         a record, a server that cannot be reached or refuses the login, a record written by a
         newer version of the package, a record another process holds locked for longer than
-        :data:`LOCK_WAIT`.
+        :data:`LOCK_WAIT`; with ``create=False``, no record there.
     """
 
-    def __init__(self, url_or_path: str | os.PathLike[str]) -> None:
+    def __init__(self, url_or_path: str | os.PathLike[str], *, create: bool = True) -> None:
         self._url = resolve_url(url_or_path)
+        self._create = create
+        if not create and self._url.get_backend_name() == "sqlite":
+            path = self._url.database or ""
+            if path in ("", ":memory:") or (not path.startswith("file:") and not Path(path).is_file()):
+                raise RecordError(
+                    f"--db {os.fspath(url_or_path)}: no record there (the file does not exist); "
+                    "`rehab-ilc therapy run` makes one"
+                )
         self.url: str = self._url.render_as_string(hide_password=True)
         self.read_only: bool = _sqlite_read_only(self._url)
         self.reaped: list[dict[str, Any]] = []
@@ -617,9 +631,9 @@ class Record:
     # --- internals ----------------------------------------------------------------------------
 
     def _db_error(self, err: BaseException) -> RecordError:
-        message = _one_line(err)
-        if self._url.password:
-            message = message.replace(str(self._url.password), "***")
+        # a driver's message quotes the password only inside a URL or a DSN's password=...; any
+        # other occurrence of its characters ("port" in "port 1 failed") is the message's own
+        message = _PASSWORD_IN_DSN.sub(r"\1***", _mask(_one_line(err)))
         if getattr(getattr(err, "orig", None), "sqlstate", None) == "42501":  # insufficient_privilege
             return _NoPrivilege(f"--db {self.url}: this database user may not write the record ({message})")
         if isinstance(err, sa.exc.OperationalError) and self._url.get_backend_name() == "postgresql":
@@ -666,6 +680,11 @@ class Record:
                     if tables:
                         raise RecordError(
                             f"--db {self.url}: is not a patient record (it holds other tables: {', '.join(tables[:3])})"
+                        )
+                    if not self._create:
+                        raise RecordError(
+                            f"--db {self.url}: no record there (the database has no patient record's schema); "
+                            "`rehab-ilc therapy run` makes one"
                         )
                 elif current not in {s.revision for s in ScriptDirectory.from_config(config).walk_revisions()}:
                     raise RecordError(

@@ -1189,9 +1189,14 @@ def render_progress_report(record: Record, patient_id: str) -> str:
     return "\n".join(parts) + "\n"
 
 
+REPORT_SUFFIXES = (".html", ".htm", ".pdf")
+"""The suffixes of the files a progress report is written as."""
+
+
 def write_progress_report(record: Record, patient_id: str, out_path: str | os.PathLike[str]) -> Path:
     """Write the patient's progress report to ``out_path``: a PDF (:func:`write_progress_pdf`)
-    when its name ends in ``.pdf``, else the HTML page (:func:`render_progress_report`).
+    when its name ends in ``.pdf``, the HTML page (:func:`render_progress_report`) when it ends
+    in ``.html`` or ``.htm``.
 
     Parameters
     ----------
@@ -1211,9 +1216,11 @@ def write_progress_report(record: Record, patient_id: str, out_path: str | os.Pa
     Raises
     ------
     ValueError
-        The patient is not in the record.
+        The patient is not in the record, or the file's suffix is neither of these.
     """
     path = Path(out_path)
+    if path.suffix.lower() not in REPORT_SUFFIXES:
+        raise ValueError(f"{path.name}: a report is FILE.html or FILE.pdf, not {path.suffix or 'no suffix'}")
     if path.suffix.lower() == ".pdf":
         return write_progress_pdf(record, patient_id, path)
     from ..io.outdir import write_text_atomic

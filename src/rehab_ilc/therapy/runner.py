@@ -23,7 +23,9 @@ The phases:
   repetition. An exercise block starts from the learned state (theta, u_ff) of the last block
   of the same exercise, in this session or, when the protocol carries learning and the
   calibration finds the patient's stiffness within the tolerance of the stored one, the last
-  session's; otherwise cold. Progression widens or narrows the range after each block.
+  session's; otherwise cold. A warm-up and a cool-down start from the same state on their own
+  range, and keep nothing of what they learn. Progression widens or narrows the range after
+  each block.
 """
 
 from __future__ import annotations
@@ -703,15 +705,20 @@ class TherapyRunner:
         center, half = 0.5 * (lo + hi), 0.5 * fraction * (hi - lo)
         key = f"paper_sinusoid {phase.frequency:g} Hz"
         learned, start = None, "cold"
-        if learns and key in state.learned:
+        # a warm-up or a cool-down starts from what the exercise blocks learned (this session's,
+        # or the last session's for a warm-up) on its own, smaller range, as a block whose range
+        # progressed does; it learns within itself, and what it learns is not kept
+        if key in state.learned:
             # the block before: its learned state, on its own exercise unless the range progressed
             theta, u_ff, c_prev, h_prev, f_prev = state.learned[key]
             learned = (theta, u_ff)
-            if abs(f_prev - fraction) < 1e-12:
+            if not learns:
+                start = "warm (this session's exercise, at this phase's range)"
+            elif abs(f_prev - fraction) < 1e-12:
                 center, half, start = c_prev, h_prev, "warm (this session)"
             else:
                 start = "warm (this session, the range changed)"
-        elif learns and self.protocol.carry.learning:
+        elif self.protocol.carry.learning:
             stored = self.record.load_learned(self.patient_id, key)
             if stored is not None:
                 cal = stored.calibration or {}
@@ -728,6 +735,9 @@ class TherapyRunner:
                 inside = bool(np.all(c_old - h_old >= lo - 1e-9) and np.all(c_old + h_old <= hi + 1e-9))
                 if not close:
                     start = "cold (the patient's stiffness changed beyond the tolerance)"
+                elif not learns:
+                    learned = (stored.theta, stored.u_ff)
+                    start = "warm (last session's exercise, at this phase's range)"
                 elif not inside:
                     start = "cold (last session's exercise lies outside today's range of motion)"
                 else:
