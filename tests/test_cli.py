@@ -568,3 +568,109 @@ def test_a_study_or_tuning_out_that_is_a_file_is_refused_before_any_work(tmp_pat
 def test_a_controller_named_twice_is_refused_before_any_session(tmp_path):
     _refused(["compare", "--controllers", "pd," * 10000, "--out", str(tmp_path / "c")], "pd 10000 times")
     assert not (tmp_path / "c").exists()
+
+
+# ---- what a new user meets ----------------------------------------------------------------------
+def test_version_is_the_installed_packages():
+    from importlib.metadata import version
+
+    res = runner.invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.output == f"rehab-ilc {version('rehab_ilc')}\n"
+
+
+def test_the_impedance_table_shows_what_the_law_is_judged_by(tmp_path):
+    out = tmp_path / "imp"
+    res = runner.invoke(
+        app, ["simulate", "--preset", "impedance", "--set", "simulation.iterations=2", "--out", str(out)]
+    )
+    assert res.exit_code == 0, res.output
+    assert "impedance residual (N m) and contact force (N)" in res.output and "resid 1" in res.output
+    it = json.loads((out / "summary.json").read_text())["iterations"][-1]
+    row = next(line for line in res.output.splitlines() if line.strip("│ ").startswith("2 "))
+    for value in (*it["rms_impedance_residual"], it["max_contact_force_norm"]):
+        assert f"{value:.3f}"[:-2] in row  # the residuals to 3 decimals, the force to 1
+    paper = runner.invoke(app, ["simulate", *FAST, "--no-figures", "--out", str(tmp_path / "r")])
+    assert "resid 1" not in paper.output and "W_k" in paper.output  # no patient: no residual
+
+
+def test_piped_output_never_splits_a_path(tmp_path):
+    out = tmp_path / ("a-directory-with-a-long-name-" * 5) / "run"
+    out.parent.mkdir()
+    res = runner.invoke(app, ["simulate", *FAST, "--no-figures", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert f"wrote {out}/config.toml, results.nc, summary.json" in res.output.splitlines()
+
+
+def test_a_first_run_says_it_is_compiling_and_a_warm_one_does_not(tmp_path, monkeypatch):
+    import rehab_ilc.core.jit as jit
+    from rehab_ilc.cli import COMPILE_NOTICE
+
+    res = runner.invoke(app, ["simulate", *FAST, "--no-figures", "--out", str(tmp_path / "warm")])
+    assert res.exit_code == 0 and "compiling" not in res.output  # this run's kernels are cached
+    monkeypatch.setattr(jit, "is_cached", lambda dispatcher: False)
+    res = runner.invoke(app, ["simulate", *FAST, "--no-figures", "--out", str(tmp_path / "cold")])
+    assert res.exit_code == 0 and COMPILE_NOTICE in res.output
+    quiet = runner.invoke(app, ["simulate", *FAST, "--no-figures", "-q", "--out", str(tmp_path / "q")])
+    assert quiet.exit_code == 0 and quiet.output == ""
+
+
+def test_ctrl_c_ends_simulate_after_the_running_trial_keeping_the_completed_ones(tmp_path):
+    """Piped, the session prints a line every tenth of its trials; Ctrl-C then ends it after the
+    trial that is running: the completed trials are written (summary.json says interrupted), one
+    line says so, exit 130."""
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    sets = ["simulation.iterations=20000", "simulation.keep_trials=none"]
+    cmd = [sys.executable, "-m", "rehab_ilc.cli", "simulate", "--preset", "robust", "--no-figures", "--out", str(out)]
+    proc = subprocess.Popen(
+        cmd + sum((["--set", s] for s in sets), []), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        from rehab_ilc.cli import COMPILE_NOTICE
+
+        first = proc.stderr.readline()
+        if first.strip() == COMPILE_NOTICE:  # this test run's cache may not hold these kernels yet
+            first = proc.stderr.readline()
+        assert first.startswith("trial 1/20000: RMS e1 "), first
+        second = proc.stderr.readline()
+        assert second.startswith("trial 2000/20000: "), second
+        proc.send_signal(signal.SIGINT)
+        _, rest = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, rest
+    s = json.loads((out / "summary.json").read_text())
+    n = len(s["iterations"])
+    assert 2000 <= n < 20000 and [it["k"] for it in s["iterations"]] == list(range(1, n + 1))
+    assert s["interrupted"] is True and s["interrupted_reason"] == f"SIGINT: stopped after trial {n} of 20000"
+    lines = [line for line in rest.splitlines() if not line.startswith(("trial ", "compiling"))]
+    assert lines == [
+        f"interrupted (SIGINT) after trial {n} of 20000: the completed trials are written to {out} "
+        "(summary.json: interrupted); a session does not resume, rerun it whole"
+    ]
+
+
+def test_a_stop_asked_of_simulate_ends_the_session_between_trials():
+    from rehab_ilc.io.config import load_config
+    from rehab_ilc.simulation.session import simulate
+
+    cfg = load_config(preset="robust", overrides=["simulation.iterations=20"])
+    seen = []
+    result = simulate(cfg, lambda k, m: seen.append(k), stop=lambda: len(seen) >= 7)
+    whole = simulate(cfg)
+    assert [it["k"] for it in result.iterations] == list(range(1, 8))
+    assert result.iterations == whole.iterations[:7]  # the same trials, cut: nothing else changed
+
+
+def test_the_bench_extras_missing_is_one_line_naming_the_checkout_install(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "control", None)  # import control -> ImportError
+    res = runner.invoke(app, ["bench"])
+    assert res.exit_code == 2
+    assert 'in the repository\'s checkout, pip install ".[bench]"' in res.output
+    assert "rehab_ilc[bench]" not in res.output

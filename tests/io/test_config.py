@@ -117,6 +117,9 @@ def test_bad_ranges_are_stated():
 def test_unknown_preset_lists_the_available_ones():
     with pytest.raises(ConfigError, match="paper, robust"):
         load_config(preset="nope")
+    # named as the parameter (no command-line flag in a Python error), with the near miss
+    with pytest.raises(ConfigError, match=r"^preset: unknown preset 'Paper' \(did you mean 'paper'\?\); available: "):
+        load_config(preset="Paper")
 
 
 def test_missing_and_malformed_files(tmp_path):

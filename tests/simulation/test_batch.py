@@ -159,6 +159,18 @@ def _vary_members():
     return base, vary
 
 
+@pytest.mark.parametrize("key", ["simulation.dt", "simulation.iterations", "trajectory.duration"])
+def test_a_key_that_fixes_the_batchs_shape_cannot_vary(key):
+    from rehab_ilc.io.config import ConfigError
+
+    base = load_config(preset="robust")
+    values = {"simulation.dt": [1e-3, 5e-4], "simulation.iterations": [2, 3], "trajectory.duration": [1.0, 2.0]}[key]
+    with pytest.raises(ConfigError, match=rf"^vary: {key}: cannot vary within a batch .*run one batch per value$"):
+        simulate_batch(base, vary={key: values})
+    with pytest.raises(ConfigError, match=rf"^{key}: every member of a batch needs the same value"):
+        simulate_batch([base.replace(**{key: v}) for v in values])
+
+
 def test_vary_gives_the_numbers_of_a_config_per_member():
     """One config and the values that vary: every member's config, metrics, events and logs are
     those of the same member given as its own validated config (and so simulate's)."""

@@ -65,3 +65,29 @@ def test_a_comparison_row_is_its_controllers_own_run():
         np.testing.assert_allclose(row["rms_impedance_residual_first"], it[0]["rms_impedance_residual"], atol=5e-4)
         np.testing.assert_allclose(row["rms_impedance_residual_last"], it[-1]["rms_impedance_residual"], atol=5e-4)
         assert row["max_contact_force_all"] == pytest.approx(max(i["max_contact_force_norm"] for i in it), abs=5e-4)
+
+
+def test_the_comparison_figure_shows_the_residual_with_a_patient(tmp_path, monkeypatch):
+    """With a patient the figure plots each controller's impedance residual (what the impedance
+    laws are judged by) beside its tracking error and contact force; without, the errors alone."""
+    import rehab_ilc.analysis.figures as figures
+
+    saved = []
+    monkeypatch.setattr(figures, "_save", lambda fig, path: saved.append(fig) or path)
+    its = [
+        {
+            "k": k,
+            "rms_error": [0.1 / k, 0.05 / k],
+            "rms_contact_force": [3.0, 4.0],
+            "rms_impedance_residual": [6.0 / k, 8.0 / k],
+        }
+        for k in (1, 2, 3)
+    ]
+    figures.comparison_figure({"pd": its, "combined": its}, tmp_path / "c.png", "t")
+    axes = saved[-1].axes
+    assert len(axes) == 4 and axes[2].get_title().startswith("impedance residual")
+    np.testing.assert_allclose(axes[2].lines[0].get_ydata(), [10.0, 5.0, 10.0 / 3])  # |(6, 8)| / k
+    np.testing.assert_allclose(axes[3].lines[0].get_ydata(), [5.0, 5.0, 5.0])
+    plain = [{"k": k, "rms_error": [0.1, 0.05]} for k in (1, 2)]
+    figures.comparison_figure({"pd": plain}, tmp_path / "p.png", "t")
+    assert len(saved[-1].axes) == 2

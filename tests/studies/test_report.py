@@ -159,6 +159,21 @@ def test_the_study_report_is_one_self_contained_file(study_dir):
     assert f"<tr><td>trials per member</td><td>{trials}</td></tr>" in text
 
 
+def test_the_failure_chart_labels_every_grid_point_by_its_values():
+    """A long label is wrapped over lines, not swapped for a point number beside labels by value."""
+    from rehab_ilc.studies.report import STATUS_ORDER, _failure_figure
+
+    labels = ["controller.kd = [8, 8]", "controller.kd = [400, 400], controller.forgetting = 0.002"]
+    rows = [
+        {"grid_point": g, "label": lab, "members": 6, **dict.fromkeys(STATUS_ORDER, 0), "ok": 6}
+        for g, lab in enumerate(labels)
+    ]
+    fig = _failure_figure(rows)
+    shown = [t.get_text() for t in fig.axes[0].get_xticklabels()]
+    assert [" ".join(t.split()) for t in shown] == labels and not any(t.startswith("point") for t in shown)
+    assert all(len(line) <= 28 for t in shown for line in t.splitlines())
+
+
 def test_the_failure_table_counts_the_stores_statuses(study_dir):
     ds = open_results(study_dir)
     rows = failure_table(ds)

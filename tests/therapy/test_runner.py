@@ -132,9 +132,10 @@ def test_the_cool_down_and_the_next_warm_up_start_from_what_the_blocks_learned(c
     assert warm2["summary"]["start"] == "warm (last session's exercise, at this phase's range)"
     blocks_last = _first_residual(record, [p for p in one if p["kind"] == "exercise"][-1])[1]
     cold_first = _first_residual(record, warm1)[0]
-    # cold, the first repetition is far off; from the blocks' state, near where they ended
-    assert _first_residual(record, cool)[0] < 0.2 * cold_first and _first_residual(record, cool)[0] < 3 * blocks_last
-    assert _first_residual(record, warm2)[0] < 0.2 * cold_first
+    # cold, the first repetition is far off; from the blocks' state at less than half that, though
+    # above where the blocks ended: what was learned on a wider range fits a narrower one in part
+    for warm in (cool, warm2):
+        assert blocks_last < _first_residual(record, warm)[0] < 0.5 * cold_first
     record.close()
     _, record, _ = course
     for s in record.sessions("P1"):

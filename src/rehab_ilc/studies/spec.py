@@ -282,9 +282,9 @@ class BudgetSpec(_Strict):
     """``[budget]``: ``trials`` evaluated gain sets, ``parallel`` of them at once (default: one
     per worker), in the ``order`` the sampler learns them: ``"fixed"`` (rounds of ``parallel``
     trials, each round told in trial order once all of it has run: the same file, seed and
-    ``parallel`` give the same result on any machine) or ``"completion"`` (each trial told as it
-    finishes and the next asked at once: no worker waits for a round's slowest trial, and the
-    result depends on which trial finished first)."""
+    ``parallel`` give the same result run after run, whatever the workers) or
+    ``"completion"`` (each trial told as it finishes and the next asked at once: no worker
+    waits for a round's slowest trial, and the result depends on which trial finished first)."""
 
     trials: Annotated[int, Field(ge=1, le=100_000)] = 60
     parallel: Annotated[int, Field(ge=1, le=1024)] | None = None
