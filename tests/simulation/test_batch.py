@@ -208,7 +208,7 @@ def test_vary_refuses_bad_values_naming_the_key_and_the_member():
         simulate_batch(base, vary={"arm.masses": [[1, 1], [1, -1]]})
     with pytest.raises(ConfigError, match=r"arm\.bogus: unknown key"):
         simulate_batch(base, vary={"arm.bogus": [1]})
-    with pytest.raises(ValueError, match=r"simulation\.dt: every member"):
+    with pytest.raises(ConfigError, match=r"vary: simulation\.dt: cannot vary within a batch"):
         simulate_batch(base, vary={"simulation.dt": [1e-3, 5e-4]})
     with pytest.raises(TypeError, match="one base Config"):
         simulate_batch([base], vary={"noise.seed": [1]})

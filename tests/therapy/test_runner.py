@@ -115,16 +115,10 @@ def _first_residual(record, phase):
 
 def test_the_cool_down_and_the_next_warm_up_start_from_what_the_blocks_learned(course, tmp_path):
     """A cool-down starts from this session's blocks, the next session's warm-up from the last
-    session's, each on its own smaller range of the same exercise; a phase at another frequency
-    (the course's, 0.5 Hz against blocks at 1 Hz) starts cold."""
-    same = {
-        **SHORT,
-        "phases": [dict(p, frequency=1.0) if p["kind"] in ("warm_up", "cool_down") else p for p in SHORT["phases"]],
-    }
-    runner, record = _runner(tmp_path / "r.sqlite", same)
-    runner.run_session()
-    runner.run_session()
-    one, two = (record.phases(s["id"]) for s in record.sessions("P1"))
+    session's, each on its own smaller range of the same exercise (1 Hz, as the blocks); a phase
+    at another frequency starts cold."""
+    _, record, _ = course
+    one, two = (record.phases(s["id"]) for s in record.sessions("P1")[:2])
     by = lambda phases, kind: next(p for p in phases if p["kind"] == kind)  # noqa: E731
     cool, warm1, warm2 = by(one, "cool_down"), by(one, "warm_up"), by(two, "warm_up")
     assert cool["summary"]["start"] == "warm (this session's exercise, at this phase's range)"
@@ -136,11 +130,12 @@ def test_the_cool_down_and_the_next_warm_up_start_from_what_the_blocks_learned(c
     # above where the blocks ended: what was learned on a wider range fits a narrower one in part
     for warm in (cool, warm2):
         assert blocks_last < _first_residual(record, warm)[0] < 0.5 * cold_first
-    record.close()
-    _, record, _ = course
-    for s in record.sessions("P1"):
-        phases = record.phases(s["id"])
-        assert by(phases, "cool_down")["summary"]["start"] == "cold"  # its 0.5 Hz against the blocks' 1 Hz
+    slow = {**SHORT, "phases": [dict(p, frequency=0.5) if p["kind"] == "cool_down" else p for p in SHORT["phases"]]}
+    runner, other = _runner(tmp_path / "r.sqlite", slow)
+    runner.run_session()
+    (session,) = other.sessions("P1")
+    assert by(other.phases(session["id"]), "cool_down")["summary"]["start"] == "cold"
+    other.close()
 
 
 def test_therapist_limits_are_the_sessions_hard_limits(course):

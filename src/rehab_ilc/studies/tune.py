@@ -552,18 +552,24 @@ def trial_numbers(study) -> dict[int, int]:
 
 
 def trials_done(out: str | os.PathLike[str]) -> int:
-    """How many of a tuning's trials ``out``'s storage holds finished (0 when it has none yet)."""
-    import optuna
+    """How many of a tuning's trials ``out``'s storage holds finished, as :func:`_counted` counts
+    them (0 when it has none yet). Read from the SQLite file opened read-only, with Optuna's
+    schema's two tables: opening it through Optuna would create or stamp its tables, and a
+    tuning may be creating them this instant."""
+    import sqlite3
 
     path = Path(out) / STORAGE
     if not path.is_file():
         return 0
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    query = (
+        "SELECT count(*) FROM trials WHERE state = 'COMPLETE' OR (state = 'FAIL' AND trial_id IN "
+        "(SELECT trial_id FROM trial_user_attributes WHERE key = 'error'))"
+    )
     try:
-        study = optuna.load_study(study_name=STUDY_NAME, storage=f"sqlite:///{path}")
-    except KeyError:  # the storage was made, the study not yet
+        with contextlib.closing(sqlite3.connect(f"{path.absolute().as_uri()}?mode=ro", uri=True, timeout=5)) as db:
+            return int(db.execute(query).fetchone()[0])
+    except sqlite3.Error:  # not made yet (no tables), or held locked for longer than the timeout
         return 0
-    return _counted(study)
 
 
 def _best(study):
