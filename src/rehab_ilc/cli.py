@@ -231,7 +231,7 @@ def _write_atomically(out: Path, overwrite: bool, write) -> None:
 
 
 COMPILE_NOTICE = (
-    "compiling the kernels: the first run after installing or changing rehab_ilc, about 30-60 s on two cores; "
+    "compiling the kernels: the first run after installing or changing rehab_ilc, about a minute on two cores; "
     "later runs load them from numba's cache"
 )
 
