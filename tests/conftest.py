@@ -57,7 +57,13 @@ def rng():
 def pytest_collection_modifyitems(config, items):
     root = config.rootpath
     for item in items:
-        group = "realtime" if item.get_closest_marker("realtime") else str(item.path.relative_to(root))
+        group = (
+            "realtime"
+            if item.get_closest_marker("realtime")
+            else item.nodeid
+            if item.get_closest_marker("spread")
+            else str(item.path.relative_to(root))
+        )
         item.add_marker(pytest.mark.xdist_group(group))
 
 

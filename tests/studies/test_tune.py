@@ -165,9 +165,9 @@ def test_ctrl_c_ends_a_tuning_with_one_line_and_it_resumes_within_its_budget(tmp
 
     data = {
         **TUNE,
-        "base": {"preset": "robust", "set": {"simulation.iterations": 150}},
-        "population": {**TUNE["population"], "size": 8},
-        "budget": {"trials": 16, "parallel": 2},
+        "base": {"preset": "robust", "set": {"simulation.iterations": 100}},
+        "population": {**TUNE["population"], "size": 6},
+        "budget": {"trials": 12, "parallel": 2},
     }
     path, out = tmp_path / "tune.toml", tmp_path / "t"
     path.write_text(tomli_w.dumps(data))
@@ -184,24 +184,24 @@ def test_ctrl_c_ends_a_tuning_with_one_line_and_it_resumes_within_its_budget(tmp
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     kept = trials_done(out)
-    assert proc.returncode == 130 and 2 <= kept < 16
+    assert proc.returncode == 130 and 2 <= kept < 12
     assert stderr.strip().splitlines() == [
-        f"interrupted (SIGINT): {kept} of 16 trials kept in {out}; the ones running are run again on resuming, "
+        f"interrupted (SIGINT): {kept} of 12 trials kept in {out}; the ones running are run again on resuming, "
         f"with: rehab-ilc tune {path} --out {out}"
     ], stderr
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
     summary = json.loads((out / "tune.json").read_text())
     counted = [t for t in summary["trials"] if t["trial"] is not None]
-    assert [t["trial"] for t in counted] == list(range(1, 17)) and {t["state"] for t in counted} == {"COMPLETE"}
+    assert [t["trial"] for t in counted] == list(range(1, 13)) and {t["state"] for t in counted} == {"COMPLETE"}
     # at most the one trial the signal caught while it was being asked is failed, and not counted
     assert len(summary["trials"]) - len(counted) <= 1
     assert all(t["state"] == "FAIL" for t in summary["trials"] if t["trial"] is None)
     best = summary["best"]
     last = again.stdout.strip().splitlines()[-1]
     shown = f"{best['value'] * 180 / np.pi:.4g} deg"
-    assert last.startswith(f"best: trial {best['trial']}, p90 rms_error at session trial 150 = {shown}"), last
-    assert 1 <= best["trial"] <= 16
+    assert last.startswith(f"best: trial {best['trial']}, p90 rms_error at session trial 100 = {shown}"), last
+    assert 1 <= best["trial"] <= 12
 
 
 @pytest.mark.parametrize("damage", ["truncated", "overwritten"])

@@ -207,7 +207,7 @@ class RigDevice:
 
     def run(self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None) -> Block:
         """As :meth:`SimulatedDevice.run`, in real time on the rig."""
-        from ..realtime.device import UdpDevice
+        from ..realtime.device import DeviceError, UdpDevice
         from ..realtime.loop import RealtimeSession
 
         if self.make is not None:
@@ -232,6 +232,8 @@ class RigDevice:
             if self._stop_reason is not None:  # asked to stop between two blocks
                 session.supervisor.request_estop(self._stop_reason)
             result = session.run()
+        except DeviceError as err:  # a rig latched by the phase before, gone, or that never answered
+            raise RigStopped(str(err)) from None
         finally:
             self._active = None
         rt = result.realtime or {}
@@ -243,7 +245,8 @@ class RigDevice:
 
 
 class RigStopped(RuntimeError):
-    """The supervisor stopped the arm during a phase: the session ends there."""
+    """The supervisor stopped the arm during a phase, or the rig could not run the phase (latched
+    by the phase before, gone, never answered): the session ends there."""
 
 
 class Terminated(BaseException):
