@@ -7,7 +7,7 @@ import json
 import math
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import typer
 
@@ -85,6 +85,12 @@ def _stop_on_signals(raise_now=lambda: True):
     finally:
         for sig in previous:
             signal.signal(sig, signal.SIG_IGN)
+
+
+def _end_on_signal(message: str, signum: int) -> NoReturn:
+    """A command's last line after SIGINT or SIGTERM ended it: what was kept; exit 128 + the signal."""
+    typer.secho(message, fg=typer.colors.YELLOW, err=True)
+    raise typer.Exit(128 + signum)
 
 
 def signal_name(signum: int) -> str:
@@ -196,13 +202,11 @@ def simulate(
     if not quiet:
         _table(result.iterations, console)
     if caught:
-        typer.secho(
+        _end_on_signal(
             f"interrupted ({name}) after trial {len(result.iterations)} of {cfg.simulation.iterations}: the completed "
             f"trials are written to {out} (summary.json: interrupted); a session does not resume, rerun it whole",
-            fg=typer.colors.YELLOW,
-            err=True,
+            caught[0],
         )
-        raise typer.Exit(128 + caught[0])
     if result.diverged:
         d = result.diverged_at
         typer.secho(
@@ -559,13 +563,11 @@ def _study_interrupted(stop: _Interrupted, prepared, study_file: Path, out: Path
 
     store = RunStore(out, prepared.plan.size, prepared.spec.chunk)
     done = len(store.done())
-    typer.secho(
+    _end_on_signal(
         f"interrupted ({stop.name}): {done} of {store.n_chunks} chunks kept in {out}/results.zarr; "
         f"resume with: rehab-ilc study {study_file} --out {out}",
-        fg=typer.colors.YELLOW,
-        err=True,
+        stop.signum,
     )
-    raise typer.Exit(128 + stop.signum)
 
 
 @app.command()
@@ -630,13 +632,11 @@ def _tune_interrupted(stop: _Interrupted, prepared, tune_file: Path, out: Path) 
     from .studies.tune import trials_done
 
     done = trials_done(out)
-    typer.secho(
+    _end_on_signal(
         f"interrupted ({stop.name}): {done} of {prepared.spec.budget.trials} trials kept in {out}; the ones "
         f"running are run again on resuming, with: rehab-ilc tune {tune_file} --out {out}",
-        fg=typer.colors.YELLOW,
-        err=True,
+        stop.signum,
     )
-    raise typer.Exit(128 + stop.signum)
 
 
 @app.command("report")
@@ -866,13 +866,11 @@ def rig_run(
             f"({100 * rt['missed_fraction']:.3f} %); trial samples skipped {rt['skipped_samples']}"
         )
     if caught:
-        typer.secho(
+        _end_on_signal(
             f"interrupted ({signal.Signals(caught[0]).name}): the arm was vented; {len(result.iterations)} "
             f"completed trial(s) saved in {out}",
-            fg=typer.colors.YELLOW,
-            err=True,
+            caught[0],
         )
-        raise typer.Exit(128 + caught[0])
     if rt["supervisor"] != "running":
         typer.secho(
             f"stopped: {rt['stop_reason']}; {len(result.iterations)} completed trial(s) saved in {out}",
