@@ -66,18 +66,29 @@ def _workers(pid):
     ]
 
 
-def test_a_study_killed_twice_resumes_to_simulate_batchs_numbers(tmp_path):
+def _study_with_a_chunk_done(tmp_path):
+    """``rehab-ilc study`` of STUDY on two workers, once its first chunk's marker is written:
+    ``(study file, --out, the process)``, the process still running (killed if it is not)."""
     study = tmp_path / "study.toml"
     study.write_text(STUDY)
     out = tmp_path / "run"
+    proc = _cli("study", str(study), "--out", str(out), "--workers", "2", "--no-report")
+    deadline = time.monotonic() + 600
+    while not _marks(out) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    if proc.poll() is not None:
+        pytest.fail(f"the study ended before its first chunk could be seen: {proc.communicate()}")
+    if not _marks(out):
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("no chunk within 600 s")
+    return study, out, proc
+
+
+def test_a_study_killed_twice_resumes_to_simulate_batchs_numbers(tmp_path):
+    study, out, proc = _study_with_a_chunk_done(tmp_path)
     prepared = load_study(study)
     store_chunks = -(-prepared.plan.size // 2)
-    proc = _cli("study", str(study), "--out", str(out), "--workers", "2", "--no-report")
     try:
-        deadline = time.monotonic() + 600
-        while not _marks(out) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.005)
-        assert proc.poll() is None, proc.communicate()
         # a worker dies mid-study: Dask runs its chunks elsewhere
         workers = _workers(proc.pid)
         assert len(workers) == 2
@@ -132,15 +143,8 @@ def test_ctrl_c_ends_a_study_with_one_line_and_it_resumes(tmp_path):
     """Ctrl-C at the terminal reaches the whole process group, the LocalCluster's workers too:
     the command says in one line what the store kept and how to resume, with no worker's
     traceback, exits 130, and the command it names finishes the study."""
-    study = tmp_path / "study.toml"
-    study.write_text(STUDY)
-    out = tmp_path / "run"
-    proc = _cli("study", str(study), "--out", str(out), "--workers", "2", "--no-report")
+    study, out, proc = _study_with_a_chunk_done(tmp_path)
     try:
-        deadline = time.monotonic() + 600
-        while not _marks(out) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.005)
-        assert proc.poll() is None, proc.communicate()
         os.killpg(proc.pid, signal.SIGINT)  # what the terminal does on Ctrl-C
         _, stderr = proc.communicate(timeout=120)
     finally:

@@ -529,11 +529,7 @@ def _search(client: Client, prepared: PreparedTune, study, progress) -> int:
 def _counted(study) -> int:
     """The trials the budget counts: evaluated gain sets, and those the config refused (a trial
     failed by a kill, as older runs marked them, is not counted: it was asked again)."""
-    import optuna
-
-    TrialState = optuna.trial.TrialState
-    done = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL))
-    return sum(t.state == TrialState.COMPLETE or "error" in t.user_attrs for t in done)
+    return len(trial_numbers(study))
 
 
 def trial_numbers(study) -> dict[int, int]:
