@@ -43,7 +43,7 @@ def _measure(lanes: int, steps: int, raised: bool) -> dict:
     from rehab_ilc.io.config import load_config
     from rehab_ilc.models import arm
     from rehab_ilc.models.arm import chain_trig, forward_dynamics_trig
-    from rehab_ilc.simulation.session import Member
+    from rehab_ilc.simulation.member import Member
 
     # the series of models.arm.rotate, its coefficients
     S3, S5, S7, C4, C6, C8 = arm._S3, arm._S5, arm._S7, arm._C4, arm._C6, arm._C8

@@ -10,11 +10,11 @@ import numba
 import numpy as np
 
 from rehab_ilc.control.laws import LawOut, Learned, Measured, Reference, control_step
-from rehab_ilc.core.jit import leaf as njit  # as the package compiles them: no reference counting
 from rehab_ilc.core.plant import N_STATE, fresh_trig, plant_derivative, rk4_step
-from rehab_ilc.core.random import pcg64_state, standard_normals_into
 from rehab_ilc.io.config import load_config
 from rehab_ilc.models.arm import forward_dynamics
+from rehab_ilc.numerics.jit import leaf as njit  # as the package compiles them: no reference counting
+from rehab_ilc.numerics.random import pcg64_state, standard_normals_into
 from rehab_ilc.simulation import session as S
 
 
@@ -115,7 +115,7 @@ def measure(n: int = 2_000_000) -> dict:
         ("plant derivative", lambda m: _deriv(plant, m, x, u, k, f, fresh_trig())),
         ("RK4 step", lambda m: _rk4(plant, m, x, u, k, x.copy(), f, fresh_trig())),
         ("adaptive law (control_step)", lambda m: _ctrl(ctrl, m, *ctrl_args)),
-        ("standard normal (core.random)", lambda m: _normals(pcg64_state(1), m, block)),
+        ("standard normal (numerics.random)", lambda m: _normals(pcg64_state(1), m, block)),
         ("standard normal (Generator)", lambda m: _generator_normals(np.random.default_rng(1), m, block)),
     )
     out = {}

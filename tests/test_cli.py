@@ -602,7 +602,7 @@ def test_piped_output_never_splits_a_path(tmp_path):
 
 
 def test_a_first_run_says_it_is_compiling_and_a_warm_one_does_not(tmp_path, monkeypatch):
-    import rehab_ilc.core.jit as jit
+    import rehab_ilc.numerics.jit as jit
     from rehab_ilc.cli import COMPILE_NOTICE
 
     res = runner.invoke(app, ["simulate", *FAST, "--no-figures", "--out", str(tmp_path / "warm")])

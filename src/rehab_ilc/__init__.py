@@ -30,7 +30,7 @@ _EXPORTS = {
     "simulate": "rehab_ilc.simulation.session",
     "simulate_batch": "rehab_ilc.simulation.batch",
     "BatchResult": "rehab_ilc.simulation.batch",
-    "SessionResult": "rehab_ilc.simulation.session",
+    "SessionResult": "rehab_ilc.simulation.result",
     "write_outputs": "rehab_ilc.io.results",
     "open_results": "rehab_ilc.io.results",
     "check_stability": "rehab_ilc.control.stability",

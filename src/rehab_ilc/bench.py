@@ -56,7 +56,9 @@ def _scenario():
 def bench_trial(repeat: int = 200) -> dict:
     """One compiled trial (kernel only) and one trial of a session (with metrics and learning)."""
     from .simulation.kernel import Exercise, Learned, Stepping, TrialNoise, run_trial
-    from .simulation.session import Member, TrialLog, simulate
+    from .simulation.member import Member
+    from .simulation.result import TrialLog
+    from .simulation.session import simulate
 
     cfg = _scenario()
     mem = Member(cfg)

@@ -244,7 +244,7 @@ def _compile_notice(quiet: bool) -> str:
     """Say, before a first run, that the kernels are being compiled (a run is otherwise silent
     for its first minute): a line on stderr, where a pipe or a log sees it too, and the text
     for a progress bar's status. Nothing when they are cached, or with --quiet."""
-    from .core.jit import is_cached
+    from .numerics.jit import is_cached
     from .simulation.kernel import session_trials
 
     if quiet or is_cached(session_trials):
@@ -596,7 +596,7 @@ def tune(
     finally:
         checking.stop()
 
-    from .io.results import METRIC_UNITS
+    from .simulation.datasets import METRIC_UNITS
     from .studies.report import unit_scale
 
     # the objective as the report shows it: radians in degrees, with its unit
@@ -928,11 +928,11 @@ def rig_reset(
     key_file: Path | None = typer.Option(None, "--key-file", help=_KEY_HELP),
 ):
     """Stage 1 of a restart (needs the rig's key): clear the latch; the rig stays vented until a session commands it."""
-    from .realtime import packets as P
+    from .realtime import packets
     from .realtime.device import admin
 
-    flags = _device_call(admin, rig, P.C_RESET, key_file)
-    if flags & P.F_LATCHED:
+    flags = _device_call(admin, rig, packets.C_RESET, key_file)
+    if flags & packets.F_LATCHED:
         _fail(f"{rig}: the rig acknowledged the reset but is still latched (flags {flags:#x})", 1)
     typer.echo(
         f"{rig}: reset confirmed: latch cleared, vented; the next `rehab-ilc rig run` homes the arm "
@@ -946,10 +946,10 @@ def rig_shutdown(
     key_file: Path | None = typer.Option(None, "--key-file", help=_KEY_HELP),
 ):
     """Ask the rig server to vent and exit (needs the rig's key); exit 0 once it confirmed."""
-    from .realtime import packets as P
+    from .realtime import packets
     from .realtime.device import admin
 
-    _device_call(admin, rig, P.C_SHUTDOWN, key_file)
+    _device_call(admin, rig, packets.C_SHUTDOWN, key_file)
     typer.echo(f"{rig}: shutdown confirmed: vented, the rig server stops")
 
 

@@ -147,7 +147,8 @@ def test_the_session_filters_with_the_configured_butterworth(edges, exercise, us
 
     from rehab_ilc.control.learning_kernels import QF_CODES
     from rehab_ilc.io.config import load_config
-    from rehab_ilc.simulation.session import Member, simulate
+    from rehab_ilc.simulation.member import Member
+    from rehab_ilc.simulation.session import simulate
 
     cfg = load_config(
         preset="paper",
@@ -194,7 +195,8 @@ def test_the_q_filter_follows_each_sessions_own_exercise():
     from rehab_ilc.control.learning_kernels import QF_GUST, QF_PERIODIC
     from rehab_ilc.io.config import load_config
     from rehab_ilc.simulation.batch import simulate_batch
-    from rehab_ilc.simulation.session import Member, Setup, simulate
+    from rehab_ilc.simulation.member import Member, Setup
+    from rehab_ilc.simulation.session import simulate
 
     over = ["simulation.iterations=3"]
     closed = load_config(preset="robust", overrides=over)

@@ -92,7 +92,7 @@ def test_d_type_ilc_learns_the_repeating_part():
 
 LAW_MODULE = '''
 """A law defined outside the package: tau = clip(K_P e + K_D e', +-limit), limit = ki[0]."""
-from rehab_ilc.core.jit import leaf_inline
+from rehab_ilc.numerics.jit import leaf_inline
 
 
 @leaf_inline

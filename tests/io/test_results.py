@@ -5,7 +5,8 @@ import pytest
 import xarray as xr
 
 from rehab_ilc.io.config import load_config
-from rehab_ilc.io.results import open_results, session_dataset, write_netcdf
+from rehab_ilc.io.results import open_results, write_netcdf
+from rehab_ilc.simulation.datasets import session_dataset
 from rehab_ilc.simulation.session import simulate
 
 

@@ -12,7 +12,8 @@ from rehab_ilc.models.actuator import (
     pam_torque_into,
     pressure_for_force,
 )
-from rehab_ilc.simulation.session import plant_params, simulate
+from rehab_ilc.simulation.build import plant_params
+from rehab_ilc.simulation.session import simulate
 
 
 def pam(*overrides):

@@ -43,7 +43,7 @@ def test_energy_conserved_without_torque_or_gravity():
     """RK4 of the free arm conserves kinetic energy: a check of M, C and the integrator together."""
     from rehab_ilc.core.plant import N_STATE, fresh_trig, rk4_step
     from rehab_ilc.io.config import validate
-    from rehab_ilc.simulation.session import plant_params
+    from rehab_ilc.simulation.build import plant_params
 
     arm = TwoLinkArm(gravity=0.0)
     plant = plant_params(validate({"arm": {"gravity": 0.0}}))

@@ -7,7 +7,7 @@ from rehab_ilc.core.plant import N_STATE, fresh_trig, plant_derivative
 from rehab_ilc.io.config import load_config
 from rehab_ilc.models.contact import cuff_force_into, lowpass_coefficient
 from rehab_ilc.models.patient import patient_torque_into, stiffness_multipliers, voluntary_torque
-from rehab_ilc.simulation.session import patient_params, plant_params
+from rehab_ilc.simulation.build import patient_params, plant_params
 
 
 def test_static_cuff_deflection_gives_the_spring_force():

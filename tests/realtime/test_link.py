@@ -15,56 +15,55 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rehab_ilc.io.config import load_config
-from rehab_ilc.realtime import link as L
-from rehab_ilc.realtime import packets as P
+from rehab_ilc.realtime import link, packets
 from rehab_ilc.realtime.device import Command, DeviceError, UdpDevice
 
 
 # ---- key files ----------------------------------------------------------------------------------
 def test_a_new_key_is_private_and_reads_back(tmp_path):
     path = tmp_path / "k.key"
-    key = L.create_key(path)
+    key = link.create_key(path)
     assert len(key) == 32 and stat.S_IMODE(path.stat().st_mode) == 0o600
-    assert L.load_key(path) == key
-    assert L.create_key(path) != key  # a new secret each time
+    assert link.load_key(path) == key
+    assert link.create_key(path) != key  # a new secret each time
 
 
 def test_a_key_others_can_read_or_of_the_wrong_size_is_refused(tmp_path):
     path = tmp_path / "k.key"
-    L.create_key(path)
+    link.create_key(path)
     os.chmod(path, 0o644)
-    with pytest.raises(L.KeyFileError, match="mode 0600"):
-        L.load_key(path)
+    with pytest.raises(link.KeyFileError, match="mode 0600"):
+        link.load_key(path)
     short = tmp_path / "short.key"
     short.write_bytes(b"x" * 16)
     os.chmod(short, 0o600)
-    with pytest.raises(L.KeyFileError, match="32 bytes"):
-        L.load_key(short)
-    link = tmp_path / "link.key"
-    os.symlink(short, link)
-    with pytest.raises(L.KeyFileError):
-        L.load_key(link)
-    with pytest.raises(L.KeyFileError, match="rig serve"):
-        L.load_key(tmp_path / "missing.key")
+    with pytest.raises(link.KeyFileError, match="32 bytes"):
+        link.load_key(short)
+    key_link = tmp_path / "link.key"
+    os.symlink(short, key_link)
+    with pytest.raises(link.KeyFileError):
+        link.load_key(key_link)
+    with pytest.raises(link.KeyFileError, match="rig serve"):
+        link.load_key(tmp_path / "missing.key")
 
 
 def test_a_key_directory_others_can_enter_is_refused(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
     (tmp_path / "rehab_ilc").mkdir(mode=0o777)
     os.chmod(tmp_path / "rehab_ilc", 0o777)
-    with pytest.raises(L.KeyFileError, match="mode 0700"):
-        L.runtime_dir()
+    with pytest.raises(link.KeyFileError, match="mode 0700"):
+        link.runtime_dir()
     os.chmod(tmp_path / "rehab_ilc", 0o700)
-    assert L.default_key_path(47800) == tmp_path / "rehab_ilc" / "rig-47800.key"
+    assert link.default_key_path(47800) == tmp_path / "rehab_ilc" / "rig-47800.key"
 
 
 def test_the_key_is_found_by_option_then_environment_then_port(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
-    monkeypatch.delenv(L.KEY_ENV, raising=False)
-    assert L.key_path(5) == tmp_path / "rehab_ilc" / "rig-5.key"
-    monkeypatch.setenv(L.KEY_ENV, str(tmp_path / "env.key"))
-    assert L.key_path(5) == tmp_path / "env.key"
-    assert L.key_path(5, tmp_path / "given.key") == tmp_path / "given.key"
+    monkeypatch.delenv(link.KEY_ENV, raising=False)
+    assert link.key_path(5) == tmp_path / "rehab_ilc" / "rig-5.key"
+    monkeypatch.setenv(link.KEY_ENV, str(tmp_path / "env.key"))
+    assert link.key_path(5) == tmp_path / "env.key"
+    assert link.key_path(5, tmp_path / "given.key") == tmp_path / "given.key"
 
 
 # ---- descriptions ---------------------------------------------------------------------------
@@ -81,9 +80,9 @@ def test_the_key_is_found_by_option_then_environment_then_port(tmp_path, monkeyp
     ],
 )
 def test_descriptions_differ_in_exactly_the_fields_that_make_another_arm(other, overrides, names):
-    a = L.describe(load_config(preset="impedance"))
-    b = L.describe(load_config(preset=other, overrides=overrides))
-    diff = L.differences(a, b)
+    a = link.describe(load_config(preset="impedance"))
+    b = link.describe(load_config(preset=other, overrides=overrides))
+    diff = link.differences(a, b)
     assert len(diff) == len(names) and all(n in d for n, d in zip(names, diff, strict=False)), diff
 
 
@@ -111,25 +110,27 @@ def _exchange(rig, s, data, port=None):
     time.sleep(0.0005)
     rig._drain(time.monotonic())
     time.sleep(0.0005)
-    return [d for d, _ in P.datagrams(s)]
+    return [d for d, _ in packets.datagrams(s)]
 
 
 def _session(rig, s, data):
     """``data`` to the rig's session port: where a session's commands and controls go."""
-    return _exchange(rig, s, data, L.session_port(rig.port))
+    return _exchange(rig, s, data, link.session_port(rig.port))
 
 
-def _handshake_by_hand(rig, s, purpose=P.H_SESSION, limits=P.NO_LIMITS, welcome=None):
+def _handshake_by_hand(rig, s, purpose=packets.H_SESSION, limits=packets.NO_LIMITS, welcome=None):
     """The handshake from the link's documentation, done without the library's client."""
     nonce = os.urandom(16)
-    replies = _exchange(rig, s, P.encode_hello(rig.key, time.monotonic(), purpose, nonce, L.describe(rig.cfg), limits))
-    h, _ = P.header(replies[-1])
-    assert h.kind == P.WELCOME and P.authentic(replies[-1], rig.key, h.length)
-    w, _ = P.decode(h, replies[-1])
+    replies = _exchange(
+        rig, s, packets.encode_hello(rig.key, time.monotonic(), purpose, nonce, link.describe(rig.cfg), limits)
+    )
+    h, _ = packets.header(replies[-1])
+    assert h.kind == packets.WELCOME and packets.authentic(replies[-1], rig.key, h.length)
+    w, _ = packets.decode(h, replies[-1])
     assert w.client_nonce == nonce
     if welcome is not None:
         welcome.append(w)
-    return w.session, L.session_key(rig.key, nonce, w.rig_nonce, w.session)
+    return w.session, link.session_key(rig.key, nonce, w.rig_nonce, w.session)
 
 
 def test_a_session_opens_by_hand_binds_on_its_first_command_and_ends_with_bye(rig):
@@ -137,22 +138,22 @@ def test_a_session_opens_by_hand_binds_on_its_first_command_and_ends_with_bye(ri
     try:
         sid, ks = _handshake_by_hand(rig, s)
         assert rig.session.id == sid and not rig.session.bound
-        _session(rig, s, P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 0, 0, (1.0, 2.0, 0.0, 0.0)))
+        _session(rig, s, packets.encode_command(ks, sid, 0, 0.0, packets.M_TORQUE, 0, 0, (1.0, 2.0, 0.0, 0.0)))
         assert rig.session.bound and rig.session.addr == s.getsockname() and list(rig.cmd[:2]) == [1.0, 2.0]
-        replies = _session(rig, s, P.encode_control(ks, sid, 1, 0.0, P.C_BYE, b"n" * 16))
-        ack = P.decode(P.header(replies[-1])[0], replies[-1])[0]
-        assert ack.action == P.C_BYE and ack.nonce == b"n" * 16 and rig.session is None and not rig.active
+        replies = _session(rig, s, packets.encode_control(ks, sid, 1, 0.0, packets.C_BYE, b"n" * 16))
+        ack = packets.decode(packets.header(replies[-1])[0], replies[-1])[0]
+        assert ack.action == packets.C_BYE and ack.nonce == b"n" * 16 and rig.session is None and not rig.active
     finally:
         s.close()
 
 
 def _bound_session(rig):
     """A session bound to a fresh socket (the controller), the rig vented and idle again."""
-    rig.state_flags, rig.active, rig.mode = P.F_VENTED, False, P.M_VENT
+    rig.state_flags, rig.active, rig.mode = packets.F_VENTED, False, packets.M_VENT
     rig.session = None
     ctl = _sock()
     sid, ks = _handshake_by_hand(rig, ctl)
-    _session(rig, ctl, P.encode_command(ks, sid, 0, 0.0, P.M_VENT, 0, 0, (0.0,) * 4))
+    _session(rig, ctl, packets.encode_command(ks, sid, 0, 0.0, packets.M_VENT, 0, 0, (0.0,) * 4))
     rig.cmd[:] = 0.0
     return ctl, sid, ks
 
@@ -168,22 +169,24 @@ def _hostile(kind, sid, ks, captured, noise, seq):
     if kind == 0:
         return noise
     if kind == 1:
-        return P.encode_command(_WRONG, sid, seq, 0.0, P.M_TORQUE, 1, 1, (500.0, 500.0, 0.0, 0.0))
+        return packets.encode_command(_WRONG, sid, seq, 0.0, packets.M_TORQUE, 1, 1, (500.0, 500.0, 0.0, 0.0))
     if kind == 2:
-        return P.encode_command(_WRONG, seq & 0xFFFFFFFF, seq, 0.0, P.M_TORQUE, 1, 1, (500.0, 0.0, 0.0, 0.0))
+        return packets.encode_command(
+            _WRONG, seq & 0xFFFFFFFF, seq, 0.0, packets.M_TORQUE, 1, 1, (500.0, 0.0, 0.0, 0.0)
+        )
     if kind == 3:
-        return P.encode_control(None, 0, seq, 0.0, P.C_RESET)
+        return packets.encode_control(None, 0, seq, 0.0, packets.C_RESET)
     if kind == 4:
-        return P.encode_hello(
+        return packets.encode_hello(
             _WRONG,
             time.monotonic(),
-            P.H_SESSION,
+            packets.H_SESSION,
             noise[:16].ljust(16, b"\0"),
-            P.Description(0, 1, 1e-3, *(bytes(8),) * 4),
+            packets.Description(0, 1, 1e-3, *(bytes(8),) * 4),
         )
     if kind == 5:
         return captured
-    return P.encode_command(ks, sid, seq, 0.0, P.M_TORQUE, 1, 1, (500.0, 500.0, 0.0, 0.0))
+    return packets.encode_command(ks, sid, seq, 0.0, packets.M_TORQUE, 1, 1, (500.0, 500.0, 0.0, 0.0))
 
 
 @settings(
@@ -202,19 +205,21 @@ def _hostile(kind, sid, ks, captured, noise, seq):
 def test_no_hostile_packet_moves_the_rig_or_changes_its_peer(rig, attacks):
     ctl, sid, ks = _bound_session(rig)
     try:
-        captured = P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 1, 1, (99.0, 99.0, 0.0, 0.0))  # seq 0: used already
+        captured = packets.encode_command(
+            ks, sid, 0, 0.0, packets.M_TORQUE, 1, 1, (99.0, 99.0, 0.0, 0.0)
+        )  # seq 0: used already
         peer, accepted, dropped = rig.session.addr, rig.link.accepted, rig.link.n_dropped
         for kind, noise, seq in attacks:
             packet = _hostile(kind, sid, ks, captured, noise, seq)
             heard = _exchange(rig, _STRANGER, packet)
             # the same at the session port: connected to the controller, it is not even delivered
             heard += _session(rig, _STRANGER, packet)
-            assert all(P.header(d)[0].kind != P.SENSOR for d in heard)
+            assert all(packets.header(d)[0].kind != packets.SENSOR for d in heard)
         assert rig.session is not None and rig.session.id == sid and rig.session.addr == peer
         assert rig.link.accepted == accepted and rig.link.n_dropped == dropped + len(attacks)
-        assert not rig.active and not rig.cmd.any() and rig.state_flags == P.F_VENTED
+        assert not rig.active and not rig.cmd.any() and rig.state_flags == packets.F_VENTED
         # the controller's own next command still works
-        _session(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, packets.encode_command(ks, sid, 1, 0.0, packets.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         assert rig.active and rig.cmd[0] == 1.0
     finally:
         ctl.close()
@@ -225,23 +230,27 @@ def test_a_replayed_hello_gets_nothing_and_a_stale_one_is_dropped(rig):
     s, other = _sock(), _sock()
     try:
         nonce = os.urandom(16)
-        hello = P.encode_hello(rig.key, time.monotonic(), P.H_SESSION, nonce, L.describe(rig.cfg))
+        hello = packets.encode_hello(rig.key, time.monotonic(), packets.H_SESSION, nonce, link.describe(rig.cfg))
         welcome = _exchange(rig, s, hello)
-        assert P.header(welcome[-1])[0].kind == P.WELCOME
+        assert packets.header(welcome[-1])[0].kind == packets.WELCOME
         sid = rig.session.id
         dropped = rig.link.n_dropped
         assert _exchange(rig, other, hello) == []  # replayed from elsewhere: its nonce was seen
-        old = P.encode_hello(rig.key, time.monotonic() - 60, P.H_SESSION, os.urandom(16), L.describe(rig.cfg))
+        old = packets.encode_hello(
+            rig.key, time.monotonic() - 60, packets.H_SESSION, os.urandom(16), link.describe(rig.cfg)
+        )
         assert _exchange(rig, other, old) == []
         assert rig.link.n_dropped == dropped + 2 and rig.link.dropped["stale or replayed hello"] >= 2
         # the same client asking again (its WELCOME lost; resent with a new stamp, the same
         # nonce) gets the same WELCOME, and no other session opened
-        again = P.encode_hello(rig.key, time.monotonic(), P.H_SESSION, nonce, L.describe(rig.cfg))
+        again = packets.encode_hello(rig.key, time.monotonic(), packets.H_SESSION, nonce, link.describe(rig.cfg))
         assert _exchange(rig, s, again) == welcome and rig.session.id == sid
         assert _exchange(rig, other, again) == []  # still not from elsewhere
         # once its session has started (bound by a command), the same HELLO gets nothing
-        ks = L.session_key(rig.key, nonce, P.decode(P.header(welcome[-1])[0], welcome[-1])[0].rig_nonce, sid)
-        _session(rig, s, P.encode_command(ks, sid, 0, 0.0, P.M_VENT, 0, 0, (0.0,) * 4))
+        ks = link.session_key(
+            rig.key, nonce, packets.decode(packets.header(welcome[-1])[0], welcome[-1])[0].rig_nonce, sid
+        )
+        _session(rig, s, packets.encode_command(ks, sid, 0, 0.0, packets.M_VENT, 0, 0, (0.0,) * 4))
         assert rig.session.bound
         assert _exchange(rig, s, again) == [] and rig.session.id == sid
     finally:
@@ -254,44 +263,44 @@ def test_an_untagged_estop_from_anyone_vents_and_latches_and_is_acknowledged(rig
     ctl, sid, ks = _bound_session(rig)
     s = _sock()
     try:
-        _session(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, packets.encode_command(ks, sid, 1, 0.0, packets.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         assert rig.active
         nonce = os.urandom(16)
-        replies = _exchange(rig, s, P.encode_control(None, 0, 0, 0.0, P.C_ESTOP, nonce))
-        h, _ = P.header(replies[-1])
-        ack = P.decode(h, replies[-1])[0]
-        assert P.authentic(replies[-1], rig.key, h.length) and ack.nonce == nonce
-        assert ack.flags & P.F_ESTOP and ack.flags & P.F_VENTED and not rig.active
+        replies = _exchange(rig, s, packets.encode_control(None, 0, 0, 0.0, packets.C_ESTOP, nonce))
+        h, _ = packets.header(replies[-1])
+        ack = packets.decode(h, replies[-1])[0]
+        assert packets.authentic(replies[-1], rig.key, h.length) and ack.nonce == nonce
+        assert ack.flags & packets.F_ESTOP and ack.flags & packets.F_VENTED and not rig.active
         # latched: the controller's commands move nothing; only an authenticated reset clears it
-        _session(rig, ctl, P.encode_command(ks, sid, 2, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, packets.encode_command(ks, sid, 2, 0.0, packets.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         assert not rig.active
-        _exchange(rig, s, P.encode_control(None, 0, 1, 0.0, P.C_RESET))
-        assert rig.state_flags & P.F_ESTOP
-        asid, aks = _handshake_by_hand(rig, s, P.H_ADMIN)
-        replies = _exchange(rig, s, P.encode_control(aks, asid, 0, 0.0, P.C_RESET, nonce))
-        assert not rig.state_flags & P.F_LATCHED and rig.session.id == sid  # the session stays
-        first = P.decode(P.header(replies[-1])[0], replies[-1])[0]
-        assert first.action == P.C_RESET and not first.flags & P.F_LATCHED
+        _exchange(rig, s, packets.encode_control(None, 0, 1, 0.0, packets.C_RESET))
+        assert rig.state_flags & packets.F_ESTOP
+        asid, aks = _handshake_by_hand(rig, s, packets.H_ADMIN)
+        replies = _exchange(rig, s, packets.encode_control(aks, asid, 0, 0.0, packets.C_RESET, nonce))
+        assert not rig.state_flags & packets.F_LATCHED and rig.session.id == sid  # the session stays
+        first = packets.decode(packets.header(replies[-1])[0], replies[-1])[0]
+        assert first.action == packets.C_RESET and not first.flags & packets.F_LATCHED
         # the same reset again (its ACK lost, or replayed) is no exchange any more: its ACK goes
         # back to the same address (same nonce and action, the rig's flags now: the new e-stop's
         # latch shows, so the sender does not read it cleared), and nothing is done again (the
         # new e-stop stays latched); from another address it is dropped unanswered
-        _exchange(rig, s, P.encode_control(None, 0, 2, 0.0, P.C_ESTOP, os.urandom(16)))
-        assert rig.state_flags & P.F_ESTOP
+        _exchange(rig, s, packets.encode_control(None, 0, 2, 0.0, packets.C_ESTOP, os.urandom(16)))
+        assert rig.state_flags & packets.F_ESTOP
         dropped = rig.link.n_dropped
-        again = _exchange(rig, s, P.encode_control(aks, asid, 0, 0.0, P.C_RESET, nonce))
-        h, _ = P.header(again[-1])
-        ack = P.decode(h, again[-1])[0]
-        assert len(again) == 1 and P.authentic(again[-1], rig.key, h.length)
-        assert ack.nonce == nonce and ack.action == P.C_RESET
-        assert ack.flags & P.F_ESTOP and ack.flags & P.F_LATCHED
-        assert rig.state_flags & P.F_ESTOP and rig.link.n_dropped == dropped + 1
+        again = _exchange(rig, s, packets.encode_control(aks, asid, 0, 0.0, packets.C_RESET, nonce))
+        h, _ = packets.header(again[-1])
+        ack = packets.decode(h, again[-1])[0]
+        assert len(again) == 1 and packets.authentic(again[-1], rig.key, h.length)
+        assert ack.nonce == nonce and ack.action == packets.C_RESET
+        assert ack.flags & packets.F_ESTOP and ack.flags & packets.F_LATCHED
+        assert rig.state_flags & packets.F_ESTOP and rig.link.n_dropped == dropped + 1
         other = _sock()
         try:
-            assert _exchange(rig, other, P.encode_control(aks, asid, 0, 0.0, P.C_RESET, nonce)) == []
+            assert _exchange(rig, other, packets.encode_control(aks, asid, 0, 0.0, packets.C_RESET, nonce)) == []
         finally:
             other.close()
-        assert rig.state_flags & P.F_ESTOP and rig.link.n_dropped == dropped + 2
+        assert rig.state_flags & packets.F_ESTOP and rig.link.n_dropped == dropped + 2
         rig._safe_state(0)
     finally:
         ctl.close()
@@ -305,9 +314,11 @@ def test_the_session_port_hears_its_controller_alone(rig):
     stranger = _sock()
     try:
         accepted, dropped = rig.link.accepted, rig.link.n_dropped
-        _session(rig, stranger, P.encode_command(ks, sid, 10**6, 0.0, P.M_TORQUE, 0, 0, (5.0, 0.0, 0.0, 0.0)))
+        _session(
+            rig, stranger, packets.encode_command(ks, sid, 10**6, 0.0, packets.M_TORQUE, 0, 0, (5.0, 0.0, 0.0, 0.0))
+        )
         assert (rig.link.accepted, rig.link.n_dropped) == (accepted, dropped) and not rig.active
-        _session(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, packets.encode_command(ks, sid, 1, 0.0, packets.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         assert rig.active and rig.cmd[0] == 1.0 and rig.link.accepted == accepted + 1
     finally:
         ctl.close()
@@ -320,24 +331,24 @@ def test_what_waits_at_the_session_port_before_the_hello_is_dropped_unread(tmp_p
     """100 datagrams a stranger queued at the session port while no session held it (more than
     a period's read budget of the port): the HELLO that opens the session drops what is left of
     them unread, counted, so the controller's first command is acted on in the next period."""
-    from rehab_ilc.realtime import rig as R
+    from rehab_ilc.realtime import rig as rig_server
 
     cfg = load_config(preset="impedance", overrides=["realtime.watchdog=1.0"])
-    r = R.RigServer(cfg, 0, log=None, key_file=tmp_path / "rig.key")
+    r = rig_server.RigServer(cfg, 0, log=None, key_file=tmp_path / "rig.key")
     stranger, ctl = _sock(), _sock()
     try:
-        junk = P.encode_command(_WRONG, 1, 0, 0.0, P.M_TORQUE, 0, 0, (5.0, 0.0, 0.0, 0.0))
-        n = 2 * R._SESSION_BUDGET + 36
+        junk = packets.encode_command(_WRONG, 1, 0, 0.0, packets.M_TORQUE, 0, 0, (5.0, 0.0, 0.0, 0.0))
+        n = 2 * rig_server._SESSION_BUDGET + 36
         for _ in range(n):
-            stranger.sendto(junk, ("127.0.0.1", L.session_port(r.port)))
+            stranger.sendto(junk, ("127.0.0.1", link.session_port(r.port)))
         time.sleep(0.01)
         dropped = r.link.n_dropped
         sid, ks = _handshake_by_hand(r, ctl)
         # the HELLO's period read the port's budget of them first (no session yet), the HELLO the rest
-        assert r.link.dropped["at the session port before its session"] == n - R._SESSION_BUDGET
+        assert r.link.dropped["at the session port before its session"] == n - rig_server._SESSION_BUDGET
         assert r.link.n_dropped - dropped == n
-        assert list(P.datagrams(r.session_sock)) == []
-        _session(r, ctl, P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        assert list(packets.datagrams(r.session_sock)) == []
+        _session(r, ctl, packets.encode_command(ks, sid, 0, 0.0, packets.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         assert r.session.bound and r.active and r.cmd[0] == 1.0 and r.link.n_dropped - dropped == n
     finally:
         stranger.close()
@@ -349,36 +360,38 @@ def test_a_flood_at_the_handshake_port_costs_one_bounded_read_per_period_and_is_
     """500 wrong-key HELLOs from one sender: one period reads the handshake port's budget of
     datagrams, checks the tags of the sender's budget alone, acts on the controller's command at
     the session port all the same, and logs the flood naming the sender."""
-    from rehab_ilc.realtime import rig as R
+    from rehab_ilc.realtime import rig as rig_server
 
     ctl, sid, ks = _bound_session(rig)
     flood = _sock()
     try:
-        hello = P.encode_hello(_WRONG, time.monotonic(), P.H_SESSION, os.urandom(16), L.describe(rig.cfg))
+        hello = packets.encode_hello(
+            _WRONG, time.monotonic(), packets.H_SESSION, os.urandom(16), link.describe(rig.cfg)
+        )
         for _ in range(500):
             try:
                 flood.sendto(hello, ("127.0.0.1", rig.port))
             except OSError:  # the rig's short queue is full: the kernel drops the rest
                 pass
         ctl.sendto(
-            P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)),
-            ("127.0.0.1", L.session_port(rig.port)),
+            packets.encode_command(ks, sid, 1, 0.0, packets.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)),
+            ("127.0.0.1", link.session_port(rig.port)),
         )
         time.sleep(0.01)
         dropped, tags = rig.link.n_dropped, rig.link.dropped.get("bad tag", 0)
-        rig.flood_since = time.monotonic() - 2 * R._REPORT_EVERY  # a report is due
+        rig.flood_since = time.monotonic() - 2 * rig_server._REPORT_EVERY  # a report is due
         rig._drain(time.monotonic())
         assert rig.active and rig.cmd[0] == 1.0
-        assert rig.link.n_dropped - dropped == R._PUBLIC_BUDGET
-        assert rig.link.dropped["bad tag"] - tags == R._SOURCE_BUDGET
+        assert rig.link.n_dropped - dropped == rig_server._PUBLIC_BUDGET
+        assert rig.link.dropped["bad tag"] - tags == rig_server._SOURCE_BUDGET
         e = rig.events[-1]
         port = flood.getsockname()[1]
         assert (
             e["event"] == "flood"
-            and f"{R._PUBLIC_BUDGET - R._SOURCE_BUDGET} of them from 127.0.0.1:{port}" in e["detail"]
+            and f"{rig_server._PUBLIC_BUDGET - rig_server._SOURCE_BUDGET} of them from 127.0.0.1:{port}" in e["detail"]
         ), e
     finally:
-        for _ in P.datagrams(rig.sock):  # what is left of the flood, out of the next tests' way
+        for _ in packets.datagrams(rig.sock):  # what is left of the flood, out of the next tests' way
             pass
         ctl.close()
         flood.close()
@@ -387,19 +400,19 @@ def test_a_flood_at_the_handshake_port_costs_one_bounded_read_per_period_and_is_
 
 
 # ---- the session's limits, enforced by the rig -----------------------------------------------
-THERAPIST = P.Limits((-0.6, 0.0), (0.6, 1.2), 3.5, 25.0)
+THERAPIST = packets.Limits((-0.6, 0.0), (0.6, 1.2), 3.5, 25.0)
 
 
 def test_a_session_narrows_the_rigs_limits_by_its_own_and_never_widens_them(rig):
     # the impedance preset's rig: +-3 rad, 20 rad/s, 150 N; margins 0.1 rad, 2 rad/s, 5 N
     own = rig.own_limits
-    assert own == P.Limits((-3.0, -3.0), (3.0, 3.0), 20.0, 150.0)
+    assert own == packets.Limits((-3.0, -3.0), (3.0, 3.0), 20.0, 150.0)
     narrowed = rig.session_limits(THERAPIST)
     assert np.allclose(narrowed.joint_min, (-0.7, -0.1)) and np.allclose(narrowed.joint_max, (0.7, 1.3))
     assert narrowed.max_velocity == 5.5 and narrowed.max_contact_force == 30.0
-    wide = P.Limits((-10.0, -1.0), (10.0, 9.0), 100.0, 1000.0)
-    assert rig.session_limits(wide) == P.Limits((-3.0, -1.1), (3.0, 3.0), 20.0, 150.0)
-    assert rig.session_limits(P.NO_LIMITS) == own
+    wide = packets.Limits((-10.0, -1.0), (10.0, 9.0), 100.0, 1000.0)
+    assert rig.session_limits(wide) == packets.Limits((-3.0, -1.1), (3.0, 3.0), 20.0, 150.0)
+    assert rig.session_limits(packets.NO_LIMITS) == own
     # the WELCOME says what the rig enforces for the session
     ctl = _sock()
     try:
@@ -417,54 +430,54 @@ def test_a_bound_session_vents_at_its_limits_and_the_rig_alone_at_its_own(rig):
     unfiltered), which its checks read."""
     ctl = _sock()
     try:
-        rig.state_flags, rig.active, rig.mode, rig.session = P.F_VENTED, False, P.M_VENT, None
+        rig.state_flags, rig.active, rig.mode, rig.session = packets.F_VENTED, False, packets.M_VENT, None
         sid, ks = _handshake_by_hand(rig, ctl, limits=THERAPIST)
         rig.arm.meas[6:10] = [0.75, 0.5, 0.0, 0.0]  # past the therapist's 0.6 rad and its margin
         rig._check_limits()
-        assert not rig.state_flags & P.F_LIMIT  # not bound yet: the rig's own +-3 rad hold
-        _session(rig, ctl, P.encode_command(ks, sid, 0, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        assert not rig.state_flags & packets.F_LIMIT  # not bound yet: the rig's own +-3 rad hold
+        _session(rig, ctl, packets.encode_command(ks, sid, 0, 0.0, packets.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         assert rig.session.bound and rig.active
         rig.arm.meas[6:10] = [0.65, 0.5, 0.0, 0.0]  # within the margin: the supervisor's to stop
         rig._check_limits()
-        assert rig.active and not rig.state_flags & P.F_LIMIT
+        assert rig.active and not rig.state_flags & packets.F_LIMIT
         rig.arm.meas[6:10] = [0.75, 0.5, 0.0, 0.0]
         rig._check_limits()
-        assert rig.state_flags & P.F_LIMIT and rig.state_flags & P.F_VENTED and not rig.active
+        assert rig.state_flags & packets.F_LIMIT and rig.state_flags & packets.F_VENTED and not rig.active
         detail = rig.events[-1]["detail"]
         assert "joint 1 angle 0.75 rad outside the session's" in detail and "[-0.7, 0.7]" in detail, detail
         # the velocity: the session's 3.5 rad/s + 2
         rig._safe_state(0)
-        _session(rig, ctl, P.encode_command(ks, sid, 1, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, packets.encode_command(ks, sid, 1, 0.0, packets.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         rig.arm.meas[6:10] = [0.1, 0.5, 0.0, -6.0]
         rig._check_limits()
-        assert rig.state_flags & P.F_LIMIT
+        assert rig.state_flags & packets.F_LIMIT
         assert "joint 2 velocity -6 rad/s above the session's safety.max_velocity" in rig.events[-1]["detail"]
         # the contact force's magnitude: the session's 25 N + 5; within the margin, the supervisor's
         rig._safe_state(0)
-        _session(rig, ctl, P.encode_command(ks, sid, 3, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, packets.encode_command(ks, sid, 3, 0.0, packets.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         rig.arm.meas[6:12] = [0.1, 0.5, 0.0, 0.0, 18.0, -24.0]  # |F| = 30 N: at the limit, not past it
         rig._check_limits()
-        assert rig.active and not rig.state_flags & P.F_LIMIT
+        assert rig.active and not rig.state_flags & packets.F_LIMIT
         rig.arm.meas[6:12] = [0.1, 0.5, 0.0, 0.0, 18.0, -24.5]
         rig._check_limits()
-        assert rig.state_flags & P.F_LIMIT and not rig.active
+        assert rig.state_flags & packets.F_LIMIT and not rig.active
         detail = rig.events[-1]["detail"]
         assert "contact force 30.4 N above the session's safety.max_contact_force + rig.force_margin = 30" in detail
         rig._safe_state(0)
-        _session(rig, ctl, P.encode_command(ks, sid, 4, 0.0, P.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
+        _session(rig, ctl, packets.encode_command(ks, sid, 4, 0.0, packets.M_TORQUE, 0, 0, (1.0, 0.0, 0.0, 0.0)))
         rig.arm.meas[10:12] = [float("nan"), 0.0]
         rig._check_limits()
-        assert rig.state_flags & P.F_LIMIT and "non-finite force" in rig.events[-1]["detail"]
+        assert rig.state_flags & packets.F_LIMIT and "non-finite force" in rig.events[-1]["detail"]
         rig.arm.meas[10:12] = 0.0
         # the session ended: the rig's own limits again
-        _session(rig, ctl, P.encode_control(ks, sid, 5, 0.0, P.C_BYE, b"b" * 16))
+        _session(rig, ctl, packets.encode_control(ks, sid, 5, 0.0, packets.C_BYE, b"b" * 16))
         rig._safe_state(0)
         rig.arm.meas[6:12] = [2.9, 0.5, 0.0, 19.0, 140.0, 0.0]
         rig._check_limits()
-        assert not rig.state_flags & P.F_LIMIT
+        assert not rig.state_flags & packets.F_LIMIT
         rig.arm.meas[10] = 151.0
         rig._check_limits()
-        assert rig.state_flags & P.F_LIMIT and "the rig's rig.max_contact_force = 150" in rig.events[-1]["detail"]
+        assert rig.state_flags & packets.F_LIMIT and "the rig's rig.max_contact_force = 150" in rig.events[-1]["detail"]
     finally:
         ctl.close()
         rig.session = None
@@ -475,12 +488,12 @@ def test_a_bound_session_vents_at_its_limits_and_the_rig_alone_at_its_own(rig):
 @pytest.mark.parametrize(
     "limits, reason",
     [
-        (P.Limits((-0.6, 1.2), (0.6, 1.2), 3.5, 25.0), "safety.joint_min[1] must be below safety.joint_max[1]"),
-        (P.Limits((-0.6, 0.0), (0.6, 1.2), 0.0, 25.0), "safety.max_velocity must be above 0"),
-        (P.Limits((-0.6, 0.0), (0.6, 1.2), 3.5, -1.0), "safety.max_contact_force must be above 0 N"),
-        (P.Limits((float("nan"), 0.0), (0.6, 1.2), 3.5, 25.0), "must be numbers"),
-        (P.Limits((-0.6, 0.0), (0.6, 1.2), 3.5, float("nan")), "must be numbers"),
-        (P.Limits((3.5, 0.0), (4.0, 1.2), 3.5, 25.0), "lies outside the rig's"),
+        (packets.Limits((-0.6, 1.2), (0.6, 1.2), 3.5, 25.0), "safety.joint_min[1] must be below safety.joint_max[1]"),
+        (packets.Limits((-0.6, 0.0), (0.6, 1.2), 0.0, 25.0), "safety.max_velocity must be above 0"),
+        (packets.Limits((-0.6, 0.0), (0.6, 1.2), 3.5, -1.0), "safety.max_contact_force must be above 0 N"),
+        (packets.Limits((float("nan"), 0.0), (0.6, 1.2), 3.5, 25.0), "must be numbers"),
+        (packets.Limits((-0.6, 0.0), (0.6, 1.2), 3.5, float("nan")), "must be numbers"),
+        (packets.Limits((3.5, 0.0), (4.0, 1.2), 3.5, 25.0), "lies outside the rig's"),
     ],
 )
 def test_a_session_whose_limits_are_no_range_is_refused_naming_the_field(rig, limits, reason):
@@ -489,11 +502,13 @@ def test_a_session_whose_limits_are_no_range_is_refused_naming_the_field(rig, li
         rig.session = None
         nonce = os.urandom(16)
         replies = _exchange(
-            rig, s, P.encode_hello(rig.key, time.monotonic(), P.H_SESSION, nonce, L.describe(rig.cfg), limits)
+            rig,
+            s,
+            packets.encode_hello(rig.key, time.monotonic(), packets.H_SESSION, nonce, link.describe(rig.cfg), limits),
         )
-        h, _ = P.header(replies[-1])
-        refuse = P.decode(h, replies[-1])[0]
-        assert h.kind == P.REFUSE and refuse.code == P.R_LIMITS and refuse.nonce == nonce
+        h, _ = packets.header(replies[-1])
+        refuse = packets.decode(h, replies[-1])[0]
+        assert h.kind == packets.REFUSE and refuse.code == packets.R_LIMITS and refuse.nonce == nonce
         assert reason in refuse.reason, refuse.reason
         assert rig.session is None
     finally:
@@ -505,12 +520,12 @@ class HandRig:
     """Plays the rig's side of the handshake on a socket of its own, then sends what it is told."""
 
     def __init__(self, cfg, key_file):
-        self.key = L.create_key(key_file)
-        self.sock, self.session_sock = L.bind_ports(0)
+        self.key = link.create_key(key_file)
+        self.sock, self.session_sock = link.bind_ports(0)
         for sock in (self.sock, self.session_sock):
             sock.setblocking(True)
         self.port = self.sock.getsockname()[1]
-        self.desc = L.describe(cfg)
+        self.desc = link.describe(cfg)
         self.sid = self.ks = self.peer = None
         threading.Thread(target=self._serve, daemon=True).start()
 
@@ -523,24 +538,24 @@ class HandRig:
     def _handshake(self):
         self.sock.settimeout(5)
         data, addr = self.sock.recvfrom(2048)
-        hello = P.decode(P.header(data)[0], data)[0]
+        hello = packets.decode(packets.header(data)[0], data)[0]
         rn = os.urandom(16)
         self.sid = 1234
-        self.ks = L.session_key(self.key, hello.nonce, rn, self.sid)
+        self.ks = link.session_key(self.key, hello.nonce, rn, self.sid)
         self.sock.sendto(
-            P.encode_welcome(self.key, self.sid, time.monotonic(), hello.nonce, rn, self.desc, hello.limits), addr
+            packets.encode_welcome(self.key, self.sid, time.monotonic(), hello.nonce, rn, self.desc, hello.limits), addr
         )
         self.session_sock.settimeout(5)
         while True:  # the first command binds (at the session port); answer with sensor packet 0
             data, addr = self.session_sock.recvfrom(2048)
-            if P.header(data)[0].kind == P.COMMAND:
+            if packets.header(data)[0].kind == packets.COMMAND:
                 break
         self.peer = addr
         self.send(0)
 
     def send(self, seq, values=(0.1,) * 10, key=None):
         self.session_sock.sendto(
-            P.encode_sensor(key or self.ks, self.sid, seq, 0.0, values, (0.1,) * 6, 0, (0, 0, 0), None), self.peer
+            packets.encode_sensor(key or self.ks, self.sid, seq, 0.0, values, (0.1,) * 6, 0, (0, 0, 0), None), self.peer
         )
 
     def close(self):
@@ -567,11 +582,11 @@ def test_the_controller_drops_forged_and_replayed_sensor_packets_from_the_rigs_o
         if kind == 0:
             data = noise
         elif kind == 1:  # a forged sensor packet, any seq (up to 2^64 - 1)
-            data = P.encode_sensor(_WRONG, rig.sid, seq, 0.0, (9.0,) * 10, (9.0,) * 6, 0, (0, 0, 0), None)
+            data = packets.encode_sensor(_WRONG, rig.sid, seq, 0.0, (9.0,) * 10, (9.0,) * 6, 0, (0, 0, 0), None)
         elif kind == 2:  # a valid one replayed (not newer than the last accepted)
-            data = P.encode_sensor(rig.ks, rig.sid, seq % 1001, 0.0, (9.0,) * 10, (9.0,) * 6, 0, (0, 0, 0), None)
+            data = packets.encode_sensor(rig.ks, rig.sid, seq % 1001, 0.0, (9.0,) * 10, (9.0,) * 6, 0, (0, 0, 0), None)
         else:  # valid, of another session
-            data = P.encode_sensor(rig.ks, rig.sid + 1, seq, 0.0, (9.0,) * 10, (9.0,) * 6, 0, (0, 0, 0), None)
+            data = packets.encode_sensor(rig.ks, rig.sid + 1, seq, 0.0, (9.0,) * 10, (9.0,) * 6, 0, (0, 0, 0), None)
         rig.session_sock.sendto(data, rig.peer)  # from the rig's own session address
     time.sleep(0.002)
     assert dev.read() is last and dev.stats.n_dropped == before + len(attacks)
@@ -616,7 +631,7 @@ def test_without_the_rigs_key_a_controller_does_not_get_in(tmp_path):
     t = threading.Thread(target=lambda: rig.serve(duration=3.0), daemon=True)
     t.start()
     try:
-        L.create_key(tmp_path / "wrong.key")
+        link.create_key(tmp_path / "wrong.key")
         dev = UdpDevice(f"udp://127.0.0.1:{rig.port}", cfg, key_file=tmp_path / "wrong.key", connect_timeout=0.5)
         with pytest.raises(DeviceError, match="no rig answers"):
             dev.open()
@@ -625,7 +640,7 @@ def test_without_the_rigs_key_a_controller_does_not_get_in(tmp_path):
             dev.open()
         good = UdpDevice(f"udp://127.0.0.1:{rig.port}", cfg, key_file=tmp_path / "rig.key")
         good.open()
-        good.write(Command(P.M_VENT, np.zeros(4)))
+        good.write(Command(packets.M_VENT, np.zeros(4)))
         good.close()
     finally:
         stop.set()
@@ -698,7 +713,7 @@ def test_a_session_under_a_flood_of_hellos_from_another_user_completes_without_a
         cfg = load_config(preset="impedance", overrides=SESSION)
 
         def start():
-            floods.append(Flood(rig.port, L.describe(cfg), rate=100_000, nice=19))
+            floods.append(Flood(rig.port, link.describe(cfg), rate=100_000, nice=19))
             time.sleep(0.5)  # under way before the session starts
 
         t, holder = _session_in_thread(cfg, UdpDevice(rig.url, cfg), tmp_path, start)
@@ -737,9 +752,9 @@ def test_rig_run_and_rig_reset_succeed_when_the_first_welcome_or_ack_is_lost(tmp
     from rehab_ilc.testing.rig import Rig
 
     rig = Rig("realtime.watchdog=0.3")
-    key = str(L.default_key_path(rig.port))
+    key = str(link.default_key_path(rig.port))
     try:
-        relay = Relay(rig.port, drop=drop_first(P.WELCOME))
+        relay = Relay(rig.port, drop=drop_first(packets.WELCOME))
         try:
             out = tmp_path / "run"
             overrides = SESSION + ["simulation.iterations=1", "safety.max_round_trip=1"]
@@ -751,7 +766,7 @@ def test_rig_run_and_rig_reset_succeed_when_the_first_welcome_or_ack_is_lost(tmp
                 text=True,
                 timeout=600,
             )
-            assert relay.dropped == [P.WELCOME]
+            assert relay.dropped == [packets.WELCOME]
         finally:
             relay.close()
         assert done.returncode == 0, done.stderr
@@ -759,7 +774,7 @@ def test_rig_run_and_rig_reset_succeed_when_the_first_welcome_or_ack_is_lost(tmp
         assert summary["realtime"]["supervisor"] == "running" and len(summary["iterations"]) == 1
         estop(rig.url)
         rig.wait_for(r"rig: estop")
-        relay = Relay(rig.port, drop=drop_first(P.ACK))
+        relay = Relay(rig.port, drop=drop_first(packets.ACK))
         try:
             done = subprocess.run(
                 [sys.executable, "-m", "rehab_ilc.cli", "rig", "reset", "--rig", relay.url, "--key-file", key],
@@ -767,7 +782,7 @@ def test_rig_run_and_rig_reset_succeed_when_the_first_welcome_or_ack_is_lost(tmp
                 text=True,
                 timeout=600,
             )
-            assert relay.dropped == [P.ACK]
+            assert relay.dropped == [packets.ACK]
         finally:
             relay.close()
         assert done.returncode == 0 and "reset confirmed" in done.stdout, done.stderr
@@ -792,7 +807,7 @@ def test_a_slow_link_stops_the_session_on_its_round_trip_before_the_rig_vents(tm
     try:
         # SESSION allows 0.3 s; the last override wins: the default bound again
         cfg = load_config(preset="impedance", overrides=SESSION + ["safety.max_round_trip=0.02"])
-        dev = UdpDevice(relay.url, cfg, key_file=L.default_key_path(rig.port), connect_timeout=5.0)
+        dev = UdpDevice(relay.url, cfg, key_file=link.default_key_path(rig.port), connect_timeout=5.0)
         t, holder = _session_in_thread(cfg, dev, tmp_path)
         t.join(600)
     finally:
@@ -814,12 +829,12 @@ def test_the_session_key_binds_the_secret_both_nonces_and_the_session():
 
     key, nc, nr, sid = os.urandom(32), os.urandom(16), os.urandom(16), 0x01020304
     expect = reference.new(key, b"rehab_ilc session" + nc + nr + sid.to_bytes(4, "little"), hashlib.sha256).digest()
-    assert L.session_key(key, nc, nr, sid) == expect
+    assert link.session_key(key, nc, nr, sid) == expect
     others = {
-        "secret": L.session_key(os.urandom(32), nc, nr, sid),
-        "client nonce": L.session_key(key, os.urandom(16), nr, sid),
-        "rig nonce": L.session_key(key, nc, os.urandom(16), sid),
-        "session": L.session_key(key, nc, nr, sid + 1),
-        "nonces swapped": L.session_key(key, nr, nc, sid),
+        "secret": link.session_key(os.urandom(32), nc, nr, sid),
+        "client nonce": link.session_key(key, os.urandom(16), nr, sid),
+        "rig nonce": link.session_key(key, nc, os.urandom(16), sid),
+        "session": link.session_key(key, nc, nr, sid + 1),
+        "nonces swapped": link.session_key(key, nr, nc, sid),
     }
     assert all(k != expect for k in others.values()), [name for name, k in others.items() if k == expect]

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from rehab_ilc.io.config import load_config
-from rehab_ilc.realtime import packets as P
+from rehab_ilc.realtime import packets
 from rehab_ilc.realtime.device import Command, UdpDevice, admin
 from rehab_ilc.realtime.loop import RealtimeSession
 from rehab_ilc.testing.rig import Rig
@@ -205,7 +205,7 @@ def _raw_socket():
 
 
 def _received(sock) -> list[bytes]:
-    return [data for data, _ in P.datagrams(sock)]
+    return [data for data, _ in packets.datagrams(sock)]
 
 
 class Recording(UdpDevice):
@@ -218,7 +218,7 @@ class Recording(UdpDevice):
     def _send(self, mode, trial, sample, values):
         seq = self.seq
         super()._send(mode, trial, sample, values)
-        self.sent_packets.append(P.encode_command(self.key, self.session, seq, 0.0, mode, trial, sample, values))
+        self.sent_packets.append(packets.encode_command(self.key, self.session, seq, 0.0, mode, trial, sample, values))
 
 
 def _attacks(sock, rig_port, session, captured, rng, n):
@@ -231,15 +231,17 @@ def _attacks(sock, rig_port, session, captured, rng, n):
         if kind == 0:
             data = os.urandom(int(rng.integers(1, 200)))
         elif kind == 1:
-            data = P.encode_command(os.urandom(32), session, 10**9 + i, 0.0, P.M_TORQUE, 1, 5, (500.0, 500.0, 0.0, 0.0))
+            data = packets.encode_command(
+                os.urandom(32), session, 10**9 + i, 0.0, packets.M_TORQUE, 1, 5, (500.0, 500.0, 0.0, 0.0)
+            )
         elif kind == 2:
-            data = P.encode_command(
-                os.urandom(32), int(rng.integers(1, 2**32)), i, 0.0, P.M_TORQUE, 1, 5, (500.0, -500.0, 0.0, 0.0)
+            data = packets.encode_command(
+                os.urandom(32), int(rng.integers(1, 2**32)), i, 0.0, packets.M_TORQUE, 1, 5, (500.0, -500.0, 0.0, 0.0)
             )
         elif kind == 3:
-            data = P.encode_control(None, 0, i, 0.0, P.C_RESET)
+            data = packets.encode_control(None, 0, i, 0.0, packets.C_RESET)
         elif kind == 4:
-            data = P.encode_control(os.urandom(32), session, 10**9 + i, 0.0, P.C_RESET)
+            data = packets.encode_control(os.urandom(32), session, 10**9 + i, 0.0, packets.C_RESET)
         else:
             data = captured[int(rng.integers(0, len(captured)))] if captured else b"x"
         try:
@@ -260,41 +262,41 @@ def test_a_stranger_without_the_key_moves_nothing_and_cannot_clear_the_latch(rig
     s = _raw_socket()
     try:
         addr = ("127.0.0.1", rig.port)
-        s.sendto(P.encode_control(None, 0, 0, 0.0, P.C_ESTOP, os.urandom(16)), addr)
+        s.sendto(packets.encode_control(None, 0, 0, 0.0, packets.C_ESTOP, os.urandom(16)), addr)
         rig.wait_for(r"rig: estop")
         rng = np.random.default_rng(3)
         end = time.monotonic() + 0.4
         i = 0
         while time.monotonic() < end:
-            s.sendto(P.encode_control(None, 0, i, 0.0, P.C_RESET), addr)
+            s.sendto(packets.encode_control(None, 0, i, 0.0, packets.C_RESET), addr)
             s.sendto(
-                P.encode_command(
-                    os.urandom(32), int(rng.integers(1, 2**32)), i, 0.0, P.M_TORQUE, 1, i, (20.0, 20.0, 0.0, 0.0)
+                packets.encode_command(
+                    os.urandom(32), int(rng.integers(1, 2**32)), i, 0.0, packets.M_TORQUE, 1, i, (20.0, 20.0, 0.0, 0.0)
                 ),
                 addr,
             )
             # a HELLO under a wrong key, and a command in session 0
             s.sendto(
-                P.encode_hello(
+                packets.encode_hello(
                     os.urandom(32),
                     time.monotonic(),
-                    P.H_SESSION,
+                    packets.H_SESSION,
                     os.urandom(16),
-                    P.Description(0, 1, 1e-3, *(bytes(8),) * 4),
+                    packets.Description(0, 1, 1e-3, *(bytes(8),) * 4),
                 ),
                 addr,
             )
-            s.sendto(P.encode_command(None, 0, i, 0.0, P.M_TORQUE, 1, i, (20.0, 20.0, 0.0, 0.0)), addr)
+            s.sendto(packets.encode_command(None, 0, i, 0.0, packets.M_TORQUE, 1, i, (20.0, 20.0, 0.0, 0.0)), addr)
             i += 1
             time.sleep(0.002)
         heard = _received(s)
         # what the stranger heard: only the e-stop's acknowledgements, no sensor packet
-        assert heard and all(P.header(d)[0].kind == P.ACK for d in heard)
+        assert heard and all(packets.header(d)[0].kind == packets.ACK for d in heard)
         dev = UdpDevice(rig.url, cfg)
         dev.open()
         try:
             m = dev.read()
-            assert m.flags & P.F_ESTOP and m.flags & P.F_VENTED  # the latch held
+            assert m.flags & packets.F_ESTOP and m.flags & packets.F_VENTED  # the latch held
             np.testing.assert_array_equal(m.truth[0:2], q0)  # not moved at all
             assert np.all(m.truth[16:20] == 0.0)  # and carries no torque
         finally:
@@ -312,7 +314,7 @@ def test_packets_of_strangers_and_replays_are_dropped_and_counted_on_both_sides(
     s = _raw_socket()
     try:
         for i in range(20):
-            dev.write(Command(P.M_TORQUE, np.zeros(4), 0, i))
+            dev.write(Command(packets.M_TORQUE, np.zeros(4), 0, i))
             time.sleep(0.002)
         time.sleep(0.02)  # the rig's newest packet then counts every command sent so far
         dev.read()
@@ -322,11 +324,13 @@ def test_packets_of_strangers_and_replays_are_dropped_and_counted_on_both_sides(
         dev.sock.sendto(dev.sent_packets[3], dev.address)
         # a forged 99 N m command in the right session with a wrong tag, from the controller's port
         dev.sock.sendto(
-            P.encode_command(os.urandom(32), dev.session, dev.seq + 5, 0.0, P.M_TORQUE, 1, 5, (99.0, 99.0, 0.0, 0.0)),
+            packets.encode_command(
+                os.urandom(32), dev.session, dev.seq + 5, 0.0, packets.M_TORQUE, 1, 5, (99.0, 99.0, 0.0, 0.0)
+            ),
             dev.address,
         )
         for i in range(10):
-            dev.write(Command(P.M_VENT, np.zeros(4), 0, i))
+            dev.write(Command(packets.M_VENT, np.zeros(4), 0, i))
             time.sleep(0.003)
         time.sleep(0.02)
         m = dev.read()
@@ -338,10 +342,10 @@ def test_packets_of_strangers_and_replays_are_dropped_and_counted_on_both_sides(
         # rig's own packet replayed, a packet of another kind: its socket is connected to the
         # rig's session port, so the kernel delivers none of them
         me = ("127.0.0.1", dev.port)
-        forged = P.encode_sensor(
+        forged = packets.encode_sensor(
             os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, (9.0,) * 6, 0, (0, 0, 0), None
         )
-        for data in (b"\x00" * 7, forged, P.encode_control(None, 0, 0, 0.0, P.C_RESET), os.urandom(120)):
+        for data in (b"\x00" * 7, forged, packets.encode_control(None, 0, 0, 0.0, packets.C_RESET), os.urandom(120)):
             s.sendto(data, me)
         time.sleep(0.02)
         m = dev.read()
@@ -377,7 +381,7 @@ def test_a_session_under_a_flood_of_hostile_packets_completes_and_learns(rig, tm
                 sent += 4
                 if not forged_sensor and len(dev.sent_packets) > 2000:  # mid-session, to the controller
                     s.sendto(
-                        P.encode_sensor(
+                        packets.encode_sensor(
                             os.urandom(32), dev.session, 2**64 - 1, 0.0, (9.0,) * 10, (9.0,) * 6, 0, (0, 0, 0), None
                         ),
                         ("127.0.0.1", dev.port),
@@ -395,7 +399,7 @@ def test_a_session_under_a_flood_of_hostile_packets_completes_and_learns(rig, tm
     res = [it["rms_impedance_residual"][0] for it in r.iterations]
     assert min(res[1:]) < 0.7 * res[0], res
     assert sent > 1000
-    assert all(P.header(d)[0].kind != P.SENSOR for d in heard)
+    assert all(packets.header(d)[0].kind != packets.SENSOR for d in heard)
     link = r.realtime["link"]
     assert link["packets_dropped_by_rig"] >= 0.9 * sent - 100, (link, sent)
     # the forged sensor packet never reached the controller (its socket is connected to the rig)
@@ -412,7 +416,7 @@ def test_a_second_controller_is_refused_while_one_holds_the_rig(rig):
         second = UdpDevice(rig.url, cfg, connect_timeout=1.0)
         with pytest.raises(DeviceError, match="serving another controller"):
             second.open()
-        first.write(Command(P.M_VENT, np.zeros(4)))
+        first.write(Command(packets.M_VENT, np.zeros(4)))
     finally:
         first.close()
     # released: the next controller gets the rig at once
@@ -459,18 +463,18 @@ def test_the_rig_clamps_commands_and_vents_on_its_own_limits():
     dev = UdpDevice(rig.url, cfg)
     dev.open()
     try:
-        m = _until(dev, lambda m: m.truth[16] != 0.0, Command(P.M_TORQUE, np.array([500.0, -500.0, 0.0, 0.0])))
+        m = _until(dev, lambda m: m.truth[16] != 0.0, Command(packets.M_TORQUE, np.array([500.0, -500.0, 0.0, 0.0])))
         assert m.truth[16] == 5.0 and m.truth[17] == -5.0  # clamped, not applied
         end = time.monotonic() + 5
-        while not dev.read().flags & P.F_LIMIT and time.monotonic() < end:
-            dev.write(Command(P.M_TORQUE, np.array([500.0, -500.0, 0.0, 0.0]), 0, 0))
+        while not dev.read().flags & packets.F_LIMIT and time.monotonic() < end:
+            dev.write(Command(packets.M_TORQUE, np.array([500.0, -500.0, 0.0, 0.0]), 0, 0))
             time.sleep(0.002)
         rig.wait_for(r"rig: limit: joint \d velocity .* above the rig's rig.max_velocity")
         for _ in range(20):
-            dev.write(Command(P.M_TORQUE, np.array([5.0, 5.0, 0.0, 0.0]), 0, 0))
+            dev.write(Command(packets.M_TORQUE, np.array([5.0, 5.0, 0.0, 0.0]), 0, 0))
             time.sleep(0.002)
         m = dev.read()
-        assert m.flags & P.F_LIMIT and m.flags & P.F_VENTED
+        assert m.flags & packets.F_LIMIT and m.flags & packets.F_VENTED
         assert np.all(m.truth[16:20] == 0.0) and np.all(m.truth[2:4] == 0.0)
     finally:
         dev.close()
@@ -485,7 +489,7 @@ def _stall_until_vented(dev, reading, within=0.9):
     while time.monotonic() - t0 < within:
         m = dev.read()
         peak = max(peak, reading(m))
-        if m.flags & P.F_LIMIT:
+        if m.flags & packets.F_LIMIT:
             break
         time.sleep(0.001)
     return m, peak
@@ -504,11 +508,11 @@ def test_a_stalled_controller_cannot_take_the_arm_past_its_sessions_limits():
     try:
         assert np.allclose(dev.rig_limits.joint_min, (-0.7, -3.0)) and np.allclose(dev.rig_limits.joint_max, (0.7, 3.0))
         assert dev.link_report()["rig_limits"]["joint_max"] == list(dev.rig_limits.joint_max)
-        push = Command(P.M_TORQUE, np.array([20.0, 0.0, 0.0, 0.0]))
+        push = Command(packets.M_TORQUE, np.array([20.0, 0.0, 0.0, 0.0]))
         _until(dev, lambda m: m.truth is not None and m.truth[16] == 20.0, push)
         # the rig's watchdog (1 s) would vent only after the arm had passed its own 3 rad
         m, q_max = _stall_until_vented(dev, lambda m: abs(float(m.truth[0])))
-        assert m.flags & P.F_LIMIT and m.flags & P.F_VENTED and not m.flags & P.F_WATCHDOG, m.flags
+        assert m.flags & packets.F_LIMIT and m.flags & packets.F_VENTED and not m.flags & packets.F_WATCHDOG, m.flags
         line = rig.wait_for(r"rig: limit: joint 1 angle .* outside the session's")
         assert "[-0.7, 0.7]" in line, line
         # vented within a period of crossing 0.7 rad: the arm went no further than a period's travel
@@ -532,10 +536,13 @@ def test_a_stalled_controller_cannot_press_on_the_patient_past_its_sessions_forc
     try:
         assert dev.rig_limits.max_contact_force == 13.0
         assert dev.link_report()["rig_limits"]["max_contact_force"] == 13.0
-        push = Command(P.M_TORQUE, np.array([0.0, 6.0, 0.0, 0.0]))
+        push = Command(packets.M_TORQUE, np.array([0.0, 6.0, 0.0, 0.0]))
         _until(dev, lambda m: m.truth is not None and m.truth[17] == 6.0, push)
         m, f_max = _stall_until_vented(dev, lambda m: float(np.hypot(*m.force)))
-        assert m.flags & P.F_LIMIT and m.flags & P.F_VENTED and not m.flags & P.F_WATCHDOG, (m.flags, f_max)
+        assert m.flags & packets.F_LIMIT and m.flags & packets.F_VENTED and not m.flags & packets.F_WATCHDOG, (
+            m.flags,
+            f_max,
+        )
         line = rig.wait_for(r"rig: limit: contact force .* above the session's")
         assert "safety.max_contact_force + rig.force_margin = 13" in line, line
         # vented on the first reading past 13 N (which this side may not have read), and the
@@ -557,13 +564,15 @@ def test_after_the_watchdog_the_rig_is_vented_and_carries_no_torque(rig):
     dev.open()
     try:
         assert (
-            _until(dev, lambda m: m.truth[16] != 0.0, Command(P.M_TORQUE, np.array([3.0, 3.0, 0.0, 0.0]))).truth[16]
+            _until(dev, lambda m: m.truth[16] != 0.0, Command(packets.M_TORQUE, np.array([3.0, 3.0, 0.0, 0.0]))).truth[
+                16
+            ]
             == 3.0
         )
         rig.wait_for(r"rig: watchdog", timeout=5)
         time.sleep(0.05)
         m = dev.read()
-        assert m.flags & P.F_WATCHDOG and m.flags & P.F_VENTED
+        assert m.flags & packets.F_WATCHDOG and m.flags & packets.F_VENTED
         assert np.all(m.truth[16:20] == 0.0) and np.all(m.truth[2:4] == 0.0)
     finally:
         dev.close()
@@ -594,10 +603,10 @@ def test_estop_stops_the_arm_and_latches_until_reset(rig, tmp_path):
     dev.open()
     try:
         for i in range(30):
-            dev.write(Command(P.M_TORQUE, np.array([5.0, 5.0, 0.0, 0.0]), 0, i))
+            dev.write(Command(packets.M_TORQUE, np.array([5.0, 5.0, 0.0, 0.0]), 0, i))
             time.sleep(0.002)
         m = dev.read()
-        assert m.flags & P.F_ESTOP and np.all(m.truth[2:4] == 0.0)  # true velocities: the arm is still
+        assert m.flags & packets.F_ESTOP and np.all(m.truth[2:4] == 0.0)  # true velocities: the arm is still
     finally:
         dev.close()
     # a session on the latched rig is refused, saying why and what clears it, and records nothing
@@ -611,13 +620,13 @@ def test_estop_stops_the_arm_and_latches_until_reset(rig, tmp_path):
     dev = UdpDevice(rig.url, cfg)
     dev.open()
     try:
-        admin(rig.url, P.C_RESET)  # stage 1 of the restart
+        admin(rig.url, packets.C_RESET)  # stage 1 of the restart
         rig.wait_for(r"rig: reset")
         for i in range(30):
-            dev.write(Command(P.M_TORQUE, np.array([5.0, 5.0, 0.0, 0.0]), 0, i))
+            dev.write(Command(packets.M_TORQUE, np.array([5.0, 5.0, 0.0, 0.0]), 0, i))
             time.sleep(0.002)
         m = dev.read()
-        assert not m.flags & P.F_ESTOP and np.any(m.truth[2:4] != 0.0)  # it moves again
+        assert not m.flags & packets.F_ESTOP and np.any(m.truth[2:4] != 0.0)  # it moves again
     finally:
         dev.close()
 
@@ -759,7 +768,7 @@ def test_the_rigs_force_check_reads_its_unfiltered_sensor(tmp_path):
     cfg = cfg.model_copy(update={"contact": cfg.contact.model_copy(update={"sensor_cutoff": 0.01})})
     rig = RigServer(cfg, 0, log=None, key_file=tmp_path / "rig.key")
     try:
-        rig.state_flags, rig.active, rig.mode = 0, True, P.M_TORQUE
+        rig.state_flags, rig.active, rig.mode = 0, True, packets.M_TORQUE
         rig.cmd[:] = [0.0, -6.0, 0.0, 0.0]
         true_peak = filtered_peak = 0.0
         for _ in range(3000):
@@ -768,9 +777,9 @@ def test_the_rigs_force_check_reads_its_unfiltered_sensor(tmp_path):
             rig._sense_and_send(0.0)
             true_peak = max(true_peak, math.hypot(*rig.arm.force))
             filtered_peak = max(filtered_peak, math.hypot(*rig.arm.meas[4:6]))
-            if rig.state_flags & P.F_LIMIT:
+            if rig.state_flags & packets.F_LIMIT:
                 break
-        assert rig.state_flags & P.F_LIMIT and rig.state_flags & P.F_VENTED
+        assert rig.state_flags & packets.F_LIMIT and rig.state_flags & packets.F_VENTED
         assert "above the rig's rig.max_contact_force = 25" in rig.events[-1]["detail"]
         assert true_peak <= 25.0 + 1.0 and filtered_peak < 5.0
     finally:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rehab_ilc.io.config import load_config
-from rehab_ilc.realtime import packets as P
+from rehab_ilc.realtime import packets
 from rehab_ilc.realtime.device import M_TORQUE, M_VENT, Measurement, SimulatedDevice
 from rehab_ilc.realtime.loop import RealtimeSession
 from rehab_ilc.realtime.supervisor import ARMED, HOLD, RUNNING, STOPPED, VENT, Supervisor
@@ -29,9 +29,9 @@ def sup(**safety):
         (meas(qd=(0.0, -13.0)), "joint 2 velocity", VENT),
         (meas(p=(1.0, 7.0, 1.0, 1.0)), "pressure 7 bar of muscle group 2", VENT),
         (meas(f=(30.0, 30.0)), "contact force 42.43 N above safety.max_contact_force = 40", HOLD),
-        (meas(flags=P.F_ESTOP), "emergency stop", VENT),
-        (meas(flags=P.F_WATCHDOG), "watchdog", VENT),
-        (meas(flags=P.F_LIMIT | P.F_VENTED), "vented on the limits it enforces", VENT),
+        (meas(flags=packets.F_ESTOP), "emergency stop", VENT),
+        (meas(flags=packets.F_WATCHDOG), "watchdog", VENT),
+        (meas(flags=packets.F_LIMIT | packets.F_VENTED), "vented on the limits it enforces", VENT),
     ],
 )
 def test_each_limit_stops_with_its_reason(m, reason, action):

@@ -110,7 +110,7 @@ def test_batch_metrics_are_the_members_datasets_stacked():
     force limit or have a patient and muscles, with units and NaN where a trial is missing."""
     import xarray as xr
 
-    from rehab_ilc.io.results import batch_metrics_dataset
+    from rehab_ilc.simulation.datasets import batch_metrics_dataset
 
     base = ["simulation.iterations=4"]
     cfgs = [

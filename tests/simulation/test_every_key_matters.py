@@ -134,25 +134,25 @@ def _rig(cfg, probe):
 
 
 def _clamp_torque(rig):
-    from rehab_ilc.realtime import packets as P
+    from rehab_ilc.realtime import packets
 
-    rig._clamp(P.M_TORQUE, (50.0, -50.0, 0.0, 0.0))
+    rig._clamp(packets.M_TORQUE, (50.0, -50.0, 0.0, 0.0))
     return rig.cmd.copy()
 
 
 def _clamp_pressure(rig):
-    from rehab_ilc.realtime import packets as P
+    from rehab_ilc.realtime import packets
 
-    rig._clamp(P.M_PRESSURE, (6.0, 1.0, 5.5, 0.5))
+    rig._clamp(packets.M_PRESSURE, (6.0, 1.0, 5.5, 0.5))
     return rig.cmd.copy()
 
 
 def _excess_command(rig):
     """A torque command beyond the rig's limit (100 N m by default): clamped and applied, or
     the rig vents and latches."""
-    from rehab_ilc.realtime import packets as P
+    from rehab_ilc.realtime import packets
 
-    rig._command(P.CommandPacket(1, 0.0, P.M_TORQUE, 1, 0, (500.0, 0.0, 0.0, 0.0)), time.monotonic())
+    rig._command(packets.CommandPacket(1, 0.0, packets.M_TORQUE, 1, 0, (500.0, 0.0, 0.0, 0.0)), time.monotonic())
     return [rig.state_flags, rig.active]
 
 
@@ -168,16 +168,16 @@ def _session_limits(rig):
     """A bound session whose limits are a therapist's (joint 1 within +-0.6 rad, 12 rad/s,
     25 N) checked on a reading of q = (0.65, 0.5) rad, q' = (13, 0) rad/s, F = (28, 0) N: past
     them, not past the rig's margins beyond them (by default)."""
-    from rehab_ilc.realtime import packets as P
+    from rehab_ilc.realtime import packets
     from rehab_ilc.realtime.rig import _Session
 
     s = _Session(
         1,
         None,
         ("127.0.0.1", 9),
-        P.H_SESSION,
+        packets.H_SESSION,
         time.monotonic(),
-        rig.session_limits(P.Limits((-0.6, 0.0), (0.6, 1.2), 12.0, 25.0)),
+        rig.session_limits(packets.Limits((-0.6, 0.0), (0.6, 1.2), 12.0, 25.0)),
     )
     s.bound = True
     rig.session = s
@@ -195,8 +195,7 @@ def _sensor_noise(rig):
 def _silent_session(rig):
     """A controller silent for 5 s holds the rig; a second one says hello: does the first keep
     it (1) or is its session ended and the newcomer welcomed (0)?"""
-    from rehab_ilc.realtime import link as L
-    from rehab_ilc.realtime import packets as P
+    from rehab_ilc.realtime import link, packets
     from rehab_ilc.realtime.rig import _Session
 
     peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -204,11 +203,13 @@ def _silent_session(rig):
     try:
         addr = peer.getsockname()
         now = time.monotonic()
-        old = _Session(1, None, addr, P.H_SESSION, now - 5.0, rig.own_limits)
+        old = _Session(1, None, addr, packets.H_SESSION, now - 5.0, rig.own_limits)
         old.bound = True
         rig.session = old
-        data = P.encode_hello(rig.key, now, P.H_SESSION, os.urandom(P.NONCE_SIZE), L.describe(rig.cfg))
-        header, _ = P.header(data)
+        data = packets.encode_hello(
+            rig.key, now, packets.H_SESSION, os.urandom(packets.NONCE_SIZE), link.describe(rig.cfg)
+        )
+        header, _ = packets.header(data)
         rig._hello(header, data, addr, now)
         return [rig.session is old]
     finally:

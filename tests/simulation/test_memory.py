@@ -6,8 +6,10 @@ import pytest
 from rehab_ilc.io.config import ConfigError, load_config
 from rehab_ilc.simulation import memory
 from rehab_ilc.simulation.batch import simulate_batch
+from rehab_ilc.simulation.member import Member
 from rehab_ilc.simulation.memory import check_memory, kept_trials, memory_budget, session_memory
-from rehab_ilc.simulation.session import Member, keep_trial, simulate
+from rehab_ilc.simulation.result import keep_trial
+from rehab_ilc.simulation.session import simulate
 
 
 @pytest.mark.parametrize("keep", ["all", "none", "ends", 1, 2, 3, 7, 10, 40, 41])

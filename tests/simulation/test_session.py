@@ -257,7 +257,7 @@ def test_an_unstable_config_warns_every_session_that_runs_it():
     session, not just the first."""
     import warnings
 
-    from rehab_ilc.simulation.session import Member, Setup
+    from rehab_ilc.simulation.member import Member, Setup
 
     cfg = load_config(
         preset="paper", overrides=["simulation.dt=1e-3", "simulation.stability_check='warn'", "simulation.iterations=1"]
@@ -285,7 +285,7 @@ def test_the_q_filter_edges_follow_the_exercise_so_a_preset_carries_to_a_reach()
     numbers are the golden ones), Gustafsson's for a minimum-jerk reach, which then runs and
     learns with the preset as it is; an explicit "periodic" on a reach is still refused."""
     from rehab_ilc.io.config import ConfigError
-    from rehab_ilc.simulation.session import Member
+    from rehab_ilc.simulation.member import Member
 
     assert Member(load_config(preset="robust")).q_filter.edges == "periodic"
     reach = ["trajectory.kind='minimum_jerk'", "simulation.iterations=20"]

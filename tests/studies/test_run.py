@@ -294,7 +294,7 @@ def test_no_scheduler_at_the_address_is_one_line(tmp_path):
 
 def test_members_checked_up_front_as_simulate_checks_them(tmp_path):
     from rehab_ilc.control.stability import StabilityError
-    from rehab_ilc.simulation.session import Member
+    from rehab_ilc.simulation.member import Member
     from rehab_ilc.studies.chunk import check_chunk, run_chunk
 
     study = tmp_path / "study.toml"

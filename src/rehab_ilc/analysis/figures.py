@@ -21,14 +21,32 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from ..simulation.session import SessionResult
+    from ..io.config import Config
+    from ..trajectories import Trajectory
+
+
+class Results(Protocol):
+    """What the figures read of a session's results (a
+    :class:`~rehab_ilc.simulation.result.SessionResult` is one): the configuration, the
+    desired trajectory, the per-trial metrics (one dict per trial, ``k`` 1-based) and the kept
+    trials' logs (each with ``k``, ``completed`` and its time series, SI units)."""
+
+    @property
+    def config(self) -> Config: ...
+    @property
+    def trajectory(self) -> Trajectory: ...
+    @property
+    def iterations(self) -> list[dict]: ...
+    @property
+    def trials(self) -> list: ...
+
 
 JOINT_NAMES = ("joint 1 (upper limb)", "joint 2 (forearm)")
 
@@ -234,15 +252,16 @@ def _builders(result) -> dict:
     return out
 
 
-def figure_names(result: SessionResult) -> list[str]:
+def figure_names(result: Results) -> list[str]:
     """The names of the figures :func:`make_figure` can make of ``result`` (the PNG files
     ``rehab-ilc simulate`` writes, without ``.png``)."""
     return list(_builders(result))
 
 
-def make_figure(result: SessionResult, name: str) -> Figure:
-    """The figure ``name`` of ``result`` (a :class:`~rehab_ilc.simulation.session.SessionResult`)
-    as a :class:`matplotlib.figure.Figure`; raises ValueError naming the figures it has."""
+def make_figure(result: Results, name: str) -> Figure:
+    """The figure ``name`` of ``result`` (a :class:`Results`, such as a
+    :class:`~rehab_ilc.simulation.result.SessionResult`) as a
+    :class:`matplotlib.figure.Figure`; raises ValueError naming the figures it has."""
     builders = _builders(result)
     if name not in builders:
         have = ", ".join(builders) or "none (no trial completed)"
@@ -255,13 +274,13 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def session_figures(result: SessionResult, out_dir: str | os.PathLike[str]) -> list[Path]:
+def session_figures(result: Results, out_dir: str | os.PathLike[str]) -> list[Path]:
     """Write Figures 5-8 and ``energy.png`` of ``result`` into ``out_dir``."""
     names = [n for n in figure_names(result) if n in _SESSION]
     return [_save(make_figure(result, n), Path(out_dir) / f"{n}.png") for n in names]
 
 
-def interaction_figures(result: SessionResult, out_dir: str | os.PathLike[str]) -> list[Path]:
+def interaction_figures(result: Results, out_dir: str | os.PathLike[str]) -> list[Path]:
     """With a patient: Figure 11 (contact force along x and y, first vs last trial), the
     impedance residual per trial, and with muscles the pressures of the last trial."""
     names = [n for n in figure_names(result) if n not in _SESSION]

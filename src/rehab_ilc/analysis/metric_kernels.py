@@ -10,8 +10,8 @@ from collections import namedtuple
 
 import numpy as np
 
-from ..core.buffers import fill_1d
-from ..core.jit import kernel
+from ..numerics.buffers import fill_1d
+from ..numerics.jit import kernel
 
 # layout of the summary vector of one trial
 (

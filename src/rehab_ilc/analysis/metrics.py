@@ -18,7 +18,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -26,8 +26,18 @@ if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
     from ..models.arm import TwoLinkArm
-    from ..simulation.session import TrialLog
     from ..trajectories import Trajectory
+
+
+class TrueSignals(Protocol):
+    """The true signals of a trial the interaction metrics read, (N+1, 2) each: angles ``q``
+    (rad), velocities ``qd`` (rad/s), accelerations ``qdd`` (rad/s^2) and the contact force
+    ``force`` (N, x and y); a :class:`~rehab_ilc.simulation.result.TrialLog` has them."""
+
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    force: np.ndarray
 
 
 def reference_torque(arm: TwoLinkArm, trajectory: Trajectory, tau_repeating: np.ndarray | None = None) -> np.ndarray:
@@ -121,7 +131,7 @@ def non_increasing(values: Iterable[float], rtol: float = 1e-9) -> bool:
 
 def interaction_metrics(
     trajectory: Trajectory,
-    log: TrialLog,
+    log: TrueSignals,
     f_des: np.ndarray,
     lengths: Sequence[float],
     impedance_gains: tuple[np.ndarray, np.ndarray, np.ndarray],

@@ -58,8 +58,8 @@ from collections import namedtuple
 
 import numpy as np
 
-from ..core.jit import kernel, leaf, leaf_inline
 from ..models.arm import chain_kinematics
+from ..numerics.jit import kernel, leaf, leaf_inline
 from . import registry
 
 # Controller kinds: each registered law's code (rehab_ilc.control.registry)

@@ -12,8 +12,8 @@ from collections import namedtuple
 
 import numpy as np
 
-from ..core.buffers import copy_2d, copy_rows
-from ..core.jit import kernel, leaf
+from ..numerics.buffers import copy_2d, copy_rows
+from ..numerics.jit import kernel, leaf
 from .laws import theta_update_between_trials
 
 # what the Q-filter does at the trial's ends (control.learning.ZeroPhaseLowPass.edges);

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from ..control.laws import N_CONTROLLER_STATE, control_step
 from ..models.actuator import PAM, lead_compensate, pam_command_into
-from .jit import leaf_inline
+from ..numerics.jit import leaf_inline
 
 # layout of the trial loop's small scratch vectors in one array
 (W_QM, W_QDM, W_FM, W_FFILT, W_E, W_ED, W_TAU, W_CSTATE, W_U, W_PDES, W_PCMD, W_LEAD, W_FORCE) = (

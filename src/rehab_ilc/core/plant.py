@@ -19,7 +19,7 @@ from ..models.actuator import A_TLAG, PAM, pam_torque
 from ..models.arm import L1, L2, chain_kinematics_trig, chain_trig, chain_trig_rotated, forward_dynamics_trig
 from ..models.contact import C_BS, C_KS, cuff_force
 from ..models.patient import patient_torque
-from .jit import leaf, leaf_inline
+from ..numerics.jit import leaf, leaf_inline
 
 N_STATE = 12
 

@@ -25,14 +25,16 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+from ..simulation.datasets import UNITS, dataset_parts
 
 if TYPE_CHECKING:
     import xarray as xr
 
-    from ..simulation.session import SessionResult
+    from ..simulation.result import SessionResult
     from .config import Config
 
 
@@ -51,254 +53,14 @@ def config_toml(cfg: Config) -> str:
     return tomli_w.dumps(_drop_none(cfg.to_dict()))
 
 
-_UNITS = {
-    "q": "rad",
-    "qd": "rad/s",
-    "qdd": "rad/s^2",
-    "q_des": "rad",
-    "qd_des": "rad/s",
-    "e": "rad",
-    "ed": "rad/s",
-    "e_meas": "rad",
-    "ed_meas": "rad/s",
-    "tau": "N m",
-    "tau_cmd": "N m",
-    "u_ff": "N m",
-    "time": "s",
-    "rms_error": "rad",
-    "max_error": "rad",
-    "rms_velocity_error": "rad/s",
-    "q_h": "rad",
-    "force": "N",
-    "force_meas": "N",
-    "force_des": "N",
-    "rms_contact_force": "N",
-    "max_contact_force": "N",
-    "rms_impedance_residual": "N m",
-    "pressure": "bar",
-    "pressure_cmd": "bar",
-    "max_pressure": "bar",
-}
-
-
-def _dataset_parts(result):
-    """What ``results.nc`` holds, for either writer: ``(data, coords, attrs)``, ``data`` as
-    ``{name: (dims, array)}``, ``coords`` as ``{dim: values}``, ``attrs`` the file's attributes
-    (the variables' units are :data:`_UNITS`)."""
-    traj = result.trajectory
-    cfg = result.config
-    trials = result.trials  # those that kept their time series (simulation.keep_trials)
-
-    def stack(name):
-        return np.stack([getattr(t, name) for t in trials])
-
-    tj = ("trial", "time", "joint")
-    data = {
-        "q_des": (("time", "joint"), traj.q),
-        "qd_des": (("time", "joint"), traj.qd),
-        "completed": (("trial",), np.array([t.completed for t in trials], dtype=np.int8)),
-    }
-    if trials:
-        q, qd = stack("q"), stack("qd")
-        data.update(
-            {
-                "q": (tj, q),
-                "qd": (tj, qd),
-                "qdd": (tj, stack("qdd")),
-                "e": (tj, traj.q[None] - q),
-                "ed": (tj, traj.qd[None] - qd),
-                "e_meas": (tj, stack("e_meas")),
-                "ed_meas": (tj, stack("ed_meas")),
-                "tau_cmd": (tj, stack("tau_cmd")),
-                "tau": (tj, stack("tau")),
-                "u_ff": (tj, stack("u_ff")),
-            }
-        )
-        if trials[0].theta.shape[1] > 0:
-            data["theta"] = (("trial", "time", "param"), stack("theta"))
-        if cfg.patient.enabled:
-            data.update(
-                {
-                    "q_h": (tj, stack("q_h")),
-                    "force": (("trial", "time", "axis"), stack("force")),
-                    "force_meas": (("trial", "time", "axis"), stack("force_meas")),
-                    "force_des": (("time", "axis"), result.desired_force),
-                    "yielded": (("trial", "time"), stack("yielded").astype(np.int8)),
-                    "patient_stiffness_factor": (("trial",), np.array([t.stiffness_factor for t in trials])),
-                }
-            )
-        if cfg.actuator.kind == "pam":
-            data["pressure"] = (("trial", "time", "muscle"), stack("pressure"))
-            data["pressure_cmd"] = (("trial", "time", "muscle"), stack("pressure_cmd"))
-    # per-trial metrics on their own dimension k: every trial has them, kept or not
-    ks = np.array([it["k"] for it in result.iterations], dtype=int)
-    per_trial = {
-        "rms_error": 2,
-        "max_error": 2,
-        "rms_velocity_error": 2,
-        "energy": 0,
-        "rms_contact_force": 2,
-        "max_contact_force": 2,
-        "rms_impedance_residual": 2,
-        "max_pressure": 0,
-    }
-    dims = {"rms_contact_force": "axis", "max_contact_force": "axis"}
-    for name, width in per_trial.items():
-        if not any(name in it for it in result.iterations) and name not in (
-            "rms_error",
-            "max_error",
-            "rms_velocity_error",
-            "energy",
-        ):
-            continue
-        arr = np.full((len(ks), width) if width else len(ks), np.nan)
-        for row, it in enumerate(result.iterations):
-            if name in it:
-                arr[row] = it[name]
-        data[name] = (("k", dims.get(name, "joint")) if width else ("k",), arr)
-    coords = {"trial": np.array([t.k for t in trials], dtype=int), "k": ks, "time": traj.t, "joint": [1, 2]}
-    if cfg.patient.enabled:
-        coords["axis"] = ["x", "y"]
-    if cfg.actuator.kind == "pam":
-        coords["muscle"] = ["j1_flexor", "j1_extensor", "j2_flexor", "j2_extensor"]
-    attrs = {
-        "config": json.dumps(cfg.to_dict()),
-        "preset": cfg.preset or "",
-        "diverged": int(result.diverged),
-        "diverged_at": json.dumps(result.diverged_at),
-        "events": json.dumps(result.events),
-    }
-    return data, coords, attrs
-
-
-# units of the per-trial metrics that _UNITS does not name
-METRIC_UNITS = {**_UNITS, "max_contact_force_norm": "N", "energy": "1", "patient_stiffness_factor": "1"}
-# per-trial metrics of two values, on the joints unless named here
-METRIC_AXIS = {"rms_contact_force": "axis", "max_contact_force": "axis"}
-
-
-def metrics_dataset(result: SessionResult) -> xr.Dataset:
-    """Every per-trial metric of ``result`` as an xarray Dataset on dimension ``k`` (the trial,
-    1-based), with ``joint`` (1, 2) or ``axis`` (x, y) for those of two values; units in each
-    variable's attrs. Booleans (``energy_non_increasing``) as bool."""
-
-    its = result.iterations
-    ks = np.array([it["k"] for it in its], dtype=int)
-    names = [n for n in dict.fromkeys(n for it in its for n in it) if n != "k"]
-    data: dict[str, tuple[tuple[str, ...], np.ndarray]] = {}
-    for name in names:
-        values = [it.get(name) for it in its]
-        width = next((len(v) for v in values if isinstance(v, (list, tuple))), 0)
-        if any(isinstance(v, bool) for v in values):
-            data[name] = (("k",), np.array([bool(v) for v in values]))
-            continue
-        arr = np.full((len(ks), width) if width else len(ks), np.nan)
-        for row, v in enumerate(values):
-            if v is not None:
-                arr[row] = v
-        data[name] = ((("k", METRIC_AXIS.get(name, "joint")) if width else ("k",)), arr)
-    ds = _metrics_with_units(data, {"k": ks, "joint": [1, 2]}, names)
-    ds.attrs["preset"] = result.config.preset or ""
-    return ds
-
-
-def _metrics_with_units(data: dict, coords: dict[str, Any], names: list[str]) -> xr.Dataset:
-    """The metrics' Dataset: ``axis`` (x, y) among the coordinates when a metric is per axis,
-    units in each variable's attrs."""
-    import xarray as xr
-
-    if any(METRIC_AXIS.get(n) for n in names):
-        coords["axis"] = ["x", "y"]
-    ds = xr.Dataset(data, coords=coords)
-    for name in ds.data_vars:
-        if name in METRIC_UNITS:
-            ds[name].attrs["units"] = METRIC_UNITS[name]
-    return ds
-
-
-def batch_metrics_dataset(sessions: list[SessionResult]) -> xr.Dataset:
-    """Every per-trial metric of many sessions as one xarray Dataset on ``member`` x ``k``
-    (x ``joint`` or ``axis``), filled array by array: what stacking each session's
-    :func:`metrics_dataset` along ``member`` gives (NaN where a member has no such trial; a
-    boolean metric becomes float when some member lacks a trial), without a Dataset per member."""
-
-    per = [s.iterations for s in sessions]
-    ks = np.array(sorted({it["k"] for its in per for it in its}), dtype=int)
-    row = {int(k): r for r, k in enumerate(ks)}
-    names = [n for n in dict.fromkeys(n for its in per for it in its for n in it) if n != "k"]
-    data: dict[str, tuple[tuple[str, ...], np.ndarray]] = {}
-    for name in names:
-        sample = next(it[name] for its in per for it in its if it.get(name) is not None)
-        width = len(sample) if isinstance(sample, (list, tuple)) else 0
-        flag = isinstance(sample, bool)
-        arr = np.full((len(per), len(ks), width) if width else (len(per), len(ks)), np.nan)
-        for b, its in enumerate(per):
-            for it in its:
-                v = it.get(name)
-                if v is not None:
-                    arr[b, row[it["k"]]] = v
-        if flag and not np.isnan(arr).any():
-            arr = arr.astype(bool)
-        dims = ("member", "k", METRIC_AXIS.get(name, "joint")) if width else ("member", "k")
-        data[name] = (dims, arr)
-    ds = _metrics_with_units(data, {"member": np.arange(len(per)), "k": ks, "joint": [1, 2]}, names)
-    presets = {s.config.preset or "" for s in sessions}
-    if len(presets) == 1:
-        ds.attrs["preset"] = presets.pop()
-    return ds
-
-
-def trial_dataset(result: SessionResult, k: int) -> xr.Dataset:
-    """The time series of trial ``k`` (1-based) as an xarray Dataset on ``time`` (s) with
-    ``joint``, ``axis``, ``muscle`` and ``param`` as :func:`session_dataset` names them, the
-    desired trajectory included; raises KeyError naming the trials kept
-    (``simulation.keep_trials``) when ``k`` is not one of them."""
-
-    log = next((t for t in result.trials if t.k == k), None)
-    if log is None:
-        kept = [t.k for t in result.trials]
-        ran = [t["k"] for t in result.iterations]
-        if not ran or not 1 <= k <= max(ran, default=0) + (not result.trials[-1].completed if result.trials else 0):
-            raise KeyError(f"trial {k}: the session ran trials 1 to {max(ran, default=0)}")
-        raise KeyError(
-            f"trial {k}: its time series was not kept (simulation.keep_trials = "
-            f"{result.config.simulation.keep_trials!r}); kept: {kept}"
-        )
-    ds = session_dataset(_OneTrial(result, log)).isel(trial=0).drop_vars("trial")
-    ds = ds.drop_dims("k")
-    ds.attrs = {"trial": k, "completed": int(log.completed), "preset": result.config.preset or ""}
-    return ds
-
-
-class _OneTrial:
-    """A view of ``result`` with one trial and no per-trial metrics (for :func:`trial_dataset`)."""
-
-    def __init__(self, result, log):
-        self.trajectory, self.config, self.desired_force = result.trajectory, result.config, result.desired_force
-        self.trials, self.iterations = [log], []
-        self.diverged, self.diverged_at, self.events = result.diverged, result.diverged_at, []
-
-
-def session_dataset(result: SessionResult | _OneTrial) -> xr.Dataset:
-    """xarray Dataset of a :class:`~rehab_ilc.simulation.session.SessionResult`."""
-    import xarray as xr
-
-    data, coords, attrs = _dataset_parts(result)
-    ds = xr.Dataset(data, coords=coords)
-    for name, u in _UNITS.items():
-        if name in ds:
-            ds[name].attrs["units"] = u
-    ds.attrs.update(attrs)
-    return ds
-
-
 def write_netcdf(result: SessionResult, path: str | os.PathLike[str]) -> None:
-    """``results.nc`` of ``result`` with netCDF4 itself: what ``session_dataset(result).to_netcdf``
+    """``results.nc`` of ``result`` with netCDF4 itself: what
+    :func:`~rehab_ilc.simulation.datasets.session_dataset` ``(result).to_netcdf``
     writes, variable for variable, as :func:`open_results` reads it back (tested), without
     importing xarray and pandas (half a second of every ``rehab-ilc simulate``)."""
     import netCDF4
 
-    data, coords, attrs = _dataset_parts(result)
+    data, coords, attrs = dataset_parts(result)
     sizes = {dim: len(v) for dim, v in coords.items()}
     for dims, arr in data.values():
         sizes.update({d: n for d, n in zip(dims, np.shape(arr), strict=False) if d not in sizes})
@@ -317,8 +79,8 @@ def write_netcdf(result: SessionResult, path: str | os.PathLike[str]) -> None:
                 var = nc.createVariable(name, arr.dtype, dims, fill_value=np.nan if arr.dtype.kind == "f" else None)
                 if arr.size:
                     var[:] = arr
-            if name in _UNITS:
-                var.units = _UNITS[name]
+            if name in UNITS:
+                var.units = UNITS[name]
 
         for dim, values in coords.items():
             put(dim, (dim,), np.asarray(values))

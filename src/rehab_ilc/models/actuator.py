@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core.jit import leaf
+from ..numerics.jit import leaf
 
 IDEAL, PAM = 0, 1
 ACTUATOR_CODES = {"ideal": IDEAL, "pam": PAM}

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..core.jit import leaf
+from ..numerics.jit import leaf
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike

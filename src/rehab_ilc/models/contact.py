@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 
-from ..core.jit import leaf
+from ..numerics.jit import leaf
 
 # Indices into the coupling vector.
 C_K, C_B, C_KS, C_BS = range(4)

@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from ..core.jit import leaf
+from ..numerics.jit import leaf
 
 # Indices into the patient impedance vector.
 K1, K2, B1, B2, QR1, QR2, KS, VTH = range(8)

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 from ..control.laws import N_CONTROLLER_STATE, LawOut, Learned, Measured, Reference
 from ..core.cycle import W_CSTATE, W_E, W_ED, W_FM, W_LEAD, W_PCMD, W_PDES, W_QDM, W_QM, W_TAU, controller_cycle
-from ..core.jit import kernel
 from ..core.plant import rk4_step, sense, sense_raw, valves_apply
 from ..models.actuator import PAM, lead_compensate, pam_command_into
 from ..models.arm import L1, L2, chain_kinematics, inverse_dynamics_series
+from ..numerics.jit import kernel
 
 
 def loop_context(ctrl, plant, dt, ref, phi, work, hold_gains, integ, lead):

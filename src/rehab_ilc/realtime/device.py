@@ -47,7 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import packets as P
+from . import packets
 from .packets import M_HOLD, M_PRESSURE, M_TORQUE, M_VENT  # noqa: F401  (part of the interface)
 
 
@@ -249,7 +249,7 @@ class SimulatedDevice(Device):
     """
 
     def __init__(self, cfg, reset_each_trial: bool = True):
-        from ..simulation.session import Member
+        from ..simulation.member import Member
 
         self.cfg = cfg
         self.mem = Member(cfg)
@@ -299,7 +299,7 @@ class SimulatedDevice(Device):
             qd=arm.meas[2:4].copy(),
             pressure=arm.x[8:12].copy(),
             force=arm.meas[4:6].copy(),
-            flags=P.F_VENTED if self.vented else 0,
+            flags=packets.F_VENTED if self.vented else 0,
             truth=arm.truth(),
             command_seq=self.command_seq,
             raw=arm.meas[6:12].copy(),
@@ -441,16 +441,16 @@ class UdpDevice(Device):
         self.key_path = key_path(self.address[1], key_file)
         self.connect_timeout = connect_timeout
         self.sock: socket.socket | None = None
-        self.stats = P.LinkStats()
+        self.stats = packets.LinkStats()
         self.session = 0
         self.secret: bytes | None = None
-        self.key: P.MacKey | None = None  # the session's, from the handshake
+        self.key: packets.MacKey | None = None  # the session's, from the handshake
         self.seq = 0
         self.last: Measurement | None = None
         self.sent = 0
         self.first_seq: int | None = None  # the rig's first sensor packet seen
         self.valid = 0  # valid sensor packets received (also those a newer one superseded)
-        self.rig_limits: P.Limits | None = None  # what the rig enforces for the session (its WELCOME)
+        self.rig_limits: packets.Limits | None = None  # what the rig enforces for the session (its WELCOME)
         self.rig_accepted = 0  # commands the rig says it accepted, from its newest packet
         self.rig_dropped = 0
         self.session_address = (self.address[0], self.address[1] + 1)  # the rig's session port
@@ -480,19 +480,19 @@ class UdpDevice(Device):
                 self.sock,
                 self.address,
                 secret,
-                P.H_SESSION,
+                packets.H_SESSION,
                 self.description,
                 self.connect_timeout,
                 self.stats,
                 advice,
-                P.Limits.of(self.cfg.safety),
+                packets.Limits.of(self.cfg.safety),
             )
             # the session's traffic: the session port alone (connected: nothing else is delivered)
             self.sock.connect(self.session_address)
             # the first command binds the rig to this session; then wait for its first sample
             deadline = time.monotonic() + self.connect_timeout
             while time.monotonic() < deadline:
-                self._send(P.M_VENT, 0, 0, (0.0, 0.0, 0.0, 0.0))
+                self._send(packets.M_VENT, 0, 0, (0.0, 0.0, 0.0, 0.0))
                 time.sleep(0.005)
                 if self.read() is not None:
                     return
@@ -507,7 +507,7 @@ class UdpDevice(Device):
 
     def _send(self, mode, trial, sample, values) -> None:
         seq = self.seq
-        data = P.encode_command(self.key, self.session, seq, time.monotonic(), mode, trial, sample, values)
+        data = packets.encode_command(self.key, self.session, seq, time.monotonic(), mode, trial, sample, values)
         self.seq += 1
         assert self.sock is not None, "UdpDevice: open() first"
         i = seq % self._RING
@@ -522,20 +522,20 @@ class UdpDevice(Device):
         newest = None
         stats, rig, sid, key = self.stats, self.session_address, self.session, self.key
         assert key is not None, "UdpDevice: open() first"  # the handshake made it before the first read
-        for data, addr in P.datagrams(self.sock):
-            h, why = P.header(data)
+        for data, addr in packets.datagrams(self.sock):
+            h, why = packets.header(data)
             if h is None:
                 stats.drop(why)
             elif addr != rig:
                 stats.drop("from another address")
-            elif h.kind != P.SENSOR:
+            elif h.kind != packets.SENSOR:
                 stats.drop("unexpected kind")
             elif h.session != sid:
                 stats.drop("no such session")
-            elif not P.authentic(data, key, h.length):
+            elif not packets.authentic(data, key, h.length):
                 stats.drop("bad tag")
             elif stats.accept(h.seq):
-                newest = P.decode(h, data)[0]
+                newest = packets.decode(h, data)[0]
                 self.valid += 1
                 if self.first_seq is None:
                     self.first_seq = h.seq
@@ -598,15 +598,15 @@ class UdpDevice(Device):
         if self.sock is None:
             return
         for _ in range(3):  # UDP may drop one; venting twice is harmless
-            self._send(P.M_VENT, 0, 0, (0.0, 0.0, 0.0, 0.0))
+            self._send(packets.M_VENT, 0, 0, (0.0, 0.0, 0.0, 0.0))
 
     def close(self) -> None:
         if self.sock is not None:
             self.safe_state()
             # end the session, so the rig is free for the next controller at once (resent until
             # acknowledged, a few times at most: a rig that is gone ends it on its own timeout)
-            nonce = os.urandom(P.NONCE_SIZE)
-            data = P.encode_control(self.key, self.session, self.seq, time.monotonic(), P.C_BYE, nonce)
+            nonce = os.urandom(packets.NONCE_SIZE)
+            data = packets.encode_control(self.key, self.session, self.seq, time.monotonic(), packets.C_BYE, nonce)
             self.seq += 1
             for _ in range(3):
                 try:
@@ -624,9 +624,9 @@ def latch_cause(flags: int) -> str:
     causes = [
         what
         for bit, what in (
-            (P.F_ESTOP, "an emergency stop"),
-            (P.F_LIMIT, "one of its limits"),
-            (P.F_WATCHDOG, "its watchdog: commands stopped"),
+            (packets.F_ESTOP, "an emergency stop"),
+            (packets.F_LIMIT, "one of its limits"),
+            (packets.F_WATCHDOG, "its watchdog: commands stopped"),
         )
         if flags & bit
     ]
@@ -644,38 +644,38 @@ def handshake(
     exchange's, unused)."""
     from .link import differences, session_key
 
-    limits = P.NO_LIMITS if limits is None else limits
-    nonce = os.urandom(P.NONCE_SIZE)
-    stats = P.LinkStats() if stats is None else stats
+    limits = packets.NO_LIMITS if limits is None else limits
+    nonce = os.urandom(packets.NONCE_SIZE)
+    stats = packets.LinkStats() if stats is None else stats
     url = f"udp://{address[0]}:{address[1]}"
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
-            sock.sendto(P.encode_hello(secret, time.monotonic(), purpose, nonce, description, limits), address)
+            sock.sendto(packets.encode_hello(secret, time.monotonic(), purpose, nonce, description, limits), address)
         except OSError:
             pass
         wait = min(deadline, time.monotonic() + 0.05)
         while time.monotonic() < wait:
-            for data, addr in P.datagrams(sock):
-                h, why = P.header(data)
-                if h is None or addr != address or h.kind not in (P.WELCOME, P.REFUSE):
+            for data, addr in packets.datagrams(sock):
+                h, why = packets.header(data)
+                if h is None or addr != address or h.kind not in (packets.WELCOME, packets.REFUSE):
                     stats.drop(why or ("from another address" if addr != address else "unexpected kind"))
                     continue
-                if not P.authentic(data, secret, h.length):
+                if not packets.authentic(data, secret, h.length):
                     stats.drop("bad tag")
                     continue
-                pkt, why = P.decode(h, data)
-                answer = None if pkt is None else pkt.nonce if h.kind == P.REFUSE else pkt.client_nonce
+                pkt, why = packets.decode(h, data)
+                answer = None if pkt is None else pkt.nonce if h.kind == packets.REFUSE else pkt.client_nonce
                 if answer != nonce:
                     stats.drop(why or "not an answer to this hello")
                     continue
-                if h.kind == P.REFUSE:
+                if h.kind == packets.REFUSE:
                     raise DeviceError(f"the rig at {url} refused: {pkt.reason}")
-                if purpose == P.H_SESSION:
+                if purpose == packets.H_SESSION:
                     diff = differences(pkt.description, description)
                     if diff:
                         raise DeviceError(f"the rig at {url} is configured for a different arm: {'; '.join(diff)}")
-                return pkt.session, P.MacKey(session_key(secret, nonce, pkt.rig_nonce, pkt.session)), pkt.limits
+                return pkt.session, packets.MacKey(session_key(secret, nonce, pkt.rig_nonce, pkt.session)), pkt.limits
             time.sleep(0.002)
     raise DeviceError(
         f"no rig answers at {url}: "
@@ -696,7 +696,7 @@ def estop(url: str, timeout: float = 1.0, key_file=None) -> int:
         secret = load_key(key_path(address[1], key_file))
     except KeyFileError:
         secret = None  # a stop button without the key: the nonce alone ties the answer to the request
-    nonce = os.urandom(P.NONCE_SIZE)
+    nonce = os.urandom(packets.NONCE_SIZE)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         s.setblocking(False)
@@ -704,12 +704,12 @@ def estop(url: str, timeout: float = 1.0, key_file=None) -> int:
         seq = 0
         while time.monotonic() < deadline:
             try:
-                s.sendto(P.encode_control(None, 0, seq, time.monotonic(), P.C_ESTOP, nonce), address)
+                s.sendto(packets.encode_control(None, 0, seq, time.monotonic(), packets.C_ESTOP, nonce), address)
             except OSError:
                 pass
             seq += 1
             ack = _wait_ack(s, address, secret, nonce, min(deadline, time.monotonic() + 0.05))
-            if ack is not None and ack.flags & P.F_ESTOP and ack.flags & P.F_VENTED:
+            if ack is not None and ack.flags & packets.F_ESTOP and ack.flags & packets.F_VENTED:
                 return ack.flags
     raise DeviceError(
         f"no rig confirmed the e-stop at {url} within {timeout:g} s: the arm may still be "
@@ -731,11 +731,11 @@ def admin(url: str, action: int, key_file=None, timeout: float = 2.0) -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         s.setblocking(False)
-        sid, key, _ = handshake(s, address, secret, P.H_ADMIN, _NO_DESCRIPTION, timeout)
-        nonce = os.urandom(P.NONCE_SIZE)
+        sid, key, _ = handshake(s, address, secret, packets.H_ADMIN, _NO_DESCRIPTION, timeout)
+        nonce = os.urandom(packets.NONCE_SIZE)
         deadline = time.monotonic() + timeout
         # one request per exchange: resent unchanged (the rig acts once: its copies are replays)
-        data = P.encode_control(key, sid, 0, time.monotonic(), action, nonce)
+        data = packets.encode_control(key, sid, 0, time.monotonic(), action, nonce)
         while time.monotonic() < deadline:
             s.sendto(data, address)
             ack = _wait_ack(s, address, secret, nonce, min(deadline, time.monotonic() + 0.05))
@@ -744,18 +744,18 @@ def admin(url: str, action: int, key_file=None, timeout: float = 2.0) -> int:
     raise DeviceError(f"the rig at {url} did not acknowledge within {timeout:g} s")
 
 
-_NO_DESCRIPTION = P.Description(0, 0, 0.0, bytes(8), bytes(8), bytes(8), bytes(8))
+_NO_DESCRIPTION = packets.Description(0, 0, 0.0, bytes(8), bytes(8), bytes(8), bytes(8))
 
 
 def _wait_ack(sock, address, secret, nonce, until):
     while time.monotonic() < until:
-        for data, addr in P.datagrams(sock):
-            h, _ = P.header(data)
-            if h is None or addr != address or h.kind != P.ACK:
+        for data, addr in packets.datagrams(sock):
+            h, _ = packets.header(data)
+            if h is None or addr != address or h.kind != packets.ACK:
                 continue
-            if secret is not None and not P.authentic(data, secret, h.length):
+            if secret is not None and not packets.authentic(data, secret, h.length):
                 continue
-            pkt, _ = P.decode(h, data)
+            pkt, _ = packets.decode(h, data)
             if pkt is not None and pkt.nonce == nonce:
                 return pkt
         time.sleep(0.002)

@@ -46,7 +46,7 @@ import stat
 import tempfile
 from pathlib import Path
 
-from . import packets as P
+from . import packets
 
 KEY_ENV = "REHAB_ILC_RIG_KEY_FILE"
 KEY_SIZE = 32
@@ -173,11 +173,11 @@ def _section_hash(section) -> bytes:
     return hashlib.sha256(text.encode()).digest()[:8]
 
 
-def describe(cfg) -> P.Description:
+def describe(cfg) -> packets.Description:
     """What a configuration says the arm is: actuator, patient, control period, and hashes of
     the arm, actuator, patient and contact parameters."""
-    return P.Description(
-        P.ACTUATORS.index(cfg.actuator.kind),
+    return packets.Description(
+        packets.ACTUATORS.index(cfg.actuator.kind),
         int(cfg.patient.enabled),
         float(cfg.simulation.dt),
         _section_hash(cfg.arm),
@@ -187,11 +187,11 @@ def describe(cfg) -> P.Description:
     )
 
 
-def differences(rig: P.Description, controller: P.Description) -> list[str]:
+def differences(rig: packets.Description, controller: packets.Description) -> list[str]:
     """The fields in which two descriptions differ, each as ``name (rig X, controller Y)``."""
     out = []
     if rig.actuator != controller.actuator:
-        name = lambda i: P.ACTUATORS[i] if 0 <= i < len(P.ACTUATORS) else str(i)
+        name = lambda i: packets.ACTUATORS[i] if 0 <= i < len(packets.ACTUATORS) else str(i)
         out.append(f"actuator.kind (rig {name(rig.actuator)!r}, controller {name(controller.actuator)!r})")
     if rig.patient != controller.patient:
         out.append(f"patient.enabled (rig {bool(rig.patient)}, controller {bool(controller.patient)})")

@@ -5,7 +5,7 @@ Each cycle: wait for its absolute deadline ``t0 + c dt`` (sleep, then spin for t
 ``realtime.spin`` s; deadlines never drift), ``read`` -> supervisor -> law -> supervisor ->
 ``write``, then record. The law is the compiled one of the simulation
 (:func:`~rehab_ilc.core.cycle.controller_cycle`), the learning between trials the
-same :class:`~rehab_ilc.simulation.session.Member` step, run in the rest between trials
+same :class:`~rehab_ilc.simulation.member.Member` step, run in the rest between trials
 (off the trial's cycles) while the arm is held at the start posture.
 
 Phases: ``home`` (a minimum-jerk move from the measured posture to the start posture,
@@ -147,7 +147,7 @@ class RealtimeSession:
         stop_hold: float = 0.5,
         on_preflight=None,
     ):
-        from ..simulation.session import Member
+        from ..simulation.member import Member
 
         if realtime:
             check_realtime_config(cfg)
@@ -232,7 +232,8 @@ class RealtimeSession:
     def warm_up(self) -> None:
         """Load every compiled function the cycles and the rests call, with the types they will
         see, before the first deadline: a first call loads from numba's cache (milliseconds)."""
-        from ..simulation.session import Member, TrialLog
+        from ..simulation.member import Member
+        from ..simulation.result import TrialLog
 
         mem = Member(self.cfg, self.mem.setup)  # its own learning state; the shared set-up is not recomputed
         ctx = loop_context(
@@ -492,7 +493,7 @@ class RealtimeSession:
 
     def _trial(self, k: int):
         """Trial ``k``: returns (log, completed)."""
-        from ..simulation.session import TrialLog
+        from ..simulation.result import TrialLog
 
         mem, w = self.mem, self.work
         n = mem.n

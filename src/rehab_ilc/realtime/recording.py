@@ -139,7 +139,7 @@ def load_cycles(path):
 
 def load_trials(out_dir):
     """The saved trials as ``(TrialLog list, metrics list)``, in trial order."""
-    from ..simulation.session import TrialLog
+    from ..simulation.result import TrialLog
 
     logs, metrics = [], []
     for path in sorted((Path(out_dir) / "trials").glob("trial_[0-9][0-9][0-9][0-9].npz")):
@@ -225,7 +225,8 @@ def recover(out_dir, cfg=None) -> Recovery:
     """
     from ..io.config import ConfigError, load_config
     from ..io.results import write_results, write_summary
-    from ..simulation.session import SessionResult, desired_force
+    from ..simulation.build import desired_force
+    from ..simulation.result import SessionResult
     from ..trajectories import build_trajectory
 
     out = Path(out_dir)

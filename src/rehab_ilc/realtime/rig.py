@@ -57,8 +57,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from . import link as L
-from . import packets as P
+from . import link, packets
 from .clock import check_priority, realtime_priority, wait_until
 
 _RECENT_NONCES = 4096  # HELLO nonces remembered (with their answers), to drop replays
@@ -87,10 +86,10 @@ class _Session:
 
     __slots__ = ("id", "key", "addr", "recv", "seq", "bound", "since", "last_valid", "purpose", "limits")
 
-    def __init__(self, sid, key, addr, purpose, now, limits: P.Limits):
+    def __init__(self, sid, key, addr, purpose, now, limits: packets.Limits):
         self.id, self.key, self.addr, self.purpose = sid, key, addr, purpose
         self.limits = limits  # the joint, velocity and force limits enforced while it holds the rig
-        self.recv = P.LinkStats()
+        self.recv = packets.LinkStats()
         self.seq = 0
         self.bound = False  # a command tagged with the session key arrived from addr
         self.since = now
@@ -99,7 +98,8 @@ class _Session:
 
 class RigServer:
     def __init__(self, cfg, port: int, host: str = "127.0.0.1", log=print, key_file=None):
-        from ..simulation.session import Member, float_tuple, patient_params
+        from ..simulation.build import float_tuple, patient_params
+        from ..simulation.member import Member
         from .device import SimulatedArm
 
         if host not in ("127.0.0.1", "localhost"):
@@ -124,25 +124,25 @@ class RigServer:
         self.max_torque = [float(v) for v in r.max_torque]
         self.max_pressure = float(r.max_pressure if r.max_pressure is not None else cfg.actuator.max_pressure)
         # its own joint, velocity and contact force limits; a session narrows them (session_limits)
-        self.own_limits = P.Limits.of(r)
+        self.own_limits = packets.Limits.of(r)
         self.cmd = np.zeros(4)
         self.rng = np.random.default_rng(cfg.realtime.seed)
-        self.description = L.describe(cfg)
+        self.description = link.describe(cfg)
         # the handshake port (HELLOs, admin exchanges, the public e-stop) and the session port
         # beside it, connected to each session's controller from its WELCOME on
-        self.sock, self.session_sock = L.bind_ports(port)
+        self.sock, self.session_sock = link.bind_ports(port)
         self.port = self.sock.getsockname()[1]
         # the secret: an existing key file given by path or environment is used; otherwise a new
         # one, removed again when the rig stops
-        self.key_path = L.key_path(self.port, key_file)
-        explicit = key_file is not None or os.environ.get(L.KEY_ENV)
+        self.key_path = link.key_path(self.port, key_file)
+        explicit = key_file is not None or os.environ.get(link.KEY_ENV)
         if explicit and self.key_path.exists():
-            self.key = L.load_key(self.key_path)
+            self.key = link.load_key(self.key_path)
             self.owns_key = False
         else:
-            self.key = L.create_key(self.key_path)
+            self.key = link.create_key(self.key_path)
             self.owns_key = not explicit
-        self.link = P.LinkStats()  # every packet received: accepted commands, drops by reason
+        self.link = packets.LinkStats()  # every packet received: accepted commands, drops by reason
         self.controls = 0  # control packets acted on
         self.clamped = 0  # commands clamped to the rig's limits
         self.session: _Session | None = None
@@ -162,12 +162,12 @@ class RigServer:
         self.late_worst = 0.0
         self.late_since = 0.0
         self.sessions = 0  # sessions opened
-        self.state_flags = P.F_VENTED
+        self.state_flags = packets.F_VENTED
         self.active = False  # commands have started (the watchdog is armed)
         self.last_command_tick: int | None = None  # set with active, at the first command
         self.command_seen_tick = False
         self.command_seq = 0
-        self.mode = P.M_VENT
+        self.mode = packets.M_VENT
         self.trial, self.sample = 0, 0
         self.current_trial: int | None = None
         self.events: list[dict] = []
@@ -185,9 +185,9 @@ class RigServer:
 
     def _safe_state(self, flags: int) -> None:
         """Every muscle vented (zero torque), the watchdog disarmed; ``flags`` besides F_VENTED."""
-        self.state_flags = P.F_VENTED | flags
+        self.state_flags = packets.F_VENTED | flags
         self.active = False
-        self.mode = P.M_VENT
+        self.mode = packets.M_VENT
 
     def _vent(self, flag: int, event: str, detail: str) -> None:
         self._safe_state(flag)
@@ -196,10 +196,10 @@ class RigServer:
     def _verified(self, h, data, key):
         """The packet of ``data`` if its tag is right under ``key`` and it decodes; else None,
         the drop counted with its reason."""
-        if not P.authentic(data, key, h.length):
+        if not packets.authentic(data, key, h.length):
             self.link.drop("bad tag")
             return None
-        pkt, why = P.decode(h, data)
+        pkt, why = packets.decode(h, data)
         if pkt is None:
             self.link.drop(why)
         return pkt
@@ -214,40 +214,44 @@ class RigServer:
     def _drain(self, now: float) -> None:
         """One period's reads: the session port, then the handshake port, each bounded (the
         module's step 1)."""
-        for data, addr in P.datagrams(self.session_sock, _SESSION_BUDGET):
-            h, why = P.header(data)
+        for data, addr in packets.datagrams(self.session_sock, _SESSION_BUDGET):
+            h, why = packets.header(data)
             if h is None:
                 self.link.drop(why)
-            elif h.kind == P.CONTROL and self._repeated(data, addr):
+            elif h.kind == packets.CONTROL and self._repeated(data, addr):
                 pass
-            elif h.kind in (P.COMMAND, P.CONTROL) and self.session is not None and h.session == self.session.id:
+            elif (
+                h.kind in (packets.COMMAND, packets.CONTROL)
+                and self.session is not None
+                and h.session == self.session.id
+            ):
                 self._session_packet(h, data, addr, now, self.session)
             else:
-                self.link.drop("no such session" if h.kind in (P.COMMAND, P.CONTROL) else "unexpected kind")
+                self.link.drop("no such session" if h.kind in (packets.COMMAND, packets.CONTROL) else "unexpected kind")
         per_sender: dict = {}
         n = 0
-        for data, addr in P.datagrams(self.sock, _PUBLIC_BUDGET):
+        for data, addr in packets.datagrams(self.sock, _PUBLIC_BUDGET):
             n += 1
             k = per_sender[addr] = per_sender.get(addr, 0) + 1
             if k > _SOURCE_BUDGET:
                 self.link.drop("over its sender's budget")
                 self.flood[addr] = self.flood.get(addr, 0) + 1
                 continue
-            h, why = P.header(data)
+            h, why = packets.header(data)
             if h is None:
                 self.link.drop(why)
-            elif h.kind == P.HELLO:
+            elif h.kind == packets.HELLO:
                 self._hello(h, data, addr, now)
-            elif h.kind == P.CONTROL and h.session == 0:
+            elif h.kind == packets.CONTROL and h.session == 0:
                 self._public_control(h, data, addr)
-            elif h.kind == P.CONTROL and self._repeated(data, addr):
+            elif h.kind == packets.CONTROL and self._repeated(data, addr):
                 pass
-            elif h.kind == P.CONTROL and h.session in self.admin:
+            elif h.kind == packets.CONTROL and h.session in self.admin:
                 self._session_packet(h, data, addr, now, self.admin[h.session])
-            elif h.kind == P.COMMAND and self.session is not None and h.session == self.session.id:
+            elif h.kind == packets.COMMAND and self.session is not None and h.session == self.session.id:
                 self.link.drop("a session's packet at the handshake port")
             else:
-                self.link.drop("no such session" if h.kind in (P.COMMAND, P.CONTROL) else "unexpected kind")
+                self.link.drop("no such session" if h.kind in (packets.COMMAND, packets.CONTROL) else "unexpected kind")
         if n == _PUBLIC_BUDGET:
             self.flood_full += 1
         if (self.flood or self.flood_full) and now - self.flood_since >= _REPORT_EVERY:
@@ -282,7 +286,7 @@ class RigServer:
             self.last_control = None
             return False
         self.link.drop("request repeated: acknowledged again")
-        self._send(P.encode_ack(self.key, time.monotonic(), last[3], last[4], self.state_flags), addr, last[0])
+        self._send(packets.encode_ack(self.key, time.monotonic(), last[3], last[4], self.state_flags), addr, last[0])
         return True
 
     def _session_packet(self, h, data, addr, now, s: _Session) -> None:
@@ -298,7 +302,7 @@ class RigServer:
             self.link.drop("out of order or replayed")
             return
         s.last_valid = now
-        if isinstance(pkt, P.ControlPacket):
+        if isinstance(pkt, packets.ControlPacket):
             self._session_control(s, pkt, data)
             return
         if not s.bound:
@@ -316,9 +320,9 @@ class RigServer:
     def _command(self, pkt, now) -> None:
         self.link.accepted += 1
         self.command_seq = pkt.seq
-        if self.state_flags & P.F_LATCHED:
+        if self.state_flags & packets.F_LATCHED:
             return  # latched: nothing moves until a reset
-        if pkt.mode == P.M_VENT:
+        if pkt.mode == packets.M_VENT:
             if self.active:
                 self._event("vent", "the controller commanded the safe state")
             self._safe_state(0)
@@ -328,13 +332,13 @@ class RigServer:
         if not all(math.isfinite(v) for v in values):
             self.link.drop("non-finite values")
             return
-        if pkt.mode == P.M_PRESSURE and not self.pam or pkt.mode == P.M_TORQUE and self.pam:
+        if pkt.mode == packets.M_PRESSURE and not self.pam or pkt.mode == packets.M_TORQUE and self.pam:
             self.link.drop("mode of another actuator")
             return
         clamped = self._clamp(pkt.mode, values)
         if clamped and self.cfg.rig.on_excess == "vent":
             self._vent(
-                P.F_LIMIT,
+                packets.F_LIMIT,
                 "limit",
                 f"command {[round(v, 4) for v in values]} beyond the rig's limits "
                 f"(rig.max_torque {self.max_torque} N m, rig.max_pressure {self.max_pressure:g} bar): "
@@ -344,7 +348,7 @@ class RigServer:
         self.mode = pkt.mode
         self.trial, self.sample = pkt.trial, pkt.sample
         self.active = True
-        self.state_flags = P.F_CLAMPED if clamped else 0
+        self.state_flags = packets.F_CLAMPED if clamped else 0
         self.command_seen_tick = True
         if self.last_command_tick is None:
             self.last_command_tick = self.tick
@@ -353,7 +357,7 @@ class RigServer:
         """Copy ``values`` into the held command within the rig's limits; True if any was beyond."""
         c = self.cmd
         out = False
-        if mode == P.M_PRESSURE:
+        if mode == packets.M_PRESSURE:
             for i in range(4):
                 v = min(max(values[i], 0.0), self.max_pressure)
                 out |= v != values[i]
@@ -372,53 +376,53 @@ class RigServer:
     def _public_control(self, h, data, addr) -> None:
         """Session 0: the e-stop, from anyone; acknowledged (tagged with the secret, the nonce
         echoed) so the sender knows the rig is vented and latched."""
-        pkt, why = P.decode(h, data)
+        pkt, why = packets.decode(h, data)
         if pkt is None:
             self.link.drop(why)
             return
-        if pkt.action != P.C_ESTOP:
+        if pkt.action != packets.C_ESTOP:
             self.link.drop("control outside an authenticated exchange")
             return
         self.controls += 1
-        if not self.state_flags & P.F_ESTOP:
+        if not self.state_flags & packets.F_ESTOP:
             self._vent(
-                P.F_ESTOP,
+                packets.F_ESTOP,
                 "estop",
                 f"emergency stop from {addr[0]}:{addr[1]}: every muscle vented, latched until a reset",
             )
-        self._send(P.encode_ack(self.key, time.monotonic(), pkt.nonce, pkt.action, self.state_flags), addr)
+        self._send(packets.encode_ack(self.key, time.monotonic(), pkt.nonce, pkt.action, self.state_flags), addr)
 
     def _session_control(self, s: _Session, pkt, data: bytes) -> None:
         self.controls += 1
         a = pkt.action
-        if a == P.C_ESTOP:
-            if not self.state_flags & P.F_ESTOP:
-                self._vent(P.F_ESTOP, "estop", "emergency stop: every muscle vented, latched until a reset")
-        elif a == P.C_RESET:
-            if self.state_flags & P.F_LATCHED:
+        if a == packets.C_ESTOP:
+            if not self.state_flags & packets.F_ESTOP:
+                self._vent(packets.F_ESTOP, "estop", "emergency stop: every muscle vented, latched until a reset")
+        elif a == packets.C_RESET:
+            if self.state_flags & packets.F_LATCHED:
                 self._safe_state(0)
                 self._event("reset", "latch cleared; vented until new commands arrive")
-        elif a == P.C_SHUTDOWN:
+        elif a == packets.C_SHUTDOWN:
             if self.active:
                 self._vent(0, "vent", "shutdown: every muscle vented")
             self._event("shutdown", "asked to stop serving")
             self.running = False
-        elif a == P.C_BYE:
+        elif a == packets.C_BYE:
             if s is self.session:
                 self._end_session("the controller ended its session")
         # the session's controls come and go at the session port, an admin exchange's at the handshake port
-        sock = self.sock if s.purpose == P.H_ADMIN else self.session_sock
-        ack = P.encode_ack(self.key, time.monotonic(), pkt.nonce, a, self.state_flags)
+        sock = self.sock if s.purpose == packets.H_ADMIN else self.session_sock
+        ack = packets.encode_ack(self.key, time.monotonic(), pkt.nonce, a, self.state_flags)
         self._send(ack, s.addr, sock)
         self.last_control = (sock, s.addr, bytes(data), pkt.nonce, a, time.monotonic())
-        if s.purpose == P.H_ADMIN:
+        if s.purpose == packets.H_ADMIN:
             self.admin.pop(s.id, None)  # an admin exchange carries one request
 
     def _end_session(self, why: str) -> None:
         s = self.session
         self.session = None
         if self.active:
-            self._safe_state(self.state_flags & P.F_LATCHED)
+            self._safe_state(self.state_flags & packets.F_LATCHED)
         if s is not None and s.bound:
             self._event("session_end", f"session {s.id:08x}: {why}")
 
@@ -428,19 +432,19 @@ class RigServer:
             return
         fresh = pkt.nonce not in self.nonces
         seen = self.nonces.get(pkt.nonce)
-        if abs(now - pkt.stamp) <= L.HELLO_MAX_AGE and seen is not None and self._asks_again(seen, addr):
+        if abs(now - pkt.stamp) <= link.HELLO_MAX_AGE and seen is not None and self._asks_again(seen, addr):
             # the same client again (its answer was lost): the same answer, nothing opened anew
             self.link.drop("hello repeated: answered again")
             self._send(seen[1], addr)
             return
-        if abs(now - pkt.stamp) > L.HELLO_MAX_AGE or not fresh:
+        if abs(now - pkt.stamp) > link.HELLO_MAX_AGE or not fresh:
             self.link.drop("stale or replayed hello")
             return
         self.nonces[pkt.nonce] = None
         if len(self.nonces) > _RECENT_NONCES:
             self.nonces.popitem(last=False)
         stamp = time.monotonic()
-        if pkt.purpose == P.H_SESSION:
+        if pkt.purpose == packets.H_SESSION:
             s = self.session
             if s is not None and s.bound and now - s.last_valid > self.cfg.rig.session_timeout:
                 self._end_session(f"nothing valid for {now - s.last_valid:.2f} s (rig.session_timeout)")
@@ -448,11 +452,11 @@ class RigServer:
             if s is not None and s.bound:
                 self._answer(
                     pkt.nonce,
-                    P.encode_refuse(
+                    packets.encode_refuse(
                         self.key,
                         stamp,
                         pkt.nonce,
-                        P.R_BUSY,
+                        packets.R_BUSY,
                         f"the rig is serving another controller (at {s.addr[0]}:{s.addr[1]}, "
                         f"for {now - s.since:.1f} s); one controller at a time",
                     ),
@@ -460,15 +464,15 @@ class RigServer:
                 )
                 self._event("refused", f"a second controller at {addr[0]}:{addr[1]}: the rig is busy")
                 return
-            diff = L.differences(self.description, pkt.description)
+            diff = link.differences(self.description, pkt.description)
             if diff:
                 self._answer(
                     pkt.nonce,
-                    P.encode_refuse(
+                    packets.encode_refuse(
                         self.key,
                         stamp,
                         pkt.nonce,
-                        P.R_MISMATCH,
+                        packets.R_MISMATCH,
                         "the rig and the controller are configured for different arms: " + "; ".join(diff),
                     ),
                     addr,
@@ -484,7 +488,9 @@ class RigServer:
                     f"[{list(self.own_limits.joint_min)}, {list(self.own_limits.joint_max)}] (rig.joint_min/joint_max)"
                 )
             if problem is not None:
-                self._answer(pkt.nonce, P.encode_refuse(self.key, stamp, pkt.nonce, P.R_LIMITS, problem), addr)
+                self._answer(
+                    pkt.nonce, packets.encode_refuse(self.key, stamp, pkt.nonce, packets.R_LIMITS, problem), addr
+                )
                 self._event("refused", f"controller at {addr[0]}:{addr[1]}: {problem}")
                 return
         else:
@@ -492,9 +498,11 @@ class RigServer:
         sid = 0
         while sid == 0 or sid in self.admin or (self.session is not None and sid == self.session.id):
             sid = secrets.randbits(32)
-        rig_nonce = os.urandom(P.NONCE_SIZE)
-        s = _Session(sid, P.MacKey(L.session_key(self.key, pkt.nonce, rig_nonce, sid)), addr, pkt.purpose, now, limits)
-        if pkt.purpose == P.H_SESSION:
+        rig_nonce = os.urandom(packets.NONCE_SIZE)
+        s = _Session(
+            sid, packets.MacKey(link.session_key(self.key, pkt.nonce, rig_nonce, sid)), addr, pkt.purpose, now, limits
+        )
+        if pkt.purpose == packets.H_SESSION:
             # an unconfirmed session (a WELCOME not yet answered) does not hold the rig: a new
             # HELLO replaces it, and no sensor packet goes out before it is bound. The session
             # port hears this client alone from now on (connected: the kernel drops the rest)
@@ -505,13 +513,13 @@ class RigServer:
                 pass
             # connect() filters what arrives from now on; what others queued before stays queued
             # and would take the first periods' reads: drop it unread (the kernel bounds it)
-            for _ in P.datagrams(self.session_sock):
+            for _ in packets.datagrams(self.session_sock):
                 self.link.drop("at the session port before its session")
         else:
             self.admin[sid] = s
             while self.admin and (len(self.admin) > 16 or now - next(iter(self.admin.values())).since > _ADMIN_TIMEOUT):
                 self.admin.popitem(last=False)
-        welcome = P.encode_welcome(self.key, sid, stamp, pkt.nonce, rig_nonce, self.description, limits)
+        welcome = packets.encode_welcome(self.key, sid, stamp, pkt.nonce, rig_nonce, self.description, limits)
         self._answer(pkt.nonce, welcome, addr, s)
 
     def _answer(self, nonce: bytes, reply: bytes, addr, s: _Session | None = None) -> None:
@@ -528,13 +536,13 @@ class RigServer:
         s = seen[2]
         if s is None:
             return True  # a refusal: the same again
-        if s.purpose == P.H_SESSION:
+        if s.purpose == packets.H_SESSION:
             return not s.bound and self.session is s
         return self.admin.get(s.id) is s
 
     # ---- plant ------------------------------------------------------------------------------
     def _step(self) -> None:
-        vented = bool(self.state_flags & P.F_VENTED) or self.mode == P.M_VENT
+        vented = bool(self.state_flags & packets.F_VENTED) or self.mode == packets.M_VENT
         k, i = self.trial, self.sample
         if k != self.current_trial:
             self.current_trial = k
@@ -542,14 +550,14 @@ class RigServer:
         in_trial = 0 < k and 0 <= i < self.mem.n
         vol = self.mem.tau_vol[i] if in_trial else (0.0, 0.0)
         td = self.mem.tau_rep[i] if in_trial else (0.0, 0.0)
-        self.arm.step(self.tick, np.zeros(4) if vented else self.cmd, td, vol, vented or self.mode == P.M_HOLD)
+        self.arm.step(self.tick, np.zeros(4) if vented else self.cmd, td, vol, vented or self.mode == packets.M_HOLD)
 
-    def session_limits(self, asked: P.Limits) -> P.Limits:
+    def session_limits(self, asked: packets.Limits) -> packets.Limits:
         """What the rig enforces for a session that asked for ``asked``: its own limits, narrowed
         to the session's widened by ``rig.limit_margin`` (rad), ``rig.velocity_margin`` (rad/s)
         and ``rig.force_margin`` (N). A session can narrow them, never widen them."""
         r, own = self.cfg.rig, self.own_limits
-        return P.Limits(
+        return packets.Limits(
             tuple(max(own.joint_min[j], asked.joint_min[j] - r.limit_margin) for j in range(2)),
             tuple(min(own.joint_max[j], asked.joint_max[j] + r.limit_margin) for j in range(2)),
             min(own.max_velocity, asked.max_velocity + r.velocity_margin),
@@ -562,7 +570,7 @@ class RigServer:
         before quantisation, the force before the low-pass it filters the controller's with:
         core.plant.sense_raw), so that no quantum or filter setting hides a limit from the rig:
         vent and latch, naming the limit and whose it is."""
-        if self.state_flags & P.F_LATCHED:
+        if self.state_flags & packets.F_LATCHED:
             return
         m = self.arm.meas[6:12]  # the raw channel: q (2), qd (2), F (2)
         s = self.session
@@ -572,7 +580,7 @@ class RigServer:
             q, qd = float(m[j]), float(m[2 + j])
             if not (math.isfinite(q) and math.isfinite(qd)):
                 self._vent(
-                    P.F_LIMIT,
+                    packets.F_LIMIT,
                     "limit",
                     f"joint {j + 1} reads a non-finite angle or velocity: sensor fault, vented, latched until a reset",
                 )
@@ -586,7 +594,7 @@ class RigServer:
                     else "the session's (its safety.joint_min/joint_max widened by rig.limit_margin, within the rig's)"
                 )
                 self._vent(
-                    P.F_LIMIT,
+                    packets.F_LIMIT,
                     "limit",
                     f"joint {j + 1} angle {q:.4g} rad outside {whose} [{lo:g}, {hi:g}]: vented, latched until a reset",
                 )
@@ -594,7 +602,7 @@ class RigServer:
             if abs(qd) > lim.max_velocity:
                 whose = _whose(lim.max_velocity, own.max_velocity, "max_velocity", "velocity_margin")
                 self._vent(
-                    P.F_LIMIT,
+                    packets.F_LIMIT,
                     "limit",
                     f"joint {j + 1} velocity {qd:.4g} rad/s above {whose}: vented, latched until a reset",
                 )
@@ -604,7 +612,7 @@ class RigServer:
         if not fn <= lim.max_contact_force:
             whose = _whose(lim.max_contact_force, own.max_contact_force, "max_contact_force", "force_margin")
             self._vent(
-                P.F_LIMIT,
+                packets.F_LIMIT,
                 "limit",
                 f"contact force {fn:.4g} N above {whose}: vented, latched until a reset"
                 if math.isfinite(fn)
@@ -627,7 +635,7 @@ class RigServer:
         if s is None or not s.bound:
             return
         values = (*arm.meas[0:4], *arm.x[8:12], *arm.meas[4:6])
-        data = P.encode_sensor(
+        data = packets.encode_sensor(
             s.key,
             s.id,
             s.seq,
@@ -671,7 +679,7 @@ class RigServer:
         end = None if duration is None else t0 + duration
         self._event(
             "serving",
-            f"udp://127.0.0.1:{self.port} (sessions at port {L.session_port(self.port)}), period "
+            f"udp://127.0.0.1:{self.port} (sessions at port {link.session_port(self.port)}), period "
             f"{self.dt * 1e3:g} ms, watchdog {watchdog * 1e3:g} ms, actuator {self.cfg.actuator.kind}, "
             f"key {self.key_path}",
         )
@@ -693,7 +701,7 @@ class RigServer:
                     and (self.tick - self.last_command_tick) * self.dt > watchdog
                 ):
                     self._vent(
-                        P.F_WATCHDOG,
+                        packets.F_WATCHDOG,
                         "watchdog",
                         f"no command for {(self.tick - self.last_command_tick) * self.dt * 1e3:.0f} "
                         f"ms of the rig's periods (> {watchdog * 1e3:g} ms): every muscle vented, latched until a "
@@ -728,7 +736,7 @@ class RigServer:
                 if not self.late_periods:
                     self.late_since = mono
         except KeyboardInterrupt:
-            self._vent(P.F_ESTOP, "estop", ("SIGTERM" if terminated else "Ctrl-C") + " on the rig: vented")
+            self._vent(packets.F_ESTOP, "estop", ("SIGTERM" if terminated else "Ctrl-C") + " on the rig: vented")
         finally:
             gc.enable()
             if previous is not None:

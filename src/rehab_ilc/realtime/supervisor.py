@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import math
 
-from . import packets as P
+from . import packets
 
 RUNNING, STOPPED, ARMED = "running", "stopped", "armed"
 HOLD, VENT = "hold", "vent"
@@ -133,13 +133,13 @@ class Supervisor:
             return True  # act on the last good sample for now (the law holds its output)
         self.stale = 0
         self.last_seq = meas.seq
-        if meas.flags & P.F_ESTOP:
+        if meas.flags & packets.F_ESTOP:
             self.stop(cycle, trial, sample, "the device reports an emergency stop", VENT)
             return False
-        if meas.flags & P.F_WATCHDOG:
+        if meas.flags & packets.F_WATCHDOG:
             self.stop(cycle, trial, sample, "the device's watchdog vented the muscles", VENT)
             return False
-        if meas.flags & P.F_LIMIT:
+        if meas.flags & packets.F_LIMIT:
             # the rig vented and latched on the limits it enforces (its own, or the session's
             # within them): the arm no longer follows commands
             self.stop(

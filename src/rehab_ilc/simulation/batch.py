@@ -24,9 +24,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..core.random import N_RNG_STATE, pcg64_states
+from ..numerics.random import N_RNG_STATE, pcg64_states
 from .kernel import FORCE_STOP, OK, Learned, TrialOut
-from .session import Member, SessionResult, Setup, TrialLog
+from .member import Member, Setup
+from .result import SessionResult, TrialLog
 
 if TYPE_CHECKING:
     import xarray as xr
@@ -48,7 +49,7 @@ class BatchResult:
         stopped); the parameters that differ between members are coordinates on ``member``,
         named by their dotted keys (``arm.masses``, ``noise.seed``, ...), with ``status`` the
         reason each ended."""
-        from ..io.results import batch_metrics_dataset
+        from .datasets import batch_metrics_dataset
 
         ds = batch_metrics_dataset(self.sessions)
         for key, values in _varied(self.sessions).items():
@@ -403,6 +404,7 @@ def run_members(
     from numba import typed
 
     from ..analysis.metric_kernels import N_SUMMARY
+    from .build import patient_params
     from .kernel import (
         BatchBlock,
         BatchInputs,
@@ -416,7 +418,7 @@ def run_members(
         run_sessions,
         session_trials,
     )
-    from .session import keep_trial, patient_params
+    from .result import keep_trial
 
     B, n, m = len(members), members[0].n, members[0].m
     first = members[0]
@@ -617,8 +619,8 @@ def run_members(
 def _rerun(mem, k, noise, patient, learned):
     """Trial ``k`` of ``mem``, which diverged, through :func:`run_trial` with the random inputs
     and learning state it had, for its log."""
+    from .build import float_tuple
     from .kernel import Exercise, Stepping, TrialNoise, run_trial
-    from .session import float_tuple
 
     plant = mem.plant if patient is None else mem.plant._replace(patient=float_tuple(patient))
     log = TrialLog.empty(mem.n, mem.m, learned.u_ff, float(mem.factors[k - 1]), k)

@@ -39,7 +39,6 @@ from ..control.learning_kernels import (
     learning_update,
     q_filter_into,
 )
-from ..core.buffers import copy_1d, copy_2d, fill_1d, fill_2d
 from ..core.cycle import (
     W_CSTATE,
     W_E,
@@ -57,7 +56,6 @@ from ..core.cycle import (
     WORK_SIZE,
     controller_cycle,
 )
-from ..core.jit import kernel, kernel_inline, leaf
 from ..core.plant import (
     N_STATE,
     T_ANGLES,
@@ -69,8 +67,10 @@ from ..core.plant import (
     sense,
     valves_apply,
 )
-from ..core.random import standard_normals_into
 from ..models.actuator import PAM, pam_torque
+from ..numerics.buffers import copy_1d, copy_2d, fill_1d, fill_2d
+from ..numerics.jit import kernel, kernel_inline, leaf
+from ..numerics.random import standard_normals_into
 
 OK, NONFINITE_STATE, ERROR_BOUND, NONFINITE_TORQUE, FORCE_STOP = 0, 1, 2, 3, 4
 STATUS_TEXT = {
@@ -324,7 +324,7 @@ TrialDraws = namedtuple("TrialDraws", ["q", "qd", "nonrep", "f"])  # (N+1, 2) ea
 @kernel_inline
 def draw_inputs(g, plan, draws):
     """A trial's random inputs from the member's generator state ``g`` (a
-    :func:`~rehab_ilc.core.random.pcg64_state`, advanced in place), in one fixed order: angle
+    :func:`~rehab_ilc.numerics.random.pcg64_state`, advanced in place), in one fixed order: angle
     noise, velocity noise, the non-repeating disturbance (white, then
     :func:`colored_noise_into`), the force sensor's noise; a channel that is off draws nothing
     and is zero. The one place a session's random inputs are drawn."""
@@ -407,7 +407,7 @@ MemberInputs = namedtuple(
         "stepping",  # a Stepping
         "x0",  # (12,) initial state of every trial
         "exercise",  # an Exercise whose tau_dist is the repeating disturbance only
-        "rng",  # its generator state (N_RNG_STATE,) uint64, rehab_ilc.core.random
+        "rng",  # its generator state (N_RNG_STATE,) uint64, rehab_ilc.numerics.random
         "plan",  # its NoisePlan
     ],
 )

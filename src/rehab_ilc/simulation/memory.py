@@ -6,7 +6,7 @@ simulation.dt) + 1`` rows) and a few float64 columns each; :func:`session_memory
 or a chunk of a batch, that would need more than ``simulation.max_memory`` bytes: by default
 :data:`RAM_FRACTION` of this machine's RAM, so that a typo in ``simulation.dt`` or
 ``trajectory.duration`` is a one-line error instead of a machine that swaps or a process the
-kernel kills. :class:`~rehab_ilc.simulation.session.Member` checks every session it sets up
+kernel kills. :class:`~rehab_ilc.simulation.member.Member` checks every session it sets up
 (:func:`~rehab_ilc.simulation.session.simulate`, ``rehab-ilc compare``, the real-time loop),
 :func:`~rehab_ilc.simulation.batch.simulate_batch` each chunk of members held at once.
 """
@@ -21,7 +21,7 @@ RAM_FRACTION = 0.5
 
 _BYTES = 8  # float64
 
-# columns per sample of one TrialLog (its buffers, simulation/session.py), without theta's m:
+# columns per sample of one TrialLog (its buffers, simulation/result.py), without theta's m:
 # x (12), qdd, tau_cmd, tau, force, force_meas (2 each), pressure_cmd (4), q_meas, qd_meas,
 # e_meas, ed_meas (2 each), yielded (1), u_ff (2)
 _TRIAL_COLUMNS = 12 + 5 * 2 + 4 + 4 * 2 + 1 + 2
@@ -56,7 +56,7 @@ def memory_budget(cfg) -> int | None:
 
 def kept_trials(keep, iterations: int) -> int:
     """How many trials ``simulation.keep_trials`` keeps the full time series of (without the
-    one a divergence keeps); :func:`~rehab_ilc.simulation.session.keep_trial` in closed form."""
+    one a divergence keeps); :func:`~rehab_ilc.simulation.result.keep_trial` in closed form."""
     if keep == "all":
         return iterations
     if keep == "none":

@@ -118,9 +118,9 @@ def run_chunk(
         checking again, a report is the member's; without it each member is checked here.
     """
     from ..control.stability import StabilityError
-    from ..io.results import METRIC_AXIS
     from ..simulation.batch import run_members
-    from ..simulation.session import Member, Setup
+    from ..simulation.datasets import METRIC_AXIS
+    from ..simulation.member import Member, Setup
     from .spec import member_config
 
     t0 = time.perf_counter()

@@ -141,7 +141,7 @@ def unit_scale(units: str | None) -> tuple[float, str]:
 
 def metric_scale(ds: xr.Dataset, metric: str) -> tuple[float, str]:
     """:func:`unit_scale` of ``metric``'s units (its ``units`` attribute)."""
-    from ..io.results import METRIC_UNITS
+    from ..simulation.datasets import METRIC_UNITS
 
     return unit_scale(ds[metric].attrs.get("units", METRIC_UNITS.get(metric)))
 

@@ -364,7 +364,7 @@ class RunStore:
         data["refusal"] = (("member",), np.full(N, "", dtype=f"<U{REFUSAL_CHARS}"))
         coords: dict[str, Any] = {"k": np.arange(1, K + 1), "joint": [1, 2], "axis": ["x", "y"], **_coordinates(plan)}
         ds = xr.Dataset(data, coords=coords, attrs={k: json.dumps(v) for k, v in attrs.items()})
-        from ..io.results import METRIC_UNITS
+        from ..simulation.datasets import METRIC_UNITS
 
         for name in first.metrics:
             if name in METRIC_UNITS:
@@ -425,7 +425,7 @@ class RunStore:
     def _add(self, metrics: dict[str, np.ndarray], pairs: dict[str, str]) -> None:
         import xarray as xr
 
-        from ..io.results import METRIC_UNITS
+        from ..simulation.datasets import METRIC_UNITS
 
         data = {}
         for name, arr in metrics.items():

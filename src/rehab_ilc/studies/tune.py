@@ -641,7 +641,7 @@ def _from_dataset(ds) -> ChunkResult:
 
 def _summary(prepared: PreparedTune, study, best, base_value, validation) -> dict:
     obj = prepared.spec.objective
-    from ..io.results import METRIC_UNITS
+    from ..simulation.datasets import METRIC_UNITS
 
     shown = trial_numbers(study)
     trials = []

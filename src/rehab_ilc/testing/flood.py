@@ -18,8 +18,7 @@ import subprocess
 import sys
 import time
 
-from ..realtime import link as L
-from ..realtime import packets as P
+from ..realtime import link, packets
 from . import unprivileged
 
 _CODE = """
@@ -66,7 +65,9 @@ class Flood:
         anywhere: bool = False,
     ):
         hellos = [
-            P.encode_hello(os.urandom(L.KEY_SIZE), time.monotonic(), P.H_SESSION, os.urandom(16), description).hex()
+            packets.encode_hello(
+                os.urandom(link.KEY_SIZE), time.monotonic(), packets.H_SESSION, os.urandom(16), description
+            ).hex()
             for _ in range(16)
         ]
         code = _CODE.format(

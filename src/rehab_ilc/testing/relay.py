@@ -13,8 +13,7 @@ import socket
 import threading
 import time
 
-from ..realtime import link as L
-from ..realtime import packets as P
+from ..realtime import link, packets
 
 
 class Relay:
@@ -22,7 +21,7 @@ class Relay:
 
     def __init__(self, rig_port: int, delay: float = 0.0, drop=None):
         self.rig_port, self.delay, self.drop = rig_port, delay, drop
-        self.front = L.bind_ports(0, (1 << 20, 1 << 20))  # what the controller talks to
+        self.front = link.bind_ports(0, (1 << 20, 1 << 20))  # what the controller talks to
         self.back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # what the rig hears from
         self.back.bind(("127.0.0.1", 0))
         self.back.setblocking(False)
@@ -51,7 +50,7 @@ class Relay:
             timeout = 0.01 if not queue else max(0.0, min(0.01, queue[0][0] - now))
             ready, _, _ = select.select(socks, [], [], timeout)
             for sock in ready:
-                for data, addr in P.datagrams(sock, 256):
+                for data, addr in packets.datagrams(sock, 256):
                     to_rig = sock is not self.back
                     if to_rig:
                         self.client = addr
@@ -61,7 +60,7 @@ class Relay:
                     else:
                         out, target = self.front[addr[1] != self.rig_port], self.client
                     if self.drop is not None and self.drop(data, to_rig):
-                        h, _ = P.header(data)
+                        h, _ = packets.header(data)
                         self.dropped.append(h.kind if h is not None else 0)
                         continue
                     heapq.heappush(queue, (time.monotonic() + self.delay, next(order), out, data, target))
@@ -80,7 +79,7 @@ def drop_first(kind: int):
     def drop(data, to_rig):
         if to_rig or done:
             return False
-        h, _ = P.header(data)
+        h, _ = packets.header(data)
         if h is not None and h.kind == kind:
             done.append(True)
             return True

@@ -44,7 +44,7 @@ from .record import RecordError
 
 if TYPE_CHECKING:
     from ..io.config import Config
-    from ..simulation.session import SessionResult
+    from ..simulation.result import SessionResult
     from .record import Record
 
 
@@ -123,7 +123,7 @@ class Block:
 
 
 def _start_from(mem: Any, learned: tuple | None) -> None:
-    """Start ``mem`` (a :class:`~rehab_ilc.simulation.session.Member`) from ``learned`` ``(theta,
+    """Start ``mem`` (a :class:`~rehab_ilc.simulation.member.Member`) from ``learned`` ``(theta,
     u_ff)``: each taken when it fits this exercise's grid, zeros otherwise (and without one)."""
     if learned is None:
         return
@@ -154,7 +154,7 @@ class SimulatedDevice:
         u_ff)`` (None: zeros); ``on_trial(k, log, metrics)`` after each (``metrics`` None for a
         trial that diverged)."""
         from ..simulation.batch import run_members
-        from ..simulation.session import Member
+        from ..simulation.member import Member
 
         mem = Member(cfg)
         _start_from(mem, learned)

@@ -14,7 +14,7 @@ def test_is_cached_follows_numbas_own_cache(tmp_path):
         """
         import sys
         sys.path.insert(0, sys.argv[1])
-        from rehab_ilc.core.jit import is_cached
+        from rehab_ilc.numerics.jit import is_cached
         import kern
         before = is_cached(kern.twice)
         kern.twice(1.0)
@@ -35,6 +35,6 @@ def test_is_cached_follows_numbas_own_cache(tmp_path):
 
 
 def test_is_cached_is_false_for_what_it_cannot_tell():
-    from rehab_ilc.core.jit import is_cached
+    from rehab_ilc.numerics.jit import is_cached
 
     assert is_cached(object()) is False

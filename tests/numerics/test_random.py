@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from numba import njit
 
-from rehab_ilc.core.random import (
+from rehab_ilc.numerics.random import (
     N_RNG_STATE,
     next_uint64,
     pcg64_state,
