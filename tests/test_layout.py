@@ -76,3 +76,45 @@ def test_the_parameter_count_sees_a_long_signature(tmp_path):
     src = tmp_path / "m.py"
     src.write_text("def f(a, b, c, d, e, f, g, h, *i, j, k=1, **kw):\n    pass\nlam = lambda x, y: x\n")
     assert [(n, c) for n, _, c in _parameter_counts(src)] == [("f", 12), ("<lambda>", 2)]
+
+
+MAX_LINES = 80
+ONE_PIECE = "# one piece:"
+
+
+def _long_functions(path: Path, limit: int = MAX_LINES):
+    """``(name, line, length)`` of every function of ``path`` whose code is longer than
+    ``limit`` lines (its docstring not counted: a numpydoc Parameters section is what the API
+    reference asks for) that does not say, in a ``# one piece: <why>`` comment right above it
+    (its decorators included), why it must be one piece."""
+    lines = path.read_text().splitlines()
+    for node in ast.walk(ast.parse("\n".join(lines))):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            length = node.end_lineno - node.lineno + 1
+            doc = node.body[0]
+            if isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant) and isinstance(doc.value.value, str):
+                length -= doc.end_lineno - doc.lineno + 1
+            first = min([node.lineno, *(d.lineno for d in node.decorator_list)])
+            above = lines[first - 2].strip() if first >= 2 else ""
+            if length > limit and not (above.startswith(ONE_PIECE) and len(above) > len(ONE_PIECE) + 10):
+                yield node.name, node.lineno, length
+
+
+def test_no_function_is_longer_than_80_lines_without_saying_why():
+    """Long functions are cut at their seams; one that must stay whole (a compiled loop, whose
+    calls would cost a compile each and reference counting per period) says why."""
+    bad = [
+        f"{path.relative_to(SRC)}:{line} {name} is {length} lines"
+        for path in sorted(SRC.rglob("*.py"))
+        for name, line, length in _long_functions(path)
+    ]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_length_check_sees_a_long_function_and_reads_its_reason(tmp_path):
+    body = '    """A docstring\n    of lines that do not count."""\n' + "".join(f"    x{i} = {i}\n" for i in range(MAX_LINES))
+    src = tmp_path / "m.py"
+    src.write_text(f"def long():\n{body}\n\n# one piece: the steps of one compiled loop\n@dec\ndef kept():\n{body}")
+    assert [(n, length) for n, _, length in _long_functions(src)] == [("long", MAX_LINES + 1)]
+    src.write_text(f"# one piece:\ndef bare():\n{body}")  # a reason must say something
+    assert [n for n, _, _ in _long_functions(src)] == ["bare"]

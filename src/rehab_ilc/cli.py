@@ -785,6 +785,7 @@ def rig_run(
     from .realtime.device import DeviceError, UdpDevice, parse_rig_url
     from .realtime.link import KeyFileError
     from .realtime.loop import RealtimeSession
+    from .realtime.operator import estop_on_signals, preflight_verdict
 
     try:
         parse_rig_url(rig)
@@ -800,34 +801,15 @@ def rig_run(
 
     def progress(k, metrics):
         if not quiet and metrics is not None:
-            e = [math.degrees(v) for v in metrics["rms_error"]]
-            line = f"trial {k}/{cfg.simulation.iterations}: RMS error {e[0]:.3f} / {e[1]:.3f} deg"
-            if "rms_impedance_residual" in metrics:
-                line += " , impedance residual {:.3f} / {:.3f} N m".format(*metrics["rms_impedance_residual"])
             skipped = session.skipped_samples[-1] if session.skipped_samples else 0
-            if skipped:  # what a pause of the controller cost this trial
-                line += f" ({skipped} samples skipped)"
-            console.print(line)
+            console.print(_rig_trial_line(k, cfg.simulation.iterations, metrics, skipped))
 
-    def preflight(fig):
-        pause_ms = fig["lateness_max_us"] / 1e3
-        line = (
-            f"preflight: this machine missed {100 * fig['missed_fraction']:.2f} % of {cfg.simulation.dt * 1e3:g} ms "
-            f"deadlines with no work at all, longest pause {pause_ms:.1f} ms"
-        )
-        budget = min(cfg.safety.stale_cycles, cfg.safety.max_skipped_samples) * cfg.simulation.dt
-        if fig["missed_fraction"] > 0.005 or pause_ms > 1e3 * budget:
-            typer.secho(
-                line + f"; expect missed deadlines, and stops with these limits (safety.stale_cycles = "
-                f"{cfg.safety.stale_cycles}, safety.max_skipped_samples = {cfg.safety.max_skipped_samples}, "
-                f"the rig's realtime.watchdog). To study the loop on such a machine, not to run a patient: "
-                f"'rig serve ... --set realtime.watchdog=0.2' and 'rig run ... --set safety.stale_cycles=200 "
-                f"--set safety.max_skipped_samples=200' (docs: the real-time loop)",
-                fg=typer.colors.YELLOW,
-                err=True,
-            )
+    def preflight(figures):
+        verdict = preflight_verdict(figures, cfg)
+        if verdict.warning is not None:
+            typer.secho(verdict.warning, fg=typer.colors.YELLOW, err=True)
         elif not quiet:
-            console.print(line)
+            console.print(verdict.line)
 
     try:
         session = RealtimeSession(cfg, device, out_dir=out, progress=progress, on_preflight=preflight)
@@ -836,18 +818,9 @@ def rig_run(
             shutil.rmtree(out, ignore_errors=True)
         _fail(str(err))
     (out / "config.toml").write_text(config_toml(cfg))
-    # Ctrl-C and SIGTERM are an e-stop: the supervisor vents in the next cycle, and everything
-    # completed is saved before the command exits
-    caught: list[int] = []
-
-    def on_signal(signum, _frame):
-        caught.append(signum)
-        session.supervisor.request_estop(signal.Signals(signum).name)
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
     try:
-        result = session.run()
+        with estop_on_signals(session.supervisor) as caught:  # Ctrl-C, SIGTERM: the arm vented
+            result = session.run()
     except DeviceError as err:
         if session.recorder is not None:
             session.recorder.close()
@@ -859,26 +832,36 @@ def rig_run(
     write_outputs(result, out, figures=figures and bool(result.trials))
     rt = result.realtime
     if "compute_us" in rt:
-        c, j = rt["compute_us"], rt["jitter_us"]
-        console.print(
-            f"cycles {rt['cycles']}: compute p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us, max {c['max']:.1f} us; "
-            f"jitter p99 {j['p99']:.1f} us; missed deadlines {rt['missed_deadlines']} "
-            f"({100 * rt['missed_fraction']:.3f} %); trial samples skipped {rt['skipped_samples']}"
-        )
+        console.print(_timing_line(rt))
+    done = f"{len(result.iterations)} completed trial(s) saved in {out}"
     if caught:
-        _end_on_signal(
-            f"interrupted ({signal.Signals(caught[0]).name}): the arm was vented; {len(result.iterations)} "
-            f"completed trial(s) saved in {out}",
-            caught[0],
-        )
+        _end_on_signal(f"interrupted ({signal.Signals(caught[0]).name}): the arm was vented; {done}", caught[0])
     if rt["supervisor"] != "running":
-        typer.secho(
-            f"stopped: {rt['stop_reason']}; {len(result.iterations)} completed trial(s) saved in {out}",
-            fg=typer.colors.YELLOW,
-            err=True,
-        )
+        typer.secho(f"stopped: {rt['stop_reason']}; {done}", fg=typer.colors.YELLOW, err=True)
         raise typer.Exit(4)
     console.print(f"wrote {out}/summary.json, results.nc, cycles.bin, events.jsonl, trials/")
+
+
+def _rig_trial_line(k: int, of: int, metrics: dict, skipped: int) -> str:
+    """Trial ``k`` of ``of`` on the rig in one line: its RMS errors (deg), the impedance
+    residual (N m) with a patient, and the samples a pause of the controller skipped."""
+    e = [math.degrees(v) for v in metrics["rms_error"]]
+    line = f"trial {k}/{of}: RMS error {e[0]:.3f} / {e[1]:.3f} deg"
+    if "rms_impedance_residual" in metrics:
+        line += " , impedance residual {:.3f} / {:.3f} N m".format(*metrics["rms_impedance_residual"])
+    if skipped:
+        line += f" ({skipped} samples skipped)"
+    return line
+
+
+def _timing_line(rt: dict) -> str:
+    """A real-time session's timing in one line, from its ``realtime`` record."""
+    c, j = rt["compute_us"], rt["jitter_us"]
+    return (
+        f"cycles {rt['cycles']}: compute p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us, max {c['max']:.1f} us; "
+        f"jitter p99 {j['p99']:.1f} us; missed deadlines {rt['missed_deadlines']} "
+        f"({100 * rt['missed_fraction']:.3f} %); trial samples skipped {rt['skipped_samples']}"
+    )
 
 
 def _check_recording_dir(out: Path) -> bool:
@@ -1041,20 +1024,11 @@ def therapy_run(
     SIGTERM or Ctrl-C: the session is recorded as interrupted with everything it finished, and the
     command exits 128 + the signal's number. A second run for a patient whose session is running
     is refused."""
-    import signal
-
+    from .control.stability import StabilityError
     from .io.config import ConfigError
     from .therapy.protocol import ProtocolError, load_protocol
     from .therapy.record import RecordError
-    from .therapy.runner import (
-        RigDevice,
-        RigStopped,
-        SimulatedDevice,
-        SimulatedPatient,
-        Terminated,
-        TherapyRunner,
-        protocol_config,
-    )
+    from .therapy.runner import RigStopped, Terminated, TherapyRunner, protocol_config, terminated_by_signals
 
     _patient_id(patient)
     try:
@@ -1064,22 +1038,66 @@ def therapy_run(
         _fail(str(err))
     except ConfigError as err:
         _fail(f"PROTOCOL: {err}")
-    device: Any
-    if rig is not None:
-        from .realtime.device import parse_rig_url
-
-        try:
-            parse_rig_url(rig)
-        except ValueError as err:
-            _fail(str(err))
-        device, simulated_patient = RigDevice(rig, key_file=str(key_file) if key_file else None), None
-    else:
-        device, simulated_patient = SimulatedDevice(), SimulatedPatient.for_patient(patient, rate=daily_change)
+    device, simulated_patient = _therapy_device(rig, key_file, patient, daily_change)
     console = _console()
     record = _open_record(db, create=True)
     if record.read_only:
         record.close()
         _fail(f"--db {record.url}: the record is read-only for this user; a session writes to it (give a writable one)")
+
+    progress = _therapy_progress(console, quiet)
+
+    runner = None
+    done = 0
+    try:
+        with terminated_by_signals(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            runner = TherapyRunner(proto, text, record, patient, device, simulated_patient, progress)
+            for _ in range(sessions):
+                try:
+                    outcome = runner.run_session()
+                except RigStopped as err:
+                    record.close()
+                    _fail(f"--rig: {err}; the session is recorded as interrupted with every finished repetition", 4)
+                except (ConfigError, StabilityError) as err:  # a phase's settings the config refuses
+                    record.close()
+                    _fail(f"PROTOCOL: {err}; the session is recorded as interrupted")
+                done += 1
+                residual = (
+                    f"; impedance residual {outcome.first_residual:.3f} -> {outcome.last_residual:.3f} N m"
+                    if outcome.first_residual is not None and outcome.last_residual is not None
+                    else ""
+                )
+                console.print(
+                    f"session {outcome.number} done: {outcome.repetitions} repetitions, "
+                    f"starts {', '.join(outcome.starts)}{residual}"
+                )
+    except Terminated as stop:
+        _interrupted(record, runner, stop, sessions - done)
+    except RecordError as err:  # refused (a session running), or the record cannot be written
+        record.close()
+        _fail(str(err))
+    record.close()
+
+
+def _therapy_device(rig: str | None, key_file: Path | None, patient: str, daily_change: float):
+    """``therapy run``'s device and simulated patient: the rig at ``rig`` (no simulated patient:
+    the rig simulates its own), else the simulation with the patient's simulated limb."""
+    from .therapy.runner import RigDevice, SimulatedDevice, SimulatedPatient
+
+    if rig is None:
+        return SimulatedDevice(), SimulatedPatient.for_patient(patient, rate=daily_change)
+    from .realtime.device import parse_rig_url
+
+    try:
+        parse_rig_url(rig)
+    except ValueError as err:
+        _fail(str(err))
+    return RigDevice(rig, key_file=str(key_file) if key_file else None), None
+
+
+def _therapy_progress(console, quiet: bool):
+    """``therapy run``'s progress: a line per phase, calibration and repetition."""
 
     def progress(event, info):
         if quiet:
@@ -1102,53 +1120,7 @@ def therapy_run(
                 line += f", peak force {info['peak_force']:.1f} N"
             console.print(line)
 
-    from .control.stability import StabilityError
-
-    # SIGTERM (a service manager, a closed terminal) and Ctrl-C end the session as interrupted: the
-    # handler raises in the main thread, the runner marks the session, and the command says what it kept
-    caught: list[int] = []
-
-    def on_signal(signum, _frame):
-        caught.append(signum)
-        if len(caught) == 1:  # a second signal while the session is being marked: ignored
-            raise Terminated(signum, signal.Signals(signum).name)
-
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, on_signal)
-    runner = None
-    done = 0
-    try:
-        runner = TherapyRunner(proto, text, record, patient, device, simulated_patient, progress)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            for _ in range(sessions):
-                try:
-                    outcome = runner.run_session()
-                except RigStopped as err:
-                    record.close()
-                    _fail(f"--rig: {err}; the session is recorded as interrupted with every finished repetition", 4)
-                except (ConfigError, StabilityError) as err:  # a phase's settings the config refuses
-                    record.close()
-                    _fail(f"PROTOCOL: {err}; the session is recorded as interrupted")
-                done += 1
-                console.print(
-                    f"session {outcome.number} done: {outcome.repetitions} repetitions, "
-                    f"starts {', '.join(outcome.starts)}"
-                    + (
-                        f"; impedance residual {outcome.first_residual:.3f} -> {outcome.last_residual:.3f} N m"
-                        if outcome.first_residual is not None and outcome.last_residual is not None
-                        else ""
-                    )
-                )
-    except Terminated as stop:
-        _interrupted(record, runner, stop, sessions - done)
-    except RecordError as err:  # refused (a session running), or the record cannot be written
-        record.close()
-        _fail(str(err))
-    finally:  # no session runs any more: a signal now does not cut the closing short
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, signal.SIG_IGN)
-    record.close()
+    return progress
 
 
 def _interrupted(record, runner, stop, left: int) -> None:

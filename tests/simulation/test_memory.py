@@ -63,9 +63,9 @@ def test_the_default_budget_is_half_the_ram_and_max_memory_sets_it():
 def test_a_session_beyond_the_budget_is_refused_before_it_allocates(monkeypatch):
     """dt = 1 ns over a 1e6 s exercise: 1e15 samples a trial. Nothing of its size may be asked
     for: the trajectory is never built."""
-    import rehab_ilc.simulation.session as session
+    import rehab_ilc.simulation.member as member
 
-    monkeypatch.setattr(session, "build_trajectory", lambda *a: pytest.fail("allocated"))
+    monkeypatch.setattr(member, "build_trajectory", lambda *a: pytest.fail("allocated"))
     cfg = load_config(overrides=["simulation.dt=1e-9", "trajectory.duration=1e6"])
     with pytest.raises(ConfigError) as info:
         simulate(cfg)

@@ -68,6 +68,7 @@ SummaryConstants = namedtuple(
 )
 
 
+# one piece: one compiled pass over the samples; each call level is compiled again inside its caller
 @kernel
 def trial_summary(logs, constants, n_valid, i_stop, out):
     """The metrics of one trial over its first ``n_valid`` samples, into ``out`` (N_SUMMARY,),

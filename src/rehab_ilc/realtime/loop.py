@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, TypedDict
 
 import numpy as np
@@ -46,6 +47,7 @@ from .recording import FIELD, PHASES, Recorder
 from .supervisor import HOLD, STOPPED, Supervisor
 
 if TYPE_CHECKING:
+    from ..simulation.result import TrialLog
     from .lsl import LslOutlet
 
 SUPERVISOR_CODES = {"running": 0, "stopped": 1, "armed": 2}
@@ -126,6 +128,17 @@ def _fill_gaps(a) -> None:
     a[last_good + 1 :] = a[last_good]
 
 
+@dataclass
+class _Pending:
+    """A trial that ran, waiting for its learning step in the rest: its log, the samples that
+    ran late, those skipped, and the samples to learn from (None: all)."""
+
+    log: TrialLog
+    late: int
+    skipped: int
+    mask: np.ndarray | None
+
+
 class RealtimeSession:
     """One session of ``simulation.iterations`` trials against ``device``.
 
@@ -162,6 +175,42 @@ class RealtimeSession:
         self.pam = cfg.actuator.kind == "pam"
         self.recorder = Recorder(out_dir) if out_dir is not None else None
         self.supervisor = Supervisor(cfg.safety, log_event=self._log_event)
+        self._init_controller()
+        self._init_counters()
+        rt = cfg.realtime
+        self.q_start = self.mem.q_des[0].copy()
+        self.start_ref = np.zeros((3, 2))
+        self.start_ref[0] = self.q_start
+        traj = self.mem.traj
+        # the run-up ends in the trial's initial state: q_d(0) (plus the configured initial error), q_d'(0), q_d''(0)
+        self.run_up = (
+            quintic(self.q_start, 0.0, 0.0, self.mem.x0[0:2], self.mem.x0[2:4], traj.qdd[0], rt.run_up)
+            if rt.run_up > 0
+            else None
+        )
+        self.zero2 = np.zeros(2)
+        self.cycle = 0
+        self.t0: float | None = None  # the first deadline's clock time, set by _align
+        self.hold_target: np.ndarray | None = None
+        self.truth_seen = False
+        self.last_meas: Measurement | None = None
+        self.acted_seq: int | None = None  # the device sample the last cycle acted on (late_policy "device")
+        self.last_command: Command | None = None
+        self.lsl: LslOutlet | None = None
+        self.lsl_report: dict | None = None
+        self.preflight: dict | None = None
+        self.on_preflight = on_preflight  # called with the preflight figures before the device opens
+        if rt.lsl:
+            import os
+
+            from .lsl import LslOutlet
+
+            self.lsl = LslOutlet(rt.lsl_name, self.dt, source_id=f"{rt.lsl_name}-{os.getpid()}")
+
+    def _init_controller(self) -> None:
+        """The controller's work arrays and the hold law's gains and state, in the loop's compiled
+        context (:func:`~rehab_ilc.realtime._kernels.loop_context`)."""
+        cfg = self.cfg
         self.work = np.zeros(WORK_SIZE)
         self.phi = np.zeros((2, self.mem.m))
         rt = cfg.realtime
@@ -181,6 +230,9 @@ class RealtimeSession:
             self.hold_integ,
             self.hold_lead,
         )
+
+    def _init_counters(self) -> None:
+        """What the cycles and the trials count and record, for the report."""
         self.late_rows: np.ndarray | None = None  # the samples of the trial in progress that ran late or were skipped
         self.last_late = False
         self.not_learned_samples: list[int] = []  # per trial, the samples a late_settle mask kept out
@@ -188,21 +240,6 @@ class RealtimeSession:
         self.skipped_samples: list[int] = []  # per trial, the samples skipped (the device took them unseen)
         self.trial_skipped = 0
         self.loop_events: list[dict] = []  # the loop's own events (the supervisor keeps its own)
-        self.q_start = self.mem.q_des[0].copy()
-        self.start_ref = np.zeros((3, 2))
-        self.start_ref[0] = self.q_start
-        traj = self.mem.traj
-        # the run-up ends in the trial's initial state: q_d(0) (plus the configured initial error), q_d'(0), q_d''(0)
-        self.run_up = (
-            quintic(self.q_start, 0.0, 0.0, self.mem.x0[0:2], self.mem.x0[2:4], traj.qdd[0], rt.run_up)
-            if rt.run_up > 0
-            else None
-        )
-        self.zero2 = np.zeros(2)
-        self.cycle = 0
-        self.t0: float | None = None  # the first deadline's clock time, set by _align
-        self.hold_target: np.ndarray | None = None
-        self.truth_seen = False
         self.timing: _Timing = {
             "compute_us": [],
             "device_wait_us": [],
@@ -215,19 +252,6 @@ class RealtimeSession:
             "waited": 0,
         }
         self.learning_ms: list[float] = []
-        self.last_meas: Measurement | None = None
-        self.acted_seq: int | None = None  # the device sample the last cycle acted on (late_policy "device")
-        self.last_command: Command | None = None
-        self.lsl: LslOutlet | None = None
-        self.lsl_report: dict | None = None
-        self.preflight: dict | None = None
-        self.on_preflight = on_preflight  # called with the preflight figures before the device opens
-        if rt.lsl:
-            import os
-
-            from .lsl import LslOutlet
-
-            self.lsl = LslOutlet(rt.lsl_name, self.dt, source_id=f"{rt.lsl_name}-{os.getpid()}")
 
     def warm_up(self) -> None:
         """Load every compiled function the cycles and the rests call, with the types they will
@@ -319,23 +343,66 @@ class RealtimeSession:
         samples a late wake-up jumped over (the law runs sample ``sample + skipped``: the one
         whose deadline is now). Returns ``(measurement, skipped)``; ``skipped`` -1: the device
         took no sample since the last cycle's (late_policy "device"), the law did not run and the
-        caller's sample does not advance."""
+        caller's sample does not advance.
+
+        Wait for the deadline, read (:meth:`_read`), count the samples to skip
+        (:meth:`_skips`), check and command (:meth:`_command`), write, then account for the
+        timing (:meth:`_time`) and record the cycle (:meth:`_record`)."""
         deadline = self.t0 + self.cycle * self.dt
         start = self._wait(deadline)
-        cpu_start = time.thread_time()
         lateness = start - deadline
-        policy = self.cfg.realtime.late_policy
-        # deadlines that passed while the loop was late (a pause), and of them the samples to skip
-        passed = int(lateness // self.dt) if self.realtime and lateness > self.dt and policy != "run" else 0
-        skipped = passed if policy == "skip" else 0
-        t_read = start
+        meas, t_read, cpu_start = self._read(deadline, start)
+        passed, skipped, new_sample = self._skips(lateness, meas)
+        sample += skipped
+        cmd = self._command(trial, sample, meas, skipped, new_sample, law)
+        self.device.write(cmd)
+        self.last_command = cmd
+        end = time.perf_counter() if self.realtime else deadline
+        # compute: from the read that brought this cycle's sample to the command sent (read ->
+        # supervisor -> law -> write); the wait for a device's late sample before it is not
+        # the controller's work and is counted apart
+        compute = end - t_read if self.realtime else 0.0
+        device_wait = t_read - start if self.realtime else 0.0
+        self._time(deadline, lateness, end, compute, device_wait, cpu_start)
+        self.last_meas = meas
+        if meas is not None and new_sample:
+            self.acted_seq = meas.seq
+        if self.recorder is not None:
+            times = (lateness, compute, device_wait)
+            self._record(self.recorder, phase, (trial, sample), deadline - self.t0, times, meas, cmd, skipped)
+        if self.lsl is not None:
+            state = SUPERVISOR_CODES[self.supervisor.state]
+            self.lsl.push(deadline - self.t0, meas, cmd, PHASES[phase], trial, sample, state)
+        # the deadlines stay on the wall clock's grid (the device's samples come on it too); the
+        # trial's samples advance by what the device took
+        self.cycle += 1 + passed
+        self.timing["skipped"] += skipped
+        self.timing["passed"] += passed
+        if not new_sample:
+            self.timing["waited"] += 1
+            return meas, -1
+        return meas, skipped
+
+    def _read(self, deadline: float, start: float) -> tuple[Measurement | None, float, float]:
+        """The device's sample, ``(meas, t_read, cpu_start)``: when the device's sample is late
+        (the one of the last cycle again), waited for up to half a period before the supervisor
+        calls it stale; ``t_read`` (s, perf_counter) the read that brought it."""
+        t_read, cpu_start = start, time.thread_time()
         meas = self.device.read()
         if self.realtime and meas is not None and self.last_meas is not None and meas.seq == self.last_meas.seq:
-            # the device's sample is late: wait for it up to half a period before calling it stale
             wait_until = deadline + 0.5 * self.dt
             while meas.seq == self.last_meas.seq and time.perf_counter() < wait_until:
                 t_read, cpu_start = time.perf_counter(), time.thread_time()
                 meas = self.device.read()
+        return meas, t_read, cpu_start
+
+    def _skips(self, lateness: float, meas: Measurement | None) -> tuple[int, int, bool]:
+        """``(passed, skipped, new_sample)`` after a wake-up ``lateness`` s late: the deadlines
+        that passed meanwhile (a pause), of them the samples the law skips (``realtime.late_policy``),
+        and whether the device took a sample since the one the law last ran on."""
+        policy = self.cfg.realtime.late_policy
+        passed = int(lateness // self.dt) if self.realtime and lateness > self.dt and policy != "run" else 0
+        skipped = passed if policy == "skip" else 0
         new_sample = True
         if policy == "device":
             # the trial runs on the device's clock: skip the samples the device took since the
@@ -353,76 +420,68 @@ class RealtimeSession:
                 # wait for ever, with nothing stale for the supervisor to stop on)
                 new_sample = meas.seq != self.acted_seq
             skipped = max(0, lived)
-        sample += skipped
+        return passed, skipped, new_sample
+
+    def _command(self, trial: int, sample: int, meas, skipped: int, new_sample: bool, law) -> Command:
+        """The period's command: the supervisor checks the measurement, then the law's command;
+        a stopped supervisor's command (:meth:`_stopped_command`) when either fails."""
         sup = self.supervisor
         ok = sup.check_measurement(self.cycle, trial, sample, meas, skipped)
-        if ok and meas is None:  # nothing measured yet: hold nothing, vent
-            cmd = Command(M_VENT, np.zeros(4))
-        elif ok and not new_sample and self.last_command is not None:
+        if not ok:
+            return self._stopped_command(meas)
+        if meas is None:  # nothing measured yet: hold nothing, vent
+            return Command(M_VENT, np.zeros(4))
+        if not new_sample and self.last_command is not None:
             # no new sample to act on: the last command again (the device holds it anyway; the
             # watchdog wants a command every period), and the law runs on the device's next
-            cmd = self.last_command
-        elif ok:
-            cmd = law(meas, skipped)  # on stale data (within stale_cycles) the law acts on the last good sample
-            if not sup.check_command(self.cycle, trial, sample, cmd.values):
-                cmd = self._stopped_command(meas)
-        else:
-            cmd = self._stopped_command(meas)
-        self.device.write(cmd)
-        self.last_command = cmd
-        end = time.perf_counter() if self.realtime else deadline
-        # compute: from the read that brought this cycle's sample to the command sent (read ->
-        # supervisor -> law -> write); the wait for a device's late sample before it is not
-        # the controller's work and is counted apart
-        compute = end - t_read if self.realtime else 0.0
-        device_wait = t_read - start if self.realtime else 0.0
+            return self.last_command
+        cmd = law(meas, skipped)  # on stale data (within stale_cycles) the law acts on the last good sample
+        if not sup.check_command(self.cycle, trial, sample, cmd.values):
+            return self._stopped_command(meas)
+        return cmd
+
+    def _time(self, deadline: float, lateness: float, end: float, compute: float, device_wait: float, cpu_start: float):
+        """The cycle's timing (s) into ``self.timing``: late (woken more than half a period after
+        its deadline), missed (the command out more than a period after it)."""
         self.last_late = lateness > 0.5 * self.dt
-        if self.realtime:
-            self.timing["compute_us"].append(compute * 1e6)
-            self.timing["device_wait_us"].append(device_wait * 1e6)
-            self.timing["cpu_us"].append((time.thread_time() - cpu_start) * 1e6)
-            self.timing["lateness_us"].append(lateness * 1e6)
-            if lateness > 0.5 * self.dt:
-                self.timing["late"] += 1
-            if end > deadline + self.dt:
-                self.timing["missed"] += 1
-        self.last_meas = meas
-        if meas is not None and new_sample:
-            self.acted_seq = meas.seq
-        if self.recorder is not None:
-            r = self.recorder.row()
-            r[:] = np.nan
-            r[FIELD["cycle"]], r[FIELD["phase"]], r[FIELD["trial"]], r[FIELD["sample"]] = (
-                self.cycle,
-                PHASES[phase],
-                trial,
-                sample,
-            )
-            r[FIELD["deadline"]] = deadline - self.t0
-            r[FIELD["lateness_us"]], r[FIELD["compute_us"]] = lateness * 1e6, compute * 1e6
-            if meas is not None:
-                r[FIELD["seq"]] = meas.seq
-                r[FIELD["q1"] : FIELD["q2"] + 1] = meas.q
-                r[FIELD["qd1"] : FIELD["qd2"] + 1] = meas.qd
-                r[FIELD["p1"] : FIELD["p4"] + 1] = meas.pressure
-                r[FIELD["f_x"] : FIELD["f_y"] + 1] = meas.force
-                r[FIELD["flags"]] = meas.flags
-            r[FIELD["cmd_mode"]] = cmd.mode
-            r[FIELD["cmd1"] : FIELD["cmd4"] + 1] = cmd.values
-            r[FIELD["supervisor"]] = SUPERVISOR_CODES[sup.state]
-            r[FIELD["skipped"]] = skipped
-            r[FIELD["device_wait_us"]] = device_wait * 1e6
-        if self.lsl is not None:
-            self.lsl.push(deadline - self.t0, meas, cmd, PHASES[phase], trial, sample, SUPERVISOR_CODES[sup.state])
-        # the deadlines stay on the wall clock's grid (the device's samples come on it too); the
-        # trial's samples advance by what the device took
-        self.cycle += 1 + passed
-        self.timing["skipped"] += skipped
-        self.timing["passed"] += passed
-        if not new_sample:
-            self.timing["waited"] += 1
-            return meas, -1
-        return meas, skipped
+        if not self.realtime:
+            return
+        self.timing["compute_us"].append(compute * 1e6)
+        self.timing["device_wait_us"].append(device_wait * 1e6)
+        self.timing["cpu_us"].append((time.thread_time() - cpu_start) * 1e6)
+        self.timing["lateness_us"].append(lateness * 1e6)
+        if lateness > 0.5 * self.dt:
+            self.timing["late"] += 1
+        if end > deadline + self.dt:
+            self.timing["missed"] += 1
+
+    def _record(self, recorder: Recorder, phase: str, at: tuple, t: float, times: tuple, meas, cmd, skipped: int):
+        """The cycle's row of the cycle log: ``at`` = ``(trial, sample)``, ``t`` its deadline (s
+        since t0), ``times`` = ``(lateness, compute, device_wait)`` (s)."""
+        trial, sample = at
+        lateness, compute, device_wait = times
+        r = recorder.row()
+        r[:] = np.nan
+        r[FIELD["cycle"]], r[FIELD["phase"]], r[FIELD["trial"]], r[FIELD["sample"]] = (
+            self.cycle,
+            PHASES[phase],
+            trial,
+            sample,
+        )
+        r[FIELD["deadline"]] = t
+        r[FIELD["lateness_us"]], r[FIELD["compute_us"]] = lateness * 1e6, compute * 1e6
+        if meas is not None:
+            r[FIELD["seq"]] = meas.seq
+            r[FIELD["q1"] : FIELD["q2"] + 1] = meas.q
+            r[FIELD["qd1"] : FIELD["qd2"] + 1] = meas.qd
+            r[FIELD["p1"] : FIELD["p4"] + 1] = meas.pressure
+            r[FIELD["f_x"] : FIELD["f_y"] + 1] = meas.force
+            r[FIELD["flags"]] = meas.flags
+        r[FIELD["cmd_mode"]] = cmd.mode
+        r[FIELD["cmd1"] : FIELD["cmd4"] + 1] = cmd.values
+        r[FIELD["supervisor"]] = SUPERVISOR_CODES[self.supervisor.state]
+        r[FIELD["skipped"]] = skipped
+        r[FIELD["device_wait_us"]] = device_wait * 1e6
 
     # ---- phases ---------------------------------------------------------------------------
     def _hold_phase(self, phase: str, duration: float, target_of, trial=0, work=None):
@@ -583,11 +642,13 @@ class RealtimeSession:
             return self._run()
 
     def _run(self):
+        """The session: the preflight, the device opened and the first sample checked
+        (:meth:`_start`), homing, then trial after trial, each followed by its rest in which the
+        learning step runs (:meth:`_learn`); after a stop the arm held a moment, still
+        supervised. The device is left in its safe state and closed whatever happens."""
         import gc
 
-        cfg, mem = self.cfg, self.mem
-        result = mem.result
-        rt = cfg.realtime
+        cfg, result, rt = self.cfg, self.mem.result, self.cfg.realtime
         if self.realtime and rt.preflight > 0:
             # what the machine gives a loop that does nothing, before the arm is touched
             self.preflight = empty_loop(rt.preflight, self.dt, rt.spin)
@@ -599,22 +660,7 @@ class RealtimeSession:
         gc.collect()
         gc.disable()
         try:
-            self._align()
-            if self.lsl is not None:  # the streams' stamps: LSL's clock at t0 plus each deadline
-                self.lsl.clock0 = self.lsl.clock() + ((self.t0 - time.perf_counter()) if self.realtime else 0.0)
-            meas = self.device.read()
-            if meas is not None and meas.flags & F_LATCHED:
-                # vented and latched by the device before this session: no command would move the
-                # arm, and the session would end on its first check as if it had done it
-                url = getattr(self.device, "url", "URL")
-                raise DeviceError(
-                    f"the rig is latched ({latch_cause(meas.flags)}) since before this session and moves nothing "
-                    f"until it is cleared: once the arm and the patient are checked, rehab-ilc rig reset --rig {url}"
-                )
-            # the device's sample counter from here on: late_policy "device" counts what the
-            # device took since, from the very first cycle (whose sample is this one or a later)
-            self.last_meas = meas
-            self.acted_seq = None if meas is None else meas.seq - 1
+            meas = self._start()
             if self.home:
                 self.hold_integ[:] = 0.0
                 self._hold_phase("home", rt.home_time, self._home_targets(meas))
@@ -629,55 +675,14 @@ class RealtimeSession:
                     if self.recorder is not None:
                         self.recorder.trial(log, None)
                     break
-                pending = {
-                    "log": log,
-                    "late": int(self.late_rows.sum()),
-                    "skipped": self.trial_skipped,
-                    "mask": self._learn_mask(),
-                }
+                pending = _Pending(log, int(self.late_rows.sum()), self.trial_skipped, self._learn_mask())
 
                 def learn(meas, k=k, pending=pending):
-                    # the last sample's q'' comes with the first measurement after the trial
-                    lg = pending["log"]
-                    if meas is not None and meas.truth is not None:
-                        lg.qdd[self.last_sample :] = meas.truth[14:16]
-                    _fill_gaps(lg.qdd)  # rows of q'' a late first cycle left: the next one known
-                    t0 = time.perf_counter()
-                    taught = rt.max_late_samples is None or pending["late"] <= rt.max_late_samples
-                    mask = pending["mask"]
-                    self.not_learned_samples.append(0 if mask is None or not taught else int((~mask).sum()))
-                    metrics = mem.finish_trial(k, lg, OK, mem.n - 1, -1, owned=True, learn_from=taught, learn_mask=mask)
-                    # what a pause cost this trial (its metrics carry the pause's own error): the
-                    # samples that ran late or were skipped, and of them those the device took
-                    # without the controller
-                    self.late_samples.append(pending["late"])
-                    self.skipped_samples.append(pending["skipped"])
-                    if not taught:
-                        e = {
-                            "cycle": self.cycle,
-                            "trial": k,
-                            "event": "trial_not_learned",
-                            "late_samples": pending["late"],
-                            "detail": f"{pending['late']} samples of the trial ran late or were skipped "
-                            f"(realtime.max_late_samples = {rt.max_late_samples}): recorded, not learned from",
-                        }
-                        self.loop_events.append(e)
-                        if self.recorder is not None:
-                            self.recorder.event(e)
-                    gc.collect(0)
-                    self.learning_ms.append((time.perf_counter() - t0) * 1e3)
-                    if self.recorder is not None:
-                        self.recorder.trial(lg, metrics)
-                        self.recorder.event(
-                            {"cycle": self.cycle, "trial": k, "event": "trial_done", "metrics": metrics}
-                        )
-                        self.recorder.sync()  # to the disk now, in the rest, not at the next trial's start
-                    if self.progress:
-                        self.progress(k, metrics)
+                    self._learn(k, pending, meas)
 
                 self._hold_phase("rest", rt.rest, self._rest_targets(self.last_meas), trial=k, work=learn)
                 if len(result.iterations) < k:  # the rest was cut by a stop before the learning ran
-                    learn(None)
+                    self._learn(k, pending, None)
                 k += 1
             if self.supervisor.state == STOPPED:
                 # hold (or vent, as the stop says) a moment so the stop settles, still supervised, then end
@@ -701,6 +706,69 @@ class RealtimeSession:
             self.recorder.sync()
             self.recorder.close()
         return result
+
+    def _start(self):
+        """The session's clock (t0) and the device's first sample, refused when the device is
+        latched since before the session; the device's sample counter from here on."""
+        self._align()
+        if self.lsl is not None:  # the streams' stamps: LSL's clock at t0 plus each deadline
+            self.lsl.clock0 = self.lsl.clock() + ((self.t0 - time.perf_counter()) if self.realtime else 0.0)
+        meas = self.device.read()
+        if meas is not None and meas.flags & F_LATCHED:
+            # vented and latched by the device before this session: no command would move the
+            # arm, and the session would end on its first check as if it had done it
+            url = getattr(self.device, "url", "URL")
+            raise DeviceError(
+                f"the rig is latched ({latch_cause(meas.flags)}) since before this session and moves nothing "
+                f"until it is cleared: once the arm and the patient are checked, rehab-ilc rig reset --rig {url}"
+            )
+        # late_policy "device" counts what the device took since, from the very first cycle
+        # (whose sample is this one or a later)
+        self.last_meas = meas
+        self.acted_seq = None if meas is None else meas.seq - 1
+        return meas
+
+    def _learn(self, k: int, pending: _Pending, meas) -> None:
+        """Trial ``k``'s learning step, in the rest after it (``meas`` the rest's first sample,
+        None when a stop cut the rest): its metrics, what it teaches the next trial unless too
+        many of its samples ran late, the record and the progress."""
+        import gc
+
+        rt = self.cfg.realtime
+        lg = pending.log
+        # the last sample's q'' comes with the first measurement after the trial
+        if meas is not None and meas.truth is not None:
+            lg.qdd[self.last_sample :] = meas.truth[14:16]
+        _fill_gaps(lg.qdd)  # rows of q'' a late first cycle left: the next one known
+        t0 = time.perf_counter()
+        taught = rt.max_late_samples is None or pending.late <= rt.max_late_samples
+        mask = pending.mask
+        self.not_learned_samples.append(0 if mask is None or not taught else int((~mask).sum()))
+        metrics = self.mem.finish_trial(k, lg, OK, self.mem.n - 1, -1, owned=True, learn_from=taught, learn_mask=mask)
+        # what a pause cost this trial (its metrics carry the pause's own error): the samples
+        # that ran late or were skipped, and of them those the device took without the controller
+        self.late_samples.append(pending.late)
+        self.skipped_samples.append(pending.skipped)
+        if not taught:
+            e = {
+                "cycle": self.cycle,
+                "trial": k,
+                "event": "trial_not_learned",
+                "late_samples": pending.late,
+                "detail": f"{pending.late} samples of the trial ran late or were skipped "
+                f"(realtime.max_late_samples = {rt.max_late_samples}): recorded, not learned from",
+            }
+            self.loop_events.append(e)
+            if self.recorder is not None:
+                self.recorder.event(e)
+        gc.collect(0)
+        self.learning_ms.append((time.perf_counter() - t0) * 1e3)
+        if self.recorder is not None:
+            self.recorder.trial(lg, metrics)
+            self.recorder.event({"cycle": self.cycle, "trial": k, "event": "trial_done", "metrics": metrics})
+            self.recorder.sync()  # to the disk now, in the rest, not at the next trial's start
+        if self.progress:
+            self.progress(k, metrics)
 
     def report(self) -> dict:
         """Timing, supervisor and link figures of the run (the ``realtime`` block of summary.json)."""

@@ -211,26 +211,12 @@ def _set_aside(path: Path) -> None:
     os.replace(path, aside)
 
 
-def recover(out_dir, cfg=None) -> Recovery:
-    """Rebuild ``summary.json`` and ``results.nc`` of an interrupted ``rehab-ilc rig run``
-    (a crash or a kill of the controller) from what it saved as it went: the finished trials
-    and the events. Returns a :class:`Recovery`.
-
-    Only adds: ``out_dir`` must be a recording (``cycles.bin``, ``events.jsonl``, ``trials/``)
-    whose ``config.toml`` loads, else :class:`RecoveryError`, nothing touched. A file that
-    already holds at least as many completed trials as ``trials/`` is left as it is (both:
-    nothing to recover); a rebuilt summary keeps the existing one's ``realtime`` block and is
-    marked ``interrupted`` (:data:`RECOVERED_REASON`); an unreadable file is renamed
-    ``*.unreadable``, not written over. Each file is replaced in one step.
-    """
+def _recording_config(out: Path, what: str, cfg):
+    """The configuration of the recording in ``out`` (``cfg`` when given, else its
+    config.toml), after checking that ``out`` is one; :class:`RecoveryError` naming what is
+    missing, ``what`` saying what the directory must be."""
     from ..io.config import ConfigError, load_config
-    from ..io.results import write_results, write_summary
-    from ..simulation.build import desired_force
-    from ..simulation.result import SessionResult
-    from ..trajectories import build_trajectory
 
-    out = Path(out_dir)
-    what = "must be the --out directory of an interrupted `rehab-ilc rig run` (cycles.bin, events.jsonl, trials/)"
     if not out.is_dir():
         raise RecoveryError(f"DIR: {what}, got {out}, which is not a directory")
     missing = [
@@ -256,6 +242,29 @@ def recover(out_dir, cfg=None) -> Recovery:
         except ConfigError as err:
             detail = str(err).removeprefix("CONFIG: ")
             raise RecoveryError(f"DIR: {what} with a config.toml that loads, got {out}/config.toml: {detail}") from None
+    return cfg
+
+
+def recover(out_dir, cfg=None) -> Recovery:
+    """Rebuild ``summary.json`` and ``results.nc`` of an interrupted ``rehab-ilc rig run``
+    (a crash or a kill of the controller) from what it saved as it went: the finished trials
+    and the events. Returns a :class:`Recovery`.
+
+    Only adds: ``out_dir`` must be a recording (``cycles.bin``, ``events.jsonl``, ``trials/``)
+    whose ``config.toml`` loads, else :class:`RecoveryError`, nothing touched. A file that
+    already holds at least as many completed trials as ``trials/`` is left as it is (both:
+    nothing to recover); a rebuilt summary keeps the existing one's ``realtime`` block and is
+    marked ``interrupted`` (:data:`RECOVERED_REASON`); an unreadable file is renamed
+    ``*.unreadable``, not written over. Each file is replaced in one step.
+    """
+    from ..io.results import write_results, write_summary
+    from ..simulation.build import desired_force
+    from ..simulation.result import SessionResult
+    from ..trajectories import build_trajectory
+
+    out = Path(out_dir)
+    what = "must be the --out directory of an interrupted `rehab-ilc rig run` (cycles.bin, events.jsonl, trials/)"
+    cfg = _recording_config(out, what, cfg)
     try:
         logs, metrics = load_trials(out)
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:

@@ -426,6 +426,7 @@ class RigServer:
         if s is not None and s.bound:
             self._event("session_end", f"session {s.id:08x}: {why}")
 
+    # one piece: the handshake's checks in the order the rig answers them (replay, key, limits, busy), each an answer
     def _hello(self, h, data, addr, now) -> None:
         pkt = self._verified(h, data, self.key)
         if pkt is None:

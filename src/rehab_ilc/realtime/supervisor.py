@@ -102,6 +102,7 @@ class Supervisor:
         return self.state == RUNNING
 
     # ---- per-cycle checks -----------------------------------------------------------------
+    # one piece: the stop conditions in their order of priority, each a return; the order is the safety rule
     def check_measurement(self, cycle, trial, sample, meas, skipped: int = 0) -> bool:
         """Before the law. False (and stopped) if the measurement may not be acted on.
         ``skipped``: the samples the loop skipped to reach this one (a late cycle)."""

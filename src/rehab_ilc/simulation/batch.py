@@ -23,11 +23,31 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numba import typed
 
+from ..analysis.metric_kernels import N_SUMMARY
+from ..control.learning_kernels import QF_NONE, QFilter
 from ..numerics.random import N_RNG_STATE, pcg64_states
-from .kernel import FORCE_STOP, OK, Learned, TrialOut
+from .build import patient_params
+from .kernel import (
+    FORCE_STOP,
+    OK,
+    BatchBlock,
+    BatchInputs,
+    BatchOut,
+    Learned,
+    MemberInputs,
+    MemberModels,
+    MemberOut,
+    SessionTables,
+    Stepping,
+    TrialBlock,
+    TrialOut,
+    run_sessions,
+    session_trials,
+)
 from .member import Member, Setup
-from .result import SessionResult, TrialLog
+from .result import SessionResult, TrialLog, keep_trial
 
 if TYPE_CHECKING:
     import xarray as xr
@@ -388,6 +408,45 @@ def _stack(arrays):
 _BLOCK_BYTES = 64 * 2**20
 
 
+@dataclass
+class _Run:
+    """What :func:`run_members` packs once for all its blocks of trials: the members, the
+    shapes (N+1 samples, m theta entries, the trials of a session), the learning state of
+    every member (updated in place by the session step), the session step's arguments
+    (``(models, inputs)`` of one member, ``(tables, inputs)`` of several), the members'
+    generator states (several only) and where a diverging member's draws are written."""
+
+    members: list[Member]
+    n: int
+    m: int
+    iterations: int
+    k_start: int
+    u_ff: np.ndarray  # (B, N+1, 2)
+    theta_prev: np.ndarray  # (B, N+1, m)
+    keeps: list  # each member's simulation.keep_trials
+    per_trial_patient: np.ndarray  # (B,) bool
+    args: tuple
+    rngs: np.ndarray | None  # (B, N_RNG_STATE), several members only
+    out_noise: np.ndarray  # (B, 4, N+1, 2), written only for a member that diverges
+
+
+@dataclass
+class _Block:
+    """One block of trials ``k_first .. k_first + nk - 1`` of every member: its per-trial
+    patients, the slots of the trials it keeps and their logs, and what the session step
+    returns (per member and trial, the summary vector and ``(status, i, joint)``, -1: not run)."""
+
+    k_first: int
+    nk: int
+    patients: np.ndarray  # (B, nk or 1, 8)
+    keep_slot: np.ndarray  # (B, nk) int, -1: not kept
+    kept: TrialOut
+    kept_u_ff: np.ndarray
+    summary: np.ndarray  # (B, nk, N_SUMMARY)
+    status: np.ndarray  # (B, nk, 3)
+    was_active: np.ndarray  # (B,) bool, the members that ran the block
+
+
 def run_members(
     members: list[Member],
     progress: Callable[[int, dict | None], None] | None = None,
@@ -400,220 +459,270 @@ def run_members(
     ``progress(k, metrics)`` after each trial of a single member. ``stop()``, asked before
     each trial of a single member (before each block of trials of several), ends the sessions
     there: the members keep the trials they completed. Returns the control periods simulated.
-    Members share the time grid, the number of trials and the regressor."""
-    from numba import typed
+    Members share the time grid, the number of trials and the regressor.
 
-    from ..analysis.metric_kernels import N_SUMMARY
-    from .build import patient_params
-    from .kernel import (
-        BatchBlock,
-        BatchInputs,
-        BatchOut,
-        MemberInputs,
-        MemberModels,
-        MemberOut,
-        SessionTables,
-        Stepping,
-        TrialBlock,
-        run_sessions,
-        session_trials,
-    )
-    from .result import keep_trial
+    Packed once (:func:`_pack`), then block by block of trials (:func:`_block_size`): the
+    block's arrays (:func:`_block`), the session step (:func:`_run_block`), the members'
+    records (:func:`_unpack`); at the end each member keeps its learning state (:func:`_finish`).
+    """
+    run = _pack(members)
+    block = _block_size(run, one_by_one=(progress is not None or stop is not None) and len(members) == 1)
+    active = np.array([not mem.done for mem in members])
+    steps = 0
+    for k_first in range(run.k_start, run.iterations + 1, block):
+        if not active.any() or (stop is not None and stop()):
+            break
+        blk = _block(run, active, k_first, min(block, run.iterations - k_first + 1))
+        _run_block(run, blk, active)
+        st = blk.status[..., 0]
+        steps += int(np.sum(blk.status[..., 1] + 1, where=st >= 0))
+        _unpack(run, blk, progress)
+    _finish(run)
+    return steps
 
+
+def _pack(members: list[Member]) -> _Run:
+    """The members' learning state as one array each and the session step's arguments."""
     B, n, m = len(members), members[0].n, members[0].m
-    first = members[0]
-    iterations, dt = first.cfg.simulation.iterations, first.dt
     k_next = np.array([len(mem.result.iterations) + 1 for mem in members])
     if np.any(k_next != k_next[0]):
         raise ValueError("run_members: the members must have run the same number of trials")
-    k_start = int(k_next[0])
     if all(mem.fresh for mem in members):  # as they come from a new batch: zeros, in one block
         u_ff, theta_prev = np.zeros((B, n, 2)), np.zeros((B, n, m))
     else:
         u_ff = _stack([mem.u_ff for mem in members])
         theta_prev = _stack([mem.theta_prev for mem in members])
-    keeps = [mem.cfg.simulation.keep_trials for mem in members]
-    per_trial_patient = np.array([mem.cfg.patient.enabled for mem in members])
-    row_bytes = 8 * n * (40 + m)  # a kept trial's logs
-    if (progress is not None or stop is not None) and B == 1:
-        block = 1  # progress, or a stop, after each trial
-    else:
-        kept_share = max(
-            sum(keep_trial(kp, k, iterations) for k in range(1, iterations + 1)) / iterations for kp in set(keeps)
-        )
-        per_trial = B * (64 + kept_share * row_bytes)
-        block = max(1, min(iterations, int(_BLOCK_BYTES // per_trial)))
-    inputs: MemberInputs | BatchInputs
+    args: tuple
     if B == 1:
-        mem = first
-        models = MemberModels(mem.plant, mem.sensors, mem.ctrl, mem.summary_constants, mem.learning_constants())
-        inputs = MemberInputs(
-            Stepping(dt, mem.cfg.simulation.substeps, mem.cfg.simulation.max_error),
-            mem.x0,
-            mem.compiled_exercise(),
-            mem.rng,
-            mem.noise_plan(),
+        args, rngs = _pack_one(members[0]), None
+    else:
+        tables, inputs, rngs = _pack_many(members)
+        args = (tables, inputs)
+    return _Run(
+        members,
+        n,
+        m,
+        members[0].cfg.simulation.iterations,
+        int(k_next[0]),
+        u_ff,
+        theta_prev,
+        [mem.cfg.simulation.keep_trials for mem in members],
+        np.array([mem.cfg.patient.enabled for mem in members]),
+        args,
+        rngs,
+        np.empty((B, 4, n, 2)),  # its pages touched only for a member that diverges
+    )
+
+
+def _pack_one(mem: Member) -> tuple[MemberModels, MemberInputs]:
+    """A single member's models and inputs, as :func:`session_trials` takes them."""
+    sim = mem.cfg.simulation
+    models = MemberModels(mem.plant, mem.sensors, mem.ctrl, mem.summary_constants, mem.learning_constants())
+    inputs = MemberInputs(
+        Stepping(mem.dt, sim.substeps, sim.max_error), mem.x0, mem.compiled_exercise(), mem.rng, mem.noise_plan()
+    )
+    return models, inputs
+
+
+def _pack_many(members: list[Member]) -> tuple[SessionTables, BatchInputs, np.ndarray]:
+    """Several members' tables, inputs and generator states, as :func:`run_sessions` takes them.
+
+    Members set up alike (one ``derived``: equal configs but for the seed) share every row,
+    made once per such group; what members share is passed once, with each member's row
+    (typed lists cost ~10 us an item to fill from Python)."""
+    protos, group_of = _groups(members)
+    plants, plant_of = _distinct(protos, lambda mm: mm.plant, group_of)
+    sensors, sensors_of = _distinct(protos, lambda mm: mm.sensors, group_of)
+    ctrls, ctrl_of = _distinct(protos, lambda mm: mm.ctrl, group_of)
+    summaries, summary_of = _distinct(protos, lambda mm: mm.summary_constants, group_of)
+    learnings, learning_of = _distinct(protos, lambda mm: mm.learning_constants(), group_of)
+    if any(lc.q_filter is None for lc in learnings) and any(lc.q_filter is not None for lc in learnings):
+        # one type for the typed list: a filter that passes everything for those without
+        z, e = np.zeros(1), np.zeros((0, 0))
+        learnings = [
+            lc if lc.q_filter is not None else lc._replace(q_filter=QFilter(QF_NONE, z, z, z, 0, e, e))
+            for lc in learnings
+        ]
+    exercises, exercise_of = _distinct(protos, lambda mm: mm.compiled_exercise(), group_of)
+    tables = SessionTables(
+        typed.List(plants),
+        plant_of,
+        typed.List(sensors),
+        sensors_of,
+        typed.List(ctrls),
+        ctrl_of,
+        typed.List(summaries),
+        summary_of,
+        typed.List(learnings),
+        learning_of,
+        typed.List(exercises),
+        exercise_of,
+    )
+    plans = [mem.noise_plan() for mem in protos]
+    # the members' random streams as one array (numba unboxes a numpy Generator object
+    # through ctypes, tens of microseconds each); fresh ones seeded at once
+    B = len(members)
+    rngs = np.empty((B, N_RNG_STATE), dtype=np.uint64)
+    fresh = [b for b, mem in enumerate(members) if not mem.rng_started]
+    if fresh:
+        rngs[fresh] = pcg64_states([members[b].cfg.noise.seed for b in fresh])
+    if len(fresh) < B:
+        for b, mem in enumerate(members):
+            if mem.rng_started:
+                rngs[b] = mem.rng
+
+    def per_group(get, dtype=float):
+        return np.array([get(mem) for mem in protos], dtype=dtype)[group_of]
+
+    inputs = BatchInputs(
+        members[0].dt,
+        per_group(lambda mm: mm.cfg.simulation.substeps, np.int64),
+        per_group(lambda mm: mm.cfg.simulation.max_error),
+        _stack([mem.x0 for mem in protos])[group_of],
+        rngs,
+        _stack([p.use for p in plans])[group_of],
+        _stack([p.scale for p in plans])[group_of],
+        np.array([p.nonrep_a for p in plans])[group_of],
+        _stack([p.nonrep_std for p in plans])[group_of],
+    )
+    return tables, inputs, rngs
+
+
+def _block_size(run: _Run, one_by_one: bool) -> int:
+    """Trials per block: one when each trial is reported or may be the last (a progress or a
+    stop of a single member), else as many as :data:`_BLOCK_BYTES` of per-trial patients and
+    kept logs hold."""
+    if one_by_one:
+        return 1
+    iterations = run.iterations
+    kept_share = max(
+        sum(keep_trial(kp, k, iterations) for k in range(1, iterations + 1)) / iterations for kp in set(run.keeps)
+    )
+    per_trial = len(run.members) * (64 + kept_share * 8 * run.n * (40 + run.m))  # a kept trial's logs
+    return max(1, min(iterations, int(_BLOCK_BYTES // per_trial)))
+
+
+def _block(run: _Run, active: np.ndarray, k_first: int, nk: int) -> _Block:
+    """The arrays of a block of ``nk`` trials from ``k_first``: each active member's patient of
+    each trial, the slots of the trials kept and the buffers they are written to."""
+    B, n = len(run.members), run.n
+    patients = np.zeros((B, nk if run.per_trial_patient.any() else 1, 8))
+    for b, mem in enumerate(run.members):
+        if active[b] and run.per_trial_patient[b]:
+            for kk in range(nk):
+                patients[b, kk] = patient_params(mem.cfg, mem.factors[k_first + kk - 1])
+    keep_slot = np.full((B, nk), -1, dtype=np.int64)
+    slots = 0
+    kept_ks = {kp: [kk for kk in range(nk) if keep_trial(kp, k_first + kk, run.iterations)] for kp in set(run.keeps)}
+    for b in range(B):
+        if active[b]:
+            for kk in kept_ks[run.keeps[b]]:
+                keep_slot[b, kk] = slots
+                slots += 1
+    shapes = TrialLog.empty(0, run.m, np.zeros((0, 2)), 1.0)  # the shapes of a trial's logs
+    kept = TrialOut(*(np.empty((slots, n, *getattr(shapes, name).shape[1:])) for name in TrialLog._BUFFERS))
+    return _Block(
+        k_first,
+        nk,
+        patients,
+        keep_slot,
+        kept,
+        np.empty((slots, n, 2)),
+        np.full((B, nk, N_SUMMARY), np.nan),
+        np.full((B, nk, 3), -1, dtype=np.int64),
+        active.copy(),
+    )
+
+
+def _run_block(run: _Run, blk: _Block, active: np.ndarray) -> None:
+    """The block through the session step; ``active`` cleared for the members that ended."""
+    if len(run.members) == 1:
+        models, inputs = run.args
+        active[0] = session_trials(
+            models,
+            inputs,
+            TrialBlock(blk.k_first, run.iterations, blk.patients[0], bool(run.per_trial_patient[0]), blk.keep_slot[0]),
+            Learned(run.u_ff[0], run.theta_prev[0]),
+            MemberOut(blk.summary[0], blk.status[0], run.out_noise[0], blk.kept, blk.kept_u_ff),
         )
     else:
-        # members set up alike (one ``derived``: equal configs but for the seed) share every
-        # row below, made once per such group
-        protos, group_of = _groups(members)
-        plants, plant_of = _distinct(protos, lambda mm: mm.plant, group_of)
-        sensors, sensors_of = _distinct(protos, lambda mm: mm.sensors, group_of)
-        ctrls, ctrl_of = _distinct(protos, lambda mm: mm.ctrl, group_of)
-        summaries, summary_of = _distinct(protos, lambda mm: mm.summary_constants, group_of)
-        learnings, learning_of = _distinct(protos, lambda mm: mm.learning_constants(), group_of)
-        if any(lc.q_filter is None for lc in learnings) and any(lc.q_filter is not None for lc in learnings):
-            # one type for the typed list: a filter that passes everything for those without
-            from ..control.learning_kernels import QF_NONE, QFilter
+        tables, inputs = run.args
+        run_sessions(
+            tables,
+            inputs,
+            BatchBlock(active, blk.k_first, run.iterations, blk.patients, run.per_trial_patient, blk.keep_slot),
+            Learned(run.u_ff, run.theta_prev),
+            BatchOut(blk.summary, blk.status, run.out_noise, blk.kept, blk.kept_u_ff),
+        )
 
-            z, e = np.zeros(1), np.zeros((0, 0))
-            learnings = [
-                lc if lc.q_filter is not None else lc._replace(q_filter=QFilter(QF_NONE, z, z, z, 0, e, e))
-                for lc in learnings
-            ]
-        exercises, exercise_of = _distinct(protos, lambda mm: mm.compiled_exercise(), group_of)
-        # what members share is passed once, with each member's row: typed lists cost ~10 us an
-        # item to fill from Python
-        tables = SessionTables(
-            typed.List(plants),
-            plant_of,
-            typed.List(sensors),
-            sensors_of,
-            typed.List(ctrls),
-            ctrl_of,
-            typed.List(summaries),
-            summary_of,
-            typed.List(learnings),
-            learning_of,
-            typed.List(exercises),
-            exercise_of,
-        )
-        plans = [mem.noise_plan() for mem in protos]
-        # the members' random streams as one array (numba unboxes a numpy Generator object
-        # through ctypes, tens of microseconds each); fresh ones seeded at once
-        rngs = np.empty((B, N_RNG_STATE), dtype=np.uint64)
-        fresh = [b for b, mem in enumerate(members) if not mem.rng_started]
-        if fresh:
-            rngs[fresh] = pcg64_states([members[b].cfg.noise.seed for b in fresh])
-        if len(fresh) < B:
-            for b, mem in enumerate(members):
-                if mem.rng_started:
-                    rngs[b] = mem.rng
-        per_group = lambda get, dtype=float: np.array([get(mem) for mem in protos], dtype=dtype)[group_of]
-        inputs = BatchInputs(
-            dt,
-            per_group(lambda mm: mm.cfg.simulation.substeps, np.int64),
-            per_group(lambda mm: mm.cfg.simulation.max_error),
-            _stack([mem.x0 for mem in protos])[group_of],
-            rngs,
-            _stack([p.use for p in plans])[group_of],
-            _stack([p.scale for p in plans])[group_of],
-            np.array([p.nonrep_a for p in plans])[group_of],
-            _stack([p.nonrep_std for p in plans])[group_of],
-        )
-    active = np.array([not mem.done for mem in members])
-    out_noise = np.empty((B, 4, n, 2))  # written (and its pages touched) only for a member that diverges
-    steps = 0
-    for k_first in range(k_start, iterations + 1, block):
-        nk = min(block, iterations - k_first + 1)
-        if not active.any() or (stop is not None and stop()):
-            break
-        patients = np.zeros((B, nk if per_trial_patient.any() else 1, 8))
-        for b, mem in enumerate(members):
-            if active[b] and per_trial_patient[b]:
-                for kk in range(nk):
-                    patients[b, kk] = patient_params(mem.cfg, mem.factors[k_first + kk - 1])
-        keep_slot = np.full((B, nk), -1, dtype=np.int64)
-        slots = 0
-        kept_ks = {kp: [kk for kk in range(nk) if keep_trial(kp, k_first + kk, iterations)] for kp in set(keeps)}
-        for b in range(B):
-            if active[b]:
-                for kk in kept_ks[keeps[b]]:
-                    keep_slot[b, kk] = slots
-                    slots += 1
-        kept_logs = TrialLog.empty(0, m, np.zeros((0, 2)), 1.0)  # the shapes of a trial's logs
-        kept = TrialOut(*(np.empty((slots, n, *getattr(kept_logs, name).shape[1:])) for name in TrialLog._BUFFERS))
-        kept_u_ff = np.empty((slots, n, 2))
-        was_active = active.copy()
-        summary = np.full((B, nk, N_SUMMARY), np.nan)
-        status = np.full((B, nk, 3), -1, dtype=np.int64)
-        if B == 1:
-            active[0] = session_trials(
-                models,
-                inputs,
-                TrialBlock(k_first, iterations, patients[0], bool(per_trial_patient[0]), keep_slot[0]),
-                Learned(u_ff[0], theta_prev[0]),
-                MemberOut(summary[0], status[0], out_noise[0], kept, kept_u_ff),
-            )
+
+def _unpack(run: _Run, blk: _Block, progress: Callable[[int, dict | None], None] | None) -> None:
+    """The block's trials into the members' results. The members with a trial to log (kept, or
+    diverged: run again for its log) or a progress to report go trial by trial
+    (:func:`_record_one_by_one`); the others' summaries go in at once."""
+    st = blk.status[..., 0]
+    by_trial = (
+        np.ones(len(run.members), dtype=bool)
+        if progress is not None
+        else ((blk.keep_slot >= 0) | ((st >= 0) & (st != OK) & (st != FORCE_STOP))).any(axis=1)
+    )
+    ran = (st >= 0).sum(axis=1).tolist()
+    for b, mem in enumerate(run.members):
+        if not blk.was_active[b]:
+            continue
+        if by_trial[b]:
+            _record_one_by_one(run, blk, b, progress)
         else:
-            run_sessions(
-                tables,
-                inputs,
-                BatchBlock(active, k_first, iterations, patients, per_trial_patient, keep_slot),
-                Learned(u_ff, theta_prev),
-                BatchOut(summary, status, out_noise, kept, kept_u_ff),
+            mem.record_trials(blk.k_first, ran[b], blk.status[b], blk.summary[b])
+
+
+def _record_one_by_one(run: _Run, blk: _Block, b: int, progress: Callable[[int, dict | None], None] | None) -> None:
+    """Member ``b``'s trials of the block, one by one: the log of a kept trial, the log of a
+    diverged one (run again with the same inputs), the metrics, the progress."""
+    mem = run.members[b]
+    # as plain ints and floats: read element by element, numpy scalars cost more
+    statuses, summaries, slots = blk.status[b].tolist(), blk.summary[b].tolist(), blk.keep_slot[b].tolist()
+    for kk in range(blk.nk):
+        st_k, i_stop, j_stop = statuses[kk]
+        if st_k < 0:
+            break
+        k = blk.k_first + kk
+        slot = slots[kk]
+        if slot >= 0:
+            mem.result.trials.append(
+                TrialLog(
+                    **{name: arr[slot] for name, arr in zip(TrialLog._BUFFERS, blk.kept, strict=False)},
+                    u_ff=blk.kept_u_ff[slot],
+                    stiffness_factor=float(mem.factors[k - 1]),
+                    k=k,
+                )
             )
-        st = status[..., 0]
-        steps += int(np.sum(status[..., 1] + 1, where=st >= 0))
-        # the members with a trial to log (kept, or diverged: run again for its log) or a
-        # progress to report go trial by trial; the others' summaries go in at once
-        by_trial = (
-            np.ones(B, dtype=bool)
-            if progress is not None
-            else ((keep_slot >= 0) | ((st >= 0) & (st != OK) & (st != FORCE_STOP))).any(axis=1)
-        )
-        ran = (st >= 0).sum(axis=1).tolist()
-        # the others' rows as plain ints and floats: read element by element, numpy scalars cost more
-        rows = np.flatnonzero(by_trial & was_active)
-        status_rows = dict(zip(rows.tolist(), status[rows].tolist(), strict=True))
-        summary_rows = dict(zip(rows.tolist(), summary[rows].tolist(), strict=True))
-        slot_rows = dict(zip(rows.tolist(), keep_slot[rows].tolist(), strict=True))
-        for b, mem in enumerate(members):
-            if not was_active[b]:
-                continue
-            if not by_trial[b]:
-                mem.record_trials(k_first, ran[b], status[b], summary[b])
-                continue
-            for kk in range(nk):
-                st_k, i_stop, j_stop = status_rows[b][kk]
-                if st_k < 0:
-                    break
-                k = k_first + kk
-                slot = slot_rows[b][kk]
-                if slot >= 0:
-                    mem.result.trials.append(
-                        TrialLog(
-                            **{name: arr[slot] for name, arr in zip(TrialLog._BUFFERS, kept, strict=False)},
-                            u_ff=kept_u_ff[slot],
-                            stiffness_factor=float(mem.factors[k - 1]),
-                            k=k,
-                        )
-                    )
-                elif st_k not in (OK, FORCE_STOP):
-                    # diverged: run that trial again, with the same inputs, to record its log
-                    names = ("q", "qd", "nonrep", "f")
-                    mem.result.trials.append(
-                        _rerun(
-                            mem,
-                            k,
-                            {names[c]: out_noise[b, c] for c in range(4)},
-                            patients[b, kk] if per_trial_patient[b] else None,
-                            Learned(u_ff[b], theta_prev[b]),
-                        )
-                    )
-                metrics = mem.record(k, st_k, i_stop, j_stop, summary_rows[b][kk], defer=progress is None)
-                if progress is not None:
-                    progress(k, metrics)
-    for b, mem in enumerate(members):
+        elif st_k not in (OK, FORCE_STOP):
+            names = ("q", "qd", "nonrep", "f")
+            mem.result.trials.append(
+                _rerun(
+                    mem,
+                    k,
+                    {names[c]: run.out_noise[b, c] for c in range(4)},
+                    blk.patients[b, kk] if run.per_trial_patient[b] else None,
+                    Learned(run.u_ff[b], run.theta_prev[b]),
+                )
+            )
+        metrics = mem.record(k, st_k, i_stop, j_stop, summaries[kk], defer=progress is None)
+        if progress is not None:
+            progress(k, metrics)
+
+
+def _finish(run: _Run) -> None:
+    """Each member keeps its learning state (views: the members are dropped with the chunk, the
+    batch's arrays with them) and its generator state."""
+    for b, mem in enumerate(run.members):
         if not mem.has_theta:
             for log in mem.result.trials:
-                log.theta = np.zeros((n, 0))
-        # views: the members are dropped with the chunk, the batch's arrays with them
-        mem.u_ff, mem.theta_prev = u_ff[b], theta_prev[b]
-        if B > 1:
-            mem.rng = rngs[b]
-    return steps
+                log.theta = np.zeros((run.n, 0))
+        mem.u_ff, mem.theta_prev = run.u_ff[b], run.theta_prev[b]
+        if run.rngs is not None:
+            mem.rng = run.rngs[b]
 
 
 def _rerun(mem, k, noise, patient, learned):

@@ -65,6 +65,38 @@ UNITS = {
 }
 
 
+def _per_trial_parts(iterations: list[dict], ks: np.ndarray) -> dict:
+    """``results.nc``'s per-trial metrics, ``{name: (dims, array)}`` on ``k`` (trials ``ks``):
+    the tracking errors and the energy always, the others when a trial has them (NaN where a
+    trial has not)."""
+    data = {}
+    per_trial = {
+        "rms_error": 2,
+        "max_error": 2,
+        "rms_velocity_error": 2,
+        "energy": 0,
+        "rms_contact_force": 2,
+        "max_contact_force": 2,
+        "rms_impedance_residual": 2,
+        "max_pressure": 0,
+    }
+    dims = {"rms_contact_force": "axis", "max_contact_force": "axis"}
+    for name, width in per_trial.items():
+        if not any(name in it for it in iterations) and name not in (
+            "rms_error",
+            "max_error",
+            "rms_velocity_error",
+            "energy",
+        ):
+            continue
+        arr = np.full((len(ks), width) if width else len(ks), np.nan)
+        for row, it in enumerate(iterations):
+            if name in it:
+                arr[row] = it[name]
+        data[name] = (("k", dims.get(name, "joint")) if width else ("k",), arr)
+    return data
+
+
 def dataset_parts(result):
     """What ``results.nc`` holds, for either writer: ``(data, coords, attrs)``, ``data`` as
     ``{name: (dims, array)}``, ``coords`` as ``{dim: values}``, ``attrs`` the file's attributes
@@ -116,30 +148,7 @@ def dataset_parts(result):
             data["pressure_cmd"] = (("trial", "time", "muscle"), stack("pressure_cmd"))
     # per-trial metrics on their own dimension k: every trial has them, kept or not
     ks = np.array([it["k"] for it in result.iterations], dtype=int)
-    per_trial = {
-        "rms_error": 2,
-        "max_error": 2,
-        "rms_velocity_error": 2,
-        "energy": 0,
-        "rms_contact_force": 2,
-        "max_contact_force": 2,
-        "rms_impedance_residual": 2,
-        "max_pressure": 0,
-    }
-    dims = {"rms_contact_force": "axis", "max_contact_force": "axis"}
-    for name, width in per_trial.items():
-        if not any(name in it for it in result.iterations) and name not in (
-            "rms_error",
-            "max_error",
-            "rms_velocity_error",
-            "energy",
-        ):
-            continue
-        arr = np.full((len(ks), width) if width else len(ks), np.nan)
-        for row, it in enumerate(result.iterations):
-            if name in it:
-                arr[row] = it[name]
-        data[name] = (("k", dims.get(name, "joint")) if width else ("k",), arr)
+    data.update(_per_trial_parts(result.iterations, ks))
     coords = {"trial": np.array([t.k for t in trials], dtype=int), "k": ks, "time": traj.t, "joint": [1, 2]}
     if cfg.patient.enabled:
         coords["axis"] = ["x", "y"]

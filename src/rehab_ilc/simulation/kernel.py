@@ -157,6 +157,7 @@ def run_trial(plant, sensors, ctrl, stepping, x0, exercise, noise, learned, out)
     return _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, scratch)
 
 
+# one piece: the compiled per-period loop, without reference counting; its callees are inlined
 @leaf
 def _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, scratch):
     """The body of :func:`run_trial` (``scratch.xt`` is RK4's; states beyond the active ones are
@@ -433,6 +434,7 @@ MemberOut = namedtuple(
 )
 
 
+# one piece: the compiled session step; each call level is optimised again in its caller (docs/benchmarks.md)
 @kernel
 def session_trials(models, inputs, block, learned, out):
     """The compiled session step, for trials ``block.k_first ..`` of one session: the trial's

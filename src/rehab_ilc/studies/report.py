@@ -861,16 +861,26 @@ def study_sections(out: str | os.PathLike[str], level: int = 2) -> list[str]:
     # the primary metric read once, for every section (a large study's store is read lazily)
     ds = full.drop_vars([v for v in full.data_vars if v not in (metric, "status")]).load()
     summary = study_summary(ds, out)
+    what = metric_label(metric, summary["unit"]) if metric else "primary metric"
     parts = [_h(level, "The study"), _table(None, [list(r) for r in describe_study(resolved, ds)])]
     with_toml = out / STUDY_FILE
     if with_toml.is_file():
         text = with_toml.read_text(encoding="utf-8")
         parts.append(f"<details><summary>study.toml</summary><pre>{html.escape(text)}</pre></details>")
 
+    parts += _status_section(summary, what, level)
+    parts += _convergence_section(ds, metric, what, summary["unit"], level)
+    parts += _failure_section(full, level)
+    parts += _sensitivity_section(ds, metric, what, level)
+    parts += _chunks_section(out, level)
+    return parts
+
+
+def _status_section(summary: dict, what: str, level: int) -> list[str]:
+    """The members by status, the final metric's median and 90th percentile, the chunks done."""
+    parts: list[str] = []
     parts.append(_h(level, "Status"))
     counts = summary["statuses"]
-    unit = summary["unit"]
-    what = metric_label(metric, unit) if metric else "primary metric"
     rows: list[list[Any]] = [
         ["members", summary["members"]],
         ["completed (chunk run)", summary["completed"]],
@@ -891,6 +901,12 @@ def study_sections(out: str | os.PathLike[str], level: int = 2) -> list[str]:
         pending = f"Pending members: {counts['pending']} of {summary['members']}"
         parts.append(_p(f"{pending} (the study has not finished, or is still running).", "note"))
 
+    return parts
+
+
+def _convergence_section(ds, metric: str | None, what: str, unit: str, level: int) -> list[str]:
+    """The median and 10-90 % band of ``metric`` versus trial, per grid point and joint."""
+    parts: list[str] = []
     parts.append(_h(level, "Convergence"))
     if metric is None:
         parts.append(_p("No member has run a trial: there is nothing to plot."))
@@ -912,6 +928,12 @@ def study_sections(out: str | os.PathLike[str], level: int = 2) -> list[str]:
         heads = [f"final median, {c or metric} ({unit})" for c in bands["columns"]]
         parts.append(_table(["grid point", "members", *heads], last))
 
+    return parts
+
+
+def _failure_section(full, level: int) -> list[str]:
+    """The fractions of members per status and grid point, and why the stability check refused."""
+    parts: list[str] = []
     parts.append(_h(level, "Failure rates by grid point"))
     failures = failure_table(full)
     parts.append(_img(_failure_figure(failures), "fractions of members per status and grid point"))
@@ -926,6 +948,12 @@ def study_sections(out: str | os.PathLike[str], level: int = 2) -> list[str]:
         parts.append(_p("Why the stability check refused members (the most frequent reason per grid point):"))
         parts.append(_table(["grid point", "refusal"], reasons))
 
+    return parts
+
+
+def _sensitivity_section(ds, metric: str | None, what: str, level: int) -> list[str]:
+    """Spearman's rank correlation of each varied parameter with the final error."""
+    parts: list[str] = []
     parts.append(_h(level, "Sensitivity of the final error"))
     if metric is None:
         parts.append(_p("No member has run a trial."))
@@ -951,6 +979,12 @@ def study_sections(out: str | os.PathLike[str], level: int = 2) -> list[str]:
         else:
             parts.append(_p("No numeric parameter varies over the members with a final value.", "note"))
 
+    return parts
+
+
+def _chunks_section(out: Path, level: int) -> list[str]:
+    """The chunks' log: members, control steps, seconds and worker of each."""
+    parts: list[str] = []
     log = chunk_log(out)
     if log:
         parts.append(_h(level, "Chunks"))
@@ -993,7 +1027,17 @@ def tuning_sections(out: str | os.PathLike[str]) -> list[str]:
     metric = obj.get("metric", "?")
     ylabel = f"{STATISTICS.get(obj.get('statistic', ''), obj.get('statistic', ''))} of " + metric_label(metric, shown)
     hist = optimisation_history(tune)
-    best = tune.get("best") or {}
+    parts = _tuning_overview(tune, hist, ylabel, shown, scale)
+    parts += _history_section(tune, hist, ylabel, scale)
+    parts += _importance_section(out)
+    parts += _best_section(tune, out)
+    parts += _validation_section(tune, out, units, (scale, shown))
+    return parts
+
+
+def _tuning_overview(tune: dict, hist: dict, ylabel: str, shown: str, scale: float) -> list[str]:
+    """The objective, the sampler, the trials run, complete and feasible, the best value."""
+    obj, best = tune.get("objective", {}), tune.get("best") or {}
     n_complete = int(hist["complete"].sum())
     parts = [_h(2, "The tuning")]
     parts.append(
@@ -1017,6 +1061,12 @@ def tuning_sections(out: str | os.PathLike[str]) -> list[str]:
         )
     )
 
+    return parts
+
+
+def _history_section(tune: dict, hist: dict, ylabel: str, scale: float) -> list[str]:
+    """The objective of every trial on the training population."""
+    parts: list[str] = []
     parts.append(_h(2, "Optimisation history"))
     if len(hist["number"]):
         parts.append(
@@ -1031,6 +1081,12 @@ def tuning_sections(out: str | os.PathLike[str]) -> list[str]:
     else:
         parts.append(_p("No trial has run."))
 
+    return parts
+
+
+def _importance_section(out: Path) -> list[str]:
+    """How much of the objective's variation each searched parameter explains."""
+    parts: list[str] = []
     parts.append(_h(2, "Parameter importances"))
     imp = parameter_importances(out)
     if imp:
@@ -1040,6 +1096,13 @@ def tuning_sections(out: str | os.PathLike[str]) -> list[str]:
     else:
         parts.append(_p("Not enough trials to estimate the importances (or no Optuna storage).", "note"))
 
+    return parts
+
+
+def _best_section(tune: dict, out: Path) -> list[str]:
+    """The best trial's parameters and the gains they make, beside the base config's."""
+    best = tune.get("best") or {}
+    parts: list[str] = []
     parts.append(_h(2, "Best parameters"))
     base_dir = out / (tune.get("validation") or {}).get("base_dir", "validation/base")
     base_cfg = read_study(base_dir).get("base_config", {}) if (base_dir / STUDY_FILE).is_file() else {}
@@ -1060,6 +1123,14 @@ def tuning_sections(out: str | os.PathLike[str]) -> list[str]:
     else:
         parts.append(_p("No complete feasible trial: there are no best parameters."))
 
+    return parts
+
+
+def _validation_section(tune: dict, out: Path, units: str, shown_as: tuple) -> list[str]:
+    """The tuned and the base gains on the held-out population, then its study sections."""
+    scale, shown = shown_as
+    obj = tune.get("objective", {})
+    parts: list[str] = []
     parts.append(_h(2, "Validation on the held-out population"))
     val = tune.get("validation") or {}
     if val:

@@ -160,7 +160,10 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
             processes=True,
             dashboard_address="127.0.0.1:0",
             host="127.0.0.1",
-            silence_logs=logging.ERROR,
+            # the workers' own logs: at a Ctrl-C or the end, a worker whose scheduler closed
+            # first logs its failed heartbeat as an error; what a chunk raises reaches the
+            # client (and the command) as the chunk's error
+            silence_logs=logging.CRITICAL,
             # a chunk runs on its worker's one thread: numba's prange would only oversubscribe
             env={"NUMBA_NUM_THREADS": "1"},
         )

@@ -863,10 +863,18 @@ def _events_table(rows: list[dict[str, Any]]) -> str:
 
 
 def _across(rows: list[dict[str, Any]], img: _Sink = None) -> str:
+    """Section 2 of the report: the sessions side by side, the calibration's findings
+    (:func:`_across_calibration`) then the exercises' (:func:`_across_exercise`)."""
     img = img or _img
-    out = ["<h2>2. Across sessions</h2>", _overview(rows)]
-    out.append(_note(OVERVIEW_NOTE))
+    out = ["<h2>2. Across sessions</h2>", _overview(rows), _note(OVERVIEW_NOTE)]
+    out += _across_calibration(rows, img)
+    out += _across_exercise(rows, img)
+    return "\n".join(out)
 
+
+def _across_calibration(rows: list[dict[str, Any]], img) -> list[str]:
+    """The passive range of motion, the passive stiffness and the spasticity across sessions."""
+    out: list[str] = []
     out.append("<h3>Passive range of motion</h3>")
     out.append(img(_prom_figure(rows), "passive range of motion per joint across sessions"))
     out.append(
@@ -921,6 +929,13 @@ def _across(rows: list[dict[str, Any]], img: _Sink = None) -> str:
         )
     )
 
+    return out
+
+
+def _across_exercise(rows: list[dict[str, Any]], img) -> list[str]:
+    """The smoothness, the tracking error, the interaction force, the impedance residual, the
+    repetitions and the events across sessions."""
+    out: list[str] = []
     out.append("<h3>Smoothness of the movement</h3>")
     out.append(img(_smoothness_figure(rows), "median SPARC and LDLJ across sessions"))
     out.append(
@@ -976,7 +991,7 @@ def _across(rows: list[dict[str, Any]], img: _Sink = None) -> str:
 
     out.append("<h3>Events</h3>")
     out.append(_events_table(rows))
-    return "\n".join(out)
+    return out
 
 
 _NOT_LEARNING = {"warm_up": "does not learn", "cool_down": "does not learn"}

@@ -30,10 +30,11 @@ The phases:
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -259,6 +260,30 @@ class Terminated(BaseException):
     def __init__(self, signum: int, name: str):
         super().__init__(name)
         self.signum, self.name = signum, name
+
+
+@contextlib.contextmanager
+def terminated_by_signals() -> Iterator[None]:
+    """While the block runs (sessions), SIGTERM (a service manager, a closed terminal) and
+    SIGINT (Ctrl-C) raise :class:`Terminated` in the main thread, so that the runner marks the
+    session interrupted with everything it finished; a second signal while that is being done
+    is ignored, and so are both afterwards, so that the closing is not cut short."""
+    import signal
+
+    caught: list[int] = []
+
+    def on_signal(signum, _frame):
+        caught.append(signum)
+        if len(caught) == 1:
+            raise Terminated(signum, signal.Signals(signum).name)
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, on_signal)
+    try:
+        yield
+    finally:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, signal.SIG_IGN)
 
 
 class LeaseLost(RecordError):
@@ -549,8 +574,10 @@ class TherapyRunner:
         return {"force_offset": state.offset}
 
     def _prom_check(self, phase: PromCheck, state: _SessionState, phase_id: int, session_id: int, out) -> dict:
-        from ..analysis.assessment import passive_impedance
-
+        """The passive range of motion: each joint moved slowly from the rest posture towards
+        each limit until the contact force reaches the threshold (:func:`_prom_move`), each
+        move recorded as a repetition; the limb's passive stiffness, damping and inertia fitted
+        to the torque it exerted over the moves (:func:`_passive_fit`)."""
         cfg = state.cfg
         rest = np.asarray(cfg.patient.rest_posture, float)
         lo, hi = np.asarray(cfg.safety.joint_min, float), np.asarray(cfg.safety.joint_max, float)
@@ -563,28 +590,7 @@ class TherapyRunner:
         rep = 0
         for j in range(2):
             for side, limit in ((0, lo[j]), (1, hi[j])):
-                goal = rest.copy()
-                # stop short of the supervisor's limit: the move, and its overshoot, end inside it
-                goal[j] = rest[j] + PROM_REACH * (limit - rest[j])
-                distance = abs(goal[j] - rest[j])
-                duration = max(1.875 * distance / phase.speed, 0.2)  # a minimum-jerk move's peak speed
-                move = cfg.replace(
-                    **{
-                        "trajectory": {
-                            "kind": "minimum_jerk",
-                            "start": rest.tolist(),
-                            "goal": goal.tolist(),
-                            "duration": duration,
-                        },
-                        # a stiff position loop: the limb's resistance must not hold the arm back
-                        **POSITION_LOOP,
-                        "simulation.iterations": 1,
-                        "safety.max_contact_force": phase.force_threshold,
-                        "safety.yield_fraction": 0.99,
-                        "safety.force_stop": "hold",
-                    }
-                )
-                block = self._run(move, None)
+                block = self._run(_prom_move(cfg, phase, rest, j, limit), None)
                 if not block.result.trials:
                     raise RigStopped(f"the range-of-motion move of joint {j + 1} did not start: {block.result.events}")
                 log = block.result.trials[-1]
@@ -618,16 +624,7 @@ class TherapyRunner:
                 fits_qd[j].append(qd[:, j])
                 fits_tau[j].append(tau_ext[:, j])
                 fits_qdd[j].append(log.qdd[:end, j])
-        stiffness, damping, r2, inertia = [], [], [], []
-        for j in range(2):
-            qj, qdj, tj, qddj = (np.concatenate(x[j]) for x in (fits_q, fits_qd, fits_tau, fits_qdd))
-            pair = lambda x: np.stack([x, x], axis=1)
-            # the limb's inertia fitted too: brisk moves would otherwise bias the stiffness
-            fit = passive_impedance(pair(qj), pair(qdj), pair(tj), rest=rest, qdd=pair(qddj))
-            stiffness.append(float(fit.stiffness[j]))
-            damping.append(float(fit.damping[j]))
-            r2.append(float(fit.r2[j]))
-            inertia.append(float(fit.inertia[j]) if fit.inertia is not None else 0.0)
+        stiffness, damping, r2, inertia = _passive_fit((fits_q, fits_qd, fits_tau, fits_qdd), rest)
         state.prom = reached
         state.stiffness = np.asarray(stiffness)
         state.passive = (np.asarray(stiffness), np.asarray(damping), rest)
@@ -695,101 +692,27 @@ class TherapyRunner:
         return {"spasticity_gain": gain, "spasticity_threshold": threshold, "r2": r2}
 
     def _exercise(self, phase: Exercise, name: str, state: _SessionState, phase_id, session_id, out) -> dict:
-        from ..analysis.assessment import assess_repetition, spasticity_index
-
-        prog = self.protocol.progression
+        """An exercise phase (a warm-up, a cool-down: ``phase.kind``): its starting state and
+        range (:meth:`_exercise_start`), its repetitions, each assessed and recorded as it ends
+        (:meth:`_assess`), its events; an exercise block keeps what it learned and moves its
+        range for the next block (:meth:`_next_range`). Returns the phase's summary."""
         if state.prom is None:
             raise RuntimeError("an exercise phase needs the passive range of motion (a prom_check before it)")
-        lo, hi = np.asarray(state.prom[0]), np.asarray(state.prom[1])
         learns = phase.kind == "exercise"
-        fraction = phase.range
-        if learns and state.fraction is not None:
-            fraction = float(np.clip(state.fraction, prog.min_range, prog.max_range))
-        center, half = 0.5 * (lo + hi), 0.5 * fraction * (hi - lo)
         key = f"paper_sinusoid {phase.frequency:g} Hz"
-        learned, start = None, "cold"
-        # a warm-up or a cool-down starts from what the exercise blocks learned (this session's,
-        # or the last session's for a warm-up) on its own, smaller range, as a block whose range
-        # progressed does; it learns within itself, and what it learns is not kept
-        if key in state.learned:
-            # the block before: its learned state, on its own exercise unless the range progressed
-            theta, u_ff, c_prev, h_prev, f_prev = state.learned[key]
-            learned = (theta, u_ff)
-            if not learns:
-                start = "warm (this session's exercise, at this phase's range)"
-            elif abs(f_prev - fraction) < 1e-12:
-                center, half, start = c_prev, h_prev, "warm (this session)"
-            else:
-                start = "warm (this session, the range changed)"
-        elif self.protocol.carry.learning:
-            stored = self.record.load_learned(self.patient_id, key)
-            if stored is not None:
-                cal = stored.calibration or {}
-                before = np.asarray(cal.get("stiffness") or [np.nan, np.nan], float)
-                now = state.stiffness
-                close = (
-                    now is not None
-                    and bool(np.all(np.isfinite(before)))
-                    and bool(np.all(np.abs(now - before) <= self.protocol.carry.stiffness_tolerance * before))
-                )
-                c_old = np.asarray(cal.get("center") or [np.nan, np.nan], float)
-                h_old = np.asarray(cal.get("half_range") or [np.nan, np.nan], float)
-                # the same exercise as last time, if it still lies inside today's range of motion
-                inside = bool(np.all(c_old - h_old >= lo - 1e-9) and np.all(c_old + h_old <= hi + 1e-9))
-                if not close:
-                    start = "cold (the patient's stiffness changed beyond the tolerance)"
-                elif not learns:
-                    learned = (stored.theta, stored.u_ff)
-                    start = "warm (last session's exercise, at this phase's range)"
-                elif not inside:
-                    start = "cold (last session's exercise lies outside today's range of motion)"
-                else:
-                    learned = (stored.theta, stored.u_ff)
-                    center, half = c_old, h_old
-                    fraction = float(cal.get("range_fraction", fraction))
-                    start = "warm (last session)"
+        learned, start, center, half, fraction = self._exercise_start(phase, state, state.prom, key, learns)
         traj = exercise_trajectory(np.asarray(center).tolist(), np.asarray(half).tolist(), phase.frequency)
         cfg = state.cfg.replace(**{"trajectory": traj, "simulation.iterations": phase.repetitions})
-        offset = state.offset
-        fs = 1.0 / cfg.simulation.dt
-        arm = cfg.arm_model()
         residuals: list[float] = []
         errors: list[float] = []
         forces: list[float] = []
-
-        from ..trajectories import build_trajectory
-
-        q_des = build_trajectory(cfg.trajectory, cfg.simulation.dt).q
+        assess = self._assessor(cfg, state)
 
         def on_trial(k, log, it):
-            metrics: dict[str, Any] = {key: v for key, v in (it or {}).items() if key != "k"}
-            if log is not None:
-                t = np.arange(len(log.q)) / fs
-                force = log.force_meas - offset if log.force_meas is not None else None
-                n = _recorded(log)
-                tau_limb = _interaction_torque(arm, log, n)  # what the limb exerts on the arm
-                metrics.update(
-                    assess_repetition(
-                        t[:n],
-                        log.q[:n],
-                        log.qd[:n],
-                        q_des[:n],
-                        force=force[:n] if force is not None else None,
-                        tau_patient=tau_limb,
-                        fs=fs,
-                    )
-                )
-                if state.passive is not None:
-                    # the resistance left after the passive fit, against speed: velocity-dependent (spastic)
-                    k_fit, b_fit, q0 = state.passive
-                    passive = -k_fit * (log.q[:n] - q0) - b_fit * log.qd[:n]
-                    metrics["spasticity_index"] = [
-                        spasticity_index(log.qd[:n, j], tau_limb[:, j], passive[:, j]) for j in range(2)
-                    ]
+            metrics = assess(log, it)
             rid = self.record.add_repetition(phase_id, k - 1, state.block, _plain(metrics), completed=it is not None)
-            res = metrics.get("rms_impedance_residual")
-            if res is not None:
-                residuals.append(float(np.max(res)))
+            if metrics.get("rms_impedance_residual") is not None:
+                residuals.append(float(np.max(metrics["rms_impedance_residual"])))
             if metrics.get("rms_error") is not None:
                 errors.append(float(np.max(metrics["rms_error"])))
             if metrics.get("peak_force") is not None:
@@ -810,40 +733,178 @@ class TherapyRunner:
             "start": start,
             "repetitions": len(result.iterations),
         }
-        if learns:
-            out.starts.append(start)
-            if residuals:
-                if out.first_residual is None:
-                    out.first_residual = residuals[0]
-                out.last_residual = residuals[-1]
-            state.learned[key] = (block.theta, block.u_ff, center, half, fraction)
-            calibration = {
-                "stiffness": state.stiffness,
-                "range_fraction": fraction,
-                "center": center,
-                "half_range": half,
-            }
-            self.record.save_learned(self.patient_id, key, session_id, block.theta, block.u_ff, _plain(calibration))
-            yielded = any(e["event"] in ("force_limit_yield", "force_limit_stop") for e in result.events)
-            window_err = errors[-prog.window :]
-            window_force = forces[-prog.window :]
-            if yielded:
-                new = max(prog.min_range, fraction - prog.back_off)
-                self.record.add_event(session_id, "back_off", 0.0, {"from": fraction, "to": new}, phase_id)
-            elif (
-                len(window_err) >= prog.window
-                and max(window_err) <= prog.max_rms_error
-                and (not window_force or max(window_force) <= prog.max_force)
-            ):
-                new = min(prog.max_range, fraction + prog.widen)
-                self.record.add_event(session_id, "progression", 0.0, {"from": fraction, "to": new}, phase_id)
-            else:
-                new = fraction
-            state.fraction = new
-            summary["next_range_fraction"] = new
-            summary["first_residual"] = residuals[0] if residuals else None
-            summary["last_residual"] = residuals[-1] if residuals else None
+        if not learns:
+            return summary
+        out.starts.append(start)
+        if residuals:
+            if out.first_residual is None:
+                out.first_residual = residuals[0]
+            out.last_residual = residuals[-1]
+        state.learned[key] = (block.theta, block.u_ff, center, half, fraction)
+        calibration = {"stiffness": state.stiffness, "range_fraction": fraction, "center": center, "half_range": half}
+        self.record.save_learned(self.patient_id, key, session_id, block.theta, block.u_ff, _plain(calibration))
+        yielded = any(e["event"] in ("force_limit_yield", "force_limit_stop") for e in result.events)
+        state.fraction = self._next_range(fraction, yielded, errors, forces, session_id, phase_id)
+        summary["next_range_fraction"] = state.fraction
+        summary["first_residual"] = residuals[0] if residuals else None
+        summary["last_residual"] = residuals[-1] if residuals else None
         return summary
+
+    def _exercise_start(self, phase: Exercise, state: _SessionState, prom, key: str, learns: bool):
+        """What an exercise phase starts from: ``(learned, start, center, half, fraction)``, the
+        learned ``(theta, u_ff)`` (None: cold) and why (``start``), and the exercise's center
+        and half range (rad, per joint) at its range fraction, within the passive range of
+        motion ``prom`` = ``(lo, hi)`` (rad, per joint).
+
+        A warm-up or a cool-down starts from what the exercise blocks learned (this session's,
+        or the last session's for a warm-up) on its own, smaller range, as a block whose range
+        progressed does; it learns within itself, and what it learns is not kept. An exercise
+        block starts from the block before, or from the last session's record when the
+        patient's stiffness is within the tolerance and its exercise inside today's range."""
+        prog = self.protocol.progression
+        lo, hi = np.asarray(prom[0]), np.asarray(prom[1])
+        fraction = phase.range
+        if learns and state.fraction is not None:
+            fraction = float(np.clip(state.fraction, prog.min_range, prog.max_range))
+        center, half = 0.5 * (lo + hi), 0.5 * fraction * (hi - lo)
+        if key in state.learned:
+            # the block before: its learned state, on its own exercise unless the range progressed
+            theta, u_ff, c_prev, h_prev, f_prev = state.learned[key]
+            if not learns:
+                return (theta, u_ff), "warm (this session's exercise, at this phase's range)", center, half, fraction
+            if abs(f_prev - fraction) < 1e-12:
+                return (theta, u_ff), "warm (this session)", c_prev, h_prev, fraction
+            return (theta, u_ff), "warm (this session, the range changed)", center, half, fraction
+        stored = self.record.load_learned(self.patient_id, key) if self.protocol.carry.learning else None
+        if stored is None:
+            return None, "cold", center, half, fraction
+        cal = stored.calibration or {}
+        before = np.asarray(cal.get("stiffness") or [np.nan, np.nan], float)
+        now = state.stiffness
+        close = (
+            now is not None
+            and bool(np.all(np.isfinite(before)))
+            and bool(np.all(np.abs(now - before) <= self.protocol.carry.stiffness_tolerance * before))
+        )
+        c_old = np.asarray(cal.get("center") or [np.nan, np.nan], float)
+        h_old = np.asarray(cal.get("half_range") or [np.nan, np.nan], float)
+        # the same exercise as last time, if it still lies inside today's range of motion
+        inside = bool(np.all(c_old - h_old >= lo - 1e-9) and np.all(c_old + h_old <= hi + 1e-9))
+        if not close:
+            return None, "cold (the patient's stiffness changed beyond the tolerance)", center, half, fraction
+        if not learns:
+            learned = (stored.theta, stored.u_ff)
+            return learned, "warm (last session's exercise, at this phase's range)", center, half, fraction
+        if not inside:
+            return None, "cold (last session's exercise lies outside today's range of motion)", center, half, fraction
+        fraction = float(cal.get("range_fraction", fraction))
+        return (stored.theta, stored.u_ff), "warm (last session)", c_old, h_old, fraction
+
+    def _assessor(self, cfg, state: _SessionState):
+        """``assess(log, it) -> metrics`` of one repetition of the exercise ``cfg``: the
+        session's per-trial metrics ``it`` (None: not completed) and, from its log (None: not
+        kept), the assessment of rehabilitation studies (smoothness, range, the force net of
+        the sensor's offset, the limb's torque) and, after a passive fit, the spasticity index."""
+        from ..analysis.assessment import assess_repetition, spasticity_index
+        from ..trajectories import build_trajectory
+
+        offset = state.offset
+        fs = 1.0 / cfg.simulation.dt
+        arm = cfg.arm_model()
+        q_des = build_trajectory(cfg.trajectory, cfg.simulation.dt).q
+
+        def assess(log, it) -> dict[str, Any]:
+            metrics: dict[str, Any] = {key: v for key, v in (it or {}).items() if key != "k"}
+            if log is None:
+                return metrics
+            t = np.arange(len(log.q)) / fs
+            force = log.force_meas - offset if log.force_meas is not None else None
+            n = _recorded(log)
+            tau_limb = _interaction_torque(arm, log, n)  # what the limb exerts on the arm
+            metrics.update(
+                assess_repetition(
+                    t[:n],
+                    log.q[:n],
+                    log.qd[:n],
+                    q_des[:n],
+                    force=force[:n] if force is not None else None,
+                    tau_patient=tau_limb,
+                    fs=fs,
+                )
+            )
+            if state.passive is not None:
+                # the resistance left after the passive fit, against speed: velocity-dependent (spastic)
+                k_fit, b_fit, q0 = state.passive
+                passive = -k_fit * (log.q[:n] - q0) - b_fit * log.qd[:n]
+                metrics["spasticity_index"] = [
+                    spasticity_index(log.qd[:n, j], tau_limb[:, j], passive[:, j]) for j in range(2)
+                ]
+            return metrics
+
+        return assess
+
+    def _next_range(self, fraction: float, yielded: bool, errors: list, forces: list, session_id, phase_id) -> float:
+        """The next block's range fraction (``[progression]``): backed off after the limb pushed
+        the controller to yield or stop, widened after a window of repetitions within the error
+        and force bounds, else the same; the change is recorded as an event."""
+        prog = self.protocol.progression
+        window_err, window_force = errors[-prog.window :], forces[-prog.window :]
+        if yielded:
+            new = max(prog.min_range, fraction - prog.back_off)
+            self.record.add_event(session_id, "back_off", 0.0, {"from": fraction, "to": new}, phase_id)
+            return new
+        if (
+            len(window_err) >= prog.window
+            and max(window_err) <= prog.max_rms_error
+            and (not window_force or max(window_force) <= prog.max_force)
+        ):
+            new = min(prog.max_range, fraction + prog.widen)
+            self.record.add_event(session_id, "progression", 0.0, {"from": fraction, "to": new}, phase_id)
+            return new
+        return fraction
+
+
+def _prom_move(cfg, phase: PromCheck, rest: np.ndarray, j: int, limit: float):
+    """The configuration of one range-of-motion move: joint ``j`` from the rest posture
+    towards ``limit`` (rad) on a minimum-jerk path at ``phase.speed`` (rad/s, peak), under a
+    stiff position loop, stopped (held) where the contact force reaches the phase's threshold."""
+    goal = rest.copy()
+    # stop short of the supervisor's limit: the move, and its overshoot, end inside it
+    goal[j] = rest[j] + PROM_REACH * (limit - rest[j])
+    duration = max(1.875 * abs(goal[j] - rest[j]) / phase.speed, 0.2)  # a minimum-jerk move's peak speed
+    return cfg.replace(
+        **{
+            "trajectory": {"kind": "minimum_jerk", "start": rest.tolist(), "goal": goal.tolist(), "duration": duration},
+            # a stiff position loop: the limb's resistance must not hold the arm back
+            **POSITION_LOOP,
+            "simulation.iterations": 1,
+            "safety.max_contact_force": phase.force_threshold,
+            "safety.yield_fraction": 0.99,
+            "safety.force_stop": "hold",
+        }
+    )
+
+
+def _passive_fit(fits: tuple, rest: np.ndarray) -> tuple[list, list, list, list]:
+    """``(stiffness, damping, r2, inertia)`` per joint (N m/rad, N m s/rad, 1, kg m^2) of the
+    limb, fitted to the moves' samples ``fits`` = ``(q, qd, tau, qdd)``, each a list per joint
+    of the moves' arrays, with the rest posture ``rest`` (rad) known."""
+    from ..analysis.assessment import passive_impedance
+
+    stiffness, damping, r2, inertia = [], [], [], []
+    for j in range(2):
+        qj, qdj, tj, qddj = (np.concatenate(x[j]) for x in fits)
+
+        def pair(x):
+            return np.stack([x, x], axis=1)
+
+        # the limb's inertia fitted too: brisk moves would otherwise bias the stiffness
+        fit = passive_impedance(pair(qj), pair(qdj), pair(tj), rest=rest, qdd=pair(qddj))
+        stiffness.append(float(fit.stiffness[j]))
+        damping.append(float(fit.damping[j]))
+        r2.append(float(fit.r2[j]))
+        inertia.append(float(fit.inertia[j]) if fit.inertia is not None else 0.0)
+    return stiffness, damping, r2, inertia
 
 
 @dataclass

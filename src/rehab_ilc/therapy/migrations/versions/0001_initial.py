@@ -34,6 +34,7 @@ def _in(column: str, values: tuple[str, ...]) -> str:
     return f"{column} IN ({', '.join(repr(v) for v in values)})"
 
 
+# one piece: one schema revision, table by table, as Alembic writes it
 def upgrade() -> None:
     op.create_table(
         "patients",
