@@ -5,6 +5,7 @@ docs_dir: docs
 strict: true
 theme:
   name: material
+  font: false  # the system's fonts: the pages load nothing from the network
   features:
     - navigation.sections
     - content.code.copy
@@ -44,7 +45,9 @@ markdown_extensions:
       check_paths: true
 extra_javascript:
   - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  # MathJax 3.2.2 (Apache 2.0), its TeX-to-SVG build with every TeX extension: the pages' equations
+  # need no network and no font files
+  - javascripts/vendor/mathjax/tex-svg-full.js
 plugins:
   - search
   - mkdocstrings:
@@ -53,6 +56,8 @@ plugins:
           paths: [src]
           options:
             docstring_style: numpy
+            extensions:
+              - docs/sphinx_roles.py:SphinxRoles
             show_source: false
             show_root_heading: true
             heading_level: 2
