@@ -132,7 +132,7 @@ def between_trials(repeat: int = 300) -> dict:
     metrics, and the learning step with and without its Q-filter (theta, 5 columns)."""
     from rehab_ilc.analysis.metric_kernels import N_SUMMARY, SummaryLogs, trial_summary
     from rehab_ilc.control.learning_kernels import NO_MASK, TrialSignals, learning_update, q_filter_into
-    from rehab_ilc.simulation.kernel import Exercise, Learned, Stepping, TrialNoise, run_trial
+    from rehab_ilc.simulation.kernel import ExerciseSignals, Learned, Stepping, TrialNoise, run_trial
 
     mem = S.Member(load_config(preset="robust"))
     plant, nq, nqd, td, nf = mem.trial_inputs(1)
@@ -143,7 +143,7 @@ def between_trials(repeat: int = 300) -> dict:
         mem.ctrl,
         Stepping(mem.dt, 1, 1.0),
         mem.x0,
-        Exercise(mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol),
+        ExerciseSignals(mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol),
         TrialNoise(nq, nqd, nf),
         Learned(mem.u_ff, mem.theta_prev),
         log.buffers(),

@@ -112,7 +112,9 @@ def test_no_function_is_longer_than_80_lines_without_saying_why():
 
 
 def test_the_length_check_sees_a_long_function_and_reads_its_reason(tmp_path):
-    body = '    """A docstring\n    of lines that do not count."""\n' + "".join(f"    x{i} = {i}\n" for i in range(MAX_LINES))
+    body = '    """A docstring\n    of lines that do not count."""\n' + "".join(
+        f"    x{i} = {i}\n" for i in range(MAX_LINES)
+    )
     src = tmp_path / "m.py"
     src.write_text(f"def long():\n{body}\n\n# one piece: the steps of one compiled loop\n@dec\ndef kept():\n{body}")
     assert [(n, length) for n, _, length in _long_functions(src)] == [("long", MAX_LINES + 1)]

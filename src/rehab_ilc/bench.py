@@ -55,7 +55,7 @@ def _scenario():
 
 def bench_trial(repeat: int = 200) -> dict:
     """One compiled trial (kernel only) and one trial of a session (with metrics and learning)."""
-    from .simulation.kernel import Exercise, Learned, Stepping, TrialNoise, run_trial
+    from .simulation.kernel import ExerciseSignals, Learned, Stepping, TrialNoise, run_trial
     from .simulation.member import Member
     from .simulation.result import TrialLog
     from .simulation.session import simulate
@@ -70,7 +70,7 @@ def bench_trial(repeat: int = 200) -> dict:
         mem.ctrl,
         Stepping(mem.dt, 1, cfg.simulation.max_error),
         mem.x0,
-        Exercise(mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol),
+        ExerciseSignals(mem.q_des, mem.qd_des, mem.f_des, td, mem.tau_vol),
         TrialNoise(nq, nqd, nf),
         Learned(mem.u_ff, mem.theta_prev),
         log.buffers(),

@@ -1083,17 +1083,17 @@ def therapy_run(
 def _therapy_device(rig: str | None, key_file: Path | None, patient: str, daily_change: float):
     """``therapy run``'s device and simulated patient: the rig at ``rig`` (no simulated patient:
     the rig simulates its own), else the simulation with the patient's simulated limb."""
-    from .therapy.runner import RigDevice, SimulatedDevice, SimulatedPatient
+    from .therapy.runner import RigBackend, SimulatedPatient, SimulationBackend
 
     if rig is None:
-        return SimulatedDevice(), SimulatedPatient.for_patient(patient, rate=daily_change)
+        return SimulationBackend(), SimulatedPatient.for_patient(patient, rate=daily_change)
     from .realtime.device import parse_rig_url
 
     try:
         parse_rig_url(rig)
     except ValueError as err:
         _fail(str(err))
-    return RigDevice(rig, key_file=str(key_file) if key_file else None), None
+    return RigBackend(rig, key_file=str(key_file) if key_file else None), None
 
 
 def _therapy_progress(console, quiet: bool):

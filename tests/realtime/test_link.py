@@ -400,18 +400,18 @@ def test_a_flood_at_the_handshake_port_costs_one_bounded_read_per_period_and_is_
 
 
 # ---- the session's limits, enforced by the rig -----------------------------------------------
-THERAPIST = packets.Limits((-0.6, 0.0), (0.6, 1.2), 3.5, 25.0)
+THERAPIST = packets.SessionLimits((-0.6, 0.0), (0.6, 1.2), 3.5, 25.0)
 
 
 def test_a_session_narrows_the_rigs_limits_by_its_own_and_never_widens_them(rig):
     # the impedance preset's rig: +-3 rad, 20 rad/s, 150 N; margins 0.1 rad, 2 rad/s, 5 N
     own = rig.own_limits
-    assert own == packets.Limits((-3.0, -3.0), (3.0, 3.0), 20.0, 150.0)
+    assert own == packets.SessionLimits((-3.0, -3.0), (3.0, 3.0), 20.0, 150.0)
     narrowed = rig.session_limits(THERAPIST)
     assert np.allclose(narrowed.joint_min, (-0.7, -0.1)) and np.allclose(narrowed.joint_max, (0.7, 1.3))
     assert narrowed.max_velocity == 5.5 and narrowed.max_contact_force == 30.0
-    wide = packets.Limits((-10.0, -1.0), (10.0, 9.0), 100.0, 1000.0)
-    assert rig.session_limits(wide) == packets.Limits((-3.0, -1.1), (3.0, 3.0), 20.0, 150.0)
+    wide = packets.SessionLimits((-10.0, -1.0), (10.0, 9.0), 100.0, 1000.0)
+    assert rig.session_limits(wide) == packets.SessionLimits((-3.0, -1.1), (3.0, 3.0), 20.0, 150.0)
     assert rig.session_limits(packets.NO_LIMITS) == own
     # the WELCOME says what the rig enforces for the session
     ctl = _sock()
@@ -488,12 +488,15 @@ def test_a_bound_session_vents_at_its_limits_and_the_rig_alone_at_its_own(rig):
 @pytest.mark.parametrize(
     "limits, reason",
     [
-        (packets.Limits((-0.6, 1.2), (0.6, 1.2), 3.5, 25.0), "safety.joint_min[1] must be below safety.joint_max[1]"),
-        (packets.Limits((-0.6, 0.0), (0.6, 1.2), 0.0, 25.0), "safety.max_velocity must be above 0"),
-        (packets.Limits((-0.6, 0.0), (0.6, 1.2), 3.5, -1.0), "safety.max_contact_force must be above 0 N"),
-        (packets.Limits((float("nan"), 0.0), (0.6, 1.2), 3.5, 25.0), "must be numbers"),
-        (packets.Limits((-0.6, 0.0), (0.6, 1.2), 3.5, float("nan")), "must be numbers"),
-        (packets.Limits((3.5, 0.0), (4.0, 1.2), 3.5, 25.0), "lies outside the rig's"),
+        (
+            packets.SessionLimits((-0.6, 1.2), (0.6, 1.2), 3.5, 25.0),
+            "safety.joint_min[1] must be below safety.joint_max[1]",
+        ),
+        (packets.SessionLimits((-0.6, 0.0), (0.6, 1.2), 0.0, 25.0), "safety.max_velocity must be above 0"),
+        (packets.SessionLimits((-0.6, 0.0), (0.6, 1.2), 3.5, -1.0), "safety.max_contact_force must be above 0 N"),
+        (packets.SessionLimits((float("nan"), 0.0), (0.6, 1.2), 3.5, 25.0), "must be numbers"),
+        (packets.SessionLimits((-0.6, 0.0), (0.6, 1.2), 3.5, float("nan")), "must be numbers"),
+        (packets.SessionLimits((3.5, 0.0), (4.0, 1.2), 3.5, 25.0), "lies outside the rig's"),
     ],
 )
 def test_a_session_whose_limits_are_no_range_is_refused_naming_the_field(rig, limits, reason):

@@ -11,7 +11,7 @@ from rehab_ilc.realtime import packets
 
 KEY = bytes(range(32))
 DESC = packets.Description(1, 1, 1e-3, b"a" * 8, b"b" * 8, b"c" * 8, b"d" * 8)
-LIMITS = packets.Limits((-0.6, 0.0), (0.6, 1.2), 3.5, 25.0)
+LIMITS = packets.SessionLimits((-0.6, 0.0), (0.6, 1.2), 3.5, 25.0)
 
 
 def _open(data, key=KEY):

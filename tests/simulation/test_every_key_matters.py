@@ -177,7 +177,7 @@ def _session_limits(rig):
         ("127.0.0.1", 9),
         packets.H_SESSION,
         time.monotonic(),
-        rig.session_limits(packets.Limits((-0.6, 0.0), (0.6, 1.2), 12.0, 25.0)),
+        rig.session_limits(packets.SessionLimits((-0.6, 0.0), (0.6, 1.2), 12.0, 25.0)),
     )
     s.bound = True
     rig.session = s

@@ -11,7 +11,7 @@ import pytest
 from rehab_ilc.therapy.protocol import parse_protocol
 from rehab_ilc.therapy.record import Record
 from rehab_ilc.therapy.report import progress_table, render_progress_report, write_progress_report
-from rehab_ilc.therapy.runner import SimulatedDevice, SimulatedPatient, TherapyRunner
+from rehab_ilc.therapy.runner import SimulatedPatient, SimulationBackend, TherapyRunner
 
 pytestmark = pytest.mark.slow
 
@@ -44,7 +44,7 @@ def course(tmp_path_factory):
         "name = 'short'",
         record,
         PATIENT,
-        SimulatedDevice(),
+        SimulationBackend(),
         SimulatedPatient.for_patient(PATIENT),
     )
     for _ in range(3):

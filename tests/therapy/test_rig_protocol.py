@@ -8,7 +8,7 @@ import pytest
 from rehab_ilc.testing.rig import Rig
 from rehab_ilc.therapy.protocol import parse_protocol
 from rehab_ilc.therapy.record import Record
-from rehab_ilc.therapy.runner import RigDevice, RigStopped, TherapyRunner
+from rehab_ilc.therapy.runner import RigBackend, RigStopped, TherapyRunner
 
 pytestmark = [pytest.mark.realtime, pytest.mark.slow, pytest.mark.usefixtures("realtime_priority_for_the_module")]
 
@@ -42,7 +42,7 @@ def _session_on_a_new_rig(path):
     rig = Rig("realtime.watchdog=0.3", *SHARED)
     try:
         record = Record(path)
-        runner = TherapyRunner(parse_protocol(PROTOCOL), "rig-short", record, "RIG1", RigDevice(rig.url))
+        runner = TherapyRunner(parse_protocol(PROTOCOL), "rig-short", record, "RIG1", RigBackend(rig.url))
         try:
             return record, runner.run_session()
         except RigStopped:

@@ -12,7 +12,7 @@ import pytest
 
 from rehab_ilc.therapy.protocol import parse_protocol
 from rehab_ilc.therapy.record import Record, SessionRunning
-from rehab_ilc.therapy.runner import LeaseLost, RigStopped, SimulatedDevice, SimulatedPatient, TherapyRunner
+from rehab_ilc.therapy.runner import LeaseLost, RigStopped, SimulatedPatient, SimulationBackend, TherapyRunner
 
 pytestmark = pytest.mark.slow
 
@@ -42,7 +42,7 @@ def _runner(db, data=SHORT, patient_id="P1", device=None):
         "name = 'short'",
         record,
         patient_id,
-        device or SimulatedDevice(),
+        device or SimulationBackend(),
         SimulatedPatient.for_patient(patient_id),
     )
     return runner, record
@@ -145,7 +145,7 @@ def test_therapist_limits_are_the_sessions_hard_limits(course):
     assert cfg["safety"]["joint_min"] == [-1.0, -0.2] and cfg["safety"]["joint_max"] == [1.2, 1.9]
 
 
-class _Crash(SimulatedDevice):
+class _Crash(SimulationBackend):
     """A device that fails after a number of trials, as a rig link lost mid-session."""
 
     def __init__(self, after):
@@ -175,7 +175,7 @@ def test_an_interrupted_session_keeps_every_finished_repetition(tmp_path):
     record.close()
 
 
-class _Quiet(SimulatedDevice):
+class _Quiet(SimulationBackend):
     """A device whose first phase writes nothing to the record until ``done`` is set (a kernel
     compiling, a long hold), then loses its link."""
 
@@ -235,7 +235,7 @@ def test_the_lease_is_kept_while_a_phase_writes_nothing(tmp_path):
     record.close()
 
 
-class _Stranded(SimulatedDevice):
+class _Stranded(SimulationBackend):
     """A device whose first trial is under way when another process marks the session interrupted
     (it found the lease expired). As the simulation, it reports trials until one is refused; as
     the rig (``rig=True``), it runs until the runner asks it to stop (the supervisor's e-stop),
@@ -304,7 +304,7 @@ def test_a_stop_asked_of_the_rig_vents_the_arm_at_the_next_cycle():
     from rehab_ilc.io.config import load_config
     from rehab_ilc.realtime.device import M_VENT
     from rehab_ilc.realtime.device import SimulatedDevice as SimulatedArm
-    from rehab_ilc.therapy.runner import RigDevice
+    from rehab_ilc.therapy.runner import RigBackend
 
     cfg = load_config(
         preset="impedance", overrides=["patient.variation='none'", "simulation.iterations=3", "realtime.preflight=0"]
@@ -320,7 +320,7 @@ def test_a_stop_asked_of_the_rig_vents_the_arm_at_the_next_cycle():
                 rig.request_stop("its lease was lost")
             super().write(command)
 
-    rig = RigDevice(device=Arm, realtime=False)
+    rig = RigBackend(device=Arm, realtime=False)
     with pytest.raises(RigStopped, match=r"emergency stop \(its lease was lost\)"):
         rig.run(cfg, None)
     assert asked == [300] and 300 < len(modes) < 300 + 2000  # the stop's short vented hold, then the end
@@ -331,7 +331,7 @@ def test_a_stop_asked_of_the_rig_vents_the_arm_at_the_next_cycle():
     assert set(modes) <= {M_VENT} and len(modes) < 2000
 
 
-class _Capturing(SimulatedDevice):
+class _Capturing(SimulationBackend):
     """The simulated arm, keeping every trial log of each block that reports its trials."""
 
     def __init__(self):

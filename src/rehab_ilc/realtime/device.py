@@ -450,7 +450,7 @@ class UdpDevice(Device):
         self.sent = 0
         self.first_seq: int | None = None  # the rig's first sensor packet seen
         self.valid = 0  # valid sensor packets received (also those a newer one superseded)
-        self.rig_limits: packets.Limits | None = None  # what the rig enforces for the session (its WELCOME)
+        self.rig_limits: packets.SessionLimits | None = None  # what the rig enforces for the session (its WELCOME)
         self.rig_accepted = 0  # commands the rig says it accepted, from its newest packet
         self.rig_dropped = 0
         self.session_address = (self.address[0], self.address[1] + 1)  # the rig's session port
@@ -485,7 +485,7 @@ class UdpDevice(Device):
                 self.connect_timeout,
                 self.stats,
                 advice,
-                packets.Limits.of(self.cfg.safety),
+                packets.SessionLimits.of(self.cfg.safety),
             )
             # the session's traffic: the session port alone (connected: nothing else is delivered)
             self.sock.connect(self.session_address)
@@ -640,7 +640,7 @@ def handshake(
     ``(session id, session key as a packets.MacKey, the limits the rig enforces)``; raises
     :class:`DeviceError` with the rig's reason when it refuses, or when the descriptions differ
     (checked on this side too), or no rig answered. ``limits``: a session's
-    :class:`~rehab_ilc.realtime.packets.Limits`, which the rig enforces too (None: an admin
+    :class:`~rehab_ilc.realtime.packets.SessionLimits`, which the rig enforces too (None: an admin
     exchange's, unused)."""
     from .link import differences, session_key
 

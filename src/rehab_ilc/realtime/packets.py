@@ -31,7 +31,7 @@ Payloads (float64 unless noted):
   (u32), sample (u32), values (4)``: joint torques N m (2, rest 0) or valve pressures bar (4).
 * CONTROL: ``action (u8: C_ESTOP, C_RESET, C_SHUTDOWN, C_BYE), nonce (16 bytes)``.
 * HELLO (a client -> rig): ``purpose (u8: H_SESSION, H_ADMIN), nonce (16), description,
-  limits``: the session's joint, velocity and contact force limits (:class:`Limits`: ``joint_min
+  limits``: the session's joint, velocity and contact force limits (:class:`SessionLimits`: ``joint_min
   (2) rad, joint_max (2) rad, max_velocity rad/s, max_contact_force N``), which the rig enforces
   too while the session holds it, as far as they are within its own (an admin exchange's are
   unused).
@@ -128,7 +128,7 @@ class Description(NamedTuple):
     contact_params: bytes
 
 
-class Limits(NamedTuple):
+class SessionLimits(NamedTuple):
     """A session's joint, velocity and contact force limits, as the supervisor enforces them
     (``safety.*``)."""
 
@@ -138,7 +138,7 @@ class Limits(NamedTuple):
     max_contact_force: float  # N, on the magnitude of the measured contact force
 
     @classmethod
-    def of(cls, safety) -> Limits:
+    def of(cls, safety) -> SessionLimits:
         """The limits of a config's ``[safety]`` section (or of ``[rig]``, the rig's own: the
         same keys)."""
         return cls(
@@ -172,16 +172,16 @@ class Limits(NamedTuple):
 
 # no limits of the session's own (the rig's apply); what an admin exchange, which moves
 # nothing, sends
-NO_LIMITS = Limits((-math.inf, -math.inf), (math.inf, math.inf), math.inf, math.inf)
+NO_LIMITS = SessionLimits((-math.inf, -math.inf), (math.inf, math.inf), math.inf, math.inf)
 
 
-def _pack_limits(limits: Limits) -> bytes:
+def _pack_limits(limits: SessionLimits) -> bytes:
     return _LIMITS.pack(*limits.joint_min, *limits.joint_max, limits.max_velocity, limits.max_contact_force)
 
 
-def _unpack_limits(data, offset: int) -> Limits:
+def _unpack_limits(data, offset: int) -> SessionLimits:
     a, b, c, d, v, f = _LIMITS.unpack_from(data, offset)
-    return Limits((a, b), (c, d), v, f)
+    return SessionLimits((a, b), (c, d), v, f)
 
 
 class SensorPacket(NamedTuple):
@@ -220,7 +220,7 @@ class HelloPacket(NamedTuple):
     purpose: int
     nonce: bytes
     description: Description
-    limits: Limits
+    limits: SessionLimits
 
 
 class WelcomePacket(NamedTuple):
@@ -229,7 +229,7 @@ class WelcomePacket(NamedTuple):
     client_nonce: bytes
     rig_nonce: bytes
     description: Description
-    limits: Limits  # what the rig enforces for the session
+    limits: SessionLimits  # what the rig enforces for the session
 
 
 class RefusePacket(NamedTuple):
@@ -310,12 +310,14 @@ def encode_control(key, session, seq, stamp, action, nonce: bytes = _ZERO_TAG) -
     return _frame(key, CONTROL, session, seq, stamp, _CONTROL.pack(action, nonce))
 
 
-def encode_hello(key, stamp, purpose, nonce, description: Description, limits: Limits = NO_LIMITS) -> bytes:
+def encode_hello(key, stamp, purpose, nonce, description: Description, limits: SessionLimits = NO_LIMITS) -> bytes:
     payload = _HELLO.pack(purpose, nonce) + _DESC.pack(*description) + _pack_limits(limits)
     return _frame(key, HELLO, 0, 0, stamp, payload)
 
 
-def encode_welcome(key, session, stamp, client_nonce, rig_nonce, description: Description, limits: Limits) -> bytes:
+def encode_welcome(
+    key, session, stamp, client_nonce, rig_nonce, description: Description, limits: SessionLimits
+) -> bytes:
     payload = _WELCOME.pack(client_nonce, rig_nonce) + _DESC.pack(*description) + _pack_limits(limits)
     return _frame(key, WELCOME, session, 0, stamp, payload)
 

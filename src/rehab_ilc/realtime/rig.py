@@ -86,7 +86,7 @@ class _Session:
 
     __slots__ = ("id", "key", "addr", "recv", "seq", "bound", "since", "last_valid", "purpose", "limits")
 
-    def __init__(self, sid, key, addr, purpose, now, limits: packets.Limits):
+    def __init__(self, sid, key, addr, purpose, now, limits: packets.SessionLimits):
         self.id, self.key, self.addr, self.purpose = sid, key, addr, purpose
         self.limits = limits  # the joint, velocity and force limits enforced while it holds the rig
         self.recv = packets.LinkStats()
@@ -124,7 +124,7 @@ class RigServer:
         self.max_torque = [float(v) for v in r.max_torque]
         self.max_pressure = float(r.max_pressure if r.max_pressure is not None else cfg.actuator.max_pressure)
         # its own joint, velocity and contact force limits; a session narrows them (session_limits)
-        self.own_limits = packets.Limits.of(r)
+        self.own_limits = packets.SessionLimits.of(r)
         self.cmd = np.zeros(4)
         self.rng = np.random.default_rng(cfg.realtime.seed)
         self.description = link.describe(cfg)
@@ -553,12 +553,12 @@ class RigServer:
         td = self.mem.tau_rep[i] if in_trial else (0.0, 0.0)
         self.arm.step(self.tick, np.zeros(4) if vented else self.cmd, td, vol, vented or self.mode == packets.M_HOLD)
 
-    def session_limits(self, asked: packets.Limits) -> packets.Limits:
+    def session_limits(self, asked: packets.SessionLimits) -> packets.SessionLimits:
         """What the rig enforces for a session that asked for ``asked``: its own limits, narrowed
         to the session's widened by ``rig.limit_margin`` (rad), ``rig.velocity_margin`` (rad/s)
         and ``rig.force_margin`` (N). A session can narrow them, never widen them."""
         r, own = self.cfg.rig, self.own_limits
-        return packets.Limits(
+        return packets.SessionLimits(
             tuple(max(own.joint_min[j], asked.joint_min[j] - r.limit_margin) for j in range(2)),
             tuple(min(own.joint_max[j], asked.joint_max[j] + r.limit_margin) for j in range(2)),
             min(own.max_velocity, asked.max_velocity + r.velocity_margin),

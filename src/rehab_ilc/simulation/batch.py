@@ -729,7 +729,7 @@ def _rerun(mem, k, noise, patient, learned):
     """Trial ``k`` of ``mem``, which diverged, through :func:`run_trial` with the random inputs
     and learning state it had, for its log."""
     from .build import float_tuple
-    from .kernel import Exercise, Stepping, TrialNoise, run_trial
+    from .kernel import ExerciseSignals, Stepping, TrialNoise, run_trial
 
     plant = mem.plant if patient is None else mem.plant._replace(patient=float_tuple(patient))
     log = TrialLog.empty(mem.n, mem.m, learned.u_ff, float(mem.factors[k - 1]), k)
@@ -740,7 +740,7 @@ def _rerun(mem, k, noise, patient, learned):
         mem.ctrl,
         Stepping(mem.dt, sim.substeps, sim.max_error),
         mem.x0,
-        Exercise(mem.q_des, mem.qd_des, mem.f_des, mem.tau_rep + noise["nonrep"], mem.tau_vol),
+        ExerciseSignals(mem.q_des, mem.qd_des, mem.f_des, mem.tau_rep + noise["nonrep"], mem.tau_vol),
         TrialNoise(noise["q"], noise["qd"], noise["f"]),
         learned,
         log.buffers(),

@@ -90,8 +90,8 @@ Stepping = namedtuple(
         "max_error",  # rad, |q_d - q| beyond which the trial diverged
     ],
 )
-Exercise = namedtuple(
-    "Exercise",
+ExerciseSignals = namedtuple(
+    "ExerciseSignals",
     [
         "q_des",
         "qd_des",  # (N+1, 2) desired trajectory, rad, rad/s
@@ -132,7 +132,7 @@ def run_trial(plant, sensors, ctrl, stepping, x0, exercise, noise, learned, out)
 
     ``x0`` (12,) initial plant state (pressures are overwritten by the first command: the
     valves start settled, as after the rest between trials in which the arm was held).
-    ``stepping`` a :data:`Stepping`, ``exercise`` an :data:`Exercise`, ``noise`` a
+    ``stepping`` a :data:`Stepping`, ``exercise`` an :data:`ExerciseSignals`, ``noise`` a
     :data:`TrialNoise`, ``learned`` what earlier trials taught (:data:`Learned`). Logs: ``x``
     true state, ``qdd`` true q'' after the input of the sample, ``tau_cmd`` the law's torque,
     ``tau`` the torque the actuator delivers at the sample, ``force`` true and ``force_meas``
@@ -407,7 +407,7 @@ MemberInputs = namedtuple(
     [
         "stepping",  # a Stepping
         "x0",  # (12,) initial state of every trial
-        "exercise",  # an Exercise whose tau_dist is the repeating disturbance only
+        "exercise",  # an ExerciseSignals whose tau_dist is the repeating disturbance only
         "rng",  # its generator state (N_RNG_STATE,) uint64, rehab_ilc.numerics.random
         "plan",  # its NoisePlan
     ],
@@ -527,7 +527,7 @@ def session_trials(models, inputs, block, learned, out):
             sens,
             ctrl,
             stepping,
-            Exercise(ex.q_des, ex.qd_des, ex.f_des, td, ex.tau_vol),
+            ExerciseSignals(ex.q_des, ex.qd_des, ex.f_des, td, ex.tau_vol),
             TrialNoise(draws.q, draws.qd, draws.f),
             learned,
             logs,
@@ -611,7 +611,7 @@ SessionTables = namedtuple(
         "learnings",
         "learning_of",  # Learning constants, typed list
         "exercises",
-        "exercise_of",  # Exercise (tau_dist the repeating disturbance), typed list
+        "exercise_of",  # ExerciseSignals (tau_dist the repeating disturbance), typed list
     ],
 )
 BatchInputs = namedtuple(

@@ -32,8 +32,8 @@ from .build import (
     sensor_key,
     sensor_params,
 )
-from .kernel import FORCE_STOP, OK, STATUS_TEXT, Exercise, Learned
-from .result import Recorder, SessionResult, TrialLog, keep_trial
+from .kernel import FORCE_STOP, OK, STATUS_TEXT, ExerciseSignals, Learned
+from .result import MetricsRecorder, SessionResult, TrialLog, keep_trial
 
 if TYPE_CHECKING:
     from ..control.learning_kernels import Learning
@@ -232,13 +232,13 @@ class Member:
         self.unit_factors = np.ones(sim.iterations)  # every trial at the configured stiffness
         self.unit_factors.flags.writeable = False
         self.summary_constants = self._summary_constants()
-        self.recorder = Recorder(float(self.ctrl.f_yield), float(self.ctrl.f_max))
+        self.recorder = MetricsRecorder(float(self.ctrl.f_yield), float(self.ctrl.f_max))
         self._learning = self._learning_constants()
         self._noise_plan = self._make_noise_plan()
         self._compiled_exercise = _cached(
             "compiled_exercise",
             self._exercise_key,
-            lambda: Exercise(self.q_des, self.qd_des, self.f_des, self.tau_rep, self.tau_vol),
+            lambda: ExerciseSignals(self.q_des, self.qd_des, self.f_des, self.tau_rep, self.tau_vol),
         )
         del self._key  # keys this config's sections: not to be used for another's
         return {k: v for k, v in self.__dict__.items() if k not in ("cfg", "setup", "_stability", "derived")}
@@ -348,8 +348,8 @@ class Member:
         scale = np.array([nz.position_std, nz.velocity_std, 0.0, c.sensor_std], dtype=float)
         return NoisePlan(use, scale, nonrepeating_pole(cfg, self.dt), std)
 
-    def compiled_exercise(self) -> Exercise:
-        """The exercise as the compiled step takes it (an :data:`~rehab_ilc.simulation.kernel.Exercise`
+    def compiled_exercise(self) -> ExerciseSignals:
+        """The exercise as the compiled step takes it (an :data:`~rehab_ilc.simulation.kernel.ExerciseSignals`
         whose ``tau_dist`` is the repeating disturbance), shared through the Setup."""
         return self._compiled_exercise
 

@@ -1,5 +1,5 @@
 """What a session produced: each kept trial's time series (:class:`TrialLog`), the per-trial
-metrics and events made from the kernel's trial summaries (:class:`Recorder`), and the
+metrics and events made from the kernel's trial summaries (:class:`MetricsRecorder`), and the
 :class:`SessionResult` that holds them, with its xarray views and figures.
 """
 
@@ -103,7 +103,7 @@ class TrialLog:
 
 
 @dataclass(frozen=True)
-class Recorder:
+class MetricsRecorder:
     """What turns a session's trial summaries into its metrics and events (:attr:`SessionResult.iterations`,
     :attr:`SessionResult.events`): the force limits the events quote (N)."""
 
@@ -195,8 +195,8 @@ class SessionResult:
     # a batch of thousands of sessions builds no dictionary nobody reads
     _iterations: list[dict] = field(default_factory=list, repr=False)
     _events: list[dict] = field(default_factory=list, repr=False)
-    _pending: list[tuple] = field(default_factory=list, repr=False)  # blocks of trials, Recorder.materialize's
-    _recorder: Recorder | None = field(default=None, repr=False)
+    _pending: list[tuple] = field(default_factory=list, repr=False)  # blocks of trials, MetricsRecorder.materialize's
+    _recorder: MetricsRecorder | None = field(default=None, repr=False)
 
     @property
     def iterations(self) -> list[dict]:

@@ -88,7 +88,7 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class Limits(_Strict):
+class TherapistLimits(_Strict):
     """``[limits]``: the therapist's hard limits (the supervisor enforces them; None: the
     config's own)."""
 
@@ -186,7 +186,7 @@ class Protocol(_Strict):
     description: str = ""
     preset: str = "impedance"
     set: dict[str, Any] = {}
-    limits: Limits = Limits()
+    limits: TherapistLimits = TherapistLimits()
     carry: Carry = Carry()
     progression: Progression = Progression()
     phases: Annotated[list[Phase], Field(min_length=1)]

@@ -144,7 +144,7 @@ def _recorded(log: Any) -> int:
     return len(valid) if valid.all() else int(np.argmin(valid))
 
 
-class SimulatedDevice:
+class SimulationBackend:
     """Phases' trials in simulation: each block a session of the compiled step (the same as
     ``simulate``), started from a given learned state."""
 
@@ -169,11 +169,11 @@ class SimulatedDevice:
         return Block(mem.result, np.array(mem.theta_prev) if mem.has_theta else None, np.array(mem.u_ff))
 
 
-class RigDevice:
+class RigBackend:
     """Phases' trials through the real-time loop (:class:`~rehab_ilc.realtime.loop.RealtimeSession`),
     each block one real-time session behind the safety supervisor: against the rig at ``url``
     (``udp://HOST:PORT``, its key from ``key_file`` or where ``rig serve`` put it), or against
-    ``device(cfg)`` when given (a :class:`~rehab_ilc.realtime.device.SimulatedDevice`, say, with
+    ``device(cfg)`` when given (a :class:`~rehab_ilc.realtime.device.SimulationBackend`, say, with
     ``realtime=False`` to run the cycles back to back). The patient is the rig's: the rig must run
     the protocol's preset and ``set`` (its handshake refuses another arm or patient). A range-of-
     motion move ends at the supervisor's stop on the force threshold, as it does in simulation;
@@ -189,7 +189,7 @@ class RigDevice:
         realtime: bool = True,
     ):
         if url is None and device is None:
-            raise ValueError("RigDevice: give the rig's url or a device")
+            raise ValueError("RigBackend: give the rig's url or a device")
         self.url, self.key_file, self.make, self.realtime = url, key_file, device, realtime
         self._active: Any = None  # the real-time session running a block
         self._stop_reason: str | None = None
@@ -207,7 +207,7 @@ class RigDevice:
         self._stop_reason = None
 
     def run(self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None) -> Block:
-        """As :meth:`SimulatedDevice.run`, in real time on the rig."""
+        """As :meth:`SimulationBackend.run`, in real time on the rig."""
         from ..realtime.device import DeviceError, UdpDevice
         from ..realtime.loop import RealtimeSession
 
@@ -383,7 +383,7 @@ class TherapyRunner:
         The patient record.
     patient_id : str
         The patient.
-    device : SimulatedDevice or a rig device
+    device : SimulationBackend or a rig device
         Where the trials run.
     patient : SimulatedPatient, optional
         The simulated patient (with the simulated device).
