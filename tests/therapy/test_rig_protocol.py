@@ -48,6 +48,12 @@ def _session_on_a_new_rig(path):
         except RigStopped:
             record.close()
             raise
+        finally:
+            # every block's session, the range-of-motion moves' included (which stop themselves
+            # at 8 N), asked the rig to hold the session's own force limit (40 N, plus the rig's
+            # 5 N margin), never the moves' threshold
+            held = [line for line in rig.lines if "holds the rig" in line]
+            assert len(held) >= 7 and all(line.endswith(", 45 N") for line in held), held
     finally:
         rig.kill()
 

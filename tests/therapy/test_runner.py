@@ -151,7 +151,7 @@ class _Crash(SimulationBackend):
     def __init__(self, after):
         self.left = after
 
-    def run(self, cfg, learned, on_trial=None):
+    def run(self, cfg, learned, on_trial=None, limits=None):
         def counting(k, log, metrics):
             if on_trial is not None:
                 on_trial(k, log, metrics)
@@ -182,7 +182,7 @@ class _Quiet(SimulationBackend):
     def __init__(self):
         self.started, self.done = threading.Event(), threading.Event()
 
-    def run(self, cfg, learned, on_trial=None):
+    def run(self, cfg, learned, on_trial=None, limits=None):
         self.started.set()
         self.done.wait(120)
         raise ConnectionError("link lost")
@@ -253,7 +253,7 @@ class _Stranded(SimulationBackend):
         self.stop_reason = reason
         self.stopped.set()
 
-    def run(self, cfg, learned, on_trial=None):
+    def run(self, cfg, learned, on_trial=None, limits=None):
         self.runs += 1
         with Record(self.db) as other:
             [session] = other.sessions("P1")
@@ -337,7 +337,7 @@ class _Capturing(SimulationBackend):
     def __init__(self):
         self.blocks: list[list] = []
 
-    def run(self, cfg, learned, on_trial=None):
+    def run(self, cfg, learned, on_trial=None, limits=None):
         if on_trial is None:
             return super().run(cfg, learned, on_trial)
         logs: list = []

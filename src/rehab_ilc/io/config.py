@@ -12,7 +12,7 @@ import copy
 import math
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -389,10 +389,30 @@ class ImpedanceConfig(_Section):
     force_feedforward: bool = True
 
 
-class SafetyConfig(_Section):
+class _MotionLimits(_Section):
+    """What ``[safety]`` and ``[rig]`` both limit, each on its own side of the link: the joints'
+    range ``joint_min`` < ``joint_max`` (rad, per joint), their speed ``max_velocity`` (rad/s) and
+    the contact force's magnitude ``max_contact_force`` (N). The controller's supervisor stops
+    at ``[safety]``'s; the rig vents at its own ``[rig]`` ones, and at a session's ``[safety]``
+    ones widened by its margins."""
+
+    section: ClassVar[str]
+    joint_min: Pair
+    joint_max: Pair
+    max_velocity: Pos
+    max_contact_force: Pos
+
+    @model_validator(mode="after")
+    def _check_limits(self):
+        _check_joint_range(self.section, self.joint_min, self.joint_max)
+        return self
+
+
+class SafetyConfig(_MotionLimits):
     """``[safety]``: the contact-force limit (N) and how the controller yields before it; the
     limits the real-time supervisor checks every cycle (rad, rad/s, bar), independent of the law."""
 
+    section: ClassVar[str] = "safety"
     max_contact_force: Pos = 40.0
     yield_fraction: Annotated[float, Field(gt=0, lt=1)] = 0.9  # yield from this fraction of the limit
     yield_scale: Annotated[float, Field(gt=0, le=1)] = 0.05
@@ -413,11 +433,6 @@ class SafetyConfig(_Section):
     # s: the link's round trip (a command to the device until the sample that echoes it is read;
     # one to two control periods on loopback) above this on 10 new samples in a row: stop (vent)
     max_round_trip: Annotated[float, Field(ge=0.002, le=10.0)] = 0.02
-
-    @model_validator(mode="after")
-    def _check_limits(self):
-        _check_joint_range("safety", self.joint_min, self.joint_max)
-        return self
 
 
 class RealtimeConfig(_Section):
@@ -483,7 +498,7 @@ class RealtimeConfig(_Section):
         return self
 
 
-class RigConfig(_Section):
+class RigConfig(_MotionLimits):
     """``[rig]``: the limits the rig server enforces on its own side, whatever its controller
     commands and independent of the controller's supervisor (defence in depth). SI units, bar.
 
@@ -500,6 +515,7 @@ class RigConfig(_Section):
     session whose controller sent nothing valid for ``session_timeout`` s ends: the rig is
     free for another controller (its watchdog vented long before)."""
 
+    section: ClassVar[str] = "rig"
     max_torque: PosPair = [100.0, 100.0]
     max_pressure: Pos | None = None
     on_excess: Literal["clamp", "vent"] = "clamp"
@@ -512,11 +528,6 @@ class RigConfig(_Section):
     velocity_margin: Annotated[float, Field(ge=0.0, le=20.0)] = 2.0
     force_margin: Annotated[float, Field(ge=0.0, le=100.0)] = 5.0
     session_timeout: Annotated[float, Field(ge=0.05, le=60.0)] = 2.0
-
-    @model_validator(mode="after")
-    def _check_limits(self):
-        _check_joint_range("rig", self.joint_min, self.joint_max)
-        return self
 
 
 class Config(_Section):

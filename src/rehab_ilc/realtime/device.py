@@ -426,17 +426,22 @@ class UdpDevice(Device):
     of the command it echoes (``Measurement.round_trip``); packets of another session, with a bad
     tag, malformed, truncated, stale or replayed are counted in ``stats`` and dropped. ``write``
     sends one command packet. ``close`` vents and ends the session, so the rig is free for the
-    next controller.
+    next controller. ``limits`` (a ``[safety]`` section, default ``cfg.safety``): the joint,
+    velocity and contact-force limits the rig is asked to enforce for the session.
     """
 
     _RING = 4096  # commands whose send time is kept, for the round trip of the one echoed
 
-    def __init__(self, url: str, cfg, key_file=None, connect_timeout: float = 2.0):
+    def __init__(self, url: str, cfg, key_file=None, connect_timeout: float = 2.0, limits=None):
         from .link import describe, key_path
 
         self.address = parse_rig_url(url)
         self.url = url
         self.cfg = cfg
+        # the limits the rig is asked to hold for the session (a [safety] section): the session's
+        # own by default; a move that stops itself at a lower threshold (a range-of-motion
+        # check) sends the limits of the session it belongs to instead
+        self.limits = cfg.safety if limits is None else limits
         self.description = describe(cfg)
         self.key_path = key_path(self.address[1], key_file)
         self.connect_timeout = connect_timeout
@@ -485,7 +490,7 @@ class UdpDevice(Device):
                 self.connect_timeout,
                 self.stats,
                 advice,
-                packets.SessionLimits.of(self.cfg.safety),
+                packets.SessionLimits.of(self.limits),
             )
             # the session's traffic: the session port alone (connected: nothing else is delivered)
             self.sock.connect(self.session_address)

@@ -150,10 +150,12 @@ class SimulationBackend:
 
     simulated = True
 
-    def run(self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None) -> Block:
+    def run(
+        self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None, limits=None
+    ) -> Block:
         """Trials of ``cfg`` (``simulation.iterations`` of them) from ``learned`` ``(theta,
         u_ff)`` (None: zeros); ``on_trial(k, log, metrics)`` after each (``metrics`` None for a
-        trial that diverged)."""
+        trial that diverged). ``limits``: what a rig would be asked to hold (no rig here)."""
         from ..simulation.batch import run_members
         from ..simulation.member import Member
 
@@ -173,7 +175,7 @@ class RigBackend:
     """Phases' trials through the real-time loop (:class:`~rehab_ilc.realtime.loop.RealtimeSession`),
     each block one real-time session behind the safety supervisor: against the rig at ``url``
     (``udp://HOST:PORT``, its key from ``key_file`` or where ``rig serve`` put it), or against
-    ``device(cfg)`` when given (a :class:`~rehab_ilc.realtime.device.SimulationBackend`, say, with
+    ``device(cfg)`` when given (a :class:`~rehab_ilc.realtime.device.SimulatedDevice`, say, with
     ``realtime=False`` to run the cycles back to back). The patient is the rig's: the rig must run
     the protocol's preset and ``set`` (its handshake refuses another arm or patient). A range-of-
     motion move ends at the supervisor's stop on the force threshold, as it does in simulation;
@@ -206,8 +208,11 @@ class RigBackend:
         """Forget a stop asked for: a new session's blocks run."""
         self._stop_reason = None
 
-    def run(self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None) -> Block:
-        """As :meth:`SimulationBackend.run`, in real time on the rig."""
+    def run(
+        self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None, limits=None
+    ) -> Block:
+        """As :meth:`SimulationBackend.run`, in real time on the rig; ``limits`` (a ``[safety]``
+        section, default ``cfg.safety``) the limits the rig is asked to hold for the block."""
         from ..realtime.device import DeviceError, UdpDevice
         from ..realtime.loop import RealtimeSession
 
@@ -215,7 +220,7 @@ class RigBackend:
             device = self.make(cfg)
         else:
             assert self.url is not None  # the constructor asks for one of the two
-            device = UdpDevice(self.url, cfg, key_file=self.key_file)
+            device = UdpDevice(self.url, cfg, key_file=self.key_file, limits=limits)
         holder: dict[str, Any] = {}
 
         def progress(k, metrics):
@@ -482,9 +487,12 @@ class TherapyRunner:
                 "stopped here, with every finished repetition recorded"
             )
 
-    def _run(self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None) -> Block:
+    def _run(
+        self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None, limits=None
+    ) -> Block:
         """``self.device.run`` with the lease checked before the block, after each trial and after
-        the block (a block the rig's e-stop cut because the lease was lost ends as :class:`LeaseLost`)."""
+        the block (a block the rig's e-stop cut because the lease was lost ends as :class:`LeaseLost`);
+        ``limits`` what the rig is asked to hold (default: ``cfg.safety``)."""
         self._check_lease()
 
         def checked(k, log, metrics):
@@ -493,7 +501,7 @@ class TherapyRunner:
                 on_trial(k, log, metrics)
 
         try:
-            block = self.device.run(cfg, learned, checked)
+            block = self.device.run(cfg, learned, checked, limits)
         except RigStopped:
             self._check_lease()
             raise
@@ -590,7 +598,10 @@ class TherapyRunner:
         rep = 0
         for j in range(2):
             for side, limit in ((0, lo[j]), (1, hi[j])):
-                block = self._run(_prom_move(cfg, phase, rest, j, limit), None)
+                # the move stops itself at the force threshold; the rig holds the session's own
+                # limits (the therapist's), not the threshold: a stop's settling past the
+                # threshold plus the rig's margin would vent and latch the rig for the session
+                block = self._run(_prom_move(cfg, phase, rest, j, limit), None, limits=cfg.safety)
                 if not block.result.trials:
                     raise RigStopped(f"the range-of-motion move of joint {j + 1} did not start: {block.result.events}")
                 log = block.result.trials[-1]
