@@ -713,7 +713,9 @@ def test_rig_run_refuses_a_used_directory_and_leaves_none_when_no_rig_answers(tm
 def test_sigterm_to_rig_run_vents_the_arm_and_saves_the_completed_trials(tmp_path):
     import json
 
-    rig = Rig("realtime.watchdog=0.3")
+    # the rig's longest watchdog: a pause of this shared machine (the rig itself ran 133-215 ms
+    # late under the suite's load) must not vent the arm before the controller's own stop does
+    rig = Rig("realtime.watchdog=1.0")
     try:
         out = tmp_path / "run"
         ctl = subprocess.Popen(
