@@ -70,21 +70,14 @@ def _stop_on_signals(raise_now=lambda: True):
     :class:`_Interrupted` in the main thread when ``raise_now()`` says so (otherwise it is only
     recorded, in the list this yields, for the block to stop at its next step), a second one
     always raises. Afterwards both are ignored until the command has said what it kept."""
-    import signal
+    from .realtime.operator import stop_signals
 
-    caught: list[int] = []
-
-    def on_signal(signum, _frame):
-        caught.append(signum)
+    def on_signal(signum, caught):
         if len(caught) > 1 or raise_now():
             raise _Interrupted(signum)
 
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with stop_signals(on_signal) as caught:
         yield caught
-    finally:
-        for sig in previous:
-            signal.signal(sig, signal.SIG_IGN)
 
 
 def _end_on_signal(message: str, signum: int) -> NoReturn:

@@ -1,12 +1,13 @@
 """What the operator's side of a real-time session decides, whatever front end runs it (the
-``rig run`` command, a script): Ctrl-C and SIGTERM as an e-stop (:func:`estop_on_signals`), and
+``rig run`` command, a script): Ctrl-C and SIGTERM as an e-stop (:func:`estop_on_signals`, on
+the package's one handling of stop signals, :func:`stop_signals`), and
 what the preflight's measurement of the machine means for the session's limits
 (:func:`preflight_verdict`)."""
 
 from __future__ import annotations
 
 import signal
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -20,16 +21,17 @@ PREFLIGHT_MISSED_FRACTION = 0.005
 
 
 @contextmanager
-def estop_on_signals(supervisor: Supervisor) -> Iterator[list[int]]:
-    """While the block runs (a session), SIGINT (Ctrl-C) and SIGTERM are an e-stop: the
-    supervisor stops the arm (vents it) in the next cycle and the session ends, keeping every
-    completed trial. Yields the signals caught, in order. Afterwards both are ignored, so that
-    what the session completed is written whole before the program says so and exits."""
+def stop_signals(handler: Callable[[int, list[int]], None]) -> Iterator[list[int]]:
+    """While the block runs, SIGINT (Ctrl-C) and SIGTERM are appended to the list this yields and
+    handed to ``handler(signum, caught)`` (which may raise in the main thread). Afterwards both
+    are ignored, so that what the block completed is written whole before the program says so
+    and exits. The one way the package's long runs take a stop signal: the rig's e-stop
+    (:func:`estop_on_signals`), a therapy session's end, a study's or a simulation's stop."""
     caught: list[int] = []
 
     def on_signal(signum, _frame):
         caught.append(signum)
-        supervisor.request_estop(signal.Signals(signum).name)
+        handler(signum, caught)
 
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, on_signal)
@@ -38,6 +40,14 @@ def estop_on_signals(supervisor: Supervisor) -> Iterator[list[int]]:
     finally:
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, signal.SIG_IGN)
+
+
+def estop_on_signals(supervisor: Supervisor):
+    """While the block runs (a session), SIGINT (Ctrl-C) and SIGTERM are an e-stop: the
+    supervisor stops the arm (vents it) in the next cycle and the session ends, keeping every
+    completed trial. Yields the signals caught, in order; afterwards both are ignored
+    (:func:`stop_signals`)."""
+    return stop_signals(lambda signum, _caught: supervisor.request_estop(signal.Signals(signum).name))
 
 
 @dataclass(frozen=True)

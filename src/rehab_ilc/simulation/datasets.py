@@ -80,7 +80,6 @@ def _per_trial_parts(iterations: list[dict], ks: np.ndarray) -> dict:
         "rms_impedance_residual": 2,
         "max_pressure": 0,
     }
-    dims = {"rms_contact_force": "axis", "max_contact_force": "axis"}
     for name, width in per_trial.items():
         if not any(name in it for it in iterations) and name not in (
             "rms_error",
@@ -93,7 +92,7 @@ def _per_trial_parts(iterations: list[dict], ks: np.ndarray) -> dict:
         for row, it in enumerate(iterations):
             if name in it:
                 arr[row] = it[name]
-        data[name] = (("k", dims.get(name, "joint")) if width else ("k",), arr)
+        data[name] = (("k", METRIC_AXIS.get(name, "joint")) if width else ("k",), arr)
     return data
 
 

@@ -30,11 +30,10 @@ The phases:
 
 from __future__ import annotations
 
-import contextlib
 import math
 import threading
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -267,28 +266,21 @@ class Terminated(BaseException):
         self.signum, self.name = signum, name
 
 
-@contextlib.contextmanager
-def terminated_by_signals() -> Iterator[None]:
+def terminated_by_signals():
     """While the block runs (sessions), SIGTERM (a service manager, a closed terminal) and
     SIGINT (Ctrl-C) raise :class:`Terminated` in the main thread, so that the runner marks the
     session interrupted with everything it finished; a second signal while that is being done
-    is ignored, and so are both afterwards, so that the closing is not cut short."""
+    is ignored, and so are both afterwards, so that the closing is not cut short
+    (:func:`~rehab_ilc.realtime.operator.stop_signals`)."""
     import signal
 
-    caught: list[int] = []
+    from ..realtime.operator import stop_signals
 
-    def on_signal(signum, _frame):
-        caught.append(signum)
+    def on_signal(signum, caught):
         if len(caught) == 1:
             raise Terminated(signum, signal.Signals(signum).name)
 
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, on_signal)
-    try:
-        yield
-    finally:
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, signal.SIG_IGN)
+    return stop_signals(on_signal)
 
 
 class LeaseLost(RecordError):
