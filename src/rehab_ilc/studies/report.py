@@ -2,7 +2,9 @@
 
 ``write_report("DIR")`` writes ``DIR/report.html``: one file that opens offline (its figures
 are inline PNG, its style inline CSS; no script, font or stylesheet is fetched), for a
-reviewer of the controller rather than of the code.
+reviewer of the controller rather than of the code. This module computes what the page shows;
+its layout and words are the templates ``templates/study.html.j2``, ``tuning.html.j2`` and
+the study sections both share, ``sections.html.j2`` (:func:`rehab_ilc.io.html.render`).
 
 - A study directory (:func:`~rehab_ilc.studies.run.run_study`): what the study is (preset,
   controller, population, varied keys, grid), the members' status, the convergence bands of
@@ -22,7 +24,6 @@ from small functions that return plain data (:func:`convergence_bands`, :func:`f
 
 from __future__ import annotations
 
-import html
 import itertools
 import json
 import math
@@ -71,23 +72,6 @@ DPI = 110
 # a figure of more panel rows than this is unreadable; the tables still hold every grid point
 MAX_BAND_ROWS = 24
 STATISTICS = {"p90": "90th percentile", "p50": "median", "mean": "mean", "max": "maximum"}
-
-CSS = """
-body { font-family: system-ui, -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; color: #212121;
-       max-width: 1150px; margin: 1.5em auto; padding: 0 1em; line-height: 1.45; }
-h1 { font-size: 1.6em; border-bottom: 2px solid #37474f; padding-bottom: .2em; }
-h2 { font-size: 1.3em; margin-top: 1.8em; border-bottom: 1px solid #b0bec5; }
-h3 { font-size: 1.1em; margin-top: 1.4em; }
-table { border-collapse: collapse; margin: .6em 0 1em; font-size: .9em; }
-th, td { border: 1px solid #cfd8dc; padding: .25em .6em; text-align: left; vertical-align: top; }
-th { background: #eceff1; }
-td.num { text-align: right; font-variant-numeric: tabular-nums; }
-img { max-width: 100%; height: auto; display: block; margin: .5em 0; }
-p.note { color: #546e7a; font-size: .9em; }
-pre { background: #f5f5f5; padding: .6em; overflow-x: auto; font-size: .8em; }
-code { background: #f5f5f5; padding: 0 .2em; }
-"""
-
 
 # ---------------------------------------------------------------- reading a study directory
 
@@ -641,12 +625,6 @@ def _figure(nrows: int = 1, ncols: int = 1, figsize=(10, 4), **kw):
     return fig, ax
 
 
-def _img(fig: Figure, alt: str) -> str:
-    from ..io.html import figure_img
-
-    return figure_img(fig, alt, DPI)
-
-
 def _log_if_positive(ax, arrays) -> None:
     """A log y axis when every value is positive (errors fall by decades over the trials),
     labelled with plain numbers rather than powers of ten."""
@@ -803,7 +781,7 @@ def _validation_figure(tuned: dict[str, Any], base: dict[str, Any]) -> Figure:
     return fig
 
 
-# ---------------------------------------------------------------- HTML
+# ---------------------------------------------------------------- the page's values
 
 
 def _fmt(v: Any, digits: int = 4) -> str:
@@ -820,40 +798,27 @@ def _fmt(v: Any, digits: int = 4) -> str:
     return str(v)
 
 
-def _table(headers: list[str] | None, rows: list[list[Any]]) -> str:
-    """An HTML table of ``rows`` (every cell escaped); ``headers=None``: a table of (what, value) rows."""
-    head = "<thead><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in headers) + "</tr></thead>" if headers else ""
-    body = []
-    for row in rows:
-        cells = []
-        for v in row:
-            numeric = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
-            cls = ' class="num"' if numeric else ""
-            cells.append(f"<td{cls}>{html.escape(_fmt(v))}</td>")
-        body.append("<tr>" + "".join(cells) + "</tr>")
-    return f"<table>{head}<tbody>{''.join(body)}</tbody></table>"
+def _cells(rows: list[list[Any]] | list[tuple[Any, ...]]) -> list[list[Any]]:
+    """Table rows of values as the template's cells: numbers formatted and right-aligned
+    (:class:`~rehab_ilc.io.html.Cell`), everything else as text."""
+    from ..io.html import Cell
+
+    def cell(v: Any) -> Any:
+        numeric = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+        return Cell(_fmt(v)) if numeric else _fmt(v)
+
+    return [[cell(v) for v in row] for row in rows]
 
 
-def _h(level: int, text: str) -> str:
-    return f"<h{level}>{html.escape(text)}</h{level}>"
+def _img(fig: Figure, alt: str) -> Any:
+    from ..io.html import figure_img
+
+    return figure_img(fig, alt, DPI)
 
 
-def _p(text: str, cls: str = "") -> str:
-    return f'<p class="{cls}">{html.escape(text)}</p>' if cls else f"<p>{html.escape(text)}</p>"
-
-
-def _page(title: str, subtitle: str, body: list[str]) -> str:
-    return (
-        "<!DOCTYPE html>\n"
-        '<html lang="en"><head><meta charset="utf-8">'
-        f"<title>{html.escape(title)}</title><style>{CSS}</style></head><body>\n"
-        f"<h1>{html.escape(title)}</h1>\n{_p(subtitle, 'note')}\n" + "\n".join(body) + "\n</body></html>\n"
-    )
-
-
-def study_sections(out: str | os.PathLike[str], level: int = 2) -> list[str]:
-    """The HTML sections of the study in ``out`` (headings at ``level``): what it is, its
-    status, the convergence bands, the failure rates, the sensitivity and the chunks' log."""
+def _study_view(out: str | os.PathLike[str]) -> dict[str, Any]:
+    """What the study sections show of the study in ``out``: what it is, its status, the
+    convergence bands, the failure rates, the sensitivity and the chunks' log."""
     out = Path(out)
     full = open_results(out)
     resolved = read_study(out, full)
@@ -862,24 +827,21 @@ def study_sections(out: str | os.PathLike[str], level: int = 2) -> list[str]:
     ds = full.drop_vars([v for v in full.data_vars if v not in (metric, "status")]).load()
     summary = study_summary(ds, out)
     what = metric_label(metric, summary["unit"]) if metric else "primary metric"
-    parts = [_h(level, "The study"), _table(None, [list(r) for r in describe_study(resolved, ds)])]
     with_toml = out / STUDY_FILE
-    if with_toml.is_file():
-        text = with_toml.read_text(encoding="utf-8")
-        parts.append(f"<details><summary>study.toml</summary><pre>{html.escape(text)}</pre></details>")
+    return {
+        "describe": _cells(describe_study(resolved, ds)),
+        "study_toml": with_toml.read_text(encoding="utf-8") if with_toml.is_file() else None,
+        "what": what,
+        "status": _status_view(summary, what),
+        "convergence": _convergence_view(ds, metric, summary["unit"]) if metric else None,
+        "failures": _failure_view(full),
+        "sensitivity": _sensitivity_view(ds, metric) if metric else None,
+        "chunks": _chunk_cells(out),
+    }
 
-    parts += _status_section(summary, what, level)
-    parts += _convergence_section(ds, metric, what, summary["unit"], level)
-    parts += _failure_section(full, level)
-    parts += _sensitivity_section(ds, metric, what, level)
-    parts += _chunks_section(out, level)
-    return parts
 
-
-def _status_section(summary: dict, what: str, level: int) -> list[str]:
+def _status_view(summary: dict, what: str) -> dict[str, Any]:
     """The members by status, the final metric's median and 90th percentile, the chunks done."""
-    parts: list[str] = []
-    parts.append(_h(level, "Status"))
     counts = summary["statuses"]
     rows: list[list[Any]] = [
         ["members", summary["members"]],
@@ -896,114 +858,62 @@ def _status_section(summary: dict, what: str, level: int) -> list[str]:
             ["control steps simulated", summary["steps"]],
             ["chunk compute time summed (s)", summary["seconds"]],
         ]
-    parts.append(_table(None, rows))
-    if counts["pending"]:
-        pending = f"Pending members: {counts['pending']} of {summary['members']}"
-        parts.append(_p(f"{pending} (the study has not finished, or is still running).", "note"))
-
-    return parts
+    return {"rows": _cells(rows), "pending": counts["pending"], "members": summary["members"]}
 
 
-def _convergence_section(ds, metric: str | None, what: str, unit: str, level: int) -> list[str]:
-    """The median and 10-90 % band of ``metric`` versus trial, per grid point and joint."""
-    parts: list[str] = []
-    parts.append(_h(level, "Convergence"))
-    if metric is None:
-        parts.append(_p("No member has run a trial: there is nothing to plot."))
-    else:
-        bands = convergence_bands(ds, metric)
-        parts.append(
-            _p(
-                f"{what} versus trial k, per grid point and joint: the median and the 10-90 % band over the members "
-                f"that ran every trial (status ok or force stop); log scale."
-            )
-        )
-        parts.append(_img(_bands_figure(bands), f"convergence of {metric} per grid point"))
-        if len(bands["points"]) > MAX_BAND_ROWS:
-            parts.append(_p(f"The first {MAX_BAND_ROWS} of {len(bands['points'])} grid points are shown.", "note"))
-        last = [
-            [pt["label"], pt["n"], *[pt["median"][-1, c] for c in range(len(bands["columns"]))]]
-            for pt in bands["points"]
-        ]
-        heads = [f"final median, {c or metric} ({unit})" for c in bands["columns"]]
-        parts.append(_table(["grid point", "members", *heads], last))
-
-    return parts
+def _convergence_view(ds, metric: str, unit: str) -> dict[str, Any]:
+    """The median and 10-90 % band of ``metric`` versus trial, per grid point and joint, and
+    each grid point's final median."""
+    bands = convergence_bands(ds, metric)
+    last = [
+        [pt["label"], pt["n"], *[pt["median"][-1, c] for c in range(len(bands["columns"]))]] for pt in bands["points"]
+    ]
+    return {
+        "figure": _img(_bands_figure(bands), f"convergence of {metric} per grid point"),
+        "shown": MAX_BAND_ROWS,
+        "points": len(bands["points"]),
+        "head": ["grid point", "members", *[f"final median, {c or metric} ({unit})" for c in bands["columns"]]],
+        "rows": _cells(last),
+    }
 
 
-def _failure_section(full, level: int) -> list[str]:
+def _failure_view(full) -> dict[str, Any]:
     """The fractions of members per status and grid point, and why the stability check refused."""
-    parts: list[str] = []
-    parts.append(_h(level, "Failure rates by grid point"))
     failures = failure_table(full)
-    parts.append(_img(_failure_figure(failures), "fractions of members per status and grid point"))
-    parts.append(
-        _table(
-            ["grid point", "members", *[s.replace("_", " ") for s in STATUS_ORDER]],
-            [[r["label"], r["members"], *[r[s] for s in STATUS_ORDER]] for r in failures],
-        )
-    )
-    reasons = [[r["label"], r["refusal"]] for r in failures if r["refusal"]]
-    if reasons:
-        parts.append(_p("Why the stability check refused members (the most frequent reason per grid point):"))
-        parts.append(_table(["grid point", "refusal"], reasons))
-
-    return parts
+    return {
+        "figure": _img(_failure_figure(failures), "fractions of members per status and grid point"),
+        "head": ["grid point", "members", *[s.replace("_", " ") for s in STATUS_ORDER]],
+        "rows": _cells([[r["label"], r["members"], *[r[s] for s in STATUS_ORDER]] for r in failures]),
+        "reasons": _cells([[r["label"], r["refusal"]] for r in failures if r["refusal"]]),
+    }
 
 
-def _sensitivity_section(ds, metric: str | None, what: str, level: int) -> list[str]:
+def _sensitivity_view(ds, metric: str) -> dict[str, Any]:
     """Spearman's rank correlation of each varied parameter with the final error."""
-    parts: list[str] = []
-    parts.append(_h(level, "Sensitivity of the final error"))
-    if metric is None:
-        parts.append(_p("No member has run a trial."))
-    else:
-        sens = sensitivity(ds, metric)
-        parts.append(
-            _p(
-                f"Spearman rank correlation between each varied parameter and each member's final {what} (its "
-                "worse joint), over the members with a final value; rho > 0: a larger value goes with a larger "
-                "error. A vector key is shown per component, indexed from 0 as in the config (index 0 is joint 1). "
-                "Parameters constant over those members are left out."
-            )
-        )
-        if sens:
-            xlabel = f"Spearman rank correlation rho with the final {METRIC_NAMES.get(metric, metric)}"
-            parts.append(_img(_sensitivity_figure(sens, xlabel), "Spearman rank correlations"))
-            parts.append(
-                _table(
-                    ["parameter", "varied by", "rho", "p-value", "members"],
-                    [[r["parameter"], r["origin"], r["rho"], r["p"], r["n"]] for r in sens],
-                )
-            )
-        else:
-            parts.append(_p("No numeric parameter varies over the members with a final value.", "note"))
-
-    return parts
+    sens = sensitivity(ds, metric)
+    if not sens:
+        return {"figure": None, "rows": []}
+    xlabel = f"Spearman rank correlation rho with the final {METRIC_NAMES.get(metric, metric)}"
+    return {
+        "figure": _img(_sensitivity_figure(sens, xlabel), "Spearman rank correlations"),
+        "rows": _cells([[r["parameter"], r["origin"], r["rho"], r["p"], r["n"]] for r in sens]),
+    }
 
 
-def _chunks_section(out: Path, level: int) -> list[str]:
+def _chunk_cells(out: Path) -> list[list[Any]]:
     """The chunks' log: members, control steps, seconds and worker of each."""
-    parts: list[str] = []
-    log = chunk_log(out)
-    if log:
-        parts.append(_h(level, "Chunks"))
-        parts.append(
-            _table(
-                ["chunk", "members", "control steps", "seconds", "worker"],
-                [
-                    [
-                        int(r.get("chunk", -1)),
-                        _span(r.get("members")),
-                        int(r.get("steps", 0)),
-                        float(r.get("seconds", math.nan)),
-                        str(r.get("worker", "")),
-                    ]
-                    for r in log
-                ],
-            )
-        )
-    return parts
+    return _cells(
+        [
+            [
+                int(r.get("chunk", -1)),
+                _span(r.get("members")),
+                int(r.get("steps", 0)),
+                float(r.get("seconds", math.nan)),
+                str(r.get("worker", "")),
+            ]
+            for r in chunk_log(out)
+        ]
+    )
 
 
 def _span(members: Any) -> str:
@@ -1015,10 +925,10 @@ def _span(members: Any) -> str:
     return f"{start}..{stop - 1}" if stop - start > 1 else str(start)
 
 
-def tuning_sections(out: str | os.PathLike[str]) -> list[str]:
-    """The HTML sections of the tuning in ``out``: its objective, history, importances, best
-    parameters and the validation, then the study sections of the held-out population with the
-    tuned gains."""
+def _tuning_view(out: str | os.PathLike[str]) -> dict[str, Any]:
+    """What the tuning report shows of the tuning in ``out``: its objective, history,
+    importances, best parameters and the validation, with the study view of the held-out
+    population with the tuned gains."""
     out = Path(out)
     tune = read_tune(out)
     obj = tune.get("objective", {})
@@ -1027,169 +937,125 @@ def tuning_sections(out: str | os.PathLike[str]) -> list[str]:
     metric = obj.get("metric", "?")
     ylabel = f"{STATISTICS.get(obj.get('statistic', ''), obj.get('statistic', ''))} of " + metric_label(metric, shown)
     hist = optimisation_history(tune)
-    parts = _tuning_overview(tune, hist, ylabel, shown, scale)
-    parts += _history_section(tune, hist, ylabel, scale)
-    parts += _importance_section(out)
-    parts += _best_section(tune, out)
-    parts += _validation_section(tune, out, units, (scale, shown))
-    return parts
+    history = None
+    if len(hist["number"]):
+        history = _img(_history_figure(hist, scale, ylabel, _num(tune.get("base_value"))), "optimisation history")
+    imp = parameter_importances(out)
+    return {
+        "overview": _tuning_overview(tune, hist, ylabel, shown, scale),
+        "history": history,
+        "importances": {
+            "figure": _img(_importance_figure(imp), "parameter importances"),
+            "rows": _cells([[k, v] for k, v in imp.items()]),
+        }
+        if imp
+        else None,
+        "best": _best_view(tune, out),
+        "validation": _validation_view(tune, out, units, (scale, shown)),
+    }
 
 
-def _tuning_overview(tune: dict, hist: dict, ylabel: str, shown: str, scale: float) -> list[str]:
+def _tuning_overview(tune: dict, hist: dict, ylabel: str, shown: str, scale: float) -> list[list[Any]]:
     """The objective, the sampler, the trials run, complete and feasible, the best value."""
     obj, best = tune.get("objective", {}), tune.get("best") or {}
-    n_complete = int(hist["complete"].sum())
-    parts = [_h(2, "The tuning")]
-    parts.append(
-        _table(
-            None,
-            [
-                ["objective", f"minimise the {ylabel}"],
-                ["at trial", obj.get("trial", "last")],
-                ["over the joints", obj.get("joints", "max")],
-                ["sampler", tune.get("sampler", "?")],
-                ["trials", len(hist["number"])],
-                ["complete", n_complete],
-                ["complete and feasible", int((hist["complete"] & hist["feasible"]).sum())],
-                ["best trial", best.get("trial", None if best.get("number") is None else int(best["number"]) + 1)],
-                [f"best value ({shown})" if shown else "best value", _num(best.get("value")) * scale],
-                [
-                    f"base gains' value ({shown})" if shown else "base gains' value",
-                    _num(tune.get("base_value")) * scale,
-                ],
-            ],
-        )
+    return _cells(
+        [
+            ["objective", f"minimise the {ylabel}"],
+            ["at trial", obj.get("trial", "last")],
+            ["over the joints", obj.get("joints", "max")],
+            ["sampler", tune.get("sampler", "?")],
+            ["trials", len(hist["number"])],
+            ["complete", int(hist["complete"].sum())],
+            ["complete and feasible", int((hist["complete"] & hist["feasible"]).sum())],
+            ["best trial", best.get("trial", None if best.get("number") is None else int(best["number"]) + 1)],
+            [f"best value ({shown})" if shown else "best value", _num(best.get("value")) * scale],
+            [f"base gains' value ({shown})" if shown else "base gains' value", _num(tune.get("base_value")) * scale],
+        ]
     )
 
-    return parts
 
-
-def _history_section(tune: dict, hist: dict, ylabel: str, scale: float) -> list[str]:
-    """The objective of every trial on the training population."""
-    parts: list[str] = []
-    parts.append(_h(2, "Optimisation history"))
-    if len(hist["number"]):
-        parts.append(
-            _p(
-                "The objective of every trial (gain set) on the training population; a trial is infeasible when it "
-                "broke a constraint (a member was refused by the stability check, diverged, had a trial cut at the "
-                "contact-force limit or exceeded it). Failed trials have no value."
-            )
-        )
-        fig = _history_figure(hist, scale, ylabel, _num(tune.get("base_value")))
-        parts.append(_img(fig, "optimisation history"))
-    else:
-        parts.append(_p("No trial has run."))
-
-    return parts
-
-
-def _importance_section(out: Path) -> list[str]:
-    """How much of the objective's variation each searched parameter explains."""
-    parts: list[str] = []
-    parts.append(_h(2, "Parameter importances"))
-    imp = parameter_importances(out)
-    if imp:
-        parts.append(_p("How much of the objective's variation over the trials each searched parameter explains."))
-        parts.append(_img(_importance_figure(imp), "parameter importances"))
-        parts.append(_table(["parameter", "importance"], [[k, v] for k, v in imp.items()]))
-    else:
-        parts.append(_p("Not enough trials to estimate the importances (or no Optuna storage).", "note"))
-
-    return parts
-
-
-def _best_section(tune: dict, out: Path) -> list[str]:
-    """The best trial's parameters and the gains they make, beside the base config's."""
+def _best_view(tune: dict, out: Path) -> dict[str, Any] | None:
+    """The best trial's parameters and the gains they make, beside the base config's; None
+    without a complete feasible trial."""
     best = tune.get("best") or {}
-    parts: list[str] = []
-    parts.append(_h(2, "Best parameters"))
+    params = best.get("params") or {}
+    if not params:
+        return None
     base_dir = out / (tune.get("validation") or {}).get("base_dir", "validation/base")
     base_cfg = read_study(base_dir).get("base_config", {}) if (base_dir / STUDY_FILE).is_file() else {}
-    params = best.get("params") or {}
-    if params:
-        parts.append(
-            _table(
-                ["parameter", "best", "base"],
-                [[name, v, _dotted_value(base_cfg, name)] for name, v in params.items()],
-            )
-        )
-        gains = best.get("gains") or {}
-        if gains:
-            parts.append(_p("The gains they make, beside the base config's:"))
-            parts.append(
-                _table(["config key", "tuned", "base"], [[k, v, _dotted_value(base_cfg, k)] for k, v in gains.items()])
-            )
-    else:
-        parts.append(_p("No complete feasible trial: there are no best parameters."))
-
-    return parts
+    gains = best.get("gains") or {}
+    return {
+        "params": _cells([[name, v, _dotted_value(base_cfg, name)] for name, v in params.items()]),
+        "gains": _cells([[k, v, _dotted_value(base_cfg, k)] for k, v in gains.items()]),
+    }
 
 
-def _validation_section(tune: dict, out: Path, units: str, shown_as: tuple) -> list[str]:
-    """The tuned and the base gains on the held-out population, then its study sections."""
-    scale, shown = shown_as
-    obj = tune.get("objective", {})
-    parts: list[str] = []
-    parts.append(_h(2, "Validation on the held-out population"))
+def _validation_view(tune: dict, out: Path, units: str, shown_as: tuple) -> dict[str, Any] | None:
+    """The tuned and the base gains on the held-out population, the bands of both, and the
+    study view of the population with the tuned gains (None while its stores are missing);
+    None before the validation."""
     val = tune.get("validation") or {}
-    if val:
-        parts.append(
-            _p(
-                f"The tuned gains and the base's on a population of {val.get('size', '?')} members drawn with seed "
-                f"{val.get('seed', '?')}, not used in the search. Ratio: base / tuned (above 1: the tuned gains do "
-                "better)."
-            )
-        )
-        rows = validation_table(tune, out)
+    if not val:
+        return None
+    scale, shown = shown_as
 
-        def in_shown_unit(r, v):
-            return v * scale if r["unit"] == units and isinstance(v, (int, float)) else v
+    def in_shown_unit(r, v):
+        return v * scale if r["unit"] == units and isinstance(v, (int, float)) else v
 
-        show = [
-            [
-                r["quantity"],
-                in_shown_unit(r, r["tuned"]),
-                in_shown_unit(r, r["base"]),
-                r["ratio"],
-                shown if r["unit"] == units else r["unit"],
-            ]
-            for r in rows
+    rows = [
+        [
+            r["quantity"],
+            in_shown_unit(r, r["tuned"]),
+            in_shown_unit(r, r["base"]),
+            r["ratio"],
+            shown if r["unit"] == units else r["unit"],
         ]
-        parts.append(_table(["", "tuned", "base", "ratio", "unit"], show))
-        dirs = {s: out / val.get(f"{s}_dir", f"validation/{s}") for s in ("tuned", "base")}
-        if all((d / RESULTS).exists() for d in dirs.values()):
-            dsets = {s: open_results(d) for s, d in dirs.items()}
-            vm = obj.get("metric")
-            if not vm or any(vm not in d.data_vars for d in dsets.values()):
-                vm = primary_metric(dsets["tuned"])
-            if vm and all(vm in d.data_vars for d in dsets.values()):
-                tb, bb = (convergence_bands(dsets[s], vm, pooled=True) for s in ("tuned", "base"))
-                parts.append(_img(_validation_figure(tb, bb), "tuned vs base convergence on the held-out population"))
-            parts.append(_h(2, "The held-out population with the tuned gains"))
-            parts += study_sections(dirs["tuned"], level=3)
-        else:
-            parts.append(_p("The validation stores are missing: the tuning has not finished its validation.", "note"))
-    else:
-        parts.append(_p("The tuning has not been validated yet.", "note"))
-    return parts
+        for r in validation_table(tune, out)
+    ]
+    view: dict[str, Any] = {"size": val.get("size", "?"), "seed": val.get("seed", "?"), "rows": _cells(rows)}
+    view["figure"] = view["study"] = None
+    dirs = {s: out / val.get(f"{s}_dir", f"validation/{s}") for s in ("tuned", "base")}
+    if all((d / RESULTS).exists() for d in dirs.values()):
+        dsets = {s: open_results(d) for s, d in dirs.items()}
+        vm = tune.get("objective", {}).get("metric")
+        if not vm or any(vm not in d.data_vars for d in dsets.values()):
+            vm = primary_metric(dsets["tuned"])
+        if vm and all(vm in d.data_vars for d in dsets.values()):
+            tb, bb = (convergence_bands(dsets[s], vm, pooled=True) for s in ("tuned", "base"))
+            view["figure"] = _img(_validation_figure(tb, bb), "tuned vs base convergence on the held-out population")
+        view["study"] = _study_view(dirs["tuned"])
+    return view
 
 
 def render_report(out: str | os.PathLike[str]) -> str:
-    """The HTML text of the report of the study or the tuning in ``out``."""
+    """The HTML text of the report of the study or the tuning in ``out`` (the templates
+    ``studies/templates/study.html.j2`` and ``tuning.html.j2``).
+
+    Parameters
+    ----------
+    out : path
+        A study directory or a tuning directory (with ``tune.json``).
+
+    Returns
+    -------
+    str
+        The HTML: inline CSS, inline PNG figures, no script and nothing fetched.
+    """
+    from ..io.html import render
+
     out = Path(out)
     name = out.resolve().name
     if (out / TUNE_FILE).is_file():
         tune = read_tune(out)
         obj = tune.get("objective", {})
         title = f"Gain tuning report: {obj.get('metric', '?')}, {STATISTICS.get(obj.get('statistic', ''), '?')}"
-        return _page(title, f"Tuning directory {name}", tuning_sections(out))
+        return render("rehab_ilc.studies", "tuning.html.j2", title=title, directory=name, t=_tuning_view(out))
     ds = open_results(out)
     resolved = read_study(out, ds)
     preset = resolved.get("base_config", {}).get("preset") or "custom"
     kind = resolved.get("base_config", {}).get("controller", {}).get("kind", "?")
     title = f"Study report: {preset} preset, {kind} controller, {ds.sizes.get('member', 0)} members"
-    return _page(title, f"Study directory {name}", study_sections(out))
+    return render("rehab_ilc.studies", "study.html.j2", title=title, directory=name, s=_study_view(out))
 
 
 def write_report(out: str | os.PathLike[str]) -> Path:

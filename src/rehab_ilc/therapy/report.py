@@ -3,7 +3,9 @@
 ``write_progress_report(record, "P001", "P001.html")`` writes a page for a therapist and a
 clinical engineer that opens offline: its style is inline CSS, its figures inline PNG (drawn
 on matplotlib's Agg canvas, without pyplot), and it has no script, font, stylesheet or image
-to fetch. Every text that comes from the record is HTML-escaped. Angles are in degrees.
+to fetch. This module computes what the page shows; the page's layout and its words are the
+template ``templates/progress.html.j2`` (:func:`rehab_ilc.io.html.render`), which escapes every
+text that comes from the record. Angles are in degrees.
 ``write_progress_report(record, "P001", "P001.pdf")`` writes the same report as a PDF
 (:func:`write_progress_pdf`: its tables, then the page's figures in the page's order).
 
@@ -31,7 +33,6 @@ is left out of a median and shown as a dash.
 
 from __future__ import annotations
 
-import html
 import json
 import math
 import re
@@ -44,6 +45,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..io.html import Cell
 from .record import EVENT_KINDS
 
 if TYPE_CHECKING:
@@ -55,10 +57,6 @@ if TYPE_CHECKING:
     from .record import Record
 
 __all__ = ["progress_table", "render_progress_report", "write_progress_pdf", "write_progress_report"]
-
-# where a section puts each of its figures: by default an inline <img> of the HTML page; the
-# PDF passes one that adds the figure as a page (so both show the same figures, in one order)
-_Sink = Callable[["Figure", str], str] | None
 
 DEG = 180.0 / math.pi
 DPI = 100
@@ -105,25 +103,6 @@ OVERVIEW_NOTE = (
     "SPARC: smoothness, higher (nearer zero) is smoother. RMS error: the worse joint. "
     "Medians are over the exercise repetitions of the session."
 )
-
-CSS = """
-body { font-family: system-ui, -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; color: #212121;
-       max-width: 1100px; margin: 1.5em auto; padding: 0 1em; line-height: 1.45; }
-h1 { font-size: 1.6em; border-bottom: 2px solid #37474f; padding-bottom: .2em; }
-h2 { font-size: 1.3em; margin-top: 2em; border-bottom: 1px solid #b0bec5; }
-h3 { font-size: 1.1em; margin-top: 1.5em; }
-table { border-collapse: collapse; margin: .6em 0 1em; font-size: .9em; }
-th, td { border: 1px solid #cfd8dc; padding: .25em .6em; text-align: left; vertical-align: top; }
-th { background: #eceff1; }
-td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
-img { max-width: 100%; height: auto; display: block; margin: .5em 0; }
-p.note { color: #546e7a; font-size: .9em; max-width: 60em; }
-details { margin: .4em 0; border: 1px solid #cfd8dc; border-radius: 4px; padding: .3em .8em; }
-summary { cursor: pointer; font-weight: 600; }
-.warm { color: #2e7d32; font-weight: 600; }
-.cold { color: #1565c0; font-weight: 600; }
-"""
-
 
 # ---------------------------------------------------------------- numbers
 
@@ -390,12 +369,6 @@ def _figure(ncols: int = 1, figsize: tuple[float, float] = (9.0, 3.0), **kw: Any
     return fig, list(axes[0])
 
 
-def _img(fig: Figure, alt: str) -> str:
-    from ..io.html import figure_img
-
-    return figure_img(fig, alt, DPI)
-
-
 def _sessions_x(ax: Axes, label: bool = True) -> None:
     from matplotlib.ticker import MaxNLocator
 
@@ -633,23 +606,23 @@ def _course_figure(sessions: list[_Session], rows: list[dict[str, Any]]) -> Figu
     return fig
 
 
-# ---------------------------------------------------------------- HTML
+# ---------------------------------------------------------------- the page's values
 
 
-def _e(v: Any) -> str:
-    return html.escape(str(v), quote=True)
+DASH = "\u2013"
+"""What a table shows for a value the record does not have."""
 
 
 def _f(v: Any, digits: int = 2) -> str:
     """A number for a table; a dash for one the record does not have."""
     if v is None or isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        return "&ndash;"
+        return DASH
     return f"{v:.{digits}f}"
 
 
 def _pct(v: Any, digits: int = 0, sign: bool = False) -> str:
     if v is None or not isinstance(v, (int, float)) or not math.isfinite(v):
-        return "&ndash;"
+        return DASH
     return f"{100 * v:{'+' if sign else ''}.{digits}f} %"
 
 
@@ -659,41 +632,24 @@ def _j(v: Any, j: int) -> Any:
 
 def _date(d: Any, time: bool = True) -> str:
     if not isinstance(d, datetime):
-        return "&ndash;"
-    return _e(d.strftime("%Y-%m-%d %H:%M UTC" if time else "%Y-%m-%d"))
+        return DASH
+    return d.strftime("%Y-%m-%d %H:%M UTC" if time else "%Y-%m-%d")
 
 
-def _table(head: list[str], body: list[list[str]], num: set[int] | None = None) -> str:
-    """A table of cells given as HTML (already escaped); columns in ``num`` right-aligned."""
-    num = num or set()
-    out = ["<table>"]
-    if head:
-        out += ["<thead><tr>", *(f"<th>{h}</th>" for h in head), "</tr></thead>"]
-    out.append("<tbody>")
-    for row in body:
-        out.append(
-            "<tr>" + "".join(f'<td class="num">{c}</td>' if i in num else f"<td>{c}</td>" for i, c in enumerate(row))
-        )
-        out.append("</tr>")
-    out.append("</tbody></table>")
-    return "".join(out)
-
-
-def _note(text: str) -> str:
-    return f'<p class="note">{text}</p>'
+def _text(v: Any) -> str:
+    return v if isinstance(v, str) else json.dumps(v, ensure_ascii=False)
 
 
 def _facts(patient: dict[str, Any], rows: list[dict[str, Any]]) -> list[list[str]]:
-    """The patient's facts as (label, value) rows of HTML cells."""
-    pid = patient["id"]
-    facts: list[list[str]] = [["Patient ID", _e(pid)]]
+    """The patient's facts as (label, value) rows."""
+    facts: list[list[str]] = [["Patient ID", str(patient["id"])]]
     statuses = Counter(r["status"] for r in rows)
-    status = ", ".join(f"{n} {_e(k)}" for k, n in statuses.items())
+    status = ", ".join(f"{n} {k}" for k, n in statuses.items())
     facts.append(["Sessions", f"{len(rows)}" + (f" ({status})" if rows else "")])
     if rows:
         facts.append(["Dates", f"{_date(rows[0]['date'])} to {_date(rows[-1]['date'])}"])
         protocols = list(dict.fromkeys(r["protocol"] for r in rows))
-        facts.append(["Protocol" + ("s" if len(protocols) > 1 else ""), ", ".join(_e(p) for p in protocols)])
+        facts.append(["Protocol" + ("s" if len(protocols) > 1 else ""), ", ".join(protocols)])
         sim = [r["number"] for r in rows if r["simulated"]]
         if len(sim) == len(rows):
             where = "simulation: a simulated patient's arm, not a person"
@@ -701,7 +657,7 @@ def _facts(patient: dict[str, Any], rows: list[dict[str, Any]]) -> list[list[str
             where = "the rehabilitation robot (rig)"
         else:
             where = f"both: sessions {', '.join(str(n) for n in sim)} in simulation, the others on the rig"
-        facts.append(["Run on", _e(where)])
+        facts.append(["Run on", where])
         last = rows[-1]
         limits = []
         if last["force_limit"] is not None:
@@ -709,81 +665,46 @@ def _facts(patient: dict[str, Any], rows: list[dict[str, Any]]) -> list[list[str
         for j in range(2):
             lo, hi = _j(last["limit_min_deg"], j), _j(last["limit_max_deg"], j)
             if lo is not None and hi is not None:
-                limits.append(f"{_e(JOINTS[j])} from {_f(lo, 0)}&deg; to {_f(hi, 0)}&deg;")
+                limits.append(f"{JOINTS[j]} from {_f(lo, 0)}\u00b0 to {_f(hi, 0)}\u00b0")
         if limits:
             facts.append(["Therapist's limits (latest session)", "; ".join(limits)])
     facts.append(["Patient added to the record", _date(patient.get("created_at"))])
     return facts
 
 
-def _header(patient: dict[str, Any], rows: list[dict[str, Any]]) -> str:
-    out = [f"<h1>Progress report: patient {_e(patient['id'])}</h1>", "<h2>1. The patient</h2>"]
-    out.append(_table([], _facts(patient, rows)))
-    notes = dict(patient.get("notes") or {})
-    simulated = notes.pop("simulated", None)
-    if isinstance(simulated, dict):
-        out.append("<h3>The simulated patient</h3>")
-        out.append(
-            _note(
-                "The sessions ran against a simulated arm whose stiffness and spasticity fall from day to day "
-                "(each day's values: the first day's times (1 &minus; daily fall)<sup>session &minus; 1</sup>, "
-                "with a small random day-to-day variation). The report compares what the robot measured with "
-                "these known values."
-            )
-        )
-        out.append(_table(["Parameter", "Value"], _simulated_rows(simulated)))
-    if notes:
-        out.append("<h3>Notes on the patient</h3>")
-        out.append(_table([], [[_e(k), _e(_text(v))] for k, v in notes.items()]))
-    return "\n".join(out)
-
-
-def _text(v: Any) -> str:
-    return v if isinstance(v, str) else json.dumps(v, ensure_ascii=False)
-
-
 def _simulated_rows(p: dict[str, Any]) -> list[list[str]]:
+    """The simulated patient's parameters as (what, value) rows."""
     known = {"stiffness", "spasticity_gain", "spasticity_threshold", "voluntary_amplitude", "rate", "noise", "seed"}
     rows = []
     k = _pair(p.get("stiffness"))
     if k is not None:
-        rows.append(
-            [
-                "passive stiffness on the first day (N m/rad)",
-                "; ".join(f"{_e(JOINTS[j])}: {_f(_j(k, j), 2)}" for j in range(min(2, len(k)))),
-            ]
-        )
+        per_joint = "; ".join(f"{JOINTS[j]}: {_f(_j(k, j), 2)}" for j in range(min(2, len(k))))
+        rows.append(["passive stiffness on the first day (N m/rad)", per_joint])
     if "spasticity_gain" in p:
-        rows.append(
-            [
-                "spasticity gain on the first day (N m s/rad): extra resistance per rad/s of stretch speed "
-                "above the threshold",
-                _f(_number(p["spasticity_gain"]), 2),
-            ]
+        what = (
+            "spasticity gain on the first day (N m s/rad): extra resistance per rad/s of stretch speed "
+            "above the threshold"
         )
+        rows.append([what, _f(_number(p["spasticity_gain"]), 2)])
     if "spasticity_threshold" in p:
         v = _number(p["spasticity_threshold"])
-        rows.append(["spasticity threshold (stretch speed)", f"{_f(v, 2)} rad/s ({_f(v * DEG, 0)}&deg;/s)"])
+        rows.append(["spasticity threshold (stretch speed)", f"{_f(v, 2)} rad/s ({_f(v * DEG, 0)}\u00b0/s)"])
     a = _pair(p.get("voluntary_amplitude"))
     if a is not None:
-        rows.append(
-            [
-                "the patient's own effort, amplitude per joint (N m; 0: fully passive)",
-                "; ".join(f"{_e(JOINTS[j])}: {_f(_j(a, j), 2)}" for j in range(min(2, len(a)))),
-            ]
-        )
+        per_joint = "; ".join(f"{JOINTS[j]}: {_f(_j(a, j), 2)}" for j in range(min(2, len(a))))
+        rows.append(["the patient's own effort, amplitude per joint (N m; 0: fully passive)", per_joint])
     if "rate" in p:
         rows.append(["daily fall of stiffness and spasticity", _pct(_number(p["rate"]), 1)])
     if "noise" in p:
         rows.append(["day-to-day random variation (standard deviation)", _pct(_number(p["noise"]), 1)])
     if "seed" in p:
-        rows.append(["random seed", _e(p["seed"])])
-    rows.extend([_e(key), _e(_text(v))] for key, v in p.items() if key not in known)
+        rows.append(["random seed", str(p["seed"])])
+    rows.extend([key, _text(v)] for key, v in p.items() if key not in known)
     return rows
 
 
-def _overview_cells(rows: list[dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
-    """The overview table's head and body, as HTML cells."""
+def _overview_cells(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The overview table: its ``head`` and ``body``."""
     head = [
         "Session",
         "Date",
@@ -794,7 +715,7 @@ def _overview_cells(rows: list[dict[str, Any]]) -> tuple[list[str], list[list[st
         "SPARC",
         "RMS error (deg)",
         "Peak force, median (N)",
-        "Impedance residual first &rarr; last (N m)",
+        "Impedance residual first \u2192 last (N m)",
         "Repetitions",
         "Events",
     ]
@@ -803,7 +724,7 @@ def _overview_cells(rows: list[dict[str, Any]]) -> tuple[list[str], list[list[st
         prom = [
             f"{_f(_j(r['prom_min_deg'], j), 0)} to {_f(_j(r['prom_max_deg'], j), 0)}"
             if r["prom_min_deg"] is not None and r["prom_max_deg"] is not None
-            else "&ndash;"
+            else DASH
             for j in range(2)
         ]
         k = r["stiffness"]
@@ -811,26 +732,22 @@ def _overview_cells(rows: list[dict[str, Any]]) -> tuple[list[str], list[list[st
             [
                 str(r["number"]),
                 _date(r["date"], time=False),
-                _e(r["status"]),
+                r["status"],
                 *prom,
-                " / ".join(_f(_j(k, j), 2) for j in range(2)) if k is not None else "&ndash;",
+                " / ".join(_f(_j(k, j), 2) for j in range(2)) if k is not None else DASH,
                 _f(r["sparc_median"], 2),
                 _f(r["rms_error_median_deg"], 2),
                 _f(r["peak_force_median"], 1),
-                f"{_f(r['first_residual'], 2)} &rarr; {_f(r['last_residual'], 2)}",
+                f"{_f(r['first_residual'], 2)} \u2192 {_f(r['last_residual'], 2)}",
                 str(r["repetitions"]),
                 str(r["events"]),
             ]
         )
-    return head, body
+    return {"head": head, "body": body}
 
 
-def _overview(rows: list[dict[str, Any]]) -> str:
-    return _table(*_overview_cells(rows), num=set(range(3, 12)))
-
-
-def _stiffness_cells(rows: list[dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
-    """The stiffness table's head and body, as HTML cells."""
+def _stiffness_cells(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The stiffness table: its ``head`` and ``body``, and whether it has a ``simulated`` truth."""
     head = ["Session"]
     for name in JOINTS:
         head += [f"{name}: estimated", "simulated", "relative error"]
@@ -844,68 +761,115 @@ def _stiffness_cells(rows: list[dict[str, Any]]) -> tuple[list[str], list[list[s
                 _pct(_j(r["stiffness_rel_error"], j), 1, sign=True),
             ]
         body.append(cells)
-    return head, body
-
-
-def _stiffness_table(rows: list[dict[str, Any]]) -> str:
-    return _table(*_stiffness_cells(rows), num=set(range(1, 7)))
-
-
-def _events_table(rows: list[dict[str, Any]]) -> str:
-    kinds = list(EVENT_KINDS) + sorted({k for r in rows for k in r["events_by_kind"]} - set(EVENT_KINDS))
-    head = ["Session", *(_e(EVENT_LABELS.get(k, k)) for k in kinds), "All"]
-    body = [[str(r["number"]), *(str(r["events_by_kind"].get(k, 0)) for k in kinds), str(r["events"])] for r in rows]
-    table = _table(head, body, num=set(range(1, len(kinds) + 2)))
-    items = "".join(
-        f"<li><b>{_e(EVENT_LABELS.get(k, k))}</b>: {_e(EVENT_HELP[k])}</li>" for k in kinds if k in EVENT_HELP
-    )
-    return table + f'<ul class="note">{items}</ul>'
-
-
-def _across(rows: list[dict[str, Any]], img: _Sink = None) -> str:
-    """Section 2 of the report: the sessions side by side, the calibration's findings
-    (:func:`_across_calibration`) then the exercises' (:func:`_across_exercise`)."""
-    img = img or _img
-    out = ["<h2>2. Across sessions</h2>", _overview(rows), _note(OVERVIEW_NOTE)]
-    out += _across_calibration(rows, img)
-    out += _across_exercise(rows, img)
-    return "\n".join(out)
-
-
-def _across_calibration(rows: list[dict[str, Any]], img) -> list[str]:
-    """The passive range of motion, the passive stiffness and the spasticity across sessions."""
-    out: list[str] = []
-    out.append("<h3>Passive range of motion</h3>")
-    out.append(img(_prom_figure(rows), "passive range of motion per joint across sessions"))
-    out.append(
-        _note(
-            "The shaded band spans the angles the robot reached moving each joint slowly from the rest posture "
-            "towards each limit, until the contact force reached the protocol's threshold or the move reached the "
-            "therapist's limit (dashed). A wider band: a larger passive range of motion. The exercises are "
-            "centred in it and scaled to a fraction of it."
-        )
-    )
-
-    out.append("<h3>Passive stiffness</h3>")
-    out.append(img(_stiffness_figure(rows), "estimated passive stiffness per joint across sessions"))
     simulated = any(r["stiffness_simulated"] is not None for r in rows)
-    out.append(
-        _note(
-            "How strongly the relaxed limb resists being moved away from its rest posture, per joint: estimated "
-            "from the range-of-motion moves by fitting the torque the limb exerted to "
-            "stiffness &times; angle from rest + damping &times; speed (least squares). Lower: a less stiff "
-            "limb."
-            + (
-                " The simulated patient's true value is drawn beside it; the table gives the relative error "
-                "(estimated &minus; simulated) / simulated."
-                if simulated
-                else ""
-            )
-        )
-    )
-    out.append(_stiffness_table(rows))
+    return {"head": head, "body": body, "simulated": simulated}
 
-    out.append("<h3>Spasticity</h3>")
+
+def _events_cells(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The events per session by kind: ``head``, ``body`` and the kinds' ``help``."""
+    kinds = list(EVENT_KINDS) + sorted({k for r in rows for k in r["events_by_kind"]} - set(EVENT_KINDS))
+    head = ["Session", *(EVENT_LABELS.get(k, k) for k in kinds), "All"]
+    body = [[str(r["number"]), *(str(r["events_by_kind"].get(k, 0)) for k in kinds), str(r["events"])] for r in rows]
+    help_ = [(EVENT_LABELS.get(k, k), EVENT_HELP[k]) for k in kinds if k in EVENT_HELP]
+    return {"head": head, "body": body, "help": help_}
+
+
+_NOT_LEARNING = {"warm_up": "does not learn", "cool_down": "does not learn"}
+
+
+def _phase_cells(s: _Session) -> list[list[Any]]:
+    """A session's phases: number, name, kind, repetitions, how it started, its range."""
+    counts = Counter(r["phase_id"] for r in s.reps)
+    body: list[list[Any]] = []
+    for p in s.phases:
+        summary = p.get("summary") or {}
+        how = _start(summary.get("start"), False)[0] if p["kind"] == "exercise" else ""
+        frac = summary.get("range_fraction")
+        nxt = summary.get("next_range_fraction")
+        state = "" if p.get("ended_at") is not None else " (not finished)"
+        body.append(
+            [
+                str(p["index"] + 1),
+                p["name"] + state,
+                PHASE_LABELS.get(p["kind"], p["kind"]),
+                str(counts.get(p["id"], 0)),
+                Cell(how, how) if how else _NOT_LEARNING.get(p["kind"], DASH),
+                _pct(_number(frac)) if frac is not None else DASH,
+                _pct(_number(nxt)) if nxt is not None else DASH,
+            ]
+        )
+    return body
+
+
+def _prom_move_cells(s: _Session) -> list[list[str]]:
+    """A session's range-of-motion moves: joint, direction, angle reached, what stopped it."""
+    body = []
+    for r in s.of("prom_check"):
+        m = r["metrics"]
+        joint = m.get("joint")
+        name = JOINTS[joint - 1] if isinstance(joint, int) and 1 <= joint <= 2 else _text(joint)
+        stopped = m.get("stopped_by_force")
+        by = "force threshold" if stopped else "therapist's limit" if stopped is not None else DASH
+        reached = _f(_number(m.get("reached")) * DEG, 1)
+        body.append([name, str(m.get("direction", "")), reached, by, _f(_number(m.get("peak_force")), 1)])
+    return body
+
+
+SHOWN_EVENTS = 50
+"""A session's events listed on the page (one that hit the force limit every sample would bury it)."""
+
+
+def _event_cells(s: _Session) -> list[list[str]]:
+    """A session's first :data:`SHOWN_EVENTS` events: time, phase, what, detail."""
+    names = {p["id"]: p["name"] for p in s.phases}
+    body = []
+    for e in s.events[:SHOWN_EVENTS]:
+        detail = e.get("detail") or {}
+        if e["kind"] in ("progression", "back_off") and {"from", "to"} <= set(detail):
+            text = f"range {_pct(_number(detail['from']))} \u2192 {_pct(_number(detail['to']))}"
+        else:
+            text = _text({k: v for k, v in detail.items() if k != "event"})
+        what = EVENT_LABELS.get(e["kind"], e["kind"])
+        body.append([_f(_number(e.get("time")), 2), names.get(e.get("phase_id"), ""), what, text])
+    return body
+
+
+def _session_view(s: _Session, r: dict[str, Any]) -> dict[str, Any]:
+    """One session's part of section 3: its title, phases, moves and events."""
+    title = (
+        f"Session {r['number']}: {_date(r['date'])}, {r['protocol']}, {r['status']}, "
+        f"{r['repetitions']} repetitions, {r['events']} events"
+    )
+    more = max(0, len(s.events) - SHOWN_EVENTS)
+    return {
+        "title": title,
+        "phases": _phase_cells(s),
+        "moves": _prom_move_cells(s),
+        "events": _event_cells(s),
+        "more": more,
+    }
+
+
+def _carried_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Section 4's table: per session its blocks (how each started, why, its residuals) and
+    the ratio of its first residual to the last session's last."""
+    out = []
+    for r in rows:
+        blocks = [
+            {
+                "name": b["name"],
+                "how": "warm" if b["warm"] else "cold" if b["warm"] is not None else "",
+                "why": b["why"],
+                "residuals": f"{_f(b['first_residual'], 2)} \u2192 {_f(b['last_residual'], 2)}",
+            }
+            for b in r["blocks"]
+        ]
+        out.append({"number": r["number"], "blocks": blocks, "ratio": _f(r["carry_ratio"], 2)})
+    return out
+
+
+def _spasticity_lines(rows: list[dict[str, Any]]) -> list[tuple[str, str, str]]:
+    """The spasticity figure's lines (key, label, style); empty when no session has a value."""
     lines = [
         ("spasticity_gain_j1", "fast stretches: spastic catch, joint 1", "-"),
         ("spasticity_gain_j2", "fast stretches: spastic catch, joint 2", "-"),
@@ -914,255 +878,59 @@ def _across_calibration(rows: list[dict[str, Any]], img) -> list[str]:
     ]
     if any(r["spasticity_gain_simulated"] is not None for r in rows):
         lines.append(("spasticity_gain_simulated", "simulated spasticity gain", "--"))
-    if any(r[key] is not None for r in rows for key, _, _ in lines):
-        fig = _line_figure(rows, lines, "N m s/rad")
-        out.append(img(fig, "velocity-dependent resistance across sessions"))
-    out.append(
-        _note(
-            "Spasticity: the extra resistance a spastic muscle puts up against a fast stretch, which grows with "
-            "the stretch speed above a threshold. Fast stretches: the gain of the catch fitted to the "
-            "torque the limb exerted in the stretch test, once the calibration's passive stiffness, damping "
-            "and inertia are taken off. Exercise: the median over the exercise repetitions of the slope of "
-            "that torque against speed over the samples faster than a tenth of the repetition's peak speed; "
-            "near zero when the exercise stays below the reflex's threshold speed."
-            + (" Simulated: the patient's spasticity gain of each day." if simulated else "")
-        )
-    )
-
-    return out
+    return lines if any(r[key] is not None for r in rows for key, _, _ in lines) else []
 
 
-def _across_exercise(rows: list[dict[str, Any]], img) -> list[str]:
-    """The smoothness, the tracking error, the interaction force, the impedance residual, the
-    repetitions and the events across sessions."""
-    out: list[str] = []
-    out.append("<h3>Smoothness of the movement</h3>")
-    out.append(img(_smoothness_figure(rows), "median SPARC and LDLJ across sessions"))
-    out.append(
-        _note(
-            "Two standard measures of how smooth the movement is, computed on the speed of the two joints "
-            "together: SPARC (spectral arc length: how simple the speed profile's frequency content is) and "
-            "LDLJ (log dimensionless jerk: how little the acceleration changes). Both are negative numbers "
-            "without units; higher (nearer zero) is smoother. Compare them between sessions of the same "
-            "exercise, not with values published for hand movements."
-        )
-    )
+def _figures(sessions: list[_Session], rows: list[dict[str, Any]]) -> list[tuple[str, str, Callable[[], Figure]]]:
+    """The report's figures in the page's order: (name in the template, caption, drawing).
 
-    out.append("<h3>Tracking error</h3>")
-    out.append(img(_tracking_figure(rows), "median RMS tracking error across sessions"))
-    out.append(
-        _note(
-            "How far the arm's joints were from the exercise's planned path: the root-mean-square (RMS) "
-            "difference over a repetition, the median over the session's exercise repetitions, for the worse "
-            "of the two joints (thick line) and each joint (dotted)."
-        )
-    )
-
-    out.append("<h3>Interaction force</h3>")
-    out.append(img(_force_figure(rows), "median and largest peak contact force across sessions"))
-    out.append(
-        _note(
-            "The largest contact force between the patient's arm and the robot's cuff in each exercise "
-            "repetition (the force sensor's offset taken off): the median and the largest over the session. "
-            "The dashed line is the safety limit, at which the safety supervisor stops the arm."
-        )
-    )
-
-    out.append("<h3>Impedance residual</h3>")
-    fig = _line_figure(
-        rows,
-        [("first_residual", "first exercise repetition", "-"), ("last_residual", "last exercise repetition", "-")],
-        "impedance residual (N m)",
-        log=True,
-    )
-    out.append(img(fig, "impedance residual of the first and last exercise repetition across sessions"))
-    out.append(
-        _note(
-            "The controller is asked to make the arm behave like a soft spring and damper around the planned "
-            "path (a compliant guide rather than a rigid one). The impedance residual is how far the arm's "
-            "behaviour was from that target (RMS over a repetition, the worse joint; zero when realised "
-            "exactly). The learning controller lowers it from repetition to repetition: the last value is "
-            "what a session achieved, the first shows where it started (log scale)."
-        )
-    )
-
-    out.append("<h3>Repetitions done</h3>")
-    out.append(img(_repetitions_figure(rows), "repetitions per session"))
-
-    out.append("<h3>Events</h3>")
-    out.append(_events_table(rows))
-    return out
-
-
-_NOT_LEARNING = {"warm_up": "does not learn", "cool_down": "does not learn"}
-
-
-def _phase_table(s: _Session) -> str:
-    counts = Counter(r["phase_id"] for r in s.reps)
-    body = []
-    for p in s.phases:
-        summary = p.get("summary") or {}
-        start = summary.get("start")
-        how = _start(start, False)[0] if p["kind"] == "exercise" else ""
-        frac = summary.get("range_fraction")
-        nxt = summary.get("next_range_fraction")
-        state = "" if p.get("ended_at") is not None else " (not finished)"
-        body.append(
-            [
-                str(p["index"] + 1),
-                _e(p["name"]) + state,
-                _e(PHASE_LABELS.get(p["kind"], p["kind"])),
-                str(counts.get(p["id"], 0)),
-                f'<span class="{how}">{_e(how)}</span>' if how else _NOT_LEARNING.get(p["kind"], "&ndash;"),
-                _pct(_number(frac)) if frac is not None else "&ndash;",
-                _pct(_number(nxt)) if nxt is not None else "&ndash;",
-            ]
-        )
-    head = ["#", "Phase", "Kind", "Repetitions", "Started", "Range", "Next block's range"]
-    return _table(head, body, num={0, 3, 5, 6})
-
-
-def _prom_moves_table(s: _Session) -> str:
-    body = []
-    for r in s.of("prom_check"):
-        m = r["metrics"]
-        joint = m.get("joint")
-        name = JOINTS[joint - 1] if isinstance(joint, int) and 1 <= joint <= 2 else _text(joint)
-        stopped = m.get("stopped_by_force")
-        by = "force threshold" if stopped else "therapist's limit" if stopped is not None else "&ndash;"
-        body.append(
-            [
-                _e(name),
-                _e(m.get("direction", "")),
-                _f(_number(m.get("reached")) * DEG, 1),
-                by,
-                _f(_number(m.get("peak_force")), 1),
-            ]
-        )
-    if not body:
-        return ""
-    return _table(["Joint", "Towards", "Reached (deg)", "Stopped by", "Peak force (N)"], body, num={2, 4})
-
-
-def _session_events(s: _Session) -> str:
-    if not s.events:
-        return _note("No events.")
-    names = {p["id"]: p["name"] for p in s.phases}
-    body = []
-    shown = s.events[:50]  # a session that hit the force limit every sample would bury the page
-    for e in shown:
-        detail = e.get("detail") or {}
-        if e["kind"] in ("progression", "back_off") and {"from", "to"} <= set(detail):
-            text = f"range {_pct(_number(detail['from']))} &rarr; {_pct(_number(detail['to']))}"
-        else:
-            text = _e(_text({k: v for k, v in detail.items() if k != "event"}))
-        body.append(
-            [
-                _f(_number(e.get("time")), 2),
-                _e(names.get(e.get("phase_id"), "")),
-                _e(EVENT_LABELS.get(e["kind"], e["kind"])),
-                text,
-            ]
-        )
-    more = _note(f"... and {len(s.events) - len(shown)} more.") if len(s.events) > len(shown) else ""
-    return _table(["Time (s)", "Phase", "What", "Detail"], body, num={0}) + more
-
-
-def _per_session(sessions: list[_Session], rows: list[dict[str, Any]], img: _Sink = None) -> str:
-    img = img or _img
-    out = ["<h2>3. Each session</h2>"]
-    if any(len(s.of("exercise")) for s in sessions):
-        out.append(img(_repetition_figure(sessions), "RMS tracking error and impedance residual per repetition"))
-        out.append(
-            _note(
-                "Each line is one session's exercise repetitions in the order they ran (all its exercise blocks "
-                "one after another): the RMS tracking error of the worse joint (left) and the impedance "
-                "residual (right, log scale). Within a session both fall as the controller learns."
-            )
-        )
-    for i, (s, r) in enumerate(zip(sessions, rows, strict=True)):
-        opened = " open" if i == len(sessions) - 1 else ""
-        title = (
-            f"Session {r['number']}: {_date(r['date'])}, {_e(r['protocol'])}, {_e(r['status'])}, "
-            f"{r['repetitions']} repetitions, {r['events']} events"
-        )
-        out.append(f"<details{opened}><summary>{title}</summary>")
-        out.append(_phase_table(s))
-        out.append(
-            _note(
-                "Started: warm when the controller began from what it had learned before, cold when it began "
-                "from nothing (the warm-up and cool-down guide the arm without learning). Range: the exercise's "
-                "size, as a share of the passive range of motion."
-            )
-        )
-        moves = _prom_moves_table(s)
-        if moves:
-            out.append("<h3>Range-of-motion moves</h3>" + moves)
-        out.append("<h3>Events</h3>" + _session_events(s))
-        out.append("</details>")
-    return "\n".join(out)
-
-
-def _carried(sessions: list[_Session], rows: list[dict[str, Any]], img: _Sink = None) -> str:
-    img = img or _img
-    out = ["<h2>4. The learning carried</h2>"]
-    out.append(
-        _note(
-            "The controller learns, from repetition to repetition, the extra effort this patient's arm needs. "
-            "A block that starts <b>warm</b> begins from what was learned before (in the block before, or "
-            "in the last session when the protocol carries learning and today's stiffness is close to last "
-            "time's); one that starts <b>cold</b> begins from nothing. The ratio compares a session's first "
-            "impedance residual with the last session's last one: near 1 or below, the session picked up "
-            "where the last one ended; much larger, it started again."
-        )
-    )
-    head = [
-        "Session",
-        "Block",
-        "Started",
-        "Why",
-        "Residual, first &rarr; last (N m)",
-        "This session's first / last session's last residual",
+    The HTML page places each by its name; the PDF draws them one per page in this order."""
+    figures: list[tuple[str, str, Callable[[], Figure]]] = [
+        ("prom", "passive range of motion per joint across sessions", lambda: _prom_figure(rows)),
+        ("stiffness", "estimated passive stiffness per joint across sessions", lambda: _stiffness_figure(rows)),
     ]
-    body = []
-    for r in rows:
-        blocks = r["blocks"] or [None]
-        span = f' rowspan="{len(blocks)}"' if len(blocks) > 1 else ""
-        for i, b in enumerate(blocks):
-            cells = []
-            if i == 0:
-                cells.append(f"<td{span}>{r['number']}</td>")
-            if b is None:
-                cells.append('<td colspan="4">no exercise block</td>')
-            else:
-                how = "warm" if b["warm"] else "cold" if b["warm"] is not None else ""
-                cells += [
-                    f"<td>{_e(b['name'])}</td>",
-                    f'<td><span class="{how}">{_e(how)}</span></td>' if how else "<td>&ndash;</td>",
-                    f"<td>{_e(b['why'])}</td>",
-                    f'<td class="num">{_f(b["first_residual"], 2)} &rarr; {_f(b["last_residual"], 2)}</td>',
-                ]
-            if i == 0:
-                ratio = _f(r["carry_ratio"], 2) if r["carry_ratio"] is not None else "&ndash;"
-                cells.append(f'<td class="num"{span}>{ratio}</td>')
-            body.append("<tr>" + "".join(cells) + "</tr>")
-    out.append(
-        "<table><thead><tr>"
-        + "".join(f"<th>{h}</th>" for h in head)
-        + "</tr></thead><tbody>"
-        + "".join(body)
-        + "</tbody></table>"
-    )
-    if any(len(s.of("exercise")) for s in sessions):
-        out.append(img(_course_figure(sessions, rows), "impedance residual over the whole course"))
-        out.append(
-            _note(
-                "Every exercise repetition of the course in order, sessions separated by the vertical lines; the "
-                "first repetition of each block is marked by how it started. Learning carried across sessions "
-                "shows as a residual that stays low from one session to the next."
+    lines = _spasticity_lines(rows)
+    if lines:
+        figures.append(
+            (
+                "spasticity",
+                "velocity-dependent resistance across sessions",
+                lambda: _line_figure(rows, lines, "N m s/rad"),
             )
         )
-    return "\n".join(out)
+    residuals = [
+        ("first_residual", "first exercise repetition", "-"),
+        ("last_residual", "last exercise repetition", "-"),
+    ]
+    figures += [
+        ("smoothness", "median SPARC and LDLJ across sessions", lambda: _smoothness_figure(rows)),
+        ("tracking", "median RMS tracking error across sessions", lambda: _tracking_figure(rows)),
+        ("force", "median and largest peak contact force across sessions", lambda: _force_figure(rows)),
+        (
+            "residual",
+            "impedance residual of the first and last exercise repetition across sessions",
+            lambda: _line_figure(rows, residuals, "impedance residual (N m)", log=True),
+        ),
+        ("repetitions", "repetitions per session", lambda: _repetitions_figure(rows)),
+    ]
+    if any(len(s.of("exercise")) for s in sessions):
+        figures += [
+            (
+                "per_repetition",
+                "RMS tracking error and impedance residual per repetition",
+                lambda: _repetition_figure(sessions),
+            ),
+            ("course", "impedance residual over the whole course", lambda: _course_figure(sessions, rows)),
+        ]
+    return figures
+
+
+def _notes(patient: dict[str, Any]) -> tuple[dict[str, Any] | None, list[list[str]]]:
+    """The patient's notes: the simulated patient's parameters (None for a person), and the
+    other notes as (key, text) rows."""
+    notes = dict(patient.get("notes") or {})
+    simulated = notes.pop("simulated", None)
+    return (simulated if isinstance(simulated, dict) else None), [[k, _text(v)] for k, v in notes.items()]
 
 
 def render_progress_report(record: Record, patient_id: str) -> str:
@@ -1178,30 +946,37 @@ def render_progress_report(record: Record, patient_id: str) -> str:
     Returns
     -------
     str
-        The HTML: inline CSS, inline PNG figures, no script and nothing fetched.
+        The HTML (the template ``therapy/templates/progress.html.j2``): inline CSS, inline PNG
+        figures, no script and nothing fetched.
 
     Raises
     ------
     ValueError
         The patient is not in the record.
     """
+    from ..io.html import figure_img, render
+
     patient, sessions = _course(record, patient_id)
     rows = _rows(sessions)
-    parts = [
-        "<!DOCTYPE html>",
-        '<html lang="en"><head><meta charset="utf-8">',
-        '<meta name="viewport" content="width=device-width, initial-scale=1">',
-        f"<title>Progress report: patient {_e(patient_id)}</title>",
-        f"<style>{CSS}</style></head><body>",
-        _header(patient, rows),
-    ]
-    if rows:
-        parts += [_across(rows), _per_session(sessions, rows), _carried(sessions, rows)]
-    else:
-        parts.append(_note("No sessions are recorded for this patient yet."))
-    parts.append(_note("Angles in degrees; times in UTC. Made from the patient record by rehab_ilc."))
-    parts.append("</body></html>")
-    return "\n".join(parts) + "\n"
+    simulated, notes = _notes(patient)
+    figures = {name: figure_img(draw(), alt, DPI) for name, alt, draw in (_figures(sessions, rows) if rows else [])}
+    return render(
+        "rehab_ilc.therapy",
+        "progress.html.j2",
+        title=f"Progress report: patient {patient_id}",
+        facts=_facts(patient, rows),
+        simulated=_simulated_rows(simulated) if simulated is not None else None,
+        notes=notes,
+        sessions=[_session_view(s, r) for s, r in zip(sessions, rows, strict=True)],
+        overview=_overview_cells(rows),
+        overview_note=OVERVIEW_NOTE,
+        stiffness=_stiffness_cells(rows),
+        spasticity_simulated=any(r["spasticity_gain_simulated"] is not None for r in rows),
+        events=_events_cells(rows),
+        carried=_carried_rows(rows),
+        figures=figures,
+        dash=DASH,
+    )
 
 
 REPORT_SUFFIXES = (".html", ".htm", ".pdf")
@@ -1250,11 +1025,6 @@ A4_LANDSCAPE = (11.69, 8.27)  # in
 ROWS_PER_PAGE = 18  # sessions per page of the overview table
 
 
-def _plain(cell: str) -> str:
-    """An HTML cell as plain text: tags dropped, entities decoded."""
-    return html.unescape(re.sub(r"<[^>]+>", "", cell))
-
-
 def _text_page(title: str) -> Figure:
     from ..io.html import agg_figure
 
@@ -1263,14 +1033,14 @@ def _text_page(title: str) -> Figure:
     return fig
 
 
-def _table_page(fig: Figure, head: list[str], body: list[list[str]], top: float, font: float = 7.5) -> None:
-    """A table of HTML cells drawn on ``fig`` from ``top`` (figure fraction) down."""
+def _table_page(fig: Figure, head: list[str], body: list[list[Any]], top: float, font: float = 7.5) -> None:
+    """A table of the page's cells drawn on ``fig`` from ``top`` (figure fraction) down."""
     import textwrap
 
     ax = fig.add_axes((0.05, 0.05, 0.9, top - 0.05))
     ax.axis("off")
-    cells = [[textwrap.fill(_plain(c), 38) for c in row] for row in body]
-    labels = [textwrap.fill(_plain(h), 14) for h in head] if head else None
+    cells = [[textwrap.fill(str(c), 38) for c in row] for row in body]
+    labels = [textwrap.fill(h, 14) for h in head] if head else None
     table = ax.table(cellText=cells, colLabels=labels, loc="upper left", cellLoc="left")
     table.auto_set_font_size(False)
     table.set_fontsize(font)
@@ -1331,36 +1101,31 @@ def write_progress_pdf(record: Record, patient_id: str, out_path: str | os.PathL
                 finally:
                     fig.clear()
 
-            def add(fig: Figure, caption: str) -> str:
-                fig.suptitle(caption[:1].upper() + caption[1:], fontsize=11)
-                page(fig)
-                return ""
-
             fig = _text_page(title)
+            simulated, notes = _notes(patient)
             facts = _facts(patient, rows)
-            notes = dict(patient.get("notes") or {})
-            simulated = notes.pop("simulated", None)
-            if isinstance(simulated, dict):
+            if simulated is not None:
                 facts += [["Simulated patient: " + k, v] for k, v in _simulated_rows(simulated)]
-            facts += [["Note: " + _e(k), _e(_text(v))] for k, v in notes.items()]  # as the page's notes
+            facts += [["Note: " + k, v] for k, v in notes]  # as the page's notes
             _table_page(fig, [], facts, 0.88, font=9)
             page(fig)
             if not rows:
                 page(_text_page("No sessions are recorded for this patient yet."))
                 return path
-            head, body = _overview_cells(rows)
-            for start in range(0, len(body), ROWS_PER_PAGE):
+            overview = _overview_cells(rows)
+            for start in range(0, len(overview["body"]), ROWS_PER_PAGE):
                 fig = _text_page("Across sessions" + (" (continued)" if start else ""))
-                _table_page(fig, head, body[start : start + ROWS_PER_PAGE], 0.9)
+                _table_page(fig, overview["head"], overview["body"][start : start + ROWS_PER_PAGE], 0.9)
                 fig.text(0.05, 0.03, OVERVIEW_NOTE, fontsize=8, color="#546e7a", wrap=True)
                 page(fig)
             stiffness = _stiffness_cells(rows)
-            for start in range(0, len(stiffness[1]), ROWS_PER_PAGE):
+            for start in range(0, len(stiffness["body"]), ROWS_PER_PAGE):
                 fig = _text_page("Passive stiffness per session (N m/rad)")
-                _table_page(fig, stiffness[0], stiffness[1][start : start + ROWS_PER_PAGE], 0.9, font=9)
+                _table_page(fig, stiffness["head"], stiffness["body"][start : start + ROWS_PER_PAGE], 0.9, font=9)
                 page(fig)
-            # the HTML's sections, with their figures sent to the PDF instead of the page
-            _across(rows, add)
-            _per_session(sessions, rows, add)
-            _carried(sessions, rows, add)
+            # the HTML page's figures, in its order, one per page with its caption as the title
+            for _, caption, draw in _figures(sessions, rows):
+                fig = draw()
+                fig.suptitle(caption[:1].upper() + caption[1:], fontsize=11)
+                page(fig)
     return path
