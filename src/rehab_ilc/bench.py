@@ -174,9 +174,8 @@ def bench_batch(members: int = 1000, trials: int = 5) -> dict:
         base.replace(**{key: values[i] for key, values in varied.items()}) for i in range(members)
     ]  # the same members, validated one by one (not timed)
     kernel_time = [0.0]
-    from .simulation import kernel as kernel_mod
-
-    originals = {name: getattr(kernel_mod, name) for name in ("run_sessions",)}
+    # timed where the batch looks the kernel up (its module's own name for it)
+    originals = {name: getattr(batch_mod, name) for name in ("run_sessions",)}
 
     def timing(fn):
         def timed(*a):
@@ -187,7 +186,7 @@ def bench_batch(members: int = 1000, trials: int = 5) -> dict:
         return timed
 
     for name, fn in originals.items():
-        setattr(kernel_mod, name, timing(fn))
+        setattr(batch_mod, name, timing(fn))
 
     import numba
 
@@ -216,7 +215,7 @@ def bench_batch(members: int = 1000, trials: int = 5) -> dict:
     finally:
         numba.set_num_threads(threads)
         for name, fn in originals.items():
-            setattr(kernel_mod, name, fn)
+            setattr(batch_mod, name, fn)
     assert listed.control_steps == result.control_steps
     member_trials = members * trials
     return {
