@@ -54,7 +54,19 @@ def _scenario():
 
 
 def bench_trial(repeat: int = 200) -> dict:
-    """One compiled trial (kernel only) and one trial of a session (with metrics and learning)."""
+    """One compiled trial (kernel only) and one trial of a session (with metrics and learning).
+
+    Parameters
+    ----------
+    repeat : int, optional
+        Timed calls of the compiled trial, spread over the rounds of the median timing.
+
+    Returns
+    -------
+    dict
+        ``trial_ms`` (the compiled trial, ms), ``session_trial_ms`` (a 20-trial session of the
+        robust preset per trial, ms) and ``steps`` (control steps in one trial).
+    """
     from .simulation.kernel import ExerciseSignals, Learned, Stepping, TrialNoise, run_trial
     from .simulation.member import Member
     from .simulation.result import TrialLog
@@ -84,7 +96,20 @@ def bench_trial(repeat: int = 200) -> dict:
 
 
 def bench_mujoco(repeat: int = 200) -> dict:
-    """MuJoCo on the same arm (RK4, 1 ms): ``mujoco.rollout`` open loop, and a PD loop from Python."""
+    """MuJoCo on the same arm (RK4, 1 ms): ``mujoco.rollout`` open loop, and a PD loop from Python.
+
+    Parameters
+    ----------
+    repeat : int, optional
+        Timed rollouts, spread over the rounds of the median timing; the PD loop is timed
+        ``max(10, repeat // 10)`` times.
+
+    Returns
+    -------
+    dict
+        ``mujoco_rollout_ms`` and ``mujoco_pd_ms`` (one 1 s trial each, ms), and ``mujoco`` (its
+        version).
+    """
     import mujoco
     from mujoco import rollout
 
@@ -126,7 +151,18 @@ def bench_mujoco(repeat: int = 200) -> dict:
 
 
 def bench_python_control(repeat: int = 3) -> dict:
-    """The same PD closed loop as a python-control ``nlsys``, ``input_output_response`` with max_step 1 ms."""
+    """The same PD closed loop as a python-control ``nlsys``, ``input_output_response`` with max_step 1 ms.
+
+    Parameters
+    ----------
+    repeat : int, optional
+        Timed runs, one per round (the best is kept).
+
+    Returns
+    -------
+    dict
+        ``python_control_ms`` (one 1 s trial, ms) and ``python_control`` (its version).
+    """
     import control as ct
 
     from .trajectories import paper_sinusoid, time_grid
@@ -159,7 +195,22 @@ def bench_python_control(repeat: int = 3) -> dict:
 def bench_batch(members: int = 1000, trials: int = 5) -> dict:
     """``simulate_batch`` of ``members`` sessions of the robust preset that differ in their
     noise seed and arm masses: given as one config and the values that vary (``vary=``, the
-    ``batch_*`` figures), and as one config per member (``batch_configs_*``)."""
+    ``batch_*`` figures), and as one config per member (``batch_configs_*``).
+
+    Parameters
+    ----------
+    members : int, optional
+        Sessions in the batch.
+    trials : int, optional
+        Trials per session (``simulation.iterations``).
+
+    Returns
+    -------
+    dict
+        Throughputs in control steps per second end to end and in the kernel alone, for both
+        forms and for the kernel on one thread, the Python time per member (us), the thread
+        scaling, and ``batch_members``, ``batch_trials``, ``batch_seconds`` and ``threads``.
+    """
     from .io.config import load_config
     from .simulation import batch as batch_mod
 
@@ -237,7 +288,14 @@ def bench_batch(members: int = 1000, trials: int = 5) -> dict:
 
 
 def bench_start() -> dict:
-    """``rehab-ilc simulate --preset paper`` end to end in a fresh process: JIT cache empty, then warm."""
+    """``rehab-ilc simulate --preset paper`` end to end in a fresh process: JIT cache empty, then warm.
+
+    Returns
+    -------
+    dict
+        ``cold_start_s`` (the first run, empty cache, s) and ``warm_start_s`` (the median of two
+        runs after it, s).
+    """
     exe = [sys.executable, "-m", "rehab_ilc.cli", "simulate", "--preset", "paper", "--quiet"]
     with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as out:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache)
@@ -250,6 +308,21 @@ def bench_start() -> dict:
 
 
 def run_all(quick: bool = False) -> dict:
+    """Every benchmark of this module, and the ratios the targets (:data:`TARGETS`) are on.
+
+    Parameters
+    ----------
+    quick : bool, optional
+        Fewer repetitions and a batch of 100 members instead of 1000 (a quick look, less
+        precise).
+
+    Returns
+    -------
+    dict
+        The results of each ``bench_*`` function, plus ``rollout_ratio``, ``mujoco_pd_ratio`` and
+        ``python_control_ratio`` (how many times faster the compiled trial is), ``date`` and
+        ``machine``.
+    """
     res = {}
     res.update(bench_trial(50 if quick else 200))
     res.update(bench_mujoco(50 if quick else 200))
@@ -265,12 +338,31 @@ def run_all(quick: bool = False) -> dict:
 
 
 def platform_name() -> str:
+    """The processor and the Python version, for the report.
+
+    Returns
+    -------
+    str
+        ``"<processor or machine>, Python <version>"``.
+    """
     import platform
 
     return f"{platform.processor() or platform.machine()}, Python {platform.python_version()}"
 
 
 def report(res: dict) -> str:
+    """The results as a text table, each against its target.
+
+    Parameters
+    ----------
+    res : dict
+        The results of :func:`run_all`.
+
+    Returns
+    -------
+    str
+        The report, one line per benchmark.
+    """
     lines = [
         f"scenario: paper arm, 1 s trial, 1 ms control period, RK4 ({res['steps']} steps); {res['machine']}",
         f"  rehab_ilc trial (full adaptive ILC, compiled)   {res['trial_ms']:9.3f} ms",
@@ -299,6 +391,20 @@ def report(res: dict) -> str:
 
 
 def main(as_json: bool = False, quick: bool = False) -> dict:
+    """Run every benchmark (:func:`run_all`) and print the results.
+
+    Parameters
+    ----------
+    as_json : bool, optional
+        Print the results as JSON (the headline figures first) instead of the text report.
+    quick : bool, optional
+        Fewer repetitions (:func:`run_all`).
+
+    Returns
+    -------
+    dict
+        The results of :func:`run_all`.
+    """
     res = run_all(quick)
     if as_json:
         keys = (

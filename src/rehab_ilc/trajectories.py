@@ -31,12 +31,37 @@ class Trajectory:
 
     @property
     def n_samples(self) -> int:
-        """The number of samples N+1 on the grid."""
+        """The number of samples N+1 on the grid.
+
+        Returns
+        -------
+        int
+            N+1, the length of ``t``.
+        """
         return self.t.shape[0]
 
 
 def time_grid(duration: float, dt: float) -> np.ndarray:
-    """``t_i = i dt`` for ``i = 0..round(duration/dt)``."""
+    """``t_i = i dt`` for ``i = 0..round(duration/dt)``.
+
+    Parameters
+    ----------
+    duration : float
+        The exercise's duration (s), > 0.
+    dt : float
+        The control period (s), > 0.
+
+    Returns
+    -------
+    numpy.ndarray
+        (N+1,) times (s), ``N = round(duration/dt)``.
+
+    Raises
+    ------
+    ValueError
+        ``dt`` or ``duration`` is not a finite number > 0, or the grid spans fewer than 2
+        control periods.
+    """
     if not (dt > 0 and math.isfinite(dt)):
         raise ValueError(f"simulation.dt: must be > 0 (s), got {dt!r}")
     if not (duration > 0 and math.isfinite(duration)):
@@ -56,10 +81,25 @@ def paper_sinusoid(
 ) -> Trajectory:
     """``q_j = offset_j + amplitude_j sin(2 pi f t + phase_j)``.
 
-    On the (N+1,) time grid ``t`` (s); ``amplitude``, ``phase`` and ``offset`` are (2,), one
-    per joint (rad), ``frequency`` f in Hz.
-
     The defaults are the paper's section 4: ``q1 = sin(2 pi t)``, ``q2 = cos(2 pi t)``.
+
+    Parameters
+    ----------
+    t : numpy.ndarray
+        (N+1,) time grid (s), e.g. :func:`time_grid`.
+    amplitude : array-like, optional
+        (2,) amplitude per joint (rad).
+    frequency : float, optional
+        f (Hz).
+    phase : array-like, optional
+        (2,) phase per joint (rad).
+    offset : array-like, optional
+        (2,) offset per joint (rad).
+
+    Returns
+    -------
+    Trajectory
+        q_d, q_d', q_d'' on ``t`` (rad, rad/s, rad/s^2), each (N+1, 2).
     """
     a = np.asarray(amplitude, float)[None, :]
     ph = np.asarray(phase, float)[None, :]
@@ -70,11 +110,26 @@ def paper_sinusoid(
 
 
 def minimum_jerk(t: np.ndarray, start: ArrayLike, goal: ArrayLike, duration: float) -> Trajectory:
-    """Point-to-point reach from ``start`` to ``goal`` ((2,) arrays, rad) in ``duration`` s (Flash & Hogan 1985),
-    on the (N+1,) time grid ``t`` (s).
+    """Point-to-point reach from ``start`` to ``goal`` in ``duration`` s (Flash & Hogan 1985).
 
     ``q = start + (goal - start)(10 s^3 - 15 s^4 + 6 s^5)``, ``s = t/duration`` clipped to [0, 1];
     rest at both ends, the shape of a healthy human reach.
+
+    Parameters
+    ----------
+    t : numpy.ndarray
+        (N+1,) time grid (s), e.g. :func:`time_grid`.
+    start : array-like
+        (2,) joint angles at the start (rad).
+    goal : array-like
+        (2,) joint angles at the goal (rad).
+    duration : float
+        The reach's duration (s); the motion rests at ``goal`` after it.
+
+    Returns
+    -------
+    Trajectory
+        q_d, q_d', q_d'' on ``t`` (rad, rad/s, rad/s^2), each (N+1, 2).
     """
     q0 = np.asarray(start, float)[None, :]
     d = np.asarray(goal, float)[None, :] - q0
@@ -87,12 +142,29 @@ def minimum_jerk(t: np.ndarray, start: ArrayLike, goal: ArrayLike, duration: flo
 
 
 def periodic_spline(t: np.ndarray, via_points: ArrayLike | None, duration: float) -> Trajectory:
-    """Periodic cubic spline through ``via_points`` (K x 2, rad), equally spaced over ``duration`` (s),
-    on the (N+1,) time grid ``t`` (s).
+    """Periodic cubic spline through ``via_points``, equally spaced over ``duration``.
 
     The path closes on itself (the first point is reached again at ``t = duration``) with
-    continuous velocity and acceleration, so repeated trials join smoothly. ValueError when
-    ``via_points`` is None or not at least 2 points.
+    continuous velocity and acceleration, so repeated trials join smoothly.
+
+    Parameters
+    ----------
+    t : numpy.ndarray
+        (N+1,) time grid (s), e.g. :func:`time_grid`.
+    via_points : array-like or None
+        (K, 2) joint angles (rad) the path passes through, K >= 2, the first at ``t = 0``.
+    duration : float
+        The period (s).
+
+    Returns
+    -------
+    Trajectory
+        q_d, q_d', q_d'' on ``t`` (rad, rad/s, rad/s^2), each (N+1, 2).
+
+    Raises
+    ------
+    ValueError
+        ``via_points`` is None or not at least 2 points of two angles.
     """
     from scipy.interpolate import CubicSpline
 
@@ -105,7 +177,28 @@ def periodic_spline(t: np.ndarray, via_points: ArrayLike | None, duration: float
 
 
 def build_trajectory(cfg: TrajectoryConfig, dt: float) -> Trajectory:
-    """Trajectory from a validated ``TrajectoryConfig`` on the grid of control period ``dt``."""
+    """Trajectory from a validated ``TrajectoryConfig`` on the grid of control period ``dt``.
+
+    Parameters
+    ----------
+    cfg : TrajectoryConfig
+        The ``[trajectory]`` section: ``kind`` (``"paper_sinusoid"``, ``"minimum_jerk"`` or
+        ``"periodic_spline"``), ``duration`` and the kind's own keys.
+    dt : float
+        The control period (s).
+
+    Returns
+    -------
+    Trajectory
+        q_d, q_d', q_d'' (rad, rad/s, rad/s^2), each (N+1, 2), on the :func:`time_grid` of
+        ``cfg.duration`` and ``dt``.
+
+    Raises
+    ------
+    ValueError
+        An unknown ``kind``, or a grid or via points :func:`time_grid` or
+        :func:`periodic_spline` rejects.
+    """
     t = time_grid(cfg.duration, dt)
     if cfg.kind == "paper_sinusoid":
         return paper_sinusoid(t, cfg.amplitude, cfg.frequency, cfg.phase, cfg.offset)
@@ -122,8 +215,29 @@ def quintic(
     """``ref(t) -> (3, 2)`` array of position, velocity, acceleration of the quintic that goes from
     (p0, v0, a0) at t = 0 to (p1, v1, a1) at t = T, per joint (held at the ends outside [0, T]).
 
-    Each boundary value is a scalar or a (2,) array (rad, rad/s, rad/s^2), ``T`` and ``t`` in s;
-    the array ``ref`` returns is reused from call to call."""
+    Parameters
+    ----------
+    p0 : float or array-like
+        Position at t = 0, a scalar or (2,) (rad).
+    v0 : float or array-like
+        Velocity at t = 0, a scalar or (2,) (rad/s).
+    a0 : float or array-like
+        Acceleration at t = 0, a scalar or (2,) (rad/s^2).
+    p1 : float or array-like
+        Position at t = T, a scalar or (2,) (rad).
+    v1 : float or array-like
+        Velocity at t = T, a scalar or (2,) (rad/s).
+    a1 : float or array-like
+        Acceleration at t = T, a scalar or (2,) (rad/s^2).
+    T : float
+        The duration (s).
+
+    Returns
+    -------
+    callable
+        ``ref(t)``, ``t`` in s: the (3, 2) array of rows position, velocity, acceleration,
+        columns the joints; the array ``ref`` returns is reused from call to call.
+    """
     p0, v0, a0, p1, v1, a1 = (np.broadcast_to(np.asarray(v, float), (2,)).copy() for v in (p0, v0, a0, p1, v1, a1))
     A = np.array([[T**3, T**4, T**5], [3 * T**2, 4 * T**3, 5 * T**4], [6 * T, 12 * T**2, 20 * T**3]])
     rhs = np.stack([p1 - p0 - v0 * T - 0.5 * a0 * T**2, v1 - v0 - a0 * T, a1 - a0])

@@ -106,12 +106,21 @@ class StallingUdp(UdpDevice):
         return super().read()
 
 
-def test_through_a_pause_of_the_controller_alone_the_trial_keeps_the_rigs_time(rig, tmp_path):
+@pytest.fixture
+def roomy_rig():
+    """A rig whose own limits are the session's: the arm runs on under the command held
+    through a stall (longer than asked when the machine is loaded) without reaching them."""
+    r = Rig("realtime.watchdog=0.3", "rig.joint_min=[-6,-6]", "rig.joint_max=[6,6]", "rig.max_velocity=100")
+    yield r
+    r.kill()
+
+
+def test_through_a_pause_of_the_controller_alone_the_trial_keeps_the_rigs_time(roomy_rig, tmp_path):
     """late_policy "device": the rig's clock ran on through the controller's 200 ms stall, so the
     trial skips the samples the rig took meanwhile (it does not fall behind the arm). (Less than
     all 200: a pause of this machine inside the stall may freeze the rig too.)"""
     cfg = load_config(preset="impedance", overrides=SESSION + ["simulation.iterations=1"])
-    t, holder, _ = session_in_thread(cfg, StallingUdp(rig.url, cfg), tmp_path)
+    t, holder, _ = session_in_thread(cfg, StallingUdp(roomy_rig.url, cfg), tmp_path)
     t.join(60)
     rt = holder["result"].realtime
     assert rt["supervisor"] == "running", rt["stop_reason"]

@@ -328,9 +328,27 @@ class PassiveImpedance(NamedTuple):
     """``I`` (2,) kg m^2, the limb's inertia about each joint, when the fit was given ``qdd``."""
 
     def torque(self, q: ArrayLike, qd: ArrayLike) -> np.ndarray:
-        """The model's torque ``-K (q - q0) - B qd`` (n, 2) N m at angles ``q`` (n, 2) rad and
-        velocities ``qd`` (n, 2) rad/s. A joint whose ``q0`` is NaN (``K = 0``) contributes
-        ``-B qd`` only."""
+        """The model's torque ``-K (q - q0) - B qd`` at angles ``q`` and velocities ``qd``.
+
+        A joint whose ``q0`` is NaN (``K = 0``) contributes ``-B qd`` only.
+
+        Parameters
+        ----------
+        q : array_like, shape (n, 2)
+            Joint angles (rad).
+        qd : array_like, shape (n, 2)
+            Joint velocities (rad/s).
+
+        Returns
+        -------
+        numpy.ndarray, shape (n, 2)
+            The torque the limb exerts (N m), without the inertia term.
+
+        Raises
+        ------
+        ValueError
+            On malformed input, or ``q`` and ``qd`` of different lengths.
+        """
         a = _joints(q, "q", "PassiveImpedance.torque")
         v = _joints(qd, "qd", "PassiveImpedance.torque")
         _same_length("PassiveImpedance.torque", q=a, qd=v)

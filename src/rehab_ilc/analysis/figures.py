@@ -254,14 +254,42 @@ def _builders(result) -> dict:
 
 def figure_names(result: Results) -> list[str]:
     """The names of the figures :func:`make_figure` can make of ``result`` (the PNG files
-    ``rehab-ilc simulate`` writes, without ``.png``)."""
+    ``rehab-ilc simulate`` writes, without ``.png``).
+
+    Parameters
+    ----------
+    result : Results
+        A session's results (a :class:`Results`, such as a ``SessionResult``).
+
+    Returns
+    -------
+    list of str
+        The names, empty before a trial has completed.
+    """
     return list(_builders(result))
 
 
 def make_figure(result: Results, name: str) -> Figure:
-    """The figure ``name`` of ``result`` (a :class:`Results`, such as a
-    :class:`~rehab_ilc.simulation.result.SessionResult`) as a
-    :class:`matplotlib.figure.Figure`; raises ValueError naming the figures it has."""
+    """The figure ``name`` of ``result`` as a :class:`matplotlib.figure.Figure`.
+
+    Parameters
+    ----------
+    result : Results
+        A session's results (a :class:`Results`, such as a
+        :class:`~rehab_ilc.simulation.result.SessionResult`).
+    name : str
+        The figure's name, one of :func:`figure_names` (e.g. ``"fig5_angles"``).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure, made without pyplot.
+
+    Raises
+    ------
+    ValueError
+        When ``result`` has no figure ``name``; the message names the figures it has.
+    """
     builders = _builders(result)
     if name not in builders:
         have = ", ".join(builders) or "none (no trial completed)"
@@ -275,14 +303,40 @@ def _save(fig, path: Path) -> Path:
 
 
 def session_figures(result: Results, out_dir: str | os.PathLike[str]) -> list[Path]:
-    """Write Figures 5-8 and ``energy.png`` of ``result`` into ``out_dir``."""
+    """Write Figures 5-8 and ``energy.png`` of ``result`` into ``out_dir``.
+
+    Parameters
+    ----------
+    result : Results
+        A session's results.
+    out_dir : path-like
+        The directory the PNG files are written into (it must exist).
+
+    Returns
+    -------
+    list of pathlib.Path
+        The files written; none before a trial has completed.
+    """
     names = [n for n in figure_names(result) if n in _SESSION]
     return [_save(make_figure(result, n), Path(out_dir) / f"{n}.png") for n in names]
 
 
 def interaction_figures(result: Results, out_dir: str | os.PathLike[str]) -> list[Path]:
     """With a patient: Figure 11 (contact force along x and y, first vs last trial), the
-    impedance residual per trial, and with muscles the pressures of the last trial."""
+    impedance residual per trial, and with muscles the pressures of the last trial.
+
+    Parameters
+    ----------
+    result : Results
+        A session's results.
+    out_dir : path-like
+        The directory the PNG files are written into (it must exist).
+
+    Returns
+    -------
+    list of pathlib.Path
+        The files written; none without a patient or before a trial has completed.
+    """
     names = [n for n in figure_names(result) if n not in _SESSION]
     return [_save(make_figure(result, n), Path(out_dir) / f"{n}.png") for n in names]
 
@@ -292,7 +346,26 @@ def comparison_figure(
 ) -> Path:
     """Several labelled runs side by side per trial, ``{label: iterations}``: true RMS position
     error of each joint (with a dotted bar at ``bar_deg``), and, when the runs have a patient, the
-    RMS impedance residual (what the impedance laws are judged by) and the RMS contact force."""
+    RMS impedance residual (what the impedance laws are judged by) and the RMS contact force.
+
+    Parameters
+    ----------
+    curves : dict
+        ``{label: iterations}``: each run's per-trial metrics (one dict per trial, with ``k``
+        and ``rms_error``; with ``rms_impedance_residual`` and ``rms_contact_force`` when it has
+        a patient). A run without trials is left out.
+    path : path-like
+        The PNG file to write.
+    title : str
+        The figure's title.
+    bar_deg : float, optional
+        The tracking bar (deg), drawn as a dotted line on the position errors; None: no bar.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``, written.
+    """
     has_force = any(its and "rms_contact_force" in its[0] for its in curves.values())
     if has_force:
         fig, grid = _figure(2, 2, figsize=(12, 7.5), margins={"top": 0.9, "bottom": 0.08, "hspace": 0.4})

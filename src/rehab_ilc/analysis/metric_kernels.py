@@ -73,8 +73,29 @@ SummaryConstants = namedtuple(
 def trial_summary(logs, constants, n_valid, i_stop, out):
     """The metrics of one trial over its first ``n_valid`` samples, into ``out`` (N_SUMMARY,),
     from its :data:`SummaryLogs` and the session's :data:`SummaryConstants`. Entries not
-    computed are NaN. ``i_stop``: the sample where the trial ended (the force at it is
-    reported)."""
+    computed are NaN.
+
+    Parameters
+    ----------
+    logs : SummaryLogs
+        The trial's logs (:data:`SummaryLogs`): true state, q'', true and measured contact force,
+        theta and the yield, N+1 rows each.
+    constants : SummaryConstants
+        What every trial of the session shares (:data:`SummaryConstants`): the exercise, the
+        desired force, theta_ref and Gamma^-1, the arm, K_P, the target impedance, which metrics
+        exist, ``dt``.
+    n_valid : int
+        The number of samples counted, from the first (>= 1).
+    i_stop : int
+        The sample where the trial ended (the measured force at it is reported, with a patient).
+    out : numpy.ndarray
+        (N_SUMMARY,), receives the metrics at the ``S_*`` offsets (SI units, rad).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``out``.
+    """
     x, qdd, force, force_meas, theta, yielded = logs
     (
         q_des,

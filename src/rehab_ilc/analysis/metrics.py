@@ -42,7 +42,22 @@ class TrueSignals(Protocol):
 
 def reference_torque(arm: TwoLinkArm, trajectory: Trajectory, tau_repeating: np.ndarray | None = None) -> np.ndarray:
     """tau*(t_i) (N+1, 2): the torque that produces the desired motion exactly (N m), with the
-    repeating disturbance ``tau_repeating`` ((N+1, 2) array, N m) when given."""
+    repeating disturbance when given.
+
+    Parameters
+    ----------
+    arm : TwoLinkArm
+        The arm model.
+    trajectory : Trajectory
+        The desired motion: ``q``, ``qd``, ``qdd`` (N+1, 2).
+    tau_repeating : numpy.ndarray, optional
+        (N+1, 2) the repeating disturbance (N m), added.
+
+    Returns
+    -------
+    numpy.ndarray
+        (N+1, 2) tau* = M(q_d) q_d'' + C(q_d, q_d') q_d' + G(q_d) (+ tau_repeating) (N m).
+    """
     from ..models.arm import inverse_dynamics_series
 
     tau = np.empty_like(trajectory.q)
@@ -61,8 +76,26 @@ def reference_torque(arm: TwoLinkArm, trajectory: Trajectory, tau_repeating: np.
 def reference_theta(
     arm: TwoLinkArm, trajectory: Trajectory, regressor: str, gamma: np.ndarray, tau_repeating: np.ndarray | None = None
 ) -> np.ndarray:
-    """theta_ref(t_i) (N+1, m), see the module docstring; ``gamma`` is the (m, m) learning gain,
-    ``tau_repeating`` the repeating disturbance ((N+1, 2) array, N m) when given."""
+    """theta_ref(t_i) (N+1, m), see the module docstring.
+
+    Parameters
+    ----------
+    arm : TwoLinkArm
+        The arm model.
+    trajectory : Trajectory
+        The desired motion: ``q``, ``qd``, ``qdd`` (N+1, 2).
+    regressor : str
+        The regressor's name (``"paper"``, ``"gravity"``, ``"none"``), psi of phi_d.
+    gamma : numpy.ndarray
+        (m, m) the learning gain Gamma.
+    tau_repeating : numpy.ndarray, optional
+        (N+1, 2) the repeating disturbance (N m), part of tau*.
+
+    Returns
+    -------
+    numpy.ndarray
+        (N+1, m) theta_ref, the minimum Gamma^-1-norm solution of ``phi_d theta = tau*``.
+    """
     from ..control.laws import REGRESSORS, regressor_series
 
     code, ncols = REGRESSORS[regressor]
@@ -97,9 +130,32 @@ def composite_energy(
 ) -> float:
     """W_k of eq. 6-7 at t = T (J-like units: N m rad).
 
-    ``kp`` is K_P ((2,) array, N m/rad), ``q_end``, ``e_end`` (rad) and ``ed_end`` (rad/s) the
-    final angles and errors ((2,) arrays); with ``theta`` and ``theta_ref`` ((N+1, m) arrays)
-    also the (m, m) ``gamma`` and the sample period ``dt`` (s)."""
+    Parameters
+    ----------
+    arm : TwoLinkArm
+        The arm model, for M(q).
+    kp : array_like
+        (2,) the diagonal of K_P (N m/rad).
+    q_end : numpy.ndarray
+        (2,) the final angles (rad), where M(q) is taken.
+    e_end : numpy.ndarray
+        (2,) the final angle errors (rad).
+    ed_end : numpy.ndarray
+        (2,) the final velocity errors (rad/s).
+    theta : numpy.ndarray, optional
+        (N+1, m) the trial's theta; None: no integral term (a controller that learns no theta).
+    theta_ref : numpy.ndarray, optional
+        (N+1, m) theta_ref (:func:`reference_theta`); needed with ``theta``.
+    gamma : numpy.ndarray, optional
+        (m, m) Gamma; needed with ``theta``.
+    dt : float, optional
+        The sample period (s) of the integral (trapezoidal rule); needed with ``theta``.
+
+    Returns
+    -------
+    float
+        W_k = V_k(T) + 1/2 int_0^T theta~^T Gamma^-1 theta~ dt.
+    """
     M = arm.mass_matrix(q_end)
     w = 0.5 * ed_end @ M @ ed_end + 0.5 * e_end @ (np.asarray(kp) * e_end)
     if theta is not None:
@@ -110,7 +166,20 @@ def composite_energy(
 
 
 def trial_metrics(e: np.ndarray, ed: np.ndarray) -> dict:
-    """RMS and peak errors per joint from the true errors (N+1, 2)."""
+    """RMS and peak errors per joint from the true errors (N+1, 2).
+
+    Parameters
+    ----------
+    e : numpy.ndarray
+        (N+1, 2) the true angle errors ``q_d - q`` (rad).
+    ed : numpy.ndarray
+        (N+1, 2) the true velocity errors ``q_d' - q'`` (rad/s).
+
+    Returns
+    -------
+    dict
+        ``rms_error``, ``max_error`` (rad) and ``rms_velocity_error`` (rad/s), lists of 2.
+    """
     return {
         "rms_error": np.sqrt(np.mean(e**2, axis=0)).tolist(),
         "max_error": np.max(np.abs(e), axis=0).tolist(),
@@ -119,12 +188,40 @@ def trial_metrics(e: np.ndarray, ed: np.ndarray) -> dict:
 
 
 def not_increased(before: float, after: float, rtol: float = 1e-9) -> bool:
-    """True when ``after <= before`` up to a relative tolerance (False for NaN)."""
+    """True when ``after <= before`` up to a relative tolerance (False for NaN).
+
+    Parameters
+    ----------
+    before : float
+        The earlier value.
+    after : float
+        The later value.
+    rtol : float, optional
+        The relative tolerance: ``after <= before (1 + rtol)`` passes.
+
+    Returns
+    -------
+    bool
+        Whether ``after`` has not increased.
+    """
     return bool(after <= before * (1 + rtol) + 1e-300)
 
 
 def non_increasing(values: Iterable[float], rtol: float = 1e-9) -> bool:
-    """True when every value is <= the one before (up to a relative tolerance)."""
+    """True when every value is <= the one before (up to a relative tolerance).
+
+    Parameters
+    ----------
+    values : iterable of float
+        The values, in order (e.g. the energy per trial).
+    rtol : float, optional
+        The relative tolerance of each comparison (:func:`not_increased`).
+
+    Returns
+    -------
+    bool
+        Whether the sequence is non-increasing (True for fewer than two values).
+    """
     v = [float(x) for x in values]
     return all(not_increased(a, b, rtol) for a, b in zip(v, v[1:], strict=False))
 
@@ -139,12 +236,31 @@ def interaction_metrics(
 ) -> dict:
     """Contact-force and target-impedance metrics of one trial, from the true signals.
 
-    ``f_des`` is the desired force ((N+1, 2) array, N), ``lengths`` the link lengths (m),
-    ``impedance_gains`` the (2,) arrays ``(M_d, C_d, S_d)``, ``valid`` the samples counted.
-
     ``rms_contact_force``, ``max_contact_force``: per axis x, y (N), of the true cuff force.
     ``rms_impedance_residual``: per joint (N m), RMS over the trial of
     ``M_d e'' + C_d e' + S_d e - J(q)^T (F_d - F)`` with ``e = q_d - q`` (eq. 4 in joint space).
+
+    Parameters
+    ----------
+    trajectory : Trajectory
+        The desired motion: ``q``, ``qd``, ``qdd`` (N+1, 2).
+    log : TrueSignals
+        The trial's true signals (:class:`TrueSignals`, e.g. a ``TrialLog``).
+    f_des : numpy.ndarray
+        (N+1, 2) the desired force F_d (N).
+    lengths : sequence of float
+        The link lengths (m), for J(q).
+    impedance_gains : tuple of numpy.ndarray
+        The (2,) arrays ``(M_d, C_d, S_d)``: target inertia (kg m^2), damping (N m s/rad) and
+        stiffness (N m/rad).
+    valid : slice or numpy.ndarray, optional
+        The samples counted (an index into the N+1 rows); all by default.
+
+    Returns
+    -------
+    dict
+        ``rms_contact_force``, ``max_contact_force`` (lists of 2, N), ``max_contact_force_norm``
+        (float, N, the peak of ``|F|``) and ``rms_impedance_residual`` (list of 2, N m).
     """
     from ..models.arm import TwoLinkArm
 

@@ -154,7 +154,24 @@ LawOut = namedtuple(
 
 @leaf_inline
 def psi_into(regressor, q0, q1, qd0, qd1, out):
-    """Write psi(q, q') into the first columns of ``out`` (2 x m); returns its column count."""
+    """Write psi(q, q') into the first columns of ``out`` (2 x m); returns its column count.
+
+    Parameters
+    ----------
+    regressor : int
+        The regressor's code in :data:`REGRESSORS` (``REG_PAPER``, ``REG_GRAVITY``, ``REG_NONE``).
+    q0, q1 : float
+        The joint angles q_1, q_2 psi is evaluated at (rad).
+    qd0, qd1 : float
+        The joint velocities q_1', q_2' (rad/s).
+    out : numpy.ndarray
+        (2, m) phi: psi is written into its first columns, the others are left as they are.
+
+    Returns
+    -------
+    int
+        The number of columns written, m - 1 (4, 2 or 0): the index of phi's switching column.
+    """
     if regressor == REG_PAPER:
         c12 = math.cos(q0 + q1)
         out[0, 0] = math.cos(q0)
@@ -178,7 +195,22 @@ def psi_into(regressor, q0, q1, qd0, qd1, out):
 
 @leaf
 def switching_value(switching, ed, eps):
-    """sgn(e') with sgn(0) = 0, or the boundary layer sat(e'/eps)."""
+    """sgn(e') with sgn(0) = 0, or the boundary layer sat(e'/eps).
+
+    Parameters
+    ----------
+    switching : int
+        ``SWITCH_SIGN`` (sgn) or ``SWITCH_SAT`` (the boundary layer).
+    ed : float
+        One joint's velocity error e' (rad/s).
+    eps : float
+        The boundary layer's width (rad/s); read with ``SWITCH_SAT`` only.
+
+    Returns
+    -------
+    float
+        s(e'), in [-1, 1].
+    """
     if switching == SWITCH_SAT:
         s = ed / eps
         if s > 1.0:
@@ -195,7 +227,25 @@ def switching_value(switching, ed, eps):
 
 @leaf_inline
 def phi_into(regressor, switching, eps, q0, q1, qd0, qd1, ed0, ed1, out):
-    """phi(q, q', e') = [psi(q, q'), s(e')] of eq. 5, written into ``out`` (2 x m)."""
+    """phi(q, q', e') = [psi(q, q'), s(e')] of eq. 5, written into ``out`` (2 x m).
+
+    Parameters
+    ----------
+    regressor : int
+        The regressor's code in :data:`REGRESSORS`.
+    switching : int
+        ``SWITCH_SIGN`` or ``SWITCH_SAT``, the switching function s of the last column.
+    eps : float
+        The boundary layer's width (rad/s), for ``SWITCH_SAT``.
+    q0, q1 : float
+        The joint angles psi is evaluated at (rad).
+    qd0, qd1 : float
+        The joint velocities psi is evaluated at (rad/s).
+    ed0, ed1 : float
+        The velocity errors e' of joints 1 and 2 (rad/s), the argument of s.
+    out : numpy.ndarray
+        (2, m), receives phi: psi in its first m - 1 columns, s(e') in the last.
+    """
     c = psi_into(regressor, q0, q1, qd0, qd1, out)
     out[0, c] = switching_value(switching, ed0, eps)
     out[1, c] = switching_value(switching, ed1, eps)
@@ -203,7 +253,22 @@ def phi_into(regressor, switching, eps, q0, q1, qd0, qd1, ed0, ed1, out):
 
 @leaf
 def jacobian_t_times(lengths, q0, q1, f0, f1):
-    """J(q)^T f for the planar 2-link chain (N m from N), as a pair."""
+    """J(q)^T f for the planar 2-link chain (N m from N), as a pair.
+
+    Parameters
+    ----------
+    lengths : tuple of float
+        (2,) the link lengths l_1, l_2 (m).
+    q0, q1 : float
+        The joint angles (rad).
+    f0, f1 : float
+        The force's x and y components (N).
+
+    Returns
+    -------
+    tuple of float
+        The joint torques ``(tau_1, tau_2)`` (N m).
+    """
     _, _, j00, j01, j10, j11 = chain_kinematics(lengths[0], lengths[1], q0, q1)
     return j00 * f0 + j10 * f1, j01 * f0 + j11 * f1
 
@@ -273,21 +338,52 @@ _CONTROL_STEP_DOC = """One control period, sample ``i``, of the law ``ctrl.kind`
     Generated from the registry (:mod:`rehab_ilc.control.registry`): the yield
     (:func:`yield_scale`), the law's reference hook if it has one, the PD tracking of the
     reference every law shares (:func:`tracking_pd`), the law's own term. Trajectories are
-    whole arrays read at row ``i`` (no views in the hot path): the :data:`Reference` ``ref``
-    (desired angles, velocities and contact force) and the :data:`Learned` ``learned`` (the
-    PID-ILC feedforward ``u_ff``, theta_{k-1}). Measured at this sample (:data:`Measured`
-    ``meas``): ``q_m``, ``qd_m`` (2,) and the contact force ``f_m`` (2,, N, zeros without a
-    patient). ``state`` (N_CONTROLLER_STATE,) is the controller's own state, updated in place:
-    PID integrator, the impedance filter's ``e_c, e_c'``, the yield, each law's own entries.
-    ``out`` (:data:`LawOut`) receives theta_k(t_i), the tracking errors the law used (what the
-    learning sees) and the torque.
+    whole arrays read at row ``i`` (no views in the hot path).
+
+    Parameters
+    ----------
+    ctrl : ControllerParams
+        The law's parameters; ``ctrl.kind`` is the law's code (``KIND_CODES``).
+    dt : float
+        The control period (s).
+    i : int
+        The sample: the row of ``ref`` and ``learned`` read, and of ``out.theta`` written.
+    ref : Reference
+        The :data:`Reference`: desired angles (rad), velocities (rad/s) and contact force (N),
+        (N+1, 2) each.
+    meas : Measured
+        Measured at this sample (:data:`Measured`): ``q_m`` (rad), ``qd_m`` (rad/s) (2,) and the
+        contact force ``f_m`` (2,, N, zeros without a patient).
+    state : numpy.ndarray
+        (N_CONTROLLER_STATE,) the controller's own state, updated in place: PID integrator, the
+        impedance filter's ``e_c, e_c'``, the yield, each law's own entries.
+    learned : Learned
+        The :data:`Learned`: the PID-ILC feedforward ``u_ff`` (N+1, 2) (N m), theta_{k-1} (N+1, m).
+    out : LawOut
+        The :data:`LawOut` that receives theta_k(t_i), the tracking errors the law used (what the
+        learning sees) and the torque (N m).
     """
 
 
 @leaf
 def yield_scale(ctrl, f_m, state):
     """What is left of the push at the measured force ``f_m``: 1 up to ``f_yield``, down
-    continuously to ``yield_scale`` at ``f_max``; ``state[S_YIELD]`` records ``1 - s``."""
+    continuously to ``yield_scale`` at ``f_max``; ``state[S_YIELD]`` records ``1 - s``.
+
+    Parameters
+    ----------
+    ctrl : ControllerParams
+        The law's parameters; reads ``f_yield``, ``f_max`` (N) and ``yield_scale``.
+    f_m : numpy.ndarray
+        (2,) the measured contact force F_m, x and y (N); its magnitude is compared.
+    state : numpy.ndarray
+        (N_CONTROLLER_STATE,) the controller's state; ``state[S_YIELD]`` receives ``1 - s``.
+
+    Returns
+    -------
+    float
+        The yield s, in [``yield_scale``, 1].
+    """
     fmag = math.sqrt(f_m[0] * f_m[0] + f_m[1] * f_m[1])
     scale = 1.0
     if fmag > ctrl.f_yield:
@@ -301,7 +397,29 @@ def yield_scale(ctrl, f_m, state):
 @leaf
 def tracking_pd(ctrl, dt, i, ref, meas, state, out, inner):
     """The errors against the tracked reference ``q_d - e_c`` into ``out.e``, ``out.ed``, the
-    integrator advanced, and ``out.tau = inner (K_P e + K_D e')``."""
+    integrator advanced, and ``out.tau = inner (K_P e + K_D e')``.
+
+    Parameters
+    ----------
+    ctrl : ControllerParams
+        The law's parameters; reads ``kp`` and ``kd``, the diagonals of K_P and K_D.
+    dt : float
+        The control period (s), the integrator's step (rectangle rule, ``int e += e dt``).
+    i : int
+        The sample, the row of ``ref`` read.
+    ref : Reference
+        The desired trajectory; reads ``q_des`` (rad) and ``qd_des`` (rad/s), (N+1, 2).
+    meas : Measured
+        This sample's measurements; reads ``q`` (q_m, rad) and ``qd`` (q_m', rad/s), (2,).
+    state : numpy.ndarray
+        (N_CONTROLLER_STATE,) the controller's state: ``e_c``, ``e_c'`` (``S_EC``, ``S_EDC``)
+        read, the integrator (``S_INTEG``) advanced in place.
+    out : LawOut
+        Receives ``e`` (rad), ``ed`` (rad/s) and ``tau`` (N m), (2,) each.
+    inner : float
+        The factor on the PD torque: 1 for a law whose inner loop stays stiff, the yield s
+        otherwise.
+    """
     q_des, qd_des, _ = ref
     q_m, qd_m, _ = meas
     e, ed, tau = out.e, out.ed, out.tau
@@ -315,14 +433,63 @@ def tracking_pd(ctrl, dt, i, ref, meas, state, out, inner):
 
 @leaf
 def pid_term(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
-    """``pid``: ``+ K_I int e``."""
+    """``pid``: ``+ K_I int e``.
+
+    Parameters
+    ----------
+    ctrl : ControllerParams
+        The law's parameters; reads ``ki``, the diagonal of K_I (N m/(rad s)).
+    dt : float
+        The control period (s); not read by this term.
+    i : int
+        The sample; not read by this term.
+    ref : Reference
+        The desired trajectory; not read by this term.
+    meas : Measured
+        This sample's measurements; not read by this term.
+    state : numpy.ndarray
+        (N_CONTROLLER_STATE,) the controller's state; reads the integrator ``int e`` (rad s) at
+        ``S_INTEG``.
+    learned : Learned
+        What earlier trials taught; not read by this term.
+    out : LawOut
+        ``out.tau`` (2,, N m) receives the term, added.
+    scale : float
+        The yield s; not read by this term.
+    inner : float
+        The factor on the term: 1 for a stiff inner loop, the yield s otherwise.
+    """
     for j in range(2):
         out.tau[j] += inner * ctrl.ki[j] * state[S_INTEG + j]
 
 
 @leaf
 def feedforward_term(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
-    """``pid_ilc``, ``d_ilc``: ``+ u_k(t)``, the feedforward learned between trials."""
+    """``pid_ilc``, ``d_ilc``: ``+ u_k(t)``, the feedforward learned between trials.
+
+    Parameters
+    ----------
+    ctrl : ControllerParams
+        The law's parameters; not read by this term.
+    dt : float
+        The control period (s); not read by this term.
+    i : int
+        The sample, the row of ``learned.u_ff`` added.
+    ref : Reference
+        The desired trajectory; not read by this term.
+    meas : Measured
+        This sample's measurements; not read by this term.
+    state : numpy.ndarray
+        (N_CONTROLLER_STATE,) the controller's state; not read by this term.
+    learned : Learned
+        Reads ``u_ff`` (N+1, 2), this trial's feedforward u_k (N m).
+    out : LawOut
+        ``out.tau`` (2,, N m) receives ``u_k(t_i)``, added (not scaled by the yield).
+    scale : float
+        The yield s; not read by this term.
+    inner : float
+        The factor on feedback; not read by this term.
+    """
     for j in range(2):
         out.tau[j] += learned.u_ff[i, j]
 
@@ -330,7 +497,38 @@ def feedforward_term(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
 @leaf_inline
 def adaptive_term(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
     """``ailc``: eq. 5's ``+ phi theta_k``, theta_k(t_i) into ``out.theta`` (updated from the
-    velocity error scaled by ``inner``, or theta_{k-1} applied as it is)."""
+    velocity error scaled by ``inner``, or theta_{k-1} applied as it is).
+
+    Parameters
+    ----------
+    ctrl : ControllerParams
+        The law's parameters; reads the regressor, the switching function and ``eps``,
+        ``regressor_on_reference``, ``update_in_trial`` and those of :func:`theta_update_at`.
+    dt : float
+        The control period (s); not read by this term.
+    i : int
+        The sample, the row of ``ref``, ``learned.theta_prev`` and ``out.theta``.
+    ref : Reference
+        The desired trajectory; ``q_des`` (rad) and ``qd_des`` (rad/s) are read with
+        ``regressor_on_reference`` (psi on the tracked reference ``q_d - e_c``).
+    meas : Measured
+        This sample's measurements; ``q`` (rad) and ``qd`` (rad/s), where psi is evaluated
+        without ``regressor_on_reference``.
+    state : numpy.ndarray
+        (N_CONTROLLER_STATE,) the controller's state; ``e_c``, ``e_c'`` read with
+        ``regressor_on_reference``.
+    learned : Learned
+        Reads ``theta_prev`` (N+1, m), theta_{k-1}.
+    out : LawOut
+        ``out.ed`` (rad/s) read, the error :func:`tracking_pd` wrote; ``out.phi`` (2, m) receives
+        phi, ``out.theta`` (N+1, m) theta_k(t_i) at row ``i``, and ``out.tau`` (N m)
+        ``phi theta_k``, added.
+    scale : float
+        The yield s; not read by this term.
+    inner : float
+        The factor on the velocity error that drives the in-trial update: 1 for a stiff inner
+        loop, the yield s otherwise.
+    """
     q_des, qd_des, _ = ref
     q_m, qd_m, _ = meas
     theta_prev = learned.theta_prev
@@ -371,7 +569,27 @@ def adaptive_term(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
 def admittance_reference(ctrl, dt, i, ref, meas, state, scale):
     """``combined``'s reference hook: eq. 4 as an admittance moves the tracked reference to
     ``q_c = q_d - e_c``, ``e_c'' = M_d^-1 (J^T (F_d - F_m) - C_d e_c' - S_d e_c)``, integrated once
-    per period (semi-implicit Euler); it yields by softening the target (``scale``)."""
+    per period (semi-implicit Euler); it yields by softening the target (``scale``).
+
+    Parameters
+    ----------
+    ctrl : ControllerParams
+        The law's parameters; reads ``m_d`` (kg m^2), ``c_d`` (N m s/rad), ``s_d`` (N m/rad), the
+        target impedance M_d, C_d, S_d, and ``lengths`` (m) for J(q_m).
+    dt : float
+        The control period (s), the integration step.
+    i : int
+        The sample, the row of ``ref.f_des`` read.
+    ref : Reference
+        The desired trajectory; reads ``f_des`` (N+1, 2), the desired contact force F_d (N).
+    meas : Measured
+        This sample's measurements; reads ``q`` (q_m, rad) and ``f`` (F_m, N).
+    state : numpy.ndarray
+        (N_CONTROLLER_STATE,) the controller's state; ``e_c`` (rad) and ``e_c'`` (rad/s) at
+        ``S_EC``, ``S_EDC`` advanced in place.
+    scale : float
+        The yield s, the factor on the target damping C_d and stiffness S_d.
+    """
     q_m, f_m = meas.q, meas.f
     f_des = ref.f_des
     jtf0, jtf1 = jacobian_t_times(ctrl.lengths, q_m[0], q_m[1], f_des[i, 0] - f_m[0], f_des[i, 1] - f_m[1])
@@ -385,7 +603,32 @@ def admittance_reference(ctrl, dt, i, ref, meas, state, scale):
 @leaf
 def force_term(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
     """``combined``, after eq. 5's term: ``-J^T F_m`` (``impedance.force_feedforward``),
-    turned into assistance as it yields."""
+    turned into assistance as it yields.
+
+    Parameters
+    ----------
+    ctrl : ControllerParams
+        The law's parameters; reads ``force_feedforward`` (the term is added only when true) and
+        ``lengths`` (m) for J(q_m).
+    dt : float
+        The control period (s); not read by this term.
+    i : int
+        The sample; not read by this term.
+    ref : Reference
+        The desired trajectory; not read by this term.
+    meas : Measured
+        This sample's measurements; reads ``q`` (q_m, rad) and ``f`` (F_m, N).
+    state : numpy.ndarray
+        (N_CONTROLLER_STATE,) the controller's state; not read by this term.
+    learned : Learned
+        What earlier trials taught; not read by this term.
+    out : LawOut
+        ``out.tau`` (2,, N m) receives ``-(2s - 1) J^T F_m``, added.
+    scale : float
+        The yield s: the term is ``-(2s - 1) J^T F_m``, cancelling when free (s = 1).
+    inner : float
+        The factor on feedback; not read by this term.
+    """
     if ctrl.force_feedforward:
         q_m, f_m = meas.q, meas.f
         jtf0, jtf1 = jacobian_t_times(ctrl.lengths, q_m[0], q_m[1], f_m[0], f_m[1])
@@ -399,7 +642,24 @@ def force_term(ctrl, dt, i, ref, meas, state, learned, out, scale, inner):
 @leaf_inline
 def theta_update_at(ctrl, phi, ed0, ed1, theta_prev, theta, i):
     """The update of eq. 5 at sample ``i``, with its robust variants:
-    ``theta[i] = P[(1 - lambda) theta_prev[i] + Gamma phi^T e']`` (P the box projection, if on)."""
+    ``theta[i] = P[(1 - lambda) theta_prev[i] + Gamma phi^T e']`` (P the box projection, if on).
+
+    Parameters
+    ----------
+    ctrl : ControllerParams
+        The law's parameters; reads ``forgetting`` (lambda), ``gamma`` (Gamma, row-major) and
+        ``gamma_diagonal``, ``project``, ``theta_min`` and ``theta_max``.
+    phi : numpy.ndarray
+        (2, m) phi at this sample.
+    ed0, ed1 : float
+        The velocity errors e' of joints 1 and 2 that drive the update (rad/s).
+    theta_prev : numpy.ndarray
+        (N+1, m) theta_{k-1}, read at row ``i``.
+    theta : numpy.ndarray
+        (N+1, m), receives theta_k(t_i) at row ``i``.
+    i : int
+        The sample.
+    """
     m = theta.shape[1]
     keep = 1.0 - ctrl.forgetting
     for a in range(m):
@@ -422,10 +682,26 @@ def theta_update_between_trials(ctrl, q_m, qd_m, ed, theta, shift, out):
     """Previous-trial adaptive ILC: ``theta_{k+1}(t) = P[(1-lambda) theta_k(t) + Gamma phi^T e_k'](t + shift)``.
 
     The same update as eq. 5 (:func:`theta_update_at`), computed after trial k from its
-    logs (``q_m``, ``qd_m`` the states psi was evaluated at: measured, or the tracked
-    reference; ``ed`` the tracking error the law used) instead of inside
-    the trial, with the error taken ``shift`` samples later: the look-ahead that lets
-    learning see through an actuator's delay. The last ``shift`` samples reuse the final one.
+    logs instead of inside the trial, with the error taken ``shift`` samples later: the
+    look-ahead that lets learning see through an actuator's delay. The last ``shift`` samples
+    reuse the final one.
+
+    Parameters
+    ----------
+    ctrl : ControllerParams
+        The law's parameters (regressor, switching function, Gamma, forgetting, projection).
+    q_m : numpy.ndarray
+        (N+1, 2) the angles psi is evaluated at (rad): measured, or the tracked reference.
+    qd_m : numpy.ndarray
+        (N+1, 2) the velocities psi is evaluated at (rad/s), likewise.
+    ed : numpy.ndarray
+        (N+1, 2) the velocity error the law used in trial k (rad/s).
+    theta : numpy.ndarray
+        (N+1, m) theta_k, what trial k ran on.
+    shift : int
+        The look-ahead, in samples (>= 0).
+    out : numpy.ndarray
+        (N+1, m), receives theta_{k+1}.
     """
     n = q_m.shape[0]
     m = theta.shape[1]
@@ -452,7 +728,19 @@ def theta_update_between_trials(ctrl, q_m, qd_m, ed, theta, shift, out):
 
 @kernel
 def regressor_series(regressor, q, qd, out):
-    """psi(q(t_i), q'(t_i)) for every sample: ``out`` is (N+1, 2, m-1)."""
+    """psi(q(t_i), q'(t_i)) for every sample: ``out`` is (N+1, 2, m-1).
+
+    Parameters
+    ----------
+    regressor : int
+        The regressor's code in :data:`REGRESSORS`.
+    q : numpy.ndarray
+        (N+1, 2) joint angles (rad).
+    qd : numpy.ndarray
+        (N+1, 2) joint velocities (rad/s).
+    out : numpy.ndarray
+        (N+1, 2, m-1), receives psi at each sample.
+    """
     scratch = np.zeros((2, out.shape[2] + 1))
     for i in range(q.shape[0]):
         psi_into(regressor, q[i, 0], q[i, 1], qd[i, 0], qd[i, 1], scratch)
@@ -462,7 +750,23 @@ def regressor_series(regressor, q, qd, out):
 
 
 def n_theta(regressor_name: str) -> int:
-    """m, the length of theta: the regressor's columns plus the switching column."""
+    """m, the length of theta: the regressor's columns plus the switching column.
+
+    Parameters
+    ----------
+    regressor_name : str
+        A regressor's name, a key of :data:`REGRESSORS` (``"paper"``, ``"gravity"``, ``"none"``).
+
+    Returns
+    -------
+    int
+        m (5, 3 or 1).
+
+    Raises
+    ------
+    KeyError
+        For a name that is not in :data:`REGRESSORS`.
+    """
     return REGRESSORS[regressor_name][1] + 1
 
 

@@ -40,10 +40,16 @@ def _butter(order: int, wn: float):
 class ZeroPhaseLowPass:
     """Zero-phase Butterworth low-pass ``Q`` over the trial's time axis.
 
-    cutoff_hz: -3 dB frequency of the one-way filter (Hz); None = identity.
-    order: Butterworth order of the one-way filter (the zero-phase result has twice it).
-    dt: sample period (s).
-    edges: how the trial's ends are treated. ``"gust"`` (Gustafsson's initial conditions,
+    Attributes
+    ----------
+    cutoff_hz : float or None
+        -3 dB frequency of the one-way filter (Hz); None = identity.
+    order : int
+        Butterworth order of the one-way filter (the zero-phase result has twice it).
+    dt : float
+        Sample period (s).
+    edges : {"gust", "odd", "periodic"}
+        How the trial's ends are treated. ``"gust"`` (Gustafsson's initial conditions,
         the default: no reflection artefacts at either end), ``"odd"`` (odd reflection,
         scipy's default), or ``"periodic"`` (the trial is one period of a periodic motion:
         filter three copies end to end and keep the middle one; the ends then see the
@@ -75,10 +81,24 @@ class ZeroPhaseLowPass:
         return np.moveaxis(y.reshape(xt.shape), 0, axis)
 
     def compiled(self, n: int) -> QFilter | None:
-        """The filter for trials of ``n`` samples as the compiled between-trial step runs it:
-        a :data:`rehab_ilc.control.learning_kernels.QFilter`, None without a cutoff.
-        ValueError, naming ``controller.q_filter_cutoff`` or ``q_filter_edges``, when the
-        filter cannot run on such a trial."""
+        """The filter for trials of ``n`` samples as the compiled between-trial step runs it.
+
+        Parameters
+        ----------
+        n : int
+            The trial's number of samples, N+1.
+
+        Returns
+        -------
+        QFilter or None
+            A :data:`rehab_ilc.control.learning_kernels.QFilter`, None without a cutoff.
+
+        Raises
+        ------
+        ValueError
+            Naming ``controller.q_filter_cutoff`` or ``q_filter_edges``, when the filter cannot
+            run on such a trial (a cutoff not below Nyquist, a trial too short for ``"odd"``).
+        """
         return _compiled(self.cutoff_hz, self.order, self.dt, self.edges, int(n))
 
     def _check(self):
@@ -114,7 +134,21 @@ PERIODIC_FORGET = 1e-20
 def periodic_run_in(a: np.ndarray, m: int) -> int:
     """Samples of run-in before (and after) the period for the periodic Q-filter with
     denominator ``a``: until the slowest pole's response (radius r) has fallen below
-    :data:`PERIODIC_FORGET`, ``log(PERIODIC_FORGET) / log(r)``, at most one period ``m``."""
+    :data:`PERIODIC_FORGET`, ``log(PERIODIC_FORGET) / log(r)``, at most one period ``m``.
+
+    Parameters
+    ----------
+    a : numpy.ndarray
+        The filter's denominator coefficients.
+    m : int
+        The period, in samples.
+
+    Returns
+    -------
+    int
+        The run-in, in samples, between 1 and ``m`` (``m`` for a pole on or outside the unit
+        circle, 1 for a filter without poles).
+    """
     if len(a) < 2:
         return 1
     r = float(np.max(np.abs(np.roots(np.asarray(a, float)))))
@@ -131,7 +165,24 @@ def gust_matrices(b: np.ndarray, a: np.ndarray, n: int) -> tuple[np.ndarray, np.
     solution map ``pinv(M)`` from the disagreement of the backward-forward and forward-backward
     passes to the optimal initial conditions, and ``W`` (n, 2 order), what those conditions
     add to the forward-backward pass. Both depend on the filter and ``n`` only, so they are
-    made once and the compiled step only multiplies."""
+    made once and the compiled step only multiplies.
+
+    Parameters
+    ----------
+    b : numpy.ndarray
+        The filter's numerator coefficients.
+    a : numpy.ndarray
+        The filter's denominator coefficients.
+    n : int
+        The number of samples the filter runs over.
+
+    Returns
+    -------
+    P : numpy.ndarray
+        (2 order, n), the map from the passes' disagreement to the initial conditions.
+    W : numpy.ndarray
+        (n, 2 order), what those initial conditions add to the forward-backward pass.
+    """
     from scipy.signal import lfilter
 
     order = max(len(b), len(a)) - 1
@@ -149,7 +200,20 @@ def gust_matrices(b: np.ndarray, a: np.ndarray, n: int) -> tuple[np.ndarray, np.
 
 
 def cumulative_integral(e: np.ndarray, dt: float) -> np.ndarray:
-    """Running integral of e over the trial, rectangle rule as in the controller's integrator."""
+    """Running integral of e over the trial, rectangle rule as in the controller's integrator.
+
+    Parameters
+    ----------
+    e : numpy.ndarray
+        The signal, time along its first axis, e.g. (N+1, 2) errors (rad).
+    dt : float
+        The sample period (s).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``int_0^{t_i} e``, the shape of ``e`` (rad s for an error in rad).
+    """
     return np.cumsum(e, axis=0) * dt
 
 
@@ -166,11 +230,32 @@ def pid_ilc_update(
 ) -> np.ndarray:
     """PID-type ILC update: the feedforward ``u_{k+1}`` (N+1, 2) from trial k's measured errors.
 
-    ``u`` is trial k's feedforward ((N+1, 2) array, N m), ``e`` and ``ed`` its measured errors
-    ((N+1, 2) arrays, rad and rad/s), ``dt`` the sample period (s), ``l_p``, ``l_i``, ``l_d``
-    the learning gains ((2,) arrays, one per joint).
+    Parameters
+    ----------
+    u : array_like
+        Trial k's feedforward, (N+1, 2) (N m).
+    e : array_like
+        Trial k's measured angle errors, (N+1, 2) (rad).
+    ed : array_like
+        Trial k's measured velocity errors, (N+1, 2) (rad/s).
+    dt : float
+        The sample period (s).
+    l_p : array_like
+        (2,) the learning gain L_P, one per joint.
+    l_i : array_like
+        (2,) the learning gain L_I, one per joint.
+    l_d : array_like
+        (2,) the learning gain L_D, one per joint.
+    lookahead : bool
+        Learn from the errors one sample later, ``e(t + dt)`` (the last sample repeats).
+    q_filter : ZeroPhaseLowPass or None
+        The Q-filter; None returns the update before the Q-filter (a batch filters its members
+        together).
 
-    ``q_filter=None`` returns the update before the Q-filter (a batch filters its members together).
+    Returns
+    -------
+    numpy.ndarray
+        (N+1, 2) ``u_{k+1}`` (N m).
     """
     from .learning_kernels import pid_ilc_update_into
 

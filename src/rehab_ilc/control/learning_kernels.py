@@ -38,7 +38,29 @@ def lfilter_columns(b, a, zi, x, out, reverse):
     be ``x``), forward in time or (``reverse``) backward, started from ``zi`` times the pass's
     first sample; scipy's ``lfilter`` (direct form II transposed), the same order of operations.
     The columns advance together, sample by sample, so the independent recurrences overlap
-    instead of waiting on one another."""
+    instead of waiting on one another.
+
+    Parameters
+    ----------
+    b : numpy.ndarray
+        The filter's numerator coefficients.
+    a : numpy.ndarray
+        The filter's denominator coefficients, ``a[0] = 1``, as long as ``b``.
+    zi : numpy.ndarray
+        (order,) lfilter's steady-state initial conditions: each column's pass starts from ``zi``
+        times its first sample.
+    x : numpy.ndarray
+        (n, C) the signal, time along the rows.
+    out : numpy.ndarray
+        (n, C), receives the filtered signal; may be ``x`` itself.
+    reverse : bool
+        Run backward in time (from the last sample) instead of forward.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``out``.
+    """
     nz = b.shape[0] - 1
     n, ncol = x.shape
     if nz == 2:  # second order, the common case: five columns at a time in registers
@@ -140,7 +162,22 @@ def zero_phase_columns(qf, x, out):
     are one period, x[n-1] repeating x[0]: the periodic steady state of both passes, as three
     periods end to end with the middle one kept, to within rounding), QF_ODD (scipy's default:
     ``3 max(len(a), len(b))`` samples reflected about each end) or QF_GUST (Gustafsson's
-    initial conditions, as ``scipy.signal.filtfilt(method="gust")``)."""
+    initial conditions, as ``scipy.signal.filtfilt(method="gust")``).
+
+    Parameters
+    ----------
+    qf : QFilter
+        The Q-filter for trials of ``n`` samples (:meth:`~rehab_ilc.control.learning.ZeroPhaseLowPass.compiled`).
+    x : numpy.ndarray
+        (n, C) the signal, time along the rows.
+    out : numpy.ndarray
+        (n, C), receives the filtered signal.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``out``.
+    """
     b, a, zi = qf.b, qf.a, qf.zi
     n, ncol = x.shape
     if qf.edges == QF_GUST:
@@ -228,7 +265,35 @@ def _gust_columns(qf, x, out):
 def pid_ilc_update_into(u, e, ed, dt, l_p, l_i, l_d, lookahead, out):
     """``out = u + L_P e(t+d) + L_I int_0^{t+d} e + L_D e'(t+d)`` (N+1, 2), before the Q-filter;
     the integral is the running rectangle sum (``cumsum(e) dt``), ``d`` one sample with the
-    look-ahead (the last sample then repeats)."""
+    look-ahead (the last sample then repeats).
+
+    Parameters
+    ----------
+    u : numpy.ndarray
+        (N+1, 2) trial k's feedforward u_k (N m).
+    e : numpy.ndarray
+        (N+1, 2) trial k's angle errors (rad).
+    ed : numpy.ndarray
+        (N+1, 2) trial k's velocity errors (rad/s).
+    dt : float
+        The sample period (s).
+    l_p : numpy.ndarray
+        (2,) L_P, per joint.
+    l_i : numpy.ndarray
+        (2,) L_I, per joint.
+    l_d : numpy.ndarray
+        (2,) L_D, per joint.
+    lookahead : bool
+        ``d = dt`` (True) or ``d = 0``.
+    out : numpy.ndarray
+        (N+1, 2), receives u_{k+1} before the Q-filter (N m); not ``u``, which is read after
+        ``out`` is written.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``out``.
+    """
     n = e.shape[0]
     for j in range(2):
         s = 0.0
@@ -269,10 +334,34 @@ def learning_update(lc, ctrl, dt, u_ff, theta_prev, log, mask):
     """What trial k teaches trial k+1 before the Q-filter, from its logs (measured signals
     only): the raw next ``u_ff`` (PID-ILC, LEARN_PID_ILC) or theta (LEARN_THETA: the in-trial
     theta of eq. 5, then a view of ``log.theta`` to be read only, or the between-trial update
-    with look-ahead when ``ctrl.update_in_trial`` is off), (N+1, .). ``lc`` a :data:`Learning`,
-    ``log`` a :data:`TrialSignals` of the trial; ``u_ff``, ``theta_prev`` what the trial ran on.
-    ``mask`` (N+1,) bool, or :data:`NO_MASK`: learn at the samples where it is True only,
-    elsewhere the next trial keeps what this one ran on."""
+    with look-ahead when ``ctrl.update_in_trial`` is off), (N+1, .).
+
+    Parameters
+    ----------
+    lc : Learning
+        A :data:`Learning`: what is learned (``lc.learn``), the PID-ILC gains and look-ahead,
+        the between-trial update's shift.
+    ctrl : ControllerParams
+        The law's parameters (:data:`~rehab_ilc.control.laws.ControllerParams`), for theta.
+    dt : float
+        The sample period (s).
+    u_ff : numpy.ndarray
+        (N+1, 2) the feedforward the trial ran on (N m).
+    theta_prev : numpy.ndarray
+        (N+1, m) the theta_{k-1} the trial ran on.
+    log : TrialSignals
+        A :data:`TrialSignals` of the trial: its theta, measured angles and velocities and the
+        errors the law saw.
+    mask : numpy.ndarray
+        (N+1,) bool, or :data:`NO_MASK`: learn at the samples where it is True only,
+        elsewhere the next trial keeps what this one ran on.
+
+    Returns
+    -------
+    numpy.ndarray
+        (N+1, 2) the raw next ``u_ff`` (N m) or (N+1, m) the raw next theta; (0, 0) with
+        LEARN_NONE.
+    """
     if lc.learn == LEARN_PID_ILC:
         raw = np.empty_like(u_ff)
         pid_ilc_update_into(u_ff, log.e_meas, log.ed_meas, dt, lc.l_p, lc.l_i, lc.l_d, lc.lookahead, raw)
@@ -303,7 +392,17 @@ def learning_update(lc, ctrl, dt, u_ff, theta_prev, log, mask):
 def q_filter_into(qf, x, out):
     """``out`` = the Q-filter ``qf`` of ``x``; ``qf`` None (or edges QF_NONE): ``x`` itself.
     With ``qf`` None numba prunes the filter's branch at compile time, so a session without a
-    Q-filter never compiles it (seconds of a cold start); not inlined, which would lose that."""
+    Q-filter never compiles it (seconds of a cold start); not inlined, which would lose that.
+
+    Parameters
+    ----------
+    qf : QFilter or None
+        The Q-filter (a :data:`QFilter`), or None for none.
+    x : numpy.ndarray
+        (N+1, C) the signal, time along the rows.
+    out : numpy.ndarray
+        (N+1, C), receives the filtered signal (a copy of ``x`` without a filter).
+    """
     if qf is None:
         copy_2d(x, out)
     elif qf.edges == QF_NONE:

@@ -39,7 +39,31 @@ LEARNS = ("nothing", "feedforward", "theta")
 
 @dataclass(frozen=True)
 class Law:
-    """A control law as the package runs it (see the module's docstring)."""
+    """A control law as the package runs it (see the module's docstring).
+
+    Attributes
+    ----------
+    name : str
+        The law's name, what ``controller.kind`` selects.
+    terms : tuple of str
+        ``"module:function"`` of each compiled term added to the PD tracking, in order.
+    summary : str
+        One line: what it does.
+    learns : str
+        What it learns between trials, one of ``LEARNS``: ``"nothing"`` (the default),
+        ``"feedforward"`` or ``"theta"``.
+    reference : str or None
+        ``"module:function"``: its compiled hook that moves the reference; None for none.
+    stiff_inner : bool
+        The PD tracking does not yield (the law yields otherwise).
+    learning_gains : callable or None
+        ``learning_gains(c)``: the ``(l_p, l_i, l_d)`` of the feedforward update from the
+        ``[controller]`` section ``c``; None: ``controller.l_p``, ``l_i``, ``l_d``.
+    state : tuple of str
+        The names of its own state entries.
+    needs_patient : bool
+        It acts on the contact force: ``patient.enabled`` must be true.
+    """
 
     name: str  # controller.kind
     terms: tuple[str, ...]  # "module:function" of each compiled term added to the PD tracking, in order
@@ -54,7 +78,18 @@ class Law:
     needs_patient: bool = False  # it acts on the contact force: patient.enabled must be true
 
     def gains(self, c: ControllerConfig) -> tuple:
-        """The feedforward update's ``(l_p, l_i, l_d)`` from the ``[controller]`` section ``c``."""
+        """The feedforward update's ``(l_p, l_i, l_d)`` from the ``[controller]`` section ``c``.
+
+        Parameters
+        ----------
+        c : ControllerConfig
+            The configuration's ``[controller]`` section.
+
+        Returns
+        -------
+        tuple
+            ``(l_p, l_i, l_d)``, the learning gains L_P, L_I, L_D, a pair (one per joint) each.
+        """
         return self.learning_gains(c) if self.learning_gains is not None else (c.l_p, c.l_i, c.l_d)
 
 
@@ -63,7 +98,26 @@ LAWS: dict[str, Law] = {}
 
 def register(law: Law) -> Law:
     """Add ``law`` under its name (its code is its place in the registry). Before
-    :mod:`rehab_ilc.control.laws` is imported: its dispatch is generated then."""
+    :mod:`rehab_ilc.control.laws` is imported: its dispatch is generated then.
+
+    Parameters
+    ----------
+    law : Law
+        The law to add.
+
+    Returns
+    -------
+    Law
+        ``law`` itself.
+
+    Raises
+    ------
+    RuntimeError
+        When :mod:`rehab_ilc.control.laws` has been imported already.
+    ValueError
+        When ``law.learns`` is not one of ``LEARNS``, or a law of that name is registered
+        already.
+    """
     import sys
 
     if hasattr(sys.modules.get("rehab_ilc.control.laws"), "control_step"):
@@ -80,7 +134,23 @@ def register(law: Law) -> Law:
 
 
 def get(name: str) -> Law:
-    """The law called ``name``; KeyError naming the registered ones otherwise."""
+    """The law called ``name``; KeyError naming the registered ones otherwise.
+
+    Parameters
+    ----------
+    name : str
+        The law's name, a ``controller.kind``.
+
+    Returns
+    -------
+    Law
+        The registered law.
+
+    Raises
+    ------
+    KeyError
+        When no law of that name is registered; the message names the registered ones.
+    """
     try:
         return LAWS[name]
     except KeyError:
@@ -88,7 +158,23 @@ def get(name: str) -> Law:
 
 
 def code(name: str) -> int:
-    """The integer the compiled dispatch knows ``name`` by."""
+    """The integer the compiled dispatch knows ``name`` by.
+
+    Parameters
+    ----------
+    name : str
+        The law's name, a ``controller.kind``.
+
+    Returns
+    -------
+    int
+        The law's code: its place in the registry, from 0.
+
+    Raises
+    ------
+    KeyError
+        When no law of that name is registered.
+    """
     return list(LAWS).index(get(name).name)
 
 

@@ -91,7 +91,13 @@ class StabilityReport:
     @property
     def stable(self) -> bool:
         """Whether the sampled loop (spectral radius) and, when checked, the ILC learning
-        condition are both below 1."""
+        condition are both below 1.
+
+        Returns
+        -------
+        bool
+            True when the session may run.
+        """
         return self.spectral_radius < 1.0 and (self.ilc_radius is None or self.ilc_radius < 1.0)
 
 
@@ -104,6 +110,29 @@ def sampled_pid_radius(
     ``dead_steps`` periods later and is held; the actuator delivers ``tau`` through a
     first-order lag ``tau' = (u - tau)/lag`` (``lag = 0``: ideal, ``tau = u``). The plant
     and lag are discretised exactly (matrix exponential).
+
+    Parameters
+    ----------
+    kp : float
+        Proportional gain (N m/rad; per unit inertia, 1/s^2, with ``inertia = 1``).
+    kd : float
+        Derivative gain (N m s/rad; per unit inertia, 1/s).
+    ki : float
+        Integral gain (N m/(rad s); per unit inertia, 1/s^3); 0: no integrator in the loop.
+    inertia : float
+        The inertia the loop drives (kg m^2).
+    dt : float
+        The control period (s).
+    lag : float, optional
+        The actuator's first-order lag (s); 0 (or below a millionth of ``dt``): none.
+    dead_steps : int, optional
+        The dead time, in whole control periods.
+
+    Returns
+    -------
+    float
+        The spectral radius of the sampled loop, stable below 1; ``inf`` when a gain or the
+        inertia is not finite.
     """
     from scipy.linalg import expm
 
@@ -147,7 +176,18 @@ def sampled_pid_radius(
 def boundary_layer_beta(ctrl_cfg: ControllerConfig) -> float | None:
     """The beta the check assumes in the boundary layer's derivative gain ``beta/eps``: the
     projection's bound on theta's last entry (N m), or None when the law has no such term
-    (``switching = "sign"``, or no projection: then nothing bounds beta and none is counted)."""
+    (``switching = "sign"``, or no projection: then nothing bounds beta and none is counted).
+
+    Parameters
+    ----------
+    ctrl_cfg : ControllerConfig
+        The configuration's ``[controller]`` section.
+
+    Returns
+    -------
+    float or None
+        beta (N m), or None.
+    """
     if ctrl_cfg.switching == "sat" and ctrl_cfg.projection:
         return float(ctrl_cfg.theta_bound_vector(n_theta(ctrl_cfg.regressor))[-1])
     return None
@@ -156,7 +196,22 @@ def boundary_layer_beta(ctrl_cfg: ControllerConfig) -> float | None:
 def derivative_gain_series(ctrl_cfg: ControllerConfig, trajectory: Trajectory, beta: float | None = None) -> np.ndarray:
     """K_D,eff(t_i) - K_D = phi Gamma phi^T (+ beta/eps I), worst sign pattern (N+1, 2, 2), N m s/rad.
 
-    ``beta`` defaults to :func:`boundary_layer_beta` (the bound); give one to ask about another.
+    Parameters
+    ----------
+    ctrl_cfg : ControllerConfig
+        The configuration's ``[controller]`` section (regressor, Gamma, ``eps``).
+    trajectory : Trajectory
+        The desired trajectory; phi is evaluated along ``q``, ``qd`` (N+1, 2).
+    beta : float, optional
+        The boundary layer's beta (N m); defaults to :func:`boundary_layer_beta` (the bound);
+        give one to ask about another (0: no boundary-layer gain).
+
+    Returns
+    -------
+    numpy.ndarray
+        (N+1, 2, 2) the gain phi Gamma phi^T (+ beta/eps I) at each sample (N m s/rad), for the
+        sign pattern of the switching column whose largest eigenvalue along the trajectory is
+        the largest; all ``inf`` when that gain is not finite.
     """
     from .laws import REGRESSORS, regressor_series
 
@@ -218,7 +273,21 @@ def _driven_inertia_at(cfg, arm, postures) -> np.ndarray:
 def valve_delay(actuator: ActuatorConfig, dt: float) -> tuple[float, int]:
     """What the valves put between a command and its pressure, as the sampled loop sees it:
     the first-order lag left after the lead-lag compensation (s; the whole ``actuator.lag``
-    without it) and the dead time in whole periods of ``dt``; ``(0.0, 0)`` for a torque actuator."""
+    without it) and the dead time in whole periods of ``dt``; ``(0.0, 0)`` for a torque actuator.
+
+    Parameters
+    ----------
+    actuator : ActuatorConfig
+        The configuration's ``[actuator]`` section.
+    dt : float
+        The control period (s).
+
+    Returns
+    -------
+    tuple of (float, int)
+        ``(lag, dead_steps)``: the lag (s), ``actuator.compensation_filter`` with the lag
+        compensation on, and ``round(actuator.dead_time / dt)``.
+    """
     if actuator.kind != "pam":
         return 0.0, 0
     lag = actuator.compensation_filter if actuator.lag_compensation else actuator.lag
@@ -229,7 +298,24 @@ def hold_radius(cfg: Config, arm: TwoLinkArm, postures: int = 25) -> tuple[float
     """The sampled-loop spectral radius of the real-time loop's hold law (``realtime.hold_kp``,
     ``hold_kd``, ``hold_ki``: PID around the inverse dynamics, through the valves' lag as the
     lead compensation leaves it and their dead time) at the worst posture within the safety
-    joint limits (M depends on the elbow angle only): ``(radius, elbow angle)``; stable below 1."""
+    joint limits (M depends on the elbow angle only): ``(radius, elbow angle)``; stable below 1.
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration: its ``realtime`` hold gains, ``safety`` joint limits,
+        ``actuator``, ``patient`` and ``simulation.dt``.
+    arm : TwoLinkArm
+        The arm whose M(q) the loop drives (plus the patient's limb when there is one).
+    postures : int, optional
+        The number of elbow angles checked, evenly spaced between the safety joint limits.
+
+    Returns
+    -------
+    tuple of float
+        ``(radius, elbow angle)``: the largest spectral radius and the elbow angle (rad) where
+        it is.
+    """
     rt, sf, a, dt = cfg.realtime, cfg.safety, cfg.actuator, cfg.simulation.dt
     lag, dead = valve_delay(a, dt)
     elbow = np.linspace(sf.joint_min[1], sf.joint_max[1], postures)
@@ -339,8 +425,23 @@ def largest_stable_beta(cfg: Config, trajectory: Trajectory, arm: TwoLinkArm, sa
     """The largest bound on beta (``controller.theta_bound``'s last entry, N m) with which
     :func:`check_stability` passes the sampled loop of ``cfg``, its other gains as configured.
 
-    None when the law has no boundary-layer term (not the in-trial AILC update, not
-    ``switching = "sat"`` with projection) or when the loop fails without it.
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+    trajectory : Trajectory
+        The desired trajectory, along which the loop is checked.
+    arm : TwoLinkArm
+        The arm whose M(q) the loop drives.
+    samples : int, optional
+        The number of postures along the trajectory checked.
+
+    Returns
+    -------
+    float or None
+        The bound (N m), to a relative 1e-6 and checked to pass. None when the law has no
+        boundary-layer term (not the in-trial AILC update, not ``switching = "sat"`` with
+        projection) or when the loop fails without it.
     """
     beta = boundary_layer_beta(cfg.controller)
     loop = _SampledLoop(cfg, trajectory, arm, samples)
@@ -354,9 +455,39 @@ def check_stability(
 ) -> StabilityReport:
     """Check ``cfg`` (a :class:`rehab_ilc.io.config.Config`); raise, warn or pass per ``mode``.
 
-    ``mode`` defaults to ``cfg.simulation.stability_check`` ("error", "warn" or "off");
-    ``samples`` postures along the trajectory are checked. The boundary layer's beta is taken
-    at its bound (module docstring: beta gets there whenever the layer cannot carry it).
+    The boundary layer's beta is taken at its bound (module docstring: beta gets there
+    whenever the layer cannot carry it).
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+    trajectory : Trajectory
+        The desired trajectory, along which the loop is checked.
+    arm : TwoLinkArm
+        The arm whose M(q) the loop drives (plus the patient's limb when there is one).
+    mode : {"error", "warn", "off"}, optional
+        What a failed check does; defaults to ``cfg.simulation.stability_check``.
+    samples : int, optional
+        The number of postures along the trajectory checked.
+
+    Returns
+    -------
+    StabilityReport
+        The worst posture's spectral radius, where it is and the gains there, the ILC learning
+        condition's radius when checked, the bound on beta counted and, when that bound is what
+        fails, the largest that passes.
+
+    Raises
+    ------
+    StabilityError
+        With ``mode = "error"``, when the loop cannot carry the gains; the message says what to
+        change.
+
+    Warns
+    -----
+    RuntimeWarning
+        The same message, with ``mode = "warn"``.
     """
     mode = mode or cfg.simulation.stability_check
     c = cfg.controller
@@ -416,7 +547,27 @@ def _beta_bound_advice(report: StabilityReport, cfg) -> str:
 def enforce_stability(report: StabilityReport, cfg: Config, mode: str | None = None) -> None:
     """Raise, warn or pass on ``report`` (of :func:`check_stability` for ``cfg``) per ``mode``
     (default ``cfg.simulation.stability_check``): apart, so that a report computed once and
-    shared (through a session's Setup) still warns every session that runs it."""
+    shared (through a session's Setup) still warns every session that runs it.
+
+    Parameters
+    ----------
+    report : StabilityReport
+        What :func:`check_stability` found.
+    cfg : Config
+        The configuration it was computed for (its messages name its entries).
+    mode : {"error", "warn", "off"}, optional
+        What a failed check does; defaults to ``cfg.simulation.stability_check``.
+
+    Raises
+    ------
+    StabilityError
+        With ``mode = "error"``, when ``report`` is not stable.
+
+    Warns
+    -----
+    RuntimeWarning
+        With ``mode = "warn"``, when ``report`` is not stable.
+    """
     mode = mode or cfg.simulation.stability_check
     if mode == "off" or report.stable:
         return

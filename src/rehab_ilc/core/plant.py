@@ -77,7 +77,24 @@ def _trig_of(trig, at, q0, q1):
 @leaf
 def plant_trig(plant, x, trig):
     """The arm's and the limb's chain_trig at state ``x`` (the arm's twice without a patient),
-    carried in ``trig`` or from libm."""
+    carried in ``trig`` or from libm.
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant's parameters (:data:`Plant`).
+    x : numpy.ndarray
+        (N_STATE,) plant state ``[q, q', q_h, q_h', P]`` (rad, rad/s, rad, rad/s, bar).
+    trig : numpy.ndarray
+        (TRIG_SIZE,) the carried sines and cosines and the angles they are of; recomputed from
+        libm (and stored) where they are not of ``x``'s angles.
+
+    Returns
+    -------
+    tuple of tuple of float
+        ``(ta, th)``: :func:`~rehab_ilc.models.arm.chain_trig` of the arm's angles and of the
+        limb's (the arm's again without a patient).
+    """
     ta = _trig_of(trig, T_ARM, x[0], x[1])
     return ta, _trig_of(trig, T_LIMB, x[4], x[5]) if plant.has_patient else ta
 
@@ -94,7 +111,13 @@ def _carry_trig(trig, at, t, q0_before, q1_before, q0, q1):
 
 
 def fresh_trig() -> np.ndarray:
-    """A ``trig`` array that matches no state: the first use computes it from libm."""
+    """A ``trig`` array that matches no state: the first use computes it from libm.
+
+    Returns
+    -------
+    numpy.ndarray
+        (TRIG_SIZE,) array of NaN.
+    """
     return np.full(TRIG_SIZE, np.nan)
 
 
@@ -108,15 +131,35 @@ def _chain_point(p, t, v0, v1):
 
 @leaf
 def plant_derivative(plant, x, u, ext, k, s, force, trig):
-    """dx/dt of the plant into row ``s`` of ``k``, for the held input ``u`` (torque (2,) or
-    pressure commands (4,)) and the external torques ``ext`` = (disturbance torque on the
-    arm (2), the patient's voluntary torque (2)), N m; ``trig`` the sines and cosines carried
-    with the state (:func:`plant_trig`).
+    """dx/dt of the plant into row ``s`` of ``k``, for the held input ``u`` and the external
+    torques ``ext``.
 
     Writes the cuff force on the robot into ``force``. Scalars and whole arrays with an index
     on purpose: creating array views in this hot path costs more than the physics. Not inlined
     into its callers: the trial loop calls it once a trial (RK4 has its own stages), and
     inlining the whole derivative a second time there cost a cold start about a second.
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant's parameters (:data:`Plant`).
+    x : numpy.ndarray
+        (N_STATE,) plant state ``[q, q', q_h, q_h', P]`` (rad, rad/s, rad, rad/s, bar).
+    u : numpy.ndarray
+        The held input: torque (2,) (N m) for an ideal actuator, or pressure commands (4,) (bar)
+        for muscles.
+    ext : tuple of float
+        The external torques ``(td0, td1, vol0, vol1)`` (N m): the disturbance torque tau_d on
+        the arm (2) and the patient's voluntary torque (2).
+    k : numpy.ndarray
+        (4, N_STATE) RK4's stage derivatives.
+    s : int
+        The row (stage) of ``k`` that receives dx/dt.
+    force : numpy.ndarray
+        (2,) output: receives the cuff force on the robot (N), zero without a patient.
+    trig : numpy.ndarray
+        (TRIG_SIZE,) the sines and cosines carried with the state (:func:`plant_trig`), updated
+        in place.
     """
     ta, th = plant_trig(plant, x, trig)
     if not plant.has_patient and plant.actuator != PAM:
@@ -135,9 +178,33 @@ def plant_derivative(plant, x, u, ext, k, s, force, trig):
 
 @leaf_inline
 def plant_derivative_trig(plant, x, u, ext, k, s, force, ta, th):
-    """:func:`plant_derivative` with the sines and cosines of the arm's (``ta``) and the
-    limb's (``th``) angles given (:func:`~rehab_ilc.models.arm.chain_trig`): RK4 rotates them
-    from stage to stage instead of calling libm a dozen times per stage."""
+    """:func:`plant_derivative` with the sines and cosines of the arm's and the limb's angles
+    given: RK4 rotates them from stage to stage instead of calling libm a dozen times per stage.
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant's parameters (:data:`Plant`).
+    x : numpy.ndarray
+        (N_STATE,) plant state ``[q, q', q_h, q_h', P]`` (rad, rad/s, rad, rad/s, bar).
+    u : numpy.ndarray
+        The held input: torque (2,) (N m) for an ideal actuator, or pressure commands (4,) (bar)
+        for muscles.
+    ext : tuple of float
+        The external torques ``(td0, td1, vol0, vol1)`` (N m): the disturbance torque tau_d on
+        the arm (2) and the patient's voluntary torque (2).
+    k : numpy.ndarray
+        (4, N_STATE) RK4's stage derivatives.
+    s : int
+        The row (stage) of ``k`` that receives dx/dt.
+    force : numpy.ndarray
+        (2,) output: receives the cuff force on the robot (N), zero without a patient.
+    ta : tuple of float
+        (6,) :func:`~rehab_ilc.models.arm.chain_trig` of the arm's angles in ``x``.
+    th : tuple of float
+        (6,) :func:`~rehab_ilc.models.arm.chain_trig` of the limb's angles in ``x`` (not read
+        without a patient).
+    """
     td0, td1, vol0, vol1 = ext
     if plant.actuator == PAM:
         t0, t1 = pam_torque(plant.pam, plant.tl_gain, x[8], x[9], x[10], x[11], x[0], x[1])
@@ -177,8 +244,24 @@ def plant_derivative_trig(plant, x, u, ext, k, s, force, ta, th):
 
 @leaf
 def contact_force(plant, x, ta, th):
-    """The cuff force on the robot (N) in state ``x``, as a pair (zero without a patient);
-    ``ta``, ``th`` the arm's and the limb's chain_trig at ``x`` (:func:`plant_trig`)."""
+    """The cuff force on the robot (N) in state ``x``, as a pair (zero without a patient).
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant's parameters (:data:`Plant`).
+    x : numpy.ndarray
+        (N_STATE,) plant state ``[q, q', q_h, q_h', P]`` (rad, rad/s, rad, rad/s, bar).
+    ta : tuple of float
+        (6,) the arm's chain_trig at ``x`` (:func:`plant_trig`).
+    th : tuple of float
+        (6,) the limb's chain_trig at ``x`` (:func:`plant_trig`).
+
+    Returns
+    -------
+    tuple of float
+        The force ``F`` (N), x and y: :func:`~rehab_ilc.models.contact.cuff_force`.
+    """
     if not plant.has_patient:
         return 0.0, 0.0
     pr0, pr1, vr0, vr1, _, _, _, _ = _chain_point(plant.arm, ta, x[2], x[3])
@@ -189,11 +272,37 @@ def contact_force(plant, x, ta, th):
 @leaf_inline
 def rk4_step(plant, x, u, ext, h, k, xt, force, trig):
     """One RK4 step of ``h`` seconds, the input ``u`` and the external torques ``ext`` held
-    (:func:`plant_derivative`); ``k[0]`` keeps the derivative at the start (q'' to log).
-    ``trig`` carries the sines and cosines of the angles (:func:`plant_trig`) from step to step.
+    (:func:`plant_derivative`).
 
     Only the states in use are stepped: the arm's four alone for an ideal actuator without a
-    patient (the others stay exactly as they are, their derivative being zero)."""
+    patient (the others stay exactly as they are, their derivative being zero).
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant's parameters (:data:`Plant`).
+    x : numpy.ndarray
+        (N_STATE,) plant state ``[q, q', q_h, q_h', P]`` (rad, rad/s, rad, rad/s, bar), advanced
+        in place.
+    u : numpy.ndarray
+        The held input: torque (2,) (N m) for an ideal actuator, or pressure commands (4,) (bar)
+        for muscles.
+    ext : tuple of float
+        The external torques ``(td0, td1, vol0, vol1)`` (N m): the disturbance torque tau_d on
+        the arm (2) and the patient's voluntary torque (2).
+    h : float
+        The step (s).
+    k : numpy.ndarray
+        (4, N_STATE) the stages' derivatives; ``k[0]`` keeps the derivative at the start (q'' to log).
+    xt : numpy.ndarray
+        (N_STATE,) scratch for a stage's state.
+    force : numpy.ndarray
+        (2,) scratch for the stages' cuff force on the robot (N): left at the last stage's (zero
+        without a patient), not written for the arm alone with a torque actuator.
+    trig : numpy.ndarray
+        (TRIG_SIZE,) carries the sines and cosines of the angles (:func:`plant_trig`) from step
+        to step: read at the start, left at the step's end.
+    """
     ta0, th0 = plant_trig(plant, x, trig)
     if not plant.has_patient and plant.actuator != PAM:
         _rk4_arm(plant.arm_dyn, x, u[0] - ext[0], u[1] - ext[1], h, k, ta0, trig)
@@ -252,6 +361,20 @@ def _rk4_arm(d, x, t0, t1, h, k, t, trig):
 
 @leaf
 def quantize(x, quantum):
+    """``x`` rounded to the nearest multiple of ``quantum`` (a sensor's resolution).
+
+    Parameters
+    ----------
+    x : float
+        The value (rad or rad/s).
+    quantum : float
+        The resolution, in the units of ``x``; 0 or less is none.
+
+    Returns
+    -------
+    float
+        ``quantum * floor(x/quantum + 0.5)``, or ``x`` itself without a quantum.
+    """
     if quantum > 0.0:
         return quantum * math.floor(x / quantum + 0.5)
     return x
@@ -260,11 +383,33 @@ def quantize(x, quantum):
 @leaf_inline
 def sense(plant, sensors, x, trig, first, noise, force, f_filt, meas):
     """The sensors at one instant of the plant state ``x``: the true contact force into
-    ``force``, its measurement ``f_m`` (offset, noise, first-order low-pass with state
-    ``f_filt``, started at the sample itself when ``first``), the measured angles ``q_m`` and
-    velocities ``qd_m`` (noise, then quantised); ``meas`` = ``(q_m, qd_m, f_m)`` (2,) each,
-    ``noise`` = ``(nq0, nq1, nqd0, nqd1, nf0, nf1)``. The simulated device of the real-time
-    loop and the rig measure with this same function. ``trig``: :func:`plant_trig`'s."""
+    ``force``, its measurement ``f_m`` (offset, noise, first-order low-pass), the measured
+    angles ``q_m`` and velocities ``qd_m`` (noise, then quantised). The simulated device of
+    the real-time loop and the rig measure with this same function.
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant's parameters (:data:`Plant`).
+    sensors : Sensors
+        The sensors' parameters (:data:`Sensors`).
+    x : numpy.ndarray
+        (N_STATE,) plant state ``[q, q', q_h, q_h', P]`` (rad, rad/s, rad, rad/s, bar).
+    trig : numpy.ndarray
+        (TRIG_SIZE,) the carried sines and cosines, :func:`plant_trig`'s.
+    first : bool
+        The first sample: the force's low-pass starts at the sample itself.
+    noise : tuple of float
+        ``(nq0, nq1, nqd0, nqd1, nf0, nf1)``: this sample's noise on the angles (rad), the
+        velocities (rad/s) and the force (N).
+    force : numpy.ndarray
+        (2,) output: receives the true contact force (N), zero without a patient.
+    f_filt : numpy.ndarray
+        (2,) the force low-pass's state (N), updated in place.
+    meas : tuple of numpy.ndarray
+        ``(q_m, qd_m, f_m)``, (2,) each: receive the measured angles (rad), velocities (rad/s)
+        and contact force (N, zero without a patient).
+    """
     nq0, nq1, nqd0, nqd1, nf0, nf1 = noise
     q_m, qd_m, f_m = meas
     if plant.has_patient:
@@ -288,9 +433,24 @@ def sense(plant, sensors, x, trig, first, noise, force, f_filt, meas):
 @leaf
 def raw_force_norm(sensors, force, nf0, nf1):
     """The magnitude (N) of the force sensor's unfiltered reading: the true contact force
-    ``force`` (2,) plus the sensor's offset and this sample's noise ``nf0, nf1``, before the
-    low-pass of :func:`sense`. What the limit checks read: the filter slows the force the law
-    acts on, and a check behind it would see a rising force late, or never."""
+    plus the sensor's offset and this sample's noise, before the low-pass of :func:`sense`.
+    What the limit checks read: the filter slows the force the law acts on, and a check
+    behind it would see a rising force late, or never.
+
+    Parameters
+    ----------
+    sensors : Sensors
+        The sensors' parameters (:data:`Sensors`).
+    force : numpy.ndarray
+        (2,) the true contact force (N).
+    nf0, nf1 : float
+        This sample's force noise (N), x and y.
+
+    Returns
+    -------
+    float
+        The norm of the raw reading (N).
+    """
     r0 = force[0] + sensors.force_offset[0] + nf0
     r1 = force[1] + sensors.force_offset[1] + nf1
     return math.sqrt(r0 * r0 + r1 * r1)
@@ -299,11 +459,27 @@ def raw_force_norm(sensors, force, nf0, nf1):
 @leaf
 def sense_raw(plant, sensors, x, force, noise, raw):
     """The fast channel beside :func:`sense`'s measurement, into ``raw`` (6,): the angles and
-    velocities with their noise but not quantised (rad, rad/s), and the force sensor's reading
-    before its low-pass (N, x and y; zero without a patient), from the true state ``x`` and
-    the true force ``force`` :func:`sense` left. ``noise`` as :func:`sense` takes it. What a
-    redundant sensor gives the limit checks (the supervisor's and the rig's): a quantum or a
-    filter that the law's measurement goes through cannot hide a limit from them."""
+    velocities with their noise but not quantised, and the force sensor's reading before its
+    low-pass. What a redundant sensor gives the limit checks (the supervisor's and the rig's):
+    a quantum or a filter that the law's measurement goes through cannot hide a limit from them.
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant's parameters (:data:`Plant`).
+    sensors : Sensors
+        The sensors' parameters (:data:`Sensors`).
+    x : numpy.ndarray
+        (N_STATE,) the true plant state.
+    force : numpy.ndarray
+        (2,) the true contact force (N) :func:`sense` left.
+    noise : tuple of float
+        ``(nq0, nq1, nqd0, nqd1, nf0, nf1)``, as :func:`sense` takes it: this sample's noise on
+        the angles (rad), the velocities (rad/s) and the force (N).
+    raw : numpy.ndarray
+        (6,) output: receives ``[q1, q2, q1', q2', F_x, F_y]`` (rad, rad/s, N; the force zero
+        without a patient).
+    """
     nq0, nq1, nqd0, nqd1, nf0, nf1 = noise
     raw[0] = x[0] + nq0
     raw[1] = x[1] + nq1
@@ -320,7 +496,21 @@ def sense_raw(plant, sensors, x, force, noise, raw):
 @leaf_inline
 def valves_apply(plant, i, p_cmd, delay, u):
     """The valves' dead time: this period's command enters the ring buffer ``delay``, and the
-    one sent ``dead_steps`` periods ago comes out into ``u`` (bar)."""
+    one sent ``dead_steps`` periods ago comes out into ``u`` (bar).
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant's parameters (:data:`Plant`): its ``dead_steps``.
+    i : int
+        The period's index (the ring buffer's position).
+    p_cmd : numpy.ndarray
+        (4,) this period's valve commands (bar).
+    delay : numpy.ndarray
+        (dead_steps + 1, 4) the ring buffer of the commands sent (bar), updated in place.
+    u : numpy.ndarray
+        (4,) output: receives the commands that reach the valves this period (bar).
+    """
     ring = plant.dead_steps + 1
     for c in range(4):
         delay[i % ring, c] = p_cmd[c]

@@ -68,7 +68,19 @@ def exercise_frequency(cfg) -> float:
     """The highest frequency (Hz) of what the exercise drives: the trajectory (the sinusoid's
     frequency; one move per duration for a minimum-jerk reach; the via points per duration for a
     periodic spline), and where their amplitude is not zero the target force, the patient's
-    voluntary torque and the repeating disturbance."""
+    voluntary torque and the repeating disturbance.
+
+    Parameters
+    ----------
+    cfg : Config
+        The configuration (its ``trajectory``, ``impedance``, ``patient`` and ``disturbance``
+        sections; the patient's voluntary torque counts only with ``patient.enabled``).
+
+    Returns
+    -------
+    float
+        The highest of those frequencies (Hz).
+    """
     t = cfg.trajectory
     if t.kind == "paper_sinusoid":
         f = t.frequency
@@ -234,7 +246,24 @@ class ControllerConfig(_Section):
         return v
 
     def gamma_matrix(self, m: int) -> np.ndarray:
-        """Gamma as an (m, m) matrix from a scalar, a diagonal list or a full matrix."""
+        """Gamma as an (m, m) matrix from a scalar, a diagonal list or a full matrix.
+
+        Parameters
+        ----------
+        m : int
+            The number of parameters theta of the regressor phi (``controller.regressor``).
+
+        Returns
+        -------
+        numpy.ndarray
+            (m, m) learning gain Gamma: the scalar times the identity, the diagonal list on the
+            diagonal, or the full matrix as given.
+
+        Raises
+        ------
+        ConfigError
+            A diagonal list does not have m entries, or the matrix is not (m, m).
+        """
         import numpy as np
 
         g = self.gamma
@@ -255,7 +284,23 @@ class ControllerConfig(_Section):
         return mat
 
     def theta_bound_vector(self, m: int) -> np.ndarray:
-        """The bound on each theta estimate as an (m,) array, from a scalar or a list of m entries."""
+        """The bound on each theta estimate as an (m,) array, from a scalar or a list of m entries.
+
+        Parameters
+        ----------
+        m : int
+            The number of parameters theta of the regressor phi (``controller.regressor``).
+
+        Returns
+        -------
+        numpy.ndarray
+            (m,) bound on each theta estimate (``controller.theta_bound``; a scalar is repeated).
+
+        Raises
+        ------
+        ConfigError
+            A list does not have m entries.
+        """
         import numpy as np
 
         b = self.theta_bound
@@ -605,22 +650,50 @@ class Config(_Section):
         return self
 
     def arm_model(self) -> TwoLinkArm:
-        """The robot arm of ``[arm]`` as a :class:`~rehab_ilc.models.arm.TwoLinkArm` (SI units)."""
+        """The robot arm of ``[arm]`` as a :class:`~rehab_ilc.models.arm.TwoLinkArm` (SI units).
+
+        Returns
+        -------
+        TwoLinkArm
+            The arm with ``[arm]``'s masses (kg), lengths (m), centres of mass (m), inertias
+            (kg m^2) and gravity (m/s^2).
+        """
         from ..models.arm import TwoLinkArm
 
         a = self.arm
         return TwoLinkArm(masses=a.masses, lengths=a.lengths, com=a.com, inertias=a.inertias, gravity=a.gravity)
 
     def to_dict(self) -> dict:
-        """The configuration as plain data (what ``config.toml`` holds; None for optional keys unset)."""
+        """The configuration as plain data (what ``config.toml`` holds; None for optional keys unset).
+
+        Returns
+        -------
+        dict
+            One dict per section, of JSON-compatible values.
+        """
         return self.model_dump(mode="json")
 
     def replace(self, **changes: Any) -> Config:
-        """A new, validated configuration with ``changes`` applied, by dotted key:
-        ``cfg.replace(**{"simulation.dt": 1e-3, "controller.kp": [10, 10]})``; a section's
-        name takes a dict of its keys (``cfg.replace(noise={"seed": 3})``). None puts an
-        optional key to None (off). Raises :class:`ConfigError` naming the field, as a config
-        file's error does."""
+        """A new, validated configuration with ``changes`` applied, by dotted key.
+
+        Parameters
+        ----------
+        **changes : Any
+            Values by dotted key: ``cfg.replace(**{"simulation.dt": 1e-3, "controller.kp": [10, 10]})``;
+            a section's name takes a dict of its keys, merged into the section
+            (``cfg.replace(noise={"seed": 3})``). None puts an optional key to None (off).
+
+        Returns
+        -------
+        Config
+            The validated configuration; this one is left as it is.
+
+        Raises
+        ------
+        ConfigError
+            A key is not a dotted config key or names no section, or a value is invalid: a
+            :class:`ConfigError` naming the field, as a config file's error does.
+        """
         data = self.to_dict()
         for key, value in changes.items():
             parts = key.split(".")
@@ -640,12 +713,34 @@ class Config(_Section):
 
 
 def available_presets() -> list[str]:
-    """The names of the bundled presets (``--preset``), sorted."""
+    """The names of the bundled presets (``--preset``), sorted.
+
+    Returns
+    -------
+    list of str
+        The presets' names (the stems of ``rehab_ilc/presets/*.toml``), sorted.
+    """
     return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
 
 
 def preset_dict(name: str) -> dict:
-    """The raw data of preset ``name`` (its TOML, with ``preset`` set to the name)."""
+    """The raw data of preset ``name`` (its TOML, with ``preset`` set to the name).
+
+    Parameters
+    ----------
+    name : str
+        The preset's name (one of :func:`available_presets`).
+
+    Returns
+    -------
+    dict
+        The preset's TOML data, with ``preset`` set to the name; not validated.
+
+    Raises
+    ------
+    ConfigError
+        No bundled preset has that name (the message suggests a close one and lists them all).
+    """
     path = PRESET_DIR / f"{name}.toml"
     if not path.is_file():
         import difflib
@@ -661,7 +756,21 @@ def preset_dict(name: str) -> dict:
 
 
 def deep_merge(base: dict, over: dict) -> dict:
-    """``over`` on top of ``base``; a value of None removes the key (back to its default)."""
+    """``over`` on top of ``base``; a value of None removes the key (back to its default).
+
+    Parameters
+    ----------
+    base : dict
+        The data merged onto; not modified.
+    over : dict
+        The data that wins: nested dicts merge key by key, any other value replaces the one in
+        ``base``, and None removes the key.
+
+    Returns
+    -------
+    dict
+        The merged data (a deep copy: it shares nothing with either input).
+    """
     out = copy.deepcopy(base)
     for k, v in over.items():
         if v is None:
@@ -679,6 +788,22 @@ def parse_set(item: str) -> dict:
     A bare word is a string (``controller.kind=pd``, ``simulation.keep_trials=none``). TOML
     has no null: to put a key back to its default (for optional features such as
     ``controller.q_filter_cutoff``, off) use ``--unset`` (:func:`load_config`'s ``unset``).
+
+    Parameters
+    ----------
+    item : str
+        One ``--set`` item, ``dotted.key=value``.
+
+    Returns
+    -------
+    dict
+        The nested data the item sets, ready for :func:`deep_merge`; not validated.
+
+    Raises
+    ------
+    ConfigError
+        No ``=``, an empty key or key part, a key of too many dotted parts, or a value nested
+        too deep or an integer too long.
     """
     if "=" not in item:
         raise ConfigError(f"--set: expected dotted.key=value, got {item!r}")
@@ -794,7 +919,20 @@ def _format_validation_error(err: ValidationError) -> str:
 
 def join_errors(lines: list[str], shown: int = 5) -> str:
     """The first ``shown`` of ``lines`` joined by "; ", and how many more there are (a list of
-    thousands of bad entries is one short line, not thousands)."""
+    thousands of bad entries is one short line, not thousands).
+
+    Parameters
+    ----------
+    lines : list of str
+        The error messages, one per bad entry.
+    shown : int, optional
+        How many of them the line shows.
+
+    Returns
+    -------
+    str
+        One line, ending ``; and N more`` when some were left out.
+    """
     more = len(lines) - shown
     return "; ".join(lines[:shown]) + (f"; and {more} more" if more > 0 else "")
 
@@ -810,7 +948,24 @@ def _section_model(path: str) -> type[BaseModel] | None:
 
 
 def validate(data: dict) -> Config:
-    """Config from a plain dict, raising :class:`ConfigError` naming every bad field."""
+    """Config from a plain dict, raising :class:`ConfigError` naming every bad field.
+
+    Parameters
+    ----------
+    data : dict
+        The configuration as plain data (as :meth:`Config.to_dict` gives or a TOML file holds).
+
+    Returns
+    -------
+    Config
+        The validated configuration.
+
+    Raises
+    ------
+    ConfigError
+        A value is invalid or a key unknown; one line naming each bad field, its allowed range
+        and the value given.
+    """
     try:
         return Config.model_validate(data)
     except ValidationError as err:
@@ -827,9 +982,29 @@ def load_config(
 ) -> Config:
     """Resolve defaults < preset < file < overrides into a validated :class:`Config`.
 
-    ``overrides``: ``dotted.key=value`` items (:func:`parse_set`); ``unset``: dotted keys put
-    back to their defaults (whatever the preset or the file set), which must not also be
-    overridden.
+    Parameters
+    ----------
+    path : path-like, optional
+        A TOML config file, merged on the preset.
+    preset : str, optional
+        A bundled preset's name (:func:`available_presets`).
+    overrides : list of str, optional
+        ``dotted.key=value`` items (:func:`parse_set`), merged last, in order.
+    unset : list of str, optional
+        Dotted keys put back to their defaults (whatever the preset or the file set), which must
+        not also be overridden.
+
+    Returns
+    -------
+    Config
+        The validated configuration.
+
+    Raises
+    ------
+    ConfigError
+        An unknown preset; a file missing, unreadable, not UTF-8, not valid TOML or too large
+        or nested too deep; a bad ``--set`` item or ``--unset`` key, or a key both set and
+        unset; an invalid value or unknown key.
     """
     data: dict = {}
     if preset:

@@ -48,7 +48,7 @@ DESCRIPTIONS = {
     "simulation.iterations": "trials in the session",
     "simulation.initial_error": "added to the desired initial angles at every trial (rad)",
     "simulation.initial_velocity_error": "added to the desired initial velocities at every trial (rad/s)",
-    "simulation.max_error": "divergence bound on \\",
+    "simulation.max_error": "divergence bound: a trial whose angle error q_d - q exceeds it at either joint is cut as diverged (rad)",
     "simulation.stability_check": "`error`, `warn`, `off`",
     "simulation.keep_trials": "full time series kept for `all`, `none`, `ends` (first and last) or every n-th trial",
     "simulation.max_memory": "bytes a session's time series may take (refused beyond, before allocating)",
@@ -242,19 +242,39 @@ def _default(field) -> str:
 
 
 def sections():
-    """``(section name, its model)`` of every section of :class:`~rehab_ilc.io.config.Config`."""
+    """``(section name, its model)`` of every section of :class:`~rehab_ilc.io.config.Config`.
+
+    Returns
+    -------
+    list of tuple
+        ``(name, model)`` pairs: each section's key (str) and its pydantic model class, in the
+        order of the fields of :class:`~rehab_ilc.io.config.Config`.
+    """
     from .config import Config
 
     return [(name, f.annotation) for name, f in Config.model_fields.items() if hasattr(f.annotation, "model_fields")]
 
 
 def keys() -> list[str]:
-    """Every dotted key of the configuration models."""
+    """Every dotted key of the configuration models.
+
+    Returns
+    -------
+    list of str
+        ``section.key`` for every field of every section, in the models' order.
+    """
     return [f"{name}.{key}" for name, model in sections() for key in model.model_fields]
 
 
 def reference_markdown() -> str:
-    """The configuration reference page."""
+    """The configuration reference page.
+
+    Returns
+    -------
+    str
+        The Markdown of ``docs/configuration.md``: the introduction, then per section a table of
+        every key's type, allowed values, default and meaning.
+    """
     from ..control.registry import LAWS
 
     out = [INTRO]

@@ -40,7 +40,22 @@ class Cell:
 
 
 def agg_figure(figsize: tuple[float, float], dpi: float, **kw: Any) -> Figure:
-    """A matplotlib Figure on the Agg canvas (no pyplot: no global state, nothing needs a screen)."""
+    """A matplotlib Figure on the Agg canvas (no pyplot: no global state, nothing needs a screen).
+
+    Parameters
+    ----------
+    figsize : tuple of float
+        ``(width, height)`` of the figure in inches.
+    dpi : float
+        The figure's resolution (dots per inch).
+    **kw : Any
+        Further keyword arguments of :class:`matplotlib.figure.Figure`.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure, attached to a ``FigureCanvasAgg``.
+    """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -50,8 +65,24 @@ def agg_figure(figsize: tuple[float, float], dpi: float, **kw: Any) -> Figure:
 
 
 def figure_img(fig: Figure, alt: str, dpi: float) -> Markup:
-    """``fig`` as an inline PNG ``<img>`` (``alt`` escaped), ready for a template; the figure
-    is cleared (its memory freed) afterwards."""
+    """``fig`` as an inline PNG ``<img>``, ready for a template; the figure is cleared (its
+    memory freed) afterwards.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure to inline (on a canvas, as :func:`agg_figure` makes it).
+    alt : str
+        The image's ``alt`` text (escaped).
+    dpi : float
+        The PNG's resolution (dots per inch).
+
+    Returns
+    -------
+    markupsafe.Markup
+        ``<img src="data:image/png;base64,...">`` with the PNG as its data, not escaped again by a
+        template.
+    """
     from markupsafe import Markup
 
     buf = io.BytesIO()

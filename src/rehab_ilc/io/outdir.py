@@ -69,8 +69,17 @@ def _absolute(out) -> Path:
 
 
 def write_marker(directory, what: str = "output") -> None:
-    """Mark ``directory`` as written by rehab-ilc (:data:`MARKER`); ``what`` names the command's
-    kind of result (``simulate``, ``study``, ...)."""
+    """Mark ``directory`` as written by rehab-ilc (:data:`MARKER`).
+
+    The marker is one line of JSON (writer, release, ``what``, host), fsynced.
+
+    Parameters
+    ----------
+    directory : path-like
+        An existing directory; a marker already in it is overwritten.
+    what : str, optional
+        The command's kind of result (``simulate``, ``study``, ...).
+    """
     from importlib.metadata import PackageNotFoundError, version
 
     try:
@@ -89,7 +98,19 @@ def write_marker(directory, what: str = "output") -> None:
 
 def has_marker(directory) -> bool:
     """Whether ``directory`` is a real directory (not a link) holding rehab-ilc's marker: a
-    regular file (not a link) whose JSON names rehab_ilc as its writer."""
+    regular file (not a link) whose JSON names rehab_ilc as its writer.
+
+    Parameters
+    ----------
+    directory : path-like
+        The directory to check; it need not exist.
+
+    Returns
+    -------
+    bool
+        True when it carries the marker; False otherwise, or when it or the marker cannot be
+        read or parsed.
+    """
     directory = Path(directory)
     try:
         if not stat.S_ISDIR(os.lstat(directory).st_mode):
@@ -106,7 +127,15 @@ def has_marker(directory) -> bool:
 
 def mark_output_dir(directory, what: str) -> None:
     """Create ``directory`` (and its parents) if absent and mark it as rehab-ilc's, for a
-    command that fills its ``--out`` in place (a study, a tuning, a recording)."""
+    command that fills its ``--out`` in place (a study, a tuning, a recording).
+
+    Parameters
+    ----------
+    directory : path-like
+        The output directory; a marker already in it is left as it is.
+    what : str
+        The command's kind of result, written into the marker (:func:`write_marker`).
+    """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     if not has_marker(directory):
@@ -115,7 +144,23 @@ def mark_output_dir(directory, what: str) -> None:
 
 def refuse_link(out) -> Path:
     """Refuse an ``--out`` that is a symbolic link (:class:`OutputDirError`); return it as the
-    absolute path the renames act on (its parent's links resolved, its last component kept)."""
+    absolute path the renames act on (its parent's links resolved, its last component kept).
+
+    Parameters
+    ----------
+    out : path-like
+        The ``--out`` location.
+
+    Returns
+    -------
+    pathlib.Path
+        The absolute path of ``out``.
+
+    Raises
+    ------
+    OutputDirError
+        ``out`` is a symbolic link.
+    """
     real = _absolute(out)
     if real.is_symlink():
         raise OutputDirError(
@@ -157,12 +202,32 @@ def _nearest_existing(path: Path) -> Path:
 def check_output_dir(out, overwrite: bool = False, can_overwrite: bool = True) -> Path:
     """Refuse an output location before any work starts; return it as a :class:`Path`.
 
-    ``out`` may be absent (it and its missing parents are created when the result is
-    written) or an empty directory; a non-empty one only with ``overwrite`` (and
-    ``can_overwrite``: False for a command that offers no ``--overwrite``, whose message then
-    does not suggest it). Its parent, or the nearest existing ancestor, and ``out`` itself if
-    it exists, must accept a new directory: that is tried, not guessed from permissions.
-    Raises :class:`OutputDirError`, one line naming ``--out``.
+    Its parent, or the nearest existing ancestor, and ``out`` itself if it exists, must accept
+    a new directory: that is tried, not guessed from permissions.
+
+    Parameters
+    ----------
+    out : path-like
+        The ``--out`` location: absent (it and its missing parents are created when the result
+        is written), an empty directory (or one holding only the marker), or a non-empty one
+        rehab-ilc wrote, with ``overwrite``.
+    overwrite : bool, optional
+        Accept a non-empty directory that carries :data:`MARKER`, to be replaced whole (never
+        the current, home or root directory or one holding the current one).
+    can_overwrite : bool, optional
+        False for a command that offers no ``--overwrite``: a non-empty directory is then
+        refused whatever ``overwrite`` says, and the message does not suggest it.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out`` as a :class:`Path` (as given, not made absolute).
+
+    Raises
+    ------
+    OutputDirError
+        The location cannot be used (a link, a file, unreadable, not empty, not rehab-ilc's,
+        not writable); one line naming ``--out``.
     """
     shown = out
     out = Path(out)
@@ -224,7 +289,13 @@ def _fsync_path(path: Path, directory: bool = False) -> None:
 
 def fsync_tree(root) -> None:
     """fsync every file and directory under ``root`` (and ``root``): on disk, not only in the
-    page cache, before a rename makes them the result."""
+    page cache, before a rename makes them the result.
+
+    Parameters
+    ----------
+    root : path-like
+        The directory tree to sync; symbolic links in it are not followed.
+    """
     root = Path(root)
     for dirpath, _dirnames, filenames in os.walk(root):
         for name in filenames:
@@ -353,8 +424,28 @@ def atomic_output_dir(out, overwrite: bool = False) -> Iterator[Path]:
 
     On a normal exit the files in ``tmp`` are fsynced and ``tmp`` becomes ``out`` (see the
     module docstring for how an existing ``out`` is replaced); on an exception ``tmp`` is
-    removed and ``out`` is left as it was. Refuses as :func:`check_output_dir` does, raising
-    :class:`OutputDirError` before yielding.
+    removed and ``out`` is left as it was.
+
+    Parameters
+    ----------
+    out : path-like
+        The ``--out`` directory the result becomes.
+    overwrite : bool, optional
+        Replace an existing non-empty ``out`` that rehab-ilc wrote (:data:`MARKER`), after the
+        new result is complete.
+
+    Yields
+    ------
+    pathlib.Path
+        The temporary, marked sibling directory (``.<name>.tmp-<pid>-<random>``) to write the
+        whole result into.
+
+    Raises
+    ------
+    OutputDirError
+        Refuses as :func:`check_output_dir` does, before yielding; or, on exit, ``out`` was
+        filled or replaced by something not rehab-ilc's while the command ran (the new result
+        is then kept in ``tmp``).
     """
     check_output_dir(out, overwrite)
     real = _absolute(out)
@@ -381,7 +472,19 @@ def atomic_output_dir(out, overwrite: bool = False) -> Iterator[Path]:
 def atomic_file(path) -> Iterator[Path]:
     """``with atomic_file(path) as tmp: write tmp``: on a normal exit ``tmp`` is fsynced and
     replaces ``path`` in one step (:func:`os.replace`), so ``path`` is the old file or the
-    whole new one, never a part; on an exception ``tmp`` is removed."""
+    whole new one, never a part; on an exception ``tmp`` is removed.
+
+    Parameters
+    ----------
+    path : path-like
+        The file to replace (or create); its directory must exist.
+
+    Yields
+    ------
+    pathlib.Path
+        The temporary file to write, ``.<name>.tmp-<random>`` in the same directory (not yet
+        created).
+    """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{secrets.token_hex(4)}")
     try:
@@ -398,6 +501,14 @@ def atomic_file(path) -> Iterator[Path]:
 
 
 def write_text_atomic(path, text: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` through :func:`atomic_file`."""
+    """Write ``text`` (UTF-8) to ``path`` through :func:`atomic_file`.
+
+    Parameters
+    ----------
+    path : path-like
+        The file to replace (or create).
+    text : str
+        Its whole new contents.
+    """
     with atomic_file(path) as tmp:
         tmp.write_text(text, encoding="utf-8")

@@ -47,7 +47,19 @@ def _drop_none(d):
 
 
 def config_toml(cfg: Config) -> str:
-    """The resolved configuration as TOML (keys left at None are omitted: TOML has no null)."""
+    """The resolved configuration as TOML (keys left at None are omitted: TOML has no null).
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+
+    Returns
+    -------
+    str
+        The TOML text (``config.toml``), which :func:`~rehab_ilc.io.config.load_config` reads
+        back into the same configuration.
+    """
     import tomli_w
 
     return tomli_w.dumps(_drop_none(cfg.to_dict()))
@@ -57,7 +69,16 @@ def write_netcdf(result: SessionResult, path: str | os.PathLike[str]) -> None:
     """``results.nc`` of ``result`` with netCDF4 itself: what
     :func:`~rehab_ilc.simulation.datasets.session_dataset` ``(result).to_netcdf``
     writes, variable for variable, as :func:`open_results` reads it back (tested), without
-    importing xarray and pandas (half a second of every ``rehab-ilc simulate``)."""
+    importing xarray and pandas (half a second of every ``rehab-ilc simulate``).
+
+    Parameters
+    ----------
+    result : SessionResult
+        The session whose data, coordinates and attributes are written.
+    path : path-like
+        The netCDF-4 file to write (created or truncated, not atomically: see
+        :func:`write_results`).
+    """
     import netCDF4
 
     data, coords, attrs = dataset_parts(result)
@@ -91,7 +112,20 @@ def write_netcdf(result: SessionResult, path: str | os.PathLike[str]) -> None:
 
 def write_summary(result: SessionResult, out_dir: str | os.PathLike[str]) -> Path:
     """``summary.json`` of ``result`` in ``out_dir``, replaced in one step (the old file or the
-    whole new one, never a part)."""
+    whole new one, never a part).
+
+    Parameters
+    ----------
+    result : SessionResult
+        The session; its ``summary()`` is written as indented JSON.
+    out_dir : path-like
+        An existing directory.
+
+    Returns
+    -------
+    pathlib.Path
+        The path of ``summary.json``.
+    """
     from .outdir import write_text_atomic
 
     path = Path(out_dir) / "summary.json"
@@ -100,7 +134,20 @@ def write_summary(result: SessionResult, out_dir: str | os.PathLike[str]) -> Pat
 
 
 def write_results(result: SessionResult, out_dir: str | os.PathLike[str]) -> Path:
-    """``results.nc`` of ``result`` in ``out_dir``, replaced in one step like :func:`write_summary`."""
+    """``results.nc`` of ``result`` in ``out_dir``, replaced in one step like :func:`write_summary`.
+
+    Parameters
+    ----------
+    result : SessionResult
+        The session, written by :func:`write_netcdf`.
+    out_dir : path-like
+        An existing directory.
+
+    Returns
+    -------
+    pathlib.Path
+        The path of ``results.nc``.
+    """
     from .outdir import atomic_file
 
     path = Path(out_dir) / "results.nc"
@@ -116,6 +163,21 @@ def write_outputs(result: SessionResult, out_dir: str | os.PathLike[str], figure
     into in place (a real-time recording) never holds part of one. A command that writes a
     fresh result writes it into :func:`rehab_ilc.io.outdir.atomic_output_dir`'s temporary
     directory instead, so that the whole directory is one run's.
+
+    Parameters
+    ----------
+    result : SessionResult
+        The session to write; its ``config`` becomes ``config.toml``.
+    out_dir : path-like
+        The output directory, created with its parents if absent.
+    figures : bool, optional
+        Also draw the session's figures (and, with a patient, the interaction figures) into
+        ``out_dir``.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_dir`` as a :class:`~pathlib.Path`.
     """
     from .outdir import write_text_atomic
 
@@ -135,7 +197,18 @@ def write_outputs(result: SessionResult, out_dir: str | os.PathLike[str], figure
 
 
 def open_results(path: str | os.PathLike[str]) -> xr.Dataset:
-    """Open a ``results.nc`` written by :func:`write_outputs` as an xarray Dataset."""
+    """Open a ``results.nc`` written by :func:`write_outputs` as an xarray Dataset.
+
+    Parameters
+    ----------
+    path : path-like
+        The ``results.nc`` file.
+
+    Returns
+    -------
+    xarray.Dataset
+        Its variables, coordinates and attributes, loaded into memory (the file is closed).
+    """
     import xarray as xr
 
     return xr.load_dataset(path, engine="netcdf4")

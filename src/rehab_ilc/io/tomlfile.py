@@ -43,8 +43,16 @@ _LONG_INTEGER = re.compile(r"(?<![\w.])[+-]?(?:\d_?){" + str(MAX_INT_DIGITS + 1)
 
 class TomlLimitError(ValueError):
     """TOML that Python cannot read safely: nested too deep, an integer too long, a file too
-    large. ``what`` says what is wrong, ``where`` where (``"line 3 (controller.kp)"``, a dotted
-    key, or ``""``); the message is both, on one line."""
+    large. The message is both ``where`` and ``what``, on one line (``"where: what"``, or
+    ``what`` alone when ``where`` is empty); both are kept as attributes.
+
+    Parameters
+    ----------
+    what : str
+        What is wrong.
+    where : str, optional
+        Where: ``"line 3 (controller.kp)"``, a dotted key, or ``""``.
+    """
 
     def __init__(self, what: str, where: str = ""):
         super().__init__(f"{where}: {what}" if where else what)
@@ -110,17 +118,47 @@ def _too_deep_in_data(data) -> list | None:
 
 
 def dotted(path: list, parts: int = 6) -> str:
-    """A key path as a dotted name, cut after ``parts`` parts."""
+    """A key path as a dotted name, cut after ``parts`` parts.
+
+    Parameters
+    ----------
+    path : list
+        The key path: table keys (str) and array indices (int).
+    parts : int, optional
+        How many parts are shown; past them the name ends ``... (N levels)``.
+
+    Returns
+    -------
+    str
+        The dotted name.
+    """
     shown = ".".join(str(p) for p in path[:parts])
     return shown + (f"... ({len(path)} levels)" if len(path) > parts else "")
 
 
 def nesting_message() -> str:
+    """The message of a :class:`TomlLimitError` for nesting past :data:`MAX_NESTING` levels.
+
+    Returns
+    -------
+    str
+        The message, naming the limit.
+    """
     return f"arrays and tables may nest at most {MAX_NESTING} levels deep, got a deeper one"
 
 
 def loads(text: str) -> dict:
     """``tomllib.loads(text)``, refused first where Python cannot read it safely.
+
+    Parameters
+    ----------
+    text : str
+        The TOML document.
+
+    Returns
+    -------
+    dict
+        The parsed document.
 
     Raises
     ------
@@ -162,9 +200,26 @@ def loads(text: str) -> dict:
 def read(path: str | Path) -> dict:
     """The TOML file at ``path`` (UTF-8, at most :data:`MAX_BYTES`), read by :func:`loads`.
 
-    Raises OSError (cannot be read), UnicodeDecodeError (not UTF-8),
-    ``tomllib.TOMLDecodeError`` (not TOML) or :class:`TomlLimitError` (too large, too deep, an
-    integer too long).
+    Parameters
+    ----------
+    path : path-like
+        The TOML file.
+
+    Returns
+    -------
+    dict
+        The parsed document.
+
+    Raises
+    ------
+    OSError
+        The file cannot be read.
+    UnicodeDecodeError
+        It is not UTF-8.
+    tomllib.TOMLDecodeError
+        It is not TOML.
+    TomlLimitError
+        It is too large, nested too deep or holds an integer too long (:class:`TomlLimitError`).
     """
     with open(path, "rb") as f:
         raw = f.read(MAX_BYTES + 1)

@@ -66,7 +66,19 @@ EQ3_GAIN = 2000.0  # N / (bar * unit contraction)
 
 
 def tondu_lopez_gain(eps_max: float) -> float:
-    """k (N/bar) so that Tondu-Lopez equals eq. 3 at 4 bar and 8 % contraction."""
+    """k (N/bar) so that Tondu-Lopez equals eq. 3 at 4 bar and 8 % contraction.
+
+    Parameters
+    ----------
+    eps_max : float
+        The muscle's maximum contraction ``eps_max`` (unit contraction, about 0.25), where its
+        Tondu-Lopez force falls to zero.
+
+    Returns
+    -------
+    float
+        The gain ``k`` (N/bar) of ``F = k P ((1 - eps)^2 / (1 - eps_max)^2 - 1)``.
+    """
     f_fit = EQ3_OFFSET + EQ3_GAIN * 4.0 * 0.08
     return f_fit / (4.0 * ((1 - 0.08) ** 2 / (1 - eps_max) ** 2 - 1.0))
 
@@ -78,7 +90,26 @@ def _contraction(pa, joint, q, sign):
 
 @leaf
 def muscle_force(pa, tl_gain, pressure, eps):
-    """Force of one muscle (N, >= 0) at ``pressure`` (bar) and contraction ``eps``."""
+    """Force of one muscle (N, >= 0) at ``pressure`` (bar) and contraction ``eps``.
+
+    Parameters
+    ----------
+    pa : numpy.ndarray or tuple of float
+        (N_ACTUATOR_PARAMS,) actuator parameter vector (its ``A_*`` indices): the muscle model,
+        the fit contraction ``zeta0`` and ``eps_max`` are read.
+    tl_gain : float
+        Tondu-Lopez gain ``k`` (N/bar), :func:`tondu_lopez_gain`.
+    pressure : float
+        The muscle's pressure P (bar).
+    eps : float
+        The muscle's contraction (unit contraction); the ``"linear"`` model (eq. 3) does not
+        read it and uses ``zeta0``.
+
+    Returns
+    -------
+    float
+        The pulling force (N); a negative force of the law is returned as 0 (a muscle cannot push).
+    """
     if pa[A_MODEL] == LINEAR:
         f = EQ3_OFFSET + EQ3_GAIN * pressure * pa[A_ZETA0]
     else:
@@ -88,7 +119,27 @@ def muscle_force(pa, tl_gain, pressure, eps):
 
 @leaf
 def pam_torque(pa, tl_gain, p0, p1, p2, p3, q0, q1):
-    """Joint torques (N m) produced by the pressures (bar) at joint angles ``q``, as a pair."""
+    """Joint torques (N m) produced by the pressures (bar) at joint angles ``q``, as a pair.
+
+    Parameters
+    ----------
+    pa : numpy.ndarray or tuple of float
+        (N_ACTUATOR_PARAMS,) actuator parameter vector (moment arms, muscles per side, the
+        muscle model and its contraction law).
+    tl_gain : float
+        Tondu-Lopez gain ``k`` (N/bar), :func:`tondu_lopez_gain`.
+    p0, p1, p2, p3 : float
+        The four group pressures (bar): joint 1 flexor, joint 1 extensor, joint 2 flexor,
+        joint 2 extensor.
+    q0, q1 : float
+        Joint angles q1, q2 (rad), which set each muscle's contraction.
+
+    Returns
+    -------
+    tuple of float
+        ``(tau1, tau2)`` (N m): per joint, muscles per side times moment arm times the flexor's
+        force minus the extensor's.
+    """
     q = (q0, q1)
     P = (p0, p1, p2, p3)
     out0 = 0.0
@@ -108,13 +159,46 @@ def pam_torque(pa, tl_gain, p0, p1, p2, p3, q0, q1):
 
 @leaf
 def pam_torque_into(pa, tl_gain, P, q, out):
-    """Joint torques (N m) produced by the pressures ``P`` (4,) at joint angles ``q``."""
+    """Joint torques (N m) produced by the pressures ``P`` (4,) at joint angles ``q``.
+
+    Parameters
+    ----------
+    pa : numpy.ndarray or tuple of float
+        (N_ACTUATOR_PARAMS,) actuator parameter vector.
+    tl_gain : float
+        Tondu-Lopez gain ``k`` (N/bar), :func:`tondu_lopez_gain`.
+    P : numpy.ndarray
+        (4,) group pressures (bar), ``[j1 flexor, j1 extensor, j2 flexor, j2 extensor]``.
+    q : numpy.ndarray
+        (2,) joint angles (rad).
+    out : numpy.ndarray
+        (2,) output: receives the joint torques (N m) of :func:`pam_torque`.
+    """
     out[0], out[1] = pam_torque(pa, tl_gain, P[0], P[1], P[2], P[3], q[0], q[1])
 
 
 @leaf
 def pressure_for_force(pa, tl_gain, force, eps):
-    """Inverse of :func:`muscle_force`: the pressure (bar) giving ``force`` (N >= 0), clipped to the valve."""
+    """Inverse of :func:`muscle_force`: the pressure (bar) giving ``force`` (N >= 0), clipped to the valve.
+
+    Parameters
+    ----------
+    pa : numpy.ndarray or tuple of float
+        (N_ACTUATOR_PARAMS,) actuator parameter vector (the muscle model, ``zeta0``,
+        ``eps_max`` and the valve's ``P_max`` are read).
+    tl_gain : float
+        Tondu-Lopez gain ``k`` (N/bar), :func:`tondu_lopez_gain`.
+    force : float
+        The muscle force wanted (N, >= 0).
+    eps : float
+        The muscle's contraction (unit contraction); not read by the ``"linear"`` model.
+
+    Returns
+    -------
+    float
+        The pressure (bar) in ``[0, P_max]``; ``P_max`` where the Tondu-Lopez law can give
+        no force (contraction at or beyond ``eps_max``).
+    """
     if pa[A_MODEL] == LINEAR:
         p = (force - EQ3_OFFSET) / (EQ3_GAIN * pa[A_ZETA0])
     else:
@@ -131,7 +215,22 @@ def pressure_for_force(pa, tl_gain, force, eps):
 def pam_command_into(pa, tl_gain, tau, q, out):
     """Valve pressure commands (4,) realising the torque ``tau`` (N m): agonists share one
     pressure; antagonists vented (0 bar) or precharged to their zero-force pressure.
-    ``q`` is the measured joint angle."""
+
+    Parameters
+    ----------
+    pa : numpy.ndarray or tuple of float
+        (N_ACTUATOR_PARAMS,) actuator parameter vector (``A_PRECHARGE`` > 0 precharges the
+        antagonists).
+    tl_gain : float
+        Tondu-Lopez gain ``k`` (N/bar), :func:`tondu_lopez_gain`.
+    tau : numpy.ndarray
+        (2,) joint torques to realise (N m); its sign picks the agonist group of each joint.
+    q : numpy.ndarray
+        (2,) measured joint angles (rad), for the muscles' contraction.
+    out : numpy.ndarray
+        (4,) output: receives the pressures (bar), ``[j1 flexor, j1 extensor, j2 flexor,
+        j2 extensor]``, each in ``[0, P_max]``.
+    """
     for j in range(2):
         f = abs(tau[j]) / (pa[A_N1 + j] * pa[A_R1 + j])
         e_flex = _contraction(pa, j, q, 1.0)
@@ -146,7 +245,23 @@ def pam_command_into(pa, tl_gain, tau, q, out):
 
 @leaf
 def lead_compensate(pa, p_des, y, first, out):
-    """Valve commands from desired pressures through the lag-inverting lead-lag; ``y`` (4,) is its state."""
+    """Valve commands from desired pressures through the lag-inverting lead-lag.
+
+    Parameters
+    ----------
+    pa : numpy.ndarray or tuple of float
+        (N_ACTUATOR_PARAMS,) actuator parameter vector: ``A_LEAD`` = ``T_lag/T_f`` (0: no
+        compensation, the commands are the desired pressures), ``A_LEAD_ALPHA`` =
+        ``a = exp(-dt/T_f)`` and ``P_max``.
+    p_des : numpy.ndarray
+        (4,) desired pressures (bar).
+    y : numpy.ndarray
+        (4,) the lead-lag's state (bar), updated in place.
+    first : bool
+        The first period of the trial: the state starts at ``p_des`` (the command is then ``p_des``).
+    out : numpy.ndarray
+        (4,) output: receives the valve commands ``P_cmd`` (bar), clipped to ``[0, P_max]``.
+    """
     for c in range(4):
         if pa[A_LEAD] <= 0.0:
             out[c] = p_des[c]
@@ -160,6 +275,22 @@ def lead_compensate(pa, p_des, y, first, out):
 
 
 def lag_step_response(t, t_lag: float, t_dead: float):
-    """Analytic unit-step response of the valve model (for tests and docs)."""
+    """Analytic unit-step response of the valve model (for tests and docs).
+
+    Parameters
+    ----------
+    t : array-like
+        Times (s) after the step of the command.
+    t_lag : float
+        The valve's first-order time constant ``T_lag`` (s).
+    t_dead : float
+        The valve's dead time ``T_dead`` (s).
+
+    Returns
+    -------
+    numpy.ndarray
+        The pressure per unit of command step at each ``t``: 0 before ``T_dead``, then
+        ``1 - exp(-(t - T_dead)/T_lag)``.
+    """
     t = np.asarray(t, float)
     return np.where(t < t_dead, 0.0, 1.0 - np.exp(-(t - t_dead) / t_lag))

@@ -35,8 +35,20 @@ N_ARM_PARAMS = 9
 
 @leaf
 def dynamic_constants(p):
-    """The constant parts of M, C and G, computed once per arm:
-    ``(J1 + J2 + m2 l1^2, J2, m2 l1 lc2, g (m1 lc1 + m2 l1), g m2 lc2)``."""
+    """The constant parts of M, C and G, computed once per arm.
+
+    Parameters
+    ----------
+    p : numpy.ndarray or tuple of float
+        (N_ARM_PARAMS,) flat arm parameter vector ``[m1, m2, l1, l2, lc1, lc2, I1, I2, g]``
+        (:attr:`TwoLinkArm.params`).
+
+    Returns
+    -------
+    tuple of float
+        ``(J1 + J2 + m2 l1^2, J2, m2 l1 lc2, g (m1 lc1 + m2 l1), g m2 lc2)`` (kg m^2, kg m^2,
+        kg m^2, N m, N m), with ``J_i = m_i lc_i^2 + I_i``.
+    """
     J1 = p[M1] * p[LC1] ** 2 + p[I1]
     J2 = p[M2] * p[LC2] ** 2 + p[I2]
     return (
@@ -50,7 +62,18 @@ def dynamic_constants(p):
 
 @leaf
 def mass_matrix_into(p, q, out):
-    """Inertia matrix M(q) (kg m^2) written into ``out`` (2x2)."""
+    """Inertia matrix M(q) (kg m^2) written into ``out`` (2x2).
+
+    Parameters
+    ----------
+    p : numpy.ndarray or tuple of float
+        (N_ARM_PARAMS,) flat arm parameter vector ``[m1, m2, l1, l2, lc1, lc2, I1, I2, g]``
+        (:attr:`TwoLinkArm.params`).
+    q : numpy.ndarray
+        (2,) joint angles (rad).
+    out : numpy.ndarray
+        (2, 2) output: receives M(q).
+    """
     m11c, J2, m2l1lc2, _, _ = dynamic_constants(p)
     a = m2l1lc2 * math.cos(q[1])
     out[0, 0] = m11c + 2.0 * a
@@ -61,7 +84,20 @@ def mass_matrix_into(p, q, out):
 
 @leaf
 def coriolis_matrix_into(p, q, qd, out):
-    """Christoffel Coriolis/centrifugal matrix C(q, q') (kg m^2/s) written into ``out``."""
+    """Christoffel Coriolis/centrifugal matrix C(q, q') (kg m^2/s) written into ``out``.
+
+    Parameters
+    ----------
+    p : numpy.ndarray or tuple of float
+        (N_ARM_PARAMS,) flat arm parameter vector ``[m1, m2, l1, l2, lc1, lc2, I1, I2, g]``
+        (:attr:`TwoLinkArm.params`).
+    q : numpy.ndarray
+        (2,) joint angles (rad).
+    qd : numpy.ndarray
+        (2,) joint velocities (rad/s).
+    out : numpy.ndarray
+        (2, 2) output: receives C(q, q').
+    """
     h = dynamic_constants(p)[2] * math.sin(q[1])
     out[0, 0] = -h * qd[1]
     out[0, 1] = -h * (qd[0] + qd[1])
@@ -71,7 +107,18 @@ def coriolis_matrix_into(p, q, qd, out):
 
 @leaf
 def gravity_torque_into(p, q, out):
-    """Gravity torque G(q) (N m) written into ``out`` (2,)."""
+    """Gravity torque G(q) (N m) written into ``out`` (2,).
+
+    Parameters
+    ----------
+    p : numpy.ndarray or tuple of float
+        (N_ARM_PARAMS,) flat arm parameter vector ``[m1, m2, l1, l2, lc1, lc2, I1, I2, g]``
+        (:attr:`TwoLinkArm.params`).
+    q : numpy.ndarray
+        (2,) joint angles (rad).
+    out : numpy.ndarray
+        (2,) output: receives G(q) (N m).
+    """
     _, _, _, g1c, g2c = dynamic_constants(p)
     c12 = math.cos(q[0] + q[1])
     out[0] = g1c * math.cos(q[0]) + g2c * c12
@@ -95,7 +142,24 @@ def rotate(c, s, d, b):
     Why: the stages of one RK4 step move the angles by at most ``h q'``, a few hundredths of
     a radian, and rotating the start's sine and cosine by that costs a few multiplications
     instead of a libm call per angle and stage (the trigonometric calls were a quarter of a
-    trial's time)."""
+    trial's time).
+
+    Parameters
+    ----------
+    c : float
+        ``cos a`` of the start angle ``a``.
+    s : float
+        ``sin a`` of the start angle ``a``.
+    d : float
+        The increment ``b - a`` (rad).
+    b : float
+        The end angle ``a + d`` (rad), evaluated by libm when ``|d| > ROTATE_MAX``.
+
+    Returns
+    -------
+    tuple of float
+        ``(cos b, sin b)``.
+    """
     if abs(d) > ROTATE_MAX:
         return math.cos(b), math.sin(b)
     d2 = d * d
@@ -107,14 +171,40 @@ def rotate(c, s, d, b):
 @leaf
 def chain_trig(q0, q1):
     """``(cos q1, sin q1, cos q2, sin q2, cos(q1 + q2), sin(q1 + q2))`` of a 2-link chain's
-    angles (paper's numbering), from libm."""
+    angles (paper's numbering), from libm.
+
+    Parameters
+    ----------
+    q0, q1 : float
+        The chain's joint angles q1, q2 (rad), q2 relative to link 1.
+
+    Returns
+    -------
+    tuple of float
+        The six values above.
+    """
     return math.cos(q0), math.sin(q0), math.cos(q1), math.sin(q1), math.cos(q0 + q1), math.sin(q0 + q1)
 
 
 @leaf
 def chain_trig_rotated(t, d0, d1, q0, q1):
-    """:func:`chain_trig` at the angles ``q = q_start + d`` from ``t``, the trig at
-    ``q_start``: both angles rotated by :func:`rotate`, the sum by the addition theorems."""
+    """:func:`chain_trig` at the angles ``q = q_start + d`` from the trig at ``q_start``: both
+    angles rotated by :func:`rotate`, the sum by the addition theorems.
+
+    Parameters
+    ----------
+    t : tuple of float or numpy.ndarray
+        (6,) :func:`chain_trig` of the angles ``q_start`` (only its first four entries are read).
+    d0, d1 : float
+        The increments ``q - q_start`` of the two angles (rad).
+    q0, q1 : float
+        The angles ``q`` (rad), for libm when an increment exceeds ``ROTATE_MAX``.
+
+    Returns
+    -------
+    tuple of float
+        :func:`chain_trig` at ``q``.
+    """
     c0, s0 = rotate(t[0], t[1], d0, q0)
     c1, s1 = rotate(t[2], t[3], d1, q1)
     return c0, s0, c1, s1, c0 * c1 - s0 * s1, s0 * c1 + c0 * s1
@@ -123,7 +213,30 @@ def chain_trig_rotated(t, d0, d1, q0, q1):
 @leaf
 def forward_dynamics_trig(d, c0, c1, s1, c01, v0, v1, t0, t1):
     """:func:`forward_dynamics` from ``cos q1, cos q2, sin q2, cos(q1 + q2)`` (in the paper's
-    numbering; ``c0, c1, s1, c01`` here) instead of the angles."""
+    numbering) instead of the angles.
+
+    Parameters
+    ----------
+    d : tuple of float
+        :func:`dynamic_constants` of the arm.
+    c0 : float
+        ``cos q1``.
+    c1 : float
+        ``cos q2``.
+    s1 : float
+        ``sin q2``.
+    c01 : float
+        ``cos(q1 + q2)``.
+    v0, v1 : float
+        Joint velocities q1', q2' (rad/s).
+    t0, t1 : float
+        Net joint torques (N m), tau - tau_d of eq. 1.
+
+    Returns
+    -------
+    tuple of float
+        The joint accelerations ``(q1'', q2'')`` (rad/s^2).
+    """
     m11c, m22, m2l1lc2, g1c, g2c = d
     m11 = m11c + 2.0 * m2l1lc2 * c1
     m12 = m22 + m2l1lc2 * c1
@@ -141,24 +254,69 @@ def forward_dynamics_trig(d, c0, c1, s1, c01, v0, v1, t0, t1):
 
 @leaf
 def forward_dynamics(d, q0, q1, v0, v1, t0, t1):
-    """Joint accelerations (rad/s^2) for angles ``q``, velocities ``v`` and net torque ``t``;
-    ``d`` is :func:`dynamic_constants` of the arm.
+    """Joint accelerations (rad/s^2) for angles ``q``, velocities ``v`` and net torque ``t``.
 
     M q'' = tau - C q' - G solved with the closed-form 2x2 inverse (M is SPD). Scalars in
     and out: the integrator's hot path, with no arrays to create.
+
+    Parameters
+    ----------
+    d : tuple of float
+        :func:`dynamic_constants` of the arm.
+    q0, q1 : float
+        Joint angles (rad).
+    v0, v1 : float
+        Joint velocities (rad/s).
+    t0, t1 : float
+        Net joint torques (N m), tau - tau_d of eq. 1.
+
+    Returns
+    -------
+    tuple of float
+        The joint accelerations ``(q1'', q2'')`` (rad/s^2).
     """
     return forward_dynamics_trig(d, math.cos(q0), math.cos(q1), math.sin(q1), math.cos(q0 + q1), v0, v1, t0, t1)
 
 
 @leaf
 def forward_dynamics_into(p, q, qd, tau, out):
-    """Joint accelerations q'' (rad/s^2) for the net joint torque ``tau`` (N m), into ``out``."""
+    """Joint accelerations q'' (rad/s^2) for the net joint torque ``tau`` (N m), into ``out``.
+
+    Parameters
+    ----------
+    p : numpy.ndarray or tuple of float
+        (N_ARM_PARAMS,) flat arm parameter vector ``[m1, m2, l1, l2, lc1, lc2, I1, I2, g]``
+        (:attr:`TwoLinkArm.params`).
+    q : numpy.ndarray
+        (2,) joint angles (rad).
+    qd : numpy.ndarray
+        (2,) joint velocities (rad/s).
+    tau : numpy.ndarray
+        (2,) net joint torques (N m), tau - tau_d of eq. 1.
+    out : numpy.ndarray
+        (2,) output: receives q'' (rad/s^2).
+    """
     out[0], out[1] = forward_dynamics(dynamic_constants(p), q[0], q[1], qd[0], qd[1], tau[0], tau[1])
 
 
 @leaf
 def inverse_dynamics_series(p, q, qd, qdd, out):
-    """tau = M q'' + C q' + G (N m) at every sample: ``q``, ``qd``, ``qdd``, ``out`` are (N, 2)."""
+    """tau = M q'' + C q' + G (N m) at every sample.
+
+    Parameters
+    ----------
+    p : numpy.ndarray or tuple of float
+        (N_ARM_PARAMS,) flat arm parameter vector ``[m1, m2, l1, l2, lc1, lc2, I1, I2, g]``
+        (:attr:`TwoLinkArm.params`).
+    q : numpy.ndarray
+        (N, 2) joint angles (rad).
+    qd : numpy.ndarray
+        (N, 2) joint velocities (rad/s).
+    qdd : numpy.ndarray
+        (N, 2) joint accelerations (rad/s^2).
+    out : numpy.ndarray
+        (N, 2) output: receives the joint torques (N m), row by row.
+    """
     m11c, J2, m2l1lc2, g1c, g2c = dynamic_constants(p)
     for i in range(q.shape[0]):
         a = m2l1lc2 * math.cos(q[i, 1])
@@ -175,14 +333,46 @@ def inverse_dynamics_series(p, q, qd, qdd, out):
 
 @leaf
 def chain_kinematics(l1, l2, q0, q1):
-    """End point (x, y) of a planar 2-link chain (m) and its Jacobian, as scalars:
-    ``(x, y, j00, j01, j10, j11)``."""
+    """End point (x, y) of a planar 2-link chain (m) and its Jacobian, as scalars.
+
+    Parameters
+    ----------
+    l1, l2 : float
+        Link lengths (m).
+    q0, q1 : float
+        Joint angles q1, q2 (rad).
+
+    Returns
+    -------
+    tuple of float
+        ``(x, y, j00, j01, j10, j11)``: the end point (m) and the Jacobian d(x, y)/dq (m/rad),
+        row-major.
+    """
     return chain_kinematics_trig(l1, l2, math.cos(q0), math.sin(q0), math.cos(q0 + q1), math.sin(q0 + q1))
 
 
 @leaf
 def chain_kinematics_trig(l1, l2, c1, s1, c12, s12):
-    """:func:`chain_kinematics` from ``cos q1, sin q1, cos(q1 + q2), sin(q1 + q2)``."""
+    """:func:`chain_kinematics` from ``cos q1, sin q1, cos(q1 + q2), sin(q1 + q2)``.
+
+    Parameters
+    ----------
+    l1, l2 : float
+        Link lengths (m).
+    c1 : float
+        ``cos q1``.
+    s1 : float
+        ``sin q1``.
+    c12 : float
+        ``cos(q1 + q2)``.
+    s12 : float
+        ``sin(q1 + q2)``.
+
+    Returns
+    -------
+    tuple of float
+        ``(x, y, j00, j01, j10, j11)``, as :func:`chain_kinematics`.
+    """
     j00 = -l1 * s1 - l2 * s12
     j01 = -l2 * s12
     j10 = l1 * c1 + l2 * c12
@@ -192,13 +382,35 @@ def chain_kinematics_trig(l1, l2, c1, s1, c12, s12):
 
 @leaf
 def forward_kinematics_into(p, q, out):
-    """End-effector position (x, y) in metres, into ``out``."""
+    """End-effector position (x, y) in metres, into ``out``.
+
+    Parameters
+    ----------
+    p : numpy.ndarray or tuple of float
+        (N_ARM_PARAMS,) flat arm parameter vector ``[m1, m2, l1, l2, lc1, lc2, I1, I2, g]``
+        (:attr:`TwoLinkArm.params`).
+    q : numpy.ndarray
+        (2,) joint angles (rad).
+    out : numpy.ndarray
+        (2,) output: receives (x, y) (m).
+    """
     out[0], out[1], _, _, _, _ = chain_kinematics(p[L1], p[L2], q[0], q[1])
 
 
 @leaf
 def jacobian_into(p, q, out):
-    """End-effector Jacobian d(x, y)/dq (m/rad), into ``out`` (2x2)."""
+    """End-effector Jacobian d(x, y)/dq (m/rad), into ``out`` (2x2).
+
+    Parameters
+    ----------
+    p : numpy.ndarray or tuple of float
+        (N_ARM_PARAMS,) flat arm parameter vector ``[m1, m2, l1, l2, lc1, lc2, I1, I2, g]``
+        (:attr:`TwoLinkArm.params`).
+    q : numpy.ndarray
+        (2,) joint angles (rad).
+    out : numpy.ndarray
+        (2, 2) output: receives the Jacobian.
+    """
     _, _, out[0, 0], out[0, 1], out[1, 0], out[1, 1] = chain_kinematics(p[L1], p[L2], q[0], q[1])
 
 
@@ -221,7 +433,7 @@ class TwoLinkArm:
     """Frozen, validated parameters of the 2-DOF arm. The defaults are the paper's section 4
     values (docs/decisions.md).
 
-    Parameters
+    Attributes
     ----------
     masses : tuple of float
         (m1, m2) in kg, > 0.
@@ -272,31 +484,85 @@ class TwoLinkArm:
 
     @property
     def params(self) -> np.ndarray:
-        """Flat parameter vector ``[m1, m2, l1, l2, lc1, lc2, I1, I2, g]`` used by the kernels."""
+        """Flat parameter vector ``[m1, m2, l1, l2, lc1, lc2, I1, I2, g]`` used by the kernels.
+
+        Returns
+        -------
+        numpy.ndarray
+            (N_ARM_PARAMS,) float64 array.
+        """
         return np.array([*self.masses, *self.lengths, *self.com, *self.inertias, self.gravity], dtype=np.float64)
 
     def mass_matrix(self, q: ArrayLike) -> np.ndarray:
-        """M(q), a (2, 2) array, kg m^2, at the joint angles ``q`` ((2,) array, rad)."""
+        """M(q), the inertia matrix, at the joint angles ``q``.
+
+        Parameters
+        ----------
+        q : array-like
+            (2,) joint angles (rad).
+
+        Returns
+        -------
+        numpy.ndarray
+            (2, 2) M(q) (kg m^2).
+        """
         out = np.empty((2, 2))
         mass_matrix_into(self.params, np.asarray(q, dtype=np.float64), out)
         return out
 
     def coriolis_matrix(self, q: ArrayLike, qd: ArrayLike) -> np.ndarray:
-        """C(q, q') in the Christoffel form, a (2, 2) array, kg m^2/s, at the joint angles ``q``
-        ((2,) array, rad) and velocities ``qd`` ((2,) array, rad/s)."""
+        """C(q, q') in the Christoffel form, at the joint angles ``q`` and velocities ``qd``.
+
+        Parameters
+        ----------
+        q : array-like
+            (2,) joint angles (rad).
+        qd : array-like
+            (2,) joint velocities (rad/s).
+
+        Returns
+        -------
+        numpy.ndarray
+            (2, 2) C(q, q') (kg m^2/s).
+        """
         out = np.empty((2, 2))
         coriolis_matrix_into(self.params, np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64), out)
         return out
 
     def gravity_torque(self, q: ArrayLike) -> np.ndarray:
-        """G(q), a (2,) array, N m, at the joint angles ``q`` ((2,) array, rad)."""
+        """G(q), the gravity torque, at the joint angles ``q``.
+
+        Parameters
+        ----------
+        q : array-like
+            (2,) joint angles (rad).
+
+        Returns
+        -------
+        numpy.ndarray
+            (2,) G(q) (N m).
+        """
         out = np.empty(2)
         gravity_torque_into(self.params, np.asarray(q, dtype=np.float64), out)
         return out
 
     def forward_dynamics(self, q: ArrayLike, qd: ArrayLike, tau: ArrayLike) -> np.ndarray:
-        """q'', a (2,) array (rad/s^2), for net joint torque ``tau`` ((2,) array, N m), i.e.
-        tau - tau_d of eq. 1, at ``q`` ((2,) array, rad) and ``qd`` ((2,) array, rad/s)."""
+        """q'' for the net joint torque ``tau`` at ``q`` and ``qd``.
+
+        Parameters
+        ----------
+        q : array-like
+            (2,) joint angles (rad).
+        qd : array-like
+            (2,) joint velocities (rad/s).
+        tau : array-like
+            (2,) net joint torques (N m), i.e. tau - tau_d of eq. 1.
+
+        Returns
+        -------
+        numpy.ndarray
+            (2,) joint accelerations q'' (rad/s^2).
+        """
         out = np.empty(2)
         forward_dynamics_into(
             self.params,
@@ -308,8 +574,22 @@ class TwoLinkArm:
         return out
 
     def inverse_dynamics(self, q: ArrayLike, qd: ArrayLike, qdd: ArrayLike) -> np.ndarray:
-        """tau = M q'' + C q' + G, a (2,) array (N m), for ``q`` (rad), ``qd`` (rad/s) and
-        ``qdd`` (rad/s^2), each a (2,) array."""
+        """tau = M q'' + C q' + G for ``q``, ``qd`` and ``qdd``.
+
+        Parameters
+        ----------
+        q : array-like
+            (2,) joint angles (rad).
+        qd : array-like
+            (2,) joint velocities (rad/s).
+        qdd : array-like
+            (2,) joint accelerations (rad/s^2).
+
+        Returns
+        -------
+        numpy.ndarray
+            (2,) joint torques tau (N m).
+        """
         q = np.asarray(q, dtype=np.float64)
         qd = np.asarray(qd, dtype=np.float64)
         return (
@@ -319,14 +599,35 @@ class TwoLinkArm:
         )
 
     def forward_kinematics(self, q: ArrayLike) -> np.ndarray:
-        """End-effector (x, y), a (2,) array, m, at the joint angles ``q`` ((2,) array, rad)."""
+        """End-effector (x, y) at the joint angles ``q``.
+
+        Parameters
+        ----------
+        q : array-like
+            (2,) joint angles (rad).
+
+        Returns
+        -------
+        numpy.ndarray
+            (2,) end-effector position (x, y) (m).
+        """
         out = np.empty(2)
         forward_kinematics_into(self.params, np.asarray(q, dtype=np.float64), out)
         return out
 
     def jacobian(self, q: ArrayLike) -> np.ndarray:
-        """End-effector Jacobian d(x, y)/dq, a (2, 2) array, m/rad, at the joint angles ``q``
-        ((2,) array, rad)."""
+        """End-effector Jacobian d(x, y)/dq at the joint angles ``q``.
+
+        Parameters
+        ----------
+        q : array-like
+            (2,) joint angles (rad).
+
+        Returns
+        -------
+        numpy.ndarray
+            (2, 2) Jacobian d(x, y)/dq (m/rad).
+        """
         out = np.empty((2, 2))
         jacobian_into(self.params, np.asarray(q, dtype=np.float64), out)
         return out

@@ -49,10 +49,22 @@ else:  # pragma: no cover
 
 
 def is_cached(dispatcher: Any) -> bool:
-    """Whether numba's cache holds a compiled version of ``dispatcher`` (a ``cache=True``
-    kernel) for its source as it is on disk, that is whether calling it loads code rather than
-    compiling it. Asks the cache's own index, as numba does when it loads: an index written for
-    another version of the source file counts as empty. False when that cannot be told."""
+    """Whether numba's cache holds a compiled version of ``dispatcher`` for its source as it is
+    on disk, that is whether calling it loads code rather than compiling it. Asks the cache's
+    own index, as numba does when it loads: an index written for another version of the source
+    file counts as empty.
+
+    Parameters
+    ----------
+    dispatcher : numba dispatcher
+        A ``cache=True`` kernel (e.g. made by ``kernel`` or ``leaf``).
+
+    Returns
+    -------
+    bool
+        True when its cache index lists a compiled version; False when it does not, or when
+        that cannot be told.
+    """
     try:
         return bool(dispatcher._cache._cache_file._load_index())
     except Exception:  # numba's cache internals moved: say nothing is cached (a message, no more)

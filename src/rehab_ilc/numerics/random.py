@@ -66,7 +66,18 @@ def _step(s):
 
 @leaf
 def next_uint64(s):
-    """The next 64 random bits of the stream of state ``s`` (advanced in place)."""
+    """The next 64 random bits of the stream of state ``s``.
+
+    Parameters
+    ----------
+    s : numpy.ndarray
+        (N_RNG_STATE,) uint64 generator state (:func:`pcg64_state`), advanced in place.
+
+    Returns
+    -------
+    numpy.uint64
+        The 64 bits, PCG64's XSL-RR output: numpy's ``PCG64.random_raw()``.
+    """
     _step(s)
     hi, lo = s[0], s[1]
     x = hi ^ lo
@@ -76,7 +87,18 @@ def next_uint64(s):
 
 @leaf
 def next_double(s):
-    """A uniform double in [0, 1) from the stream of state ``s``, as numpy makes it."""
+    """A uniform double in [0, 1) from the stream of state ``s``, as numpy makes it.
+
+    Parameters
+    ----------
+    s : numpy.ndarray
+        (N_RNG_STATE,) uint64 generator state (:func:`pcg64_state`), advanced in place.
+
+    Returns
+    -------
+    float
+        The top 53 bits of :func:`next_uint64` times 2^-53.
+    """
     return np.float64(next_uint64(s) >> np.uint64(11)) * _TWO_M53
 
 
@@ -107,8 +129,18 @@ def _ziggurat(s, r):
 
 @leaf
 def standard_normal(s):
-    """One standard normal from the stream of state ``s``: numpy's ziggurat, the same
-    number ``Generator.standard_normal()`` gives."""
+    """One standard normal from the stream of state ``s``: numpy's ziggurat.
+
+    Parameters
+    ----------
+    s : numpy.ndarray
+        (N_RNG_STATE,) uint64 generator state (:func:`pcg64_state`), advanced in place.
+
+    Returns
+    -------
+    float
+        The same number ``Generator.standard_normal()`` gives.
+    """
     return _ziggurat(s, next_uint64(s))
 
 
@@ -117,7 +149,17 @@ def standard_normals_into(s, scale, out):
     """``out`` (n, c) filled row by row with standard normals from the stream of ``s`` times
     ``scale``: ``default_rng(seed).standard_normal((n, c)) * scale``. The state stays in
     registers while the ziggurat's first test accepts (99.3 % of draws), which is what makes
-    this faster than one :func:`standard_normal` call per value."""
+    this faster than one :func:`standard_normal` call per value.
+
+    Parameters
+    ----------
+    s : numpy.ndarray
+        (N_RNG_STATE,) uint64 generator state (:func:`pcg64_state`), advanced in place.
+    scale : float
+        The factor on every draw (e.g. a noise's standard deviation).
+    out : numpy.ndarray
+        (n, c) float64 output: receives the scaled draws.
+    """
     hi, lo, inc_hi, inc_lo = s[0], s[1], s[2], s[3]
     for i in range(out.shape[0]):
         for j in range(out.shape[1]):
@@ -213,9 +255,19 @@ def _seed_sequence_words(seeds, words):
 
 
 def pcg64_states(seeds) -> np.ndarray:
-    """The states (B, :data:`N_RNG_STATE`) uint64 of ``np.random.default_rng(seed)`` for each
-    seed (an int >= 0 or a sequence of them, as numpy's ``SeedSequence`` takes it). Integer
-    seeds below 2^64 are hashed here, compiled, all at once; others by numpy's SeedSequence."""
+    """The states of ``np.random.default_rng(seed)`` for each seed. Integer seeds below 2^64
+    are hashed here, compiled, all at once; others by numpy's SeedSequence.
+
+    Parameters
+    ----------
+    seeds : iterable
+        B seeds, each an int >= 0 or a sequence of them, as numpy's ``SeedSequence`` takes it.
+
+    Returns
+    -------
+    numpy.ndarray
+        (B, :data:`N_RNG_STATE`) uint64, one generator state a row.
+    """
     seeds = list(seeds)
     words = np.empty((len(seeds), N_RNG_STATE), dtype=np.uint64)
     small = [b for b, seed in enumerate(seeds) if isinstance(seed, (int, np.integer)) and 0 <= seed < 2**64]
@@ -234,5 +286,16 @@ def pcg64_states(seeds) -> np.ndarray:
 
 
 def pcg64_state(seed) -> np.ndarray:
-    """The state (:data:`N_RNG_STATE`,) uint64 of ``np.random.default_rng(seed)``."""
+    """The state of ``np.random.default_rng(seed)``.
+
+    Parameters
+    ----------
+    seed : int or sequence of int
+        The seed (>= 0), as numpy's ``SeedSequence`` takes it.
+
+    Returns
+    -------
+    numpy.ndarray
+        (:data:`N_RNG_STATE`,) uint64 ``(state_high, state_low, inc_high, inc_low)``.
+    """
     return pcg64_states([seed])[0]

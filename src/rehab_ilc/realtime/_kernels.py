@@ -14,11 +14,41 @@ from ..numerics.jit import kernel
 
 def loop_context(ctrl, plant, dt, ref, phi, work, hold_gains, integ, lead):
     """What the loop's compiled calls share for a whole session, boxed once: a typed list of one
-    tuple (``ref`` = ``(q_des, qd_des, f_des)``, ``hold_gains`` = ``(kp, kd, ki)`` of the hold
-    law). Why: numba unboxes a tuple argument field by field on every call, and the law's and
+    tuple. Why: numba unboxes a tuple argument field by field on every call, and the law's and
     the plant's parameters are some 120 of them (about 6 us a call, more than the law itself);
     a typed list crosses as one pointer. The arrays are shared, not copied: the loop fills
-    ``work`` (measurements in, commands out) and resets ``phi``, ``integ``, ``lead`` in place."""
+    ``work`` (measurements in, commands out) and resets ``phi``, ``integ``, ``lead`` in place.
+
+    Parameters
+    ----------
+    ctrl : ControllerParams
+        The law's parameters (:func:`~rehab_ilc.simulation.build.controller_params`).
+    plant : Plant
+        The plant's parameters (:func:`~rehab_ilc.simulation.build.plant_params`): the arm, the
+        actuator (and, for muscles, the valves), the patient.
+    dt : float
+        The control period (s).
+    ref : tuple of numpy.ndarray
+        ``(q_des, qd_des, f_des)``, (N+1, 2) each: the trial's desired angles (rad), velocities
+        (rad/s) and contact force (N).
+    phi : numpy.ndarray
+        (2, m) the law's regressor scratch.
+    work : numpy.ndarray
+        (WORK_SIZE,) the work array (layout ``rehab_ilc.core.cycle.W_*``): measurements in,
+        the law's state, errors and commands out.
+    hold_gains : tuple of numpy.ndarray
+        ``(kp, kd, ki)`` of the hold law, (2,) each: N m/rad, N m s/rad, N m/(rad s).
+    integ : numpy.ndarray
+        (2,) the hold law's integral of the error (rad s).
+    lead : numpy.ndarray
+        (4,) the state of the hold law's lead compensation of the valves (muscles).
+
+    Returns
+    -------
+    numba.typed.List
+        One tuple ``(ctrl, plant, dt, q_des, qd_des, f_des, phi, work, kp, kd, ki, integ, lead)``:
+        the ``ctx`` of :func:`controller_period` and :func:`hold_period`.
+    """
     from numba import typed
 
     q_des, qd_des, f_des = ref
@@ -28,9 +58,22 @@ def loop_context(ctrl, plant, dt, ref, phi, work, hold_gains, integ, lead):
 
 @kernel
 def controller_period(ctx, i, u_ff, theta_prev, theta):
-    """The controller's period ``i`` (``ctx`` from :func:`loop_context`; ``u_ff``, ``theta_prev``
-    of this trial, ``theta`` its log): measurements in ``work`` (W_QM, W_QDM, W_FM slots), the law
-    and the valve commands out (W_TAU torque, W_PCMD pressures), the law's state in W_CSTATE."""
+    """The controller's period ``i``: measurements in ``work`` (W_QM, W_QDM, W_FM slots), the law
+    and the valve commands out (W_TAU torque, W_PCMD pressures), the law's state in W_CSTATE.
+
+    Parameters
+    ----------
+    ctx : numba.typed.List
+        The session's context, from :func:`loop_context` (holds ``work``).
+    i : int
+        The trial's sample (row of the reference and of the learned arrays).
+    u_ff : numpy.ndarray
+        (N+1, 2) the PID-ILC feedforward of this trial (N m).
+    theta_prev : numpy.ndarray
+        (N+1, m) theta_{k-1}, the previous trial's parameter estimate (AILC).
+    theta : numpy.ndarray
+        (N+1, m) this trial's log of theta_k: row ``i`` is written.
+    """
     ctrl, plant, dt, q_des, qd_des, f_des, phi, work, _, _, _, _, _ = ctx[0]
     controller_cycle(
         ctrl,
@@ -48,11 +91,32 @@ def controller_period(ctx, i, u_ff, theta_prev, theta):
 
 @kernel
 def plant_sense(plant, sensors, x, trig, first, noise, force, f_filt, meas):
-    """The device's sensors at state ``x``: ``meas`` (12,) = (q_m (2), qd_m (2), f_m (2)), the
-    measurement the law acts on, then the fast channel beside it the limit checks read (angles
-    and velocities not quantised, the force before its low-pass: core.plant.sense_raw), in one
-    array; ``noise`` as :func:`~rehab_ilc.core.plant.sense` takes it; ``force`` the true force;
-    ``trig`` the sines and cosines carried with the state (core.plant.plant_trig)."""
+    """The device's sensors at state ``x``: the measurement the law acts on, then the fast
+    channel beside it the limit checks read, in one array.
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant's parameters.
+    sensors : Sensors
+        The sensor model: quanta, force offset, the force low-pass.
+    x : numpy.ndarray
+        (12,) the plant's true state.
+    trig : numpy.ndarray
+        (16,) the sines and cosines carried with the state (core.plant.plant_trig), updated in place.
+    first : bool
+        Start the force low-pass at this sample itself.
+    noise : tuple of float
+        ``(nq0, nq1, nqd0, nqd1, nf0, nf1)`` this sample's noise (rad, rad/s, N), as
+        :func:`~rehab_ilc.core.plant.sense` takes it.
+    force : numpy.ndarray
+        (2,) out: the true contact force (N; zero without a patient).
+    f_filt : numpy.ndarray
+        (2,) the force low-pass's state (N), updated in place.
+    meas : numpy.ndarray
+        (12,) out: (q_m (2), qd_m (2), f_m (2)), the measurement, then the fast channel (angles
+        and velocities not quantised, the force before its low-pass: core.plant.sense_raw).
+    """
     sense(plant, sensors, x, trig, first, noise, force, f_filt, (meas[0:2], meas[2:4], meas[4:6]))
     sense_raw(plant, sensors, x, force, noise, meas[6:12])
 
@@ -60,9 +124,28 @@ def plant_sense(plant, sensors, x, trig, first, noise, force, f_filt, meas):
 @kernel
 def plant_period(plant, dt, substeps, state, u, ext, force, qdd):
     """One control period of the plant with the input ``u`` and the external torques ``ext``
-    held (torques, or valve pressures after their dead time; core.plant.plant_derivative):
-    ``substeps`` RK4 steps of ``state`` = ``(x, xt, k, trig)`` (the state, RK4's copy and
-    stages, the carried sines and cosines); ``qdd`` the true q'' at the start."""
+    held (core.plant.plant_derivative): ``substeps`` RK4 steps of ``state``.
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant's parameters.
+    dt : float
+        The control period (s).
+    substeps : int
+        RK4 steps per period.
+    state : tuple of numpy.ndarray
+        ``(x, xt, k, trig)``: the state (12,), advanced in place; RK4's copy (12,) and stages
+        (4, 12); the carried sines and cosines (16,).
+    u : numpy.ndarray
+        (4,) the input: torques (N m, the first two), or valve pressures after their dead time (bar).
+    ext : tuple of float
+        The disturbance torque on the arm (2), then the patient's voluntary torque (2), N m.
+    force : numpy.ndarray
+        (2,) out: the cuff force on the robot (N).
+    qdd : numpy.ndarray
+        (2,) out: the true q'' at the start of the period (rad/s^2).
+    """
     x, xt, k, trig = state
     h = dt / substeps
     for sub in range(substeps):
@@ -74,29 +157,56 @@ def plant_period(plant, dt, substeps, state, u, ext, force, qdd):
 
 @kernel
 def valves_period(plant, i, p_cmd, delay, u):
-    """The valves' dead time over one period: ``u`` the pressures that act now."""
+    """The valves' dead time over one period.
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant's parameters (``dead_steps``, the dead time in periods).
+    i : int
+        The period's index: its slot in the ring ``delay``.
+    p_cmd : numpy.ndarray
+        (4,) this period's valve commands (bar).
+    delay : numpy.ndarray
+        (dead_steps + 1, 4) the ring buffer of the commands sent, updated in place.
+    u : numpy.ndarray
+        (4,) out: the pressures that act now (bar), the command sent ``dead_steps`` periods ago.
+    """
     valves_apply(plant, i, p_cmd, delay, u)
 
 
 @kernel
 def hold_period(ctx, ref, ff_ref, first, force_comp):
     """The hold law of the rest, the homing and the run-up into a trial (and of a protective
-    stop "hold"): the arm's inverse dynamics along the reference ``ff_ref``, ``ref`` (3, 2) = (q*, q*', q*''),
-    plus PID on the measured error, ``tau = M q*'' + C q*' + G(q*) + K_P e + K_D e' + K_I int e``,
+    stop "hold"): the arm's inverse dynamics along the reference ``ff_ref``, plus PID on the
+    measured error, ``tau = M q*'' + C q*' + G(q*) + K_P e + K_D e' + K_I int e``,
     ``e = q* - q_m``; ``integ`` (2,) the integral, advanced here. For muscles, valve commands by
     the inverse of eq. 3 (into W_PDES) through the same lead compensation of the valves' lag as
-    the trial's law (state ``lead`` (4,), started at the desired pressures when ``first``):
-    without it the lag and the dead time leave a hold no stable gains worth having
-    (``check_realtime_config`` checks the hold gains as the session check does the law's).
-    The model feedforward keeps the run-up's tracking error small and the integral removes
-    what the model does not know, so every trial starts from the same state. ``force_comp``
-    (with a patient): minus ``J^T F_m``, the measured cuff load at the joints, so that the
-    patient's weight, stiffness and resistance do not drag the run-up off the trial's initial
-    state (without it the impedance preset's trials started 0.022 rad and 0.08 rad/s off, and
-    varying, which the learning cannot remove). ``ff_ref``: the reference the feedforward is
-    taken from (:func:`~rehab_ilc.realtime.loop.hold_preview` ahead of ``ref`` for muscles,
-    ``ref`` itself otherwise). ``ctx`` from :func:`loop_context` (gains,
-    ``integ``, ``lead``, ``work``)."""
+    the trial's law (state ``lead`` (4,)): without it the lag and the dead time leave a hold no
+    stable gains worth having (``check_realtime_config`` checks the hold gains as the session
+    check does the law's). The model feedforward keeps the run-up's tracking error small and
+    the integral removes what the model does not know, so every trial starts from the same state.
+
+    Parameters
+    ----------
+    ctx : numba.typed.List
+        The session's context, from :func:`loop_context` (gains, ``integ``, ``lead``, ``work``):
+        the measurement is read from ``work`` and the torque written to its W_TAU slots (for
+        muscles the valve commands to W_PDES and W_PCMD).
+    ref : numpy.ndarray
+        (3, 2) the reference (q*, q*', q*''): rad, rad/s, rad/s^2.
+    ff_ref : numpy.ndarray
+        (3, 2) the reference the feedforward is taken from
+        (:func:`~rehab_ilc.realtime.loop.hold_preview` ahead of ``ref`` for muscles, ``ref``
+        itself otherwise).
+    first : bool
+        The hold starts here: the lead compensation starts at the desired pressures.
+    force_comp : bool
+        With a patient, subtract ``J^T F_m``, the measured cuff load at the joints, so that the
+        patient's weight, stiffness and resistance do not drag the run-up off the trial's
+        initial state (without it the impedance preset's trials started 0.022 rad and 0.08 rad/s
+        off, and varying, which the learning cannot remove).
+    """
     _, plant, dt, _, _, _, _, work, kp, kd, ki, integ, lead = ctx[0]
     q_m = work[W_QM : W_QM + 2]
     qd_m = work[W_QDM : W_QDM + 2]

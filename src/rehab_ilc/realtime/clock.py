@@ -17,7 +17,17 @@ def check_priority(priority: int) -> None:
     """Refuse, in one line naming ``realtime.priority``, a real-time priority this process may
     not take: the system has no ``SCHED_FIFO``, or the process lacks the right (root,
     ``CAP_SYS_NICE`` or an ``rtprio`` limit). Tried and undone at once, before any work starts.
-    0 (the normal scheduler) always passes."""
+
+    Parameters
+    ----------
+    priority : int
+        The ``SCHED_FIFO`` priority asked for (1-99); 0 (the normal scheduler) always passes.
+
+    Raises
+    ------
+    PriorityError
+        The priority is out of range, or this process may not take it.
+    """
     if priority == 0:
         return
     with realtime_priority(priority):
@@ -25,7 +35,18 @@ def check_priority(priority: int) -> None:
 
 
 def may_take_priority(priority: int) -> bool:
-    """Whether this process may run under ``SCHED_FIFO`` at ``priority`` (see :func:`check_priority`)."""
+    """Whether this process may run under ``SCHED_FIFO`` at ``priority`` (see :func:`check_priority`).
+
+    Parameters
+    ----------
+    priority : int
+        The ``SCHED_FIFO`` priority (1-99), or 0 for the normal scheduler.
+
+    Returns
+    -------
+    bool
+        True when :func:`check_priority` passes.
+    """
     try:
         check_priority(priority)
     except PriorityError:
@@ -43,7 +64,24 @@ def realtime_priority(priority: int) -> Iterator[None]:
     of packets being sent, a build) makes the loop's cycles late. A ``SCHED_FIFO`` thread runs
     whenever it is ready, before every normal one; the loop sleeps most of each period, so the
     rest of the machine keeps the CPU the loop does not use (and the kernel's real-time
-    throttling, ``/proc/sys/kernel/sched_rt_runtime_us``, keeps at least 5 % for it even so)."""
+    throttling, ``/proc/sys/kernel/sched_rt_runtime_us``, keeps at least 5 % for it even so).
+
+    Parameters
+    ----------
+    priority : int
+        The ``SCHED_FIFO`` priority (1-99); 0 leaves the scheduling alone.
+
+    Yields
+    ------
+    None
+        While the block runs under that priority.
+
+    Raises
+    ------
+    PriorityError
+        The system has no ``SCHED_FIFO``, the priority is out of range, or this process may
+        not take it.
+    """
     if priority == 0:
         yield
         return
@@ -68,8 +106,20 @@ def realtime_priority(priority: int) -> Iterator[None]:
 
 def wait_until(deadline: float, spin: float) -> float:
     """Sleep until ``spin`` s before ``deadline`` (``time.perf_counter`` seconds), then busy-wait
-    the rest: a sleep alone wakes up tens to hundreds of microseconds late. Returns the time of
-    waking (at or after the deadline)."""
+    the rest: a sleep alone wakes up tens to hundreds of microseconds late.
+
+    Parameters
+    ----------
+    deadline : float
+        When to wake (``time.perf_counter`` s).
+    spin : float
+        How long before the deadline the sleep ends and the busy wait begins (s).
+
+    Returns
+    -------
+    float
+        The time of waking (``time.perf_counter`` s, at or after the deadline).
+    """
     while True:
         now = time.perf_counter()
         rem = deadline - now
@@ -82,7 +132,24 @@ def wait_until(deadline: float, spin: float) -> float:
 def empty_loop(seconds: float, dt: float, spin: float) -> dict:
     """The deadline wait with nothing to do, for ``seconds`` at period ``dt``: what this machine
     gives any loop (late wake-ups, missed deadlines, pauses). The real-time session runs it
-    before it starts (``realtime.preflight``); ``benchmarks/realtime.py`` uses it as its anchor."""
+    before it starts (``realtime.preflight``); ``benchmarks/realtime.py`` uses it as its anchor.
+
+    Parameters
+    ----------
+    seconds : float
+        How long to run (s); at least one cycle.
+    dt : float
+        The period (s).
+    spin : float
+        The busy wait before each deadline (s), as :func:`wait_until` takes it.
+
+    Returns
+    -------
+    dict
+        ``cycles``; ``lateness_p99_us`` and ``lateness_max_us``, the wake-ups' lateness (us);
+        ``missed`` and ``missed_fraction``, the wake-ups more than a period late;
+        ``pauses_over_20ms``, those more than 20 ms late.
+    """
     import numpy as np
 
     n = max(1, int(seconds / dt))

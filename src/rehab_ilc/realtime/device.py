@@ -100,7 +100,13 @@ class Device(ABC):
 
     @abstractmethod
     def read(self) -> Measurement | None:
-        """The newest sample, or None if none has arrived yet (never blocks for long)."""
+        """The newest sample, or None if none has arrived yet (never blocks for long).
+
+        Returns
+        -------
+        Measurement or None
+            The newest sample; None before the first.
+        """
 
     @abstractmethod
     def write(self, command: Command) -> None: ...
@@ -113,7 +119,13 @@ class Device(ABC):
     def close(self) -> None: ...
 
     def start_trial(self, k: int) -> None:  # noqa: B027 (optional hook: a real device ignores it)
-        """Called before trial ``k``'s first sample (a simulated device may reset; a real one ignores it)."""
+        """Called before trial ``k``'s first sample (a simulated device may reset; a real one ignores it).
+
+        Parameters
+        ----------
+        k : int
+            The trial (1-based).
+        """
 
     def warm_up(self) -> None:  # noqa: B027 (optional hook)
         """Called before the session's first deadline, before ``open``: load whatever the
@@ -132,7 +144,14 @@ class Brakes:
     """The joint brakes of a simulated arm: engaged while it is vented (the arm, and the limb
     strapped to it, stay where they are), released only once commands have been applied for
     ``release`` s, so that muscles fill before they must carry the arm (for an ideal torque
-    actuator ``release`` is 0). The pressures follow the valves throughout."""
+    actuator ``release`` is 0). The pressures follow the valves throughout.
+
+    Parameters
+    ----------
+    cfg : Config
+        The configuration: for muscles ``release`` is ``actuator.dead_time + 3 actuator.lag``,
+        rounded up to control periods of ``simulation.dt``.
+    """
 
     def __init__(self, cfg):
         a = cfg.actuator
@@ -141,7 +160,19 @@ class Brakes:
         self.since = 0
 
     def apply(self, x, qdd, vented: bool) -> None:
-        """After a period's integration: hold the arm if the brakes are on."""
+        """After a period's integration: hold the arm if the brakes are on.
+
+        Parameters
+        ----------
+        x : numpy.ndarray
+            (12,) the plant's state, in place: while held, the arm's and the limb's angles stay
+            where the brakes engaged, their velocities 0.
+        qdd : numpy.ndarray
+            (2,) the true q'' of the period, set to 0 while held.
+        vented : bool
+            The arm was vented this period: the brakes engage, and release only ``release`` s
+            after it is not.
+        """
         if vented:
             self.since = 0
         else:
@@ -161,7 +192,18 @@ class SimulatedArm:
     """The simulation's plant and sensors as a device has them, one control period at a time:
     the state and the scratch the compiled pieces (:mod:`rehab_ilc.realtime._kernels`) work on,
     the valves' dead-time ring and the :class:`Brakes`. What :class:`SimulatedDevice` and the
-    rig server (:mod:`rehab_ilc.realtime.rig`) both run, so they step the same arm."""
+    rig server (:mod:`rehab_ilc.realtime.rig`) both run, so they step the same arm.
+
+    Parameters
+    ----------
+    cfg : Config
+        The configuration.
+    mem : Member
+        The session's :class:`~rehab_ilc.simulation.member.Member`: the plant and sensor
+        parameters, the initial state ``x0``, the control period.
+    qdd0 : float, optional
+        The value of q'' (rad/s^2) before the first period.
+    """
 
     def __init__(self, cfg, mem, qdd0: float = 0.0):
         from ..core.plant import N_STATE, fresh_trig
@@ -188,7 +230,19 @@ class SimulatedArm:
         self.brakes = Brakes(cfg)
 
     def sense(self, first: bool, nq0, nq1, nqd0, nqd1, nf0, nf1) -> None:
-        """The sensors at the present state, with this sample's noise, into ``meas``."""
+        """The sensors at the present state, with this sample's noise, into ``meas``.
+
+        Parameters
+        ----------
+        first : bool
+            Start the force sensor's low-pass at this sample itself.
+        nq0, nq1 : float
+            The angles' noise (rad).
+        nqd0, nqd1 : float
+            The velocities' noise (rad/s).
+        nf0, nf1 : float
+            The force sensor's noise, x and y (N).
+        """
         self._kernels.plant_sense(
             self.plant,
             self.mem.sensors,
@@ -202,9 +256,22 @@ class SimulatedArm:
         )
 
     def step(self, i: int, cmd, td, vol, brakes_on: bool | None) -> None:
-        """One period with ``cmd`` held (valve pressures through their dead time, slot ``i`` of
-        the ring, or torques), disturbance ``td`` and voluntary torque ``vol`` (2 each); then the
-        brakes hold the arm if ``brakes_on`` (None: no brakes, the arm runs free)."""
+        """One period with ``cmd`` held; then the brakes hold the arm if ``brakes_on``.
+
+        Parameters
+        ----------
+        i : int
+            The period's index: the slot of the valves' dead-time ring (muscles).
+        cmd : numpy.ndarray
+            (4,) the command: valve pressures (bar), through their dead time, or torques (N m,
+            the first two).
+        td : sequence of float
+            (2) the disturbance torque (N m).
+        vol : sequence of float
+            (2) the patient's voluntary torque (N m).
+        brakes_on : bool or None
+            The arm is vented (:meth:`Brakes.apply`); None: no brakes, the arm runs free.
+        """
         k = self._kernels
         if self.pam:
             k.valves_period(self.plant, i, cmd, self.delay, self.u)
@@ -232,9 +299,15 @@ class SimulatedArm:
         spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), None)
 
     def truth(self) -> np.ndarray:
-        """x (12), F_true (2), q'' of the last period (2), the actuator's input over it (4:
-        torques N m, or the muscles' pressure set-points after the valves' dead time, bar):
-        what a simulated device can tell."""
+        """What a simulated device can tell of its true state.
+
+        Returns
+        -------
+        numpy.ndarray
+            (20,) x (12), F_true (2, N), q'' of the last period (2, rad/s^2), the actuator's
+            input over it (4: torques N m, or the muscles' pressure set-points after the valves'
+            dead time, bar).
+        """
         return np.concatenate([self.x, self.force, self.qdd, self.u])
 
 
@@ -242,10 +315,17 @@ class SimulatedDevice(Device):
     """The simulation's plant and sensors, in process: each ``write`` advances one control period.
 
     While vented, and for the first moments after (:class:`Brakes`), the joint brakes hold the
-    arm. With ``reset_each_trial`` (default) every trial starts from the simulation's initial state
-    with the random inputs that :func:`~rehab_ilc.simulation.session.simulate` draws for it
-    (same seed, same order), so the loop reproduces ``simulate`` sample for sample; between
-    trials (rest) there is no noise. Compiled pieces are the simulation kernel's own.
+    arm. Between trials (rest) there is no noise. Compiled pieces are the simulation kernel's own.
+
+    Parameters
+    ----------
+    cfg : Config
+        The configuration (a :class:`~rehab_ilc.simulation.member.Member` of it is built).
+    reset_each_trial : bool, optional
+        Every trial starts from the simulation's initial state with the random inputs that
+        :func:`~rehab_ilc.simulation.session.simulate` draws for it (same seed, same order),
+        so the loop reproduces ``simulate`` sample for sample. False: the plant runs on from
+        trial to trial.
     """
 
     def __init__(self, cfg, reset_each_trial: bool = True):
@@ -348,6 +428,19 @@ class PausingDevice(SimulatedDevice):
     that what they cost (and what a late-cycle policy or a learning mask buys) can be measured
     run against run. :func:`random_pauses` draws a schedule. ``skipped_in_trial[k]``: the trial
     samples of trial ``k`` the device ran through unseen.
+
+    Parameters
+    ----------
+    cfg : Config
+        The configuration.
+    pauses : dict
+        ``{s: gap}``: before the read of device sample ``s`` (>= 0) the device runs on for
+        ``gap`` (>= 1) periods.
+
+    Raises
+    ------
+    ValueError
+        A sample below 0 or a gap below 1 period.
     """
 
     def __init__(self, cfg, pauses: dict):
@@ -379,9 +472,34 @@ class PausingDevice(SimulatedDevice):
 
 
 def random_pauses(rate_hz: float, gap_min: int, gap_max: int, seconds: float, dt: float, seed: int = 0) -> dict:
-    """A pause schedule for :class:`PausingDevice`: pauses at exponential intervals (mean
-    ``1/rate_hz`` s) over ``seconds`` of device time at period ``dt``, each of a uniform
-    ``gap_min .. gap_max`` periods."""
+    """A pause schedule for :class:`PausingDevice`: pauses at exponential intervals, each of a
+    uniform number of periods.
+
+    Parameters
+    ----------
+    rate_hz : float
+        The pauses' mean rate (Hz, > 0): intervals of mean ``1/rate_hz`` s.
+    gap_min : int
+        The shortest pause (periods, >= 1).
+    gap_max : int
+        The longest pause (periods, >= ``gap_min``).
+    seconds : float
+        The device time the schedule covers (s).
+    dt : float
+        The control period (s).
+    seed : int, optional
+        The random generator's seed.
+
+    Returns
+    -------
+    dict
+        ``{s: gap}`` (device sample, pause in periods), as :class:`PausingDevice` takes it.
+
+    Raises
+    ------
+    ValueError
+        ``rate_hz`` not above 0, or not ``1 <= gap_min <= gap_max``.
+    """
     if rate_hz <= 0 or not 1 <= gap_min <= gap_max:
         raise ValueError(f"random_pauses: rate_hz > 0 and 1 <= gap_min <= gap_max, got {rate_hz}, {gap_min}, {gap_max}")
     rng = np.random.default_rng(seed)
@@ -395,7 +513,24 @@ def random_pauses(rate_hz: float, gap_min: int, gap_max: int, seconds: float, dt
 
 
 def parse_rig_url(url: str) -> tuple[str, int]:
-    """``udp://127.0.0.1:PORT`` -> (host, port); the rig serves loopback only."""
+    """``udp://127.0.0.1:PORT`` -> (host, port); the rig serves loopback only.
+
+    Parameters
+    ----------
+    url : str
+        ``udp://127.0.0.1:PORT`` (or ``udp://localhost:PORT``).
+
+    Returns
+    -------
+    tuple
+        ``("127.0.0.1", PORT)``, the port an int in 1..65534.
+
+    Raises
+    ------
+    ValueError
+        Another scheme, a host other than the loopback, or a port that is not an integer in
+        1..65534 (a session uses ``PORT + 1``).
+    """
     prefix = "udp://"
     if not url.startswith(prefix):
         raise ValueError(f"--rig: expected udp://127.0.0.1:PORT, got {url!r}")
@@ -426,8 +561,30 @@ class UdpDevice(Device):
     of the command it echoes (``Measurement.round_trip``); packets of another session, with a bad
     tag, malformed, truncated, stale or replayed are counted in ``stats`` and dropped. ``write``
     sends one command packet. ``close`` vents and ends the session, so the rig is free for the
-    next controller. ``limits`` (a ``[safety]`` section, default ``cfg.safety``): the joint,
-    velocity and contact-force limits the rig is asked to enforce for the session.
+    next controller.
+
+    Parameters
+    ----------
+    url : str
+        The rig, ``udp://127.0.0.1:PORT``.
+    cfg : Config
+        The session's configuration: its description is compared with the rig's.
+    key_file : path-like, optional
+        The rig's key file (default: ``$REHAB_ILC_RIG_KEY_FILE``, else the key file of the
+        rig's port).
+    connect_timeout : float, optional
+        How long ``open`` waits for the rig's answer, and then for its first sample (s).
+    limits : object, optional
+        A ``[safety]`` section (default ``cfg.safety``): the joint, velocity and contact-force
+        limits the rig is asked to enforce for the session.
+
+    Raises
+    ------
+    ValueError
+        ``url`` is not a loopback rig URL (:func:`parse_rig_url`).
+    KeyFileError
+        No ``key_file`` is named and the default key directory cannot be used
+        (:func:`~rehab_ilc.realtime.link.runtime_dir`).
     """
 
     _RING = 4096  # commands whose send time is kept, for the round trip of the one echoed
@@ -578,7 +735,15 @@ class UdpDevice(Device):
         """Packets each way: sensor packets the rig numbered vs those that arrived valid, commands
         sent vs those the rig accepted (as of its newest packet; the last few may be in flight),
         and what each side dropped, by reason on this side; the limits the rig enforces for the
-        session (rad, rad/s, N)."""
+        session (rad, rad/s, N).
+
+        Returns
+        -------
+        dict
+            ``sensor_packets``, ``sensor_received``, ``sensor_lost``, ``sensor_dropped`` (by
+            reason), ``commands_sent``, ``commands_accepted_by_rig``, ``packets_dropped_by_rig``,
+            and ``rig_limits`` (None before a WELCOME).
+        """
         numbered = 0 if self.first_seq is None else self.stats.last_seq - self.first_seq + 1
         return {
             "sensor_packets": numbered,
@@ -625,7 +790,19 @@ class UdpDevice(Device):
 
 
 def latch_cause(flags: int) -> str:
-    """What latched a rig, from its sensor flags (``packets.F_*``), in words."""
+    """What latched a rig, from its sensor flags, in words.
+
+    Parameters
+    ----------
+    flags : int
+        The rig's sensor flags (``packets.F_*``).
+
+    Returns
+    -------
+    str
+        ``"vented by ..."`` naming the e-stop, the limits and the watchdog that are set, or
+        ``"not latched"``.
+    """
     causes = [
         what
         for bit, what in (
@@ -641,12 +818,41 @@ def latch_cause(flags: int) -> str:
 def handshake(
     sock, address, secret: bytes, purpose: int, description, timeout: float, stats=None, advice=None, limits=None
 ):
-    """HELLO until the rig at ``address`` answers (every 50 ms, for ``timeout`` s): returns
-    ``(session id, session key as a packets.MacKey, the limits the rig enforces)``; raises
-    :class:`DeviceError` with the rig's reason when it refuses, or when the descriptions differ
-    (checked on this side too), or no rig answered. ``limits``: a session's
-    :class:`~rehab_ilc.realtime.packets.SessionLimits`, which the rig enforces too (None: an admin
-    exchange's, unused)."""
+    """HELLO until the rig at ``address`` answers (every 50 ms, for ``timeout`` s).
+
+    Parameters
+    ----------
+    sock : socket.socket
+        A bound, non-blocking UDP socket.
+    address : tuple
+        The rig's handshake address ``(host, port)``.
+    secret : bytes
+        The rig's secret, which tags the HELLO and checks the answer.
+    purpose : int
+        ``packets.H_SESSION`` or ``packets.H_ADMIN``.
+    description : Description
+        What this side is configured as; for a session, compared with the rig's.
+    timeout : float
+        How long to keep asking (s).
+    stats : LinkStats, optional
+        Counts the packets dropped meanwhile (default: a fresh one).
+    advice : str, optional
+        What the error says to do when no rig answers (default: a hint to serve a rig there).
+    limits : SessionLimits, optional
+        A session's :class:`~rehab_ilc.realtime.packets.SessionLimits`, which the rig enforces
+        too (None: an admin exchange's, unused).
+
+    Returns
+    -------
+    tuple
+        ``(session id, session key as a packets.MacKey, the limits the rig enforces)``.
+
+    Raises
+    ------
+    DeviceError
+        With the rig's reason when it refuses, or when the descriptions differ (checked on this
+        side too), or no rig answered.
+    """
     from .link import differences, session_key
 
     limits = packets.NO_LIMITS if limits is None else limits
@@ -692,8 +898,30 @@ def estop(url: str, timeout: float = 1.0, key_file=None) -> int:
     """Emergency stop of the rig at ``url``, from any local process (no key needed): sends the
     e-stop every 50 ms until the rig acknowledges it, and returns the rig's flags once they say
     vented and latched. The acknowledgement echoes this request's random nonce; where the rig's
-    key file is readable its tag is checked too. Raises :class:`DeviceError` when no rig
-    confirmed within ``timeout`` s."""
+    key file is readable its tag is checked too.
+
+    Parameters
+    ----------
+    url : str
+        The rig, ``udp://127.0.0.1:PORT``.
+    timeout : float, optional
+        How long to keep asking (s).
+    key_file : path-like, optional
+        The rig's key file (default as :func:`~rehab_ilc.realtime.link.key_path` finds it);
+        without a readable one the nonce alone ties the answer to the request.
+
+    Returns
+    -------
+    int
+        The rig's flags (``packets.F_*``), with ``F_ESTOP`` and ``F_VENTED`` set.
+
+    Raises
+    ------
+    DeviceError
+        No rig confirmed within ``timeout`` s.
+    ValueError
+        ``url`` is not a loopback rig URL (:func:`parse_rig_url`).
+    """
     from .link import KeyFileError, key_path, load_key
 
     address = parse_rig_url(url)
@@ -724,8 +952,31 @@ def estop(url: str, timeout: float = 1.0, key_file=None) -> int:
 
 def admin(url: str, action: int, key_file=None, timeout: float = 2.0) -> int:
     """A reset (``packets.C_RESET``) or shutdown (``C_SHUTDOWN``) of the rig at ``url``, in an
-    authenticated exchange (needs the rig's key): returns the flags of the rig's
-    acknowledgement; raises :class:`DeviceError` when refused or unanswered."""
+    authenticated exchange (needs the rig's key).
+
+    Parameters
+    ----------
+    url : str
+        The rig, ``udp://127.0.0.1:PORT``.
+    action : int
+        ``packets.C_RESET`` or ``packets.C_SHUTDOWN``.
+    key_file : path-like, optional
+        The rig's key file (default as :func:`~rehab_ilc.realtime.link.key_path` finds it).
+    timeout : float, optional
+        How long the handshake, then the request, may wait for the rig (s, each).
+
+    Returns
+    -------
+    int
+        The flags (``packets.F_*``) of the rig's acknowledgement.
+
+    Raises
+    ------
+    DeviceError
+        The key file cannot be used, or the rig refused or did not answer.
+    ValueError
+        ``url`` is not a loopback rig URL (:func:`parse_rig_url`).
+    """
     from .link import KeyFileError, key_path, load_key
 
     address = parse_rig_url(url)

@@ -54,16 +54,46 @@ HELLO_MAX_AGE = 5.0  # s: a HELLO stamped longer ago (or ahead) on the machine's
 
 
 def session_port(port: int) -> int:
-    """The rig's session port: its handshake port + 1."""
+    """The rig's session port: its handshake port + 1.
+
+    Parameters
+    ----------
+    port : int
+        The rig's handshake port ``P``.
+
+    Returns
+    -------
+    int
+        ``P + 1``.
+    """
     return port + 1
 
 
 def bind_ports(port: int, rcvbuf: tuple[int, int] = (1 << 16, 1 << 20)) -> tuple[socket.socket, socket.socket]:
     """The rig's two non-blocking sockets on 127.0.0.1: the handshake port ``port`` and the
-    session port ``port + 1``; ``port`` 0 takes a free pair. ``rcvbuf``: their receive buffers
-    (bytes): a short queue at the handshake port, so that what waits there under a flood is
-    not old by the time it is read. Raises ValueError for a port without a successor, OSError
-    when either is taken."""
+    session port ``port + 1``.
+
+    Parameters
+    ----------
+    port : int
+        The handshake port (0..65534); 0 takes a free pair.
+    rcvbuf : tuple of int, optional
+        The receive buffers (bytes) of the handshake and the session socket: a short queue at
+        the handshake port, so that what waits there under a flood is not old by the time it
+        is read.
+
+    Returns
+    -------
+    tuple of socket.socket
+        ``(handshake socket, session socket)``, bound, non-blocking.
+
+    Raises
+    ------
+    ValueError
+        A port without a successor (outside 0..65534).
+    OSError
+        Either port is taken (or, for ``port`` 0, no free pair was found).
+    """
     if not 0 <= port <= 65534:
         raise ValueError(f"--port: must be in 0..65534 (a session uses PORT + 1), got {port}")
     for _ in range(100 if port == 0 else 1):
@@ -93,7 +123,19 @@ class KeyFileError(PermissionError):
 
 def runtime_dir() -> Path:
     """The user's private directory for key files (created mode 0700; refused if another user
-    owns it or others may enter it: someone could otherwise plant a key there)."""
+    owns it or others may enter it: someone could otherwise plant a key there).
+
+    Returns
+    -------
+    pathlib.Path
+        ``$XDG_RUNTIME_DIR/rehab_ilc`` when that runtime directory exists, else
+        ``rehab_ilc-<uid>`` in the temporary directory.
+
+    Raises
+    ------
+    KeyFileError
+        The directory is not a directory of this user with mode 0700.
+    """
     base = os.environ.get("XDG_RUNTIME_DIR")
     d = (
         Path(base) / "rehab_ilc"
@@ -116,7 +158,20 @@ def default_key_path(port: int) -> Path:
 
 def key_path(port: int, given: str | os.PathLike | None = None) -> Path:
     """Where the key of the rig on ``port`` is: ``given``, else ``$REHAB_ILC_RIG_KEY_FILE``,
-    else :func:`default_key_path`."""
+    else :func:`default_key_path`.
+
+    Parameters
+    ----------
+    port : int
+        The rig's handshake port (names the default key file, ``rig-<port>.key``).
+    given : path-like, optional
+        A key file named by the user (``--key-file``).
+
+    Returns
+    -------
+    pathlib.Path
+        The key file's path (not checked: :func:`load_key` does).
+    """
     if given is not None:
         return Path(given)
     env = os.environ.get(KEY_ENV)
@@ -124,7 +179,18 @@ def key_path(port: int, given: str | os.PathLike | None = None) -> Path:
 
 
 def create_key(path: Path) -> bytes:
-    """A new random secret in ``path`` (mode 0600, written whole or not at all)."""
+    """A new random secret in ``path`` (mode 0600, written whole or not at all).
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The key file, replaced if it exists; its directory is created if missing.
+
+    Returns
+    -------
+    bytes
+        The secret, :data:`KEY_SIZE` random bytes.
+    """
     key = os.urandom(KEY_SIZE)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".key-")  # mkstemp creates it 0600
@@ -139,7 +205,24 @@ def create_key(path: Path) -> bytes:
 
 def load_key(path: Path) -> bytes:
     """The secret in ``path``; refused unless it is a regular file of this user that nobody
-    else can read or write, holding exactly :data:`KEY_SIZE` bytes."""
+    else can read or write, holding exactly :data:`KEY_SIZE` bytes.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The key file (a symbolic link is not followed).
+
+    Returns
+    -------
+    bytes
+        The secret.
+
+    Raises
+    ------
+    KeyFileError
+        The file is missing or cannot be opened, is not a regular file of this user with mode
+        0600, or is of the wrong size.
+    """
     try:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
     except FileNotFoundError:
@@ -175,7 +258,18 @@ def _section_hash(section) -> bytes:
 
 def describe(cfg) -> packets.Description:
     """What a configuration says the arm is: actuator, patient, control period, and hashes of
-    the arm, actuator, patient and contact parameters."""
+    the arm, actuator, patient and contact parameters.
+
+    Parameters
+    ----------
+    cfg : Config
+        The configuration.
+
+    Returns
+    -------
+    Description
+        What the handshake compares (8-byte SHA-256 prefixes of each section's JSON).
+    """
     return packets.Description(
         packets.ACTUATORS.index(cfg.actuator.kind),
         int(cfg.patient.enabled),
@@ -188,7 +282,24 @@ def describe(cfg) -> packets.Description:
 
 
 def differences(rig: packets.Description, controller: packets.Description) -> list[str]:
-    """The fields in which two descriptions differ, each as ``name (rig X, controller Y)``."""
+    """The fields in which two descriptions differ, each as ``name (rig X, controller Y)``.
+
+    Parameters
+    ----------
+    rig : Description
+        The rig's description.
+    controller : Description
+        The controller's description.
+
+    Returns
+    -------
+    list of str
+        One entry per difference (empty: they agree): ``actuator.kind``, ``patient.enabled`` and
+        ``simulation.dt`` as ``name (rig X, controller Y)``; a parameter section whose hashes
+        differ as ``[section] parameters (their hashes differ)``. The actuator's parameters are
+        compared only for the same actuator kind, the patient's and the contact's only when both
+        have a patient.
+    """
     out = []
     if rig.actuator != controller.actuator:
         name = lambda i: packets.ACTUATORS[i] if 0 <= i < len(packets.ACTUATORS) else str(i)

@@ -74,7 +74,19 @@ class RealtimeError(ValueError):
 def check_realtime_config(cfg) -> None:
     """What the loop needs beyond the session's own checks: a control period of 1-5 ms, the
     scheduling ``realtime.priority`` asks for, and hold gains that the sampled loop (with the
-    valves' lag and dead time) can carry."""
+    valves' lag and dead time) can carry.
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration (``simulation.dt``, ``realtime.priority``,
+        ``realtime.hold_kp`` / ``hold_kd`` / ``hold_ki``, the arm and the actuator).
+
+    Raises
+    ------
+    RealtimeError
+        A check fails; the message names the field.
+    """
     from ..control.stability import hold_radius
 
     dt = cfg.simulation.dt
@@ -103,7 +115,19 @@ def hold_preview(cfg) -> float:
     muscles' valves delay a command by, the dead time plus the lag left after the lead-lag
     (``actuator.compensation_filter``, or the whole ``actuator.lag`` without it); 0 for a torque
     actuator. Why: the run-up into a trial moves at the trial's speed, and a feedforward that
-    arrives 40 ms late (impedance-pam) left trials starting 0.2-0.3 rad off."""
+    arrives 40 ms late (impedance-pam) left trials starting 0.2-0.3 rad off.
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration (``actuator``, ``simulation.dt``).
+
+    Returns
+    -------
+    float
+        The preview (s): ``actuator.dead_time`` plus the valves' remaining lag for muscles, 0
+        otherwise.
+    """
     from ..control.stability import valve_delay
 
     a = cfg.actuator
@@ -142,11 +166,35 @@ class _Pending:
 class RealtimeSession:
     """One session of ``simulation.iterations`` trials against ``device``.
 
-    ``realtime=False`` runs the cycles back to back (a :class:`SimulatedDevice` steps on each
-    write): what the tests use to compare with :func:`simulate` sample for sample.
-    ``out_dir``: record there as it goes (:mod:`rehab_ilc.realtime.recording`).
-    ``progress(k, metrics)`` after each trial's learning step. ``on_preflight(figures)`` after
-    the ``realtime.preflight`` check of the machine's deadlines (before the device opens).
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration; in real time also checked by :func:`check_realtime_config`.
+    device : Device
+        The arm: a :class:`~rehab_ilc.realtime.device.SimulatedDevice`, a
+        :class:`~rehab_ilc.realtime.device.UdpDevice` or a real arm's backend.
+    out_dir : path-like, optional
+        Record there as it goes (:mod:`rehab_ilc.realtime.recording`); None: no recording.
+    realtime : bool, optional
+        False runs the cycles back to back (a :class:`SimulatedDevice` steps on each write):
+        what the tests use to compare with :func:`simulate` sample for sample.
+    progress : callable, optional
+        ``progress(k, metrics)`` after each trial's learning step.
+    home : bool, optional
+        Home the arm from its measured posture to the start posture (``realtime.home_time``),
+        then a rest's run-up, before the first trial.
+    stop_hold : float, optional
+        After a stop, how long (s) the loop goes on holding (or venting, as the stop says),
+        still supervised, before the session ends.
+    on_preflight : callable, optional
+        ``on_preflight(figures)`` after the ``realtime.preflight`` check of the machine's
+        deadlines (before the device opens), with :func:`~rehab_ilc.realtime.clock.empty_loop`'s
+        figures.
+
+    Raises
+    ------
+    RealtimeError
+        In real time, the configuration cannot run (:func:`check_realtime_config`).
     """
 
     def __init__(
@@ -636,7 +684,19 @@ class RealtimeSession:
         In real time, the session (preflight included) runs under the scheduling
         ``realtime.priority`` asks for, and the calling thread's own is put back after. The
         warm-up before it does not: loading (or, on a cold cache, compiling) the kernels is
-        CPU-bound work that a real-time priority would run ahead of everything else."""
+        CPU-bound work that a real-time priority would run ahead of everything else.
+
+        Returns
+        -------
+        SessionResult
+            The trials run (an incomplete last one after a stop), their metrics, the
+            supervisor's and the loop's events, and ``realtime`` (:meth:`report`).
+
+        Raises
+        ------
+        DeviceError
+            The device cannot be opened, or is latched since before the session.
+        """
         self.warm_up()
         with realtime_priority(self.cfg.realtime.priority if self.realtime else 0):
             return self._run()
@@ -771,7 +831,17 @@ class RealtimeSession:
             self.progress(k, metrics)
 
     def report(self) -> dict:
-        """Timing, supervisor and link figures of the run (the ``realtime`` block of summary.json)."""
+        """Timing, supervisor and link figures of the run (the ``realtime`` block of summary.json).
+
+        Returns
+        -------
+        dict
+            The period, the cycles, the supervisor's state and stop reason, the learning steps'
+            times (ms), the trials and samples not learned from, the late and skipped samples per
+            trial; once cycles ran in real time, percentiles of the compute, CPU and device-wait
+            times and of the jitter (us) and the late, missed and skipped counts; the LSL
+            streams', the preflight's and the link's figures where there are any.
+        """
         t = self.timing
         comp = np.asarray(t["compute_us"])
         cpu = np.asarray(t["cpu_us"])

@@ -74,7 +74,24 @@ def _info(pylsl, name, kind, channels, rate, source_id):
 
 
 class LslOutlet:
-    """The loop's state and force streams. ``push`` once per cycle; ``close`` at the end."""
+    """The loop's state and force streams. ``push`` once per cycle; ``close`` at the end.
+
+    Parameters
+    ----------
+    name : str
+        The streams' name prefix: ``<name>_state`` and ``<name>_force``.
+    dt : float
+        The control period (s): the streams' nominal rate is ``1/dt``.
+    source_id : str
+        The streams' LSL source id prefix: ``<source_id>_state``, ``<source_id>_force``.
+    chunk : int, optional
+        Cycles pushed at once (a chunk of 10 adds at most 10 ms of latency to the stream).
+
+    Raises
+    ------
+    ImportError
+        pylsl is not installed.
+    """
 
     def __init__(self, name: str, dt: float, source_id: str, chunk: int = 10):
         pylsl = _import_pylsl()
@@ -96,12 +113,36 @@ class LslOutlet:
         self.clock0: float | None = None  # LSL's clock at the loop's t0 (s)
 
     def clock(self) -> float:
-        """LSL's clock now (s)."""
+        """LSL's clock now (s).
+
+        Returns
+        -------
+        float
+            ``pylsl.local_clock()`` (s).
+        """
         return self._pylsl.local_clock()
 
     def push(self, deadline: float, meas, cmd, phase: int, trial: int, sample: int, supervisor: int) -> None:
         """One cycle, stamped ``clock0 + deadline`` (``clock0``: LSL's clock at the loop's t0, set
-        by the loop); ``meas`` may be None (nothing measured yet: NaN)."""
+        by the loop; taken from the first push if it was not).
+
+        Parameters
+        ----------
+        deadline : float
+            The cycle's deadline (s since the loop's t0).
+        meas : Measurement or None
+            The cycle's measurement; None (nothing measured yet): NaN in its channels.
+        cmd : Command
+            The cycle's command (mode and four values).
+        phase : int
+            The phase: 0 home, 1 trial, 2 rest, 3 stopped.
+        trial : int
+            The trial (1-based; 0 outside trials).
+        sample : int
+            The sample within the trial (or the phase).
+        supervisor : int
+            The supervisor's state: 0 running, 1 stopped, 2 armed.
+        """
         if self.clock0 is None:
             self.clock0 = self.clock() - deadline
         r = self.buf_state[self.used]
@@ -131,8 +172,14 @@ class LslOutlet:
             self.failed += n
 
     def close(self) -> dict:
-        """Push what is left; returns ``{"samples": ..., "failed": ...}`` for the summary. The
-        outlets stay open until this object goes (LSL sends in the background: closing them at
-        once could cut the last chunks off a recorder)."""
+        """Push what is left. The outlets stay open until this object goes (LSL sends in the
+        background: closing them at once could cut the last chunks off a recorder).
+
+        Returns
+        -------
+        dict
+            ``{"samples": ..., "failed": ...}`` for the summary: the cycles pushed, and those
+            whose push failed.
+        """
         self.flush()
         return {"samples": self.pushed, "failed": self.failed}

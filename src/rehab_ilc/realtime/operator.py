@@ -23,10 +23,22 @@ PREFLIGHT_MISSED_FRACTION = 0.005
 @contextmanager
 def stop_signals(handler: Callable[[int, list[int]], None]) -> Iterator[list[int]]:
     """While the block runs, SIGINT (Ctrl-C) and SIGTERM are appended to the list this yields and
-    handed to ``handler(signum, caught)`` (which may raise in the main thread). Afterwards both
-    are ignored, so that what the block completed is written whole before the program says so
-    and exits. The one way the package's long runs take a stop signal: the rig's e-stop
-    (:func:`estop_on_signals`), a therapy session's end, a study's or a simulation's stop."""
+    handed to ``handler``. Afterwards both are ignored, so that what the block completed is
+    written whole before the program says so and exits. The one way the package's long runs
+    take a stop signal: the rig's e-stop (:func:`estop_on_signals`), a therapy session's end, a
+    study's or a simulation's stop.
+
+    Parameters
+    ----------
+    handler : callable
+        ``handler(signum, caught)`` on each signal, ``caught`` the signals so far, this one
+        included (it may raise in the main thread).
+
+    Yields
+    ------
+    list of int
+        The signals caught, in order, appended to as they come.
+    """
     caught: list[int] = []
 
     def on_signal(signum, _frame):
@@ -45,8 +57,19 @@ def stop_signals(handler: Callable[[int, list[int]], None]) -> Iterator[list[int
 def estop_on_signals(supervisor: Supervisor):
     """While the block runs (a session), SIGINT (Ctrl-C) and SIGTERM are an e-stop: the
     supervisor stops the arm (vents it) in the next cycle and the session ends, keeping every
-    completed trial. Yields the signals caught, in order; afterwards both are ignored
-    (:func:`stop_signals`)."""
+    completed trial. Afterwards both are ignored (:func:`stop_signals`).
+
+    Parameters
+    ----------
+    supervisor : Supervisor
+        The session's supervisor: each signal requests its e-stop, named after the signal.
+
+    Returns
+    -------
+    contextlib.AbstractContextManager
+        The context manager of :func:`stop_signals`: its ``with`` yields the signals caught, in
+        order (list of int).
+    """
     return stop_signals(lambda signum, _caught: supervisor.request_estop(signal.Signals(signum).name))
 
 
@@ -62,8 +85,24 @@ class PreflightVerdict:
 
 
 def preflight_verdict(figures: dict, cfg: Config) -> PreflightVerdict:
-    """The verdict on the preflight's ``figures`` (:func:`~rehab_ilc.realtime.clock.empty_loop`'s:
-    ``missed_fraction``, ``lateness_max_us``) for the session ``cfg``."""
+    """The verdict on the preflight's ``figures`` for the session ``cfg``.
+
+    Parameters
+    ----------
+    figures : dict
+        :func:`~rehab_ilc.realtime.clock.empty_loop`'s figures (``missed_fraction``,
+        ``lateness_max_us`` are read).
+    cfg : Config
+        The session's configuration (``simulation.dt``, ``safety.stale_cycles``,
+        ``safety.max_skipped_samples``).
+
+    Returns
+    -------
+    PreflightVerdict
+        The measurement in one line, and a warning (None: fit) when more than
+        :data:`PREFLIGHT_MISSED_FRACTION` of the deadlines were missed or the longest pause
+        exceeds what the supervisor waits for a sample.
+    """
     pause_ms = figures["lateness_max_us"] / 1e3
     line = (
         f"preflight: this machine missed {100 * figures['missed_fraction']:.2f} % of {cfg.simulation.dt * 1e3:g} ms "

@@ -140,7 +140,19 @@ class SessionLimits(NamedTuple):
     @classmethod
     def of(cls, safety) -> SessionLimits:
         """The limits of a config's ``[safety]`` section (or of ``[rig]``, the rig's own: the
-        same keys)."""
+        same keys).
+
+        Parameters
+        ----------
+        safety : object
+            The section: its ``joint_min``, ``joint_max`` (rad), ``max_velocity`` (rad/s) and
+            ``max_contact_force`` (N) are read.
+
+        Returns
+        -------
+        SessionLimits
+            Those limits, as floats.
+        """
         return cls(
             (float(safety.joint_min[0]), float(safety.joint_min[1])),
             (float(safety.joint_max[0]), float(safety.joint_max[1])),
@@ -150,7 +162,13 @@ class SessionLimits(NamedTuple):
 
     def problem(self) -> str | None:
         """Why these cannot be a session's limits (NaN, an empty range, a speed or a force not
-        above 0), naming the field; None when they can (an infinite bound leaves the rig's own)."""
+        above 0), naming the field.
+
+        Returns
+        -------
+        str or None
+            The first problem found; None when they can be (an infinite bound leaves the rig's own).
+        """
         values = (*self.joint_min, *self.joint_max, self.max_velocity, self.max_contact_force)
         if any(math.isnan(v) for v in values):
             return (
@@ -249,7 +267,13 @@ class AckPacket(NamedTuple):
 class MacKey:
     """A key ready to tag: HMAC-SHA256 (RFC 2104) with its inner and outer SHA-256 states
     computed once, so that each packet costs two hash continuations instead of four (about half
-    the time of :func:`hmac.digest`; the same tags, tested)."""
+    the time of :func:`hmac.digest`; the same tags, tested).
+
+    Parameters
+    ----------
+    secret : bytes
+        The key (a secret longer than 64 bytes is hashed first, as HMAC does).
+    """
 
     __slots__ = ("inner", "outer")
 
@@ -269,8 +293,20 @@ class MacKey:
 
 
 def tag(key, body) -> bytes:
-    """The first 16 bytes of HMAC-SHA256 of ``body`` under ``key`` (a :class:`MacKey`, or the
-    secret's bytes)."""
+    """The first 16 bytes of HMAC-SHA256 of ``body`` under ``key``.
+
+    Parameters
+    ----------
+    key : MacKey or bytes
+        A :class:`MacKey`, or the secret's bytes.
+    body : bytes-like
+        What is tagged: a packet's header and payload.
+
+    Returns
+    -------
+    bytes
+        The tag, :data:`TAG_SIZE` bytes.
+    """
     if isinstance(key, MacKey):
         return key.tag(body)
     return hmac.digest(key, body, "sha256")[:TAG_SIZE]
@@ -285,8 +321,35 @@ def _frame(key: bytes | MacKey | None, kind: int, session: int, seq: int, stamp:
 
 
 def encode_sensor(key, session, seq, stamp, values, raw, flags, counters, truth=None) -> bytes:
-    """A sensor packet: ``values`` (10) the measurement, ``raw`` (6) the fast channel, ``counters``
-    the link's ``(command_seq, accepted, dropped)`` (the module's layout)."""
+    """A sensor packet (the module's layout).
+
+    Parameters
+    ----------
+    key : MacKey or bytes or None
+        The session key (None: an untagged packet, its tag zero).
+    session : int
+        The session id.
+    seq : int
+        The sender's sequence number in the session.
+    stamp : float
+        The sender's monotonic clock (s).
+    values : sequence of float
+        (10) the measurement: q (2) rad, q' (2) rad/s, P (4) bar, F (2) N.
+    raw : sequence of float
+        (6) the fast channel: q (2) rad, q' (2) rad/s, F (2) N, unquantised and unfiltered.
+    flags : int
+        The rig's flags (``F_*``); ``F_TRUTH`` is added when ``truth`` is given.
+    counters : tuple of int
+        The link's ``(command_seq, accepted, dropped)``: the last command applied, commands
+        accepted, packets dropped.
+    truth : sequence of float, optional
+        (20) a simulated rig's true state: x (12), F_true (2), q'' (2), u (4).
+
+    Returns
+    -------
+    bytes
+        The packet, tagged.
+    """
     command_seq, accepted, dropped = counters
     payload = _SENSOR.pack(
         *values,
@@ -306,7 +369,28 @@ def encode_command(key, session, seq, stamp, mode, trial, sample, values) -> byt
 
 
 def encode_control(key, session, seq, stamp, action, nonce: bytes = _ZERO_TAG) -> bytes:
-    """A control packet; ``key`` None (an untagged e-stop) only for ``C_ESTOP`` in session 0."""
+    """A control packet.
+
+    Parameters
+    ----------
+    key : MacKey or bytes or None
+        The session key (or the secret); None (an untagged e-stop) only for ``C_ESTOP`` in session 0.
+    session : int
+        The session id (0 outside a session).
+    seq : int
+        The sender's sequence number.
+    stamp : float
+        The sender's monotonic clock (s).
+    action : int
+        ``C_ESTOP``, ``C_RESET``, ``C_SHUTDOWN`` or ``C_BYE``.
+    nonce : bytes, optional
+        The request's nonce (:data:`NONCE_SIZE` bytes), which the acknowledgement echoes.
+
+    Returns
+    -------
+    bytes
+        The packet.
+    """
     return _frame(key, CONTROL, session, seq, stamp, _CONTROL.pack(action, nonce))
 
 
@@ -333,7 +417,19 @@ def encode_ack(key, stamp, nonce, action, flags) -> bytes:
 
 def header(data: bytes):
     """``(Header, None)`` for a well-formed packet of this protocol, else ``(None, reason)``.
-    Checks structure only, not the tag (:func:`authentic`); never raises."""
+    Checks structure only, not the tag (:func:`authentic`); never raises.
+
+    Parameters
+    ----------
+    data : bytes
+        A datagram as it arrived.
+
+    Returns
+    -------
+    tuple
+        ``(Header, None)``, or ``(None, reason)`` with ``reason`` a str ("truncated", "bad
+        magic", "protocol version V", "bad kind or length", "bad length").
+    """
     if len(data) < _HEADER.size + TAG_SIZE:
         return None, "truncated"
     magic, version, kind, length, session, seq, stamp = _HEADER.unpack_from(data)
@@ -353,15 +449,43 @@ def header(data: bytes):
 
 
 def authentic(data: bytes, key: bytes | MacKey, length: int) -> bool:
-    """Whether the tag of ``data`` (a packet whose payload is ``length`` bytes) is right under
-    ``key``, compared in constant time."""
+    """Whether the tag of ``data`` is right under ``key``, compared in constant time.
+
+    Parameters
+    ----------
+    data : bytes
+        The packet.
+    key : bytes or MacKey
+        The key it should be tagged with.
+    length : int
+        Its payload's length (bytes, from its :func:`header`).
+
+    Returns
+    -------
+    bool
+        True when the tag is right.
+    """
     end = _HEADER.size + length
     return hmac.compare_digest(data[end : end + TAG_SIZE], tag(key, memoryview(data)[:end]))
 
 
 def decode(h: Header, data: bytes):
-    """The packet of ``data`` (whose :func:`header` is ``h``): ``(packet, None)`` or
-    ``(None, reason)``; never raises."""
+    """The packet of ``data``: ``(packet, None)`` or ``(None, reason)``; never raises.
+
+    Parameters
+    ----------
+    h : Header
+        The :func:`header` of ``data``.
+    data : bytes
+        The packet.
+
+    Returns
+    -------
+    tuple
+        ``(packet, None)``, the packet a named tuple of its kind (:class:`SensorPacket`,
+        :class:`CommandPacket`, ...), or ``(None, reason)`` for a command mode, control action
+        or hello purpose this protocol does not have.
+    """
     p = _HEADER.size
     kind = h.kind
     if kind == SENSOR:
@@ -405,9 +529,21 @@ def decode(h: Header, data: bytes):
 
 
 def datagrams(sock, limit: int | None = None):
-    """The datagrams waiting on the non-blocking ``sock``, at most ``limit`` (None: every one):
-    yields ``(data, address)``. Never raises: nothing more to read, an interrupted call or a
-    refused port end the iteration."""
+    """The datagrams waiting on the non-blocking ``sock``, at most ``limit``. Never raises:
+    nothing more to read, an interrupted call or a refused port end the iteration.
+
+    Parameters
+    ----------
+    sock : socket.socket
+        A non-blocking UDP socket.
+    limit : int, optional
+        The most datagrams to read (None: every one waiting).
+
+    Yields
+    ------
+    tuple
+        ``(data, address)``, as ``socket.recvfrom`` returns them.
+    """
     n = 0
     while limit is None or n < limit:
         try:
@@ -434,7 +570,18 @@ class LinkStats:
 
     def accept(self, seq: int) -> bool:
         """True for a packet newer than every one accepted before in this session; an older or
-        repeated ``seq`` (out of order, or replayed) is counted and refused."""
+        repeated ``seq`` (out of order, or replayed) is counted and refused.
+
+        Parameters
+        ----------
+        seq : int
+            The packet's sequence number.
+
+        Returns
+        -------
+        bool
+            Whether it is accepted (and counted so).
+        """
         if seq <= self.last_seq:
             self.drop("out of order or replayed")
             return False

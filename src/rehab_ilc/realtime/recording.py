@@ -79,7 +79,14 @@ class Recorder:
         self.pending_sync: list[Path] = []
 
     def row(self) -> np.ndarray:
-        """The next cycle's record, to fill in place (flushed in blocks)."""
+        """The next cycle's record, to fill in place (flushed in blocks).
+
+        Returns
+        -------
+        numpy.ndarray
+            (N_FIELDS,) a row of the block, in the layout :data:`CYCLE_FIELDS`; it keeps what
+            it held before (the loop sets it to NaN first).
+        """
         if self.used == FLUSH_CYCLES:
             self.flush()
         r = self.block[self.used]
@@ -95,7 +102,20 @@ class Recorder:
         self.events.write(json.dumps(e) + "\n")
 
     def trial(self, log, metrics: dict | None) -> Path:
-        """The finished trial's log (``TrialLog``) and metrics, atomically."""
+        """The finished trial's log and metrics, atomically (fsynced by the next :meth:`sync`).
+
+        Parameters
+        ----------
+        log : TrialLog
+            The trial's log (its buffers, ``u_ff``, ``k``, ``stiffness_factor``, ``completed``).
+        metrics : dict or None
+            The trial's metrics (None: a trial that did not complete), stored as JSON.
+
+        Returns
+        -------
+        pathlib.Path
+            The file written, ``trials/trial_NNNN.npz``.
+        """
         path = self.out / "trials" / f"trial_{log.k:04d}.npz"
         tmp = path.with_suffix(".tmp.npz")
         arrays = {name: getattr(log, name) for name in log._BUFFERS}
@@ -131,14 +151,37 @@ class Recorder:
 
 
 def load_cycles(path):
-    """``cycles.bin`` as a dict of 1-D arrays by field name (a partial last record is ignored)."""
+    """``cycles.bin`` as a dict of 1-D arrays by field name (a partial last record is ignored).
+
+    Parameters
+    ----------
+    path : path-like
+        The ``cycles.bin`` file.
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        One array per name of :data:`CYCLE_FIELDS`, a value per cycle.
+    """
     raw = np.fromfile(Path(path), dtype=np.float64)
     rows = raw[: raw.size // N_FIELDS * N_FIELDS].reshape(-1, N_FIELDS)
     return {name: rows[:, i] for i, name in enumerate(CYCLE_FIELDS)}
 
 
 def load_trials(out_dir):
-    """The saved trials as ``(TrialLog list, metrics list)``, in trial order."""
+    """The saved trials as ``(TrialLog list, metrics list)``, in trial order.
+
+    Parameters
+    ----------
+    out_dir : path-like
+        The recording's directory (its ``trials/trial_NNNN.npz`` are read).
+
+    Returns
+    -------
+    tuple of list
+        ``(logs, metrics)``: the :class:`~rehab_ilc.simulation.result.TrialLog` of each trial,
+        and its metrics (a dict, or None for a trial that did not complete).
+    """
     from ..simulation.result import TrialLog
 
     logs, metrics = [], []
@@ -248,14 +291,31 @@ def _recording_config(out: Path, what: str, cfg):
 def recover(out_dir, cfg=None) -> Recovery:
     """Rebuild ``summary.json`` and ``results.nc`` of an interrupted ``rehab-ilc rig run``
     (a crash or a kill of the controller) from what it saved as it went: the finished trials
-    and the events. Returns a :class:`Recovery`.
+    and the events.
 
-    Only adds: ``out_dir`` must be a recording (``cycles.bin``, ``events.jsonl``, ``trials/``)
-    whose ``config.toml`` loads, else :class:`RecoveryError`, nothing touched. A file that
-    already holds at least as many completed trials as ``trials/`` is left as it is (both:
-    nothing to recover); a rebuilt summary keeps the existing one's ``realtime`` block and is
-    marked ``interrupted`` (:data:`RECOVERED_REASON`); an unreadable file is renamed
-    ``*.unreadable``, not written over. Each file is replaced in one step.
+    Only adds: a file that already holds at least as many completed trials as ``trials/`` is
+    left as it is (both: nothing to recover); a rebuilt summary keeps the existing one's
+    ``realtime`` block and is marked ``interrupted`` (:data:`RECOVERED_REASON`); an unreadable
+    file is renamed ``*.unreadable``, not written over. Each file is replaced in one step.
+
+    Parameters
+    ----------
+    out_dir : path-like
+        The recording: a directory with ``cycles.bin``, ``events.jsonl``, ``trials/`` and (unless
+        ``cfg`` is given) a ``config.toml`` that loads.
+    cfg : Config, optional
+        The configuration the recording ran (default: its ``config.toml``).
+
+    Returns
+    -------
+    Recovery
+        The session rebuilt, the files written and a one-line account.
+
+    Raises
+    ------
+    RecoveryError
+        ``out_dir`` is not such a recording, its configuration does not load, or its trials
+        cannot be read; nothing is touched.
     """
     from ..io.results import write_results, write_summary
     from ..simulation.build import desired_force

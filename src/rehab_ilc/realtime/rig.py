@@ -556,7 +556,18 @@ class RigServer:
     def session_limits(self, asked: packets.SessionLimits) -> packets.SessionLimits:
         """What the rig enforces for a session that asked for ``asked``: its own limits, narrowed
         to the session's widened by ``rig.limit_margin`` (rad), ``rig.velocity_margin`` (rad/s)
-        and ``rig.force_margin`` (N). A session can narrow them, never widen them."""
+        and ``rig.force_margin`` (N). A session can narrow them, never widen them.
+
+        Parameters
+        ----------
+        asked : SessionLimits
+            The limits of the session's HELLO (the controller's ``safety`` limits).
+
+        Returns
+        -------
+        SessionLimits
+            The limits in force while the session holds the rig.
+        """
         r, own = self.cfg.rig, self.own_limits
         return packets.SessionLimits(
             tuple(max(own.joint_min[j], asked.joint_min[j] - r.limit_margin) for j in range(2)),
@@ -652,7 +663,22 @@ class RigServer:
 
     # ---- loop -------------------------------------------------------------------------------
     def serve(self, duration: float | None = None, spin: float | None = None) -> None:
-        """Serve until a shutdown packet, ``duration`` s, Ctrl-C or SIGTERM (which vent first)."""
+        """Serve until a shutdown packet, ``duration`` s, Ctrl-C or SIGTERM (which vent first).
+
+        Parameters
+        ----------
+        duration : float, optional
+            How long to serve (s, > 0); None: until stopped.
+        spin : float, optional
+            The busy wait before each period's deadline (s); None: ``realtime.spin``.
+
+        Raises
+        ------
+        ValueError
+            ``duration`` is not a finite number above 0.
+        PriorityError
+            ``realtime.priority`` cannot be had in this process.
+        """
         import gc
         import signal
         import threading

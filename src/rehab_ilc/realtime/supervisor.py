@@ -81,7 +81,13 @@ class Supervisor:
         self._event(cycle, trial, sample, "protective_stop", reason, action=action, **extra)
 
     def request_estop(self, source: str) -> None:
-        """From a signal handler or another thread: the next check stops (vent)."""
+        """From a signal handler or another thread: the next check stops (vent).
+
+        Parameters
+        ----------
+        source : str
+            Who asked (a signal's name, ``rehab-ilc rig stop``, ...): named in the stop's reason.
+        """
         self.estop_requested = source
 
     def acknowledge(self, cycle=0, by: str = "operator") -> None:
@@ -105,7 +111,27 @@ class Supervisor:
     # one piece: the stop conditions in their order of priority, each a return; the order is the safety rule
     def check_measurement(self, cycle, trial, sample, meas, skipped: int = 0) -> bool:
         """Before the law. False (and stopped) if the measurement may not be acted on.
-        ``skipped``: the samples the loop skipped to reach this one (a late cycle)."""
+
+        Parameters
+        ----------
+        cycle : int
+            The loop's cycle, for the events.
+        trial : int
+            The trial (0 outside trials), for the events.
+        sample : int
+            The sample within the trial, for the events.
+        meas : Measurement or None
+            The device's sample (None: nothing measured); a repeated ``seq`` counts as stale.
+        skipped : int, optional
+            The samples the loop skipped to reach this one (a late cycle).
+
+        Returns
+        -------
+        bool
+            True when the law may act: on this sample, or (stale for fewer than
+            ``safety.stale_cycles`` cycles) on the last good one. False when stopped, also when
+            the supervisor was not running already.
+        """
         if self.state != RUNNING:
             if self.action == HOLD:
                 self._check_hold(cycle, trial, sample, meas)
@@ -323,7 +349,25 @@ class Supervisor:
         return False
 
     def check_command(self, cycle, trial, sample, values) -> bool:
-        """After the law: a non-finite command stops (vent)."""
+        """After the law: a non-finite command stops (vent).
+
+        Parameters
+        ----------
+        cycle : int
+            The loop's cycle, for the events.
+        trial : int
+            The trial (0 outside trials), for the events.
+        sample : int
+            The sample within the trial, for the events.
+        values : numpy.ndarray or sequence of float
+            The command's values (torques N m, or valve pressures bar).
+
+        Returns
+        -------
+        bool
+            True when the command may go out; False when stopped (also when the supervisor was
+            not running already).
+        """
         if self.state != RUNNING:
             return False
         if not all(math.isfinite(v) for v in (values.tolist() if hasattr(values, "tolist") else values)):

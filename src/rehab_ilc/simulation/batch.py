@@ -64,11 +64,16 @@ class BatchResult:
 
     @property
     def metrics(self) -> xr.Dataset:
-        """Every per-trial metric of every member as an xarray Dataset on ``member`` x ``k``
-        (x ``joint`` or ``axis``), NaN where a member has no such trial (it diverged or
-        stopped); the parameters that differ between members are coordinates on ``member``,
-        named by their dotted keys (``arm.masses``, ``noise.seed``, ...), with ``status`` the
-        reason each ended."""
+        """Every per-trial metric of every member as an xarray Dataset.
+
+        Returns
+        -------
+        xarray.Dataset
+            The metrics on ``member`` x ``k`` (x ``joint`` or ``axis``), NaN where a member has
+            no such trial (it diverged or stopped); the parameters that differ between members
+            are coordinates on ``member``, named by their dotted keys (``arm.masses``,
+            ``noise.seed``, ...), with ``status`` the reason each ended.
+        """
         from .datasets import batch_metrics_dataset
 
         ds = batch_metrics_dataset(self.sessions)
@@ -78,7 +83,21 @@ class BatchResult:
         return ds
 
     def metric(self, name: str, k: int = -1) -> np.ndarray:
-        """``name`` of trial ``k`` (1-based; -1 = each member's last completed) for every member."""
+        """``name`` of trial ``k`` for every member.
+
+        Parameters
+        ----------
+        name : str
+            The metric, a key of :attr:`SessionResult.iterations` (``rms_error``, ...).
+        k : int, optional
+            The trial, 1-based; -1: each member's last completed.
+
+        Returns
+        -------
+        numpy.ndarray
+            One row per member, in order: the metric's value (per joint for a metric of two
+            values), NaN (2,) for a member without that trial.
+        """
         rows = []
         for s in self.sessions:
             its = s.iterations
@@ -456,14 +475,34 @@ def run_members(
     compiled session step, :func:`~rehab_ilc.simulation.kernel.session_trials`: one member
     directly, several side by side in :func:`~rehab_ilc.simulation.kernel.run_sessions`. The
     members' results receive each trial's metrics and the logs their ``keep_trials`` keeps;
-    ``progress(k, metrics)`` after each trial of a single member. ``stop()``, asked before
-    each trial of a single member (before each block of trials of several), ends the sessions
-    there: the members keep the trials they completed. Returns the control periods simulated.
-    Members share the time grid, the number of trials and the regressor.
+    a ``stop`` leaves the members the trials they completed. Members share the time grid, the
+    number of trials and the regressor.
 
     Packed once (:func:`_pack`), then block by block of trials (:func:`_block_size`): the
     block's arrays (:func:`_block`), the session step (:func:`_run_block`), the members'
     records (:func:`_unpack`); at the end each member keeps its learning state (:func:`_finish`).
+
+    Parameters
+    ----------
+    members : list of Member
+        The sessions to run (or to go on with), each at the same trial.
+    progress : callable, optional
+        ``progress(k, metrics)`` after each trial of a single member (metrics None for a
+        diverged trial); with several members, after each block of trials, for each member's
+        trial of it in turn.
+    stop : callable, optional
+        ``stop()``, asked before each trial of a single member (before each block of trials of
+        several); True ends the sessions there.
+
+    Returns
+    -------
+    int
+        The control periods simulated, over all members and trials.
+
+    Raises
+    ------
+    ValueError
+        The members have not run the same number of trials.
     """
     run = _pack(members)
     block = _block_size(run, one_by_one=(progress is not None or stop is not None) and len(members) == 1)

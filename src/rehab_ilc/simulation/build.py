@@ -28,13 +28,37 @@ if TYPE_CHECKING:
 
 def closed(traj: Trajectory) -> bool:
     """Whether the exercise ends as it starts (position and velocity, to 1e-9): a trial is then
-    one period of a periodic motion."""
+    one period of a periodic motion.
+
+    Parameters
+    ----------
+    traj : Trajectory
+        The exercise's desired trajectory on its time grid.
+
+    Returns
+    -------
+    bool
+        True when q_d and q_d' at the last sample equal those at the first (to 1e-9).
+    """
     return bool(np.allclose(traj.q[0], traj.q[-1], atol=1e-9) and np.allclose(traj.qd[0], traj.qd[-1], atol=1e-9))
 
 
 def q_filter_edges(cfg: Config, traj: Trajectory) -> str:
     """The Q-filter's edge handling for this exercise: ``controller.q_filter_edges``, where
-    ``"auto"`` is ``"periodic"`` for a :func:`closed` exercise and ``"gust"`` otherwise."""
+    ``"auto"`` is ``"periodic"`` for a :func:`closed` exercise and ``"gust"`` otherwise.
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+    traj : Trajectory
+        The exercise's desired trajectory.
+
+    Returns
+    -------
+    str
+        The edge handling, ``controller.q_filter_edges`` with ``"auto"`` resolved.
+    """
     edges = cfg.controller.q_filter_edges
     if edges == "auto":
         return "periodic" if closed(traj) else "gust"
@@ -43,12 +67,35 @@ def q_filter_edges(cfg: Config, traj: Trajectory) -> str:
 
 def float_tuple(values: Iterable[float]) -> tuple[float, ...]:
     """A homogeneous tuple of floats: what the compiled laws take for small vectors (no
-    reference counting in the hot path, unlike arrays)."""
+    reference counting in the hot path, unlike arrays).
+
+    Parameters
+    ----------
+    values : iterable of float
+        The vector's entries (an array, a list, ...).
+
+    Returns
+    -------
+    tuple of float
+        The entries as Python floats, in order.
+    """
     return tuple(float(v) for v in values)
 
 
 def controller_params(cfg: Config) -> ControllerParams:
-    """The compiled law's parameters from a validated config."""
+    """The compiled law's parameters from a validated config.
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+
+    Returns
+    -------
+    ControllerParams
+        The law's frozen parameters: gains, Gamma, switching, projection bounds, the impedance
+        M_d, C_d, S_d and the force limits (N).
+    """
     c = cfg.controller
     m = n_theta(c.regressor)
     bound = c.theta_bound_vector(m)
@@ -81,9 +128,22 @@ def controller_params(cfg: Config) -> ControllerParams:
 
 
 def patient_params(cfg: Config, stiffness_factor: float = 1.0) -> np.ndarray:
-    """The patient impedance vector for one trial (stiffness scaled by this trial's factor), an
-    (N_PATIENT_PARAMS,) array: stiffness (N m/rad), damping (N m s/rad), rest posture (rad),
-    spasticity gain and threshold."""
+    """The patient impedance vector for one trial (stiffness scaled by this trial's factor).
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+    stiffness_factor : float, optional
+        This trial's multiplier of the configured stiffness (and damping; with no damping
+        configured, the damping is 0.05 times the scaled stiffness).
+
+    Returns
+    -------
+    numpy.ndarray
+        (N_PATIENT_PARAMS,) stiffness (N m/rad), damping (N m s/rad), rest posture (rad),
+        spasticity gain and threshold.
+    """
     pc = cfg.patient
     k = np.asarray(pc.stiffness, float) * stiffness_factor
     b = 0.05 * k if pc.damping is None else np.asarray(pc.damping, float) * stiffness_factor
@@ -94,7 +154,19 @@ def patient_params(cfg: Config, stiffness_factor: float = 1.0) -> np.ndarray:
 
 
 def plant_params(cfg: Config) -> Plant:
-    """The compiled plant's parameters from a validated config (the patient at trial 1's stiffness)."""
+    """The compiled plant's parameters from a validated config (the patient at trial 1's stiffness).
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+
+    Returns
+    -------
+    Plant
+        The arm's and the limb's parameters, the patient, cuff and actuator parameters, the
+        valves' dead time in control periods, and the dynamic constants.
+    """
     a = cfg.actuator
     pa = np.zeros(N_ACTUATOR_PARAMS)
     lead = a.lag / a.compensation_filter if a.lag_compensation else 0.0
@@ -139,7 +211,18 @@ def plant_params(cfg: Config) -> Plant:
 
 def sensor_key(cfg: Config) -> tuple:
     """What :func:`sensor_params` reads of ``cfg`` (its setup-cache key: not the whole noise
-    section, whose seed differs from member to member of a batch)."""
+    section, whose seed differs from member to member of a batch).
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+
+    Returns
+    -------
+    tuple
+        ``(position_quantum, velocity_quantum, sensor_offset, sensor_cutoff, dt)``.
+    """
     nz, c = cfg.noise, cfg.contact
     return (
         float(nz.position_quantum),
@@ -151,8 +234,19 @@ def sensor_key(cfg: Config) -> tuple:
 
 
 def sensor_params(cfg: Config) -> Sensors:
-    """The compiled sensors' parameters from a validated config: the position (rad) and
-    velocity (rad/s) quanta, the force sensor's offset (N) and its low-pass coefficient."""
+    """The compiled sensors' parameters from a validated config.
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+
+    Returns
+    -------
+    Sensors
+        The position (rad) and velocity (rad/s) quanta, the force sensor's offset (N) and its
+        low-pass coefficient.
+    """
     return Sensors(
         quantum_q=float(cfg.noise.position_quantum),
         quantum_qd=float(cfg.noise.velocity_quantum),
@@ -162,24 +256,61 @@ def sensor_params(cfg: Config) -> Sensors:
 
 
 def desired_force(cfg: Config, t: np.ndarray) -> np.ndarray:
-    """F_d(t_i) (N+1, 2), task space (N), on the (N+1,) time grid ``t`` (s):
-    ``offset + amplitude sin(2 pi f t + phase)``."""
+    """The desired contact force F_d(t_i), task space: ``offset + amplitude sin(2 pi f t + phase)``.
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+    t : numpy.ndarray
+        (N+1,) time grid (s).
+
+    Returns
+    -------
+    numpy.ndarray
+        (N+1, 2) F_d along x and y (N).
+    """
     im = cfg.impedance
     arg = 2 * math.pi * im.f_d_frequency * t[:, None] + np.asarray(im.f_d_phase)[None, :]
     return np.asarray(im.f_d_offset)[None, :] + np.asarray(im.f_d_amplitude)[None, :] * np.sin(arg)
 
 
 def repeating_disturbance(cfg: Config, t: np.ndarray) -> np.ndarray:
-    """The repeating disturbance torque tau_d(t_i), an (N+1, 2) array (N m) on the (N+1,) time
-    grid ``t`` (s): ``offset + amplitude sin(2 pi f t + phase)`` per joint."""
+    """The repeating disturbance torque tau_d(t_i): ``offset + amplitude sin(2 pi f t + phase)`` per joint.
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+    t : numpy.ndarray
+        (N+1,) time grid (s).
+
+    Returns
+    -------
+    numpy.ndarray
+        (N+1, 2) tau_d per joint (N m).
+    """
     d = cfg.disturbance
     arg = 2 * math.pi * d.repeating_frequency * t[:, None] + np.asarray(d.repeating_phase)[None, :]
     return np.asarray(d.repeating_offset)[None, :] + np.asarray(d.repeating_amplitude)[None, :] * np.sin(arg)
 
 
 def nonrepeating_pole(cfg: Config, dt: float) -> float:
-    """The pole of the non-repeating disturbance's first-order low-pass sampled at ``dt`` s
-    (-1: white noise)."""
+    """The pole of the non-repeating disturbance's first-order low-pass.
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+    dt : float
+        The sampling period (s).
+
+    Returns
+    -------
+    float
+        ``exp(-2 pi f_c dt)`` for ``disturbance.nonrepeating_cutoff`` f_c (Hz); -1 (white
+        noise) when no cutoff is set.
+    """
     d = cfg.disturbance
     if d.nonrepeating_cutoff is None:
         return -1.0
@@ -187,10 +318,28 @@ def nonrepeating_pole(cfg: Config, dt: float) -> float:
 
 
 def nonrepeating_disturbance(cfg: Config, n: int, dt: float, rng: np.random.Generator) -> np.ndarray:
-    """The trial's non-repeating disturbance torque (n, 2) (N m): white noise from ``rng``,
-    low-passed to ``disturbance.nonrepeating_cutoff`` at unit variance, times the configured
-    standard deviation of each joint (:func:`~rehab_ilc.simulation.kernel.colored_noise_into`,
-    the batch kernel's own)."""
+    """The trial's non-repeating disturbance torque: white noise low-passed to
+    ``disturbance.nonrepeating_cutoff`` at unit variance, times the configured standard
+    deviation of each joint (:func:`~rehab_ilc.simulation.kernel.colored_noise_into`, the batch
+    kernel's own).
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+    n : int
+        The number of samples.
+    dt : float
+        The sampling period (s).
+    rng : numpy.random.Generator
+        The generator the white noise is drawn from (nothing is drawn when every standard
+        deviation is zero).
+
+    Returns
+    -------
+    numpy.ndarray
+        (n, 2) disturbance torque per joint (N m); zeros when every standard deviation is zero.
+    """
     std = np.asarray(cfg.disturbance.nonrepeating_std, dtype=float)
     if not np.any(std > 0):
         return np.zeros((n, 2))

@@ -97,9 +97,20 @@ def _per_trial_parts(iterations: list[dict], ks: np.ndarray) -> dict:
 
 
 def dataset_parts(result):
-    """What ``results.nc`` holds, for either writer: ``(data, coords, attrs)``, ``data`` as
-    ``{name: (dims, array)}``, ``coords`` as ``{dim: values}``, ``attrs`` the file's attributes
-    (the variables' units are :data:`UNITS`)."""
+    """What ``results.nc`` holds, for either writer.
+
+    Parameters
+    ----------
+    result : SessionData
+        The session's results (a :class:`~rehab_ilc.simulation.result.SessionResult`).
+
+    Returns
+    -------
+    tuple of dict
+        ``(data, coords, attrs)``: ``data`` as ``{name: (dims, array)}``, ``coords`` as
+        ``{dim: values}``, ``attrs`` the file's attributes (the variables' units are
+        :data:`UNITS`).
+    """
     traj = result.trajectory
     cfg = result.config
     trials = result.trials  # those that kept their time series (simulation.keep_trials)
@@ -170,9 +181,20 @@ METRIC_AXIS = {"rms_contact_force": "axis", "max_contact_force": "axis"}
 
 
 def metrics_dataset(result: SessionData) -> xr.Dataset:
-    """Every per-trial metric of ``result`` as an xarray Dataset on dimension ``k`` (the trial,
-    1-based), with ``joint`` (1, 2) or ``axis`` (x, y) for those of two values; units in each
-    variable's attrs. Booleans (``energy_non_increasing``) as bool."""
+    """Every per-trial metric of a session as an xarray Dataset.
+
+    Parameters
+    ----------
+    result : SessionData
+        The session's results (a :class:`~rehab_ilc.simulation.result.SessionResult`).
+
+    Returns
+    -------
+    xarray.Dataset
+        The metrics on dimension ``k`` (the trial, 1-based), with ``joint`` (1, 2) or ``axis``
+        (x, y) for those of two values; units in each variable's attrs. Booleans
+        (``energy_non_increasing``) as bool.
+    """
 
     its = result.iterations
     ks = np.array([it["k"] for it in its], dtype=int)
@@ -209,10 +231,21 @@ def _metrics_with_units(data: dict, coords: dict[str, Any], names: list[str]) ->
 
 
 def batch_metrics_dataset(sessions: Sequence[SessionData]) -> xr.Dataset:
-    """Every per-trial metric of many sessions as one xarray Dataset on ``member`` x ``k``
-    (x ``joint`` or ``axis``), filled array by array: what stacking each session's
-    :func:`metrics_dataset` along ``member`` gives (NaN where a member has no such trial; a
-    boolean metric becomes float when some member lacks a trial), without a Dataset per member."""
+    """Every per-trial metric of many sessions as one xarray Dataset, filled array by array:
+    what stacking each session's :func:`metrics_dataset` along ``member`` gives, without a
+    Dataset per member.
+
+    Parameters
+    ----------
+    sessions : sequence of SessionData
+        The sessions' results, one per member, in order.
+
+    Returns
+    -------
+    xarray.Dataset
+        The metrics on ``member`` x ``k`` (x ``joint`` or ``axis``): NaN where a member has no
+        such trial; a boolean metric becomes float when some member lacks a trial.
+    """
 
     per = [s.iterations for s in sessions]
     ks = np.array(sorted({it["k"] for its in per for it in its}), dtype=int)
@@ -241,10 +274,27 @@ def batch_metrics_dataset(sessions: Sequence[SessionData]) -> xr.Dataset:
 
 
 def trial_dataset(result: SessionData, k: int) -> xr.Dataset:
-    """The time series of trial ``k`` (1-based) as an xarray Dataset on ``time`` (s) with
-    ``joint``, ``axis``, ``muscle`` and ``param`` as :func:`session_dataset` names them, the
-    desired trajectory included; raises KeyError naming the trials kept
-    (``simulation.keep_trials``) when ``k`` is not one of them."""
+    """The time series of one trial as an xarray Dataset.
+
+    Parameters
+    ----------
+    result : SessionData
+        The session's results (a :class:`~rehab_ilc.simulation.result.SessionResult`).
+    k : int
+        The trial, 1-based.
+
+    Returns
+    -------
+    xarray.Dataset
+        The trial's series on ``time`` (s) with ``joint``, ``axis``, ``muscle`` and ``param`` as
+        :func:`session_dataset` names them, the desired trajectory included.
+
+    Raises
+    ------
+    KeyError
+        The session did not run trial ``k``, or ``k`` is not one of the trials kept
+        (``simulation.keep_trials``; the message names those kept).
+    """
 
     log = next((t for t in result.trials if t.k == k), None)
     if log is None:
@@ -272,7 +322,18 @@ class _OneTrial:
 
 
 def session_dataset(result: SessionData) -> xr.Dataset:
-    """xarray Dataset of a :class:`~rehab_ilc.simulation.result.SessionResult`."""
+    """xarray Dataset of a :class:`~rehab_ilc.simulation.result.SessionResult`.
+
+    Parameters
+    ----------
+    result : SessionData
+        The session's results.
+
+    Returns
+    -------
+    xarray.Dataset
+        What ``results.nc`` holds (:func:`dataset_parts`), with units in each variable's attrs.
+    """
     import xarray as xr
 
     data, coords, attrs = dataset_parts(result)

@@ -127,19 +127,46 @@ TrialScratch = namedtuple("TrialScratch", ["x", "xt", "work", "phi", "delay", "k
 
 @kernel
 def run_trial(plant, sensors, ctrl, stepping, x0, exercise, noise, learned, out):
-    """Simulate one trial; fill the logs ``out`` (a :data:`TrialOut`, N+1 rows) and return
-    ``(status, i, joint)``.
+    """Simulate one trial; fill the logs ``out`` and return ``(status, i, joint)``.
 
-    ``x0`` (12,) initial plant state (pressures are overwritten by the first command: the
-    valves start settled, as after the rest between trials in which the arm was held).
-    ``stepping`` a :data:`Stepping`, ``exercise`` an :data:`ExerciseSignals`, ``noise`` a
-    :data:`TrialNoise`, ``learned`` what earlier trials taught (:data:`Learned`). Logs: ``x``
-    true state, ``qdd`` true q'' after the input of the sample, ``tau_cmd`` the law's torque,
-    ``tau`` the torque the actuator delivers at the sample, ``force`` true and ``force_meas``
-    measured contact force, ``pressure_cmd`` valve commands as sent, ``q_meas``, ``qd_meas``
-    the measured angles and velocities, ``e_meas``, ``ed_meas`` the errors the law saw,
-    ``yielded`` 1 where the controller yielded. On a stop, rows from ``i`` on stay as the caller
-    set them (NaN) except the offending one.
+    Parameters
+    ----------
+    plant : Plant
+        The compiled plant's parameters (:func:`~rehab_ilc.simulation.build.plant_params`).
+    sensors : Sensors
+        The sensors' parameters (:func:`~rehab_ilc.simulation.build.sensor_params`).
+    ctrl : ControllerParams
+        The law's parameters (:func:`~rehab_ilc.simulation.build.controller_params`).
+    stepping : Stepping
+        A :data:`Stepping`: the control period (s), the RK4 steps per period and the bound on
+        ``|q_d - q|`` (rad) beyond which the trial diverged.
+    x0 : numpy.ndarray
+        (12,) initial plant state (pressures are overwritten by the first command: the valves
+        start settled, as after the rest between trials in which the arm was held).
+    exercise : ExerciseSignals
+        An :data:`ExerciseSignals`: the (N+1, 2) desired trajectory (rad, rad/s), desired
+        contact force (N), disturbance torque and the patient's voluntary torque (N m).
+    noise : TrialNoise
+        A :data:`TrialNoise`: the (N+1, 2) additive angle (rad), velocity (rad/s) and force (N)
+        sensor noise of each sample.
+    learned : Learned
+        What earlier trials taught (:data:`Learned`): the feedforward ``u_ff`` (N+1, 2) (N m)
+        and theta_{k-1} ``theta_prev`` (N+1, m); read only.
+    out : TrialOut
+        The logs, filled in place (a :data:`TrialOut`, N+1 rows each): ``x`` true state,
+        ``qdd`` true q'' after the input of the sample, ``tau_cmd`` the law's torque, ``tau``
+        the torque the actuator delivers at the sample, ``force`` true and ``force_meas``
+        measured contact force, ``pressure_cmd`` valve commands as sent, ``theta`` theta_k,
+        ``q_meas``, ``qd_meas`` the measured angles and velocities, ``e_meas``, ``ed_meas`` the
+        errors the law saw, ``yielded`` 1 where the controller yielded. On a stop, rows from
+        ``i`` on stay as the caller set them (NaN) except the offending one.
+
+    Returns
+    -------
+    tuple of int
+        ``(status, i, joint)``: :data:`OK`, or why the trial stopped (``NONFINITE_STATE``,
+        ``ERROR_BOUND``, ``NONFINITE_TORQUE``, ``FORCE_STOP``); the sample it ended at (N for
+        a trial that ran to its end); the joint (0-based) that diverged, -1 for none.
     """
     m = learned.theta_prev.shape[1]
     # all the trial's scratch is allocated here; the loop itself runs in a leaf function
@@ -289,15 +316,41 @@ def _trial_loop(plant, sensors, ctrl, stepping, exercise, noise, learned, out, s
 
 @leaf
 def valid_samples(status, i_stop):
-    """Samples a trial's metrics run over: all that were recorded, or up to a force cut."""
+    """Samples a trial's metrics run over: all that were recorded, or up to a force cut.
+
+    Parameters
+    ----------
+    status : int
+        The trial's status (:data:`OK`, :data:`FORCE_STOP`, ...).
+    i_stop : int
+        The sample the trial ended at.
+
+    Returns
+    -------
+    int
+        ``i_stop + 1``; for a force cut the samples before the cut (at least one).
+    """
     return i_stop + 1 if status != FORCE_STOP else max(i_stop, 1)
 
 
 @leaf
 def colored_noise_into(w, a, std0, std1):
-    """White noise ``w`` (n, 2) turned in place into the non-repeating disturbance (N m): a
-    first-order low-pass ``y_i = a y_{i-1} + sqrt(1 - a^2) w_i`` (kept at unit variance; no
-    filter when ``a < 0``), times the standard deviation of each joint."""
+    """White noise turned in place into the non-repeating disturbance: a first-order low-pass
+    ``y_i = a y_{i-1} + sqrt(1 - a^2) w_i`` (kept at unit variance), times the standard
+    deviation of each joint.
+
+    Parameters
+    ----------
+    w : numpy.ndarray
+        (n, 2) unit white noise in, the disturbance torque (N m) out.
+    a : float
+        The low-pass pole (:func:`~rehab_ilc.simulation.build.nonrepeating_pole`); no filter
+        when ``a < 0``.
+    std0 : float
+        Joint 1's standard deviation (N m).
+    std1 : float
+        Joint 2's standard deviation (N m).
+    """
     if a >= 0.0:
         s = math.sqrt(1.0 - a * a)
         for i in range(1, w.shape[0]):
@@ -328,7 +381,20 @@ def draw_inputs(g, plan, draws):
     :func:`~rehab_ilc.numerics.random.pcg64_state`, advanced in place), in one fixed order: angle
     noise, velocity noise, the non-repeating disturbance (white, then
     :func:`colored_noise_into`), the force sensor's noise; a channel that is off draws nothing
-    and is zero. The one place a session's random inputs are drawn."""
+    and is zero. The one place a session's random inputs are drawn.
+
+    Parameters
+    ----------
+    g : numpy.ndarray
+        (N_RNG_STATE,) uint64 generator state, advanced in place.
+    plan : NoisePlan
+        A :data:`NoisePlan`: which channels are on, their standard deviations, the
+        disturbance's low-pass pole and its standard deviation per joint (N m).
+    draws : TrialDraws
+        A :data:`TrialDraws` of (N+1, 2) arrays, filled in place: ``q`` angle noise (rad),
+        ``qd`` velocity noise (rad/s), ``nonrep`` the non-repeating disturbance (N m), ``f``
+        the force sensor's noise (N).
+    """
     if plan.use[0]:
         standard_normals_into(g, plan.scale[0], draws.q)
     else:
@@ -353,13 +419,35 @@ def trial_end(summary_constants, lc, ctrl, logs, stop, learned, mask, summary, n
     """What follows a trial: its metrics, then what it teaches the next one. The between-trial
     half of :func:`session_trials`, and what the real-time loop runs in its rests.
 
-    ``logs`` the trial's :data:`TrialOut`, ``stop`` its ``(status, i_stop)``; ``summary``
-    (N_SUMMARY,) receives the metrics (NaN for a diverged trial); ``learned`` what the trial ran
-    on, ``nxt`` (a :data:`Learned`) receives the next trial's (Q-filtered) ``u_ff`` or theta
-    (``lc`` a :data:`~rehab_ilc.control.learning_kernels.Learning`; its ``learn`` LEARN_NONE
-    learns nothing; ``mask`` as in :func:`~rehab_ilc.control.learning_kernels.learning_update`).
-    Returns what was learned: LEARN_NONE (a diverged or cut trial teaches nothing),
-    LEARN_PID_ILC (into ``nxt.u_ff``) or LEARN_THETA (into ``nxt.theta_prev``).
+    Parameters
+    ----------
+    summary_constants : SummaryConstants
+        What :func:`~rehab_ilc.analysis.metric_kernels.trial_summary` needs besides the logs
+        (a :data:`~rehab_ilc.analysis.metric_kernels.SummaryConstants`).
+    lc : Learning
+        The learning constants (a :data:`~rehab_ilc.control.learning_kernels.Learning`); its
+        ``learn`` LEARN_NONE learns nothing.
+    ctrl : ControllerParams
+        The law's parameters, as the trial ran on them.
+    logs : TrialOut
+        The trial's logs (a :data:`TrialOut`).
+    stop : tuple of int
+        The trial's ``(status, i_stop)``, as :func:`run_trial` returned them.
+    learned : Learned
+        What the trial ran on (a :data:`Learned`); read only.
+    mask : numpy.ndarray
+        (N+1,) bool, or an empty array: learn at every sample; as in
+        :func:`~rehab_ilc.control.learning_kernels.learning_update`.
+    summary : numpy.ndarray
+        (N_SUMMARY,) receives the metrics (NaN for a diverged trial).
+    nxt : Learned
+        Receives the next trial's (Q-filtered) ``u_ff`` or theta (a :data:`Learned`).
+
+    Returns
+    -------
+    int
+        What was learned: LEARN_NONE (a diverged or cut trial teaches nothing), LEARN_PID_ILC
+        (into ``nxt.u_ff``) or LEARN_THETA (into ``nxt.theta_prev``).
     """
     status, i_stop = stop
     if status != OK and status != FORCE_STOP:
@@ -442,11 +530,34 @@ def session_trials(models, inputs, block, learned, out):
     learning step (:func:`trial_end`), one trial after the other. What ``simulate`` runs for its
     session, what :func:`run_sessions` runs for each member of a batch, on its own thread.
 
-    ``learned`` (a :data:`Learned`) is updated in place after each trial. The logs of a trial
-    go to ``out.kept`` at its ``keep_slot``, else to buffers of this call that stay in cache.
-    Returns True while the session goes on; False after its last trial or a divergence (its
-    learning state is then that of the trial that diverged, and ``out.noise`` holds that
-    trial's draws when it had no slot, so the caller can run it again to record it).
+    Parameters
+    ----------
+    models : MemberModels
+        A :data:`MemberModels`: the member's plant, sensors, law, summary and learning constants.
+    inputs : MemberInputs
+        A :data:`MemberInputs`: its :data:`Stepping`, the (12,) initial state of every trial,
+        its :data:`ExerciseSignals` (``tau_dist`` the repeating disturbance only), its generator
+        state (advanced in place) and its :data:`NoisePlan`.
+    block : TrialBlock
+        A :data:`TrialBlock`: the first trial of the block (1-based), the session's last, each
+        trial's patient impedance (K, 8) when the patient changes from trial to trial, and each
+        trial's ``keep_slot`` (K,) in ``out.kept`` (-1: not kept).
+    learned : Learned
+        The learning state (a :data:`Learned`), updated in place after each trial.
+    out : MemberOut
+        A :data:`MemberOut` with one row per trial of the block (K = ``out.status.shape[0]``):
+        ``summary`` (K, N_SUMMARY) receives each trial's metrics, ``status`` (K, 3) each
+        ``(status, i, joint)`` (rows of trials not run left as they were), ``noise`` (4, N+1, 2)
+        a diverged trial's draws when it had no slot, so the caller can run it again to record
+        it; ``kept`` and ``kept_u_ff`` receive a kept trial's logs and the feedforward it ran
+        on at its ``keep_slot``. The logs of the other trials go to buffers of this call that
+        stay in cache.
+
+    Returns
+    -------
+    bool
+        True while the session goes on; False after its last trial or a divergence (its
+        learning state is then that of the trial that diverged).
     """
     plant0, sens, ctrl, summ, lc = models
     stepping, x0, ex, g, plan = inputs
@@ -649,7 +760,28 @@ def run_sessions(tables, inputs, block, learned, out):
     session ends. What members share is stored once, in tables with each member's row
     (``plants[plant_of[b]]``, ...); what is each member's own has a leading member axis
     (``learned.u_ff[b]``, ``out.summary[b]``, ...; ``out.kept`` is indexed by the slots in
-    ``block.keep_slot[b]``)."""
+    ``block.keep_slot[b]``).
+
+    Parameters
+    ----------
+    tables : SessionTables
+        A :data:`SessionTables`: the distinct plants, sensors, laws, summary and learning
+        constants and exercises, each with each member's row in it.
+    inputs : BatchInputs
+        A :data:`BatchInputs`: the control period (s), and per member (leading axis B) its RK4
+        steps per period, divergence bound (rad), (12,) initial state, (N_RNG_STATE,) uint64
+        generator state (advanced in place) and its :data:`NoisePlan`'s fields.
+    block : BatchBlock
+        A :data:`BatchBlock`: ``active`` (B,) bool, cleared as members end; the block's first
+        trial and the session's last; per member its patients (B, K or 1, 8),
+        ``per_trial_patient`` (B,) and ``keep_slot`` (B, K).
+    learned : Learned
+        The members' learning state, ``u_ff`` (B, N+1, 2) and ``theta_prev`` (B, N+1, m),
+        updated in place.
+    out : BatchOut
+        A :data:`BatchOut`: :data:`MemberOut`'s fields, ``summary``, ``status`` and ``noise`` per
+        member (leading axis B), ``kept`` and ``kept_u_ff`` shared, indexed by the slots.
+    """
     # parfor passes plain arrays and typed lists into its loop body, not tuples holding arrays:
     # unpacked here, the member's named things rebuilt inside
     (

@@ -49,6 +49,11 @@ class Setup:
     An explicit object, not a hidden module-level cache: :func:`~rehab_ilc.simulation.batch.simulate_batch`
     makes one for its members, a :class:`Member` made alone its own, and a caller who runs many
     sessions may pass one to each. What it holds is never written.
+
+    Parameters
+    ----------
+    max_entries : int, optional
+        The most entries held: when full, every entry is dropped before the next is made.
     """
 
     def __init__(self, max_entries: int = 1024):
@@ -56,7 +61,22 @@ class Setup:
         self.max_entries = max_entries
 
     def get(self, kind: str, key: tuple, make: Callable[[], Any]) -> Any:
-        """The entry ``kind`` of ``key``, made by ``make()`` the first time."""
+        """The entry ``kind`` of ``key``, made by ``make()`` the first time.
+
+        Parameters
+        ----------
+        kind : str
+            What the entry is (``"exercise"``, ``"plant"``, ...).
+        key : tuple
+            The cache key, from the validated sections that enter the entry.
+        make : callable
+            ``make()`` builds the entry when it is not held.
+
+        Returns
+        -------
+        object
+            The entry, shared with every caller of the same ``kind`` and ``key``.
+        """
         hit = self._store.get((kind, key))
         if hit is None:
             if len(self._store) >= self.max_entries:
@@ -113,7 +133,31 @@ def _exercise(cfg):
 class Member:
     """One session's setup, trial inputs and between-trial step: what :func:`simulate` and
     :func:`rehab_ilc.simulation.batch.simulate_batch` share, so that both give the same numbers.
-    The arrays shared through its :class:`Setup` are never written."""
+    The arrays shared through its :class:`Setup` are never written.
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration of the session.
+    setup : Setup, optional
+        What members with equal sections share (default: a Setup of this member's own).
+    stability : StabilityReport, optional
+        The stability check of ``cfg`` when it was made already (a study checks its members up
+        front, on its workers); default: made here, once per distinct set of sections.
+    derived : dict, optional
+        Another member's ``derived``, whose config the caller vouches differs from ``cfg`` in
+        ``noise.seed`` at most (a batch given one config and the values that vary); default:
+        derived from ``cfg``, through ``setup``.
+
+    Raises
+    ------
+    ConfigError
+        The session's time series would not fit in the memory budget, or
+        ``controller.q_filter_edges`` is ``"periodic"`` for a trajectory that does not end where
+        it starts.
+    StabilityError
+        The gains fail the stability check and ``simulation.stability_check`` is ``"error"``.
+    """
 
     # the learning state and the buffers the learning step writes: None until first used
     _u_ff: np.ndarray | None
@@ -245,55 +289,118 @@ class Member:
 
     @property
     def u_ff(self) -> np.ndarray:
-        """The PID-ILC feedforward u_k (N+1, 2) of the next trial (N m)."""
+        """The PID-ILC feedforward u_k of the next trial.
+
+        Returns
+        -------
+        numpy.ndarray
+            (N+1, 2) u_k (N m); zeros before any trial taught it.
+        """
         if self._u_ff is None:
             self._u_ff = np.zeros((self.n, 2))
         return self._u_ff
 
     @u_ff.setter
     def u_ff(self, value: np.ndarray | None) -> None:
-        """Set the next trial's feedforward, an (N+1, 2) array (N m); None: zeros."""
+        """Set the next trial's feedforward.
+
+        Parameters
+        ----------
+        value : numpy.ndarray or None
+            (N+1, 2) u_k (N m); None: zeros.
+        """
         self._u_ff = value
 
     @property
     def theta_prev(self) -> np.ndarray:
-        """theta_{k-1} (N+1, m), what the next trial starts from."""
+        """theta_{k-1}, what the next trial starts from.
+
+        Returns
+        -------
+        numpy.ndarray
+            (N+1, m) theta_{k-1}; zeros before any trial taught it.
+        """
         if self._theta_prev is None:
             self._theta_prev = np.zeros((self.n, self.m))
         return self._theta_prev
 
     @theta_prev.setter
     def theta_prev(self, value: np.ndarray | None) -> None:
-        """Set theta_{k-1}, an (N+1, m) array; None: zeros."""
+        """Set theta_{k-1}.
+
+        Parameters
+        ----------
+        value : numpy.ndarray or None
+            (N+1, m) theta_{k-1}; None: zeros.
+        """
         self._theta_prev = value
 
     @property
     def rng(self) -> np.ndarray:
-        """The state (:data:`~rehab_ilc.numerics.random.N_RNG_STATE`,) uint64 of this session's
-        random stream, ``np.random.default_rng(noise.seed)``'s, as the next trial draws from it."""
+        """The state of this session's random stream, ``np.random.default_rng(noise.seed)``'s, as
+        the next trial draws from it.
+
+        Returns
+        -------
+        numpy.ndarray
+            (:data:`~rehab_ilc.numerics.random.N_RNG_STATE`,) uint64 generator state, advanced in
+            place by the draws.
+        """
         if self._rng is None:
             self._rng = pcg64_state(self.cfg.noise.seed)
         return self._rng
 
     @rng.setter
     def rng(self, value: np.ndarray) -> None:
-        """Set the stream's state, an (N_RNG_STATE,) uint64 array."""
+        """Set the stream's state.
+
+        Parameters
+        ----------
+        value : numpy.ndarray
+            (N_RNG_STATE,) uint64 generator state.
+        """
         self._rng = value
 
     @property
     def rng_started(self) -> bool:
-        """Whether the stream's state exists yet (else it is the seed's, made when first used)."""
+        """Whether the stream's state exists yet (else it is the seed's, made when first used).
+
+        Returns
+        -------
+        bool
+            True once the state was made or set.
+        """
         return self._rng is not None
 
     @property
     def fresh(self) -> bool:
-        """No trial has run and nothing has been set: the learning state is all zeros."""
+        """No trial has run and nothing has been set: the learning state is all zeros.
+
+        Returns
+        -------
+        bool
+            True while neither u_ff nor theta_{k-1} exists yet.
+        """
         return self._u_ff is None and self._theta_prev is None
 
     def trial_inputs(self, k: int) -> tuple[Plant, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The plant and the random inputs of trial ``k``, ``(plant, noise_q, noise_qd, tau_d,
-        noise_f)``, drawn by the compiled session step's own :func:`~rehab_ilc.simulation.kernel.draw_inputs`
-        (what a simulated device runs on; call once per trial, in order)."""
+        """The plant and the random inputs of a trial, drawn by the compiled session step's own
+        :func:`~rehab_ilc.simulation.kernel.draw_inputs` (what a simulated device runs on; call
+        once per trial, in order: each call advances the random stream).
+
+        Parameters
+        ----------
+        k : int
+            The trial, 1-based (it sets the patient's stiffness factor).
+
+        Returns
+        -------
+        tuple
+            ``(plant, noise_q, noise_qd, tau_d, noise_f)``: the :class:`~rehab_ilc.core.plant.Plant`
+            with this trial's patient, the (N+1, 2) angle (rad) and velocity (rad/s) sensor
+            noise, the disturbance torque (repeating plus non-repeating, N m) and the force
+            sensor's noise (N).
+        """
         from .kernel import TrialDraws, draw_inputs
 
         n = self.n
@@ -304,8 +411,14 @@ class Member:
 
     def learning_constants(self) -> Learning:
         """What the learning step (:func:`rehab_ilc.simulation.kernel.trial_end`) needs besides
-        the logs, a :data:`~rehab_ilc.control.learning_kernels.Learning` (with the Q-filter for
-        this session's trial length)."""
+        the logs.
+
+        Returns
+        -------
+        Learning
+            A :data:`~rehab_ilc.control.learning_kernels.Learning` (with the Q-filter for this
+            session's trial length), shared through the Setup.
+        """
         return self._learning
 
     def _learning_constants(self):
@@ -333,7 +446,14 @@ class Member:
         return self.setup.get("learning", self._key("controller", "simulation", "trajectory"), make)
 
     def noise_plan(self) -> NoisePlan:
-        """The random inputs of each trial (:data:`~rehab_ilc.simulation.kernel.NoisePlan`)."""
+        """The random inputs of each trial.
+
+        Returns
+        -------
+        NoisePlan
+            A :data:`~rehab_ilc.simulation.kernel.NoisePlan`: which channels are on and their
+            scales.
+        """
         return self._noise_plan
 
     def _make_noise_plan(self):
@@ -349,8 +469,14 @@ class Member:
         return NoisePlan(use, scale, nonrepeating_pole(cfg, self.dt), std)
 
     def compiled_exercise(self) -> ExerciseSignals:
-        """The exercise as the compiled step takes it (an :data:`~rehab_ilc.simulation.kernel.ExerciseSignals`
-        whose ``tau_dist`` is the repeating disturbance), shared through the Setup."""
+        """The exercise as the compiled step takes it, shared through the Setup.
+
+        Returns
+        -------
+        ExerciseSignals
+            An :data:`~rehab_ilc.simulation.kernel.ExerciseSignals` whose ``tau_dist`` is the
+            repeating disturbance.
+        """
         return self._compiled_exercise
 
     def _summary_constants(self):
@@ -389,7 +515,21 @@ class Member:
         )
 
     def keeps(self, k: int, status: int) -> bool:
-        """Whether the result keeps trial ``k``'s full log (as configured, or because it diverged)."""
+        """Whether the result keeps trial ``k``'s full log (as configured, or because it diverged).
+
+        Parameters
+        ----------
+        k : int
+            The trial, 1-based.
+        status : int
+            The trial's status (:data:`~rehab_ilc.simulation.kernel.OK`, ``FORCE_STOP``, or a
+            divergence).
+
+        Returns
+        -------
+        bool
+            True when ``simulation.keep_trials`` keeps trial ``k`` or the trial diverged.
+        """
         return keep_trial(self.cfg.simulation.keep_trials, k, self.cfg.simulation.iterations) or status not in (
             OK,
             FORCE_STOP,
@@ -398,11 +538,30 @@ class Member:
     def record(
         self, k: int, status: int, i_stop: int, j_stop: int, summary: np.ndarray | list[float], defer: bool = False
     ) -> dict | None:
-        """Trial ``k``'s outcome from its summary vector
-        (:func:`~rehab_ilc.analysis.metric_kernels.trial_summary`, an array or a list of
-        floats): the divergence and ``done`` now, its metrics and events into the result
-        (built when first read if ``defer``). Returns the trial's metrics; None if it
-        diverged (then ``done``) or if ``defer``."""
+        """Trial ``k``'s outcome from its summary vector: the divergence and ``done`` now, its
+        metrics and events into the result.
+
+        Parameters
+        ----------
+        k : int
+            The trial, 1-based.
+        status : int
+            The trial's status (:data:`~rehab_ilc.simulation.kernel.STATUS_TEXT` names them).
+        i_stop : int
+            The sample the trial stopped at (its last for a trial that ran to its end).
+        j_stop : int
+            The joint (0-based) that diverged, -1 for none.
+        summary : numpy.ndarray or list of float
+            (N_SUMMARY,) the trial's summary vector
+            (:func:`~rehab_ilc.analysis.metric_kernels.trial_summary`).
+        defer : bool, optional
+            Build the metrics and events when first read instead of now.
+
+        Returns
+        -------
+        dict or None
+            The trial's metrics; None if it diverged (then ``done``) or if ``defer``.
+        """
         traj, result = self.traj, self.result
         if isinstance(summary, np.ndarray):
             summary = summary.tolist()  # plain floats: indexing an array element by element costs more
@@ -425,11 +584,21 @@ class Member:
         return None if defer else result.iterations[-1]
 
     def record_trials(self, k_first: int, ran: int, status: np.ndarray, summary: np.ndarray) -> None:
-        """The ``ran`` trials from ``k_first`` on that ran, none of which diverged or kept its
-        log: ``status`` (K, 3) int, ``[status, i_stop, joint]`` per trial (status -1 after
-        the last that ran), and ``summary`` (K, N_SUMMARY) their summary vectors. Their metrics
-        and events go into the result, built when first read, as :meth:`record` with
-        ``defer`` would put them; the arrays are kept, not copied."""
+        """The trials of a block that ran, none of which diverged or kept its log. Their metrics
+        and events go into the result, built when first read, as :meth:`record` with ``defer``
+        would put them; the arrays are kept, not copied.
+
+        Parameters
+        ----------
+        k_first : int
+            The block's first trial, 1-based.
+        ran : int
+            How many trials from ``k_first`` on ran.
+        status : numpy.ndarray
+            (K, 3) int, ``[status, i_stop, joint]`` per trial (status -1 after the last that ran).
+        summary : numpy.ndarray
+            (K, N_SUMMARY) the trials' summary vectors.
+        """
         self.result._pending.append((k_first, status, summary, self.factors))
         if k_first + ran - 1 == self.cfg.simulation.iterations:
             self.done = True
@@ -448,11 +617,34 @@ class Member:
         """Metrics, events and the learning step after trial ``k``; None (and ``done``) if it diverged.
 
         The result keeps ``log`` only when ``simulation.keep_trials`` keeps trial ``k`` (or the
-        trial diverged): as it is if ``owned``, else a copy (``log`` may view reused buffers).
-        ``learn_from=False``: metrics only, the next trial runs on what the previous ones taught;
-        ``learn_mask`` (N+1,) bool: learn at those samples only, elsewhere the next trial keeps
-        the previous one's u_ff / theta (before the Q-filter). Both for the real-time loop's
-        samples that could not run on time.
+        trial diverged). ``learn_from`` and ``learn_mask`` are for the real-time loop's samples
+        that could not run on time.
+
+        Parameters
+        ----------
+        k : int
+            The trial, 1-based.
+        log : TrialLog
+            What the trial recorded.
+        status : int
+            The trial's status (:data:`~rehab_ilc.simulation.kernel.STATUS_TEXT` names them).
+        i_stop : int
+            The sample the trial stopped at (its last for a trial that ran to its end).
+        j_stop : int
+            The joint (0-based) that diverged, -1 for none.
+        owned : bool, optional
+            The result may keep ``log`` as it is; else it keeps a copy (``log`` may view reused
+            buffers).
+        learn_from : bool, optional
+            False: metrics only, the next trial runs on what the previous ones taught.
+        learn_mask : numpy.ndarray, optional
+            (N+1,) bool: learn at those samples only, elsewhere the next trial keeps the previous
+            one's u_ff / theta (before the Q-filter). Default: learn at every sample.
+
+        Returns
+        -------
+        dict or None
+            The trial's metrics; None if it diverged.
         """
         from ..analysis.metric_kernels import N_SUMMARY
         from ..control.learning_kernels import LEARN_NONE, LEARN_PID_ILC, NO_MASK

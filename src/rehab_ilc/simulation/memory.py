@@ -37,7 +37,13 @@ _SESSION_THETA = 6
 
 
 def ram_bytes() -> int | None:
-    """This machine's physical memory in bytes (``os.sysconf``), None where it cannot be read."""
+    """This machine's physical memory in bytes (``os.sysconf``), None where it cannot be read.
+
+    Returns
+    -------
+    int or None
+        The physical memory (bytes), or None where ``os.sysconf`` cannot report it.
+    """
     try:
         pages, size = os.sysconf("SC_PHYS_PAGES"), os.sysconf("SC_PAGE_SIZE")
     except (AttributeError, ValueError, OSError):
@@ -46,8 +52,19 @@ def ram_bytes() -> int | None:
 
 
 def memory_budget(cfg) -> int | None:
-    """``simulation.max_memory``, or :data:`RAM_FRACTION` of the RAM if unset (None: no limit,
-    where the RAM cannot be read)."""
+    """``simulation.max_memory``, or :data:`RAM_FRACTION` of the RAM if unset.
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+
+    Returns
+    -------
+    int or None
+        The memory budget (bytes); None (no limit) when ``simulation.max_memory`` is unset and
+        the RAM cannot be read.
+    """
     if cfg.simulation.max_memory is not None:
         return int(cfg.simulation.max_memory)
     ram = ram_bytes()
@@ -56,7 +73,21 @@ def memory_budget(cfg) -> int | None:
 
 def kept_trials(keep, iterations: int) -> int:
     """How many trials ``simulation.keep_trials`` keeps the full time series of (without the
-    one a divergence keeps); :func:`~rehab_ilc.simulation.result.keep_trial` in closed form."""
+    one a divergence keeps); :func:`~rehab_ilc.simulation.result.keep_trial` in closed form.
+
+    Parameters
+    ----------
+    keep : str or int
+        ``simulation.keep_trials``: ``"all"``, ``"none"``, ``"ends"`` (the first and the last
+        trial) or an integer j (every j-th trial, plus the first and the last).
+    iterations : int
+        The number of trials of the session (``simulation.iterations``).
+
+    Returns
+    -------
+    int
+        The number of trials kept.
+    """
     if keep == "all":
         return iterations
     if keep == "none":
@@ -77,6 +108,18 @@ def session_memory(cfg, sessions: int = 1) -> int:
     Per session: the trial that runs, each kept trial (``simulation.keep_trials``, plus one
     for a trial that diverges) with the copy ``results.nc`` is written from, and the
     exercise, learning state and random inputs of :data:`_SESSION_COLUMNS`.
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration every session is like.
+    sessions : int, optional
+        How many such sessions are held at once.
+
+    Returns
+    -------
+    int
+        The estimate (bytes).
     """
     from ..control.laws import n_theta
 
@@ -102,9 +145,25 @@ def _size(n: float) -> str:
 
 def check_memory(cfg, sessions: int = 1) -> int:
     """Raise :class:`~rehab_ilc.io.config.ConfigError` if ``sessions`` sessions like ``cfg``
-    need more than :func:`memory_budget`; return the estimate (bytes) otherwise.
+    need more than :func:`memory_budget`; return the estimate otherwise.
 
-    The message is one line: the estimate, the budget, and the settings that set them.
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration every session is like.
+    sessions : int, optional
+        How many such sessions are held at once (a batch's chunk of members).
+
+    Returns
+    -------
+    int
+        The estimate (bytes), :func:`session_memory`'s.
+
+    Raises
+    ------
+    ConfigError
+        The estimate is above the budget. The message is one line: the estimate, the budget,
+        and the settings that set them.
     """
     need = session_memory(cfg, sessions)
     budget = memory_budget(cfg)

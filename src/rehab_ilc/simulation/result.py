@@ -49,38 +49,92 @@ class TrialLog:
 
     def buffers(self) -> TrialOut:
         """The arrays the kernel fills, as :func:`~rehab_ilc.simulation.kernel.run_trial`'s
-        :data:`~rehab_ilc.simulation.kernel.TrialOut`."""
+        :data:`~rehab_ilc.simulation.kernel.TrialOut`.
+
+        Returns
+        -------
+        TrialOut
+            This log's own arrays (not copies), in the kernel's order; ``u_ff`` is not among them.
+        """
         return TrialOut(*(getattr(self, name) for name in self._BUFFERS))
 
     def copy(self) -> TrialLog:
-        """A copy of the log with its own arrays."""
+        """A copy of the log with its own arrays.
+
+        Returns
+        -------
+        TrialLog
+            The copy; its arrays share no memory with this log's.
+        """
         values: dict[str, Any] = {f: (v.copy() if isinstance(v, np.ndarray) else v) for f, v in self.__dict__.items()}
         return TrialLog(**values)
 
     @property
     def q(self) -> np.ndarray:
-        """The true joint angles q, an (N+1, 2) array view of ``x``, rad."""
+        """The true joint angles q, a view of ``x``.
+
+        Returns
+        -------
+        numpy.ndarray
+            (N+1, 2) q (rad).
+        """
         return self.x[:, 0:2]
 
     @property
     def qd(self) -> np.ndarray:
-        """The true joint velocities q', an (N+1, 2) array view of ``x``, rad/s."""
+        """The true joint velocities q', a view of ``x``.
+
+        Returns
+        -------
+        numpy.ndarray
+            (N+1, 2) q' (rad/s).
+        """
         return self.x[:, 2:4]
 
     @property
     def q_h(self) -> np.ndarray:
-        """The patient limb's joint angles q_h, an (N+1, 2) array view of ``x``, rad."""
+        """The patient limb's joint angles q_h, a view of ``x``.
+
+        Returns
+        -------
+        numpy.ndarray
+            (N+1, 2) q_h (rad).
+        """
         return self.x[:, 4:6]
 
     @property
     def pressure(self) -> np.ndarray:
-        """The muscles' pressures P, an (N+1, 4) array view of ``x``, bar."""
+        """The muscles' pressures P, a view of ``x``.
+
+        Returns
+        -------
+        numpy.ndarray
+            (N+1, 4) P (bar).
+        """
         return self.x[:, 8:12]
 
     @classmethod
     def empty(cls, n: int, m: int, u_ff: np.ndarray, stiffness_factor: float, k: int = 0) -> TrialLog:
-        """A log of ``n`` samples (N+1) for ``m`` theta estimates, all NaN (``yielded`` zero),
-        with a copy of the trial's (n, 2) feedforward ``u_ff`` (N m)."""
+        """A log all NaN (``yielded`` zero), with a copy of the trial's feedforward.
+
+        Parameters
+        ----------
+        n : int
+            The number of samples (N+1).
+        m : int
+            The number of theta estimates (0 for a law without theta).
+        u_ff : numpy.ndarray
+            (n, 2) the feedforward the trial runs on (N m); the log holds a copy.
+        stiffness_factor : float
+            The trial's multiplier of the patient's stiffness.
+        k : int, optional
+            The trial number, 1-based (0: unnumbered).
+
+        Returns
+        -------
+        TrialLog
+            The blank log, not completed.
+        """
         nan = lambda *shape: np.full((n, *shape), np.nan)
         return cls(
             x=nan(N_STATE),
@@ -111,12 +165,19 @@ class MetricsRecorder:
     f_max: float
 
     def materialize(self, result: SessionResult, blocks: list[tuple]) -> None:
-        """Append the metrics and events of ``blocks`` to ``result``'s own lists, in order. A
-        block is trials ``k_first, k_first + 1, ..``: ``(k_first, status, summary, factors)``
-        with ``status`` ``[status, i_stop, joint]`` per trial (up to the first whose status is
-        -1: not run), ``summary`` their summary vectors
-        (:func:`~rehab_ilc.analysis.metric_kernels.trial_summary`), arrays or lists, and
-        ``factors`` the session's patient stiffness factor of each trial."""
+        """Append the metrics and events of ``blocks`` to ``result``'s own lists, in order.
+
+        Parameters
+        ----------
+        result : SessionResult
+            The session whose metrics and events receive the trials'.
+        blocks : list of tuple
+            Blocks of trials ``k_first, k_first + 1, ..``, each ``(k_first, status, summary,
+            factors)``: ``status`` ``[status, i_stop, joint]`` per trial (up to the first whose
+            status is -1: not run), ``summary`` their summary vectors
+            (:func:`~rehab_ilc.analysis.metric_kernels.trial_summary`), arrays or lists, and
+            ``factors`` the session's patient stiffness factor of each trial.
+        """
         for k_first, statuses, summaries, factors in blocks:
             if isinstance(statuses, np.ndarray):  # plain ints and floats: cheaper to index one by one
                 statuses, summaries = statuses.tolist(), summaries.tolist()
@@ -200,31 +261,54 @@ class SessionResult:
 
     @property
     def iterations(self) -> list[dict]:
-        """One dictionary of metrics per completed (or force-cut) trial, in order: ``k``
-        (1-based), ``rms_error`` and ``max_error`` (rad, per joint), ``rms_velocity_error``
-        (rad/s), ``energy`` (the composite energy W_k), ``energy_non_increasing``; with a
-        patient the contact force (N) and impedance residual (N m) metrics, with muscles
-        ``max_pressure`` (bar)."""
+        """One dictionary of metrics per completed (or force-cut) trial, in order.
+
+        Returns
+        -------
+        list of dict
+            Per trial ``k`` (1-based), ``rms_error`` and ``max_error`` (rad, per joint),
+            ``rms_velocity_error`` (rad/s), ``energy`` (the composite energy W_k),
+            ``energy_non_increasing``; with a patient the contact force (N) and impedance
+            residual (N m) metrics, with muscles ``max_pressure`` (bar). The list itself, not a copy.
+        """
         self._materialize()
         return self._iterations
 
     @iterations.setter
     def iterations(self, value: list[dict]) -> None:
-        """Replace the per-trial metrics."""
+        """Replace the per-trial metrics.
+
+        Parameters
+        ----------
+        value : list of dict
+            The metrics, one dictionary per trial (copied into a new list).
+        """
         self._materialize()
         self._iterations = list(value)
 
     @property
     def events(self) -> list[dict]:
-        """What happened during the session, in order (``force_limit_yield``,
-        ``force_limit_stop``, and a real-time run's supervisor and loop events), each a
-        dictionary with its ``trial``, ``time`` (s), ``event`` and ``detail``."""
+        """What happened during the session, in order.
+
+        Returns
+        -------
+        list of dict
+            The events (``force_limit_yield``, ``force_limit_stop``, and a real-time run's
+            supervisor and loop events), each a dictionary with its ``trial``, ``time`` (s),
+            ``event`` and ``detail``.
+        """
         self._materialize()
         return self._events
 
     @events.setter
     def events(self, value: list[dict]) -> None:
-        """Replace the events."""
+        """Replace the events.
+
+        Parameters
+        ----------
+        value : list of dict
+            The events, in order (copied into a new list).
+        """
         self._materialize()
         self._events = list(value)
 
@@ -236,12 +320,27 @@ class SessionResult:
 
     @property
     def energy_non_increasing(self) -> bool:
-        """Whether the composite energy W_k never increased from one trial to the next."""
+        """Whether the composite energy W_k never increased from one trial to the next.
+
+        Returns
+        -------
+        bool
+            True when W_k <= W_{k-1} (to a relative 1e-9) over every pair of successive trials
+            with metrics.
+        """
         return non_increasing([it["energy"] for it in self.iterations])
 
     def summary(self) -> dict:
-        """What ``summary.json`` holds; ``interrupted`` is True (and ``interrupted_reason`` says
-        why) when the session did not end on its own terms."""
+        """What ``summary.json`` holds.
+
+        Returns
+        -------
+        dict
+            The preset, the config, the divergence record, ``energy_non_increasing``, the
+            events and the per-trial metrics; ``interrupted`` is True (and
+            ``interrupted_reason`` says why) when the session did not end on its own terms;
+            ``realtime`` for a real-time run.
+        """
         return {
             "preset": self.config.preset,
             "config": self.config.to_dict(),
@@ -256,41 +355,99 @@ class SessionResult:
         }
 
     def to_dataset(self) -> xr.Dataset:
-        """Everything of ``results.nc`` as an xarray Dataset (kept trials' time series on
-        ``trial`` x ``time``, per-trial metrics on ``k``)."""
+        """Everything of ``results.nc`` as an xarray Dataset.
+
+        Returns
+        -------
+        xarray.Dataset
+            The kept trials' time series on ``trial`` x ``time``, the per-trial metrics on ``k``
+            (:func:`~rehab_ilc.simulation.datasets.session_dataset`).
+        """
         from .datasets import session_dataset
 
         return session_dataset(self)
 
     @property
     def metrics(self) -> xr.Dataset:
-        """Every per-trial metric as an xarray Dataset on ``k`` (trial, 1-based) x ``joint``
-        (or ``axis`` for the contact force), SI units in each variable's ``units``:
-        ``result.metrics.rms_error.sel(joint=1)``."""
+        """Every per-trial metric as an xarray Dataset: ``result.metrics.rms_error.sel(joint=1)``.
+
+        Returns
+        -------
+        xarray.Dataset
+            The metrics on ``k`` (trial, 1-based) x ``joint`` (or ``axis`` for the contact
+            force), SI units in each variable's ``units``.
+        """
         from .datasets import metrics_dataset
 
         return metrics_dataset(self)
 
     def trial(self, k: int) -> xr.Dataset:
-        """The time series of trial ``k`` (1-based, as the CLI counts), named, on ``time`` (s):
-        ``q``, ``qd``, ``e`` (rad, rad/s), ``tau`` (N m), ... as an xarray Dataset; KeyError
-        when that trial's series was not kept (``simulation.keep_trials``)."""
+        """The time series of one trial, named, as an xarray Dataset.
+
+        Parameters
+        ----------
+        k : int
+            The trial, 1-based (as the CLI counts).
+
+        Returns
+        -------
+        xarray.Dataset
+            The trial's series on ``time`` (s): ``q``, ``qd``, ``e`` (rad, rad/s), ``tau``
+            (N m), ...
+
+        Raises
+        ------
+        KeyError
+            The session did not run trial ``k``, or that trial's series was not kept
+            (``simulation.keep_trials``).
+        """
         from .datasets import trial_dataset
 
         return trial_dataset(self, k)
 
     def plot(self, name: str = "fig6_position_convergence") -> Figure:
-        """One of the figures ``rehab-ilc simulate`` writes (``fig5_angles``,
-        ``fig6_position_convergence``, ``fig7_velocity_errors``, ``fig8_velocity_convergence``,
-        ``energy``; with a patient ``fig11_contact_force``, ``impedance_residual``; with
-        muscles ``pressures``) as a :class:`matplotlib.figure.Figure`."""
+        """One of the figures ``rehab-ilc simulate`` writes, as a :class:`matplotlib.figure.Figure`.
+
+        Parameters
+        ----------
+        name : str, optional
+            The figure: ``fig5_angles``, ``fig6_position_convergence``, ``fig7_velocity_errors``,
+            ``fig8_velocity_convergence``, ``energy``; with a patient ``fig11_contact_force``,
+            ``impedance_residual``; with muscles ``pressures``.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+            The figure.
+
+        Raises
+        ------
+        ValueError
+            ``name`` is unknown or not available for this result.
+        """
         from ..analysis.figures import make_figure
 
         return make_figure(self, name)
 
 
 def keep_trial(keep: str | int, k: int, iterations: int) -> bool:
-    """Whether trial ``k`` (1-based) of ``iterations`` keeps its full log under ``simulation.keep_trials``."""
+    """Whether trial ``k`` (1-based) of ``iterations`` keeps its full log under ``simulation.keep_trials``.
+
+    Parameters
+    ----------
+    keep : str or int
+        ``simulation.keep_trials``: ``"all"``, ``"none"``, ``"ends"`` (the first and the last
+        trial) or an integer j (every j-th trial, plus the first and the last).
+    k : int
+        The trial, 1-based.
+    iterations : int
+        The number of trials of the session.
+
+    Returns
+    -------
+    bool
+        True when the trial's full log is kept.
+    """
     if keep == "all":
         return True
     if keep == "none":

@@ -29,9 +29,29 @@ def simulate(
     of one, through the same compiled session step as
     :func:`~rehab_ilc.simulation.batch.simulate_batch`.
 
-    ``progress(k, metrics)`` is called after each trial (metrics None for a diverged one).
-    ``stop()`` is asked before each trial: when it returns True the session ends there, and
-    the result holds the trials completed (a Ctrl-C of ``rehab-ilc simulate``).
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration of the session.
+    progress : callable, optional
+        ``progress(k, metrics)``, called after each trial (metrics None for a diverged one).
+    stop : callable, optional
+        ``stop()``, asked before each trial: when it returns True the session ends there, and
+        the result holds the trials completed (a Ctrl-C of ``rehab-ilc simulate``).
+
+    Returns
+    -------
+    SessionResult
+        The session's trials, metrics and events.
+
+    Raises
+    ------
+    ConfigError
+        The session's time series would not fit in the memory budget
+        (:func:`~rehab_ilc.simulation.memory.check_memory`), or ``controller.q_filter_edges``
+        is ``"periodic"`` for a trajectory that does not end where it starts.
+    StabilityError
+        The gains fail the stability check and ``simulation.stability_check`` is ``"error"``.
     """
     from .batch import run_members
 

@@ -55,7 +55,13 @@ class ChunkResult:
 
     @property
     def size(self) -> int:
-        """The number of members."""
+        """The number of members.
+
+        Returns
+        -------
+        int
+            The members of the chunk.
+        """
         return len(self.status)
 
 
@@ -70,9 +76,27 @@ def _worker_name() -> str:
 
 def check_chunk(base: dict, overrides: list[dict[str, Any]]) -> list[Any]:
     """The stability check of each member ``base`` + ``overrides[i]``, as
-    :func:`~rehab_ilc.simulation.session.simulate` makes it: its
-    :class:`~rehab_ilc.control.stability.StabilityReport` when the member may run, or the
-    refusal's text (at most :data:`REFUSAL_CHARS` characters) when the check refuses it."""
+    :func:`~rehab_ilc.simulation.session.simulate` makes it.
+
+    Parameters
+    ----------
+    base : dict
+        The plain data of the base config.
+    overrides : list of dict
+        Each member's values of the varied keys (dotted key -> value).
+
+    Returns
+    -------
+    list
+        Per member: its :class:`~rehab_ilc.control.stability.StabilityReport` when the member
+        may run, or the refusal's text (str, at most :data:`REFUSAL_CHARS` characters) when the
+        check refuses it.
+
+    Raises
+    ------
+    ~rehab_ilc.io.config.ConfigError
+        A member's config does not validate.
+    """
     import warnings
 
     from ..control.stability import StabilityError, check_stability, enforce_stability
@@ -116,6 +140,12 @@ def run_chunk(
     checked : list, optional
         :func:`check_chunk` of these members, made before: a refusal is recorded without
         checking again, a report is the member's; without it each member is checked here.
+
+    Returns
+    -------
+    ChunkResult
+        The members' per-trial metrics and how each ended, with the control periods simulated,
+        the chunk's wall time and the worker's address.
     """
     from ..control.stability import StabilityError
     from ..simulation.batch import run_members
@@ -190,7 +220,20 @@ def run_chunk(
 
 def warm(base: dict, overrides: list[dict[str, Any]]) -> float:
     """Compile (or load from numba's cache) the batch kernels for these members, on one trial:
-    run once per worker before its first chunk. Returns the seconds it took."""
+    run once per worker before its first chunk.
+
+    Parameters
+    ----------
+    base : dict
+        The plain data of the base config (its ``simulation.iterations`` is set to 1 here).
+    overrides : list of dict
+        The members' values of the varied keys (dotted key -> value).
+
+    Returns
+    -------
+    float
+        The wall time it took (s).
+    """
     t0 = time.perf_counter()
     short = {**base, "simulation": {**base.get("simulation", {}), "iterations": 1}}
     run_chunk(short, overrides)

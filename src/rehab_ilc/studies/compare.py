@@ -65,7 +65,18 @@ def _row(label, what, result) -> dict:
 
 
 def ablation_configs(iterations: int = 200) -> dict:
-    """The validated config of every variant of :data:`ABLATION_VARIANTS`, by label."""
+    """The validated config of every variant of :data:`ABLATION_VARIANTS`, by label.
+
+    Parameters
+    ----------
+    iterations : int, optional
+        Trials per session (``simulation.iterations``), the same for every variant.
+
+    Returns
+    -------
+    dict of str to Config
+        Label -> validated config.
+    """
     from ..io.config import load_config
 
     return {
@@ -76,7 +87,30 @@ def ablation_configs(iterations: int = 200) -> dict:
 
 def ablation(iterations: int = 200, progress: Callable[[str], None] | None = None) -> list[dict]:
     """Run every variant of :data:`ABLATION_VARIANTS` for ``iterations`` trials (each checked
-    against the memory budget before the first one runs); ``progress(label)`` after each."""
+    against the memory budget before the first one runs).
+
+    Parameters
+    ----------
+    iterations : int, optional
+        Trials per variant.
+    progress : callable, optional
+        ``progress(label)`` after each variant has run.
+
+    Returns
+    -------
+    list of dict
+        One row per variant, in the order of :data:`ABLATION_VARIANTS`: ``variant``, ``what``,
+        ``trials_completed``, ``diverged_at``, the RMS position errors (deg, per joint) at
+        trials 5 and 50 (``rms_deg_trial_5``, ``rms_deg_trial_50``), at the last trial
+        (``rms_deg_last``), their best (``best_rms_deg``) and worst from trial 50
+        (``max_rms_deg_from_50``), ``worst_ratio_to_best_so_far`` and the per-trial metrics
+        (``iterations``); None where a variant has too few trials.
+
+    Raises
+    ------
+    ~rehab_ilc.io.config.ConfigError
+        A variant needs more memory than the budget (:func:`~rehab_ilc.simulation.memory.check_memory`).
+    """
     from ..simulation.memory import check_memory
     from ..simulation.session import simulate
 
@@ -97,7 +131,20 @@ def ablation(iterations: int = 200, progress: Callable[[str], None] | None = Non
 
 def write_ablation(rows: list[dict], out_dir: str | os.PathLike[str]) -> Path:
     """Write the rows of :func:`ablation` into ``out_dir`` as ``ablation.json``, ``ablation.md``
-    (RMS position errors in deg) and ``ablation.png``; returns the directory."""
+    (RMS position errors in deg) and ``ablation.png``.
+
+    Parameters
+    ----------
+    rows : list of dict
+        The rows of :func:`ablation`.
+    out_dir : path-like
+        The directory, made when missing.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_dir``.
+    """
     from ..analysis.figures import comparison_figure
 
     out = Path(out_dir)
@@ -139,7 +186,35 @@ def compare(
     Each run is the resolved scenario with ``controller.kind`` replaced; everything else
     (arm, patient, noise seed, gains, impedance target) stays the same. Every config is
     resolved, and checked against the memory budget, before the first run.
-    ``progress(kind)`` after each run.
+
+    Parameters
+    ----------
+    preset : str or None
+        The preset the scenario starts from.
+    controllers : list of str
+        The controller kinds (``controller.kind``), one run each.
+    config_path : path-like, optional
+        A config file merged over the preset.
+    overrides : list of str, optional
+        ``dotted.key=value`` items applied over the file.
+    progress : callable, optional
+        ``progress(kind)`` after each run.
+    unset : list of str, optional
+        Dotted keys put back to their defaults (:func:`~rehab_ilc.io.config.load_config`).
+
+    Returns
+    -------
+    list of dict
+        One row per controller: ``controller``, ``trials_completed``, ``diverged_at``,
+        ``events`` (their count), ``iterations`` (the per-trial metrics) and, when a trial ran,
+        ``rms_error_deg_first`` and ``rms_error_deg_last`` (deg, per joint); with a contact
+        force, ``rms_contact_force_last`` (N, per axis), ``max_contact_force_all`` (N, over
+        every trial), ``rms_impedance_residual_first`` and ``rms_impedance_residual_last`` (N m).
+
+    Raises
+    ------
+    ~rehab_ilc.io.config.ConfigError
+        A config does not resolve, or needs more memory than the budget.
     """
     from ..io.config import load_config
     from ..simulation.memory import check_memory
@@ -179,8 +254,22 @@ def compare(
 
 def write_compare(rows: list[dict], out_dir: str | os.PathLike[str], title: str) -> Path:
     """Write the rows of :func:`compare` into ``out_dir`` as ``compare.json``, ``compare.md``
-    (RMS errors in deg, forces in N, residuals in N m) and ``compare.png`` titled ``title``;
-    returns the directory."""
+    (RMS errors in deg, forces in N, residuals in N m) and ``compare.png``.
+
+    Parameters
+    ----------
+    rows : list of dict
+        The rows of :func:`compare`.
+    out_dir : path-like
+        The directory, made when missing.
+    title : str
+        The figure's title.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_dir``.
+    """
     from ..analysis.figures import comparison_figure
 
     out = Path(out_dir)

@@ -79,7 +79,21 @@ STATISTICS = {"p90": "90th percentile", "p50": "median", "mean": "mean", "max": 
 def open_results(out: str | os.PathLike[str]) -> xr.Dataset:
     """``DIR/results.zarr`` of a study, read without Dask (a report reads each array once).
 
-    Raises :class:`~rehab_ilc.studies.spec.StudyError` when ``DIR`` holds no results."""
+    Parameters
+    ----------
+    out : path-like
+        The study directory ``DIR``.
+
+    Returns
+    -------
+    xarray.Dataset
+        The study's store, lazily opened with ``chunks=None`` (numpy arrays, no Dask).
+
+    Raises
+    ------
+    StudyError
+        ``DIR`` holds no ``results.zarr`` (no chunk of a study has finished there).
+    """
     import xarray as xr
 
     path = Path(out) / RESULTS
@@ -97,9 +111,22 @@ def _json_attr(ds: xr.Dataset, name: str, default: Any = None) -> Any:
 
 def primary_metric(ds: xr.Dataset) -> str | None:
     """``rms_impedance_residual`` for a law that controls the impedance (the one a tuning of it
-    minimises by default), otherwise ``rms_error`` (``None`` when no member has run a trial, so
-    that no metric was laid out). A tracking law that carries a patient also has the residual,
-    but its job is the trajectory."""
+    minimises by default), otherwise ``rms_error``.
+
+    A tracking law that carries a patient also has the residual, but its job is the trajectory.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A study's ``results.zarr`` (:func:`open_results`); its ``base_config`` attribute names
+        the controller law.
+
+    Returns
+    -------
+    str or None
+        The metric's name; ``rms_error`` for an impedance law whose store has no residual;
+        ``None`` when no member has run a trial, so that no metric was laid out.
+    """
     from ..control.registry import LAWS
 
     kind = (_json_attr(ds, "base_config", {}) or {}).get("controller", {}).get("kind")
@@ -113,7 +140,21 @@ def primary_metric(ds: xr.Dataset) -> str | None:
 
 def unit_scale(units: str | None) -> tuple[float, str]:
     """The factor from a stored unit to the unit shown, and the shown unit's name: radians are
-    shown in degrees (what a clinician and a controls reviewer read), everything else as stored."""
+    shown in degrees (what a clinician and a controls reviewer read), everything else as stored.
+
+    Parameters
+    ----------
+    units : str or None
+        The stored unit (``rad``, ``rad/s``, ``N``, ``N m``, ...); ``None`` or ``"1"`` for a
+        quantity without a unit.
+
+    Returns
+    -------
+    tuple of (float, str)
+        ``(scale, unit)``: the factor that turns a stored value into the shown one (180 / pi for
+        ``rad`` and ``rad/s``, else 1) and the shown unit (``deg``, ``deg/s``, the stored unit,
+        or an empty string for a quantity without a unit).
+    """
     if units == "rad":
         return 180.0 / math.pi, "deg"
     if units == "rad/s":
@@ -124,14 +165,42 @@ def unit_scale(units: str | None) -> tuple[float, str]:
 
 
 def metric_scale(ds: xr.Dataset, metric: str) -> tuple[float, str]:
-    """:func:`unit_scale` of ``metric``'s units (its ``units`` attribute)."""
+    """:func:`unit_scale` of ``metric``'s units (its ``units`` attribute).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A study's ``results.zarr`` (:func:`open_results`).
+    metric : str
+        A metric variable of ``ds``; without a ``units`` attribute, its unit in
+        :data:`~rehab_ilc.simulation.datasets.METRIC_UNITS`.
+
+    Returns
+    -------
+    tuple of (float, str)
+        ``(scale, unit)``: stored unit -> shown unit, and the shown unit's name.
+    """
     from ..simulation.datasets import METRIC_UNITS
 
     return unit_scale(ds[metric].attrs.get("units", METRIC_UNITS.get(metric)))
 
 
 def metric_label(metric: str, unit: str) -> str:
-    """An axis label: the metric's name and its unit (``RMS position error (deg)``)."""
+    """An axis label: the metric's name and its unit (``RMS position error (deg)``).
+
+    Parameters
+    ----------
+    metric : str
+        The metric's variable name (``rms_error``); a name outside :data:`METRIC_NAMES` is shown
+        with its underscores as spaces.
+    unit : str
+        The shown unit (:func:`unit_scale`); empty for none.
+
+    Returns
+    -------
+    str
+        The label, without parentheses when ``unit`` is empty.
+    """
     name = METRIC_NAMES.get(metric, metric.replace("_", " "))
     return f"{name} ({unit})" if unit else name
 
@@ -153,7 +222,20 @@ def _metric_array(ds: xr.Dataset, metric: str) -> np.ndarray:
 
 def grid_points(ds: xr.Dataset) -> list[dict[str, Any]]:
     """Every grid point's values (dotted key -> value), in the order of ``grid_point``: the
-    product of the grid's values in the order of its keys (one empty point without a grid)."""
+    product of the grid's values in the order of its keys.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A study's ``results.zarr`` (:func:`open_results`), with its ``grid`` attribute.
+
+    Returns
+    -------
+    list of dict
+        One dict (dotted key -> value) per grid point; one empty point without a grid. A store
+        without its ``grid`` attribute has its further points named by their index
+        (``{"grid_point": g}``).
+    """
     grid = _json_attr(ds, "grid", {}) or {}
     points = [dict(zip(grid, values, strict=True)) for values in itertools.product(*grid.values())]
     points = points or [{}]
@@ -172,7 +254,18 @@ def _fmt_value(v: Any) -> str:
 
 
 def grid_label(point: dict[str, Any]) -> str:
-    """A grid point as text (``controller.kd = [8, 8]``); ``all members`` without a grid."""
+    """A grid point as text (``controller.kd = [8, 8]``).
+
+    Parameters
+    ----------
+    point : dict
+        A grid point's values, dotted key -> value (:func:`grid_points`).
+
+    Returns
+    -------
+    str
+        ``key = value`` items joined by commas; ``all members`` for an empty point (no grid).
+    """
     return ", ".join(f"{k} = {_fmt_value(v)}" for k, v in point.items()) or "all members"
 
 
@@ -243,9 +336,21 @@ def convergence_bands(ds: xr.Dataset, metric: str | None = None, pooled: bool = 
 
 
 def failure_table(ds: xr.Dataset) -> list[dict[str, Any]]:
-    """Per grid point: its ``grid_point`` index, ``label``, ``members`` and the count of each
-    status (``ok``, ``force_stop``, ``diverged``, ``refused``, ``pending``), and ``refusal``: the
-    most frequent reason the stability check gave for refusing a member there (empty if none)."""
+    """The members' statuses, counted per grid point.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A study's ``results.zarr`` (:func:`open_results`).
+
+    Returns
+    -------
+    list of dict
+        One row per grid point: its ``grid_point`` index, ``label``, ``members`` and the count
+        of each status (``ok``, ``force_stop``, ``diverged``, ``refused``, ``pending``), and
+        ``refusal``: the most frequent reason the stability check gave for refusing a member
+        there (empty if none).
+    """
     status = np.asarray(ds["status"].values).astype(str)
     refusal = np.full(len(status), "", dtype=object)
     refused = np.flatnonzero(status == "refused")
@@ -268,10 +373,32 @@ def failure_table(ds: xr.Dataset) -> list[dict[str, Any]]:
 def final_values(
     ds: xr.Dataset, metric: str | None = None, trial: int | None = None, joints: str = "max", scaled: bool = True
 ) -> np.ndarray:
-    """Each member's ``metric`` at ``trial`` (default the last), its worse joint (``joints =
-    "max"``) or the joints' mean (``"mean"``): an array (members,), NaN where the member has no
-    such trial (pending, refused, diverged before it). In the shown unit (degrees for angles)
-    when ``scaled``, else in the stored unit."""
+    """Each member's ``metric`` at ``trial``, its joints reduced to one value.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A study's ``results.zarr`` (:func:`open_results`).
+    metric : str, optional
+        A per-trial metric; default :func:`primary_metric`.
+    trial : int, optional
+        The trial (1-based, a value of ``k``); default the last.
+    joints : str, optional
+        ``"max"``: the worse joint; any other value (``"mean"``): the joints' mean.
+    scaled : bool, optional
+        In the shown unit (degrees for angles) when true, else in the stored unit.
+
+    Returns
+    -------
+    numpy.ndarray
+        (members,) the values; NaN where the member has no such trial (pending, refused,
+        diverged before it).
+
+    Raises
+    ------
+    StudyError
+        The study has no such metric (no member has run a trial), or did not run ``trial``.
+    """
     metric = metric or primary_metric(ds)
     if metric is None or metric not in ds.data_vars:
         raise StudyError(f"the study has no metric {metric!r} (no member has run a trial)")
@@ -286,12 +413,25 @@ def final_values(
 
 
 def varied_parameters(ds: xr.Dataset) -> list[tuple[str, str, np.ndarray]]:
-    """The numeric varied parameters, one per vector component: ``(label, origin, values)``
-    with ``label`` the dotted key, indexed from 0 as in a config's list for a vector
-    (``arm.masses[0]`` is joint 1's), ``origin`` ``population``, ``grid`` or ``seeds``, and
-    ``values`` an array (members,). Keys whose values are not numbers (stored as JSON text)
-    are left out, and ``noise.seed`` when it takes fewer than 3 values (a seed is no parameter
-    to correlate with, only a spread of them says something)."""
+    """The numeric varied parameters, one per vector component.
+
+    Keys whose values are not numbers (stored as JSON text) are left out, and ``noise.seed``
+    when it takes fewer than 3 values (a seed is no parameter to correlate with, only a spread
+    of them says something).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A study's ``results.zarr`` (:func:`open_results`), with its ``varied`` attribute and a
+        coordinate per varied key.
+
+    Returns
+    -------
+    list of tuple of (str, str, numpy.ndarray)
+        ``(label, origin, values)``: ``label`` the dotted key, indexed from 0 as in a config's
+        list for a vector (``arm.masses[0]`` is joint 1's), ``origin`` ``population``, ``grid``
+        or ``seeds``, and ``values`` a float array (members,).
+    """
     varied = _json_attr(ds, "varied", {}) or {}
     out = []
     for key, origin in varied.items():
@@ -315,10 +455,28 @@ def sensitivity(ds: xr.Dataset, metric: str | None = None) -> list[dict[str, Any
     """The Spearman rank correlation between each varied parameter (:func:`varied_parameters`)
     and each member's final ``metric`` (its worse joint), over the members with finite values.
 
-    Returns one row per parameter that varies over those members (at least 3 of them):
-    ``parameter``, ``origin``, ``rho`` (NaN when the final metric is constant), ``p`` (its
-    p-value) and ``n``; sorted by ``|rho|``, largest first. A rank correlation, not a linear
-    one: it says whether a larger parameter goes with a larger final error, whatever the shape.
+    A rank correlation, not a linear one: it says whether a larger parameter goes with a larger
+    final error, whatever the shape.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A study's ``results.zarr`` (:func:`open_results`).
+    metric : str, optional
+        A per-trial metric, taken at the last trial (:func:`final_values`); default
+        :func:`primary_metric`.
+
+    Returns
+    -------
+    list of dict
+        One row per parameter that varies over those members (at least 3 of them):
+        ``parameter``, ``origin``, ``rho`` (NaN when the final metric is constant), ``p`` (its
+        p-value) and ``n``; sorted by ``|rho|``, largest first.
+
+    Raises
+    ------
+    StudyError
+        The study has no such metric (no member has run a trial).
     """
     from scipy.stats import spearmanr
 
@@ -345,8 +503,20 @@ def sensitivity(ds: xr.Dataset, metric: str | None = None) -> list[dict[str, Any
 
 
 def chunk_log(out: str | os.PathLike[str]) -> list[dict[str, Any]]:
-    """What each chunk done recorded (``DIR/chunks/*.json``): ``chunk``, ``members`` [start,
-    stop), ``steps`` (control periods), ``seconds`` (its wall time) and ``worker``."""
+    """What each chunk done recorded (``DIR/chunks/*.json``).
+
+    Parameters
+    ----------
+    out : path-like
+        The study directory ``DIR``.
+
+    Returns
+    -------
+    list of dict
+        One record per chunk, in the order of the files' names (unreadable ones skipped):
+        ``chunk``, ``members`` [start, stop), ``steps`` (control periods), ``seconds`` (its wall
+        time) and ``worker``.
+    """
     rows = []
     for p in sorted((Path(out) / CHUNKS).glob("*.json")):
         try:
@@ -357,12 +527,26 @@ def chunk_log(out: str | os.PathLike[str]) -> list[dict[str, Any]]:
 
 
 def study_summary(ds: xr.Dataset, out: str | os.PathLike[str] | None = None) -> dict[str, Any]:
-    """The study in a few numbers: ``members``, ``completed`` (whose chunk has run: not
-    pending), the count of each status (``statuses``), the primary ``metric`` and its ``unit``,
-    ``final_median`` and ``final_p90`` of each member's final value (worse joint, in the shown
-    unit) over the ``final_n`` members that have one, and, with ``out``, the chunks' log:
-    ``chunks`` done, ``steps`` (control periods simulated) and ``seconds`` (the chunks' wall
-    times summed: the compute spent, not the study's elapsed time)."""
+    """The study in a few numbers.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A study's ``results.zarr`` (:func:`open_results`).
+    out : path-like, optional
+        The study directory, to add the chunks' log (:func:`chunk_log`).
+
+    Returns
+    -------
+    dict
+        ``members``, ``completed`` (whose chunk has run: not pending), the count of each status
+        (``statuses``), ``trials`` (per member), the primary ``metric`` and its ``unit``,
+        ``final_median`` and ``final_p90`` of each member's final value (worse joint, in the
+        shown unit) over the ``final_n`` members that have one (NaN when none has), and, with
+        ``out``, the chunks' log: ``chunks`` done, ``steps`` (control periods simulated) and
+        ``seconds`` (the chunks' wall times summed: the compute spent, not the study's elapsed
+        time).
+    """
     status = np.asarray(ds["status"].values).astype(str)
     counts = {s: int(np.sum(status == s)) for s in STATUS_ORDER}
     summary: dict[str, Any] = {
@@ -388,8 +572,27 @@ def study_summary(ds: xr.Dataset, out: str | os.PathLike[str] | None = None) -> 
 
 
 def read_study(out: str | os.PathLike[str], ds: xr.Dataset | None = None) -> dict[str, Any]:
-    """The resolved study of ``DIR``: ``study.toml``'s tables ``study`` and ``base_config``
-    (from ``results.zarr``'s attributes when ``study.toml`` is missing)."""
+    """The resolved study of ``DIR``.
+
+    Parameters
+    ----------
+    out : path-like
+        The study directory ``DIR``.
+    ds : xarray.Dataset, optional
+        Its ``results.zarr`` (:func:`open_results`), read when ``study.toml`` is missing.
+
+    Returns
+    -------
+    dict
+        ``study.toml``'s tables ``study`` and ``base_config`` (from ``results.zarr``'s attributes
+        when ``study.toml`` is missing).
+
+    Raises
+    ------
+    StudyError
+        ``DIR`` holds no ``study.toml`` and no ``ds`` is given, or ``study.toml`` cannot be read
+        as TOML (:func:`~rehab_ilc.studies.spec.read_toml`).
+    """
     path = Path(out) / STUDY_FILE
     if path.is_file():
         return read_toml(path, "DIR")
@@ -423,9 +626,24 @@ def _describe_dist(dist: dict[str, Any]) -> str:
 
 
 def describe_study(resolved: dict[str, Any], ds: xr.Dataset) -> list[tuple[str, str]]:
-    """What a study is, as (what, value) rows: its base (preset, config file, keys set), the
-    controller, trials per member, the population and its varied keys, the grid, the seeds,
-    the members in all and the chunk size."""
+    """What a study is, as (what, value) rows.
+
+    Parameters
+    ----------
+    resolved : dict
+        The resolved study (:func:`read_study`): tables ``study`` and ``base_config``.
+    ds : xarray.Dataset
+        Its ``results.zarr`` (:func:`open_results`): the grid points, the members, the trials
+        when the base config does not give them.
+
+    Returns
+    -------
+    list of tuple of (str, str)
+        ``(what, value)`` rows: its base (preset, config file, keys set), the controller (and
+        its gains that are not varied), trials per member, the control period, the patient when
+        enabled, the population and its varied keys, the grid, the seeds, the members in all,
+        the chunk size and the ``rehab_ilc`` version that ran it.
+    """
     study = resolved.get("study", {})
     cfg = resolved.get("base_config", {})
     base = study.get("base", {})
@@ -469,7 +687,23 @@ def describe_study(resolved: dict[str, Any], ds: xr.Dataset) -> list[tuple[str, 
 
 
 def read_tune(out: str | os.PathLike[str]) -> dict[str, Any]:
-    """``DIR/tune.json`` of a tuning."""
+    """``DIR/tune.json`` of a tuning.
+
+    Parameters
+    ----------
+    out : path-like
+        The tuning directory ``DIR``.
+
+    Returns
+    -------
+    dict
+        The tuning's summary as ``tune.json`` holds it.
+
+    Raises
+    ------
+    StudyError
+        ``tune.json`` cannot be read or is not valid JSON.
+    """
     path = Path(out) / TUNE_FILE
     try:
         return json.loads(path.read_text(encoding="utf-8"))
@@ -487,10 +721,21 @@ def _num(v: Any) -> float:
 
 
 def optimisation_history(tune: dict[str, Any]) -> dict[str, np.ndarray]:
-    """Every trial of a tuning in order: ``number`` (from 1), ``value`` (the objective, in the tuning's
-    stored unit; NaN for a trial that failed), ``feasible`` (met the constraints), ``complete``
-    (state ``COMPLETE``) and ``best`` (the lowest value of the complete feasible trials so far;
-    NaN before the first)."""
+    """Every trial of a tuning in order.
+
+    Parameters
+    ----------
+    tune : dict
+        The tuning's summary (:func:`read_tune`); its ``trials``.
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        Each (trials,): ``number`` (from 1), ``value`` (the objective, in the tuning's stored
+        unit; NaN for a trial that failed), ``feasible`` (met the constraints), ``complete``
+        (state ``COMPLETE``) and ``best`` (the lowest value of the complete feasible trials so
+        far; NaN before the first).
+    """
     trials = sorted(tune.get("trials", []), key=lambda t: int(t.get("number", 0)))
     # numbered from 1 as the command's progress and summary count them; a trial an interruption
     # failed is not counted (a summary without "trial": Optuna's number, from 0, plus 1)
@@ -507,8 +752,19 @@ def optimisation_history(tune: dict[str, Any]) -> dict[str, np.ndarray]:
 
 def parameter_importances(out: str | os.PathLike[str]) -> dict[str, float] | None:
     """The searched parameters' importances (Optuna's ``get_param_importances`` on the
-    tuning's storage, normalised to sum to 1), largest first; ``None`` when there is no storage,
-    Optuna is missing or there are too few complete trials to tell."""
+    tuning's storage, normalised to sum to 1).
+
+    Parameters
+    ----------
+    out : path-like
+        The tuning directory, holding the Optuna storage.
+
+    Returns
+    -------
+    dict of str to float or None
+        Parameter name -> importance, largest first; ``None`` when there is no storage, Optuna
+        is missing or there are too few complete trials to tell.
+    """
     path = Path(out) / STORAGE
     if not path.is_file():
         return None
@@ -530,8 +786,28 @@ def parameter_importances(out: str | os.PathLike[str]) -> dict[str, float] | Non
 def objective_value(ds: xr.Dataset, objective: dict[str, Any]) -> tuple[float, int]:
     """A tuning's objective recomputed from a study's store, by the tuning's own rule
     (:func:`~rehab_ilc.studies.tune.statistic`: a member without the trial counts as infinitely
-    bad): ``statistic`` over the members of ``metric`` at ``trial`` (worse joint or their mean,
-    as ``joints`` says), in the stored unit. Returns ``(value, members with a finite value)``."""
+    bad).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A study's ``results.zarr`` (:func:`open_results`).
+    objective : dict
+        The tuning's ``objective``: ``statistic`` (default ``p90``) over the members of
+        ``metric`` (default :func:`primary_metric`) at ``trial`` (default the last), each
+        member's value its worse joint or the joints' mean, as ``joints`` says.
+
+    Returns
+    -------
+    tuple of (float, int)
+        ``(value, members with a finite value)``, the value in the stored unit; ``(inf, 0)``
+        when the study has no such metric.
+
+    Raises
+    ------
+    StudyError
+        The study did not run the objective's ``trial``.
+    """
     from .tune import statistic
 
     metric = objective.get("metric") or primary_metric(ds)
@@ -542,12 +818,27 @@ def objective_value(ds: xr.Dataset, objective: dict[str, Any]) -> tuple[float, i
 
 
 def validation_table(tune: dict[str, Any], out: str | os.PathLike[str] | None = None) -> list[dict[str, Any]]:
-    """The tuned gains against the base's on the held-out population, as rows of ``quantity``,
-    ``tuned``, ``base``, ``ratio`` (base / tuned: above 1 the tuned gains do better) and
-    ``unit``: the objective as ``tune.json`` has it, the peak contact force (when recorded),
-    the members per status (when recorded) and, with ``out``, the objective recomputed from
-    the two validation stores (:func:`objective_value`: a reader can check the first row
-    against the stores). Values in the tuning's stored unit (``tune.json``'s ``units``)."""
+    """The tuned gains against the base's on the held-out population.
+
+    Parameters
+    ----------
+    tune : dict
+        The tuning's summary (:func:`read_tune`): its ``validation``, ``objective`` and
+        ``units``.
+    out : path-like, optional
+        The tuning directory: with it, the objective is also recomputed from the two
+        validation stores (:func:`objective_value`: a reader can check the first row against
+        the stores), when both exist.
+
+    Returns
+    -------
+    list of dict
+        Rows of ``quantity``, ``tuned``, ``base``, ``ratio`` (base / tuned: above 1 the tuned
+        gains do better) and ``unit``: the objective as ``tune.json`` has it, the peak contact
+        force (when recorded), the members per status (when recorded) and, with ``out``, the
+        recomputed objective. Values in the tuning's stored unit (``tune.json``'s ``units``);
+        no rows without a validation and without ``out``.
+    """
     val = tune.get("validation") or {}
     obj = tune.get("objective", {})
     units = tune.get("units", "")

@@ -81,19 +81,56 @@ class PreparedStudy:
 
     @property
     def trials(self) -> int:
-        """Trials per member (``simulation.iterations``)."""
+        """Trials per member (``simulation.iterations``).
+
+        Returns
+        -------
+        int
+            The base config's ``simulation.iterations``.
+        """
         return int(self.base["simulation"]["iterations"])
 
     def chunk_overrides(self, members: range) -> list[dict[str, Any]]:
-        """The varied keys' values of ``members``."""
+        """The varied keys' values of ``members``.
+
+        Parameters
+        ----------
+        members : range
+            Member indices (a chunk's).
+
+        Returns
+        -------
+        list of dict
+            Per member, dotted key -> its value, as plain Python (lists for vectors).
+        """
         return [self.plan.overrides(i) for i in members]
 
 
 def prepare_study(spec: StudySpec, root: str | os.PathLike[str] = ".", progress=None) -> PreparedStudy:
-    """Resolve ``spec`` (paths relative to ``root``) and validate every member's config:
-    :class:`~rehab_ilc.studies.spec.StudyError` naming the member and the field on the first
-    that is not valid, before any work starts; ``progress(done, total)`` is told how many
-    members are checked (:func:`~rehab_ilc.studies.spec.check_members`)."""
+    """Resolve ``spec`` and validate every member's config, before any work starts.
+
+    Parameters
+    ----------
+    spec : StudySpec
+        The parsed study file.
+    root : path-like, optional
+        The directory the spec's paths are relative to (default: the working directory).
+    progress : callable, optional
+        ``progress(done, total)``, told how many members are checked
+        (:func:`~rehab_ilc.studies.spec.check_members`).
+
+    Returns
+    -------
+    PreparedStudy
+        The study resolved: its base config (``simulation.keep_trials = "none"``), the members'
+        plan and the resolved form.
+
+    Raises
+    ------
+    StudyError
+        :class:`~rehab_ilc.studies.spec.StudyError` naming the member and the field on the first
+        member's config that is not valid (or the base config's field).
+    """
     base = resolve_base(spec.base, Path(root))
     base["simulation"]["keep_trials"] = "none"  # a study keeps metrics, not time series
     plan = plan_members(spec.grid, spec.population, spec.seeds, base=base)
@@ -103,7 +140,25 @@ def prepare_study(spec: StudySpec, root: str | os.PathLike[str] = ".", progress=
 
 
 def load_study(path: str | os.PathLike[str], progress=None) -> PreparedStudy:
-    """:func:`prepare_study` of the study file at ``path``."""
+    """:func:`prepare_study` of the study file at ``path``.
+
+    Parameters
+    ----------
+    path : path-like
+        The study file (TOML); its paths are relative to its directory.
+    progress : callable, optional
+        ``progress(done, total)``, told how many members are checked.
+
+    Returns
+    -------
+    PreparedStudy
+        The study resolved and checked.
+
+    Raises
+    ------
+    StudyError
+        The file is missing or not valid TOML, or the study it holds is not valid.
+    """
     path = Path(path)
     return prepare_study(parse_study(read_toml(path, "STUDY")), path.parent, progress)
 
@@ -130,9 +185,27 @@ def _interrupts_ignored() -> Iterator[None]:
 
 @contextlib.contextmanager
 def dask_client(scheduler: str | None = None, workers: int | None = None) -> Iterator[Client]:
-    """A Dask client: of the scheduler at ``scheduler`` (``tcp://HOST:PORT``), or of a
-    ``LocalCluster`` started here with ``workers`` single-threaded worker processes (default:
-    one per core), each with numba on one thread, stopped on exit."""
+    """A Dask client: of a scheduler given by address, or of a ``LocalCluster`` started here
+    of single-threaded worker processes, each with numba on one thread, stopped on exit.
+
+    Parameters
+    ----------
+    scheduler : str, optional
+        The scheduler's address (``tcp://HOST:PORT``); default a ``LocalCluster``. The client
+        waits up to :data:`WORKER_WAIT` s for its first worker.
+    workers : int, optional
+        The ``LocalCluster``'s worker processes (default: one per core); unused with ``scheduler``.
+
+    Yields
+    ------
+    distributed.Client
+        The client, closed (and a local cluster stopped) when the block exits.
+
+    Raises
+    ------
+    StudyError
+        No scheduler answers at ``scheduler``, or no worker joins it in time.
+    """
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
@@ -216,6 +289,18 @@ def run_study(
         Told the total, the store's damage and each chunk's members as they complete.
     client : distributed.Client, optional
         A client to use instead of starting one (``scheduler`` and ``workers`` are then unused).
+
+    Returns
+    -------
+    StudyOutcome
+        The members, the chunks run and skipped, the wall time (s), the control periods
+        simulated, the dashboard's address and the chunks recomputed.
+
+    Raises
+    ------
+    StudyError
+        The study file or a member's config is not valid, or ``out`` holds another study or
+        something that is not a study.
     """
     prepared = study if isinstance(study, PreparedStudy) else load_study(study)
     spec, plan = prepared.spec, prepared.plan

@@ -346,7 +346,20 @@ def _error_path(loc) -> str:
 
 
 def shown(value, limit: int = 60) -> str:
-    """``repr(value)``, cut to ``limit`` characters (a value can be a list of thousands)."""
+    """``repr(value)``, cut to ``limit`` characters (a value can be a list of thousands).
+
+    Parameters
+    ----------
+    value : object
+        The value to show (an error message's ``got ...``).
+    limit : int, optional
+        The most characters of the text.
+
+    Returns
+    -------
+    str
+        The repr, its end replaced by ``...`` when it is longer than ``limit``.
+    """
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
@@ -372,8 +385,26 @@ def _format(err: ValidationError) -> str:
 
 
 def read_toml(path: Path, what: str) -> dict:
-    """The TOML file at ``path`` (:func:`rehab_ilc.io.tomlfile.read`); :class:`StudyError`
-    naming ``what`` (the argument or key that gave the path) and the file otherwise."""
+    """The TOML file at ``path`` (:func:`rehab_ilc.io.tomlfile.read`).
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The file.
+    what : str
+        The argument or key that gave the path (``STUDY``, ``base.config``), named in the error.
+
+    Returns
+    -------
+    dict
+        The file's tables.
+
+    Raises
+    ------
+    StudyError
+        Naming ``what`` and the file: no such file, too large or nested too deep, not valid
+        TOML, not UTF-8 text, or not readable.
+    """
     if not path.is_file():
         raise StudyError(f"{what}: no such file {str(path)!r}")
     try:
@@ -389,7 +420,23 @@ def read_toml(path: Path, what: str) -> dict:
 
 
 def parse_study(data: dict) -> StudySpec:
-    """A :class:`StudySpec` from the plain data of a study file; :class:`StudyError` names the field."""
+    """A :class:`StudySpec` from the plain data of a study file.
+
+    Parameters
+    ----------
+    data : dict
+        The study file's tables (:func:`read_toml`).
+
+    Returns
+    -------
+    StudySpec
+        The validated study.
+
+    Raises
+    ------
+    StudyError
+        A field is missing, unknown or invalid; one line per field, naming it.
+    """
     try:
         return StudySpec.model_validate(data)
     except ValidationError as err:
@@ -397,7 +444,23 @@ def parse_study(data: dict) -> StudySpec:
 
 
 def parse_tune(data: dict) -> TuneSpec:
-    """A :class:`TuneSpec` from the plain data of a tuning file; :class:`StudyError` names the field."""
+    """A :class:`TuneSpec` from the plain data of a tuning file.
+
+    Parameters
+    ----------
+    data : dict
+        The tuning file's tables (:func:`read_toml`).
+
+    Returns
+    -------
+    TuneSpec
+        The validated tuning.
+
+    Raises
+    ------
+    StudyError
+        A field is missing, unknown or invalid; one line per field, naming it.
+    """
     try:
         return TuneSpec.model_validate(data)
     except ValidationError as err:
@@ -419,7 +482,20 @@ def _set_dotted(data: dict, key: str, value) -> None:
 
 
 def get_dotted(data: dict, key: str) -> Any:
-    """The value of dotted ``key`` in the plain data ``data``, None where it has none."""
+    """The value of a dotted key in plain data.
+
+    Parameters
+    ----------
+    data : dict
+        Nested plain data (a config's ``to_dict()``).
+    key : str
+        A dotted key (``controller.kp``).
+
+    Returns
+    -------
+    object
+        The value at ``key``; None where ``data`` has none.
+    """
     node: Any = data
     for part in key.split("."):
         if not isinstance(node, dict) or part not in node:
@@ -448,7 +524,28 @@ def _check_key(key: str, where: str) -> None:
 
 def resolve_base(base: BaseSpec, root: Path, what: str = "base") -> dict:
     """The plain data of the base config: ``preset``, then ``config`` (relative to ``root``),
-    then ``set``; validated (:class:`StudyError` naming the field, prefixed by ``what``)."""
+    then ``set``; validated.
+
+    Parameters
+    ----------
+    base : BaseSpec
+        The study's or tuning's ``[base]``.
+    root : pathlib.Path
+        The directory a relative ``base.config`` is read from (the study file's).
+    what : str, optional
+        The prefix of an error's field.
+
+    Returns
+    -------
+    dict
+        The validated base config's plain data (``Config.to_dict()``).
+
+    Raises
+    ------
+    StudyError
+        Naming the field, prefixed by ``what``: an unknown preset, an unreadable config file, a
+        ``set`` key that is no config key, or a config that does not validate.
+    """
     data: dict = {}
     try:
         if base.preset:
@@ -482,11 +579,28 @@ class MemberPlan:
 
     @property
     def size(self) -> int:
-        """The number of members."""
+        """The number of members.
+
+        Returns
+        -------
+        int
+            The members in the plan (``grid points x population x seeds``).
+        """
         return len(self.grid_point)
 
     def overrides(self, i: int) -> dict[str, Any]:
-        """Member ``i``'s values, as plain Python (lists for vectors)."""
+        """Member ``i``'s values, as plain Python (lists for vectors).
+
+        Parameters
+        ----------
+        i : int
+            The member's index in the plan.
+
+        Returns
+        -------
+        dict
+            Dotted key -> value, for every key the plan sets.
+        """
         out = {}
         for key, arr in self.values.items():
             v = arr[i]
@@ -494,15 +608,42 @@ class MemberPlan:
         return out
 
     def describe(self, i: int) -> str:
-        """A short text of member ``i``: its index and values."""
+        """A short text of member ``i``: its index and values.
+
+        Parameters
+        ----------
+        i : int
+            The member's index in the plan.
+
+        Returns
+        -------
+        str
+            ``member i (key=value, ...)``.
+        """
         vals = ", ".join(f"{k}={v}" for k, v in self.overrides(i).items())
         return f"member {i}" + (f" ({vals})" if vals else "")
 
 
 def sample_population(pop: PopulationSpec, seed: int | None = None, base: dict | None = None) -> dict[str, np.ndarray]:
-    """``pop.size`` draws of every key of ``pop.vary``: dotted key -> array (size, ...).
-    ``seed`` replaces ``pop.seed`` (a held-out population); with ``base`` (a config's plain
-    data), scalar parameters of a key whose value is a list draw each of its entries."""
+    """``pop.size`` draws of every key of ``pop.vary``.
+
+    Each key draws from its own stream, seeded by the seed and the key's name.
+
+    Parameters
+    ----------
+    pop : PopulationSpec
+        The population: its ``size``, ``seed`` and ``vary``.
+    seed : int, optional
+        Replaces ``pop.seed`` (a held-out population).
+    base : dict, optional
+        A config's plain data: with it, scalar parameters of a key whose value is a list draw
+        each of its entries.
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        Dotted key -> array (size, ...); an object array (size,) for ``choice``.
+    """
     seed = pop.seed if seed is None else seed
     out = {}
     for key, dist in pop.vary.items():
@@ -524,16 +665,53 @@ TRIAL_BYTES = 48 * 8  # per trial: its metrics (at most 48 float64 values) in th
 
 
 def members_memory(members: int, trials: int, keys: int) -> int:
-    """Bytes (an estimate from above) that ``members`` members of ``trials`` trials each, with
-    ``keys`` varied keys, take in the process that plans them and keeps their store."""
+    """The memory that members take in the process that plans them and keeps their store.
+
+    Parameters
+    ----------
+    members : int
+        The number of members.
+    trials : int
+        Trials per member.
+    keys : int
+        The number of varied keys.
+
+    Returns
+    -------
+    int
+        Bytes, an estimate from above.
+    """
     return int(members) * (MEMBER_BYTES + KEY_BYTES * int(keys) + TRIAL_BYTES * int(trials))
 
 
 def check_members_memory(grid: dict[str, list], population: PopulationSpec, seeds, trials: int) -> int:
-    """Refuse (:class:`StudyError`, one line: the estimate, the budget and the key that sets it)
-    a plan of ``grid x population x seeds`` members that would take more than
+    """Refuse a plan of ``grid x population x seeds`` members that would take more than
     ``population.max_memory`` (default half of the RAM), before anything of it is allocated.
-    Returns the number of members."""
+
+    Without ``population.max_memory`` on a machine whose RAM cannot be read, nothing is refused.
+
+    Parameters
+    ----------
+    grid : dict
+        Dotted key -> list of values.
+    population : PopulationSpec
+        The population: its ``size``, ``vary`` and ``max_memory``.
+    seeds : list of int or None
+        The ``noise.seed`` values (one run per member without them).
+    trials : int
+        Trials per member.
+
+    Returns
+    -------
+    int
+        The number of members.
+
+    Raises
+    ------
+    StudyError
+        The estimate (:func:`members_memory`) exceeds the budget; one line: the estimate, the
+        budget and the key that sets it.
+    """
     from ..simulation.memory import RAM_FRACTION, ram_bytes
 
     G = math.prod(len(v) for v in grid.values())
@@ -574,9 +752,35 @@ def plan_members(
     seed: int | None = None,
     base: dict | None = None,
 ) -> MemberPlan:
-    """The members of ``grid x population x seeds`` (seeds fastest), each with its values
-    (``seed`` replaces the population's; ``base`` gives the vector keys' lengths and the trials).
-    A plan beyond the memory budget is refused before it is drawn (:func:`check_members_memory`)."""
+    """The members of ``grid x population x seeds`` (seeds fastest), each with its values.
+
+    A plan beyond the memory budget is refused before it is drawn (:func:`check_members_memory`).
+
+    Parameters
+    ----------
+    grid : dict
+        Dotted key -> list of values.
+    population : PopulationSpec
+        The population sampled at every grid point.
+    seeds : list of int, optional
+        ``noise.seed`` values: each member runs once per seed.
+    seed : int, optional
+        Replaces the population's seed (a held-out population).
+    base : dict, optional
+        The base config's plain data: gives the vector keys' lengths and the trials
+        (``simulation.iterations``, for the memory estimate).
+
+    Returns
+    -------
+    MemberPlan
+        Every member's grid point, population member, seed index and values.
+
+    Raises
+    ------
+    StudyError
+        A grid or ``population.vary`` key is not a config key, or the plan exceeds the memory
+        budget.
+    """
     for key in grid:
         _check_key(key, "grid")
     for key in population.vary:
@@ -612,9 +816,21 @@ def _column(arr: np.ndarray) -> np.ndarray:
 
 
 def with_values(base: dict, overrides: dict[str, Any]) -> dict:
-    """``base`` (plain data, left as it is) with ``overrides`` (dotted keys) set: a new dict that
-    copies only the sections an override reaches and shares the rest with ``base`` (so neither
-    is to be written afterwards)."""
+    """``base`` with ``overrides`` set.
+
+    Parameters
+    ----------
+    base : dict
+        A config's plain data, left as it is.
+    overrides : dict
+        Dotted key -> value.
+
+    Returns
+    -------
+    dict
+        A new dict that copies only the sections an override reaches and shares the rest with
+        ``base`` (so neither is to be written afterwards).
+    """
     data = dict(base)
     copied: set[tuple[str, ...]] = set()
     for key, value in overrides.items():
@@ -635,14 +851,51 @@ def with_values(base: dict, overrides: dict[str, Any]) -> dict:
 
 
 def member_config(base: dict, overrides: dict[str, Any]) -> Config:
-    """The validated config of a member: ``base`` (plain data, left as it is) with ``overrides``
-    (dotted keys)."""
+    """The validated config of a member.
+
+    Parameters
+    ----------
+    base : dict
+        The base config's plain data, left as it is.
+    overrides : dict
+        The member's values, dotted key -> value (:func:`with_values`).
+
+    Returns
+    -------
+    Config
+        The validated config.
+
+    Raises
+    ------
+    ConfigError
+        The member's config does not validate.
+    """
     # validation reads the data and builds its own models: nothing of it is written or kept
     return validate(with_values(base, overrides))
 
 
 def member_configs(base: dict, plan: MemberPlan, members: range | list[int] | None = None) -> Iterator[Config]:
-    """Every member's validated config; :class:`StudyError` names the member, its values and the field."""
+    """Every member's validated config.
+
+    Parameters
+    ----------
+    base : dict
+        The base config's plain data.
+    plan : MemberPlan
+        The members' values.
+    members : range or list of int, optional
+        The members' indices; default every member of ``plan``.
+
+    Yields
+    ------
+    Config
+        Each member's validated config, in the order of ``members``.
+
+    Raises
+    ------
+    StudyError
+        A member's config does not validate; names the member, its values and the field.
+    """
     for i in members if members is not None else range(plan.size):
         try:
             yield member_config(base, plan.overrides(i))
@@ -656,10 +909,25 @@ def check_members(
     invariant: tuple[str, ...] = (),
     progress: Callable[[int, int], None] | None = None,
 ) -> None:
-    """Validate every member's config before any work starts (:class:`StudyError` on the first
-    bad one). ``invariant``: dotted keys that must not be varied (those that fix a batch's shape).
-    ``progress(done, total)`` is told how far it is, every 1000 members and at the end (a large
-    population takes minutes)."""
+    """Validate every member's config before any work starts.
+
+    Parameters
+    ----------
+    base : dict
+        The base config's plain data.
+    plan : MemberPlan
+        The members' values.
+    invariant : tuple of str, optional
+        Dotted keys that must not be varied (those that fix a batch's shape).
+    progress : callable, optional
+        ``progress(done, total)`` is told how far it is, every 1000 members and at the end (a
+        large population takes minutes).
+
+    Raises
+    ------
+    StudyError
+        On the first bad member (naming it), or an ``invariant`` key that the plan varies.
+    """
     for key in invariant:
         if key in plan.values:
             raise StudyError(f'{plan.keys_from[key]}."{key}": fixes the shape of a batch: the same for every member')
@@ -669,7 +937,18 @@ def check_members(
 
 
 def canonical(data: Any) -> Any:
-    """``data`` as TOML round-trips it: a stable form to compare two resolved studies by."""
+    """``data`` as TOML round-trips it: a stable form to compare two resolved studies by.
+
+    Parameters
+    ----------
+    data : object
+        Plain data: dicts, lists, tuples, scalars.
+
+    Returns
+    -------
+    object
+        The same data with string keys, tuples as lists and None values of dicts dropped.
+    """
     if isinstance(data, dict):
         return {str(k): canonical(v) for k, v in data.items() if v is not None}
     if isinstance(data, (list, tuple)):

@@ -70,10 +70,27 @@ def _first_difference(a: Any, b: Any, path: str = "") -> str:
 
 
 def claim_directory(out: Path, filename: str, resolved: dict, what: str) -> None:
-    """``out`` for the resolved ``what`` (a study, a tuning), which ``out/filename`` holds: made
-    (and the file written) when ``out`` is new or empty, kept when the file holds the same;
-    :class:`StudyError` when it holds another one (naming the first key that differs) or
-    ``out`` holds something else. A directory is never shared by two runs."""
+    """``out`` for the resolved ``what``, which ``out/filename`` holds: made (and the file
+    written) when ``out`` is new or empty, kept when the file holds the same. A directory is
+    never shared by two runs.
+
+    Parameters
+    ----------
+    out : pathlib.Path
+        The run's directory.
+    filename : str
+        The file in ``out`` that holds the resolved run (``study.toml``, ``tune.toml``).
+    resolved : dict
+        The resolved run's plain data, written as TOML and compared with what the file holds.
+    what : str
+        What the run is (``"study"``, ``"tuning"``), for the directory's marker and the messages.
+
+    Raises
+    ------
+    StudyError
+        ``out`` is a symbolic link, its file holds another run (naming the first key that
+        differs) or cannot be read, or ``out`` holds something else.
+    """
     path = out / filename
     text = _toml(resolved)
     try:
@@ -124,7 +141,18 @@ def _read_held(path: Path, out: Path) -> dict:
 
 def digest(values: np.ndarray) -> str:
     """A SHA-256 digest of an array's values, dtype and shape (every NaN counted as one: a
-    chunk of NaN is read back as Zarr's fill value, whatever NaN was written)."""
+    chunk of NaN is read back as Zarr's fill value, whatever NaN was written).
+
+    Parameters
+    ----------
+    values : numpy.ndarray
+        The array (or anything :func:`numpy.asarray` takes).
+
+    Returns
+    -------
+    str
+        The digest, 64 hexadecimal digits.
+    """
     a = np.asarray(values)
     if a.dtype.kind == "f":
         a = np.where(np.isnan(a), np.nan, a)
@@ -158,7 +186,17 @@ class _Unreadable(Exception):
 
 
 class RunStore:
-    """The run store in ``out``; :meth:`open` makes or reopens it for a resolved study."""
+    """The run store in ``out``; :meth:`open` makes or reopens it for a resolved study.
+
+    Parameters
+    ----------
+    out : path-like
+        The study's directory (``DIR``).
+    n_members : int
+        The study's members in all.
+    chunk : int
+        Members per chunk (the last chunk may hold fewer).
+    """
 
     def __init__(self, out: Path, n_members: int, chunk: int):
         self.out = Path(out)
@@ -168,25 +206,69 @@ class RunStore:
 
     @property
     def results(self) -> Path:
-        """``DIR/results.zarr``."""
+        """``DIR/results.zarr``.
+
+        Returns
+        -------
+        pathlib.Path
+            The path of the study's Zarr store (which may not exist yet).
+        """
         return self.out / RESULTS
 
     @classmethod
     def open(cls, out: str | os.PathLike[str], resolved: dict, n_members: int, chunk: int) -> RunStore:
         """The store of the study ``resolved`` in ``out``: made when ``out`` is new or empty,
-        reopened when it holds the same study; :class:`StudyError` when it holds another one
-        or something that is not a study."""
+        reopened when it holds the same study.
+
+        Parameters
+        ----------
+        out : path-like
+            The study's directory (``DIR``).
+        resolved : dict
+            The resolved study (``study.toml``'s plain data).
+        n_members : int
+            The study's members in all.
+        chunk : int
+            Members per chunk.
+
+        Returns
+        -------
+        RunStore
+            The store, with ``DIR/study.toml`` written and ``DIR/chunks`` made.
+
+        Raises
+        ------
+        StudyError
+            ``out`` holds another study or something that is not a study.
+        """
         out = Path(out)
         claim_directory(out, STUDY_FILE, resolved, "study")
         (out / CHUNKS).mkdir(exist_ok=True)
         return cls(out, n_members, chunk)
 
     def marker(self, c: int) -> Path:
-        """``DIR/chunks/NNNNNN.json``: chunk ``c``'s marker."""
+        """``DIR/chunks/NNNNNN.json``: chunk ``c``'s marker.
+
+        Parameters
+        ----------
+        c : int
+            The chunk's index, from 0.
+
+        Returns
+        -------
+        pathlib.Path
+            The marker's path (which may not exist).
+        """
         return self.out / CHUNKS / f"{c:06d}.json"
 
     def done(self) -> set[int]:
-        """The chunks with a marker (not verified: see :meth:`verify`)."""
+        """The chunks with a marker (not verified: see :meth:`verify`).
+
+        Returns
+        -------
+        set of int
+            The indices of the chunks whose marker exists.
+        """
         return {c for c in range(self.n_chunks) if self.marker(c).exists()}
 
     def verify(self, plan: MemberPlan, attrs: dict) -> Verification:
@@ -197,9 +279,26 @@ class RunStore:
         A chunk that fails (or whose marker cannot be read) is damaged: its marker is removed
         so that it is recomputed. ``.zgroup``, the group's attributes (``attrs``) and the
         consolidated metadata are rewritten when missing or unreadable. A store whose arrays
-        cannot be read, or whose coordinates are not the study's (``plan``), is removed to be
-        laid out again, every chunk damaged; :class:`StudyError` when it holds anything a study
-        does not write (it is then left as it is).
+        cannot be read, or whose coordinates are not the study's, is removed to be laid out
+        again, every chunk damaged.
+
+        Parameters
+        ----------
+        plan : MemberPlan
+            The study's members: the coordinates the store must hold.
+        attrs : dict
+            The group's attributes the study writes (``trials`` among them).
+
+        Returns
+        -------
+        Verification
+            The chunks verified done, those damaged (their markers removed) and what was repaired.
+
+        Raises
+        ------
+        StudyError
+            The store must be laid out again but holds something a study does not write (it is
+            then left as it is).
         """
         found = Verification()
         marks = sorted(self.done())
@@ -341,15 +440,43 @@ class RunStore:
         shutil.rmtree(root)
 
     def chunk_members(self, c: int) -> range:
-        """The members of chunk ``c``."""
+        """The members of chunk ``c``.
+
+        Parameters
+        ----------
+        c : int
+            The chunk's index, from 0.
+
+        Returns
+        -------
+        range
+            The member indices of the chunk.
+        """
         return range(c * self.chunk, min((c + 1) * self.chunk, self.n_members))
 
     def exists(self) -> bool:
-        """Whether ``results.zarr`` has been laid out."""
+        """Whether ``results.zarr`` has been laid out.
+
+        Returns
+        -------
+        bool
+            True when ``results.zarr/.zgroup`` exists.
+        """
         return (self.results / ".zgroup").exists()
 
     def create(self, plan: MemberPlan, first: ChunkResult, attrs: dict) -> None:
-        """Lay ``results.zarr`` out for every member, with the metrics ``first`` has."""
+        """Lay ``results.zarr`` out for every member, with the metrics ``first`` has.
+
+        Parameters
+        ----------
+        plan : MemberPlan
+            The study's members: their number and coordinates.
+        first : ChunkResult
+            The first chunk to complete: its metrics' names and shapes (not its values: they are
+            written by :meth:`write`).
+        attrs : dict
+            The group's attributes (``trials`` among them), each stored as its JSON.
+        """
         import xarray as xr
 
         N, K = plan.size, int(attrs["trials"])
@@ -387,7 +514,13 @@ class RunStore:
 
     def write(self, res: ChunkResult) -> None:
         """Chunk ``res`` into ``results.zarr``, then marked done (in that order: a chunk is
-        done only once its numbers are on disk)."""
+        done only once its numbers are on disk).
+
+        Parameters
+        ----------
+        res : ChunkResult
+            The chunk's results; a metric the store does not hold yet is added for every member.
+        """
         import zarr
 
         group = zarr.open_group(str(self.results), mode="r+", zarr_format=2)
@@ -443,7 +576,14 @@ class RunStore:
         ds.to_zarr(self.results, mode="a", zarr_format=2, encoding=encoding, consolidated=True)
 
     def chunk_log(self) -> list[dict]:
-        """What each chunk done recorded: its members, control steps, seconds and worker."""
+        """What each chunk done recorded: its members, control steps, seconds and worker.
+
+        Returns
+        -------
+        list of dict
+            The chunks' markers, by chunk: ``chunk``, ``members`` (start, stop), ``digests``,
+            ``steps``, ``seconds``, ``worker``.
+        """
         rows = []
         for p in sorted((self.out / CHUNKS).glob("*.json")):
             rows.append(json.loads(p.read_text()))
@@ -510,7 +650,23 @@ def _coordinate(key: str, values: np.ndarray):
 
 
 def open_study(out: str | os.PathLike[str]) -> xr.Dataset:
-    """``DIR/results.zarr`` of a study as an xarray Dataset (lazily, with dask)."""
+    """``DIR/results.zarr`` of a study as an xarray Dataset (lazily, with dask).
+
+    Parameters
+    ----------
+    out : path-like
+        The study's directory (``DIR``).
+
+    Returns
+    -------
+    xarray.Dataset
+        The study's results, read lazily.
+
+    Raises
+    ------
+    StudyError
+        ``out`` holds no ``results.zarr``.
+    """
     import xarray as xr
 
     path = Path(out) / RESULTS

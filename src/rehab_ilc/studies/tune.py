@@ -94,7 +94,19 @@ class PreparedTune:
     trial: int
 
     def gains(self, values: dict[str, Any]) -> dict[str, Any]:
-        """The config keys (dotted) of a trial's parameter values."""
+        """The config keys (dotted) of a trial's parameter values.
+
+        Parameters
+        ----------
+        values : dict
+            Parameter name (:attr:`Param.name`: ``controller.kp[0]``, or the key) -> the trial's
+            value, as Optuna holds it (a categorical value that is a list as its JSON).
+
+        Returns
+        -------
+        dict
+            Dotted config key -> value, for a key searched entry by entry its whole list.
+        """
         out: dict[str, Any] = {}
         for p in self.params:
             v = values[p.name]
@@ -109,7 +121,14 @@ class PreparedTune:
         return [p for p in self.params if p.key == key and p.index is not None]
 
     def base_values(self) -> dict[str, Any] | None:
-        """The base config's gains as parameter values, or None when one lies outside its range."""
+        """The base config's gains as parameter values, or None when one lies outside its range.
+
+        Returns
+        -------
+        dict or None
+            Parameter name -> the base's value (a categorical value that is a list as its JSON),
+            to enqueue as the first trial; None when a value lies outside its range or choices.
+        """
         out = {}
         for p in self.params:
             v = get_dotted(self.base, p.key)
@@ -170,10 +189,30 @@ def _dist(od, low, high, rng):
 
 
 def prepare_tune(spec: TuneSpec, root: str | os.PathLike[str] = ".", progress=None) -> PreparedTune:
-    """Resolve ``spec`` (paths relative to ``root``), validate the training population's
-    configs and the search space (:class:`StudyError` naming the field) before any work;
-    ``progress(done, total)`` is told how many members are checked. The held-out population
-    must fit the memory budget too (it runs at the end)."""
+    """Resolve ``spec``, validate the training population's configs and the search space
+    (:class:`StudyError` naming the field) before any work. The held-out population must fit
+    the memory budget too (it runs at the end).
+
+    Parameters
+    ----------
+    spec : TuneSpec
+        The parsed tuning file.
+    root : path-like, optional
+        The directory the spec's paths are relative to (default: the working directory).
+    progress : callable, optional
+        ``progress(done, total)``, told how many members are checked.
+
+    Returns
+    -------
+    PreparedTune
+        The tuning resolved: base config, training plan, searched parameters, objective's
+        metric and trial.
+
+    Raises
+    ------
+    StudyError
+        A member's config, the search space or ``objective.trial`` is not valid.
+    """
     user_base = resolve_base(spec.base, Path(root))
     base = copy.deepcopy(user_base)
     base["simulation"]["keep_trials"] = "none"
@@ -210,7 +249,25 @@ def prepare_tune(spec: TuneSpec, root: str | os.PathLike[str] = ".", progress=No
 
 
 def load_tune(path: str | os.PathLike[str], progress=None) -> PreparedTune:
-    """:func:`prepare_tune` of the tuning file at ``path``."""
+    """:func:`prepare_tune` of the tuning file at ``path``.
+
+    Parameters
+    ----------
+    path : path-like
+        The tuning file (TOML); its paths are relative to its directory.
+    progress : callable, optional
+        ``progress(done, total)``, told how many members are checked.
+
+    Returns
+    -------
+    PreparedTune
+        The tuning resolved and checked.
+
+    Raises
+    ------
+    StudyError
+        The file is missing or not valid TOML, or the tuning it holds is not valid.
+    """
     path = Path(path)
     return prepare_tune(parse_tune(read_toml(path, "TUNE")), path.parent, progress)
 
@@ -235,13 +292,32 @@ class Evaluation:
 
     @property
     def feasible(self) -> bool:
-        """Whether every constraint is met."""
+        """Whether every constraint is met.
+
+        Returns
+        -------
+        bool
+            True when each of :attr:`constraints` is <= 0.
+        """
         return all(c <= 0 for c in self.constraints)
 
 
 def statistic(values: np.ndarray, name: str) -> float:
-    """``p50``, ``p90``, ``mean`` or ``max`` of ``values`` (members), NaN members counted as
-    infinitely bad (a member without the trial cannot be better than one with it)."""
+    """``p50``, ``p90``, ``mean`` or ``max`` of ``values``, NaN members counted as infinitely
+    bad (a member without the trial cannot be better than one with it).
+
+    Parameters
+    ----------
+    values : numpy.ndarray
+        (N,) one value per member, NaN for a member without it.
+    name : str
+        The statistic: ``"p50"``, ``"p90"``, ``"mean"`` or ``"max"``.
+
+    Returns
+    -------
+    float
+        The statistic (inf when a NaN member weighs in it), NaN when ``values`` is empty.
+    """
     v = np.where(np.isfinite(values), values, np.inf)
     if v.size == 0:
         return float("nan")
@@ -254,7 +330,25 @@ def statistic(values: np.ndarray, name: str) -> float:
 
 
 def member_values(res: ChunkResult, metric: str, trial: int, joints: str = "max") -> np.ndarray:
-    """Each member's ``metric`` at ``trial`` (1-based), its joints reduced by ``joints``."""
+    """Each member's ``metric`` at ``trial``, its joints reduced by ``joints``.
+
+    Parameters
+    ----------
+    res : ChunkResult
+        The members' results (one chunk, or a whole population's merged).
+    metric : str
+        The metric's name (``rms_error``, ``rms_impedance_residual``, ...).
+    trial : int
+        The trial, 1-based.
+    joints : str, optional
+        ``"max"`` (the worse joint, the default) or ``"mean"`` of the joints, for a per-joint metric.
+
+    Returns
+    -------
+    numpy.ndarray
+        (N,) one value per member; NaN for a member without the trial, all NaN when ``res``
+        has no such metric.
+    """
     arr = res.metrics.get(metric)
     if arr is None:
         return np.full(res.size, np.nan)
@@ -266,7 +360,21 @@ def member_values(res: ChunkResult, metric: str, trial: int, joints: str = "max"
 
 
 def evaluate(res: ChunkResult, prepared: PreparedTune) -> Evaluation:
-    """The objective and the constraints of one gain set's population run."""
+    """The objective and the constraints of one gain set's population run.
+
+    Parameters
+    ----------
+    res : ChunkResult
+        The population's results for the gain set (its chunks merged).
+    prepared : PreparedTune
+        The tuning: its objective, metric, trial and ``safety.max_contact_force``.
+
+    Returns
+    -------
+    Evaluation
+        The objective's value, the constraints (in the order of :data:`CONSTRAINTS`), the
+        members counted by status and the largest contact force (N).
+    """
     obj = prepared.spec.objective
     values = member_values(res, prepared.metric, prepared.trial, obj.joints)
     value = statistic(values, obj.statistic)
@@ -340,7 +448,18 @@ class TuneOutcome:
 def check_storage(out: Path) -> None:
     """:class:`StudyError` in one line when ``out``'s Optuna storage exists but is not a sound
     SQLite database (truncated, overwritten): the tuning's history cannot be resumed from it,
-    and a new one is not started over it."""
+    and a new one is not started over it.
+
+    Parameters
+    ----------
+    out : pathlib.Path
+        The tuning's directory (its storage is ``out / "optuna.sqlite3"``).
+
+    Raises
+    ------
+    StudyError
+        The storage exists and fails SQLite's ``quick_check`` or cannot be opened.
+    """
     import sqlite3
 
     path = out / STORAGE
@@ -404,10 +523,26 @@ def tune(
         A tuning file's path, or :func:`prepare_tune`'s result.
     out : path
         New, empty, or holding this same tuning (resumed).
-    scheduler, workers, client
-        Where the trials run, as for :func:`~rehab_ilc.studies.run.run_study`.
+    scheduler : str, optional
+        A Dask scheduler's address, as for :func:`~rehab_ilc.studies.run.run_study`; default a
+        ``LocalCluster`` started here.
+    workers : int, optional
+        The ``LocalCluster``'s worker processes (default: one per core).
     progress : callable, optional
-        ``progress(done, total, best)`` after each trial.
+        ``progress(done, total, best)`` after each trial (``best`` the best feasible value so
+        far, None before there is one).
+    client : distributed.Client, optional
+        A client to use instead of starting one (``scheduler`` and ``workers`` are then unused).
+
+    Returns
+    -------
+    TuneOutcome
+        The best trial, its gains, the base's value, the validation and the wall time.
+
+    Raises
+    ------
+    StudyError
+        ``out`` holds another tuning or a damaged storage, or no trial met every constraint.
     """
     from .run import dask_client
 
@@ -535,7 +670,18 @@ def _counted(study) -> int:
 def trial_numbers(study) -> dict[int, int]:
     """Optuna's trial number (from 0) -> the trial's number as shown (from 1), for the trials the
     budget counts, in the order they were asked: the progress's ``trial k/N``, the summary's and
-    the report's numbers (a trial failed by an interruption has none)."""
+    the report's numbers (a trial failed by an interruption has none).
+
+    Parameters
+    ----------
+    study : optuna.study.Study
+        The tuning's Optuna study.
+
+    Returns
+    -------
+    dict of int to int
+        Optuna's number -> the number shown, for the counted trials only.
+    """
     import optuna
 
     TrialState = optuna.trial.TrialState
@@ -551,7 +697,18 @@ def trials_done(out: str | os.PathLike[str]) -> int:
     """How many of a tuning's trials ``out``'s storage holds finished, as :func:`_counted` counts
     them (0 when it has none yet). Read from the SQLite file opened read-only, with Optuna's
     schema's two tables: opening it through Optuna would create or stamp its tables, and a
-    tuning may be creating them this instant."""
+    tuning may be creating them this instant.
+
+    Parameters
+    ----------
+    out : path-like
+        The tuning's directory.
+
+    Returns
+    -------
+    int
+        The finished trials, 0 when the storage is missing, has no tables yet or stays locked.
+    """
     import sqlite3
 
     path = Path(out) / STORAGE

@@ -53,7 +53,30 @@ print(n, time.monotonic() - t0, flush=True)
 
 class Flood:
     """The flood at the rig on ``port`` (see the module); :meth:`stop` ends it and returns
-    ``(datagrams sent, seconds)``."""
+    ``(datagrams sent, seconds)``.
+
+    Parameters
+    ----------
+    port : int
+        The rig's handshake port (its session port is ``port + 1``).
+    description : Description
+        What the HELLOs claim to be configured as (:func:`rehab_ilc.realtime.link.describe`);
+        their key, and so their tag, is random.
+    rate : int, optional
+        Datagrams per second, over both ports (one in ten to the session port).
+    seconds : float, optional
+        The longest the flood runs (s), if :meth:`stop` does not end it first.
+    nice : int, optional
+        The flooding process's niceness (19: only the CPU the machine has to spare).
+    anywhere : bool, optional
+        Let it run on every core, not only on those of this process (which it inherits
+        otherwise).
+
+    Raises
+    ------
+    RuntimeError
+        The flooding process did not start.
+    """
 
     def __init__(
         self,
@@ -89,6 +112,13 @@ class Flood:
             raise RuntimeError("the flood did not start")
 
     def stop(self) -> tuple[int, float]:
+        """End the flood (SIGTERM) and wait for its process.
+
+        Returns
+        -------
+        tuple of (int, float)
+            The datagrams sent and the seconds the flood ran.
+        """
         assert self.proc.stdout is not None
         try:
             self.proc.terminate()

@@ -12,7 +12,21 @@ import numpy as np
 def mujoco_xml(arm, timestep: float = 1e-3, integrator: str = "RK4", actuated: bool = False) -> str:
     """MJCF of the 2-link arm: hinges about z, inertia ``I`` about the centre of mass, gravity -y.
 
-    ``actuated`` adds one motor per joint (gear 1, unlimited) so that ``ctrl`` is the joint torque.
+    Parameters
+    ----------
+    arm : TwoLinkArm
+        The arm (its ``masses``, ``lengths``, ``com``, ``inertias`` and ``gravity``, SI units).
+    timestep : float, optional
+        MuJoCo's integration step (s).
+    integrator : str, optional
+        MuJoCo's integrator (``"RK4"``, ``"Euler"``, ``"implicit"``, ...).
+    actuated : bool, optional
+        Add one motor per joint (gear 1, unlimited) so that ``ctrl`` is the joint torque (N m).
+
+    Returns
+    -------
+    str
+        The MJCF document, with contacts disabled.
     """
     (m1, m2), (l1, l2), (lc1, lc2), (i1, i2) = arm.masses, arm.lengths, arm.com, arm.inertias
     motors = ""
@@ -39,7 +53,20 @@ def mujoco_xml(arm, timestep: float = 1e-3, integrator: str = "RK4", actuated: b
 
 
 def mujoco_model(arm, **kwargs):
-    """(MjModel, MjData) of the arm."""
+    """(MjModel, MjData) of the arm.
+
+    Parameters
+    ----------
+    arm : TwoLinkArm
+        The arm.
+    **kwargs
+        ``timestep``, ``integrator`` and ``actuated`` of :func:`mujoco_xml`.
+
+    Returns
+    -------
+    tuple of (mujoco.MjModel, mujoco.MjData)
+        The compiled model and its data.
+    """
     import mujoco
 
     model = mujoco.MjModel.from_xml_string(mujoco_xml(arm, **kwargs))
@@ -47,7 +74,19 @@ def mujoco_model(arm, **kwargs):
 
 
 def pinocchio_model(arm):
-    """(Model, Data) of the arm in Pinocchio: two revolute-z joints."""
+    """(Model, Data) of the arm in Pinocchio: two revolute-z joints.
+
+    Parameters
+    ----------
+    arm : TwoLinkArm
+        The arm (its ``masses``, ``lengths``, ``com``, ``inertias`` and ``gravity``, SI units);
+        gravity along -y.
+
+    Returns
+    -------
+    tuple of (pinocchio.Model, pinocchio.Data)
+        The model and its data.
+    """
     import pinocchio as pin
 
     (m1, m2), (l1, _), (lc1, lc2), (i1, i2) = arm.masses, arm.lengths, arm.com, arm.inertias

@@ -17,7 +17,23 @@ from ..realtime import link, packets
 
 
 class Relay:
-    """Forwards between a controller at ``udp://127.0.0.1:{port}`` and the rig at ``rig_port``."""
+    """Forwards between a controller at ``udp://127.0.0.1:{port}`` and the rig at ``rig_port``.
+
+    The relay runs in a daemon thread from construction until :meth:`close`; ``port`` and
+    ``url`` are where the controller connects, ``forwarded`` counts the datagrams sent on and
+    ``dropped`` lists the kinds of those dropped (0 for one that is not a packet of the
+    protocol).
+
+    Parameters
+    ----------
+    rig_port : int
+        The rig's handshake port (its session port is ``rig_port + 1``).
+    delay : float, optional
+        How long each datagram is held before it is forwarded (s), each way.
+    drop : callable, optional
+        ``drop(data, to_rig)``: True to drop the datagram ``data`` (bytes), going to the rig
+        when ``to_rig`` is True and from it otherwise; None drops nothing.
+    """
 
     def __init__(self, rig_port: int, delay: float = 0.0, drop=None):
         self.rig_port, self.delay, self.drop = rig_port, delay, drop
@@ -66,6 +82,7 @@ class Relay:
                     heapq.heappush(queue, (time.monotonic() + self.delay, next(order), out, data, target))
 
     def close(self) -> None:
+        """Stop the relay's thread (waiting up to 5 s) and close its sockets."""
         self._stop.set()
         self._thread.join(5)
         for s in (*self.front, self.back):
@@ -73,7 +90,19 @@ class Relay:
 
 
 def drop_first(kind: int):
-    """A ``drop`` for :class:`Relay`: the first datagram of ``kind`` from the rig, once."""
+    """A ``drop`` for :class:`Relay`: the first datagram of ``kind`` from the rig, once.
+
+    Parameters
+    ----------
+    kind : int
+        The packet kind (``rehab_ilc.realtime.packets``, e.g. ``packets.WELCOME``) whose first
+        datagram from the rig is dropped.
+
+    Returns
+    -------
+    callable
+        ``drop(data, to_rig) -> bool``, for :class:`Relay`'s ``drop``.
+    """
     done: list[bool] = []
 
     def drop(data, to_rig):
@@ -90,7 +119,21 @@ def drop_first(kind: int):
 
 class RelayProcess:
     """:class:`Relay` in a process of its own (``python -m rehab_ilc.testing.relay RIG_PORT
-    DELAY``), so that a session in this process does not share the interpreter with it."""
+    DELAY``), so that a session in this process does not share the interpreter with it.
+
+    Parameters
+    ----------
+    rig_port : int
+        The rig's handshake port (its session port is ``rig_port + 1``).
+    delay : float, optional
+        How long each datagram is held before it is forwarded (s), each way; nothing is
+        dropped.
+
+    Raises
+    ------
+    RuntimeError
+        The relay's process did not start.
+    """
 
     def __init__(self, rig_port: int, delay: float = 0.0):
         import subprocess
@@ -110,6 +153,7 @@ class RelayProcess:
         self.url = f"udp://127.0.0.1:{self.port}"
 
     def close(self) -> None:
+        """End the relay's process (SIGTERM) and wait for it."""
         self.proc.terminate()
         self.proc.wait(10)
         if self.proc.stdout is not None:
@@ -117,6 +161,13 @@ class RelayProcess:
 
 
 def main(argv=None) -> None:
+    """Run a :class:`Relay` until SIGTERM, printing ``relay PORT`` once it listens.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        ``[RIG_PORT, DELAY]``; None: the command line's arguments.
+    """
     import signal
     import sys
 

@@ -9,7 +9,23 @@ import time
 
 
 class Rig:
-    """``rehab-ilc rig serve`` on a free port; its event lines collected as they come."""
+    """``rehab-ilc rig serve`` on a free port; its event lines collected as they come.
+
+    The server's standard error lines are collected in ``lines``; ``port`` and ``url`` are
+    where it serves, read from its ``serving:`` line.
+
+    Parameters
+    ----------
+    *overrides : str
+        ``dotted.key=value`` items, each passed as ``--set``.
+    preset : str, optional
+        The server's ``--preset``.
+
+    Raises
+    ------
+    RuntimeError
+        The server did not report where it serves within 60 s (the message holds its lines).
+    """
 
     def __init__(self, *overrides, preset="impedance"):
         args = [sys.executable, "-m", "rehab_ilc.cli", "rig", "serve", "--preset", preset, "--port", "0"]
@@ -35,6 +51,25 @@ class Rig:
         self.url = f"udp://127.0.0.1:{self.port}"
 
     def wait_for(self, pattern, timeout=5.0):
+        """The first collected line that matches ``pattern``, waiting for it to come.
+
+        Parameters
+        ----------
+        pattern : str
+            A regular expression, searched in each line (:func:`re.search`).
+        timeout : float, optional
+            The longest to wait (s).
+
+        Returns
+        -------
+        str
+            The first matching line.
+
+        Raises
+        ------
+        AssertionError
+            No line matched within ``timeout`` (the message holds the lines).
+        """
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             for line in self.lines:
@@ -44,6 +79,7 @@ class Rig:
         raise AssertionError(f"no rig line matching {pattern!r} in: {self.lines}")
 
     def kill(self):
+        """Kill the server if it still runs, wait for it and close its standard error."""
         if self.proc.poll() is None:
             self.proc.kill()
         self.proc.wait(10)

@@ -17,7 +17,20 @@ NOBODY = 65534
 
 def interpreter_for(uid: int = NOBODY) -> str | None:
     """A Python interpreter ``uid`` can execute: this one if it can, else the system's; None
-    when there is none."""
+    when there is none.
+
+    Parameters
+    ----------
+    uid : int, optional
+        The user (not root, not in root's groups); ``nobody`` by default.
+
+    Returns
+    -------
+    str or None
+        The interpreter's path: the first of this one, ``python3`` on the ``PATH``,
+        ``/usr/bin/python3`` and ``/usr/local/bin/python3`` whose file, and every directory on
+        its real path, others may execute; None when none may.
+    """
     candidates = [sys.executable, shutil.which("python3"), "/usr/bin/python3", "/usr/local/bin/python3"]
     for path in candidates:
         if path and _executable_by(path, uid):
@@ -41,7 +54,14 @@ def _executable_by(path: str, uid: int) -> bool:
 
 
 def reason_unavailable() -> str | None:
-    """Why code cannot be run as ``nobody`` here (a reason for ``pytest.skip``), or None."""
+    """Why code cannot be run as ``nobody`` here (a reason for ``pytest.skip``), or None.
+
+    Returns
+    -------
+    str or None
+        The reason (this process is not root, or ``nobody`` can execute no Python interpreter);
+        None when code can be run as ``nobody``.
+    """
     if os.geteuid() != 0:
         return "needs root, to run the attacker as the unprivileged user nobody (uid 65534)"
     if interpreter_for(NOBODY) is None:
@@ -56,7 +76,25 @@ _NORMAL_SCHEDULING = "import os as _os; _os.sched_setscheduler(0, _os.SCHED_OTHE
 
 def popen_as_nobody(code: str, **kw) -> subprocess.Popen:
     """Start ``code`` as the user ``nobody`` (group ``nogroup``, no supplementary groups), under
-    the normal scheduler."""
+    the normal scheduler.
+
+    Parameters
+    ----------
+    code : str
+        Python source (standard library only), run with ``-I -c`` in ``/``.
+    **kw
+        Further keyword arguments of :class:`subprocess.Popen` (``stdout``, ``text``, ...).
+
+    Returns
+    -------
+    subprocess.Popen
+        The running process.
+
+    Raises
+    ------
+    RuntimeError
+        Code cannot be run as ``nobody`` here (:func:`reason_unavailable`).
+    """
     python = interpreter_for(NOBODY)
     if python is None:
         raise RuntimeError(reason_unavailable() or "no interpreter for nobody")
@@ -67,7 +105,29 @@ def popen_as_nobody(code: str, **kw) -> subprocess.Popen:
 
 def run_as_nobody(code: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
     """Run ``code`` as ``nobody``, under the normal scheduler, to its end (``check``: a failure
-    of the attacker's code is the test's failure, not a silent pass)."""
+    of the attacker's code is the test's failure, not a silent pass).
+
+    Parameters
+    ----------
+    code : str
+        Python source (standard library only), run with ``-I -c`` in ``/``.
+    timeout : float, optional
+        The longest it may run (s).
+
+    Returns
+    -------
+    subprocess.CompletedProcess
+        The finished process, its output captured as text.
+
+    Raises
+    ------
+    RuntimeError
+        Code cannot be run as ``nobody`` here (:func:`reason_unavailable`).
+    subprocess.CalledProcessError
+        The code exited with a non-zero status.
+    subprocess.TimeoutExpired
+        It ran longer than ``timeout``.
+    """
     python = interpreter_for(NOBODY)
     if python is None:
         raise RuntimeError(reason_unavailable() or "no interpreter for nobody")

@@ -204,7 +204,14 @@ class Protocol(_Strict):
         return self
 
     def phase_names(self) -> list[str]:
-        """Each phase's name (its own, or its kind and number)."""
+        """Each phase's name (its own, or its kind and number).
+
+        Returns
+        -------
+        list of str
+            One name per phase, in order; a phase without a name is its kind and its number
+            among the phases of that kind (``exercise 2``).
+        """
         out: list[str] = []
         seen: dict[str, int] = {}
         for p in self.phases:
@@ -225,7 +232,23 @@ def _path(loc) -> str:
 
 
 def parse_protocol(data: dict) -> Protocol:
-    """A :class:`Protocol` from plain data; :class:`ProtocolError` names the field."""
+    """A :class:`Protocol` from plain data.
+
+    Parameters
+    ----------
+    data : dict
+        A protocol's plain data (its TOML file parsed).
+
+    Returns
+    -------
+    Protocol
+        The validated protocol.
+
+    Raises
+    ------
+    ProtocolError
+        The data is not a valid protocol: one line per problem, each naming the field.
+    """
     try:
         return Protocol.model_validate(data)
     except ValidationError as err:
@@ -247,13 +270,36 @@ def parse_protocol(data: dict) -> Protocol:
 
 
 def available_protocols() -> list[str]:
-    """The names of the shipped protocols."""
+    """The names of the shipped protocols.
+
+    Returns
+    -------
+    list of str
+        The shipped protocol files' names without ``.toml``, sorted.
+    """
     return sorted(p.stem for p in PROTOCOL_DIR.glob("*.toml"))
 
 
 def load_protocol(name_or_path: str | Path) -> tuple[Protocol, str]:
-    """A protocol by shipped name or path, with its TOML text; :class:`ProtocolError` names
-    the field (or the file)."""
+    """A protocol by shipped name or path, with its TOML text.
+
+    Parameters
+    ----------
+    name_or_path : str or pathlib.Path
+        A protocol file's path or, when no such file exists, a shipped protocol's name
+        (:func:`available_protocols`).
+
+    Returns
+    -------
+    tuple of (Protocol, str)
+        The validated protocol and the file's TOML text.
+
+    Raises
+    ------
+    ProtocolError
+        Naming the field (or the file): no such file or shipped protocol, a file too large,
+        unreadable or not valid TOML, or a protocol that is not valid.
+    """
     path = Path(name_or_path)
     if not path.is_file():
         shipped = PROTOCOL_DIR / f"{name_or_path}.toml"
@@ -280,8 +326,23 @@ def load_protocol(name_or_path: str | Path) -> tuple[Protocol, str]:
 
 
 def exercise_trajectory(center: list[float], half_range: list[float], frequency: float) -> dict:
-    """The trajectory section of one repetition: the paper's two-joint pattern centred on
-    ``center`` with amplitudes ``half_range`` (rad), one period at ``frequency`` Hz."""
+    """The trajectory section of one repetition: the paper's two-joint pattern, one period.
+
+    Parameters
+    ----------
+    center : list of float
+        (2,) the pattern's centre per joint (rad), ``c_j``.
+    half_range : list of float
+        (2,) the amplitude per joint (rad), ``a_j``.
+    frequency : float
+        The pattern's frequency (Hz); the repetition lasts one period, ``1 / frequency`` s.
+
+    Returns
+    -------
+    dict
+        A config's ``trajectory`` section: ``kind = "paper_sinusoid"``, ``duration``,
+        ``frequency``, ``amplitude``, ``offset`` and ``phase`` (0 and pi/2 rad).
+    """
     return {
         "kind": "paper_sinusoid",
         "duration": 1.0 / frequency,

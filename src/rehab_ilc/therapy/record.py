@@ -777,11 +777,23 @@ class Record:
     def renew(self, session_id: int, lease: float = LEASE) -> bool:
         """Renew a running session's lease for ``lease`` seconds from now.
 
+        Parameters
+        ----------
+        session_id : int
+            The session's ID.
+        lease : float, optional
+            Seconds the lease lasts from now unless renewed again (default :data:`LEASE`).
+
         Returns
         -------
         bool
             False when the session is no longer running (it ended, or was found dead and marked
             interrupted): its process must stop writing to it.
+
+        Raises
+        ------
+        ValueError
+            ``lease`` is not a positive, finite number of seconds.
         """
         seconds = _seconds(lease, "lease")
         with self._tx() as session:
@@ -824,14 +836,31 @@ class Record:
         return True
 
     def patient(self, patient_id: str) -> dict[str, Any] | None:
-        """The patient as ``{"id", "created_at", "notes"}``, or None if not in the record."""
+        """The patient, or None if not in the record.
+
+        Parameters
+        ----------
+        patient_id : str
+            The patient's ID.
+
+        Returns
+        -------
+        dict or None
+            ``{"id", "created_at", "notes"}`` (``created_at`` a UTC datetime), or None.
+        """
         with self._tx() as session:
             row = session.get(Patient, patient_id)
             return None if row is None else {"id": row.id, "created_at": row.created_at, "notes": row.notes}
 
     def patients(self) -> list[dict[str, Any]]:
-        """Every patient, by ID: ``{"id", "created_at", "notes", "sessions" (how many),
-        "last_session_at" (when the latest started, or None)}``."""
+        """Every patient, by ID.
+
+        Returns
+        -------
+        list of dict
+            ``{"id", "created_at", "notes", "sessions" (how many), "last_session_at" (when the
+            latest started, or None)}`` per patient.
+        """
         count = sa.func.count(TherapySession.id)
         last = sa.func.max(TherapySession.started_at)
         query = (
@@ -949,10 +978,21 @@ class Record:
     def end_session(self, session_id: int, status: str, summary: Mapping[str, Any]) -> None:
         """End a running session as ``"completed"``, ``"stopped"`` or ``"interrupted"``.
 
+        Parameters
+        ----------
+        session_id : int
+            The session's ID.
+        status : str
+            How it ended: ``"completed"``, ``"stopped"`` or ``"interrupted"``.
+        summary : mapping
+            JSON-able summary of the session.
+
         Raises
         ------
         RecordError
             No such session, or it has ended already.
+        ValueError
+            ``status`` is not one of the three.
         """
         if status not in STATUSES[1:]:
             raise ValueError(f"a session ends as one of {', '.join(STATUSES[1:])}, not {status!r}")
@@ -969,6 +1009,13 @@ class Record:
         the seconds since the session started and whose detail is ``{"reason": reason}``. Its
         phases, repetitions and events stay; a phase that never ended keeps ``ended_at`` None.
 
+        Parameters
+        ----------
+        session_id : int
+            The session's ID.
+        reason : str
+            Why it is taken to have been interrupted (the event's detail).
+
         Raises
         ------
         RecordError
@@ -980,9 +1027,20 @@ class Record:
             self._mark_interrupted(session, row, self._clock(session), str(reason))
 
     def sessions(self, patient_id: str) -> list[dict[str, Any]]:
-        """A patient's sessions by number: ``{"id", "patient_id", "number", "protocol",
-        "protocol_toml", "started_at", "ended_at", "status", "simulated", "config", "summary",
-        "lease_expires", "holder"}``."""
+        """A patient's sessions by number.
+
+        Parameters
+        ----------
+        patient_id : str
+            The patient's ID.
+
+        Returns
+        -------
+        list of dict
+            ``{"id", "patient_id", "number", "protocol", "protocol_toml", "started_at",
+            "ended_at", "status", "simulated", "config", "summary", "lease_expires", "holder"}``
+            per session (empty for a patient not in the record).
+        """
         query = sa.select(TherapySession).where(TherapySession.patient_id == patient_id).order_by(TherapySession.number)
         with self._tx() as session:
             return [
@@ -1007,7 +1065,31 @@ class Record:
     # --- phases, repetitions, events ----------------------------------------------------------
 
     def start_phase(self, session_id: int, index: int, name: str, kind: str) -> int:
-        """Start a phase of a running session at place ``index``; returns the phase's ID."""
+        """Start a phase of a running session at place ``index``.
+
+        Parameters
+        ----------
+        session_id : int
+            The session's ID.
+        index : int
+            The phase's place in the session (unique there).
+        name : str
+            The phase's name.
+        kind : str
+            One of :data:`PHASE_KINDS`.
+
+        Returns
+        -------
+        int
+            The phase's ID.
+
+        Raises
+        ------
+        ValueError
+            ``kind`` is not one of :data:`PHASE_KINDS`.
+        RecordError
+            No such session, it has ended, or it has a phase at ``index`` already.
+        """
         if kind not in PHASE_KINDS:
             raise ValueError(f"a phase's kind is one of {', '.join(PHASE_KINDS)}, not {kind!r}")
         with self._tx() as session:
@@ -1029,7 +1111,20 @@ class Record:
             return row.id
 
     def end_phase(self, phase_id: int, summary: Mapping[str, Any]) -> None:
-        """End a phase with its summary."""
+        """End a phase with its summary.
+
+        Parameters
+        ----------
+        phase_id : int
+            The phase's ID.
+        summary : mapping
+            JSON-able summary of the phase.
+
+        Raises
+        ------
+        RecordError
+            No such phase, or it has ended already.
+        """
         plain = _mapping(summary, "summary")
         with self._tx() as session:
             row: Phase = self._get(session, Phase, phase_id, "phase")
@@ -1134,8 +1229,19 @@ class Record:
             return row.id
 
     def phases(self, session_id: int) -> list[dict[str, Any]]:
-        """A session's phases in order: ``{"id", "session_id", "index", "name", "kind",
-        "started_at", "ended_at", "summary"}``."""
+        """A session's phases in order.
+
+        Parameters
+        ----------
+        session_id : int
+            The session's ID.
+
+        Returns
+        -------
+        list of dict
+            ``{"id", "session_id", "index", "name", "kind", "started_at", "ended_at", "summary"}``
+            per phase, by index.
+        """
         query = sa.select(Phase).where(Phase.session_id == session_id).order_by(Phase.index)
         with self._tx() as session:
             return [
@@ -1153,9 +1259,19 @@ class Record:
             ]
 
     def repetitions(self, session_id: int) -> list[dict[str, Any]]:
-        """A session's repetitions, by phase and then by index: ``{"id", "phase_id",
-        "phase_index", "phase_name", "phase_kind", "index", "block", "started_at", "metrics",
-        "completed"}``."""
+        """A session's repetitions, by phase and then by index.
+
+        Parameters
+        ----------
+        session_id : int
+            The session's ID.
+
+        Returns
+        -------
+        list of dict
+            ``{"id", "phase_id", "phase_index", "phase_name", "phase_kind", "index", "block",
+            "started_at", "metrics", "completed"}`` per repetition.
+        """
         query = (
             sa.select(Repetition, Phase.index, Phase.name, Phase.kind)
             .join(Phase, Repetition.phase_id == Phase.id)
@@ -1180,8 +1296,19 @@ class Record:
             ]
 
     def events(self, session_id: int) -> list[dict[str, Any]]:
-        """A session's events by time: ``{"id", "session_id", "phase_id", "time", "at", "kind",
-        "detail"}``."""
+        """A session's events by time.
+
+        Parameters
+        ----------
+        session_id : int
+            The session's ID.
+
+        Returns
+        -------
+        list of dict
+            ``{"id", "session_id", "phase_id", "time", "at", "kind", "detail"}`` per event
+            (``time`` in s since the session started, ``at`` a UTC datetime).
+        """
         query = sa.select(Event).where(Event.session_id == session_id).order_by(Event.time, Event.id)
         with self._tx() as session:
             return [
@@ -1257,7 +1384,21 @@ class Record:
             return row.id
 
     def load_learned(self, patient_id: str, exercise: str) -> LearnedState | None:
-        """The latest state saved for the patient and the exercise, or None if there is none."""
+        """The latest state saved for the patient and the exercise, or None if there is none.
+
+        Parameters
+        ----------
+        patient_id : str
+            The patient's ID.
+        exercise : str
+            The key naming the exercise, as :meth:`save_learned` was given it.
+
+        Returns
+        -------
+        LearnedState or None
+            The latest saved (in the order of saving), its arrays bit for bit as saved; None
+            when nothing was saved for them.
+        """
         query = (
             sa.select(LearnedStateRow)
             .where(LearnedStateRow.patient_id == patient_id, LearnedStateRow.exercise == exercise)
@@ -1297,6 +1438,22 @@ def check_patient_id(patient_id: object) -> str:
     as the bidirectional overrides U+202E and U+2066-U+2069 or a zero-width space, no separator
     but the plain space), with no whitespace at either end: what a listing prints is then what
     the record holds, one line per patient. The message never shows the ID itself.
+
+    Parameters
+    ----------
+    patient_id : object
+        The ID to check.
+
+    Returns
+    -------
+    str
+        ``patient_id`` itself.
+
+    Raises
+    ------
+    ValueError
+        It is not a string, is empty or too long, holds a character that is not printable, or
+        has whitespace at either end.
     """
     if not isinstance(patient_id, str):
         raise ValueError(f"patient ID: a string of {_ID_RULE}, not a {type(patient_id).__name__}")
@@ -1315,8 +1472,19 @@ def check_patient_id(patient_id: object) -> str:
 
 def shown_patient_id(patient_id: str) -> str:
     """A patient ID as a listing prints it: as it is when it follows :func:`check_patient_id`'s
-    rules, else escaped (``ascii``, quoted), so that an ID recorded by an older version cannot
-    break a line or reorder what a terminal shows."""
+    rules, else escaped, so that an ID recorded by an older version cannot break a line or
+    reorder what a terminal shows.
+
+    Parameters
+    ----------
+    patient_id : str
+        The ID as the record holds it.
+
+    Returns
+    -------
+    str
+        ``patient_id`` unchanged, or its :func:`ascii` form (quoted, escaped).
+    """
     try:
         return check_patient_id(patient_id)
     except ValueError:

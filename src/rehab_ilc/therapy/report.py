@@ -223,7 +223,21 @@ def _blocks(s: _Session, first_time: bool) -> list[dict[str, Any]]:
 
 
 def measured_stretch(s: _Session, key: str) -> Any:
-    """``key`` of the session's stretch test (its summary, or its phase's), None without one."""
+    """``key`` of the session's stretch test (its summary, or its phase's), None without one.
+
+    Parameters
+    ----------
+    s : _Session
+        The session as the record holds it: its row, phases, repetitions and events.
+    key : str
+        A value the stretch test writes (``"spasticity_gain"``, ``"spasticity_threshold"``).
+
+    Returns
+    -------
+    Any
+        The session summary's ``key`` when it is set, else the first ``stretch_test`` phase
+        summary's; None when neither has it.
+    """
     v = (s.info.get("summary") or {}).get(key)
     if v is not None:
         return v

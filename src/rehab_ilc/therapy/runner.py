@@ -82,7 +82,20 @@ class SimulatedPatient:
     seed: int = 0
 
     def day(self, session: int) -> dict[str, Any]:
-        """The ``patient.*`` config keys of session ``session``."""
+        """The ``patient.*`` config keys of session ``session``.
+
+        Parameters
+        ----------
+        session : int
+            The session's number, 1-based (the first day is 1).
+
+        Returns
+        -------
+        dict
+            Dotted ``patient.*`` key -> value: ``enabled``, ``stiffness`` (N m/rad, per joint),
+            ``spasticity_gain`` (N m s/rad), ``spasticity_threshold`` (rad/s) and
+            ``voluntary_amplitude``, the stiffness and gain no lower than 0.
+        """
         rng = np.random.default_rng([self.seed, session])
         fall = (1.0 - self.rate) ** (session - 1)
         k = np.asarray(self.stiffness) * fall * (1.0 + self.noise * rng.standard_normal(2))
@@ -96,7 +109,13 @@ class SimulatedPatient:
         }
 
     def to_dict(self) -> dict[str, Any]:
-        """As plain data (what the record's patient notes hold)."""
+        """As plain data (what the record's patient notes hold).
+
+        Returns
+        -------
+        dict
+            Every field by name, tuples as lists.
+        """
         return {
             "stiffness": list(self.stiffness),
             "spasticity_gain": self.spasticity_gain,
@@ -109,7 +128,21 @@ class SimulatedPatient:
 
     @classmethod
     def for_patient(cls, patient_id: str, **over: Any) -> SimulatedPatient:
-        """The simulated patient of ``patient_id`` (its seed from the ID)."""
+        """The simulated patient of ``patient_id`` (its seed from the ID).
+
+        Parameters
+        ----------
+        patient_id : str
+            The patient's ID; its CRC-32 is the seed.
+        **over : Any
+            Other fields of :class:`SimulatedPatient` (``stiffness``, ``rate``, ...) instead of
+            their defaults.
+
+        Returns
+        -------
+        SimulatedPatient
+            The simulated patient.
+        """
         return cls(seed=zlib.crc32(patient_id.encode()), **over)
 
 
@@ -152,9 +185,27 @@ class SimulationBackend:
     def run(
         self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None, limits=None
     ) -> Block:
-        """Trials of ``cfg`` (``simulation.iterations`` of them) from ``learned`` ``(theta,
-        u_ff)`` (None: zeros); ``on_trial(k, log, metrics)`` after each (``metrics`` None for a
-        trial that diverged). ``limits``: what a rig would be asked to hold (no rig here)."""
+        """Trials of ``cfg`` (``simulation.iterations`` of them) from a learned state.
+
+        Parameters
+        ----------
+        cfg : Config
+            The block's validated configuration.
+        learned : tuple or None
+            ``(theta, u_ff)`` to start from, each taken when it fits the exercise's grid; None:
+            zeros.
+        on_trial : callable, optional
+            ``on_trial(k, log, metrics)`` after each trial (``log`` its
+            :class:`~rehab_ilc.simulation.result.TrialLog`, None when not kept; ``metrics`` None
+            for a trial that diverged).
+        limits : optional
+            What a rig would be asked to hold (no rig here: unused).
+
+        Returns
+        -------
+        Block
+            The block's result and the learned state (theta, u_ff) after its last trial.
+        """
         from ..simulation.batch import run_members
         from ..simulation.member import Member
 
@@ -172,13 +223,30 @@ class SimulationBackend:
 
 class RigBackend:
     """Phases' trials through the real-time loop (:class:`~rehab_ilc.realtime.loop.RealtimeSession`),
-    each block one real-time session behind the safety supervisor: against the rig at ``url``
-    (``udp://HOST:PORT``, its key from ``key_file`` or where ``rig serve`` put it), or against
-    ``device(cfg)`` when given (a :class:`~rehab_ilc.realtime.device.SimulatedDevice`, say, with
-    ``realtime=False`` to run the cycles back to back). The patient is the rig's: the rig must run
-    the protocol's preset and ``set`` (its handshake refuses another arm or patient). A range-of-
-    motion move ends at the supervisor's stop on the force threshold, as it does in simulation;
-    any other stop ends the session (interrupted, with every finished repetition recorded)."""
+    each block one real-time session behind the safety supervisor: against the rig at ``url``, or
+    against ``device(cfg)`` when given. The patient is the rig's: the rig must run the protocol's
+    preset and ``set`` (its handshake refuses another arm or patient). A range-of-motion move ends
+    at the supervisor's stop on the force threshold, as it does in simulation; any other stop ends
+    the session (interrupted, with every finished repetition recorded).
+
+    Parameters
+    ----------
+    url : str, optional
+        The rig's address, ``udp://HOST:PORT``.
+    key_file : str, optional
+        The rig's key; default where ``rig serve`` put it.
+    device : callable, optional
+        ``device(cfg)`` -> the device a block runs on, used instead of ``url`` (a
+        :class:`~rehab_ilc.realtime.device.SimulatedDevice`, say).
+    realtime : bool, optional
+        True (the default): the cycles keep the control period; False runs them back to back
+        (with a simulated ``device``).
+
+    Raises
+    ------
+    ValueError
+        Neither ``url`` nor ``device`` is given.
+    """
 
     simulated = False
 
@@ -197,7 +265,13 @@ class RigBackend:
 
     def request_stop(self, reason: str) -> None:
         """From another thread: stop the arm at the next cycle (the supervisor's e-stop: vent),
-        and every block after this one at its first cycle."""
+        and every block after this one at its first cycle.
+
+        Parameters
+        ----------
+        reason : str
+            Why, as the supervisor's e-stop records it.
+        """
         self._stop_reason = reason
         active = self._active
         if active is not None:
@@ -210,8 +284,33 @@ class RigBackend:
     def run(
         self, cfg: Config, learned: tuple | None, on_trial: Callable[..., None] | None = None, limits=None
     ) -> Block:
-        """As :meth:`SimulationBackend.run`, in real time on the rig; ``limits`` (a ``[safety]``
-        section, default ``cfg.safety``) the limits the rig is asked to hold for the block."""
+        """As :meth:`SimulationBackend.run`, in real time on the rig.
+
+        Parameters
+        ----------
+        cfg : Config
+            The block's validated configuration.
+        learned : tuple or None
+            ``(theta, u_ff)`` to start from, each taken when it fits the exercise's grid; None:
+            zeros.
+        on_trial : callable, optional
+            ``on_trial(k, log, metrics)`` after each trial (``metrics`` None for a trial that
+            diverged).
+        limits : optional
+            A ``[safety]`` section: the limits the rig at ``url`` is asked to hold for the block
+            (default ``cfg.safety``).
+
+        Returns
+        -------
+        Block
+            The block's result and the learned state (theta, u_ff) after its last trial.
+
+        Raises
+        ------
+        RigStopped
+            The supervisor stopped the arm (other than a range-of-motion move's stop on the
+            force threshold), or the device failed (latched, gone, never answered).
+        """
         from ..realtime.device import DeviceError, UdpDevice
         from ..realtime.loop import RealtimeSession
 
@@ -259,7 +358,15 @@ class Terminated(BaseException):
 
     A ``BaseException``, as ``KeyboardInterrupt`` is, so that no ``except Exception`` on the way
     swallows it; not a ``KeyboardInterrupt``, which the real-time loop takes as an e-stop and
-    returns from (its ``finally`` still vents the arm on the way out)."""
+    returns from (its ``finally`` still vents the arm on the way out).
+
+    Parameters
+    ----------
+    signum : int
+        The signal's number.
+    name : str
+        The signal's name (``"SIGTERM"``, ``"SIGINT"``), also the exception's message.
+    """
 
     def __init__(self, signum: int, name: str):
         super().__init__(name)
@@ -271,7 +378,13 @@ def terminated_by_signals():
     SIGINT (Ctrl-C) raise :class:`Terminated` in the main thread, so that the runner marks the
     session interrupted with everything it finished; a second signal while that is being done
     is ignored, and so are both afterwards, so that the closing is not cut short
-    (:func:`~rehab_ilc.realtime.operator.stop_signals`)."""
+    (:func:`~rehab_ilc.realtime.operator.stop_signals`).
+
+    Returns
+    -------
+    contextlib.AbstractContextManager
+        The context manager to run the sessions in; it yields the list of the signals caught.
+    """
     import signal
 
     from ..realtime.operator import stop_signals
@@ -362,8 +475,23 @@ def _plain(v):
 
 
 def protocol_config(protocol: Protocol) -> Config:
-    """The validated config a protocol runs with: its preset and ``set`` (a
-    :class:`~rehab_ilc.io.config.ConfigError` naming the field otherwise)."""
+    """The validated config a protocol runs with: its preset and ``set``.
+
+    Parameters
+    ----------
+    protocol : Protocol
+        The protocol.
+
+    Returns
+    -------
+    Config
+        The preset with the protocol's ``set`` overrides applied, validated.
+
+    Raises
+    ------
+    ConfigError
+        A :class:`~rehab_ilc.io.config.ConfigError` naming the field that is not valid.
+    """
     from ..io.config import load_config
 
     return load_config(preset=protocol.preset, overrides=[f"{k}={_toml(v)}" for k, v in protocol.set.items()])
@@ -375,7 +503,9 @@ class TherapyRunner:
     Parameters
     ----------
     protocol : Protocol
-        The protocol; ``protocol_text`` its TOML (kept in the record).
+        The protocol.
+    protocol_text : str
+        The protocol's TOML (kept in the record).
     record : Record
         The patient record.
     patient_id : str
@@ -443,7 +573,28 @@ class TherapyRunner:
     # ------------------------------------------------------------------ a session
 
     def run_session(self) -> SessionOutcome:
-        """One session of the protocol: the next session number of the patient."""
+        """One session of the protocol: the next session number of the patient.
+
+        Once the session has started, any error or stop marks it interrupted in the record (with
+        every finished repetition) and is raised again.
+
+        Returns
+        -------
+        SessionOutcome
+            What the session did: its ID and number, the range of motion and calibration, how
+            each block started, the final range fraction and the session's summary.
+
+        Raises
+        ------
+        SessionRunning
+            The patient has a session running in another process.
+        LeaseLost
+            Another process marked this session interrupted (its lease expired).
+        RigStopped
+            The supervisor stopped the arm, or the rig could not run a phase.
+        Terminated
+            A signal ended the session (under :func:`terminated_by_signals`).
+        """
         rec = self.record
         prior = rec.sessions(self.patient_id)
         number = len(prior) + 1
@@ -947,5 +1098,18 @@ def _toml(v) -> str:
 
 
 def run_course(runner: TherapyRunner, sessions: int) -> list[SessionOutcome]:
-    """``sessions`` sessions in a row (a simulated course: the patient changes from day to day)."""
+    """``sessions`` sessions in a row (a simulated course: the patient changes from day to day).
+
+    Parameters
+    ----------
+    runner : TherapyRunner
+        The runner of the patient's protocol.
+    sessions : int
+        How many sessions to run.
+
+    Returns
+    -------
+    list of SessionOutcome
+        Each session's outcome, in order.
+    """
     return [runner.run_session() for _ in range(sessions)]
