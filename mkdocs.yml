@@ -24,6 +24,7 @@ nav:
   - Studies and gain tuning: studies.md
   - Therapy sessions: therapy.md
   - The real-time loop: realtime.md
+  - The NI-DAQmx backend: daq.md
   - Configuration: configuration.md
   - Outputs: outputs.md
   - Decisions on the paper: decisions.md

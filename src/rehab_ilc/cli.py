@@ -734,6 +734,12 @@ def rig_serve(
         "--key-file",
         help="Use this key file (created mode 0600 if missing) instead of a new key in the runtime directory.",
     ),
+    as_: str = typer.Option(
+        "udp",
+        "--as",
+        help="udp: the project's rig; daq: the arm on a simulated NI PCI-6289 behind NI's gRPC device-server "
+        "protocol (TCP PORT, the [device.daq] channel map).",
+    ),
 ):
     """Run the simulated rig in real time on 127.0.0.1:PORT until Ctrl-C, SIGTERM or `rig shutdown`."""
     from .realtime.link import KeyFileError
@@ -741,9 +747,14 @@ def rig_serve(
 
     if duration is not None and not (math.isfinite(duration) and duration > 0):
         _fail(f"--duration: a number of seconds > 0, got {duration}")
-    if not 0 <= port <= 65534:
+    if as_ not in ("udp", "daq"):
+        _fail(f"--as: udp or daq, got {as_!r}")
+    if not 0 <= port <= (65535 if as_ == "daq" else 65534):
         _fail(f"--port: must be in 0..65534 (a session uses PORT + 1), got {port}")
     cfg = _rig_config(config, preset, set_, unset)
+    if as_ == "daq":
+        _serve_daq_twin(cfg, port, duration)
+        return
     try:
         rig = RigServer(cfg, port, log=lambda m: typer.echo(m, err=True), key_file=key_file)
     except KeyFileError as err:
@@ -752,6 +763,30 @@ def rig_serve(
         _fail(f"--port: cannot serve on 127.0.0.1:{port}: {err}")
     rig.serve(duration)
     typer.echo(json.dumps(rig.counters()), err=True)
+
+
+def _serve_daq_twin(cfg, port: int, duration: float | None) -> None:
+    """``rig serve --as daq``: the DAQ twin (:mod:`rehab_ilc.realtime.daq_twin`) until Ctrl-C,
+    SIGTERM or ``--duration``."""
+    from .realtime.operator import stop_signals
+
+    if cfg.device.daq is None:
+        _fail("device.daq: --as daq wires the card as the [device.daq] channel map says; the config has none")
+    try:
+        from .realtime.daq_twin import DaqTwin
+
+        twin = DaqTwin(cfg, port, log=lambda m: typer.echo(m, err=True))
+    except ImportError as err:
+        _fail(str(err))
+    except (OSError, RuntimeError) as err:
+        _fail(f"--port: cannot serve on 127.0.0.1:{port}: {err}")
+    # the card's clock thread and the gRPC server's threads share this process's GIL: hand it
+    # over within 0.2 ms, not the interpreter's 5 ms, or every call waits for the clock's tick
+    import sys
+
+    sys.setswitchinterval(2e-4)
+    with stop_signals(lambda signum, caught: None) as stopped:
+        twin.serve(duration, stop=lambda: bool(stopped))
 
 
 @rig_app.command("run")

@@ -51,8 +51,17 @@ def _fields(model: type[BaseModel], prefix: str = "") -> dict[str, tuple]:
     """``{dotted.key: (annotation, metadata)}`` of every leaf field of ``model``."""
     out = {}
     for name, f in model.model_fields.items():
-        if isinstance(f.annotation, type) and issubclass(f.annotation, BaseModel):
-            out.update(_fields(f.annotation, f"{prefix}{name}."))
+        # a section, or an optional one (``device.daq``): its keys
+        sub = next(
+            (
+                a
+                for a in (f.annotation, *typing.get_args(f.annotation))
+                if isinstance(a, type) and issubclass(a, BaseModel)
+            ),
+            None,
+        )
+        if sub is not None:
+            out.update(_fields(sub, f"{prefix}{name}."))
         else:
             out[prefix + name] = (f.annotation, list(f.metadata))
     return out

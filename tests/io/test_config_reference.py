@@ -20,7 +20,7 @@ def test_the_page_lists_every_key_once_under_its_section():
     text = PAGE.read_text(encoding="utf-8")
     listed, section = [], None
     for line in text.splitlines():
-        m = re.match(r"## `\[(\w+)\]`", line)
+        m = re.match(r"## `\[([\w.]+)\]`", line)
         if m:
             section = m.group(1)
         m = re.match(r"\| `(\w+)` \|", line)

@@ -3,7 +3,7 @@
 
 import pytest
 
-_REALTIME_MODULES = {"test_clock.py", "test_loop.py", "test_rig.py", "test_link.py", "test_recording.py"}
+_REALTIME_MODULES = {"test_clock.py", "test_loop.py", "test_rig.py", "test_link.py", "test_recording.py", "test_daq.py"}
 
 
 def pytest_collection_modifyitems(config, items):

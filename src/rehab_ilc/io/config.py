@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal
@@ -575,6 +576,251 @@ class RigConfig(_MotionLimits):
     session_timeout: Annotated[float, Field(ge=0.05, le=60.0)] = 2.0
 
 
+# ---------------------------------------------------------------- [device.daq]: an NI card's channel map
+
+# the NI PCI-6289 of the paper's rig: 32 single-ended analog inputs and 4 analog outputs, +-10 V
+DAQ_AI_CHANNELS = 32
+DAQ_AO_CHANNELS = 4
+DAQ_VOLTS = 10.0
+_PHYSICAL = re.compile(r"^(?P<dev>[A-Za-z][A-Za-z0-9_]*)/(?P<kind>ai|ao)(?P<n>[0-9]{1,2})$")
+Volts = Annotated[float, Field(ge=-DAQ_VOLTS, le=DAQ_VOLTS, allow_inf_nan=False)]
+VoltRange = Annotated[list[Volts], Field(min_length=2, max_length=2)]
+
+
+class _DaqGroup(_Section):
+    """Channels of one quantity: their physical names, and the volts each may take."""
+
+    channels: list[str]
+    range: VoltRange
+
+    @model_validator(mode="after")
+    def _range_rises(self):
+        if not self.range[0] < self.range[1]:
+            raise ValueError(f"range: [{self.range[0]}, {self.range[1]}] V must rise (min < max)")
+        return self
+
+
+class DaqValves(_DaqGroup):
+    """``[device.daq.valves]``: the valves' analog outputs, V = offset + bar / bar_per_volt.
+
+    The proportional valves' analog outputs, one per muscle group in
+    the model's order (joint 1 flexor, joint 1 extensor, joint 2 flexor, joint 2 extensor):
+    volts = ``offset`` + pressure / ``bar_per_volt``; ``vent`` (V) is what vents a valve (the
+    watchdog's expiration state)."""
+
+    channels: Annotated[list[str], Field(min_length=4, max_length=4)] = ["Dev1/ao0", "Dev1/ao1", "Dev1/ao2", "Dev1/ao3"]
+    bar_per_volt: Pos = 0.6
+    offset: Volts = 0.0
+    vent: Volts = 0.0
+    range: VoltRange = [0.0, 10.0]
+
+
+class DaqPressures(_DaqGroup):
+    """``[device.daq.pressure]``: the pressure sensors' inputs, bar = (V - offset) x bar_per_volt.
+
+    The pressure sensors' analog inputs, in the valves' order:
+    pressure = (volts - ``offset``) x ``bar_per_volt``."""
+
+    channels: Annotated[list[str], Field(min_length=4, max_length=4)] = ["Dev1/ai0", "Dev1/ai1", "Dev1/ai2", "Dev1/ai3"]
+    bar_per_volt: Pos = 1.0
+    offset: Volts = 0.0
+    range: VoltRange = [-0.5, 10.0]
+
+
+class DaqForce(_DaqGroup):
+    """``[device.daq.force]``: the force sensor's inputs, N = calibration (2 x 3) x (V - offset).
+
+    The force sensor's analog inputs, one per axis (3): the contact
+    force in the base frame, x and y (N) = ``calibration`` (2 x 3, N/V) times (volts -
+    ``offset``)."""
+
+    channels: Annotated[list[str], Field(min_length=3, max_length=3)] = ["Dev1/ai4", "Dev1/ai5", "Dev1/ai6"]
+    calibration: Annotated[
+        list[Annotated[list[Finite], Field(min_length=3, max_length=3)]], Field(min_length=2, max_length=2)
+    ] = [
+        [20.0, 0.0, 0.0],
+        [0.0, 20.0, 0.0],
+    ]
+    offset: Annotated[list[Volts], Field(min_length=3, max_length=3)] = [0.0, 0.0, 0.0]
+    range: VoltRange = [-10.0, 10.0]
+
+
+class _DaqJoints(_DaqGroup):
+    """A joint sensor's analog inputs, one per joint: value = (volts - ``offset``) x
+    ``per_volt``, in the model's joint convention (a sensor mounted the other way round has a
+    negative ``per_volt``)."""
+
+    channels: Annotated[list[str], Field(min_length=2, max_length=2)]
+    per_volt: Annotated[list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=2, max_length=2)]
+    offset: Annotated[list[Volts], Field(min_length=2, max_length=2)] = [0.0, 0.0]
+    range: VoltRange = [-10.0, 10.0]
+
+    @model_validator(mode="after")
+    def _gains(self):
+        for j, g in enumerate(self.per_volt):
+            if g == 0.0:
+                raise ValueError(f"per_volt[{j}]: 0 reads every value as the same (a non-zero gain per joint)")
+        return self
+
+
+class DaqAngles(_DaqJoints):
+    """``[device.daq.angles]``: the joints' angle sensors, rad = (V - offset) x per_volt.
+
+    The joints' angle sensors (an IMU's or a potentiometer's
+    output), rad = (volts - ``offset``) x ``per_volt`` (rad/V)."""
+
+    channels: Annotated[list[str], Field(min_length=2, max_length=2)] = ["Dev1/ai8", "Dev1/ai9"]
+    per_volt: Annotated[list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=2, max_length=2)] = [
+        0.5,
+        0.5,
+    ]
+
+
+class DaqVelocities(_DaqJoints):
+    """``[device.daq.velocities]``: the joints' rate sensors, rad/s = (V - offset) x per_volt.
+
+    The joints' rate sensors (a gyro's or a tachometer's
+    output), rad/s = (volts - ``offset``) x ``per_volt`` (rad/s per V)."""
+
+    channels: Annotated[list[str], Field(min_length=2, max_length=2)] = ["Dev1/ai10", "Dev1/ai11"]
+    per_volt: Annotated[list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=2, max_length=2)] = [
+        2.5,
+        2.5,
+    ]
+
+
+class DaqConfig(_Section):
+    """``[device.daq]``: the NI-DAQmx card the arm is wired to, its watchdog and its channels.
+
+    The NI-DAQmx card the arm is wired to, for the NI-DAQmx backend and its
+    twin (``rehab-ilc rig serve --as daq``): its name, its watchdog and every channel with its
+    scaling and range (volts).
+
+    Validated before anything is energised: every channel is a physical channel of the card
+    (``DEVICE/aiN``, N < 32, for inputs; ``DEVICE/aoN``, N < 4, for outputs), none is used
+    twice, and each range holds what the session's limits need, so that a limit is never
+    hidden by an input saturating (``safety.joint_min``/``joint_max`` within the angles' range,
+    ``safety.max_velocity`` within the velocities', ``actuator.max_pressure`` within the
+    pressures' and the valves', ``safety.max_contact_force`` within the force's)."""
+
+    section: ClassVar[str] = "device.daq"
+    device: Annotated[str, Field(pattern=r"^[A-Za-z][A-Za-z0-9_]*$")] = "Dev1"
+    watchdog: Annotated[float, Field(ge=0.005, le=10.0)] = 0.05  # s, the card vents the valves after it
+    valves: DaqValves = DaqValves()
+    pressure: DaqPressures = DaqPressures()
+    force: DaqForce = DaqForce()
+    angles: DaqAngles = DaqAngles()
+    velocities: DaqVelocities = DaqVelocities()
+
+    def groups(self) -> dict[str, _DaqGroup]:
+        """The channel groups by their key (``valves``, ``pressure``, ``force``, ``angles``,
+        ``velocities``).
+
+        Returns
+        -------
+        dict of str to group
+            Each group of channels.
+        """
+        return {
+            "valves": self.valves,
+            "pressure": self.pressure,
+            "force": self.force,
+            "angles": self.angles,
+            "velocities": self.velocities,
+        }
+
+    @model_validator(mode="after")
+    def _channels(self):
+        seen: dict[str, str] = {}
+        for key, group in self.groups().items():
+            kind = "ao" if key == "valves" else "ai"
+            top = DAQ_AO_CHANNELS if kind == "ao" else DAQ_AI_CHANNELS
+            for i, name in enumerate(group.channels):
+                where = f"{key}.channels[{i}]"
+                m = _PHYSICAL.match(name)
+                if m is None or m["dev"] != self.device or m["kind"] != kind or int(m["n"]) >= top:
+                    raise ValueError(
+                        f"device.daq.{where}: {name!r} is not one of the card's {self.device}/{kind}0..{kind}{top - 1}"
+                    )
+                if name in seen:
+                    raise ValueError(f"device.daq.{where}: {name!r} is also device.daq.{seen[name]}")
+                seen[name] = where
+        lo, hi = self.valves.range
+        if not lo <= self.valves.vent <= hi:
+            raise ValueError(f"device.daq.valves.vent: {self.valves.vent} V is outside valves.range [{lo}, {hi}] V")
+        return self
+
+
+def _check_daq_ranges(cfg) -> None:
+    """Each input's range holds what the session's limits need, and the valves' what the
+    muscles need: a limit never hidden by a saturated input, a set-point never out of reach."""
+    d = cfg.device.daq
+    if d is None:
+        return
+    s, a = cfg.safety, cfg.actuator
+
+    def span(g, j, per_volt):
+        lo, hi = sorted(((g.range[0] - g.offset[j]) * per_volt, (g.range[1] - g.offset[j]) * per_volt))
+        return lo, hi
+
+    for j in range(2):
+        lo, hi = span(d.angles, j, d.angles.per_volt[j])
+        if not (lo < s.joint_min[j] and s.joint_max[j] < hi):
+            raise ValueError(
+                f"device.daq.angles.range: joint {j + 1} reads {lo:.4g} to {hi:.4g} rad, which must hold "
+                f"safety.joint_min..joint_max ({s.joint_min[j]:.4g} to {s.joint_max[j]:.4g} rad) with room beyond"
+            )
+        lo, hi = span(d.velocities, j, d.velocities.per_volt[j])
+        if not (lo < -s.max_velocity and s.max_velocity < hi):
+            raise ValueError(
+                f"device.daq.velocities.range: joint {j + 1} reads {lo:.4g} to {hi:.4g} rad/s, which must hold "
+                f"+-safety.max_velocity ({s.max_velocity:.4g} rad/s) with room beyond"
+            )
+    p = d.pressure
+    top = (p.range[1] - p.offset) * p.bar_per_volt
+    bottom = (p.range[0] - p.offset) * p.bar_per_volt
+    if not (bottom < 0.0 and a.max_pressure < top):
+        raise ValueError(
+            f"device.daq.pressure.range: reads {bottom:.4g} to {top:.4g} bar, which must hold 0 to "
+            f"actuator.max_pressure ({a.max_pressure:.4g} bar) with room on both sides"
+        )
+    v = d.valves
+    if not (v.range[0] <= v.offset and v.offset + a.max_pressure / v.bar_per_volt <= v.range[1]):
+        raise ValueError(
+            f"device.daq.valves.range: [{v.range[0]}, {v.range[1]}] V must hold the set-points 0 to "
+            f"actuator.max_pressure ({a.max_pressure:.4g} bar), {v.offset:.4g} to "
+            f"{v.offset + a.max_pressure / v.bar_per_volt:.4g} V"
+        )
+    f = d.force
+    import numpy as np
+
+    calib = np.asarray(f.calibration, dtype=float)
+    if np.linalg.matrix_rank(calib) < 2:
+        raise ValueError("device.daq.force.calibration: rank below 2, it cannot tell the force's x from its y")
+    inverse = np.linalg.pinv(calib)
+    for axis, name in ((0, "x"), (1, "y")):
+        for sign in (1.0, -1.0):
+            force = np.zeros(2)
+            force[axis] = sign * s.max_contact_force
+            volts = inverse @ force + np.asarray(f.offset)
+            if not np.all((f.range[0] < volts) & (volts < f.range[1])):
+                raise ValueError(
+                    f"device.daq.force.range: a force of {sign * s.max_contact_force:+.4g} N in {name} "
+                    f"(safety.max_contact_force) reads {np.round(volts, 3).tolist()} V, beyond "
+                    f"[{f.range[0]}, {f.range[1]}] V"
+                )
+
+
+class DeviceConfig(_Section):
+    """``[device]``: the hardware behind a real-time session's arm, beside the project's UDP rig.
+
+    The hardware the arm of a real-time session is behind, where the rig is
+    not the project's own UDP rig: ``[device.daq]``, an NI-DAQmx card's channel map."""
+
+    section: ClassVar[str] = "device"
+    daq: DaqConfig | None = None
+
+
 class Config(_Section):
     """A whole scenario."""
 
@@ -592,6 +838,7 @@ class Config(_Section):
     safety: SafetyConfig = SafetyConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     rig: RigConfig = RigConfig()
+    device: DeviceConfig = DeviceConfig()
 
     @model_validator(mode="after")
     def _cross_checks(self):
@@ -639,6 +886,7 @@ class Config(_Section):
                 f"{3 * self.simulation.dt:g} s), got {self.safety.max_round_trip:g}"
             )
         _check_sensors_show_limits(self)
+        _check_daq_ranges(self)
         a = self.actuator
         if a.kind == "pam" and a.dead_time > MAX_DEAD_PERIODS * self.simulation.dt:
             # the dead time is a delay line of that many periods, in the loop and in its stability check
@@ -858,6 +1106,15 @@ def _toml_value(raw: str):
         return raw.strip()
 
 
+def _model_in(annotation) -> type[BaseModel] | None:
+    """The section model of a field's annotation: the model itself, or the model of an
+    optional section (``daq: DaqConfig | None``); None for a value."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    args = getattr(annotation, "__args__", ())
+    return next((a for a in args if isinstance(a, type) and issubclass(a, BaseModel)), None)
+
+
 def _field_path(loc) -> str:
     """The dotted field of a pydantic error location, walked along the models: a key of a
     section (known or not) is kept as given; below a field, list indices are kept and the
@@ -870,7 +1127,7 @@ def _field_path(loc) -> str:
             parts.append(str(p) if str(p) else '""')  # the empty key, as TOML spells it
             fields = model.model_fields
             annotation = fields[p].annotation if p in fields else None
-            model = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
+            model = _model_in(annotation)
         elif isinstance(p, int):
             parts.append(str(p))
     return ".".join(parts)
@@ -944,6 +1201,10 @@ def _section_model(path: str) -> type[BaseModel] | None:
         if part not in fields:
             return None
         model = fields[part].annotation
+        # an optional section (``daq: DaqConfig | None``): its model
+        model = next(
+            (a for a in getattr(model, "__args__", ()) if isinstance(a, type) and issubclass(a, BaseModel)), model
+        )
     return model if isinstance(model, type) and issubclass(model, BaseModel) else None
 
 

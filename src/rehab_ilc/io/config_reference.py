@@ -156,6 +156,29 @@ DESCRIPTIONS = {
     "controller.theta_update": "`in_trial` (eq. 5 as printed) or `between_trials` (the previous-trial form, with look-ahead)",
     "controller.learning_shift": "look-ahead of the between-trial theta update (s)",
     "controller.regressor_state": "psi evaluated on the `measured` state or on the tracked `reference`",
+    "device.daq.device": "the card's name as NI MAX (or the DAQ twin) shows it; every channel's name starts with it",
+    "device.daq.watchdog": "the card's watchdog timer (s): without a reset from the controller for this long, the card itself sets every valve to its vent value",
+    "device.daq.valves.channels": "the valves' analog outputs, one per muscle group in the model's order (joint 1 flexor, extensor, joint 2 flexor, extensor)",
+    "device.daq.valves.bar_per_volt": "the valves' scaling: set-point (bar) per volt above the offset",
+    "device.daq.valves.offset": "the output (V) for a set-point of 0 bar",
+    "device.daq.valves.vent": "the output (V) that vents a valve: open's first value, safe_state's and the watchdog's expiration state",
+    "device.daq.valves.range": "the volts the outputs may take [min, max]; a set-point beyond it is refused and the valves vent",
+    "device.daq.pressure.channels": "the pressure sensors' analog inputs, in the valves' order",
+    "device.daq.pressure.bar_per_volt": "the sensors' scaling (bar per volt above the offset)",
+    "device.daq.pressure.offset": "the input (V) at 0 bar",
+    "device.daq.pressure.range": "the inputs' range [min, max] (V); a reading at its rail stops the session naming the channel",
+    "device.daq.force.channels": "the force sensor's analog inputs, one per axis (3)",
+    "device.daq.force.calibration": "the sensor's calibration matrix (2 x 3, N/V): contact force x, y in the base frame from the three axes' volts above their offsets",
+    "device.daq.force.offset": "each axis's input (V) at zero force",
+    "device.daq.force.range": "the inputs' range [min, max] (V); must hold safety.max_contact_force along x and y",
+    "device.daq.angles.channels": "the joint angle sensors' analog inputs (IMU or potentiometer outputs), one per joint",
+    "device.daq.angles.per_volt": "the angle per volt above the offset (rad/V), in the model's joint convention (negative: a sensor mounted the other way)",
+    "device.daq.angles.offset": "the input (V) at 0 rad",
+    "device.daq.angles.range": "the inputs' range [min, max] (V); must hold safety.joint_min..joint_max",
+    "device.daq.velocities.channels": "the joint rate sensors' analog inputs (gyro or tachometer outputs), one per joint",
+    "device.daq.velocities.per_volt": "the rate per volt above the offset (rad/s per V), in the model's joint convention",
+    "device.daq.velocities.offset": "the input (V) at 0 rad/s",
+    "device.daq.velocities.range": "the inputs' range [min, max] (V); must hold +-safety.max_velocity",
 }
 
 INTRO = """# Configuration
@@ -241,18 +264,39 @@ def _default(field) -> str:
     return _number(value)
 
 
+def _model_of(annotation):
+    """The section model an annotation holds (itself, or the model of an optional one), or None."""
+    if hasattr(annotation, "model_fields"):
+        return annotation
+    return next((a for a in getattr(annotation, "__args__", ()) if hasattr(a, "model_fields")), None)
+
+
 def sections():
-    """``(section name, its model)`` of every section of :class:`~rehab_ilc.io.config.Config`.
+    """``(section name, its model)`` of every section of :class:`~rehab_ilc.io.config.Config`
+    that has keys of its own, nested ones (``device.daq.valves``) included.
 
     Returns
     -------
     list of tuple
-        ``(name, model)`` pairs: each section's key (str) and its pydantic model class, in the
-        order of the fields of :class:`~rehab_ilc.io.config.Config`.
+        ``(name, model)`` pairs: each section's dotted key (str) and its pydantic model class,
+        in the order of the fields of :class:`~rehab_ilc.io.config.Config`, a section before
+        the sections inside it.
     """
     from .config import Config
 
-    return [(name, f.annotation) for name, f in Config.model_fields.items() if hasattr(f.annotation, "model_fields")]
+    out = []
+
+    def walk(prefix, model):
+        fields = model.model_fields.items()
+        if prefix and any(_model_of(f.annotation) is None for _, f in fields):
+            out.append((prefix, model))
+        for key, f in fields:
+            sub = _model_of(f.annotation)
+            if sub is not None:
+                walk(f"{prefix}.{key}" if prefix else key, sub)
+
+    walk("", Config)
+    return out
 
 
 def keys() -> list[str]:
@@ -261,9 +305,15 @@ def keys() -> list[str]:
     Returns
     -------
     list of str
-        ``section.key`` for every field of every section, in the models' order.
+        ``section.key`` for every field of every section that is not a section itself, in the
+        models' order.
     """
-    return [f"{name}.{key}" for name, model in sections() for key in model.model_fields]
+    return [
+        f"{name}.{key}"
+        for name, model in sections()
+        for key, f in model.model_fields.items()
+        if _model_of(f.annotation) is None
+    ]
 
 
 def reference_markdown() -> str:
@@ -282,6 +332,8 @@ def reference_markdown() -> str:
         doc = (model.__doc__ or "").strip().splitlines()[0] if model.__doc__ else ""
         out += [f"## `[{name}]`", "", doc, "", "| key | type | allowed | default | meaning |", "|---|---|---|---|---|"]
         for key, field in model.model_fields.items():
+            if _model_of(field.annotation) is not None:
+                continue  # a section of its own, below
             kind, allowed = _type(field.annotation, field.metadata)
             if f"{name}.{key}" == "controller.kind":
                 allowed = ", ".join(f"`{law}`" for law in LAWS)
