@@ -741,7 +741,10 @@ def rig_serve(
         "protocol (TCP PORT, the [device.daq] channel map).",
     ),
 ):
-    """Run the simulated rig in real time on 127.0.0.1:PORT until Ctrl-C, SIGTERM or `rig shutdown`."""
+    """Run the simulated rig in real time on 127.0.0.1:PORT until Ctrl-C, SIGTERM or `rig shutdown`.
+
+    With --as daq: the DAQ twin (the arm on a simulated NI PCI-6289, NI's gRPC protocol on TCP
+    PORT) until Ctrl-C, SIGTERM or --duration."""
     from .realtime.link import KeyFileError
     from .realtime.rig import RigServer
 
@@ -749,7 +752,9 @@ def rig_serve(
         _fail(f"--duration: a number of seconds > 0, got {duration}")
     if as_ not in ("udp", "daq"):
         _fail(f"--as: udp or daq, got {as_!r}")
-    if not 0 <= port <= (65535 if as_ == "daq" else 65534):
+    if as_ == "daq" and not 0 <= port <= 65535:
+        _fail(f"--port: must be in 0..65535, got {port}")
+    if as_ == "udp" and not 0 <= port <= 65534:
         _fail(f"--port: must be in 0..65534 (a session uses PORT + 1), got {port}")
     cfg = _rig_config(config, preset, set_, unset)
     if as_ == "daq":

@@ -586,6 +586,9 @@ CASES = [
     ("rig.session_timeout", "rig-silent", "10.0", probe),
 ]
 
+# the NI-DAQmx card's channel map: how the real-time device reaches the arm, not the simulation
+DAQ_WIRING = "the NI-DAQmx card's wiring, read by the DAQ device and its twin only: tests/realtime/test_daq.py"
+
 # keys that change no result, each with why, and where what they do is tested instead
 EXEMPT = {
     "preset": "a label: the name of the preset the values came from, not a value",
@@ -604,6 +607,29 @@ EXEMPT = {
     "realtime.lsl": "outlets of what the loop does, not the loop: "
     "tests/realtime/test_loop.py::test_lsl_streams_carry_every_cycle",
     "realtime.lsl_name": "the outlets' name: tests/realtime/test_loop.py::test_lsl_streams_carry_every_cycle",
+    "device.daq.device": DAQ_WIRING,
+    "device.daq.watchdog": DAQ_WIRING,
+    "device.daq.valves.channels": DAQ_WIRING,
+    "device.daq.valves.range": DAQ_WIRING,
+    "device.daq.valves.bar_per_volt": DAQ_WIRING,
+    "device.daq.valves.offset": DAQ_WIRING,
+    "device.daq.valves.vent": DAQ_WIRING,
+    "device.daq.pressure.channels": DAQ_WIRING,
+    "device.daq.pressure.range": DAQ_WIRING,
+    "device.daq.pressure.bar_per_volt": DAQ_WIRING,
+    "device.daq.pressure.offset": DAQ_WIRING,
+    "device.daq.force.channels": DAQ_WIRING,
+    "device.daq.force.range": DAQ_WIRING,
+    "device.daq.force.calibration": DAQ_WIRING,
+    "device.daq.force.offset": DAQ_WIRING,
+    "device.daq.angles.channels": DAQ_WIRING,
+    "device.daq.angles.range": DAQ_WIRING,
+    "device.daq.angles.per_volt": DAQ_WIRING,
+    "device.daq.angles.offset": DAQ_WIRING,
+    "device.daq.velocities.channels": DAQ_WIRING,
+    "device.daq.velocities.range": DAQ_WIRING,
+    "device.daq.velocities.per_volt": DAQ_WIRING,
+    "device.daq.velocities.offset": DAQ_WIRING,
 }
 
 
