@@ -1106,9 +1106,20 @@ def _toml_value(raw: str):
         return raw.strip()
 
 
-def _model_in(annotation) -> type[BaseModel] | None:
-    """The section model of a field's annotation: the model itself, or the model of an
-    optional section (``daq: DaqConfig | None``); None for a value."""
+def section_model_of(annotation) -> type[BaseModel] | None:
+    """The section model of a field's annotation.
+
+    Parameters
+    ----------
+    annotation : type
+        A field's annotation (``Config.model_fields[name].annotation``).
+
+    Returns
+    -------
+    type or None
+        The model itself, or the model of an optional section (``daq: DaqConfig | None``);
+        None for a value.
+    """
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
         return annotation
     args = getattr(annotation, "__args__", ())
@@ -1127,7 +1138,7 @@ def _field_path(loc) -> str:
             parts.append(str(p) if str(p) else '""')  # the empty key, as TOML spells it
             fields = model.model_fields
             annotation = fields[p].annotation if p in fields else None
-            model = _model_in(annotation)
+            model = section_model_of(annotation)
         elif isinstance(p, int):
             parts.append(str(p))
     return ".".join(parts)

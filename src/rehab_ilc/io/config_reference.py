@@ -9,6 +9,8 @@ import sys
 import types
 import typing
 
+from .config import section_model_of
+
 # what each key means (SI units, radians); a test checks that every key of the models has one
 DESCRIPTIONS = {
     "arm.masses": "link masses m_i (kg)",
@@ -264,13 +266,6 @@ def _default(field) -> str:
     return _number(value)
 
 
-def _model_of(annotation):
-    """The section model an annotation holds (itself, or the model of an optional one), or None."""
-    if hasattr(annotation, "model_fields"):
-        return annotation
-    return next((a for a in getattr(annotation, "__args__", ()) if hasattr(a, "model_fields")), None)
-
-
 def sections():
     """``(section name, its model)`` of every section of :class:`~rehab_ilc.io.config.Config`
     that has keys of its own, nested ones (``device.daq.valves``) included.
@@ -288,10 +283,10 @@ def sections():
 
     def walk(prefix, model):
         fields = model.model_fields.items()
-        if prefix and any(_model_of(f.annotation) is None for _, f in fields):
+        if prefix and any(section_model_of(f.annotation) is None for _, f in fields):
             out.append((prefix, model))
         for key, f in fields:
-            sub = _model_of(f.annotation)
+            sub = section_model_of(f.annotation)
             if sub is not None:
                 walk(f"{prefix}.{key}" if prefix else key, sub)
 
@@ -312,7 +307,7 @@ def keys() -> list[str]:
         f"{name}.{key}"
         for name, model in sections()
         for key, f in model.model_fields.items()
-        if _model_of(f.annotation) is None
+        if section_model_of(f.annotation) is None
     ]
 
 
@@ -332,7 +327,7 @@ def reference_markdown() -> str:
         doc = (model.__doc__ or "").strip().splitlines()[0] if model.__doc__ else ""
         out += [f"## `[{name}]`", "", doc, "", "| key | type | allowed | default | meaning |", "|---|---|---|---|---|"]
         for key, field in model.model_fields.items():
-            if _model_of(field.annotation) is not None:
+            if section_model_of(field.annotation) is not None:
                 continue  # a section of its own, below
             kind, allowed = _type(field.annotation, field.metadata)
             if f"{name}.{key}" == "controller.kind":
