@@ -49,11 +49,11 @@ def loop_context(ctrl, plant, dt, ref, phi, work, hold_gains, integ, lead):
         One tuple ``(ctrl, plant, dt, q_des, qd_des, f_des, phi, work, kp, kd, ki, integ, lead)``:
         the ``ctx`` of :func:`controller_period` and :func:`hold_period`.
     """
-    from numba import typed
+    from ..numerics.lists import typed_list
 
     q_des, qd_des, f_des = ref
     kp, kd, ki = hold_gains
-    return typed.List([(ctrl, plant, float(dt), q_des, qd_des, f_des, phi, work, kp, kd, ki, integ, lead)])
+    return typed_list([(ctrl, plant, float(dt), q_des, qd_des, f_des, phi, work, kp, kd, ki, integ, lead)])
 
 
 @kernel

@@ -23,10 +23,10 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numba import typed
 
 from ..analysis.metric_kernels import N_SUMMARY
 from ..control.learning_kernels import QF_NONE, QFilter
+from ..numerics.lists import typed_list
 from ..numerics.random import N_RNG_STATE, pcg64_states
 from .build import patient_params
 from .kernel import (
@@ -584,17 +584,17 @@ def _pack_many(members: list[Member]) -> tuple[SessionTables, BatchInputs, np.nd
         ]
     exercises, exercise_of = _distinct(protos, lambda mm: mm.compiled_exercise(), group_of)
     tables = SessionTables(
-        typed.List(plants),
+        typed_list(plants),
         plant_of,
-        typed.List(sensors),
+        typed_list(sensors),
         sensors_of,
-        typed.List(ctrls),
+        typed_list(ctrls),
         ctrl_of,
-        typed.List(summaries),
+        typed_list(summaries),
         summary_of,
-        typed.List(learnings),
+        typed_list(learnings),
         learning_of,
-        typed.List(exercises),
+        typed_list(exercises),
         exercise_of,
     )
     plans = [mem.noise_plan() for mem in protos]
