@@ -697,6 +697,10 @@ rig_app = typer.Typer(
 app.add_typer(rig_app, name="rig")
 
 _RIG_URL = "udp://127.0.0.1:47800"
+_ARM_URL_HELP = (
+    "Where the arm is: udp://127.0.0.1:PORT (the rig), daq://127.0.0.1:PORT (an NI gRPC device server, "
+    "e.g. `rig serve --as daq`) or daq://local (this machine's NI-DAQmx driver)."
+)
 
 
 def _rig_config(config, preset, set_, unset=()):
@@ -740,6 +744,12 @@ def rig_serve(
         help="udp: the project's rig; daq: the arm on a simulated NI PCI-6289 behind NI's gRPC device-server "
         "protocol (TCP PORT, the [device.daq] channel map).",
     ),
+    clock: str = typer.Option(
+        "stepped",
+        "--clock",
+        help="--as daq: the card's sample clock. stepped: a sample per read (the arm's time is the card's, "
+        "whatever the calls cost); wall: at the control rate on the wall clock, as a real card.",
+    ),
 ):
     """Run the simulated rig in real time on 127.0.0.1:PORT until Ctrl-C, SIGTERM or `rig shutdown`.
 
@@ -752,13 +762,15 @@ def rig_serve(
         _fail(f"--duration: a number of seconds > 0, got {duration}")
     if as_ not in ("udp", "daq"):
         _fail(f"--as: udp or daq, got {as_!r}")
+    if clock not in ("stepped", "wall"):
+        _fail(f"--clock: stepped or wall, got {clock!r}")
     if as_ == "daq" and not 0 <= port <= 65535:
         _fail(f"--port: must be in 0..65535, got {port}")
     if as_ == "udp" and not 0 <= port <= 65534:
         _fail(f"--port: must be in 0..65534 (a session uses PORT + 1), got {port}")
     cfg = _rig_config(config, preset, set_, unset)
     if as_ == "daq":
-        _serve_daq_twin(cfg, port, duration)
+        _serve_daq_twin(cfg, port, duration, clock)
         return
     try:
         rig = RigServer(cfg, port, log=lambda m: typer.echo(m, err=True), key_file=key_file)
@@ -770,7 +782,7 @@ def rig_serve(
     typer.echo(json.dumps(rig.counters()), err=True)
 
 
-def _serve_daq_twin(cfg, port: int, duration: float | None) -> None:
+def _serve_daq_twin(cfg, port: int, duration: float | None, clock: str) -> None:
     """``rig serve --as daq``: the DAQ twin (:mod:`rehab_ilc.realtime.daq_twin`) until Ctrl-C,
     SIGTERM or ``--duration``."""
     from .realtime.operator import stop_signals
@@ -780,7 +792,7 @@ def _serve_daq_twin(cfg, port: int, duration: float | None) -> None:
     try:
         from .realtime.daq_twin import DaqTwin
 
-        twin = DaqTwin(cfg, port, log=lambda m: typer.echo(m, err=True))
+        twin = DaqTwin(cfg, port, log=lambda m: typer.echo(m, err=True), pacing=clock)
     except ImportError as err:
         _fail(str(err))
     except (OSError, RuntimeError) as err:
@@ -800,7 +812,7 @@ def rig_run(
     preset: str | None = typer.Option(None, "--preset", "-p", help=_PRESET_HELP),
     set_: list[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
     unset: list[str] = typer.Option([], "--unset", help=_UNSET_HELP),
-    rig: str = typer.Option(_RIG_URL, "--rig", help="Where the rig is: udp://127.0.0.1:PORT."),
+    rig: str = typer.Option(_RIG_URL, "--rig", help=_ARM_URL_HELP),
     out: Path = typer.Option(..., "--out", "-o", help="New or empty output directory (recorded as the session goes)."),
     key_file: Path | None = typer.Option(None, "--key-file", help=_KEY_HELP),
     figures: bool = typer.Option(True, "--figures/--no-figures", help="Write PNG figures at the end."),
@@ -815,20 +827,23 @@ def rig_run(
 
     from .io.config import ConfigError
     from .io.results import config_toml, write_outputs
-    from .realtime.device import DeviceError, UdpDevice, parse_rig_url
+    from .realtime.backends import open_device, parse_url
+    from .realtime.device import DeviceError
     from .realtime.link import KeyFileError
     from .realtime.loop import RealtimeSession
     from .realtime.operator import estop_on_signals, preflight_verdict
 
     try:
-        parse_rig_url(rig)
+        parse_url(rig)
     except ValueError as err:
         _fail(str(err))
     cfg = _rig_config(config, preset, set_, unset)
     try:
-        device = UdpDevice(rig, cfg, key_file=key_file)
+        device = open_device(rig, cfg, key_file=key_file)
     except KeyFileError as err:
         _fail(f"--key-file: {err}")
+    except DeviceError as err:
+        _fail(str(err))
     created = _check_recording_dir(out)
     console = _console(stderr=True)
 
@@ -1039,7 +1054,8 @@ def therapy_run(
     rig: str | None = typer.Option(
         None,
         "--rig",
-        help="Run on the rig at udp://HOST:PORT instead of simulating (the rig runs the protocol's preset).",
+        help="Run on the arm at this URL instead of simulating, as `rig run --rig` takes it (udp://, daq://; "
+        "the rig runs the protocol's preset).",
     ),
     key_file: Path | None = typer.Option(None, "--key-file", help=_KEY_HELP),
     daily_change: float = typer.Option(
@@ -1120,10 +1136,10 @@ def _therapy_device(rig: str | None, key_file: Path | None, patient: str, daily_
 
     if rig is None:
         return SimulationBackend(), SimulatedPatient.for_patient(patient, rate=daily_change)
-    from .realtime.device import parse_rig_url
+    from .realtime.backends import parse_url
 
     try:
-        parse_rig_url(rig)
+        parse_url(rig)
     except ValueError as err:
         _fail(str(err))
     return RigBackend(rig, key_file=str(key_file) if key_file else None), None

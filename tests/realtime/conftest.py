@@ -3,7 +3,15 @@
 
 import pytest
 
-_REALTIME_MODULES = {"test_clock.py", "test_loop.py", "test_rig.py", "test_link.py", "test_recording.py", "test_daq.py"}
+_REALTIME_MODULES = {
+    "test_clock.py",
+    "test_loop.py",
+    "test_rig.py",
+    "test_link.py",
+    "test_recording.py",
+    "test_daq.py",
+    "test_conformance.py",
+}
 
 
 def pytest_collection_modifyitems(config, items):

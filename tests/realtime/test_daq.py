@@ -30,7 +30,7 @@ def _cfg(*extra):
 
 @pytest.fixture
 def twin():
-    server = DaqTwin(_cfg(WATCHDOG), port=0, log=lambda *_: None)
+    server = DaqTwin(_cfg(WATCHDOG), port=0, log=lambda *_: None, pacing="wall")
     server.server.start()
     yield server
     server.close()
@@ -82,9 +82,11 @@ def test_open_leaves_the_valves_vented_and_the_watchdog_armed(twin):
         names = set(card.tasks)
         assert {"rehab_ilc-valves", "rehab_ilc-sensors", "rehab_ilc-watchdog"} <= names
         wd = card.tasks["rehab_ilc-watchdog"]
-        assert wd.started and sorted(wd.expiration) == sorted(card.cfg.device.daq.valves.channels)
+        assert sorted(wd.expiration) == sorted(card.cfg.device.daq.valves.channels)
         assert set(wd.expiration.values()) == {vent}
+        assert not wd.started  # armed by the loop's first read: the session's set-up does not trip it
         m = dev.read()
+        assert wd.started
         assert m.q.shape == m.qd.shape == m.force.shape == (2,) and m.pressure.shape == (4,)
     finally:
         dev.close()
@@ -200,7 +202,7 @@ def test_a_channel_the_card_does_not_have_is_refused_by_the_card_itself(twin):
 
 def test_the_twin_needs_a_channel_map():
     with pytest.raises(ValueError, match=r"device\.daq"):
-        Card(load_config(preset="impedance-pam"))
+        Card(load_config(preset="impedance"))  # a preset with no [device.daq]
 
 
 def test_the_twin_in_its_own_process_serves_nis_client_and_its_death_stops_the_read(tmp_path):
@@ -232,3 +234,97 @@ def test_the_twin_in_its_own_process_serves_nis_client_and_its_death_stops_the_r
     finally:
         proc.kill()
         proc.wait(10)
+
+
+# a short session: two trials, a shorter homing, the force limit wider (its controller yields
+# at yield_fraction x max_contact_force: 36 N as the preset's; the limits have their own tests).
+# The rests and run-ups stay: cut short, they leave the arm swinging into the next trial
+SHORT = [
+    "simulation.iterations=2",
+    "realtime.preflight=0",
+    "realtime.home_time=0.5",
+    "safety.max_contact_force=60",
+    "safety.yield_fraction=0.6",
+    WATCHDOG,
+]
+
+
+def test_rig_run_through_nis_client_and_the_twin_learns_as_the_loop_on_the_simulated_arm(tmp_path):
+    """``rig serve --as daq`` and ``rig run --rig daq://``: a session through NidaqmxDevice and NI's
+    client library, on the card's (stepped) clock; its trials are those of the same loop on the
+    in-process simulated arm run back to back (trials not reset: a rig's start where the run-up
+    left the arm) within 5 % (the card's 18-bit converters, its own noise stream, its patient
+    the first trial's: docs/daq.md), and summary.json names the card."""
+    import json
+    import subprocess
+    import sys
+
+    from rehab_ilc.realtime.device import SimulatedDevice
+    from rehab_ilc.realtime.loop import RealtimeSession
+    from rehab_ilc.testing.rig import Rig
+
+    twin = Rig(*SHORT, preset="impedance-pam", as_="daq")
+    out = tmp_path / "run"
+    try:
+        args = ["rig", "run", "--preset", "impedance-pam", "--rig", twin.url, "--out", str(out), "--no-figures"]
+        proc = subprocess.run(
+            [sys.executable, "-m", "rehab_ilc.cli", *args, *sum((["--set", s] for s in SHORT), [])],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    finally:
+        twin.kill()
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((out / "summary.json").read_text())
+    rt = s["realtime"]
+    assert rt["device"] == {
+        "backend": "nidaqmx",
+        "server": twin.url.removeprefix("daq://"),
+        "device": "Dev1",
+        "product": "PCI-6289",
+        "paced_by": "device",
+    }
+    assert rt["supervisor"] == "running" and rt["metrics_from"].startswith("measurements")
+    cfg = load_config(preset="impedance-pam", overrides=SHORT)
+    here = RealtimeSession(cfg, SimulatedDevice(cfg, reset_each_trial=False), realtime=False).run()
+    daq = np.array([it["rms_error"] for it in s["iterations"]])
+    sim = np.array([it["rms_error"] for it in here.iterations])
+    assert daq.shape == sim.shape == (2, 2)
+    np.testing.assert_allclose(daq, sim, rtol=0.05)
+    assert np.all(daq[1] < 0.85 * daq[0])  # and it learns
+    assert np.isfinite([it["rms_impedance_residual"] for it in s["iterations"]]).all()  # q'' from the rates
+
+
+def test_a_sensor_at_its_rail_mid_session_is_a_protective_stop_naming_the_channel(tmp_path):
+    """The elbow's angle sensor's wire breaks in trial 1: the session stops the arm (vented) with
+    the channel's name as its reason, and keeps its record."""
+    import json
+    import threading
+
+    from rehab_ilc.realtime.loop import RealtimeSession
+
+    cfg = load_config(preset="impedance-pam", overrides=[*SHORT, "simulation.iterations=1"])
+    server = DaqTwin(cfg, port=0, log=lambda *_: None)  # stepped: the session on the card's clock
+    server.server.start()
+    card = server.card
+    try:
+        dev = NidaqmxDevice(cfg, address=f"127.0.0.1:{server.port}")
+        session = RealtimeSession(cfg, dev, out_dir=tmp_path)
+
+        def pull_the_wire():
+            while card.samples < 1200 and session.supervisor.running:
+                time.sleep(0.01)
+            with card.lock:
+                card.stuck["Dev1/ai9"] = 10.0
+
+        threading.Thread(target=pull_the_wire, daemon=True).start()
+        result = session.run()
+    finally:
+        server.close()
+    reason = result.realtime["stop_reason"]
+    assert result.realtime["supervisor"] == "stopped"
+    assert reason.startswith("the device failed: device.daq.angles.channels[1] (Dev1/ai9) reads 10 V"), reason
+    assert [card.ao[n] for n in card.valve_ao] == [cfg.device.daq.valves.vent] * 4
+    events = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "protective_stop" and "Dev1/ai9" in e["detail"] for e in events)

@@ -8,14 +8,17 @@ through ``nidaqmx`` (``pip install ".[daq]"``): on this machine's driver, or thr
 device server (``nidaqmx.GrpcSessionOptions``), NI's or the twin's
 (:mod:`rehab_ilc.realtime.daq_twin`).
 
-``open()`` creates and starts its tasks once, outputs first and at their vent value:
+``open()`` creates its tasks once, outputs first and at their vent value:
 
 1. the valves' analog-output task, hardware-timed single point at the control period;
 2. the inputs' analog-input task, hardware-timed single point on the same clock: pressures,
    force axes, angles, rates, each group with its own range;
 3. the card's watchdog timer task, with every valve's vent value as its expiration state:
    when the controller stops resetting it for ``device.daq.watchdog`` s (a hang, a crash, a
-   stopped process), the card itself vents the valves.
+   stopped process), the card itself vents the valves. It starts with the first read, so that
+   the session's set-up between ``open()`` and its first cycle does not trip it (the valves
+   hold their vent value until the first command, which follows that read), and is reset a
+   quarter of its timeout after the last reset, by this machine's clock.
 
 ``read()`` takes the newest sample (it blocks until the card's sample clock has taken one
 since the last read: the loop is paced by the card) and the card's own count of samples taken,
@@ -32,6 +35,7 @@ paces the loop, and lateness shows as the card's sample count moving by more tha
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -70,6 +74,8 @@ class NidaqmxDevice(Device):
         How long a read waits for the card's next sample before it fails (s).
     """
 
+    paced = True  # read blocks for the card's next sample: the loop runs on the card's clock
+
     def __init__(self, cfg, address: str | None = None, name: str = "rehab_ilc", read_timeout: float = 1.0):
         if cfg.device.daq is None:
             raise DeviceError("device.daq: a NI-DAQmx device needs the card's channel map ([device.daq])")
@@ -93,9 +99,12 @@ class NidaqmxDevice(Device):
         self.writer: Any = None
         self.channel: Any = None
         self.opened = False
-        # the watchdog is reset every few samples, well inside its timeout (one call fewer a period)
-        self.reset_every = max(1, int(self.daq.watchdog / (4 * cfg.simulation.dt)))
-        self.last_reset = -(10**9)
+        self.product: str | None = None  # the card's product type, as the driver reports it
+        # the watchdog is reset a quarter of its timeout after its last reset, on this machine's
+        # clock (not every period: one call fewer a period), well inside the timeout
+        self.reset_every = self.daq.watchdog / 4
+        self.last_reset: float | None = None  # None: the watchdog is not started yet
+        self.last_seq: int | None = None  # the card's count at the last read
 
     # ------------------------------------------------------------ opening
 
@@ -106,8 +115,9 @@ class NidaqmxDevice(Device):
         return nidaqmx.GrpcSessionOptions(self.channel, task)
 
     def open(self) -> None:
-        """Create and start the tasks (outputs at their vent value first, then the watchdog,
-        then the inputs); the valves are vented when it returns.
+        """Create and start the tasks (outputs at their vent value first, then the inputs) and
+        configure the watchdog (started by the first :meth:`read`); the valves are vented when
+        it returns.
 
         Raises
         ------
@@ -126,6 +136,9 @@ class NidaqmxDevice(Device):
                 import grpc
 
                 self.channel = grpc.insecure_channel(self.address)
+            from nidaqmx.system import Device as DaqDevice
+
+            self.product = DaqDevice(d.device, grpc_options=self._options("")).product_type
             hwtsp = AcquisitionType.HW_TIMED_SINGLE_POINT
             ao = self._task(nidaqmx, "valves")
             for ch in d.valves.channels:
@@ -151,12 +164,31 @@ class NidaqmxDevice(Device):
             self.reader.verify_array_shape = False
             ao.start()
             self.writer.write_one_sample(self.vent)
-            wd.start()
             ai.start()
+            # the watchdog starts with the first read (below): until the first command after it
+            # the valves hold the vent value just written, and the time between open and the
+            # loop's first cycle (the session's set-up) is not the loop's to account for
         except nidaqmx.errors.Error as e:
             self._release()
             raise DeviceError(f"NI-DAQmx ({self.address or 'local driver'}): {e}".splitlines()[0]) from e
         self.opened = True
+
+    def describe(self) -> dict:
+        """The card and where it was reached, for the session's ``summary.json``.
+
+        Returns
+        -------
+        dict
+            ``backend`` "nidaqmx", ``server`` (the gRPC device server's address, or "local
+            driver"), ``device`` (e.g. "Dev1") and ``product`` (e.g. "PCI-6289"; None before
+            ``open``).
+        """
+        return {
+            "backend": "nidaqmx",
+            "server": self.address or "local driver",
+            "device": self.daq.device,
+            "product": self.product,
+        }
 
     def _task(self, nidaqmx, role: str):
         name = f"{self.name}-{role}"
@@ -185,14 +217,25 @@ class NidaqmxDevice(Device):
         try:
             self.reader.read_one_sample(self.buf, timeout=self.read_timeout)
             seq = int(self.ai.in_stream.total_samp_per_chan_acquired)
-            if seq - self.last_reset >= self.reset_every:
+            now = time.perf_counter()
+            if self.last_reset is None:
+                self.wd.start()
+                self.last_reset = now
+            elif now - self.last_reset >= self.reset_every:
                 self.wd.reset_timer()
-                self.last_reset = seq
+                self.last_reset = now
         except nidaqmx.errors.Error as e:
             self.safe_state()
             raise DeviceError(f"NI-DAQmx read: {e}".splitlines()[0]) from e
         self._check_rails()
-        return self._measurement(seq)
+        m = self._measurement(seq)
+        # the round trip: the last command went out after the last read and took effect at the
+        # card's next sample; this sample shows it after the samples taken since (one a period
+        # when the loop keeps up), so a loop that keeps falling behind is stopped as a slow link
+        if self.last_seq is not None:
+            m.round_trip = (seq - self.last_seq) / self.rate
+        self.last_seq = seq
+        return m
 
     def _check_rails(self) -> None:
         i = 0
@@ -269,9 +312,15 @@ class NidaqmxDevice(Device):
             pass
 
     def close(self) -> None:
-        """Vent, then stop and clear the tasks (the watchdog last but one: the valves are
-        vented before it stops guarding them) and close the server's channel."""
+        """Vent, wait for the card's next sample (a hardware-timed output takes effect at the
+        sample clock: a task cleared before it would leave the valves at the last set-point),
+        then stop and clear the tasks and close the server's channel."""
         self.safe_state()
+        if self.reader is not None:
+            try:
+                self.reader.read_one_sample(self.buf, timeout=self.read_timeout)
+            except Exception:  # noqa: BLE001 - on the way out; the watchdog backs the vent
+                pass
         self._release()
 
     def _release(self) -> None:

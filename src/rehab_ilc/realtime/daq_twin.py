@@ -14,13 +14,22 @@ pressure sensors, the force sensor's three axes and the joints' angle and rate s
 volts through each channel's scaling. Inputs saturate at their task's range and are quantised
 to the card's 18 bits over it, as a converter does.
 
-Its sample clock starts with the first hardware-timed task and ticks at that task's rate on
-the monotonic clock (absolute deadlines). At each tick the outputs written since the last tick
-take effect (hardware-timed single-point output), the arm is integrated over one period with
-them held, and the inputs are sampled. A hardware-timed single-point read returns the newest
-sample and blocks until there is one newer than the last read (so a loop that reads is paced
-by the card's clock); the card counts the samples it took (``TotalSampPerChanAcquired``),
-whoever reads them. Its watchdog timer task, once started, sets every output it was given an
+Its sample clock starts with the first hardware-timed task. At each tick the outputs written
+since the last tick take effect (hardware-timed single-point output), the arm is integrated
+over one period with them held, and the inputs are sampled. A hardware-timed single-point read
+returns the newest sample and blocks until there is one newer than the last read (so a loop
+that reads is paced by the card's clock); the card counts the samples it took
+(``TotalSampPerChanAcquired``), whoever reads them. The clock runs one of two ways:
+
+* ``"stepped"`` (the default of ``rig serve --as daq``): the card takes its next sample when a
+  read asks for one. The arm's time is the card's sample count, not the wall clock, so a
+  session runs at whatever pace the gRPC calls allow (a few ms a period on a small machine,
+  against the 1 ms a period of the presets) and its learning is the simulation's. The
+  watchdog keeps the wall clock: a controller that stops calling is vented within its timeout.
+* ``"wall"``: ticks at the task's rate on the monotonic clock (absolute deadlines), whoever
+  reads, as a real card does; the arm moves on through a pause of the controller. What the
+  tests of lateness and of the sample counter use, at rates the gRPC calls can follow.
+ Its watchdog timer task, once started, sets every output it was given an
 expiration state for to that state when ``timeout`` passes without a reset, and the card then
 refuses writes to those outputs until the expiration is cleared: the valves vent even if the
 controller's process hangs or dies. While every valve is at its vent value the arm rests on
@@ -76,6 +85,8 @@ ERR_NO_TASK = -200088  # INVALID_TASK
 ERR_EXPIRED = -200678  # WRITE_FAILED_BECAUSE_WATCHDOG_EXPIRED
 ERR_NOT_STARTED = -200983  # CANNOT_GET_PROPERTY_WHEN_TASK_NOT_RESERVED_COMMITTED_OR_RUNNING
 ERR_DUPLICATE = -200089  # DUPLICATE_TASK
+# how the twin's sample clock ticks (Card)
+PACINGS = ("stepped", "wall")
 MESSAGES = {
     ERR_CHANNEL: "Physical channel specified does not exist on this device.",
     ERR_DEVICE: "Device identifier is invalid.",
@@ -177,14 +188,20 @@ class Card:
         wiring of the card's channels.
     clock : callable, optional
         The monotonic clock (s).
+    pacing : {"stepped", "wall"}, optional
+        How the sample clock ticks: at each timed read (``"stepped"``), or at the task's rate
+        on ``clock`` (``"wall"``).
     """
 
-    def __init__(self, cfg, clock=time.monotonic):
+    def __init__(self, cfg, clock=time.monotonic, pacing: str = "stepped"):
         from ..simulation.member import Member
         from .device import SimulatedArm
 
         if cfg.device.daq is None:
             raise ValueError("device.daq: the DAQ twin needs the card's channel map ([device.daq])")
+        if pacing not in PACINGS:
+            raise ValueError(f"--clock: one of {', '.join(PACINGS)}, got {pacing!r}")
+        self.pacing = pacing
         self.cfg, self.daq = cfg, cfg.device.daq
         self.device = self.daq.device
         self.mem = Member(cfg)
@@ -316,7 +333,9 @@ class Card:
             if t.timed and not self.running:
                 self.rate = t.rate
                 self.running = True
-                self.thread = threading.Thread(target=self._run_clock, name="daq-sample-clock", daemon=True)
+                # stepped: the reads tick the clock, and a thread keeps the watchdog's wall time
+                run = self._run_clock if self.pacing == "wall" else self._run_watchdog
+                self.thread = threading.Thread(target=run, name="daq-sample-clock", daemon=True)
                 self.thread.start()
             if t.kind == "ai":
                 t.last_read = self.samples
@@ -370,6 +389,9 @@ class Card:
             raise DaqmxError(ERR_NOT_STARTED, f"Task Name: {t.name}")
         idx = [int(c.split("ai")[1]) for c in t.channels]
         with self.lock:
+            if t.timed and self.pacing == "stepped" and self.running:
+                self._tick()  # the read asks for the next sample: the card takes it now
+                self.lock.notify_all()
             if t.timed:
                 until = self.clock() + (timeout if timeout >= 0 else 1e9)
                 while self.samples <= t.last_read and self.running:
@@ -462,20 +484,21 @@ class Card:
                 self.late += 1
                 t_next = now + period
 
+    def _run_watchdog(self) -> None:
+        """The stepped clock's watchdog on the wall clock, every millisecond: a controller that
+        stops reading stops the arm's time too, but not the watchdog's."""
+        while True:
+            time.sleep(1e-3)
+            with self.lock:
+                if not self.running:
+                    self.lock.notify_all()
+                    return
+                self._watchdog(self.clock())
+
     def _tick(self) -> None:
         """One sample clock edge (under the lock): the watchdog, the outputs written since the
         last edge, one period of the arm with them held, the inputs sampled."""
-        now = self.clock()
-        wd = [w for w in self.tasks.values() if w.kind == "watchdog" and w.started and w.timeout > 0]
-        if wd and not self.expired and any(now - self.wd_reset > w.timeout for w in wd):
-            self.expired = True
-            for w in wd:
-                for c, v in w.expiration.items():
-                    self.ao[int(c.split("ao")[1])] = v
-            self.ao_next = {n: v for n, v in self.ao_next.items() if not self._guarded(f"{self.device}/ao{n}")}
-            self.events.append(
-                f"watchdog expired after {now - self.wd_reset:.3f} s: outputs at their expiration states"
-            )
+        self._watchdog(self.clock())
         for n, v in self.ao_next.items():
             self.ao[n] = v
         self.ao_next.clear()
@@ -486,6 +509,20 @@ class Card:
         self.arm.step(self.samples, pressures, (0.0, 0.0), (0.0, 0.0), vented)
         self._sense()
         self.samples += 1
+
+    def _watchdog(self, now: float) -> None:
+        """Expire the watchdog (under the lock) once ``timeout`` s passed since its last reset:
+        every guarded output at its expiration state at once, and writes to them refused."""
+        wd = [w for w in self.tasks.values() if w.kind == "watchdog" and w.started and w.timeout > 0]
+        if wd and not self.expired and any(now - self.wd_reset > w.timeout for w in wd):
+            self.expired = True
+            for w in wd:
+                for c, v in w.expiration.items():
+                    self.ao[int(c.split("ao")[1])] = v
+            self.ao_next = {n: v for n, v in self.ao_next.items() if not self._guarded(f"{self.device}/ao{n}")}
+            self.events.append(
+                f"watchdog expired after {now - self.wd_reset:.3f} s: outputs at their expiration states"
+            )
 
     def _wiring(self) -> None:
         """The channel map as index and scale arrays, once: what each tick's sampling uses."""
@@ -819,9 +856,11 @@ class DaqTwin:
         ``127.0.0.1`` (the twin serves this machine only).
     log : callable, optional
         Where events are printed.
+    pacing : {"stepped", "wall"}, optional
+        How the card's sample clock ticks (:class:`Card`).
     """
 
-    def __init__(self, cfg, port: int, host: str = "127.0.0.1", log=print):
+    def __init__(self, cfg, port: int, host: str = "127.0.0.1", log=print, pacing: str = "stepped"):
         import grpc
 
         if host not in ("127.0.0.1", "localhost"):
@@ -829,7 +868,7 @@ class DaqTwin:
         if not 0 <= port <= 65535:
             raise ValueError(f"--port: must be in 0..65535, got {port}")
         _, pbg = _service()
-        self.card = Card(cfg)
+        self.card = Card(cfg, pacing=pacing)
         self.log = log
         # one worker per call in flight: a read blocks until the next sample clock
         self.server = grpc.server(futures.ThreadPoolExecutor(max_workers=8))
@@ -850,7 +889,9 @@ class DaqTwin:
             Asked every 50 ms; True ends the serving (a Ctrl-C, a SIGTERM).
         """
         self.server.start()
-        self.log(f"DAQ twin: {self.card.device} ({PRODUCT}) on grpc 127.0.0.1:{self.port}")
+        self.log(
+            f"DAQ twin: {self.card.device} ({PRODUCT}), sample clock {self.card.pacing}, on grpc 127.0.0.1:{self.port}"
+        )
         seen = 0
         end = None if duration is None else time.monotonic() + duration
         try:

@@ -93,7 +93,18 @@ class Command:
 
 
 class Device(ABC):
-    """What the real-time loop needs from an arm."""
+    """What the real-time loop needs from an arm.
+
+    Attributes
+    ----------
+    paced : bool
+        False (the default): the loop keeps its own deadlines on the wall clock and ``read``
+        returns at once with the newest sample. True: ``read`` blocks until the device's
+        clock takes its next sample (a hardware-timed DAQ), and the loop runs on that clock
+        instead of its own; samples the device took between two reads are its late cycles.
+    """
+
+    paced = False
 
     @abstractmethod
     def open(self) -> None: ...
@@ -126,6 +137,17 @@ class Device(ABC):
         k : int
             The trial (1-based).
         """
+
+    def describe(self) -> dict:
+        """What the session ran on, for its ``summary.json``.
+
+        Returns
+        -------
+        dict
+            ``backend`` (the device's kind) and whatever else names the hardware (an address,
+            a card); the default names the class.
+        """
+        return {"backend": type(self).__name__}
 
     def warm_up(self) -> None:  # noqa: B027 (optional hook)
         """Called before the session's first deadline, before ``open``: load whatever the
@@ -346,6 +368,16 @@ class SimulatedDevice(Device):
 
     def open(self) -> None:
         self.opened = True
+
+    def describe(self) -> dict:
+        """For the session's ``summary.json``.
+
+        Returns
+        -------
+        dict
+            ``{"backend": "simulated"}``: the configuration's own arm, in this process.
+        """
+        return {"backend": "simulated"}
 
     def warm_up(self) -> None:
         self.arm.warm_up()
@@ -730,6 +762,16 @@ class UdpDevice(Device):
 
     def write(self, command: Command) -> None:
         self._send(command.mode, command.trial, command.sample, command.values.tolist())
+
+    def describe(self) -> dict:
+        """The rig's address, for the session's ``summary.json``.
+
+        Returns
+        -------
+        dict
+            ``{"backend": "udp", "url": ...}``.
+        """
+        return {"backend": "udp", "url": self.url}
 
     def link_report(self) -> dict:
         """Packets each way: sensor packets the rig numbered vs those that arrived valid, commands

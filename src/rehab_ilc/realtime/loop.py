@@ -44,7 +44,7 @@ from .clock import PriorityError, check_priority, empty_loop, realtime_priority,
 from .device import M_PRESSURE, M_TORQUE, M_VENT, Command, DeviceError, Measurement, latch_cause
 from .packets import F_LATCHED
 from .recording import FIELD, PHASES, Recorder
-from .supervisor import HOLD, STOPPED, Supervisor
+from .supervisor import HOLD, STOPPED, VENT, Supervisor
 
 if TYPE_CHECKING:
     from ..simulation.result import TrialLog
@@ -215,6 +215,8 @@ class RealtimeSession:
         self.cfg = cfg
         self.device = device
         self.realtime = realtime
+        # a device whose read waits for its clock's next sample paces the loop (Device.paced)
+        self.paced = realtime and bool(getattr(device, "paced", False))
         self.progress = progress
         self.home = home
         self.stop_hold = stop_hold
@@ -244,6 +246,7 @@ class RealtimeSession:
         self.last_meas: Measurement | None = None
         self.acted_seq: int | None = None  # the device sample the last cycle acted on (late_policy "device")
         self.last_command: Command | None = None
+        self.device_failure: str | None = None  # a read's DeviceError, stopped on in the cycle
         self.lsl: LslOutlet | None = None
         self.lsl_report: dict | None = None
         self.preflight: dict | None = None
@@ -344,6 +347,9 @@ class RealtimeSession:
         if not self.realtime:
             self.t0 = 0.0
             return
+        if self.paced:  # the device's reads pace the loop: no deadlines of its own to align
+            self.t0 = time.perf_counter()
+            return
         first = self.device.read()
         end = time.perf_counter() + 0.5
         while time.perf_counter() < end:
@@ -395,15 +401,31 @@ class RealtimeSession:
 
         Wait for the deadline, read (:meth:`_read`), count the samples to skip
         (:meth:`_skips`), check and command (:meth:`_command`), write, then account for the
-        timing (:meth:`_time`) and record the cycle (:meth:`_record`)."""
-        deadline = self.t0 + self.cycle * self.dt
-        start = self._wait(deadline)
-        lateness = start - deadline
-        meas, t_read, cpu_start = self._read(deadline, start)
+        timing (:meth:`_time`) and record the cycle (:meth:`_record`). On a device that paces
+        the loop (:attr:`Device.paced`) the cycle starts at once and waits in the read for the
+        device's next sample; it is late by the samples the device took since the last one
+        acted on."""
+        if self.paced:
+            deadline = start = time.perf_counter()
+            meas, t_read, cpu_start = self._read(deadline, start)
+            # the cycle's deadline was the sample's arrival: its command is due a period after
+            deadline = t_read
+            lateness = self.dt * self._unseen(meas)
+        else:
+            deadline = self.t0 + self.cycle * self.dt
+            start = self._wait(deadline)
+            lateness = start - deadline
+            meas, t_read, cpu_start = self._read(deadline, start)
         passed, skipped, new_sample = self._skips(lateness, meas)
         sample += skipped
+        if self.device_failure is not None:  # the read failed: a protective stop, vented
+            self.supervisor.stop(self.cycle, trial, sample, self.device_failure, VENT)
+            self.device_failure = None
         cmd = self._command(trial, sample, meas, skipped, new_sample, law)
-        self.device.write(cmd)
+        try:
+            self.device.write(cmd)
+        except DeviceError as err:
+            self.supervisor.stop(self.cycle, trial, sample, f"the device refused the command: {err}", VENT)
         self.last_command = cmd
         end = time.perf_counter() if self.realtime else deadline
         # compute: from the read that brought this cycle's sample to the command sent (read ->
@@ -417,10 +439,10 @@ class RealtimeSession:
             self.acted_seq = meas.seq
         if self.recorder is not None:
             times = (lateness, compute, device_wait)
-            self._record(self.recorder, phase, (trial, sample), deadline - self.t0, times, meas, cmd, skipped)
+            self._record(self.recorder, phase, (trial, sample), self._since_t0(deadline), times, meas, cmd, skipped)
         if self.lsl is not None:
             state = SUPERVISOR_CODES[self.supervisor.state]
-            self.lsl.push(deadline - self.t0, meas, cmd, PHASES[phase], trial, sample, state)
+            self.lsl.push(self._since_t0(deadline), meas, cmd, PHASES[phase], trial, sample, state)
         # the deadlines stay on the wall clock's grid (the device's samples come on it too); the
         # trial's samples advance by what the device took
         self.cycle += 1 + passed
@@ -431,12 +453,31 @@ class RealtimeSession:
             return meas, -1
         return meas, skipped
 
+    def _since_t0(self, deadline: float) -> float:
+        """The cycle's time (s since t0): its deadline's, or on a device that paces the loop its
+        place on the device's clock (its cycle count)."""
+        return self.cycle * self.dt if self.paced or self.t0 is None else deadline - self.t0
+
+    def _unseen(self, meas: Measurement | None) -> int:
+        """The samples the device took between the one the loop last acted on and ``meas``."""
+        if meas is None or self.acted_seq is None:
+            return 0
+        return max(0, meas.seq - self.acted_seq - 1)
+
     def _read(self, deadline: float, start: float) -> tuple[Measurement | None, float, float]:
         """The device's sample, ``(meas, t_read, cpu_start)``: when the device's sample is late
         (the one of the last cycle again), waited for up to half a period before the supervisor
         calls it stale; ``t_read`` (s, perf_counter) the read that brought it."""
         t_read, cpu_start = start, time.thread_time()
-        meas = self.device.read()
+        try:
+            meas = self.device.read()
+        except DeviceError as err:
+            # a device that cannot give a sample (a sensor at its rail, a card gone): the cycle
+            # stops the arm with the device's reason, and the session keeps what it recorded
+            self.device_failure = f"the device failed: {err}"
+            return None, time.perf_counter(), cpu_start
+        if self.paced:  # the read waited for the device's next sample
+            return meas, time.perf_counter(), cpu_start
         if self.realtime and meas is not None and self.last_meas is not None and meas.seq == self.last_meas.seq:
             wait_until = deadline + 0.5 * self.dt
             while meas.seq == self.last_meas.seq and time.perf_counter() < wait_until:
@@ -449,6 +490,11 @@ class RealtimeSession:
         that passed meanwhile (a pause), of them the samples the law skips (``realtime.late_policy``),
         and whether the device took a sample since the one the law last ran on."""
         policy = self.cfg.realtime.late_policy
+        if self.paced:
+            # on the device's clock the deadlines that passed are the samples it took unseen
+            passed = self._unseen(meas) if policy != "run" else 0
+            new_sample = meas is None or self.acted_seq is None or meas.seq != self.acted_seq
+            return passed, passed, new_sample
         passed = int(lateness // self.dt) if self.realtime and lateness > self.dt and policy != "run" else 0
         skipped = passed if policy == "skip" else 0
         new_sample = True
@@ -500,7 +546,9 @@ class RealtimeSession:
         self.timing["lateness_us"].append(lateness * 1e6)
         if lateness > 0.5 * self.dt:
             self.timing["late"] += 1
-        if end > deadline + self.dt:
+        # on a device that paces the loop, a deadline missed is a sample the device took that
+        # no command answered (counted as passed); the wall clock is not the device's
+        if end > deadline + self.dt and not self.paced:
             self.timing["missed"] += 1
 
     def _record(self, recorder: Recorder, phase: str, at: tuple, t: float, times: tuple, meas, cmd, skipped: int):
@@ -783,9 +831,9 @@ class RealtimeSession:
                 f"until it is cleared: once the arm and the patient are checked, rehab-ilc rig reset --rig {url}"
             )
         # late_policy "device" counts what the device took since, from the very first cycle
-        # (whose sample is this one or a later)
+        # (whose sample is this one or a later; on a device that paces the loop, the next one)
         self.last_meas = meas
-        self.acted_seq = None if meas is None else meas.seq - 1
+        self.acted_seq = None if meas is None else meas.seq - (0 if self.paced else 1)
         return meas
 
     def _learn(self, k: int, pending: _Pending, meas) -> None:
@@ -800,6 +848,9 @@ class RealtimeSession:
         if meas is not None and meas.truth is not None:
             lg.qdd[self.last_sample :] = meas.truth[14:16]
         _fill_gaps(lg.qdd)  # rows of q'' a late first cycle left: the next one known
+        if not self.truth_seen:
+            # a real arm measures no q'': the measured rates differentiated, for the metrics
+            lg.qdd[:] = np.gradient(lg.x[:, 2:4], self.dt, axis=0)
         t0 = time.perf_counter()
         taught = rt.max_late_samples is None or pending.late <= rt.max_late_samples
         mask = pending.mask
@@ -836,7 +887,8 @@ class RealtimeSession:
         Returns
         -------
         dict
-            The period, the cycles, the supervisor's state and stop reason, the learning steps'
+            The period, the cycles, the device (its backend and address), the supervisor's
+            state and stop reason, the learning steps'
             times (ms), the trials and samples not learned from, the late and skipped samples per
             trial; once cycles ran in real time, percentiles of the compute, CPU and device-wait
             times and of the jitter (us) and the late, missed and skipped counts; the LSL
@@ -851,7 +903,11 @@ class RealtimeSession:
             "period_s": self.dt,
             "cycles": self.cycle,
             "realtime": self.realtime,
-            "metrics_from": "true state (simulated device)" if self.truth_seen else "measurements",
+            # what the session ran on (Device.describe) and whose clock paced it
+            "device": {**self.device.describe(), "paced_by": "device" if self.paced else "loop"},
+            "metrics_from": "true state (simulated device)"
+            if self.truth_seen
+            else "measurements (q'' from the measured rates)",
             "supervisor": self.supervisor.state,
             "stop_reason": self.supervisor.reason,
             "learning_ms": [round(v, 3) for v in self.learning_ms],

@@ -1,5 +1,6 @@
 """``rehab-ilc rig serve`` in its own process on a free port, for tests that run sessions
-against the rig over UDP on loopback (not for applications)."""
+against the rig over UDP on loopback, or against the DAQ twin over NI's gRPC protocol (not for
+applications)."""
 
 import re
 import subprocess
@@ -20,6 +21,10 @@ class Rig:
         ``dotted.key=value`` items, each passed as ``--set``.
     preset : str, optional
         The server's ``--preset``.
+    as_ : {"udp", "daq"}, optional
+        ``--as``: the project's rig (``udp://`` URL) or the DAQ twin (``daq://`` URL).
+    extra : sequence of str, optional
+        More arguments of ``rig serve`` (e.g. ``["--clock", "wall"]``).
 
     Raises
     ------
@@ -27,8 +32,10 @@ class Rig:
         The server did not report where it serves within 60 s (the message holds its lines).
     """
 
-    def __init__(self, *overrides, preset="impedance"):
+    def __init__(self, *overrides, preset="impedance", as_="udp", extra=()):
         args = [sys.executable, "-m", "rehab_ilc.cli", "rig", "serve", "--preset", preset, "--port", "0"]
+        args += ["--as", as_, *extra]
+        serving = r"serving: udp://127\.0\.0\.1:(\d+)" if as_ == "udp" else r"on grpc 127\.0\.0\.1:(\d+)"
         for o in overrides:
             args += ["--set", o]
         self.proc = subprocess.Popen(args, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
@@ -39,7 +46,7 @@ class Rig:
         def pump():
             for line in self.proc.stderr:
                 self.lines.append(line.rstrip())
-                m = re.search(r"serving: udp://127\.0\.0\.1:(\d+)", line)
+                m = re.search(serving, line)
                 if m:
                     self.port = int(m.group(1))
                     ready.set()
@@ -48,7 +55,7 @@ class Rig:
         if not ready.wait(60):
             self.kill()
             raise RuntimeError("rig did not start: " + "\n".join(self.lines))
-        self.url = f"udp://127.0.0.1:{self.port}"
+        self.url = f"{as_}://127.0.0.1:{self.port}"
 
     def wait_for(self, pattern, timeout=5.0):
         """The first collected line that matches ``pattern``, waiting for it to come.

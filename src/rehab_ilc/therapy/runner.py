@@ -232,7 +232,8 @@ class RigBackend:
     Parameters
     ----------
     url : str, optional
-        The rig's address, ``udp://HOST:PORT``.
+        The arm's address, as ``rig run --rig`` takes it (:mod:`rehab_ilc.realtime.backends`):
+        ``udp://127.0.0.1:PORT``, ``daq://127.0.0.1:PORT``, ``daq://local``.
     key_file : str, optional
         The rig's key; default where ``rig serve`` put it.
     device : callable, optional
@@ -311,14 +312,15 @@ class RigBackend:
             The supervisor stopped the arm (other than a range-of-motion move's stop on the
             force threshold), or the device failed (latched, gone, never answered).
         """
-        from ..realtime.device import DeviceError, UdpDevice
+        from ..realtime.backends import open_device
+        from ..realtime.device import DeviceError
         from ..realtime.loop import RealtimeSession
 
         if self.make is not None:
             device = self.make(cfg)
         else:
             assert self.url is not None  # the constructor asks for one of the two
-            device = UdpDevice(self.url, cfg, key_file=self.key_file, limits=limits)
+            device = open_device(self.url, cfg, key_file=self.key_file, limits=limits)
         holder: dict[str, Any] = {}
 
         def progress(k, metrics):

@@ -1,0 +1,330 @@
+"""The conformance suite every device passes: the simulated arm in process, the project's rig
+over UDP, and the NI-DAQmx backend through NI's client on the DAQ twin. A new backend is
+accepted when it passes these with a harness of its own (how to start its twin, how the twin
+sees the actuators, how to let its clock run).
+
+What each device must do: leave the arm vented when it opens; count samples its clock took,
+not reads; vent within its watchdog time when the controller stops (a device with a process
+or hardware of its own); take ``safe_state()`` twice, and after ``close()``, without raising;
+and in a session, each fault (a sensor stuck, samples dropped, latency added, a measurement
+past its channel's range) ends in a protective stop whose reason is recorded."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from rehab_ilc.io.config import load_config
+from rehab_ilc.realtime import packets
+from rehab_ilc.realtime.device import Command, Device, Measurement, SimulatedDevice
+from rehab_ilc.realtime.loop import RealtimeSession
+
+# wide enough limits that a pause of this shared machine does not stop a session before the
+# fault does; the watchdog long enough for the suite's load
+BASE = [
+    "simulation.iterations=2",
+    "realtime.preflight=0",
+    "realtime.home_time=0.3",
+    "realtime.rest=0.3",
+    "realtime.run_up=0.3",
+    "realtime.run_down=0",
+    "safety.stale_cycles=20",
+    "safety.max_skipped_samples=50",
+    # the force limit wider, the controller's yield where the preset has it (36 N)
+    "safety.max_contact_force=60",
+    "safety.yield_fraction=0.6",
+]
+WATCHDOG = 0.3
+HOLD = np.array([1.5, 1.5, 1.0, 1.0])  # bar: antagonists alike, the arm stays near its posture
+
+
+class SimulatedHarness:
+    """The simulation in process: no twin, its clock steps on each write, no watchdog (the
+    controller's process is the device's)."""
+
+    name = "simulated"
+    watchdog = None
+    realtime = False  # its sessions run back to back
+
+    def __init__(self):
+        self.cfg = load_config(preset="impedance-pam", overrides=BASE)
+
+    def device(self) -> Device:
+        return SimulatedDevice(self.cfg, reset_each_trial=False)
+
+    def vented(self, dev) -> bool:
+        return dev.vented
+
+    def let_samples_pass(self, dev, n: int) -> None:
+        for _ in range(n):  # the device's clock is its writes
+            dev.write(Command(packets.M_VENT, np.zeros(4)))
+
+    def session_device(self, fault: str) -> Device:
+        return self.device()
+
+    def vented_at_the_end(self, dev) -> bool:
+        return dev.vented
+
+    def close(self) -> None:
+        pass
+
+
+class UdpHarness:
+    """The project's rig in its own process (``rig serve``), over the authenticated UDP link."""
+
+    name = "udp"
+    watchdog = WATCHDOG
+    realtime = True
+
+    def __init__(self):
+        from rehab_ilc.testing.rig import Rig
+
+        self.rig = Rig(*BASE, f"realtime.watchdog={WATCHDOG}", preset="impedance-pam")
+        self.cfg = load_config(preset="impedance-pam", overrides=BASE)
+
+    def device(self) -> Device:
+        from rehab_ilc.realtime.device import UdpDevice
+
+        return UdpDevice(self.rig.url, self.cfg)
+
+    def vented(self, dev) -> bool:
+        m = _newest(dev)  # the rig's own word, in its sensor packet
+        return bool(m.flags & packets.F_VENTED)
+
+    def let_samples_pass(self, dev, n: int) -> None:
+        time.sleep(n * self.cfg.simulation.dt)
+
+    def session_device(self, fault: str) -> Device:
+        return self.device()
+
+    def vented_at_the_end(self, dev) -> bool:
+        # the session closed its link: the rig's own word, to the next controller that asks
+        probe = self.device()
+        probe.open()
+        try:
+            return self.vented(probe)
+        finally:
+            probe.close()
+
+    def close(self) -> None:
+        self.rig.kill()
+
+
+class DaqHarness:
+    """NidaqmxDevice through NI's client library on the DAQ twin (in process, its sample clock
+    on the wall clock as a real card's)."""
+
+    name = "daq"
+    watchdog = WATCHDOG
+    realtime = True
+
+    def __init__(self):
+        pytest.importorskip("nidaqmx")
+        from rehab_ilc.realtime.daq_twin import DaqTwin
+
+        self.cfg = load_config(preset="impedance-pam", overrides=[*BASE, f"device.daq.watchdog={WATCHDOG}"])
+        self.twin = DaqTwin(self.cfg, port=0, log=lambda *_: None, pacing="wall")
+        self.twin.server.start()
+        self.stepped: DaqTwin | None = None
+        self.card = self.twin.card
+
+    def device(self) -> Device:
+        from rehab_ilc.realtime.daq import NidaqmxDevice
+
+        return NidaqmxDevice(self.cfg, address=f"127.0.0.1:{self.twin.port}")
+
+    def session_device(self, fault: str) -> Device:
+        """A session's device: on a twin whose clock steps with the reads (a session at 1 kHz
+        through gRPC calls of a few ms keeps the card's time only so: docs/daq.md), but for
+        added latency, which is a fault only of a clock that runs on: the wall clock's."""
+        from rehab_ilc.realtime.daq import NidaqmxDevice
+        from rehab_ilc.realtime.daq_twin import DaqTwin
+
+        if fault == "latency":
+            return self.device()
+        self.stepped = DaqTwin(self.cfg, port=0, log=lambda *_: None, pacing="stepped")
+        self.stepped.server.start()
+        self.card = self.stepped.card
+        return NidaqmxDevice(self.cfg, address=f"127.0.0.1:{self.stepped.port}")
+
+    def vented(self, dev) -> bool:
+        card = self.card
+        with card.lock:  # the card's outputs themselves
+            return all(card.ao[n] == self.cfg.device.daq.valves.vent for n in card.valve_ao)
+
+    def let_samples_pass(self, dev, n: int) -> None:
+        time.sleep(n * self.cfg.simulation.dt)
+
+    def vented_at_the_end(self, dev) -> bool:
+        return self.vented(dev)
+
+    def close(self) -> None:
+        self.twin.close()
+        if self.stepped is not None:
+            self.stepped.close()
+
+
+HARNESSES = {"simulated": SimulatedHarness, "udp": UdpHarness, "daq": DaqHarness}
+
+
+@pytest.fixture(params=list(HARNESSES))
+def harness(request):
+    """A fresh device's twin for each test: a stop latches the rig, an expired watchdog the card."""
+    h = HARNESSES[request.param]()
+    yield h
+    h.close()
+
+
+def _newest(dev) -> Measurement:
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end:
+        m = dev.read()
+        if m is not None:
+            return m
+        time.sleep(0.001)
+    raise AssertionError("no sample within 2 s")
+
+
+def test_open_leaves_the_arm_vented(harness):
+    dev = harness.device()
+    dev.open()
+    try:
+        _newest(dev)
+        assert harness.vented(dev)
+    finally:
+        dev.close()
+
+
+def test_the_counter_rises_by_samples_not_reads(harness):
+    dev = harness.device()
+    dev.open()
+    try:
+        first = _newest(dev)
+        n = 100
+        harness.let_samples_pass(dev, n)
+        m = dev.read()
+        # by what the clock took meanwhile, not by the one read: on a wall clock, within what a
+        # loaded machine's sleep and a twin's clock thread give
+        assert 0.9 * n <= m.seq - first.seq <= 3 * n + 5, (first.seq, m.seq)
+        again = dev.read() if not harness.realtime else None
+        if again is not None:  # a device without a clock of its own: a read takes no sample
+            assert again.seq == m.seq
+    finally:
+        dev.close()
+
+
+def test_a_stopped_controller_leaves_the_arm_vented_within_the_watchdog(harness):
+    if harness.watchdog is None:
+        pytest.skip("in process: the controller's stop is the device's own (no watchdog to trip)")
+    dev = harness.device()
+    dev.open()
+    try:
+        for _ in range(30):  # the controller runs the muscles
+            _newest(dev)
+            dev.write(Command(packets.M_PRESSURE, HOLD))
+            time.sleep(harness.cfg.simulation.dt)
+        assert not harness.vented(dev)
+        stopped = time.monotonic()  # ... and stops: no read, no write, no reset
+        while not harness.vented(dev) and time.monotonic() - stopped < 3.0:
+            time.sleep(0.005)
+        took = time.monotonic() - stopped
+        assert harness.vented(dev), "not vented 3 s after the controller stopped"
+        assert took < harness.watchdog + 0.15, took  # the watchdog's time, and a margin for this machine
+    finally:
+        dev.close()
+
+
+def test_safe_state_twice_and_after_close_does_not_raise(harness):
+    dev = harness.device()
+    dev.open()
+    _newest(dev)
+    dev.write(Command(packets.M_PRESSURE, HOLD))
+    dev.safe_state()
+    dev.safe_state()
+    dev.close()
+    dev.safe_state()
+
+
+class Faulty(Device):
+    """Another device with a fault from its ``at``-th read on (early in the homing, while the
+    arm still rests on its brakes, so that on a clock the loop cannot follow, the DAQ twin's
+    wall clock through gRPC, the fault's stop comes before the arm's own): its sensor stuck (the same sample
+    again and again), samples dropped (its counter jumps), latency added, or an angle past the
+    sensor's range (a reading the arm cannot be at). The fault is the device's; the stop is the
+    session's supervisor's."""
+
+    def __init__(self, inner: Device, fault: str, at: int = 20):
+        self.inner, self.fault, self.at, self.reads = inner, fault, at, 0
+        self.paced = inner.paced
+        self.held: Measurement | None = None
+
+    def open(self):
+        self.inner.open()
+
+    def warm_up(self):
+        self.inner.warm_up()
+
+    def start_trial(self, k):
+        self.inner.start_trial(k)
+
+    def read(self):
+        m = self.inner.read()
+        if m is None:
+            return m
+        self.reads += 1
+        if self.reads < self.at:
+            return m
+        if self.fault == "stuck":
+            self.held = self.held or m
+            return self.held
+        if self.fault == "dropped":
+            m.seq += 100 * (self.reads - self.at + 1)  # a hundred samples lost a read
+        elif self.fault == "latency":
+            time.sleep(0.04)  # 40 control periods a read
+        elif self.fault == "range":
+            m.q = m.q + np.array([0.0, 10.0])  # the elbow 10 rad away
+            if m.raw is not None:
+                m.raw[1] += 10.0
+        return m
+
+    def write(self, command):
+        self.inner.write(command)
+
+    def safe_state(self):
+        self.inner.safe_state()
+
+    def close(self):
+        self.inner.close()
+
+    def describe(self):
+        return self.inner.describe()
+
+
+# each fault and the words of the stops it may end in: the controller's supervisor's, or (a
+# device with limits of its own, the rig) the device's own protective stop, which it reports
+FAULTS = {
+    "stuck": ("stale",),
+    "dropped": ("samples behind the device",),
+    "latency": ("the loop would act on the arm too late", "the device vented on the limits it enforces"),
+    "range": ("joint 2 angle",),
+}
+
+
+@pytest.mark.parametrize("fault", list(FAULTS))
+def test_each_fault_ends_in_a_protective_stop_with_its_reason_recorded(harness, fault, tmp_path):
+    if fault == "latency" and not harness.realtime:
+        pytest.skip("a device without a clock: a latency is no later than the loop")
+    dev = Faulty(harness.session_device(fault), fault)
+    # a short hold after the stop: under added latency each of its cycles takes the latency too
+    session = RealtimeSession(harness.cfg, dev, out_dir=tmp_path, realtime=harness.realtime, stop_hold=0.05)
+    result = session.run()
+    rt = result.realtime
+    assert rt["supervisor"] == "stopped", (fault, rt["stop_reason"])
+    assert any(words in rt["stop_reason"] for words in FAULTS[fault]), rt["stop_reason"]
+    recorded = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+    stops = [e for e in recorded if e["event"] == "protective_stop"]
+    assert stops and stops[0]["detail"] == rt["stop_reason"]  # the reason, in the session's record
+    assert harness.vented_at_the_end(dev.inner)
