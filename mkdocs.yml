@@ -25,6 +25,7 @@ nav:
   - Therapy sessions: therapy.md
   - The real-time loop: realtime.md
   - The NI-DAQmx backend: daq.md
+  - The CANopen backend: canopen.md
   - Configuration: configuration.md
   - Outputs: outputs.md
   - Decisions on the paper: decisions.md

@@ -699,7 +699,8 @@ app.add_typer(rig_app, name="rig")
 _RIG_URL = "udp://127.0.0.1:47800"
 _ARM_URL_HELP = (
     "Where the arm is: udp://127.0.0.1:PORT (the rig), daq://127.0.0.1:PORT (an NI gRPC device server, "
-    "e.g. `rig serve --as daq`) or daq://local (this machine's NI-DAQmx driver)."
+    "e.g. `rig serve --as daq`), daq://local (this machine's NI-DAQmx driver) or canopen://INTERFACE/CHANNEL "
+    "(CiA 402 drives through python-can; canopen://virtual/NAME: the CANopen twin in this process)."
 )
 
 

@@ -11,6 +11,7 @@ _REALTIME_MODULES = {
     "test_recording.py",
     "test_daq.py",
     "test_conformance.py",
+    "test_canopen.py",
 }
 
 

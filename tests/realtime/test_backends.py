@@ -14,6 +14,7 @@ from rehab_ilc.realtime.backends import RigUrl, open_device, parse_url
         ("udp://localhost:9", RigUrl("udp", "127.0.0.1:9", "udp://localhost:9")),
         ("daq://127.0.0.1:31763", RigUrl("daq", "127.0.0.1:31763", "daq://127.0.0.1:31763")),
         ("daq://local", RigUrl("daq", None, "daq://local")),
+        ("canopen://socketcan/can0", RigUrl("canopen", "socketcan/can0", "canopen://socketcan/can0")),
     ],
 )
 def test_each_scheme_names_its_backend_and_address(url, parsed):
@@ -23,7 +24,8 @@ def test_each_scheme_names_its_backend_and_address(url, parsed):
 @pytest.mark.parametrize(
     ("url", "words"),
     [
-        ("127.0.0.1:47800", "expected udp://127.0.0.1:PORT, daq://127.0.0.1:PORT or daq://local"),
+        ("127.0.0.1:47800", "expected udp://127.0.0.1:PORT, daq://127.0.0.1:PORT, daq://local or canopen://"),
+        ("canopen://socketcan", "expected canopen://INTERFACE/CHANNEL"),
         ("tcp://127.0.0.1:1", "expected udp://"),
         ("daq://10.0.0.5:31763", "a DAQ device server on 127.0.0.1 only"),
         ("daq://127.0.0.1:port", "port must be an integer"),

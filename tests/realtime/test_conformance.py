@@ -167,7 +167,50 @@ class DaqHarness:
             self.stepped.close()
 
 
-HARNESSES = {"simulated": SimulatedHarness, "udp": UdpHarness, "daq": DaqHarness}
+class CanopenHarness:
+    """CanopenDevice through canopen and python-can, on the virtual bus with the twin's CiA 402
+    drives (in process: python-can's virtual bus is the process's)."""
+
+    name = "canopen"
+    watchdog = None  # set below: the drives' heartbeat consumer
+    realtime = True
+
+    def __init__(self):
+        pytest.importorskip("canopen")
+        from rehab_ilc.realtime.canopen_twin import DriveTwin
+
+        self.cfg = load_config(preset="robust", overrides=[*BASE[:-2], "device.canopen.heartbeat_timeout=0.5"])
+        self.watchdog = self.cfg.device.canopen.heartbeat_timeout
+        self.channel = f"conformance-{id(self)}"
+        self.twin = DriveTwin(self.cfg, self.channel)
+
+    def device(self) -> Device:
+        from rehab_ilc.realtime.canopen import CanopenDevice
+
+        return CanopenDevice(self.cfg, "virtual", self.channel)
+
+    def session_device(self, fault: str) -> Device:
+        return self.device()
+
+    def vented(self, dev) -> bool:
+        return self.twin.torque_off()  # the drives' own state: no torque
+
+    def let_samples_pass(self, dev, n: int) -> None:
+        for _ in range(n):  # the bus's clock is the controller's SYNC
+            dev.write(Command(packets.M_VENT, np.zeros(4)))
+        time.sleep(0.05)
+
+    def stop_controller(self, dev) -> None:
+        dev.heartbeat_task.stop()  # a process that stops, stops its heartbeat too
+
+    def vented_at_the_end(self, dev) -> bool:
+        return self.twin.torque_off()
+
+    def close(self) -> None:
+        self.twin.close()
+
+
+HARNESSES = {"simulated": SimulatedHarness, "udp": UdpHarness, "daq": DaqHarness, "canopen": CanopenHarness}
 
 
 @pytest.fixture(params=list(HARNESSES))
@@ -176,6 +219,13 @@ def harness(request):
     h = HARNESSES[request.param]()
     yield h
     h.close()
+
+
+def _driving(harness) -> Command:
+    """A command that drives the arm, not a vent: set-points for muscles, small torques for motors."""
+    if harness.cfg.actuator.kind == "pam":
+        return Command(packets.M_PRESSURE, HOLD)
+    return Command(packets.M_TORQUE, np.array([0.5, 0.2, 0.0, 0.0]))
 
 
 def _newest(dev) -> Measurement:
@@ -209,8 +259,8 @@ def test_the_counter_rises_by_samples_not_reads(harness):
         # by what the clock took meanwhile, not by the one read: on a wall clock, within what a
         # loaded machine's sleep and a twin's clock thread give
         assert 0.9 * n <= m.seq - first.seq <= 3 * n + 5, (first.seq, m.seq)
-        again = dev.read() if not harness.realtime else None
-        if again is not None:  # a device without a clock of its own: a read takes no sample
+        again = dev.read() if harness.name in ("simulated", "canopen") else None
+        if again is not None:  # a device whose clock is the controller's: a read takes no sample
             assert again.seq == m.seq
     finally:
         dev.close()
@@ -224,10 +274,11 @@ def test_a_stopped_controller_leaves_the_arm_vented_within_the_watchdog(harness)
     try:
         for _ in range(30):  # the controller runs the muscles
             _newest(dev)
-            dev.write(Command(packets.M_PRESSURE, HOLD))
+            dev.write(_driving(harness))
             time.sleep(harness.cfg.simulation.dt)
         assert not harness.vented(dev)
         stopped = time.monotonic()  # ... and stops: no read, no write, no reset
+        getattr(harness, "stop_controller", lambda d: None)(dev)
         while not harness.vented(dev) and time.monotonic() - stopped < 3.0:
             time.sleep(0.005)
         took = time.monotonic() - stopped
@@ -241,7 +292,7 @@ def test_safe_state_twice_and_after_close_does_not_raise(harness):
     dev = harness.device()
     dev.open()
     _newest(dev)
-    dev.write(Command(packets.M_PRESSURE, HOLD))
+    dev.write(_driving(harness))
     dev.safe_state()
     dev.safe_state()
     dev.close()
@@ -308,15 +359,22 @@ class Faulty(Device):
 FAULTS = {
     "stuck": ("stale",),
     "dropped": ("samples behind the device",),
-    "latency": ("the loop would act on the arm too late", "the device vented on the limits it enforces"),
+    # a slow link, or (a read slower still on a loaded machine) one late cycle too many samples behind
+    "latency": (
+        "the loop would act on the arm too late",
+        "samples behind the device",
+        "the device vented on the limits it enforces",
+    ),
     "range": ("joint 2 angle",),
 }
 
 
 @pytest.mark.parametrize("fault", list(FAULTS))
 def test_each_fault_ends_in_a_protective_stop_with_its_reason_recorded(harness, fault, tmp_path):
-    if fault == "latency" and not harness.realtime:
-        pytest.skip("a device without a clock: a latency is no later than the loop")
+    if fault == "latency" and harness.name in ("simulated", "canopen"):
+        # the in-process arm and the CANopen twin's drives step with the controller's commands
+        # (SYNCs): a latency delays the arm's time with the controller's
+        pytest.skip("a device whose clock is the controller's: a latency is no later than the loop")
     dev = Faulty(harness.session_device(fault), fault)
     # a short hold after the stop: under added latency each of its cycles takes the latency too
     session = RealtimeSession(harness.cfg, dev, out_dir=tmp_path, realtime=harness.realtime, stop_hold=0.05)

@@ -588,6 +588,9 @@ CASES = [
 
 # the NI-DAQmx card's channel map: how the real-time device reaches the arm, not the simulation
 DAQ_WIRING = "the NI-DAQmx card's wiring, read by the DAQ device and its twin only: tests/realtime/test_daq.py"
+CANOPEN_WIRING = (
+    "the CANopen drives' wiring, read by the CANopen device and its twin only: tests/realtime/test_canopen.py"
+)
 
 # keys that change no result, each with why, and where what they do is tested instead
 EXEMPT = {
@@ -630,6 +633,12 @@ EXEMPT = {
     "device.daq.velocities.range": DAQ_WIRING,
     "device.daq.velocities.per_volt": DAQ_WIRING,
     "device.daq.velocities.offset": DAQ_WIRING,
+    **{
+        f"device.canopen.{k}": CANOPEN_WIRING
+        for k in ("nodes", "master", "counts_per_rad", "velocity_per_rad_s", "rated_torque")
+    },
+    "device.canopen.heartbeat": CANOPEN_WIRING,
+    "device.canopen.heartbeat_timeout": CANOPEN_WIRING,
 }
 
 

@@ -811,14 +811,53 @@ def _check_daq_ranges(cfg) -> None:
                 )
 
 
+NodeId = Annotated[int, Field(ge=1, le=127)]
+
+
+class CanopenConfig(_Section):
+    """``[device.canopen]``: the joints' CiA 402 drives on a CAN bus, for the CANopen backend.
+
+    The two joints' drives (CiA 402, cyclic synchronous torque), their node ids and the
+    scaling of their objects, and the heartbeats that guard the session: every node produces
+    one every ``heartbeat`` s; a drive that hears no heartbeat of the controller (node
+    ``master``) for ``heartbeat_timeout`` s quick-stops, and a drive silent for as long stops
+    the session. Positions (0x6064) are in encoder counts, velocities (0x606C) in the drive's
+    units, torques (0x6071, 0x6077) in thousandths of the rated torque (0x6076)."""
+
+    section: ClassVar[str] = "device.canopen"
+    nodes: Annotated[list[NodeId], Field(min_length=2, max_length=2)] = [1, 2]
+    master: NodeId = 127  # the controller's node id: its heartbeat's COB-ID is 0x700 + master
+    counts_per_rad: PosPair = [651.8986469044033, 651.8986469044033]  # 4096 counts a turn
+    velocity_per_rad_s: PosPair = [1000.0, 1000.0]  # 0x606C units per rad/s (mrad/s)
+    rated_torque: PosPair = [20.0, 20.0]  # N m: 0x6076, the unit of 0x6071 is its thousandth
+    heartbeat: Annotated[float, Field(ge=0.005, le=1.0)] = 0.02  # s, every node's producer time
+    heartbeat_timeout: Annotated[float, Field(ge=0.01, le=5.0)] = 0.2  # s
+
+    @model_validator(mode="after")
+    def _distinct(self):
+        if self.nodes[0] == self.nodes[1] or self.master in self.nodes:
+            raise ValueError(
+                f"device.canopen.nodes: two drives and the controller need three node ids, got nodes "
+                f"{self.nodes} and master {self.master}"
+            )
+        if self.heartbeat_timeout < 2 * self.heartbeat:
+            raise ValueError(
+                f"device.canopen.heartbeat_timeout: at least two heartbeats (2 x device.canopen.heartbeat = "
+                f"{2 * self.heartbeat:g} s), got {self.heartbeat_timeout:g}"
+            )
+        return self
+
+
 class DeviceConfig(_Section):
     """``[device]``: the hardware behind a real-time session's arm, beside the project's UDP rig.
 
     The hardware the arm of a real-time session is behind, where the rig is
-    not the project's own UDP rig: ``[device.daq]``, an NI-DAQmx card's channel map."""
+    not the project's own UDP rig: ``[device.daq]``, an NI-DAQmx card's channel map;
+    ``[device.canopen]``, the joints' CANopen drives."""
 
     section: ClassVar[str] = "device"
     daq: DaqConfig | None = None
+    canopen: CanopenConfig | None = None
 
 
 class Config(_Section):

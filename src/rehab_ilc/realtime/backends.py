@@ -7,6 +7,11 @@
                                NI's, or the DAQ twin of ``rehab-ilc rig serve --as daq``
                                (:class:`~rehab_ilc.realtime.daq.NidaqmxDevice`)
 ``daq://local``                an NI-DAQmx card on this machine's NI-DAQmx driver
+``canopen://INTERFACE/CHAN``   CiA 402 drives on a CAN bus through python-can's INTERFACE
+                               (``socketcan``, ``pcan``, ...) and CHAN (``can0``);
+                               ``canopen://virtual/NAME`` starts the CANopen twin's drives on
+                               python-can's virtual bus in this process
+                               (:class:`~rehab_ilc.realtime.canopen.CanopenDevice`)
 =============================  ================================================================
 
 The session, its supervisor, its recording and its learning are the same on every backend;
@@ -17,9 +22,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .device import Device, parse_rig_url
+from .device import Device, DeviceError, parse_rig_url
 
-SCHEMES = ("udp", "daq")
+SCHEMES = ("udp", "daq", "canopen")
 _LOOPBACK = ("127.0.0.1", "localhost")
 
 
@@ -32,7 +37,8 @@ class RigUrl:
     scheme : str
         One of :data:`SCHEMES`.
     address : str or None
-        ``HOST:PORT`` of the rig or the device server; None for ``daq://local``.
+        ``HOST:PORT`` of the rig or the device server, ``INTERFACE/CHANNEL`` of a CAN bus; None
+        for ``daq://local``.
     url : str
         The URL as given.
     """
@@ -48,7 +54,8 @@ def parse_url(url: str) -> RigUrl:
     Parameters
     ----------
     url : str
-        ``udp://127.0.0.1:PORT``, ``daq://127.0.0.1:PORT`` or ``daq://local``.
+        ``udp://127.0.0.1:PORT``, ``daq://127.0.0.1:PORT``, ``daq://local`` or
+        ``canopen://INTERFACE/CHANNEL``.
 
     Returns
     -------
@@ -63,10 +70,20 @@ def parse_url(url: str) -> RigUrl:
     """
     scheme, sep, rest = url.partition("://")
     if not sep or scheme not in SCHEMES:
-        raise ValueError(f"--rig: expected udp://127.0.0.1:PORT, daq://127.0.0.1:PORT or daq://local, got {url!r}")
+        raise ValueError(
+            "--rig: expected udp://127.0.0.1:PORT, daq://127.0.0.1:PORT, daq://local or "
+            f"canopen://INTERFACE/CHANNEL, got {url!r}"
+        )
     if scheme == "udp":
         udp_host, udp_port = parse_rig_url(url)
         return RigUrl("udp", f"{udp_host}:{udp_port}", url)
+    if scheme == "canopen":
+        interface, _, channel = rest.partition("/")
+        if not interface or not channel or "/" in channel:
+            raise ValueError(
+                f"--rig: expected canopen://INTERFACE/CHANNEL (e.g. canopen://socketcan/can0), got {url!r}"
+            )
+        return RigUrl("canopen", f"{interface}/{channel}", url)
     if rest == "local":
         return RigUrl("daq", None, url)
     host, _, port = rest.rpartition(":")
@@ -120,6 +137,21 @@ def open_device(url: str, cfg, key_file=None, limits=None) -> Device:
         from .device import UdpDevice
 
         return UdpDevice(url, cfg, key_file=key_file, limits=limits)
+    if parsed.scheme == "canopen":
+        from .canopen import CanopenDevice, _canopen
+
+        _canopen()
+        assert parsed.address is not None
+        interface, channel = parsed.address.split("/")
+        if interface != "virtual":
+            return CanopenDevice(cfg, interface, channel)
+        if cfg.device.canopen is None:
+            raise DeviceError("device.canopen: a CANopen device needs the drives' map ([device.canopen])")
+        from .canopen_twin import DriveTwin
+
+        # the virtual bus is this process's: the twin's drives run here, stopped with the device
+        twin = DriveTwin(cfg, channel)
+        return CanopenDevice(cfg, interface, channel, on_close=twin.close)
     from .daq import NidaqmxDevice, _nidaqmx
 
     _nidaqmx()  # the daq extra, before anything else is set up
