@@ -5,8 +5,8 @@ of that protocol costs here (``GetSystemInfoAttributeUInt32``, an empty call).
 
     python benchmarks/daq.py [--cycles 2000] [--json]
 
-The twin's sample clock runs at the preset's 1 kHz: a cycle longer than a period finds a new
-sample at once, so its time is the client's and the protocol's, not the clock's (the samples
+The twin's sample clock runs at the preset's 1 kHz on the wall clock (``--clock wall``): a
+cycle longer than a period finds a new sample at once, so its time is the client's and the protocol's, not the clock's (the samples
 the card took per cycle say how many periods one cycle spans). The shortest control period a
 session through a gRPC device server can keep is about the cycle's p99 plus the law's own
 time; a session on the local driver (``daq://local``) makes no remote call.
@@ -28,7 +28,8 @@ SET = ["--set", "device.daq.device='Dev1'"]
 
 def _twin():
     args = [sys.executable, "-m", "rehab_ilc.cli", "rig", "serve", "--as", "daq", "--preset", "impedance-pam"]
-    proc = subprocess.Popen([*args, *SET, "--port", "0"], stderr=subprocess.PIPE, text=True)
+    # the card's clock on the wall clock, as a real card's (the default, stepped, waits for the reads)
+    proc = subprocess.Popen([*args, *SET, "--clock", "wall", "--port", "0"], stderr=subprocess.PIPE, text=True)
     for line in proc.stderr:
         if "on grpc 127.0.0.1:" in line:
             return proc, int(line.rsplit(":", 1)[1])

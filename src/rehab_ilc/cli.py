@@ -786,10 +786,13 @@ def rig_serve(
 def _serve_daq_twin(cfg, port: int, duration: float | None, clock: str) -> None:
     """``rig serve --as daq``: the DAQ twin (:mod:`rehab_ilc.realtime.daq_twin`) until Ctrl-C,
     SIGTERM or ``--duration``."""
+    from .io.config import ConfigError, with_device
     from .realtime.operator import stop_signals
 
-    if cfg.device.daq is None:
-        _fail("device.daq: --as daq wires the card as the [device.daq] channel map says; the config has none")
+    try:  # the card wired as [device.daq] says, or as its defaults (docs/daq.md)
+        cfg = with_device(cfg, "daq")
+    except ConfigError as err:
+        _fail(str(err))
     try:
         from .realtime.daq_twin import DaqTwin
 

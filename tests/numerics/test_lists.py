@@ -1,33 +1,17 @@
 """Typed lists built by cached kernels: the same list numba's own constructor makes, and in a
-second process loaded from numba's cache rather than compiled."""
+second process loaded from numba's cache rather than compiled.
+
+Both run in processes of their own with a cache of their own: numba's cache index of a kernel
+pickles the types of every version compiled, so a version for a type of a test module would
+break every later process that loads the suite's cache and cannot import that module."""
 
 import os
 import subprocess
 import sys
-from collections import namedtuple
 
-import numpy as np
 import pytest
-from numba import typed
 
 from rehab_ilc.numerics.lists import typed_list
-
-Row = namedtuple("Row", "a b c")
-
-
-def test_typed_list_is_numbas_list_of_the_items():
-    items = [Row(np.arange(3.0) * i, np.zeros((2, 2)), float(i)) for i in range(4)]
-    got, want = typed_list(items), typed.List(items)
-    assert got._list_type == want._list_type
-    assert len(got) == 4
-    for g, w in zip(got, items, strict=True):
-        assert np.array_equal(g.a, w.a) and g.c == w.c
-
-
-def test_an_empty_list_is_refused():
-    with pytest.raises(ValueError, match="at least one item"):
-        typed_list([])
-
 
 # the item type lives in a module, as the package's tables do (a type of __main__ has no
 # place numba's cache can find it by)
@@ -37,14 +21,23 @@ Row = namedtuple("Row", "a b c")
 """
 _PROBE = """
 import numpy as np
+from numba import typed
 from rows import Row
 from rehab_ilc.numerics.lists import _append, _list_of, typed_list
-typed_list([Row(np.ones(3), np.zeros((2, 2)), 1.0), Row(np.ones(3), np.zeros((2, 2)), 2.0)])
+items = [Row(np.arange(3.0) * i, np.zeros((2, 2)), float(i)) for i in range(4)]
+got = typed_list(items)
+assert got._list_type == typed.List(items)._list_type and len(got) == 4
+assert all(np.array_equal(g.a, w.a) and g.c == w.c for g, w in zip(got, items))
 print(*(sum(sum(getattr(d.stats, s).values()) for d in (_list_of, _append)) for s in ("cache_misses", "cache_hits")))
 """
 
 
-def test_a_second_process_loads_the_list_kernels_from_the_cache(tmp_path):
+def test_an_empty_list_is_refused():
+    with pytest.raises(ValueError, match="at least one item"):
+        typed_list([])
+
+
+def test_the_list_is_numbas_and_a_second_process_loads_its_kernels_from_the_cache(tmp_path):
     (tmp_path / "rows.py").write_text(_ROWS)
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": str(tmp_path)}
     runs = [

@@ -41,7 +41,7 @@ def test_a_wrong_url_is_one_line_naming_rig(url, words):
     assert msg.startswith("--rig: ") and words in msg and "\n" not in msg
 
 
-def test_a_daq_url_opens_nothing_until_asked_and_needs_the_channel_map():
+def test_a_daq_url_opens_nothing_until_asked_and_checks_the_wiring_first():
     pytest.importorskip("nidaqmx")
     from rehab_ilc.realtime.daq import NidaqmxDevice
     from rehab_ilc.realtime.device import DeviceError, UdpDevice
@@ -50,6 +50,9 @@ def test_a_daq_url_opens_nothing_until_asked_and_needs_the_channel_map():
     assert isinstance(dev, NidaqmxDevice) and not dev.opened and dev.address == "127.0.0.1:9"
     assert dev.describe()["server"] == "127.0.0.1:9"
     assert open_device("daq://local", load_config(preset="impedance-pam")).address is None
-    with pytest.raises(DeviceError, match=r"device\.daq"):
-        open_device("daq://local", load_config(preset="impedance"))  # no [device.daq]
+    # no [device.daq]: the default wiring, checked against the session's limits before anything opens
+    with pytest.raises(DeviceError, match=r"device\.daq\.force\.range: a force of \+1000 N"):
+        open_device("daq://local", load_config(preset="impedance-pam", overrides=["safety.max_contact_force=1000"]))
+    with pytest.raises(DeviceError, match="actuator.kind"):
+        open_device("daq://local", load_config(preset="impedance"))  # the card drives valves
     assert isinstance(open_device("udp://127.0.0.1:9", load_config(preset="impedance")), UdpDevice)

@@ -334,7 +334,7 @@ class Faulty(Device):
         if self.fault == "dropped":
             m.seq += 100 * (self.reads - self.at + 1)  # a hundred samples lost a read
         elif self.fault == "latency":
-            time.sleep(0.04)  # 40 control periods a read
+            time.sleep(0.06)  # 60 control periods a read: past safety.max_skipped_samples at once
         elif self.fault == "range":
             m.q = m.q + np.array([0.0, 10.0])  # the elbow 10 rad away
             if m.raw is not None:
@@ -359,12 +359,8 @@ class Faulty(Device):
 FAULTS = {
     "stuck": ("stale",),
     "dropped": ("samples behind the device",),
-    # a slow link, or (a read slower still on a loaded machine) one late cycle too many samples behind
-    "latency": (
-        "the loop would act on the arm too late",
-        "samples behind the device",
-        "the device vented on the limits it enforces",
-    ),
+    # one late cycle too many samples behind (or, on a link that reports it, a slow round trip)
+    "latency": ("samples behind the device", "the loop would act on the arm too late"),
     "range": ("joint 2 angle",),
 }
 

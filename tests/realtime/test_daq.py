@@ -202,7 +202,7 @@ def test_a_channel_the_card_does_not_have_is_refused_by_the_card_itself(twin):
 
 def test_the_twin_needs_a_channel_map():
     with pytest.raises(ValueError, match=r"device\.daq"):
-        Card(load_config(preset="impedance"))  # a preset with no [device.daq]
+        Card(load_config(preset="impedance-pam"))
 
 
 def test_the_twin_in_its_own_process_serves_nis_client_and_its_death_stops_the_read(tmp_path):

@@ -1285,6 +1285,36 @@ def validate(data: dict) -> Config:
         raise ConfigError(" ".join(str(err).split())) from None
 
 
+def with_device(cfg: Config, name: str) -> Config:
+    """``cfg`` with its ``[device.<name>]`` section: its own, or the section's defaults (the
+    wiring the backend's docs page shows), validated with the rest of the configuration, so
+    that a default wiring that cannot hold the session's limits is refused before anything
+    opens.
+
+    Parameters
+    ----------
+    cfg : Config
+        The session's configuration.
+    name : {"daq", "canopen"}
+        The device section.
+
+    Returns
+    -------
+    Config
+        ``cfg`` itself when it has the section; else a copy with the section's defaults.
+
+    Raises
+    ------
+    ConfigError
+        The defaults do not fit this configuration (named as the section's keys).
+    """
+    if getattr(cfg.device, name) is not None:
+        return cfg
+    data = cfg.to_dict()
+    data["device"] = {**data.get("device", {}), name: {}}
+    return validate(data)
+
+
 def load_config(
     path: str | Path | None = None,
     preset: str | None = None,

@@ -108,7 +108,8 @@ def open_device(url: str, cfg, key_file=None, limits=None) -> Device:
     url : str
         ``--rig``'s URL (:func:`parse_url`).
     cfg : Config
-        The session's configuration (``device.daq`` for a DAQ card).
+        The session's configuration; without the backend's ``[device.daq]`` or
+        ``[device.canopen]`` section, the section's defaults (docs/daq.md, docs/canopen.md).
     key_file : path-like, optional
         The UDP rig's key file (:class:`~rehab_ilc.realtime.device.UdpDevice`); not used by
         the other backends.
@@ -127,8 +128,8 @@ def open_device(url: str, cfg, key_file=None, limits=None) -> Device:
     ValueError
         ``url`` is not one :func:`parse_url` accepts.
     DeviceError
-        The backend cannot drive this configuration (a DAQ card without ``[device.daq]``, or
-        NI's client library not installed).
+        The backend cannot drive this configuration (its section's wiring cannot hold the
+        session's limits, the wrong actuator), or its library is not installed.
     KeyFileError
         The UDP rig's key file cannot be used.
     """
@@ -137,6 +138,12 @@ def open_device(url: str, cfg, key_file=None, limits=None) -> Device:
         from .device import UdpDevice
 
         return UdpDevice(url, cfg, key_file=key_file, limits=limits)
+    from ..io.config import ConfigError, with_device
+
+    try:  # a configuration without the device's section runs on its default wiring
+        cfg = with_device(cfg, parsed.scheme)
+    except ConfigError as err:
+        raise DeviceError(str(err)) from None
     if parsed.scheme == "canopen":
         from .canopen import CanopenDevice, _canopen
 
@@ -145,8 +152,6 @@ def open_device(url: str, cfg, key_file=None, limits=None) -> Device:
         interface, channel = parsed.address.split("/")
         if interface != "virtual":
             return CanopenDevice(cfg, interface, channel)
-        if cfg.device.canopen is None:
-            raise DeviceError("device.canopen: a CANopen device needs the drives' map ([device.canopen])")
         from .canopen_twin import DriveTwin
 
         # the virtual bus is this process's: the twin's drives run here, stopped with the device

@@ -881,6 +881,12 @@ class RealtimeSession:
         if self.progress:
             self.progress(k, metrics)
 
+    def _device_description(self) -> dict:
+        """:meth:`Device.describe`, or the class's name for a device that does not derive from
+        :class:`~rehab_ilc.realtime.device.Device`."""
+        describe = getattr(self.device, "describe", None)
+        return describe() if callable(describe) else {"backend": type(self.device).__name__}
+
     def report(self) -> dict:
         """Timing, supervisor and link figures of the run (the ``realtime`` block of summary.json).
 
@@ -904,7 +910,7 @@ class RealtimeSession:
             "cycles": self.cycle,
             "realtime": self.realtime,
             # what the session ran on (Device.describe) and whose clock paced it
-            "device": {**self.device.describe(), "paced_by": "device" if self.paced else "loop"},
+            "device": {**self._device_description(), "paced_by": "device" if self.paced else "loop"},
             "metrics_from": "true state (simulated device)"
             if self.truth_seen
             else "measurements (q'' from the measured rates)",
