@@ -820,3 +820,42 @@ def test_a_closed_record_says_so(tmp_path):
     record.close()
     with pytest.raises(RecordError, match="closed"):
         record.patients()
+
+
+def test_a_stop_signal_during_a_transaction_is_raised_when_it_is_over(tmp_path):
+    """A signal's exception raised from its handler in the middle of a database call would leave
+    the driver's connection mid-query: inside a transaction it waits for the commit."""
+    import signal
+
+    from rehab_ilc.therapy.record import defer_or_raise, signals_deferred
+
+    class Stop(BaseException):
+        pass
+
+    with pytest.raises(Stop):
+        defer_or_raise(Stop())  # no transaction: at once
+    done = []
+    with pytest.raises(Stop), signals_deferred():
+        defer_or_raise(Stop())
+        done.append("the rest of the transaction")
+    assert done == ["the rest of the transaction"]
+    # through the record itself: a SIGINT in a write comes out after the write is committed
+    record = Record(tmp_path / "r.sqlite")
+    try:
+
+        def handler(signum, frame):
+            defer_or_raise(Stop())
+
+        old = signal.signal(signal.SIGINT, handler)
+        try:
+            with pytest.raises(Stop):
+                with record._tx() as session:
+                    signal.raise_signal(signal.SIGINT)
+                    session.execute(sa.text("CREATE TABLE probe (x INTEGER)"))
+                    session.execute(sa.text("INSERT INTO probe VALUES (1)"))
+        finally:
+            signal.signal(signal.SIGINT, old)
+        with record._tx() as session:
+            assert session.execute(sa.text("SELECT x FROM probe")).scalar() == 1
+    finally:
+        record.close()

@@ -47,6 +47,7 @@ import math
 import os
 import re
 import socket
+import threading
 import unicodedata
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -116,6 +117,63 @@ _SQLITE_MAGIC = b"SQLite format 3\x00"
 _MIGRATION_LOCK = 0x72656861  # "reha"
 _PASSWORD_IN_URL = re.compile(r"(://[^:/@]*:)[^@]*@")
 _PASSWORD_IN_DSN = re.compile(r"(password\s*=\s*)('[^']*'|\S+)", re.IGNORECASE)
+
+
+class _Deferral:
+    """The main thread's record transactions in progress and the stop signal's exception that
+    came during one (:func:`signals_deferred`)."""
+
+    depth = 0
+    pending: BaseException | None = None
+
+
+_DEFERRAL = _Deferral()
+
+
+@contextmanager
+def signals_deferred() -> Iterator[None]:
+    """While the block runs in the main thread, :func:`defer_or_raise` keeps a stop signal's
+    exception for its end: raised from a signal handler in the middle of a database call, it
+    would leave the driver's connection mid-query (PostgreSQL: "can't change 'autocommit' now:
+    connection in transaction status ACTIVE") and the record's closing would fail.
+
+    Yields
+    ------
+    None
+        The block runs with the signal's exception deferred.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    _DEFERRAL.depth += 1
+    try:
+        yield
+    finally:
+        _DEFERRAL.depth -= 1
+        if _DEFERRAL.depth == 0 and _DEFERRAL.pending is not None:
+            # the signal's stop, once the transaction is over (before an error of the block's own)
+            pending, _DEFERRAL.pending = _DEFERRAL.pending, None
+            raise pending
+
+
+def defer_or_raise(exc: BaseException) -> None:
+    """From a signal handler: ``exc`` kept for the end of the record's transaction in progress,
+    or raised now when there is none.
+
+    Parameters
+    ----------
+    exc : BaseException
+        What the signal ends the work with (e.g. :class:`~rehab_ilc.therapy.runner.Terminated`).
+
+    Raises
+    ------
+    BaseException
+        ``exc``, when no transaction is in progress.
+    """
+    if _DEFERRAL.depth > 0:
+        _DEFERRAL.pending = _DEFERRAL.pending or exc
+        return
+    raise exc
 
 
 class RecordError(RuntimeError):
@@ -649,11 +707,12 @@ class Record:
 
     @contextmanager
     def _tx(self) -> Iterator[orm.Session]:
-        """One transaction, committed on leaving; database errors as :class:`RecordError`."""
+        """One transaction, committed on leaving; database errors as :class:`RecordError`. A stop
+        signal's exception that comes meanwhile is raised when it is over (:func:`signals_deferred`)."""
         if self._engine is None:
             raise RecordError(f"--db {self.url}: the record is closed")
         try:
-            with self._sessions.begin() as session:
+            with signals_deferred(), self._sessions.begin() as session:
                 yield session
         except sa.exc.IntegrityError as err:
             raise _Conflict(

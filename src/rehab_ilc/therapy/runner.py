@@ -390,10 +390,11 @@ def terminated_by_signals():
     import signal
 
     from ..realtime.operator import stop_signals
+    from .record import defer_or_raise
 
     def on_signal(signum, caught):
-        if len(caught) == 1:
-            raise Terminated(signum, signal.Signals(signum).name)
+        if len(caught) == 1:  # raised now, or at the end of the record's transaction in progress
+            defer_or_raise(Terminated(signum, signal.Signals(signum).name))
 
     return stop_signals(on_signal)
 
