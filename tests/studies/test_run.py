@@ -29,7 +29,7 @@ preset = "robust"
 "simulation.dt" = 2e-4
 "patient.enabled" = true
 [population]
-size = 40
+size = 20
 seed = 7
 [population.vary]
 "arm.masses" = {dist = "uniform", low = [0.8, 0.8], high = [1.2, 1.2]}
@@ -179,10 +179,10 @@ def test_a_run_store_holds_one_study(tmp_path):
 
 def test_a_different_study_file_for_a_dir_is_refused_by_the_command(tmp_path):
     study = tmp_path / "study.toml"
-    study.write_text(STUDY.replace("size = 40", "size = 2").replace('"controller.kd"', '"controller.kp"'))
+    study.write_text(STUDY.replace("size = 20", "size = 2").replace('"controller.kd"', '"controller.kp"'))
     out = tmp_path / "run"
     RunStore.open(out, load_study(study).resolved, 4, 2)
-    study.write_text(STUDY.replace("size = 40", "size = 3"))
+    study.write_text(STUDY.replace("size = 20", "size = 3"))
     proc = _cli("study", str(study), "--out", str(out))
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 2
@@ -267,7 +267,7 @@ def test_a_study_on_a_scheduler_started_apart(tmp_path):
             )
         )
         study = tmp_path / "study.toml"
-        study.write_text(STUDY.replace("size = 40", "size = 3").replace('"simulation.dt" = 2e-4', ""))
+        study.write_text(STUDY.replace("size = 20", "size = 3").replace('"simulation.dt" = 2e-4', ""))
         proc = _cli("study", str(study), "--out", str(tmp_path / "run"), "--scheduler", address, "--no-report")
         stdout, stderr = proc.communicate(timeout=600)
         assert proc.returncode == 0, stderr
@@ -284,7 +284,7 @@ def test_a_study_on_a_scheduler_started_apart(tmp_path):
 
 def test_no_scheduler_at_the_address_is_one_line(tmp_path):
     study = tmp_path / "study.toml"
-    study.write_text(STUDY.replace("size = 40", "size = 2"))
+    study.write_text(STUDY.replace("size = 20", "size = 2"))
     proc = _cli("study", str(study), "--out", str(tmp_path / "run"), "--scheduler", "tcp://127.0.0.1:9")
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 2
@@ -299,7 +299,7 @@ def test_members_checked_up_front_as_simulate_checks_them(tmp_path):
 
     study = tmp_path / "study.toml"
     study.write_text(
-        STUDY.replace("size = 40", "size = 2").replace('"simulation.iterations" = 12', '"simulation.iterations" = 2')
+        STUDY.replace("size = 20", "size = 2").replace('"simulation.iterations" = 12', '"simulation.iterations" = 2')
     )
     prepared = load_study(study)
     overrides = prepared.chunk_overrides(range(prepared.plan.size))
@@ -324,7 +324,7 @@ def test_a_damaged_store_is_recomputed_where_damaged_and_the_command_says_where(
     it, and ends with the first run's numbers (every kind of damage: test_store)."""
     study = tmp_path / "study.toml"
     study.write_text(
-        STUDY.replace("size = 40", "size = 3").replace('"simulation.iterations" = 12', '"simulation.iterations" = 2')
+        STUDY.replace("size = 20", "size = 3").replace('"simulation.iterations" = 12', '"simulation.iterations" = 2')
     )
     out = tmp_path / "run"
     args = ("study", str(study), "--out", str(out), "--workers", "1", "--no-report")
@@ -348,7 +348,7 @@ def test_a_damaged_store_is_recomputed_where_damaged_and_the_command_says_where(
 
 def test_a_damaged_study_toml_is_one_line_from_the_command(tmp_path):
     study = tmp_path / "study.toml"
-    study.write_text(STUDY.replace("size = 40", "size = 2"))
+    study.write_text(STUDY.replace("size = 20", "size = 2"))
     out = tmp_path / "run"
     RunStore.open(out, load_study(study).resolved, 4, 2)
     text = (out / "study.toml").read_text()

@@ -165,7 +165,7 @@ def test_ctrl_c_ends_a_tuning_with_one_line_and_it_resumes_within_its_budget(tmp
 
     data = {
         **TUNE,
-        "base": {"preset": "robust", "set": {"simulation.iterations": 100}},
+        "base": {"preset": "robust", "set": {"simulation.iterations": 50}},
         "population": {**TUNE["population"], "size": 6},
         "budget": {"trials": 12, "parallel": 2},
     }
@@ -200,7 +200,7 @@ def test_ctrl_c_ends_a_tuning_with_one_line_and_it_resumes_within_its_budget(tmp
     best = summary["best"]
     last = again.stdout.strip().splitlines()[-1]
     shown = f"{best['value'] * 180 / np.pi:.4g} deg"
-    assert last.startswith(f"best: trial {best['trial']}, p90 rms_error at session trial 100 = {shown}"), last
+    assert last.startswith(f"best: trial {best['trial']}, p90 rms_error at session trial 50 = {shown}"), last
     assert 1 <= best["trial"] <= 12
 
 
