@@ -848,6 +848,7 @@ def rig_run(
         _fail(f"--key-file: {err}")
     except DeviceError as err:
         _fail(str(err))
+    cfg = getattr(device, "cfg", cfg)  # with the wiring it runs on (its section's defaults where the config had none)
     created = _check_recording_dir(out)
     console = _console(stderr=True)
 

@@ -286,6 +286,8 @@ def test_rig_run_through_nis_client_and_the_twin_learns_as_the_loop_on_the_simul
         "paced_by": "device",
     }
     assert rt["supervisor"] == "running" and rt["metrics_from"].startswith("measurements")
+    # the recording's config holds the wiring the session ran on (the defaults: SHORT has none)
+    assert "[device.daq]" in (out / "config.toml").read_text()
     cfg = load_config(preset="impedance-pam", overrides=SHORT)
     here = RealtimeSession(cfg, SimulatedDevice(cfg, reset_each_trial=False), realtime=False).run()
     daq = np.array([it["rms_error"] for it in s["iterations"]])
