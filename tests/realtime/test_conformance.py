@@ -1,5 +1,6 @@
 """The conformance suite every device passes: the simulated arm in process, the project's rig
-over UDP, and the NI-DAQmx backend through NI's client on the DAQ twin. A new backend is
+over UDP, the NI-DAQmx backend through NI's client on the DAQ twin, and the CANopen backend on
+the CANopen twin's drives. A new backend is
 accepted when it passes these with a harness of its own (how to start its twin, how the twin
 sees the actuators, how to let its clock run).
 
