@@ -150,10 +150,18 @@ class DriveTwin:
             out.append((entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF))
         return out
 
+    def _signed(self, j: int, index: int) -> bool:
+        """Whether the drive's object ``index`` is a signed integer, as its dictionary says."""
+        from canopen.objectdictionary import ODVariable
+        from canopen.objectdictionary.datatypes import SIGNED_TYPES
+
+        obj = self.nodes[j].object_dictionary[index]
+        return isinstance(obj, ODVariable) and obj.data_type in SIGNED_TYPES
+
     def _unpack(self, j: int, index: int, data: bytes) -> dict[int, int]:
         values, at = {}, 0
         for obj, _sub, bits in self._mapping(j, index):
-            signed = obj in (0x6071, 0x6064, 0x606C, 0x6077, 0x6060)
+            signed = self._signed(j, obj)
             values[obj] = struct.unpack_from((_PACK if signed else _UPACK)[bits], data, at)[0]
             at += bits // 8
         return values
@@ -161,7 +169,7 @@ class DriveTwin:
     def _pack(self, j: int, index: int, values: dict[int, int]) -> bytes:
         out = b""
         for obj, _sub, bits in self._mapping(j, index):
-            signed = obj in (0x6071, 0x6064, 0x606C, 0x6077, 0x6060)
+            signed = self._signed(j, obj)
             out += struct.pack((_PACK if signed else _UPACK)[bits], values[obj])
         return out
 
