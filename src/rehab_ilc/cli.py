@@ -255,6 +255,8 @@ def _run_session(cfg, quiet, console, started: list[int], stop=None):
     from .io.config import ConfigError
     from .simulation.session import simulate as run_session
 
+    if cfg.imu.enabled:  # fused in Python at every sample: the loop against the simulated arm
+        from .realtime.loop import simulate_loop as run_session
     compiling = _compile_notice(quiet)
     n = cfg.simulation.iterations
 

@@ -342,6 +342,54 @@ class NoiseConfig(_Section):
     seed: Annotated[int, Field(ge=0)] = 0
 
 
+class ImuConfig(_Section):
+    """``[imu]``: the joint angles and rates from an IMU on each link, fused by the x-io Fusion
+    AHRS (``imufusion``), instead of encoders (models/imu.py). Off by default. SI units.
+
+    The defaults are a consumer MEMS IMU's datasheet figures (a Bosch BMI088 class part:
+    gyro noise 0.014 deg/s/sqrt(Hz), accelerometer 175 ug/sqrt(Hz)), a gyro offset calibrated
+    at rest to within 0.1 deg/s, and Fusion's own gain and acceleration rejection.
+    """
+
+    enabled: bool = False
+    sample_rate: Pos = 1000.0  # Hz; divides the control rate 1 / simulation.dt
+    mount: PosPair = [0.25, 0.25]  # m, each unit's distance from its link's joint
+    gyro_noise: NonNeg = 2.44e-4  # rad/s/sqrt(Hz), white, per axis
+    gyro_bias: NonNeg = 1.75e-3  # rad/s, the turn-on offset left after calibration (std, per axis)
+    gyro_bias_walk: NonNeg = 2e-5  # rad/s/sqrt(s), the offset's random walk
+    accel_noise: NonNeg = 1.72e-3  # m/s^2/sqrt(Hz), white, per axis
+    gain: Pos = 0.5  # Fusion's accelerometer feedback gain
+    acceleration_rejection: NonNeg = 0.1745  # rad; Fusion ignores the accelerometer past this error (0: never)
+    settle_time: Pos = 1.0  # s the units rest, fused, before a session's (or a reset trial's) first sample
+    seed: Annotated[int, Field(ge=0)] = 0
+
+
+def _check_imu(cfg) -> None:
+    """Refuse an IMU setting that cannot be sampled or mounted, or encoder noise set beside
+    IMU angles (the IMUs replace the encoders: their noise is ``[imu]``'s), naming the key."""
+    imu = cfg.imu
+    if not imu.enabled:
+        return
+    periods = 1.0 / (imu.sample_rate * cfg.simulation.dt)
+    if periods < 1.0 - 1e-9 or abs(periods - round(periods)) > 1e-6 * periods:
+        raise ValueError(
+            f"imu.sample_rate: must divide the control rate 1 / simulation.dt = {1.0 / cfg.simulation.dt:g} Hz "
+            f"(a sample every whole number of control periods), got {imu.sample_rate:g}"
+        )
+    for j in range(2):
+        if imu.mount[j] > cfg.arm.lengths[j]:
+            raise ValueError(
+                f"imu.mount: unit {j + 1} must sit on its link, at most arm.lengths[{j}] = "
+                f"{cfg.arm.lengths[j]:g} m from its joint, got {imu.mount[j]:g}"
+            )
+    for key in ("position_std", "position_quantum", "velocity_std", "velocity_quantum"):
+        if getattr(cfg.noise, key):
+            raise ValueError(
+                f"noise.{key}: must be 0 with imu.enabled = true (the IMUs replace the encoders; "
+                f"their noise is set in [imu]), got {getattr(cfg.noise, key):g}"
+            )
+
+
 class DisturbanceConfig(_Section):
     """``[disturbance]``: tau_d of eq. 1 (N m), held per control period.
 
@@ -869,6 +917,7 @@ class Config(_Section):
     controller: ControllerConfig = ControllerConfig()
     simulation: SimulationConfig = SimulationConfig()
     noise: NoiseConfig = NoiseConfig()
+    imu: ImuConfig = ImuConfig()
     disturbance: DisturbanceConfig = DisturbanceConfig()
     patient: PatientConfig = PatientConfig()
     contact: ContactConfig = ContactConfig()
@@ -925,6 +974,7 @@ class Config(_Section):
                 f"{3 * self.simulation.dt:g} s), got {self.safety.max_round_trip:g}"
             )
         _check_sensors_show_limits(self)
+        _check_imu(self)
         _check_daq_ranges(self)
         a = self.actuator
         if a.kind == "pam" and a.dead_time > MAX_DEAD_PERIODS * self.simulation.dt:

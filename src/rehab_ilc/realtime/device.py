@@ -250,6 +250,14 @@ class SimulatedArm:
         self.u = np.zeros(4)
         self.delay = np.zeros((mem.plant.dead_steps + 1, 4))
         self.brakes = Brakes(cfg)
+        self.imu = None  # the IMUs that measure the angles and rates instead of encoders ([imu])
+        if cfg.imu.enabled:
+            from ..models.imu import ImuPair
+
+            self.imu = ImuPair(cfg.imu, cfg.arm.lengths, cfg.arm.gravity, mem.dt)
+        self.imu_settled = False  # the IMUs rest and fuse at the present posture before their first sample
+        self.periods = 0  # control periods stepped: the IMUs sample once per period, however often sensed
+        self._imu_period = -1
 
     def sense(self, first: bool, nq0, nq1, nqd0, nqd1, nf0, nf1) -> None:
         """The sensors at the present state, with this sample's noise, into ``meas``.
@@ -276,6 +284,21 @@ class SimulatedArm:
             self.f_filt,
             self.meas,
         )
+        if self.imu is not None:
+            self._sense_imu()
+
+    def _sense_imu(self) -> None:
+        """The angles and rates of ``meas`` from the IMUs (the fast channel the limits read stays
+        the joints' own). A period's sample is taken once, however often it is sensed."""
+        imu, x = self.imu, self.x
+        if not self.imu_settled:
+            imu.settle(x[0:2])
+            self.imu_settled = True
+        if self._imu_period != self.periods:
+            self._imu_period = self.periods
+            qdd = np.nan_to_num(self.qdd)  # before the first period: at rest
+            imu.measure(x[0:2], x[2:4], qdd)
+        self.meas[0:4] = imu.out
 
     def step(self, i: int, cmd, td, vol, brakes_on: bool | None) -> None:
         """One period with ``cmd`` held; then the brakes hold the arm if ``brakes_on``.
@@ -311,11 +334,13 @@ class SimulatedArm:
         )
         if brakes_on is not None:
             self.brakes.apply(self.x, self.qdd, brakes_on)
+        self.periods += 1
 
     def warm_up(self) -> None:
         """Load the compiled pieces :meth:`sense` and :meth:`step` run (a first call reads
         numba's cache, milliseconds), on a throwaway arm with this one's types."""
         spare = SimulatedArm(self.cfg, self.mem)
+        spare.imu = None  # nothing compiled there
         spare.sense(True, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), True)
         spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), None)
@@ -393,6 +418,7 @@ class SimulatedDevice(Device):
             self.settle = True
             arm.brakes.park = None
             arm.brakes.since = arm.brakes.release_steps + 1
+            arm.imu_settled = False  # put back at rest at the start posture: the IMUs settle there again
 
     def _noise(self):
         if self.inputs is None or self.i >= self.mem.n:

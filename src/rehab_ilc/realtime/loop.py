@@ -152,6 +152,32 @@ def _fill_gaps(a) -> None:
     a[last_good + 1 :] = a[last_good]
 
 
+def simulate_loop(cfg, progress=None, stop=None):
+    """The session of ``cfg`` through this loop against the in-process
+    :class:`~rehab_ilc.realtime.device.SimulatedDevice`, cycles back to back (no clock): what
+    :func:`~rehab_ilc.simulation.session.simulate` computes, sample for sample, and the way to
+    simulate what runs in Python at every sample, outside the compiled trials: IMU angles
+    (``[imu]``, fused by ``imufusion``).
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated configuration.
+    progress : callable, optional
+        ``progress(k, metrics)`` after each trial's learning step.
+    stop : callable, optional
+        ``stop()``, asked before each trial: True ends the session there.
+
+    Returns
+    -------
+    SessionResult
+        The trials, their metrics (of the true state) and the events.
+    """
+    from .device import SimulatedDevice
+
+    return RealtimeSession(cfg, SimulatedDevice(cfg), realtime=False, home=False, progress=progress, stop=stop).run()
+
+
 @dataclass
 class _Pending:
     """A trial that ran, waiting for its learning step in the rest: its log, the samples that
@@ -190,6 +216,9 @@ class RealtimeSession:
         ``on_preflight(figures)`` after the ``realtime.preflight`` check of the machine's
         deadlines (before the device opens), with :func:`~rehab_ilc.realtime.clock.empty_loop`'s
         figures.
+    stop : callable, optional
+        ``stop()``, asked before each trial: when it returns True the session ends there (as
+        :func:`~rehab_ilc.simulation.session.simulate`'s).
 
     Raises
     ------
@@ -207,6 +236,7 @@ class RealtimeSession:
         home: bool = True,
         stop_hold: float = 0.5,
         on_preflight=None,
+        stop=None,
     ):
         from ..simulation.member import Member
 
@@ -218,6 +248,7 @@ class RealtimeSession:
         # a device whose read waits for its clock's next sample paces the loop (Device.paced)
         self.paced = realtime and bool(getattr(device, "paced", False))
         self.progress = progress
+        self.stop = stop
         self.home = home
         self.stop_hold = stop_hold
         self.mem = Member(cfg)
@@ -776,6 +807,8 @@ class RealtimeSession:
                 self._hold_phase("home", rt.rest, self._rest_targets())
             k = 1
             while self.supervisor.running and k <= cfg.simulation.iterations:
+                if self.stop is not None and self.stop():
+                    break
                 log, completed = self._trial(k)
                 if not completed:
                     log.completed = False

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..analysis.metric_kernels import N_SUMMARY
+from ..io.config import ConfigError
 from ..control.learning_kernels import QF_NONE, QFilter
 from ..numerics.lists import typed_list
 from ..numerics.random import N_RNG_STATE, pcg64_states
@@ -466,6 +467,28 @@ class _Block:
     was_active: np.ndarray  # (B,) bool, the members that ran the block
 
 
+def refuse_imu(cfg) -> None:
+    """Refuse a configuration whose angles come from IMUs: their fusion (``imufusion``) runs in
+    Python at every sample, outside the compiled trials of a session, a batch or a study.
+
+    Parameters
+    ----------
+    cfg : Config
+        The configuration.
+
+    Raises
+    ------
+    ConfigError
+        ``imu.enabled`` is true, with where such a session runs.
+    """
+    if cfg.imu.enabled:
+        raise ConfigError(
+            "imu.enabled: IMU angles are fused by imufusion in Python at every sample, outside the compiled "
+            "trials of simulate, batches and studies: run the session through the real-time loop "
+            "(rehab-ilc simulate does; in Python, rehab_ilc.realtime.loop.simulate_loop(cfg))"
+        )
+
+
 def run_members(
     members: list[Member],
     progress: Callable[[int, dict | None], None] | None = None,
@@ -503,7 +526,11 @@ def run_members(
     ------
     ValueError
         The members have not run the same number of trials.
+    ConfigError
+        A member measures its angles with IMUs (:func:`refuse_imu`).
     """
+    for mem in members:
+        refuse_imu(mem.cfg)
     run = _pack(members)
     block = _block_size(run, one_by_one=(progress is not None or stop is not None) and len(members) == 1)
     active = np.array([not mem.done for mem in members])

@@ -49,12 +49,14 @@ def simulate(
     ConfigError
         The session's time series would not fit in the memory budget
         (:func:`~rehab_ilc.simulation.memory.check_memory`), or ``controller.q_filter_edges``
-        is ``"periodic"`` for a trajectory that does not end where it starts.
+        is ``"periodic"`` for a trajectory that does not end where it starts, or its angles come
+        from IMUs (``imu.enabled``: run it with :func:`rehab_ilc.realtime.loop.simulate_loop`).
     StabilityError
         The gains fail the stability check and ``simulation.stability_check`` is ``"error"``.
     """
-    from .batch import run_members
+    from .batch import refuse_imu, run_members
 
+    refuse_imu(cfg)  # before any work
     mem = Member(cfg)
     run_members([mem], progress=progress, stop=stop)
     return mem.result

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def mujoco_xml(arm, timestep: float = 1e-3, integrator: str = "RK4", actuated: bool = False) -> str:
+def mujoco_xml(arm, timestep: float = 1e-3, integrator: str = "RK4", actuated: bool = False, imu_mount=None) -> str:
     """MJCF of the 2-link arm: hinges about z, inertia ``I`` about the centre of mass, gravity -y.
 
     Parameters
@@ -22,6 +22,10 @@ def mujoco_xml(arm, timestep: float = 1e-3, integrator: str = "RK4", actuated: b
         MuJoCo's integrator (``"RK4"``, ``"Euler"``, ``"implicit"``, ...).
     actuated : bool, optional
         Add one motor per joint (gear 1, unlimited) so that ``ctrl`` is the joint torque (N m).
+    imu_mount : sequence of float, optional
+        (r1, r2): a site on each link at that distance from its joint (m), with a ``gyro`` and
+        an ``accelerometer`` on each (sensordata: gyro 1, accelerometer 1, gyro 2,
+        accelerometer 2, three values each, in the site's frame).
 
     Returns
     -------
@@ -32,6 +36,14 @@ def mujoco_xml(arm, timestep: float = 1e-3, integrator: str = "RK4", actuated: b
     motors = ""
     if actuated:
         motors = '<actuator><motor joint="j1" gear="1"/><motor joint="j2" gear="1"/></actuator>'
+    site1 = site2 = sensors = ""
+    if imu_mount is not None:
+        site1 = f'<site name="imu1" pos="{imu_mount[0]} 0 0"/>'
+        site2 = f'<site name="imu2" pos="{imu_mount[1]} 0 0"/>'
+        sensors = (
+            '<sensor><gyro site="imu1"/><accelerometer site="imu1"/>'
+            '<gyro site="imu2"/><accelerometer site="imu2"/></sensor>'
+        )
     return f"""
     <mujoco>
       <option gravity="0 {-arm.gravity} 0" timestep="{timestep}" integrator="{integrator}">
@@ -41,14 +53,17 @@ def mujoco_xml(arm, timestep: float = 1e-3, integrator: str = "RK4", actuated: b
         <body name="link1">
           <joint name="j1" type="hinge" axis="0 0 1"/>
           <inertial pos="{lc1} 0 0" mass="{m1}" diaginertia="{i1} {i1} {i1}"/>
+          {site1}
           <body name="link2" pos="{l1} 0 0">
             <joint name="j2" type="hinge" axis="0 0 1"/>
             <inertial pos="{lc2} 0 0" mass="{m2}" diaginertia="{i2} {i2} {i2}"/>
             <site name="tip" pos="{l2} 0 0"/>
+            {site2}
           </body>
         </body>
       </worldbody>
       {motors}
+      {sensors}
     </mujoco>"""
 
 
@@ -60,7 +75,7 @@ def mujoco_model(arm, **kwargs):
     arm : TwoLinkArm
         The arm.
     **kwargs
-        ``timestep``, ``integrator`` and ``actuated`` of :func:`mujoco_xml`.
+        ``timestep``, ``integrator``, ``actuated`` and ``imu_mount`` of :func:`mujoco_xml`.
 
     Returns
     -------
