@@ -134,6 +134,29 @@ def test_compare_writes_table_and_figure(tmp_path):
     assert (out / "compare.png").is_file() and "| combined |" in (out / "compare.md").read_text()
 
 
+def test_sensors_compares_encoders_with_imus(tmp_path):
+    """The same session with encoders and with IMUs: both measured on the true state, the
+    IMUs' own angle error beside, and ``simulate --set imu.enabled=true`` runs through the loop."""
+    pytest.importorskip("imufusion")
+    out = tmp_path / "sensors"
+    over = ["--set", "simulation.iterations=2"]
+    res = runner.invoke(app, ["sensors", "--preset", "robust", *over, "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    enc, imu = json.loads((out / "sensors.json").read_text())
+    assert (enc["sensors"], imu["sensors"]) == ("encoders", "IMUs")
+    assert enc["trials_completed"] == imu["trials_completed"] == 2 and enc["stops"] == imu["stops"] == 0
+    assert max(imu["rms_angle_error_deg_last"]) > 10 * max(enc["rms_angle_error_deg_last"])
+    assert (out / "sensors.png").is_file() and "| IMUs |" in (out / "sensors.md").read_text()
+    noise = [f"noise.{k}=0" for k in ("position_quantum", "velocity_std")]  # robust's encoders
+    over += ["--set", "imu.enabled=true", *[a for k in noise for a in ("--set", k)]]
+    res = runner.invoke(app, ["simulate", "--preset", "robust", *over, "--out", str(tmp_path / "sim"), "-q"])
+    assert res.exit_code == 0, res.output
+    s = json.loads((tmp_path / "sim" / "summary.json").read_text())
+    rms = [it["rms_error"][0] for it in s["iterations"]]
+    # the same session as the comparison's IMU run, sample for sample
+    assert rms == pytest.approx(np.radians([imu["rms_error_deg_first"][0], imu["rms_error_deg_last"][0]]), rel=1e-4)
+
+
 def test_compare_refuses_unknown_controllers(tmp_path):
     res = runner.invoke(
         app, ["compare", "--preset", "impedance", "--controllers", "pd,mpc", "--out", str(tmp_path / "x")]

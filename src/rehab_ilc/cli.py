@@ -374,6 +374,40 @@ def compare(
 
 
 @app.command()
+def sensors(
+    config: Path | None = typer.Argument(None, help="TOML config of the scenario."),
+    preset: str | None = typer.Option(None, "--preset", "-p", help=_PRESET_HELP),
+    set_: list[str] = typer.Option([], "--set", "-s", help="Override one key (TOML value)."),
+    unset: list[str] = typer.Option([], "--unset", help=_UNSET_HELP),
+    out: Path = typer.Option(..., "--out", "-o", help="Output directory: new or empty (or --overwrite)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=_OVERWRITE_HELP),
+):
+    """The scenario with its encoders, then with an IMU on each link ([imu]): what IMU angles
+    cost the learning. sensors.json, sensors.md and sensors.png in OUT."""
+
+    from .control.stability import StabilityError
+    from .io.config import ConfigError, load_config
+    from .io.outdir import OutputDirError, check_output_dir
+    from .studies import compare_sensors, write_sensors
+
+    try:
+        cfg = load_config(config, preset, set_, unset=unset)
+        check_output_dir(out, overwrite)
+    except (ConfigError, OutputDirError) as err:
+        _fail(str(err))
+    console = _console()
+    try:
+        with console.status("encoders, then IMUs") as status, warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            rows = compare_sensors(cfg, lambda label: status.update(f"{label} done"))
+    except (ConfigError, StabilityError) as err:
+        _fail(str(err))
+    title = f"{preset or config}: encoders vs IMUs"
+    _write_atomically(out, overwrite, lambda tmp: write_sensors(rows, tmp, title))
+    typer.echo((out / "sensors.md").read_text())
+
+
+@app.command()
 def bench(
     as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
     quick: bool = typer.Option(False, "--quick", help="Fewer repetitions and a 100-session batch."),

@@ -292,6 +292,14 @@ SCENARIOS = {
         "impedance-pam", SHORT + ("safety.max_contact_force=1000", "actuator.muscle='tondu_lopez'")
     ),
     "loop": Scenario("impedance", LOOP, "loop"),
+    # IMU angles instead of the encoders (whose noise is off): one trial through the loop
+    "imu": Scenario(
+        "robust",
+        SHORT
+        + tuple(f"noise.{k}=0" for k in ("position_quantum", "velocity_std"))
+        + ("imu.enabled=true", "simulation.iterations=1"),
+        "loop",
+    ),
     "loop-pam": Scenario("impedance-pam", LOOP, "loop"),
     # a force limit the first trial reaches through the loop: a protective stop (hold)
     "loop-force-stop": Scenario("impedance", LOOP + ("safety.max_contact_force=15",), "loop"),
@@ -485,6 +493,18 @@ CASES = [
     ("noise.velocity_std", "robust", "0.01", measured_velocities),
     ("noise.velocity_quantum", "robust", "1e-2", measured_velocities),
     ("noise.seed", "robust", "5", measured_velocities),
+    # [imu]: what the law measures when the IMUs measure the angles
+    ("imu.enabled", "imu", "false", measured_angles),
+    ("imu.sample_rate", "imu", "500", measured_angles),
+    ("imu.mount", "imu", "[0.1,0.4]", measured_angles),
+    ("imu.gyro_noise", "imu", "1e-3", measured_velocities),
+    ("imu.gyro_bias", "imu", "0.01", measured_velocities),
+    ("imu.gyro_bias_walk", "imu", "1e-3", measured_velocities),
+    ("imu.accel_noise", "imu", "0.05", measured_angles),
+    ("imu.gain", "imu", "2.0", measured_angles),
+    ("imu.acceleration_rejection", "imu", "0.001", measured_angles),
+    ("imu.settle_time", "imu", "0.1", measured_angles),
+    ("imu.seed", "imu", "3", measured_velocities),
     # [disturbance]
     ("disturbance.repeating_amplitude", "robust", "[0.3,0.1]", rms_error),
     ("disturbance.repeating_frequency", "repeating", "2.0", rms_error),

@@ -59,7 +59,7 @@ DESCRIPTIONS = {
     "noise.velocity_std": "velocity sensor noise, standard deviation (rad/s)",
     "noise.velocity_quantum": "velocity quantisation step (rad/s; 0: none; at most 2 % of safety.max_velocity)",
     "noise.seed": "seed of the session's random inputs",
-    "imu.enabled": "the joint angles and rates from an IMU on each link, fused by `imufusion` (needs `pip install \".[imu]\"`), instead of encoders",
+    "imu.enabled": 'the joint angles and rates from an IMU on each link, fused by `imufusion` (needs `pip install ".[imu]"`), instead of encoders',
     "imu.sample_rate": "the IMUs' output rate (Hz; divides 1 / `simulation.dt`); the angles are held between samples",
     "imu.mount": "each unit's distance from its link's joint (m; on the link)",
     "imu.gyro_noise": "gyro white noise density, per axis (rad/s/sqrt(Hz))",

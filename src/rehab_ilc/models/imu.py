@@ -169,8 +169,9 @@ class ImuPair:
     def settle(self, q, seconds: float | None = None) -> None:
         """The units at rest at the joint angles ``q`` (rad) for ``seconds`` (default
         ``imu.settle_time``): Fusion restarted and run there with its start-up gain, then
-        switched to its own gain (its bias estimator learns while still). What a session's IMUs do before its first sample, and
-        after the simulation puts the arm back at its start posture.
+        switched to its own gain (its bias estimator learns while still). What a session's
+        IMUs do before its first sample, and after the simulation puts the arm back at its
+        start posture.
 
         Parameters
         ----------

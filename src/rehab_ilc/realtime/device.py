@@ -291,6 +291,7 @@ class SimulatedArm:
         """The angles and rates of ``meas`` from the IMUs (the fast channel the limits read stays
         the joints' own). A period's sample is taken once, however often it is sensed."""
         imu, x = self.imu, self.x
+        assert imu is not None
         if not self.imu_settled:
             imu.settle(x[0:2])
             self.imu_settled = True

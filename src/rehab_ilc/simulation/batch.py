@@ -25,8 +25,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..analysis.metric_kernels import N_SUMMARY
-from ..io.config import ConfigError
 from ..control.learning_kernels import QF_NONE, QFilter
+from ..io.config import ConfigError
 from ..numerics.lists import typed_list
 from ..numerics.random import N_RNG_STATE, pcg64_states
 from .build import patient_params

@@ -1,7 +1,7 @@
 """Studies: many sessions, compared or swept, on one machine or a Dask cluster.
 
 - :mod:`~rehab_ilc.studies.compare`: the ablation of the robust variants and controllers compared
-  (``rehab-ilc ablation``, ``rehab-ilc compare``);
+  (``rehab-ilc ablation``, ``rehab-ilc compare``), and encoders against IMUs (``rehab-ilc sensors``);
 - :mod:`~rehab_ilc.studies.spec`: study and tuning files (``STUDY.toml``, ``TUNE.toml``), the
   population they sample and the member configs they make;
 - :mod:`~rehab_ilc.studies.run`: a study's members in chunks on a Dask cluster, into a run store
@@ -10,6 +10,24 @@
 - :mod:`~rehab_ilc.studies.report`: the self-contained HTML report of a study or a tuning.
 """
 
-from .compare import ABLATION_VARIANTS, ablation, ablation_configs, compare, write_ablation, write_compare
+from .compare import (
+    ABLATION_VARIANTS,
+    ablation,
+    ablation_configs,
+    compare,
+    compare_sensors,
+    write_ablation,
+    write_compare,
+    write_sensors,
+)
 
-__all__ = ["ABLATION_VARIANTS", "ablation", "ablation_configs", "compare", "write_ablation", "write_compare"]
+__all__ = [
+    "ABLATION_VARIANTS",
+    "ablation",
+    "ablation_configs",
+    "compare",
+    "compare_sensors",
+    "write_ablation",
+    "write_compare",
+    "write_sensors",
+]

@@ -292,3 +292,111 @@ def write_compare(rows: list[dict], out_dir: str | os.PathLike[str], title: str)
     (out / "compare.md").write_text("\n".join(lines) + "\n")
     comparison_figure({r["controller"]: r["iterations"] for r in rows}, out / "compare.png", title)
     return out
+
+
+ENCODER_NOISE = ("position_std", "position_quantum", "velocity_std", "velocity_quantum")
+
+
+def compare_sensors(cfg, progress: Callable[[str], None] | None = None) -> list[dict]:
+    """What IMU angles cost the learning: the session of ``cfg`` with its encoders (its own
+    ``[noise]``), then with an IMU on each link (``[imu]`` on, the encoders' noise off, since the
+    IMUs replace them). Both are measured on the true state, with what the patient gets beside:
+    the motion delivered, the peak contact force, the trials cut.
+
+    The encoders' session is :func:`~rehab_ilc.simulation.session.simulate`'s; the IMUs' runs
+    through the real-time loop against the simulated arm
+    (:func:`~rehab_ilc.realtime.loop.simulate_loop`, sample for sample the same session but for
+    the angles), since Fusion runs in Python at every sample.
+
+    Parameters
+    ----------
+    cfg : Config
+        The validated scenario (its ``[imu]`` section as the IMUs are set; ``imu.enabled`` is set
+        for the second run).
+    progress : callable, optional
+        ``progress(label)`` after each run.
+
+    Returns
+    -------
+    list of dict
+        Two rows, ``"encoders"`` then ``"IMUs"``: ``sensors``, ``trials_completed``,
+        ``stops`` (protective stops), ``iterations`` (per-trial metrics, true state), and when a
+        trial ran ``rms_error_deg_first`` / ``rms_error_deg_last`` (deg, per joint, true),
+        ``rms_measured_error_deg_last`` (deg: the error the law saw in the last trial),
+        ``rms_angle_error_deg_last`` (deg: measured minus true angle, last trial),
+        ``rms_angle_deg_last`` (deg: how much the arm moved about its mean, last trial); with a
+        contact force ``max_contact_force_all`` (N, over every trial).
+    """
+    from ..realtime.loop import simulate_loop
+    from ..simulation.session import simulate
+
+    imu_cfg = cfg.replace(**{"imu.enabled": True, **{f"noise.{k}": 0.0 for k in ENCODER_NOISE}})
+    runs = (("encoders", simulate, cfg.replace(**{"imu.enabled": False})), ("IMUs", simulate_loop, imu_cfg))
+    rows = []
+    for label, run, c in runs:
+        result = run(c)
+        it = result.iterations
+        row: dict = {
+            "sensors": label,
+            "trials_completed": len(it),
+            "stops": sum(e.get("event") == "protective_stop" for e in result.events),
+            "diverged_at": result.diverged_at,
+            "iterations": it,
+        }
+        if it:
+            row["rms_error_deg_first"] = np.degrees(it[0]["rms_error"]).round(4).tolist()
+            row["rms_error_deg_last"] = np.degrees(it[-1]["rms_error"]).round(4).tolist()
+            if "max_contact_force_norm" in it[-1]:
+                row["max_contact_force_all"] = round(max(i["max_contact_force_norm"] for i in it), 3)
+            last = next((t for t in reversed(result.trials) if t.completed), None)
+            if last is not None:
+                rms = lambda a: np.degrees(np.sqrt(np.nanmean(a**2, axis=0))).round(4).tolist()
+                row["rms_measured_error_deg_last"] = rms(last.e_meas)
+                row["rms_angle_error_deg_last"] = rms(last.q_meas - last.x[:, 0:2])
+                q = last.x[:, 0:2]
+                row["rms_angle_deg_last"] = rms(q - np.nanmean(q, axis=0))
+        rows.append(row)
+        if progress:
+            progress(label)
+    return rows
+
+
+def write_sensors(rows: list[dict], out_dir: str | os.PathLike[str], title: str) -> Path:
+    """Write the rows of :func:`compare_sensors` into ``out_dir`` as ``sensors.json``,
+    ``sensors.md`` (angles in deg, forces in N) and ``sensors.png`` (true RMS error by trial).
+
+    Parameters
+    ----------
+    rows : list of dict
+        The rows of :func:`compare_sensors`.
+    out_dir : path-like
+        The directory, made when missing.
+    title : str
+        The figure's title.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_dir``.
+    """
+    from ..analysis.figures import comparison_figure
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sensors.json").write_text(json.dumps(rows, indent=2))
+    fmt = lambda v: "-" if v is None else (" / ".join(f"{x:.3f}" for x in v) if isinstance(v, list) else f"{v:.3f}")
+    lines = [
+        "| angles from | RMS e (deg), trial 1 | last trial | RMS e the law saw, last | angle error (deg), last | "
+        "motion delivered, RMS angle (deg), last | max \\|F\\| (N), all | trials | stops |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['sensors']} | {fmt(r.get('rms_error_deg_first'))} | {fmt(r.get('rms_error_deg_last'))} | "
+            f"{fmt(r.get('rms_measured_error_deg_last'))} | {fmt(r.get('rms_angle_error_deg_last'))} | "
+            f"{fmt(r.get('rms_angle_deg_last'))} | {fmt(r.get('max_contact_force_all'))} | "
+            f"{r['trials_completed']} | {r['stops']} |"
+        )
+    (out / "sensors.md").write_text("\n".join(lines) + "\n")
+    comparison_figure({r["sensors"]: r["iterations"] for r in rows}, out / "sensors.png", title)
+    return out
