@@ -26,6 +26,7 @@ nav:
   - The real-time loop: realtime.md
   - The NI-DAQmx backend: daq.md
   - The CANopen backend: canopen.md
+  - IMU angles: imu.md
   - Configuration: configuration.md
   - Outputs: outputs.md
   - Decisions on the paper: decisions.md

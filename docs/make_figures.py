@@ -1,8 +1,8 @@
 """Make every figure the documentation shows, into docs/figures/, from the presets:
 ``python docs/make_figures.py`` (a few minutes: the presets' sessions, the ablation's seven
-200-trial sessions and the comparison's four).
+200-trial sessions, the comparison's four and the encoders-against-IMUs pair).
 
-Each figure is what ``rehab-ilc simulate --preset P`` (or ``ablation``, ``compare``) writes,
+Each figure is what ``rehab-ilc simulate --preset P`` (or ``ablation``, ``compare``, ``sensors``) writes,
 under the name the pages use.
 """
 
@@ -65,7 +65,9 @@ def main() -> None:
             check=True,
         )
         shutil.copy(f"{tmp}/compare/compare.png", FIGURES / "compare_impedance.png")
-    print(FIGURES / "ablation.png", FIGURES / "compare_impedance.png", sep="\n")
+        subprocess.run([*exe, "sensors", "--preset", "impedance-pam", "--out", f"{tmp}/sensors"], check=True)
+        shutil.copy(f"{tmp}/sensors/sensors.png", FIGURES / "sensors_impedance_pam.png")
+    print(*(FIGURES / f for f in ("ablation.png", "compare_impedance.png", "sensors_impedance_pam.png")), sep="\n")
 
 
 if __name__ == "__main__":

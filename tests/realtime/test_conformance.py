@@ -8,7 +8,8 @@ What each device must do: leave the arm vented when it opens; count samples its 
 not reads; vent within its watchdog time when the controller stops (a device with a process
 or hardware of its own); take ``safe_state()`` twice, and after ``close()``, without raising;
 and in a session, each fault (a sensor stuck, samples dropped, latency added, a measurement
-past its channel's range) ends in a protective stop whose reason is recorded."""
+past its channel's range, an output saturated at its rail) ends in a protective stop whose
+reason is recorded."""
 
 from __future__ import annotations
 
@@ -305,11 +306,18 @@ class Faulty(Device):
     arm still rests on its brakes, so that on a clock the loop cannot follow, the DAQ twin's
     wall clock through gRPC, the fault's stop comes before the arm's own): its sensor stuck (the same sample
     again and again), samples dropped (its counter jumps), latency added, or an angle past the
-    sensor's range (a reading the arm cannot be at). The fault is the device's; the stop is the
-    session's supervisor's."""
+    sensor's range (a reading the arm cannot be at), or its output saturated (every command
+    driven to its rail, whatever the controller asks: a valve stuck open and its antagonist
+    shut, a drive at its peak torque). The fault is the device's; the stop is the session's
+    supervisor's."""
 
-    def __init__(self, inner: Device, fault: str, at: int = 20):
+    def __init__(self, inner: Device, fault: str, cfg, at: int = 20):
         self.inner, self.fault, self.at, self.reads = inner, fault, at, 0
+        if cfg.actuator.kind == "pam":  # each joint's agonist at its maximum, its antagonist vented
+            p = cfg.actuator.max_pressure
+            self.rail = np.array([p, 0.0, p, 0.0])
+        else:  # both joints at a drive's rated torque (the CANopen map's default, 20 N m)
+            self.rail = np.array([20.0, 20.0, 0.0, 0.0])
         self.paced = inner.paced
         self.held: Measurement | None = None
 
@@ -343,6 +351,12 @@ class Faulty(Device):
         return m
 
     def write(self, command):
+        if (
+            self.fault == "saturated"
+            and self.reads >= self.at
+            and command.mode in (packets.M_TORQUE, packets.M_PRESSURE)
+        ):
+            command = Command(command.mode, self.rail.copy(), command.trial, command.sample)
         self.inner.write(command)
 
     def safe_state(self):
@@ -363,6 +377,8 @@ FAULTS = {
     # one late cycle too many samples behind (or, on a link that reports it, a slow round trip)
     "latency": ("samples behind the device", "the loop would act on the arm too late"),
     "range": ("joint 2 angle",),
+    # the arm driven off its path by the rail: whichever of its limits it reaches first
+    "saturated": ("angle", "velocity", "contact force", "the device vented on the limits it enforces"),
 }
 
 
@@ -372,7 +388,7 @@ def test_each_fault_ends_in_a_protective_stop_with_its_reason_recorded(harness, 
         # the in-process arm and the CANopen twin's drives step with the controller's commands
         # (SYNCs): a latency delays the arm's time with the controller's
         pytest.skip("a device whose clock is the controller's: a latency is no later than the loop")
-    dev = Faulty(harness.session_device(fault), fault)
+    dev = Faulty(harness.session_device(fault), fault, harness.cfg)
     # a short hold after the stop: under added latency each of its cycles takes the latency too
     session = RealtimeSession(harness.cfg, dev, out_dir=tmp_path, realtime=harness.realtime, stop_hold=0.05)
     result = session.run()
