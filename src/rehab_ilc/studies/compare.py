@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -319,8 +320,9 @@ def compare_sensors(cfg, progress: Callable[[str], None] | None = None) -> list[
     Returns
     -------
     list of dict
-        Two rows, ``"encoders"`` then ``"IMUs"``: ``sensors``, ``trials_completed``,
-        ``stops`` (protective stops), ``iterations`` (per-trial metrics, true state), and when a
+        Two rows, ``"encoders"`` then ``"IMUs"``: ``sensors``, ``seconds`` (the run's wall
+        time), ``trials_completed``,
+        ``stops`` (protective stops) and ``stop_reasons``, ``iterations`` (per-trial metrics, true state), and when a
         trial ran ``rms_error_deg_first`` / ``rms_error_deg_last`` (deg, per joint, true),
         ``rms_measured_error_deg_last`` (deg: the error the law saw in the last trial),
         ``rms_angle_error_deg_last`` (deg: measured minus true angle, last trial),
@@ -334,12 +336,15 @@ def compare_sensors(cfg, progress: Callable[[str], None] | None = None) -> list[
     runs = (("encoders", simulate, cfg.replace(**{"imu.enabled": False})), ("IMUs", simulate_loop, imu_cfg))
     rows = []
     for label, run, c in runs:
+        start = time.perf_counter()
         result = run(c)
         it = result.iterations
         row: dict = {
             "sensors": label,
+            "seconds": round(time.perf_counter() - start, 3),
             "trials_completed": len(it),
             "stops": sum(e.get("event") == "protective_stop" for e in result.events),
+            "stop_reasons": [e.get("detail") for e in result.events if e.get("event") == "protective_stop"],
             "diverged_at": result.diverged_at,
             "iterations": it,
         }
