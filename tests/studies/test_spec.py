@@ -79,6 +79,15 @@ def test_a_member_config_out_of_range_names_the_member_and_the_field():
         check_members(base, plan_members({"simulation.dt": [1e-3]}, spec.population), ("simulation.dt",))
 
 
+def test_imu_angles_are_refused_before_any_work():
+    """A study runs compiled batches; IMU angles are fused in Python at every sample."""
+    over = {"imu.enabled": True, "noise.position_quantum": 0.0, "noise.velocity_std": 0.0}
+    spec = parse_study({"base": {"preset": "robust", "set": over}})
+    base = resolve_base(spec.base, ".")
+    with pytest.raises(StudyError, match=r"^imu.enabled: .*rehab-ilc sensors$"):
+        check_members(base, plan_members(spec.grid, spec.population))
+
+
 def test_base_resolution_and_its_errors(tmp_path):
     (tmp_path / "arm.toml").write_text("[arm]\nmasses = [1.5, 1.1]\n")
     spec = parse_study({"base": {"preset": "robust", "config": "arm.toml", "set": {"controller.kp": [9, 9]}}})

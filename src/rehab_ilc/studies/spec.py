@@ -926,12 +926,18 @@ def check_members(
     Raises
     ------
     StudyError
-        On the first bad member (naming it), or an ``invariant`` key that the plan varies.
+        On the first bad member (naming it), an ``invariant`` key that the plan varies, or IMU
+        angles (``imu.enabled``), which a compiled batch cannot run.
     """
     for key in invariant:
         if key in plan.values:
             raise StudyError(f'{plan.keys_from[key]}."{key}": fixes the shape of a batch: the same for every member')
-    for i, _ in enumerate(member_configs(base, plan), 1):
+    for i, cfg in enumerate(member_configs(base, plan), 1):
+        if cfg.imu.enabled:  # the batches are compiled; Fusion runs in Python at every sample
+            raise StudyError(
+                "imu.enabled: a study's members run as compiled batches, and IMU angles are fused in Python "
+                "at every sample: compare a scenario's encoders with IMUs with rehab-ilc sensors"
+            )
         if progress is not None and (i % 1000 == 0 or i == plan.size):
             progress(i, plan.size)
 
