@@ -330,3 +330,48 @@ def test_a_sensor_at_its_rail_mid_session_is_a_protective_stop_naming_the_channe
     assert [card.ao[n] for n in card.valve_ao] == [cfg.device.daq.valves.vent] * 4
     events = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert any(e["event"] == "protective_stop" and "Dev1/ai9" in e["detail"] for e in events)
+
+
+def test_killing_rig_run_on_the_card_vents_it_by_its_watchdog_and_recover_keeps_the_trials(tmp_path):
+    """``rig run --rig daq://`` killed mid-session (SIGKILL: no clean-up at all): the card's
+    watchdog, not the controller, puts the valves at their vent values once its time passes
+    without a reset, and ``rig recover`` rebuilds the results from what the session saved."""
+    import re
+    import signal
+    import subprocess
+    import sys
+
+    from rehab_ilc.io.results import open_results
+    from rehab_ilc.testing.rig import Rig
+
+    session = [*SHORT, "simulation.iterations=20"]
+    twin = Rig(*session, preset="impedance-pam", as_="daq")
+    out = tmp_path / "run"
+    try:
+        args = ["rig", "run", "--preset", "impedance-pam", "--rig", twin.url, "--out", str(out), "--no-figures", "-q"]
+        ctl = subprocess.Popen(
+            [sys.executable, "-m", "rehab_ilc.cli", *args, *sum((["--set", s] for s in session), [])],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        end = time.monotonic() + 120
+        while not (out / "trials" / "trial_0001.npz").is_file() and time.monotonic() < end:
+            assert ctl.poll() is None, "rig run ended before its first trial was saved"
+            time.sleep(0.02)
+        assert not any("watchdog expired" in line for line in twin.lines)
+        ctl.send_signal(signal.SIGKILL)
+        ctl.wait(10)
+        line = twin.wait_for(r"watchdog expired after", timeout=5.0)
+        waited = float(re.search(r"after ([0-9.]+) s", line).group(1))
+        assert 0.3 <= waited < 0.4  # device.daq.watchdog = 0.3 s, checked by the card every few ms
+        done = subprocess.run(
+            [sys.executable, "-m", "rehab_ilc.cli", "rig", "recover", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert done.returncode == 0, done.stderr
+        ds = open_results(out / "results.nc")
+        assert ds.sizes["k"] >= 1 and np.isfinite(ds["rms_error"].values).all()
+    finally:
+        twin.kill()

@@ -22,10 +22,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .device import Device, DeviceError, parse_rig_url
+from .device import Device, DeviceError, loopback_port, parse_rig_url
 
 SCHEMES = ("udp", "daq", "canopen")
-_LOOPBACK = ("127.0.0.1", "localhost")
 
 
 @dataclass(frozen=True)
@@ -86,17 +85,9 @@ def parse_url(url: str) -> RigUrl:
         return RigUrl("canopen", f"{interface}/{channel}", url)
     if rest == "local":
         return RigUrl("daq", None, url)
-    host, _, port = rest.rpartition(":")
-    if host not in _LOOPBACK:
-        # NI's device server answers anyone who reaches it unless it is set up with TLS, which
-        # this backend does not do: one on this machine only
-        raise ValueError(f"--rig: a DAQ device server on 127.0.0.1 only (or daq://local), got host {host!r}")
-    try:
-        p = int(port)
-    except ValueError:
-        raise ValueError(f"--rig: port must be an integer in 1..65535, got {port!r}") from None
-    if not 1 <= p <= 65535:
-        raise ValueError(f"--rig: port must be in 1..65535, got {p}")
+    # NI's device server answers anyone who reaches it unless it is set up with TLS, which
+    # this backend does not do: one on this machine only
+    p = loopback_port(rest, "a DAQ device server on")
     return RigUrl("daq", f"127.0.0.1:{p}", url)
 
 

@@ -593,16 +593,43 @@ def parse_rig_url(url: str) -> tuple[str, int]:
     prefix = "udp://"
     if not url.startswith(prefix):
         raise ValueError(f"--rig: expected udp://127.0.0.1:PORT, got {url!r}")
-    host, _, port = url[len(prefix) :].rpartition(":")
+    return "127.0.0.1", loopback_port(url[len(prefix) :], "the rig serves", 65534, " (a session uses PORT + 1)")
+
+
+def loopback_port(address: str, who: str, top: int = 65535, why: str = "") -> int:
+    """The port of ``HOST:PORT`` whose host must be this machine's loopback.
+
+    Parameters
+    ----------
+    address : str
+        ``127.0.0.1:PORT`` or ``localhost:PORT``.
+    who : str
+        What serves there, for the refusal of another host ("the rig serves").
+    top : int, optional
+        The highest port allowed.
+    why : str, optional
+        Why the range stops at ``top``, for the refusal of a port past it.
+
+    Returns
+    -------
+    int
+        The port, in 1..``top``.
+
+    Raises
+    ------
+    ValueError
+        In one line naming ``--rig``: another host, or a port that is not an integer in range.
+    """
+    host, _, port = address.rpartition(":")
     if host not in ("127.0.0.1", "localhost"):
-        raise ValueError(f"--rig: the rig serves 127.0.0.1 only, got host {host!r}")
+        raise ValueError(f"--rig: {who} 127.0.0.1 only, got host {host!r}")
     try:
         p = int(port)
     except ValueError:
-        raise ValueError(f"--rig: port must be an integer in 1..65534, got {port!r}") from None
-    if not 1 <= p <= 65534:
-        raise ValueError(f"--rig: port must be in 1..65534 (a session uses PORT + 1), got {p}")
-    return "127.0.0.1", p
+        raise ValueError(f"--rig: port must be an integer in 1..{top}, got {port!r}") from None
+    if not 1 <= p <= top:
+        raise ValueError(f"--rig: port must be in 1..{top}{why}, got {p}")
+    return p
 
 
 class UdpDevice(Device):
