@@ -344,7 +344,9 @@ def test_killing_rig_run_on_the_card_vents_it_by_its_watchdog_and_recover_keeps_
     from rehab_ilc.io.results import open_results
     from rehab_ilc.testing.rig import Rig
 
-    session = [*SHORT, "simulation.iterations=20"]
+    # short phases: the first trial is saved within seconds of cycles through gRPC
+    session = [*SHORT, "simulation.iterations=20", "trajectory.duration=0.3", "realtime.home_time=0.2"]
+    session += ["realtime.rest=0.3", "realtime.run_up=0.1", "realtime.run_down=0"]
     twin = Rig(*session, preset="impedance-pam", as_="daq")
     out = tmp_path / "run"
     try:

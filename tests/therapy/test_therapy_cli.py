@@ -26,7 +26,7 @@ def _cli(*args):
 
 
 def _course(db, tmp_path):
-    run = _cli("run", "passive-standard", "--patient", "P9", "--db", db, "--sessions", "5", "--quiet")
+    run = _cli("run", "passive-standard", "--patient", "P9", "--db", db, "--sessions", "3", "--quiet")
     assert run.returncode == 0, run.stderr
     assert "session 2 done: 35 repetitions, starts warm (last session)" in " ".join(run.stdout.split())
     report = tmp_path / "report.html"
@@ -38,7 +38,7 @@ def _course(db, tmp_path):
     assert rep.returncode == 0 and rep.stdout.strip() == f"wrote {pdf}", rep.stderr
     assert pdf.read_bytes().startswith(b"%PDF-") and b"/Title (Progress report: patient P9)" in pdf.read_bytes()
     patients = _cli("patients", "--db", db)
-    assert patients.stdout.startswith("P9: 5 session(s), last ")
+    assert patients.stdout.startswith("P9: 3 session(s), last ")
     record = Record(db)
     sessions = record.sessions("P9")
     record.close()

@@ -163,6 +163,22 @@ def load_study(path: str | os.PathLike[str], progress=None) -> PreparedStudy:
     return prepare_study(parse_study(read_toml(path, "STUDY")), path.parent, progress)
 
 
+def _refused_at_once(scheduler: str) -> None:
+    """A TCP address where nothing listens is refused at once, where Dask's client would retry
+    the connection for its whole timeout (20 s) before saying so."""
+    import socket
+
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    protocol, location = parse_address(scheduler)
+    if protocol != "tcp":
+        return
+    try:
+        socket.create_connection(parse_host_port(location), timeout=5.0).close()
+    except OSError as err:
+        raise StudyError(f"--scheduler: no Dask scheduler answers at {scheduler} ({err})") from None
+
+
 @contextlib.contextmanager
 def _interrupts_ignored() -> Iterator[None]:
     """SIGINT ignored while the block starts processes, which keep ignoring it (an ignored
@@ -209,6 +225,7 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
+        _refused_at_once(scheduler)
         try:
             client = Client(scheduler, timeout="20s")
         except OSError as err:
