@@ -1116,6 +1116,7 @@ def therapy_run(
     is refused."""
     from .control.stability import StabilityError
     from .io.config import ConfigError
+    from .simulation.batch import refuse_imu
     from .therapy.protocol import ProtocolError, load_protocol
     from .therapy.record import RecordError
     from .therapy.runner import RigStopped, Terminated, TherapyRunner, protocol_config, terminated_by_signals
@@ -1123,7 +1124,9 @@ def therapy_run(
     _patient_id(patient)
     try:
         proto, text = load_protocol(protocol)
-        protocol_config(proto)  # its preset and set, checked before anything is opened or moves
+        cfg = protocol_config(proto)  # its preset and set, checked before anything is opened or moves
+        if rig is None:  # the simulated patient's trials are compiled: no IMU angles there
+            refuse_imu(cfg)
     except ProtocolError as err:
         _fail(str(err))
     except ConfigError as err:

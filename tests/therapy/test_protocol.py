@@ -100,3 +100,21 @@ def test_a_long_value_in_a_protocol_error_is_cut():
     with pytest.raises(ProtocolError) as err:
         parse_protocol(_ok(name=list(range(10000))))
     assert len(str(err.value)) < 200, str(err.value)[:600]
+
+
+def test_imu_angles_on_the_simulated_patient_are_refused_before_a_record_is_made(tmp_path):
+    """The simulated backend runs compiled trials: a protocol whose angles come from IMUs is
+    refused in one line, naming the key, and no record is made."""
+    import subprocess
+    import sys
+
+    protocol = tmp_path / "imu.toml"
+    protocol.write_text(
+        'name = "imu"\npreset = "impedance"\n[set]\n"imu.enabled" = true\n"noise.position_quantum" = 0.0\n'
+        '"noise.velocity_std" = 0.0\n[[phases]]\nkind = "zero_force_sensor"\n'
+    )
+    db = tmp_path / "r.sqlite"
+    args = [sys.executable, "-m", "rehab_ilc.cli", "therapy", "run", str(protocol), "--patient", "P", "--db", str(db)]
+    res = subprocess.run(args, capture_output=True, text=True)
+    assert res.returncode == 2 and not db.exists()
+    assert res.stderr.startswith("error: PROTOCOL: imu.enabled: ") and len(res.stderr.strip().splitlines()) == 1

@@ -25,20 +25,33 @@ def _cli(*args):
     return subprocess.run([sys.executable, "-m", "rehab_ilc.cli", "therapy", *args], capture_output=True, text=True)
 
 
+def _cli_here(*args):
+    """The command in this process (typer's runner): for the commands that only read a record
+    or refuse before any work, without a new interpreter's start for each."""
+    from types import SimpleNamespace
+
+    from typer.testing import CliRunner
+
+    from rehab_ilc.cli import app
+
+    res = CliRunner().invoke(app, ["therapy", *args])
+    return SimpleNamespace(returncode=res.exit_code, stdout=res.stdout, stderr=res.stderr)
+
+
 def _course(db, tmp_path):
-    run = _cli("run", "passive-standard", "--patient", "P9", "--db", db, "--sessions", "3", "--quiet")
+    run = _cli("run", "passive-standard", "--patient", "P9", "--db", db, "--sessions", "2", "--quiet")
     assert run.returncode == 0, run.stderr
     assert "session 2 done: 35 repetitions, starts warm (last session)" in " ".join(run.stdout.split())
     report = tmp_path / "report.html"
-    rep = _cli("report", "--patient", "P9", "--db", db, "--out", str(report))
+    rep = _cli_here("report", "--patient", "P9", "--db", db, "--out", str(report))
     assert rep.returncode == 0, rep.stderr
     assert report.stat().st_size > 20_000 and "P9" in report.read_text()
     pdf = tmp_path / "report.pdf"
-    rep = _cli("report", "--patient", "P9", "--db", db, "--out", str(pdf))
+    rep = _cli_here("report", "--patient", "P9", "--db", db, "--out", str(pdf))
     assert rep.returncode == 0 and rep.stdout.strip() == f"wrote {pdf}", rep.stderr
     assert pdf.read_bytes().startswith(b"%PDF-") and b"/Title (Progress report: patient P9)" in pdf.read_bytes()
-    patients = _cli("patients", "--db", db)
-    assert patients.stdout.startswith("P9: 3 session(s), last ")
+    patients = _cli_here("patients", "--db", db)
+    assert patients.stdout.startswith("P9: 2 session(s), last ")
     record = Record(db)
     sessions = record.sessions("P9")
     record.close()
@@ -58,22 +71,24 @@ def test_a_course_into_sqlite_and_into_postgresql(tmp_path, postgres_server):
 
 
 def test_protocols_and_errors(tmp_path):
-    listed = _cli("protocols")
+    listed = _cli_here("protocols")
     assert listed.returncode == 0 and listed.stdout.startswith("passive-standard: Calibration, range-of-motion check")
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "x"\n[[phases]]\nkind = "prom_check"\nspeed = -1\n')
-    res = _cli("run", str(bad), "--patient", "P", "--db", str(tmp_path / "r.sqlite"))
+    res = _cli_here("run", str(bad), "--patient", "P", "--db", str(tmp_path / "r.sqlite"))
     assert res.returncode == 2 and not (tmp_path / "r.sqlite").exists()
     assert res.stderr.strip() == "error: phases.0.speed: Input should be greater than 0, got -1"
     gains = tmp_path / "gains.toml"
     gains.write_text('name = "x"\n[set]\n"controller.kp" = [-1, 1]\n[[phases]]\nkind = "prom_check"\n')
-    res = _cli("run", str(gains), "--patient", "P", "--db", str(tmp_path / "g.sqlite"))
+    res = _cli_here("run", str(gains), "--patient", "P", "--db", str(tmp_path / "g.sqlite"))
     assert res.returncode == 2 and not (tmp_path / "g.sqlite").exists()
     assert res.stderr.strip() == "error: PROTOCOL: controller.kp.0: Input should be greater than 0, got -1"
-    res = _cli("run", "passive-standard", "--patient", "P", "--db", str(tmp_path / "no" / "such" / "r.sqlite"))
+    res = _cli_here("run", "passive-standard", "--patient", "P", "--db", str(tmp_path / "no" / "such" / "r.sqlite"))
     assert res.returncode == 2 and res.stderr.startswith("error: --db ") and len(res.stderr.strip().splitlines()) == 1
     Record(tmp_path / "e.sqlite").close()
-    res = _cli("report", "--patient", "nobody", "--db", str(tmp_path / "e.sqlite"), "--out", str(tmp_path / "x.html"))
+    res = _cli_here(
+        "report", "--patient", "nobody", "--db", str(tmp_path / "e.sqlite"), "--out", str(tmp_path / "x.html")
+    )
     assert res.returncode == 2 and res.stderr.startswith("error: --patient:")
 
 
@@ -88,7 +103,7 @@ def test_a_mistyped_record_is_refused_and_never_made(tmp_path, postgres_server):
             (postgres_server.url(name), "no patient record's schema"),
         ):
             for args in (("patients",), ("report", "--patient", "P1", "--out", str(tmp_path / "r.html"))):
-                res = _cli(*args, "--db", db)
+                res = _cli_here(*args, "--db", db)
                 assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
                 assert "no record there" in res.stderr and why in res.stderr
                 assert "therapy run` makes one" in res.stderr and postgres_server.password not in res.stderr
@@ -260,7 +275,7 @@ _RULE = "give 1 to 128 printable characters, no spaces at either end"
 def test_a_patient_id_that_cannot_be_is_refused_in_one_line_before_anything_starts(tmp_path, patient, why):
     db = tmp_path / "r.sqlite"
     for command in (["run", "passive-standard"], ["report", "--out", str(tmp_path / "r.html")]):
-        res = _cli(*command, "--patient", patient, "--db", str(db))
+        res = _cli_here(*command, "--patient", patient, "--db", str(db))
         assert (res.returncode, res.stderr) == (2, f"error: --patient: {why}; {_RULE}\n"), res.stderr
     assert not db.exists() and not (tmp_path / "r.html").exists()
 

@@ -527,6 +527,12 @@ class TherapyRunner:
     ----------
     current : tuple of int or None
         ``(session_id, number)`` of the session running, or of the last one started.
+
+    Raises
+    ------
+    ConfigError
+        The protocol's configuration is not valid, or (on the simulated backend, whose trials are
+        compiled) its angles come from IMUs.
     """
 
     def __init__(
@@ -550,6 +556,10 @@ class TherapyRunner:
         self.current: tuple[int, int] | None = None
         self._lease: _Lease | None = None
         self.base = protocol_config(protocol)
+        if getattr(device, "simulated", False):  # compiled trials: IMU angles need the loop
+            from ..simulation.batch import refuse_imu
+
+            refuse_imu(self.base)
         self.record.add_patient(patient_id, {"simulated": patient.to_dict()} if patient is not None else {})
 
     # ------------------------------------------------------------------ configs
