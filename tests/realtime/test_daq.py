@@ -341,8 +341,7 @@ def test_killing_rig_run_on_the_card_vents_it_by_its_watchdog_and_recover_keeps_
     import subprocess
     import sys
 
-    from rehab_ilc.io.results import open_results
-    from rehab_ilc.testing.rig import Rig
+    from rehab_ilc.testing.rig import Rig, recovered_trials
 
     # short phases: the first trial is saved within seconds of cycles through gRPC
     session = [*SHORT, "simulation.iterations=20", "trajectory.duration=0.3", "realtime.home_time=0.2"]
@@ -366,14 +365,6 @@ def test_killing_rig_run_on_the_card_vents_it_by_its_watchdog_and_recover_keeps_
         line = twin.wait_for(r"watchdog expired after", timeout=5.0)
         waited = float(re.search(r"after ([0-9.]+) s", line).group(1))
         assert 0.3 <= waited < 0.4  # device.daq.watchdog = 0.3 s, checked by the card every few ms
-        done = subprocess.run(
-            [sys.executable, "-m", "rehab_ilc.cli", "rig", "recover", str(out)],
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        assert done.returncode == 0, done.stderr
-        ds = open_results(out / "results.nc")
-        assert ds.sizes["k"] >= 1 and np.isfinite(ds["rms_error"].values).all()
+        assert recovered_trials(out) >= 1
     finally:
         twin.kill()

@@ -21,7 +21,7 @@ from rehab_ilc.io.config import load_config
 from rehab_ilc.realtime import packets
 from rehab_ilc.realtime.device import Command, UdpDevice, admin
 from rehab_ilc.realtime.loop import RealtimeSession
-from rehab_ilc.testing.rig import Rig
+from rehab_ilc.testing.rig import Rig, recovered_trials
 
 # wide supervisor limits: a pause of this shared machine mid-trial (tens of ms happen) can swing
 # the arm past the defaults (once seen: 106.6 N against a limit of 100); these tests are about
@@ -156,8 +156,6 @@ def test_killing_the_controller_makes_the_rig_vent_within_its_watchdog(tmp_path)
     its watchdog time of its own periods passes without a command, and what the controller saved
     reopens. (100 ms here rather than the default 20 ms: this machine's kind pauses processes for
     tens of milliseconds now and then, which trips a 20 ms watchdog before the kill.)"""
-    from rehab_ilc.io.results import open_results
-
     rig = Rig("realtime.watchdog=0.1")
     try:
         out = tmp_path / "run"
@@ -193,15 +191,7 @@ def test_killing_the_controller_makes_the_rig_vent_within_its_watchdog(tmp_path)
         ms = float(re.search(r"no command for (\d+) ms of the rig's periods", line).group(1))
         assert 100 < ms <= 101
         # the controller was killed: rebuild its results from what it saved as it went
-        done = subprocess.run(
-            [sys.executable, "-m", "rehab_ilc.cli", "rig", "recover", str(out)],
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        assert done.returncode == 0, done.stderr
-        ds = open_results(out / "results.nc")
-        assert ds.sizes["k"] >= 1 and np.isfinite(ds["rms_error"].values).all()
+        assert recovered_trials(out) >= 1
     finally:
         rig.kill()
 

@@ -271,27 +271,42 @@ def write_compare(rows: list[dict], out_dir: str | os.PathLike[str], title: str)
     pathlib.Path
         ``out_dir``.
     """
+
+    def stopped(r):
+        d = r["diverged_at"]
+        return "-" if d is None else f"trial {d['trial']}, t = {d['time']:.3f} s"
+
+    columns = [
+        ("controller", lambda r: r["controller"]),
+        ("RMS e (deg) trial 1", lambda r: _fmt(r.get("rms_error_deg_first"))),
+        ("last trial", lambda r: _fmt(r.get("rms_error_deg_last"))),
+        ("RMS F x / y (N), last", lambda r: _fmt(r.get("rms_contact_force_last"))),
+        ("max \\|F\\| (N), all", lambda r: _fmt(r.get("max_contact_force_all"))),
+        ("impedance residual (N m), trial 1", lambda r: _fmt(r.get("rms_impedance_residual_first"))),
+        ("last", lambda r: _fmt(r.get("rms_impedance_residual_last"))),
+        ("stopped", stopped),
+    ]
+    return _write_comparison(rows, out_dir, "compare", "controller", columns, title)
+
+
+def _fmt(v) -> str:
+    """A table cell: a number or a pair (``a / b``) to 3 decimals, ``-`` for none."""
+    return "-" if v is None else (" / ".join(f"{x:.3f}" for x in v) if isinstance(v, list) else f"{v:.3f}")
+
+
+def _write_comparison(rows: list[dict], out_dir, name: str, label: str, columns, title: str) -> Path:
+    """``NAME.json`` (the rows), ``NAME.md`` (a Markdown table: one column per ``(header,
+    cell(row))`` of ``columns``) and ``NAME.png`` (:func:`~rehab_ilc.analysis.figures.comparison_figure`
+    of the rows' iterations, each labelled by its ``label`` value) in ``out_dir``."""
     from ..analysis.figures import comparison_figure
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "compare.json").write_text(json.dumps(rows, indent=2))
-    fmt = lambda v: "-" if v is None else (" / ".join(f"{x:.3f}" for x in v) if isinstance(v, list) else f"{v:.3f}")
-    lines = [
-        "| controller | RMS e (deg) trial 1 | last trial | RMS F x / y (N), last | max \\|F\\| (N), all | "
-        "impedance residual (N m), trial 1 | last | stopped |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        d = r["diverged_at"]
-        stop = "-" if d is None else f"trial {d['trial']}, t = {d['time']:.3f} s"
-        lines.append(
-            f"| {r['controller']} | {fmt(r.get('rms_error_deg_first'))} | {fmt(r.get('rms_error_deg_last'))} | "
-            f"{fmt(r.get('rms_contact_force_last'))} | {fmt(r.get('max_contact_force_all'))} | "
-            f"{fmt(r.get('rms_impedance_residual_first'))} | {fmt(r.get('rms_impedance_residual_last'))} | {stop} |"
-        )
-    (out / "compare.md").write_text("\n".join(lines) + "\n")
-    comparison_figure({r["controller"]: r["iterations"] for r in rows}, out / "compare.png", title)
+    (out / f"{name}.json").write_text(json.dumps(rows, indent=2))
+    lines = ["| " + " | ".join(h for h, _ in columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cell(r) for _, cell in columns) + " |" for r in rows]
+    (out / f"{name}.md").write_text("\n".join(lines) + "\n")
+    comparison_figure({r[label]: r["iterations"] for r in rows}, out / f"{name}.png", title)
     return out
 
 
@@ -384,24 +399,15 @@ def write_sensors(rows: list[dict], out_dir: str | os.PathLike[str], title: str)
     pathlib.Path
         ``out_dir``.
     """
-    from ..analysis.figures import comparison_figure
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "sensors.json").write_text(json.dumps(rows, indent=2))
-    fmt = lambda v: "-" if v is None else (" / ".join(f"{x:.3f}" for x in v) if isinstance(v, list) else f"{v:.3f}")
-    lines = [
-        "| angles from | RMS e (deg), trial 1 | last trial | RMS e the law saw, last | angle error (deg), last | "
-        "motion delivered, RMS angle (deg), last | max \\|F\\| (N), all | trials | stops |",
-        "|---|---|---|---|---|---|---|---|---|",
+    columns = [
+        ("angles from", lambda r: r["sensors"]),
+        ("RMS e (deg), trial 1", lambda r: _fmt(r.get("rms_error_deg_first"))),
+        ("last trial", lambda r: _fmt(r.get("rms_error_deg_last"))),
+        ("RMS e the law saw, last", lambda r: _fmt(r.get("rms_measured_error_deg_last"))),
+        ("angle error (deg), last", lambda r: _fmt(r.get("rms_angle_error_deg_last"))),
+        ("motion delivered, RMS angle (deg), last", lambda r: _fmt(r.get("rms_angle_deg_last"))),
+        ("max \\|F\\| (N), all", lambda r: _fmt(r.get("max_contact_force_all"))),
+        ("trials", lambda r: str(r["trials_completed"])),
+        ("stops", lambda r: str(r["stops"])),
     ]
-    for r in rows:
-        lines.append(
-            f"| {r['sensors']} | {fmt(r.get('rms_error_deg_first'))} | {fmt(r.get('rms_error_deg_last'))} | "
-            f"{fmt(r.get('rms_measured_error_deg_last'))} | {fmt(r.get('rms_angle_error_deg_last'))} | "
-            f"{fmt(r.get('rms_angle_deg_last'))} | {fmt(r.get('max_contact_force_all'))} | "
-            f"{r['trials_completed']} | {r['stops']} |"
-        )
-    (out / "sensors.md").write_text("\n".join(lines) + "\n")
-    comparison_figure({r["sensors"]: r["iterations"] for r in rows}, out / "sensors.png", title)
-    return out
+    return _write_comparison(rows, out_dir, "sensors", "sensors", columns, title)

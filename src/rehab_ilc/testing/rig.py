@@ -92,3 +92,36 @@ class Rig:
         self.proc.wait(10)
         if self.proc.stderr:
             self.proc.stderr.close()
+
+
+def recovered_trials(out) -> int:
+    """``rehab-ilc rig recover OUT`` in a process of its own, as after a controller killed
+    mid-session; the trials it rebuilt, each with a finite RMS error.
+
+    Parameters
+    ----------
+    out : path-like
+        The killed session's output directory.
+
+    Returns
+    -------
+    int
+        The trials in the rebuilt ``results.nc``.
+
+    Raises
+    ------
+    AssertionError
+        The command failed (its standard error in the message), or a rebuilt trial's RMS error
+        is not finite.
+    """
+    import numpy as np
+
+    from ..io.results import open_results
+
+    done = subprocess.run(
+        [sys.executable, "-m", "rehab_ilc.cli", "rig", "recover", str(out)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    ds = open_results(f"{out}/results.nc")
+    assert np.isfinite(ds["rms_error"].values).all()
+    return int(ds.sizes["k"])
