@@ -113,6 +113,31 @@ def test_a_read_gives_the_arm_through_the_channel_map_and_seq_counts_samples(twi
         dev.close()
 
 
+def test_with_imu_angles_the_card_reads_the_imus_fusion():
+    """``[imu]`` on the twin: its angle inputs carry the IMUs' fused angles (imufusion), a
+    fraction of a degree from the true ones of the arm resting on its brakes."""
+    pytest.importorskip("imufusion")
+    imu = ["imu.enabled=true", "noise.position_quantum=0", "noise.velocity_std=0"]
+    server = DaqTwin(_cfg(WATCHDOG, *imu), port=0, log=lambda *_: None, pacing="wall")
+    server.server.start()
+    try:
+        dev = _open(server)
+        try:
+            dev.read()
+            time.sleep(0.05)
+            m = dev.read()
+            card = server.card
+            with card.lock:
+                assert card.arm.imu is not None
+                true_q = card.arm.x[0:2].copy()
+        finally:
+            dev.close()
+    finally:
+        server.close()
+    off = np.abs(m.q - true_q)
+    assert np.all(off > 0) and np.all(off < np.radians(0.5))
+
+
 def test_set_points_reach_the_valves_and_the_muscles_fill(twin):
     card = twin.card
     dev = _open(twin)
