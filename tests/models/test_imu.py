@@ -137,12 +137,15 @@ def test_config_refuses_what_cannot_be_sampled_or_mounted(override, message):
         load_config(overrides=["imu.enabled=true", "simulation.dt=1e-3", override])
 
 
-def test_simulate_refuses_imu_angles_naming_the_loop():
+def test_simulate_and_batches_refuse_imu_angles_naming_the_loop():
+    from rehab_ilc.simulation.batch import simulate_batch
     from rehab_ilc.simulation.session import simulate
 
     cfg = load_config(preset="robust", overrides=["imu.enabled=true", *ENCODERS_OFF])
     with pytest.raises(ConfigError, match=r"imu.enabled: .*simulate_loop\(cfg\)"):
         simulate(cfg)
+    with pytest.raises(ConfigError, match=r"imu.enabled: .*simulate_loop\(cfg\)"):
+        simulate_batch(cfg, vary={"noise.seed": [1, 2]})
 
 
 ENCODERS_OFF = [f"noise.{k}=0" for k in ("position_std", "position_quantum", "velocity_std", "velocity_quantum")]

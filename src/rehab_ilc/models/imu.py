@@ -127,7 +127,6 @@ class ImuPair:
         self.accel_std = imu.accel_noise * math.sqrt(fs)  # m/s^2 per sample
         self.walk_std = imu.gyro_bias_walk / math.sqrt(fs)  # rad/s per sample
         self.bias = self.rng.normal(0.0, imu.gyro_bias, size=(2, 3)) if imu.gyro_bias > 0 else np.zeros((2, 3))
-        self._imufusion = imufusion
         self.ahrs = [imufusion.Ahrs() for _ in range(2)]
         self.offset = [imufusion.Bias() for _ in range(2)]
         for ahrs, offset in zip(self.ahrs, self.offset, strict=True):

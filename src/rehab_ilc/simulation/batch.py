@@ -222,6 +222,8 @@ def simulate_batch(
         group_of, seeds, count = None, None, len(groups)
     if not count:
         return BatchResult([], 0)
+    for cfg in groups:  # before any member is built
+        refuse_imu(cfg)
     for path in _SHAPE_KEYS:
         _same(groups, path)
     chunk = _chunk_size(groups, count, chunk)

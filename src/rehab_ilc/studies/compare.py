@@ -336,9 +336,9 @@ def compare_sensors(cfg, progress: Callable[[str], None] | None = None) -> list[
     -------
     list of dict
         Two rows, ``"encoders"`` then ``"IMUs"``: ``sensors``, ``seconds`` (the run's wall
-        time), ``trials_completed``,
-        ``stops`` (protective stops) and ``stop_reasons``, ``iterations`` (per-trial metrics, true state), and when a
-        trial ran ``rms_error_deg_first`` / ``rms_error_deg_last`` (deg, per joint, true),
+        time), ``trials_completed``, ``stops`` (protective stops) and ``stop_reasons``,
+        ``iterations`` (per-trial metrics, true state), and when a trial ran
+        ``rms_error_deg_first`` / ``rms_error_deg_last`` (deg, per joint, true),
         ``rms_measured_error_deg_last`` (deg: the error the law saw in the last trial),
         ``rms_angle_error_deg_last`` (deg: measured minus true angle, last trial),
         ``rms_angle_deg_last`` (deg: how much the arm moved about its mean, last trial); with a
