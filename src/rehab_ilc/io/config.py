@@ -364,6 +364,10 @@ class ImuConfig(_Section):
     seed: Annotated[int, Field(ge=0)] = 0
 
 
+# the [noise] keys of the encoders, which IMU angles replace
+ENCODER_NOISE = ("position_std", "position_quantum", "velocity_std", "velocity_quantum")
+
+
 def _check_imu(cfg) -> None:
     """Refuse an IMU setting that cannot be sampled or mounted, or encoder noise set beside
     IMU angles (the IMUs replace the encoders: their noise is ``[imu]``'s), naming the key."""
@@ -382,7 +386,7 @@ def _check_imu(cfg) -> None:
                 f"imu.mount: unit {j + 1} must sit on its link, at most arm.lengths[{j}] = "
                 f"{cfg.arm.lengths[j]:g} m from its joint, got {imu.mount[j]:g}"
             )
-    for key in ("position_std", "position_quantum", "velocity_std", "velocity_quantum"):
+    for key in ENCODER_NOISE:
         if getattr(cfg.noise, key):
             raise ValueError(
                 f"noise.{key}: must be 0 with imu.enabled = true (the IMUs replace the encoders; "

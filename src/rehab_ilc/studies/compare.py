@@ -310,9 +310,6 @@ def _write_comparison(rows: list[dict], out_dir, name: str, label: str, columns,
     return out
 
 
-ENCODER_NOISE = ("position_std", "position_quantum", "velocity_std", "velocity_quantum")
-
-
 def compare_sensors(cfg, progress: Callable[[str], None] | None = None) -> list[dict]:
     """What IMU angles cost the learning: the session of ``cfg`` with its encoders (its own
     ``[noise]``), then with an IMU on each link (``[imu]`` on, the encoders' noise off, since the
@@ -344,6 +341,7 @@ def compare_sensors(cfg, progress: Callable[[str], None] | None = None) -> list[
         ``rms_angle_deg_last`` (deg: how much the arm moved about its mean, last trial); with a
         contact force ``max_contact_force_all`` (N, over every trial).
     """
+    from ..io.config import ENCODER_NOISE
     from ..realtime.loop import simulate_loop
     from ..simulation.session import simulate
 
