@@ -621,6 +621,13 @@ EXEMPT = {
     "test_keep_trials_changes_what_is_kept_not_the_result",
     "simulation.max_memory": "a budget: refuses a session that would not fit, never changes one: "
     "tests/simulation/test_memory.py",
+    **{
+        f"calibration.{k}": "the therapy's calibration phases only (their PID position loop): checked before a "
+        "session and handed to its blocks, tests/therapy/test_runner.py::"
+        "test_the_calibration_loop_is_checked_before_a_session_starts; run on the muscle arm through the DAQ "
+        "twin, tests/therapy/test_rig_protocol.py"
+        for k in ("kp", "ki", "kd")
+    },
     "realtime.spin": "timing only: how the wait for a deadline ends (busy-wait), with a clock; no number depends on it",
     "realtime.priority": "timing only: the scheduling class the loop runs in (tests/realtime/test_clock.py)",
     "realtime.preflight": "timing only: an empty loop before the session, with a clock, reported: tests/realtime/"

@@ -3,6 +3,7 @@ calibration and the repetitions go into the record, behind the supervisor."""
 
 import warnings
 
+import numpy as np
 import pytest
 
 from rehab_ilc.testing.rig import Rig
@@ -78,4 +79,48 @@ def test_a_protocol_runs_on_the_rig_through_the_runner(tmp_path):
     # the rig simulates the preset's patient (5 / 4 N m/rad): the calibration through the link finds it
     assert outcome.stiffness[0] == pytest.approx(5.0, rel=0.15) and outcome.stiffness[1] == pytest.approx(4.0, rel=0.15)
     assert all(r["metrics"]["sparc"] < 0 for r in exercise)
+    record.close()
+
+
+# the muscle arm on the DAQ twin: the calibration's PID loop with the preset's calibration
+# gains (a 30 ms valve dead time), slow range-of-motion moves (its overshoot stays inside the
+# limits' last 15 %), a slow exercise
+DAQ_SET = {"patient.variation": "none", "device.daq.device": "Dev1", "device.daq.watchdog": 0.3, **LOOP}
+DAQ_PROTOCOL = {
+    "name": "daq-short",
+    "preset": "impedance-pam",
+    "set": DAQ_SET,
+    "limits": {"max_contact_force": 60.0, "joint_min": [-0.8, -0.2], "joint_max": [0.8, 1.2]},
+    "phases": [
+        {"kind": "zero_force_sensor", "duration": 0.3},
+        {"kind": "prom_check", "speed": 0.4, "force_threshold": 8.0},
+        {"kind": "exercise", "name": "block 1", "repetitions": 2, "range": 0.5, "frequency": 0.5},
+    ],
+}
+
+
+def test_a_protocol_runs_on_the_daq_twin_through_nis_client(tmp_path):
+    """``therapy run --rig daq://``: the same runner through NidaqmxDevice and NI's client library
+    on the card twin (``rig serve --as daq``, its own process): the range of motion and the
+    limb's stiffness from the card's pressures, angles and force axes alone (a real arm's
+    measurements: no true state crosses the card), every phase in the record."""
+    pytest.importorskip("nidaqmx")
+    pytest.importorskip("grpc")
+    twin = Rig(*[f"{k}={v!r}" for k, v in DAQ_SET.items()], preset="impedance-pam", as_="daq")
+    record = Record(tmp_path / "record.sqlite")
+    try:
+        runner = TherapyRunner(parse_protocol(DAQ_PROTOCOL), "daq-short", record, "DAQ1", RigBackend(twin.url))
+        outcome = runner.run_session()
+    finally:
+        twin.kill()
+    [session] = record.sessions("DAQ1")
+    assert session["status"] == "completed" and session["simulated"] is False
+    assert [p["kind"] for p in record.phases(session["id"])] == ["zero_force_sensor", "prom_check", "exercise"]
+    reps = record.repetitions(session["id"])
+    assert len(reps) == 4 + 2
+    # the twin simulates the preset's patient (5 / 4 N m/rad): found through the card within 15 %
+    assert outcome.stiffness[0] == pytest.approx(5.0, rel=0.15) and outcome.stiffness[1] == pytest.approx(4.0, rel=0.15)
+    (lo, hi) = outcome.prom
+    assert all(-0.8 < a < 0.0 for a in lo[:1]) and 0.0 < hi[0] < 0.8 and -0.2 < lo[1] < 0.5 < hi[1] < 1.2
+    assert all(np.isfinite(r["metrics"]["rms_error"]).all() for r in reps[4:])
     record.close()

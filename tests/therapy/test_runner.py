@@ -372,3 +372,35 @@ def test_each_stored_repetition_holds_the_metrics_of_its_own_samples(tmp_path):
             q = log.q[np.isfinite(log.q).all(axis=1)]
             np.testing.assert_allclose(r["metrics"]["rom"], q.max(axis=0) - q.min(axis=0), rtol=1e-12)
     record.close()
+
+
+def test_the_calibration_loop_is_checked_before_a_session_starts(tmp_path):
+    """The calibration phases run a PID position loop with the arm's ``calibration.*`` gains: on
+    the muscle arm the torque arms' default gains are refused before anything is recorded or
+    driven, naming the keys; the gains the ``impedance-pam`` preset sets pass, and the blocks the
+    calibration phases hand the device run those gains."""
+    from rehab_ilc.io.config import ConfigError
+
+    pam = {**SHORT, "preset": "impedance-pam", "phases": SHORT["phases"][:2]}
+    defaults = {**pam, "set": {**pam["set"], "calibration.kp": [80.0, 80.0], "calibration.ki": [400.0, 400.0]}}
+    defaults["set"]["calibration.kd"] = [12.0, 12.0]
+    with pytest.raises(
+        ConfigError, match=r"calibration\.kp / ki / kd: .* \[80\.0, 80\.0\] / \[400\.0, 400\.0\] / \[12\.0, 12\.0\]"
+    ):
+        _runner(tmp_path / "refused.sqlite", defaults)
+    assert not (tmp_path / "refused.sqlite").exists() or not Record(tmp_path / "refused.sqlite").patients()
+
+    class Spy(SimulationBackend):
+        def __init__(self):
+            self.gains = []
+
+        def run(self, cfg, learned, on_trial=None, limits=None):
+            self.gains.append((cfg.controller.kind, list(cfg.controller.kp), list(cfg.controller.ki)))
+            raise RigStopped("spied")  # the gains are what is looked at, not the trials
+
+    spy = Spy()
+    runner, record = _runner(tmp_path / "pam.sqlite", pam, device=spy)
+    with pytest.raises(RigStopped):
+        runner.run_session()
+    record.close()
+    assert spy.gains == [("pid", [50.0, 10.0], [30.0, 8.0])]

@@ -487,6 +487,17 @@ class ImpedanceConfig(_Section):
     force_feedforward: bool = True
 
 
+class CalibrationConfig(_Section):
+    """``[calibration]``: the position loop of a therapy protocol's calibration phases (the force
+    sensor's zeroing, the range-of-motion moves, the stretch test): a PID law on this arm, its
+    integral taking up the arm's weight, its gains checked by the sampled-loop stability check
+    before a session starts."""
+
+    kp: PosPair = [80.0, 80.0]  # N m/rad
+    ki: NonNegPair = [400.0, 400.0]  # N m/(rad s)
+    kd: NonNegPair = [12.0, 12.0]  # N m s/rad
+
+
 class _MotionLimits(_Section):
     """What ``[safety]`` and ``[rig]`` both limit, each on its own side of the link: the joints'
     range ``joint_min`` < ``joint_max`` (rad, per joint), their speed ``max_velocity`` (rad/s) and
@@ -928,6 +939,7 @@ class Config(_Section):
     actuator: ActuatorConfig = ActuatorConfig()
     impedance: ImpedanceConfig = ImpedanceConfig()
     safety: SafetyConfig = SafetyConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     rig: RigConfig = RigConfig()
     device: DeviceConfig = DeviceConfig()

@@ -137,6 +137,9 @@ DESCRIPTIONS = {
     "safety.max_skipped_samples": "samples a late cycle may skip before a stop",
     "safety.max_round_trip": "the link's round trip (s: a command sent until the sample echoing it is read) "
     "above this on 10 new samples in a row stops the session (vent); at least 3 x `simulation.dt`",
+    "calibration.kp": "K_P of the calibration phases' PID position loop: zeroing, range-of-motion moves, stretch test (N m/rad)",
+    "calibration.ki": "K_I of that loop, taking up the arm's weight (N m/(rad s))",
+    "calibration.kd": "K_D of that loop (N m s/rad)",
     "realtime.rest": "rest between trials (s)",
     "realtime.run_down": "the rest's first part, a run-down from the trial's end state (s)",
     "realtime.run_up": "the rest's last part, a run-up into the next trial (s; run_down + run_up <= rest)",

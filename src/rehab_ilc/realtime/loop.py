@@ -360,6 +360,10 @@ class RealtimeSession:
             getattr(log, name)[:] = 0.0
         log.x[:, 0:4] = np.concatenate([mem.q_des, mem.qd_des], axis=1)
         mem.finish_trial(1, log, OK, mem.n - 1, -1, owned=True)
+        if self.pam:  # the muscles' torque each sample logs
+            from ..models.actuator import pam_torque
+
+            pam_torque(mem.plant.pam, mem.plant.tl_gain, 3.0, 3.0, 3.0, 3.0, 0.0, 0.0)
         self.device.warm_up()  # a simulated device's own compiled pieces too
 
     # ---- plumbing ---------------------------------------------------------------------------
@@ -750,10 +754,12 @@ class RealtimeSession:
         else:  # a real arm: what was measured stands for the state
             log.x[i, 0:2], log.x[i, 2:4], log.x[i, 8:12] = meas.q, meas.qd, meas.pressure
             log.force[i] = log.force_meas[i]
-        if self.pam and meas.truth is not None:
+        if self.pam:
             from ..models.actuator import pam_torque
 
-            x = meas.truth
+            # the muscles' torque: of the true state where the device reports it, else the model's
+            # torque at the measured pressures and angles (what a real arm's sensors give)
+            x = meas.truth if meas.truth is not None else log.x[i]
             log.tau[i] = pam_torque(self.mem.plant.pam, self.mem.plant.tl_gain, x[8], x[9], x[10], x[11], x[0], x[1])
 
     # ---- the session ----------------------------------------------------------------------
@@ -812,6 +818,7 @@ class RealtimeSession:
                 log, completed = self._trial(k)
                 if not completed:
                     log.completed = False
+                    self._finish_qdd(log, None)
                     result.trials.append(log)
                     if self.recorder is not None:
                         self.recorder.trial(log, None)
@@ -869,6 +876,17 @@ class RealtimeSession:
         self.acted_seq = None if meas is None else meas.seq - (0 if self.paced else 1)
         return meas
 
+    def _finish_qdd(self, lg, meas) -> None:
+        """The trial's q'' complete (``meas`` the first sample after it, None after a stop)."""
+        # the last sample's q'' comes with the first measurement after the trial
+        if meas is not None and meas.truth is not None:
+            lg.qdd[self.last_sample :] = meas.truth[14:16]
+        _fill_gaps(lg.qdd)  # rows of q'' a late first cycle left: the next one known
+        if not self.truth_seen:
+            # a real arm measures no q'': the measured rates differentiated, for the metrics and
+            # the therapy's calibration fits (a trial cut by a stop: up to the cut)
+            lg.qdd[:] = np.gradient(lg.x[:, 2:4], self.dt, axis=0)
+
     def _learn(self, k: int, pending: _Pending, meas) -> None:
         """Trial ``k``'s learning step, in the rest after it (``meas`` the rest's first sample,
         None when a stop cut the rest): its metrics, what it teaches the next trial unless too
@@ -877,13 +895,7 @@ class RealtimeSession:
 
         rt = self.cfg.realtime
         lg = pending.log
-        # the last sample's q'' comes with the first measurement after the trial
-        if meas is not None and meas.truth is not None:
-            lg.qdd[self.last_sample :] = meas.truth[14:16]
-        _fill_gaps(lg.qdd)  # rows of q'' a late first cycle left: the next one known
-        if not self.truth_seen:
-            # a real arm measures no q'': the measured rates differentiated, for the metrics
-            lg.qdd[:] = np.gradient(lg.x[:, 2:4], self.dt, axis=0)
+        self._finish_qdd(lg, meas)
         t0 = time.perf_counter()
         taught = rt.max_late_samples is None or pending.late <= rt.max_late_samples
         mask = pending.mask

@@ -48,18 +48,73 @@ if TYPE_CHECKING:
     from .record import Record
 
 
-# the position loop of the sensor's zeroing and the range-of-motion moves (N m/rad, N m/(rad s),
-# N m s/rad): PID, its integral taking up the arm's weight (10 N m and more at the shoulder, which
-# would make a PD loop of these gains sag 0.12 rad) within a few tenths of a second; stiff against
-# a limb of up to about 20 N m/rad, well damped, well inside what a 1 ms loop carries
-PROM_KP, PROM_KI, PROM_KD = (80.0, 80.0), (400.0, 400.0), (12.0, 12.0)
-POSITION_LOOP = {
-    "controller.kind": "pid",
-    "controller.kp": list(PROM_KP),
-    "controller.ki": list(PROM_KI),
-    "controller.kd": list(PROM_KD),
-    "controller.q_filter_cutoff": None,
-}
+def position_loop(cfg: Config) -> dict[str, Any]:
+    """The controller of the calibration phases (the force sensor's zeroing, the range-of-motion
+    moves, the stretch test): a PID position loop with the arm's ``calibration.kp`` / ``ki`` /
+    ``kd``, its integral taking up the arm's weight, as overrides of ``cfg``.
+
+    Parameters
+    ----------
+    cfg : Config
+        The session's configuration.
+
+    Returns
+    -------
+    dict
+        ``controller.*`` overrides for :meth:`~rehab_ilc.io.config.Config.replace`.
+    """
+    c = cfg.calibration
+    return {
+        "controller.kind": "pid",
+        "controller.kp": list(c.kp),
+        "controller.ki": list(c.ki),
+        "controller.kd": list(c.kd),
+        "controller.q_filter_cutoff": None,
+    }
+
+
+def check_position_loop(cfg: Config) -> None:
+    """Refuse ``calibration.kp`` / ``ki`` / ``kd`` that the sampled loop cannot carry, before a
+    session starts: the stability check of the calibration phases' PID loop over a sweep of
+    each joint across the session's joint limits (the inertia it drives changes with the
+    elbow angle).
+
+    Parameters
+    ----------
+    cfg : Config
+        The session's configuration.
+
+    Raises
+    ------
+    ConfigError
+        The loop's spectral radius is 1 or more somewhere on the sweep; the message names the
+        keys, the gains and the radius.
+    """
+    from ..control.stability import check_stability
+    from ..io.config import ConfigError
+    from ..trajectories import build_trajectory
+
+    lo, hi = list(cfg.safety.joint_min), list(cfg.safety.joint_max)
+    sweep = cfg.replace(
+        **{
+            "trajectory": {"kind": "minimum_jerk", "start": lo, "goal": hi, "duration": 1.0},
+            **position_loop(cfg),
+            "simulation.iterations": 1,
+        }
+    )
+    traj = build_trajectory(sweep.trajectory, sweep.simulation.dt)
+    report = check_stability(sweep, traj, sweep.arm_model(), mode="off")
+    if not report.stable:
+        c, a = cfg.calibration, cfg.actuator
+        through = f" through muscles with a {a.dead_time * 1e3:g} ms dead time" if a.kind == "pam" else ""
+        raise ConfigError(
+            f"calibration.kp / ki / kd: the position loop of the calibration phases, sampled at "
+            f"{cfg.simulation.dt:g} s{through}, cannot carry gains {list(c.kp)} / {list(c.ki)} / {list(c.kd)} "
+            f"(spectral radius {report.spectral_radius:.4f} >= 1 between the joint limits); lower them "
+            f"(K_D first)"
+        )
+
+
 # how far towards the therapist's joint limit a range-of-motion move goes (the supervisor stops
 # the arm at the limit itself)
 PROM_REACH = 0.85
@@ -531,8 +586,9 @@ class TherapyRunner:
     Raises
     ------
     ConfigError
-        The protocol's configuration is not valid, or (on the simulated backend, whose trials are
-        compiled) its angles come from IMUs.
+        The protocol's configuration is not valid, its calibration phases' position loop
+        (``calibration.*``) is one the sampled loop cannot carry, or (on the simulated backend,
+        whose trials are compiled) its angles come from IMUs.
     """
 
     def __init__(
@@ -560,6 +616,8 @@ class TherapyRunner:
             from ..simulation.batch import refuse_imu
 
             refuse_imu(self.base)
+        if any(isinstance(p, (ZeroForceSensor, PromCheck, StretchTest)) for p in protocol.phases):
+            check_position_loop(self._day_config(1))
         self.record.add_patient(patient_id, {"simulated": patient.to_dict()} if patient is not None else {})
 
     # ------------------------------------------------------------------ configs
@@ -724,7 +782,7 @@ class TherapyRunner:
         return cfg.replace(
             **{
                 "trajectory": {"kind": "minimum_jerk", "start": rest, "goal": rest, "duration": duration},
-                **POSITION_LOOP,
+                **position_loop(cfg),
                 "simulation.iterations": 1,
             }
         )
@@ -828,7 +886,7 @@ class TherapyRunner:
                             "goal": goal.tolist(),
                             "duration": duration,
                         },
-                        **POSITION_LOOP,
+                        **position_loop(cfg),
                         "simulation.iterations": 1,
                     }
                 )
@@ -1043,7 +1101,7 @@ def _prom_move(cfg, phase: PromCheck, rest: np.ndarray, j: int, limit: float):
         **{
             "trajectory": {"kind": "minimum_jerk", "start": rest.tolist(), "goal": goal.tolist(), "duration": duration},
             # a stiff position loop: the limb's resistance must not hold the arm back
-            **POSITION_LOOP,
+            **position_loop(cfg),
             "simulation.iterations": 1,
             "safety.max_contact_force": phase.force_threshold,
             "safety.yield_fraction": 0.99,
