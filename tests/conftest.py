@@ -35,6 +35,46 @@ else:
 import numpy as np
 import pytest
 
+
+def _one_compile_per_kernel_across_workers(lock_dir: str) -> None:
+    """Both workers of a parallel run start on files that compile the same kernels (a preset's
+    trial, its batch) at once, and numba's cache only helps a worker whose compile starts after
+    the other's ended. Each outermost compile of a dispatcher here takes a file lock named by
+    the function and its signature: a worker that finds the lock held waits, then loads what the
+    other compiled from the run's cache. Only the outermost compile of a process locks (one lock
+    held at a time: no deadlock); different kernels still compile side by side."""
+    import fcntl
+    import hashlib
+    import threading
+
+    from numba.core.dispatcher import Dispatcher
+
+    os.makedirs(lock_dir, exist_ok=True)
+    compile_ = Dispatcher.compile
+    depth = threading.local()
+
+    def compile(self, sig):
+        if getattr(depth, "n", 0):
+            return compile_(self, sig)
+        key = f"{self.py_func.__module__}.{self.py_func.__qualname__}{sig}"
+        path = os.path.join(lock_dir, hashlib.sha1(key.encode()).hexdigest())
+        depth.n = 1
+        try:
+            with open(path, "a") as f:
+                fcntl.flock(f, fcntl.LOCK_EX)
+                try:
+                    return compile_(self, sig)
+                finally:
+                    fcntl.flock(f, fcntl.LOCK_UN)
+        finally:
+            depth.n = 0
+
+    Dispatcher.compile = compile
+
+
+if os.environ.get("PYTEST_XDIST_WORKER") and os.environ.get("NUMBA_CACHE_DIR"):
+    _one_compile_per_kernel_across_workers(os.path.join(os.environ["NUMBA_CACHE_DIR"], "compile-locks"))
+
 from rehab_ilc.models.arm import TwoLinkArm
 from rehab_ilc.realtime.clock import may_take_priority, realtime_priority
 

@@ -32,6 +32,7 @@ from rehab_ilc.io.config import (
     deep_merge,
     load_config,
     preset_dict,
+    toml_key,
     tomllib,
     validate,
 )
@@ -271,7 +272,7 @@ def assert_names_the_field(err: ConfigError, roots, path=None) -> None:
     if msg.startswith(("--set: ", "--unset: ", "preset: ")):
         return
     body = msg.removeprefix("invalid configuration:").lstrip()
-    shown = ['""' if r == "" else r for r in roots]  # the empty key is named as TOML spells it
+    shown = [toml_key(r) for r in roots]  # a key named as TOML spells it: "" or "\\r" quoted
     assert any(body.startswith(r) and body[len(r) : len(r) + 1] in (".", ":") for r in shown), (
         f"no field path (nor the file) in {msg!r}"
     )
@@ -532,3 +533,11 @@ def test_the_empty_key_of_a_file_is_named(tmp):
 def test_an_optional_field_at_none_round_trips(tmp):
     cfg = validate({"contact": {"sensor_cutoff": None}})
     assert_round_trips(cfg, tmp)
+
+
+def test_a_key_of_whitespace_is_named_quoted():
+    """A key no one can see in a message (a carriage return, a space) is named as TOML quotes it."""
+    for key, shown in (("\r", '"\\r"'), (" ", '" "'), ("", '""')):
+        with pytest.raises(ConfigError) as err:
+            validate({key: 1})
+        assert str(err.value).startswith(f"{shown}: unknown key"), str(err.value)

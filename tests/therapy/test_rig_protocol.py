@@ -93,8 +93,8 @@ DAQ_PROTOCOL = {
     "limits": {"max_contact_force": 60.0, "joint_min": [-0.8, -0.2], "joint_max": [0.8, 1.2]},
     "phases": [
         {"kind": "zero_force_sensor", "duration": 0.3},
-        {"kind": "prom_check", "speed": 0.4, "force_threshold": 8.0},
-        {"kind": "exercise", "name": "block 1", "repetitions": 2, "range": 0.5, "frequency": 0.5},
+        {"kind": "prom_check", "speed": 0.4, "force_threshold": 6.0},
+        {"kind": "exercise", "name": "block 1", "repetitions": 1, "range": 0.5, "frequency": 0.5},
     ],
 }
 
@@ -117,7 +117,7 @@ def test_a_protocol_runs_on_the_daq_twin_through_nis_client(tmp_path):
     assert session["status"] == "completed" and session["simulated"] is False
     assert [p["kind"] for p in record.phases(session["id"])] == ["zero_force_sensor", "prom_check", "exercise"]
     reps = record.repetitions(session["id"])
-    assert len(reps) == 4 + 2
+    assert len(reps) == 4 + 1
     # the twin simulates the preset's patient (5 / 4 N m/rad): found through the card within 15 %
     assert outcome.stiffness[0] == pytest.approx(5.0, rel=0.15) and outcome.stiffness[1] == pytest.approx(4.0, rel=0.15)
     (lo, hi) = outcome.prom

@@ -83,6 +83,18 @@ def test_protocols_and_errors(tmp_path):
     res = _cli_here("run", str(gains), "--patient", "P", "--db", str(tmp_path / "g.sqlite"))
     assert res.returncode == 2 and not (tmp_path / "g.sqlite").exists()
     assert res.stderr.strip() == "error: PROTOCOL: controller.kp.0: Input should be greater than 0, got -1"
+    # the muscle arm with the torque arms' calibration gains: refused before the record is made
+    pam = tmp_path / "pam.toml"
+    pam.write_text(
+        'name = "x"\npreset = "impedance-pam"\n[set]\n"calibration.kp" = [80, 80]\n"calibration.kd" = [12, 12]\n'
+        '"calibration.ki" = [400, 400]\n[[phases]]\nkind = "prom_check"\n'
+    )
+    res = _cli_here("run", str(pam), "--patient", "P", "--db", str(tmp_path / "p.sqlite"))
+    assert res.returncode == 2 and not (tmp_path / "p.sqlite").exists()
+    assert res.stderr.startswith(
+        "error: PROTOCOL: calibration.kp / ki / kd: the position loop of the calibration phases"
+    )
+    assert len(res.stderr.strip().splitlines()) == 1
     res = _cli_here("run", "passive-standard", "--patient", "P", "--db", str(tmp_path / "no" / "such" / "r.sqlite"))
     assert res.returncode == 2 and res.stderr.startswith("error: --db ") and len(res.stderr.strip().splitlines()) == 1
     Record(tmp_path / "e.sqlite").close()

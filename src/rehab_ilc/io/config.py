@@ -1231,6 +1231,27 @@ def section_model_of(annotation) -> type[BaseModel] | None:
     return next((a for a in args if isinstance(a, type) and issubclass(a, BaseModel)), None)
 
 
+def toml_key(key: str) -> str:
+    """``key`` as a message names it: as given, or quoted with its escapes as TOML spells it
+    where it would not be seen (the empty key ``""``, a control character ``"\\r"``, a leading
+    or trailing space).
+
+    Parameters
+    ----------
+    key : str
+        One key.
+
+    Returns
+    -------
+    str
+        The key, bare or quoted.
+    """
+    import json
+
+    visible = key and key.isprintable() and key.strip() == key
+    return key if visible else json.dumps(key, ensure_ascii=False)
+
+
 def _field_path(loc) -> str:
     """The dotted field of a pydantic error location, walked along the models: a key of a
     section (known or not) is kept as given; below a field, list indices are kept and the
@@ -1240,7 +1261,7 @@ def _field_path(loc) -> str:
     model: type[BaseModel] | None = Config
     for p in loc:
         if model is not None:
-            parts.append(str(p) if str(p) else '""')  # the empty key, as TOML spells it
+            parts.append(toml_key(str(p)))
             fields = model.model_fields
             annotation = fields[p].annotation if p in fields else None
             model = section_model_of(annotation)

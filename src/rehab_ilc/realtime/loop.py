@@ -818,7 +818,7 @@ class RealtimeSession:
                 log, completed = self._trial(k)
                 if not completed:
                     log.completed = False
-                    self._finish_qdd(log, None)
+                    self._finish_qdd(log, None, cut=True)
                     result.trials.append(log)
                     if self.recorder is not None:
                         self.recorder.trial(log, None)
@@ -876,12 +876,14 @@ class RealtimeSession:
         self.acted_seq = None if meas is None else meas.seq - (0 if self.paced else 1)
         return meas
 
-    def _finish_qdd(self, lg, meas) -> None:
-        """The trial's q'' complete (``meas`` the first sample after it, None after a stop)."""
+    def _finish_qdd(self, lg, meas, cut: bool = False) -> None:
+        """The trial's q'' complete (``meas`` the first sample after it, None after a stop; a
+        trial ``cut`` by a stop keeps no number past the cut)."""
         # the last sample's q'' comes with the first measurement after the trial
         if meas is not None and meas.truth is not None:
             lg.qdd[self.last_sample :] = meas.truth[14:16]
-        _fill_gaps(lg.qdd)  # rows of q'' a late first cycle left: the next one known
+        if not cut:
+            _fill_gaps(lg.qdd)  # rows of q'' a late first cycle left: the next one known
         if not self.truth_seen:
             # a real arm measures no q'': the measured rates differentiated, for the metrics and
             # the therapy's calibration fits (a trial cut by a stop: up to the cut)

@@ -73,6 +73,43 @@ def position_loop(cfg: Config) -> dict[str, Any]:
     }
 
 
+def _limits(protocol: Protocol, base: Config) -> dict[str, Any]:
+    """The protocol's therapist limits as overrides of ``base`` (a force or speed limit only
+    lowers the configuration's)."""
+    lim = protocol.limits
+    changes: dict[str, Any] = {}
+    if lim.max_contact_force is not None:
+        changes["safety.max_contact_force"] = min(lim.max_contact_force, base.safety.max_contact_force)
+    if lim.joint_min is not None:
+        changes["safety.joint_min"] = lim.joint_min
+    if lim.joint_max is not None:
+        changes["safety.joint_max"] = lim.joint_max
+    if lim.max_velocity is not None:
+        changes["safety.max_velocity"] = min(lim.max_velocity, base.safety.max_velocity)
+    return changes
+
+
+def check_calibration(protocol: Protocol, cfg: Config) -> None:
+    """Refuse a protocol whose calibration phases' position loop its arm cannot carry
+    (:func:`check_position_loop` between the protocol's joint limits), before anything is
+    opened or moves; a protocol without calibration phases passes.
+
+    Parameters
+    ----------
+    protocol : Protocol
+        The protocol.
+    cfg : Config
+        Its configuration (:func:`protocol_config`).
+
+    Raises
+    ------
+    ConfigError
+        As :func:`check_position_loop`.
+    """
+    if any(isinstance(p, (ZeroForceSensor, PromCheck, StretchTest)) for p in protocol.phases):
+        check_position_loop(cfg.replace(**{"patient.enabled": True, **_limits(protocol, cfg)}))
+
+
 def check_position_loop(cfg: Config) -> None:
     """Refuse ``calibration.kp`` / ``ki`` / ``kd`` that the sampled loop cannot carry, before a
     session starts: the stability check of the calibration phases' PID loop over a sweep of
@@ -543,7 +580,8 @@ def protocol_config(protocol: Protocol) -> Config:
     Returns
     -------
     Config
-        The preset with the protocol's ``set`` overrides applied, validated.
+        The preset with the protocol's ``set`` overrides applied, validated, its calibration
+        phases' position loop checked (:func:`check_calibration`).
 
     Raises
     ------
@@ -552,7 +590,9 @@ def protocol_config(protocol: Protocol) -> Config:
     """
     from ..io.config import load_config
 
-    return load_config(preset=protocol.preset, overrides=[f"{k}={_toml(v)}" for k, v in protocol.set.items()])
+    cfg = load_config(preset=protocol.preset, overrides=[f"{k}={_toml(v)}" for k, v in protocol.set.items()])
+    check_calibration(protocol, cfg)
+    return cfg
 
 
 class TherapyRunner:
@@ -611,28 +651,18 @@ class TherapyRunner:
         self.renew_every = RENEW_EVERY if renew_every is None else float(renew_every)
         self.current: tuple[int, int] | None = None
         self._lease: _Lease | None = None
-        self.base = protocol_config(protocol)
+        self.base = protocol_config(protocol)  # its calibration loop checked too
         if getattr(device, "simulated", False):  # compiled trials: IMU angles need the loop
             from ..simulation.batch import refuse_imu
 
             refuse_imu(self.base)
-        if any(isinstance(p, (ZeroForceSensor, PromCheck, StretchTest)) for p in protocol.phases):
-            check_position_loop(self._day_config(1))
         self.record.add_patient(patient_id, {"simulated": patient.to_dict()} if patient is not None else {})
 
     # ------------------------------------------------------------------ configs
 
     def _day_config(self, number: int) -> Config:
-        lim = self.protocol.limits
         changes: dict[str, Any] = {"simulation.keep_trials": "all", "patient.enabled": True}
-        if lim.max_contact_force is not None:
-            changes["safety.max_contact_force"] = min(lim.max_contact_force, self.base.safety.max_contact_force)
-        if lim.joint_min is not None:
-            changes["safety.joint_min"] = lim.joint_min
-        if lim.joint_max is not None:
-            changes["safety.joint_max"] = lim.joint_max
-        if lim.max_velocity is not None:
-            changes["safety.max_velocity"] = min(lim.max_velocity, self.base.safety.max_velocity)
+        changes.update(_limits(self.protocol, self.base))
         if self.patient is not None:
             changes.update(self.patient.day(number))
         return self.base.replace(**changes)
