@@ -66,6 +66,9 @@ def test_the_backend_drives_torques_and_refuses_what_the_drives_cannot_hold():
     cfg = _cfg()
     with pytest.raises(DeviceError, match="actuator.kind"):
         CanopenDevice(load_config(preset="impedance-pam", overrides=CANOPEN), "virtual", "x")
+    # no force sensor on the bus: a patient in the cuff (the impedance preset) is refused
+    with pytest.raises(DeviceError, match=r"^patient\.enabled: the CANopen backend measures no contact force"):
+        CanopenDevice(load_config(preset="impedance", overrides=CANOPEN), "virtual", "x")
     twin = DriveTwin(cfg, "refuse")
     dev = CanopenDevice(cfg, "virtual", "refuse")
     dev.open()
@@ -182,3 +185,31 @@ def test_rig_run_on_the_virtual_bus_learns_as_the_loop_on_the_simulated_arm(tmp_
     assert bus.shape == sim.shape == (2, 2)
     np.testing.assert_allclose(bus, sim, rtol=0.05)
     assert np.all(bus[1] < 0.7 * bus[0])  # and it learns
+
+
+def test_killing_rig_run_on_the_bus_and_recover_keeps_the_trials(tmp_path):
+    """``rig run --rig canopen://virtual/NAME`` killed mid-session (SIGKILL: no clean-up; the
+    twin's drives are in that process and go with it): ``rig recover`` rebuilds the results from
+    what the session saved, as on every backend."""
+    import signal
+
+    from rehab_ilc.testing.rig import recovered_trials
+
+    session = [*SHORT, "simulation.iterations=20", "trajectory.duration=0.3", "realtime.home_time=0.2"]
+    session += ["realtime.rest=0.3", "realtime.run_up=0.1", "realtime.run_down=0"]
+    out = tmp_path / "run"
+    args = ["rig", "run", "--preset", "robust", "--rig", "canopen://virtual/kill", "--out", str(out), "--no-figures"]
+    ctl = subprocess.Popen(
+        [sys.executable, "-m", "rehab_ilc.cli", *args, "-q", *sum((["--set", s] for s in session), [])],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        end = time.monotonic() + 120
+        while not (out / "trials" / "trial_0001.npz").is_file() and time.monotonic() < end:
+            assert ctl.poll() is None, "rig run ended before its first trial was saved"
+            time.sleep(0.02)
+    finally:
+        ctl.send_signal(signal.SIGKILL)
+        ctl.wait(10)
+    assert recovered_trials(out) >= 1

@@ -137,7 +137,8 @@ class CanopenDevice(Device):
     Parameters
     ----------
     cfg : Config
-        The configuration: ``device.canopen`` and an ideal (torque) actuator.
+        The configuration: ``device.canopen``, an ideal (torque) actuator and no patient in the
+        cuff (the bus carries no force sensor).
     interface : str
         python-can's interface (``socketcan``, ``pcan``, ``kvaser``, ... ; ``virtual`` for the twin).
     channel : str
@@ -151,6 +152,13 @@ class CanopenDevice(Device):
             raise DeviceError("device.canopen: a CANopen device needs the drives' map ([device.canopen])")
         if cfg.actuator.kind != "ideal":
             raise DeviceError("actuator.kind: the CANopen backend drives joint torques (actuator.kind = 'ideal')")
+        if cfg.patient.enabled:
+            # a force limit and an impedance law on a force that reads zero would act blind
+            raise DeviceError(
+                "patient.enabled: the CANopen backend measures no contact force (its drives report angles, "
+                "rates and torques), so a session with the patient in the cuff, its force limit and a law on "
+                "the force cannot run on it; use a backend with a force sensor (daq://, udp://)"
+            )
         self.cfg, self.co = cfg, cfg.device.canopen
         self.interface, self.channel, self.on_close = interface, channel, on_close
         self.network: Any = None
