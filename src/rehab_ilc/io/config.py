@@ -493,6 +493,9 @@ class CalibrationConfig(_Section):
     integral taking up the arm's weight, its gains checked by the sampled-loop stability check
     before a session starts."""
 
+    # for a torque-driven arm: the integral takes up the arm's weight (10 N m and more at the
+    # shoulder, which would make a PD loop of these gains sag 0.12 rad) within a few tenths of a
+    # second; stiff against a limb of up to about 20 N m/rad, well damped at a 1 ms period
     kp: PosPair = [80.0, 80.0]  # N m/rad
     ki: NonNegPair = [400.0, 400.0]  # N m/(rad s)
     kd: NonNegPair = [12.0, 12.0]  # N m s/rad

@@ -225,9 +225,12 @@ class SimulatedArm:
         parameters, the initial state ``x0``, the control period.
     qdd0 : float, optional
         The value of q'' (rad/s^2) before the first period.
+    imus : bool, optional
+        False: no IMUs even with ``imu.enabled`` (a throwaway arm that loads the compiled
+        pieces; the fusion is not compiled).
     """
 
-    def __init__(self, cfg, mem, qdd0: float = 0.0):
+    def __init__(self, cfg, mem, qdd0: float = 0.0, imus: bool = True):
         from ..core.plant import N_STATE, fresh_trig
         from . import _kernels
 
@@ -251,7 +254,7 @@ class SimulatedArm:
         self.delay = np.zeros((mem.plant.dead_steps + 1, 4))
         self.brakes = Brakes(cfg)
         self.imu = None  # the IMUs that measure the angles and rates instead of encoders ([imu])
-        if cfg.imu.enabled:
+        if cfg.imu.enabled and imus:
             from ..models.imu import ImuPair
 
             self.imu = ImuPair(cfg.imu, cfg.arm.lengths, cfg.arm.gravity, mem.dt)
@@ -340,8 +343,7 @@ class SimulatedArm:
     def warm_up(self) -> None:
         """Load the compiled pieces :meth:`sense` and :meth:`step` run (a first call reads
         numba's cache, milliseconds), on a throwaway arm with this one's types."""
-        spare = SimulatedArm(self.cfg, self.mem)
-        spare.imu = None  # nothing compiled there
+        spare = SimulatedArm(self.cfg, self.mem, imus=False)
         spare.sense(True, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), True)
         spare.step(0, np.zeros(4), (0.0, 0.0), (0.0, 0.0), None)

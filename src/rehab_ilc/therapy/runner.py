@@ -1121,8 +1121,9 @@ class TherapyRunner:
 
 def _prom_move(cfg, phase: PromCheck, rest: np.ndarray, j: int, limit: float):
     """The configuration of one range-of-motion move: joint ``j`` from the rest posture
-    towards ``limit`` (rad) on a minimum-jerk path at ``phase.speed`` (rad/s, peak), under a
-    stiff position loop, stopped (held) where the contact force reaches the phase's threshold."""
+    towards ``limit`` (rad) on a minimum-jerk path at ``phase.speed`` (rad/s, peak), under the
+    calibration's position loop (:func:`position_loop`), stopped (held) where the contact force
+    reaches the phase's threshold."""
     goal = rest.copy()
     # stop short of the supervisor's limit: the move, and its overshoot, end inside it
     goal[j] = rest[j] + PROM_REACH * (limit - rest[j])
@@ -1130,7 +1131,8 @@ def _prom_move(cfg, phase: PromCheck, rest: np.ndarray, j: int, limit: float):
     return cfg.replace(
         **{
             "trajectory": {"kind": "minimum_jerk", "start": rest.tolist(), "goal": goal.tolist(), "duration": duration},
-            # a stiff position loop: the limb's resistance must not hold the arm back
+            # the calibration's position loop: as stiff as the arm carries, so that the limb's
+            # resistance holds the arm back as little as it can
             **position_loop(cfg),
             "simulation.iterations": 1,
             "safety.max_contact_force": phase.force_threshold,
