@@ -326,6 +326,41 @@ def hold_radius(cfg: Config, arm: TwoLinkArm, postures: int = 25) -> tuple[float
     return float(radii[i]), float(elbow[i])
 
 
+def loop_refusal(keys: str, loop: str, cfg: Config, gains, where: str, radius: float, advice: str) -> str:
+    """The one-line refusal of a position loop's gains the sampled loop cannot carry (the
+    real-time loop's hold law, the therapy's calibration loop).
+
+    Parameters
+    ----------
+    keys : str
+        The keys named, e.g. ``"realtime.hold_kp / hold_kd / hold_ki"``.
+    loop : str
+        What the loop is, e.g. ``"the hold law of rests, homing and run-ups"``.
+    cfg : Config
+        The configuration (``simulation.dt``, ``actuator``).
+    gains : sequence of sequence of float
+        The gains, in the order ``keys`` names them.
+    where : str
+        Where the radius was found, e.g. ``"at an elbow angle of 0.2 rad"``.
+    radius : float
+        The sampled loop's spectral radius there.
+    advice : str
+        What to change.
+
+    Returns
+    -------
+    str
+        The message.
+    """
+    a = cfg.actuator
+    through = f" through muscles with a {a.dead_time * 1e3:g} ms dead time" if a.kind == "pam" else ""
+    shown = " / ".join(str(list(g)) for g in gains)
+    return (
+        f"{keys}: {loop}, sampled at {cfg.simulation.dt:g} s{through}, cannot carry gains {shown} {where} "
+        f"(spectral radius {radius:.4f} >= 1); {advice}"
+    )
+
+
 def _sym2_top_eig(S: np.ndarray) -> np.ndarray:
     """The largest eigenvalue of each symmetric 2 x 2 matrix of ``S`` (..., 2, 2), in closed
     form (what ``eigvalsh(S)[..., -1]`` gives, to rounding, without a LAPACK call per matrix)."""

@@ -87,7 +87,7 @@ def check_realtime_config(cfg) -> None:
     RealtimeError
         A check fails; the message names the field.
     """
-    from ..control.stability import hold_radius
+    from ..control.stability import hold_radius, loop_refusal
 
     dt = cfg.simulation.dt
     if not (1e-3 - 1e-12 <= dt <= 5e-3 + 1e-12):
@@ -100,13 +100,17 @@ def check_realtime_config(cfg) -> None:
         raise RealtimeError(str(err)) from None
     radius, elbow = hold_radius(cfg, cfg.arm_model())
     if radius >= 1.0:
-        a = cfg.actuator
-        through = f" through muscles with a {a.dead_time * 1e3:g} ms dead time" if a.kind == "pam" else ""
+        rt = cfg.realtime
         raise RealtimeError(
-            f"realtime.hold_kp / hold_kd / hold_ki: the hold law of rests, homing and run-ups, sampled at "
-            f"{dt:g} s{through}, cannot carry gains {list(cfg.realtime.hold_kp)} / {list(cfg.realtime.hold_kd)} / "
-            f"{list(cfg.realtime.hold_ki)} at an elbow angle of {elbow:.3g} rad (spectral radius {radius:.4f} >= 1); "
-            f"lower them (the trial's controller.kp / kd are a safe start)"
+            loop_refusal(
+                "realtime.hold_kp / hold_kd / hold_ki",
+                "the hold law of rests, homing and run-ups",
+                cfg,
+                (rt.hold_kp, rt.hold_kd, rt.hold_ki),
+                f"at an elbow angle of {elbow:.3g} rad",
+                radius,
+                "lower them (the trial's controller.kp / kd are a safe start)",
+            )
         )
 
 

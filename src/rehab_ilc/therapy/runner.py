@@ -127,7 +127,7 @@ def check_position_loop(cfg: Config) -> None:
         The loop's spectral radius is 1 or more somewhere on the sweep; the message names the
         keys, the gains and the radius.
     """
-    from ..control.stability import check_stability
+    from ..control.stability import check_stability, loop_refusal
     from ..io.config import ConfigError
     from ..trajectories import build_trajectory
 
@@ -142,13 +142,17 @@ def check_position_loop(cfg: Config) -> None:
     traj = build_trajectory(sweep.trajectory, sweep.simulation.dt)
     report = check_stability(sweep, traj, sweep.arm_model(), mode="off")
     if not report.stable:
-        c, a = cfg.calibration, cfg.actuator
-        through = f" through muscles with a {a.dead_time * 1e3:g} ms dead time" if a.kind == "pam" else ""
+        c = cfg.calibration
         raise ConfigError(
-            f"calibration.kp / ki / kd: the position loop of the calibration phases, sampled at "
-            f"{cfg.simulation.dt:g} s{through}, cannot carry gains {list(c.kp)} / {list(c.ki)} / {list(c.kd)} "
-            f"(spectral radius {report.spectral_radius:.4f} >= 1 between the joint limits); lower them "
-            f"(K_D first)"
+            loop_refusal(
+                "calibration.kp / ki / kd",
+                "the position loop of the calibration phases",
+                cfg,
+                (c.kp, c.ki, c.kd),
+                "between the joint limits",
+                report.spectral_radius,
+                "lower them (K_D first)",
+            )
         )
 
 
