@@ -91,3 +91,50 @@ def test_the_comparison_figure_shows_the_residual_with_a_patient(tmp_path, monke
     plain = [{"k": k, "rms_error": [0.1, 0.05]} for k in (1, 2)]
     figures.comparison_figure({"pd": plain}, tmp_path / "p.png", "t")
     assert len(saved[-1].axes) == 2
+
+
+def _table(path):
+    """A Markdown table's body rows, each a list of its cells."""
+    rows = [ln.strip("|").split(" | ") for ln in path.read_text().splitlines()[2:]]
+    return [[c.strip() for c in r] for r in rows]
+
+
+def test_the_tables_say_what_each_run_gave_and_dash_what_it_did_not(tmp_path):
+    """``ablation.md`` and ``compare.md``, written into a directory that does not exist yet (and
+    again into one that does): a value a run gave is its number to 3 decimals, a pair ``a / b``;
+    a value it did not reach, or a stop that did not happen, is ``-``; a stop names its trial
+    and time (and joint)."""
+    import json
+
+    from rehab_ilc.studies.compare import write_ablation, write_compare
+
+    its = [{"k": k, "rms_error": [0.01 / k, 0.02 / k]} for k in (1, 2, 3)]
+    full = _row("faithful", "eq. 5", _result(np.full((60, 2), 0.01)))
+    cut = _row("robust", "", _result(np.full((7, 2), 0.02), {"trial": 8, "time": 0.25, "joint": 2}))
+    for r in (full, cut):
+        r["iterations"] = its
+    out = write_ablation([full, cut], tmp_path / "new" / "ablation")
+    a, b = _table(out / "ablation.md")
+    deg1, deg2 = f"{np.degrees(0.01):.3f}", f"{np.degrees(0.02):.3f}"
+    assert a == ["faithful", *[f"{deg1} / {deg1}"] * 4, "1.00", "-"]
+    assert b == ["robust", f"{deg2} / {deg2}", "-", f"{deg2} / {deg2}", "-", "1.00", "trial 8, t = 0.250 s, joint 2"]
+    assert json.loads((out / "ablation.json").read_text())[1]["diverged_at"]["trial"] == 8
+    assert (out / "ablation.png").stat().st_size > 0
+
+    rows = [
+        {"controller": "pd", "iterations": its, "diverged_at": None, "rms_error_deg_first": [1.0, 2.0],
+         "rms_error_deg_last": [0.5, 0.25], "max_contact_force_all": 12.3456},
+        {"controller": "combined", "iterations": its, "diverged_at": {"trial": 3, "time": 0.5},
+         "rms_error_deg_first": [3.0, 4.0], "rms_error_deg_last": [0.125, 0.0625],
+         "rms_contact_force_last": [1.0, 2.0], "max_contact_force_all": 40.0,
+         "rms_impedance_residual_first": [6.0, 8.0], "rms_impedance_residual_last": [0.5, 0.75]},
+    ]  # fmt: skip
+    out = write_compare(rows, tmp_path / "new" / "compare", "t")
+    pd_, comb = _table(out / "compare.md")
+    assert pd_ == ["pd", "1.000 / 2.000", "0.500 / 0.250", "-", "12.346", "-", "-", "-"]
+    assert comb == [
+        "combined", "3.000 / 4.000", "0.125 / 0.062", "1.000 / 2.000", "40.000", "6.000 / 8.000",
+        "0.500 / 0.750", "trial 3, t = 0.500 s",
+    ]  # fmt: skip
+    assert (out / "compare.png").stat().st_size > 0
+    assert write_compare(rows[:1], out, "t") == out and len(_table(out / "compare.md")) == 1  # made when missing only

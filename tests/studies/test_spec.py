@@ -270,6 +270,33 @@ def test_a_held_out_population_beyond_the_budget_is_refused_before_the_tuning_st
         prepare_tune(spec)
 
 
+def test_the_memory_estimate_covers_the_plan_and_its_trials_metrics():
+    """:func:`members_memory` is an estimate from above: of 3000 members with 2 varied keys and
+    200 trials, it covers the plan measured (tracemalloc) plus every trial's metrics as a
+    session gives them, in float64; more members, keys or trials never need less. The count
+    :func:`check_members_memory` returns is the plan's."""
+    import tracemalloc
+
+    from rehab_ilc.io.config import load_config
+    from rehab_ilc.simulation.session import simulate
+    from rehab_ilc.studies.spec import check_members_memory, members_memory
+
+    its = simulate(load_config(preset="robust", overrides=["simulation.iterations=1"])).iterations
+    values = sum(len(v) if isinstance(v, (list, tuple)) else 1 for n, v in its[0].items() if n != "k")
+    n, trials = 3000, 200
+    spec = parse_study(_study(population={"size": n, "seed": 1, "vary": {"arm.masses": _U, "arm.lengths": _U}}))
+    tracemalloc.start()
+    plan = plan_members({}, spec.population, base={"simulation": {"iterations": trials}})
+    planned = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert plan.size == n
+    assert members_memory(n, trials, 2) >= planned + n * trials * values * 8, (planned, values)
+    base = members_memory(10, 5, 1)
+    assert min(members_memory(11, 5, 1), members_memory(10, 6, 1), members_memory(10, 5, 2)) > base
+    grid = {"controller.kp": [1.0, 2.0, 3.0]}
+    assert check_members_memory(grid, spec.population, [4, 5], trials) == 3 * n * 2
+
+
 def test_checking_members_tells_its_progress():
     spec = parse_study(_study(population={"size": 2500, "seed": 1, "vary": {"arm.masses": _U}}))
     base = resolve_base(spec.base, ".")
