@@ -15,6 +15,7 @@ Run from the repository root, on demand (it is not part of CI)::
     python tools/mutation.py --sample 40 --seed 1    # 40 mutants drawn per module
     python tools/mutation.py --rerun mutation.json   # only what survived that run, after new tests
     python tools/mutation.py --list                  # the mutants, without running them
+    python tools/mutation.py --named                 # the hand-written mutants (NAMED)
 
 It prints one line per mutant and writes ``mutation.json`` (``--out``): every mutant with its
 module, line, operator, the original and the mutated source line, the outcome (``killed``,
@@ -89,6 +90,90 @@ ALWAYS = {
         "tests/therapy/test_record.py::test_a_session_left_running_by_a_killed_process_is_marked_interrupted_on_opening"
     ],
 }
+
+# Hand-written mutants: mistakes a line-level operator cannot make (an input left out of a key,
+# every fsync dropped at once, a seed or an index off by one place), each with the tests that
+# must catch it. (module, what, [(text, replacement, count)], tests); ``--named`` runs them.
+NAMED: list[tuple[str, str, list[tuple[str, str, int]], list[str]]] = [
+    (
+        "realtime/link.py",
+        "the session key derived without the rig's nonce",
+        [("client_nonce + rig_nonce + session", "client_nonce + session", 1)],
+        ["tests/realtime/test_link.py::test_the_session_key_binds_the_secret_both_nonces_and_the_session"],
+    ),
+    (
+        "io/outdir.py",
+        "no fsync at all, of the files or of the directories",
+        [("os.fsync(fd)", "None", 1), ("os.fsync(f.fileno())", "None", 1)],
+        ["tests/io/test_outdir.py"],
+    ),
+    (
+        "studies/run.py",
+        "a resume skips the first chunk that has no marker",
+        [
+            (
+                "todo = [c for c in range(store.n_chunks) if c not in done]",
+                "todo = [c for c in range(store.n_chunks) if c not in done][1 if done else 0:]",
+                1,
+            )
+        ],
+        ["tests/studies/test_run.py"],
+    ),
+    (
+        "studies/tune.py",
+        "the held-out validation drawn with the training population's seed",
+        [("PopulationSpec(size=v.size, seed=v.seed,", "PopulationSpec(size=v.size, seed=p.seed,", 1)],
+        ["tests/studies/test_tune.py::test_tuning_objective_best_toml_validation_and_resume"],
+    ),
+    (
+        "therapy/runner.py",
+        "a repetition's metrics stored under the next repetition's index",
+        [("self.record.add_repetition(phase_id, k - 1,", "self.record.add_repetition(phase_id, k,", 1)],
+        ["tests/therapy/test_runner.py"],
+    ),
+    (
+        "analysis/assessment.py",
+        "the per-repetition SPARC cut-off 20 Hz for 10",
+        [("sparc(speed, rate, fc=min(10.0, rate / 2))", "sparc(speed, rate, fc=min(20.0, rate / 2))", 1)],
+        ["tests/analysis/test_assessment.py"],
+    ),
+]
+
+
+def _apply_named(source: str, changes: list[tuple[str, str, int]]) -> str:
+    """``source`` with each ``(text, replacement, count)`` made; ``text`` must occur ``count``
+    times, so that a hand-written mutant that no longer matches its module fails loudly."""
+    for text, new, count in changes:
+        if source.count(text) != count:
+            raise SystemExit(f"named mutant: {text!r} occurs {source.count(text)} times, expected {count}")
+        source = source.replace(text, new)
+    return source
+
+
+def run_named(out: Path) -> int:
+    """Run every mutant of :data:`NAMED` against its tests, in a copy of the tree; print a line
+    each and write them to ``out``. Returns 1 if one survived."""
+    work = Path(tempfile.mkdtemp(prefix="rehab_ilc-mutation-"))
+    results = []
+    try:
+        tree = work / "tree"
+        _copy_tree(tree)
+        env = {**os.environ, "PYTHONPATH": str(tree / "src"), "REHAB_ILC_NUMBA_CACHE_DIR": str(work / "numba-cache")}
+        for module, what, changes, tests in NAMED:
+            target = tree / "src" / "rehab_ilc" / module
+            original = target.read_text()
+            try:
+                target.write_text(_apply_named(original, changes))
+                outcome, failed, seconds = _run_tests(tree, tests, env, timeout=3600)
+            finally:
+                target.write_text(original)
+            results.append({"module": module, "what": what, "outcome": outcome, "killed_by": failed})
+            print(f"{outcome:8s} {module}: {what}" + (f" ({failed}, {seconds:.0f} s)" if failed else ""))
+            out.write_text(json.dumps(results, indent=1))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return int(any(r["outcome"] == "survived" for r in results))
+
 
 _COMPARE_SWAP = {
     ast.Lt: ast.LtE,
@@ -320,10 +405,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="the draw's seed")
     ap.add_argument("--rerun", type=Path, help="only the mutants that survived in this earlier mutation.json")
     ap.add_argument("--list", action="store_true", help="list the mutants and stop")
+    ap.add_argument("--named", action="store_true", help="run the hand-written mutants (NAMED) instead")
     ap.add_argument("--out", type=Path, default=Path("mutation.json"), help="where the results go")
     ap.add_argument("--no-narrow", action="store_true", help="run all of a module's tests for every mutant")
     ap.add_argument("--timeout-factor", type=float, default=3.0, help="a run longer than this x the clean run hangs")
     args = ap.parse_args(argv)
+    if args.named:
+        return run_named(args.out)
 
     modules = args.module or sorted(TESTS)
     survivors = None
