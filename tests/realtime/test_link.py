@@ -745,7 +745,8 @@ def test_rig_run_and_rig_reset_succeed_when_the_first_welcome_or_ack_is_lost(tmp
     """Through a relay that drops exactly the rig's first WELCOME, `rig run` opens its session
     (the resent HELLO gets the same WELCOME) and completes; through one that drops the first
     ACK, `rig reset` reports the reset the rig made (the resent request gets the same ACK), and
-    the rig resets once."""
+    the rig resets once; through one that drops the first WELCOME of a reset's own handshake,
+    the reset is made all the same."""
     import json
     import subprocess
     import sys
@@ -791,6 +792,22 @@ def test_rig_run_and_rig_reset_succeed_when_the_first_welcome_or_ack_is_lost(tmp
         assert done.returncode == 0 and "reset confirmed" in done.stdout, done.stderr
         rig.wait_for(r"rig: reset")
         assert len([line for line in rig.lines if line.startswith("rig: reset")]) == 1
+        # a reset's own handshake: its first WELCOME lost, the resent HELLO gets it again
+        estop(rig.url)
+        rig.wait_for(r"rig: estop", nth=2)
+        relay = Relay(rig.port, drop=drop_first(packets.WELCOME))
+        try:
+            done = subprocess.run(
+                [sys.executable, "-m", "rehab_ilc.cli", "rig", "reset", "--rig", relay.url, "--key-file", key],
+                capture_output=True,
+                text=True,
+                timeout=600,
+            )
+            assert relay.dropped == [packets.WELCOME]
+        finally:
+            relay.close()
+        assert done.returncode == 0 and "reset confirmed" in done.stdout, done.stderr
+        rig.wait_for(r"rig: reset", nth=2)
     finally:
         rig.kill()
 

@@ -120,6 +120,7 @@ def test_the_tables_say_what_each_run_gave_and_dash_what_it_did_not(tmp_path):
     assert b == ["robust", f"{deg2} / {deg2}", "-", f"{deg2} / {deg2}", "-", "1.00", "trial 8, t = 0.250 s, joint 2"]
     assert json.loads((out / "ablation.json").read_text())[1]["diverged_at"]["trial"] == 8
     assert (out / "ablation.png").stat().st_size > 0
+    assert write_ablation([cut], out) == out and len(_table(out / "ablation.md")) == 1
 
     rows = [
         {"controller": "pd", "iterations": its, "diverged_at": None, "rms_error_deg_first": [1.0, 2.0],
@@ -129,7 +130,7 @@ def test_the_tables_say_what_each_run_gave_and_dash_what_it_did_not(tmp_path):
          "rms_contact_force_last": [1.0, 2.0], "max_contact_force_all": 40.0,
          "rms_impedance_residual_first": [6.0, 8.0], "rms_impedance_residual_last": [0.5, 0.75]},
     ]  # fmt: skip
-    out = write_compare(rows, tmp_path / "new" / "compare", "t")
+    out = write_compare(rows, tmp_path / "other" / "new" / "compare", "t")
     pd_, comb = _table(out / "compare.md")
     assert pd_ == ["pd", "1.000 / 2.000", "0.500 / 0.250", "-", "12.346", "-", "-", "-"]
     assert comb == [
@@ -137,4 +138,5 @@ def test_the_tables_say_what_each_run_gave_and_dash_what_it_did_not(tmp_path):
         "0.500 / 0.750", "trial 3, t = 0.500 s",
     ]  # fmt: skip
     assert (out / "compare.png").stat().st_size > 0
-    assert write_compare(rows[:1], out, "t") == out and len(_table(out / "compare.md")) == 1  # made when missing only
+    assert json.loads((out / "compare.json").read_text()) == rows
+    assert write_compare(rows[:1], out, "t") == out and len(_table(out / "compare.md")) == 1

@@ -57,8 +57,8 @@ class Rig:
             raise RuntimeError("rig did not start: " + "\n".join(self.lines))
         self.url = f"{as_}://127.0.0.1:{self.port}"
 
-    def wait_for(self, pattern, timeout=5.0):
-        """The first collected line that matches ``pattern``, waiting for it to come.
+    def wait_for(self, pattern, timeout=5.0, nth=1):
+        """The ``nth`` collected line that matches ``pattern``, waiting for it to come.
 
         Parameters
         ----------
@@ -66,24 +66,26 @@ class Rig:
             A regular expression, searched in each line (:func:`re.search`).
         timeout : float, optional
             The longest to wait (s).
+        nth : int, optional
+            Which match (1: the first; 2: the second, after an event that happened twice).
 
         Returns
         -------
         str
-            The first matching line.
+            The ``nth`` matching line.
 
         Raises
         ------
         AssertionError
-            No line matched within ``timeout`` (the message holds the lines).
+            Fewer than ``nth`` lines matched within ``timeout`` (the message holds the lines).
         """
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            for line in self.lines:
-                if re.search(pattern, line):
-                    return line
+            found = [line for line in list(self.lines) if re.search(pattern, line)]
+            if len(found) >= nth:
+                return found[nth - 1]
             time.sleep(0.01)
-        raise AssertionError(f"no rig line matching {pattern!r} in: {self.lines}")
+        raise AssertionError(f"fewer than {nth} rig lines matching {pattern!r} in: {self.lines}")
 
     def kill(self):
         """Kill the server if it still runs, wait for it and close its standard error."""
