@@ -277,6 +277,14 @@ def test_an_untagged_estop_from_anyone_vents_and_latches_and_is_acknowledged(rig
         _exchange(rig, s, packets.encode_control(None, 0, 1, 0.0, packets.C_RESET))
         assert rig.state_flags & packets.F_ESTOP
         asid, aks = _handshake_by_hand(rig, s, packets.H_ADMIN)
+        # the exchange's own request from another address: dropped unanswered and counted, nothing done
+        other = _sock()
+        try:
+            n = rig.link.dropped.get("from another address", 0)
+            assert _exchange(rig, other, packets.encode_control(aks, asid, 0, 0.0, packets.C_RESET, nonce)) == []
+            assert rig.link.dropped["from another address"] == n + 1 and rig.state_flags & packets.F_ESTOP
+        finally:
+            other.close()
         replies = _exchange(rig, s, packets.encode_control(aks, asid, 0, 0.0, packets.C_RESET, nonce))
         assert not rig.state_flags & packets.F_LATCHED and rig.session.id == sid  # the session stays
         first = packets.decode(packets.header(replies[-1])[0], replies[-1])[0]

@@ -290,6 +290,8 @@ def test_no_scheduler_at_the_address_is_one_line(tmp_path):
     assert proc.returncode == 2
     assert stderr.startswith("error: --scheduler: no Dask scheduler answers at tcp://127.0.0.1:9")
     assert len(stderr.strip().splitlines()) == 1
+    # refused at once by the OS, not after the Dask client's 20 s of retries
+    assert "Connection refused" in stderr and "Timed out" not in stderr, stderr
 
 
 def test_members_checked_up_front_as_simulate_checks_them(tmp_path):

@@ -209,6 +209,16 @@ def test_each_marker_records_its_members_and_the_digest_of_every_value_written(c
             assert d == digest(group[name][slice(*members)]), name
 
 
+def test_open_study_reads_the_stores_numbers_and_refuses_a_directory_without_one(tmp_path, clean):
+    from rehab_ilc.studies.store import open_study
+
+    ds = open_study(clean)
+    assert ds.sizes["member"] == 5
+    np.testing.assert_array_equal(ds.rms_error.values, _load(clean).rms_error.values)
+    with pytest.raises(StudyError, match=r"holds no results\.zarr"):
+        open_study(tmp_path)
+
+
 def test_a_store_that_cannot_be_read_and_holds_a_file_of_the_users_is_refused_and_kept(tmp_path, prepared, clean):
     out = tmp_path / "run"
     shutil.copytree(clean, out)
