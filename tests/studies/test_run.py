@@ -321,6 +321,30 @@ def test_members_checked_up_front_as_simulate_checks_them(tmp_path):
     assert np.array_equal(up_front.metrics["rms_error"], here.metrics["rms_error"], equal_nan=True)
 
 
+def test_a_chunk_counts_the_trials_each_member_yielded_or_stopped_at_the_force_limit_as_simulate(tmp_path):
+    """A 6 N force limit: one member's arm yields in every trial before its stop, the others stop
+    without yielding; the chunk's ``yield_trials`` and ``force_stops`` count, per member, the
+    trials with that event in ``simulate``'s run of the member."""
+    from rehab_ilc.simulation.session import simulate
+    from rehab_ilc.studies.chunk import run_chunk
+
+    study = tmp_path / "study.toml"
+    study.write_text(
+        STUDY.replace("size = 20", "size = 3")
+        .replace('"simulation.iterations" = 12', '"simulation.iterations" = 3\n"safety.max_contact_force" = 6.0')
+        .replace('"controller.kd" = [[8.0, 8.0], [2000.0, 2000.0]]', '"controller.kd" = [[8.0, 8.0]]')
+    )
+    prepared = load_study(study)
+    chunk = run_chunk(prepared.base, prepared.chunk_overrides(range(prepared.plan.size)))
+    expect = {"force_limit_yield": [], "force_limit_stop": []}
+    for cfg in member_configs(prepared.base, prepared.plan):
+        events = simulate(cfg).events
+        for kind, counts in expect.items():
+            counts.append(len({e["trial"] for e in events if e["event"] == kind}))
+    assert chunk.yield_trials.tolist() == expect["force_limit_yield"] and 0 < sum(expect["force_limit_yield"]) < 9
+    assert chunk.force_stops.tolist() == expect["force_limit_stop"] and chunk.status == ["force_stop"] * 3
+
+
 def test_a_damaged_store_is_recomputed_where_damaged_and_the_command_says_where(tmp_path):
     """A chunk file of rms_error deleted: the resume recomputes that chunk (not the others), names
     it, and ends with the first run's numbers (every kind of damage: test_store)."""
@@ -360,3 +384,11 @@ def test_a_damaged_study_toml_is_one_line_from_the_command(tmp_path):
     assert proc.returncode == 2 and len(stderr.strip().splitlines()) == 1, stderr
     assert stderr.startswith(f"error: --out: {out / 'study.toml'} is damaged (not valid TOML")
     assert "restore it, or remove" in stderr and (out / "study.toml").read_text() == text[: len(text) // 2]
+
+
+def test_damaged_chunks_are_named_as_spans():
+    """What a resume says of more than three damaged chunks: their numbers as sorted spans."""
+    from rehab_ilc.studies.run import _spans
+
+    assert _spans([0, 1, 2, 3, 7, 9, 10]) == "0-3, 7, 9-10"
+    assert _spans([5]) == "5" and _spans([1, 2]) == "1-2" and _spans([2, 4, 6]) == "2, 4, 6"

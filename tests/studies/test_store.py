@@ -68,6 +68,7 @@ def clean(tmp_path_factory, client, prepared):
     out = tmp_path_factory.mktemp("clean") / "run"
     outcome = run_study(prepared, out, client=client)
     assert outcome.chunks_run == 3
+    (out.parent / "seconds").write_text(repr(outcome.seconds))  # the run's wall time, for its markers
     return out
 
 
@@ -197,7 +198,7 @@ def test_a_damaged_store_resumes_to_a_clean_runs_numbers(case, tmp_path, client,
     assert run_study(prepared, out, client=client, progress=again).chunks_run == 0 and again.damage == []
 
 
-def test_each_marker_records_its_members_and_the_digest_of_every_value_written(clean, prepared):
+def test_each_marker_records_its_members_and_the_digest_of_every_value_written(clean, prepared, client):
     import zarr
 
     group = zarr.open_group(str(clean / Z), mode="r", zarr_format=2)
@@ -207,6 +208,9 @@ def test_each_marker_records_its_members_and_the_digest_of_every_value_written(c
         assert {"rms_error", "energy", "status", "refusal", "diverged_at"} <= set(mark["digests"])
         for name, d in mark["digests"].items():
             assert d == digest(group[name][slice(*members)]), name
+        # and how it ran: on which of the cluster's workers, in how much of the run's wall time
+        assert mark["worker"] in client.scheduler_info()["workers"], mark["worker"]
+        assert 0 < mark["seconds"] <= float((clean.parent / "seconds").read_text())
 
 
 def test_open_study_reads_the_stores_numbers_and_refuses_a_directory_without_one(tmp_path, clean):
