@@ -20,8 +20,9 @@
    tenth as many at its session port, its sender at niceness 19 (the CPU the machine has to
    spare) and at 0 (competing for the CPU with the controller, whose core it inherits),
    alternated ``--rounds`` times. Reported per variant: the cycles' compute time p50 / p99 and
-   its ratio to the session without a flood (the target: p99 within 10 %), missed deadlines,
-   the supervisor's state, the flood's achieved rate and what the rig dropped. With
+   its ratio to the session without a flood under the same scheduling (the target: p99 within
+   10 %), missed deadlines, the supervisor's state, the flood's achieved rate and what the rig
+   dropped. With
    ``--priority P``, two more variants run the controller and the rig under ``SCHED_FIFO``
    (``realtime.priority = P``): without a flood, and with the flood's sender at niceness 0
    (``--fifo-only``: only these two). ``--spin S`` sets ``realtime.spin`` on both sides;
@@ -243,10 +244,11 @@ def flood_main(args, machine: str) -> None:
         "machine": machine,
         "sessions": runs,
         "cycle_compute_us": med,
-        "p99_ratio_to_none": {name: med[name]["p99"] / med["none"]["p99"] for name in variants if "none" in med},
+        # each variant against the session without a flood under the same scheduling
+        "p99_ratio_to_no_flood": {
+            name: med[name]["p99"] / med["fifo_none" if name.startswith("fifo") else "none"]["p99"] for name in variants
+        },
     }
-    if args.priority:  # each scheduling against its own session without a flood
-        res["p99_ratio_fifo_flood_to_fifo_none"] = med["fifo_flood_nice0"]["p99"] / med["fifo_none"]["p99"]
     if args.json:
         print(json.dumps(res, indent=2))
         return
@@ -256,13 +258,11 @@ def flood_main(args, machine: str) -> None:
         rate = f", flood {np.median([f['rate'] for f in floods]) / 1e3:.0f} k/s" if floods else ""
         print(
             f"{name:13s}: compute p50 {med[name]['p50']:.1f} us, p99 {med[name]['p99']:.1f} us "
-            f"(x{res['p99_ratio_to_none'].get(name, float('nan')):.2f} of no flood); missed "
+            f"(x{res['p99_ratio_to_no_flood'][name]:.2f} of no flood); missed "
             f"{np.median([s['missed_fraction'] for s in rs]):.2%}{rate}; rig dropped "
             f"{int(np.median([s['link']['packets_dropped_by_rig'] for s in rs]))}; "
             + ", ".join(f"{s['trials']} trials {s['supervisor']}" for s in rs)
         )
-    if args.priority:
-        print(f"fifo_flood_nice0 p99 against fifo_none: x{res['p99_ratio_fifo_flood_to_fifo_none']:.2f}")
 
 
 if __name__ == "__main__":
