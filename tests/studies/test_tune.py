@@ -104,11 +104,21 @@ def test_gains_that_break_a_constraint_are_never_best(tmp_path, client):
 def test_search_errors_name_the_key():
     with pytest.raises(StudyError, match=r'search."controller.kp": the range has 3 entries, the base value 2'):
         prepare_tune(parse_tune({**TUNE, "search": {"controller.kp": {"low": [1, 1, 1], "high": 5}}}))
+    with pytest.raises(StudyError, match=r'search."controller.forgetting": the range has 2 entries, the base value 1$'):
+        prepare_tune(parse_tune({**TUNE, "search": {"controller.forgetting": {"low": [0, 0], "high": 0.5}}}))
     with pytest.raises(StudyError, match=r"objective.trial: at most simulation.iterations = 3, got 9"):
         prepare_tune(parse_tune({**TUNE, "objective": {"trial": 9}}))
     with pytest.raises(StudyError, match=r'search."controller.kp": also varied by population.vary'):
         pop = {**TUNE["population"], "vary": {"controller.kp": {"dist": "uniform", "low": 5, "high": 6}}}
         prepare_tune(parse_tune({**TUNE, "population": pop}))
+
+
+def test_a_population_member_out_of_range_is_refused_before_the_tuning_starts():
+    """Every member of the training population is validated up front, as a study's are: one
+    line naming the member and the field, before a worker runs anything."""
+    pop = {**TUNE["population"], "vary": {"controller.forgetting": {"dist": "uniform", "low": 0.5, "high": 1.5}}}
+    with pytest.raises(StudyError, match=r"^member \d+ \(controller.forgetting=1\.\d+\): controller.forgetting: "):
+        prepare_tune(parse_tune({**TUNE, "population": pop, "search": {"controller.kp": {"low": 4, "high": 40}}}))
 
 
 def test_a_trial_a_kill_interrupted_is_run_again_under_its_own_number(tmp_path, client):
