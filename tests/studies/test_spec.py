@@ -77,6 +77,12 @@ def test_a_member_config_out_of_range_names_the_member_and_the_field():
     assert msg.startswith("member 4 (controller.forgetting=1.5): controller.forgetting: Input should be less than 1")
     with pytest.raises(StudyError, match="fixes the shape of a batch"):
         check_members(base, plan_members({"simulation.dt": [1e-3]}, spec.population), ("simulation.dt",))
+    # a grid of a pair and a number: planned as it is, and the number's member refused by name
+    ragged = parse_study(_study(grid={"controller.kd": [[8.0, 8.0], 9.0]}))
+    with pytest.raises(
+        StudyError, match=r"^member 4 \(controller.kd=9.0\): controller.kd: Input should be a valid list"
+    ):
+        check_members(base, plan_members(ragged.grid, ragged.population))
 
 
 def test_imu_angles_are_refused_before_any_work():
@@ -169,6 +175,7 @@ def test_tune_files():
     }
     spec = parse_tune(ok)
     assert spec.objective.statistic == "p90" and spec.budget.trials == 60 and spec.validate_.seed == 99
+    assert parse_tune({**ok, "budget": {"trials": 100_000}}).budget.trials == 100_000
     for bad, expect in [
         ({"search": {}}, "search: Dictionary should have at least 1 item"),
         ({"search": {"arm.masses": {"low": 1, "high": 2}}}, "searches the controller's keys only"),
@@ -176,6 +183,7 @@ def test_tune_files():
         ({"search": {"controller.kp": {"low": 0, "high": 2, "log": True}}}, "log = true needs low > 0"),
         ({**ok, "objective": {"statistic": "p99"}}, "objective.statistic: Input should be 'p50', 'p90', 'mean'"),
         ({**ok, "validate": {"size": 0}}, "validate.size: Input should be greater than or equal to 1"),
+        ({**ok, "budget": {"trials": 100_001}}, "budget.trials: Input should be less than or equal to 100000"),
     ]:
         with pytest.raises(StudyError) as err:
             parse_tune({**ok, **bad})
