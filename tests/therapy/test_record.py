@@ -531,6 +531,49 @@ def test_renewing_keeps_the_lease_and_says_when_the_session_is_no_longer_running
             record.renew(sid, lease=float("nan"))
 
 
+def test_a_renewal_waits_for_a_concurrent_marking_and_then_says_the_session_ended(postgres_server):
+    """PostgreSQL, where two processes write at once: another connection marks the session
+    interrupted in a transaction still open; a renewal meanwhile waits for it (it locks the
+    session's row before reading it) and, once the marking commits, answers False. It never
+    extends the lease of a session another process has just ended."""
+    import psycopg
+
+    name = postgres_server.new_database()
+    url = postgres_server.url(name)
+    try:
+        with Record(url) as record:
+            record.add_patient("P-1")
+            sid = record.start_session("P-1", "p", TOML, True, {}, lease=30.0)
+            answer: list[bool] = []
+            with psycopg.connect(url) as other:
+                other.execute("UPDATE sessions SET status = 'interrupted' WHERE id = %s", (sid,))
+                renewal = threading.Thread(target=lambda: answer.append(record.renew(sid)))
+                renewal.start()
+                renewal.join(1.0)
+                assert renewal.is_alive() and answer == []  # waiting on the row
+                other.commit()
+                renewal.join(30.0)
+            assert answer == [False]
+            assert [s["status"] for s in record.sessions("P-1")] == ["interrupted"]
+    finally:
+        postgres_server.drop_database(name)
+
+
+def test_a_process_is_told_from_a_later_one_by_its_start_time_since_boot():
+    """What a session records of its process, beside its number: its start time in clock ticks
+    since boot, from ``/proc``; of a process started now, within 2 s of the machine's uptime."""
+    from rehab_ilc.therapy.record import _proc_stat
+
+    child = subprocess.Popen(["sleep", "30"])
+    try:
+        state, start = _proc_stat(child.pid)
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        assert state in "RSD" and abs(int(start) / os.sysconf("SC_CLK_TCK") - uptime) < 2.0, (start, uptime)
+    finally:
+        child.kill()
+        child.wait()
+
+
 def test_a_live_holder_whose_process_cannot_be_read_is_not_taken_for_dead(tmp_path, monkeypatch):
     """``/proc`` mounted ``hidepid`` or another user's process: its stat unreadable is no evidence
     that it ended. The lease decides: the session is not reaped and the patient's next is refused."""
