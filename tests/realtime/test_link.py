@@ -765,55 +765,43 @@ def test_rig_run_and_rig_reset_succeed_when_the_first_welcome_or_ack_is_lost(tmp
 
     rig = Rig("realtime.watchdog=0.3")
     key = str(link.default_key_path(rig.port))
-    try:
-        relay = Relay(rig.port, drop=drop_first(packets.WELCOME))
+
+    def through_relay(kind, *args):
+        """The CLI's ``rig ARGS`` through a relay that drops the rig's first packet of ``kind``."""
+        relay = Relay(rig.port, drop=drop_first(kind))
         try:
-            out = tmp_path / "run"
-            overrides = SESSION + ["simulation.iterations=1", "safety.max_round_trip=1"]
             done = subprocess.run(
-                [sys.executable, "-m", "rehab_ilc.cli", "rig", "run", "--preset", "impedance", "--rig", relay.url]
-                + ["--key-file", key, "--out", str(out), "--no-figures", "-q"]
-                + sum((["--set", o] for o in overrides), []),
+                [sys.executable, "-m", "rehab_ilc.cli", "rig", *args, "--rig", relay.url, "--key-file", key],
                 capture_output=True,
                 text=True,
                 timeout=600,
             )
-            assert relay.dropped == [packets.WELCOME]
+            assert relay.dropped == [kind]
+            return done
         finally:
             relay.close()
+
+    try:
+        out = tmp_path / "run"
+        overrides = SESSION + ["simulation.iterations=1", "safety.max_round_trip=1"]
+        done = through_relay(
+            packets.WELCOME,
+            *("run", "--preset", "impedance", "--out", str(out), "--no-figures", "-q"),
+            *sum((["--set", o] for o in overrides), []),
+        )
         assert done.returncode == 0, done.stderr
         summary = json.loads((out / "summary.json").read_text())
         assert summary["realtime"]["supervisor"] == "running" and len(summary["iterations"]) == 1
         estop(rig.url)
         rig.wait_for(r"rig: estop")
-        relay = Relay(rig.port, drop=drop_first(packets.ACK))
-        try:
-            done = subprocess.run(
-                [sys.executable, "-m", "rehab_ilc.cli", "rig", "reset", "--rig", relay.url, "--key-file", key],
-                capture_output=True,
-                text=True,
-                timeout=600,
-            )
-            assert relay.dropped == [packets.ACK]
-        finally:
-            relay.close()
+        done = through_relay(packets.ACK, "reset")
         assert done.returncode == 0 and "reset confirmed" in done.stdout, done.stderr
         rig.wait_for(r"rig: reset")
         assert len([line for line in rig.lines if line.startswith("rig: reset")]) == 1
         # a reset's own handshake: its first WELCOME lost, the resent HELLO gets it again
         estop(rig.url)
         rig.wait_for(r"rig: estop", nth=2)
-        relay = Relay(rig.port, drop=drop_first(packets.WELCOME))
-        try:
-            done = subprocess.run(
-                [sys.executable, "-m", "rehab_ilc.cli", "rig", "reset", "--rig", relay.url, "--key-file", key],
-                capture_output=True,
-                text=True,
-                timeout=600,
-            )
-            assert relay.dropped == [packets.WELCOME]
-        finally:
-            relay.close()
+        done = through_relay(packets.WELCOME, "reset")
         assert done.returncode == 0 and "reset confirmed" in done.stdout, done.stderr
         rig.wait_for(r"rig: reset", nth=2)
     finally:
