@@ -36,6 +36,7 @@ import json
 import os
 import random
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -60,7 +61,7 @@ TESTS: dict[str, list[str]] = {
         "tests/studies/test_run.py",
     ],
     "studies/run.py": ["tests/studies/test_run.py"],
-    "studies/chunk.py": ["tests/studies/test_run.py"],
+    "studies/chunk.py": ["tests/studies/test_run.py", "tests/studies/test_store.py"],
     "studies/spec.py": ["tests/studies/test_spec.py"],
     "studies/tune.py": ["tests/studies/test_tune.py"],
     "studies/compare.py": ["tests/studies/test_compare.py", "tests/studies/test_report.py"],
@@ -410,6 +411,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-narrow", action="store_true", help="run all of a module's tests for every mutant")
     ap.add_argument("--timeout-factor", type=float, default=3.0, help="a run longer than this x the clean run hangs")
     args = ap.parse_args(argv)
+    # SIGTERM ends a run as Ctrl-C does: through the `finally` that removes its copy of the tree
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     if args.named:
         return run_named(args.out)
 

@@ -218,7 +218,7 @@ def run_chunk(
     )
 
 
-def warm(base: dict, overrides: list[dict[str, Any]]) -> float:
+def warm(base: dict, overrides: list[dict[str, Any]]) -> None:
     """Compile (or load from numba's cache) the batch kernels for these members, on one trial:
     run once per worker before its first chunk.
 
@@ -228,13 +228,6 @@ def warm(base: dict, overrides: list[dict[str, Any]]) -> float:
         The plain data of the base config (its ``simulation.iterations`` is set to 1 here).
     overrides : list of dict
         The members' values of the varied keys (dotted key -> value).
-
-    Returns
-    -------
-    float
-        The wall time it took (s).
     """
-    t0 = time.perf_counter()
     short = {**base, "simulation": {**base.get("simulation", {}), "iterations": 1}}
     run_chunk(short, overrides)
-    return time.perf_counter() - t0
