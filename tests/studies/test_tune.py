@@ -89,9 +89,17 @@ def test_tuning_objective_best_toml_validation_and_resume(tmp_path, client):
 
 
 def test_gains_that_break_a_constraint_are_never_best(tmp_path, client):
+    """Gains the stability check refuses for every member: no best, and the refusal says which
+    constraint every gain set broke and what could change it, not only to widen the search."""
     data = {**TUNE, "search": {"controller.kd": {"low": 3000, "high": 4000}}, "budget": {"trials": 2}}
-    with pytest.raises(StudyError, match="no trial found gains that meet every constraint"):
+    with pytest.raises(StudyError) as err:
         tune(prepare_tune(parse_tune(data)), tmp_path / "t", client=client)
+    msg = str(err.value)
+    assert msg == (
+        "tune: none of the 2 gain sets tried met every constraint; every one broke members_refused (at least 5 "
+        "of 5 members under each; the stability check refuses these gains for the sampled loop: search gains "
+        "it carries)"
+    ), msg  # as docs/studies.md shows it
     trials = (
         json.loads((tmp_path / "t" / "tune.json").read_text())["trials"]
         if (tmp_path / "t" / "tune.json").exists()
@@ -99,6 +107,34 @@ def test_gains_that_break_a_constraint_are_never_best(tmp_path, client):
     )
     assert trials is None  # nothing feasible: no best.toml, no summary claiming one
     assert not (tmp_path / "t" / "best.toml").exists()
+
+
+def test_when_nothing_is_feasible_the_message_names_what_bound_every_gain_set():
+    """The refusal's line from the trials' constraints (members refused, diverged, the force over
+    its limit in N, members cut at the limit): one every gain set broke is named with its least
+    violation and what could change it; none broken by all, each with how many broke it."""
+    from types import SimpleNamespace
+
+    import optuna
+
+    from rehab_ilc.studies.tune import _nothing_feasible
+
+    def study(*constraints):
+        st = optuna.create_study()
+        for c in constraints:
+            st.add_trial(optuna.trial.create_trial(value=1.0, user_attrs={"constraints": list(c)}))
+        return st
+
+    prepared = SimpleNamespace(plan=SimpleNamespace(size=10), base={"safety": {"max_contact_force": 40.0}})
+    capped = _nothing_feasible(study([0, 0, 3.5, 6], [0, 0, 9.0, 8], [0, 0, 1.25, 7]), prepared)
+    assert capped.startswith("tune: none of the 3 gain sets tried met every constraint; every one broke ")
+    assert "force_over_limit_N (the force at least 1.2 N over its limit; no gains tried keep the force" in capped
+    assert "trials_cut_at_force_limit (at least 6 of 10 members under each; their trials are cut at " in capped
+    assert "safety.max_contact_force = 40 N" in capped and "target impedance" in capped
+    assert "members_refused" not in capped and "\n" not in capped
+    mixed = _nothing_feasible(study([2, 0, -1, 0], [0, 1, -1, 0]), prepared)
+    assert mixed.endswith("each broke one: members_refused by 1, members_diverged by 1: widen the search ranges")
+    assert "no trial ran to its evaluation" in _nothing_feasible(study(), prepared)
 
 
 def test_search_errors_name_the_key():

@@ -557,7 +557,7 @@ def tune(
         ran = _search(cl, prepared, study, progress)
         best = _best(study)
         if best is None:
-            raise StudyError("tune: no trial found gains that meet every constraint; widen the search ranges")
+            raise StudyError(_nothing_feasible(study, prepared))
         gains = prepared.gains(best.params)
         _write_best(prepared, gains, out)
         validation = _validate(cl, prepared, gains, out)
@@ -735,6 +735,51 @@ def _best(study):
         if t.user_attrs.get("feasible") and t.value is not None and np.isfinite(t.value)
     ]
     return min(ok, key=lambda t: (t.value, t.number)) if ok else None
+
+
+# why a constraint that every gain set broke cannot be met by searching the same way
+_WHY = {
+    "members_refused": "the stability check refuses these gains for the sampled loop: search gains it carries",
+    "members_diverged": "their trials diverge under every gain set: search smaller gains or learning rates",
+    "force_over_limit_N": "no gains tried keep the force under safety.max_contact_force = {limit:g} N: the cap, "
+    "the target impedance or the exercise may be what must change",
+    "trials_cut_at_force_limit": "their trials are cut at safety.max_contact_force = {limit:g} N under every gain "
+    "set: the cap, the target impedance or the exercise may be what must change",
+}
+
+
+def _nothing_feasible(study, prepared: PreparedTune) -> str:
+    """One line for a tuning none of whose gain sets met every constraint: the constraints that
+    every evaluated gain set broke (the binding ones), by how much at least, and what could
+    change them; else how often each was broken."""
+    import optuna
+
+    evaluated = [
+        t
+        for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+        if t.user_attrs.get("constraints") is not None
+    ]
+    if not evaluated:
+        return "tune: no trial ran to its evaluation (tune.json lists each trial's error)"
+    cons = np.array([t.user_attrs["constraints"] for t in evaluated], dtype=float)  # trial x constraint
+    n, members = len(evaluated), prepared.plan.size
+    limit = float(prepared.base["safety"]["max_contact_force"])
+    head = f"tune: none of the {n} gain sets tried met every constraint"
+    binding = [i for i in range(len(CONSTRAINTS)) if (cons[:, i] > 0).all()]
+    if not binding:
+        broken = ", ".join(
+            f"{name} by {int((cons[:, i] > 0).sum())}" for i, name in enumerate(CONSTRAINTS) if (cons[:, i] > 0).any()
+        )
+        return f"{head}; each broke one: {broken}: widen the search ranges"
+    parts = []
+    for i in binding:
+        name, least = CONSTRAINTS[i], cons[:, i].min()
+        if name == "force_over_limit_N":
+            what = f"the force at least {least:.1f} N over its limit"
+        else:
+            what = f"at least {int(least)} of {members} members under each"
+        parts.append(f"{name} ({what}; {_WHY[name].format(limit=limit)})")
+    return f"{head}; every one broke " + "; and ".join(parts)
 
 
 def _base_value(study) -> float | None:
