@@ -48,29 +48,41 @@ if TYPE_CHECKING:
     from .record import Record
 
 
-def position_loop(cfg: Config) -> dict[str, Any]:
-    """The controller of the calibration phases (the force sensor's zeroing, the range-of-motion
-    moves, the stretch test): a PID position loop with the arm's ``calibration.kp`` / ``ki`` /
-    ``kd``, its integral taking up the arm's weight, as overrides of ``cfg``.
+def calibration_move(cfg: Config, start, goal, duration: float, **changes: Any) -> Config:
+    """One move of the calibration phases (the force sensor's zeroing, the range-of-motion
+    moves, the stretch test): a minimum-jerk path from ``start`` to ``goal`` (rad) in
+    ``duration`` (s), one trial, under a PID position loop with the arm's ``calibration.kp`` /
+    ``ki`` / ``kd``, its integral taking up the arm's weight.
 
     Parameters
     ----------
     cfg : Config
         The session's configuration.
+    start, goal : sequence of float
+        The joint angles the move starts and ends at (rad).
+    duration : float
+        The move's duration (s).
+    **changes
+        Further dotted overrides (a force threshold, ...).
 
     Returns
     -------
-    dict
-        ``controller.*`` overrides for :meth:`~rehab_ilc.io.config.Config.replace`.
+    Config
+        ``cfg`` with the move, the loop and ``changes``.
     """
     c = cfg.calibration
-    return {
-        "controller.kind": "pid",
-        "controller.kp": list(c.kp),
-        "controller.ki": list(c.ki),
-        "controller.kd": list(c.kd),
-        "controller.q_filter_cutoff": None,
-    }
+    return cfg.replace(
+        **{
+            "trajectory": {"kind": "minimum_jerk", "start": list(start), "goal": list(goal), "duration": duration},
+            "controller.kind": "pid",
+            "controller.kp": list(c.kp),
+            "controller.ki": list(c.ki),
+            "controller.kd": list(c.kd),
+            "controller.q_filter_cutoff": None,
+            "simulation.iterations": 1,
+            **changes,
+        }
+    )
 
 
 def _limits(protocol: Protocol, base: Config) -> dict[str, Any]:
@@ -131,14 +143,7 @@ def check_position_loop(cfg: Config) -> None:
     from ..io.config import ConfigError
     from ..trajectories import build_trajectory
 
-    lo, hi = list(cfg.safety.joint_min), list(cfg.safety.joint_max)
-    sweep = cfg.replace(
-        **{
-            "trajectory": {"kind": "minimum_jerk", "start": lo, "goal": hi, "duration": 1.0},
-            **position_loop(cfg),
-            "simulation.iterations": 1,
-        }
-    )
+    sweep = calibration_move(cfg, cfg.safety.joint_min, cfg.safety.joint_max, 1.0)
     traj = build_trajectory(sweep.trajectory, sweep.simulation.dt)
     report = check_stability(sweep, traj, sweep.arm_model(), mode="off")
     if not report.stable:
@@ -812,14 +817,7 @@ class TherapyRunner:
     # ------------------------------------------------------------------ phases
 
     def _hold(self, cfg: Config, duration: float) -> Config:
-        rest = list(cfg.patient.rest_posture)
-        return cfg.replace(
-            **{
-                "trajectory": {"kind": "minimum_jerk", "start": rest, "goal": rest, "duration": duration},
-                **position_loop(cfg),
-                "simulation.iterations": 1,
-            }
-        )
+        return calibration_move(cfg, cfg.patient.rest_posture, cfg.patient.rest_posture, duration)
 
     def _zero_force(self, phase: ZeroForceSensor, state: _SessionState) -> dict:
         block = self._run(self._hold(state.cfg, phase.duration), None)
@@ -912,18 +910,7 @@ class TherapyRunner:
                 start, goal = rest.copy(), rest.copy()
                 start[j], goal[j] = a, b
                 duration = max(1.875 * abs(b - a) / phase.speed, 0.1)
-                move = cfg.replace(
-                    **{
-                        "trajectory": {
-                            "kind": "minimum_jerk",
-                            "start": start.tolist(),
-                            "goal": goal.tolist(),
-                            "duration": duration,
-                        },
-                        **position_loop(cfg),
-                        "simulation.iterations": 1,
-                    }
-                )
+                move = calibration_move(cfg, start.tolist(), goal.tolist(), duration)
                 block = self._run(move, None)
                 if not block.result.trials:
                     raise RigStopped(f"the stretch of joint {j + 1} did not start: {block.result.events}")
@@ -1126,23 +1113,24 @@ class TherapyRunner:
 def _prom_move(cfg, phase: PromCheck, rest: np.ndarray, j: int, limit: float):
     """The configuration of one range-of-motion move: joint ``j`` from the rest posture
     towards ``limit`` (rad) on a minimum-jerk path at ``phase.speed`` (rad/s, peak), under the
-    calibration's position loop (:func:`position_loop`), stopped (held) where the contact force
+    calibration's position loop (:func:`calibration_move`), stopped (held) where the contact force
     reaches the phase's threshold."""
     goal = rest.copy()
     # stop short of the supervisor's limit: the move, and its overshoot, end inside it
     goal[j] = rest[j] + PROM_REACH * (limit - rest[j])
     duration = max(1.875 * abs(goal[j] - rest[j]) / phase.speed, 0.2)  # a minimum-jerk move's peak speed
-    return cfg.replace(
+    # the calibration's position loop: as stiff as the arm carries, so that the limb's
+    # resistance holds the arm back as little as it can
+    return calibration_move(
+        cfg,
+        rest.tolist(),
+        goal.tolist(),
+        duration,
         **{
-            "trajectory": {"kind": "minimum_jerk", "start": rest.tolist(), "goal": goal.tolist(), "duration": duration},
-            # the calibration's position loop: as stiff as the arm carries, so that the limb's
-            # resistance holds the arm back as little as it can
-            **position_loop(cfg),
-            "simulation.iterations": 1,
             "safety.max_contact_force": phase.force_threshold,
             "safety.yield_fraction": 0.99,
             "safety.force_stop": "hold",
-        }
+        },
     )
 
 
